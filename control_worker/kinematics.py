@@ -26,8 +26,23 @@ import numpy as np
 from control_worker.geometry import Geometry
 
 LENGTH_TOLERANCE_M = 1e-12
-MAX_ITERATIONS = 25
-_MAX_STEP = 0.5  # largest Newton correction accepted per iteration, m or rad
+MAX_ITERATIONS = 50
+JACOBIAN_REFRESH = 1e-4  # m or rad of pose change before J_k is re-evaluated
+FOLLOW_STEP = 1e-5       # largest motion one follow() step takes, m or rad
+FOLLOW_REFRESH = 1e-5    # pose change before follow() re-evaluates J_k, m or rad
+_MAX_STEP = 0.2  # largest Newton correction taken per iteration, m or rad
+
+
+def _matvec(rows, vector) -> list[float]:
+    """6x6 matrix (tuple of row tuples) times 6-vector on floats."""
+    r0, r1, r2, r3, r4, r5 = vector
+    return [a * r0 + b * r1 + c * r2 + d * r3 + e * r4 + f * r5 for a, b, c, d, e, f in rows]
+
+
+def _matvec3(rows, vector) -> list[float]:
+    """3x3 matrix times 3-vector on floats."""
+    r0, r1, r2 = vector
+    return [a * r0 + b * r1 + c * r2 for a, b, c in rows]
 
 
 class KinematicsError(RuntimeError):
@@ -88,7 +103,7 @@ def as_pose(value, name: str = "pose") -> np.ndarray:
     if out.shape != (6,):
         raise ValueError(f"{name} must have 6 values, got shape {out.shape}")
     # One reduction instead of isfinite().all(): NaN and ±Inf both poison the sum.
-    if not math.isfinite(out.sum()):
+    if not math.isfinite(out.sum()) and not np.all(np.isfinite(out)):
         raise ValueError(f"{name} contains NaN or Inf: {out.tolist()}")
     return out
 
@@ -127,9 +142,12 @@ class Kinematics:
         self.l0 = np.array(geometry.initial_lengths_m)
         self._pins = tuple(tuple(a) + tuple(o) for a, o in
                            zip(self._r0.tolist(), self._offset.tolist()))
+        self._l0_list = self.l0.tolist()
         self._psi: tuple = ()
         self._jinv: tuple | None = None
+        self._drift = 0.0       # bound on the pose change since J_k was evaluated
         self._last_pose = [0.0] * 6
+        self._last_target: list[float] | None = None
         self.last_iterations = 0
 
     # ---- frames -------------------------------------------------------------
@@ -176,22 +194,11 @@ class Kinematics:
         return np.sqrt(np.einsum("nja,nja->nj", vec, vec)) - self.l0
 
     # ---- Jacobian -------------------------------------------------------------
-    def _jacobian_box(self, pose, vec, lengths, arms) -> np.ndarray:
-        normals = vec / lengths[:, None]
-        moment_arms = np.cross(arms, normals)
-        jac = np.empty((6, 6))
-        jac[:, :3] = normals
-        jac[:, 3:] = moment_arms @ euler_rate_matrix(pose[3], pose[4], pose[5])
-        return jac
-
     def jacobian(self, pose) -> np.ndarray:
-        """Kinematic Jacobian J_k = ∂l/∂u (Eq. A.4), shape (6, 6), in user axes.
-
-        Row j is [n_j, (r_j × n_j)ᵀ·E(θ)], the derivative of Eq. (4.9).
-        """
+        """Kinematic Jacobian J_k = ∂l/∂u (Eq. A.4), shape (6, 6), in user axes."""
         user = as_pose(pose)
         box = self._to_box(user)
-        jac = self._jacobian_box(box, *self._vectors(box))
+        jac = self._box_jacobian(box)
         if self._alignment is None:
             return jac
         # Chain rule through the frame change, by central differences of the
@@ -204,11 +211,18 @@ class Kinematics:
             dbox[:, k] = (self._to_box(user + e) - self._to_box(user - e)) / (2 * step)
         return jac @ dbox
 
+    def _box_jacobian(self, box: np.ndarray) -> np.ndarray:
+        pose = box.tolist()
+        return self._jacobian_scalar(pose, self._lengths_scalar(pose))
+
     # ---- actuator -> Cartesian --------------------------------------------------
     # The solver runs on plain floats: for six 3-vectors that is ~3x faster than
     # numpy here, and it is called every servo tick.
-    def _lengths_scalar(self, pose) -> list[float]:
-        """Eq. (4.9) on floats; also leaves Ψ in ``self._psi`` for the Jacobian."""
+    def _lengths_scalar(self, pose, target=None) -> list[float]:
+        """Eq. (4.9) on floats, or ``target − l`` when a target is given.
+
+        Also leaves Ψ in ``self._psi`` for the Jacobian.
+        """
         x, y, z, rx, ry, rz = pose
         cx, sx, cy, sy = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry)
         cz, sz = math.cos(rz), math.sin(rz)
@@ -216,80 +230,159 @@ class Kinematics:
         r10, r11, r12 = sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx
         r20, r21, r22 = -sy, cy * sx, cy * cx
         self._psi = (r00, r01, r02, r10, r11, r12, r20, r21, r22)
+        sqrt = math.sqrt
         out = []
         for a0, a1, a2, o0, o1, o2 in self._pins:
             v0 = r00 * a0 + r01 * a1 + r02 * a2 + o0 + x
             v1 = r10 * a0 + r11 * a1 + r12 * a2 + o1 + y
             v2 = r20 * a0 + r21 * a1 + r22 * a2 + o2 + z
-            out.append(math.sqrt(v0 * v0 + v1 * v1 + v2 * v2))
-        return out
+            out.append(sqrt(v0 * v0 + v1 * v1 + v2 * v2))
+        if target is None:
+            return out
+        return list(map(operator.sub, target, out))
 
-    def _inverse_jacobian_scalar(self, pose, lengths) -> tuple:
-        """J_k⁻¹ at ``pose`` (Eq. A.4) as nested tuples; uses Ψ from the last lengths call."""
+    def _jacobian_rows(self, pose, lengths) -> list[tuple]:
+        """Rows of J_k at a box-frame ``pose`` (Eq. A.4); uses Ψ from the last lengths call.
+
+        Row j is [n_j, (r_j × n_j)ᵀ·E(θ)], the derivative of Eq. (4.9).
+        """
         x, y, z, rx, ry, rz = pose
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = self._psi
-        e = euler_rate_matrix(rx, ry, rz)
-        jac = np.empty((6, 6))
-        for j, (a0, a1, a2, o0, o1, o2) in enumerate(self._pins):
+        cy, sy, cz, sz = math.cos(ry), math.sin(ry), math.cos(rz), math.sin(rz)
+        e00, e10, e20, e01, e11 = cz * cy, sz * cy, -sy, -sz, cz       # E(θ), see euler_rate_matrix
+        rows = []
+        for (a0, a1, a2, o0, o1, o2), length in zip(self._pins, lengths):
             m0 = r00 * a0 + r01 * a1 + r02 * a2
             m1 = r10 * a0 + r11 * a1 + r12 * a2
             m2 = r20 * a0 + r21 * a1 + r22 * a2
-            inv = 1.0 / lengths[j]
+            inv = 1.0 / length
             n0, n1, n2 = (m0 + o0 + x) * inv, (m1 + o1 + y) * inv, (m2 + o2 + z) * inv
-            jac[j, :3] = n0, n1, n2
-            jac[j, 3:] = (m1 * n2 - m2 * n1, m2 * n0 - m0 * n2, m0 * n1 - m1 * n0)
-        jac[:, 3:] = jac[:, 3:] @ e
+            c0, c1, c2 = m1 * n2 - m2 * n1, m2 * n0 - m0 * n2, m0 * n1 - m1 * n0
+            rows.append((n0, n1, n2, c0 * e00 + c1 * e10 + c2 * e20, c0 * e01 + c1 * e11, c2))
+        return rows
+
+    def _jacobian_scalar(self, pose, lengths) -> np.ndarray:
+        return np.array(self._jacobian_rows(pose, lengths))
+
+    def _refresh_jacobian(self, pose, lengths) -> None:
+        """Cache J_kᵀ, J_k⁻¹, J_k⁻ᵀ, Eᵀ and E⁻ᵀ at a box-frame ``pose`` as float tuples."""
+        rows = self._jacobian_rows(pose, lengths)
         try:
-            inverse = np.linalg.inv(jac)
+            inverse = np.linalg.inv(np.array(rows)).tolist()
         except np.linalg.LinAlgError:
             raise KinematicsError("kinematic Jacobian is singular at the current pose") from None
-        if not np.all(np.isfinite(inverse)):
+        if not math.isfinite(sum(map(sum, inverse))):
             raise KinematicsError("kinematic Jacobian is singular at the current pose")
-        return tuple(tuple(row) for row in inverse.tolist())
+        cy, sy, cz, sz = (math.cos(pose[4]), math.sin(pose[4]), math.cos(pose[5]), math.sin(pose[5]))
+        self._jac_t = tuple(zip(*rows))
+        self._jinv = tuple(map(tuple, inverse))
+        self._jinv_t = tuple(zip(*inverse))
+        self._e_t = ((cz * cy, sz * cy, -sy), (-sz, cz, 0.0), (0.0, 0.0, 1.0))
+        # E⁻¹ = [[cz/cy, sz/cy, 0], [−sz, cz, 0], [cz·sy/cy, sz·sy/cy, 1]] (ZYX rates).
+        self._e_inv_t = ((cz / cy, -sz, cz * sy / cy), (sz / cy, cz, sz * sy / cy), (0.0, 0.0, 1.0))
+        self._drift = 0.0
+
+    def _jacobian_is_stale(self) -> bool:
+        """True when J_k was never evaluated or the pose may have moved more than
+        ``JACOBIAN_REFRESH`` since (bounded by the sum of the Newton steps)."""
+        return self._jinv is None or self._drift > JACOBIAN_REFRESH
 
     def forward(self, strokes, guess=None) -> np.ndarray:
         """Pose for measured strokes: modified Newton-Raphson with J_k (App. A, Fig. A.1).
 
-        Warm-started from ``guess`` or the last solved pose, re-using the last
-        J_k⁻¹ while it contracts the residual at least tenfold per iteration
-        (re-evaluated otherwise). Converges until every length residual is
-        ≤ 1e-12 m, or raises :class:`KinematicsError` (never a wrong pose).
+        Warm-started from ``guess`` or the last solved pose. J_k⁻¹ is re-used
+        while the pose stays within ``JACOBIAN_REFRESH`` of where it was
+        evaluated and the residual contracts at least tenfold per iteration.
+        Converges until every length residual is ≤ 1e-12 m, or raises
+        :class:`KinematicsError` (never a wrong pose).
         """
-        strokes = as_pose(strokes, "strokes")
-        target = (strokes + self.l0).tolist()
+        strokes = as_pose(strokes, "strokes").tolist()
+        target = [s + l for s, l in zip(strokes, self._l0_list)]
         if guess is not None:
             pose = self._to_box(as_pose(guess, "guess")).tolist()
-            self._jinv = None
+            self._jinv = self._last_target = None
         else:
-            pose = list(self._last_pose)
-        jinv = self._jinv
+            pose = self._last_pose
+        if self._jacobian_is_stale():
+            self._refresh_jacobian(pose, self._lengths_scalar(pose))
         previous = math.inf
-        lengths = self._lengths_scalar(pose)
         for iteration in range(MAX_ITERATIONS + 1):
-            res = list(map(operator.sub, target, lengths))
-            worst = max(map(abs, res))
-            if worst <= LENGTH_TOLERANCE_M:
-                self.last_iterations = iteration
-                self._last_pose = pose
-                self._jinv = jinv
-                return self._to_user(np.array(pose))
+            if iteration == 0 and self._last_target is not None:
+                # The last pose solved the last target to 1e-12 m: its residual
+                # is known without evaluating Eq. (4.9) again.
+                res = list(map(operator.sub, target, self._last_target))
+                worst = max(map(abs, res))
+                if worst == 0.0:
+                    self.last_iterations = 0
+                    return self._to_user(np.array(pose))
+            else:
+                res = self._lengths_scalar(pose, target)
+                worst = max(map(abs, res))
+                if worst <= LENGTH_TOLERANCE_M:
+                    self.last_iterations = iteration
+                    self._last_pose, self._last_target = pose, target
+                    return self._to_user(np.array(pose))
+                if worst > 0.1 * previous:
+                    self._refresh_jacobian(pose, [t - r for t, r in zip(target, res)])
             if iteration == MAX_ITERATIONS or not math.isfinite(worst):
                 break
-            if jinv is None or worst > 0.1 * previous:
-                jinv = self._inverse_jacobian_scalar(pose, lengths)
             previous = worst
-            r0, r1, r2, r3, r4, r5 = res
-            step = [a * r0 + b * r1 + c * r2 + d * r3 + e * r4 + f * r5
-                    for a, b, c, d, e, f in jinv]
-            if max(map(abs, step)) > _MAX_STEP:
-                break
+            step = _matvec(self._jinv, res)
+            largest = max(map(abs, step))
+            if largest > _MAX_STEP:            # far from the solution: a damped step
+                step = [v * (_MAX_STEP / largest) for v in step]
+                largest = _MAX_STEP
+            self._drift += largest
             pose = list(map(operator.add, pose, step))
-            lengths = self._lengths_scalar(pose)
-        self._last_pose = [0.0] * 6
-        self._jinv = None
+        self._last_pose, self._last_target, self._jinv = [0.0] * 6, None, None
         raise KinematicsError(
-            f"forward kinematics did not converge for strokes {strokes.tolist()} "
+            f"forward kinematics did not converge for strokes {strokes} "
             f"(residual {worst:.3e} m); the strokes may be outside the box's reachable space")
+
+    def tick_loads(self, forces_n) -> list[float]:
+        """Loads [Fx..Mz] at the last :meth:`forward` pose, from the cached J_k.
+
+        For per-tick checks: the cache is at most ``JACOBIAN_REFRESH`` away,
+        which changes the actuator directions by < 0.05 % (well below load-cell
+        noise). Step results use the exact :meth:`loads_to_cartesian`.
+        """
+        if self._jacobian_is_stale():
+            self._refresh_jacobian(self._last_pose, self._lengths_scalar(self._last_pose))
+        g = _matvec(self._jac_t, forces_n)                       # J_kᵀ f
+        loads = g[:3] + _matvec3(self._e_inv_t, g[3:])
+        if self._alignment is None:
+            return loads
+        return self._rotate_loads(np.array(loads), to_box=False).tolist()
+
+    # ---- the plant's view: a pose that follows continuously moving strokes -----------
+    def follow(self, strokes_m) -> list[float]:
+        """Box-frame pose for strokes that moved a little since the last call.
+
+        One Newton step per call with J_k⁻¹ evaluated within ``FOLLOW_REFRESH``
+        of the last pose: the error left is (J_k staleness 3e-5 + motion/length)
+        × the motion per call, ≈ 1e-11 m for the µm of a 1 kHz tick, and it is
+        corrected at the next call rather than accumulated. A larger motion
+        falls back to the iterated :meth:`forward`. Also leaves J_k⁻¹ for
+        :meth:`follow_forces`. Trusted input (the plant).
+        """
+        pose = self._last_pose
+        lengths = self._lengths_scalar(pose)
+        if self._jinv is None or self._drift > FOLLOW_REFRESH:
+            self._refresh_jacobian(pose, lengths)
+        res = [s + l0 - l for s, l0, l in zip(strokes_m, self._l0_list, lengths)]
+        step = _matvec(self._jinv, res)
+        largest = max(map(abs, step))
+        if largest > FOLLOW_STEP:
+            return self.forward(strokes_m).tolist()
+        self._drift += largest
+        self._last_pose, self._last_target = list(map(operator.add, pose, step)), None
+        return self._last_pose
+
+    def follow_forces(self, loads) -> list[float]:
+        """Actuator forces carrying box-frame ``loads`` at the last :meth:`follow` pose:
+        f = J_k⁻ᵀ·[F; Eᵀ M] (the statics of Eq. A.4)."""
+        generalized = list(loads[:3]) + _matvec3(self._e_t, loads[3:])
+        return _matvec(self._jinv_t, generalized)
 
     def forward_many(self, strokes) -> np.ndarray:
         """Poses for many stroke sets (N, 6), each warm-started from the previous."""
@@ -299,28 +392,30 @@ class Kinematics:
         return np.array([self.forward(s) for s in strokes])
 
     # ---- loads -------------------------------------------------------------------
-    def _load_matrix(self, pose) -> np.ndarray:
-        """W with [F; M] = W f: columns [n_j; r_j × n_j] (box axes)."""
-        box = self._to_box(as_pose(pose))
-        vec, lengths, arms = self._vectors(box)
-        normals = vec / lengths[:, None]
-        return np.hstack((normals, np.cross(arms, normals))).T
-
+    # With J_k = [n, (r×n)ᵀE] the physical loads are F = Σ f n and
+    # M = Σ f (r × n) = E⁻ᵀ·(J_kᵀ f)[3:], so no second matrix is built.
     def loads_to_cartesian(self, forces_n, pose) -> np.ndarray:
-        """Actuator forces (N, + pushing the platform) -> [Fx, Fy, Fz, Mx, My, Mz]."""
-        loads = self._load_matrix(pose) @ as_pose(forces_n, "forces")
-        return self._loads_to_user(loads)
+        """Actuator forces (N, + pushing the platform) -> [Fx, Fy, Fz, Mx, My, Mz] (N, N·m)."""
+        forces = as_pose(forces_n, "forces")
+        box = self._to_box(as_pose(pose))
+        generalized = self._box_jacobian(box).T @ forces
+        e = euler_rate_matrix(box[3], box[4], box[5])
+        loads = np.concatenate((generalized[:3], np.linalg.solve(e.T, generalized[3:])))
+        return self._rotate_loads(loads, to_box=False)
 
     def loads_to_actuators(self, loads, pose) -> np.ndarray:
-        """Cartesian loads at the control point -> actuator forces (N)."""
-        loads = as_pose(loads, "loads")
-        if self._alignment is not None:
-            a = self._alignment
-            loads = np.concatenate((a @ loads[:3], a @ loads[3:]))
-        return np.linalg.solve(self._load_matrix(pose), loads)
+        """Cartesian loads at the control point (N, N·m) -> actuator forces (N)."""
+        box_loads = self._rotate_loads(as_pose(loads, "loads"), to_box=True)
+        box = self._to_box(as_pose(pose))
+        e = euler_rate_matrix(box[3], box[4], box[5])
+        generalized = np.concatenate((box_loads[:3], e.T @ box_loads[3:]))
+        try:
+            return np.linalg.solve(self._box_jacobian(box).T, generalized)
+        except np.linalg.LinAlgError:
+            raise KinematicsError("kinematic Jacobian is singular at the current pose") from None
 
-    def _loads_to_user(self, loads: np.ndarray) -> np.ndarray:
+    def _rotate_loads(self, loads: np.ndarray, to_box: bool) -> np.ndarray:
         if self._alignment is None:
             return loads
-        a = self._alignment
-        return np.concatenate((a.T @ loads[:3], a.T @ loads[3:]))
+        a = self._alignment if to_box else self._alignment.T
+        return np.concatenate((a @ loads[:3], a @ loads[3:]))

@@ -1,0 +1,25 @@
+# Everyday commands. The README's two set-up commands use `make demo` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+
+.PHONY: install demo test bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --upgrade pip
+
+install: $(BIN)/python
+	$(BIN)/pip install -e '.[test]'
+
+demo: install
+	$(BIN)/lbcb-om demo
+
+test: install
+	$(BIN)/python -m pytest -q; status=$$?; [ $$status -eq 5 ] && exit 0 || exit $$status
+
+bench: install
+	$(BIN)/lbcb-om bench
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,0 +1,1 @@
+"""LBCB Operation Manager backend: the command line now, the web server later."""

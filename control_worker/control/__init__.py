@@ -1,0 +1,1 @@
+"""Control algorithms, each a small object with the same tick interface."""

@@ -1,0 +1,165 @@
+"""Ramp-hold with the digital integrator, in actuator space (report §5.2.2).
+
+One :class:`RampHoldStep` per target. Every tick it is given the time and the
+measured strokes and returns the six stroke commands:
+
+- ramp (fixed time T^R): half-sine from the last target to the new one, plus
+  the integrator constant carried from the last step, Eqs. (5.1)-(5.2);
+- convergence (open-ended): while any |δl^t − δl^m| > δl_tol (Eq. 5.3), the
+  integrator constant grows by G_I·(δl^t − δl^m)·Δt (Eq. 5.4) and the command
+  is δl^t + δl^i (Eq. 5.5);
+- hold (T^H): the command stays at the converged value (Eq. 5.6) while the
+  strokes and forces are averaged.
+
+With ``integrator=False`` the convergence phase is skipped: the proportional
+loop alone, as in the report's Fig. 5.3.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from enum import Enum
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+Six = tuple[float, float, float, float, float, float]
+
+# Report §5.2.3: 0.02 mm for X1, X2 (102 mm stroke), 0.01 mm for the others.
+DEFAULT_TOLERANCE_M: Six = (2e-5, 2e-5, 1e-5, 1e-5, 1e-5, 1e-5)
+
+
+class RampHoldSettings(BaseModel):
+    """Timing, gains and tolerances of the ramp-hold procedure."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    ramp_time_s: float = Field(3.0, gt=0, description="T^R")
+    hold_time_s: float = Field(3.0, ge=0, description="T^H")
+    integrator: bool = True
+    integrator_gain_per_s: float = Field(3.0, gt=0, le=50, description="G_I")
+    tolerance_m: Six = DEFAULT_TOLERANCE_M
+    convergence_timeout_s: float = Field(30.0, gt=0)
+    settle_window: int = Field(20, ge=1, le=1000,
+                               description="ticks averaged for the tolerance test (noise)")
+
+    @field_validator("tolerance_m")
+    @classmethod
+    def _positive(cls, value: Six) -> Six:
+        if any(v <= 0 for v in value):
+            raise ValueError("stroke tolerances must be positive")
+        return value
+
+
+class Phase(str, Enum):
+    RAMP = "ramp"
+    CONVERGE = "converge"
+    HOLD = "hold"
+    DONE = "done"
+    FAILED = "failed"
+
+
+class ConvergenceTimeout(RuntimeError):
+    """The strokes did not reach tolerance in time; the command was held."""
+
+
+class RampHoldStep:
+    """One ramp-hold step in actuator space.
+
+    Parameters
+    ----------
+    previous_target, target : sequence of 6 floats
+        δl^t_{N−1} and δl^t_N, m.
+    integrator_constant : sequence of 6 floats
+        δl^i at the end of the last step, m.
+    settings : RampHoldSettings
+    start_time_s : float
+        t^R_N, the start of the ramp.
+    """
+
+    def __init__(self, previous_target, target, integrator_constant,
+                 settings: RampHoldSettings, start_time_s: float):
+        self.settings = settings
+        self.previous_target = [float(v) for v in previous_target]
+        self.target = [float(v) for v in target]
+        self.integrator = [float(v) for v in integrator_constant]
+        self.start_time_s = start_time_s
+        self.phase = Phase.RAMP
+        self.iterations = 0
+        self.converged = False
+        self.convergence_time_s = 0.0
+        self._half_span = [(n - p) / 2.0 for n, p in zip(self.target, self.previous_target)]
+        self._middle = [(n + p) / 2.0 for n, p in zip(self.target, self.previous_target)]
+        self._window: deque[list[float]] = deque(maxlen=settings.settle_window)
+        self._phase_start = self._last_time = start_time_s
+        self._hold_count = 0
+        self._stroke_sum = [0.0] * 6
+        self._force_sum = [0.0] * 6
+        self.command = [p + i for p, i in zip(self.previous_target, self.integrator)]
+
+    @property
+    def done(self) -> bool:
+        return self.phase is Phase.DONE
+
+    def update(self, time_s: float, strokes, forces) -> list[float]:
+        """Advance to ``time_s`` with measured strokes (m) and forces (N); return commands (m)."""
+        s = self.settings
+        if self.phase is Phase.RAMP:
+            elapsed = time_s - self.start_time_s
+            if elapsed < s.ramp_time_s:
+                shape = math.sin(math.pi * (elapsed / s.ramp_time_s - 0.5))            # Eq. (5.1)
+                self.command = [h * shape + m + i for h, m, i in
+                                zip(self._half_span, self._middle, self.integrator)]
+                return self.command
+            self.command = [t + i for t, i in zip(self.target, self.integrator)]
+            self._enter(Phase.CONVERGE if s.integrator else Phase.HOLD, time_s)
+        if self.phase is Phase.CONVERGE:
+            self._window.append(list(strokes))
+            if len(self._window) == self._window.maxlen and self._within_tolerance():
+                self.convergence_time_s = time_s - self._phase_start
+                self.converged = True
+                self._enter(Phase.HOLD, time_s)
+            elif time_s - self._phase_start > s.convergence_timeout_s:
+                self.phase = Phase.FAILED
+                worst = self._worst_error()
+                raise ConvergenceTimeout(
+                    f"strokes not within tolerance after {s.convergence_timeout_s:g} s "
+                    f"(worst error {worst * 1e3:.4f} mm); holding the last command")
+            else:
+                gain_dt = s.integrator_gain_per_s * (time_s - self._last_time)             # Eq. (5.4)
+                self._last_time = time_s
+                self.integrator = [i + gain_dt * (t - m) for i, t, m in
+                                   zip(self.integrator, self.target, strokes)]
+                self.command = [t + i for t, i in zip(self.target, self.integrator)]        # Eq. (5.5)
+                self.iterations += 1
+                return self.command
+        if self.phase is Phase.HOLD:                                                        # Eq. (5.6)
+            self._hold_count += 1
+            self._stroke_sum = [a + b for a, b in zip(self._stroke_sum, strokes)]
+            self._force_sum = [a + b for a, b in zip(self._force_sum, forces)]
+            if time_s - self._phase_start >= s.hold_time_s:
+                self.phase = Phase.DONE
+        return self.command
+
+    def _enter(self, phase: Phase, time_s: float) -> None:
+        self.phase = phase
+        self._phase_start = self._last_time = time_s    # Δt of Eq. (5.4) counts from here
+        self._window.clear()
+
+    def _mean_strokes(self) -> list[float]:
+        n = len(self._window)
+        return [sum(column) / n for column in zip(*self._window)]
+
+    def _within_tolerance(self) -> bool:                                                  # Eq. (5.3)
+        return all(abs(t - m) <= tol for t, m, tol in
+                   zip(self.target, self._mean_strokes(), self.settings.tolerance_m))
+
+    def _worst_error(self) -> float:
+        if not self._window:
+            return math.nan
+        return max(abs(t - m) for t, m in zip(self.target, self._mean_strokes()))
+
+    def hold_means(self) -> tuple[list[float], list[float]]:
+        """Strokes (m) and forces (N) averaged over the hold phase."""
+        n = max(self._hold_count, 1)
+        return [v / n for v in self._stroke_sum], [v / n for v in self._force_sum]

@@ -1,0 +1,1 @@
+"""Hardware behind one interface: the simulated box now, a real DAQ later."""

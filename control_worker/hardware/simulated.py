@@ -1,0 +1,48 @@
+"""The simulated box behind the DAQ interface."""
+
+from __future__ import annotations
+
+from control_worker.hardware.daq import Pressure
+from control_worker.simulation.box import SimulatedBox
+
+
+class SimulatedDaq:
+    """The simulated box behind the DAQ interface, on a virtual clock.
+
+    Parameters
+    ----------
+    box : SimulatedBox
+    rate_hz : float
+        Sample and control rate (the original ran its servo loop at 1 kHz).
+    """
+
+    def __init__(self, box: SimulatedBox, rate_hz: float = 1000.0):
+        if not rate_hz > 0:
+            raise ValueError("rate must be positive")
+        self.box = box
+        self.period_s = 1.0 / rate_hz
+        self.time_s = 0.0
+
+    def read_strokes(self) -> list[float]:
+        return self.box.read_strokes()
+
+    def read_forces(self) -> list[float]:
+        return self.box.read_forces()
+
+    def write_commands(self, strokes_m) -> None:
+        self.box.command(strokes_m)
+
+    def set_pressure(self, state: Pressure) -> None:
+        self.box.set_pressure(state)
+
+    @property
+    def pressure(self) -> Pressure:
+        return self.box.pressure
+
+    def emergency_stop(self) -> None:
+        self.box.set_pressure(Pressure.OFF)
+
+    def tick(self) -> float:
+        self.box.advance(self.period_s)
+        self.time_s += self.period_s
+        return self.time_s

@@ -1,0 +1,1 @@
+"""The simulated plant: actuators, specimen, transducers (DESIGN §5)."""

@@ -1,0 +1,67 @@
+"""Six servo-hydraulic actuators under their analog proportional loops.
+
+State per actuator: true stroke (m) and servo-valve spool opening (−1..1).
+Integrated with explicit Euler at the simulation tick; the model is written on
+plain floats because it runs every millisecond (see ``ActuatorModel``).
+"""
+
+from __future__ import annotations
+
+import math
+
+from control_worker.hardware.daq import Pressure
+from control_worker.simulation.config import ActuatorModel
+
+
+class ActuatorBank:
+    """Analog P loop + valve + piston for the six actuators.
+
+    Parameters
+    ----------
+    model : ActuatorModel
+        Gains and hydraulic parameters.
+    rated_force_n : sequence of 6 floats
+        Actuator ratings; the stall force is ``model.stall_force_factor`` times this.
+    strokes_m : sequence of 6 floats
+        Initial true strokes.
+    """
+
+    def __init__(self, model: ActuatorModel, rated_force_n, strokes_m):
+        self.model = model
+        self.strokes = [float(s) for s in strokes_m]
+        self.commands = list(self.strokes)
+        self.spool = [0.0] * 6
+        self.valve = [0.0] * 6
+        self._stall = [model.stall_force_factor * float(f) for f in rated_force_n]
+        self.pressure = Pressure.OFF
+
+    def set_pressure(self, state: Pressure) -> None:
+        self.pressure = Pressure(state)
+
+    def valve_openings(self) -> list[float]:
+        """What each analog loop asks of its valve now: Kp·error + null, clipped."""
+        kp = self.model.proportional_gain_per_m
+        return [max(-1.0, min(1.0, kp * (c - s) + n))
+                for c, s, n in zip(self.commands, self.strokes, self.model.null_offset)]
+
+    def advance(self, dt: float, forces_n) -> None:
+        """Integrate one tick with the current commands and reaction forces."""
+        m = self.model
+        self.valve = self.valve_openings()
+        if self.pressure is Pressure.OFF:
+            # Valves starved of oil: pistons are locked, the spool follows the drive.
+            self.spool = list(self.valve)
+            return
+        ratio = 1.0 if self.pressure is Pressure.HIGH else m.low_pressure_ratio
+        gain = m.max_speed_m_s * math.sqrt(ratio)
+        alpha = min(1.0, dt / m.spool_time_constant_s)
+        leak = m.leakage_m_s_per_n
+        for j in range(6):
+            spool = self.spool[j] + alpha * (self.valve[j] - self.spool[j])
+            self.spool[j] = spool
+            force = forces_n[j]
+            # Flow falls with the pressure the load takes from the supply (orifice law).
+            load = force / (self._stall[j] * ratio)
+            drop = 1.0 - load if spool >= 0.0 else 1.0 + load
+            speed = gain * spool * math.sqrt(drop if drop > 0.0 else 0.0) - leak * force
+            self.strokes[j] += speed * dt

@@ -1,0 +1,92 @@
+"""The simulated LBCB: actuators, true geometry, specimen, transducers (DESIGN §5).
+
+Each tick the analog loops drive the pistons against the reaction forces of
+the last tick; the true platform pose follows from the true lengths by forward
+kinematics on the *true* geometry (nominal pins, initial lengths off by
+``initial_length_errors_m``); the specimen answers that pose with loads; the
+actuator forces that carry those loads follow by statics (the platform is
+light next to the loads, so its inertia is neglected).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from control_worker.geometry import preset
+from control_worker.kinematics import Kinematics
+from control_worker.hardware.daq import Pressure
+from control_worker.simulation.actuators import ActuatorBank
+from control_worker.simulation.config import SimulatedBoxConfig
+from control_worker.simulation.sensors import Channels, ExternalPoseSensor
+from control_worker.simulation.specimens import make_specimen
+
+
+class SimulatedBox:
+    """A physically modelled 6-actuator box with its specimen.
+
+    Parameters
+    ----------
+    config : SimulatedBoxConfig, optional
+        Box, hydraulics, sensors and specimen; defaults to the 1/5th-scale box
+        with the RC pier.
+    """
+
+    def __init__(self, config: SimulatedBoxConfig | None = None):
+        self.config = config or SimulatedBoxConfig()
+        cfg = self.config
+        self.nominal_geometry = preset(cfg.preset)
+        self.true_geometry = self.nominal_geometry.with_length_errors(cfg.initial_length_errors_m)
+        self._plant = Kinematics(self.true_geometry, control_point_m=cfg.attachment_point_m)
+        self.specimen = make_specimen(cfg.specimen.kind, **cfg.specimen.params)
+        self.actuators = ActuatorBank(cfg.actuators, self.nominal_geometry.force_capacity_n,
+                                      cfg.initial_strokes_m)
+        rng = np.random.default_rng(cfg.seed)
+        sensors = cfg.sensors
+        self._lvdt = Channels(self.nominal_geometry.stroke_limit_m, sensors.lvdt_noise_m,
+                              sensors.adc_bits, rng)
+        self._load_cells = Channels(self.nominal_geometry.force_capacity_n * sensors.load_cell_range_factor,
+                                    sensors.load_cell_noise_n, sensors.adc_bits, rng)
+        self._external = ExternalPoseSensor(sensors, rng)
+        self.time_s = 0.0
+        self.pose = self._plant.forward(cfg.initial_strokes_m, guess=np.zeros(6))
+        self.loads = self.specimen.respond(self.pose)
+        self.forces = self._plant.loads_to_actuators(self.loads, self.pose)
+
+    # ---- plant -------------------------------------------------------------------
+    def advance(self, dt_s: float) -> None:
+        """Integrate the plant over one tick of ``dt_s`` seconds."""
+        self.actuators.advance(dt_s, self.forces)
+        if self.actuators.pressure is not Pressure.OFF:
+            self.pose = np.array(self._plant.follow(self.actuators.strokes))
+            self.loads = self.specimen.respond(self.pose)
+            self.forces = self._plant.follow_forces(self.loads)
+        self.time_s += dt_s
+
+    # ---- the DAQ's view -------------------------------------------------------------
+    def command(self, strokes_m) -> None:
+        """Set the analog controllers' stroke set-points (m)."""
+        self.actuators.commands = [float(c) for c in strokes_m]
+
+    def set_pressure(self, state: Pressure | str) -> None:
+        self.actuators.set_pressure(Pressure(state))
+
+    @property
+    def pressure(self) -> Pressure:
+        return self.actuators.pressure
+
+    def read_strokes(self) -> list[float]:
+        """LVDT readings (m)."""
+        return self._lvdt.read(self.actuators.strokes)
+
+    def read_forces(self) -> list[float]:
+        """Load-cell readings (N, + pushing the platform)."""
+        return self._load_cells.read(self.forces)
+
+    def servo_errors(self) -> np.ndarray:
+        """Command − stroke as the analog controllers see it (m)."""
+        a = self.actuators
+        return np.array(a.commands) - np.array(a.strokes)
+
+    def measure_pose_externally(self) -> np.ndarray:
+        """External (Krypton-like) measurement of the true control-point pose."""
+        return self._external.read(self.pose)

@@ -1,0 +1,68 @@
+"""Transducers of the simulated box: LVDTs, load cells, the external DMM.
+
+Each reading is the true value plus Gaussian noise, clipped to the channel's
+range and quantised by an ``adc_bits`` converter spanning that range.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from control_worker.simulation.config import SensorModel
+
+
+class Channels:
+    """Six noisy, quantised channels with symmetric full-scale ranges.
+
+    Parameters
+    ----------
+    full_scale : array_like, shape (6,)
+        Half range of each channel (m or N).
+    noise : float
+        Standard deviation of the noise, same unit.
+    bits : int
+        ADC resolution over the full range 2·full_scale.
+    rng : numpy.random.Generator
+    """
+
+    _BLOCK = 4096  # noise samples drawn at once: one numpy call per 4096 readings
+
+    def __init__(self, full_scale, noise: float, bits: int, rng: np.random.Generator):
+        self.full_scale = [float(v) for v in full_scale]
+        self.step = [2.0 * v / 2**bits for v in self.full_scale]
+        self._per_step = [1.0 / v for v in self.step]
+        self._channels = tuple(zip(self.full_scale, self.step, self._per_step))
+        self.noise = float(noise)
+        self._rng = rng
+        self._noise: list[list[float]] = []
+
+    def read(self, true_values) -> list[float]:
+        """One reading of the six channels (new list, same unit as ``true_values``)."""
+        if not self._noise:
+            self._noise = (self._rng.normal(0.0, self.noise, (self._BLOCK, 6))).tolist()
+        noise = self._noise.pop()
+        out = []
+        for value, n, (fs, step, per_step) in zip(true_values, noise, self._channels):
+            value += n
+            if value > fs:
+                value = fs
+            elif value < -fs:
+                value = -fs
+            out.append(round(value * per_step) * step)
+        return out
+
+
+class ExternalPoseSensor:
+    """Krypton-DMM-like measurement of the true control-point pose (§3.5).
+
+    Position noise σ = ``external_noise_m`` on x, y, z; rotations get the noise
+    of targets ``external_arm_m`` apart (σ_θ = √2·σ / arm).
+    """
+
+    def __init__(self, model: SensorModel, rng: np.random.Generator):
+        self._sigma = np.array([model.external_noise_m] * 3
+                               + [np.sqrt(2.0) * model.external_noise_m / model.external_arm_m] * 3)
+        self._rng = rng
+
+    def read(self, true_pose) -> np.ndarray:
+        return np.asarray(true_pose, dtype=float) + self._rng.normal(0.0, 1.0, 6) * self._sigma
