@@ -32,52 +32,70 @@ def _stroke_path(kin: Kinematics, count: int, seed: int = 0) -> list[list[float]
     return strokes.tolist()
 
 
-def kinematics(calls: int = 20_000, fsolve_calls: int = 2_000, batch: int = 100_000) -> dict:
+def _best_of(repeats: int, run) -> float:
+    """Smallest wall time of ``repeats`` runs (s): the least disturbed by other load."""
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def kinematics(calls: int = 10_000, fsolve_calls: int = 1_000, batch: int = 100_000,
+               repeats: int = 5) -> dict:
+    import warnings
+
     from scipy.optimize import fsolve
 
     kin = Kinematics(preset("fifth-scale-left"))
     path = _stroke_path(kin, calls)
-    kin.forward(path[0], guess=np.zeros(6))
-    start = time.perf_counter()
-    for strokes in path:
-        kin.forward(strokes)
-    fk_us = (time.perf_counter() - start) / calls * 1e6
 
-    guess = np.zeros(6)
-    l0 = kin.l0
-    start = time.perf_counter()
-    worst = 0.0
-    for strokes in path[:fsolve_calls]:
-        target = np.asarray(strokes) + l0
-        guess = fsolve(lambda u, target=target: kin.lengths(u) - target, guess, xtol=1e-12)
-        worst = max(worst, float(np.max(np.abs(kin.lengths(guess) - target))))
-    fsolve_us = (time.perf_counter() - start) / fsolve_calls * 1e6
+    def warm_calls():
+        kin.forward(path[0], guess=np.zeros(6))
+        for strokes in path:
+            kin.forward(strokes)
+
+    fk_us = _best_of(repeats, warm_calls) / calls * 1e6
+
+    worst = [0.0]
+
+    def fsolve_calls_():
+        guess = np.zeros(6)
+        for strokes in path[:fsolve_calls]:
+            target = np.asarray(strokes) + kin.l0
+            guess = fsolve(lambda u, target=target: kin.lengths(u) - target, guess, xtol=1e-12)
+            worst[0] = max(worst[0], float(np.max(np.abs(kin.lengths(guess) - target))))
+
+    with warnings.catch_warnings():
+        # At 1e-12 fsolve often reports slow progress: it is at round-off already.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        fsolve_us = _best_of(repeats, fsolve_calls_) / fsolve_calls * 1e6
 
     poses = np.random.default_rng(1).uniform(-1, 1, (batch, 6)) * [0.02, 0.01, 0.01, 0.05, 0.05, 0.05]
-    start = time.perf_counter()
-    kin.inverse_many(poses)
-    batch_rate = batch / (time.perf_counter() - start)
+    batch_rate = batch / _best_of(repeats, lambda: kin.inverse_many(poses))
     return {"fk_us_per_call": round(fk_us, 2), "fsolve_us_per_call": round(fsolve_us, 1),
             "speedup_vs_fsolve": round(fsolve_us / fk_us, 1),
-            "fsolve_worst_residual_m": worst, "batch_poses_per_s": round(batch_rate)}
+            "fsolve_worst_residual_m": worst[0], "batch_poses_per_s": round(batch_rate)}
 
 
-def sim(ticks: int = 30_000) -> dict:
-    """Ramp-hold steps on the welded aluminium column until ``ticks`` ticks have run."""
+def sim(ticks: int = 10_000, repeats: int = 3) -> dict:
+    """Ramp-hold steps on the welded aluminium column: ticks per second of the
+    simulated box and the controller together, best of ``repeats`` runs."""
     settings = RampHoldSettings(ramp_time_s=1.0, hold_time_s=0.5)
     runner = start_box(SimulatedBoxConfig(specimen=SpecimenModel(kind="linear-beam-column")), settings)
-    first = runner.tick_count
     target = np.zeros(6)
-    start = time.perf_counter()
-    step = 0
-    while runner.tick_count - first < ticks:
-        step += 1
-        target[0] = 0.002 * (1 if step % 2 else -1)
-        runner.run_step(target)
-    elapsed = time.perf_counter() - start
-    done = runner.tick_count - first
-    return {"ticks_per_s": round(done / elapsed), "ticks": done, "steps": step,
-            "real_time_factor_at_1khz": round(done / elapsed / 1000.0, 1)}
+    best, total = 0.0, 0
+    for _ in range(repeats):
+        first, start = runner.tick_count, time.perf_counter()
+        while runner.tick_count - first < ticks:
+            target[0] = -target[0] if target[0] else 0.002
+            runner.run_step(target)
+        done = runner.tick_count - first
+        total += done
+        best = max(best, done / (time.perf_counter() - start))
+    return {"ticks_per_s": round(best), "ticks": total,
+            "real_time_factor_at_1khz": round(best / 1000.0, 1)}
 
 
 BENCHMARKS = {"kinematics": kinematics, "sim": sim}

@@ -108,6 +108,18 @@ def as_pose(value, name: str = "pose") -> np.ndarray:
     return out
 
 
+def _six_floats(value, name: str) -> list[float]:
+    """:func:`as_pose` as a list of floats, with a fast path for a list (DAQ readings)."""
+    if type(value) is list and len(value) == 6:
+        try:
+            out = [float(v) for v in value]
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be six numbers, got {value!r}") from None
+        if math.isfinite(sum(out)) or all(map(math.isfinite, out)):
+            return out
+    return as_pose(value, name).tolist()
+
+
 class Kinematics:
     """Transform between Cartesian control-point space and actuator space.
 
@@ -296,7 +308,7 @@ class Kinematics:
         Converges until every length residual is ≤ 1e-12 m, or raises
         :class:`KinematicsError` (never a wrong pose).
         """
-        strokes = as_pose(strokes, "strokes").tolist()
+        strokes = _six_floats(strokes, "strokes")
         target = [s + l for s, l in zip(strokes, self._l0_list)]
         if guess is not None:
             pose = self._to_box(as_pose(guess, "guess")).tolist()

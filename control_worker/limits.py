@@ -80,7 +80,7 @@ class Band:
             raise ValueError("every lower limit must be below its upper limit")
         self.action = LimitAction(self.action)
         # Plain floats for the per-tick check.
-        self._bounds = tuple(zip(self.lower.tolist(), self.upper.tolist()))
+        self.bounds = tuple(zip(self.lower.tolist(), self.upper.tolist()))
 
     @classmethod
     def symmetric(cls, half: object, action: LimitAction = LimitAction.HOLD) -> Band:
@@ -90,7 +90,7 @@ class Band:
     def violations(self, values) -> list[tuple[int, float, float]]:
         """(channel, value, limit) for each value outside its band."""
         out = []
-        for j, (v, (lo, hi)) in enumerate(zip(values, self._bounds)):
+        for j, (v, (lo, hi)) in enumerate(zip(values, self.bounds)):
             if not lo <= v <= hi:          # NaN fails both comparisons: a trip
                 out.append((j, float(v), hi if v > hi or math.isnan(v) else lo))
         return out
@@ -123,12 +123,24 @@ class Limits:
                  increment_cartesian, increment_stroke,
                  increment_action: LimitAction = LimitAction.HOLD):
         self.stroke, self.force, self.displacement, self.load = stroke, force, displacement, load
+        self._bounds_key: tuple = ()
+        self._bounds: tuple = ()
         self.increment_cartesian = _six(increment_cartesian, "increment_cartesian")
         self.increment_stroke = _six(increment_stroke, "increment_stroke")
         if np.any(self.increment_cartesian <= 0) or np.any(self.increment_stroke <= 0):
             raise ValueError("increment limits must be positive")
         self.increment_action = LimitAction(increment_action)
         self.events: list[LimitEvent] = []
+
+    @property
+    def _tick_bounds(self) -> tuple:
+        """(lower, upper) of the 24 channels checked every tick, in check_tick order."""
+        bands = (self.stroke, self.force, self.displacement, self.load)
+        key = tuple(map(id, bands))
+        if self._bounds_key != key:
+            self._bounds_key = key
+            self._bounds = tuple(b for band in bands for b in band.bounds)
+        return self._bounds
 
     @classmethod
     def for_geometry(cls, geometry: Geometry, stroke_margin: float = 0.98) -> Limits:
@@ -168,17 +180,17 @@ class Limits:
     # ---- every tick ----------------------------------------------------------------
     def check_tick(self, strokes, forces, pose, loads, time_s: float) -> list[LimitEvent]:
         """Trips among this tick's measurements (recorded); empty when all is well."""
-        events = None
-        for kind, band, values, names in (
-                (LimitKind.STROKE, self.stroke, strokes, ACTUATOR_NAMES),
-                (LimitKind.FORCE, self.force, forces, ACTUATOR_NAMES),
-                (LimitKind.DISPLACEMENT, self.displacement, pose, DOF_NAMES),
-                (LimitKind.LOAD, self.load, loads, DOF_NAMES)):
-            for j, value, limit in band.violations(values):
-                if events is None:
-                    events = []
-                events.append(LimitEvent(kind, names[j], value, limit, band.action, time_s, False))
-        if events is None:
+        values = [*strokes, *forces, *pose, *loads]
+        # One pass over the 24 channels; NaN fails both comparisons: a trip.
+        if all(lo <= v <= hi for v, (lo, hi) in zip(values, self._tick_bounds)):
             return []
+        events = []
+        for kind, band, first, names in (
+                (LimitKind.STROKE, self.stroke, 0, ACTUATOR_NAMES),
+                (LimitKind.FORCE, self.force, 6, ACTUATOR_NAMES),
+                (LimitKind.DISPLACEMENT, self.displacement, 12, DOF_NAMES),
+                (LimitKind.LOAD, self.load, 18, DOF_NAMES)):
+            for j, value, limit in band.violations(values[first:first + 6]):
+                events.append(LimitEvent(kind, names[j], value, limit, band.action, time_s, False))
         self.events.extend(events)
         return events

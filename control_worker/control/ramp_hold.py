@@ -18,6 +18,7 @@ loop alone, as in the report's Fig. 5.3.
 from __future__ import annotations
 
 import math
+import operator
 from collections import deque
 from enum import Enum
 
@@ -90,7 +91,8 @@ class RampHoldStep:
         self.convergence_time_s = 0.0
         self._half_span = [(n - p) / 2.0 for n, p in zip(self.target, self.previous_target)]
         self._middle = [(n + p) / 2.0 for n, p in zip(self.target, self.previous_target)]
-        self._window: deque[list[float]] = deque(maxlen=settings.settle_window)
+        self._window: deque[list[float]] = deque()
+        self._window_sum = [0.0] * 6
         self._phase_start = self._last_time = start_time_s
         self._hold_count = 0
         self._stroke_sum = [0.0] * 6
@@ -114,8 +116,8 @@ class RampHoldStep:
             self.command = [t + i for t, i in zip(self.target, self.integrator)]
             self._enter(Phase.CONVERGE if s.integrator else Phase.HOLD, time_s)
         if self.phase is Phase.CONVERGE:
-            self._window.append(list(strokes))
-            if len(self._window) == self._window.maxlen and self._within_tolerance():
+            self._push(strokes)
+            if len(self._window) == s.settle_window and self._within_tolerance():
                 self.convergence_time_s = time_s - self._phase_start
                 self.converged = True
                 self._enter(Phase.HOLD, time_s)
@@ -145,10 +147,20 @@ class RampHoldStep:
         self.phase = phase
         self._phase_start = self._last_time = time_s    # Δt of Eq. (5.4) counts from here
         self._window.clear()
+        self._window_sum = [0.0] * 6
+
+    def _push(self, strokes) -> None:
+        """Moving window of the last ``settle_window`` readings, kept as a running sum."""
+        sample = list(strokes)
+        self._window.append(sample)
+        total = list(map(operator.add, self._window_sum, sample))
+        if len(self._window) > self.settings.settle_window:
+            total = list(map(operator.sub, total, self._window.popleft()))
+        self._window_sum = total
 
     def _mean_strokes(self) -> list[float]:
-        n = len(self._window)
-        return [sum(column) / n for column in zip(*self._window)]
+        scale = 1.0 / len(self._window)
+        return [v * scale for v in self._window_sum]
 
     def _within_tolerance(self) -> bool:                                                  # Eq. (5.3)
         return all(abs(t - m) <= tol for t, m, tol in

@@ -39,7 +39,7 @@ class ActuatorBank:
         self.pressure = Pressure(state)
 
     def valve_openings(self) -> list[float]:
-        """What each analog loop asks of its valve now: Kp·error + null, clipped."""
+        """What each analog loop asks of its valve now: Kp·error + null, clipped to ±1."""
         kp = self.model.proportional_gain_per_m
         return [max(-1.0, min(1.0, kp * (c - s) + n))
                 for c, s, n in zip(self.commands, self.strokes, self.model.null_offset)]
@@ -47,21 +47,23 @@ class ActuatorBank:
     def advance(self, dt: float, forces_n) -> None:
         """Integrate one tick with the current commands and reaction forces."""
         m = self.model
-        self.valve = self.valve_openings()
+        self.valve = valves = self.valve_openings()
         if self.pressure is Pressure.OFF:
             # Valves starved of oil: pistons are locked, the spool follows the drive.
-            self.spool = list(self.valve)
+            self.spool = list(valves)
             return
         ratio = 1.0 if self.pressure is Pressure.HIGH else m.low_pressure_ratio
-        gain = m.max_speed_m_s * math.sqrt(ratio)
+        gain_dt = m.max_speed_m_s * math.sqrt(ratio) * dt
         alpha = min(1.0, dt / m.spool_time_constant_s)
-        leak = m.leakage_m_s_per_n
-        for j in range(6):
-            spool = self.spool[j] + alpha * (self.valve[j] - self.spool[j])
-            self.spool[j] = spool
-            force = forces_n[j]
+        leak_dt = m.leakage_m_s_per_n * dt
+        sqrt = math.sqrt
+        spools, strokes = [], []
+        for spool, valve, force, stall, stroke in zip(self.spool, valves, forces_n,
+                                                      self._stall, self.strokes):
+            spool += alpha * (valve - spool)
             # Flow falls with the pressure the load takes from the supply (orifice law).
-            load = force / (self._stall[j] * ratio)
-            drop = 1.0 - load if spool >= 0.0 else 1.0 + load
-            speed = gain * spool * math.sqrt(drop if drop > 0.0 else 0.0) - leak * force
-            self.strokes[j] += speed * dt
+            drop = 1.0 - force / (stall * ratio) if spool >= 0.0 else 1.0 + force / (stall * ratio)
+            spools.append(spool)
+            strokes.append(stroke + gain_dt * spool * sqrt(drop if drop > 0.0 else 0.0)
+                           - leak_dt * force)
+        self.spool, self.strokes = spools, strokes

@@ -6,6 +6,9 @@ range and quantised by an ``adc_bits`` converter spanning that range.
 
 from __future__ import annotations
 
+import math
+import operator
+
 import numpy as np
 
 from control_worker.simulation.config import SensorModel
@@ -31,7 +34,7 @@ class Channels:
         self.full_scale = [float(v) for v in full_scale]
         self.step = [2.0 * v / 2**bits for v in self.full_scale]
         self._per_step = [1.0 / v for v in self.step]
-        self._channels = tuple(zip(self.full_scale, self.step, self._per_step))
+        self._smallest_range = min(self.full_scale)
         self.noise = float(noise)
         self._rng = rng
         self._noise: list[list[float]] = []
@@ -40,16 +43,11 @@ class Channels:
         """One reading of the six channels (new list, same unit as ``true_values``)."""
         if not self._noise:
             self._noise = (self._rng.normal(0.0, self.noise, (self._BLOCK, 6))).tolist()
-        noise = self._noise.pop()
-        out = []
-        for value, n, (fs, step, per_step) in zip(true_values, noise, self._channels):
-            value += n
-            if value > fs:
-                value = fs
-            elif value < -fs:
-                value = -fs
-            out.append(round(value * per_step) * step)
-        return out
+        noisy = list(map(operator.add, true_values, self._noise.pop()))
+        if max(map(abs, noisy)) > self._smallest_range:
+            noisy = [max(-fs, min(fs, v)) for v, fs in zip(noisy, self.full_scale)]
+        floor = math.floor
+        return [floor(v * k + 0.5) * q for v, k, q in zip(noisy, self._per_step, self.step)]
 
 
 class ExternalPoseSensor:
