@@ -126,17 +126,30 @@ class StepRunner:
         self.daq.write_commands(self.command)          # freeze: hold position
         raise LimitViolation(events)
 
+    def set_kinematics(self, kinematics: Kinematics) -> None:
+        """Adopt another geometry (e.g. a calibration); the platform does not move."""
+        self.kinematics = kinematics
+        self.target_pose = kinematics.forward(self.target_strokes, guess=self.target_pose)
+
     # ---- one step ----------------------------------------------------------------
-    def run_step(self, target_pose) -> StepResult:
+    def run_step(self, target_pose, settings: RampHoldSettings | None = None) -> StepResult:
         """Ramp to a Cartesian target, converge, hold; return the step's measurements."""
         target = as_pose(target_pose, "target")
+        return self._run(target, self.kinematics.inverse(target), settings or self.settings)
+
+    def run_stroke_step(self, target_strokes, settings: RampHoldSettings | None = None) -> StepResult:
+        """The same in actuator space: a ramp-hold step to six stroke targets (m)."""
+        strokes = as_pose(target_strokes, "target strokes")
+        target = self.kinematics.forward(strokes, guess=self.target_pose)
+        return self._run(target, strokes, settings or self.settings)
+
+    def _run(self, target: np.ndarray, strokes: np.ndarray, settings: RampHoldSettings) -> StepResult:
         if self.stopped:
             raise ControllerStopped("a limit stopped the controller; reset before the next step")
         if self.daq.pressure is Pressure.OFF:
             raise RuntimeError("hydraulic pressure is off; no motion is possible")
-        strokes = self.kinematics.inverse(target)
         self.limits.check_target(target, strokes, self.target_pose, self.target_strokes, self.time_s)
-        step = RampHoldStep(self.target_strokes, strokes, self.integrator, self.settings, self.time_s)
+        step = RampHoldStep(self.target_strokes, strokes, self.integrator, settings, self.time_s)
         started, events = self.time_s, []
         while not step.done:
             measured, forces, pose, loads = self._measure()
@@ -157,7 +170,7 @@ class StepRunner:
             loads=self.kinematics.loads_to_cartesian(mean_forces, measured_pose),
             strokes=mean_strokes, forces=mean_forces, commands=np.array(self.command),
             iterations=step.iterations,
-            converged=step.converged if self.settings.integrator else bool(np.all(
-                np.abs(strokes - mean_strokes) <= np.array(self.settings.tolerance_m))),
+            converged=step.converged if settings.integrator else bool(np.all(
+                np.abs(strokes - mean_strokes) <= np.array(settings.tolerance_m))),
             convergence_time_s=step.convergence_time_s, duration_s=self.time_s - started,
             events=events)
