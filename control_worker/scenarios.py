@@ -103,8 +103,9 @@ def start_box(config: SimulatedBoxConfig, settings: RampHoldSettings,
     runner = StepRunner(daq, Kinematics(geometry, config.attachment_point_m),
                         Limits.for_geometry(geometry), settings)
     settle_ticks = int(SETTLE_S / daq.period_s)
+    runner.auto_balance()
     for state in (Pressure.LOW, Pressure.HIGH):
-        daq.set_pressure(state)
+        runner.set_pressure(state)
         runner.hold(settle_ticks)
     return runner
 

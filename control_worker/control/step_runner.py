@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from control_worker.control.auto_balance import AutoBalance, AutoBalanceSettings, AutoBalanceTimeout
 from control_worker.control.ramp_hold import ConvergenceTimeout, RampHoldSettings, RampHoldStep
 from control_worker.hardware.daq import Daq, Pressure
 from control_worker.kinematics import Kinematics, as_pose
@@ -25,6 +26,10 @@ MAX_COMMAND_STEP_M = 5e-4
 
 class ControllerStopped(RuntimeError):
     """The controller is stopped by a limit; reset before commanding again."""
+
+
+class PressureInterlock(RuntimeError):
+    """Pressure refused: the actuators are not auto-balanced (§5.4.1)."""
 
 
 @dataclass
@@ -80,17 +85,56 @@ class StepRunner:
         self.time_s = 0.0
         self.stopped = False
         self.step_count = 0
+        self.tick_count = 0
+        self.balanced = False
         strokes = daq.read_strokes()
         self.target_strokes = np.array(strokes)
         self.target_pose = kinematics.forward(strokes)
-        self.integrator = np.zeros(6)
-        self.command = list(strokes)
-        daq.write_commands(self.command)
-        self.tick_count = 0
+        # Whatever the DAQ outputs now: feedback + servo error. Nothing is written
+        # until auto-balance, so starting the controller never moves the box.
+        self.command = list(map(float, np.add(strokes, daq.read_servo_errors())))
+        self.integrator = np.array(self.command) - self.target_strokes
 
     def reset(self) -> None:
         """Clear a STOP after the operator has dealt with its cause."""
         self.stopped = False
+
+    # ---- safe start (§5.4.1) -----------------------------------------------------
+    def auto_balance(self, settings: AutoBalanceSettings | None = None) -> None:
+        """Bring every servo error to its balanced value with pressure off.
+
+        Raises :class:`AutoBalanceTimeout` (pressure stays refused) if the errors
+        do not settle. Afterwards the platform's present strokes are the target
+        and the balance offset is the integrator constant, so the first ramp
+        starts exactly at the balanced command.
+        """
+        settings = settings or AutoBalanceSettings()
+        if self.daq.pressure is not Pressure.OFF:
+            raise PressureInterlock("auto-balance runs with hydraulic pressure off")
+        loop = AutoBalance(self.command, settings)
+        deadline = self.time_s + settings.timeout_s
+        while not loop.balanced:
+            if self.time_s > deadline:
+                self.balanced = False
+                raise AutoBalanceTimeout(
+                    f"servo errors not within {settings.window_m * 1e3:.4f} mm after "
+                    f"{settings.timeout_s:g} s; pressure stays refused")
+            strokes, forces, pose, loads = self._measure()
+            self._trip(self.limits.check_tick(strokes, forces, pose, loads, self.time_s))
+            self._write(loop.update(self.daq.read_servo_errors()))
+        self.target_strokes = np.array(self.daq.read_strokes())
+        self.target_pose = self.kinematics.forward(self.target_strokes)
+        self.integrator = np.array(self.command) - self.target_strokes
+        self.balanced = True
+
+    def set_pressure(self, state: Pressure) -> None:
+        """Switch hydraulic pressure; refused until auto-balanced (pressure off always works)."""
+        state = Pressure(state)
+        if state is not Pressure.OFF and self.daq.pressure is Pressure.OFF and not self.balanced:
+            raise PressureInterlock("actuators are not auto-balanced; run auto-balance first")
+        self.daq.set_pressure(state)
+        if state is Pressure.OFF:
+            self.balanced = False
 
     # ---- one tick ----------------------------------------------------------------
     def _measure(self):
@@ -122,7 +166,7 @@ class StepRunner:
         if any(e.action in (LimitAction.STOP, LimitAction.HYDRAULICS_OFF) for e in stopping):
             self.stopped = True
         if any(e.action is LimitAction.HYDRAULICS_OFF for e in stopping):
-            self.daq.set_pressure(Pressure.OFF)
+            self.set_pressure(Pressure.OFF)
         self.daq.write_commands(self.command)          # freeze: hold position
         raise LimitViolation(events)
 

@@ -26,6 +26,7 @@ class Daq(Protocol):
 
     def read_strokes(self) -> list[float]: ...       # m, six values
     def read_forces(self) -> list[float]: ...        # N, six values
+    def read_servo_errors(self) -> list[float]: ...  # analog controllers' command − feedback, m
     def write_commands(self, strokes_m) -> None: ...
     def set_pressure(self, state: Pressure) -> None: ...
     @property

@@ -29,6 +29,9 @@ class SimulatedDaq:
     def read_forces(self) -> list[float]:
         return self.box.read_forces()
 
+    def read_servo_errors(self) -> list[float]:
+        return self.box.read_servo_errors()
+
     def write_commands(self, strokes_m) -> None:
         self.box.command(strokes_m)
 

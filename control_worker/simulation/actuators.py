@@ -29,7 +29,7 @@ class ActuatorBank:
     def __init__(self, model: ActuatorModel, rated_force_n, strokes_m):
         self.model = model
         self.strokes = [float(s) for s in strokes_m]
-        self.commands = list(self.strokes)
+        self.commands = [0.0] * 6     # the DAC outputs 0 V at power-up
         self.spool = [0.0] * 6
         self.valve = [0.0] * 6
         self._stall = [model.stall_force_factor * float(f) for f in rated_force_n]

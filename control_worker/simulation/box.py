@@ -46,6 +46,8 @@ class SimulatedBox:
                               sensors.adc_bits, rng)
         self._load_cells = Channels(self.nominal_geometry.force_capacity_n * sensors.load_cell_range_factor,
                                     sensors.load_cell_noise_n, sensors.adc_bits, rng)
+        self._servo_error = Channels(self.nominal_geometry.stroke_limit_m * 2, sensors.lvdt_noise_m,
+                                     sensors.adc_bits, rng)
         self._external = ExternalPoseSensor(sensors, rng)
         self.time_s = 0.0
         self.pose = self._plant.forward(cfg.initial_strokes_m, guess=np.zeros(6))
@@ -82,10 +84,10 @@ class SimulatedBox:
         """Load-cell readings (N, + pushing the platform)."""
         return self._load_cells.read(self.forces)
 
-    def servo_errors(self) -> np.ndarray:
-        """Command − stroke as the analog controllers see it (m)."""
+    def read_servo_errors(self) -> list[float]:
+        """Command − stroke as the analog controllers see it (m), with LVDT noise."""
         a = self.actuators
-        return np.array(a.commands) - np.array(a.strokes)
+        return self._servo_error.read([c - s for c, s in zip(a.commands, a.strokes)])
 
     def measure_pose_externally(self) -> np.ndarray:
         """External (Krypton-like) measurement of the true control-point pose."""

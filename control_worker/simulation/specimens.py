@@ -165,6 +165,9 @@ class RCPierParams(_HysteresisParams):
     drift at yield (m). torsion_strength (N·m), torsion_cracking_ratio,
     torsion_yield_rotation, torsion_softening_rotation, torsion_failure_rotation
     (rad): the twist backbone, built like the lateral one.
+    axial_connection_stiffness : the steel end plates, bolts and test fixture in
+    series with Ec·Ag/L (N/m). Without it the platform would see the concrete
+    cylinder's 251 kN/mm, far stiffer than any real load train.
     """
 
     height: float = _p(0.305)
@@ -177,6 +180,7 @@ class RCPierParams(_HysteresisParams):
     torsion_yield_rotation: float = _p(0.013)
     torsion_softening_rotation: float = _p(0.052)
     torsion_failure_rotation: float = _p(0.175)
+    axial_connection_stiffness: float = _p(2.5e7)
 
     def __post_init__(self):
         super().__post_init__()
@@ -462,7 +466,8 @@ class RCPier(_HystereticColumn):
     """Small-scale RC pier of Table B.1 (report App. B.1), nonlinear.
 
     Keyword parameters: :class:`RCPierParams`. Defaults give, uncracked and
-    isotropic, 12·Ec·Ig/L³ = 7.52 kN/mm lateral, Ec·Ag/L = 251 kN/mm axial and
+    isotropic, 12·Ec·Ig/L³ = 7.52 kN/mm lateral, Ec·Ag/L = 251 kN/mm in series
+    with a 25 kN/mm load train (22.7 kN/mm axial) and
     G·J/L = 48.6 kN·m/rad (G = Ec/2.4); cracking at 1.0 kN, 3.4 kN at 1.2 mm
     chord drift, softening from 5 % drift to 20 % strength at 12 %, pinched,
     degrading loops (Fig. 5.13); torsion cracking at 50 N·m, 100 N·m at 0.75°,
@@ -477,7 +482,9 @@ class RCPier(_HystereticColumn):
         ec = 4700.0 * math.sqrt(p.fc / 1e6) * 1e6
         ig = math.pi * p.diameter ** 4 / 64
         k_lat = 12 * ec * ig / p.height ** 3
-        self._setup(p, p.height, k_lat, k_lat, ec * math.pi * p.diameter ** 2 / 4 / p.height,
+        k_axial = 1.0 / (p.height / (ec * math.pi * p.diameter ** 2 / 4)
+                         + 1.0 / p.axial_connection_stiffness)
+        self._setup(p, p.height, k_lat, k_lat, k_axial,
                     ec / 2.4 * 2 * ig / p.height, p.lateral_strength, p.lateral_strength,
                     p.yield_drift, False,
                     (p.torsion_strength, p.torsion_cracking_ratio, p.torsion_yield_rotation,

@@ -305,9 +305,9 @@ def test_axial_coupling_with_z_held_and_tension_yield():
     it elongates plastically (report §8.3.3: why the axial force is controlled)."""
     spec = RCPier()
     kz, cap, L = spec.elastic_stiffness()[2, 2], spec.params.tension_capacity, 0.305
-    xs = np.arange(0, 15 * MM + 1e-12, 0.05 * MM)
+    xs = np.arange(0, 32 * MM + 1e-12, 0.05 * MM)
     fz = run(spec, xs, fz=None)[1][:, 2]
-    small = xs < 5 * MM                                     # below the cap (~7.8 mm)
+    small = xs < 20 * MM                                    # below the cap (~26 mm)
     np.testing.assert_allclose(fz[small], -kz * 0.6 * xs[small] ** 2 / L, rtol=1e-9, atol=1e-6)
     assert fz.min() == pytest.approx(-cap, rel=1e-12)
     assert spec.axial_shortening < 0                        # plastic elongation
