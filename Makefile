@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test bench plots clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,9 @@ test: install
 
 bench: install
 	$(BIN)/lbcb-om bench
+
+plots: install
+	PYTHONPATH=. $(BIN)/python tools/plot_mixed_mode.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -3,7 +3,8 @@
 ``kinematics``: warm-started forward kinematics against the baseline a user
 would otherwise write (``scipy.optimize.fsolve`` on Eq. 4.9), and vectorised
 inverse throughput. ``sim``: simulated box + ramp-hold controller ticks per
-second on the virtual clock. Figures are wall-clock on this machine; run them
+second on the virtual clock. ``mixed_mode``: load iterations on the RC pier
+protocol (§5.3.3). Figures are wall-clock on this machine; run them
 on a quiet machine.
 """
 
@@ -16,7 +17,7 @@ import numpy as np
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import preset
 from control_worker.kinematics import Kinematics
-from control_worker.scenarios import start_box
+from control_worker.scenarios import run_scenario, scenario, start_box
 from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
 
 
@@ -98,4 +99,20 @@ def sim(ticks: int = 10_000, repeats: int = 3) -> dict:
             "real_time_factor_at_1khz": round(best / 1000.0, 1)}
 
 
-BENCHMARKS = {"kinematics": kinematics, "sim": sim}
+def mixed_mode(scenario_name: str = "rc-pier-lateral-axial") -> dict:
+    """The RC pier protocol of Fig. 5.13: load iterations per step and the worst
+    |load error| / tolerance over the steps (≤ 1 when every step converged)."""
+    chosen = scenario(scenario_name)
+    start = time.perf_counter()
+    steps = run_scenario(scenario_name)
+    elapsed = time.perf_counter() - start
+    iterations = [s.iterations for s in steps]
+    tolerance = np.array(chosen.mixed.load_tolerance)
+    ratio = max(float(np.max(np.abs(s.load_error) / tolerance)) for s in steps)
+    return {"mean_iterations": round(float(np.mean(iterations)), 2),
+            "max_iterations": max(iterations), "max_load_error_ratio": round(ratio, 3),
+            "steps": len(steps), "ramps": sum(len(s.ramps) for s in steps),
+            "wall_s": round(elapsed, 1)}
+
+
+BENCHMARKS = {"kinematics": kinematics, "sim": sim, "mixed_mode": mixed_mode}

@@ -53,8 +53,8 @@ class LimitEvent:
 
     def describe(self) -> str:
         when = "target refused" if self.before_motion else f"tripped at t={self.time_s:.3f} s"
-        return (f"{self.kind.value} limit on {self.channel}: {self.value:.6g} beyond "
-                f"{self.limit:.6g} ({when}; action {self.action.value})")
+        return (f"{self.kind.value} limit on {self.channel}: {self.value:.9g} beyond "
+                f"{self.limit:.9g} ({when}; action {self.action.value})")
 
 
 class LimitViolation(RuntimeError):

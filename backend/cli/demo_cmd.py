@@ -9,9 +9,6 @@ import sys
 from control_worker.geometry import DOF_NAMES
 from control_worker.scenarios import SCENARIOS, iter_scenario, scenario
 
-_LOAD_NAMES = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
-
-
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "demo", help="run a ramp-hold scenario on the simulated box",
@@ -24,24 +21,29 @@ def add_parser(subparsers) -> None:
     parser.set_defaults(run=run)
 
 
-def _display(dof: int, value: float) -> str:
-    """mm for translations, degrees for rotations."""
-    return f"{value * 1e3:10.4f}" if dof < 3 else f"{math.degrees(value):10.5f}"
-
-
-def _load(dof: int, value: float) -> str:
-    return f"{_LOAD_NAMES[dof]} {value / 1e3:8.4f} {'kN' if dof < 3 else 'kN·m'}"
+def _quantity(dof: int, value: float, load: bool) -> str:
+    """mm / deg for displacements, kN / kN·m for loads."""
+    if load:
+        return f"{value / 1e3:10.4f} {'kN  ' if dof < 3 else 'kN·m'}"
+    return f"{value * 1e3:10.4f} mm  " if dof < 3 else f"{math.degrees(value):10.5f} deg "
 
 
 def _print_step(result) -> None:
+    load_axes = set(getattr(result, "load_axes", ()))
     state = "yes" if result.converged else "NO"
-    print(f"\nstep {result.step:3d}   converged {state}   integrator updates {result.iterations}   "
-          f"convergence {result.convergence_time_s:.2f} s   step time {result.duration_s:.2f} s")
-    print(f"  {'dof':8s}{'target':>10s}{'measured':>10s}{'error':>10s}    load")
+    if load_axes:
+        header = (f"load iterations {result.iterations}   Broyden updates "
+                  f"{result.broyden_updates}   ramps {len(result.ramps)}")
+    else:
+        header = (f"integrator updates {result.iterations}   convergence "
+                  f"{result.convergence_time_s:.2f} s   step time {result.duration_s:.2f} s")
+    print(f"\nstep {result.step:3d}   converged {state}   {header}")
+    print(f"  {'dof':4s}{'mode':6s}{'target':>16s}{'displacement':>16s}{'load':>16s}{'error':>16s}")
     for j, name in enumerate(DOF_NAMES):
-        unit = "[mm]" if j < 3 else "[deg]"
-        print(f"  {name:3s}{unit:5s}{_display(j, result.target[j])}{_display(j, result.measured[j])}"
-              f"{_display(j, result.error[j])}    {_load(j, result.loads[j])}")
+        load = j in load_axes
+        print(f"  {name:4s}{'load' if load else 'disp':6s}{_quantity(j, result.target[j], load)}"
+              f"{_quantity(j, result.measured[j], False)}{_quantity(j, result.loads[j], True)}"
+              f"{_quantity(j, result.error[j], load)}")
     sys.stdout.flush()
 
 
@@ -54,12 +56,19 @@ def run(args) -> int:
                           "steps": steps}))
         return 0
     print(f"scenario {chosen.name}: {chosen.description}")
-    print(f"ramp {chosen.settings.ramp_time_s:g} s, hold {chosen.settings.hold_time_s:g} s, "
-          f"digital integrator {'on' if chosen.settings.integrator else 'off'}, "
-          f"{len(chosen.targets)} steps on the simulated 1/5th-scale box")
+    if chosen.load_axes:
+        d, i = chosen.mixed.directional, chosen.mixed.iterative
+        print(f"load control on {', '.join(sorted(chosen.load_axes))}: directional ramp "
+              f"{d.ramp_time_s:g} s / hold {d.hold_time_s:g} s, iterative ramps {i.ramp_time_s:g} s / "
+              f"{i.hold_time_s:g} s, Broyden-updated stiffness Jacobian (report §5.3)")
+    else:
+        print(f"ramp {chosen.settings.ramp_time_s:g} s, hold {chosen.settings.hold_time_s:g} s, "
+              f"digital integrator {'on' if chosen.settings.integrator else 'off'}")
+    print(f"{len(chosen.targets)} steps on the simulated 1/5th-scale box")
     converged = 0
     for result in iter_scenario(chosen.name, args.seed):
         _print_step(result)
         converged += result.converged
-    print(f"\n{converged} of {len(chosen.targets)} steps within stroke tolerance before the hold")
+    what = "load" if chosen.load_axes else "stroke"
+    print(f"\n{converged} of {len(chosen.targets)} steps converged within {what} tolerance")
     return 0

@@ -1,0 +1,172 @@
+"""Mixed load/displacement control (report §5.3): the three experiments of
+§5.3.3 on the simulated box, multi-axis load control, and the Broyden update."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+
+from control_worker.control.mixed_mode import (ControlMode, MixedModeController,
+                                               MixedModeNotConverged, MixedModeSettings,
+                                               parse_modes)
+from control_worker.control.ramp_hold import RampHoldSettings
+from control_worker.scenarios import SCENARIOS, run_scenario, start_box
+from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
+from control_worker.simulation.specimens import make_specimen
+
+EXPERIMENTS = {  # scenario: (axial compression N, tolerance N, driven axis)
+    "aluminum-lateral-axial": (1350.0, 50.0, 0),
+    "rc-pier-lateral-axial": (4448.0, 40.0, 0),
+    "rc-pier-torsion-axial": (2224.0, 40.0, 5),
+}
+
+
+@functools.cache
+def _steps(name: str):
+    return run_scenario(name)
+
+
+@pytest.fixture(params=sorted(EXPERIMENTS))
+def experiment(request):
+    return request.param, _steps(request.param)
+
+
+def test_every_step_converges_within_the_load_tolerance(experiment):
+    name, steps = experiment
+    axial, tolerance, _ = EXPERIMENTS[name]
+    assert len(steps) == len(SCENARIOS[name].targets)
+    assert all(s.converged for s in steps)
+    errors = np.array([s.load_error[2] for s in steps])
+    assert np.all(np.abs(errors) <= tolerance)
+    assert np.all(np.abs(np.array([s.loads[2] for s in steps]) - axial) <= tolerance)
+    iterations = [s.iterations for s in steps]
+    # Reported in the closing note; the bound is the controller's own cap.
+    print(f"\n{name}: iterations per step mean {np.mean(iterations):.2f}, max {max(iterations)}")
+    assert max(iterations) < MixedModeSettings().max_iterations
+
+
+def test_displacement_axes_follow_their_targets(experiment):
+    name, steps = experiment
+    axis = EXPERIMENTS[name][2]
+    targets = np.array([s.target[axis] for s in steps])
+    measured = np.array([s.measured[axis] for s in steps])
+    # Within the stroke tolerances mapped to Cartesian (0.02 mm ≈ 0.02 mm in x,
+    # 0.01 mm over the ~0.25 m Z-actuator spacing ≈ 0.005° in θz), with margin.
+    bound = 0.03e-3 if axis < 3 else math.radians(0.02)
+    assert np.abs(targets - measured).max() < bound
+
+
+def test_hysteresis_and_axial_shortening(experiment):
+    # Figs. 5.11, 5.13, 5.14: closed loops that dissipate energy, and the axial
+    # displacement under constant compression creeping down (+z) over the cycles.
+    name, steps = experiment
+    axis = EXPERIMENTS[name][2]
+    u = np.array([s.measured[axis] for s in steps])
+    f = np.array([s.loads[axis] for s in steps])
+    energy = -np.trapezoid(u, f)        # loop area ∮ f du, positive when dissipating
+    assert energy > 0
+    z_at_zero = [s.measured[2] for s in steps if abs(s.target[axis]) < 1e-12]
+    if name != "rc-pier-torsion-axial":
+        assert z_at_zero[-1] - z_at_zero[0] > 0.02e-3
+    else:
+        assert z_at_zero[-1] >= z_at_zero[0]
+
+
+def test_rc_pier_goes_inelastic():
+    steps = _steps("rc-pier-lateral-axial")
+    x = np.array([s.measured[0] for s in steps])
+    fx = np.array([s.loads[0] for s in steps])
+    peak = np.argmax(np.abs(x))
+    secant = abs(fx[peak] / x[peak])
+    elastic = make_specimen("rc-pier").elastic_stiffness()[0, 0]
+    assert secant < 0.2 * elastic             # far past yield at 10 mm
+    # The Broyden-updated lateral stiffness followed the softening.
+    assert steps[-1].stiffness[0, 0] < 0.5 * elastic
+
+
+@pytest.fixture
+def welded_box():
+    settings = RampHoldSettings(ramp_time_s=1.0, hold_time_s=0.3)
+    runner = start_box(SimulatedBoxConfig(specimen=SpecimenModel(kind="linear-beam-column")), settings)
+    k = make_specimen("linear-beam-column").elastic_stiffness()
+    return runner, k
+
+
+def test_axial_force_and_both_moments_held_while_x_moves(welded_box):
+    # Fz = 1000 N, Mx = My = 0 in load control: the column becomes a cantilever
+    # with a free top rotation, so Fx/x = 3·E·Iy/L³ (a quarter of the guided 12EI/L³).
+    runner, k = welded_box
+    mixed = MixedModeSettings(load_tolerance=(20.0, 20.0, 20.0, 2.0, 2.0, 2.0),
+                              directional=RampHoldSettings(ramp_time_s=1.0, hold_time_s=0.3),
+                              iterative=RampHoldSettings(ramp_time_s=0.5, hold_time_s=0.3))
+    controller = MixedModeController(runner, k, mixed)
+    load_axes = {"z", "rx", "ry"}
+    results = [controller.run_step([x, 0.0, 1000.0, 0.0, 0.0, 0.0], load_axes)
+               for x in (1e-3, 2e-3, 3e-3)]
+    p = make_specimen("linear-beam-column").params
+    cantilever = 3 * p.E * p.Iy / p.L ** 3
+    for r in results:
+        assert r.converged
+        assert abs(r.loads[2] - 1000.0) <= 20.0
+        assert abs(r.loads[3]) <= 2.0 and abs(r.loads[4]) <= 2.0
+        assert r.loads[0] / r.measured[0] == pytest.approx(cantilever, rel=0.03)
+        assert r.measured[4] != pytest.approx(0.0, abs=1e-4)   # the top rotated freely
+
+
+def test_broyden_update_satisfies_the_secant_condition(welded_box):
+    runner, k = welded_box
+    controller = MixedModeController(runner, k)
+    before_u, before_f = controller._last_u.copy(), controller._last_f.copy()
+    result = runner.run_step([1e-3, 0, 0, 0, 0, 0])
+    assert controller._update_stiffness(result)
+    du, df = result.measured - before_u, result.loads - before_f
+    np.testing.assert_allclose(controller.stiffness @ du, df, rtol=1e-9, atol=1e-6)   # Eq. (5.12)
+
+
+def test_broyden_update_skipped_below_noise(welded_box):
+    runner, k = welded_box
+    controller = MixedModeController(runner, k)
+    again = runner.run_step(runner.target_pose)      # no motion: only noise in Δu
+    assert not controller._update_stiffness(again)
+    np.testing.assert_array_equal(controller.stiffness, k)
+
+
+def test_stiffness_stays_within_its_bounds(welded_box):
+    runner, k = welded_box
+    controller = MixedModeController(runner, k, MixedModeSettings(stiffness_bounds=(0.5, 1.5)))
+    fake = runner.run_step([1e-3, 0, 0, 0, 0, 0])
+    fake.loads = fake.loads * 10.0                   # a measurement 10x too stiff
+    controller._update_stiffness(fake)
+    diag = np.diag(controller.stiffness)
+    assert np.all(diag <= 1.5 * np.diag(k) + 1e-9) and np.all(diag >= 0.5 * np.diag(k) - 1e-9)
+
+
+def test_iteration_cap_fails_clearly_and_holds(welded_box):
+    runner, k = welded_box
+    # A gain of 0.01 cannot close a 1 kN gap in two iterations.
+    controller = MixedModeController(runner, k, MixedModeSettings(gain=(0.01,) * 6, max_iterations=2))
+    with pytest.raises(MixedModeNotConverged, match="load on z"):
+        controller.run_step([0.0, 0.0, 1000.0, 0.0, 0.0, 0.0], {"z"})
+    held = list(runner.command)
+    runner.hold(200)
+    assert runner.command == held
+
+
+def test_bad_modes_and_settings_are_rejected(welded_box):
+    runner, k = welded_box
+    with pytest.raises(ValueError, match="unknown DOF"):
+        parse_modes({"w"})
+    with pytest.raises(ValueError):
+        parse_modes(["load"] * 5)
+    assert parse_modes({"z"})[2] is ControlMode.LOAD
+    with pytest.raises(ValueError):
+        MixedModeSettings(gain=(0.0,) * 6)
+    with pytest.raises(ValueError):
+        MixedModeSettings(stiffness_bounds=(2.0, 3.0))
+    with pytest.raises(ValueError, match="6x6"):
+        MixedModeController(runner, np.eye(5))
+    with pytest.raises(ValueError, match="positive diagonal"):
+        MixedModeController(runner, -np.eye(6))
