@@ -123,7 +123,8 @@ def _report(doc: dict) -> str:
     lines += ["", "crosstalk, response per unit input (report Table 4.7 form): after (before)",
               f"{'input':<10}" + "".join(f"{n + ' [' + u + ']':>20}" for n, u in zip(DOF_NAMES, _UNIT))]
     for i, name in enumerate(DOF_NAMES):
-        cells = [f"{a:8.4f} ({b:8.4f})" for a, b in zip(doc["crosstalk_after"][i], doc["crosstalk_before"][i])]
+        cells = [f"{a:8.4f} ({b:8.4f})"
+                 for a, b in zip(doc["crosstalk_after"][i], doc["crosstalk_before"][i])]
         lines.append(f"{name + ' [' + _UNIT[i] + ']':<10}" + "".join(f"{c:>20}" for c in cells))
     lines += ["", "accuracy in the loading direction (report Table 4.8 form; full stroke = 2 × capacity)",
               f"{'axis':<10}{'amplitude':>11}{'max error before':>18}{'after':>10}"

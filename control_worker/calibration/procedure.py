@@ -22,8 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from control_worker.calibration.sensitivity import (CalibrationError, Sensitivity, calculated_displacement,
-                                                    compute_sensitivity, solve_length_errors, MAX_CONDITION)
+from control_worker.calibration.sensitivity import (MAX_CONDITION, CalibrationError, Sensitivity,
+                                                    calculated_displacement, compute_sensitivity,
+                                                    solve_length_errors)
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import StepResult, StepRunner
 from control_worker.geometry import Geometry
@@ -182,7 +183,10 @@ def calibrate(runner: StepRunner, measure: Callable[[], np.ndarray],
     iteration's εl is not applied), every |εl| ≤ ``tolerance_m``, or |εU| is
     within ``noise_factor`` × the norm its readings' noise alone would give.
     Raises :class:`CalibrationError` before any motion when SU is rank
-    deficient or ill-conditioned. The box ends at zero stroke.
+    deficient or ill-conditioned. Poses are in box axes at the runner's
+    control point, as the external system measures them; the runner adopts
+    the calibrated geometry (:meth:`StepRunner.set_kinematics`) and the box
+    ends at zero stroke.
     """
     settings = settings or CalibrationSettings()
     nominal, point = runner.kinematics.geometry, runner.kinematics.control_point_m

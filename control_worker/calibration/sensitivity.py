@@ -7,7 +7,8 @@ The calculated displacement for a stroke path δl with initial lengths l̄ is
 measured from the zero-stroke position, the report's zero (§3.3.4) and the
 origin an external system measures from. The pins are fixed, so Ω(l̄; l̄) is
 not zero once l̄ ≠ |p0 − q0|; subtracting it is what makes Su vanish at zero
-stroke and reproduces the report's Table 4.2 (within ~2 % for path 1).
+stroke and reproduces the report's Tables 4.2 and 4.3 (the dominant elements
+within a few %).
 
 Su|δl = ∂u^c/∂l0 (Eq. 4.18) is evaluated by central differences, the
 second-order form of Eq. (4.23); the paths are stacked into SU (Eq. 4.26),

@@ -86,8 +86,7 @@ class VerificationResult:
     @property
     def targets(self) -> np.ndarray:
         """Commanded displacements, shape (6, 2, 6)."""
-        signed = np.stack((np.diag(self.amplitudes), -np.diag(self.amplitudes)), axis=1)
-        return signed
+        return np.stack((np.diag(self.amplitudes), -np.diag(self.amplitudes)), axis=1)
 
     @property
     def crosstalk(self) -> np.ndarray:

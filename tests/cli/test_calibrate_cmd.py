@@ -47,7 +47,8 @@ def test_json_document(document):
         assert key in document
     assert document["noise_m"] == 0 and document["specimen"] == "none"
     assert np.array(document["sensitivity"]).shape == (4, 6, 6)
-    assert np.array(document["crosstalk_before"]).shape == np.array(document["crosstalk_after"]).shape == (6, 6)
+    for key in ("crosstalk_before", "crosstalk_after"):
+        assert np.array(document[key]).shape == (6, 6)
     assert document["rank"] == 6 and 5 < document["condition_number"] < 45
     history = document["iteration_history"]
     assert len(history) == document["iterations"] <= 3
