@@ -18,6 +18,7 @@ Each ramp is a ramp-hold step with the digital integrator (§5.2).
 
 from __future__ import annotations
 
+from collections.abc import Generator
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Literal
@@ -209,13 +210,29 @@ class MixedModeController:
 
     # ---- one step ----------------------------------------------------------------
     def run_step(self, target, modes) -> MixedStepResult:
-        """Reach displacements on some axes and loads on the others.
+        """Reach displacements on some axes and loads on the others (blocking).
 
         Parameters
         ----------
         target : array_like, shape (6,)
             Per axis: displacement (m, rad) or load (N, N·m) according to ``modes``.
         modes : six ControlMode (or names), or a set of load-controlled DOF names
+        """
+        procedure = self.procedure(target, modes)
+        request = next(procedure)
+        while True:
+            try:
+                request = procedure.send(self.runner.run_step(*request))
+            except StopIteration as done:
+                return done.value
+
+    def procedure(self, target, modes) -> Generator[tuple[np.ndarray, RampHoldSettings],
+                                                     StepResult, MixedStepResult]:
+        """The step as a plan: yields (Cartesian command, ramp settings) for each
+        ramp, receives its :class:`StepResult`, returns the :class:`MixedStepResult`.
+
+        Whoever runs the ramps (blocking here, the worker's loop there) sends each
+        result back; the algorithm itself never touches the box.
         """
         target = as_pose(target, "target")
         modes = parse_modes(modes)
@@ -224,7 +241,7 @@ class MixedModeController:
         s = self.settings
         command = self.command.copy()
         command[shown] = target[shown]                                   # Eqs. (5.7), (5.8)
-        ramps = [self.runner.run_step(command, s.directional)]
+        ramps = [(yield command.copy(), s.directional)]
         updates = int(self._update_stiffness(ramps[-1]))                 # Eq. (5.9)
         tolerance = np.array(s.load_tolerance)[axes]
         iterations = 0
@@ -239,7 +256,7 @@ class MixedModeController:
                     f"load on {DOF_NAMES[axes[worst]]} still {error[worst]:+.1f} from target "
                     f"after {iterations} iterations (tolerance {tolerance[worst]:g}); holding")
             command[axes] += self._increment(error, axes)                # Eq. (5.14)
-            ramps.append(self.runner.run_step(command, s.iterative))
+            ramps.append((yield command.copy(), s.iterative))
             updates += self._update_stiffness(ramps[-1])                 # Eq. (5.15)
             iterations += 1
         self.command = command                                            # Eq. (5.19)

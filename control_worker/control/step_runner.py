@@ -1,9 +1,13 @@
-"""Run ramp-hold steps on a DAQ: the per-tick loop of the controller.
+"""The controller of one box: the per-tick work, and blocking steps on top.
 
-Every tick: read LVDTs and load cells → measured pose and loads (forward
-kinematics, Jacobian transpose) → limits → ramp-hold command → write, with the
-command change per tick capped. A limit trip or a convergence timeout freezes
-the command where it is (hold position) and ends the step with an error.
+Every :meth:`StepRunner.tick`: read LVDTs, load cells and servo errors →
+measured pose and loads (forward kinematics, Jacobian transpose) → limits →
+the current activity's command (a ramp-hold step, auto-balance, ...) or the
+held command → write, with the command change per tick capped. A limit trip
+or an activity's failure freezes the command where it is (hold position),
+ends the activity and raises. The control worker calls ``tick`` from its
+fixed-rate loop; :meth:`StepRunner.run_step` and friends drive the ticks
+themselves on the DAQ's clock (the virtual clock of the simulated box).
 """
 
 from __future__ import annotations
@@ -26,6 +30,10 @@ MAX_COMMAND_STEP_M = 5e-4
 
 class ControllerStopped(RuntimeError):
     """The controller is stopped by a limit; reset before commanding again."""
+
+
+class ControllerBusy(RuntimeError):
+    """Another activity is in progress; one at a time."""
 
 
 class PressureInterlock(RuntimeError):
@@ -66,8 +74,49 @@ class StepResult:
         }
 
 
+class _StepActivity:
+    """A ramp-hold step in progress, with what its result needs."""
+
+    def __init__(self, step: RampHoldStep, target: np.ndarray, strokes: np.ndarray,
+                 settings: RampHoldSettings, started_s: float):
+        self.step, self.target, self.strokes = step, target, strokes
+        self.settings, self.started_s = settings, started_s
+        self.events: list[LimitEvent] = []
+
+    @property
+    def phase(self) -> str:
+        return self.step.phase.value
+
+    @property
+    def done(self) -> bool:
+        return self.step.done
+
+    def update(self, time_s: float, strokes, forces, servo_errors) -> list[float]:
+        return self.step.update(time_s, strokes, forces)
+
+
+class _BalanceActivity:
+    """Auto-balance in progress (§5.4.1)."""
+
+    phase = "balancing"
+
+    def __init__(self, loop: AutoBalance, deadline_s: float):
+        self.loop, self.deadline_s = loop, deadline_s
+
+    @property
+    def done(self) -> bool:
+        return self.loop.balanced
+
+    def update(self, time_s: float, strokes, forces, servo_errors) -> list[float]:
+        if time_s > self.deadline_s:
+            s = self.loop.settings
+            raise AutoBalanceTimeout(f"servo errors not within {s.window_m * 1e3:.4f} mm after "
+                                     f"{s.timeout_s:g} s; pressure stays refused")
+        return self.loop.update(servo_errors)
+
+
 class StepRunner:
-    """Drives one box through ramp-hold steps.
+    """The controller of one box.
 
     Parameters
     ----------
@@ -76,6 +125,7 @@ class StepRunner:
         The controller's (nominal or calibrated) geometry and control point.
     limits : Limits
     settings : RampHoldSettings
+        Defaults for steps that do not bring their own.
     """
 
     def __init__(self, daq: Daq, kinematics: Kinematics, limits: Limits,
@@ -87,45 +137,46 @@ class StepRunner:
         self.step_count = 0
         self.tick_count = 0
         self.balanced = False
+        self.activity: _StepActivity | _BalanceActivity | None = None
+        self.last_result: StepResult | None = None
         strokes = daq.read_strokes()
         self.target_strokes = np.array(strokes)
         self.target_pose = kinematics.forward(strokes)
         # Whatever the DAQ outputs now: feedback + servo error. Nothing is written
-        # until auto-balance, so starting the controller never moves the box.
+        # until the first tick, so starting the controller never moves the box.
         self.command = list(map(float, np.add(strokes, daq.read_servo_errors())))
         self.integrator = np.array(self.command) - self.target_strokes
+        self.measured = (list(strokes), [0.0] * 6, self.target_pose.tolist(), [0.0] * 6)
+
+    @property
+    def phase(self) -> str:
+        """What the controller is doing: an activity's phase, or holding."""
+        if self.activity is not None:
+            return self.activity.phase
+        return "stopped" if self.stopped else "idle"
 
     def reset(self) -> None:
         """Clear a STOP after the operator has dealt with its cause."""
         self.stopped = False
 
     # ---- safe start (§5.4.1) -----------------------------------------------------
-    def auto_balance(self, settings: AutoBalanceSettings | None = None) -> None:
-        """Bring every servo error to its balanced value with pressure off.
-
-        Raises :class:`AutoBalanceTimeout` (pressure stays refused) if the errors
-        do not settle. Afterwards the platform's present strokes are the target
-        and the balance offset is the integrator constant, so the first ramp
-        starts exactly at the balanced command.
-        """
+    def start_auto_balance(self, settings: AutoBalanceSettings | None = None) -> None:
+        """Begin bringing every servo error to its balanced value, pressure off."""
         settings = settings or AutoBalanceSettings()
+        self._refuse_if_busy()
         if self.daq.pressure is not Pressure.OFF:
             raise PressureInterlock("auto-balance runs with hydraulic pressure off")
-        loop = AutoBalance(self.command, settings)
-        deadline = self.time_s + settings.timeout_s
-        while not loop.balanced:
-            if self.time_s > deadline:
-                self.balanced = False
-                raise AutoBalanceTimeout(
-                    f"servo errors not within {settings.window_m * 1e3:.4f} mm after "
-                    f"{settings.timeout_s:g} s; pressure stays refused")
-            strokes, forces, pose, loads = self._measure()
-            self._trip(self.limits.check_tick(strokes, forces, pose, loads, self.time_s))
-            self._write(loop.update(self.daq.read_servo_errors()))
-        self.target_strokes = np.array(self.daq.read_strokes())
-        self.target_pose = self.kinematics.forward(self.target_strokes)
-        self.integrator = np.array(self.command) - self.target_strokes
-        self.balanced = True
+        self.balanced = False
+        self.activity = _BalanceActivity(AutoBalance(self.command, settings),
+                                         self.time_s + settings.timeout_s)
+
+    def auto_balance(self, settings: AutoBalanceSettings | None = None) -> None:
+        """Blocking auto-balance. Raises :class:`AutoBalanceTimeout` (pressure
+        stays refused) if the errors do not settle. Afterwards the platform's
+        present strokes are the target and the balance offset is the integrator
+        constant, so the first ramp starts exactly at the balanced command."""
+        self.start_auto_balance(settings)
+        self._drive()
 
     def set_pressure(self, state: Pressure) -> None:
         """Switch hydraulic pressure; refused until auto-balanced (pressure off always works)."""
@@ -136,85 +187,137 @@ class StepRunner:
         if state is Pressure.OFF:
             self.balanced = False
 
-    # ---- one tick ----------------------------------------------------------------
-    def _measure(self):
-        strokes = self.daq.read_strokes()
-        forces = self.daq.read_forces()
-        pose = self.kinematics.forward(strokes)
-        return strokes, forces, pose, self.kinematics.tick_loads(forces)
+    def set_kinematics(self, kinematics: Kinematics) -> None:
+        """Adopt another geometry (e.g. a calibration); the platform does not move."""
+        self._refuse_if_busy()
+        self.kinematics = kinematics
+        self.target_pose = kinematics.forward(self.target_strokes, guess=self.target_pose)
 
-    def _write(self, command: list[float]) -> None:
+    # ---- one tick ----------------------------------------------------------------
+    def tick(self) -> None:
+        """One control period at ``self.time_s``: measure, check, command, write.
+
+        Raises the activity's error or a :class:`LimitViolation` after freezing
+        the command; the activity is then over.
+        """
+        daq = self.daq
+        strokes, forces = daq.read_strokes(), daq.read_forces()
+        pose = self.kinematics.forward(strokes)
+        loads = self.kinematics.tick_loads(forces)
+        self.measured = (strokes, forces, pose, loads)
+        events = self.limits.check_tick(strokes, forces, pose, loads, self.time_s)
+        if events:
+            self._trip(events)
+        activity = self.activity
+        if activity is None:
+            command = self.command
+        else:
+            try:
+                command = activity.update(self.time_s, strokes, forces, daq.read_servo_errors())
+            except (ConvergenceTimeout, AutoBalanceTimeout):
+                self.activity = None
+                daq.write_commands(self.command)
+                raise
         capped = [c if abs(c - p) <= MAX_COMMAND_STEP_M else p + math.copysign(MAX_COMMAND_STEP_M, c - p)
                   for c, p in zip(command, self.command)]
         self.command = capped
-        self.daq.write_commands(capped)
-        self.time_s = self.daq.tick()
+        daq.write_commands(capped)
         self.tick_count += 1
+        if activity is not None and activity.done:
+            self.activity = None
+            self._complete(activity)
 
-    def hold(self, ticks: int) -> None:
-        """Keep the present command for ``ticks`` periods (limits still checked)."""
-        for _ in range(ticks):
-            strokes, forces, pose, loads = self._measure()
-            self._trip(self.limits.check_tick(strokes, forces, pose, loads, self.time_s))
-            self._write(self.command)
-
-    def _trip(self, events: list[LimitEvent]) -> list[LimitEvent]:
+    def _trip(self, events: list[LimitEvent]) -> None:
         """Act on this tick's trips; raise unless they only indicate."""
+        if isinstance(self.activity, _StepActivity):
+            self.activity.events += events
         stopping = [e for e in events if e.action is not LimitAction.INDICATE]
         if not stopping:
-            return events
+            return
         if any(e.action in (LimitAction.STOP, LimitAction.HYDRAULICS_OFF) for e in stopping):
             self.stopped = True
         if any(e.action is LimitAction.HYDRAULICS_OFF for e in stopping):
             self.set_pressure(Pressure.OFF)
+        self.activity = None
         self.daq.write_commands(self.command)          # freeze: hold position
         raise LimitViolation(events)
 
-    def set_kinematics(self, kinematics: Kinematics) -> None:
-        """Adopt another geometry (e.g. a calibration); the platform does not move."""
-        self.kinematics = kinematics
-        self.target_pose = kinematics.forward(self.target_strokes, guess=self.target_pose)
+    def _complete(self, activity) -> None:
+        if isinstance(activity, _BalanceActivity):
+            self.target_strokes = np.array(self.daq.read_strokes())
+            self.target_pose = self.kinematics.forward(self.target_strokes)
+            self.integrator = np.array(self.command) - self.target_strokes
+            self.balanced = True
+            return
+        step, settings, strokes = activity.step, activity.settings, activity.strokes
+        self.step_count += 1
+        self.target_pose, self.target_strokes = activity.target, strokes
+        self.integrator = np.array(step.integrator)
+        mean_strokes, mean_forces = (np.array(v) for v in step.hold_means())
+        measured_pose = self.kinematics.forward(mean_strokes)
+        self.last_result = StepResult(
+            step=self.step_count, target=activity.target, target_strokes=strokes,
+            measured=measured_pose,
+            loads=self.kinematics.loads_to_cartesian(mean_forces, measured_pose),
+            strokes=mean_strokes, forces=mean_forces, commands=np.array(self.command),
+            iterations=step.iterations,
+            converged=step.converged if settings.integrator else bool(np.all(
+                np.abs(strokes - mean_strokes) <= np.array(settings.tolerance_m))),
+            convergence_time_s=step.convergence_time_s,
+            duration_s=self.time_s - activity.started_s, events=activity.events)
 
-    # ---- one step ----------------------------------------------------------------
+    # ---- blocking use, on the DAQ's clock ---------------------------------------------
+    def _advance(self) -> None:
+        self.tick()
+        self.time_s = self.daq.tick()
+
+    def _drive(self) -> None:
+        while self.activity is not None:
+            self._advance()
+
+    def hold(self, ticks: int) -> None:
+        """Keep the present command for ``ticks`` periods (limits still checked)."""
+        self._refuse_if_busy()
+        for _ in range(ticks):
+            self._advance()
+
     def run_step(self, target_pose, settings: RampHoldSettings | None = None) -> StepResult:
         """Ramp to a Cartesian target, converge, hold; return the step's measurements."""
-        target = as_pose(target_pose, "target")
-        return self._run(target, self.kinematics.inverse(target), settings or self.settings)
+        self.start_step(target_pose, settings)
+        self._drive()
+        return self.last_result
 
     def run_stroke_step(self, target_strokes, settings: RampHoldSettings | None = None) -> StepResult:
         """The same in actuator space: a ramp-hold step to six stroke targets (m)."""
+        self.start_stroke_step(target_strokes, settings)
+        self._drive()
+        return self.last_result
+
+    # ---- starting a step ---------------------------------------------------------------
+    def start_step(self, target_pose, settings: RampHoldSettings | None = None) -> None:
+        """Begin a ramp-hold step to a Cartesian target (checked before any motion)."""
+        target = as_pose(target_pose, "target")
+        self._start(target, self.kinematics.inverse(target), settings or self.settings)
+
+    def start_stroke_step(self, target_strokes, settings: RampHoldSettings | None = None) -> None:
         strokes = as_pose(target_strokes, "target strokes")
         target = self.kinematics.forward(strokes, guess=self.target_pose)
-        return self._run(target, strokes, settings or self.settings)
+        self._start(target, strokes, settings or self.settings)
 
-    def _run(self, target: np.ndarray, strokes: np.ndarray, settings: RampHoldSettings) -> StepResult:
+    def _refuse_if_busy(self) -> None:
+        if self.activity is not None:
+            raise ControllerBusy(f"the controller is busy ({self.activity.phase}); cancel it first")
+
+    def cancel(self) -> None:
+        """End the current activity where it is: the command holds."""
+        self.activity = None
+
+    def _start(self, target: np.ndarray, strokes: np.ndarray, settings: RampHoldSettings) -> None:
+        self._refuse_if_busy()
         if self.stopped:
             raise ControllerStopped("a limit stopped the controller; reset before the next step")
         if self.daq.pressure is Pressure.OFF:
             raise RuntimeError("hydraulic pressure is off; no motion is possible")
         self.limits.check_target(target, strokes, self.target_pose, self.target_strokes, self.time_s)
         step = RampHoldStep(self.target_strokes, strokes, self.integrator, settings, self.time_s)
-        started, events = self.time_s, []
-        while not step.done:
-            measured, forces, pose, loads = self._measure()
-            events += self._trip(self.limits.check_tick(measured, forces, pose, loads, self.time_s))
-            try:
-                command = step.update(self.time_s, measured, forces)
-            except ConvergenceTimeout:
-                self.daq.write_commands(self.command)
-                raise
-            self._write(command)
-        self.step_count += 1
-        self.target_pose, self.target_strokes = target, strokes
-        self.integrator = np.array(step.integrator)
-        mean_strokes, mean_forces = (np.array(v) for v in step.hold_means())
-        measured_pose = self.kinematics.forward(mean_strokes)
-        return StepResult(
-            step=self.step_count, target=target, target_strokes=strokes, measured=measured_pose,
-            loads=self.kinematics.loads_to_cartesian(mean_forces, measured_pose),
-            strokes=mean_strokes, forces=mean_forces, commands=np.array(self.command),
-            iterations=step.iterations,
-            converged=step.converged if settings.integrator else bool(np.all(
-                np.abs(strokes - mean_strokes) <= np.array(settings.tolerance_m))),
-            convergence_time_s=step.convergence_time_s, duration_s=self.time_s - started,
-            events=events)
+        self.activity = _StepActivity(step, target, strokes, settings, self.time_s)

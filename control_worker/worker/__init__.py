@@ -1,0 +1,1 @@
+"""The control worker process: loop, shared memory, command channel, journal."""
