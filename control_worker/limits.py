@@ -157,6 +157,11 @@ class Limits:
                    increment_stroke=[0.010] * 6)
 
     # ---- before motion -----------------------------------------------------------
+    def check_path(self, poses, strokes, time_s: float = 0.0) -> None:
+        """Refuse a continuous motion any of whose points is out of bounds (raises, records)."""
+        for pose, stroke in zip(poses, strokes):
+            self.check_target(pose, stroke, pose, stroke, time_s)
+
     def check_target(self, pose, strokes, previous_pose, previous_strokes, time_s: float = 0.0) -> None:
         """Refuse a step whose target or increment is out of bounds (raises, records)."""
         events = []

@@ -170,9 +170,8 @@ class MixedModeController:
         self.command = np.array(runner.target_pose)
         self.step_count = 0
         self.skipped_updates = 0
-        # Baseline measurement: hold where the box is (a zero-length ramp).
-        baseline = runner.run_step(self.command, self.settings.iterative)
-        self._last_u, self._last_f = baseline.measured, baseline.loads
+        self._last_u: np.ndarray | None = None      # the last measured pose and loads
+        self._last_f: np.ndarray | None = None
 
     # ---- Broyden, Eqs. (5.9) and (5.15) ---------------------------------------------
     def _update_stiffness(self, result: StepResult) -> bool:
@@ -239,6 +238,10 @@ class MixedModeController:
         axes = [i for i, m in enumerate(modes) if m is ControlMode.LOAD]
         shown = [i for i in range(6) if i not in axes]
         s = self.settings
+        if self._last_u is None:
+            # Baseline for the first Broyden increment: a zero-length ramp where the box is.
+            baseline = yield self.command.copy(), s.iterative
+            self._last_u, self._last_f = baseline.measured, baseline.loads
         command = self.command.copy()
         command[shown] = target[shown]                                   # Eqs. (5.7), (5.8)
         ramps = [(yield command.copy(), s.directional)]

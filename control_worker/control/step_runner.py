@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control_worker.control.auto_balance import AutoBalance, AutoBalanceSettings, AutoBalanceTimeout
+from control_worker.control.function_generator import FunctionGenerator, FunctionSettings
 from control_worker.control.ramp_hold import ConvergenceTimeout, RampHoldSettings, RampHoldStep
 from control_worker.hardware.daq import Daq, Pressure
 from control_worker.kinematics import Kinematics, as_pose
@@ -115,6 +116,25 @@ class _BalanceActivity:
         return self.loop.update(servo_errors)
 
 
+class _FunctionActivity:
+    """Function-generator motion; commands include the integrator constant (Eq. 5.5)."""
+
+    phase = "function-generator"
+
+    def __init__(self, generator: FunctionGenerator, kinematics: Kinematics, integrator):
+        self.generator, self.kinematics = generator, kinematics
+        self.integrator = integrator.tolist()
+        self.cartesian = generator.settings.space == "cartesian"
+        self.done = False
+        self.target = generator.centre
+
+    def update(self, time_s: float, strokes, forces, servo_errors) -> list[float]:
+        self.target = self.generator.value(time_s)
+        self.done = self.generator.finished(time_s)
+        targets = self.kinematics.inverse(self.target).tolist() if self.cartesian else self.target
+        return [t + i for t, i in zip(targets, self.integrator)]
+
+
 class StepRunner:
     """The controller of one box.
 
@@ -137,7 +157,7 @@ class StepRunner:
         self.step_count = 0
         self.tick_count = 0
         self.balanced = False
-        self.activity: _StepActivity | _BalanceActivity | None = None
+        self.activity: _StepActivity | _BalanceActivity | _FunctionActivity | None = None
         self.last_result: StepResult | None = None
         strokes = daq.read_strokes()
         self.target_strokes = np.array(strokes)
@@ -243,6 +263,14 @@ class StepRunner:
         raise LimitViolation(events)
 
     def _complete(self, activity) -> None:
+        if isinstance(activity, _FunctionActivity):
+            if activity.cartesian:
+                self.target_pose = np.array(activity.target)
+                self.target_strokes = self.kinematics.inverse(self.target_pose)
+            else:
+                self.target_strokes = np.array(activity.target)
+                self.target_pose = self.kinematics.forward(self.target_strokes, guess=self.target_pose)
+            return
         if isinstance(activity, _BalanceActivity):
             self.target_strokes = np.array(self.daq.read_strokes())
             self.target_pose = self.kinematics.forward(self.target_strokes)
@@ -304,6 +332,37 @@ class StepRunner:
         target = self.kinematics.forward(strokes, guess=self.target_pose)
         self._start(target, strokes, settings or self.settings)
 
+    def start_function(self, settings: FunctionSettings) -> None:
+        """Begin a function-generator motion about the present target.
+
+        The whole path is checked against the limits first. A non-zero offset
+        is refused: ramp to the centre with a step first.
+        """
+        self._check_can_move()
+        if any(settings.offset):
+            raise ValueError("a function generator starts at its centre: ramp to the offset first")
+        cartesian = settings.space == "cartesian"
+        centre = self.target_pose if cartesian else self.target_strokes
+        generator = FunctionGenerator(settings, centre, self.time_s)
+        points = np.array(generator.samples())
+        if cartesian:
+            poses, strokes = points, self.kinematics.inverse_many(points)
+        else:
+            poses, strokes = np.array([self.kinematics.forward(p) for p in points]), points
+        self.limits.check_path(poses, strokes, self.time_s)
+        self.activity = _FunctionActivity(generator, self.kinematics, self.integrator)
+
+    def run_function(self, settings: FunctionSettings) -> None:
+        self.start_function(settings)
+        self._drive()
+
+    def _check_can_move(self) -> None:
+        self._refuse_if_busy()
+        if self.stopped:
+            raise ControllerStopped("a limit stopped the controller; reset before the next step")
+        if self.daq.pressure is Pressure.OFF:
+            raise RuntimeError("hydraulic pressure is off; no motion is possible")
+
     def _refuse_if_busy(self) -> None:
         if self.activity is not None:
             raise ControllerBusy(f"the controller is busy ({self.activity.phase}); cancel it first")
@@ -313,11 +372,7 @@ class StepRunner:
         self.activity = None
 
     def _start(self, target: np.ndarray, strokes: np.ndarray, settings: RampHoldSettings) -> None:
-        self._refuse_if_busy()
-        if self.stopped:
-            raise ControllerStopped("a limit stopped the controller; reset before the next step")
-        if self.daq.pressure is Pressure.OFF:
-            raise RuntimeError("hydraulic pressure is off; no motion is possible")
+        self._check_can_move()
         self.limits.check_target(target, strokes, self.target_pose, self.target_strokes, self.time_s)
         step = RampHoldStep(self.target_strokes, strokes, self.integrator, settings, self.time_s)
         self.activity = _StepActivity(step, target, strokes, settings, self.time_s)

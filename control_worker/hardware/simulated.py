@@ -49,3 +49,12 @@ class SimulatedDaq:
         self.box.advance(self.period_s)
         self.time_s += self.period_s
         return self.time_s
+
+    def advance_to(self, time_s: float, max_ticks: int = 200) -> None:
+        """Real-time use in this process: the plant catches up with the wall clock
+        in ticks of one period (hydraulics do not pause when the controller is
+        late), at most ``max_ticks`` at once."""
+        for _ in range(max_ticks):
+            if self.time_s + 0.5 * self.period_s > time_s:
+                return
+            self.tick()

@@ -1,18 +1,16 @@
 """The step journal: every completed step, durable, until the backend has stored it.
 
-The worker appends each completed step (:meth:`StepJournal.append` returns its
-sequence number once the record is on disk); the backend stores it and
-acknowledges (:meth:`StepJournal.acknowledge`); after a reconnect or a restart
-(``kill -9`` and power loss included) :meth:`StepJournal.unacknowledged`
-delivers the rest again, in order, nothing acknowledged repeated, nothing lost.
+:meth:`StepJournal.append` returns a record's sequence number once it is on disk;
+the backend stores it and calls :meth:`StepJournal.acknowledge`; after a reconnect
+or a restart (``kill -9`` and power loss included) :meth:`StepJournal.unacknowledged`
+delivers the rest again, in order: nothing acknowledged repeated, nothing lost.
 
 Files in the journal directory:
 
 - ``journal-<first seq, 12 digits>.jsonl``: segments, one line per record,
-  ``<crc32 of payload, 8 lowercase hex> <payload>\\n``. The payload is ASCII JSON
-  ``{"seq": n, "time": unix seconds, "record": {...}}``. Sequence numbers start at
-  1 and run without gaps across segments; the newest segment is the one being
-  appended to (it may be empty).
+  ``<crc32 of payload, 8 lowercase hex> <payload>\\n``, the payload ASCII JSON
+  ``{"seq": n, "time": unix seconds, "record": {...}}``. Seqs start at 1 and run
+  without gaps across segments; the newest segment (maybe empty) takes appends.
 - ``acked``: the highest acknowledged seq, in decimal (absent means 0), replaced
   atomically (write ``acked.tmp``, fsync, rename, fsync the directory).
 - ``journal.lock``: held with ``flock`` while a journal is open; holds the pid.
@@ -23,9 +21,9 @@ they round-trip exactly through :mod:`json`, but strict JSON parsers reject them
 Numpy arrays become lists, numpy scalars Python scalars, tuples lists; dict keys
 must be strings.
 
-An invalid last line of the newest segment is a write torn by a crash: it was never
-confirmed to a caller, so it is dropped and truncated away with a warning on
-open. Any other invalid line, a gap in the numbering or a missing segment is
+An invalid last line of the newest segment is taken for a write torn by a crash
+(an append that never returned): it is dropped and truncated away, with a warning,
+on open. Any other invalid line, a gap in the numbering or a missing segment is
 corruption: :class:`JournalCorruptError`, and nothing is changed on disk.
 """
 
@@ -66,9 +64,8 @@ class JournalLockedError(JournalError):
 def _plain(value, where: str):
     """``value`` as plain JSON types, or TypeError naming the offending field."""
     if isinstance(value, dict):
-        for key in value:
-            if not isinstance(key, str):
-                raise TypeError(f"{where}: key {key!r} is not a str")
+        if bad := [key for key in value if not isinstance(key, str)]:
+            raise TypeError(f"{where}: key {bad[0]!r} is not a str")
         return {key: _plain(item, f"{where}.{key}") for key, item in value.items()}
     if isinstance(value, (list, tuple)):
         return [_plain(item, f"{where}[{i}]") for i, item in enumerate(value)]
@@ -96,17 +93,15 @@ def _decode(line: bytes) -> dict | None:
         entry = json.loads(payload)
     except ValueError:
         return None
-    if (not isinstance(entry, dict) or set(entry) != {"seq", "time", "record"}
-            or type(entry["seq"]) is not int):
-        return None
-    return entry
+    valid = isinstance(entry, dict) and set(entry) == {"seq", "time", "record"}
+    return entry if valid and type(entry["seq"]) is int else None
 
 
 def _read_segment(path: Path, first_seq: int, tail_may_be_torn: bool) -> tuple[list[dict], int]:
     """The entries of one segment and the byte length of its valid part.
 
-    With ``tail_may_be_torn`` an invalid last line ends the valid part;
-    otherwise, like any invalid line before the last, it raises.
+    An invalid last line ends the valid part if ``tail_may_be_torn``; any other
+    invalid line raises :class:`JournalCorruptError`.
     """
     lines = path.read_bytes().split(b"\n")
     unterminated = lines.pop()
@@ -174,7 +169,7 @@ class StepJournal:
         self._fd: int | None = None
         self._failure: str | None = None
         if not self.directory.is_dir():
-            self.directory.mkdir(parents=True)
+            self.directory.mkdir(parents=True, exist_ok=True)
             _fsync_dir(self.directory.parent)
         self._lock_fd: int | None = self._take_lock()
         try:
@@ -196,8 +191,15 @@ class StepJournal:
     def append(self, record: dict) -> int:
         """Write ``record`` durably (fsync) and return its sequence number.
 
-        Raises TypeError, appending nothing, if the record is not a dict of JSON-able
-        values (numpy arrays and scalars are converted).
+        Parameters
+        ----------
+        record : dict
+            JSON-able values, numpy arrays and scalars included (see the module).
+
+        Raises
+        ------
+        TypeError
+            Not a dict of such values; nothing is appended.
         """
         if not isinstance(record, dict):
             raise TypeError(f"a journal record must be a dict, not {type(record).__name__}")
@@ -209,7 +211,11 @@ class StepJournal:
             try:
                 if self._active_records and (self._active_records >= self._max_records or
                                              self._active_bytes + len(line) > self._max_bytes):
-                    self._rotate(seq)
+                    fd, self._fd = self._fd, self._create_segment(seq)
+                    os.close(fd)
+                    self._segments.append(seq)
+                    self._active_records = self._active_bytes = 0
+                    self._compact()
                 _write_all(self._fd, line)
                 os.fsync(self._fd)
             except OSError as exc:
@@ -223,8 +229,12 @@ class StepJournal:
     def acknowledge(self, up_to_seq: int) -> None:
         """Record durably that the backend has stored every record up to ``up_to_seq``.
 
-        Acknowledging the current :attr:`acked_seq` again does nothing. Raises
-        ValueError, changing nothing, beyond :attr:`last_seq` or below :attr:`acked_seq`.
+        Acknowledging the current :attr:`acked_seq` again does nothing.
+
+        Raises
+        ------
+        ValueError
+            Beyond :attr:`last_seq` or below :attr:`acked_seq`; nothing changes.
         """
         seq = operator.index(up_to_seq)
         with self._mutex:
@@ -249,9 +259,12 @@ class StepJournal:
             self._compact()
 
     def unacknowledged(self) -> list[dict]:
-        """Records after :attr:`acked_seq`, oldest first, as ``{"seq", "time", "record"}``.
+        """Records after :attr:`acked_seq`, oldest first, read back from disk.
 
-        Read back from disk (and CRC-checked) on every call.
+        Returns
+        -------
+        list of dict
+            ``{"seq": int, "time": float, "record": dict}`` each.
         """
         with self._mutex:
             self._check_usable()
@@ -266,11 +279,9 @@ class StepJournal:
     def close(self) -> None:
         """Close the segment and release the directory lock; idempotent."""
         with self._mutex:
-            for name in ("_fd", "_lock_fd"):
-                fd = getattr(self, name)
-                if fd is not None:
-                    setattr(self, name, None)
-                    os.close(fd)
+            fds, self._fd, self._lock_fd = (self._fd, self._lock_fd), None, None
+            for fd in filter(None, fds):
+                os.close(fd)
 
     def __enter__(self) -> StepJournal:
         return self
@@ -304,10 +315,7 @@ class StepJournal:
 
     def _load(self) -> None:
         ack_path = self.directory / ACK_FILE
-        try:
-            ack_text = ack_path.read_text("ascii")
-        except FileNotFoundError:
-            ack_text = "0"
+        ack_text = ack_path.read_text("ascii") if ack_path.exists() else "0"
         if not ack_text.strip().isdigit():
             raise JournalCorruptError(f"step journal {ack_path}: not a sequence number: {ack_text!r}")
         self._acked = int(ack_text)
@@ -327,22 +335,19 @@ class StepJournal:
             if first != expected:
                 raise JournalCorruptError(f"step journal {self._path(first)}: starts at seq {first}, "
                                           f"expected {expected} (a segment is missing or overlaps)")
-            newest = first == firsts[-1]
-            entries, valid = _read_segment(self._path(first), first, tail_may_be_torn=newest)
+            entries, valid = _read_segment(self._path(first), first, first == firsts[-1])
             expected = first + len(entries)
         if self._acked > expected - 1:
             raise JournalCorruptError(f"step journal {self.directory}: acknowledged up to "
                                       f"{self._acked} but the last record is {expected - 1}")
         path = self._path(firsts[-1])
         self._fd = os.open(path, os.O_WRONLY | os.O_APPEND)
-        size = os.fstat(self._fd).st_size
-        if valid < size:
+        if valid < (size := os.fstat(self._fd).st_size):
             log.warning("step journal %s: dropping a torn last line (%d bytes after seq %d), "
                         "left by a crash during a write", path, size - valid, expected - 1)
             os.ftruncate(self._fd, valid)
             os.fsync(self._fd)
-        self._segments = firsts
-        self._last = expected - 1
+        self._segments, self._last = firsts, expected - 1
         self._active_records, self._active_bytes = len(entries), valid
         self._compact()
 
@@ -350,14 +355,6 @@ class StepJournal:
         fd = os.open(self._path(first_seq), os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
         _fsync_dir(self.directory)
         return fd
-
-    def _rotate(self, first_seq: int) -> None:
-        fd = self._create_segment(first_seq)
-        os.close(self._fd)
-        self._fd = fd
-        self._segments.append(first_seq)
-        self._active_records = self._active_bytes = 0
-        self._compact()
 
     def _compact(self) -> None:
         """Delete closed segments whose records are all acknowledged, oldest first."""

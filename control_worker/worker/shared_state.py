@@ -1,50 +1,48 @@
 """The worker's state in POSIX shared memory: a seqlock snapshot and a sample ring.
 
 The control worker is the only writer; the backend attaches read-only and never
-blocks it (DESIGN §2). One segment, all integers little-endian, every area
-64-byte aligned:
+blocks it (DESIGN §2). One segment, little-endian, each area 64-byte aligned:
 
-=========  ======  ==========================================================
-offset     type    field
-=========  ======  ==========================================================
-0          8s      magic ``b"LBCBSHM\\0"``
-8          u32     layout version (``LAYOUT_VERSION``)
-12         u32     header size H, bytes (offset of the snapshot area)
-16         i64     writer pid (0 once the writer has closed)
-24         u64     heartbeat: snapshots published so far
-32         u64     snapshot sequence counter (odd while the writer copies)
-40         u64     ring write index: samples appended so far
-48         u32     boxes (1..3)
-52         u32     number of signals S
-56         u32     number of ring signals R
-60         u32     ring sample size W, float64 values per row
-64         u64     ring capacity C, rows
-72         u64     snapshot offset (= H)
-80         u64     snapshot size, bytes
-88         u64     ring offset
-96         32x     reserved (zero)
-128        S×64    signal table, one entry per signal (below)
-128+64S    R×64    ring table, one entry per ring signal (below)
-H          f64[]   snapshot: every signal, float64, at its table offset
-ring off.  f64[C,W]  ring: sample i in row i % C
-=========  ======  ==========================================================
+| offset | type | field |
+|---|---|---|
+| 0 | `8s` | magic `b"LBCBSHM\\0"` |
+| 8 | `u32` | layout version (`LAYOUT_VERSION`) |
+| 12 | `u32` | header size H, bytes (= offset of the snapshot area) |
+| 16 | `i64` | writer pid (0 once the writer has closed) |
+| 24 | `u64` | heartbeat: snapshots published so far |
+| 32 | `u64` | snapshot sequence counter (odd while the writer copies) |
+| 40 | `u64` | ring write index: samples appended so far |
+| 48 | `u32` | boxes B (1..3) |
+| 52 | `u32` | number of signals S |
+| 56 | `u32` | number of ring signals R |
+| 60 | `u32` | ring row width W, float64 values |
+| 64 | `u64` | ring capacity C, samples |
+| 72 | `u64` | snapshot offset (= H) |
+| 80 | `u64` | snapshot size, bytes |
+| 88 | `u64` | ring offset |
+| 96 | 32 bytes | reserved (zero) |
+| 128 | S × 64 | signal table |
+| 128 + 64 S | R × 64 | ring table |
+| H | `f64[]` | snapshot: each signal at its table offset |
+| ring offset | `f64[C + 1, W]` | ring: sample i in row i % (C + 1) |
 
-A table entry (64 bytes): name ``24s`` and unit ``24s`` (UTF-8, NUL-padded),
-``u32`` offset (bytes from the snapshot start; for the ring table, the first
-column), ``u8`` integer flag, ``u8`` per-box flag, ``u8`` ndim, 1 pad byte,
-``u16`` × 2 dims, 4 pad bytes. A per-box signal of per-box shape ``s`` has
-shape ``(boxes, *s)``, box-major. A unit is one unit or a comma-separated list
-with one unit per element. Integer signals are stored as float64 (exact below
-2**53). Magic, version, header size and pid keep their offsets in every
-layout version, so a writer can recognise and reclaim a stale segment of any.
+A table entry (64 bytes): name `24s`, unit `24s` (UTF-8, NUL-padded), `u32`
+offset (snapshot: bytes from the area start; ring: first column), `u8` integer
+flag, `u8` per-box flag, `u8` ndim, pad, `u16` × 2 dims, 4 pad bytes. A per-box
+signal of per-box shape `s` has shape `(B, *s)`, box-major. A unit is one unit
+or a comma-separated list, one per element. Integers are stored as float64
+(exact below 2**53). With one box the snapshot is 97 float64 (776 bytes), a
+default ring row 32 float64. Magic, version, header size and pid keep their
+offsets in every version, so a writer can reclaim a stale segment of any.
 
 Seqlock: the writer makes the counter odd, copies its staged values into the
 snapshot area, makes it even. A reader copies the area between two reads of
 the counter and retries while it was odd or changed. CPython and numpy emit no
 memory fences; this relies on x86-64 keeping stores (and loads) in program
-order. Ring: the writer fills row ``i % C``, then publishes index ``i + 1``; a
-reader copies, re-reads the index and drops the rows the writer may have been
-overwriting meanwhile.
+order. Ring: the writer fills row ``i % (C + 1)``, then publishes index
+``i + 1``; a reader copies, re-reads the index and drops the rows the writer
+may have been overwriting meanwhile. The spare row keeps the newest C samples
+readable while the writer fills the next one.
 
 Neither side registers the segment with ``multiprocessing``'s resource tracker
 (on Python < 3.13 it would unlink a reader's segment when the reader exits, and
@@ -69,21 +67,17 @@ import numpy as np
 MAGIC = b"LBCBSHM\0"
 LAYOUT_VERSION = 1
 MAX_BOXES = 3
-
 _PREFIX = struct.Struct("<8sIIqQQQ")        # offset 0..48
 _GEOMETRY = struct.Struct("<IIIIQQQQ")      # offset 48..96
 _ENTRY = struct.Struct("<24s24sIBBBxHH4x")  # one table entry, 64 bytes
-_TABLE_OFFSET = 128
-_POSE = "m,m,m,rad,rad,rad"
-_LOAD = "N,N,N,N·m,N·m,N·m"
+_TABLE = 128
+_POSE, _LOAD = "m,m,m,rad,rad,rad", "N,N,N,N·m,N·m,N·m"
 
 
 class Signal(NamedTuple):
-    """One signal of the snapshot.
-
-    ``shape`` is the full shape, ``(boxes, ...)`` for a per-box signal; ``()``
-    is a scalar. ``offset`` is in bytes from the start of the snapshot area.
-    """
+    """A snapshot signal. ``shape`` is the full shape, ``(boxes, ...)`` when
+    ``per_box``; ``offset`` is in bytes from the snapshot start (in a ring
+    table: the signal's first column)."""
 
     name: str
     unit: str
@@ -92,15 +86,20 @@ class Signal(NamedTuple):
     integer: bool = False
     offset: int = 0
 
+    @property
+    def size(self) -> int:
+        """Number of float64 values."""
+        return int(np.prod(self.shape, dtype=int))
 
-# The signal list, with per-box shapes. Stiffness: rows are loads (N or N·m),
-# columns displacements (m or rad), so element units are N/m, N/rad, N·m/m, N·m/rad.
+
+# The signal list, per-box shapes without the box axis. Stiffness rows are loads
+# (N, N·m), columns displacements (m, rad): elements in N/m, N/rad, N·m/m, N·m/rad.
 SIGNALS: tuple[Signal, ...] = (
     Signal("time", "s", ()),
     Signal("step", "", (), integer=True),
     Signal("substep", "", (), integer=True),
     Signal("iteration", "", (), integer=True),
-    Signal("phase", "", (), integer=True),
+    Signal("phase", "code", (), integer=True),
     Signal("actuator_command", "m", (6,), per_box=True),
     Signal("stroke", "m", (6,), per_box=True),
     Signal("force", "N", (6,), per_box=True),
@@ -136,17 +135,13 @@ class SegmentInUseError(SharedStateError):
 
 
 class SnapshotTimeoutError(SharedStateError):
-    """No consistent snapshot in time (writer stalled or died mid-copy)."""
+    """No consistent snapshot in time (writer stalled, or died mid-copy)."""
 
 
 class Samples(NamedTuple):
-    """Ring rows returned to a reader.
-
-    ``next_index`` is the write index to pass to the next ``samples_since``;
-    ``rows`` has shape ``(n, sample_size)``, row j being sample
-    ``next_index - n + j``; ``lost`` counts the requested samples already
-    overwritten (the reader fell more than ``capacity`` behind).
-    """
+    """Ring rows for a reader: ``rows`` ``(n, sample_size)``, row j is sample
+    ``next_index - n + j``; pass ``next_index`` to the next ``samples_since``;
+    ``lost`` counts requested samples already overwritten."""
 
     next_index: int
     rows: np.ndarray
@@ -170,7 +165,7 @@ def _pid_alive(pid: int) -> bool:
     try:
         with open(f"/proc/{pid}/stat", "rb") as f:
             return f.read().rsplit(b")", 1)[1].split()[0] != b"Z"
-    except (FileNotFoundError, IndexError):
+    except (OSError, IndexError):
         return True
 
 
@@ -179,7 +174,7 @@ def _open(name: str, create: bool, size: int = 0) -> shared_memory.SharedMemory:
     if sys.version_info >= (3, 13):
         return shared_memory.SharedMemory(name, create=create, size=size, track=False)
     shm = shared_memory.SharedMemory(name, create=create, size=size)
-    resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001 (documented workaround)
+    resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001
     return shm
 
 
@@ -187,7 +182,7 @@ class _Layout(NamedTuple):
     boxes: int
     capacity: int
     signals: tuple[Signal, ...]
-    ring: tuple[Signal, ...]   # offset = first column in a ring row
+    ring: tuple[Signal, ...]
     sample_size: int
     header_size: int
     snapshot_size: int
@@ -195,106 +190,98 @@ class _Layout(NamedTuple):
 
     @property
     def total_size(self) -> int:
-        return self.ring_offset + self.capacity * self.sample_size * 8
+        return self.ring_offset + (self.capacity + 1) * self.sample_size * 8
 
     @classmethod
     def build(cls, boxes: int, capacity: int, ring_names: Sequence[str]) -> _Layout:
-        if not 1 <= boxes <= MAX_BOXES:
-            raise ValueError(f"boxes must be 1..{MAX_BOXES}, got {boxes}")
-        if capacity < 1:
-            raise ValueError(f"capacity must be ≥ 1, got {capacity}")
+        if not 1 <= boxes <= MAX_BOXES or capacity < 1:
+            raise ValueError(f"need 1 ≤ boxes ≤ {MAX_BOXES} and capacity ≥ 1, got {boxes}, {capacity}")
         signals, offset = [], 0
         for s in SIGNALS:
-            shape = (boxes, *s.shape) if s.per_box else s.shape
-            signals.append(s._replace(shape=shape, offset=offset))
-            offset += 8 * int(np.prod(shape, dtype=int))
+            signals.append(s._replace(shape=(boxes, *s.shape) if s.per_box else s.shape, offset=offset))
+            offset += 8 * signals[-1].size
         by_name = {s.name: s for s in signals}
-        unknown = [n for n in ring_names if n not in by_name]
-        if unknown or len(set(ring_names)) != len(ring_names) or not ring_names:
-            raise ValueError(f"ring signals must be distinct known signal names; bad: {unknown or ring_names}")
+        if not ring_names or len(set(ring_names)) != len(ring_names) or set(ring_names) - set(by_name):
+            raise ValueError(f"ring signals must be distinct signal names, got {list(ring_names)}")
         ring, column = [], 0
         for n in ring_names:
             ring.append(by_name[n]._replace(offset=column))
-            column += int(np.prod(by_name[n].shape, dtype=int))
-        header = _align(_TABLE_OFFSET + _ENTRY.size * (len(signals) + len(ring)))
+            column += ring[-1].size
+        header = _align(_TABLE + _ENTRY.size * (len(signals) + len(ring)))
         return cls(boxes, capacity, tuple(signals), tuple(ring), column, header, offset,
                    _align(header + offset))
 
     def write(self, buf: memoryview) -> None:
-        """Write the header except the magic (which the writer sets last)."""
-        _PREFIX.pack_into(buf, 0, b"\0" * 8, LAYOUT_VERSION, self.header_size, os.getpid(), 0, 0, 0)
+        """Write the header, all but the magic (the writer sets it last)."""
+        _PREFIX.pack_into(buf, 0, bytes(8), LAYOUT_VERSION, self.header_size, os.getpid(), 0, 0, 0)
         _GEOMETRY.pack_into(buf, 48, self.boxes, len(self.signals), len(self.ring), self.sample_size,
                             self.capacity, self.header_size, self.snapshot_size, self.ring_offset)
         for i, s in enumerate(self.signals + self.ring):
             base = s.shape[1:] if s.per_box else s.shape
-            dims = (*base, 0, 0)[:2]
-            _ENTRY.pack_into(buf, _TABLE_OFFSET + i * _ENTRY.size, s.name.encode(), s.unit.encode(),
-                             s.offset, s.integer, s.per_box, len(base), *dims)
+            _ENTRY.pack_into(buf, _TABLE + i * _ENTRY.size, s.name.encode(), s.unit.encode(),
+                             s.offset, s.integer, s.per_box, len(base), *(*base, 0, 0)[:2])
 
     @classmethod
     def parse(cls, buf: memoryview, size: int) -> _Layout:
-        if size < _TABLE_OFFSET:
+        if size < _TABLE:
             raise LayoutError(f"segment of {size} bytes is too small for an LBCB header")
         magic, version, header, *_ = _PREFIX.unpack_from(buf, 0)
         if magic != MAGIC:
-            raise LayoutError(f"not an LBCB state segment (magic {magic!r}), or its writer is still starting")
+            raise LayoutError(f"not an LBCB state segment (magic {magic!r}), or its writer is starting")
         if version != LAYOUT_VERSION:
-            raise LayoutError(f"segment has layout version {version}; this code reads version "
-                              f"{LAYOUT_VERSION} (restart the worker and the backend from the same release)")
+            raise LayoutError(f"segment has layout version {version}, this code reads {LAYOUT_VERSION}: "
+                              "run the worker and the backend from the same release")
         boxes, n_sig, n_ring, width, capacity, snap_off, snap_size, ring_off = \
             _GEOMETRY.unpack_from(buf, 48)
+        if snap_off != header or not _TABLE + _ENTRY.size * (n_sig + n_ring) <= header <= size:
+            raise LayoutError(f"inconsistent header: tables of {n_sig} + {n_ring} entries, size {header}")
         entries = []
         for i in range(n_sig + n_ring):
-            name, unit, offset, integer, per_box, ndim, d0, d1 = \
-                _ENTRY.unpack_from(buf, _TABLE_OFFSET + i * _ENTRY.size)
-            base = (d0, d1)[:ndim]
-            entries.append(Signal(name.rstrip(b"\0").decode(), unit.rstrip(b"\0").decode(),
-                                  (boxes, *base) if per_box else base, bool(per_box), bool(integer),
-                                  offset))
+            name, unit, offset, integer, per_box, ndim, *dims = \
+                _ENTRY.unpack_from(buf, _TABLE + i * _ENTRY.size)
+            shape = (boxes, *dims[:ndim]) if per_box else tuple(dims[:ndim])
+            entries.append(Signal(name.rstrip(b"\0").decode(), unit.rstrip(b"\0").decode(), shape,
+                                  bool(per_box), bool(integer), offset))
         layout = cls(boxes, capacity, tuple(entries[:n_sig]), tuple(entries[n_sig:]), width,
                      header, snap_size, ring_off)
-        if snap_off != header or layout.total_size > size:
+        if layout.total_size > size:
             raise LayoutError(f"inconsistent header: needs {layout.total_size} bytes, segment has {size}")
         return layout
 
 
 class _Segment:
-    """What writer and reader share: the mapping, the layout and the views."""
+    """What writer and reader share: the mapping, the layout, the views."""
 
     def __init__(self, shm: shared_memory.SharedMemory, layout: _Layout):
-        self._shm, self._layout = shm, layout
-        buf = shm.buf
-        self._counters = np.ndarray((3,), np.uint64, buf, 24)  # heartbeat, seq, write index
+        self._shm, self._layout, buf = shm, layout, shm.buf
         self._pid = np.ndarray((1,), np.int64, buf, 16)
+        self._counters = np.ndarray((3,), np.uint64, buf, 24)  # heartbeat, seq, write index
         self._snap = np.ndarray((layout.snapshot_size // 8,), np.float64, buf, layout.header_size)
-        self._ring = np.ndarray((layout.capacity, layout.sample_size), np.float64, buf,
+        self._ring = np.ndarray((layout.capacity + 1, layout.sample_size), np.float64, buf,
                                 layout.ring_offset)
 
-    name = property(lambda self: self._shm.name, doc="Segment name (without the leading '/').")
+    name = property(lambda self: self._shm.name, doc="Segment name.")
     boxes = property(lambda self: self._layout.boxes, doc="Number of boxes.")
     capacity = property(lambda self: self._layout.capacity, doc="Ring capacity, rows.")
-    sample_size = property(lambda self: self._layout.sample_size, doc="Ring row width, float64 values.")
+    sample_size = property(lambda self: self._layout.sample_size, doc="Ring row, float64 values.")
 
     def signals(self) -> dict[str, Signal]:
-        """Metadata of every snapshot signal: name, unit, shape, per-box and integer flags."""
+        """Metadata (name, unit, shape, flags, offset) of every snapshot signal."""
         return {s.name: s for s in self._layout.signals}
 
     def ring_signals(self) -> dict[str, Signal]:
-        """Metadata of the ring columns; ``offset`` is the first column of the signal."""
+        """Metadata of the ring columns; ``offset`` is a signal's first column."""
         return {s.name: s for s in self._layout.ring}
 
     def unpack(self, rows: np.ndarray) -> dict[str, np.ndarray]:
-        """Split ring rows ``(n, sample_size)`` into per-signal arrays ``(n, *shape)``."""
-        out = {}
-        for s in self._layout.ring:
-            width = int(np.prod(s.shape, dtype=int))
-            out[s.name] = rows[:, s.offset:s.offset + width].reshape((len(rows), *s.shape))
-        return out
+        """Split ring rows ``(n, sample_size)`` into arrays ``(n, *shape)`` by signal."""
+        return {s.name: rows[:, s.offset:s.offset + s.size].reshape((len(rows), *s.shape))
+                for s in self._layout.ring}
 
     def _release(self) -> None:
-        """Drop the views and unmap; a view still held up the stack (close() from a
-        signal handler) leaves the mapping to the process exit."""
-        self._counters = self._pid = self._snap = self._ring = None
+        """Drop the views and unmap. If a view is still on the stack (close()
+        from a signal handler), the mapping goes with the process."""
+        self._pid = self._counters = self._snap = self._ring = None
         try:
             self._shm.close()
         except BufferError:
@@ -308,74 +295,70 @@ class _Segment:
 
 
 class SharedStateWriter(_Segment):
-    """The worker's side: stage values, ``publish()`` them, ``append_sample()``.
-
-    ``values`` maps every signal name to a writable float64 array of its shape
-    (a per-box signal is ``(boxes, ...)``; box b is ``values[name][b]``). The
-    hot path fills these in place and calls ``publish()`` then
-    ``append_sample()`` once per tick: no allocation.
-    """
+    """The worker's side. ``values`` maps each signal name to a writable float64
+    array of its shape (per-box: ``(boxes, ...)``, box b is ``values[name][b]``),
+    a view of a private staging buffer. Per tick: fill ``values`` in place (or
+    pass a dict), ``publish()``, ``append_sample()``; nothing is allocated."""
 
     @classmethod
     def create(cls, name: str, boxes: int = 1, capacity: int = 60_000,
                ring_signals: Sequence[str] | None = None) -> SharedStateWriter:
-        """Create the segment ``name``, reclaiming a stale one left by a dead writer.
+        """Create segment ``name``, reclaiming a stale one left by a dead writer.
 
         Parameters
         ----------
-        name : segment name (``/dev/shm/<name>`` on Linux).
-        boxes : number of boxes, 1..3.
-        capacity : ring rows (60,000 = 60 s at 1 kHz).
-        ring_signals : names of the signals in a ring row (default
-            ``DEFAULT_RING_SIGNALS``); per-box signals take every box.
+        name : str
+            Segment name (``/dev/shm/<name>`` on Linux).
+        boxes : int
+            Number of boxes, 1..3.
+        capacity : int
+            Ring rows (60,000: 60 s at 1 kHz).
+        ring_signals : sequence of str, optional
+            Signals of a ring row, default ``DEFAULT_RING_SIGNALS``; a per-box
+            signal takes every box.
 
         Raises
         ------
-        SegmentInUseError : a live process owns ``name``.
-        LayoutError : ``name`` exists and is not an LBCB state segment.
+        SegmentInUseError
+            A live process owns ``name``.
+        LayoutError
+            ``name`` exists and is not an LBCB state segment.
         """
         layout = _Layout.build(boxes, capacity, tuple(ring_signals or DEFAULT_RING_SIGNALS))
         try:
             shm = _open(name, True, layout.total_size)
         except FileExistsError:
-            cls._reclaim(name)
+            old = _open(name, False)
+            magic, _, _, pid, *_ = _PREFIX.unpack_from(old.buf, 0) if old.size >= 48 else (b"",) * 7
+            old.close()
+            if magic != MAGIC:
+                raise LayoutError(f"{name!r} exists and is not an LBCB state segment; "
+                                  f"remove /dev/shm/{name} if it is stale") from None
+            if _pid_alive(pid):
+                raise SegmentInUseError(f"{name!r} belongs to a running writer, pid {pid}") from None
+            _posixshmem.shm_unlink(old._name)  # noqa: SLF001
             shm = _open(name, True, layout.total_size)
         layout.write(shm.buf)
         shm.buf[:8] = MAGIC
         return cls(shm, layout)
 
-    @staticmethod
-    def _reclaim(name: str) -> None:
-        old = _open(name, False)
-        try:
-            if old.size < _PREFIX.size or bytes(old.buf[:8]) != MAGIC:
-                raise LayoutError(f"shared memory {name!r} exists and is not an LBCB state segment; "
-                                  f"remove /dev/shm/{name} if it is stale")
-            pid = _PREFIX.unpack_from(old.buf, 0)[3]
-        finally:
-            old.close()
-        if _pid_alive(pid):
-            raise SegmentInUseError(f"shared memory {name!r} belongs to a running writer (pid {pid})")
-        _posixshmem.shm_unlink(old._name)  # noqa: SLF001
-
     def __init__(self, shm: shared_memory.SharedMemory, layout: _Layout):
         super().__init__(shm, layout)
         self._staging = np.zeros_like(self._snap)
+        sig = {s.name: s for s in layout.signals}
         self.values: dict[str, np.ndarray] = {
-            s.name: self._staging[s.offset // 8:s.offset // 8 + int(np.prod(s.shape, dtype=int))]
-            .reshape(s.shape) for s in layout.signals}
+            s.name: self._staging[s.offset // 8:s.offset // 8 + s.size].reshape(s.shape)
+            for s in layout.signals}
         self._strict = {s.name for s in layout.signals if s.per_box} if layout.boxes > 1 else set()
-        by_name = self.signals()
-        self._ring_index = np.concatenate([
-            np.arange(by_name[r.name].offset // 8, by_name[r.name].offset // 8 + r_size)
-            for r in layout.ring for r_size in [int(np.prod(r.shape, dtype=int))]])
+        self._ring_index = np.concatenate(
+            [np.arange(sig[r.name].size) + sig[r.name].offset // 8 for r in layout.ring])
         self._heartbeat = self._seq = self._written = 0
         self._closed = False
 
     def publish(self, values: Mapping[str, object] | None = None) -> None:
-        """Stage ``values`` (name → scalar or array), then publish every signal.
+        """Stage ``values`` (name → scalar or array, SI units), publish all signals.
 
-        Signals not in ``values`` keep their staged value. With several boxes a
+        Signals left out keep their staged value. With more than one box a
         per-box value must have the full ``(boxes, ...)`` shape.
         """
         if self._closed:
@@ -388,19 +371,19 @@ class SharedStateWriter(_Segment):
                 staged[key][...] = value
         counters = self._counters
         self._seq += 1
-        counters[1] = self._seq
+        counters[1] = self._seq                 # odd: copy in progress
         np.copyto(self._snap, self._staging)
         self._seq += 1
-        counters[1] = self._seq
+        counters[1] = self._seq                 # even: consistent
         self._heartbeat += 1
         counters[0] = self._heartbeat
 
     def append_sample(self, values: Sequence[float] | np.ndarray | None = None) -> None:
-        """Append one ring row: ``values`` (``sample_size`` floats, ring-table
-        order), or by default the ring signals' currently staged values."""
+        """Append a ring row: ``values`` (``sample_size`` floats in ring-table
+        order), by default the ring signals' staged values."""
         if self._closed:
             raise SharedStateError("append_sample() on a closed writer")
-        row = self._ring[self._written % self._layout.capacity]
+        row = self._ring[self._written % (self._layout.capacity + 1)]
         if values is None:
             np.take(self._staging, self._ring_index, out=row, mode="clip")
         else:
@@ -409,8 +392,8 @@ class SharedStateWriter(_Segment):
         self._counters[2] = self._written
 
     def close(self) -> None:
-        """Mark the writer gone, unlink the segment and unmap it. Idempotent;
-        safe to call from the worker's own SIGTERM handler."""
+        """Mark the writer gone (pid 0), unlink and unmap. Idempotent, and safe
+        to call from the worker's own SIGTERM handler."""
         if self._closed:
             return
         self._closed = True
@@ -423,7 +406,7 @@ class SharedStateWriter(_Segment):
 
 
 class SharedStateReader(_Segment):
-    """The backend's side: attach, read snapshots and ring rows; never writes."""
+    """The backend's side: snapshots and ring rows; never writes, never unlinks."""
 
     @classmethod
     def attach(cls, name: str) -> SharedStateReader:
@@ -431,8 +414,10 @@ class SharedStateReader(_Segment):
 
         Raises
         ------
-        FileNotFoundError : no such segment.
-        LayoutError : not an LBCB state segment, or another layout version.
+        FileNotFoundError
+            No such segment.
+        LayoutError
+            Not an LBCB state segment, or another layout version.
         """
         shm = _open(name, False)
         try:
@@ -443,76 +428,69 @@ class SharedStateReader(_Segment):
 
     def __init__(self, shm: shared_memory.SharedMemory, layout: _Layout):
         super().__init__(shm, layout)
-        self._fields = []
-        for s in layout.signals:
-            start = s.offset // 8
-            self._fields.append((s.name, s.integer, start,
-                                 slice(start, start + int(np.prod(s.shape, dtype=int))), s.shape))
-        self._last_beat = (int(self._counters[0]), time.monotonic())
+        self._fields = [(s.name, s.integer, s.offset // 8, s.offset // 8 + s.size, s.shape)
+                        for s in layout.signals]
+        self._beat = (int(self._counters[0]), time.monotonic())
 
     heartbeat = property(lambda self: int(self._counters[0]), doc="Snapshots published so far.")
     write_index = property(lambda self: int(self._counters[2]), doc="Samples appended so far.")
 
     def snapshot_array(self, timeout_s: float = 0.2) -> np.ndarray:
-        """A consistent copy of the raw snapshot area (float64, table offsets / 8).
+        """A consistent copy of the snapshot area: float64, signal at ``offset // 8``.
 
         Raises
         ------
-        SnapshotTimeoutError : the counter stayed odd or kept changing for ``timeout_s`` (s).
+        SnapshotTimeoutError
+            The counter stayed odd, or kept changing, for ``timeout_s`` seconds.
         """
         counters, area = self._counters, self._snap
-        out = np.empty_like(area)
-        deadline, tries = None, 0
+        out, deadline, tries = np.empty_like(area), None, 0
         while True:
             seq = counters[1]
             if not seq & 1:
                 np.copyto(out, area)
                 if counters[1] == seq:
                     return out
-            tries += 1
-            now = time.monotonic()
+            tries, now = tries + 1, time.monotonic()
             if deadline is None:
                 deadline = now + timeout_s
             elif now > deadline:
                 raise SnapshotTimeoutError(
-                    f"no consistent snapshot of {self.name!r} after {tries} tries in {timeout_s} s "
-                    f"(sequence {int(counters[1])}: writer stalled, or died while writing)")
+                    f"no consistent snapshot of {self.name!r} in {timeout_s} s ({tries} tries, sequence "
+                    f"{int(counters[1])}): the writer is stalled or died while writing")
             time.sleep(0)
 
     def snapshot(self, timeout_s: float = 0.2) -> dict[str, np.ndarray | float | int]:
-        """Every signal: Python float / int for scalars, arrays (int64 for integer
-        signals) of the signal's shape otherwise. See ``snapshot_array`` for errors."""
-        raw = self.snapshot_array(timeout_s)
-        out: dict[str, np.ndarray | float | int] = {}
-        for name, integer, start, span, shape in self._fields:
+        """Every signal by name, SI units: float / int scalars, arrays of the
+        signal's shape (int64 for integer signals). Errors as ``snapshot_array``."""
+        raw, out = self.snapshot_array(timeout_s), {}
+        for name, integer, start, stop, shape in self._fields:
             if not shape:
                 out[name] = int(raw[start]) if integer else float(raw[start])
             else:
-                value = raw[span].reshape(shape)
+                value = raw[start:stop].reshape(shape)
                 out[name] = value.astype(np.int64) if integer else value
         return out
 
     def _copy(self, lo: int, hi: int) -> Samples:
-        """Copy samples [lo, hi) then drop those overwritten during the copy."""
-        cap, ring = self._layout.capacity, self._ring
-        rows = np.empty((hi - lo, self._layout.sample_size))
-        a, b = lo % cap, hi % cap
-        if hi - lo and b <= a:
-            rows[:cap - a] = ring[a:]
-            rows[cap - a:] = ring[:b]
+        """Copy samples [lo, hi), then drop those overwritten during the copy."""
+        ring, slots = self._ring, len(self._ring)
+        rows, a, b = np.empty((hi - lo, self._layout.sample_size)), lo % slots, hi % slots
+        if hi > lo and b <= a:
+            rows[:slots - a], rows[slots - a:] = ring[a:], ring[:b]
         else:
             rows[:] = ring[a:a + hi - lo]
-        # the writer may be filling sample `now` (slot of now - cap) before publishing now + 1
-        valid_lo = max(lo, int(self._counters[2]) - cap + 1)
-        return Samples(hi, rows[max(0, valid_lo - lo):], max(0, valid_lo - lo))
+        # the writer may be filling sample `index` now, in the slot of `index - slots`
+        drop = min(hi - lo, max(0, int(self._counters[2]) - self._layout.capacity - lo))
+        return Samples(hi, rows[drop:], drop)
 
     def samples_since(self, k: int) -> Samples:
         """Samples with index ≥ ``k`` still in the ring; ``lost`` counts the rest.
 
-        Pass the returned ``next_index`` as ``k`` next time (start with 0, or
-        ``write_index`` for "from now on").
+        Start with 0 (or ``write_index``, for "from now on"), then pass the
+        returned ``next_index``.
         """
-        hi = int(self._counters[2])
+        hi = self.write_index
         if k > hi:
             raise ValueError(f"index {k} is ahead of the writer ({hi})")
         lo = max(k, hi - self._layout.capacity)
@@ -520,22 +498,22 @@ class SharedStateReader(_Segment):
         return got._replace(lost=got.lost + lo - k)
 
     def last(self, n: int) -> Samples:
-        """The newest ``min(n, written, capacity)`` samples (fewer if some were
-        overwritten while copying; ``lost`` counts those)."""
-        hi = int(self._counters[2])
+        """The newest ``min(n, write_index, capacity)`` samples, less any
+        overwritten during the copy (counted in ``lost``)."""
+        hi = self.write_index
         return self._copy(max(0, hi - min(n, self._layout.capacity)), hi)
 
     def writer_alive(self, timeout_s: float = 0.5) -> bool:
-        """Whether the writer's pid is alive and its heartbeat moved within the
-        last ``timeout_s`` seconds (measured from attach for the first call)."""
+        """Whether the writer's pid lives and its heartbeat moved in the last
+        ``timeout_s`` seconds (counted from attach at first)."""
         if not _pid_alive(int(self._pid[0])):
             return False
         beat, now = int(self._counters[0]), time.monotonic()
-        if beat != self._last_beat[0]:
-            self._last_beat = (beat, now)
-        return now - self._last_beat[1] < timeout_s
+        if beat != self._beat[0]:
+            self._beat = (beat, now)
+        return now - self._beat[1] < timeout_s
 
     def close(self) -> None:
-        """Unmap (never unlinks). Idempotent."""
+        """Unmap; never unlinks. Idempotent."""
         if self._snap is not None:
             self._release()

@@ -11,6 +11,7 @@ import stat
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,7 @@ def test_ack_persists_and_partial_ack_leaves_the_rest(tmp_path):
         entry = journal.unacknowledged()[0]
         assert set(entry) == {"seq", "time", "record"}
         assert entry["record"] == {"n": 5, "x": [0.5] * 6}
-        assert abs(entry["time"] - __import__("time").time()) < 60
+        assert abs(entry["time"] - time.time()) < 60
 
 
 def test_redelivery_after_reopen_repeats_nothing_acked_and_loses_nothing(tmp_path):

@@ -119,7 +119,9 @@ def test_axial_force_and_both_moments_held_while_x_moves(welded_box):
 def test_broyden_update_satisfies_the_secant_condition(welded_box):
     runner, k = welded_box
     controller = MixedModeController(runner, k)
-    before_u, before_f = controller._last_u.copy(), controller._last_f.copy()
+    baseline = runner.run_step(runner.target_pose)
+    controller._last_u, controller._last_f = baseline.measured, baseline.loads
+    before_u, before_f = baseline.measured, baseline.loads
     result = runner.run_step([1e-3, 0, 0, 0, 0, 0])
     assert controller._update_stiffness(result)
     du, df = result.measured - before_u, result.loads - before_f
@@ -129,6 +131,8 @@ def test_broyden_update_satisfies_the_secant_condition(welded_box):
 def test_broyden_update_skipped_below_noise(welded_box):
     runner, k = welded_box
     controller = MixedModeController(runner, k)
+    baseline = runner.run_step(runner.target_pose)
+    controller._last_u, controller._last_f = baseline.measured, baseline.loads
     again = runner.run_step(runner.target_pose)      # no motion: only noise in Δu
     assert not controller._update_stiffness(again)
     np.testing.assert_array_equal(controller.stiffness, k)
@@ -137,6 +141,8 @@ def test_broyden_update_skipped_below_noise(welded_box):
 def test_stiffness_stays_within_its_bounds(welded_box):
     runner, k = welded_box
     controller = MixedModeController(runner, k, MixedModeSettings(stiffness_bounds=(0.5, 1.5)))
+    baseline = runner.run_step(runner.target_pose)
+    controller._last_u, controller._last_f = baseline.measured, baseline.loads
     fake = runner.run_step([1e-3, 0, 0, 0, 0, 0])
     fake.loads = fake.loads * 10.0                   # a measurement 10x too stiff
     controller._update_stiffness(fake)

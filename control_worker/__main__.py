@@ -1,0 +1,58 @@
+"""``python -m control_worker``: run one box's control worker.
+
+The only process that commands hardware. It opens no network port: commands
+come on a Unix socket, state goes out through shared memory, completed steps
+into a durable journal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import tempfile
+from pathlib import Path
+
+from control_worker.worker.config import WorkerConfig
+
+
+def build_parser() -> argparse.ArgumentParser:
+    tmp = Path(tempfile.gettempdir())
+    parser = argparse.ArgumentParser(prog="python -m control_worker", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", help="worker configuration JSON (default: the embedded simulated box)")
+    parser.add_argument("--socket", default=str(tmp / "lbcb-om-worker.sock"), help="command socket path")
+    parser.add_argument("--shm", default="lbcb-om-state", help="shared-memory segment name")
+    parser.add_argument("--journal", default=str(tmp / "lbcb-om-journal"), help="step journal directory")
+    parser.add_argument("--clock", choices=("realtime", "virtual"), default="realtime")
+    parser.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz (default 1000)")
+    parser.add_argument("--seconds", type=float, help="stop after this much loop time")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(levelname)s %(message)s")
+    from control_worker.worker.service import Worker
+
+    try:
+        config = WorkerConfig.load(args.config)
+        worker = Worker(config, args.socket, args.shm, Path(args.journal), args.clock, args.rate)
+    except (ValueError, RuntimeError, OSError) as exc:
+        print(f"control_worker: error: {exc}", file=sys.stderr)
+        return 2
+
+    def stop(signum, frame):
+        worker.running = False
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    try:
+        worker.run(args.seconds)
+    finally:
+        worker.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

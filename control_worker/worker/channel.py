@@ -1,0 +1,212 @@
+"""The worker's command channel: a Unix domain socket, JSON lines both ways.
+
+Requests ``{"id": 7, "method": "move", "params": {...}}`` get one response
+``{"id": 7, "result": ...}`` or ``{"id": 7, "error": {"code": ..., "message":
+...}}``; the worker also pushes ``{"event": "...", "data": {...}}``. The socket
+is the only way in: the worker opens no network port (DESIGN §2).
+
+Reading and writing happen on threads so that a slow or silent client never
+stalls the loop. Methods named in ``immediate`` (e-stop, heartbeat) are
+handled on the reading thread the moment they arrive, never queued behind
+anything; every other request is queued for the loop, which calls
+:meth:`CommandChannel.drain` once per tick.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import socket
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+log = logging.getLogger(__name__)
+
+MAX_LINE = 1 << 20          # a request larger than 1 MiB is refused
+OUTBOX = 10_000             # messages buffered per client before it is dropped
+
+
+@dataclass
+class Request:
+    client: Client
+    id: object
+    method: str
+    params: dict
+
+
+class Client:
+    """One connection: a reader thread feeding the channel, a writer thread draining its outbox."""
+
+    def __init__(self, channel: CommandChannel, sock: socket.socket):
+        self.channel, self.sock = channel, sock
+        self.outbox: queue.Queue[bytes | None] = queue.Queue(OUTBOX)
+        self.alive = True
+        threading.Thread(target=self._read, daemon=True, name="worker-channel-read").start()
+        threading.Thread(target=self._write, daemon=True, name="worker-channel-write").start()
+
+    def send(self, message: dict) -> None:
+        """Queue a message; a client that cannot keep up is disconnected, never waited for."""
+        if not self.alive:
+            return
+        try:
+            self.outbox.put_nowait((json.dumps(message) + "\n").encode())
+        except queue.Full:
+            log.warning("dropping a command-channel client that stopped reading")
+            self.close()
+
+    def close(self) -> None:
+        if self.alive:
+            self.alive = False
+            self.channel._forget(self)
+            try:
+                self.sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            self.outbox.put(None) if not self.outbox.full() else None
+
+    def _write(self) -> None:
+        while True:
+            data = self.outbox.get()
+            if data is None:
+                break
+            try:
+                self.sock.sendall(data)
+            except OSError:
+                break
+        self.close()
+        self.sock.close()
+
+    def _read(self) -> None:
+        buffer = b""
+        try:
+            while self.alive:
+                chunk = self.sock.recv(65536)
+                if not chunk:
+                    break
+                buffer += chunk
+                while b"\n" in buffer:
+                    line, buffer = buffer.split(b"\n", 1)
+                    if line.strip():
+                        self.channel._receive(self, line)
+                if len(buffer) > MAX_LINE:
+                    self.send({"id": None, "error": {"code": "too-large",
+                                                     "message": "request line over 1 MiB"}})
+                    break
+        except OSError:
+            pass
+        self.close()
+
+
+class CommandChannel:
+    """Listens on ``path``; one loop thread consumes the queued requests.
+
+    Parameters
+    ----------
+    path : str
+        Socket path (created with mode 0600; a stale socket file is replaced).
+    immediate : dict of method -> callable(Request) -> result
+        Handled on the reading thread as soon as they arrive.
+    on_connect : callable(Client), optional
+        Called for each new client (e.g. to redeliver unacknowledged steps).
+    """
+
+    def __init__(self, path: str, immediate: dict[str, Callable[[Request], object]],
+                 on_connect: Callable[[Client], None] | None = None):
+        self.path = path
+        self.immediate = immediate
+        self.on_connect = on_connect
+        self.requests: queue.SimpleQueue[Request] = queue.SimpleQueue()
+        self._clients: set[Client] = set()
+        self._lock = threading.Lock()
+        if os.path.exists(path):
+            os.unlink(path)
+        self._server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        old_umask = os.umask(0o177)
+        try:
+            self._server.bind(path)
+        finally:
+            os.umask(old_umask)
+        self._server.listen(16)
+        self._open = True
+        threading.Thread(target=self._accept, daemon=True, name="worker-channel-accept").start()
+
+    @property
+    def clients(self) -> int:
+        with self._lock:
+            return len(self._clients)
+
+    def _accept(self) -> None:
+        while self._open:
+            try:
+                sock, _ = self._server.accept()
+            except OSError:
+                return
+            client = Client(self, sock)
+            with self._lock:
+                self._clients.add(client)
+            if self.on_connect is not None:
+                self.on_connect(client)
+
+    def _forget(self, client: Client) -> None:
+        with self._lock:
+            self._clients.discard(client)
+
+    def _receive(self, client: Client, line: bytes) -> None:
+        try:
+            message = json.loads(line)
+            if not isinstance(message, dict) or not isinstance(message.get("method"), str):
+                raise ValueError("a request is an object with a string 'method'")
+            params = message.get("params", {})
+            if not isinstance(params, dict):
+                raise ValueError("'params' must be an object")
+        except ValueError as exc:
+            client.send({"id": None, "error": {"code": "bad-request", "message": str(exc)}})
+            return
+        request = Request(client, message.get("id"), message["method"], params)
+        handler = self.immediate.get(request.method)
+        if handler is None:
+            self.requests.put(request)
+            return
+        try:
+            self.reply(request, result=handler(request))
+        except Exception as exc:  # noqa: BLE001 - every failure goes back to the caller
+            self.reply(request, error=exc)
+
+    def drain(self, limit: int = 16) -> list[Request]:
+        """Up to ``limit`` queued requests, oldest first (never blocks)."""
+        out = []
+        while len(out) < limit:
+            try:
+                out.append(self.requests.get_nowait())
+            except queue.Empty:
+                break
+        return out
+
+    @staticmethod
+    def reply(request: Request, result: object = None, error: Exception | None = None) -> None:
+        if error is None:
+            request.client.send({"id": request.id, "result": result})
+        else:
+            code = getattr(error, "code", type(error).__name__)
+            request.client.send({"id": request.id, "error": {"code": code, "message": str(error)}})
+
+    def broadcast(self, event: str, data: dict) -> None:
+        with self._lock:
+            clients = list(self._clients)
+        for client in clients:
+            client.send({"event": event, "data": data})
+
+    def close(self) -> None:
+        self._open = False
+        try:
+            self._server.close()
+        finally:
+            with self._lock:
+                clients = list(self._clients)
+            for client in clients:
+                client.close()
+            if os.path.exists(self.path):
+                os.unlink(self.path)

@@ -1,0 +1,102 @@
+"""Loop clocks and per-tick timing (DESIGN §10).
+
+``RealtimeClock`` waits for a fixed period on ``time.perf_counter_ns``: it
+sleeps until ~0.3 ms before the deadline (Linux timer slack is ~50 µs, and
+``time.sleep`` wakes late under load), then spins. A tick that starts more
+than a period late re-anchors the schedule instead of firing a burst of
+catch-up ticks; it is counted as an overrun. ``VirtualClock`` never waits: the
+simulated plant advances by one period per tick, as fast as the CPU allows.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+LATE_S = 2e-3          # a tick this late is a "late tick" (the issue's threshold)
+_SPIN_S = 3e-4
+
+
+class TimingStats:
+    """Period, compute time and lateness of every tick, with a history for percentiles.
+
+    Parameters
+    ----------
+    history : int
+        Lateness values kept (preallocated ring) for :meth:`percentile`.
+    """
+
+    def __init__(self, history: int = 120_000):
+        self.period_s = self.compute_s = self.lateness_s = self.max_lateness_s = 0.0
+        self.ticks = self.overruns = self.late_ticks = 0
+        self._lateness = np.zeros(history)
+        self._period_error = np.zeros(history)
+
+    def record(self, period_s: float, compute_s: float, lateness_s: float, nominal_s: float,
+               overrun: bool) -> None:
+        self.period_s, self.compute_s, self.lateness_s = period_s, compute_s, lateness_s
+        self.max_lateness_s = max(self.max_lateness_s, lateness_s)
+        slot = self.ticks % len(self._lateness)
+        self._lateness[slot] = lateness_s
+        self._period_error[slot] = abs(period_s - nominal_s)
+        self.ticks += 1
+        self.overruns += overrun
+        self.late_ticks += lateness_s > LATE_S
+
+    def percentile(self, q: float, what: str = "lateness") -> float:
+        """q-th percentile (0-100) of the recorded lateness or period error, s."""
+        values = self._lateness if what == "lateness" else self._period_error
+        n = min(self.ticks, len(values))
+        return float(np.percentile(values[:n], q)) if n else 0.0
+
+
+class RealtimeClock:
+    """Fixed-rate ticks on the monotonic clock."""
+
+    def __init__(self, rate_hz: float):
+        if not 1 <= rate_hz <= 10_000:
+            raise ValueError("rate must be between 1 and 10000 Hz")
+        self.period_s = 1.0 / rate_hz
+        self._period_ns = int(round(1e9 / rate_hz))
+        self._origin_ns = time.perf_counter_ns()
+        self._next_ns = self._origin_ns
+        self._last_ns = self._origin_ns
+
+    def now_s(self) -> float:
+        return (time.perf_counter_ns() - self._origin_ns) * 1e-9
+
+    def wait(self) -> tuple[float, float, float, bool]:
+        """Wait for the next tick: (tick time s, actual period s, lateness s, overrun)."""
+        self._next_ns += self._period_ns
+        target = self._next_ns
+        remaining = (target - time.perf_counter_ns()) * 1e-9
+        if remaining > _SPIN_S:
+            time.sleep(remaining - _SPIN_S)
+        now = time.perf_counter_ns()
+        while now < target:
+            now = time.perf_counter_ns()
+        lateness_ns = now - target
+        overrun = lateness_ns > self._period_ns
+        if overrun:
+            self._next_ns = now             # re-anchor: no burst of catch-up ticks
+        period_s = (now - self._last_ns) * 1e-9
+        self._last_ns = now
+        return (now - self._origin_ns) * 1e-9, period_s, lateness_ns * 1e-9, overrun
+
+
+class VirtualClock:
+    """Ticks as fast as the CPU allows; time advances one period per tick."""
+
+    def __init__(self, rate_hz: float):
+        if not 1 <= rate_hz <= 10_000:
+            raise ValueError("rate must be between 1 and 10000 Hz")
+        self.period_s = 1.0 / rate_hz
+        self._time_s = 0.0
+
+    def now_s(self) -> float:
+        return self._time_s
+
+    def wait(self) -> tuple[float, float, float, bool]:
+        self._time_s += self.period_s
+        return self._time_s, self.period_s, 0.0, False

@@ -1,0 +1,69 @@
+"""Plans: multi-step procedures as generators the worker's loop advances.
+
+A plan yields requests and receives what they produced:
+``("step", pose, settings)`` and ``("stroke-step", strokes, settings)`` get the
+:class:`StepResult`, ``("function", settings)`` gets None, and ``("record",
+result)`` asks for a completed step to go into the journal. Its return value is
+the plan's result. The loop starts each request on the controller when the
+previous one is done, so a plan never blocks a tick (the bluesky idea of
+procedures as message generators).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator, Sequence
+
+import numpy as np
+
+from control_worker.control.function_generator import FunctionSettings
+from control_worker.control.mixed_mode import MixedModeController, MixedStepResult
+from control_worker.control.ramp_hold import RampHoldSettings
+from control_worker.control.step_runner import StepResult
+
+Plan = Generator[tuple, object, object]
+
+
+def ramp_step(pose, settings: RampHoldSettings | None = None) -> Plan:
+    result = yield ("step", np.asarray(pose, dtype=float), settings)
+    yield ("record", result)
+    return result
+
+
+def stroke_step(strokes, settings: RampHoldSettings | None = None) -> Plan:
+    result = yield ("stroke-step", np.asarray(strokes, dtype=float), settings)
+    yield ("record", result)
+    return result
+
+
+def mixed_step(controller: MixedModeController, target, modes) -> Generator[tuple, StepResult,
+                                                                             MixedStepResult]:
+    """A mixed load/displacement step (§5.3) as ramp requests."""
+    procedure = controller.procedure(target, modes)
+    request = next(procedure)
+    while True:
+        result = yield ("step", *request)
+        try:
+            request = procedure.send(result)
+        except StopIteration as done:
+            yield ("record", done.value)
+            return done.value
+
+
+def function(settings: FunctionSettings, centre_step: Sequence[float] | None) -> Plan:
+    """Ramp to the centre (when the offset is not zero), then the waveform."""
+    if centre_step is not None:
+        kind = "step" if settings.space == "cartesian" else "stroke-step"
+        yield (kind, np.asarray(centre_step, dtype=float), None)
+    yield ("function", settings.model_copy(update={"offset": (0.0,) * 6}))
+
+
+def playlist(items: Sequence[tuple[np.ndarray, frozenset[str]]],
+             controller_for_mixed) -> Generator[tuple, object, list]:
+    """Targets in order: a pose, or a target with load-controlled axes (mixed)."""
+    results = []
+    for target, load_axes in items:
+        if load_axes:
+            results.append((yield from mixed_step(controller_for_mixed(), target, load_axes)))
+        else:
+            results.append((yield from ramp_step(target)))
+    return results

@@ -1,0 +1,499 @@
+"""The control worker: the fixed-rate loop that owns the box (DESIGN §2).
+
+Every tick: wait for the clock → take queued commands → watchdog → advance the
+running plan → controller tick (DAQ read, kinematics, limits, the activity's
+command, DAQ write) → plant (simulated box, virtual clock or in-process) →
+publish the state to shared memory and append a sample → timing. E-stop and
+heartbeats arrive on the channel's reading thread and act at once. Completed
+steps go to the durable journal on a writer thread (an fsync can take tens of
+milliseconds: never inside a tick) and are pushed to the backend as events.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ValidationError
+
+from control_worker.control.auto_balance import AutoBalanceTimeout
+from control_worker.control.function_generator import FunctionSettings
+from control_worker.control.mixed_mode import MixedModeController, MixedModeNotConverged, parse_modes
+from control_worker.control.ramp_hold import ConvergenceTimeout, RampHoldSettings
+from control_worker.control.step_runner import StepRunner
+from control_worker.geometry import ACTUATOR_NAMES, DOF_NAMES, preset
+from control_worker.hardware.daq import Pressure
+from control_worker.kinematics import Kinematics, KinematicsError, as_pose
+from control_worker.limits import Limits, LimitViolation
+from control_worker.simulation.specimens import make_specimen
+from control_worker.worker import plans
+from control_worker.worker.channel import Client, CommandChannel, Request
+from control_worker.worker.clock import RealtimeClock, TimingStats, VirtualClock
+from control_worker.worker.config import WorkerConfig
+from control_worker.worker.journal import StepJournal
+from control_worker.worker.shared_state import SharedStateWriter
+
+log = logging.getLogger(__name__)
+
+PHASES = ("idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
+          "function-generator", "fault", "e-stop", "stopped", "watchdog-hold")
+PHASE_CODES = {name: code for code, name in enumerate(PHASES)}
+PRESSURE_CODES = {Pressure.OFF: 0, Pressure.LOW: 1, Pressure.HIGH: 2}
+_STEP_ERRORS = (LimitViolation, ConvergenceTimeout, AutoBalanceTimeout, MixedModeNotConverged,
+                KinematicsError)
+
+
+class CommandError(RuntimeError):
+    """A command refused: bad parameters, or unsafe in the present state."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+class _Journaler(threading.Thread):
+    """Appends completed steps off the loop thread, then announces them."""
+
+    def __init__(self, journal: StepJournal, channel: CommandChannel):
+        super().__init__(daemon=True, name="worker-journal")
+        self.journal, self.channel = journal, channel
+        self.records: queue.SimpleQueue[dict | None] = queue.SimpleQueue()
+
+    def run(self) -> None:
+        while (record := self.records.get()) is not None:
+            seq = self.journal.append(record)
+            self.channel.broadcast("step", {"seq": seq, "record": record})
+
+
+class Worker:
+    """One box's control worker.
+
+    Parameters
+    ----------
+    config : WorkerConfig
+    socket_path, shm_name, journal_dir :
+        Where the command channel listens, the shared-memory segment's name, and
+        the journal directory.
+    clock : {"realtime", "virtual"}
+    rate_hz : float
+    daq : Daq, optional
+        Defaults to the simulated box of ``config.box`` in this process.
+    """
+
+    def __init__(self, config: WorkerConfig, socket_path: str, shm_name: str, journal_dir: Path,
+                 clock: str = "realtime", rate_hz: float = 1000.0, daq=None):
+        self.config = config
+        self.clock = RealtimeClock(rate_hz) if clock == "realtime" else VirtualClock(rate_hz)
+        self.realtime = clock == "realtime"
+        if daq is None:
+            from control_worker.hardware.simulated import SimulatedDaq
+            from control_worker.simulation.box import SimulatedBox
+            daq = SimulatedDaq(SimulatedBox(config.box), rate_hz)
+        self.daq = daq
+        geometry = preset(config.box.preset)
+        self.runner = StepRunner(daq, Kinematics(geometry, config.control_point_m),
+                                 Limits.for_geometry(geometry), config.ramp_hold)
+        self.timing = TimingStats()
+        self.plan = None
+        self.plan_name = ""
+        self._pending: str | None = None
+        self.mixed: MixedModeController | None = None
+        self.fault = ""
+        self.estop = False
+        self.running = False
+        self._last_heartbeat = time.monotonic()
+        self._heartbeat_seen = False
+        self._watchdog_tripped = False
+        self.journal = StepJournal(Path(journal_dir))
+        self.channel = CommandChannel(socket_path, {"estop": self._on_estop, "heartbeat": self._on_heartbeat,
+                                                    "ping": lambda r: "pong"},
+                                      on_connect=self._on_connect)
+        self._journaler = _Journaler(self.journal, self.channel)
+        self._journaler.start()
+        self.shm = SharedStateWriter.create(shm_name, boxes=1)
+        self._handlers = {
+            "status": self._status, "load_config": self._load_config, "auto_balance": self._auto_balance,
+            "pressure": self._pressure, "fault_reset": self._fault_reset, "jog": self._jog,
+            "move": self._move, "step": self._step, "function": self._function,
+            "playlist": self._playlist, "cancel": self._cancel, "ack": self._ack,
+            "shutdown": self._shutdown,
+        }
+
+    # ---- immediate (reading thread) ---------------------------------------------------
+    def _on_estop(self, request: Request) -> dict:
+        self.daq.emergency_stop()           # hydraulics off now, not at the next tick
+        self.estop = True
+        return {"estop": True}
+
+    def _on_heartbeat(self, request: Request) -> dict:
+        self._last_heartbeat = time.monotonic()
+        self._heartbeat_seen = True
+        return {"time": self.runner.time_s}
+
+    def _on_connect(self, client: Client) -> None:
+        for entry in self.journal.unacknowledged():
+            client.send({"event": "step", "data": {"seq": entry["seq"], "record": entry["record"],
+                                                   "redelivered": True}})
+
+    # ---- the loop --------------------------------------------------------------------
+    def run(self, seconds: float | None = None) -> None:
+        """Run until ``shutdown`` (or for ``seconds`` of loop time)."""
+        self.running = True
+        gc.collect()
+        gc.freeze()                      # start-up objects out of the collector's sight
+        gc.disable()                     # and the collector out of the tick
+        next_gc = 0.0
+        try:
+            while self.running:
+                tick_s, period_s, lateness_s, overrun = self.clock.wait()
+                start = time.perf_counter()
+                self._tick(tick_s)
+                compute_s = time.perf_counter() - start
+                self.timing.record(period_s, compute_s, lateness_s, self.clock.period_s, overrun)
+                if seconds is not None and tick_s >= seconds:
+                    break
+                if tick_s >= next_gc and compute_s < 0.3 * self.clock.period_s:
+                    gc.collect(0)        # the young generation, in this tick's slack
+                    next_gc = tick_s + 1.0
+        finally:
+            gc.enable()
+            self.running = False
+
+    def _tick(self, tick_s: float) -> None:
+        runner = self.runner
+        runner.time_s = tick_s
+        for request in self.channel.drain():
+            self._handle(request)
+        if self.estop and self.fault != "e-stop":
+            self._abort("e-stop", "emergency stop")
+        self._watchdog()
+        self._advance_plan()
+        try:
+            runner.tick()
+        except _STEP_ERRORS as exc:
+            self._abort("fault" if runner.stopped else "", str(exc))
+        if self.realtime:
+            self.daq.advance_to(tick_s)
+        else:
+            self.daq.tick()
+        self._publish(tick_s)
+
+    def _watchdog(self) -> None:
+        timeout = self.config.heartbeat_timeout_s
+        if timeout <= 0:
+            return
+        stale = time.monotonic() - self._last_heartbeat > timeout
+        if stale and not self._watchdog_tripped:
+            self._watchdog_tripped = True
+            if self.runner.activity is not None or self.plan is not None:
+                self._abort("", "no backend heartbeat: holding position")
+            self.channel.broadcast("watchdog", {"holding": True})
+        elif not stale and self._watchdog_tripped:
+            self._watchdog_tripped = False
+            self.channel.broadcast("watchdog", {"holding": False})
+
+    def _abort(self, fault: str, reason: str) -> None:
+        """End the plan and the activity where they are: the command holds."""
+        self.runner.cancel()
+        self.plan, self.plan_name = None, ""
+        if fault:
+            self.fault = fault
+        log.warning("holding: %s", reason)
+        self.channel.broadcast("abort", {"reason": reason, "fault": self.fault})
+
+    def _advance_plan(self) -> None:
+        """Once the controller is free, hand the plan what its last request
+        produced and start its next request."""
+        runner = self.runner
+        if self.plan is None or runner.activity is not None:
+            return
+        sent = runner.last_result if self._pending in ("step", "stroke-step") else None
+        self._pending = None
+        while self.plan is not None:
+            try:
+                request = self.plan.send(sent)
+            except StopIteration:
+                self.channel.broadcast("plan-done", {"plan": self.plan_name})
+                self.plan, self.plan_name = None, ""
+                return
+            except _STEP_ERRORS as exc:
+                self._abort("", str(exc))
+                return
+            kind = request[0]
+            try:
+                if kind == "record":
+                    self._record(request[1])
+                    sent = None
+                    continue
+                if kind == "step":
+                    runner.start_step(request[1], request[2])
+                elif kind == "stroke-step":
+                    runner.start_stroke_step(request[1], request[2])
+                else:
+                    runner.start_function(request[1])
+            except (ValueError, RuntimeError) as exc:
+                self._abort("", f"plan {self.plan_name} stopped: {exc}")
+                return
+            self._pending = kind
+            return
+
+    def _record(self, result) -> None:
+        record = result.to_dict()
+        record["kind"] = "mixed-step" if hasattr(result, "modes") else "step"
+        record["time"] = self.runner.time_s
+        record["timing"] = {"late_ticks": self.timing.late_ticks, "overruns": self.timing.overruns,
+                            "max_lateness_s": self.timing.max_lateness_s}
+        self._journaler.records.put(record)
+
+    def _publish(self, tick_s: float) -> None:
+        runner, values = self.runner, self.shm.values
+        strokes, forces, pose, loads = runner.measured
+        values["time"][...] = tick_s
+        values["step"][...] = runner.step_count
+        values["phase"][...] = PHASE_CODES[self.phase]
+        values["actuator_command"][0] = runner.command
+        values["stroke"][0] = strokes
+        values["force"][0] = forces
+        values["cartesian_target"][0] = runner.target_pose
+        values["measured_displacement"][0] = pose
+        values["measured_load"][0] = loads
+        if self.mixed is not None:
+            values["stiffness"][0] = self.mixed.stiffness
+        values["pressure_state"][0] = PRESSURE_CODES[self.daq.pressure]
+        values["limit_state"][0] = len(runner.limits.events)
+        t = self.timing
+        values["period_s"][...] = t.period_s
+        values["compute_s"][...] = t.compute_s
+        values["lateness_s"][...] = t.lateness_s
+        values["overruns"][...] = t.overruns
+        values["late_ticks"][...] = t.late_ticks
+        values["max_lateness_s"][...] = t.max_lateness_s
+        self.shm.publish()
+        self.shm.append_sample()
+
+    @property
+    def phase(self) -> str:
+        if self.fault:
+            return self.fault
+        if self._watchdog_tripped:
+            return "watchdog-hold"
+        if self.plan_name == "mixed" and self.runner.activity is not None:
+            return "mixed-iteration"
+        return self.runner.phase
+
+    # ---- commands (loop thread) ----------------------------------------------------------
+    def _handle(self, request: Request) -> None:
+        handler = self._handlers.get(request.method)
+        try:
+            if handler is None:
+                raise CommandError("unknown-method", f"unknown method {request.method!r}; "
+                                   f"known: {', '.join(sorted(self._handlers))}, estop, heartbeat, ping")
+            result = handler(request.params)
+        except ValidationError as exc:
+            self.channel.reply(request, error=CommandError("invalid-params", _short(exc)))
+        except (CommandError, ValueError, RuntimeError) as exc:
+            self.channel.reply(request, error=exc)
+        else:
+            self.channel.reply(request, result=result)
+
+    def _require_motion_allowed(self) -> None:
+        if self.fault:
+            raise CommandError("fault", f"{self.fault}: reset the fault first")
+        if self._watchdog_tripped or (self.config.heartbeat_timeout_s > 0 and not self._heartbeat_seen):
+            raise CommandError("watchdog", "no backend heartbeat: nothing new starts")
+        if self.plan is not None or self.runner.activity is not None:
+            raise CommandError("busy", f"busy ({self.phase}); cancel first")
+
+    def _start_plan(self, name: str, plan) -> dict:
+        self.plan, self.plan_name, self._pending = plan, name, None
+        self._advance_plan()
+        return {"started": name, "phase": self.phase}
+
+    def _status(self, params: dict) -> dict:
+        runner = self.runner
+        return {"phase": self.phase, "pressure": self.daq.pressure.value, "balanced": runner.balanced,
+                "fault": self.fault, "steps": runner.step_count, "time": runner.time_s,
+                "target_pose": runner.target_pose.tolist(), "command": list(runner.command),
+                "journal": {"last_seq": self.journal.last_seq, "acked_seq": self.journal.acked_seq},
+                "timing": {"ticks": self.timing.ticks, "late_ticks": self.timing.late_ticks,
+                           "overruns": self.timing.overruns, "max_lateness_s": self.timing.max_lateness_s},
+                "watchdog_holding": self._watchdog_tripped, "clients": self.channel.clients}
+
+    def _load_config(self, params: dict) -> dict:
+        new = WorkerConfig.model_validate(params.get("config", {}))
+        if new.box != self.config.box or new.control_point_m != self.config.control_point_m:
+            if self.daq.pressure is not Pressure.OFF or self.runner.activity is not None:
+                raise CommandError("unsafe", "the box or control point changes only with pressure off and idle")
+            if new.box != self.config.box:
+                raise CommandError("restart-required", "a different box needs a worker restart")
+            self.runner.set_kinematics(Kinematics(preset(new.box.preset), new.control_point_m))
+        if self.runner.activity is not None:
+            raise CommandError("busy", "configuration changes wait until the box is idle")
+        self.config = new
+        self.runner.settings = new.ramp_hold
+        self.mixed = None
+        return {"loaded": True}
+
+    def _auto_balance(self, params: dict) -> dict:
+        if self.fault:
+            raise CommandError("fault", f"{self.fault}: reset the fault first")
+        self.runner.start_auto_balance(self.config.auto_balance)
+        return {"phase": self.phase}
+
+    def _pressure(self, params: dict) -> dict:
+        state = _Pressure.model_validate(params).state
+        if state is not Pressure.OFF and self.fault:
+            raise CommandError("fault", f"{self.fault}: reset the fault first")
+        self.runner.set_pressure(state)
+        return {"pressure": self.daq.pressure.value}
+
+    def _fault_reset(self, params: dict) -> dict:
+        if self.fault == "e-stop" and self.daq.pressure is not Pressure.OFF:
+            raise CommandError("unsafe", "e-stop: pressure must be off before the reset")
+        self.fault, self.estop = "", False
+        self.runner.reset()
+        return {"phase": self.phase}
+
+    def _jog(self, params: dict) -> dict:
+        jog = _Jog.model_validate(params)
+        self._require_motion_allowed()
+        strokes = self.runner.target_strokes.copy()
+        strokes[ACTUATOR_NAMES.index(jog.actuator)] += jog.delta_m
+        return self._start_plan("jog", plans.stroke_step(strokes, jog.settings))
+
+    def _move(self, params: dict) -> dict:
+        move = _Move.model_validate(params)
+        self._require_motion_allowed()
+        return self._start_plan("move", plans.ramp_step(as_pose(move.pose, "pose"), move.settings))
+
+    def _step(self, params: dict) -> dict:
+        step = _Step.model_validate(params)
+        target = as_pose(step.target, "target")
+        self._require_motion_allowed()
+        if not step.load_axes:
+            return self._start_plan("step", plans.ramp_step(target, step.settings))
+        return self._start_plan("mixed", plans.mixed_step(self._mixed(), target, step.load_axes))
+
+    def _function(self, params: dict) -> dict:
+        settings = FunctionSettings.model_validate(params)
+        self._require_motion_allowed()
+        centre = None
+        if any(settings.offset):
+            base = self.runner.target_pose if settings.space == "cartesian" else self.runner.target_strokes
+            centre = np.asarray(base) + np.array(settings.offset)
+        return self._start_plan("function", plans.function(settings, centre))
+
+    def _playlist(self, params: dict) -> dict:
+        playlist = _Playlist.model_validate(params)
+        items = playlist.items()
+        self._require_motion_allowed()
+        return self._start_plan("playlist", plans.playlist(items, self._mixed))
+
+    def _cancel(self, params: dict) -> dict:
+        self._abort("", "cancelled by the operator")
+        return {"phase": self.phase}
+
+    def _ack(self, params: dict) -> dict:
+        up_to = _Ack.model_validate(params).up_to
+        self.journal.acknowledge(up_to)
+        return {"acked_seq": self.journal.acked_seq}
+
+    def _shutdown(self, params: dict) -> dict:
+        self.running = False
+        return {"stopping": True}
+
+    def _mixed(self) -> MixedModeController:
+        if self.mixed is None:
+            k = self.config.initial_stiffness
+            if k is None:
+                specimen = self.config.box.specimen
+                k = make_specimen(specimen.kind, **specimen.params).elastic_stiffness()
+            self.mixed = MixedModeController(self.runner, k, self.config.mixed_mode)
+        return self.mixed
+
+    def close(self) -> None:
+        """Stop the journal writer, close the channel, unlink shared memory."""
+        self._journaler.records.put(None)
+        self._journaler.join(timeout=5)
+        self.channel.close()
+        self.journal.close()
+        self.shm.close()
+
+
+# ---- command parameters -------------------------------------------------------------------
+class _Params(BaseModel):
+    model_config = {"extra": "forbid", "allow_inf_nan": False}
+
+
+class _Pressure(_Params):
+    state: Pressure
+
+
+class _Jog(_Params):
+    actuator: str
+    delta_m: float
+    settings: RampHoldSettings | None = None
+
+    def model_post_init(self, _) -> None:
+        if self.actuator not in ACTUATOR_NAMES:
+            raise ValueError(f"unknown actuator {self.actuator!r}; use {', '.join(ACTUATOR_NAMES)}")
+
+
+class _Move(_Params):
+    pose: list[float]
+    settings: RampHoldSettings | None = None
+
+
+class _Step(_Params):
+    target: list[float]
+    load_axes: frozenset[str] = frozenset()
+    settings: RampHoldSettings | None = None
+
+    def model_post_init(self, _) -> None:
+        parse_modes(set(self.load_axes))
+
+
+class _PlaylistItem(_Params):
+    target: list[float]
+    load_axes: frozenset[str] = frozenset()
+
+
+class _Playlist(_Params):
+    targets: list[_PlaylistItem] | None = None
+    file: str | None = None
+
+    def items(self) -> list[tuple[np.ndarray, frozenset[str]]]:
+        if (self.targets is None) == (self.file is None):
+            raise ValueError("give either 'targets' or 'file'")
+        entries = self.targets
+        if self.file is not None:
+            try:
+                raw = json.loads(Path(self.file).read_text())
+            except (OSError, ValueError) as exc:
+                raise ValueError(f"cannot read playlist {self.file}: {exc}") from None
+            entries = [_PlaylistItem.model_validate(e if isinstance(e, dict) else {"target": e})
+                       for e in raw]
+        if not entries:
+            raise ValueError("the playlist is empty")
+        out = []
+        for k, entry in enumerate(entries):
+            parse_modes(set(entry.load_axes))
+            out.append((as_pose(entry.target, f"playlist item {k}"), entry.load_axes))
+        return out
+
+
+class _Ack(_Params):
+    up_to: int
+
+
+def _short(exc: ValidationError) -> str:
+    return "; ".join(f"{'.'.join(map(str, e['loc'])) or 'params'}: {e['msg']}" for e in exc.errors())
+
+
+__all__ = ["Worker", "WorkerConfig", "CommandError", "PHASES", "DOF_NAMES"]
