@@ -156,7 +156,10 @@ class StepRunner:
         self.stopped = False
         self.step_count = 0
         self.tick_count = 0
-        self.balanced = False
+        # A box found pressurised (a restarted worker: the hydraulics outlived the
+        # controller) keeps the command its DAQ still outputs, adopted below, so
+        # it is as balanced as it was; from pressure off, auto-balance first.
+        self.balanced = daq.pressure is not Pressure.OFF
         self.activity: _StepActivity | _BalanceActivity | _FunctionActivity | None = None
         self.last_result: StepResult | None = None
         strokes = daq.read_strokes()

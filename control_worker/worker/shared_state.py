@@ -47,8 +47,10 @@ readable while the writer fills the next one.
 Neither side registers the segment with ``multiprocessing``'s resource tracker
 (on Python < 3.13 it would unlink a reader's segment when the reader exits, and
 a crashed writer's tracker could unlink its successor's segment by name). The
-writer unlinks in ``close()``; a segment left by a dead writer is reclaimed by
-the next ``SharedStateWriter.create`` with the same name.
+writer unlinks in ``close()``, or at interpreter exit / garbage collection if
+never closed; a segment left by a killed writer (SIGKILL, or SIGTERM without a
+handler calling ``close()``) is reclaimed by the next ``SharedStateWriter.create``
+with the same name.
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ import os
 import struct
 import sys
 import time
+import weakref
 from collections.abc import Mapping, Sequence
 from multiprocessing import resource_tracker, shared_memory
 from typing import NamedTuple
@@ -169,6 +172,15 @@ def _pid_alive(pid: int) -> bool:
         return True
 
 
+def _unlink(path: str, owner: int) -> None:
+    """Unlink segment ``path`` if this is process ``owner`` (not a forked child)."""
+    if os.getpid() == owner:
+        try:
+            _posixshmem.shm_unlink(path)
+        except FileNotFoundError:
+            pass
+
+
 def _open(name: str, create: bool, size: int = 0) -> shared_memory.SharedMemory:
     """Open a segment without leaving it registered with the resource tracker."""
     if sys.version_info >= (3, 13):
@@ -195,7 +207,7 @@ class _Layout(NamedTuple):
     @classmethod
     def build(cls, boxes: int, capacity: int, ring_names: Sequence[str]) -> _Layout:
         if not 1 <= boxes <= MAX_BOXES or capacity < 1:
-            raise ValueError(f"need 1 ≤ boxes ≤ {MAX_BOXES} and capacity ≥ 1, got {boxes}, {capacity}")
+            raise ValueError(f"need 1 ≤ boxes ≤ {MAX_BOXES}, capacity ≥ 1; got {boxes}, {capacity}")
         signals, offset = [], 0
         for s in SIGNALS:
             signals.append(s._replace(shape=(boxes, *s.shape) if s.per_box else s.shape, offset=offset))
@@ -234,7 +246,7 @@ class _Layout(NamedTuple):
         boxes, n_sig, n_ring, width, capacity, snap_off, snap_size, ring_off = \
             _GEOMETRY.unpack_from(buf, 48)
         if snap_off != header or not _TABLE + _ENTRY.size * (n_sig + n_ring) <= header <= size:
-            raise LayoutError(f"inconsistent header: tables of {n_sig} + {n_ring} entries, size {header}")
+            raise LayoutError(f"inconsistent header: {n_sig} + {n_ring} entries, size {header}")
         entries = []
         for i in range(n_sig + n_ring):
             name, unit, offset, integer, per_box, ndim, *dims = \
@@ -245,7 +257,7 @@ class _Layout(NamedTuple):
         layout = cls(boxes, capacity, tuple(entries[:n_sig]), tuple(entries[n_sig:]), width,
                      header, snap_size, ring_off)
         if layout.total_size > size:
-            raise LayoutError(f"inconsistent header: needs {layout.total_size} bytes, segment has {size}")
+            raise LayoutError(f"inconsistent header: needs {layout.total_size} bytes, has {size}")
         return layout
 
 
@@ -329,8 +341,9 @@ class SharedStateWriter(_Segment):
             shm = _open(name, True, layout.total_size)
         except FileExistsError:
             old = _open(name, False)
-            magic, _, _, pid, *_ = _PREFIX.unpack_from(old.buf, 0) if old.size >= 48 else (b"",) * 7
+            prefix = bytes(old.buf[:_PREFIX.size]).ljust(_PREFIX.size, b"\0")
             old.close()
+            magic, _, _, pid, *_ = _PREFIX.unpack(prefix)
             if magic != MAGIC:
                 raise LayoutError(f"{name!r} exists and is not an LBCB state segment; "
                                   f"remove /dev/shm/{name} if it is stale") from None
@@ -354,6 +367,7 @@ class SharedStateWriter(_Segment):
             [np.arange(sig[r.name].size) + sig[r.name].offset // 8 for r in layout.ring])
         self._heartbeat = self._seq = self._written = 0
         self._closed = False
+        self._unlink = weakref.finalize(self, _unlink, shm._name, os.getpid())  # noqa: SLF001
 
     def publish(self, values: Mapping[str, object] | None = None) -> None:
         """Stage ``values`` (name → scalar or array, SI units), publish all signals.
@@ -398,10 +412,7 @@ class SharedStateWriter(_Segment):
             return
         self._closed = True
         self._pid[0] = 0
-        try:
-            _posixshmem.shm_unlink(self._shm._name)  # noqa: SLF001
-        except FileNotFoundError:
-            pass
+        self._unlink()
         self._release()
 
 

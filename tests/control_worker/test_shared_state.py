@@ -27,7 +27,8 @@ pytestmark = pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="needs POS
 
 # A child process: `writer NAME CAPACITY` publishes counter i into every field
 # and appends a sample per tick, at full speed, until SIGTERM (its handler calls
-# close()); `reader NAME` prints one snapshot and the newest samples as JSON.
+# close()); `exit NAME` creates a writer and exits without closing it; `reader
+# NAME` prints one snapshot and the newest samples as JSON.
 CHILD = r"""
 import json, signal, sys
 from control_worker.worker.shared_state import SharedStateReader, SharedStateWriter
@@ -48,6 +49,9 @@ if mode == "writer":
             a[...] = i
         writer.publish()
         writer.append_sample()
+elif mode == "exit":
+    writer = SharedStateWriter.create(name, capacity=10)
+    writer.publish()
 else:
     with SharedStateReader.attach(name) as reader:
         snap = reader.snapshot()
@@ -116,6 +120,8 @@ def test_every_signal_round_trips_with_its_metadata(name, boxes):
             np.testing.assert_array_equal(got[s.name], sent[s.name], err_msg=s.name)
             if not s.shape and not s.per_box:
                 assert isinstance(got[s.name], int if s.integer else float), s.name
+            else:
+                assert got[s.name].dtype == (np.int64 if s.integer else np.float64), s.name
             meta = reader.signals()[s.name]
             assert (meta.unit, meta.per_box, meta.integer) == (s.unit, s.per_box, s.integer)
             assert meta.shape == np.shape(sent[s.name])
@@ -240,6 +246,12 @@ def test_ring_rows_are_never_torn_and_overruns_are_counted(name):
             assert total_lost + rows_seen == k
     finally:
         _stop(proc)
+
+
+def test_a_writer_process_exiting_without_close_leaves_no_segment(name):
+    out, err = _child("exit", name).communicate(timeout=30)
+    assert "Traceback" not in err, err
+    assert not _shm_path(name).exists()
 
 
 def test_sigterm_of_a_writer_leaves_no_segment(name):
