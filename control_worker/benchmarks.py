@@ -10,7 +10,16 @@ on a quiet machine.
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
 import time
+import uuid
+from pathlib import Path
 
 import numpy as np
 
@@ -19,6 +28,7 @@ from control_worker.geometry import preset
 from control_worker.kinematics import Kinematics
 from control_worker.scenarios import run_scenario, scenario, start_box
 from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
+from control_worker.worker.clock import RealtimeClock, TimingStats
 
 
 def _stroke_path(kin: Kinematics, count: int, seed: int = 0) -> list[list[float]]:
@@ -115,4 +125,142 @@ def mixed_mode(scenario_name: str = "rc-pier-lateral-axial") -> dict:
             "wall_s": round(elapsed, 1)}
 
 
-BENCHMARKS = {"kinematics": kinematics, "sim": sim, "mixed_mode": mixed_mode}
+def _floor(seconds: float, rate_hz: float = 1000.0) -> TimingStats:
+    """An empty loop with the worker's wait strategy: what the machine allows."""
+    clock, stats = RealtimeClock(rate_hz), TimingStats(history=int(seconds * rate_hz) + 10)
+    end = clock.now_s() + seconds
+    while True:
+        tick_s, period_s, lateness_s, overrun = clock.wait()
+        stats.record(period_s, 0.0, lateness_s, clock.period_s, overrun)
+        if tick_s >= end:
+            return stats
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def loop(seconds: float = 60.0) -> dict:
+    """The worker at 1 kHz in real time against the floor of an empty loop.
+
+    1. ``floor_*``: an empty loop with the same sleep-then-spin wait, for the
+       same ``seconds``, so that late-tick counts compare directly;
+    2. the worker process with the plant process, a Cartesian sine from the
+       function generator for ``seconds``: period error p50/p99, late ticks
+       (> 2 ms late), largest lateness, resident memory at the start and end;
+    3. ``virtual_ticks_per_s``: the same loop in this process on the virtual clock;
+    4. ``shm_read_us``: one snapshot read of the worker's shared memory.
+    """
+    from control_worker.worker.client import WorkerClient
+    from control_worker.worker.shared_state import SharedStateReader
+
+    floor = _floor(seconds)
+    tag = uuid.uuid4().hex[:8]
+    tmp = Path(tempfile.mkdtemp(prefix="lbcb-bench-"))
+    config = tmp / "worker.json"
+    config.write_text(json.dumps({"heartbeat_timeout_s": 0}))
+    socket_path, shm, link = f"/tmp/lbcb-bench-{tag}.sock", f"lbcb-bench-{tag}", f"lbcb-bench-{tag}-plant"
+    worker = subprocess.Popen([sys.executable, "-m", "control_worker", "--config", str(config),
+                               "--socket", socket_path, "--shm", shm, "--plant-link", link,
+                               "--journal", str(tmp / "journal"), "--clock", "realtime"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    client = None
+    try:
+        client = WorkerClient(socket_path, connect_timeout_s=30)
+        client.call("auto_balance")
+        _wait(client, lambda s: s["balanced"])
+        client.call("pressure", state="low")
+        client.call("pressure", state="high")
+        client.call("function", shape="sine", space="cartesian", amplitude=[0.002, 0.001, 0, 0, 0, 0.005],
+                    frequency_hz=0.5, cycles=max(1.0, (seconds + 5) * 0.5))
+        time.sleep(1.0)
+        client.call("reset_timing")
+        rss_start = _rss_mb(worker.pid)
+        time.sleep(seconds)
+        timing = client.call("status")["timing"]
+        rss_end = _rss_mb(worker.pid)
+        with SharedStateReader.attach(shm) as reader:
+            reader.snapshot()
+            start = time.perf_counter()
+            for _ in range(2000):
+                reader.snapshot()
+            shm_read_us = (time.perf_counter() - start) / 2000 * 1e6
+        client.call("cancel")
+        client.call("shutdown")
+        worker.wait(timeout=10)
+    finally:
+        if client is not None:
+            client.close()
+        if worker.poll() is None:
+            worker.kill()
+        _stop_plant(link)
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {
+        "p50_period_error_ms": round(timing["p50_period_error_s"] * 1e3, 3),
+        "p99_period_error_ms": round(timing["p99_period_error_s"] * 1e3, 3),
+        "max_late_ms": round(timing["max_lateness_s"] * 1e3, 2),
+        "late_ticks": timing["late_ticks"], "ticks": timing["ticks"],
+        "floor_p99_ms": round(floor.percentile(99, "period") * 1e3, 3),
+        "floor_late_ticks": floor.late_ticks, "floor_ticks": floor.ticks,
+        "floor_max_late_ms": round(floor.max_lateness_s * 1e3, 2),
+        "virtual_ticks_per_s": _virtual_rate(),
+        "shm_read_us": round(shm_read_us, 2),
+        "rss_mb": round(rss_end, 1), "rss_growth_mb": round(rss_end - rss_start, 2),
+    }
+
+
+def _wait(client, predicate, timeout_s: float = 30.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        status = client.call("status")
+        if predicate(status):
+            return status
+        time.sleep(0.05)
+    raise TimeoutError(f"worker did not get there: {status}")
+
+
+def _stop_plant(link: str) -> None:
+    from control_worker.hardware.plant_link import PlantLinkError, attach
+
+    try:
+        shm, values = attach(link)
+    except PlantLinkError:
+        return
+    pid = int(values[2])
+    del values
+    shm.close()
+    if pid > 0:
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+
+
+def _virtual_rate(seconds: float = 10.0) -> int:
+    """Loop ticks per wall second: the worker on the virtual clock, in-process plant."""
+    from control_worker.worker.config import WorkerConfig
+    from control_worker.worker.service import Worker
+
+    tag = uuid.uuid4().hex[:8]
+    tmp = Path(tempfile.mkdtemp(prefix="lbcb-bench-"))
+    worker = Worker(WorkerConfig(heartbeat_timeout_s=0), f"/tmp/lbcb-bench-{tag}.sock",
+                    f"lbcb-bench-{tag}", tmp / "journal", clock="virtual")
+    try:
+        runner = worker.runner
+        runner.auto_balance()
+        runner.set_pressure("low")
+        runner.set_pressure("high")
+        worker._function({"shape": "sine", "space": "cartesian", "amplitude": [0.002, 0.001, 0, 0, 0, 0.005],
+                          "frequency_hz": 0.5, "cycles": seconds})
+        start_ticks, start = worker.timing.ticks, time.perf_counter()
+        worker.run(seconds=runner.time_s + seconds)
+        return round((worker.timing.ticks - start_ticks) / (time.perf_counter() - start))
+    finally:
+        worker.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+BENCHMARKS = {"kinematics": kinematics, "sim": sim, "mixed_mode": mixed_mode, "loop": loop}

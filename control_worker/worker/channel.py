@@ -178,11 +178,9 @@ class CommandChannel:
     def drain(self, limit: int = 16) -> list[Request]:
         """Up to ``limit`` queued requests, oldest first (never blocks)."""
         out = []
-        while len(out) < limit:
-            try:
-                out.append(self.requests.get_nowait())
-            except queue.Empty:
-                break
+        requests = self.requests
+        while len(out) < limit and not requests.empty():
+            out.append(requests.get_nowait())      # one consumer: cannot be empty now
         return out
 
     @staticmethod

@@ -30,8 +30,10 @@ class TimingStats:
     def __init__(self, history: int = 120_000):
         self.period_s = self.compute_s = self.lateness_s = self.max_lateness_s = 0.0
         self.ticks = self.overruns = self.late_ticks = 0
-        self._lateness = np.zeros(history)
-        self._period_error = np.zeros(history)
+        # Written now (np.zeros would leave the pages untouched until the first
+        # pass): no page faults in the loop, flat resident memory.
+        self._lateness = np.full(history, 0.0)
+        self._period_error = np.full(history, 0.0)
 
     def record(self, period_s: float, compute_s: float, lateness_s: float, nominal_s: float,
                overrun: bool) -> None:

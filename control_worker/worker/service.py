@@ -122,7 +122,7 @@ class Worker:
             "pressure": self._pressure, "fault_reset": self._fault_reset, "jog": self._jog,
             "move": self._move, "step": self._step, "function": self._function,
             "playlist": self._playlist, "cancel": self._cancel, "ack": self._ack,
-            "shutdown": self._shutdown,
+            "shutdown": self._shutdown, "reset_timing": self._reset_timing,
         }
 
     # ---- immediate (reading thread) ---------------------------------------------------
@@ -321,9 +321,21 @@ class Worker:
                 "fault": self.fault, "steps": runner.step_count, "time": runner.time_s,
                 "target_pose": runner.target_pose.tolist(), "command": list(runner.command),
                 "journal": {"last_seq": self.journal.last_seq, "acked_seq": self.journal.acked_seq},
-                "timing": {"ticks": self.timing.ticks, "late_ticks": self.timing.late_ticks,
-                           "overruns": self.timing.overruns, "max_lateness_s": self.timing.max_lateness_s},
+                "timing": self._timing_summary(),
                 "watchdog_holding": self._watchdog_tripped, "clients": self.channel.clients}
+
+    def _timing_summary(self) -> dict:
+        t = self.timing
+        return {"ticks": t.ticks, "late_ticks": t.late_ticks, "overruns": t.overruns,
+                "max_lateness_s": t.max_lateness_s, "last_compute_s": t.compute_s,
+                "p50_period_error_s": t.percentile(50, "period"),
+                "p99_period_error_s": t.percentile(99, "period"),
+                "p99_lateness_s": t.percentile(99)}
+
+    def _reset_timing(self, params: dict) -> dict:
+        """Start the timing statistics afresh (e.g. after start-up)."""
+        self.timing = TimingStats()
+        return {"reset": True}
 
     def _load_config(self, params: dict) -> dict:
         new = WorkerConfig.model_validate(params.get("config", {}))

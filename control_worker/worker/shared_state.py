@@ -352,8 +352,12 @@ class SharedStateWriter(_Segment):
             _posixshmem.shm_unlink(old._name)  # noqa: SLF001
             shm = _open(name, True, layout.total_size)
         layout.write(shm.buf)
+        writer = cls(shm, layout)
+        # Touch every page now: no page fault inside a tick, and the resident
+        # memory is flat from the first sample on.
+        writer._ring.fill(0.0)
         shm.buf[:8] = MAGIC
-        return cls(shm, layout)
+        return writer
 
     def __init__(self, shm: shared_memory.SharedMemory, layout: _Layout):
         super().__init__(shm, layout)
