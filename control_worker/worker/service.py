@@ -246,6 +246,7 @@ class Worker:
     def _record(self, result) -> None:
         record = result.to_dict()
         record["kind"] = "mixed-step" if hasattr(result, "modes") else "step"
+        record["kinematic_jacobian"] = self.runner.kinematics.jacobian(result.measured).tolist()
         record["time"] = self.runner.time_s
         record["timing"] = {"late_ticks": self.timing.late_ticks, "overruns": self.timing.overruns,
                             "max_lateness_s": self.timing.max_lateness_s}

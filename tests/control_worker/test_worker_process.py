@@ -44,7 +44,6 @@ def make_worker(tmp_path):
     made: list[WorkerProcess] = []
 
     def make(config: dict | None = ROBUST, **kwargs) -> WorkerProcess:
-        worker = WorkerProcess(tmp_path / f"w{len(made)}", config, **kwargs) if False else None
         directory = tmp_path / f"w{len(made)}"
         directory.mkdir()
         worker = WorkerProcess(directory, config, **kwargs)
@@ -447,10 +446,9 @@ def test_malformed_and_unsafe_commands_are_refused_and_change_nothing(make_worke
         client.call("move", pose=[0.06, 0, 0, 0, 0, 0])
         abort = events.wait("abort", 5.0)
         assert "limit" in abort["reason"] and "X1" in abort["reason"]
-        with pytest.raises(Exception):            # and a jog past the stroke end
-            client.call("jog", actuator="Z1", delta_m=0.2)
-            events.wait("abort", 5.0)
-            raise RuntimeError("refused by abort")
+        client.call("jog", actuator="Z1", delta_m=0.2)      # and a jog past the stroke end
+        abort = events.wait("abort", 5.0)
+        assert "limit on Z1" in abort["reason"]
 
         # nothing changed: same strokes, idle, no step, nothing journalled, still pressurised
         time.sleep(0.2)
