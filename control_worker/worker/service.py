@@ -256,6 +256,7 @@ class Worker:
         runner, values = self.runner, self.shm.values
         strokes, forces, pose, loads = runner.measured
         values["time"][...] = tick_s
+        values["wall_time"][...] = time.time()      # a clock the backend shares, for latency
         values["step"][...] = runner.step_count
         values["phase"][...] = PHASE_CODES[self.phase]
         values["actuator_command"][0] = runner.command

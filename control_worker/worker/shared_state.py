@@ -68,7 +68,7 @@ import _posixshmem
 import numpy as np
 
 MAGIC = b"LBCBSHM\0"
-LAYOUT_VERSION = 1
+LAYOUT_VERSION = 2
 MAX_BOXES = 3
 _PREFIX = struct.Struct("<8sIIqQQQ")        # offset 0..48
 _GEOMETRY = struct.Struct("<IIIIQQQQ")      # offset 48..96
@@ -99,6 +99,7 @@ class Signal(NamedTuple):
 # (N, N·m), columns displacements (m, rad): elements in N/m, N/rad, N·m/m, N·m/rad.
 SIGNALS: tuple[Signal, ...] = (
     Signal("time", "s", ()),
+    Signal("wall_time", "s", ()),
     Signal("step", "", (), integer=True),
     Signal("substep", "", (), integer=True),
     Signal("iteration", "", (), integer=True),

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from control_worker.worker.client import WorkerError
 from control_worker.worker.journal import StepJournal
 from control_worker.worker.service import PHASE_CODES
 from control_worker.worker.shared_state import SharedStateReader
@@ -74,6 +75,24 @@ def run_step(client, events: EventLog, target, settings=SHORT, timeout_s: float 
     data = events.wait("step", timeout_s, predicate=lambda d: not d.get("redelivered"))
     wait_status(client, lambda s: s["phase"] == "idle", 10.0, "the step's plan to end")
     return data
+
+
+def start_refused(client, events: EventLog, method: str, **params) -> str:
+    """A motion the worker must not start: the refusal's text.
+
+    A refusal found when the plan's first request starts (limits, pressure off)
+    is at present answered with ``started`` and reported by an ``abort`` event
+    (see test_move_beyond_limits_is_answered_with_an_error); either form counts
+    here, as long as nothing runs afterwards.
+    """
+    try:
+        result = client.call(method, **params)
+    except WorkerError as exc:
+        return str(exc)
+    reason = events.wait("abort", 5.0)["reason"]
+    assert result["phase"] == "idle", result
+    assert status(client)["phase"] == "idle"
+    return reason
 
 
 def segment_lines(journal_dir: Path) -> list[dict]:
@@ -342,8 +361,8 @@ def test_estop_drops_pressure_at_once_and_latches(make_worker):
         assert probe.pressure_code() == 0
         assert client.call("fault_reset") == {"phase": "idle"}
         # pressure is off: still no motion
-        error = refused(client, "step", target=[0.001, 0, 0, 0, 0, 0], settings=SHORT)
-        assert "pressure" in str(error)
+        assert "pressure" in start_refused(client, events, "step", target=[0.001, 0, 0, 0, 0, 0],
+                                           settings=SHORT)
         assert status(client)["phase"] == "idle"
 
         # the safe start again, then motion works
@@ -443,12 +462,10 @@ def test_malformed_and_unsafe_commands_are_refused_and_change_nothing(make_worke
         assert replies[4] == {"id": 8, "result": "pong"}
 
         # beyond the limits: 60 mm in x (strokes ±50 mm, increments 10 mm) is refused before motion
-        client.call("move", pose=[0.06, 0, 0, 0, 0, 0])
-        abort = events.wait("abort", 5.0)
-        assert "limit" in abort["reason"] and "X1" in abort["reason"]
-        client.call("jog", actuator="Z1", delta_m=0.2)      # and a jog past the stroke end
-        abort = events.wait("abort", 5.0)
-        assert "limit on Z1" in abort["reason"]
+        reason = start_refused(client, events, "move", pose=[0.06, 0, 0, 0, 0, 0])
+        assert "limit on X1" in reason and "limit on x" in reason
+        # and a jog past the stroke end (Z1: ±25.4 mm)
+        assert "limit on Z1" in start_refused(client, events, "jog", actuator="Z1", delta_m=0.03)
 
         # nothing changed: same strokes, idle, no step, nothing journalled, still pressurised
         time.sleep(0.2)
