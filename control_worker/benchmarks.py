@@ -11,9 +11,7 @@ on a quiet machine.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -28,6 +26,7 @@ from control_worker.geometry import preset
 from control_worker.kinematics import Kinematics
 from control_worker.scenarios import run_scenario, scenario, start_box
 from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
+from control_worker.simulation.plant_process import stop as stop_plant
 from control_worker.worker.clock import RealtimeClock, TimingStats
 
 
@@ -196,7 +195,7 @@ def loop(seconds: float = 60.0) -> dict:
             client.close()
         if worker.poll() is None:
             worker.kill()
-        _stop_plant(link)
+        stop_plant(link)
         shutil.rmtree(tmp, ignore_errors=True)
     return {
         "p50_period_error_ms": round(timing["p50_period_error_s"] * 1e3, 3),
@@ -220,23 +219,6 @@ def _wait(client, predicate, timeout_s: float = 30.0) -> dict:
             return status
         time.sleep(0.05)
     raise TimeoutError(f"worker did not get there: {status}")
-
-
-def _stop_plant(link: str) -> None:
-    from control_worker.hardware.plant_link import PlantLinkError, attach
-
-    try:
-        shm, values = attach(link)
-    except PlantLinkError:
-        return
-    pid = int(values[2])
-    del values
-    shm.close()
-    if pid > 0:
-        try:
-            os.kill(pid, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
 
 
 def _virtual_rate(seconds: float = 10.0) -> int:

@@ -21,7 +21,8 @@ import numpy as np
 
 from control_worker.hardware.daq import Pressure
 from control_worker.hardware.plant_link import (_COMMAND, CODES, MAGIC, SIZE, STATES, VERSION,
-                                                attach, plant_alive, read_consistent, write_locked)
+                                                PlantLinkError, attach, plant_alive, read_consistent,
+                                                write_locked)
 from control_worker.simulation.box import SimulatedBox
 from control_worker.worker.clock import RealtimeClock
 from control_worker.worker.config import WorkerConfig
@@ -140,6 +141,30 @@ def spawn(link: str, config_path: str | None, rate_hz: float, timeout_s: float =
         time.sleep(0.05)
     process.terminate()
     raise RuntimeError("the plant process did not become ready")
+
+
+def stop(link: str, timeout_s: float = 5.0) -> None:
+    """SIGTERM the plant behind ``link`` (it unlinks its block) and wait for it to go."""
+    try:
+        shm, values = attach(link, ready=False)
+    except PlantLinkError:
+        return
+    pid = int(values[2])
+    del values
+    shm.close()
+    if pid <= 0:
+        return
+    try:
+        os.kill(pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
 
 
 if __name__ == "__main__":

@@ -375,7 +375,7 @@ def test_estop_drops_pressure_at_once_and_latches(make_worker):
         probe.close()
 
 
-@pytest.mark.xfail(strict=True, reason="source bug: an e-stop drops pressure behind the StepRunner's "
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="source bug: an e-stop drops pressure behind the StepRunner's "
                    "back, so runner.balanced stays True and pressure comes back without auto-balance")
 def test_estop_requires_auto_balance_before_pressure(make_worker):
     worker = make_worker()
@@ -485,7 +485,7 @@ def test_malformed_and_unsafe_commands_are_refused_and_change_nothing(make_worke
         probe.close()
 
 
-@pytest.mark.xfail(strict=True, reason="source bug: a move/step refused by the limits before any motion "
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="source bug: a move/step refused by the limits before any motion "
                    "is answered with success ({'started': ...}); the refusal comes only as an 'abort' event")
 def test_move_beyond_limits_is_answered_with_an_error(make_worker):
     worker = make_worker()
@@ -494,7 +494,7 @@ def test_move_beyond_limits_is_answered_with_an_error(make_worker):
     assert "limit" in str(error)
 
 
-@pytest.mark.xfail(strict=True, reason="source bug: after a hold mid-ramp (cancel, watchdog), the next "
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="source bug: after a hold mid-ramp (cancel, watchdog), the next "
                    "step ramps from the previous step's target, not from the held command: the platform "
                    "jumps back at full valve speed first")
 def test_step_after_a_hold_starts_where_the_platform_is(make_worker):

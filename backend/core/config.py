@@ -1,0 +1,57 @@
+"""Backend settings: one pydantic-settings object, built by ``lbcb-om serve`` (never at import)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Where the backend listens, keeps its data, and how it runs the worker.
+
+    Environment variables use the prefix ``LBCB_OM_`` (``LBCB_OM_ADMIN_PASSWORD``
+    sets the first admin's password).
+    """
+
+    model_config = SettingsConfigDict(env_prefix="LBCB_OM_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=1, le=65535)
+    data_dir: Path = Path("lbcb-om-data")
+    viser_port: int = Field(8080, ge=1, le=65535)
+    gateway_port: int = Field(6347, ge=1, le=65535)
+    openfresco_port: int = Field(8090, ge=1, le=65535)
+    admin_password: str | None = None
+    worker_clock: str = Field("realtime", pattern="^(realtime|virtual)$")
+    worker_rate_hz: float = Field(1000.0, gt=0, le=10_000)
+    heartbeat_period_s: float = Field(0.5, gt=0, le=5)
+    archive_rate_hz: float = Field(100.0, gt=0, le=1000)
+    telemetry_rate_hz: float = Field(20.0, gt=0, le=100)
+    session_hours: float = Field(12.0, gt=0)
+    allowed_origins: list[str] = Field(default_factory=list,
+                                       description="extra websocket origins besides the server's own")
+
+    @property
+    def database_url(self) -> str:
+        return f"sqlite:///{(self.data_dir / 'lbcb-om.sqlite3').resolve()}"
+
+    @property
+    def socket_path(self) -> str:
+        # Unix socket paths are limited to 107 bytes: keep it short and per data dir.
+        import hashlib
+        digest = hashlib.sha1(str(self.data_dir.resolve()).encode()).hexdigest()[:10]
+        return f"/tmp/lbcb-om-{digest}.sock"
+
+    @property
+    def shm_name(self) -> str:
+        return "lbcb-om-" + Path(self.socket_path).stem.removeprefix("lbcb-om-")
+
+    @property
+    def journal_dir(self) -> Path:
+        return self.data_dir / "journal"
+
+    @property
+    def worker_config_path(self) -> Path:
+        return self.data_dir / "worker-config.json"

@@ -1,0 +1,83 @@
+"""Start, watch and stop the control worker process (and its plant process).
+
+The worker is restarted when it dies unexpectedly (a crash or a ``kill -9``),
+after a short back-off; it then reattaches to the plant, which held its last
+command meanwhile. On a normal stop the worker gets SIGTERM, then the
+simulated plant process is stopped too.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from backend.core.config import Settings
+from control_worker.simulation.plant_process import stop as stop_plant
+
+log = logging.getLogger(__name__)
+RESTART_BACKOFF_S = 1.0
+
+
+class WorkerSupervisor:
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.process: subprocess.Popen | None = None
+        self.restarts = 0
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def plant_link(self) -> str:
+        return f"{self.settings.shm_name}-plant"
+
+    def command(self) -> list[str]:
+        s = self.settings
+        return [sys.executable, "-m", "control_worker", "--config", str(s.worker_config_path),
+                "--socket", s.socket_path, "--shm", s.shm_name, "--plant-link", self.plant_link,
+                "--journal", str(s.journal_dir), "--clock", s.worker_clock, "--rate", str(s.worker_rate_hz)]
+
+    def start(self) -> None:
+        self._spawn()
+        self._thread = threading.Thread(target=self._watch, daemon=True, name="worker-supervisor")
+        self._thread.start()
+
+    def _spawn(self) -> None:
+        log_path = self.settings.data_dir / "worker.log"
+        with open(log_path, "ab") as log_file:
+            self.process = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL,
+                                            stdout=log_file, stderr=subprocess.STDOUT)
+        log.info("control worker started, pid %d", self.process.pid)
+
+    def _watch(self) -> None:
+        while not self._stopping.is_set():
+            process = self.process
+            if process is not None and process.poll() is not None and not self._stopping.is_set():
+                log.error("control worker exited with status %s; restarting", process.returncode)
+                time.sleep(RESTART_BACKOFF_S)
+                if not self._stopping.is_set():
+                    self.restarts += 1
+                    self._spawn()
+            self._stopping.wait(0.2)
+
+    @property
+    def state(self) -> str:
+        if self.process is None:
+            return "not-started"
+        return "running" if self.process.poll() is None else f"exited ({self.process.returncode})"
+
+    def stop(self, include_plant: bool = True) -> None:
+        self._stopping.set()
+        process = self.process
+        if process is not None and process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        if include_plant and self.settings.worker_clock == "realtime":
+            stop_plant(self.plant_link)
