@@ -1,0 +1,65 @@
+"""Typed dependencies: the database session, the current user, role and control checks."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, status
+from sqlalchemy.orm import Session
+
+from backend.db.models import User
+from backend.services import auth, control
+
+SESSION_COOKIE = "lbcb_session"
+
+
+def get_db(request: Request) -> Iterator[Session]:
+    with request.app.state.sessionmaker() as session:
+        yield session
+
+
+SessionDep = Annotated[Session, Depends(get_db)]
+
+
+def token_from(request_headers, cookies) -> str | None:
+    header = request_headers.get("authorization", "")
+    if header.lower().startswith("bearer "):
+        return header[7:].strip() or None
+    return cookies.get(SESSION_COOKIE)
+
+
+def current_user(request: Request, session: SessionDep) -> User:
+    token = token_from(request.headers, request.cookies)
+    user = auth.resolve(session, token) if token else None
+    if user is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "log in first",
+                            headers={"WWW-Authenticate": "Bearer"})
+    return user
+
+
+CurrentUser = Annotated[User, Depends(current_user)]
+
+
+def _role(role: str):
+    def check(user: CurrentUser) -> User:
+        if not auth.has_role(user, role):
+            raise HTTPException(status.HTTP_403_FORBIDDEN, f"this needs the {role} role")
+        return user
+    return check
+
+
+ViewerUser = Annotated[User, Depends(_role("viewer"))]
+OperatorUser = Annotated[User, Depends(_role("operator"))]
+AdminUser = Annotated[User, Depends(_role("admin"))]
+
+
+def _in_control(user: OperatorUser, session: SessionDep) -> User:
+    try:
+        control.require_control(session, user)
+    except control.NotInControl as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+    return user
+
+
+ControllingUser = Annotated[User, Depends(_in_control)]

@@ -1,0 +1,210 @@
+"""The ORM models: users and sessions, configurations, runs, steps, samples, audit log.
+
+The schema is created and changed only by the Alembic revisions in ``alembic/``
+(``tests/backend/test_migrations.py`` checks that the head revision equals these
+models). Timestamps are timezone-aware UTC :class:`~datetime.datetime` values;
+SQLite keeps them as naive UTC text (:class:`UtcDateTime`). JSON columns hold
+plain JSON values (SQLite stores them as text).
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (JSON, Boolean, CheckConstraint, DateTime, Float, ForeignKey, Index, Integer,
+                        LargeBinary, MetaData, String, Text, UniqueConstraint)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy.types import TypeDecorator
+
+ROLES = ("viewer", "operator", "admin")
+EXIT_STATUSES = ("success", "aborted", "failed", "interrupted")
+STEP_KINDS = ("step", "mixed-step")
+
+# Deterministic constraint names, so that migrations (and SQLite's batch mode,
+# which recreates tables) can refer to them.
+NAMING_CONVENTION = {
+    "ix": "ix_%(table_name)s_%(column_0_N_name)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> datetime:
+    """The current time, timezone-aware UTC."""
+    return datetime.now(UTC)
+
+
+class UtcDateTime(TypeDecorator[datetime]):
+    """A timezone-aware UTC datetime stored as a naive UTC ``DATETIME``.
+
+    Naive datetimes are refused on the way in (their zone is unknown); values
+    come back with ``tzinfo=UTC``.
+    """
+
+    impl = DateTime
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError("naive datetime: pass a timezone-aware value")
+        return value.astimezone(UTC).replace(tzinfo=None)
+
+    def process_result_value(self, value: datetime | None, dialect) -> datetime | None:
+        return None if value is None else value.replace(tzinfo=UTC)
+
+
+def _quoted(values: tuple[str, ...]) -> str:
+    return ", ".join(f"'{v}'" for v in values)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+    type_annotation_map = {datetime: UtcDateTime, dict[str, Any]: JSON, list[Any]: JSON}
+
+
+class User(Base):
+    """An account; ``role`` is one of :data:`ROLES`. Users are disabled, not deleted."""
+
+    __tablename__ = "users"
+    __table_args__ = (CheckConstraint(f"role IN ({_quoted(ROLES)})", name="role"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    username: Mapped[str] = mapped_column(String(32), unique=True)
+    password_hash: Mapped[str] = mapped_column(String(255))
+    role: Mapped[str] = mapped_column(String(16))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    disabled: Mapped[bool] = mapped_column(Boolean, default=False)
+
+
+class LoginSession(Base):
+    """A login: only the SHA-256 (hex) of the random bearer token is stored."""
+
+    __tablename__ = "login_sessions"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[datetime]
+    last_seen: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Configuration(Base):
+    """One version of a named configuration document (validated before saving)."""
+
+    __tablename__ = "configurations"
+    __table_args__ = (UniqueConstraint("name", "version"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100))
+    version: Mapped[int] = mapped_column(Integer)
+    document: Mapped[dict[str, Any]]
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    comment: Mapped[str] = mapped_column(Text, default="")
+
+
+class Run(Base):
+    """A test run; ``exit_status`` stays NULL while the run is open."""
+
+    __tablename__ = "runs"
+    __table_args__ = (CheckConstraint(f"exit_status IN ({_quoted(EXIT_STATUSES)})", name="exit_status"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    configuration: Mapped[dict[str, Any]]
+    configuration_id: Mapped[int | None] = mapped_column(
+        ForeignKey("configurations.id", ondelete="SET NULL"))
+    operator_id: Mapped[int] = mapped_column(ForeignKey("users.id"))
+    specimen_name: Mapped[str | None] = mapped_column(String(200))
+    specimen_notes: Mapped[str] = mapped_column(Text, default="")
+    started_at: Mapped[datetime] = mapped_column(default=utcnow)
+    stopped_at: Mapped[datetime | None]
+    exit_status: Mapped[str | None] = mapped_column(String(16))
+    reason: Mapped[str | None] = mapped_column(Text)
+
+
+class Step(Base):
+    """A completed step from the worker's journal (SI units: m, rad, N, N·m, s).
+
+    ``record`` is the whole journal record; the other columns are extracted
+    from it. ``journal_seq`` is unique, so a redelivered record is stored once.
+    ``strokes``, ``forces`` and ``commands`` (actuator space) are NULL for
+    mixed-mode steps, whose records carry only the Cartesian quantities.
+    """
+
+    __tablename__ = "steps"
+    __table_args__ = (Index("ix_steps_run_id_id", "run_id", "id"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    journal_seq: Mapped[int] = mapped_column(Integer, unique=True)
+    step: Mapped[int] = mapped_column(Integer)
+    substep: Mapped[int] = mapped_column(Integer, default=0)
+    iteration: Mapped[int] = mapped_column(Integer)
+    kind: Mapped[str] = mapped_column(String(16))
+    time_s: Mapped[float] = mapped_column(Float)
+    target: Mapped[list[Any]]
+    command: Mapped[list[Any]]
+    measured_cartesian: Mapped[list[Any]]
+    loads: Mapped[list[Any]]
+    strokes: Mapped[list[Any] | None]
+    forces: Mapped[list[Any] | None]
+    commands: Mapped[list[Any] | None]
+    jacobian: Mapped[list[Any] | None]
+    converged: Mapped[bool] = mapped_column(Boolean)
+    record: Mapped[dict[str, Any]]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class SampleChunk(Base):
+    """A block of archived samples, rows of ``columns`` packed in ``data``.
+
+    ``data`` is the row-major array of shape ``(count, len(columns))`` in
+    ``dtype`` (``"<f4"`` or ``"<f8"``, little-endian), zlib-compressed when
+    ``compression`` is ``"zlib"`` (``"none"`` otherwise). ``columns[0]`` is
+    ``"time"``, stored as the offset from ``t_start`` in s so that float32
+    keeps µs resolution in any run; see :mod:`backend.services.samples`.
+    """
+
+    __tablename__ = "sample_chunks"
+    __table_args__ = (Index("ix_sample_chunks_run_id_t_start", "run_id", "t_start"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    t_start: Mapped[float] = mapped_column(Float)
+    t_end: Mapped[float] = mapped_column(Float)
+    count: Mapped[int] = mapped_column(Integer)
+    columns: Mapped[list[Any]]
+    dtype: Mapped[str] = mapped_column(String(4))
+    compression: Mapped[str] = mapped_column(String(8))
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class Event(Base):
+    """The audit log: limit trips, mode changes, logins, setting changes, commands, ..."""
+
+    __tablename__ = "events"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    time: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+    kind: Mapped[str] = mapped_column(String(32))
+    user_id: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="SET NULL"))
+    message: Mapped[str] = mapped_column(Text)
+    data: Mapped[dict[str, Any] | None]
+
+
+class ControlLease(Base):
+    """Who holds exclusive control of the box: at most one row, ``id`` = 1."""
+
+    __tablename__ = "control_lease"
+    __table_args__ = (CheckConstraint("id = 1", name="single_row"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    holder_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"))
+    since: Mapped[datetime] = mapped_column(default=utcnow)

@@ -1,0 +1,116 @@
+"""Engines, sessions and migrations for the SQLite database.
+
+Every connection is set up by :func:`make_engine` with ``journal_mode=WAL``
+(readers never block the writer, and the step journal's writer never waits for
+an archive query), ``synchronous=NORMAL`` (durable at each WAL checkpoint, safe
+against corruption; a power cut may lose the last transactions, which the
+worker's journal redelivers) and ``foreign_keys=ON``.
+
+The schema is changed only by Alembic (:func:`upgrade_to_head` on start). The
+revisions live in the top-level ``alembic/`` folder, found by
+:func:`migrations_dir` next to the ``backend`` package (a checkout or an
+editable install) or under ``<prefix>/share/lbcb-om/alembic`` (a wheel that
+ships it as data files), whatever the working directory.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from alembic import command
+from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+# How long a connection waits for another writer's lock before failing, s.
+BUSY_TIMEOUT_S = 30.0
+
+
+def make_engine(url: str, *, foreign_keys: bool = True) -> Engine:
+    """A SQLAlchemy engine for a SQLite database, each connection in WAL mode.
+
+    Parameters
+    ----------
+    url : str
+        ``sqlite:///path/to/file.sqlite3`` (``sqlite://`` for in-memory, where WAL
+        does not apply).
+    foreign_keys : bool
+        Enforce foreign keys (``PRAGMA foreign_keys``). Migrations turn it off:
+        SQLite's batch mode recreates tables, and dropping a referenced table
+        with enforcement on would delete or refuse the referring rows.
+
+    Raises
+    ------
+    ValueError
+        For a database other than SQLite.
+    """
+    if make_url(url).get_backend_name() != "sqlite":
+        raise ValueError(f"the storage is SQLite; got {make_url(url).get_backend_name()!r}")
+    # The API serves requests from a thread pool: connections move between threads.
+    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": BUSY_TIMEOUT_S})
+
+    @event.listens_for(engine, "connect")
+    def _set_pragmas(dbapi_connection, connection_record) -> None:
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute("PRAGMA synchronous=NORMAL")
+        cursor.execute(f"PRAGMA foreign_keys={'ON' if foreign_keys else 'OFF'}")
+        cursor.close()
+
+    return engine
+
+
+def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
+    """A session factory; objects stay readable after commit (``expire_on_commit=False``)."""
+    return sessionmaker(engine, expire_on_commit=False)
+
+
+def migrations_dir() -> Path:
+    """The Alembic script directory (``alembic/``), wherever the package is.
+
+    Raises
+    ------
+    FileNotFoundError
+        When neither the source tree nor the installed data files hold it.
+    """
+    here = Path(__file__).resolve()
+    candidates = (here.parents[2] / "alembic", Path(sys.prefix) / "share" / "lbcb-om" / "alembic")
+    for candidate in candidates:
+        if (candidate / "env.py").is_file():
+            return candidate
+    raise FileNotFoundError("no Alembic migrations in " + " or ".join(str(c) for c in candidates))
+
+
+def alembic_config(url: str) -> Config:
+    """An Alembic configuration for ``url``, independent of the working directory.
+
+    ``alembic/env.py`` reads the URL from ``config.attributes["url"]``. No ini
+    file is read, so the application's logging set-up is left alone.
+    """
+    config = Config()
+    config.set_main_option("script_location", str(migrations_dir()))
+    config.attributes["url"] = url
+    return config
+
+
+def upgrade_to_head(url: str) -> None:
+    """Apply every migration not yet applied (a new file gets the whole schema)."""
+    command.upgrade(alembic_config(url), "head")
+
+
+def downgrade(url: str, revision: str) -> None:
+    """Revert migrations down to ``revision`` (``"base"`` drops every table)."""
+    command.downgrade(alembic_config(url), revision)
+
+
+def current_revision(url: str) -> str | None:
+    """The revision the database is at, None before the first upgrade."""
+    engine = make_engine(url)
+    try:
+        with engine.connect() as connection:
+            return MigrationContext.configure(connection).get_current_revision()
+    finally:
+        engine.dispose()

@@ -1,0 +1,126 @@
+"""Logins, session tokens and role checks.
+
+A login issues a random bearer token (:func:`backend.core.security.new_session_token`);
+the database keeps only its SHA-256. A session lasts a fixed time from the
+login (``session_hours`` in the settings, 12 h by default), however active it
+is; :func:`resolve` records when it was last used. A disabled user's tokens
+resolve to nobody.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cache
+from datetime import datetime, timedelta
+
+from sqlalchemy import delete, select
+from sqlalchemy.orm import Session
+
+from backend.core.security import hash_password, hash_token, new_session_token, verify_password
+from backend.db.models import ROLES, LoginSession, User, utcnow
+from backend.services import audit
+from backend.services.users import get_by_username
+
+DEFAULT_SESSION_LIFETIME = timedelta(hours=12)
+
+
+class AuthenticationFailed(PermissionError):
+    """Unknown user, wrong password or disabled account (deliberately not told apart)."""
+
+
+class InsufficientRole(PermissionError):
+    """The user's role does not allow the action."""
+
+
+@cache
+def _dummy_hash() -> str:
+    """Checked when the username is unknown, so that the answer takes as long as
+    for a wrong password and does not tell which usernames exist."""
+    return hash_password("not the password of anybody")
+
+
+@dataclass(frozen=True)
+class IssuedSession:
+    """A successful login: the token to hand to the client (shown once) and its expiry."""
+
+    token: str
+    user: User
+    expires_at: datetime
+
+
+def login(session: Session, username: str, password: str,
+          lifetime: timedelta = DEFAULT_SESSION_LIFETIME, now: datetime | None = None) -> IssuedSession:
+    """Check the password and open a session (audited as ``login`` / ``login-failed``).
+
+    Raises
+    ------
+    AuthenticationFailed
+    """
+    now = now or utcnow()
+    user = get_by_username(session, username)
+    if user is None:
+        verify_password(password, _dummy_hash())
+    if user is None or not verify_password(password, user.password_hash) or user.disabled:
+        audit.record(session, "login-failed", f"failed login as {username!r}", user=user,
+                     data={"username": username})
+        raise AuthenticationFailed("wrong username or password")
+    token = new_session_token()
+    expires_at = now + lifetime
+    session.add(LoginSession(token_hash=hash_token(token), user_id=user.id, created_at=now,
+                             expires_at=expires_at, last_seen=now))
+    audit.add(session, "login", f"{user.username} logged in", user=user, time=now)
+    session.commit()
+    return IssuedSession(token=token, user=user, expires_at=expires_at)
+
+
+def resolve(session: Session, token: str, now: datetime | None = None) -> User | None:
+    """The user a token belongs to, or None (unknown, expired, or the user disabled)."""
+    now = now or utcnow()
+    login_session = session.scalar(select(LoginSession).where(LoginSession.token_hash == hash_token(token)))
+    if login_session is None or login_session.expires_at <= now:
+        return None
+    user = session.get(User, login_session.user_id)
+    if user is None or user.disabled:
+        return None
+    login_session.last_seen = now
+    session.commit()
+    return user
+
+
+def logout(session: Session, token: str) -> bool:
+    """End the session of a token (audited); False when there was none."""
+    login_session = session.scalar(select(LoginSession).where(LoginSession.token_hash == hash_token(token)))
+    if login_session is None:
+        return False
+    user = session.get(User, login_session.user_id)
+    session.delete(login_session)
+    audit.add(session, "logout", f"{user.username} logged out", user=user)
+    session.commit()
+    return True
+
+
+def has_active_session(session: Session, user: User, now: datetime | None = None) -> bool:
+    """Whether any of the user's sessions is still valid."""
+    now = now or utcnow()
+    return session.scalar(select(LoginSession.id).where(
+        LoginSession.user_id == user.id, LoginSession.expires_at > now).limit(1)) is not None
+
+
+def purge_expired(session: Session, now: datetime | None = None) -> int:
+    """Delete expired sessions (e.g. on start and daily); returns how many."""
+    result = session.execute(delete(LoginSession).where(LoginSession.expires_at <= (now or utcnow())))
+    session.commit()
+    return result.rowcount
+
+
+def has_role(user: User, role: str) -> bool:
+    """Whether ``user``'s role is ``role`` or above (viewer < operator < admin)."""
+    if role not in ROLES:
+        raise ValueError(f"unknown role {role!r}")
+    return not user.disabled and ROLES.index(user.role) >= ROLES.index(role)
+
+
+def require_role(user: User, role: str) -> None:
+    """Raise :class:`InsufficientRole` unless ``user`` has ``role`` or above."""
+    if not has_role(user, role):
+        raise InsufficientRole(f"{user.username} ({user.role}) may not do this: {role} needed")

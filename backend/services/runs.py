@@ -1,0 +1,124 @@
+"""Test runs: start, stop, and the runs a restart left open (DESIGN §6).
+
+At most one run is open (``stopped_at`` NULL) at a time. A run keeps a
+snapshot of the configuration it ran with, so editing the configuration later
+does not change the record. Exit statuses: ``success``, ``aborted`` (stopped by
+the operator), ``failed`` (a limit trip, a fault) and ``interrupted`` (the
+backend stopped while the run was open: :func:`interrupt_open_runs` on start).
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from backend.db.models import EXIT_STATUSES, Run, User, utcnow
+from backend.services import audit
+from backend.services.auth import require_role
+from backend.services.paging import check_page
+
+MAX_SPECIMEN_NAME_LENGTH = 200
+
+
+class RunAlreadyOpen(RuntimeError):
+    """A run is open; stop it first."""
+
+
+class NoOpenRun(RuntimeError):
+    """No run is open."""
+
+
+class RunNotFound(LookupError):
+    """No run with that id."""
+
+
+def open_run(session: Session) -> Run | None:
+    """The open run, or None."""
+    return session.scalar(select(Run).where(Run.stopped_at.is_(None)).order_by(Run.id.desc()).limit(1))
+
+
+def get_run(session: Session, run_id: int) -> Run:
+    """The run with ``run_id``; raises :class:`RunNotFound`."""
+    run = session.get(Run, run_id)
+    if run is None:
+        raise RunNotFound(f"no run {run_id}")
+    return run
+
+
+def list_runs(session: Session, offset: int = 0, limit: int = 100) -> list[Run]:
+    """Runs, newest first."""
+    check_page(offset, limit)
+    return list(session.scalars(select(Run).order_by(Run.id.desc()).offset(offset).limit(limit)))
+
+
+def start_run(session: Session, operator: User, config_snapshot: dict, specimen_notes: str = "", *,
+              configuration_id: int | None = None, specimen_name: str | None = None) -> Run:
+    """Open a run (audited as ``run-start``).
+
+    Parameters
+    ----------
+    operator : User
+        Who runs it: an operator or admin.
+    config_snapshot : dict
+        The full configuration document the run uses.
+    specimen_notes : str
+    configuration_id : int, optional
+        The saved configuration version the snapshot came from.
+    specimen_name : str, optional
+        A short label (at most 200 characters).
+
+    Raises
+    ------
+    RunAlreadyOpen
+    InsufficientRole
+    ValueError
+        A snapshot that is not a JSON object, or a name too long.
+    """
+    require_role(operator, "operator")
+    if not isinstance(config_snapshot, dict):
+        raise ValueError("the configuration snapshot is a JSON object")
+    if specimen_name is not None and len(specimen_name) > MAX_SPECIMEN_NAME_LENGTH:
+        raise ValueError(f"a specimen name has at most {MAX_SPECIMEN_NAME_LENGTH} characters")
+    current = open_run(session)
+    if current is not None:
+        raise RunAlreadyOpen(f"run {current.id} is open")
+    run = Run(configuration=config_snapshot, configuration_id=configuration_id, operator_id=operator.id,
+              specimen_name=specimen_name, specimen_notes=specimen_notes)
+    session.add(run)
+    session.flush()
+    audit.add(session, "run-start", f"run {run.id} started by {operator.username}", user=operator, run=run)
+    session.commit()
+    return run
+
+
+def stop_run(session: Session, exit_status: str, reason: str = "", user: User | None = None) -> Run:
+    """Close the open run with an exit status (audited as ``run-stop``).
+
+    Raises
+    ------
+    NoOpenRun
+    ValueError
+        An exit status not in ``success``, ``aborted``, ``failed``, ``interrupted``.
+    """
+    if exit_status not in EXIT_STATUSES:
+        raise ValueError(f"exit status {exit_status!r}: use one of {', '.join(EXIT_STATUSES)}")
+    run = open_run(session)
+    if run is None:
+        raise NoOpenRun("no run is open")
+    run.stopped_at, run.exit_status, run.reason = utcnow(), exit_status, reason
+    audit.add(session, "run-stop", f"run {run.id} stopped: {exit_status}", user=user, run=run,
+              data={"exit_status": exit_status, "reason": reason})
+    session.commit()
+    return run
+
+
+def interrupt_open_runs(session: Session, reason: str = "the backend stopped while the run was open") -> int:
+    """Close every open run as ``interrupted`` (call on start); returns how many."""
+    runs = list(session.scalars(select(Run).where(Run.stopped_at.is_(None))))
+    now = utcnow()
+    for run in runs:
+        run.stopped_at, run.exit_status, run.reason = now, "interrupted", reason
+        audit.add(session, "run-interrupted", f"run {run.id} marked interrupted", run=run,
+                  data={"reason": reason})
+    session.commit()
+    return len(runs)

@@ -1,0 +1,50 @@
+"""Helpers for the storage tests: migrated databases and journal entries like the worker's."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from backend.db.session import make_engine, make_sessionmaker, upgrade_to_head
+from control_worker.control.mixed_mode import ControlMode, MixedStepResult
+from control_worker.control.step_runner import StepResult
+
+ADMIN_PASSWORD = "admin-password-1"
+OPERATOR_PASSWORD = "operator-password-1"
+VIEWER_PASSWORD = "viewer-password-1"
+
+
+def migrated(path) -> str:
+    """The URL of a fresh SQLite file at ``path``, upgraded to head."""
+    url = f"sqlite:///{path}"
+    upgrade_to_head(url)
+    return url
+
+
+def open_session(url: str):
+    """A session on ``url`` and its engine (dispose the engine when done)."""
+    engine = make_engine(url)
+    return make_sessionmaker(engine)(), engine
+
+
+def journal_entry(seq: int, kind: str = "step", step: int | None = None) -> dict:
+    """A journal entry as the worker sends it: ``to_dict()`` plus what ``Worker._record`` adds."""
+    rng = np.random.default_rng(seq)
+    step = seq if step is None else step
+    pose, loads = rng.normal(0, 1e-3, 6), rng.normal(0, 1e3, 6)
+    if kind == "step":
+        result = StepResult(step=step, target=pose, target_strokes=pose * 2, measured=pose + 1e-6, loads=loads,
+                            strokes=pose * 2 + 1e-6, forces=loads / 2, commands=pose * 2 - 1e-6,
+                            iterations=seq % 4, converged=True, convergence_time_s=0.5, duration_s=2.0)
+    else:
+        modes = (ControlMode.DISPLACEMENT,) * 2 + (ControlMode.LOAD,) + (ControlMode.DISPLACEMENT,) * 3
+        target = pose.copy()
+        target[2] = -5e3
+        result = MixedStepResult(step=step, target=target, modes=modes, command=pose, measured=pose + 1e-6,
+                                 loads=loads, iterations=3, converged=False, stiffness=np.eye(6) * 1e7,
+                                 broyden_updates=3)
+    record = result.to_dict()
+    record["kind"] = kind
+    record["kinematic_jacobian"] = np.eye(6).tolist()
+    record["time"] = 10.0 * seq
+    record["timing"] = {"late_ticks": 0, "overruns": 0, "max_lateness_s": 1e-5}
+    return {"seq": seq, "time": 1.7e9 + seq, "record": record}
