@@ -56,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
         print("control_worker: error: a plant process runs in real time; use --plant inprocess "
               "with the virtual clock", file=sys.stderr)
         return 2
+    # SIGTERM before the loop runs (during start-up) must still end in a clean close.
+    stop_requested = {"now": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop_requested.update(now=True))
     try:
         config = WorkerConfig.load(args.config)
         daq = _plant_daq(args.plant_link or f"{args.shm}-plant", args.config, args.rate) \
@@ -71,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     try:
-        worker.run(args.seconds)
+        if not stop_requested["now"]:
+            worker.run(args.seconds)
     finally:
         worker.close()
     return 0

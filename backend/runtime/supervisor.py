@@ -56,6 +56,9 @@ class WorkerSupervisor:
         while not self._stopping.is_set():
             process = self.process
             if process is not None and process.poll() is not None and not self._stopping.is_set():
+                if process.returncode == 0:
+                    log.info("control worker stopped (status 0): it was told to; not restarting")
+                    return
                 log.error("control worker exited with status %s; restarting", process.returncode)
                 time.sleep(RESTART_BACKOFF_S)
                 if not self._stopping.is_set():

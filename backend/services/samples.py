@@ -128,7 +128,7 @@ class _MinMax:
         starts = np.flatnonzero(np.r_[True, index[1:] != index[:-1]])
         buckets = index[starts]
         self.mins[buckets] = np.fmin(self.mins[buckets], np.fmin.reduceat(rows, starts, axis=0))
-        self.maxs[buckets] = np.fmax(self.maxs[buckets], np.fmax.reduceat(rows, starts, axis=0))
+        self.maxs[buckets] = np.fmin(self.maxs[buckets], np.fmax.reduceat(rows, starts, axis=0))
         self.counts[buckets] += np.diff(np.r_[starts, len(index)])
 
     def rows(self) -> np.ndarray:

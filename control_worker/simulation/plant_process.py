@@ -109,9 +109,9 @@ def main(argv: list[str] | None = None) -> int:
         plant.run(RealtimeClock(args.rate), lambda: state["running"])
     finally:
         values[2] = 0
+        shm.unlink()                    # first: closing needs every view released
         del plant, values
         shm.close()
-        shm.unlink()
     return 0
 
 

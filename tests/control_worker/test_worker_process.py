@@ -15,9 +15,9 @@ short ramp-hold settings below keep a step to about a second.
 from __future__ import annotations
 
 import json
-import math
 import signal
 import socket
+import subprocess
 import time
 from pathlib import Path
 
@@ -29,8 +29,8 @@ from control_worker.worker.journal import StepJournal
 from control_worker.worker.service import PHASE_CODES
 from control_worker.worker.shared_state import SharedStateReader
 
-from worker_harness import (EventLog, PlantProbe, WorkerProcess, pid_alive, pose_of, refused,
-                            safe_start, status, wait_status, wait_until)
+from worker_harness import (REPO, SHM_DIR, EventLog, PlantProbe, WorkerProcess, pid_alive, pose_of,
+                            refused, safe_start, status, wait_status, wait_until)
 
 pytestmark = pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="needs POSIX /dev/shm")
 
@@ -283,10 +283,10 @@ def test_watchdog_holds_when_heartbeats_stop(make_worker):
         client.call("step", target=[0.004, 0, 0, 0, 0, 0], settings={"ramp_time_s": 3.0, "hold_time_s": 0.3})
         wait_mid_ramp(client, probe, 0, 0.8e-3)
         beat.pause()
-        paused_at = time.monotonic()
         events.wait("watchdog", 10.0, predicate=lambda d: d["holding"] is True)
-        silent_s = time.monotonic() - paused_at
-        assert silent_s > 0.7, f"held after {silent_s} s of silence, the timeout is 1 s"
+        # CLOCK_MONOTONIC is system-wide: the worker got the last beat after it was sent
+        silent_s = time.monotonic() - beat.last_sent
+        assert silent_s >= 0.99, f"held after {silent_s} s of silence, the timeout is 1 s"
         abort = events.wait("abort", 5.0)
         assert "heartbeat" in abort["reason"]
         st = status(client)
@@ -343,8 +343,9 @@ def test_estop_drops_pressure_at_once_and_latches(make_worker):
         # typically ~1 ms (one plant tick after the reading thread acts); generous for a loaded VM
         assert latency_s < 0.1, f"pressure off {latency_s * 1e3:.1f} ms after the e-stop"
 
-        st = wait_status(client, lambda s: s["phase"] == "e-stop", 5.0)
-        assert st["pressure"] == "off" and st["fault"] == "e-stop"
+        # (a status is answered at the start of a tick, with the last tick's DAQ reading)
+        st = wait_status(client, lambda s: s["phase"] == "e-stop" and s["pressure"] == "off", 5.0)
+        assert st["fault"] == "e-stop"
         snap = reader.snapshot()
         assert snap["phase"] == PHASE_CODES["e-stop"] and int(snap["pressure_state"][0]) == 0
         assert "emergency" in events.wait("abort", 5.0)["reason"]
@@ -535,7 +536,7 @@ def test_no_leaked_segments_after_shutdown_or_sigterm(make_worker):
     # SIGTERM: the same, and the restarted worker used the running plant
     worker.start()
     client = worker.connect()
-    assert client.call("ping") == "pong"
+    assert status(client)["phase"] == "idle"         # the loop runs (SIGTERM handler installed)
     assert worker.plant_pids == {plant_pid}
     assert worker.segments() == {worker.shm, worker.link}
     assert worker.kill(signal.SIGTERM) == 0
@@ -546,6 +547,29 @@ def test_no_leaked_segments_after_shutdown_or_sigterm(make_worker):
     # SIGTERM to the plant: it unlinks its link
     worker.stop_plant()
     assert worker.segments() == set()
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="source bug: control_worker.__main__ installs "
+                   "its SIGTERM handler only after Worker() has created the socket and the state segment; "
+                   "a SIGTERM in between kills the worker and leaves both behind")
+def test_sigterm_during_start_up_leaves_nothing(make_worker):
+    # The window is the tail of Worker.__init__ (SharedStateWriter.create maps and
+    # writes a 15 MB segment); catching it needs the segment to appear, which
+    # polling at 0.5 ms does on the first try in practice. Five tries, so that a
+    # fixed worker passes (and this strict xfail then reports the fix).
+    worker = make_worker(None, clock="virtual", plant="inprocess")
+    outcomes = []
+    for _ in range(5):
+        worker.starts += 1
+        with open(worker.log_path, "wb") as log:
+            worker.process = subprocess.Popen(worker.command_line(), cwd=REPO, stdin=subprocess.DEVNULL,
+                                              stdout=log, stderr=subprocess.STDOUT)
+        wait_until(lambda: (SHM_DIR / worker.shm).exists() or worker.process.poll() is not None, 30.0,
+                   interval_s=0.0005, message="the state segment to appear")
+        worker.process.send_signal(signal.SIGTERM)
+        outcomes.append((worker.wait_exit(), sorted(worker.segments()), Path(worker.socket).exists()))
+        worker.cleanup()
+    assert all(o == (0, [], False) for o in outcomes), outcomes
 
 
 # ---- virtual clock ----------------------------------------------------------------------------------

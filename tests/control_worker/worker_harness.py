@@ -169,6 +169,7 @@ class Heartbeat:
         self.period_s = period_s
         self.client = WorkerClient(socket_path, connect_timeout_s=20.0)
         self.beats = 0
+        self.last_sent = 0.0            # time.monotonic() when the last answered heartbeat went out
         self.errors: list[str] = []
         self._beating = threading.Event()
         self._beating.set()
@@ -182,7 +183,9 @@ class Heartbeat:
             if self._beating.is_set():
                 self._idle.clear()
                 try:
+                    sent = time.monotonic()
                     self.client.call("heartbeat", timeout_s=5.0)
+                    self.last_sent = sent
                     self.beats += 1
                 except (OSError, TimeoutError, WorkerError) as exc:
                     self.errors.append(repr(exc))
