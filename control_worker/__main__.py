@@ -73,9 +73,9 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
+    worker.running = not stop_requested["now"]
     try:
-        if not stop_requested["now"]:
-            worker.run(args.seconds)
+        worker.run(args.seconds)
     finally:
         worker.close()
     return 0

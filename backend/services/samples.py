@@ -128,7 +128,7 @@ class _MinMax:
         starts = np.flatnonzero(np.r_[True, index[1:] != index[:-1]])
         buckets = index[starts]
         self.mins[buckets] = np.fmin(self.mins[buckets], np.fmin.reduceat(rows, starts, axis=0))
-        self.maxs[buckets] = np.fmin(self.maxs[buckets], np.fmax.reduceat(rows, starts, axis=0))
+        self.maxs[buckets] = np.fmax(self.maxs[buckets], np.fmax.reduceat(rows, starts, axis=0))
         self.counts[buckets] += np.diff(np.r_[starts, len(index)])
 
     def rows(self) -> np.ndarray:
@@ -176,7 +176,7 @@ def query(session: Session, run_id: int, t_from: float, t_to: float, max_points:
         pending.append(rows)
         pending_count += len(rows)
         if method == "minmax" and pending_count > max_points:
-            envelope = _MinMax(max_points // 2, width, lo, hi)
+            envelope = _MinMax(max_points, width, lo, hi)
             for block in pending:
                 envelope.add(block)
     if envelope is not None:

@@ -106,7 +106,7 @@ class Worker:
         self.mixed: MixedModeController | None = None
         self.fault = ""
         self.estop = False
-        self.running = False
+        self.running = True             # cleared by shutdown or a signal, also before run()
         self._last_heartbeat = time.monotonic()
         self._heartbeat_seen = False
         self._watchdog_tripped = False
@@ -144,7 +144,6 @@ class Worker:
     # ---- the loop --------------------------------------------------------------------
     def run(self, seconds: float | None = None) -> None:
         """Run until ``shutdown`` (or for ``seconds`` of loop time)."""
-        self.running = True
         gc.collect()
         gc.freeze()                      # start-up objects out of the collector's sight
         gc.disable()                     # and the collector out of the tick
@@ -163,7 +162,6 @@ class Worker:
                     next_gc = tick_s + 1.0
         finally:
             gc.enable()
-            self.running = False
 
     def _tick(self, tick_s: float) -> None:
         runner = self.runner
