@@ -127,15 +127,18 @@ async def lifespan(app: FastAPI):
     app.state.sessionmaker = make_sessionmaker(engine)
     with app.state.sessionmaker() as session:
         state.first_admin_password = user_service.ensure_first_admin(session, settings.admin_password)
-        interrupted = run_service.interrupt_open_runs(session)
     if state.first_admin_password:
         print(f"first start: user 'admin' created with password {state.first_admin_password}", flush=True)
-    if interrupted:
-        log.warning("%d run(s) left open by the last backend marked interrupted", interrupted)
     app.state.worker_config = _load_worker_config(settings)
     app.state.supervisor = WorkerSupervisor(settings) if state.start_worker else None
-    if app.state.supervisor is not None:
-        app.state.supervisor.start()
+    adopted = app.state.supervisor.start() if app.state.supervisor is not None else True
+    if not adopted:
+        # A new worker: whatever run was open cannot continue. An adopted worker
+        # kept the box holding, so its run goes on (and its steps are redelivered).
+        with app.state.sessionmaker() as session:
+            interrupted = run_service.interrupt_open_runs(session)
+        if interrupted:
+            log.warning("%d run(s) left open by the last backend marked interrupted", interrupted)
     app.state.bridge = WorkerBridge(settings.socket_path, state.store_step,
                                     heartbeat_period_s=settings.heartbeat_period_s)
     app.state.bridge.start()

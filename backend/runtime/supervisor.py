@@ -9,6 +9,7 @@ simulated plant process is stopped too.
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import subprocess
 import sys
@@ -26,6 +27,7 @@ class WorkerSupervisor:
     def __init__(self, settings: Settings):
         self.settings = settings
         self.process: subprocess.Popen | None = None
+        self.adopted_pid: int | None = None
         self.restarts = 0
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
@@ -40,10 +42,31 @@ class WorkerSupervisor:
                 "--socket", s.socket_path, "--shm", s.shm_name, "--plant-link", self.plant_link,
                 "--journal", str(s.journal_dir), "--clock", s.worker_clock, "--rate", str(s.worker_rate_hz)]
 
-    def start(self) -> None:
-        self._spawn()
+    def start(self) -> bool:
+        """Adopt a worker still running from a previous backend (a backend killed
+        mid-run leaves its worker holding the box), or start one. True if adopted."""
+        self.adopted_pid = self._running_worker()
+        if self.adopted_pid is None:
+            self._spawn()
+        else:
+            log.info("adopted the control worker already running, pid %d", self.adopted_pid)
         self._thread = threading.Thread(target=self._watch, daemon=True, name="worker-supervisor")
         self._thread.start()
+        return self.adopted_pid is not None
+
+    def _running_worker(self) -> int | None:
+        from control_worker.worker.client import WorkerClient, WorkerError
+
+        try:
+            client = WorkerClient(self.settings.socket_path, connect_timeout_s=0.5)
+        except OSError:
+            return None
+        try:
+            return int(client.call("status", timeout_s=2.0)["pid"])
+        except (WorkerError, TimeoutError, OSError, KeyError):
+            return None
+        finally:
+            client.close()
 
     def _spawn(self) -> None:
         log_path = self.settings.data_dir / "worker.log"
@@ -52,8 +75,23 @@ class WorkerSupervisor:
                                             stdout=log_file, stderr=subprocess.STDOUT)
         log.info("control worker started, pid %d", self.process.pid)
 
+    def _adopted_alive(self) -> bool:
+        try:
+            os.kill(self.adopted_pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
     def _watch(self) -> None:
         while not self._stopping.is_set():
+            if self.adopted_pid is not None:
+                if not self._adopted_alive():
+                    log.error("the adopted control worker died; starting a new one")
+                    self.adopted_pid = None
+                    self.restarts += 1
+                    self._spawn()
+                self._stopping.wait(0.2)
+                continue
             process = self.process
             if process is not None and process.poll() is not None and not self._stopping.is_set():
                 if process.returncode == 0:
@@ -68,12 +106,19 @@ class WorkerSupervisor:
 
     @property
     def state(self) -> str:
+        if self.adopted_pid is not None:
+            return "running (adopted)" if self._adopted_alive() else "exited"
         if self.process is None:
             return "not-started"
         return "running" if self.process.poll() is None else f"exited ({self.process.returncode})"
 
     def stop(self, include_plant: bool = True) -> None:
         self._stopping.set()
+        if self.adopted_pid is not None and self._adopted_alive():
+            os.kill(self.adopted_pid, signal.SIGTERM)
+            deadline = time.monotonic() + 10
+            while self._adopted_alive() and time.monotonic() < deadline:
+                time.sleep(0.05)
         process = self.process
         if process is not None and process.poll() is None:
             process.send_signal(signal.SIGTERM)

@@ -176,7 +176,7 @@ def query(session: Session, run_id: int, t_from: float, t_to: float, max_points:
         pending.append(rows)
         pending_count += len(rows)
         if method == "minmax" and pending_count > max_points:
-            envelope = _MinMax(max_points, width, lo, hi)
+            envelope = _MinMax(max_points // 2, width, lo, hi)
             for block in pending:
                 envelope.add(block)
     if envelope is not None:

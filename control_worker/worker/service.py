@@ -14,6 +14,7 @@ from __future__ import annotations
 import gc
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -317,7 +318,8 @@ class Worker:
 
     def _status(self, params: dict) -> dict:
         runner = self.runner
-        return {"phase": self.phase, "pressure": self.daq.pressure.value, "balanced": runner.balanced,
+        return {"pid": os.getpid(), "phase": self.phase, "pressure": self.daq.pressure.value,
+                "balanced": runner.balanced,
                 "fault": self.fault, "steps": runner.step_count, "time": runner.time_s,
                 "target_pose": runner.target_pose.tolist(), "command": list(runner.command),
                 "journal": {"last_seq": self.journal.last_seq, "acked_seq": self.journal.acked_seq},
