@@ -71,9 +71,8 @@ def list_latest(session: Session) -> list[Configuration]:
     """The latest version of every configuration, by name."""
     latest = (select(Configuration.name, func.max(Configuration.version).label("version"))
               .group_by(Configuration.name).subquery())
-    query = (select(Configuration)
-             .join(latest, (Configuration.name == latest.c.name) & (Configuration.version == latest.c.version))
-             .order_by(Configuration.name))
+    same = (Configuration.name == latest.c.name) & (Configuration.version == latest.c.version)
+    query = select(Configuration).join(latest, same).order_by(Configuration.name)
     return list(session.scalars(query))
 
 
@@ -114,7 +113,8 @@ def import_document(session: Session, exported: dict | str, user: User | None = 
             exported = json.loads(exported)
         except json.JSONDecodeError as exc:
             raise InvalidConfiguration(f"not JSON: {exc}") from exc
-    if not isinstance(exported, dict) or not isinstance(exported.get("name"), str) or "document" not in exported:
+    if (not isinstance(exported, dict) or not isinstance(exported.get("name"), str)
+            or "document" not in exported):
         raise InvalidConfiguration('an exported configuration has "name" and "document"')
     comment = exported.get("comment", "")
     if not isinstance(comment, str):

@@ -71,7 +71,8 @@ def claim(session: Session, user: User, force: bool = False, now: datetime | Non
             require_role(user, "admin")
             kind, message = "control-takeover", f"{user.username} took control over from {previous.username}"
         else:
-            kind, message = "control-claim", f"{user.username} took control ({previous.username}'s sessions ended)"
+            kind = "control-claim"
+            message = f"{user.username} took control ({previous.username}'s sessions ended)"
         lease.holder_id, lease.since = user.id, now
         audit.add(session, kind, message, user=user, time=now, data={"previous": previous.username})
     try:

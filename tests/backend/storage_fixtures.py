@@ -32,8 +32,8 @@ def journal_entry(seq: int, kind: str = "step", step: int | None = None) -> dict
     step = seq if step is None else step
     pose, loads = rng.normal(0, 1e-3, 6), rng.normal(0, 1e3, 6)
     if kind == "step":
-        result = StepResult(step=step, target=pose, target_strokes=pose * 2, measured=pose + 1e-6, loads=loads,
-                            strokes=pose * 2 + 1e-6, forces=loads / 2, commands=pose * 2 - 1e-6,
+        result = StepResult(step=step, target=pose, target_strokes=pose * 2, measured=pose + 1e-6,
+                            loads=loads, strokes=pose * 2 + 1e-6, forces=loads / 2, commands=pose * 2 - 1e-6,
                             iterations=seq % 4, converged=True, convergence_time_s=0.5, duration_s=2.0)
     else:
         modes = (ControlMode.DISPLACEMENT,) * 2 + (ControlMode.LOAD,) + (ControlMode.DISPLACEMENT,) * 3

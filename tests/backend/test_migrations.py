@@ -37,7 +37,8 @@ def populate(url: str) -> None:
                              configuration_id=config.id, specimen_name="RC pier 1")
         assert steps.store_journal_entry(session, run.id, journal_entry(1))
         assert steps.store_journal_entry(session, run.id, journal_entry(2, kind="mixed-step"))
-        samples.append_chunk(session, run.id, 0.0, 0.9, ["time", "x"], np.c_[np.arange(10) * 0.1, np.ones(10)])
+        rows = np.c_[np.arange(10) * 0.1, np.ones(10)]
+        samples.append_chunk(session, run.id, 0.0, 0.9, ["time", "x"], rows)
         audit.record(session, "limit-trip", "X1 stroke above 0.9 of its band", user=operator, run=run)
     engine.dispose()
 
@@ -46,7 +47,8 @@ def table_counts(url: str) -> dict[str, int]:
     engine = make_engine(url)
     with engine.connect() as connection:
         names = set(inspect(connection).get_table_names())
-        counts = {t: connection.execute(text(f"SELECT count(*) FROM {t}")).scalar() for t in TABLES if t in names}
+        counts = {t: connection.execute(text(f"SELECT count(*) FROM {t}")).scalar()
+                  for t in TABLES if t in names}
     engine.dispose()
     return counts
 

@@ -549,14 +549,11 @@ def test_no_leaked_segments_after_shutdown_or_sigterm(make_worker):
     assert worker.segments() == set()
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="source bug: control_worker.__main__ installs "
-                   "its SIGTERM handler only after Worker() has created the socket and the state segment; "
-                   "a SIGTERM in between kills the worker and leaves both behind")
 def test_sigterm_during_start_up_leaves_nothing(make_worker):
-    # The window is the tail of Worker.__init__ (SharedStateWriter.create maps and
-    # writes a 15 MB segment); catching it needs the segment to appear, which
-    # polling at 0.5 ms does on the first try in practice. Five tries, so that a
-    # fixed worker passes (and this strict xfail then reports the fix).
+    # A SIGTERM that lands while Worker() is still being built (socket bound, the
+    # 15 MB state segment being created and written) must still end in a clean
+    # close. Polling at 0.5 ms for the segment to appear catches that window
+    # nearly every time; five tries make a miss vanishingly unlikely.
     worker = make_worker(None, clock="virtual", plant="inprocess")
     outcomes = []
     for _ in range(5):
