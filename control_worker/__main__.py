@@ -14,6 +14,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from control_worker.worker import realtime
 from control_worker.worker.config import WorkerConfig
 
 
@@ -31,6 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "hydraulics outlive the controller) or inside the worker (virtual clock)")
     parser.add_argument("--plant-link", help="plant-link segment name (default: <shm>-plant)")
     parser.add_argument("--seconds", type=float, help="stop after this much loop time")
+    parser.add_argument("--rt-priority", type=int, default=50,
+                        help="SCHED_FIFO priority of the real-time loop, 0 for none (default 50)")
+    parser.add_argument("--cpu", type=int, default=-1,
+                        help="CPU to pin the real-time loop to, negative from the last (default -1)")
     return parser
 
 
@@ -73,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
+    if args.clock == "realtime":
+        logging.info("loop scheduling: %s", realtime.apply(args.rt_priority, args.cpu))
     worker.running = not stop_requested["now"]
     try:
         worker.run(args.seconds)

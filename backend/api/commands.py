@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, bool]] = {
     "function": ("operator", True),
     "playlist": ("operator", True),
     "cancel": ("operator", True),
+    "reset_timing": ("operator", False),      # diagnostics: restarts the loop's timing statistics
 }
 
 

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import json
 
-from control_worker.benchmarks import BENCHMARKS
+from backend.benchmarks import BENCHMARKS as BACKEND_BENCHMARKS
+from control_worker.benchmarks import BENCHMARKS as CORE_BENCHMARKS
+
+BENCHMARKS = {**CORE_BENCHMARKS, **BACKEND_BENCHMARKS}
 
 
 def add_parser(subparsers) -> None:
@@ -14,15 +17,26 @@ def add_parser(subparsers) -> None:
                         help=f"run only these ({', '.join(BENCHMARKS)})")
     parser.add_argument("--json", action="store_true", help="print one JSON document")
     parser.add_argument("--seconds", type=float, default=60.0,
-                        help="duration of the real-time loop benchmark (default 60)")
+                        help="real-time benchmarks: 'loop' runs this long, 'telemetry' measures each "
+                             "client count for a sixth of it (default 60)")
     parser.set_defaults(run=run)
 
 
+def _call(name: str, seconds: float) -> dict:
+    if name == "loop":
+        return BENCHMARKS[name](seconds=seconds)
+    if name == "telemetry":
+        return BENCHMARKS[name](seconds=max(2.0, seconds / 6))
+    return BENCHMARKS[name]()
+
+
 def run(args) -> int:
+    if args.seconds <= 0:
+        raise ValueError("--seconds must be positive")
     names = args.only or list(BENCHMARKS)
     results = {}
     for name in names:
-        results[name] = BENCHMARKS[name](seconds=args.seconds) if name == "loop" else BENCHMARKS[name]()
+        results[name] = _call(name, args.seconds)
         if not args.json:
             print(name)
             for key, value in results[name].items():

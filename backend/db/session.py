@@ -2,9 +2,10 @@
 
 Every connection is set up by :func:`make_engine` with ``journal_mode=WAL``
 (readers never block the writer, and the step journal's writer never waits for
-an archive query), ``synchronous=NORMAL`` (durable at each WAL checkpoint, safe
-against corruption; a power cut may lose the last transactions, which the
-worker's journal redelivers) and ``foreign_keys=ON``.
+an archive query), ``synchronous=NORMAL`` (no fsync per commit: a crashed
+process loses nothing and the file never corrupts, but a power cut may roll
+back the last commits, steps already acknowledged to the worker included) and
+``foreign_keys=ON``.
 
 The schema is changed only by Alembic (:func:`upgrade_to_head` on start). The
 revisions live in the top-level ``alembic/`` folder, found by
@@ -79,7 +80,8 @@ def migrations_dir() -> Path:
     here = Path(__file__).resolve()
     candidates = (here.parents[2] / "alembic", Path(sys.prefix) / "share" / "lbcb-om" / "alembic")
     for candidate in candidates:
-        if (candidate / "env.py").is_file():
+        # Not the alembic library itself, which is a site-packages neighbour of an installed backend.
+        if (candidate / "env.py").is_file() and not (candidate / "__init__.py").exists():
             return candidate
     raise FileNotFoundError("no Alembic migrations in " + " or ".join(str(c) for c in candidates))
 

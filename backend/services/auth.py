@@ -3,8 +3,8 @@
 A login issues a random bearer token (:func:`backend.core.security.new_session_token`);
 the database keeps only its SHA-256. A session lasts a fixed time from the
 login (``session_hours`` in the settings, 12 h by default), however active it
-is; :func:`resolve` records when it was last used. A disabled user's tokens
-resolve to nobody.
+is; :func:`resolve` records when it was last used (to the minute). A disabled
+user's tokens resolve to nobody.
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ from backend.services import audit
 from backend.services.users import get_by_username
 
 DEFAULT_SESSION_LIFETIME = timedelta(hours=12)
+# last_seen is written at most this often, so that requests do not each write.
+LAST_SEEN_RESOLUTION = timedelta(minutes=1)
 
 
 class AuthenticationFailed(PermissionError):
@@ -82,8 +84,9 @@ def resolve(session: Session, token: str, now: datetime | None = None) -> User |
     user = session.get(User, login_session.user_id)
     if user is None or user.disabled:
         return None
-    login_session.last_seen = now
-    session.commit()
+    if now - login_session.last_seen >= LAST_SEEN_RESOLUTION:
+        login_session.last_seen = now
+        session.commit()
     return user
 
 

@@ -11,6 +11,7 @@ outlives any worker; SIGTERM stops it and unlinks the block.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import signal
 import sys
@@ -24,6 +25,7 @@ from control_worker.hardware.plant_link import (_COMMAND, CODES, MAGIC, SIZE, ST
                                                 PlantLinkError, attach, plant_alive, read_consistent,
                                                 write_locked)
 from control_worker.simulation.box import SimulatedBox
+from control_worker.worker import realtime
 from control_worker.worker.clock import RealtimeClock
 from control_worker.worker.config import WorkerConfig
 
@@ -94,6 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--link", required=True, help="plant-link shared-memory name")
     parser.add_argument("--config", help="worker configuration JSON (its 'box' is used)")
     parser.add_argument("--rate", type=float, default=1000.0)
+    parser.add_argument("--rt-priority", type=int, default=40,
+                        help="SCHED_FIFO priority, below the worker's (0 for none)")
+    parser.add_argument("--cpu", type=int, default=0, help="CPU to pin to (default 0: not the worker's)")
     args = parser.parse_args(argv)
     try:
         box = SimulatedBox(WorkerConfig.load(args.config).box)
@@ -105,6 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: state.update(running=False))
     signal.signal(signal.SIGINT, lambda *_: state.update(running=False))
     plant = Plant(box, values, args.rate)
+    realtime.apply(args.rt_priority, args.cpu)
+    gc.freeze()
+    gc.disable()                    # the plant's per-tick garbage has no cycles
     try:
         plant.run(RealtimeClock(args.rate), lambda: state["running"])
     finally:

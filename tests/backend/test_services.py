@@ -138,7 +138,9 @@ def test_login_resolve_logout(session, people):
     stored = session.scalars(select(LoginSession)).one()
     assert stored.token_hash == hash_token(issued.token) != issued.token
     assert issued.expires_at - stored.created_at == timedelta(hours=12)
-    later = stored.created_at + timedelta(hours=1)
+    soon, later = stored.created_at + timedelta(seconds=30), stored.created_at + timedelta(hours=1)
+    assert auth.resolve(session, issued.token, now=soon) is people["operator1"]
+    assert stored.last_seen == stored.created_at  # written at most once a minute
     assert auth.resolve(session, issued.token, now=later) is people["operator1"]
     assert stored.last_seen == later
     assert auth.resolve(session, issued.token + "x") is None

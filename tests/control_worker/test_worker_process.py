@@ -17,20 +17,29 @@ from __future__ import annotations
 import json
 import signal
 import socket
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from worker_harness import (
+    SHM_DIR,
+    EventLog,
+    PlantProbe,
+    WorkerProcess,
+    pid_alive,
+    pose_of,
+    refused,
+    safe_start,
+    status,
+    wait_status,
+    wait_until,
+)
 
 from control_worker.worker.client import WorkerError
 from control_worker.worker.journal import StepJournal
 from control_worker.worker.service import PHASE_CODES
 from control_worker.worker.shared_state import SharedStateReader
-
-from worker_harness import (REPO, SHM_DIR, EventLog, PlantProbe, WorkerProcess, pid_alive, pose_of,
-                            refused, safe_start, status, wait_status, wait_until)
 
 pytestmark = pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="needs POSIX /dev/shm")
 
@@ -120,7 +129,7 @@ def wait_mid_ramp(client, probe: PlantProbe, axis: int, past_m: float, timeout_s
 # ---- 1. normal operation ------------------------------------------------------------------------
 def test_steps_shared_memory_and_journal(make_worker):
     worker = make_worker()
-    client, events, beat = start_ready(worker)
+    client, events, _beat = start_ready(worker)
     reader = SharedStateReader.attach(worker.shm)
     try:
         targets = [[0.002, 0, 0, 0, 0, 0], [0.002, 0.001, 0, 0, 0, 0], [0.0, 0.001, 0, 0, 0, 0]]
@@ -178,7 +187,7 @@ def test_steps_shared_memory_and_journal(make_worker):
 # ---- 2. kill -9 mid-step, restart ------------------------------------------------------------------
 def test_kill9_mid_step_plant_holds_and_restart_resumes(make_worker):
     worker = make_worker()
-    client, events, beat = start_ready(worker)
+    client, events, _beat = start_ready(worker)
     probe = PlantProbe(worker.link)
     plant_pid = probe.pid
     assert pid_alive(plant_pid) and plant_pid != worker.pid
@@ -330,7 +339,7 @@ def test_watchdog_holds_when_heartbeats_stop(make_worker):
 # ---- 4. e-stop ----------------------------------------------------------------------------------
 def test_estop_drops_pressure_at_once_and_latches(make_worker):
     worker = make_worker()
-    client, events, beat = start_ready(worker)
+    client, events, _beat = start_ready(worker)
     probe = PlantProbe(worker.link)
     reader = SharedStateReader.attach(worker.shm)
     try:
@@ -380,7 +389,7 @@ def test_estop_drops_pressure_at_once_and_latches(make_worker):
                    "back, so runner.balanced stays True and pressure comes back without auto-balance")
 def test_estop_requires_auto_balance_before_pressure(make_worker):
     worker = make_worker()
-    client, events, beat = start_ready(worker)
+    client, _events, _beat = start_ready(worker)
     client.call("estop")
     wait_status(client, lambda s: s["phase"] == "e-stop" and s["pressure"] == "off", 5.0)
     client.call("fault_reset")
@@ -415,7 +424,7 @@ def raw_exchange(path: str, lines: list[bytes], timeout_s: float = 10.0) -> list
 
 def test_malformed_and_unsafe_commands_are_refused_and_change_nothing(make_worker):
     worker = make_worker()
-    client, events, beat = start_ready(worker, balance=False)
+    client, events, _beat = start_ready(worker, balance=False)
     probe = PlantProbe(worker.link)
     try:
         # pressure before the auto-balance: the interlock
@@ -490,7 +499,7 @@ def test_malformed_and_unsafe_commands_are_refused_and_change_nothing(make_worke
                    "is answered with success ({'started': ...}); the refusal comes only as an 'abort' event")
 def test_move_beyond_limits_is_answered_with_an_error(make_worker):
     worker = make_worker()
-    client, events, beat = start_ready(worker)
+    client, _events, _beat = start_ready(worker)
     error = refused(client, "move", pose=[0.06, 0, 0, 0, 0, 0])
     assert "limit" in str(error)
 
@@ -500,7 +509,7 @@ def test_move_beyond_limits_is_answered_with_an_error(make_worker):
                    "jumps back at full valve speed first")
 def test_step_after_a_hold_starts_where_the_platform_is(make_worker):
     worker = make_worker()
-    client, events, beat = start_ready(worker)
+    client, _events, _beat = start_ready(worker)
     probe = PlantProbe(worker.link)
     try:
         client.call("step", target=[0.004, 0, 0, 0, 0, 0], settings={"ramp_time_s": 3.0, "hold_time_s": 0.3})
@@ -557,10 +566,7 @@ def test_sigterm_during_start_up_leaves_nothing(make_worker):
     worker = make_worker(None, clock="virtual", plant="inprocess")
     outcomes = []
     for _ in range(5):
-        worker.starts += 1
-        with open(worker.log_path, "wb") as log:
-            worker.process = subprocess.Popen(worker.command_line(), cwd=REPO, stdin=subprocess.DEVNULL,
-                                              stdout=log, stderr=subprocess.STDOUT)
+        worker.spawn()
         wait_until(lambda: (SHM_DIR / worker.shm).exists() or worker.process.poll() is not None, 30.0,
                    interval_s=0.0005, message="the state segment to appear")
         worker.process.send_signal(signal.SIGTERM)

@@ -12,6 +12,7 @@ does not depend on the worker being alive.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -270,14 +271,19 @@ class WorkerProcess:
                 texts.append(f"--- worker run {k} ---\n" + path.read_text(errors="replace")[-4000:])
         return "\n".join(texts)
 
-    def start(self, timeout_s: float = 30.0) -> None:
-        """Start the worker and wait until its socket accepts connections."""
+    def spawn(self) -> subprocess.Popen:
+        """Start the worker process (output to this run's log); do not wait for it."""
         assert self.process is None or self.process.poll() is not None, "worker already running"
         self.starts += 1
         env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         with open(self.log_path, "wb") as log:
             self.process = subprocess.Popen(self.command_line(), cwd=REPO, env=env, stdin=subprocess.DEVNULL,
                                             stdout=log, stderr=subprocess.STDOUT)
+        return self.process
+
+    def start(self, timeout_s: float = 30.0) -> None:
+        """Start the worker and wait until its socket accepts connections."""
+        self.spawn()
         started = time.monotonic()
         while True:
             if self.process.poll() is not None:
@@ -361,7 +367,7 @@ class WorkerProcess:
             if pid_alive(pid):
                 os.kill(pid, signal.SIGTERM)
         for pid in sorted(self.plant_pids):
-            wait_until(lambda: not pid_alive(pid), timeout_s, message=f"plant pid {pid} to exit")
+            wait_until(lambda pid=pid: not pid_alive(pid), timeout_s, message=f"plant pid {pid} to exit")
 
     def segments(self) -> set[str]:
         """Which of this test's segments exist in /dev/shm."""
@@ -369,10 +375,8 @@ class WorkerProcess:
 
     def cleanup(self) -> None:
         """Kill whatever is left (worker, plant), unlink leftovers. Never raises."""
-        try:
+        with contextlib.suppress(Exception):
             self.drop_connections()
-        except Exception:  # noqa: BLE001
-            pass
         if self.process is not None and self.process.poll() is None:
             self.process.kill()
             try:
