@@ -24,6 +24,7 @@ from backend.db.session import make_engine, make_sessionmaker, upgrade_to_head
 from backend.runtime.bridge import WorkerBridge
 from backend.runtime.supervisor import WorkerSupervisor
 from backend.runtime.telemetry import TelemetryHub
+from backend.services import audit as audit_service
 from backend.services import control as control_service
 from backend.services import runs as run_service
 from backend.services import samples as sample_service
@@ -63,7 +64,14 @@ class _State:
                 run = run_service.start_run(session, operator, self.app.state.worker_config.model_dump(mode="json"),
                                             "steps that arrived while no run was open",
                                             specimen_name=IMPLICIT_RUN_NAME)
-            step_service.store_journal_entry(session, run.id, entry)
+            try:
+                step_service.store_journal_entry(session, run.id, entry)
+            except step_service.InvalidJournalEntry as exc:
+                # Stored nowhere else: kept in the audit log, and acknowledged so it
+                # does not come back forever.
+                session.rollback()
+                audit_service.record(session, "journal-rejected", f"journal entry {entry.get('seq')}: {exc}",
+                                     run=run, data={"entry": entry})
 
 
 def _load_worker_config(settings: Settings) -> WorkerConfig:

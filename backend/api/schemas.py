@@ -119,7 +119,7 @@ class EventPublic(_Public):
 
 class SamplesPublic(BaseModel):
     columns: list[str]
-    rows: list[list[float]]
+    rows: list[list[float | None]]
     decimation: str
 
 

@@ -2,9 +2,9 @@
 
 Every connection is set up by :func:`make_engine` with ``journal_mode=WAL``
 (readers never block the writer, and the step journal's writer never waits for
-an archive query), ``synchronous=NORMAL`` (no fsync per commit: a crashed
-process loses nothing and the file never corrupts, but a power cut may roll
-back the last commits, steps already acknowledged to the worker included) and
+an archive query), ``synchronous=FULL`` (the log is fsynced at every commit:
+a step acknowledged to the worker survives a power cut too, at a few ms per
+commit — steps come seconds apart, archive chunks once a second) and
 ``foreign_keys=ON``.
 
 The schema is changed only by Alembic (:func:`upgrade_to_head` on start). The
@@ -57,7 +57,7 @@ def make_engine(url: str, *, foreign_keys: bool = True) -> Engine:
     def _set_pragmas(dbapi_connection, connection_record) -> None:
         cursor = dbapi_connection.cursor()
         cursor.execute("PRAGMA journal_mode=WAL")
-        cursor.execute("PRAGMA synchronous=NORMAL")
+        cursor.execute("PRAGMA synchronous=FULL")
         cursor.execute(f"PRAGMA foreign_keys={'ON' if foreign_keys else 'OFF'}")
         cursor.close()
 

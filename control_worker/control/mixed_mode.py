@@ -120,6 +120,7 @@ class MixedStepResult:
         return error
 
     def to_dict(self) -> dict:
+        last = self.ramps[-1]
         return {
             "step": self.step, "target": self.target.tolist(),
             "modes": [m.value for m in self.modes], "command": self.command.tolist(),
@@ -128,6 +129,9 @@ class MixedStepResult:
             "iterations": self.iterations, "converged": self.converged,
             "broyden_updates": self.broyden_updates, "stiffness": self.stiffness.tolist(),
             "ramps": len(self.ramps),
+            # the actuator side of the step: its last ramp
+            "target_strokes": last.target_strokes.tolist(), "strokes": last.strokes.tolist(),
+            "forces": last.forces.tolist(), "commands": last.commands.tolist(),
         }
 
 

@@ -31,17 +31,18 @@ def journal_entry(seq: int, kind: str = "step", step: int | None = None) -> dict
     rng = np.random.default_rng(seq)
     step = seq if step is None else step
     pose, loads = rng.normal(0, 1e-3, 6), rng.normal(0, 1e3, 6)
+    ramp = StepResult(step=step, target=pose, target_strokes=pose * 2, measured=pose + 1e-6,
+                      loads=loads, strokes=pose * 2 + 1e-6, forces=loads / 2, commands=pose * 2 - 1e-6,
+                      iterations=seq % 4, converged=True, convergence_time_s=0.5, duration_s=2.0)
     if kind == "step":
-        result = StepResult(step=step, target=pose, target_strokes=pose * 2, measured=pose + 1e-6,
-                            loads=loads, strokes=pose * 2 + 1e-6, forces=loads / 2, commands=pose * 2 - 1e-6,
-                            iterations=seq % 4, converged=True, convergence_time_s=0.5, duration_s=2.0)
+        result = ramp
     else:
         modes = (ControlMode.DISPLACEMENT,) * 2 + (ControlMode.LOAD,) + (ControlMode.DISPLACEMENT,) * 3
         target = pose.copy()
         target[2] = -5e3
         result = MixedStepResult(step=step, target=target, modes=modes, command=pose, measured=pose + 1e-6,
                                  loads=loads, iterations=3, converged=False, stiffness=np.eye(6) * 1e7,
-                                 broyden_updates=3)
+                                 broyden_updates=3, ramps=[ramp])
     record = result.to_dict()
     record["kind"] = kind
     record["kinematic_jacobian"] = np.eye(6).tolist()

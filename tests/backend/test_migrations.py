@@ -76,7 +76,7 @@ def test_connections_use_wal_and_enforce_foreign_keys(tmp_path):
     engine = make_engine(url)
     with engine.connect() as connection:
         assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
-        assert connection.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
+        assert connection.exec_driver_sql("PRAGMA synchronous").scalar() == 2  # FULL
         assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
         with pytest.raises(IntegrityError):
             connection.execute(text("INSERT INTO login_sessions (token_hash, user_id, created_at, expires_at,"

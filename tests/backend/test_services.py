@@ -356,7 +356,9 @@ def test_mixed_steps_keep_their_cartesian_command(session, run):
     assert steps.store_journal_entry(session, run.id, entry)
     stored = steps.list_steps(session, run.id).items[0]
     assert stored.command == entry["record"]["command"] != stored.target
-    assert (stored.strokes, stored.forces, stored.commands, stored.converged) == (None, None, None, False)
+    # The actuator side of a mixed step is its last ramp's.
+    assert (stored.strokes, stored.forces, stored.commands, stored.converged) == (
+        entry["record"]["strokes"], entry["record"]["forces"], entry["record"]["commands"], False)
 
 
 def test_bad_journal_entries_are_refused(session, run):
@@ -411,7 +413,8 @@ def test_csv_export(session, run):
         assert float(row[f"Load Cell {actuator}"]) == record["forces"][i]
     mixed = rows[3]
     assert float(mixed["Command Dz"]) == entries[3]["record"]["command"][2]
-    assert mixed["LVDT X1"] == mixed["Command Z3"] == mixed["Load Cell Z3"] == ""
+    assert float(mixed["LVDT X1"]) == entries[3]["record"]["strokes"][0]
+    assert float(mixed["Load Cell Z3"]) == entries[3]["record"]["forces"][5]
     with pytest.raises(runs.RunNotFound):
         steps.export_csv(session, 999)
 

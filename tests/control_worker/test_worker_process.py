@@ -31,6 +31,7 @@ from worker_harness import (
     pose_of,
     refused,
     safe_start,
+    shutdown,
     status,
     wait_status,
     wait_until,
@@ -172,9 +173,7 @@ def test_steps_shared_memory_and_journal(make_worker):
     finally:
         reader.close()
 
-    assert client.call("shutdown") == {"stopping": True}
-    assert worker.wait_exit() == 0
-    worker.drop_connections()
+    assert shutdown(worker, client) == 0
 
     on_disk = segment_lines(worker.journal)
     assert [e["seq"] for e in on_disk] == [1, 2, 3]
@@ -265,9 +264,7 @@ def test_kill9_mid_step_plant_holds_and_restart_resumes(make_worker):
     time.sleep(0.5)
     assert late.named("step") == []
 
-    client.call("shutdown")
-    assert worker.wait_exit() == 0
-    worker.drop_connections()
+    assert shutdown(worker, client) == 0
     probe.close()
     assert [e["seq"] for e in segment_lines(worker.journal)] == [1, 2, 3, 4]
     with StepJournal(worker.journal) as journal:
@@ -535,9 +532,7 @@ def test_no_leaked_segments_after_shutdown_or_sigterm(make_worker):
     plant_pid = next(iter(worker.plant_pids))
 
     # normal shutdown: the state segment and the socket go, the plant (hydraulics) stays
-    assert client.call("shutdown") == {"stopping": True}
-    assert worker.wait_exit() == 0
-    worker.drop_connections()
+    assert shutdown(worker, client) == 0
     assert worker.segments() == {worker.link}
     assert not Path(worker.socket).exists()
     assert pid_alive(plant_pid)
@@ -601,9 +596,7 @@ def test_virtual_clock_runs_steps_fast_and_journals_them(make_worker):
     assert st["timing"]["late_ticks"] == 0
     assert not (Path("/dev/shm") / worker.link).exists()    # no plant process in this mode
 
-    client.call("shutdown")
-    assert worker.wait_exit() == 0
-    worker.drop_connections()
+    assert shutdown(worker, client) == 0
     assert worker.segments() == set()
     entries = segment_lines(worker.journal)
     assert [e["seq"] for e in entries] == [1, 2, 3]

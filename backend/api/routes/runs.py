@@ -75,7 +75,8 @@ def get_samples(run_id: int, session: SessionDep, user: ViewerUser, t_from: floa
         window = samples.query(session, run_id, t_from, t_to, max_points, method)
     except ValueError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
-    return SamplesPublic(columns=window.columns, rows=window.rows.tolist(), decimation=window.decimation)
+    rows = [[None if v != v else v for v in row] for row in window.rows.tolist()]   # NaN -> null
+    return SamplesPublic(columns=window.columns, rows=rows, decimation=window.decimation)
 
 
 @router.get("/{run_id}/export.csv")

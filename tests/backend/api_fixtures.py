@@ -1,0 +1,309 @@
+"""Helpers for the API tests: the whole backend (app, worker, plant) and its users.
+
+:func:`running_app` runs ``create_app(Settings(...))`` with its lifespan, either
+in a :class:`fastapi.testclient.TestClient` or under a real uvicorn server on a
+free loopback port (for websocket clients that must behave like network
+clients). Each data folder gives its own socket and shared-memory names. On the
+way out it checks that the lifespan's shutdown left nothing behind: no process
+naming this app's segments, no ``/dev/shm`` segment, no socket file. Anything
+found is killed or unlinked, and then reported as a failure.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import threading
+import time
+from pathlib import Path
+
+import httpx
+from fastapi.testclient import TestClient
+
+from backend.app import create_app
+from backend.core.config import Settings
+
+ADMIN_PASSWORD = "api-admin-password-1"
+OPERATOR_PASSWORD = "api-operator-password-1"
+VIEWER_PASSWORD = "api-viewer-password-1"
+SHORT = {"ramp_time_s": 0.5, "hold_time_s": 0.3}     # a step takes about a second and a half
+SHM_DIR = Path("/dev/shm")
+USERS = {"operator1": ("operator", OPERATOR_PASSWORD), "operator2": ("operator", OPERATOR_PASSWORD),
+         "viewer1": ("viewer", VIEWER_PASSWORD)}
+
+
+def wait_until(predicate, timeout_s: float, interval_s: float = 0.05, message: str = "condition"):
+    """Poll ``predicate`` until truthy; its value, else AssertionError."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {message}")
+        time.sleep(interval_s)
+
+
+# ---- what a backend may leave behind ------------------------------------------------------------
+def _pid_alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie counts as gone)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        state = Path(f"/proc/{pid}/stat").read_bytes().rsplit(b")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != b"Z"
+
+
+def stray_pids(settings: Settings) -> list[int]:
+    """Live processes whose command line names this app's shared memory (worker, plant)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if any(settings.shm_name.encode() in arg for arg in argv) and _pid_alive(int(entry.name)):
+            found.append(int(entry.name))
+    return found
+
+
+def segment_names(settings: Settings) -> list[str]:
+    """The shared-memory segments this app's worker and plant create."""
+    return [settings.shm_name, f"{settings.shm_name}-plant"]
+
+
+def leftovers(settings: Settings) -> dict:
+    return {"pids": stray_pids(settings),
+            "segments": [n for n in segment_names(settings) if (SHM_DIR / n).exists()],
+            "socket": os.path.exists(settings.socket_path)}
+
+
+def clean_up(settings: Settings) -> dict:
+    """Wait a little for a clean exit, then kill and unlink whatever is left; what was found."""
+    try:
+        wait_until(lambda: not any(leftovers(settings).values()), 8.0, 0.1, "the backend's processes to go")
+    except AssertionError:
+        pass
+    found = leftovers(settings)
+    for pid in found["pids"]:
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, sig)
+            deadline = time.monotonic() + 3.0
+            while _pid_alive(pid) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            if not _pid_alive(pid):
+                break
+    for name in found["segments"]:
+        with contextlib.suppress(FileNotFoundError):
+            (SHM_DIR / name).unlink()
+    if found["socket"]:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(settings.socket_path)
+    return found
+
+
+# ---- a uvicorn server in a thread --------------------------------------------------------------
+class LiveServer:
+    """``app`` served by uvicorn on 127.0.0.1 (a free port) from a background thread."""
+
+    def __init__(self, app):
+        import uvicorn
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
+                                       daemon=True, name="api-test-uvicorn")
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://127.0.0.1:{self.port}"
+
+    def start(self) -> None:
+        self.thread.start()
+        wait_until(lambda: self.server.started or not self.thread.is_alive(), 30.0, message="uvicorn to start")
+        assert self.server.started, "uvicorn did not start (see the log above)"
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=30.0)
+        assert not self.thread.is_alive(), "uvicorn did not stop within 30 s"
+        self.sock.close()
+
+
+# ---- the backend and its users ------------------------------------------------------------------
+class Api:
+    """An app under test: ``http`` (TestClient or httpx.Client), tokens and shortcuts.
+
+    ``tokens`` has one session per user of :data:`USERS` plus ``admin``.
+    Cookies are cleared after every login, so a request without a header is anonymous.
+    """
+
+    def __init__(self, app, settings: Settings, http, server: LiveServer | None = None):
+        self.app, self.settings, self.http, self.server = app, settings, http, server
+        self.tokens: dict[str, str] = {}
+        self.passwords = {"admin": ADMIN_PASSWORD, **{name: pw for name, (_, pw) in USERS.items()}}
+
+    # -- sessions --
+    def login(self, username: str, password: str | None = None) -> str:
+        response = self.http.post("/api/auth/login", json={
+            "username": username, "password": password or self.passwords[username]})
+        self.http.cookies.clear()
+        assert response.status_code == 200, response.text
+        return response.json()["token"]
+
+    def h(self, who: str | None) -> dict:
+        """Headers of ``who``'s session (None: anonymous)."""
+        return {} if who is None else {"Authorization": f"Bearer {self.tokens[who]}"}
+
+    # -- requests as someone --
+    def get(self, path, who="admin", **kwargs):
+        return self.http.get(path, headers=self.h(who), **kwargs)
+
+    def post(self, path, who="admin", **kwargs):
+        return self.http.post(path, headers=self.h(who), **kwargs)
+
+    def put(self, path, who="admin", **kwargs):
+        return self.http.put(path, headers=self.h(who), **kwargs)
+
+    def patch(self, path, who="admin", **kwargs):
+        return self.http.patch(path, headers=self.h(who), **kwargs)
+
+    def request(self, method, path, who="admin", **kwargs):
+        return self.http.request(method, path, headers=self.h(who), **kwargs)
+
+    # -- the worker --
+    def command(self, method: str, who="admin", expect: int | None = 200, **params):
+        response = self.post(f"/api/commands/{method}", who, json=params)
+        if expect is not None:
+            assert response.status_code == expect, f"{method} {params}: {response.status_code} {response.text}"
+        return response
+
+    def status(self, who="admin") -> dict:
+        return self.command("status", who).json()["result"]
+
+    def wait_status(self, predicate, timeout_s: float = 20.0, message: str = "status") -> dict:
+        last: dict = {}
+
+        def check():
+            nonlocal last
+            last = self.status()
+            return last if predicate(last) else None
+
+        try:
+            return wait_until(check, timeout_s, 0.05, message)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; last status: {last}") from None
+
+    def give_control(self, who: str) -> None:
+        """Make ``who`` the holder of control, whoever held it."""
+        if self.get("/api/control").json()["holder"] == who:
+            return
+        assert self.post("/api/control/claim", "admin", params={"force": "true"}).status_code == 200
+        if who != "admin":
+            assert self.post("/api/control/release", "admin").status_code == 200
+            response = self.post("/api/control/claim", who)
+            assert response.status_code == 200, response.text
+
+    def nobody_in_control(self) -> None:
+        holder = self.get("/api/control").json()["holder"]
+        if holder is not None:
+            self.give_control("admin")
+            assert self.post("/api/control/release", "admin").status_code == 200
+
+    def ready(self, who: str = "admin") -> dict:
+        """Control to ``who``, no fault, nothing running, balanced, pressure high (the safe start)."""
+        self.give_control(who)
+        state = self.status()
+        if state["phase"] not in ("idle", "e-stop", "fault", "stopped"):
+            self.command("cancel", who)
+            state = self.wait_status(lambda s: s["phase"] in ("idle", "e-stop", "fault", "stopped"), 10.0,
+                                     "the worker to stop moving")
+        if state["fault"] or state["phase"] != "idle":
+            self.command("pressure", who, state="off")
+            self.command("fault_reset", who)
+            state = self.status()
+        if state["balanced"] and state["pressure"] == "high":
+            return state
+        if state["pressure"] != "off":
+            self.command("pressure", who, state="off")      # clears the balance
+        self.command("auto_balance", who)
+        self.wait_status(lambda s: s["phase"] != "balancing" and s["balanced"], 30.0, "auto-balance")
+        self.command("pressure", who, state="low")
+        self.command("pressure", who, state="high")
+        return self.status()
+
+    def step(self, target, who: str = "admin", settings: dict | None = SHORT, timeout_s: float = 20.0) -> dict:
+        """One ramp-hold step; waits until the worker is idle again and its journal acknowledged."""
+        params = {"target": list(target)}
+        if settings is not None:
+            params["settings"] = settings
+        started = self.command("step", who, **params).json()["result"]
+        assert started["started"] == "step", started
+        return self.wait_status(lambda s: s["phase"] == "idle" and s["journal"]["acked_seq"]
+                                == s["journal"]["last_seq"], timeout_s, "the step to end and be stored")
+
+    def open_run(self) -> dict | None:
+        runs = self.get("/api/runs").json()
+        return next((r for r in runs if r["stopped_at"] is None), None)
+
+    def close_runs(self) -> None:
+        if self.open_run() is not None:
+            assert self.post("/api/runs/stop", json={"exit_status": "success"}).status_code == 200
+
+
+def _create_users(api: Api) -> None:
+    api.tokens["admin"] = api.login("admin", ADMIN_PASSWORD)
+    for username, (role, password) in USERS.items():
+        response = api.post("/api/users", json={"username": username, "password": password, "role": role})
+        assert response.status_code == 201, response.text
+        api.tokens[username] = api.login(username, password)
+
+
+@contextlib.contextmanager
+def running_app(data_dir: Path, live: bool = False, **settings_overrides):
+    """The backend with its worker and plant; yields an :class:`Api` with users made.
+
+    ``live=True`` serves it with uvicorn (``api.server``) and talks HTTP through httpx;
+    otherwise a TestClient runs the lifespan in-process.
+    """
+    settings = Settings(data_dir=data_dir, admin_password=ADMIN_PASSWORD, worker_clock="realtime",
+                        **settings_overrides)
+    before = clean_up(settings)                      # a previous crashed run of the same folder
+    assert not any(before.values()), f"left over before the start: {before}"
+    app = create_app(settings)
+    try:
+        with contextlib.ExitStack() as stack:
+            if live:
+                server = LiveServer(app)
+                server.start()
+                stack.callback(server.stop)
+                http = stack.enter_context(httpx.Client(base_url=server.base_url, timeout=30.0))
+            else:
+                server = None
+                http = stack.enter_context(TestClient(app))
+            api = Api(app, settings, http, server)
+            wait_until(lambda: http.get("/api/health").json()["worker"]["connected"], 30.0,
+                       message="the worker to connect")
+            _create_users(api)
+            yield api
+    finally:
+        found = clean_up(settings)
+        assert not any(found.values()), f"the lifespan shutdown left these behind (now cleaned up): {found}"
