@@ -1,9 +1,9 @@
-# Everyday commands. The README's two set-up commands use `make demo` and `make test`.
+# Everyday commands. The README's two set-up commands are `make serve` and `make test`.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install demo test bench plots clean
+.PHONY: install serve demo test bench plots clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -11,6 +11,9 @@ $(BIN)/python:
 
 install: $(BIN)/python
 	$(BIN)/pip install -e '.[test]'
+
+serve: install
+	$(BIN)/lbcb-om serve
 
 demo: install
 	$(BIN)/lbcb-om demo

@@ -436,7 +436,7 @@ def safe_start(client: WorkerClient, timeout_s: float = 40.0) -> dict:
     return status(client)
 
 
-def shutdown(worker: "WorkerProcess", client: WorkerClient) -> int:
+def shutdown(worker: WorkerProcess, client: WorkerClient) -> int:
     """Ask the worker to stop; its exit status.
 
     The reply may be lost: the worker closes its connections without flushing
