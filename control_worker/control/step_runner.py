@@ -92,7 +92,7 @@ class _StepActivity:
     def done(self) -> bool:
         return self.step.done
 
-    def update(self, time_s: float, strokes, forces, servo_errors) -> list[float]:
+    def update(self, time_s: float, strokes, forces, daq: Daq) -> list[float]:
         return self.step.update(time_s, strokes, forces)
 
 
@@ -108,12 +108,12 @@ class _BalanceActivity:
     def done(self) -> bool:
         return self.loop.balanced
 
-    def update(self, time_s: float, strokes, forces, servo_errors) -> list[float]:
+    def update(self, time_s: float, strokes, forces, daq: Daq) -> list[float]:
         if time_s > self.deadline_s:
             s = self.loop.settings
             raise AutoBalanceTimeout(f"servo errors not within {s.window_m * 1e3:.4f} mm after "
                                      f"{s.timeout_s:g} s; pressure stays refused")
-        return self.loop.update(servo_errors)
+        return self.loop.update(daq.read_servo_errors())
 
 
 class _FunctionActivity:
@@ -128,7 +128,7 @@ class _FunctionActivity:
         self.done = False
         self.target = generator.centre
 
-    def update(self, time_s: float, strokes, forces, servo_errors) -> list[float]:
+    def update(self, time_s: float, strokes, forces, daq: Daq) -> list[float]:
         self.target = self.generator.value(time_s)
         self.done = self.generator.finished(time_s)
         targets = self.kinematics.inverse(self.target).tolist() if self.cartesian else self.target
@@ -236,7 +236,7 @@ class StepRunner:
             command = self.command
         else:
             try:
-                command = activity.update(self.time_s, strokes, forces, daq.read_servo_errors())
+                command = activity.update(self.time_s, strokes, forces, daq)
             except (ConvergenceTimeout, AutoBalanceTimeout):
                 self.activity = None
                 daq.write_commands(self.command)

@@ -307,3 +307,41 @@ def running_app(data_dir: Path, live: bool = False, **settings_overrides):
     finally:
         found = clean_up(settings)
         assert not any(found.values()), f"the lifespan shutdown left these behind (now cleaned up): {found}"
+
+
+# ---- the route table ------------------------------------------------------------------------------
+def app_routes(app) -> list[tuple[str, str, object]]:
+    """Every ``(method, path, route)`` the app serves; ``method`` is ``"WEBSOCKET"`` for websockets.
+
+    Walks included routers too (FastAPI >= 0.16x keeps them as ``_IncludedRouter``
+    entries in ``app.routes`` instead of copying their routes).
+    """
+    found: list[tuple[str, str, object]] = []
+
+    def walk(routes, prefix: str) -> None:
+        for route in routes:
+            original = getattr(route, "original_router", None)
+            if original is not None:
+                context = getattr(route, "include_context", None)
+                walk(original.routes, prefix + (getattr(context, "prefix", "") or ""))
+                continue
+            path = prefix + route.path
+            methods = getattr(route, "methods", None)
+            if methods is None:
+                found.append(("WEBSOCKET", path, route))
+            else:
+                found.extend((method, path, route) for method in sorted(methods - {"HEAD"}))
+
+    walk(app.routes, "")
+    return found
+
+
+def depends_on(route, function) -> bool:
+    """Whether ``function`` is anywhere in the route's dependency tree."""
+    pending = list(getattr(getattr(route, "dependant", None), "dependencies", []))
+    while pending:
+        dependant = pending.pop()
+        if dependant.call is function:
+            return True
+        pending.extend(dependant.dependencies)
+    return False

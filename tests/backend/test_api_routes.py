@@ -16,6 +16,7 @@ import time
 import pytest
 
 from api_fixtures import ADMIN_PASSWORD, OPERATOR_PASSWORD, SHORT, running_app, wait_until
+from backend.api.commands import COMMANDS
 from backend.app import IMPLICIT_RUN_NAME
 
 X_1MM = [0.001, 0.0, 0.0, 0.0, 0.0, 0.0]
@@ -264,10 +265,16 @@ def test_settings_put_is_loaded_into_the_worker(api):
         api.close_runs()
 
 
+VALIDATOR_500 = ("BUG: a field validator's ValueError makes a 500, not 422: the routes put "
+                 "exc.errors() (whose ctx holds the ValueError object) into HTTPException.detail, "
+                 "which JSON cannot encode (settings.py put_settings, configurations.py _validated)")
+
+
 @pytest.mark.parametrize("change, status", [
     ({"ramp_hold": {"ramp_time_s": -1.0}}, 422),                   # fails validation
     ({"no_such_setting": 1}, 422),                                 # unknown key
-    ({"ramp_hold": {"tolerance_m": [0.0] * 6}}, 422),              # a validator's refusal
+    pytest.param({"ramp_hold": {"tolerance_m": [0.0] * 6}}, 422, marks=pytest.mark.xfail(
+        strict=True, reason=VALIDATOR_500)),                       # a field validator's refusal
     ({"box": {"preset": "full-scale-left"}}, 409),                 # valid, but the worker refuses it
 ])
 def test_settings_put_refused_changes_nothing(api, change, status):
@@ -375,6 +382,13 @@ def test_configuration_load_into_the_worker(api):
         assert api.put("/api/settings", json=base).status_code == 200
         api.step(HOME)
         api.close_runs()
+
+
+@pytest.mark.xfail(strict=True, reason=VALIDATOR_500)
+def test_configuration_refused_by_a_field_validator_is_422(api):
+    document = {"ramp_hold": {"tolerance_m": [0.0] * 6}}
+    response = api.post("/api/configurations", "operator1", json={"name": "zero-tolerance", "document": document})
+    assert response.status_code == 422
 
 
 def test_configuration_not_found_and_invalid(api):
@@ -606,7 +620,9 @@ def test_commands_with_bad_params_are_refused_by_the_worker(api, method, params)
 
 def test_unknown_and_internal_worker_methods_are_not_commands(api):
     api.give_control("admin")
-    for method in ("no_such_command", "shutdown", "load_config", "ack", "reset_timing", "heartbeat", "ping"):
+    internal = {"shutdown", "load_config", "ack", "heartbeat", "ping"}     # the backend's own worker methods
+    assert not internal & set(COMMANDS), "a worker-internal method became an API command"
+    for method in ("no_such_command", *sorted(internal)):
         response = api.command(method, expect=None)
         assert response.status_code == 404, (method, response.text)
         assert "unknown command" in response.json()["detail"]

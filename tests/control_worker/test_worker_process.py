@@ -10,6 +10,14 @@ and the plant and unlink whatever is left in ``/dev/shm``.
 Timing: the simulated box runs in real time, so the tests poll the worker's
 status and events with generous deadlines instead of sleeping fixed times; the
 short ramp-hold settings below keep a step to about a second.
+
+Known source bugs are strict xfails (they turn into failures once fixed, so
+the marker gets removed): an e-stop leaves the actuators "balanced"; a target
+refused by the limits is answered with success; a step after a hold mid-ramp
+starts from the previous target. One more is tolerated, not tested (it is a
+race): ``CommandChannel.close`` shuts the client sockets without flushing their
+outboxes, so the reply to ``shutdown`` (and any last event) is sometimes lost;
+``worker_harness.shutdown`` accepts ``disconnected`` there.
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ import json
 import signal
 import socket
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -111,7 +120,7 @@ def segment_lines(journal_dir: Path) -> list[dict]:
     for path in sorted(journal_dir.glob("journal-*.jsonl")):
         for line in path.read_bytes().splitlines():
             crc, _, payload = line.partition(b" ")
-            assert len(crc) == 8, f"{path.name}: malformed line {line[:60]!r}"
+            assert crc == b"%08x" % zlib.crc32(payload), f"{path.name}: bad line {line[:60]!r}"
             entries.append(json.loads(payload))
     return entries
 
@@ -382,8 +391,9 @@ def test_estop_drops_pressure_at_once_and_latches(make_worker):
         probe.close()
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="source bug: an e-stop drops pressure behind the StepRunner's "
-                   "back, so runner.balanced stays True and pressure comes back without auto-balance")
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+                   "source bug: an e-stop drops pressure behind the StepRunner's "
+                   "back, so runner.balanced stays True and pressure comes back without auto-balance"))
 def test_estop_requires_auto_balance_before_pressure(make_worker):
     worker = make_worker()
     client, _events, _beat = start_ready(worker)
@@ -492,8 +502,9 @@ def test_malformed_and_unsafe_commands_are_refused_and_change_nothing(make_worke
         probe.close()
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="source bug: a move/step refused by the limits before any motion "
-                   "is answered with success ({'started': ...}); the refusal comes only as an 'abort' event")
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+                   "source bug: a move/step refused by the limits before any motion "
+                   "is answered with success ({'started': ...}); the refusal comes only as an 'abort' event"))
 def test_move_beyond_limits_is_answered_with_an_error(make_worker):
     worker = make_worker()
     client, _events, _beat = start_ready(worker)
@@ -501,9 +512,10 @@ def test_move_beyond_limits_is_answered_with_an_error(make_worker):
     assert "limit" in str(error)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="source bug: after a hold mid-ramp (cancel, watchdog), the next "
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+                   "source bug: after a hold mid-ramp (cancel, watchdog), the next "
                    "step ramps from the previous step's target, not from the held command: the platform "
-                   "jumps back at full valve speed first")
+                   "jumps back at full valve speed first"))
 def test_step_after_a_hold_starts_where_the_platform_is(make_worker):
     worker = make_worker()
     client, _events, _beat = start_ready(worker)

@@ -13,6 +13,7 @@ does not depend on the worker being alive.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import queue
@@ -461,9 +462,14 @@ def refused(client: WorkerClient, method: str, **params) -> WorkerError:
     raise AssertionError(f"{method} {params} was accepted: {result}")
 
 
-def pose_of(strokes) -> np.ndarray:
-    """Pose of the nominal default box (fifth-scale-left) from six strokes."""
+@functools.cache
+def _kinematics():
     from control_worker.geometry import preset
     from control_worker.kinematics import Kinematics
 
-    return Kinematics(preset("fifth-scale-left")).forward(list(map(float, strokes)))
+    return Kinematics(preset("fifth-scale-left"))
+
+
+def pose_of(strokes) -> np.ndarray:
+    """Pose of the nominal default box (fifth-scale-left) from six strokes."""
+    return np.array(_kinematics().forward(list(map(float, strokes))))
