@@ -76,11 +76,11 @@ def main(argv: list[str] | None = None) -> int:
     def stop(signum, frame):
         worker.running = False
 
+    worker.running = not stop_requested["now"]       # before the handler: no SIGTERM is lost
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     if args.clock == "realtime":
         logging.info("loop scheduling: %s", realtime.apply(args.rt_priority, args.cpu))
-    worker.running = not stop_requested["now"]
     try:
         worker.run(args.seconds)
     finally:

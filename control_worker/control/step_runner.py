@@ -22,11 +22,12 @@ from control_worker.control.function_generator import FunctionGenerator, Functio
 from control_worker.control.ramp_hold import ConvergenceTimeout, RampHoldSettings, RampHoldStep
 from control_worker.hardware.daq import Daq, Pressure
 from control_worker.kinematics import Kinematics, as_pose
-from control_worker.limits import LimitAction, LimitEvent, Limits, LimitViolation
+from control_worker.limits import LimitAction, LimitEvent, LimitKind, Limits, LimitViolation
 
 # Largest command change per tick, m: 0.5 m/s at 1 kHz, far above any ramp the
 # procedure generates, so it only ever catches a jump (a late tick, a bug).
 MAX_COMMAND_STEP_M = 5e-4
+_KIND_ORDER = tuple(LimitKind)
 
 
 class ControllerStopped(RuntimeError):
@@ -73,6 +74,14 @@ class StepResult:
             "convergence_time_s": self.convergence_time_s, "duration_s": self.duration_s,
             "events": [e.to_dict() for e in self.events],
         }
+
+
+def limit_bits(events: list[LimitEvent]) -> int:
+    """Bit k set when a limit of kind k (in :class:`LimitKind` order) tripped."""
+    bits = 0
+    for event in events:
+        bits |= 1 << _KIND_ORDER.index(event.kind)
+    return bits
 
 
 class _StepActivity:
@@ -170,6 +179,7 @@ class StepRunner:
         self.command = list(map(float, np.add(strokes, daq.read_servo_errors())))
         self.integrator = np.array(self.command) - self.target_strokes
         self.measured = (list(strokes), [0.0] * 6, self.target_pose.tolist(), [0.0] * 6)
+        self.limit_bits = 0
 
     @property
     def phase(self) -> str:
@@ -229,6 +239,7 @@ class StepRunner:
         loads = self.kinematics.tick_loads(forces)
         self.measured = (strokes, forces, pose, loads)
         events = self.limits.check_tick(strokes, forces, pose, loads, self.time_s)
+        self.limit_bits = limit_bits(events)
         if events:
             self._trip(events)
         activity = self.activity
@@ -238,7 +249,7 @@ class StepRunner:
             try:
                 command = activity.update(self.time_s, strokes, forces, daq)
             except (ConvergenceTimeout, AutoBalanceTimeout):
-                self.activity = None
+                self._hold_here()
                 daq.write_commands(self.command)
                 raise
         capped = [c if abs(c - p) <= MAX_COMMAND_STEP_M else p + math.copysign(MAX_COMMAND_STEP_M, c - p)
@@ -261,7 +272,7 @@ class StepRunner:
             self.stopped = True
         if any(e.action is LimitAction.HYDRAULICS_OFF for e in stopping):
             self.set_pressure(Pressure.OFF)
-        self.activity = None
+        self._hold_here()
         self.daq.write_commands(self.command)          # freeze: hold position
         raise LimitViolation(events)
 
@@ -332,6 +343,8 @@ class StepRunner:
 
     def start_stroke_step(self, target_strokes, settings: RampHoldSettings | None = None) -> None:
         strokes = as_pose(target_strokes, "target strokes")
+        # Strokes and their increments first: beyond them the pose may not exist.
+        self.limits.check_target(self.target_pose, strokes, self.target_pose, self.target_strokes, self.time_s)
         target = self.kinematics.forward(strokes, guess=self.target_pose)
         self._start(target, strokes, settings or self.settings)
 
@@ -372,7 +385,23 @@ class StepRunner:
 
     def cancel(self) -> None:
         """End the current activity where it is: the command holds."""
-        self.activity = None
+        self._hold_here()
+
+    def _hold_here(self) -> None:
+        """End the activity; the next ramp starts at the command now held.
+
+        Eq. (5.1) starts a ramp at δl^t_{N−1} + δl^i: after an interrupted step
+        the held command is that sum, so the target becomes command − δl^i
+        (balancing: the target stays, the offset is the integrator constant).
+        """
+        activity, self.activity = self.activity, None
+        if activity is None:
+            return
+        if isinstance(activity, _BalanceActivity):
+            self.integrator = np.array(self.command) - self.target_strokes
+            return
+        self.target_strokes = np.array(self.command) - self.integrator
+        self.target_pose = self.kinematics.forward(self.target_strokes, guess=self.target_pose)
 
     def _start(self, target: np.ndarray, strokes: np.ndarray, settings: RampHoldSettings) -> None:
         self._check_can_move()

@@ -45,7 +45,8 @@ class Client:
         self.outbox: queue.Queue[bytes | None] = queue.Queue(OUTBOX)
         self.alive = True
         threading.Thread(target=self._read, daemon=True, name="worker-channel-read").start()
-        threading.Thread(target=self._write, daemon=True, name="worker-channel-write").start()
+        self._writer = threading.Thread(target=self._write, daemon=True, name="worker-channel-write")
+        self._writer.start()
 
     def send(self, message: dict) -> None:
         """Queue a message; a client that cannot keep up is disconnected, never waited for."""
@@ -56,6 +57,16 @@ class Client:
         except queue.Full:
             log.warning("dropping a command-channel client that stopped reading")
             self.close()
+
+    def finish(self, timeout_s: float) -> None:
+        """Let the writer send everything queued, then close."""
+        if self.alive:
+            try:
+                self.outbox.put(None, timeout=timeout_s)
+            except queue.Full:
+                pass
+            self._writer.join(timeout_s)
+        self.close()
 
     def close(self) -> None:
         if self.alive:
@@ -197,7 +208,8 @@ class CommandChannel:
         for client in clients:
             client.send({"event": event, "data": data})
 
-    def close(self) -> None:
+    def close(self, flush_s: float = 1.0) -> None:
+        """Stop listening; send what is queued (the reply to a shutdown), then hang up."""
         self._open = False
         try:
             self._server.close()
@@ -205,6 +217,6 @@ class CommandChannel:
             with self._lock:
                 clients = list(self._clients)
             for client in clients:
-                client.close()
+                client.finish(flush_s)
             if os.path.exists(self.path):
                 os.unlink(self.path)

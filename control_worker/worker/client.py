@@ -80,7 +80,7 @@ class WorkerClient:
         return response["result"]
 
     def wait_for(self, event: str, timeout_s: float = 30.0, predicate=None) -> dict:
-        """The next pushed event named ``event`` (others are kept in ``skipped``)."""
+        """The next pushed event named ``event``; other events before it are discarded."""
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()

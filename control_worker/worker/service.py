@@ -27,7 +27,7 @@ from control_worker.control.auto_balance import AutoBalanceTimeout
 from control_worker.control.function_generator import FunctionSettings
 from control_worker.control.mixed_mode import MixedModeController, MixedModeNotConverged, parse_modes
 from control_worker.control.ramp_hold import ConvergenceTimeout, RampHoldSettings
-from control_worker.control.step_runner import StepRunner
+from control_worker.control.step_runner import ControllerBusy, ControllerStopped, PressureInterlock, StepRunner
 from control_worker.geometry import ACTUATOR_NAMES, DOF_NAMES, preset
 from control_worker.hardware.daq import Pressure
 from control_worker.kinematics import Kinematics, KinematicsError, as_pose
@@ -129,6 +129,7 @@ class Worker:
     # ---- immediate (reading thread) ---------------------------------------------------
     def _on_estop(self, request: Request) -> dict:
         self.daq.emergency_stop()           # hydraulics off now, not at the next tick
+        self.runner.balanced = False        # pressure off: a new safe start is needed
         self.estop = True
         return {"estop": True}
 
@@ -206,9 +207,11 @@ class Worker:
         log.warning("holding: %s", reason)
         self.channel.broadcast("abort", {"reason": reason, "fault": self.fault})
 
-    def _advance_plan(self) -> None:
+    def _advance_plan(self, starting: bool = False) -> None:
         """Once the controller is free, hand the plan what its last request
-        produced and start its next request."""
+        produced and start its next request. ``starting``: the command that
+        started the plan is still waiting for its answer, so a refusal of the
+        first request is raised to it instead of broadcast."""
         runner = self.runner
         if self.plan is None or runner.activity is not None:
             return
@@ -237,6 +240,9 @@ class Worker:
                 else:
                     runner.start_function(request[1])
             except (ValueError, RuntimeError) as exc:
+                if starting:
+                    self.plan, self.plan_name = None, ""
+                    raise
                 self._abort("", f"plan {self.plan_name} stopped: {exc}")
                 return
             self._pending = kind
@@ -267,7 +273,7 @@ class Worker:
         if self.mixed is not None:
             values["stiffness"][0] = self.mixed.stiffness
         values["pressure_state"][0] = PRESSURE_CODES[self.daq.pressure]
-        values["limit_state"][0] = len(runner.limits.events)
+        values["limit_state"][0] = runner.limit_bits
         t = self.timing
         values["period_s"][...] = t.period_s
         values["compute_s"][...] = t.compute_s
@@ -298,8 +304,10 @@ class Worker:
             result = handler(request.params)
         except ValidationError as exc:
             self.channel.reply(request, error=CommandError("invalid-params", _short(exc)))
-        except (CommandError, ValueError, RuntimeError) as exc:
+        except CommandError as exc:
             self.channel.reply(request, error=exc)
+        except (ValueError, RuntimeError) as exc:
+            self.channel.reply(request, error=CommandError(_error_code(exc), str(exc)))
         else:
             self.channel.reply(request, result=result)
 
@@ -313,7 +321,7 @@ class Worker:
 
     def _start_plan(self, name: str, plan) -> dict:
         self.plan, self.plan_name, self._pending = plan, name, None
-        self._advance_plan()
+        self._advance_plan(starting=True)
         return {"started": name, "phase": self.phase}
 
     def _status(self, params: dict) -> dict:
@@ -504,6 +512,16 @@ class _Playlist(_Params):
 
 class _Ack(_Params):
     up_to: int
+
+
+def _error_code(exc: Exception) -> str:
+    """A stable code for a refusal (the message says the rest)."""
+    for kind, code in ((LimitViolation, "limit"), (PressureInterlock, "interlock"),
+                       (ControllerBusy, "busy"), (ControllerStopped, "stopped"),
+                       (KinematicsError, "kinematics"), (ValueError, "invalid-params")):
+        if isinstance(exc, kind):
+            return code
+    return "refused"
 
 
 def _short(exc: ValidationError) -> str:

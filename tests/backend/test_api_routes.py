@@ -14,8 +14,9 @@ import json
 import time
 
 import pytest
+from fastapi.testclient import TestClient
 
-from api_fixtures import ADMIN_PASSWORD, OPERATOR_PASSWORD, SHORT, running_app, wait_until
+from api_fixtures import ADMIN_PASSWORD, SHORT, running_app, wait_until
 from backend.api.commands import COMMANDS
 from backend.app import IMPLICIT_RUN_NAME
 
@@ -632,14 +633,33 @@ def test_unknown_and_internal_worker_methods_are_not_commands(api):
     assert not_an_object.status_code == 422
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: params named 'method' or 'timeout_s' collide with "
-                   "WorkerBridge.call's own arguments (backend/api/commands.py execute: "
-                   "bridge.call(method, **params)): TypeError / TimeoutError -> 500, command sent unaudited")
-def test_params_named_like_the_bridge_arguments_are_refused_cleanly(api):
+BRIDGE_KWARGS = ("BUG: command params are passed as **kwargs to WorkerBridge.call(method, timeout_s=10.0, "
+                 "**params) (backend/api/commands.py execute), so a param named 'method' or 'timeout_s' "
+                 "collides with the bridge's own arguments")
+
+
+@pytest.mark.xfail(strict=True, reason=BRIDGE_KWARGS + ": 'method' -> TypeError -> 500")
+def test_a_param_named_method_is_refused_cleanly(api):
+    lenient = TestClient(api.app, raise_server_exceptions=False)      # the same app, as a client sees it
     api.give_control("admin")
-    for params in ({"method": "x"}, {"timeout_s": 1e-9}):
-        response = api.post("/api/commands/status", json=params)
-        assert response.status_code in (409, 422), (params, response.status_code)
+    response = lenient.post("/api/commands/status", headers=api.h("admin"), json={"method": "x"})
+    assert response.status_code in (409, 422), response.status_code
+
+
+@pytest.mark.xfail(strict=True, reason=BRIDGE_KWARGS + ": 'timeout_s' is eaten by the bridge, the worker "
+                   "runs the command, the client times out (500) and no audit event is written")
+def test_a_command_that_reached_the_worker_is_audited(api):
+    lenient = TestClient(api.app, raise_server_exceptions=False)
+    api.give_control("admin")
+    api.command("pressure", state="off")                           # clears the balance
+    assert api.status()["balanced"] is False
+    audited = len(_events(api, "command"))
+    response = lenient.post("/api/commands/auto_balance", headers=api.h("admin"), json={"timeout_s": 1e-9})
+    ran = api.wait_status(lambda s: s["phase"] == "idle", 20.0, "the worker to be idle")["balanced"]
+    new = [e["data"]["method"] for e in _events(api, "command")[:len(_events(api, "command")) - audited]]
+    if ran:                                                         # it ran, so it must be in the audit log
+        assert "auto_balance" in new, (response.status_code, new)
+    assert response.status_code != 500
 
 
 def test_openapi_docs(api):

@@ -11,13 +11,9 @@ Timing: the simulated box runs in real time, so the tests poll the worker's
 status and events with generous deadlines instead of sleeping fixed times; the
 short ramp-hold settings below keep a step to about a second.
 
-Known source bugs are strict xfails (they turn into failures once fixed, so
-the marker gets removed): an e-stop leaves the actuators "balanced"; a target
-refused by the limits is answered with success; a step after a hold mid-ramp
-starts from the previous target. One more is tolerated, not tested (it is a
-race): ``CommandChannel.close`` shuts the client sockets without flushing their
-outboxes, so the reply to ``shutdown`` (and any last event) is sometimes lost;
-``worker_harness.shutdown`` accepts ``disconnected`` there.
+Three tests guard bugs found and fixed here: an e-stop left the actuators
+"balanced"; a target refused by the limits was answered with success; a step
+after a hold mid-ramp started from the previous target.
 """
 
 from __future__ import annotations
@@ -391,9 +387,6 @@ def test_estop_drops_pressure_at_once_and_latches(make_worker):
         probe.close()
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-                   "source bug: an e-stop drops pressure behind the StepRunner's "
-                   "back, so runner.balanced stays True and pressure comes back without auto-balance"))
 def test_estop_requires_auto_balance_before_pressure(make_worker):
     worker = make_worker()
     client, _events, _beat = start_ready(worker)
@@ -502,9 +495,6 @@ def test_malformed_and_unsafe_commands_are_refused_and_change_nothing(make_worke
         probe.close()
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-                   "source bug: a move/step refused by the limits before any motion "
-                   "is answered with success ({'started': ...}); the refusal comes only as an 'abort' event"))
 def test_move_beyond_limits_is_answered_with_an_error(make_worker):
     worker = make_worker()
     client, _events, _beat = start_ready(worker)
@@ -512,10 +502,6 @@ def test_move_beyond_limits_is_answered_with_an_error(make_worker):
     assert "limit" in str(error)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-                   "source bug: after a hold mid-ramp (cancel, watchdog), the next "
-                   "step ramps from the previous step's target, not from the held command: the platform "
-                   "jumps back at full valve speed first"))
 def test_step_after_a_hold_starts_where_the_platform_is(make_worker):
     worker = make_worker()
     client, _events, _beat = start_ready(worker)

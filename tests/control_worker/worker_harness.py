@@ -438,16 +438,9 @@ def safe_start(client: WorkerClient, timeout_s: float = 40.0) -> dict:
 
 
 def shutdown(worker: WorkerProcess, client: WorkerClient) -> int:
-    """Ask the worker to stop; its exit status.
-
-    The reply may be lost: the worker closes its connections without flushing
-    what is still queued for them (a source bug, see the test module), so a
-    ``disconnected`` answer is accepted as long as the process then exits.
-    """
-    try:
-        assert client.call("shutdown") == {"stopping": True}
-    except WorkerError as exc:
-        assert exc.code == "disconnected", exc
+    """Ask the worker to stop; its exit status. The reply must arrive: the
+    worker flushes what is queued for its clients before it hangs up."""
+    assert client.call("shutdown") == {"stopping": True}
     status = worker.wait_exit()
     worker.drop_connections()
     return status
