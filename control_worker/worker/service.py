@@ -46,6 +46,12 @@ PHASES = ("idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
           "function-generator", "fault", "e-stop", "stopped", "watchdog-hold")
 PHASE_CODES = {name: code for code, name in enumerate(PHASES)}
 PRESSURE_CODES = {Pressure.OFF: 0, Pressure.LOW: 1, Pressure.HIGH: 2}
+# The signals _publish stages each tick, in its order ("wall_time": a clock the
+# backend shares, for telemetry latency).
+_TICK_SIGNALS = ("time", "wall_time", "step", "phase", "actuator_command", "stroke", "force",
+                 "cartesian_target", "measured_displacement", "measured_load", "pressure_state",
+                 "limit_state", "period_s", "compute_s", "lateness_s", "overruns", "late_ticks",
+                 "max_lateness_s")
 _STEP_ERRORS = (LimitViolation, ConvergenceTimeout, AutoBalanceTimeout, MixedModeNotConverged,
                 KinematicsError)
 
@@ -118,6 +124,7 @@ class Worker:
         self._journaler = _Journaler(self.journal, self.channel)
         self._journaler.start()
         self.shm = SharedStateWriter.create(shm_name, boxes=1)
+        self._tick_index = self.shm.staging_index(_TICK_SIGNALS)
         self._handlers = {
             "status": self._status, "load_config": self._load_config, "auto_balance": self._auto_balance,
             "pressure": self._pressure, "fault_reset": self._fault_reset, "jog": self._jog,
@@ -258,29 +265,16 @@ class Worker:
         self._journaler.records.put(record)
 
     def _publish(self, tick_s: float) -> None:
-        runner, values = self.runner, self.shm.values
+        """Every signal that changes per tick, staged in one numpy call, then published."""
+        runner, t = self.runner, self.timing
         strokes, forces, pose, loads = runner.measured
-        values["time"][...] = tick_s
-        values["wall_time"][...] = time.time()      # a clock the backend shares, for latency
-        values["step"][...] = runner.step_count
-        values["phase"][...] = PHASE_CODES[self.phase]
-        values["actuator_command"][0] = runner.command
-        values["stroke"][0] = strokes
-        values["force"][0] = forces
-        values["cartesian_target"][0] = runner.target_pose
-        values["measured_displacement"][0] = pose
-        values["measured_load"][0] = loads
+        self.shm.stage(self._tick_index, [
+            tick_s, time.time(), runner.step_count, PHASE_CODES[self.phase], *runner.command,
+            *strokes, *forces, *runner.target_pose.tolist(), *pose.tolist(), *loads,
+            PRESSURE_CODES[self.daq.pressure], runner.limit_bits, t.period_s, t.compute_s,
+            t.lateness_s, t.overruns, t.late_ticks, t.max_lateness_s])
         if self.mixed is not None:
-            values["stiffness"][0] = self.mixed.stiffness
-        values["pressure_state"][0] = PRESSURE_CODES[self.daq.pressure]
-        values["limit_state"][0] = runner.limit_bits
-        t = self.timing
-        values["period_s"][...] = t.period_s
-        values["compute_s"][...] = t.compute_s
-        values["lateness_s"][...] = t.lateness_s
-        values["overruns"][...] = t.overruns
-        values["late_ticks"][...] = t.late_ticks
-        values["max_lateness_s"][...] = t.max_lateness_s
+            self.shm.values["stiffness"][0] = self.mixed.stiffness
         self.shm.publish()
         self.shm.append_sample()
 

@@ -374,6 +374,22 @@ class SharedStateWriter(_Segment):
         self._closed = False
         self._unlink = weakref.finalize(self, _unlink, shm._name, os.getpid())  # noqa: SLF001
 
+    def staging_index(self, names: Sequence[str], box: int = 0) -> np.ndarray:
+        """Staging positions of the named signals, concatenated in order (box
+        ``box`` of a per-box signal), for :meth:`stage`."""
+        signals = {s.name: s for s in self._layout.signals}
+        parts = []
+        for name in names:
+            sig = signals[name]
+            size = sig.size // self.boxes if sig.per_box else sig.size
+            start = sig.offset // 8 + (box * size if sig.per_box else 0)
+            parts.append(np.arange(start, start + size))
+        return np.concatenate(parts)
+
+    def stage(self, index: np.ndarray, values: Sequence[float]) -> None:
+        """Stage many values with one numpy call: ``values[k]`` goes to ``index[k]``."""
+        self._staging[index] = values
+
     def publish(self, values: Mapping[str, object] | None = None) -> None:
         """Stage ``values`` (name → scalar or array, SI units), publish all signals.
 

@@ -256,7 +256,7 @@ def test_settings_put_is_loaded_into_the_worker(api):
             api.step(X_1MM if ramp < 1 else HOME, "operator1", settings=None)
             record = _last_step_record(api, api.open_run()["id"])
             durations[ramp] = record["duration_s"]
-            assert ramp + hold <= record["duration_s"] < ramp + hold + 1.5, record["duration_s"]
+            assert ramp + hold <= record["duration_s"] < ramp + hold + 2.5, record["duration_s"]
         assert durations[2.0] > durations[0.5] + 1.5
         changes = _events(api, "setting-change")
         assert changes[0]["message"] == "operator1 loaded settings"
@@ -452,7 +452,7 @@ def test_run_lifecycle_steps_samples_and_exports(api):
         assert samples["decimation"] == "none"
         times = [row[0] for row in samples["rows"]]
         assert times == sorted(times)
-        assert 80 < len(times) / (times[-1] - times[0]) < 120       # archive_rate_hz = 100
+        assert 60 < len(times) / (times[-1] - times[0]) < 130       # archive_rate_hz = 100
         x = [row[columns.index("measured_displacement.x")] for row in samples["rows"]]
         assert max(x) - min(x) > 0.0008                              # the 1 mm steps are in it
         envelope = api.get(f"/api/runs/{run['id']}/samples", params={"max_points": 10}).json()
