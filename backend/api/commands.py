@@ -47,7 +47,7 @@ def authorize(session: Session, user: User, method: str) -> None:
 def execute(session: Session, bridge, user: User, method: str, params: dict):
     """Check, send to the worker, audit (state changes only). Raises on refusal."""
     authorize(session, user, method)
-    result = bridge.call(method, **params)
+    result = bridge.call(method, params)
     if method != "status":
         audit.record(session, "command", f"{user.username}: {method}", user=user,
                      data={"method": method, "params": params})

@@ -31,6 +31,7 @@ router = APIRouter()
 # JSON-RPC 2.0 error codes; -32000..-32099 are the server's own.
 PARSE_ERROR, INVALID_REQUEST, METHOD_NOT_FOUND, INVALID_PARAMS = -32700, -32600, -32601, -32602
 FORBIDDEN, NOT_IN_CONTROL, WORKER_REFUSED, WORKER_UNAVAILABLE = -32001, -32002, -32003, -32004
+SESSION_ENDED = -32005
 _REFUSAL_CODES = {404: METHOD_NOT_FOUND, 403: FORBIDDEN, 409: NOT_IN_CONTROL}
 
 
@@ -68,6 +69,8 @@ async def telemetry(websocket: WebSocket) -> None:
         request = await websocket.receive_json()
         signals, rate = validate_subscription(request.get("signals"), request.get("rate_hz", 20.0))
         history_s = float(request.get("history_s", 10.0))
+        if not 0.0 <= history_s <= 60.0:                  # NaN fails too
+            raise ValueError("history_s must be between 0 and 60 s")
     except (ValueError, TypeError, AttributeError, json.JSONDecodeError) as exc:
         await websocket.send_json({"type": "error", "message": str(exc)})
         await websocket.close(code=1003)
@@ -76,7 +79,7 @@ async def telemetry(websocket: WebSocket) -> None:
         return
     subscription = hub.subscribe(signals, rate)
     try:
-        await websocket.send_json(await run_in_threadpool(hub.history, signals, min(history_s, 60.0)))
+        await websocket.send_json(await run_in_threadpool(hub.history, signals, history_s))
         while True:
             try:
                 message = await asyncio.wait_for(subscription.queue.get(), timeout=1.0)
@@ -103,15 +106,20 @@ async def commands(websocket: WebSocket) -> None:
         return
     await websocket.accept()
     state = websocket.app.state
+    token = websocket.query_params.get("token") or token_from(websocket.headers, websocket.cookies)
     try:
         while True:
             text = await websocket.receive_text()
-            await websocket.send_json(await run_in_threadpool(_rpc, state, user, text))
+            reply = await run_in_threadpool(_rpc, state, token, text)
+            await websocket.send_json(reply)
+            if reply.get("error", {}).get("code") == SESSION_ENDED:
+                await websocket.close(code=1008, reason="session ended")
+                return
     except WebSocketDisconnect:
         pass
 
 
-def _rpc(state, user, text: str) -> dict:
+def _rpc(state, token: str, text: str) -> dict:
     try:
         message = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -124,7 +132,11 @@ def _rpc(state, user, text: str) -> dict:
     if not isinstance(params, dict):
         return _error(request_id, INVALID_PARAMS, "params must be an object")
     with state.sessionmaker() as session:
-        session.add(user)
+        # The session is checked for every command: a user logged out, disabled
+        # or demoted since the socket opened loses it at once.
+        user = auth.resolve(session, token)
+        if user is None:
+            return _error(request_id, SESSION_ENDED, "the session has ended: log in again")
         try:
             result = execute(session, state.bridge, user, message["method"], params)
         except CommandRefused as exc:

@@ -62,11 +62,11 @@ class WorkerBridge:
         for thread in self._threads:
             thread.join(timeout=5)
 
-    def call(self, method: str, timeout_s: float = 10.0, **params):
+    def call(self, method: str, params: dict | None = None, timeout_s: float = 10.0):
         client = self.client
         if client is None or not client.connected:
             raise WorkerUnavailable("the control worker is not connected")
-        return client.call(method, timeout_s=timeout_s, **params)
+        return client.request(method, params or {}, timeout_s)
 
     # ---- the connection thread ---------------------------------------------------------
     def _connection_loop(self) -> None:

@@ -65,6 +65,10 @@ class WorkerClient:
                 waiter.put({"error": {"code": "disconnected", "message": "the worker went away"}})
 
     def call(self, method: str, timeout_s: float = 10.0, **params):
+        return self.request(method, params, timeout_s)
+
+    def request(self, method: str, params: dict, timeout_s: float = 10.0):
+        """Send ``method`` with ``params`` (any names) and wait for the result."""
         request_id = next(self._ids)
         waiter: queue.Queue = queue.Queue(1)
         with self._lock:

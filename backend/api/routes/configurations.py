@@ -16,7 +16,7 @@ def _validated(document: dict) -> WorkerConfig:
     try:
         return WorkerConfig.model_validate(document)
     except ValidationError as exc:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, exc.errors(include_url=False)) from None
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, exc.errors(include_url=False, include_context=False)) from None
 
 
 def _get(session, name: str, version: int | None):

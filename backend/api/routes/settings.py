@@ -29,14 +29,14 @@ def put_settings(document: dict, request: Request, session: SessionDep, user: Co
     try:
         config = WorkerConfig.model_validate(document)
     except ValidationError as exc:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, exc.errors(include_url=False)) from None
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, exc.errors(include_url=False, include_context=False)) from None
     return load_into_worker(request, session, user, config, "settings")
 
 
 def load_into_worker(request: Request, session, user, config: WorkerConfig, source: str) -> dict:
     state = request.app.state
     try:
-        state.bridge.call("load_config", config=config.model_dump(mode="json"))
+        state.bridge.call("load_config", {"config": config.model_dump(mode="json")})
     except WorkerUnavailable as exc:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from None
     except WorkerError as exc:
