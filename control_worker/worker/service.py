@@ -52,6 +52,7 @@ _TICK_SIGNALS = ("time", "wall_time", "step", "phase", "actuator_command", "stro
                  "cartesian_target", "measured_displacement", "measured_load", "pressure_state",
                  "limit_state", "period_s", "compute_s", "lateness_s", "overruns", "late_ticks",
                  "max_lateness_s")
+_NO_PARAMS = frozenset({"status", "auto_balance", "fault_reset", "cancel", "shutdown", "reset_timing"})
 _STEP_ERRORS = (LimitViolation, ConvergenceTimeout, AutoBalanceTimeout, MixedModeNotConverged,
                 KinematicsError)
 
@@ -295,6 +296,9 @@ class Worker:
             if handler is None:
                 raise CommandError("unknown-method", f"unknown method {request.method!r}; "
                                    f"known: {', '.join(sorted(self._handlers))}, estop, heartbeat, ping")
+            if request.method in _NO_PARAMS and request.params:
+                raise CommandError("invalid-params", f"{request.method} takes no parameters, got "
+                                   f"{', '.join(sorted(request.params))}")
             result = handler(request.params)
         except ValidationError as exc:
             self.channel.reply(request, error=CommandError("invalid-params", _short(exc)))

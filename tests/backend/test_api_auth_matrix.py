@@ -107,8 +107,8 @@ def test_public_routes_need_no_login(api, method, path):
 def test_anonymous_websockets_are_closed_with_policy_violation(api, path):
     for query in ("", "?token=not-a-session"):
         with pytest.raises(WebSocketDisconnect) as closed:
-            with api.http.websocket_connect(path + query) as ws:
-                ws.receive_text()
+            with api.http.websocket_connect(path + query):
+                pass                                    # accepted: no exception, the test fails
         assert closed.value.code == 1008, query
 
 

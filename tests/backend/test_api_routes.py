@@ -266,16 +266,10 @@ def test_settings_put_is_loaded_into_the_worker(api):
         api.close_runs()
 
 
-VALIDATOR_500 = ("BUG: a field validator's ValueError makes a 500, not 422: the routes put "
-                 "exc.errors() (whose ctx holds the ValueError object) into HTTPException.detail, "
-                 "which JSON cannot encode (settings.py put_settings, configurations.py _validated)")
-
-
 @pytest.mark.parametrize("change, status", [
     ({"ramp_hold": {"ramp_time_s": -1.0}}, 422),                   # fails validation
     ({"no_such_setting": 1}, 422),                                 # unknown key
-    pytest.param({"ramp_hold": {"tolerance_m": [0.0] * 6}}, 422, marks=pytest.mark.xfail(
-        strict=True, reason=VALIDATOR_500)),                       # a field validator's refusal
+    ({"ramp_hold": {"tolerance_m": [0.0] * 6}}, 422),                       # a field validator's refusal
     ({"box": {"preset": "full-scale-left"}}, 409),                 # valid, but the worker refuses it
 ])
 def test_settings_put_refused_changes_nothing(api, change, status):
@@ -385,7 +379,6 @@ def test_configuration_load_into_the_worker(api):
         api.close_runs()
 
 
-@pytest.mark.xfail(strict=True, reason=VALIDATOR_500)
 def test_configuration_refused_by_a_field_validator_is_422(api):
     document = {"ramp_hold": {"tolerance_m": [0.0] * 6}}
     response = api.post("/api/configurations", "operator1", json={"name": "zero-tolerance", "document": document})
@@ -540,6 +533,20 @@ def test_steps_outside_a_run_go_into_an_implicit_run(api):
     api.close_runs()
 
 
+def test_a_refused_run_start_leaves_the_implicit_run_open(api):
+    api.close_runs()
+    api.ready("operator1")
+    api.step(X_1MM, "operator1")
+    implicit = api.open_run()
+    assert implicit is not None and implicit["specimen_name"] == IMPLICIT_RUN_NAME
+    try:
+        assert api.post("/api/runs", "operator1", json={"specimen_name": "n" * 201}).status_code == 422
+        assert api.get(f"/api/runs/{implicit['id']}").json()["stopped_at"] is None
+    finally:
+        api.step(HOME, "operator1")
+        api.close_runs()
+
+
 # ---- events -------------------------------------------------------------------------------------------
 def test_events_list_and_filters(api):
     api.give_control("operator1")           # a claim, then a command and a setting change
@@ -633,12 +640,6 @@ def test_unknown_and_internal_worker_methods_are_not_commands(api):
     assert not_an_object.status_code == 422
 
 
-BRIDGE_KWARGS = ("BUG: command params are passed as **kwargs to WorkerBridge.call(method, timeout_s=10.0, "
-                 "**params) (backend/api/commands.py execute), so a param named 'method' or 'timeout_s' "
-                 "collides with the bridge's own arguments")
-
-
-@pytest.mark.xfail(strict=True, reason=BRIDGE_KWARGS + ": 'method' -> TypeError -> 500")
 def test_a_param_named_method_is_refused_cleanly(api):
     lenient = TestClient(api.app, raise_server_exceptions=False)      # the same app, as a client sees it
     api.give_control("admin")
@@ -646,8 +647,6 @@ def test_a_param_named_method_is_refused_cleanly(api):
     assert response.status_code in (409, 422), response.status_code
 
 
-@pytest.mark.xfail(strict=True, reason=BRIDGE_KWARGS + ": 'timeout_s' is eaten by the bridge, the worker "
-                   "runs the command, the client times out (500) and no audit event is written")
 def test_a_command_that_reached_the_worker_is_audited(api):
     lenient = TestClient(api.app, raise_server_exceptions=False)
     api.give_control("admin")

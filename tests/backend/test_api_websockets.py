@@ -25,7 +25,7 @@ from backend.runtime import telemetry
 
 ALL_SIGNALS = sorted(telemetry.SIGNAL_NAMES)
 PARSE_ERROR, INVALID_REQUEST, METHOD_NOT_FOUND, INVALID_PARAMS = -32700, -32600, -32601, -32602
-FORBIDDEN, NOT_IN_CONTROL, WORKER_REFUSED = -32001, -32002, -32003
+FORBIDDEN, NOT_IN_CONTROL, WORKER_REFUSED, SESSION_ENDED = -32001, -32002, -32003, -32005
 
 
 @pytest.fixture(scope="module")
@@ -124,10 +124,6 @@ def test_telemetry_bad_subscription_gets_an_error_then_close(api, request_text, 
     assert not [s for s in api.app.state.telemetry.subscribers if "nope" in s.signals]
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: history_s < 0 (or NaN) reaches TelemetryHub.history: "
-                   "SharedStateReader.last(negative) raises ValueError outside the validation block "
-                   "(backend/api/websockets.py telemetry): the handler raises and the connection is dropped "
-                   "without a close frame, instead of an error message and close 1003")
 @pytest.mark.parametrize("history", ["-3", "NaN"])
 def test_telemetry_bad_history_length_gets_an_error_then_close(api, history):
     with _open(api, "/ws/telemetry", "viewer1") as ws:
@@ -141,12 +137,13 @@ def test_telemetry_without_a_session_is_refused(api, asgi):
     for query in ("", "?token=not-a-session"):
         # the app closes the handshake with 1008 (policy violation) ...
         with pytest.raises(WebSocketDisconnect) as closed:
-            with asgi.websocket_connect("/ws/telemetry" + query) as ws:
-                ws.receive_text()
+            with asgi.websocket_connect("/ws/telemetry" + query):
+                pass                                    # accepted: no exception, the test fails
         assert closed.value.code == 1008
         # ... which a network client sees as a refused upgrade
         with pytest.raises(InvalidStatus) as refused:
-            connect(f"{api.server.ws_url}/ws/telemetry{query}", open_timeout=10)
+            with connect(f"{api.server.ws_url}/ws/telemetry{query}", open_timeout=10):
+                pass
         assert refused.value.response.status_code == 403
 
 
@@ -154,11 +151,12 @@ def test_telemetry_without_a_session_is_refused(api, asgi):
 def test_a_foreign_origin_is_refused(api, asgi, path):
     token = api.tokens["admin"]
     with pytest.raises(WebSocketDisconnect) as closed:
-        with asgi.websocket_connect(f"{path}?token={token}", headers={"origin": "http://evil.example"}) as ws:
-            ws.receive_text()
+        with asgi.websocket_connect(f"{path}?token={token}", headers={"origin": "http://evil.example"}):
+            pass
     assert closed.value.code == 1008
     with pytest.raises(InvalidStatus) as refused:
-        connect(f"{api.server.ws_url}{path}?token={token}", origin="http://evil.example", open_timeout=10)
+        with connect(f"{api.server.ws_url}{path}?token={token}", origin="http://evil.example", open_timeout=10):
+            pass
     assert refused.value.response.status_code == 403
     # the server's own origin (a page it served) is fine
     with _open(api, path, "admin", origin=api.server.base_url) as ws:
@@ -239,9 +237,6 @@ def test_rpc_estop_by_an_operator_without_control(api):
     assert api.status()["phase"] == "idle"
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: /ws/commands checks the session only at connect: the user "
-                   "is kept (expunged, expire_on_commit=False) with its role, so a disabled (or logged-out, "
-                   "or demoted) user's open socket keeps sending commands, and a disabled holder keeps control")
 def test_a_disabled_users_open_socket_stops_working(api):
     created = api.post("/api/users", json={"username": "ws-operator", "password": "ws-operator-password",
                                            "role": "operator"})
@@ -258,14 +253,11 @@ def test_a_disabled_users_open_socket_stops_working(api):
                 reply = _rpc(ws, "cancel", request_id=2)            # a command that needs control
             except ConnectionClosed:
                 return                                              # closed: fine
-            assert "error" in reply and reply["error"]["code"] in (FORBIDDEN, NOT_IN_CONTROL), reply
+            assert "error" in reply and reply["error"]["code"] in (SESSION_ENDED, FORBIDDEN, NOT_IN_CONTROL), reply
     finally:
         api.give_control("admin")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: JSON-RPC params go to WorkerBridge.call(method, timeout_s, **params) "
-                   "as keyword arguments (backend/api/commands.py execute): params {'method': ...} raise "
-                   "TypeError in _rpc, which is not caught, and the socket is dropped")
 def test_rpc_params_named_like_the_bridge_arguments(api):
     with _open(api, "/ws/commands", "viewer1") as ws:
         try:

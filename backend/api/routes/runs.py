@@ -33,6 +33,10 @@ def start_run(body: RunStart, request: Request, session: SessionDep, user: Opera
         except configurations.ConfigurationNotFound as exc:
             raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
         snapshot, configuration_id = found.document, found.id
+    if body.specimen_name is not None and len(body.specimen_name) > runs.MAX_SPECIMEN_NAME_LENGTH:
+        # Refused before anything changes: the implicit run stays open.
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
+                            f"a specimen name has at most {runs.MAX_SPECIMEN_NAME_LENGTH} characters")
     request.app.state.runtime.close_implicit_run(session)
     try:
         return runs.start_run(session, user, snapshot, body.specimen_notes,
