@@ -1,0 +1,1 @@
+"""What the backend runs beside its routes: the worker supervisor, the bridge, telemetry."""
