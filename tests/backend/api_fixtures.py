@@ -255,10 +255,13 @@ class Api:
         params = {"target": list(target)}
         if settings is not None:
             params["settings"] = settings
+        journaled = self.status()["journal"]["last_seq"]
         started = self.command("step", who, **params).json()["result"]
         assert started["started"] == "step", started
-        return self.wait_status(lambda s: s["phase"] == "idle" and s["journal"]["acked_seq"]
-                                == s["journal"]["last_seq"], timeout_s, "the step to end and be stored")
+        # the journal append (and so the store) follows the step's end on the worker's writer thread
+        return self.wait_status(lambda s: s["phase"] == "idle" and s["journal"]["last_seq"] > journaled
+                                and s["journal"]["acked_seq"] == s["journal"]["last_seq"], timeout_s,
+                                "the step to end and be stored")
 
     def open_run(self) -> dict | None:
         runs = self.get("/api/runs").json()

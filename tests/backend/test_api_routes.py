@@ -600,8 +600,8 @@ def test_commands_status_balance_pressure_step(api):
     assert "busy" in busy.json()["detail"]
     after = api.wait_status(lambda s: s["phase"] == "idle" and s["steps"] > before["steps"], 15.0, "the step")
     assert after["target_pose"][0] == pytest.approx(0.001)
-    wait_until(lambda: api.status()["journal"]["acked_seq"] == after["journal"]["last_seq"], 5.0,
-               message="the step to be stored")
+    api.wait_status(lambda s: s["journal"]["last_seq"] > before["journal"]["last_seq"]
+                    and s["journal"]["acked_seq"] == s["journal"]["last_seq"], 10.0, "the step to be stored")
     run = api.open_run()
     steps = api.get(f"/api/runs/{run['id']}/steps").json()["items"]
     assert steps[-1]["target"][0] == pytest.approx(0.001)
