@@ -17,6 +17,7 @@ import threading
 import time
 
 from backend.core.config import Settings
+from control_worker.processes import pid_alive
 from control_worker.simulation.plant_process import stop as stop_plant
 
 log = logging.getLogger(__name__)
@@ -76,11 +77,7 @@ class WorkerSupervisor:
         log.info("control worker started, pid %d", self.process.pid)
 
     def _adopted_alive(self) -> bool:
-        try:
-            os.kill(self.adopted_pid, 0)
-        except ProcessLookupError:
-            return False
-        return True
+        return pid_alive(self.adopted_pid)
 
     def _watch(self) -> None:
         while not self._stopping.is_set():

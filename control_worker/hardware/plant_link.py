@@ -33,13 +33,13 @@ it even; the reader copies and retries if the sequence was odd or changed.
 
 from __future__ import annotations
 
-import os
 import time
 from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 
 from control_worker.hardware.daq import Pressure
+from control_worker.processes import pid_alive
 
 MAGIC = 7.0e15 + 31.0
 VERSION = 1
@@ -96,16 +96,7 @@ def attach(name: str, ready: bool = True) -> tuple[shared_memory.SharedMemory, n
 
 
 def plant_alive(values: np.ndarray) -> bool:
-    pid = int(values[2])
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+    return pid_alive(int(values[2]))
 
 
 class PlantDaq:

@@ -24,6 +24,7 @@ from control_worker.hardware.daq import Pressure
 from control_worker.hardware.plant_link import (_COMMAND, CODES, MAGIC, SIZE, STATES, VERSION,
                                                 PlantLinkError, attach, plant_alive, read_consistent,
                                                 write_locked)
+from control_worker.processes import pid_alive
 from control_worker.simulation.box import SimulatedBox
 from control_worker.worker import realtime
 from control_worker.worker.clock import RealtimeClock
@@ -167,11 +168,7 @@ def stop(link: str, timeout_s: float = 5.0) -> None:
     except ProcessLookupError:
         return
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return
+    while pid_alive(pid) and time.monotonic() < deadline:
         time.sleep(0.05)
 
 

@@ -67,6 +67,8 @@ from typing import NamedTuple
 import _posixshmem
 import numpy as np
 
+from control_worker.processes import pid_alive
+
 MAGIC = b"LBCBSHM\0"
 LAYOUT_VERSION = 2
 MAX_BOXES = 3
@@ -154,23 +156,6 @@ class Samples(NamedTuple):
 
 def _align(n: int) -> int:
     return (n + 63) & ~63
-
-
-def _pid_alive(pid: int) -> bool:
-    """Whether process ``pid`` exists and is not a zombie."""
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            return f.read().rsplit(b")", 1)[1].split()[0] != b"Z"
-    except (OSError, IndexError):
-        return True
 
 
 def _unlink(path: str, owner: int) -> None:
@@ -348,7 +333,7 @@ class SharedStateWriter(_Segment):
             if magic != MAGIC:
                 raise LayoutError(f"{name!r} exists and is not an LBCB state segment; "
                                   f"remove /dev/shm/{name} if it is stale") from None
-            if _pid_alive(pid):
+            if pid_alive(pid):
                 raise SegmentInUseError(f"{name!r} belongs to a running writer, pid {pid}") from None
             _posixshmem.shm_unlink(old._name)  # noqa: SLF001
             shm = _open(name, True, layout.total_size)
@@ -538,7 +523,7 @@ class SharedStateReader(_Segment):
     def writer_alive(self, timeout_s: float = 0.5) -> bool:
         """Whether the writer's pid lives and its heartbeat moved in the last
         ``timeout_s`` seconds (counted from attach at first)."""
-        if not _pid_alive(int(self._pid[0])):
+        if not pid_alive(int(self._pid[0])):
             return False
         beat, now = int(self._counters[0]), time.monotonic()
         if beat != self._beat[0]:
