@@ -24,6 +24,7 @@ from fastapi.testclient import TestClient
 
 from backend.app import create_app
 from backend.core.config import Settings
+from control_worker.processes import pid_alive
 
 ADMIN_PASSWORD = "api-admin-password-1"
 OPERATOR_PASSWORD = "api-operator-password-1"
@@ -47,21 +48,6 @@ def wait_until(predicate, timeout_s: float, interval_s: float = 0.05, message: s
 
 
 # ---- what a backend may leave behind ------------------------------------------------------------
-def _pid_alive(pid: int) -> bool:
-    """Whether ``pid`` runs (a zombie counts as gone)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        state = Path(f"/proc/{pid}/stat").read_bytes().rsplit(b")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return False
-    return state != b"Z"
-
-
 def stray_pids(settings: Settings) -> list[int]:
     """Live processes whose command line names this app's shared memory (worker, plant)."""
     found = []
@@ -72,7 +58,7 @@ def stray_pids(settings: Settings) -> list[int]:
             argv = (entry / "cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        if any(settings.shm_name.encode() in arg for arg in argv) and _pid_alive(int(entry.name)):
+        if any(settings.shm_name.encode() in arg for arg in argv) and pid_alive(int(entry.name)):
             found.append(int(entry.name))
     return found
 
@@ -100,9 +86,9 @@ def clean_up(settings: Settings) -> dict:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, sig)
             deadline = time.monotonic() + 3.0
-            while _pid_alive(pid) and time.monotonic() < deadline:
+            while pid_alive(pid) and time.monotonic() < deadline:
                 time.sleep(0.02)
-            if not _pid_alive(pid):
+            if not pid_alive(pid):
                 break
     for name in found["segments"]:
         with contextlib.suppress(FileNotFoundError):

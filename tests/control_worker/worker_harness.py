@@ -28,28 +28,12 @@ from pathlib import Path
 import numpy as np
 
 from control_worker.hardware import plant_link
+from control_worker.processes import pid_alive
 from control_worker.worker.client import WorkerClient, WorkerError
 
 REPO = Path(__file__).resolve().parents[2]
 SHM_DIR = Path("/dev/shm")
 ACTUATORS = ("X1", "X2", "Y1", "Z1", "Z2", "Z3")
-
-
-def pid_alive(pid: int) -> bool:
-    """Whether ``pid`` runs (a zombie counts as gone)."""
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        state = Path(f"/proc/{pid}/stat").read_bytes().rsplit(b")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return False
-    return state != b"Z"
 
 
 def wait_until(predicate, timeout_s: float, interval_s: float = 0.02, message: str = "condition"):
