@@ -141,7 +141,7 @@ def _rpc(state, token: str, text: str) -> dict:
             result = execute(session, state.bridge, user, message["method"], params)
         except CommandRefused as exc:
             return _error(request_id, _REFUSAL_CODES[exc.code], str(exc))
-        except WorkerUnavailable as exc:
+        except (WorkerUnavailable, TimeoutError) as exc:
             return _error(request_id, WORKER_UNAVAILABLE, str(exc))
         except WorkerError as exc:
             code = INVALID_PARAMS if exc.code == "invalid-params" else WORKER_REFUSED

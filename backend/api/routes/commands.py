@@ -21,5 +21,7 @@ def command(method: str, request: Request, session: SessionDep, user: CurrentUse
         raise HTTPException(exc.code, str(exc)) from None
     except WorkerUnavailable as exc:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from None
+    except TimeoutError as exc:
+        raise HTTPException(status.HTTP_504_GATEWAY_TIMEOUT, f"the worker did not answer: {exc}") from None
     except WorkerError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
