@@ -1,17 +1,26 @@
 """Transducers of the simulated box: LVDTs, load cells, the external DMM.
 
 Each reading is the true value plus Gaussian noise, clipped to the channel's
-range and quantised by an ``adc_bits`` converter spanning that range.
+range and quantised by an ``adc_bits`` converter spanning that range
+(:func:`quantise_reference`, compiled as ``_kernels.quantise``).
 """
 
 from __future__ import annotations
 
 import math
-import operator
 
 import numpy as np
 
+from control_worker.compiled import kernel
 from control_worker.simulation.config import SensorModel
+
+
+def quantise_reference(values, noise, full_scale, per_step, step) -> list[float]:
+    """``values + noise`` clipped to ±``full_scale`` and rounded to the ADC
+    ``step`` (``per_step`` = 1/step), channel by channel."""
+    floor = math.floor
+    return [floor(max(-fs, min(fs, v + e)) * k + 0.5) * q
+            for v, e, fs, k, q in zip(values, noise, full_scale, per_step, step)]
 
 
 class Channels:
@@ -34,20 +43,16 @@ class Channels:
         self.full_scale = [float(v) for v in full_scale]
         self.step = [2.0 * v / 2**bits for v in self.full_scale]
         self._per_step = [1.0 / v for v in self.step]
-        self._smallest_range = min(self.full_scale)
         self.noise = float(noise)
         self._rng = rng
         self._noise: list[list[float]] = []
+        self._quantise = kernel("quantise") or quantise_reference
 
     def read(self, true_values) -> list[float]:
         """One reading of the six channels (new list, same unit as ``true_values``)."""
         if not self._noise:
             self._noise = (self._rng.normal(0.0, self.noise, (self._BLOCK, 6))).tolist()
-        noisy = list(map(operator.add, true_values, self._noise.pop()))
-        if max(map(abs, noisy)) > self._smallest_range:
-            noisy = [max(-fs, min(fs, v)) for v, fs in zip(noisy, self.full_scale)]
-        floor = math.floor
-        return [floor(v * k + 0.5) * q for v, k, q in zip(noisy, self._per_step, self.step)]
+        return self._quantise(true_values, self._noise.pop(), self.full_scale, self._per_step, self.step)
 
 
 class ExternalPoseSensor:
