@@ -5,7 +5,7 @@ from __future__ import annotations
 from sqlalchemy.orm import Session
 
 from backend.db.models import User
-from backend.services import audit, auth, control
+from backend.services import audit, auth, control, runs
 
 # method -> (role needed, whether the sender must hold control)
 COMMANDS: dict[str, tuple[str, bool]] = {
@@ -49,6 +49,6 @@ def execute(session: Session, bridge, user: User, method: str, params: dict):
     authorize(session, user, method)
     result = bridge.call(method, params)
     if method != "status":
-        audit.record(session, "command", f"{user.username}: {method}", user=user,
+        audit.record(session, "command", f"{user.username}: {method}", user=user, run=runs.open_run(session),
                      data={"method": method, "params": params})
     return result

@@ -17,7 +17,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from backend.core.security import hash_password
-from backend.db.models import ROLES, LoginSession, User
+from backend.db.models import ROLES, ControlLease, LoginSession, User
 from backend.services import audit
 
 USERNAME_PATTERN = re.compile(r"[a-z0-9_.-]{3,32}")
@@ -100,6 +100,16 @@ def _revoke_sessions(session: Session, user: User) -> None:
     session.execute(delete(LoginSession).where(LoginSession.user_id == user.id))
 
 
+def _drop_control(session: Session, user: User, why: str, changed_by: User | None) -> None:
+    """End ``user``'s control lease, if they hold it (not committed): a user who may
+    no longer move the box must not keep it locked for everybody else."""
+    lease = session.scalar(select(ControlLease).where(ControlLease.holder_id == user.id))
+    if lease is not None:
+        session.delete(lease)
+        audit.add(session, "control-release", f"{user.username} lost control: {why}", user=changed_by,
+                  data={"username": user.username, "reason": why})
+
+
 def _check_admin_remains(session: Session, user: User) -> None:
     others = session.scalar(select(func.count()).select_from(User).where(
         User.role == "admin", User.disabled.is_(False), User.id != user.id))
@@ -123,6 +133,8 @@ def set_role(session: Session, user: User, role: str, changed_by: User | None = 
     if role != "admin":
         _check_admin_remains(session, user)
     previous, user.role = user.role, role
+    if role == "viewer":
+        _drop_control(session, user, f"role changed to {role}", changed_by)
     audit.add(session, "user-change", f"role of {user.username}: {previous} -> {role}", user=changed_by,
               data={"username": user.username, "change": "role", "from": previous, "to": role})
     session.commit()
@@ -133,6 +145,7 @@ def set_disabled(session: Session, user: User, disabled: bool, changed_by: User 
     if disabled:
         _check_admin_remains(session, user)
         _revoke_sessions(session, user)
+        _drop_control(session, user, "account disabled", changed_by)
     user.disabled = disabled
     state = "disabled" if disabled else "enabled"
     audit.add(session, "user-change", f"user {user.username} {state}", user=changed_by,

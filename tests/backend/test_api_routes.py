@@ -205,6 +205,31 @@ def test_control_claim_release_conflict_and_admin_takeover(api):
     assert any(e["message"] == "admin released control" for e in _events(api, "control-release"))
 
 
+def test_demoting_or_disabling_the_holder_releases_control(api):
+    api.nobody_in_control()
+    assert api.post("/api/users", json={"username": "lease-holder", "password": "lease-password-1",
+                                        "role": "operator"}).status_code == 201
+    headers = {"Authorization": f"Bearer {api.login('lease-holder', 'lease-password-1')}"}
+    assert api.http.post("/api/control/claim", headers=headers).status_code == 200
+    assert api.patch("/api/users/lease-holder", json={"role": "viewer"}).status_code == 200
+    assert api.get("/api/control").json() == {"holder": None}
+    assert api.post("/api/control/claim", "operator1").status_code == 200       # nobody is locked out
+    api.nobody_in_control()
+    # the same for a disabled account
+    assert api.patch("/api/users/lease-holder", json={"role": "operator"}).status_code == 200
+    headers = {"Authorization": f"Bearer {api.login('lease-holder', 'lease-password-1')}"}
+    assert api.http.post("/api/control/claim", headers=headers).status_code == 200
+    assert api.patch("/api/users/lease-holder", json={"disabled": True}).status_code == 200
+    assert api.get("/api/control").json() == {"holder": None}
+    released = [e for e in _events(api, "control-release") if (e["data"] or {}).get("username") == "lease-holder"]
+    assert [e["data"]["reason"] for e in released] == ["account disabled", "role changed to viewer"]
+    # a promotion or an operator's other changes leave a lease alone
+    api.give_control("operator1")
+    assert api.patch("/api/users/operator1", json={"role": "operator"}).status_code == 200
+    assert api.get("/api/control").json() == {"holder": "operator1"}
+    api.nobody_in_control()
+
+
 def test_control_of_a_holder_whose_sessions_ended_can_be_claimed(api):
     api.nobody_in_control()
     token = api.login("operator2")
@@ -434,6 +459,10 @@ def test_run_lifecycle_steps_samples_and_exports(api):
         assert api.get(f"/api/runs/{run['id']}/steps", params={"offset": 5}).json()["items"] == []
         assert api.get(f"/api/runs/{run['id']}/steps", params={"limit": 0}).status_code == 422
         assert api.get(f"/api/runs/{run['id']}/steps", params={"offset": -1}).status_code == 422
+        # the run's event log holds the commands sent while it was open
+        in_run = _events(api, "command", run_id=run["id"])
+        assert [e["data"]["method"] for e in in_run].count("step") == 3
+        assert all(e["run_id"] == run["id"] for e in in_run)
 
         # the archive filled while the run was open (one chunk a second, 100 rows/s)
         samples = wait_until(lambda: (s := api.get(f"/api/runs/{run['id']}/samples",
@@ -619,8 +648,8 @@ def test_commands_with_bad_params_are_refused_by_the_worker(api, method, params)
     api.give_control("operator1")
     before = api.status()
     response = api.command(method, "operator1", expect=None, **params)
-    # REST maps every worker refusal to 409 (JSON-RPC tells invalid params apart: -32602)
-    assert response.status_code == 409, response.text
+    # malformed parameters are 422 over REST (-32602 over JSON-RPC), and change nothing
+    assert response.status_code == 422, response.text
     after = api.status()
     assert (after["phase"], after["pressure"], after["steps"]) == (before["phase"], before["pressure"],
                                                                    before["steps"])

@@ -24,4 +24,7 @@ def command(method: str, request: Request, session: SessionDep, user: CurrentUse
     except TimeoutError as exc:
         raise HTTPException(status.HTTP_504_GATEWAY_TIMEOUT, f"the worker did not answer: {exc}") from None
     except WorkerError as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+        # malformed parameters are the request's fault (422, as for validation);
+        # anything else the worker refused is a conflict with its state (409)
+        code = status.HTTP_422_UNPROCESSABLE_CONTENT if exc.code == "invalid-params" else status.HTTP_409_CONFLICT
+        raise HTTPException(code, str(exc)) from None
