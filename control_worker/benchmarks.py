@@ -1,8 +1,8 @@
 """Benchmarks of the control core, each returning a dict of figures.
 
-``kinematics``: warm-started forward kinematics against the baseline a user
-would otherwise write (``scipy.optimize.fsolve`` on Eq. 4.9), and vectorised
-inverse throughput. ``sim``: simulated box + ramp-hold controller ticks per
+``kinematics``: warm-started forward kinematics (compiled, and on the
+plain-Python reference) against the baseline a user would otherwise write
+(``scipy.optimize.fsolve`` on Eq. 4.9), and vectorised inverse throughput. ``sim``: simulated box + ramp-hold controller ticks per
 second on the virtual clock. ``mixed_mode``: load iterations on the RC pier
 protocol (§5.3.3). Figures are wall-clock on this machine; run them
 on a quiet machine.
@@ -10,7 +10,9 @@ on a quiet machine.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -21,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from control_worker import compiled
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import preset
 from control_worker.kinematics import Kinematics
@@ -42,6 +45,25 @@ def _stroke_path(kin: Kinematics, count: int, seed: int = 0) -> list[list[float]
     return strokes.tolist()
 
 
+def _kernels() -> str:
+    """Which per-tick kernels the figures are of (decision 002)."""
+    return "compiled" if compiled.kernel("KinematicsCore") is not None else "python"
+
+
+@contextlib.contextmanager
+def _references():
+    """Objects made inside run on the plain-Python references."""
+    before = os.environ.get("LBCB_OM_PURE_PYTHON")
+    os.environ["LBCB_OM_PURE_PYTHON"] = "1"
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ["LBCB_OM_PURE_PYTHON"]
+        else:
+            os.environ["LBCB_OM_PURE_PYTHON"] = before
+
+
 def _best_of(repeats: int, run) -> float:
     """Smallest wall time of ``repeats`` runs (s): the least disturbed by other load."""
     best = float("inf")
@@ -61,12 +83,15 @@ def kinematics(calls: int = 10_000, fsolve_calls: int = 1_000, batch: int = 100_
     kin = Kinematics(preset("fifth-scale-left"))
     path = _stroke_path(kin, calls)
 
-    def warm_calls():
+    def warm_calls(kin=kin):
         kin.forward(path[0], guess=np.zeros(6))
         for strokes in path:
             kin.forward(strokes)
 
     fk_us = _best_of(repeats, warm_calls) / calls * 1e6
+    with _references():
+        reference = Kinematics(preset("fifth-scale-left"))
+    reference_us = _best_of(repeats, lambda: warm_calls(reference)) / calls * 1e6
 
     worst = [0.0]
 
@@ -84,7 +109,8 @@ def kinematics(calls: int = 10_000, fsolve_calls: int = 1_000, batch: int = 100_
 
     poses = np.random.default_rng(1).uniform(-1, 1, (batch, 6)) * [0.02, 0.01, 0.01, 0.05, 0.05, 0.05]
     batch_rate = batch / _best_of(repeats, lambda: kin.inverse_many(poses))
-    return {"fk_us_per_call": round(fk_us, 2), "fsolve_us_per_call": round(fsolve_us, 1),
+    return {"kernels": _kernels(), "fk_us_per_call": round(fk_us, 2),
+            "fk_reference_us_per_call": round(reference_us, 2), "fsolve_us_per_call": round(fsolve_us, 1),
             "speedup_vs_fsolve": round(fsolve_us / fk_us, 1),
             "fsolve_worst_residual_m": worst[0], "batch_poses_per_s": round(batch_rate)}
 
@@ -104,7 +130,7 @@ def sim(ticks: int = 10_000, repeats: int = 3) -> dict:
         done = runner.tick_count - first
         total += done
         best = max(best, done / (time.perf_counter() - start))
-    return {"ticks_per_s": round(best), "ticks": total,
+    return {"kernels": _kernels(), "ticks_per_s": round(best), "ticks": total,
             "real_time_factor_at_1khz": round(best / 1000.0, 1)}
 
 

@@ -327,3 +327,26 @@ def test_a_client_that_never_reads_does_not_slow_the_others(api):
         # once it reads again it gets what was queued, then the close: 1013, try again later
         assert _close_code(slow, 20.0) == 1013
         assert fast_sub.coalesced <= 2
+
+
+def test_a_client_that_reads_nothing_at_all_is_closed_and_its_handler_ends(api, monkeypatch):
+    from backend.api import websockets as ws_module
+
+    monkeypatch.setattr(ws_module, "SEND_TIMEOUT_S", 1.0)
+    hub = api.app.state.telemetry
+    raw = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    raw.setsockopt(socket.IPPROTO_TCP, socket.TCP_MAXSEG, 536)
+    raw.settimeout(10)
+    raw.connect(("127.0.0.1", api.server.port))
+    with connect(f"{api.server.ws_url}/ws/telemetry?token={api.tokens['viewer1']}", sock=raw, max_queue=1,
+                 compression=None, open_timeout=10, close_timeout=2, ping_interval=None) as stuck:
+        stuck.send(json.dumps({"signals": ALL_SIGNALS, "rate_hz": 50.0, "history_s": 0.0}))
+        subscription = wait_until(lambda: _subscription(hub, tuple(ALL_SIGNALS)), 5.0,
+                                  message="the subscription")
+        # the send blocks once the buffers are full; a second later the handler gives up
+        wait_until(lambda: subscription not in hub.subscribers, 30.0, message="the handler to end")
+        assert not subscription.dropped            # it ended by the send timeout, before the drop
+        # the connection is gone: with the 1013 close if it still fitted in the
+        # buffers, else aborted (1006)
+        assert _close_code(stuck, 20.0) in (1013, 1006)

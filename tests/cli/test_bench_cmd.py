@@ -1,0 +1,37 @@
+"""``lbcb-om bench``: the named benchmarks run and report the keys the issues name.
+
+Figures are not judged here (a shared machine makes timed assertions flaky);
+only that they are there, positive, and say which kernels they measured.
+"""
+
+from __future__ import annotations
+
+import json
+
+from backend.cli import main
+from control_worker import compiled
+
+
+def test_kinematics_and_sim_report_their_figures_as_json(capsys):
+    assert main(["bench", "--only", "kinematics", "sim", "--json"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    kinematics, sim = figures["kinematics"], figures["sim"]
+    assert {"fk_us_per_call", "fk_reference_us_per_call", "fsolve_us_per_call", "speedup_vs_fsolve",
+            "batch_poses_per_s"} <= set(kinematics)
+    assert all(kinematics[k] > 0 for k in ("fk_us_per_call", "fsolve_us_per_call", "batch_poses_per_s"))
+    assert kinematics["fsolve_worst_residual_m"] <= 1e-9          # the baseline solved the same problem
+    assert sim["ticks_per_s"] > 0 and sim["ticks"] >= 30_000
+    expected = "compiled" if compiled.available() else "python"
+    assert kinematics["kernels"] == sim["kernels"] == expected
+
+
+def test_bad_bench_arguments_are_refused(capsys):
+    for argv in (["bench", "--only", "no-such"], ["bench", "--seconds", "-1", "--only", "sim"]):
+        try:
+            code = main(argv)
+        except SystemExit as exc:            # argparse refuses an unknown name
+            code = exc.code
+        except ValueError:
+            code = 2
+        assert code != 0, argv
+    capsys.readouterr()
