@@ -601,5 +601,19 @@ PyMODINIT_FUNC PyInit__kernels(void)
         Py_DECREF(module);
         return NULL;
     }
+    /* The solver's constants, for the test that holds them to kinematics_core's. */
+    static const struct { const char *name; double value; } constants[] = {
+        {"LENGTH_TOLERANCE_M", LENGTH_TOLERANCE_M}, {"MAX_ITERATIONS", MAX_ITERATIONS},
+        {"JACOBIAN_REFRESH", JACOBIAN_REFRESH}, {"FOLLOW_STEP", FOLLOW_STEP},
+        {"FOLLOW_REFRESH", FOLLOW_REFRESH}, {"MAX_STEP", MAX_STEP},
+    };
+    for (size_t i = 0; i < sizeof constants / sizeof constants[0]; i++) {
+        PyObject *value = PyFloat_FromDouble(constants[i].value);
+        if (value == NULL || PyModule_AddObject(module, constants[i].name, value) < 0) {
+            Py_XDECREF(value);
+            Py_DECREF(module);
+            return NULL;
+        }
+    }
     return module;
 }

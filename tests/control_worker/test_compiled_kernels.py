@@ -38,6 +38,14 @@ def _random_poses(count: int, seed: int, scale=(0.02, 0.02, 0.02, 0.05, 0.05, 0.
     return np.random.default_rng(seed).uniform(-1, 1, (count, 6)) * np.array(scale)
 
 
+def test_the_solver_constants_are_the_references():
+    from control_worker import _kernels, kinematics_core
+
+    for name in ("LENGTH_TOLERANCE_M", "MAX_ITERATIONS", "JACOBIAN_REFRESH", "FOLLOW_STEP",
+                 "FOLLOW_REFRESH", "MAX_STEP"):
+        assert getattr(_kernels, name) == getattr(kinematics_core, name), name
+
+
 def test_kinematics_uses_the_compiled_core_unless_told_not_to(monkeypatch):
     assert type(Kinematics(preset("fifth-scale-left"))._core).__name__ == "KinematicsCore"
     monkeypatch.setenv("LBCB_OM_PURE_PYTHON", "1")
