@@ -477,7 +477,9 @@ def test_run_lifecycle_steps_samples_and_exports(api):
         assert 60 < len(times) / (times[-1] - times[0]) < 130       # archive_rate_hz = 100
         x = [row[columns.index("measured_displacement.x")] for row in samples["rows"]]
         assert max(x) - min(x) > 0.0008                              # the 1 mm steps are in it
-        envelope = api.get(f"/api/runs/{run['id']}/samples", params={"max_points": 10}).json()
+        # the archive grows meanwhile: ask for the same span
+        span = {"t_from": times[0], "t_to": times[-1]}
+        envelope = api.get(f"/api/runs/{run['id']}/samples", params={"max_points": 10, **span}).json()
         assert 0 < len(envelope["rows"]) <= 10 and envelope["decimation"] == "minmax"
         assert max(r[columns.index("measured_displacement.x")] for r in envelope["rows"]) == pytest.approx(max(x))
         strided = api.get(f"/api/runs/{run['id']}/samples", params={"max_points": 10, "method": "stride"}).json()

@@ -21,7 +21,7 @@ def test_kinematics_and_sim_report_their_figures_as_json(capsys):
     assert all(kinematics[k] > 0 for k in ("fk_us_per_call", "fsolve_us_per_call", "batch_poses_per_s"))
     assert kinematics["fsolve_worst_residual_m"] <= 1e-9          # the baseline solved the same problem
     assert sim["ticks_per_s"] > 0 and sim["ticks"] >= 30_000
-    expected = "compiled" if compiled.available() else "python"
+    expected = "python" if compiled.kernel("KinematicsCore") is None else "compiled"
     assert kinematics["kernels"] == sim["kernels"] == expected
 
 

@@ -13,15 +13,19 @@ import math
 import numpy as np
 import pytest
 
-from control_worker import compiled
 from control_worker.geometry import preset
 from control_worker.kinematics import Kinematics, KinematicsError
 from control_worker.kinematics_core import DIVERGED, SINGULAR, ScalarCore
 from control_worker.simulation.actuators import advance_reference
 from control_worker.simulation.sensors import quantise_reference
 
+try:
+    from control_worker import _kernels
+except ImportError:
+    _kernels = None
+
 pytestmark = pytest.mark.skipif(
-    not compiled.available(),
+    _kernels is None,
     reason="control_worker._kernels is not built (no C compiler when the package was installed)")
 
 PRESETS = ["fifth-scale-left", "fifth-scale-right", "full-scale-left", "full-scale-right"]
@@ -31,7 +35,7 @@ def _cores(name: str, control_point=(0.0, 0.0, 0.0)):
     """(reference, compiled) cores of a preset, built the way Kinematics builds them."""
     kin = Kinematics(preset(name), control_point)
     pins = [tuple(a) + tuple(o) for a, o in zip(kin._r0.tolist(), kin._offset.tolist())]
-    return ScalarCore(pins, kin.l0.tolist()), compiled.kernel("KinematicsCore")(pins, kin.l0.tolist())
+    return ScalarCore(pins, kin.l0.tolist()), _kernels.KinematicsCore(pins, kin.l0.tolist())
 
 
 def _random_poses(count: int, seed: int, scale=(0.02, 0.02, 0.02, 0.05, 0.05, 0.05)) -> np.ndarray:
@@ -39,7 +43,7 @@ def _random_poses(count: int, seed: int, scale=(0.02, 0.02, 0.02, 0.05, 0.05, 0.
 
 
 def test_the_solver_constants_are_the_references():
-    from control_worker import _kernels, kinematics_core
+    from control_worker import kinematics_core
 
     for name in ("LENGTH_TOLERANCE_M", "MAX_ITERATIONS", "JACOBIAN_REFRESH", "FOLLOW_STEP",
                  "FOLLOW_REFRESH", "MAX_STEP"):
@@ -47,6 +51,7 @@ def test_the_solver_constants_are_the_references():
 
 
 def test_kinematics_uses_the_compiled_core_unless_told_not_to(monkeypatch):
+    monkeypatch.delenv("LBCB_OM_PURE_PYTHON", raising=False)
     assert type(Kinematics(preset("fifth-scale-left"))._core).__name__ == "KinematicsCore"
     monkeypatch.setenv("LBCB_OM_PURE_PYTHON", "1")
     assert type(Kinematics(preset("fifth-scale-left"))._core) is ScalarCore
@@ -101,7 +106,7 @@ def test_both_report_a_singular_jacobian():
     # six vertical actuators: no stiffness in x, y, θz, so J_k is singular
     base = [(math.cos(a), math.sin(a), 0.0) for a in np.linspace(0, 2 * math.pi, 6, endpoint=False)]
     pins = [(b[0], b[1], 0.0, 0.0, 0.0, 1.0) for b in base]
-    reference, fast = ScalarCore(pins, [1.0] * 6), compiled.kernel("KinematicsCore")(pins, [1.0] * 6)
+    reference, fast = ScalarCore(pins, [1.0] * 6), _kernels.KinematicsCore(pins, [1.0] * 6)
     for core in (reference, fast):
         assert core.forward([0.001] * 6, [0.0] * 6) is None
         assert core.failure == SINGULAR
@@ -150,7 +155,7 @@ def test_the_core_takes_lists_tuples_and_arrays_and_refuses_the_rest():
 
 
 def test_actuators_kernel_is_bit_for_bit_the_reference():
-    advance = compiled.kernel("actuators_advance")
+    advance = _kernels.actuators_advance
     rng = np.random.default_rng(4)
     for _ in range(2000):
         commands, strokes = rng.normal(0, 0.01, 6), rng.normal(0, 0.01, 6)
@@ -166,7 +171,7 @@ def test_actuators_kernel_is_bit_for_bit_the_reference():
 
 
 def test_quantise_kernel_is_bit_for_bit_the_reference():
-    quantise = compiled.kernel("quantise")
+    quantise = _kernels.quantise
     rng = np.random.default_rng(5)
     full = [0.0762, 0.0762, 0.0508, 0.0508, 0.0508, 0.0508]
     step = [2 * f / 2**18 for f in full]
