@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install serve demo test bench plots clean
+.PHONY: install serve demo test bench plots sanitize clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,9 @@ bench: install
 
 plots: install
 	PYTHONPATH=. $(BIN)/python tools/plot_mixed_mode.py
+
+sanitize: install
+	tools/sanitize_kernels.sh
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

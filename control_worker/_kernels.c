@@ -473,7 +473,7 @@ static PyMethodDef Core_methods[] = {
 
 static PyObject *Core_get_failure(Core *self, void *closure)
 {
-    return PyUnicode_FromString(self->failure);
+    return PyUnicode_FromString(self->failure ? self->failure : "");   /* NULL before __init__ */
 }
 
 static PyObject *Core_get_iterations(Core *self, void *closure)

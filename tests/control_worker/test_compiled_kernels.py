@@ -152,6 +152,9 @@ def test_the_core_takes_lists_tuples_and_arrays_and_refuses_the_rest():
             fast.lengths(bad)
     with pytest.raises(TypeError):
         fast.forward()
+    # never initialised (no pins): no crash, and no pose either
+    bare = _kernels.KinematicsCore.__new__(_kernels.KinematicsCore)
+    assert bare.failure == "" and bare.forward([0.0] * 6) is None and bare.failure
 
 
 def test_actuators_kernel_is_bit_for_bit_the_reference():
