@@ -17,11 +17,6 @@ except ImportError:           # not built (no C compiler at install time)
     _kernels = None
 
 
-def available() -> bool:
-    """True when the compiled module is built and importable."""
-    return _kernels is not None
-
-
 def kernel(name: str):
     """The compiled kernel ``name``, or ``None`` to use the reference."""
     if _kernels is None or os.environ.get("LBCB_OM_PURE_PYTHON") == "1":
