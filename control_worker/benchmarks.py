@@ -176,7 +176,8 @@ def loop(seconds: float = 60.0) -> dict:
     2. the worker process with the plant process, a Cartesian sine from the
        function generator for ``seconds``: period error p50/p99, late ticks
        (> 2 ms late), largest lateness, resident memory at the start and end;
-    3. ``virtual_ticks_per_s``: the same loop in this process on the virtual clock;
+    3. ``virtual_ticks_per_s``: the same loop in this process on the virtual clock
+       (best of five 2 s windows);
     4. ``shm_read_us``: one snapshot read of the worker's shared memory.
     """
     from control_worker.worker.client import WorkerClient
@@ -247,8 +248,10 @@ def _wait(client, predicate, timeout_s: float = 30.0) -> dict:
     raise TimeoutError(f"worker did not get there: {status}")
 
 
-def _virtual_rate(seconds: float = 10.0) -> int:
-    """Loop ticks per wall second: the worker on the virtual clock, in-process plant."""
+def _virtual_rate(windows: int = 5, seconds: float = 2.0) -> int:
+    """Loop ticks per wall second: the worker on the virtual clock, in-process
+    plant, a Cartesian sine on all axes; the best of ``windows`` runs of
+    ``seconds`` of loop time each (the one least disturbed by other load)."""
     from control_worker.worker.config import WorkerConfig
     from control_worker.worker.service import Worker
 
@@ -262,10 +265,13 @@ def _virtual_rate(seconds: float = 10.0) -> int:
         runner.set_pressure("low")
         runner.set_pressure("high")
         worker._function({"shape": "sine", "space": "cartesian", "amplitude": [0.002, 0.001, 0, 0, 0, 0.005],
-                          "frequency_hz": 0.5, "cycles": seconds})
-        start_ticks, start = worker.timing.ticks, time.perf_counter()
-        worker.run(seconds=runner.time_s + seconds)
-        return round((worker.timing.ticks - start_ticks) / (time.perf_counter() - start))
+                          "frequency_hz": 0.5, "cycles": windows * seconds})
+        best = 0.0
+        for _ in range(windows):
+            start_ticks, start = worker.timing.ticks, time.perf_counter()
+            worker.run(seconds=runner.time_s + seconds)
+            best = max(best, (worker.timing.ticks - start_ticks) / (time.perf_counter() - start))
+        return round(best)
     finally:
         worker.close()
         shutil.rmtree(tmp, ignore_errors=True)

@@ -221,6 +221,15 @@ class Kinematics:
             raise self._failure(strokes)
         return self._to_user(np.array(pose))
 
+    def tick_pose(self, strokes) -> list[float]:
+        """:meth:`forward` from the last pose, as a list of floats: the servo
+        tick's measured pose (the same solution, without the array)."""
+        strokes = _six_floats(strokes, "strokes")
+        pose = self._core.forward(strokes, None)
+        if pose is None:
+            raise self._failure(strokes)
+        return pose if self._alignment is None else self._to_user(np.array(pose)).tolist()
+
     def _failure(self, strokes) -> KinematicsError:
         if self._core.failure == SINGULAR:
             return KinematicsError("kinematic Jacobian is singular at the current pose")

@@ -235,7 +235,7 @@ class StepRunner:
         """
         daq = self.daq
         strokes, forces = daq.read_strokes(), daq.read_forces()
-        pose = self.kinematics.forward(strokes)
+        pose = self.kinematics.tick_pose(strokes)
         loads = self.kinematics.tick_loads(forces)
         self.measured = (strokes, forces, pose, loads)
         events = self.limits.check_tick(strokes, forces, pose, loads, self.time_s)

@@ -271,7 +271,7 @@ class Worker:
         strokes, forces, pose, loads = runner.measured
         self.shm.stage(self._tick_index, [
             tick_s, time.time(), runner.step_count, PHASE_CODES[self.phase], *runner.command,
-            *strokes, *forces, *runner.target_pose.tolist(), *pose.tolist(), *loads,
+            *strokes, *forces, *runner.target_pose.tolist(), *pose, *loads,
             PRESSURE_CODES[self.daq.pressure], runner.limit_bits, t.period_s, t.compute_s,
             t.lateness_s, t.overruns, t.late_ticks, t.max_lateness_s])
         if self.mixed is not None:

@@ -258,3 +258,17 @@ def test_forward_cold_start_near_stroke_limits(name, control_point):
 def test_forward_cold_start_at_full_stroke_corners(name, control_point):
     """Far-from-zero corners need damped Newton steps from a cold start."""
     _assert_cold_start_converges(name, control_point, 1.0)
+
+
+@pytest.mark.parametrize("alignment", [None, ALIGNMENT])
+def test_tick_pose_is_forward_as_floats(alignment):
+    kin, twin = (Kinematics(preset("fifth-scale-right"), (0.0, 0.05, 0.2), alignment=alignment)
+                 for _ in range(2))
+    for pose in np.random.default_rng(8).uniform(-1, 1, (50, 6)) * [0.01, 0.01, 0.005, 0.02, 0.02, 0.02]:
+        strokes = kin.inverse(pose).tolist()
+        ticked = kin.tick_pose(strokes)
+        assert type(ticked) is list and all(type(v) is float for v in ticked)
+        np.testing.assert_allclose(ticked, twin.forward(strokes), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ticked, pose, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError):
+        kin.tick_pose([0.0] * 5)
