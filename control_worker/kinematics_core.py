@@ -162,7 +162,7 @@ class ScalarCore:
                 worst = max(map(abs, res))
                 if worst == 0.0:
                     self.last_iterations = 0
-                    return pose
+                    return list(pose)          # a copy: the caller may keep or change it
             else:
                 lengths = self.lengths(pose)
                 res = list(map(operator.sub, target, lengths))
@@ -170,7 +170,7 @@ class ScalarCore:
                 if worst <= LENGTH_TOLERANCE_M:
                     self.last_iterations, self.last_residual = iteration, worst
                     self.last_pose, self._last_target = pose, target
-                    return pose
+                    return list(pose)
                 if worst > 0.1 * previous and not self._refresh(pose, lengths):
                     return None
             if iteration == MAX_ITERATIONS or not math.isfinite(worst):
@@ -213,7 +213,7 @@ class ScalarCore:
             return self.forward(strokes)
         self._drift += largest
         self.last_pose, self._last_target = list(map(operator.add, pose, step)), None
-        return self.last_pose
+        return list(self.last_pose)
 
     def follow_forces(self, loads) -> list[float]:
         """Actuator forces carrying ``loads`` at the last :meth:`follow` pose:

@@ -185,3 +185,17 @@ def test_quantise_kernel_is_bit_for_bit_the_reference():
         assert quantise(values, noise, full, per, step) == quantise_reference(values, noise, full, per, step)
     with pytest.raises(ValueError):
         quantise([0.0] * 5, [0.0] * 6, full, per, step)
+
+
+@pytest.mark.parametrize("make", [ScalarCore, lambda p, l0: _kernels.KinematicsCore(p, l0)])
+def test_a_returned_pose_is_the_callers_own(make):
+    reference, _ = _cores("fifth-scale-left")
+    core = make(reference._pins, reference._l0)
+    strokes = [0.001, 0.0, 0.0, 0.0, 0.0, 0.0]
+    pose = core.forward(strokes, [0.0] * 6)
+    pose[0] = 99.0                                   # the caller scribbles on it
+    again = core.forward(strokes)
+    assert again[0] != 99.0 and core.last_pose[0] != 99.0
+    followed = core.follow(strokes)
+    followed[1] = 99.0
+    assert core.last_pose[1] != 99.0
