@@ -175,8 +175,8 @@ typedef struct {
     double target[6];       /* the lengths it solved */
     int has_target;
     int has_jinv;
-    double jac_t[6][6], jinv[6][6], jinv_t[6][6];
-    double e_t[3][3], e_inv_t[3][3];
+    double jinv[6][6], jinv_t[6][6];
+    double e_t[3][3];
     double drift;           /* bound on the pose change since J_k was evaluated */
     int last_iterations;
     double last_residual;
@@ -223,7 +223,7 @@ static void core_rows(Core *c, const double u[6], const double lengths[6], doubl
     }
 }
 
-/* Cache J_kᵀ, J_k⁻¹, J_k⁻ᵀ, Eᵀ and E⁻ᵀ at u; -1 (failure set) if J_k is singular. */
+/* Cache J_k⁻¹, J_k⁻ᵀ and Eᵀ at u; -1 (failure set) if J_k is singular. */
 static int core_refresh(Core *c, const double u[6], const double lengths[6])
 {
     double rows[6][6], inv[6][6];
@@ -234,16 +234,12 @@ static int core_refresh(Core *c, const double u[6], const double lengths[6])
     }
     for (int i = 0; i < 6; i++)
         for (int j = 0; j < 6; j++) {
-            c->jac_t[i][j] = rows[j][i];
             c->jinv[i][j] = inv[i][j];
             c->jinv_t[i][j] = inv[j][i];
         }
     double cy = cos(u[4]), sy = sin(u[4]), cz = cos(u[5]), sz = sin(u[5]);
     double et[3][3] = {{cz * cy, sz * cy, -sy}, {-sz, cz, 0.0}, {0.0, 0.0, 1.0}};
-    /* E⁻¹ = [[cz/cy, sz/cy, 0], [−sz, cz, 0], [cz·sy/cy, sz·sy/cy, 1]] (ZYX rates). */
-    double eit[3][3] = {{cz / cy, -sz, cz * sy / cy}, {sz / cy, cz, sz * sy / cy}, {0.0, 0.0, 1.0}};
     memcpy(c->e_t, et, sizeof et);
-    memcpy(c->e_inv_t, eit, sizeof eit);
     c->drift = 0.0;
     c->has_jinv = 1;
     return 0;
@@ -404,18 +400,28 @@ static PyObject *Core_forward(Core *self, PyObject *const *args, Py_ssize_t narg
 
 static PyObject *Core_tick_loads(Core *self, PyObject *forces)
 {
-    double f[6], g[6], loads[6];
+    double f[6], g[6], l[6], rows[6][6], loads[6];
     if (read6(forces, f, "forces") < 0)
         return NULL;
-    if (core_stale(self)) {
-        double l[6];
-        core_lengths(self, self->pose, l);
-        if (core_refresh(self, self->pose, l) < 0)
-            Py_RETURN_NONE;
+    const double *u = self->pose;
+    double cy = cos(u[4]);
+    if (cy == 0.0) {                                 /* θy = ±90°: E is singular */
+        self->failure = "singular";
+        Py_RETURN_NONE;
     }
-    matvec6((const double (*)[6])self->jac_t, f, g);               /* J_kᵀ f */
+    core_lengths(self, u, l);                        /* J_k at the last pose, exact */
+    core_rows(self, u, l, rows);
+    for (int k = 0; k < 6; k++) {                    /* J_kᵀ f, in the reference's order */
+        double sum = 0.0;
+        for (int j = 0; j < 6; j++)
+            sum += rows[j][k] * f[j];
+        g[k] = sum;
+    }
+    double sy = sin(u[4]), cz = cos(u[5]), sz = sin(u[5]);
+    /* E⁻ᵀ, with E⁻¹ = [[cz/cy, sz/cy, 0], [−sz, cz, 0], [cz·sy/cy, sz·sy/cy, 1]] (ZYX rates) */
+    double e_inv_t[3][3] = {{cz / cy, -sz, cz * sy / cy}, {sz / cy, cz, sz * sy / cy}, {0.0, 0.0, 1.0}};
     loads[0] = g[0]; loads[1] = g[1]; loads[2] = g[2];
-    matvec3((const double (*)[3])self->e_inv_t, g + 3, loads + 3); /* M = E⁻ᵀ (J_kᵀ f)[3:] */
+    matvec3((const double (*)[3])e_inv_t, g + 3, loads + 3);       /* M = E⁻ᵀ (J_kᵀ f)[3:] */
     return list6(loads);
 }
 
@@ -465,7 +471,7 @@ static PyMethodDef Core_methods[] = {
     {"jacobian_rows", (PyCFunction)Core_jacobian_rows, METH_O, "Rows of J_k (Eq. A.4) at a pose."},
     {"forward", (PyCFunction)(void (*)(void))Core_forward, METH_FASTCALL,
      "forward(strokes, guess=None): the pose, or None (see failure)."},
-    {"tick_loads", (PyCFunction)Core_tick_loads, METH_O, "Loads at the last pose from the cached J_k."},
+    {"tick_loads", (PyCFunction)Core_tick_loads, METH_O, "Loads at the last pose (J_k evaluated there)."},
     {"follow", (PyCFunction)Core_follow, METH_O, "One Newton step towards strokes that moved a little."},
     {"follow_forces", (PyCFunction)Core_follow_forces, METH_O, "f = J_k⁻ᵀ·[F; Eᵀ M] at the last pose."},
     {NULL}

@@ -239,12 +239,8 @@ class Kinematics:
             "reachable space")
 
     def tick_loads(self, forces_n) -> list[float]:
-        """Loads [Fx..Mz] at the last :meth:`forward` pose, from the cached J_k.
-
-        For per-tick checks: the cache is at most ``JACOBIAN_REFRESH`` away,
-        which changes the actuator directions by < 0.05 % (well below load-cell
-        noise). Step results use the exact :meth:`loads_to_cartesian`.
-        """
+        """Loads [Fx..Mz] at the last :meth:`forward` pose, as floats: the same
+        transform as :meth:`loads_to_cartesian`, with J_k evaluated at that pose."""
         loads = self._core.tick_loads(forces_n)
         if loads is None:
             raise self._failure(forces_n)

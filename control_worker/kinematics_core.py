@@ -113,7 +113,7 @@ class ScalarCore:
         return rows
 
     def _refresh(self, pose, lengths) -> bool:
-        """Cache J_kᵀ, J_k⁻¹, J_k⁻ᵀ, Eᵀ and E⁻ᵀ at ``pose``; False if J_k is singular."""
+        """Cache J_k⁻¹, J_k⁻ᵀ and Eᵀ at ``pose``; False if J_k is singular."""
         rows = self._rows(pose, lengths)
         try:
             inverse = np.linalg.inv(np.array(rows)).tolist()
@@ -123,12 +123,9 @@ class ScalarCore:
             self.failure = SINGULAR
             return False
         cy, sy, cz, sz = (math.cos(pose[4]), math.sin(pose[4]), math.cos(pose[5]), math.sin(pose[5]))
-        self._jac_t = tuple(zip(*rows))
         self._jinv = tuple(map(tuple, inverse))
         self._jinv_t = tuple(zip(*inverse))
         self._e_t = ((cz * cy, sz * cy, -sy), (-sz, cz, 0.0), (0.0, 0.0, 1.0))
-        # E⁻¹ = [[cz/cy, sz/cy, 0], [−sz, cz, 0], [cz·sy/cy, sz·sy/cy, 1]] (ZYX rates).
-        self._e_inv_t = ((cz / cy, -sz, cz * sy / cy), (sz / cy, cz, sz * sy / cy), (0.0, 0.0, 1.0))
         self._drift = 0.0
         return True
 
@@ -188,12 +185,19 @@ class ScalarCore:
         return None
 
     def tick_loads(self, forces) -> list[float] | None:
-        """Loads [F; M] at the last pose from the cached J_k: F = (J_kᵀf)[:3],
-        M = E⁻ᵀ(J_kᵀf)[3:]. The cache is at most ``JACOBIAN_REFRESH`` away."""
-        if self._stale() and not self._refresh(self.last_pose, self.lengths(self.last_pose)):
+        """Loads [F; M] at the last pose, exact: J_k evaluated there (Eq. A.4),
+        F = (J_kᵀf)[:3], M = E⁻ᵀ(J_kᵀf)[3:]; ``None`` at θy = ±90° (E singular)."""
+        pose = self.last_pose
+        cy = math.cos(pose[4])
+        if cy == 0.0:
+            self.failure = SINGULAR
             return None
-        g = _matvec(self._jac_t, forces)
-        return g[:3] + _matvec3(self._e_inv_t, g[3:])
+        rows = self.jacobian_rows(pose)
+        g = [sum(row[k] * f for row, f in zip(rows, forces)) for k in range(6)]     # J_kᵀ f
+        sy, cz, sz = math.sin(pose[4]), math.cos(pose[5]), math.sin(pose[5])
+        # E⁻¹ = [[cz/cy, sz/cy, 0], [−sz, cz, 0], [cz·sy/cy, sz·sy/cy, 1]] (ZYX rates).
+        e_inv_t = ((cz / cy, -sz, cz * sy / cy), (sz / cy, cz, sz * sy / cy), (0.0, 0.0, 1.0))
+        return g[:3] + _matvec3(e_inv_t, g[3:])
 
     # ---- the plant's view: a pose that follows continuously moving strokes -------------
     def follow(self, strokes) -> list[float] | None:

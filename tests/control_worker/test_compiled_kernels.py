@@ -103,14 +103,16 @@ def test_both_refuse_strokes_out_of_reach_the_same_way():
 
 
 def test_both_report_a_singular_jacobian():
-    # six vertical actuators: no stiffness in x, y, θz, so J_k is singular
+    # six actuators leaning out radially at 45°: none resists θz, so J_k is singular
     base = [(math.cos(a), math.sin(a), 0.0) for a in np.linspace(0, 2 * math.pi, 6, endpoint=False)]
     pins = [(b[0], b[1], 0.0, 0.0, 0.0, 1.0) for b in base]
     reference, fast = ScalarCore(pins, [1.0] * 6), _kernels.KinematicsCore(pins, [1.0] * 6)
     for core in (reference, fast):
         assert core.forward([0.001] * 6, [0.0] * 6) is None
         assert core.failure == SINGULAR
-        assert core.tick_loads([1.0] * 6) is None
+        # statics need no inverse: the loads of six unit forces are still known
+        assert core.tick_loads([1.0] * 6) == pytest.approx([0.0, 0.0, 6 / math.sqrt(2), 0.0, 0.0, 0.0],
+                                                           abs=1e-12)
 
 
 def test_kinematics_raises_for_a_failed_core():

@@ -272,3 +272,16 @@ def test_tick_pose_is_forward_as_floats(alignment):
         np.testing.assert_allclose(ticked, pose, rtol=0, atol=1e-9)
     with pytest.raises(ValueError):
         kin.tick_pose([0.0] * 5)
+
+
+@pytest.mark.parametrize("alignment", [None, ALIGNMENT])
+def test_tick_loads_are_the_exact_transform_at_the_tick_pose(alignment):
+    kin = Kinematics(preset("fifth-scale-left"), (0.0, 0.0, 0.3), alignment=alignment)
+    rng = np.random.default_rng(11)
+    pose = np.zeros(6)
+    for _ in range(300):          # small motions, so the solver keeps its J_k⁻¹ for many ticks
+        pose = pose + rng.normal(0, 2e-5, 6)
+        solved = kin.tick_pose(kin.inverse(pose).tolist())
+        forces = rng.normal(0, 2e4, 6)
+        np.testing.assert_allclose(kin.tick_loads(forces.tolist()), kin.loads_to_cartesian(forces, solved),
+                                   rtol=1e-12, atol=1e-9)
