@@ -14,6 +14,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from control_worker import compiled
 from control_worker.worker import realtime
 from control_worker.worker.config import WorkerConfig
 
@@ -81,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, stop)
     if args.clock == "realtime":
         logging.info("loop scheduling: %s", realtime.apply(args.rt_priority, args.cpu))
+    logging.info("per-tick kernels: %s", compiled.describe())
     try:
         worker.run(args.seconds)
     finally:

@@ -22,3 +22,12 @@ def kernel(name: str):
     if _kernels is None or os.environ.get("LBCB_OM_PURE_PYTHON") == "1":
         return None
     return getattr(_kernels, name)
+
+
+def describe() -> str:
+    """For the logs: which kernels objects made now would use, and why."""
+    if _kernels is None:
+        return "plain-Python references (control_worker._kernels is not built)"
+    if kernel("KinematicsCore") is None:
+        return "plain-Python references (LBCB_OM_PURE_PYTHON=1)"
+    return "compiled (control_worker._kernels)"

@@ -201,3 +201,14 @@ def test_a_returned_pose_is_the_callers_own(make):
     followed = core.follow(strokes)
     followed[1] = 99.0
     assert core.last_pose[1] != 99.0
+
+
+def test_the_worker_log_says_which_kernels_run(monkeypatch):
+    from control_worker import compiled
+
+    monkeypatch.delenv("LBCB_OM_PURE_PYTHON", raising=False)
+    assert compiled.describe().startswith("compiled")
+    monkeypatch.setenv("LBCB_OM_PURE_PYTHON", "1")
+    assert compiled.describe() == "plain-Python references (LBCB_OM_PURE_PYTHON=1)"
+    monkeypatch.setattr(compiled, "_kernels", None)
+    assert "not built" in compiled.describe() and compiled.kernel("quantise") is None
