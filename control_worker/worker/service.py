@@ -181,11 +181,13 @@ class Worker:
         if self.estop and self.fault != "e-stop":
             self._abort("e-stop", "emergency stop")
         self._watchdog()
-        self._advance_plan()
         try:
             runner.tick()
         except _STEP_ERRORS as exc:
             self._abort("fault" if runner.stopped else "", str(exc))
+        # In the tick whose activity ended: a plan is never seen between two of
+        # its requests (no "idle" in the middle of a mixed step or a playlist).
+        self._advance_plan()
         if self.realtime:
             self.daq.advance_to(tick_s)
         else:
