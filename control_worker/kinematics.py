@@ -19,12 +19,12 @@ the Euler-rate matrix below; E = I at θ = 0, so near zero this is J_kᵀ f).
 from __future__ import annotations
 
 import math
-import operator
 
 import numpy as np
 
 from control_worker.geometry import Geometry
 from control_worker.kinematics_core import SINGULAR, core_class
+
 
 class KinematicsError(RuntimeError):
     """Forward kinematics failed; no pose is returned rather than a wrong one."""
@@ -167,8 +167,7 @@ class Kinematics:
 
     def inverse(self, pose) -> np.ndarray:
         """Actuator strokes δl = l − l0 (m) for a pose (Eqs. 4.9, 4.12)."""
-        lengths = self._core.lengths(self._box_list(_six_floats(pose, "pose")))
-        return np.array(list(map(operator.sub, lengths, self._l0_list)))
+        return self.lengths(pose) - self.l0
 
     def inverse_many(self, poses) -> np.ndarray:
         """Vectorised :meth:`inverse`: poses (N, 6) -> strokes (N, 6)."""
