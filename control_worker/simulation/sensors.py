@@ -17,10 +17,14 @@ from control_worker.simulation.config import SensorModel
 
 def quantise_reference(values, noise, full_scale, per_step, step) -> list[float]:
     """``values + noise`` clipped to ±``full_scale`` and rounded to the ADC
-    ``step`` (``per_step`` = 1/step), channel by channel."""
+    ``step`` (``per_step`` = 1/step), channel by channel. A NaN stays NaN (a
+    broken channel must trip the limit checks, not read as full scale)."""
     floor = math.floor
-    return [floor(max(-fs, min(fs, v + e)) * k + 0.5) * q
-            for v, e, fs, k, q in zip(values, noise, full_scale, per_step, step)]
+    out = []
+    for v, e, fs, k, q in zip(values, noise, full_scale, per_step, step):
+        v += e
+        out.append(floor(max(-fs, min(fs, v)) * k + 0.5) * q if v == v else v)
+    return out
 
 
 class Channels:

@@ -187,6 +187,11 @@ def test_quantise_kernel_is_bit_for_bit_the_reference():
         assert quantise(values, noise, full, per, step) == quantise_reference(values, noise, full, per, step)
     with pytest.raises(ValueError):
         quantise([0.0] * 5, [0.0] * 6, full, per, step)
+    # a broken channel reads NaN (and trips the limits); an infinite one reads full scale
+    values = [math.nan, math.inf, -math.inf, 0.0, 0.0, 0.0]
+    for readings in (quantise(values, [0.0] * 6, full, per, step),
+                     quantise_reference(values, [0.0] * 6, full, per, step)):
+        assert math.isnan(readings[0]) and readings[1:3] == [full[1], -full[2]]
 
 
 @pytest.mark.parametrize("make", [ScalarCore, lambda p, l0: _kernels.KinematicsCore(p, l0)])
