@@ -537,7 +537,7 @@ static PyObject *actuators_advance(PyObject *module, PyObject *const *args, Py_s
     double kp = k[0], alpha = k[1], ratio = k[2], gain_dt = k[3], leak_dt = k[4];
     for (int i = 0; i < 6; i++) {
         double v = kp * (cmd[i] - stroke[i]) + null[i];
-        valve[i] = v > 1.0 ? 1.0 : (v < -1.0 ? -1.0 : v);
+        valve[i] = isnan(v) ? 0.0 : (v > 1.0 ? 1.0 : (v < -1.0 ? -1.0 : v));   /* NaN: closed */
         spool[i] += alpha * (valve[i] - spool[i]);
         /* Flow falls with the pressure the load takes from the supply (orifice law). */
         double drop = spool[i] >= 0.0 ? 1.0 - force[i] / (stall[i] * ratio)

@@ -15,11 +15,18 @@ from control_worker.hardware.daq import Pressure
 from control_worker.simulation.config import ActuatorModel
 
 
+def valve_opening(kp: float, command: float, stroke: float, null: float) -> float:
+    """What an analog loop asks of its valve: Kp·(command − stroke) + null,
+    clipped to ±1; closed (0) if that is not a number."""
+    valve = kp * (command - stroke) + null
+    return max(-1.0, min(1.0, valve)) if valve == valve else 0.0
+
+
 def advance_reference(commands, strokes, spools, null_offsets, forces, stalls,
                       kp: float, alpha: float, ratio: float, gain_dt: float, leak_dt: float):
     """One tick with pressure on: (valve openings, spools, strokes), new lists.
 
-    The analog loop asks Kp·error + null of its valve (clipped to ±1), the spool
+    The analog loop asks :func:`valve_opening` of its valve, the spool
     lags it with ``alpha`` = dt/τ, and the piston moves by the orifice flow,
     which falls with the share of the supply pressure the load takes, less the
     force-driven leakage (the residual stroke error of Fig. 5.4).
@@ -27,7 +34,7 @@ def advance_reference(commands, strokes, spools, null_offsets, forces, stalls,
     sqrt = math.sqrt
     valves, new_spools, new_strokes = [], [], []
     for c, stroke, spool, n, force, stall in zip(commands, strokes, spools, null_offsets, forces, stalls):
-        valve = max(-1.0, min(1.0, kp * (c - stroke) + n))
+        valve = valve_opening(kp, c, stroke, n)
         spool += alpha * (valve - spool)
         # Flow falls with the pressure the load takes from the supply (orifice law).
         drop = 1.0 - force / (stall * ratio) if spool >= 0.0 else 1.0 + force / (stall * ratio)
@@ -66,10 +73,8 @@ class ActuatorBank:
         self.pressure = Pressure(state)
 
     def valve_openings(self) -> list[float]:
-        """What each analog loop asks of its valve now: Kp·error + null, clipped to ±1."""
-        kp = self.model.proportional_gain_per_m
-        return [max(-1.0, min(1.0, kp * (c - s) + n))
-                for c, s, n in zip(self.commands, self.strokes, self.model.null_offset)]
+        """What each analog loop asks of its valve now (:func:`valve_opening`)."""
+        return [valve_opening(self._kp, c, s, n) for c, s, n in zip(self.commands, self.strokes, self._null)]
 
     def advance(self, dt: float, forces_n) -> None:
         """Integrate one tick with the current commands and reaction forces."""

@@ -173,6 +173,11 @@ def test_actuators_kernel_is_bit_for_bit_the_reference():
         want = advance_reference(*args, *scalars)
         got = advance(*args, *scalars)
         assert [list(v) for v in got] == [list(v) for v in want]
+    # a stroke that is not a number closes that valve (in both) instead of opening it fully
+    args = [[0.001] * 6, [math.nan, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0] * 6, [0.0] * 6, [0.0] * 6, [5e4] * 6]
+    for valves, _, _ in (advance(*args, 200.0, 0.1, 1.0, 1e-4, 0.0),
+                         advance_reference(*args, 200.0, 0.1, 1.0, 1e-4, 0.0)):
+        assert valves[0] == 0.0 and valves[1] == pytest.approx(0.2)
 
 
 def test_quantise_kernel_is_bit_for_bit_the_reference():
