@@ -213,7 +213,7 @@ class ScalarCore:
         res = [s + l0 - l for s, l0, l in zip(strokes, self._l0, lengths)]
         step = _matvec(self._jinv, res)
         largest = max(map(abs, step))
-        if largest > FOLLOW_STEP:
+        if not largest <= FOLLOW_STEP:        # too far, or not a number: the iterated solve
             return self.forward(strokes)
         self._drift += largest
         self.last_pose, self._last_target = list(map(operator.add, pose, step)), None

@@ -140,6 +140,10 @@ def test_follow_tick_loads_and_statics_agree(name):
         np.testing.assert_allclose(fast.tick_loads(forces), reference.tick_loads(forces),
                                    rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(fast.last_pose, reference.last_pose, atol=1e-12)
+    # strokes that are not numbers (a diverged plant) give no pose, in both
+    broken = [math.nan] + [0.0] * 5
+    assert reference.follow(broken) is None and fast.follow(broken) is None
+    assert reference.failure == fast.failure == DIVERGED
 
 
 def test_the_core_takes_lists_tuples_and_arrays_and_refuses_the_rest():
