@@ -2,8 +2,9 @@
 
 ``kinematics``: warm-started forward kinematics (compiled, and on the
 plain-Python reference) against the baseline a user would otherwise write
-(``scipy.optimize.fsolve`` on Eq. 4.9), and vectorised inverse throughput. ``sim``: simulated box + ramp-hold controller ticks per
-second on the virtual clock. ``mixed_mode``: load iterations on the RC pier
+(``scipy.optimize.fsolve`` on Eq. 4.9), and vectorised inverse throughput.
+``sim``: simulated box + ramp-hold controller ticks per second on the
+virtual clock. ``mixed_mode``: load iterations on the RC pier
 protocol (§5.3.3). Figures are wall-clock on this machine; run them
 on a quiet machine.
 """

@@ -5,9 +5,9 @@ the server sends one ``history`` message (from the sample ring, so a chart is
 seeded when a page opens or reloads), then ``sample`` messages at the rate.
 A slow client's queue is coalesced, a client that stays behind is closed
 (code 1013), and so is one that reads nothing for ``SEND_TIMEOUT_S``, so its
-handler does not wait on it forever; nobody else slows down. ``/ws/commands``: JSON-RPC 2.0 requests
-mapped to worker commands with the role and control checks of
-:mod:`backend.api.commands`. Both need a session token (``?token=``, the
+handler does not wait on it forever; nobody else slows down.
+``/ws/commands``: JSON-RPC 2.0 requests mapped to worker commands with the
+role and control checks of :mod:`backend.api.commands`. Both need a session token (``?token=``, the
 session cookie, or an ``Authorization`` header) and a same-origin page.
 """
 
@@ -34,7 +34,7 @@ PARSE_ERROR, INVALID_REQUEST, METHOD_NOT_FOUND, INVALID_PARAMS = -32700, -32600,
 FORBIDDEN, NOT_IN_CONTROL, WORKER_REFUSED, WORKER_UNAVAILABLE = -32001, -32002, -32003, -32004
 SESSION_ENDED = -32005
 _REFUSAL_CODES = {404: METHOD_NOT_FOUND, 403: FORBIDDEN, 409: NOT_IN_CONTROL}
-SEND_TIMEOUT_S = 15.0     # a telemetry client that takes nothing for this long is closed (1013)
+SEND_TIMEOUT_S = 15.0     # a telemetry client that takes nothing for this long is closed
 
 
 def _origin_allowed(websocket: WebSocket) -> bool:
@@ -93,8 +93,8 @@ async def telemetry(websocket: WebSocket) -> None:
             try:
                 await asyncio.wait_for(websocket.send_json(message), SEND_TIMEOUT_S)
             except TimeoutError:
-                # Not reading at all: the frame is in the transport's buffer,
-                # the close goes after it, and this handler ends.
+                # Not reading at all: close (1013, or an abort if even the
+                # close frame does not get through in time) and end the handler.
                 await asyncio.wait_for(websocket.close(code=1013, reason="too slow: not reading"),
                                        SEND_TIMEOUT_S)
                 return
