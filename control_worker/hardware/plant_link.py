@@ -25,10 +25,20 @@ index  field
 37-42  servo errors, m
 43     pressure state code
 44     plant time, s
+48     injected sensor fault code (``SENSOR_FAULTS``: 0 none)
+49     channel of the sensor fault (0-5 LVDTs, 6-11 load cells)
+50     stalled actuator, index + 1 (0 none)
 =====  ===========================================================
+
+Indices 48-50 are written by a test (or an operator's drill) to inject faults
+into the simulated box; the worker never writes them.
 
 Both directions are seqlocks: the writer makes its sequence odd, writes, makes
 it even; the reader copies and retries if the sequence was odd or changed.
+
+A plant killed outside a write leaves a consistent block that no longer
+changes: the worker takes a heartbeat that has not moved for
+``PLANT_SILENT_S`` from a plant whose pid is gone for a dead plant.
 """
 
 from __future__ import annotations
@@ -44,6 +54,9 @@ from control_worker.processes import pid_alive
 MAGIC = 7.0e15 + 31.0
 VERSION = 1
 SIZE = 64
+SENSOR_FAULTS = {"none": 0, "nan": 1, "inf": 2, "frozen": 3}
+FAULT_SENSOR, FAULT_CHANNEL, FAULT_STALL = 48, 49, 50
+PLANT_SILENT_S = 0.2       # a heartbeat still this long, and no plant pid: the plant died
 CODES = {Pressure.OFF: 0, Pressure.LOW: 1, Pressure.HIGH: 2}
 STATES = {code: state for state, code in CODES.items()}
 _COMMAND, _READING = slice(9, 15), slice(25, 45)
@@ -103,35 +116,62 @@ class PlantDaq:
     """The :class:`~control_worker.hardware.daq.Daq` interface over a plant link.
 
     Readings are refreshed once per control period (:meth:`advance_to`), so one
-    tick sees one consistent sample of every channel.
+    tick sees one consistent sample of every channel. A dead plant makes every
+    refresh raise :class:`PlantLinkError` (``lost``) until :meth:`reconnect`
+    finds a plant running behind the name again.
     """
 
     def __init__(self, name: str, rate_hz: float = 1000.0):
         self.name = name
         self.period_s = 1.0 / rate_hz
-        self._shm, self._values = attach(name)
-        if not plant_alive(self._values):
-            self._shm.close()
-            raise PlantLinkError(f"the plant behind {name!r} is not running")
-        self._reading = read_consistent(self._values, 24, _READING, budget_s=1.0)
-        if self._reading is None:
-            raise PlantLinkError(f"no consistent reading from the plant behind {name!r}")
         self.stale_reads = 0
-        self._stale_since = None
+        self.lost = False
+        self._open(name)
+
+    def _open(self, name: str) -> None:
+        shm, values = attach(name)
+        if not plant_alive(values):
+            del values
+            shm.close()
+            raise PlantLinkError(f"the plant behind {name!r} is not running")
+        reading = read_consistent(values, 24, _READING, budget_s=1.0)
+        if reading is None:
+            del values
+            shm.close()
+            raise PlantLinkError(f"no consistent reading from the plant behind {name!r}")
+        self._shm, self._values, self._reading = shm, values, reading
+        self._beat, self._beat_at = float(values[3]), time.monotonic()
+
+    def reconnect(self) -> None:
+        """Attach to the plant now running behind the link (after one died).
+
+        Raises
+        ------
+        PlantLinkError
+            No live plant behind the name; the link stays lost.
+        """
+        old_shm = self._shm
+        self._open(self.name)
+        self.lost = False
+        old_shm.close()
 
     def _refresh(self) -> None:
-        """Take the newest consistent sample; keep the last one while the plant is
-        mid-write, and fail only if it stays unreadable (a dead plant)."""
-        reading = read_consistent(self._values, 24, _READING)
+        """Take the newest consistent sample (keep the last one while the plant is
+        mid-write); raise once the plant's heartbeat has stopped and its pid is gone."""
+        values = self._values
+        if self.lost:
+            raise PlantLinkError(f"the plant behind {self.name!r} died; restart it, then fault_reset")
+        reading = read_consistent(values, 24, _READING)
         if reading is not None:
-            self._reading, self._stale_since = reading, None
-            return
-        self.stale_reads += 1
+            self._reading = reading
+        else:
+            self.stale_reads += 1
         now = time.monotonic()
-        if self._stale_since is None:
-            self._stale_since = now
-        elif now - self._stale_since > 0.1 and not plant_alive(self._values):
-            raise PlantLinkError("the plant process died")
+        if values[3] != self._beat:
+            self._beat, self._beat_at = float(values[3]), now
+        elif now - self._beat_at > PLANT_SILENT_S and not plant_alive(values):
+            self.lost = True
+            raise PlantLinkError(f"the plant behind {self.name!r} died; restart it, then fault_reset")
 
     def read_strokes(self) -> list[float]:
         return self._reading[0:6].tolist()

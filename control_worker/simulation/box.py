@@ -6,6 +6,11 @@ kinematics on the *true* geometry (nominal pins, initial lengths off by
 ``initial_length_errors_m``); the specimen answers that pose with loads; the
 actuator forces that carry those loads follow by statics (the platform is
 light next to the loads, so its inertia is neglected).
+
+For fault-injection tests a transducer can be made to read NaN, +Inf or to
+freeze at its present reading (:meth:`SimulatedBox.inject_sensor_fault`), and
+an actuator can stall: its piston stops whatever its valve asks
+(:meth:`SimulatedBox.stall_actuator`).
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from control_worker.simulation.actuators import ActuatorBank
 from control_worker.simulation.config import SimulatedBoxConfig
 from control_worker.simulation.sensors import Channels, ExternalPoseSensor
 from control_worker.simulation.specimens import make_specimen
+
+SENSOR_FAULT_KINDS = ("none", "nan", "inf", "frozen")
 
 
 class SimulatedBox:
@@ -53,11 +60,54 @@ class SimulatedBox:
         self.pose = self._plant.forward(cfg.initial_strokes_m, guess=np.zeros(6))
         self.loads = self.specimen.respond(self.pose)
         self.forces = self._plant.loads_to_actuators(self.loads, self.pose)
+        self._sensor_fault, self._fault_channel = "none", 0
+        self._frozen_value: float | None = None
+        self._stalled: int | None = None
+
+    # ---- fault injection -------------------------------------------------------------
+    def inject_sensor_fault(self, kind: str, channel: int = 0) -> None:
+        """Make one transducer fail: ``kind`` "nan", "inf" (+Inf) or "frozen" (it
+        keeps its present reading); "none" repairs it.
+
+        Parameters
+        ----------
+        kind : {"none", "nan", "inf", "frozen"}
+        channel : int
+            0-5 the LVDTs of X1..Z3, 6-11 their load cells.
+        """
+        if kind not in SENSOR_FAULT_KINDS:
+            raise ValueError(f"unknown sensor fault {kind!r}; use {', '.join(SENSOR_FAULT_KINDS)}")
+        if not 0 <= channel < 12:
+            raise ValueError(f"sensor channel {channel} is not 0-11 (LVDTs 0-5, load cells 6-11)")
+        self._sensor_fault, self._fault_channel, self._frozen_value = kind, int(channel), None
+
+    def stall_actuator(self, actuator: int | None) -> None:
+        """Stop actuator ``actuator`` (0-5) where it is, e.g. a seized piston; None frees it."""
+        if actuator is not None and not 0 <= actuator < 6:
+            raise ValueError(f"actuator {actuator} is not 0-5")
+        self._stalled = actuator
+
+    def _with_fault(self, readings: list[float], first: int) -> list[float]:
+        """``readings`` of channels first..first+5 with the injected fault applied."""
+        j = self._fault_channel - first
+        if self._sensor_fault == "none" or not 0 <= j < 6:
+            return readings
+        if self._sensor_fault == "frozen":
+            if self._frozen_value is None:
+                self._frozen_value = readings[j]
+            readings[j] = self._frozen_value
+        else:
+            readings[j] = float("nan") if self._sensor_fault == "nan" else float("inf")
+        return readings
 
     # ---- plant -------------------------------------------------------------------
     def advance(self, dt_s: float) -> None:
         """Integrate the plant over one tick of ``dt_s`` seconds."""
+        stalled = self._stalled
+        held = None if stalled is None else self.actuators.strokes[stalled]
         self.actuators.advance(dt_s, self.forces)
+        if held is not None:
+            self.actuators.strokes[stalled] = held
         if self.actuators.pressure is not Pressure.OFF:
             self.pose = np.array(self._plant.follow(self.actuators.strokes))
             self.loads = self.specimen.respond(self.pose)
@@ -78,11 +128,11 @@ class SimulatedBox:
 
     def read_strokes(self) -> list[float]:
         """LVDT readings (m)."""
-        return self._lvdt.read(self.actuators.strokes)
+        return self._with_fault(self._lvdt.read(self.actuators.strokes), 0)
 
     def read_forces(self) -> list[float]:
         """Load-cell readings (N, + pushing the platform)."""
-        return self._load_cells.read(self.forces)
+        return self._with_fault(self._load_cells.read(self.forces), 6)
 
     def read_servo_errors(self) -> list[float]:
         """Command − stroke as the analog controllers see it (m), with LVDT noise."""

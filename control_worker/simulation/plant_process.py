@@ -21,9 +21,9 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from control_worker.hardware.daq import Pressure
-from control_worker.hardware.plant_link import (_COMMAND, CODES, MAGIC, SIZE, STATES, VERSION,
-                                                PlantLinkError, attach, plant_alive, read_consistent,
-                                                write_locked)
+from control_worker.hardware.plant_link import (_COMMAND, CODES, FAULT_CHANNEL, FAULT_SENSOR, FAULT_STALL,
+                                                MAGIC, SENSOR_FAULTS, SIZE, STATES, VERSION, PlantLinkError,
+                                                attach, plant_alive, read_consistent, write_locked)
 from control_worker.processes import pid_alive
 from control_worker.simulation.box import SimulatedBox
 from control_worker.worker import realtime
@@ -57,6 +57,8 @@ class Plant:
         self.time_s = 0.0
         self._pressure_requests = 0.0
         self._estops = 0.0
+        self._faults = (0.0, 0.0, 0.0)
+        self._fault_names = {code: name for name, code in SENSOR_FAULTS.items()}
         write_locked(values, 8, _COMMAND, box.actuators.commands)   # the DAC's power-up output
         self.publish()
         values[0] = MAGIC                       # ready: readings are valid from here on
@@ -75,12 +77,26 @@ class Plant:
         if values[16] != self._pressure_requests:
             self._pressure_requests = values[16]
             self.box.set_pressure(STATES[int(values[15])])
+        faults = (values[FAULT_SENSOR], values[FAULT_CHANNEL], values[FAULT_STALL])
+        if faults != self._faults:
+            self._inject(faults)
         commands = read_consistent(values, 8, _COMMAND)
         if commands is not None:                # else the worker is mid-write: keep the last
             self.box.command(commands.tolist())
         self.box.advance(self.period_s)
         self.time_s += self.period_s
         values[3] += 1
+
+    def _inject(self, faults: tuple[float, float, float]) -> None:
+        """Apply the fault-injection fields of the link (a test's request); an
+        invalid request is reported on stderr and ignored."""
+        self._faults = faults
+        sensor, channel, stall = (int(v) for v in faults)
+        try:
+            self.box.inject_sensor_fault(self._fault_names.get(sensor, f"code {sensor}"), channel)
+            self.box.stall_actuator(stall - 1 if stall > 0 else None)
+        except ValueError as exc:
+            print(f"plant: fault injection ignored: {exc}", file=sys.stderr)
 
     def run(self, clock: RealtimeClock, running) -> None:
         while running():

@@ -10,6 +10,12 @@ stalls the loop. Methods named in ``immediate`` (e-stop, heartbeat) are
 handled on the reading thread the moment they arrive, never queued behind
 anything; every other request is queued for the loop, which calls
 :meth:`CommandChannel.drain` once per tick.
+
+A bad line never costs the connection: a line that is not JSON, not an object
+or has no string ``method`` is answered with a ``bad-request`` error, and a
+line over ``MAX_LINE`` bytes is read to its end, discarded and answered with
+``too-large``; the answer carries the request's ``id`` when it can be read
+(for an oversized line: from its first bytes), else ``null``.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import json
 import logging
 import os
 import queue
+import re
 import socket
 import threading
 from collections.abc import Callable
@@ -25,7 +32,9 @@ from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
 
-MAX_LINE = 1 << 20          # a request larger than 1 MiB is refused
+MAX_LINE = 1 << 20          # a request larger than 1 MiB is refused (and discarded)
+_HEAD = 4096                # bytes of an oversized line searched for its id
+_ID = re.compile(rb'"id"\s*:\s*(-?\d{1,18}|"[^"\\]{0,200}")')
 OUTBOX = 10_000             # messages buffered per client before it is dropped
 
 
@@ -92,23 +101,35 @@ class Client:
 
     def _read(self) -> None:
         buffer = b""
+        skipping: bytes | None = None       # the head of an oversized line being discarded
         try:
             while self.alive:
                 chunk = self.sock.recv(65536)
                 if not chunk:
                     break
+                if skipping is not None:
+                    end = chunk.find(b"\n")
+                    if end < 0:
+                        continue                # still inside the oversized line
+                    self._refuse_oversized(skipping)
+                    skipping, chunk = None, chunk[end + 1:]
                 buffer += chunk
                 while b"\n" in buffer:
                     line, buffer = buffer.split(b"\n", 1)
                     if line.strip():
                         self.channel._receive(self, line)
                 if len(buffer) > MAX_LINE:
-                    self.send({"id": None, "error": {"code": "too-large",
-                                                     "message": "request line over 1 MiB"}})
-                    break
+                    skipping, buffer = buffer[:_HEAD], b""
         except OSError:
             pass
         self.close()
+
+    def _refuse_oversized(self, head: bytes) -> None:
+        found = _ID.search(head)
+        request_id = json.loads(found.group(1)) if found else None
+        log.warning("discarded a command line over %d bytes (id %r)", MAX_LINE, request_id)
+        self.send({"id": request_id, "error": {"code": "too-large",
+                                               "message": f"request line over {MAX_LINE} bytes: discarded"}})
 
 
 class CommandChannel:
@@ -166,6 +187,7 @@ class CommandChannel:
             self._clients.discard(client)
 
     def _receive(self, client: Client, line: bytes) -> None:
+        message = None
         try:
             message = json.loads(line)
             if not isinstance(message, dict) or not isinstance(message.get("method"), str):
@@ -173,8 +195,9 @@ class CommandChannel:
             params = message.get("params", {})
             if not isinstance(params, dict):
                 raise ValueError("'params' must be an object")
-        except ValueError as exc:
-            client.send({"id": None, "error": {"code": "bad-request", "message": str(exc)}})
+        except (ValueError, RecursionError) as exc:
+            request_id = message.get("id") if isinstance(message, dict) else None
+            client.send({"id": request_id, "error": {"code": "bad-request", "message": str(exc)[:200]}})
             return
         request = Request(client, message.get("id"), message["method"], params)
         handler = self.immediate.get(request.method)

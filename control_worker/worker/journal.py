@@ -57,6 +57,10 @@ class JournalCorruptError(JournalError):
     """The files on disk are inconsistent in a way a crash cannot produce."""
 
 
+class JournalWriteError(JournalError):
+    """An append failed and was undone: nothing was appended; it may be retried."""
+
+
 class JournalLockedError(JournalError):
     """Another open journal (another worker) holds the directory."""
 
@@ -155,8 +159,12 @@ class StepJournal:
     Notes
     -----
     Methods are serialised by a lock, so a loop thread may append while a channel
-    thread acknowledges. Every method raises :class:`JournalError` once closed, or
-    after a failed write (reopen the journal: a torn record is then dropped).
+    thread acknowledges. An append whose write or fsync fails (disk full, I/O
+    error) is undone (the segment is cut back to its last whole record) and
+    raises :class:`JournalWriteError`: the journal stays usable and the same
+    record can be appended again. Every method raises :class:`JournalError` once
+    closed, or after a failure that could not be undone (reopen the journal: a
+    torn record is then dropped).
     """
 
     def __init__(self, directory: Path, *, max_segment_records: int = 10_000,
@@ -216,15 +224,31 @@ class StepJournal:
                     self._segments.append(seq)
                     self._active_records = self._active_bytes = 0
                     self._compact()
+            except OSError as exc:
+                self._failure = f"starting a segment at seq {seq} failed ({exc}); reopen the journal"
+                raise JournalError(self._failure) from exc
+            try:
                 _write_all(self._fd, line)
                 os.fsync(self._fd)
             except OSError as exc:
-                self._failure = f"appending seq {seq} failed ({exc}); reopen the journal"
-                raise JournalError(self._failure) from exc
+                self._undo_append(seq, exc)
             self._last = seq
             self._active_records += 1
             self._active_bytes += len(line)
             return seq
+
+    def _undo_append(self, seq: int, exc: OSError) -> None:
+        """Cut the segment back to its last whole record (a failed fsync leaves the
+        page cache unknown: the record is written again, never trusted). The cut
+        becomes durable with the next append's fsync; a crash before it leaves at
+        most a torn last line, which opening drops."""
+        try:
+            os.ftruncate(self._fd, self._active_bytes)
+        except OSError as undo:
+            self._failure = (f"appending seq {seq} failed ({exc}) and could not be undone "
+                             f"({undo}); reopen the journal")
+            raise JournalError(self._failure) from exc
+        raise JournalWriteError(f"appending seq {seq} failed ({exc}); nothing was appended") from exc
 
     def acknowledge(self, up_to_seq: int) -> None:
         """Record durably that the backend has stored every record up to ``up_to_seq``.

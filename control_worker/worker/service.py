@@ -6,11 +6,19 @@ command, DAQ write) → plant (simulated box, virtual clock or in-process) →
 publish the state to shared memory and append a sample → timing. E-stop and
 heartbeats arrive on the channel's reading thread and act at once. Completed
 steps go to the durable journal on a writer thread (an fsync can take tens of
-milliseconds: never inside a tick) and are pushed to the backend as events.
+milliseconds: never inside a tick) and are pushed to the backend as events;
+the same thread records the backend's acknowledgements.
+
+Nothing that goes wrong inside a tick ends the process: a reading that is not
+a number, a plant that died, a bug in a plan, a journal that cannot write —
+each is a *fault*: the plan and the activity end where they are (the command
+holds), the phase is "fault", one ``abort`` event and one log line say why,
+and nothing moves again until ``fault_reset``.
 """
 
 from __future__ import annotations
 
+import collections
 import gc
 import json
 import logging
@@ -37,7 +45,7 @@ from control_worker.worker import plans
 from control_worker.worker.channel import Client, CommandChannel, Request
 from control_worker.worker.clock import RealtimeClock, TimingStats, VirtualClock
 from control_worker.worker.config import WorkerConfig
-from control_worker.worker.journal import StepJournal
+from control_worker.worker.journal import JournalError, StepJournal
 from control_worker.worker.shared_state import SharedStateWriter
 
 log = logging.getLogger(__name__)
@@ -65,18 +73,79 @@ class CommandError(RuntimeError):
         self.code = code
 
 
+_DEFERRED = object()        # a handler's result: the reply is sent later, by another thread
+
+
 class _Journaler(threading.Thread):
-    """Appends completed steps off the loop thread, then announces them."""
+    """The journal's one user: appends completed steps, records acknowledgements.
+
+    Both need fsyncs (tens of ms), so both run here, never on the loop thread.
+    A record is announced (``step`` event) only once it is on disk. When an
+    append fails (disk full, I/O error) the record stays in memory, with every
+    later one, ``failure`` says why, and nothing is written until
+    :meth:`retry` (the worker's ``fault_reset``): no step is lost, none is
+    written out of order.
+    """
 
     def __init__(self, journal: StepJournal, channel: CommandChannel):
         super().__init__(daemon=True, name="worker-journal")
         self.journal, self.channel = journal, channel
-        self.records: queue.SimpleQueue[dict | None] = queue.SimpleQueue()
+        self._work: queue.SimpleQueue[tuple | None] = queue.SimpleQueue()
+        self._unwritten: collections.deque[dict] = collections.deque()
+        self.failure = ""               # why the last append failed ("" when all is written)
+
+    @property
+    def unwritten(self) -> int:
+        """Completed steps held in memory, not yet on disk."""
+        return len(self._unwritten)
+
+    def put(self, record: dict) -> None:
+        self._work.put(("record", record))
+
+    def acknowledge(self, request: Request, up_to: int) -> None:
+        """Record the backend's acknowledgement, then reply to ``request``."""
+        self._work.put(("ack", request, up_to))
+
+    def retry(self) -> None:
+        """Write the records kept in memory again (after the operator's reset)."""
+        self._work.put(("retry",))
+
+    def stop(self) -> None:
+        self._work.put(None)
 
     def run(self) -> None:
-        while (record := self.records.get()) is not None:
-            seq = self.journal.append(record)
+        while (work := self._work.get()) is not None:
+            if work[0] == "record":
+                self._unwritten.append(work[1])
+            elif work[0] == "retry":
+                self.failure = ""
+            else:
+                self._ack(*work[1:])
+            if not self.failure:
+                self._write_unwritten()
+
+    def _write_unwritten(self) -> None:
+        while self._unwritten:
+            record = self._unwritten[0]
+            try:
+                seq = self.journal.append(record)
+            except (OSError, JournalError) as exc:
+                self.failure = f"the step journal cannot write: {exc}"
+                log.error("%s; %d step(s) kept in memory until fault_reset", self.failure,
+                          len(self._unwritten))
+                return
+            self._unwritten.popleft()
             self.channel.broadcast("step", {"seq": seq, "record": record})
+
+    def _ack(self, request: Request, up_to: int) -> None:
+        try:
+            self.journal.acknowledge(up_to)
+        except ValueError as exc:
+            self.channel.reply(request, error=CommandError("invalid-params", str(exc)))
+        except (OSError, JournalError) as exc:
+            self.channel.reply(request, error=CommandError("journal", f"acknowledgement not recorded: {exc}"))
+        else:
+            self.channel.reply(request, result={"acked_seq": self.journal.acked_seq})
 
 
 class Worker:
@@ -113,6 +182,7 @@ class Worker:
         self._pending: str | None = None
         self.mixed: MixedModeController | None = None
         self.fault = ""
+        self.fault_reason = ""          # why the worker is in "fault" (status shows it)
         self.estop = False
         self.running = True             # cleared by shutdown or a signal, also before run()
         self._last_heartbeat = time.monotonic()
@@ -178,8 +248,22 @@ class Worker:
         runner.time_s = tick_s
         for request in self.channel.drain():
             self._handle(request)
+        try:
+            self._control(tick_s)
+        except Exception as exc:  # noqa: BLE001 - whatever fails in a tick is a fault, never the end
+            self._fault(f"tick failed: {exc!r}", exc)
+        try:
+            self._publish(tick_s)
+        except Exception as exc:  # noqa: BLE001
+            self._fault(f"publishing the state failed: {exc!r}", exc)
+
+    def _control(self, tick_s: float) -> None:
+        """The tick's control work (after the commands): any exception is a fault."""
+        runner = self.runner
         if self.estop and self.fault != "e-stop":
             self._abort("e-stop", "emergency stop")
+        if self._journaler.failure and not self.fault:
+            self._fault(self._journaler.failure)
         self._watchdog()
         try:
             runner.tick()
@@ -192,7 +276,20 @@ class Worker:
             self.daq.advance_to(tick_s)
         else:
             self.daq.tick()
-        self._publish(tick_s)
+
+    def _fault(self, reason: str, exc: BaseException | None = None) -> None:
+        """Hold and enter "fault": the first failure is logged and broadcast, the
+        repeats of a failure that persists (a NaN every tick) only hold again.
+
+        The pressure stays as it is (the action of a hold); a limit whose action
+        is stop or hydraulics-off has already acted in the controller.
+        """
+        self._hold()
+        if self.fault:
+            return
+        self.fault, self.fault_reason = "fault", reason
+        log.error("fault, holding: %s", reason, exc_info=exc)
+        self.channel.broadcast("abort", {"reason": reason, "fault": self.fault})
 
     def _watchdog(self) -> None:
         timeout = self.config.heartbeat_timeout_s
@@ -210,12 +307,19 @@ class Worker:
 
     def _abort(self, fault: str, reason: str) -> None:
         """End the plan and the activity where they are: the command holds."""
-        self.runner.cancel()
-        self.plan, self.plan_name = None, ""
+        self._hold()
         if fault:
-            self.fault = fault
+            self.fault, self.fault_reason = fault, reason
         log.warning("holding: %s", reason)
         self.channel.broadcast("abort", {"reason": reason, "fault": self.fault})
+
+    def _hold(self) -> None:
+        """End the plan and the activity; the DAQ keeps the last command written."""
+        self.plan, self.plan_name, self._pending = None, "", None
+        try:
+            self.runner.cancel()
+        except Exception:  # noqa: BLE001 - e.g. no pose for the held strokes: the command still holds
+            self.runner.activity = None
 
     def _advance_plan(self, starting: bool = False) -> None:
         """Once the controller is free, hand the plan what its last request
@@ -265,7 +369,7 @@ class Worker:
         record["time"] = self.runner.time_s
         record["timing"] = {"late_ticks": self.timing.late_ticks, "overruns": self.timing.overruns,
                             "max_lateness_s": self.timing.max_lateness_s}
-        self._journaler.records.put(record)
+        self._journaler.put(record)
 
     def _publish(self, tick_s: float) -> None:
         """Every signal that changes per tick, staged in one numpy call, then published."""
@@ -301,15 +405,19 @@ class Worker:
             if request.method in _NO_PARAMS and request.params:
                 raise CommandError("invalid-params", f"{request.method} takes no parameters, got "
                                    f"{', '.join(sorted(request.params))}")
-            result = handler(request.params)
+            result = handler(request.params, request) if request.method == "ack" else handler(request.params)
         except ValidationError as exc:
             self.channel.reply(request, error=CommandError("invalid-params", _short(exc)))
         except CommandError as exc:
             self.channel.reply(request, error=exc)
         except (ValueError, RuntimeError) as exc:
             self.channel.reply(request, error=CommandError(_error_code(exc), str(exc)))
+        except Exception as exc:  # noqa: BLE001 - a handler's bug: a fault, not the end of the loop
+            self.channel.reply(request, error=CommandError("internal", f"{request.method} failed: {exc!r}"))
+            self._fault(f"command {request.method} failed: {exc!r}", exc)
         else:
-            self.channel.reply(request, result=result)
+            if result is not _DEFERRED:
+                self.channel.reply(request, result=result)
 
     def _require_motion_allowed(self) -> None:
         if self.fault:
@@ -328,9 +436,11 @@ class Worker:
         runner = self.runner
         return {"pid": os.getpid(), "phase": self.phase, "pressure": self.daq.pressure.value,
                 "balanced": runner.balanced,
-                "fault": self.fault, "steps": runner.step_count, "time": runner.time_s,
+                "fault": self.fault, "fault_reason": self.fault_reason,
+                "steps": runner.step_count, "time": runner.time_s,
                 "target_pose": runner.target_pose.tolist(), "command": list(runner.command),
-                "journal": {"last_seq": self.journal.last_seq, "acked_seq": self.journal.acked_seq},
+                "journal": {"last_seq": self.journal.last_seq, "acked_seq": self.journal.acked_seq,
+                            "unwritten": self._journaler.unwritten, "failure": self._journaler.failure},
                 "timing": self._timing_summary(),
                 "watchdog_holding": self._watchdog_tripped, "clients": self.channel.clients}
 
@@ -378,7 +488,9 @@ class Worker:
     def _fault_reset(self, params: dict) -> dict:
         if self.fault == "e-stop" and self.daq.pressure is not Pressure.OFF:
             raise CommandError("unsafe", "e-stop: pressure must be off before the reset")
-        self.fault, self.estop = "", False
+        if self._journaler.failure:
+            self._journaler.retry()         # a failure that persists faults again, with its reason
+        self.fault, self.fault_reason, self.estop = "", "", False
         self.runner.reset()
         return {"phase": self.phase}
 
@@ -421,10 +533,10 @@ class Worker:
         self._abort("", "cancelled by the operator")
         return {"phase": self.phase}
 
-    def _ack(self, params: dict) -> dict:
-        up_to = _Ack.model_validate(params).up_to
-        self.journal.acknowledge(up_to)
-        return {"acked_seq": self.journal.acked_seq}
+    def _ack(self, params: dict, request: Request) -> object:
+        """Handed to the journal thread (fsyncs, a rename): it replies."""
+        self._journaler.acknowledge(request, _Ack.model_validate(params).up_to)
+        return _DEFERRED
 
     def _shutdown(self, params: dict) -> dict:
         self.running = False
@@ -441,7 +553,7 @@ class Worker:
 
     def close(self) -> None:
         """Stop the journal writer, close the channel, unlink shared memory."""
-        self._journaler.records.put(None)
+        self._journaler.stop()
         self._journaler.join(timeout=5)
         self.channel.close()
         self.journal.close()

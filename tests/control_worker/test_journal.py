@@ -19,7 +19,7 @@ import pytest
 
 from control_worker.worker import journal as journal_module
 from control_worker.worker.journal import (JournalCorruptError, JournalError, JournalLockedError,
-                                           StepJournal)
+                                           JournalWriteError, StepJournal)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -343,16 +343,37 @@ def test_append_and_segment_creation_are_fsynced(tmp_path, monkeypatch):
     journal.close()
 
 
-def test_failed_write_poisons_the_journal_until_reopened(tmp_path, monkeypatch):
+def test_a_failed_write_is_undone_and_the_same_record_appends_again(tmp_path, monkeypatch):
+    journal = StepJournal(tmp_path)
+    fill(journal, 1)
+    real_fsync = journal_module.os.fsync
+
+    def failing(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(journal_module.os, "fsync", failing)
+    with pytest.raises(JournalWriteError, match="appending seq 2 failed"):
+        journal.append({"n": 2})
+    monkeypatch.setattr(journal_module.os, "fsync", real_fsync)
+    assert journal.last_seq == 1
+    assert journal.append({"n": 2}) == 2            # the retry takes the same seq
+    journal.close()
+    with StepJournal(tmp_path) as journal:         # one copy of it on disk, nothing torn
+        assert [e["record"]["n"] for e in journal.unacknowledged()] == [1, 2]
+
+
+def test_a_failed_write_that_cannot_be_undone_poisons_the_journal_until_reopened(tmp_path, monkeypatch):
     journal = StepJournal(tmp_path)
     fill(journal, 1)
 
-    def failing(fd):
+    def failing(*args):
         raise OSError(5, "Input/output error")
 
     monkeypatch.setattr(journal_module.os, "fsync", failing)
-    with pytest.raises(JournalError, match="appending seq 2 failed"):
+    monkeypatch.setattr(journal_module.os, "ftruncate", failing)
+    with pytest.raises(JournalError, match="appending seq 2 failed") as raised:
         journal.append({"n": 2})
+    assert not isinstance(raised.value, JournalWriteError)
     monkeypatch.undo()
     with pytest.raises(JournalError, match="reopen"):
         journal.append({"n": 2})
