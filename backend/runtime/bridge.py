@@ -5,11 +5,21 @@ dead worker; the bridge reconnects), sends a heartbeat every period (the
 worker holds the box if they stop), and takes every pushed ``step`` event to
 ``store`` — the database — and acknowledges it only once it is stored, so a
 backend killed mid-run loses nothing: the worker redelivers unacknowledged
-steps on the next connection. Other events go to ``on_event``.
+steps on the next connection. Steps are stored in sequence order and the
+acknowledgement (cumulative: it covers every seq up to the one given) names
+only the highest seq up to which every step is stored: after a reconnect a
+live step n can arrive before a redelivered n − 1, and is held back until the
+gap fills (or, past ``MAX_HELD_STEPS``, the connection is re-established).
+Other events go to ``on_event``.
+
+:meth:`WorkerBridge.call` refuses parameters above ``MAX_PARAMS_BYTES`` or
+with non-finite numbers before they reach the worker, and reports a broken
+link (a closed socket, a broken pipe) as :class:`WorkerUnavailable`.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
@@ -20,9 +30,51 @@ from control_worker.worker.client import WorkerClient, WorkerError
 
 log = logging.getLogger(__name__)
 
+MAX_PARAMS_BYTES = 64 * 1024      # a command's parameters as JSON; the worker reads lines of bounded length
+MAX_HELD_STEPS = 10_000           # out-of-order steps held back for a gap; beyond, reconnect for redelivery
+
 
 class WorkerUnavailable(RuntimeError):
     code = "worker-unavailable"
+
+
+class StepSequence:
+    """Which journal steps to store next, and up to which seq to acknowledge.
+
+    Parameters
+    ----------
+    acked_seq : int
+        The worker's acknowledged seq when the connection opened: every step up
+        to it is stored already.
+    """
+
+    def __init__(self, acked_seq: int):
+        self.stored_up_to = acked_seq
+        self._held: dict[int, dict] = {}
+
+    @property
+    def held(self) -> int:
+        """Steps received ahead of a gap, waiting for it to fill."""
+        return len(self._held)
+
+    def receive(self, entry: dict) -> list[dict]:
+        """The entries now ready to store, in seq order (none while a gap is open).
+
+        An entry at or below :attr:`stored_up_to` is a redelivery of a stored
+        step and is dropped.
+        """
+        seq = int(entry["seq"])
+        if seq > self.stored_up_to:
+            self._held[seq] = entry
+        ready, following = [], self.stored_up_to + 1
+        while following in self._held:
+            ready.append(self._held.pop(following))
+            following += 1
+        return ready
+
+    def stored(self, entry: dict) -> None:
+        """``entry`` (the next in order) is stored."""
+        self.stored_up_to = int(entry["seq"])
 
 
 class WorkerBridge:
@@ -63,10 +115,37 @@ class WorkerBridge:
             thread.join(timeout=5)
 
     def call(self, method: str, params: dict | None = None, timeout_s: float = 10.0):
+        """Send ``method`` to the worker and wait (at most ``timeout_s`` s) for its result.
+
+        Raises
+        ------
+        WorkerUnavailable
+            Not connected, or the link broke while sending or waiting.
+        WorkerError
+            The worker refused; ``invalid-params`` too for parameters larger
+            than ``MAX_PARAMS_BYTES`` as JSON or holding NaN or infinities,
+            which are never sent.
+        TimeoutError
+            No answer in time.
+        """
+        params = params or {}
+        try:
+            size = len(json.dumps(params, allow_nan=False))
+        except (ValueError, TypeError) as exc:
+            raise WorkerError("invalid-params", f"parameters must be finite JSON values ({exc})") from None
+        if size > MAX_PARAMS_BYTES:
+            raise WorkerError("invalid-params", f"parameters of {size} bytes; at most {MAX_PARAMS_BYTES}")
         client = self.client
         if client is None or not client.connected:
             raise WorkerUnavailable("the control worker is not connected")
-        return client.request(method, params or {}, timeout_s)
+        try:
+            return client.request(method, params, timeout_s)
+        except OSError as exc:
+            raise WorkerUnavailable(f"the link to the control worker broke ({exc})") from None
+        except WorkerError as exc:
+            if exc.code == "disconnected":
+                raise WorkerUnavailable("the control worker went away before it answered") from None
+            raise
 
     # ---- the connection thread ---------------------------------------------------------
     def _connection_loop(self) -> None:
@@ -86,6 +165,11 @@ class WorkerBridge:
                 log.warning("control worker connection lost")
 
     def _serve(self, client: WorkerClient) -> None:
+        try:
+            sequence = StepSequence(int(client.call("status", timeout_s=5.0)["journal"]["acked_seq"]))
+        except (WorkerError, TimeoutError, OSError, KeyError, TypeError, ValueError) as exc:
+            log.warning("could not read the worker's acknowledged step (%s); reconnecting", exc)
+            return
         next_beat = 0.0
         while client.connected and not self._stopping.is_set():
             now = time.monotonic()
@@ -99,23 +183,34 @@ class WorkerBridge:
                 message = client.events.get(timeout=min(0.1, self.heartbeat_period_s))
             except queue.Empty:
                 continue
-            self._dispatch(client, message["event"], message.get("data", {}))
+            self._dispatch(client, sequence, message["event"], message.get("data", {}))
 
-    def _dispatch(self, client: WorkerClient, event: str, data: dict) -> None:
+    def _dispatch(self, client: WorkerClient, sequence: StepSequence, event: str, data: dict) -> None:
         if event == "step":
+            self._store_in_order(client, sequence, data)
+        if self.on_event is not None:
+            self.on_event(event, data)
+
+    def _store_in_order(self, client: WorkerClient, sequence: StepSequence, data: dict) -> None:
+        acked = sequence.stored_up_to
+        for entry in sequence.receive(data):
             try:
-                self.store(data)
+                self.store(entry)
             except Exception:  # noqa: BLE001 - see below
                 # Acknowledgements cover every seq up to the one given, so after a
                 # failure nothing later may be acknowledged: reconnect, and the
                 # worker redelivers from the first unacknowledged step.
-                log.exception("could not store step %s; reconnecting for redelivery", data.get("seq"))
+                log.exception("could not store step %s; reconnecting for redelivery", entry.get("seq"))
                 client.close()
                 return
+            sequence.stored(entry)
             self.stored += 1
+        if sequence.held > MAX_HELD_STEPS:
+            log.warning("%d steps held behind a gap after seq %d; reconnecting for redelivery",
+                        sequence.held, sequence.stored_up_to)
+            client.close()
+        if sequence.stored_up_to > acked:
             try:
-                client.call("ack", up_to=int(data["seq"]), timeout_s=5.0)
+                client.call("ack", up_to=sequence.stored_up_to, timeout_s=5.0)
             except (WorkerError, TimeoutError, OSError) as exc:
-                log.warning("ack of step %s failed (%s); it will be redelivered", data.get("seq"), exc)
-        if self.on_event is not None:
-            self.on_event(event, data)
+                log.warning("ack of step %s failed (%s); it will be redelivered", sequence.stored_up_to, exc)
