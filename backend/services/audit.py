@@ -5,10 +5,17 @@ Kinds in use: ``login``, ``login-failed``, ``logout``, ``user-create``,
 ``configuration-save``, ``run-start``, ``run-stop``, ``run-interrupted``, and
 for the API layer ``limit-trip``, ``mode-change``, ``setting-change``,
 ``command``. A kind is at most 32 characters.
+
+What a request can put in an event is bounded, so that no client can grow the
+log by more than a few KiB per event: the message and every string inside
+``data`` are cut to :data:`MAX_TEXT_CHARS` characters (marked with "…"), and a
+``data`` whose JSON is still above :data:`MAX_DATA_BYTES` is replaced by
+``{"truncated": true, "preview": <its first characters>}``.
 """
 
 from __future__ import annotations
 
+import json
 from datetime import datetime
 
 from sqlalchemy import select
@@ -18,6 +25,35 @@ from backend.db.models import Event, Run, User, utcnow
 from backend.services.paging import check_page
 
 MAX_KIND_LENGTH = 32
+MAX_TEXT_CHARS = 1024
+MAX_DATA_BYTES = 8192
+_ELLIPSIS = "…"
+
+
+def _cut(text: str) -> str:
+    return text if len(text) <= MAX_TEXT_CHARS else text[:MAX_TEXT_CHARS - 1] + _ELLIPSIS
+
+
+def _bounded(value):
+    """``value`` with every string (keys too) cut to :data:`MAX_TEXT_CHARS`."""
+    if isinstance(value, str):
+        return _cut(value)
+    if isinstance(value, dict):
+        return {_cut(str(key)): _bounded(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_bounded(item) for item in value]
+    return value
+
+
+def bounded_data(data: dict | None) -> dict | None:
+    """``data`` as stored: strings cut, and at most :data:`MAX_DATA_BYTES` of JSON."""
+    if data is None:
+        return None
+    data = _bounded(data)
+    encoded = json.dumps(data, default=str)
+    if len(encoded.encode("utf-8")) <= MAX_DATA_BYTES:
+        return data
+    return {"truncated": True, "preview": encoded[:MAX_DATA_BYTES // 4]}
 
 
 def add(session: Session, kind: str, message: str, user: User | None = None, run: Run | None = None,
@@ -25,7 +61,7 @@ def add(session: Session, kind: str, message: str, user: User | None = None, run
     """Add an event to the session without committing (for services that commit it with their change)."""
     if not kind or len(kind) > MAX_KIND_LENGTH:
         raise ValueError(f"event kind must be 1-{MAX_KIND_LENGTH} characters, got {kind!r}")
-    event = Event(time=time or utcnow(), kind=kind, message=message, data=data,
+    event = Event(time=time or utcnow(), kind=kind, message=_cut(message), data=bounded_data(data),
                   user_id=None if user is None else user.id, run_id=None if run is None else run.id)
     session.add(event)
     return event
