@@ -5,12 +5,17 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from control_worker.control.auto_balance import AutoBalanceSettings
 from control_worker.control.mixed_mode import MixedModeSettings
 from control_worker.control.ramp_hold import RampHoldSettings
+from control_worker.geometry import preset
+from control_worker.limit_settings import LimitSettings
 from control_worker.simulation.config import SimulatedBoxConfig
+
+
+MIN_HEARTBEAT_TIMEOUT_S = 0.5
 
 
 class WorkerConfig(BaseModel):
@@ -25,8 +30,26 @@ class WorkerConfig(BaseModel):
     auto_balance: AutoBalanceSettings = AutoBalanceSettings()
     initial_stiffness: list[list[float]] | None = Field(
         None, description="6x6 start of the stiffness Jacobian; default: the specimen's elastic one")
+    limits: LimitSettings | None = Field(
+        None, description="limit bands and interlocks; None: the box preset's tight defaults")
     heartbeat_timeout_s: float = Field(
-        2.0, ge=0, description="no backend heartbeat for this long: hold (0 disables the watchdog)")
+        2.0, ge=0, description="no backend heartbeat for this long: hold. 0 disables the watchdog "
+                               "(bench tests without a backend; the backend lets only an admin set it); "
+                               f"otherwise at least {MIN_HEARTBEAT_TIMEOUT_S} s")
+
+    @model_validator(mode="after")
+    def _safe(self) -> WorkerConfig:
+        if 0 < self.heartbeat_timeout_s < MIN_HEARTBEAT_TIMEOUT_S:
+            raise ValueError(f"heartbeat_timeout_s: 0 (watchdog off) or at least {MIN_HEARTBEAT_TIMEOUT_S} s, "
+                             f"not {self.heartbeat_timeout_s:g} s (a shorter one holds the box on a "
+                             "scheduling hiccup of the backend)")
+        if self.limits is not None:
+            self.limits.check_ratings(preset(self.box.preset))
+        return self
+
+    def limit_settings(self) -> LimitSettings:
+        """The limits in force: ``limits``, or the box preset's defaults."""
+        return self.limits or LimitSettings.for_preset(self.box.preset)
 
     @classmethod
     def load(cls, path: str | Path | None) -> WorkerConfig:

@@ -39,7 +39,8 @@ from control_worker.control.step_runner import ControllerBusy, ControllerStopped
 from control_worker.geometry import ACTUATOR_NAMES, DOF_NAMES, preset
 from control_worker.hardware.daq import Pressure
 from control_worker.kinematics import Kinematics, KinematicsError, as_pose
-from control_worker.limits import Limits, LimitViolation
+from control_worker.limit_settings import describe_violations
+from control_worker.limits import LimitViolation
 from control_worker.simulation.specimens import make_specimen
 from control_worker.worker import plans
 from control_worker.worker.channel import Client, CommandChannel, Request
@@ -175,7 +176,7 @@ class Worker:
         self.daq = daq
         geometry = preset(config.box.preset)
         self.runner = StepRunner(daq, Kinematics(geometry, config.control_point_m),
-                                 Limits.for_geometry(geometry), config.ramp_hold)
+                                 config.limit_settings().build(geometry), config.ramp_hold)
         self.timing = TimingStats()
         self.plan = None
         self.plan_name = ""
@@ -467,7 +468,12 @@ class Worker:
             self.runner.set_kinematics(Kinematics(preset(new.box.preset), new.control_point_m))
         if self.runner.activity is not None:
             raise CommandError("busy", "configuration changes wait until the box is idle")
+        limits = new.limit_settings().build(preset(new.box.preset))
+        if violated := describe_violations(limits, *self.runner.measured):
+            raise CommandError("limits-violated", "the present state is already outside the new limits: "
+                               f"{'; '.join(violated)}; move inside them first or widen them")
         self.config = new
+        self.runner.limits = limits
         self.runner.settings = new.ramp_hold
         self.mixed = None
         return {"loaded": True}
