@@ -1,40 +1,47 @@
 """Websockets: telemetry subscriptions and JSON-RPC 2.0 commands.
 
 ``/ws/telemetry``: after ``{"signals": [...], "rate_hz": 20, "history_s": 10}``
-the server sends one ``history`` message (from the sample ring, so a chart is
-seeded when a page opens or reloads), then ``sample`` messages at the rate.
+(each bounded: :func:`backend.runtime.telemetry.parse_subscription`) the server
+sends one ``history`` message (from the sample ring, so a chart is seeded when
+a page opens or reloads; computed off the event loop, a few at a time, and
+refused with 1013 when too many wait), then ``sample`` messages at the rate.
 A slow client's queue is coalesced, a client that stays behind is closed
 (code 1013), and so is one that reads nothing for ``SEND_TIMEOUT_S``, so its
 handler does not wait on it forever; nobody else slows down.
 ``/ws/commands``: JSON-RPC 2.0 requests mapped to worker commands with the
-role and control checks of :mod:`backend.api.commands`. Both need a session token (``?token=``, the
-session cookie, or an ``Authorization`` header) and a same-origin page.
+role and control checks of :mod:`backend.api.commands`; ``estop`` takes its
+own path (:mod:`backend.api.estop`) and never waits behind other requests.
+Both need a session token (the session cookie, an ``Authorization`` header, or
+``?token=``, which :mod:`backend.api.token_redaction` keeps out of the logs)
+and a same-origin page. The session is looked up without touching the
+database on the event loop (:mod:`backend.api.session_cache`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+from datetime import timedelta
 from urllib.parse import urlparse
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from starlette.concurrency import run_in_threadpool
 
-from backend.api.commands import CommandRefused, execute
+from backend.api import errors
+from backend.api.commands import execute
 from backend.api.deps import token_from
-from backend.runtime.bridge import WorkerUnavailable
-from backend.runtime.telemetry import validate_subscription
+from backend.api.estop import EstopRefused
+from backend.api.schemas import check_json
+from backend.runtime.telemetry import HistoryBusy, parse_subscription
 from backend.services import auth
-from control_worker.worker.client import WorkerError
 
 router = APIRouter()
 
-# JSON-RPC 2.0 error codes; -32000..-32099 are the server's own.
-PARSE_ERROR, INVALID_REQUEST, METHOD_NOT_FOUND, INVALID_PARAMS = -32700, -32600, -32601, -32602
-FORBIDDEN, NOT_IN_CONTROL, WORKER_REFUSED, WORKER_UNAVAILABLE = -32001, -32002, -32003, -32004
-SESSION_ENDED = -32005
-_REFUSAL_CODES = {404: METHOD_NOT_FOUND, 403: FORBIDDEN, 409: NOT_IN_CONTROL}
+# JSON-RPC 2.0 error codes; -32000..-32099 are the server's own (backend.api.errors has the rest).
+PARSE_ERROR, INVALID_REQUEST, INVALID_PARAMS = -32700, -32600, -32602
+FORBIDDEN, SESSION_ENDED = errors.FORBIDDEN, -32005
 SEND_TIMEOUT_S = 15.0     # a telemetry client that takes nothing for this long is closed
+TRY_AGAIN_LATER = 1013
 
 
 def _origin_allowed(websocket: WebSocket) -> bool:
@@ -45,16 +52,16 @@ def _origin_allowed(websocket: WebSocket) -> bool:
     return urlparse(origin).netloc == websocket.headers.get("host") or origin in settings.allowed_origins
 
 
+def _token(websocket: WebSocket) -> str | None:
+    return websocket.query_params.get("token") or token_from(websocket.headers, websocket.cookies)
+
+
 async def _authenticate(websocket: WebSocket, role: str):
     """The user behind the socket, or None after closing it (1008: policy)."""
     if not _origin_allowed(websocket):
         await websocket.close(code=1008, reason="origin not allowed")
         return None
-    token = websocket.query_params.get("token") or token_from(websocket.headers, websocket.cookies)
-    with websocket.app.state.sessionmaker() as session:
-        user = auth.resolve(session, token) if token else None
-        if user is not None:
-            session.expunge(user)
+    user = await websocket.app.state.estop_path.sessions.resolve(_token(websocket))
     if user is None or not auth.has_role(user, role):
         await websocket.close(code=1008, reason="log in first" if user is None else f"needs {role}")
         return None
@@ -68,26 +75,28 @@ async def telemetry(websocket: WebSocket) -> None:
     await websocket.accept()
     hub = websocket.app.state.telemetry
     try:
-        request = await websocket.receive_json()
-        signals, rate = validate_subscription(request.get("signals"), request.get("rate_hz", 20.0))
-        history_s = float(request.get("history_s", 10.0))
-        if not 0.0 <= history_s <= 60.0:                  # NaN fails too
-            raise ValueError("history_s must be between 0 and 60 s")
-    except (ValueError, TypeError, AttributeError, json.JSONDecodeError) as exc:
+        request = parse_subscription(json.loads(await websocket.receive_text()))
+    except (ValueError, TypeError) as exc:           # JSONDecodeError is a ValueError
         await websocket.send_json({"type": "error", "message": str(exc)})
         await websocket.close(code=1003)
         return
     except WebSocketDisconnect:
         return
-    subscription = hub.subscribe(signals, rate)
     try:
-        await websocket.send_json(await run_in_threadpool(hub.history, signals, history_s))
+        history = await hub.history_text(request.signals, request.history_s)
+    except HistoryBusy as exc:
+        await websocket.send_json({"type": "error", "message": str(exc)})
+        await websocket.close(code=TRY_AGAIN_LATER, reason="busy: try again")
+        return
+    subscription = hub.subscribe(request.signals, request.rate_hz)
+    try:
+        await websocket.send_text(history)
         while True:
             try:
                 message = await asyncio.wait_for(subscription.queue.get(), timeout=1.0)
             except TimeoutError:
                 if subscription.dropped:
-                    await websocket.close(code=1013, reason="too slow: dropped")
+                    await websocket.close(code=TRY_AGAIN_LATER, reason="too slow: dropped")
                     return
                 continue
             try:
@@ -95,7 +104,7 @@ async def telemetry(websocket: WebSocket) -> None:
             except TimeoutError:
                 # Not reading at all: close (1013, or an abort if even the
                 # close frame does not get through in time) and end the handler.
-                await asyncio.wait_for(websocket.close(code=1013, reason="too slow: not reading"),
+                await asyncio.wait_for(websocket.close(code=TRY_AGAIN_LATER, reason="too slow: not reading"),
                                        SEND_TIMEOUT_S)
                 return
     except (WebSocketDisconnect, RuntimeError, TimeoutError):
@@ -108,18 +117,35 @@ def _error(request_id, code: int, message: str) -> dict:
     return {"jsonrpc": "2.0", "id": request_id, "error": {"code": code, "message": message}}
 
 
+def _parse(text: str) -> tuple[dict | None, dict | None]:
+    """``(request, None)`` for a well-formed JSON-RPC 2.0 request, else ``(None, error reply)``."""
+    try:
+        message = json.loads(text)
+    except json.JSONDecodeError as exc:
+        return None, _error(None, PARSE_ERROR, f"not JSON: {exc}")
+    if not isinstance(message, dict) or message.get("jsonrpc") != "2.0" \
+            or not isinstance(message.get("method"), str):
+        return None, _error(message.get("id") if isinstance(message, dict) else None, INVALID_REQUEST,
+                            "a JSON-RPC 2.0 request has jsonrpc '2.0' and a string method")
+    if not isinstance(message.get("params", {}), dict):
+        return None, _error(message.get("id"), INVALID_PARAMS, "params must be an object")
+    return message, None
+
+
 @router.websocket("/ws/commands")
 async def commands(websocket: WebSocket) -> None:
-    user = await _authenticate(websocket, "viewer")
-    if user is None:
+    if await _authenticate(websocket, "viewer") is None:
         return
     await websocket.accept()
     state = websocket.app.state
-    token = websocket.query_params.get("token") or token_from(websocket.headers, websocket.cookies)
+    token = _token(websocket)
     try:
         while True:
-            text = await websocket.receive_text()
-            reply = await run_in_threadpool(_rpc, state, token, text)
+            request, reply = _parse(await websocket.receive_text())
+            if request is not None and request["method"] == "estop":
+                reply = await _estop(state, token, request.get("id"))
+            elif request is not None:
+                reply = await run_in_threadpool(_rpc, state, token, request)
             await websocket.send_json(reply)
             if reply.get("error", {}).get("code") == SESSION_ENDED:
                 await websocket.close(code=1008, reason="session ended")
@@ -128,31 +154,34 @@ async def commands(websocket: WebSocket) -> None:
         pass
 
 
-def _rpc(state, token: str, text: str) -> dict:
+async def _estop(state, token: str, request_id) -> dict:
     try:
-        message = json.loads(text)
-    except json.JSONDecodeError as exc:
-        return _error(None, PARSE_ERROR, f"not JSON: {exc}")
-    if not isinstance(message, dict) or message.get("jsonrpc") != "2.0" \
-            or not isinstance(message.get("method"), str):
-        return _error(message.get("id") if isinstance(message, dict) else None, INVALID_REQUEST,
-                      "a JSON-RPC 2.0 request has jsonrpc '2.0' and a string method")
-    request_id, params = message.get("id"), message.get("params", {})
-    if not isinstance(params, dict):
-        return _error(request_id, INVALID_PARAMS, "params must be an object")
+        result = await state.estop_path.estop(token)
+    except EstopRefused as exc:
+        code = SESSION_ENDED if exc.status_code == 401 else FORBIDDEN
+        message = "the session has ended: log in again" if code == SESSION_ENDED else str(exc)
+        return _error(request_id, code, message)
+    except Exception as exc:  # noqa: BLE001 - every error is an answer; backend.api.errors maps it
+        return _error(request_id, *errors.rpc_error(exc))
+    return {"jsonrpc": "2.0", "id": request_id, "result": result}
+
+
+def _rpc(state, token: str, request: dict) -> dict:
+    request_id = request.get("id")
     with state.sessionmaker() as session:
         # The session is checked for every command: a user logged out, disabled
         # or demoted since the socket opened loses it at once.
-        user = auth.resolve(session, token)
+        idle_timeout = timedelta(minutes=state.settings.session_idle_minutes)
+        user = auth.resolve(session, token, idle_timeout=idle_timeout)
         if user is None:
             return _error(request_id, SESSION_ENDED, "the session has ended: log in again")
+        params = request.get("params", {})
         try:
-            result = execute(session, state.bridge, user, message["method"], params)
-        except CommandRefused as exc:
-            return _error(request_id, _REFUSAL_CODES[exc.code], str(exc))
-        except (WorkerUnavailable, TimeoutError) as exc:
-            return _error(request_id, WORKER_UNAVAILABLE, str(exc))
-        except WorkerError as exc:
-            code = INVALID_PARAMS if exc.code == "invalid-params" else WORKER_REFUSED
-            return _error(request_id, code, str(exc))
+            check_json(params)              # the bounds of REST bodies: finite, short lists and strings
+        except ValueError as exc:
+            return _error(request_id, INVALID_PARAMS, str(exc))
+        try:
+            result = execute(session, state.bridge, user, request["method"], params)
+        except Exception as exc:  # noqa: BLE001 - every error is an answer; backend.api.errors maps it
+            return _error(request_id, *errors.rpc_error(exc))
     return {"jsonrpc": "2.0", "id": request_id, "result": result}

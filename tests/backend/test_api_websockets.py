@@ -232,7 +232,9 @@ def test_rpc_estop_by_an_operator_without_control(api):
         stopped = api.wait_status(lambda s: s["phase"] == "e-stop", 5.0, "the e-stop")
         assert stopped["pressure"] == "off"
         assert _rpc(ws, "fault_reset")["error"]["code"] == NOT_IN_CONTROL
-    assert api.get("/api/events", params={"kind": "command"}).json()[0]["message"] == "operator2: estop"
+    # the audit follows the e-stop (best-effort, after the worker has it)
+    wait_until(lambda: api.get("/api/events", params={"kind": "command"}).json()[0]["message"]
+               == "operator2: estop", 5.0, message="the e-stop's audit event")
     api.command("fault_reset", "admin")
     assert api.status()["phase"] == "idle"
 

@@ -1,0 +1,89 @@
+"""Resolved sessions kept in memory, for the paths that must not wait on the database.
+
+E-stop and websocket handshakes look a token up here. A fresh entry (younger
+than ``TTL_S``) answers at once; otherwise the token is resolved from the
+database on the cache's own threads — never on the event loop, and never in
+the shared threadpool where logins and other requests queue. So a user logged
+out, disabled or demoted keeps what the cache knew for at most ``TTL_S``
+seconds on these paths (e-stop only; every other command re-checks the
+database).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from datetime import timedelta
+
+from backend.core.security import hash_token
+from backend.services import auth
+
+TTL_S = 10.0
+MAX_ENTRIES = 4096
+LOOKUP_THREADS = 4
+
+
+@dataclass(frozen=True)
+class SessionUser:
+    """What the cache knows of a session's user (enough for :func:`auth.has_role`)."""
+
+    id: int
+    username: str
+    role: str
+    disabled: bool = False
+
+
+class SessionCache:
+    """Parameters
+    ----------
+    sessionmaker : callable
+        Opens a database session.
+    idle_timeout : timedelta
+        A session unused this long has ended (as for every other request).
+    ttl_s : float
+        How long a resolved token is trusted without the database, seconds.
+    """
+
+    def __init__(self, sessionmaker, idle_timeout: timedelta, ttl_s: float = TTL_S):
+        self.sessionmaker = sessionmaker
+        self.idle_timeout = idle_timeout
+        self.ttl_s = ttl_s
+        self._entries: dict[str, tuple[float, SessionUser | None]] = {}
+        self._executor = ThreadPoolExecutor(LOOKUP_THREADS, thread_name_prefix="session-lookup")
+
+    def cached(self, token: str) -> tuple[bool, SessionUser | None]:
+        """``(known, user)``: whether a fresh entry exists, and its user (None: no session)."""
+        entry = self._entries.get(hash_token(token))
+        if entry is None or time.monotonic() - entry[0] > self.ttl_s:
+            return False, None
+        return True, entry[1]
+
+    async def resolve(self, token: str | None) -> SessionUser | None:
+        """The user behind ``token`` (None: no valid session), from memory when fresh."""
+        if not token:
+            return None
+        known, user = self.cached(token)
+        if known:
+            return user
+        return await asyncio.get_running_loop().run_in_executor(self._executor, self.lookup, token)
+
+    def lookup(self, token: str) -> SessionUser | None:
+        """Resolve ``token`` from the database and remember the answer."""
+        with self.sessionmaker() as session:
+            user = auth.resolve(session, token, idle_timeout=self.idle_timeout)
+            found = None if user is None else SessionUser(user.id, user.username, user.role, user.disabled)
+        self._remember(hash_token(token), found)
+        return found
+
+    def _remember(self, key: str, user: SessionUser | None) -> None:
+        now = time.monotonic()
+        if len(self._entries) >= MAX_ENTRIES:
+            self._entries = {k: v for k, v in self._entries.items() if now - v[0] <= self.ttl_s}
+            if len(self._entries) >= MAX_ENTRIES:
+                self._entries = {}
+        self._entries[key] = (now, user)
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)
