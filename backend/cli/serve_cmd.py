@@ -23,14 +23,23 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
+    """Serve until stopped; 2 (and what to do, on stderr) when the database is damaged."""
+    import sys
+
     import uvicorn
 
     from backend.app import create_app
     from backend.core.config import Settings
+    from backend.db.session import DatabaseDamaged, check_database
 
     settings = Settings(host=args.host, port=args.port, data_dir=args.data_dir, viser_port=args.viser_port,
                         gateway_port=args.gateway_port, openfresco_port=args.openfresco_port,
                         worker_clock=args.clock)
+    try:
+        check_database(settings.database_path)     # the lifespan checks again; this says it without a traceback
+    except DatabaseDamaged as exc:
+        print(f"lbcb-om serve: {exc}", file=sys.stderr, flush=True)
+        return 2
     print(f"LBCB Operation Manager on http://{settings.host}:{settings.port} "
           f"(API docs at /docs), data in {settings.data_dir.resolve()}", flush=True)
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")

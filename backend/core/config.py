@@ -29,13 +29,23 @@ class Settings(BaseSettings):
     heartbeat_period_s: float = Field(0.5, gt=0, le=5)
     archive_rate_hz: float = Field(100.0, gt=0, le=1000)
     telemetry_rate_hz: float = Field(20.0, gt=0, le=100)
-    session_hours: float = Field(12.0, gt=0)
+    session_hours: float = Field(12.0, gt=0, description="a session's lifetime from the login, h")
+    session_idle_minutes: float = Field(30.0, gt=0, description="a session unused this long ends, min")
+    session_purge_interval_s: float = Field(3600.0, gt=0, description="how often ended sessions are deleted, s")
+    low_disk_free_bytes: int = Field(2**30, ge=0, description="less free space in the data folder warns, B")
+    low_disk_free_fraction: float = Field(0.05, ge=0, lt=1,
+                                          description="a smaller free fraction of its disk warns too")
     allowed_origins: list[str] = Field(default_factory=list,
-                                       description="extra websocket origins besides the server's own")
+                                       description="origins trusted besides the server's own (websockets "
+                                                   "and state-changing requests)")
+
+    @property
+    def database_path(self) -> Path:
+        return (self.data_dir / "lbcb-om.sqlite3").resolve()
 
     @property
     def database_url(self) -> str:
-        return f"sqlite:///{(self.data_dir / 'lbcb-om.sqlite3').resolve()}"
+        return f"sqlite:///{self.database_path}"
 
     @property
     def socket_path(self) -> str:

@@ -7,6 +7,11 @@ a step acknowledged to the worker survives a power cut too, at a few ms per
 commit — steps come seconds apart, archive chunks once a second) and
 ``foreign_keys=ON``.
 
+Before anything else starts, :func:`check_database` runs ``PRAGMA quick_check``
+on the file and :func:`restrict_database_files` makes it (and its ``-wal`` and
+``-shm``, which SQLite creates with the database's own mode) readable by the
+owner only: it holds password hashes and session hashes.
+
 The schema is changed only by Alembic (:func:`upgrade_to_head` on start). The
 revisions live in the top-level ``alembic/`` folder, found by
 :func:`migrations_dir` next to the ``backend`` package (a checkout or an
@@ -16,8 +21,11 @@ ships it as data files), whatever the working directory.
 
 from __future__ import annotations
 
+import os
+import sqlite3
 import sys
 from pathlib import Path
+from urllib.parse import quote
 
 from alembic import command
 from alembic.config import Config
@@ -62,6 +70,52 @@ def make_engine(url: str, *, foreign_keys: bool = True) -> Engine:
         cursor.close()
 
     return engine
+
+
+DATABASE_FILE_MODE = 0o600
+_SIDE_FILES = ("-wal", "-shm", "-journal")
+
+
+class DatabaseDamaged(RuntimeError):
+    """The database file fails SQLite's consistency check; the message says what to do."""
+
+
+def check_database(path: Path) -> None:
+    """Run ``PRAGMA quick_check`` on an existing database file (a missing file passes).
+
+    It reads every page: on a large database it takes a moment.
+
+    Raises
+    ------
+    DatabaseDamaged
+        When SQLite cannot open the file as a database or finds it inconsistent.
+    """
+    path = Path(path)
+    if not path.exists():
+        return
+    try:
+        connection = sqlite3.connect(f"file:{quote(str(path))}?mode=rw", uri=True, timeout=BUSY_TIMEOUT_S)
+        try:
+            problems = [row[0] for row in connection.execute("PRAGMA quick_check(10)")]
+        finally:
+            connection.close()
+    except sqlite3.DatabaseError as exc:
+        problems = [str(exc)]
+    if problems != ["ok"]:
+        raise DatabaseDamaged(
+            f"the database {path} is damaged ({'; '.join(problems)[:500]}). Nothing was started. "
+            f"Restore it from a backup, or move it aside (with any {path.name}-wal and {path.name}-shm "
+            f"next to it) to start with an empty database, then start again.")
+
+
+def restrict_database_files(path: Path) -> None:
+    """Create the database file if missing, and give it and its side files mode 0600."""
+    path = Path(path)
+    if not path.exists():
+        os.close(os.open(path, os.O_CREAT | os.O_WRONLY, DATABASE_FILE_MODE))
+    for candidate in (path, *(path.with_name(path.name + suffix) for suffix in _SIDE_FILES)):
+        if candidate.exists():
+            os.chmod(candidate, DATABASE_FILE_MODE)
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:

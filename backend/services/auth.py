@@ -3,8 +3,12 @@
 A login issues a random bearer token (:func:`backend.core.security.new_session_token`);
 the database keeps only its SHA-256. A session lasts a fixed time from the
 login (``session_hours`` in the settings, 12 h by default), however active it
-is; :func:`resolve` records when it was last used (to the minute). A disabled
-user's tokens resolve to nobody.
+is, and ends sooner when it goes unused for the idle timeout the caller gives
+(the API passes ``session_idle_minutes``, 30 min by default); :func:`resolve`
+records when it was last used, to the minute (so a session ends after between
+the timeout less a minute and the timeout). A disabled user's tokens resolve to
+nobody. Ended sessions are deleted by :func:`purge_expired` (a periodic task of
+the backend).
 """
 
 from __future__ import annotations
@@ -75,11 +79,18 @@ def login(session: Session, username: str, password: str,
     return IssuedSession(token=token, user=user, expires_at=expires_at)
 
 
-def resolve(session: Session, token: str, now: datetime | None = None) -> User | None:
-    """The user a token belongs to, or None (unknown, expired, or the user disabled)."""
+def _ended(login_session: LoginSession, now: datetime, idle_timeout: timedelta | None) -> bool:
+    idle = idle_timeout is not None and now - login_session.last_seen >= idle_timeout
+    return login_session.expires_at <= now or idle
+
+
+def resolve(session: Session, token: str, now: datetime | None = None,
+            idle_timeout: timedelta | None = None) -> User | None:
+    """The user a token belongs to, or None (unknown, expired, unused for ``idle_timeout``
+    when one is given, or the user disabled)."""
     now = now or utcnow()
     login_session = session.scalar(select(LoginSession).where(LoginSession.token_hash == hash_token(token)))
-    if login_session is None or login_session.expires_at <= now:
+    if login_session is None or _ended(login_session, now, idle_timeout):
         return None
     user = session.get(User, login_session.user_id)
     if user is None or user.disabled:
@@ -109,9 +120,13 @@ def has_active_session(session: Session, user: User, now: datetime | None = None
         LoginSession.user_id == user.id, LoginSession.expires_at > now).limit(1)) is not None
 
 
-def purge_expired(session: Session, now: datetime | None = None) -> int:
-    """Delete expired sessions (e.g. on start and daily); returns how many."""
-    result = session.execute(delete(LoginSession).where(LoginSession.expires_at <= (now or utcnow())))
+def purge_expired(session: Session, now: datetime | None = None, idle_timeout: timedelta | None = None) -> int:
+    """Delete sessions that expired (or went unused for ``idle_timeout``); returns how many."""
+    now = now or utcnow()
+    ended = LoginSession.expires_at <= now
+    if idle_timeout is not None:
+        ended = ended | (LoginSession.last_seen <= now - idle_timeout)
+    result = session.execute(delete(LoginSession).where(ended))
     session.commit()
     return result.rowcount
 

@@ -15,7 +15,8 @@ ADMIN_PASSWORD = "no-worker-admin-password"
 
 
 def settings_in(data_dir: Path, **overrides) -> Settings:
-    return Settings(data_dir=data_dir, admin_password=ADMIN_PASSWORD, worker_clock="virtual", **overrides)
+    return Settings(**{"data_dir": data_dir, "admin_password": ADMIN_PASSWORD, "worker_clock": "virtual",
+                       **overrides})
 
 
 @contextlib.contextmanager

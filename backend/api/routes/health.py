@@ -3,12 +3,19 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from sqlalchemy import text
 
+from backend.runtime import disk_space
+
 router = APIRouter(prefix="/api", tags=["health"])
 
 
 @router.get("/health")
 def health(request: Request) -> dict:
-    """The state of the worker, the gateway and the database; no login needed."""
+    """The state of the worker, the gateway, the database, the background tasks and the
+    data folder's disk; no login needed.
+
+    ``status`` is "ok" when the worker is connected, the database answers, every
+    background task is running and the disk space is not low; "degraded" otherwise.
+    """
     state = request.app.state
     try:
         with state.sessionmaker() as session:
@@ -16,11 +23,15 @@ def health(request: Request) -> dict:
         database = "ok"
     except Exception as exc:  # noqa: BLE001 - reported, not raised
         database = f"error: {exc}"
+    disk = disk_space.measure(state.settings)
+    healthy = database == "ok" and state.bridge.connected and state.background.healthy and not disk.low
     return {
-        "status": "ok" if database == "ok" and state.bridge.connected else "degraded",
+        "status": "ok" if healthy else "degraded",
         "worker": {"process": state.supervisor.state if state.supervisor else "external",
                    "connected": state.bridge.connected,
                    "restarts": state.supervisor.restarts if state.supervisor else 0},
         "gateway": {"state": "not-configured", "port": state.settings.gateway_port},
         "database": database,
+        "tasks": state.background.report(),
+        "disk": disk.report(),
     }
