@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import logging
+
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from backend.db.models import User
 from backend.services import audit, auth, control, runs
+
+log = logging.getLogger(__name__)
 
 # method -> (role needed, whether the sender must hold control)
 COMMANDS: dict[str, tuple[str, bool]] = {
@@ -24,31 +29,61 @@ COMMANDS: dict[str, tuple[str, bool]] = {
 }
 
 
-class CommandRefused(PermissionError):
-    def __init__(self, code: int, message: str):
-        super().__init__(message)
-        self.code = code
+class CommandRefused(Exception):
+    """A command the backend does not send (its status and JSON-RPC code: :mod:`backend.api.errors`)."""
+
+
+class UnknownCommand(CommandRefused, LookupError):
+    """No such command."""
+
+
+class CommandForbidden(CommandRefused, PermissionError):
+    """The user's role does not allow the command."""
+
+
+class CommandNeedsControl(CommandRefused, PermissionError):
+    """A motion command from a user who does not hold control."""
 
 
 def authorize(session: Session, user: User, method: str) -> None:
-    """Raise :class:`CommandRefused` (404 unknown, 403 role, 409 control)."""
+    """Raise a :class:`CommandRefused` unless ``user`` may send ``method`` now."""
     if method not in COMMANDS:
-        raise CommandRefused(404, f"unknown command {method!r}; known: {', '.join(sorted(COMMANDS))}")
+        raise UnknownCommand(f"unknown command {method!r:.64}; known: {', '.join(sorted(COMMANDS))}")
     role, needs_control = COMMANDS[method]
     if not auth.has_role(user, role):
-        raise CommandRefused(403, f"{method} needs the {role} role")
+        raise CommandForbidden(f"{method} needs the {role} role")
     if needs_control:
         try:
             control.require_control(session, user)
         except control.NotInControl as exc:
-            raise CommandRefused(409, f"{exc}: claim control first") from None
+            raise CommandNeedsControl(f"{exc}: claim control first") from None
 
 
 def execute(session: Session, bridge, user: User, method: str, params: dict):
-    """Check, send to the worker, audit (state changes only). Raises on refusal."""
+    """Check, send to the worker, audit (state changes only); the worker's result.
+
+    Once the command is sent its answer is the worker's: the audit comes after,
+    best effort (a failed audit write is logged, the result returned all the same).
+
+    Raises
+    ------
+    CommandRefused
+        Before anything is sent.
+    WorkerError, WorkerUnavailable, TimeoutError
+        From the bridge.
+    """
     authorize(session, user, method)
     result = bridge.call(method, params)
     if method != "status":
+        audit_sent(session, user, method, params)
+    return result
+
+
+def audit_sent(session: Session, user: User, method: str, params: dict) -> None:
+    """Record a sent command as a ``command`` event in the open run; log, never raise, on failure."""
+    try:
         audit.record(session, "command", f"{user.username}: {method}", user=user, run=runs.open_run(session),
                      data={"method": method, "params": params})
-    return result
+    except SQLAlchemyError:
+        session.rollback()
+        log.exception("the audit of %s by %s failed (the command was sent)", method, user.username)

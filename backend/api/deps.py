@@ -55,10 +55,7 @@ AdminUser = Annotated[User, Depends(_role("admin"))]
 
 
 def _in_control(user: OperatorUser, session: SessionDep) -> User:
-    try:
-        control.require_control(session, user)
-    except control.NotInControl as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+    control.require_control(session, user)          # NotInControl: 409 (backend.api.errors)
     return user
 
 

@@ -1,11 +1,75 @@
-"""Request and response bodies (a schema family per entity)."""
+"""Request and response bodies (a schema family per entity), and the bounds of every input.
+
+Every string and list a request can carry has a maximum length, every integer
+a range SQLite can store (|n| < 2^63), every number is finite: an input
+outside them is a 422 before any route runs. Free-form JSON (worker command
+parameters, configuration documents) is checked the same way by
+:data:`JsonObject`.
+"""
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+from backend.services.configurations import MAX_NAME_LENGTH as MAX_CONFIGURATION_NAME_LENGTH
+from backend.services.runs import MAX_SPECIMEN_NAME_LENGTH
+from backend.services.users import MAX_PASSWORD_LENGTH
+
+MAX_ID = 2**63 - 1               # SQLite's largest INTEGER: ids, versions, offsets
+MAX_LIST_ITEMS = 10_000          # items of one list (a playlist's targets) or keys of one object
+MAX_TEXT_LENGTH = 10_000         # characters of notes, comments, reasons, strings in JSON documents
+MAX_USERNAME_LENGTH = 64         # above the 32 a username may have: the service says what is wrong
+MAX_KEY_LENGTH = 200             # characters of a key in a JSON document
+MAX_JSON_DEPTH = 16              # nesting of a JSON document (a configuration is 4 deep)
+
+Id = Annotated[int, Field(ge=0, le=MAX_ID)]
+Version = Annotated[int, Field(ge=1, le=MAX_ID)]
+Text = Annotated[str, Field(max_length=MAX_TEXT_LENGTH)]
+Password = Annotated[str, Field(max_length=MAX_PASSWORD_LENGTH)]
+Username = Annotated[str, Field(max_length=MAX_USERNAME_LENGTH)]
+ConfigurationName = Annotated[str, Field(max_length=MAX_CONFIGURATION_NAME_LENGTH)]
+
+
+def check_json(value: Any, depth: int = 0) -> None:
+    """Raise ValueError unless ``value`` is JSON within the bounds above (finite, short, shallow)."""
+    if depth > MAX_JSON_DEPTH:
+        raise ValueError(f"JSON nested deeper than {MAX_JSON_DEPTH} levels")
+    if isinstance(value, bool) or value is None:
+        return
+    if isinstance(value, int):
+        if abs(value) > MAX_ID:
+            raise ValueError("an integer beyond ±(2^63 - 1)")
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError("numbers must be finite (no NaN or Infinity)")
+    elif isinstance(value, str):
+        if len(value) > MAX_TEXT_LENGTH:
+            raise ValueError(f"a string longer than {MAX_TEXT_LENGTH} characters")
+    elif isinstance(value, list):
+        if len(value) > MAX_LIST_ITEMS:
+            raise ValueError(f"a list of more than {MAX_LIST_ITEMS} items")
+        for item in value:
+            check_json(item, depth + 1)
+    elif isinstance(value, dict):
+        if len(value) > MAX_LIST_ITEMS:
+            raise ValueError(f"an object of more than {MAX_LIST_ITEMS} keys")
+        for key, item in value.items():
+            if len(key) > MAX_KEY_LENGTH:
+                raise ValueError(f"a key longer than {MAX_KEY_LENGTH} characters")
+            check_json(item, depth + 1)
+
+
+def _bounded_json(value: dict[str, Any]) -> dict[str, Any]:
+    check_json(value)
+    return value
+
+
+JsonObject = Annotated[dict[str, Any], AfterValidator(_bounded_json)]
+"""A JSON object with finite numbers, bounded integers, lists, strings and nesting."""
 
 
 class _Public(BaseModel):
@@ -21,20 +85,20 @@ class UserPublic(_Public):
 
 
 class UserCreate(BaseModel):
-    username: str
-    password: str
+    username: Username
+    password: Password
     role: Literal["viewer", "operator", "admin"] = "viewer"
 
 
 class UserUpdate(BaseModel):
-    password: str | None = None
+    password: Password | None = None
     role: Literal["viewer", "operator", "admin"] | None = None
     disabled: bool | None = None
 
 
 class LoginRequest(BaseModel):
-    username: str
-    password: str
+    username: Username
+    password: Password
 
 
 class LoginResponse(BaseModel):
@@ -53,21 +117,32 @@ class ConfigurationPublic(_Public):
 
 
 class ConfigurationCreate(BaseModel):
-    name: str
-    document: dict[str, Any]
-    comment: str = ""
+    name: ConfigurationName
+    document: JsonObject
+    comment: Text = ""
+
+
+class ConfigurationExport(BaseModel):
+    """The exchange format (:func:`backend.services.configurations.export_document`)."""
+
+    name: ConfigurationName
+    document: JsonObject
+    comment: Text = ""
+    version: Version | None = Field(None, description="ignored: an import is the next version here")
+    created_at: Text | None = Field(None, description="ignored")
 
 
 class RunStart(BaseModel):
-    specimen_notes: str = ""
-    specimen_name: str | None = None
-    configuration_name: str | None = Field(None, description="a saved configuration; default: the settings in use")
-    configuration_version: int | None = None
+    specimen_notes: Text = ""
+    specimen_name: Annotated[str, Field(max_length=MAX_SPECIMEN_NAME_LENGTH)] | None = None
+    configuration_name: ConfigurationName | None = Field(
+        None, description="a saved configuration; default: the settings in use")
+    configuration_version: Version | None = None
 
 
 class RunStop(BaseModel):
     exit_status: Literal["success", "aborted", "failed"] = "success"
-    reason: str = ""
+    reason: Text = ""
 
 
 class RunPublic(_Public):

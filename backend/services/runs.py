@@ -18,6 +18,8 @@ from backend.services.auth import require_role
 from backend.services.paging import check_page
 
 MAX_SPECIMEN_NAME_LENGTH = 200
+# The run that catches steps arriving while no run is open (see backend.runtime.step_store).
+IMPLICIT_RUN_NAME = "(steps outside a run)"
 
 
 class RunAlreadyOpen(RuntimeError):
@@ -30,6 +32,10 @@ class NoOpenRun(RuntimeError):
 
 class RunNotFound(LookupError):
     """No run with that id."""
+
+
+class InvalidRun(ValueError):
+    """A snapshot that is not a JSON object, a name too long, an unknown exit status."""
 
 
 def open_run(session: Session) -> Run | None:
@@ -71,14 +77,14 @@ def start_run(session: Session, operator: User, config_snapshot: dict, specimen_
     ------
     RunAlreadyOpen
     InsufficientRole
-    ValueError
+    InvalidRun
         A snapshot that is not a JSON object, or a name too long.
     """
     require_role(operator, "operator")
     if not isinstance(config_snapshot, dict):
-        raise ValueError("the configuration snapshot is a JSON object")
+        raise InvalidRun("the configuration snapshot is a JSON object")
     if specimen_name is not None and len(specimen_name) > MAX_SPECIMEN_NAME_LENGTH:
-        raise ValueError(f"a specimen name has at most {MAX_SPECIMEN_NAME_LENGTH} characters")
+        raise InvalidRun(f"a specimen name has at most {MAX_SPECIMEN_NAME_LENGTH} characters")
     current = open_run(session)
     if current is not None:
         raise RunAlreadyOpen(f"run {current.id} is open")
@@ -91,17 +97,24 @@ def start_run(session: Session, operator: User, config_snapshot: dict, specimen_
     return run
 
 
+def close_implicit_run(session: Session) -> None:
+    """An explicit run supersedes the implicit run that caught steps outside any run."""
+    run = open_run(session)
+    if run is not None and run.specimen_name == IMPLICIT_RUN_NAME:
+        stop_run(session, "success", "superseded by an explicit run")
+
+
 def stop_run(session: Session, exit_status: str, reason: str = "", user: User | None = None) -> Run:
     """Close the open run with an exit status (audited as ``run-stop``).
 
     Raises
     ------
     NoOpenRun
-    ValueError
+    InvalidRun
         An exit status not in ``success``, ``aborted``, ``failed``, ``interrupted``.
     """
     if exit_status not in EXIT_STATUSES:
-        raise ValueError(f"exit status {exit_status!r}: use one of {', '.join(EXIT_STATUSES)}")
+        raise InvalidRun(f"exit status {exit_status!r}: use one of {', '.join(EXIT_STATUSES)}")
     run = open_run(session)
     if run is None:
         raise NoOpenRun("no run is open")

@@ -41,6 +41,10 @@ ZLIB_LEVEL = 1
 METHODS = ("minmax", "stride")
 
 
+class InvalidQuery(ValueError):
+    """A sample query with an unknown method, fewer than two points or an empty time window."""
+
+
 @dataclass(frozen=True)
 class SampleWindow:
     """Rows of a time window (float64, shape ``(n, len(columns))``) and how they were decimated."""
@@ -166,12 +170,12 @@ def query(session: Session, run_id: int, t_from: float, t_to: float, max_points:
 
     Returns every row in time order when they are few enough, else decimates
     by ``method`` (see the module docstring). An empty window has the run's
-    columns (none when it has no chunks) and no rows.
+    columns (none when it has no chunks) and no rows. Raises :class:`InvalidQuery`.
     """
     if method not in METHODS:
-        raise ValueError(f"method {method!r}: use one of {', '.join(METHODS)}")
+        raise InvalidQuery(f"method {method!r}: use one of {', '.join(METHODS)}")
     if max_points < 2 or not t_from <= t_to:
-        raise ValueError("need max_points >= 2 and t_from <= t_to")
+        raise InvalidQuery("need max_points >= 2 and t_from <= t_to")
     meta = session.execute(
         select(SampleChunk.id, SampleChunk.t_start, SampleChunk.t_end, SampleChunk.count, SampleChunk.columns,
                SampleChunk.dtype, SampleChunk.compression)

@@ -37,6 +37,10 @@ class UsernameTaken(InvalidUser):
     """Another user has this name."""
 
 
+class UserNotFound(LookupError):
+    """No user of that name."""
+
+
 class LastAdmin(RuntimeError):
     """The change would leave no enabled admin."""
 
@@ -61,6 +65,14 @@ def validate_role(role: str) -> None:
 
 def get_by_username(session: Session, username: str) -> User | None:
     return session.scalar(select(User).where(User.username == username))
+
+
+def get(session: Session, username: str) -> User:
+    """The user named ``username``; raises :class:`UserNotFound`."""
+    user = get_by_username(session, username)
+    if user is None:
+        raise UserNotFound(f"no user {username!r:.64}")
+    return user
 
 
 def list_users(session: Session) -> list[User]:
@@ -117,39 +129,55 @@ def _check_admin_remains(session: Session, user: User) -> None:
         raise LastAdmin(f"{user.username} is the last enabled admin")
 
 
-def set_password(session: Session, user: User, password: str, changed_by: User | None = None) -> None:
-    """Replace a user's password and end all their sessions (audited as ``user-change``)."""
-    validate_password(password)
-    user.password_hash = hash_password(password)
-    _revoke_sessions(session, user)
-    audit.add(session, "user-change", f"password of {user.username} changed", user=changed_by,
-              data={"username": user.username, "change": "password"})
-    session.commit()
+def update_user(session: Session, user: User, *, password: str | None = None, role: str | None = None,
+                disabled: bool | None = None, changed_by: User | None = None) -> None:
+    """Change a user's password, role and/or enabled state: all or nothing, one commit.
 
+    Everything is validated before anything changes. A new password or
+    disabling ends all the user's sessions; a role of ``viewer`` or disabling
+    ends their control lease. Each change is audited as ``user-change``.
 
-def set_role(session: Session, user: User, role: str, changed_by: User | None = None) -> None:
-    """Change a user's role (audited); raises :class:`LastAdmin` for the last admin's demotion."""
-    validate_role(role)
-    if role != "admin":
+    Parameters
+    ----------
+    password, role, disabled : optional
+        What to change; None leaves it as it is.
+    changed_by : User, optional
+        Who changes it, for the audit.
+
+    Raises
+    ------
+    InvalidUser
+        A bad password or role.
+    LastAdmin
+        The change would leave no enabled admin.
+    """
+    if password is not None:
+        validate_password(password)
+    if role is not None:
+        validate_role(role)
+    demoted = role is not None and role != "admin"
+    if demoted or disabled:
         _check_admin_remains(session, user)
-    previous, user.role = user.role, role
-    if role == "viewer":
-        _drop_control(session, user, f"role changed to {role}", changed_by)
-    audit.add(session, "user-change", f"role of {user.username}: {previous} -> {role}", user=changed_by,
-              data={"username": user.username, "change": "role", "from": previous, "to": role})
-    session.commit()
-
-
-def set_disabled(session: Session, user: User, disabled: bool, changed_by: User | None = None) -> None:
-    """Disable (ending their sessions) or re-enable a user (audited)."""
-    if disabled:
-        _check_admin_remains(session, user)
+    name = user.username
+    if password is not None:
+        user.password_hash = hash_password(password)
+        audit.add(session, "user-change", f"password of {name} changed", user=changed_by,
+                  data={"username": name, "change": "password"})
+    if role is not None:
+        previous, user.role = user.role, role
+        audit.add(session, "user-change", f"role of {name}: {previous} -> {role}", user=changed_by,
+                  data={"username": name, "change": "role", "from": previous, "to": role})
+        if role == "viewer":
+            _drop_control(session, user, f"role changed to {role}", changed_by)
+    if disabled is not None:
+        user.disabled = disabled
+        state = "disabled" if disabled else "enabled"
+        audit.add(session, "user-change", f"user {name} {state}", user=changed_by,
+                  data={"username": name, "change": state})
+        if disabled:
+            _drop_control(session, user, "account disabled", changed_by)
+    if password is not None or disabled:
         _revoke_sessions(session, user)
-        _drop_control(session, user, "account disabled", changed_by)
-    user.disabled = disabled
-    state = "disabled" if disabled else "enabled"
-    audit.add(session, "user-change", f"user {user.username} {state}", user=changed_by,
-              data={"username": user.username, "change": state})
     session.commit()
 
 

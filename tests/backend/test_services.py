@@ -108,27 +108,43 @@ def test_first_admin_takes_the_environment_password(empty_session):
 def test_the_last_admin_stays(session, people):
     admin = people["admin"]
     with pytest.raises(users.LastAdmin):
-        users.set_role(session, admin, "operator")
+        users.update_user(session, admin, role="operator")
     with pytest.raises(users.LastAdmin):
-        users.set_disabled(session, admin, True)
-    users.set_role(session, people["operator1"], "admin", changed_by=admin)
-    users.set_role(session, admin, "viewer", changed_by=people["operator1"])
+        users.update_user(session, admin, disabled=True)
+    users.update_user(session, people["operator1"], role="admin", changed_by=admin)
+    users.update_user(session, admin, role="viewer", changed_by=people["operator1"])
     assert admin.role == "viewer" and kinds(session)[-1] == "user-change"
+
+
+def test_a_refused_user_update_changes_nothing(session, people):
+    """Issue 9 item 16: the password was changed before the role change was refused."""
+    admin = people["admin"]
+    token = auth.login(session, "admin", ADMIN_PASSWORD).token
+    events = len(kinds(session))
+    with pytest.raises(users.LastAdmin):
+        users.update_user(session, admin, password="another admin password", role="viewer")
+    session.rollback()
+    assert auth.login(session, "admin", ADMIN_PASSWORD).user is admin
+    assert auth.resolve(session, token) is admin and admin.role == "admin"
+    with pytest.raises(users.InvalidUser):
+        users.update_user(session, people["operator1"], role="viewer", password="short")
+    assert people["operator1"].role == "operator"
+    assert len(kinds(session)) == events + 1          # the one login above
 
 
 def test_password_change_and_disabling_end_sessions(session, people):
     operator = people["operator1"]
     token = auth.login(session, "operator1", OPERATOR_PASSWORD).token
-    users.set_password(session, operator, "a new password")
+    users.update_user(session, operator, password="a new password")
     assert auth.resolve(session, token) is None
     with pytest.raises(auth.AuthenticationFailed):
         auth.login(session, "operator1", OPERATOR_PASSWORD)
     token = auth.login(session, "operator1", "a new password").token
-    users.set_disabled(session, operator, True, changed_by=people["admin"])
+    users.update_user(session, operator, disabled=True, changed_by=people["admin"])
     assert auth.resolve(session, token) is None
     with pytest.raises(auth.AuthenticationFailed):
         auth.login(session, "operator1", "a new password")
-    users.set_disabled(session, operator, False)
+    users.update_user(session, operator, disabled=False)
     assert auth.login(session, "operator1", "a new password").user is operator
 
 

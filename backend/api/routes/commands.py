@@ -1,30 +1,24 @@
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Request, status
+from typing import Annotated
 
-from backend.api.commands import CommandRefused, execute
+from fastapi import APIRouter, Body, Path, Request
+
+from backend.api.commands import execute
 from backend.api.deps import CurrentUser, SessionDep
-from backend.api.schemas import CommandResult
-from backend.runtime.bridge import WorkerUnavailable
-from control_worker.worker.client import WorkerError
+from backend.api.schemas import CommandResult, JsonObject
 
 router = APIRouter(prefix="/api/commands", tags=["commands"])
+MAX_METHOD_LENGTH = 64
 
 
 @router.post("/{method}", response_model=CommandResult)
-def command(method: str, request: Request, session: SessionDep, user: CurrentUser,
-            params: dict | None = None):
-    """Send a command to the worker (the same set as the websocket's JSON-RPC)."""
-    try:
-        return CommandResult(result=execute(session, request.app.state.bridge, user, method, params or {}))
-    except CommandRefused as exc:
-        raise HTTPException(exc.code, str(exc)) from None
-    except WorkerUnavailable as exc:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from None
-    except TimeoutError as exc:
-        raise HTTPException(status.HTTP_504_GATEWAY_TIMEOUT, f"the worker did not answer: {exc}") from None
-    except WorkerError as exc:
-        # malformed parameters are the request's fault (422, as for validation);
-        # anything else the worker refused is a conflict with its state (409)
-        code = status.HTTP_422_UNPROCESSABLE_CONTENT if exc.code == "invalid-params" else status.HTTP_409_CONFLICT
-        raise HTTPException(code, str(exc)) from None
+def command(method: Annotated[str, Path(max_length=MAX_METHOD_LENGTH)], request: Request, session: SessionDep,
+            user: CurrentUser, params: Annotated[JsonObject | None, Body()] = None):
+    """Send a command to the worker (the same set as the websocket's JSON-RPC).
+
+    Refusals (:mod:`backend.api.errors`): unknown 404, role 403, control 409,
+    malformed parameters 422, any other worker refusal 409, worker away 503,
+    no answer 504.
+    """
+    return CommandResult(result=execute(session, request.app.state.bridge, user, method, params or {}))

@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter
 
 from backend.api.deps import CurrentUser, OperatorUser, SessionDep
 from backend.api.schemas import ControlState
@@ -19,16 +19,13 @@ def get_control(session: SessionDep, user: CurrentUser):
 def claim(session: SessionDep, user: OperatorUser, force: bool = False):
     """Take exclusive control; an admin may take it over from another operator (audited)."""
     if force and not auth.has_role(user, "admin"):
-        raise HTTPException(status.HTTP_403_FORBIDDEN, "only an admin may take control over")
-    try:
-        control.claim(session, user, force=force)
-    except control.ControlHeld as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+        raise auth.InsufficientRole("only an admin may take control over")
+    control.claim(session, user, force=force)
     return ControlState(holder=user.username)
 
 
 @router.post("/release", response_model=ControlState)
 def release(session: SessionDep, user: OperatorUser):
     if not control.release(session, user):
-        raise HTTPException(status.HTTP_409_CONFLICT, f"{user.username} does not hold control")
+        raise control.NotInControl(f"{user.username} does not hold control")
     return ControlState(holder=None)
