@@ -2,7 +2,10 @@
 
 The worker is restarted when it dies unexpectedly (a crash or a ``kill -9``),
 after a short back-off; it then reattaches to the plant, which held its last
-command meanwhile. On a normal stop the worker gets SIGTERM, then the
+command meanwhile. A restart that fails (no disk space for its log, no
+memory) is logged, kept as ``last_error`` for ``/api/health`` and tried again
+with a back-off doubling up to ``MAX_RESTART_BACKOFF_S``: the watching thread
+never ends on an error. On a normal stop the worker gets SIGTERM, then the
 simulated plant process is stopped too.
 """
 
@@ -22,6 +25,8 @@ from control_worker.simulation.plant_process import stop as stop_plant
 
 log = logging.getLogger(__name__)
 RESTART_BACKOFF_S = 1.0
+MAX_RESTART_BACKOFF_S = 30.0
+WATCH_PERIOD_S = 0.2
 
 
 class WorkerSupervisor:
@@ -30,6 +35,8 @@ class WorkerSupervisor:
         self.process: subprocess.Popen | None = None
         self.adopted_pid: int | None = None
         self.restarts = 0
+        self.last_error: str | None = None
+        self._spawn_pending = False
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -80,26 +87,44 @@ class WorkerSupervisor:
         return pid_alive(self.adopted_pid)
 
     def _watch(self) -> None:
+        backoff_s = RESTART_BACKOFF_S
         while not self._stopping.is_set():
-            if self.adopted_pid is not None:
-                if not self._adopted_alive():
-                    log.error("the adopted control worker died; starting a new one")
-                    self.adopted_pid = None
-                    self.restarts += 1
-                    self._spawn()
-                self._stopping.wait(0.2)
-                continue
-            process = self.process
-            if process is not None and process.poll() is not None and not self._stopping.is_set():
-                if process.returncode == 0:
-                    log.info("control worker stopped (status 0): it was told to; not restarting")
+            try:
+                if not self._check():
                     return
-                log.error("control worker exited with status %s; restarting", process.returncode)
-                time.sleep(RESTART_BACKOFF_S)
-                if not self._stopping.is_set():
-                    self.restarts += 1
-                    self._spawn()
-            self._stopping.wait(0.2)
+            except Exception as exc:  # noqa: BLE001 - logged, reported and retried
+                self.last_error = f"{type(exc).__name__}: {exc}"[:500]
+                log.exception("could not restart the control worker; trying again in %.0f s", backoff_s)
+                self._stopping.wait(backoff_s)
+                backoff_s = min(MAX_RESTART_BACKOFF_S, 2 * backoff_s)
+                continue
+            backoff_s = RESTART_BACKOFF_S
+            self._stopping.wait(WATCH_PERIOD_S)
+
+    def _check(self) -> bool:
+        """One look at the worker, restarting it if it died; False once it exited cleanly."""
+        if self._spawn_pending:
+            self._restart()
+        elif self.adopted_pid is not None:
+            if not self._adopted_alive():
+                log.error("the adopted control worker died; starting a new one")
+                self.adopted_pid = None
+                self._restart()
+        elif self.process is not None and self.process.poll() is not None:
+            if self.process.returncode == 0:
+                log.info("control worker stopped (status 0): it was told to; not restarting")
+                return False
+            log.error("control worker exited with status %s; restarting", self.process.returncode)
+            self._stopping.wait(RESTART_BACKOFF_S)
+            if not self._stopping.is_set():
+                self._restart()
+        return True
+
+    def _restart(self) -> None:
+        self._spawn_pending = True
+        self.restarts += 1
+        self._spawn()
+        self._spawn_pending = False
 
     @property
     def state(self) -> str:
