@@ -1,37 +1,71 @@
 """Limits and interlocks: actuator stroke and force, Cartesian displacement and
-load, and the command increment per step.
+load, the command increment per step, the commands written, the following
+error, and the sensors themselves.
 
-Targets are checked before any motion (:meth:`Limits.check_target`); during
-motion every tick's measurements are checked (:meth:`Limits.check_tick`). A
-trip produces a :class:`LimitEvent` carrying its configured action.
+Targets are checked before any motion (:meth:`Limits.check_target`). Every
+tick, the actuator-space checks (:meth:`Limits.check_actuators`: bands,
+readings that are not numbers, frozen channels, following error) run before
+the kinematics, the Cartesian ones after (:meth:`Limits.check_cartesian`),
+and the commands are checked before they are written
+(:meth:`Limits.check_commands`). A trip produces a :class:`LimitEvent`
+carrying its configured action.
+
+Trips are latched, as an MTS limit detector's are: a quantity out of band
+produces one event, then none while it stays latched, until :meth:`reset`.
+A latched band channel is widened to where the reading tripped (plus a margin
+of :data:`BACKOFF_MARGIN` of the half range), so holding there trips nothing;
+the widening stays after the reset until the reading is back inside its band.
+Motion after a reset may therefore only reduce each still-violated quantity:
+a target beyond the widened bound is refused, a reading beyond it trips. An
+``indicate`` trip latches only while its reading stays out of band.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import asdict, dataclass
 from enum import Enum
 
 import numpy as np
 
+from control_worker.control.faults import StepFault
 from control_worker.geometry import ACTUATOR_NAMES, DOF_NAMES, Geometry
+
+# Margin of a latched channel's widened bound beyond the tripping reading, as a
+# fraction of the band's half range: 44 N on a 4448 N actuator (22 σ of the
+# load cells), 0.5 mm on a 50.8 mm stroke.
+BACKOFF_MARGIN = 0.01
+
+# Rated piston speed of each preset's actuators, m/s: the speed of the valve
+# fully open (the simulated valves' ``max_speed_m_s``). A custom box says its own.
+RATED_SPEED_M_S = {
+    "fifth-scale-left": 0.05, "fifth-scale-right": 0.05,
+    "full-scale-left": 0.05, "full-scale-right": 0.05,
+}
 
 
 class LimitAction(str, Enum):
     """What a trip does, in increasing severity."""
 
     INDICATE = "indicate"          # record the event, carry on
-    HOLD = "hold"                  # freeze the command where it is, end the step
-    STOP = "stop"                  # hold, and refuse new steps until reset
+    HOLD = "hold"                  # hold position, end the step, refuse motion until reset
+    STOP = "stop"                  # hold, and the controller is stopped until reset
     HYDRAULICS_OFF = "hydraulics-off"  # hold, stop, and switch pressure off
 
 
 class LimitKind(str, Enum):
+    """What tripped. The values travel in events; new kinds are appended."""
+
     STROKE = "actuator-stroke"
     FORCE = "actuator-force"
     DISPLACEMENT = "cartesian-displacement"
     LOAD = "cartesian-load"
     INCREMENT = "command-increment"
+    FOLLOWING_ERROR = "following-error"    # |command − stroke| too large for too long
+    SENSOR = "sensor"                      # a reading not a number, or frozen
+    KINEMATICS = "kinematics"              # no pose for the strokes read
+    COMMAND = "actuator-command"           # a command beyond the stroke band (clamped)
 
 
 @dataclass(frozen=True)
@@ -39,7 +73,7 @@ class LimitEvent:
     """One limit trip: what, where, by how much, and what was done."""
 
     kind: LimitKind
-    channel: str            # actuator (X1..Z3) or DOF (x..rz) name
+    channel: str            # actuator (X1..Z3) or DOF (x..rz) name; "X1 stroke", "X1 force" for sensors
     value: float            # SI units
     limit: float
     action: LimitAction
@@ -57,7 +91,7 @@ class LimitEvent:
                 f"{self.limit:.9g} ({when}; action {self.action.value})")
 
 
-class LimitViolation(RuntimeError):
+class LimitViolation(StepFault):
     """A target refused before motion, or a trip that ended the step."""
 
     def __init__(self, events: list[LimitEvent]):
@@ -89,64 +123,116 @@ class Band:
 
     def violations(self, values) -> list[tuple[int, float, float]]:
         """(channel, value, limit) for each value outside its band."""
-        out = []
-        for j, (v, (lo, hi)) in enumerate(zip(values, self.bounds)):
-            if not lo <= v <= hi:          # NaN fails both comparisons: a trip
-                out.append((j, float(v), hi if v > hi or math.isnan(v) else lo))
-        return out
+        return _outside(self.bounds, values)
+
+
+def _outside(bounds, values) -> list[tuple[int, float, float]]:
+    """(channel, value, bound) for each value outside its (lower, upper)."""
+    out = []
+    for j, (v, (lo, hi)) in enumerate(zip(values, bounds)):
+        if not lo <= v <= hi:          # NaN fails both comparisons: a trip
+            out.append((j, float(v), hi if v > hi or math.isnan(v) else lo))
+    return out
 
 
 def _six(value, name: str) -> np.ndarray:
     out = np.array(value, dtype=float)
     if out.ndim == 0:
         out = np.full(6, float(out))
-    if out.shape != (6,) or np.any(np.isnan(out)):
-        raise ValueError(f"{name} must be one number or six numbers")
+    if out.shape != (6,) or not np.all(np.isfinite(out)):
+        raise ValueError(f"{name} must be one finite number or six")
     return out
 
 
+def _positive_six(value, name: str) -> list[float]:
+    out = _six(value, name)
+    if np.any(out <= 0):
+        raise ValueError(f"{name} must be positive")
+    return out.tolist()
+
+
+def _duration(value, name: str) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be a finite time ≥ 0 s")
+    return value
+
+
+# The four bands checked every tick, in check order: kind, attribute, channel names.
+_BANDS = ((LimitKind.STROKE, "stroke", ACTUATOR_NAMES), (LimitKind.FORCE, "force", ACTUATOR_NAMES),
+          (LimitKind.DISPLACEMENT, "displacement", DOF_NAMES), (LimitKind.LOAD, "load", DOF_NAMES))
+_SENSOR_NAMES = tuple(f"{a} stroke" for a in ACTUATOR_NAMES) + tuple(f"{a} force" for a in ACTUATOR_NAMES)
+
+
 class Limits:
-    """All limits of one box.
+    """All limits of one box, and the latched trips.
 
     Parameters
     ----------
     stroke, force : Band
-        Actuator strokes (m) and forces (N).
+        Actuator strokes (m) and forces (N). The stroke band also bounds the
+        commands written.
     displacement, load : Band
         Cartesian pose at the control point (m, rad) and loads (N, N·m).
     increment_cartesian, increment_stroke : ndarray, shape (6,)
         Largest change of target from one step to the next (m, rad; m).
     increment_action : LimitAction
+    following_error_m : float or six floats
+        Largest |command − measured stroke| per actuator, m ...
+    following_error_time_s : float
+        ... for longer than this, s: then a ``following-error`` trip.
+    following_error_action : LimitAction
+    frozen_channel_s : float
+        A stroke or force reading bit-identical for longer than this (s) is a
+        dead channel: a ``sensor`` trip. 0 turns the check off (for noiseless
+        simulations); with real sensors noise makes every reading differ.
+    sensor_action : LimitAction
+        Action of a reading that is not a number, a frozen channel or a pose
+        the kinematics cannot find; never ``indicate`` (no pose, no tick).
+    rated_speed_m_s : float or six floats
+        Rated piston speed, m/s: the command may not change faster.
+    max_events : int
+        Events kept in :attr:`events` (the oldest go; :attr:`dropped_events` counts them).
     """
 
     def __init__(self, stroke: Band, force: Band, displacement: Band, load: Band,
                  increment_cartesian, increment_stroke,
-                 increment_action: LimitAction = LimitAction.HOLD):
+                 increment_action: LimitAction = LimitAction.HOLD, *,
+                 following_error_m=2e-3, following_error_time_s: float = 0.5,
+                 following_error_action: LimitAction = LimitAction.HOLD,
+                 frozen_channel_s: float = 0.0, sensor_action: LimitAction = LimitAction.HOLD,
+                 rated_speed_m_s=0.05, max_events: int = 1000):
         self.stroke, self.force, self.displacement, self.load = stroke, force, displacement, load
-        self._bounds_key: tuple = ()
-        self._bounds: tuple = ()
         self.increment_cartesian = _six(increment_cartesian, "increment_cartesian")
         self.increment_stroke = _six(increment_stroke, "increment_stroke")
         if np.any(self.increment_cartesian <= 0) or np.any(self.increment_stroke <= 0):
             raise ValueError("increment limits must be positive")
         self.increment_action = LimitAction(increment_action)
-        self.events: list[LimitEvent] = []
-
-    @property
-    def _tick_bounds(self) -> tuple:
-        """(lower, upper) of the 24 channels checked every tick, in check_tick order."""
-        bands = (self.stroke, self.force, self.displacement, self.load)
-        key = tuple(map(id, bands))
-        if self._bounds_key != key:
-            self._bounds_key = key
-            self._bounds = tuple(b for band in bands for b in band.bounds)
-        return self._bounds
+        self.following_error_m = _positive_six(following_error_m, "following_error_m")
+        self.following_error_time_s = _duration(following_error_time_s, "following_error_time_s")
+        self.following_error_action = LimitAction(following_error_action)
+        self.frozen_channel_s = _duration(frozen_channel_s, "frozen_channel_s")
+        self.sensor_action = LimitAction(sensor_action)
+        if self.sensor_action is LimitAction.INDICATE:
+            raise ValueError("sensor_action cannot be indicate: without a reading there is no tick")
+        self.rated_speed_m_s = _positive_six(rated_speed_m_s, "rated_speed_m_s")
+        if not (isinstance(max_events, int) and max_events >= 1):
+            raise ValueError("max_events must be a positive integer")
+        self.events: deque[LimitEvent] = deque(maxlen=max_events)
+        self.dropped_events = 0
+        self._latched: dict[tuple[LimitKind, str], LimitEvent] = {}
+        self._widened: dict[tuple[LimitKind, int], float] = {}      # bound beyond the band, per side
+        self._bounds_key: tuple = ()
+        self._bounds: tuple = ()
+        self._following_since: list[float | None] = [None] * 6
+        self._last_readings: list[float] = []
+        self._changed_s: list[float] = []
 
     @classmethod
     def for_geometry(cls, geometry: Geometry, stroke_margin: float = 0.98) -> Limits:
         """Defaults from the box ratings: strokes and forces within the actuators',
         Cartesian bands wide enough not to bind before them, increments of
-        10 mm / 2° / 10 mm of stroke per step."""
+        10 mm / 2° / 10 mm of stroke per step, the preset's rated speed."""
         strokes = geometry.stroke_limit_m * stroke_margin
         big = 5.0 * float(np.max(geometry.stroke_limit_m))
         load = 10.0 * float(np.max(geometry.force_capacity_n))
@@ -154,22 +240,113 @@ class Limits:
                    displacement=Band.symmetric([big] * 3 + [math.radians(20.0)] * 3),
                    load=Band.symmetric([load] * 6),
                    increment_cartesian=[0.010] * 3 + [math.radians(2.0)] * 3,
-                   increment_stroke=[0.010] * 6)
+                   increment_stroke=[0.010] * 6,
+                   rated_speed_m_s=RATED_SPEED_M_S.get(geometry.name, 0.05))
 
-    # ---- before motion -----------------------------------------------------------
+    # ---- bounds in force now -----------------------------------------------------------
+    def _effective(self) -> tuple:
+        """(lower, upper) of the 24 band channels, latched channels widened, in _BANDS order."""
+        bands = tuple(getattr(self, attribute) for _, attribute, _ in _BANDS)
+        key = (*map(id, bands), tuple(self._widened.items()))
+        if self._bounds_key != key:
+            bounds = []
+            for (kind, _, _), band in zip(_BANDS, bands):
+                for j, (lo, hi) in enumerate(band.bounds):
+                    wide = self._widened.get((kind, j))
+                    if wide is not None:
+                        lo, hi = (lo, max(hi, wide)) if wide > hi else (min(lo, wide), hi)
+                    bounds.append((lo, hi))
+            self._bounds_key, self._bounds = key, tuple(bounds)
+        return self._bounds
+
+    def _band_bounds(self, kind: LimitKind) -> tuple:
+        first = 6 * [k for k, _, _ in _BANDS].index(kind)
+        return self._effective()[first:first + 6]
+
+    @property
+    def active(self) -> list[LimitEvent]:
+        """Every latched trip, indicate included (an indicate unlatches once back in band)."""
+        return list(self._latched.values())
+
+    @property
+    def latched(self) -> list[LimitEvent]:
+        """The trips that hold the box until :meth:`reset` (every action but indicate)."""
+        return [e for e in self._latched.values() if e.action is not LimitAction.INDICATE]
+
+    def reset(self) -> None:
+        """The operator has dealt with the trips: unlatch them. A channel still
+        out of band keeps its widened bound until it is back inside."""
+        self._latched.clear()
+        self._following_since = [None] * 6
+        self._last_readings = []
+
+    def _record(self, events: list[LimitEvent]) -> None:
+        overflow = len(self.events) + len(events) - self.events.maxlen
+        if overflow > 0:
+            self.dropped_events += min(overflow, len(self.events) + len(events))
+        self.events.extend(events)
+
+    def _latch(self, candidates: list[LimitEvent], kinds: tuple) -> list[LimitEvent]:
+        """Record and latch what is not latched yet; unlatch the indicate trips of
+        ``kinds`` that are no longer among the candidates. Returns the new events."""
+        present = {(e.kind, e.channel) for e in candidates}
+        for key in [k for k, e in self._latched.items()
+                    if k[0] in kinds and e.action is LimitAction.INDICATE and k not in present]:
+            del self._latched[key]
+        new = [e for e in candidates if (e.kind, e.channel) not in self._latched]
+        for event in new:
+            self._latched[(event.kind, event.channel)] = event
+            if event.action is not LimitAction.INDICATE and math.isfinite(event.value):
+                self._widen(event)
+        if new:
+            self._record(new)
+        return new
+
+    def _widen(self, event: LimitEvent) -> None:
+        """Widen a band channel to the reading that tripped it, plus the back-off margin."""
+        for kind, attribute, names in _BANDS:
+            if kind is event.kind:
+                j = names.index(event.channel)
+                lo, hi = getattr(self, attribute).bounds[j]
+                margin = BACKOFF_MARGIN * 0.5 * (hi - lo)
+                self._widened[(kind, j)] = event.value + (margin if event.value > hi else -margin)
+                return
+
+    def _narrow(self, kind: LimitKind, values) -> None:
+        """Drop the widening of each channel of ``kind`` whose reading is back in its band."""
+        bounds = getattr(self, next(a for k, a, _ in _BANDS if k is kind)).bounds
+        for key in [k for k in self._widened if k[0] is kind]:
+            lo, hi = bounds[key[1]]
+            if lo <= values[key[1]] <= hi:
+                del self._widened[key]
+
+    # ---- pure ----------------------------------------------------------------------------
+    def violations(self, strokes, forces, pose, loads) -> list[LimitEvent]:
+        """Every band the given state is outside of (time 0, before motion).
+
+        Pure: records nothing, latches nothing, ignores widened bounds.
+        """
+        events = []
+        for (kind, attribute, names), values in zip(_BANDS, (strokes, forces, pose, loads)):
+            band = getattr(self, attribute)
+            for j, value, limit in band.violations(values):
+                events.append(LimitEvent(kind, names[j], value, limit, band.action, 0.0, True))
+        return events
+
+    # ---- before motion -----------------------------------------------------------------
     def check_path(self, poses, strokes, time_s: float = 0.0) -> None:
         """Refuse a continuous motion any of whose points is out of bounds (raises, records)."""
         for pose, stroke in zip(poses, strokes):
             self.check_target(pose, stroke, pose, stroke, time_s)
 
     def check_target(self, pose, strokes, previous_pose, previous_strokes, time_s: float = 0.0) -> None:
-        """Refuse a step whose target or increment is out of bounds (raises, records)."""
-        events = []
-        for kind, band, values, names in (
-                (LimitKind.STROKE, self.stroke, strokes, ACTUATOR_NAMES),
-                (LimitKind.DISPLACEMENT, self.displacement, pose, DOF_NAMES)):
-            for j, value, limit in band.violations(values):
-                events.append(LimitEvent(kind, names[j], value, limit, band.action, time_s, True))
+        """Refuse a step whose target or increment is out of bounds (raises, records).
+
+        A latched channel's bound is its widened one: a target may back off
+        part of the way, never further out.
+        """
+        events = (self._band_events(LimitKind.STROKE, self.stroke.action, strokes, time_s)
+                  + self._band_events(LimitKind.DISPLACEMENT, self.displacement.action, pose, time_s))
         for values, previous, bound, names in (
                 (pose, previous_pose, self.increment_cartesian, DOF_NAMES),
                 (strokes, previous_strokes, self.increment_stroke, ACTUATOR_NAMES)):
@@ -178,24 +355,120 @@ class Limits:
                     events.append(LimitEvent(LimitKind.INCREMENT, names[j], float(delta),
                                              float(math.copysign(bound[j], delta)),
                                              self.increment_action, time_s, True))
+        self._refuse(events)
+
+    def _band_events(self, kind: LimitKind, action: LimitAction, values, time_s: float) -> list[LimitEvent]:
+        names = ACTUATOR_NAMES if kind is LimitKind.STROKE else DOF_NAMES
+        return [LimitEvent(kind, names[j], value, limit, action, time_s, True)
+                for j, value, limit in _outside(self._band_bounds(kind), values)]
+
+    def _refuse(self, events: list[LimitEvent]) -> None:
         if events:
-            self.events.extend(events)
+            self._record(events)
             raise LimitViolation(events)
 
-    # ---- every tick ----------------------------------------------------------------
-    def check_tick(self, strokes, forces, pose, loads, time_s: float) -> list[LimitEvent]:
-        """Trips among this tick's measurements (recorded); empty when all is well."""
-        values = [*strokes, *forces, *pose, *loads]
-        # One pass over the 24 channels; NaN fails both comparisons: a trip.
-        if all(lo <= v <= hi for v, (lo, hi) in zip(values, self._tick_bounds)):
+    # ---- every tick ----------------------------------------------------------------------
+    def check_actuators(self, strokes, forces, servo_errors, time_s: float) -> list[LimitEvent]:
+        """This tick's new trips in actuator space, before any kinematics.
+
+        Stroke and force bands, readings that are not finite numbers, frozen
+        channels (if ``frozen_channel_s`` > 0), and the following error
+        |command − stroke| (``servo_errors``, m; None skips it).
+        """
+        readings = [*strokes, *forces]
+        bounds = self._effective()[:12]
+        candidates = []
+        if not all(lo <= v <= hi for v, (lo, hi) in zip(readings, bounds)):
+            for j, value, limit in _outside(bounds, readings):
+                if not math.isfinite(value):
+                    candidates.append(LimitEvent(LimitKind.SENSOR, _SENSOR_NAMES[j], value, math.inf,
+                                                 self.sensor_action, time_s, False))
+                else:
+                    kind, band, names = ((LimitKind.STROKE, self.stroke, ACTUATOR_NAMES) if j < 6
+                                         else (LimitKind.FORCE, self.force, ACTUATOR_NAMES))
+                    candidates.append(LimitEvent(kind, names[j % 6], value, limit, band.action,
+                                                 time_s, False))
+        if self.frozen_channel_s > 0:
+            candidates += self._frozen(readings, time_s)
+        if servo_errors is not None:
+            candidates += self._following(servo_errors, time_s)
+        if self._widened:
+            self._narrow(LimitKind.STROKE, strokes)
+            self._narrow(LimitKind.FORCE, forces)
+        if not candidates and not self._latched:
+            return []
+        return self._latch(candidates, (LimitKind.STROKE, LimitKind.FORCE, LimitKind.SENSOR,
+                                        LimitKind.FOLLOWING_ERROR))
+
+    def _frozen(self, readings: list[float], time_s: float) -> list[LimitEvent]:
+        """Channels whose reading has not changed by one bit for longer than frozen_channel_s."""
+        if len(self._last_readings) != len(readings):
+            self._last_readings, self._changed_s = list(readings), [time_s] * len(readings)
             return []
         events = []
-        for kind, band, first, names in (
-                (LimitKind.STROKE, self.stroke, 0, ACTUATOR_NAMES),
-                (LimitKind.FORCE, self.force, 6, ACTUATOR_NAMES),
-                (LimitKind.DISPLACEMENT, self.displacement, 12, DOF_NAMES),
-                (LimitKind.LOAD, self.load, 18, DOF_NAMES)):
-            for j, value, limit in band.violations(values[first:first + 6]):
-                events.append(LimitEvent(kind, names[j], value, limit, band.action, time_s, False))
-        self.events.extend(events)
+        for k, (value, last) in enumerate(zip(readings, self._last_readings)):
+            if value != last:
+                self._changed_s[k] = time_s
+            elif time_s - self._changed_s[k] > self.frozen_channel_s:
+                events.append(LimitEvent(LimitKind.SENSOR, _SENSOR_NAMES[k], value, self.frozen_channel_s,
+                                         self.sensor_action, time_s, False))
+        self._last_readings = list(readings)
         return events
+
+    def _following(self, servo_errors, time_s: float) -> list[LimitEvent]:
+        """Actuators whose |command − stroke| has exceeded its bound for longer than the setting."""
+        events = []
+        since = self._following_since
+        for j, (error, bound) in enumerate(zip(servo_errors, self.following_error_m)):
+            if abs(error) > bound:
+                if since[j] is None:
+                    since[j] = time_s
+                elif time_s - since[j] >= self.following_error_time_s:
+                    events.append(LimitEvent(LimitKind.FOLLOWING_ERROR, ACTUATOR_NAMES[j], float(error),
+                                             math.copysign(bound, error), self.following_error_action,
+                                             time_s, False))
+            else:
+                since[j] = None
+        return events
+
+    def check_cartesian(self, pose, loads, time_s: float) -> list[LimitEvent]:
+        """This tick's new trips of the Cartesian pose (m, rad) and loads (N, N·m)."""
+        values = [*pose, *loads]
+        bounds = self._effective()[12:]
+        candidates = []
+        if not all(lo <= v <= hi for v, (lo, hi) in zip(values, bounds)):
+            for j, value, limit in _outside(bounds, values):
+                kind, band, names = ((LimitKind.DISPLACEMENT, self.displacement, DOF_NAMES) if j < 6
+                                     else (LimitKind.LOAD, self.load, DOF_NAMES))
+                candidates.append(LimitEvent(kind, names[j % 6], value, limit, band.action, time_s, False))
+        if self._widened:
+            self._narrow(LimitKind.DISPLACEMENT, pose)
+            self._narrow(LimitKind.LOAD, loads)
+        if not candidates and not self._latched:
+            return []
+        return self._latch(candidates, (LimitKind.DISPLACEMENT, LimitKind.LOAD))
+
+    def check_tick(self, strokes, forces, pose, loads, time_s: float) -> list[LimitEvent]:
+        """Both per-tick checks without the following error: the new trips."""
+        return self.check_actuators(strokes, forces, None, time_s) + self.check_cartesian(pose, loads, time_s)
+
+    def check_commands(self, commands, time_s: float) -> tuple[list[float], list[LimitEvent]]:
+        """Commands (m) clamped into the stroke band (widened where latched), and the new trips."""
+        bounds = self._band_bounds(LimitKind.STROKE)
+        if all(lo <= c <= hi for c, (lo, hi) in zip(commands, bounds)):
+            if self._latched:
+                self._latch([], (LimitKind.COMMAND,))
+            return commands, []
+        clamped, candidates = list(commands), []
+        for j, value, limit in _outside(bounds, commands):
+            clamped[j] = limit
+            # A command that is not a number always holds: there is nothing to clamp it to.
+            action = self.stroke.action if math.isfinite(value) else self.sensor_action
+            candidates.append(LimitEvent(LimitKind.COMMAND, ACTUATOR_NAMES[j], value, limit,
+                                         action, time_s, False))
+        return clamped, self._latch(candidates, (LimitKind.COMMAND,))
+
+    def kinematics_fault(self, time_s: float) -> list[LimitEvent]:
+        """A tick whose strokes give no pose: the new trip, if it is not latched yet."""
+        return self._latch([LimitEvent(LimitKind.KINEMATICS, "pose", math.nan, math.nan,
+                                       self.sensor_action, time_s, False)], ())

@@ -18,6 +18,8 @@ import operator
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from control_worker.control.faults import StepFault
+
 Six = tuple[float, float, float, float, float, float]
 
 
@@ -33,7 +35,7 @@ class AutoBalanceSettings(BaseModel):
     timeout_s: float = Field(20.0, gt=0)
 
 
-class AutoBalanceTimeout(RuntimeError):
+class AutoBalanceTimeout(StepFault):
     """The servo errors did not settle; pressure stays refused."""
 
 

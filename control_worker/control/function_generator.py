@@ -5,7 +5,8 @@ waveform (sine, triangle, square, ramp, or a linear-chirp sweep from
 ``frequency_hz`` to ``end_frequency_hz``) and the centre is the present pose
 or strokes plus ``offset`` (reached first by a ramp-hold step). Every waveform
 starts at w(0) = 0 and the motion ends at the centre; the runner's per-tick
-increment cap still applies (a square wave's edges become 0.5 mm/tick slopes).
+command cap still applies (a square wave's edges become slopes at the
+actuators' rated speed).
 """
 
 from __future__ import annotations
@@ -84,8 +85,28 @@ class FunctionGenerator:
     def finished(self, time_s: float) -> bool:
         return time_s - self.start_time_s >= self.settings.duration_s
 
-    def samples(self, per_cycle: int = 64, limit: int = 4000) -> list[list[float]]:
-        """Targets along the whole motion, for checking limits before it starts."""
+    def envelope(self, points_per_period: int = 200) -> list[list[float]]:
+        """Points that bound the whole motion, for checking limits before it starts.
+
+        Every target is centre + amplitude·w with one scalar |w| ≤ 1, so the
+        motion stays inside the box centre ± |amplitude| per axis: its corners
+        (each axis at either end, 2^n for n axes that move), then one period
+        sampled densely (``points_per_period``), which holds every value w
+        takes whatever the number of cycles (a sweep's chirp only changes how
+        fast w runs through them), for limits that are not convex in the pose.
+        """
+        moving = [j for j, a in enumerate(self.settings.amplitude) if a != 0.0]
+        corners = []
+        for k in range(2 ** len(moving)):
+            point = list(self.centre)
+            for bit, j in enumerate(moving):
+                sign = 1.0 if k >> bit & 1 else -1.0
+                point[j] += sign * abs(self.settings.amplitude[j])
+            corners.append(point)
         s = self.settings
-        count = min(limit, max(2, int(per_cycle * s.cycles)))
-        return [self.value(self.start_time_s + s.duration_s * k / count) for k in range(count + 1)]
+        if s.shape == "sweep":
+            unit = [math.sin(2 * math.pi * k / points_per_period) for k in range(points_per_period)]
+        else:
+            unit = [waveform(s, k / (points_per_period * s.frequency_hz)) for k in range(points_per_period)]
+        period = [[c + a * w for c, a in zip(self.centre, s.amplitude)] for w in unit]
+        return corners + period

@@ -26,6 +26,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from control_worker.control.faults import StepFault
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import StepResult, StepRunner
 from control_worker.geometry import DOF_NAMES
@@ -80,7 +81,7 @@ class MixedModeSettings(BaseModel):
         return value
 
 
-class MixedModeNotConverged(RuntimeError):
+class MixedModeNotConverged(StepFault):
     """The load iteration hit its cap; the platform holds the last command."""
 
 

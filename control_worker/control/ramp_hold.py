@@ -11,6 +11,12 @@ measured strokes and returns the six stroke commands:
 - hold (T^H): the command stays at the converged value (Eq. 5.6) while the
   strokes and forces are averaged.
 
+Anti-windup: the correction a step adds to δl^i is clamped to
+``integrator_limit_m`` per actuator, and δl^i holds its value in any tick in
+which a valve is saturated (|command − stroke| > ``saturation_error_m``) or an
+actuator is near its force capacity (|f| ≥ ``force_fraction``·capacity):
+then more command would not move the piston, only wind the integrator up.
+
 With ``integrator=False`` the convergence phase is skipped: the proportional
 loop alone, as in the report's Fig. 5.3.
 """
@@ -23,6 +29,8 @@ from collections import deque
 from enum import Enum
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from control_worker.control.faults import StepFault
 
 Six = tuple[float, float, float, float, float, float]
 
@@ -43,6 +51,13 @@ class RampHoldSettings(BaseModel):
     convergence_timeout_s: float = Field(30.0, gt=0)
     settle_window: int = Field(20, ge=1, le=1000,
                                description="ticks averaged for the tolerance test (noise)")
+    integrator_limit_m: float = Field(
+        1e-3, gt=0, le=0.01,
+        description="largest |δl^i − δl^i at the step's start| per actuator, m (Eq. 5.4 clamped)")
+    saturation_error_m: float = Field(
+        1e-3, gt=0, description="|command − stroke| beyond which a valve is taken as saturated, m")
+    force_fraction: float = Field(
+        0.9, gt=0, le=1, description="|force| / capacity at which the integrator stops")
 
     @field_validator("tolerance_m")
     @classmethod
@@ -60,7 +75,7 @@ class Phase(str, Enum):
     FAILED = "failed"
 
 
-class ConvergenceTimeout(RuntimeError):
+class ConvergenceTimeout(StepFault):
     """The strokes did not reach tolerance in time; the command was held."""
 
 
@@ -76,14 +91,36 @@ class RampHoldStep:
     settings : RampHoldSettings
     start_time_s : float
         t^R_N, the start of the ramp.
+    force_capacity_n : sequence of 6 floats, optional
+        Rated force of each actuator, N; without it the force test of the
+        anti-windup is off.
+
+    Notes
+    -----
+    The clamp bounds the correction this step adds, |δl^i − δl^i_start|,
+    not |δl^i| itself: δl^i also carries the balance offset and the
+    compensation of the load already on the specimen (the P loop's
+    force-dependent residual, ~0.1 mm per kN, 0.46 mm in the RC pier's
+    lateral-axial scenario), so a bound on |δl^i| would have to be as wide
+    as the largest load. What one step may add is set by its own change of
+    load: 0.5 mm in Z1 for a 2 mm step on the aluminium column, up to 0.9 mm
+    for a swing from −capacity to +capacity of a fifth-scale actuator (4.4 kN
+    each way), hence the 1 mm default: fifty Z tolerances, not a few, because
+    the residual it removes is the load's, not the noise's.
     """
 
     def __init__(self, previous_target, target, integrator_constant,
-                 settings: RampHoldSettings, start_time_s: float):
+                 settings: RampHoldSettings, start_time_s: float, force_capacity_n=None):
         self.settings = settings
         self.previous_target = [float(v) for v in previous_target]
         self.target = [float(v) for v in target]
         self.integrator = [float(v) for v in integrator_constant]
+        limit = settings.integrator_limit_m
+        self._integrator_bounds = [(i - limit, i + limit) for i in self.integrator]
+        self._force_bounds = (None if force_capacity_n is None else
+                              [settings.force_fraction * float(f) for f in force_capacity_n])
+        self.windup_ticks = 0
+        self.ramp_fraction = 0.0
         self.start_time_s = start_time_s
         self.phase = Phase.RAMP
         self.iterations = 0
@@ -110,9 +147,11 @@ class RampHoldStep:
             elapsed = time_s - self.start_time_s
             if elapsed < s.ramp_time_s:
                 shape = math.sin(math.pi * (elapsed / s.ramp_time_s - 0.5))            # Eq. (5.1)
+                self.ramp_fraction = 0.5 * (shape + 1.0)
                 self.command = [h * shape + m + i for h, m, i in
                                 zip(self._half_span, self._middle, self.integrator)]
                 return self.command
+            self.ramp_fraction = 1.0
             self.command = [t + i for t, i in zip(self.target, self.integrator)]
             self._enter(Phase.CONVERGE if s.integrator else Phase.HOLD, time_s)
         if self.phase is Phase.CONVERGE:
@@ -130,10 +169,13 @@ class RampHoldStep:
             else:
                 gain_dt = s.integrator_gain_per_s * (time_s - self._last_time)             # Eq. (5.4)
                 self._last_time = time_s
-                self.integrator = [i + gain_dt * (t - m) for i, t, m in
-                                   zip(self.integrator, self.target, strokes)]
+                if self._may_integrate(strokes, forces):
+                    self.integrator = [min(hi, max(lo, i + gain_dt * (t - m))) for i, t, m, (lo, hi) in
+                                       zip(self.integrator, self.target, strokes, self._integrator_bounds)]
+                    self.iterations += 1
+                else:
+                    self.windup_ticks += 1
                 self.command = [t + i for t, i in zip(self.target, self.integrator)]        # Eq. (5.5)
-                self.iterations += 1
                 return self.command
         if self.phase is Phase.HOLD:                                                        # Eq. (5.6)
             self._hold_count += 1
@@ -142,6 +184,13 @@ class RampHoldStep:
             if time_s - self._phase_start >= s.hold_time_s:
                 self.phase = Phase.DONE
         return self.command
+
+    def _may_integrate(self, strokes, forces) -> bool:
+        """False while a valve is saturated or an actuator is near its capacity (anti-windup)."""
+        saturation = self.settings.saturation_error_m
+        if not all(abs(c - m) <= saturation for c, m in zip(self.command, strokes)):
+            return False
+        return self._force_bounds is None or all(abs(f) < b for f, b in zip(forces, self._force_bounds))
 
     def _enter(self, phase: Phase, time_s: float) -> None:
         self.phase = phase

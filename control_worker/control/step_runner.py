@@ -1,28 +1,44 @@
 """The controller of one box: the per-tick work, and blocking steps on top.
 
-Every :meth:`StepRunner.tick`: read LVDTs, load cells and servo errors →
-measured pose and loads (forward kinematics, Jacobian transpose) → limits →
-the current activity's command (a ramp-hold step, auto-balance, ...) or the
-held command → write, with the command change per tick capped. A limit trip
-or an activity's failure freezes the command where it is (hold position),
-ends the activity and raises. The control worker calls ``tick`` from its
-fixed-rate loop; :meth:`StepRunner.run_step` and friends drive the ticks
-themselves on the DAQ's clock (the virtual clock of the simulated box).
+Every :meth:`StepRunner.tick`: read LVDTs and load cells → actuator-space
+limits (strokes, forces, readings that are not numbers, frozen channels,
+following error) → measured pose and loads (forward kinematics, Jacobian
+transpose) → Cartesian limits → the current activity's command (a ramp-hold
+step, auto-balance, ...) or the held command → the command change capped at
+the rated speed, the command checked against the stroke band → write.
+
+A trip that is not ``indicate``, an activity's failure, or strokes that give
+no pose end the activity and raise a :class:`StepFault`, after the command
+has been set to hold position at the *measured* strokes plus the balanced
+servo offset, with the integrator reset to that offset: nothing wound up
+survives a fault. The control worker calls ``tick`` from its fixed-rate
+loop; :meth:`StepRunner.run_step` and friends drive the ticks themselves on
+the DAQ's clock (the virtual clock of the simulated box).
 """
 
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from control_worker.control.auto_balance import AutoBalance, AutoBalanceSettings, AutoBalanceTimeout
+from control_worker.control.faults import StepFault
 from control_worker.control.function_generator import FunctionGenerator, FunctionSettings
 from control_worker.control.ramp_hold import ConvergenceTimeout, RampHoldSettings, RampHoldStep
 from control_worker.hardware.daq import Daq, Pressure
-from control_worker.kinematics import Kinematics, as_pose
+from control_worker.kinematics import Kinematics, KinematicsError, as_pose
 from control_worker.limits import LimitAction, LimitEvent, LimitKind, Limits, LimitViolation
+
+__all__ = ["ControllerBusy", "ControllerStopped", "PressureInterlock", "StepFault", "StepResult",
+           "StepRunner", "limit_bits"]
+
+# The command may change per tick by the rated speed times the tick period,
+# with this margin: a piston cannot follow faster, so more is only a jump (a
+# late tick, a bug) that would open the valve fully.
+COMMAND_SPEED_MARGIN = 1.1
 
 # Largest command change per tick, m: 0.5 m/s at 1 kHz, far above any ramp the
 # procedure generates, so it only ever catches a jump (a late tick, a bug).
@@ -31,7 +47,7 @@ _KIND_ORDER = tuple(LimitKind)
 
 
 class ControllerStopped(RuntimeError):
-    """The controller is stopped by a limit; reset before commanding again."""
+    """The controller is stopped, or a limit trip is latched; reset before commanding again."""
 
 
 class ControllerBusy(RuntimeError):
@@ -77,7 +93,8 @@ class StepResult:
 
 
 def limit_bits(events: list[LimitEvent]) -> int:
-    """Bit k set when a limit of kind k (in :class:`LimitKind` order) tripped."""
+    """Bit k set when a limit of kind k (in :class:`LimitKind` order) is among ``events``
+    (the runner publishes those latched now)."""
     bits = 0
     for event in events:
         bits |= 1 << _KIND_ORDER.index(event.kind)
@@ -88,10 +105,17 @@ class _StepActivity:
     """A ramp-hold step in progress, with what its result needs."""
 
     def __init__(self, step: RampHoldStep, target: np.ndarray, strokes: np.ndarray,
-                 settings: RampHoldSettings, started_s: float):
+                 settings: RampHoldSettings, started_s: float, start_pose: np.ndarray):
         self.step, self.target, self.strokes = step, target, strokes
         self.settings, self.started_s = settings, started_s
         self.events: list[LimitEvent] = []
+        self._start_pose, self._span = start_pose.tolist(), (target - start_pose).tolist()
+
+    @property
+    def cartesian_command(self) -> list[float]:
+        """The pose the ramp is at: the start pose advanced by the ramp's fraction (Eq. 5.1)."""
+        f = self.step.ramp_fraction
+        return [p + f * d for p, d in zip(self._start_pose, self._span)]
 
     @property
     def phase(self) -> str:
@@ -109,6 +133,7 @@ class _BalanceActivity:
     """Auto-balance in progress (§5.4.1)."""
 
     phase = "balancing"
+    cartesian_command = None
 
     def __init__(self, loop: AutoBalance, deadline_s: float):
         self.loop, self.deadline_s = loop, deadline_s
@@ -137,6 +162,10 @@ class _FunctionActivity:
         self.done = False
         self.target = generator.centre
 
+    @property
+    def cartesian_command(self) -> list[float] | None:
+        return list(self.target) if self.cartesian else None
+
     def update(self, time_s: float, strokes, forces, daq: Daq) -> list[float]:
         self.target = self.generator.value(time_s)
         self.done = self.generator.finished(time_s)
@@ -155,16 +184,29 @@ class StepRunner:
     limits : Limits
     settings : RampHoldSettings
         Defaults for steps that do not bring their own.
+
+    Attributes published every tick
+    -------------------------------
+    servo_error : list of 6 floats
+        Command written last tick − stroke read this tick, m.
+    cartesian_command : list of 6 floats
+        The pose the command corresponds to: the ramp's pose this tick (the
+        start pose advanced by the half-sine fraction of Eq. 5.1), the
+        Cartesian function generator's target, otherwise the target pose.
+    substep : int
+        Ticks since the current activity started (0 when idle).
     """
 
     def __init__(self, daq: Daq, kinematics: Kinematics, limits: Limits,
                  settings: RampHoldSettings | None = None):
-        self.daq, self.kinematics, self.limits = daq, kinematics, limits
+        self.daq, self.kinematics = daq, kinematics
+        self.limits = limits
         self.settings = settings or RampHoldSettings()
         self.time_s = 0.0
         self.stopped = False
         self.step_count = 0
         self.tick_count = 0
+        self.substep = 0
         # A box found pressurised (a restarted worker: the hydraulics outlived the
         # controller) keeps the command its DAQ still outputs, adopted below, so
         # it is as balanced as it was; from pressure off, auto-balance first.
@@ -178,8 +220,23 @@ class StepRunner:
         # until the first tick, so starting the controller never moves the box.
         self.command = list(map(float, np.add(strokes, daq.read_servo_errors())))
         self.integrator = np.array(self.command) - self.target_strokes
+        # The servo error at valve null: the integrator constant a fault resets to.
+        self.balance_offset = self.integrator.copy()
+        self.servo_error = self.balance_offset.tolist()
+        self.cartesian_command = self.target_pose.tolist()
         self.measured = (list(strokes), [0.0] * 6, self.target_pose.tolist(), [0.0] * 6)
         self.limit_bits = 0
+
+    @property
+    def limits(self) -> Limits:
+        return self._limits
+
+    @limits.setter
+    def limits(self, limits: Limits) -> None:
+        """Adopt limits; the per-tick command change follows their rated speed."""
+        self._limits = limits
+        period = self.daq.period_s
+        self.max_command_step_m = [v * period * COMMAND_SPEED_MARGIN for v in limits.rated_speed_m_s]
 
     @property
     def phase(self) -> str:
@@ -189,8 +246,10 @@ class StepRunner:
         return "stopped" if self.stopped else "idle"
 
     def reset(self) -> None:
-        """Clear a STOP after the operator has dealt with its cause."""
+        """Clear a STOP and the latched trips after the operator has dealt with
+        their cause. Channels still out of band may then only move back in."""
         self.stopped = False
+        self.limits.reset()
 
     # ---- safe start (§5.4.1) -----------------------------------------------------
     def start_auto_balance(self, settings: AutoBalanceSettings | None = None) -> None:
@@ -200,8 +259,7 @@ class StepRunner:
         if self.daq.pressure is not Pressure.OFF:
             raise PressureInterlock("auto-balance runs with hydraulic pressure off")
         self.balanced = False
-        self.activity = _BalanceActivity(AutoBalance(self.command, settings),
-                                         self.time_s + settings.timeout_s)
+        self._begin(_BalanceActivity(AutoBalance(self.command, settings), self.time_s + settings.timeout_s))
 
     def auto_balance(self, settings: AutoBalanceSettings | None = None) -> None:
         """Blocking auto-balance. Raises :class:`AutoBalanceTimeout` (pressure
@@ -230,39 +288,58 @@ class StepRunner:
     def tick(self) -> None:
         """One control period at ``self.time_s``: measure, check, command, write.
 
-        Raises the activity's error or a :class:`LimitViolation` after freezing
-        the command; the activity is then over.
+        Raises a :class:`StepFault` (a :class:`LimitViolation`, the activity's
+        timeout) after setting the command to hold position; the activity is
+        then over. A latched trip raises once: later ticks hold quietly.
         """
-        daq = self.daq
+        daq, limits, time_s = self.daq, self._limits, self.time_s
         strokes, forces = daq.read_strokes(), daq.read_forces()
-        pose = self.kinematics.tick_pose(strokes)
-        loads = self.kinematics.tick_loads(forces)
-        self.measured = (strokes, forces, pose, loads)
-        events = self.limits.check_tick(strokes, forces, pose, loads, self.time_s)
-        self.limit_bits = limit_bits(events)
+        self.servo_error = list(map(operator.sub, self.command, strokes))
+        events = limits.check_actuators(strokes, forces, self.servo_error, time_s)
         if events:
-            self._trip(events)
+            self._trip(events, strokes)
+        try:
+            pose = self.kinematics.tick_pose(strokes)
+            loads = self.kinematics.tick_loads(forces)
+        except (KinematicsError, ValueError) as exc:
+            self._no_pose(limits.kinematics_fault(time_s), strokes, exc)
+            return
+        self.measured = (strokes, forces, pose, loads)
+        events = limits.check_cartesian(pose, loads, time_s)
+        if events:
+            self._trip(events, strokes)
         activity = self.activity
         if activity is None:
             command = self.command
         else:
             try:
-                command = activity.update(self.time_s, strokes, forces, daq)
-            except (ConvergenceTimeout, AutoBalanceTimeout):
+                command = activity.update(time_s, strokes, forces, daq)
+            except ConvergenceTimeout:
+                self._hold_measured(strokes)
+                raise
+            except AutoBalanceTimeout:
                 self._hold_here()
                 daq.write_commands(self.command)
                 raise
-        capped = [c if abs(c - p) <= MAX_COMMAND_STEP_M else p + math.copysign(MAX_COMMAND_STEP_M, c - p)
-                  for c, p in zip(command, self.command)]
-        self.command = capped
-        daq.write_commands(capped)
+            self.substep += 1
+        caps = self.max_command_step_m
+        capped = [c if abs(c - p) <= m else p + math.copysign(m, c - p)
+                  for c, p, m in zip(command, self.command, caps)]
+        checked, events = limits.check_commands(capped, time_s)
+        if events:
+            self._trip(events, strokes)
+        self.limit_bits = limit_bits(limits.active)
+        self.command = checked
+        daq.write_commands(checked)
         self.tick_count += 1
+        self.cartesian_command = (activity and activity.cartesian_command) or self.target_pose.tolist()
         if activity is not None and activity.done:
             self.activity = None
             self._complete(activity)
 
-    def _trip(self, events: list[LimitEvent]) -> None:
-        """Act on this tick's trips; raise unless they only indicate."""
+    def _trip(self, events: list[LimitEvent], strokes) -> None:
+        """Act on this tick's new trips; raise unless they only indicate."""
+        self.limit_bits = limit_bits(self.limits.active)
         if isinstance(self.activity, _StepActivity):
             self.activity.events += events
         stopping = [e for e in events if e.action is not LimitAction.INDICATE]
@@ -272,11 +349,48 @@ class StepRunner:
             self.stopped = True
         if any(e.action is LimitAction.HYDRAULICS_OFF for e in stopping):
             self.set_pressure(Pressure.OFF)
-        self._hold_here()
-        self.daq.write_commands(self.command)          # freeze: hold position
+        self._hold_measured(strokes)
         raise LimitViolation(events)
 
+    def _no_pose(self, events: list[LimitEvent], strokes, cause: Exception) -> None:
+        """Strokes that give no pose: hold; a new trip raises, a latched one holds quietly."""
+        self.limit_bits = limit_bits(self.limits.active)
+        if not events:
+            self.daq.write_commands(self.command)
+            self.tick_count += 1
+            return
+        self.measured = (strokes, self.measured[1], self.measured[2], self.measured[3])
+        try:
+            self._trip(events, strokes)
+        except LimitViolation as exc:
+            raise exc from cause
+
+    def _hold_measured(self, strokes) -> None:
+        """End the activity and hold the pistons where they are: command :=
+        measured strokes + balanced servo offset (a channel that is not a
+        number keeps its command), integrator := the offset, target := the
+        measured strokes. A wound-up integrator dies here."""
+        activity, self.activity = self.activity, None
+        self.substep = 0
+        if isinstance(activity, _BalanceActivity):
+            self.integrator = np.array(self.command) - self.target_strokes
+        else:
+            self.command = [s + o if math.isfinite(s) else c
+                            for s, o, c in zip(strokes, self.balance_offset.tolist(), self.command)]
+            self.integrator = self.balance_offset.copy()
+            self._retarget(np.array(self.command) - self.integrator)
+        self.daq.write_commands(self.command)
+
+    def _retarget(self, strokes: np.ndarray) -> None:
+        """The held strokes become the target; the pose too, if the kinematics find one."""
+        self.target_strokes = strokes
+        try:
+            self.target_pose = self.kinematics.forward(strokes, guess=self.target_pose)
+        except (KinematicsError, ValueError):
+            pass                        # no pose for these strokes: the last target pose stands
+
     def _complete(self, activity) -> None:
+        self.substep = 0
         if isinstance(activity, _FunctionActivity):
             if activity.cartesian:
                 self.target_pose = np.array(activity.target)
@@ -289,6 +403,7 @@ class StepRunner:
             self.target_strokes = np.array(self.daq.read_strokes())
             self.target_pose = self.kinematics.forward(self.target_strokes)
             self.integrator = np.array(self.command) - self.target_strokes
+            self.balance_offset = self.integrator.copy()
             self.balanced = True
             return
         step, settings, strokes = activity.step, activity.settings, activity.strokes
@@ -351,8 +466,9 @@ class StepRunner:
     def start_function(self, settings: FunctionSettings) -> None:
         """Begin a function-generator motion about the present target.
 
-        The whole path is checked against the limits first. A non-zero offset
-        is refused: ramp to the centre with a step first.
+        The whole path is checked against the limits first: the corners of its
+        envelope and one period densely sampled (:meth:`FunctionGenerator.envelope`).
+        A non-zero offset is refused: ramp to the centre with a step first.
         """
         self._check_can_move()
         if any(settings.offset):
@@ -360,13 +476,16 @@ class StepRunner:
         cartesian = settings.space == "cartesian"
         centre = self.target_pose if cartesian else self.target_strokes
         generator = FunctionGenerator(settings, centre, self.time_s)
-        points = np.array(generator.samples())
+        points = np.array(generator.envelope())
         if cartesian:
             poses, strokes = points, self.kinematics.inverse_many(points)
         else:
-            poses, strokes = np.array([self.kinematics.forward(p) for p in points]), points
+            # Strokes first: beyond them the pose may not exist.
+            self.limits.check_path([self.target_pose] * len(points), points, self.time_s)
+            poses, strokes = np.array([self.kinematics.forward(p, guess=self.target_pose)
+                                       for p in points]), points
         self.limits.check_path(poses, strokes, self.time_s)
-        self.activity = _FunctionActivity(generator, self.kinematics, self.integrator)
+        self._begin(_FunctionActivity(generator, self.kinematics, self.integrator))
 
     def run_function(self, settings: FunctionSettings) -> None:
         self.start_function(settings)
@@ -376,6 +495,10 @@ class StepRunner:
         self._refuse_if_busy()
         if self.stopped:
             raise ControllerStopped("a limit stopped the controller; reset before the next step")
+        latched = self.limits.latched
+        if latched:
+            raise ControllerStopped("a limit trip is latched; reset before the next step: "
+                                    + "; ".join(e.describe() for e in latched))
         if self.daq.pressure is Pressure.OFF:
             raise RuntimeError("hydraulic pressure is off; no motion is possible")
 
@@ -393,18 +516,23 @@ class StepRunner:
         Eq. (5.1) starts a ramp at δl^t_{N−1} + δl^i: after an interrupted step
         the held command is that sum, so the target becomes command − δl^i
         (balancing: the target stays, the offset is the integrator constant).
+        The integrator is bounded by its clamp, so a cancel holds nothing wound up.
         """
         activity, self.activity = self.activity, None
+        self.substep = 0
         if activity is None:
             return
         if isinstance(activity, _BalanceActivity):
             self.integrator = np.array(self.command) - self.target_strokes
             return
-        self.target_strokes = np.array(self.command) - self.integrator
-        self.target_pose = self.kinematics.forward(self.target_strokes, guess=self.target_pose)
+        self._retarget(np.array(self.command) - self.integrator)
+
+    def _begin(self, activity) -> None:
+        self.activity, self.substep = activity, 0
 
     def _start(self, target: np.ndarray, strokes: np.ndarray, settings: RampHoldSettings) -> None:
         self._check_can_move()
         self.limits.check_target(target, strokes, self.target_pose, self.target_strokes, self.time_s)
-        step = RampHoldStep(self.target_strokes, strokes, self.integrator, settings, self.time_s)
-        self.activity = _StepActivity(step, target, strokes, settings, self.time_s)
+        step = RampHoldStep(self.target_strokes, strokes, self.integrator, settings, self.time_s,
+                            self.kinematics.geometry.force_capacity_n.tolist())
+        self._begin(_StepActivity(step, target, strokes, settings, self.time_s, self.target_pose))

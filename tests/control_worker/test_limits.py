@@ -23,10 +23,16 @@ class RecordingDaq:
     def __init__(self, daq):
         self._daq = daq
         self.forces: list[tuple[float, list[float]]] = []
+        self.strokes: list[list[float]] = []
         self.commands: list[list[float]] = []
 
     def __getattr__(self, name):
         return getattr(self._daq, name)
+
+    def read_strokes(self):
+        values = self._daq.read_strokes()
+        self.strokes.append(values)
+        return values
 
     def read_forces(self):
         values = self._daq.read_forces()
@@ -63,7 +69,7 @@ def _assert_no_motion(runner, action):
 def test_targets_beyond_limits_are_refused_before_motion(runner, target, kind, channel):
     error = _assert_no_motion(runner, lambda: runner.run_step(target))
     assert any(e.kind is kind and e.channel == channel and e.before_motion for e in error.events)
-    assert runner.limits.events[-len(error.events):] == error.events
+    assert list(runner.limits.events)[-len(error.events):] == error.events
     assert channel in str(error)
 
 
@@ -92,8 +98,11 @@ def test_actuator_force_trips_within_one_tick_and_holds(runner):
     # The first reading beyond the limit is the one that tripped.
     first = next(t for t, f in runner.daq.forces if max(map(abs, f)) > limit)
     assert event.time_s == pytest.approx(first)
-    # Hold: the command written after the trip is the one before it.
-    assert runner.daq.commands[-1] == runner.daq.commands[-2]
+    # Hold at the measured strokes: the command written at the trip is the strokes
+    # read in that tick plus the balanced servo offset, the integrator that offset.
+    assert runner.daq.commands[-1] == pytest.approx(
+        np.array(runner.daq.strokes[-1]) + runner.balance_offset, abs=1e-12)
+    assert runner.integrator.tolist() == runner.balance_offset.tolist()
     frozen = list(runner.command)
     at_trip = np.array(runner.daq.box.actuators.strokes)
     for _ in range(300):
@@ -102,8 +111,9 @@ def test_actuator_force_trips_within_one_tick_and_holds(runner):
     for _ in range(300):
         runner.daq.tick()
     assert runner.command == frozen
-    # The pistons finish their ramp lag (< 0.1 mm at this ramp rate), then stay.
-    assert np.abs(settled - at_trip).max() < 1e-4
+    # The pistons stop where they were (no ramp lag to finish: the command is
+    # where they are), relaxing only by the P loop's residual under the load.
+    assert np.abs(settled - at_trip).max() < 5e-5
     assert np.abs(np.array(runner.daq.box.actuators.strokes) - settled).max() < 3e-6
 
 
@@ -155,7 +165,7 @@ def test_stroke_trip_in_check_tick():
         LimitKind.STROKE, "Z1", 0.0260, 1.25)
     assert event.limit == pytest.approx(0.98 * 0.0254)
     (nan_event,) = limits.check_tick([math.nan] + [0.0] * 5, [0.0] * 6, [0.0] * 6, [0.0] * 6, 2.0)
-    assert nan_event.channel == "X1"                           # a dead channel trips too
+    assert (nan_event.kind, nan_event.channel) == (LimitKind.SENSOR, "X1 stroke")   # a dead channel trips too
 
 
 def test_convergence_timeout_fails_clearly_and_holds():
