@@ -50,6 +50,7 @@ def api(tmp_path_factory):
         # something for every path parameter to name
         saved = api.post("/api/configurations", json={"name": PATH_VALUES["name"], "document": {}})
         assert saved.status_code == 201, saved.text
+        api.give_control("admin")                       # runs need control
         run = api.post("/api/runs", json={"specimen_name": "matrix"})
         assert run.status_code == 201, run.text
         assert api.post("/api/runs/stop", json={}).status_code == 200
@@ -75,7 +76,8 @@ def test_the_route_table_is_what_the_matrix_expects():
     for path in paths:
         unknown = set(re.findall(r"\{(\w+)\}", path)) - set(PATH_VALUES)
         assert not unknown, f"{path}: give the matrix a value for {unknown}"
-    assert {("PUT", "/api/settings"), ("POST", "/api/configurations/{name}/load")} <= set(NEEDS_CONTROL)
+    assert {("PUT", "/api/settings"), ("POST", "/api/configurations/{name}/load"),
+            ("POST", "/api/runs"), ("POST", "/api/runs/stop")} <= set(NEEDS_CONTROL)
     # a command that skips the control check must be a deliberate, listed exception
     assert {c for c, (_, control) in COMMANDS.items() if not control} <= NO_CONTROL_NEEDED
     assert set(WEBSOCKETS) <= set(WEBSOCKET_VIEWER_PROBES), "a new websocket: tell the matrix what a viewer may do"

@@ -18,7 +18,7 @@ from fastapi.testclient import TestClient
 
 from api_fixtures import ADMIN_PASSWORD, SHORT, running_app, wait_until
 from backend.api.commands import COMMANDS
-from backend.app import IMPLICIT_RUN_NAME
+from backend.services.runs import IMPLICIT_RUN_NAME
 
 X_1MM = [0.001, 0.0, 0.0, 0.0, 0.0, 0.0]
 HOME = [0.0] * 6
@@ -56,7 +56,8 @@ def test_health_needs_no_login(api):
     body = response.json()
     assert body["status"] == "ok"
     assert body["database"] == "ok"
-    assert body["worker"] == {"process": "running", "connected": True, "restarts": 0}
+    assert {key: body["worker"][key] for key in ("process", "connected", "restarts")} == \
+        {"process": "running", "connected": True, "restarts": 0}
     assert body["gateway"]["port"] == api.settings.gateway_port
 
 
@@ -295,7 +296,9 @@ def test_settings_put_is_loaded_into_the_worker(api):
     ({"ramp_hold": {"ramp_time_s": -1.0}}, 422),                   # fails validation
     ({"no_such_setting": 1}, 422),                                 # unknown key
     ({"ramp_hold": {"tolerance_m": [0.0] * 6}}, 422),                       # a field validator's refusal
-    ({"box": {"preset": "full-scale-left"}}, 409),                 # valid, but the worker refuses it
+    ({"heartbeat_timeout_s": 0.2}, 422),                           # below the watchdog's floor
+    ({"heartbeat_timeout_s": 5.0}, 403),                           # the watchdog: admins only
+    ({"box": {"preset": "full-scale-left"}}, 403),                 # another box's limits: admins only
 ])
 def test_settings_put_refused_changes_nothing(api, change, status):
     original = api.get("/api/settings").json()
@@ -391,10 +394,15 @@ def test_configuration_load_into_the_worker(api):
         api.step(X_1MM, "operator1", settings=None)
         record = _last_step_record(api, api.open_run()["id"])
         assert 0.8 <= record["duration_s"] < 2.3, record["duration_s"]
-        # a different box needs a worker restart: refused by the worker, nothing changes
+        # a different box has other limits: an admin's change, and then the worker
+        # refuses it (it needs a restart); nothing changes
         refused = api.post("/api/configurations/other-box/load", "operator1")
+        assert refused.status_code == 403 and "limits" in refused.json()["detail"], refused.text
+        api.give_control("admin")
+        refused = api.post("/api/configurations/other-box/load", "admin")
         assert refused.status_code == 409, refused.text
         assert api.get("/api/settings").json() == fast
+        api.give_control("operator1")
         assert api.post("/api/configurations/fast-steps/load", "operator2").status_code == 409
         assert api.post("/api/configurations/fast-steps/load", "viewer1").status_code == 403
     finally:
@@ -509,12 +517,15 @@ def test_run_lifecycle_steps_samples_and_exports(api):
         seqs = [s["seq"] for s in document["steps"]]
         assert seqs == sorted(seqs) and len(set(seqs)) == 3
     finally:
-        stopped = api.post("/api/runs/stop", "operator2", json={"exit_status": "aborted", "reason": "done here"})
+        # only the holder of control stops the run
+        refused = api.post("/api/runs/stop", "operator2", json={"exit_status": "aborted"})
+        stopped = api.post("/api/runs/stop", "operator1", json={"exit_status": "aborted", "reason": "done here"})
+    assert refused.status_code == 409 and "does not hold control" in refused.json()["detail"], refused.text
     assert stopped.status_code == 200, stopped.text
     assert stopped.json()["exit_status"] == "aborted" and stopped.json()["reason"] == "done here"
     assert stopped.json()["stopped_at"] is not None
-    assert api.post("/api/runs/stop", "operator2", json={}).status_code == 409
-    assert api.post("/api/runs/stop", json={"exit_status": "interrupted"}).status_code == 422
+    assert api.post("/api/runs/stop", "operator1", json={}).status_code == 409            # no run open
+    assert api.post("/api/runs/stop", "operator1", json={"exit_status": "interrupted"}).status_code == 422
     # a stopped run's archive no longer grows
     count = len(api.get(f"/api/runs/{run['id']}/samples", params={"max_points": 100_000}).json()["rows"])
     time.sleep(2.2)
@@ -525,6 +536,7 @@ def test_run_lifecycle_steps_samples_and_exports(api):
 
 def test_run_from_a_saved_configuration_and_not_found(api):
     api.close_runs()
+    api.give_control("operator1")
     base = api.get("/api/settings").json()
     saved = api.post("/api/configurations", "operator1",
                      json={"name": "run-config", "document": {**base, "heartbeat_timeout_s": 2.5}}).json()
