@@ -254,8 +254,13 @@ class Api:
         return next((r for r in runs if r["stopped_at"] is None), None)
 
     def close_runs(self) -> None:
+        """Stop the open run, as the holder of control (the admin if nobody holds it)."""
         if self.open_run() is not None:
-            assert self.post("/api/runs/stop", json={"exit_status": "success"}).status_code == 200
+            holder = self.get("/api/control").json()["holder"]
+            if holder not in self.tokens:
+                self.give_control("admin")
+                holder = "admin"
+            assert self.post("/api/runs/stop", holder, json={"exit_status": "success"}).status_code == 200
 
 
 def _create_users(api: Api) -> None:
