@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from datetime import timedelta
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
@@ -31,7 +32,8 @@ def token_from(request_headers, cookies) -> str | None:
 
 def current_user(request: Request, session: SessionDep) -> User:
     token = token_from(request.headers, request.cookies)
-    user = auth.resolve(session, token) if token else None
+    idle_timeout = timedelta(minutes=request.app.state.settings.session_idle_minutes)
+    user = auth.resolve(session, token, idle_timeout=idle_timeout) if token else None
     if user is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "log in first",
                             headers={"WWW-Authenticate": "Bearer"})
