@@ -81,3 +81,20 @@ def test_security_headers_on_every_response(client):
         assert response.headers["referrer-policy"] == "no-referrer"
     assert client.post("/api/auth/login").headers["cache-control"] == "no-store"
     assert "cache-control" not in client.get("/api/read").headers
+
+
+def test_the_backend_checks_origins_and_sets_the_headers(tmp_path):
+    from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
+
+    credentials = {"username": "admin", "password": ADMIN_PASSWORD}
+    with app_without_worker(tmp_path / "data") as backend:
+        foreign = backend.post("/api/auth/login", json=credentials, headers={"Origin": "http://127.0.0.1:9999"})
+        assert foreign.status_code == 403 and "lbcb_session" not in foreign.cookies
+        login = backend.post("/api/auth/login", json=credentials, headers={"Origin": "http://testserver"})
+        assert login.status_code == 200
+        assert login.headers["cache-control"] == "no-store"
+        health = backend.get("/api/health")
+        for response in (login, health, foreign):
+            assert response.headers["x-frame-options"] == "DENY"
+            assert response.headers["x-content-type-options"] == "nosniff"
+            assert response.headers["referrer-policy"] == "no-referrer"
