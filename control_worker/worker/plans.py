@@ -2,8 +2,10 @@
 
 A plan yields requests and receives what they produced:
 ``("step", pose, settings)`` and ``("stroke-step", strokes, settings)`` get the
-:class:`StepResult`, ``("function", settings)`` gets None, and ``("record",
-result)`` asks for a completed step to go into the journal. Its return value is
+:class:`StepResult`, ``("function", settings)`` gets None, ``("record",
+result)`` asks for a completed step to go into the journal, and ``("iteration",
+n)`` says that the next ramp is the n-th iterative ramp of a mixed-mode step
+(0: not yet iterating; published as the ``iteration`` signal). Its return value is
 the plan's result. The loop starts each request on the controller when the
 previous one is done, so a plan never blocks a tick (the bluesky idea of
 procedures as message generators).
@@ -37,14 +39,26 @@ def stroke_step(strokes, settings: RampHoldSettings | None = None) -> Plan:
 
 def mixed_step(controller: MixedModeController, target, modes) -> Generator[tuple, StepResult,
                                                                              MixedStepResult]:
-    """A mixed load/displacement step (§5.3) as ramp requests."""
+    """A mixed load/displacement step (§5.3) as ramp requests.
+
+    The procedure ramps with ``settings.directional`` once (Eqs. 5.7-5.8), after
+    an optional zero-length baseline, then with ``settings.iterative`` until
+    the loads converge (Eq. 5.18): the ramps after the directional one are the
+    iterations.
+    """
     procedure = controller.procedure(target, modes)
     request = next(procedure)
+    iteration, directional_done = 0, False
     while True:
+        if directional_done:
+            iteration += 1
+            yield ("iteration", iteration)
+        directional_done = directional_done or request[1] is controller.settings.directional
         result = yield ("step", *request)
         try:
             request = procedure.send(result)
         except StopIteration as done:
+            yield ("iteration", 0)
             yield ("record", done.value)
             return done.value
 

@@ -31,10 +31,10 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from control_worker.control.auto_balance import AutoBalanceTimeout
+from control_worker.control.faults import StepFault
 from control_worker.control.function_generator import FunctionSettings
-from control_worker.control.mixed_mode import MixedModeController, MixedModeNotConverged, parse_modes
-from control_worker.control.ramp_hold import ConvergenceTimeout, RampHoldSettings
+from control_worker.control.mixed_mode import MixedModeController, parse_modes
+from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import ControllerBusy, ControllerStopped, PressureInterlock, StepRunner
 from control_worker.geometry import ACTUATOR_NAMES, DOF_NAMES, preset
 from control_worker.hardware.daq import Pressure
@@ -57,13 +57,14 @@ PHASE_CODES = {name: code for code, name in enumerate(PHASES)}
 PRESSURE_CODES = {Pressure.OFF: 0, Pressure.LOW: 1, Pressure.HIGH: 2}
 # The signals _publish stages each tick, in its order ("wall_time": a clock the
 # backend shares, for telemetry latency).
-_TICK_SIGNALS = ("time", "wall_time", "step", "phase", "actuator_command", "stroke", "force",
-                 "cartesian_target", "measured_displacement", "measured_load", "pressure_state",
-                 "limit_state", "period_s", "compute_s", "lateness_s", "overruns", "late_ticks",
-                 "max_lateness_s")
+_TICK_SIGNALS = ("time", "wall_time", "step", "substep", "iteration", "phase", "actuator_command",
+                 "stroke", "force", "servo_error", "cartesian_target", "cartesian_command",
+                 "measured_displacement", "measured_load", "pressure_state", "limit_state", "period_s",
+                 "compute_s", "lateness_s", "overruns", "late_ticks", "max_lateness_s")
 _NO_PARAMS = frozenset({"status", "auto_balance", "fault_reset", "cancel", "shutdown", "reset_timing"})
-_STEP_ERRORS = (LimitViolation, ConvergenceTimeout, AutoBalanceTimeout, MixedModeNotConverged,
-                KinematicsError)
+# What ends a step or a plan but is the controller working as designed (a
+# trip, a timeout, a pose out of reach): the command holds, the worker carries on.
+_STEP_ERRORS = (StepFault, KinematicsError)
 
 
 class CommandError(RuntimeError):
@@ -108,7 +109,12 @@ class _Journaler(threading.Thread):
         self._work.put(("ack", request, up_to))
 
     def retry(self) -> None:
-        """Write the records kept in memory again (after the operator's reset)."""
+        """Write the records kept in memory again (after the operator's reset).
+
+        ``failure`` is cleared at once, so the loop does not take the old
+        failure for a new one; a retry that fails sets it again.
+        """
+        self.failure = ""
         self._work.put(("retry",))
 
     def stop(self) -> None:
@@ -118,9 +124,7 @@ class _Journaler(threading.Thread):
         while (work := self._work.get()) is not None:
             if work[0] == "record":
                 self._unwritten.append(work[1])
-            elif work[0] == "retry":
-                self.failure = ""
-            else:
+            elif work[0] == "ack":
                 self._ack(*work[1:])
             if not self.failure:
                 self._write_unwritten()
@@ -181,6 +185,7 @@ class Worker:
         self.plan = None
         self.plan_name = ""
         self._pending: str | None = None
+        self.iteration = 0              # iterative ramp of the running mixed-mode step (0: none)
         self.mixed: MixedModeController | None = None
         self.fault = ""
         self.fault_reason = ""          # why the worker is in "fault" (status shows it)
@@ -316,7 +321,7 @@ class Worker:
 
     def _hold(self) -> None:
         """End the plan and the activity; the DAQ keeps the last command written."""
-        self.plan, self.plan_name, self._pending = None, "", None
+        self.plan, self.plan_name, self._pending, self.iteration = None, "", None, 0
         try:
             self.runner.cancel()
         except Exception:  # noqa: BLE001 - e.g. no pose for the held strokes: the command still holds
@@ -348,6 +353,9 @@ class Worker:
                     self._record(request[1])
                     sent = None
                     continue
+                if kind == "iteration":
+                    self.iteration, sent = request[1], None
+                    continue
                 if kind == "step":
                     runner.start_step(request[1], request[2])
                 elif kind == "stroke-step":
@@ -377,8 +385,9 @@ class Worker:
         runner, t = self.runner, self.timing
         strokes, forces, pose, loads = runner.measured
         self.shm.stage(self._tick_index, [
-            tick_s, time.time(), runner.step_count, PHASE_CODES[self.phase], *runner.command,
-            *strokes, *forces, *runner.target_pose.tolist(), *pose, *loads,
+            tick_s, time.time(), runner.step_count, runner.substep, self.iteration,
+            PHASE_CODES[self.phase], *runner.command, *strokes, *forces, *runner.servo_error,
+            *runner.target_pose.tolist(), *runner.cartesian_command, *pose, *loads,
             PRESSURE_CODES[self.daq.pressure], runner.limit_bits, t.period_s, t.compute_s,
             t.lateness_s, t.overruns, t.late_ticks, t.max_lateness_s])
         if self.mixed is not None:
@@ -494,11 +503,29 @@ class Worker:
     def _fault_reset(self, params: dict) -> dict:
         if self.fault == "e-stop" and self.daq.pressure is not Pressure.OFF:
             raise CommandError("unsafe", "e-stop: pressure must be off before the reset")
+        if getattr(self.daq, "lost", False):       # a plant link whose plant died (PlantDaq)
+            self._reconnect_plant()
         if self._journaler.failure:
             self._journaler.retry()         # a failure that persists faults again, with its reason
         self.fault, self.fault_reason, self.estop = "", "", False
         self.runner.reset()
         return {"phase": self.phase}
+
+    def _reconnect_plant(self) -> None:
+        """Attach to the plant restarted behind the link and take the box as it
+        is now: the command it outputs is adopted, nothing is written, and with
+        its pressure off a new safe start (auto-balance) is needed."""
+        try:
+            self.daq.reconnect()
+        except RuntimeError as exc:
+            raise CommandError("plant", f"{exc}; start the plant again before the reset") from None
+        old = self.runner
+        geometry = preset(self.config.box.preset)
+        self.runner = StepRunner(self.daq, old.kinematics, self.config.limit_settings().build(geometry),
+                                 self.config.ramp_hold)
+        self.runner.step_count, self.runner.time_s = old.step_count, old.time_s
+        self.mixed = None
+        log.warning("plant link %s: attached to the restarted plant", self.daq.name)
 
     def _jog(self, params: dict) -> dict:
         jog = _Jog.model_validate(params)

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import uuid
 
+import numpy as np
 import pytest
 
 from control_worker.worker.config import WorkerConfig
 from control_worker.worker.service import Worker
+from control_worker.worker.shared_state import SharedStateReader
 
 SHORT = {"ramp_time_s": 0.3, "hold_time_s": 0.2}
 
@@ -59,3 +61,33 @@ def test_a_playlist_is_never_idle_between_its_steps(worker):
     assert {"ramp", "hold"} <= set(seen)
     assert worker.runner.step_count == 2
     assert worker._status({})["phase"] == "idle"
+
+
+def test_servo_error_cartesian_command_substep_and_iteration_are_published(worker):
+    """Issue 9 item 7: four signals were declared in shared memory and always zero."""
+    reader = SharedStateReader.attach(worker.shm.name)
+    try:
+        worker._step({"target": [0.001, 0.0, 1500.0, 0.0, 0.0, 0.0], "load_axes": ["z"], "settings": SHORT})
+        seen = {"substep": 0, "iteration": 0, "servo_error": 0.0, "cartesian_command": 0.0}
+        while worker.plan is not None:
+            worker._tick(worker.clock.wait()[0])
+            snap = reader.snapshot()
+            seen["substep"] = max(seen["substep"], int(snap["substep"]))
+            seen["iteration"] = max(seen["iteration"], int(snap["iteration"]))
+            seen["servo_error"] = max(seen["servo_error"], float(np.abs(snap["servo_error"][0]).max()))
+            seen["cartesian_command"] = max(seen["cartesian_command"], float(snap["cartesian_command"][0][0]))
+            assert snap["servo_error"][0] == pytest.approx(worker.runner.servo_error, abs=1e-15)
+        assert seen["substep"] > 100                        # ticks into a ramp (0.3 s at 1 kHz)
+        assert seen["iteration"] >= 1                       # the load axis needed iterative ramps
+        journaled = worker._journaler
+        for _ in range(500):
+            if journaled.unwritten == 0 and worker.journal.last_seq == 1:
+                break
+            journaled.join(0.01)
+        assert worker.journal.unacknowledged()[0]["record"]["iterations"] == seen["iteration"]
+        assert seen["servo_error"] > 1e-6                   # pistons lag a moving command
+        assert seen["cartesian_command"] == pytest.approx(0.001, abs=1e-6)   # x ramped to its target
+        snap = reader.snapshot()
+        assert int(snap["iteration"]) == 0 and int(snap["substep"]) == 0      # idle again
+    finally:
+        reader.close()

@@ -5,9 +5,10 @@ shared-memory name and plant-link name, and cleans up everything it may have
 left behind (the worker, the detached plant process, ``/dev/shm`` segments, the
 socket file). :class:`Heartbeat` plays the backend's heartbeat on its own
 connection; :class:`EventLog` keeps every pushed event of a client (the
-client's ``wait_for`` throws away the events it skips); the ``plant_*``
-functions read the plant link directly, as a second observer of the box that
-does not depend on the worker being alive.
+client's ``wait_for`` throws away the events it skips); :class:`PlantProbe`
+reads the plant link directly, as a second observer of the box that does not
+depend on the worker being alive, and :class:`PlantFaults` injects faults into
+the simulated box through the same link.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import functools
 import json
 import os
 import queue
+import resource
 import signal
 import subprocess
 import sys
@@ -92,6 +94,30 @@ class PlantProbe:
             commands.append(self.command())
             time.sleep(interval_s)
         return {"strokes": np.array(strokes), "commands": np.array(commands), "time": np.array(times)}
+
+    def close(self) -> None:
+        self.values = None
+        self._shm.close()
+
+
+class PlantFaults:
+    """Inject faults into the plant process through its link (fields 48-50)."""
+
+    def __init__(self, link: str):
+        self._shm, self.values = plant_link.attach(link)
+
+    def sensor(self, kind: str, channel: int) -> None:
+        """``kind`` "nan", "inf", "frozen" or "none" on channel 0-5 (LVDTs) or 6-11 (load cells)."""
+        self.values[plant_link.FAULT_CHANNEL] = channel
+        self.values[plant_link.FAULT_SENSOR] = plant_link.SENSOR_FAULTS[kind]
+
+    def stall(self, actuator: int | None) -> None:
+        """Stop actuator 0-5 where it is; None frees it."""
+        self.values[plant_link.FAULT_STALL] = 0 if actuator is None else actuator + 1
+
+    def clear(self) -> None:
+        self.sensor("none", 0)
+        self.stall(None)
 
     def close(self) -> None:
         self.values = None
@@ -344,6 +370,21 @@ class WorkerProcess:
         for client in self.clients:
             client.close()
         self.clients.clear()
+
+    def restart_plant(self) -> int:
+        """Start a new plant process behind the link (after one died); its pid."""
+        from control_worker.simulation.plant_process import spawn
+
+        pid = spawn(self.link, str(self.config_path) if self.config_path else None, self.rate_hz)
+        self.plant_pids.add(pid)
+        return pid
+
+    def limit_file_size(self, max_bytes: int | None) -> None:
+        """Set the worker's RLIMIT_FSIZE (None: unlimited): a write beyond it fails
+        with EFBIG, as on a full disk (CPython ignores SIGXFSZ)."""
+        limit = resource.RLIM_INFINITY if max_bytes is None else max_bytes
+        hard = resource.prlimit(self.pid, resource.RLIMIT_FSIZE)[1]
+        resource.prlimit(self.pid, resource.RLIMIT_FSIZE, (limit, hard))
 
     def stop_plant(self, timeout_s: float = 10.0) -> None:
         """SIGTERM every plant this worker used; wait until each is gone."""
