@@ -87,7 +87,13 @@ class BodyLimit:
                 started = True
             await send(message)
 
-        await self.app(scope, counting_receive, guarded_send)
+        try:
+            await self.app(scope, counting_receive, guarded_send)
+        except Exception:
+            if not refused:
+                raise
+            # The application saw the disconnect made up for it (e.g. Starlette's
+            # ClientDisconnect while reading the body): the 413 has answered already.
 
     async def _websocket(self, scope, receive, send) -> None:
         closed = False

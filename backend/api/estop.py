@@ -2,7 +2,8 @@
 
 Nothing queues in front of an e-stop. The session comes from the
 :class:`~backend.api.session_cache.SessionCache` (the database only on a miss,
-on the cache's own threads); the request goes to the worker on a thread of its
+on the cache's own threads and through this path's own connections, so an
+exhausted connection pool does not hold it either); the request goes to the worker on a thread of its
 own (``ESTOP_THREADS``), not in the shared threadpool where logins and other
 requests wait for a token; the worker handles ``estop`` on its socket's
 reading thread the moment it arrives. The audit event is written afterwards on
@@ -25,6 +26,7 @@ from backend.api.deps import token_from
 from backend.api.schemas import CommandResult
 from backend.api.session_cache import SessionCache, SessionUser
 from backend.db.models import User
+from backend.db.session import make_engine, make_sessionmaker
 from backend.services import audit, auth, runs
 
 log = logging.getLogger(__name__)
@@ -50,8 +52,9 @@ class EstopPath:
 
     def __init__(self, state):
         self.state = state
-        self.sessions = SessionCache(state.sessionmaker,
-                                     timedelta(minutes=state.settings.session_idle_minutes))
+        self.engine = make_engine(state.settings.database_url)
+        self.sessionmaker = make_sessionmaker(self.engine)
+        self.sessions = SessionCache(self.sessionmaker, timedelta(minutes=state.settings.session_idle_minutes))
         self._send = ThreadPoolExecutor(ESTOP_THREADS, thread_name_prefix="estop")
         self._audit = ThreadPoolExecutor(1, thread_name_prefix="estop-audit")
 
@@ -77,7 +80,7 @@ class EstopPath:
 
     def _record(self, user: SessionUser) -> None:
         try:
-            with self.state.sessionmaker() as session:
+            with self.sessionmaker() as session:
                 audit.record(session, "command", f"{user.username}: estop",
                              user=session.get(User, user.id), run=runs.open_run(session),
                              data={"method": "estop", "params": {}})
@@ -88,6 +91,7 @@ class EstopPath:
         self.sessions.close()
         self._send.shutdown(wait=False, cancel_futures=True)
         self._audit.shutdown(wait=True)
+        self.engine.dispose()
 
 
 @router.post("/estop", response_model=CommandResult)

@@ -77,3 +77,87 @@ def test_the_hub_reads_at_its_own_rate_whatever_a_client_asks():
 def test_the_hub_refuses_an_unbounded_read_rate():
     with pytest.raises(ValueError):
         telemetry.TelemetryHub("unused", read_rate_hz=1e-7)
+
+
+# ---- request bodies and websocket messages (item 9) ----------------------------------------------------
+def _capped_app():
+    from starlette.applications import Starlette
+    from starlette.responses import JSONResponse
+    from starlette.routing import Route, WebSocketRoute
+    from starlette.websockets import WebSocketDisconnect
+
+    from backend.api.body_limit import BodyLimit
+
+    async def echo(request):
+        return JSONResponse({"received": len(await request.body())})
+
+    async def ws_echo(websocket):
+        await websocket.accept()
+        try:
+            while True:
+                await websocket.send_text(str(len(await websocket.receive_text())))
+        except WebSocketDisconnect:
+            pass
+
+    return BodyLimit(Starlette(routes=[Route("/echo", echo, methods=["POST"]), WebSocketRoute("/ws", ws_echo)]))
+
+
+def test_a_body_above_64_kib_is_refused_with_413_chunked_or_not():
+    from fastapi.testclient import TestClient
+
+    from backend.api.body_limit import MAX_BODY_BYTES
+
+    with TestClient(_capped_app()) as client:
+        assert client.post("/echo", content=b"x" * MAX_BODY_BYTES).json() == {"received": MAX_BODY_BYTES}
+        declared = client.post("/echo", content=b"x" * (1 << 20))                     # Content-Length
+        assert declared.status_code == 413 and "larger than" in declared.json()["detail"]
+    # chunked: no Content-Length, 16 pieces of 8 KiB; refused as the cap is passed
+    chunks = [{"type": "http.request", "body": b"x" * 8192, "more_body": i < 15} for i in range(16)]
+    sent: list[dict] = []
+
+    async def receive():
+        return chunks.pop(0) if chunks else {"type": "http.disconnect"}
+
+    async def send(message):
+        sent.append(message)
+
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+             "scheme": "http", "path": "/echo", "raw_path": b"/echo", "query_string": b"", "root_path": "",
+             "headers": [(b"transfer-encoding", b"chunked")], "client": ("127.0.0.1", 1),
+             "server": ("127.0.0.1", 80)}
+    asyncio.run(_capped_app()(scope, receive, send))
+    assert sent[0]["type"] == "http.response.start" and sent[0]["status"] == 413
+    assert len(chunks) == 7                        # reading stopped at the ninth chunk (72 KiB)
+    assert [m for m in sent if m["type"] == "http.response.start"] == [sent[0]]   # one answer only
+
+
+def test_a_websocket_message_above_64_kib_closes_with_1009():
+    from fastapi.testclient import TestClient
+    from starlette.websockets import WebSocketDisconnect
+
+    from backend.api.body_limit import MAX_BODY_BYTES
+
+    with TestClient(_capped_app()) as client, client.websocket_connect("/ws") as ws:
+        ws.send_text("x" * 1000)
+        assert ws.receive_text() == "1000"
+        ws.send_text("x" * (MAX_BODY_BYTES + 1))
+        with pytest.raises(WebSocketDisconnect) as closed:
+            ws.receive_text()
+        assert closed.value.code == 1009
+
+
+# ---- tokens out of the logs (item 14) ------------------------------------------------------------------
+def test_query_tokens_are_redacted_from_uvicorn_records():
+    import logging
+
+    from backend.api import token_redaction
+
+    token_redaction.install()
+    token_redaction.install()                                   # idempotent
+    access = logging.getLogger("uvicorn.access")
+    assert sum(isinstance(f, token_redaction.RedactQueryTokens) for f in access.filters) == 1
+    record = logging.LogRecord("uvicorn.access", logging.INFO, __file__, 1, '%s - "%s %s HTTP/%s" %d',
+                               ("127.0.0.1:5", "GET", "/ws/telemetry?a=1&token=s3cr3t&b=2", "1.1", 200), None)
+    assert access.filter(record)
+    message = record.getMessage()
+    assert "s3cr3t" not in message and "token=[redacted]&b=2" in message and "a=1" in message
