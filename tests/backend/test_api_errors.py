@@ -17,7 +17,7 @@ from sqlalchemy.exc import OperationalError
 from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
 from backend.api import errors
 from backend.runtime.bridge import WorkerUnavailable
-from backend.services import audit, configurations
+from backend.services import audit, configurations, worker_settings
 from control_worker.limit_settings import LimitSettings
 from control_worker.worker.client import WorkerError
 from control_worker.worker.config import WorkerConfig
@@ -244,6 +244,30 @@ def test_http_and_rpc_share_the_mapping(backend):
     assert errors.rpc_error(KeyError("a bug"))[0] == errors.INTERNAL_ERROR
 
 
+def _rpc(backend, who: str, request: dict | str) -> dict:
+    text = request if isinstance(request, str) else json.dumps(request)
+    with backend.client.websocket_connect(
+            "/ws/commands", headers={"Authorization": f"Bearer {backend.tokens[who]}"}) as ws:
+        ws.send_text(text)
+        return ws.receive_json()
+
+
+def test_json_rpc_answers_with_the_same_mapping(backend):
+    backend.bridge.replies["status"] = WorkerError("busy", "a step is running")
+    reply = _rpc(backend, "operator1", {"jsonrpc": "2.0", "id": 1, "method": "status"})
+    assert reply["error"] == {"code": errors.REFUSED, "message": "busy: a step is running"}
+    backend.bridge.replies["status"] = WorkerUnavailable("the control worker is not connected")
+    assert _rpc(backend, "operator1", {"jsonrpc": "2.0", "id": 2, "method": "status"})["error"]["code"] \
+        == errors.WORKER_UNAVAILABLE
+    assert _rpc(backend, "operator1", {"jsonrpc": "2.0", "id": 3, "method": "nope"})["error"]["code"] \
+        == errors.METHOD_NOT_FOUND
+    backend.bridge.calls.clear()
+    for params in ('{"target": [NaN, 0, 0, 0, 0, 0]}', '{"targets": [' + ", ".join(["0"] * 10_001) + "]}"):
+        text = '{"jsonrpc": "2.0", "id": 4, "method": "playlist", "params": ' + params + "}"
+        assert _rpc(backend, "operator1", text)["error"]["code"] == errors.INVALID_PARAMS
+    assert backend.bridge.calls == []
+
+
 def test_refusals_before_the_worker(backend):
     assert backend.request("POST", "/api/commands/no_such_thing").status_code == 404
     backend.control_to("admin")
@@ -280,6 +304,19 @@ def test_settings_the_worker_took_are_in_use_when_their_audit_fails(backend, mon
     monkeypatch.undo()
     assert backend.settings()["control_point_m"] == [0.0, 0.0, 0.01]
     assert [m for m, _ in backend.bridge.calls] == ["load_config"]
+
+
+def test_settings_the_worker_took_are_in_use_when_their_file_cannot_be_written(backend, monkeypatch):
+    backend.control_to("operator1")
+    document = {**backend.settings(), "control_point_m": [0.0, 0.0, 0.03]}
+
+    def disk_full(path, content, mode=0o600):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(worker_settings, "write_atomic", disk_full)
+    response = backend.request("PUT", "/api/settings", "operator1", json=document)
+    assert response.status_code == 200, response.text
+    assert backend.settings()["control_point_m"] == [0.0, 0.0, 0.03]
 
 
 # ---- item 16: authorization ---------------------------------------------------------------------------------
