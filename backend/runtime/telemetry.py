@@ -130,7 +130,7 @@ class TelemetryHub:
         self.read_period_s = 1.0 / rate
         self.subscribers: set[Subscription] = set()
         self._history_slots = asyncio.Semaphore(HISTORY_CONCURRENCY)
-        self._history_waiting = 0
+        self._history_pending = 0
         self._reader: SharedStateReader | None = None
         self._writer_pid = 0
         self.latest: dict | None = None
@@ -169,14 +169,14 @@ class TelemetryHub:
         At most ``HISTORY_CONCURRENCY`` run at once and ``HISTORY_WAITING`` wait;
         beyond that :class:`HistoryBusy` is raised at once.
         """
-        if self._history_waiting >= HISTORY_WAITING:
+        if self._history_pending >= HISTORY_CONCURRENCY + HISTORY_WAITING:
             raise HistoryBusy("too many charts loading at once; try again")
-        self._history_waiting += 1
+        self._history_pending += 1
         try:
             async with self._history_slots:
                 return await asyncio.to_thread(lambda: json.dumps(self.history(signals, seconds)))
         finally:
-            self._history_waiting -= 1
+            self._history_pending -= 1
 
     # ---- subscribers -------------------------------------------------------------------
     def subscribe(self, signals=None, rate_hz: float = 20.0) -> Subscription:

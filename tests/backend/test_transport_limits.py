@@ -161,3 +161,34 @@ def test_query_tokens_are_redacted_from_uvicorn_records():
     assert access.filter(record)
     message = record.getMessage()
     assert "s3cr3t" not in message and "token=[redacted]&b=2" in message and "a=1" in message
+
+
+def test_histories_are_bounded_in_concurrency_and_count():
+    import threading
+
+    release, lock = threading.Event(), threading.Lock()
+    running, most = [0], [0]
+
+    def slow_history(signals, seconds):
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        release.wait(5.0)
+        with lock:
+            running[0] -= 1
+        return {"type": "history", "signals": list(signals), "values": {}}
+
+    async def scenario():
+        hub = telemetry.TelemetryHub("unused")
+        hub.history = slow_history
+        waiting = [asyncio.create_task(hub.history_text(("time",), 10.0))
+                   for _ in range(telemetry.HISTORY_CONCURRENCY + telemetry.HISTORY_WAITING)]
+        await asyncio.sleep(0.2)
+        with pytest.raises(telemetry.HistoryBusy):
+            await hub.history_text(("time",), 10.0)           # one too many: refused at once
+        release.set()
+        return await asyncio.gather(*waiting)
+
+    texts = asyncio.run(asyncio.wait_for(scenario(), 10.0))
+    assert all('"type": "history"' in text for text in texts)
+    assert most[0] <= telemetry.HISTORY_CONCURRENCY, most[0]
