@@ -19,6 +19,7 @@ from fastapi.testclient import TestClient
 from api_fixtures import ADMIN_PASSWORD, SHORT, running_app, wait_until
 from backend.api.commands import COMMANDS
 from backend.services.runs import IMPLICIT_RUN_NAME
+from control_worker.limit_settings import LimitSettings
 
 X_1MM = [0.001, 0.0, 0.0, 0.0, 0.0, 0.0]
 HOME = [0.0] * 6
@@ -409,6 +410,31 @@ def test_configuration_load_into_the_worker(api):
         api.give_control("admin")
         assert api.put("/api/settings", json=base).status_code == 200
         api.step(HOME)
+        api.close_runs()
+
+
+def test_limits_the_present_pose_violates_are_refused_by_the_worker(api):
+    original = api.get("/api/settings").json()
+    limits = LimitSettings.for_preset(original["box"]["preset"]).model_dump(mode="json")
+    limits["displacement"]["upper"][0] = 0.5e-3                     # x at most 0.5 mm
+    tight = {**original, "limits": limits}
+    api.ready("operator1")
+    try:
+        api.step(X_1MM, "operator1")
+        refused = api.put("/api/settings", "operator1", json=tight)
+        assert refused.status_code == 403, refused.text              # limits: an admin's change
+        api.give_control("admin")
+        refused = api.put("/api/settings", json=tight)
+        assert refused.status_code == 409, refused.text              # x is at 1 mm now
+        assert "limits-violated" in refused.json()["detail"]
+        assert api.get("/api/settings").json() == original
+        api.step(HOME)
+        loaded = api.put("/api/settings", json=tight)                # at home they hold
+        assert loaded.status_code == 200, loaded.text
+        assert _events(api, "limits-change")[0]["data"]["changes"]["limits"]["to"] == limits
+    finally:
+        api.give_control("admin")
+        assert api.put("/api/settings", json=original).status_code == 200
         api.close_runs()
 
 
