@@ -298,6 +298,9 @@ class StepRunner:
         events = limits.check_actuators(strokes, forces, self.servo_error, time_s)
         if events:
             self._trip(events, strokes)
+        if not math.isfinite(sum(strokes) + sum(forces)):
+            self._no_pose([], strokes)           # a latched sensor trip: hold, no kinematics
+            return
         try:
             pose = self.kinematics.tick_pose(strokes)
             loads = self.kinematics.tick_loads(forces)
@@ -352,7 +355,7 @@ class StepRunner:
         self._hold_measured(strokes)
         raise LimitViolation(events)
 
-    def _no_pose(self, events: list[LimitEvent], strokes, cause: Exception) -> None:
+    def _no_pose(self, events: list[LimitEvent], strokes, cause: Exception | None = None) -> None:
         """Strokes that give no pose: hold; a new trip raises, a latched one holds quietly."""
         self.limit_bits = limit_bits(self.limits.active)
         if not events:

@@ -82,3 +82,27 @@ def test_actuator_space_triangle(runner):
         highest = max(highest, runner.measured[0][0] - start[0])
     assert 0.0004 < highest < 0.00055                              # X1 reached the triangle's peak
     np.testing.assert_allclose(runner.target_strokes, start, atol=1e-12)
+
+
+def test_envelope_holds_the_corners_and_one_period():
+    settings = FunctionSettings(amplitude=(0.002, -0.001, 0, 0, 0, 0), frequency_hz=2.0, cycles=4000)
+    points = np.array(FunctionGenerator(settings, [0.01] * 6, start_time_s=0.0).envelope(200))
+    corners, period = points[:4], points[4:]
+    assert {tuple(np.round(c[:2] - 0.01, 6)) for c in corners} == {
+        (0.002, 0.001), (0.002, -0.001), (-0.002, 0.001), (-0.002, -0.001)}
+    assert len(period) == 200                                      # one period, not per cycle
+    assert period[:, 0].max() == pytest.approx(0.012) and period[:, 0].min() == pytest.approx(0.008)
+    np.testing.assert_array_equal(points[:, 2:], 0.01)             # axes that do not move stay put
+
+
+@pytest.mark.parametrize("shape", ["sine", "sweep"])
+def test_many_cycles_beyond_the_limits_are_refused(runner, shape):
+    # 4000 samples of a 4000-cycle motion all land at phase 0: the path check
+    # must not alias. ±200 mm in x is far beyond the ±50 mm X strokes.
+    settings = FunctionSettings(shape=shape, amplitude=(0.2, 0, 0, 0, 0, 0), frequency_hz=1.0,
+                                end_frequency_hz=2.0 if shape == "sweep" else None, cycles=4000)
+    strokes, ticks = list(runner.daq.box.actuators.strokes), runner.tick_count
+    with pytest.raises(LimitViolation, match="actuator-stroke"):
+        runner.start_function(settings)
+    assert runner.activity is None and runner.tick_count == ticks
+    assert runner.daq.box.actuators.strokes == strokes

@@ -101,3 +101,38 @@ def test_integrator_update_follows_eq_5_4():
     assert command == pytest.approx([0.001 + 4e-7] * 6, rel=1e-9)
     step.update(1.002, [0.001] * 6, zeros)              # within tolerance -> hold
     assert step.phase is Phase.HOLD and step.converged
+
+
+def _converging(settings, capacity=None):
+    step = RampHoldStep([0.0] * 6, [0.001] * 6, [0.0] * 6, settings, start_time_s=0.0,
+                        force_capacity_n=capacity)
+    zeros = [0.0] * 6
+    step.update(1.0, zeros, zeros)                     # end of ramp -> convergence
+    return step
+
+
+def test_integrator_correction_is_clamped():
+    settings = RampHoldSettings(ramp_time_s=1.0, integrator_gain_per_s=50.0, integrator_limit_m=1e-4,
+                                convergence_timeout_s=100.0)
+    step = _converging(settings)
+    short = [0.0005] * 6                                # 0.5 mm short, valve not saturated
+    for k in range(1, 1001):
+        step.update(1.0 + k * 1e-3, short, [0.0] * 6)
+    # Unclamped: 50 /s · 0.5 mm · 1 s = 25 mm (the saturation test alone would stop it at 0.5 mm).
+    assert step.integrator == pytest.approx([1e-4] * 6, rel=1e-12)
+
+
+@pytest.mark.parametrize("strokes, forces", [
+    ([-0.0005] * 6, [0.0] * 6),                         # 1.5 mm of servo error: valve saturated
+    ([0.0009] * 6, [0.0] * 5 + [-0.95 * 4448.0]),       # Z3 at 95 % of its capacity
+])
+def test_integrator_holds_while_a_valve_is_saturated_or_a_force_is_near_capacity(strokes, forces):
+    settings = RampHoldSettings(ramp_time_s=1.0, convergence_timeout_s=100.0)
+    step = _converging(settings, capacity=[4448.0] * 6)
+    iterations = step.iterations
+    for k in range(1, 101):
+        command = step.update(1.0 + k * 1e-3, strokes, forces)
+    assert step.integrator == [0.0] * 6 and command == [0.001] * 6
+    assert step.windup_ticks == 100 and step.iterations == iterations
+    step.update(1.101, [0.0009] * 6, [0.0] * 6)         # back in range: integrates again
+    assert all(i > 0 for i in step.integrator) and step.iterations == iterations + 1
