@@ -171,10 +171,10 @@ def test_steps_shared_memory_and_journal(make_worker):
 
         # acknowledgements are durable and reported
         assert client.call("ack", up_to=2) == {"acked_seq": 2}
-        assert status(client)["journal"] == {"last_seq": 3, "acked_seq": 2}
+        assert status(client)["journal"] == {"last_seq": 3, "acked_seq": 2, "unwritten": 0, "failure": ""}
         assert refused(client, "ack", up_to=7).code            # beyond the last record
         assert refused(client, "ack", up_to=1).code            # acknowledgements never go back
-        assert status(client)["journal"] == {"last_seq": 3, "acked_seq": 2}
+        assert status(client)["journal"] == {"last_seq": 3, "acked_seq": 2, "unwritten": 0, "failure": ""}
     finally:
         reader.close()
 
@@ -245,7 +245,7 @@ def test_kill9_mid_step_plant_holds_and_restart_resumes(make_worker):
     assert worker.plant_pids == {plant_pid}, "the restarted worker started another plant"
     st = status(client)
     assert st["pressure"] == "high" and st["balanced"] and st["phase"] == "idle" and not st["fault"]
-    assert st["journal"] == {"last_seq": 3, "acked_seq": 1}
+    assert st["journal"] == {"last_seq": 3, "acked_seq": 1, "unwritten": 0, "failure": ""}
     # it adopted the command the plant held, so nothing moved
     assert np.allclose(st["command"], held_command, atol=1e-5), (st["command"], held_command)
     wait_status(client, lambda s: s["timing"]["ticks"] > 300, 10.0, "the new worker to tick")
@@ -483,7 +483,7 @@ def test_malformed_and_unsafe_commands_are_refused_and_change_nothing(make_worke
         assert np.abs(after - before).max() < 1e-5, after - before
         st = status(client)
         assert st["phase"] == "idle" and not st["fault"] and st["pressure"] == "high"
-        assert st["steps"] == 0 and st["journal"] == {"last_seq": 0, "acked_seq": 0}
+        assert st["steps"] == 0 and st["journal"] == {"last_seq": 0, "acked_seq": 0, "unwritten": 0, "failure": ""}
         assert st["target_pose"] == st0["target_pose"]
         assert np.allclose(st["command"], st0["command"], atol=1e-9)
         assert events.named("step") == []
