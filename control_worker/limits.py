@@ -202,6 +202,7 @@ class Limits:
                  following_error_action: LimitAction = LimitAction.HOLD,
                  frozen_channel_s: float = 0.0, sensor_action: LimitAction = LimitAction.HOLD,
                  rated_speed_m_s=0.05, max_events: int = 1000):
+        self._widened: dict[tuple[LimitKind, int], float] = {}      # bound beyond the band, per side
         self.stroke, self.force, self.displacement, self.load = stroke, force, displacement, load
         self.increment_cartesian = _six(increment_cartesian, "increment_cartesian")
         self.increment_stroke = _six(increment_stroke, "increment_stroke")
@@ -221,9 +222,6 @@ class Limits:
         self.events: deque[LimitEvent] = deque(maxlen=max_events)
         self.dropped_events = 0
         self._latched: dict[tuple[LimitKind, str], LimitEvent] = {}
-        self._widened: dict[tuple[LimitKind, int], float] = {}      # bound beyond the band, per side
-        self._bounds_key: tuple = ()
-        self._bounds: tuple = ()
         self._following_since: list[float | None] = [None] * 6
         self._last_readings: list[float] = []
         self._changed_s: list[float] = []
@@ -243,25 +241,34 @@ class Limits:
                    increment_stroke=[0.010] * 6,
                    rated_speed_m_s=RATED_SPEED_M_S.get(geometry.name, 0.05))
 
-    # ---- bounds in force now -----------------------------------------------------------
-    def _effective(self) -> tuple:
-        """(lower, upper) of the 24 band channels, latched channels widened, in _BANDS order."""
-        bands = tuple(getattr(self, attribute) for _, attribute, _ in _BANDS)
-        key = (*map(id, bands), tuple(self._widened.items()))
-        if self._bounds_key != key:
-            bounds = []
-            for (kind, _, _), band in zip(_BANDS, bands):
-                for j, (lo, hi) in enumerate(band.bounds):
-                    wide = self._widened.get((kind, j))
-                    if wide is not None:
-                        lo, hi = (lo, max(hi, wide)) if wide > hi else (min(lo, wide), hi)
-                    bounds.append((lo, hi))
-            self._bounds_key, self._bounds = key, tuple(bounds)
-        return self._bounds
+    # ---- bands, and the bounds in force now ---------------------------------------------
+    stroke = property(lambda self: self._stroke, lambda self, band: self._set_band("_stroke", band))
+    force = property(lambda self: self._force, lambda self, band: self._set_band("_force", band))
+    displacement = property(lambda self: self._displacement,
+                            lambda self, band: self._set_band("_displacement", band))
+    load = property(lambda self: self._load, lambda self, band: self._set_band("_load", band))
 
-    def _band_bounds(self, kind: LimitKind) -> tuple:
-        first = 6 * [k for k, _, _ in _BANDS].index(kind)
-        return self._effective()[first:first + 6]
+    def _set_band(self, attribute: str, band: Band) -> None:
+        if not isinstance(band, Band):
+            raise TypeError(f"{attribute[1:]} must be a Band")
+        setattr(self, attribute, band)
+        self._refresh()
+
+    def _refresh(self) -> None:
+        """Recompute the bounds checked every tick: the bands, latched channels widened."""
+        if not all(hasattr(self, "_" + attribute) for _, attribute, _ in _BANDS):
+            return                                  # still being constructed
+        bounds = []
+        for kind, attribute, _ in _BANDS:
+            for j, (lo, hi) in enumerate(getattr(self, attribute).bounds):
+                wide = self._widened.get((kind, j))
+                if wide is not None:
+                    lo, hi = (lo, max(hi, wide)) if wide > hi else (min(lo, wide), hi)
+                bounds.append((lo, hi))
+        self._stroke_bounds = tuple(bounds[:6])
+        self._actuator_bounds = tuple(bounds[:12])
+        self._pose_bounds = tuple(bounds[12:18])
+        self._cartesian_bounds = tuple(bounds[12:])
 
     @property
     def active(self) -> list[LimitEvent]:
@@ -310,6 +317,7 @@ class Limits:
                 lo, hi = getattr(self, attribute).bounds[j]
                 margin = BACKOFF_MARGIN * 0.5 * (hi - lo)
                 self._widened[(kind, j)] = event.value + (margin if event.value > hi else -margin)
+                self._refresh()
                 return
 
     def _narrow(self, kind: LimitKind, values) -> None:
@@ -319,6 +327,7 @@ class Limits:
             lo, hi = bounds[key[1]]
             if lo <= values[key[1]] <= hi:
                 del self._widened[key]
+                self._refresh()
 
     # ---- pure ----------------------------------------------------------------------------
     def violations(self, strokes, forces, pose, loads) -> list[LimitEvent]:
@@ -359,8 +368,9 @@ class Limits:
 
     def _band_events(self, kind: LimitKind, action: LimitAction, values, time_s: float) -> list[LimitEvent]:
         names = ACTUATOR_NAMES if kind is LimitKind.STROKE else DOF_NAMES
+        bounds = self._stroke_bounds if kind is LimitKind.STROKE else self._pose_bounds
         return [LimitEvent(kind, names[j], value, limit, action, time_s, True)
-                for j, value, limit in _outside(self._band_bounds(kind), values)]
+                for j, value, limit in _outside(bounds, values)]
 
     def _refuse(self, events: list[LimitEvent]) -> None:
         if events:
@@ -376,7 +386,7 @@ class Limits:
         |command − stroke| (``servo_errors``, m; None skips it).
         """
         readings = [*strokes, *forces]
-        bounds = self._effective()[:12]
+        bounds = self._actuator_bounds
         candidates = []
         if not all(lo <= v <= hi for v, (lo, hi) in zip(readings, bounds)):
             for j, value, limit in _outside(bounds, readings):
@@ -434,7 +444,7 @@ class Limits:
     def check_cartesian(self, pose, loads, time_s: float) -> list[LimitEvent]:
         """This tick's new trips of the Cartesian pose (m, rad) and loads (N, N·m)."""
         values = [*pose, *loads]
-        bounds = self._effective()[12:]
+        bounds = self._cartesian_bounds
         candidates = []
         if not all(lo <= v <= hi for v, (lo, hi) in zip(values, bounds)):
             for j, value, limit in _outside(bounds, values):
@@ -454,7 +464,7 @@ class Limits:
 
     def check_commands(self, commands, time_s: float) -> tuple[list[float], list[LimitEvent]]:
         """Commands (m) clamped into the stroke band (widened where latched), and the new trips."""
-        bounds = self._band_bounds(LimitKind.STROKE)
+        bounds = self._stroke_bounds
         if all(lo <= c <= hi for c, (lo, hi) in zip(commands, bounds)):
             if self._latched:
                 self._latch([], (LimitKind.COMMAND,))
