@@ -175,7 +175,7 @@ def test_a_trip_is_latched_then_backs_off_only_inwards():
     runner = _runner()
     runner.run_step([2e-3, 0, 0, 0, 0, 0])
     forces = np.abs(runner.measured[1])
-    runner.limits.force = Band.symmetric(0.8 * forces.max())   # the held load is now out of band
+    runner.limits.force = Band.symmetric(0.5 * forces.max())   # the held load is now out of band
     with pytest.raises(LimitViolation) as info:
         runner.hold(1)
     first = info.value.events
@@ -190,11 +190,12 @@ def test_a_trip_is_latched_then_backs_off_only_inwards():
     runner.reset()
     with pytest.raises(LimitViolation) as info:            # further out: trips on the way
         runner.run_step([3e-3, 0, 0, 0, 0, 0])
-    # Tripped at the crossing of its bound (the band, or the widened bound of a
-    # channel still out of it), well short of the 3 mm asked for.
+    # Tripped where the force crossed its widened bound (the load at the first
+    # trip + 1 % of the band), short of the 3 mm asked for.
     assert all(abs(e.value) - abs(e.limit) < 30.0 for e in info.value.events)
     assert {e.kind for e in info.value.events} == {LimitKind.FORCE}
-    assert runner.measured[2][0] < 2.5e-3
+    assert all(abs(e.limit) < 1.02 * forces.max() for e in info.value.events)
+    assert runner.measured[2][0] < 2.8e-3
     runner.reset()
     result = runner.run_step([0.0] * 6)                    # back inside: runs to the end
     assert result.converged
