@@ -468,19 +468,27 @@ class Worker:
         return {"reset": True}
 
     def _load_config(self, params: dict) -> dict:
+        """Adopt a new configuration, idle only; every check comes before any change."""
         new = WorkerConfig.model_validate(params.get("config", {}))
+        kinematics = None
         if new.box != self.config.box or new.control_point_m != self.config.control_point_m:
             if self.daq.pressure is not Pressure.OFF or self.runner.activity is not None:
                 raise CommandError("unsafe", "the box or control point changes only with pressure off and idle")
             if new.box != self.config.box:
                 raise CommandError("restart-required", "a different box needs a worker restart")
-            self.runner.set_kinematics(Kinematics(preset(new.box.preset), new.control_point_m))
+            kinematics = Kinematics(preset(new.box.preset), new.control_point_m)
         if self.runner.activity is not None:
             raise CommandError("busy", "configuration changes wait until the box is idle")
         limits = new.limit_settings().build(preset(new.box.preset))
-        if violated := describe_violations(limits, *self.runner.measured):
+        strokes, forces, pose, loads = self.runner.measured
+        if kinematics is not None:              # the pose and loads at the new control point
+            pose = kinematics.forward(strokes, guess=pose)
+            loads = kinematics.loads_to_cartesian(forces, pose)
+        if violated := describe_violations(limits, strokes, forces, pose, loads):
             raise CommandError("limits-violated", "the present state is already outside the new limits: "
                                f"{'; '.join(violated)}; move inside them first or widen them")
+        if kinematics is not None:
+            self.runner.set_kinematics(kinematics)
         self.config = new
         self.runner.limits = limits
         self.runner.settings = new.ramp_hold

@@ -44,7 +44,7 @@ CONFIG = {"heartbeat_timeout_s": 3.0}
 SHORT = {"ramp_time_s": 0.5, "hold_time_s": 0.3}
 LONG_RAMP = {"ramp_time_s": 4.0, "hold_time_s": 0.3, "convergence_timeout_s": 3.0}
 HOLD_SPREAD_M = 5e-5          # strokes held: LVDT noise is σ 1.5 µm, a moving ramp ~1 mm/s
-SETTLE_S = 0.3
+SETTLE_S = 1.0
 
 
 @pytest.fixture
@@ -83,8 +83,13 @@ def start_long_step(client, target) -> None:
 
 def assert_holds(probe: PlantProbe, skip: int | None = None) -> None:
     """After settling, the plant's strokes stay put for half a second (channel
-    ``skip`` is the broken one). The pistons lag a moving command by ~0.1 mm:
-    they settle within 0.3 s of the command stopping."""
+    ``skip`` is the broken one).
+
+    Under the analog P loops alone a held piston settles ~0.1 mm from its
+    command within a few hundred ms (the load-driven leakage of Fig. 5.4), and
+    a broken channel may trip a second limit (its following error) 0.5 s after
+    the first, re-anchoring the hold: the check starts after both.
+    """
     time.sleep(SETTLE_S)
     strokes = probe.sample(0.5)["strokes"]
     keep = [j for j in range(6) if j != skip]
@@ -102,6 +107,16 @@ def assert_nothing_lost(worker: WorkerProcess, client, steps: int) -> None:
             records.append(json.loads(line.partition(b" ")[2]))
     assert [r["seq"] for r in records] == list(range(1, steps + 1))
     assert [r["record"]["step"] for r in records] == list(range(1, steps + 1))
+
+
+def repair(faults: PlantFaults, probe: PlantProbe) -> None:
+    """Clear the injected faults and wait until the plant publishes sound
+    readings (the worker sees them within its next tick)."""
+    faults.clear()
+    first = probe.reading()[:12]
+    wait_until(lambda: np.all(np.isfinite(r := probe.reading()[:12])) and np.all(r != first), 5.0,
+               message="sound plant readings")
+    time.sleep(0.1)
 
 
 def reset_until_accepted(client, timeout_s: float = 10.0) -> dict:
@@ -129,7 +144,7 @@ def test_a_broken_sensor_mid_step_holds_and_is_reported(started, kind, channel):
     assert worker.alive and st["steps"] == 1
     assert_holds(probe, skip=channel if channel < 6 else None)
 
-    faults.clear()
+    repair(faults, probe)
     reset_until_accepted(client)
     wait_status(client, lambda s: s["phase"] == "idle", 5.0, "idle after the reset")
     assert run_step(client, events, [0.0005, 0, 0, 0, 0, 0])["seq"] == 2
@@ -147,7 +162,7 @@ def test_a_stalled_actuator_trips_holds_and_recovers(started):
     assert worker.alive
     assert_holds(probe)
 
-    faults.stall(None)
+    repair(faults, probe)
     reset_until_accepted(client)
     wait_status(client, lambda s: s["phase"] == "idle", 5.0, "idle after the reset")
     assert run_step(client, events, [0.001, 0, 0, 0, 0, 0])["seq"] == 2

@@ -85,7 +85,8 @@ def wait_journaled(worker: Worker, seq: int) -> None:
 
 # ---- item 3: any exception inside a tick is a fault, never the end of the loop -----------------------
 @pytest.mark.parametrize("bad", [math.nan, math.inf])
-def test_a_bad_stroke_reading_mid_step_is_a_fault_not_the_end_of_the_loop(worker, monkeypatch, bad):
+def test_a_bad_stroke_reading_mid_step_holds_and_the_loop_carries_on(worker, monkeypatch, bad):
+    """The NaN of issue 9 item 3 ended the loop (tick_pose raised ValueError)."""
     box = worker.daq.box
     worker._step({"target": [0.002, 0, 0, 0, 0, 0], "settings": SHORT})
     ticks(worker, 100)                                   # mid-ramp
@@ -93,24 +94,50 @@ def test_a_bad_stroke_reading_mid_step_is_a_fault_not_the_end_of_the_loop(worker
     read = box.read_strokes
     monkeypatch.setattr(box, "read_strokes", lambda: [bad, *read()[1:]])
     worker.run(seconds=worker.clock.wait()[0] + 0.3)     # returns: the loop did not die
-    assert worker.phase == "fault"
     assert worker.plan is None and worker.runner.activity is None
     assert len(aborts(worker)) == 1, worker.events       # once, not every tick
-    status = worker._status({})
-    assert status["fault"] == "fault" and status["fault_reason"]
+    assert "X1" in aborts(worker)[0]["reason"]
     held = list(box.actuators.commands)
     ticks(worker, 200)
     assert box.actuators.commands == held                # the command holds
     assert len(aborts(worker)) == 1
-    assert "fault" in handle(worker, "step", {"target": [0.001, 0, 0, 0, 0, 0]})
+    assert handle(worker, "step", {"target": [0.001, 0, 0, 0, 0, 0]}) in ("fault", "stopped")
 
     monkeypatch.undo()                                   # the sensor is repaired
-    assert worker._fault_reset({})["phase"] in ("idle", "stopped")
-    worker.runner.reset()
+    ticks(worker, 2)
+    assert handle(worker, "fault_reset", {})["phase"] == "idle"
     worker._step({"target": [0.001, 0, 0, 0, 0, 0], "settings": SHORT})
     run_until_idle(worker)
     assert worker.phase == "idle" and worker.runner.step_count == 1
     wait_journaled(worker, 1)
+
+
+def test_any_exception_in_a_tick_is_a_fault_not_the_end_of_the_loop(worker, monkeypatch):
+    box = worker.daq.box
+    worker._step({"target": [0.002, 0, 0, 0, 0, 0], "settings": SHORT})
+    ticks(worker, 100)
+
+    def broken_adc():
+        raise ZeroDivisionError("ADC driver bug")
+
+    monkeypatch.setattr(box, "read_forces", broken_adc)
+    worker.run(seconds=worker.clock.wait()[0] + 0.3)     # returns: the loop did not die
+    assert worker.phase == "fault"
+    assert worker.plan is None and worker.runner.activity is None
+    status = worker._status({})
+    assert status["fault"] == "fault" and "ZeroDivisionError" in status["fault_reason"]
+    assert len(aborts(worker)) == 1, worker.events       # once, not every tick
+    held = list(box.actuators.commands)
+    ticks(worker, 200)
+    assert box.actuators.commands == held                # the command holds
+    assert box.pressure.value == "high"                  # a hold keeps the pressure
+    assert handle(worker, "step", {"target": [0.001, 0, 0, 0, 0, 0]}) == "fault"
+
+    monkeypatch.undo()
+    assert handle(worker, "fault_reset", {})["phase"] == "idle"
+    worker._step({"target": [0.001, 0, 0, 0, 0, 0], "settings": SHORT})
+    run_until_idle(worker)
+    assert worker.phase == "idle" and worker.runner.step_count == 1
 
 
 def test_an_exception_in_a_plan_is_a_fault(worker):
@@ -172,6 +199,7 @@ def test_a_journal_that_cannot_write_is_a_fault_and_loses_no_step(worker, monkey
         ticks(worker, 1)
         if worker.phase == "fault":
             break
+        worker._journaler.join(0.01)                     # let the journal thread retry
     assert worker.phase == "fault" and worker._journaler.unwritten == 1
 
     monkeypatch.setattr(journal_module.os, "fsync", real_fsync)     # space freed
