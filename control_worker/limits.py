@@ -135,6 +135,12 @@ def _outside(bounds, values) -> list[tuple[int, float, float]]:
     return out
 
 
+def _band(band, name: str) -> Band:
+    if not isinstance(band, Band):
+        raise TypeError(f"{name} must be a Band, got {type(band).__name__}")
+    return band
+
+
 def _six(value, name: str) -> np.ndarray:
     out = np.array(value, dtype=float)
     if out.ndim == 0:
@@ -203,7 +209,9 @@ class Limits:
                  frozen_channel_s: float = 0.0, sensor_action: LimitAction = LimitAction.HOLD,
                  rated_speed_m_s=0.05, max_events: int = 1000):
         self._widened: dict[tuple[LimitKind, int], float] = {}      # bound beyond the band, per side
-        self.stroke, self.force, self.displacement, self.load = stroke, force, displacement, load
+        for (_, attribute, _), band in zip(_BANDS, (stroke, force, displacement, load)):
+            setattr(self, "_" + attribute, _band(band, attribute))
+        self._refresh()
         self.increment_cartesian = _six(increment_cartesian, "increment_cartesian")
         self.increment_stroke = _six(increment_stroke, "increment_stroke")
         if np.any(self.increment_cartesian <= 0) or np.any(self.increment_stroke <= 0):
@@ -249,15 +257,11 @@ class Limits:
     load = property(lambda self: self._load, lambda self, band: self._set_band("_load", band))
 
     def _set_band(self, attribute: str, band: Band) -> None:
-        if not isinstance(band, Band):
-            raise TypeError(f"{attribute[1:]} must be a Band")
-        setattr(self, attribute, band)
+        setattr(self, attribute, _band(band, attribute[1:]))
         self._refresh()
 
     def _refresh(self) -> None:
         """Recompute the bounds checked every tick: the bands, latched channels widened."""
-        if not all(hasattr(self, "_" + attribute) for _, attribute, _ in _BANDS):
-            return                                  # still being constructed
         bounds = []
         for kind, attribute, _ in _BANDS:
             for j, (lo, hi) in enumerate(getattr(self, attribute).bounds):
@@ -288,9 +292,7 @@ class Limits:
         self._last_readings = []
 
     def _record(self, events: list[LimitEvent]) -> None:
-        overflow = len(self.events) + len(events) - self.events.maxlen
-        if overflow > 0:
-            self.dropped_events += min(overflow, len(self.events) + len(events))
+        self.dropped_events += max(0, len(self.events) + len(events) - self.events.maxlen)
         self.events.extend(events)
 
     def _latch(self, candidates: list[LimitEvent], kinds: tuple) -> list[LimitEvent]:
@@ -321,9 +323,11 @@ class Limits:
                 return
 
     def _narrow(self, kind: LimitKind, values) -> None:
-        """Drop the widening of each channel of ``kind`` whose reading is back in its band."""
-        bounds = getattr(self, next(a for k, a, _ in _BANDS if k is kind)).bounds
-        for key in [k for k in self._widened if k[0] is kind]:
+        """Drop the widening of each unlatched channel of ``kind`` whose reading is
+        back in its band (a latched one keeps it: the box holds where it tripped)."""
+        attribute, names = next((a, n) for k, a, n in _BANDS if k is kind)
+        bounds = getattr(self, attribute).bounds
+        for key in [k for k in self._widened if k[0] is kind and (kind, names[k[1]]) not in self._latched]:
             lo, hi = bounds[key[1]]
             if lo <= values[key[1]] <= hi:
                 del self._widened[key]

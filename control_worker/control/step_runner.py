@@ -294,6 +294,8 @@ class StepRunner:
         """
         daq, limits, time_s = self.daq, self._limits, self.time_s
         strokes, forces = daq.read_strokes(), daq.read_forces()
+        pose, loads = self.measured[2:]
+        self.measured = (strokes, forces, pose, loads)         # the pose follows if there is one
         self.servo_error = list(map(operator.sub, self.command, strokes))
         events = limits.check_actuators(strokes, forces, self.servo_error, time_s)
         if events:
@@ -362,7 +364,6 @@ class StepRunner:
             self.daq.write_commands(self.command)
             self.tick_count += 1
             return
-        self.measured = (strokes, self.measured[1], self.measured[2], self.measured[3])
         try:
             self._trip(events, strokes)
         except LimitViolation as exc:
