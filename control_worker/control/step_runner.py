@@ -223,7 +223,6 @@ class StepRunner:
         # The servo error at valve null: the integrator constant a fault resets to.
         self.balance_offset = self.integrator.copy()
         self.servo_error = self.balance_offset.tolist()
-        self.cartesian_command = self.target_pose.tolist()
         self.measured = (list(strokes), [0.0] * 6, self.target_pose.tolist(), [0.0] * 6)
         self.limit_bits = 0
 
@@ -237,6 +236,12 @@ class StepRunner:
         self._limits = limits
         period = self.daq.period_s
         self.max_command_step_m = [v * period * COMMAND_SPEED_MARGIN for v in limits.rated_speed_m_s]
+
+    @property
+    def cartesian_command(self) -> list[float]:
+        """The pose the command corresponds to (m, rad); see the class docstring."""
+        pose = None if self.activity is None else self.activity.cartesian_command
+        return self.target_pose.tolist() if pose is None else pose
 
     @property
     def phase(self) -> str:
@@ -337,7 +342,6 @@ class StepRunner:
         self.command = checked
         daq.write_commands(checked)
         self.tick_count += 1
-        self.cartesian_command = (activity and activity.cartesian_command) or self.target_pose.tolist()
         if activity is not None and activity.done:
             self.activity = None
             self._complete(activity)
