@@ -52,7 +52,7 @@ class RampHoldSettings(BaseModel):
     settle_window: int = Field(20, ge=1, le=1000,
                                description="ticks averaged for the tolerance test (noise)")
     integrator_limit_m: float = Field(
-        1e-3, gt=0, le=0.01,
+        2e-3, gt=0, le=0.01,
         description="largest |δl^i − δl^i at the step's start| per actuator, m (Eq. 5.4 clamped)")
     saturation_error_m: float = Field(
         1e-3, gt=0, description="|command − stroke| beyond which a valve is taken as saturated, m")
@@ -103,10 +103,11 @@ class RampHoldStep:
     force-dependent residual, ~0.1 mm per kN, 0.46 mm in the RC pier's
     lateral-axial scenario), so a bound on |δl^i| would have to be as wide
     as the largest load. What one step may add is set by its own change of
-    load: 0.5 mm in Z1 for a 2 mm step on the aluminium column, up to 0.9 mm
-    for a swing from −capacity to +capacity of a fifth-scale actuator (4.4 kN
-    each way), hence the 1 mm default: fifty Z tolerances, not a few, because
-    the residual it removes is the load's, not the noise's.
+    load: 0.5 mm in Z1 for a 2 mm step on the aluminium column from rest,
+    1.0 mm from −2 mm to +2 mm, ~1.25 mm for a swing across a fifth-scale
+    actuator's ±4.4 kN, hence the 2 mm default: a hundred Z tolerances, not
+    a few, because the residual it removes is the load's, not the noise's.
+    The valve-saturation and force tests stop windup long before it.
     """
 
     def __init__(self, previous_target, target, integrator_constant,
