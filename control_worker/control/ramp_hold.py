@@ -57,7 +57,9 @@ class RampHoldSettings(BaseModel):
     saturation_error_m: float = Field(
         1e-3, gt=0, description="|command − stroke| beyond which a valve is taken as saturated, m")
     force_fraction: float = Field(
-        0.9, gt=0, le=1, description="|force| / capacity at which the integrator stops")
+        0.95, gt=0, le=1,
+        description="|force| / rated capacity at which the integrator stops (the RC pier's "
+                    "3 mm orbit converges with Z2 at 0.91)")
 
     @field_validator("tolerance_m")
     @classmethod

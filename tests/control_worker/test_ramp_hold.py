@@ -124,7 +124,7 @@ def test_integrator_correction_is_clamped():
 
 @pytest.mark.parametrize("strokes, forces", [
     ([-0.0005] * 6, [0.0] * 6),                         # 1.5 mm of servo error: valve saturated
-    ([0.0009] * 6, [0.0] * 5 + [-0.95 * 4448.0]),       # Z3 at 95 % of its capacity
+    ([0.0009] * 6, [0.0] * 5 + [-0.97 * 4448.0]),       # Z3 at 97 % of its capacity
 ])
 def test_integrator_holds_while_a_valve_is_saturated_or_a_force_is_near_capacity(strokes, forces):
     settings = RampHoldSettings(ramp_time_s=1.0, convergence_timeout_s=100.0)
