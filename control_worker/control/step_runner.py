@@ -331,6 +331,9 @@ class StepRunner:
                 self._hold_here()
                 daq.write_commands(self.command)
                 raise
+            except (KinematicsError, ValueError) as exc:       # a target with no strokes or pose
+                self._no_pose(limits.kinematics_fault(time_s), strokes, exc)
+                return
             self.substep += 1
         caps = self.max_command_step_m
         capped = [c if abs(c - p) <= m else p + math.copysign(m, c - p)
@@ -344,7 +347,10 @@ class StepRunner:
         self.tick_count += 1
         if activity is not None and activity.done:
             self.activity = None
-            self._complete(activity)
+            try:
+                self._complete(activity)
+            except (KinematicsError, ValueError) as exc:       # hold means with no pose
+                self._no_pose(limits.kinematics_fault(time_s), strokes, exc)
 
     def _trip(self, events: list[LimitEvent], strokes) -> None:
         """Act on this tick's new trips; raise unless they only indicate."""
@@ -415,11 +421,11 @@ class StepRunner:
             self.balanced = True
             return
         step, settings, strokes = activity.step, activity.settings, activity.strokes
+        mean_strokes, mean_forces = (np.array(v) for v in step.hold_means())
+        measured_pose = self.kinematics.forward(mean_strokes)
         self.step_count += 1
         self.target_pose, self.target_strokes = activity.target, strokes
         self.integrator = np.array(step.integrator)
-        mean_strokes, mean_forces = (np.array(v) for v in step.hold_means())
-        measured_pose = self.kinematics.forward(mean_strokes)
         self.last_result = StepResult(
             step=self.step_count, target=activity.target, target_strokes=strokes,
             measured=measured_pose,

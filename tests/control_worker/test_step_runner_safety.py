@@ -324,3 +324,21 @@ def test_servo_error_cartesian_command_and_substep_are_published():
     np.testing.assert_allclose(runner.servo_error, np.array(written) - runner.measured[0], atol=1e-15)
     runner._drive()
     assert runner.substep == 0 and runner.cartesian_command == pytest.approx([2e-3, 0, 0, 0, 0, 0])
+
+
+def test_a_step_whose_hold_means_give_no_pose_ends_in_a_trip():
+    runner = _runner()
+    runner.start_step([1e-3, 0, 0, 0, 0, 0])
+    forward = runner.kinematics.forward
+
+    def no_pose(*args, **kwargs):
+        raise KinematicsError("no pose for the hold means")
+
+    with pytest.raises(LimitViolation) as info:
+        while runner.activity is not None:
+            if runner.activity.phase == "hold":
+                runner.kinematics.forward = no_pose
+            runner._advance()
+    runner.kinematics.forward = forward
+    assert info.value.events[0].kind is LimitKind.KINEMATICS
+    assert runner.activity is None and runner.last_result is None and runner.step_count == 0
