@@ -7,12 +7,22 @@ shared memory) to its receipt by the client, with 1, 10 and 50 clients; the
 worker's late ticks meanwhile against the same time with no clients; the
 backend's resident memory with 50 clients; and the growth of the database
 while the continuous archive records at 100 Hz, scaled to an hour.
+
+``estop``: a real ``lbcb-om serve``; the time from an e-stop request (REST
+``POST /api/commands/estop`` and ``estop`` over ``/ws/commands``, alternately)
+to the worker's ``e-stop`` phase in shared memory, read with a
+``SharedStateReader``; quiet, then during a flood (another process) of failed
+logins and of viewers opening telemetry with seconds of history. Each e-stop
+is followed by a ``fault_reset`` (the e-stop switched pressure off) to re-arm.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import http.client
 import json
+import multiprocessing
 import os
 import shutil
 import signal
@@ -42,13 +52,13 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-async def _clients(url: str, count: int, seconds: float) -> list[float]:
+async def _clients(url: str, authorization: str, count: int, seconds: float) -> list[float]:
     import websockets
 
     latencies: list[float] = []
 
     async def one() -> None:
-        async with websockets.connect(url, max_size=2**24) as ws:
+        async with websockets.connect(url, max_size=2**24, additional_headers={"Authorization": authorization}) as ws:
             await ws.send(json.dumps({"signals": ["wall_time", "stroke"], "rate_hz": 20, "history_s": 0}))
             await ws.recv()                                   # the history
             end = time.time() + seconds
@@ -61,15 +71,28 @@ async def _clients(url: str, count: int, seconds: float) -> list[float]:
     return latencies
 
 
-def telemetry(seconds: float = 10.0) -> dict:
+@contextlib.contextmanager
+def _served():
+    """A ``lbcb-om serve`` on a free loopback port, in a fresh data folder: ``(base URL, process, data dir)``."""
     tmp = Path(tempfile.mkdtemp(prefix="lbcb-bench-serve-"))
     port = _free_port()
     env = dict(os.environ, LBCB_OM_ADMIN_PASSWORD=PASSWORD)
     server = subprocess.Popen([sys.executable, "-m", "backend.cli", "serve", "--data-dir", str(tmp / "data"),
                                "--port", str(port)], env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
-    base = f"http://127.0.0.1:{port}"
     try:
+        yield f"http://127.0.0.1:{port}", server, tmp / "data"
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def telemetry(seconds: float = 10.0) -> dict:
+    with _served() as (base, server, data_dir):
         client = _ready_client(base)
         command = _commander(client)
         client.post("/api/control/claim").raise_for_status()
@@ -80,8 +103,8 @@ def telemetry(seconds: float = 10.0) -> dict:
         command("pressure", state="high")
         command("function", shape="sine", space="cartesian", amplitude=[0.002, 0, 0, 0, 0, 0],
                 frequency_hz=0.2, cycles=1000)
-        database = tmp / "data" / "lbcb-om.sqlite3"
-        url = f"ws://127.0.0.1:{port}/ws/telemetry?token={client.headers['Authorization'][7:]}"
+        database = data_dir / "lbcb-om.sqlite3"
+        url = base.replace("http://", "ws://") + "/ws/telemetry"
         figures: dict = {}
         command("reset_timing")
         db_start, t_start = _db_size(database), time.monotonic()
@@ -89,7 +112,7 @@ def telemetry(seconds: float = 10.0) -> dict:
         figures["late_ticks_no_clients"] = command("status")["timing"]["late_ticks"]
         for count in (1, 10, 50):
             command("reset_timing")
-            latencies = np.array(asyncio.run(_clients(url, count, seconds))) * 1e3
+            latencies = np.array(asyncio.run(_clients(url, client.headers["Authorization"], count, seconds))) * 1e3
             figures[f"p50_ms_{count}"] = round(float(np.percentile(latencies, 50)), 2)
             figures[f"p95_ms_{count}"] = round(float(np.percentile(latencies, 95)), 2)
             figures[f"samples_{count}"] = int(latencies.size)
@@ -103,13 +126,6 @@ def telemetry(seconds: float = 10.0) -> dict:
                                         "late_ticks_no_clients", "backend_rss_mb_50_clients",
                                         "archive_mb_per_hour", "p50_ms_10", "p50_ms_50",
                                         "samples_1", "samples_10", "samples_50")}
-    finally:
-        server.send_signal(signal.SIGTERM)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _db_size(path: Path) -> int:
@@ -151,4 +167,194 @@ def _commander(client: httpx.Client):
     return command
 
 
-BENCHMARKS = {"telemetry": telemetry}
+# ---- estop ------------------------------------------------------------------------------------------
+ESTOP_TIMEOUT_S = 5.0          # an e-stop not seen in shared memory by then counts as this long
+FLOOD_PHASE_LIMIT_S = 25.0     # the flooded e-stops stop being taken after this long
+
+
+def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, history_s: float = 10.0) -> dict:
+    """E-stop latency, request to the ``e-stop`` phase in shared memory, quiet and flooded.
+
+    Parameters
+    ----------
+    stops : int
+        E-stops per condition (half REST, half websocket).
+    viewers : int
+        Telemetry clients of the flood, each opening ``/ws/telemetry`` with
+        ``history_s`` of history, reading a second of samples and opening again.
+    logins_per_s : float
+        Failed logins per second in the flood.
+    """
+    from websockets.sync.client import connect
+
+    from backend.core.config import Settings
+    from control_worker.worker.service import PHASE_CODES
+    from control_worker.worker.shared_state import SharedStateReader
+
+    with _served() as (base, _server, data_dir):
+        client = _ready_client(base)
+        command = _commander(client)
+        client.post("/api/control/claim").raise_for_status()
+        viewer_token = _viewer_token(client)
+        reader = SharedStateReader.attach(Settings(data_dir=data_dir).shm_name)
+        ws = connect(base.replace("http://", "ws://") + "/ws/commands", open_timeout=10, ping_interval=None,
+                     additional_headers={"Authorization": client.headers["Authorization"]})
+        probe = _EstopProbe(reader, PHASE_CODES["e-stop"], PHASE_CODES["idle"], base.removeprefix("http://"), ws,
+                            client.headers["Authorization"], command)
+        try:
+            quiet = probe.measure(stops, deadline_s=FLOOD_PHASE_LIMIT_S)
+            stop_flood = multiprocessing.get_context("spawn").Event()
+            flood = multiprocessing.get_context("spawn").Process(
+                target=_flood, args=(base, viewer_token, viewers, logins_per_s, history_s, stop_flood), daemon=True)
+            flood.start()
+            try:
+                time.sleep(2.0)                                    # the flood ramps up
+                flooded = probe.measure(stops, deadline_s=FLOOD_PHASE_LIMIT_S)
+            finally:
+                stop_flood.set()
+                flood.join(10)
+                if flood.is_alive():
+                    flood.kill()
+        finally:
+            ws.close()
+            reader.close()
+    figures = {"estop_p50_ms": _percentile(quiet["all"], 50), "estop_p95_ms": _percentile(quiet["all"], 95),
+               "estop_p95_ms_flood": _percentile(flooded["all"], 95),
+               "estop_p50_ms_flood": _percentile(flooded["all"], 50),
+               "estop_max_ms": _percentile(quiet["all"], 100), "estop_max_ms_flood": _percentile(flooded["all"], 100),
+               "estop_p95_ms_rest": _percentile(quiet["rest"], 95), "estop_p95_ms_ws": _percentile(quiet["ws"], 95),
+               "estop_p95_ms_flood_rest": _percentile(flooded["rest"], 95),
+               "estop_p95_ms_flood_ws": _percentile(flooded["ws"], 95),
+               "stops": len(quiet["all"]), "stops_flood": len(flooded["all"]),
+               "flood_viewers": viewers, "flood_logins_per_s": logins_per_s}
+    return figures
+
+
+def _percentile(values: list[float], q: float) -> float:
+    return round(float(np.percentile(values, q)), 2) if values else float("nan")
+
+
+def _viewer_token(client: httpx.Client) -> str:
+    password = "bench-viewer-password"
+    client.post("/api/users", json={"username": "bench-viewer", "password": password,
+                                    "role": "viewer"}).raise_for_status()
+    response = httpx.post(f"{client.base_url}/api/auth/login", json={"username": "bench-viewer",
+                                                                     "password": password}, timeout=15)
+    response.raise_for_status()
+    return response.json()["token"]
+
+
+class _EstopProbe:
+    """Sends e-stops alternately over REST and the websocket and times each to the phase change."""
+
+    def __init__(self, reader, estop_code: int, idle_code: int, host: str, ws, authorization: str, command):
+        self.reader, self.estop_code, self.idle_code = reader, estop_code, idle_code
+        self.host, self.ws, self.authorization, self.command = host, ws, authorization, command
+        self._ids = iter(range(1, 1 << 30))
+
+    def _phase(self) -> int:
+        return int(self.reader.snapshot()["phase"])
+
+    def _wait_phase(self, code: int, timeout_s: float) -> float:
+        """Monotonic time the phase was seen at ``code``; ``inf`` if not within ``timeout_s``."""
+        deadline = time.perf_counter() + timeout_s
+        while (now := time.perf_counter()) < deadline:
+            if self._phase() == code:
+                return now
+            time.sleep(0.0002)
+        return float("inf")
+
+    def _one(self, transport: str) -> float:
+        """Milliseconds from the request to the e-stop phase (``ESTOP_TIMEOUT_S`` if never)."""
+        if transport == "rest":
+            rest = http.client.HTTPConnection(self.host, timeout=ESTOP_TIMEOUT_S)
+            rest.request("GET", "/api/no-such-page")    # accepted and kept alive: not part of the time
+            rest.getresponse().read()
+        started = time.perf_counter()
+        if transport == "rest":
+            rest.request("POST", "/api/commands/estop", headers={"Authorization": self.authorization,
+                                                                 "Content-Length": "0"})
+        else:
+            self.ws.send(json.dumps({"jsonrpc": "2.0", "id": next(self._ids), "method": "estop"}))
+        seen = self._wait_phase(self.estop_code, ESTOP_TIMEOUT_S)
+        if transport == "rest":
+            rest.getresponse().read()
+            rest.close()
+        else:
+            self.ws.recv(timeout=ESTOP_TIMEOUT_S)
+        return min(seen - started, ESTOP_TIMEOUT_S) * 1e3
+
+    def _rearm(self) -> None:
+        self.command("fault_reset")             # the e-stop switched pressure off
+        if self._wait_phase(self.idle_code, 10.0) == float("inf"):
+            raise TimeoutError("the worker did not come back to idle after fault_reset")
+
+    def measure(self, stops: int, deadline_s: float) -> dict[str, list[float]]:
+        times: dict[str, list[float]] = {"rest": [], "ws": [], "all": []}
+        end = time.monotonic() + deadline_s
+        for n in range(stops):
+            if time.monotonic() > end:
+                break
+            transport = "rest" if n % 2 == 0 else "ws"
+            elapsed = self._one(transport)
+            times[transport].append(elapsed)
+            times["all"].append(elapsed)
+            self._rearm()
+            time.sleep(0.05)
+        return times
+
+
+def _flood(base: str, viewer_token: str, viewers: int, logins_per_s: float, history_s: float, stop) -> None:
+    """In its own process: failed logins at ``logins_per_s`` and ``viewers`` telemetry clients with history."""
+    asyncio.run(_flood_async(base, viewer_token, viewers, logins_per_s, history_s, stop))
+
+
+async def _flood_async(base: str, viewer_token: str, viewers: int, logins_per_s: float, history_s: float,
+                       stop) -> None:
+    import websockets
+
+    url = base.replace("http://", "ws://") + "/ws/telemetry"
+    headers = {"Authorization": f"Bearer {viewer_token}"}
+    subscription = json.dumps({"rate_hz": 20, "history_s": history_s})
+
+    async def viewer() -> None:
+        while not stop.is_set():
+            try:
+                async with websockets.connect(url, max_size=None, additional_headers=headers,
+                                              open_timeout=10) as ws:
+                    await ws.send(subscription)
+                    await ws.recv()                             # the history (or a refusal)
+                    end = time.monotonic() + 1.0
+                    while time.monotonic() < end and not stop.is_set():
+                        await asyncio.wait_for(ws.recv(), 2.0)
+            except (OSError, TimeoutError, websockets.exceptions.WebSocketException):
+                await asyncio.sleep(0.5)                        # refused or busy: open again a little later
+
+    async def failed_login(http: httpx.AsyncClient, n: int) -> None:
+        with contextlib.suppress(httpx.HTTPError):
+            await http.post("/api/auth/login", json={"username": f"flood-{n % 50}", "password": "not-the-password"})
+
+    async def logins(http: httpx.AsyncClient) -> None:
+        pending: set[asyncio.Task] = set()
+        n = 0
+        while not stop.is_set():
+            n += 1
+            if len(pending) < 1000:
+                task = asyncio.create_task(failed_login(http, n))
+                pending.add(task)
+                task.add_done_callback(pending.discard)
+            await asyncio.sleep(1.0 / logins_per_s)
+        for task in pending:
+            task.cancel()
+        await asyncio.gather(*pending, return_exceptions=True)
+
+    async with httpx.AsyncClient(base_url=base, timeout=30,
+                                 limits=httpx.Limits(max_connections=200)) as http:
+        tasks = [asyncio.create_task(viewer()) for _ in range(viewers)]
+        await logins(http)
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+
+
+BENCHMARKS = {"telemetry": telemetry, "estop": estop}

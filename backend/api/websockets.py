@@ -100,7 +100,7 @@ async def telemetry(websocket: WebSocket) -> None:
                     return
                 continue
             try:
-                await asyncio.wait_for(websocket.send_json(message), SEND_TIMEOUT_S)
+                await asyncio.wait_for(websocket.send_text(message), SEND_TIMEOUT_S)
             except TimeoutError:
                 # Not reading at all: close (1013, or an abort if even the
                 # close frame does not get through in time) and end the handler.

@@ -18,7 +18,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON document")
     parser.add_argument("--seconds", type=float, default=60.0,
                         help="real-time benchmarks: 'loop' runs this long, 'telemetry' measures each "
-                             "client count for a sixth of it (default 60)")
+                             "client count for a sixth of it, 'estop' takes one e-stop per 3 s of it "
+                             "quiet and as many flooded, 4-40 (default 60)")
     parser.set_defaults(run=run)
 
 
@@ -27,6 +28,8 @@ def _call(name: str, seconds: float) -> dict:
         return BENCHMARKS[name](seconds=seconds)
     if name == "telemetry":
         return BENCHMARKS[name](seconds=max(2.0, seconds / 6))
+    if name == "estop":
+        return BENCHMARKS[name](stops=max(4, min(40, round(seconds / 3))))
     return BENCHMARKS[name]()
 
 

@@ -7,8 +7,14 @@ A full queue is coalesced (the oldest message is dropped for the newest); a
 subscriber that stays full for ``DROP_AFTER`` consecutive messages is
 disconnected. Every request parameter is bounded (:func:`parse_subscription`),
 so nothing a client does can slow the reader, other clients or the worker.
-History for seeding a chart comes from the sample ring, computed and
-serialised off the event loop, at most ``HISTORY_CONCURRENCY`` at a time.
+History for seeding a chart comes from the sample ring. It is read,
+decimated and serialised in a separate process (:func:`history_json`): a 10 s
+history is ~0.3 MB of JSON, and ``json.dumps`` holds the GIL for the whole
+call, so on a thread it would stall the event loop, e-stops included. At most
+``HISTORY_CONCURRENCY`` are computed at once and ``HISTORY_WAITING`` wait, and
+requests for the same signals and length within ``HISTORY_REUSE_S`` share one
+(200 viewers opening the same page cost one history, not 200). Each sample
+message is serialised once per signal set, however many subscribers take it.
 """
 
 from __future__ import annotations
@@ -17,7 +23,9 @@ import asyncio
 import json
 import logging
 import math
+import multiprocessing
 import time
+from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,9 +39,10 @@ DROP_AFTER = 200            # consecutive coalesced messages before a client is 
 MIN_RATE_HZ = 0.1
 MAX_RATE_HZ = 100.0
 MAX_HISTORY_S = 60.0
-HISTORY_MAX_POINTS = 2000
-HISTORY_CONCURRENCY = 2     # histories computed at once (each reads up to 60 s of the ring)
+HISTORY_MAX_POINTS = 500   # per history, whatever its length: a chart's seed, not the archive
+HISTORY_CONCURRENCY = 1     # histories computed at once (each reads up to 60 s of the ring)
 HISTORY_WAITING = 64        # histories allowed to wait for a slot; more are refused
+HISTORY_REUSE_S = 0.25      # a history is handed to identical requests for this long (s)
 SIGNAL_NAMES = frozenset(s.name for s in SIGNALS)
 DEFAULT_SIGNALS = ("time", "wall_time", "phase", "stroke", "force", "measured_displacement",
                    "measured_load", "pressure_state")
@@ -110,6 +119,37 @@ def _jsonable(value):
     return value
 
 
+def history_message(reader: SharedStateReader | None, signals: tuple[str, ...], seconds: float,
+                    period_s: float, max_points: int = HISTORY_MAX_POINTS) -> dict:
+    """The last ``seconds`` of the ring signals among ``signals``, decimated by stride
+    to at most ``max_points`` points (``period_s``: the worker's tick, s)."""
+    ring = set(reader.ring_signals()) if reader is not None else set()
+    chosen = [s for s in signals if s in ring]
+    if reader is None or not chosen:
+        return {"type": "history", "signals": chosen, "values": {s: [] for s in chosen}}
+    rows = reader.last(int(seconds / period_s)).rows
+    stride = max(1, math.ceil(len(rows) / max_points))
+    columns = reader.unpack(rows[::-1][::stride][::-1])          # the newest row always included
+    return {"type": "history", "signals": chosen, "values": {s: _jsonable_rows(columns[s]) for s in chosen}}
+
+
+_process_reader: SharedStateReader | None = None
+
+
+def history_json(shm_name: str, signals: tuple[str, ...], seconds: float, period_s: float) -> str:
+    """:func:`history_message` as JSON text, in the history process (its own reader, kept)."""
+    global _process_reader
+    if _process_reader is not None and not _process_reader.writer_alive(timeout_s=1.0):
+        _process_reader.close()
+        _process_reader = None
+    if _process_reader is None:
+        try:
+            _process_reader = SharedStateReader.attach(shm_name)
+        except (FileNotFoundError, SharedStateError):
+            _process_reader = None
+    return json.dumps(history_message(_process_reader, signals, seconds, period_s))
+
+
 class HistoryBusy(RuntimeError):
     """Too many histories already waiting: the client should try again later."""
 
@@ -131,6 +171,9 @@ class TelemetryHub:
         self.subscribers: set[Subscription] = set()
         self._history_slots = asyncio.Semaphore(HISTORY_CONCURRENCY)
         self._history_pending = 0
+        self._recent_histories: dict[tuple, tuple[float, asyncio.Future]] = {}
+        self.history_executor: Executor | None = None     # the history process, started on first use
+        self.history_job = history_json
         self._reader: SharedStateReader | None = None
         self._writer_pid = 0
         self.latest: dict | None = None
@@ -149,32 +192,35 @@ class TelemetryHub:
             return None
         return self._reader
 
-    def history(self, signals: tuple[str, ...], seconds: float, max_points: int = HISTORY_MAX_POINTS) -> dict:
-        """The last ``seconds`` of the ring signals among ``signals``, decimated by stride."""
-        reader = self.reader()
-        ring = set(reader.ring_signals()) if reader is not None else set()
-        chosen = [s for s in signals if s in ring]
-        if reader is None or not chosen:
-            return {"type": "history", "signals": chosen, "values": {s: [] for s in chosen}}
-        period = float(self.latest["period_s"]) if self.latest and self.latest["period_s"] > 0 else 1e-3
-        rows = reader.last(int(seconds / period)).rows
-        stride = max(1, len(rows) // max_points)
-        columns = reader.unpack(rows[::stride])
-        return {"type": "history", "signals": chosen,
-                "values": {s: _jsonable_rows(columns[s]) for s in chosen}}
+    def _period_s(self) -> float:
+        return float(self.latest["period_s"]) if self.latest and self.latest["period_s"] > 0 else 1e-3
 
     async def history_text(self, signals: tuple[str, ...], seconds: float) -> str:
-        """:meth:`history` as JSON text, computed and serialised on a worker thread.
+        """:func:`history_message` as JSON text, computed and serialised in the history process.
 
-        At most ``HISTORY_CONCURRENCY`` run at once and ``HISTORY_WAITING`` wait;
+        An identical request being computed, or computed less than
+        ``HISTORY_REUSE_S`` ago, shares that result. Otherwise at most
+        ``HISTORY_CONCURRENCY`` run at once and ``HISTORY_WAITING`` wait;
         beyond that :class:`HistoryBusy` is raised at once.
         """
-        if self._history_pending >= HISTORY_CONCURRENCY + HISTORY_WAITING:
-            raise HistoryBusy("too many charts loading at once; try again")
+        key, now = (signals, seconds), time.monotonic()
+        self._recent_histories = {k: (t, f) for k, (t, f) in self._recent_histories.items()
+                                  if not f.done() or (now - t <= HISTORY_REUSE_S and f.exception() is None)}
+        if key not in self._recent_histories:
+            if self._history_pending >= HISTORY_CONCURRENCY + HISTORY_WAITING:
+                raise HistoryBusy("too many charts loading at once; try again")
+            self._recent_histories[key] = (now, asyncio.ensure_future(self._compute_history(signals, seconds)))
+        return await asyncio.shield(self._recent_histories[key][1])
+
+    async def _compute_history(self, signals: tuple[str, ...], seconds: float) -> str:
         self._history_pending += 1
         try:
             async with self._history_slots:
-                return await asyncio.to_thread(lambda: json.dumps(self.history(signals, seconds)))
+                if self.history_executor is None:
+                    self.history_executor = ProcessPoolExecutor(
+                        HISTORY_CONCURRENCY, mp_context=multiprocessing.get_context("spawn"))
+                return await asyncio.get_running_loop().run_in_executor(
+                    self.history_executor, self.history_job, self.shm_name, signals, seconds, self._period_s())
         finally:
             self._history_pending -= 1
 
@@ -188,7 +234,7 @@ class TelemetryHub:
     def unsubscribe(self, subscription: Subscription) -> None:
         self.subscribers.discard(subscription)
 
-    def _offer(self, subscription: Subscription, message: dict) -> None:
+    def _offer(self, subscription: Subscription, message: str) -> None:
         q = subscription.queue
         if q.full():
             q.get_nowait()                      # coalesce: the newest replaces the oldest
@@ -214,18 +260,24 @@ class TelemetryHub:
                 continue
             self.latest = snapshot
             now = time.monotonic()
+            texts: dict[tuple[str, ...], str] = {}
             for subscription in list(self.subscribers):
                 if now < subscription.next_due:
                     continue
                 subscription.next_due = max(subscription.next_due + 1.0 / subscription.rate_hz,
                                             now - 0.5 / subscription.rate_hz)
-                values = {name: _jsonable(snapshot[name]) for name in subscription.signals}
-                self._offer(subscription, {"type": "sample", "values": values})
+                if subscription.signals not in texts:          # once per signal set and read
+                    values = {name: _jsonable(snapshot[name]) for name in subscription.signals}
+                    texts[subscription.signals] = json.dumps({"type": "sample", "values": values})
+                self._offer(subscription, texts[subscription.signals])
 
     def close(self) -> None:
         if self._reader is not None:
             self._reader.close()
             self._reader = None
+        if self.history_executor is not None:
+            self.history_executor.shutdown(wait=True, cancel_futures=True)
+            self.history_executor = None
 
 
 def _jsonable_rows(column: np.ndarray) -> list:

@@ -84,7 +84,7 @@ def test_telemetry_history_first_then_samples_at_the_rate(api):
         history = _subscribe(ws, ["time", "stroke", "phase"], 20.0, history_s=2.0)
         assert history["type"] == "history" and history["signals"] == ["time", "stroke", "phase"]
         times = history["values"]["time"]
-        assert len(times) > 500 and times == sorted(times)
+        assert 400 < len(times) <= telemetry.HISTORY_MAX_POINTS and times == sorted(times)
         assert 1.5 < times[-1] - times[0] < 3.0, times[-1] - times[0]    # ~2 s of the 1 kHz ring (rows = s / period)
         assert len(history["values"]["stroke"]) == len(times) and len(history["values"]["stroke"][0]) == 6
         assert _subscribe(slow_rate, ["time"], 5.0, history_s=0.0)["type"] == "history"

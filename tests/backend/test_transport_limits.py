@@ -165,30 +165,36 @@ def test_query_tokens_are_redacted_from_uvicorn_records():
 
 def test_histories_are_bounded_in_concurrency_and_count():
     import threading
+    from concurrent.futures import ThreadPoolExecutor
 
     release, lock = threading.Event(), threading.Lock()
-    running, most = [0], [0]
+    running, most, calls = [0], [0], [0]
 
-    def slow_history(signals, seconds):
+    def slow_history(shm_name, signals, seconds, period_s):
         with lock:
+            calls[0] += 1
             running[0] += 1
             most[0] = max(most[0], running[0])
         release.wait(5.0)
         with lock:
             running[0] -= 1
-        return {"type": "history", "signals": list(signals), "values": {}}
+        return '{"type": "history"}'
 
     async def scenario():
         hub = telemetry.TelemetryHub("unused")
-        hub.history = slow_history
-        waiting = [asyncio.create_task(hub.history_text(("time",), 10.0))
-                   for _ in range(telemetry.HISTORY_CONCURRENCY + telemetry.HISTORY_WAITING)]
+        hub.history_executor = ThreadPoolExecutor(8)      # the job is a closure here, not picklable
+        hub.history_job = slow_history
+        # distinct lengths: requests that differ are not shared
+        waiting = [asyncio.create_task(hub.history_text(("time",), 0.5 * n))
+                   for n in range(telemetry.HISTORY_CONCURRENCY + telemetry.HISTORY_WAITING)]
         await asyncio.sleep(0.2)
         with pytest.raises(telemetry.HistoryBusy):
-            await hub.history_text(("time",), 10.0)           # one too many: refused at once
+            await hub.history_text(("time",), 59.0)           # one too many: refused at once
+        shared = asyncio.create_task(hub.history_text(("time",), 0.0))   # identical to the first: shared
         release.set()
-        return await asyncio.gather(*waiting)
+        return await asyncio.gather(*waiting, shared)
 
     texts = asyncio.run(asyncio.wait_for(scenario(), 10.0))
     assert all('"type": "history"' in text for text in texts)
     assert most[0] <= telemetry.HISTORY_CONCURRENCY, most[0]
+    assert calls[0] == telemetry.HISTORY_CONCURRENCY + telemetry.HISTORY_WAITING   # the shared one cost nothing

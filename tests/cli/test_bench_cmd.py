@@ -35,3 +35,17 @@ def test_bad_bench_arguments_are_refused(capsys):
             code = 2
         assert code != 0, argv
     capsys.readouterr()
+
+
+def test_estop_bench_reports_quiet_and_flooded_latencies():
+    """A reduced run (a few e-stops, a small flood) of the real serve: the keys the issue names."""
+    from backend import benchmarks
+    from backend.cli import bench_cmd
+
+    assert bench_cmd.BENCHMARKS["estop"] is benchmarks.estop
+    figures = benchmarks.estop(stops=4, viewers=5, logins_per_s=5.0, history_s=2.0)
+    assert {"estop_p50_ms", "estop_p95_ms", "estop_p95_ms_flood"} <= set(figures)
+    assert figures["stops"] == 4 and figures["stops_flood"] >= 2
+    for key in ("estop_p50_ms", "estop_p95_ms", "estop_p95_ms_flood"):
+        # each e-stop was seen in shared memory (a miss counts as the whole timeout)
+        assert 0 < figures[key] < benchmarks.ESTOP_TIMEOUT_S * 1e3, (key, figures)
