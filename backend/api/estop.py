@@ -7,14 +7,16 @@ exhausted connection pool does not hold it either); the request goes to the work
 own (``ESTOP_THREADS``), not in the shared threadpool where logins and other
 requests wait for a token; the worker handles ``estop`` on its socket's
 reading thread the moment it arrives. The audit event is written afterwards on
-another thread and is best-effort: a failure is logged and the worker's answer
-stands. ``POST /api/commands/estop`` and the ``estop`` method of
+another thread and is best-effort: the reply waits for it at most
+``AUDIT_WAIT_S`` (so whoever reads the log after the reply finds it), a
+failure is logged, and the worker's answer stands either way. ``POST /api/commands/estop`` and the ``estop`` method of
 ``/ws/commands`` both come here; the role is the command table's (operator).
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 from concurrent.futures import ThreadPoolExecutor
 from datetime import timedelta
@@ -32,6 +34,7 @@ from backend.services import audit, auth, runs
 log = logging.getLogger(__name__)
 
 ESTOP_TIMEOUT_S = 2.0
+AUDIT_WAIT_S = 1.0
 ESTOP_THREADS = 2
 ROLE = COMMANDS["estop"][0]
 
@@ -75,7 +78,9 @@ class EstopPath:
             raise EstopRefused(403, f"estop needs the {ROLE} role")
         loop = asyncio.get_running_loop()
         result = await loop.run_in_executor(self._send, self.state.bridge.call, "estop", {}, ESTOP_TIMEOUT_S)
-        loop.run_in_executor(self._audit, self._record, user)
+        audited = loop.run_in_executor(self._audit, self._record, user)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(asyncio.shield(audited), AUDIT_WAIT_S)
         return result
 
     def _record(self, user: SessionUser) -> None:
