@@ -40,9 +40,6 @@ __all__ = ["ControllerBusy", "ControllerStopped", "PressureInterlock", "StepFaul
 # late tick, a bug) that would open the valve fully.
 COMMAND_SPEED_MARGIN = 1.1
 
-# Largest command change per tick, m: 0.5 m/s at 1 kHz, far above any ramp the
-# procedure generates, so it only ever catches a jump (a late tick, a bug).
-MAX_COMMAND_STEP_M = 5e-4
 _KIND_ORDER = tuple(LimitKind)
 
 
