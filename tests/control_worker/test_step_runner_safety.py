@@ -73,14 +73,6 @@ def _runner(config: SimulatedBoxConfig = COLUMN, settings: RampHoldSettings = FA
     return runner
 
 
-def _ticks_until(runner, condition, limit: int = 5000) -> None:
-    for _ in range(limit):
-        if condition():
-            return
-        runner._advance()
-    raise AssertionError("condition never met")
-
-
 def _held_at_measured(runner, strokes) -> None:
     np.testing.assert_allclose(runner.command, np.array(strokes) + runner.balance_offset, atol=1e-12)
     np.testing.assert_array_equal(runner.integrator, runner.balance_offset)
