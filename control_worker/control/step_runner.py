@@ -182,8 +182,8 @@ class StepRunner:
     settings : RampHoldSettings
         Defaults for steps that do not bring their own.
 
-    Attributes published every tick
-    -------------------------------
+    Attributes
+    ----------
     servo_error : list of 6 floats
         Command written last tick − stroke read this tick, m.
     cartesian_command : list of 6 floats
@@ -192,6 +192,8 @@ class StepRunner:
         Cartesian function generator's target, otherwise the target pose.
     substep : int
         Ticks since the current activity started (0 when idle).
+
+    The three are updated every tick for the worker to publish.
     """
 
     def __init__(self, daq: Daq, kinematics: Kinematics, limits: Limits,
