@@ -87,13 +87,18 @@ class _Journaler(threading.Thread):
     later one, ``failure`` says why, and nothing is written until
     :meth:`retry` (the worker's ``fault_reset``): no step is lost, none is
     written out of order.
+
+    A new client gets the unacknowledged steps here too (:meth:`redeliver`),
+    and live ones only after them, so every client sees the seqs in order.
     """
 
-    def __init__(self, journal: StepJournal, channel: CommandChannel):
+    def __init__(self, journal: StepJournal):
         super().__init__(daemon=True, name="worker-journal")
-        self.journal, self.channel = journal, channel
+        self.journal = journal
+        self.channel: CommandChannel | None = None      # set before start()
         self._work: queue.SimpleQueue[tuple | None] = queue.SimpleQueue()
         self._unwritten: collections.deque[dict] = collections.deque()
+        self._listeners: set[Client] = set()            # clients past their redelivery
         self.failure = ""               # why the last append failed ("" when all is written)
 
     @property
@@ -107,6 +112,10 @@ class _Journaler(threading.Thread):
     def acknowledge(self, request: Request, up_to: int) -> None:
         """Record the backend's acknowledgement, then reply to ``request``."""
         self._work.put(("ack", request, up_to))
+
+    def redeliver(self, client: Client) -> None:
+        """Send ``client`` every unacknowledged step, then the live ones."""
+        self._work.put(("redeliver", client))
 
     def retry(self) -> None:
         """Write the records kept in memory again (after the operator's reset).
@@ -126,6 +135,8 @@ class _Journaler(threading.Thread):
                 self._unwritten.append(work[1])
             elif work[0] == "ack":
                 self._ack(*work[1:])
+            elif work[0] == "redeliver":
+                self._redeliver(work[1])
             if not self.failure:
                 self._write_unwritten()
 
@@ -140,7 +151,21 @@ class _Journaler(threading.Thread):
                           len(self._unwritten))
                 return
             self._unwritten.popleft()
-            self.channel.broadcast("step", {"seq": seq, "record": record})
+            self._listeners = {client for client in self._listeners if client.alive}
+            for client in self._listeners:
+                client.send({"event": "step", "data": {"seq": seq, "record": record}})
+
+    def _redeliver(self, client: Client) -> None:
+        try:
+            entries = self.journal.unacknowledged()
+        except (OSError, JournalError) as exc:
+            log.error("cannot redeliver the unacknowledged steps: %s", exc)
+            client.close()              # the client reconnects, and the redelivery is tried again
+            return
+        for entry in entries:
+            client.send({"event": "step", "data": {"seq": entry["seq"], "record": entry["record"],
+                                                   "redelivered": True}})
+        self._listeners.add(client)
 
     def _ack(self, request: Request, up_to: int) -> None:
         try:
@@ -195,10 +220,11 @@ class Worker:
         self._heartbeat_seen = False
         self._watchdog_tripped = False
         self.journal = StepJournal(Path(journal_dir))
+        self._journaler = _Journaler(self.journal)
         self.channel = CommandChannel(socket_path, {"estop": self._on_estop, "heartbeat": self._on_heartbeat,
                                                     "ping": lambda r: "pong"},
-                                      on_connect=self._on_connect)
-        self._journaler = _Journaler(self.journal, self.channel)
+                                      on_connect=self._journaler.redeliver)
+        self._journaler.channel = self.channel
         self._journaler.start()
         self.shm = SharedStateWriter.create(shm_name, boxes=1)
         self._tick_index = self.shm.staging_index(_TICK_SIGNALS)
@@ -221,11 +247,6 @@ class Worker:
         self._last_heartbeat = time.monotonic()
         self._heartbeat_seen = True
         return {"time": self.runner.time_s}
-
-    def _on_connect(self, client: Client) -> None:
-        for entry in self.journal.unacknowledged():
-            client.send({"event": "step", "data": {"seq": entry["seq"], "record": entry["record"],
-                                                   "redelivered": True}})
 
     # ---- the loop --------------------------------------------------------------------
     def run(self, seconds: float | None = None) -> None:

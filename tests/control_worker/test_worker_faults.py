@@ -12,12 +12,14 @@ import json
 import math
 import socket
 import threading
+import time
 import uuid
 
 import pytest
 
 from control_worker.worker import journal as journal_module
 from control_worker.worker.channel import Request
+from control_worker.worker.client import WorkerClient
 from control_worker.worker.config import WorkerConfig
 from control_worker.worker.service import Worker
 
@@ -177,6 +179,7 @@ def test_a_journal_that_cannot_write_is_a_fault_and_loses_no_step(worker, monkey
     def disk_full(fd):
         raise OSError(28, "No space left on device")
 
+    backend = WorkerClient(worker.channel.path)
     monkeypatch.setattr(journal_module.os, "fsync", disk_full)
     worker._step({"target": [0.001, 0, 0, 0, 0, 0], "settings": SHORT})
     run_until_idle(worker)
@@ -189,7 +192,7 @@ def test_a_journal_that_cannot_write_is_a_fault_and_loses_no_step(worker, monkey
     status = worker._status({})
     assert status["phase"] == "fault" and "No space left" in status["fault_reason"]
     assert status["journal"]["unwritten"] == 1 and "No space left" in status["journal"]["failure"]
-    assert [d for e, d in worker.events if e == "step"] == []
+    assert [m for m in list(backend.events.queue) if m["event"] == "step"] == []   # not on disk: not sent
     assert len(aborts(worker)) == 1
     assert "fault" in handle(worker, "step", {"target": [0.0, 0, 0, 0, 0, 0]})
 
@@ -207,8 +210,9 @@ def test_a_journal_that_cannot_write_is_a_fault_and_loses_no_step(worker, monkey
     wait_journaled(worker, 1)
     ticks(worker, 2)
     assert worker.phase == "idle"
-    steps = [d for e, d in worker.events if e == "step"]
-    assert [d["seq"] for d in steps] == [1] and steps[0]["record"]["step"] == 1
+    step = backend.wait_for("step", 5.0)
+    assert step["seq"] == 1 and step["record"]["step"] == 1 and not step.get("redelivered")
+    backend.close()
     worker._step({"target": [0.0, 0, 0, 0, 0, 0], "settings": SHORT})
     run_until_idle(worker)
     wait_journaled(worker, 2)
@@ -249,15 +253,47 @@ def test_acks_are_recorded_off_the_loop_thread(worker, monkeypatch):
     assert worker.journal.acked_seq == 1
 
 
+def test_a_new_client_gets_the_redelivered_steps_before_the_live_ones(worker, monkeypatch):
+    worker._step({"target": [0.001, 0, 0, 0, 0, 0], "settings": SHORT})
+    run_until_idle(worker)
+    wait_journaled(worker, 1)
+    unacknowledged = worker.journal.unacknowledged
+    reading = threading.Event()
+
+    def slow_unacknowledged():
+        reading.set()
+        time.sleep(0.3)                                  # a slow disk while the next step completes
+        return unacknowledged()
+
+    monkeypatch.setattr(worker.journal, "unacknowledged", slow_unacknowledged)
+    client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    client.connect(worker.channel.path)
+    reader = client.makefile("rb")
+    try:
+        assert reading.wait(5.0)
+        worker._journaler.put({"step": 2, "kind": "step"})
+        client.settimeout(5.0)
+        seqs = []
+        while 2 not in seqs or len(seqs) < 2:
+            message = json.loads(reader.readline())
+            if message.get("event") == "step":
+                seqs.append(message["data"]["seq"])
+    finally:
+        reader.close()
+        client.close()
+    assert seqs[:2] == [1, 2]
+
+
 # ---- item 9: a bad line is discarded, the connection stays -----------------------------------------------
 def _exchange(path: str, payloads: list[bytes], worker: Worker, replies_expected: int) -> list[dict]:
     client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     client.connect(path)
-    client.settimeout(0.05)
+    client.settimeout(10.0)
     buffer, replies = b"", []
     try:
         for payload in payloads:
             client.sendall(payload)
+        client.settimeout(0.05)
         for _ in range(2000):
             ticks(worker, 1)
             try:
