@@ -196,6 +196,19 @@ class StepJournal:
         """Highest seq the backend has acknowledged (0 if none)."""
         return self._acked
 
+    @property
+    def usable(self) -> bool:
+        """Open, and no failure that only reopening clears."""
+        return self._lock_fd is not None and not self._failure
+
+    def reopen(self) -> StepJournal:
+        """Close this journal and open its directory again (after a failure that
+        could not be undone: a record whose fsync failed may be on disk, or not;
+        :attr:`last_seq` of the new journal says which)."""
+        self.close()
+        return StepJournal(self.directory, max_segment_records=self._max_records,
+                           max_segment_bytes=self._max_bytes)
+
     def append(self, record: dict) -> int:
         """Write ``record`` durably (fsync) and return its sequence number.
 

@@ -99,6 +99,7 @@ class _Journaler(threading.Thread):
         self._work: queue.SimpleQueue[tuple | None] = queue.SimpleQueue()
         self._unwritten: collections.deque[dict] = collections.deque()
         self._listeners: set[Client] = set()            # clients past their redelivery
+        self._unserved: list[Client] = []               # redeliveries the journal could not read yet
         self.failure = ""               # why the last append failed ("" when all is written)
 
     @property
@@ -131,14 +132,23 @@ class _Journaler(threading.Thread):
 
     def run(self) -> None:
         while (work := self._work.get()) is not None:
-            if work[0] == "record":
-                self._unwritten.append(work[1])
-            elif work[0] == "ack":
-                self._ack(*work[1:])
-            elif work[0] == "redeliver":
-                self._redeliver(work[1])
-            if not self.failure:
-                self._write_unwritten()
+            try:
+                self._do(work)
+            except Exception as exc:  # noqa: BLE001 - the thread must not die: a fault, retried at reset
+                self.failure = f"the step journal thread failed: {exc!r}"
+                log.exception("%s", self.failure)
+
+    def _do(self, work: tuple) -> None:
+        if work[0] == "record":
+            self._unwritten.append(work[1])
+        elif work[0] == "ack":
+            self._ack(*work[1:])
+        elif work[0] == "redeliver":
+            self._redeliver(work[1])
+        elif not self.journal.usable:           # a retry, after a failure only reopening clears
+            self._reopen()
+        if not self.failure:
+            self._write_unwritten()
 
     def _write_unwritten(self) -> None:
         while self._unwritten:
@@ -151,16 +161,35 @@ class _Journaler(threading.Thread):
                           len(self._unwritten))
                 return
             self._unwritten.popleft()
-            self._listeners = {client for client in self._listeners if client.alive}
-            for client in self._listeners:
-                client.send({"event": "step", "data": {"seq": seq, "record": record}})
+            self._announce(seq, record)
+
+    def _reopen(self) -> None:
+        """Open the journal again; a record whose failed append reached the disk
+        after all is taken as written (announced, not appended twice)."""
+        before = self.journal.last_seq
+        try:
+            self.journal = self.journal.reopen()
+        except (OSError, JournalError) as exc:
+            self.failure = f"the step journal cannot be reopened: {exc}"
+            log.error("%s", self.failure)
+            return
+        for seq in range(before + 1, self.journal.last_seq + 1):
+            self._announce(seq, self._unwritten.popleft())
+        unserved, self._unserved = self._unserved, []
+        for client in unserved:
+            self._redeliver(client)
+
+    def _announce(self, seq: int, record: dict) -> None:
+        self._listeners = {client for client in self._listeners if client.alive}
+        for client in self._listeners:
+            client.send({"event": "step", "data": {"seq": seq, "record": record}})
 
     def _redeliver(self, client: Client) -> None:
         try:
             entries = self.journal.unacknowledged()
         except (OSError, JournalError) as exc:
-            log.error("cannot redeliver the unacknowledged steps: %s", exc)
-            client.close()              # the client reconnects, and the redelivery is tried again
+            log.error("cannot redeliver the unacknowledged steps yet (after fault_reset): %s", exc)
+            self._unserved.append(client)
             return
         for entry in entries:
             client.send({"event": "step", "data": {"seq": entry["seq"], "record": entry["record"],
@@ -219,8 +248,7 @@ class Worker:
         self._last_heartbeat = time.monotonic()
         self._heartbeat_seen = False
         self._watchdog_tripped = False
-        self.journal = StepJournal(Path(journal_dir))
-        self._journaler = _Journaler(self.journal)
+        self._journaler = _Journaler(StepJournal(Path(journal_dir)))
         self.channel = CommandChannel(socket_path, {"estop": self._on_estop, "heartbeat": self._on_heartbeat,
                                                     "ping": lambda r: "pong"},
                                       on_connect=self._journaler.redeliver)
@@ -620,6 +648,11 @@ class Worker:
         self.channel.close()
         self.journal.close()
         self.shm.close()
+
+    @property
+    def journal(self) -> StepJournal:
+        """The step journal (the journal thread's: it may reopen it after a failure)."""
+        return self._journaler.journal
 
 
 # ---- command parameters -------------------------------------------------------------------

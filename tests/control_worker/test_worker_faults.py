@@ -219,6 +219,43 @@ def test_a_journal_that_cannot_write_is_a_fault_and_loses_no_step(worker, monkey
     assert [e["record"]["step"] for e in worker.journal.unacknowledged()] == [1, 2]
 
 
+def test_a_journal_failure_that_cannot_be_undone_is_cleared_by_reopening_without_a_duplicate(
+        worker, monkeypatch):
+    backend = WorkerClient(worker.channel.path)
+    for _ in range(500):                             # its redelivery (nothing) done: it gets live steps
+        if worker._journaler._listeners:
+            break
+        worker._journaler.join(0.01)
+
+    def io_error(*args):
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(journal_module.os, "fsync", io_error)
+    monkeypatch.setattr(journal_module.os, "ftruncate", io_error)     # the write cannot be undone
+    worker._step({"target": [0.001, 0, 0, 0, 0, 0], "settings": SHORT})
+    run_until_idle(worker)
+    for _ in range(500):
+        if worker._journaler.failure:
+            break
+        worker._journaler.join(0.01)
+    ticks(worker, 2)
+    assert worker.phase == "fault" and "reopen" in worker.fault_reason
+    assert not worker.journal.usable
+
+    monkeypatch.undo()
+    worker._fault_reset({})
+    step = backend.wait_for("step", 5.0)             # the line had reached the disk: seq 1, once
+    assert step["seq"] == 1 and step["record"]["step"] == 1
+    wait_journaled(worker, 1)
+    assert worker.journal.usable and worker._journaler.unwritten == 0
+    worker._step({"target": [0.0, 0, 0, 0, 0, 0], "settings": SHORT})
+    run_until_idle(worker)
+    wait_journaled(worker, 2)
+    assert [e["record"]["step"] for e in worker.journal.unacknowledged()] == [1, 2]
+    assert backend.wait_for("step", 5.0)["seq"] == 2
+    backend.close()
+
+
 def test_acks_are_recorded_off_the_loop_thread(worker, monkeypatch):
     worker._step({"target": [0.001, 0, 0, 0, 0, 0], "settings": SHORT})
     run_until_idle(worker)
