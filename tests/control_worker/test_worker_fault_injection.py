@@ -45,6 +45,8 @@ SHORT = {"ramp_time_s": 0.5, "hold_time_s": 0.3}
 LONG_RAMP = {"ramp_time_s": 4.0, "hold_time_s": 0.3, "convergence_timeout_s": 3.0}
 HOLD_SPREAD_M = 5e-5          # strokes held: LVDT noise is σ 1.5 µm, a moving ramp ~1 mm/s
 SETTLE_S = 1.0
+SENSOR_NAMES = [f"{a} stroke" for a in ("X1", "X2", "Y1", "Z1", "Z2", "Z3")] + \
+               [f"{a} force" for a in ("X1", "X2", "Y1", "Z1", "Z2", "Z3")]
 
 
 @pytest.fixture
@@ -139,7 +141,7 @@ def test_a_broken_sensor_mid_step_holds_and_is_reported(started, kind, channel):
     start_long_step(client, [0.004, 0, 0, 0, 0, 0])
     faults.sensor(kind, channel)
     abort = events.wait("abort", 15.0)
-    assert abort["reason"], abort
+    assert SENSOR_NAMES[channel] in abort["reason"], abort
     st = wait_status(client, lambda s: s["phase"] not in ("ramp", "converge", "hold"), 5.0, "the step to end")
     assert worker.alive and st["steps"] == 1
     assert_holds(probe, skip=channel if channel < 6 else None)
@@ -157,7 +159,7 @@ def test_a_stalled_actuator_trips_holds_and_recovers(started):
     faults.stall(0)                                           # X1 seizes
     assert client.call("step", target=[0.006, 0, 0, 0, 0, 0], settings=LONG_RAMP)["started"] == "step"
     abort = events.wait("abort", 15.0)
-    assert abort["reason"], abort
+    assert "following-error limit on X1" in abort["reason"], abort      # the interlock, not a timeout
     wait_status(client, lambda s: s["phase"] not in ("ramp", "converge", "hold"), 5.0, "the step to end")
     assert worker.alive
     assert_holds(probe)
