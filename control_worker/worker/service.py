@@ -578,9 +578,14 @@ class Worker:
             raise CommandError("plant", f"{exc}; start the plant again before the reset") from None
         old = self.runner
         geometry = preset(self.config.box.preset)
-        self.runner = StepRunner(self.daq, old.kinematics, self.config.limit_settings().build(geometry),
-                                 self.config.ramp_hold)
-        self.runner.step_count, self.runner.time_s = old.step_count, old.time_s
+        try:
+            runner = StepRunner(self.daq, old.kinematics, self.config.limit_settings().build(geometry),
+                                self.config.ramp_hold)
+        except (ValueError, RuntimeError) as exc:
+            self.daq.lost = True            # the old controller never commands the new plant
+            raise CommandError("plant", f"cannot take over the restarted plant: {exc}") from None
+        runner.step_count, runner.time_s = old.step_count, old.time_s
+        self.runner = runner
         self.mixed = None
         log.warning("plant link %s: attached to the restarted plant", self.daq.name)
 
