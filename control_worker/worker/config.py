@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from control_worker.control.auto_balance import AutoBalanceSettings
 from control_worker.control.mixed_mode import MixedModeSettings
@@ -37,15 +37,21 @@ class WorkerConfig(BaseModel):
                                "(bench tests without a backend; the backend lets only an admin set it); "
                                f"otherwise at least {MIN_HEARTBEAT_TIMEOUT_S} s")
 
-    @model_validator(mode="after")
-    def _safe(self) -> WorkerConfig:
-        if 0 < self.heartbeat_timeout_s < MIN_HEARTBEAT_TIMEOUT_S:
-            raise ValueError(f"heartbeat_timeout_s: 0 (watchdog off) or at least {MIN_HEARTBEAT_TIMEOUT_S} s, "
-                             f"not {self.heartbeat_timeout_s:g} s (a shorter one holds the box on a "
-                             "scheduling hiccup of the backend)")
-        if self.limits is not None:
-            self.limits.check_ratings(preset(self.box.preset))
-        return self
+    @field_validator("heartbeat_timeout_s")
+    @classmethod
+    def _watchdog_floor(cls, value: float) -> float:
+        if 0 < value < MIN_HEARTBEAT_TIMEOUT_S:
+            raise ValueError(f"0 (watchdog off) or at least {MIN_HEARTBEAT_TIMEOUT_S} s, not {value:g} s "
+                             "(a shorter one holds the box on a scheduling hiccup of the backend)")
+        return value
+
+    @field_validator("limits")
+    @classmethod
+    def _within_ratings(cls, limits: LimitSettings | None, info: ValidationInfo) -> LimitSettings | None:
+        box = info.data.get("box")          # absent when the box itself was invalid
+        if limits is not None and box is not None:
+            limits.check_ratings(preset(box.preset))
+        return limits
 
     def limit_settings(self) -> LimitSettings:
         """The limits in force: ``limits``, or the box preset's defaults."""
