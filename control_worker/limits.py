@@ -430,11 +430,17 @@ class Limits:
         return events
 
     def _following(self, servo_errors, time_s: float) -> list[LimitEvent]:
-        """Actuators whose |command − stroke| has exceeded its bound for longer than the setting."""
+        """Actuators whose |command − stroke| has exceeded its bound for longer than the setting.
+
+        A stroke that is not a number, or whose sensor trip is latched, has no
+        following error of its own: the sensor trip already holds the box.
+        """
         events = []
         since = self._following_since
         for j, (error, bound) in enumerate(zip(servo_errors, self.following_error_m)):
-            if abs(error) > bound:
+            if not math.isfinite(error) or (LimitKind.SENSOR, _SENSOR_NAMES[j]) in self._latched:
+                since[j] = None
+            elif abs(error) > bound:
                 if since[j] is None:
                     since[j] = time_s
                 elif time_s - since[j] >= self.following_error_time_s:

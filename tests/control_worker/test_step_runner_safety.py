@@ -248,7 +248,9 @@ def test_bad_reading_is_a_sensor_trip_before_kinematics(which, j, value):
     assert all(math.isfinite(v) for strokes in seen for v in strokes)   # never reached the kinematics
     assert all(math.isfinite(c) for c in runner.command)
     held = list(runner.command)
-    runner.hold(100)                                        # latched: holds quietly
+    # Latched: holds quietly, also past the following-error time (a channel that is
+    # not a number has no following error of its own: its sensor trip says it all).
+    runner.hold(round(2 * runner.limits.following_error_time_s / runner.daq.period_s))
     assert runner.command == held and len(runner.limits.events) == 1
 
 
