@@ -244,10 +244,11 @@ class StepRunner:
 
     @property
     def phase(self) -> str:
-        """What the controller is doing: an activity's phase, or holding."""
+        """What the controller is doing: an activity's phase, or holding
+        ("stopped" while a trip that refuses motion is latched: reset first)."""
         if self.activity is not None:
             return self.activity.phase
-        return "stopped" if self.stopped else "idle"
+        return "stopped" if self.stopped or self.limits.latched else "idle"
 
     def reset(self) -> None:
         """Clear a STOP and the latched trips after the operator has dealt with

@@ -177,9 +177,11 @@ def test_a_trip_is_latched_then_backs_off_only_inwards():
     assert runner.limits.violations(*runner.measured)
     assert len(runner.limits.events) == count
     assert runner.limit_bits == 1 << list(LimitKind).index(LimitKind.FORCE)
+    assert runner.phase == "stopped"                        # the operator sees it: reset first
     with pytest.raises(ControllerStopped, match="latched"):
         runner.run_step([0.0] * 6)
     runner.reset()
+    assert runner.phase == "idle"
     with pytest.raises(LimitViolation) as info:            # further out: trips on the way
         runner.run_step([3e-3, 0, 0, 0, 0, 0])
     # Tripped where the force crossed its widened bound (the load at the first
