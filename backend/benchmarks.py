@@ -169,7 +169,8 @@ def _commander(client: httpx.Client):
 
 # ---- estop ------------------------------------------------------------------------------------------
 ESTOP_TIMEOUT_S = 5.0          # an e-stop not seen in shared memory by then counts as this long
-FLOOD_PHASE_LIMIT_S = 25.0     # the flooded e-stops stop being taken after this long
+REPLY_TIMEOUT_S = 10.0         # for the answers, which are not timed
+FLOOD_PHASE_LIMIT_S = 20.0     # the e-stops of one condition stop being taken after this long
 
 
 def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, history_s: float = 10.0) -> dict:
@@ -203,18 +204,28 @@ def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, hist
                             client.headers["Authorization"], command)
         try:
             quiet = probe.measure(stops, deadline_s=FLOOD_PHASE_LIMIT_S)
-            stop_flood = multiprocessing.get_context("spawn").Event()
-            flood = multiprocessing.get_context("spawn").Process(
-                target=_flood, args=(base, viewer_token, viewers, logins_per_s, history_s, stop_flood), daemon=True)
-            flood.start()
+            context = multiprocessing.get_context("spawn")
+            stop_flood = context.Event()
+            counts = {name: context.Value("q", 0) for name in ("histories", "logins")}
+            # two processes, so that neither half of the load holds the other back
+            floods = [context.Process(target=_flood, args=(kind, base, viewer_token, viewers, logins_per_s,
+                                                           history_s, stop_flood, counts), daemon=True)
+                      for kind in ("viewers", "logins")]
+            for flood in floods:
+                flood.start()
             try:
                 time.sleep(2.0)                                    # the flood ramps up
+                before = {name: value.value for name, value in counts.items()}
+                flood_started = time.monotonic()
                 flooded = probe.measure(stops, deadline_s=FLOOD_PHASE_LIMIT_S)
+                flood_s = time.monotonic() - flood_started
+                rates = {name: (value.value - before[name]) / flood_s for name, value in counts.items()}
             finally:
                 stop_flood.set()
-                flood.join(10)
-                if flood.is_alive():
-                    flood.kill()
+                for flood in floods:
+                    flood.join(10)
+                    if flood.is_alive():
+                        flood.kill()
         finally:
             ws.close()
             reader.close()
@@ -226,7 +237,10 @@ def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, hist
                "estop_p95_ms_flood_rest": _percentile(flooded["rest"], 95),
                "estop_p95_ms_flood_ws": _percentile(flooded["ws"], 95),
                "stops": len(quiet["all"]), "stops_flood": len(flooded["all"]),
-               "flood_viewers": viewers, "flood_logins_per_s": logins_per_s}
+               "flood_viewers": viewers, "flood_logins_per_s": logins_per_s,
+               # what the flood achieved while the flooded e-stops were taken
+               "flood_histories_per_s": round(rates["histories"], 1),
+               "flood_logins_answered_per_s": round(rates["logins"], 1)}
     return figures
 
 
@@ -267,21 +281,23 @@ class _EstopProbe:
     def _one(self, transport: str) -> float:
         """Milliseconds from the request to the e-stop phase (``ESTOP_TIMEOUT_S`` if never)."""
         if transport == "rest":
-            rest = http.client.HTTPConnection(self.host, timeout=ESTOP_TIMEOUT_S)
+            rest = http.client.HTTPConnection(self.host, timeout=REPLY_TIMEOUT_S)
             rest.request("GET", "/api/no-such-page")    # accepted and kept alive: not part of the time
             rest.getresponse().read()
+        request_id = next(self._ids)
         started = time.perf_counter()
         if transport == "rest":
             rest.request("POST", "/api/commands/estop", headers={"Authorization": self.authorization,
                                                                  "Content-Length": "0"})
         else:
-            self.ws.send(json.dumps({"jsonrpc": "2.0", "id": next(self._ids), "method": "estop"}))
+            self.ws.send(json.dumps({"jsonrpc": "2.0", "id": request_id, "method": "estop"}))
         seen = self._wait_phase(self.estop_code, ESTOP_TIMEOUT_S)
         if transport == "rest":
             rest.getresponse().read()
             rest.close()
         else:
-            self.ws.recv(timeout=ESTOP_TIMEOUT_S)
+            while json.loads(self.ws.recv(timeout=REPLY_TIMEOUT_S)).get("id") != request_id:
+                pass                                # a late answer to an earlier e-stop
         return min(seen - started, ESTOP_TIMEOUT_S) * 1e3
 
     def _rearm(self) -> None:
@@ -304,13 +320,16 @@ class _EstopProbe:
         return times
 
 
-def _flood(base: str, viewer_token: str, viewers: int, logins_per_s: float, history_s: float, stop) -> None:
-    """In its own process: failed logins at ``logins_per_s`` and ``viewers`` telemetry clients with history."""
-    asyncio.run(_flood_async(base, viewer_token, viewers, logins_per_s, history_s, stop))
+def _flood(kind: str, base: str, viewer_token: str, viewers: int, logins_per_s: float, history_s: float,
+           stop, counts: dict) -> None:
+    """In its own process, until ``stop``: ``kind`` "logins", failed logins at ``logins_per_s``, or
+    "viewers", ``viewers`` telemetry clients with history; ``counts`` (shared values) counts the
+    histories received and the logins answered."""
+    asyncio.run(_flood_async(kind, base, viewer_token, viewers, logins_per_s, history_s, stop, counts))
 
 
-async def _flood_async(base: str, viewer_token: str, viewers: int, logins_per_s: float, history_s: float,
-                       stop) -> None:
+async def _flood_async(kind: str, base: str, viewer_token: str, viewers: int, logins_per_s: float,
+                       history_s: float, stop, counts: dict) -> None:
     import websockets
 
     url = base.replace("http://", "ws://") + "/ws/telemetry"
@@ -323,7 +342,8 @@ async def _flood_async(base: str, viewer_token: str, viewers: int, logins_per_s:
                 async with websockets.connect(url, max_size=None, additional_headers=headers,
                                               open_timeout=10) as ws:
                     await ws.send(subscription)
-                    await ws.recv()                             # the history (or a refusal)
+                    if '"history"' in (await ws.recv())[:40]:    # the history (or a refusal)
+                        counts["histories"].value += 1
                     end = time.monotonic() + 1.0
                     while time.monotonic() < end and not stop.is_set():
                         await asyncio.wait_for(ws.recv(), 2.0)
@@ -333,28 +353,32 @@ async def _flood_async(base: str, viewer_token: str, viewers: int, logins_per_s:
     async def failed_login(http: httpx.AsyncClient, n: int) -> None:
         with contextlib.suppress(httpx.HTTPError):
             await http.post("/api/auth/login", json={"username": f"flood-{n % 50}", "password": "not-the-password"})
+            counts["logins"].value += 1
 
     async def logins(http: httpx.AsyncClient) -> None:
         pending: set[asyncio.Task] = set()
-        n = 0
+        n, started = 0, time.monotonic()
         while not stop.is_set():
             n += 1
             if len(pending) < 1000:
                 task = asyncio.create_task(failed_login(http, n))
                 pending.add(task)
                 task.add_done_callback(pending.discard)
-            await asyncio.sleep(1.0 / logins_per_s)
+            await asyncio.sleep(max(0.0, started + n / logins_per_s - time.monotonic()))
         for task in pending:
             task.cancel()
         await asyncio.gather(*pending, return_exceptions=True)
 
-    async with httpx.AsyncClient(base_url=base, timeout=30,
-                                 limits=httpx.Limits(max_connections=200)) as http:
-        tasks = [asyncio.create_task(viewer()) for _ in range(viewers)]
-        await logins(http)
-        for task in tasks:
-            task.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+    if kind == "logins":
+        async with httpx.AsyncClient(base_url=base, timeout=30, limits=httpx.Limits(max_connections=200)) as http:
+            await logins(http)
+        return
+    tasks = [asyncio.create_task(viewer()) for _ in range(viewers)]
+    while not stop.is_set():
+        await asyncio.sleep(0.1)
+    for task in tasks:
+        task.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
 
 
 BENCHMARKS = {"telemetry": telemetry, "estop": estop}

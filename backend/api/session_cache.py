@@ -1,7 +1,9 @@
 """Resolved sessions kept in memory, for the paths that must not wait on the database.
 
-E-stop and websocket handshakes look a token up here. A fresh entry (younger
-than ``TTL_S``) answers at once; otherwise the token is resolved from the
+E-stop and websocket handshakes look a token up here. An entry younger than
+``TTL_S`` answers at once; once older than half of it, it is also refreshed in
+the background, so a token in use (an open dashboard calls :meth:`keep_fresh`)
+never waits for the database. A missing or expired entry is resolved from the
 database on the cache's own threads — never on the event loop, and never in
 the shared threadpool where logins and other requests queue. So a user logged
 out, disabled or demoted keeps what the cache knew for at most ``TTL_S``
@@ -12,7 +14,9 @@ database).
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import timedelta
@@ -23,6 +27,8 @@ from backend.services import auth
 TTL_S = 10.0
 MAX_ENTRIES = 4096
 LOOKUP_THREADS = 4
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -44,19 +50,24 @@ class SessionCache:
         A session unused this long has ended (as for every other request).
     ttl_s : float
         How long a resolved token is trusted without the database, seconds.
+    clock : callable
+        Monotonic seconds (tests pass a fake clock).
     """
 
-    def __init__(self, sessionmaker, idle_timeout: timedelta, ttl_s: float = TTL_S):
+    def __init__(self, sessionmaker, idle_timeout: timedelta, ttl_s: float = TTL_S,
+                 clock: Callable[[], float] = time.monotonic):
         self.sessionmaker = sessionmaker
         self.idle_timeout = idle_timeout
         self.ttl_s = ttl_s
+        self.clock = clock
         self._entries: dict[str, tuple[float, SessionUser | None]] = {}
+        self._refreshing: set[str] = set()
         self._executor = ThreadPoolExecutor(LOOKUP_THREADS, thread_name_prefix="session-lookup")
 
     def cached(self, token: str) -> tuple[bool, SessionUser | None]:
         """``(known, user)``: whether a fresh entry exists, and its user (None: no session)."""
         entry = self._entries.get(hash_token(token))
-        if entry is None or time.monotonic() - entry[0] > self.ttl_s:
+        if entry is None or self.clock() - entry[0] > self.ttl_s:
             return False, None
         return True, entry[1]
 
@@ -66,8 +77,25 @@ class SessionCache:
             return None
         known, user = self.cached(token)
         if known:
+            self.keep_fresh(token)
             return user
         return await asyncio.get_running_loop().run_in_executor(self._executor, self.lookup, token)
+
+    def keep_fresh(self, token: str) -> None:
+        """Refresh ``token``'s entry in the background once it is older than half ``ttl_s``
+        (call from the event loop)."""
+        key = hash_token(token)
+        entry = self._entries.get(key)
+        if key in self._refreshing or (entry is not None and self.clock() - entry[0] <= self.ttl_s / 2):
+            return
+        self._refreshing.add(key)
+        refresh = asyncio.get_running_loop().run_in_executor(self._executor, self.lookup, token)
+        refresh.add_done_callback(lambda done: self._refreshed(key, done))
+
+    def _refreshed(self, key: str, done) -> None:
+        self._refreshing.discard(key)
+        if not done.cancelled() and done.exception() is not None:
+            log.warning("a session refresh failed (%s); the entry expires as usual", done.exception())
 
     def lookup(self, token: str) -> SessionUser | None:
         """Resolve ``token`` from the database and remember the answer."""
@@ -78,7 +106,7 @@ class SessionCache:
         return found
 
     def _remember(self, key: str, user: SessionUser | None) -> None:
-        now = time.monotonic()
+        now = self.clock()
         if len(self._entries) >= MAX_ENTRIES:
             self._entries = {k: v for k, v in self._entries.items() if now - v[0] <= self.ttl_s}
             if len(self._entries) >= MAX_ENTRIES:

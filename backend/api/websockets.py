@@ -89,9 +89,11 @@ async def telemetry(websocket: WebSocket) -> None:
         await websocket.close(code=TRY_AGAIN_LATER, reason="busy: try again")
         return
     subscription = hub.subscribe(request.signals, request.rate_hz)
+    sessions, token = websocket.app.state.estop_path.sessions, _token(websocket)
     try:
         await websocket.send_text(history)
         while True:
+            sessions.keep_fresh(token)           # an open dashboard keeps its e-stop free of the database
             try:
                 message = await asyncio.wait_for(subscription.queue.get(), timeout=1.0)
             except TimeoutError:
@@ -142,6 +144,7 @@ async def commands(websocket: WebSocket) -> None:
     try:
         while True:
             request, reply = _parse(await websocket.receive_text())
+            state.estop_path.sessions.keep_fresh(token)
             if request is not None and request["method"] == "estop":
                 reply = await _estop(state, token, request.get("id"))
             elif request is not None:

@@ -198,3 +198,40 @@ def test_histories_are_bounded_in_concurrency_and_count():
     assert all('"type": "history"' in text for text in texts)
     assert most[0] <= telemetry.HISTORY_CONCURRENCY, most[0]
     assert calls[0] == telemetry.HISTORY_CONCURRENCY + telemetry.HISTORY_WAITING   # the shared one cost nothing
+
+
+# ---- the session cache of the e-stop path (item 10) ----------------------------------------------------
+def test_the_session_cache_answers_from_memory_and_refreshes_in_the_background(monkeypatch):
+    from datetime import timedelta
+
+    from backend.api import session_cache
+
+    lookups: list[str] = []
+    clock = [1000.0]
+    cache = session_cache.SessionCache(sessionmaker=None, idle_timeout=timedelta(minutes=30), ttl_s=10.0,
+                                       clock=lambda: clock[0])
+
+    def lookup(token):
+        lookups.append(token)
+        user = session_cache.SessionUser(1, "operator1", "operator") if token == "good" else None
+        cache._remember(session_cache.hash_token(token), user)
+        return user
+
+    monkeypatch.setattr(cache, "lookup", lookup)
+
+    async def scenario():
+        first = await cache.resolve("good")
+        again = await cache.resolve("good")                 # fresh: from memory
+        clock[0] += 6.0                                     # older than half the TTL
+        stale_but_valid = await cache.resolve("good")       # answered at once, refreshed behind
+        await asyncio.sleep(0.1)
+        clock[0] += 10.5                                    # past the TTL, even since the refresh
+        expired = await cache.resolve("good")
+        nobody = await cache.resolve("bad")
+        return first, again, stale_but_valid, expired, nobody
+
+    first, again, stale, expired, nobody = asyncio.run(scenario())
+    assert first == again == stale == expired and first.role == "operator"
+    assert nobody is None
+    assert lookups == ["good", "good", "good", "bad"]       # first, background refresh, after expiry, bad
+    cache.close()
