@@ -170,7 +170,8 @@ def _commander(client: httpx.Client):
 # ---- estop ------------------------------------------------------------------------------------------
 ESTOP_TIMEOUT_S = 5.0          # an e-stop not seen in shared memory by then counts as this long
 REPLY_TIMEOUT_S = 10.0         # for the answers, which are not timed
-FLOOD_PHASE_LIMIT_S = 20.0     # the e-stops of one condition stop being taken after this long
+QUIET_LIMIT_S = 15.0           # no more e-stops are taken after this long, quiet
+FLOOD_LIMIT_S = 30.0           # and flooded (each re-arm then waits behind the logins)
 
 
 def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, history_s: float = 10.0) -> dict:
@@ -185,6 +186,15 @@ def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, hist
         ``history_s`` of history, reading a second of samples and opening again.
     logins_per_s : float
         Failed logins per second in the flood.
+    history_s : float
+        The history each flooding viewer asks for, s.
+
+    Returns
+    -------
+    dict
+        ``estop_p50_ms``, ``estop_p95_ms`` (quiet) and ``estop_p95_ms_flood``, REST and
+        websocket together, with the per-transport p95s, the maxima, how many e-stops were
+        taken, and what the flood achieved meanwhile (histories and logins answered per s).
     """
     from websockets.sync.client import connect
 
@@ -203,7 +213,7 @@ def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, hist
         probe = _EstopProbe(reader, PHASE_CODES["e-stop"], PHASE_CODES["idle"], base.removeprefix("http://"), ws,
                             client.headers["Authorization"], command)
         try:
-            quiet = probe.measure(stops, deadline_s=FLOOD_PHASE_LIMIT_S)
+            quiet = probe.measure(stops, deadline_s=QUIET_LIMIT_S)
             context = multiprocessing.get_context("spawn")
             stop_flood = context.Event()
             counts = {name: context.Value("q", 0) for name in ("histories", "logins")}
@@ -217,7 +227,7 @@ def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, hist
                 time.sleep(2.0)                                    # the flood ramps up
                 before = {name: value.value for name, value in counts.items()}
                 flood_started = time.monotonic()
-                flooded = probe.measure(stops, deadline_s=FLOOD_PHASE_LIMIT_S)
+                flooded = probe.measure(stops, deadline_s=FLOOD_LIMIT_S)
                 flood_s = time.monotonic() - flood_started
                 rates = {name: (value.value - before[name]) / flood_s for name, value in counts.items()}
             finally:
