@@ -31,6 +31,7 @@ OPERATOR_PASSWORD = "api-operator-password-1"
 VIEWER_PASSWORD = "api-viewer-password-1"
 SHORT = {"ramp_time_s": 0.5, "hold_time_s": 0.3}     # a step takes about a second and a half
 SHM_DIR = Path("/dev/shm")
+NO_LOW_DISK_WARNING = {"low_disk_free_bytes": 0, "low_disk_free_fraction": 0.0}
 USERS = {"operator1": ("operator", OPERATOR_PASSWORD), "operator2": ("operator", OPERATOR_PASSWORD),
          "viewer1": ("viewer", VIEWER_PASSWORD)}
 
@@ -278,6 +279,9 @@ def running_app(data_dir: Path, live: bool = False, **settings_overrides):
     ``live=True`` serves it with uvicorn (``api.server``) and talks HTTP through httpx;
     otherwise a TestClient runs the lifespan in-process.
     """
+    # Health is "ok" whatever the disk of the machine running the tests has free
+    # (the low-disk warning has tests of its own).
+    settings_overrides = {**NO_LOW_DISK_WARNING, **settings_overrides}
     settings = Settings(data_dir=data_dir, admin_password=ADMIN_PASSWORD, worker_clock="realtime",
                         **settings_overrides)
     before = clean_up(settings)                      # a previous crashed run of the same folder

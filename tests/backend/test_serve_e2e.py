@@ -40,7 +40,8 @@ class Server:
         self.settings = Settings(data_dir=data_dir)
 
     def start(self) -> None:
-        env = dict(os.environ, LBCB_OM_ADMIN_PASSWORD=PASSWORD)
+        env = dict(os.environ, LBCB_OM_ADMIN_PASSWORD=PASSWORD,        # "ok" whatever the disk's free space
+                   LBCB_OM_LOW_DISK_FREE_BYTES="0", LBCB_OM_LOW_DISK_FREE_FRACTION="0")
         log = open(self.data_dir.parent / f"serve-{self.port}.log", "ab")
         self.process = subprocess.Popen(
             [sys.executable, "-m", "backend.cli", "serve", "--data-dir", str(self.data_dir),
