@@ -71,7 +71,7 @@ class EstopPath:
         WorkerUnavailable, TimeoutError, WorkerError
             As :meth:`WorkerBridge.call`.
         """
-        user = await self.sessions.resolve(token)
+        user = await self.sessions.resolve(token, urgent=True)
         if user is None:
             raise EstopRefused(401, "log in first")
         if not auth.has_role(user, ROLE):

@@ -5,7 +5,9 @@ E-stop and websocket handshakes look a token up here. An entry younger than
 the background, so a token in use (an open dashboard calls :meth:`keep_fresh`)
 never waits for the database. A missing or expired entry is resolved from the
 database on the cache's own threads — never on the event loop, and never in
-the shared threadpool where logins and other requests queue. So a user logged
+the shared threadpool where logins and other requests queue; an urgent lookup
+(an e-stop's) has a thread of its own, so handshakes with unknown tokens
+queued on the others do not delay it. So a user logged
 out, disabled or demoted keeps what the cache knew for at most ``TTL_S``
 seconds on these paths (e-stop only; every other command re-checks the
 database).
@@ -63,6 +65,7 @@ class SessionCache:
         self._entries: dict[str, tuple[float, SessionUser | None]] = {}
         self._refreshing: set[str] = set()
         self._executor = ThreadPoolExecutor(LOOKUP_THREADS, thread_name_prefix="session-lookup")
+        self._urgent = ThreadPoolExecutor(1, thread_name_prefix="session-lookup-urgent")
 
     def cached(self, token: str) -> tuple[bool, SessionUser | None]:
         """``(known, user)``: whether a fresh entry exists, and its user (None: no session)."""
@@ -71,15 +74,17 @@ class SessionCache:
             return False, None
         return True, entry[1]
 
-    async def resolve(self, token: str | None) -> SessionUser | None:
-        """The user behind ``token`` (None: no valid session), from memory when fresh."""
+    async def resolve(self, token: str | None, urgent: bool = False) -> SessionUser | None:
+        """The user behind ``token`` (None: no valid session), from memory when fresh;
+        ``urgent`` looks a missing entry up on the urgent thread."""
         if not token:
             return None
         known, user = self.cached(token)
         if known:
             self.keep_fresh(token)
             return user
-        return await asyncio.get_running_loop().run_in_executor(self._executor, self.lookup, token)
+        executor = self._urgent if urgent else self._executor
+        return await asyncio.get_running_loop().run_in_executor(executor, self.lookup, token)
 
     def keep_fresh(self, token: str) -> None:
         """Refresh ``token``'s entry in the background once it is older than half ``ttl_s``
@@ -115,3 +120,4 @@ class SessionCache:
 
     def close(self) -> None:
         self._executor.shutdown(wait=False, cancel_futures=True)
+        self._urgent.shutdown(wait=False, cancel_futures=True)

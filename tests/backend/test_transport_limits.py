@@ -235,3 +235,34 @@ def test_the_session_cache_answers_from_memory_and_refreshes_in_the_background(m
     assert nobody is None
     assert lookups == ["good", "good", "good", "bad"]       # first, background refresh, after expiry, bad
     cache.close()
+
+
+def test_an_urgent_lookup_does_not_queue_behind_handshakes_with_unknown_tokens(monkeypatch):
+    import threading
+    from datetime import timedelta
+
+    from backend.api import session_cache
+
+    cache = session_cache.SessionCache(sessionmaker=None, idle_timeout=timedelta(minutes=30))
+    stuck = threading.Event()
+
+    def lookup(token):
+        if token.startswith("bogus"):
+            stuck.wait(5.0)                                  # a database that does not answer them
+            return None
+        return session_cache.SessionUser(1, "operator1", "operator")
+
+    monkeypatch.setattr(cache, "lookup", lookup)
+
+    async def scenario():
+        handshakes = [asyncio.ensure_future(cache.resolve(f"bogus-{n}"))
+                      for n in range(4 * session_cache.LOOKUP_THREADS)]
+        await asyncio.sleep(0.05)
+        try:
+            return await asyncio.wait_for(cache.resolve("operator-token", urgent=True), 2.0)
+        finally:
+            stuck.set()
+            await asyncio.gather(*handshakes)
+
+    assert asyncio.run(scenario()).role == "operator"
+    cache.close()
