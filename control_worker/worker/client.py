@@ -39,6 +39,7 @@ class WorkerClient:
         self._ids = itertools.count(1)
         self._waiting: dict[int, queue.Queue] = {}
         self._lock = threading.Lock()
+        self._send_lock = threading.Lock()     # one whole line at a time, whatever the thread
         self.connected = True
         threading.Thread(target=self._read, daemon=True).start()
 
@@ -49,7 +50,7 @@ class WorkerClient:
                 buffer += chunk
                 while b"\n" in buffer:
                     line, buffer = buffer.split(b"\n", 1)
-                    message = json.loads(line)
+                    message = json.loads(line)          # not JSON: a broken link, below
                     if "event" in message:
                         self.events.put(message)
                         continue
@@ -57,10 +58,11 @@ class WorkerClient:
                         waiter = self._waiting.pop(message.get("id"), None)
                     if waiter is not None:
                         waiter.put(message)
-        except OSError:
+        except (OSError, ValueError, TypeError, AttributeError):     # not a JSON object: broken
             pass
-        self.connected = False
+        self.close()
         with self._lock:
+            self.connected = False
             for waiter in self._waiting.values():
                 waiter.put({"error": {"code": "disconnected", "message": "the worker went away"}})
 
@@ -72,13 +74,19 @@ class WorkerClient:
         request_id = next(self._ids)
         waiter: queue.Queue = queue.Queue(1)
         with self._lock:
+            if not self.connected:
+                raise WorkerError("disconnected", "the worker went away")
             self._waiting[request_id] = waiter
         line = json.dumps({"id": request_id, "method": method, "params": params}) + "\n"
-        self.sock.sendall(line.encode())
         try:
+            with self._send_lock:
+                self.sock.sendall(line.encode())
             response = waiter.get(timeout=timeout_s)
         except queue.Empty:
             raise TimeoutError(f"no answer to {method} within {timeout_s} s") from None
+        finally:
+            with self._lock:
+                self._waiting.pop(request_id, None)
         if "error" in response:
             raise WorkerError(response["error"]["code"], response["error"]["message"])
         return response["result"]

@@ -1,0 +1,89 @@
+"""The command-channel client under concurrent use: the backend sends from several
+threads at once (the bridge's heartbeats, the e-stop thread, request threads), so
+every request must reach the worker as one whole line, and a line that is not
+JSON from the other end ends the connection cleanly instead of killing the reader.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+
+import pytest
+
+from control_worker.worker.client import WorkerClient, WorkerError
+
+
+class EchoWorker:
+    """A fake worker: answers every line with its id and the length of its params,
+    or records it as torn when it is not one JSON request."""
+
+    def __init__(self, path: str):
+        self.server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.server.bind(path)
+        self.server.listen(1)
+        self.torn: list[bytes] = []
+        self.conn: socket.socket | None = None
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        self.conn, _ = self.server.accept()
+        self.conn.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)   # force partial sends
+        buffer = b""
+        while chunk := self.conn.recv(1024):
+            buffer += chunk
+            while b"\n" in buffer:
+                line, buffer = buffer.split(b"\n", 1)
+                try:
+                    request = json.loads(line)
+                    reply = {"id": request["id"], "result": len(request["params"]["blob"])}
+                except (ValueError, KeyError, TypeError):
+                    self.torn.append(line[:80])
+                    continue
+                self.conn.sendall((json.dumps(reply) + "\n").encode())
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
+        self.server.close()
+
+
+def test_requests_from_many_threads_arrive_whole(tmp_path):
+    worker = EchoWorker(str(tmp_path / "w.sock"))
+    client = WorkerClient(str(tmp_path / "w.sock"), connect_timeout_s=2.0)
+    errors: list[BaseException] = []
+
+    def send(k: int) -> None:
+        try:
+            for n in range(40):
+                blob = chr(ord("a") + k) * (20_000 + n)
+                assert client.request("status", {"blob": blob}, timeout_s=20.0) == len(blob)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=send, args=(k,)) for k in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60.0)
+    client.close()
+    worker.close()
+    assert not worker.torn, f"{len(worker.torn)} requests arrived interleaved, e.g. {worker.torn[0]!r}"
+    assert not errors, errors[0]
+
+
+def test_a_reply_that_is_not_json_ends_the_connection(tmp_path):
+    path = str(tmp_path / "w.sock")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(path)
+    server.listen(1)
+    client = WorkerClient(path, connect_timeout_s=2.0)
+    conn, _ = server.accept()
+    conn.sendall(b"this is not json\n")
+    with pytest.raises(WorkerError, match="disconnected"):
+        client.request("status", {}, timeout_s=5.0)
+    assert not client.connected
+    conn.close()
+    server.close()
