@@ -32,7 +32,7 @@ from backend.api.commands import execute
 from backend.api.deps import token_from
 from backend.api.estop import EstopRefused
 from backend.api.schemas import check_json
-from backend.runtime.telemetry import HistoryBusy, parse_subscription
+from backend.runtime.telemetry import DROPPED, HistoryBusy, parse_subscription
 from backend.services import auth
 
 router = APIRouter()
@@ -94,15 +94,15 @@ async def telemetry(websocket: WebSocket) -> None:
         await websocket.send_text(history)
         while True:
             sessions.keep_fresh(token)           # an open dashboard keeps its e-stop free of the database
+            # No timeout task per message (asyncio.wait_for makes one): a dropped
+            # subscriber's queue ends with DROPPED, and asyncio.timeout is a deadline only.
+            message = await subscription.queue.get()
+            if message is DROPPED:
+                await websocket.close(code=TRY_AGAIN_LATER, reason="too slow: dropped")
+                return
             try:
-                message = await asyncio.wait_for(subscription.queue.get(), timeout=1.0)
-            except TimeoutError:
-                if subscription.dropped:
-                    await websocket.close(code=TRY_AGAIN_LATER, reason="too slow: dropped")
-                    return
-                continue
-            try:
-                await asyncio.wait_for(websocket.send_text(message), SEND_TIMEOUT_S)
+                async with asyncio.timeout(SEND_TIMEOUT_S):
+                    await websocket.send_text(message)
             except TimeoutError:
                 # Not reading at all: close (1013, or an abort if even the
                 # close frame does not get through in time) and end the handler.

@@ -43,9 +43,17 @@ HISTORY_MAX_POINTS = 500   # per history, whatever its length: a chart's seed, n
 HISTORY_CONCURRENCY = 1     # histories computed at once (each reads up to 60 s of the ring)
 HISTORY_WAITING = 64        # histories allowed to wait for a slot; more are refused
 HISTORY_REUSE_S = 0.25      # a history is handed to identical requests for this long (s)
+# Sample messages per second to all subscribers together. Past it every subscriber's
+# rate is scaled down alike, so viewers can never saturate the event loop that also
+# carries e-stops and commands (200 viewers at 20 Hz asked for 4000 a second, and
+# the loop had no time left for anything else).
+MAX_MESSAGES_PER_S = 1000.0
 SIGNAL_NAMES = frozenset(s.name for s in SIGNALS)
 DEFAULT_SIGNALS = ("time", "wall_time", "phase", "stroke", "force", "measured_displacement",
                    "measured_load", "pressure_state")
+
+
+DROPPED = None              # the last message a dropped subscriber's queue holds
 
 
 @dataclass(eq=False)
@@ -243,6 +251,10 @@ class TelemetryHub:
             if subscription.consecutive_full >= DROP_AFTER:
                 subscription.dropped = True
                 self.unsubscribe(subscription)
+                while not q.empty():
+                    q.get_nowait()
+                q.put_nowait(DROPPED)          # the handler closes the socket at its next message
+                return
         else:
             subscription.consecutive_full = 0
         q.put_nowait(message)
@@ -261,15 +273,24 @@ class TelemetryHub:
             self.latest = snapshot
             now = time.monotonic()
             texts: dict[tuple[str, ...], str] = {}
-            for subscription in list(self.subscribers):
+            subscribers = list(self.subscribers)
+            slow_down = self.slow_down(subscribers)
+            for subscription in subscribers:
                 if now < subscription.next_due:
                     continue
-                subscription.next_due = max(subscription.next_due + 1.0 / subscription.rate_hz,
-                                            now - 0.5 / subscription.rate_hz)
+                period_s = slow_down / subscription.rate_hz
+                subscription.next_due = max(subscription.next_due + period_s, now - 0.5 * period_s)
                 if subscription.signals not in texts:          # once per signal set and read
                     values = {name: _jsonable(snapshot[name]) for name in subscription.signals}
                     texts[subscription.signals] = json.dumps({"type": "sample", "values": values})
                 self._offer(subscription, texts[subscription.signals])
+
+    @staticmethod
+    def slow_down(subscribers) -> float:
+        """How much longer than asked every subscriber's period is (≥ 1), so that
+        all together get at most ``MAX_MESSAGES_PER_S`` messages a second."""
+        asked = sum(s.rate_hz for s in subscribers)
+        return max(1.0, asked / MAX_MESSAGES_PER_S)
 
     def close(self) -> None:
         if self._reader is not None:

@@ -74,6 +74,44 @@ def test_the_hub_reads_at_its_own_rate_whatever_a_client_asks():
     assert delivered >= 1, "the 50 Hz client got nothing while a 0.1 Hz client was subscribed"
 
 
+def test_all_subscribers_together_get_at_most_the_message_budget():
+    """However many viewers ask, the hub sends at most MAX_MESSAGES_PER_S a second in
+    all (each one's rate scaled down alike), so the event loop keeps time for e-stops."""
+    async def scenario() -> list[int]:
+        hub = telemetry.TelemetryHub("unused", read_rate_hz=100.0)
+        fake = _FakeReader()
+        hub.reader = lambda: fake
+        subscribers = [hub.subscribe(["time"], rate_hz=100.0) for _ in range(40)]   # 4000 a second asked
+        counts = [0] * len(subscribers)
+
+        async def drain(k: int) -> None:
+            while True:
+                await subscribers[k].queue.get()
+                counts[k] += 1
+
+        drains = [asyncio.create_task(drain(k)) for k in range(len(subscribers))]
+        task = asyncio.create_task(hub.run())
+        await asyncio.sleep(1.0)
+        for t in (task, *drains):
+            t.cancel()
+        await asyncio.gather(task, *drains, return_exceptions=True)
+        return counts
+
+    counts = asyncio.run(asyncio.wait_for(scenario(), 5.0))
+    budget = telemetry.MAX_MESSAGES_PER_S
+    assert sum(counts) <= 1.2 * budget, (sum(counts), budget)        # a second, with one read's slack
+    assert min(counts) >= 0.5 * budget / len(counts), counts          # shared alike, nobody starved
+
+
+def test_a_dropped_subscriber_gets_the_dropped_marker_at_once():
+    hub = telemetry.TelemetryHub("unused", read_rate_hz=100.0)
+    subscription = hub.subscribe(["time"], rate_hz=50.0)
+    for _ in range(telemetry.QUEUE_SIZE + telemetry.DROP_AFTER):
+        hub._offer(subscription, "{}")
+    assert subscription.dropped and subscription not in hub.subscribers
+    assert subscription.queue.qsize() == 1 and subscription.queue.get_nowait() is telemetry.DROPPED
+
+
 def test_the_hub_refuses_an_unbounded_read_rate():
     with pytest.raises(ValueError):
         telemetry.TelemetryHub("unused", read_rate_hz=1e-7)
