@@ -82,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, stop)
     if args.clock == "realtime":
         logging.info("loop scheduling: %s", realtime.apply(args.rt_priority, args.cpu))
+        # The channel's threads (the e-stop's path) just below the loop: they preempt
+        # everything of normal priority but never the loop itself.
+        worker.channel.thread_priority = max(0, args.rt_priority - 5)
     logging.info("per-tick kernels: %s", compiled.describe())
     try:
         worker.run(args.seconds)

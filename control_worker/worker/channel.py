@@ -28,6 +28,8 @@ import re
 import socket
 import threading
 from collections.abc import Callable
+
+from control_worker.worker import realtime
 from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
@@ -87,8 +89,18 @@ class Client:
                 pass
             self.outbox.put(None) if not self.outbox.full() else None
 
+    def _adopt_priority(self, applied: int) -> int:
+        """The channel's thread priority for the calling thread, if it changed
+        (a client may connect before the worker's start-up sets it)."""
+        wanted = self.channel.thread_priority
+        if wanted != applied:
+            realtime.fifo_this_thread(wanted)
+        return wanted
+
     def _write(self) -> None:
+        priority = 0
         while True:
+            priority = self._adopt_priority(priority)        # an e-stop's reply goes out at once
             data = self.outbox.get()
             if data is None:
                 break
@@ -102,8 +114,10 @@ class Client:
     def _read(self) -> None:
         buffer = b""
         skipping: bytes | None = None       # the head of an oversized line being discarded
+        priority = 0
         try:
             while self.alive:
+                priority = self._adopt_priority(priority)    # e-stop acts here, on arrival
                 chunk = self.sock.recv(65536)
                 if not chunk:
                     break
@@ -143,7 +157,18 @@ class CommandChannel:
         Handled on the reading thread as soon as they arrive.
     on_connect : callable(Client), optional
         Called for each new client (e.g. to redeliver unacknowledged steps).
+
+    Attributes
+    ----------
+    thread_priority : int
+        SCHED_FIFO priority of each client's reading and writing threads (0:
+        normal scheduling). The e-stop is handled on the reading thread, so in
+        real time this puts it ahead of everything of normal priority on the
+        machine (the backend, its viewers, a flood of requests); set it below
+        the loop's, which it then never preempts.
     """
+
+    thread_priority = 0
 
     def __init__(self, path: str, immediate: dict[str, Callable[[Request], object]],
                  on_connect: Callable[[Client], None] | None = None):

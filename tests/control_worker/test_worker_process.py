@@ -19,6 +19,7 @@ after a hold mid-ramp started from the previous target.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import time
@@ -385,6 +386,33 @@ def test_estop_drops_pressure_at_once_and_latches(make_worker):
     finally:
         reader.close()
         probe.close()
+
+
+def _thread_policies(pid: int) -> list[tuple[int, int]]:
+    """(policy, priority) of each of the process's threads."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            out.append((os.sched_getscheduler(int(task.name)), os.sched_getparam(int(task.name)).sched_priority))
+        except OSError:
+            continue                               # the thread ended meanwhile
+    return out
+
+
+def test_estop_path_threads_run_real_time_below_the_loop(make_worker):
+    """The e-stop acts on the channel's reading thread: in real time it runs SCHED_FIFO
+    just below the loop, so nothing of normal priority (the backend, a flood of
+    viewers) can delay it, and it never preempts the loop."""
+    worker = make_worker()
+    client, _events, _beat = start_ready(worker)
+    if "SCHED_FIFO" not in worker.log_text():
+        pytest.skip("real-time scheduling refused on this machine (needs CAP_SYS_NICE)")
+    client.call("status")                          # the reading and writing threads have looked
+    policies = _thread_policies(worker.process.pid)
+    loop = [p for p in policies if p == (os.SCHED_FIFO, 50)]
+    channel = [p for p in policies if p == (os.SCHED_FIFO, 45)]
+    assert len(loop) == 1, policies
+    assert len(channel) >= 2, policies             # one reader and one writer per client at least
 
 
 def test_estop_requires_auto_balance_before_pressure(make_worker):
