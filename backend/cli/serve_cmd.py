@@ -24,10 +24,12 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     """Serve until stopped; 2 (and what to do, on stderr) when the database is damaged."""
+    import gc
     import sys
 
     import uvicorn
 
+    from backend.api.body_limit import MAX_BODY_BYTES
     from backend.app import create_app
     from backend.core.config import Settings
     from backend.db.session import DatabaseDamaged, check_database
@@ -42,5 +44,16 @@ def run(args) -> int:
         return 2
     print(f"LBCB Operation Manager on http://{settings.host}:{settings.port} "
           f"(API docs at /docs), data in {settings.data_dir.resolve()}", flush=True)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    # Websockets: no per-message compression (it ran on the event loop for every
+    # history and was the largest cost under load), the sans-io protocol (fewer
+    # steps per frame), and frames capped where the app caps them (64 KiB) so
+    # uvicorn never buffers 16 MiB first.
+    app = create_app(settings)
+    # Everything imported so far lives as long as the server: out of the collector's
+    # sight, so that a full collection under load walks only what requests made
+    # (pauses of 100-240 ms were seen under the e-stop bench's flood without it).
+    gc.collect()
+    gc.freeze()
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info",
+                ws="websockets-sansio", ws_per_message_deflate=False, ws_max_size=MAX_BODY_BYTES + 1024)
     return 0
