@@ -208,37 +208,37 @@ def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, hist
         client.post("/api/control/claim").raise_for_status()
         viewer_token = _viewer_token(client)
         reader = SharedStateReader.attach(Settings(data_dir=data_dir).shm_name)
-        ws = connect(base.replace("http://", "ws://") + "/ws/commands", open_timeout=10, ping_interval=None,
-                     additional_headers={"Authorization": client.headers["Authorization"]})
-        probe = _EstopProbe(reader, PHASE_CODES["e-stop"], PHASE_CODES["idle"], base.removeprefix("http://"), ws,
-                            client.headers["Authorization"], command)
-        try:
-            quiet = probe.measure(stops, deadline_s=QUIET_LIMIT_S)
-            context = multiprocessing.get_context("spawn")
-            stop_flood = context.Event()
-            counts = {name: context.Value("q", 0) for name in ("histories", "logins")}
-            # two processes, so that neither half of the load holds the other back
-            floods = [context.Process(target=_flood, args=(kind, base, viewer_token, viewers, logins_per_s,
-                                                           history_s, stop_flood, counts), daemon=True)
-                      for kind in ("viewers", "logins")]
-            for flood in floods:
-                flood.start()
+        ws_url = base.replace("http://", "ws://") + "/ws/commands"
+        with connect(ws_url, open_timeout=10, ping_interval=None,
+                     additional_headers={"Authorization": client.headers["Authorization"]}) as ws:
+            probe = _EstopProbe(reader, PHASE_CODES["e-stop"], PHASE_CODES["idle"], base.removeprefix("http://"),
+                                ws, client.headers["Authorization"], command)
             try:
-                time.sleep(2.0)                                    # the flood ramps up
-                before = {name: value.value for name, value in counts.items()}
-                flood_started = time.monotonic()
-                flooded = probe.measure(stops, deadline_s=FLOOD_LIMIT_S)
-                flood_s = time.monotonic() - flood_started
-                rates = {name: (value.value - before[name]) / flood_s for name, value in counts.items()}
-            finally:
-                stop_flood.set()
+                quiet = probe.measure(stops, deadline_s=QUIET_LIMIT_S)
+                context = multiprocessing.get_context("spawn")
+                stop_flood = context.Event()
+                counts = {name: context.Value("q", 0) for name in ("histories", "logins")}
+                # two processes, so that neither half of the load holds the other back
+                floods = [context.Process(target=_flood, args=(kind, base, viewer_token, viewers, logins_per_s,
+                                                               history_s, stop_flood, counts), daemon=True)
+                          for kind in ("viewers", "logins")]
                 for flood in floods:
-                    flood.join(10)
-                    if flood.is_alive():
-                        flood.kill()
-        finally:
-            ws.close()
-            reader.close()
+                    flood.start()
+                try:
+                    time.sleep(2.0)                                    # the flood ramps up
+                    before = {name: value.value for name, value in counts.items()}
+                    flood_started = time.monotonic()
+                    flooded = probe.measure(stops, deadline_s=FLOOD_LIMIT_S)
+                    flood_s = time.monotonic() - flood_started
+                    rates = {name: (value.value - before[name]) / flood_s for name, value in counts.items()}
+                finally:
+                    stop_flood.set()
+                    for flood in floods:
+                        flood.join(10)
+                        if flood.is_alive():
+                            flood.kill()
+            finally:
+                reader.close()
     figures = {"estop_p50_ms": _percentile(quiet["all"], 50), "estop_p95_ms": _percentile(quiet["all"], 95),
                "estop_p95_ms_flood": _percentile(flooded["all"], 95),
                "estop_p50_ms_flood": _percentile(flooded["all"], 50),
