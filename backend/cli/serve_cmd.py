@@ -5,6 +5,19 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def _port(text: str) -> int:
+    """A TCP port number, 1-65535 (argparse reports anything else as a usage error)."""
+    import argparse
+
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a port number (1-65535)")
+    return port
+
+
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "serve", help="run the backend, the control worker and the simulated box",
@@ -12,11 +25,11 @@ def add_parser(subparsers) -> None:
                     "simulated 1/5th-scale box with the RC pier. The first admin's password comes from "
                     "LBCB_OM_ADMIN_PASSWORD or is printed once on first start.")
     parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--port", type=_port, default=8000)
     parser.add_argument("--data-dir", type=Path, default=Path("lbcb-om-data"))
-    parser.add_argument("--viser-port", type=int, default=8080)
-    parser.add_argument("--gateway-port", type=int, default=6347)
-    parser.add_argument("--openfresco-port", type=int, default=8090)
+    parser.add_argument("--viser-port", type=_port, default=8080)
+    parser.add_argument("--gateway-port", type=_port, default=6347)
+    parser.add_argument("--openfresco-port", type=_port, default=8090)
     parser.add_argument("--clock", choices=("realtime", "virtual"), default="realtime",
                         help="the worker's clock (default realtime, with the plant in its own process)")
     parser.set_defaults(run=run)
