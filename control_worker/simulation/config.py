@@ -59,10 +59,16 @@ class SensorModel(_Strict):
 
 
 class SpecimenModel(_Strict):
-    """The specimen at the control point (see ``control_worker.simulation.specimens``)."""
+    """The specimen at the control point (see ``control_worker.simulation.specimens``).
+
+    ``attached``: bolted on at power-up, its zero the platform's true rest pose
+    (``initial_strokes_m`` on the true geometry), so it starts unloaded; false
+    leaves it off until ``SimulatedBox.attach_specimen()``.
+    """
 
     kind: Literal["none", "linear-beam-column", "rc-pier", "bolted-angle-column"] = "rc-pier"
     params: dict[str, float] = Field(default_factory=dict)
+    attached: bool = Field(True, strict=True, description="attached at power-up")
 
 
 class SimulatedBoxConfig(_Strict):
