@@ -24,12 +24,13 @@ import json
 import logging
 import os
 import queue
+import re
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, Field, ValidationError
 
 from control_worker.control.faults import StepFault
 from control_worker.control.function_generator import FunctionSettings
@@ -249,6 +250,7 @@ class Worker:
         self._heartbeat_seen = False
         self._watchdog_tripped = False
         self._journaler = _Journaler(StepJournal(Path(journal_dir)))
+        self.playlist_dir = Path(journal_dir).parent / "playlists"     # beside the journal, in the data folder
         self.channel = CommandChannel(socket_path, {"estop": self._on_estop, "heartbeat": self._on_heartbeat,
                                                     "ping": lambda r: "pong"},
                                       on_connect=self._journaler.redeliver)
@@ -620,7 +622,7 @@ class Worker:
 
     def _playlist(self, params: dict) -> dict:
         playlist = _Playlist.model_validate(params)
-        items = playlist.items()
+        items = playlist.items(self.playlist_dir)
         self._require_motion_allowed()
         return self._start_plan("playlist", plans.playlist(items, self._mixed))
 
@@ -698,19 +700,36 @@ class _PlaylistItem(_Params):
     load_axes: frozenset[str] = frozenset()
 
 
-class _Playlist(_Params):
-    targets: list[_PlaylistItem] | None = None
-    file: str | None = None
+MAX_PLAYLIST_BYTES = 1 << 20
+MAX_PLAYLIST_ITEMS = 10_000
+_PLAYLIST_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,127}")
 
-    def items(self) -> list[tuple[np.ndarray, frozenset[str]]]:
+
+class _Playlist(_Params):
+    targets: list[_PlaylistItem] | None = Field(None, max_length=MAX_PLAYLIST_ITEMS)
+    file: str | None = Field(None, max_length=200)
+
+    def items(self, playlist_dir: Path) -> list[tuple[np.ndarray, frozenset[str]]]:
+        """The targets, given inline or read from ``file``: a plain name of a JSON
+        list in ``playlist_dir`` (no other path: a command must not make the
+        worker read whatever file it names), at most ``MAX_PLAYLIST_BYTES``."""
         if (self.targets is None) == (self.file is None):
             raise ValueError("give either 'targets' or 'file'")
         entries = self.targets
         if self.file is not None:
+            if not _PLAYLIST_NAME.fullmatch(self.file):
+                raise ValueError(f"a playlist file is a plain name (letters, digits, '.', '_', '-') "
+                                 f"of a file in {playlist_dir}, not {self.file[:100]!r}")
+            path = playlist_dir / self.file
             try:
-                raw = json.loads(Path(self.file).read_text())
+                if path.stat().st_size > MAX_PLAYLIST_BYTES:
+                    raise ValueError(f"playlist {self.file} is larger than {MAX_PLAYLIST_BYTES} bytes")
+                raw = json.loads(path.read_text())
             except (OSError, ValueError) as exc:
                 raise ValueError(f"cannot read playlist {self.file}: {exc}") from None
+            if not isinstance(raw, list) or len(raw) > MAX_PLAYLIST_ITEMS:
+                raise ValueError(f"playlist {self.file} must be a JSON list of at most "
+                                 f"{MAX_PLAYLIST_ITEMS} targets")
             entries = [_PlaylistItem.model_validate(e if isinstance(e, dict) else {"target": e})
                        for e in raw]
         if not entries:

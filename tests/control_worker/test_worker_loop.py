@@ -8,6 +8,7 @@ several requests (a mixed-mode step's ramps, a playlist's steps) never shows
 
 from __future__ import annotations
 
+import json
 import uuid
 
 import numpy as np
@@ -91,3 +92,27 @@ def test_servo_error_cartesian_command_substep_and_iteration_are_published(worke
         assert int(snap["iteration"]) == 0 and int(snap["substep"]) == 0      # idle again
     finally:
         reader.close()
+
+
+# ---- playlist files: only names in the data folder's playlists/ ----------------------------------
+@pytest.mark.parametrize("name", ["/etc/passwd", "../journal/acked", "..", ".hidden", "a/b.json", "x" * 300])
+def test_a_playlist_file_is_a_plain_name_in_the_playlists_folder(worker, name):
+    with pytest.raises(ValueError, match="plain name|at most 200"):
+        worker._playlist({"file": name})
+    assert worker.plan is None
+
+
+def test_a_playlist_file_in_the_playlists_folder_runs(worker):
+    worker.playlist_dir.mkdir(parents=True, exist_ok=True)
+    (worker.playlist_dir / "two-steps.json").write_text(json.dumps([[0.0005, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0]]))
+    assert worker._playlist({"file": "two-steps.json"})["started"] == "playlist"
+    _run_plan(worker)
+    assert worker.runner.step_count == 2
+
+
+def test_a_playlist_file_too_long_is_refused(worker):
+    worker.playlist_dir.mkdir(parents=True, exist_ok=True)
+    (worker.playlist_dir / "long.json").write_text(json.dumps([[0.0] * 6] * 10_001))
+    with pytest.raises(ValueError, match="at most 10000 targets"):
+        worker._playlist({"file": "long.json"})
+    assert worker.plan is None
