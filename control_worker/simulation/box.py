@@ -3,9 +3,18 @@
 Each tick the analog loops drive the pistons against the reaction forces of
 the last tick; the true platform pose follows from the true lengths by forward
 kinematics on the *true* geometry (nominal pins, initial lengths off by
-``initial_length_errors_m``); the specimen answers that pose with loads; the
-actuator forces that carry those loads follow by statics (the platform is
-light next to the loads, so its inertia is neglected).
+``initial_length_errors_m``); the specimen answers that pose, relative to
+the pose it was attached at, with loads; the actuator forces that carry those
+loads follow by statics (the platform is light next to the loads, so its
+inertia is neglected).
+
+The specimen's zero is where it was bolted on: :meth:`SimulatedBox.attach_specimen`
+records an :class:`AttachEvent` (time and true pose) and from then on the
+specimen sees ``pose − attach pose`` (small rotations, as in its model). By
+default it is attached at construction, at the true rest pose (the power-up
+strokes on the true geometry), so a box with length errors or a skewed rest
+starts unloaded and an error-free box at zero stroke is zeroed at the origin,
+as before; ``specimen.attached = false`` leaves it off (no loads) until attached.
 
 For fault-injection tests a transducer can be made to read NaN, +Inf or to
 freeze at its present reading (:meth:`SimulatedBox.inject_sensor_fault`), and
@@ -14,6 +23,8 @@ an actuator can stall: its piston stops whatever its valve asks
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,6 +37,27 @@ from control_worker.simulation.sensors import Channels, ExternalPoseSensor
 from control_worker.simulation.specimens import make_specimen
 
 SENSOR_FAULT_KINDS = ("none", "nan", "inf", "frozen")
+
+
+@dataclass(frozen=True)
+class AttachEvent:
+    """The specimen bolted to the platform.
+
+    Attributes
+    ----------
+    time_s : float
+        Plant time of the attachment (s).
+    pose : tuple of float
+        True control-point pose then, ``[x, y, z, rx, ry, rz]`` (m, rad): the
+        specimen's zero.
+    """
+
+    time_s: float
+    pose: tuple[float, ...]
+
+    def to_dict(self) -> dict:
+        """The event as stored with a run (SI units)."""
+        return {"event": "attach", "time_s": self.time_s, "pose": list(self.pose)}
 
 
 class SimulatedBox:
@@ -58,11 +90,44 @@ class SimulatedBox:
         self._external = ExternalPoseSensor(sensors, rng)
         self.time_s = 0.0
         self.pose = self._plant.forward(cfg.initial_strokes_m, guess=np.zeros(6))
-        self.loads = self.specimen.respond(self.pose)
-        self.forces = self._plant.loads_to_actuators(self.loads, self.pose)
+        self.loads = np.zeros(6)
+        self.forces = [0.0] * 6
+        self.attach_events: list[AttachEvent] = []
+        self._attach_pose: np.ndarray | None = None
+        if cfg.specimen.attached:
+            self.attach_specimen()
         self._sensor_fault, self._fault_channel = "none", 0
         self._frozen_value: float | None = None
         self._stalled: int | None = None
+
+    # ---- the specimen -----------------------------------------------------------------
+    @property
+    def specimen_attached(self) -> bool:
+        return self._attach_pose is not None
+
+    def attach_specimen(self) -> AttachEvent:
+        """Bolt the specimen on at the platform's present true pose, its zero
+        from now on; it carries no load until the platform moves.
+
+        Returns
+        -------
+        AttachEvent
+            Also appended to :attr:`attach_events`.
+
+        Raises
+        ------
+        RuntimeError
+            If it is already attached (nothing changes).
+        """
+        if self._attach_pose is not None:
+            raise RuntimeError(f"the specimen is already attached (at t = "
+                               f"{self.attach_events[-1].time_s:.3f} s)")
+        self._attach_pose = self.pose.copy()
+        event = AttachEvent(self.time_s, tuple(float(v) for v in self.pose))
+        self.attach_events.append(event)
+        self.loads = self.specimen.respond(self.pose - self._attach_pose)
+        self.forces = self._plant.loads_to_actuators(self.loads, self.pose)
+        return event
 
     # ---- fault injection -------------------------------------------------------------
     def inject_sensor_fault(self, kind: str, channel: int = 0) -> None:
@@ -110,8 +175,9 @@ class SimulatedBox:
             self.actuators.strokes[stalled] = held
         if self.actuators.pressure is not Pressure.OFF:
             self.pose = np.array(self._plant.follow(self.actuators.strokes))
-            self.loads = self.specimen.respond(self.pose)
-            self.forces = self._plant.follow_forces(self.loads)
+            if self._attach_pose is not None:
+                self.loads = self.specimen.respond(self.pose - self._attach_pose)
+                self.forces = self._plant.follow_forces(self.loads)
         self.time_s += dt_s
 
     # ---- the DAQ's view -------------------------------------------------------------
