@@ -31,10 +31,11 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from api_fixtures import running_app, wait_until
+from backend.api.commands import COMMANDS
 
 SEED = 20261216
 REQUESTS_PER_ROUTE = 70
-WS_SESSIONS = 60
+WS_SESSIONS = 150
 TIMEOUT_S = 15.0
 # Routes whose side effects would end the fuzzer's own sessions: they get only anonymous
 # or bogus credentials (their refusals are fuzzed, not their success).
@@ -148,6 +149,8 @@ def _requests(spec: dict, gen: Generator, rng: random.Random):
                 for p in params:
                     if p["in"] == "path":
                         value = gen.string(p.get("schema"))
+                        if p["name"] == "method" and rng.random() < 0.7:
+                            value = rng.choice(sorted(COMMANDS))      # the worker's own refusals too
                         if p["name"] == "username" and value in PROTECTED_USERS:
                             value = "viewer1"
                         url = url.replace("{" + p["name"] + "}", quote(value, safe="") or "%20")
