@@ -4,12 +4,16 @@ A scenario is a specimen, ramp-hold settings and a list of targets: Cartesian
 poses, or mixed targets whose load-controlled axes carry loads (§5.3).
 :func:`run_scenario` builds the simulated box, brings pressure up (low, then
 high), lets the platform settle and runs every step through the controller.
+
+A :class:`Procedure` is a scenario of another kind: a sequence on the box that
+reports figures rather than steps (``attach-and-balance``, the safe start of
+§5.4.1 with the specimen bolted on).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -169,3 +173,84 @@ def iter_scenario(name: str, seed: int = 0) -> Iterator[StepResult | MixedStepRe
 
 def run_scenario(name: str, seed: int = 0) -> list[StepResult | MixedStepResult]:
     return list(iter_scenario(name, seed))
+
+
+# ---- procedures ----------------------------------------------------------------------
+TABLE_4_6_LENGTH_ERRORS_M = (0.873e-3, -0.861e-3, 0.260e-3, 0.110e-3, 2.268e-3, 1.220e-3)
+SKEWED_REST_STROKES_M = (1.5e-3, -1.2e-3, 2.0e-3, -1.0e-3, 0.8e-3, 1.8e-3)
+
+
+def attach_and_balance(seed: int = 0) -> dict:
+    """The safe start with the RC pier bolted on where the platform rests.
+
+    The box has the report's Table 4.6 initial-length errors and rests 1-2 mm
+    of stroke askew with pressure off. After ``SETTLE_S`` the pier is attached
+    at that pose; the controller (nominal geometry, as before calibration)
+    auto-balances, then pressure comes up low and high, ``SETTLE_S`` each.
+
+    Parameters
+    ----------
+    seed : int
+        Sensor-noise seed.
+
+    Returns
+    -------
+    dict
+        SI units. ``attach_event`` (time, true pose); ``max_force_reading_before_pressure_n``
+        (load cells after attaching, pressure off); ``max_motion_at_pressure_on_m``
+        (largest translation of the true control point from its balanced pose on
+        any axis) and ``max_rotation_at_pressure_on_rad``; ``max_force_change_at_pressure_on_n``
+        (largest change of a true actuator force); ``nominal_zero_loads`` (what the
+        pier would carry at the attach pose had its zero been the nominal pose).
+    """
+    specimen = SpecimenModel(kind="rc-pier", attached=False)
+    config = SimulatedBoxConfig(initial_length_errors_m=TABLE_4_6_LENGTH_ERRORS_M,
+                                initial_strokes_m=SKEWED_REST_STROKES_M, specimen=specimen, seed=seed)
+    box = SimulatedBox(config)
+    daq = SimulatedDaq(box)
+    geometry = preset(config.preset)
+    runner = StepRunner(daq, Kinematics(geometry, config.attachment_point_m),
+                        Limits.for_geometry(geometry), RampHoldSettings())
+    settle_ticks = int(SETTLE_S / daq.period_s)
+    runner.hold(settle_ticks)
+    event = box.attach_specimen()
+    before = max(max(abs(f) for f in box.read_forces()) for _ in range(100))
+    runner.auto_balance()
+    balanced_pose, balanced_forces = box.pose.copy(), np.array(box.forces)
+    motion = rotation = force_change = 0.0
+    for state in (Pressure.LOW, Pressure.HIGH):
+        runner.set_pressure(state)
+        for _ in range(settle_ticks):
+            runner.hold(1)
+            moved = np.abs(box.pose - balanced_pose)
+            motion, rotation = max(motion, float(moved[:3].max())), max(rotation, float(moved[3:].max()))
+            force_change = max(force_change, float(np.abs(np.array(box.forces) - balanced_forces).max()))
+    nominal_zero = make_specimen(specimen.kind, **specimen.params).peek(np.array(event.pose))
+    return {"initial_length_errors_m": list(TABLE_4_6_LENGTH_ERRORS_M),
+            "rest_strokes_m": list(SKEWED_REST_STROKES_M),
+            "attach_event": event.to_dict(),
+            "max_force_reading_before_pressure_n": before,
+            "max_motion_at_pressure_on_m": motion,
+            "max_rotation_at_pressure_on_rad": rotation,
+            "max_force_change_at_pressure_on_n": force_change,
+            "final_pressure": box.pressure.value,
+            "final_loads": [float(v) for v in box.loads],
+            "nominal_zero_loads": [float(v) for v in nominal_zero]}
+
+
+@dataclass(frozen=True)
+class Procedure:
+    """A scenario that reports figures of a sequence on the box, not steps."""
+
+    name: str
+    description: str
+    specimen: SpecimenModel
+    run: Callable[[int], dict]
+
+
+PROCEDURES: dict[str, Procedure] = {p.name: p for p in (
+    Procedure("attach-and-balance",
+              "RC pier attached where a box with the Table 4.6 length errors rests 1-2 mm "
+              "askew, pressure off; auto-balance, then pressure low and high (report §5.4.1)",
+              SpecimenModel(kind="rc-pier", attached=False), attach_and_balance),
+)}

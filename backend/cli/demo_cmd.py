@@ -1,4 +1,5 @@
-"""``lbcb-om demo``: run a named scenario on the simulated box and report each step."""
+"""``lbcb-om demo``: run a named scenario on the simulated box and report each step
+(or, for a procedure such as ``attach-and-balance``, its figures)."""
 
 from __future__ import annotations
 
@@ -7,14 +8,17 @@ import math
 import sys
 
 from control_worker.geometry import DOF_NAMES
-from control_worker.scenarios import SCENARIOS, iter_scenario, scenario
+from control_worker.scenarios import PROCEDURES, SCENARIOS, iter_scenario, scenario
+
+UNITS = "SI (m, rad, N, N·m, s)"
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "demo", help="run a ramp-hold scenario on the simulated box",
         description="Run a named scenario on the simulated box and report every step. "
-                    "Scenarios: " + "; ".join(f"{s.name}: {s.description}" for s in SCENARIOS.values()))
-    parser.add_argument("--scenario", default="aluminum-lateral", choices=sorted(SCENARIOS),
+                    "Scenarios: " + "; ".join(f"{s.name}: {s.description}"
+                                              for s in (*SCENARIOS.values(), *PROCEDURES.values())))
+    parser.add_argument("--scenario", default="aluminum-lateral", choices=sorted((*SCENARIOS, *PROCEDURES)),
                         help="scenario to run (default: aluminum-lateral)")
     parser.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
     parser.add_argument("--json", action="store_true", help="print one JSON document (SI units)")
@@ -47,13 +51,37 @@ def _print_step(result) -> None:
     sys.stdout.flush()
 
 
+def _run_procedure(args) -> int:
+    chosen = PROCEDURES[args.scenario]
+    figures = chosen.run(args.seed)
+    if args.json:
+        print(json.dumps({"scenario": chosen.name, "description": chosen.description,
+                          "specimen": chosen.specimen.kind, "units": UNITS, **figures}))
+        return 0
+    print(f"scenario {chosen.name}: {chosen.description}")
+    event = figures["attach_event"]
+    print(f"specimen attached at t = {event['time_s']:.3f} s at the true pose "
+          + " ".join(f"{n} {_quantity(j, v, False).strip()}" for j, (n, v) in enumerate(zip(DOF_NAMES, event["pose"]))))
+    print("had its zero been the nominal pose it would carry "
+          + " ".join(f"{n} {_quantity(j, v, True).strip()}"
+                     for j, (n, v) in enumerate(zip(("Fx", "Fy", "Fz", "Mx", "My", "Mz"), figures["nominal_zero_loads"]))))
+    print(f"largest load-cell reading after attaching, pressure off: "
+          f"{figures['max_force_reading_before_pressure_n']:.1f} N")
+    print(f"pressure on (low, then high) after auto-balance: platform moved at most "
+          f"{figures['max_motion_at_pressure_on_m'] * 1e3:.4f} mm and "
+          f"{math.degrees(figures['max_rotation_at_pressure_on_rad']):.5f} deg; "
+          f"actuator forces changed at most {figures['max_force_change_at_pressure_on_n']:.1f} N")
+    return 0
+
+
 def run(args) -> int:
+    if args.scenario in PROCEDURES:
+        return _run_procedure(args)
     chosen = scenario(args.scenario)
     if args.json:
         steps = [r.to_dict() for r in iter_scenario(chosen.name, args.seed)]
         print(json.dumps({"scenario": chosen.name, "description": chosen.description,
-                          "specimen": chosen.specimen.kind, "units": "SI (m, rad, N, N·m, s)",
-                          "steps": steps}))
+                          "specimen": chosen.specimen.kind, "units": UNITS, "steps": steps}))
         return 0
     print(f"scenario {chosen.name}: {chosen.description}")
     if chosen.load_axes:
