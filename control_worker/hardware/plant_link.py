@@ -19,6 +19,7 @@ index  field
 15     pressure request code (0 off, 1 low, 2 high)
 16     pressure request counter
 17     e-stop counter
+18     specimen attach request counter (simulated box only)
 24     readings sequence (odd while the plant writes)
 25-30  LVDT strokes, m
 31-36  load cells, N
@@ -28,6 +29,7 @@ index  field
 48     injected sensor fault code (``SENSOR_FAULTS``: 0 none)
 49     channel of the sensor fault (0-5 LVDTs, 6-11 load cells)
 50     stalled actuator, index + 1 (0 none)
+51     plant time the specimen was attached at, s (−1 while detached)
 =====  ===========================================================
 
 Indices 48-50 are written by a test (or an operator's drill) to inject faults
@@ -52,10 +54,11 @@ from control_worker.hardware.daq import Pressure
 from control_worker.processes import pid_alive
 
 MAGIC = 7.0e15 + 31.0
-VERSION = 1
+VERSION = 2
 SIZE = 64
 SENSOR_FAULTS = {"none": 0, "nan": 1, "inf": 2, "frozen": 3}
 FAULT_SENSOR, FAULT_CHANNEL, FAULT_STALL = 48, 49, 50
+ATTACH_REQUEST, ATTACHED_AT = 18, 51
 PLANT_SILENT_S = 0.2       # a heartbeat still this long, and no plant pid: the plant died
 CODES = {Pressure.OFF: 0, Pressure.LOW: 1, Pressure.HIGH: 2}
 STATES = {code: state for state, code in CODES.items()}
@@ -204,6 +207,34 @@ class PlantDaq:
                 return
             time.sleep(2e-4)
         raise PlantLinkError(f"the plant did not switch pressure to {Pressure(state).value}")
+
+    def attach_specimen(self, timeout_s: float = 0.1) -> float:
+        """Ask the simulated plant to bolt its specimen on where the platform is
+        now and wait (a few ms) until it has.
+
+        Returns
+        -------
+        float
+            The plant time of the attachment (s).
+
+        Raises
+        ------
+        RuntimeError
+            The specimen is already attached (nothing is asked).
+        PlantLinkError
+            The plant did not report the attachment within ``timeout_s``.
+        """
+        values = self._values
+        if values[ATTACHED_AT] >= 0:
+            raise RuntimeError(f"the specimen is already attached (at t = {values[ATTACHED_AT]:.3f} s)")
+        values[ATTACH_REQUEST] += 1
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self._refresh()
+            if values[ATTACHED_AT] >= 0:
+                return float(values[ATTACHED_AT])
+            time.sleep(2e-4)
+        raise PlantLinkError("the plant did not attach the specimen")
 
     def emergency_stop(self) -> None:
         self._values[17] += 1           # the plant drops pressure at its next tick

@@ -42,6 +42,12 @@ class SimulatedDaq:
     def pressure(self) -> Pressure:
         return self.box.pressure
 
+    def attach_specimen(self) -> float:
+        """Bolt the simulated specimen on where the platform is now (its zero);
+        returns the plant time of the attachment (s). RuntimeError if it is
+        already attached."""
+        return self.box.attach_specimen().time_s
+
     def emergency_stop(self) -> None:
         self.box.set_pressure(Pressure.OFF)
 

@@ -21,9 +21,10 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from control_worker.hardware.daq import Pressure
-from control_worker.hardware.plant_link import (_COMMAND, CODES, FAULT_CHANNEL, FAULT_SENSOR, FAULT_STALL,
-                                                MAGIC, SENSOR_FAULTS, SIZE, STATES, VERSION, PlantLinkError,
-                                                attach, plant_alive, read_consistent, write_locked)
+from control_worker.hardware.plant_link import (_COMMAND, ATTACH_REQUEST, ATTACHED_AT, CODES, FAULT_CHANNEL,
+                                                FAULT_SENSOR, FAULT_STALL, MAGIC, SENSOR_FAULTS, SIZE, STATES,
+                                                VERSION, PlantLinkError, attach, plant_alive, read_consistent,
+                                                write_locked)
 from control_worker.processes import pid_alive
 from control_worker.simulation.box import SimulatedBox
 from control_worker.worker import realtime
@@ -58,6 +59,8 @@ class Plant:
         self._pressure_requests = 0.0
         self._estops = 0.0
         self._faults = (0.0, 0.0, 0.0)
+        self._attach_requests = 0.0
+        values[ATTACHED_AT] = box.attach_events[-1].time_s if box.specimen_attached else -1.0
         self._fault_names = {code: name for name, code in SENSOR_FAULTS.items()}
         write_locked(values, 8, _COMMAND, box.actuators.commands)   # the DAC's power-up output
         self.publish()
@@ -77,6 +80,9 @@ class Plant:
         if values[16] != self._pressure_requests:
             self._pressure_requests = values[16]
             self.box.set_pressure(STATES[int(values[15])])
+        if values[ATTACH_REQUEST] != self._attach_requests:
+            self._attach_requests = values[ATTACH_REQUEST]
+            self._attach()
         faults = (values[FAULT_SENSOR], values[FAULT_CHANNEL], values[FAULT_STALL])
         if faults != self._faults:
             self._inject(faults)
@@ -86,6 +92,14 @@ class Plant:
         self.box.advance(self.period_s)
         self.time_s += self.period_s
         values[3] += 1
+
+    def _attach(self) -> None:
+        """Bolt the specimen on (the worker's request) and publish when; a
+        second request is reported on stderr and ignored."""
+        try:
+            self.values[ATTACHED_AT] = self.box.attach_specimen().time_s
+        except RuntimeError as exc:
+            print(f"plant: attach ignored: {exc}", file=sys.stderr)
 
     def _inject(self, faults: tuple[float, float, float]) -> None:
         """Apply the fault-injection fields of the link (a test's request); an
