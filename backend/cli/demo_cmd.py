@@ -11,6 +11,8 @@ from control_worker.geometry import DOF_NAMES
 from control_worker.scenarios import PROCEDURES, SCENARIOS, iter_scenario, scenario
 
 UNITS = "SI (m, rad, N, N·m, s)"
+LOAD_NAMES = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
+
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -51,6 +53,11 @@ def _print_step(result) -> None:
     sys.stdout.flush()
 
 
+def _six(names, values, load: bool) -> str:
+    """Six labelled quantities on one line (mm / deg or kN / kN·m)."""
+    return " ".join(f"{name} {_quantity(j, v, load).strip()}" for j, (name, v) in enumerate(zip(names, values)))
+
+
 def _run_procedure(args) -> int:
     chosen = PROCEDURES[args.scenario]
     figures = chosen.run(args.seed)
@@ -61,10 +68,9 @@ def _run_procedure(args) -> int:
     print(f"scenario {chosen.name}: {chosen.description}")
     event = figures["attach_event"]
     print(f"specimen attached at t = {event['time_s']:.3f} s at the true pose "
-          + " ".join(f"{n} {_quantity(j, v, False).strip()}" for j, (n, v) in enumerate(zip(DOF_NAMES, event["pose"]))))
+          + _six(DOF_NAMES, event["pose"], load=False))
     print("had its zero been the nominal pose it would carry "
-          + " ".join(f"{n} {_quantity(j, v, True).strip()}"
-                     for j, (n, v) in enumerate(zip(("Fx", "Fy", "Fz", "Mx", "My", "Mz"), figures["nominal_zero_loads"]))))
+          + _six(LOAD_NAMES, figures["nominal_zero_loads"], load=True))
     print(f"largest load-cell reading after attaching, pressure off: "
           f"{figures['max_force_reading_before_pressure_n']:.1f} N")
     print(f"pressure on (low, then high) after auto-balance: platform moved at most "
