@@ -177,7 +177,7 @@ def run_scenario(name: str, seed: int = 0) -> list[StepResult | MixedStepResult]
 
 # ---- procedures ----------------------------------------------------------------------
 TABLE_4_6_LENGTH_ERRORS_M = (0.873e-3, -0.861e-3, 0.260e-3, 0.110e-3, 2.268e-3, 1.220e-3)
-SKEWED_REST_STROKES_M = (1.5e-3, -1.2e-3, 2.0e-3, -1.0e-3, 0.8e-3, 1.8e-3)
+SKEWED_REST_STROKES_M = (1.5e-3, -1.2e-3, 1.8e-3, -1.0e-3, 0.8e-3, 1.6e-3)
 
 
 def attach_and_balance(seed: int = 0) -> dict:

@@ -23,13 +23,13 @@ from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
 from control_worker.simulation.specimens import make_specimen
 
 TABLE_4_6_M = (0.873e-3, -0.861e-3, 0.260e-3, 0.110e-3, 2.268e-3, 1.220e-3)
-SKEW_M = (1.5e-3, -1.2e-3, 2.0e-3, -1.0e-3, 0.8e-3, 1.8e-3)
+SKEW_M = (1.5e-3, -1.2e-3, 1.8e-3, -1.0e-3, 0.8e-3, 1.6e-3)
 LOAD_CELL_SIGMA_N = 2.0
 
 
-def _config(kind: str = "rc-pier", attached: bool = False, **extra) -> SimulatedBoxConfig:
+def _config(kind: str = "rc-pier", attached: bool = False, seed: int = 0) -> SimulatedBoxConfig:
     return SimulatedBoxConfig(initial_length_errors_m=TABLE_4_6_M, initial_strokes_m=SKEW_M,
-                              specimen=SpecimenModel(kind=kind, attached=attached, **extra))
+                              specimen=SpecimenModel(kind=kind, attached=attached), seed=seed)
 
 
 def _runner(box: SimulatedBox) -> StepRunner:
@@ -133,8 +133,9 @@ def _pressurise_and_watch(runner: StepRunner) -> tuple[float, float]:
     return motion, force_change
 
 
-def test_auto_balance_with_the_rc_pier_attached_does_not_move_the_platform():
-    box = SimulatedBox(_config())
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_auto_balance_with_the_rc_pier_attached_does_not_move_the_platform(seed):
+    box = SimulatedBox(_config(seed=seed))
     runner = _runner(box)
     runner.hold(20)
     box.attach_specimen()

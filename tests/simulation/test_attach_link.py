@@ -17,7 +17,7 @@ from control_worker.simulation.box import SimulatedBox
 from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
 from control_worker.simulation.plant_process import Plant, create_link
 
-SKEW_M = (1.5e-3, -1.2e-3, 2.0e-3, -1.0e-3, 0.8e-3, 1.8e-3)
+SKEW_M = (1.5e-3, -1.2e-3, 1.8e-3, -1.0e-3, 0.8e-3, 1.6e-3)
 
 
 def _box(attached: bool = False) -> SimulatedBox:
