@@ -33,6 +33,7 @@ from control_worker.kinematics import Kinematics
 from control_worker.hardware.daq import Pressure
 from control_worker.simulation.actuators import ActuatorBank
 from control_worker.simulation.config import SimulatedBoxConfig
+from control_worker.simulation.errors import draw_errors
 from control_worker.simulation.sensors import Channels, ExternalPoseSensor
 from control_worker.simulation.specimens import make_specimen
 
@@ -74,7 +75,12 @@ class SimulatedBox:
         self.config = config or SimulatedBoxConfig()
         cfg = self.config
         self.nominal_geometry = preset(cfg.preset)
-        self.true_geometry = self.nominal_geometry.with_length_errors(cfg.initial_length_errors_m)
+        # Unmodelled errors (simulation/errors.py): pins, LVDT gains, instrument frame and bias.
+        self.errors = draw_errors(cfg.errors, cfg.sensors, self.nominal_geometry)
+        self.true_geometry = self.errors.true_geometry(self.nominal_geometry, cfg.initial_length_errors_m)
+        # The actuators' strokes are what their LVDTs read (the analog loops close on
+        # them); the piston moves reading / (1 + g).
+        self._piston_per_reading = (1.0 / (1.0 + self.errors.lvdt_gains)).tolist()
         self._plant = Kinematics(self.true_geometry, control_point_m=cfg.attachment_point_m)
         self.specimen = make_specimen(cfg.specimen.kind, **cfg.specimen.params)
         self.actuators = ActuatorBank(cfg.actuators, self.nominal_geometry.force_capacity_n,
@@ -87,9 +93,9 @@ class SimulatedBox:
                                     sensors.load_cell_noise_n, sensors.adc_bits, rng)
         self._servo_error = Channels(self.nominal_geometry.stroke_limit_m * 2, sensors.lvdt_noise_m,
                                      sensors.adc_bits, rng)
-        self._external = ExternalPoseSensor(sensors, rng)
+        self._external = ExternalPoseSensor(sensors, rng, self.errors)
         self.time_s = 0.0
-        self.pose = self._plant.forward(cfg.initial_strokes_m, guess=np.zeros(6))
+        self.pose = self._plant.forward(self.piston_strokes(cfg.initial_strokes_m), guess=np.zeros(6))
         self.loads = np.zeros(6)
         self.forces = [0.0] * 6
         self.attach_events: list[AttachEvent] = []
@@ -174,11 +180,15 @@ class SimulatedBox:
         if held is not None:
             self.actuators.strokes[stalled] = held
         if self.actuators.pressure is not Pressure.OFF:
-            self.pose = np.array(self._plant.follow(self.actuators.strokes))
+            self.pose = np.array(self._plant.follow(self.piston_strokes(self.actuators.strokes)))
             if self._attach_pose is not None:
                 self.loads = self.specimen.respond(self.pose - self._attach_pose)
                 self.forces = self._plant.follow_forces(self.loads)
         self.time_s += dt_s
+
+    def piston_strokes(self, readings) -> list[float]:
+        """True piston strokes (m) of LVDT ``readings`` (m): reading / (1 + g_j)."""
+        return [r * k for r, k in zip(readings, self._piston_per_reading)]
 
     # ---- the DAQ's view -------------------------------------------------------------
     def command(self, strokes_m) -> None:

@@ -58,6 +58,19 @@ class SensorModel(_Strict):
                                   description="target spacing that turns position noise into rotation noise")
 
 
+class KinematicErrorModel(_Strict):
+    """Errors the six-length calibration does not model, drawn from ``seed``
+    (``control_worker.simulation.errors``); all zero by default."""
+
+    pin_sigma_m: float = Field(0.0, ge=0, le=0.005, description="σ of each pin coordinate, m")
+    lvdt_gain_sigma: float = Field(0.0, ge=0, le=0.02, description="σ of each LVDT's relative gain error")
+    frame_sigma_m: float = Field(0.0, ge=0, le=0.01, description="σ of the instrument frame's offset, m")
+    frame_sigma_rad: float = Field(0.0, ge=0, le=0.02, description="σ of the instrument frame's angles, rad")
+    external_bias_m: float = Field(0.0, ge=0, le=0.001,
+                                   description="σ of the external readings' constant bias, m")
+    seed: int = 0
+
+
 class SpecimenModel(_Strict):
     """The specimen at the control point (see ``control_worker.simulation.specimens``).
 
@@ -82,6 +95,7 @@ class SimulatedBoxConfig(_Strict):
     actuators: ActuatorModel = ActuatorModel()
     sensors: SensorModel = SensorModel()
     specimen: SpecimenModel = SpecimenModel()
+    errors: KinematicErrorModel = KinematicErrorModel()
     seed: int = 0
 
     @field_validator("initial_length_errors_m")

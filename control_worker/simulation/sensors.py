@@ -13,6 +13,7 @@ import numpy as np
 
 from control_worker.compiled import kernel
 from control_worker.simulation.config import SensorModel
+from control_worker.simulation.errors import KinematicErrors
 
 
 def quantise_reference(values, noise, full_scale, per_step, step) -> list[float]:
@@ -63,13 +64,23 @@ class ExternalPoseSensor:
     """Krypton-DMM-like measurement of the true control-point pose (§3.5).
 
     Position noise σ = ``external_noise_m`` on x, y, z; rotations get the noise
-    of targets ``external_arm_m`` apart (σ_θ = √2·σ / arm).
+    of targets ``external_arm_m`` apart (σ_θ = √2·σ / arm). With ``errors`` the
+    instrument is misaligned (:meth:`KinematicErrors.to_instrument`) and every
+    reading carries their constant bias on top of the noise.
     """
 
-    def __init__(self, model: SensorModel, rng: np.random.Generator):
+    def __init__(self, model: SensorModel, rng: np.random.Generator, errors: KinematicErrors | None = None):
         self._sigma = np.array([model.external_noise_m] * 3
                                + [np.sqrt(2.0) * model.external_noise_m / model.external_arm_m] * 3)
         self._rng = rng
+        misaligned = errors is not None and np.any(errors.frame)
+        self._to_instrument = errors.to_instrument if misaligned else None
+        self._bias = None if errors is None or not np.any(errors.bias) else errors.bias
 
     def read(self, true_pose) -> np.ndarray:
-        return np.asarray(true_pose, dtype=float) + self._rng.normal(0.0, 1.0, 6) * self._sigma
+        pose = np.asarray(true_pose, dtype=float)
+        if self._to_instrument is not None:
+            pose = self._to_instrument(pose)
+        if self._bias is not None:
+            pose = pose + self._bias
+        return pose + self._rng.normal(0.0, 1.0, 6) * self._sigma
