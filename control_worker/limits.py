@@ -387,7 +387,7 @@ class Limits:
 
         Stroke and force bands, readings that are not finite numbers, frozen
         channels (if ``frozen_channel_s`` > 0), and the following error
-        |command − stroke| (``servo_errors``, m; None skips it).
+        |command − stroke| (``servo_errors``, m; None skips it and restarts its timers).
         """
         readings = [*strokes, *forces]
         bounds = self._actuator_bounds
@@ -406,6 +406,8 @@ class Limits:
             candidates += self._frozen(readings, time_s)
         if servo_errors is not None:
             candidates += self._following(servo_errors, time_s)
+        elif any(t is not None for t in self._following_since):
+            self._following_since = [None] * 6      # not checked: a new start when it is again
         if self._widened:
             self._narrow(LimitKind.STROKE, strokes)
             self._narrow(LimitKind.FORCE, forces)

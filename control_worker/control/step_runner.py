@@ -302,7 +302,10 @@ class StepRunner:
         pose, loads = self.measured[2:]
         self.measured = (strokes, forces, pose, loads)         # the pose follows if there is one
         self.servo_error = list(map(operator.sub, self.command, strokes))
-        events = limits.check_actuators(strokes, forces, self.servo_error, time_s)
+        # With pressure off the pistons cannot follow anything: no following error
+        # (a platform resting askew would otherwise trip before auto-balance runs).
+        following = self.servo_error if daq.pressure is not Pressure.OFF else None
+        events = limits.check_actuators(strokes, forces, following, time_s)
         if events:
             self._trip(events, strokes)
         if not math.isfinite(sum(strokes) + sum(forces)):

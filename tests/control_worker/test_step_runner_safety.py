@@ -153,13 +153,25 @@ def test_following_error_trips_and_holds():
     runner = _runner(following_error_m=2e-4, following_error_time_s=0.05)
     runner.start_step([2e-3, 0, 0, 0, 0, 0])
     runner._advance()
-    runner.daq.set_pressure(Pressure.OFF)                  # the pistons lock; the ramp runs on
+    runner.daq.faults[("stroke", 0)] = None                # X1 seen stalled; the ramp runs on
     with pytest.raises(LimitViolation) as info:
         runner._drive()
     events = info.value.events
     assert {e.kind for e in events} == {LimitKind.FOLLOWING_ERROR}
     assert all(e.action is LimitAction.HOLD and abs(e.value) > 2e-4 for e in events)
     _held_at_measured(runner, runner.daq.last_strokes)
+
+
+def test_no_following_error_with_pressure_off():
+    """With pressure off the pistons cannot follow: a platform resting askew of its
+    command (as after power-up) must not trip before auto-balance can run, and the
+    timer starts afresh when pressure comes back."""
+    runner = _runner(following_error_m=2e-4, following_error_time_s=0.05)
+    runner.daq.set_pressure(Pressure.OFF)
+    runner.command = [c + 1e-3 for c in runner.command]     # 1 mm from every stroke, pressure off
+    runner.hold(500)
+    assert not runner.limits.events
+    assert runner.limits._following_since == [None] * 6
 
 
 # ---- item 2: latched trips, back-off, bounded events ---------------------------------------
