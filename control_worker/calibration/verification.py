@@ -158,3 +158,69 @@ def verify(runner: StepRunner, measure: Callable[[], np.ndarray], settings: Ramp
         displacements[i] = np.array(stops) - (before.pose + after.pose) / 2.0
         before = after
     return VerificationResult(amps, capacity, displacements)
+
+
+@dataclass(frozen=True)
+class HeldOutResult:
+    """Combined moves to poses not used for the identification (SI: m and rad).
+
+    Attributes
+    ----------
+    poses : ndarray, shape (n, 6)
+        Commanded poses (displacements from the zero pose).
+    displacements : ndarray, shape (n, 6)
+        Measured displacements from the zero pose.
+    capacity : ndarray, shape (6,)
+        Table 3.1 half ranges.
+    """
+
+    poses: np.ndarray
+    displacements: np.ndarray
+    capacity: np.ndarray
+
+    @property
+    def max_error(self) -> np.ndarray:
+        """Largest |measured − commanded| per axis over the poses, shape (6,)."""
+        return np.max(np.abs(self.displacements - self.poses), axis=0)
+
+    @property
+    def max_error_percent_full_stroke(self) -> np.ndarray:
+        """:attr:`max_error` in % of the full stroke 2·capacity (as Table 4.8)."""
+        return 100.0 * self.max_error / (2.0 * self.capacity)
+
+    def to_dict(self) -> dict:
+        return {"poses": self.poses.tolist(), "displacements": self.displacements.tolist(),
+                "max_error": self.max_error.tolist(),
+                "max_error_percent_full_stroke": self.max_error_percent_full_stroke.tolist()}
+
+
+def verify_poses(runner: StepRunner, measure: Callable[[], np.ndarray], poses, settings: RampHoldSettings,
+                 capacity_m=None, samples: int = 200) -> HeldOutResult:
+    """Move to each pose of ``poses`` (n, 6) and back to zero, measuring every stop.
+
+    Displacements are from the mean of the zero readings before and after each
+    pose. Raises :class:`CalibrationError` before any motion when a pose needs
+    strokes beyond the runner's limits. The box ends at the zero pose.
+    """
+    geometry = runner.kinematics.geometry
+    targets = np.array(poses, dtype=float)
+    if targets.ndim != 2 or targets.shape[1] != 6 or not np.all(np.isfinite(targets)) or len(targets) == 0:
+        raise CalibrationError("verification poses must be finite, shape (n, 6)")
+    capacity = cartesian_capacity(geometry) if capacity_m is None else _six_positive(capacity_m, "capacity_m")
+    for k, target in enumerate(targets, start=1):
+        beyond = runner.limits.stroke.violations(runner.kinematics.inverse(target))
+        if beyond:
+            raise CalibrationError(f"verification pose {k} needs a stroke beyond the limits "
+                                   f"(actuator {beyond[0][0] + 1}: {beyond[0][1] * 1e3:.2f} mm)")
+    zero = np.zeros(6)
+    move(runner, zero, settings, cartesian=True)
+    before = read_point(runner, measure, samples).pose
+    displacements = np.empty_like(targets)
+    for k, target in enumerate(targets):
+        move(runner, target, settings, cartesian=True)
+        stop = read_point(runner, measure, samples).pose
+        move(runner, zero, settings, cartesian=True)
+        after = read_point(runner, measure, samples).pose
+        displacements[k] = stop - (before + after) / 2.0
+        before = after
+    return HeldOutResult(targets, displacements, capacity)
