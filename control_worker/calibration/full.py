@@ -212,22 +212,61 @@ class Identification:
     iterations: int
 
 
-def identify(model: KinematicModel, instrument_poses, readings, settings: FullCalibrationSettings) -> Identification:
+def reading_whitening(model: KinematicModel, instrument_poses, pose_sigma, reading_sigma) -> np.ndarray:
+    """W_k = chol(Σ_k)⁻¹ per stop, shape (n, 6, 6), so W_k·residual_k has unit covariance.
+
+    Σ_k = D_k·diag(σ_pose²)·D_kᵀ + diag(σ_reading²), D_k = ∂(readings)/∂(instrument pose)
+    at the nominal box: the instrument's noise, above all its rotation noise
+    times the pin arms, reaches the residuals through D_k (errors in variables,
+    linearised). A floor of (1 nm)² keeps Σ_k positive definite.
+    """
+    theta = np.zeros(PARAMETER_COUNT)
+    poses = np.asarray(instrument_poses, dtype=float)
+    derivative = np.empty((len(poses), 6, 6))
+    for c in range(6):
+        step = np.zeros(6)
+        step[c] = DIFFERENCE_STEP
+        derivative[:, :, c] = (model.readings(theta, poses + step)
+                               - model.readings(theta, poses - step)) / (2.0 * DIFFERENCE_STEP)
+    covariance = np.einsum("nic,nc,njc->nij", derivative, np.asarray(pose_sigma) ** 2, derivative)
+    covariance += np.eye(6)[None] * (np.asarray(reading_sigma) ** 2 + 1e-18)[:, None, :]
+    return np.linalg.inv(np.linalg.cholesky(covariance))
+
+
+def identify(model: KinematicModel, instrument_poses, readings, settings: FullCalibrationSettings,
+             pose_sigma=None, reading_sigma=None) -> Identification:
     """Levenberg-Marquardt on the gauge-fixed θ; raises :class:`CalibrationError` when
-    the Jacobian is rank deficient or ill-conditioned (nothing is identified)."""
+    the Jacobian is rank deficient or ill-conditioned (nothing is identified).
+
+    With ``pose_sigma`` and ``reading_sigma`` (n, 6: standard errors of each
+    stop's mean instrument pose and LVDT readings) the residuals are weighted
+    by :func:`reading_whitening`; the rank and condition checks are on the
+    unweighted Jacobian, a property of the poses alone.
+    """
     poses, observed = np.asarray(instrument_poses, dtype=float), np.asarray(readings, dtype=float)
     if poses.ndim != 2 or poses.shape[1] != 6 or observed.shape != poses.shape or len(poses) < 9:
         raise CalibrationError("the full calibration needs at least 9 stops (54 parameters) of six pose "
                                "values and six readings each")
     if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(observed))):
         raise CalibrationError("the calibration measurements contain NaN or Inf")
+    if (pose_sigma is None) != (reading_sigma is None):
+        raise CalibrationError("give both the pose and the reading standard errors, or neither")
+    weights = None if pose_sigma is None else reading_whitening(model, poses, pose_sigma, reading_sigma)
+
+    def weighted(values: np.ndarray) -> np.ndarray:
+        """(6n,) or (6n, m) rows, stop by stop through W_k."""
+        if weights is None:
+            return values
+        shaped = values.reshape(len(poses), 6, -1)
+        return np.einsum("nij,njm->nim", weights, shaped).reshape(values.shape)
+
     columns = model.gauge_basis() * parameter_scale()[:, None]      # θ = columns · z
     theta = np.zeros(PARAMETER_COUNT)
-    residual = (model.readings(theta, poses) - observed).reshape(-1)
+    residual = weighted((model.readings(theta, poses) - observed).reshape(-1))
     cost, damping, iterations = float(residual @ residual), 1e-3, 0
     for iterations in range(1, settings.max_iterations + 1):
         jac = model.jacobian(theta, poses) @ columns
-        if iterations == 1:
+        if iterations == 1:       # the checks: on the unweighted Jacobian
             singular = np.linalg.svd(jac, compute_uv=False)
             rank = int(np.sum(singular > NULL_RTOL * singular[0]))
             condition = float(singular[0] / singular[-1]) if singular[-1] > 0 else math.inf
@@ -236,11 +275,12 @@ def identify(model: KinematicModel, instrument_poses, readings, settings: FullCa
                     f"the gauge-fixed Jacobian has rank {rank} of {jac.shape[1]} and condition number "
                     f"{condition:.3g} (limit {settings.max_condition:g}): the poses do not identify "
                     "every parameter; use more poses or a larger workspace fraction")
+        jac = weighted(jac)
         normal, gradient = jac.T @ jac, jac.T @ residual
         while True:
             step = -np.linalg.solve(normal + damping * np.diag(np.diag(normal)), gradient)
             trial = theta + columns @ step
-            trial_residual = (model.readings(trial, poses) - observed).reshape(-1)
+            trial_residual = weighted((model.readings(trial, poses) - observed).reshape(-1))
             trial_cost = float(trial_residual @ trial_residual)
             if trial_cost <= cost or damping > 1e8:
                 break
@@ -254,8 +294,8 @@ def identify(model: KinematicModel, instrument_poses, readings, settings: FullCa
     _, values, vt = np.linalg.svd(full, full_matrices=False)
     null = vt[values < NULL_RTOL * values[0]].T
     identifiable = np.linalg.norm(null, axis=1) < IN_NULL_SPACE
-    return Identification(theta, rank, condition, values, null, identifiable,
-                          float(math.sqrt(cost / len(residual))), iterations)
+    rms = float(np.sqrt(np.mean((model.readings(theta, poses) - observed) ** 2)))
+    return Identification(theta, rank, condition, values, null, identifiable, rms, iterations)
 
 
 @dataclass(frozen=True)
@@ -310,14 +350,14 @@ def calibrate_full(runner: StepRunner, measure: Callable[[], np.ndarray],
     kin = runner.kinematics
     model = KinematicModel(kin.geometry, kin.control_point_m)
     poses = design_poses(model, settings)
-    instrument, strokes = [], []
+    readings = []
     for stroke_target in kin.inverse_many(poses):
         move(runner, stroke_target, settings.step, cartesian=False)
-        reading = read_point(runner, measure, settings.samples)
-        instrument.append(reading.pose)
-        strokes.append(reading.strokes)
+        readings.append(read_point(runner, measure, settings.samples))
     move(runner, np.zeros(6), settings.step, cartesian=False)
-    return FullCalibrationResult(model, poses, identify(model, instrument, strokes, settings))
+    identification = identify(model, [r.pose for r in readings], [r.strokes for r in readings], settings,
+                              [r.pose_error for r in readings], [r.stroke_error for r in readings])
+    return FullCalibrationResult(model, poses, identification)
 
 
 def adopt_calibration(runner: StepRunner, result: FullCalibrationResult) -> None:

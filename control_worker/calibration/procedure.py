@@ -76,11 +76,26 @@ def read_point(runner: StepRunner, measure: Callable[[], np.ndarray], samples: i
                    strokes.mean(axis=0), strokes.std(axis=0, ddof=1) / root)
 
 
+def _stroke_path_count(kin: Kinematics, start, target, start_pose, count: int, increment) -> int:
+    """Sub-steps for a move linear in strokes whose poses, not linear in them, keep every
+    sub-step's Cartesian increment within ``INCREMENT_MARGIN`` of ``increment``."""
+    while True:
+        poses, guess = [start_pose], start_pose
+        for k in range(1, count + 1):
+            guess = kin.forward(start + (target - start) * (k / count), guess=guess)
+            poses.append(guess)
+        worst = np.max(np.abs(np.diff(poses, axis=0)) / (INCREMENT_MARGIN * np.asarray(increment)))
+        if worst <= 1.0:
+            return count
+        count = math.ceil(count * worst)
+
+
 def move(runner: StepRunner, target, settings: RampHoldSettings, cartesian: bool) -> StepResult:
     """Ramp-hold to ``target`` strokes (m) or, with ``cartesian``, a pose (m, rad).
 
     The move is cut into equal steps, linear in its own space, each within
-    ``INCREMENT_MARGIN`` of the runner's stroke and Cartesian increment limits;
+    ``INCREMENT_MARGIN`` of the runner's stroke and Cartesian increment limits
+    (for a stroke move, checked at the poses of its sub-steps);
     the intermediate steps do not hold.
     """
     kin, limits = runner.kinematics, runner.limits
@@ -94,6 +109,8 @@ def move(runner: StepRunner, target, settings: RampHoldSettings, cartesian: bool
     ratio = max(np.max(np.abs(d_strokes) / limits.increment_stroke),
                 np.max(np.abs(d_pose) / limits.increment_cartesian)) / INCREMENT_MARGIN
     count = max(1, math.ceil(ratio))
+    if not cartesian:
+        count = _stroke_path_count(kin, start, target, runner.target_pose, count, limits.increment_cartesian)
     passing = settings.model_copy(update={"hold_time_s": 0.0})
     run = runner.run_step if cartesian else runner.run_stroke_step
     for k in range(1, count):

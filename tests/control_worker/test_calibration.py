@@ -151,6 +151,20 @@ def test_moves_respect_the_increment_limits():
     assert not runner.limits.events
 
 
+def test_stroke_moves_across_the_workspace_keep_the_pose_increments_within_the_limits():
+    """Poses are not linear in the strokes: equal stroke sub-steps of this move from rz −7.3°
+    to +7.1° turn the platform 28 % more in the first than on average."""
+    runner, _ = _box(0.0)
+    si = np.array([1e-3] * 3 + [math.radians(1.0)] * 3)                    # mm and degrees -> SI
+    start = np.array([16.695, 6.564, 2.598, 5.860, -4.580, -7.266]) * si
+    end = np.array([-17.984, -1.572, -10.658, -7.248, 5.686, 7.085]) * si
+    kin = runner.kinematics
+    move(runner, kin.inverse(start), STEP, cartesian=False)
+    move(runner, kin.inverse(end), STEP, cartesian=False)            # refused before the check
+    assert not runner.limits.events
+    np.testing.assert_allclose(runner.target_pose, end, atol=1e-9)
+
+
 def test_rank_deficient_calibration_refused_before_motion():
     runner, measure = _box(0.0)
     with pytest.raises(CalibrationError, match="rank 5 < 6"):
