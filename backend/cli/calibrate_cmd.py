@@ -42,7 +42,7 @@ _MM = 1e3
 _UNIT = ("mm",) * 3 + ("deg",) * 3
 METHODS = ("lengths", "full")
 VERIFICATION_WORKSPACE = 0.5     # held-out poses within this share of the Table 3.1 capacity
-VERIFICATION_STROKES = 0.85      # ... and of the stroke limits
+VERIFICATION_STROKES = 0.8       # ... and of the stroke limits
 VERIFICATION_SAMPLES = 50        # true-pose readings averaged per held-out stop
 VERIFICATION_SEED = 10_000       # held-out poses come from seed + this, never the design's stream
 

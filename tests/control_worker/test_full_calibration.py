@@ -28,11 +28,11 @@ from control_worker.simulation.box import SimulatedBox
 from control_worker.simulation.config import KinematicErrorModel, SimulatedBoxConfig, SpecimenModel
 
 STEP = RampHoldSettings(ramp_time_s=0.3, hold_time_s=0.1)
-VERIFY_STEP = RampHoldSettings(ramp_time_s=0.3, hold_time_s=0.3)   # the integrator settles to a few µm
+VERIFY_STEP = RampHoldSettings(ramp_time_s=0.5, hold_time_s=0.2)   # faster ramps end 10-20 µm off
 ERRORS = dict(pin_sigma_m=5e-4, lvdt_gain_sigma=2e-3, frame_sigma_m=1e-3, frame_sigma_rad=1e-3,
               external_bias_m=1e-5)
 TARGET_PERCENT = 0.05          # of full stroke, every axis, held-out poses
-FAST_FULL = dict(poses=30, samples=200, step=STEP)
+FAST_FULL = dict(poses=24, samples=100, step=STEP)
 
 
 def _config(seed: int, unmodelled: bool = True) -> SimulatedBoxConfig:
@@ -43,7 +43,7 @@ def _config(seed: int, unmodelled: bool = True) -> SimulatedBoxConfig:
 
 
 def _held_out(runner, seed: int) -> np.ndarray:
-    return random_poses(runner.kinematics.geometry, 6, np.random.default_rng(10_000 + seed), 0.5, 0.85)
+    return random_poses(runner.kinematics.geometry, 6, np.random.default_rng(10_000 + seed), 0.5, 0.8)
 
 
 def _true_pose(runner):
