@@ -89,6 +89,18 @@ BAD_INPUT = [
     (["--noise=-1e-5"], "--noise"),
     (["--noise", "inf"], "--noise"),
     (["--preset", "sixth-scale"], "unknown preset"),
+    (["--pin-errors=-1e-4"], "--pin-errors"),
+    (["--pin-errors", "nan"], "--pin-errors"),
+    (["--pin-errors", "0.01"], "--pin-errors: Input should be less than or equal to 0.005"),
+    (["--gain-errors", "0.5"], "--gain-errors"),
+    (["--frame-error", "1e-3"], "--frame-error: expected 2 numbers"),
+    (["--frame-error", "1e-3,x"], "--frame-error: expected SIGMA_M,SIGMA_RAD"),
+    (["--frame-error", "1e-3,-1e-3"], "--frame-error: σ must be"),
+    (["--frame-error", "1e-3,0.1"], "--frame-error: Input should be less"),
+    (["--bias", "inf"], "--bias"),
+    (["--method", "six"], "--method: expected one of lengths, full"),
+    (["--method", "full", "--poses", "3"], "--poses"),
+    (["--verification-poses", "0"], "--verification-poses"),
 ]
 
 
@@ -108,3 +120,56 @@ def test_bad_input_through_main_exits_2(capsys, monkeypatch):
     with pytest.raises(SystemExit) as exc:
         cli.main([*ARGV, "--seed", "one"])
     assert exc.value.code == 2 and capsys.readouterr().out == ""
+
+
+
+UNMODELLED = ["--pin-errors", "5e-4", "--gain-errors", "2e-3", "--frame-error", "1e-3,1e-3", "--bias", "1e-5"]
+
+
+@pytest.fixture(scope="module")
+def full_document():
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert calibrate_cmd.run(_args(*ARGV, *UNMODELLED, "--method", "full", "--poses", "24",
+                                       "--verification-poses", "4", "--seed", "1", "--json")) == 0
+    return json.loads(out.getvalue())
+
+
+def test_full_method_json(full_document):
+    doc = full_document
+    assert doc["method"] == "full" and doc["seed"] == 1
+    assert doc["unmodelled_errors"]["pin_sigma_m"] == 5e-4
+    assert np.array(doc["verification_poses"]).shape == (4, 6)
+    assert len(doc["identification_poses"]) == 24 and doc["identification_rank"] == 48
+    assert doc["null_space_dimension"] == 6
+    for key in ("recovered_errors", "iterations", "sensitivity", "rank", "condition_number",
+                "max_error_percent_full_stroke_before", "max_error_percent_full_stroke_after",
+                "mean_crosstalk_after", "calibrated_initial_lengths_m", "recovery_error_m"):
+        assert key in doc
+    parameters = doc["parameters"]
+    assert len(parameters) == 54 and all({"name", "true", "identified", "identifiable"} <= set(p)
+                                          for p in parameters)
+    hidden = {p["name"] for p in parameters if not p["identifiable"]}
+    assert hidden == {p["name"] for p in parameters if p["name"].startswith(("base_pin_", "instrument_frame_"))}
+    gains = [p for p in parameters if p["name"].startswith("lvdt_gain_")]
+    np.testing.assert_allclose([p["identified"] for p in gains], [p["true"] for p in gains], atol=5e-4)
+    after = np.array(doc["max_error_percent_full_stroke_verification"])
+    before = np.array(doc["max_error_percent_full_stroke_verification_before"])
+    assert np.all(after <= 0.05) and np.max(before) > 0.1
+
+
+def test_full_method_table(full_document, capsys, monkeypatch):
+    monkeypatch.setattr(calibrate_cmd, "compute", lambda args: full_document)
+    assert calibrate_cmd.run(_args(*ARGV, "--method", "full")) == 0
+    out = capsys.readouterr().out
+    for text in ("method full", "held-out verification: 4 combined poses", "24 D-optimal poses",
+                 "null space dimension 6", "24 parameters identifiable only within that gauge"):
+        assert text in out
+
+
+def test_lengths_method_reports_its_six_parameters(document):
+    assert document["method"] == "lengths"
+    assert [p["name"] for p in document["parameters"]] == [f"initial_length_{n}" for n in ACTUATOR_NAMES]
+    np.testing.assert_allclose([p["true"] for p in document["parameters"]], INJECTED)
+    assert len(document["verification_poses"]) == 12
+    assert np.all(np.array(document["max_error_percent_full_stroke_verification"]) <= 0.05)
