@@ -2,8 +2,9 @@
 
 Each tick the analog loops drive the pistons against the reaction forces of
 the last tick; the true platform pose follows from the true lengths by forward
-kinematics on the *true* geometry (nominal pins, initial lengths off by
-``initial_length_errors_m``); the specimen answers that pose, relative to
+kinematics on the *true* geometry (nominal pins, or those of ``errors``, and
+initial lengths off by ``initial_length_errors_m``; the pistons move the LVDT
+reading / (1 + g), see ``simulation/errors.py``); the specimen answers that pose, relative to
 the pose it was attached at, with loads; the actuator forces that carry those
 loads follow by statics (the platform is light next to the loads, so its
 inertia is neglected).
