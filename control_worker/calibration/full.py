@@ -166,7 +166,7 @@ def design_poses(model: KinematicModel, settings: FullCalibrationSettings) -> np
     gauge = model.gauge_basis()
     scale = gauge * parameter_scale()[:, None]                   # z in expected-size units
     blocks = (model.jacobian(np.zeros(PARAMETER_COUNT), candidates) @ scale).reshape(len(candidates), 6, -1)
-    information = 1e-6 * np.eye(scale.shape[1])
+    information = 1e-6 * np.eye(scale.shape[1])      # a weak prior, so det(JᵀJ) exists from the first pick
     picked: list[int] = []
     for _ in range(settings.poses):
         inverse = np.linalg.inv(information)
