@@ -167,6 +167,7 @@ def _duration(value, name: str) -> float:
 # The four bands checked every tick, in check order: kind, attribute, channel names.
 _BANDS = ((LimitKind.STROKE, "stroke", ACTUATOR_NAMES), (LimitKind.FORCE, "force", ACTUATOR_NAMES),
           (LimitKind.DISPLACEMENT, "displacement", DOF_NAMES), (LimitKind.LOAD, "load", DOF_NAMES))
+_NO_TIMERS = [None] * 6       # no following-error timer running
 _SENSOR_NAMES = tuple(f"{a} stroke" for a in ACTUATOR_NAMES) + tuple(f"{a} force" for a in ACTUATOR_NAMES)
 
 
@@ -437,8 +438,11 @@ class Limits:
         A stroke that is not a number, or whose sensor trip is latched, has no
         following error of its own: the sensor trip already holds the box.
         """
-        events = []
         since = self._following_since
+        # The usual tick: every error within its bound and no timer running (NaN fails the test).
+        if since == _NO_TIMERS and all(-b <= e <= b for e, b in zip(servo_errors, self.following_error_m)):
+            return []
+        events = []
         for j, (error, bound) in enumerate(zip(servo_errors, self.following_error_m)):
             if not math.isfinite(error) or (LimitKind.SENSOR, _SENSOR_NAMES[j]) in self._latched:
                 since[j] = None
