@@ -26,7 +26,10 @@ COMMANDS: dict[str, tuple[str, bool]] = {
     "playlist": ("operator", True),
     "cancel": ("operator", True),
     "reset_timing": ("operator", False),      # diagnostics: restarts the loop's timing statistics
+    "attach_specimen": ("operator", True),    # simulation: the specimen's zero is the pose now
 }
+# Commands whose result is part of their audit event (stored with the open run).
+RESULT_AUDITED = frozenset({"attach_specimen"})
 
 
 class CommandRefused(Exception):
@@ -75,15 +78,19 @@ def execute(session: Session, bridge, user: User, method: str, params: dict):
     authorize(session, user, method)
     result = bridge.call(method, params)
     if method != "status":
-        audit_sent(session, user, method, params)
+        audit_sent(session, user, method, params, result if method in RESULT_AUDITED else None)
     return result
 
 
-def audit_sent(session: Session, user: User, method: str, params: dict) -> None:
-    """Record a sent command as a ``command`` event in the open run; log, never raise, on failure."""
+def audit_sent(session: Session, user: User, method: str, params: dict, result=None) -> None:
+    """Record a sent command as a ``command`` event in the open run (with the worker's
+    ``result`` when given); log, never raise, on failure."""
+    data = {"method": method, "params": params}
+    if result is not None:
+        data["result"] = result
     try:
         audit.record(session, "command", f"{user.username}: {method}", user=user, run=runs.open_run(session),
-                     data={"method": method, "params": params})
+                     data=data)
     except SQLAlchemyError:
         session.rollback()
         log.exception("the audit of %s by %s failed (the command was sent)", method, user.username)

@@ -62,7 +62,8 @@ _TICK_SIGNALS = ("time", "wall_time", "step", "substep", "iteration", "phase", "
                  "stroke", "force", "servo_error", "cartesian_target", "cartesian_command",
                  "measured_displacement", "measured_load", "pressure_state", "limit_state", "period_s",
                  "compute_s", "lateness_s", "overruns", "late_ticks", "max_lateness_s")
-_NO_PARAMS = frozenset({"status", "auto_balance", "fault_reset", "cancel", "shutdown", "reset_timing"})
+_NO_PARAMS = frozenset({"status", "auto_balance", "fault_reset", "cancel", "shutdown", "reset_timing",
+                        "attach_specimen"})
 # What ends a step or a plan but is the controller working as designed (a
 # trip, a timeout, a pose out of reach): the command holds, the worker carries on.
 _STEP_ERRORS = (StepFault, KinematicsError)
@@ -264,6 +265,7 @@ class Worker:
             "move": self._move, "step": self._step, "function": self._function,
             "playlist": self._playlist, "cancel": self._cancel, "ack": self._ack,
             "shutdown": self._shutdown, "reset_timing": self._reset_timing,
+            "attach_specimen": self._attach_specimen,
         }
 
     # ---- immediate (reading thread) ---------------------------------------------------
@@ -512,6 +514,23 @@ class Worker:
                 "p50_period_error_s": t.percentile(50, "period"),
                 "p99_period_error_s": t.percentile(99, "period"),
                 "p99_lateness_s": t.percentile(99)}
+
+    def _attach_specimen(self, params: dict) -> dict:
+        """Bolt the simulated specimen on where the platform is now: its zero is this
+        pose (issue 10 item 1). Pressure off and idle only (the plant confirms within
+        a few ms, on this thread); a real specimen is bolted on by hand."""
+        attach = getattr(self.daq, "attach_specimen", None)
+        if attach is None:
+            raise CommandError("not-supported", "this DAQ has no simulated specimen to attach")
+        if self.daq.pressure is not Pressure.OFF:
+            raise CommandError("unsafe", "attach the specimen with hydraulic pressure off")
+        if self.plan is not None or self.runner.activity is not None:
+            raise CommandError("busy", f"busy ({self.phase}); cancel first")
+        time_s = attach()
+        strokes, _forces, pose, _loads = self.runner.measured
+        event = {"time_s": time_s, "strokes": list(map(float, strokes)), "pose": list(map(float, pose))}
+        self.channel.broadcast("specimen-attached", event)
+        return {"attached": True, **event}
 
     def _reset_timing(self, params: dict) -> dict:
         """Start the timing statistics afresh (e.g. after start-up)."""

@@ -410,3 +410,19 @@ def test_limits_the_present_pose_violates_are_409_with_the_worker_message(backen
     assert message in refused.json()["detail"]
     assert backend.settings() == before
 
+
+
+# ---- issue 10 item 1: the attach event is stored with the run ------------------------------------------
+def test_attach_specimen_needs_control_and_its_result_is_audited_with_the_run(backend):
+    reply = {"attached": True, "time_s": 12.5, "strokes": [0.001] * 6, "pose": [0.0005, 0, 0, 0, 0, 0]}
+    backend.bridge.replies["attach_specimen"] = reply
+    backend.control_to("operator1")
+    refused = backend.request("POST", "/api/commands/attach_specimen", "operator2")
+    assert refused.status_code == 409 and not backend.bridge.calls          # not the holder of control
+    run = backend.request("POST", "/api/runs", "operator1", json={"specimen_name": "pier"})
+    assert run.status_code == 201, run.text
+    response = backend.request("POST", "/api/commands/attach_specimen", "operator1")
+    assert response.status_code == 200 and response.json() == {"result": reply}
+    (event,) = [e for e in backend.events("command") if e["data"]["method"] == "attach_specimen"]
+    assert event["run_id"] == run.json()["id"]
+    assert event["data"]["result"] == reply

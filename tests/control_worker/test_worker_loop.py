@@ -116,3 +116,44 @@ def test_a_playlist_file_too_long_is_refused(worker):
     with pytest.raises(ValueError, match="at most 10000 targets"):
         worker._playlist({"file": "long.json"})
     assert worker.plan is None
+
+
+# ---- attach_specimen: the specimen's zero is the pose it is bolted on at (issue 10 item 1) -------
+@pytest.fixture
+def detached(tmp_path):
+    from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
+
+    tag = uuid.uuid4().hex[:8]
+    config = WorkerConfig(heartbeat_timeout_s=0,
+                          box=SimulatedBoxConfig(specimen=SpecimenModel(kind="rc-pier", attached=False),
+                                                 initial_strokes_m=(1e-3, 1e-3, -0.5e-3, 0.8e-3, 0.0, 0.5e-3)))
+    w = Worker(config, str(tmp_path / "w.sock"), f"lbcb-test-{tag}", tmp_path / "journal", clock="virtual")
+    yield w
+    w.close()
+
+
+def _tick(worker: Worker, n: int) -> None:
+    for _ in range(n):
+        worker._tick(worker.clock.wait()[0])
+
+
+def test_attach_specimen_with_pressure_off_zeroes_it_at_the_pose_now(detached):
+    _tick(detached, 10)
+    result = detached._attach_specimen({})
+    assert result["attached"] and result["time_s"] >= 0
+    np.testing.assert_allclose(result["strokes"], detached.runner.measured[0])
+    _tick(detached, 200)
+    assert max(abs(f) for f in detached.runner.measured[1]) < 30.0       # no load: sensor noise only (σ 2 N)
+    with pytest.raises(RuntimeError, match="already attached"):
+        detached._attach_specimen({})
+
+
+def test_attach_specimen_is_refused_under_pressure_or_busy(detached):
+    detached.runner.auto_balance()
+    detached.runner.set_pressure("low")
+    with pytest.raises(Exception, match="pressure off"):
+        detached._attach_specimen({})
+    detached.runner.set_pressure("off")
+    detached.runner.start_auto_balance()
+    with pytest.raises(Exception, match="busy"):
+        detached._attach_specimen({})
