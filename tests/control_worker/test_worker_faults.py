@@ -13,27 +13,21 @@ import math
 import socket
 import threading
 import time
-import uuid
 
 import pytest
 
 from control_worker.worker import journal as journal_module
 from control_worker.worker.channel import Request
 from control_worker.worker.client import WorkerClient
-from control_worker.worker.config import WorkerConfig
 from control_worker.worker.service import Worker
+from worker_harness import virtual_worker
 
 SHORT = {"ramp_time_s": 0.3, "hold_time_s": 0.2}
 
 
 @pytest.fixture
 def worker(tmp_path):
-    tag = uuid.uuid4().hex[:8]
-    w = Worker(WorkerConfig(heartbeat_timeout_s=0), str(tmp_path / "w.sock"), f"lbcb-test-{tag}",
-               tmp_path / "journal", clock="virtual")
-    w.runner.auto_balance()
-    w.runner.set_pressure("low")
-    w.runner.set_pressure("high")
+    w = virtual_worker(tmp_path)
     w.events = []
     broadcast = w.channel.broadcast
 

@@ -9,7 +9,6 @@ several requests (a mixed-mode step's ramps, a playlist's steps) never shows
 from __future__ import annotations
 
 import json
-import uuid
 
 import numpy as np
 import pytest
@@ -17,18 +16,14 @@ import pytest
 from control_worker.worker.config import WorkerConfig
 from control_worker.worker.service import Worker
 from control_worker.worker.shared_state import SharedStateReader
+from worker_harness import virtual_worker
 
 SHORT = {"ramp_time_s": 0.3, "hold_time_s": 0.2}
 
 
 @pytest.fixture
 def worker(tmp_path):
-    tag = uuid.uuid4().hex[:8]
-    w = Worker(WorkerConfig(heartbeat_timeout_s=0), str(tmp_path / "w.sock"), f"lbcb-test-{tag}",
-               tmp_path / "journal", clock="virtual")
-    w.runner.auto_balance()
-    w.runner.set_pressure("low")
-    w.runner.set_pressure("high")
+    w = virtual_worker(tmp_path)
     yield w
     w.close()
 
@@ -123,11 +118,10 @@ def test_a_playlist_file_too_long_is_refused(worker):
 def detached(tmp_path):
     from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
 
-    tag = uuid.uuid4().hex[:8]
     config = WorkerConfig(heartbeat_timeout_s=0,
                           box=SimulatedBoxConfig(specimen=SpecimenModel(kind="rc-pier", attached=False),
                                                  initial_strokes_m=(1e-3, 1e-3, -0.5e-3, 0.8e-3, 0.0, 0.5e-3)))
-    w = Worker(config, str(tmp_path / "w.sock"), f"lbcb-test-{tag}", tmp_path / "journal", clock="virtual")
+    w = virtual_worker(tmp_path, config, ready=False)
     yield w
     w.close()
 

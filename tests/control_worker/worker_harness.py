@@ -34,6 +34,22 @@ from control_worker.processes import pid_alive
 from control_worker.worker.client import WorkerClient, WorkerError
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def virtual_worker(tmp_path: Path, config=None, ready: bool = True):
+    """A :class:`Worker` in this process on the virtual clock (no watchdog by
+    default); ``ready``: auto-balanced with pressure high. Close it after use."""
+    from control_worker.worker.config import WorkerConfig
+    from control_worker.worker.service import Worker
+
+    tag = uuid.uuid4().hex[:8]
+    worker = Worker(config or WorkerConfig(heartbeat_timeout_s=0), str(tmp_path / "w.sock"),
+                    f"lbcb-test-{tag}", tmp_path / "journal", clock="virtual")
+    if ready:
+        worker.runner.auto_balance()
+        worker.runner.set_pressure("low")
+        worker.runner.set_pressure("high")
+    return worker
 SHM_DIR = Path("/dev/shm")
 ACTUATORS = ("X1", "X2", "Y1", "Z1", "Z2", "Z3")
 
