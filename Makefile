@@ -9,8 +9,13 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --upgrade pip
 
-install: $(BIN)/python
+# Installed once (editable: code changes need no reinstall); again only when the
+# packaging or the C kernels change.
+$(VENV)/.installed: $(BIN)/python pyproject.toml setup.py control_worker/_kernels.c
 	$(BIN)/pip install -e '.[test]'
+	touch $@
+
+install: $(VENV)/.installed
 
 serve: install
 	$(BIN)/lbcb-om serve
