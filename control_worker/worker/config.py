@@ -10,12 +10,28 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 from control_worker.control.auto_balance import AutoBalanceSettings
 from control_worker.control.mixed_mode import MixedModeSettings
 from control_worker.control.ramp_hold import RampHoldSettings
-from control_worker.geometry import preset
+from control_worker.geometry import Geometry, preset
 from control_worker.limit_settings import LimitSettings
 from control_worker.simulation.config import SimulatedBoxConfig
 
 
 MIN_HEARTBEAT_TIMEOUT_S = 0.5
+
+
+class CalibratedGeometry(BaseModel):
+    """The box's geometry as an accepted external calibration left it (report §4.3)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    initial_lengths_m: tuple[float, float, float, float, float, float] = Field(
+        description="l̄ per actuator after Eq. 4.19, m")
+
+    @field_validator("initial_lengths_m")
+    @classmethod
+    def _positive(cls, lengths: tuple[float, ...]) -> tuple[float, ...]:
+        if min(lengths) <= 0:
+            raise ValueError("initial lengths are positive, in metres")
+        return lengths
 
 
 class WorkerConfig(BaseModel):
@@ -32,6 +48,8 @@ class WorkerConfig(BaseModel):
         None, description="6x6 start of the stiffness Jacobian; default: the specimen's elastic one")
     limits: LimitSettings | None = Field(
         None, description="limit bands and interlocks; None: the box preset's tight defaults")
+    calibration: CalibratedGeometry | None = Field(
+        None, description="the accepted calibration; None: the box preset's nominal geometry")
     heartbeat_timeout_s: float = Field(
         2.0, ge=0, description="no backend heartbeat for this long: hold. 0 disables the watchdog "
                                "(bench tests without a backend; the backend lets only an admin set it); "
@@ -52,6 +70,13 @@ class WorkerConfig(BaseModel):
         if limits is not None and box is not None:
             limits.check_ratings(preset(box.preset))
         return limits
+
+    def geometry(self) -> Geometry:
+        """The geometry the controller's kinematics use: the preset's, calibrated if accepted."""
+        nominal = preset(self.box.preset)
+        if self.calibration is None:
+            return nominal
+        return nominal.with_initial_lengths(self.calibration.initial_lengths_m)
 
     def limit_settings(self) -> LimitSettings:
         """The limits in force: ``limits``, or the box preset's defaults."""

@@ -28,9 +28,13 @@ import re
 import threading
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, Field, ValidationError
+
+from control_worker.calibration.plan import lengths_calibration
+from control_worker.calibration.procedure import CalibrationSettings
 
 from control_worker.control.faults import StepFault
 from control_worker.control.function_generator import FunctionSettings
@@ -63,7 +67,7 @@ _TICK_SIGNALS = ("time", "wall_time", "step", "substep", "iteration", "phase", "
                  "measured_displacement", "measured_load", "pressure_state", "limit_state", "period_s",
                  "compute_s", "lateness_s", "overruns", "late_ticks", "max_lateness_s")
 _NO_PARAMS = frozenset({"status", "auto_balance", "fault_reset", "cancel", "shutdown", "reset_timing",
-                        "attach_specimen"})
+                        "attach_specimen", "calibration_status", "calibration_reject"})
 # What ends a step or a plan but is the controller working as designed (a
 # trip, a timeout, a pose out of reach): the command holds, the worker carries on.
 _STEP_ERRORS = (StepFault, KinematicsError)
@@ -234,13 +238,14 @@ class Worker:
             from control_worker.simulation.box import SimulatedBox
             daq = SimulatedDaq(SimulatedBox(config.box), rate_hz)
         self.daq = daq
-        geometry = preset(config.box.preset)
-        self.runner = StepRunner(daq, Kinematics(geometry, config.control_point_m),
-                                 config.limit_settings().build(geometry), config.ramp_hold)
+        self.runner = StepRunner(daq, Kinematics(config.geometry(), config.control_point_m),
+                                 config.limit_settings().build(preset(config.box.preset)), config.ramp_hold)
         self.timing = TimingStats()
         self.plan = None
         self.plan_name = ""
         self._pending: str | None = None
+        self._reading: tuple[list, list, int] | None = None     # a "read" request: poses, strokes, samples
+        self.calibration: dict | None = None     # the finished calibration awaiting an admin, or None
         self.iteration = 0              # iterative ramp of the running mixed-mode step (0: none)
         self.mixed: MixedModeController | None = None
         self.fault = ""
@@ -265,7 +270,8 @@ class Worker:
             "move": self._move, "step": self._step, "function": self._function,
             "playlist": self._playlist, "cancel": self._cancel, "ack": self._ack,
             "shutdown": self._shutdown, "reset_timing": self._reset_timing,
-            "attach_specimen": self._attach_specimen,
+            "attach_specimen": self._attach_specimen, "calibrate": self._calibrate,
+            "calibration_status": self._calibration_status, "calibration_reject": self._calibration_reject,
         }
 
     # ---- immediate (reading thread) ---------------------------------------------------
@@ -335,6 +341,9 @@ class Worker:
             self.daq.advance_to(tick_s)
         else:
             self.daq.tick()
+        if self._reading is not None:
+            self._reading[0].append(self.daq.box.measure_pose_externally())
+            self._reading[1].append(self.daq.read_strokes())
 
     def _fault(self, reason: str, exc: BaseException | None = None) -> None:
         """Hold and enter "fault": the first failure is logged and broadcast, the
@@ -375,6 +384,7 @@ class Worker:
     def _hold(self) -> None:
         """End the plan and the activity; the DAQ keeps the last command written."""
         self.plan, self.plan_name, self._pending, self.iteration = None, "", None, 0
+        self._reading = None
         try:
             self.runner.cancel()
         except Exception:  # noqa: BLE001 - e.g. no pose for the held strokes: the command still holds
@@ -388,12 +398,20 @@ class Worker:
         runner = self.runner
         if self.plan is None or runner.activity is not None:
             return
-        sent = runner.last_result if self._pending in ("step", "stroke-step") else None
+        if self._reading is not None:
+            poses, strokes, samples = self._reading
+            if len(poses) < samples:
+                return
+            sent, self._reading = (np.array(poses), np.array(strokes)), None
+        else:
+            sent = runner.last_result if self._pending in ("step", "stroke-step") else None
         self._pending = None
         while self.plan is not None:
             try:
                 request = self.plan.send(sent)
-            except StopIteration:
+            except StopIteration as done:
+                if self.plan_name == "calibrate":
+                    self.calibration = {"state": "pending", **done.value}
                 self.channel.broadcast("plan-done", {"plan": self.plan_name})
                 self.plan, self.plan_name = None, ""
                 return
@@ -409,6 +427,9 @@ class Worker:
                 if kind == "iteration":
                     self.iteration, sent = request[1], None
                     continue
+                if kind == "read":
+                    self._reading, self._pending = ([], [], request[1]), kind
+                    return
                 if kind == "step":
                     runner.start_step(request[1], request[2])
                 elif kind == "stroke-step":
@@ -456,6 +477,8 @@ class Worker:
             return "watchdog-hold"
         if self.plan_name == "mixed" and self.runner.activity is not None:
             return "mixed-iteration"
+        if self._reading is not None:
+            return "hold"
         return self.runner.phase
 
     # ---- commands (loop thread) ----------------------------------------------------------
@@ -505,7 +528,8 @@ class Worker:
                 "journal": {"last_seq": self.journal.last_seq, "acked_seq": self.journal.acked_seq,
                             "unwritten": self._journaler.unwritten, "failure": self._journaler.failure},
                 "timing": self._timing_summary(),
-                "watchdog_holding": self._watchdog_tripped, "clients": self.channel.clients}
+                "watchdog_holding": self._watchdog_tripped, "clients": self.channel.clients,
+                "calibration": self._calibration_status({})["state"]}
 
     def _timing_summary(self) -> dict:
         t = self.timing
@@ -532,6 +556,38 @@ class Worker:
         self.channel.broadcast("specimen-attached", event)
         return {"attached": True, **event}
 
+    def _calibrate(self, params: dict) -> dict:
+        """Start the six-length calibration (issue 10 item 4) through the step machinery.
+
+        Refused before any motion when the box has no external instrument, the
+        paths are not identifiable or are beyond the limits. A previous result
+        not yet accepted is discarded when the new one starts.
+        """
+        request = _Calibrate.model_validate(params)
+        if not hasattr(getattr(self.daq, "box", None), "measure_pose_externally"):
+            raise CommandError("not-supported", "this DAQ has no simulated external instrument")
+        self._require_motion_allowed()
+        settings = CalibrationSettings(paths_m=request.paths_m, samples=request.samples,
+                                       max_iterations=request.max_iterations,
+                                       step=request.step or CalibrationSettings().step)
+        plan = lengths_calibration(self.runner, settings)
+        result = self._start_plan("calibrate", plan)
+        self.calibration = None
+        return result
+
+    def _calibration_status(self, params: dict) -> dict:
+        """The calibration awaiting acceptance (``state`` "pending"), running, or none."""
+        if self.plan_name == "calibrate":
+            return {"state": "running", "phase": self.phase}
+        return self.calibration or {"state": "none"}
+
+    def _calibration_reject(self, params: dict) -> dict:
+        """Discard the pending calibration; the geometry in use stays."""
+        if self.calibration is None:
+            raise CommandError("no-calibration", "no calibration is pending")
+        self.calibration = None
+        return {"state": "none"}
+
     def _reset_timing(self, params: dict) -> dict:
         """Start the timing statistics afresh (e.g. after start-up)."""
         self.timing = TimingStats()
@@ -546,9 +602,13 @@ class Worker:
                 raise CommandError("unsafe", "the box or control point changes only with pressure off and idle")
             if new.box != self.config.box:
                 raise CommandError("restart-required", "a different box needs a worker restart")
-            kinematics = Kinematics(preset(new.box.preset), new.control_point_m)
+            kinematics = Kinematics(new.geometry(), new.control_point_m)
         if self.runner.activity is not None:
             raise CommandError("busy", "configuration changes wait until the box is idle")
+        if kinematics is None and new.calibration != self.config.calibration:
+            if self.plan is not None:
+                raise CommandError("busy", f"a calibration change waits until the box is idle ({self.phase})")
+            kinematics = Kinematics(new.geometry(), new.control_point_m)
         limits = new.limit_settings().build(preset(new.box.preset))
         strokes, forces, pose, loads = self.runner.measured
         if kinematics is not None:              # the pose and loads at the new control point
@@ -563,6 +623,9 @@ class Worker:
         self.runner.limits = limits
         self.runner.settings = new.ramp_hold
         self.mixed = None
+        if (self.calibration is not None and new.calibration is not None
+                and list(new.calibration.initial_lengths_m) == self.calibration["initial_lengths_after_m"]):
+            self.calibration = None             # the pending calibration, accepted
         return {"loaded": True}
 
     def _auto_balance(self, params: dict) -> dict:
@@ -758,6 +821,14 @@ class _Playlist(_Params):
             parse_modes(set(entry.load_axes))
             out.append((as_pose(entry.target, f"playlist item {k}"), entry.load_axes))
         return out
+
+
+class _Calibrate(_Params):
+    method: Literal["lengths"] = "lengths"
+    paths_m: list[tuple[float, float, float, float, float, float]] | None = Field(None, max_length=24)
+    samples: int = Field(200, ge=2, le=10_000, description="external readings averaged per stop")
+    max_iterations: int = Field(3, ge=1, le=10)
+    step: RampHoldSettings | None = None
 
 
 class _Ack(_Params):

@@ -1,0 +1,146 @@
+"""The calibration plan inside the worker (issue 10 item 4), on the virtual clock."""
+
+from __future__ import annotations
+
+import uuid
+
+import numpy as np
+import pytest
+
+from control_worker.calibration.sensitivity import default_paths
+from control_worker.geometry import preset
+from control_worker.limits import LimitViolation
+from control_worker.simulation.config import SimulatedBoxConfig
+from control_worker.worker.config import WorkerConfig
+from control_worker.worker.service import CommandError, Worker
+
+LENGTH_ERRORS_M = (0.8e-3, -0.5e-3, 0.3e-3, -0.6e-3, 0.4e-3, -0.2e-3)
+# Table 4.1 at 40 %: the full paths reach 49 mm in x, beyond the preset's tight 25.4 mm band
+PATHS_M = (0.4 * default_paths(preset("fifth-scale-left"))).tolist()
+FAST = {"paths_m": PATHS_M, "samples": 20, "max_iterations": 2,
+        "step": {"ramp_time_s": 0.3, "hold_time_s": 0.05}}
+
+
+def _config(specimen: str = "none") -> WorkerConfig:
+    """The box with length errors, calibrated without a specimen (as a lab would)."""
+    return WorkerConfig(heartbeat_timeout_s=0, box=SimulatedBoxConfig(
+        initial_length_errors_m=LENGTH_ERRORS_M, specimen={"kind": specimen}))
+
+
+@pytest.fixture
+def worker(tmp_path, request):
+    tag = uuid.uuid4().hex[:8]
+    w = Worker(_config(getattr(request, "param", "none")), str(tmp_path / "w.sock"), f"lbcb-test-{tag}", tmp_path / "journal", clock="virtual")
+    w.runner.auto_balance()
+    w.runner.set_pressure("low")
+    w.runner.set_pressure("high")
+    yield w
+    w.close()
+
+
+def _tick(worker: Worker, ticks: int) -> None:
+    for _ in range(ticks):
+        worker._tick(worker.clock.wait()[0])
+
+
+def _run_plan(worker: Worker, max_ticks: int = 400_000) -> None:
+    for _ in range(max_ticks):
+        if worker.plan is None:
+            return
+        assert worker.phase != "idle"
+        _tick(worker, 1)
+    raise AssertionError("the calibration did not end")
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    """One calibration run, shared: (worker, its pending result)."""
+    path = tmp_path_factory.mktemp("calibrated")
+    w = Worker(_config(), str(path / "w.sock"), f"lbcb-test-{uuid.uuid4().hex[:8]}", path / "journal",
+               clock="virtual")
+    w.runner.auto_balance()
+    w.runner.set_pressure("low")
+    w.runner.set_pressure("high")
+    assert w._calibrate(FAST)["started"] == "calibrate"
+    assert w._status({})["calibration"] == "running"
+    _run_plan(w)
+    yield w, w._calibration_status({})
+    w.close()
+
+
+def test_the_plan_yields_a_pending_result_that_improves_the_error(calibrated):
+    worker, result = calibrated
+    assert result["state"] == "pending" and result["method"] == "lengths"
+    assert worker._status({})["calibration"] == "pending"
+    recovered = np.subtract(result["initial_lengths_after_m"], result["initial_lengths_before_m"])
+    # |εU| falls twentyfold; l̄ moves toward the true lengths (the 40 % paths see
+    # some length combinations weakly: ~0.1 mm is left in l̄ with no pose error to show)
+    assert result["error_norm_after"] < 0.2 * result["error_norm_before"]
+    assert np.linalg.norm(recovered - LENGTH_ERRORS_M) < 0.35 * np.linalg.norm(LENGTH_ERRORS_M)
+    assert np.shape(result["cartesian_errors_before"]) == np.shape(result["paths_m"]) == (4, 6)
+    assert np.shape(result["sensitivity"]) == (4, 6, 6)          # Table 4.2 layout
+    # pending: the geometry in use is still the nominal one
+    nominal = preset("fifth-scale-left").initial_lengths_m
+    np.testing.assert_array_equal(worker.runner.kinematics.geometry.initial_lengths_m, nominal)
+
+
+def test_accepting_loads_the_calibrated_geometry(calibrated):
+    worker, result = calibrated
+    document = worker.config.model_dump(mode="json")
+    document["calibration"] = {"initial_lengths_m": result["initial_lengths_after_m"]}
+    assert worker._load_config({"config": document}) == {"loaded": True}
+    np.testing.assert_array_equal(worker.runner.kinematics.geometry.initial_lengths_m,
+                                  result["initial_lengths_after_m"])
+    assert worker._calibration_status({}) == {"state": "none"}
+
+
+@pytest.mark.parametrize("paths", [None, "beyond-strokes"])
+def test_a_path_beyond_the_limits_is_refused_before_motion(worker, paths):
+    """Table 4.1 itself (``None``) leaves the Cartesian band; 99 % strokes the 98 % stroke band."""
+    before = worker.runner.target_strokes.copy()
+    if paths == "beyond-strokes":
+        paths = np.diag(worker.runner.kinematics.geometry.stroke_limit_m * 0.99).tolist()
+    with pytest.raises(LimitViolation):
+        worker._calibrate({**FAST, "paths_m": paths})
+    assert worker.plan is None and worker.runner.activity is None
+    _tick(worker, 50)
+    np.testing.assert_array_equal(worker.runner.target_strokes, before)
+
+
+def test_cancel_holds_and_leaves_nothing_pending(worker):
+    worker._calibrate(FAST)
+    _tick(worker, 300)
+    assert worker.runner.activity is not None
+    worker._cancel({})
+    assert worker.plan is None and worker.runner.activity is None and worker._reading is None
+    held = worker.runner.target_strokes.copy()
+    _tick(worker, 200)
+    np.testing.assert_array_equal(worker.runner.target_strokes, held)
+    assert worker._calibration_status({}) == {"state": "none"}
+
+
+@pytest.mark.parametrize("worker", ["rc-pier"], indirect=True)
+def test_a_trip_during_the_calibration_holds_and_leaves_nothing_pending(worker):
+    """With the RC pier bolted on the paths load Z1 past its rated force: the box holds."""
+    worker._calibrate(FAST)
+    _run_plan(worker)
+    assert worker.runner.limits.latched
+    assert worker.runner.activity is None and worker._reading is None
+    assert worker._calibration_status({}) == {"state": "none"}
+
+
+def test_reject_discards_and_a_second_reject_is_refused(worker):
+    worker.calibration = {"state": "pending", "initial_lengths_after_m": [1.0] * 6}
+    assert worker._calibration_reject({}) == {"state": "none"}
+    with pytest.raises(CommandError) as refused:
+        worker._calibration_reject({})
+    assert refused.value.code == "no-calibration"
+
+
+def test_a_calibration_section_with_bad_lengths_is_refused_and_nothing_changes(worker):
+    document = worker.config.model_dump(mode="json")
+    document["calibration"] = {"initial_lengths_m": [0.5, 0.5, 0.5, 0.5, 0.5, -0.1]}
+    geometry = worker.runner.kinematics.geometry
+    with pytest.raises(ValueError, match="positive"):
+        worker._load_config({"config": document})
+    assert worker.runner.kinematics.geometry is geometry
