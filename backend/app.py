@@ -21,7 +21,7 @@ from starlette.concurrency import run_in_threadpool
 from backend.api import errors, estop, token_redaction, websockets
 from backend.api.body_limit import BodyLimit
 from backend.api.estop import EstopPath
-from backend.api.routes import (auth, commands, configurations, control, events, health, runs,
+from backend.api.routes import (auth, calibration, commands, configurations, control, events, health, runs,
                                 settings as settings_routes, users)
 from backend.api.security import HttpSecurityMiddleware
 from backend.core.config import Settings
@@ -109,8 +109,8 @@ def create_app(settings: Settings, start_worker: bool = True) -> FastAPI:
     app.state.runtime = _State(settings, start_worker)
     app.state.settings = settings
     # estop before commands: POST /api/commands/estop takes its own path (backend.api.estop)
-    for module in (health, auth, users, control, settings_routes, configurations, runs, events, estop,
-                   commands):
+    for module in (health, auth, users, control, settings_routes, configurations, runs, events, calibration,
+                   estop, commands):
         app.include_router(module.router)
     app.include_router(websockets.router)
     token_redaction.install()

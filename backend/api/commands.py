@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, bool]] = {
     "cancel": ("operator", True),
     "reset_timing": ("operator", False),      # diagnostics: restarts the loop's timing statistics
     "attach_specimen": ("operator", True),    # simulation: the specimen's zero is the pose now
+    "calibrate": ("operator", True),          # drives the paths; accepting: /api/calibration (admin)
 }
 # Commands whose result is part of their audit event (stored with the open run).
 RESULT_AUDITED = frozenset({"attach_specimen"})

@@ -30,7 +30,8 @@ def _config(specimen: str = "none") -> WorkerConfig:
 @pytest.fixture
 def worker(tmp_path, request):
     tag = uuid.uuid4().hex[:8]
-    w = Worker(_config(getattr(request, "param", "none")), str(tmp_path / "w.sock"), f"lbcb-test-{tag}", tmp_path / "journal", clock="virtual")
+    w = Worker(_config(getattr(request, "param", "none")), str(tmp_path / "w.sock"), f"lbcb-test-{tag}",
+               tmp_path / "journal", clock="virtual")
     w.runner.auto_balance()
     w.runner.set_pressure("low")
     w.runner.set_pressure("high")

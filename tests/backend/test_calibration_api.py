@@ -1,0 +1,170 @@
+"""The calibration through the API (issue 10 item 4): started by an operator in
+control, seen by a viewer, accepted or rejected by an admin only.
+
+The app runs without its worker process; an in-process worker on the virtual
+clock answers the bridge's calls, so the test sees the geometry it then uses.
+"""
+
+from __future__ import annotations
+
+import uuid
+
+import numpy as np
+import pytest
+
+from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
+from control_worker.calibration.sensitivity import default_paths
+from control_worker.geometry import preset
+from control_worker.simulation.config import SimulatedBoxConfig
+from control_worker.worker.client import WorkerError
+from control_worker.worker.config import WorkerConfig
+from control_worker.worker.service import CommandError, Worker
+
+PASSWORD = "calibration-user-password"
+LENGTH_ERRORS_M = (0.8e-3, -0.5e-3, 0.3e-3, -0.6e-3, 0.4e-3, -0.2e-3)
+CALIBRATE = {"paths_m": (0.4 * default_paths(preset("fifth-scale-left"))).tolist(), "samples": 20,
+             "max_iterations": 2, "step": {"ramp_time_s": 0.3, "hold_time_s": 0.05}}
+NAME = "calibrated-box"
+
+
+class WorkerBridge:
+    """The bridge's ``call`` answered by an in-process worker's handlers."""
+
+    connected = True
+
+    def __init__(self, worker: Worker):
+        self.worker = worker
+
+    def call(self, method: str, params: dict | None = None, timeout_s: float = 10.0):
+        try:
+            return self.worker._handlers[method](params or {})
+        except CommandError as exc:
+            raise WorkerError(exc.code, str(exc)) from None
+        except (ValueError, RuntimeError) as exc:
+            raise WorkerError("refused", str(exc)) from None
+
+
+class Api:
+    def __init__(self, client):
+        self.client, self.tokens = client, {}
+
+    def login(self, username: str, password: str) -> None:
+        response = self.client.post("/api/auth/login", json={"username": username, "password": password})
+        assert response.status_code == 200, response.text
+        self.client.cookies.clear()
+        self.tokens[username] = response.json()["token"]
+
+    def __call__(self, method: str, path: str, who: str, **kwargs):
+        return self.client.request(method, path, headers={"Authorization": f"Bearer {self.tokens[who]}"},
+                                   **kwargs)
+
+    def control_to(self, who: str) -> None:
+        assert self("POST", "/api/control/claim", "admin", params={"force": "true"}).status_code == 200
+        if who != "admin":
+            assert self("POST", "/api/control/release", "admin").status_code == 200
+            assert self("POST", "/api/control/claim", who).status_code == 200
+
+    def events(self, kind: str) -> list[dict]:
+        return self("GET", "/api/events", "admin", params={"kind": kind, "limit": 1000}).json()
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory):
+    path = tmp_path_factory.mktemp("calibration-api")
+    config = WorkerConfig(heartbeat_timeout_s=0, box=SimulatedBoxConfig(
+        initial_length_errors_m=LENGTH_ERRORS_M, specimen={"kind": "none"}))
+    worker = Worker(config, str(path / "w.sock"), f"lbcb-test-{uuid.uuid4().hex[:8]}", path / "journal",
+                    clock="virtual")
+    worker.runner.auto_balance()
+    worker.runner.set_pressure("low")
+    worker.runner.set_pressure("high")
+    try:
+        with app_without_worker(path / "data") as client:
+            state = client.app.state
+            real = state.bridge
+            state.bridge, state.worker_config = WorkerBridge(worker), config
+            try:
+                api = Api(client)
+                api.worker = worker
+                api.login("admin", ADMIN_PASSWORD)
+                for name, role in (("operator1", "operator"), ("viewer1", "viewer")):
+                    created = api("POST", "/api/users", "admin",
+                                  json={"username": name, "password": PASSWORD, "role": role})
+                    assert created.status_code == 201, created.text
+                    api.login(name, PASSWORD)
+                saved = api("POST", "/api/configurations", "admin",
+                            json={"name": NAME, "document": config.model_dump(mode="json")})
+                assert saved.status_code == 201, saved.text
+                yield api
+            finally:
+                state.bridge = real
+    finally:
+        worker.close()
+
+
+def _calibrate(api: Api) -> dict:
+    """Start the calibration as the operator in control; run it to its pending result."""
+    api.control_to("operator1")
+    started = api("POST", "/api/commands/calibrate", "operator1", json=CALIBRATE)
+    assert started.status_code == 200, started.text
+    worker = api.worker
+    for _ in range(400_000):
+        if worker.plan is None:
+            break
+        worker._tick(worker.clock.wait()[0])
+    status = api("GET", "/api/calibration", "viewer1")
+    assert status.status_code == 200 and status.json()["state"] == "pending", status.text
+    return status.json()
+
+
+def test_a_viewer_may_not_start_a_calibration(api):
+    api.control_to("admin")
+    assert api("POST", "/api/commands/calibrate", "viewer1", json=CALIBRATE).status_code == 403
+    assert api("POST", "/api/commands/calibrate", "operator1", json=CALIBRATE).status_code == 409   # no control
+    assert api.worker.plan is None
+
+
+def test_accept_needs_an_admin_and_writes_a_version_an_event_and_the_geometry(api):
+    result = _calibrate(api)
+    versions_before = len(api("GET", f"/api/configurations/{NAME}/versions", "admin").json())
+    for who in ("viewer1", "operator1"):
+        assert api("POST", "/api/calibration/accept", who, json={"name": NAME}).status_code == 403
+    assert api("POST", "/api/calibration/reject", "operator1").status_code == 403
+    assert api("POST", "/api/calibration/accept", "admin", json={"name": NAME}).status_code == 409  # control
+    assert len(api("GET", f"/api/configurations/{NAME}/versions", "admin").json()) == versions_before
+
+    api.control_to("admin")
+    accepted = api("POST", "/api/calibration/accept", "admin", json={"name": NAME})
+    assert accepted.status_code == 200, accepted.text
+    lengths = result["initial_lengths_after_m"]
+    version = accepted.json()["configuration"]
+    assert version["version"] == versions_before + 1
+    stored = api("GET", f"/api/configurations/{NAME}", "admin", params={"version": version["version"]}).json()
+    assert stored["document"]["calibration"] == {"initial_lengths_m": lengths}
+    np.testing.assert_array_equal(api.worker.runner.kinematics.geometry.initial_lengths_m, lengths)
+    event = api.events("calibration-accept")[-1]
+    assert event["data"]["after"]["calibration"]["initial_lengths_m"] == lengths
+    assert event["data"]["before"]["initial_lengths_m"] == result["initial_lengths_before_m"]
+    assert api("GET", "/api/calibration", "viewer1").json() == {"state": "none"}
+    # nothing pending any more: a second accept is refused and writes nothing
+    assert api("POST", "/api/calibration/accept", "admin", json={"name": NAME}).status_code == 409
+    assert len(api("GET", f"/api/configurations/{NAME}/versions", "admin").json()) == versions_before + 1
+
+
+def test_reject_discards_the_pending_calibration(api):
+    _calibrate(api)
+    api.control_to("admin")
+    geometry = api.worker.runner.kinematics.geometry
+    assert api("POST", "/api/calibration/reject", "admin").status_code == 200
+    assert api("GET", "/api/calibration", "viewer1").json() == {"state": "none"}
+    assert api.worker.runner.kinematics.geometry is geometry
+    assert api.events("calibration-reject")
+    assert api("POST", "/api/calibration/reject", "admin").status_code == 409
+
+
+def test_accepting_into_an_unknown_configuration_is_404_and_keeps_it_pending(api):
+    _calibrate(api)
+    api.control_to("admin")
+    assert api("POST", "/api/calibration/accept", "admin", json={"name": "no-such-config"}).status_code == 404
+    assert api("GET", "/api/calibration", "viewer1").json()["state"] == "pending"
+    assert api("POST", "/api/calibration/reject", "admin").status_code == 200
