@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, bool]] = {
     "reset_timing": ("operator", False),      # diagnostics: restarts the loop's timing statistics
     "attach_specimen": ("operator", True),    # simulation: the specimen's zero is the pose now
     "calibrate": ("operator", True),          # drives the paths; accepting: /api/calibration (admin)
+    "calibration_import": ("operator", True),  # a real instrument's readings of the stops, CSV
 }
 # Commands whose result is part of their audit event (stored with the open run).
 RESULT_AUDITED = frozenset({"attach_specimen"})

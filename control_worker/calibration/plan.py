@@ -5,8 +5,9 @@ worker's loop advances (:mod:`control_worker.worker.plans`): every move is a
 ``("stroke-step", strokes, settings)`` request through the normal step
 machinery (limits, holds on a trip, cancel), and every stop a
 ``("read", samples)`` request, answered with the ``(poses, strokes)`` arrays
-of ``samples`` ticks of external readings and LVDT strokes while the command
-holds. The geometry being calibrated is kept in the plan: the runner's
+of ``samples`` ticks of external readings (NaN without a simulated
+instrument: :func:`stroke_stops` then keeps only the strokes) and LVDT
+strokes while the command holds. The geometry being calibrated is kept in the plan: the runner's
 kinematics do not change until an admin accepts the result.
 """
 
@@ -58,9 +59,8 @@ def _move(runner: StepRunner, target: np.ndarray, settings: RampHoldSettings) ->
     yield ("stroke-step", target, settings)
 
 
-def _measure_errors(runner: StepRunner, geometry, paths: np.ndarray,
-                    settings: CalibrationSettings) -> Generator[tuple, object, tuple]:
-    """εu (n, 6) and its standard error, as ``procedure.measure_errors``, at ``geometry``."""
+def _stops(runner: StepRunner, paths: np.ndarray, settings: CalibrationSettings) -> Generator[tuple, object, tuple]:
+    """Steps 4-5 of report §4.3.4: zero, then each path and back; the readings at every stop."""
     zero = np.zeros(6)
     yield from _move(runner, zero, settings.step)
     zeros, stops = [reading(*(yield ("read", settings.samples)))], []
@@ -69,7 +69,11 @@ def _measure_errors(runner: StepRunner, geometry, paths: np.ndarray,
         stops.append(reading(*(yield ("read", settings.samples))))
         yield from _move(runner, zero, settings.step)
         zeros.append(reading(*(yield ("read", settings.samples))))
-    point = runner.kinematics.control_point_m
+    return zeros, stops
+
+
+def errors_from_readings(geometry, point, zeros: list[Reading], stops: list[Reading]) -> tuple[np.ndarray, np.ndarray]:
+    """εu (n, 6) and its standard error, as ``procedure.measure_errors``, at ``geometry``."""
     kin = Kinematics(geometry, point)
     zero_pose = np.mean([z.pose for z in zeros], axis=0)
     zero_strokes = np.mean([z.strokes for z in zeros], axis=0)
@@ -78,6 +82,14 @@ def _measure_errors(runner: StepRunner, geometry, paths: np.ndarray,
                        for s in stops])
     noise = np.sqrt([s.pose_error ** 2 + _pose_error(kin, s) ** 2 + zero_var for s in stops])
     return errors, noise
+
+
+def _checked(runner: StepRunner, settings: CalibrationSettings):
+    """SU at the lengths in use (rank, condition) and the paths against the limits, before any motion."""
+    first = compute_sensitivity(runner.kinematics.geometry, settings.paths_m, runner.kinematics.control_point_m,
+                                settings.max_condition)
+    check_paths(runner, first.paths_m)
+    return first
 
 
 def lengths_calibration(runner: StepRunner, settings: CalibrationSettings) -> Plan:
@@ -91,11 +103,34 @@ def lengths_calibration(runner: StepRunner, settings: CalibrationSettings) -> Pl
     iteration, measured at the lengths the ones before it found), the
     sensitivity matrices (Table 4.2 layout) and the iteration history.
     """
-    nominal = runner.kinematics.geometry
-    point = runner.kinematics.control_point_m
-    first = compute_sensitivity(nominal, settings.paths_m, point, settings.max_condition)
-    check_paths(runner, first.paths_m)
-    return _iterate(runner, settings, nominal, first)
+    first = _checked(runner, settings)
+    return _iterate(runner, settings, runner.kinematics.geometry, first)
+
+
+def stroke_stops(runner: StepRunner, settings: CalibrationSettings) -> Plan:
+    """One pass over the paths for an external instrument whose readings are imported later.
+
+    Checks as :func:`lengths_calibration`. The plan returns the stop table
+    (state "awaiting-import"): per stop its number, the path (None at zero
+    stroke) and the LVDT strokes averaged there with their standard error;
+    :func:`csv_import.apply_import` completes it with the instrument's CSV.
+    """
+    first = _checked(runner, settings)
+    return _stroke_table(runner, settings, first)
+
+
+def _stroke_table(runner: StepRunner, settings: CalibrationSettings, first) -> Plan:
+    zeros, stops = yield from _stops(runner, first.paths_m, settings)
+    table = []
+    for k, zero in enumerate(zeros):
+        table.append({"stop": 2 * k, "path": None, "strokes_m": zero.strokes.tolist(),
+                      "stroke_error_m": zero.stroke_error.tolist()})
+        if k < len(stops):
+            table.append({"stop": 2 * k + 1, "path": k, "strokes_m": stops[k].strokes.tolist(),
+                          "stroke_error_m": stops[k].stroke_error.tolist()})
+    return {"state": "awaiting-import", "method": "lengths",
+            "initial_lengths_before_m": runner.kinematics.geometry.initial_lengths_m.tolist(),
+            "paths_m": first.paths_m.tolist(), "stops": table}
 
 
 def _iterate(runner: StepRunner, settings: CalibrationSettings, nominal, first) -> Plan:
@@ -103,7 +138,8 @@ def _iterate(runner: StepRunner, settings: CalibrationSettings, nominal, first) 
     geometry, history, previous = nominal, [], math.inf
     for iteration in range(1, settings.max_iterations + 1):
         sensitivity = compute_sensitivity(geometry, first.paths_m, point, settings.max_condition)
-        errors, noise = yield from _measure_errors(runner, geometry, first.paths_m, settings)
+        zeros, stops = yield from _stops(runner, first.paths_m, settings)
+        errors, noise = errors_from_readings(geometry, point, zeros, stops)
         norm, noise_norm = float(np.linalg.norm(errors)), float(np.linalg.norm(noise))
         increment = solve_length_errors(sensitivity.extended, errors, settings.measurement_sigma)
         applied = norm < previous
@@ -114,7 +150,7 @@ def _iterate(runner: StepRunner, settings: CalibrationSettings, nominal, first) 
         if np.max(np.abs(increment)) <= settings.tolerance_m or norm <= settings.noise_factor * noise_norm:
             break
         previous = norm
-    return {"method": "lengths",
+    return {"state": "pending", "method": "lengths",
             "initial_lengths_before_m": nominal.initial_lengths_m.tolist(),
             "initial_lengths_after_m": geometry.initial_lengths_m.tolist(),
             "paths_m": first.paths_m.tolist(), "sensitivity": first.matrices.tolist(),

@@ -33,7 +33,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, Field, ValidationError
 
-from control_worker.calibration.plan import lengths_calibration
+from control_worker.calibration.csv_import import apply_import
+from control_worker.calibration.plan import lengths_calibration, stroke_stops
 from control_worker.calibration.procedure import CalibrationSettings
 
 from control_worker.control.faults import StepFault
@@ -272,6 +273,7 @@ class Worker:
             "shutdown": self._shutdown, "reset_timing": self._reset_timing,
             "attach_specimen": self._attach_specimen, "calibrate": self._calibrate,
             "calibration_status": self._calibration_status, "calibration_reject": self._calibration_reject,
+            "calibration_import": self._calibration_import,
         }
 
     # ---- immediate (reading thread) ---------------------------------------------------
@@ -342,7 +344,8 @@ class Worker:
         else:
             self.daq.tick()
         if self._reading is not None:
-            self._reading[0].append(self.daq.box.measure_pose_externally())
+            measure = self._external_instrument()
+            self._reading[0].append(measure() if measure else (float("nan"),) * 6)
             self._reading[1].append(self.daq.read_strokes())
 
     def _fault(self, reason: str, exc: BaseException | None = None) -> None:
@@ -411,7 +414,7 @@ class Worker:
                 request = self.plan.send(sent)
             except StopIteration as done:
                 if self.plan_name == "calibrate":
-                    self.calibration = {"state": "pending", **done.value}
+                    self.calibration = done.value
                 self.channel.broadcast("plan-done", {"plan": self.plan_name})
                 self.plan, self.plan_name = None, ""
                 return
@@ -564,16 +567,34 @@ class Worker:
         not yet accepted is discarded when the new one starts.
         """
         request = _Calibrate.model_validate(params)
-        if not hasattr(getattr(self.daq, "box", None), "measure_pose_externally"):
-            raise CommandError("not-supported", "this DAQ has no simulated external instrument")
+        if request.instrument == "simulated" and self._external_instrument() is None:
+            raise CommandError("not-supported", "this DAQ has no simulated external instrument: "
+                               "use instrument 'import' and calibration_import")
         self._require_motion_allowed()
         settings = CalibrationSettings(paths_m=request.paths_m, samples=request.samples,
                                        max_iterations=request.max_iterations,
                                        step=request.step or CalibrationSettings().step)
-        plan = lengths_calibration(self.runner, settings)
+        plan = (lengths_calibration if request.instrument == "simulated" else stroke_stops)(self.runner, settings)
         result = self._start_plan("calibrate", plan)
         self.calibration = None
         return result
+
+    def _external_instrument(self):
+        """The simulated box's external pose measurement (m, rad), or None on other DAQs."""
+        return getattr(getattr(self.daq, "box", None), "measure_pose_externally", None)
+
+    def _calibration_import(self, params: dict) -> dict:
+        """Complete an ``awaiting-import`` calibration with the instrument's CSV
+        (:mod:`control_worker.calibration.csv_import`); a bad CSV changes nothing."""
+        text = _Import.model_validate(params).csv
+        if self.calibration is None or self.calibration["state"] != "awaiting-import":
+            raise CommandError("no-calibration", "no calibration is waiting for imported readings")
+        kinematics = self.runner.kinematics
+        if kinematics.geometry.initial_lengths_m.tolist() != self.calibration["initial_lengths_before_m"]:
+            raise CommandError("unsafe", "the geometry changed since the strokes were taken: calibrate again")
+        self.calibration = apply_import(self.calibration, text, kinematics.geometry, kinematics.control_point_m)
+        return {"state": "pending", "error_norm_before": self.calibration["error_norm_before"],
+                "error_norm_after": self.calibration["error_norm_after"]}
 
     def _calibration_status(self, params: dict) -> dict:
         """The calibration awaiting acceptance (``state`` "pending"), running, or none."""
@@ -624,7 +645,7 @@ class Worker:
         self.runner.settings = new.ramp_hold
         self.mixed = None
         if (self.calibration is not None and new.calibration is not None
-                and list(new.calibration.initial_lengths_m) == self.calibration["initial_lengths_after_m"]):
+                and list(new.calibration.initial_lengths_m) == self.calibration.get("initial_lengths_after_m")):
             self.calibration = None             # the pending calibration, accepted
         return {"loaded": True}
 
@@ -825,10 +846,15 @@ class _Playlist(_Params):
 
 class _Calibrate(_Params):
     method: Literal["lengths"] = "lengths"
+    instrument: Literal["simulated", "import"] = "simulated"
     paths_m: list[tuple[float, float, float, float, float, float]] | None = Field(None, max_length=24)
     samples: int = Field(200, ge=2, le=10_000, description="external readings averaged per stop")
     max_iterations: int = Field(3, ge=1, le=10)
     step: RampHoldSettings | None = None
+
+
+class _Import(_Params):
+    csv: str = Field(max_length=60_000, description="stop,x_m,y_m,z_m,rx_rad,ry_rad,rz_rad rows")
 
 
 class _Ack(_Params):

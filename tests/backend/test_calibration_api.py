@@ -18,7 +18,7 @@ from control_worker.geometry import preset
 from control_worker.simulation.config import SimulatedBoxConfig
 from control_worker.worker.client import WorkerError
 from control_worker.worker.config import WorkerConfig
-from control_worker.worker.service import CommandError, Worker
+from control_worker.worker.service import CommandError, Worker, _error_code
 
 PASSWORD = "calibration-user-password"
 LENGTH_ERRORS_M = (0.8e-3, -0.5e-3, 0.3e-3, -0.6e-3, 0.4e-3, -0.2e-3)
@@ -41,7 +41,7 @@ class WorkerBridge:
         except CommandError as exc:
             raise WorkerError(exc.code, str(exc)) from None
         except (ValueError, RuntimeError) as exc:
-            raise WorkerError("refused", str(exc)) from None
+            raise WorkerError(_error_code(exc), str(exc)) from None
 
 
 class Api:
@@ -167,4 +167,22 @@ def test_accepting_into_an_unknown_configuration_is_404_and_keeps_it_pending(api
     api.control_to("admin")
     assert api("POST", "/api/calibration/accept", "admin", json={"name": "no-such-config"}).status_code == 404
     assert api("GET", "/api/calibration", "viewer1").json()["state"] == "pending"
+    assert api("POST", "/api/calibration/reject", "admin").status_code == 200
+
+
+def test_a_bad_csv_import_is_422_and_changes_nothing(api):
+    api.control_to("operator1")
+    started = api("POST", "/api/commands/calibrate", "operator1", json={**CALIBRATE, "instrument": "import"})
+    assert started.status_code == 200, started.text
+    worker = api.worker
+    while worker.plan is not None:
+        worker._tick(worker.clock.wait()[0])
+    before = api("GET", "/api/calibration", "viewer1").json()
+    assert before["state"] == "awaiting-import"
+    assert api("POST", "/api/commands/calibration_import", "viewer1", json={"csv": "x"}).status_code == 403
+    refused = api("POST", "/api/commands/calibration_import", "operator1", json={"csv": "stop,x\n0,1\n"})
+    assert refused.status_code == 422, refused.text
+    assert "first line" in refused.text
+    assert api("GET", "/api/calibration", "viewer1").json() == before
+    api.control_to("admin")
     assert api("POST", "/api/calibration/reject", "admin").status_code == 200

@@ -145,3 +145,59 @@ def test_a_calibration_section_with_bad_lengths_is_refused_and_nothing_changes(w
     with pytest.raises(ValueError, match="positive"):
         worker._load_config({"config": document})
     assert worker.runner.kinematics.geometry is geometry
+
+
+# ---- a real instrument: its readings imported as CSV ----------------------------------------------
+@pytest.fixture
+def awaiting_import(worker):
+    worker._calibrate({**FAST, "instrument": "import"})
+    _run_plan(worker)
+    record = worker._calibration_status({})
+    assert record["state"] == "awaiting-import" and len(record["stops"]) == 2 * len(PATHS_M) + 1
+    return worker, record
+
+
+def _instrument_csv(record: dict, rows_per_stop: int = 5) -> str:
+    """What an unbiased instrument reads at each stop: the true pose at the stop's strokes."""
+    from control_worker.kinematics import Kinematics
+    true = Kinematics(preset("fifth-scale-left").with_length_errors(LENGTH_ERRORS_M))
+    rng = np.random.default_rng(3)
+    lines = ["stop,x_m,y_m,z_m,rx_rad,ry_rad,rz_rad"]
+    for entry in record["stops"]:
+        pose = true.forward(np.array(entry["strokes_m"]), guess=np.zeros(6))
+        for _ in range(rows_per_stop):
+            lines.append(",".join([str(entry["stop"]), *(f"{v:.12e}" for v in pose + rng.normal(0, 1e-6, 6))]))
+    return "\n".join(lines) + "\n"
+
+
+def test_imported_readings_complete_the_calibration(awaiting_import):
+    worker, record = awaiting_import
+    answer = worker._calibration_import({"csv": _instrument_csv(record)})
+    assert answer["state"] == "pending"
+    result = worker._calibration_status({})
+    assert result["after_is_prediction"] and result["error_norm_after"] < 0.05 * result["error_norm_before"]
+    recovered = np.subtract(result["initial_lengths_after_m"], result["initial_lengths_before_m"])
+    assert np.linalg.norm(recovered - LENGTH_ERRORS_M) < 0.35 * np.linalg.norm(LENGTH_ERRORS_M)
+
+
+@pytest.mark.parametrize("spoil, message", [
+    (lambda text: text.replace("stop,x_m", "stop,x_mm"), "first line"),
+    (lambda text: "\n".join(line for line in text.splitlines() if not line.startswith("3,")), "stop"),
+    (lambda text: text + "0,nan,0,0,0,0,0\n", "finite"),
+    (lambda text: text + "99,0,0,0,0,0,0\n", "stop 99"),
+    (lambda text: text + "1,0,0,zero,0,0,0\n", "six numbers"),
+    (lambda text: text + "1,0,0,0\n", "columns"),
+])
+def test_a_bad_csv_is_refused_and_changes_nothing(awaiting_import, spoil, message):
+    worker, record = awaiting_import
+    geometry = worker.runner.kinematics.geometry
+    with pytest.raises(ValueError, match=message):
+        worker._calibration_import({"csv": spoil(_instrument_csv(record))})
+    assert worker._calibration_status({}) == record
+    assert worker.runner.kinematics.geometry is geometry
+
+
+def test_an_import_without_a_calibration_waiting_is_refused(worker):
+    with pytest.raises(CommandError) as refused:
+        worker._calibration_import({"csv": "stop,x_m,y_m,z_m,rx_rad,ry_rad,rz_rad\n"})
+    assert refused.value.code == "no-calibration"
