@@ -3,7 +3,10 @@
 A plan yields requests and receives what they produced:
 ``("step", pose, settings)`` and ``("stroke-step", strokes, settings)`` get the
 :class:`StepResult`, ``("function", settings)`` gets None, ``("record",
-result)`` asks for a completed step to go into the journal, and ``("iteration",
+result)`` asks for a completed step to go into the journal, ``("read", n)``
+holds the command for n ticks and gets the ``(poses, strokes)`` arrays read in
+them (the external instrument, NaN without one, and the LVDTs; the
+calibration's stops, ``control_worker.calibration.plan``), and ``("iteration",
 n)`` says that the next ramp is the n-th iterative ramp of a mixed-mode step
 (0: not yet iterating; published as the ``iteration`` signal). Its return value is
 the plan's result. The loop starts each request on the controller when the

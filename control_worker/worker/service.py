@@ -36,7 +36,6 @@ from pydantic import BaseModel, Field, ValidationError
 from control_worker.calibration.csv_import import apply_import
 from control_worker.calibration.plan import lengths_calibration, stroke_stops
 from control_worker.calibration.procedure import CalibrationSettings
-
 from control_worker.control.faults import StepFault
 from control_worker.control.function_generator import FunctionSettings
 from control_worker.control.mixed_mode import MixedModeController, parse_modes
@@ -562,9 +561,11 @@ class Worker:
     def _calibrate(self, params: dict) -> dict:
         """Start the six-length calibration (issue 10 item 4) through the step machinery.
 
-        Refused before any motion when the box has no external instrument, the
-        paths are not identifiable or are beyond the limits. A previous result
-        not yet accepted is discarded when the new one starts.
+        Refused before any motion when the box has no external instrument (with
+        ``instrument: "simulated"``), the paths are not identifiable or are
+        beyond the limits. With ``instrument: "import"`` only the stops' strokes
+        are kept, for :meth:`_calibration_import`. A previous result not yet
+        accepted is discarded once the new one has started.
         """
         request = _Calibrate.model_validate(params)
         if request.instrument == "simulated" and self._external_instrument() is None:
