@@ -73,8 +73,10 @@ def validate(document: dict) -> WorkerConfig:
 
 
 def _safety_settings(config: WorkerConfig) -> dict:
+    # The geometry too: a wrong calibration moves every pose the controller computes.
     return {"limits": config.limit_settings().model_dump(mode="json"),
-            "heartbeat_timeout_s": config.heartbeat_timeout_s}
+            "heartbeat_timeout_s": config.heartbeat_timeout_s,
+            "calibration": config.calibration.model_dump(mode="json") if config.calibration else None}
 
 
 def safety_changes(current: WorkerConfig, new: WorkerConfig) -> dict[str, dict]:

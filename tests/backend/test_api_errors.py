@@ -426,3 +426,11 @@ def test_attach_specimen_needs_control_and_its_result_is_audited_with_the_run(ba
     (event,) = [e for e in backend.events("command") if e["data"]["method"] == "attach_specimen"]
     assert event["run_id"] == run.json()["id"]
     assert event["data"]["result"] == reply
+
+
+def test_changing_the_calibrated_geometry_is_for_admins(backend):
+    backend.control_to("operator1")
+    document = {**backend.settings(), "calibration": {"initial_lengths_m": [0.35, 0.35, 0.28, 0.28, 0.28, 0.28]}}
+    refused = backend.request("PUT", "/api/settings", "operator1", json=document)
+    assert refused.status_code == 403 and "calibration" in refused.json()["detail"], refused.text
+    assert backend.bridge.calls == [] and backend.settings()["calibration"] is None
