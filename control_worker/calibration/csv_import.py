@@ -22,8 +22,7 @@ import math
 
 import numpy as np
 
-from control_worker.calibration.plan import errors_from_readings
-from control_worker.calibration.procedure import Reading
+from control_worker.calibration.procedure import Reading, errors_from_readings
 from control_worker.calibration.sensitivity import CalibrationError, compute_sensitivity, solve_length_errors
 from control_worker.geometry import Geometry
 

@@ -16,7 +16,7 @@ increment limits; only the last step of a move holds.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,8 +61,16 @@ class Reading:
     stroke_error: np.ndarray
 
 
-def read_point(runner: StepRunner, measure: Callable[[], np.ndarray], samples: int) -> Reading:
-    """Hold the present command and average ``samples`` external readings, one per tick."""
+def reading(poses, strokes) -> Reading:
+    """Means and standard errors of one stop's readings, arrays of shape (samples, 6)."""
+    poses, strokes = np.asarray(poses, dtype=float), np.asarray(strokes, dtype=float)
+    root = math.sqrt(len(poses))
+    return Reading(poses.mean(axis=0), poses.std(axis=0, ddof=1) / root,
+                   strokes.mean(axis=0), strokes.std(axis=0, ddof=1) / root)
+
+
+def _read(runner: StepRunner, measure: Callable[[], np.ndarray], samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """Hold the present command for ``samples`` ticks: the external readings and LVDT strokes."""
     poses, strokes = [], []
     for _ in range(samples):
         runner.hold(1)
@@ -71,9 +79,30 @@ def read_point(runner: StepRunner, measure: Callable[[], np.ndarray], samples: i
     poses, strokes = np.array(poses), np.array(strokes)
     if poses.shape != (samples, 6) or not np.all(np.isfinite(poses)):
         raise CalibrationError("the external measurement must return six finite numbers (m, rad)")
-    root = math.sqrt(samples)
-    return Reading(poses.mean(axis=0), poses.std(axis=0, ddof=1) / root,
-                   strokes.mean(axis=0), strokes.std(axis=0, ddof=1) / root)
+    return poses, strokes
+
+
+def read_point(runner: StepRunner, measure: Callable[[], np.ndarray], samples: int) -> Reading:
+    """Hold the present command and average ``samples`` external readings, one per tick."""
+    return reading(*_read(runner, measure, samples))
+
+
+def drive(runner: StepRunner, measure: Callable[[], np.ndarray] | None, requests: Generator):
+    """Run a procedure written as requests (as the worker's loop does) on ``runner``'s
+    DAQ clock, blocking: ``("step" | "stroke-step", target, settings)`` get the
+    step's result, ``("read", samples)`` the ``(poses, strokes)`` of :func:`_read`.
+    Returns what the procedure returns."""
+    answer = None
+    try:
+        while True:
+            request = requests.send(answer)
+            kind = request[0]
+            if kind == "read":
+                answer = _read(runner, measure, request[1])
+            else:
+                answer = (runner.run_step if kind == "step" else runner.run_stroke_step)(request[1], request[2])
+    except StopIteration as done:
+        return done.value
 
 
 def _stroke_path_count(kin: Kinematics, start, target, start_pose, count: int, increment) -> int:
@@ -90,8 +119,9 @@ def _stroke_path_count(kin: Kinematics, start, target, start_pose, count: int, i
         count = math.ceil(count * worst)
 
 
-def move(runner: StepRunner, target, settings: RampHoldSettings, cartesian: bool) -> StepResult:
-    """Ramp-hold to ``target`` strokes (m) or, with ``cartesian``, a pose (m, rad).
+def move_requests(runner: StepRunner, target, settings: RampHoldSettings, cartesian: bool) -> Generator:
+    """Ramp-hold to ``target`` strokes (m) or, with ``cartesian``, a pose (m, rad), as
+    requests; returns the last step's result.
 
     The move is cut into equal steps, linear in its own space, each within
     ``INCREMENT_MARGIN`` of the runner's stroke and Cartesian increment limits
@@ -101,10 +131,10 @@ def move(runner: StepRunner, target, settings: RampHoldSettings, cartesian: bool
     kin, limits = runner.kinematics, runner.limits
     target = np.asarray(target, dtype=float)
     if cartesian:
-        start = runner.target_pose
+        start = runner.target_pose.copy()
         d_pose, d_strokes = target - start, kin.inverse(target) - runner.target_strokes
     else:
-        start = runner.target_strokes
+        start = runner.target_strokes.copy()
         d_pose, d_strokes = kin.forward(target, guess=runner.target_pose) - runner.target_pose, target - start
     ratio = max(np.max(np.abs(d_strokes) / limits.increment_stroke),
                 np.max(np.abs(d_pose) / limits.increment_cartesian)) / INCREMENT_MARGIN
@@ -112,10 +142,15 @@ def move(runner: StepRunner, target, settings: RampHoldSettings, cartesian: bool
     if not cartesian:
         count = _stroke_path_count(kin, start, target, runner.target_pose, count, limits.increment_cartesian)
     passing = settings.model_copy(update={"hold_time_s": 0.0})
-    run = runner.run_step if cartesian else runner.run_stroke_step
+    kind = "step" if cartesian else "stroke-step"
     for k in range(1, count):
-        run(start + (target - start) * (k / count), passing)
-    return run(target, settings)
+        yield (kind, start + (target - start) * (k / count), passing)
+    return (yield (kind, target, settings))
+
+
+def move(runner: StepRunner, target, settings: RampHoldSettings, cartesian: bool) -> StepResult:
+    """:func:`move_requests`, blocking; the last step's result."""
+    return drive(runner, None, move_requests(runner, target, settings, cartesian))
 
 
 @dataclass(frozen=True)
@@ -167,29 +202,64 @@ def _pose_error(kin: Kinematics, reading: Reading) -> np.ndarray:
     return np.sqrt(inverse ** 2 @ reading.stroke_error ** 2)
 
 
-def measure_errors(runner: StepRunner, measure: Callable[[], np.ndarray], paths: np.ndarray,
-                   settings: CalibrationSettings) -> tuple[np.ndarray, np.ndarray]:
-    """Impose every path (steps 4-5); return εu (n, 6) and its standard error (n, 6).
+def stops(runner: StepRunner, paths: np.ndarray, settings: CalibrationSettings) -> Generator:
+    """Steps 4-5 of report §4.3.4 as requests: zero, then each path and back; returns
+    the :class:`Reading` at zero stroke (n + 1) and at every path (n)."""
+    zero = np.zeros(6)
+    yield from move_requests(runner, zero, settings.step, cartesian=False)
+    zeros, at_paths = [reading(*(yield ("read", settings.samples)))], []
+    for path in paths:
+        yield from move_requests(runner, path, settings.step, cartesian=False)
+        at_paths.append(reading(*(yield ("read", settings.samples))))
+        yield from move_requests(runner, zero, settings.step, cartesian=False)
+        zeros.append(reading(*(yield ("read", settings.samples))))
+    return zeros, at_paths
+
+
+def errors_from_readings(geometry: Geometry, point, zeros: list[Reading],
+                         at_paths: list[Reading]) -> tuple[np.ndarray, np.ndarray]:
+    """εu (n, 6) at ``geometry`` and its standard error (n, 6).
 
     The standard error combines the scatter of the external readings and of
     the LVDT strokes u^c is calculated from, at the stop and at zero stroke.
     """
-    zero = np.zeros(6)
-    move(runner, zero, settings.step, cartesian=False)
-    zeros, stops = [read_point(runner, measure, settings.samples)], []
-    for path in paths:
-        move(runner, path, settings.step, cartesian=False)
-        stops.append(read_point(runner, measure, settings.samples))
-        move(runner, zero, settings.step, cartesian=False)
-        zeros.append(read_point(runner, measure, settings.samples))
-    kin = Kinematics(runner.kinematics.geometry, runner.kinematics.control_point_m)
+    kin = Kinematics(geometry, point)
     zero_pose = np.mean([z.pose for z in zeros], axis=0)
     zero_strokes = np.mean([z.strokes for z in zeros], axis=0)
     zero_var = np.sum([z.pose_error ** 2 + _pose_error(kin, z) ** 2 for z in zeros], axis=0) / len(zeros) ** 2
-    errors = np.array([s.pose - zero_pose - calculated_displacement(
-        kin.geometry, s.strokes, kin.control_point_m, zero_strokes) for s in stops])
-    noise = np.sqrt([s.pose_error ** 2 + _pose_error(kin, s) ** 2 + zero_var for s in stops])
+    errors = np.array([s.pose - zero_pose - calculated_displacement(geometry, s.strokes, point, zero_strokes)
+                       for s in at_paths])
+    noise = np.sqrt([s.pose_error ** 2 + _pose_error(kin, s) ** 2 + zero_var for s in at_paths])
     return errors, noise
+
+
+def iterate(runner: StepRunner, settings: CalibrationSettings, nominal: Geometry,
+            paths: np.ndarray) -> Generator:
+    """Iterations of steps 4-7 of report §4.3.4 as requests; returns the calibrated
+    geometry and the :class:`CalibrationIteration` history.
+
+    Stops after ``max_iterations``, or once |εU| no longer decreases (that
+    iteration's εl is not applied), every |εl| ≤ ``tolerance_m``, or |εU| is
+    within ``noise_factor`` of its noise. The geometry being calibrated stays
+    here: the runner's kinematics are not changed.
+    """
+    point = runner.kinematics.control_point_m
+    geometry, history, previous = nominal, [], math.inf
+    for iteration in range(1, settings.max_iterations + 1):
+        sensitivity = compute_sensitivity(geometry, paths, point, settings.max_condition)
+        zeros, at_paths = yield from stops(runner, paths, settings)
+        errors, noise = errors_from_readings(geometry, point, zeros, at_paths)
+        norm, noise_norm = float(np.linalg.norm(errors)), float(np.linalg.norm(noise))
+        increment = solve_length_errors(sensitivity.extended, errors, settings.measurement_sigma)
+        applied = norm < previous
+        history.append(CalibrationIteration(iteration, errors, norm, noise_norm, increment, applied))
+        if not applied:
+            break
+        geometry = geometry.with_initial_lengths(geometry.initial_lengths_m + increment)   # Eq. (4.19)
+        if np.max(np.abs(increment)) <= settings.tolerance_m or norm <= settings.noise_factor * noise_norm:
+            break
+        previous = norm
+    return geometry, history
 
 
 def calibrate(runner: StepRunner, measure: Callable[[], np.ndarray],
@@ -207,22 +277,7 @@ def calibrate(runner: StepRunner, measure: Callable[[], np.ndarray],
     """
     settings = settings or CalibrationSettings()
     nominal, point = runner.kinematics.geometry, runner.kinematics.control_point_m
-    geometry, history, first, previous = nominal, [], None, math.inf
-    for iteration in range(1, settings.max_iterations + 1):
-        sensitivity = compute_sensitivity(geometry, settings.paths_m, point, settings.max_condition)
-        if first is None:
-            first = sensitivity
-        runner.set_kinematics(Kinematics(geometry, point))
-        errors, noise = measure_errors(runner, measure, sensitivity.paths_m, settings)
-        norm, noise_norm = float(np.linalg.norm(errors)), float(np.linalg.norm(noise))
-        increment = solve_length_errors(sensitivity.extended, errors, settings.measurement_sigma)
-        applied = norm < previous
-        history.append(CalibrationIteration(iteration, errors, norm, noise_norm, increment, applied))
-        if not applied:
-            break
-        geometry = geometry.with_initial_lengths(geometry.initial_lengths_m + increment)   # Eq. (4.19)
-        if np.max(np.abs(increment)) <= settings.tolerance_m or norm <= settings.noise_factor * noise_norm:
-            break
-        previous = norm
+    first = compute_sensitivity(nominal, settings.paths_m, point, settings.max_condition)
+    geometry, history = drive(runner, measure, iterate(runner, settings, nominal, first.paths_m))
     runner.set_kinematics(Kinematics(geometry, point))
     return CalibrationResult(nominal, geometry, first, history)
