@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import uuid
-
 import numpy as np
 import pytest
 
@@ -13,6 +11,7 @@ from control_worker.limits import LimitViolation
 from control_worker.simulation.config import SimulatedBoxConfig
 from control_worker.worker.config import WorkerConfig
 from control_worker.worker.service import CommandError, Worker
+from worker_harness import run_ticks, virtual_worker
 
 LENGTH_ERRORS_M = (0.8e-3, -0.5e-3, 0.3e-3, -0.6e-3, 0.4e-3, -0.2e-3)
 # Table 4.1 at 40 %: the full paths reach 49 mm in x, beyond the preset's tight 25.4 mm band
@@ -29,19 +28,9 @@ def _config(specimen: str = "none") -> WorkerConfig:
 
 @pytest.fixture
 def worker(tmp_path, request):
-    tag = uuid.uuid4().hex[:8]
-    w = Worker(_config(getattr(request, "param", "none")), str(tmp_path / "w.sock"), f"lbcb-test-{tag}",
-               tmp_path / "journal", clock="virtual")
-    w.runner.auto_balance()
-    w.runner.set_pressure("low")
-    w.runner.set_pressure("high")
+    w = virtual_worker(tmp_path, _config(getattr(request, "param", "none")))
     yield w
     w.close()
-
-
-def _tick(worker: Worker, ticks: int) -> None:
-    for _ in range(ticks):
-        worker._tick(worker.clock.wait()[0])
 
 
 def _run_plan(worker: Worker, max_ticks: int = 400_000) -> None:
@@ -49,7 +38,7 @@ def _run_plan(worker: Worker, max_ticks: int = 400_000) -> None:
         if worker.plan is None:
             return
         assert worker.phase != "idle"
-        _tick(worker, 1)
+        run_ticks(worker, 1)
     raise AssertionError("the calibration did not end")
 
 
@@ -57,11 +46,7 @@ def _run_plan(worker: Worker, max_ticks: int = 400_000) -> None:
 def calibrated(tmp_path_factory):
     """One calibration run, shared: (worker, its pending result)."""
     path = tmp_path_factory.mktemp("calibrated")
-    w = Worker(_config(), str(path / "w.sock"), f"lbcb-test-{uuid.uuid4().hex[:8]}", path / "journal",
-               clock="virtual")
-    w.runner.auto_balance()
-    w.runner.set_pressure("low")
-    w.runner.set_pressure("high")
+    w = virtual_worker(path, _config())
     assert w._calibrate(FAST)["started"] == "calibrate"
     assert w._status({})["calibration"] == "running"
     _run_plan(w)
@@ -104,18 +89,18 @@ def test_a_path_beyond_the_limits_is_refused_before_motion(worker, paths):
     with pytest.raises(LimitViolation):
         worker._calibrate({**FAST, "paths_m": paths})
     assert worker.plan is None and worker.runner.activity is None
-    _tick(worker, 50)
+    run_ticks(worker, 50)
     np.testing.assert_array_equal(worker.runner.target_strokes, before)
 
 
 def test_cancel_holds_and_leaves_nothing_pending(worker):
     worker._calibrate(FAST)
-    _tick(worker, 300)
+    run_ticks(worker, 300)
     assert worker.runner.activity is not None
     worker._cancel({})
     assert worker.plan is None and worker.runner.activity is None and worker._reading is None
     held = worker.runner.target_strokes.copy()
-    _tick(worker, 200)
+    run_ticks(worker, 200)
     np.testing.assert_array_equal(worker.runner.target_strokes, held)
     assert worker._calibration_status({}) == {"state": "none"}
 

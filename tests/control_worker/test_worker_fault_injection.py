@@ -121,6 +121,13 @@ def repair(faults: PlantFaults, probe: PlantProbe) -> None:
     time.sleep(0.1)
 
 
+def repair_and_reset(faults: PlantFaults, probe: PlantProbe, client) -> None:
+    """Clear the fault, reset until the worker accepts it, and wait for idle."""
+    repair(faults, probe)
+    reset_until_accepted(client)
+    wait_status(client, lambda s: s["phase"] == "idle", 5.0, "idle after the reset")
+
+
 def reset_until_accepted(client, timeout_s: float = 10.0) -> dict:
     """``fault_reset`` (retried while the worker still refuses it as unsafe)."""
     return wait_until(lambda: _try_reset(client), timeout_s, interval_s=0.1, message="fault_reset accepted")
@@ -146,9 +153,7 @@ def test_a_broken_sensor_mid_step_holds_and_is_reported(started, kind, channel):
     assert worker.alive and st["steps"] == 1
     assert_holds(probe, skip=channel if channel < 6 else None)
 
-    repair(faults, probe)
-    reset_until_accepted(client)
-    wait_status(client, lambda s: s["phase"] == "idle", 5.0, "idle after the reset")
+    repair_and_reset(faults, probe, client)
     assert run_step(client, events, [0.0005, 0, 0, 0, 0, 0])["seq"] == 2
     assert worker.alive
     assert_nothing_lost(worker, client, 2)
@@ -164,9 +169,7 @@ def test_a_stalled_actuator_trips_holds_and_recovers(started):
     assert worker.alive
     assert_holds(probe)
 
-    repair(faults, probe)
-    reset_until_accepted(client)
-    wait_status(client, lambda s: s["phase"] == "idle", 5.0, "idle after the reset")
+    repair_and_reset(faults, probe, client)
     assert run_step(client, events, [0.001, 0, 0, 0, 0, 0])["seq"] == 2
     assert_nothing_lost(worker, client, 2)
 

@@ -20,7 +20,7 @@ from control_worker.worker import journal as journal_module
 from control_worker.worker.channel import Request
 from control_worker.worker.client import WorkerClient
 from control_worker.worker.service import Worker
-from worker_harness import virtual_worker
+from worker_harness import run_ticks, virtual_worker
 
 SHORT = {"ramp_time_s": 0.3, "hold_time_s": 0.2}
 
@@ -40,16 +40,11 @@ def worker(tmp_path):
     w.close()
 
 
-def ticks(worker: Worker, n: int) -> None:
-    for _ in range(n):
-        worker._tick(worker.clock.wait()[0])
-
-
 def run_until_idle(worker: Worker, max_ticks: int = 20_000) -> None:
     for _ in range(max_ticks):
         if worker.plan is None and worker.runner.activity is None:
             return
-        ticks(worker, 1)
+        run_ticks(worker, 1)
     raise AssertionError(f"still {worker.phase} after {max_ticks} ticks")
 
 
@@ -85,7 +80,7 @@ def test_a_bad_stroke_reading_mid_step_holds_and_the_loop_carries_on(worker, mon
     """The NaN of issue 9 item 3 ended the loop (tick_pose raised ValueError)."""
     box = worker.daq.box
     worker._step({"target": [0.002, 0, 0, 0, 0, 0], "settings": SHORT})
-    ticks(worker, 100)                                   # mid-ramp
+    run_ticks(worker, 100)                                   # mid-ramp
     assert worker.phase == "ramp"
     read = box.read_strokes
     monkeypatch.setattr(box, "read_strokes", lambda: [bad, *read()[1:]])
@@ -94,13 +89,13 @@ def test_a_bad_stroke_reading_mid_step_holds_and_the_loop_carries_on(worker, mon
     assert len(aborts(worker)) == 1, worker.events       # once, not every tick
     assert "X1" in aborts(worker)[0]["reason"]
     held = list(box.actuators.commands)
-    ticks(worker, 200)
+    run_ticks(worker, 200)
     assert box.actuators.commands == held                # the command holds
     assert len(aborts(worker)) == 1
     assert handle(worker, "step", {"target": [0.001, 0, 0, 0, 0, 0]}) in ("fault", "stopped")
 
     monkeypatch.undo()                                   # the sensor is repaired
-    ticks(worker, 2)
+    run_ticks(worker, 2)
     assert handle(worker, "fault_reset", {})["phase"] == "idle"
     worker._step({"target": [0.001, 0, 0, 0, 0, 0], "settings": SHORT})
     run_until_idle(worker)
@@ -111,7 +106,7 @@ def test_a_bad_stroke_reading_mid_step_holds_and_the_loop_carries_on(worker, mon
 def test_any_exception_in_a_tick_is_a_fault_not_the_end_of_the_loop(worker, monkeypatch):
     box = worker.daq.box
     worker._step({"target": [0.002, 0, 0, 0, 0, 0], "settings": SHORT})
-    ticks(worker, 100)
+    run_ticks(worker, 100)
 
     def broken_adc():
         raise ZeroDivisionError("ADC driver bug")
@@ -124,7 +119,7 @@ def test_any_exception_in_a_tick_is_a_fault_not_the_end_of_the_loop(worker, monk
     assert status["fault"] == "fault" and "ZeroDivisionError" in status["fault_reason"]
     assert len(aborts(worker)) == 1, worker.events       # once, not every tick
     held = list(box.actuators.commands)
-    ticks(worker, 200)
+    run_ticks(worker, 200)
     assert box.actuators.commands == held                # the command holds
     assert box.pressure.value == "high"                  # a hold keeps the pressure
     assert handle(worker, "step", {"target": [0.001, 0, 0, 0, 0, 0]}) == "fault"
@@ -141,7 +136,7 @@ def test_an_exception_in_a_plan_is_a_fault(worker):
         yield ("record", None)                           # None has no to_dict: AttributeError
 
     worker.plan, worker.plan_name = broken_plan(), "broken"
-    ticks(worker, 2)
+    run_ticks(worker, 2)
     assert worker.phase == "fault" and worker.plan is None
     assert "AttributeError" in worker.fault_reason
     assert len(aborts(worker)) == 1
@@ -152,7 +147,7 @@ def test_an_exception_in_a_command_handler_is_answered_and_a_fault(worker, monke
     error = handle(worker, "cancel", {})
     assert "internal" in error
     assert worker.phase == "fault"
-    ticks(worker, 10)                                    # the loop carries on
+    run_ticks(worker, 10)                                    # the loop carries on
     assert worker.runner.tick_count >= 10
 
 
@@ -161,7 +156,7 @@ def test_a_failure_to_publish_is_a_fault(worker, monkeypatch):
         raise BufferError("segment gone")
 
     monkeypatch.setattr(worker.shm, "stage", broken)
-    ticks(worker, 5)
+    run_ticks(worker, 5)
     assert worker.phase == "fault" and "BufferError" in worker.fault_reason
     assert len(aborts(worker)) == 1
 
@@ -181,7 +176,7 @@ def test_a_journal_that_cannot_write_is_a_fault_and_loses_no_step(worker, monkey
         if worker._journaler.failure:
             break
         worker._journaler.join(0.01)
-    ticks(worker, 2)
+    run_ticks(worker, 2)
     assert worker._journaler.is_alive()                  # no thread death
     status = worker._status({})
     assert status["phase"] == "fault" and "No space left" in status["fault_reason"]
@@ -193,7 +188,7 @@ def test_a_journal_that_cannot_write_is_a_fault_and_loses_no_step(worker, monkey
     # still full at the reset: the fault comes back, with the reason
     worker._fault_reset({})
     for _ in range(500):
-        ticks(worker, 1)
+        run_ticks(worker, 1)
         if worker.phase == "fault":
             break
         worker._journaler.join(0.01)                     # let the journal thread retry
@@ -202,7 +197,7 @@ def test_a_journal_that_cannot_write_is_a_fault_and_loses_no_step(worker, monkey
     monkeypatch.setattr(journal_module.os, "fsync", real_fsync)     # space freed
     worker._fault_reset({})
     wait_journaled(worker, 1)
-    ticks(worker, 2)
+    run_ticks(worker, 2)
     assert worker.phase == "idle"
     step = backend.wait_for("step", 5.0)
     assert step["seq"] == 1 and step["record"]["step"] == 1 and not step.get("redelivered")
@@ -232,7 +227,7 @@ def test_a_journal_failure_that_cannot_be_undone_is_cleared_by_reopening_without
         if worker._journaler.failure:
             break
         worker._journaler.join(0.01)
-    ticks(worker, 2)
+    run_ticks(worker, 2)
     assert worker.phase == "fault" and "reopen" in worker.fault_reason
     assert not worker.journal.usable
 
@@ -267,7 +262,7 @@ def test_acks_are_recorded_off_the_loop_thread(worker, monkeypatch):
                        b'{"id": 4, "method": "ack", "params": {"up_to": 9}}\n')
         replies = {}
         while len(replies) < 2:
-            ticks(worker, 1)
+            run_ticks(worker, 1)
             client.settimeout(0.05)
             try:
                 message = json.loads(reader.readline())
@@ -326,7 +321,7 @@ def _exchange(path: str, payloads: list[bytes], worker: Worker, replies_expected
             client.sendall(payload)
         client.settimeout(0.05)
         for _ in range(2000):
-            ticks(worker, 1)
+            run_ticks(worker, 1)
             try:
                 chunk = client.recv(65536)
             except TimeoutError:

@@ -16,7 +16,7 @@ import pytest
 from control_worker.worker.config import WorkerConfig
 from control_worker.worker.service import Worker
 from control_worker.worker.shared_state import SharedStateReader
-from worker_harness import virtual_worker
+from worker_harness import run_ticks, virtual_worker
 
 SHORT = {"ramp_time_s": 0.3, "hold_time_s": 0.2}
 
@@ -126,17 +126,12 @@ def detached(tmp_path):
     w.close()
 
 
-def _tick(worker: Worker, n: int) -> None:
-    for _ in range(n):
-        worker._tick(worker.clock.wait()[0])
-
-
 def test_attach_specimen_with_pressure_off_zeroes_it_at_the_pose_now(detached):
-    _tick(detached, 10)
+    run_ticks(detached, 10)
     result = detached._attach_specimen({})
     assert result["attached"] and result["time_s"] >= 0
     np.testing.assert_allclose(result["strokes"], detached.runner.measured[0])
-    _tick(detached, 200)
+    run_ticks(detached, 200)
     assert max(abs(f) for f in detached.runner.measured[1]) < 30.0       # no load: sensor noise only (σ 2 N)
     with pytest.raises(RuntimeError, match="already attached"):
         detached._attach_specimen({})

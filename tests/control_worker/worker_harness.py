@@ -50,6 +50,12 @@ def virtual_worker(tmp_path: Path, config=None, ready: bool = True):
         worker.runner.set_pressure("low")
         worker.runner.set_pressure("high")
     return worker
+
+
+def run_ticks(worker, n: int) -> None:
+    """``n`` ticks of an in-process worker on its virtual clock."""
+    for _ in range(n):
+        worker._tick(worker.clock.wait()[0])
 SHM_DIR = Path("/dev/shm")
 ACTUATORS = ("X1", "X2", "Y1", "Z1", "Z2", "Z3")
 
