@@ -474,10 +474,6 @@ class Limits:
             return []
         return self._latch(candidates, (LimitKind.DISPLACEMENT, LimitKind.LOAD))
 
-    def check_tick(self, strokes, forces, pose, loads, time_s: float) -> list[LimitEvent]:
-        """Both per-tick checks without the following error: the new trips."""
-        return self.check_actuators(strokes, forces, None, time_s) + self.check_cartesian(pose, loads, time_s)
-
     def check_commands(self, commands, time_s: float) -> tuple[list[float], list[LimitEvent]]:
         """Commands (m) clamped into the stroke band (widened where latched), and the new trips."""
         bounds = self._stroke_bounds

@@ -154,17 +154,17 @@ def test_hydraulics_off_action(runner):
         runner.run_step([0.0] * 6)
 
 
-def test_stroke_trip_in_check_tick():
+def test_stroke_trip_in_check_actuators():
     from control_worker.geometry import preset
     from control_worker.limits import Limits
 
     limits = Limits.for_geometry(preset("fifth-scale-left"))
     strokes = [0.0, 0.0, 0.0, 0.0260, 0.0, 0.0]                # Z1 beyond 98 % of 25.4 mm
-    (event,) = limits.check_tick(strokes, [0.0] * 6, [0.0] * 6, [0.0] * 6, 1.25)
+    (event,) = limits.check_actuators(strokes, [0.0] * 6, None, 1.25)
     assert (event.kind, event.channel, event.value, event.time_s) == (
         LimitKind.STROKE, "Z1", 0.0260, 1.25)
     assert event.limit == pytest.approx(0.98 * 0.0254)
-    (nan_event,) = limits.check_tick([math.nan] + [0.0] * 5, [0.0] * 6, [0.0] * 6, [0.0] * 6, 2.0)
+    (nan_event,) = limits.check_actuators([math.nan] + [0.0] * 5, [0.0] * 6, None, 2.0)
     assert (nan_event.kind, nan_event.channel) == (LimitKind.SENSOR, "X1 stroke")   # a dead channel trips too
 
 
