@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install serve demo test bench plots sanitize clean
+.PHONY: install serve demo test bench plots sanitize vendor clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,10 @@ plots: install
 
 sanitize: install
 	tools/sanitize_kernels.sh
+
+# The browser's third-party files (uPlot) from the npm registry into frontend/vendor/ (committed).
+vendor:
+	tools/vendor.sh
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
