@@ -1,0 +1,189 @@
+"""Browser-test fixtures: a real ``lbcb-om serve --clock virtual`` and Debian's Chromium.
+
+- ``server`` (session): the backend as a subprocess on free loopback ports with a
+  temporary data folder and three users, one per role (see :data:`CREDENTIALS`);
+  ``server.restart()`` stops it and starts it again on the same port and data folder.
+- ``browser`` (session): headless Chromium from ``/usr/bin/chromium``; the tests skip
+  with the reason when it is missing (``LBCB_OM_REQUIRE_ALL=1`` makes that a failure).
+- ``page_as(role, route="#/monitor")``: a new 1280×800 context and page, logged in as
+  ``role`` through ``POST /api/auth/login`` (the session cookie lands in the context),
+  opened at ``route`` and returned once the shell shows the user
+  (``<body data-user="...">``). Its contexts are closed after the test.
+
+Mark browser tests ``@pytest.mark.browser``.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import pytest
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+VIEWPORT = {"width": 1280, "height": 800}
+CREDENTIALS = {
+    "admin": ("admin", "admin-pass-1234"),
+    "operator": ("operator", "operator-pass-1234"),
+    "viewer": ("viewer", "viewer-pass-1234"),
+}
+START_TIMEOUT_S = 90.0
+STOP_TIMEOUT_S = 30.0
+READY_TIMEOUT_MS = 20_000
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "browser: drives the dashboard in headless Chromium")
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@dataclass
+class Server:
+    """One ``lbcb-om serve --clock virtual`` on loopback (see the module docstring).
+
+    Attributes
+    ----------
+    url : str
+        The base URL, ``http://127.0.0.1:<port>`` (no trailing slash).
+    credentials : dict
+        ``role -> (username, password)``.
+    data_dir : Path
+        Its data folder (kept across :meth:`restart`).
+    """
+
+    data_dir: Path
+    port: int = field(default_factory=_free_port)
+    ports: dict = field(default_factory=lambda: {name: _free_port() for name in
+                                                 ("--viser-port", "--gateway-port", "--openfresco-port")})
+    credentials: dict = field(default_factory=lambda: dict(CREDENTIALS))
+    process: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> None:
+        """Start the backend and wait until its worker is connected."""
+        command = [sys.executable, "-m", "backend.cli", "serve", "--clock", "virtual",
+                   "--data-dir", str(self.data_dir), "--port", str(self.port)]
+        for option, port in self.ports.items():
+            command += [option, str(port)]
+        env = dict(os.environ, LBCB_OM_ADMIN_PASSWORD=CREDENTIALS["admin"][1])
+        log = open(self.data_dir.parent / "serve.log", "ab")   # noqa: SIM115 - the child keeps it
+        self.process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                        start_new_session=True)
+        log.close()
+        self._wait_ready()
+
+    def _wait_ready(self) -> None:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"lbcb-om serve exited with {self.process.returncode}: {self.log_tail()}")
+            try:
+                if httpx.get(f"{self.url}/api/health", timeout=2).json()["worker"]["connected"]:
+                    return
+            except (httpx.HTTPError, ValueError, KeyError):
+                pass
+            time.sleep(0.2)
+        raise RuntimeError(f"lbcb-om serve was not ready within {START_TIMEOUT_S} s: {self.log_tail()}")
+
+    def log_tail(self, lines: int = 30) -> str:
+        """The last lines the server printed."""
+        path = self.data_dir.parent / "serve.log"
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) if path.exists() else ""
+
+    def stop(self) -> None:
+        """SIGTERM and wait (SIGKILL after :data:`STOP_TIMEOUT_S`)."""
+        if self.process is None or self.process.poll() is not None:
+            return
+        self.process.send_signal(signal.SIGTERM)
+        try:
+            self.process.wait(timeout=STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.wait()
+
+    def restart(self) -> None:
+        """Stop the backend and start it again on the same port and data folder."""
+        self.stop()
+        self.start()
+
+    def client(self, role: str = "admin") -> httpx.Client:
+        """An HTTP client (use it in ``with``) logged in as ``role`` with a Bearer token."""
+        username, password = self.credentials[role]
+        response = httpx.post(f"{self.url}/api/auth/login", json={"username": username, "password": password},
+                              timeout=15)
+        response.raise_for_status()
+        return httpx.Client(base_url=self.url, timeout=15,
+                            headers={"Authorization": f"Bearer {response.json()['token']}"})
+
+    def create_users(self) -> None:
+        """The operator and the viewer (the admin is created on first start)."""
+        with self.client("admin") as admin:
+            for role in ("operator", "viewer"):
+                username, password = self.credentials[role]
+                response = admin.post("/api/users", json={"username": username, "password": password,
+                                                          "role": role})
+                if response.status_code != 409:
+                    response.raise_for_status()
+
+
+@pytest.fixture(scope="session")
+def server():
+    tmp = Path(tempfile.mkdtemp(prefix="lbcb-browser-"))
+    instance = Server(data_dir=tmp / "data")
+    try:
+        instance.start()
+        instance.create_users()
+        yield instance
+    finally:
+        instance.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def browser(playwright):
+    """Overrides pytest-playwright's: Debian's Chromium (Playwright cannot download its own here)."""
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is missing (apt install chromium fonts-liberation)")
+    instance = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+    yield instance
+    instance.close()
+
+
+@pytest.fixture
+def page_as(server, browser):
+    """``page_as(role, route="#/monitor", viewport=None)`` → a logged-in Playwright page."""
+    contexts = []
+
+    def open_page(role: str, route: str = "#/monitor", viewport: dict | None = None):
+        username, password = server.credentials[role]
+        context = browser.new_context(viewport=viewport or VIEWPORT)
+        contexts.append(context)
+        response = context.request.post(f"{server.url}/api/auth/login",
+                                        data={"username": username, "password": password})
+        assert response.ok, f"login as {role} failed: {response.status} {response.text()}"
+        page = context.new_page()
+        page.goto(f"{server.url}/{route}")
+        page.wait_for_selector(f'body[data-user="{username}"]', state="attached", timeout=READY_TIMEOUT_MS)
+        return page
+
+    yield open_page
+    for context in contexts:
+        context.close()
