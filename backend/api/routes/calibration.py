@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from backend.api.deps import AdminUser, SessionDep, ViewerUser
 from backend.api.schemas import ConfigurationPublic
 from backend.services import calibration, configurations
+from control_worker.calibration.sensitivity import default_paths
 
 router = APIRouter(prefix="/api/calibration", tags=["calibration"])
 
@@ -32,6 +33,12 @@ class CalibrationAccepted(BaseModel):
 def calibration_status(request: Request, user: ViewerUser) -> dict:
     """The worker's calibration: ``state`` none, running or pending (with its tables)."""
     return request.app.state.bridge.call("calibration_status", {})
+
+
+@router.get("/paths")
+def table_paths(request: Request, user: ViewerUser) -> dict:
+    """Table 4.1's stroke paths δl^(k) scaled to the box in use, m (the default of ``calibrate``)."""
+    return {"paths_m": default_paths(request.app.state.worker_config.geometry()).tolist()}
 
 
 @router.post("/accept", response_model=CalibrationAccepted)

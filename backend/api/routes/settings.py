@@ -21,6 +21,12 @@ def settings_schema(user: ViewerUser) -> dict:
     return WorkerConfig.model_json_schema()
 
 
+@router.get("/limits")
+def limits_in_force(request: Request, user: ViewerUser) -> dict:
+    """The limits in force (SI units): the configuration's ``limits``, or its box preset's defaults."""
+    return request.app.state.worker_config.limit_settings().model_dump(mode="json")
+
+
 @router.put("")
 def put_settings(document: JsonObject, request: Request, session: SessionDep, user: ControllingUser) -> dict:
     """Validate and load settings into the worker (refused while it moves; limits and watchdog: admins only)."""
