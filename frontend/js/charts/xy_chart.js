@@ -1,0 +1,126 @@
+// An X–Y chart (uPlot mode 2) of two columns of a RollingStore, e.g. force against
+// displacement (a hysteresis loop): the points joined in time order, the newest marked.
+// Drawn at most once per animation frame, like TimeSeriesChart.
+
+import { loadUPlot } from "./uplot_loader.js";
+import { cancelDraw, scheduleDraw } from "./frame_scheduler.js";
+import { axisStyle, TRACE_COLORS } from "./theme.js";
+
+/** uPlot `paths` builder: a polyline through the points in order, and a dot on the last. */
+function polylineWithHead(u, seriesIndex) {
+  const [xs, ys] = u.data[seriesIndex];
+  const line = new Path2D();
+  let started = false;
+  let lastX = null;
+  let lastY = null;
+  for (let i = 0; i < xs.length; i++) {
+    if (xs[i] == null || ys[i] == null) {
+      started = false;
+      continue;
+    }
+    const px = u.valToPos(xs[i], "x", true);
+    const py = u.valToPos(ys[i], "y", true);
+    if (started) line.lineTo(px, py);
+    else line.moveTo(px, py);
+    started = true;
+    lastX = px;
+    lastY = py;
+  }
+  if (lastX != null) {
+    const r = 4 * devicePixelRatio;
+    line.moveTo(lastX + r, lastY);
+    line.arc(lastX, lastY, r, 0, 2 * Math.PI);
+  }
+  return { stroke: line, fill: null, clip: null, flags: 0 };
+}
+
+export class XYChart {
+  /**
+   * @param {HTMLElement} root
+   * @param {object} options
+   * @param {import("./rolling_store.js").RollingStore} options.store
+   * @param {{column: string, label: string, toDisplay?: (si: number) => number}} options.x
+   * @param {{column: string, label: string, toDisplay?: (si: number) => number}} options.y
+   * @param {number} [options.points] rows shown (default: the store's capacity)
+   * @param {number} [options.height] px (default 320)
+   */
+  constructor(root, { store, x, y, points = store.capacity, height = 320 }) {
+    this.root = root;
+    this.store = store;
+    this.x = x;
+    this.y = y;
+    this.points = points;
+    this.height = height;
+    this.plot = null;
+    this.drawnVersion = -1;
+    this.draws = 0;
+    this.destroyed = false;
+    root.classList.add("chart", "chart-xy");
+    this.ready = this.create();
+  }
+
+  async create() {
+    const uPlot = await loadUPlot();
+    if (this.destroyed) return;
+    this.plot = new uPlot({
+      mode: 2,
+      width: Math.max(this.root.clientWidth, 200),
+      height: this.height,
+      legend: { show: false },
+      cursor: { show: false, drag: { x: false, y: false } },
+      scales: { x: { time: false, auto: true }, y: { auto: true } },
+      axes: [axisStyle(this.x.label, 2), axisStyle(this.y.label, 3)],
+      series: [
+        {},
+        {
+          label: `${this.y.label} vs ${this.x.label}`,
+          stroke: TRACE_COLORS[0],
+          width: 1.5,
+          paths: polylineWithHead,
+          points: { show: false },
+          facets: [{ scale: "x", auto: true }, { scale: "y", auto: true }],
+        },
+      ],
+    }, this.data(), this.root);
+    this.resizer = new ResizeObserver(() => this.resize());
+    this.resizer.observe(this.root);
+    this.update();
+  }
+
+  data() {
+    const [xs, ys] = this.store.window([this.x.column, this.y.column], this.points);
+    const show = (column, convert) => (convert ? column.map((v) => (v == null ? null : convert(v))) : column);
+    return [null, [show(xs, this.x.toDisplay), show(ys, this.y.toDisplay)]];
+  }
+
+  update() {
+    if (this.plot && this.store.version !== this.drawnVersion) scheduleDraw(this);
+  }
+
+  draw() {
+    if (!this.plot) return;
+    this.drawnVersion = this.store.version;
+    const data = this.data();
+    this.plot.setData(data);
+    this.draws += 1;
+    const [xs, ys] = data[1];
+    this.root.dataset.points = String(xs.length);
+    this.root.dataset.draws = String(this.draws);
+    this.root.dataset.lastX = xs.length && xs[xs.length - 1] != null ? String(xs[xs.length - 1]) : "";
+    this.root.dataset.lastY = ys.length && ys[ys.length - 1] != null ? String(ys[ys.length - 1]) : "";
+  }
+
+  resize() {
+    if (!this.plot) return;
+    const width = Math.max(this.root.clientWidth, 200);
+    if (width !== this.plot.width) this.plot.setSize({ width, height: this.height });
+  }
+
+  destroy() {
+    this.destroyed = true;
+    cancelDraw(this);
+    if (this.resizer) this.resizer.disconnect();
+    if (this.plot) this.plot.destroy();
+    this.plot = null;
+  }
+}
