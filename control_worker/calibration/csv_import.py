@@ -22,6 +22,7 @@ import math
 
 import numpy as np
 
+from control_worker.calibration.plan import calibration_section
 from control_worker.calibration.procedure import Reading, errors_from_readings
 from control_worker.calibration.sensitivity import CalibrationError, compute_sensitivity, solve_length_errors
 from control_worker.geometry import Geometry
@@ -78,9 +79,11 @@ def apply_import(record: dict, text: str, geometry: Geometry, control_point_m,
     errors, noise = errors_from_readings(geometry, control_point_m, zeros, stops)
     increment = solve_length_errors(sensitivity.extended, errors, measurement_sigma)
     residual = errors - (sensitivity.extended @ increment).reshape(errors.shape)
+    after = geometry.with_initial_lengths(geometry.initial_lengths_m + increment)     # Eq. (4.19)
     return {"state": "pending", "method": record["method"], "instrument": "import",
             "initial_lengths_before_m": record["initial_lengths_before_m"],
-            "initial_lengths_after_m": (geometry.initial_lengths_m + increment).tolist(),   # Eq. (4.19)
+            "initial_lengths_after_m": after.initial_lengths_m.tolist(),
+            "calibration_after": calibration_section(after, np.zeros(6), record.get("calibration_before"), pins=False),
             "paths_m": record["paths_m"], "sensitivity": sensitivity.matrices.tolist(),
             "rank": sensitivity.rank, "condition_number": sensitivity.condition_number,
             "cartesian_errors_before": errors.tolist(), "cartesian_errors_after": residual.tolist(),

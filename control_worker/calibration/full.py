@@ -158,11 +158,22 @@ def random_poses(geometry: Geometry, count: int, rng: np.random.Generator, works
     raise CalibrationError("the workspace fraction asked for leaves too few poses within the strokes")
 
 
-def design_poses(model: KinematicModel, settings: FullCalibrationSettings) -> np.ndarray:
-    """D-optimal identification poses from random candidates (see the module docstring), (n, 6)."""
+def design_poses(model: KinematicModel, settings: FullCalibrationSettings,
+                 admissible: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+    """D-optimal identification poses from random candidates (see the module docstring), (n, 6).
+
+    ``admissible`` (poses (n, 6) -> mask) drops candidates first, e.g. those
+    beyond a worker's limit bands; raises :class:`CalibrationError` when fewer
+    than ``settings.poses`` remain.
+    """
     rng = np.random.default_rng(settings.seed)
     candidates = random_poses(model.nominal, settings.candidates, rng, settings.workspace_fraction,
                               settings.stroke_fraction, model.control_point_m)
+    if admissible is not None:
+        candidates = candidates[admissible(candidates)]
+        if len(candidates) < settings.poses:
+            raise CalibrationError(f"only {len(candidates)} of {settings.candidates} candidate poses are within "
+                                   f"the limits, {settings.poses} needed: widen the limits or use fewer poses")
     gauge = model.gauge_basis()
     scale = gauge * parameter_scale()[:, None]                   # z in expected-size units
     blocks = (model.jacobian(np.zeros(PARAMETER_COUNT), candidates) @ scale).reshape(len(candidates), 6, -1)

@@ -202,17 +202,26 @@ def _pose_error(kin: Kinematics, reading: Reading) -> np.ndarray:
     return np.sqrt(inverse ** 2 @ reading.stroke_error ** 2)
 
 
-def stops(runner: StepRunner, paths: np.ndarray, settings: CalibrationSettings) -> Generator:
+def stops(runner: StepRunner, paths: np.ndarray, settings: CalibrationSettings, counter=None,
+          phase: str = "identification") -> Generator:
     """Steps 4-5 of report §4.3.4 as requests: zero, then each path and back; returns
-    the :class:`Reading` at zero stroke (n + 1) and at every path (n)."""
+    the :class:`Reading` at zero stroke (n + 1) and at every path (n).
+
+    With ``counter`` (a :class:`stop_records.StopCounter`) every stop is also
+    a ``("record", stop)`` request, for the worker's step journal.
+    """
+    def stop(target) -> Generator:
+        result = yield from move_requests(runner, target, settings.step, cartesian=False)
+        taken = reading(*(yield ("read", settings.samples)))
+        if counter is not None:
+            yield counter.record(result, taken, phase)
+        return taken
+
     zero = np.zeros(6)
-    yield from move_requests(runner, zero, settings.step, cartesian=False)
-    zeros, at_paths = [reading(*(yield ("read", settings.samples)))], []
+    zeros, at_paths = [(yield from stop(zero))], []
     for path in paths:
-        yield from move_requests(runner, path, settings.step, cartesian=False)
-        at_paths.append(reading(*(yield ("read", settings.samples))))
-        yield from move_requests(runner, zero, settings.step, cartesian=False)
-        zeros.append(reading(*(yield ("read", settings.samples))))
+        at_paths.append((yield from stop(path)))
+        zeros.append((yield from stop(zero)))
     return zeros, at_paths
 
 
@@ -234,20 +243,20 @@ def errors_from_readings(geometry: Geometry, point, zeros: list[Reading],
 
 
 def iterate(runner: StepRunner, settings: CalibrationSettings, nominal: Geometry,
-            paths: np.ndarray) -> Generator:
+            paths: np.ndarray, counter=None) -> Generator:
     """Iterations of steps 4-7 of report §4.3.4 as requests; returns the calibrated
     geometry and the :class:`CalibrationIteration` history.
 
     Stops after ``max_iterations``, or once |εU| no longer decreases (that
     iteration's εl is not applied), every |εl| ≤ ``tolerance_m``, or |εU| is
     within ``noise_factor`` of its noise. The geometry being calibrated stays
-    here: the runner's kinematics are not changed.
+    here: the runner's kinematics are not changed. ``counter``: see :func:`stops`.
     """
     point = runner.kinematics.control_point_m
     geometry, history, previous = nominal, [], math.inf
     for iteration in range(1, settings.max_iterations + 1):
         sensitivity = compute_sensitivity(geometry, paths, point, settings.max_condition)
-        zeros, at_paths = yield from stops(runner, paths, settings)
+        zeros, at_paths = yield from stops(runner, paths, settings, counter, f"iteration {iteration}")
         errors, noise = errors_from_readings(geometry, point, zeros, at_paths)
         norm, noise_norm = float(np.linalg.norm(errors)), float(np.linalg.norm(noise))
         increment = solve_length_errors(sensitivity.extended, errors, settings.measurement_sigma)

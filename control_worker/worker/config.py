@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
+from control_worker.calibration.corrected_daq import MAX_GAIN_ERROR
 from control_worker.control.auto_balance import AutoBalanceSettings
 from control_worker.control.mixed_mode import MixedModeSettings
 from control_worker.control.ramp_hold import RampHoldSettings
@@ -18,13 +20,29 @@ from control_worker.simulation.config import SimulatedBoxConfig
 MIN_HEARTBEAT_TIMEOUT_S = 0.5
 
 
+Six = tuple[float, float, float, float, float, float]
+Pins = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float],
+             tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+MAX_PIN_CORRECTION_M = 0.01    # a pin further than this from its drawing is a wrong preset, not a calibration
+
+
 class CalibratedGeometry(BaseModel):
-    """The box's geometry as an accepted external calibration left it (report §4.3)."""
+    """The box's geometry as an accepted external calibration left it (report §4.3).
+
+    The six-length method (§4.3-4.4) sets ``initial_lengths_m`` only; the full
+    kinematic calibration (``control_worker.calibration.full``) also the pins
+    and the LVDT gains. The instrument frame it identifies is a property of the
+    instrument, kept with the calibration's result, not here.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    initial_lengths_m: tuple[float, float, float, float, float, float] = Field(
-        description="l̄ per actuator after Eq. 4.19, m")
+    initial_lengths_m: Six = Field(description="l̄ per actuator after Eq. 4.19, m")
+    base_pins_m: Pins | None = Field(None, description="q0j per actuator, box frame, m; None: the preset's")
+    platform_pins_m: Pins | None = Field(None, description="p0j per actuator, box frame, m; None: the preset's")
+    lvdt_gains: Six | None = Field(
+        None, description="g_j, LVDT reading = (1 + g_j)·stroke; the worker divides the readings by 1 + g_j "
+                          f"(|g_j| ≤ {MAX_GAIN_ERROR}); None: no correction")
 
     @field_validator("initial_lengths_m")
     @classmethod
@@ -32,6 +50,29 @@ class CalibratedGeometry(BaseModel):
         if min(lengths) <= 0:
             raise ValueError("initial lengths are positive, in metres")
         return lengths
+
+    @field_validator("lvdt_gains")
+    @classmethod
+    def _bounded_gains(cls, gains: Six | None) -> Six | None:
+        if gains is not None and max(abs(g) for g in gains) > MAX_GAIN_ERROR:
+            raise ValueError(f"LVDT gain errors are within ±{MAX_GAIN_ERROR} (a relative error, not a "
+                             "volts-to-metres factor)")
+        return gains
+
+    def check_pins(self, nominal: Geometry) -> None:
+        """Raise ValueError when a pin is more than ``MAX_PIN_CORRECTION_M`` from ``nominal``'s."""
+        for name, pins, drawing in (("base_pins_m", self.base_pins_m, nominal.base_pins_m),
+                                    ("platform_pins_m", self.platform_pins_m, nominal.platform_pins_m)):
+            if pins is not None and np.max(np.abs(np.array(pins) - drawing)) > MAX_PIN_CORRECTION_M:
+                raise ValueError(f"calibration {name}: a pin more than {MAX_PIN_CORRECTION_M * 1e3:g} mm "
+                                 f"from the {nominal.name} drawing")
+
+    def geometry(self, nominal: Geometry) -> Geometry:
+        """``nominal`` with this calibration's pins (when given) and initial lengths."""
+        return Geometry(nominal.name,
+                        nominal.base_pins_m if self.base_pins_m is None else np.array(self.base_pins_m),
+                        nominal.platform_pins_m if self.platform_pins_m is None else np.array(self.platform_pins_m),
+                        nominal.stroke_limit_m, nominal.force_capacity_n, np.array(self.initial_lengths_m))
 
 
 class WorkerConfig(BaseModel):
@@ -55,6 +96,15 @@ class WorkerConfig(BaseModel):
                                "(bench tests without a backend; the backend lets only an admin set it); "
                                f"otherwise at least {MIN_HEARTBEAT_TIMEOUT_S} s")
 
+    @field_validator("calibration")
+    @classmethod
+    def _pins_near_drawing(cls, calibration: CalibratedGeometry | None,
+                           info: ValidationInfo) -> CalibratedGeometry | None:
+        box = info.data.get("box")          # absent when the box itself was invalid
+        if calibration is not None and box is not None:
+            calibration.check_pins(preset(box.preset))
+        return calibration
+
     @field_validator("heartbeat_timeout_s")
     @classmethod
     def _watchdog_floor(cls, value: float) -> float:
@@ -74,9 +124,11 @@ class WorkerConfig(BaseModel):
     def geometry(self) -> Geometry:
         """The geometry the controller's kinematics use: the preset's, calibrated if accepted."""
         nominal = preset(self.box.preset)
-        if self.calibration is None:
-            return nominal
-        return nominal.with_initial_lengths(self.calibration.initial_lengths_m)
+        return nominal if self.calibration is None else self.calibration.geometry(nominal)
+
+    def lvdt_gains(self) -> tuple[float, ...] | None:
+        """The accepted LVDT gain errors g_j, or None (no correction)."""
+        return None if self.calibration is None else self.calibration.lvdt_gains
 
     def limit_settings(self) -> LimitSettings:
         """The limits in force: ``limits``, or the box preset's defaults."""

@@ -19,6 +19,7 @@ and nothing moves again until ``fault_reset``.
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import gc
 import json
 import logging
@@ -33,9 +34,13 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, Field, ValidationError
 
+from control_worker.calibration.corrected_daq import GainCorrectedDaq
 from control_worker.calibration.csv_import import apply_import
-from control_worker.calibration.plan import lengths_calibration, stroke_stops
+from control_worker.calibration.full import FullCalibrationSettings
+from control_worker.calibration.plan import (VerificationSettings, full_calibration, gains_in_use,
+                                             lengths_calibration, stroke_stops)
 from control_worker.calibration.procedure import CalibrationSettings
+from control_worker.calibration.simulated_truth import simulated_parameters
 from control_worker.control.faults import StepFault
 from control_worker.control.function_generator import FunctionSettings
 from control_worker.control.mixed_mode import MixedModeController, parse_modes
@@ -50,7 +55,7 @@ from control_worker.simulation.specimens import make_specimen
 from control_worker.worker import plans
 from control_worker.worker.channel import Client, CommandChannel, Request
 from control_worker.worker.clock import RealtimeClock, TimingStats, VirtualClock
-from control_worker.worker.config import WorkerConfig
+from control_worker.worker.config import CalibratedGeometry, WorkerConfig
 from control_worker.worker.journal import JournalError, StepJournal
 from control_worker.worker.shared_state import SharedStateWriter
 
@@ -238,13 +243,14 @@ class Worker:
             from control_worker.simulation.box import SimulatedBox
             daq = SimulatedDaq(SimulatedBox(config.box), rate_hz)
         self.daq = daq
-        self.runner = StepRunner(daq, Kinematics(config.geometry(), config.control_point_m),
+        self.runner = StepRunner(self._controller_daq(config), Kinematics(config.geometry(), config.control_point_m),
                                  config.limit_settings().build(preset(config.box.preset)), config.ramp_hold)
         self.timing = TimingStats()
         self.plan = None
         self.plan_name = ""
         self._pending: str | None = None
         self._reading: tuple[list, list, int] | None = None     # a "read" request: poses, strokes, samples
+        self._computing: concurrent.futures.Future | None = None   # a "compute" request, on its own thread
         self.calibration: dict | None = None     # the finished calibration awaiting an admin, or None
         self.iteration = 0              # iterative ramp of the running mixed-mode step (0: none)
         self.mixed: MixedModeController | None = None
@@ -345,7 +351,7 @@ class Worker:
         if self._reading is not None:
             measure = self._external_instrument()
             self._reading[0].append(measure() if measure else (float("nan"),) * 6)
-            self._reading[1].append(self.daq.read_strokes())
+            self._reading[1].append(self.runner.daq.read_strokes())     # as the controller reads them
 
     def _fault(self, reason: str, exc: BaseException | None = None) -> None:
         """Hold and enter "fault": the first failure is logged and broadcast, the
@@ -387,6 +393,7 @@ class Worker:
         """End the plan and the activity; the DAQ keeps the last command written."""
         self.plan, self.plan_name, self._pending, self.iteration = None, "", None, 0
         self._reading = None
+        self._computing = None          # its thread ends on its own; the result is dropped
         try:
             self.runner.cancel()
         except Exception:  # noqa: BLE001 - e.g. no pose for the held strokes: the command still holds
@@ -405,6 +412,15 @@ class Worker:
             if len(poses) < samples:
                 return
             sent, self._reading = (np.array(poses), np.array(strokes)), None
+        elif self._computing is not None:
+            if not self._computing.done():
+                return
+            future, self._computing = self._computing, None
+            try:
+                sent = future.result()
+            except (ValueError, RuntimeError) as exc:       # e.g. a CalibrationError: nothing identified
+                self._abort("", f"plan {self.plan_name} stopped: {exc}")
+                return
         else:
             sent = runner.last_result if self._pending in ("step", "stroke-step") else None
         self._pending = None
@@ -431,6 +447,9 @@ class Worker:
                     continue
                 if kind == "read":
                     self._reading, self._pending = ([], [], request[1]), kind
+                    return
+                if kind == "compute":
+                    self._computing, self._pending = _compute(request[1]), kind
                     return
                 if kind == "step":
                     runner.start_step(request[1], request[2])
@@ -479,7 +498,7 @@ class Worker:
             return "watchdog-hold"
         if self.plan_name == "mixed" and self.runner.activity is not None:
             return "mixed-iteration"
-        if self._reading is not None:
+        if self._reading is not None or self._computing is not None:
             return "hold"
         return self.runner.phase
 
@@ -559,26 +578,48 @@ class Worker:
         return {"attached": True, **event}
 
     def _calibrate(self, params: dict) -> dict:
-        """Start the six-length calibration (issue 10 item 4) through the step machinery.
+        """Start a calibration (issue 10 item 4) through the step machinery.
 
+        ``method`` "lengths": the report's six-length method; "full": the full
+        kinematic calibration (pins, lengths, LVDT gains, instrument frame).
+        Both verify before and after (``verification``; null: not at all).
         Refused before any motion when the box has no external instrument (with
-        ``instrument: "simulated"``), the paths are not identifiable or are
-        beyond the limits. With ``instrument: "import"`` only the stops' strokes
-        are kept, for :meth:`_calibration_import`. A previous result not yet
-        accepted is discarded once the new one has started.
+        ``instrument: "simulated"``), the paths are not identifiable or the
+        paths or verification poses are beyond the limits. With ``instrument:
+        "import"`` (six-length method only) only the stops' strokes are kept,
+        for :meth:`_calibration_import`. A previous result not yet accepted is
+        discarded once the new one has started.
         """
         request = _Calibrate.model_validate(params)
         if request.instrument == "simulated" and self._external_instrument() is None:
             raise CommandError("not-supported", "this DAQ has no simulated external instrument: "
                                "use instrument 'import' and calibration_import")
+        if request.method == "full" and request.instrument == "import":
+            raise CommandError("not-supported", "the full calibration verifies on the identified model, which "
+                               "needs the instrument live: import readings with method 'lengths'")
         self._require_motion_allowed()
-        settings = CalibrationSettings(paths_m=request.paths_m, samples=request.samples,
-                                       max_iterations=request.max_iterations,
-                                       step=request.step or CalibrationSettings().step)
-        plan = (lengths_calibration if request.instrument == "simulated" else stroke_stops)(self.runner, settings)
+        in_use = None if self.config.calibration is None else self.config.calibration.model_dump(mode="json")
+        if request.method == "full":
+            defaults = FullCalibrationSettings()
+            settings = FullCalibrationSettings(poses=request.poses, seed=request.seed, samples=request.samples,
+                                               step=request.step or defaults.step)
+            truth = simulated_parameters(self.daq, self.runner.kinematics.geometry, gains_in_use(self.runner))
+            plan = full_calibration(self.runner, settings, request.verification, in_use, truth)
+        else:
+            settings = CalibrationSettings(paths_m=request.paths_m, samples=request.samples,
+                                           max_iterations=request.max_iterations,
+                                           step=request.step or CalibrationSettings().step)
+            plan = (lengths_calibration(self.runner, settings, request.verification, in_use)
+                    if request.instrument == "simulated" else stroke_stops(self.runner, settings, in_use))
         result = self._start_plan("calibrate", plan)
         self.calibration = None
         return result
+
+    def _controller_daq(self, config: WorkerConfig):
+        """The DAQ the controller reads and commands: ``self.daq`` with the accepted
+        LVDT gains divided out (:class:`GainCorrectedDaq`), or as it is."""
+        gains = config.lvdt_gains()
+        return self.daq if gains is None else GainCorrectedDaq(self.daq, gains)
 
     def _external_instrument(self):
         """The simulated box's external pose measurement (m, rad), or None on other DAQs."""
@@ -631,6 +672,12 @@ class Worker:
             if self.plan is not None:
                 raise CommandError("busy", f"a calibration change waits until the box is idle ({self.phase})")
             kinematics = Kinematics(new.geometry(), new.control_point_m)
+        gains_change = new.lvdt_gains() != self.config.lvdt_gains()
+        if gains_change and (self.fault or self.runner.stopped or self.runner.limits.latched):
+            raise CommandError("fault", "LVDT gains change only with no fault or trip latched: reset first")
+        accepted = (self.calibration is not None and new.calibration is not None
+                    and self.calibration.get("calibration_after") is not None
+                    and new.calibration == CalibratedGeometry.model_validate(self.calibration["calibration_after"]))
         limits = new.limit_settings().build(preset(new.box.preset))
         strokes, forces, pose, loads = self.runner.measured
         if kinematics is not None:              # the pose and loads at the new control point
@@ -639,16 +686,25 @@ class Worker:
         if violated := describe_violations(limits, strokes, forces, pose, loads):
             raise CommandError("limits-violated", "the present state is already outside the new limits: "
                                f"{'; '.join(violated)}; move inside them first or widen them")
-        if kinematics is not None:
+        if gains_change:                # the controller takes the box over as it is, in corrected units
+            self._take_over(self._controller_daq(new), kinematics or self.runner.kinematics, limits, new.ramp_hold)
+        elif kinematics is not None:
             self.runner.set_kinematics(kinematics)
         self.config = new
         self.runner.limits = limits
         self.runner.settings = new.ramp_hold
         self.mixed = None
-        if (self.calibration is not None and new.calibration is not None
-                and list(new.calibration.initial_lengths_m) == self.calibration.get("initial_lengths_after_m")):
+        if accepted:
             self.calibration = None             # the pending calibration, accepted
         return {"loaded": True}
+
+    def _take_over(self, daq, kinematics: Kinematics, limits, settings: RampHoldSettings) -> None:
+        """A new controller on ``daq`` that adopts the command the box outputs (nothing
+        moves: the held strokes are the readings now); steps and time carry on."""
+        old = self.runner
+        runner = StepRunner(daq, kinematics, limits, settings)
+        runner.step_count, runner.time_s = old.step_count, old.time_s
+        self.runner = runner
 
     def _auto_balance(self, params: dict) -> dict:
         if self.fault:
@@ -685,7 +741,8 @@ class Worker:
         old = self.runner
         geometry = preset(self.config.box.preset)
         try:
-            runner = StepRunner(self.daq, old.kinematics, self.config.limit_settings().build(geometry),
+            runner = StepRunner(self._controller_daq(self.config), old.kinematics,
+                                self.config.limit_settings().build(geometry),
                                 self.config.ramp_hold)
         except (ValueError, RuntimeError) as exc:
             self.daq.lost = True            # the old controller never commands the new plant
@@ -846,12 +903,16 @@ class _Playlist(_Params):
 
 
 class _Calibrate(_Params):
-    method: Literal["lengths"] = "lengths"
+    method: Literal["lengths", "full"] = "lengths"
     instrument: Literal["simulated", "import"] = "simulated"
-    paths_m: list[tuple[float, float, float, float, float, float]] | None = Field(None, max_length=24)
+    paths_m: list[tuple[float, float, float, float, float, float]] | None = Field(
+        None, max_length=24, description="lengths: stroke paths; None: Table 4.1")
     samples: int = Field(200, ge=2, le=10_000, description="external readings averaged per stop")
-    max_iterations: int = Field(3, ge=1, le=10)
+    max_iterations: int = Field(3, ge=1, le=10, description="lengths: iterations of Eqs. 4.25-4.28")
+    poses: int = Field(FullCalibrationSettings().poses, ge=9, le=200, description="full: identification poses")
+    seed: int = Field(0, ge=0, description="full: seed of the candidate poses")
     step: RampHoldSettings | None = None
+    verification: VerificationSettings | None = VerificationSettings()
 
 
 class _Import(_Params):
@@ -860,6 +921,20 @@ class _Import(_Params):
 
 class _Ack(_Params):
     up_to: int
+
+
+def _compute(function) -> concurrent.futures.Future:
+    """Run a plan's ``("compute", function)`` on a thread of its own, off the control loop."""
+    future: concurrent.futures.Future = concurrent.futures.Future()
+
+    def work() -> None:
+        try:
+            future.set_result(function())
+        except BaseException as exc:  # noqa: BLE001 - handed to the loop, which aborts the plan or faults
+            future.set_exception(exc)
+
+    threading.Thread(target=work, daemon=True, name="worker-plan-compute").start()
+    return future
 
 
 def _error_code(exc: Exception) -> str:
