@@ -6,7 +6,7 @@
  * on the references where this module is not built):
  *
  *   KinematicsCore     control_worker/kinematics_core.py  ScalarCore
- *   actuators_advance  control_worker/simulation/actuators.py  advance_reference
+ *   HydraulicsCore     control_worker/simulation/hydraulics.py  HydraulicsReference
  *   quantise           control_worker/simulation/sensors.py  quantise_reference
  *
  * Conventions (report, ch. 4 and App. A): a pose is [x, y, z, θx, θy, θz] in the
@@ -512,47 +512,253 @@ static PyTypeObject CoreType = {
     .tp_getset = Core_getset,
 };
 
-/* ---- the simulated actuators ---------------------------------------------------- */
+/* ---- the simulated actuators' hydraulics -------------------------------------------- */
 
-/* actuators_advance(commands, strokes, spools, null_offsets, forces, stalls,
- *                   kp, alpha, ratio, gain_dt, leak_dt) -> (valves, spools, strokes)
- * One explicit-Euler tick of the analog P loops, spool lag and orifice flow with
- * force-dependent leakage, pressure on; see actuators.advance_reference. */
-static PyObject *actuators_advance(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+/* HydraulicsCore: DAC, analog P loop, valve, oil column, pistons and the moving
+ * mass of the six actuators; the twin of simulation/hydraulics.py
+ * HydraulicsReference, operation for operation (see its docstring for the
+ * equations). */
+typedef struct {
+    PyObject_HEAD
+    double area[6], half[6], dead[6], kq[6], leak[6], null[6], scale[6], dac[6];
+    double kp, ps, bulk, damping, mp, low, tau;
+    double x[6], vel[6], p[6], spool[6], valve[6], cmd[6], oil[6], acc[6];
+    double minv[6][6], kact[6][6];
+} Hydraulics;
+
+static int read36(PyObject *obj, double out[6][6], const char *what)
 {
-    double cmd[6], stroke[6], spool[6], null[6], force[6], stall[6], valve[6], k[5];
-    if (nargs != 11) {
-        PyErr_SetString(PyExc_TypeError, "actuators_advance takes 11 arguments");
-        return NULL;
+    PyObject *seq = PySequence_Fast(obj, what);
+    if (seq == NULL)
+        return -1;
+    if (PySequence_Fast_GET_SIZE(seq) != 36) {
+        Py_DECREF(seq);
+        PyErr_Format(PyExc_ValueError, "%s needs 36 values", what);
+        return -1;
     }
-    if (read6(args[0], cmd, "commands") < 0 || read6(args[1], stroke, "strokes") < 0
-            || read6(args[2], spool, "spools") < 0 || read6(args[3], null, "null offsets") < 0
-            || read6(args[4], force, "forces") < 0 || read6(args[5], stall, "stall forces") < 0)
-        return NULL;
-    for (int i = 0; i < 5; i++) {
-        k[i] = PyFloat_AsDouble(args[6 + i]);
-        if (k[i] == -1.0 && PyErr_Occurred())
-            return NULL;
+    for (int i = 0; i < 36; i++) {
+        out[i / 6][i % 6] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
+        if (out[i / 6][i % 6] == -1.0 && PyErr_Occurred()) {
+            Py_DECREF(seq);
+            return -1;
+        }
     }
-    double kp = k[0], alpha = k[1], ratio = k[2], gain_dt = k[3], leak_dt = k[4];
-    for (int i = 0; i < 6; i++) {
-        double v = kp * (cmd[i] - stroke[i]) + null[i];
-        valve[i] = isnan(v) ? 0.0 : (v > 1.0 ? 1.0 : (v < -1.0 ? -1.0 : v));   /* NaN: closed */
-        spool[i] += alpha * (valve[i] - spool[i]);
-        /* Flow falls with the pressure the load takes from the supply (orifice law). */
-        double drop = spool[i] >= 0.0 ? 1.0 - force[i] / (stall[i] * ratio)
-                                      : 1.0 + force[i] / (stall[i] * ratio);
-        stroke[i] = stroke[i] + gain_dt * spool[i] * sqrt(drop > 0.0 ? drop : 0.0) - leak_dt * force[i];
-    }
-    PyObject *valves = list6(valve), *spools = list6(spool), *strokes = list6(stroke);
-    if (valves == NULL || spools == NULL || strokes == NULL) {
-        Py_XDECREF(valves);
-        Py_XDECREF(spools);
-        Py_XDECREF(strokes);
-        return NULL;
-    }
-    return Py_BuildValue("(NNN)", valves, spools, strokes);
+    Py_DECREF(seq);
+    return 0;
 }
+
+static int Hydraulics_init(Hydraulics *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *six[8];
+    if (kwds != NULL && PyDict_GET_SIZE(kwds) > 0) {
+        PyErr_SetString(PyExc_TypeError, "HydraulicsCore takes positional arguments only");
+        return -1;
+    }
+    if (!PyArg_ParseTuple(args, "OOOOOOOOddddddd", &six[0], &six[1], &six[2], &six[3], &six[4],
+                          &six[5], &six[6], &six[7], &self->kp, &self->ps, &self->bulk,
+                          &self->damping, &self->mp, &self->low, &self->tau))
+        return -1;
+    double *into[8] = {self->area, self->half, self->dead, self->kq, self->leak, self->null,
+                       self->scale, self->dac};
+    for (int i = 0; i < 8; i++)
+        if (read6(six[i], into[i], "every per-actuator parameter") < 0)
+            return -1;
+    memset(self->x, 0, sizeof self->x);
+    memset(self->vel, 0, sizeof self->vel);
+    memset(self->p, 0, sizeof self->p);
+    memset(self->spool, 0, sizeof self->spool);
+    memset(self->valve, 0, sizeof self->valve);
+    memset(self->cmd, 0, sizeof self->cmd);
+    memset(self->oil, 0, sizeof self->oil);
+    memset(self->acc, 0, sizeof self->acc);
+    memset(self->minv, 0, sizeof self->minv);
+    memset(self->kact, 0, sizeof self->kact);
+    for (int j = 0; j < 6; j++)
+        self->minv[j][j] = 1.0 / self->mp;
+    return 0;
+}
+
+static PyObject *Hydraulics_set_dynamics(Hydraulics *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    double minv[6][6], kact[6][6];
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "set_dynamics(inverse_mass, stiffness)");
+        return NULL;
+    }
+    if (read36(args[0], minv, "inverse mass and stiffness") < 0
+            || read36(args[1], kact, "inverse mass and stiffness") < 0)
+        return NULL;
+    memcpy(self->minv, minv, sizeof minv);
+    memcpy(self->kact, kact, sizeof kact);
+    Py_RETURN_NONE;
+}
+
+static PyObject *Hydraulics_set_state(Hydraulics *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    double x[6], p[6];
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "set_state(strokes, pressures)");
+        return NULL;
+    }
+    if (read6(args[0], x, "strokes") < 0 || read6(args[1], p, "pressures") < 0)
+        return NULL;
+    memcpy(self->x, x, sizeof x);
+    memcpy(self->p, p, sizeof p);
+    memset(self->vel, 0, sizeof self->vel);
+    memset(self->acc, 0, sizeof self->acc);
+    Py_RETURN_NONE;
+}
+
+static PyObject *Hydraulics_write_commands(Hydraulics *self, PyObject *commands)
+{
+    double c[6];
+    if (read6(commands, c, "commands") < 0)
+        return NULL;
+    for (int j = 0; j < 6; j++) {
+        if (isnan(c[j])) {                 /* that loop's valve closes */
+            self->cmd[j] = c[j];
+            continue;
+        }
+        double h = self->half[j];
+        double v = c[j] > h ? h : (c[j] < -h ? -h : c[j]);
+        self->cmd[j] = floor(v / self->dac[j] + 0.5) * self->dac[j];
+    }
+    Py_RETURN_NONE;
+}
+
+static PyObject *Hydraulics_rod_forces(Hydraulics *self, PyObject *unused)
+{
+    double f[6];
+    for (int j = 0; j < 6; j++)
+        f[j] = self->area[j] * self->p[j] - self->damping * self->vel[j] - self->mp * self->acc[j];
+    return list6(f);
+}
+
+/* advance(forces, pressure, dt, substeps, stalled) */
+static PyObject *Hydraulics_advance(Hydraulics *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    double f0[6], x0[6], flow[6] = {0}, net[6];
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "advance(forces, pressure, dt, substeps, stalled)");
+        return NULL;
+    }
+    if (read6(args[0], f0, "forces") < 0)
+        return NULL;
+    long pressure = PyLong_AsLong(args[1]);
+    double dt = PyFloat_AsDouble(args[2]);
+    long substeps = PyLong_AsLong(args[3]);
+    long stalled = PyLong_AsLong(args[4]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (substeps < 1) {
+        PyErr_SetString(PyExc_ValueError, "substeps must be at least 1");
+        return NULL;
+    }
+    double *x = self->x, *vel = self->vel, *p = self->p, *spool = self->spool, *acc = self->acc;
+    memcpy(x0, x, sizeof x0);
+    double h = dt / (double)substeps;
+    double alpha = h / self->tau;
+    if (alpha > 1.0)
+        alpha = 1.0;
+    double ps = pressure == 2 ? self->ps : self->ps * self->low;
+    double flow_scale = pressure == 2 ? 1.0 : sqrt(self->low);
+    for (long n = 0; n < substeps; n++) {
+        for (int j = 0; j < 6; j++) {
+            double i = self->kp * (self->cmd[j] - x[j] * self->scale[j]) + self->null[j];
+            i = isnan(i) ? 0.0 : (i > 1.0 ? 1.0 : (i < -1.0 ? -1.0 : i));
+            self->valve[j] = i;
+            if (pressure == 0) {
+                spool[j] = i;
+                flow[j] = 0.0;
+                continue;
+            }
+            spool[j] += alpha * (i - spool[j]);
+            double drop = spool[j] >= 0.0 ? 1.0 - p[j] / ps : 1.0 + p[j] / ps;
+            double root = drop >= 0.0 ? sqrt(drop) : -sqrt(-drop);
+            flow[j] = self->kq[j] * flow_scale * spool[j] * root;
+        }
+        for (int j = 0; j < 6; j++) {
+            double ext = f0[j];
+            for (int k = 0; k < 6; k++)
+                ext += self->kact[j][k] * (x[k] - x0[k]);
+            double volume_a = self->dead[j] + self->area[j] * (self->half[j] + x[j]);
+            double volume_b = self->dead[j] + self->area[j] * (self->half[j] - x[j]);
+            p[j] += h * self->bulk * (1.0 / volume_a + 1.0 / volume_b)
+                    * (flow[j] - self->area[j] * vel[j] - self->leak[j] * p[j]);
+            net[j] = self->area[j] * p[j] - ext - self->damping * vel[j];
+        }
+        for (int j = 0; j < 6; j++) {
+            double a = 0.0;
+            for (int k = 0; k < 6; k++)
+                a += self->minv[j][k] * net[k];
+            acc[j] = a;
+        }
+        for (int j = 0; j < 6; j++) {
+            self->oil[j] += h * flow[j];
+            if (j == stalled) {
+                vel[j] = 0.0;
+                acc[j] = 0.0;
+                continue;
+            }
+            vel[j] += h * acc[j];
+            x[j] += h * vel[j];
+            if (x[j] > self->half[j] || x[j] < -self->half[j]) {   /* the end stop */
+                x[j] = x[j] > 0.0 ? self->half[j] : -self->half[j];
+                vel[j] = 0.0;
+                acc[j] = 0.0;
+            }
+        }
+    }
+    Py_RETURN_NONE;
+}
+
+#define HYDRAULICS_GETTER(field)                                               \
+    static PyObject *Hydraulics_get_##field(Hydraulics *self, void *closure)  \
+    {                                                                          \
+        return list6(self->field);                                             \
+    }
+HYDRAULICS_GETTER(x)
+HYDRAULICS_GETTER(vel)
+HYDRAULICS_GETTER(p)
+HYDRAULICS_GETTER(spool)
+HYDRAULICS_GETTER(valve)
+HYDRAULICS_GETTER(cmd)
+HYDRAULICS_GETTER(oil)
+
+static PyMethodDef Hydraulics_methods[] = {
+    {"set_dynamics", (PyCFunction)(void (*)(void))Hydraulics_set_dynamics, METH_FASTCALL,
+     "M⁻¹ and the specimen's K in actuator space, 36 values each, row-major."},
+    {"set_state", (PyCFunction)(void (*)(void))Hydraulics_set_state, METH_FASTCALL,
+     "Pistons at rest at true strokes holding load pressures."},
+    {"write_commands", (PyCFunction)Hydraulics_write_commands, METH_O, "The DAC: clip and quantise."},
+    {"rod_forces", (PyCFunction)Hydraulics_rod_forces, METH_NOARGS, "A·p − b·v − m_p·a (N)."},
+    {"advance", (PyCFunction)(void (*)(void))Hydraulics_advance, METH_FASTCALL,
+     "advance(forces, pressure, dt, substeps, stalled): one tick."},
+    {NULL}
+};
+
+static PyGetSetDef Hydraulics_getset[] = {
+    {"strokes", (getter)Hydraulics_get_x, NULL, "True piston strokes (m).", NULL},
+    {"velocities", (getter)Hydraulics_get_vel, NULL, "Piston speeds (m/s).", NULL},
+    {"pressures", (getter)Hydraulics_get_p, NULL, "Load pressures p_A − p_B (Pa).", NULL},
+    {"spools", (getter)Hydraulics_get_spool, NULL, "Valve spools (−1..1).", NULL},
+    {"valves", (getter)Hydraulics_get_valve, NULL, "What each loop asks of its valve.", NULL},
+    {"commands", (getter)Hydraulics_get_cmd, NULL, "The DAC's outputs (m).", NULL},
+    {"oil_delivered", (getter)Hydraulics_get_oil, NULL, "∫Q dt per valve (m³).", NULL},
+    {NULL}
+};
+
+static PyTypeObject HydraulicsType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "control_worker._kernels.HydraulicsCore",
+    .tp_doc = "Compiled twin of control_worker.simulation.hydraulics.HydraulicsReference.",
+    .tp_basicsize = sizeof(Hydraulics),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Hydraulics_init,
+    .tp_methods = Hydraulics_methods,
+    .tp_getset = Hydraulics_getset,
+};
 
 /* ---- the transducers ---------------------------------------------------------------- */
 
@@ -582,8 +788,6 @@ static PyObject *quantise(PyObject *module, PyObject *const *args, Py_ssize_t na
 }
 
 static PyMethodDef module_methods[] = {
-    {"actuators_advance", (PyCFunction)(void (*)(void))actuators_advance, METH_FASTCALL,
-     "One tick of the six simulated actuators, pressure on."},
     {"quantise", (PyCFunction)(void (*)(void))quantise, METH_FASTCALL,
      "Noisy, clipped, quantised readings of six channels."},
     {NULL}
@@ -596,7 +800,7 @@ static struct PyModuleDef kernels_module = {
 
 PyMODINIT_FUNC PyInit__kernels(void)
 {
-    if (PyType_Ready(&CoreType) < 0)
+    if (PyType_Ready(&CoreType) < 0 || PyType_Ready(&HydraulicsType) < 0)
         return NULL;
     PyObject *module = PyModule_Create(&kernels_module);
     if (module == NULL)
@@ -604,6 +808,12 @@ PyMODINIT_FUNC PyInit__kernels(void)
     Py_INCREF(&CoreType);
     if (PyModule_AddObject(module, "KinematicsCore", (PyObject *)&CoreType) < 0) {
         Py_DECREF(&CoreType);
+        Py_DECREF(module);
+        return NULL;
+    }
+    Py_INCREF(&HydraulicsType);
+    if (PyModule_AddObject(module, "HydraulicsCore", (PyObject *)&HydraulicsType) < 0) {
+        Py_DECREF(&HydraulicsType);
         Py_DECREF(module);
         return NULL;
     }

@@ -1,91 +1,130 @@
 """Six servo-hydraulic actuators under their analog proportional loops.
 
-State per actuator: true stroke (m) and servo-valve spool opening (−1..1).
-Integrated with explicit Euler at the simulation tick; the model is written on
-plain floats because it runs every millisecond (see ``ActuatorModel``), and
-:func:`advance_reference` has a compiled twin, ``_kernels.actuators_advance``.
+The physics is in ``simulation/hydraulics.py`` (the reference) and its
+compiled twin ``_kernels.HydraulicsCore``; :class:`ActuatorBank` sets them up
+from an :class:`ActuatorModel` and the box's ratings, and keeps the mass and
+specimen-stiffness matrices that couple the six (:meth:`ActuatorBank.set_dynamics`).
 """
 
 from __future__ import annotations
 
-import math
+import numpy as np
 
 from control_worker.compiled import kernel
 from control_worker.hardware.daq import Pressure
 from control_worker.simulation.config import ActuatorModel
+from control_worker.simulation.hydraulics import (PRESSURE_HIGH, PRESSURE_LOW, PRESSURE_OFF,
+                                                  HydraulicsReference, substeps_for)
 
-
-def valve_opening(kp: float, command: float, stroke: float, null: float) -> float:
-    """What an analog loop asks of its valve: Kp·(command − stroke) + null,
-    clipped to ±1; closed (0) if that is not a number."""
-    valve = kp * (command - stroke) + null
-    return max(-1.0, min(1.0, valve)) if valve == valve else 0.0
-
-
-def advance_reference(commands, strokes, spools, null_offsets, forces, stalls,
-                      kp: float, alpha: float, ratio: float, gain_dt: float, leak_dt: float):
-    """One tick with pressure on: (valve openings, spools, strokes), new lists.
-
-    The analog loop asks :func:`valve_opening` of its valve, the spool
-    lags it with ``alpha`` = dt/τ, and the piston moves by the orifice flow,
-    which falls with the share of the supply pressure the load takes, less the
-    force-driven leakage (the residual stroke error of Fig. 5.4).
-    """
-    sqrt = math.sqrt
-    valves, new_spools, new_strokes = [], [], []
-    for c, stroke, spool, n, force, stall in zip(commands, strokes, spools, null_offsets, forces, stalls):
-        valve = valve_opening(kp, c, stroke, n)
-        spool += alpha * (valve - spool)
-        # Flow falls with the pressure the load takes from the supply (orifice law).
-        drop = 1.0 - force / (stall * ratio) if spool >= 0.0 else 1.0 + force / (stall * ratio)
-        valves.append(valve)
-        new_spools.append(spool)
-        new_strokes.append(stroke + gain_dt * spool * sqrt(drop if drop > 0.0 else 0.0) - leak_dt * force)
-    return valves, new_spools, new_strokes
+_PRESSURE_CODE = {Pressure.OFF: PRESSURE_OFF, Pressure.LOW: PRESSURE_LOW, Pressure.HIGH: PRESSURE_HIGH}
 
 
 class ActuatorBank:
-    """Analog P loop + valve + piston for the six actuators.
+    """DAC, analog P loop, valve, oil column and piston for the six actuators.
 
     Parameters
     ----------
     model : ActuatorModel
         Gains and hydraulic parameters.
-    rated_force_n : sequence of 6 floats
-        Actuator ratings; the stall force is ``model.stall_force_factor`` times this.
-    strokes_m : sequence of 6 floats
-        Initial true strokes.
+    rated_force_n, stroke_limit_m : sequences of 6 floats
+        Actuator ratings (the stall force is ``model.stall_force_factor`` times
+        the rating) and stroke ranges (±, also the DAC's and the end stops').
+    readings_m : sequence of 6 floats
+        What the LVDTs read at power-up.
+    lvdt_gains : sequence of 6 floats, optional
+        Relative LVDT gain errors g: a piston at x reads (1 + g)·x.
     """
 
-    def __init__(self, model: ActuatorModel, rated_force_n, strokes_m):
-        self.model = model
-        self.strokes = [float(s) for s in strokes_m]
-        self.commands = [0.0] * 6     # the DAC outputs 0 V at power-up
-        self.spool = [0.0] * 6
-        self.valve = [0.0] * 6
-        self._stall = [model.stall_force_factor * float(f) for f in rated_force_n]
+    def __init__(self, model: ActuatorModel, rated_force_n, stroke_limit_m, readings_m,
+                 lvdt_gains=(0.0,) * 6):
+        self.model = m = model
+        self._scale = [1.0 + float(g) for g in lvdt_gains]
+        self.area_m2 = [m.stall_force_factor * float(f) / m.supply_pressure_pa for f in rated_force_n]
+        half = [float(h) for h in stroke_limit_m]
+        dead = [m.dead_volume_ratio * a * h for a, h in zip(self.area_m2, half)]
+        self.oil_stiffness_n_m = [m.bulk_modulus_pa * a * a * 2.0 / (d + a * h)
+                                  for a, h, d in zip(self.area_m2, half, dead)]
+        stiffest = [m.bulk_modulus_pa * a * a * (1.0 / d + 1.0 / (d + 2.0 * a * h))
+                    for a, h, d in zip(self.area_m2, half, dead)]
+        self._stiffest_oil = stiffest
+        core = kernel("HydraulicsCore") or HydraulicsReference
+        self._core = core(
+            self.area_m2, half, dead, [a * m.max_speed_m_s for a in self.area_m2],
+            [m.leakage_m_s_per_n * a * a for a in self.area_m2], list(m.null_offset), self._scale,
+            [2.0 * h / 2 ** m.dac_bits for h in half], float(m.proportional_gain_per_m),
+            float(m.supply_pressure_pa), float(m.bulk_modulus_pa), float(m.seal_damping_n_s_per_m),
+            float(m.piston_mass_kg), float(m.low_pressure_ratio), float(m.spool_time_constant_s))
+        self._core.set_state([r / k for r, k in zip(readings_m, self._scale)], [0.0] * 6)
         self.pressure = Pressure.OFF
-        self._kp = float(model.proportional_gain_per_m)
-        self._null = [float(v) for v in model.null_offset]
-        self._advance = kernel("actuators_advance") or advance_reference
+        self._substeps: dict[float, int] = {}
+        self.set_dynamics(np.eye(6) / m.piston_mass_kg, np.zeros((6, 6)))
+
+    # ---- set-up -----------------------------------------------------------------------
+    def set_dynamics(self, inverse_mass: np.ndarray, stiffness: np.ndarray) -> None:
+        """The coupling matrices (``hydraulics.reflected``): M⁻¹ and the specimen's K."""
+        self._inverse_mass, self._stiffness = np.asarray(inverse_mass), np.asarray(stiffness)
+        self._core.set_dynamics(self._inverse_mass.ravel().tolist(), self._stiffness.ravel().tolist())
+        self._substeps.clear()
+
+    def substeps(self, dt: float) -> int:
+        """Substeps per tick of ``dt`` s (``hydraulics.substeps_for``)."""
+        n = self._substeps.get(dt)
+        if n is None:
+            n = self._substeps[dt] = substeps_for(dt, self._inverse_mass, self._stiffness, self._stiffest_oil)
+        return n
 
     def set_pressure(self, state: Pressure) -> None:
         self.pressure = Pressure(state)
 
-    def valve_openings(self) -> list[float]:
-        """What each analog loop asks of its valve now (:func:`valve_opening`)."""
-        return [valve_opening(self._kp, c, s, n) for c, s, n in zip(self.commands, self.strokes, self._null)]
+    # ---- the DAQ's view ------------------------------------------------------------------
+    @property
+    def commands(self) -> list[float]:
+        """The DAC's outputs (m): the last set-points, clipped and quantised."""
+        return self._core.commands
 
-    def advance(self, dt: float, forces_n) -> None:
-        """Integrate one tick with the current commands and reaction forces."""
-        m = self.model
-        if self.pressure is Pressure.OFF:
-            # Valves starved of oil: pistons are locked, the spool follows the drive.
-            self.valve = self.valve_openings()
-            self.spool = list(self.valve)
-            return
-        ratio = 1.0 if self.pressure is Pressure.HIGH else m.low_pressure_ratio
-        self.valve, self.spool, self.strokes = self._advance(
-            self.commands, self.strokes, self.spool, self._null, forces_n, self._stall,
-            self._kp, min(1.0, dt / m.spool_time_constant_s), ratio,
-            m.max_speed_m_s * math.sqrt(ratio) * dt, m.leakage_m_s_per_n * dt)
+    @commands.setter
+    def commands(self, strokes_m) -> None:
+        self._core.write_commands(strokes_m)
+
+    @property
+    def strokes(self) -> list[float]:
+        """What the LVDTs see (m): (1 + g)·x."""
+        return [x * k for x, k in zip(self._core.strokes, self._scale)]
+
+    @property
+    def piston_strokes(self) -> list[float]:
+        """True piston strokes x (m)."""
+        return self._core.strokes
+
+    @property
+    def valve(self) -> list[float]:
+        """What each analog loop asks of its valve now (−1..1)."""
+        return self._core.valves
+
+    @property
+    def spool(self) -> list[float]:
+        return self._core.spools
+
+    @property
+    def load_pressures_pa(self) -> list[float]:
+        return self._core.pressures
+
+    @property
+    def velocities_m_s(self) -> list[float]:
+        return self._core.velocities
+
+    @property
+    def oil_delivered_m3(self) -> list[float]:
+        """Oil each valve has delivered since power-up, ∫Q dt (m³)."""
+        return self._core.oil_delivered
+
+    def rod_forces(self) -> list[float]:
+        """What the in-line load cells carry (N, + pushing the platform)."""
+        return self._core.rod_forces()
+
+    # ---- one tick -------------------------------------------------------------------------
+    def advance(self, dt: float, forces_n, stalled: int | None = None) -> None:
+        """Integrate one tick against the reaction ``forces_n`` (N) of the tick's start."""
+        self._core.advance(forces_n, _PRESSURE_CODE[self.pressure], dt, self.substeps(dt),
+                           -1 if stalled is None else stalled)
+

@@ -6,8 +6,11 @@ kinematics on the *true* geometry (nominal pins, or those of ``errors``, and
 initial lengths off by ``initial_length_errors_m``; the pistons move the LVDT
 reading / (1 + g), see ``simulation/errors.py``); the specimen answers that pose, relative to
 the pose it was attached at, with loads; the actuator forces that carry those
-loads follow by statics (the platform is light next to the loads, so its
-inertia is neglected).
+loads follow by statics, and are what the pistons push against in the next
+tick's hydraulics (``simulation/hydraulics.py``: DAC, valve, oil column, the
+pistons' and the platform's mass, whose coupling matrices are refreshed at
+attachment and every ``DYNAMICS_REFRESH_TICKS``). The load cells read the rod
+forces, inertia and seal friction included.
 
 The specimen's zero is where it was bolted on: :meth:`SimulatedBox.attach_specimen`
 records an :class:`AttachEvent` (time and true pose) and from then on the
@@ -35,10 +38,13 @@ from control_worker.hardware.daq import Pressure
 from control_worker.simulation.actuators import ActuatorBank
 from control_worker.simulation.config import SimulatedBoxConfig
 from control_worker.simulation.errors import draw_errors
+from control_worker.simulation.hydraulics import reflected
 from control_worker.simulation.sensors import Channels, ExternalPoseSensor
 from control_worker.simulation.specimens import make_specimen
 
 SENSOR_FAULT_KINDS = ("none", "nan", "inf", "frozen")
+# The mass and stiffness seen by the actuators change little with the pose.
+DYNAMICS_REFRESH_TICKS = 1000
 
 
 @dataclass(frozen=True)
@@ -85,7 +91,8 @@ class SimulatedBox:
         self._plant = Kinematics(self.true_geometry, control_point_m=cfg.attachment_point_m)
         self.specimen = make_specimen(cfg.specimen.kind, **cfg.specimen.params)
         self.actuators = ActuatorBank(cfg.actuators, self.nominal_geometry.force_capacity_n,
-                                      cfg.initial_strokes_m)
+                                      self.nominal_geometry.stroke_limit_m, cfg.initial_strokes_m,
+                                      self.errors.lvdt_gains)
         rng = np.random.default_rng(cfg.seed)
         sensors = cfg.sensors
         self._lvdt = Channels(self.nominal_geometry.stroke_limit_m, sensors.lvdt_noise_m,
@@ -96,11 +103,13 @@ class SimulatedBox:
                                      sensors.adc_bits, rng)
         self._external = ExternalPoseSensor(sensors, rng, self.errors)
         self.time_s = 0.0
-        self.pose = self._plant.forward(self.piston_strokes(cfg.initial_strokes_m), guess=np.zeros(6))
+        self.pose = self._plant.forward(self.actuators.piston_strokes, guess=np.zeros(6))
         self.loads = np.zeros(6)
         self.forces = [0.0] * 6
         self.attach_events: list[AttachEvent] = []
         self._attach_pose: np.ndarray | None = None
+        self._ticks_since_refresh = 0
+        self._refresh_dynamics()
         if cfg.specimen.attached:
             self.attach_specimen()
         self._sensor_fault, self._fault_channel = "none", 0
@@ -134,7 +143,17 @@ class SimulatedBox:
         self.attach_events.append(event)
         self.loads = self.specimen.respond(self.pose - self._attach_pose)
         self.forces = self._plant.loads_to_actuators(self.loads, self.pose)
+        self._refresh_dynamics()
         return event
+
+    def _refresh_dynamics(self) -> None:
+        """The actuators' coupling matrices at the present pose (``hydraulics.reflected``)."""
+        stiffness = self.specimen.elastic_stiffness() if self._attach_pose is not None else np.zeros((6, 6))
+        platform = self.config.platform
+        self.actuators.set_dynamics(*reflected(
+            self._plant, self.pose, stiffness, self.config.actuators.piston_mass_kg,
+            platform.mass_kg, platform.inertia_kg_m2))
+        self._ticks_since_refresh = 0
 
     # ---- fault injection -------------------------------------------------------------
     def inject_sensor_fault(self, kind: str, channel: int = 0) -> None:
@@ -175,16 +194,15 @@ class SimulatedBox:
     # ---- plant -------------------------------------------------------------------
     def advance(self, dt_s: float) -> None:
         """Integrate the plant over one tick of ``dt_s`` seconds."""
-        stalled = self._stalled
-        held = None if stalled is None else self.actuators.strokes[stalled]
-        self.actuators.advance(dt_s, self.forces)
-        if held is not None:
-            self.actuators.strokes[stalled] = held
-        if self.actuators.pressure is not Pressure.OFF:
-            self.pose = np.array(self._plant.follow(self.piston_strokes(self.actuators.strokes)))
-            if self._attach_pose is not None:
-                self.loads = self.specimen.respond(self.pose - self._attach_pose)
-                self.forces = self._plant.follow_forces(self.loads)
+        self.actuators.advance(dt_s, self.forces, self._stalled)
+        # With the pressure off too: the valves are closed, but the oil gives.
+        self.pose = np.array(self._plant.follow(self.actuators.piston_strokes))
+        if self._attach_pose is not None:
+            self.loads = self.specimen.respond(self.pose - self._attach_pose)
+            self.forces = self._plant.follow_forces(self.loads)
+        self._ticks_since_refresh += 1
+        if self._ticks_since_refresh >= DYNAMICS_REFRESH_TICKS:
+            self._refresh_dynamics()
         self.time_s += dt_s
 
     def piston_strokes(self, readings) -> list[float]:
@@ -208,8 +226,8 @@ class SimulatedBox:
         return self._with_fault(self._lvdt.read(self.actuators.strokes), 0)
 
     def read_forces(self) -> list[float]:
-        """Load-cell readings (N, + pushing the platform)."""
-        return self._with_fault(self._load_cells.read(self.forces), 6)
+        """Load-cell readings of the rod forces (N, + pushing the platform)."""
+        return self._with_fault(self._load_cells.read(self.actuators.rod_forces()), 6)
 
     def read_servo_errors(self) -> list[float]:
         """Command − stroke as the analog controllers see it (m), with LVDT noise."""

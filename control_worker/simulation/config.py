@@ -19,13 +19,43 @@ class _Strict(BaseModel):
 
 
 class ActuatorModel(_Strict):
-    """Analog proportional loop, servo valve and oil column of each actuator.
+    """Command DAC, analog proportional loop, servo valve, oil column and piston
+    of each actuator (``control_worker.simulation.hydraulics`` has the equations).
 
-    Valve opening i = Kp·(command − stroke) + null offset (saturating at ±1)
-    reaches the spool through a first-order lag; the piston speed is
-    v = v_max·g(pressure)·i_spool·√(1 ∓ f/f_stall) − c_leak·f, so a reaction
-    force f leaves a residual stroke error ≈ c_leak·f/(v_max·Kp) that a
+    Valve opening i = Kp·(command − LVDT reading) + null offset (saturating at
+    ±1) reaches the spool through a first-order lag. The valve's load flow
+    follows the orifice law with the load pressure p_L, Q = A·v_max·√(Ps/Ps,high)
+    ·i·√(1 − sgn(i)·p_L/Ps); the oil column between valve and piston is a
+    spring of β·A²·(1/V_A + 1/V_B) with chamber volumes V = V_dead + A·(h ± x);
+    the piston (and the platform's share of the mass) moves under A·p_L minus
+    the reaction force and seal damping. Cross-port leakage C_l·p_L with
+    C_l = c_leak·A² leaves a residual stroke error ≈ c_leak·f/(v_max·Kp) that a
     proportional loop never removes (report Fig. 5.4).
+
+    Where the values come from (defaults: the 1/5th-scale box):
+
+    - ``supply_pressure_pa``: 3000 psi, the 1/5th-scale facility's HPS (§3.3.2).
+      With ``stall_force_factor`` it sets the piston area A = 1.5·F_rated/Ps
+      (3.2 cm² for the 4.45 kN actuators).
+    - ``max_speed_m_s``, ``proportional_gain_per_m``: the loop gain Kp·v_max
+      = 40 1/s gives the ~6 Hz actuator bandwidth quasi-static testing uses.
+    - ``bulk_modulus_pa``: 700 MPa, the design value for the *effective* bulk
+      modulus of mineral oil with hoses and entrained air (about half the oil's
+      own 1.4-1.6 GPa; Merritt, Hydraulic Control Systems, 1967, §3.2).
+    - ``dead_volume_ratio``: oil outside the swept bore (valve manifold passages,
+      transducer bore, fittings) as a fraction of a chamber's swept volume at
+      mid-stroke; 0.5 makes the oil column 12 kN/mm on a Z actuator, of the order
+      of the RC pier's axial stiffness per Z actuator (22.7 kN/mm over three).
+    - ``piston_mass_kg``: piston, rod, swivel and in-line load cell of a 4.45 kN
+      actuator.
+    - ``seal_damping_n_s_per_m``: viscous seal friction (40 N at 10 mm/s, 1 % of
+      the rating); with it the oil-column resonance (~130 Hz) has a damping
+      ratio of ~0.1, as servo-hydraulic actuators typically do, and the loop
+      gain stays well below 2·ζ·ω_h (Merritt §7).
+    - ``leakage_m_s_per_n``: c_leak, fitted to the residual errors of Fig. 5.4
+      (the report's observed magnitude; the physical C_l follows from A).
+    - ``dac_bits``: the analog controller's command input (±10 V over the
+      stroke range) driven by a 16-bit DAC: 1.55 µm steps on X, 0.78 µm on Z.
     """
 
     proportional_gain_per_m: float = Field(800.0, gt=0, description="Kp: valve opening per m of error")
@@ -36,12 +66,38 @@ class ActuatorModel(_Strict):
     low_pressure_ratio: float = Field(0.25, gt=0, lt=1, description="supply pressure at low / high")
     null_offset: Six = Field((0.004, -0.003, 0.002, -0.004, 0.003, -0.002),
                              description="valve opening at zero error (servo-valve null)")
+    supply_pressure_pa: float = Field(20.7e6, gt=0, description="supply pressure at high pressure, Pa")
+    bulk_modulus_pa: float = Field(7.0e8, gt=1e7, le=2e9, description="effective bulk modulus, oil and hoses")
+    dead_volume_ratio: float = Field(0.5, gt=0.05, le=10, description="dead volume / swept volume per chamber")
+    piston_mass_kg: float = Field(1.5, gt=0, description="piston, rod, swivel and load cell")
+    seal_damping_n_s_per_m: float = Field(4000.0, ge=0, description="viscous seal friction")
+    dac_bits: int = Field(16, ge=8, le=24, description="command DAC resolution over ± the stroke range")
 
     @field_validator("null_offset")
     @classmethod
     def _small_null(cls, value: Six) -> Six:
         if any(abs(v) >= 0.2 for v in value):
             raise ValueError("null offsets must be below 0.2 of full valve opening")
+        return value
+
+
+class PlatformModel(_Strict):
+    """The loading platform's rigid-body mass at the control point.
+
+    Defaults: the 1/5th-scale box. The full-scale box weighs ~35 t (§3.3.1),
+    280 kg scaled by (1/5)³, of which the platform is taken as ~45 kg; the
+    inertias are those of a 0.6 m square plate of that mass.
+    Its weight is taken as tared: the load cells are zeroed with the platform hanging.
+    """
+
+    mass_kg: float = Field(45.0, gt=0)
+    inertia_kg_m2: tuple[float, float, float] = Field((1.4, 1.4, 2.7), description="about x, y, z")
+
+    @field_validator("inertia_kg_m2")
+    @classmethod
+    def _positive_inertia(cls, value):
+        if any(v <= 0 for v in value):
+            raise ValueError("platform inertias must be positive")
         return value
 
 
@@ -93,6 +149,7 @@ class SimulatedBoxConfig(_Strict):
         (0.0, 0.0, 0.0), description="specimen top relative to the platform centre")
     initial_strokes_m: Six = Field((0.0,) * 6, description="stroke of each actuator at power-up")
     actuators: ActuatorModel = ActuatorModel()
+    platform: PlatformModel = PlatformModel()
     sensors: SensorModel = SensorModel()
     specimen: SpecimenModel = SpecimenModel()
     errors: KinematicErrorModel = KinematicErrorModel()
