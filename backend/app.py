@@ -21,8 +21,8 @@ from starlette.concurrency import run_in_threadpool
 from backend.api import errors, estop, token_redaction, websockets
 from backend.api.body_limit import BodyLimit
 from backend.api.estop import EstopPath
-from backend.api.routes import (auth, calibration, commands, configurations, control, events, health, runs,
-                                settings as settings_routes, users)
+from backend.api.routes import (auth, calibration, commands, configurations, control, events, frontend, health,
+                                runs, settings as settings_routes, users)
 from backend.api.security import HttpSecurityMiddleware
 from backend.core.config import Settings
 from backend.core.login_throttle import LoginThrottle
@@ -113,6 +113,7 @@ def create_app(settings: Settings, start_worker: bool = True) -> FastAPI:
                    estop, commands):
         app.include_router(module.router)
     app.include_router(websockets.router)
+    frontend.install(app)               # the dashboard at /, after every API route
     token_redaction.install()
     errors.install(app)
     app.state.login_throttle = LoginThrottle()

@@ -14,7 +14,9 @@ call, so on a thread it would stall the event loop, e-stops included. At most
 ``HISTORY_CONCURRENCY`` are computed at once and ``HISTORY_WAITING`` wait, and
 requests for the same signals and length within ``HISTORY_REUSE_S`` share one
 (200 viewers opening the same page cost one history, not 200). Each sample
-message is serialised once per signal set, however many subscribers take it.
+message is serialised once per signal set, however many subscribers take it, and
+says how many subscribers there are (``watchers``: open telemetry sockets, the
+dashboard's "watching" count).
 """
 
 from __future__ import annotations
@@ -282,7 +284,8 @@ class TelemetryHub:
                 subscription.next_due = max(subscription.next_due + period_s, now - 0.5 * period_s)
                 if subscription.signals not in texts:          # once per signal set and read
                     values = {name: _jsonable(snapshot[name]) for name in subscription.signals}
-                    texts[subscription.signals] = json.dumps({"type": "sample", "values": values})
+                    texts[subscription.signals] = json.dumps({"type": "sample", "values": values,
+                                                              "watchers": len(subscribers)})
                 self._offer(subscription, texts[subscription.signals])
 
     @staticmethod

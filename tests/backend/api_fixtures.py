@@ -21,6 +21,7 @@ from pathlib import Path
 
 import httpx
 from fastapi.testclient import TestClient
+from starlette.routing import Mount
 
 from backend.app import create_app
 from backend.core.config import Settings
@@ -322,6 +323,8 @@ def app_routes(app) -> list[tuple[str, str, object]]:
             if original is not None:
                 context = getattr(route, "include_context", None)
                 walk(original.routes, prefix + (getattr(context, "prefix", "") or ""))
+                continue
+            if isinstance(route, Mount):        # the dashboard's static folders (backend.api.routes.frontend)
                 continue
             path = prefix + route.path
             methods = getattr(route, "methods", None)

@@ -25,7 +25,7 @@ from backend.core.config import Settings
 
 ROUTES = app_routes(create_app(Settings(data_dir=Path("/nonexistent/api-matrix")), start_worker=False))
 DOCS = {("GET", "/openapi.json"), ("GET", "/docs"), ("GET", "/docs/oauth2-redirect"), ("GET", "/redoc")}
-PUBLIC = DOCS | {("GET", "/api/health"), ("POST", "/api/auth/login")}
+PUBLIC = DOCS | {("GET", "/api/health"), ("POST", "/api/auth/login"), ("GET", "/")}   # "/": the dashboard page
 ADMIN_ONLY_READS = {("GET", "/api/users")}
 VIEWER_MAY_CHANGE = {("POST", "/api/auth/logout")}           # everybody may end their own session
 NO_CONTROL_NEEDED = {"status", "estop", "reset_timing"}       # the only commands a non-holder may send

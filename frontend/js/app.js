@@ -1,0 +1,187 @@
+// The shell: login, the hash router with lazily imported pages, the header (navigation,
+// units, user, E-STOP), the status bar, the connection banner and toasts.
+
+import { api } from "./core/api.js";
+import { sendCommand, startCommands, stopCommands } from "./core/commands.js";
+import { clear, h } from "./core/dom.js";
+import { live } from "./core/live.js";
+import { session } from "./core/session.js";
+import { units } from "./core/units.js";
+import { mountLogin } from "./core/login.js";
+import { mountStatusBar } from "./core/statusbar.js";
+import { toast } from "./core/toasts.js";
+import { watchPermissions } from "./core/permissions.js";
+
+const ROUTES = {
+  monitor: "Monitor",
+  control: "Control",
+  settings: "Settings",
+  archive: "Archive",
+  view3d: "3D view",
+};
+const DEFAULT_ROUTE = "monitor";
+const STALE_CHECK_MS = 250;
+
+const ctx = { api, live, sendCommand, units, session, toast };
+const els = {
+  login: document.getElementById("login"),
+  shell: document.getElementById("shell"),
+  header: document.getElementById("header"),
+  statusbar: document.getElementById("statusbar"),
+  banner: document.getElementById("banner"),
+  main: document.getElementById("main"),
+};
+let current = null;          // {name, page} of the mounted page
+let routing = 0;             // increments per navigation: a slow import never mounts over a newer page
+let statusBar = null;
+let staleTimer = 0;
+const offs = [];
+
+function routeName() {
+  const name = location.hash.replace(/^#\/?/, "").split(/[/?]/)[0];
+  return name in ROUTES ? name : null;
+}
+
+async function navigate() {
+  const name = routeName();
+  if (name === null) {
+    location.replace(`#/${DEFAULT_ROUTE}`);
+    return;
+  }
+  if (current && current.name === name) return;
+  const token = ++routing;
+  unmountPage();
+  for (const link of els.header.querySelectorAll("nav a")) {
+    link.toggleAttribute("aria-current", link.dataset.route === name);
+    if (link.dataset.route === name) link.setAttribute("aria-current", "page");
+  }
+  document.title = `${ROUTES[name]} · LBCB Operation Manager`;
+  const root = h("section", { class: "page", id: `page-${name}`, "aria-label": ROUTES[name] });
+  els.main.append(root);
+  try {
+    const module = await import(`./pages/${name}.js`);
+    if (token !== routing) return;
+    current = { name, root, page: module.mount(root, ctx) };
+  } catch (error) {
+    if (token !== routing) return;
+    console.error(error);
+    root.append(h("p", { class: "page-error" }, `The ${ROUTES[name]} page could not be loaded: ${error.message}`));
+    current = { name, root, page: null };
+  }
+}
+
+function unmountPage() {
+  if (current) {
+    try { current.page?.unmount(); } catch (error) { console.error("unmount failed", error); }
+    current = null;
+  }
+  clear(els.main);
+}
+
+function renderHeader() {
+  const nav = h("nav", { class: "nav", "aria-label": "Pages" },
+    Object.entries(ROUTES).map(([route, label]) => h("a", { href: `#/${route}`, dataset: { route } }, label)));
+  const unitSelect = h("select", { id: "units", "aria-label": "Units", onchange: (e) => units.set(e.target.value) },
+    h("option", { value: "lab", selected: units.system === "lab" }, "mm · deg · kN"),
+    h("option", { value: "si", selected: units.system === "si" }, "SI: m · rad · N"));
+  const estop = h("button", {
+    id: "estop", class: "estop", type: "button", dataset: { needs: "operator" },
+    title: "Emergency stop: hydraulics off at once", onclick: emergencyStop,
+  }, "E-STOP");
+  clear(els.header).append(
+    h("a", { class: "brand", href: `#/${DEFAULT_ROUTE}` }, "LBCB OM"),
+    nav,
+    h("div", { class: "header-tools" },
+      h("label", { class: "units-label", for: "units" }, "Units"), unitSelect,
+      h("span", { class: "who", id: "who" }, `${session.user.username} (${session.user.role})`),
+      h("button", { type: "button", id: "logout", class: "quiet", onclick: logout }, "Log out"),
+      estop));
+}
+
+async function emergencyStop() {
+  try {
+    await sendCommand("estop");
+    toast("E-STOP: hydraulics off", "error");
+  } catch (error) {
+    toast(`E-STOP refused: ${error.message}`, "error");
+  }
+}
+
+function showBanner(connected) {
+  els.banner.hidden = connected;
+  els.banner.textContent = connected ? "" : "Connection to the server lost: reconnecting…";
+  document.body.classList.toggle("disconnected", !connected);
+}
+
+function checkStale() {
+  document.body.classList.toggle("stale", live.isStale());
+}
+
+async function enter(user) {
+  session.setUser(user);
+  document.body.dataset.user = user.username;
+  document.body.dataset.role = user.role;
+  els.login.hidden = true;
+  clear(els.login);
+  els.shell.hidden = false;
+  renderHeader();
+  live.start();
+  startCommands();
+  statusBar = mountStatusBar(els.statusbar, ctx);
+  offs.push(live.onConnection(showBanner));
+  showBanner(true);
+  staleTimer = setInterval(checkStale, STALE_CHECK_MS);
+  window.addEventListener("hashchange", navigate);
+  await navigate();
+}
+
+function leave(message) {
+  window.removeEventListener("hashchange", navigate);
+  unmountPage();
+  statusBar?.unmount();
+  statusBar = null;
+  offs.splice(0).forEach((off) => off());
+  clearInterval(staleTimer);
+  live.stop();
+  stopCommands();
+  session.setHolder(null);
+  session.setUser(null);
+  delete document.body.dataset.user;
+  delete document.body.dataset.role;
+  document.body.classList.remove("stale", "disconnected");
+  els.shell.hidden = true;
+  els.banner.hidden = true;
+  showLogin(message);
+}
+
+async function logout() {
+  try {
+    await api.post("/api/auth/logout");
+  } catch (error) {
+    if (error.status !== 401) toast(`Logout: ${error.message}`, "error");
+  }
+  leave("Logged out.");
+}
+
+function showLogin(message = "") {
+  els.login.hidden = false;
+  mountLogin(els.login, { api, message, onLoggedIn: enter });
+}
+
+api.onUnauthorized(() => {
+  if (session.user) leave("Your session has ended: log in again.");
+});
+live.onSessionEnded = () => {
+  if (session.user) leave("Your session has ended: log in again.");
+};
+watchPermissions(document.body, session);
+
+async function boot() {
+  try {
+    await enter(await api.get("/api/auth/me"));
+  } catch {
+    if (!session.user) showLogin();
+  }
+}
+
+boot();
