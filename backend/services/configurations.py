@@ -120,3 +120,23 @@ def import_document(session: Session, exported: dict | str, user: User | None = 
     if not isinstance(comment, str):
         raise InvalidConfiguration('"comment" is a string')
     return save(session, exported["name"], exported["document"], user=user, comment=comment)
+
+
+def diff_documents(a, b, path: str = "") -> list[dict]:
+    """Every difference between two documents: ``{"path", "a", "b"}``, paths like
+    ``ramp_hold.tolerance_m[2]``, in document order; a side that lacks the key has
+    ``None`` there and ``"missing"`` naming it. Lists of equal length are compared
+    item by item, others as a whole."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        found: list[dict] = []
+        for key in [*a, *(k for k in b if k not in a)]:
+            where = f"{path}.{key}" if path else str(key)
+            if key not in a or key not in b:
+                found.append({"path": where, "a": a.get(key), "b": b.get(key),
+                              "missing": "a" if key not in a else "b"})
+            else:
+                found += diff_documents(a[key], b[key], where)
+        return found
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for k, (x, y) in enumerate(zip(a, b)) for d in diff_documents(x, y, f"{path}[{k}]")]
+    return [] if a == b and type(a) is type(b) else [{"path": path, "a": a, "b": b}]

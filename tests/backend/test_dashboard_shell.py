@@ -1,5 +1,6 @@
 """The dashboard's shell on the backend: the page and its static files served
-without a login, and the watcher count in telemetry samples."""
+without a login, the watcher count in telemetry samples, and the diff between
+two versions of a configuration."""
 
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ from fastapi.testclient import TestClient
 from backend.api.routes import frontend
 from backend.api.security import HttpSecurityMiddleware
 from backend.runtime import telemetry
+from backend.services import configurations
+from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
+from control_worker.worker.config import WorkerConfig
 
 
 @pytest.fixture
@@ -79,3 +83,45 @@ def test_every_sample_says_how_many_are_watching():
     messages = asyncio.run(asyncio.wait_for(scenario(), 5.0))
     assert [m["watchers"] for m in messages] == [3, 3, 3, 2]
     assert all(m["type"] == "sample" and m["values"] == {"time": 1.0} for m in messages)
+
+
+# ---- configuration diffs (the settings page's "diff between two versions") ----------------------------
+def test_a_diff_names_every_changed_leaf_by_its_path():
+    a = {"ramp_hold": {"ramp_time_s": 3.0, "tolerance_m": [1e-5, 2e-5]}, "limits": None, "gone": 1}
+    b = {"ramp_hold": {"ramp_time_s": 2.0, "tolerance_m": [1e-5, 3e-5]}, "limits": {"x": 1}, "new": True}
+    assert configurations.diff_documents(a, b) == [
+        {"path": "ramp_hold.ramp_time_s", "a": 3.0, "b": 2.0},
+        {"path": "ramp_hold.tolerance_m[1]", "a": 2e-5, "b": 3e-5},
+        {"path": "limits", "a": None, "b": {"x": 1}},
+        {"path": "gone", "a": 1, "b": None, "missing": "b"},
+        {"path": "new", "a": None, "b": True, "missing": "a"},
+    ]
+    assert configurations.diff_documents(a, a) == []
+    assert configurations.diff_documents({"n": 1}, {"n": 1.0}) == [{"path": "n", "a": 1, "b": 1.0}]
+    assert configurations.diff_documents({"v": [1, 2]}, {"v": [1]}) == [{"path": "v", "a": [1, 2], "b": [1]}]
+
+
+@pytest.fixture(scope="module")
+def api_client(tmp_path_factory):
+    with app_without_worker(tmp_path_factory.mktemp("shell-api") / "data") as client:
+        response = client.post("/api/auth/login", json={"username": "admin", "password": ADMIN_PASSWORD})
+        assert response.status_code == 200, response.text
+        client.cookies.clear()
+        client.headers["Authorization"] = f"Bearer {response.json()['token']}"
+        yield client
+
+
+def test_the_diff_route_compares_two_saved_versions(api_client):
+    document = WorkerConfig().model_dump(mode="json")
+    changed = {**document, "ramp_hold": {**document["ramp_hold"], "hold_time_s": 1.5}}
+    for doc in (document, changed, changed):
+        assert api_client.post("/api/configurations", json={"name": "diffed", "document": doc}).status_code == 201
+    answer = api_client.get("/api/configurations/diffed/diff", params={"a": 1, "b": 2})
+    assert answer.status_code == 200, answer.text
+    assert answer.json() == {"name": "diffed", "a": 1, "b": 2, "changes": [
+        {"path": "ramp_hold.hold_time_s", "a": document["ramp_hold"]["hold_time_s"], "b": 1.5}]}
+    latest = api_client.get("/api/configurations/diffed/diff").json()      # the latest against the one before
+    assert (latest["a"], latest["b"], latest["changes"]) == (2, 3, [])
+    assert api_client.get("/api/configurations/diffed/diff", params={"a": 1, "b": 9}).status_code == 404
+    assert api_client.get("/api/configurations/nothing/diff").status_code == 404
+    assert api_client.get("/api/configurations/diffed/diff", params={"a": 0}).status_code == 422

@@ -45,6 +45,18 @@ def configuration_versions(name: NamePath, session: SessionDep, user: ViewerUser
     return found
 
 
+@router.get("/{name}/diff")
+def configuration_diff(name: NamePath, session: SessionDep, user: ViewerUser, a: VersionQuery = None,
+                       b: VersionQuery = None) -> dict:
+    """What differs from version ``a`` to version ``b`` of ``name`` (default: the latest,
+    and the one before it): ``{"name", "a", "b", "changes": [{"path", "a", "b"}]}``
+    (:func:`backend.services.configurations.diff_documents`)."""
+    second = configurations.get(session, name, b)
+    first = configurations.get(session, name, a if a is not None else max(1, second.version - 1))
+    return {"name": name, "a": first.version, "b": second.version,
+            "changes": configurations.diff_documents(first.document, second.document)}
+
+
 @router.get("/{name}/export")
 def export_configuration(name: NamePath, session: SessionDep, user: ViewerUser,
                          version: VersionQuery = None) -> dict:
