@@ -83,7 +83,7 @@ export function mount(root, ctx) {
       "Reset min/max/peak"),
     status);
 
-  root.append(h("div", { class: "monitor-page" },
+  const page = h("div", { class: "monitor-page" },
     toolbar,
     h("div", { class: "monitor-grid" },
       h("section", { class: "chart-panel" },
@@ -111,7 +111,8 @@ export function mount(root, ctx) {
       h("section", { class: "chart-panel" }, h("h3", null, "Readouts"), readoutsBox),
       h("section", { class: "chart-panel" }, h("h3", null, "Limit usage"), barsBox),
       h("section", { class: "chart-panel" }, h("h3", null, "Stiffness Jacobian (mixed mode)"), stiffnessBox),
-      h("section", { class: "chart-panel chart-panel-wide" }, h("h3", null, "Event log"), logBox))));
+      h("section", { class: "chart-panel chart-panel-wide" }, h("h3", null, "Event log"), logBox)));
+  root.append(page);
 
   const readouts = new Readouts(readoutsBox, units);
   const bars = new LimitBars(barsBox);
@@ -187,7 +188,9 @@ export function mount(root, ctx) {
     historyS: HISTORY_S,
     onHistory: (values) => {
       store.clear();
-      for (const row of historyRows(values)) store.push(row);
+      const rows = historyRows(values);
+      for (const row of rows) store.push(row);
+      page.dataset.seeded = String(rows.length);     // rows the server's history gave
       redrawAll();
     },
     onSample,

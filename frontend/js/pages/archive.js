@@ -1,0 +1,215 @@
+// The run archive: the runs, one run's steps and events, X–Y plots of its steps
+// (hysteresis: a load against a displacement; axial displacement against lateral, as
+// docs/mixed-mode-*.png), and the run's CSV and JSON exports.
+
+import { clear, h } from "../core/dom.js";
+import { DOFS, LOADS } from "../charts/channels.js";
+import { EventLog } from "../charts/event_log.js";
+import { formatNumber } from "../charts/readouts.js";
+import { RollingStore } from "../charts/rolling_store.js";
+import { XYChart } from "../charts/xy_chart.js";
+
+const RUNS_PAGE = 50;
+const STEPS_PAGE = 100;
+const STEPS_PLOTTED = 10000;     // steps fetched for the plots (in pages of 1000)
+const FETCH_PAGE = 1000;         // the API's largest page
+const POSE_KINDS = ["length", "length", "length", "angle", "angle", "angle"];
+const LOAD_KINDS = ["force", "force", "force", "moment", "moment", "moment"];
+
+/** The plottable step quantities: measured pose, loads and the Cartesian command. */
+const STEP_CHANNELS = [
+  ...DOFS.map((d, i) => ({ column: `measured.${d}`, field: "measured_cartesian", index: i, label: `measured ${d}`,
+    kind: POSE_KINDS[i] })),
+  ...LOADS.map((f, i) => ({ column: `load.${f}`, field: "loads", index: i, label: f, kind: LOAD_KINDS[i] })),
+  ...DOFS.map((d, i) => ({ column: `command.${d}`, field: "command", index: i, label: `command ${d}`,
+    kind: POSE_KINDS[i] })),
+];
+const channelByColumn = new Map(STEP_CHANNELS.map((c) => [c.column, c]));
+const PLOTS = [
+  { id: "archive-hysteresis", title: "Hysteresis", x: "measured.x", y: "load.Fx" },
+  { id: "archive-axial", title: "Axial against lateral displacement", x: "measured.x", y: "measured.z" },
+];
+
+function when(iso) {
+  return iso ? new Date(iso).toLocaleString() : "–";
+}
+
+export function mount(root, ctx) {
+  const { api, units, toast } = ctx;
+  let runsOffset = 0;
+  let selected = null;         // the run shown
+  let stepsOffset = 0;
+  let stepsTotal = 0;
+  let unmounted = false;
+  const charts = [];
+  let store = null;
+
+  const runsBox = h("div", { class: "runs-box" });
+  const runsPager = h("div", { class: "run-actions" });
+  const detail = h("div", { class: "run-detail" }, h("p", { class: "muted" }, "Choose a run."));
+  root.append(h("div", { class: "archive-page" },
+    h("div", { class: "archive-toolbar" }, h("h2", null, "Run archive"),
+      h("button", { type: "button", id: "archive-refresh", onclick: () => loadRuns() }, "Refresh")),
+    h("div", { class: "archive-grid" },
+      h("section", { class: "chart-panel" }, h("h3", null, "Runs"), runsBox, runsPager),
+      h("section", { class: "chart-panel", id: "archive-run" }, detail))));
+
+  function fail(what, error) {
+    if (!unmounted) toast(`${what}: ${error.message}`, "error");
+  }
+
+  // ---- runs ---------------------------------------------------------------------------
+  async function loadRuns() {
+    let runs;
+    try {
+      runs = await api.get(`/api/runs?offset=${runsOffset}&limit=${RUNS_PAGE}`);
+    } catch (error) {
+      fail("runs", error);
+      return;
+    }
+    if (unmounted) return;
+    const rows = runs.map((run) => h("tr", { "aria-selected": String(selected?.id === run.id) },
+      h("td", { class: "num" }, String(run.id)),
+      h("td", { class: "text" }, run.specimen_name || "–"),
+      h("td", { class: "text" }, when(run.started_at)),
+      h("td", { class: "text" }, run.stopped_at ? run.exit_status || "stopped" : "open"),
+      h("td", null, h("button", { type: "button", class: "open-run", dataset: { run: String(run.id) },
+        "aria-label": `Open run ${run.id}`, onclick: () => openRun(run) }, "Open"))));
+    clear(runsBox).append(runs.length
+      ? h("table", { class: "steps", id: "archive-runs" },
+        h("thead", null, h("tr", null, ...["run", "specimen", "started", "state", ""].map((t, i) =>
+          h("th", { scope: "col", class: i === 0 ? "" : "text" }, t)))),
+        h("tbody", null, ...rows))
+      : h("p", { class: "muted" }, runsOffset ? "No older runs." : "No runs yet."));
+    clear(runsPager).append(
+      h("button", { type: "button", disabled: runsOffset === 0,
+        onclick: () => { runsOffset = Math.max(0, runsOffset - RUNS_PAGE); loadRuns(); } }, "Newer"),
+      h("button", { type: "button", disabled: runs.length < RUNS_PAGE,
+        onclick: () => { runsOffset += RUNS_PAGE; loadRuns(); } }, "Older"));
+  }
+
+  // ---- one run ------------------------------------------------------------------------
+  async function openRun(run) {
+    selected = run;
+    stepsOffset = 0;
+    for (const chart of charts.splice(0)) chart.destroy();
+    const stepsBox = h("div", { class: "steps-box" });
+    const stepsPager = h("div", { class: "run-actions" });
+    const eventsBox = h("div", { class: "event-log-box" });
+    const plots = PLOTS.map((plot) => ({ ...plot, element: h("div", { id: plot.id }) }));
+    const download = (kind) => async () => {
+      try {
+        await api.download(`/api/runs/${run.id}/export.${kind}`, `run-${run.id}.${kind}`);
+      } catch (error) {
+        fail(`export ${kind}`, error);
+      }
+    };
+    clear(detail).append(
+      h("div", { class: "chart-panel-head" }, h("h3", null, `Run ${run.id}`),
+        h("div", { class: "run-actions" },
+          h("button", { type: "button", id: "archive-download-csv", onclick: download("csv") }, "Download CSV"),
+          h("button", { type: "button", id: "archive-download-json", onclick: download("json") }, "Download JSON"))),
+      h("p", null, `${run.specimen_name || "no specimen name"} · started ${when(run.started_at)} · `
+        + (run.stopped_at ? `stopped ${when(run.stopped_at)} (${run.exit_status || ""})` : "open")),
+      run.specimen_notes ? h("p", { class: "muted" }, run.specimen_notes) : null,
+      h("h4", null, "Steps"), stepsBox, stepsPager,
+      ...plots.map((plot) => h("div", { class: "archive-plot" },
+        h("h4", null, plot.title), plotSelectors(plot), plot.element)),
+      h("h4", null, "Events"), eventsBox);
+    loadRuns();
+    await Promise.all([showSteps(run, stepsBox, stepsPager), showEvents(run, eventsBox), showPlots(run, plots)]);
+  }
+
+  function plotSelectors(plot) {
+    const options = (value) => STEP_CHANNELS.map((c) => h("option", { value: c.column, selected: c.column === value },
+      `${c.label} (${units.label(c.kind)})`));
+    const picker = (axis) => h("select", { id: `${plot.id}-${axis}`,
+      onchange: (e) => { plot[axis] = e.target.value; drawPlot(plot); } }, options(plot[axis]));
+    return h("div", { class: "xy-selectors" },
+      h("label", { for: `${plot.id}-x` }, "X"), picker("x"), h("label", { for: `${plot.id}-y` }, "Y"), picker("y"));
+  }
+
+  async function showSteps(run, box, pager) {
+    let page;
+    try {
+      page = await api.get(`/api/runs/${run.id}/steps?offset=${stepsOffset}&limit=${STEPS_PAGE}`);
+    } catch (error) {
+      fail("steps", error);
+      return;
+    }
+    if (unmounted || selected !== run) return;
+    stepsTotal = page.total;
+    const l = units.label("length");
+    const f = units.label("force");
+    const head = ["step", "kind", "iter.", "conv.", "t (s)", `x (${l})`, `y (${l})`, `z (${l})`,
+      `Fx (${f})`, `Fy (${f})`, `Fz (${f})`];
+    const rows = page.items.map((s) => h("tr", null,
+      h("td", { class: "num" }, String(s.step)), h("td", { class: "text" }, s.kind),
+      h("td", { class: "num" }, String(s.iteration)), h("td", { class: "text" }, s.converged ? "yes" : "no"),
+      h("td", { class: "num" }, s.time_s.toFixed(2)),
+      ...[0, 1, 2].map((i) => h("td", { class: "num" }, formatNumber(units.length(s.measured_cartesian[i] ?? NaN)))),
+      ...[0, 1, 2].map((i) => h("td", { class: "num" }, formatNumber(units.force(s.loads[i] ?? NaN))))));
+    clear(box).append(page.items.length
+      ? h("table", { class: "steps", id: "archive-steps" },
+        h("thead", null, h("tr", null, ...head.map((t) => h("th", { scope: "col" }, t)))), h("tbody", null, ...rows))
+      : h("p", { class: "muted" }, "No steps in this run."));
+    const last = Math.min(stepsOffset + STEPS_PAGE, stepsTotal);
+    clear(pager).append(
+      h("button", { type: "button", disabled: stepsOffset === 0,
+        onclick: () => { stepsOffset = Math.max(0, stepsOffset - STEPS_PAGE); showSteps(run, box, pager); } },
+      "Previous"),
+      h("span", { class: "muted" }, stepsTotal ? `steps ${stepsOffset + 1}–${last} of ${stepsTotal}` : ""),
+      h("button", { type: "button", disabled: last >= stepsTotal,
+        onclick: () => { stepsOffset += STEPS_PAGE; showSteps(run, box, pager); } }, "Next"));
+  }
+
+  async function showEvents(run, box) {
+    try {
+      const events = await api.get(`/api/events?run_id=${run.id}&limit=200`);
+      if (unmounted || selected !== run) return;
+      const log = new EventLog(box);
+      log.addAudit(events);
+    } catch (error) {
+      fail("events", error);
+    }
+  }
+
+  async function showPlots(run, plots) {
+    const steps = [];
+    try {
+      while (steps.length < STEPS_PLOTTED) {
+        const page = await api.get(`/api/runs/${run.id}/steps?offset=${steps.length}&limit=${FETCH_PAGE}`);
+        steps.push(...page.items);
+        if (page.items.length < FETCH_PAGE) break;
+      }
+    } catch (error) {
+      fail("steps", error);
+      return;
+    }
+    if (unmounted || selected !== run) return;
+    store = new RollingStore(STEP_CHANNELS.map((c) => c.column), Math.max(2, steps.length));
+    for (const s of steps) store.push(STEP_CHANNELS.map((c) => s[c.field]?.[c.index]));
+    for (const plot of plots) drawPlot(plot);
+  }
+
+  function drawPlot(plot) {
+    if (!store) return;
+    const index = charts.findIndex((c) => c.root === plot.element);
+    if (index >= 0) charts.splice(index, 1)[0].destroy();
+    plot.element.replaceChildren();
+    const axis = (column) => {
+      const c = channelByColumn.get(column);
+      return { column, label: `${c.label} (${units.label(c.kind)})`, toDisplay: (si) => units.fromSI(c.kind, si) };
+    };
+    const chart = new XYChart(plot.element, { store, x: axis(plot.x), y: axis(plot.y), height: 280 });
+    charts.push(chart);
+  }
+
+  loadRuns();
+  return {
+    unmount() {
+      unmounted = true;
+      for (const chart of charts.splice(0)) chart.destroy();
+    },
+  };
+}

@@ -1,0 +1,56 @@
+"""Driving the served box over REST for the browser tests: control, the safe start
+(auto-balance, pressure low then high) and ramp-hold steps, whatever state earlier
+tests left it in."""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+
+SHORT = {"ramp_time_s": 0.5, "hold_time_s": 0.3}     # a quick ramp-hold step (s)
+
+
+def command(client: httpx.Client, method: str, **params):
+    """A worker command; its result (asserts the server accepted it)."""
+    response = client.post(f"/api/commands/{method}", json=params)
+    assert response.status_code == 200, f"{method}: {response.status_code} {response.text}"
+    return response.json()["result"]
+
+
+def wait_status(client: httpx.Client, predicate, timeout_s: float = 60.0) -> dict:
+    """Poll the worker status until ``predicate(status)`` holds."""
+    deadline = time.monotonic() + timeout_s
+    status = None
+    while time.monotonic() < deadline:
+        status = command(client, "status")
+        if predicate(status):
+            return status
+        time.sleep(0.1)
+    raise TimeoutError(f"worker status never matched: {status}")
+
+
+def ready_to_move(client: httpx.Client) -> None:
+    """Take control (the admin takes over if need be), clear a fault, and bring pressure high
+    through the safe start when it is not high already."""
+    assert client.post("/api/control/claim").status_code == 200
+    status = command(client, "status")
+    if status["phase"] == "fault":
+        command(client, "fault_reset")
+    if status["phase"] not in ("idle", "fault"):
+        command(client, "cancel")
+    wait_status(client, lambda s: s["phase"] == "idle")
+    if status["pressure"] != "high":
+        if status["pressure"] != "off":
+            command(client, "pressure", state="off")
+        command(client, "auto_balance")
+        wait_status(client, lambda s: s["balanced"] and s["phase"] == "idle")
+        command(client, "pressure", state="low")
+        command(client, "pressure", state="high")
+
+
+def step_to(client: httpx.Client, pose_m_rad: list[float]) -> None:
+    """One displacement-controlled ramp-hold step to ``pose_m_rad`` (x, y, z m; rx, ry, rz rad),
+    waited for."""
+    command(client, "step", target=pose_m_rad, settings=SHORT)
+    wait_status(client, lambda s: s["phase"] == "idle")

@@ -1,0 +1,53 @@
+"""The monitoring page: waveforms and the X–Y plot follow a step the worker runs, and the
+charts are seeded from the server's history when the page (re)loads."""
+
+from __future__ import annotations
+
+import pytest
+
+from box_motion import ready_to_move, step_to
+
+pytestmark = pytest.mark.browser
+WAIT_MS = 20_000
+SEEDED_DRAW_MS = 8_000
+
+
+def _number(page, selector: str, attribute: str) -> float:
+    value = page.get_attribute(selector, attribute)
+    return float(value) if value else float("nan")
+
+
+def test_waveforms_and_xy_plot_follow_a_step(server, page_as):
+    page = page_as("viewer", "#/monitor")
+    page.wait_for_selector("#monitor-xy-chart[data-points]:not([data-points='0'])", timeout=WAIT_MS)
+    draws_before = _number(page, "#monitor-actuator-chart", "data-draws")
+    with server.client("admin") as admin:
+        ready_to_move(admin)
+        try:
+            step_to(admin, [1.0e-3, 0, 0, 0, 0, 0])
+            # x in mm (the default units): the X–Y plot's newest point and the Cartesian
+            # waveform's x trace reach the step's 1 mm.
+            page.wait_for_function(
+                "() => Number(document.querySelector('#monitor-xy-chart').dataset.lastX) > 0.9"
+                " && Number(document.querySelector('#monitor-cartesian-chart').dataset.last) > 0.9",
+                timeout=WAIT_MS)
+            assert _number(page, "#monitor-actuator-chart", "data-draws") > draws_before
+            assert _number(page, "#monitor-xy-chart", "data-points") > 10
+            x_readout = page.text_content("[data-readout='measured_displacement.x.max']")
+            assert float(x_readout) > 0.9                  # the max readout saw the step (mm)
+        finally:
+            step_to(admin, [0, 0, 0, 0, 0, 0])
+            admin.post("/api/control/release")
+
+
+def test_charts_are_seeded_from_history_on_reload(page_as):
+    page = page_as("viewer", "#/monitor")
+    page.wait_for_selector(".monitor-page[data-seeded]", timeout=WAIT_MS)
+    page.reload()
+    page.wait_for_selector(".monitor-page[data-seeded]", timeout=WAIT_MS)
+    seeded = int(page.get_attribute(".monitor-page", "data-seeded"))
+    assert seeded >= 100                 # seconds of the sample ring, not only what came since the load
+    # Drawn from the seed at once; live samples alone would take 20 s at 20 Hz to fill it.
+    page.wait_for_function(
+        f"() => Number(document.querySelector('#monitor-actuator-chart').dataset.points) >= {min(seeded, 400)}",
+        timeout=SEEDED_DRAW_MS)
