@@ -39,6 +39,8 @@ from backend.runtime.telemetry import TelemetryHub
 from backend.services import runs as run_service
 from backend.services import users as user_service
 from backend.services import worker_settings
+from backend.viser_view import routes as viser_routes
+from backend.viser_view.service import ViserView
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +94,11 @@ async def lifespan(app: FastAPI):
         started.callback(app.state.estop_path.close)
         app.state.telemetry = TelemetryHub(settings.shm_name)
         started.callback(app.state.telemetry.close)
+        # The 3D view: viser on 127.0.0.1, its scene moved from the telemetry (backend.viser_view).
+        app.state.viser_view = ViserView(settings.viser_port, lambda: app.state.worker_config,
+                                         lambda: app.state.telemetry.latest)
+        started.callback(app.state.viser_view.stop)
+        app.state.viser_view.start()
         background = app.state.background = BackgroundTasks()
         started.push_async_callback(background.stop)
         background.start("telemetry", app.state.telemetry.run)
@@ -113,6 +120,7 @@ def create_app(settings: Settings, start_worker: bool = True) -> FastAPI:
                    estop, commands):
         app.include_router(module.router)
     app.include_router(websockets.router)
+    app.include_router(viser_routes.router)     # /viser/ and the /viser websocket, behind the login
     frontend.install(app)               # the dashboard at /, after every API route
     token_redaction.install()
     errors.install(app)

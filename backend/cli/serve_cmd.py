@@ -18,6 +18,19 @@ def _port(text: str) -> int:
     return port
 
 
+def _loopback_port(text: str) -> int:
+    """A port for a server only the backend talks to: 0-65535, 0 picking a free one."""
+    import argparse
+
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a port number (0-65535; 0: any free one)")
+    return port
+
+
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "serve", help="run the backend, the control worker and the simulated box",
@@ -27,7 +40,9 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=_port, default=8000)
     parser.add_argument("--data-dir", type=Path, default=Path("lbcb-om-data"))
-    parser.add_argument("--viser-port", type=_port, default=8080)
+    parser.add_argument("--viser-port", type=_loopback_port, default=0,
+                        help="the 3D view's internal port on 127.0.0.1 (default 0: any free one); browsers "
+                             "reach the view through the backend at /viser/, after the login")
     parser.add_argument("--gateway-port", type=_port, default=6347)
     parser.add_argument("--openfresco-port", type=_port, default=8090)
     parser.add_argument("--clock", choices=("realtime", "virtual"), default="realtime",

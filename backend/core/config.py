@@ -20,7 +20,8 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
     data_dir: Path = Path("lbcb-om-data")
-    viser_port: int = Field(8080, ge=1, le=65535)
+    viser_port: int = Field(0, ge=0, le=65535, description="the 3D view's port on 127.0.0.1, internal "
+                                                            "(proxied at /viser); 0: any free one")
     gateway_port: int = Field(6347, ge=1, le=65535)
     openfresco_port: int = Field(8090, ge=1, le=65535)
     admin_password: str | None = None
