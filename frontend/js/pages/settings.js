@@ -1,0 +1,417 @@
+// Settings: a form generated from the backend's JSON schema (/api/settings/schema), so
+// validation lives in one place (the server's errors are shown beside the form), the
+// specimen attached, and named configurations: save, list, load into the worker,
+// versions with a diff between two of them, import and export as JSON.
+// Values are SI, as the schema's names say (_m, _s, _n ...).
+
+import { h, clear } from "../core/dom.js";
+
+const ADMIN_SECTIONS = new Set(["limits", "heartbeat_timeout_s"]);   // the server lets only admins change them
+const OPEN_SECTIONS = new Set(["box", "ramp_hold"]);
+
+/** The schema node `node` refers to ($ref into $defs), with nullable `anyOf [X, null]` unwrapped. */
+function resolve(node, defs) {
+  if (node && node.$ref) return resolve({ ...defs[node.$ref.split("/").pop()], ...withoutRef(node) }, defs);
+  if (node && Array.isArray(node.anyOf)) {
+    const others = node.anyOf.filter((n) => n.type !== "null");
+    if (others.length === 1 && others.length < node.anyOf.length) {
+      return { ...resolve(others[0], defs), nullable: true, description: node.description ?? others[0].description,
+        default: node.default };
+    }
+  }
+  return node || {};
+}
+
+function withoutRef(node) {
+  const { $ref, ...rest } = node;
+  return rest;
+}
+
+function title(key) {
+  return String(key).replace(/_/g, " ");
+}
+
+/** A value from the schema's defaults alone (for a nullable section switched on). */
+function defaultsOf(node, defs) {
+  const n = resolve(node, defs);
+  if (n.default !== undefined && n.default !== null) return structuredClone(n.default);
+  if (n.type === "object" && n.properties) {
+    return Object.fromEntries(Object.entries(n.properties).map(([k, p]) => [k, defaultsOf(p, defs)]));
+  }
+  return null;
+}
+
+let fieldCount = 0;
+function fieldId(path) {
+  fieldCount += 1;
+  return `set-${path.replace(/[^a-z0-9]+/gi, "-")}-${fieldCount}`;
+}
+
+/**
+ * One field of the form for schema `node` at `path` with `value`.
+ * @returns {{el: HTMLElement, get: () => any}} `get()` throws an Error naming the field on bad input
+ */
+function field(key, node, value, path, ctx) {
+  const n = resolve(node, ctx.defs);
+  const label = title(key);
+  const help = n.description ? h("small", { class: "field-help" }, n.description) : null;
+  if (n.nullable && n.type === "object" && n.properties) return nullableSection(key, n, value, path, ctx);
+  if (n.type === "object" && n.properties) return section(key, n, value ?? {}, path, ctx);
+  const id = fieldId(path);
+  if (n.enum) {
+    const select = h("select", { id, dataset: { path } },
+      n.enum.map((option) => h("option", { value: option, selected: option === value }, option)));
+    return row(label, id, select, help, () => select.value);
+  }
+  if (n.type === "boolean") {
+    const box = h("input", { id, type: "checkbox", checked: Boolean(value), dataset: { path } });
+    return row(label, id, box, help, () => box.checked);
+  }
+  if ((n.type === "number" || n.type === "integer") && !n.nullable) {
+    const input = numberInput(id, n, value, path);
+    return row(label, id, input, help, () => readNumber(input, n, path));
+  }
+  if (n.type === "string" && !n.nullable) {
+    const input = h("input", { id, value: value ?? "", dataset: { path } });
+    return row(label, id, input, help, () => input.value);
+  }
+  if (n.type === "array" && Array.isArray(n.prefixItems) && !n.nullable
+      && n.prefixItems.every((item) => item.type === "number" || item.type === "integer")) {
+    const inputs = n.prefixItems.map((item, k) => numberInput(k === 0 ? id : fieldId(`${path}.${k}`), item,
+      value?.[k], `${path}.${k}`, `${label} [${k}]`));
+    return row(label, id, h("div", { class: "vector" }, inputs), help,
+      () => inputs.map((input, k) => readNumber(input, n.prefixItems[k], `${path}.${k}`)));
+  }
+  // anything else (matrices, free-form objects, nullable values): JSON, empty for null
+  const text = h("textarea", { id, rows: 3, dataset: { path }, spellcheck: "false" },
+    value === null || value === undefined ? "" : JSON.stringify(value));
+  return row(label, id, text, help, () => {
+    if (!text.value.trim()) {
+      if (n.nullable) return null;
+      throw new Error(`${path}: enter a JSON value`);
+    }
+    try { return JSON.parse(text.value); } catch (error) { throw new Error(`${path}: not JSON (${error.message})`); }
+  });
+}
+
+function numberInput(id, node, value, path, ariaLabel) {
+  return h("input", {
+    id, type: "number", step: node.type === "integer" ? "1" : "any", dataset: { path },
+    min: node.minimum ?? node.exclusiveMinimum, max: node.maximum ?? node.exclusiveMaximum,
+    value: value === null || value === undefined ? "" : String(value), "aria-label": ariaLabel,
+    class: "number",
+  });
+}
+
+function readNumber(input, node, path) {
+  const number = Number(input.value);
+  if (input.value.trim() === "" || !Number.isFinite(number)) throw new Error(`${path}: enter a number`);
+  if (node.type === "integer" && !Number.isInteger(number)) throw new Error(`${path}: enter a whole number`);
+  return number;
+}
+
+function row(label, id, control, help, get) {
+  return { el: h("div", { class: "field" }, h("label", { for: id }, label), control, help), get };
+}
+
+function section(key, node, value, path, ctx) {
+  const children = Object.entries(node.properties).map(([k, p]) => [k, field(k, p, value[k], path ? `${path}.${k}` : k, ctx)]);
+  const body = h("div", { class: "section-body" }, children.map(([, c]) => c.el));
+  const details = h("details", { class: "section", open: OPEN_SECTIONS.has(path), dataset: { path } },
+    h("summary", null, title(key)), node.description ? h("p", { class: "field-help" }, node.description) : null,
+    body);
+  return { el: details, get: () => Object.fromEntries(children.map(([k, c]) => [k, c.get()])) };
+}
+
+/** A section that may be null (e.g. limits: null = the preset's defaults), with a switch. */
+function nullableSection(key, node, value, path, ctx) {
+  const id = fieldId(`${path}-custom`);
+  const toggle = h("input", { id, type: "checkbox", checked: value !== null && value !== undefined });
+  const holder = h("div");
+  let inner = null;
+  const build = (start) => {
+    inner = section(key, node, start, path, ctx);
+    inner.el.open = true;
+    clear(holder).append(inner.el);
+  };
+  if (toggle.checked) build(value);
+  toggle.addEventListener("change", async () => {
+    if (!toggle.checked) {
+      inner = null;
+      clear(holder);
+      return;
+    }
+    build((ctx.nullDefaults[path] && await ctx.nullDefaults[path]()) ?? defaultsOf(node, ctx.defs));
+  });
+  const el = h("div", { class: "field nullable", dataset: { path } },
+    h("div", { class: "nullable-head" }, toggle, h("label", { for: id }, `${title(key)}: set here`),
+      h("small", { class: "field-help" }, node.description ?? "")),
+    holder);
+  return { el, get: () => (toggle.checked && inner ? inner.get() : null) };
+}
+
+/** The whole settings form; `wrap(key, el)` lets the page mark admin-only sections. */
+function buildForm(schema, value, ctx) {
+  const general = [];
+  const sections = [];
+  for (const [key, node] of Object.entries(schema.properties)) {
+    const built = field(key, node, value[key], key, ctx);
+    const el = ADMIN_SECTIONS.has(key)
+      ? h("fieldset", { class: "admin-only", dataset: { needs: "admin" } },
+        h("legend", null, "admin only"), built.el)
+      : built.el;
+    (built.el.tagName === "DETAILS" || built.el.classList.contains("nullable") ? sections : general)
+      .push([key, built, el]);
+  }
+  const parts = [...sections, ...general];
+  return {
+    el: h("div", { class: "settings-sections" },
+      sections.map(([, , el]) => el),
+      general.length ? h("details", { class: "section", open: true },
+        h("summary", null, "General"), h("div", { class: "section-body" }, general.map(([, , el]) => el))) : null),
+    get: () => Object.fromEntries(parts.map(([key, built]) => [key, built.get()])),
+  };
+}
+
+function showErrors(box, formRoot, error) {
+  clear(box);
+  formRoot.querySelectorAll(".invalid").forEach((el) => el.classList.remove("invalid"));
+  if (!error) {
+    box.hidden = true;
+    return;
+  }
+  const problems = Array.isArray(error.detail?.detail) ? error.detail.detail : null;
+  box.append(h("strong", null, problems ? "The server refused these settings:" : "Refused:"));
+  if (problems) {
+    box.append(h("ul", null, problems.map((p) => {
+      const where = (p.loc || []).filter((part) => part !== "body").join(".");
+      formRoot.querySelectorAll(`[data-path="${CSS.escape(where)}"]`).forEach((el) => el.classList.add("invalid"));
+      return h("li", null, where ? h("code", null, where) : null, where ? ": " : "", p.msg);
+    })));
+  } else {
+    box.append(h("p", null, error.message));
+  }
+  box.hidden = false;
+}
+
+function formatTime(iso) {
+  const date = new Date(iso);
+  return Number.isNaN(date.getTime()) ? iso : date.toLocaleString();
+}
+
+function shown(value) {
+  return value === undefined ? "—" : JSON.stringify(value);
+}
+
+/**
+ * The settings page.
+ * @param {HTMLElement} root
+ * @param {object} ctx the page context
+ * @returns {{unmount(): void}}
+ */
+export function mount(root, ctx) {
+  const { api, sendCommand, toast } = ctx;
+  let schema = null;
+  let form = null;
+  let alive = true;
+  const formHolder = h("form", { id: "settings-form", class: "settings-form", novalidate: true,
+    onsubmit: (e) => { e.preventDefault(); apply(); } });
+  const errors = h("div", { id: "settings-errors", class: "settings-errors", role: "alert", hidden: true });
+  const applyButton = h("button", { type: "button", id: "settings-apply", class: "primary", dataset: { needs: "control" },
+    onclick: () => apply() }, "Apply to the worker");
+  const revertButton = h("button", { type: "button", id: "settings-revert", onclick: () => load() }, "Revert");
+  const attachButton = h("button", { type: "button", id: "attach-specimen", dataset: { needs: "control" },
+    onclick: attachSpecimen, title: "Bolt the simulated specimen on where the platform is now (pressure off)" },
+  "Attach specimen");
+  const configName = h("input", { id: "config-name", maxlength: 100, placeholder: "e.g. pier-2 cyclic" });
+  const configComment = h("input", { id: "config-comment", maxlength: 500, placeholder: "what changed" });
+  const configList = h("div", { id: "config-list" });
+  const diffBox = h("div", { id: "config-diff", class: "config-diff" });
+  const importFile = h("input", { id: "config-import", type: "file", accept: ".json,application/json",
+    dataset: { needs: "operator" }, onchange: importConfiguration });
+
+  clear(root).append(h("div", { class: "settings-page" },
+    h("div", { class: "settings-main panel" },
+      h("div", { class: "settings-head" },
+        h("h2", null, "Settings in use"),
+        h("div", { class: "button-row" }, applyButton, revertButton, attachButton)),
+      h("p", { class: "muted" }, "SI units, as each name says. Limits and the watchdog: admins only."),
+      errors,
+      formHolder),
+    h("aside", { class: "settings-side" },
+      h("section", { class: "panel" },
+        h("h2", null, "Save as a configuration"),
+        h("label", { for: "config-name" }, "Name"), configName,
+        h("label", { for: "config-comment" }, "Comment"), configComment,
+        h("div", { class: "button-row" },
+          h("button", { type: "button", id: "config-save", class: "primary", dataset: { needs: "operator" },
+            onclick: saveConfiguration }, "Save"),
+          h("label", { for: "config-import" }, "Import JSON"), importFile)),
+      h("section", { class: "panel" }, h("h2", null, "Configurations"), configList),
+      h("section", { class: "panel" }, h("h2", null, "Differences"), diffBox))));
+
+  const formCtx = () => ({
+    defs: schema.$defs || {},
+    nullDefaults: { limits: () => api.get("/api/settings/limits").catch(() => null) },
+  });
+
+  function render(value) {
+    form = buildForm(schema, value, formCtx());
+    clear(formHolder).append(form.el);
+  }
+
+  async function load() {
+    try {
+      const [loadedSchema, value] = await Promise.all([
+        schema ? Promise.resolve(schema) : api.get("/api/settings/schema"), api.get("/api/settings")]);
+      if (!alive) return;
+      schema = loadedSchema;
+      render(value);
+      showErrors(errors, formHolder, null);
+    } catch (error) {
+      if (alive) showErrors(errors, formHolder, error);
+    }
+  }
+
+  function collect() {
+    try {
+      return form.get();
+    } catch (error) {
+      showErrors(errors, formHolder, error);
+      return null;
+    }
+  }
+
+  async function apply() {
+    const document = collect();
+    if (!document) return;
+    try {
+      render(await api.put("/api/settings", document));
+      showErrors(errors, formHolder, null);
+      window.dispatchEvent(new Event("lbcb-settings-changed"));
+      toast("Settings loaded into the worker", "info");
+    } catch (error) {
+      showErrors(errors, formHolder, error);
+    }
+  }
+
+  async function attachSpecimen() {
+    try {
+      const result = await sendCommand("attach_specimen");
+      toast(`Specimen attached at t = ${Number(result.time_s).toFixed(2)} s`, "info");
+    } catch (error) {
+      toast(`Attach refused: ${error.message}`, "error");
+    }
+  }
+
+  async function saveConfiguration() {
+    const document = collect();
+    if (!document) return;
+    try {
+      const saved = await api.post("/api/configurations",
+        { name: configName.value.trim(), document, comment: configComment.value });
+      showErrors(errors, formHolder, null);
+      toast(`Saved ${saved.name} version ${saved.version}`, "info");
+      await listConfigurations();
+    } catch (error) {
+      showErrors(errors, formHolder, error);
+    }
+  }
+
+  async function importConfiguration() {
+    const file = importFile.files[0];
+    if (!file) return;
+    try {
+      let exported;
+      try { exported = JSON.parse(await file.text()); } catch (error) { throw new Error(`${file.name}: not JSON`); }
+      const saved = await api.post("/api/configurations/import", exported);
+      toast(`Imported ${saved.name} as version ${saved.version}`, "info");
+      await listConfigurations();
+    } catch (error) {
+      toast(`Import refused: ${error.message}`, "error");
+    } finally {
+      importFile.value = "";
+    }
+  }
+
+  async function loadConfiguration(name, version) {
+    try {
+      const query = version ? `?version=${version}` : "";
+      render(await api.post(`/api/configurations/${encodeURIComponent(name)}/load${query}`));
+      showErrors(errors, formHolder, null);
+      window.dispatchEvent(new Event("lbcb-settings-changed"));
+      toast(`Loaded ${name}${version ? ` v${version}` : ""} into the worker`, "info");
+    } catch (error) {
+      showErrors(errors, formHolder, error);
+    }
+  }
+
+  async function showDiff(name, a, b) {
+    try {
+      const diff = await api.get(`/api/configurations/${encodeURIComponent(name)}/diff?a=${a}&b=${b}`);
+      clear(diffBox).append(
+        h("p", null, `${name}: version ${diff.a} → ${diff.b}`),
+        diff.changes.length
+          ? h("table", { class: "diff-table" },
+            h("thead", null, h("tr", null, h("th", null, "setting"), h("th", null, `v${diff.a}`), h("th", null, `v${diff.b}`))),
+            h("tbody", null, diff.changes.map((c) => h("tr", null,
+              h("td", null, h("code", null, c.path)), h("td", null, shown(c.missing === "a" ? undefined : c.a)),
+              h("td", null, shown(c.missing === "b" ? undefined : c.b))))))
+          : h("p", { class: "muted" }, "No differences."));
+    } catch (error) {
+      clear(diffBox).append(h("p", { class: "form-error" }, error.message));
+    }
+  }
+
+  function configurationRow(latest) {
+    const name = latest.name;
+    const safeId = name.replace(/[^a-z0-9]+/gi, "-");
+    const versionSelect = h("select", { id: `versions-${safeId}`, "aria-label": `Version of ${name}` },
+      h("option", { value: String(latest.version) }, `v${latest.version} (latest)`));
+    const versionA = h("select", { "aria-label": `Diff ${name}: from version` });
+    const versionB = h("select", { "aria-label": `Diff ${name}: to version` });
+    const fillVersions = async () => {
+      const all = await api.get(`/api/configurations/${encodeURIComponent(name)}/versions`);
+      const options = (selected) => all.map((c) => h("option", { value: String(c.version), selected: c.version === selected },
+        `v${c.version}${c.comment ? ` · ${c.comment.slice(0, 30)}` : ""}`));
+      clear(versionSelect).append(...options(latest.version));
+      clear(versionA).append(...options(Math.max(1, latest.version - 1)));
+      clear(versionB).append(...options(latest.version));
+    };
+    fillVersions().catch((error) => toast(error.message, "error"));
+    return h("li", { class: "config-item", dataset: { name } },
+      h("div", { class: "config-title" }, h("strong", null, name),
+        h("span", { class: "muted" }, ` v${latest.version} · ${formatTime(latest.created_at)}`)),
+      latest.comment ? h("div", { class: "muted" }, latest.comment) : null,
+      h("div", { class: "button-row" }, versionSelect,
+        h("button", { type: "button", class: "small config-load", dataset: { needs: "control" },
+          onclick: () => loadConfiguration(name, Number(versionSelect.value)) }, "Load"),
+        h("button", { type: "button", class: "small config-export",
+          onclick: () => api.download(`/api/configurations/${encodeURIComponent(name)}/export?version=${versionSelect.value}`,
+            `${safeId}-v${versionSelect.value}.json`).catch((error) => toast(error.message, "error")) }, "Export")),
+      h("div", { class: "button-row" }, h("span", { class: "muted" }, "Diff"), versionA, h("span", null, "→"), versionB,
+        h("button", { type: "button", class: "small config-diff-button",
+          onclick: () => showDiff(name, versionA.value, versionB.value) }, "Show")));
+  }
+
+  async function listConfigurations() {
+    try {
+      const all = await api.get("/api/configurations");
+      if (!alive) return;
+      clear(configList).append(all.length
+        ? h("ul", { class: "config-items" }, all.map(configurationRow))
+        : h("p", { class: "muted" }, "None saved yet."));
+    } catch (error) {
+      if (alive) clear(configList).append(h("p", { class: "form-error" }, error.message));
+    }
+  }
+
+  load();
+  listConfigurations();
+  return {
+    unmount() {
+      alive = false;
+      clear(root);
+    },
+  };
+}

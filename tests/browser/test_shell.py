@@ -1,0 +1,120 @@
+"""The dashboard's shell in Chromium: login, the e-stop, a viewer's disabled controls
+and refused commands, and the reconnect after the backend restarts (no page reload)."""
+
+from __future__ import annotations
+
+import pytest
+from playwright.sync_api import expect
+
+pytestmark = pytest.mark.browser
+ROUTES = ("monitor", "control", "settings", "archive", "view3d")
+LIVE_TIMEOUT_MS = 20_000
+
+
+def _open_login(browser, server):
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = context.new_page()
+    page.goto(f"{server.url}/")
+    expect(page.locator("#login-username")).to_be_visible()
+    return context, page
+
+
+def _log_in(page, username: str, password: str) -> None:
+    page.fill("#login-username", username)
+    page.fill("#login-password", password)
+    page.click("#login-submit")
+
+
+def test_a_wrong_password_is_refused_and_the_right_one_opens_the_dashboard(server, browser):
+    context, page = _open_login(browser, server)
+    try:
+        username, password = server.credentials["operator"]
+        _log_in(page, username, "not-the-password")
+        expect(page.locator("#login-error")).to_contain_text("wrong username or password")
+        expect(page.locator("#shell")).to_be_hidden()
+        _log_in(page, username, password)
+        expect(page.locator(f'body[data-user="{username}"]')).to_have_count(1)
+        expect(page.locator("#sb-connection")).to_have_text("live", timeout=LIVE_TIMEOUT_MS)
+        expect(page.locator("#sb-phase")).to_have_text("idle")
+        expect(page.locator("#sb-box")).to_contain_text("fifth-scale")
+        page.click("#logout")
+        expect(page.locator("#login-username")).to_be_visible()
+        assert page.evaluate("fetch('/api/auth/me').then(r => r.status)") == 401
+    finally:
+        context.close()
+
+
+def test_repeated_failures_are_throttled_and_the_page_says_so(server, browser):
+    context, page = _open_login(browser, server)
+    try:
+        for _ in range(6):                  # the username's allowance is 5 failures (core/login_throttle.py)
+            _log_in(page, "nobody-at-all", "wrong-password-1")
+            expect(page.locator("#login-submit")).to_be_enabled()
+        expect(page.locator("#login-error")).to_contain_text("Too many failed logins")
+    finally:
+        context.close()
+
+
+def test_the_estop_is_on_every_page_and_stops_the_box_at_once(page_as, server):
+    page = page_as("operator")
+    for route in ROUTES:
+        page.goto(f"{server.url}/#/{route}")
+        expect(page.locator("#estop")).to_be_visible()
+        expect(page.locator("#estop")).to_be_enabled()
+        assert page.locator("#estop").bounding_box()["y"] < 80            # in the header, never scrolled away
+    page.goto(f"{server.url}/#/settings")       # a light page: the 3D view's software WebGL is slow here
+    expect(page.locator("#sb-connection")).to_have_text("live", timeout=LIVE_TIMEOUT_MS)
+    page.click("#estop")
+    expect(page.locator("#sb-phase")).to_have_text("e-stop", timeout=5_000)
+    expect(page.locator(".toast-error").first).to_be_visible()
+    # the latched e-stop is cleared from the status bar by whoever claims control
+    page.click("#sb-claim")
+    expect(page.locator("#sb-control")).to_contain_text("you")
+    try:
+        page.click("#sb-reset")
+        expect(page.locator("#sb-phase")).to_have_text("idle", timeout=10_000)
+    finally:
+        page.click("#sb-release")
+        expect(page.locator("#sb-control")).to_have_text("nobody")
+
+
+def test_a_viewer_sees_the_controls_disabled_and_the_server_refuses_its_commands(page_as, server):
+    page = page_as("viewer", "#/settings")
+    expect(page.locator("#estop")).to_be_disabled()
+    expect(page.locator("#sb-claim")).to_be_hidden()
+    expect(page.locator("#settings-apply")).to_be_disabled()
+    expect(page.locator("#config-save")).to_be_disabled()
+    expect(page.locator("#attach-specimen")).to_be_disabled()
+    statuses = page.evaluate("""async () => {
+        const { sendCommand } = await import('/js/core/commands.js');
+        const refused = (promise) => promise.then(() => 'accepted', (error) => error.status);
+        return {
+            rest: await fetch('/api/commands/estop', {method: 'POST'}).then((r) => r.status),
+            socket: await refused(sendCommand('estop')),
+            pressure: await refused(sendCommand('pressure', {state: 'low'})),
+        };
+    }""")
+    assert statuses == {"rest": 403, "socket": 403, "pressure": 403}, statuses
+    expect(page.locator("#sb-phase")).to_have_text("idle", timeout=LIVE_TIMEOUT_MS)
+
+
+def test_the_page_reconnects_after_the_backend_restarts_without_a_reload(page_as, server):
+    page = page_as("viewer")
+    expect(page.locator("#sb-connection")).to_have_text("live", timeout=LIVE_TIMEOUT_MS)
+    page.evaluate("window.__notReloaded = true")
+    server.stop()
+    expect(page.locator("#banner")).to_be_visible(timeout=10_000)
+    expect(page.locator("body.stale")).to_have_count(1)              # the values are greyed
+    server.start()
+    expect(page.locator("#banner")).to_be_hidden(timeout=LIVE_TIMEOUT_MS)
+    expect(page.locator("#sb-connection")).to_have_text("live")
+    expect(page.locator("body.stale")).to_have_count(0, timeout=5_000)
+    assert page.evaluate("window.__notReloaded") is True
+    assert page.locator('body[data-user="viewer"]').count() == 1          # still logged in
+    # live again: the worker's time in the samples moves on
+    page.wait_for_function("""async () => {
+        const { live } = await import('/js/core/live.js');
+        const before = live.latest.time;
+        await new Promise((resolve) => setTimeout(resolve, 300));
+        return live.latest.time > before;
+    }""", timeout=10_000)
