@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, bool]] = {
     "attach_specimen": ("operator", True),    # simulation: the specimen's zero is the pose now
     "calibrate": ("operator", True),          # drives the paths; accepting: /api/calibration (admin)
     "calibration_import": ("operator", True),  # a real instrument's readings of the stops, CSV
+    "calibration_reject": ("operator", True),  # as POST /api/calibration/reject; accepting: REST, admin
 }
 # Commands whose result is part of their audit event (stored with the open run).
 RESULT_AUDITED = frozenset({"attach_specimen"})

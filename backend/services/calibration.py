@@ -2,12 +2,16 @@
 
 The worker keeps the result of its ``calibrate`` plan pending. An admin who
 holds control accepts it: the named configuration gets a new version whose
-``calibration`` section holds the calibrated initial lengths, that version is
-loaded into the worker (which then uses the new geometry and drops the
-pending result), and a ``calibration-accept`` event records the lengths
-before and after. The version is saved before the load: if the worker then
+``calibration`` section is the result's ``calibration_after`` (the initial
+lengths; after the full method also the pins and the LVDT gains), that
+version is loaded into the worker (which then uses the new geometry, divides
+its LVDT readings by the gains and drops the pending result), and a
+``calibration-accept`` event records the section before and after, the
+instrument frame the full method identified (an instrument property, kept
+with the result, not in the box geometry) and the verification errors. The version is saved before the load: if the worker then
 refuses it, the version exists but is not in use, the result stays pending,
-and the refusal is the answer. Rejecting discards the pending result.
+and the refusal is the answer. Rejecting (an operator in control) discards the
+pending result.
 """
 
 from __future__ import annotations
@@ -67,7 +71,7 @@ def accept(session: Session, bridge, user: User, current: WorkerConfig, name: st
     control.require_control(session, user)
     result = pending(bridge)
     found = configurations.get(session, name)
-    after = {"initial_lengths_m": result["initial_lengths_after_m"]}
+    after = result.get("calibration_after") or {"initial_lengths_m": result["initial_lengths_after_m"]}
     new = worker_settings.validate({**found.document, "calibration": after})
     worker_settings.check_change(user, current, new)
     saved = configurations.save(session, name, new.model_dump(mode="json"), user=user,
@@ -81,12 +85,30 @@ def accept(session: Session, bridge, user: User, current: WorkerConfig, name: st
             "before": {"calibration": before, "initial_lengths_m": result["initial_lengths_before_m"]},
             "after": {"calibration": after},
             "error_norm_before": result.get("error_norm_before"),
-            "error_norm_after": result.get("error_norm_after")})
+            "error_norm_after": result.get("error_norm_after"),
+            "instrument_frame": result.get("instrument_frame"), "verification": _verification_summary(result)})
     return loaded, saved
 
 
+def _verification_summary(result: dict) -> dict | None:
+    """The before/after errors of the result's verification, % of full stroke per axis."""
+    tables = result.get("verification")
+    if tables is None:
+        return None
+    accuracy = tables["table_4_8_accuracy"]
+    return {"axes": tables["axes"],
+            "table_4_8_percent_full_stroke_before": accuracy["percent_full_stroke_before"],
+            "table_4_8_percent_full_stroke_after": accuracy["percent_full_stroke_after"],
+            "held_out_percent_full_stroke_before": tables["verification_percent_full_stroke_before"],
+            "held_out_percent_full_stroke_after": tables["verification_percent_full_stroke_after"]}
+
+
 def reject(session: Session, bridge, user: User) -> dict:
-    """Discard the worker's pending calibration (audited as ``calibration-reject``)."""
+    """Discard the worker's pending calibration (audited as ``calibration-reject``).
+
+    Raises :class:`NotInControl` unless ``user`` holds control, before anything changes.
+    """
+    control.require_control(session, user)
     answer = bridge.call("calibration_reject", {})
     _audit(session, user, "calibration-reject", f"{user.username} rejected the pending calibration", None)
     return answer

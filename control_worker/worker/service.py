@@ -686,8 +686,9 @@ class Worker:
         if violated := describe_violations(limits, strokes, forces, pose, loads):
             raise CommandError("limits-violated", "the present state is already outside the new limits: "
                                f"{'; '.join(violated)}; move inside them first or widen them")
-        if gains_change:                # the controller takes the box over as it is, in corrected units
-            self._take_over(self._controller_daq(new), kinematics or self.runner.kinematics, limits, new.ramp_hold)
+        if gains_change:                # a new controller in the new units, holding the same raw command
+            self._take_over_in_new_units(self._controller_daq(new), kinematics or self.runner.kinematics, limits,
+                                         new.ramp_hold)
         elif kinematics is not None:
             self.runner.set_kinematics(kinematics)
         self.config = new
@@ -698,11 +699,17 @@ class Worker:
             self.calibration = None             # the pending calibration, accepted
         return {"loaded": True}
 
-    def _take_over(self, daq, kinematics: Kinematics, limits, settings: RampHoldSettings) -> None:
-        """A new controller on ``daq`` that adopts the command the box outputs (nothing
-        moves: the held strokes are the readings now); steps and time carry on."""
+    def _take_over_in_new_units(self, daq, kinematics: Kinematics, limits, settings: RampHoldSettings) -> None:
+        """A new controller on ``daq`` (other LVDT gains): the command written so far,
+        and the balanced servo offset, converted into its units, so the DAQ outputs
+        the same command and nothing moves; the target is the strokes read now.
+        Steps and time carry on."""
         old = self.runner
+        ratio = _gain_scale(old.daq) / _gain_scale(daq)       # old units -> new units
         runner = StepRunner(daq, kinematics, limits, settings)
+        runner.command = (np.array(old.command) * ratio).tolist()
+        runner.integrator = np.array(runner.command) - runner.target_strokes
+        runner.balance_offset = old.balance_offset * ratio
         runner.step_count, runner.time_s = old.step_count, old.time_s
         self.runner = runner
 
@@ -921,6 +928,11 @@ class _Import(_Params):
 
 class _Ack(_Params):
     up_to: int
+
+
+def _gain_scale(daq) -> np.ndarray:
+    """1 + g_j of a :class:`GainCorrectedDaq`, ones for any other DAQ."""
+    return 1.0 + daq.gains if isinstance(daq, GainCorrectedDaq) else np.ones(6)
 
 
 def _compute(function) -> concurrent.futures.Future:

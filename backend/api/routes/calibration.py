@@ -1,7 +1,9 @@
 """The worker's calibration: its pending result, and an admin's accept or reject (issue 10 item 4).
 
 Starting one is the worker command ``calibrate`` (``/api/commands/calibrate``,
-an operator in control).
+an operator in control); rejecting is also the command ``calibration_reject``
+(REST or JSON-RPC, an operator in control), accepting only this route's
+``/accept`` (an admin in control: it writes a configuration version).
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from pydantic import BaseModel, ConfigDict, Field
 
-from backend.api.deps import AdminUser, SessionDep, ViewerUser
+from backend.api.deps import AdminUser, OperatorUser, SessionDep, ViewerUser
 from backend.api.schemas import ConfigurationPublic
 from backend.services import calibration, configurations
 from control_worker.calibration.sensitivity import default_paths
@@ -52,6 +54,7 @@ def accept_calibration(body: CalibrationAccept, request: Request, session: Sessi
 
 
 @router.post("/reject")
-def reject_calibration(request: Request, session: SessionDep, user: AdminUser) -> dict:
-    """Discard the pending calibration."""
+def reject_calibration(request: Request, session: SessionDep, user: OperatorUser) -> dict:
+    """Discard the pending calibration (an operator in control, as the JSON-RPC
+    ``calibration_reject``): nothing on the box changes."""
     return calibration.reject(session, request.app.state.bridge, user)
