@@ -50,9 +50,8 @@ export function mount(root, ctx) {
   root.append(h("div", { class: "archive-page" },
     h("div", { class: "archive-toolbar" }, h("h2", null, "Run archive"),
       h("button", { type: "button", id: "archive-refresh", onclick: () => loadRuns() }, "Refresh")),
-    h("div", { class: "archive-grid" },
-      h("section", { class: "chart-panel" }, h("h3", null, "Runs"), runsBox, runsPager),
-      h("section", { class: "chart-panel", id: "archive-run" }, detail))));
+    h("section", { class: "chart-panel" }, h("h3", null, "Runs"), runsBox, runsPager),
+    h("section", { class: "chart-panel", id: "archive-run" }, detail)));
 
   function fail(what, error) {
     if (!unmounted) toast(`${what}: ${error.message}`, "error");
@@ -113,8 +112,8 @@ export function mount(root, ctx) {
         + (run.stopped_at ? `stopped ${when(run.stopped_at)} (${run.exit_status || ""})` : "open")),
       run.specimen_notes ? h("p", { class: "muted" }, run.specimen_notes) : null,
       h("h4", null, "Steps"), stepsBox, stepsPager,
-      ...plots.map((plot) => h("div", { class: "archive-plot" },
-        h("h4", null, plot.title), plotSelectors(plot), plot.element)),
+      h("div", { class: "archive-grid" }, ...plots.map((plot) => h("div", { class: "archive-plot" },
+        h("h4", null, plot.title), plotSelectors(plot), plot.element))),
       h("h4", null, "Events"), eventsBox);
     loadRuns();
     await Promise.all([showSteps(run, stepsBox, stepsPager), showEvents(run, eventsBox), showPlots(run, plots)]);
