@@ -15,17 +15,12 @@ PROTOCOL = f"viser-v{viser.__version__}"
 
 @pytest.mark.browser
 def test_the_3d_view_loads_through_viser_with_a_session(page_as, server):
-    sockets = []
     page = page_as("viewer", "#/view3d")
-    page.on("websocket", sockets.append)
+    assert page.locator("#view3d-frame").get_attribute("src") == "/viser/"
     frame = page.frame_locator("#view3d-frame")
     frame.locator("canvas").first.wait_for(state="attached", timeout=SCENE_TIMEOUT_MS)
-    assert page.locator("#view3d-frame").get_attribute("src") == "/viser/"
-    # the viser client's socket goes through the backend's proxy and receives the scene
-    page.wait_for_function("() => true")                 # let the websocket event listeners run
-    scene_sockets = [s for s in sockets if s.url.rstrip("/").endswith("/viser")]
-    if scene_sockets:
-        assert not scene_sockets[0].is_closed()
+    # viser's panel is built from messages that came over the proxied websocket
+    frame.get_by_text("Colour by").first.wait_for(timeout=SCENE_TIMEOUT_MS)
     # leaving the page removes the frame (and with it viser's WebGL and its socket)
     page.goto(f"{server.url}/#/monitor")
     page.locator("#page-monitor").wait_for(state="attached")
