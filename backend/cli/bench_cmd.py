@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 
 from backend.benchmarks import BENCHMARKS as BACKEND_BENCHMARKS
+from backend.dashboard_bench import dashboard
 from control_worker.benchmarks import BENCHMARKS as CORE_BENCHMARKS
 
-BENCHMARKS = {**CORE_BENCHMARKS, **BACKEND_BENCHMARKS}
+BENCHMARKS = {**CORE_BENCHMARKS, **BACKEND_BENCHMARKS, "dashboard": dashboard}
 
 
 def add_parser(subparsers) -> None:
@@ -19,7 +20,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--seconds", type=float, default=60.0,
                         help="real-time benchmarks: 'loop' runs this long, 'telemetry' measures each "
                              "client count for a sixth of it, 'estop' takes one e-stop per 3 s of it "
-                             "quiet and as many flooded, 4-40 (default 60)")
+                             "quiet and as many flooded, 4-40, 'dashboard' counts chart updates for a "
+                             "sixth of it (default 60)")
     parser.set_defaults(run=run)
 
 
@@ -30,6 +32,8 @@ def _call(name: str, seconds: float) -> dict:
         return BENCHMARKS[name](seconds=max(2.0, seconds / 6))
     if name == "estop":
         return BENCHMARKS[name](stops=max(4, min(40, round(seconds / 3))))
+    if name == "dashboard":
+        return BENCHMARKS[name](seconds=max(2.0, seconds / 6))
     return BENCHMARKS[name]()
 
 

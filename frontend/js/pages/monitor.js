@@ -159,7 +159,10 @@ export function mount(root, ctx) {
   });
 
   // ---- telemetry ----------------------------------------------------------------------
+  let samples = 0;
   function onSample(values) {
+    samples += 1;
+    page.dataset.samples = String(samples);          // received since mount (the dashboard benchmark)
     const row = sampleRow(values);
     store.push(row);
     STORE_COLUMNS.forEach((column, i) => { if (i > 0) readouts.add(column, row[i]); });
