@@ -1,0 +1,56 @@
+// The control page (issue 11): safe start, jog, Cartesian move, function
+// generator, playlists, runs and the calibration, each a panel of its own module.
+
+import { h } from "../core/dom.js";
+import { createMachineState } from "../control/machine_state.js";
+import { safeStartPanel } from "../control/safe_start.js";
+import { jogPanel } from "../control/jog.js";
+import { cartesianPanel } from "../control/cartesian.js";
+import { functionPanel } from "../control/function_gen.js";
+import { playlistPanel } from "../control/playlist.js";
+import { runPanel } from "../control/run.js";
+import { calibrationPanel } from "../control/calibration.js";
+
+/**
+ * Mount the control page into ``root``; returns ``{ unmount() }``.
+ * @param {HTMLElement} root
+ * @param {object} ctx the shell's context (api, live, sendCommand, units, session, toast)
+ */
+export function mount(root, ctx) {
+  const machine = createMachineState(ctx);
+  let panels = [];
+  const side = h("div", { class: "ctl-column ctl-side" });
+  const main = h("div", { class: "ctl-column ctl-main" });
+  const wide = h("div", { class: "ctl-column ctl-wide" });
+  root.append(h("div", { class: "ctl-grid" }, side, main, wide));
+
+  function build() {
+    [side, main, wide].forEach((column) => column.replaceChildren());
+    const layout = [
+      [side, safeStartPanel(ctx, machine)], [side, jogPanel(ctx, machine)], [side, runPanel(ctx)],
+      [main, cartesianPanel(ctx, machine)], [main, functionPanel(ctx, machine)], [main, playlistPanel(ctx, machine)],
+      [wide, calibrationPanel(ctx, machine)],
+    ];
+    layout.forEach(([column, p]) => column.append(p.element));
+    panels = layout.map(([, p]) => p);
+    panels.forEach((p) => p.update(machine.state));
+  }
+
+  build();
+  const offMachine = machine.onChange((state) => panels.forEach((p) => p.update(state)));
+  // A change of unit system rebuilds the panels: every label and typed value follows it.
+  const offUnits = ctx.units.onChange(() => {
+    panels.forEach((p) => p.close && p.close());
+    build();
+  });
+
+  return {
+    unmount() {
+      offUnits();
+      offMachine();
+      panels.forEach((p) => p.close && p.close());
+      machine.close();
+      root.replaceChildren();
+    },
+  };
+}

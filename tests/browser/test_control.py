@@ -1,0 +1,229 @@
+"""The control page (issue 11) driven in Chromium against a served virtual box: the
+safe start with its interlock, a mixed step with z in load control, a limit trip
+shown, reset and backed off, and the calibration through to an admin's accept.
+
+Each test brings the worker to a known state through the API first (the session's
+server is shared with the other pages' tests); what is checked afterwards is the
+worker's own answer (status, journaled steps, the configuration in use), not only the page.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+
+import pytest
+
+pytestmark = pytest.mark.browser
+
+STEP_TIMEOUT_S = 90.0
+UI_TIMEOUT_MS = 20_000
+
+
+def _wait(predicate, timeout_s: float, message: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {message}")
+
+
+def _status(client) -> dict:
+    answer = client.post("/api/commands/status", json={})
+    assert answer.status_code == 200, answer.text
+    return answer.json()["result"]
+
+
+def _command(client, method: str, **params) -> dict:
+    answer = client.post(f"/api/commands/{method}", json=params)
+    assert answer.status_code == 200, f"{method}: {answer.text}"
+    return answer.json()["result"]
+
+
+def _give_control(server, role: str) -> None:
+    with server.client("admin") as admin:
+        assert admin.post("/api/control/claim", params={"force": "true"}).status_code == 200
+        if role != "admin":
+            assert admin.post("/api/control/release").status_code == 200
+    if role != "admin":
+        with server.client(role) as client:
+            assert client.post("/api/control/claim").status_code == 200
+
+
+def _idle_pressure_off(client) -> None:
+    """Nothing moving, no fault or latched trip, pressure off (so not balanced)."""
+    if _status(client)["phase"] not in ("idle", "fault", "e-stop", "stopped"):
+        _command(client, "cancel")
+        _wait(lambda: _status(client)["phase"] in ("idle", "fault", "e-stop", "stopped"), 20, "the box to stop")
+    _command(client, "pressure", state="off")
+    _command(client, "fault_reset")
+
+
+def _ready(client) -> None:
+    """The safe start through the API: balanced, pressure high, idle."""
+    _idle_pressure_off(client)
+    _command(client, "auto_balance")
+    _wait(lambda: (lambda s: s["balanced"] and s["phase"] == "idle")(_status(client)), 60, "auto-balance")
+    _command(client, "pressure", state="low")
+    _command(client, "pressure", state="high")
+
+
+def _last_step(client) -> dict | None:
+    runs = client.get("/api/runs", params={"limit": 1}).json()
+    if not runs:
+        return None
+    page = client.get(f"/api/runs/{runs[0]['id']}/steps", params={"limit": 1}).json()
+    total = page["total"]
+    if not total:
+        return None
+    return client.get(f"/api/runs/{runs[0]['id']}/steps", params={"offset": total - 1, "limit": 1}).json()["items"][0]
+
+
+def _panel(page, title: str):
+    return page.locator("section.ctl-panel", has=page.locator(f"h2:text-is('{title}')"))
+
+
+def test_auto_balance_then_pressure_on_and_the_interlock_says_why(server, page_as):
+    _give_control(server, "operator")
+    with server.client("operator") as operator:
+        _idle_pressure_off(operator)
+        page = page_as("operator", "#/control")
+        safe = _panel(page, "Safe start")
+        safe.get_by_role("button", name="Pressure low").click()
+        alert = safe.locator(".ctl-error")
+        alert.wait_for(state="visible", timeout=UI_TIMEOUT_MS)
+        assert "auto-balance" in alert.inner_text()
+        assert _status(operator)["pressure"] == "off"               # refused: nothing changed
+
+        safe.get_by_role("button", name="Auto-balance").click()
+        page.get_by_test_id("ctl-balance-progress").filter(has_text="balanced").and_(
+            page.get_by_test_id("ctl-balance-progress").filter(has_not_text="not")).wait_for(timeout=60_000)
+        assert alert.is_hidden()
+        assert _status(operator)["balanced"]
+
+        safe.get_by_role("button", name="Pressure low").click()
+        page.get_by_test_id("ctl-pressure").filter(has_text="low").wait_for(timeout=UI_TIMEOUT_MS)
+        safe.get_by_role("button", name="Pressure high").click()
+        page.get_by_test_id("ctl-pressure").filter(has_text="high").wait_for(timeout=UI_TIMEOUT_MS)
+        assert _status(operator)["pressure"] == "high"
+
+
+def test_a_cartesian_step_with_z_in_load_control(server, page_as):
+    _give_control(server, "operator")
+    with server.client("operator") as operator:
+        _ready(operator)
+        before = _status(operator)["steps"]
+        page = page_as("operator", "#/control")
+        move = _panel(page, "Cartesian move")
+        page.get_by_test_id("ctl-target-x").wait_for()
+        _wait(lambda: page.get_by_test_id("ctl-measured-x").inner_text() != "–", 20, "live values")
+        move.get_by_role("button", name="Fill with present values").click()
+        page.get_by_test_id("ctl-mode-z").select_option("load")
+        assert "kN" in move.locator("tr", has=page.get_by_test_id("ctl-mode-z")).inner_text()
+        page.get_by_test_id("ctl-target-z").fill("2")              # kN, compression (+Fz)
+        move.get_by_role("button", name="Send step").click()
+        _wait(lambda: _status(operator)["steps"] > before and _status(operator)["phase"] == "idle",
+              STEP_TIMEOUT_S, "the mixed step to end")
+        assert move.locator(".ctl-error").is_hidden()
+        step = _wait(lambda: (lambda s: s if s and s["kind"] == "mixed-step" else None)(_last_step(operator)),
+                     20, "the mixed step in the run")
+        assert step["converged"]
+        assert abs(step["loads"][2] - 2000.0) <= 50.0              # the load tolerance, N
+        measured_z = float(page.get_by_test_id("ctl-measured-z").inner_text())
+        assert abs(measured_z - 2.0) < 0.2                          # the page shows Fz in kN
+
+
+def test_a_limit_trip_is_shown_reset_and_the_back_off_move_works(server, page_as):
+    with server.client("admin") as admin:
+        _give_control(server, "admin")
+        _idle_pressure_off(admin)
+        settings = admin.get("/api/settings").json()
+        limits = admin.get("/api/settings/limits").json()
+        tight = {**limits, "load": {**limits["load"], "upper": [1000.0, *limits["load"]["upper"][1:]]}}
+        answer = admin.put("/api/settings", json={**settings, "limits": tight})
+        assert answer.status_code == 200, answer.text
+        try:
+            _ready(admin)
+            _command(admin, "step", target=[0.0] * 6)                 # from the origin
+            _wait(lambda: _status(admin)["phase"] == "idle", STEP_TIMEOUT_S, "the move to the origin")
+            page = page_as("admin", "#/control")
+            move = _panel(page, "Cartesian move")
+            safe = _panel(page, "Safe start")
+            page.get_by_test_id("ctl-target-x").wait_for()
+            move.get_by_role("button", name="Fill with present values").click()
+            page.get_by_test_id("ctl-target-x").fill("0.5")        # mm: Fx ≈ 3.7 kN on the pier, limit 1 kN
+            move.get_by_role("button", name="Send step").click()
+            page.get_by_test_id("ctl-trips").filter(has_text="cartesian-load").wait_for(timeout=STEP_TIMEOUT_S * 1000)
+            assert _status(admin)["phase"] in ("idle", "stopped")    # the trip held, the step ended
+
+            page.get_by_test_id("ctl-target-x").fill("0.6")        # further out: refused while latched
+            move.get_by_role("button", name="Send step").click()
+            move.locator(".ctl-error").wait_for(state="visible", timeout=UI_TIMEOUT_MS)
+            assert "reset" in move.locator(".ctl-error").inner_text()
+
+            safe.get_by_role("button", name="Reset trips / fault").click()
+            page.get_by_test_id("ctl-trips").filter(has_text="none").wait_for(timeout=UI_TIMEOUT_MS)
+            steps = _status(admin)["steps"]
+            page.get_by_test_id("ctl-target-x").fill("0")          # back off, into the band
+            move.get_by_role("button", name="Send step").click()
+            _wait(lambda: (lambda s: s["steps"] > steps and s["phase"] == "idle")(_status(admin)),
+                  STEP_TIMEOUT_S, "the back-off move")
+            assert move.locator(".ctl-error").is_hidden()
+            step = _last_step(admin)
+            assert step["converged"] and abs(step["measured_cartesian"][0]) < 1e-4
+            assert abs(step["loads"][0]) < 1000.0
+            assert page.get_by_test_id("ctl-trips").inner_text() == "none"
+        finally:
+            _idle_pressure_off(admin)
+            answer = admin.put("/api/settings", json=settings)
+            assert answer.status_code == 200, answer.text
+
+
+@contextlib.contextmanager
+def _box_without_specimen(server):
+    """The served box restarted with no specimen (a box is calibrated bare: the RC pier
+    trips the actuator-force limit on the paths), and restarted as it was afterwards."""
+    path = server.data_dir / "worker-config.json"
+    original = path.read_text()
+    document = json.loads(original)
+    document["box"]["specimen"] = {"kind": "none"}
+    path.write_text(json.dumps(document))
+    server.restart()
+    try:
+        yield
+    finally:
+        path.write_text(original)
+        server.restart()
+
+
+def test_the_calibration_runs_to_its_tables_and_an_admin_accepts_it(server, page_as):
+    with _box_without_specimen(server), server.client("admin") as admin:
+        _give_control(server, "admin")
+        _ready(admin)
+        page = page_as("admin", "#/control")
+        calibration = _panel(page, "Calibration")
+        page.get_by_test_id("ctl-cal-path-0-0").wait_for()
+        assert float(page.get_by_test_id("ctl-cal-path-0-0").input_value()) == pytest.approx(45.72)  # Table 4.1
+        for testid, value in (("ctl-cal-scale", "0.4"), ("ctl-cal-samples", "20"), ("ctl-cal-iterations", "2"),
+                              ("ctl-cal-ramp", "0.3"), ("ctl-cal-hold", "0.05")):
+            page.get_by_test_id(testid).fill(value)
+        calibration.get_by_role("button", name="Start calibration").click()
+        page.get_by_test_id("ctl-cal-lengths").wait_for(timeout=240_000)
+        for table in ("ctl-cal-before-after", "ctl-cal-errors", "ctl-cal-increments", "ctl-cal-sensitivity-1",
+                      "ctl-cal-sensitivity-4", "ctl-cal-crosstalk", "ctl-cal-accuracy"):
+            assert page.get_by_test_id(table).is_visible(), table
+        pending = admin.get("/api/calibration").json()
+        assert pending["state"] == "pending"
+
+        page.get_by_test_id("ctl-cal-config-name").fill("browser-calibrated")
+        calibration.get_by_role("button", name="Accept calibration").click()
+        page.get_by_test_id("ctl-cal-state").filter(has_text="no calibration pending").wait_for(timeout=UI_TIMEOUT_MS)
+        assert all(not error.is_visible() for error in calibration.locator(".ctl-error").all())
+        in_use = admin.get("/api/settings").json()
+        assert in_use["calibration"]["initial_lengths_m"] == pending["initial_lengths_after_m"]
+        versions = admin.get("/api/configurations/browser-calibrated/versions").json()
+        assert any((v["document"].get("calibration") or {}).get("initial_lengths_m")
+                   == pending["initial_lengths_after_m"] for v in versions)
