@@ -32,6 +32,7 @@ from backend.api.commands import execute
 from backend.api.deps import token_from
 from backend.api.estop import EstopRefused
 from backend.api.schemas import check_json
+from backend.core.security import hash_token
 from backend.runtime.telemetry import DROPPED, HistoryBusy, parse_subscription
 from backend.services import auth
 
@@ -88,8 +89,9 @@ async def telemetry(websocket: WebSocket) -> None:
         await websocket.send_json({"type": "error", "message": str(exc)})
         await websocket.close(code=TRY_AGAIN_LATER, reason="busy: try again")
         return
-    subscription = hub.subscribe(request.signals, request.rate_hz)
     sessions, token = websocket.app.state.estop_path.sessions, _token(websocket)
+    # One viewer's sockets (the shell's and a page's own) count once among the watchers.
+    subscription = hub.subscribe(request.signals, request.rate_hz, viewer=hash_token(token))
     try:
         await websocket.send_text(history)
         while True:

@@ -15,8 +15,9 @@ call, so on a thread it would stall the event loop, e-stops included. At most
 requests for the same signals and length within ``HISTORY_REUSE_S`` share one
 (200 viewers opening the same page cost one history, not 200). Each sample
 message is serialised once per signal set, however many subscribers take it, and
-says how many subscribers there are (``watchers``: open telemetry sockets, the
-dashboard's "watching" count).
+says how many are watching (``watchers``: login sessions with a telemetry socket
+open, a socket without one counting alone; the dashboard's "watching" count, so a
+viewer whose shell and monitoring page each subscribe counts once).
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ class Subscription:
     coalesced: int = 0
     consecutive_full: int = 0
     dropped: bool = False
+    viewer: str | None = None       # who watches (a session key); None: this socket alone
 
 
 @dataclass(frozen=True)
@@ -235,9 +237,11 @@ class TelemetryHub:
             self._history_pending -= 1
 
     # ---- subscribers -------------------------------------------------------------------
-    def subscribe(self, signals=None, rate_hz: float = 20.0) -> Subscription:
+    def subscribe(self, signals=None, rate_hz: float = 20.0, viewer: str | None = None) -> Subscription:
+        """A subscription to ``signals`` at ``rate_hz``; ``viewer`` identifies who watches
+        (sockets of one viewer count once in ``watchers``)."""
         names, rate = validate_subscription(signals, rate_hz)
-        subscription = Subscription(names, rate)
+        subscription = Subscription(names, rate, viewer=viewer)
         self.subscribers.add(subscription)
         return subscription
 
@@ -277,6 +281,7 @@ class TelemetryHub:
             texts: dict[tuple[str, ...], str] = {}
             subscribers = list(self.subscribers)
             slow_down = self.slow_down(subscribers)
+            watchers = len({s.viewer if s.viewer is not None else id(s) for s in subscribers})
             for subscription in subscribers:
                 if now < subscription.next_due:
                     continue
@@ -285,7 +290,7 @@ class TelemetryHub:
                 if subscription.signals not in texts:          # once per signal set and read
                     values = {name: _jsonable(snapshot[name]) for name in subscription.signals}
                     texts[subscription.signals] = json.dumps({"type": "sample", "values": values,
-                                                              "watchers": len(subscribers)})
+                                                              "watchers": watchers})
                 self._offer(subscription, texts[subscription.signals])
 
     @staticmethod
