@@ -227,7 +227,11 @@ class SimulatedBox:
 
     def read_forces(self) -> list[float]:
         """Load-cell readings of the rod forces (N, + pushing the platform)."""
-        return self._with_fault(self._load_cells.read(self.actuators.rod_forces()), 6)
+        forces = self.actuators.rod_forces()
+        if self._stalled is not None:
+            # A seized piston carries what the platform's statics ask, not its oil's push.
+            forces[self._stalled] = self.forces[self._stalled]
+        return self._with_fault(self._load_cells.read(forces), 6)
 
     def read_servo_errors(self) -> list[float]:
         """Command − stroke as the analog controllers see it (m), with LVDT noise."""

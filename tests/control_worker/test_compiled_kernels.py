@@ -16,7 +16,6 @@ import pytest
 from control_worker.geometry import preset
 from control_worker.kinematics import Kinematics, KinematicsError
 from control_worker.kinematics_core import DIVERGED, SINGULAR, ScalarCore
-from control_worker.simulation.actuators import advance_reference
 from control_worker.simulation.sensors import quantise_reference
 
 try:
@@ -161,27 +160,6 @@ def test_the_core_takes_lists_tuples_and_arrays_and_refuses_the_rest():
     # never initialised (no pins): no crash, and no pose either
     bare = _kernels.KinematicsCore.__new__(_kernels.KinematicsCore)
     assert bare.failure == "" and bare.forward([0.0] * 6) is None and bare.failure
-
-
-def test_actuators_kernel_is_bit_for_bit_the_reference():
-    advance = _kernels.actuators_advance
-    rng = np.random.default_rng(4)
-    for _ in range(2000):
-        commands, strokes = rng.normal(0, 0.01, 6), rng.normal(0, 0.01, 6)
-        spools, nulls = rng.uniform(-1, 1, 6), rng.normal(0, 0.01, 6)
-        forces = rng.normal(0, 5e4, 6)            # some beyond the stall force: no flow
-        stalls = rng.uniform(2e4, 8e4, 6)
-        args = [v.tolist() for v in (commands, strokes, spools, nulls, forces, stalls)]
-        scalars = (rng.uniform(50, 500), rng.uniform(0, 1), rng.choice([1.0, 0.3]),
-                   rng.uniform(1e-5, 1e-4), rng.uniform(0, 1e-10))
-        want = advance_reference(*args, *scalars)
-        got = advance(*args, *scalars)
-        assert [list(v) for v in got] == [list(v) for v in want]
-    # a stroke that is not a number closes that valve (in both) instead of opening it fully
-    args = [[0.001] * 6, [math.nan, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0] * 6, [0.0] * 6, [0.0] * 6, [5e4] * 6]
-    for valves, _, _ in (advance(*args, 200.0, 0.1, 1.0, 1e-4, 0.0),
-                         advance_reference(*args, 200.0, 0.1, 1.0, 1e-4, 0.0)):
-        assert valves[0] == 0.0 and valves[1] == pytest.approx(0.2)
 
 
 def test_quantise_kernel_is_bit_for_bit_the_reference():

@@ -43,6 +43,8 @@ from worker_harness import (
     wait_until,
 )
 
+from control_worker.simulation.config import ActuatorModel
+
 from control_worker.worker.client import WorkerError
 from control_worker.worker.journal import StepJournal
 from control_worker.worker.service import PHASE_CODES
@@ -361,9 +363,14 @@ def test_estop_drops_pressure_at_once_and_latches(make_worker):
         snap = reader.snapshot()
         assert snap["phase"] == PHASE_CODES["e-stop"] and int(snap["pressure_state"][0]) == 0
         assert "emergency" in events.wait("abort", 5.0)["reason"]
-        # pistons locked without oil: nothing moves
-        locked = probe.sample(0.3)["strokes"]
-        assert (locked.max(axis=0) - locked.min(axis=0)).max() < 1.5e-5
+        # valves closed without oil: the command drives nothing; a loaded piston only
+        # creeps back through its leakage (c_leak·f), unloading the specimen
+        forces_then = np.abs(probe.reading()[6:12])
+        after = probe.sample(0.3)
+        creep = after["strokes"].max(axis=0) - after["strokes"].min(axis=0)
+        leak = ActuatorModel().leakage_m_s_per_n
+        assert np.all(creep <= leak * forces_then * (after["time"][-1] - after["time"][0]) * 1.2 + 1.5e-5)
+        assert np.all(np.abs(probe.reading()[6:12]) <= forces_then + 30.0)
 
         # latched: nothing starts, no pressure, no balance, until the fault is reset
         for method, params in (("step", {"target": [0.001, 0, 0, 0, 0, 0]}),

@@ -157,9 +157,12 @@ def test_leakage_leaves_the_residual_error_of_fig_5_4_under_load():
     _run(box, 1500)
     forces = np.array(box.actuators.rod_forces())[3:]
     errors = np.array(box.actuators.commands)[3:] - np.array(box.actuators.strokes)[3:]
-    expected = model.leakage_m_s_per_n * forces / (model.max_speed_m_s * model.proportional_gain_per_m)
+    stall = model.stall_force_factor * GEOMETRY.force_capacity_n[3:]
+    # the valve opening that feeds the leak, c_leak·f/v_max, with the orifice's √(1 − f/f_stall)
+    expected = (model.leakage_m_s_per_n * forces
+                / (model.max_speed_m_s * model.proportional_gain_per_m * np.sqrt(1 - forces / stall)))
     assert forces.min() > 150.0
-    assert errors == pytest.approx(expected, rel=0.02)
+    assert errors == pytest.approx(expected, rel=0.01)
     assert errors.min() > 20e-6
 
 
