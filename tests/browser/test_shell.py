@@ -1,7 +1,10 @@
 """The dashboard's shell in Chromium: login, the e-stop, a viewer's disabled controls
-and refused commands, and the reconnect after the backend restarts (no page reload)."""
+and refused commands, a limit trip reset and backed off from the status bar, and the
+reconnect after the backend restarts (no page reload)."""
 
 from __future__ import annotations
+
+import time
 
 import pytest
 from playwright.sync_api import expect
@@ -96,6 +99,47 @@ def test_a_viewer_sees_the_controls_disabled_and_the_server_refuses_its_commands
     }""")
     assert statuses == {"rest": 403, "socket": 403, "pressure": 403}, statuses
     expect(page.locator("#sb-phase")).to_have_text("idle", timeout=LIVE_TIMEOUT_MS)
+
+
+def _until(predicate, timeout_s: float = 30.0):
+    deadline = time.monotonic() + timeout_s
+    while not (value := predicate()):
+        assert time.monotonic() < deadline, "the box did not get there"
+        time.sleep(0.2)
+    return value
+
+
+def test_a_limit_trip_is_shown_reset_and_backed_off_from_the_status_bar(page_as, server):
+    page = page_as("admin")
+    expect(page.locator("#sb-connection")).to_have_text("live", timeout=LIVE_TIMEOUT_MS)
+    with server.client("admin") as admin:
+        command = lambda method, **params: admin.post(f"/api/commands/{method}", json=params)   # noqa: E731
+        settings = admin.get("/api/settings").json()
+        assert admin.post("/api/control/claim").status_code == 200
+        try:
+            limits = admin.get("/api/settings/limits").json()
+            limits["load"]["lower"][0], limits["load"]["upper"][0] = -150.0, 150.0   # Fx: the pier trips it
+            assert admin.put("/api/settings", json={**settings, "limits": limits}).status_code == 200
+            command("auto_balance")
+            _until(lambda: command("status").json()["result"]["balanced"])
+            command("pressure", state="low")
+            command("pressure", state="high")
+            assert command("move", pose=[0.003, 0, 0, 0, 0, 0]).status_code == 200
+            expect(page.locator("#sb-limits")).to_contain_text("cartesian-load", timeout=LIVE_TIMEOUT_MS)
+            expect(page.locator(".toast-error", has_text="Limit tripped")).to_have_count(1)
+            page.click("#sb-reset")
+            expect(page.locator("#sb-limits")).to_have_text("ok")
+            page.click("#sb-backoff")
+            expect(page.locator("#sb-backoff")).to_be_hidden()
+            expect(page.locator("#sb-phase")).to_have_text("idle", timeout=LIVE_TIMEOUT_MS)
+            load_x = page.evaluate("import('/js/core/live.js').then(({ live }) => live.latest.measured_load[0])")
+            assert abs(load_x) < 100.0, load_x                   # back where the pier is unloaded
+            expect(page.locator("#sb-limits")).to_have_text("ok")
+        finally:
+            command("cancel")
+            command("pressure", state="off")
+            admin.put("/api/settings", json=settings)
+            admin.post("/api/control/release")
 
 
 def test_the_page_reconnects_after_the_backend_restarts_without_a_reload(page_as, server):
