@@ -15,6 +15,8 @@ import time
 
 import pytest
 
+from box_motion import command, wait_status
+
 pytestmark = pytest.mark.browser
 
 STEP_TIMEOUT_S = 90.0
@@ -31,18 +33,6 @@ def _wait(predicate, timeout_s: float, message: str):
     raise AssertionError(f"timed out after {timeout_s} s waiting for {message}")
 
 
-def _status(client) -> dict:
-    answer = client.post("/api/commands/status", json={})
-    assert answer.status_code == 200, answer.text
-    return answer.json()["result"]
-
-
-def _command(client, method: str, **params) -> dict:
-    answer = client.post(f"/api/commands/{method}", json=params)
-    assert answer.status_code == 200, f"{method}: {answer.text}"
-    return answer.json()["result"]
-
-
 def _give_control(server, role: str) -> None:
     with server.client("admin") as admin:
         assert admin.post("/api/control/claim", params={"force": "true"}).status_code == 200
@@ -55,20 +45,20 @@ def _give_control(server, role: str) -> None:
 
 def _idle_pressure_off(client) -> None:
     """Nothing moving, no fault or latched trip, pressure off (so not balanced)."""
-    if _status(client)["phase"] not in ("idle", "fault", "e-stop", "stopped"):
-        _command(client, "cancel")
-        _wait(lambda: _status(client)["phase"] in ("idle", "fault", "e-stop", "stopped"), 20, "the box to stop")
-    _command(client, "pressure", state="off")
-    _command(client, "fault_reset")
+    if command(client, "status")["phase"] not in ("idle", "fault", "e-stop", "stopped"):
+        command(client, "cancel")
+        wait_status(client, lambda s: s["phase"] in ("idle", "fault", "e-stop", "stopped"), 20)
+    command(client, "pressure", state="off")
+    command(client, "fault_reset")
 
 
 def _ready(client) -> None:
     """The safe start through the API: balanced, pressure high, idle."""
     _idle_pressure_off(client)
-    _command(client, "auto_balance")
-    _wait(lambda: (lambda s: s["balanced"] and s["phase"] == "idle")(_status(client)), 60, "auto-balance")
-    _command(client, "pressure", state="low")
-    _command(client, "pressure", state="high")
+    command(client, "auto_balance")
+    wait_status(client, lambda s: s["balanced"] and s["phase"] == "idle")
+    command(client, "pressure", state="low")
+    command(client, "pressure", state="high")
 
 
 def _last_step(client) -> dict | None:
@@ -96,26 +86,26 @@ def test_auto_balance_then_pressure_on_and_the_interlock_says_why(server, page_a
         alert = safe.locator(".ctl-error")
         alert.wait_for(state="visible", timeout=UI_TIMEOUT_MS)
         assert "auto-balance" in alert.inner_text()
-        assert _status(operator)["pressure"] == "off"               # refused: nothing changed
+        assert command(operator, "status")["pressure"] == "off"               # refused: nothing changed
 
         safe.get_by_role("button", name="Auto-balance").click()
         page.get_by_test_id("ctl-balance-progress").filter(has_text="balanced").and_(
             page.get_by_test_id("ctl-balance-progress").filter(has_not_text="not")).wait_for(timeout=60_000)
         assert alert.is_hidden()
-        assert _status(operator)["balanced"]
+        assert command(operator, "status")["balanced"]
 
         safe.get_by_role("button", name="Pressure low").click()
         page.get_by_test_id("ctl-pressure").filter(has_text="low").wait_for(timeout=UI_TIMEOUT_MS)
         safe.get_by_role("button", name="Pressure high").click()
         page.get_by_test_id("ctl-pressure").filter(has_text="high").wait_for(timeout=UI_TIMEOUT_MS)
-        assert _status(operator)["pressure"] == "high"
+        assert command(operator, "status")["pressure"] == "high"
 
 
 def test_a_cartesian_step_with_z_in_load_control(server, page_as):
     _give_control(server, "operator")
     with server.client("operator") as operator:
         _ready(operator)
-        before = _status(operator)["steps"]
+        before = command(operator, "status")["steps"]
         page = page_as("operator", "#/control")
         move = _panel(page, "Cartesian move")
         page.get_by_test_id("ctl-target-x").wait_for()
@@ -125,8 +115,7 @@ def test_a_cartesian_step_with_z_in_load_control(server, page_as):
         assert "kN" in move.locator("tr", has=page.get_by_test_id("ctl-mode-z")).inner_text()
         page.get_by_test_id("ctl-target-z").fill("2")              # kN, compression (+Fz)
         move.get_by_role("button", name="Send step").click()
-        _wait(lambda: _status(operator)["steps"] > before and _status(operator)["phase"] == "idle",
-              STEP_TIMEOUT_S, "the mixed step to end")
+        wait_status(operator, lambda s: s["steps"] > before and s["phase"] == "idle", STEP_TIMEOUT_S)
         assert move.locator(".ctl-error").is_hidden()
         step = _wait(lambda: (lambda s: s if s and s["kind"] == "mixed-step" else None)(_last_step(operator)),
                      20, "the mixed step in the run")
@@ -147,8 +136,8 @@ def test_a_limit_trip_is_shown_reset_and_the_back_off_move_works(server, page_as
         assert answer.status_code == 200, answer.text
         try:
             _ready(admin)
-            _command(admin, "step", target=[0.0] * 6)                 # from the origin
-            _wait(lambda: _status(admin)["phase"] == "idle", STEP_TIMEOUT_S, "the move to the origin")
+            command(admin, "step", target=[0.0] * 6)                 # from the origin
+            wait_status(admin, lambda s: s["phase"] == "idle", STEP_TIMEOUT_S)
             page = page_as("admin", "#/control")
             move = _panel(page, "Cartesian move")
             safe = _panel(page, "Safe start")
@@ -157,7 +146,7 @@ def test_a_limit_trip_is_shown_reset_and_the_back_off_move_works(server, page_as
             page.get_by_test_id("ctl-target-x").fill("0.5")        # mm: Fx ≈ 3.7 kN on the pier, limit 1 kN
             move.get_by_role("button", name="Send step").click()
             page.get_by_test_id("ctl-trips").filter(has_text="cartesian-load").wait_for(timeout=STEP_TIMEOUT_S * 1000)
-            assert _status(admin)["phase"] in ("idle", "stopped")    # the trip held, the step ended
+            assert command(admin, "status")["phase"] in ("idle", "stopped")    # the trip held, the step ended
 
             page.get_by_test_id("ctl-target-x").fill("0.6")        # further out: refused while latched
             move.get_by_role("button", name="Send step").click()
@@ -166,11 +155,10 @@ def test_a_limit_trip_is_shown_reset_and_the_back_off_move_works(server, page_as
 
             safe.get_by_role("button", name="Reset trips / fault").click()
             page.get_by_test_id("ctl-trips").filter(has_text="none").wait_for(timeout=UI_TIMEOUT_MS)
-            steps = _status(admin)["steps"]
+            steps = command(admin, "status")["steps"]
             page.get_by_test_id("ctl-target-x").fill("0")          # back off, into the band
             move.get_by_role("button", name="Send step").click()
-            _wait(lambda: (lambda s: s["steps"] > steps and s["phase"] == "idle")(_status(admin)),
-                  STEP_TIMEOUT_S, "the back-off move")
+            wait_status(admin, lambda s: s["steps"] > steps and s["phase"] == "idle", STEP_TIMEOUT_S)
             assert move.locator(".ctl-error").is_hidden()
             step = _last_step(admin)
             assert step["converged"] and abs(step["measured_cartesian"][0]) < 1e-4
