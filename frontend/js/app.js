@@ -52,8 +52,8 @@ async function navigate() {
   const token = ++routing;
   unmountPage();
   for (const link of els.header.querySelectorAll("nav a")) {
-    link.toggleAttribute("aria-current", link.dataset.route === name);
     if (link.dataset.route === name) link.setAttribute("aria-current", "page");
+    else link.removeAttribute("aria-current");
   }
   document.title = `${ROUTES[name]} · LBCB Operation Manager`;
   const root = h("section", { class: "page", id: `page-${name}`, "aria-label": ROUTES[name] });

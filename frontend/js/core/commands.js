@@ -1,7 +1,9 @@
-// Worker commands as JSON-RPC 2.0 over /ws/commands (the e-stop's fast path: the
-// backend answers `estop` there without queueing), falling back to REST
-// (POST /api/commands/{method}) while the socket is not open. Refusals throw ApiError
-// with the HTTP status the REST route would have answered.
+// Worker commands as JSON-RPC 2.0 over /ws/commands, falling back to REST
+// (POST /api/commands/{method}) while the socket is not open. The backend answers one
+// socket's requests in order, so `estop` has a socket of its own that carries nothing
+// else: it never waits behind a slow command (the backend's e-stop path, backend/api/estop.py,
+// does not queue either). Refusals throw ApiError with the HTTP status the REST route
+// would have answered.
 
 import { ApiError, api } from "./api.js";
 
@@ -14,65 +16,89 @@ const RPC_STATUS = {
   "-32601": 404, "-32602": 422, "-32600": 400, "-32700": 400, "-32603": 500,
 };
 
-const pending = new Map();
-let socket = null;
-let ready = false;
-let nextId = 1;
-let running = false;
-let retryTimer = 0;
-let backoffMs = MIN_BACKOFF_MS;
-
-function failPending(message) {
-  for (const { reject, timer } of pending.values()) {
-    clearTimeout(timer);
-    reject(new ApiError(0, message));
+/** One /ws/commands socket, reopened automatically while started. */
+class RpcSocket {
+  constructor() {
+    this.pending = new Map();
+    this.socket = null;
+    this.nextId = 1;
+    this.running = false;
+    this.retryTimer = 0;
+    this.backoffMs = MIN_BACKOFF_MS;
   }
-  pending.clear();
-}
 
-function open() {
-  const scheme = location.protocol === "https:" ? "wss:" : "ws:";
-  const ws = new WebSocket(`${scheme}//${location.host}/ws/commands`);
-  socket = ws;
-  ws.onopen = () => {
-    ready = true;
-    backoffMs = MIN_BACKOFF_MS;
-  };
-  ws.onmessage = (event) => {
+  get open() {
+    return this.socket !== null && this.socket.readyState === WebSocket.OPEN;
+  }
+
+  start() {
+    if (this.running) return;
+    this.running = true;
+    this.connect();
+  }
+
+  stop() {
+    this.running = false;
+    clearTimeout(this.retryTimer);
+    const ws = this.socket;
+    this.socket = null;
+    ws?.close();
+    this.failPending("logged out");
+  }
+
+  connect() {
+    const scheme = location.protocol === "https:" ? "wss:" : "ws:";
+    const ws = new WebSocket(`${scheme}//${location.host}/ws/commands`);
+    this.socket = ws;
+    ws.onopen = () => { this.backoffMs = MIN_BACKOFF_MS; };
+    ws.onmessage = (event) => this.answer(event.data);
+    ws.onclose = () => {
+      if (this.socket !== ws) return;
+      this.socket = null;
+      this.failPending("the connection to the server was lost before the answer");
+      if (!this.running) return;
+      this.retryTimer = setTimeout(() => this.connect(), this.backoffMs);
+      this.backoffMs = Math.min(MAX_BACKOFF_MS, this.backoffMs * 2);
+    };
+  }
+
+  answer(text) {
     let reply;
-    try { reply = JSON.parse(event.data); } catch { return; }
-    const waiting = pending.get(reply.id);
+    try { reply = JSON.parse(text); } catch { return; }
+    const waiting = this.pending.get(reply.id);
     if (!waiting) return;
-    pending.delete(reply.id);
+    this.pending.delete(reply.id);
     clearTimeout(waiting.timer);
     if (reply.error) {
       waiting.reject(new ApiError(RPC_STATUS[String(reply.error.code)] ?? 500, reply.error.message, reply.error));
     } else {
       waiting.resolve(reply.result);
     }
-  };
-  ws.onclose = () => {
-    if (socket !== ws) return;
-    socket = null;
-    ready = false;
-    failPending("the connection to the server was lost before the answer");
-    if (!running) return;
-    retryTimer = setTimeout(open, backoffMs);
-    backoffMs = Math.min(MAX_BACKOFF_MS, backoffMs * 2);
-  };
+  }
+
+  failPending(message) {
+    for (const { reject, timer } of this.pending.values()) {
+      clearTimeout(timer);
+      reject(new ApiError(0, message));
+    }
+    this.pending.clear();
+  }
+
+  call(method, params) {
+    const id = this.nextId++;
+    return new Promise((resolve, reject) => {
+      const timer = setTimeout(() => {
+        this.pending.delete(id);
+        reject(new ApiError(504, `no answer to ${method} within ${REPLY_TIMEOUT_MS / 1000} s`));
+      }, REPLY_TIMEOUT_MS);
+      this.pending.set(id, { resolve, reject, timer });
+      this.socket.send(JSON.stringify({ jsonrpc: "2.0", id, method, params }));
+    });
+  }
 }
 
-function viaSocket(method, params) {
-  const id = nextId++;
-  return new Promise((resolve, reject) => {
-    const timer = setTimeout(() => {
-      pending.delete(id);
-      reject(new ApiError(504, `no answer to ${method} within ${REPLY_TIMEOUT_MS / 1000} s`));
-    }, REPLY_TIMEOUT_MS);
-    pending.set(id, { resolve, reject, timer });
-    socket.send(JSON.stringify({ jsonrpc: "2.0", id, method, params }));
-  });
-}
+const commands = new RpcSocket();
+const estops = new RpcSocket();
 
 /**
  * Send a worker command; resolves to the worker's result.
@@ -81,27 +107,20 @@ function viaSocket(method, params) {
  * @throws {ApiError}
  */
 export async function sendCommand(method, params = {}) {
-  if (ready && socket && socket.readyState === WebSocket.OPEN) return viaSocket(method, params);
+  const channel = method === "estop" ? estops : commands;
+  if (channel.open) return channel.call(method, params);
   const reply = await api.post(`/api/commands/${encodeURIComponent(method)}`, params);
   return reply.result;
 }
 
-/** Open the commands socket (after login) and keep it open. */
+/** Open the sockets (after login) and keep them open. */
 export function startCommands() {
-  if (running) return;
-  running = true;
-  open();
+  commands.start();
+  estops.start();
 }
 
-/** Close it (logout). */
+/** Close them (logout). */
 export function stopCommands() {
-  running = false;
-  clearTimeout(retryTimer);
-  if (socket) {
-    const ws = socket;
-    socket = null;
-    ready = false;
-    ws.close();
-  }
-  failPending("logged out");
+  commands.stop();
+  estops.stop();
 }
