@@ -602,7 +602,8 @@ class Worker:
         if request.method == "full":
             defaults = FullCalibrationSettings()
             settings = FullCalibrationSettings(poses=request.poses, seed=request.seed, samples=request.samples,
-                                               step=request.step or defaults.step)
+                                               step=request.step or defaults.step,
+                                               max_condition=request.max_condition)
             truth = simulated_parameters(self.daq, self.runner.kinematics.geometry, gains_in_use(self.runner))
             plan = full_calibration(self.runner, settings, request.verification, in_use, truth)
         else:
@@ -918,6 +919,12 @@ class _Calibrate(_Params):
     max_iterations: int = Field(3, ge=1, le=10, description="lengths: iterations of Eqs. 4.25-4.28")
     poses: int = Field(FullCalibrationSettings().poses, ge=9, le=200, description="full: identification poses")
     seed: int = Field(0, ge=0, description="full: seed of the candidate poses")
+    # Within the presets' tight bands (±25.4 mm, ±5° on the 1/5th box) the actuators swing
+    # less than on the CLI's free box: each initial length and its base pin's coordinate
+    # along the actuator are told apart less well, and the scaled Jacobian's condition
+    # number is 7-10·10³ whatever the number of poses (24-48), with the held-out errors
+    # still ~0.01 % of full stroke. The worker's default allows that, not more.
+    max_condition: float = Field(3e4, gt=1, le=1e6, description="full: of the gauge-fixed scaled Jacobian")
     step: RampHoldSettings | None = None
     verification: VerificationSettings | None = VerificationSettings()
 

@@ -1,5 +1,6 @@
 """The calibration through the API (issue 10 item 4): started by an operator in
-control, seen by a viewer, accepted or rejected by an admin only.
+control, seen by a viewer, accepted by an admin in control, rejected by an
+operator in control (REST, or the JSON-RPC command ``calibration_reject``).
 
 The app runs without its worker process; an in-process worker on the virtual
 clock answers the bridge's calls, so the test sees the geometry it then uses.
@@ -7,15 +8,18 @@ clock answers the bridge's calls, so the test sees the geometry it then uses.
 
 from __future__ import annotations
 
+import concurrent.futures
+import json
 import uuid
 
 import numpy as np
 import pytest
 
 from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
+from control_worker.calibration.corrected_daq import GainCorrectedDaq
 from control_worker.calibration.sensitivity import default_paths
 from control_worker.geometry import preset
-from control_worker.simulation.config import SimulatedBoxConfig
+from control_worker.simulation.config import KinematicErrorModel, SimulatedBoxConfig
 from control_worker.worker.client import WorkerError
 from control_worker.worker.config import WorkerConfig
 from control_worker.worker.service import CommandError, Worker, _error_code
@@ -23,7 +27,11 @@ from control_worker.worker.service import CommandError, Worker, _error_code
 PASSWORD = "calibration-user-password"
 LENGTH_ERRORS_M = (0.8e-3, -0.5e-3, 0.3e-3, -0.6e-3, 0.4e-3, -0.2e-3)
 CALIBRATE = {"paths_m": (0.4 * default_paths(preset("fifth-scale-left"))).tolist(), "samples": 20,
-             "max_iterations": 2, "step": {"ramp_time_s": 0.3, "hold_time_s": 0.05}}
+             "max_iterations": 2, "step": {"ramp_time_s": 0.3, "hold_time_s": 0.05},
+             "verification": {"poses": 1, "samples": 5, "step": {"ramp_time_s": 0.3, "hold_time_s": 0.05}}}
+# The full method, short: the accept path, not the accuracy (tests/control_worker has that).
+CALIBRATE_FULL = {"method": "full", "poses": 24, "samples": 10, "step": {"ramp_time_s": 0.3, "hold_time_s": 0.05},
+                  "verification": None}
 NAME = "calibrated-box"
 
 
@@ -72,7 +80,8 @@ class Api:
 def api(tmp_path_factory):
     path = tmp_path_factory.mktemp("calibration-api")
     config = WorkerConfig(heartbeat_timeout_s=0, box=SimulatedBoxConfig(
-        initial_length_errors_m=LENGTH_ERRORS_M, specimen={"kind": "none"}))
+        initial_length_errors_m=LENGTH_ERRORS_M, specimen={"kind": "none"},
+        errors=KinematicErrorModel(pin_sigma_m=5e-4, lvdt_gain_sigma=2e-3, seed=1)))
     worker = Worker(config, str(path / "w.sock"), f"lbcb-test-{uuid.uuid4().hex[:8]}", path / "journal",
                     clock="virtual")
     worker.runner.auto_balance()
@@ -102,15 +111,17 @@ def api(tmp_path_factory):
         worker.close()
 
 
-def _calibrate(api: Api) -> dict:
+def _calibrate(api: Api, params: dict = CALIBRATE) -> dict:
     """Start the calibration as the operator in control; run it to its pending result."""
     api.control_to("operator1")
-    started = api("POST", "/api/commands/calibrate", "operator1", json=CALIBRATE)
+    started = api("POST", "/api/commands/calibrate", "operator1", json=params)
     assert started.status_code == 200, started.text
     worker = api.worker
     for _ in range(400_000):
         if worker.plan is None:
             break
+        if worker._computing is not None:       # the full method's design or identification, on its thread
+            concurrent.futures.wait([worker._computing], timeout=120)
         worker._tick(worker.clock.wait()[0])
     status = api("GET", "/api/calibration", "viewer1")
     assert status.status_code == 200 and status.json()["state"] == "pending", status.text
@@ -129,7 +140,7 @@ def test_accept_needs_an_admin_and_writes_a_version_an_event_and_the_geometry(ap
     versions_before = len(api("GET", f"/api/configurations/{NAME}/versions", "admin").json())
     for who in ("viewer1", "operator1"):
         assert api("POST", "/api/calibration/accept", who, json={"name": NAME}).status_code == 403
-    assert api("POST", "/api/calibration/reject", "operator1").status_code == 403
+    assert api("POST", "/api/calibration/reject", "viewer1").status_code == 403
     assert api("POST", "/api/calibration/accept", "admin", json={"name": NAME}).status_code == 409  # control
     assert len(api("GET", f"/api/configurations/{NAME}/versions", "admin").json()) == versions_before
 
@@ -140,7 +151,9 @@ def test_accept_needs_an_admin_and_writes_a_version_an_event_and_the_geometry(ap
     version = accepted.json()["configuration"]
     assert version["version"] == versions_before + 1
     stored = api("GET", f"/api/configurations/{NAME}", "admin", params={"version": version["version"]}).json()
-    assert stored["document"]["calibration"] == {"initial_lengths_m": lengths}
+    assert stored["document"]["calibration"]["initial_lengths_m"] == lengths
+    assert {stored["document"]["calibration"][key] for key in ("base_pins_m", "platform_pins_m", "lvdt_gains")} \
+        == {None}                       # the six-length method leaves pins and gains as they were
     np.testing.assert_array_equal(api.worker.runner.kinematics.geometry.initial_lengths_m, lengths)
     event = api.events("calibration-accept")[-1]
     assert event["data"]["after"]["calibration"]["initial_lengths_m"] == lengths
@@ -186,3 +199,55 @@ def test_a_bad_csv_import_is_422_and_changes_nothing(api):
     assert api("GET", "/api/calibration", "viewer1").json() == before
     api.control_to("admin")
     assert api("POST", "/api/calibration/reject", "admin").status_code == 200
+
+
+def test_the_verification_tables_are_in_the_pending_result(api):
+    result = _calibrate(api)
+    tables = result["verification"]
+    assert np.shape(tables["table_4_7_crosstalk"]["before"]) == np.shape(tables["table_4_7_crosstalk"]["after"]) \
+        == (6, 6)
+    assert len(tables["table_4_8_accuracy"]["percent_full_stroke_after"]) == 6
+    assert len(tables["verification_percent_full_stroke_after"]) == 6
+    api.control_to("operator1")
+    assert api("POST", "/api/calibration/reject", "operator1").status_code == 200
+
+
+def test_reject_needs_an_operator_in_control_over_rest_and_json_rpc(api):
+    _calibrate(api)
+    api.control_to("admin")
+    for call in (lambda who: api("POST", "/api/calibration/reject", who),
+                 lambda who: api("POST", "/api/commands/calibration_reject", who)):
+        assert call("viewer1").status_code == 403
+        assert call("operator1").status_code == 409                 # the admin holds control
+        assert api("GET", "/api/calibration", "viewer1").json()["state"] == "pending"
+    with api.client.websocket_connect(f"/ws/commands?token={api.tokens['operator1']}") as ws:
+        ws.send_text(json.dumps({"jsonrpc": "2.0", "id": 1, "method": "calibration_reject"}))
+        refused = ws.receive_json()
+        assert "claim control first" in refused["error"]["message"], refused
+        api.control_to("operator1")
+        ws.send_text(json.dumps({"jsonrpc": "2.0", "id": 2, "method": "calibration_reject"}))
+        assert ws.receive_json()["result"] == {"state": "none"}
+    assert api("GET", "/api/calibration", "viewer1").json() == {"state": "none"}
+    assert any(e["data"]["method"] == "calibration_reject" for e in api.events("command"))
+
+
+def test_accepting_a_full_calibration_writes_pins_and_gains_and_the_worker_applies_them(api):
+    result = _calibrate(api, CALIBRATE_FULL)
+    assert result["method"] == "full"
+    api.control_to("admin")
+    accepted = api("POST", "/api/calibration/accept", "admin", json={"name": NAME})
+    assert accepted.status_code == 200, accepted.text
+    version = accepted.json()["configuration"]["version"]
+    stored = api("GET", f"/api/configurations/{NAME}", "admin", params={"version": version}).json()
+    section = stored["document"]["calibration"]
+    assert section == result["calibration_after"] and "instrument_frame" not in section
+    daq = api.worker.runner.daq
+    assert isinstance(daq, GainCorrectedDaq)
+    np.testing.assert_array_equal(daq.gains, section["lvdt_gains"])
+    np.testing.assert_array_equal(api.worker.runner.kinematics.geometry.platform_pins_m, section["platform_pins_m"])
+    event = next(e for e in api.events("calibration-accept") if e["data"]["version"] == version)
+    assert event["data"]["method"] == "full" and event["data"]["instrument_frame"] == result["instrument_frame"]
+    # back to the nominal box for the other tests
+    document = {**stored["document"], "calibration": None}
+    api.worker._load_config({"config": document})
+    api.client.app.state.worker_config = WorkerConfig.model_validate(document)

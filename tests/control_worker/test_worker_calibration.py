@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -65,9 +67,29 @@ def test_the_plan_yields_a_pending_result_that_improves_the_error(calibrated):
     assert np.linalg.norm(recovered - LENGTH_ERRORS_M) < 0.35 * np.linalg.norm(LENGTH_ERRORS_M)
     assert np.shape(result["cartesian_errors_before"]) == np.shape(result["paths_m"]) == (4, 6)
     assert np.shape(result["sensitivity"]) == (4, 6, 6)          # Table 4.2 layout
+    # fresh verification before and after (Tables 4.7-4.8), on the held-out poses too
+    tables = result["verification"]
+    assert np.shape(tables["table_4_7_crosstalk"]["after"]) == (6, 6)
+    assert len(tables["verification_poses"]) == len(tables["verification_percent_full_stroke_after"]) == 6
+    assert result["calibration_after"] == {"initial_lengths_m": result["initial_lengths_after_m"]}
     # pending: the geometry in use is still the nominal one
     nominal = preset("fifth-scale-left").initial_lengths_m
     np.testing.assert_array_equal(worker.runner.kinematics.geometry.initial_lengths_m, nominal)
+
+
+def test_every_stop_of_the_six_length_plan_is_journaled(calibrated):
+    worker, result = calibrated
+    deadline = time.monotonic() + 30.0
+    while True:                        # the journal's own thread writes them
+        stops = [e["record"]["calibration"] for e in worker.journal.unacknowledged() if "calibration" in e["record"]]
+        if len(stops) >= result["stops_journaled"] or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
+    assert [s["stop"] for s in stops] == list(range(result["stops_journaled"]))
+    per_iteration = 2 * len(PATHS_M) + 1
+    for k in range(1, len(result["iteration_history"]) + 1):
+        assert [s["phase"] for s in stops].count(f"iteration {k}") == per_iteration
+    assert {s["method"] for s in stops} == {"lengths"}
 
 
 def test_accepting_loads_the_calibrated_geometry(calibrated):

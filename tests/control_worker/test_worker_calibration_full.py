@@ -12,6 +12,7 @@ stroke, measured by the simulation's true pose.
 
 from __future__ import annotations
 
+import concurrent.futures
 import time
 
 import numpy as np
@@ -49,6 +50,8 @@ def _run_plan(worker: Worker, max_ticks: int = 1_000_000) -> None:
     for _ in range(max_ticks // 100):
         if worker.plan is None:
             return
+        if worker._computing is not None:       # the design or identification, on its own thread
+            concurrent.futures.wait([worker._computing], timeout=120)
         run_ticks(worker, 100)
     raise AssertionError("the plan did not end")
 
