@@ -67,6 +67,7 @@ class ViserView:
         self.server: viser.ViserServer | None = None
         self.scene: RigScene | None = None
         self._layout_key: tuple | None = None
+        self._colour_by = self._exaggeration_slider = None      # the viser GUI controls
         self._lock = threading.Lock()               # one scene change at a time (thread, GUI callbacks)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -168,6 +169,8 @@ class ViserView:
                                       initial_value=DEFAULT_EXAGGERATION,
                                       hint="factor on the specimen's lateral deformation as drawn")
 
+        self._colour_by, self._exaggeration_slider = colour_by, exaggeration
+
         @colour_by.on_update
         def _(_event) -> None:
             self.set_mode(_MODE_LABELS[colour_by.value])
@@ -181,12 +184,17 @@ class ViserView:
         if mode not in _MODE_LABELS.values():
             raise ValueError(f"colour mode must be one of {sorted(_MODE_LABELS.values())}, not {mode!r}")
         self.mode = mode
+        label = next(label for label, value in _MODE_LABELS.items() if value == mode)
+        if self._colour_by is not None and self._colour_by.value != label:
+            self._colour_by.value = label                 # every panel shows the setting in force
 
     def set_exaggeration(self, factor: float) -> None:
         """The factor on the specimen's lateral deformation (1-100)."""
         if not 1.0 <= factor <= 100.0:
             raise ValueError("the exaggeration factor must be between 1 and 100")
         self.exaggeration = factor
+        if self._exaggeration_slider is not None and self._exaggeration_slider.value != factor:
+            self._exaggeration_slider.value = factor
         with self._lock:
             if self.scene is not None:
                 self.scene.show_exaggeration(factor)

@@ -232,6 +232,7 @@ def test_the_display_settings_are_checked(view):
     view.set_mode("force")
     view.set_exaggeration(25.0)
     assert view.scene.specimen_label.text == "specimen: lateral ×25"
+    assert (view._colour_by.value, view._exaggeration_slider.value) == ("force usage", 25.0)   # the panel shows it
     for bad in (lambda: view.set_mode("pressure"), lambda: view.set_exaggeration(0.0),
                 lambda: view.set_exaggeration(float("nan"))):
         with pytest.raises(ValueError):
