@@ -36,7 +36,8 @@ READY_TIMEOUT_MS = 20_000
 
 
 def record_demo_run(server: Server) -> None:
-    """A closed run of a few lateral steps, so the archive and the monitor have data."""
+    """A closed run of a few lateral steps, the last one mixed (1.5 kN axial compression in load
+    control, so the monitor has a stiffness Jacobian), for the archive and the monitor."""
     with server.client("admin") as admin:
         ready_to_move(admin)
         run = admin.post("/api/runs", json={"specimen_name": "screenshot demo",
@@ -44,6 +45,7 @@ def record_demo_run(server: Server) -> None:
         run.raise_for_status()
         for x in (0.5e-3, 1.0e-3, -0.5e-3, -1.0e-3, 0.0):
             step_to(admin, [x, 0, 0, 0, 0, 0])
+        step_to(admin, [0.5e-3, 0, 1500.0, 0, 0, 0], load_axes=("z",))
         time.sleep(1.0)                                   # the last step stored
         admin.post("/api/runs/stop", json={"exit_status": "success"})
 

@@ -49,8 +49,8 @@ def ready_to_move(client: httpx.Client) -> None:
         command(client, "pressure", state="high")
 
 
-def step_to(client: httpx.Client, pose_m_rad: list[float]) -> None:
-    """One displacement-controlled ramp-hold step to ``pose_m_rad`` (x, y, z m; rx, ry, rz rad),
-    waited for."""
-    command(client, "step", target=pose_m_rad, settings=SHORT)
+def step_to(client: httpx.Client, target: list[float], load_axes: tuple[str, ...] = ()) -> None:
+    """One ramp-hold step to ``target`` (x, y, z m; rx, ry, rz rad; on ``load_axes``, e.g.
+    ``("z",)``, the load instead: N, N·m), mixed mode when there are load axes; waited for."""
+    command(client, "step", target=target, load_axes=list(load_axes), settings=SHORT)
     wait_status(client, lambda s: s["phase"] == "idle")

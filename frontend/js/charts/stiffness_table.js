@@ -42,7 +42,7 @@ export class StiffnessTable {
     const u = this.units;
     const [f, m, l, a] = ["force", "moment", "length", "angle"].map((kind) => u.label(kind));
     this.unitNote.textContent = `rows Fx–Fz in ${f}/${l} and ${f}/${a}, rows Mx–Mz in ${m}/${l} and ${m}/${a};`
-      + " published while a mixed-mode step runs";
+      + " the mixed-mode controller's, updated after every ramp (Eq. 5.9)";
     if (!this.changed) return;
     this.changed = false;
     this.matrix.forEach((row, r) => row.forEach((v, c) => {

@@ -6,32 +6,43 @@ import { loadUPlot } from "./uplot_loader.js";
 import { cancelDraw, scheduleDraw } from "./frame_scheduler.js";
 import { axisStyle, TRACE_COLORS } from "./theme.js";
 
-/** uPlot `paths` builder: a polyline through the points in order, and a dot on the last. */
-function polylineWithHead(u, seriesIndex) {
-  const [xs, ys] = u.data[seriesIndex];
-  const line = new Path2D();
-  let started = false;
-  let lastX = null;
-  let lastY = null;
-  for (let i = 0; i < xs.length; i++) {
-    if (xs[i] == null || ys[i] == null) {
-      started = false;
-      continue;
+/**
+ * A uPlot `paths` builder: a polyline through the points in order, a ring on the newest,
+ * and with `markers` a dot on every point (discrete data such as a run's steps).
+ */
+function polyline({ markers }) {
+  return (u, seriesIndex) => {
+    const [xs, ys] = u.data[seriesIndex];
+    const line = new Path2D();
+    const dots = markers ? new Path2D() : null;
+    const dot = 2.5 * devicePixelRatio;
+    let started = false;
+    let lastX = null;
+    let lastY = null;
+    for (let i = 0; i < xs.length; i++) {
+      if (xs[i] == null || ys[i] == null) {
+        started = false;
+        continue;
+      }
+      const px = u.valToPos(xs[i], "x", true);
+      const py = u.valToPos(ys[i], "y", true);
+      if (started) line.lineTo(px, py);
+      else line.moveTo(px, py);
+      started = true;
+      if (dots) {
+        dots.moveTo(px + dot, py);
+        dots.arc(px, py, dot, 0, 2 * Math.PI);
+      }
+      lastX = px;
+      lastY = py;
     }
-    const px = u.valToPos(xs[i], "x", true);
-    const py = u.valToPos(ys[i], "y", true);
-    if (started) line.lineTo(px, py);
-    else line.moveTo(px, py);
-    started = true;
-    lastX = px;
-    lastY = py;
-  }
-  if (lastX != null) {
-    const r = 4 * devicePixelRatio;
-    line.moveTo(lastX + r, lastY);
-    line.arc(lastX, lastY, r, 0, 2 * Math.PI);
-  }
-  return { stroke: line, fill: null, clip: null, flags: 0 };
+    if (lastX != null) {
+      const r = 4 * devicePixelRatio;
+      line.moveTo(lastX + r, lastY);
+      line.arc(lastX, lastY, r, 0, 2 * Math.PI);
+    }
+    return { stroke: line, fill: dots, clip: null, flags: 0 };
+  };
 }
 
 export class XYChart {
@@ -43,14 +54,16 @@ export class XYChart {
    * @param {{column: string, label: string, toDisplay?: (si: number) => number}} options.y
    * @param {number} [options.points] rows shown (default: the store's capacity)
    * @param {number} [options.height] px (default 320)
+   * @param {boolean} [options.markers] a dot on every point (default false)
    */
-  constructor(root, { store, x, y, points = store.capacity, height = 320 }) {
+  constructor(root, { store, x, y, points = store.capacity, height = 320, markers = false }) {
     this.root = root;
     this.store = store;
     this.x = x;
     this.y = y;
     this.points = points;
     this.height = height;
+    this.markers = markers;
     this.plot = null;
     this.drawnVersion = -1;
     this.draws = 0;
@@ -76,7 +89,8 @@ export class XYChart {
           label: `${this.y.label} vs ${this.x.label}`,
           stroke: TRACE_COLORS[0],
           width: 1.5,
-          paths: polylineWithHead,
+          fill: TRACE_COLORS[0],
+          paths: polyline({ markers: this.markers }),
           points: { show: false },
           facets: [{ scale: "x", auto: true }, { scale: "y", auto: true }],
         },

@@ -150,7 +150,8 @@ export function mount(root, ctx) {
       ...[0, 1, 2].map((i) => h("td", { class: "num" }, formatNumber(units.force(s.loads[i] ?? NaN))))));
     clear(box).append(page.items.length
       ? h("table", { class: "steps", id: "archive-steps" },
-        h("thead", null, h("tr", null, ...head.map((t) => h("th", { scope: "col" }, t)))), h("tbody", null, ...rows))
+        h("thead", null, h("tr", null, ...head.map((t, i) =>
+          h("th", { scope: "col", class: i === 1 || i === 3 ? "text" : "" }, t)))), h("tbody", null, ...rows))
       : h("p", { class: "muted" }, "No steps in this run."));
     const last = Math.min(stepsOffset + STEPS_PAGE, stepsTotal);
     clear(pager).append(
@@ -200,7 +201,7 @@ export function mount(root, ctx) {
       const c = channelByColumn.get(column);
       return { column, label: `${c.label} (${units.label(c.kind)})`, toDisplay: (si) => units.fromSI(c.kind, si) };
     };
-    const chart = new XYChart(plot.element, { store, x: axis(plot.x), y: axis(plot.y), height: 280 });
+    const chart = new XYChart(plot.element, { store, x: axis(plot.x), y: axis(plot.y), height: 280, markers: true });
     charts.push(chart);
   }
 
