@@ -9,10 +9,11 @@
 - The client opens its websocket at ``/viser`` (its page's path without the
   trailing ``/``). The socket gets the checks of the other websockets
   (:mod:`backend.api.websockets`: a session, a same-origin page; refused with
-  1008 before it is accepted), must ask for viser's subprotocol
-  ``viser-v<version>`` (the browser drops a socket whose subprotocol is not
-  echoed), and is then relayed both ways, message by message, to the viser
-  server on 127.0.0.1. Bounded like the rest of the backend: a browser message
+  1008 before it is accepted); the subprotocol the client asks for,
+  ``viser-v<version>``, is echoed (a browser drops a socket whose subprotocol
+  is not) and passed to viser, which closes a version it does not run (1002,
+  passed on). Then the socket is relayed both ways, message by message, to the
+  viser server on 127.0.0.1. Bounded like the rest of the backend: a browser message
   above 64 KiB closes the socket (1009, :mod:`backend.api.body_limit`), a viser
   message above :data:`MAX_SCENE_MESSAGE_BYTES` ends the relay, and a browser
   that reads nothing for :data:`SEND_TIMEOUT_S` is closed.
@@ -41,7 +42,7 @@ SEND_TIMEOUT_S = 15.0                          # a browser taking nothing for th
 CONNECT_TIMEOUT_S = 5.0
 FRAMEABLE_BY_OWN_PAGES = {"X-Frame-Options": "SAMEORIGIN", "Content-Security-Policy": "frame-ancestors 'self'",
                           "Cache-Control": "private, no-cache"}
-POLICY_VIOLATION, UNEXPECTED, TRY_AGAIN_LATER = 1008, 1011, 1013
+UNEXPECTED, TRY_AGAIN_LATER = 1011, 1013
 
 
 @router.get("/viser/", include_in_schema=False)
@@ -61,17 +62,17 @@ async def scene_socket(websocket: WebSocket) -> None:
     if view is None:
         await websocket.close(code=TRY_AGAIN_LATER, reason="the 3D view is not running")
         return
-    if view.protocol not in websocket.scope.get("subprotocols", ()):
-        await websocket.close(code=POLICY_VIOLATION, reason=f"needs the subprotocol {view.protocol}")
-        return
+    # The browser's viser-v<version> goes to viser unchanged (viser closes a version it
+    # does not run with 1002, passed on); a client asking none speaks this one.
+    asked = next((p for p in websocket.scope.get("subprotocols", ()) if p.startswith("viser-v")), None)
     try:
-        upstream = await connect(f"ws://127.0.0.1:{view.port}", subprotocols=[view.protocol],
+        upstream = await connect(f"ws://127.0.0.1:{view.port}", subprotocols=[asked or view.protocol],
                                  max_size=MAX_SCENE_MESSAGE_BYTES, compression=None,
                                  open_timeout=CONNECT_TIMEOUT_S)
     except (OSError, InvalidHandshake, TimeoutError):
         await websocket.close(code=TRY_AGAIN_LATER, reason="the 3D view is not answering")
         return
-    await websocket.accept(subprotocol=view.protocol)
+    await websocket.accept(subprotocol=asked)          # echoed, or the browser drops the socket
     async with upstream:
         relays = [asyncio.create_task(_browser_to_viser(websocket, upstream)),
                   asyncio.create_task(_viser_to_browser(websocket, upstream))]

@@ -171,7 +171,12 @@ def _commands_probe(api, ws) -> None:
     assert "phase" in ws.receive_json()["result"]
 
 
-WEBSOCKET_VIEWER_PROBES = {"/ws/telemetry": _telemetry_probe, "/ws/commands": _commands_probe}
+def _viser_probe(api, ws) -> None:
+    assert ws.receive_bytes()                           # the 3D scene: viewers may watch; it commands nothing
+
+
+WEBSOCKET_VIEWER_PROBES = {"/ws/telemetry": _telemetry_probe, "/ws/commands": _commands_probe,
+                           "/viser": _viser_probe}
 
 
 @pytest.mark.parametrize("path", WEBSOCKETS)

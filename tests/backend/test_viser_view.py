@@ -18,7 +18,7 @@ import viser
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 from viser import _messages
-from websockets.exceptions import InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from api_fixtures import running_app, wait_until
@@ -101,11 +101,14 @@ def test_the_socket_is_refused_from_a_foreign_origin(api, asgi):
     assert refused.value.response.status_code == 403
 
 
-def test_the_socket_needs_the_viser_subprotocol(asgi, api):
-    with pytest.raises(WebSocketDisconnect) as closed:
-        with asgi.websocket_connect("/viser", subprotocols=["viser-v0.0.1"], headers=_cookie(api)):
-            pass
-    assert closed.value.code == 1008
+def test_a_client_of_another_viser_version_is_closed_by_viser(api):
+    with connect(f"{api.server.ws_url}/viser", subprotocols=["viser-v0.0.1"], additional_headers=_cookie(api),
+                 open_timeout=10, ping_interval=None) as ws:
+        assert ws.subprotocol == "viser-v0.0.1"          # echoed: the client itself sees why it was closed
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                ws.recv(timeout=10)
+    assert closed.value.rcvd.code == 1002
 
 
 def test_a_round_trip_through_the_proxy_reaches_viser(api):
