@@ -1,10 +1,12 @@
 """The settings page in Chromium: the form from the schema, the server's validation
-errors beside it, admin-only limits, and a configuration saved, changed, diffed and
-loaded back into the worker."""
+errors beside it, admin-only limits, and a configuration saved, changed, diffed,
+loaded back into the worker, exported and imported."""
 
 from __future__ import annotations
 
 import contextlib
+import json
+from pathlib import Path
 
 import pytest
 from playwright.sync_api import expect
@@ -58,6 +60,16 @@ def test_a_configuration_is_saved_changed_diffed_and_loaded_back(page_as, server
         item.locator(".config-load").click()
         expect(page.locator(RAMP)).to_have_value(str(original["ramp_time_s"]).removesuffix(".0"))
         assert _settings(server)["ramp_hold"] == original
+
+        with page.expect_download() as download:          # export version 1, import it: version 3
+            item.locator(".config-export").click()
+        exported = json.loads(Path(download.value.path()).read_text())
+        assert exported["name"] == "browser round trip" and exported["version"] == 1
+        page.set_input_files("#config-import", download.value.path())
+        expect(item).to_contain_text("v3")
+        with server.client("viewer") as client:
+            imported = client.get("/api/configurations/browser round trip").json()
+        assert imported["version"] == 3 and imported["document"] == exported["document"]
 
 
 def test_the_servers_validation_errors_are_shown_beside_the_form_and_nothing_changes(page_as, server):

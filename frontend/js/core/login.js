@@ -27,7 +27,7 @@ export function mountLogin(root, { api, message = "", onLoggedIn }) {
     } catch (failure) {
       password.value = "";
       error.textContent = failure.status === 429
-        ? `Too many failed logins: wait a moment, then try again (${failure.message}).`
+        ? "Too many failed logins: wait a moment before trying again."
         : failure.message;
       error.hidden = false;
       password.focus();
