@@ -54,7 +54,8 @@ export function mount(root, ctx) {
     h("section", { class: "chart-panel", id: "archive-run" }, detail)));
 
   function fail(what, error) {
-    if (!unmounted) toast(`${what}: ${error.message}`, "error");
+    // The server away (status 0) or the session ended (401): the shell says so once.
+    if (!unmounted && error.status !== 0 && error.status !== 401) toast(`${what}: ${error.message}`, "error");
   }
 
   // ---- runs ---------------------------------------------------------------------------
@@ -206,9 +207,11 @@ export function mount(root, ctx) {
   }
 
   loadRuns();
+  const stopUnits = units.onChange(() => { if (selected) openRun(selected); });
   return {
     unmount() {
       unmounted = true;
+      stopUnits();
       for (const chart of charts.splice(0)) chart.destroy();
     },
   };

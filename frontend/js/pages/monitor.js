@@ -211,11 +211,14 @@ export function mount(root, ctx) {
     stiffness.render();
   }, PANEL_PERIOD_MS));
 
+  // The server away (status 0) or the session ended (401): the shell says so once.
+  const worthSaying = (error) => !unmounted && error.status !== 0 && error.status !== 401;
+
   async function loadLimits() {
     try {
       bars.setLimits(await api.get("/api/settings/limits"));
     } catch (error) {
-      if (!unmounted) toast(`limits: ${error.message}`, "error");
+      if (worthSaying(error)) toast(`limits: ${error.message}`, "error");
     }
   }
 
@@ -225,7 +228,7 @@ export function mount(root, ctx) {
     try {
       log.addAudit(await api.get(`/api/events${query}`));
     } catch (error) {
-      if (!unmounted && error.status !== undefined && error.status !== 503) toast(`events: ${error.message}`, "error");
+      if (worthSaying(error)) toast(`events: ${error.message}`, "error");
     }
   }
 
