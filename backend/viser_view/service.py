@@ -20,6 +20,7 @@ import contextlib
 import io
 import logging
 import threading
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -143,7 +144,11 @@ class ViserView:
         return True
 
     def _run(self) -> None:
-        while not self._stop.wait(self.period_s):
+        """Update at ``period_s`` intervals on a fixed schedule (an update's own time, ~10 ms,
+        is not added to the period), whenever somebody watches."""
+        due = time.monotonic()
+        while not self._stop.wait(max(0.0, due - time.monotonic())):
+            due = max(due + self.period_s, time.monotonic())     # late: start afresh, never burst
             if self.viewers() == 0:
                 continue                            # nobody watching: nothing to send
             try:

@@ -22,6 +22,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from api_fixtures import running_app, wait_until
+from backend.api.body_limit import MAX_BODY_BYTES
 from backend.viser_view import colours
 from backend.viser_view.placement import platform_points, platform_transform
 from backend.viser_view.routes import CLIENT_PAGE
@@ -122,6 +123,16 @@ def test_a_round_trip_through_the_proxy_reaches_viser(api):
         frames = [ws.recv(timeout=10) for _ in range(5)]      # the scene updates, viser → browser
         assert all(isinstance(frame, bytes) for frame in frames)
     wait_until(lambda: view.viewers() == 0, 10.0, message="viser to see the viewer go")
+
+
+def test_a_browser_message_above_the_body_limit_closes_the_socket(api):
+    with connect(f"{api.server.ws_url}/viser", subprotocols=[PROTOCOL], additional_headers=_cookie(api),
+                 open_timeout=10, ping_interval=None, max_size=None) as ws:
+        ws.send(b"\0" * (MAX_BODY_BYTES + 1))
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                ws.recv(timeout=10)
+    assert closed.value.rcvd.code == 1009
 
 
 # ---- the scene ---------------------------------------------------------------------------------------
