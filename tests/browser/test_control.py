@@ -200,7 +200,7 @@ def test_the_calibration_runs_to_its_tables_and_an_admin_accepts_it(server, page
             page.get_by_test_id(testid).fill(value)
         calibration.get_by_role("button", name="Start calibration").click()
         page.get_by_test_id("ctl-cal-lengths").wait_for(timeout=240_000)
-        for table in ("ctl-cal-before-after", "ctl-cal-errors", "ctl-cal-increments", "ctl-cal-sensitivity-1",
+        for table in ("ctl-cal-errors", "ctl-cal-increments", "ctl-cal-sensitivity-1",
                       "ctl-cal-sensitivity-4", "ctl-cal-crosstalk", "ctl-cal-accuracy"):
             assert page.get_by_test_id(table).is_visible(), table
         pending = admin.get("/api/calibration").json()

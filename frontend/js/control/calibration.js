@@ -6,7 +6,7 @@
 import { h, clear } from "../core/dom.js";
 import { actionButton, buttons, errorSlot, field, numberInput, panel, selectInput, showError, uid } from "./ui.js";
 import { ACTUATOR_NAMES, readNumber, readSI, show } from "./quantities.js";
-import { accuracyTable, beforeAfterTable, crosstalkTable, errorTables, lengthsTable, parametersTable, sensitivityTables,
+import { accuracyTable, crosstalkTable, errorTables, lengthsTable, parametersTable, sensitivityTables,
   stopsTable } from "./calibration_tables.js";
 import { latchedKinds } from "./machine_state.js";
 
@@ -141,13 +141,15 @@ export function calibrationPanel(ctx, machine) {
     clear(result);
     if (status.state === "pending") {
       result.append(lengthsTable(status, units));
+      const lengths = status.method === "lengths";
+      if (lengths) result.append(...errorTables(status, units));
       if (status.verification) {
         result.append(accuracyTable(status.verification, units), crosstalkTable(status.verification));
       }
-      if (status.method === "lengths") {
-        result.append(beforeAfterTable(status, units), ...errorTables(status, units),
-          h("p", { class: "ctl-hint" }, `SU: rank ${status.rank}, condition number ${show(status.condition_number, 1)}`),
-          ...sensitivityTables(status, units));
+      if (lengths) {
+        result.append(h("p", { class: "ctl-hint ctl-cal-note" },
+          `SU: rank ${status.rank}, condition number ${show(status.condition_number, 1)}`),
+        ...sensitivityTables(status, units));
       } else if (status.parameters) {
         result.append(parametersTable(status));
       }

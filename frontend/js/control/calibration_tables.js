@@ -37,38 +37,24 @@ export function sensitivityTables(result, units) {
     `ctl-cal-sensitivity-${k + 1}`));
 }
 
-/** Table 4.6: εu per path and DOF, and εl per actuator, in every iteration (before = 1, after = last). */
+/**
+ * Table 4.6: εu|δl(k) per DOF and path, every iteration in one cell (iteration 1 → last),
+ * and εl per actuator and iteration.
+ */
 export function errorTables(result, units) {
   const history = result.iteration_history || [];
   const iterations = history.map((it) => `Iteration ${it.iteration}${it.applied ? "" : " (not applied)"}`);
-  const rows = [];
-  result.paths_m.forEach((path, k) => {
-    DOF_LABELS.forEach((label, i) => {
-      rows.push([`path ${k + 1}, ${label}`,
-        ...history.map((it) => show(units.fromSI(units.poseKind(i), it.cartesian_errors[k][i]), 4))]);
-    });
-  });
-  const errors = table(`Table 4.6: εu|δl(k), errors per path (${units.label("length")} or ${units.label("angle")})`,
-    ["Path, u", ...iterations], rows, "ctl-cal-errors");
+  const errors = table(`Table 4.6: errors εu|δl(k) per path, iteration 1 → ${history.length} `
+    + `(${units.label("length")} or ${units.label("angle")}); |εU| ${show(result.error_norm_before, 6)} → `
+    + `${show(result.error_norm_after, 6)} (SI)`,
+  ["u", ...result.paths_m.map((_, k) => `δl(${k + 1})`)],
+  DOF_LABELS.map((label, i) => [label, ...result.paths_m.map((_, k) => history
+    .map((it) => show(units.fromSI(units.poseKind(i), it.cartesian_errors[k][i]), 4)).join(" → "))]),
+  "ctl-cal-errors");
   const increments = table(`Table 4.6: εl per iteration (${units.label("length")})`, ["Actuator", ...iterations],
     ACTUATOR_NAMES.map((name, j) => [`εl ${name}`, ...history.map((it) => show(units.length(it.increment_m[j]), 4))]),
     "ctl-cal-increments");
   return [errors, increments];
-}
-
-/** εu before (first iteration) and after (last) side by side, per path and DOF. */
-export function beforeAfterTable(result, units) {
-  const before = result.cartesian_errors_before;
-  const after = result.cartesian_errors_after;
-  const rows = [];
-  before.forEach((errors, k) => DOF_LABELS.forEach((label, i) => {
-    const kind = units.poseKind(i);
-    rows.push([`path ${k + 1}, ${label}`, `${show(units.fromSI(kind, errors[i]), 4)}`,
-      `${show(units.fromSI(kind, after[k][i]), 4)}`, units.label(kind)]);
-  }));
-  rows.push(["|εU|", show(result.error_norm_before, 6), show(result.error_norm_after, 6), "SI"]);
-  return table("Cartesian errors εu before and after the calibration", ["Path, u", "Before", "After", "Unit"], rows,
-    "ctl-cal-before-after");
 }
 
 /** The stops of an imported calibration: the strokes where the instrument must read. */
@@ -82,9 +68,10 @@ export function stopsTable(result, units) {
 /** Table 4.7: crosstalk per input axis (rows) in each measured axis, "after (before)", the report's ratios. */
 export function crosstalkTable(verification) {
   const { before, after, mean_before: meanBefore, mean_after: meanAfter } = verification.table_4_7_crosstalk;
+  const cell = (calibrated, original) => [show(calibrated, 4), h("br"), `(${show(original, 4)})`];
   const rows = DOF_LABELS.map((label, i) => [label, ...DOF_LABELS.map((_, j) => (i === j ? "–"
-    : `${show(after[i][j], 4)} (${show(before[i][j], 4)})`))]);
-  rows.push(["mean", `${show(meanAfter, 4)} (${show(meanBefore, 4)})`, "", "", "", "", ""]);
+    : cell(after[i][j], before[i][j])))]);
+  rows.push(["mean", cell(meanAfter, meanBefore), "", "", "", "", ""]);
   return table("Table 4.7: crosstalk, calibrated (original), mm/mm, °/mm, mm/° or °/°",
     ["Input \\ measured", ...DOF_LABELS], rows, "ctl-cal-crosstalk");
 }
