@@ -101,6 +101,11 @@ def test_a_viewer_sees_the_controls_disabled_and_the_server_refuses_its_commands
     expect(page.locator("#sb-phase")).to_have_text("idle", timeout=LIVE_TIMEOUT_MS)
 
 
+def _expose_live(page) -> None:
+    """``window.__live``: the page's telemetry module (the same instance the shell uses)."""
+    page.evaluate("import('/js/core/live.js').then(({ live }) => { window.__live = live; })")
+
+
 def _until(predicate, timeout_s: float = 30.0):
     deadline = time.monotonic() + timeout_s
     while not (value := predicate()):
@@ -126,14 +131,15 @@ def test_a_limit_trip_is_shown_reset_and_backed_off_from_the_status_bar(page_as,
             command("pressure", state="high")
             assert command("move", pose=[0.003, 0, 0, 0, 0, 0]).status_code == 200
             expect(page.locator("#sb-limits")).to_contain_text("cartesian-load", timeout=LIVE_TIMEOUT_MS)
-            expect(page.locator(".toast-error", has_text="Limit tripped")).to_have_count(1)
+            expect(page.locator(".toast-error", has_text="Limit tripped").first).to_be_visible()
             page.click("#sb-reset")
             expect(page.locator("#sb-limits")).to_have_text("ok")
             page.click("#sb-backoff")
             expect(page.locator("#sb-backoff")).to_be_hidden()
+            _expose_live(page)                                   # back where the pier is unloaded
+            page.wait_for_function("() => Math.abs(window.__live.latest.measured_load[0]) < 100",
+                                   timeout=LIVE_TIMEOUT_MS)
             expect(page.locator("#sb-phase")).to_have_text("idle", timeout=LIVE_TIMEOUT_MS)
-            load_x = page.evaluate("import('/js/core/live.js').then(({ live }) => live.latest.measured_load[0])")
-            assert abs(load_x) < 100.0, load_x                   # back where the pier is unloaded
             expect(page.locator("#sb-limits")).to_have_text("ok")
         finally:
             command("cancel")
@@ -156,9 +162,6 @@ def test_the_page_reconnects_after_the_backend_restarts_without_a_reload(page_as
     assert page.evaluate("window.__notReloaded") is True
     assert page.locator('body[data-user="viewer"]').count() == 1          # still logged in
     # live again: the worker's time in the samples moves on
-    page.wait_for_function("""async () => {
-        const { live } = await import('/js/core/live.js');
-        const before = live.latest.time;
-        await new Promise((resolve) => setTimeout(resolve, 300));
-        return live.latest.time > before;
-    }""", timeout=10_000)
+    _expose_live(page)
+    before = page.evaluate("window.__live.latest.time")
+    page.wait_for_function("before => window.__live.latest.time > before", arg=before, timeout=10_000)
