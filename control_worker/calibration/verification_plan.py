@@ -21,6 +21,7 @@ import numpy as np
 from control_worker.calibration.box_model import BoxModel
 from control_worker.calibration.full import random_poses
 from control_worker.calibration.procedure import move_requests, reading
+from control_worker.calibration.sensitivity import CalibrationError
 from control_worker.calibration.stop_records import StopCounter
 from control_worker.calibration.verification import HeldOutResult, VerificationResult
 from control_worker.control.ramp_hold import RampHoldSettings
@@ -30,6 +31,7 @@ LIMIT_MARGIN = 0.95        # designed poses keep within this share of the limit 
 HELD_OUT_WORKSPACE = 0.5   # held-out poses within this share of the Table 3.1 capacity
 HELD_OUT_STROKES = 0.8     # ... and of the stroke limits
 HELD_OUT_SEED = 10_000     # held-out poses come from seed + this, never the design's stream
+HELD_OUT_DRAWS = 50        # batches of 4n random poses tried before the bands are called too tight
 
 
 def within_limits(runner: StepRunner, poses, margin: float = LIMIT_MARGIN) -> np.ndarray:
@@ -49,11 +51,14 @@ def held_out_poses(runner: StepRunner, count: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed + HELD_OUT_SEED)
     kin = runner.kinematics
     chosen: list[np.ndarray] = []
-    while len(chosen) < count:
+    for _ in range(HELD_OUT_DRAWS):
         trial = random_poses(kin.geometry, 4 * count, rng, HELD_OUT_WORKSPACE, HELD_OUT_STROKES,
                              kin.control_point_m)
         chosen.extend(trial[within_limits(runner, trial)])
-    return np.array(chosen[:count])
+        if len(chosen) >= count:
+            return np.array(chosen[:count])
+    raise CalibrationError(f"the limit bands leave too few verification poses ({len(chosen)} of {count} in "
+                           f"{HELD_OUT_DRAWS} draws): widen them or verify fewer poses")
 
 
 def verification_targets(amplitudes: np.ndarray, held_out: np.ndarray) -> np.ndarray:

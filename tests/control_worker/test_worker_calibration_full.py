@@ -25,6 +25,8 @@ from control_worker.calibration.sensitivity import CalibrationError
 from control_worker.calibration.verification import cartesian_capacity
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import preset
+from control_worker.limit_settings import BandSettings, LimitSettings
+from control_worker.limits import LimitViolation
 from control_worker.simulation.config import KinematicErrorModel, SimulatedBoxConfig, SpecimenModel
 from control_worker.worker.config import WorkerConfig
 from control_worker.worker.service import CommandError, Worker
@@ -265,5 +267,49 @@ def test_an_identification_that_fails_its_checks_holds_and_leaves_nothing_pendin
         held = w.runner.target_strokes.copy()
         run_ticks(w, 200)
         np.testing.assert_array_equal(w.runner.target_strokes, held)
+    finally:
+        w.close()
+
+
+# ---- the limits apply ------------------------------------------------------------------------------
+def _narrow(half_m: float) -> WorkerConfig:
+    """The preset's limits with the Cartesian translation band cut to ±``half_m``."""
+    limits = LimitSettings.for_preset("fifth-scale-left")
+    band = BandSettings.symmetric([half_m] * 3 + list(limits.displacement.upper[3:]))
+    return _config(limits=limits.model_copy(update={"displacement": band}))
+
+
+def test_the_designed_poses_keep_within_narrower_limits(tmp_path):
+    w = virtual_worker(tmp_path, _narrow(0.015))
+    try:
+        w._calibrate({**FULL, "samples": 10, "verification": None})
+        _run_plan(w)
+        result = w._calibration_status({})
+        assert result["state"] == "pending", w.fault_reason
+        poses = np.array(result["identification_poses"])
+        assert np.max(np.abs(poses[:, :3])) <= 0.015
+        assert np.max(np.abs(poses[:, :3])) > 0.010              # the band is used, not avoided
+    finally:
+        w.close()
+
+
+def test_a_verification_beyond_the_limits_is_refused_before_motion(tmp_path):
+    """The single-axis verification moves 20 mm in x: beyond a ±15 mm band."""
+    w = virtual_worker(tmp_path, _narrow(0.015))
+    try:
+        with pytest.raises(LimitViolation):
+            w._calibrate(FULL)
+        assert w.plan is None and w.runner.step_count == 0
+    finally:
+        w.close()
+
+
+def test_limits_that_leave_no_poses_end_the_plan_before_motion(tmp_path):
+    w = virtual_worker(tmp_path, _narrow(0.001))
+    try:
+        w._calibrate({**FULL, "verification": None})
+        _run_plan(w)
+        assert w._calibration_status({}) == {"state": "none"}
+        assert w.runner.step_count == 0 and not w.fault
     finally:
         w.close()
