@@ -168,7 +168,7 @@ def browser(playwright):
 
 
 @pytest.fixture
-def page_as(server, browser):
+def page_as(browser, server):
     """``page_as(role, route="#/monitor", viewport=None)`` → a logged-in Playwright page."""
     contexts = []
 

@@ -28,7 +28,7 @@ def _log_in(page, username: str, password: str) -> None:
     page.click("#login-submit")
 
 
-def test_a_wrong_password_is_refused_and_the_right_one_opens_the_dashboard(server, browser):
+def test_a_wrong_password_is_refused_and_the_right_one_opens_the_dashboard(browser, server):
     context, page = _open_login(browser, server)
     try:
         username, password = server.credentials["operator"]
@@ -47,7 +47,7 @@ def test_a_wrong_password_is_refused_and_the_right_one_opens_the_dashboard(serve
         context.close()
 
 
-def test_repeated_failures_are_throttled_and_the_page_says_so(server, browser):
+def test_repeated_failures_are_throttled_and_the_page_says_so(browser, server):
     context, page = _open_login(browser, server)
     try:
         for _ in range(6):                  # the username's allowance is 5 failures (core/login_throttle.py)
