@@ -16,7 +16,9 @@
   viser server on 127.0.0.1. Bounded like the rest of the backend: a browser message
   above 64 KiB closes the socket (1009, :mod:`backend.api.body_limit`), a viser
   message above :data:`MAX_SCENE_MESSAGE_BYTES` ends the relay, and a browser
-  that reads nothing for :data:`SEND_TIMEOUT_S` is closed.
+  that reads nothing for :data:`SEND_TIMEOUT_S` is closed. A socket whose
+  session ends (logged out, expired, user disabled) is closed with 1008 within
+  :data:`SESSION_CHECK_S` plus the session cache's 10 s.
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
 from backend.api.deps import ViewerUser
 from backend.api.websockets import _authenticate as authenticate
+from backend.api.websockets import _token as token_of
+from backend.services import auth
 
 router = APIRouter(tags=["3d view"])
 
@@ -40,9 +44,10 @@ CLIENT_PAGE = Path(viser.__file__).resolve().parent / "client" / "build" / "inde
 MAX_SCENE_MESSAGE_BYTES = 4 * 1024 * 1024    # viser → browser; the rig's scene is primitives, KiB in all
 SEND_TIMEOUT_S = 15.0                          # a browser taking nothing for this long is closed
 CONNECT_TIMEOUT_S = 5.0
+SESSION_CHECK_S = 5.0                          # how often an open socket's session is checked again
 FRAMEABLE_BY_OWN_PAGES = {"X-Frame-Options": "SAMEORIGIN", "Content-Security-Policy": "frame-ancestors 'self'",
                           "Cache-Control": "private, no-cache"}
-UNEXPECTED, TRY_AGAIN_LATER = 1011, 1013
+POLICY_VIOLATION, UNEXPECTED, TRY_AGAIN_LATER = 1008, 1011, 1013
 
 
 @router.get("/viser/", include_in_schema=False)
@@ -74,14 +79,30 @@ async def scene_socket(websocket: WebSocket) -> None:
         return
     await websocket.accept(subprotocol=asked)          # echoed, or the browser drops the socket
     async with upstream:
+        session = asyncio.create_task(_session_ends(websocket))
         relays = [asyncio.create_task(_browser_to_viser(websocket, upstream)),
-                  asyncio.create_task(_viser_to_browser(websocket, upstream))]
+                  asyncio.create_task(_viser_to_browser(websocket, upstream)), session]
         _, pending = await asyncio.wait(relays, return_when=asyncio.FIRST_COMPLETED)
         for relay in pending:
             relay.cancel()
         await asyncio.gather(*relays, return_exceptions=True)
+    ended = session.done() and not session.cancelled() and session.exception() is None
     with contextlib.suppress(RuntimeError, WebSocketDisconnect):
-        await websocket.close(code=_browser_close_code(upstream.close_code))
+        if ended:
+            await websocket.close(code=POLICY_VIOLATION, reason="the session has ended: log in again")
+        else:
+            await websocket.close(code=_browser_close_code(upstream.close_code))
+
+
+async def _session_ends(websocket: WebSocket) -> None:
+    """Return once the socket's session has ended (logged out, expired, user disabled), checked
+    every :data:`SESSION_CHECK_S` through the session cache (:mod:`backend.api.session_cache`)."""
+    sessions, token = websocket.app.state.estop_path.sessions, token_of(websocket)
+    while True:
+        await asyncio.sleep(SESSION_CHECK_S)
+        user = await sessions.resolve(token)
+        if user is None or not auth.has_role(user, "viewer"):
+            return
 
 
 async def _browser_to_viser(websocket: WebSocket, upstream) -> None:

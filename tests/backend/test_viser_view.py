@@ -23,7 +23,7 @@ from websockets.sync.client import connect
 
 from api_fixtures import running_app, wait_until
 from backend.api.body_limit import MAX_BODY_BYTES
-from backend.viser_view import colours
+from backend.viser_view import colours, routes
 from backend.viser_view.placement import platform_points, platform_transform
 from backend.viser_view.routes import CLIENT_PAGE
 from backend.viser_view.service import ViserView
@@ -123,6 +123,19 @@ def test_a_round_trip_through_the_proxy_reaches_viser(api):
         frames = [ws.recv(timeout=10) for _ in range(5)]      # the scene updates, viser → browser
         assert all(isinstance(frame, bytes) for frame in frames)
     wait_until(lambda: view.viewers() == 0, 10.0, message="viser to see the viewer go")
+
+
+def test_an_open_socket_is_closed_when_its_session_ends(api, monkeypatch):
+    monkeypatch.setattr(routes, "SESSION_CHECK_S", 0.2)
+    token = api.login("viewer1")
+    with connect(f"{api.server.ws_url}/viser", subprotocols=[PROTOCOL], open_timeout=10, ping_interval=None,
+                 additional_headers={"Cookie": f"lbcb_session={token}"}) as ws:
+        ws.recv(timeout=10)
+        assert api.http.post("/api/auth/logout", headers={"Authorization": f"Bearer {token}"}).status_code == 200
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                ws.recv(timeout=30)                      # the session cache trusts a token for 10 s
+    assert closed.value.rcvd.code == 1008
 
 
 def test_a_browser_message_above_the_body_limit_closes_the_socket(api):
