@@ -19,6 +19,9 @@ def finished_run(server):
     """A closed run of three displacement steps in x; its id."""
     with server.client("admin") as admin:
         ready_to_move(admin)
+        newest = admin.get("/api/runs", params={"limit": 1}).json()
+        if newest and newest[0]["stopped_at"] is None:           # left open by an earlier test
+            admin.post("/api/runs/stop", json={"exit_status": "aborted", "reason": "closed by test_archive"})
         run = admin.post("/api/runs", json={"specimen_name": "archive test", "specimen_notes": "browser"})
         assert run.status_code == 201, run.text
         run_id = run.json()["id"]

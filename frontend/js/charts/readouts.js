@@ -19,6 +19,7 @@ export class Readouts {
     this.extremes = new Map();
     this.cells = new Map();
     this.changed = true;
+    this.labelled = null;           // the unit system the labels show
     this.build();
   }
 
@@ -64,9 +65,11 @@ export class Readouts {
   render() {
     if (!this.changed) return;
     this.changed = false;
+    const relabel = this.labelled !== this.units.system;
+    this.labelled = this.units.system;
     for (const [column, { cells, unit, kind }] of this.cells) {
       const convert = this.units[kind];
-      unit.textContent = `(${this.units.label(kind)})`;
+      if (relabel) unit.textContent = `(${this.units.label(kind)})`;
       const e = this.extremes.get(column);
       const values = [this.latest.get(column), e?.min, e?.max, e?.peak];
       values.forEach((v, i) => {
