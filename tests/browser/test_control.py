@@ -215,3 +215,43 @@ def test_the_calibration_runs_to_its_tables_and_an_admin_accepts_it(server, page
         versions = admin.get("/api/configurations/browser-calibrated/versions").json()
         assert any((v["document"].get("calibration") or {}).get("initial_lengths_m")
                    == pending["initial_lengths_after_m"] for v in versions)
+
+
+def test_a_path_beyond_the_limits_is_refused_and_a_previewed_playlist_and_a_jog_run(server, page_as):
+    _give_control(server, "operator")
+    with server.client("operator") as operator:
+        _ready(operator)
+        command(operator, "step", target=[0.0] * 6, settings={"ramp_time_s": 0.5, "hold_time_s": 0.2})
+        wait_status(operator, lambda s: s["phase"] == "idle", STEP_TIMEOUT_S)
+        page = page_as("operator", "#/control")
+        generator = _panel(page, "Function generator")
+        page.get_by_test_id("ctl-fg-verdict").filter(has_text="Within the limits").wait_for(timeout=UI_TIMEOUT_MS)
+        page.get_by_test_id("ctl-fg-amplitude-0").fill("30")        # mm: the band is ±25.4 mm
+        page.get_by_test_id("ctl-fg-verdict").filter(has_text="Leaves the limits").wait_for(timeout=UI_TIMEOUT_MS)
+        steps = command(operator, "status")["steps"]
+        generator.get_by_role("button", name="Start function").click()
+        generator.locator(".ctl-error").filter(has_text="not started").wait_for(timeout=UI_TIMEOUT_MS)
+        status = command(operator, "status")
+        assert status["phase"] == "idle" and status["steps"] == steps      # nothing was sent
+
+        playlist = _panel(page, "Playlist")
+        page.get_by_test_id("ctl-pl-text").fill("x,y,z,rx,ry,rz\n0.3,0,0,0,0,0\n0,0,0,0,0,0\n")
+        playlist.get_by_role("button", name="Run playlist").click()      # not previewed yet: refused
+        playlist.locator(".ctl-error").filter(has_text="preview").wait_for(timeout=UI_TIMEOUT_MS)
+        playlist.get_by_role("button", name="Preview").click()
+        assert page.get_by_test_id("ctl-pl-rows").locator("tbody tr").count() == 2
+        page.get_by_test_id("ctl-pl-verdict").filter(has_text="2 steps within the limits").wait_for()
+        playlist.get_by_role("button", name="Run playlist").click()
+        wait_status(operator, lambda s: s["steps"] >= steps + 2 and s["phase"] == "idle", STEP_TIMEOUT_S)
+        assert all(not error.is_visible() for error in playlist.locator(".ctl-error").all())
+
+        jog = _panel(page, "Actuator jog")
+        page.get_by_test_id("ctl-jog-actuator").select_option("Y1")
+        steps = command(operator, "status")["steps"]
+        before = _wait(lambda: (lambda s: s if s and s["step"] == steps else None)(_last_step(operator)), 20,
+                       "the playlist's last step stored")
+        jog.get_by_role("button", name="+ Jog").click()
+        wait_status(operator, lambda s: s["steps"] > steps and s["phase"] == "idle", STEP_TIMEOUT_S)
+        after = _wait(lambda: (lambda s: s if s and s["step"] > steps else None)(_last_step(operator)), 20,
+                      "the jog's step stored")
+        assert after["strokes"][2] - before["strokes"][2] == pytest.approx(1e-4, abs=2e-5)   # 0.1 mm on Y1
