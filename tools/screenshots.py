@@ -30,7 +30,7 @@ from conftest import CHROMIUM, CHROMIUM_ARGS, CREDENTIALS, Server  # noqa: E402
 
 VIEWPORTS = ({"width": 1280, "height": 800}, {"width": 820, "height": 1180})
 PAGES = ("monitor", "control", "settings", "archive", "view3d")
-SETTLE_S = {"monitor": 6.0, "view3d": 4.0}     # live charts (3 sine cycles) and the 3D scene need a moment
+SETTLE_S = {"monitor": 6.0, "view3d": 8.0}     # live charts (3 sine cycles) and the 3D scene's fade-in
 DEFAULT_SETTLE_S = 1.5
 READY_TIMEOUT_MS = 20_000
 
@@ -85,6 +85,8 @@ def capture(browser, url: str, username: str, password: str, out: Path, before_m
                 opener = page.locator("button.open-run").first
                 opener.wait_for(timeout=READY_TIMEOUT_MS)
                 opener.click()
+            if name == "view3d":        # viser's panel: its scene has come through the proxy
+                page.frame_locator("#view3d-frame").get_by_text("Colour by").first.wait_for(timeout=90_000)
             time.sleep(SETTLE_S.get(name, DEFAULT_SETTLE_S))
             written.append(out / f"{name}-{size}.png")
             page.screenshot(path=written[-1], full_page=True)
