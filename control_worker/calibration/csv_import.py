@@ -12,6 +12,10 @@ stop (their mean and standard error are the stop's reading). Every stop of
 the table must be present, and no other. The update is then one pass of
 Eqs. 4.25-4.28 and 4.19; as no measurement follows it, the "after" table is
 the residual the update predicts, εU − SU·εl.
+
+The full method's stops (:func:`plan.full_stroke_stops`, numbered 0..n−1, with
+the time each was read) are completed the same way by :func:`full_import`:
+the identification of :mod:`full` on the imported poses.
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ import math
 
 import numpy as np
 
-from control_worker.calibration.plan import calibration_section
+from control_worker.calibration.full import FullCalibrationSettings, KinematicModel
+from control_worker.calibration.plan import calibration_section, full_result, identify_readings
 from control_worker.calibration.procedure import Reading, errors_from_readings
 from control_worker.calibration.sensitivity import CalibrationError, compute_sensitivity, solve_length_errors
 from control_worker.geometry import Geometry
@@ -90,3 +95,32 @@ def apply_import(record: dict, text: str, geometry: Geometry, control_point_m,
             "after_is_prediction": True,
             "error_norm_before": float(np.linalg.norm(errors)), "error_norm_after": float(np.linalg.norm(residual)),
             "noise_norm": float(np.linalg.norm(noise)), "stops": table}
+
+
+def full_import(record: dict, text: str, geometry: Geometry, control_point_m, truth=None):
+    """The identification of an ``awaiting-import`` full-method ``record`` from the CSV ``text``.
+
+    The CSV is checked now (:class:`CalibrationError`, ``record`` unchanged);
+    the returned function (no arguments) identifies θ
+    (:func:`plan.identify_readings`) and returns the pending result, whose
+    verification is missing: it needs the instrument live, so calibrate again
+    with it or verify after accepting. ``geometry``: the one the strokes were
+    taken with; ``truth``: the simulation's θ or None.
+    """
+    table = record["stops"]
+    readings = parse_readings(text, len(table))
+    joined = [Reading(readings[e["stop"]].mean(axis=0),
+                      readings[e["stop"]].std(axis=0, ddof=1) / math.sqrt(len(readings[e["stop"]])),
+                      np.array(e["strokes_m"]), np.array(e["stroke_error_m"])) for e in table]
+    settings = FullCalibrationSettings.model_validate(record["settings"])
+    model = KinematicModel(geometry, np.asarray(control_point_m, dtype=float))
+    poses = np.array([e["pose"] for e in table])
+
+    def identified() -> dict:
+        identification = identify_readings(model, joined, settings)
+        out, _ = full_result(model, poses, identification, np.array(record["gains_before"]),
+                             record.get("calibration_before"), truth)
+        return {**out, "instrument": "import", "verification": None, "stops": table,
+                "stops_journaled": record.get("stops_journaled")}
+
+    return identified

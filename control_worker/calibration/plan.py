@@ -222,47 +222,104 @@ def full_calibration(runner: StepRunner, settings: FullCalibrationSettings,
     return _full(runner, settings, checks, in_use, truth)
 
 
-def _full(runner: StepRunner, settings: FullCalibrationSettings, checks: Verification | None,
-          in_use: dict | None, truth) -> Plan:
-    kin = runner.kinematics
-    model = KinematicModel(kin.geometry, kin.control_point_m)
+def _designed(runner: StepRunner, model: KinematicModel, settings: FullCalibrationSettings) -> Generator:
+    """Requests: the D-optimal poses within the limit bands, checked as a path; returns them."""
     poses = yield ("compute", lambda: design_poses(model, settings, lambda p: within_limits(runner, p)))
-    targets = kin.inverse_many(poses)
-    runner.limits.check_path(poses, targets, runner.time_s)
-    counter = StopCounter("full")
-    before = None if checks is None else (yield from checks.run(checks.model_in_use(), counter, "verification-before"))
-    readings = []
-    for target in targets:
+    runner.limits.check_path(poses, runner.kinematics.inverse_many(poses), runner.time_s)
+    return poses
+
+
+def _identification_stops(runner: StepRunner, poses: np.ndarray, settings: FullCalibrationSettings,
+                          counter: StopCounter) -> Generator:
+    """Requests: each pose by stroke steps of the inverse in use, read, journaled; back to
+    zero stroke. Returns the :class:`Reading` and the time (s) of every stop."""
+    readings, times = [], []
+    for target in runner.kinematics.inverse_many(poses):
         result = yield from move_requests(runner, target, settings.step, cartesian=False)
         readings.append(reading(*(yield ("read", settings.samples))))
+        times.append(runner.time_s)
         yield counter.record(result, readings[-1], "identification")
     yield from move_requests(runner, np.zeros(6), settings.step, cartesian=False)
-    identification = yield ("compute", lambda: identify(
-        model, [r.pose for r in readings], [r.strokes for r in readings], settings,
-        [r.pose_error for r in readings], [r.stroke_error for r in readings]))
+    return readings, times
+
+
+def full_result(model: KinematicModel, poses: np.ndarray, identification, gains_before: np.ndarray,
+                in_use: dict | None, truth) -> tuple[dict, BoxModel]:
+    """The pending result of an identification from ``model`` (the geometry in use), and
+    the updated :class:`BoxModel`. ``gains_before``: the LVDT gains the readings were
+    corrected by; ``truth``: the simulation's θ or None."""
     theta = identification.theta
-    updated = BoxModel(model.geometry(theta), kin.control_point_m, theta[42:48].copy(), theta[48:54].copy())
-    gains = (1.0 + gains_in_use(runner)) * (1.0 + updated.lvdt_gains) - 1.0
+    updated = BoxModel(model.geometry(theta), model.control_point_m, theta[42:48].copy(), theta[48:54].copy())
+    gains = (1.0 + np.asarray(gains_before)) * (1.0 + updated.lvdt_gains) - 1.0
     parameters = [{"name": name, "identified": float(theta[k]), "identifiable": bool(identification.identifiable[k]),
                    **({} if truth is None else {"true": float(truth[k])})}
                   for k, name in enumerate(parameter_names())]
     out = {"state": "pending", "method": "full",
-           "initial_lengths_before_m": kin.geometry.initial_lengths_m.tolist(),
+           "initial_lengths_before_m": model.nominal.initial_lengths_m.tolist(),
            "initial_lengths_after_m": updated.geometry.initial_lengths_m.tolist(),
            "calibration_after": calibration_section(updated.geometry, gains, in_use, pins=True),
            "instrument_frame": {"offset_m": updated.instrument_frame[:3].tolist(),
                                 "angles_rad": updated.instrument_frame[3:].tolist(),
                                 "note": "the external instrument's frame in box axes (with its constant "
                                         "bias): a property of the instrument, not of the box"},
-           "parameters": parameters, "identification_poses": poses.tolist(),
+           "parameters": parameters, "identification_poses": np.asarray(poses).tolist(),
            "identification_rank": identification.rank,
            "identification_condition_number": identification.condition_number,
            "null_space_dimension": int(identification.null_space.shape[1]),
-           "residual_rms_m": identification.residual_rms_m, "solver_iterations": identification.iterations,
-           "stops_journaled": counter.count}
+           "residual_rms_m": identification.residual_rms_m, "solver_iterations": identification.iterations}
+    return out, updated
+
+
+def identify_readings(model: KinematicModel, readings, settings: FullCalibrationSettings):
+    """:func:`full.identify` of the stops' :class:`Reading`, weighted by their standard errors."""
+    return identify(model, [r.pose for r in readings], [r.strokes for r in readings], settings,
+                    [r.pose_error for r in readings], [r.stroke_error for r in readings])
+
+
+def _full(runner: StepRunner, settings: FullCalibrationSettings, checks: Verification | None,
+          in_use: dict | None, truth) -> Plan:
+    kin = runner.kinematics
+    model = KinematicModel(kin.geometry, kin.control_point_m)
+    poses = yield from _designed(runner, model, settings)
+    counter = StopCounter("full")
+    before = None if checks is None else (yield from checks.run(checks.model_in_use(), counter, "verification-before"))
+    readings, _ = yield from _identification_stops(runner, poses, settings, counter)
+    identification = yield ("compute", lambda: identify_readings(model, readings, settings))
+    out, updated = full_result(model, poses, identification, gains_in_use(runner), in_use, truth)
+    out["stops_journaled"] = counter.count
     if checks is not None:
         check_verification(runner, updated, checks.amplitudes, checks.held_out)
         after = yield from checks.run(updated, counter, "verification-after")
         out["verification"] = tables(before, after)
         out["stops_journaled"] = counter.count
     return out
+
+
+def full_stroke_stops(runner: StepRunner, settings: FullCalibrationSettings, in_use: dict | None = None) -> Plan:
+    """The full method's poses for an external instrument whose readings are imported later.
+
+    Designs and drives the poses as :func:`full_calibration` does (the limits
+    apply) and returns the stop table (state "awaiting-import"): per stop its
+    number, time (s), the pose aimed at and the LVDT strokes averaged there
+    with their standard error; :func:`csv_import.full_import` identifies from
+    the instrument's CSV. There is no verification: it needs the instrument live.
+    """
+    return _full_stops(runner, settings, in_use)
+
+
+def _full_stops(runner: StepRunner, settings: FullCalibrationSettings, in_use: dict | None) -> Plan:
+    kin = runner.kinematics
+    poses = yield from _designed(runner, KinematicModel(kin.geometry, kin.control_point_m), settings)
+    counter = StopCounter("full")
+    readings, times = yield from _identification_stops(runner, poses, settings, counter)
+    table = [{"stop": k, "time_s": t, "pose": pose.tolist(), "strokes_m": r.strokes.tolist(),
+              "stroke_error_m": r.stroke_error.tolist()} for k, (pose, r, t) in enumerate(zip(poses, readings, times))]
+    return {"state": "awaiting-import", "method": "full",
+            "initial_lengths_before_m": kin.geometry.initial_lengths_m.tolist(), "calibration_before": in_use,
+            "gains_before": gains_in_use(runner).tolist(), "settings": settings.model_dump(mode="json"),
+            "stops": table, "stops_journaled": counter.count}
+
+
+def computation(function) -> Plan:
+    """A plan of one ``("compute", function)`` request: returns its value (off the control loop)."""
+    return (yield ("compute", function))

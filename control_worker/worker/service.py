@@ -35,10 +35,10 @@ import numpy as np
 from pydantic import BaseModel, Field, ValidationError
 
 from control_worker.calibration.corrected_daq import GainCorrectedDaq
-from control_worker.calibration.csv_import import apply_import
+from control_worker.calibration.csv_import import apply_import, full_import
 from control_worker.calibration.full import FullCalibrationSettings
-from control_worker.calibration.plan import (VerificationSettings, full_calibration, gains_in_use,
-                                             lengths_calibration, stroke_stops)
+from control_worker.calibration.plan import (VerificationSettings, computation, full_calibration,
+                                             full_stroke_stops, gains_in_use, lengths_calibration, stroke_stops)
 from control_worker.calibration.procedure import CalibrationSettings
 from control_worker.calibration.simulated_truth import simulated_parameters
 from control_worker.control.faults import StepFault
@@ -586,17 +586,14 @@ class Worker:
         Refused before any motion when the box has no external instrument (with
         ``instrument: "simulated"``), the paths are not identifiable or the
         paths or verification poses are beyond the limits. With ``instrument:
-        "import"`` (six-length method only) only the stops' strokes are kept,
-        for :meth:`_calibration_import`. A previous result not yet accepted is
+        "import"`` only the stops' strokes are kept, for
+        :meth:`_calibration_import` (no verification: it needs the instrument live). A previous result not yet accepted is
         discarded once the new one has started.
         """
         request = _Calibrate.model_validate(params)
         if request.instrument == "simulated" and self._external_instrument() is None:
             raise CommandError("not-supported", "this DAQ has no simulated external instrument: "
                                "use instrument 'import' and calibration_import")
-        if request.method == "full" and request.instrument == "import":
-            raise CommandError("not-supported", "the full calibration verifies on the identified model, which "
-                               "needs the instrument live: import readings with method 'lengths'")
         self._require_motion_allowed()
         in_use = None if self.config.calibration is None else self.config.calibration.model_dump(mode="json")
         if request.method == "full":
@@ -605,7 +602,8 @@ class Worker:
                                                step=request.step or defaults.step,
                                                max_condition=request.max_condition)
             truth = simulated_parameters(self.daq, self.runner.kinematics.geometry, gains_in_use(self.runner))
-            plan = full_calibration(self.runner, settings, request.verification, in_use, truth)
+            plan = (full_calibration(self.runner, settings, request.verification, in_use, truth)
+                    if request.instrument == "simulated" else full_stroke_stops(self.runner, settings, in_use))
         else:
             settings = CalibrationSettings(paths_m=request.paths_m, samples=request.samples,
                                            max_iterations=request.max_iterations,
@@ -628,13 +626,24 @@ class Worker:
 
     def _calibration_import(self, params: dict) -> dict:
         """Complete an ``awaiting-import`` calibration with the instrument's CSV
-        (:mod:`control_worker.calibration.csv_import`); a bad CSV changes nothing."""
+        (:mod:`control_worker.calibration.csv_import`); a bad CSV changes nothing.
+        The full method identifies as a plan of its own (``calibration_status``
+        "running", then "pending"; an identification that fails its checks ends it
+        with the stops still awaiting their readings)."""
         text = _Import.model_validate(params).csv
         if self.calibration is None or self.calibration["state"] != "awaiting-import":
             raise CommandError("no-calibration", "no calibration is waiting for imported readings")
         kinematics = self.runner.kinematics
         if kinematics.geometry.initial_lengths_m.tolist() != self.calibration["initial_lengths_before_m"]:
             raise CommandError("unsafe", "the geometry changed since the strokes were taken: calibrate again")
+        if self.calibration["method"] == "full":
+            if gains_in_use(self.runner).tolist() != self.calibration["gains_before"]:
+                raise CommandError("unsafe", "the LVDT gains changed since the strokes were taken: calibrate again")
+            if self.plan is not None:
+                raise CommandError("busy", f"busy ({self.phase}); cancel first")
+            truth = simulated_parameters(self.daq, kinematics.geometry, gains_in_use(self.runner))
+            identified = full_import(self.calibration, text, kinematics.geometry, kinematics.control_point_m, truth)
+            return self._start_plan("calibrate", computation(identified))   # identified off the loop
         self.calibration = apply_import(self.calibration, text, kinematics.geometry, kinematics.control_point_m)
         return {"state": "pending", "error_norm_before": self.calibration["error_norm_before"],
                 "error_norm_after": self.calibration["error_norm_after"]}

@@ -25,6 +25,7 @@ from control_worker.calibration.sensitivity import CalibrationError
 from control_worker.calibration.verification import cartesian_capacity
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import preset
+from control_worker.kinematics import Kinematics
 from control_worker.limit_settings import BandSettings, LimitSettings
 from control_worker.limits import LimitViolation
 from control_worker.simulation.config import KinematicErrorModel, SimulatedBoxConfig, SpecimenModel
@@ -243,12 +244,44 @@ def test_a_bad_calibration_section_is_refused_and_nothing_changes(calibrated, se
     assert worker._calibration_status({})["state"] == "pending"
 
 
-def test_the_full_method_with_an_imported_instrument_is_refused(tmp_path):
+def _instrument_csv(worker: Worker, record: dict, rows_per_stop: int = 20) -> str:
+    """What the simulated box's misaligned, biased instrument reads at each stop."""
+    box = worker.daq.box
+    truth = Kinematics(box.true_geometry)
+    rng = np.random.default_rng(7)
+    lines = ["stop,x_m,y_m,z_m,rx_rad,ry_rad,rz_rad"]
+    for entry in record["stops"]:
+        pistons = np.array(entry["strokes_m"]) / (1.0 + box.errors.lvdt_gains)
+        seen = box.errors.to_instrument(truth.forward(pistons, guess=np.zeros(6))) + box.errors.bias
+        for _ in range(rows_per_stop):
+            noisy = seen + rng.normal(0.0, 1e-6, 6) * np.array([1, 1, 1, 1e-2, 1e-2, 1e-2])
+            lines.append(",".join([str(entry["stop"]), *(f"{v:.12e}" for v in noisy)]))
+    return "\n".join(lines) + "\n"
+
+
+def test_the_full_method_with_an_imported_instrument(tmp_path):
     w = virtual_worker(tmp_path, _config())
     try:
-        with pytest.raises(CommandError) as refused:
-            w._calibrate({**FULL, "instrument": "import"})
-        assert refused.value.code == "not-supported" and w.plan is None
+        w._calibrate({**FULL, "instrument": "import", "samples": 20})
+        _run_plan(w)
+        record = w._calibration_status({})
+        assert record["state"] == "awaiting-import" and record["method"] == "full"
+        assert [e["stop"] for e in record["stops"]] == list(range(FULL["poses"]))
+        text = _instrument_csv(w, record)
+        spoiled = "\n".join(line for line in text.splitlines() if not line.startswith("3,"))
+        with pytest.raises(ValueError, match="stop"):
+            w._calibration_import({"csv": spoiled})
+        assert w._calibration_status({}) == record and w.plan is None
+        assert w._calibration_import({"csv": text})["started"] == "calibrate"
+        _run_plan(w)
+        result = w._calibration_status({})
+        assert result["state"] == "pending" and result["instrument"] == "import", w.fault_reason
+        assert result["verification"] is None           # the instrument is not live: verify after accepting
+        gains = [(p["true"], p["identified"]) for p in result["parameters"] if p["name"].startswith("lvdt_gain_")]
+        true, found = np.array(gains).T
+        assert np.max(np.abs(found - true)) < 0.25 * np.max(np.abs(true))
+        assert set(result["calibration_after"]) == {"initial_lengths_m", "base_pins_m", "platform_pins_m",
+                                                    "lvdt_gains"}
     finally:
         w.close()
 
