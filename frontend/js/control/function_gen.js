@@ -143,5 +143,5 @@ export function functionPanel(ctx, machine) {
     }
   }
 
-  return { element, update, preview };
+  return { element, update };
 }

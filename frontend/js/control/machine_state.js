@@ -17,8 +17,10 @@ export function latchedKinds(bits) {
 }
 
 /**
- * The box's state for the panels. ``onChange(cb)`` → unsubscribe; cb(state) after
- * each status answer or telemetry message. ``refresh()`` asks for the status now.
+ * The box's state for the panels: ``state.status`` (the worker's ``status``),
+ * ``state.values`` (the latest telemetry, SI), ``state.limits`` (the limits in force,
+ * read once). ``onChange(cb)`` → unsubscribe; cb(state) after each status answer or
+ * telemetry message. ``refresh()`` asks for the status now.
  */
 export function createMachineState(ctx) {
   const listeners = new Set();
@@ -69,7 +71,6 @@ export function createMachineState(ctx) {
   return {
     state,
     refresh,
-    loadLimits,
     onChange(cb) {
       listeners.add(cb);
       return () => listeners.delete(cb);

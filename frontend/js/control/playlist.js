@@ -17,8 +17,9 @@ function playlistProblems(parsed, limits, units) {
   const problems = [];
   const format = (kind) => (j, v) => `${show(units.fromSI(kind(j), v))} ${units.label(kind(j))}`;
   parsed.items.forEach((item, k) => {
-    const loads = DOF_NAMES.map((n, i) => i).filter((i) => item.load_axes.includes(DOF_NAMES[i]));
-    const shown = DOF_NAMES.map((n, i) => i).filter((i) => !item.load_axes.includes(DOF_NAMES[i]));
+    const axes = DOF_NAMES.map((name, i) => [i, item.load_axes.includes(name)]);
+    const loads = axes.filter(([, load]) => load).map(([i]) => i);
+    const shown = axes.filter(([, load]) => !load).map(([i]) => i);
     for (const p of outsideBand(limits.displacement, [item.target], DOF_LABELS, format(units.poseKind), shown)) {
       problems.push(`step ${k + 1}: ${p}`);
     }

@@ -58,7 +58,8 @@ export function safeStartPanel(ctx, machine) {
     const trips = latchedKinds(state.values.limit_state || 0);
     readout.trips.textContent = trips.length ? trips.join(", ") : "none";
     element.classList.toggle("ctl-tripped", trips.length > 0);
-    const reason = status && status.fault ? `${status.fault}: ${status.fault_reason}` : "";
+    const reason = state.statusError ? `worker status unavailable: ${state.statusError}`
+      : status && status.fault ? `${status.fault}: ${status.fault_reason}` : "";
     fault.textContent = reason;
     fault.hidden = !reason;
     const servo = state.values.servo_error;
