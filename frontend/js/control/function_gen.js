@@ -27,7 +27,8 @@ export function functionPanel(ctx, machine) {
     label: h("span", {}, ""),
     unit: h("span", { class: "ctl-unit" }, ""),
     amplitude: numberInput("0", { id: uid(`fg-amp-${i}`), "data-testid": `ctl-fg-amplitude-${i}` }),
-    offset: numberInput("0", { id: uid(`fg-off-${i}`), "data-testid": `ctl-fg-offset-${i}` }),
+    offset: numberInput("0", { id: uid(`fg-off-${i}`), "data-testid": `ctl-fg-offset-${i}`,
+      "aria-label": `offset ${i + 1}` }),
   }));
   const canvas = h("canvas", { class: "ctl-plot", "data-testid": "ctl-fg-preview", role: "img",
     "aria-label": "function generator path against the limits" });
@@ -64,6 +65,7 @@ export function functionPanel(ctx, machine) {
     endField.hidden = shape.value !== "sweep";
     axes.forEach((a) => {
       a.label.textContent = names()[a.i];
+      a.offset.setAttribute("aria-label", `${names()[a.i]} offset`);
       a.unit.textContent = units.label(kindOf(a.i));
     });
     let s;

@@ -55,6 +55,7 @@ export function playlistPanel(ctx, machine) {
     "aria-label": "playlist targets against the limits" });
   const verdict = h("p", { class: "ctl-verdict", role: "status", "data-testid": "ctl-pl-verdict" },
     "Preview the playlist before running it.");
+  const plotBox = h("div", { class: "ctl-plot-box", hidden: "" }, canvas);     // shown once previewed
   let previewed = null;          // {text, parsed, problems} of the last preview
 
   file.addEventListener("change", async () => {
@@ -84,9 +85,10 @@ export function playlistPanel(ctx, machine) {
       showError(previewSlot, error.message);
       verdict.textContent = "Fix the playlist, then preview it again.";
       verdict.className = "ctl-verdict ctl-bad";
-      drawPaths(canvas, [], "step");
+      plotBox.hidden = true;
       return;
     }
+    plotBox.hidden = false;
     const problems = playlistProblems(parsed, machine.state.limits, units);
     previewed = { text: text.value, parsed, problems };
     tableBox.append(h("table", { class: "ctl-table", "data-testid": "ctl-pl-rows" },
@@ -133,7 +135,7 @@ export function playlistPanel(ctx, machine) {
     field("Targets (CSV: x,y,z,rx,ry,rz[,load_axes])", text,
       `displacements in ${units.label("length")} / ${units.label("angle")}, loads in ${units.label("force")} / ${units.label("moment")}`),
     buttons(previewButton), previewSlot,
-    tableBox, h("div", { class: "ctl-plot-box" }, canvas), verdict,
+    tableBox, plotBox, verdict,
     buttons(actionButton("Run playlist", run, slot, { className: "ctl-pl-run" })),
     slot);
 
