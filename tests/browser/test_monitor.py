@@ -21,6 +21,12 @@ def test_waveforms_and_xy_plot_follow_a_step(server, page_as):
     page = page_as("viewer", "#/monitor")
     page.wait_for_selector("#monitor-xy-chart[data-points]:not([data-points='0'])", timeout=WAIT_MS)
     draws_before = _number(page, "#monitor-actuator-chart", "data-draws")
+    waveform_points = _number(page, "#monitor-actuator-chart", "data-points")
+    xy_points = _number(page, "#monitor-xy-chart", "data-points")
+    page.click("#monitor-xy-clear")                    # the X–Y trace starts afresh, the waveforms keep theirs
+    page.wait_for_function("(before) => Number(document.querySelector('#monitor-xy-chart').dataset.points)"
+                           " < Math.min(50, before / 2)", arg=xy_points, timeout=WAIT_MS)
+    assert _number(page, "#monitor-actuator-chart", "data-points") >= waveform_points
     with server.client("admin") as admin:
         ready_to_move(admin)
         try:

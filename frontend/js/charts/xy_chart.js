@@ -64,6 +64,7 @@ export class XYChart {
     this.points = points;
     this.height = height;
     this.markers = markers;
+    this.since = 0;                 // store.count when the plot was last cleared
     this.plot = null;
     this.drawnVersion = -1;
     this.draws = 0;
@@ -101,8 +102,17 @@ export class XYChart {
     this.update();
   }
 
+  /** Start the trace afresh from the next row (the store keeps its rows for other charts). */
+  clear() {
+    this.since = this.store.count;
+    this.drawnVersion = -1;
+    this.update();
+  }
+
   data() {
-    const [xs, ys] = this.store.window([this.x.column, this.y.column], this.points);
+    if (this.store.count < this.since) this.since = 0;           // the store was refilled (a new history)
+    const rows = Math.min(this.points, this.store.count - this.since);
+    const [xs, ys] = this.store.window([this.x.column, this.y.column], rows);
     const show = (column, convert) => (convert ? column.map((v) => (v == null ? null : convert(v))) : column);
     return [null, [show(xs, this.x.toDisplay), show(ys, this.y.toDisplay)]];
   }

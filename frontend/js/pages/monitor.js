@@ -100,7 +100,7 @@ export function mount(root, ctx) {
         cartesianChart),
       h("section", { class: "chart-panel" },
         h("div", { class: "chart-panel-head" }, h("h3", null, "X–Y plot"),
-          h("button", { type: "button", id: "monitor-xy-clear", onclick: () => { store.clear(); redrawAll(); } },
+          h("button", { type: "button", id: "monitor-xy-clear", onclick: () => charts.xy.clear() },
             "Clear")),
         h("div", { class: "xy-selectors" },
           h("label", { for: "monitor-xy-x" }, "X"),
