@@ -1,5 +1,6 @@
 #!/bin/sh
-# Refresh the vendored third-party browser files under frontend/vendor/ from the npm registry.
+# Refresh the vendored third-party browser files under frontend/vendor/ from the npm registry,
+# each with VERSION (version, tarball sha256), SOURCE (package, tarball URL, files) and LICENSE.
 # Run from anywhere (`make vendor`); needs curl, tar and sha256sum, not Node.
 # The app itself never fetches anything at run time: the files are committed.
 set -eu
@@ -26,12 +27,14 @@ vendor_uplot() {
     cp "$work/package/dist/uPlot.iife.min.js" "$work/package/dist/uPlot.min.css" "$dest/"
     cp "$work/package/LICENSE" "$dest/LICENSE"
     cat > "$dest/VERSION" <<INFO
-name: uPlot
-version: $UPLOT_VERSION
-source package: uplot (npm)
-tarball: $url
+uPlot $UPLOT_VERSION
 tarball sha256: $sha
-files: dist/uPlot.iife.min.js, dist/uPlot.min.css, LICENSE (MIT)
+INFO
+    cat > "$dest/SOURCE" <<INFO
+npm package: uplot@$UPLOT_VERSION
+tarball: $url
+files: package/dist/uPlot.iife.min.js, package/dist/uPlot.min.css, package/LICENSE (MIT)
+refresh: make vendor (tools/vendor.sh)
 INFO
     echo "frontend/vendor/uplot: uPlot $UPLOT_VERSION ($sha)"
 }
