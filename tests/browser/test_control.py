@@ -101,12 +101,20 @@ def test_auto_balance_then_pressure_on_and_the_interlock_says_why(server, page_a
         assert command(operator, "status")["pressure"] == "high"
 
 
-def test_a_cartesian_step_with_z_in_load_control(server, page_as):
+def test_a_cartesian_step_with_z_in_load_control_in_a_run_with_notes(server, page_as):
     _give_control(server, "operator")
     with server.client("operator") as operator:
         _ready(operator)
+        operator.post("/api/runs/stop", json={"exit_status": "aborted"})     # one an earlier test left open
         before = command(operator, "status")["steps"]
         page = page_as("operator", "#/control")
+        run = _panel(page, "Run")
+        page.get_by_test_id("ctl-run-name").fill("pier P1")
+        page.get_by_test_id("ctl-run-notes").fill("axial 2 kN, browser test")
+        run.get_by_role("button", name="Start run").click()
+        page.get_by_test_id("ctl-run-current").filter(has_text="pier P1").wait_for(timeout=UI_TIMEOUT_MS)
+        opened = operator.get("/api/runs", params={"limit": 1}).json()[0]
+        assert opened["stopped_at"] is None and opened["specimen_notes"] == "axial 2 kN, browser test"
         move = _panel(page, "Cartesian move")
         page.get_by_test_id("ctl-target-x").wait_for()
         _wait(lambda: page.get_by_test_id("ctl-measured-x").inner_text() != "–", 20, "live values")
@@ -123,6 +131,14 @@ def test_a_cartesian_step_with_z_in_load_control(server, page_as):
         assert abs(step["loads"][2] - 2000.0) <= 50.0              # the load tolerance, N
         measured_z = float(page.get_by_test_id("ctl-measured-z").inner_text())
         assert abs(measured_z - 2.0) < 0.2                          # the page shows Fz in kN
+
+        page.get_by_test_id("ctl-run-reason").fill("done")
+        run.get_by_role("button", name="Stop run").click()
+        page.get_by_test_id("ctl-run-current").filter(has_text="No run open").wait_for(timeout=UI_TIMEOUT_MS)
+        stopped = operator.get(f"/api/runs/{opened['id']}").json()
+        assert stopped["exit_status"] == "success" and stopped["reason"] == "done"
+        steps = operator.get(f"/api/runs/{opened['id']}/steps").json()["items"]
+        assert [s["kind"] for s in steps] == ["mixed-step"]         # the step went into this run
 
 
 def test_a_limit_trip_is_shown_reset_and_the_back_off_move_works(server, page_as):
