@@ -1,6 +1,8 @@
 """The control page (issue 11) driven in Chromium against a served virtual box: the
-safe start with its interlock, a mixed step with z in load control, a limit trip
-shown, reset and backed off, and the calibration through to an admin's accept.
+safe start with its interlock, a mixed step with z in load control inside a run
+with notes, a limit trip shown, reset and backed off, a function path beyond the
+limits refused, a previewed playlist and a jog, and the calibration through to
+its tables and an admin's accept.
 
 Each test brings the worker to a known state through the API first (the session's
 server is shared with the other pages' tests); what is checked afterwards is the
@@ -34,6 +36,7 @@ def _wait(predicate, timeout_s: float, message: str):
 
 
 def _give_control(server, role: str) -> None:
+    """Control to ``role`` (the admin takes it over from whoever holds it)."""
     with server.client("admin") as admin:
         assert admin.post("/api/control/claim", params={"force": "true"}).status_code == 200
         if role != "admin":
@@ -62,6 +65,7 @@ def _ready(client) -> None:
 
 
 def _last_step(client) -> dict | None:
+    """The last journaled step of the newest run, or None."""
     runs = client.get("/api/runs", params={"limit": 1}).json()
     if not runs:
         return None
@@ -73,6 +77,7 @@ def _last_step(client) -> dict | None:
 
 
 def _panel(page, title: str):
+    """The control page's panel headed ``title``."""
     return page.locator("section.ctl-panel", has=page.locator(f"h2:text-is('{title}')"))
 
 
