@@ -57,3 +57,20 @@ def test_charts_are_seeded_from_history_on_reload(page_as):
     page.wait_for_function(
         f"() => Number(document.querySelector('#monitor-actuator-chart').dataset.points) >= {min(seeded, 400)}",
         timeout=SEEDED_DRAW_MS)
+
+
+def test_charts_pause_while_the_page_is_hidden(page_as):
+    page = page_as("viewer", "#/monitor")
+    page.wait_for_selector(".monitor-page[data-samples]", timeout=WAIT_MS)
+    hide = ("(hidden) => { Object.defineProperty(document, 'hidden', {configurable: true, get: () => hidden});"
+            " document.dispatchEvent(new Event('visibilitychange')); }")
+    page.evaluate(hide, True)
+    page.wait_for_timeout(200)                         # a frame already asked for may still draw
+    draws = _number(page, "#monitor-actuator-chart", "data-draws")
+    samples = _number(page, ".monitor-page", "data-samples")
+    page.wait_for_function(f"() => Number(document.querySelector('.monitor-page').dataset.samples) >= {samples + 10}",
+                           timeout=WAIT_MS)
+    assert _number(page, "#monitor-actuator-chart", "data-draws") == draws     # samples came, nothing drawn
+    page.evaluate(hide, False)
+    page.wait_for_function(f"() => Number(document.querySelector('#monitor-actuator-chart').dataset.draws) > {draws}",
+                           timeout=WAIT_MS)
