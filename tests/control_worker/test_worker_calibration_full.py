@@ -346,3 +346,20 @@ def test_limits_that_leave_no_poses_end_the_plan_before_motion(tmp_path):
         assert w.runner.step_count == 0 and not w.fault
     finally:
         w.close()
+
+
+def test_cancel_while_the_design_computes_drops_its_result(tmp_path):
+    w = virtual_worker(tmp_path, _config())
+    try:
+        w._calibrate({**FULL, "verification": None})
+        computing = w._computing
+        assert computing is not None and w.phase == "hold"
+        w._cancel({})
+        assert w.plan is None and w._computing is None
+        concurrent.futures.wait([computing], timeout=120)
+        assert computing.done()
+        run_ticks(w, 200)
+        assert w.plan is None and w.runner.step_count == 0
+        assert w._calibration_status({}) == {"state": "none"}
+    finally:
+        w.close()
