@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from control_worker.calibration.full import FullCalibrationSettings, KinematicModel
-from control_worker.calibration.plan import calibration_section, full_result, identify_readings
+from control_worker.calibration.plan import calibration_section, full_result, identify_readings, length_table
 from control_worker.calibration.procedure import Reading, errors_from_readings
 from control_worker.calibration.sensitivity import CalibrationError, compute_sensitivity, solve_length_errors
 from control_worker.geometry import Geometry
@@ -89,6 +89,7 @@ def apply_import(record: dict, text: str, geometry: Geometry, control_point_m,
             "initial_lengths_before_m": record["initial_lengths_before_m"],
             "initial_lengths_after_m": after.initial_lengths_m.tolist(),
             "calibration_after": calibration_section(after, np.zeros(6), record.get("calibration_before"), pins=False),
+            "table_4_6_initial_lengths": length_table(geometry.initial_lengths_m, after.initial_lengths_m),
             "paths_m": record["paths_m"], "sensitivity": sensitivity.matrices.tolist(),
             "rank": sensitivity.rank, "condition_number": sensitivity.condition_number,
             "cartesian_errors_before": errors.tolist(), "cartesian_errors_after": residual.tolist(),

@@ -41,6 +41,7 @@ from control_worker.calibration.verification_plan import (check_verification, he
                                                           verification_requests, within_limits)
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import StepRunner
+from control_worker.geometry import ACTUATOR_NAMES
 
 Plan = Generator[tuple, object, dict]
 
@@ -99,6 +100,13 @@ def tables(before, after) -> dict:
             "verification_percent_full_stroke_after": held_after.max_error_percent_full_stroke.tolist(),
             "verification_before": {**axes_before.to_dict(), "held_out": held_before.to_dict()},
             "verification_after": {**axes_after.to_dict(), "held_out": held_after.to_dict()}}
+
+
+def length_table(before, after) -> dict:
+    """Report Table 4.6: the initial lengths before and after and their change, m."""
+    before, after = np.asarray(before, dtype=float), np.asarray(after, dtype=float)
+    return {"actuators": list(ACTUATOR_NAMES), "before_m": before.tolist(), "after_m": after.tolist(),
+            "change_m": (after - before).tolist()}
 
 
 def gains_in_use(runner: StepRunner) -> np.ndarray:
@@ -188,6 +196,7 @@ def _iterate(runner: StepRunner, settings: CalibrationSettings, nominal, first, 
            "initial_lengths_before_m": nominal.initial_lengths_m.tolist(),
            "initial_lengths_after_m": geometry.initial_lengths_m.tolist(),
            "calibration_after": calibration_section(geometry, np.zeros(6), in_use, pins=False),
+           "table_4_6_initial_lengths": length_table(nominal.initial_lengths_m, geometry.initial_lengths_m),
            "paths_m": first.paths_m.tolist(), "sensitivity": first.matrices.tolist(),
            "rank": first.rank, "condition_number": first.condition_number,
            "cartesian_errors_before": history[0].cartesian_errors.tolist(),
@@ -258,6 +267,8 @@ def full_result(model: KinematicModel, poses: np.ndarray, identification, gains_
            "initial_lengths_before_m": model.nominal.initial_lengths_m.tolist(),
            "initial_lengths_after_m": updated.geometry.initial_lengths_m.tolist(),
            "calibration_after": calibration_section(updated.geometry, gains, in_use, pins=True),
+           "table_4_6_initial_lengths": length_table(model.nominal.initial_lengths_m,
+                                                     updated.geometry.initial_lengths_m),
            "instrument_frame": {"offset_m": updated.instrument_frame[:3].tolist(),
                                 "angles_rad": updated.instrument_frame[3:].tolist(),
                                 "note": "the external instrument's frame in box axes (with its constant "

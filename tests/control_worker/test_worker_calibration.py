@@ -72,6 +72,7 @@ def test_the_plan_yields_a_pending_result_that_improves_the_error(calibrated):
     assert np.shape(tables["table_4_7_crosstalk"]["after"]) == (6, 6)
     assert len(tables["verification_poses"]) == len(tables["verification_percent_full_stroke_after"]) == 6
     assert result["calibration_after"] == {"initial_lengths_m": result["initial_lengths_after_m"]}
+    np.testing.assert_allclose(result["table_4_6_initial_lengths"]["change_m"], recovered, rtol=0, atol=1e-15)
     # pending: the geometry in use is still the nominal one
     nominal = preset("fifth-scale-left").initial_lengths_m
     np.testing.assert_array_equal(worker.runner.kinematics.geometry.initial_lengths_m, nominal)

@@ -116,6 +116,7 @@ def test_fresh_verification_before_and_after_on_held_out_poses(calibrated):
         assert np.shape(tables["table_4_8_accuracy"][f"percent_full_stroke_{table}"]) == (6,)
     held_out = np.array(tables["verification_poses"])
     assert held_out.shape == (6, 6)
+    assert len(result["table_4_6_initial_lengths"]["change_m"]) == 6
     identification = np.array(result["identification_poses"])
     assert not np.any(np.all(np.isclose(identification[:, None], held_out[None]), axis=2))
     before = np.array(tables["verification_percent_full_stroke_before"])
