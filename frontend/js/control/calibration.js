@@ -34,6 +34,7 @@ export function calibrationPanel(ctx, machine) {
   let paths = [];               // rows of six inputs (user length unit)
   let shownState = "";
   let startedAt = null;
+  let stepsAtStart = null;       // the worker's step count when this page started the calibration
   let timer = null;
   let stopped = false;
 
@@ -75,6 +76,8 @@ export function calibrationPanel(ctx, machine) {
 
   async function start() {
     const params = request();
+    const status = machine.state.status;
+    stepsAtStart = status ? status.steps : null;
     await ctx.sendCommand("calibrate", params);
     startedAt = Date.now();
     await poll();
@@ -171,7 +174,9 @@ export function calibrationPanel(ctx, machine) {
     if (status.state === "running") {
       progress.removeAttribute("value");
       const elapsed = startedAt ? `, ${Math.round((Date.now() - startedAt) / 1000)} s` : "";
-      progressText.textContent = `running: ${status.phase}${elapsed}`;
+      const now = machine.state.status;
+      const stops = stepsAtStart !== null && now ? `, ${now.steps - stepsAtStart} stops journaled` : "";
+      progressText.textContent = `running: ${status.phase}${stops}${elapsed}`;
     } else {
       progress.value = status.state === "none" ? 0 : 1;
       progressText.textContent = { none: "no calibration pending", pending: "finished: pending an admin's decision",
