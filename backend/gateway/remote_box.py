@@ -2,7 +2,15 @@
 
 Both protocols (text and binary) drive the box through a ``RemoteBox``: six
 control-point DOFs in SI units (m, rad, N, N·m) in the order
-``[x, y, z, rx, ry, rz]``, each in ``"displacement"`` or ``"load"`` control.
+``[x, y, z, rx, ry, rz]``, each in ``"displacement"`` or ``"load"`` control::
+
+    open(client, session)    claim remote control, or RemoteRefused
+    check(target, modes)     RemoteRefused if a step there would be refused (nothing moves)
+    step(target, modes)      -> StepResult once converged; RemoteRefused (nothing moved)
+    measured()               -> (pose 6, loads 6)
+    stiffness()              -> 6x6 (the mixed-mode controller's Broyden Jacobian)
+    hold(reason)             the box holds (idle timeout, a client gone mid-step)
+    close()                  release remote control
 """
 
 from __future__ import annotations

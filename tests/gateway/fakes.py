@@ -11,7 +11,9 @@ test can assert that a refused command moved nothing.
 
 from __future__ import annotations
 
+import asyncio
 import math
+import socket
 import threading
 
 import numpy as np
@@ -74,6 +76,18 @@ class FakeRemoteBox:
             if self.session is not None:
                 raise RemoteRefused("another remote session holds control")
             self.client, self.session = client, session
+
+    def check(self, target, modes) -> None:
+        """Raise ``RemoteRefused`` when a step to ``target`` would be refused (nothing moves):
+        not open, e-stopped, malformed or not finite, or a target outside its band
+        (pose bands on displacement DOFs, load bands on load DOFs)."""
+        with self._lock:
+            self._check_may_move()
+            values = self._checked_target(target, modes)
+            loaded = np.array([mode == "load" for mode in modes])
+            bands = np.where(loaded, self.load_limits, self.pose_limits)
+            if np.any(np.abs(values) > bands):
+                raise RemoteRefused("target outside the limits")
 
     def step(self, target, modes) -> StepResult:
         """Move to ``target`` (6 SI values) with ``modes`` per DOF and return the result.
@@ -150,3 +164,71 @@ class FakeRemoteBox:
             k_ld = self.k[np.ix_(loaded, ~loaded)]
             pose[loaded] = np.linalg.solve(k_ll, target[loaded] - k_ld @ target[~loaded])
         return pose
+
+
+class RunningTextServer:
+    """A ``TextServer`` in front of ``box`` on its own event loop thread (port 0: a free one).
+
+    Use as a context manager; ``port`` is the bound port, ``server`` the server.
+    """
+
+    def __init__(self, box, policy=None):
+        from backend.gateway.access import AccessPolicy, SingleController
+        from backend.gateway.text_server import TextServer
+
+        self.box = box
+        self.server = TextServer(SingleController(box), policy or AccessPolicy(), port=0)
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
+
+    def __enter__(self) -> "RunningTextServer":
+        self.thread.start()
+        self.port = asyncio.run_coroutine_threadsafe(self.server.start(), self.loop).result(10)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        asyncio.run_coroutine_threadsafe(self._shut_down(), self.loop).result(20)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(10)
+        self.loop.close()
+
+    async def _shut_down(self) -> None:
+        await self.server.close()
+        others = [task for task in asyncio.all_tasks() if task is not asyncio.current_task()]
+        for task in others:
+            task.cancel()
+        await asyncio.gather(*others, return_exceptions=True)
+
+    def connect(self, timeout_s: float = 10.0) -> "LineClient":
+        """A client connection to the server."""
+        return LineClient(socket.create_connection(("127.0.0.1", self.port), timeout=timeout_s))
+
+
+class LineClient:
+    """A text-protocol client on a blocking socket: ``ask`` sends a line, returns the reply's tokens."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.buffer = b""
+
+    def send(self, line: str, end: str = "\r\n") -> None:
+        self.sock.sendall((line + end).encode())
+
+    def read_line(self) -> str | None:
+        """The next reply (without its end of line), or None once the server closed."""
+        while b"\n" not in self.buffer:
+            chunk = self.sock.recv(65536)
+            if not chunk:
+                return None
+            self.buffer += chunk
+        line, self.buffer = self.buffer.split(b"\n", 1)
+        return line.decode().rstrip("\r")
+
+    def ask(self, line: str, end: str = "\r\n") -> list[str]:
+        self.send(line, end)
+        reply = self.read_line()
+        assert reply is not None, f"connection closed after {line!r}"
+        return reply.split("\t")
+
+    def close(self) -> None:
+        self.sock.close()

@@ -1,0 +1,345 @@
+"""The LBCB text protocol (DESIGN §7A; report §5.4.3, Table 5.1: NTCP's commands).
+
+What UI-SimCor, the LBCB plugin and OpenFresco's ECLabVIEW speak: one message
+per line, tokens separated by tabs, ``\\r\\n`` or ``\\n`` at the end. Every reply
+begins ``OK\\t0\\t<id>\\t<command>`` or ``NOK\\t0\\t<id>\\t<reason>`` and echoes the
+request's id (the transaction id for propose, execute and cancel)::
+
+    open-session\\t<id>[\\t<api key>]            -> OK\\t0\\t<id>\\topen-session
+    set-parameter\\t<id>\\t<name>\\t<value>       -> OK\\t0\\t<id>\\tset-parameter
+    get-parameter\\t<id>\\t<address>\\t<name>     -> OK\\t0\\t<id>\\t<address>\\t<name>\\t<value>
+    propose\\t<trans>\\t<address>\\t<axis>\\t<quantity>\\t<value>[\\t<axis>\\t<quantity>\\t<value>...]
+            [\\t<address>\\t...]                  -> OK\\t0\\t<trans>\\tpropose\\tAccepted
+    execute\\t<trans>                           -> OK\\t0\\t<trans>\\texecute\\tDone  (after convergence)
+    get-control-point\\t<id>\\t<address>          -> OK\\t0\\t<id>\\t<address>\\tx\\tdisplacement\\t<v> ... z\\tmoment\\t<v>
+    cancel\\t<trans>                            -> OK\\t0\\t<trans>\\tcancel
+    close-session\\t<id>                        -> OK\\t0\\t<id>\\tclose-session  (then the connection closes)
+
+Values are SI (m, rad, N, N·m) and written ``%.10e``. An axis is x, y or z; the
+quantity displacement or rotation puts that DOF in displacement control, force
+or moment in load control (mixed mode, report §5.3). A DOF a proposal does not
+name keeps the session's previous target and mode (at open-session: the measured
+pose, in displacement control). A proposal that is malformed, not finite,
+names an unknown address, axis or quantity, names a DOF twice, or is outside a
+limit is answered NOK with the reason, moves nothing, and an execute of that
+transaction is NOK too.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+from backend.gateway.access import AccessPolicy
+from backend.gateway.remote_box import DOF_COUNT, RemoteRefused
+
+#: Addresses of the boxes this station has (one box: ``MDL-00-01`` is its module).
+ADDRESSES = frozenset({"MDL-00-01", "MDL-00-01:LBCB1"})
+_ADDRESS_FORM = re.compile(r"MDL-\d{2}-\d{2}(:LBCB\d+)?")
+AXES = {"x": 0, "y": 1, "z": 2}
+#: quantity -> (offset of its DOF in [x, y, z, rx, ry, rz], control mode)
+QUANTITIES = {"displacement": (0, "displacement"), "rotation": (3, "displacement"),
+              "force": (0, "load"), "moment": (3, "load")}
+#: The order of get-control-point's 12 triplets: measured pose, then loads.
+CONTROL_POINT_ORDER = tuple((axis, quantity) for quantity in ("displacement", "rotation", "force", "moment")
+                            for axis in ("x", "y", "z"))
+MAX_TOKEN_CHARS = 128
+MAX_PARAMETERS = 64
+MAX_PARAMETER_VALUE_CHARS = 256
+#: Refused transactions remembered, so that their execute is answered NOK for that reason.
+REMEMBERED_REFUSALS = 32
+_TOKEN = re.compile(r"[\x21-\x7e]+")
+
+
+class ProtocolError(Exception):
+    """A request answered NOK; ``reply_id`` is the id to echo ("-" when unreadable)."""
+
+    def __init__(self, reason: str, reply_id: str = "-"):
+        super().__init__(reason)
+        self.reason, self.reply_id = reason, reply_id
+
+
+def format_value(value: float) -> str:
+    """A value as the protocol writes it: ``%.10e``."""
+    return f"{value:.10e}"
+
+
+def ok(reply_id: str, *tokens: str) -> str:
+    """An OK reply line (without its end of line)."""
+    return "\t".join(("OK", "0", reply_id) + tokens)
+
+
+def nok(reply_id: str, reason: str) -> str:
+    """A NOK reply line; tabs and line ends in ``reason`` become spaces."""
+    return "\t".join(("NOK", "0", reply_id, re.sub(r"[\t\r\n]", " ", reason)))
+
+
+def split_tokens(line: str) -> list[str]:
+    """The tab-separated tokens of one line (its end of line removed).
+
+    Raises
+    ------
+    ProtocolError
+        Empty, or a token that is empty, too long or not printable ASCII.
+    """
+    line = line[:-1] if line.endswith("\n") else line
+    line = line[:-1] if line.endswith("\r") else line
+    tokens = line.split("\t")
+    reply_id = tokens[1] if len(tokens) > 1 and _TOKEN.fullmatch(tokens[1]) and \
+        len(tokens[1]) <= MAX_TOKEN_CHARS else "-"
+    if not line:
+        raise ProtocolError("empty message")
+    for token in tokens:
+        if not token or len(token) > MAX_TOKEN_CHARS or not _TOKEN.fullmatch(token):
+            raise ProtocolError("malformed message: every token must be 1-128 printable characters, "
+                                "separated by single tabs", reply_id)
+    return tokens
+
+
+def check_address(address: str, reply_id: str) -> None:
+    """Raise ``ProtocolError`` unless ``address`` names a box of this station."""
+    if address not in ADDRESSES:
+        form = "a box this station does not have" if _ADDRESS_FORM.fullmatch(address) else "not an address"
+        raise ProtocolError(f"unknown address {address}: {form} (known: {', '.join(sorted(ADDRESSES))})",
+                            reply_id)
+
+
+def parse_value(text: str, reply_id: str) -> float:
+    """A finite number, or ``ProtocolError``."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise ProtocolError(f"value {text} is not a number", reply_id) from None
+    if not math.isfinite(value):
+        raise ProtocolError(f"value {text} is not finite", reply_id)
+    return value
+
+
+def parse_proposal(tokens: list[str], reply_id: str) -> dict[int, tuple[str, float]]:
+    """The DOFs a proposal names: {DOF index: (mode, value)}, from the tokens after the
+    transaction id (one or several address blocks of axis/quantity/value triplets).
+
+    Raises
+    ------
+    ProtocolError
+        Malformed, an unknown address, axis or quantity, a value that is not a
+        finite number, or a DOF named twice.
+    """
+    if not tokens:
+        raise ProtocolError("propose names no address", reply_id)
+    named: dict[int, tuple[str, float]] = {}
+    k = 0
+    while k < len(tokens):
+        check_address(tokens[k], reply_id)
+        k += 1
+        triplets = 0
+        while k < len(tokens) and tokens[k] not in ADDRESSES and not _ADDRESS_FORM.fullmatch(tokens[k]):
+            if k + 3 > len(tokens):
+                raise ProtocolError("propose: an axis, a quantity and a value expected", reply_id)
+            axis, quantity, text = tokens[k:k + 3]
+            if axis not in AXES:
+                raise ProtocolError(f"unknown axis {axis} (x, y or z)", reply_id)
+            if quantity not in QUANTITIES:
+                raise ProtocolError(f"unknown quantity {quantity} "
+                                    f"(displacement, rotation, force or moment)", reply_id)
+            offset, mode = QUANTITIES[quantity]
+            dof = offset + AXES[axis]
+            if dof in named:
+                raise ProtocolError(f"DOF {axis} {quantity} named twice in one proposal", reply_id)
+            named[dof] = (mode, parse_value(text, reply_id))
+            k += 3
+            triplets += 1
+        if triplets == 0:
+            raise ProtocolError(f"address block {tokens[k - 1]} has no axis", reply_id)
+    return named
+
+
+@dataclass
+class Proposal:
+    """An accepted proposal awaiting its execute: six SI targets and modes."""
+
+    transaction: str
+    target: list[float]
+    modes: list[str]
+
+
+@dataclass
+class TextSession:
+    """One connection's conversation: parses each line, drives the box, answers.
+
+    Parameters
+    ----------
+    box : RemoteBox
+        The backend's interface (or a fake).
+    client : str
+        The client's address, ``host:port`` (for the audit).
+    policy : AccessPolicy
+        Its API key, when set, must be open-session's third token.
+
+    Attributes
+    ----------
+    session : str or None
+        The open session's id.
+    closed : bool
+        Set once close-session has been answered: the server closes the connection.
+    """
+
+    box: object
+    client: str
+    policy: AccessPolicy = field(default_factory=AccessPolicy)
+    session: str | None = None
+    closed: bool = False
+    parameters: dict[str, str] = field(default_factory=dict)
+    target: list[float] = field(default_factory=lambda: [0.0] * DOF_COUNT)
+    modes: list[str] = field(default_factory=lambda: ["displacement"] * DOF_COUNT)
+    pending: Proposal | None = None
+    refused: OrderedDict = field(default_factory=OrderedDict)
+
+    def handle(self, line: str) -> str:
+        """The reply (without end of line) to one received line."""
+        try:
+            tokens = split_tokens(line)
+            handler = self._HANDLERS.get(tokens[0])
+            if handler is None:
+                raise ProtocolError(f"unknown command {tokens[0]}", tokens[1] if len(tokens) > 1 else "-")
+            if len(tokens) < 2:
+                raise ProtocolError(f"{tokens[0]} needs an id")
+            if tokens[0] != "open-session" and self.session is None:
+                raise ProtocolError("no session open: open-session first", tokens[1])
+            return handler(self, tokens)
+        except ProtocolError as exc:
+            return nok(exc.reply_id, exc.reason)
+
+    def end(self, reason: str) -> None:
+        """The connection is gone (or timed out): the box holds and remote control is released."""
+        if self.session is None:
+            return
+        self.box.hold(reason)
+        self.box.close()
+        self.session = None
+        self.pending = None
+
+    # -- commands ------------------------------------------------------------------
+    def _open(self, tokens: list[str]) -> str:
+        reply_id = tokens[1]
+        if len(tokens) > 3:
+            raise ProtocolError("open-session takes an id and, optionally, an API key", reply_id)
+        if self.session is not None:
+            raise ProtocolError(f"session {self.session} is already open", reply_id)
+        if not self.policy.api_key_matches(tokens[2] if len(tokens) == 3 else None):
+            raise ProtocolError("API key missing or wrong", reply_id)
+        try:
+            self.box.open(self.client, reply_id)
+        except RemoteRefused as exc:
+            raise ProtocolError(exc.reason, reply_id) from None
+        try:
+            pose, _ = self.box.measured()
+        except RemoteRefused as exc:
+            self.box.close()
+            raise ProtocolError(exc.reason, reply_id) from None
+        self.session = reply_id
+        self.target = list(pose)
+        self.modes = ["displacement"] * DOF_COUNT
+        return ok(reply_id, "open-session")
+
+    def _set_parameter(self, tokens: list[str]) -> str:
+        reply_id = tokens[1]
+        if len(tokens) != 4:
+            raise ProtocolError("set-parameter takes an id, a name and a value", reply_id)
+        name, value = tokens[2], tokens[3]
+        if name not in self.parameters and len(self.parameters) >= MAX_PARAMETERS:
+            raise ProtocolError(f"at most {MAX_PARAMETERS} parameters", reply_id)
+        self.parameters[name] = value[:MAX_PARAMETER_VALUE_CHARS]
+        return ok(reply_id, "set-parameter")
+
+    def _get_parameter(self, tokens: list[str]) -> str:
+        reply_id = tokens[1]
+        if len(tokens) != 4:
+            raise ProtocolError("get-parameter takes an id, an address and a name", reply_id)
+        address, name = tokens[2], tokens[3]
+        check_address(address, reply_id)
+        if name not in self.parameters:
+            raise ProtocolError(f"unknown parameter {name}", reply_id)
+        return ok(reply_id, address, name, self.parameters[name])
+
+    def _propose(self, tokens: list[str]) -> str:
+        transaction = tokens[1]
+        try:
+            if self.pending is not None:
+                raise ProtocolError(f"transaction {self.pending.transaction} is pending: execute or cancel it",
+                                    transaction)
+            named = parse_proposal(tokens[2:], transaction)
+            target, modes = list(self.target), list(self.modes)
+            for dof, (mode, value) in named.items():
+                target[dof], modes[dof] = value, mode
+            try:
+                self.box.check(target, modes)
+            except RemoteRefused as exc:
+                raise ProtocolError(exc.reason, transaction) from None
+        except ProtocolError as exc:
+            self._remember_refusal(transaction, exc.reason)
+            raise
+        self.refused.pop(transaction, None)
+        self.pending = Proposal(transaction, target, modes)
+        return ok(transaction, "propose", "Accepted")
+
+    def _execute(self, tokens: list[str]) -> str:
+        transaction = tokens[1]
+        if len(tokens) != 2:
+            raise ProtocolError("execute takes a transaction id", transaction)
+        if transaction in self.refused:
+            raise ProtocolError(f"transaction {transaction} was refused: {self.refused[transaction]}",
+                                transaction)
+        if self.pending is None or self.pending.transaction != transaction:
+            raise ProtocolError(f"no proposal {transaction} to execute", transaction)
+        proposal, self.pending = self.pending, None
+        try:
+            result = self.box.step(proposal.target, proposal.modes)
+        except RemoteRefused as exc:
+            raise ProtocolError(exc.reason, transaction) from None
+        if not result.converged:
+            raise ProtocolError("the step did not converge; the box holds", transaction)
+        self.target, self.modes = proposal.target, proposal.modes
+        return ok(transaction, "execute", "Done")
+
+    def _get_control_point(self, tokens: list[str]) -> str:
+        reply_id = tokens[1]
+        if len(tokens) != 3:
+            raise ProtocolError("get-control-point takes an id and an address", reply_id)
+        address = tokens[2]
+        check_address(address, reply_id)
+        pose, loads = self.box.measured()
+        values = list(pose) + list(loads)
+        triplets = []
+        for k, (axis, quantity) in enumerate(CONTROL_POINT_ORDER):
+            triplets += [axis, quantity, format_value(values[k])]
+        return ok(reply_id, address, *triplets)
+
+    def _cancel(self, tokens: list[str]) -> str:
+        transaction = tokens[1]
+        if len(tokens) != 2:
+            raise ProtocolError("cancel takes a transaction id", transaction)
+        if self.pending is None or self.pending.transaction != transaction:
+            raise ProtocolError(f"no proposal {transaction} to cancel", transaction)
+        self.pending = None
+        return ok(transaction, "cancel")
+
+    def _close(self, tokens: list[str]) -> str:
+        reply_id = tokens[1]
+        self.box.close()
+        self.session = None
+        self.pending = None
+        self.closed = True
+        return ok(reply_id, "close-session")
+
+    def _remember_refusal(self, transaction: str, reason: str) -> None:
+        self.refused[transaction] = reason
+        self.refused.move_to_end(transaction)
+        while len(self.refused) > REMEMBERED_REFUSALS:
+            self.refused.popitem(last=False)
+
+    _HANDLERS = {"open-session": _open, "set-parameter": _set_parameter, "get-parameter": _get_parameter,
+                 "propose": _propose, "execute": _execute, "get-control-point": _get_control_point,
+                 "cancel": _cancel, "close-session": _close}
