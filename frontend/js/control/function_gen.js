@@ -145,5 +145,6 @@ export function functionPanel(ctx, machine) {
     }
   }
 
-  return { element, update };
+  window.addEventListener("resize", preview);       // the plot follows the panel's width
+  return { element, update, close() { window.removeEventListener("resize", preview); } };
 }

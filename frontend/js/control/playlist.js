@@ -139,5 +139,7 @@ export function playlistPanel(ctx, machine) {
     buttons(actionButton("Run playlist", run, slot, { className: "ctl-pl-run" })),
     slot);
 
-  return { element, update() {} };
+  const redraw = () => { if (previewed && previewed.text === text.value) preview(); };   // the plot follows the width
+  window.addEventListener("resize", redraw);
+  return { element, update() {}, close() { window.removeEventListener("resize", redraw); } };
 }
