@@ -51,13 +51,14 @@ def record_demo_run(server: Server) -> None:
 
 
 def start_cycling(server: Server) -> None:
-    """A slow lateral sine (±2 mm in x, 0.5 Hz, 40 s), so the monitor shows moving
-    waveforms and a force–displacement loop."""
+    """A lateral sine (±2 mm in x, 0.5 Hz, 200 cycles: the virtual clock runs faster than
+    the wall clock, so it outlasts the capture), so the monitor shows moving waveforms and
+    a force–displacement loop."""
     with server.client("admin") as admin:
         command(admin, "cancel")
         wait_status(admin, lambda s: s["phase"] == "idle")
         command(admin, "function", shape="sine", space="cartesian", amplitude=[2e-3, 0, 0, 0, 0, 0],
-                frequency_hz=0.5, cycles=20)
+                frequency_hz=0.5, cycles=200)
 
 
 def capture(browser, url: str, username: str, password: str, out: Path, before_monitor=None) -> list[Path]:
