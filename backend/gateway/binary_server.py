@@ -1,0 +1,204 @@
+"""TCP server for the binary protocol (DESIGN §7B; default port 8090).
+
+The rules are the gateway's ``AccessPolicy`` (``access.py``), as for the text
+server: clients from the allow-list only, at most ``max_connections`` at once
+(more are closed on arrival), messages no longer than ``max_message_bytes``
+(checked on the size header: ``8·dataSize``), reads that wait
+``idle_timeout_s`` at most and writes ``write_timeout_s`` (a silent client, or
+one that stops reading, is closed and the box holds). The box behind admits one
+remote controller at a time (``RemoteBox.open``, ``SingleController``). Every
+socket has ``TCP_NODELAY`` and re-arms ``TCP_QUICKACK`` after each read:
+``genericClient`` keeps Nagle on, and without prompt acknowledgement every
+message pair stalls ~40 ms (DESIGN §10). A client that disconnects mid-step, or
+whose message cannot be carried out, leaves the box holding too.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import socket
+import threading
+
+from backend.gateway.access import AccessPolicy
+from backend.gateway.binary_protocol import (HEADER_BYTES, BinarySession, SessionAborted, SessionEnded,
+                                             parse_header)
+from backend.gateway.remote_box import RemoteRefused
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT = 8090
+
+
+class _Disconnected(Exception):
+    """The client closed its end (or the socket failed)."""
+
+
+class BinaryServer:
+    """Serve the binary protocol on ``host:port`` in background threads.
+
+    Parameters
+    ----------
+    box : RemoteBox
+        The gateway's way to the box, shared by all connections.
+    mapping : Mapping
+        Element basic DOFs ↔ control point.
+    host : str
+        Interface to bind (loopback by default).
+    port : int
+        TCP port; 0 picks a free one (``port`` holds it after ``start``).
+    policy : AccessPolicy, optional
+        Allow-list, message size, timeouts and connection count (defaults: ``AccessPolicy()``).
+    """
+
+    def __init__(self, box, mapping, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
+                 policy: AccessPolicy | None = None):
+        self.box = box
+        self.mapping = mapping
+        self.host = host
+        self.port = port
+        self.policy = policy or AccessPolicy()
+        self._listener: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._connections: dict[str, dict] = {}
+        self._lock = threading.Lock()
+        self._ids = itertools.count(1)
+        self._stopping = threading.Event()
+
+    def start(self) -> int:
+        """Bind, listen and accept in a background thread; returns the port."""
+        listener = socket.create_server((self.host, self.port), reuse_port=False)
+        listener.settimeout(0.2)
+        self._listener = listener
+        self.port = listener.getsockname()[1]
+        self._thread = threading.Thread(target=self._accept_loop, name="binary-gateway", daemon=True)
+        self._thread.start()
+        return self.port
+
+    def stop(self) -> None:
+        """Stop accepting and close every connection (their boxes hold)."""
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        with self._lock:
+            for entry in self._connections.values():
+                _close(entry["socket"])
+
+    def sessions(self) -> list[dict]:
+        """The open connections: session id, client address, steps executed (for ``/api/health``)."""
+        with self._lock:
+            return [{"session": sid, "client": entry["client"], "protocol": "binary",
+                     "steps": entry["session"].steps_executed if entry["session"] else 0}
+                    for sid, entry in self._connections.items()]
+
+    # -- internals ---------------------------------------------------------------
+    def _accept_loop(self) -> None:
+        with self._listener:
+            while not self._stopping.is_set():
+                try:
+                    conn, address = self._listener.accept()
+                except TimeoutError:
+                    continue
+                except OSError:
+                    if self._stopping.is_set():
+                        return
+                    raise
+                with self._lock:
+                    full = len(self._connections) >= self.policy.max_connections
+                if full or not self.policy.client_allowed(address[0]):
+                    log.warning("binary gateway: %s refused: %s", address,
+                                "too many connections" if full else "not on the allow-list")
+                    _close(conn)
+                    continue
+                session_id = f"binary-{next(self._ids)}"
+                with self._lock:
+                    self._connections[session_id] = {"socket": conn, "client": f"{address[0]}:{address[1]}",
+                                                     "session": None}
+                threading.Thread(target=self._serve, args=(conn, address, session_id),
+                                 name=session_id, daemon=True).start()
+
+    def _serve(self, conn: socket.socket, address, session_id: str) -> None:
+        client = f"{address[0]}:{address[1]}"
+        opened = False
+        try:
+            _tune(conn)
+            header = self._read_header(conn)
+            self.box.open(client, session_id)
+            opened = True
+            session = BinarySession(header, self.mapping, self.box)
+            with self._lock:
+                self._connections[session_id]["session"] = session
+            buffer = bytearray(header.message_bytes)
+            while True:
+                conn.settimeout(self.policy.idle_timeout_s)
+                _read_into(conn, buffer)
+                reply = session.handle(bytes(buffer))
+                if reply is not None:
+                    conn.settimeout(self.policy.write_timeout_s)
+                    conn.sendall(reply)
+        except SessionEnded:
+            log.info("binary gateway: %s (%s) ended the session", session_id, client)
+        except (SessionAborted, RemoteRefused) as error:
+            reason = getattr(error, "reason", str(error))
+            log.warning("binary gateway: %s (%s) closed: %s", session_id, client, reason)
+            self._hold(opened, f"binary session closed: {reason}")
+        except TimeoutError:
+            log.warning("binary gateway: %s (%s) timed out (idle, or not reading)", session_id, client)
+            self._hold(opened, "binary client timed out")
+        except (_Disconnected, OSError):
+            log.warning("binary gateway: %s (%s) disconnected", session_id, client)
+            self._hold(opened, "binary client disconnected")
+        finally:
+            if opened:
+                self.box.close()
+            _close(conn)
+            with self._lock:
+                self._connections.pop(session_id, None)
+
+    def _read_header(self, conn: socket.socket):
+        conn.settimeout(self.policy.idle_timeout_s)
+        header = parse_header(_read_exactly(conn, HEADER_BYTES), self.mapping.element_dofs)
+        if header.message_bytes > self.policy.max_message_bytes:
+            raise SessionAborted(f"size header: messages of {header.message_bytes} bytes, the gateway "
+                                 f"accepts {self.policy.max_message_bytes} at most")
+        return header
+
+    def _hold(self, opened: bool, reason: str) -> None:
+        if opened:
+            self.box.hold(reason)
+
+
+def _tune(conn: socket.socket) -> None:
+    conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    _quickack(conn)
+
+
+def _quickack(conn: socket.socket) -> None:
+    """Acknowledge at once (Linux; it falls back to delayed ACKs, so re-arm after each read)."""
+    if hasattr(socket, "TCP_QUICKACK"):
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)
+
+
+def _read_into(conn: socket.socket, buffer: bytearray) -> None:
+    view = memoryview(buffer)
+    got = 0
+    while got < len(buffer):
+        count = conn.recv_into(view[got:])
+        if count == 0:
+            raise _Disconnected()
+        got += count
+        _quickack(conn)
+
+
+def _read_exactly(conn: socket.socket, size: int) -> bytes:
+    buffer = bytearray(size)
+    _read_into(conn, buffer)
+    return bytes(buffer)
+
+
+def _close(conn: socket.socket) -> None:
+    try:
+        conn.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
+    conn.close()
