@@ -1,8 +1,9 @@
-"""The archive page: a run's steps listed and plotted, and its CSV downloaded from the page."""
+"""The archive page: a run's steps listed and plotted, and its CSV and JSON downloaded from the page."""
 
 from __future__ import annotations
 
 import csv
+import json
 import time
 
 import pytest
@@ -57,3 +58,12 @@ def test_a_runs_steps_are_listed_plotted_and_downloaded(page_as, finished_run, t
     for row, x in zip(rows, TARGETS_X_M, strict=True):
         assert float(row["Command Dx"]) == pytest.approx(x, abs=1e-12)
         assert abs(float(row["Dx"]) - x) < 0.05e-3              # measured within 0.05 mm of the target
+
+    with page.expect_download() as download:
+        page.click("#archive-download-json")
+    assert download.value.suggested_filename == f"run-{finished_run}.json"
+    saved = tmp_path / "run.json"
+    download.value.save_as(saved)
+    exported = json.loads(saved.read_text())
+    assert exported["run"]["id"] == finished_run and exported["run"]["specimen_name"] == "archive test"
+    assert len(exported["steps"]) == len(TARGETS_X_M)

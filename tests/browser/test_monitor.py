@@ -74,3 +74,14 @@ def test_charts_pause_while_the_page_is_hidden(page_as):
     page.evaluate(hide, False)
     page.wait_for_function(f"() => Number(document.querySelector('#monitor-actuator-chart').dataset.draws) > {draws}",
                            timeout=WAIT_MS)
+
+
+def test_the_monitoring_rate_is_the_subscription_rate(page_as):
+    page = page_as("viewer", "#/monitor")
+    page.wait_for_selector(".monitor-page[data-samples]", timeout=WAIT_MS)
+    page.select_option("#monitor-rate", "2")
+    page.wait_for_selector(".stream-state:text('live at 2 Hz')", timeout=WAIT_MS)
+    first = _number(page, ".monitor-page", "data-samples")
+    page.wait_for_timeout(3000)
+    received = _number(page, ".monitor-page", "data-samples") - first
+    assert 1 <= received <= 12          # about 6 at 2 Hz (60 at the default 20 Hz)
