@@ -14,12 +14,15 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import socket
 import time
 
 from backend.gateway.access import AccessPolicy
 from backend.gateway.text_protocol import TextSession, nok
 
 log = logging.getLogger(__name__)
+
+SEND_BUFFER_BYTES = 64 * 1024
 
 
 class TextServer:
@@ -41,6 +44,8 @@ class TextServer:
         self.box, self.policy, self.host, self.port = box, policy, host, port
         self._server: asyncio.AbstractServer | None = None
         self._connections: dict[int, tuple[TextSession, float]] = {}
+        self._handlers: set[asyncio.Task] = set()
+        self._writers: set[asyncio.StreamWriter] = set()
 
     async def start(self) -> int:
         """Listen; the bound port."""
@@ -50,10 +55,13 @@ class TextServer:
         return self.port
 
     async def close(self) -> None:
-        """Stop listening (open connections end with their clients)."""
+        """Stop listening and drop every connection (their sessions end: the box holds)."""
         if self._server is not None:
             self._server.close()
             await self._server.wait_closed()
+        for writer in list(self._writers):
+            writer.transport.abort()
+        await asyncio.gather(*self._handlers, return_exceptions=True)
 
     def sessions(self) -> list[dict]:
         """The open connections: client address, session id (None before open-session), age (s)."""
@@ -65,6 +73,14 @@ class TextServer:
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         peer = writer.get_extra_info("peername") or ("?", 0)
         client = f"{peer[0]}:{peer[1]}"
+        handler = asyncio.current_task()
+        self._handlers.add(handler)
+        self._writers.add(writer)
+        # A small kernel send buffer: a client that stops reading backs the replies
+        # up after ~64 KiB, so the write timeout finds it instead of megabytes queueing.
+        sock = writer.get_extra_info("socket")
+        if sock is not None:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
         try:
             if not self.policy.client_allowed(str(peer[0])):
                 log.warning("text gateway: %s refused (not in the allow-list)", client)
@@ -76,9 +92,9 @@ class TextServer:
         except (ConnectionError, asyncio.TimeoutError) as exc:
             log.info("text gateway: %s dropped (%s)", client, type(exc).__name__)
         finally:
-            writer.close()
-            with contextlib.suppress(ConnectionError, asyncio.TimeoutError):
-                await asyncio.wait_for(writer.wait_closed(), self.policy.write_timeout_s)
+            writer.transport.abort()            # unsent replies are dropped, not waited for
+            self._writers.discard(writer)
+            self._handlers.discard(handler)
 
     async def _converse(self, session: TextSession, reader, writer) -> None:
         key = id(session)

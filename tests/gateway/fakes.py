@@ -194,10 +194,6 @@ class RunningTextServer:
 
     async def _shut_down(self) -> None:
         await self.server.close()
-        others = [task for task in asyncio.all_tasks() if task is not asyncio.current_task()]
-        for task in others:
-            task.cancel()
-        await asyncio.gather(*others, return_exceptions=True)
 
     def connect(self, timeout_s: float = 10.0) -> "LineClient":
         """A client connection to the server."""
