@@ -5,7 +5,7 @@
 
 import { h, clear } from "../core/dom.js";
 import { actionButton, buttons, errorSlot, field, numberInput, panel, selectInput, showError, uid } from "./ui.js";
-import { ACTUATOR_NAMES, readNumber, readSI, show } from "./quantities.js";
+import { ACTUATOR_NAMES, inUnits, readNumber, readSI, show } from "./quantities.js";
 import { accuracyTable, crosstalkTable, errorTables, lengthsTable, parametersTable, sensitivityTables,
   stopsTable } from "./calibration_tables.js";
 import { latchedKinds } from "./machine_state.js";
@@ -49,7 +49,7 @@ export function calibrationPanel(ctx, machine) {
 
   function setPaths(pathsM) {
     clear(pathsBody);
-    paths = pathsM.map((path, k) => path.map((v, j) => numberInput(show(units.length(v), 3),
+    paths = pathsM.map((path, k) => path.map((v, j) => numberInput(inUnits(units, "length", v),
       { id: uid(`cal-${k}-${j}`), "aria-label": `path ${k + 1} ${ACTUATOR_NAMES[j]}`, "data-testid": `ctl-cal-path-${k}-${j}` })));
     paths.forEach((row, k) => pathsBody.append(h("tr", {}, h("th", { scope: "row" }, `δl(${k + 1})`),
       ...row.map((input) => h("td", {}, input)))));

@@ -4,7 +4,7 @@
 // crosstalk and accuracy before and after (Tables 4.7-4.8).
 
 import { h } from "../core/dom.js";
-import { ACTUATOR_NAMES, DOF_LABELS, show } from "./quantities.js";
+import { ACTUATOR_NAMES, DOF_LABELS, inUnits, show } from "./quantities.js";
 
 function table(caption, head, rows, testid) {
   return h("div", { class: "ctl-scroll" }, h("table", { class: "ctl-table ctl-cal-table", "data-testid": testid },
@@ -20,8 +20,8 @@ export function lengthsTable(result, units) {
   const before = result.initial_lengths_before_m;
   const after = result.initial_lengths_after_m;
   return table(`Initial actuator lengths (${unit})`, ["Actuator", "Before", "After", "εl = after − before"],
-    ACTUATOR_NAMES.map((name, j) => [name, show(units.length(before[j]), 3),
-      after ? show(units.length(after[j]), 3) : "–", after ? show(units.length(after[j] - before[j]), 3) : "–"]),
+    ACTUATOR_NAMES.map((name, j) => [name, inUnits(units, "length", before[j]),
+      after ? inUnits(units, "length", after[j]) : "–", after ? inUnits(units, "length", after[j] - before[j]) : "–"]),
     "ctl-cal-lengths");
 }
 
@@ -49,10 +49,10 @@ export function errorTables(result, units) {
     + `${show(result.error_norm_after, 6)} (SI)`,
   ["u", ...result.paths_m.map((_, k) => `δl(${k + 1})`)],
   DOF_LABELS.map((label, i) => [label, ...result.paths_m.map((_, k) => history
-    .map((it) => show(units.fromSI(units.poseKind(i), it.cartesian_errors[k][i]), 4)).join(" → "))]),
+    .map((it) => inUnits(units, units.poseKind(i), it.cartesian_errors[k][i], 1)).join(" → "))]),
   "ctl-cal-errors");
   const increments = table(`Table 4.6: εl per iteration (${units.label("length")})`, ["Actuator", ...iterations],
-    ACTUATOR_NAMES.map((name, j) => [`εl ${name}`, ...history.map((it) => show(units.length(it.increment_m[j]), 4))]),
+    ACTUATOR_NAMES.map((name, j) => [`εl ${name}`, ...history.map((it) => inUnits(units, "length", it.increment_m[j], 1))]),
     "ctl-cal-increments");
   return [errors, increments];
 }
@@ -62,7 +62,7 @@ export function stopsTable(result, units) {
   return table(`Stops awaiting the instrument's readings (strokes, ${units.label("length")})`,
     ["Stop", "Path", ...ACTUATOR_NAMES],
     result.stops.map((stop) => [String(stop.stop), stop.path === null ? "zero" : String(stop.path + 1),
-      ...stop.strokes_m.map((v) => show(units.length(v), 3))]), "ctl-cal-stops");
+      ...stop.strokes_m.map((v) => inUnits(units, "length", v))]), "ctl-cal-stops");
 }
 
 /** Table 4.7: crosstalk per input axis (rows) in each measured axis, "after (before)", the report's ratios. */
@@ -84,7 +84,7 @@ export function accuracyTable(verification, units) {
     DOF_LABELS.map((label, i) => {
       const kind = units.poseKind(i);
       return [label, units.format(kind, a.amplitudes[i], 2),
-        `${units.format(kind, a.max_error_after[i], 4)} (${show(units.fromSI(kind, a.max_error_before[i]), 4)})`,
+        `${inUnits(units, kind, a.max_error_after[i], 1)} ${units.label(kind)} (${inUnits(units, kind, a.max_error_before[i], 1)})`,
         `${show(a.percent_full_stroke_after[i], 2)} (${show(a.percent_full_stroke_before[i], 2)})`];
     }), "ctl-cal-accuracy");
 }

@@ -3,7 +3,7 @@
 
 import { h } from "../core/dom.js";
 import { actionButton, buttons, errorSlot, numberInput, panel, selectInput, uid } from "./ui.js";
-import { DOF_LABELS, DOF_NAMES, LOAD_LABELS, readSI, show } from "./quantities.js";
+import { DOF_LABELS, DOF_NAMES, LOAD_LABELS, inUnits, readSI } from "./quantities.js";
 import { outsideBand } from "./limits_check.js";
 
 export function cartesianPanel(ctx, machine) {
@@ -34,7 +34,7 @@ export function cartesianPanel(ctx, machine) {
   }
 
   function fill(row) {
-    row.target.value = show(units.fromSI(kindOf(row), present(row)), row.i < 3 || row.mode.value === "load" ? 3 : 4);
+    row.target.value = inUnits(units, kindOf(row), present(row));
   }
 
   async function submit() {
@@ -43,7 +43,7 @@ export function cartesianPanel(ctx, machine) {
     const loadAxes = rows.filter((row) => row.mode.value === "load").map((row) => row.name);
     const limits = machine.state.limits;
     if (limits) {
-      const format = (j, v) => `${show(units.fromSI(kindOf(rows[j]), v))} ${units.label(kindOf(rows[j]))}`;
+      const format = (j, v) => `${inUnits(units, kindOf(rows[j]), v)} ${units.label(kindOf(rows[j]))}`;
       const loadIndices = rows.filter((row) => row.mode.value === "load").map((row) => row.i);
       const displacementIndices = rows.filter((row) => row.mode.value !== "load").map((row) => row.i);
       const displacement = outsideBand(limits.displacement, [target], DOF_LABELS, format, displacementIndices);
@@ -78,7 +78,7 @@ export function cartesianPanel(ctx, machine) {
     }
     for (const row of rows) {
       const signal = row.mode.value === "load" ? state.values.measured_load : state.values.measured_displacement;
-      row.measured.textContent = Array.isArray(signal) ? show(units.fromSI(kindOf(row), signal[row.i])) : "–";
+      row.measured.textContent = Array.isArray(signal) ? inUnits(units, kindOf(row), signal[row.i]) : "–";
     }
   }
 

@@ -4,7 +4,7 @@
 
 import { h } from "../core/dom.js";
 import { actionButton, buttons, errorSlot, field, numberInput, panel, selectInput, uid } from "./ui.js";
-import { ACTUATOR_NAMES, DOF_LABELS, readNumber, readSI, show } from "./quantities.js";
+import { ACTUATOR_NAMES, DOF_LABELS, inUnits, readNumber, readSI, show } from "./quantities.js";
 import { durationS, envelopeExtremes, samplePath } from "./waveform.js";
 import { outsideBand } from "./limits_check.js";
 import { drawPaths } from "./path_plot.js";
@@ -91,7 +91,7 @@ export function functionPanel(ctx, machine) {
     const path = samplePath(s, centre, shownS);
     const limits = machine.state.limits;
     const band = limits ? (s.space === "actuator" ? limits.stroke : limits.displacement) : null;
-    const format = (j, v) => `${show(units.fromSI(kindOf(j), v))} ${units.label(kindOf(j))}`;
+    const format = (j, v) => `${inUnits(units, kindOf(j), v)} ${units.label(kindOf(j))}`;
     problems = outsideBand(band, envelopeExtremes(s, centre), names(), format);
     const moving = axes.filter((a) => s.amplitude[a.i] !== 0 || s.offset[a.i] !== 0);
     drawPaths(canvas, moving.map((a) => ({

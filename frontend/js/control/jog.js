@@ -2,7 +2,7 @@
 
 import { h } from "../core/dom.js";
 import { actionButton, buttons, errorSlot, field, panel, selectInput } from "./ui.js";
-import { ACTUATOR_NAMES, show } from "./quantities.js";
+import { ACTUATOR_NAMES, inUnits } from "./quantities.js";
 
 // Step sizes offered, in mm (shown in the user's length unit).
 const STEPS_MM = [0.01, 0.1, 0.5, 1, 5];
@@ -12,7 +12,7 @@ export function jogPanel(ctx, machine) {
   const slot = errorSlot();
   const actuator = selectInput(ACTUATOR_NAMES.map((n) => [n, n]), "X1", { "data-testid": "ctl-jog-actuator" });
   const size = selectInput(STEPS_MM.map((mm) => [String(mm / 1000),
-    `${show(units.length(mm / 1000), 3)} ${units.label("length")}`]), String(0.1 / 1000),
+    `${inUnits(units, "length", mm / 1000)} ${units.label("length")}`]), String(0.1 / 1000),
   { "data-testid": "ctl-jog-size" });
   const stroke = h("output", { class: "live-value", "data-testid": "ctl-jog-stroke" }, "–");
 
@@ -32,7 +32,7 @@ export function jogPanel(ctx, machine) {
     const strokes = state.values.stroke;
     const k = ACTUATOR_NAMES.indexOf(actuator.value);
     stroke.textContent = Array.isArray(strokes)
-      ? `${show(units.length(strokes[k]))} ${units.label("length")}` : "–";
+      ? `${inUnits(units, "length", strokes[k])} ${units.label("length")}` : "–";
   }
 
   return { element, update };

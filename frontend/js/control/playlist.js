@@ -3,7 +3,7 @@
 
 import { h, clear } from "../core/dom.js";
 import { actionButton, buttons, errorSlot, field, panel, showError } from "./ui.js";
-import { DOF_LABELS, DOF_NAMES, LOAD_LABELS, show } from "./quantities.js";
+import { DOF_LABELS, DOF_NAMES, LOAD_LABELS, inUnits, show } from "./quantities.js";
 import { EXAMPLE_CSV, parsePlaylist } from "./playlist_csv.js";
 import { outsideBand } from "./limits_check.js";
 import { drawPaths } from "./path_plot.js";
@@ -15,7 +15,7 @@ const TABLE_ROWS_SHOWN = 200;
 function playlistProblems(parsed, limits, units) {
   if (!limits) return ["the limits could not be read: nothing is started"];
   const problems = [];
-  const format = (kind) => (j, v) => `${show(units.fromSI(kind(j), v))} ${units.label(kind(j))}`;
+  const format = (kind) => (j, v) => `${inUnits(units, kind(j), v)} ${units.label(kind(j))}`;
   parsed.items.forEach((item, k) => {
     const axes = DOF_NAMES.map((name, i) => [i, item.load_axes.includes(name)]);
     const loads = axes.filter(([, load]) => load).map(([i]) => i);
@@ -35,8 +35,8 @@ function playlistProblems(parsed, limits, units) {
       const change = Math.abs(b.target[i] - a.target[i]);
       if (change > increment[i]) {
         const kind = units.poseKind(i);
-        problems.push(`step ${k + 1}: ${DOF_LABELS[i]} changes by ${show(units.fromSI(kind, change))} ${units.label(kind)}, `
-          + `more than the increment limit ${show(units.fromSI(kind, increment[i]))}`);
+        problems.push(`step ${k + 1}: ${DOF_LABELS[i]} changes by ${inUnits(units, kind, change)} ${units.label(kind)}, `
+          + `more than the increment limit ${inUnits(units, kind, increment[i])}`);
       }
     }
   }

@@ -12,6 +12,14 @@ export function show(value, digits = 3) {
   return Number(value).toFixed(digits);
 }
 
+// Decimals shown per display unit: about a micrometre, a microradian, a newton.
+const DECIMALS = { mm: 3, deg: 4, kN: 3, "kN·m": 3, m: 6, rad: 6, N: 1, "N·m": 1 };
+
+/** ``si`` (of ``kind``) as a number in the user's unit, with that unit's decimals (+ ``extra``). */
+export function inUnits(units, kind, si, extra = 0) {
+  return show(units.fromSI(kind, si), (DECIMALS[units.label(kind)] ?? 3) + extra);
+}
+
 /**
  * The number typed in ``input`` as SI of ``kind``; throws an Error naming ``what``
  * when it is empty or not a finite number.
