@@ -276,3 +276,29 @@ def test_a_path_beyond_the_limits_is_refused_and_a_previewed_playlist_and_a_jog_
         after = _wait(lambda: (lambda s: s if s and s["step"] > steps else None)(_last_step(operator)), 20,
                       "the jog's step stored")
         assert after["strokes"][2] - before["strokes"][2] == pytest.approx(1e-4, abs=2e-5)   # 0.1 mm on Y1
+
+
+def test_the_preview_draws_the_path_the_worker_will_run(server, page_as):
+    """waveform.js against control_worker.control.function_generator: same w(t) for every
+    shape, and the envelope the worker checks (centre ± |amplitude|)."""
+    from control_worker.control.function_generator import FunctionGenerator, FunctionSettings, waveform
+
+    page = page_as("viewer", "#/control")
+    shapes = [{"shape": shape, "space": "cartesian", "amplitude": [2e-3, 0, -1e-3, 0, 0.01, 0],
+               "frequency_hz": 0.7, "cycles": 2.5, "offset": [0.0] * 6,
+               **({"end_frequency_hz": 2.0} if shape == "sweep" else {})}
+              for shape in ("sine", "triangle", "square", "ramp", "sweep")]
+    times = [k * 0.037 for k in range(100)]
+    centre = [1e-3, 0, 0, 0, 0, 0]
+    computed = page.evaluate("""async ([shapes, times, centre]) => {
+        const w = await import("/js/control/waveform.js");
+        return shapes.map((s) => ({ values: times.map((t) => w.waveform(s, t)), duration: w.durationS(s),
+                                     extremes: w.envelopeExtremes(s, centre) }));
+    }""", [shapes, times, centre])
+    for params, js in zip(shapes, computed):
+        settings = FunctionSettings.model_validate(params)
+        assert js["values"] == pytest.approx([waveform(settings, t) for t in times], abs=1e-9), params["shape"]
+        assert js["duration"] == pytest.approx(settings.duration_s)
+        envelope = FunctionGenerator(settings, centre, 0.0).envelope()
+        assert js["extremes"][0] == pytest.approx([min(p[j] for p in envelope) for j in range(6)])
+        assert js["extremes"][1] == pytest.approx([max(p[j] for p in envelope) for j in range(6)])
