@@ -50,7 +50,8 @@ export function calibrationPanel(ctx, machine) {
   function setPaths(pathsM) {
     clear(pathsBody);
     paths = pathsM.map((path, k) => path.map((v, j) => numberInput(inUnits(units, "length", v),
-      { id: uid(`cal-${k}-${j}`), "aria-label": `path ${k + 1} ${ACTUATOR_NAMES[j]}`, "data-testid": `ctl-cal-path-${k}-${j}` })));
+      { id: uid(`cal-${k}-${j}`), "aria-label": `path ${k + 1} ${ACTUATOR_NAMES[j]}`,
+        "data-testid": `ctl-cal-path-${k}-${j}` })));
     paths.forEach((row, k) => pathsBody.append(h("tr", {}, h("th", { scope: "row" }, `δl(${k + 1})`),
       ...row.map((input) => h("td", {}, input)))));
   }
@@ -107,7 +108,8 @@ export function calibrationPanel(ctx, machine) {
       if (!chosen) throw new Error("name the configuration that gets the calibration");
       if (!(await configurationNames()).includes(chosen)) {
         const document = await ctx.api.get("/api/settings");
-        await ctx.api.post("/api/configurations", { name: chosen, document, comment: "settings in use, before the calibration" });
+        await ctx.api.post("/api/configurations",
+          { name: chosen, document, comment: "settings in use, before the calibration" });
       }
       const answer = await ctx.api.post("/api/calibration/accept", { name: chosen });
       ctx.toast(`calibration accepted into ${answer.configuration.name} v${answer.configuration.version}`, "info");
@@ -121,8 +123,8 @@ export function calibrationPanel(ctx, machine) {
     return h("div", { class: "ctl-cal-accept" },
       field("Configuration (new version with the calibration; created from the settings in use if new)", name),
       options,
-      buttons(actionButton("Accept calibration", accept, resultSlot, { needs: "admin", className: "ctl-cal-accept-button" }),
-        actionButton("Reject calibration", reject, resultSlot, { needs: "admin", className: "ctl-cal-reject-button" })));
+      buttons(actionButton("Accept calibration", accept, resultSlot, { needs: "admin" }),
+        actionButton("Reject calibration", reject, resultSlot, { needs: "admin" })));
   }
 
   function importSection() {

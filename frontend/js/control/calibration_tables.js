@@ -21,7 +21,8 @@ export function lengthsTable(result, units) {
   const after = result.initial_lengths_after_m;
   return table(`Initial actuator lengths (${unit})`, ["Actuator", "Before", "After", "εl = after − before"],
     ACTUATOR_NAMES.map((name, j) => [name, inUnits(units, "length", before[j]),
-      after ? inUnits(units, "length", after[j]) : "–", after ? inUnits(units, "length", after[j] - before[j]) : "–"]),
+      after ? inUnits(units, "length", after[j]) : "–",
+      after ? inUnits(units, "length", after[j] - before[j]) : "–"]),
     "ctl-cal-lengths");
 }
 
@@ -29,7 +30,8 @@ export function lengthsTable(result, units) {
 export function sensitivityTables(result, units) {
   const perLength = units.length(1);
   return result.sensitivity.map((matrix, k) => table(
-    `Table 4.${k + 2}: sensitivity matrix SU|δl(${k + 1}) × 10⁻³ (${units.label("length")}/${units.label("length")} `
+    `Table 4.${k + 2}: sensitivity matrix SU|δl(${k + 1}) × 10⁻³ `
+      + `(${units.label("length")}/${units.label("length")} `
       + `or ${units.label("angle")}/${units.label("length")})`,
     ["u", ...ACTUATOR_NAMES.map((name) => `ε${name}`)],
     matrix.map((row, i) => [DOF_LABELS[i], ...row.map((v) =>
@@ -52,7 +54,8 @@ export function errorTables(result, units) {
     .map((it) => inUnits(units, units.poseKind(i), it.cartesian_errors[k][i], 1)).join(" → "))]),
   "ctl-cal-errors");
   const increments = table(`Table 4.6: εl per iteration (${units.label("length")})`, ["Actuator", ...iterations],
-    ACTUATOR_NAMES.map((name, j) => [`εl ${name}`, ...history.map((it) => inUnits(units, "length", it.increment_m[j], 1))]),
+    ACTUATOR_NAMES.map((name, j) => [`εl ${name}`,
+      ...history.map((it) => inUnits(units, "length", it.increment_m[j], 1))]),
     "ctl-cal-increments");
   return [errors, increments];
 }
@@ -84,7 +87,8 @@ export function accuracyTable(verification, units) {
     DOF_LABELS.map((label, i) => {
       const kind = units.poseKind(i);
       return [label, units.format(kind, a.amplitudes[i], 2),
-        `${inUnits(units, kind, a.max_error_after[i], 1)} ${units.label(kind)} (${inUnits(units, kind, a.max_error_before[i], 1)})`,
+        `${inUnits(units, kind, a.max_error_after[i], 1)} ${units.label(kind)} `
+          + `(${inUnits(units, kind, a.max_error_before[i], 1)})`,
         `${show(a.percent_full_stroke_after[i], 2)} (${show(a.percent_full_stroke_before[i], 2)})`];
     }), "ctl-cal-accuracy");
 }

@@ -15,8 +15,12 @@ export function outsideBand(band, points, names, format, axes = [0, 1, 2, 3, 4, 
       low = Math.min(low, point[j]);
       high = Math.max(high, point[j]);
     }
-    if (low < band.lower[j]) problems.push(`${names[j]} reaches ${format(j, low)}, below the limit ${format(j, band.lower[j])}`);
-    if (high > band.upper[j]) problems.push(`${names[j]} reaches ${format(j, high)}, above the limit ${format(j, band.upper[j])}`);
+    if (low < band.lower[j]) {
+      problems.push(`${names[j]} reaches ${format(j, low)}, below the limit ${format(j, band.lower[j])}`);
+    }
+    if (high > band.upper[j]) {
+      problems.push(`${names[j]} reaches ${format(j, high)}, above the limit ${format(j, band.upper[j])}`);
+    }
   }
   return problems;
 }

@@ -35,7 +35,8 @@ function playlistProblems(parsed, limits, units) {
       const change = Math.abs(b.target[i] - a.target[i]);
       if (change > increment[i]) {
         const kind = units.poseKind(i);
-        problems.push(`step ${k + 1}: ${DOF_LABELS[i]} changes by ${inUnits(units, kind, change)} ${units.label(kind)}, `
+        problems.push(`step ${k + 1}: ${DOF_LABELS[i]} changes by ${inUnits(units, kind, change)} `
+          + `${units.label(kind)}, `
           + `more than the increment limit ${inUnits(units, kind, increment[i])}`);
       }
     }
@@ -96,7 +97,8 @@ export function playlistPanel(ctx, machine) {
         ...DOF_NAMES.map((n, i) => h("th", { scope: "col" }, unitsHeader(i))), h("th", { scope: "col" }, "Load axes"))),
       h("tbody", {}, ...parsed.rows.slice(0, TABLE_ROWS_SHOWN).map((row, k) => h("tr", {},
         h("th", { scope: "row" }, String(k + 1)),
-        ...row.map((v, i) => h("td", { class: parsed.loadAxes[k].includes(DOF_NAMES[i]) ? "ctl-load-cell" : "" }, show(v))),
+        ...row.map((v, i) => h("td",
+          { class: parsed.loadAxes[k].includes(DOF_NAMES[i]) ? "ctl-load-cell" : "" }, show(v))),
         h("td", {}, parsed.loadAxes[k].join(" ") || "–"))))));
     if (parsed.rows.length > TABLE_ROWS_SHOWN) {
       tableBox.append(h("p", { class: "ctl-hint" }, `first ${TABLE_ROWS_SHOWN} of ${parsed.rows.length} steps shown`));
@@ -133,7 +135,8 @@ export function playlistPanel(ctx, machine) {
   const element = panel("Playlist", "ctl-playlist",
     field("CSV file", file),
     field("Targets (CSV: x,y,z,rx,ry,rz[,load_axes])", text,
-      `displacements in ${units.label("length")} / ${units.label("angle")}, loads in ${units.label("force")} / ${units.label("moment")}`),
+      `displacements in ${units.label("length")} / ${units.label("angle")}, `
+        + `loads in ${units.label("force")} / ${units.label("moment")}`),
     buttons(previewButton), previewSlot,
     tableBox, plotBox, verdict,
     buttons(actionButton("Run playlist", run, slot, { className: "ctl-pl-run" })),

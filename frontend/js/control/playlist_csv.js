@@ -28,17 +28,22 @@ export function parsePlaylist(text, units) {
   const loadAxes = [];
   for (const { line, number } of body) {
     const cells = line.split(",").map((cell) => cell.trim());
-    if (cells.length > header.length) throw new Error(`line ${number}: ${cells.length} cells, the header has ${header.length}`);
+    if (cells.length > header.length) {
+      throw new Error(`line ${number}: ${cells.length} cells, the header has ${header.length}`);
+    }
     const axes = loadColumn >= 0 && cells[loadColumn] ? cells[loadColumn].split(/[\s;|]+/).filter(Boolean) : [];
     const bad = axes.filter((name) => !DOF_NAMES.includes(name));
     if (bad.length) throw new Error(`line ${number}: unknown load axis ${bad.join(", ")}; use ${DOF_NAMES.join(", ")}`);
     const values = DOF_NAMES.map((name) => {
       const cell = cells[header.indexOf(name)];
       const value = Number(cell);
-      if (cell === undefined || cell === "" || !Number.isFinite(value)) throw new Error(`line ${number}: ${name} is not a number`);
+      if (cell === undefined || cell === "" || !Number.isFinite(value)) {
+        throw new Error(`line ${number}: ${name} is not a number`);
+      }
       return value;
     });
-    const target = values.map((value, i) => units.toSI(axes.includes(DOF_NAMES[i]) ? units.loadKind(i) : units.poseKind(i), value));
+    const target = values.map((value, i) =>
+      units.toSI(axes.includes(DOF_NAMES[i]) ? units.loadKind(i) : units.poseKind(i), value));
     items.push({ target, load_axes: axes });
     rows.push(values);
     loadAxes.push(axes);

@@ -21,7 +21,8 @@ export function runPanel(ctx) {
       const runs = await ctx.api.get("/api/runs?limit=1");
       const open = runs.find((run) => !run.stopped_at);
       current.textContent = open
-        ? `Run ${open.id} open since ${new Date(open.started_at).toLocaleString()}: ${open.specimen_name || "(no specimen name)"}`
+        ? `Run ${open.id} open since ${new Date(open.started_at).toLocaleString()}: `
+          + `${open.specimen_name || "(no specimen name)"}`
         : "No run open: steps go to \"(steps outside a run)\".";
     } catch (error) {
       current.textContent = `Runs: ${error.message}`;
