@@ -6,9 +6,10 @@ import json
 
 from backend.benchmarks import BENCHMARKS as BACKEND_BENCHMARKS
 from backend.dashboard_bench import dashboard
+from backend.gateway.bench import gateway
 from control_worker.benchmarks import BENCHMARKS as CORE_BENCHMARKS
 
-BENCHMARKS = {**CORE_BENCHMARKS, **BACKEND_BENCHMARKS, "dashboard": dashboard}
+BENCHMARKS = {**CORE_BENCHMARKS, **BACKEND_BENCHMARKS, "dashboard": dashboard, "gateway": gateway}
 
 
 def add_parser(subparsers) -> None:
@@ -21,7 +22,7 @@ def add_parser(subparsers) -> None:
                         help="real-time benchmarks: 'loop' runs this long, 'telemetry' measures each "
                              "client count for a sixth of it, 'estop' takes one e-stop per 3 s of it "
                              "quiet and as many flooded, 4-40, 'dashboard' counts chart updates for a "
-                             "sixth of it (default 60)")
+                             "sixth of it, 'gateway' takes 20 steps per second of it, 20-1000 (default 60)")
     parser.set_defaults(run=run)
 
 
@@ -34,6 +35,8 @@ def _call(name: str, seconds: float) -> dict:
         return BENCHMARKS[name](stops=max(4, min(40, round(seconds / 3))))
     if name == "dashboard":
         return BENCHMARKS[name](seconds=max(2.0, seconds / 6))
+    if name == "gateway":
+        return BENCHMARKS[name](steps=max(20, min(1000, round(seconds * 20))))
     return BENCHMARKS[name]()
 
 
