@@ -15,7 +15,8 @@ needs the box at it: an execute (4), a commitState (5), or a request of
 measured values (6, 7, 10); a trial equal to the one last executed (OpenSees
 repeats it with a new time before committing) does not move the box again.
 The element's zero is the control point's pose when the session opened, so
-opening a session never moves the box. Any message that cannot be carried out
+opening a session never moves the box. The tangent stiffness is asked for twice
+a step; the box's Jacobian is read once after each step. Any message that cannot be carried out
 (unknown action, non-finite trial, a step the box refused) ends the session
 with ``SessionAborted``: the server closes that connection and the box holds.
 """
@@ -141,6 +142,7 @@ class BinarySession:
         self._loads = np.array(loads, dtype=float)
         self._pose = self._origin.copy()
         self._initial_stiffness = mapping.element_stiffness(box.stiffness())
+        self._tangent_stiffness = self._initial_stiffness
         n = mapping.element_dofs
         self._executed = np.zeros(n)
         self._trial = np.zeros(n)
@@ -198,6 +200,7 @@ class BinarySession:
         self._loads = np.array(result.loads, dtype=float)
         self._executed = self._trial.copy()
         self._pending = False
+        self._tangent_stiffness = None              # a step updates the Jacobian (Broyden, Eq. 5.9)
         self.steps_executed += 1
 
     def _values(self, action: int) -> np.ndarray:
@@ -213,7 +216,9 @@ class BinarySession:
         if action == GET_INITIAL_STIFF:
             return self._matrix(self._initial_stiffness)
         if action == GET_TANGENT_STIFF:
-            return self._matrix(self.mapping.element_stiffness(self.box.stiffness()))
+            if self._tangent_stiffness is None:
+                self._tangent_stiffness = self.mapping.element_stiffness(self.box.stiffness())
+            return self._matrix(self._tangent_stiffness)
         if action in (GET_DAMP, GET_MASS):
             return self._matrix(np.zeros((n, n)))   # the specimen's own are in the measured force
         return self._daq()

@@ -281,3 +281,17 @@ def test_a_session_after_a_bad_one_works(box, server):
     good.send(3, 0.0, 0.001)
     assert good.ask(10)[1] == pytest.approx(K_X * 0.001)
     good.close()
+
+
+def test_the_tangent_stiffness_is_the_jacobian_after_the_last_step_read_once_a_step(box, server):
+    reads = []
+    stiffness = box.stiffness
+    box.stiffness = lambda: reads.append(1) or stiffness()
+    client = BinaryClient(server.port)
+    client.send(3, 0.0, 0.001)
+    client.ask(10)
+    box.k = box.k * 0.5                                       # the step's Broyden update, as the box has it
+    reads.clear()
+    first, second = client.ask(13)[3], client.ask(13)[3]
+    assert first == second == pytest.approx(0.5 * K_X) and len(reads) == 1
+    client.close()
