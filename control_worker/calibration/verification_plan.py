@@ -31,6 +31,10 @@ LIMIT_MARGIN = 0.95        # designed poses keep within this share of the limit 
 HELD_OUT_WORKSPACE = 0.5   # held-out poses within this share of the Table 3.1 capacity
 HELD_OUT_STROKES = 0.8     # ... and of the stroke limits
 HELD_OUT_SEED = 10_000     # held-out poses come from seed + this, never the design's stream
+# The runner's kinematics see the updated model's strokes at poses off the commanded ones by
+# the correction (1 mm of initial length is ~7 mrad of platform rotation on the 1/5th box):
+# the held-out poses keep clear of the bands by more than the identification's poses.
+HELD_OUT_LIMIT_MARGIN = 0.8
 HELD_OUT_DRAWS = 50        # batches of 4n random poses tried before the bands are called too tight
 
 
@@ -54,7 +58,7 @@ def held_out_poses(runner: StepRunner, count: int, seed: int) -> np.ndarray:
     for _ in range(HELD_OUT_DRAWS):
         trial = random_poses(kin.geometry, 4 * count, rng, HELD_OUT_WORKSPACE, HELD_OUT_STROKES,
                              kin.control_point_m)
-        chosen.extend(trial[within_limits(runner, trial)])
+        chosen.extend(trial[within_limits(runner, trial, HELD_OUT_LIMIT_MARGIN)])
         if len(chosen) >= count:
             return np.array(chosen[:count])
     raise CalibrationError(f"the limit bands leave too few verification poses ({len(chosen)} of {count} in "
@@ -68,9 +72,12 @@ def verification_targets(amplitudes: np.ndarray, held_out: np.ndarray) -> np.nda
 
 
 def check_verification(runner: StepRunner, model: BoxModel, amplitudes, held_out) -> None:
-    """Refuse (:class:`LimitViolation`), before any motion, a verification beyond the limits."""
+    """Refuse (:class:`LimitViolation`), before any motion, a verification beyond the limits:
+    its strokes, and the poses the runner's kinematics will see at them."""
     poses = verification_targets(np.asarray(amplitudes), np.asarray(held_out))
-    runner.limits.check_path(poses, model.commands_for(poses), runner.time_s)
+    commands = model.commands_for(poses)
+    seen = [runner.kinematics.forward(c, guess=p) for c, p in zip(commands, poses)]
+    runner.limits.check_path(seen, commands, runner.time_s)
 
 
 def verification_requests(runner: StepRunner, model: BoxModel, amplitudes, capacity, held_out,

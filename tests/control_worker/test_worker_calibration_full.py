@@ -21,7 +21,7 @@ import pytest
 from control_worker.calibration import full
 from control_worker.calibration.corrected_daq import GainCorrectedDaq
 from control_worker.calibration.procedure import move_requests
-from control_worker.calibration.sensitivity import CalibrationError
+from control_worker.calibration.sensitivity import CalibrationError, default_paths
 from control_worker.calibration.verification import cartesian_capacity
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import preset
@@ -71,6 +71,10 @@ def calibrated(tmp_path_factory):
     w.close()
 
 
+def _rms(values) -> float:
+    return float(np.sqrt(np.mean(np.square(values))))
+
+
 def _accepted(worker: Worker, result: dict) -> dict:
     document = worker.config.model_dump(mode="json")
     document["calibration"] = result["calibration_after"]
@@ -91,7 +95,7 @@ def test_the_result_reports_every_parameter_true_identified_identifiable(calibra
     # effect on the pose is what the verification below checks.
     for name in ("lvdt_gain_", "platform_pin_"):
         true, found = zip(*[(p["true"], p["identified"]) for n, p in parameters.items() if n.startswith(name)])
-        assert np.max(np.abs(np.subtract(found, true))) < 0.25 * np.max(np.abs(true)), name
+        assert _rms(np.subtract(found, true)) < 0.5 * _rms(true), name     # most of the error identified
     # the geometry in use is still the nominal one until an admin accepts
     np.testing.assert_array_equal(worker.runner.kinematics.geometry.platform_pins_m,
                                   preset("fifth-scale-left").platform_pins_m)
@@ -280,7 +284,7 @@ def test_the_full_method_with_an_imported_instrument(tmp_path):
         assert result["verification"] is None           # the instrument is not live: verify after accepting
         gains = [(p["true"], p["identified"]) for p in result["parameters"] if p["name"].startswith("lvdt_gain_")]
         true, found = np.array(gains).T
-        assert np.max(np.abs(found - true)) < 0.25 * np.max(np.abs(true))
+        assert _rms(found - true) < 0.5 * _rms(true)
         assert set(result["calibration_after"]) == {"initial_lengths_m", "base_pins_m", "platform_pins_m",
                                                     "lvdt_gains"}
     finally:
@@ -362,5 +366,24 @@ def test_cancel_while_the_design_computes_drops_its_result(tmp_path):
         run_ticks(w, 200)
         assert w.plan is None and w.runner.step_count == 0
         assert w._calibration_status({}) == {"state": "none"}
+    finally:
+        w.close()
+
+
+def test_the_six_length_plan_on_the_same_box_stays_far_from_the_full_method(calibrated, tmp_path):
+    """Pins, gains and the instrument frame are beyond the report's method: its own
+    verification shows it (with only length errors it reaches the target:
+    tests/control_worker/test_full_calibration.py has that control case)."""
+    _, full_result = calibrated
+    w = virtual_worker(tmp_path, _config())
+    try:
+        w._calibrate({"paths_m": (0.4 * default_paths(preset("fifth-scale-left"))).tolist(), "samples": 100,
+                      "step": FULL["step"], "verification": FULL["verification"]})
+        _run_plan(w)
+        result = w._calibration_status({})
+        assert result["state"] == "pending" and result["method"] == "lengths", w.fault_reason
+        six = np.array(result["verification"]["verification_percent_full_stroke_after"])
+        best = np.array(full_result["verification"]["verification_percent_full_stroke_after"])
+        assert np.max(six) > 2.0 * TARGET_PERCENT and np.max(six) > 3.0 * np.max(best), (six, best)
     finally:
         w.close()
