@@ -102,7 +102,9 @@ class BinaryServer:
                 except OSError:
                     if self._stopping.is_set():
                         return
-                    raise
+                    log.exception("binary gateway: accept failed")
+                    self._stopping.wait(0.1)
+                    continue
                 with self._lock:
                     full = len(self._connections) >= self.policy.max_connections
                 if full or not self.policy.client_allowed(address[0]):
@@ -148,9 +150,12 @@ class BinaryServer:
         except (_Disconnected, OSError):
             log.warning("binary gateway: %s (%s) disconnected", session_id, client)
             self._hold(opened, "binary client disconnected")
+        except Exception:                          # when unsure, hold: nothing unforeseen leaves the box moving
+            log.exception("binary gateway: %s (%s) failed", session_id, client)
+            self._hold(opened, "binary gateway error")
         finally:
             if opened:
-                self.box.close()
+                self._release()
             _close(conn)
             with self._lock:
                 self._connections.pop(session_id, None)
@@ -164,8 +169,18 @@ class BinaryServer:
         return header
 
     def _hold(self, opened: bool, reason: str) -> None:
-        if opened:
+        if not opened:
+            return
+        try:
             self.box.hold(reason)
+        except RemoteRefused as refused:
+            log.error("binary gateway: could not hold the box (%s): %s", reason, refused.reason)
+
+    def _release(self) -> None:
+        try:
+            self.box.close()
+        except RemoteRefused as refused:
+            log.error("binary gateway: could not release remote control: %s", refused.reason)
 
 
 def _tune(conn: socket.socket) -> None:

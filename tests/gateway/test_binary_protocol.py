@@ -295,3 +295,15 @@ def test_the_tangent_stiffness_is_the_jacobian_after_the_last_step_read_once_a_s
     first, second = client.ask(13)[3], client.ask(13)[3]
     assert first == second == pytest.approx(0.5 * K_X) and len(reads) == 1
     client.close()
+
+
+def test_an_unforeseen_error_in_the_box_path_holds_the_box(box, server):
+    def broken(target, modes):
+        raise KeyError("converged")                           # e.g. a malformed answer from the backend
+
+    box.step = broken
+    client = BinaryClient(server.port)
+    client.send(3, 0.0, 0.001)
+    client.send(10)
+    assert client.closed_by_server() and _ended(server)
+    assert box.holds == ["binary gateway error"] and box.session is None
