@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import secrets
 
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
@@ -24,11 +25,14 @@ from backend.api.body_limit import BodyLimit
 from backend.api.estop import EstopPath
 from backend.api.routes import (auth, calibration, commands, configurations, control, events, frontend, health,
                                 runs, settings as settings_routes, users)
+from backend.api.routes import gateway as gateway_routes
+from backend.api.routes.gateway import RemoteControl
 from backend.api.security import HttpSecurityMiddleware
 from backend.core.config import Settings
 from backend.core.login_throttle import LoginThrottle
 from backend.db.session import (check_database, make_engine, make_sessionmaker, restrict_database_files,
                                 upgrade_to_head)
+from backend.gateway.process import GatewaySupervisor
 from backend.runtime import disk_space
 from backend.runtime.archive import run_archive
 from backend.runtime.bridge import WorkerBridge
@@ -88,9 +92,18 @@ async def lifespan(app: FastAPI):
                 log.warning("%d run(s) left open by the last backend marked interrupted", interrupted)
         store_step = StepStore(app.state.sessionmaker, lambda: app.state.worker_config.model_dump(mode="json"))
         app.state.bridge = WorkerBridge(settings.socket_path, store_step,
-                                        heartbeat_period_s=settings.heartbeat_period_s)
+                                        heartbeat_period_s=settings.heartbeat_period_s,
+                                        on_event=app.state.remote_control.on_worker_event)
         started.callback(app.state.bridge.stop)
         app.state.bridge.start()
+        # The tele-operation gateway, its own process (backend.gateway.process), when asked for.
+        app.state.gateway_supervisor = None
+        if state.gateway is not None:
+            app.state.gateway_supervisor = GatewaySupervisor(
+                GatewaySupervisor.command_for(_loopback_url(settings), **state.gateway),
+                app.state.remote_control.token, settings.data_dir / "gateway.log")
+            started.callback(app.state.gateway_supervisor.stop)
+            app.state.gateway_supervisor.start()
         app.state.estop_path = EstopPath(app.state)        # e-stop's own threads: backend.api.estop
         started.callback(app.state.estop_path.close)
         app.state.telemetry = TelemetryHub(settings.shm_name)
@@ -110,15 +123,30 @@ async def lifespan(app: FastAPI):
         yield
 
 
-def create_app(settings: Settings, start_worker: bool = True) -> FastAPI:
-    """The application; ``start_worker=False`` uses a worker someone else runs."""
+def _loopback_url(settings: Settings) -> str:
+    """Where the gateway process reaches this backend."""
+    host = "127.0.0.1" if settings.host in ("0.0.0.0", "::", "") else settings.host
+    return f"http://{host}:{settings.port}"
+
+
+def create_app(settings: Settings, start_worker: bool = True, gateway: dict | None = None,
+               remote_control: bool = False) -> FastAPI:
+    """The application; ``start_worker=False`` uses a worker someone else runs.
+
+    ``gateway``: start the gateway process with these keyword arguments of
+    ``GatewaySupervisor.command_for`` (host, gateway_port, openfresco_port,
+    openfresco_map); None, the default, starts none. ``remote_control``: remote
+    control enabled from the start (``lbcb-om serve --remote-control``).
+    """
     app = FastAPI(title="LBCB Operation Manager", version="0.1.0", lifespan=lifespan,
                   description="Digital controller and operator workstation for LBCB test rigs.")
     app.state.runtime = _State(settings, start_worker)
+    app.state.runtime.gateway = gateway
+    app.state.remote_control = RemoteControl(enabled=remote_control, token=secrets.token_urlsafe(32))
     app.state.settings = settings
     # estop before commands: POST /api/commands/estop takes its own path (backend.api.estop)
     for module in (health, auth, users, control, settings_routes, configurations, runs, events, calibration,
-                   estop, commands):
+                   estop, commands, gateway_routes):
         app.include_router(module.router)
     app.include_router(websockets.router)
     app.include_router(viser_routes.router)     # /viser/ and the /viser websocket, behind the login

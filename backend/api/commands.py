@@ -31,6 +31,9 @@ COMMANDS: dict[str, tuple[str, bool]] = {
     "calibration_import": ("operator", True),  # a real instrument's readings of the stops, CSV
     "calibration_reject": ("operator", True),  # as POST /api/calibration/reject; accepting: REST, admin
 }
+# The gateway's role (issue 12): the only worker commands a remote coordinator's
+# accepted requests become; no pressure, reset, calibration or configuration.
+GATEWAY_COMMANDS: frozenset[str] = frozenset({"status", "step", "cancel"})
 # Commands whose result is part of their audit event (stored with the open run).
 RESULT_AUDITED = frozenset({"attach_specimen"})
 
@@ -63,6 +66,12 @@ def authorize(session: Session, user: User, method: str) -> None:
             control.require_control(session, user)
         except control.NotInControl as exc:
             raise CommandNeedsControl(f"{exc}: claim control first") from None
+
+
+def authorize_gateway(method: str) -> None:
+    """Raise :class:`CommandForbidden` unless the gateway's role may send ``method``."""
+    if method not in GATEWAY_COMMANDS:
+        raise CommandForbidden(f"the gateway may not send {method!r:.64}")
 
 
 def execute(session: Session, bridge, user: User, method: str, params: dict):

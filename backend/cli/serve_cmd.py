@@ -43,8 +43,19 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--viser-port", type=_loopback_port, default=0,
                         help="the 3D view's internal port on 127.0.0.1 (default 0: any free one); browsers "
                              "reach the view through the backend at /viser/, after the login")
-    parser.add_argument("--gateway-port", type=_port, default=6347)
-    parser.add_argument("--openfresco-port", type=_port, default=8090)
+    parser.add_argument("--gateway-port", type=_port, default=6347,
+                        help="the gateway's text protocol port (LBCB/NTCP: UI-SimCor, OpenFresco ECLabVIEW)")
+    parser.add_argument("--openfresco-port", type=_port, default=8090,
+                        help="the gateway's binary protocol port (OpenSees genericClient, OpenFresco ECGenericTCP)")
+    parser.add_argument("--gateway-host", default="127.0.0.1",
+                        help="the address the gateway listens on (default loopback; clients are also checked "
+                             "against its allow-list)")
+    parser.add_argument("--openfresco-map", type=Path, default=None,
+                        help="JSON file mapping the binary protocol's element DOFs to the control point")
+    parser.add_argument("--remote-control", action="store_true",
+                        help="remote control enabled from the start (unattended test rigs); otherwise an "
+                             "operator enables it from the dashboard or POST /api/gateway/remote-control")
+    parser.add_argument("--no-gateway", action="store_true", help="start no gateway process")
     parser.add_argument("--clock", choices=("realtime", "virtual"), default="realtime",
                         help="the worker's clock (default realtime, with the plant in its own process)")
     parser.set_defaults(run=run)
@@ -76,7 +87,10 @@ def run(args) -> int:
     # history and was the largest cost under load), the sans-io protocol (fewer
     # steps per frame), and frames capped where the app caps them (64 KiB) so
     # uvicorn never buffers 16 MiB first.
-    app = create_app(settings)
+    gateway = None if args.no_gateway else {"host": args.gateway_host, "gateway_port": args.gateway_port,
+                                            "openfresco_port": args.openfresco_port,
+                                            "openfresco_map": args.openfresco_map}
+    app = create_app(settings, gateway=gateway, remote_control=args.remote_control)
     # Everything imported so far lives as long as the server: out of the collector's
     # sight, so that a full collection under load walks only what requests made
     # (pauses of 100-240 ms were seen under the e-stop bench's flood without it).

@@ -52,3 +52,77 @@ class StepResult:
     measured: list[float]
     loads: list[float]
     converged: bool
+
+
+class BackendRemoteBox:
+    """The real ``RemoteBox``: the backend's internal routes (``/api/gateway/internal/``)
+    over loopback HTTP, under the gateway's identity (its per-start token).
+
+    The backend checks the limits, sends the worker commands the gateway's role
+    allows, waits for the step to end and audits each command with the session
+    and the client's address. A refusal (HTTP 409) is ``RemoteRefused``; so is a
+    backend that does not answer.
+
+    Parameters
+    ----------
+    base_url : str
+        The backend, e.g. ``http://127.0.0.1:8000``.
+    token : str
+        The gateway token the backend issued for this start.
+    step_timeout_s : float
+        Longest wait for a step's answer, s.
+    """
+
+    def __init__(self, base_url: str, token: str, step_timeout_s: float = 660.0):
+        self.base_url = base_url.rstrip("/")
+        self.token = token
+        self.step_timeout_s = step_timeout_s
+
+    def open(self, client: str, session: str) -> None:
+        self._call("POST", "open", {"client": client, "session": session})
+
+    def check(self, target, modes) -> None:
+        self._call("POST", "check", {"target": list(map(float, target)), "modes": list(modes)})
+
+    def step(self, target, modes) -> StepResult:
+        answer = self._call("POST", "step", {"target": list(map(float, target)), "modes": list(modes)},
+                            timeout_s=self.step_timeout_s)
+        return StepResult(measured=answer["measured"], loads=answer["loads"], converged=answer["converged"])
+
+    def measured(self) -> tuple[list[float], list[float]]:
+        answer = self._call("GET", "measured")
+        return answer["measured"], answer["loads"]
+
+    def stiffness(self) -> list[list[float]]:
+        return self._call("GET", "measured")["stiffness"]
+
+    def hold(self, reason: str) -> None:
+        self._call("POST", "hold", {"reason": reason[:256]})
+
+    def close(self) -> None:
+        self._call("POST", "close", {})
+
+    def report_sessions(self, sessions: list[dict]) -> dict:
+        """Tell the backend which connections are open (for ``/api/health``)."""
+        return self._call("POST", "sessions", {"sessions": sessions[:64]}, timeout_s=5.0)
+
+    def _call(self, method: str, name: str, body: dict | None = None, timeout_s: float = 10.0) -> dict:
+        import json
+        import urllib.error
+        import urllib.request
+
+        data = None if body is None else json.dumps(body, allow_nan=False).encode()
+        request = urllib.request.Request(f"{self.base_url}/api/gateway/internal/{name}", data=data, method=method,
+                                         headers={"X-Gateway-Token": self.token,
+                                                  "Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(request, timeout=timeout_s) as response:
+                return json.loads(response.read())
+        except urllib.error.HTTPError as exc:
+            try:
+                detail = json.loads(exc.read()).get("detail", exc.reason)
+            except ValueError:
+                detail = exc.reason
+            raise RemoteRefused(detail if isinstance(detail, str) else f"refused ({exc.code})") from None
+        except (OSError, ValueError) as exc:
+            raise RemoteRefused(f"the backend did not answer ({exc})") from None

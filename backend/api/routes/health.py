@@ -24,15 +24,27 @@ def health(request: Request) -> dict:
     except Exception as exc:  # noqa: BLE001 - reported, not raised
         database = f"error: {exc}"
     disk = disk_space.measure(state.settings)
-    healthy = database == "ok" and state.bridge.connected and state.background.healthy and not disk.low
+    gateway = _gateway(state)
+    healthy = (database == "ok" and state.bridge.connected and state.background.healthy and not disk.low
+               and gateway["state"] in ("not-configured", "running"))
     return {
         "status": "ok" if healthy else "degraded",
         "worker": {"process": state.supervisor.state if state.supervisor else "external",
                    "connected": state.bridge.connected,
                    "restarts": state.supervisor.restarts if state.supervisor else 0,
                    "last_error": state.supervisor.last_error if state.supervisor else None},
-        "gateway": {"state": "not-configured", "port": state.settings.gateway_port},
+        "gateway": gateway,
         "database": database,
         "tasks": state.background.report(),
         "disk": disk.report(),
     }
+
+
+def _gateway(state) -> dict:
+    """The gateway process (when ``serve`` started one), remote control and the open sessions."""
+    supervisor = getattr(state, "gateway_supervisor", None)
+    if supervisor is None:
+        return {"state": "not-configured", "port": state.settings.gateway_port}
+    return {"state": supervisor.state, "pid": supervisor.pid, "port": state.settings.gateway_port,
+            "openfresco_port": state.settings.openfresco_port, "restarts": supervisor.restarts,
+            "last_error": supervisor.last_error, **state.remote_control.report()}

@@ -1,0 +1,182 @@
+"""The gateway process under ``lbcb-om serve`` (virtual clock, free ports): serve starts
+it, ``/api/health`` lists it and its sessions, remote control is refused until an
+operator in control enables it, a remote step goes through the backend (audited with
+the session and the client's address), a killed gateway is restarted, and the local
+e-stop wins over the remote coordinator."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from backend.core.config import Settings
+from fakes import LineClient
+
+PASSWORD = "gateway-admin-password"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(predicate, timeout_s: float = 60.0, what: str = "condition"):
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        try:
+            last = predicate()
+            if last:
+                return last
+        except (httpx.HTTPError, OSError):
+            pass
+        time.sleep(0.2)
+    raise TimeoutError(f"{what} never held (last: {last})")
+
+
+class Serve:
+    def __init__(self, data_dir: Path):
+        self.data_dir = data_dir
+        self.port, self.text_port, self.binary_port = _free_port(), _free_port(), _free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.settings = Settings(data_dir=data_dir)
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        env = dict(os.environ, LBCB_OM_ADMIN_PASSWORD=PASSWORD,
+                   LBCB_OM_LOW_DISK_FREE_BYTES="0", LBCB_OM_LOW_DISK_FREE_FRACTION="0")
+        log = open(self.data_dir.parent / "serve.log", "ab")
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "backend.cli", "serve", "--data-dir", str(self.data_dir),
+             "--port", str(self.port), "--clock", "virtual", "--gateway-port", str(self.text_port),
+             "--openfresco-port", str(self.binary_port)],
+            env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        _wait(lambda: self.health()["status"] == "ok", what="serve healthy")
+
+    def health(self) -> dict:
+        return httpx.get(f"{self.base}/api/health", timeout=5).json()
+
+    def client(self) -> httpx.Client:
+        client = httpx.Client(base_url=self.base, timeout=30)
+        token = client.post("/api/auth/login", json={"username": "admin", "password": PASSWORD}).json()["token"]
+        client.headers["Authorization"] = f"Bearer {token}"
+        return client
+
+    def text_client(self) -> LineClient:
+        return LineClient(socket.create_connection(("127.0.0.1", self.text_port), timeout=60))
+
+    def stop(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+
+
+@pytest.fixture(scope="module")
+def serve(tmp_path_factory):
+    data = tmp_path_factory.mktemp("gateway") / "data"
+    server = Serve(data)
+    server.start()
+    yield server
+    server.stop()
+    from control_worker.simulation.plant_process import stop
+    from backend.runtime.supervisor import WorkerSupervisor
+
+    supervisor = WorkerSupervisor(server.settings)
+    pid = supervisor._running_worker()
+    if pid is not None:
+        os.kill(pid, signal.SIGTERM)
+    stop(supervisor.plant_link)
+
+
+def _command(client: httpx.Client, method: str, **params):
+    response = client.post(f"/api/commands/{method}", json=params)
+    assert response.status_code == 200, response.text
+    return response.json()["result"]
+
+
+def test_serve_starts_the_gateway_and_health_lists_it(serve):
+    gateway = serve.health()["gateway"]
+    assert gateway["state"] == "running" and gateway["pid"] > 0
+    assert gateway["port"] == serve.text_port and gateway["remote_control"] is False
+    assert gateway["sessions"] == [] and gateway["holder"] is None
+
+
+def test_remote_control_is_refused_until_an_operator_in_control_enables_it(serve):
+    text = serve.text_client()
+    reply = text.ask("open-session\tearly")
+    assert reply[0] == "NOK" and "not enabled" in reply[3]
+    client = serve.client()
+    assert client.post("/api/gateway/remote-control", json={"enabled": True}).status_code == 409   # no control
+    assert client.post("/api/control/claim").status_code == 200
+    switched = client.post("/api/gateway/remote-control", json={"enabled": True})
+    assert switched.status_code == 200 and switched.json()["remote_control"] is True
+    assert text.ask("open-session\tsession-1") == ["OK", "0", "session-1", "open-session"]
+    listed = _wait(lambda: serve.health()["gateway"]["sessions"], what="session in health")
+    assert listed[0]["session"] == "session-1" and listed[0]["client"].startswith("127.0.0.1:")
+    assert serve.health()["gateway"]["holder"]["session"] == "session-1"
+    assert serve.text_client().ask("open-session\tsecond")[0] == "NOK"       # one controller at a time
+    text.ask("close-session\tbye")
+
+
+def test_a_remote_step_goes_through_the_backend_and_is_audited(serve):
+    client = serve.client()
+    _command(client, "auto_balance")
+    _wait(lambda: _command(client, "status")["balanced"], what="balanced")
+    _command(client, "pressure", state="low")
+    _command(client, "pressure", state="high")
+    text = serve.text_client()
+    assert text.ask("open-session\tsession-2")[0] == "OK"
+    # outside the Cartesian displacement band (±25.4 mm on the 1/5th box): refused, nothing sent
+    assert text.ask("propose\tfar\tMDL-00-01\tx\tdisplacement\t5.0000000000e-02")[0] == "NOK"
+    assert text.ask("execute\tfar")[0] == "NOK"
+    reply = text.ask("propose\tstep1\tMDL-00-01\tx\tdisplacement\t5.0000000000e-04")
+    assert reply == ["OK", "0", "step1", "propose", "Accepted"]
+    assert text.ask("execute\tstep1") == ["OK", "0", "step1", "execute", "Done"]
+    point = text.ask("get-control-point\tcp\tMDL-00-01")
+    assert point[4:6] == ["x", "displacement"]
+    assert abs(float(point[6]) - 5e-4) < 0.05e-3
+    events = client.get("/api/events", params={"kind": "command"}).json()
+    remote = [e for e in events if e["message"].startswith("gateway ")]
+    assert remote and remote[0]["data"]["session"] == "session-2"
+    assert remote[0]["data"]["client"].startswith("127.0.0.1:")
+    assert remote[0]["data"]["params"]["target"][0] == 5e-4
+    text.ask("close-session\tbye")
+
+
+def test_a_killed_gateway_is_restarted(serve):
+    before = serve.health()["gateway"]
+    os.kill(before["pid"], signal.SIGKILL)
+    after = _wait(lambda: (lambda g: g if g["state"] == "running" and g["pid"] != before["pid"] else None)(
+        serve.health()["gateway"]), what="gateway restarted")
+    assert after["restarts"] == before["restarts"] + 1
+    reply = _wait(lambda: serve.text_client().ask("open-session\tafter-restart"), what="text port back")
+    assert reply[0] == "OK"
+
+
+def test_the_local_estop_wins(serve):
+    client = serve.client()
+    text = _wait(serve.text_client, what="text port")
+    reply = text.ask("open-session\tsession-3")
+    if reply[0] == "NOK":                      # the previous test's session ended with its connection
+        _wait(lambda: serve.health()["gateway"]["holder"] is None, what="previous session released")
+        reply = text.ask("open-session\tsession-3")
+    assert reply[0] == "OK"
+    assert text.ask("propose\tafter-estop\tMDL-00-01\tx\tdisplacement\t1.0000000000e-03")[0] == "OK"
+    assert client.post("/api/commands/estop", json={}).status_code == 200
+    _wait(lambda: _command(client, "status")["phase"] == "e-stop", what="e-stop phase")
+    before = _command(client, "status")["steps"]
+    reply = text.ask("execute\tafter-estop")
+    assert reply[:3] == ["NOK", "0", "after-estop"]
+    assert _command(client, "status")["steps"] == before
