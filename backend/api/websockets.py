@@ -53,16 +53,16 @@ def _origin_allowed(websocket: WebSocket) -> bool:
     return urlparse(origin).netloc == websocket.headers.get("host") or origin in settings.allowed_origins
 
 
-def _token(websocket: WebSocket) -> str | None:
+def socket_token(websocket: WebSocket) -> str | None:
     return websocket.query_params.get("token") or token_from(websocket.headers, websocket.cookies)
 
 
-async def _authenticate(websocket: WebSocket, role: str):
+async def authenticate_socket(websocket: WebSocket, role: str):
     """The user behind the socket, or None after closing it (1008: policy)."""
     if not _origin_allowed(websocket):
         await websocket.close(code=1008, reason="origin not allowed")
         return None
-    user = await websocket.app.state.estop_path.sessions.resolve(_token(websocket))
+    user = await websocket.app.state.estop_path.sessions.resolve(socket_token(websocket))
     if user is None or not auth.has_role(user, role):
         await websocket.close(code=1008, reason="log in first" if user is None else f"needs {role}")
         return None
@@ -71,7 +71,7 @@ async def _authenticate(websocket: WebSocket, role: str):
 
 @router.websocket("/ws/telemetry")
 async def telemetry(websocket: WebSocket) -> None:
-    if await _authenticate(websocket, "viewer") is None:
+    if await authenticate_socket(websocket, "viewer") is None:
         return
     await websocket.accept()
     hub = websocket.app.state.telemetry
@@ -89,7 +89,7 @@ async def telemetry(websocket: WebSocket) -> None:
         await websocket.send_json({"type": "error", "message": str(exc)})
         await websocket.close(code=TRY_AGAIN_LATER, reason="busy: try again")
         return
-    sessions, token = websocket.app.state.estop_path.sessions, _token(websocket)
+    sessions, token = websocket.app.state.estop_path.sessions, socket_token(websocket)
     # One viewer's sockets (the shell's and a page's own) count once among the watchers.
     subscription = hub.subscribe(request.signals, request.rate_hz, viewer=hash_token(token))
     try:
@@ -138,11 +138,11 @@ def _parse(text: str) -> tuple[dict | None, dict | None]:
 
 @router.websocket("/ws/commands")
 async def commands(websocket: WebSocket) -> None:
-    if await _authenticate(websocket, "viewer") is None:
+    if await authenticate_socket(websocket, "viewer") is None:
         return
     await websocket.accept()
     state = websocket.app.state
-    token = _token(websocket)
+    token = socket_token(websocket)
     try:
         while True:
             request, reply = _parse(await websocket.receive_text())

@@ -34,8 +34,8 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
 from backend.api.deps import ViewerUser
-from backend.api.websockets import _authenticate as authenticate
-from backend.api.websockets import _token as token_of
+from backend.api.websockets import authenticate_socket as authenticate
+from backend.api.websockets import socket_token as token_of
 from backend.services import auth
 
 router = APIRouter(tags=["3d view"])
