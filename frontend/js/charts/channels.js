@@ -5,8 +5,9 @@
 export const ACTUATORS = ["X1", "X2", "Y1", "Z1", "Z2", "Z3"];
 export const DOFS = ["x", "y", "z", "rx", "ry", "rz"];
 export const LOADS = ["Fx", "Fy", "Fz", "Mx", "My", "Mz"];
-const POSE_KINDS = ["length", "length", "length", "angle", "angle", "angle"];
-const LOAD_KINDS = ["force", "force", "force", "moment", "moment", "moment"];
+/** Quantity of each element of a pose (x..rz) and of a load (Fx..Mz), for units.js. */
+export const POSE_KINDS = ["length", "length", "length", "angle", "angle", "angle"];
+export const LOAD_KINDS = ["force", "force", "force", "moment", "moment", "moment"];
 const six = (kind) => Array(6).fill(kind);
 
 /** Worker phases by code (control_worker/worker/service.py PHASES). */
@@ -35,8 +36,6 @@ export const GROUPS = [
   { signal: "cartesian_command", label: "Displacement (command)", space: "cartesian", names: DOFS, kinds: POSE_KINDS },
   { signal: "measured_load", label: "Load (measured)", space: "cartesian", names: LOADS, kinds: LOAD_KINDS },
 ];
-
-export const groupBySignal = new Map(GROUPS.map((g) => [g.signal, g]));
 
 /** Store column of element `i` of `group`, e.g. "stroke.X1". */
 export const columnOf = (group, i) => `${group.signal}.${group.names[i]}`;

@@ -37,12 +37,6 @@ export class RollingStore {
     this.version += 1;
   }
 
-  /** The newest value of column `name` (NaN when empty). */
-  last(name) {
-    if (!this.count) return NaN;
-    return this.data[this.index.get(name)][(this.count - 1) % this.capacity];
-  }
-
   /**
    * The newest `n` rows (all by default) of the named columns, oldest first, each a
    * plain array with NaN as null (uPlot draws null as a gap).

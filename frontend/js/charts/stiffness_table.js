@@ -3,11 +3,11 @@
 // Eq. 5.9), each block in the user's units (e.g. kN/mm, kN·m/deg).
 
 import { h } from "../core/dom.js";
-import { DOFS, LOADS } from "./channels.js";
+import { DOFS, LOAD_KINDS, LOADS, POSE_KINDS } from "./channels.js";
 import { formatNumber } from "./readouts.js";
 
-const ROW_KINDS = ["force", "force", "force", "moment", "moment", "moment"];
-const COLUMN_KINDS = ["length", "length", "length", "angle", "angle", "angle"];
+const ROW_KINDS = LOAD_KINDS;       // rows: loads
+const COLUMN_KINDS = POSE_KINDS;    // columns: displacements
 
 export class StiffnessTable {
   constructor(root, units) {

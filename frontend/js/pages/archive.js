@@ -3,7 +3,7 @@
 // docs/mixed-mode-*.png), and the run's CSV and JSON exports.
 
 import { clear, h } from "../core/dom.js";
-import { DOFS, LOADS } from "../charts/channels.js";
+import { DOFS, LOAD_KINDS, LOADS, POSE_KINDS } from "../charts/channels.js";
 import { EventLog } from "../charts/event_log.js";
 import { formatNumber } from "../charts/readouts.js";
 import { RollingStore } from "../charts/rolling_store.js";
@@ -13,8 +13,6 @@ const RUNS_PAGE = 50;
 const STEPS_PAGE = 100;
 const STEPS_PLOTTED = 10000;     // steps fetched for the plots (in pages of 1000)
 const FETCH_PAGE = 1000;         // the API's largest page
-const POSE_KINDS = ["length", "length", "length", "angle", "angle", "angle"];
-const LOAD_KINDS = ["force", "force", "force", "moment", "moment", "moment"];
 
 /** The plottable step quantities: measured pose, loads and the Cartesian command. */
 const STEP_CHANNELS = [
