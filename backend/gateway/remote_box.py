@@ -90,11 +90,11 @@ class BackendRemoteBox:
         return StepResult(measured=answer["measured"], loads=answer["loads"], converged=answer["converged"])
 
     def measured(self) -> tuple[list[float], list[float]]:
-        answer = self._call("GET", "measured")
+        answer = self._call("POST", "measured", {})
         return answer["measured"], answer["loads"]
 
     def stiffness(self) -> list[list[float]]:
-        return self._call("GET", "measured")["stiffness"]
+        return self._call("POST", "measured", {})["stiffness"]
 
     def hold(self, reason: str) -> None:
         self._call("POST", "hold", {"reason": reason[:256]})

@@ -22,16 +22,17 @@ import hmac
 import logging
 import threading
 import time
+from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, Header, HTTPException, Request
+from fastapi import APIRouter, Depends, Header, HTTPException, Request
 from pydantic import BaseModel, Field
 
-from backend.api import commands
+from backend.api import commands, deps
 from backend.api.deps import ControllingUser, SessionDep, ViewerUser
 from backend.api.schemas import JsonObject
 from backend.runtime.bridge import WorkerUnavailable
-from backend.services import audit, runs
+from backend.services import audit, auth, runs
 from control_worker.geometry import DOF_NAMES
 from control_worker.worker.client import WorkerError
 
@@ -85,12 +86,18 @@ def _remote(request: Request) -> RemoteControl:
     return request.app.state.remote_control
 
 
-def _gateway(request: Request, token: str | None) -> RemoteControl:
-    """The remote-control state, once the caller proved it is the gateway."""
+def _gateway_caller(request: Request, session: SessionDep,
+                    x_gateway_token: str | None = Header(None)) -> RemoteControl:
+    """The remote-control state, once the caller proved it is the gateway (its token);
+    anyone else is refused before the body is read: 401 without a login, 403 with one."""
     remote = _remote(request)
-    if token is None or not hmac.compare_digest(token.encode(), remote.token.encode()):
-        raise HTTPException(status_code=401, detail="not the gateway")
-    return remote
+    if x_gateway_token is not None and hmac.compare_digest(x_gateway_token.encode(), remote.token.encode()):
+        return remote
+    deps.current_user(request, session)             # 401 unless logged in
+    raise auth.InsufficientRole("only the gateway process may use /api/gateway/internal")
+
+
+GatewayCaller = Annotated[RemoteControl, Depends(_gateway_caller)]
 
 
 def _refuse(reason: str):
@@ -147,9 +154,7 @@ def switch_remote_control(request: Request, body: RemoteSwitch, session: Session
 
 # -- for the gateway -----------------------------------------------------------------
 @router.post("/internal/open")
-def remote_open(request: Request, body: RemoteOpen, session: SessionDep,
-                x_gateway_token: str | None = Header(None)) -> dict:
-    remote = _gateway(request, x_gateway_token)
+def remote_open(request: Request, body: RemoteOpen, session: SessionDep, remote: GatewayCaller) -> dict:
     with remote._lock:
         if not remote.enabled:
             _refuse("remote control is not enabled")
@@ -161,8 +166,7 @@ def remote_open(request: Request, body: RemoteOpen, session: SessionDep,
 
 
 @router.post("/internal/close")
-def remote_close(request: Request, session: SessionDep, x_gateway_token: str | None = Header(None)) -> dict:
-    remote = _gateway(request, x_gateway_token)
+def remote_close(request: Request, session: SessionDep, remote: GatewayCaller) -> dict:
     if remote.holder is not None:
         _audit(request, session, "remote-close", "closed its session", {})
     remote.holder = None
@@ -170,19 +174,16 @@ def remote_close(request: Request, session: SessionDep, x_gateway_token: str | N
 
 
 @router.post("/internal/check")
-def remote_check(request: Request, body: RemoteTarget, x_gateway_token: str | None = Header(None)) -> dict:
-    remote = _gateway(request, x_gateway_token)
+def remote_check(request: Request, body: RemoteTarget, remote: GatewayCaller) -> dict:
     _require_holder(remote)
     _check_target(request, body)
     return {"accepted": True}
 
 
 @router.post("/internal/step")
-def remote_step(request: Request, body: RemoteTarget, session: SessionDep,
-                x_gateway_token: str | None = Header(None)) -> dict:
+def remote_step(request: Request, body: RemoteTarget, session: SessionDep, remote: GatewayCaller) -> dict:
     """One step to ``target``: sent to the worker as ``step`` (mixed when a mode is load),
     answered once the worker is idle again (converged) or has ended it (not converged)."""
-    remote = _gateway(request, x_gateway_token)
     _require_holder(remote)
     _check_target(request, body)
     load_axes = [name for name, mode in zip(DOF_NAMES, body.modes) if mode == "load"]
@@ -203,17 +204,14 @@ def remote_step(request: Request, body: RemoteTarget, session: SessionDep,
     return {"measured": pose, "loads": loads, "converged": converged, "phase": phase}
 
 
-@router.get("/internal/measured")
-def remote_measured(request: Request, x_gateway_token: str | None = Header(None)) -> dict:
-    _gateway(request, x_gateway_token)
+@router.post("/internal/measured")
+def remote_measured(request: Request, remote: GatewayCaller) -> dict:
     pose, loads, stiffness = _measured(request)
     return {"measured": pose, "loads": loads, "stiffness": stiffness}
 
 
 @router.post("/internal/hold")
-def remote_hold(request: Request, body: RemoteHold, session: SessionDep,
-                x_gateway_token: str | None = Header(None)) -> dict:
-    remote = _gateway(request, x_gateway_token)
+def remote_hold(request: Request, body: RemoteHold, session: SessionDep, remote: GatewayCaller) -> dict:
     if remote.holder is not None:
         _hold_worker(request, body.reason)
         _audit(request, session, "remote-hold", f"hold: {body.reason}", {"reason": body.reason})
@@ -221,8 +219,7 @@ def remote_hold(request: Request, body: RemoteHold, session: SessionDep,
 
 
 @router.post("/internal/sessions")
-def remote_sessions(request: Request, body: GatewaySessions, x_gateway_token: str | None = Header(None)) -> dict:
-    remote = _gateway(request, x_gateway_token)
+def remote_sessions(body: GatewaySessions, remote: GatewayCaller) -> dict:
     remote.sessions, remote.sessions_at = body.sessions, time.monotonic()
     return {"enabled": remote.enabled}
 
