@@ -3,7 +3,7 @@
 - ``server`` (session): the backend as a subprocess on free loopback ports with a
   temporary data folder and three users, one per role (see :data:`CREDENTIALS`);
   ``server.restart()`` stops it and starts it again on the same port and data folder.
-- ``browser`` (session): headless Chromium from ``/usr/bin/chromium``; the tests skip
+- ``browser`` (module): headless Chromium from ``/usr/bin/chromium``; the tests skip
   with the reason when it is missing (``LBCB_OM_REQUIRE_ALL=1`` makes that a failure).
 - ``page_as(role, route="#/monitor")``: a new 1280×800 context and page, logged in as
   ``role`` through ``POST /api/auth/login`` (the session cookie lands in the context),
@@ -157,14 +157,22 @@ def server():
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-@pytest.fixture(scope="session")
-def browser(playwright):
-    """Overrides pytest-playwright's: Debian's Chromium (Playwright cannot download its own here)."""
+@pytest.fixture(scope="module")
+def browser():
+    """Overrides pytest-playwright's: Debian's Chromium (Playwright cannot download its own here).
+
+    Per module, with its own Playwright: sync Playwright keeps an asyncio loop running
+    in the main thread until it stops, which would break every later test that runs
+    ``asyncio.run`` (the gateway's, the backend's) if it lived for the session.
+    """
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is missing (apt install chromium fonts-liberation)")
-    instance = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-    yield instance
-    instance.close()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        instance = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        yield instance
+        instance.close()
 
 
 @pytest.fixture
