@@ -50,6 +50,9 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--gateway-host", default="127.0.0.1",
                         help="the address the gateway listens on (default loopback; clients are also checked "
                              "against its allow-list)")
+    parser.add_argument("--gateway-allow", action="append", default=None, metavar="CIDR",
+                        help="client networks the gateway accepts (repeatable; default loopback only); an "
+                             "API key for open-session comes from LBCB_OM_GATEWAY_API_KEY")
     parser.add_argument("--openfresco-map", type=Path, default=None,
                         help="JSON file mapping the binary protocol's element DOFs to the control point")
     parser.add_argument("--remote-control", action="store_true",
@@ -89,7 +92,7 @@ def run(args) -> int:
     # uvicorn never buffers 16 MiB first.
     gateway = None if args.no_gateway else {"host": args.gateway_host, "gateway_port": args.gateway_port,
                                             "openfresco_port": args.openfresco_port,
-                                            "openfresco_map": args.openfresco_map}
+                                            "openfresco_map": args.openfresco_map, "allow": args.gateway_allow}
     app = create_app(settings, gateway=gateway, remote_control=args.remote_control)
     # Everything imported so far lives as long as the server: out of the collector's
     # sight, so that a full collection under load walks only what requests made

@@ -138,11 +138,15 @@ class GatewaySupervisor:
 
     @staticmethod
     def command_for(backend_url: str, host: str, gateway_port: int, openfresco_port: int,
-                    openfresco_map: Path | None = None) -> list[str]:
+                    openfresco_map: Path | None = None, allow: list[str] | None = None) -> list[str]:
+        """The gateway's command line: the backend's URL, where to listen, the binary
+        protocol's mapping file and the client networks allowed (default loopback)."""
         command = [sys.executable, "-m", "backend.gateway", "--backend-url", backend_url, "--host", host,
                    "--gateway-port", str(gateway_port), "--openfresco-port", str(openfresco_port)]
         if openfresco_map is not None:
             command += ["--openfresco-map", str(openfresco_map)]
+        for network in allow or ():
+            command += ["--allow", network]
         return command
 
     def start(self) -> None:

@@ -123,8 +123,9 @@ def test_remote_control_is_refused_until_an_operator_in_control_enables_it(serve
     switched = client.post("/api/gateway/remote-control", json={"enabled": True})
     assert switched.status_code == 200 and switched.json()["remote_control"] is True
     assert text.ask("open-session\tsession-1") == ["OK", "0", "session-1", "open-session"]
-    listed = _wait(lambda: serve.health()["gateway"]["sessions"], what="session in health")
-    assert listed[0]["session"] == "session-1" and listed[0]["client"].startswith("127.0.0.1:")
+    listed = _wait(lambda: [s for s in serve.health()["gateway"]["sessions"] if s["session"] == "session-1"],
+                   what="session in health")
+    assert listed[0]["protocol"] == "text" and listed[0]["client"].startswith("127.0.0.1:")
     assert serve.health()["gateway"]["holder"]["session"] == "session-1"
     assert serve.text_client().ask("open-session\tsecond")[0] == "NOK"       # one controller at a time
     text.ask("close-session\tbye")
@@ -180,3 +181,17 @@ def test_the_local_estop_wins(serve):
     reply = text.ask("execute\tafter-estop")
     assert reply[:3] == ["NOK", "0", "after-estop"]
     assert _command(client, "status")["steps"] == before
+
+
+def test_disabling_remote_control_ends_the_remote_sessions_control(serve):
+    client = serve.client()
+    text = _wait(serve.text_client, what="text port")
+    _wait(lambda: serve.health()["gateway"]["holder"] is None, what="previous session released")
+    assert text.ask("open-session\tsession-4")[0] == "OK"
+    _wait(lambda: serve.health()["gateway"]["holder"], what="holder listed")
+    switched = client.post("/api/gateway/remote-control", json={"enabled": False})
+    assert switched.status_code == 200 and switched.json()["holder"] is None
+    reply = text.ask("propose\tlate\tMDL-00-01\tx\tdisplacement\t1.0000000000e-04")
+    assert reply[0] == "NOK" and "not enabled" in reply[3]
+    events = client.get("/api/events", params={"kind": "remote-control"}).json()
+    assert [e["data"]["enabled"] for e in events[:2]] == [False, True]
