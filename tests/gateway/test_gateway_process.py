@@ -142,6 +142,9 @@ def test_a_remote_step_goes_through_the_backend_and_is_audited(serve):
     # outside the Cartesian displacement band (±25.4 mm on the 1/5th box): refused, nothing sent
     assert text.ask("propose\tfar\tMDL-00-01\tx\tdisplacement\t5.0000000000e-02")[0] == "NOK"
     assert text.ask("execute\tfar")[0] == "NOK"
+    # within the band but a larger step than the increment limit (a fifth of X's half stroke, 10.2 mm)
+    reply = text.ask("propose\tjump\tMDL-00-01\tx\tdisplacement\t2.0000000000e-02")
+    assert reply[0] == "NOK" and "increment" in reply[3]
     reply = text.ask("propose\tstep1\tMDL-00-01\tx\tdisplacement\t5.0000000000e-04")
     assert reply == ["OK", "0", "step1", "propose", "Accepted"]
     assert text.ask("execute\tstep1") == ["OK", "0", "step1", "execute", "Done"]

@@ -65,6 +65,7 @@ class RemoteControl:
         self.token = token
         self.holder: tuple[str, str] | None = None      # (client address, session id)
         self.aborts = 0                                 # worker abort events seen
+        self.holds = 0                                  # remote steps held (cancelled) from here
         self.sessions: list[dict] = []
         self.sessions_at = 0.0
         self._lock = threading.Lock()
@@ -188,7 +189,7 @@ def remote_step(request: Request, body: RemoteTarget, session: SessionDep, remot
     _check_target(request, body)
     load_axes = [name for name, mode in zip(DOF_NAMES, body.modes) if mode == "load"]
     params = {"target": body.target, "load_axes": load_axes}
-    aborts = remote.aborts
+    aborts, holds = remote.aborts, remote.holds
     _audit(request, session, "command", "step", {"method": "step", "params": params})
     _send(request, "step", params)
     deadline = time.monotonic() + STEP_TIMEOUT_S
@@ -200,7 +201,7 @@ def remote_step(request: Request, body: RemoteTarget, session: SessionDep, remot
         time.sleep(POLL_PERIOD_S)
         phase = _send(request, "status", {})["phase"]
     pose, loads, _ = _measured(request)
-    converged = phase == "idle" and remote.aborts == aborts
+    converged = phase == "idle" and remote.aborts == aborts and remote.holds == holds
     return {"measured": pose, "loads": loads, "converged": converged, "phase": phase}
 
 
@@ -234,7 +235,8 @@ def _require_holder(remote: RemoteControl) -> None:
 
 def _check_target(request: Request, body: RemoteTarget) -> None:
     """Refuse (409, nothing sent) a target outside the limits in force: the displacement
-    band on displacement DOFs, the load band on load DOFs, NaN/Inf, unknown modes."""
+    band and the step increment from the present target on displacement DOFs, the load
+    band on load DOFs, NaN/Inf, unknown modes."""
     if any(mode not in ("displacement", "load") for mode in body.modes):
         _refuse("modes are displacement or load")
     values = np.array(body.target, dtype=float)
@@ -248,6 +250,12 @@ def _check_target(request: Request, body: RemoteTarget) -> None:
                if not lo <= value <= hi]
     if outside:
         _refuse(f"target outside the limits: {', '.join(outside)}")
+    present = np.array(_send(request, "status", {})["target_pose"], dtype=float).reshape(-1)[:6]
+    steps = np.abs(values - present)
+    too_far = [f"{name} by {step:.6g}" for name, step, limit, load in
+               zip(DOF_NAMES, steps, limits.increment_cartesian, loaded) if not load and step > limit]
+    if too_far:
+        _refuse(f"step increment beyond the limits: {', '.join(too_far)}")
 
 
 def _send(request: Request, method: str, params: dict):
@@ -263,6 +271,7 @@ def _send(request: Request, method: str, params: dict):
 
 def _hold_worker(request: Request, reason: str) -> None:
     """End the running step where it is (worker ``cancel``: the command holds)."""
+    _remote(request).holds += 1
     try:
         _send(request, "cancel", {})
     except HTTPException as exc:
