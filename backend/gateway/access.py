@@ -104,10 +104,11 @@ class SingleController:
             self.holder = (client, session)
 
     def close(self) -> None:
+        """Release control here, then in the box (its refusal is raised, the slot freed all the same)."""
         with self._lock:
-            if self.holder is not None:
+            holder, self.holder = self.holder, None
+            if holder is not None:
                 self.box.close()
-            self.holder = None
 
     def check(self, target, modes) -> None:
         self.box.check(target, modes)

@@ -27,6 +27,7 @@ transaction is NOK too.
 
 from __future__ import annotations
 
+import logging
 import math
 import re
 from collections import OrderedDict
@@ -34,6 +35,8 @@ from dataclasses import dataclass, field
 
 from backend.gateway.access import AccessPolicy
 from backend.gateway.remote_box import DOF_COUNT, RemoteRefused
+
+log = logging.getLogger(__name__)
 
 #: Addresses of the boxes this station has (one box: ``MDL-00-01`` is its module).
 ADDRESSES = frozenset({"MDL-00-01", "MDL-00-01:LBCB1"})
@@ -199,8 +202,10 @@ class TextSession:
 
     def handle(self, line: str) -> str:
         """The reply (without end of line) to one received line."""
+        reply_id = "-"
         try:
             tokens = split_tokens(line)
+            reply_id = tokens[1] if len(tokens) > 1 else "-"
             handler = self._HANDLERS.get(tokens[0])
             if handler is None:
                 raise ProtocolError(f"unknown command {tokens[0]}", tokens[1] if len(tokens) > 1 else "-")
@@ -211,15 +216,21 @@ class TextSession:
             return handler(self, tokens)
         except ProtocolError as exc:
             return nok(exc.reply_id, exc.reason)
+        except RemoteRefused as exc:            # e.g. the backend not answering a query
+            return nok(reply_id, exc.reason)
 
     def end(self, reason: str) -> None:
         """The connection is gone (or timed out): the box holds and remote control is released."""
         if self.session is None:
             return
-        self.box.hold(reason)
-        self.box.close()
         self.session = None
         self.pending = None
+        try:
+            self.box.hold(reason)
+        except RemoteRefused as exc:
+            log.error("the box could not be told to hold (%s): %s", reason, exc.reason)
+        finally:
+            self.box.close()
 
     # -- commands ------------------------------------------------------------------
     def _open(self, tokens: list[str]) -> str:
@@ -328,10 +339,13 @@ class TextSession:
 
     def _close(self, tokens: list[str]) -> str:
         reply_id = tokens[1]
-        self.box.close()
         self.session = None
         self.pending = None
         self.closed = True
+        try:
+            self.box.close()
+        except RemoteRefused as exc:
+            raise ProtocolError(exc.reason, reply_id) from None
         return ok(reply_id, "close-session")
 
     def _remember_refusal(self, transaction: str, reason: str) -> None:

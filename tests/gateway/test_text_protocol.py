@@ -300,3 +300,36 @@ def test_parsing_keeps_values_exact():
     session.handle(f"propose\tt\tMDL-00-01\ty\tdisplacement\t{value:.10e}")
     session.handle("execute\tt")
     assert box.steps[0][0][1] == value and not math.isnan(box.pose[1])
+
+
+def test_a_backend_that_stops_answering_gets_nok_and_frees_the_session():
+    import time
+
+    from backend.gateway.remote_box import RemoteRefused
+
+    class AwayBox(FakeRemoteBox):
+        away = False
+
+        def measured(self):
+            if self.away:
+                raise RemoteRefused("the backend did not answer")
+            return super().measured()
+
+        def hold(self, reason):
+            if self.away:
+                raise RemoteRefused("the backend did not answer")
+            super().hold(reason)
+
+    box = AwayBox()
+    with RunningTextServer(box) as gateway:
+        client = gateway.connect()
+        open_session(client)
+        box.away = True
+        reply = client.ask("get-control-point\tcp\tMDL-00-01")
+        assert reply[:3] == ["NOK", "0", "cp"] and "did not answer" in reply[3]
+        client.close()                              # its hold fails: the session is released anyway
+        deadline = time.monotonic() + 10
+        while box.session is not None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        box.away = False
+        assert gateway.connect().ask("open-session\tnext")[0] == "OK"
