@@ -6,7 +6,8 @@ both in front of one ``SingleController`` over the ``BackendRemoteBox`` (the
 backend's internal routes, with the per-start token from the environment variable
 ``LBCB_OM_GATEWAY_TOKEN``: never on the command line, which ``ps`` shows). Every
 second it reports its open connections to the backend, for ``/api/health``.
-SIGTERM stops it with status 0 (the open sessions end: the box holds).
+SIGTERM stops it with status 0 (the open sessions end: the box holds), and so
+does the death of the backend that started it (a restarted backend starts its own).
 
 ``GatewaySupervisor`` runs in the backend: it starts the process, restarts it after
 a back-off whenever it exits other than by ``stop`` (a crash, a ``kill -9``), and
@@ -99,8 +100,12 @@ async def _serve(args, token: str, policy) -> None:
     loop = asyncio.get_running_loop()
     loop.add_signal_handler(signal.SIGTERM, stopping.set)
     loop.add_signal_handler(signal.SIGINT, stopping.set)
+    parent = os.getppid()
     try:
         while not stopping.is_set():
+            if os.getppid() != parent:          # the backend is gone (a kill -9): so is its gateway
+                log.warning("the backend (pid %d) is gone; stopping", parent)
+                break
             try:
                 await asyncio.to_thread(backend.report_sessions, text.sessions() + binary.sessions())
             except RemoteRefused as exc:

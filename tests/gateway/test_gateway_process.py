@@ -198,3 +198,31 @@ def test_disabling_remote_control_ends_the_remote_sessions_control(serve):
     assert reply[0] == "NOK" and "not enabled" in reply[3]
     events = client.get("/api/events", params={"kind": "remote-control"}).json()
     assert [e["data"]["enabled"] for e in events[:2]] == [False, True]
+
+
+def test_the_gateway_ends_with_a_killed_backend(tmp_path):
+    server = Serve(tmp_path / "data")
+    server.start()
+    pid = server.health()["gateway"]["pid"]
+    try:
+        os.killpg(server.process.pid, 0)
+        server.process.send_signal(signal.SIGKILL)          # only the backend: its children live on
+        server.process.wait()
+
+        def gone() -> bool:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                return True
+            with open(f"/proc/{pid}/stat") as stat:           # a zombie until its parent reaps it
+                return stat.read().split(") ")[1].startswith("Z")
+        _wait(gone, timeout_s=20, what="gateway ended")
+    finally:
+        from backend.runtime.supervisor import WorkerSupervisor
+        from control_worker.simulation.plant_process import stop
+
+        supervisor = WorkerSupervisor(server.settings)
+        worker = supervisor._running_worker()
+        if worker is not None:
+            os.kill(worker, signal.SIGTERM)
+        stop(supervisor.plant_link)
