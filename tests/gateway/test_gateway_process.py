@@ -205,7 +205,6 @@ def test_the_gateway_ends_with_a_killed_backend(tmp_path):
     server.start()
     pid = server.health()["gateway"]["pid"]
     try:
-        os.killpg(server.process.pid, 0)
         server.process.send_signal(signal.SIGKILL)          # only the backend: its children live on
         server.process.wait()
 
