@@ -14,7 +14,8 @@ def health(request: Request) -> dict:
     data folder's disk; no login needed.
 
     ``status`` is "ok" when the worker is connected, the database answers, every
-    background task is running and the disk space is not low; "degraded" otherwise.
+    background task is running, the disk space is not low and, with remote control
+    enabled, the gateway runs; "degraded" otherwise.
     """
     state = request.app.state
     try:
@@ -25,8 +26,10 @@ def health(request: Request) -> dict:
         database = f"error: {exc}"
     disk = disk_space.measure(state.settings)
     gateway = _gateway(state)
+    # A gateway that is down matters once remote control is enabled (someone relies on it).
+    gateway_down = gateway.get("remote_control", False) and gateway["state"] != "running"
     healthy = (database == "ok" and state.bridge.connected and state.background.healthy and not disk.low
-               and gateway["state"] in ("not-configured", "running"))
+               and not gateway_down)
     return {
         "status": "ok" if healthy else "degraded",
         "worker": {"process": state.supervisor.state if state.supervisor else "external",
