@@ -6,6 +6,8 @@ every NOK path leaving the box where it was."""
 from __future__ import annotations
 
 import math
+import threading
+import time
 
 import pytest
 
@@ -240,15 +242,11 @@ def test_a_disconnect_ends_the_session_and_holds(gateway, box):
     for _ in range(200):
         if box.session is None:
             break
-        import time
         time.sleep(0.01)
     assert box.session is None and box.holds == ["remote client disconnected"]
 
 
 def test_a_disconnect_mid_step_leaves_the_box_holding():
-    import threading
-    import time
-
     release = threading.Event()
 
     class SlowBox(FakeRemoteBox):
@@ -303,8 +301,6 @@ def test_parsing_keeps_values_exact():
 
 
 def test_a_backend_that_stops_answering_gets_nok_and_frees_the_session():
-    import time
-
     from backend.gateway.remote_box import RemoteRefused
 
     class AwayBox(FakeRemoteBox):
