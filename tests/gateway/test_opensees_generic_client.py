@@ -7,6 +7,12 @@ Its displacement history must match the same model run purely in OpenSees with
 the stiffness the gateway reported, within the control error, and each step must
 be genericClient's exact sequence (DESIGN §10).
 
+First against the linear-spring box in this process (exact), then through the
+real path: ``lbcb-om serve`` on a virtual clock, its gateway process, the
+backend and the worker with the simulated box and the linear aluminium column
+(App. B.2), 5 % mass-proportional damping, within the displacement that the
+control error's force error k·e can leave (``HISTORY_TOLERANCE_M``).
+
 OpenSees runs in a child process: its sockets block without releasing Python's
 lock, so it cannot share a process with the server it talks to.
 """
@@ -14,9 +20,15 @@ lock, so it cannot share a process with the server it talks to.
 from __future__ import annotations
 
 import json
+import math
+import os
+import signal
+import socket
 import subprocess
 import sys
+import time
 
+import httpx
 import numpy as np
 import pytest
 from binary_client import BinaryClient, wait_until
@@ -31,15 +43,16 @@ DT_S = 0.01
 MASS_KG = 6333.0                  # with 1 kN/mm: a 0.5 s period
 ALPHA_OPENSEES = 0.9              # report α = −0.1 (DESIGN §10: OpenSees writes 1 + α)
 #: The linear-spring box lands on its target exactly: only rounding is left.
-CONTROL_ERROR_M = 1e-9
+EXACT_M = 1e-9
 STEP_SEQUENCE = [3, 13, 14, 10, 14, 13, 3, 5]
 
 MODEL = """
 import json, math, sys
 import openseespy.opensees as ops
 
-port, stiffness, steps, dt, mass, alpha = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), \\
-    float(sys.argv[4]), float(sys.argv[5]), float(sys.argv[6])
+port, stiffness, steps, dt, mass, alpha, ground, damping = int(sys.argv[1]), float(sys.argv[2]), \\
+    int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5]), float(sys.argv[6]), float(sys.argv[7]), \\
+    float(sys.argv[8])
 
 def run(spring):
     ops.wipe()
@@ -49,8 +62,10 @@ def run(spring):
     ops.fix(1, 1)
     ops.mass(2, mass)
     spring()
-    ground = [0.3 * math.sin(2 * math.pi * i * dt) for i in range(steps + 2)]
-    ops.timeSeries('Path', 1, '-dt', dt, '-values', *ground)
+    if damping:
+        ops.rayleigh(damping, 0.0, 0.0, 0.0)      # mass proportional: the element adds none
+    motion = [ground * math.sin(2 * math.pi * i * dt) for i in range(steps + 2)]
+    ops.timeSeries('Path', 1, '-dt', dt, '-values', *motion)
     ops.pattern('UniformExcitation', 1, 1, '-accel', 1)
     ops.constraints('Plain')
     ops.numberer('Plain')
@@ -84,10 +99,11 @@ def opensees():
                                                       "Debian needs libblas3)")
 
 
-def _run_model(port: int, stiffness_n_per_m: float) -> dict:
-    args = [port, stiffness_n_per_m, STEPS, DT_S, MASS_KG, ALPHA_OPENSEES]
+def _run_model(port: int, stiffness_n_per_m: float, steps: int = STEPS, mass_kg: float = MASS_KG,
+               ground_m_s2: float = 0.3, damping_per_s: float = 0.0, timeout_s: float = 240.0) -> dict:
+    args = [port, stiffness_n_per_m, steps, DT_S, mass_kg, ALPHA_OPENSEES, ground_m_s2, damping_per_s]
     done = subprocess.run([sys.executable, "-c", MODEL, *map(str, args)], capture_output=True, text=True,
-                          timeout=240)
+                          timeout=timeout_s)
     assert done.returncode == 0, done.stderr[-2000:]
     return json.loads(done.stdout.splitlines()[0])
 
@@ -123,10 +139,128 @@ def test_alpha_os_through_the_gateway_matches_pure_opensees(opensees, monkeypatc
         server.stop()
     hybrid, pure = np.array(histories["hybrid"]), np.array(histories["pure"])
     assert len(hybrid) == STEPS and np.max(np.abs(pure)) > 0.002          # a few mm: the test means something
-    np.testing.assert_allclose(hybrid, pure, rtol=0, atol=CONTROL_ERROR_M)
+    np.testing.assert_allclose(hybrid, pure, rtol=0, atol=EXACT_M)
     assert len(box.steps) >= STEPS - 1            # one per step (the box sees Alpha-OS's predictor x̃, Eq. 2.9);
     #                                               a first trial at zero does not move it
     assert actions[:2] == [3, 15] and actions[-1] == 99                   # getMass once; DIE on wipe
     body = actions[2:-1]
     assert body == STEP_SEQUENCE * STEPS
     assert box.holds == []
+
+
+# -- through lbcb-om serve: gateway process, backend, worker, simulated box -------------
+REAL_STEPS = 200
+PERIOD_S = 0.5
+DAMPING_RATIO = 0.05
+GROUND_M_S2 = 0.1                 # ~1 mm, ~3 kN on the 3 kN/mm column: inside the box's bands
+PASSWORD = "opensees-admin-password"
+#: Short virtual ramps and holds (the step's time is not what this test is about), stroke
+#: tolerances of 4 µm (the default 10-20 µm ones leave ~0.1 mm of the 1 mm here).
+STROKE_TOLERANCE_M = 4e-6
+RAMP_HOLD = {"ramp_time_s": 0.1, "hold_time_s": 0.05, "tolerance_m": [STROKE_TOLERANCE_M] * 6}
+#: The control error at the control point: the stroke tolerance, twice over for the sensors'
+#: noise and the strokes-to-Cartesian map.
+CONTROL_ERROR_M = 2 * STROKE_TOLERANCE_M
+#: Largest displacement a force error of k·e (|e| ≤ CONTROL_ERROR_M) can leave in a damped SDOF:
+#: k·∫|h(t)|dt·e ≈ 2/(π·ζ)·e.
+HISTORY_TOLERANCE_M = 2 / (math.pi * DAMPING_RATIO) * CONTROL_ERROR_M
+OPENFRESCO_MAP = {"element_dofs": 2, "transform": {"x": [-1, 1]}}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if predicate():
+                return
+        except (httpx.HTTPError, OSError):
+            pass
+        time.sleep(0.2)
+    raise TimeoutError(f"{what} never held")
+
+
+@pytest.fixture
+def served_column(opensees, tmp_path):
+    """``lbcb-om serve --clock virtual --remote-control`` with the linear column, pressure high:
+    (binary port, its specimen's elastic stiffness K_xx, N/m)."""
+    from backend.core.config import Settings
+    from backend.runtime.supervisor import WorkerSupervisor
+    from control_worker.simulation.plant_process import stop
+    from control_worker.simulation.specimens import LinearBeamColumn
+    from control_worker.worker.config import WorkerConfig
+
+    data = tmp_path / "data"
+    data.mkdir()
+    stiffness = LinearBeamColumn().elastic_stiffness()
+    config = WorkerConfig().model_dump(mode="json")
+    config["box"]["specimen"] = {"kind": "linear-beam-column", "params": {}, "attached": True}
+    config["ramp_hold"].update(RAMP_HOLD)
+    config["initial_stiffness"] = stiffness.tolist()
+    (data / "worker-config.json").write_text(json.dumps(config))
+    (tmp_path / "map.json").write_text(json.dumps(OPENFRESCO_MAP))
+    port, binary_port = _free_port(), _free_port()
+    env = dict(os.environ, LBCB_OM_ADMIN_PASSWORD=PASSWORD,
+               LBCB_OM_LOW_DISK_FREE_BYTES="0", LBCB_OM_LOW_DISK_FREE_FRACTION="0")
+    with open(tmp_path / "serve.log", "ab") as log:
+        serve = subprocess.Popen(
+            [sys.executable, "-m", "backend.cli", "serve", "--data-dir", str(data), "--port", str(port),
+             "--clock", "virtual", "--remote-control", "--gateway-port", str(_free_port()),
+             "--openfresco-port", str(binary_port), "--openfresco-map", str(tmp_path / "map.json")],
+            env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        def healthy() -> bool:
+            health = httpx.get(f"{base}/api/health", timeout=5).json()
+            return health["status"] == "ok" and health["gateway"]["state"] == "running"
+
+        _wait(healthy, 90, "serve, its worker and its gateway running")
+        client = httpx.Client(base_url=base, timeout=60)
+        token = client.post("/api/auth/login", json={"username": "admin", "password": PASSWORD}).json()["token"]
+        client.headers["Authorization"] = f"Bearer {token}"
+        assert client.post("/api/control/claim").status_code == 200
+
+        def command(method, **params):
+            response = client.post(f"/api/commands/{method}", json=params)
+            assert response.status_code == 200, response.text
+            return response.json()["result"]
+
+        command("auto_balance")
+        _wait(lambda: command("status")["balanced"], 60, "balanced")
+        command("pressure", state="low")
+        command("pressure", state="high")
+        _wait(lambda: socket.create_connection(("127.0.0.1", binary_port), timeout=1).close() is None, 30,
+              "binary port open")
+        yield binary_port, float(stiffness[0, 0])
+    finally:
+        serve.send_signal(signal.SIGTERM)
+        try:
+            serve.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            serve.kill()
+        supervisor = WorkerSupervisor(Settings(data_dir=data))
+        pid = supervisor._running_worker()
+        if pid is not None:
+            os.kill(pid, signal.SIGTERM)
+        stop(supervisor.plant_link)
+
+
+def test_alpha_os_through_lbcb_om_serve_matches_pure_opensees_within_the_control_error(served_column):
+    port, k_xx = served_column
+    stiffness = _reported_stiffness(port)
+    assert stiffness == pytest.approx(k_xx, rel=1e-9)                    # the Jacobian, before any step
+    mass = stiffness * (PERIOD_S / (2 * math.pi)) ** 2
+    damping = 2 * DAMPING_RATIO * 2 * math.pi / PERIOD_S
+    histories = _run_model(port, stiffness, steps=REAL_STEPS, mass_kg=mass, ground_m_s2=GROUND_M_S2,
+                           damping_per_s=damping, timeout_s=900.0)
+    hybrid, pure = np.array(histories["hybrid"]), np.array(histories["pure"])
+    peak = np.max(np.abs(pure))
+    error = np.max(np.abs(hybrid - pure))
+    print(f"peak {peak * 1e3:.4f} mm, largest difference {error * 1e6:.2f} µm")
+    assert peak > 5e-4                                                   # ~1 mm: the test means something
+    assert error < HISTORY_TOLERANCE_M
