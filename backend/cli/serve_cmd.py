@@ -75,7 +75,10 @@ def run(args) -> int:
     from backend.app import create_app
     from backend.core.config import Settings
     from backend.db.session import DatabaseDamaged, check_database
+    from backend.gateway.mapping import load_mapping
 
+    if args.openfresco_map is not None and not args.no_gateway:
+        load_mapping(args.openfresco_map)          # a bad map is a clear error now, not a gateway that keeps dying
     settings = Settings(host=args.host, port=args.port, data_dir=args.data_dir, viser_port=args.viser_port,
                         gateway_port=args.gateway_port, openfresco_port=args.openfresco_port,
                         worker_clock=args.clock)

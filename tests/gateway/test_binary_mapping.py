@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -78,3 +80,13 @@ def test_a_mapping_file_loads_and_its_errors_name_the_file(tmp_path):
 def test_a_trial_of_the_wrong_length_is_refused():
     with pytest.raises(MappingError, match="2 basic DOFs"):
         default_mapping().control_target([0.1, 0.2, 0.3])
+
+
+def test_serve_refuses_a_bad_mapping_file_before_starting_anything(tmp_path):
+    bad = tmp_path / "map.json"
+    bad.write_text(json.dumps({"element_dofs": 2, "transform": {"x": [1, -1]}, "force_scale": -1}))
+    done = subprocess.run([sys.executable, "-m", "backend.cli", "serve", "--data-dir", str(tmp_path / "data"),
+                           "--openfresco-map", str(bad)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert "map.json: force_scale must be a finite number > 0" in done.stderr
+    assert not (tmp_path / "data").exists()
