@@ -90,7 +90,8 @@ def test_fuzzed_clients_never_move_the_box_and_the_server_stays_up(seed):
             if server_must_close:
                 assert client.closed_by_server(), f"case {case} ({kind.__name__}) left open"
             client.close()
-            assert wait_until(lambda: not server.sessions()), f"case {case} ({kind.__name__}) not ended"
+            assert wait_until(lambda: server.accepted == case + 1 and not server.sessions()), \
+                f"case {case} ({kind.__name__}) not ended"
             assert box.steps == [], f"case {case} ({kind.__name__}) moved the box"
         assert wait_until(lambda: threading.active_count() <= threads_before)
         good = BinaryClient(server.port)

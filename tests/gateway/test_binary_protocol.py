@@ -152,9 +152,10 @@ def test_a_client_that_disconnects_mid_step_leaves_the_box_holding(box):
         client.send(10)
         assert started.wait(5.0)
         client.close()
+        assert wait_until(lambda: box.holds == ["binary client disconnected mid-step"])    # while it runs
         release.set()
         assert _ended(server)
-        assert box.holds == ["binary client disconnected"] and box.session is None
+        assert box.holds == ["binary client disconnected mid-step"] and box.session is None
     finally:
         server.stop()
 
