@@ -2,8 +2,10 @@
 
 Both servers run on loopback in this process in front of a box on a virtual
 clock: a linear spring whose step lands at once, so the ramp and the hold take
-no time and what is measured is what the protocols add. A step is what a
-coordinator does for one integration step:
+no time and what is measured is what the protocols add (parsing, mapping,
+sockets, the servers' threads). The backend's internal routes and the worker are
+not in these figures. A step is what a coordinator does for one integration
+step:
 
 - text (UI-SimCor, ECLabVIEW): ``propose``, ``execute`` (``Done``),
   ``get-control-point``;
