@@ -26,7 +26,6 @@ from backend.api.estop import EstopPath
 from backend.api.routes import (auth, calibration, commands, configurations, control, events, frontend, health,
                                 runs, settings as settings_routes, users)
 from backend.api.routes import gateway as gateway_routes
-from backend.api.routes.gateway import RemoteControl
 from backend.api.security import HttpSecurityMiddleware
 from backend.core.config import Settings
 from backend.core.login_throttle import LoginThrottle
@@ -44,6 +43,7 @@ from backend.runtime.telemetry import TelemetryHub
 from backend.services import runs as run_service
 from backend.services import users as user_service
 from backend.services import worker_settings
+from backend.services.remote_control import RemoteControl
 from backend.viser_view import routes as viser_routes
 from backend.viser_view.service import ViserView
 

@@ -33,7 +33,7 @@ def wait_status(client: httpx.Client, predicate, timeout_s: float = 60.0) -> dic
 def ready_to_move(client: httpx.Client) -> None:
     """Take control (the admin takes over if need be), clear a fault, and bring pressure high
     through the safe start when it is not high already."""
-    assert client.post("/api/control/claim").status_code == 200
+    assert client.post("/api/control/claim", params={"force": "true"}).status_code == 200
     status = command(client, "status")
     if status["phase"] == "fault":
         command(client, "fault_reset")
@@ -54,3 +54,16 @@ def step_to(client: httpx.Client, target: list[float], load_axes: tuple[str, ...
     ``("z",)``, the load instead: N, N·m), mixed mode when there are load axes; waited for."""
     command(client, "step", target=target, load_axes=list(load_axes), settings=SHORT)
     wait_status(client, lambda s: s["phase"] == "idle")
+
+
+def release_the_box(client: httpx.Client) -> None:
+    """What every browser test starts from: nothing moving, no fault, nobody in
+    control (the admin takes control to get there, then releases it)."""
+    assert client.post("/api/control/claim", params={"force": "true"}).status_code == 200
+    status = command(client, "status")
+    if status["phase"] not in ("idle", "fault", "e-stop"):
+        command(client, "cancel")
+        wait_status(client, lambda s: s["phase"] in ("idle", "fault", "e-stop"))
+    if command(client, "status")["phase"] in ("fault", "e-stop"):
+        command(client, "fault_reset")
+    assert client.post("/api/control/release").status_code == 200

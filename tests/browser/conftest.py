@@ -175,6 +175,18 @@ def browser():
         instance.close()
 
 
+@pytest.fixture(autouse=True)
+def _box_released(request):
+    """Each browser test starts with the shared server's box at rest, fault-free and
+    with nobody in control, whatever the test before it left."""
+    if "server" in request.fixturenames:
+        from box_motion import release_the_box
+
+        with request.getfixturevalue("server").client("admin") as admin:
+            release_the_box(admin)
+    yield
+
+
 @pytest.fixture
 def page_as(browser, server):
     """``page_as(role, route="#/monitor", viewport=None)`` → a logged-in Playwright page."""

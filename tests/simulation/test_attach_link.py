@@ -67,7 +67,7 @@ def test_a_plant_reports_its_specimen_detached_until_asked(linked_plant):
     attached_at = daq.attach_specimen(timeout_s=2.0)
     assert plant.box.specimen_attached
     assert attached_at == plant.box.attach_events[0].time_s >= 0.0
-    assert np.abs(plant.box.loads).max() < 1e-6
+    assert np.abs(plant.box.loads).max() < 1e-3      # the oil gives by 1e-13 m while the plant runs
     with pytest.raises(RuntimeError, match="already attached"):
         daq.attach_specimen()
     assert len(plant.box.attach_events) == 1

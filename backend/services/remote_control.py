@@ -1,0 +1,177 @@
+"""Remote control by the gateway: the switch, the one remote holder, and the
+worker commands a remote session may send (DESIGN §2, §9; report §5.4.3).
+
+The routes of ``backend/api/routes/gateway.py`` are thin: everything that can
+refuse raises :class:`RemoteRefused` (409 in ``backend/api/errors.py``: nothing
+was sent, nothing moved) or a worker error the bridge raised.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from backend.api import commands
+from backend.runtime.bridge import WorkerUnavailable
+from backend.services import audit, runs
+from control_worker.geometry import DOF_NAMES
+from control_worker.worker.client import WorkerError
+
+log = logging.getLogger(__name__)
+
+
+class RemoteRefused(Exception):
+    """A remote request the backend refuses; the box did not move for it."""
+
+
+#: Worker phases in which a step is still under way.
+MOVING_PHASES = frozenset({"balancing", "ramp", "converge", "hold", "mixed-iteration", "function-generator"})
+#: Longest a remote step may take before the backend holds the box and refuses it, s.
+STEP_TIMEOUT_S = 600.0
+#: Sessions reported by a gateway older than this are not shown (the gateway is gone), s.
+SESSIONS_STALE_S = 5.0
+POLL_PERIOD_S = 0.01
+
+
+class RemoteControl:
+    """The backend's remote-control state: the switch, the holder, the gateway's report.
+
+    Parameters
+    ----------
+    enabled : bool
+        Initial state of the switch (``serve --remote-control``: enabled).
+    token : str
+        The gateway's per-start token.
+    """
+
+    def __init__(self, enabled: bool, token: str):
+        self.enabled = enabled
+        self.token = token
+        self.holder: tuple[str, str] | None = None      # (client address, session id)
+        self.aborts = 0                                 # worker abort events seen
+        self.holds = 0                                  # remote steps held (cancelled) from here
+        self.sessions: list[dict] = []
+        self.sessions_at = 0.0
+        self._lock = threading.Lock()
+
+    def on_worker_event(self, event: str, data: dict) -> None:
+        """The bridge's event hook: counts aborts (a trip, a timeout, an e-stop ended a step)."""
+        if event == "abort":
+            self.aborts += 1
+
+    def report(self) -> dict:
+        """For ``/api/health`` and ``GET /api/gateway``."""
+        fresh = time.monotonic() - self.sessions_at < SESSIONS_STALE_S
+        return {"remote_control": self.enabled,
+                "holder": None if self.holder is None else {"client": self.holder[0], "session": self.holder[1]},
+                "sessions": self.sessions if fresh else []}
+
+
+def refuse(reason: str):
+    """Raise :class:`RemoteRefused` with ``reason``."""
+    raise RemoteRefused(reason)
+
+
+def require_holder(remote: RemoteControl) -> None:
+    if not remote.enabled:
+        refuse("remote control is not enabled")
+    if remote.holder is None:
+        refuse("no remote session open")
+
+
+def check_target(state, target, modes) -> None:
+    """Refuse (RemoteRefused, nothing sent) a target outside the limits in force: the displacement
+    band and the step increment from the present target on displacement DOFs, the load
+    band on load DOFs, NaN/Inf, unknown modes."""
+    if any(mode not in ("displacement", "load") for mode in modes):
+        refuse("modes are displacement or load")
+    values = np.array(target, dtype=float)
+    if not np.all(np.isfinite(values)):
+        refuse("target not finite")
+    limits = state.worker_config.limit_settings()
+    loaded = np.array([mode == "load" for mode in modes])
+    lower = np.where(loaded, limits.load.lower, limits.displacement.lower)
+    upper = np.where(loaded, limits.load.upper, limits.displacement.upper)
+    outside = [f"{name}={value:.6g}" for name, value, lo, hi in zip(DOF_NAMES, values, lower, upper)
+               if not lo <= value <= hi]
+    if outside:
+        refuse(f"target outside the limits: {', '.join(outside)}")
+    present = np.array(send(state, "status", {})["target_pose"], dtype=float).reshape(-1)[:6]
+    steps = np.abs(values - present)
+    too_far = [f"{name} by {step:.6g}" for name, step, limit, load in
+               zip(DOF_NAMES, steps, limits.increment_cartesian, loaded) if not load and step > limit]
+    if too_far:
+        refuse(f"step increment beyond the limits: {', '.join(too_far)}")
+
+
+def send(state, method: str, params: dict):
+    """A worker command the gateway's role allows; a refusal raises RemoteRefused (nothing moved)."""
+    commands.authorize_gateway(method)
+    try:
+        return state.bridge.call(method, params)
+    except WorkerError as exc:
+        refuse(f"{exc.code}: {exc}")
+    except (WorkerUnavailable, TimeoutError) as exc:
+        refuse(f"the control worker is not available ({exc})")
+
+
+def hold_worker(state, reason: str) -> None:
+    """End the running step where it is (worker ``cancel``: the command holds)."""
+    state.remote_control.holds += 1
+    try:
+        send(state, "cancel", {})
+    except RemoteRefused as exc:
+        log.warning("remote hold (%s) not sent: %s", reason, exc)
+
+
+def run_step(state, session, target, modes) -> dict:
+    """One step to ``target``: sent to the worker as ``step`` (mixed when a mode is load),
+    answered once the worker is idle again (converged) or has ended it (not converged)."""
+    remote = state.remote_control
+    require_holder(remote)
+    check_target(state, target, modes)
+    load_axes = [name for name, mode in zip(DOF_NAMES, modes) if mode == "load"]
+    params = {"target": list(target), "load_axes": load_axes}
+    aborts, holds = remote.aborts, remote.holds
+    audit_remote(state, session, "command", "step", {"method": "step", "params": params})
+    send(state, "step", params)
+    deadline = time.monotonic() + STEP_TIMEOUT_S
+    phase = send(state, "status", {})["phase"]
+    while phase in MOVING_PHASES:
+        if time.monotonic() > deadline or remote.holder is None:
+            hold_worker(state, "remote step timed out" if remote.holder else "remote control withdrawn")
+            refuse("the step did not end in time; the box holds")
+        time.sleep(POLL_PERIOD_S)
+        phase = send(state, "status", {})["phase"]
+    pose, loads, _ = measured(state)
+    converged = phase == "idle" and remote.aborts == aborts and remote.holds == holds
+    return {"measured": pose, "loads": loads, "converged": converged, "phase": phase}
+
+
+def measured(state) -> tuple[list[float], list[float], list[list[float]]]:
+    reader = state.telemetry.reader()
+    if reader is None:
+        refuse("no telemetry from the control worker")
+    snapshot = reader.snapshot()
+    pose = np.asarray(snapshot["measured_displacement"], dtype=float).reshape(-1)[:6]
+    loads = np.asarray(snapshot["measured_load"], dtype=float).reshape(-1)[:6]
+    stiffness = np.asarray(snapshot["stiffness"], dtype=float).reshape(-1)[:36].reshape(6, 6)
+    initial = state.worker_config.initial_stiffness
+    if not stiffness.any() and initial is not None:     # published after the first mixed step
+        stiffness = np.array(initial, dtype=float)
+    return pose.tolist(), loads.tolist(), stiffness.tolist()
+
+
+def audit_remote(state, session, kind: str, what: str, data: dict) -> None:
+    """An audit event naming the remote session and the client's address."""
+    holder = state.remote_control.holder or ("?", "?")
+    data = {**data, "client": holder[0], "session": holder[1]}
+    try:
+        audit.record(session, kind, f"gateway {holder[0]} session {holder[1]}: {what}",
+                     run=runs.open_run(session), data=data)
+    except Exception:  # noqa: BLE001 - an audit failure is logged, the command answered by the worker
+        session.rollback()
+        log.exception("the audit of a remote %s failed", kind)
