@@ -159,9 +159,8 @@ def measured(state) -> tuple[list[float], list[float], list[list[float]]]:
     pose = np.asarray(snapshot["measured_displacement"], dtype=float).reshape(-1)[:6]
     loads = np.asarray(snapshot["measured_load"], dtype=float).reshape(-1)[:6]
     stiffness = np.asarray(snapshot["stiffness"], dtype=float).reshape(-1)[:36].reshape(6, 6)
-    initial = state.worker_config.initial_stiffness
-    if not stiffness.any() and initial is not None:     # published after the first mixed step
-        stiffness = np.array(initial, dtype=float)
+    if not stiffness.any():                 # published after the worker's first mixed step
+        stiffness = state.worker_config.starting_stiffness()
     return pose.tolist(), loads.tolist(), stiffness.tolist()
 
 

@@ -15,6 +15,7 @@ from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import Geometry, preset
 from control_worker.limit_settings import LimitSettings
 from control_worker.simulation.config import SimulatedBoxConfig
+from control_worker.simulation.specimens import make_specimen
 
 
 MIN_HEARTBEAT_TIMEOUT_S = 0.5
@@ -133,6 +134,14 @@ class WorkerConfig(BaseModel):
     def limit_settings(self) -> LimitSettings:
         """The limits in force: ``limits``, or the box preset's defaults."""
         return self.limits or LimitSettings.for_preset(self.box.preset)
+
+    def starting_stiffness(self) -> np.ndarray:
+        """(6, 6) start of the stiffness Jacobian: ``initial_stiffness``, or the
+        specimen's elastic stiffness (zeros with no specimen)."""
+        if self.initial_stiffness is not None:
+            return np.array(self.initial_stiffness, dtype=float)
+        specimen = self.box.specimen
+        return make_specimen(specimen.kind, **specimen.params).elastic_stiffness()
 
     @classmethod
     def load(cls, path: str | Path | None) -> WorkerConfig:

@@ -51,7 +51,6 @@ from control_worker.hardware.daq import Pressure
 from control_worker.kinematics import Kinematics, KinematicsError, as_pose
 from control_worker.limit_settings import describe_violations
 from control_worker.limits import LimitViolation
-from control_worker.simulation.specimens import make_specimen
 from control_worker.worker import plans
 from control_worker.worker.channel import Client, CommandChannel, Request
 from control_worker.worker.clock import RealtimeClock, TimingStats, VirtualClock
@@ -819,11 +818,8 @@ class Worker:
 
     def _mixed(self) -> MixedModeController:
         if self.mixed is None:
-            k = self.config.initial_stiffness
-            if k is None:
-                specimen = self.config.box.specimen
-                k = make_specimen(specimen.kind, **specimen.params).elastic_stiffness()
-            self.mixed = MixedModeController(self.runner, k, self.config.mixed_mode)
+            self.mixed = MixedModeController(self.runner, self.config.starting_stiffness(),
+                                             self.config.mixed_mode)
         return self.mixed
 
     def close(self) -> None:
