@@ -1,11 +1,6 @@
 """``lbcb-om bench --only gateway``: the protocols' per-step overhead.
 
-Both servers run on loopback in this process in front of a box on a virtual
-clock: a linear spring whose step lands at once, so the ramp and the hold take
-no time and what is measured is what the protocols add (parsing, mapping,
-sockets, the servers' threads). The backend's internal routes and the worker are
-not in these figures. A step is what a coordinator does for one integration
-step:
+A step is what a coordinator does for one integration step:
 
 - text (UI-SimCor, ECLabVIEW): ``propose``, ``execute`` (``Done``),
   ``get-control-point``;
@@ -13,18 +8,35 @@ step:
   10, 14, 13, 3, 5 — timed from the first message to the last reply (the
   trailing 3 and 5 are answered by nobody and land in the next step's time).
 
-The overhead of a step is its wall time minus the time spent inside the box's
-``step`` (the ramp-hold). Issue 12's target: ≤ 5 ms p95.
+Two sets of figures:
+
+- ``text_overhead_*``, ``binary_overhead_*`` (issue 12's keys, target ≤ 5 ms
+  p95): the whole path, a real ``lbcb-om serve --clock virtual`` with its
+  gateway process, backend and worker. The ramp and the hold are shrunk to
+  what cannot be removed (a 1 ms ramp, no hold, a 50 µm tolerance over
+  two ticks, no specimen): a few ticks of the virtual clock, ~0.1 ms, stay in the figures.
+- ``*_protocol_*``: both servers in this process in front of a box whose step
+  lands at once, so only what the protocols add (parsing, mapping, sockets,
+  threads) is measured; the time inside the box's ``step`` is subtracted.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
+import os
+import shutil
+import signal
 import socket
 import struct
+import subprocess
+import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
 
+import httpx
 import numpy as np
 
 from backend.gateway.access import AccessPolicy, SingleController
@@ -32,6 +44,9 @@ from backend.gateway.binary_server import BinaryServer
 from backend.gateway.mapping import default_mapping
 from backend.gateway.remote_box import StepResult
 from backend.gateway.text_server import TextServer
+from backend.core.config import Settings
+from backend.runtime.supervisor import WorkerSupervisor
+from control_worker.simulation.plant_process import stop as stop_plant
 
 #: The spring: 1 kN/mm laterally, 10 kN/mm axially, 10 kN·m/rad in rotation.
 SPRING = np.diag([1.0e6, 1.0e6, 1.0e7, 1.0e4, 1.0e4, 1.0e4])
@@ -76,73 +91,179 @@ class _VirtualClockBox:
 
 
 def gateway(steps: int = 300) -> dict:
-    """Per-step overhead of the text and binary protocols, ms (p50, p95)."""
+    """Per-step overhead of the text and binary protocols, ms (p50, p95), through
+    the whole stack and for the protocol layers alone."""
     if steps < 10:
         raise ValueError("steps must be at least 10")
-    text = _text_overheads(steps)
-    binary = _binary_overheads(steps)
-    return {"steps": steps,
-            "text_overhead_p50_ms": round(float(np.percentile(text, 50)) * 1e3, 3),
-            "text_overhead_p95_ms": round(float(np.percentile(text, 95)) * 1e3, 3),
-            "binary_overhead_p50_ms": round(float(np.percentile(binary, 50)) * 1e3, 3),
-            "binary_overhead_p95_ms": round(float(np.percentile(binary, 95)) * 1e3, 3)}
+    figures = {"steps": steps}
+    with _ServedBox() as served:
+        figures.update(_percentiles("overhead", served.text_steps(steps), served.binary_steps(steps)))
+    box = _VirtualClockBox()
+    figures.update(_percentiles("protocol", _text_overheads(steps, box), _binary_overheads(steps, box)))
+    return figures
+
+
+def _percentiles(name: str, text: list[float], binary: list[float]) -> dict:
+    return {f"text_{name}_p50_ms": round(float(np.percentile(text, 50)) * 1e3, 3),
+            f"text_{name}_p95_ms": round(float(np.percentile(text, 95)) * 1e3, 3),
+            f"binary_{name}_p50_ms": round(float(np.percentile(binary, 50)) * 1e3, 3),
+            f"binary_{name}_p95_ms": round(float(np.percentile(binary, 95)) * 1e3, 3)}
+
+
+class _ServedBox:
+    """``lbcb-om serve --clock virtual --remote-control`` on free loopback ports with
+    a bare box and a one-tick ramp, pressure high; its worker and plant are stopped
+    on exit (they outlive serve by design)."""
+
+    PASSWORD = "gateway-bench-password"
+    CONFIG = {"box": {"specimen": {"kind": "none"}},
+              "ramp_hold": {"ramp_time_s": 0.001, "hold_time_s": 0.0, "tolerance_m": [5e-5] * 6,
+                            "settle_window": 2}}
+
+    def __enter__(self):
+        self.tmp = Path(tempfile.mkdtemp(prefix="lbcb-gateway-bench-"))
+        self.settings = Settings(data_dir=self.tmp / "data")
+        self.settings.data_dir.mkdir(parents=True)
+        self.settings.worker_config_path.write_text(json.dumps(self.CONFIG))
+        self.port, self.text_port, self.binary_port = (_free_port() for _ in range(3))
+        env = dict(os.environ, LBCB_OM_ADMIN_PASSWORD=self.PASSWORD,
+                   LBCB_OM_LOW_DISK_FREE_BYTES="0", LBCB_OM_LOW_DISK_FREE_FRACTION="0")
+        self.log = open(self.tmp / "serve.log", "wb")
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "backend.cli", "serve", "--data-dir", str(self.settings.data_dir),
+             "--port", str(self.port), "--clock", "virtual", "--remote-control",
+             "--gateway-port", str(self.text_port), "--openfresco-port", str(self.binary_port)],
+            env=env, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=30)
+            self._until(lambda: (lambda h: h["status"] == "ok" and h["gateway"]["state"] == "running")(
+                self.http.get("/api/health").json()))
+            token = self.http.post("/api/auth/login", json={"username": "admin", "password": self.PASSWORD})
+            self.http.headers["Authorization"] = f"Bearer {token.json()['token']}"
+            self.http.post("/api/control/claim").raise_for_status()
+            self._command("auto_balance")
+            self._until(lambda: self._command("status")["balanced"])
+            self._command("pressure", state="low")
+            self._command("pressure", state="high")
+            self.http.post("/api/control/release").raise_for_status()
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.process.send_signal(signal.SIGTERM)
+        try:
+            self.process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()
+        supervisor = WorkerSupervisor(self.settings)
+        pid = supervisor._running_worker()
+        if pid is not None:
+            os.kill(pid, signal.SIGTERM)
+        stop_plant(supervisor.plant_link)
+        self.log.close()
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def _command(self, method: str, **params):
+        response = self.http.post(f"/api/commands/{method}", json=params)
+        if response.status_code != 200:
+            raise RuntimeError(f"{method}: {response.status_code} {response.text}")
+        return response.json()["result"]
+
+    def _until(self, predicate, timeout_s: float = 90.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and self.process.poll() is None:
+            try:
+                if predicate():
+                    return
+            except (httpx.HTTPError, KeyError, RuntimeError):
+                pass
+            time.sleep(0.2)
+        self.log.flush()
+        tail = (self.tmp / "serve.log").read_text(errors="replace")[-1500:]
+        raise RuntimeError(f"the served box never got ready:\n{tail}")
+
+    def text_steps(self, steps: int) -> list[float]:
+        with socket.create_connection(("127.0.0.1", self.text_port), timeout=60.0) as sock:
+            return _text_session(sock, steps, None)
+
+    def binary_steps(self, steps: int) -> list[float]:
+        with socket.create_connection(("127.0.0.1", self.binary_port), timeout=60.0) as sock:
+            return _binary_session(sock, steps, None)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def _targets(steps: int) -> np.ndarray:
     return AMPLITUDE_M * np.sin(np.linspace(0.0, 4 * np.pi, steps))
 
 
-def _binary_overheads(steps: int) -> list[float]:
-    box = _VirtualClockBox()
+def _binary_overheads(steps: int, box: _VirtualClockBox) -> list[float]:
     server = BinaryServer(SingleController(box), default_mapping(), port=0)
     server.start()
-    overheads = []
     try:
         with socket.create_connection(("127.0.0.1", server.port), timeout=10.0) as sock:
-            sock.sendall(struct.pack("<11i", *_HEADER))
-            message = np.zeros(_HEADER[-1])
-            reply = bytearray(8 * _HEADER[-1])
-            for step, x in enumerate(_targets(steps)):
-                start, in_box = time.perf_counter(), box.step_s
-                for action in _BINARY_STEP:
-                    message[0] = action
-                    message[1:3] = (0.0, x) if action == 3 else (0.0, 0.0)
-                    sock.sendall(message.tobytes())
-                    if action in _REPLYING:
-                        _read_into(sock, reply)
-                overheads.append(time.perf_counter() - start - (box.step_s - in_box))
-            message[0] = 99
-            sock.sendall(message.tobytes())
+            return _binary_session(sock, steps, box)
     finally:
         server.stop()
+
+
+def _binary_session(sock: socket.socket, steps: int, box: _VirtualClockBox | None) -> list[float]:
+    """genericClient's steps over ``sock``; the time in ``box.step`` subtracted if given."""
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    sock.sendall(struct.pack("<11i", *_HEADER))
+    message = np.zeros(_HEADER[-1])
+    reply = bytearray(8 * _HEADER[-1])
+    overheads = []
+    for x in _targets(steps):
+        start, in_box = time.perf_counter(), box.step_s if box else 0.0
+        for action in _BINARY_STEP:
+            message[0] = action
+            message[1:3] = (0.0, x) if action == 3 else (0.0, 0.0)
+            sock.sendall(message.tobytes())
+            if action in _REPLYING:
+                _read_into(sock, reply)
+        overheads.append(time.perf_counter() - start - ((box.step_s - in_box) if box else 0.0))
+    message[0] = 99
+    sock.sendall(message.tobytes())
     return overheads
 
 
-def _text_overheads(steps: int) -> list[float]:
-    box = _VirtualClockBox()
+def _text_overheads(steps: int, box: _VirtualClockBox) -> list[float]:
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, name="text-gateway-bench", daemon=True)
     thread.start()
     server = TextServer(SingleController(box), AccessPolicy(), port=0)
     port = asyncio.run_coroutine_threadsafe(server.start(), loop).result(10)
-    overheads = []
     try:
         with socket.create_connection(("127.0.0.1", port), timeout=10.0) as sock:
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            lines = _Lines(sock)
-            lines.ask("open-session\tbench")
-            for step, x in enumerate(_targets(steps)):
-                start, in_box = time.perf_counter(), box.step_s
-                lines.ask(f"propose\t{step}\tMDL-00-01\tx\tdisplacement\t{x:.10e}")
-                lines.ask(f"execute\t{step}")
-                lines.ask("get-control-point\tbench\tMDL-00-01")
-                overheads.append(time.perf_counter() - start - (box.step_s - in_box))
-            lines.ask("close-session\tbench")
+            return _text_session(sock, steps, box)
     finally:
         asyncio.run_coroutine_threadsafe(server.close(), loop).result(10)
         loop.call_soon_threadsafe(loop.stop)
         thread.join(10)
         loop.close()
+
+
+def _text_session(sock: socket.socket, steps: int, box: _VirtualClockBox | None) -> list[float]:
+    """UI-SimCor's steps over ``sock``; the time in ``box.step`` subtracted if given."""
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    lines = _Lines(sock)
+    lines.ask("open-session\tbench")
+    overheads = []
+    for step, x in enumerate(_targets(steps)):
+        start, in_box = time.perf_counter(), box.step_s if box else 0.0
+        lines.ask(f"propose\t{step}\tMDL-00-01\tx\tdisplacement\t{x:.10e}")
+        lines.ask(f"execute\t{step}")
+        lines.ask("get-control-point\tbench\tMDL-00-01")
+        overheads.append(time.perf_counter() - start - ((box.step_s - in_box) if box else 0.0))
+    lines.ask("close-session\tbench")
     return overheads
 
 

@@ -217,6 +217,10 @@ class _Journaler(threading.Thread):
             self.channel.reply(request, result={"acked_seq": self.journal.acked_seq})
 
 
+# Idle virtual-clock ticks between two GIL releases (see Worker.run).
+IDLE_YIELD_TICKS = 16
+
+
 class Worker:
     """One box's control worker.
 
@@ -308,6 +312,13 @@ class Worker:
                 self.timing.record(period_s, compute_s, lateness_s, self.clock.period_s, overrun)
                 if seconds is not None and tick_s >= seconds:
                     break
+                if not self.realtime and self.plan is None and self.runner.activity is None \
+                        and self.timing.ticks % IDLE_YIELD_TICKS == 0:
+                    # An idle virtual loop lets go of the GIL now and then: it never
+                    # sleeps otherwise, and the command and journal threads would wait
+                    # the interpreter's 5 ms switch interval at every step of a command
+                    # (~0.1-0.2 s a command). While something moves it runs flat out.
+                    time.sleep(0)
                 if tick_s >= next_gc and compute_s < 0.3 * self.clock.period_s:
                     gc.collect(0)        # the young generation, in this tick's slack
                     next_gc = tick_s + 1.0

@@ -6,7 +6,8 @@ import json
 
 from backend.cli import main
 
-KEYS = ("text_overhead_p50_ms", "text_overhead_p95_ms", "binary_overhead_p50_ms", "binary_overhead_p95_ms")
+KEYS = ("text_overhead_p50_ms", "text_overhead_p95_ms", "binary_overhead_p50_ms", "binary_overhead_p95_ms",
+        "text_protocol_p50_ms", "text_protocol_p95_ms", "binary_protocol_p50_ms", "binary_protocol_p95_ms")
 
 
 def test_the_gateway_benchmark_prints_its_keys(capsys):
