@@ -39,8 +39,10 @@ def test_waveforms_and_xy_plot_follow_a_step(server, page_as):
                 timeout=WAIT_MS)
             assert _number(page, "#monitor-actuator-chart", "data-draws") > draws_before
             assert _number(page, "#monitor-xy-chart", "data-points") > 10
-            x_readout = page.text_content("[data-readout='measured_displacement.x.max']")
-            assert float(x_readout) > 0.9                  # the max readout saw the step (mm)
+            # the max readout saw the step (mm); readouts are redrawn at their own pace
+            page.wait_for_function(
+                "() => Number(document.querySelector(\"[data-readout='measured_displacement.x.max']\")"
+                ".textContent) > 0.9", timeout=WAIT_MS)
         finally:
             step_to(admin, [0, 0, 0, 0, 0, 0])
             admin.post("/api/control/release")
