@@ -2,8 +2,7 @@
 // most once per animation frame (frame_scheduler.js). Values are stored in SI units and
 // converted for display at draw time, so a change of units needs no new data.
 
-import { loadUPlot } from "./uplot_loader.js";
-import { cancelDraw, scheduleDraw } from "./frame_scheduler.js";
+import { lastText, StoreChart } from "./store_chart.js";
 import { axisStyle, TRACE_COLORS } from "./theme.js";
 
 /**
@@ -14,7 +13,7 @@ import { axisStyle, TRACE_COLORS } from "./theme.js";
  * @property {(si: number) => number} [toDisplay] SI → display units
  */
 
-export class TimeSeriesChart {
+export class TimeSeriesChart extends StoreChart {
   /**
    * @param {HTMLElement} root container (the chart fills its width)
    * @param {object} options
@@ -26,24 +25,15 @@ export class TimeSeriesChart {
    * @param {number} [options.height] px (default 240)
    */
   constructor(root, { store, time = "time", traces, axes, points = 400, height = 240 }) {
-    this.root = root;
-    this.store = store;
+    super(root, store, points, height);
     this.time = time;
     this.traces = traces;
     this.axes = axes;
-    this.points = points;
-    this.height = height;
-    this.plot = null;
-    this.drawnVersion = -1;
-    this.draws = 0;
-    this.destroyed = false;
     root.classList.add("chart");
     this.ready = this.create();
   }
 
-  async create() {
-    const uPlot = await loadUPlot();
-    if (this.destroyed) return;
+  options() {
     const hasRight = this.traces.some((t) => t.axis === "right");
     const series = [{ label: "t (s)", value: (u, v) => (v == null ? "" : v.toFixed(3)) }];
     this.traces.forEach((trace, i) => {
@@ -60,18 +50,13 @@ export class TimeSeriesChart {
     const axes = [axisStyle("t (s)", 2), axisStyle(this.axes.left, 3)];
     if (hasRight) axes.push({ ...axisStyle(this.axes.right, 1), scale: "right" });
     axes[1].scale = "left";
-    this.plot = new uPlot({
-      width: Math.max(this.root.clientWidth, 200),
-      height: this.height,
+    return {
       series,
       axes,
       scales: { x: { time: false }, left: { auto: true }, right: { auto: true } },
       legend: { live: false },
       cursor: { drag: { x: false, y: false } },
-    }, this.data(), this.root);
-    this.resizer = new ResizeObserver(() => this.resize());
-    this.resizer.observe(this.root);
-    this.update();
+    };
   }
 
   data() {
@@ -83,35 +68,8 @@ export class TimeSeriesChart {
     return [t, ...shown];
   }
 
-  /** New data may be in the store: draw in the next frame. */
-  update() {
-    if (this.plot && this.store.version !== this.drawnVersion) scheduleDraw(this);
-  }
-
-  /** Redraw now (the scheduler calls this once per frame at most). */
-  draw() {
-    if (!this.plot) return;
-    this.drawnVersion = this.store.version;
-    const data = this.data();
-    this.plot.setData(data);
-    this.draws += 1;
+  mark(data) {
     this.root.dataset.points = String(data[0].length);
-    this.root.dataset.draws = String(this.draws);
-    const first = data[1];
-    this.root.dataset.last = first.length && first[first.length - 1] != null ? String(first[first.length - 1]) : "";
-  }
-
-  resize() {
-    if (!this.plot) return;
-    const width = Math.max(this.root.clientWidth, 200);
-    if (width !== this.plot.width) this.plot.setSize({ width, height: this.height });
-  }
-
-  destroy() {
-    this.destroyed = true;
-    cancelDraw(this);
-    if (this.resizer) this.resizer.disconnect();
-    if (this.plot) this.plot.destroy();
-    this.plot = null;
+    this.root.dataset.last = lastText(data[1]);
   }
 }

@@ -2,8 +2,7 @@
 // displacement (a hysteresis loop): the points joined in time order, the newest marked.
 // Drawn at most once per animation frame, like TimeSeriesChart.
 
-import { loadUPlot } from "./uplot_loader.js";
-import { cancelDraw, scheduleDraw } from "./frame_scheduler.js";
+import { lastText, StoreChart } from "./store_chart.js";
 import { axisStyle, TRACE_COLORS } from "./theme.js";
 
 /**
@@ -45,7 +44,7 @@ function polyline({ markers }) {
   };
 }
 
-export class XYChart {
+export class XYChart extends StoreChart {
   /**
    * @param {HTMLElement} root
    * @param {object} options
@@ -57,29 +56,18 @@ export class XYChart {
    * @param {boolean} [options.markers] a dot on every point (default false)
    */
   constructor(root, { store, x, y, points = store.capacity, height = 320, markers = false }) {
-    this.root = root;
-    this.store = store;
+    super(root, store, points, height);
     this.x = x;
     this.y = y;
-    this.points = points;
-    this.height = height;
     this.markers = markers;
     this.since = 0;                 // store.count when the plot was last cleared
-    this.plot = null;
-    this.drawnVersion = -1;
-    this.draws = 0;
-    this.destroyed = false;
     root.classList.add("chart", "chart-xy");
     this.ready = this.create();
   }
 
-  async create() {
-    const uPlot = await loadUPlot();
-    if (this.destroyed) return;
-    this.plot = new uPlot({
+  options() {
+    return {
       mode: 2,
-      width: Math.max(this.root.clientWidth, 200),
-      height: this.height,
       legend: { show: false },
       cursor: { show: false, drag: { x: false, y: false } },
       scales: { x: { time: false, auto: true }, y: { auto: true } },
@@ -96,10 +84,7 @@ export class XYChart {
           facets: [{ scale: "x", auto: true }, { scale: "y", auto: true }],
         },
       ],
-    }, this.data(), this.root);
-    this.resizer = new ResizeObserver(() => this.resize());
-    this.resizer.observe(this.root);
-    this.update();
+    };
   }
 
   /** Start the trace afresh from the next row (the store keeps its rows for other charts). */
@@ -117,34 +102,10 @@ export class XYChart {
     return [null, [show(xs, this.x.toDisplay), show(ys, this.y.toDisplay)]];
   }
 
-  update() {
-    if (this.plot && this.store.version !== this.drawnVersion) scheduleDraw(this);
-  }
-
-  draw() {
-    if (!this.plot) return;
-    this.drawnVersion = this.store.version;
-    const data = this.data();
-    this.plot.setData(data);
-    this.draws += 1;
+  mark(data) {
     const [xs, ys] = data[1];
     this.root.dataset.points = String(xs.length);
-    this.root.dataset.draws = String(this.draws);
-    this.root.dataset.lastX = xs.length && xs[xs.length - 1] != null ? String(xs[xs.length - 1]) : "";
-    this.root.dataset.lastY = ys.length && ys[ys.length - 1] != null ? String(ys[ys.length - 1]) : "";
-  }
-
-  resize() {
-    if (!this.plot) return;
-    const width = Math.max(this.root.clientWidth, 200);
-    if (width !== this.plot.width) this.plot.setSize({ width, height: this.height });
-  }
-
-  destroy() {
-    this.destroyed = true;
-    cancelDraw(this);
-    if (this.resizer) this.resizer.disconnect();
-    if (this.plot) this.plot.destroy();
-    this.plot = null;
+    this.root.dataset.lastX = lastText(xs);
+    this.root.dataset.lastY = lastText(ys);
   }
 }
