@@ -1,8 +1,11 @@
-"""Whether a process is alive: used to tell a stale segment, plant or worker from a live one."""
+"""Whether a process is alive (to tell a stale segment, plant or worker from a live one), and
+ending a child process politely."""
 
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
 
 
 def pid_alive(pid: int) -> bool:
@@ -20,3 +23,15 @@ def pid_alive(pid: int) -> bool:
             return f.read().rsplit(b")", 1)[1].split()[0] != b"Z"
     except (OSError, IndexError):
         return True
+
+
+def terminate(process: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """SIGTERM a running child, SIGKILL it if it is still there after ``timeout_s``; reaped."""
+    if process.poll() is not None:
+        return
+    process.send_signal(signal.SIGTERM)
+    try:
+        process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()

@@ -46,6 +46,7 @@ from backend.gateway.remote_box import StepResult
 from backend.gateway.text_server import TextServer
 from backend.core.config import Settings
 from backend.runtime.supervisor import WorkerSupervisor
+from control_worker.processes import terminate
 from control_worker.simulation.plant_process import stop as stop_plant
 
 #: The spring: 1 kN/mm laterally, 10 kN/mm axially, 10 kN·m/rad in rotation.
@@ -152,12 +153,7 @@ class _ServedBox:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.process.send_signal(signal.SIGTERM)
-        try:
-            self.process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait()
+        terminate(self.process, timeout_s=30)
         supervisor = WorkerSupervisor(self.settings)
         pid = supervisor._running_worker()
         if pid is not None:

@@ -27,6 +27,8 @@ import threading
 import time
 from pathlib import Path
 
+from control_worker.processes import terminate
+
 log = logging.getLogger(__name__)
 
 TOKEN_VARIABLE = "LBCB_OM_GATEWAY_TOKEN"
@@ -174,14 +176,8 @@ class GatewaySupervisor:
         self._stopping.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
-        process = self.process
-        if process is not None and process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
+        if self.process is not None:
+            terminate(self.process)
 
     def _spawn(self) -> None:
         env = dict(os.environ, **{TOKEN_VARIABLE: self.token})

@@ -20,7 +20,7 @@ import threading
 import time
 
 from backend.core.config import Settings
-from control_worker.processes import pid_alive
+from control_worker.processes import pid_alive, terminate
 from control_worker.simulation.plant_process import stop as stop_plant
 
 log = logging.getLogger(__name__)
@@ -141,13 +141,7 @@ class WorkerSupervisor:
             deadline = time.monotonic() + 10
             while self._adopted_alive() and time.monotonic() < deadline:
                 time.sleep(0.05)
-        process = self.process
-        if process is not None and process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
+        if self.process is not None:
+            terminate(self.process)
         if include_plant and self.settings.worker_clock == "realtime":
             stop_plant(self.plant_link)
