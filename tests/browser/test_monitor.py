@@ -38,7 +38,11 @@ def test_waveforms_and_xy_plot_follow_a_step(server, page_as):
                 " && Number(document.querySelector('#monitor-cartesian-chart').dataset.last) > 0.9",
                 timeout=WAIT_MS)
             assert _number(page, "#monitor-actuator-chart", "data-draws") > draws_before
-            assert _number(page, "#monitor-xy-chart", "data-points") > 10
+            # the X–Y trace grows sample by sample (20 Hz); on a loaded machine the step can
+            # finish before many have arrived, so wait for them rather than count at once
+            page.wait_for_function(
+                "() => Number(document.querySelector('#monitor-xy-chart').dataset.points) > 10",
+                timeout=WAIT_MS)
             # the max readout saw the step (mm); readouts are redrawn at their own pace
             page.wait_for_function(
                 "() => Number(document.querySelector(\"[data-readout='measured_displacement.x.max']\")"

@@ -47,6 +47,10 @@ def test_a_configuration_is_saved_changed_diffed_and_loaded_back(page_as, server
         page.click("#settings-apply")
         expect(page.locator(".toast").last).to_contain_text("loaded into the worker")
         assert _settings(server)["ramp_hold"]["ramp_time_s"] == 2.5
+        # The row's version list is held back, so the diff is asked for before it arrives
+        # (a slow link): the row must already know which two versions to compare.
+        held = []
+        page.route("**/api/configurations/*/versions", held.append)
         page.click("#config-save")                        # version 2: the changed values
         expect(item).to_contain_text("v2")
 
@@ -55,6 +59,10 @@ def test_a_configuration_is_saved_changed_diffed_and_loaded_back(page_as, server
         expect(diff).to_contain_text("version 1 → 2")
         expect(diff).to_contain_text("ramp_hold.ramp_time_s")
         expect(diff).to_contain_text("ramp_hold.hold_time_s")
+        assert held, "the version list was not requested"
+        for route in held:
+            route.continue_()
+        page.unroute("**/api/configurations/*/versions")
 
         item.locator("select").first.select_option("1")
         item.locator(".config-load").click()

@@ -368,14 +368,18 @@ export function mount(root, ctx) {
     const safeId = name.replace(/[^a-z0-9]+/gi, "-");
     const versionSelect = h("select", { id: `versions-${safeId}`, "aria-label": `Version of ${name}` },
       h("option", { value: String(latest.version) }, `v${latest.version} (latest)`));
-    const versionA = h("select", { "aria-label": `Diff ${name}: from version` });
-    const versionB = h("select", { "aria-label": `Diff ${name}: to version` });
+    // Until the version list arrives, the diff compares the latest version with the one before.
+    const previous = Math.max(1, latest.version - 1);
+    const versionA = h("select", { "aria-label": `Diff ${name}: from version` },
+      h("option", { value: String(previous) }, `v${previous}`));
+    const versionB = h("select", { "aria-label": `Diff ${name}: to version` },
+      h("option", { value: String(latest.version) }, `v${latest.version}`));
     const fillVersions = async () => {
       const all = await api.get(`/api/configurations/${encodeURIComponent(name)}/versions`);
       const options = (selected) => all.map((c) => h("option", { value: String(c.version), selected: c.version === selected },
         `v${c.version}${c.comment ? ` · ${c.comment.slice(0, 30)}` : ""}`));
       clear(versionSelect).append(...options(latest.version));
-      clear(versionA).append(...options(Math.max(1, latest.version - 1)));
+      clear(versionA).append(...options(previous));
       clear(versionB).append(...options(latest.version));
     };
     fillVersions().catch((error) => toast(error.message, "error"));
