@@ -10,7 +10,7 @@ force up after), and the DOFs held in load control at a set value (report
 
     control-point displacement  u = s_d·T·d
     element force               F_e = s_f·Tᵀ·F
-    element stiffness           K_e = s_f/s_d·Tᵀ·K·T
+    element stiffness           K_e = s_f·s_d·Tᵀ·K·T     (F_e = s_f·Tᵀ·K·s_d·T·d)
 
 A held DOF's force does not follow the element's displacement, so its row and
 column of K are left out of K_e (the element sees no stiffness along it).
@@ -116,12 +116,15 @@ class Mapping:
         return np.linalg.pinv(self.transform) @ np.asarray(control_pose, dtype=float) / self.displacement_scale
 
     def element_stiffness(self, control_stiffness) -> np.ndarray:
-        """K_e = s_f/s_d·Tᵀ·K·T, with the held DOFs' rows and columns of K left out."""
+        """K_e = s_f·s_d·Tᵀ·K·T, with the held DOFs' rows and columns of K left out.
+
+        A prototype at length scale λ (s_d = 1/λ, s_f = λ²) is λ times stiffer than its
+        specimen."""
         k = np.array(control_stiffness, dtype=float)
         for dof in self.held_loads:
             k[dof, :] = 0.0
             k[:, dof] = 0.0
-        return self.force_scale / self.displacement_scale * (self.transform.T @ k @ self.transform)
+        return self.force_scale * self.displacement_scale * (self.transform.T @ k @ self.transform)
 
     def _vector(self, values) -> np.ndarray:
         d = np.asarray(values, dtype=float)

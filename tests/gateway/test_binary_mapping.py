@@ -34,7 +34,20 @@ def test_a_pier_at_prototype_scale_with_its_axial_load_held():
     loads = np.array([100.0, 200.0, 12.5e3, 1.0, 2.0, 3.0])
     np.testing.assert_allclose(mapping.element_force(loads), 400.0 * np.array([100.0, 200.0, -2.0]))
     k_e = mapping.element_stiffness(K)
-    np.testing.assert_allclose(k_e, 400.0 / 0.05 * np.diag([1.0e6, 2.0e6, 2.0e4]))   # s_f/s_d·Tᵀ·K·T
+    np.testing.assert_allclose(k_e, 400.0 * 0.05 * np.diag([1.0e6, 2.0e6, 2.0e4]))   # s_f·s_d·Tᵀ·K·T
+
+
+def test_the_element_stiffness_predicts_the_element_force_of_a_spring_at_the_control_point():
+    """What the coordinator is told (K_e) must be what the box answers: for a spring K at
+    the control point, F_e(d) = s_f·Tᵀ·K·(s_d·T·d) = K_e·d, whatever the scale factors."""
+    mapping = mapping_from_dict({
+        "element_dofs": 3, "transform": {"x": [1, 0, 0], "y": [0.5, 1, 0], "ry": [0, 0, -1]},
+        "displacement_scale": 0.2, "force_scale": 25.0})
+    rng = np.random.default_rng(3)
+    spring = K + 0.1 * np.diag(np.diag(K)) @ rng.uniform(-1, 1, (6, 6))
+    for d in rng.uniform(-0.01, 0.01, (5, 3)):
+        answered = mapping.element_force(spring @ np.array(mapping.control_target(d)))
+        np.testing.assert_allclose(mapping.element_stiffness(spring) @ d, answered, rtol=1e-12)
 
 
 def test_a_held_dof_adds_no_stiffness_to_the_element():

@@ -102,7 +102,8 @@ def test_scale_factors_and_a_held_axial_load(box):
         assert modes == ["displacement", "displacement", "load", "displacement", "displacement", "displacement"]
         np.testing.assert_allclose(force, 25.0 * K_X * 0.002 * np.array([-1, 1]))      # s_f·Tᵀ·F
         k = client.ask(13)[:4].reshape(2, 2, order="F")
-        np.testing.assert_allclose(k, 25.0 / 0.2 * K_X * np.array([[1, -1], [-1, 1]]))  # s_f/s_d·Tᵀ·K·T
+        np.testing.assert_allclose(k, 25.0 * 0.2 * K_X * np.array([[1, -1], [-1, 1]]))  # s_f·s_d·Tᵀ·K·T
+        np.testing.assert_allclose(k @ [0.0, 0.01], force)          # the stiffness told is the force answered
         client.close()
     finally:
         server.stop()
