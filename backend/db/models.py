@@ -208,3 +208,48 @@ class ControlLease(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     holder_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"))
     since: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+HYBRID_STATUSES = ("created", "running", "paused", "done", "aborted", "failed", "interrupted")
+
+
+class HybridRun(Base):
+    """A hybrid simulation (issue 13): its model document, where it is, and what resume needs.
+
+    ``state`` is the coordinator's state after the last committed step
+    (``HybridSimulation.state()``), written in the same transaction as that
+    step's :class:`HybridStep`, so that a run resumes from exactly the steps stored.
+    ``run_id`` is the test run that was open when it started (its worker steps
+    are journaled there), if any.
+    """
+
+    __tablename__ = "hybrid_runs"
+    __table_args__ = (CheckConstraint(f"status IN ({_quoted(HYBRID_STATUSES)})", name="status"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="SET NULL"))
+    name: Mapped[str] = mapped_column(String(200))
+    model: Mapped[dict[str, Any]]
+    status: Mapped[str] = mapped_column(String(16), default="created")
+    step: Mapped[int] = mapped_column(Integer, default=0)
+    total_steps: Mapped[int] = mapped_column(Integer)
+    dt_s: Mapped[float] = mapped_column(Float)
+    dofs: Mapped[list[Any]]
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    started_at: Mapped[datetime | None]
+    ended_at: Mapped[datetime | None]
+    error: Mapped[str | None] = mapped_column(Text)
+    state: Mapped[dict[str, Any] | None]
+
+
+class HybridStep(Base):
+    """One committed step of a hybrid run: ``record`` is its ``StepRecord.to_dict()``."""
+
+    __tablename__ = "hybrid_steps"
+    __table_args__ = (UniqueConstraint("hybrid_run_id", "index"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    hybrid_run_id: Mapped[int] = mapped_column(ForeignKey("hybrid_runs.id", ondelete="CASCADE"))
+    index: Mapped[int] = mapped_column(Integer)
+    record: Mapped[dict[str, Any]]
