@@ -15,6 +15,7 @@ import { watchPermissions } from "./core/permissions.js";
 const ROUTES = {
   monitor: "Monitor",
   control: "Control",
+  hybrid: "Hybrid",
   settings: "Settings",
   archive: "Archive",
   view3d: "3D view",

@@ -1,0 +1,162 @@
+// A hybrid run's plots (the report's Figs. 8.4-8.9) over one RollingStore of its step
+// records: time histories of a chosen group's DOFs (global displacement or restoring force,
+// a substructure's measured pose, target, control error or loads), a hysteresis loop of any
+// two channels, and a substructure's trajectory (its measured local x against y). Values are
+// stored in SI and shown in the user's units; a change of units redraws.
+
+import { h } from "../core/dom.js";
+import { TimeSeriesChart } from "../charts/time_series.js";
+import { XYChart } from "../charts/xy_chart.js";
+import { channelsOf, columnOf } from "./step_channels.js";
+
+const HISTORY_HEIGHT = 260;        // px
+const XY_HEIGHT = 300;             // px
+const HISTORY_CHECKED = 4;         // DOFs shown at first in the time history
+
+function select(id, options, value, onchange) {
+  return h("select", { id, onchange: (e) => onchange(e.target.value) },
+    options.map(([v, label]) => h("option", { value: v, selected: v === value }, label)));
+}
+
+/** The substructure the X–Y plots start from: the first experimental one, else the first one, else null. */
+function preferredSubstructure(groups) {
+  return (groups.find((g) => g.experimental) ?? groups.find((g) => g.substructure))?.substructure ?? null;
+}
+
+export class HybridPlots {
+  /**
+   * @param {HTMLElement} root where the three panels go
+   * @param {object} options
+   * @param {import("../charts/rolling_store.js").RollingStore} options.store one row per step
+   * @param {ReturnType<import("./step_channels.js").channelGroups>} options.groups
+   * @param {object} options.units core/units.js
+   */
+  constructor(root, { store, groups, units }) {
+    this.store = store;
+    this.groups = groups;
+    this.units = units;
+    this.channels = channelsOf(groups);
+    this.byColumn = new Map(this.channels.map((c) => [c.column, c]));
+    this.charts = {};
+    const sub = preferredSubstructure(groups);
+    const groupOf = (field) => this.groupOf(sub, field);
+    this.state = {
+      history: groups[0].id,
+      checked: new Set(groups[0].names.slice(0, HISTORY_CHECKED).map((_, i) => i)),
+      x: columnOf(groupOf(sub ? "measured" : "displacement"), 0),
+      y: columnOf(groupOf(sub ? "loads" : "restoring_force"), 0),
+      trajectory: sub,
+    };
+    this.historyBox = h("div", { id: "hybrid-history" });
+    this.historyPicks = h("div", { class: "hybrid-dof-picks", role: "group", "aria-label": "DOFs shown" });
+    this.hysteresisBox = h("div", { id: "hybrid-hysteresis" });
+    this.trajectoryBox = h("div", { id: "hybrid-trajectory" });
+    this.root = root;
+    this.render();
+  }
+
+  render() {
+    const { units } = this;
+    const channelOptions = this.channels.map((c) => [c.column, `${c.label} (${units.label(c.kind)})`]);
+    const substructures = [...new Set(this.groups.filter((g) => g.substructure).map((g) => g.substructure))];
+    const trajectoryPanel = substructures.length
+      ? [h("div", { class: "chart-panel-head" }, h("h3", null, "Trajectory (measured local x against y)"),
+        h("label", { for: "hybrid-trajectory-of", class: "muted" }, "Substructure"),
+        select("hybrid-trajectory-of", substructures.map((s) => [s, s]), this.state.trajectory,
+          (v) => { this.state.trajectory = v; this.buildTrajectory(); })),
+      this.trajectoryBox]
+      : [h("h3", null, "Trajectory"), h("p", { class: "muted" }, "This model has no substructure.")];
+    this.root.replaceChildren(
+      h("section", { class: "chart-panel chart-panel-wide" },
+        h("div", { class: "chart-panel-head" }, h("h3", null, "Time histories"),
+          h("label", { for: "hybrid-history-of", class: "muted" }, "Show"),
+          select("hybrid-history-of", this.groups.map((g) => [g.id, g.label]), this.state.history, (v) => {
+            this.state.history = v;
+            this.state.checked = new Set(this.historyGroup().names.slice(0, HISTORY_CHECKED).map((_, i) => i));
+            this.buildHistory();
+          })),
+        this.historyPicks, this.historyBox),
+      h("section", { class: "chart-panel" },
+        h("div", { class: "chart-panel-head" }, h("h3", null, "Hysteresis")),
+        h("div", { class: "xy-selectors" },
+          h("label", { for: "hybrid-hysteresis-x" }, "X"),
+          select("hybrid-hysteresis-x", channelOptions, this.state.x, (v) => { this.state.x = v; this.buildHysteresis(); }),
+          h("label", { for: "hybrid-hysteresis-y" }, "Y"),
+          select("hybrid-hysteresis-y", channelOptions, this.state.y, (v) => { this.state.y = v; this.buildHysteresis(); })),
+        this.hysteresisBox),
+      h("section", { class: "chart-panel" }, ...trajectoryPanel));
+    this.buildHistory();
+    this.buildHysteresis();
+    if (substructures.length) this.buildTrajectory();
+  }
+
+  /** The group of `field` of `substructure` (null: the global DOFs). */
+  groupOf(substructure, field) {
+    return this.groups.find((g) => g.substructure === substructure && g.field === field);
+  }
+
+  historyGroup() {
+    return this.groups.find((g) => g.id === this.state.history);
+  }
+
+  buildHistory() {
+    const group = this.historyGroup();
+    const { units } = this;
+    this.historyPicks.replaceChildren(...group.names.map((name, i) => {
+      const id = `hybrid-history-dof-${i}`;
+      return h("label", { class: "hybrid-dof-pick", for: id },
+        h("input", { type: "checkbox", id, checked: this.state.checked.has(i), onchange: (e) => {
+          if (e.target.checked) this.state.checked.add(i);
+          else this.state.checked.delete(i);
+          this.buildHistory();
+        } }), name);
+    }));
+    const shown = group.names.map((_, i) => i).filter((i) => this.state.checked.has(i));
+    const leftKind = shown.length ? group.kinds[shown[0]] : group.kinds[0];
+    const traces = shown.map((i) => ({
+      column: columnOf(group, i), label: group.names[i], axis: group.kinds[i] === leftKind ? "left" : "right",
+      toDisplay: (si) => units.fromSI(group.kinds[i], si),
+    }));
+    const namesOn = (axis) => traces.filter((t) => t.axis === axis).map((t) => t.label).join(" ");
+    const rightKind = group.kinds[shown.find((i) => group.kinds[i] !== leftKind)];
+    const axes = { left: `${namesOn("left") || group.short} (${units.label(leftKind)})` };
+    if (rightKind) axes.right = `${namesOn("right")} (${units.label(rightKind)}), dashed`;
+    this.replace("history", this.historyBox, () => new TimeSeriesChart(this.historyBox, {
+      store: this.store, traces, axes, points: this.store.capacity, height: HISTORY_HEIGHT,
+    }));
+  }
+
+  buildHysteresis() {
+    this.replace("hysteresis", this.hysteresisBox, () => new XYChart(this.hysteresisBox, {
+      store: this.store, x: this.axis(this.state.x), y: this.axis(this.state.y), height: XY_HEIGHT,
+    }));
+  }
+
+  buildTrajectory() {
+    const group = this.groupOf(this.state.trajectory, "measured");
+    this.replace("trajectory", this.trajectoryBox, () => new XYChart(this.trajectoryBox, {
+      store: this.store, x: this.axis(columnOf(group, 0)), y: this.axis(columnOf(group, 1)), height: XY_HEIGHT,
+    }));
+  }
+
+  axis(column) {
+    const c = this.byColumn.get(column);
+    return { column, label: `${c.label} (${this.units.label(c.kind)})`, toDisplay: (si) => this.units.fromSI(c.kind, si) };
+  }
+
+  replace(name, box, make) {
+    this.charts[name]?.destroy();
+    box.replaceChildren();
+    this.charts[name] = make();
+  }
+
+  /** New rows are in the store: redraw in the next frame. */
+  update() {
+    Object.values(this.charts).forEach((chart) => chart.update());
+  }
+
+  destroy() {
+    Object.values(this.charts).forEach((chart) => chart.destroy());
+    this.charts = {};
+  }
+}

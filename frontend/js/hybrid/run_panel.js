@@ -1,0 +1,105 @@
+// The open hybrid run: its progress (step k of N, model time, steps/s, time remaining,
+// status, the error of a failed run) and start / pause / resume / abort
+// (POST /api/hybrid/runs/{id}/<action>). The buttons need control (data-needs, like the
+// other control pages) and are enabled only in the statuses that allow them.
+
+import { h } from "../core/dom.js";
+import { actionButton, buttons, errorSlot, panel, showError } from "../control/ui.js";
+
+/** The statuses in which each action is offered (backend/services/hybrid_runs.py). */
+const ACTIONS = [
+  { action: "start", label: "Start", allowed: ["created"], className: "primary" },
+  { action: "pause", label: "Pause", allowed: ["running"] },
+  { action: "resume", label: "Resume", allowed: ["paused", "interrupted"], className: "primary" },
+  { action: "abort", label: "Abort", allowed: ["created", "running", "paused", "interrupted"], className: "danger" },
+];
+
+/** A duration for people: "42 s", "3 min 05 s", "1 h 02 min". */
+export function formatDuration(seconds) {
+  if (typeof seconds !== "number" || !Number.isFinite(seconds) || seconds < 0) return "–";
+  const s = Math.round(seconds);
+  if (s < 60) return `${s} s`;
+  if (s < 3600) return `${Math.floor(s / 60)} min ${String(s % 60).padStart(2, "0")} s`;
+  return `${Math.floor(s / 3600)} h ${String(Math.floor((s % 3600) / 60)).padStart(2, "0")} min`;
+}
+
+/**
+ * The "Run" panel.
+ * @param {object} ctx the shell's context (api, session)
+ * @param {(run: object) => void} onChanged called with the run after an accepted action
+ * @returns {{element: HTMLElement, show(run: object|null): void, close(): void}}
+ */
+export function runPanel(ctx, onChanged) {
+  const slot = errorSlot();
+  slot.id = "hybrid-action-error";
+  let run = null;
+  const title = h("h3", { id: "hybrid-run-title" }, "No run open");
+  const value = (id) => h("dd", { id }, "–");
+  const status = value("hybrid-status");
+  const step = value("hybrid-step");
+  const modelTime = value("hybrid-model-time");
+  const rate = value("hybrid-rate");
+  const eta = value("hybrid-eta");
+  const progress = h("progress", { id: "hybrid-progress", class: "ctl-progress", max: "1", value: "0",
+    "aria-labelledby": "hybrid-run-title" });
+  const failure = h("p", { class: "ctl-fault", id: "hybrid-run-error", role: "alert", hidden: "" });
+  const controls = ACTIONS.map((spec) => ({
+    ...spec,
+    button: actionButton(spec.label, () => act(spec.action), slot,
+      { className: `hybrid-${spec.action} ${spec.className || ""}` }),
+  }));
+
+  async function act(action) {
+    if (!run) return;
+    const answer = await ctx.api.post(`/api/hybrid/runs/${run.id}/${action}`);
+    onChanged(answer && typeof answer === "object" && "status" in answer ? answer : run);
+  }
+
+  function enable() {
+    const allowedNow = ctx.session.allows("control");
+    for (const { button, allowed } of controls) {
+      button.disabled = !(run && allowed.includes(run.status) && allowedNow);
+    }
+  }
+
+  function show(next) {
+    if (next?.id !== run?.id) showError(slot, "");
+    run = next;
+    if (!run) {
+      title.textContent = "No run open";
+      [status, step, modelTime, rate, eta].forEach((el) => { el.textContent = "–"; });
+      progress.value = 0;
+      failure.hidden = true;
+      enable();
+      return;
+    }
+    title.textContent = `Run ${run.id}: ${run.name || "hybrid run"}`;
+    status.textContent = run.status;
+    status.dataset.status = run.status;
+    step.textContent = `${run.step} of ${run.total_steps}`;
+    const total = run.total_steps * run.dt_s;
+    modelTime.textContent = `${(run.step * run.dt_s).toFixed(2)} s of ${total.toFixed(2)} s`;
+    rate.textContent = typeof run.steps_per_s === "number" ? `${run.steps_per_s.toFixed(1)} steps/s` : "–";
+    eta.textContent = run.status === "running" ? formatDuration(run.eta_s) : "–";
+    progress.max = Math.max(run.total_steps, 1);
+    progress.value = run.step;
+    progress.dataset.step = String(run.step);
+    failure.textContent = run.error ? `Error: ${run.error}` : "";
+    failure.hidden = !run.error;
+    enable();
+  }
+
+  const element = panel("Run", "hybrid-run",
+    title,
+    progress,
+    h("dl", { class: "ctl-readout hybrid-progress-readout" },
+      h("dt", null, "Status"), status, h("dt", null, "Step"), step, h("dt", null, "Model time"), modelTime,
+      h("dt", null, "Speed"), rate, h("dt", null, "Time remaining"), eta),
+    failure,
+    buttons(...controls.map((c) => c.button)),
+    slot);
+  element.id = "hybrid-run";
+  const offSession = ctx.session.onChange(enable);
+  show(null);
+  return { element, show, close() { offSession(); } };
+}
