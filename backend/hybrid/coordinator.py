@@ -1,0 +1,286 @@
+"""The hybrid coordinator: alpha-OS over the model and its substructures.
+
+Each step (report §2.3.1, four phases): the predictor x̃_{n+1} (Eq. 2.9) is
+imposed on every substructure through its global DOFs, their restoring forces
+come back (Eq. 2.11) and are summed with the linear part's K·x̃, and the
+corrector (Eqs. 2.12-2.15) commits the step with K^I = K + Σ K^I_substructure.
+A substructure that refuses or fails raises ``HybridStepFailed`` and the
+integrator commits nothing.
+
+Resume (``restore``): the integrator state comes from ``state()``; numerical
+substructures replay the predictor displacements of the committed history, so
+their hysteresis comes back exactly; experimental ones are not replayed (the
+box is where the last step left it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from backend.hybrid.alpha_os import AlphaOS
+from backend.hybrid.ground_motion import GroundMotion
+from backend.hybrid.linear import rayleigh_damping
+from backend.hybrid.model_file import (ExperimentalSubstructureModel, HybridModel, NumericalSubstructureModel,
+                                       RayleighDamping, SiteModel, SubstructureModel)
+from backend.hybrid.numerical import HybridStepFailed, NumericalSubstructure, Substructure
+
+__all__ = ["HybridSimulation", "HybridStepFailed", "SiteFactory", "StepRecord", "build_simulation", "run"]
+
+#: Builds the site of an experimental substructure (H3: ``simulated_site_factory()``).
+SiteFactory = Callable[[SiteModel, SubstructureModel], object]
+
+
+@dataclass
+class StepRecord:
+    """One committed step (SI units, lists over the global DOFs).
+
+    Attributes
+    ----------
+    index : int
+        The step number n+1 (1 = the first step), = steps committed after it.
+    time_s : float
+        index·Δt (s).
+    displacement, velocity, acceleration : list of float
+        x_{n+1} (m), v_{n+1} (m/s), a_{n+1} (m/s²), relative to the ground.
+    restoring_force : list of float
+        r_{n+1} (N), Eq. 2.12.
+    ground_acceleration : list of float
+        Each component's acceleration at t_{n+1} (m/s², scaled).
+    substructures : dict
+        Substructure name → its ``last_record()``.
+    target_displacement : list of float
+        x̃_{n+1} (m), the predictor imposed on the substructures (Eq. 2.9).
+    """
+
+    index: int
+    time_s: float
+    displacement: list[float]
+    velocity: list[float]
+    acceleration: list[float]
+    restoring_force: list[float]
+    ground_acceleration: list[float]
+    substructures: dict = field(default_factory=dict)
+    target_displacement: list[float] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        """JSON-safe."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> StepRecord:
+        """The record ``to_dict`` gave."""
+        return cls(**data)
+
+
+class HybridSimulation:
+    """A hybrid model being integrated, one alpha-OS step per ``step()``.
+
+    Parameters
+    ----------
+    model : HybridModel
+        The validated model.
+    substructures : list of Substructure
+        In the model's order; the simulation closes them.
+
+    Attributes
+    ----------
+    dofs : list of str
+        The global DOF names.
+    dt_s : float
+        Δt (s).
+    total_steps : int
+        Steps in the run.
+    index : int
+        Steps committed so far.
+    """
+
+    def __init__(self, model: HybridModel, substructures: list[Substructure]):
+        self.model = model
+        self.dofs = list(model.dofs)
+        self.dt_s = model.integrator.dt_s
+        self.total_steps = model.total_steps()
+        self.index = 0
+        self.substructures = list(substructures)
+        n = len(self.dofs)
+        mass = model.mass_matrix()
+        self._stiffness = model.stiffness_matrix()
+        self._has_stiffness = bool(np.any(self._stiffness))
+        initial = self._stiffness.copy()
+        for sub in self.substructures:
+            idx = np.array(sub.dof_indices)
+            initial[np.ix_(idx, idx)] += sub.initial_stiffness()
+        self.initial_stiffness = initial
+        self.damping = _damping(model, mass, initial)
+        components = model.ground_motion.components
+        self.ground = GroundMotion([c.record() for c in components], [c.direction for c in components],
+                                   mass, self.dt_s, self.total_steps)
+        self.integrator = AlphaOS(mass, self.damping, initial, self.dt_s, model.integrator.alpha,
+                                  force=self.ground.force(0))
+        self._indices = [np.array(sub.dof_indices) for sub in self.substructures]
+        self._numerical = [isinstance(sub, NumericalSubstructure) for sub in self.substructures]
+        self._zero = np.zeros(n)
+
+    @property
+    def done(self) -> bool:
+        """Every step of the run committed."""
+        return self.index >= self.total_steps
+
+    def step(self) -> StepRecord:
+        """One alpha-OS step (Eqs. 2.9-2.15).
+
+        Raises
+        ------
+        HybridStepFailed
+            The run is over, or a substructure refused or failed; the integrator
+            commits nothing (substructures that already moved stay where they are).
+        """
+        if self.done:
+            raise HybridStepFailed(f"the run is over: all {self.total_steps} steps are committed")
+        x_pred, _ = self.integrator.predict()
+        r_pred = self._predictor_force(x_pred)
+        next_index = self.index + 1
+        self.integrator.correct(r_pred, self.ground.force(next_index))
+        self.index = next_index
+        it = self.integrator
+        return StepRecord(
+            index=next_index, time_s=next_index * self.dt_s,
+            displacement=it.displacement.tolist(), velocity=it.velocity.tolist(),
+            acceleration=it.acceleration.tolist(), restoring_force=it.restoring_force.tolist(),
+            ground_acceleration=self.ground.accelerations[next_index].tolist(),
+            substructures={sub.name: sub.last_record() for sub in self.substructures},
+            target_displacement=x_pred.tolist())
+
+    def _predictor_force(self, x_pred: np.ndarray, only_numerical: bool = False) -> np.ndarray:
+        """r̃ at x̃ (N): the linear part's K·x̃ plus every substructure's force (Eq. 2.11)."""
+        r = self._stiffness @ x_pred if self._has_stiffness else self._zero.copy()
+        for sub, idx, numerical in zip(self.substructures, self._indices, self._numerical):
+            if only_numerical and not numerical:
+                continue
+            try:
+                force = sub.restoring_force(x_pred[idx])
+            except HybridStepFailed:
+                raise
+            except Exception as error:  # a site's own error: the step fails, the run holds
+                raise HybridStepFailed(f"{sub.name}: {type(error).__name__}: {error}") from error
+            r[idx] += force
+        return r
+
+    def state(self) -> dict:
+        """JSON-safe: what ``restore`` needs (index; x, v, a, r and f at that step)."""
+        it = self.integrator
+        return {"index": self.index, "d": it.displacement.tolist(), "v": it.velocity.tolist(),
+                "a": it.acceleration.tolist(), "r": it.restoring_force.tolist(), "f_n": it.force.tolist()}
+
+    def restore(self, state: dict, history: list[StepRecord]) -> None:
+        """Resume at ``state`` on a fresh simulation of the same model.
+
+        The numerical substructures replay ``history``'s predictor displacements
+        of steps 1 … state["index"] (their hysteresis comes back); experimental
+        ones are not moved.
+
+        Raises
+        ------
+        ValueError
+            This simulation has already stepped, or ``state`` and ``history`` do
+            not fit the model; nothing changes.
+        """
+        if self.index != 0:
+            raise ValueError("restore needs a fresh simulation (no step committed yet)")
+        n = len(self.dofs)
+        try:
+            index = int(state["index"])
+            vectors = {key: np.array(state[key], dtype=float) for key in ("d", "v", "a", "r", "f_n")}
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"state must have index, d, v, a, r and f_n: {error}") from None
+        if not 0 <= index <= self.total_steps:
+            raise ValueError(f"state index {index} is outside the run's 0-{self.total_steps} steps")
+        if any(v.shape != (n,) or not np.all(np.isfinite(v)) for v in vectors.values()):
+            raise ValueError(f"state vectors must be {n} finite values each")
+        replay = [r for r in history if r.index <= index]
+        if [r.index for r in replay] != list(range(1, index + 1)):
+            raise ValueError(f"history must hold steps 1-{index} in order to resume at step {index}")
+        if any(len(r.target_displacement) != n for r in replay):
+            raise ValueError(f"history records need their {n} target displacements")
+        for record in replay:
+            self._predictor_force(np.array(record.target_displacement), only_numerical=True)
+        it = self.integrator
+        it.displacement, it.velocity, it.acceleration = vectors["d"], vectors["v"], vectors["a"]
+        it.restoring_force, it.force = vectors["r"], vectors["f_n"]
+        self.index = index
+
+    def close(self) -> None:
+        """Close every substructure (experimental sites let their box go)."""
+        for sub in self.substructures:
+            sub.close()
+
+
+def build_simulation(model: HybridModel, site_factory: SiteFactory | None = None) -> HybridSimulation:
+    """The simulation of ``model``: substructures built, K^I and C assembled, M̂ factorised.
+
+    Parameters
+    ----------
+    model : HybridModel
+        The validated model.
+    site_factory : SiteFactory, optional
+        Builds each experimental substructure's site; without it a model with
+        an experimental substructure is refused.
+
+    Raises
+    ------
+    ValueError
+        An experimental substructure and no site factory.
+    """
+    experimental = [s.name for s in model.substructures if isinstance(s, ExperimentalSubstructureModel)]
+    if experimental and site_factory is None:
+        raise ValueError(f"substructures {experimental} are experimental: this run has no site to "
+                         f"carry them out (use lbcb-om hybrid run, or the backend's run control)")
+    built: list[Substructure] = []
+    try:
+        for sub in model.substructures:
+            built.append(_substructure(model, sub, site_factory))
+        return HybridSimulation(model, built)
+    except BaseException:
+        for sub in built:
+            sub.close()
+        raise
+
+
+def _substructure(model: HybridModel, sub: SubstructureModel, site_factory) -> Substructure:
+    indices = model.dof_indices(sub.dofs)
+    if isinstance(sub, NumericalSubstructureModel):
+        return NumericalSubstructure(sub.name, indices, sub.specimen.build(), sub.to_mapping())
+    from backend.hybrid.experimental import ExperimentalSubstructure
+
+    site = site_factory(sub.site, sub)
+    try:
+        return ExperimentalSubstructure(sub.name, indices, site, sub.to_mapping(),
+                                        initial_stiffness=sub.initial_stiffness)
+    except BaseException:
+        site.close()
+        raise
+
+
+def _damping(model: HybridModel, mass: np.ndarray, initial_stiffness: np.ndarray) -> np.ndarray:
+    """C (N·s/m): the model's matrix, Rayleigh on (M, K^I), or zero."""
+    damping = model.damping
+    if damping is None:
+        return np.zeros_like(mass)
+    if isinstance(damping, RayleighDamping):
+        spec = damping.rayleigh
+        return rayleigh_damping(mass, initial_stiffness, spec.ratios, spec.periods_s, spec.modes)
+    return np.array(damping, dtype=float)
+
+
+def run(simulation: HybridSimulation, on_step: Callable[[StepRecord], None] | None = None,
+        should_stop: Callable[[], bool] | None = None) -> list[StepRecord]:
+    """Step ``simulation`` to its end (or until ``should_stop()``); the records of this call."""
+    records = []
+    while not simulation.done and not (should_stop is not None and should_stop()):
+        record = simulation.step()
+        records.append(record)
+        if on_step is not None:
+            on_step(record)
+    return records
