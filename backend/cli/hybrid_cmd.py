@@ -1,0 +1,189 @@
+"""``lbcb-om hybrid``: run a hybrid simulation from a model file, validate one, print the schema.
+
+``run`` drives the model's experimental substructures on in-process simulated
+boxes on a virtual clock (no server): the plant runs as fast as the machine
+allows. The model file format is ``docs/hybrid.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pydantic
+
+from backend.hybrid.coordinator import HybridStepFailed, build_simulation
+from backend.hybrid.model_file import HybridModel, load_model
+from backend.hybrid.simulated_site import simulated_site_factory
+
+#: Exit code of a bad model file or command line: nothing was run.
+BAD_INPUT = 2
+#: Exit code of a run a substructure stopped (the steps before it are reported).
+STEP_FAILED = 1
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "hybrid", help="hybrid simulation: run a model file, validate it, print the schema",
+        description=__doc__.split("\n\n")[1].replace("\n", " "))
+    sub = parser.add_subparsers(dest="hybrid_command", required=True)
+    run_parser = sub.add_parser("run", help="run a model file on simulated sites (virtual clock)")
+    run_parser.add_argument("file", type=Path, help="model file (.json or .toml)")
+    run_parser.add_argument("--json", action="store_true",
+                            help="print one JSON object: steps, dt, dofs, displacement (m), summary")
+    run_parser.add_argument("--steps", type=_positive_int, metavar="N",
+                            help="run only the first N steps of the record")
+    run_parser.set_defaults(run=_run)
+    validate_parser = sub.add_parser("validate", help="check a model file and say what it holds")
+    validate_parser.add_argument("file", type=Path, help="model file (.json or .toml)")
+    validate_parser.set_defaults(run=_validate)
+    schema_parser = sub.add_parser("schema", help="print the model file's JSON schema")
+    schema_parser.set_defaults(run=_schema)
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise ValueError("must be at least 1")
+    return value
+
+
+def _one_line(error: Exception) -> str:
+    """A model file's problems on one line."""
+    if isinstance(error, pydantic.ValidationError):
+        return "; ".join(f"{'.'.join(map(str, e['loc'])) or 'model'}: {e['msg']}" for e in error.errors())
+    return " ".join(str(error).split())
+
+
+def _load(path: Path) -> HybridModel:
+    try:
+        return load_model(path)
+    except ValueError as error:
+        raise ValueError(_one_line(error)) from None
+
+
+def _schema(args) -> int:
+    print(json.dumps(HybridModel.model_json_schema(), indent=2))
+    return 0
+
+
+def _validate(args) -> int:
+    model = _load(args.file)
+    kinds = ", ".join(f"{s.name} ({s.kind})" for s in model.substructures) or "none"
+    print(f"{args.file}: valid: {model.name!r}, {len(model.dofs)} DOFs, dt {model.integrator.dt_s:g} s, "
+          f"alpha {model.integrator.alpha:g}, substructures: {kinds}")
+    return 0
+
+
+def _with_steps(model: HybridModel, steps: int | None) -> HybridModel:
+    if steps is None:
+        return model
+    return model.model_copy(update={"integrator": model.integrator.model_copy(update={"steps": steps})})
+
+
+def _run(args) -> int:
+    model = _with_steps(_load(args.file), args.steps)
+    try:
+        simulation = build_simulation(model, simulated_site_factory())
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{args.file}: {_one_line(error)}") from None
+    progress = None if args.json else _Progress(simulation.total_steps)
+    records, failure = [], None
+    start = time.perf_counter()
+    try:
+        while not simulation.done:
+            records.append(simulation.step())
+            if progress:
+                progress.show(len(records), records[-1].time_s, time.perf_counter() - start)
+    except HybridStepFailed as error:
+        failure = str(error)
+    finally:
+        simulation.close()
+    wall_s = time.perf_counter() - start
+    experimental = [s.name for s in model.substructures if s.kind == "experimental"]
+    summary = summarise(records, simulation.dofs, experimental, wall_s)
+    if args.json:
+        print(json.dumps({"name": model.name, "steps": len(records), "dt": simulation.dt_s,
+                          "dofs": list(simulation.dofs),
+                          "displacement": [list(map(float, r.displacement)) for r in records],
+                          "summary": summary, "error": failure}, allow_nan=False))
+    else:
+        progress.finish()
+        _print_summary(model.name, summary)
+    if failure is not None:
+        print(f"lbcb-om hybrid: step {len(records) + 1} failed: {failure}", file=sys.stderr)
+        return STEP_FAILED
+    return 0
+
+
+def summarise(records, dofs: list[str], experimental: list[str], wall_s: float) -> dict:
+    """Peaks per DOF, the experimental substructures' load iterations, the speed.
+
+    Parameters
+    ----------
+    records : list of StepRecord
+    dofs : list of str
+        The global DOF names.
+    experimental : list of str
+        Names of the experimental substructures.
+    wall_s : float
+        Wall time of the steps, s.
+
+    Returns
+    -------
+    dict
+        ``peak_displacement_m`` and ``peak_restoring_force_n`` by DOF name,
+        ``mean_iterations`` and ``max_iterations`` over every experimental step
+        (None without experimental substructures), ``wall_s``, ``steps_per_s``.
+    """
+    displacement = np.array([r.displacement for r in records]).reshape(len(records), len(dofs))
+    force = np.array([r.restoring_force for r in records]).reshape(len(records), len(dofs))
+    iterations = [r.substructures[name]["iterations"] for r in records for name in experimental]
+    return {
+        "peak_displacement_m": dict(zip(dofs, np.abs(displacement).max(axis=0, initial=0.0).tolist())),
+        "peak_restoring_force_n": dict(zip(dofs, np.abs(force).max(axis=0, initial=0.0).tolist())),
+        "mean_iterations": float(np.mean(iterations)) if iterations else None,
+        "max_iterations": int(max(iterations)) if iterations else None,
+        "wall_s": wall_s,
+        "steps_per_s": len(records) / wall_s if wall_s > 0 else None,
+    }
+
+
+class _Progress:
+    """One progress line on stderr: rewritten in place on a terminal, every 10 % otherwise."""
+
+    def __init__(self, total_steps: int):
+        self.total = total_steps
+        self.terminal = sys.stderr.isatty()
+        self.every = 1 if self.terminal else max(1, math.ceil(total_steps / 10))
+
+    def show(self, done: int, time_s: float, elapsed_s: float) -> None:
+        """After ``done`` steps, at model time ``time_s`` (s), ``elapsed_s`` of wall time."""
+        if done % self.every and done != self.total:
+            return
+        rate = done / elapsed_s if elapsed_s > 0 else 0.0
+        left = (self.total - done) / rate if rate > 0 else 0.0
+        line = (f"step {done}/{self.total}  t {time_s:7.2f} s  "
+                f"{rate:6.0f} steps/s  {left:5.0f} s left")
+        print(f"\r{line}" if self.terminal else line, end="" if self.terminal else "\n",
+              file=sys.stderr, flush=True)
+
+    def finish(self) -> None:
+        if self.terminal:
+            print(file=sys.stderr)
+
+
+def _print_summary(name: str, summary: dict) -> None:
+    print(f"hybrid run {name}")
+    print(f"  {'dof':12s}{'peak displacement':>20s}{'peak restoring force':>24s}")
+    for dof, peak in summary["peak_displacement_m"].items():
+        print(f"  {dof:12s}{peak * 1e3:17.3f} mm{summary['peak_restoring_force_n'][dof] / 1e3:21.3f} kN")
+    if summary["mean_iterations"] is not None:
+        print(f"  load iterations per experimental step: mean {summary['mean_iterations']:.2f}, "
+              f"max {summary['max_iterations']}")
+    rate = summary["steps_per_s"]
+    print(f"  wall time {summary['wall_s']:.1f} s" + (f" ({rate:.0f} steps/s)" if rate else ""))

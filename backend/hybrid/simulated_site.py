@@ -1,0 +1,161 @@
+"""An experimental site in-process: the simulated box on its virtual clock.
+
+``SimulatedSite`` is the ``ExperimentalSite`` of ``lbcb-om hybrid run``: the
+simulated box with its controller (``control_worker.scenarios.start_box``:
+auto-balanced, pressure low then high, settled) and a
+``MixedModeController`` over it. Every step is a mixed-mode step (report
+§5.3): the displacement-controlled DOFs ramp to their targets, the DOFs held
+in load control iterate until their loads are within tolerance; with no DOF
+in load control it is one ramp-hold step. The plant runs as fast as the
+machine allows (the virtual clock), so the ramp-hold settings decide the
+wall time of a run.
+
+Hybrid steps are small (a prototype displacement increment times s_d: tenths
+of a millimetre at the box), so the defaults ramp in 50 ms, converge with a
+fast digital integrator and hold 10 ms. A 50 ms half-sine (Eq. 5.1) moves
+at π/2 times its mean speed: an increment up to ~1.5 mm stays within the
+fifth-scale actuators' rated 50 mm/s (the runner caps the command there too).
+
+``simulated_site_factory()`` is the ``SiteFactory`` of the command line: a
+simulated site for ``{"kind": "simulated"}``, the remote gateway clients of
+``backend.hybrid.remote_sites`` for ``{"kind": "text" | "binary"}``, and a
+refusal for ``{"kind": "local"}`` (only the backend has a local worker).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel
+
+from backend.gateway.remote_box import DOF_COUNT, RemoteRefused
+from backend.hybrid.experimental import ExperimentalSite, SiteStepResult
+from control_worker.control.faults import StepFault
+from control_worker.control.mixed_mode import ControlMode, MixedModeController, MixedModeSettings, parse_modes
+from control_worker.control.ramp_hold import RampHoldSettings
+from control_worker.control.step_runner import ControllerStopped
+from control_worker.scenarios import start_box
+from control_worker.simulation.config import SimulatedBoxConfig
+from control_worker.simulation.specimens import make_specimen
+
+#: Every ramp of a hybrid step unless the model overrides it: 50 ms ramp, the
+#: digital integrator at 50 /s (convergence in ~40-60 ms on the aluminium
+#: column), the tolerance test over 10 readings (LVDT noise σ 1.5 µm → 0.5 µm),
+#: a 10 ms hold averaged for the measured pose and loads (Eq. 5.6).
+HYBRID_RAMP_HOLD = RampHoldSettings(ramp_time_s=0.05, hold_time_s=0.01, integrator_gain_per_s=50.0,
+                                    settle_window=10)
+
+
+class SimulatedSite:
+    """A simulated box driven through mixed-mode steps (an ``ExperimentalSite``).
+
+    Parameters
+    ----------
+    box : SimulatedBoxConfig
+        The plant: preset, specimen, sensors, seed.
+    ramp_hold : RampHoldSettings
+        Every ramp of a step (the directional and the iterative ramps), unless
+        ``mixed_mode`` sets its own.
+    mixed_mode : MixedModeSettings, optional
+        The load iteration; default: the controller's defaults with ``ramp_hold``
+        for both of its ramps.
+    initial_stiffness : array_like, shape (6, 6), optional
+        The first stiffness Jacobian at the control point (N/m, N/rad, N·m/m,
+        N·m/rad); default the specimen's elastic stiffness, as §5.3.2 starts.
+    """
+
+    def __init__(self, box: SimulatedBoxConfig, ramp_hold: RampHoldSettings = HYBRID_RAMP_HOLD,
+                 mixed_mode: MixedModeSettings | None = None, initial_stiffness=None):
+        if mixed_mode is None:
+            mixed_mode = MixedModeSettings(directional=ramp_hold, iterative=ramp_hold)
+        if initial_stiffness is None:
+            initial_stiffness = make_specimen(box.specimen.kind, **box.specimen.params).elastic_stiffness()
+        self.box = box
+        self.runner = start_box(box, ramp_hold)
+        self.controller = MixedModeController(self.runner, initial_stiffness, mixed_mode)
+        self.closed = False
+
+    def step(self, target, modes) -> SiteStepResult:
+        """One mixed-mode step; ``RemoteRefused`` when the box refused it or a fault ended it.
+
+        Parameters
+        ----------
+        target : sequence of 6 floats
+            Per control-point DOF: displacement (m, rad) or load (N, N·m) by ``modes``.
+        modes : sequence of 6 str
+            ``"displacement"`` or ``"load"`` per DOF.
+
+        Returns
+        -------
+        SiteStepResult
+            The hold-averaged pose and loads, and the load iterations the step took.
+        """
+        if self.closed:
+            raise RemoteRefused("the simulated site is closed")
+        try:
+            target = np.asarray(target, dtype=float)
+            if target.shape != (DOF_COUNT,) or not np.all(np.isfinite(target)):
+                raise ValueError(f"a target is {DOF_COUNT} finite numbers")
+            chosen = parse_modes(modes)
+            result = self.controller.run_step(target, chosen)
+        except (StepFault, ControllerStopped, ValueError) as error:
+            raise RemoteRefused(str(error)) from error
+        load_axes = [j for j, mode in enumerate(chosen) if mode is ControlMode.LOAD]
+        return SiteStepResult(measured=result.measured.tolist(), loads=result.loads.tolist(),
+                              converged=result.converged,
+                              iterations=result.iterations if load_axes else 0)
+
+    def stiffness(self) -> list[list[float]]:
+        """The controller's stiffness Jacobian now (Broyden-updated, Eq. 5.9), 6×6."""
+        return self.controller.stiffness.tolist()
+
+    def close(self) -> None:
+        """The box holds where it is; further steps are refused."""
+        self.closed = True
+
+
+def _overrides(settings: BaseModel | None) -> dict:
+    """The fields a model file set (none when it left the section out)."""
+    return {} if settings is None else settings.model_dump(exclude_unset=True)
+
+
+def site_from_model(site, substructure) -> SimulatedSite:
+    """A :class:`SimulatedSite` from a model file's ``{"kind": "simulated"}`` site.
+
+    Parameters
+    ----------
+    site : backend.hybrid.model_file.SimulatedSite
+        ``preset`` (the box) and ``specimen`` (a ``SpecimenModel``).
+    substructure : backend.hybrid.model_file.ExperimentalSubstructureModel
+        Its ``ramp_hold`` (the fields it sets, over :data:`HYBRID_RAMP_HOLD`; every
+        ramp of a step), ``mixed_mode`` (the fields it sets; its own
+        ``directional`` / ``iterative`` ramps, if given, win over ``ramp_hold``) and
+        ``initial_stiffness`` (6×6 at the control point), when given.
+    """
+    box = SimulatedBoxConfig(preset=site.preset, specimen=site.specimen)
+    ramp_hold = RampHoldSettings(**{**HYBRID_RAMP_HOLD.model_dump(), **_overrides(substructure.ramp_hold)})
+    mixed_mode = MixedModeSettings(**{"directional": ramp_hold, "iterative": ramp_hold,
+                                      **_overrides(substructure.mixed_mode)})
+    return SimulatedSite(box, ramp_hold, mixed_mode, substructure.initial_stiffness)
+
+
+def simulated_site_factory():
+    """The command line's ``SiteFactory``: ``(site, substructure) -> ExperimentalSite``.
+
+    ``simulated``: a :class:`SimulatedSite` (:func:`site_from_model`); ``text`` and
+    ``binary``: ``backend.hybrid.remote_sites.remote_site_factory``; ``local`` is
+    refused with a ``ValueError`` (it is the backend's own worker: run such a model
+    from the backend).
+    """
+
+    def factory(site, substructure) -> ExperimentalSite:
+        if site.kind == "simulated":
+            return site_from_model(site, substructure)
+        if site.kind in ("text", "binary"):
+            from backend.hybrid.remote_sites import remote_site_factory
+            return remote_site_factory(site)
+        if site.kind == "local":
+            raise ValueError(f"substructure {substructure.name!r}: a local site is the backend's own "
+                             "worker; run this model from the backend (dashboard or API), not in-process")
+        raise ValueError(f"substructure {substructure.name!r}: unknown site kind {site.kind!r}")
+
+    return factory
