@@ -15,9 +15,17 @@ control-point DOFs in SI units (m, rad, N, N·m) in the order
 
 from __future__ import annotations
 
+import http.client
+import json
+import socket
+import threading
+import time
+import urllib.parse
 from dataclasses import dataclass
 
 DOF_COUNT = 6
+#: A kept-alive connection idle longer than this is not reused: uvicorn closes them after 5 s.
+IDLE_REUSE_S = 2.0
 MODES = ("displacement", "load")
 
 
@@ -56,7 +64,8 @@ class StepResult:
 
 class BackendRemoteBox:
     """The real ``RemoteBox``: the backend's internal routes (``/api/gateway/internal/``)
-    over loopback HTTP, under the gateway's identity (its per-start token).
+    over loopback HTTP (one kept-alive connection per calling thread), under the
+    gateway's identity (its per-start token).
 
     The backend checks the limits, sends the worker commands the gateway's role
     allows, waits for the step to end and audits each command with the session
@@ -77,6 +86,11 @@ class BackendRemoteBox:
         self.base_url = base_url.rstrip("/")
         self.token = token
         self.step_timeout_s = step_timeout_s
+        parts = urllib.parse.urlsplit(self.base_url)
+        if parts.scheme != "http" or not parts.hostname:
+            raise ValueError(f"the backend URL must be http://host:port, not {base_url!r}")
+        self._host, self._port, self._path = parts.hostname, parts.port or 80, parts.path
+        self._local = threading.local()          # one connection per calling thread
 
     def open(self, client: str, session: str) -> None:
         self._call("POST", "open", {"client": client, "session": session})
@@ -107,22 +121,48 @@ class BackendRemoteBox:
         return self._call("POST", "sessions", {"sessions": sessions[:64]}, timeout_s=5.0)
 
     def _call(self, method: str, name: str, body: dict | None = None, timeout_s: float = 10.0) -> dict:
-        import json
-        import urllib.error
-        import urllib.request
-
         data = None if body is None else json.dumps(body, allow_nan=False).encode()
-        request = urllib.request.Request(f"{self.base_url}/api/gateway/internal/{name}", data=data, method=method,
-                                         headers={"X-Gateway-Token": self.token,
-                                                  "Content-Type": "application/json"})
         try:
-            with urllib.request.urlopen(request, timeout=timeout_s) as response:
-                return json.loads(response.read())
-        except urllib.error.HTTPError as exc:
-            try:
-                detail = json.loads(exc.read()).get("detail", exc.reason)
-            except ValueError:
-                detail = exc.reason
-            raise RemoteRefused(detail if isinstance(detail, str) else f"refused ({exc.code})") from None
-        except (OSError, ValueError) as exc:
+            connection = self._connection(timeout_s)
+            connection.request(method, f"{self._path}/api/gateway/internal/{name}", body=data,
+                               headers={"X-Gateway-Token": self.token, "Content-Type": "application/json"})
+            response = connection.getresponse()
+            payload = response.read()
+        except (OSError, http.client.HTTPException) as exc:
+            self._drop()
             raise RemoteRefused(f"the backend did not answer ({exc})") from None
+        self._local.used_at = time.monotonic()
+        if response.will_close:
+            self._drop()
+        try:
+            answer = json.loads(payload)
+        except ValueError:
+            raise RemoteRefused(f"the backend answered {response.status} with no JSON") from None
+        if response.status >= 400:
+            detail = answer.get("detail", response.reason) if isinstance(answer, dict) else response.reason
+            raise RemoteRefused(detail if isinstance(detail, str) else f"refused ({response.status})")
+        return answer
+
+    def _connection(self, timeout_s: float) -> http.client.HTTPConnection:
+        """This thread's kept-alive connection to the backend: a new TCP connection per
+        call cost more than the call. One that lay idle longer than ``IDLE_REUSE_S``
+        (the server may be closing it) is replaced before use, so a request is never
+        sent twice."""
+        local = self._local
+        connection = getattr(local, "connection", None)
+        if connection is not None and time.monotonic() - local.used_at > IDLE_REUSE_S:
+            self._drop()
+            connection = None
+        if connection is None:
+            connection = http.client.HTTPConnection(self._host, self._port, timeout=timeout_s)
+            connection.connect()
+            connection.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            local.connection = connection
+        connection.sock.settimeout(timeout_s)
+        return connection
+
+    def _drop(self) -> None:
+        connection = getattr(self._local, "connection", None)
+        self._local.connection = None
+        if connection is not None:
+            connection.close()
