@@ -77,6 +77,14 @@ class IntegratorModel(_Strict):
     alpha: float = Field(ge=ALPHA_MIN, le=0.0, description="the report's α ∈ [−1/3, 0] (OpenSees: 1 + α)")
     steps: int | None = Field(None, ge=1, description="run this many steps instead of the whole record")
 
+    @field_validator("alpha", mode="before")
+    @classmethod
+    def _stable(cls, value):
+        if isinstance(value, (int, float)) and not ALPHA_MIN <= value <= 0.0:
+            raise ValueError(f"alpha must be in [-1/3, 0] (report Eq. 2.8; OpenSees's AlphaOS "
+                             f"takes 1 + alpha), got {value}")
+        return value
+
 
 class GroundMotionComponent(_Strict):
     """One component: a record, its scale and its influence vector."""
