@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pydantic
 
 from backend.hybrid.coordinator import HybridStepFailed, build_simulation
 from backend.hybrid.model_file import HybridModel, load_model
@@ -53,10 +52,9 @@ def _positive_int(text: str) -> int:
 
 
 def _one_line(error: Exception) -> str:
-    """A model file's problems on one line."""
-    if isinstance(error, pydantic.ValidationError):
-        return "; ".join(f"{'.'.join(map(str, e['loc'])) or 'model'}: {e['msg']}" for e in error.errors())
-    return " ".join(str(error).split())
+    """A model file's problems on one line: the heading, then each problem after a '; '."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()] or [type(error).__name__]
+    return " ".join([lines[0], "; ".join(lines[1:])]).strip()
 
 
 def _load(path: Path) -> HybridModel:
