@@ -7,9 +7,11 @@ import json
 from backend.benchmarks import BENCHMARKS as BACKEND_BENCHMARKS
 from backend.dashboard_bench import dashboard
 from backend.gateway.bench import gateway
+from backend.hybrid.bridge_bench import bridge
 from control_worker.benchmarks import BENCHMARKS as CORE_BENCHMARKS
 
-BENCHMARKS = {**CORE_BENCHMARKS, **BACKEND_BENCHMARKS, "dashboard": dashboard, "gateway": gateway}
+BENCHMARKS = {**CORE_BENCHMARKS, **BACKEND_BENCHMARKS, "dashboard": dashboard, "gateway": gateway,
+              "bridge": bridge}
 
 
 def add_parser(subparsers) -> None:
