@@ -49,6 +49,7 @@ export class HybridPlots {
     };
     this.historyBox = h("div", { id: "hybrid-history" });
     this.historyPicks = h("div", { class: "hybrid-dof-picks", role: "group", "aria-label": "DOFs shown" });
+    this.historyNote = h("p", { class: "muted", id: "hybrid-history-note", hidden: "" });
     this.hysteresisBox = h("div", { id: "hybrid-hysteresis" });
     this.trajectoryBox = h("div", { id: "hybrid-trajectory" });
     this.root = root;
@@ -75,7 +76,7 @@ export class HybridPlots {
             this.state.checked = new Set(this.historyGroup().names.slice(0, HISTORY_CHECKED).map((_, i) => i));
             this.buildHistory();
           })),
-        this.historyPicks, this.historyBox),
+        this.historyPicks, this.historyNote, this.historyBox),
       h("section", { class: "chart-panel" },
         h("div", { class: "chart-panel-head" }, h("h3", null, "Hysteresis")),
         h("div", { class: "xy-selectors" },
@@ -111,16 +112,25 @@ export class HybridPlots {
           this.buildHistory();
         } }), name);
     }));
-    const shown = group.names.map((_, i) => i).filter((i) => this.state.checked.has(i));
-    const leftKind = shown.length ? group.kinds[shown[0]] : group.kinds[0];
+    // Two axes, so two units at most: the first checked DOF's on the left, the next unit on the right.
+    const checked = group.names.map((_, i) => i).filter((i) => this.state.checked.has(i));
+    const [leftKind = group.kinds[0], rightKind] = [...new Set(checked.map((i) => group.kinds[i]))];
+    const shown = checked.filter((i) => group.kinds[i] === leftKind || group.kinds[i] === rightKind);
     const traces = shown.map((i) => ({
       column: columnOf(group, i), label: group.names[i], axis: group.kinds[i] === leftKind ? "left" : "right",
       toDisplay: (si) => units.fromSI(group.kinds[i], si),
     }));
     const namesOn = (axis) => traces.filter((t) => t.axis === axis).map((t) => t.label).join(" ");
-    const rightKind = group.kinds[shown.find((i) => group.kinds[i] !== leftKind)];
     const axes = { left: `${namesOn("left") || group.short} (${units.label(leftKind)})` };
     if (rightKind) axes.right = `${namesOn("right")} (${units.label(rightKind)}), dashed`;
+    const omitted = checked.filter((i) => !shown.includes(i)).map((i) => group.names[i]);
+    this.historyNote.textContent = omitted.length ? `Not drawn (a third unit): ${omitted.join(", ")}` : "";
+    this.historyNote.hidden = !omitted.length;
+    if (!traces.length) {
+      this.replace("history", this.historyBox, () => null);
+      this.historyBox.append(h("p", { class: "muted" }, "Tick the DOFs to draw."));
+      return;
+    }
     this.replace("history", this.historyBox, () => new TimeSeriesChart(this.historyBox, {
       store: this.store, traces, axes, points: this.store.capacity, height: HISTORY_HEIGHT,
     }));
@@ -141,7 +151,7 @@ export class HybridPlots {
 
   axis(column) {
     const c = this.byColumn.get(column);
-    return { column, label: `${c.label} (${this.units.label(c.kind)})`, toDisplay: (si) => this.units.fromSI(c.kind, si) };
+    return { column, label: `${c.short} (${this.units.label(c.kind)})`, toDisplay: (si) => this.units.fromSI(c.kind, si) };
   }
 
   replace(name, box, make) {
@@ -152,11 +162,11 @@ export class HybridPlots {
 
   /** New rows are in the store: redraw in the next frame. */
   update() {
-    Object.values(this.charts).forEach((chart) => chart.update());
+    Object.values(this.charts).forEach((chart) => chart?.update());
   }
 
   destroy() {
-    Object.values(this.charts).forEach((chart) => chart.destroy());
+    Object.values(this.charts).forEach((chart) => chart?.destroy());
     this.charts = {};
   }
 }

@@ -71,13 +71,15 @@ export function runForm(ctx, onCreated) {
     showError(slot, "");
     const picked = file.files[0];
     if (!picked) return;
+    file.value = "";               // picking the same file again (edited) loads it again
     if (picked.size > MAX_FILE_BYTES) {
       showError(slot, `${picked.name}: larger than ${MAX_FILE_BYTES / 1024} KiB`);
       return;
     }
+    const text = await picked.text();
     let model;
     try {
-      model = JSON.parse(await picked.text());
+      model = JSON.parse(text);
     } catch (error) {
       showError(slot, `${picked.name} is not JSON: ${error.message}`);
       return;

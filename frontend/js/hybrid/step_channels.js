@@ -5,7 +5,8 @@
 // Global DOFs have names only (model.dofs); a name whose last part is rx / ry / rz, or starts
 // with "rot" or "theta", is a rotation (rad, its restoring force a moment, N·m), any other
 // a translation (m, N). A substructure's record holds six local DOFs at its control point
-// in the box's order [x, y, z, rx, ry, rz]: target, measured pose and loads.
+// in the box's order [x, y, z, rx, ry, rz]: target, measured pose and loads; on a DOF its
+// mapping holds in load control (mapping.held_loads) the target is that load.
 
 import { DOFS, LOAD_KINDS, LOADS, POSE_KINDS } from "../charts/channels.js";
 
@@ -21,7 +22,7 @@ const six = (values, i) => (Array.isArray(values) ? values[i] : NaN);
 
 /**
  * The channel groups of a run.
- * @param {{dofs: string[], substructures?: Array<{name: string, kind: string}>}} model the
+ * @param {{dofs: string[], substructures?: Array<{name: string, kind: string, mapping?: object}>}} model the
  *   run's model document (GET /api/hybrid/runs/{id}/model)
  * @returns {Array<{id: string, label: string, short: string, substructure: string|null,
  *   experimental: boolean, field: string, names: string[], kinds: string[],
@@ -39,21 +40,29 @@ export function channelGroups(model) {
   ];
   (model.substructures || []).forEach((sub, k) => {
     const local = (field) => (r) => DOFS.map((_, i) => six(r.substructures?.[sub.name]?.[field], i));
+    const measured = local("measured");
+    const loads = local("loads");
+    const target = local("target");
+    // A DOF held in load control has its load as the target (§8.3.3), and its control error is in load.
+    const held = DOFS.map((name) => Object.hasOwn(sub.mapping?.held_loads || {}, name));
+    const targetNames = DOFS.map((name, i) => (held[i] ? `${LOADS[i]} (held)` : name));
+    const targetKinds = DOFS.map((_, i) => (held[i] ? LOAD_KINDS[i] : POSE_KINDS[i]));
     const base = { substructure: sub.name, experimental: sub.kind === "experimental" };
     const tag = `${sub.name} (${sub.kind})`;
     groups.push(
       { ...base, id: `s${k}.m`, label: `${tag}: measured`, short: `${sub.name} measured`, field: "measured",
-        names: DOFS, kinds: POSE_KINDS, values: local("measured") },
+        names: DOFS, kinds: POSE_KINDS, values: measured },
       { ...base, id: `s${k}.t`, label: `${tag}: target`, short: `${sub.name} target`, field: "target",
-        names: DOFS, kinds: POSE_KINDS, values: local("target") },
+        names: targetNames, kinds: targetKinds, values: target },
       { ...base, id: `s${k}.e`, label: `${tag}: control error (target − measured)`, short: `${sub.name} error`,
-        field: "error", names: DOFS, kinds: POSE_KINDS,
+        field: "error", names: targetNames, kinds: targetKinds,
         values: (r) => {
-          const target = local("target")(r);
-          return local("measured")(r).map((m, i) => target[i] - m);
+          const reached = measured(r);
+          const carried = loads(r);
+          return target(r).map((t, i) => t - (held[i] ? carried[i] : reached[i]));
         } },
       { ...base, id: `s${k}.f`, label: `${tag}: loads`, short: `${sub.name} loads`, field: "loads",
-        names: LOADS, kinds: LOAD_KINDS, values: local("loads") });
+        names: LOADS, kinds: LOAD_KINDS, values: loads });
   });
   return groups;
 }
@@ -61,10 +70,11 @@ export function channelGroups(model) {
 /** Store column of element `i` of `group`. */
 export const columnOf = (group, i) => `${group.id}.${i}`;
 
-/** Every channel of `groups`: {column, label, kind, group, index}. */
+/** Every channel of `groups`: {column, label, short (for an axis), kind, group, index}. */
 export function channelsOf(groups) {
   return groups.flatMap((g) => g.names.map((name, i) => ({
-    column: columnOf(g, i), label: `${g.label}: ${name}`, kind: g.kinds[i], group: g, index: i,
+    column: columnOf(g, i), label: `${g.label}: ${name}`, short: `${g.short} ${name}`, kind: g.kinds[i],
+    group: g, index: i,
   })));
 }
 

@@ -1,0 +1,197 @@
+"""The hybrid page (issue 13) in Chromium against a served virtual box: a run created
+from a model file (one DOF whose restoring force comes from the served box's RC pier, a
+few steps of the El Centro record) is started, followed (progress and plots), paused,
+resumed and finished; an invalid model file shows the server's reason and creates
+nothing; a viewer sees a run but may not act on it.
+
+What is checked afterwards is the server's own answer (the run's status and steps),
+not only the page.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from box_motion import ready_to_move, release_the_box
+
+pytestmark = pytest.mark.browser
+
+UI_TIMEOUT_MS = 20_000
+RUN_TIMEOUT_MS = 180_000
+STEPS = 24
+PIER_STIFFNESS_N_PER_M = 7.52e6         # the RC pier's elastic x stiffness (make_specimen("rc-pier"))
+PERIOD_S = 0.5
+ACTIONS = ("start", "pause", "resume", "abort")
+
+
+def _record_file(server) -> str:
+    """The El Centro record's path, as the shipped sdof-elastic example has it (absolute)."""
+    with server.client("viewer") as viewer:
+        examples = {e["name"]: e["model"] for e in viewer.get("/api/hybrid/examples").json()}
+    return examples["sdof-elastic"]["ground_motion"]["components"][0]["file"]
+
+
+def _served_box_model(server, steps: int = STEPS) -> dict:
+    """One DOF (T = 0.5 s, 5 % damping) on the served box's RC pier at specimen scale: each
+    step is a ramp-hold on the served box."""
+    mass = PIER_STIFFNESS_N_PER_M * (PERIOD_S / (2 * 3.141592653589793)) ** 2
+    return {
+        "name": "browser sdof on the served pier",
+        "description": "tests/browser/test_hybrid_page.py",
+        "dofs": ["x"],
+        "mass": [mass],
+        "stiffness": [[0.0]],
+        "damping": [[2 * 0.05 * (PIER_STIFFNESS_N_PER_M * mass) ** 0.5]],
+        "integrator": {"dt_s": 0.01, "alpha": -0.1, "steps": steps},
+        "ground_motion": {"components": [{"file": _record_file(server), "format": "at2", "scale": 2.0,
+                                          "direction": [1.0]}]},
+        "substructures": [{
+            "name": "pier", "kind": "experimental", "dofs": ["x"],
+            "mapping": {"transform": {"x": [1.0]}, "displacement_scale": 1.0, "force_scale": 1.0},
+            "site": {"kind": "local"},
+            "ramp_hold": {"ramp_time_s": 0.3, "hold_time_s": 0.1},
+        }],
+    }
+
+
+def _wait(predicate, timeout_s: float, message: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {message}")
+
+
+@pytest.fixture
+def operator_in_control(server):
+    """The box at high pressure, the operator holding control; the box released afterwards."""
+    with server.client("admin") as admin:
+        ready_to_move(admin)
+        assert admin.post("/api/control/release").status_code == 200
+    with server.client("operator") as operator:
+        assert operator.post("/api/control/claim").status_code == 200
+        yield operator
+    with server.client("admin") as admin:
+        for run in admin.get("/api/hybrid/runs", params={"limit": 5}).json():
+            if run["status"] in ("created", "running", "paused", "interrupted"):
+                admin.post("/api/control/claim", params={"force": "true"})
+                admin.post(f"/api/hybrid/runs/{run['id']}/abort")
+        release_the_box(admin)
+
+
+def _create_from_file(page, path) -> None:
+    page.locator("#hybrid-model-choice option[value='0']").wait_for(state="attached", timeout=UI_TIMEOUT_MS)
+    page.set_input_files("#hybrid-model-file", str(path))
+    page.wait_for_function("document.querySelector('#hybrid-model-choice').value === 'file'",
+                           timeout=UI_TIMEOUT_MS)
+    create = page.locator("#hybrid-new-run button.hybrid-create")
+    page.wait_for_selector("#hybrid-new-run button.hybrid-create:not([disabled])", timeout=UI_TIMEOUT_MS)
+    create.click()
+
+
+def _status(page, status: str, timeout_ms: int = UI_TIMEOUT_MS) -> None:
+    page.wait_for_selector(f"#hybrid-status[data-status='{status}']", timeout=timeout_ms)
+
+
+def _points(page, chart: str) -> int:
+    return int(page.locator(f"#{chart}").get_attribute("data-points") or 0)
+
+
+def test_a_run_from_a_model_file_is_followed_paused_resumed_and_finished(server, page_as, operator_in_control,
+                                                                          tmp_path):
+    operator = operator_in_control
+    path = tmp_path / "model.json"
+    path.write_text(json.dumps(_served_box_model(server)))
+    page = page_as("operator", "#/hybrid")
+    _create_from_file(page, path)
+    _status(page, "created")
+    run = operator.get("/api/hybrid/runs", params={"limit": 1}).json()[0]
+    assert run["status"] == "created" and run["total_steps"] == STEPS and run["name"] == "browser sdof on the served pier"
+    assert page.locator("#hybrid-step").inner_text() == f"0 of {STEPS}"
+
+    page.wait_for_selector("button.hybrid-start:not([disabled])", timeout=UI_TIMEOUT_MS)
+    assert page.locator("button.hybrid-resume").is_disabled()
+    page.click("button.hybrid-start")
+    _status(page, "running")
+    page.wait_for_function("Number(document.querySelector('#hybrid-progress').dataset.step) >= 2",
+                           timeout=RUN_TIMEOUT_MS)
+    _wait(lambda: _points(page, "hybrid-history") >= 2 and _points(page, "hybrid-hysteresis") >= 2
+          and _points(page, "hybrid-trajectory") >= 2, 20, "the plots to get points while the run runs")
+
+    page.click("button.hybrid-pause")
+    _status(page, "paused", RUN_TIMEOUT_MS)
+    paused = operator.get(f"/api/hybrid/runs/{run['id']}").json()
+    assert paused["status"] == "paused" and 0 < paused["step"] < STEPS
+    time.sleep(1.5)                                           # held: no step is committed while paused
+    assert operator.get(f"/api/hybrid/runs/{run['id']}").json()["step"] == paused["step"]
+    assert page.locator("#hybrid-step").inner_text() == f"{paused['step']} of {STEPS}"
+    assert page.locator("button.hybrid-pause").is_disabled()
+
+    page.wait_for_selector("button.hybrid-resume:not([disabled])", timeout=UI_TIMEOUT_MS)
+    page.click("button.hybrid-resume")
+    _status(page, "done", RUN_TIMEOUT_MS)
+    finished = operator.get(f"/api/hybrid/runs/{run['id']}").json()
+    assert finished["status"] == "done" and finished["step"] == STEPS and finished["error"] is None
+    steps = operator.get(f"/api/hybrid/runs/{run['id']}/steps", params={"limit": 1000}).json()["items"]
+    assert [s["index"] for s in steps] == list(range(1, STEPS + 1))
+    for chart in ("hybrid-history", "hybrid-hysteresis", "hybrid-trajectory"):
+        _wait(lambda chart=chart: _points(page, chart) == STEPS, 20, f"{chart} to show every step")
+    # The hysteresis starts on the pier: its measured x (mm) and Fx (kN) of the last step.
+    last = steps[-1]["substructures"]["pier"]
+    shown = page.locator("#hybrid-hysteresis")
+    assert float(shown.get_attribute("data-last-x")) == pytest.approx(last["measured"][0] * 1e3, rel=1e-6)
+    assert float(shown.get_attribute("data-last-y")) == pytest.approx(last["loads"][0] * 1e-3, rel=1e-6)
+    assert page.locator("#hybrid-step").inner_text() == f"{STEPS} of {STEPS}"
+    row = page.locator("#hybrid-runs tr", has=page.locator(f"button.hybrid-open-run[data-run='{run['id']}']"))
+    row.locator("td[data-status='done']").wait_for(timeout=UI_TIMEOUT_MS)
+    assert all(page.locator(f"button.hybrid-{action}").is_disabled() for action in ACTIONS)
+
+
+def test_an_invalid_model_file_shows_the_servers_reason_and_creates_nothing(server, page_as, operator_in_control,
+                                                                             tmp_path):
+    operator = operator_in_control
+    before = operator.get("/api/hybrid/runs", params={"limit": 1}).json()
+    model = _served_box_model(server)
+    model["integrator"]["alpha"] = -0.5                     # outside [−1/3, 0]
+    path = tmp_path / "bad-model.json"
+    path.write_text(json.dumps(model))
+    page = page_as("operator", "#/hybrid")
+    _create_from_file(page, path)
+    error = page.locator("#hybrid-form-error")
+    error.wait_for(state="visible", timeout=UI_TIMEOUT_MS)
+    assert "alpha" in error.inner_text()
+    assert operator.get("/api/hybrid/runs", params={"limit": 1}).json() == before
+
+    path.write_text("{not json")
+    page.set_input_files("#hybrid-model-file", str(path))
+    page.wait_for_function("document.querySelector('#hybrid-form-error').textContent.includes('not JSON')",
+                           timeout=UI_TIMEOUT_MS)
+
+
+def test_a_viewer_sees_a_run_with_the_controls_disabled(server, page_as):
+    with server.client("admin") as admin:
+        assert admin.post("/api/control/claim", params={"force": "true"}).status_code == 200
+        example = {e["name"]: e["model"] for e in admin.get("/api/hybrid/examples").json()}["sdof-elastic"]
+        created = admin.post("/api/hybrid/runs", json={"model": {**example, "integrator": {
+            **example["integrator"], "steps": 30}}})
+        assert created.status_code == 201, created.text
+        run_id = created.json()["id"]
+        try:
+            assert admin.post(f"/api/hybrid/runs/{run_id}/start").status_code == 200
+            _wait(lambda: admin.get(f"/api/hybrid/runs/{run_id}").json()["status"] == "done", 60,
+                  "the numerical run to finish")
+        finally:
+            admin.post("/api/control/release")
+    page = page_as("viewer", "#/hybrid")
+    page.click(f"button.hybrid-open-run[data-run='{run_id}']")
+    _status(page, "done")
+    page.wait_for_selector("#hybrid-history[data-points='30']", timeout=UI_TIMEOUT_MS)
+    page.wait_for_selector("#hybrid-hysteresis[data-points='30']", timeout=UI_TIMEOUT_MS)
+    assert page.locator("#hybrid-new-run button.hybrid-create").is_disabled()
+    assert all(page.locator(f"button.hybrid-{action}").is_disabled() for action in ACTIONS)
+    assert "needs control" in page.locator("#hybrid-new-run button.hybrid-create").get_attribute("title")
