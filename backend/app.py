@@ -26,6 +26,7 @@ from backend.api.estop import EstopPath
 from backend.api.routes import (auth, calibration, commands, configurations, control, events, frontend, health,
                                 runs, settings as settings_routes, users)
 from backend.api.routes import gateway as gateway_routes
+from backend.api.routes import hybrid as hybrid_routes
 from backend.api.security import HttpSecurityMiddleware
 from backend.core.config import Settings
 from backend.core.login_throttle import LoginThrottle
@@ -40,9 +41,12 @@ from backend.runtime.step_store import StepStore
 from backend.runtime.supervisor import WorkerSupervisor
 from backend.runtime.tasks import BackgroundTasks
 from backend.runtime.telemetry import TelemetryHub
+from backend.services import hybrid_archive
 from backend.services import runs as run_service
 from backend.services import users as user_service
 from backend.services import worker_settings
+from backend.services.hybrid_local_site import backend_site_factory
+from backend.services.hybrid_runs import HybridRunEngine
 from backend.services.remote_control import RemoteControl
 from backend.viser_view import routes as viser_routes
 from backend.viser_view.service import ViserView
@@ -90,10 +94,13 @@ async def lifespan(app: FastAPI):
                 interrupted = run_service.interrupt_open_runs(session)
             if interrupted:
                 log.warning("%d run(s) left open by the last backend marked interrupted", interrupted)
+        with app.state.sessionmaker() as session:
+            interrupted = hybrid_archive.interrupt_running(session)
+        if interrupted:
+            log.warning("%d hybrid run(s) left running by the last backend marked interrupted", interrupted)
         store_step = StepStore(app.state.sessionmaker, lambda: app.state.worker_config.model_dump(mode="json"))
         app.state.bridge = WorkerBridge(settings.socket_path, store_step,
-                                        heartbeat_period_s=settings.heartbeat_period_s,
-                                        on_event=app.state.remote_control.on_worker_event)
+                                        heartbeat_period_s=settings.heartbeat_period_s)
         started.callback(app.state.bridge.stop)
         app.state.bridge.start()
         # The tele-operation gateway, its own process (backend.gateway.process), when asked for.
@@ -120,6 +127,11 @@ async def lifespan(app: FastAPI):
                                                         settings.archive_rate_hz))
         background.start("session-purge", lambda: purge_sessions(app.state.sessionmaker, settings))
         background.start("disk-space", lambda: disk_space.watch(settings))
+        # Hybrid runs (backend.services.hybrid_runs): stopped first, while the bridge and the
+        # telemetry that a step on the box needs are still there.
+        app.state.hybrid_runs = HybridRunEngine(app.state.sessionmaker,
+                                                lambda withdrawn: backend_site_factory(app.state, withdrawn))
+        started.callback(app.state.hybrid_runs.stop)
         yield
 
 
@@ -146,7 +158,7 @@ def create_app(settings: Settings, start_worker: bool = True, gateway: dict | No
     app.state.settings = settings
     # estop before commands: POST /api/commands/estop takes its own path (backend.api.estop)
     for module in (health, auth, users, control, settings_routes, configurations, runs, events, calibration,
-                   estop, commands, gateway_routes):
+                   estop, commands, gateway_routes, hybrid_routes):
         app.include_router(module.router)
     app.include_router(websockets.router)
     app.include_router(viser_routes.router)     # /viser/ and the /viser websocket, behind the login

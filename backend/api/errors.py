@@ -21,7 +21,7 @@ from fastapi.responses import JSONResponse
 
 from backend.api.commands import CommandForbidden, CommandNeedsControl, UnknownCommand
 from backend.runtime.bridge import WorkerUnavailable
-from backend.services import (auth, configurations, control, remote_control, runs, samples, users,
+from backend.services import (auth, configurations, control, hybrid_archive, remote_control, runs, samples, users,
                               worker_settings)
 from control_worker.worker.client import WorkerError
 
@@ -50,6 +50,9 @@ DOMAIN_ERRORS: dict[type[Exception], tuple[int, int]] = {
     runs.RunAlreadyOpen: (409, REFUSED),
     runs.NoOpenRun: (409, REFUSED),
     runs.InvalidRun: (422, INVALID_PARAMS),
+    hybrid_archive.HybridRunNotFound: (404, NOT_FOUND),
+    hybrid_archive.HybridRunRefused: (409, REFUSED),
+    hybrid_archive.InvalidHybridModel: (422, INVALID_PARAMS),
     samples.InvalidQuery: (422, INVALID_PARAMS),
     users.UserNotFound: (404, NOT_FOUND),
     users.InvalidUser: (422, INVALID_PARAMS),

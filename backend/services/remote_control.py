@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -18,6 +19,7 @@ from backend.api import commands
 from backend.runtime.bridge import WorkerUnavailable
 from backend.services import audit, runs
 from control_worker.geometry import DOF_NAMES
+from control_worker.worker.service import PHASES
 from control_worker.worker.client import WorkerError
 
 log = logging.getLogger(__name__)
@@ -33,7 +35,8 @@ MOVING_PHASES = frozenset({"balancing", "ramp", "converge", "hold", "mixed-itera
 STEP_TIMEOUT_S = 600.0
 #: Sessions reported by a gateway older than this are not shown (the gateway is gone), s.
 SESSIONS_STALE_S = 5.0
-POLL_PERIOD_S = 0.01
+#: How often a remote step's end is looked for in the worker's snapshot, s (a read costs µs).
+POLL_PERIOD_S = 0.0005
 
 
 class RemoteControl:
@@ -51,16 +54,9 @@ class RemoteControl:
         self.enabled = enabled
         self.token = token
         self.holder: tuple[str, str] | None = None      # (client address, session id)
-        self.aborts = 0                                 # worker abort events seen
-        self.holds = 0                                  # remote steps held (cancelled) from here
         self.sessions: list[dict] = []
         self.sessions_at = 0.0
         self._lock = threading.Lock()
-
-    def on_worker_event(self, event: str, data: dict) -> None:
-        """The bridge's event hook: counts aborts (a trip, a timeout, an e-stop ended a step)."""
-        if event == "abort":
-            self.aborts += 1
 
     def report(self) -> dict:
         """For ``/api/health`` and ``GET /api/gateway``."""
@@ -99,7 +95,7 @@ def check_target(state, target, modes) -> None:
                if not lo <= value <= hi]
     if outside:
         refuse(f"target outside the limits: {', '.join(outside)}")
-    present = np.array(send(state, "status", {})["target_pose"], dtype=float).reshape(-1)[:6]
+    present = np.asarray(_snapshot(state)["cartesian_target"], dtype=float).reshape(-1)[:6]
     steps = np.abs(values - present)
     too_far = [f"{name} by {step:.6g}" for name, step, limit, load in
                zip(DOF_NAMES, steps, limits.increment_cartesian, loaded) if not load and step > limit]
@@ -120,7 +116,6 @@ def send(state, method: str, params: dict):
 
 def hold_worker(state, reason: str) -> None:
     """End the running step where it is (worker ``cancel``: the command holds)."""
-    state.remote_control.holds += 1
     try:
         send(state, "cancel", {})
     except RemoteRefused as exc:
@@ -133,29 +128,56 @@ def run_step(state, session, target, modes) -> dict:
     remote = state.remote_control
     require_holder(remote)
     check_target(state, target, modes)
-    load_axes = [name for name, mode in zip(DOF_NAMES, modes) if mode == "load"]
-    params = {"target": list(target), "load_axes": load_axes}
-    aborts, holds = remote.aborts, remote.holds
+    params = step_params(target, modes)
     audit_remote(state, session, "command", "step", {"method": "step", "params": params})
-    send(state, "step", params)
+    return step_until_ended(state, params, lambda: None if remote.holder else "remote control withdrawn")
+
+
+def step_params(target, modes, settings: dict | None = None) -> dict:
+    """The worker's ``step`` parameters: the target, the DOFs in load control, ramp-hold ``settings``."""
+    params = {"target": list(target), "load_axes": [name for name, mode in zip(DOF_NAMES, modes) if mode == "load"]}
+    if settings is not None:
+        params["settings"] = settings
+    return params
+
+
+def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None]) -> dict:
+    """Send ``step`` with ``params`` (checked by the caller) and wait until the worker ended it:
+    ``measured``, ``loads``, ``converged`` (idle again, not ended early meanwhile), ``phase``.
+
+    The wait reads the worker's shared-memory snapshot (published every tick), not its
+    command socket: a snapshot from the start's tick on shows the step running, so the
+    first one that shows it ended is the end. One ``status`` then says how it ended: the
+    worker counts the plans it ended early (a trip, a cancel, a fault, the e-stop).
+
+    ``withdrawn`` is asked while the step runs: a reason, and the box holds and the step is
+    refused (RemoteRefused); the same after :data:`STEP_TIMEOUT_S`."""
+    started = send(state, "step", params)
     deadline = time.monotonic() + STEP_TIMEOUT_S
-    phase = send(state, "status", {})["phase"]
-    while phase in MOVING_PHASES:
-        if time.monotonic() > deadline or remote.holder is None:
-            hold_worker(state, "remote step timed out" if remote.holder else "remote control withdrawn")
-            refuse("the step did not end in time; the box holds")
+    while True:
+        snapshot = _snapshot(state)
+        if snapshot["time"] >= started["time"] and PHASES[int(snapshot["phase"])] not in MOVING_PHASES:
+            break
+        reason = "step timed out" if time.monotonic() > deadline else withdrawn()
+        if reason is not None:
+            hold_worker(state, reason)
+            refuse(f"the step did not end ({reason}); the box holds")
         time.sleep(POLL_PERIOD_S)
-        phase = send(state, "status", {})["phase"]
+    ended = send(state, "status", {})
     pose, loads, _ = measured(state)
-    converged = phase == "idle" and remote.aborts == aborts and remote.holds == holds
-    return {"measured": pose, "loads": loads, "converged": converged, "phase": phase}
+    converged = ended["phase"] == "idle" and ended["interruptions"] == started["interruptions"]
+    return {"measured": pose, "loads": loads, "converged": converged, "phase": ended["phase"]}
 
 
-def measured(state) -> tuple[list[float], list[float], list[list[float]]]:
+def _snapshot(state) -> dict:
     reader = state.telemetry.reader()
     if reader is None:
         refuse("no telemetry from the control worker")
-    snapshot = reader.snapshot()
+    return reader.snapshot()
+
+
+def measured(state) -> tuple[list[float], list[float], list[list[float]]]:
+    snapshot = _snapshot(state)
     pose = np.asarray(snapshot["measured_displacement"], dtype=float).reshape(-1)[:6]
     loads = np.asarray(snapshot["measured_load"], dtype=float).reshape(-1)[:6]
     stiffness = np.asarray(snapshot["stiffness"], dtype=float).reshape(-1)[:36].reshape(6, 6)

@@ -1,0 +1,287 @@
+"""Hybrid runs in the backend (issue 13): one at a time, in a thread of its own.
+
+:class:`HybridRunEngine` carries out the actions of ``/api/hybrid/runs/{id}/…``
+(the statuses and what each allows: :mod:`backend.services.hybrid_archive`):
+
+- **start** builds the coordinator (``backend.hybrid.coordinator.build_simulation``)
+  with the backend's sites (:func:`backend.services.hybrid_local_site.backend_site_factory`:
+  the backend's own worker for ``{"kind": "local"}``) and steps it in a thread;
+  every committed step is stored with the coordinator's state in one transaction;
+- **pause** lets the step in progress finish, then holds (the simulation stays in
+  memory, the box where that step left it);
+- **resume** continues a paused run, or rebuilds an interrupted one
+  (``HybridSimulation.restore`` with the stored state and history: numerical
+  substructures replay their committed displacements, experimental ones are where
+  the last step left them);
+- **abort** ends the run; a step in progress on the backend's box is held where it is.
+
+A step that fails (the site refused, not converged, a trip) ends the run as
+``failed`` with the reason, the box holding. Only one run may be running or paused
+at a time: it holds the box. Stopping the backend withdraws the step in progress and
+leaves the run ``interrupted``; a backend that died leaves it ``running``, which the
+next start marks ``interrupted`` (:func:`hybrid_archive.interrupt_running`).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from backend.db.models import User
+from backend.gateway.remote_box import RemoteRefused
+from backend.hybrid.coordinator import HybridSimulation, HybridStepFailed, SiteFactory, StepRecord, build_simulation
+from backend.hybrid.model_file import HybridModel
+from backend.services import control
+from backend.services import hybrid_archive as archive
+
+log = logging.getLogger(__name__)
+
+#: Committed steps the steps/s figure is averaged over.
+PROGRESS_WINDOW = 20
+#: How often a step on the backend's box checks that its operator still holds control, s.
+CONTROL_CHECK_PERIOD_S = 0.25
+#: Longest a backend shut-down waits for the step in progress to end, s.
+STOP_TIMEOUT_S = 30.0
+
+#: ``(withdrawn) -> SiteFactory``: the sites of one run; ``withdrawn()`` says why a step
+#: on the backend's box must end now (None: it may go on).
+SitesFor = Callable[[Callable[[], str | None]], SiteFactory]
+Builder = Callable[[HybridModel, SiteFactory], HybridSimulation]
+
+
+@dataclass
+class _Active:
+    """The run that holds the box: its simulation and the thread stepping it."""
+
+    run_id: int
+    user_id: int
+    simulation: HybridSimulation | None = None
+    thread: threading.Thread | None = None
+    pause: threading.Event = field(default_factory=threading.Event)
+    abort: threading.Event = field(default_factory=threading.Event)
+    stamps: deque = field(default_factory=lambda: deque(maxlen=PROGRESS_WINDOW))
+    in_control: bool = True
+    control_checked_at: float = 0.0
+
+    @property
+    def stepping(self) -> bool:
+        return self.thread is not None and self.thread.is_alive()
+
+
+class HybridRunEngine:
+    """Starts, pauses, resumes and aborts hybrid runs; steps the one that runs.
+
+    Parameters
+    ----------
+    sessionmaker : callable
+        Database sessions (the engine's thread opens its own).
+    sites_for : callable
+        ``(withdrawn) -> SiteFactory`` for each run (see :data:`SitesFor`).
+    build : callable
+        ``(model, site_factory) -> HybridSimulation``; the coordinator's
+        ``build_simulation`` unless a test gives its own.
+    """
+
+    def __init__(self, sessionmaker, sites_for: SitesFor, build: Builder = build_simulation):
+        self.sessionmaker = sessionmaker
+        self.sites_for = sites_for
+        self.build = build
+        self._lock = threading.RLock()
+        self._active: _Active | None = None
+        self._stopping = False
+
+    # ---- actions (each from a request's thread; the session is the request's) -----------------
+    def start(self, session, user: User, run_id: int) -> dict:
+        """Start a ``created`` run. Raises HybridRunRefused (nothing changed)."""
+        with self._lock:
+            run = archive.get_run(session, run_id)
+            archive.require_action(run, "start")
+            self._require_box_free(session, run_id)
+            active = _Active(run_id, user.id)
+            active.simulation = self._build(active, archive.model_of(run))
+            self._launch(session, user, active, "start")
+            return self.view(session, run_id)
+
+    def pause(self, session, user: User, run_id: int) -> dict:
+        """Ask a running run to hold after the step in progress; it becomes ``paused`` then."""
+        with self._lock:
+            run = archive.get_run(session, run_id)
+            archive.require_action(run, "pause")
+            active = self._stepping(run_id)
+            active.pause.set()
+            archive.audit_action(session, user, run, "pause")
+            return self.view(session, run_id)
+
+    def resume(self, session, user: User, run_id: int) -> dict:
+        """Continue a ``paused`` run, or an ``interrupted`` one from its last committed step."""
+        with self._lock:
+            run = archive.get_run(session, run_id)
+            archive.require_action(run, "resume")
+            active = self._active
+            if active is None or active.run_id != run_id or active.simulation is None:
+                self._require_box_free(session, run_id)
+                active = _Active(run_id, user.id)
+                active.simulation = self._build(active, archive.model_of(run))
+                if run.state is not None:
+                    self._restore(active, run.state, archive.history(session, run_id))
+            active.user_id, active.in_control = user.id, True
+            active.pause.clear()
+            active.stamps.clear()
+            self._launch(session, user, active, "resume")
+            return self.view(session, run_id)
+
+    def abort(self, session, user: User, run_id: int) -> dict:
+        """End the run: a step in progress on the backend's box holds where it is."""
+        with self._lock:
+            run = archive.get_run(session, run_id)
+            archive.require_action(run, "abort")
+            active = self._active if self._active is not None and self._active.run_id == run_id else None
+            if active is not None and active.stepping:
+                active.abort.set()                   # the thread ends it as aborted
+                archive.audit_action(session, user, run, "abort")
+            else:
+                if active is not None:
+                    self._release(active)
+                archive.set_status(session, run_id, "aborted", user=user, action="abort")
+            return self.view(session, run_id)
+
+    @property
+    def stopping(self) -> bool:
+        """The backend is stopping: no run starts, the one stepping ends after its step."""
+        return self._stopping
+
+    # ---- what the API shows --------------------------------------------------------------------
+    def view(self, session, run_id: int) -> dict:
+        """The run as the API shows it, with steps/s and the time remaining while it runs."""
+        run = archive.get_run(session, run_id)
+        session.refresh(run)
+        return archive.public(run, self._progress(run.id, run.total_steps - run.step))
+
+    def _progress(self, run_id: int, remaining: int) -> tuple[float | None, float | None]:
+        active = self._active
+        if active is None or active.run_id != run_id or not active.stepping or len(active.stamps) < 2:
+            return None, None
+        stamps = list(active.stamps)
+        rate = (len(stamps) - 1) / max(stamps[-1] - stamps[0], 1e-9)
+        return rate, remaining / rate
+
+    def stop(self) -> None:
+        """On shut-down: the step in progress is withdrawn and the run left ``interrupted``."""
+        with self._lock:
+            self._stopping = True
+            active = self._active
+        if active is not None and active.thread is not None:
+            active.thread.join(STOP_TIMEOUT_S)
+        with self._lock:
+            if self._active is not None and not self._active.stepping:
+                self._release(self._active)           # paused: resumable from the database
+
+    # ---- the run's thread ----------------------------------------------------------------------
+    def _drive(self, active: _Active) -> None:
+        try:
+            while True:
+                ending = self._ending(active)
+                if ending is not None:
+                    self._finish(active, *ending)
+                    return
+                try:
+                    record = active.simulation.step()
+                except (HybridStepFailed, RemoteRefused) as exc:
+                    status = "aborted" if active.abort.is_set() else "interrupted" if self._stopping else "failed"
+                    self._finish(active, status, str(exc))
+                    return
+                with self.sessionmaker() as session:
+                    archive.commit_step(session, active.run_id, record.to_dict(), active.simulation.state())
+                active.stamps.append(time.monotonic())
+        except Exception as exc:  # noqa: BLE001 - a bug or a database failure ends the run, logged
+            log.exception("hybrid run %d failed", active.run_id)
+            self._finish(active, "failed", f"{type(exc).__name__}: {exc}")
+
+    def _ending(self, active: _Active) -> tuple[str, str | None] | None:
+        """Why the run stops before its next step (status, error), or None to go on."""
+        if active.abort.is_set():
+            return "aborted", None
+        if self._stopping:
+            return "interrupted", "the backend stopped during the run"
+        if active.pause.is_set():
+            return "paused", None
+        if active.simulation.done:
+            return "done", None
+        return None
+
+    def _finish(self, active: _Active, status: str, error: str | None) -> None:
+        with self._lock:
+            try:
+                with self.sessionmaker() as session:
+                    archive.set_status(session, active.run_id, status, error=error)
+            except Exception:  # noqa: BLE001 - the thread's last act: logged
+                log.exception("hybrid run %d: its status %s was not stored", active.run_id, status)
+                status = "failed"
+            if status != "paused":
+                self._release(active)
+
+    # ---- helpers -------------------------------------------------------------------------------
+    def _require_box_free(self, session, run_id: int) -> None:
+        if self._stopping:
+            raise archive.HybridRunRefused("the backend is stopping")
+        other = archive.other_active(session, run_id)
+        if other is not None:
+            raise archive.HybridRunRefused(f"hybrid run {other.id} is {other.status}: only one hybrid run at a "
+                                           "time (abort it, or let it finish)")
+
+    def _stepping(self, run_id: int) -> _Active:
+        active = self._active
+        if active is None or active.run_id != run_id or not active.stepping:
+            raise archive.HybridRunRefused(f"hybrid run {run_id} is not stepping here")
+        return active
+
+    def _build(self, active: _Active, model: HybridModel) -> HybridSimulation:
+        try:
+            return self.build(model, self.sites_for(lambda: self._withdrawn(active)))
+        except (ValueError, OSError, RemoteRefused, HybridStepFailed) as exc:
+            raise archive.HybridRunRefused(f"the run cannot start: {exc}") from None
+
+    def _restore(self, active: _Active, state: dict, history: list[dict]) -> None:
+        try:
+            active.simulation.restore(state, [StepRecord.from_dict(record) for record in history])
+        except (ValueError, TypeError, HybridStepFailed) as exc:
+            active.simulation.close()
+            raise archive.HybridRunRefused(f"the run cannot resume: {exc}") from None
+
+    def _launch(self, session, user: User, active: _Active, action: str) -> None:
+        archive.set_status(session, active.run_id, "running", user=user, action=action)
+        self._active = active
+        active.thread = threading.Thread(target=self._drive, args=(active,), daemon=True,
+                                         name=f"hybrid-run-{active.run_id}")
+        active.thread.start()
+
+    def _release(self, active: _Active) -> None:
+        try:
+            if active.simulation is not None:
+                active.simulation.close()
+        except Exception:  # noqa: BLE001 - closing a site: logged, the run is over anyway
+            log.exception("hybrid run %d: closing its simulation failed", active.run_id)
+        active.simulation = None
+        if self._active is active:
+            self._active = None
+
+    def _withdrawn(self, active: _Active) -> str | None:
+        """Why a step on the backend's box must end now: the run aborted, the backend
+        stopping, its operator no longer holding control; None to go on."""
+        if active.abort.is_set():
+            return "the hybrid run was aborted"
+        if self._stopping:
+            return "the backend is stopping"
+        now = time.monotonic()
+        if now - active.control_checked_at > CONTROL_CHECK_PERIOD_S:
+            with self.sessionmaker() as session:
+                holder = control.holder(session)
+                active.in_control = holder is not None and holder.id == active.user_id
+            active.control_checked_at = now
+        if not active.in_control:
+            return "the operator who started the hybrid run no longer holds control"
+        return None

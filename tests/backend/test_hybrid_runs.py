@@ -1,0 +1,373 @@
+"""Hybrid runs through the API (issue 13): create, start, pause, resume, abort, the archive.
+
+The backend runs without a worker: these models are all numerical (the backend's
+box as a site is exercised in test_hybrid_resume.py). A test that must act while a
+step is in progress steps the simulation through a gate it opens step by step.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
+from backend.hybrid.coordinator import HybridStepFailed, build_simulation, run
+from backend.hybrid.model_file import load_model, parse_model
+from backend.services.hybrid_archive import EXAMPLES_DIR
+
+STEPS = 60
+OPERATOR = ("operator1", "operator-password-1")
+VIEWER = ("viewer1", "viewer-password-1")
+
+
+def _model(steps: int = STEPS, pier: bool = False) -> dict:
+    """The sdof-elastic example, ``steps`` long; with ``pier`` the spring is a numerical RC pier
+    (hysteretic: a resume must replay its history to give the same answer)."""
+    model = load_model(EXAMPLES_DIR / "hybrid" / "sdof-elastic" / "model.json").model_dump(mode="json")
+    model["integrator"]["steps"] = steps
+    if pier:
+        model["stiffness"] = [[0.0]]
+        model["ground_motion"]["components"][0]["scale"] = 3.0          # into the pier's hysteresis
+        model["substructures"] = [{"name": "pier", "kind": "numerical", "dofs": ["x"],
+                                   "specimen": {"kind": "rc-pier", "params": {}},
+                                   "mapping": {"transform": {"x": [1.0]}, "displacement_scale": 0.2,
+                                               "force_scale": 25.0}}]
+    return model
+
+
+def _uninterrupted(document: dict) -> list[list[float]]:
+    """The displacement history of the same model run in-process, start to end."""
+    simulation = build_simulation(parse_model(document))
+    return [record.displacement for record in run(simulation)]
+
+
+class Gate:
+    """Lets the run's thread take one step per permit; ``open()``, or the backend stopping,
+    lets every step through."""
+
+    def __init__(self):
+        self.permits = threading.Semaphore(0)
+        self.opened = threading.Event()
+        self.engine = None
+
+    def allow(self, steps: int) -> None:
+        for _ in range(steps):
+            self.permits.release()
+
+    def open(self) -> None:
+        self.opened.set()
+
+    def wait(self) -> None:
+        while not (self.opened.is_set() or self.engine.stopping) and not self.permits.acquire(timeout=0.05):
+            pass
+
+
+class GatedSimulation:
+    """A coordinator whose ``step`` waits at the gate first (and may fail at one step)."""
+
+    def __init__(self, simulation, gate: Gate, fail_at: int | None = None):
+        self._simulation, self._gate, self._fail_at = simulation, gate, fail_at
+
+    def step(self):
+        self._gate.wait()
+        if self._simulation.index + 1 == self._fail_at:
+            raise HybridStepFailed("pier: the site refused the step: target outside the limits")
+        return self._simulation.step()
+
+    def __getattr__(self, name):
+        return getattr(self._simulation, name)
+
+
+def _gated(app, gate: Gate, fail_at: int | None = None) -> None:
+    gate.engine = app.state.hybrid_runs
+    gate.engine.build = lambda model, sites: GatedSimulation(build_simulation(model, sites), gate, fail_at)
+
+
+class Client:
+    """The TestClient with a session per user (made unless ``new_users`` is false), the
+    admin holding control."""
+
+    def __init__(self, http, new_users: bool = True):
+        self.http = http
+        self.tokens = {"admin": self._login("admin", ADMIN_PASSWORD)}
+        for (name, password), role in ((OPERATOR, "operator"), (VIEWER, "viewer")):
+            if new_users:
+                response = self.post("/api/users", json={"username": name, "password": password, "role": role})
+                assert response.status_code == 201, response.text
+            self.tokens[name] = self._login(name, password)
+        assert self.post("/api/control/claim").status_code == 200
+
+    def _login(self, name: str, password: str) -> str:
+        response = self.http.post("/api/auth/login", json={"username": name, "password": password})
+        self.http.cookies.clear()
+        return response.json()["token"]
+
+    def get(self, path, who="admin", **kwargs):
+        return self.http.get(path, headers={"Authorization": f"Bearer {self.tokens[who]}"}, **kwargs)
+
+    def post(self, path, who="admin", **kwargs):
+        return self.http.post(path, headers={"Authorization": f"Bearer {self.tokens[who]}"}, **kwargs)
+
+    def create(self, document: dict) -> dict:
+        response = self.post("/api/hybrid/runs", json={"model": document})
+        assert response.status_code == 201, response.text
+        return response.json()
+
+    def act(self, run_id: int, action: str, expect: int = 200) -> dict:
+        response = self.post(f"/api/hybrid/runs/{run_id}/{action}")
+        assert response.status_code == expect, response.text
+        return response.json()
+
+    def run(self, run_id: int) -> dict:
+        return self.get(f"/api/hybrid/runs/{run_id}").json()
+
+    def wait(self, run_id: int, predicate, timeout_s: float = 60.0) -> dict:
+        from api_fixtures import wait_until
+
+        found = {}
+
+        def check():
+            found.update(self.run(run_id))
+            return predicate(found)
+
+        wait_until(check, timeout_s, 0.02, f"hybrid run {run_id}")
+        return found
+
+    def steps(self, run_id: int) -> list[dict]:
+        items, after = [], None
+        while True:
+            params = {"limit": 25} if after is None else {"limit": 25, "after": after}
+            page = self.get(f"/api/hybrid/runs/{run_id}/steps", params=params).json()
+            items += page["items"]
+            if not page["items"]:
+                return items
+            after = page["next"]
+
+    def events(self, kind: str | None = None) -> list[dict]:
+        return self.get("/api/events", params={} if kind is None else {"kind": kind}).json()
+
+
+@pytest.fixture
+def app_client(tmp_path):
+    with app_without_worker(tmp_path / "data") as http:
+        yield http.app, Client(http)
+
+
+def test_the_examples_come_with_their_records_resolved(app_client):
+    _, client = app_client
+    examples = {e["name"]: e for e in client.get("/api/hybrid/examples", "viewer1").json()}
+    assert {"sdof-elastic", "sdof-experimental"} <= set(examples)
+    example = examples["sdof-elastic"]
+    assert example["description"] == example["model"]["description"]
+    record = Path(example["model"]["ground_motion"]["components"][0]["file"])
+    assert record.is_absolute() and record.is_file()
+
+
+def test_a_run_goes_to_its_end_and_every_step_is_archived(app_client):
+    _, client = app_client
+    document = _model()
+    created = client.create(document)
+    assert created["status"] == "created" and created["step"] == 0
+    assert (created["total_steps"], created["dt_s"], created["dofs"]) == (STEPS, 0.01, ["x"])
+    assert created["started_at"] is None and created["eta_s"] is None
+    started = client.act(created["id"], "start")
+    assert started["status"] in ("running", "done")
+    done = client.wait(created["id"], lambda r: r["status"] == "done")
+    assert done["step"] == STEPS and done["ended_at"] is not None and done["error"] is None
+    records = client.steps(created["id"])
+    assert [r["index"] for r in records] == list(range(1, STEPS + 1))
+    np.testing.assert_allclose([r["displacement"] for r in records], _uninterrupted(document), rtol=0, atol=1e-15)
+    saved = client.get(f"/api/hybrid/runs/{created['id']}/model", "viewer1").json()
+    assert saved == parse_model(document).model_dump(mode="json")
+    listed = client.get("/api/hybrid/runs", "viewer1").json()
+    assert [r["id"] for r in listed] == [created["id"]]
+    assert {"hybrid-create", "hybrid-start", "hybrid-done"} <= {e["kind"] for e in client.events()}
+
+
+def test_the_steps_page_from_an_index(app_client):
+    _, client = app_client
+    run_id = client.create(_model(steps=12))["id"]
+    client.act(run_id, "start")
+    client.wait(run_id, lambda r: r["status"] == "done")
+    page = client.get(f"/api/hybrid/runs/{run_id}/steps", params={"after": 4, "limit": 5}).json()
+    assert [r["index"] for r in page["items"]] == [5, 6, 7, 8, 9] and page["next"] == 9
+    last = client.get(f"/api/hybrid/runs/{run_id}/steps", params={"after": 12}).json()
+    assert last == {"items": [], "next": 12}
+
+
+def test_an_invalid_model_is_refused_with_the_reason_and_nothing_is_created(app_client):
+    _, client = app_client
+    wrong_mass = {**_model(), "mass": [6333.0, 1.0]}
+    response = client.post("/api/hybrid/runs", json={"model": wrong_mass})
+    assert response.status_code == 422 and "mass must be 1 values" in response.json()["detail"]
+    unknown_key = {**_model(), "masses": [1.0]}
+    response = client.post("/api/hybrid/runs", json={"model": unknown_key})
+    assert response.status_code == 422 and "masses: unknown key" in response.json()["detail"]
+    assert client.get("/api/hybrid/runs").json() == []
+
+
+@pytest.mark.parametrize("file", ["/etc/passwd", "../../../../../../etc/hostname"])
+def test_records_are_read_only_from_the_examples_and_the_data_folder(app_client, file):
+    _, client = app_client
+    document = _model()
+    document["ground_motion"]["components"][0]["file"] = file
+    response = client.post("/api/hybrid/runs", json={"model": document})
+    assert response.status_code == 422
+    assert "records are read only from" in response.json()["detail"]
+
+
+def test_a_record_in_the_data_folder_is_found_by_its_name(app_client, tmp_path):
+    app, client = app_client
+    folder = Path(app.state.settings.data_dir) / "ground-motions"
+    folder.mkdir()
+    (folder / "pulse.txt").write_text("".join(f"{0.01 * k:.2f} {0.1 if k < 5 else 0.0}\n" for k in range(100)))
+    document = _model(steps=20)
+    document["ground_motion"]["components"][0].update(file="pulse.txt", format="two-column")
+    created = client.create(document)
+    assert created["total_steps"] == 20
+
+
+def test_viewers_read_and_actions_need_control(app_client):
+    _, client = app_client
+    run_id = client.create(_model())["id"]
+    assert client.get(f"/api/hybrid/runs/{run_id}", "viewer1").status_code == 200
+    for action in ("start", "pause", "resume", "abort"):
+        assert client.post(f"/api/hybrid/runs/{run_id}/{action}", "viewer1").status_code == 403
+        response = client.post(f"/api/hybrid/runs/{run_id}/{action}", "operator1")
+        assert response.status_code == 409 and "does not hold control" in response.json()["detail"]
+    assert client.post("/api/hybrid/runs", "operator1", json={"model": _model()}).status_code == 409
+    assert client.run(run_id)["status"] == "created"
+
+
+def test_actions_the_status_does_not_allow_are_refused(app_client):
+    _, client = app_client
+    run_id = client.create(_model(steps=5))["id"]
+    for action in ("pause", "resume"):
+        assert "created" in client.act(run_id, action, expect=409)["detail"]
+    client.act(run_id, "start")
+    client.wait(run_id, lambda r: r["status"] == "done")
+    for action in ("start", "pause", "resume", "abort"):
+        client.act(run_id, action, expect=409)
+    assert client.post("/api/hybrid/runs/999/start").status_code == 404
+
+
+def test_pause_finishes_the_step_in_progress_then_holds_and_resume_goes_on(app_client):
+    app, client = app_client
+    gate = Gate()
+    _gated(app, gate)
+    document = _model(pier=True)
+    run_id = client.create(document)["id"]
+    client.act(run_id, "start")
+    gate.allow(10)
+    client.wait(run_id, lambda r: r["step"] == 10)
+    assert client.act(run_id, "pause")["status"] == "running"       # step 11 is in progress
+    gate.allow(1)
+    paused = client.wait(run_id, lambda r: r["status"] == "paused")
+    assert paused["step"] == 11 and paused["eta_s"] is None
+    gate.allow(5)                                                    # a paused run takes no step
+    assert client.run(run_id)["step"] == 11
+    client.act(run_id, "resume")
+    gate.open()
+    client.wait(run_id, lambda r: r["status"] == "done")
+    records = client.steps(run_id)
+    np.testing.assert_allclose([r["displacement"] for r in records], _uninterrupted(document), rtol=0, atol=1e-15)
+    assert {"hybrid-pause", "hybrid-paused", "hybrid-resume"} <= {e["kind"] for e in client.events()}
+
+
+def test_the_progress_while_it_runs(app_client):
+    app, client = app_client
+    gate = Gate()
+    _gated(app, gate)
+    run_id = client.create(_model())["id"]
+    client.act(run_id, "start")
+    gate.allow(8)
+    running = client.wait(run_id, lambda r: r["step"] == 8)
+    assert running["steps_per_s"] > 0
+    assert running["eta_s"] == pytest.approx((STEPS - 8) / running["steps_per_s"])
+    client.act(run_id, "abort")
+    gate.open()
+    client.wait(run_id, lambda r: r["status"] == "aborted")
+
+
+def test_abort_ends_the_run_and_only_one_runs_at_a_time(app_client):
+    app, client = app_client
+    gate = Gate()
+    _gated(app, gate)
+    first = client.create(_model())["id"]
+    second = client.create(_model())["id"]
+    client.act(first, "start")
+    gate.allow(3)
+    client.wait(first, lambda r: r["step"] == 3)
+    assert "only one hybrid run at a time" in client.act(second, "start", expect=409)["detail"]
+    client.act(first, "abort")
+    gate.allow(1)                                                    # the step in progress ends
+    aborted = client.wait(first, lambda r: r["status"] == "aborted")
+    assert aborted["step"] == 4 and aborted["ended_at"] is not None
+    gate.allow(5)
+    assert client.run(first)["step"] == 4
+    for action in ("start", "pause", "resume", "abort"):
+        client.act(first, action, expect=409)
+    gate.open()
+    client.act(second, "start")                                      # the box is free again
+    client.wait(second, lambda r: r["status"] == "done")
+    assert client.act(client.create(_model())["id"], "abort")["status"] == "aborted"   # never started
+
+
+def test_a_failed_step_fails_the_run_with_the_reason_and_commits_nothing(app_client):
+    app, client = app_client
+    gate = Gate()
+    gate.open()
+    _gated(app, gate, fail_at=7)
+    run_id = client.create(_model())["id"]
+    client.act(run_id, "start")
+    failed = client.wait(run_id, lambda r: r["status"] == "failed")
+    assert failed["step"] == 6 and "target outside the limits" in failed["error"]
+    assert [r["index"] for r in client.steps(run_id)] == list(range(1, 7))
+    client.act(run_id, "resume", expect=409)
+    assert client.events("hybrid-failed")[0]["data"]["error"] == failed["error"]
+
+
+def test_a_run_the_backend_stopped_resumes_to_the_same_result(tmp_path):
+    data_dir = tmp_path / "data"
+    document = _model(pier=True)
+    gate = Gate()
+    with app_without_worker(data_dir) as http:
+        client = Client(http)
+        _gated(http.app, gate)
+        run_id = client.create(document)["id"]
+        client.act(run_id, "start")
+        gate.allow(25)
+        client.wait(run_id, lambda r: r["step"] == 25)
+    # the backend stopped with step 26 waiting: it went through, then the run held
+    with app_without_worker(data_dir) as http:
+        client = Client(http, new_users=False)
+        stopped = client.run(run_id)
+        assert stopped["status"] == "interrupted" and stopped["step"] == 26
+        assert stopped["error"] == "the backend stopped during the run"
+        client.act(run_id, "resume")
+        client.wait(run_id, lambda r: r["status"] == "done")
+        records = client.steps(run_id)
+    assert [r["index"] for r in records] == list(range(1, STEPS + 1))
+    # the pier's hysteresis came back from the replayed history: the same answer to round-off
+    np.testing.assert_allclose([r["displacement"] for r in records], _uninterrupted(document), rtol=0, atol=1e-15)
+
+
+def test_a_run_left_running_by_a_dead_backend_is_interrupted_on_start(tmp_path):
+    data_dir = tmp_path / "data"
+    with app_without_worker(data_dir) as http:
+        client = Client(http)
+        run_id = client.create(_model())["id"]
+    # what a kill -9 leaves: the status still running (written straight into the file)
+    import sqlite3
+
+    with sqlite3.connect(data_dir / "lbcb-om.sqlite3") as db:
+        db.execute("UPDATE hybrid_runs SET status = 'running' WHERE id = ?", (run_id,))
+    with app_without_worker(data_dir) as http:
+        client = Client(http, new_users=False)
+        assert client.run(run_id)["status"] == "interrupted"
+        event = client.events("hybrid-interrupted")[0]
+        assert json.dumps(event["data"]["hybrid_run"]) == str(run_id)
