@@ -122,3 +122,11 @@ def test_validate_and_schema(capsys):
     assert main(["hybrid", "schema"]) == 0
     schema = json.loads(capsys.readouterr().out)
     assert {"dofs", "mass", "integrator", "ground_motion", "substructures"} <= set(schema["properties"])
+
+
+def test_the_documented_schema_is_the_model_files(capsys):
+    """docs/hybrid-model.schema.json is what ``lbcb-om hybrid schema`` prints; after a
+    change to the model file: ``lbcb-om hybrid schema > docs/hybrid-model.schema.json``."""
+    assert main(["hybrid", "schema"]) == 0
+    documented = json.loads((EXAMPLES.parents[1] / "docs" / "hybrid-model.schema.json").read_text())
+    assert json.loads(capsys.readouterr().out) == documented
