@@ -27,16 +27,17 @@ def component(path, direction, scale=1.0):
 
 
 def two_piers(steps=300):
-    """A deck (x, y) on two numerical RC piers at 1/5 scale, one with its axial force held,
-    under the Rinaldi pair scaled 1.5 / 1.0 (report §8.3.2) with baseline correction."""
+    """A deck (x, y) on two numerical RC piers at 1/5 scale (T ≈ 0.1 s), one with its axial
+    force held, under the Rinaldi pair at 0.85 with baseline correction: about two yield
+    drifts."""
     mapping = {"transform": {"x": [1.0, 0.0], "y": [0.0, 1.0]}, "displacement_scale": 0.2, "force_scale": 25.0}
     return {
-        "name": "deck on two piers", "dofs": ["deck-x", "deck-y"], "mass": [1.5e5, 1.5e5],
-        "damping": {"rayleigh": {"ratios": [0.02, 0.02], "periods_s": [0.3, 0.1]}},
+        "name": "deck on two piers", "dofs": ["deck-x", "deck-y"], "mass": [2.0e4, 2.0e4],
+        "damping": {"rayleigh": {"ratios": [0.02, 0.02], "periods_s": [0.1, 0.05]}},
         "integrator": {"dt_s": 0.01, "alpha": -0.1, "steps": steps},
         "ground_motion": {"components": [
-            {**component(RINALDI[0], [1.0, 0.0], 1.5), "baseline_correction": True},
-            {**component(RINALDI[1], [0.0, 1.0], 1.0), "baseline_correction": True}]},
+            {**component(RINALDI[0], [1.0, 0.0], 0.85), "baseline_correction": True},
+            {**component(RINALDI[1], [0.0, 1.0], 0.85), "baseline_correction": True}]},
         "substructures": [
             {"name": "pier-1", "kind": "numerical", "dofs": ["deck-x", "deck-y"],
              "mapping": {**mapping, "held_loads": {"z": 4448.0}}, "specimen": {"kind": "rc-pier"}},
@@ -96,10 +97,10 @@ def test_rayleigh_damping_uses_the_substructures_initial_stiffness():
     simulation = build_simulation(parse_model(two_piers(steps=10)))
     k = simulation.initial_stiffness
     np.testing.assert_allclose(k, np.diag([2 * 25.0 * 0.2 * 7.52e6] * 2), rtol=2e-3)
-    w1, w2 = 2 * np.pi / 0.3, 2 * np.pi / 0.1
+    w1, w2 = 2 * np.pi / 0.1, 2 * np.pi / 0.05
     a1 = 2 * (0.02 * w2 - 0.02 * w1) / (w2 ** 2 - w1 ** 2)
     a0 = 2 * 0.02 * w1 - a1 * w1 ** 2
-    np.testing.assert_allclose(simulation.damping, a0 * np.diag([1.5e5] * 2) + a1 * k)
+    np.testing.assert_allclose(simulation.damping, a0 * np.diag([2.0e4] * 2) + a1 * k)
 
 
 def test_resume_from_a_saved_state_gives_the_uninterrupted_result_exactly():
@@ -108,7 +109,7 @@ def test_resume_from_a_saved_state_gives_the_uninterrupted_result_exactly():
     model = parse_model(two_piers())
     whole = run(build_simulation(model))
     peak = np.max(np.abs(displacements(whole)))
-    assert peak > 5 * 1.2e-3 / 0.2                 # beyond yield: the hysteresis matters
+    assert peak > 1.5 * 1.2e-3 / 0.2               # beyond yield: the hysteresis matters
 
     first = build_simulation(model)
     history = run(first, should_stop=lambda: first.index >= 120)
