@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from backend.hybrid.coordinator import HybridStepFailed, build_simulation
-from backend.hybrid.model_file import HybridModel, load_model
+from backend.hybrid.model_file import HybridModel, load_model, parse_model
 from backend.hybrid.simulated_site import simulated_site_factory
 
 #: Exit code of a bad model file or command line: nothing was run.
@@ -77,14 +77,20 @@ def _validate(args) -> int:
     return 0
 
 
-def _with_steps(model: HybridModel, steps: int | None) -> HybridModel:
+def _with_steps(model: HybridModel, steps: int | None, path: Path) -> HybridModel:
+    """The model with ``integrator.steps`` set, validated again (steps within the record)."""
     if steps is None:
         return model
-    return model.model_copy(update={"integrator": model.integrator.model_copy(update={"steps": steps})})
+    data = model.model_dump(mode="json")
+    data["integrator"]["steps"] = steps
+    try:
+        return parse_model(data, source=str(path))
+    except ValueError as error:
+        raise ValueError(_one_line(error)) from None
 
 
 def _run(args) -> int:
-    model = _with_steps(_load(args.file), args.steps)
+    model = _with_steps(_load(args.file), args.steps, args.file)
     try:
         simulation = build_simulation(model, simulated_site_factory())
     except (OSError, ValueError) as error:

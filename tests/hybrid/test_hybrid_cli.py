@@ -91,12 +91,14 @@ def test_a_bad_model_is_one_line_exit_2_and_nothing_run(tmp_path, capsys, change
     assert message in captured.err and len(captured.err.strip().splitlines()) == 1
 
 
-def test_a_missing_or_unparsable_file_is_refused(tmp_path, capsys):
+def test_a_missing_or_unparsable_file_or_too_many_steps_is_refused(tmp_path, capsys):
     assert main(["hybrid", "run", str(tmp_path / "absent.json")]) == 2
     (tmp_path / "broken.json").write_text("{")
     assert main(["hybrid", "validate", str(tmp_path / "broken.json")]) == 2
+    assert main(["hybrid", "run", str(ELASTIC), "--steps", "4001"]) == 2
     captured = capsys.readouterr()
     assert captured.out == "" and "cannot read" in captured.err and "cannot parse" in captured.err
+    assert "integrator.steps: 4001 > the 3999 steps" in captured.err
 
 
 def test_a_run_the_site_refuses_stops_there_with_exit_1(tmp_path, capsys):
