@@ -18,7 +18,7 @@ from control_worker.simulation.specimens import make_specimen
 
 RECORDS = Path(__file__).resolve().parents[2] / "examples/ground-motions"
 EL_CENTRO = RECORDS / "ImperialValley1940_ElCentroArray9_180.AT2"
-RINALDI = [RECORDS / "Northridge1994_RinaldiReceivingSta_228.AT2", RECORDS / "Northridge1994_RinaldiReceivingSta_318.AT2"]
+RINALDI = [RECORDS / f"Northridge1994_RinaldiReceivingSta_{c}.AT2" for c in (228, 318)]
 COLUMN_K = make_specimen("linear-beam-column").elastic_stiffness()
 
 
@@ -90,7 +90,8 @@ def test_a_numerical_linear_column_is_the_same_as_its_stiffness_in_the_model():
                                           integrator={"dt_s": 0.01, "alpha": -0.1, "steps": 800})))
     scale = np.max(np.abs(displacements(linear)))
     np.testing.assert_allclose(displacements(numerical), displacements(linear), rtol=0, atol=1e-9 * scale)
-    assert numerical[-1].substructures["column"]["measured"][0] == pytest.approx(s_d * numerical[-1].target_displacement[0])
+    last = numerical[-1]
+    assert last.substructures["column"]["measured"][0] == pytest.approx(s_d * last.target_displacement[0])
 
 
 def test_rayleigh_damping_uses_the_substructures_initial_stiffness():

@@ -91,8 +91,13 @@ baseline_correction = true
 name = "pier-1"
 kind = "numerical"
 dofs = ["deck-x", "deck-y"]
-mapping = {{ transform = {{ x = [1.0, 0.0], y = [0.0, 1.0] }}, displacement_scale = 0.2, force_scale = 25.0, held_loads = {{ z = 4448.0 }} }}
 specimen = {{ kind = "rc-pier", params = {{}} }}
+
+[substructures.mapping]
+transform = {{ x = [1.0, 0.0], y = [0.0, 1.0] }}
+displacement_scale = 0.2
+force_scale = 25.0
+held_loads = {{ z = 4448.0 }}
 
 [[substructures]]
 name = "pier-2"
@@ -126,21 +131,24 @@ BAD = {
     "mass of the wrong size": (lambda s: s.update(mass=[1.0, 2.0, 3.0]), r"mass must be 2 values"),
     "stiffness of the wrong size": (lambda s: s.update(stiffness=[[1.0, 0.0]]), r"stiffness must be 2×2"),
     "damping of the wrong size": (lambda s: s.update(damping=[[1.0]]), r"damping must be 2×2"),
-    "alpha above 0": (lambda s: s["integrator"].update(alpha=0.1), r"integrator.alpha: alpha must be in \[-1/3, 0\] .*got 0.1"),
-    "alpha below -1/3": (lambda s: s["integrator"].update(alpha=-0.4), r"integrator.alpha: alpha must be in \[-1/3, 0\]"),
+    "alpha above 0": (lambda s: s["integrator"].update(alpha=0.1),
+                      r"integrator.alpha: alpha must be in \[-1/3, 0\] .*got 0.1"),
+    "alpha below -1/3": (lambda s: s["integrator"].update(alpha=-0.4),
+                         r"integrator.alpha: alpha must be in \[-1/3, 0\]"),
     "missing ground-motion file": (lambda s: s["ground_motion"]["components"][0].update(file="nope.AT2"),
                                    r"ground-motion file not found: .*nope.AT2"),
     "held load on a DOF T maps": (lambda s: s["substructures"][0]["mapping"]["held_loads"].update(x=10.0),
                                   r"x is held in load control, so its row of transform must be zero"),
-    "transform row of the wrong length": (
-        lambda s: s["substructures"][0]["mapping"]["transform"].update(x=[1.0]), r"transform\['x'\] must be 2 numbers"),
+    "transform row of the wrong length": (lambda s: s["substructures"][0]["mapping"]["transform"].update(x=[1.0]),
+                                          r"transform\['x'\] must be 2 numbers"),
     "unknown local DOF": (lambda s: s["substructures"][0]["mapping"]["transform"].update(w=[1.0, 0.0]),
                           r"unknown DOF 'w'"),
     "unknown global DOF": (lambda s: s["substructures"][1].update(dofs=["deck-z"]), r"unknown dofs \['deck-z'\]"),
     "direction of the wrong length": (lambda s: s["ground_motion"]["components"][0].update(direction=[1.0]),
                                       r"direction must have 2 values"),
     "more steps than the record": (lambda s: s["integrator"].update(steps=5000), r"5000 > the 3999 steps"),
-    "two substructures of one name": (lambda s: s["substructures"][1].update(name="pier-1"), r"names must be unique"),
+    "two substructures of one name": (lambda s: s["substructures"][1].update(name="pier-1"),
+                                      r"names must be unique"),
     "Rayleigh mode beyond the model": (lambda s: s["damping"]["rayleigh"].update(modes=[1, 3]), r"has 2 modes"),
     "bad specimen parameter": (lambda s: s["substructures"][0]["specimen"].update(params={"heigth": 1.0}),
                                r"unknown parameter\(s\) \['heigth'\]"),
