@@ -8,13 +8,17 @@ and controller tick on the virtual clock as fast as the machine allows, so the
 wall time is the cost of the ticks the ramp-hold steps take plus the
 coordinator's and the numerical piers' arithmetic.
 
-Figures: ``wall_s``, ``steps``, ``steps_per_s``; ``mean_iterations`` and
-``max_iterations`` (load iterations per step after the directional ramp, Eq.
-5.18); ``max_axial_error_ratio`` (the largest |held load − measured load| /
-|held load| at any step: the report held ±20 N on 4500 N, 0.44 %);
+Figures: ``wall_s``, ``cpu_s`` (this process's CPU time: what the wall time
+would be on an idle core), ``steps``, ``steps_per_s`` (per wall second);
+``mean_iterations`` and ``max_iterations`` (load iterations per step after the
+directional ramp, Eq. 5.18); ``max_axial_error_ratio`` (the largest |held
+load − measured load| / |held load| at any step: the report held ±20 N on
+4500 N, 0.44 %);
 ``box_time_s`` (virtual seconds the box ran); ``peak_stroke_ratio`` and
 ``peak_stroke_mm`` (the largest |actuator stroke| over its half range, from
-the measured poses); ``peak_deck_mm`` (the deck's largest |x| and |y|).
+the measured poses); ``max_stroke_increment_mm`` (the largest change of an
+actuator's stroke from one step to the next: what one ramp moves);
+``peak_deck_mm`` (the deck's largest |x| and |y|).
 """
 
 from __future__ import annotations
@@ -68,37 +72,41 @@ def bridge(steps: int | None = None, model_path: Path = BRIDGE_MODEL) -> dict:
     model = load_bridge(model_path, steps)
     simulation = build_simulation(model, simulated_site_factory())
     try:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         records = run(simulation)
-        wall_s = time.perf_counter() - start
+        wall_s, cpu_s = time.perf_counter() - start, time.process_time() - cpu_start
         experimental = [(sub, spec) for sub, spec in zip(simulation.substructures, model.substructures)
                         if isinstance(spec, ExperimentalSubstructureModel)]
         box_time_s = sum(_box_time_s(sub) for sub, _ in experimental)
     finally:
         simulation.close()
-    iterations, axial, stroke_ratio, stroke_mm = [], 0.0, 0.0, 0.0
+    iterations, axial, stroke_ratio, stroke_mm, increment_mm = [], 0.0, 0.0, 0.0, 0.0
     for sub, spec in experimental:
         held = sorted(sub.mapping.held_loads)
         kinematics = _kinematics(spec)
         limits = kinematics.geometry.stroke_limit_m
+        last = np.zeros(6)
         for record in records:
             local = record.substructures[sub.name]
             iterations.append(local["iterations"])
             for dof in held:
                 target = local["target"][dof]
                 axial = max(axial, abs(local["loads"][dof] - target) / abs(target))
-            strokes = np.abs(kinematics.lengths(np.array(local["measured"])) - kinematics.l0)
-            stroke_ratio = max(stroke_ratio, float(np.max(strokes / limits)))
-            stroke_mm = max(stroke_mm, float(np.max(strokes)) * 1e3)
+            strokes = kinematics.lengths(np.array(local["measured"])) - kinematics.l0
+            stroke_ratio = max(stroke_ratio, float(np.max(np.abs(strokes) / limits)))
+            stroke_mm = max(stroke_mm, float(np.max(np.abs(strokes))) * 1e3)
+            increment_mm = max(increment_mm, float(np.max(np.abs(strokes - last))) * 1e3)
+            last = strokes
     deck = np.abs(np.array([r.displacement for r in records]))
     peak = deck.max(axis=0) if len(records) else np.zeros(len(model.dofs))
-    return {"wall_s": round(wall_s, 1), "steps": len(records),
+    return {"wall_s": round(wall_s, 1), "cpu_s": round(cpu_s, 1), "steps": len(records),
             "steps_per_s": round(len(records) / wall_s, 1) if wall_s > 0 else 0.0,
             "mean_iterations": round(float(np.mean(iterations)), 3) if iterations else 0.0,
             "max_iterations": max(iterations, default=0),
             "max_axial_error_ratio": round(axial, 5),
             "box_time_s": round(box_time_s, 1),
             "peak_stroke_ratio": round(stroke_ratio, 4), "peak_stroke_mm": round(stroke_mm, 3),
+            "max_stroke_increment_mm": round(increment_mm, 3),
             "peak_deck_mm": {name: round(float(v) * 1e3, 1) for name, v in zip(model.dofs, peak)
                              if name in ("deck-x", "deck-y")}}
 
