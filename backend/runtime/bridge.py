@@ -10,7 +10,6 @@ acknowledgement (cumulative: it covers every seq up to the one given) names
 only the highest seq up to which every step is stored: after a reconnect a
 live step n can arrive before a redelivered n − 1, and is held back until the
 gap fills (or, past ``MAX_HELD_STEPS``, the connection is re-established).
-Other events go to ``on_event``.
 
 :meth:`WorkerBridge.call` refuses parameters above ``MAX_PARAMS_BYTES`` or
 with non-finite numbers before they reach the worker, and reports a broken
@@ -84,15 +83,12 @@ class WorkerBridge:
     store : callable(entry) -> None
         Stores a journal entry ``{"seq", "record", ...}``; raising leaves it
         unacknowledged (it comes again).
-    on_event : callable(name, data) -> None, optional
     heartbeat_period_s : float
     """
 
-    def __init__(self, socket_path: str, store: Callable[[dict], None],
-                 on_event: Callable[[str, dict], None] | None = None, heartbeat_period_s: float = 0.5):
+    def __init__(self, socket_path: str, store: Callable[[dict], None], heartbeat_period_s: float = 0.5):
         self.socket_path = socket_path
         self.store = store
-        self.on_event = on_event
         self.heartbeat_period_s = heartbeat_period_s
         self.client: WorkerClient | None = None
         self.stored = 0
@@ -188,8 +184,6 @@ class WorkerBridge:
     def _dispatch(self, client: WorkerClient, sequence: StepSequence, event: str, data: dict) -> None:
         if event == "step":
             self._store_in_order(client, sequence, data)
-        if self.on_event is not None:
-            self.on_event(event, data)
 
     def _store_in_order(self, client: WorkerClient, sequence: StepSequence, data: dict) -> None:
         acked = sequence.stored_up_to

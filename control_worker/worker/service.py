@@ -257,6 +257,7 @@ class Worker:
         self.calibration: dict | None = None     # the finished calibration awaiting an admin, or None
         self.iteration = 0              # iterative ramp of the running mixed-mode step (0: none)
         self.mixed: MixedModeController | None = None
+        self.interruptions = 0          # plans and steps ended before their end (abort, cancel, fault)
         self.fault = ""
         self.fault_reason = ""          # why the worker is in "fault" (status shows it)
         self.estop = False
@@ -401,6 +402,8 @@ class Worker:
 
     def _hold(self) -> None:
         """End the plan and the activity; the DAQ keeps the last command written."""
+        if self.plan is not None or self.runner.activity is not None:
+            self.interruptions += 1
         self.plan, self.plan_name, self._pending, self.iteration = None, "", None, 0
         self._reading = None
         self._computing = None          # its thread ends on its own; the result is dropped
@@ -547,14 +550,17 @@ class Worker:
     def _start_plan(self, name: str, plan) -> dict:
         self.plan, self.plan_name, self._pending = plan, name, None
         self._advance_plan(starting=True)
-        return {"started": name, "phase": self.phase}
+        # "time" is this tick's: a snapshot published at or after it shows the plan running
+        # (or already ended); "interruptions" changes if the plan is ended early.
+        return {"started": name, "phase": self.phase, "time": self.runner.time_s,
+                "interruptions": self.interruptions}
 
     def _status(self, params: dict) -> dict:
         runner = self.runner
         return {"pid": os.getpid(), "phase": self.phase, "pressure": self.daq.pressure.value,
                 "balanced": runner.balanced,
                 "fault": self.fault, "fault_reason": self.fault_reason,
-                "steps": runner.step_count, "time": runner.time_s,
+                "steps": runner.step_count, "time": runner.time_s, "interruptions": self.interruptions,
                 "target_pose": runner.target_pose.tolist(), "command": list(runner.command),
                 "journal": {"last_seq": self.journal.last_seq, "acked_seq": self.journal.acked_seq,
                             "unwritten": self._journaler.unwritten, "failure": self._journaler.failure},

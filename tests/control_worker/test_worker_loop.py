@@ -146,3 +146,27 @@ def test_attach_specimen_is_refused_under_pressure_or_busy(detached):
     detached.runner.start_auto_balance()
     with pytest.raises(Exception, match="busy"):
         detached._attach_specimen({})
+
+
+def test_a_started_plan_names_its_tick_and_an_early_end_is_counted(worker):
+    """What a remote step waits on (``backend/services/remote_control.py``): the start's
+    tick, after which a published snapshot shows the plan, and the count of plans ended
+    early, which a completed step leaves alone and a cancel does not."""
+    reader = SharedStateReader.attach(worker.shm.name)
+    try:
+        worker._tick(worker.clock.wait()[0])           # the loop's clock, as in the worker process
+        started = worker._step({"target": [0.0005, 0, 0, 0, 0, 0], "settings": SHORT})
+        assert started["time"] == worker.runner.time_s and started["interruptions"] == 0
+        worker._tick(worker.clock.wait()[0])
+        snap = reader.snapshot()
+        assert snap["time"] >= started["time"] and snap["phase"] != 0      # 0: idle
+        _run_plan(worker)
+        assert worker._status({})["interruptions"] == 0                    # ended at its end
+        started = worker._step({"target": [0.0, 0, 0, 0, 0, 0], "settings": SHORT})
+        worker._tick(worker.clock.wait()[0])
+        worker._cancel({})
+        assert worker._status({})["interruptions"] == started["interruptions"] + 1
+        worker._cancel({})                                                 # nothing running: not counted
+        assert worker._status({})["interruptions"] == started["interruptions"] + 1
+    finally:
+        reader.close()

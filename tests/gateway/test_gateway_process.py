@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -167,6 +168,31 @@ def test_a_killed_gateway_is_restarted(serve):
     assert after["restarts"] == before["restarts"] + 1
     reply = _wait(lambda: serve.text_client().ask("open-session\tafter-restart"), what="text port back")
     assert reply[0] == "OK"
+
+
+def test_a_remote_step_ended_early_is_answered_not_done(serve):
+    """An operator's cancel while a remote step ramps: the worker ends the step and goes
+    idle, which on its own looks like the end of a step; the execute must say NOK."""
+    client = serve.client()
+    settings = client.get("/api/settings").json()
+    slow = {**settings, "ramp_hold": {**settings["ramp_hold"], "ramp_time_s": 60.0}}
+    assert client.put("/api/settings", json=slow).status_code == 200
+    try:
+        _wait(lambda: serve.health()["gateway"]["holder"] is None, what="previous session released")
+        text = _wait(serve.text_client, what="text port")
+        assert text.ask("open-session\tsession-cancel")[0] == "OK"
+        assert text.ask("propose\tslow\tMDL-00-01\tx\tdisplacement\t1.0000000000e-03")[0] == "OK"
+        answer: list = []
+        executing = threading.Thread(target=lambda: answer.append(text.ask("execute\tslow")))
+        executing.start()
+        _wait(lambda: _command(client, "status")["phase"] == "ramp", timeout_s=30, what="the step ramping")
+        _command(client, "cancel")
+        executing.join(timeout=60)
+        assert answer and answer[0][:3] == ["NOK", "0", "slow"], answer
+        assert _command(client, "status")["phase"] == "idle"
+        text.ask("close-session\tbye")
+    finally:
+        assert client.put("/api/settings", json=settings).status_code == 200
 
 
 def test_the_local_estop_wins(serve):
