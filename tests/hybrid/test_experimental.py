@@ -209,6 +209,7 @@ def test_simulated_site_refuses_a_target_beyond_the_strokes_and_does_not_move(co
         column_site.step([0.2, 0, 0, 0, 0, 0], modes)
     pose = column_site.runner.measured[2]
     assert abs(pose[0] - before.measured[0]) < 10e-6
+    assert column_site.step([0.4e-3, 0, 0, 0, 0, 0], modes).converged     # a refusal latches nothing
     with pytest.raises(RemoteRefused, match="6 finite"):
         column_site.step([float("nan")] * 6, modes)
 
