@@ -283,7 +283,7 @@ def softening_reference(m, c, k0, fy, t_end):
         return [y[1], (-m * pulse(np.array(t)) - c * y[1] - r(y[0])) / m]
 
     return solve_ivp(rhs, (0.0, t_end), [0.0, 0.0], method="DOP853", rtol=1e-10, atol=1e-12,
-                     dense_output=True, max_step=0.002).sol
+                     dense_output=True, max_step=0.01).sol
 
 
 def test_softening_sdof_with_initial_stiffness_matches_a_fine_reference_and_stays_stable():
