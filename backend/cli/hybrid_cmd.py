@@ -7,6 +7,7 @@ allows. The model file format is ``docs/hybrid.md``.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -19,8 +20,7 @@ from backend.hybrid.coordinator import HybridStepFailed, build_simulation
 from backend.hybrid.model_file import HybridModel, load_model, parse_model
 from backend.hybrid.simulated_site import simulated_site_factory
 
-#: Exit code of a bad model file or command line: nothing was run.
-BAD_INPUT = 2
+#: A bad model file or command line exits 2 (``backend.cli.main``), nothing run.
 #: Exit code of a run a substructure stopped (the steps before it are reported).
 STEP_FAILED = 1
 
@@ -45,9 +45,12 @@ def add_parser(subparsers) -> None:
 
 
 def _positive_int(text: str) -> int:
-    value = int(text)
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
     if value < 1:
-        raise ValueError("must be at least 1")
+        raise argparse.ArgumentTypeError(f"a whole number of steps ≥ 1, not {text!r}")
     return value
 
 

@@ -38,8 +38,8 @@ from control_worker.simulation.config import SimulatedBoxConfig
 from control_worker.simulation.specimens import make_specimen
 
 #: Every ramp of a hybrid step unless the model overrides it: 50 ms ramp, the
-#: digital integrator at 50 /s (convergence in ~40-60 ms on the aluminium
-#: column), the tolerance test over 10 readings (LVDT noise σ 1.5 µm → 0.5 µm),
+#: digital integrator at 50 /s (a hybrid step's increment converges in ~20 ms
+#: on the aluminium column), the tolerance test over 10 readings (LVDT noise σ 1.5 µm → 0.5 µm),
 #: a 10 ms hold averaged for the measured pose and loads (Eq. 5.6).
 HYBRID_RAMP_HOLD = RampHoldSettings(ramp_time_s=0.05, hold_time_s=0.01, integrator_gain_per_s=50.0,
                                     settle_window=10)
