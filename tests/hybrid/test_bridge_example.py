@@ -20,7 +20,7 @@ import pytest
 from backend.hybrid.bridge_bench import BRIDGE_MODEL, bridge, load_bridge
 from backend.hybrid.coordinator import build_simulation, run
 from backend.hybrid.model_file import ExperimentalSubstructureModel, load_model, parse_model
-from backend.hybrid.simulated_site import simulated_site_factory
+from backend.hybrid.simulated_site import site_from_model, simulated_site_factory
 
 STEPS = 300
 G = 9.81
@@ -72,6 +72,20 @@ def test_the_first_frequency_is_table_7_1s_and_the_held_load_is_the_scaled_gravi
     assert 4 * mapping.held_loads[2] * mapping.force_scale == pytest.approx(deck_mass_kg * G * bents_share, rel=1e-4)
     # stiffness similitude: s_f·s_d = 20, Table B.1's length scale
     assert mapping.force_scale * mapping.displacement_scale == pytest.approx(20.0, rel=1e-4)
+
+
+def test_the_saved_model_runs_the_same_ramps():
+    """A run saves ``model_dump(mode="json")`` and parses it again (backend, ``--steps``):
+    the experimental pier's site must get the same ramp-hold and mixed-mode settings."""
+    model = load_model(BRIDGE_MODEL)
+    saved = parse_model(model.model_dump(mode="json"))
+    sites = [site_from_model(m.substructures[0].site, m.substructures[0]) for m in (model, saved)]
+    try:
+        assert sites[0].controller.settings == sites[1].controller.settings
+        assert sites[0].controller.settings.directional.ramp_time_s == 0.05
+    finally:
+        for site in sites:
+            site.close()
 
 
 def test_the_experimental_pier_gives_the_all_numerical_result_within_the_control_error():
