@@ -117,7 +117,8 @@ def _run(args) -> int:
         print(json.dumps({"name": model.name, "steps": len(records), "dt": simulation.dt_s,
                           "dofs": list(simulation.dofs),
                           "displacement": [list(map(float, r.displacement)) for r in records],
-                          "summary": summary, "error": failure}, allow_nan=False))
+                          "summary": summary, "error": failure,
+                          "model": model.model_dump(mode="json")}, allow_nan=False))
     else:
         progress.finish()
         _print_summary(model.name, summary)

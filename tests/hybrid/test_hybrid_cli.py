@@ -47,6 +47,8 @@ def test_json_has_the_steps_the_dofs_and_one_displacement_per_step_and_dof(capsy
     assert summary["mean_iterations"] is None and summary["max_iterations"] is None   # nothing experimental
     assert summary["wall_s"] > 0 and summary["steps_per_s"] > 0
     assert document["error"] is None
+    assert document["model"]["integrator"]["steps"] == 50        # the model run, saved with it
+    assert Path(document["model"]["ground_motion"]["components"][0]["file"]).is_absolute()
 
 
 def test_the_experimental_column_gives_the_elastic_spring_response(capsys, experimental_run):
