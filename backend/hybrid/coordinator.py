@@ -21,16 +21,16 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from backend.hybrid.alpha_os import AlphaOS
+from backend.hybrid.experimental import ExperimentalSite, ExperimentalSubstructure
 from backend.hybrid.ground_motion import GroundMotion
 from backend.hybrid.linear import rayleigh_damping
 from backend.hybrid.model_file import (ExperimentalSubstructureModel, HybridModel, NumericalSubstructureModel,
                                        RayleighDamping, SiteModel, SubstructureModel)
 from backend.hybrid.numerical import HybridStepFailed, NumericalSubstructure, Substructure
-
 __all__ = ["HybridSimulation", "HybridStepFailed", "SiteFactory", "StepRecord", "build_simulation", "run"]
 
 #: Builds the site of an experimental substructure (H3: ``simulated_site_factory()``).
-SiteFactory = Callable[[SiteModel, SubstructureModel], object]
+SiteFactory = Callable[[SiteModel, SubstructureModel], ExperimentalSite]
 
 
 @dataclass
@@ -252,8 +252,6 @@ def _substructure(model: HybridModel, sub: SubstructureModel, site_factory) -> S
     indices = model.dof_indices(sub.dofs)
     if isinstance(sub, NumericalSubstructureModel):
         return NumericalSubstructure(sub.name, indices, sub.specimen.build(), sub.to_mapping())
-    from backend.hybrid.experimental import ExperimentalSubstructure
-
     site = site_factory(sub.site, sub)
     try:
         return ExperimentalSubstructure(sub.name, indices, site, sub.to_mapping(),
