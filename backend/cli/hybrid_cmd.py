@@ -186,10 +186,12 @@ class _Progress:
 
 
 def _print_summary(name: str, summary: dict) -> None:
+    """The peaks in mm and kN (mrad and kN·m on rotational DOFs), the iterations, the speed."""
     print(f"hybrid run {name}")
-    print(f"  {'dof':12s}{'peak displacement':>20s}{'peak restoring force':>24s}")
+    print(f"  {'dof':16s}{'peak displacement':>20s}{'peak restoring force':>24s}")
+    print(f"  {'':16s}{'mm (mrad)':>20s}{'kN (kN·m)':>24s}")
     for dof, peak in summary["peak_displacement_m"].items():
-        print(f"  {dof:12s}{peak * 1e3:17.3f} mm{summary['peak_restoring_force_n'][dof] / 1e3:21.3f} kN")
+        print(f"  {dof:16s}{peak * 1e3:20.3f}{summary['peak_restoring_force_n'][dof] / 1e3:24.3f}")
     if summary["mean_iterations"] is not None:
         print(f"  load iterations per experimental step: mean {summary['mean_iterations']:.2f}, "
               f"max {summary['max_iterations']}")
