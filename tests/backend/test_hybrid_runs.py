@@ -31,7 +31,7 @@ def _model(steps: int = STEPS, pier: bool = False) -> dict:
     model["integrator"]["steps"] = steps
     if pier:
         model["stiffness"] = [[0.0]]
-        model["ground_motion"]["components"][0]["scale"] = 3.0          # into the pier's hysteresis
+        model["ground_motion"]["components"][0]["scale"] = 40.0         # the pier yields before step 26
         model["substructures"] = [{"name": "pier", "kind": "numerical", "dofs": ["x"],
                                    "specimen": {"kind": "rc-pier", "params": {}},
                                    "mapping": {"transform": {"x": [1.0]}, "displacement_scale": 0.2,
