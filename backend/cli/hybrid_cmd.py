@@ -75,8 +75,8 @@ def _schema(args) -> int:
 def _validate(args) -> int:
     model = _load(args.file)
     kinds = ", ".join(f"{s.name} ({s.kind})" for s in model.substructures) or "none"
-    print(f"{args.file}: valid: {model.name!r}, {len(model.dofs)} DOFs, dt {model.integrator.dt_s:g} s, "
-          f"alpha {model.integrator.alpha:g}, substructures: {kinds}")
+    print(f"{args.file}: valid: {model.name!r}, {len(model.dofs)} DOFs, {model.total_steps()} steps of "
+          f"{model.integrator.dt_s:g} s, alpha {model.integrator.alpha:g}, substructures: {kinds}")
     return 0
 
 

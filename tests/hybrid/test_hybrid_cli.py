@@ -122,7 +122,7 @@ def test_a_run_the_site_refuses_stops_there_with_exit_1(tmp_path, capsys):
 def test_validate_and_schema(capsys):
     assert main(["hybrid", "validate", str(EXPERIMENTAL)]) == 0
     out = capsys.readouterr().out
-    assert "valid" in out and "column (experimental)" in out
+    assert "valid" in out and "3999 steps of 0.01 s" in out and "column (experimental)" in out
     assert main(["hybrid", "schema"]) == 0
     schema = json.loads(capsys.readouterr().out)
     assert {"dofs", "mass", "integrator", "ground_motion", "substructures"} <= set(schema["properties"])
