@@ -29,7 +29,8 @@ PUBLIC = DOCS | {("GET", "/api/health"), ("POST", "/api/auth/login"), ("GET", "/
 ADMIN_ONLY_READS = {("GET", "/api/users")}
 VIEWER_MAY_CHANGE = {("POST", "/api/auth/logout")}           # everybody may end their own session
 NO_CONTROL_NEEDED = {"status", "estop", "reset_timing"}       # the only commands a non-holder may send
-PATH_VALUES = {"name": "matrix-config", "username": "viewer1", "run_id": None, "method": "auto_balance"}
+PATH_VALUES = {"name": "matrix-config", "username": "viewer1", "run_id": None, "method": "auto_balance",
+               "hybrid_run_id": None}
 
 HTTP = [(m, p) for m, p, _ in ROUTES if m != "WEBSOCKET"]
 CHANGING = [(m, p) for m, p in HTTP if m != "GET" and (m, p) not in PUBLIC]
@@ -55,11 +56,15 @@ def api(tmp_path_factory):
         assert run.status_code == 201, run.text
         assert api.post("/api/runs/stop", json={}).status_code == 200
         api.run_id = run.json()["id"]
+        example = api.get("/api/hybrid/examples").json()[0]["model"]
+        hybrid = api.post("/api/hybrid/runs", json={"model": example})
+        assert hybrid.status_code == 201, hybrid.text
+        api.hybrid_run_id = hybrid.json()["id"]
         yield api
 
 
 def _url(api, path: str) -> str:
-    values = {**PATH_VALUES, "run_id": api.run_id}
+    values = {**PATH_VALUES, "run_id": api.run_id, "hybrid_run_id": api.hybrid_run_id}
     return re.sub(r"\{(\w+)\}", lambda m: str(values[m.group(1)]), path)
 
 
