@@ -129,8 +129,20 @@ def run_step(state, session, target, modes) -> dict:
     require_holder(remote)
     check_target(state, target, modes)
     params = step_params(target, modes)
-    audit_remote(state, session, "command", "step", {"method": "step", "params": params})
-    return step_until_ended(state, params, lambda: None if remote.holder else "remote control withdrawn")
+    audited = []
+
+    def audit_accepted() -> None:         # written while the box moves, not before it may
+        audit_remote(state, session, "command", "step", {"method": "step", "params": params})
+        audited.append(True)
+
+    try:
+        return step_until_ended(state, params, lambda: None if remote.holder else "remote control withdrawn",
+                                on_started=audit_accepted)
+    except RemoteRefused as exc:
+        if not audited:
+            audit_remote(state, session, "command", f"step refused: {exc}",
+                         {"method": "step", "params": params, "refused": str(exc)})
+        raise
 
 
 def step_params(target, modes, settings: dict | None = None) -> dict:
@@ -141,7 +153,8 @@ def step_params(target, modes, settings: dict | None = None) -> dict:
     return params
 
 
-def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None]) -> dict:
+def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
+                     on_started: Callable[[], None] | None = None) -> dict:
     """Send ``step`` with ``params`` (checked by the caller) and wait until the worker ended it:
     ``measured``, ``loads``, ``converged`` (idle again, not ended early meanwhile), ``phase``.
 
@@ -151,8 +164,11 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None]) -
     worker counts the plans it ended early (a trip, a cancel, a fault, the e-stop).
 
     ``withdrawn`` is asked while the step runs: a reason, and the box holds and the step is
-    refused (RemoteRefused); the same after :data:`STEP_TIMEOUT_S`."""
+    refused (RemoteRefused); the same after :data:`STEP_TIMEOUT_S`. ``on_started`` runs once
+    the worker accepted the step, while it moves."""
     started = send(state, "step", params)
+    if on_started is not None:
+        on_started()
     deadline = time.monotonic() + STEP_TIMEOUT_S
     while True:
         snapshot = _snapshot(state)

@@ -210,6 +210,9 @@ def test_the_local_estop_wins(serve):
     reply = text.ask("execute\tafter-estop")
     assert reply[:3] == ["NOK", "0", "after-estop"]
     assert _command(client, "status")["steps"] == before
+    refused = [e for e in client.get("/api/events", params={"kind": "command"}).json()
+               if e["data"].get("session") == "session-3"]
+    assert refused and "step refused" in refused[0]["message"] and refused[0]["data"]["refused"]
 
 
 def test_disabling_remote_control_ends_the_remote_sessions_control(serve):
