@@ -16,6 +16,7 @@ import json
 import time
 
 import pytest
+from playwright.sync_api import expect
 
 from box_motion import command, wait_status
 
@@ -302,3 +303,23 @@ def test_the_preview_draws_the_path_the_worker_will_run(server, page_as):
         envelope = FunctionGenerator(settings, centre, 0.0).envelope()
         assert js["extremes"][0] == pytest.approx([min(p[j] for p in envelope) for j in range(6)])
         assert js["extremes"][1] == pytest.approx([max(p[j] for p in envelope) for j in range(6)])
+
+
+def test_remote_control_is_switched_on_and_off_from_the_control_page(server, page_as):
+    """Issue 12: remote coordinators may step the box only while whoever holds control
+    has enabled it; the panel shows the state the backend reports."""
+    with server.client("viewer") as viewer:
+        assert viewer.get("/api/gateway").json()["remote_control"] is False
+        page = page_as("viewer", "#/control")
+        remote = _panel(page, "Remote control")
+        expect(remote.get_by_test_id("ctl-remote-state")).to_have_text("Disabled")
+        expect(remote.get_by_role("button", name="Enable remote control")).to_be_disabled()
+        _give_control(server, "operator")
+        page = page_as("operator", "#/control")
+        remote = _panel(page, "Remote control")
+        remote.get_by_role("button", name="Enable remote control").click()
+        expect(remote.get_by_test_id("ctl-remote-state")).to_have_text("Enabled")
+        assert viewer.get("/api/gateway").json()["remote_control"] is True
+        remote.get_by_role("button", name="Disable remote control").click()
+        expect(remote.get_by_test_id("ctl-remote-state")).to_have_text("Disabled")
+        assert viewer.get("/api/gateway").json()["remote_control"] is False

@@ -1,5 +1,5 @@
 // The control page (issue 11): safe start, jog, Cartesian move, function
-// generator, playlists, runs and the calibration, each a panel of its own module.
+// generator, playlists, runs, remote control and the calibration, each a panel of its own module.
 
 import { h } from "../core/dom.js";
 import { createMachineState } from "../control/machine_state.js";
@@ -9,6 +9,7 @@ import { cartesianPanel } from "../control/cartesian.js";
 import { functionPanel } from "../control/function_gen.js";
 import { playlistPanel } from "../control/playlist.js";
 import { runPanel } from "../control/run.js";
+import { remotePanel } from "../control/remote.js";
 import { calibrationPanel } from "../control/calibration.js";
 
 /**
@@ -27,7 +28,7 @@ export function mount(root, ctx) {
   function build() {
     [side, main, wide].forEach((column) => column.replaceChildren());
     const layout = [
-      [side, safeStartPanel(ctx, machine)], [side, jogPanel(ctx, machine)], [side, runPanel(ctx)],
+      [side, safeStartPanel(ctx, machine)], [side, jogPanel(ctx, machine)], [side, runPanel(ctx)], [side, remotePanel(ctx)],
       [main, cartesianPanel(ctx, machine)], [main, functionPanel(ctx, machine)], [main, playlistPanel(ctx, machine)],
       [wide, calibrationPanel(ctx, machine)],
     ];
