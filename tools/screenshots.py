@@ -1,12 +1,13 @@
 """Screenshots of every dashboard page at 1280×800 and 820×1180 (tablet).
 
 Writes ``docs/screenshots/<page>-1280x800.png`` and ``<page>-820x1180.png`` for
-login, monitor, control, settings, archive and view3d (full-page captures at that
+login, monitor, control, hybrid, settings, archive and view3d (full-page captures at that
 viewport width, so anything cut off or overlapping below the fold shows too).
 
 Without ``--url`` it starts its own ``lbcb-om serve --clock virtual`` (as the browser
 tests do: temporary data folder, a user per role), brings the box to high pressure and
-records a short run of steps, so the monitor and archive show data. With ``--url`` it
+records a short run of steps and a short hybrid run, so the monitor, archive and hybrid
+pages show data. With ``--url`` it
 logs in to that server as ``--username``/``--password`` and only looks.
 
     .venv/bin/python tools/screenshots.py
@@ -29,7 +30,9 @@ from box_motion import command, ready_to_move, step_to, wait_status  # noqa: E40
 from conftest import CHROMIUM, CHROMIUM_ARGS, CREDENTIALS, Server  # noqa: E402
 
 VIEWPORTS = ({"width": 1280, "height": 800}, {"width": 820, "height": 1180})
-PAGES = ("monitor", "control", "settings", "archive", "view3d")
+PAGES = ("monitor", "control", "hybrid", "settings", "archive", "view3d")
+HYBRID_DEMO = "sdof-experimental"             # the shipped example the hybrid page shows
+HYBRID_DEMO_STEPS = 400                       # 4 s of its record: the strong motion begins
 SETTLE_S = {"monitor": 6.0, "view3d": 8.0}     # live charts (3 sine cycles) and the 3D scene's fade-in
 DEFAULT_SETTLE_S = 1.5
 READY_TIMEOUT_MS = 20_000
@@ -48,6 +51,24 @@ def record_demo_run(server: Server) -> None:
         step_to(admin, [0.5e-3, 0, 1500.0, 0, 0, 0], load_axes=("z",))
         time.sleep(1.0)                                   # the last step stored
         admin.post("/api/runs/stop", json={"exit_status": "success"})
+
+
+def record_demo_hybrid_run(server: Server) -> None:
+    """The first seconds of a shipped hybrid example (its simulated site: no box needed), run
+    to the end, for the hybrid page's plots."""
+    with server.client("admin") as admin:
+        assert admin.post("/api/control/claim", params={"force": "true"}).status_code == 200
+        example = {e["name"]: e["model"] for e in admin.get("/api/hybrid/examples").json()}[HYBRID_DEMO]
+        example["integrator"]["steps"] = HYBRID_DEMO_STEPS
+        run = admin.post("/api/hybrid/runs", json={"model": example})
+        run.raise_for_status()
+        run_id = run.json()["id"]
+        admin.post(f"/api/hybrid/runs/{run_id}/start").raise_for_status()
+        deadline = time.monotonic() + 120
+        while admin.get(f"/api/hybrid/runs/{run_id}").json()["status"] == "running":
+            if time.monotonic() > deadline:
+                raise SystemExit(f"the demo hybrid run {run_id} did not finish within 120 s")
+            time.sleep(0.5)
 
 
 def start_cycling(server: Server) -> None:
@@ -86,6 +107,11 @@ def capture(browser, url: str, username: str, password: str, out: Path, before_m
                 opener = page.locator("button.open-run").first
                 opener.wait_for(timeout=READY_TIMEOUT_MS)
                 opener.click()
+            if name == "hybrid":        # the newest run, finished: its plots
+                opener = page.locator("button.hybrid-open-run").first
+                opener.wait_for(timeout=READY_TIMEOUT_MS)
+                opener.click()
+                page.wait_for_selector("#hybrid-history[data-points]", timeout=READY_TIMEOUT_MS)
             if name == "view3d":        # viser's panel: its scene has come through the proxy
                 page.frame_locator("#view3d-frame").get_by_text("Colour by").first.wait_for(timeout=90_000)
             time.sleep(SETTLE_S.get(name, DEFAULT_SETTLE_S))
@@ -115,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             server.start()
             server.create_users()
             record_demo_run(server)
+            record_demo_hybrid_run(server)
         url = args.url.rstrip("/") if args.url else server.url
         with sync_playwright() as playwright:
             browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)

@@ -8,6 +8,7 @@ import { h } from "../core/dom.js";
 import { TimeSeriesChart } from "../charts/time_series.js";
 import { XYChart } from "../charts/xy_chart.js";
 import { channelsOf, columnOf } from "./step_channels.js";
+import { TrajectoryChart } from "./trajectory_chart.js";
 
 const HISTORY_HEIGHT = 260;        // px
 const XY_HEIGHT = 300;             // px
@@ -144,7 +145,7 @@ export class HybridPlots {
 
   buildTrajectory() {
     const group = this.groupOf(this.state.trajectory, "measured");
-    this.replace("trajectory", this.trajectoryBox, () => new XYChart(this.trajectoryBox, {
+    this.replace("trajectory", this.trajectoryBox, () => new TrajectoryChart(this.trajectoryBox, {
       store: this.store, x: this.axis(columnOf(group, 0)), y: this.axis(columnOf(group, 1)), height: XY_HEIGHT,
     }));
   }
