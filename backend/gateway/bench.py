@@ -117,6 +117,8 @@ class _ServedBox:
     on exit (they outlive serve by design)."""
 
     PASSWORD = "gateway-bench-password"
+    #: Further ``serve`` options (e.g. ``--openfresco-map FILE``).
+    ARGS: tuple[str, ...] = ()
     CONFIG = {"box": {"specimen": {"kind": "none"}},
               "ramp_hold": {"ramp_time_s": 0.001, "hold_time_s": 0.0, "tolerance_m": [5e-5] * 6,
                             "settle_window": 2}}
@@ -133,7 +135,8 @@ class _ServedBox:
         self.process = subprocess.Popen(
             [sys.executable, "-m", "backend.cli", "serve", "--data-dir", str(self.settings.data_dir),
              "--port", str(self.port), "--clock", "virtual", "--remote-control",
-             "--gateway-port", str(self.text_port), "--openfresco-port", str(self.binary_port)],
+             "--gateway-port", str(self.text_port), "--openfresco-port", str(self.binary_port),
+             *self.ARGS],
             env=env, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
         try:
             self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=30)
