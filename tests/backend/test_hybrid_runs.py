@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -371,3 +372,171 @@ def test_a_run_left_running_by_a_dead_backend_is_interrupted_on_start(tmp_path):
         assert client.run(run_id)["status"] == "interrupted"
         event = client.events("hybrid-interrupted")[0]
         assert json.dumps(event["data"]["hybrid_run"]) == str(run_id)
+
+
+# ---- the backend's box as a site ----------------------------------------------------------------
+class FakeBox:
+    """A site that asks ``withdrawn`` before each step and, while ``release`` is clear, keeps
+    the step going (``waiting`` set) asking it again, as the backend's LocalSite does; a
+    spring of ``stiffness`` N/m along x."""
+
+    def __init__(self, withdrawn, stiffness: float = 1.0e6):
+        self.withdrawn, self.k = withdrawn, stiffness
+        self.release, self.waiting = threading.Event(), threading.Event()
+        self.release.set()
+        self.held: list[str] = []
+
+    def step(self, target, modes):
+        from backend.gateway.remote_box import RemoteRefused, StepResult
+
+        while True:
+            reason = self.withdrawn()
+            if reason is not None:
+                self.held.append(reason)
+                raise RemoteRefused(f"the step did not end ({reason}); the box holds")
+            if self.release.is_set():
+                return StepResult(measured=list(target), loads=[self.k * target[0], 0, 0, 0, 0, 0], converged=True)
+            self.waiting.set()
+            time.sleep(0.01)
+
+    def stiffness(self):
+        return np.diag([self.k, 1, 1, 1, 1, 1]).tolist()
+
+    def close(self):
+        pass
+
+
+def _local_model(steps: int = STEPS) -> dict:
+    model = _model(steps)
+    model["stiffness"] = [[0.0]]
+    model["substructures"] = [{"name": "column", "kind": "experimental", "dofs": ["x"], "site": {"kind": "local"},
+                               "mapping": {"transform": {"x": [1.0]}}}]
+    return model
+
+
+def _fake_boxes(app) -> list[FakeBox]:
+    boxes = []
+
+    def sites_for(withdrawn):
+        def factory(site, substructure):
+            boxes.append(FakeBox(withdrawn))
+            return boxes[-1]
+        return factory
+
+    app.state.hybrid_runs.sites_for = sites_for
+    return boxes
+
+
+def test_abort_holds_the_box_in_the_step_in_progress(app_client):
+    app, client = app_client
+    boxes = _fake_boxes(app)
+    run_id = client.create(_local_model())["id"]
+    client.act(run_id, "start")
+    boxes[0].release.clear()                                          # a step that takes its time
+    assert boxes[0].waiting.wait(10)
+    client.act(run_id, "abort")
+    aborted = client.wait(run_id, lambda r: r["status"] == "aborted")
+    assert boxes[0].held == ["the hybrid run was aborted"]
+    assert [r["index"] for r in client.steps(run_id)] == list(range(1, aborted["step"] + 1))
+
+
+def test_a_run_on_the_box_fails_when_its_operator_loses_control(app_client):
+    app, client = app_client
+    boxes = _fake_boxes(app)
+    run_id = client.create(_local_model(steps=2000))["id"]
+    client.act(run_id, "start")
+    boxes[0].release.clear()
+    assert boxes[0].waiting.wait(10)
+    assert client.post("/api/control/release").status_code == 200
+    failed = client.wait(run_id, lambda r: r["status"] == "failed")
+    assert "no longer holds control" in failed["error"] and failed["step"] < 2000
+    assert boxes[0].held == ["the operator who started the hybrid run no longer holds control"]
+
+
+def test_a_local_site_uses_the_workers_mixed_mode_settings(app_client):
+    _, client = app_client
+    model = _local_model()
+    model["substructures"][0]["mixed_mode"] = {}
+    response = client.post("/api/hybrid/runs", json={"model": model})
+    assert response.status_code == 422 and "not mixed_mode" in response.json()["detail"]
+
+
+class FakeWorker:
+    """The worker as LocalSite sees it (its command socket and its shared-memory snapshot):
+    once a step is sent, the snapshots show ``phases``, then idle; ``ended_early`` the worker
+    counted the step as ended early (a trip, a cancel)."""
+
+    def __init__(self, phases=(), ended_early: bool = False):
+        self.phases, self.ended_early, self.calls, self.stepping = list(phases), ended_early, [], False
+
+    def call(self, method, params):
+        self.calls.append((method, params))
+        if method == "step":
+            self.stepping = True
+            return {"started": "step", "time": 1.0, "interruptions": 0}
+        if method == "status":
+            return {"phase": "idle", "interruptions": int(self.ended_early)}
+        return {}
+
+    def snapshot(self):
+        from control_worker.worker.service import PHASES
+
+        phase = self.phases.pop(0) if self.stepping and self.phases else "idle"
+        return {"time": 1.0, "phase": PHASES.index(phase), "cartesian_target": np.zeros(6),
+                "measured_displacement": [1e-4, 0, 0, 0, 0, 0], "measured_load": [300.0, 0, 0, 0, 0, 0],
+                "stiffness": np.zeros(36)}
+
+    def sent(self) -> list[str]:
+        return [method for method, _ in self.calls if method != "status"]
+
+
+def _local_site(phases=(), ended_early: bool = False, withdrawn=lambda: None):
+    from types import SimpleNamespace
+
+    from backend.services.hybrid_local_site import LocalSite
+    from backend.services.remote_control import RemoteControl
+    from control_worker.worker.config import WorkerConfig
+
+    worker = FakeWorker(phases, ended_early)
+    state = SimpleNamespace(remote_control=RemoteControl(enabled=False, token="t"), worker_config=WorkerConfig(),
+                            bridge=worker, telemetry=SimpleNamespace(reader=lambda: worker))
+    return LocalSite(state, {"ramp_time_s": 0.05}, withdrawn), state
+
+
+def test_the_local_site_sends_a_checked_step_and_answers_once_the_worker_is_idle():
+    site, state = _local_site(phases=["ramp", "hold"])
+    result = site.step([1e-4, 0, 0, 0, 0, 0], ["displacement"] * 6)
+    assert (result.measured[0], result.loads[0], result.converged) == (1e-4, 300.0, True)
+    assert state.bridge.sent() == ["step"]
+    steps = [params for method, params in state.bridge.calls if method == "step"]
+    assert steps == [{"target": [1e-4, 0, 0, 0, 0, 0], "load_axes": [], "settings": {"ramp_time_s": 0.05}}]
+    z_held = site.step([1e-4, 0, -500.0, 0, 0, 0], ["displacement", "displacement", "load"] + ["displacement"] * 3)
+    steps = [params for method, params in state.bridge.calls if method == "step"]
+    assert z_held.converged and steps[-1]["load_axes"] == ["z"]
+
+
+def test_a_step_the_worker_ended_early_is_not_converged():
+    site, _ = _local_site(phases=["ramp"], ended_early=True)
+    assert site.step([1e-4, 0, 0, 0, 0, 0], ["displacement"] * 6).converged is False
+
+
+def test_the_local_site_refuses_before_sending_anything():
+    from backend.gateway.remote_box import RemoteRefused
+
+    site, state = _local_site()
+    with pytest.raises(RemoteRefused, match="outside the limits"):
+        site.step([0.5, 0, 0, 0, 0, 0], ["displacement"] * 6)            # 0.5 m: beyond the x band
+    state.remote_control.holder = ("10.0.0.2", "s1")
+    with pytest.raises(RemoteRefused, match="a remote coordinator holds the box"):
+        site.step([1e-4, 0, 0, 0, 0, 0], ["displacement"] * 6)
+    assert state.bridge.sent() == []
+
+
+def test_a_withdrawn_step_holds_the_box():
+    from backend.gateway.remote_box import RemoteRefused
+
+    asked = iter([None, None, "the hybrid run was aborted"])
+    site, state = _local_site(phases=["ramp"] * 100, withdrawn=lambda: next(asked))
+    with pytest.raises(RemoteRefused, match="the hybrid run was aborted"):
+        site.step([1e-4, 0, 0, 0, 0, 0], ["displacement"] * 6)
+    assert state.bridge.sent() == ["step", "cancel"]                      # cancel: the worker holds
