@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from box_motion import ready_to_move, release_the_box
+from box_motion import command, ready_to_move, release_the_box
 
 pytestmark = pytest.mark.browser
 
@@ -25,6 +25,8 @@ STEPS = 24
 PIER_STIFFNESS_N_PER_M = 7.52e6         # the RC pier's elastic x stiffness (make_specimen("rc-pier"))
 PERIOD_S = 0.5
 ACTIONS = ("start", "pause", "resume", "abort")
+QUIET_MS = 1500         # a window in which a page polling at ~2 Hz asks at least twice
+GRACE_MS = 700          # for a poll under way to end
 
 
 def _record_file(server) -> str:
@@ -84,6 +86,30 @@ def operator_in_control(server):
         release_the_box(admin)
 
 
+def _poll_counter(page, run_id: int):
+    """A function giving how many times the page has asked for run ``run_id`` since now."""
+    seen = []
+    path = f"/api/hybrid/runs/{run_id}"
+    page.on("request", lambda request: request.url.endswith(path) and request.method == "GET" and seen.append(1))
+    return lambda: len(seen)
+
+
+def _wait_for_poll(page, polls) -> None:
+    deadline = time.monotonic() + UI_TIMEOUT_MS / 1000
+    while polls() == 0:
+        assert time.monotonic() < deadline, "the page did not poll again once visible"
+        page.wait_for_timeout(100)
+
+
+def _set_hidden(page, hidden: bool) -> None:
+    """As if the tab were hidden (or shown again): document.hidden and the visibilitychange event."""
+    page.evaluate("""(hidden) => {
+        if (hidden) Object.defineProperty(document, "hidden", { value: true, configurable: true });
+        else delete document.hidden;
+        document.dispatchEvent(new Event("visibilitychange"));
+    }""", hidden)
+
+
 def _create_from_file(page, path) -> None:
     page.locator("#hybrid-model-choice option[value='0']").wait_for(state="attached", timeout=UI_TIMEOUT_MS)
     page.set_input_files("#hybrid-model-file", str(path))
@@ -131,6 +157,16 @@ def test_a_run_from_a_model_file_is_followed_paused_resumed_and_finished(server,
     assert operator.get(f"/api/hybrid/runs/{run['id']}").json()["step"] == paused["step"]
     assert page.locator("#hybrid-step").inner_text() == f"{paused['step']} of {STEPS}"
     assert page.locator("button.hybrid-pause").is_disabled()
+    polls = _poll_counter(page, run["id"])
+    page.wait_for_timeout(QUIET_MS)
+    assert polls() >= 1                                       # a paused run is still followed
+    _set_hidden(page, True)
+    page.wait_for_timeout(GRACE_MS)                           # a poll under way when hidden may end
+    polls = _poll_counter(page, run["id"])
+    page.wait_for_timeout(QUIET_MS)
+    assert polls() == 0                                       # hidden: no polling
+    _set_hidden(page, False)
+    _wait_for_poll(page, polls)
 
     page.wait_for_selector("button.hybrid-resume:not([disabled])", timeout=UI_TIMEOUT_MS)
     page.click("button.hybrid-resume")
@@ -150,6 +186,10 @@ def test_a_run_from_a_model_file_is_followed_paused_resumed_and_finished(server,
     row = page.locator("#hybrid-runs tr", has=page.locator(f"button.hybrid-open-run[data-run='{run['id']}']"))
     row.locator("td[data-status='done']").wait_for(timeout=UI_TIMEOUT_MS)
     assert all(page.locator(f"button.hybrid-{action}").is_disabled() for action in ACTIONS)
+    page.wait_for_timeout(GRACE_MS)
+    polls = _poll_counter(page, run["id"])
+    page.wait_for_timeout(QUIET_MS)
+    assert polls() == 0                                       # ended: no more polling
 
 
 def test_an_invalid_model_file_shows_the_servers_reason_and_creates_nothing(server, page_as, operator_in_control,
@@ -195,3 +235,40 @@ def test_a_viewer_sees_a_run_with_the_controls_disabled(server, page_as):
     assert page.locator("#hybrid-new-run button.hybrid-create").is_disabled()
     assert all(page.locator(f"button.hybrid-{action}").is_disabled() for action in ACTIONS)
     assert "needs control" in page.locator("#hybrid-new-run button.hybrid-create").get_attribute("title")
+
+    # No substructure: the hysteresis is the global restoring force against the displacement, in the
+    # user's units (mm, kN), and in SI once chosen.
+    with server.client("viewer") as viewer:
+        last = viewer.get(f"/api/hybrid/runs/{run_id}/steps", params={"after": 29}).json()["items"][0]
+    shown = page.locator("#hybrid-hysteresis")
+    assert float(shown.get_attribute("data-last-x")) == pytest.approx(last["displacement"][0] * 1e3, rel=1e-6)
+    assert float(shown.get_attribute("data-last-y")) == pytest.approx(last["restoring_force"][0] * 1e-3, rel=1e-6)
+    page.select_option("#units", "si")
+    page.wait_for_selector("#hybrid-hysteresis-x option:has-text('(m)')", state="attached", timeout=UI_TIMEOUT_MS)
+    shown = page.locator("#hybrid-hysteresis")
+    _wait(lambda: shown.get_attribute("data-last-x") and float(shown.get_attribute("data-last-x"))
+          == pytest.approx(last["displacement"][0], rel=1e-6), 20, "the hysteresis in m")
+    assert float(shown.get_attribute("data-last-y")) == pytest.approx(last["restoring_force"][0], rel=1e-6)
+    assert page.locator("#hybrid-trajectory").count() == 0                      # no substructure, no trajectory
+
+
+def test_a_failed_run_shows_its_error(server, page_as):
+    """The box at pressure off refuses the first step: the run fails and the page says why."""
+    with server.client("admin") as admin:
+        try:
+            assert admin.post("/api/control/claim", params={"force": "true"}).status_code == 200
+            command(admin, "pressure", state="off")
+            created = admin.post("/api/hybrid/runs", json={"model": _served_box_model(server)})
+            assert created.status_code == 201, created.text
+            page = page_as("admin", "#/hybrid")
+            _status(page, "created")                     # the newest run, not ended: shown at once
+            page.wait_for_selector("button.hybrid-start:not([disabled])", timeout=UI_TIMEOUT_MS)
+            page.click("button.hybrid-start")
+            _status(page, "failed", RUN_TIMEOUT_MS)
+            run = admin.get(f"/api/hybrid/runs/{created.json()['id']}").json()
+            assert run["status"] == "failed" and run["error"] and run["step"] == 0
+            error = page.locator("#hybrid-run-error")
+            assert error.is_visible() and run["error"] in error.inner_text()
+            assert all(page.locator(f"button.hybrid-{action}").is_disabled() for action in ACTIONS)
+        finally:
+            release_the_box(admin)
