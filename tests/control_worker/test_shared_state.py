@@ -206,8 +206,10 @@ def test_snapshots_are_never_torn_under_a_full_speed_writer(name):
     proc = _start_writer(name)
     try:
         with SharedStateReader.attach(name) as reader:
-            seen, end = set(), time.monotonic() + 1.5
-            while time.monotonic() < end:
+            # Until 1000 distinct publications were read: a loaded machine takes longer, it
+            # does not make the check weaker (the deadline only ends a writer that stalled).
+            seen, end = set(), time.monotonic() + 60.0
+            while len(seen) <= 1000 and time.monotonic() < end:
                 snap = reader.snapshot()
                 values = np.concatenate([np.ravel(v) for v in snap.values()])
                 assert np.all(values == values[0]), f"torn snapshot: {np.unique(values)}"
