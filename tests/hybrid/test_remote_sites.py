@@ -172,7 +172,7 @@ def test_remote_site_factory_builds_each_protocol(station):
 
 # ---- the two-site run ------------------------------------------------------------------
 STEPS = 50
-PULSE_S, PULSE_M_S2 = 0.4, 0.3
+PULSE_S, PULSE_M_S2 = 0.4, 0.1
 STOREY_MASS_KG = 5000.0
 
 
@@ -203,10 +203,10 @@ def _two_storey(folder: Path, sites: tuple[dict, dict] | None) -> Path:
     return path
 
 
-def _history(path: Path) -> np.ndarray:
+def _history(path: Path) -> list:
     simulation = build_simulation(load_model(path), simulated_site_factory())
     try:
-        return np.array([r.displacement for r in run(simulation)])
+        return run(simulation)
     finally:
         simulation.close()
 
@@ -215,8 +215,14 @@ def test_two_site_run_on_loopback_matches_the_numerical_columns(station, second_
     # One storey on each station, one through each protocol: ~50 alpha-OS steps.
     sites = ({"kind": "text", "host": "127.0.0.1", "port": station.text_port},
              {"kind": "binary", "host": "127.0.0.1", "port": second_station.binary_port})
-    remote = _history(_two_storey(tmp_path, sites))
-    numerical = _history(_two_storey(tmp_path, None))
+    records = _history(_two_storey(tmp_path, sites))
+    for name in ("ground-storey", "upper-storey"):       # each box followed its storey drift
+        drift = np.array([[r.substructures[name]["target"][0], r.substructures[name]["measured"][0]]
+                          for r in records])
+        assert np.abs(drift[:, 0] - drift[:, 1]).max() <= POSE_TOLERANCE_M
+        assert np.abs(drift[:, 1]).max() > 0.3e-3
+    remote = np.array([r.displacement for r in records])
+    numerical = np.array([r.displacement for r in _history(_two_storey(tmp_path, None))])
     assert remote.shape == numerical.shape == (STEPS, 2)
     peak = np.abs(numerical).max()
     worst = np.abs(remote - numerical).max()
