@@ -3,12 +3,13 @@
 Start-up: data folder, the database checked (``PRAGMA quick_check``: a damaged
 file stops the start before any process is spawned) and made owner-only,
 migrations to head, the first admin, the worker started (or an external one
-used), runs left open by a previous backend marked interrupted, the bridge
-(heartbeats, steps → database → ack), the telemetry hub, the 3D view (viser on
-127.0.0.1, :mod:`backend.viser_view`), and the supervised
+used), runs left open by a previous backend marked interrupted (and hybrid runs
+it left running), the bridge (heartbeats, steps → database → ack), the telemetry
+hub, the 3D view (viser on 127.0.0.1, :mod:`backend.viser_view`), the supervised
 background tasks (telemetry reader, archive, session purge, disk-space watch;
-see :mod:`backend.runtime.tasks`). Shut-down in reverse, and a start that fails
-half-way stops what it had started.
+see :mod:`backend.runtime.tasks`), and the hybrid-run engine
+(:mod:`backend.services.hybrid_runs`). Shut-down in reverse, and a start that
+fails half-way stops what it had started.
 """
 
 from __future__ import annotations

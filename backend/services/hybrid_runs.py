@@ -64,12 +64,9 @@ class _Active:
     pause: threading.Event = field(default_factory=threading.Event)
     abort: threading.Event = field(default_factory=threading.Event)
     stamps: deque = field(default_factory=lambda: deque(maxlen=PROGRESS_WINDOW))
+    stepping: bool = False              # its thread steps it (set and cleared under the engine's lock)
     in_control: bool = True
     control_checked_at: float = 0.0
-
-    @property
-    def stepping(self) -> bool:
-        return self.thread is not None and self.thread.is_alive()
 
 
 class HybridRunEngine:
@@ -174,7 +171,7 @@ class HybridRunEngine:
         with self._lock:
             self._stopping = True
             active = self._active
-        if active is not None and active.thread is not None:
+        if active is not None and active.stepping:
             active.thread.join(STOP_TIMEOUT_S)
         with self._lock:
             if self._active is not None and not self._active.stepping:
@@ -215,6 +212,7 @@ class HybridRunEngine:
 
     def _finish(self, active: _Active, status: str, error: str | None) -> None:
         with self._lock:
+            active.stepping = False
             try:
                 with self.sessionmaker() as session:
                     archive.set_status(session, active.run_id, status, error=error)
@@ -255,6 +253,7 @@ class HybridRunEngine:
     def _launch(self, session, user: User, active: _Active, action: str) -> None:
         archive.set_status(session, active.run_id, "running", user=user, action=action)
         self._active = active
+        active.stepping = True
         active.thread = threading.Thread(target=self._drive, args=(active,), daemon=True,
                                          name=f"hybrid-run-{active.run_id}")
         active.thread.start()

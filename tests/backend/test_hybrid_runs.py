@@ -540,3 +540,26 @@ def test_a_withdrawn_step_holds_the_box():
     with pytest.raises(RemoteRefused, match="the hybrid run was aborted"):
         site.step([1e-4, 0, 0, 0, 0, 0], ["displacement"] * 6)
     assert state.bridge.sent() == ["step", "cancel"]                      # cancel: the worker holds
+
+
+def test_a_paused_run_stays_paused_across_a_restart_and_resumes_from_the_archive(tmp_path):
+    data_dir = tmp_path / "data"
+    document = _model(pier=True)
+    gate = Gate()
+    with app_without_worker(data_dir) as http:
+        client = Client(http)
+        _gated(http.app, gate)
+        run_id = client.create(document)["id"]
+        client.act(run_id, "start")
+        gate.allow(30)
+        client.wait(run_id, lambda r: r["step"] == 30)
+        client.act(run_id, "pause")
+        gate.allow(1)
+        client.wait(run_id, lambda r: r["status"] == "paused")
+    with app_without_worker(data_dir) as http:
+        client = Client(http, new_users=False)
+        assert client.run(run_id)["status"] == "paused" and client.run(run_id)["step"] == 31
+        client.act(run_id, "resume")
+        client.wait(run_id, lambda r: r["status"] == "done")
+        records = client.steps(run_id)
+    np.testing.assert_allclose([r["displacement"] for r in records], _uninterrupted(document), rtol=0, atol=1e-15)
