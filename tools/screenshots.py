@@ -31,7 +31,7 @@ from conftest import CHROMIUM, CHROMIUM_ARGS, CREDENTIALS, Server  # noqa: E402
 
 VIEWPORTS = ({"width": 1280, "height": 800}, {"width": 820, "height": 1180})
 PAGES = ("monitor", "control", "hybrid", "settings", "archive", "view3d")
-HYBRID_DEMO = "sdof-experimental"             # the shipped example the hybrid page shows
+HYBRID_DEMO = "skew-bridge"                   # the shipped example the hybrid page shows (§8.3)
 HYBRID_DEMO_STEPS = 400                       # 4 s of its record: the strong motion begins
 SETTLE_S = {"monitor": 6.0, "view3d": 8.0}     # live charts (3 sine cycles) and the 3D scene's fade-in
 DEFAULT_SETTLE_S = 1.5

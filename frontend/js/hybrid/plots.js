@@ -13,6 +13,8 @@ import { TrajectoryChart } from "./trajectory_chart.js";
 const HISTORY_HEIGHT = 260;        // px
 const XY_HEIGHT = 300;             // px
 const HISTORY_CHECKED = 4;         // DOFs shown at first in the time history
+const AXIS_NAMES_CHARS = 14;       // longer lists of DOF names: an axis says the quantity instead
+const KIND_WORDS = { length: "displacement", angle: "rotation", force: "force", moment: "moment" };
 
 function select(id, options, value, onchange) {
   return h("select", { id, onchange: (e) => onchange(e.target.value) },
@@ -121,9 +123,12 @@ export class HybridPlots {
       column: columnOf(group, i), label: group.names[i], axis: group.kinds[i] === leftKind ? "left" : "right",
       toDisplay: (si) => units.fromSI(group.kinds[i], si),
     }));
-    const namesOn = (axis) => traces.filter((t) => t.axis === axis).map((t) => t.label).join(" ");
-    const axes = { left: `${namesOn("left") || group.short} (${units.label(leftKind)})` };
-    if (rightKind) axes.right = `${namesOn("right")} (${units.label(rightKind)}), dashed`;
+    const axisName = (axis, kind) => {
+      const names = traces.filter((t) => t.axis === axis).map((t) => t.label).join(" ");
+      return names && names.length <= AXIS_NAMES_CHARS ? names : KIND_WORDS[kind];
+    };
+    const axes = { left: `${axisName("left", leftKind)} (${units.label(leftKind)})` };
+    if (rightKind) axes.right = `${axisName("right", rightKind)} (${units.label(rightKind)}), dashed`;
     const omitted = checked.filter((i) => !shown.includes(i)).map((i) => group.names[i]);
     this.historyNote.textContent = omitted.length ? `Not drawn (a third unit): ${omitted.join(", ")}` : "";
     this.historyNote.hidden = !omitted.length;

@@ -36,6 +36,7 @@ export function runPanel(ctx, onChanged) {
   const title = h("h3", { id: "hybrid-run-title" }, "No run open");
   const value = (id) => h("dd", { id }, "–");
   const status = value("hybrid-status");
+  status.setAttribute("aria-live", "polite");
   const step = value("hybrid-step");
   const modelTime = value("hybrid-model-time");
   const rate = value("hybrid-rate");

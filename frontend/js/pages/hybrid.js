@@ -11,6 +11,8 @@ import { runPanel } from "../hybrid/run_panel.js";
 import { ENDED, RunFollower } from "../hybrid/run_follower.js";
 import { channelGroups, stepRow, storeColumns } from "../hybrid/step_channels.js";
 
+const MAX_PLOTTED_STEPS = 20000;     // a longer run's plots show its newest steps
+
 /**
  * Mount the hybrid page into ``root``; returns ``{ unmount() }``.
  * @param {HTMLElement} root
@@ -29,7 +31,10 @@ export function mount(root, ctx) {
     if (!unmounted && error.status !== 0 && error.status !== 401) toast(`${what}: ${error.message}`, "error");
   }
 
-  const form = runForm(ctx, (run) => openRun(run));
+  const form = runForm(ctx, (run) => {
+    openRun(run);
+    list.refresh();
+  });
   const panel = runPanel(ctx, (run) => {
     if (open && run.id === open.run.id) {
       panel.show(run);
@@ -64,7 +69,7 @@ export function mount(root, ctx) {
     }
     if (unmounted || token !== opening) return;
     const groups = channelGroups({ dofs: run.dofs, ...model });
-    const store = new RollingStore(storeColumns(groups), Math.max(2, run.total_steps));
+    const store = new RollingStore(storeColumns(groups), Math.min(Math.max(2, run.total_steps), MAX_PLOTTED_STEPS));
     open.plots = new HybridPlots(plotsBox, { store, groups, units });
     open.follower = new RunFollower(api, run.id, {
       onRun(latest) {
