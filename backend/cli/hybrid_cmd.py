@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from backend.gateway.remote_box import RemoteRefused
 from backend.hybrid.coordinator import HybridStepFailed, build_simulation
 from backend.hybrid.model_file import HybridModel, load_model, parse_model
 from backend.hybrid.simulated_site import simulated_site_factory
@@ -96,7 +97,7 @@ def _run(args) -> int:
     model = _with_steps(_load(args.file), args.steps, args.file)
     try:
         simulation = build_simulation(model, simulated_site_factory())
-    except (OSError, ValueError) as error:
+    except (ValueError, RemoteRefused) as error:     # e.g. a remote site that cannot be reached
         raise ValueError(f"{args.file}: {_one_line(error)}") from None
     progress = None if args.json else _Progress(simulation.total_steps)
     records, failure = [], None

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,13 @@ EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "hybrid"
 ELASTIC = EXAMPLES / "sdof-elastic" / "model.json"
 EXPERIMENTAL = EXAMPLES / "sdof-experimental" / "model.json"
 STEPS = 600
+
+
+def _closed_port() -> int:
+    """A loopback port nothing listens on."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
 
 
 def _run_json(capsys, *argv) -> dict:
@@ -79,6 +87,8 @@ def test_the_readable_output_is_a_summary_table(capsys):
     (lambda m: m.update(colour="red"), "colour: unknown key"),
     (lambda m: m["integrator"].update(alpha=-0.5), "integrator.alpha"),
     (lambda m: m["substructures"][0].update(site={"kind": "local"}), "local site is the backend's own worker"),
+    (lambda m: m["substructures"][0].update(site={"kind": "text", "host": "127.0.0.1", "port": _closed_port()}),
+     "cannot reach the text gateway"),
 ])
 def test_a_bad_model_is_one_line_exit_2_and_nothing_run(tmp_path, capsys, change, message):
     model = json.loads(EXPERIMENTAL.read_text())
