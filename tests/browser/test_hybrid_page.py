@@ -137,7 +137,7 @@ def test_a_run_from_a_model_file_is_followed_paused_resumed_and_finished(server,
     _create_from_file(page, path)
     _status(page, "created")
     run = operator.get("/api/hybrid/runs", params={"limit": 1}).json()[0]
-    assert run["status"] == "created" and run["total_steps"] == STEPS and run["name"] == "browser sdof on the served pier"
+    assert (run["status"], run["total_steps"], run["name"]) == ("created", STEPS, "browser sdof on the served pier")
     assert page.locator("#hybrid-step").inner_text() == f"0 of {STEPS}"
 
     page.wait_for_selector("button.hybrid-start:not([disabled])", timeout=UI_TIMEOUT_MS)

@@ -82,11 +82,10 @@ export class HybridPlots {
         this.historyPicks, this.historyNote, this.historyBox),
       h("section", { class: "chart-panel" },
         h("div", { class: "chart-panel-head" }, h("h3", null, "Hysteresis")),
-        h("div", { class: "xy-selectors" },
-          h("label", { for: "hybrid-hysteresis-x" }, "X"),
-          select("hybrid-hysteresis-x", channelOptions, this.state.x, (v) => { this.state.x = v; this.buildHysteresis(); }),
-          h("label", { for: "hybrid-hysteresis-y" }, "Y"),
-          select("hybrid-hysteresis-y", channelOptions, this.state.y, (v) => { this.state.y = v; this.buildHysteresis(); })),
+        h("div", { class: "xy-selectors" }, ...["x", "y"].flatMap((axis) => [
+          h("label", { for: `hybrid-hysteresis-${axis}` }, axis.toUpperCase()),
+          select(`hybrid-hysteresis-${axis}`, channelOptions, this.state[axis],
+            (v) => { this.state[axis] = v; this.buildHysteresis(); })])),
         this.hysteresisBox),
       h("section", { class: "chart-panel" }, ...trajectoryPanel));
     this.buildHistory();
@@ -157,7 +156,8 @@ export class HybridPlots {
 
   axis(column) {
     const c = this.byColumn.get(column);
-    return { column, label: `${c.short} (${this.units.label(c.kind)})`, toDisplay: (si) => this.units.fromSI(c.kind, si) };
+    return { column, label: `${c.short} (${this.units.label(c.kind)})`,
+      toDisplay: (si) => this.units.fromSI(c.kind, si) };
   }
 
   replace(name, box, make) {
