@@ -1,7 +1,9 @@
 """Hybrid runs in the database (issue 13): the model document, the status, every committed step.
 
 A hybrid run keeps the validated model document it was created with (paths
-absolute), its status, and after each committed step that step's
+absolute; at the start, the control-point stiffness each experimental site
+reported is written in as its ``initial_stiffness``, so the saved model is the
+model as run and a resume builds the same K^I), its status, and after each committed step that step's
 ``StepRecord`` (``hybrid_steps``) and the coordinator's state (``hybrid_runs.state``),
 both in one transaction (:func:`commit_step`): a run resumes from exactly the
 steps stored. Statuses::
@@ -19,6 +21,7 @@ read whatever file it names.
 
 from __future__ import annotations
 
+import json
 import logging
 from datetime import datetime
 from pathlib import Path
@@ -103,6 +106,27 @@ def model_of(run: HybridRun) -> HybridModel:
         return parse_model(run.model, source=f"hybrid run {run.id}")
     except ModelFileError as exc:
         raise HybridRunRefused(f"its model no longer validates: {exc}") from None
+
+
+def pin_initial_stiffness(session: Session, run: HybridRun, stiffness: dict[str, list[list[float]]]) -> None:
+    """Write into ``run``'s saved model the control-point stiffness (6×6) each named
+    experimental substructure got from its site at the start, so that a resume builds
+    the same K^I."""
+    model = json.loads(json.dumps(run.model))
+    for substructure in model["substructures"]:
+        if substructure["name"] in stiffness:
+            substructure["initial_stiffness"] = [[float(v) for v in row] for row in stiffness[substructure["name"]]]
+    run.model = model
+    session.commit()
+
+
+def require_rebuildable(run: HybridRun, model: HybridModel) -> None:
+    """Refuse to rebuild a run whose simulated box lived in the process that ran it: a new
+    one would start virgin and at rest, not where the run left its specimen."""
+    simulated = [s.name for s in model.substructures if s.kind == "experimental" and s.site.kind == "simulated"]
+    if simulated:
+        raise HybridRunRefused(f"hybrid run {run.id} cannot resume: the simulated box of {', '.join(simulated)} "
+                               "ended with the backend that ran it (start a new run)")
 
 
 def examples() -> list[dict]:

@@ -6,13 +6,16 @@
 - **start** builds the coordinator (``backend.hybrid.coordinator.build_simulation``)
   with the backend's sites (:func:`backend.services.hybrid_local_site.backend_site_factory`:
   the backend's own worker for ``{"kind": "local"}``) and steps it in a thread;
-  every committed step is stored with the coordinator's state in one transaction;
+  the stiffness each site reported for K^I is written into the saved model, so that
+  a resumed run integrates with the same K^I; every committed step is stored with
+  the coordinator's state in one transaction;
 - **pause** lets the step in progress finish, then holds (the simulation stays in
   memory, the box where that step left it);
 - **resume** continues a paused run, or rebuilds an interrupted one
   (``HybridSimulation.restore`` with the stored state and history: numerical
   substructures replay their committed displacements, experimental ones are where
-  the last step left them);
+  the last step left them; a simulated box in this process is not, so such a run
+  does not resume once its simulation is gone);
 - **abort** ends the run; a step in progress on the backend's box is held where it is.
 
 A step that fails (the site refused, not converged, a trip) ends the run as
@@ -99,7 +102,10 @@ class HybridRunEngine:
             archive.require_action(run, "start")
             self._require_box_free(session, run_id)
             active = _Active(run_id, user.id)
-            active.simulation = self._build(active, archive.model_of(run))
+            reported: dict[str, list[list[float]]] = {}
+            active.simulation = self._build(active, archive.model_of(run), reported)
+            if reported:
+                archive.pin_initial_stiffness(session, run, reported)
             self._launch(session, user, active, "start")
             return self.view(session, run_id)
 
@@ -121,8 +127,10 @@ class HybridRunEngine:
             active = self._active
             if active is None or active.run_id != run_id or active.simulation is None:
                 self._require_box_free(session, run_id)
+                model = archive.model_of(run)
+                archive.require_rebuildable(run, model)
                 active = _Active(run_id, user.id)
-                active.simulation = self._build(active, archive.model_of(run))
+                active.simulation = self._build(active, model)
                 if run.state is not None:
                     self._restore(active, run.state, archive.history(session, run_id))
             active.user_id, active.in_control = user.id, True
@@ -237,9 +245,20 @@ class HybridRunEngine:
             raise archive.HybridRunRefused(f"hybrid run {run_id} is not stepping here")
         return active
 
-    def _build(self, active: _Active, model: HybridModel) -> HybridSimulation:
+    def _build(self, active: _Active, model: HybridModel,
+               reported: dict[str, list[list[float]]] | None = None) -> HybridSimulation:
+        """The simulation of ``model`` on this run's sites; ``reported`` gets the control-point
+        stiffness each site gave a substructure whose model names none (its K^I, Eq. 2.11)."""
+        sites = self.sites_for(lambda: self._withdrawn(active))
+
+        def recording(site_model, substructure):
+            site = sites(site_model, substructure)
+            if reported is not None and substructure.initial_stiffness is None:
+                reported[substructure.name] = site.stiffness()
+            return site
+
         try:
-            return self.build(model, self.sites_for(lambda: self._withdrawn(active)))
+            return self.build(model, recording)
         except (ValueError, OSError, RemoteRefused, HybridStepFailed) as exc:
             raise archive.HybridRunRefused(f"the run cannot start: {exc}") from None
 

@@ -380,8 +380,9 @@ class FakeBox:
     the step going (``waiting`` set) asking it again, as the backend's LocalSite does; a
     spring of ``stiffness`` N/m along x."""
 
-    def __init__(self, withdrawn, stiffness: float = 1.0e6):
+    def __init__(self, withdrawn, stiffness: float = 1.0e6, reported: float | None = None):
         self.withdrawn, self.k = withdrawn, stiffness
+        self.reported = stiffness if reported is None else reported        # what stiffness() says
         self.release, self.waiting = threading.Event(), threading.Event()
         self.release.set()
         self.held: list[str] = []
@@ -400,7 +401,7 @@ class FakeBox:
             time.sleep(0.01)
 
     def stiffness(self):
-        return np.diag([self.k, 1, 1, 1, 1, 1]).tolist()
+        return np.diag([self.reported, 1, 1, 1, 1, 1]).tolist()
 
     def close(self):
         pass
@@ -414,12 +415,12 @@ def _local_model(steps: int = STEPS) -> dict:
     return model
 
 
-def _fake_boxes(app) -> list[FakeBox]:
+def _fake_boxes(app, reported: float | None = None) -> list[FakeBox]:
     boxes = []
 
     def sites_for(withdrawn):
         def factory(site, substructure):
-            boxes.append(FakeBox(withdrawn))
+            boxes.append(FakeBox(withdrawn, reported=reported))
             return boxes[-1]
         return factory
 
@@ -563,3 +564,47 @@ def test_a_paused_run_stays_paused_across_a_restart_and_resumes_from_the_archive
         client.wait(run_id, lambda r: r["status"] == "done")
         records = client.steps(run_id)
     np.testing.assert_allclose([r["displacement"] for r in records], _uninterrupted(document), rtol=0, atol=1e-15)
+
+
+def test_a_resumed_run_on_the_box_keeps_the_stiffness_it_started_with(tmp_path):
+    data_dir = tmp_path / "data"
+    document = _local_model()
+    with app_without_worker(data_dir) as http:
+        client = Client(http)
+        boxes = _fake_boxes(http.app)
+        run_id = client.create(document)["id"]
+        client.act(run_id, "start")
+        saved = client.get(f"/api/hybrid/runs/{run_id}/model").json()
+        assert saved["substructures"][0]["initial_stiffness"] == boxes[0].stiffness()      # K^I as run
+        client.wait(run_id, lambda r: r["step"] >= 10)
+        boxes[0].release.clear()
+        assert boxes[0].waiting.wait(10)
+    # the backend stopped mid-step: the step withdrawn, the run interrupted
+    with app_without_worker(data_dir) as http:
+        client = Client(http, new_users=False)
+        stopped = client.run(run_id)
+        assert stopped["status"] == "interrupted" and "the backend is stopping" in stopped["error"]
+        _fake_boxes(http.app, reported=2.0e6)                     # the box's Jacobian moved on meanwhile
+        client.act(run_id, "resume")
+        client.wait(run_id, lambda r: r["status"] == "done")
+        records = client.steps(run_id)
+    reference = build_simulation(parse_model(document), lambda site, sub: FakeBox(lambda: None))
+    np.testing.assert_allclose([r["displacement"] for r in records], [r.displacement for r in run(reference)],
+                               rtol=0, atol=1e-15)
+
+
+def test_a_run_on_a_simulated_box_in_the_backend_does_not_resume_without_it(tmp_path):
+    import sqlite3
+
+    data_dir = tmp_path / "data"
+    model = _local_model()
+    model["substructures"][0]["site"] = {"kind": "simulated", "specimen": {"kind": "linear-beam-column"}}
+    with app_without_worker(data_dir) as http:
+        run_id = Client(http).create(model)["id"]
+    with sqlite3.connect(data_dir / "lbcb-om.sqlite3") as db:
+        db.execute("UPDATE hybrid_runs SET status = 'interrupted' WHERE id = ?", (run_id,))
+    with app_without_worker(data_dir) as http:
+        client = Client(http, new_users=False)
+        refused = client.act(run_id, "resume", expect=409)
+        assert "the simulated box of column ended with the backend" in refused["detail"]
+        assert client.run(run_id)["status"] == "interrupted"
