@@ -12,7 +12,7 @@ a ``backend.gateway.mapping.Mapping`` (T, s_d, s_f, held loads; report §8.3.1,
 §8.3.3)::
 
     target     u = s_d·T·d on displacement DOFs, the held load on load DOFs
-    force      r = s_f·Tᵀ·F            (F: the measured control-point loads)
+    force      r = s_f·Tᵀ·F            (F = F^m − K_c·(u^m − u^t): the measured loads, Eq. 2.11)
     stiffness  K^I = s_f·s_d·Tᵀ·K_c·T  (K_c: K at the control point, held DOFs condensed)
 
 so that the coordinator imposes the alpha-OS predictor displacement (Eq. 2.9)

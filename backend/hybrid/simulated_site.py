@@ -30,7 +30,7 @@ from pydantic import BaseModel
 from backend.gateway.remote_box import DOF_COUNT, RemoteRefused
 from backend.hybrid.experimental import ExperimentalSite, SiteStepResult
 from control_worker.control.faults import StepFault
-from control_worker.control.mixed_mode import ControlMode, MixedModeController, MixedModeSettings, parse_modes
+from control_worker.control.mixed_mode import MixedModeController, MixedModeSettings, parse_modes
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import ControllerStopped
 from control_worker.scenarios import start_box
@@ -99,10 +99,8 @@ class SimulatedSite:
             result = self.controller.run_step(target, chosen)
         except (StepFault, ControllerStopped, ValueError) as error:
             raise RemoteRefused(str(error)) from error
-        load_axes = [j for j, mode in enumerate(chosen) if mode is ControlMode.LOAD]
         return SiteStepResult(measured=result.measured.tolist(), loads=result.loads.tolist(),
-                              converged=result.converged,
-                              iterations=result.iterations if load_axes else 0)
+                              converged=result.converged, iterations=result.iterations)
 
     def stiffness(self) -> list[list[float]]:
         """The controller's stiffness Jacobian now (Broyden-updated, Eq. 5.9), 6×6."""
