@@ -3,10 +3,10 @@
 A hybrid run keeps the validated model document it was created with (paths
 absolute; at the start, the control-point stiffness each experimental site
 reported is written in as its ``initial_stiffness``, so the saved model is the
-model as run and a resume builds the same K^I), its status, and after each committed step that step's
-``StepRecord`` (``hybrid_steps``) and the coordinator's state (``hybrid_runs.state``),
-both in one transaction (:func:`commit_step`): a run resumes from exactly the
-steps stored. Statuses::
+model as run and a resume builds the same K^I), its status, and after each
+committed step that step's ``StepRecord`` (``hybrid_steps``) and the
+coordinator's state (``hybrid_runs.state``), both in one transaction
+(:func:`commit_step`): a run resumes from exactly the steps stored. Statuses::
 
     created ─start─▶ running ─pause─▶ paused ─resume─▶ running ─▶ done
                       │  └─ a failed step ─▶ failed
