@@ -69,8 +69,10 @@ export function mount(root, ctx) {
     }
     if (unmounted || token !== opening) return;
     const groups = channelGroups({ dofs: run.dofs, ...model });
-    const store = new RollingStore(storeColumns(groups), Math.min(Math.max(2, run.total_steps), MAX_PLOTTED_STEPS));
+    const rows = Math.min(Math.max(2, run.total_steps), MAX_PLOTTED_STEPS);
+    const store = new RollingStore(storeColumns(groups), rows);
     open.plots = new HybridPlots(plotsBox, { store, groups, units });
+    let lastError = "";         // a failure repeated at every poll is shown once, until steps come again
     open.follower = new RunFollower(api, run.id, {
       onRun(latest) {
         if (token !== opening) return;
@@ -81,10 +83,14 @@ export function mount(root, ctx) {
       },
       onSteps(records) {
         if (token !== opening) return;
+        lastError = "";
         for (const record of records) store.push(stepRow(groups, record));
         open.plots.update();
       },
-      onError: (error) => fail(`run ${run.id}`, error),
+      onError(error) {
+        if (error.message !== lastError) fail(`run ${run.id}`, error);
+        lastError = error.message;
+      },
     });
   }
 
