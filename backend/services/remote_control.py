@@ -160,8 +160,8 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
 
     The wait reads the worker's shared-memory snapshot (published every tick), not its
     command socket: a snapshot from the start's tick on shows the step running, so the
-    first one that shows it ended is the end. One ``status`` then says how it ended: the
-    worker counts the plans it ended early (a trip, a cancel, a fault, the e-stop).
+    first one that shows it ended is the end, and says how it ended: the worker counts
+    the plans it ended early (a trip, a cancel, a fault, the e-stop).
 
     ``withdrawn`` is asked while the step runs: a reason, and the box holds and the step is
     refused (RemoteRefused); the same after :data:`STEP_TIMEOUT_S`. ``on_started`` runs once
@@ -179,10 +179,10 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
             hold_worker(state, reason)
             refuse(f"the step did not end ({reason}); the box holds")
         time.sleep(POLL_PERIOD_S)
-    ended = send(state, "status", {})
-    pose, loads, _ = measured(state)
-    converged = ended["phase"] == "idle" and ended["interruptions"] == started["interruptions"]
-    return {"measured": pose, "loads": loads, "converged": converged, "phase": ended["phase"]}
+    phase = PHASES[int(snapshot["phase"])]
+    converged = phase == "idle" and int(snapshot["interruptions"]) == started["interruptions"]
+    pose, loads, _ = _measured_in(state, snapshot)
+    return {"measured": pose, "loads": loads, "converged": converged, "phase": phase}
 
 
 def _snapshot(state) -> dict:
@@ -193,7 +193,11 @@ def _snapshot(state) -> dict:
 
 
 def measured(state) -> tuple[list[float], list[float], list[list[float]]]:
-    snapshot = _snapshot(state)
+    """The control point's pose and loads and the stiffness Jacobian, from the latest snapshot."""
+    return _measured_in(state, _snapshot(state))
+
+
+def _measured_in(state, snapshot: dict) -> tuple[list[float], list[float], list[list[float]]]:
     pose = np.asarray(snapshot["measured_displacement"], dtype=float).reshape(-1)[:6]
     loads = np.asarray(snapshot["measured_load"], dtype=float).reshape(-1)[:6]
     stiffness = np.asarray(snapshot["stiffness"], dtype=float).reshape(-1)[:36].reshape(6, 6)

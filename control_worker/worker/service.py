@@ -69,7 +69,7 @@ PRESSURE_CODES = {Pressure.OFF: 0, Pressure.LOW: 1, Pressure.HIGH: 2}
 _TICK_SIGNALS = ("time", "wall_time", "step", "substep", "iteration", "phase", "actuator_command",
                  "stroke", "force", "servo_error", "cartesian_target", "cartesian_command",
                  "measured_displacement", "measured_load", "pressure_state", "limit_state", "period_s",
-                 "compute_s", "lateness_s", "overruns", "late_ticks", "max_lateness_s")
+                 "compute_s", "lateness_s", "overruns", "late_ticks", "max_lateness_s", "interruptions")
 _NO_PARAMS = frozenset({"status", "auto_balance", "fault_reset", "cancel", "shutdown", "reset_timing",
                         "attach_specimen", "calibration_status", "calibration_reject"})
 # What ends a step or a plan but is the controller working as designed (a
@@ -497,7 +497,7 @@ class Worker:
             PHASE_CODES[self.phase], *runner.command, *strokes, *forces, *runner.servo_error,
             *runner.target_pose.tolist(), *runner.cartesian_command, *pose, *loads,
             PRESSURE_CODES[self.daq.pressure], runner.limit_bits, t.period_s, t.compute_s,
-            t.lateness_s, t.overruns, t.late_ticks, t.max_lateness_s])
+            t.lateness_s, t.overruns, t.late_ticks, t.max_lateness_s, self.interruptions])
         if self.mixed is not None:
             self.shm.values["stiffness"][0] = self.mixed.stiffness
         self.shm.publish()

@@ -123,6 +123,7 @@ SIGNALS: tuple[Signal, ...] = (
     Signal("overruns", "", (), integer=True),
     Signal("late_ticks", "", (), integer=True),
     Signal("max_lateness_s", "s", ()),
+    Signal("interruptions", "", (), integer=True),      # plans and steps the worker ended early
 )
 DEFAULT_RING_SIGNALS = ("time", "phase", "stroke", "force", "measured_displacement",
                         "measured_load", "actuator_command")

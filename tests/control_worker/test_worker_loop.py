@@ -166,6 +166,8 @@ def test_a_started_plan_names_its_tick_and_an_early_end_is_counted(worker):
         worker._tick(worker.clock.wait()[0])
         worker._cancel({})
         assert worker._status({})["interruptions"] == started["interruptions"] + 1
+        worker._tick(worker.clock.wait()[0])
+        assert reader.snapshot()["interruptions"] == started["interruptions"] + 1   # published too
         worker._cancel({})                                                 # nothing running: not counted
         assert worker._status({})["interruptions"] == started["interruptions"] + 1
     finally:
