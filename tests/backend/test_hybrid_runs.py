@@ -464,8 +464,8 @@ def test_a_local_site_uses_the_workers_mixed_mode_settings(app_client):
 
 class FakeWorker:
     """The worker as LocalSite sees it (its command socket and its shared-memory snapshot):
-    once a step is sent, the snapshots show ``phases``, then idle; ``ended_early`` the worker
-    counted the step as ended early (a trip, a cancel)."""
+    once a step is sent, the snapshots show ``phases``, then idle; ``ended_early``: they count
+    the step as ended early (a trip, a cancel)."""
 
     def __init__(self, phases=(), ended_early: bool = False):
         self.phases, self.ended_early, self.calls, self.stepping = list(phases), ended_early, [], False
@@ -475,20 +475,19 @@ class FakeWorker:
         if method == "step":
             self.stepping = True
             return {"started": "step", "time": 1.0, "interruptions": 0}
-        if method == "status":
-            return {"phase": "idle", "interruptions": int(self.ended_early)}
         return {}
 
     def snapshot(self):
         from control_worker.worker.service import PHASES
 
         phase = self.phases.pop(0) if self.stepping and self.phases else "idle"
-        return {"time": 1.0, "phase": PHASES.index(phase), "cartesian_target": np.zeros(6),
+        return {"time": 1.0, "phase": PHASES.index(phase), "interruptions": int(self.ended_early and self.stepping),
+                "cartesian_target": np.zeros(6),
                 "measured_displacement": [1e-4, 0, 0, 0, 0, 0], "measured_load": [300.0, 0, 0, 0, 0, 0],
                 "stiffness": np.zeros(36)}
 
     def sent(self) -> list[str]:
-        return [method for method, _ in self.calls if method != "status"]
+        return [method for method, _ in self.calls]
 
 
 def _local_site(phases=(), ended_early: bool = False, withdrawn=lambda: None):
