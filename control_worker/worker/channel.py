@@ -176,6 +176,7 @@ class CommandChannel:
         self.immediate = immediate
         self.on_connect = on_connect
         self.requests: queue.SimpleQueue[Request] = queue.SimpleQueue()
+        self._arrived = threading.Event()          # set when a request is queued for the loop
         self._clients: set[Client] = set()
         self._lock = threading.Lock()
         if os.path.exists(path):
@@ -228,11 +229,18 @@ class CommandChannel:
         handler = self.immediate.get(request.method)
         if handler is None:
             self.requests.put(request)
+            self._arrived.set()
             return
         try:
             self.reply(request, result=handler(request))
         except Exception as exc:  # noqa: BLE001 - every failure goes back to the caller
             self.reply(request, error=exc)
+
+    def wait_for_requests(self, timeout_s: float) -> None:
+        """Block (the GIL released) until a request is queued or ``timeout_s`` passed."""
+        if self.requests.empty():
+            self._arrived.wait(timeout_s)
+        self._arrived.clear()
 
     def drain(self, limit: int = 16) -> list[Request]:
         """Up to ``limit`` queued requests, oldest first (never blocks)."""

@@ -219,6 +219,8 @@ class _Journaler(threading.Thread):
 
 # Idle virtual-clock ticks between two GIL releases (see Worker.run).
 IDLE_YIELD_TICKS = 16
+#: Longest an idle virtual loop blocks at such a release, waiting for a command, s.
+IDLE_WAIT_S = 0.0001
 
 
 class Worker:
@@ -318,8 +320,10 @@ class Worker:
                     # An idle virtual loop lets go of the GIL now and then: it never
                     # sleeps otherwise, and the command and journal threads would wait
                     # the interpreter's 5 ms switch interval at every step of a command
-                    # (~0.1-0.2 s a command). While something moves it runs flat out.
-                    time.sleep(0)
+                    # (~0.1-0.2 s a command). It blocks (not sleep(0), after which it
+                    # mostly took the GIL straight back) until a command comes or
+                    # IDLE_WAIT_S passed. While something moves it runs flat out.
+                    self.channel.wait_for_requests(IDLE_WAIT_S)
                 if tick_s >= next_gc and compute_s < 0.3 * self.clock.period_s:
                     gc.collect(0)        # the young generation, in this tick's slack
                     next_gc = tick_s + 1.0
