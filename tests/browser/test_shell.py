@@ -10,7 +10,7 @@ import pytest
 from playwright.sync_api import expect
 
 pytestmark = pytest.mark.browser
-ROUTES = ("monitor", "control", "settings", "archive", "view3d")
+ROUTES = ("monitor", "control", "hybrid", "settings", "archive", "view3d")
 LIVE_TIMEOUT_MS = 20_000
 
 
