@@ -104,9 +104,13 @@ class HybridRunEngine:
             active = _Active(run_id, user.id)
             reported: dict[str, list[list[float]]] = {}
             active.simulation = self._build(active, archive.model_of(run), reported)
-            if reported:
-                archive.pin_initial_stiffness(session, run, reported)
-            self._launch(session, user, active, "start")
+            try:
+                if reported:
+                    archive.pin_initial_stiffness(session, run, reported)
+                self._launch(session, user, active, "start")
+            except BaseException:
+                self._release(active)                # its sites closed, the run still created
+                raise
             return self.view(session, run_id)
 
     def pause(self, session, user: User, run_id: int) -> dict:
@@ -131,8 +135,14 @@ class HybridRunEngine:
                 archive.require_rebuildable(run, model)
                 active = _Active(run_id, user.id)
                 active.simulation = self._build(active, model)
-                if run.state is not None:
-                    self._restore(active, run.state, archive.history(session, run_id))
+                try:
+                    if run.state is not None:
+                        self._restore(active, run.state, archive.history(session, run_id))
+                    self._launch(session, user, active, "resume")
+                except BaseException:
+                    self._release(active)
+                    raise
+                return self.view(session, run_id)
             active.user_id, active.in_control = user.id, True
             active.pause.clear()
             active.stamps.clear()
@@ -266,7 +276,6 @@ class HybridRunEngine:
         try:
             active.simulation.restore(state, [StepRecord.from_dict(record) for record in history])
         except (ValueError, TypeError, HybridStepFailed) as exc:
-            active.simulation.close()
             raise archive.HybridRunRefused(f"the run cannot resume: {exc}") from None
 
     def _launch(self, session, user: User, active: _Active, action: str) -> None:

@@ -607,3 +607,20 @@ def test_a_run_on_a_simulated_box_in_the_backend_does_not_resume_without_it(tmp_
         refused = client.act(run_id, "resume", expect=409)
         assert "the simulated box of column ended with the backend" in refused["detail"]
         assert client.run(run_id)["status"] == "interrupted"
+
+
+def test_a_stored_state_that_does_not_fit_is_refused_and_nothing_changes(tmp_path):
+    import sqlite3
+
+    data_dir = tmp_path / "data"
+    with app_without_worker(data_dir) as http:
+        run_id = Client(http).create(_model())["id"]
+    with sqlite3.connect(data_dir / "lbcb-om.sqlite3") as db:
+        db.execute("UPDATE hybrid_runs SET status = 'interrupted', step = 5, state = ? WHERE id = ?",
+                   (json.dumps({"index": 5, "d": [0.0]}), run_id))
+    with app_without_worker(data_dir) as http:
+        client = Client(http, new_users=False)
+        refused = client.act(run_id, "resume", expect=409)
+        assert "cannot resume" in refused["detail"] and "index, d, v, a, r and f_n" in refused["detail"]
+        assert client.run(run_id)["status"] == "interrupted"
+        assert client.act(run_id, "abort")["status"] == "aborted"
