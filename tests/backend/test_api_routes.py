@@ -664,7 +664,8 @@ def test_commands_status_balance_pressure_step(api):
     assert api.command("pressure", "operator1", state="high").json() == {"result": {"pressure": "high"}}
     before = api.status()
     started = api.command("step", "operator1", target=X_1MM, settings=SHORT).json()["result"]
-    assert started == {"started": "step", "phase": "ramp"}
+    assert started["started"] == "step" and started["phase"] == "ramp"
+    assert started["time"] >= before["time"] and started["interruptions"] == before["interruptions"]
     busy = api.command("step", "operator1", expect=409, target=HOME, settings=SHORT)
     assert "busy" in busy.json()["detail"]
     after = api.wait_status(lambda s: s["phase"] == "idle" and s["steps"] > before["steps"], 15.0, "the step")
