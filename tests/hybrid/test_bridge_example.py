@@ -5,8 +5,8 @@
 §8.3.3) and piers 2-4 computed. The README's numbers are checked here (the
 first frequency of Table 7.1, the held load as the scaled gravity load), and
 the hybrid run is compared with the same bridge all numerical on the first
-300 steps of the record (3 s, through the Rinaldi pulse: ~3-6 s of wall time
-on this machine).
+300 steps of the record (3 s, through the Rinaldi pulse): 1.1 s of wall time on
+this machine when quiet, ~6 s under a load average of 10.
 """
 
 from __future__ import annotations
