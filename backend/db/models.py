@@ -253,3 +253,38 @@ class HybridStep(Base):
     hybrid_run_id: Mapped[int] = mapped_column(ForeignKey("hybrid_runs.id", ondelete="CASCADE"))
     index: Mapped[int] = mapped_column(Integer)
     record: Mapped[dict[str, Any]]
+
+
+class Invitation(Base):
+    """A viewer invitation (issue 15): a link that opens viewer sessions until ``expires_at``
+    or a revocation, optionally only while one run is open; only the SHA-256 (hex) of its
+    token is stored. ``uses`` counts the sessions it opened."""
+
+    __tablename__ = "invitations"
+    __table_args__ = (CheckConstraint("role = 'viewer'", name="role"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    label: Mapped[str] = mapped_column(String(100))
+    role: Mapped[str] = mapped_column(String(16), default="viewer")
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[datetime]
+    revoked_at: Mapped[datetime | None]
+    uses: Mapped[int] = mapped_column(Integer, default=0)
+    last_used_at: Mapped[datetime | None]
+
+
+class InvitationSession(Base):
+    """A viewer session opened through an invitation (no user account behind it)."""
+
+    __tablename__ = "invitation_sessions"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    invitation_id: Mapped[int] = mapped_column(ForeignKey("invitations.id", ondelete="CASCADE"), index=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[datetime]
+    last_seen: Mapped[datetime] = mapped_column(default=utcnow)
+    address: Mapped[str | None] = mapped_column(String(64))
