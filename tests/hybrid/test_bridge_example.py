@@ -49,7 +49,8 @@ def _frequencies_hz(model) -> np.ndarray:
 def test_the_example_is_one_experimental_pier_and_three_numerical_ones():
     model = load_model(BRIDGE_MODEL)
     kinds = {sub.name: sub.kind for sub in model.substructures}
-    assert kinds == {"pier1": "experimental", "pier2": "numerical", "pier3": "numerical", "pier4": "numerical"}
+    assert kinds == {"pier1": "experimental", "pier2": "numerical", "pier3": "numerical",
+                     "pier4": "numerical"}
     experimental = model.substructures[0]
     assert isinstance(experimental, ExperimentalSubstructureModel)
     assert experimental.site.preset.startswith("fifth-scale")
@@ -69,7 +70,8 @@ def test_the_first_frequency_is_table_7_1s_and_the_held_load_is_the_scaled_gravi
     deck_mass_kg = model.mass_matrix()[0, 0]
     side_m, middle_m = 30.48, 36.58
     bents_share = (side_m + middle_m) / (2 * side_m + middle_m)
-    assert 4 * mapping.held_loads[2] * mapping.force_scale == pytest.approx(deck_mass_kg * G * bents_share, rel=1e-4)
+    carried_n = 4 * mapping.held_loads[2] * mapping.force_scale
+    assert carried_n == pytest.approx(deck_mass_kg * G * bents_share, rel=1e-4)
     # stiffness similitude: s_f·s_d = 20, Table B.1's length scale
     assert mapping.force_scale * mapping.displacement_scale == pytest.approx(20.0, rel=1e-4)
 
