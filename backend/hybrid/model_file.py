@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import Annotated, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_serializer, field_validator,
+                      model_validator)
 
 from backend.gateway.mapping import DOF_NAMES, Mapping, MappingError, mapping_from_dict
 from backend.hybrid import ground_motion
@@ -225,6 +226,13 @@ class ExperimentalSubstructureModel(_SubstructureBase):
         None, description="6×6 at the control point, specimen units (N/m, N/rad, N·m/m, N·m/rad)")
     ramp_hold: RampHoldSettings | None = None
     mixed_mode: MixedModeSettings | None = None
+
+    @field_serializer("ramp_hold", "mixed_mode")
+    def _only_what_was_set(self, settings: BaseModel | None):
+        """Overrides stay overrides: a saved model re-parsed must mean what the file
+        meant (dumping every default would make them all overrides, e.g. the
+        controller's 2 s ramps over the site's fast hybrid ones)."""
+        return None if settings is None else settings.model_dump(mode="json", exclude_unset=True)
 
     @field_validator("initial_stiffness")
     @classmethod

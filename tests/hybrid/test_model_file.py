@@ -70,6 +70,27 @@ def test_saved_model_is_json_safe_absolute_and_reloads_the_same(folder):
     assert parse_model(saved, base_dir=Path("/nowhere")) == model
 
 
+def test_a_saved_model_keeps_its_control_overrides_overrides(folder):
+    """A section that sets one field must not come back from a save setting them all (the
+    controller's 2 s default ramps over the simulated site's fast hybrid ones)."""
+    from backend.hybrid.simulated_site import site_from_model
+
+    spec = copy.deepcopy(TWO_PIERS)
+    spec["substructures"][1]["mixed_mode"] = {"max_iterations": 7}
+    spec["substructures"][1]["ramp_hold"] = {"hold_time_s": 0.02}
+    model = load_model(write_json(folder, spec))
+    saved = json.loads(json.dumps(model.model_dump(mode="json")))
+    assert saved["substructures"][1]["mixed_mode"] == {"max_iterations": 7}
+    again = parse_model(saved)
+    for substructure in (model.substructures[1], again.substructures[1]):
+        site = site_from_model(substructure.site, substructure)
+        mixed, ramp_hold = site.controller.settings, site.runner.settings
+        site.close()
+        assert mixed.max_iterations == 7
+        assert mixed.directional.ramp_time_s == ramp_hold.ramp_time_s < 1.0
+        assert ramp_hold.hold_time_s == 0.02
+
+
 def test_toml_model_is_the_same_model(folder):
     toml = f"""
 name = "two piers"
