@@ -19,7 +19,7 @@ With ``predictor`` on (the default) the load axes also move in the directional
 ramp, by what K̃ and its change along the path predict, and the iterative
 increments allow for the servo's lag (``load_predictor.py``): on the RC-pier
 protocol of Fig. 5.13 the iterative ramps per step fall from a mean of 2.31
-(max 4) to 0.69 (max 2). Off, the steps are the report's, bit for bit.
+(max 4) to 0.76 (max 2). Off, the steps are the report's, bit for bit.
 """
 
 from __future__ import annotations
@@ -186,7 +186,8 @@ class MixedModeController:
         self.skipped_updates = 0
         self._last_u: np.ndarray | None = None      # the last measured pose and loads
         self._last_f: np.ndarray | None = None
-        self.predictor = (LoadPredictor(self.settings.max_increment, self.settings.noise_floor)
+        self.predictor = (LoadPredictor(self.settings.max_increment, self.settings.noise_floor,
+                                        self.settings.load_tolerance)
                           if self.settings.predictor else None)
 
     # ---- Broyden, Eqs. (5.9) and (5.15) ---------------------------------------------

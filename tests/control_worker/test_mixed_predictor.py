@@ -108,10 +108,29 @@ def test_predicted_increments_are_capped():
     np.testing.assert_array_equal(predictor.command_increment(np.array([-5e-3]), [2]), [-1e-3])
 
 
+def test_a_small_move_keeps_the_load_axes_unless_the_load_is_off():
+    # A hybrid step's increment (50 µm) measures no secant: the coupling is left out and,
+    # the last load being within tolerance, the load axes stay put (Eq. 5.8); a 1 mm
+    # step predicts the coupling; a load outside its tolerance is corrected either way.
+    stiffness = _stiffness()
+    stiffness[2, 0] = -1e6                          # f_z falls 1 kN per mm of x
+    predictor = LoadPredictor(max_increment=(1e-3,) * 3 + (0.01,) * 3, noise_floor=(3e-6,) * 6,
+                              load_tolerance=(40.0,) * 6)
+    last_f = np.array([0.0, 0.0, AXIAL_N - 10.0, 0.0, 0.0, 0.0])
+    target = np.array([50e-6, 0.0, AXIAL_N, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(predictor.directional(stiffness, target, np.zeros(6), last_f, [2]), [0.0])
+    target[0] = 1e-3
+    step = predictor.directional(stiffness, target, np.zeros(6), last_f, [2])
+    np.testing.assert_allclose(step, [(10.0 + 1e6 * 1e-3) / KZ])
+    target[0], last_f[2] = 50e-6, AXIAL_N - 400.0
+    np.testing.assert_allclose(predictor.directional(stiffness, target, np.zeros(6), last_f, [2]),
+                               [400.0 / KZ])
+
+
 def test_rc_pier_protocol_converges_mostly_in_the_directional_ramp():
     # The target on the bench protocol (Fig. 5.13, seed 0): mean <= 1.3
     # iterative ramps per step, max <= 3, every step within tolerance. With the
-    # predictor off: mean 2.31, max 4.
+    # predictor off: mean 2.31, max 4 (seeds 1 and 2 with the predictor: 0.73 / 2, 0.92 / 3).
     chosen = scenario("rc-pier-lateral-axial")
     runner = start_box(SimulatedBoxConfig(specimen=chosen.specimen, seed=0), chosen.settings)
     stiffness = make_specimen(chosen.specimen.kind).elastic_stiffness()
