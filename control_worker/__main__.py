@@ -15,6 +15,7 @@ import tempfile
 from pathlib import Path
 
 from control_worker import compiled
+from control_worker.hardware.factory import build_daq
 from control_worker.worker import realtime
 from control_worker.worker.config import WorkerConfig
 
@@ -29,8 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--clock", choices=("realtime", "virtual"), default="realtime")
     parser.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz (default 1000)")
     parser.add_argument("--plant", choices=("process", "inprocess"),
-                        help="simulated box in its own process (default with the realtime clock: "
-                             "hydraulics outlive the controller) or inside the worker (virtual clock)")
+                        help="simulated hardware: the plant in its own process (hydraulics outlive the "
+                             "controller) or inside the worker (virtual clock); default: the configuration's "
+                             "hardware.plant (auto: own process with the realtime clock)")
     parser.add_argument("--plant-link", help="plant-link segment name (default: <shm>-plant)")
     parser.add_argument("--seconds", type=float, help="stop after this much loop time")
     parser.add_argument("--rt-priority", type=int, default=50,
@@ -40,35 +42,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _plant_daq(link: str, config_path: str | None, rate_hz: float):
-    """Attach to the plant process behind ``link``, starting one if none runs."""
-    from control_worker.hardware.plant_link import PlantDaq, PlantLinkError
-    from control_worker.simulation.plant_process import spawn
-
-    try:
-        return PlantDaq(link, rate_hz)
-    except PlantLinkError:
-        spawn(link, config_path, rate_hz)
-        return PlantDaq(link, rate_hz)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(levelname)s %(message)s")
     from control_worker.worker.service import Worker
 
-    plant = args.plant or ("process" if args.clock == "realtime" else "inprocess")
-    if plant == "process" and args.clock == "virtual":
-        print("control_worker: error: a plant process runs in real time; use --plant inprocess "
-              "with the virtual clock", file=sys.stderr)
-        return 2
     # SIGTERM before the loop runs (during start-up) must still end in a clean close.
     stop_requested = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop_requested.update(now=True))
     try:
         config = WorkerConfig.load(args.config)
-        daq = _plant_daq(args.plant_link or f"{args.shm}-plant", args.config, args.rate) \
-            if plant == "process" else None
+        daq = build_daq(config.hardware, args.rate, clock=args.clock, plant=args.plant,
+                        link=args.plant_link or f"{args.shm}-plant", config_path=args.config)
         worker = Worker(config, args.socket, args.shm, Path(args.journal), args.clock, args.rate, daq)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"control_worker: error: {exc}", file=sys.stderr)

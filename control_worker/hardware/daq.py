@@ -4,13 +4,17 @@ A DAQ samples the LVDTs and load cells, sets the analog controllers'
 set-points, switches hydraulic pressure and trips the e-stop. ``tick`` ends a
 control period: a real DAQ waits for the next sample clock; the simulated one
 advances its plant by the period (a virtual clock, as fast as the CPU allows).
+
+A real DAQ is another implementation of :class:`Daq`, loaded by
+:mod:`control_worker.hardware.factory` from the configuration's ``hardware``
+section; ``docs/hardware.md`` is the contract it fills (units, timing, what
+each call must do on a fault).
 """
 
 from __future__ import annotations
 
 from enum import Enum
-from typing import Protocol
-
+from typing import Protocol, runtime_checkable
 
 
 class Pressure(str, Enum):
@@ -21,6 +25,7 @@ class Pressure(str, Enum):
     HIGH = "high"
 
 
+@runtime_checkable
 class Daq(Protocol):
     period_s: float
 
@@ -32,4 +37,5 @@ class Daq(Protocol):
     @property
     def pressure(self) -> Pressure: ...
     def emergency_stop(self) -> None: ...
-    def tick(self) -> float: ...                     # returns the time of the next sample, s
+    def tick(self) -> float: ...                     # virtual clock: end the period; the next sample's time, s
+    def advance_to(self, time_s: float) -> None: ... # real-time clock: the loop's time now, s

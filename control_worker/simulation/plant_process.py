@@ -125,14 +125,17 @@ class Plant:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m control_worker.simulation.plant_process")
     parser.add_argument("--link", required=True, help="plant-link shared-memory name")
-    parser.add_argument("--config", help="worker configuration JSON (its 'box' is used)")
+    parser.add_argument("--config", help="worker configuration JSON (its simulated 'hardware' is used)")
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--rt-priority", type=int, default=40,
                         help="SCHED_FIFO priority, below the worker's (0 for none)")
     parser.add_argument("--cpu", type=int, default=0, help="CPU to pin to (default 0: not the worker's)")
     args = parser.parse_args(argv)
     try:
-        box = SimulatedBox(WorkerConfig.load(args.config).box)
+        hardware = WorkerConfig.load(args.config).hardware
+        if hardware.kind != "simulated":
+            raise ValueError(f"the configuration's hardware is {hardware.kind!r}, not a simulated box")
+        box = SimulatedBox(hardware)
         shm, values = create_link(args.link)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"plant: error: {exc}", file=sys.stderr)

@@ -46,8 +46,10 @@ from control_worker.control.function_generator import FunctionSettings
 from control_worker.control.mixed_mode import MixedModeController, parse_modes
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import ControllerBusy, ControllerStopped, PressureInterlock, StepRunner
+from control_worker.control.stiffness_probe import StiffnessMeasurement, StiffnessProbe, StiffnessProbeSettings
 from control_worker.geometry import ACTUATOR_NAMES, DOF_NAMES, preset
 from control_worker.hardware.daq import Pressure
+from control_worker.hardware.factory import build_daq
 from control_worker.kinematics import Kinematics, KinematicsError, as_pose
 from control_worker.limit_settings import describe_violations
 from control_worker.limits import LimitViolation
@@ -71,7 +73,7 @@ _TICK_SIGNALS = ("time", "wall_time", "step", "substep", "iteration", "phase", "
                  "measured_displacement", "measured_load", "pressure_state", "limit_state", "period_s",
                  "compute_s", "lateness_s", "overruns", "late_ticks", "max_lateness_s", "interruptions")
 _NO_PARAMS = frozenset({"status", "auto_balance", "fault_reset", "cancel", "shutdown", "reset_timing",
-                        "attach_specimen", "calibration_status", "calibration_reject"})
+                        "attach_specimen", "calibration_status", "calibration_reject", "stiffness_status"})
 # What ends a step or a plan but is the controller working as designed (a
 # trip, a timeout, a pose out of reach): the command holds, the worker carries on.
 _STEP_ERRORS = (StepFault, KinematicsError)
@@ -235,7 +237,9 @@ class Worker:
     clock : {"realtime", "virtual"}
     rate_hz : float
     daq : Daq, optional
-        Defaults to the simulated box of ``config.box`` in this process.
+        Defaults to the DAQ :func:`~control_worker.hardware.factory.build_daq` builds
+        from ``config.hardware`` for ``clock`` (a plant in its own process needs
+        the link ``python -m control_worker`` names: pass that DAQ).
     """
 
     def __init__(self, config: WorkerConfig, socket_path: str, shm_name: str, journal_dir: Path,
@@ -243,13 +247,9 @@ class Worker:
         self.config = config
         self.clock = RealtimeClock(rate_hz) if clock == "realtime" else VirtualClock(rate_hz)
         self.realtime = clock == "realtime"
-        if daq is None:
-            from control_worker.hardware.simulated import SimulatedDaq
-            from control_worker.simulation.box import SimulatedBox
-            daq = SimulatedDaq(SimulatedBox(config.box), rate_hz)
-        self.daq = daq
+        self.daq = build_daq(config.hardware, rate_hz, clock=clock) if daq is None else daq
         self.runner = StepRunner(self._controller_daq(config), Kinematics(config.geometry(), config.control_point_m),
-                                 config.limit_settings().build(preset(config.box.preset)), config.ramp_hold)
+                                 config.limit_settings().build(preset(config.hardware.preset)), config.ramp_hold)
         self.timing = TimingStats()
         self.plan = None
         self.plan_name = ""
@@ -259,6 +259,9 @@ class Worker:
         self.calibration: dict | None = None     # the finished calibration awaiting an admin, or None
         self.iteration = 0              # iterative ramp of the running mixed-mode step (0: none)
         self.mixed: MixedModeController | None = None
+        # The last usable measure_stiffness result: the K mixed mode starts from (N/m, N·m/rad, ...)
+        self.measured_stiffness: np.ndarray | None = None
+        self.stiffness_measurement: dict | None = None      # the last measurement's record, usable or not
         self.interruptions = 0          # plans and steps ended before their end (abort, cancel, fault)
         self.fault = ""
         self.fault_reason = ""          # why the worker is in "fault" (status shows it)
@@ -285,6 +288,7 @@ class Worker:
             "attach_specimen": self._attach_specimen, "calibrate": self._calibrate,
             "calibration_status": self._calibration_status, "calibration_reject": self._calibration_reject,
             "calibration_import": self._calibration_import,
+            "measure_stiffness": self._measure_stiffness, "stiffness_status": self._stiffness_status,
         }
 
     # ---- immediate (reading thread) ---------------------------------------------------
@@ -447,6 +451,8 @@ class Worker:
             except StopIteration as done:
                 if self.plan_name == "calibrate":
                     self.calibration = done.value
+                elif self.plan_name == "measure_stiffness":
+                    self._adopt_stiffness(done.value)
                 self.channel.broadcast("plan-done", {"plan": self.plan_name})
                 self.plan, self.plan_name = None, ""
                 return
@@ -485,7 +491,7 @@ class Worker:
 
     def _record(self, result) -> None:
         record = result.to_dict()
-        record["kind"] = "mixed-step" if hasattr(result, "modes") else "step"
+        record.setdefault("kind", "mixed-step" if hasattr(result, "modes") else "step")
         record["kinematic_jacobian"] = self.runner.kinematics.jacobian(result.measured).tolist()
         record["time"] = self.runner.time_s
         record["timing"] = {"late_ticks": self.timing.late_ticks, "overruns": self.timing.overruns,
@@ -570,7 +576,8 @@ class Worker:
                             "unwritten": self._journaler.unwritten, "failure": self._journaler.failure},
                 "timing": self._timing_summary(),
                 "watchdog_holding": self._watchdog_tripped, "clients": self.channel.clients,
-                "calibration": self._calibration_status({})["state"]}
+                "calibration": self._calibration_status({})["state"],
+                "initial_stiffness": self._stiffness_status({})["source"]}
 
     def _timing_summary(self) -> dict:
         t = self.timing
@@ -592,6 +599,7 @@ class Worker:
         if self.plan is not None or self.runner.activity is not None:
             raise CommandError("busy", f"busy ({self.phase}); cancel first")
         time_s = attach()
+        self.measured_stiffness, self.mixed = None, None     # measured before this specimen was on
         strokes, _forces, pose, _loads = self.runner.measured
         event = {"time_s": time_s, "strokes": list(map(float, strokes)), "pose": list(map(float, pose))}
         self.channel.broadcast("specimen-attached", event)
@@ -690,11 +698,11 @@ class Worker:
         """Adopt a new configuration, idle only; every check comes before any change."""
         new = WorkerConfig.model_validate(params.get("config", {}))
         kinematics = None
-        if new.box != self.config.box or new.control_point_m != self.config.control_point_m:
+        if new.hardware != self.config.hardware or new.control_point_m != self.config.control_point_m:
             if self.daq.pressure is not Pressure.OFF or self.runner.activity is not None:
                 raise CommandError("unsafe", "the box or control point changes only with pressure off and idle")
-            if new.box != self.config.box:
-                raise CommandError("restart-required", "a different box needs a worker restart")
+            if new.hardware != self.config.hardware:
+                raise CommandError("restart-required", "different hardware needs a worker restart")
             kinematics = Kinematics(new.geometry(), new.control_point_m)
         if self.runner.activity is not None:
             raise CommandError("busy", "configuration changes wait until the box is idle")
@@ -708,7 +716,7 @@ class Worker:
         accepted = (self.calibration is not None and new.calibration is not None
                     and self.calibration.get("calibration_after") is not None
                     and new.calibration == CalibratedGeometry.model_validate(self.calibration["calibration_after"]))
-        limits = new.limit_settings().build(preset(new.box.preset))
+        limits = new.limit_settings().build(preset(new.hardware.preset))
         strokes, forces, pose, loads = self.runner.measured
         if kinematics is not None:              # the pose and loads at the new control point
             pose = kinematics.forward(strokes, guess=pose)
@@ -721,6 +729,8 @@ class Worker:
                                          new.ramp_hold)
         elif kinematics is not None:
             self.runner.set_kinematics(kinematics)
+        if new.control_point_m != self.config.control_point_m:
+            self.measured_stiffness = None      # measured about the old control point
         self.config = new
         self.runner.limits = limits
         self.runner.settings = new.ramp_hold
@@ -776,7 +786,7 @@ class Worker:
         except RuntimeError as exc:
             raise CommandError("plant", f"{exc}; start the plant again before the reset") from None
         old = self.runner
-        geometry = preset(self.config.box.preset)
+        geometry = preset(self.config.hardware.preset)
         try:
             runner = StepRunner(self._controller_daq(self.config), old.kinematics,
                                 self.config.limit_settings().build(geometry),
@@ -822,6 +832,8 @@ class Worker:
         playlist = _Playlist.model_validate(params)
         items = playlist.items(self.playlist_dir)
         self._require_motion_allowed()
+        if any(load_axes for _target, load_axes in items):
+            self._initial_stiffness()           # refused now, not at its first mixed target
         return self._start_plan("playlist", plans.playlist(items, self._mixed))
 
     def _cancel(self, params: dict) -> dict:
@@ -839,9 +851,48 @@ class Worker:
 
     def _mixed(self) -> MixedModeController:
         if self.mixed is None:
-            self.mixed = MixedModeController(self.runner, self.config.starting_stiffness(),
-                                             self.config.mixed_mode)
+            self.mixed = MixedModeController(self.runner, self._initial_stiffness(), self.config.mixed_mode)
         return self.mixed
+
+    def _initial_stiffness(self) -> np.ndarray:
+        """The K mixed mode starts from: the last measured in this session, else the
+        configuration's ``mixed_mode.initial_stiffness``; never the plant's model."""
+        if self.measured_stiffness is not None:
+            return self.measured_stiffness
+        configured = self.config.starting_stiffness()
+        if configured is None:
+            raise CommandError("no-stiffness", "mixed mode needs an initial stiffness: measure one "
+                               "(measure_stiffness) or enter mixed_mode.initial_stiffness in the configuration")
+        return configured
+
+    def _measure_stiffness(self, params: dict) -> dict:
+        """Start the stiffness probe (:mod:`control_worker.control.stiffness_probe`)
+        around the present target pose; probes beyond the limits are refused here,
+        before anything moves. The result is journaled as a ``stiffness-probe``
+        record and, when usable, is the K the next mixed step starts from."""
+        settings = StiffnessProbeSettings.model_validate(params)
+        self._require_motion_allowed()
+        probe = StiffnessProbe(self.runner.kinematics, self.runner.limits, settings)
+        start, loads = self.runner.target_pose, self.runner.measured[3]
+        probe.check(start, loads)
+        return self._start_plan("measure_stiffness", plans.measure_stiffness(probe, start, loads))
+
+    def _adopt_stiffness(self, measurement: StiffnessMeasurement) -> None:
+        self.stiffness_measurement = measurement.to_dict()
+        if not measurement.usable:
+            log.warning("stiffness probe: not kept (%s)", "; ".join(measurement.warnings))
+            return
+        self.measured_stiffness, self.mixed = measurement.stiffness, None
+        self.shm.values["stiffness"][0] = measurement.stiffness     # what a remote coordinator is given
+
+    def _stiffness_status(self, params: dict) -> dict:
+        """Where mixed mode's first K comes from ("measured", "configured" or
+        "none"), that K, and the last measurement's record (or None)."""
+        configured = self.config.starting_stiffness()
+        source, k = (("measured", self.measured_stiffness) if self.measured_stiffness is not None
+                     else ("configured", configured) if configured is not None else ("none", None))
+        return {"source": source, "stiffness": None if k is None else k.tolist(),
+                "measurement": self.stiffness_measurement}
 
     def close(self) -> None:
         """Stop the journal writer, close the channel, unlink shared memory."""
