@@ -28,6 +28,8 @@ from backend.api.routes import (auth, calibration, commands, configurations, con
                                 runs, settings as settings_routes, users)
 from backend.api.routes import gateway as gateway_routes
 from backend.api.routes import hybrid as hybrid_routes
+from backend.api.routes import invitations as invitation_routes
+from backend.api.routes import watchers as watcher_routes
 from backend.api.security import HttpSecurityMiddleware
 from backend.core.config import Settings
 from backend.core.login_throttle import LoginThrottle
@@ -42,6 +44,7 @@ from backend.runtime.step_store import StepStore
 from backend.runtime.supervisor import WorkerSupervisor
 from backend.runtime.tasks import BackgroundTasks
 from backend.runtime.telemetry import TelemetryHub
+from backend.runtime.watchers import Watchers
 from backend.services import hybrid_archive
 from backend.services import runs as run_service
 from backend.services import users as user_service
@@ -157,9 +160,10 @@ def create_app(settings: Settings, start_worker: bool = True, gateway: dict | No
     app.state.runtime.gateway = gateway
     app.state.remote_control = RemoteControl(enabled=remote_control, token=secrets.token_urlsafe(32))
     app.state.settings = settings
+    app.state.watchers = Watchers()     # who has a telemetry socket open (backend.runtime.watchers)
     # estop before commands: POST /api/commands/estop takes its own path (backend.api.estop)
     for module in (health, auth, users, control, settings_routes, configurations, runs, events, calibration,
-                   estop, commands, gateway_routes, hybrid_routes):
+                   estop, commands, gateway_routes, hybrid_routes, invitation_routes, watcher_routes):
         app.include_router(module.router)
     app.include_router(websockets.router)
     app.include_router(viser_routes.router)     # /viser/ and the /viser websocket, behind the login

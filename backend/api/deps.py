@@ -6,13 +6,20 @@ from collections.abc import Iterator
 from datetime import timedelta
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request, status
+from fastapi import Depends, HTTPException, Request, Response, status
 from sqlalchemy.orm import Session
 
 from backend.db.models import User
 from backend.services import auth, control
 
 SESSION_COOKIE = "lbcb_session"
+
+
+def set_session_cookie(request: Request, response: Response, token: str, lifetime_h: float) -> None:
+    """The session cookie: HttpOnly, SameSite=Strict, ``Secure`` when the request came over HTTPS
+    (TLS in the server, or a trusted proxy's ``X-Forwarded-Proto``), scoped to the app's root path."""
+    response.set_cookie(SESSION_COOKIE, token, httponly=True, samesite="strict", max_age=int(lifetime_h * 3600),
+                        secure=request.url.scheme == "https", path=request.scope.get("root_path") or "/")
 
 
 def get_db(request: Request) -> Iterator[Session]:

@@ -21,8 +21,8 @@ from fastapi.responses import JSONResponse
 
 from backend.api.commands import CommandForbidden, CommandNeedsControl, UnknownCommand
 from backend.runtime.bridge import WorkerUnavailable
-from backend.services import (auth, configurations, control, hybrid_archive, remote_control, runs, samples, users,
-                              worker_settings)
+from backend.services import (auth, configurations, control, hybrid_archive, invitations, remote_control, runs,
+                              samples, users, worker_settings)
 from control_worker.worker.client import WorkerError
 
 log = logging.getLogger(__name__)
@@ -54,6 +54,8 @@ DOMAIN_ERRORS: dict[type[Exception], tuple[int, int]] = {
     hybrid_archive.HybridRunRefused: (409, REFUSED),
     hybrid_archive.InvalidHybridModel: (422, INVALID_PARAMS),
     samples.InvalidQuery: (422, INVALID_PARAMS),
+    invitations.InvitationNotFound: (404, NOT_FOUND),
+    invitations.InvalidInvitation: (422, INVALID_PARAMS),
     users.UserNotFound: (404, NOT_FOUND),
     users.InvalidUser: (422, INVALID_PARAMS),
     users.LastAdmin: (409, REFUSED),

@@ -17,7 +17,11 @@ Requests with neither header (curl, scripts with a Bearer token) pass.
 Headers on every HTTP response: ``X-Content-Type-Options: nosniff``,
 ``X-Frame-Options: DENY`` and ``Content-Security-Policy: frame-ancestors 'none'``
 (no framing, so no click-jacking of the e-stop), ``Referrer-Policy: no-referrer``;
-``Cache-Control: no-store`` on ``/api/auth/`` responses (tokens, who is logged in).
+``Cache-Control: no-store`` on ``/api/auth/`` responses (tokens, who is logged in);
+over HTTPS (TLS in the server, or ``X-Forwarded-Proto: https`` from a trusted
+proxy) ``Strict-Transport-Security``, so a browser that has seen the site once
+never tries it in clear text again. Paths are taken below ``root_path`` (the
+sub-path a reverse proxy serves the app under).
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ SECURITY_HEADERS = (
     (b"referrer-policy", b"no-referrer"),
 )
 NO_STORE_PREFIX = "/api/auth/"
+HSTS = (b"strict-transport-security", b"max-age=31536000")
 _FOREIGN_FETCH_SITES = frozenset({"cross-site", "same-site"})
 
 
@@ -86,8 +91,11 @@ class HttpSecurityMiddleware:
             await self.app(scope, receive, send)
             return
         extra = list(SECURITY_HEADERS)
-        if scope.get("path", "").startswith(NO_STORE_PREFIX):
+        path = scope.get("path", "").removeprefix(scope.get("root_path", ""))
+        if path.startswith(NO_STORE_PREFIX):
             extra.append((b"cache-control", b"no-store"))
+        if scope.get("scheme") == "https":
+            extra.append(HSTS)
 
         async def send_with_headers(message):
             if message["type"] == "http.response.start":

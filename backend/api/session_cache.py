@@ -37,10 +37,11 @@ log = logging.getLogger(__name__)
 class SessionUser:
     """What the cache knows of a session's user (enough for :func:`auth.has_role`)."""
 
-    id: int
+    id: int | None
     username: str
     role: str
     disabled: bool = False
+    invitation_id: int | None = None     # a guest's session, opened by this invitation (no user id)
 
 
 class SessionCache:
@@ -106,7 +107,8 @@ class SessionCache:
         """Resolve ``token`` from the database and remember the answer."""
         with self.sessionmaker() as session:
             user = auth.resolve(session, token, idle_timeout=self.idle_timeout)
-            found = None if user is None else SessionUser(user.id, user.username, user.role, user.disabled)
+            found = None if user is None else SessionUser(user.id, user.username, user.role, user.disabled,
+                                                          getattr(user, "invitation_id", None))
         self._remember(hash_token(token), found)
         return found
 

@@ -71,7 +71,8 @@ async def authenticate_socket(websocket: WebSocket, role: str):
 
 @router.websocket("/ws/telemetry")
 async def telemetry(websocket: WebSocket) -> None:
-    if await authenticate_socket(websocket, "viewer") is None:
+    user = await authenticate_socket(websocket, "viewer")
+    if user is None:
         return
     await websocket.accept()
     hub = websocket.app.state.telemetry
@@ -92,6 +93,8 @@ async def telemetry(websocket: WebSocket) -> None:
     sessions, token = websocket.app.state.estop_path.sessions, socket_token(websocket)
     # One viewer's sockets (the shell's and a page's own) count once among the watchers.
     subscription = hub.subscribe(request.signals, request.rate_hz, viewer=hash_token(token))
+    watchers = websocket.app.state.watchers        # who, for the dashboard (backend.runtime.watchers)
+    watchers.join(hash_token(token), user.username, user.invitation_id)
     try:
         await websocket.send_text(history)
         while True:
@@ -115,6 +118,7 @@ async def telemetry(websocket: WebSocket) -> None:
         pass
     finally:
         hub.unsubscribe(subscription)
+        watchers.leave(hash_token(token))
 
 
 def _error(request_id, code: int, message: str) -> dict:

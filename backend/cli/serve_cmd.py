@@ -1,4 +1,9 @@
-"""``lbcb-om serve``: the operation manager (backend, worker, simulated box) on localhost."""
+"""``lbcb-om serve``: the operation manager (backend, worker, simulated box).
+
+On 127.0.0.1 by default. For remote tele-monitoring: TLS in the server
+(``--tls-cert``/``--tls-key``: HTTPS and WSS on the one port), or a reverse
+proxy in front (``--trusted-proxy``, ``--root-path``); see ``docs/deployment.md``.
+"""
 
 from __future__ import annotations
 
@@ -61,7 +66,66 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--no-gateway", action="store_true", help="start no gateway process")
     parser.add_argument("--clock", choices=("realtime", "virtual"), default="realtime",
                         help="the worker's clock (default realtime, with the plant in its own process)")
+    remote = parser.add_argument_group("remote access (docs/deployment.md)")
+    remote.add_argument("--tls-cert", type=Path, default=None, metavar="FILE",
+                        help="the server certificate (PEM, with its chain): HTTPS and WSS on --port")
+    remote.add_argument("--tls-key", type=Path, default=None, metavar="FILE",
+                        help="the certificate's private key (PEM)")
+    remote.add_argument("--insecure-http", action="store_true",
+                        help="allow plain HTTP on an address that is not loopback (passwords and session "
+                             "tokens then cross the network in clear text)")
+    remote.add_argument("--trusted-proxy", action="append", default=None, metavar="ADDRESS",
+                        help="a reverse proxy's address (IP or CIDR, repeatable) whose X-Forwarded-For and "
+                             "X-Forwarded-Proto are believed; from anyone else they are ignored")
+    remote.add_argument("--root-path", type=_root_path, default="",
+                        help="the sub-path the reverse proxy serves the app under, e.g. /lbcb (the proxy "
+                             "strips it before forwarding)")
     parser.set_defaults(run=run)
+
+
+def _root_path(text: str) -> str:
+    """A sub-path such as ``/lbcb``: a leading ``/``, no trailing one, URL-safe characters only."""
+    import argparse
+    import re
+
+    path = text.rstrip("/")
+    if path and not re.fullmatch(r"(/[A-Za-z0-9._~-]+)+", path):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a sub-path like /lbcb")
+    return path
+
+
+def _is_loopback(host: str) -> bool:
+    """Whether ``host`` (a name or an address) is reachable from this machine only."""
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def transport_refusal(args) -> str | None:
+    """Why these options must not start a server, or None.
+
+    A certificate needs its key and the reverse; a ``--host`` other than loopback
+    needs TLS, or ``--insecure-http`` said explicitly.
+    """
+    if (args.tls_cert is None) != (args.tls_key is None):
+        return "--tls-cert and --tls-key go together"
+    for option, path in (("--tls-cert", args.tls_cert), ("--tls-key", args.tls_key)):
+        if path is not None and not path.is_file():
+            return f"{option} {path}: no such file"
+    if args.tls_cert is not None and not args.no_gateway:
+        return ("the gateway process reaches the backend over plain HTTP on 127.0.0.1, which a TLS port "
+                "does not answer: with --tls-cert give --no-gateway, or terminate TLS in a reverse proxy "
+                "in front of a loopback backend (docs/deployment.md)")
+    if args.tls_cert is None and not args.insecure_http and not _is_loopback(args.host):
+        return (f"--host {args.host} is reachable from the network, where passwords and session tokens "
+                "must not travel in clear text: give --tls-cert and --tls-key (or serve on 127.0.0.1 "
+                "behind a TLS reverse proxy), or --insecure-http to accept that risk")
+    return None
 
 
 def run(args) -> int:
@@ -77,6 +141,10 @@ def run(args) -> int:
     from backend.db.session import DatabaseDamaged, check_database
     from backend.gateway.mapping import load_mapping
 
+    refusal = transport_refusal(args)
+    if refusal is not None:
+        print(f"lbcb-om serve: {refusal}", file=sys.stderr, flush=True)
+        return 2
     if args.openfresco_map is not None and not args.no_gateway:
         load_mapping(args.openfresco_map)          # a bad map is a clear error now, not a gateway that keeps dying
     settings = Settings(host=args.host, port=args.port, data_dir=args.data_dir, viser_port=args.viser_port,
@@ -87,7 +155,8 @@ def run(args) -> int:
     except DatabaseDamaged as exc:
         print(f"lbcb-om serve: {exc}", file=sys.stderr, flush=True)
         return 2
-    print(f"LBCB Operation Manager on http://{settings.host}:{settings.port} "
+    scheme = "https" if args.tls_cert is not None else "http"
+    print(f"LBCB Operation Manager on {scheme}://{settings.host}:{settings.port}{args.root_path} "
           f"(API docs at /docs), data in {settings.data_dir.resolve()}", flush=True)
     # Websockets: no per-message compression (it ran on the event loop for every
     # history and was the largest cost under load), the sans-io protocol (fewer
@@ -102,6 +171,10 @@ def run(args) -> int:
     # (pauses of 100-240 ms were seen under the e-stop bench's flood without it).
     gc.collect()
     gc.freeze()
+    # Forwarded headers only from the proxies named (uvicorn would otherwise believe loopback).
+    proxies = args.trusted_proxy or []
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="info",
-                ws="websockets-sansio", ws_per_message_deflate=False, ws_max_size=MAX_BODY_BYTES + 1024)
+                ws="websockets-sansio", ws_per_message_deflate=False, ws_max_size=MAX_BODY_BYTES + 1024,
+                ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key, root_path=args.root_path,
+                proxy_headers=bool(proxies), forwarded_allow_ips=proxies or None)
     return 0

@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session
 
 from backend.core.security import hash_password, hash_token, new_session_token, verify_password
 from backend.db.models import ROLES, LoginSession, User, utcnow
-from backend.services import audit
+from backend.services import audit, invitations
 from backend.services.users import get_by_username
 
 DEFAULT_SESSION_LIFETIME = timedelta(hours=12)
@@ -85,12 +85,15 @@ def _ended(login_session: LoginSession, now: datetime, idle_timeout: timedelta |
 
 
 def resolve(session: Session, token: str, now: datetime | None = None,
-            idle_timeout: timedelta | None = None) -> User | None:
+            idle_timeout: timedelta | None = None) -> User | invitations.Guest | None:
     """The user a token belongs to, or None (unknown, expired, unused for ``idle_timeout``
-    when one is given, or the user disabled)."""
+    when one is given, or the user disabled); for a session opened by an invitation, its
+    :class:`~backend.services.invitations.Guest`."""
     now = now or utcnow()
     login_session = session.scalar(select(LoginSession).where(LoginSession.token_hash == hash_token(token)))
-    if login_session is None or _ended(login_session, now, idle_timeout):
+    if login_session is None:
+        return invitations.resolve(session, token, now, idle_timeout)
+    if _ended(login_session, now, idle_timeout):
         return None
     user = session.get(User, login_session.user_id)
     if user is None or user.disabled:
@@ -105,7 +108,7 @@ def logout(session: Session, token: str) -> bool:
     """End the session of a token (audited); False when there was none."""
     login_session = session.scalar(select(LoginSession).where(LoginSession.token_hash == hash_token(token)))
     if login_session is None:
-        return False
+        return invitations.end_session(session, token)
     user = session.get(User, login_session.user_id)
     session.delete(login_session)
     audit.add(session, "logout", f"{user.username} logged out", user=user)
@@ -121,14 +124,15 @@ def has_active_session(session: Session, user: User, now: datetime | None = None
 
 
 def purge_expired(session: Session, now: datetime | None = None, idle_timeout: timedelta | None = None) -> int:
-    """Delete sessions that expired (or went unused for ``idle_timeout``); returns how many."""
+    """Delete sessions, invitation sessions too, that expired (or went unused for ``idle_timeout``);
+    returns how many."""
     now = now or utcnow()
     ended = LoginSession.expires_at <= now
     if idle_timeout is not None:
         ended = ended | (LoginSession.last_seen <= now - idle_timeout)
     result = session.execute(delete(LoginSession).where(ended))
     session.commit()
-    return result.rowcount
+    return result.rowcount + invitations.purge_ended(session, now, idle_timeout)
 
 
 def has_role(user: User, role: str) -> bool:

@@ -26,13 +26,16 @@ from backend.core.config import Settings
 ROUTES = app_routes(create_app(Settings(data_dir=Path("/nonexistent/api-matrix")), start_worker=False))
 DOCS = {("GET", "/openapi.json"), ("GET", "/docs"), ("GET", "/docs/oauth2-redirect"), ("GET", "/redoc")}
 PUBLIC = DOCS | {("GET", "/api/health"), ("POST", "/api/auth/login"), ("GET", "/")}   # "/": the dashboard page
-ADMIN_ONLY_READS = {("GET", "/api/users")}
+ADMIN_ONLY_READS = {("GET", "/api/users"), ("GET", "/api/invitations")}
+OPERATOR_READS = {("GET", "/api/watchers")}                   # who is watching: not for the viewers themselves
+# An invitation link's pages: no login, the token in the path is the credential (tests/remote/test_invitations.py).
+INVITATION_LINKS = {("GET", "/invite/{token}"), ("POST", "/invite/{token}")}
 VIEWER_MAY_CHANGE = {("POST", "/api/auth/logout")}           # everybody may end their own session
 NO_CONTROL_NEEDED = {"status", "estop", "reset_timing"}       # the only commands a non-holder may send
 PATH_VALUES = {"name": "matrix-config", "username": "viewer1", "run_id": None, "method": "auto_balance",
-               "hybrid_run_id": None}
+               "hybrid_run_id": None, "invitation_id": 1, "token": "not-an-invitation-token-0123456789abcdef"}
 
-HTTP = [(m, p) for m, p, _ in ROUTES if m != "WEBSOCKET"]
+HTTP = [(m, p) for m, p, _ in ROUTES if m != "WEBSOCKET" and (m, p) not in INVITATION_LINKS]
 CHANGING = [(m, p) for m, p in HTTP if m != "GET" and (m, p) not in PUBLIC]
 READS = [(m, p) for m, p in HTTP if m == "GET" and (m, p) not in PUBLIC]
 WEBSOCKETS = [p for m, p, _ in ROUTES if m == "WEBSOCKET"]
@@ -76,7 +79,7 @@ def _event_ids(api) -> list[int]:
 def test_the_route_table_is_what_the_matrix_expects():
     paths = {p for _, p, _ in ROUTES}
     assert len(CHANGING) >= 12 and len(READS) >= 12 and WEBSOCKETS, (CHANGING, READS, WEBSOCKETS)
-    for method, path in PUBLIC | ADMIN_ONLY_READS | VIEWER_MAY_CHANGE:
+    for method, path in PUBLIC | ADMIN_ONLY_READS | OPERATOR_READS | VIEWER_MAY_CHANGE:
         assert (method, path) in HTTP, f"{method} {path} is listed here but the app has no such route"
     for path in paths:
         unknown = set(re.findall(r"\{(\w+)\}", path)) - set(PATH_VALUES)
@@ -108,6 +111,13 @@ def test_anonymous_cannot_read(api, method, path):
                          ids=_ids(sorted(PUBLIC - {("POST", "/api/auth/login")})))
 def test_public_routes_need_no_login(api, method, path):
     assert api.request(method, path, None).status_code == 200
+
+
+@pytest.mark.parametrize("method", sorted(m for m, _ in INVITATION_LINKS))
+def test_an_unknown_invitation_link_answers_a_page_and_opens_nothing(api, method):
+    response = api.request(method, _url(api, "/invite/{token}"), None)
+    assert response.status_code == 404 and "not known" in response.text
+    assert response.headers["content-type"].startswith("text/html") and "set-cookie" not in response.headers
 
 
 @pytest.mark.parametrize("path", WEBSOCKETS)
@@ -150,6 +160,9 @@ def test_a_viewer_can_read(api, method, path):
         assert response.status_code == 403
         assert api.request(method, _url(api, path), "operator1").status_code == 403
         assert api.request(method, _url(api, path), "admin").status_code == 200
+    elif (method, path) in OPERATOR_READS:
+        assert response.status_code == 403
+        assert api.request(method, _url(api, path), "operator1").status_code == 200
     else:
         assert response.status_code == 200, response.text
 

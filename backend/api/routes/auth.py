@@ -4,10 +4,11 @@ from datetime import timedelta
 
 from fastapi import APIRouter, HTTPException, Request, Response, status
 
-from backend.api.deps import SESSION_COOKIE, CurrentUser, SessionDep, token_from
+from backend.api.deps import SESSION_COOKIE, CurrentUser, SessionDep, set_session_cookie, token_from
 from backend.api.schemas import LoginRequest, LoginResponse, UserPublic
 from backend.core.login_throttle import retry_after_header
-from backend.services import auth
+from backend.api.routes.invitations import GuestPublic
+from backend.services import auth, invitations
 
 router = APIRouter(prefix="/api/auth", tags=["auth"])
 
@@ -28,8 +29,7 @@ def login(body: LoginRequest, request: Request, response: Response, session: Ses
         throttle.failed(body.username, address)
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "wrong username or password") from None
     throttle.succeeded(body.username)
-    response.set_cookie(SESSION_COOKIE, issued.token, httponly=True, samesite="strict",
-                        max_age=int(settings.session_hours * 3600))
+    set_session_cookie(request, response, issued.token, settings.session_hours)
     return LoginResponse(token=issued.token, expires_at=issued.expires_at,
                          user=UserPublic.model_validate(issued.user))
 
@@ -37,10 +37,13 @@ def login(body: LoginRequest, request: Request, response: Response, session: Ses
 @router.post("/logout")
 def logout(request: Request, response: Response, session: SessionDep, user: CurrentUser) -> dict:
     auth.logout(session, token_from(request.headers, request.cookies))
-    response.delete_cookie(SESSION_COOKIE)
+    response.delete_cookie(SESSION_COOKIE, path=request.scope.get("root_path") or "/")
     return {"logged_out": True}
 
 
-@router.get("/me", response_model=UserPublic)
+@router.get("/me", response_model=UserPublic | GuestPublic)
 def me(user: CurrentUser):
-    return user
+    """The logged-in user, or the guest of an invitation session."""
+    if isinstance(user, invitations.Guest):
+        return GuestPublic.of(user)
+    return UserPublic.model_validate(user)

@@ -1,0 +1,120 @@
+"""TLS in the server: ``lbcb-om serve --tls-cert --tls-key`` (issue 15).
+
+A throwaway CA and server certificate are made in the test; the clients verify
+against that CA. HTTPS and WSS share the one port; plain HTTP to it gets no
+page; the session cookie is ``Secure``; responses carry HSTS; the 3D view's
+websocket works through the proxy under TLS; a non-loopback ``--host`` without
+TLS refuses to start and says why.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import ssl
+import subprocess
+import sys
+
+import httpx
+import pytest
+from servers import ADMIN_PASSWORD, RemoteServer
+from tls_material import make_tls_files
+from websockets.asyncio.client import connect
+
+
+@pytest.fixture(scope="module")
+def tls_server(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("tls")
+    files = make_tls_files(folder)
+    server = RemoteServer(data_dir=folder / "data", verify=ssl.create_default_context(cafile=str(files.ca)),
+                          options=["--tls-cert", str(files.cert), "--tls-key", str(files.key)])
+    server.files = files
+    try:
+        server.start()
+        yield server
+    finally:
+        server.stop()
+
+
+def _ssl_context(ca) -> ssl.SSLContext:
+    return ssl.create_default_context(cafile=str(ca))
+
+
+def test_https_verifies_against_the_test_ca_and_sends_hsts(tls_server):
+    response = httpx.get(f"{tls_server.base}/", verify=tls_server.verify, timeout=10)
+    assert response.status_code == 200 and "<html" in response.text.lower()
+    assert response.headers["strict-transport-security"].startswith("max-age=")
+    with pytest.raises(httpx.ConnectError):               # an unknown CA is not trusted
+        httpx.get(f"{tls_server.base}/api/health", timeout=10)
+
+
+def test_the_session_cookie_is_secure_under_tls(tls_server):
+    cookie = tls_server.login().headers["set-cookie"]
+    assert "lbcb_session=" in cookie
+    attributes = {part.strip().split("=")[0].lower() for part in cookie.split(";")}
+    assert {"secure", "httponly"} <= attributes
+
+
+def test_plain_http_to_the_tls_port_gets_no_page(tls_server):
+    with socket.create_connection(("127.0.0.1", tls_server.port), timeout=10) as plain:
+        plain.sendall(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n")
+        received = b""
+        try:
+            while chunk := plain.recv(65536):
+                received += chunk
+        except (ConnectionResetError, TimeoutError):
+            pass
+    assert b"<html" not in received.lower() and b"LBCB" not in received
+
+
+def test_wss_telemetry_and_commands_with_the_test_ca(tls_server):
+    token = tls_server.login().json()["token"]
+    url = tls_server.base.replace("https://", "wss://")
+    context = _ssl_context(tls_server.files.ca)
+
+    async def exchange():
+        async with connect(f"{url}/ws/telemetry?token={token}", ssl=context) as telemetry:
+            await telemetry.send(json.dumps({"signals": ["stroke"], "rate_hz": 20, "history_s": 0}))
+            kinds = {json.loads(await telemetry.recv())["type"] for _ in range(3)}
+        async with connect(f"{url}/ws/commands?token={token}", ssl=context) as commands:
+            await commands.send(json.dumps({"jsonrpc": "2.0", "id": 1, "method": "status"}))
+            reply = json.loads(await commands.recv())
+        return kinds, reply
+
+    kinds, reply = asyncio.run(exchange())
+    assert "sample" in kinds
+    assert reply["id"] == 1 and "result" in reply
+
+
+def test_the_3d_view_and_its_websocket_work_under_tls(tls_server):
+    with tls_server.client() as admin:
+        page = admin.get("/viser/")
+    assert page.status_code == 200 and "<html" in page.text.lower()
+    token = tls_server.login().json()["token"]
+    url = tls_server.base.replace("https://", "wss://")
+
+    async def first_message():
+        async with connect(f"{url}/viser?token={token}", ssl=_ssl_context(tls_server.files.ca)) as scene:
+            return await asyncio.wait_for(scene.recv(), 20)
+
+    assert len(asyncio.run(first_message())) > 0
+
+
+def _serve(*options, tmp_path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "backend.cli", "serve", "--data-dir", str(tmp_path / "data"),
+                           "--no-gateway", *options], capture_output=True, text=True, timeout=60,
+                          env={"LBCB_OM_ADMIN_PASSWORD": ADMIN_PASSWORD, "PATH": "/usr/bin:/bin"})
+
+
+def test_a_network_host_without_tls_refuses_to_start_and_says_why(tmp_path):
+    refused = _serve("--host", "0.0.0.0", tmp_path=tmp_path)
+    assert refused.returncode == 2
+    assert "clear text" in refused.stderr and "--tls-cert" in refused.stderr and "--insecure-http" in refused.stderr
+    assert not (tmp_path / "data").exists()             # refused before anything was made
+
+
+def test_a_certificate_without_its_key_is_refused(tmp_path):
+    files = make_tls_files(tmp_path)
+    refused = _serve("--tls-cert", str(files.cert), tmp_path=tmp_path)
+    assert refused.returncode == 2 and "--tls-key" in refused.stderr
