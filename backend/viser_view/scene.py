@@ -61,7 +61,8 @@ class RigLayout:
     @classmethod
     def from_config(cls, config: WorkerConfig) -> RigLayout:
         geometry = config.geometry()
-        height = specimen_height_m(config.box.specimen)
+        hardware = config.hardware      # a real specimen's shape is not in the configuration: none drawn
+        height = specimen_height_m(hardware.specimen) if hardware.kind == "simulated" else None
         span = float(np.ptp(geometry.base_pins_m[:, 0]))
         return cls(geometry, tuple(config.control_point_m), height, 0.05 * span)
 

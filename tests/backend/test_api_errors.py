@@ -373,7 +373,7 @@ def test_patching_a_user_is_all_or_nothing(backend):
 
 # ---- item 4: limits -------------------------------------------------------------------------------------------
 def _tighter_limits(document: dict) -> dict:
-    limits = LimitSettings.for_preset(document["box"]["preset"]).model_dump(mode="json")
+    limits = LimitSettings.for_preset(document["hardware"]["preset"]).model_dump(mode="json")
     limits["following_error_time_s"] = limits["following_error_time_s"] / 2
     return {**document, "limits": limits}
 
@@ -390,7 +390,7 @@ def test_changing_limits_is_for_admins_and_audited(backend):
     assert refused.status_code == 403 and "limits" in refused.json()["detail"], refused.text
     assert backend.bridge.calls == [] and backend.settings()["limits"] is None
     # the preset's defaults written out are the limits in force already: no change, operators may
-    same = {**backend.settings(), "limits": LimitSettings.for_preset(document["box"]["preset"]).model_dump(mode="json")}
+    same = {**backend.settings(), "limits": LimitSettings.for_preset(document["hardware"]["preset"]).model_dump(mode="json")}
     assert backend.request("PUT", "/api/settings", "operator1", json=same).status_code == 200
     backend.control_to("admin")
     loaded = backend.request("PUT", "/api/settings", "admin", json=document)

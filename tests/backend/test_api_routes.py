@@ -255,9 +255,9 @@ def test_settings_get_and_schema(api):
     settings = api.get("/api/settings", "viewer1")
     assert settings.status_code == 200
     document = settings.json()
-    assert {"box", "control_point_m", "ramp_hold", "mixed_mode", "auto_balance",
+    assert {"hardware", "control_point_m", "ramp_hold", "mixed_mode", "auto_balance",
             "heartbeat_timeout_s"} <= set(document)
-    assert document["box"]["preset"] == "fifth-scale-left"
+    assert document["hardware"]["preset"] == "fifth-scale-left"
     on_disk = json.loads(api.settings.worker_config_path.read_text())
     assert on_disk == document
     schema = api.get("/api/settings/schema", "viewer1")
@@ -299,7 +299,7 @@ def test_settings_put_is_loaded_into_the_worker(api):
     ({"ramp_hold": {"tolerance_m": [0.0] * 6}}, 422),                       # a field validator's refusal
     ({"heartbeat_timeout_s": 0.2}, 422),                           # below the watchdog's floor
     ({"heartbeat_timeout_s": 5.0}, 403),                           # the watchdog: admins only
-    ({"box": {"preset": "full-scale-left"}}, 403),                 # another box's limits: admins only
+    ({"hardware": {"preset": "full-scale-left"}}, 403),            # another box's limits: admins only
 ])
 def test_settings_put_refused_changes_nothing(api, change, status):
     original = api.get("/api/settings").json()
@@ -382,7 +382,7 @@ def test_configuration_load_into_the_worker(api):
     base = api.get("/api/settings").json()
     fast = {**base, "ramp_hold": {**base["ramp_hold"], "ramp_time_s": 0.6, "hold_time_s": 0.2}}
     saved = api.post("/api/configurations", "operator1", json={"name": "fast-steps", "document": fast}).json()
-    other_box = {**base, "box": {**base["box"], "preset": "full-scale-left"}}
+    other_box = {**base, "hardware": {**base["hardware"], "preset": "full-scale-left"}}
     api.post("/api/configurations", "operator1", json={"name": "other-box", "document": other_box})
     api.ready("operator1")
     try:
@@ -415,7 +415,7 @@ def test_configuration_load_into_the_worker(api):
 
 def test_limits_the_present_pose_violates_are_refused_by_the_worker(api):
     original = api.get("/api/settings").json()
-    limits = LimitSettings.for_preset(original["box"]["preset"]).model_dump(mode="json")
+    limits = LimitSettings.for_preset(original["hardware"]["preset"]).model_dump(mode="json")
     limits["displacement"]["upper"][0] = 0.5e-3                     # x at most 0.5 mm
     tight = {**original, "limits": limits}
     api.ready("operator1")

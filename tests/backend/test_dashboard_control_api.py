@@ -26,13 +26,13 @@ def test_the_limits_in_force_are_the_presets_defaults_when_the_configuration_has
     assert config.limits is None
     answer = client.get("/api/settings/limits")
     assert answer.status_code == 200, answer.text
-    assert answer.json() == LimitSettings.for_preset(config.box.preset).model_dump(mode="json")
+    assert answer.json() == LimitSettings.for_preset(config.hardware.preset).model_dump(mode="json")
 
 
 def test_the_limits_in_force_are_the_configurations_own_when_it_has_them(client):
     state = client.app.state
     before = state.worker_config
-    tight = LimitSettings.for_preset(before.box.preset).model_dump(mode="json")
+    tight = LimitSettings.for_preset(before.hardware.preset).model_dump(mode="json")
     tight["displacement"]["upper"][0] = 0.002
     state.worker_config = WorkerConfig.model_validate({**before.model_dump(mode="json"), "limits": tight})
     try:

@@ -199,7 +199,7 @@ def _box_without_specimen(server):
     path = server.data_dir / "worker-config.json"
     original = path.read_text()
     document = json.loads(original)
-    document["box"]["specimen"] = {"kind": "none"}
+    document["hardware"]["specimen"] = {"kind": "none"}
     path.write_text(json.dumps(document))
     server.restart()
     try:

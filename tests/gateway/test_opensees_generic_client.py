@@ -199,7 +199,7 @@ def served_column(opensees, tmp_path):
     data.mkdir()
     stiffness = LinearBeamColumn().elastic_stiffness()
     config = WorkerConfig().model_dump(mode="json")
-    config["box"]["specimen"] = {"kind": "linear-beam-column", "params": {}, "attached": True}
+    config["hardware"]["specimen"] = {"kind": "linear-beam-column", "params": {}, "attached": True}
     config["ramp_hold"].update(RAMP_HOLD)
     config["initial_stiffness"] = stiffness.tolist()
     (data / "worker-config.json").write_text(json.dumps(config))

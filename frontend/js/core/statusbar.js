@@ -68,8 +68,9 @@ export function mountStatusBar(root, ctx) {
   async function loadBox() {
     try {
       const settings = await api.get("/api/settings");
-      const specimen = settings.box.specimen;
-      box.textContent = `${settings.box.preset}${specimen && specimen.kind !== "none" ? ` · ${specimen.kind}` : ""}`;
+      const hardware = settings.hardware;      // simulated: the specimen; a real box: its driver
+      const detail = hardware.kind === "driver" ? hardware.driver : hardware.specimen?.kind;
+      box.textContent = `${hardware.preset}${detail && detail !== "none" ? ` · ${detail}` : ""}`;
     } catch (error) {
       box.textContent = "unknown";
     }

@@ -7,7 +7,7 @@
 import { h, clear } from "../core/dom.js";
 
 const ADMIN_SECTIONS = new Set(["limits", "heartbeat_timeout_s"]);   // the server lets only admins change them
-const OPEN_SECTIONS = new Set(["box", "ramp_hold"]);
+const OPEN_SECTIONS = new Set(["hardware", "ramp_hold"]);
 
 /** The schema node `node` refers to ($ref into $defs), with nullable `anyOf [X, null]` unwrapped. */
 function resolve(node, defs) {
@@ -55,9 +55,15 @@ function field(key, node, value, path, ctx) {
   const n = resolve(node, ctx.defs);
   const label = title(key);
   const help = n.description ? h("small", { class: "field-help" }, n.description) : null;
+  const member = unionMember(n, value, ctx);
+  if (member) return section(key, { ...member, description: n.description ?? member.description }, value ?? {}, path, ctx);
   if (n.nullable && n.type === "object" && n.properties) return nullableSection(key, n, value, path, ctx);
   if (n.type === "object" && n.properties) return section(key, n, value ?? {}, path, ctx);
   const id = fieldId(path);
+  if (n.const !== undefined) {          // a union's tag (hardware.kind): shown, set by the configuration file
+    const input = h("input", { id, value: String(n.const), readonly: true, dataset: { path } });
+    return row(label, id, input, help, () => n.const);
+  }
   if (n.enum) {
     const select = h("select", { id, dataset: { path } },
       n.enum.map((option) => h("option", { value: option, selected: option === value }, option)));
@@ -121,6 +127,15 @@ function section(key, node, value, path, ctx) {
     h("summary", null, title(key)), node.description ? h("p", { class: "field-help" }, node.description) : null,
     body);
   return { el: details, get: () => Object.fromEntries(children.map(([k, c]) => [k, c.get()])) };
+}
+
+/** For a union tagged by a discriminator (hardware: simulated or a driver), the schema of the
+ * value's own kind; undefined for other nodes (and an unknown kind, then edited as JSON). */
+function unionMember(node, value, ctx) {
+  if (!Array.isArray(node.oneOf) || !node.discriminator) return undefined;
+  const tag = node.discriminator.propertyName;
+  const kind = value?.[tag] ?? node.default?.[tag];
+  return node.oneOf.map((m) => resolve(m, ctx.defs)).find((m) => m.properties?.[tag]?.const === kind);
 }
 
 /** A section that may be null (e.g. limits: null = the preset's defaults), with a switch. */
