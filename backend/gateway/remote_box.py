@@ -108,7 +108,7 @@ class BackendRemoteBox:
         return answer["measured"], answer["loads"]
 
     def stiffness(self) -> list[list[float]]:
-        return self._call("POST", "measured", {})["stiffness"]
+        return self._call("POST", "stiffness", {})["stiffness"]
 
     def hold(self, reason: str) -> None:
         self._call("POST", "hold", {"reason": reason[:256]})

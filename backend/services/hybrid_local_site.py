@@ -63,10 +63,10 @@ class LocalSite:
         return StepResult(measured=answer["measured"], loads=answer["loads"], converged=answer["converged"])
 
     def stiffness(self) -> list[list[float]]:
-        """The mixed-mode controller's Jacobian at the control point (6×6, N/m, N·m/rad; the
-        specimen's elastic one before the worker's first mixed step)."""
+        """The mixed-mode controller's Jacobian at the control point (6×6, N/m, N·m/rad): the
+        one measured or entered before its first mixed step; refused while none is known."""
         try:
-            return remote_control.measured(self.state)[2]
+            return remote_control.stiffness(self.state)
         except remote_control.RemoteRefused as exc:
             raise RemoteRefused(str(exc)) from None
 

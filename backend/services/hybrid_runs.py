@@ -70,6 +70,7 @@ class _Active:
     stepping: bool = False              # its thread steps it (set and cleared under the engine's lock)
     in_control: bool = True
     control_checked_at: float = 0.0
+    local_box: bool = False             # a substructure of its model is on the backend's own box
 
 
 class HybridRunEngine:
@@ -163,6 +164,13 @@ class HybridRunEngine:
                     self._release(active)
                 archive.set_status(session, run_id, "aborted", user=user, action="abort")
             return self.view(session, run_id)
+
+    def local_box_run(self) -> int | None:
+        """The run (running or paused) whose model drives the backend's own box, or None:
+        while there is one, no remote session may open (one controller at a time)."""
+        with self._lock:
+            active = self._active
+            return active.run_id if active is not None and active.local_box else None
 
     @property
     def stopping(self) -> bool:
@@ -260,6 +268,8 @@ class HybridRunEngine:
         """The simulation of ``model`` on this run's sites; ``reported`` gets the control-point
         stiffness each site gave a substructure whose model names none (its K^I, Eq. 2.11)."""
         sites = self.sites_for(lambda: self._withdrawn(active))
+        active.local_box = any(getattr(getattr(sub, "site", None), "kind", None) == "local"
+                               for sub in model.substructures)
 
         def recording(site_model, substructure):
             site = sites(site_model, substructure)

@@ -19,8 +19,8 @@ from backend.api import commands
 from backend.runtime.bridge import WorkerUnavailable
 from backend.services import audit, runs
 from control_worker.geometry import DOF_NAMES
-from control_worker.worker.service import PHASES
 from control_worker.worker.client import WorkerError
+from control_worker.worker.shared_state import PHASES
 
 log = logging.getLogger(__name__)
 
@@ -192,18 +192,29 @@ def _snapshot(state) -> dict:
     return reader.snapshot()
 
 
-def measured(state) -> tuple[list[float], list[float], list[list[float]]]:
-    """The control point's pose and loads and the stiffness Jacobian, from the latest snapshot."""
+def measured(state) -> tuple[list[float], list[float], list[list[float]] | None]:
+    """The control point's pose and loads and the stiffness Jacobian, from the latest snapshot
+    (the stiffness None while none is known: see :func:`stiffness`)."""
     return _measured_in(state, _snapshot(state))
 
 
-def _measured_in(state, snapshot: dict) -> tuple[list[float], list[float], list[list[float]]]:
+def stiffness(state) -> list[list[float]]:
+    """The stiffness Jacobian a remote coordinator or a hybrid run starts from; refused
+    (RemoteRefused) while none is known: never a guess from the plant model."""
+    known = measured(state)[2]
+    if known is None:
+        refuse("no stiffness known: measure the specimen's initial stiffness (measure_stiffness) "
+               "or enter mixed_mode.initial_stiffness in the configuration")
+    return known
+
+
+def _measured_in(state, snapshot: dict) -> tuple[list[float], list[float], list[list[float]] | None]:
     pose = np.asarray(snapshot["measured_displacement"], dtype=float).reshape(-1)[:6]
     loads = np.asarray(snapshot["measured_load"], dtype=float).reshape(-1)[:6]
     stiffness = np.asarray(snapshot["stiffness"], dtype=float).reshape(-1)[:36].reshape(6, 6)
-    if not stiffness.any():                 # published after the worker's first mixed step
+    if not stiffness.any():                 # published once the worker has one (measured or its first mixed step)
         stiffness = state.worker_config.starting_stiffness()
-    return pose.tolist(), loads.tolist(), stiffness.tolist()
+    return pose.tolist(), loads.tolist(), None if stiffness is None else np.asarray(stiffness).tolist()
 
 
 def audit_remote(state, session, kind: str, what: str, data: dict) -> None:

@@ -624,3 +624,26 @@ def test_a_stored_state_that_does_not_fit_is_refused_and_nothing_changes(tmp_pat
         assert "cannot resume" in refused["detail"] and "index, d, v, a, r and f_n" in refused["detail"]
         assert client.run(run_id)["status"] == "interrupted"
         assert client.act(run_id, "abort")["status"] == "aborted"
+
+
+def test_a_remote_session_is_refused_while_a_hybrid_run_drives_the_box(app_client):
+    """One controller at a time: while a hybrid run on the backend's box is running or
+    paused, the gateway cannot open a session (its steps would interleave with the run's)."""
+    app, client = app_client
+    boxes = _fake_boxes(app)
+    remote = app.state.remote_control
+    remote.enabled = True
+    gateway = {"X-Gateway-Token": remote.token}
+    run_id = client.create(_local_model(steps=2000))["id"]
+    client.act(run_id, "start")
+    boxes[0].release.clear()
+    assert boxes[0].waiting.wait(10)
+    refused = client.http.post("/api/gateway/internal/open", headers=gateway,
+                               json={"client": "127.0.0.1:5000", "session": "coordinator"})
+    assert refused.status_code == 409 and f"hybrid run {run_id}" in refused.json()["detail"]
+    assert remote.holder is None
+    client.act(run_id, "abort")
+    client.wait(run_id, lambda r: r["status"] == "aborted")
+    opened = client.http.post("/api/gateway/internal/open", headers=gateway,
+                              json={"client": "127.0.0.1:5000", "session": "coordinator"})
+    assert opened.status_code == 200, opened.text

@@ -1,13 +1,14 @@
-"""The stiffness a remote coordinator is given before the box has one of its own."""
+"""The stiffness a remote coordinator is given: the box's own Jacobian, the one entered in the
+configuration, or none (refused) — never the simulated specimen's."""
 
 from __future__ import annotations
 
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from backend.services import remote_control
-from control_worker.simulation.specimens import make_specimen
 from control_worker.worker.config import WorkerConfig
 
 
@@ -25,16 +26,17 @@ def _state(stiffness, config=None):
                            worker_config=config or WorkerConfig())
 
 
-def test_before_the_first_mixed_step_the_specimens_elastic_stiffness_is_reported():
-    # genericClient would get a zero tangent (a singular first step) from a fresh server
-    _, _, stiffness = remote_control.measured(_state(np.zeros((6, 6))))
-    np.testing.assert_array_equal(stiffness, make_specimen("rc-pier").elastic_stiffness())
+def test_before_one_is_measured_or_entered_no_stiffness_is_reported_and_asking_is_refused():
+    """Never the plant model's (issue 14): a coordinator is told to measure or enter one."""
+    state = _state(np.zeros((6, 6)))
+    assert remote_control.measured(state)[2] is None
+    with pytest.raises(remote_control.RemoteRefused, match="measure_stiffness"):
+        remote_control.stiffness(state)
 
 
 def test_the_configured_start_and_then_the_boxs_own_jacobian_win():
     configured = (np.eye(6) * 1e6).tolist()
-    _, _, stiffness = remote_control.measured(_state(np.zeros((6, 6)), WorkerConfig(initial_stiffness=configured)))
-    np.testing.assert_array_equal(stiffness, configured)
+    state = _state(np.zeros((6, 6)), WorkerConfig(mixed_mode={"initial_stiffness": configured}))
+    np.testing.assert_array_equal(remote_control.stiffness(state), configured)
     broyden = np.arange(36.0).reshape(6, 6) + 1
-    _, _, stiffness = remote_control.measured(_state(broyden))
-    np.testing.assert_array_equal(stiffness, broyden)
+    np.testing.assert_array_equal(remote_control.stiffness(_state(broyden)), broyden)

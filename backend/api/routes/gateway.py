@@ -109,6 +109,9 @@ def remote_open(request: Request, body: RemoteOpen, session: SessionDep, remote:
             remote_control.refuse("remote control is not enabled")
         if remote.holder is not None:
             remote_control.refuse(f"another remote session ({remote.holder[1]}) holds control")
+        hybrid = request.app.state.hybrid_runs.local_box_run()
+        if hybrid is not None:
+            remote_control.refuse(f"hybrid run {hybrid} drives the box (abort it or let it end first)")
         remote.holder = (body.client, body.session)
     remote_control.audit_remote(request.app.state, session, "remote-open", "opened a session", {})
     return {"opened": True}
@@ -139,6 +142,12 @@ def remote_step(request: Request, body: RemoteTarget, session: SessionDep, remot
 def remote_measured(request: Request, remote: GatewayCaller) -> dict:
     pose, loads, stiffness = remote_control.measured(request.app.state)
     return {"measured": pose, "loads": loads, "stiffness": stiffness}
+
+
+@router.post("/internal/stiffness")
+def remote_stiffness(request: Request, remote: GatewayCaller) -> dict:
+    """The stiffness Jacobian (409 while none is known)."""
+    return {"stiffness": remote_control.stiffness(request.app.state)}
 
 
 @router.post("/internal/hold")
