@@ -41,7 +41,8 @@ class _Station(_ServedBox):
     """A served station: the welded aluminium column, hybrid ramps, the identity binary map."""
 
     CONFIG = {"box": {"specimen": {"kind": "linear-beam-column"}}, "ramp_hold": RAMP_HOLD,
-              "mixed_mode": {"directional": RAMP_HOLD, "iterative": RAMP_HOLD}}
+              "mixed_mode": {"directional": RAMP_HOLD, "iterative": RAMP_HOLD},
+              "initial_stiffness": COLUMN.tolist()}     # mixed mode's first K, as a lab enters it
 
     def __init__(self, folder: Path):
         mapping = folder / "identity-map.json"
