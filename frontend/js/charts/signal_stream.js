@@ -4,6 +4,8 @@
 // The server answers the first message {signals, rate_hz, history_s} with one
 // {"type": "history", "values": {signal: [rows]}} and then {"type": "sample", "values"}.
 
+import { socketUrl } from "../core/base.js";
+
 const MAX_BACKOFF_MS = 1000;
 
 export class SignalStream {
@@ -31,8 +33,7 @@ export class SignalStream {
   }
 
   open() {
-    const scheme = location.protocol === "https:" ? "wss:" : "ws:";
-    const socket = new WebSocket(`${scheme}//${location.host}/ws/telemetry`);
+    const socket = new WebSocket(socketUrl("/ws/telemetry"));
     this.socket = socket;
     socket.onopen = () => {
       socket.send(JSON.stringify({ signals: this.signals, rate_hz: this.rateHz, history_s: this.historyS }));

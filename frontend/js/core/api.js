@@ -11,6 +11,8 @@ export class ApiError extends Error {
   }
 }
 
+import { appPath } from "./base.js";
+
 const unauthorizedListeners = new Set();
 
 /** The message of a backend error body: `detail` as text, or its validation problems joined. */
@@ -34,7 +36,7 @@ async function request(method, path, body) {
   }
   let response;
   try {
-    response = await fetch(path, init);
+    response = await fetch(appPath(path), init);
   } catch {
     throw new ApiError(0, "the server cannot be reached");
   }
@@ -59,7 +61,7 @@ export const api = {
   async download(path, filename) {
     let response;
     try {
-      response = await fetch(path, { credentials: "same-origin" });
+      response = await fetch(appPath(path), { credentials: "same-origin" });
     } catch {
       throw new ApiError(0, "the server cannot be reached");
     }

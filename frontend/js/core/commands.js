@@ -6,6 +6,7 @@
 // would have answered.
 
 import { ApiError, api } from "./api.js";
+import { socketUrl } from "./base.js";
 
 const REPLY_TIMEOUT_MS = 15000;
 const MIN_BACKOFF_MS = 100;
@@ -47,8 +48,7 @@ class RpcSocket {
   }
 
   connect() {
-    const scheme = location.protocol === "https:" ? "wss:" : "ws:";
-    const ws = new WebSocket(`${scheme}//${location.host}/ws/commands`);
+    const ws = new WebSocket(socketUrl("/ws/commands"));
     this.socket = ws;
     ws.onopen = () => { this.backoffMs = MIN_BACKOFF_MS; };
     ws.onmessage = (event) => this.answer(event.data);

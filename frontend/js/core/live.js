@@ -2,6 +2,8 @@
 // signal at 20 Hz, reconnected automatically (backoff ≤ 1 s) so a restarted backend is
 // live again within seconds without a reload. A value older than STALE_AFTER_MS is stale.
 
+import { socketUrl } from "./base.js";
+
 export const SIGNALS = [
   "time", "wall_time", "step", "substep", "iteration", "phase", "actuator_command", "stroke", "force",
   "servo_error", "cartesian_target", "cartesian_command", "measured_displacement", "measured_load",
@@ -28,8 +30,7 @@ function setConnected(connected) {
 }
 
 function open() {
-  const scheme = location.protocol === "https:" ? "wss:" : "ws:";
-  const ws = new WebSocket(`${scheme}//${location.host}/ws/telemetry`);
+  const ws = new WebSocket(socketUrl("/ws/telemetry"));
   socket = ws;
   ws.onopen = () => ws.send(JSON.stringify({ signals: SIGNALS, rate_hz: RATE_HZ, history_s: 0 }));
   ws.onmessage = (event) => {

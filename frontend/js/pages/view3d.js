@@ -5,9 +5,10 @@
 // exaggeration are controls in viser's own panel, inside the frame; they are display settings
 // shared by everybody watching and command nothing.
 
+import { appPath } from "../core/base.js";
 import { h } from "../core/dom.js";
 
-const SCENE_URL = "/viser/";
+const SCENE_URL = appPath("/viser/");
 const MIN_HEIGHT_PX = 360;
 const BOTTOM_MARGIN_PX = 16;
 
