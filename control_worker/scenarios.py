@@ -21,6 +21,7 @@ import numpy as np
 from control_worker.control.mixed_mode import MixedModeController, MixedModeSettings, MixedStepResult
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import StepResult, StepRunner
+from control_worker.control.stiffness_probe import StiffnessMeasurement, StiffnessProbe, StiffnessProbeSettings
 from control_worker.geometry import preset
 from control_worker.hardware.daq import Pressure
 from control_worker.hardware.simulated import SimulatedDaq
@@ -156,6 +157,19 @@ def start_box(config: SimulatedBoxConfig, settings: RampHoldSettings,
     return runner
 
 
+def measure_stiffness(runner: StepRunner, settings: StiffnessProbeSettings | None = None) -> StiffnessMeasurement:
+    """The stiffness probe (``control/stiffness_probe.py``) around the runner's
+    target pose, blocking; the box is back at that pose when it returns."""
+    procedure = StiffnessProbe(runner.kinematics, runner.limits, settings).procedure(
+        runner.target_pose, runner.measured[3])
+    request = next(procedure)
+    while True:
+        try:
+            request = procedure.send(runner.run_step(*request))
+        except StopIteration as done:
+            return done.value
+
+
 def iter_scenario(name: str, seed: int = 0) -> Iterator[StepResult | MixedStepResult]:
     """Run a named scenario step by step on a fresh simulated box."""
     chosen = scenario(name)
@@ -164,9 +178,9 @@ def iter_scenario(name: str, seed: int = 0) -> Iterator[StepResult | MixedStepRe
         for target in chosen.targets:
             yield runner.run_step(target)
         return
-    # The initial stiffness Jacobian: the specimen's elastic stiffness (§5.3.2).
-    stiffness = make_specimen(chosen.specimen.kind, **chosen.specimen.params).elastic_stiffness()
-    controller = MixedModeController(runner, stiffness, chosen.mixed)
+    # The initial stiffness Jacobian as a lab gets it: probed on the box where it
+    # starts (§5.3.2 took the specimen's elastic stiffness, which no controller knows).
+    controller = MixedModeController(runner, measure_stiffness(runner).stiffness, chosen.mixed)
     for target in chosen.targets:
         yield controller.run_step(target, chosen.load_axes)
 

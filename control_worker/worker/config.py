@@ -13,9 +13,8 @@ from control_worker.control.auto_balance import AutoBalanceSettings
 from control_worker.control.mixed_mode import MixedModeSettings
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import Geometry, preset
-from control_worker.hardware.config import Hardware, SimulatedHardware
 from control_worker.limit_settings import LimitSettings
-from control_worker.simulation.specimens import make_specimen
+from control_worker.simulation.config import SimulatedBoxConfig
 
 
 MIN_HEARTBEAT_TIMEOUT_S = 0.5
@@ -76,25 +75,37 @@ class CalibratedGeometry(BaseModel):
                         nominal.stroke_limit_m, nominal.force_capacity_n, np.array(self.initial_lengths_m))
 
 
-class WorkerConfig(BaseModel):
-    """Hardware, controller settings and safety timing of one worker (SI units).
+class MixedModeConfig(MixedModeSettings):
+    """The worker's mixed-mode settings and the stiffness mixed mode starts from
+    when none was measured in this worker session (``measure_stiffness``)."""
 
-    ``hardware`` says once what is behind the DAQ (:mod:`control_worker.hardware.config`).
-    A document of the old shape, the simulated box at the top level as ``box``,
-    is read as ``hardware`` of kind ``simulated`` (saved configurations and
-    worker-config.json files from before issue 14).
-    """
+    initial_stiffness: list[list[float]] | None = Field(
+        None, description="6x6 stiffness Jacobian at the control point (N/m, N/rad, N·m/m, N·m/rad) entered "
+                          "by the user; None: measure one before a mixed step")
+
+    @field_validator("initial_stiffness")
+    @classmethod
+    def _six_by_six(cls, value: list[list[float]] | None) -> list[list[float]] | None:
+        if value is None:
+            return None
+        k = np.array(value, dtype=float)
+        if k.shape != (6, 6) or not np.all(np.isfinite(k)):
+            raise ValueError("initial_stiffness must be a finite 6x6 matrix (rows x, y, z, rx, ry, rz)")
+        if np.any(np.diag(k) <= 0):
+            raise ValueError("initial_stiffness needs a positive diagonal (a specimen that resists each DOF)")
+        return value
+
+
+class WorkerConfig(BaseModel):
+    """Box, controller settings and safety timing of one worker (SI units)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    hardware: Hardware = Field(SimulatedHardware(), description="what is behind the DAQ: the simulated box or a "
-                               "real box's driver (docs/hardware.md); a change needs a worker restart")
+    box: SimulatedBoxConfig = SimulatedBoxConfig()
     control_point_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     ramp_hold: RampHoldSettings = RampHoldSettings()
-    mixed_mode: MixedModeSettings = MixedModeSettings()
+    mixed_mode: MixedModeConfig = MixedModeConfig()
     auto_balance: AutoBalanceSettings = AutoBalanceSettings()
-    initial_stiffness: list[list[float]] | None = Field(
-        None, description="6x6 start of the stiffness Jacobian; default: the specimen's elastic one")
     limits: LimitSettings | None = Field(
         None, description="limit bands and interlocks; None: the box preset's tight defaults")
     calibration: CalibratedGeometry | None = Field(
@@ -106,28 +117,31 @@ class WorkerConfig(BaseModel):
 
     @model_validator(mode="before")
     @classmethod
-    def _box_as_hardware(cls, document):
-        """The old shape ``{"box": {...}}`` as ``{"hardware": {"kind": "simulated", ...}}``."""
-        if not isinstance(document, dict) or "box" not in document:
+    def _stiffness_in_mixed_mode(cls, document):
+        """The old top-level ``initial_stiffness`` as ``mixed_mode.initial_stiffness``."""
+        if not isinstance(document, dict) or "initial_stiffness" not in document:
             return document
-        if "hardware" in document:
-            raise ValueError("'box' is the old name of the simulated 'hardware': give one of them, not both")
-        box = document["box"]
-        if isinstance(box, BaseModel):          # WorkerConfig(box=SimulatedBoxConfig(...))
-            box = box.model_dump()
-        if not isinstance(box, dict):
-            raise ValueError("'box' (the old shape of 'hardware') must be an object")
-        migrated = {key: value for key, value in document.items() if key != "box"}
-        migrated["hardware"] = {"kind": "simulated", **box}
+        migrated = {key: value for key, value in document.items() if key != "initial_stiffness"}
+        mixed = migrated.get("mixed_mode", {})
+        if isinstance(mixed, BaseModel):
+            mixed = mixed.model_dump()
+        if not isinstance(mixed, dict):
+            return document             # refused as it stands: mixed_mode must be an object
+        mixed = dict(mixed)
+        if mixed.get("initial_stiffness") is not None and document["initial_stiffness"] is not None:
+            raise ValueError("'initial_stiffness' is the old place of 'mixed_mode.initial_stiffness': give one")
+        if document["initial_stiffness"] is not None:
+            mixed["initial_stiffness"] = document["initial_stiffness"]
+        migrated["mixed_mode"] = mixed
         return migrated
 
     @field_validator("calibration")
     @classmethod
     def _pins_near_drawing(cls, calibration: CalibratedGeometry | None,
                            info: ValidationInfo) -> CalibratedGeometry | None:
-        hardware = info.data.get("hardware")          # absent when the hardware itself was invalid
-        if calibration is not None and hardware is not None:
-            calibration.check_pins(preset(hardware.preset))
+        box = info.data.get("box")          # absent when the box itself was invalid
+        if calibration is not None and box is not None:
+            calibration.check_pins(preset(box.preset))
         return calibration
 
     @field_validator("heartbeat_timeout_s")
@@ -141,14 +155,14 @@ class WorkerConfig(BaseModel):
     @field_validator("limits")
     @classmethod
     def _within_ratings(cls, limits: LimitSettings | None, info: ValidationInfo) -> LimitSettings | None:
-        hardware = info.data.get("hardware")          # absent when the hardware itself was invalid
-        if limits is not None and hardware is not None:
-            limits.check_ratings(preset(hardware.preset))
+        box = info.data.get("box")          # absent when the box itself was invalid
+        if limits is not None and box is not None:
+            limits.check_ratings(preset(box.preset))
         return limits
 
     def geometry(self) -> Geometry:
         """The geometry the controller's kinematics use: the preset's, calibrated if accepted."""
-        nominal = preset(self.hardware.preset)
+        nominal = preset(self.box.preset)
         return nominal if self.calibration is None else self.calibration.geometry(nominal)
 
     def lvdt_gains(self) -> tuple[float, ...] | None:
@@ -157,15 +171,13 @@ class WorkerConfig(BaseModel):
 
     def limit_settings(self) -> LimitSettings:
         """The limits in force: ``limits``, or the box preset's defaults."""
-        return self.limits or LimitSettings.for_preset(self.hardware.preset)
+        return self.limits or LimitSettings.for_preset(self.box.preset)
 
-    def starting_stiffness(self) -> np.ndarray:
-        """(6, 6) start of the stiffness Jacobian: ``initial_stiffness``, or the
-        specimen's elastic stiffness (zeros with no specimen)."""
-        if self.initial_stiffness is not None:
-            return np.array(self.initial_stiffness, dtype=float)
-        specimen = self.hardware.specimen
-        return make_specimen(specimen.kind, **specimen.params).elastic_stiffness()
+    def starting_stiffness(self) -> np.ndarray | None:
+        """(6, 6) stiffness entered in the configuration (``mixed_mode.initial_stiffness``),
+        or None: the worker then starts mixed mode only from one it measured."""
+        k = self.mixed_mode.initial_stiffness
+        return None if k is None else np.array(k, dtype=float)
 
     @classmethod
     def load(cls, path: str | Path | None) -> WorkerConfig:

@@ -24,6 +24,7 @@ from control_worker.control.function_generator import FunctionSettings
 from control_worker.control.mixed_mode import MixedModeController, MixedStepResult
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import StepResult
+from control_worker.control.stiffness_probe import StiffnessMeasurement, StiffnessProbe
 
 Plan = Generator[tuple, object, object]
 
@@ -62,6 +63,21 @@ def mixed_step(controller: MixedModeController, target, modes) -> Generator[tupl
             request = procedure.send(result)
         except StopIteration as done:
             yield ("iteration", 0)
+            yield ("record", done.value)
+            return done.value
+
+
+def measure_stiffness(probe: StiffnessProbe, start_pose, start_loads) -> Generator[tuple, StepResult,
+                                                                                  StiffnessMeasurement]:
+    """The stiffness probe's ramps as step requests; the measurement is journaled
+    as a record of its own kind (``stiffness-probe``) and returned."""
+    procedure = probe.procedure(start_pose, start_loads)
+    request = next(procedure)
+    while True:
+        result = yield ("step", *request)
+        try:
+            request = procedure.send(result)
+        except StopIteration as done:
             yield ("record", done.value)
             return done.value
 
