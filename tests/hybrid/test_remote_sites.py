@@ -10,15 +10,19 @@ computed with numerical columns.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from backend.gateway.bench import _ServedBox
+from backend.gateway.access import AccessPolicy, SingleController
+from backend.gateway.bench import _ServedBox, _VirtualClockBox
 from backend.gateway.remote_box import RemoteRefused
+from backend.gateway.text_server import TextServer
 from backend.hybrid.coordinator import build_simulation, run
 from backend.hybrid.model_file import RemoteSite, load_model
 from backend.hybrid.remote_sites import BinaryProtocolSite, TextProtocolSite, remote_site_factory
@@ -124,6 +128,32 @@ def test_text_site_refused_proposal_moves_nothing(station):
 def test_text_site_refused_session():
     with pytest.raises(RemoteRefused, match="cannot reach"):
         TextProtocolSite("127.0.0.1", 1, timeout_s=2.0)
+
+
+@pytest.fixture
+def keyed_gateway():
+    """A text gateway in this process with an API key, in front of a box that lands at once."""
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, name="keyed-text-gateway", daemon=True)
+    thread.start()
+    server = TextServer(SingleController(_VirtualClockBox()), AccessPolicy(api_key="lab-key"), port=0)
+    port = asyncio.run_coroutine_threadsafe(server.start(), loop).result(10)
+    yield port
+    asyncio.run_coroutine_threadsafe(server.close(), loop).result(10)
+    loop.call_soon_threadsafe(loop.stop)
+    thread.join(10)
+    loop.close()
+
+
+def test_text_site_sends_the_api_key(keyed_gateway):
+    with pytest.raises(RemoteRefused, match="API key"):
+        TextProtocolSite("127.0.0.1", keyed_gateway, api_key="wrong")
+    site = remote_site_factory(RemoteSite(kind="text", host="127.0.0.1", port=keyed_gateway,
+                                          api_key="lab-key"))
+    try:
+        assert site.step([1e-3] + [0.0] * 5, DISPLACEMENT).measured[0] == pytest.approx(1e-3)
+    finally:
+        site.close()
 
 
 def test_binary_site_steps_and_stiffness(station):
