@@ -199,8 +199,7 @@ def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, hist
     from websockets.sync.client import connect
 
     from backend.core.config import Settings
-    from control_worker.worker.service import PHASE_CODES
-    from control_worker.worker.shared_state import SharedStateReader
+    from control_worker.worker.shared_state import PHASE_CODES, SharedStateReader
 
     with _served() as (base, _server, data_dir):
         client = _ready_client(base)

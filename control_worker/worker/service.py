@@ -58,13 +58,10 @@ from control_worker.worker.channel import Client, CommandChannel, Request
 from control_worker.worker.clock import RealtimeClock, TimingStats, VirtualClock
 from control_worker.worker.config import CalibratedGeometry, WorkerConfig
 from control_worker.worker.journal import JournalError, StepJournal
-from control_worker.worker.shared_state import SharedStateWriter
+from control_worker.worker.shared_state import PHASE_CODES, PHASES, SharedStateWriter
 
 log = logging.getLogger(__name__)
 
-PHASES = ("idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
-          "function-generator", "fault", "e-stop", "stopped", "watchdog-hold")
-PHASE_CODES = {name: code for code, name in enumerate(PHASES)}
 PRESSURE_CODES = {Pressure.OFF: 0, Pressure.LOW: 1, Pressure.HIGH: 2}
 # The signals _publish stages each tick, in its order ("wall_time": a clock the
 # backend shares, for telemetry latency).

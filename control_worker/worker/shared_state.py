@@ -125,6 +125,11 @@ SIGNALS: tuple[Signal, ...] = (
     Signal("max_lateness_s", "s", ()),
     Signal("interruptions", "", (), integer=True),      # plans and steps the worker ended early
 )
+#: The worker's phases: the "phase" signal is the index of one of them.
+PHASES = ("idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
+          "function-generator", "fault", "e-stop", "stopped", "watchdog-hold")
+PHASE_CODES = {name: code for code, name in enumerate(PHASES)}
+
 DEFAULT_RING_SIGNALS = ("time", "phase", "stroke", "force", "measured_displacement",
                         "measured_load", "actuator_command")
 
