@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install serve demo test bench plots sanitize vendor clean
+.PHONY: install serve demo lint test bench plots sanitize vendor clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,10 @@ serve: install
 
 demo: install
 	$(BIN)/lbcb-om demo
+
+# The layers (import-linter contracts in pyproject.toml): CI runs this before the tests.
+lint: install
+	$(BIN)/lint-imports
 
 test: install
 	$(BIN)/python -m pytest -q; status=$$?; [ $$status -eq 5 ] && exit 0 || exit $$status
