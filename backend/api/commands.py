@@ -30,6 +30,8 @@ COMMANDS: dict[str, tuple[str, bool]] = {
     "calibrate": ("operator", True),          # drives the paths; accepting: /api/calibration (admin)
     "calibration_import": ("operator", True),  # a real instrument's readings of the stops, CSV
     "calibration_reject": ("operator", True),  # as POST /api/calibration/reject; accepting: REST, admin
+    "measure_stiffness": ("operator", True),   # probes the specimen: mixed mode's first K
+    "stiffness_status": ("viewer", False),     # where that K comes from, and the last measurement
 }
 # The gateway's role (issue 12): the only worker commands a remote coordinator's
 # accepted requests become; no pressure, reset, calibration or configuration.

@@ -19,7 +19,7 @@ from sqlalchemy.types import TypeDecorator
 
 ROLES = ("viewer", "operator", "admin")
 EXIT_STATUSES = ("success", "aborted", "failed", "interrupted")
-STEP_KINDS = ("step", "mixed-step")
+STEP_KINDS = ("step", "mixed-step", "stiffness-probe")
 
 # Deterministic constraint names, so that migrations (and SQLite's batch mode,
 # which recreates tables) can refer to them.

@@ -2,10 +2,13 @@
 
 A journal entry is ``{"seq", "record", ...}`` (``"time"`` and ``"redelivered"``
 may come with it); the record is a step's ``to_dict()`` plus ``"kind"``
-(``"step"`` or ``"mixed-step"``), ``"time"`` (the controller's clock, s),
+(``"step"``, ``"mixed-step"`` or ``"stiffness-probe"``), ``"time"`` (the controller's clock, s),
 ``"timing"`` and ``"kinematic_jacobian"``. A ramp-hold step's Cartesian command
 is its ``target``; a mixed step's is its ``command`` (its ``target`` holds loads
-on the load-controlled axes) and it has no actuator-space fields.
+on the load-controlled axes) and it has no actuator-space fields. A stiffness
+probe's (``control_worker.control.stiffness_probe``) target and command are the
+pose it probed about, its measured pose and loads those after the return there,
+and its record keeps the measured K.
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ OPERATOR_READS = {("GET", "/api/watchers")}                   # who is watching:
 # An invitation link's pages: no login, the token in the path is the credential (tests/remote/test_invitations.py).
 INVITATION_LINKS = {("GET", "/invite/{token}"), ("POST", "/invite/{token}")}
 VIEWER_MAY_CHANGE = {("POST", "/api/auth/logout")}           # everybody may end their own session
-NO_CONTROL_NEEDED = {"status", "estop", "reset_timing"}       # the only commands a non-holder may send
+NO_CONTROL_NEEDED = {"status", "estop", "reset_timing", "stiffness_status"}   # the only commands a non-holder may send
 PATH_VALUES = {"name": "matrix-config", "username": "viewer1", "run_id": None, "method": "auto_balance",
                "hybrid_run_id": None, "invitation_id": 1, "token": "not-an-invitation-token-0123456789abcdef"}
 
