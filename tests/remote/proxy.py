@@ -13,6 +13,7 @@ import subprocess
 import time
 from pathlib import Path
 
+ROOT = "/lbcb"                      # the sub-path the documented configuration serves the app under
 SITE_CONFIG = Path(__file__).resolve().parents[2] / "docs" / "deployment" / "nginx-lbcb.conf"
 NGINX = shutil.which("nginx") or "/usr/sbin/nginx"
 START_TIMEOUT_S = 15.0

@@ -13,39 +13,11 @@ from __future__ import annotations
 
 import asyncio
 import json
-import ssl
 
 import httpx
-import pytest
-from proxy import nginx_available, start_nginx, stop_nginx
-from servers import ADMIN_PASSWORD, RemoteServer, free_port
-from tls_material import make_tls_files
+from proxy import ROOT
+from servers import ADMIN_PASSWORD
 from websockets.asyncio.client import connect
-
-ROOT = "/lbcb"
-
-
-@pytest.fixture(scope="module")
-def proxied(tmp_path_factory):
-    if not nginx_available():
-        pytest.skip("nginx is missing (apt install nginx-light)")
-    folder = tmp_path_factory.mktemp("proxy")
-    files = make_tls_files(folder)
-    context = ssl.create_default_context(cafile=str(files.ca))
-    proxy_port = free_port()
-    backend = RemoteServer(data_dir=folder / "data", options=["--root-path", ROOT, "--trusted-proxy", "127.0.0.1"],
-                           verify=context, url=f"https://127.0.0.1:{proxy_port}{ROOT}")
-    backend.context = context
-    backend.origin = f"https://127.0.0.1:{proxy_port}"
-    backend.start()
-    nginx = None
-    try:
-        nginx = start_nginx(folder / "nginx", proxy_port, files.cert, files.key, backend.port)
-        yield backend
-    finally:
-        if nginx is not None:
-            stop_nginx(nginx)
-        backend.stop()
 
 
 def test_the_page_and_its_scripts_load_under_the_sub_path(proxied):

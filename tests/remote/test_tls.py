@@ -18,23 +18,9 @@ import sys
 
 import httpx
 import pytest
-from servers import ADMIN_PASSWORD, RemoteServer
+from servers import ADMIN_PASSWORD
 from tls_material import make_tls_files
 from websockets.asyncio.client import connect
-
-
-@pytest.fixture(scope="module")
-def tls_server(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("tls")
-    files = make_tls_files(folder)
-    server = RemoteServer(data_dir=folder / "data", verify=ssl.create_default_context(cafile=str(files.ca)),
-                          options=["--tls-cert", str(files.cert), "--tls-key", str(files.key)])
-    server.files = files
-    try:
-        server.start()
-        yield server
-    finally:
-        server.stop()
 
 
 def _ssl_context(ca) -> ssl.SSLContext:
@@ -118,3 +104,14 @@ def test_a_certificate_without_its_key_is_refused(tmp_path):
     files = make_tls_files(tmp_path)
     refused = _serve("--tls-cert", str(files.cert), tmp_path=tmp_path)
     assert refused.returncode == 2 and "--tls-key" in refused.stderr
+
+
+def test_forwarded_headers_from_an_untrusted_address_are_ignored(tls_server):
+    """No --trusted-proxy: a client claiming another address is recorded as what it is."""
+    with tls_server.client() as admin:
+        created = admin.post("/api/invitations", json={"label": "forger", "hours": 1}).json()
+        with httpx.Client(verify=tls_server.verify, timeout=10) as guest:
+            used = guest.post(created["link"], headers={"X-Forwarded-For": "203.0.113.7"}, follow_redirects=False)
+        assert used.status_code == 303
+        use = admin.get("/api/events", params={"kind": "invitation-use", "limit": 1}).json()[0]
+    assert use["data"]["address"] == "127.0.0.1"
