@@ -13,8 +13,8 @@ from control_worker.control.auto_balance import AutoBalanceSettings
 from control_worker.control.mixed_mode import MixedModeSettings
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import Geometry, preset
+from control_worker.hardware.config import Hardware, SimulatedHardware
 from control_worker.limit_settings import LimitSettings
-from control_worker.simulation.config import SimulatedBoxConfig
 
 
 MIN_HEARTBEAT_TIMEOUT_S = 0.5
@@ -97,11 +97,18 @@ class MixedModeConfig(MixedModeSettings):
 
 
 class WorkerConfig(BaseModel):
-    """Box, controller settings and safety timing of one worker (SI units)."""
+    """Hardware, controller settings and safety timing of one worker (SI units).
+
+    ``hardware`` says once what is behind the DAQ (:mod:`control_worker.hardware.config`).
+    A document of the old shape, the simulated box at the top level as ``box``,
+    is read as ``hardware`` of kind ``simulated`` (saved configurations and
+    worker-config.json files from before issue 14).
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    box: SimulatedBoxConfig = SimulatedBoxConfig()
+    hardware: Hardware = Field(SimulatedHardware(), description="what is behind the DAQ: the simulated box or a "
+                               "real box's driver (docs/hardware.md); a change needs a worker restart")
     control_point_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     ramp_hold: RampHoldSettings = RampHoldSettings()
     mixed_mode: MixedModeConfig = MixedModeConfig()
@@ -114,6 +121,23 @@ class WorkerConfig(BaseModel):
         2.0, ge=0, description="no backend heartbeat for this long: hold. 0 disables the watchdog "
                                "(bench tests without a backend; the backend lets only an admin set it); "
                                f"otherwise at least {MIN_HEARTBEAT_TIMEOUT_S} s")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _box_as_hardware(cls, document):
+        """The old shape ``{"box": {...}}`` as ``{"hardware": {"kind": "simulated", ...}}``."""
+        if not isinstance(document, dict) or "box" not in document:
+            return document
+        if "hardware" in document:
+            raise ValueError("'box' is the old name of the simulated 'hardware': give one of them, not both")
+        box = document["box"]
+        if isinstance(box, BaseModel):          # WorkerConfig(box=SimulatedBoxConfig(...))
+            box = box.model_dump()
+        if not isinstance(box, dict):
+            raise ValueError("'box' (the old shape of 'hardware') must be an object")
+        migrated = {key: value for key, value in document.items() if key != "box"}
+        migrated["hardware"] = {"kind": "simulated", **box}
+        return migrated
 
     @model_validator(mode="before")
     @classmethod
@@ -139,9 +163,9 @@ class WorkerConfig(BaseModel):
     @classmethod
     def _pins_near_drawing(cls, calibration: CalibratedGeometry | None,
                            info: ValidationInfo) -> CalibratedGeometry | None:
-        box = info.data.get("box")          # absent when the box itself was invalid
-        if calibration is not None and box is not None:
-            calibration.check_pins(preset(box.preset))
+        hardware = info.data.get("hardware")          # absent when the hardware itself was invalid
+        if calibration is not None and hardware is not None:
+            calibration.check_pins(preset(hardware.preset))
         return calibration
 
     @field_validator("heartbeat_timeout_s")
@@ -155,14 +179,14 @@ class WorkerConfig(BaseModel):
     @field_validator("limits")
     @classmethod
     def _within_ratings(cls, limits: LimitSettings | None, info: ValidationInfo) -> LimitSettings | None:
-        box = info.data.get("box")          # absent when the box itself was invalid
-        if limits is not None and box is not None:
-            limits.check_ratings(preset(box.preset))
+        hardware = info.data.get("hardware")          # absent when the hardware itself was invalid
+        if limits is not None and hardware is not None:
+            limits.check_ratings(preset(hardware.preset))
         return limits
 
     def geometry(self) -> Geometry:
         """The geometry the controller's kinematics use: the preset's, calibrated if accepted."""
-        nominal = preset(self.box.preset)
+        nominal = preset(self.hardware.preset)
         return nominal if self.calibration is None else self.calibration.geometry(nominal)
 
     def lvdt_gains(self) -> tuple[float, ...] | None:
@@ -171,7 +195,7 @@ class WorkerConfig(BaseModel):
 
     def limit_settings(self) -> LimitSettings:
         """The limits in force: ``limits``, or the box preset's defaults."""
-        return self.limits or LimitSettings.for_preset(self.box.preset)
+        return self.limits or LimitSettings.for_preset(self.hardware.preset)
 
     def starting_stiffness(self) -> np.ndarray | None:
         """(6, 6) stiffness entered in the configuration (``mixed_mode.initial_stiffness``),
