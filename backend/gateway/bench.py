@@ -121,7 +121,9 @@ class _ServedBox:
     ARGS: tuple[str, ...] = ()
     CONFIG = {"box": {"specimen": {"kind": "none"}},
               "ramp_hold": {"ramp_time_s": 0.001, "hold_time_s": 0.0, "tolerance_m": [5e-5] * 6,
-                            "settle_window": 2}}
+                            "settle_window": 2},
+              # what getTangentStiff reports (a bare box has nothing to measure)
+              "mixed_mode": {"initial_stiffness": SPRING.tolist()}}
 
     def __enter__(self):
         self.tmp = Path(tempfile.mkdtemp(prefix="lbcb-gateway-bench-"))
