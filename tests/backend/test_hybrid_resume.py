@@ -19,6 +19,7 @@ import pytest
 
 from backend.services.hybrid_archive import EXAMPLES_DIR
 from control_worker.control.ramp_hold import DEFAULT_TOLERANCE_M
+from control_worker.simulation.specimens import make_specimen
 from control_worker.worker.config import WorkerConfig
 from test_serve_e2e import PASSWORD, Server, _kill_leftovers, _prepare
 
@@ -30,9 +31,14 @@ COLUMN = {"kind": "linear-beam-column", "params": {}}
 RAMP_HOLD = {"ramp_time_s": 0.05, "hold_time_s": 0.01, "integrator_gain_per_s": 50.0, "settle_window": 10}
 
 
+#: The column's elastic stiffness at the control point, entered in the worker configuration
+#: (mixed_mode.initial_stiffness) as a lab would: the box's first K, never read from its model.
+COLUMN_K = make_specimen(COLUMN["kind"]).elastic_stiffness()
+
+
 def _column_stiffness() -> float:
     """The aluminium column's elastic x stiffness at the control point, N/m."""
-    return WorkerConfig.model_validate({"box": {"specimen": COLUMN}}).starting_stiffness()[0][0]
+    return COLUMN_K[0][0]
 
 
 def _model() -> dict:
@@ -58,7 +64,8 @@ class VirtualServer(Server):
         config = self.data_dir / "worker-config.json"
         if not config.exists():
             self.data_dir.mkdir(parents=True, exist_ok=True)
-            config.write_text(WorkerConfig.model_validate({"box": {"specimen": COLUMN}}).model_dump_json())
+            config.write_text(WorkerConfig.model_validate({"box": {"specimen": COLUMN}, "mixed_mode": {
+                "initial_stiffness": COLUMN_K.tolist()}}).model_dump_json())
         env = dict(os.environ, LBCB_OM_ADMIN_PASSWORD=PASSWORD,
                    LBCB_OM_LOW_DISK_FREE_BYTES="0", LBCB_OM_LOW_DISK_FREE_FRACTION="0")
         log = open(self.data_dir.parent / f"serve-{self.port}.log", "ab")

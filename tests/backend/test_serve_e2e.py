@@ -143,17 +143,22 @@ def test_a_real_sequence_through_serve(server):
     server.start()
     client = server.client()
     run_id = _prepare(client)
+    # mixed mode's first K, measured on the pier (short ramps: the clock is real time)
+    _command(client, "measure_stiffness", ramp={"ramp_time_s": 0.2, "hold_time_s": 0.1, "tolerance_m": [3e-6] * 6})
+    _wait_status(client, lambda s: s["phase"] == "idle" and s["initial_stiffness"] == "measured", timeout_s=90)
     targets = [(0.5e-3, 1500.0), (1.0e-3, 1500.0), (0.0, 1500.0)]     # x in m, Fz in N (load control)
     for x, fz in targets:
         _command(client, "step", target=[x, 0, fz, 0, 0, 0], load_axes=["z"], settings=SHORT)
         _wait_status(client, lambda s: s["phase"] == "idle")
     deadline = time.monotonic() + 20
-    while _stored_steps(client, run_id) < len(targets) and time.monotonic() < deadline:
+    while _stored_steps(client, run_id) < 1 + len(targets) and time.monotonic() < deadline:
         time.sleep(0.2)
+    probe = client.get(f"/api/runs/{run_id}/steps", params={"limit": 1}).json()["items"][0]
+    assert probe["kind"] == "stiffness-probe"               # the measured K, stored with the run
     exported = client.get(f"/api/runs/{run_id}/export.csv")
     assert exported.status_code == 200
-    rows = list(csv.DictReader(io.StringIO(exported.text)))
-    assert len(rows) == len(targets)                       # exactly those steps
+    probe_row, *rows = list(csv.DictReader(io.StringIO(exported.text)))
+    assert len(rows) == len(targets)                       # exactly those steps after the probe
     tolerance = 50.0                                       # the default mixed-mode Fz tolerance
     for row, (x, fz) in zip(rows, targets, strict=True):
         assert float(row["Command Dx"]) == pytest.approx(x, abs=1e-12)

@@ -19,11 +19,13 @@ from control_worker.worker.shared_state import SharedStateReader
 from worker_harness import run_ticks, virtual_worker
 
 SHORT = {"ramp_time_s": 0.3, "hold_time_s": 0.2}
+# The RC pier's stiffness as an operator would enter it (N/m, N·m/rad): mixed mode needs one.
+ENTERED = {"initial_stiffness": np.diag([7.5e6, 7.5e6, 2.3e7, 2.3e5, 2.3e5, 4.9e4]).tolist()}
 
 
 @pytest.fixture
 def worker(tmp_path):
-    w = virtual_worker(tmp_path)
+    w = virtual_worker(tmp_path, WorkerConfig(heartbeat_timeout_s=0, mixed_mode=ENTERED))
     yield w
     w.close()
 
