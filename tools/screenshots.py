@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests" / "browser"))
 
-from box_motion import command, ready_to_move, step_to, wait_status  # noqa: E402 - the browser tests' helpers
+from box_motion import command, measure_stiffness, ready_to_move, step_to, wait_status  # noqa: E402 - the browser tests' helpers
 from conftest import CHROMIUM, CHROMIUM_ARGS, CREDENTIALS, Server  # noqa: E402
 
 VIEWPORTS = ({"width": 1280, "height": 800}, {"width": 820, "height": 1180})
@@ -39,8 +39,8 @@ READY_TIMEOUT_MS = 20_000
 
 
 def record_demo_run(server: Server) -> None:
-    """A closed run of a few lateral steps, the last one mixed (1.5 kN axial compression in load
-    control, so the monitor has a stiffness Jacobian), for the archive and the monitor."""
+    """A closed run of a few lateral steps, the stiffness probe, and a mixed step (1.5 kN axial
+    compression in load control, so the monitor has a stiffness Jacobian), for the archive and the monitor."""
     with server.client("admin") as admin:
         ready_to_move(admin)
         run = admin.post("/api/runs", json={"specimen_name": "screenshot demo",
@@ -48,6 +48,7 @@ def record_demo_run(server: Server) -> None:
         run.raise_for_status()
         for x in (0.5e-3, 1.0e-3, -0.5e-3, -1.0e-3, 0.0):
             step_to(admin, [x, 0, 0, 0, 0, 0])
+        measure_stiffness(admin)                          # the mixed step's first K, as a lab gets it
         step_to(admin, [0.5e-3, 0, 1500.0, 0, 0, 0], load_axes=("z",))
         time.sleep(1.0)                                   # the last step stored
         admin.post("/api/runs/stop", json={"exit_status": "success"})

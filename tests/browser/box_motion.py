@@ -56,6 +56,14 @@ def step_to(client: httpx.Client, target: list[float], load_axes: tuple[str, ...
     wait_status(client, lambda s: s["phase"] == "idle")
 
 
+def measure_stiffness(client: httpx.Client) -> dict:
+    """The stiffness probe about the present pose (short ramps), waited for: mixed mode's
+    first K (a mixed step is refused until the box has one); the worker's stiffness_status."""
+    command(client, "measure_stiffness", ramp={"ramp_time_s": 0.2, "hold_time_s": 0.1, "tolerance_m": [3e-6] * 6})
+    wait_status(client, lambda s: s["phase"] == "idle", timeout_s=120.0)
+    return command(client, "stiffness_status")
+
+
 def release_the_box(client: httpx.Client) -> None:
     """What every browser test starts from: nothing moving, no fault, nobody in
     control (the admin takes control to get there, then releases it)."""
