@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from importlib.metadata import EntryPoint
+from pathlib import Path
 
 import pytest
 from pydantic import ValidationError
@@ -176,3 +177,14 @@ def test_worker_with_a_driver_configuration_exits_clearly(tmp_path, capsys):
     assert code == 2
     assert "no driver installed for hardware driver 'acme-pxi'" in capsys.readouterr().err
     assert not (tmp_path / "w.sock").exists() and not (tmp_path / "j").exists()     # nothing was started
+
+
+def test_the_worker_keeps_the_plant_where_the_configuration_says(tmp_path):
+    path = tmp_path / "worker-config.json"
+    path.write_text(json.dumps({"hardware": {"kind": "simulated", "plant": "inprocess",
+                                             "specimen": {"kind": "none"}}, "heartbeat_timeout_s": 0}))
+    shm = f"lbcb-test-plant-{tmp_path.name[-8:]}"
+    code = worker_main(["--config", str(path), "--clock", "realtime", "--seconds", "0.05", "--rt-priority", "0",
+                        "--socket", str(tmp_path / "w.sock"), "--shm", shm, "--journal", str(tmp_path / "j")])
+    assert code == 0
+    assert not Path(f"/dev/shm/{shm}-plant").exists()       # no plant link: the box ran in the worker
