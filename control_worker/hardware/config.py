@@ -21,7 +21,8 @@ from control_worker.geometry import PRESETS
 from control_worker.simulation.config import SimulatedBoxConfig
 
 Six = tuple[float, float, float, float, float, float]
-Names = tuple[str, str, str, str, str, str]
+Channel = Annotated[str, Field(min_length=1, max_length=64)]
+Names = tuple[Channel, Channel, Channel, Channel, Channel, Channel]
 
 
 class SimulatedHardware(SimulatedBoxConfig):
@@ -49,9 +50,9 @@ class DriverChannels(_Strict):
     forces: Names = Field(description="load-cell inputs")
     commands: Names = Field(description="set-point outputs to the analog controllers")
     servo_errors: Names | None = Field(None, description="the analog controllers' error outputs; None: not wired")
-    pressure_low: str = Field(description="digital output: low-pressure solenoid")
-    pressure_high: str = Field(description="digital output: high-pressure solenoid")
-    emergency_stop: str = Field(description="digital output: the e-stop relay (opens on a trip)")
+    pressure_low: Channel = Field(description="digital output: low-pressure solenoid")
+    pressure_high: Channel = Field(description="digital output: high-pressure solenoid")
+    emergency_stop: Channel = Field(description="digital output: the e-stop relay (opens on a trip)")
 
     @field_validator("strokes", "forces", "commands", "servo_errors")
     @classmethod

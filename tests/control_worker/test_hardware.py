@@ -76,6 +76,7 @@ def test_driver_section_validates_what_a_lab_fills_in():
     for bad, match in ((dict(DRIVER, preset="uiuc"), "unknown box preset"),
                        (dict(DRIVER, driver="../evil"), "pattern"),
                        (dict(DRIVER, channels={**DRIVER["channels"], "strokes": ["ai0"] * 6}), "distinct"),
+                       (dict(DRIVER, channels={**DRIVER["channels"], "emergency_stop": ""}), "at least 1"),
                        (dict(DRIVER, units={**DRIVER["units"], "force_n_per_unit": [890.0] * 5 + [0.0]}),
                         "gain of zero"),
                        (dict(DRIVER, specimen={"kind": "rc-pier"}), "specimen")):
