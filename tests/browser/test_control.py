@@ -1,6 +1,6 @@
 """The control page (issue 11) driven in Chromium against a served virtual box: the
-safe start with its interlock, a mixed step with z in load control inside a run
-with notes, a limit trip shown, reset and backed off, a function path beyond the
+safe start with its interlock, the initial stiffness measured and a mixed step
+with z in load control inside a run with notes, a limit trip shown, reset and backed off, a function path beyond the
 limits refused, a previewed playlist and a jog, and the calibration through to
 its tables and an admin's accept.
 
@@ -112,7 +112,6 @@ def test_a_cartesian_step_with_z_in_load_control_in_a_run_with_notes(server, pag
     with server.client("operator") as operator:
         _ready(operator)
         operator.post("/api/runs/stop", json={"exit_status": "aborted"})     # one an earlier test left open
-        before = command(operator, "status")["steps"]
         page = page_as("operator", "#/control")
         run = _panel(page, "Run")
         page.get_by_test_id("ctl-run-name").fill("pier P1")
@@ -121,6 +120,15 @@ def test_a_cartesian_step_with_z_in_load_control_in_a_run_with_notes(server, pag
         page.get_by_test_id("ctl-run-current").filter(has_text="pier P1").wait_for(timeout=UI_TIMEOUT_MS)
         opened = operator.get("/api/runs", params={"limit": 1}).json()[0]
         assert opened["stopped_at"] is None and opened["specimen_notes"] == "axial 2 kN, browser test"
+        # mixed mode's first K, measured on the pier from the page (issue 14)
+        stiffness = _panel(page, "Initial stiffness")
+        stiffness.get_by_role("button", name="Measure stiffness").click()
+        page.locator("[data-testid=ctl-stiffness-source][data-source=measured]").wait_for(
+            timeout=STEP_TIMEOUT_S * 1000)
+        assert stiffness.locator(".ctl-error").is_hidden() and page.get_by_test_id("ctl-stiffness-table").is_visible()
+        assert "condition number" in page.get_by_test_id("ctl-stiffness-quality").inner_text()
+        assert command(operator, "stiffness_status")["source"] == "measured"
+        before = command(operator, "status")["steps"]
         move = _panel(page, "Cartesian move")
         page.get_by_test_id("ctl-target-x").wait_for()
         _wait(lambda: page.get_by_test_id("ctl-measured-x").inner_text() != "–", 20, "live values")
@@ -144,7 +152,7 @@ def test_a_cartesian_step_with_z_in_load_control_in_a_run_with_notes(server, pag
         stopped = operator.get(f"/api/runs/{opened['id']}").json()
         assert stopped["exit_status"] == "success" and stopped["reason"] == "done"
         steps = operator.get(f"/api/runs/{opened['id']}/steps").json()["items"]
-        assert [s["kind"] for s in steps] == ["mixed-step"]         # the step went into this run
+        assert [s["kind"] for s in steps] == ["stiffness-probe", "mixed-step"]     # both went into this run
 
 
 def test_a_limit_trip_is_shown_reset_and_the_back_off_move_works(server, page_as):

@@ -10,9 +10,11 @@ const ROW_KINDS = LOAD_KINDS;       // rows: loads
 const COLUMN_KINDS = POSE_KINDS;    // columns: displacements
 
 export class StiffnessTable {
-  constructor(root, units) {
+  /** ``note``: what the matrix is, after its units (default: the mixed-mode controller's). */
+  constructor(root, units, note = "the mixed-mode controller's, updated after every ramp (Eq. 5.9)") {
     this.root = root;
     this.units = units;
+    this.note = note;
     this.matrix = null;
     this.changed = false;
     this.cells = [];
@@ -41,8 +43,7 @@ export class StiffnessTable {
   render() {
     const u = this.units;
     const [f, m, l, a] = ["force", "moment", "length", "angle"].map((kind) => u.label(kind));
-    this.unitNote.textContent = `rows Fx–Fz in ${f}/${l} and ${f}/${a}, rows Mx–Mz in ${m}/${l} and ${m}/${a};`
-      + " the mixed-mode controller's, updated after every ramp (Eq. 5.9)";
+    this.unitNote.textContent = `rows Fx–Fz in ${f}/${l} and ${f}/${a}, rows Mx–Mz in ${m}/${l} and ${m}/${a}; ${this.note}`;
     if (!this.changed) return;
     this.changed = false;
     this.matrix.forEach((row, r) => row.forEach((v, c) => {

@@ -1,5 +1,5 @@
 // The control page (issue 11): safe start, jog, Cartesian move, function
-// generator, playlists, runs, remote control and the calibration, each a panel of its own module.
+// generator, playlists, the initial stiffness, runs, remote control and the calibration, each a panel of its own module.
 
 import { h } from "../core/dom.js";
 import { createMachineState } from "../control/machine_state.js";
@@ -11,6 +11,7 @@ import { playlistPanel } from "../control/playlist.js";
 import { runPanel } from "../control/run.js";
 import { remotePanel } from "../control/remote.js";
 import { calibrationPanel } from "../control/calibration.js";
+import { stiffnessPanel } from "../control/stiffness.js";
 
 /**
  * Mount the control page into ``root``; returns ``{ unmount() }``.
@@ -30,6 +31,7 @@ export function mount(root, ctx) {
     const layout = [
       [side, safeStartPanel(ctx, machine)], [side, jogPanel(ctx, machine)], [side, runPanel(ctx)], [side, remotePanel(ctx)],
       [main, cartesianPanel(ctx, machine)], [main, functionPanel(ctx, machine)], [main, playlistPanel(ctx, machine)],
+      [main, stiffnessPanel(ctx, machine)],
       [wide, calibrationPanel(ctx, machine)],
     ];
     layout.forEach(([column, p]) => column.append(p.element));
