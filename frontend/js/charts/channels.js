@@ -10,7 +10,7 @@ export const POSE_KINDS = ["length", "length", "length", "angle", "angle", "angl
 export const LOAD_KINDS = ["force", "force", "force", "moment", "moment", "moment"];
 const six = (kind) => Array(6).fill(kind);
 
-/** Worker phases by code (control_worker/worker/service.py PHASES). */
+/** Worker phases by code (control_worker/worker/shared_state.py PHASES). */
 export const PHASES = ["idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
   "function-generator", "fault", "e-stop", "stopped", "watchdog-hold"];
 /** Limit kinds by bit of `limit_state` (control_worker/limits.py LimitKind order). */

@@ -1,7 +1,7 @@
 // What the control page knows of the box: the worker's status (polled once a
 // second) and the latest telemetry values (measured pose, loads, strokes, limits).
 
-// The worker's phases, in the order of their codes in shared memory (worker/service.py PHASES).
+// The worker's phases, in the order of their codes in shared memory (worker/shared_state.py PHASES).
 export const PHASES = ["idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
   "function-generator", "fault", "e-stop", "stopped", "watchdog-hold"];
 export const PRESSURES = ["off", "low", "high"];
