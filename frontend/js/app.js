@@ -19,7 +19,9 @@ const ROUTES = {
   settings: "Settings",
   archive: "Archive",
   view3d: "3D view",
+  invitations: "Invitations",
 };
+const ADMIN_ROUTES = new Set(["invitations"]);   // not in the navigation of other roles
 const DEFAULT_ROUTE = "monitor";
 const STALE_CHECK_MS = 250;
 
@@ -81,7 +83,8 @@ function unmountPage() {
 
 function renderHeader() {
   const nav = h("nav", { class: "nav", "aria-label": "Pages" },
-    Object.entries(ROUTES).map(([route, label]) => h("a", { href: `#/${route}`, dataset: { route } }, label)));
+    Object.entries(ROUTES).filter(([route]) => !ADMIN_ROUTES.has(route) || session.isAdmin())
+      .map(([route, label]) => h("a", { href: `#/${route}`, dataset: { route } }, label)));
   const unitSelect = h("select", { id: "units", "aria-label": "Units", onchange: (e) => units.set(e.target.value) },
     h("option", { value: "lab", selected: units.system === "lab" }, "mm · deg · kN"),
     h("option", { value: "si", selected: units.system === "si" }, "SI: m · rad · N"));

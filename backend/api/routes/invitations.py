@@ -143,9 +143,12 @@ def invitation_page(token: InvitationToken, request: Request, session: SessionDe
         return _unusable_page(exc.reason)
     what = "the test in progress" if invitation.run_id is None else f"run {invitation.run_id} while it runs"
     until = invitation.expires_at.strftime("%Y-%m-%d %H:%M UTC")
+    # The button's POST must carry this page's origin: under the app's usual "no-referrer"
+    # a browser sends "Origin: null", which the same-origin check refuses.
     return _page("Watch the LBCB test", f"<p>This invitation for <strong>{html.escape(invitation.label)}</strong> "
                  f"lets you watch {html.escape(what)} (read-only) until {until}.</p>"
-                 '<form method="post"><button type="submit">Watch</button></form>')
+                 '<form method="post"><button type="submit">Watch</button></form>',
+                 headers={"Referrer-Policy": "same-origin"})
 
 
 @router.post("/invite/{token}", include_in_schema=False)

@@ -1,9 +1,10 @@
 // The status bar on every page: box and preset, pressure, phase/step/iteration, who holds
 // control (claim / release / request or take over), latched limit trips with their reset
-// and the back-off move, how many are watching, and the connection. Trips and faults
+// and the back-off move, how many are watching (and, for operators, who), and the connection. Trips and faults
 // seen in the telemetry are also toasted.
 
 import { h, clear } from "./dom.js";
+import { watcherList } from "./watcher_list.js";
 
 // control_worker/worker/service.py PHASES and PRESSURE_CODES, control_worker/limits.py LimitKind (bit order)
 export const PHASES = ["idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
@@ -40,6 +41,7 @@ export function mountStatusBar(root, ctx) {
   const holder = h("span", { id: "sb-control", class: "sb-value" }, "–");
   const limits = v("sb-limits");
   const watchers = v("sb-watchers");
+  const who = watcherList(api, session);
   const connection = h("span", { id: "sb-connection", class: "sb-value" }, "connecting…");
   const button = (id, label, needs, onclick, title) =>
     h("button", { id, type: "button", class: "small", dataset: { needs }, onclick, title, hidden: true }, label);
@@ -62,7 +64,7 @@ export function mountStatusBar(root, ctx) {
     item("Phase", phase, step),
     item("Control", holder, claim, release, request),
     item("Limits", limits, reset, backOff),
-    item("Watching", watchers),
+    item("Watching", watchers, who.element),
     item("Server", connection));
 
   async function loadBox() {
@@ -169,6 +171,7 @@ export function mountStatusBar(root, ctx) {
     if (message.type !== "sample") return;
     onSample(message.values);
     watchers.textContent = String(message.watchers ?? live.watchers);
+    who.countChanged(message.watchers ?? live.watchers);
   });
   const offConnection = live.onConnection((connected) => {
     connection.textContent = connected ? "live" : "reconnecting…";
