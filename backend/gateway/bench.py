@@ -119,7 +119,7 @@ class _ServedBox:
     PASSWORD = "gateway-bench-password"
     #: Further ``serve`` options (e.g. ``--openfresco-map FILE``).
     ARGS: tuple[str, ...] = ()
-    CONFIG = {"box": {"specimen": {"kind": "none"}},
+    CONFIG = {"hardware": {"kind": "simulated", "specimen": {"kind": "none"}},
               "ramp_hold": {"ramp_time_s": 0.001, "hold_time_s": 0.0, "tolerance_m": [5e-5] * 6,
                             "settle_window": 2},
               # what getTangentStiff reports (a bare box has nothing to measure)
