@@ -14,7 +14,9 @@ own path (:mod:`backend.api.estop`) and never waits behind other requests.
 Both need a session token (the session cookie, an ``Authorization`` header, or
 ``?token=``, which :mod:`backend.api.token_redaction` keeps out of the logs)
 and a same-origin page. The session is looked up without touching the
-database on the event loop (:mod:`backend.api.session_cache`).
+database on the event loop (:mod:`backend.api.session_cache`); a telemetry
+socket whose session ends (logout, expiry, a revoked invitation) is closed
+with 1008 once the cache's background refresh sees it (within its 10 s).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ PARSE_ERROR, INVALID_REQUEST, INVALID_PARAMS = -32700, -32600, -32602
 FORBIDDEN, SESSION_ENDED = errors.FORBIDDEN, -32005
 SEND_TIMEOUT_S = 15.0     # a telemetry client that takes nothing for this long is closed
 TRY_AGAIN_LATER = 1013
+POLICY_VIOLATION = 1008
 
 
 def _origin_allowed(websocket: WebSocket) -> bool:
@@ -99,6 +102,10 @@ async def telemetry(websocket: WebSocket) -> None:
         await websocket.send_text(history)
         while True:
             sessions.keep_fresh(token)           # an open dashboard keeps its e-stop free of the database
+            if sessions.cached(token) == (True, None):
+                # Logged out, expired, disabled or its invitation revoked: the refresh just saw it.
+                await websocket.close(code=POLICY_VIOLATION, reason="session ended")
+                return
             # No timeout task per message (asyncio.wait_for makes one): a dropped
             # subscriber's queue ends with DROPPED, and asyncio.timeout is a deadline only.
             message = await subscription.queue.get()

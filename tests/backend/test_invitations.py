@@ -13,6 +13,7 @@ from datetime import timedelta
 
 import pytest
 from sqlalchemy import func, select, update
+from starlette.websockets import WebSocketDisconnect
 
 from api_fixtures import app_routes, running_app
 from backend.api.commands import COMMANDS
@@ -179,3 +180,17 @@ def test_a_guest_may_log_out(api):
     _, session_token = _use(api, _invite(api, label="leaving").json()["token"])
     assert api.http.post("/api/auth/logout", headers=_guest_headers(session_token)).status_code == 200
     assert api.http.get("/api/auth/me", headers=_guest_headers(session_token)).status_code == 401
+
+
+def test_a_revoked_guest_is_cut_off_its_open_telemetry(api):
+    created = _invite(api, label="streaming").json()
+    _, session_token = _use(api, created["token"])
+    with api.http.websocket_connect(f"/ws/telemetry?token={session_token}") as ws:
+        ws.send_text(json.dumps({"signals": ["time"], "rate_hz": 20, "history_s": 0}))
+        assert ws.receive_json()["type"] == "history"
+        assert api.post(f"/api/invitations/{created['invitation']['id']}/revoke").status_code == 200
+        # the session cache learns of it within its refresh (5-10 s): 20 Hz for up to 60 s
+        with pytest.raises(WebSocketDisconnect) as closed:
+            for _ in range(1200):
+                ws.receive_json()
+    assert closed.value.code == 1008
