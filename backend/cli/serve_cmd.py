@@ -84,12 +84,13 @@ def add_parser(subparsers) -> None:
 
 
 def _root_path(text: str) -> str:
-    """A sub-path such as ``/lbcb``: a leading ``/``, no trailing one, URL-safe characters only."""
+    """A sub-path such as ``/lbcb``: a leading ``/``, no trailing one, URL-safe characters only,
+    no ``.`` or ``..`` segment."""
     import argparse
     import re
 
     path = text.rstrip("/")
-    if path and not re.fullmatch(r"(/[A-Za-z0-9._~-]+)+", path):
+    if path and not re.fullmatch(r"(/(?!\.+(?:/|$))[A-Za-z0-9._~-]+)+", path):
         raise argparse.ArgumentTypeError(f"{text!r} is not a sub-path like /lbcb")
     return path
 

@@ -115,3 +115,35 @@ def test_forwarded_headers_from_an_untrusted_address_are_ignored(tls_server):
         assert used.status_code == 303
         use = admin.get("/api/events", params={"kind": "invitation-use", "limit": 1}).json()[0]
     assert use["data"]["address"] == "127.0.0.1"
+
+
+def _options(**given):
+    from argparse import Namespace
+
+    return Namespace(**{"host": "127.0.0.1", "tls_cert": None, "tls_key": None, "insecure_http": False,
+                        "no_gateway": True, **given})
+
+
+def test_which_transports_may_start(tmp_path):
+    from backend.cli.serve_cmd import transport_refusal
+
+    files = make_tls_files(tmp_path)
+    assert transport_refusal(_options()) is None
+    assert transport_refusal(_options(host="::1")) is None
+    assert transport_refusal(_options(host="localhost")) is None
+    assert "clear text" in transport_refusal(_options(host="192.0.2.10"))
+    assert transport_refusal(_options(host="192.0.2.10", insecure_http=True)) is None
+    assert transport_refusal(_options(host="0.0.0.0", tls_cert=files.cert, tls_key=files.key)) is None
+    assert "gateway" in transport_refusal(_options(tls_cert=files.cert, tls_key=files.key, no_gateway=False))
+    assert "no such file" in transport_refusal(_options(tls_cert=tmp_path / "missing.pem", tls_key=files.key))
+
+
+def test_a_root_path_is_a_clean_sub_path():
+    from argparse import ArgumentTypeError
+
+    from backend.cli.serve_cmd import _root_path
+
+    assert _root_path("/lbcb/") == "/lbcb" and _root_path("/labs/lbcb") == "/labs/lbcb" and _root_path("") == ""
+    for bad in ("lbcb", "/lb cb", "/a/../b", "/.", "/x?y", "//x"):
+        with pytest.raises(ArgumentTypeError):
+            _root_path(bad)
