@@ -185,7 +185,7 @@ class StiffnessProbe:
         s = self.settings
         amplitude, bound = np.array(s.amplitude), np.array(s.max_load_change)
         reference = yield start.copy(), s.ramp             # the baseline, where the box is
-        start_loads = reference.loads
+        baseline_loads = reference.loads
         rows_du, rows_df, increments = [], [], []
         used, load_change, displacement = np.zeros(6), np.zeros(6), np.zeros(6)
 
@@ -197,8 +197,9 @@ class StiffnessProbe:
         load_noise, displacement_noise = self._noise(start)
         for i in range(6):
             probes = [(yield target(i, s.first_fraction * amplitude[i]), s.ramp)]
-            # The load at the full amplitude, extrapolated from the motion measured (at least
-            # one reading's noise: a probe the servo barely moved extrapolates high, not low).
+            # The load at the full amplitude, extrapolated from the motion measured, taken as
+            # at least one reading's noise (a motion below it would extrapolate noise); the −
+            # probe is scaled by what the + one measured, and the limits still trip on a load.
             moved = max(abs(probes[0].measured[i] - reference.measured[i]), displacement_noise[i])
             extrapolated = (probes[0].loads - reference.loads) * (amplitude[i] / moved)
             positive = amplitude[i] * _within(FIRST_ESTIMATE_MARGIN * bound, extrapolated)
@@ -223,7 +224,7 @@ class StiffnessProbe:
             amplitudes=used, load_change=load_change, load_noise=load_noise, displacement=displacement,
             displacement_noise=displacement_noise,
             residual=np.sqrt(np.mean((df - du @ fitted.T) ** 2, axis=0)),
-            start_pose=start, start_loads=np.array(start_loads), measured=reference.measured,
+            start_pose=start, start_loads=np.array(baseline_loads), measured=reference.measured,
             loads=reference.loads, step=reference.step, increments=increments)
         measurement.warnings = _warnings(measurement, s.min_signal_to_noise)
         return measurement
