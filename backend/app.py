@@ -111,7 +111,8 @@ async def lifespan(app: FastAPI):
         app.state.gateway_supervisor = None
         if state.gateway is not None:
             app.state.gateway_supervisor = GatewaySupervisor(
-                GatewaySupervisor.command_for(_loopback_url(settings), **state.gateway),
+                GatewaySupervisor.command_for(_loopback_url(settings, https=bool(state.gateway.get("backend_cert"))),
+                                              **state.gateway),
                 app.state.remote_control.token, settings.data_dir / "gateway.log")
             started.callback(app.state.gateway_supervisor.stop)
             app.state.gateway_supervisor.start()
@@ -139,10 +140,10 @@ async def lifespan(app: FastAPI):
         yield
 
 
-def _loopback_url(settings: Settings) -> str:
-    """Where the gateway process reaches this backend."""
+def _loopback_url(settings: Settings, https: bool = False) -> str:
+    """Where the gateway process reaches this backend (https when it serves TLS)."""
     host = "127.0.0.1" if settings.host in ("0.0.0.0", "::", "") else settings.host
-    return f"http://{host}:{settings.port}"
+    return f"{'https' if https else 'http'}://{host}:{settings.port}"
 
 
 def create_app(settings: Settings, start_worker: bool = True, gateway: dict | None = None,

@@ -118,10 +118,6 @@ def transport_refusal(args) -> str | None:
     for option, path in (("--tls-cert", args.tls_cert), ("--tls-key", args.tls_key)):
         if path is not None and not path.is_file():
             return f"{option} {path}: no such file"
-    if args.tls_cert is not None and not args.no_gateway:
-        return ("the gateway process reaches the backend over plain HTTP on 127.0.0.1, which a TLS port "
-                "does not answer: with --tls-cert give --no-gateway, or terminate TLS in a reverse proxy "
-                "in front of a loopback backend (docs/deployment.md)")
     if args.tls_cert is None and not args.insecure_http and not _is_loopback(args.host):
         return (f"--host {args.host} is reachable from the network, where passwords and session tokens "
                 "must not travel in clear text: give --tls-cert and --tls-key (or serve on 127.0.0.1 "
@@ -165,7 +161,8 @@ def run(args) -> int:
     # uvicorn never buffers 16 MiB first.
     gateway = None if args.no_gateway else {"host": args.gateway_host, "gateway_port": args.gateway_port,
                                             "openfresco_port": args.openfresco_port,
-                                            "openfresco_map": args.openfresco_map, "allow": args.gateway_allow}
+                                            "openfresco_map": args.openfresco_map, "allow": args.gateway_allow,
+                                            "backend_cert": args.tls_cert}
     app = create_app(settings, gateway=gateway, remote_control=args.remote_control)
     # Everything imported so far lives as long as the server: out of the collector's
     # sight, so that a full collection under load walks only what requests made

@@ -45,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m backend.gateway",
                                      description="The tele-operation gateway (text and binary protocols).")
     parser.add_argument("--backend-url", required=True, help="the backend, e.g. http://127.0.0.1:8000")
+    parser.add_argument("--backend-cert", type=Path, default=None, metavar="FILE",
+                        help="the backend's TLS certificate (serve --tls-cert), trusted alone for an https URL")
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default loopback)")
     parser.add_argument("--gateway-port", type=int, default=6347, help="text protocol port (0: any free one)")
     parser.add_argument("--openfresco-port", type=int, default=8090, help="binary protocol port (0: any free)")
@@ -84,7 +86,7 @@ async def _serve(args, token: str, policy) -> None:
     from backend.gateway.remote_box import BackendRemoteBox, RemoteRefused
     from backend.gateway.text_server import TextServer
 
-    backend = BackendRemoteBox(args.backend_url, token)
+    backend = BackendRemoteBox(args.backend_url, token, certificate=args.backend_cert)
     box = SingleController(backend)
     mapping = load_mapping(args.openfresco_map) if args.openfresco_map else default_mapping()
     text = TextServer(box, policy, host=args.host, port=args.gateway_port)
@@ -145,11 +147,15 @@ class GatewaySupervisor:
 
     @staticmethod
     def command_for(backend_url: str, host: str, gateway_port: int, openfresco_port: int,
-                    openfresco_map: Path | None = None, allow: list[str] | None = None) -> list[str]:
-        """The gateway's command line: the backend's URL, where to listen, the binary
-        protocol's mapping file and the client networks allowed (default loopback)."""
+                    openfresco_map: Path | None = None, allow: list[str] | None = None,
+                    backend_cert: Path | None = None) -> list[str]:
+        """The gateway's command line: the backend's URL (https with ``backend_cert``, the
+        backend's own certificate), where to listen, the binary protocol's mapping file
+        and the client networks allowed (default loopback)."""
         command = [sys.executable, "-m", "backend.gateway", "--backend-url", backend_url, "--host", host,
                    "--gateway-port", str(gateway_port), "--openfresco-port", str(openfresco_port)]
+        if backend_cert is not None:
+            command += ["--backend-cert", str(backend_cert)]
         if openfresco_map is not None:
             command += ["--openfresco-map", str(openfresco_map)]
         for network in allow or ():

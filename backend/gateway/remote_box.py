@@ -18,10 +18,12 @@ from __future__ import annotations
 import http.client
 import json
 import socket
+import ssl
 import threading
 import time
 import urllib.parse
 from dataclasses import dataclass
+from pathlib import Path
 
 DOF_COUNT = 6
 #: A kept-alive connection idle longer than this is not reused: uvicorn closes them after 5 s.
@@ -82,14 +84,19 @@ class BackendRemoteBox:
         Longest wait for a step's answer, s.
     """
 
-    def __init__(self, base_url: str, token: str, step_timeout_s: float = 660.0):
+    def __init__(self, base_url: str, token: str, step_timeout_s: float = 660.0,
+                 certificate: Path | None = None):
         self.base_url = base_url.rstrip("/")
         self.token = token
         self.step_timeout_s = step_timeout_s
         parts = urllib.parse.urlsplit(self.base_url)
-        if parts.scheme != "http" or not parts.hostname:
-            raise ValueError(f"the backend URL must be http://host:port, not {base_url!r}")
-        self._host, self._port, self._path = parts.hostname, parts.port or 80, parts.path
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise ValueError(f"the backend URL must be http(s)://host:port, not {base_url!r}")
+        if (parts.scheme == "https") != (certificate is not None):
+            raise ValueError("an https backend URL goes with the backend's certificate, and only then")
+        self._host, self._path = parts.hostname, parts.path
+        self._port = parts.port or (443 if parts.scheme == "https" else 80)
+        self._tls = None if certificate is None else pinned_context(certificate)
         self._local = threading.local()          # one connection per calling thread
 
     def open(self, client: str, session: str) -> None:
@@ -154,7 +161,9 @@ class BackendRemoteBox:
             self._drop()
             connection = None
         if connection is None:
-            connection = http.client.HTTPConnection(self._host, self._port, timeout=timeout_s)
+            connection = (http.client.HTTPConnection(self._host, self._port, timeout=timeout_s)
+                          if self._tls is None else
+                          http.client.HTTPSConnection(self._host, self._port, timeout=timeout_s, context=self._tls))
             connection.connect()
             connection.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             local.connection = connection
@@ -166,3 +175,14 @@ class BackendRemoteBox:
         self._local.connection = None
         if connection is not None:
             connection.close()
+
+
+def pinned_context(certificate: Path) -> ssl.SSLContext:
+    """TLS to the backend on loopback trusting exactly its own certificate (``serve
+    --tls-cert``): the file is the only trust anchor (a CA-signed leaf too, with
+    partial chains allowed), and no host name is checked, since a lab's certificate
+    names the lab's host, not 127.0.0.1."""
+    context = ssl.create_default_context(cafile=str(certificate))
+    context.check_hostname = False
+    context.verify_flags |= ssl.VERIFY_X509_PARTIAL_CHAIN
+    return context

@@ -122,5 +122,5 @@ def test_a_backend_that_is_not_there_is_a_refusal():
 
 
 def test_a_backend_url_that_is_not_http_is_refused_at_once():
-    with pytest.raises(ValueError, match="http://host:port"):
+    with pytest.raises(ValueError, match=r"http\(s\)://host:port"):
         BackendRemoteBox("ftp://127.0.0.1:1", "t0ken")

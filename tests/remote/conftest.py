@@ -1,8 +1,8 @@
 """Remote-access fixtures (issue 15): servers with TLS or behind nginx, and Chromium.
 
-- ``tls_server`` (session): ``lbcb-om serve --tls-cert --tls-key`` with a
-  certificate from a throwaway CA made here; ``.files`` the PEM files,
-  ``.verify`` an SSL context trusting that CA.
+- ``tls_server`` (session): ``lbcb-om serve --tls-cert --tls-key --remote-control`` with a
+  certificate from a throwaway CA made here and its gateway; ``.files`` the PEM files,
+  ``.verify`` an SSL context trusting that CA, ``.text_port`` the gateway's text protocol.
 - ``proxied`` (session): ``serve --root-path /lbcb --trusted-proxy 127.0.0.1``
   behind nginx (``docs/deployment/nginx-lbcb.conf``) ending TLS on another
   loopback port; ``.base`` is ``https://127.0.0.1:<port>/lbcb``, ``.origin`` the
@@ -33,9 +33,12 @@ def pytest_configure(config):
 def tls_server(tmp_path_factory):
     folder = tmp_path_factory.mktemp("tls")
     files = make_tls_files(folder)
+    text_port = free_port()
     server = RemoteServer(data_dir=folder / "data", verify=ssl.create_default_context(cafile=str(files.ca)),
-                          options=["--tls-cert", str(files.cert), "--tls-key", str(files.key)])
+                          options=["--tls-cert", str(files.cert), "--tls-key", str(files.key), "--remote-control",
+                                   "--gateway-port", str(text_port), "--openfresco-port", str(free_port())])
     server.files = files
+    server.text_port = text_port
     try:
         server.start()
         yield server

@@ -62,7 +62,8 @@ class RemoteServer:
         return self.url or self.direct_url
 
     def start(self) -> None:
-        command = [sys.executable, "-m", "backend.cli", "serve", "--clock", "virtual", "--no-gateway",
+        gateway = [] if "--gateway-port" in self.options else ["--no-gateway"]     # only when asked for
+        command = [sys.executable, "-m", "backend.cli", "serve", "--clock", "virtual", *gateway,
                    "--data-dir", str(self.data_dir), "--port", str(self.port),
                    "--viser-port", str(free_port()), *self.options]
         env = dict(os.environ, LBCB_OM_ADMIN_PASSWORD=ADMIN_PASSWORD)

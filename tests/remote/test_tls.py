@@ -15,6 +15,7 @@ import socket
 import ssl
 import subprocess
 import sys
+import time
 
 import httpx
 import pytest
@@ -87,6 +88,29 @@ def test_the_3d_view_and_its_websocket_work_under_tls(tls_server):
     assert len(asyncio.run(first_message())) > 0
 
 
+def test_the_gateway_reaches_a_tls_backend(tls_server):
+    """The gateway process talks to the backend over HTTPS on loopback, trusting the
+    server's own certificate: a remote session opens and reads the control point (both
+    answered by the backend)."""
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            sock = socket.create_connection(("127.0.0.1", tls_server.text_port), timeout=30)
+            break
+        except OSError:
+            assert time.monotonic() < deadline, "the gateway's text port never opened"
+            time.sleep(0.2)
+    with sock:
+        replies = sock.makefile("r", encoding="ascii", newline="\n")
+        sock.sendall(b"open-session\ttls\r\n")
+        assert replies.readline().split("\t")[0] == "OK"
+        sock.sendall(b"get-control-point\tcp\tMDL-00-01\r\n")
+        point = replies.readline().rstrip("\r\n").split("\t")
+        assert point[:2] == ["OK", "0"] and "MDL-00-01" in point
+        sock.sendall(b"close-session\tbye\r\n")
+        assert replies.readline().startswith("OK")
+
+
 def _serve(*options, tmp_path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "backend.cli", "serve", "--data-dir", str(tmp_path / "data"),
                            "--no-gateway", *options], capture_output=True, text=True, timeout=60,
@@ -134,7 +158,7 @@ def test_which_transports_may_start(tmp_path):
     assert "clear text" in transport_refusal(_options(host="192.0.2.10"))
     assert transport_refusal(_options(host="192.0.2.10", insecure_http=True)) is None
     assert transport_refusal(_options(host="0.0.0.0", tls_cert=files.cert, tls_key=files.key)) is None
-    assert "gateway" in transport_refusal(_options(tls_cert=files.cert, tls_key=files.key, no_gateway=False))
+    assert transport_refusal(_options(tls_cert=files.cert, tls_key=files.key, no_gateway=False)) is None
     assert "no such file" in transport_refusal(_options(tls_cert=tmp_path / "missing.pem", tls_key=files.key))
 
 
