@@ -33,9 +33,8 @@ from control_worker.control.faults import StepFault
 from control_worker.control.mixed_mode import MixedModeController, MixedModeSettings, parse_modes
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import ControllerStopped
-from control_worker.scenarios import start_box
+from control_worker.scenarios import measure_stiffness, start_box
 from control_worker.simulation.config import SimulatedBoxConfig
-from control_worker.simulation.specimens import make_specimen
 
 #: Every ramp of a hybrid step unless the model overrides it: 50 ms ramp, the
 #: digital integrator at 50 /s (a hybrid step's increment converges in ~20 ms
@@ -60,17 +59,22 @@ class SimulatedSite:
         for both of its ramps.
     initial_stiffness : array_like, shape (6, 6), optional
         The first stiffness Jacobian at the control point (N/m, N/rad, N·m/m,
-        N·m/rad); default the specimen's elastic stiffness, as §5.3.2 starts.
+        N·m/rad); default: measured on the box by the stiffness probe
+        (``control/stiffness_probe.py``), as a lab gets it, never the plant model's.
     """
 
     def __init__(self, box: SimulatedBoxConfig, ramp_hold: RampHoldSettings = HYBRID_RAMP_HOLD,
                  mixed_mode: MixedModeSettings | None = None, initial_stiffness=None):
         if mixed_mode is None:
             mixed_mode = MixedModeSettings(directional=ramp_hold, iterative=ramp_hold)
-        if initial_stiffness is None:
-            initial_stiffness = make_specimen(box.specimen.kind, **box.specimen.params).elastic_stiffness()
         self.box = box
         self.runner = start_box(box, ramp_hold)
+        if initial_stiffness is None:
+            measured = measure_stiffness(self.runner)
+            if not measured.usable:
+                raise ValueError("the stiffness probe measured no usable stiffness on the simulated box "
+                                 f"({'; '.join(measured.warnings)}): give initial_stiffness in the model")
+            initial_stiffness = measured.stiffness
         self.controller = MixedModeController(self.runner, initial_stiffness, mixed_mode)
         self.closed = False
 

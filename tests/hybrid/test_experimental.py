@@ -226,7 +226,9 @@ def test_factory_builds_simulated_sites_with_the_model_overrides():
     assert settings.max_iterations == 7
     assert settings.directional.ramp_time_s == settings.iterative.ramp_time_s == 0.1
     assert settings.directional.hold_time_s == HYBRID_RAMP_HOLD.hold_time_s     # the rest: hybrid defaults
-    np.testing.assert_allclose(site.stiffness(), COLUMN)
+    # measured on the box by the probe (issue 14), not taken from the plant model
+    np.testing.assert_allclose(np.diag(site.stiffness()), np.diag(COLUMN), rtol=0.05)
+    assert not np.array_equal(site.stiffness(), COLUMN)
     site.close()
     with pytest.raises(RemoteRefused, match="closed"):
         site.step([0.0] * 6, ["displacement"] * 6)
