@@ -19,6 +19,8 @@ from control_worker.hardware.factory import build_daq
 from control_worker.worker import realtime
 from control_worker.worker.config import WorkerConfig
 
+#: The interpreter's GIL switch interval in a virtual-clock worker, s (Python's default: 5 ms).
+VIRTUAL_SWITCH_INTERVAL_S = 0.0002
 
 def build_parser() -> argparse.ArgumentParser:
     tmp = Path(tempfile.gettempdir())
@@ -70,6 +72,11 @@ def main(argv: list[str] | None = None) -> int:
         # The channel's threads (the e-stop's path) just below the loop: they preempt
         # everything of normal priority but never the loop itself.
         worker.channel.thread_priority = max(0, args.rt_priority - 5)
+    else:
+        # On the virtual clock the loop runs flat out while a step moves: the channel's
+        # threads (a reply, the next command) would wait up to the interpreter's 5 ms
+        # switch interval for the GIL (a step's acceptance took ~3 ms to reach the backend).
+        sys.setswitchinterval(VIRTUAL_SWITCH_INTERVAL_S)
     logging.info("per-tick kernels: %s", compiled.describe())
     try:
         worker.run(args.seconds)
