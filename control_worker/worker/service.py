@@ -216,10 +216,8 @@ class _Journaler(threading.Thread):
             self.channel.reply(request, result={"acked_seq": self.journal.acked_seq})
 
 
-# Idle virtual-clock ticks between two GIL releases (see Worker.run).
-IDLE_YIELD_TICKS = 16
-#: Longest an idle virtual loop blocks at such a release, waiting for a command, s.
-IDLE_WAIT_S = 0.0001
+#: Longest an idle virtual-clock loop blocks at each tick for a command, s (see Worker.run).
+IDLE_WAIT_S = 0.0002
 
 
 class Worker:
@@ -316,14 +314,13 @@ class Worker:
                 self.timing.record(period_s, compute_s, lateness_s, self.clock.period_s, overrun)
                 if seconds is not None and tick_s >= seconds:
                     break
-                if not self.realtime and self.plan is None and self.runner.activity is None \
-                        and self.timing.ticks % IDLE_YIELD_TICKS == 0:
-                    # An idle virtual loop lets go of the GIL now and then: it never
-                    # sleeps otherwise, and the command and journal threads would wait
-                    # the interpreter's 5 ms switch interval at every step of a command
-                    # (~0.1-0.2 s a command). It blocks (not sleep(0), after which it
-                    # mostly took the GIL straight back) until a command comes or
-                    # IDLE_WAIT_S passed. While something moves it runs flat out.
+                if not self.realtime and self.plan is None and self.runner.activity is None:
+                    # An idle virtual loop blocks at every tick until a command comes or
+                    # IDLE_WAIT_S passed: the command and journal threads get the GIL at
+                    # once (they waited the interpreter's switch interval behind a loop
+                    # that never sleeps), and idle time runs at ~4× real time instead of
+                    # flat out (three idle servers in one test session took a core and a
+                    # half). While something moves it runs flat out.
                     self.channel.wait_for_requests(IDLE_WAIT_S)
                 if tick_s >= next_gc and compute_s < 0.3 * self.clock.period_s:
                     gc.collect(0)        # the young generation, in this tick's slack
