@@ -28,6 +28,7 @@ from backend.api.routes import (auth, calibration, commands, configurations, con
                                 runs, settings as settings_routes, users)
 from backend.api.routes import gateway as gateway_routes
 from backend.api.routes import hybrid as hybrid_routes
+from backend.api.routes import invitation_links
 from backend.api.routes import invitations as invitation_routes
 from backend.api.routes import watchers as watcher_routes
 from backend.api.security import HttpSecurityMiddleware
@@ -164,7 +165,8 @@ def create_app(settings: Settings, start_worker: bool = True, gateway: dict | No
     app.state.watchers = Watchers()     # who has a telemetry socket open (backend.runtime.watchers)
     # estop before commands: POST /api/commands/estop takes its own path (backend.api.estop)
     for module in (health, auth, users, control, settings_routes, configurations, runs, events, calibration,
-                   estop, commands, gateway_routes, hybrid_routes, invitation_routes, watcher_routes):
+                   estop, commands, gateway_routes, hybrid_routes, invitation_routes, invitation_links,
+                   watcher_routes):
         app.include_router(module.router)
     app.include_router(websockets.router)
     app.include_router(viser_routes.router)     # /viser/ and the /viser websocket, behind the login

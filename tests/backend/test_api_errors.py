@@ -223,7 +223,8 @@ def test_lists_and_strings_are_bounded(backend):
 def test_routes_do_not_map_errors_themselves():
     """The exception-to-status table is backend.api.errors; routes raise domain errors only."""
     for module in sorted(ROUTES_DIR.glob("*.py")):
-        if module.name in ("auth.py", "health.py", "__init__.py"):
+        # pages for a person (the login, an invitation link) answer refusals with pages of their own
+        if module.name in ("auth.py", "health.py", "invitation_links.py", "__init__.py"):
             continue
         text = module.read_text()
         assert "HTTPException" not in text and "except " not in text, module.name
