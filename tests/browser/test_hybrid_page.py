@@ -54,6 +54,9 @@ def _served_box_model(server, steps: int = STEPS) -> dict:
             "name": "pier", "kind": "experimental", "dofs": ["x"],
             "mapping": {"transform": {"x": [1.0]}, "displacement_scale": 1.0, "force_scale": 1.0},
             "site": {"kind": "local"},
+            # entered by the user (issue 14: the served box has none measured in these tests)
+            "initial_stiffness": [[PIER_STIFFNESS_N_PER_M if i == j == 0 else (1.0e6 if i == j else 0.0)
+                                   for j in range(6)] for i in range(6)],
             "ramp_hold": {"ramp_time_s": 0.3, "hold_time_s": 0.1},
         }],
     }
