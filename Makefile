@@ -27,8 +27,9 @@ demo: install
 lint: install
 	$(BIN)/lint-imports
 
+# --durations: the slowest tests, so that CI's 20-minute budget is watched where it goes.
 test: install
-	$(BIN)/python -m pytest -q; status=$$?; [ $$status -eq 5 ] && exit 0 || exit $$status
+	$(BIN)/python -m pytest -q --durations=30; status=$$?; [ $$status -eq 5 ] && exit 0 || exit $$status
 
 bench: install
 	$(BIN)/lbcb-om bench
