@@ -11,13 +11,33 @@ not only the page.
 from __future__ import annotations
 
 import json
+import shutil
+import tempfile
 import time
+from pathlib import Path
 
 import pytest
 
 from box_motion import command, ready_to_move, release_the_box
+from conftest import Server
 
 pytestmark = pytest.mark.browser
+
+
+@pytest.fixture(scope="module")
+def server():
+    """A server of this module's own: a hybrid run leaves the served pier where its last
+    step left it (loaded, maybe yielded), which the other pages' tests, sharing the
+    session's server, do not expect."""
+    tmp = Path(tempfile.mkdtemp(prefix="lbcb-browser-hybrid-"))
+    instance = Server(data_dir=tmp / "data")
+    try:
+        instance.start()
+        instance.create_users()
+        yield instance
+    finally:
+        instance.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
 
 UI_TIMEOUT_MS = 20_000
 RUN_TIMEOUT_MS = 180_000
