@@ -18,6 +18,17 @@ def command(client: httpx.Client, method: str, **params):
     return response.json()["result"]
 
 
+def wait_until(predicate, timeout_s: float, message: str):
+    """Poll ``predicate`` every 0.2 s until it returns something truthy: that value, or AssertionError."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {message}")
+
+
 def wait_status(client: httpx.Client, predicate, timeout_s: float = 60.0) -> dict:
     """Poll the worker status until ``predicate(status)`` holds."""
     deadline = time.monotonic() + timeout_s

@@ -15,6 +15,7 @@ Mark browser tests ``@pytest.mark.browser``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -144,9 +145,10 @@ class Server:
                     response.raise_for_status()
 
 
-@pytest.fixture(scope="session")
-def server():
-    tmp = Path(tempfile.mkdtemp(prefix="lbcb-browser-"))
+@contextlib.contextmanager
+def served(prefix: str = "lbcb-browser-"):
+    """A started :class:`Server` with its users, in a folder of its own removed afterwards."""
+    tmp = Path(tempfile.mkdtemp(prefix=prefix))
     instance = Server(data_dir=tmp / "data")
     try:
         instance.start()
@@ -155,6 +157,12 @@ def server():
     finally:
         instance.stop()
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def server():
+    with served() as instance:
+        yield instance
 
 
 @pytest.fixture(scope="module")

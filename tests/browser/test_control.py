@@ -13,27 +13,16 @@ from __future__ import annotations
 
 import contextlib
 import json
-import time
 
 import pytest
 from playwright.sync_api import expect
 
-from box_motion import command, wait_status
+from box_motion import command, wait_status, wait_until
 
 pytestmark = pytest.mark.browser
 
 STEP_TIMEOUT_S = 90.0
 UI_TIMEOUT_MS = 20_000
-
-
-def _wait(predicate, timeout_s: float, message: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.2)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {message}")
 
 
 def _give_control(server, role: str) -> None:
@@ -131,7 +120,7 @@ def test_a_cartesian_step_with_z_in_load_control_in_a_run_with_notes(server, pag
         before = command(operator, "status")["steps"]
         move = _panel(page, "Cartesian move")
         page.get_by_test_id("ctl-target-x").wait_for()
-        _wait(lambda: page.get_by_test_id("ctl-measured-x").inner_text() != "–", 20, "live values")
+        wait_until(lambda: page.get_by_test_id("ctl-measured-x").inner_text() != "–", 20, "live values")
         move.get_by_role("button", name="Fill with present values").click()
         page.get_by_test_id("ctl-mode-z").select_option("load")
         assert "kN" in move.locator("tr", has=page.get_by_test_id("ctl-mode-z")).inner_text()
@@ -139,7 +128,7 @@ def test_a_cartesian_step_with_z_in_load_control_in_a_run_with_notes(server, pag
         move.get_by_role("button", name="Send step").click()
         wait_status(operator, lambda s: s["steps"] > before and s["phase"] == "idle", STEP_TIMEOUT_S)
         assert move.locator(".ctl-error").is_hidden()
-        step = _wait(lambda: (lambda s: s if s and s["kind"] == "mixed-step" else None)(_last_step(operator)),
+        step = wait_until(lambda: (lambda s: s if s and s["kind"] == "mixed-step" else None)(_last_step(operator)),
                      20, "the mixed step in the run")
         assert step["converged"]
         assert abs(step["loads"][2] - 2000.0) <= 50.0              # the load tolerance, N
@@ -278,11 +267,11 @@ def test_a_path_beyond_the_limits_is_refused_and_a_previewed_playlist_and_a_jog_
         jog = _panel(page, "Actuator jog")
         page.get_by_test_id("ctl-jog-actuator").select_option("Y1")
         steps = command(operator, "status")["steps"]
-        before = _wait(lambda: (lambda s: s if s and s["step"] == steps else None)(_last_step(operator)), 20,
+        before = wait_until(lambda: (lambda s: s if s and s["step"] == steps else None)(_last_step(operator)), 20,
                        "the playlist's last step stored")
         jog.get_by_role("button", name="+ Jog").click()
         wait_status(operator, lambda s: s["steps"] > steps and s["phase"] == "idle", STEP_TIMEOUT_S)
-        after = _wait(lambda: (lambda s: s if s and s["step"] > steps else None)(_last_step(operator)), 20,
+        after = wait_until(lambda: (lambda s: s if s and s["step"] > steps else None)(_last_step(operator)), 20,
                       "the jog's step stored")
         assert after["strokes"][2] - before["strokes"][2] == pytest.approx(1e-4, abs=2e-5)   # 0.1 mm on Y1
 

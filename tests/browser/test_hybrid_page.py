@@ -11,15 +11,12 @@ not only the page.
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 import time
-from pathlib import Path
 
 import pytest
 
-from box_motion import command, ready_to_move, release_the_box
-from conftest import Server
+from box_motion import command, ready_to_move, release_the_box, wait_until
+from conftest import served
 
 pytestmark = pytest.mark.browser
 
@@ -29,15 +26,8 @@ def server():
     """A server of this module's own: a hybrid run leaves the served pier where its last
     step left it (loaded, maybe yielded), which the other pages' tests, sharing the
     session's server, do not expect."""
-    tmp = Path(tempfile.mkdtemp(prefix="lbcb-browser-hybrid-"))
-    instance = Server(data_dir=tmp / "data")
-    try:
-        instance.start()
-        instance.create_users()
+    with served("lbcb-browser-hybrid-") as instance:
         yield instance
-    finally:
-        instance.stop()
-        shutil.rmtree(tmp, ignore_errors=True)
 
 UI_TIMEOUT_MS = 20_000
 RUN_TIMEOUT_MS = 180_000
@@ -80,16 +70,6 @@ def _served_box_model(server, steps: int = STEPS) -> dict:
             "ramp_hold": {"ramp_time_s": 0.3, "hold_time_s": 0.1},
         }],
     }
-
-
-def _wait(predicate, timeout_s: float, message: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.2)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {message}")
 
 
 @pytest.fixture
@@ -169,7 +149,7 @@ def test_a_run_from_a_model_file_is_followed_paused_resumed_and_finished(server,
     _status(page, "running")
     page.wait_for_function("Number(document.querySelector('#hybrid-progress').dataset.step) >= 2",
                            timeout=RUN_TIMEOUT_MS)
-    _wait(lambda: _points(page, "hybrid-history") >= 2 and _points(page, "hybrid-hysteresis") >= 2
+    wait_until(lambda: _points(page, "hybrid-history") >= 2 and _points(page, "hybrid-hysteresis") >= 2
           and _points(page, "hybrid-trajectory") >= 2, 20, "the plots to get points while the run runs")
 
     page.click("button.hybrid-pause")
@@ -199,7 +179,7 @@ def test_a_run_from_a_model_file_is_followed_paused_resumed_and_finished(server,
     steps = operator.get(f"/api/hybrid/runs/{run['id']}/steps", params={"limit": 1000}).json()["items"]
     assert [s["index"] for s in steps] == list(range(1, STEPS + 1))
     for chart in ("hybrid-history", "hybrid-hysteresis", "hybrid-trajectory"):
-        _wait(lambda chart=chart: _points(page, chart) == STEPS, 20, f"{chart} to show every step")
+        wait_until(lambda chart=chart: _points(page, chart) == STEPS, 20, f"{chart} to show every step")
     # The hysteresis starts on the pier: its measured x (mm) and Fx (kN) of the last step.
     last = steps[-1]["substructures"]["pier"]
     shown = page.locator("#hybrid-hysteresis")
@@ -246,7 +226,7 @@ def test_a_viewer_sees_a_run_with_the_controls_disabled(server, page_as):
         run_id = created.json()["id"]
         try:
             assert admin.post(f"/api/hybrid/runs/{run_id}/start").status_code == 200
-            _wait(lambda: admin.get(f"/api/hybrid/runs/{run_id}").json()["status"] == "done", 60,
+            wait_until(lambda: admin.get(f"/api/hybrid/runs/{run_id}").json()["status"] == "done", 60,
                   "the numerical run to finish")
         finally:
             admin.post("/api/control/release")
@@ -269,7 +249,7 @@ def test_a_viewer_sees_a_run_with_the_controls_disabled(server, page_as):
     page.select_option("#units", "si")
     page.wait_for_selector("#hybrid-hysteresis-x option:has-text('(m)')", state="attached", timeout=UI_TIMEOUT_MS)
     shown = page.locator("#hybrid-hysteresis")
-    _wait(lambda: shown.get_attribute("data-last-x") and float(shown.get_attribute("data-last-x"))
+    wait_until(lambda: shown.get_attribute("data-last-x") and float(shown.get_attribute("data-last-x"))
           == pytest.approx(last["displacement"][0], rel=1e-6), 20, "the hysteresis in m")
     assert float(shown.get_attribute("data-last-y")) == pytest.approx(last["restoring_force"][0], rel=1e-6)
     assert page.locator("#hybrid-trajectory").count() == 0                      # no substructure, no trajectory
