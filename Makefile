@@ -28,8 +28,14 @@ lint: install
 	$(BIN)/lint-imports
 
 # --durations: the slowest tests, so that CI's 20-minute budget is watched where it goes.
+# The wall-clock assertions (@pytest.mark.timing) run in a step of their own, after the
+# rest, so that a loaded machine's failure shows as a timing failure. That step is a
+# subset: with no timing test in the tree pytest exits 5 ("no tests ran"), which passes;
+# the main step has no such exemption, and tests/conftest.py fails a whole-tree run
+# that collects fewer than COLLECTION_FLOOR tests.
 test: install
-	$(BIN)/python -m pytest -q --durations=30; status=$$?; [ $$status -eq 5 ] && exit 0 || exit $$status
+	$(BIN)/python -m pytest -q --durations=30 -m "not timing"
+	$(BIN)/python -m pytest -q -m timing; status=$$?; [ $$status -eq 5 ] && exit 0 || exit $$status
 
 bench: install
 	$(BIN)/lbcb-om bench

@@ -3,13 +3,27 @@
 A test that needs a system package (Chromium, libblas3) skips with a clear
 reason on a machine without it. CI sets ``LBCB_OM_REQUIRE_ALL=1``, which turns
 every such skip into a failure, so nothing is silently left untested there.
+
+A run of the whole ``tests/`` tree that collects fewer than
+``COLLECTION_FLOOR`` tests fails: ``make test`` lets pytest's exit 5 ("no
+tests ran") pass for a step that selects a subset (``-m timing``), and without
+this floor a tree that collected nothing (a broken conftest import, a renamed
+directory) would pass with it.
 """
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
+
+# The suite holds ~1290 tests (December 2026); a whole-tree run collecting fewer than
+# this many has lost files. Raise it as the suite grows, never lower it to pass.
+COLLECTION_FLOOR = 1000
+
+TESTS_DIR = Path(__file__).resolve().parent
+_COLLECTED = pytest.StashKey[int]()
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -21,3 +35,29 @@ def pytest_runtest_makereport(item, call):
         report.outcome = "failed"
         reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr
         report.longrepr = f"skipped, but LBCB_OM_REQUIRE_ALL=1 requires it: {reason}"
+
+
+def _whole_tree(config: pytest.Config) -> bool:
+    """Whether the run's paths are exactly this ``tests/`` directory (``pytest`` alone, or ``pytest tests``)."""
+    paths = {Path(config.invocation_params.dir, arg).resolve() for arg in config.args}
+    return paths == {TESTS_DIR}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(session, config, items):
+    """Count what was collected before ``-k``/``-m``/``--deselect`` narrow it."""
+    config.stash[_COLLECTED] = len(items)
+
+
+def pytest_collection_finish(session):
+    """Fail a whole-tree run that collected fewer than ``COLLECTION_FLOOR`` tests.
+
+    The count is taken before ``-k``/``-m`` deselection, so that ``-m timing`` on
+    the whole tree is guarded too while its own selection may be empty (exit 5).
+    """
+    config = session.config
+    collected = config.stash.get(_COLLECTED, len(session.items))
+    if _whole_tree(config) and collected < COLLECTION_FLOOR:
+        pytest.exit(f"the tests/ tree collected {collected} tests, fewer than COLLECTION_FLOOR = "
+                    f"{COLLECTION_FLOOR} (tests/conftest.py): files were lost or failed to import",
+                    returncode=pytest.ExitCode.TESTS_FAILED)

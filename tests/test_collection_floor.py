@@ -1,0 +1,60 @@
+"""The collection floor of tests/conftest.py, on a tree of its own in a subprocess.
+
+A whole-tree run that collects fewer than ``COLLECTION_FLOOR`` tests fails, with
+or without ``-m``; a run of named files is not guarded; a whole-tree ``-m timing``
+with nothing marked exits 5 ("no tests ran"), which ``make test`` lets pass.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+CONFTEST = Path(__file__).with_name("conftest.py")
+_spec = importlib.util.spec_from_file_location("tests_root_conftest", CONFTEST)
+conftest = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(conftest)
+
+
+def _tree(root: Path, tests: int) -> Path:
+    """A project at ``root``: this conftest and one file of ``tests`` trivial tests under tests/."""
+    (root / "tests").mkdir()
+    (root / "pyproject.toml").write_text('[tool.pytest.ini_options]\ntestpaths = ["tests"]\n'
+                                         'markers = ["timing: wall-clock"]\n')
+    shutil.copy(CONFTEST, root / "tests" / "conftest.py")
+    (root / "tests" / "test_many.py").write_text(
+        "import pytest\n\n"
+        f"@pytest.mark.parametrize('i', range({tests}))\n"
+        "def test_one(i):\n    pass\n")
+    return root
+
+
+def _pytest(root: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--collect-only",
+                           *args], cwd=root, capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("args", [(), ("tests",), ("-m", "not timing"), ("-k", "test_one")])
+def test_a_whole_tree_below_the_floor_fails(tmp_path, args):
+    run = _pytest(_tree(tmp_path, 3), *args)
+    assert run.returncode == pytest.ExitCode.TESTS_FAILED, run.stdout + run.stderr
+    assert "fewer than COLLECTION_FLOOR" in run.stdout + run.stderr
+
+
+def test_a_whole_tree_at_the_floor_passes_and_an_empty_subset_exits_5(tmp_path):
+    root = _tree(tmp_path, conftest.COLLECTION_FLOOR)
+    run = _pytest(root)
+    assert run.returncode == pytest.ExitCode.OK, run.stdout + run.stderr
+    assert f"{conftest.COLLECTION_FLOOR} tests collected" in run.stdout
+    subset = _pytest(root, "-m", "timing")
+    assert subset.returncode == pytest.ExitCode.NO_TESTS_COLLECTED, subset.stdout + subset.stderr
+
+
+def test_named_files_are_not_guarded(tmp_path):
+    run = _pytest(_tree(tmp_path, 3), "tests/test_many.py")
+    assert run.returncode == pytest.ExitCode.OK, run.stdout + run.stderr
