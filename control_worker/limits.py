@@ -99,22 +99,29 @@ class LimitViolation(StepFault):
         super().__init__("; ".join(e.describe() for e in events))
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class Band:
-    """Lower and upper bounds on six channels, with the action of a trip."""
+    """Lower and upper bounds on six channels, with the action of a trip.
+
+    Fixed once made: the bounds are copied into read-only arrays and the fields
+    cannot be reassigned, so the per-tick bounds :class:`Limits` derives from a
+    band never go stale. A new band is a new :class:`Band`, set on the limits.
+    """
 
     lower: np.ndarray
     upper: np.ndarray
     action: LimitAction = LimitAction.HOLD
 
     def __post_init__(self) -> None:
-        self.lower = _six(self.lower, "lower")
-        self.upper = _six(self.upper, "upper")
-        if np.any(self.lower >= self.upper):
+        lower, upper = _six(self.lower, "lower"), _six(self.upper, "upper")
+        if np.any(lower >= upper):
             raise ValueError("every lower limit must be below its upper limit")
-        self.action = LimitAction(self.action)
+        lower.flags.writeable = upper.flags.writeable = False
+        object.__setattr__(self, "lower", lower)
+        object.__setattr__(self, "upper", upper)
+        object.__setattr__(self, "action", LimitAction(self.action))
         # Plain floats for the per-tick check.
-        self.bounds = tuple(zip(self.lower.tolist(), self.upper.tolist()))
+        object.__setattr__(self, "bounds", tuple(zip(lower.tolist(), upper.tolist())))
 
     @classmethod
     def symmetric(cls, half: object, action: LimitAction = LimitAction.HOLD) -> Band:
