@@ -76,9 +76,16 @@ class SimulatedBox:
     config : SimulatedBoxConfig, optional
         Box, hydraulics, sensors and specimen; defaults to the 1/5th-scale box
         with the RC pier.
+    plant_kinematics : callable, optional
+        ``plant_kinematics(true_geometry, control_point_m=...)`` builds the
+        solver the platform follows its true lengths with (``forward``,
+        ``follow``, ``follow_forces``, ``loads_to_actuators``, ``jacobian`` as
+        :class:`Kinematics` has them); defaults to :class:`Kinematics`. A test
+        gives an independent one, so that the plant does not share the
+        controller's kinematics.
     """
 
-    def __init__(self, config: SimulatedBoxConfig | None = None):
+    def __init__(self, config: SimulatedBoxConfig | None = None, plant_kinematics=Kinematics):
         self.config = config or SimulatedBoxConfig()
         cfg = self.config
         self.nominal_geometry = preset(cfg.preset)
@@ -88,7 +95,7 @@ class SimulatedBox:
         # The actuators' strokes are what their LVDTs read (the analog loops close on
         # them); the piston moves reading / (1 + g).
         self._piston_per_reading = (1.0 / (1.0 + self.errors.lvdt_gains)).tolist()
-        self._plant = Kinematics(self.true_geometry, control_point_m=cfg.attachment_point_m)
+        self._plant = plant_kinematics(self.true_geometry, control_point_m=cfg.attachment_point_m)
         self.specimen = make_specimen(cfg.specimen.kind, **cfg.specimen.params)
         self.actuators = ActuatorBank(cfg.actuators, self.nominal_geometry.force_capacity_n,
                                       self.nominal_geometry.stroke_limit_m, cfg.initial_strokes_m,
