@@ -232,7 +232,7 @@ class Limits:
         self.sensor_action = LimitAction(sensor_action)
         if self.sensor_action is LimitAction.INDICATE:
             raise ValueError("sensor_action cannot be indicate: without a reading there is no tick")
-        self.rated_speed_m_s = _positive_six(rated_speed_m_s, "rated_speed_m_s")
+        self._rated_speed_m_s = tuple(_positive_six(rated_speed_m_s, "rated_speed_m_s"))
         if not (isinstance(max_events, int) and max_events >= 1):
             raise ValueError("max_events must be a positive integer")
         self.events: deque[LimitEvent] = deque(maxlen=max_events)
@@ -256,6 +256,12 @@ class Limits:
                    increment_cartesian=[0.010] * 3 + [math.radians(2.0)] * 3,
                    increment_stroke=[0.010] * 6,
                    rated_speed_m_s=RATED_SPEED_M_S.get(geometry.name, 0.05))
+
+    @property
+    def rated_speed_m_s(self) -> tuple[float, ...]:
+        """Rated piston speed per actuator, m/s. Fixed: a runner derives its
+        per-tick command cap from it when it adopts these limits."""
+        return self._rated_speed_m_s
 
     # ---- bands, and the bounds in force now ---------------------------------------------
     stroke = property(lambda self: self._stroke, lambda self, band: self._set_band("_stroke", band))

@@ -277,3 +277,17 @@ def test_limits_replaced_through_the_settings_trip_at_the_next_tick(loaded_colum
     with pytest.raises(LimitViolation) as trip:
         runner.hold(_ticks(runner, 0.1))
     assert (LimitKind.FORCE, ACTUATOR_NAMES[channel]) in {(e.kind, e.channel) for e in trip.value.events}
+
+
+def test_the_rated_speed_the_runner_caps_by_cannot_change_behind_it():
+    """The runner derives its per-tick command cap from the limits' rated speed when
+    it adopts them; a rated speed changed afterwards on the same object would leave
+    the cap stale. It is fixed (a new speed is a new :class:`Limits`)."""
+    runner = _runner()
+    limits = runner.limits
+    with pytest.raises(AttributeError):
+        limits.rated_speed_m_s = [5e2] * 6
+    with pytest.raises(TypeError):
+        limits.rated_speed_m_s[0] = 5e2
+    assert runner.max_command_step_m == pytest.approx(
+        [1.1 * v * runner.daq.period_s for v in limits.rated_speed_m_s])
