@@ -5,7 +5,8 @@ plain-Python reference) against the baseline a user would otherwise write
 (``scipy.optimize.fsolve`` on Eq. 4.9), and vectorised inverse throughput.
 ``sim``: simulated box + ramp-hold controller ticks per second on the
 virtual clock. ``mixed_mode``: load iterations on the RC pier
-protocol (§5.3.3). Figures are wall-clock on this machine; run them
+protocol (§5.3.3). ``specimens``: the cost of one ``respond()`` of each
+nonlinear specimen model. Figures are wall-clock on this machine; run them
 on a quiet machine.
 """
 
@@ -31,6 +32,7 @@ from control_worker.kinematics import Kinematics
 from control_worker.scenarios import run_scenario, scenario, start_box
 from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
 from control_worker.simulation.plant_process import stop as stop_plant
+from control_worker.simulation.specimens import make_specimen
 from control_worker.worker.clock import RealtimeClock, TimingStats
 
 
@@ -133,6 +135,29 @@ def sim(ticks: int = 10_000, repeats: int = 3) -> dict:
         best = max(best, done / (time.perf_counter() - start))
     return {"kernels": _kernels(), "ticks_per_s": round(best), "ticks": total,
             "real_time_factor_at_1khz": round(best / 1000.0, 1)}
+
+
+def specimens(calls: int = 20_000, repeats: int = 5) -> dict:
+    """``respond()`` of the nonlinear specimens along a 1 kHz biaxial path with twist
+    (6 mm / 2 mm at 0.5 Hz, 0.03 rad at 0.3 Hz): µs per call, best of ``repeats``
+    passes (budget 10 µs, DESIGN §10)."""
+    t = np.arange(calls) * 1e-3
+    path = np.zeros((calls, 6))
+    path[:, 0] = 6e-3 * np.sin(2 * np.pi * 0.5 * t)
+    path[:, 1] = 2e-3 * np.cos(2 * np.pi * 0.5 * t)
+    path[:, 2] = 2e-5
+    path[:, 5] = 0.03 * np.sin(2 * np.pi * 0.3 * t)
+    rows = list(path)
+    figures = {}
+    for kind in ("rc-pier", "bolted-angle-column"):
+        specimen = make_specimen(kind)
+
+        def drive(specimen=specimen):
+            for u in rows:
+                specimen.respond(u)
+
+        figures[f"{kind.replace('-', '_')}_respond_us"] = round(_best_of(repeats, drive) / calls * 1e6, 2)
+    return {**figures, "calls": calls}
 
 
 def mixed_mode(scenario_name: str = "rc-pier-lateral-axial") -> dict:
@@ -278,4 +303,5 @@ def _virtual_rate(windows: int = 5, seconds: float = 2.0) -> int:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-BENCHMARKS = {"kinematics": kinematics, "sim": sim, "mixed_mode": mixed_mode, "loop": loop}
+BENCHMARKS = {"kinematics": kinematics, "sim": sim, "mixed_mode": mixed_mode, "specimens": specimens,
+              "loop": loop}

@@ -6,6 +6,13 @@ be: only a real socket can stop reading and push back on the server. The close
 codes the app itself chooses for a refused handshake are checked at the ASGI
 level through a TestClient on the same app (over the network uvicorn turns a
 close before accept into an HTTP 403).
+
+Timing: rates are measured on the worker's clock (the samples' ``time``) over a
+fixed number of messages, not by counting what arrives in a wall-clock window.
+The two tests whose property is a figure (a subscription's rate; the fast
+client's rate and latency beside a stalled one) run twice: at the target, marked
+``timing`` (``make test`` runs those in a step of their own), and with bounds a
+loaded 2-core machine meets, in the main run.
 """
 
 from __future__ import annotations
@@ -13,6 +20,7 @@ from __future__ import annotations
 import json
 import socket
 import time
+from dataclasses import dataclass
 
 import pytest
 from fastapi.testclient import TestClient
@@ -77,8 +85,21 @@ def _close_code(ws, timeout: float = 10.0) -> int:
     raise AssertionError(f"the server did not close within {timeout} s")
 
 
+def _rate_hz(times: list[float]) -> float:
+    """Messages per second of worker time over a run of sample times."""
+    assert len(times) >= 3 and times[-1] > times[0], times
+    return (len(times) - 1) / (times[-1] - times[0])
+
+
 # ---- telemetry --------------------------------------------------------------------------------------
-def test_telemetry_history_first_then_samples_at_the_rate(api):
+# The share of a subscription's rate it must reach. A loaded machine delays the hub's reads;
+# it cannot make them early, so the upper bound (1.25x: the ends of the run) holds in both.
+RATE_SHARE_TARGET, RATE_SHARE_LOADED = 0.75, 0.2
+
+
+@pytest.mark.parametrize("least", [RATE_SHARE_LOADED, pytest.param(RATE_SHARE_TARGET, marks=pytest.mark.timing)],
+                         ids=["loaded-bound", "target"])
+def test_telemetry_history_first_then_samples_at_the_rate(api, least):
     api.wait_status(lambda s: s["time"] > 2.5, 10.0, "the ring to hold 2.5 s")
     with _open(api, "/ws/telemetry", "viewer1") as slow_rate, _open(api, "/ws/telemetry", "viewer1") as ws:
         history = _subscribe(ws, ["time", "stroke", "phase"], 20.0, history_s=2.0)
@@ -89,21 +110,22 @@ def test_telemetry_history_first_then_samples_at_the_rate(api):
         assert len(history["values"]["stroke"]) == len(times) and len(history["values"]["stroke"][0]) == 6
         assert _subscribe(slow_rate, ["time"], 5.0, history_s=0.0)["type"] == "history"
 
-        samples, five_hz = [], 0
-        started = time.monotonic()
-        while time.monotonic() - started < 2.0:
-            message = _recv(ws, 2.0)
+        samples, five_hz = [], []
+        for _ in range(40):                             # ~2 s at 20 Hz
+            message = _recv(ws, 10.0)
             assert message["type"] == "sample" and set(message["values"]) == {"time", "stroke", "phase"}
             samples.append(message["values"])
         while True:                                     # what the 5 Hz subscriber got meanwhile
             try:
-                message = _recv(slow_rate, 0.01)
+                message = _recv(slow_rate, 0.1)
             except TimeoutError:
                 break
             assert message["type"] == "sample" and set(message["values"]) == {"time"}
-            five_hz += 1
-        assert 30 <= len(samples) <= 44, len(samples)     # 20 Hz for 2 s
-        assert 6 <= five_hz <= 13, five_hz                 # 5 Hz, on the same hub
+            five_hz.append(message["values"]["time"])
+        fast_hz = _rate_hz([s["time"] for s in samples])
+        assert least * 20.0 <= fast_hz <= 1.25 * 20.0, fast_hz
+        slow_hz = _rate_hz(five_hz)                     # 5 Hz, on the same hub
+        assert least * 5.0 <= slow_hz <= 1.25 * 5.0, (slow_hz, five_hz)
         sample_times = [s["time"] for s in samples]
         assert sample_times == sorted(sample_times) and sample_times[0] >= times[-1]
         assert all(len(s["stroke"]) == 6 and isinstance(s["phase"], int) for s in samples)
@@ -279,7 +301,22 @@ def _subscription(hub, signals: tuple[str, ...]):
     return None
 
 
-def test_a_client_that_never_reads_does_not_slow_the_others(api):
+@dataclass(frozen=True)
+class FastClientBounds:
+    """What the fast client must still get while the slow one stalls."""
+
+    least_rate_hz: float          # of the 50 Hz asked
+    p95_latency_s: float          # from the worker's wall_time stamp to arrival
+    most_coalesced: int           # of its own messages, over the whole test
+
+
+FAST_TARGET = FastClientBounds(least_rate_hz=40.0, p95_latency_s=0.25, most_coalesced=2)
+FAST_LOADED = FastClientBounds(least_rate_hz=10.0, p95_latency_s=2.5, most_coalesced=20)   # 4-10x
+
+
+@pytest.mark.parametrize("bounds", [FAST_LOADED, pytest.param(FAST_TARGET, marks=pytest.mark.timing)],
+                         ids=["loaded-bound", "target"])
+def test_a_client_that_never_reads_does_not_slow_the_others(api, bounds):
     hub = api.app.state.telemetry
     fast_signals = ("time", "wall_time")
     # The stall must reach the server soon: a small receive window and segments, no
@@ -314,21 +351,22 @@ def test_a_client_that_never_reads_does_not_slow_the_others(api):
         read_fast_until(lambda: slow_sub.coalesced > 0, 20.0)
         stalled_at = time.monotonic()
         # ... while the fast one keeps its rate and its latency
-        read_fast_until(lambda: time.monotonic() - stalled_at > 2.0, 5.0)
+        read_fast_until(lambda: time.monotonic() - stalled_at > 2.0, 20.0)
         window = [r for r in received if r[0] >= stalled_at]
         rate = len(window) / (window[-1][0] - stalled_at)
-        assert rate >= 40.0, f"the fast client got {rate:.1f} Hz of 50 while the slow one stalled"
+        assert rate >= bounds.least_rate_hz, f"the fast client got {rate:.1f} Hz of 50 while the slow one stalled"
         latencies = sorted(lat for _, lat in window)
-        assert latencies[int(0.95 * len(latencies))] < 0.25, latencies[-5:]
-        assert slow_sub.coalesced > 0 and fast_sub.coalesced <= 2, (slow_sub.coalesced, fast_sub.coalesced)
+        assert latencies[int(0.95 * len(latencies))] < bounds.p95_latency_s, latencies[-5:]
+        assert slow_sub.coalesced > 0 and fast_sub.coalesced <= bounds.most_coalesced, \
+            (slow_sub.coalesced, fast_sub.coalesced)
         # staying behind for DROP_AFTER messages (200: 4 s at 50 Hz) unsubscribes it; the fast one goes on
-        read_fast_until(lambda: slow_sub.dropped, 12.0)
+        read_fast_until(lambda: slow_sub.dropped, 60.0)
         assert slow_sub not in hub.subscribers and fast_sub in hub.subscribers
         before = len(received)
-        read_fast_until(lambda: len(received) >= before + 25, 2.0)
+        read_fast_until(lambda: len(received) >= before + 25, 20.0)
         # once it reads again it gets what was queued, then the close: 1013, try again later
         assert _close_code(slow, 20.0) == 1013
-        assert fast_sub.coalesced <= 2
+        assert fast_sub.coalesced <= bounds.most_coalesced
 
 
 def test_a_client_that_reads_nothing_at_all_is_closed_and_its_handler_ends(api, monkeypatch):

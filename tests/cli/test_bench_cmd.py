@@ -25,6 +25,17 @@ def test_kinematics_and_sim_report_their_figures_as_json(capsys):
     assert kinematics["kernels"] == sim["kernels"] == expected
 
 
+def test_specimens_bench_reports_the_cost_of_respond():
+    """A reduced run: µs per ``respond()`` of each nonlinear specimen, registered in ``lbcb-om bench``."""
+    from backend.cli import bench_cmd
+    from control_worker import benchmarks
+
+    assert bench_cmd.BENCHMARKS["specimens"] is benchmarks.specimens
+    figures = benchmarks.specimens(calls=500, repeats=2)
+    assert figures["calls"] == 500
+    assert figures["rc_pier_respond_us"] > 0 and figures["bolted_angle_column_respond_us"] > 0
+
+
 def test_bad_bench_arguments_are_refused(capsys):
     for argv in (["bench", "--only", "no-such"], ["bench", "--seconds", "-1", "--only", "sim"]):
         try:

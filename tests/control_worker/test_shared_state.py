@@ -225,9 +225,11 @@ def test_ring_rows_are_never_torn_and_overruns_are_counted(name):
     proc = _start_writer(name, capacity)
     try:
         with SharedStateReader.attach(name) as reader:
-            k, total_lost, rows_seen, end = 0, 0, 0, time.monotonic() + 1.5
+            # 1000 reads (~1.5 s unloaded), an overrun seen and 1000 rows read: a loaded machine
+            # takes longer (the deadline only ends a writer that stalled).
+            k, total_lost, rows_seen, end = 0, 0, 0, time.monotonic() + 60.0
             for n in itertools.count():
-                if time.monotonic() > end:
+                if (n >= 1000 and total_lost > 0 and rows_seen > 1000) or time.monotonic() > end:
                     break
                 start = k
                 k, rows, lost = reader.samples_since(k)
@@ -336,9 +338,9 @@ def test_close_unlinks_and_readers_keep_the_last_state(name):
 def test_writer_alive_follows_the_heartbeat(name):
     with SharedStateWriter.create(name, capacity=8) as writer, \
             SharedStateReader.attach(name) as reader:
-        assert reader.writer_alive(timeout_s=0.05)
+        assert reader.writer_alive(timeout_s=10.0)            # counted from attach: just now
         time.sleep(0.1)
-        assert not reader.writer_alive(timeout_s=0.05)
+        assert not reader.writer_alive(timeout_s=0.05)        # 0.1 s without a beat, at least
         writer.publish()
         assert reader.writer_alive(timeout_s=0.05) and reader.heartbeat == 1
 

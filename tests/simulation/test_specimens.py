@@ -15,12 +15,15 @@ Tolerances, and why:
   step with kz reaches it; 0.01 N is far below the effects tested (≥ 10 N).
 * Thresholds on yielding, degradation, pinching and shortening are qualitative
   (report Figs. 5.11, 5.13, 5.14) with margins noted where they are used.
+
+The cost of ``respond()`` (budget 10 µs, DESIGN §10) is a figure of
+``lbcb-om bench --only specimens``, not asserted here: a shared machine's
+wall clock is no unit-test property.
 """
 
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -394,25 +397,3 @@ def test_params_are_frozen_and_overridable():
     assert isinstance(spec.params.lateral_strength, float)
     with pytest.raises(AttributeError):
         spec.params.height = 1.0
-
-
-# ---- cost ------------------------------------------------------------------------------
-@pytest.mark.parametrize("kind", NONLINEAR)
-def test_respond_is_cheap(kind):
-    """Budget 10 µs per call; asserted at 30 µs since the VM steals CPU (DESIGN §10)."""
-    spec = make_specimen(kind)
-    t = np.arange(20000) * 1e-3
-    path = np.zeros((t.size, 6))
-    path[:, 0] = 6 * MM * np.sin(2 * np.pi * 0.5 * t)
-    path[:, 1] = 2 * MM * np.cos(2 * np.pi * 0.5 * t)
-    path[:, 2] = 0.02 * MM
-    path[:, 5] = 0.03 * np.sin(2 * np.pi * 0.3 * t)
-    rows = list(path)
-    best = math.inf
-    for _ in range(5):
-        t0 = time.perf_counter()
-        for u in rows:
-            spec.respond(u)
-        best = min(best, (time.perf_counter() - t0) / len(rows))
-    print(f"{kind}: respond() {best * 1e6:.2f} µs per call")
-    assert best < 30e-6
