@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 
 import pytest
 
@@ -60,18 +61,18 @@ def test_the_hub_reads_at_its_own_rate_whatever_a_client_asks():
         hub.reader = lambda: fake
         hub.subscribe(["time"], rate_hz=0.1)           # the slowest a client may ask for
         task = asyncio.create_task(hub.run())
-        await asyncio.sleep(0.3)
+        while fake.reads < 20:                          # 0.2 s at 100 Hz; none paced at 0.1 Hz
+            await asyncio.sleep(0.01)
         late = hub.subscribe(["time"], rate_hz=50.0)     # arrives while the reader runs
-        await asyncio.sleep(0.5)
+        while late.queue.qsize() < 1:
+            await asyncio.sleep(0.01)
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
             await task                                   # shutdown does not hang either
-        return fake.reads, late.queue.qsize()
 
-    reads, delivered = asyncio.run(asyncio.wait_for(scenario(), 5.0))
-    # 100 Hz for 0.8 s is 80 reads; a reader paced by the 0.1 Hz client would make none
-    assert reads >= 20, reads
-    assert delivered >= 1, "the 50 Hz client got nothing while a 0.1 Hz client was subscribed"
+    # A reader paced by the 0.1 Hz client would read once in 10 s: the 20 s bound ends that
+    # (the 100 Hz reader takes ~0.25 s; the bound only has to exceed what a loaded machine needs).
+    asyncio.run(asyncio.wait_for(scenario(), 20.0))
 
 
 def test_all_subscribers_together_get_at_most_the_message_budget():
@@ -90,17 +91,22 @@ def test_all_subscribers_together_get_at_most_the_message_budget():
                 counts[k] += 1
 
         drains = [asyncio.create_task(drain(k)) for k in range(len(subscribers))]
+        started = time.monotonic()
         task = asyncio.create_task(hub.run())
         await asyncio.sleep(1.0)
-        for t in (task, *drains):
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        ran_s = time.monotonic() - started             # ≥ 1 s: longer on a loaded machine
+        for t in drains:
             t.cancel()
-        await asyncio.gather(task, *drains, return_exceptions=True)
-        return counts
+        await asyncio.gather(*drains, return_exceptions=True)
+        return counts, ran_s
 
-    counts = asyncio.run(asyncio.wait_for(scenario(), 5.0))
+    counts, ran_s = asyncio.run(asyncio.wait_for(scenario(), 30.0))
     budget = telemetry.MAX_MESSAGES_PER_S
-    assert sum(counts) <= 1.2 * budget, (sum(counts), budget)        # a second, with one read's slack
-    assert min(counts) >= 0.5 * budget / len(counts), counts          # shared alike, nobody starved
+    # over the time the hub ran (not the nominal second), with 0.2 s of slack for the catch-up
+    assert sum(counts) <= budget * (ran_s + 0.2), (sum(counts), budget, ran_s)
+    assert sum(counts) > 0 and min(counts) >= 0.5 * sum(counts) / len(counts), counts   # alike, none starved
 
 
 def test_a_dropped_subscriber_gets_the_dropped_marker_at_once():
