@@ -5,9 +5,14 @@ Tolerances, and why:
 * Round trip 1e-9 m / 1e-9 rad: forward stops at a length residual of 1e-12 m
   and ‖J_k⁻¹‖ is O(10) (lever arms ~0.1 m on the 1/5th box), so the pose error
   is ~1e-11; 1e-9 leaves two decades of margin yet catches any real error.
-* Length recomputation 1e-12 m + 1e-14 m: forward's own stopping test, plus a few
-  ulps (2-4e-16 m at 0.4-2 m) because numpy and the scalar solver sum Eq. (4.9)
-  in a different order.
+* Lengths of a solved pose 1e-12 m + 1e-14 m: forward's stopping test, recomputed
+  by an independent model (``tests/independent_kinematics.py``: scipy's rotation,
+  the pin distances written out), so a wrong Eq. (4.9) in the solver cannot pass
+  it by agreeing with itself; 1e-14 m is a few ulps of a 0.4-2 m leg summed in
+  another order.
+* Closed forms 1e-13 m / 1e-9: pure translations and rotations about z whose
+  strokes follow from the pins by Pythagoras (below); forward from them within
+  the round-trip tolerance.
 * Jacobian rtol 1e-6: central differences with h = 1e-6 have truncation error
   ~h²·l‴ ≈ 1e-12 and round-off ~eps·l/h ≈ 1e-10, far below 1e-6 of the entries.
 * Report tables 0.2 mm / 0.25°: the report's pins differ slightly from the
@@ -22,7 +27,9 @@ import math
 import numpy as np
 import pytest
 
-from control_worker.geometry import PRESETS, Geometry, GeometryError, preset
+from independent_kinematics import IndependentKinematics
+
+from control_worker.geometry import INCH_M, PRESETS, Geometry, GeometryError, preset
 from control_worker.kinematics import (Kinematics, KinematicsError, euler_rate_matrix,
                                        rotation_matrix)
 
@@ -128,6 +135,65 @@ def test_loads_to_actuators_inverts_loads_to_cartesian(alignment):
         np.testing.assert_allclose(back, forces, rtol=0, atol=1e-9 * np.abs(forces).max())
 
 
+# ---- closed forms: strokes of the 1/5th-scale left box by Pythagoras from its pins ----------
+# Leg vectors p0 − q0 at zero stroke (inches, DESIGN §4): X1 and X2 (−13.825, 0, 4.63),
+# Y1 (0, 11.0, 3.05), Z1-Z3 vertical, 11.175 long. Z1's platform pin is 5.6025 from the
+# centre, Z2's and Z3's √(5.9775² + 4.8²).
+X_RUN, X_RISE, Y_RUN, Y_RISE, Z_LEG = (v * INCH_M for v in (13.825, 4.63, 11.0, 3.05, 11.175))
+Z_RADII = np.array([5.6025, math.hypot(5.9775, 4.8), math.hypot(5.9775, 4.8)]) * INCH_M
+
+
+def _translation_strokes(dx: float, dz: float) -> np.ndarray:
+    """Strokes for the platform moved by dx and dz (m): each leg's new hypotenuse."""
+    x_leg = math.hypot(X_RUN - dx, X_RISE + dz) - math.hypot(X_RUN, X_RISE)
+    y_leg = math.hypot(Y_RUN, dx, Y_RISE + dz) - math.hypot(Y_RUN, Y_RISE)
+    z_leg = math.hypot(Z_LEG + dz, dx) - Z_LEG
+    return np.array([x_leg, x_leg, y_leg, z_leg, z_leg, z_leg])
+
+
+@pytest.mark.parametrize("dx, dz", [(0.0, 0.02), (0.0, -0.02), (0.04, 0.0), (-0.04, 0.0), (0.03, -0.015)])
+def test_translations_in_the_xz_plane_match_pythagoras(dx, dz):
+    kin = Kinematics(preset("fifth-scale-left"))
+    pose = np.array([dx, 0.0, dz, 0.0, 0.0, 0.0])
+    expected = _translation_strokes(dx, dz)
+    np.testing.assert_allclose(kin.inverse(pose), expected, rtol=0, atol=1e-13)
+    if dx == 0.0:     # +z moves the platform away from the base: the Z legs extend by exactly dz
+        np.testing.assert_allclose(kin.inverse(pose)[3:], dz, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(kin.forward(expected), pose, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("rz_deg", [-5.0, 2.0, 5.0])
+def test_rotation_about_z_stretches_the_vertical_legs_by_their_chord(rz_deg):
+    """About the platform centre the Z pins move on horizontal circles: each leg's new length
+    is √(L² + c²), with the chord c = 2·r·sin(θz/2) of its pin's circle."""
+    kin = Kinematics(preset("fifth-scale-left"))
+    rz = math.radians(rz_deg)
+    pose = np.array([0.0, 0.0, 0.0, 0.0, 0.0, rz])
+    chords = 2.0 * Z_RADII * math.sin(abs(rz) / 2.0)
+    np.testing.assert_allclose(kin.inverse(pose)[3:], np.hypot(Z_LEG, chords) - Z_LEG, rtol=0, atol=1e-13)
+    # X1 and X2 sit symmetric about y = 0: a rotation about z lengthens one, shortens the other.
+    x1, x2 = kin.inverse(pose)[:2]
+    assert x1 * x2 < 0 and (x1 > 0) == (rz > 0)
+
+
+@pytest.mark.parametrize("name, control_point", [("fifth-scale-left", (0.0, 0.0, 0.3)),
+                                                 ("full-scale-right", (0.1, -0.05, 1.5))])
+def test_round_trip_through_an_independent_model(name, control_point):
+    """Strokes from the independent model, poses back from the solver; and the loads as the
+    leg forces' own force and moment balance about the control point."""
+    kin = Kinematics(preset(name), control_point)
+    independent = IndependentKinematics(preset(name), control_point)
+    rng = np.random.default_rng(15)
+    for pose in _sample_poses(rng, name, 200):
+        strokes = independent.strokes(pose)
+        np.testing.assert_allclose(kin.inverse(pose), strokes, rtol=0, atol=1e-14 * _scale(name))
+        np.testing.assert_allclose(kin.forward(strokes), pose, rtol=0, atol=1e-9)
+        forces = rng.normal(0.0, 2000.0, 6)
+        np.testing.assert_allclose(kin.loads_to_cartesian(forces, pose),
+                                   independent.loads_to_cartesian(forces, pose), rtol=0,
+                                   atol=1e-9 * np.abs(forces).sum())
+
+
 # Report Table 4.1 stroke paths (mm) and Tables 4.2-4.5 column u^c (mm, deg).
 REPORT_PATHS = [
     ((45.72, 45.72, 0, 0, 0, 0), (-49.084, -3.218, -4.314, 0, 0, 0)),
@@ -168,12 +234,14 @@ def test_forward_raises_for_unreachable_strokes_and_recovers():
         with pytest.raises(KinematicsError):
             kin.forward(bad)
     good = np.array([0.01, -0.005, 0.002, 0.003, -0.001, 0.004])
-    np.testing.assert_allclose(kin.inverse(kin.forward(good)), good, rtol=0, atol=1e-12 + 1e-14)
+    independent = IndependentKinematics(preset("fifth-scale-left"))
+    np.testing.assert_allclose(independent.strokes(kin.forward(good)), good, rtol=0, atol=1e-12 + 1e-14)
 
 
 def test_forward_never_returns_a_wrong_pose():
     """Wild strokes (many unreachable): whatever is returned reproduces them."""
     kin = Kinematics(preset("fifth-scale-left"), (0.0, 0.0, 0.3))
+    independent = IndependentKinematics(preset("fifth-scale-left"), (0.0, 0.0, 0.3))
     rng = np.random.default_rng(14)
     returned = raised = 0
     for strokes in rng.uniform(-0.3, 0.3, (400, 6)):
@@ -183,7 +251,7 @@ def test_forward_never_returns_a_wrong_pose():
             raised += 1
             continue
         returned += 1
-        assert np.abs(kin.inverse(pose) - strokes).max() <= 1e-12 + 1e-14
+        assert np.abs(independent.strokes(pose) - strokes).max() <= 1e-12 + 1e-14
     assert returned > 0 and raised > 0  # both branches were exercised
 
 
@@ -240,11 +308,12 @@ def _corners(name: str, fraction: float):
 
 
 def _assert_cold_start_converges(name, control_point, fraction):
+    independent = IndependentKinematics(preset(name), control_point)
     for strokes in _corners(name, fraction) + [np.eye(6)[j] * s * preset(name).stroke_limit_m[j]
                                                for j in range(6) for s in (-1.0, 1.0)]:
         kin = Kinematics(preset(name), control_point)  # cold: starts at zero
         pose = kin.forward(strokes)
-        assert np.abs(kin.lengths(pose) - kin.l0 - strokes).max() <= 1e-12 + 1e-14
+        assert np.abs(independent.strokes(pose) - strokes).max() <= 1e-12 + 1e-14
 
 
 @pytest.mark.parametrize("name, control_point", ROUND_TRIP_CASES[:5])
