@@ -210,8 +210,8 @@ def test_broyden_updates_on_increments_above_the_floor_and_not_below():
                                      MixedModeSettings(predictor=False, gain=(1.0,) * 6))
     target = np.array([1e-3, 0, 10e3, 0, 0, 0])
     result = _run_mixed(controller, target, {"z"})
-    assert result.iterations == 2                                # 12.5 kN, then 10 kN
     assert result.broyden_updates == result.iterations + 1      # the directional ramp and each iteration
+    assert result.iterations == 2                                # 12.5 kN, then 10 kN
     np.testing.assert_allclose(result.stiffness[:, 0], K_TRUE[:, 0], rtol=1e-9, atol=1e-6)
     np.testing.assert_allclose(result.stiffness[:, 2], K_TRUE[:, 2], rtol=1e-9, atol=1e-6)
     np.testing.assert_array_equal(result.stiffness[:, 1], initial[:, 1])        # y never moved
