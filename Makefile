@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install serve demo lint test bench plots sanitize vendor clean
+.PHONY: install serve demo lint test bench plots sanitize vendor mutate clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -45,6 +45,24 @@ plots: install
 
 sanitize: install
 	tools/sanitize_kernels.sh
+
+# Mutation testing of the safety-critical modules ([tool.mutmut] in pyproject.toml lists
+# them and their tests; docs/mutation-testing.md the scores and survivors). Slow (an
+# hour on one core): not part of `make test` or CI. MUTATE_JOBS parallel mutants;
+# MUTANTS a name glob, e.g. MUTANTS='control_worker.limits.*' for one module.
+MUTATE_JOBS ?= 1
+MUTANTS ?=
+$(VENV)/.mutation-installed: $(VENV)/.installed
+	$(BIN)/pip install -e '.[test,mutation]'
+	touch $@
+
+mutate: $(VENV)/.mutation-installed
+	$(BIN)/mutmut run --max-children $(MUTATE_JOBS) $(MUTANTS)
+	$(BIN)/mutmut results --all true | awk -F': ' '{ m = $$1; sub(/^ +/, "", m); \
+	    sub(/\.x(_|ǁ).*/, "", m); total[m]++; if ($$2 == "killed" || $$2 == "timeout") killed[m]++ } \
+	    END { for (m in total) printf "%-40s %5d / %5d killed (%.1f %%)\n", m, killed[m], total[m], \
+	    100 * killed[m] / total[m] }' | sort
+	$(BIN)/mutmut results
 
 # The browser's third-party files (uPlot) from the npm registry into frontend/vendor/ (committed).
 vendor:
