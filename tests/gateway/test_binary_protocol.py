@@ -162,7 +162,7 @@ def test_a_client_that_disconnects_mid_step_leaves_the_box_holding(box):
 
 
 def test_an_idle_client_is_closed_and_the_box_holds(box):
-    server = _serve(box, idle_timeout_s=0.3)
+    server = _serve(box, idle_timeout_s=1.0)      # > a loaded machine's delay before the first send
     try:
         client = BinaryClient(server.port)
         client.send(3, 0.0, 0.001)

@@ -226,7 +226,8 @@ def test_a_client_outside_the_allow_list_is_refused(box):
 
 
 def test_the_idle_timeout_holds_the_box_and_ends_the_session(box):
-    with RunningTextServer(box, AccessPolicy(idle_timeout_s=0.2)) as gateway:
+    # 1 s: more than a loaded machine takes between the connect and the session's request
+    with RunningTextServer(box, AccessPolicy(idle_timeout_s=1.0)) as gateway:
         client = gateway.connect()
         open_session(client)
         reply = client.read_line()
