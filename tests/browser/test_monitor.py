@@ -87,6 +87,7 @@ def test_the_monitoring_rate_is_the_subscription_rate(page_as):
     page.wait_for_selector(".monitor-page[data-samples]", timeout=WAIT_MS)
     page.select_option("#monitor-rate", "2")
     page.wait_for_selector(".stream-state:text('live at 2 Hz')", timeout=WAIT_MS)
+    page.wait_for_timeout(500)          # 20 Hz samples still in flight on a loaded machine arrive first
     first = _number(page, ".monitor-page", "data-samples")
     page.wait_for_timeout(3000)
     received = _number(page, ".monitor-page", "data-samples") - first
