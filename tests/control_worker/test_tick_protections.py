@@ -124,6 +124,41 @@ def test_band_lowered_below_the_present_load_trips_while_idle(loaded_column, ban
                                atol=1e-12)                       # held at the strokes it tripped at
 
 
+class CreepingLoad:
+    """Wraps a DAQ: one load cell's reading grows by ``rate_n_s`` (N/s) from now on,
+    as a specimen's load creeps while the box holds."""
+
+    def __init__(self, daq, channel: int, rate_n_s: float):
+        self._daq, self.channel, self.rate_n_s = daq, channel, rate_n_s
+        self.start_s = daq.time_s
+
+    def __getattr__(self, name):
+        return getattr(self._daq, name)
+
+    def read_forces(self):
+        forces = list(self._daq.read_forces())
+        forces[self.channel] += self.rate_n_s * (self._daq.time_s - self.start_s)
+        return forces
+
+
+def test_a_load_creeping_past_its_band_trips_while_holding(loaded_column):
+    """Deliberate bug: no limit checks while idle or holding. The load on the most
+    loaded actuator creeps outward at 20 kN/s while the box holds after its step:
+    it must trip as it crosses the force band, within a few ticks of the crossing."""
+    runner = loaded_column
+    forces = np.array(runner.measured[1])
+    channel = int(np.argmax(np.abs(forces)))
+    direction = math.copysign(1.0, forces[channel])
+    runner.daq = CreepingLoad(runner.daq, channel, direction * 20e3)
+    bound = runner.limits.force.upper[channel] if direction > 0 else runner.limits.force.lower[channel]
+    with pytest.raises(LimitViolation) as trip:
+        runner.hold(_ticks(runner, 1.0))
+    (event,) = trip.value.events
+    assert (event.kind, event.channel, event.limit) == (LimitKind.FORCE, ACTUATOR_NAMES[channel], bound)
+    assert abs(event.value - bound) < 100.0                      # 20 N per tick: caught as it crossed
+    assert runner.phase == "stopped"
+
+
 # ---- 3. the per-tick command cap ----------------------------------------------------------
 def test_a_ramp_asking_for_a_jump_is_limited_per_tick():
     """Deliberate bug: the per-tick command cap (rated speed × period × 1.1, 55 µm at
