@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import pytest
+from independent_kinematics import IndependentKinematics
 
 from control_worker.calibration import CalibrationError
 from control_worker.calibration.procedure import CalibrationSettings, calibrate, move
@@ -25,6 +26,7 @@ from control_worker.calibration.verification import (VerificationResult, cartesi
                                                      default_amplitudes, verify)
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import preset
+from control_worker.kinematics import Kinematics
 from control_worker.scenarios import start_box
 from control_worker.simulation.config import SensorModel, SimulatedBoxConfig, SpecimenModel
 
@@ -186,8 +188,9 @@ def test_noise_free_recovery():
 def test_noisy_recovery(noisy):
     _, result, _, _ = noisy
     assert len(result.history) <= 3 and result.history[0].applied
-    np.testing.assert_allclose(result.recovered_errors_m, INJECTED, atol=3e-5)       # ≤ 0.03 mm
-    np.testing.assert_allclose(result.history[0].increment_m, INJECTED, atol=1e-4)   # linear step
+    # Reached: within 4.0 µm of every injected error, 8 µm after the first (linear) step.
+    np.testing.assert_allclose(result.recovered_errors_m, INJECTED, atol=1.2e-5)
+    np.testing.assert_allclose(result.history[0].increment_m, INJECTED, atol=2.5e-5)
     assert result.history[-1].error_norm < 0.02 * result.history[0].error_norm
     np.testing.assert_allclose(result.calibrated.initial_lengths_m,
                                GEOMETRY.initial_lengths_m + result.recovered_errors_m, rtol=0, atol=1e-15)
@@ -199,11 +202,37 @@ def test_noisy_recovery(noisy):
 
 def test_accuracy_and_crosstalk_after_calibration(noisy):
     _, _, before, after = noisy
-    assert np.all(after.max_error_percent_full_stroke <= 0.1)
+    # Reached: at most 0.012 % of full stroke (θx..θz 0.003-0.007 %), the instrument's σ 0.01 mm
+    # on ±20 mm; 0.03 % is what the uncalibrated box shows in y.
+    assert np.all(after.max_error_percent_full_stroke <= 0.03)
     assert after.mean_crosstalk <= 0.2 * before.mean_crosstalk                         # ≥ 80 % less
     np.testing.assert_allclose(np.diag(after.crosstalk), 1.0, atol=5e-3)
     assert before.mean_crosstalk > 1e-3                                                # there was some
-    assert np.sum(after.max_error) < np.sum(before.max_error)
+
+
+def test_calibrated_lengths_put_the_true_platform_where_commanded(noisy):
+    """The verification's largest errors are at the instrument's noise before and after
+    (their sums differ by some 3-20 %), so the gain is checked on the truth instead: the
+    strokes each controller commands for the verification poses, and the pose those
+    strokes give the true box (the independent model on the true lengths)."""
+    _, result, _, _ = noisy
+    truth = IndependentKinematics(GEOMETRY.with_length_errors(INJECTED))
+    amplitudes = default_amplitudes(GEOMETRY)
+    targets = [np.zeros(6)] + [sign * a * np.eye(6)[i] for i, a in enumerate(amplitudes) for sign in (1, -1)]
+
+    def errors(geometry) -> tuple[np.ndarray, np.ndarray]:
+        """Largest |true − target| per DOF: absolute, and of the moves from the zero pose."""
+        kin = Kinematics(geometry)
+        error = np.array([truth.forward(kin.inverse(t), guess=t) - t for t in targets])
+        return np.abs(error).max(axis=0), np.abs(error[1:] - error[0]).max(axis=0)
+
+    nominal_absolute, nominal_moves = errors(GEOMETRY)
+    calibrated_absolute, calibrated_moves = errors(result.calibrated)
+    # Nominal: 0.46-0.93 mm and 4.7-6.4 mrad off; calibrated: ≤ 7.6 µm and 40 µrad.
+    assert np.all(nominal_absolute[:3] > 0.3e-3) and np.all(nominal_absolute[3:] > 3e-3)
+    assert np.all(calibrated_absolute[:3] <= 15e-6) and np.all(calibrated_absolute[3:] <= 80e-6)
+    # The moves (what Table 4.8 measures): 33-57 µm → ≤ 0.3 µm, 0.2-0.4 mrad → ≤ 2.3 µrad.
+    assert np.all(calibrated_moves <= nominal_moves / 20)
 
 
 # ---- verification tables (pure) and refusals -----------------------------------------------------
