@@ -1,8 +1,7 @@
 """The backend's link to the control worker: heartbeats, commands, and steps.
 
 A thread keeps a :class:`WorkerClient` connected (the supervisor restarts a
-dead worker; the bridge reconnects), sends a heartbeat every period (the
-worker holds the box if they stop), and takes every pushed ``step`` event to
+dead worker; the bridge reconnects) and takes every pushed ``step`` event to
 ``store`` — the database — and acknowledges it only once it is stored, so a
 backend killed mid-run loses nothing: the worker redelivers unacknowledged
 steps on the next connection. Steps are stored in sequence order and the
@@ -10,6 +9,13 @@ acknowledgement (cumulative: it covers every seq up to the one given) names
 only the highest seq up to which every step is stored: after a reconnect a
 live step n can arrive before a redelivered n − 1, and is held back until the
 gap fills (or, past ``MAX_HELD_STEPS``, the connection is re-established).
+
+A second thread per connection sends a heartbeat every period (the worker
+holds the box if they stop). It is not the storing thread: a store that waits
+(a database write-locked by another connection waits up to
+``backend.db.session.BUSY_TIMEOUT_S``, a slow disk) would otherwise starve the
+worker's watchdog and hold the box mid-sequence while the backend is alive;
+the steps meanwhile stay durable in the worker's journal.
 
 :meth:`WorkerBridge.call` refuses parameters above ``MAX_PARAMS_BYTES`` or
 with non-finite numbers before they reach the worker, and reports a broken
@@ -22,7 +28,6 @@ import json
 import logging
 import queue
 import threading
-import time
 from collections.abc import Callable
 
 from control_worker.worker.client import WorkerClient, WorkerError
@@ -166,20 +171,29 @@ class WorkerBridge:
         except (WorkerError, TimeoutError, OSError, KeyError, TypeError, ValueError) as exc:
             log.warning("could not read the worker's acknowledged step (%s); reconnecting", exc)
             return
-        next_beat = 0.0
-        while client.connected and not self._stopping.is_set():
-            now = time.monotonic()
-            if now >= next_beat:
+        beats = threading.Thread(target=self._beat, args=(client,), daemon=True, name="bridge-heartbeat")
+        beats.start()
+        try:
+            while client.connected and not self._stopping.is_set():
                 try:
-                    client.call("heartbeat", timeout_s=2.0)
-                except (WorkerError, TimeoutError, OSError):
-                    return
-                next_beat = now + self.heartbeat_period_s
+                    message = client.events.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                self._dispatch(client, sequence, message["event"], message.get("data", {}))
+        finally:
+            client.close()
+            beats.join(timeout=5)
+
+    def _beat(self, client: WorkerClient) -> None:
+        """A heartbeat every period while ``client`` is connected; a heartbeat that
+        fails closes the connection (the connection thread then reconnects)."""
+        while client.connected and not self._stopping.is_set():
             try:
-                message = client.events.get(timeout=min(0.1, self.heartbeat_period_s))
-            except queue.Empty:
-                continue
-            self._dispatch(client, sequence, message["event"], message.get("data", {}))
+                client.call("heartbeat", timeout_s=2.0)
+            except (WorkerError, TimeoutError, OSError):
+                client.close()
+                return
+            self._stopping.wait(self.heartbeat_period_s)
 
     def _dispatch(self, client: WorkerClient, sequence: StepSequence, event: str, data: dict) -> None:
         if event == "step":
