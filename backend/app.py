@@ -40,6 +40,7 @@ from backend.gateway.process import GatewaySupervisor
 from backend.runtime import disk_space
 from backend.runtime.archive import run_archive
 from backend.runtime.bridge import WorkerBridge
+from backend.runtime.gateway_link import GatewayLink
 from backend.runtime.session_purge import purge_sessions
 from backend.runtime.step_store import StepStore
 from backend.runtime.supervisor import WorkerSupervisor
@@ -108,15 +109,6 @@ async def lifespan(app: FastAPI):
                                         heartbeat_period_s=settings.heartbeat_period_s)
         started.callback(app.state.bridge.stop)
         app.state.bridge.start()
-        # The tele-operation gateway, its own process (backend.gateway.process), when asked for.
-        app.state.gateway_supervisor = None
-        if state.gateway is not None:
-            app.state.gateway_supervisor = GatewaySupervisor(
-                GatewaySupervisor.command_for(_loopback_url(settings, https=bool(state.gateway.get("backend_cert"))),
-                                              **state.gateway),
-                app.state.remote_control.token, settings.data_dir / "gateway.log")
-            started.callback(app.state.gateway_supervisor.stop)
-            app.state.gateway_supervisor.start()
         app.state.estop_path = EstopPath(app.state)        # e-stop's own threads: backend.api.estop
         started.callback(app.state.estop_path.close)
         app.state.telemetry = TelemetryHub(settings.shm_name)
@@ -138,13 +130,19 @@ async def lifespan(app: FastAPI):
         app.state.hybrid_runs = HybridRunEngine(app.state.sessionmaker,
                                                 lambda withdrawn: backend_site_factory(app.state, withdrawn))
         started.callback(app.state.hybrid_runs.stop)
+        # The tele-operation gateway, its own process (backend.gateway.process), when asked for,
+        # reaching this backend by its link (backend.runtime.gateway_link), once all it calls on is up.
+        app.state.gateway_supervisor = None
+        if state.gateway is not None:
+            link = GatewayLink(app.state, app.state.remote_control.token)
+            started.callback(link.stop)
+            link.start()
+            app.state.gateway_supervisor = GatewaySupervisor(
+                GatewaySupervisor.command_for(link.path, **state.gateway),
+                app.state.remote_control.token, settings.data_dir / "gateway.log")
+            started.callback(app.state.gateway_supervisor.stop)
+            app.state.gateway_supervisor.start()
         yield
-
-
-def _loopback_url(settings: Settings, https: bool = False) -> str:
-    """Where the gateway process reaches this backend (https when it serves TLS)."""
-    host = "127.0.0.1" if settings.host in ("0.0.0.0", "::", "") else settings.host
-    return f"{'https' if https else 'http'}://{host}:{settings.port}"
 
 
 def create_app(settings: Settings, start_worker: bool = True, gateway: dict | None = None,

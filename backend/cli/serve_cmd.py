@@ -161,8 +161,7 @@ def run(args) -> int:
     # uvicorn never buffers 16 MiB first.
     gateway = None if args.no_gateway else {"host": args.gateway_host, "gateway_port": args.gateway_port,
                                             "openfresco_port": args.openfresco_port,
-                                            "openfresco_map": args.openfresco_map, "allow": args.gateway_allow,
-                                            "backend_cert": args.tls_cert}
+                                            "openfresco_map": args.openfresco_map, "allow": args.gateway_allow}
     app = create_app(settings, gateway=gateway, remote_control=args.remote_control)
     # Everything imported so far lives as long as the server: out of the collector's
     # sight, so that a full collection under load walks only what requests made

@@ -3,8 +3,9 @@
 ``main`` is the process: the text server (``--gateway-port``, DESIGN §7A) and the
 binary server (``--openfresco-port``, §7B) on ``--host`` (loopback by default),
 both in front of one ``SingleController`` over the ``BackendRemoteBox`` (the
-backend's internal routes, with the per-start token from the environment variable
-``LBCB_OM_GATEWAY_TOKEN``: never on the command line, which ``ps`` shows). Every
+backend's gateway link, ``--backend-link``, with the per-start token from the
+environment variable ``LBCB_OM_GATEWAY_TOKEN``: never on the command line, which
+``ps`` shows). Every
 second it reports its open connections to the backend, for ``/api/health``.
 SIGTERM stops it with status 0 (the open sessions end: the box holds), and so
 does the death of the backend that started it (a restarted backend starts its own).
@@ -44,9 +45,8 @@ STABLE_S = 10.0
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m backend.gateway",
                                      description="The tele-operation gateway (text and binary protocols).")
-    parser.add_argument("--backend-url", required=True, help="the backend, e.g. http://127.0.0.1:8000")
-    parser.add_argument("--backend-cert", type=Path, default=None, metavar="FILE",
-                        help="the backend's TLS certificate (serve --tls-cert), trusted alone for an https URL")
+    parser.add_argument("--backend-link", type=Path, required=True, metavar="SOCKET",
+                        help="the backend's gateway link (a Unix-domain socket)")
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default loopback)")
     parser.add_argument("--gateway-port", type=int, default=6347, help="text protocol port (0: any free one)")
     parser.add_argument("--openfresco-port", type=int, default=8090, help="binary protocol port (0: any free)")
@@ -86,7 +86,7 @@ async def _serve(args, token: str, policy) -> None:
     from backend.gateway.remote_box import BackendRemoteBox, RemoteRefused
     from backend.gateway.text_server import TextServer
 
-    backend = BackendRemoteBox(args.backend_url, token, certificate=args.backend_cert)
+    backend = BackendRemoteBox(args.backend_link, token)
     box = SingleController(backend)
     mapping = load_mapping(args.openfresco_map) if args.openfresco_map else default_mapping()
     text = TextServer(box, policy, host=args.host, port=args.gateway_port)
@@ -146,16 +146,13 @@ class GatewaySupervisor:
         self._spawned_at = 0.0
 
     @staticmethod
-    def command_for(backend_url: str, host: str, gateway_port: int, openfresco_port: int,
-                    openfresco_map: Path | None = None, allow: list[str] | None = None,
-                    backend_cert: Path | None = None) -> list[str]:
-        """The gateway's command line: the backend's URL (https with ``backend_cert``, the
-        backend's own certificate), where to listen, the binary protocol's mapping file
-        and the client networks allowed (default loopback)."""
-        command = [sys.executable, "-m", "backend.gateway", "--backend-url", backend_url, "--host", host,
+    def command_for(backend_link: Path, host: str, gateway_port: int, openfresco_port: int,
+                    openfresco_map: Path | None = None, allow: list[str] | None = None) -> list[str]:
+        """The gateway's command line: the backend's gateway link (its socket), where to
+        listen, the binary protocol's mapping file and the client networks allowed
+        (default loopback)."""
+        command = [sys.executable, "-m", "backend.gateway", "--backend-link", str(backend_link), "--host", host,
                    "--gateway-port", str(gateway_port), "--openfresco-port", str(openfresco_port)]
-        if backend_cert is not None:
-            command += ["--backend-cert", str(backend_cert)]
         if openfresco_map is not None:
             command += ["--openfresco-map", str(openfresco_map)]
         for network in allow or ():

@@ -71,11 +71,59 @@ def refuse(reason: str):
     raise RemoteRefused(reason)
 
 
+def open_session(state, session, client: str, session_id: str) -> dict:
+    """A remote session takes remote control: refused while remote control is off, another
+    session holds it, or a hybrid run drives the box (their steps would interleave)."""
+    remote = state.remote_control
+    with remote._lock:
+        if not remote.enabled:
+            refuse("remote control is not enabled")
+        if remote.holder is not None:
+            refuse(f"another remote session ({remote.holder[1]}) holds control")
+        hybrid = state.hybrid_runs.local_box_run()
+        if hybrid is not None:
+            refuse(f"hybrid run {hybrid} drives the box (abort it or let it end first)")
+        remote.holder = (client, session_id)
+    audit_remote(state, session, "remote-open", "opened a session", {})
+    return {"opened": True}
+
+
+def close_session(state, session) -> dict:
+    """The remote session gives remote control back (audited when it held it)."""
+    remote = state.remote_control
+    if remote.holder is not None:
+        audit_remote(state, session, "remote-close", "closed its session", {})
+    remote.holder = None
+    return {"closed": True}
+
+
+def hold_remote(state, session, reason: str) -> dict:
+    """The gateway asks the box to hold (an idle timeout, a client gone mid-step), audited."""
+    if state.remote_control.holder is not None:
+        hold_worker(state, reason)
+        audit_remote(state, session, "remote-hold", f"hold: {reason}", {"reason": reason})
+    return {"holding": True}
+
+
+def report_sessions(state, sessions: list[dict]) -> dict:
+    """The gateway's open connections, for ``/api/health``; answers whether remote control is on."""
+    remote = state.remote_control
+    remote.sessions, remote.sessions_at = sessions, time.monotonic()
+    return {"enabled": remote.enabled}
+
+
 def require_holder(remote: RemoteControl) -> None:
     if not remote.enabled:
         refuse("remote control is not enabled")
     if remote.holder is None:
         refuse("no remote session open")
+
+
+def check_remote(state, target, modes) -> dict:
+    """Whether a remote session's step to ``target`` would be accepted now (RemoteRefused if not)."""
+    require_holder(state.remote_control)
+    check_target(state, target, modes)
+    return {"accepted": True}
 
 
 def check_target(state, target, modes) -> None:

@@ -18,6 +18,7 @@ import pytest
 from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
 from backend.hybrid.coordinator import HybridStepFailed, build_simulation, run
 from backend.hybrid.model_file import load_model, parse_model
+from backend.services import remote_control
 from backend.services.hybrid_archive import EXAMPLES_DIR
 
 STEPS = 60
@@ -633,17 +634,14 @@ def test_a_remote_session_is_refused_while_a_hybrid_run_drives_the_box(app_clien
     boxes = _fake_boxes(app)
     remote = app.state.remote_control
     remote.enabled = True
-    gateway = {"X-Gateway-Token": remote.token}
     run_id = client.create(_local_model(steps=2000))["id"]
     client.act(run_id, "start")
     boxes[0].release.clear()
     assert boxes[0].waiting.wait(10)
-    refused = client.http.post("/api/gateway/internal/open", headers=gateway,
-                               json={"client": "127.0.0.1:5000", "session": "coordinator"})
-    assert refused.status_code == 409 and f"hybrid run {run_id}" in refused.json()["detail"]
+    with app.state.sessionmaker() as session, pytest.raises(remote_control.RemoteRefused, match=f"hybrid run {run_id}"):
+        remote_control.open_session(app.state, session, "127.0.0.1:5000", "coordinator")   # the gateway link's open
     assert remote.holder is None
     client.act(run_id, "abort")
     client.wait(run_id, lambda r: r["status"] == "aborted")
-    opened = client.http.post("/api/gateway/internal/open", headers=gateway,
-                              json={"client": "127.0.0.1:5000", "session": "coordinator"})
-    assert opened.status_code == 200, opened.text
+    with app.state.sessionmaker() as session:
+        assert remote_control.open_session(app.state, session, "127.0.0.1:5000", "coordinator") == {"opened": True}

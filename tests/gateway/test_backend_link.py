@@ -1,126 +1,174 @@
-"""The gateway's link to the backend (``BackendRemoteBox``): one kept-alive HTTP
-connection per calling thread, never reused after it lay idle long enough for the
-server to be closing it, and every failure a refusal (nothing is sent twice)."""
+"""The gateway's link to the backend: ``BackendRemoteBox`` (the gateway's end) and
+``GatewayLink`` (the backend's): a Unix-domain socket only the backend's user can
+reach, opened only with the gateway token, connections kept and reused, and every
+failure a refusal (nothing is sent twice)."""
 
 from __future__ import annotations
 
 import json
 import socket
+import stat
 import threading
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from types import SimpleNamespace
 
 import pytest
 
-from backend.gateway import remote_box
 from backend.gateway.remote_box import BackendRemoteBox, RemoteRefused
+from backend.runtime import gateway_link
+from backend.runtime.gateway_link import GatewayLink
+from backend.services.remote_control import RemoteControl
+
+POSE = [0.001, 0.0, 0.0, 0.0, 0.0, 0.0]
 
 
-class _Backend(ThreadingHTTPServer):
-    """Answers every internal route with its name; counts connections and requests."""
-
-    daemon_threads = True
+class _Calls:
+    """Stands in for ``remote_control``: records the calls, answers ``measured`` and
+    ``step``, refuses ``check``, can hold a step until released or hang up."""
 
     def __init__(self):
-        self.connections = 0
-        self.requests: list[tuple[str, dict]] = []
-        self.status = 200
-        self.hang_up = False
-        super().__init__(("127.0.0.1", 0), _Handler)
+        self.calls: list[str] = []
+        self.step_entered, self.release = threading.Event(), threading.Event()
+        self.release.set()
 
-    def get_request(self):
-        self.connections += 1
-        return super().get_request()
+    def measured(self, state, args):
+        self.calls.append("measured")
+        return {"measured": POSE, "loads": [0.0] * 6, "stiffness": None}
 
+    def check(self, state, args):
+        self.calls.append("check")
+        raise gateway_link.RemoteRefused("target outside the limits: x=1")
 
-class _Handler(BaseHTTPRequestHandler):
-    protocol_version = "HTTP/1.1"
-
-    def do_POST(self):
-        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])) or b"{}")
-        self.server.requests.append((self.path, body))
-        if self.server.hang_up:
-            self.close_connection = True
-            return
-        assert self.headers["X-Gateway-Token"] == "t0ken"
-        answer = json.dumps({"measured": [0.0] * 6, "loads": [0.0] * 6, "detail": "refused here"}).encode()
-        self.send_response(self.server.status)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(answer)))
-        self.end_headers()
-        self.wfile.write(answer)
-
-    def log_message(self, *args):
-        pass
+    def step(self, state, args):
+        self.calls.append("step")
+        self.step_entered.set()
+        self.release.wait(10)
+        return {"measured": args.target, "loads": [0.0] * 6, "converged": True, "phase": "idle"}
 
 
 @pytest.fixture()
-def backend():
-    server = _Backend()
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    yield server
-    server.shutdown()
-    server.server_close()
+def link(monkeypatch):
+    calls = _Calls()
+    for name in ("measured", "check", "step"):
+        schema, _ = gateway_link.CALLS[name]
+        monkeypatch.setitem(gateway_link.CALLS, name, (schema, getattr(calls, name)))
+    served = GatewayLink(SimpleNamespace(), "t0ken")
+    served.start()
+    served.calls = calls
+    yield served
+    calls.release.set()
+    served.stop()
 
 
-def _box(server) -> BackendRemoteBox:
-    return BackendRemoteBox(f"http://127.0.0.1:{server.server_address[1]}", "t0ken")
+def _connections(link: GatewayLink) -> int:
+    with link._lock:
+        return len(link._connections)
 
 
-def test_calls_from_one_thread_share_one_connection(backend):
-    box = _box(backend)
+def test_the_socket_is_the_backend_users_alone_and_goes_with_the_backend(link):
+    path = link.path
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700
+    link.stop()
+    assert not path.parent.exists()
+
+
+def test_calls_from_one_thread_share_one_connection(link):
+    box = BackendRemoteBox(link.path, "t0ken")
     for _ in range(5):
-        box.measured()
-    assert len(backend.requests) == 5 and backend.connections == 1
+        assert box.measured() == (POSE, [0.0] * 6)
+    assert _connections(link) == 1 and link.calls.calls == ["measured"] * 5
 
 
-def test_each_thread_has_its_own_connection(backend):
-    box = _box(backend)
+def test_a_call_while_another_is_under_way_has_its_own_connection(link):
+    box = BackendRemoteBox(link.path, "t0ken")
+    link.calls.release.clear()
+    stepping = threading.Thread(target=box.step, args=([0.0] * 6, ["displacement"] * 6))
+    stepping.start()
+    assert link.calls.step_entered.wait(10)
+    assert box.measured()[0] == POSE                  # answered while the step runs
+    link.calls.release.set()
+    stepping.join(10)
+    assert _connections(link) == 2
     box.measured()
-    other = threading.Thread(target=box.measured)
-    other.start()
-    other.join()
-    assert backend.connections == 2
+    assert _connections(link) == 2                    # both kept for reuse, none added
 
 
-def test_a_connection_idle_too_long_is_replaced_before_the_request(backend, monkeypatch):
-    box = _box(backend)
+def test_a_refusal_carries_the_backends_reason_and_the_link_stays_usable(link):
+    box = BackendRemoteBox(link.path, "t0ken")
+    with pytest.raises(RemoteRefused, match="outside the limits: x=1"):
+        box.check([1.0] + [0.0] * 5, ["displacement"] * 6)
+    assert box.measured()[0] == POSE and _connections(link) == 1
+
+
+def test_arguments_the_call_does_not_take_are_refused_before_it_is_carried_out(link):
+    box = BackendRemoteBox(link.path, "t0ken")
+    with pytest.raises(RemoteRefused, match="bad arguments for step"):
+        box._call("step", {"target": [0.0] * 5, "modes": ["displacement"] * 6})
+    with pytest.raises(RemoteRefused, match="unknown call 'cancel_everything'"):
+        box._call("cancel_everything", {})
+    assert link.calls.calls == []
+
+
+def test_a_wrong_token_is_refused_and_nothing_is_carried_out(link):
+    with pytest.raises(RemoteRefused, match="only the gateway process"):
+        BackendRemoteBox(link.path, "not-the-token").measured()
+    with socket.socket(socket.AF_UNIX) as raw:        # a request in place of the token: closed unanswered
+        raw.connect(str(link.path))
+        raw.sendall(json.dumps({"call": "measured", "args": {}}).encode() + b"\n")
+        assert b"linked" not in raw.makefile("rb").read()
+    assert link.calls.calls == []
+
+
+@pytest.mark.parametrize("line", [b"not json\n", b"[1, 2]\n", b"{" + b" " * gateway_link.MAX_LINE_BYTES + b"}\n"])
+def test_a_malformed_or_oversized_request_closes_its_connection_and_the_link_serves_on(link, line):
+    with socket.socket(socket.AF_UNIX) as raw:
+        raw.connect(str(link.path))
+        lines = raw.makefile("rb")
+        raw.sendall(b'{"token": "t0ken"}\n')
+        assert json.loads(lines.readline()) == {"linked": True}
+        raw.sendall(line)
+        assert lines.read() == b""                     # closed, nothing answered
+    assert BackendRemoteBox(link.path, "t0ken").measured()[0] == POSE
+
+
+def test_a_connection_dropped_without_an_answer_is_a_refusal_and_the_next_call_reconnects(link):
+    box = BackendRemoteBox(link.path, "t0ken")
     box.measured()
-    monkeypatch.setattr(remote_box, "IDLE_REUSE_S", 0.0)
-    box.check([0.0] * 6, ["displacement"] * 6)
-    assert backend.connections == 2 and len(backend.requests) == 2          # sent once, on the new one
+    link.calls.release.clear()
+    stepping: dict = {}
+
+    def step() -> None:
+        try:
+            box.step([0.0] * 6, ["displacement"] * 6)
+        except RemoteRefused as refused:
+            stepping["refused"] = refused.reason
+
+    thread = threading.Thread(target=step)
+    thread.start()
+    assert link.calls.step_entered.wait(10)
+    with link._lock:
+        connections = list(link._connections)
+    for connection in connections:                   # the backend's end goes away mid-step
+        gateway_link._shut(connection)
+    thread.join(10)
+    assert "did not answer" in stepping["refused"]
+    link.calls.release.set()
+    assert box.measured()[0] == POSE                  # a new connection
+    assert link.calls.calls.count("step") == 1        # never resent
 
 
-def test_a_refusal_carries_the_backends_reason_and_the_link_stays_usable(backend):
-    box = _box(backend)
-    backend.status = 409
-    with pytest.raises(RemoteRefused, match="refused here"):
-        box.step([0.0] * 6, ["displacement"] * 6)
-    backend.status = 200
-    assert box.measured() == ([0.0] * 6, [0.0] * 6)
-    assert backend.connections == 1
-
-
-def test_a_connection_dropped_without_an_answer_is_a_refusal_and_the_next_call_reconnects(backend):
-    box = _box(backend)
-    box.measured()
-    backend.hang_up = True
+def test_a_backend_that_is_not_there_is_a_refusal(tmp_path):
     with pytest.raises(RemoteRefused, match="did not answer"):
-        box.step([0.0] * 6, ["displacement"] * 6)
-    backend.hang_up = False
-    assert box.measured() == ([0.0] * 6, [0.0] * 6)
-    assert backend.connections == 2
-    assert [path for path, _ in backend.requests].count("/api/gateway/internal/step") == 1   # never resent
+        BackendRemoteBox(tmp_path / "no-such.sock", "t0ken").measured()
 
 
-def test_a_backend_that_is_not_there_is_a_refusal():
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    with pytest.raises(RemoteRefused, match="did not answer"):
-        BackendRemoteBox(f"http://127.0.0.1:{port}", "t0ken").measured()
-
-
-def test_a_backend_url_that_is_not_http_is_refused_at_once():
-    with pytest.raises(ValueError, match=r"http\(s\)://host:port"):
-        BackendRemoteBox("ftp://127.0.0.1:1", "t0ken")
+def test_the_backend_carries_out_a_call_with_its_remote_control_checks(tmp_path):
+    """Not a stand-in: the link's own ``check`` refuses while no remote session holds control."""
+    state = SimpleNamespace(remote_control=RemoteControl(enabled=True, token="t0ken"))
+    served = GatewayLink(state, "t0ken")
+    served.start()
+    try:
+        with pytest.raises(RemoteRefused, match="no remote session open"):
+            BackendRemoteBox(served.path, "t0ken").check([0.0] * 6, ["displacement"] * 6)
+    finally:
+        served.stop()

@@ -89,8 +89,8 @@ def test_the_3d_view_and_its_websocket_work_under_tls(tls_server):
 
 
 def test_the_gateway_reaches_a_tls_backend(tls_server):
-    """The gateway process talks to the backend over HTTPS on loopback, trusting the
-    server's own certificate: a remote session opens and reads the control point (both
+    """A backend serving TLS starts its gateway, which reaches it by its link (a Unix-domain
+    socket, no TLS needed): a remote session opens and reads the control point (both
     answered by the backend)."""
     deadline = time.monotonic() + 60
     while True:

@@ -1,0 +1,270 @@
+"""The gateway's link to the backend: a Unix-domain socket served by backend threads.
+
+The gateway process (``backend/gateway/``) drives the box only through this
+link, never the worker. It replaces an HTTP request per call (uvicorn, its
+event loop and threadpool: ~2.5 ms a call on loopback) by a line on a
+persistent connection (~0.1 ms).
+
+Where: a socket ``link.sock`` (mode 0600) in a directory of its own made for
+this start (mode 0700, under the temporary directory: a socket path is at most
+107 bytes), removed on stop. Only the backend's user can reach it.
+
+Wire format, JSON lines, one request at a time per connection::
+
+    gateway → backend   {"token": "<the per-start gateway token>"}       first line
+    backend → gateway   {"linked": true}              (a wrong token: {"refused": …}, closed)
+    gateway → backend   {"call": "step", "args": {"target": [...], "modes": [...]}}
+    backend → gateway   {"result": {...}}  or  {"refused": "<reason>"}
+
+The calls are the gateway's ``RemoteBox`` (``backend/gateway/remote_box.py``):
+``open``, ``close``, ``check``, ``step``, ``measured``, ``stiffness``, ``hold``
+and ``sessions``, each carried out by ``backend.services.remote_control`` with
+the same checks, roles and audit as any remote command (the gateway's identity,
+the remote session and the client's address in every audit row). A refusal
+means nothing moved. A line longer than :data:`MAX_LINE_BYTES`, or one that is
+not a JSON object, closes that connection.
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import logging
+import os
+import shutil
+import socket
+import tempfile
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+from pydantic import BaseModel, Field, ValidationError
+
+from backend.api.schemas import JsonObject
+from backend.services import remote_control
+from backend.services.remote_control import RemoteRefused
+
+log = logging.getLogger(__name__)
+
+#: Longest request line, bytes (a session report of 64 connections fits many times over).
+MAX_LINE_BYTES = 256 * 1024
+#: Connections served at once (the gateway keeps one per thread that calls at the same time).
+MAX_CONNECTIONS = 16
+#: How often the accepting thread looks whether the link is stopping, s.
+ACCEPT_POLL_S = 0.2
+SOCKET_NAME = "link.sock"
+
+
+class _Open(BaseModel):
+    client: str = Field(max_length=128)
+    session: str = Field(max_length=128)
+
+
+class _Target(BaseModel):
+    target: list[float] = Field(min_length=6, max_length=6)
+    modes: list[str] = Field(min_length=6, max_length=6)
+
+
+class _Hold(BaseModel):
+    reason: str = Field(max_length=256)
+
+
+class _Sessions(BaseModel):
+    sessions: list[JsonObject] = Field(max_length=64)
+
+
+class _Nothing(BaseModel):
+    pass
+
+
+def _open(state, args: _Open) -> dict:
+    with state.sessionmaker() as session:
+        return remote_control.open_session(state, session, args.client, args.session)
+
+
+def _close(state, args: _Nothing) -> dict:
+    with state.sessionmaker() as session:
+        return remote_control.close_session(state, session)
+
+
+def _check(state, args: _Target) -> dict:
+    return remote_control.check_remote(state, args.target, args.modes)
+
+
+def _step(state, args: _Target) -> dict:
+    with state.sessionmaker() as session:
+        return remote_control.run_step(state, session, args.target, args.modes)
+
+
+def _measured(state, args: _Nothing) -> dict:
+    pose, loads, stiffness = remote_control.measured(state)
+    return {"measured": pose, "loads": loads, "stiffness": stiffness}
+
+
+def _stiffness(state, args: _Nothing) -> dict:
+    return {"stiffness": remote_control.stiffness(state)}
+
+
+def _hold(state, args: _Hold) -> dict:
+    with state.sessionmaker() as session:
+        return remote_control.hold_remote(state, session, args.reason)
+
+
+def _sessions(state, args: _Sessions) -> dict:
+    return remote_control.report_sessions(state, args.sessions)
+
+
+#: call name -> (its arguments' schema, what carries it out)
+CALLS: dict[str, tuple[type[BaseModel], Callable]] = {
+    "open": (_Open, _open), "close": (_Nothing, _close), "check": (_Target, _check), "step": (_Target, _step),
+    "measured": (_Nothing, _measured), "stiffness": (_Nothing, _stiffness), "hold": (_Hold, _hold),
+    "sessions": (_Sessions, _sessions)}
+
+
+class GatewayLink:
+    """The backend's end of the link: listens, checks the token, answers calls.
+
+    Parameters
+    ----------
+    state
+        The application's state (``app.state``): ``remote_control``, ``sessionmaker``,
+        ``bridge``, ``telemetry``, ``worker_config``, ``hybrid_runs``.
+    token : str
+        The per-start gateway token a connection must present first.
+    """
+
+    def __init__(self, state, token: str):
+        self.state, self.token = state, token
+        self._directory: Path | None = None
+        self._listener: socket.socket | None = None
+        self._stopping = threading.Event()
+        self._connections: set[socket.socket] = set()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def path(self) -> Path:
+        """The socket's path (once started)."""
+        if self._directory is None:
+            raise RuntimeError("the gateway link is not started")
+        return self._directory / SOCKET_NAME
+
+    def start(self) -> None:
+        self._directory = Path(tempfile.mkdtemp(prefix="lbcb-om-gateway-"))      # mode 0700
+        listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        listener.bind(str(self.path))
+        os.chmod(self.path, 0o600)
+        listener.listen(MAX_CONNECTIONS)
+        listener.settimeout(ACCEPT_POLL_S)
+        self._listener = listener
+        self._thread = threading.Thread(target=self._accept, name="gateway-link", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop listening, end every connection, remove the socket's directory."""
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        if self._listener is not None:
+            self._listener.close()
+        with self._lock:
+            connections = list(self._connections)
+        for connection in connections:
+            _shut(connection)
+        if self._directory is not None:
+            shutil.rmtree(self._directory, ignore_errors=True)
+
+    def _accept(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                connection, _ = self._listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                if not self._stopping.is_set():
+                    log.exception("the gateway link stopped accepting")
+                return
+            connection.settimeout(None)
+            with self._lock:
+                full = len(self._connections) >= MAX_CONNECTIONS
+                if not full:
+                    self._connections.add(connection)
+            if full:
+                log.warning("gateway link: %d connections open already; one more refused", MAX_CONNECTIONS)
+                connection.close()
+                continue
+            threading.Thread(target=self._serve, args=(connection,), name="gateway-link-connection",
+                             daemon=True).start()
+
+    def _serve(self, connection: socket.socket) -> None:
+        try:
+            with connection, connection.makefile("rb") as lines:
+                if not self._authenticated(connection, lines):
+                    return
+                while (request := _read_request(lines)) is not None:
+                    answer = self._answer(request)
+                    try:
+                        _send(connection, answer)
+                    except ValueError:                  # NaN or Inf in a result: not valid JSON
+                        _send(connection, {"refused": f"{request['call']}: an answer that is not finite"})
+        except OSError:
+            pass                                        # the gateway went away: nothing to answer
+        finally:
+            with self._lock:
+                self._connections.discard(connection)
+
+    def _authenticated(self, connection: socket.socket, lines) -> bool:
+        hello = _read_request(lines)
+        token = None if hello is None else hello.get("token")
+        if isinstance(token, str) and hmac.compare_digest(token.encode(), self.token.encode()):
+            _send(connection, {"linked": True})
+            return True
+        log.warning("gateway link: a connection without the gateway's token was closed")
+        _send(connection, {"refused": "only the gateway process may use this link"})
+        return False
+
+    def _answer(self, request: dict) -> dict:
+        name = request.get("call")
+        if name not in CALLS:
+            return {"refused": f"unknown call {str(name)[:64]!r}"}
+        schema, carry_out = CALLS[name]
+        try:
+            args = schema.model_validate(request.get("args", {}))
+        except ValidationError as exc:
+            return {"refused": f"bad arguments for {name}: {exc.errors()[0]['msg']}"}
+        try:
+            return {"result": carry_out(self.state, args)}
+        except RemoteRefused as exc:
+            return {"refused": str(exc)}
+        except Exception as exc:  # noqa: BLE001 - one failed call is answered; the link stays up
+            log.exception("gateway link: %s failed", name)
+            return {"refused": f"{name} failed in the backend ({type(exc).__name__})"}
+
+
+def _read_request(lines) -> dict | None:
+    """The next request, or None at the end of the connection or for a line that is too long
+    or not a JSON object (the connection is then closed)."""
+    line = lines.readline(MAX_LINE_BYTES + 1)
+    if not line.endswith(b"\n"):
+        if line:
+            log.warning("gateway link: a request longer than %d bytes closed its connection", MAX_LINE_BYTES)
+        return None
+    try:
+        request = json.loads(line)
+    except ValueError:
+        request = None
+    if not isinstance(request, dict):
+        log.warning("gateway link: a request that is not a JSON object closed its connection")
+        return None
+    return request
+
+
+def _send(connection: socket.socket, answer: dict) -> None:
+    connection.sendall(json.dumps(answer, allow_nan=False).encode() + b"\n")
+
+
+def _shut(connection: socket.socket) -> None:
+    try:
+        connection.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
