@@ -1,9 +1,11 @@
 """Per-tick protections, each tested so that the deliberate bug named in its
 docstring makes the test fail (issue 16's table), and the limits' bounds cache.
 
-Every group drives the simulated box through the same calls as the worker's
-loop (``tick`` then the DAQ's clock) and asserts what the box did: the trip
-raised, the commands written, the Jacobian the mixed-mode step left.
+The runner's groups drive the simulated box tick by tick (``tick``, then the
+DAQ's clock, as the worker's loop does) and assert what the box did: the trip
+raised, where it held, the commands written. The Broyden group feeds the
+mixed-mode procedure ramps measured on a linear plant of known stiffness; the
+bounds group checks :class:`Limits` alone.
 """
 
 from __future__ import annotations
@@ -113,10 +115,12 @@ def test_band_lowered_below_the_present_load_trips_while_idle(loaded_column, ban
     values = np.array(runner.measured[reading])
     channel = int(np.argmax(np.abs(values)))
     assert abs(values[channel]) > 100.0                          # a load worth a band: > 100 N
-    original = getattr(runner.limits, band_name)
-    setattr(runner.limits, band_name, _lowered_below(original, channel, values[channel]))
+    band = getattr(runner.limits, band_name)
+    setattr(runner.limits, band_name, _lowered_below(band, channel, values[channel]))
+    ticks = runner.tick_count
     with pytest.raises(LimitViolation) as trip:
         runner.hold(_ticks(runner, 0.1))
+    assert runner.tick_count == ticks                            # the first tick tripped (uncounted)
     names = ACTUATOR_NAMES if kind is LimitKind.FORCE else DOF_NAMES
     assert (kind, names[channel]) in {(e.kind, e.channel) for e in trip.value.events}
     assert runner.phase == "stopped"
@@ -186,8 +190,9 @@ def test_ramp_commands_follow_the_half_sine_to_the_end():
     constant), the ticks just before T_R included; the first after it is the target."""
     runner = _runner()
     start, integrator, t0 = np.array(runner.target_strokes), np.array(runner.integrator), runner.time_s
-    target = runner.kinematics.inverse([3e-3, 0, 0, 1e-3, 0, 0])
-    runner.run_step(runner.kinematics.forward(target))
+    pose = [3e-3, 0, 0, 1e-3, 0, 0]
+    target = runner.kinematics.inverse(pose)
+    runner.run_step(pose)
     ramp_time = FAST.ramp_time_s
     checked = 0
     last_elapsed = 0.0
@@ -257,22 +262,23 @@ def test_broyden_updates_on_increments_above_the_floor_and_not_below():
 
 
 # ---- the per-tick bounds: never stale ----------------------------------------------------------
-def _no_load():
-    return [0.0] * 6
+ZERO = [0.0] * 6
+X1_AT_350_N = [350.0, 0.0, 0.0, 0.0, 0.0, 0.0]
 
 
 def test_band_replaced_twice_before_the_next_tick_trips():
     """Issue 16's latent bug: bounds cached by ``id()`` of the bands. A band replaced
     twice between two ticks lets the last one reuse the first one's address, and the
-    first's bounds stay in force: 350 N did not trip a 300 N band in 199 of 200 trials."""
+    first's bounds stay in force: 350 N did not trip a 300 N band in 199 of 200 trials
+    (128-133 of 200 here on commit 1c715cb, the last with that cache)."""
     geometry = preset(PRESET)
     missed = 0
-    for trial in range(200):
+    for _ in range(200):
         limits = Limits.for_geometry(geometry)
-        limits.check_actuators(_no_load(), _no_load(), None, 0.0)
+        limits.check_actuators(ZERO, ZERO, None, 0.0)
         limits.force = Band.symmetric(1000.0)
         limits.force = Band.symmetric(300.0)
-        events = limits.check_actuators(_no_load(), [350.0] + _no_load()[1:], None, 1e-3)
+        events = limits.check_actuators(ZERO, X1_AT_350_N, None, 1e-3)
         missed += [(e.kind, e.channel) for e in events] != [(LimitKind.FORCE, "X1")]
     assert missed == 0, f"350 N did not trip the 300 N band in {missed} of 200 trials"
 
@@ -292,7 +298,7 @@ def test_a_band_cannot_change_behind_the_limits_back():
     with pytest.raises(dataclasses.FrozenInstanceError):
         limits.force.upper = np.full(6, 1e9)
     assert limits.force.upper.tolist() == [300.0] * 6
-    events = limits.check_actuators(_no_load(), [350.0] + _no_load()[1:], None, 0.0)
+    events = limits.check_actuators(ZERO, X1_AT_350_N, None, 0.0)
     assert [(e.kind, e.channel, e.limit) for e in events] == [(LimitKind.FORCE, "X1", 300.0)]
 
 
@@ -309,8 +315,10 @@ def test_limits_replaced_through_the_settings_trip_at_the_next_tick(loaded_colum
     tight = LimitSettings.model_validate({**settings.model_dump(),
                                           "force": BandSettings.symmetric(half).model_dump()})
     runner.limits = tight.build(preset(PRESET))
+    ticks = runner.tick_count
     with pytest.raises(LimitViolation) as trip:
         runner.hold(_ticks(runner, 0.1))
+    assert runner.tick_count == ticks                            # the first tick tripped (uncounted)
     assert (LimitKind.FORCE, ACTUATOR_NAMES[channel]) in {(e.kind, e.channel) for e in trip.value.events}
 
 
