@@ -270,7 +270,7 @@ def test_band_replaced_twice_before_the_next_tick_trips():
     """Issue 16's latent bug: bounds cached by ``id()`` of the bands. A band replaced
     twice between two ticks lets the last one reuse the first one's address, and the
     first's bounds stay in force: 350 N did not trip a 300 N band in 199 of 200 trials
-    (128-133 of 200 here on commit 1c715cb, the last with that cache)."""
+    (163-199 of 200 here on commit 1c715cb, the last with that cache)."""
     geometry = preset(PRESET)
     missed = 0
     for _ in range(200):
