@@ -38,9 +38,10 @@ def pytest_runtest_makereport(item, call):
 
 
 def _whole_tree(config: pytest.Config) -> bool:
-    """Whether the run's paths are exactly this ``tests/`` directory (``pytest`` alone, or ``pytest tests``)."""
+    """Whether the run collects this whole ``tests/`` directory (``pytest`` alone, or
+    ``pytest tests``); ``--lf`` does not: it skips the files without a failure."""
     paths = {Path(config.invocation_params.dir, arg).resolve() for arg in config.args}
-    return paths == {TESTS_DIR}
+    return paths == {TESTS_DIR} and not config.getoption("lf", False)
 
 
 @pytest.hookimpl(tryfirst=True)

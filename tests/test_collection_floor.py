@@ -58,3 +58,15 @@ def test_a_whole_tree_at_the_floor_passes_and_an_empty_subset_exits_5(tmp_path):
 def test_named_files_are_not_guarded(tmp_path):
     run = _pytest(_tree(tmp_path, 3), "tests/test_many.py")
     assert run.returncode == pytest.ExitCode.OK, run.stdout + run.stderr
+
+
+def test_rerunning_the_last_failures_is_not_guarded(tmp_path):
+    root = _tree(tmp_path, conftest.COLLECTION_FLOOR)
+    (root / "tests" / "test_fails.py").write_text("def test_fails():\n    assert False\n")
+    first = subprocess.run([sys.executable, "-m", "pytest", "-q", "tests/test_fails.py"], cwd=root,
+                           capture_output=True, text=True, timeout=120)
+    assert first.returncode == pytest.ExitCode.TESTS_FAILED, first.stdout + first.stderr
+    again = subprocess.run([sys.executable, "-m", "pytest", "-q", "--lf"], cwd=root,
+                           capture_output=True, text=True, timeout=120)
+    assert again.returncode == pytest.ExitCode.TESTS_FAILED, again.stdout + again.stderr
+    assert "1 failed" in again.stdout and "COLLECTION_FLOOR" not in again.stdout + again.stderr
