@@ -92,8 +92,7 @@ def _check(state, args: _Target) -> dict:
 
 
 def _step(state, args: _Target) -> dict:
-    with state.sessionmaker() as session:
-        return remote_control.run_step(state, session, args.target, args.modes)
+    return remote_control.run_step(state, args.target, args.modes)
 
 
 def _measured(state, args: _Nothing) -> dict:

@@ -12,6 +12,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -57,6 +58,8 @@ class RemoteControl:
         self.sessions: list[dict] = []
         self.sessions_at = 0.0
         self._lock = threading.Lock()
+        #: Writes the remote steps' audit rows, in order, while the steps run (:func:`run_step`).
+        self.audit_writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="remote-audit")
 
     def report(self) -> dict:
         """For ``/api/health`` and ``GET /api/gateway``."""
@@ -170,27 +173,30 @@ def hold_worker(state, reason: str) -> None:
         log.warning("remote hold (%s) not sent: %s", reason, exc)
 
 
-def run_step(state, session, target, modes) -> dict:
+def run_step(state, target, modes) -> dict:
     """One step to ``target``: sent to the worker as ``step`` (mixed when a mode is load),
-    answered once the worker is idle again (converged) or has ended it (not converged)."""
+    answered once the worker is idle again (converged) or has ended it (not converged).
+
+    The step's audit row is written ahead: handed to the audit writer (one thread, rows in
+    order) before the step is sent, committed while the worker takes the command and the
+    box moves, and waited for before the answer goes out, so an answered step always has
+    its committed row, and the commit's fsync costs the step only what outlasts the motion.
+    A refused step gets a second row saying why."""
     remote = state.remote_control
     require_holder(remote)
     check_target(state, target, modes)
     params = step_params(target, modes)
-    audited = []
-
-    def audit_accepted() -> None:         # written while the box moves, not before it may
-        audit_remote(state, session, "command", "step", {"method": "step", "params": params})
-        audited.append(True)
-
+    holder = remote.holder
+    written = remote.audit_writer.submit(_audit_in_own_session, state, holder, "command", "step",
+                                         {"method": "step", "params": params})
     try:
-        return step_until_ended(state, params, lambda: None if remote.holder else "remote control withdrawn",
-                                on_started=audit_accepted)
+        return step_until_ended(state, params, lambda: None if remote.holder else "remote control withdrawn")
     except RemoteRefused as exc:
-        if not audited:
-            audit_remote(state, session, "command", f"step refused: {exc}",
-                         {"method": "step", "params": params, "refused": str(exc)})
+        remote.audit_writer.submit(_audit_in_own_session, state, holder, "command", f"step refused: {exc}",
+                                   {"method": "step", "params": params, "refused": str(exc)})
         raise
+    finally:
+        written.result()
 
 
 def step_params(target, modes, settings: dict | None = None) -> dict:
@@ -201,8 +207,7 @@ def step_params(target, modes, settings: dict | None = None) -> dict:
     return params
 
 
-def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
-                     on_started: Callable[[], None] | None = None) -> dict:
+def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None]) -> dict:
     """Send ``step`` with ``params`` (checked by the caller) and wait until the worker ended it:
     ``measured``, ``loads``, ``converged`` (idle again, not ended early meanwhile), ``phase``.
 
@@ -212,11 +217,8 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
     the plans it ended early (a trip, a cancel, a fault, the e-stop).
 
     ``withdrawn`` is asked while the step runs: a reason, and the box holds and the step is
-    refused (RemoteRefused); the same after :data:`STEP_TIMEOUT_S`. ``on_started`` runs once
-    the worker accepted the step, while it moves."""
+    refused (RemoteRefused); the same after :data:`STEP_TIMEOUT_S`."""
     started = send(state, "step", params)
-    if on_started is not None:
-        on_started()
     deadline = time.monotonic() + STEP_TIMEOUT_S
     while True:
         snapshot = _snapshot(state)
@@ -265,9 +267,16 @@ def _measured_in(state, snapshot: dict) -> tuple[list[float], list[float], list[
     return pose.tolist(), loads.tolist(), None if stiffness is None else np.asarray(stiffness).tolist()
 
 
-def audit_remote(state, session, kind: str, what: str, data: dict) -> None:
-    """An audit event naming the remote session and the client's address."""
-    holder = state.remote_control.holder or ("?", "?")
+def _audit_in_own_session(state, holder: tuple[str, str] | None, kind: str, what: str, data: dict) -> None:
+    with state.sessionmaker() as session:
+        audit_remote(state, session, kind, what, data, holder=holder)
+
+
+def audit_remote(state, session, kind: str, what: str, data: dict,
+                 holder: tuple[str, str] | None = None) -> None:
+    """An audit event naming the remote session and the client's address (``holder``'s, by
+    default the present holder's)."""
+    holder = holder or state.remote_control.holder or ("?", "?")
     data = {**data, "client": holder[0], "session": holder[1]}
     try:
         audit.record(session, kind, f"gateway {holder[0]} session {holder[1]}: {what}",

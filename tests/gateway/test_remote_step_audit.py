@@ -1,0 +1,120 @@
+"""A remote step's audit row (``remote_control.run_step``): written ahead, committed while
+the worker takes the command, and always committed before the step is answered; a
+refused step gets a second row saying why. A real database; a stand-in worker."""
+
+from __future__ import annotations
+
+import threading
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from backend.db.models import Event
+from backend.db.session import make_engine, make_sessionmaker, upgrade_to_head
+from backend.services import remote_control
+from backend.services.remote_control import RemoteControl, RemoteRefused
+from control_worker.worker.client import WorkerError
+from control_worker.worker.config import WorkerConfig
+from control_worker.worker.shared_state import PHASES
+
+HOLDER = ("127.0.0.1:5000", "coordinator")
+TARGET = [5e-4, 0.0, 0.0, 0.0, 0.0, 0.0]
+MODES = ["displacement"] * 6
+
+
+class _Sessions:
+    """The app's ``sessionmaker`` with a commit that says it started and waits for ``release``."""
+
+    def __init__(self, make_session):
+        self.make_session = make_session
+        self.committing, self.release = threading.Event(), threading.Event()
+        self.release.set()
+
+    def __call__(self):
+        session = self.make_session()
+        commit = session.commit
+
+        def slow_commit() -> None:
+            self.committing.set()
+            assert self.release.wait(10)
+            commit()
+        session.commit = slow_commit
+        return session
+
+
+class _Worker:
+    """The bridge: ``step`` is accepted (or refused) and ends at once; it notes whether the
+    step's audit commit had started by the time the command reached it."""
+
+    def __init__(self, sessions: _Sessions, refusal: str | None = None):
+        self.sessions, self.refusal = sessions, refusal
+        self.audit_before_answer: bool | None = None
+
+    def call(self, method: str, params: dict) -> dict:
+        assert method == "step" and params["target"] == TARGET
+        self.audit_before_answer = self.sessions.committing.wait(5)
+        if self.refusal:
+            raise WorkerError("refused", self.refusal)
+        return {"time": 1.0, "interruptions": 0}
+
+
+class _Reader:
+    def snapshot(self) -> dict:
+        return {"time": 2.0, "phase": PHASES.index("idle"), "interruptions": 0, "cartesian_target": np.zeros(6),
+                "measured_displacement": np.array(TARGET), "measured_load": np.zeros(6),
+                "stiffness": np.zeros(36)}
+
+
+@pytest.fixture()
+def state(tmp_path):
+    url = f"sqlite:///{tmp_path / 'audit.sqlite3'}"
+    upgrade_to_head(url)
+    engine = make_engine(url)
+    sessions = _Sessions(make_sessionmaker(engine))
+    remote = RemoteControl(enabled=True, token="t0ken")
+    remote.holder = HOLDER
+    yield SimpleNamespace(remote_control=remote, sessionmaker=sessions, worker_config=WorkerConfig(),
+                          telemetry=SimpleNamespace(reader=_Reader), bridge=_Worker(sessions))
+    remote.audit_writer.shutdown(wait=True)
+    engine.dispose()
+
+
+def _rows(state) -> list[Event]:
+    with state.sessionmaker.make_session() as session:
+        return list(session.scalars(select(Event).where(Event.kind == "command").order_by(Event.id)))
+
+
+def test_a_steps_row_is_committed_while_the_worker_takes_it_and_before_the_answer(state):
+    state.sessionmaker.release.clear()
+    answered: list = []
+    stepping = threading.Thread(target=lambda: answered.append(remote_control.run_step(state, TARGET, MODES)))
+    stepping.start()
+    assert state.sessionmaker.committing.wait(10)
+    stepping.join(0.5)
+    assert not answered and _rows(state) == []         # the step ended, but its row is not committed yet
+    state.sessionmaker.release.set()
+    stepping.join(10)
+    assert answered and answered[0]["converged"]
+    assert state.bridge.audit_before_answer            # the commit overlapped the worker's round trip
+    [row] = _rows(state)
+    assert row.message == f"gateway {HOLDER[0]} session {HOLDER[1]}: step"
+    assert row.data["params"]["target"] == TARGET and row.data["session"] == HOLDER[1]
+
+
+def test_a_step_the_worker_refuses_has_a_second_row_saying_why(state):
+    state.bridge.refusal = "the e-stop is pressed"
+    with pytest.raises(RemoteRefused, match="the e-stop is pressed"):
+        remote_control.run_step(state, TARGET, MODES)
+    state.remote_control.audit_writer.submit(lambda: None).result()     # the writer is done
+    first, second = _rows(state)
+    assert first.message.endswith(": step")
+    assert "step refused" in second.message and "e-stop" in second.data["refused"]
+    assert second.data["client"] == HOLDER[0]
+
+
+def test_a_target_outside_the_limits_is_refused_with_nothing_sent_or_written(state):
+    with pytest.raises(RemoteRefused, match="outside the limits"):
+        remote_control.run_step(state, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], MODES)
+    assert state.bridge.audit_before_answer is None and _rows(state) == []
