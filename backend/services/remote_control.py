@@ -138,7 +138,7 @@ def check_target(state, target, modes) -> None:
     values = np.array(target, dtype=float)
     if not np.all(np.isfinite(values)):
         refuse("target not finite")
-    limits = state.worker_config.limit_settings()
+    limits = _limits_in_force(state.worker_config)
     loaded = np.array([mode == "load" for mode in modes])
     lower = np.where(loaded, limits.load.lower, limits.displacement.lower)
     upper = np.where(loaded, limits.load.upper, limits.displacement.upper)
@@ -152,6 +152,21 @@ def check_target(state, target, modes) -> None:
                zip(DOF_NAMES, steps, limits.increment_cartesian, loaded) if not load and step > limit]
     if too_far:
         refuse(f"step increment beyond the limits: {', '.join(too_far)}")
+
+
+#: (configuration, its limits) of the last :func:`_limits_in_force`.
+_limits_of: tuple | None = None
+
+
+def _limits_in_force(config):
+    """``config.limit_settings()``, computed once per configuration: a preset's defaults cost
+    ~1 ms (the load envelope's kinematics) and are asked twice a remote step. The worker's
+    configuration is frozen and replaced whole when it changes, so its identity says when."""
+    global _limits_of
+    known = _limits_of
+    if known is None or known[0] is not config:
+        known = _limits_of = (config, config.limit_settings())
+    return known[1]
 
 
 def send(state, method: str, params: dict):

@@ -118,3 +118,17 @@ def test_a_target_outside_the_limits_is_refused_with_nothing_sent_or_written(sta
     with pytest.raises(RemoteRefused, match="outside the limits"):
         remote_control.run_step(state, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], MODES)
     assert state.bridge.audit_before_answer is None and _rows(state) == []
+
+
+def test_a_new_configurations_limits_are_in_force_at_the_next_step(state):
+    """The limits are computed once per configuration: a configuration saved meanwhile (a new,
+    frozen object) is what the next remote step is checked against."""
+    remote_control.check_remote(state, TARGET, MODES)
+    limits = state.worker_config.limit_settings()
+    tight = limits.model_copy(update={"displacement": limits.displacement.model_copy(
+        update={"lower": (-1e-4,) * 6, "upper": (1e-4,) * 6})})
+    state.worker_config = state.worker_config.model_copy(update={"limits": tight})
+    with pytest.raises(RemoteRefused, match="outside the limits: x=0.0005"):
+        remote_control.check_remote(state, TARGET, MODES)
+    state.worker_config = WorkerConfig()
+    remote_control.check_remote(state, TARGET, MODES)
