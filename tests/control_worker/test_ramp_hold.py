@@ -4,6 +4,12 @@ The welded aluminium column under lateral ramp-hold steps: the vertical
 actuators carry the column's end moment, so with the proportional loop alone
 their force-dependent residual errors leave an x error and a θy drift; the
 digital integrator drives every stroke into its tolerance before each hold.
+
+With the integrator a result's ``converged`` is True by construction (a step
+that does not converge raises :class:`ConvergenceTimeout`), so what a step
+reached is checked on the plant's truth: the true strokes and the platform's
+true pose at the end of each hold; and a seized actuator shows both ways of
+not converging (a timeout with the integrator, ``converged`` False without).
 """
 
 from __future__ import annotations
@@ -13,8 +19,8 @@ import math
 import numpy as np
 import pytest
 
-from control_worker.control.ramp_hold import (DEFAULT_TOLERANCE_M, Phase, RampHoldSettings,
-                                              RampHoldStep)
+from control_worker.control.ramp_hold import (DEFAULT_TOLERANCE_M, ConvergenceTimeout, Phase,
+                                              RampHoldSettings, RampHoldStep)
 from control_worker.scenarios import start_box
 from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
 
@@ -22,10 +28,27 @@ TOL = np.array(DEFAULT_TOLERANCE_M)
 STEPS_MM = (0.5, 1.0, 2.0, -1.0)
 
 
+def _welded_column(integrator: bool, specimen: str = "linear-beam-column", **settings):
+    settings = RampHoldSettings(ramp_time_s=1.0, hold_time_s=0.5, integrator=integrator, **settings)
+    return start_box(SimulatedBoxConfig(specimen=SpecimenModel(kind=specimen)), settings)
+
+
 def _run(integrator: bool):
-    settings = RampHoldSettings(ramp_time_s=1.0, hold_time_s=0.5, integrator=integrator)
-    runner = start_box(SimulatedBoxConfig(specimen=SpecimenModel(kind="linear-beam-column")), settings)
+    runner = _welded_column(integrator)
     return [runner.run_step([x * 1e-3, 0, 0, 0, 0, 0]) for x in STEPS_MM]
+
+
+@pytest.fixture(scope="module")
+def with_integrator_truth():
+    """The integrator's steps with, at the end of each hold, the true strokes (no LVDT noise)
+    and the platform's true pose."""
+    runner = _welded_column(integrator=True)
+    box = runner.daq.box
+    out = []
+    for x in STEPS_MM:
+        result = runner.run_step([x * 1e-3, 0, 0, 0, 0, 0])
+        out.append((result, np.array(box.actuators.strokes), box.pose.copy()))
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +82,35 @@ def test_digital_integrator_brings_every_actuator_within_tolerance(with_integrat
         # Hold-averaged strokes: within tolerance, with 20 % for the 1.5 µm LVDT
         # noise and the last ticks of settling after the integrator stops.
         assert np.all(np.abs(r.target_strokes - r.strokes) <= 1.2 * TOL), r.step
+
+
+def test_the_true_strokes_and_pose_reach_the_target(with_integrator_truth):
+    # Seen: true strokes within 1.02 of their tolerance (Z1, the LVDT noise it converged on),
+    # the true pose within 7.2 µm of the target and θy within 0.057 mrad.
+    for result, strokes, pose in with_integrator_truth:
+        assert np.all(np.abs(strokes - result.target_strokes) <= 1.2 * TOL), result.step
+        error = pose - result.target
+        assert np.all(np.abs(error[:3]) <= TOL[0]), result.step
+        assert np.all(np.abs(error[3:]) <= math.radians(0.005)), result.step
+
+
+def test_a_seized_actuator_does_not_converge():
+    # Z2 seized, no specimen, 1 mm down (+z: every Z actuator extends 1 mm): with the
+    # integrator the strokes never reach tolerance and the step fails, holding its last
+    # command; without it the step ends and says it did not converge.
+    down = [0, 0, 1e-3, 0, 0, 0]
+    runner = _welded_column(integrator=True, specimen="none", convergence_timeout_s=2.0)
+    runner.daq.box.stall_actuator(4)
+    with pytest.raises(ConvergenceTimeout):
+        runner.run_step(down)
+    held = list(runner.command)
+    runner.hold(100)
+    assert runner.command == held
+    runner = _welded_column(integrator=False, specimen="none")
+    runner.daq.box.stall_actuator(4)
+    result = runner.run_step(down)
+    assert not result.converged
+    assert abs(result.target_strokes[4] - result.strokes[4]) > 0.5e-3
 
 
 def test_integrator_improves_cartesian_accuracy(proportional_only, with_integrator):
