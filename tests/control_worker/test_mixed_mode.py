@@ -1,19 +1,31 @@
 """Mixed load/displacement control (report §5.3): the three experiments of
-§5.3.3 on the simulated box, multi-axis load control, and the Broyden update."""
+§5.3.3 on the simulated box, multi-axis load control, and the Broyden update.
+
+The loads and displacements reached are checked on the plant's truth: what the
+simulated specimen carries at the platform's true pose (``SimulatedBox.loads``
+and ``.pose``), not the controller's own hold-averaged reading that Eq. 5.18's
+exit test already compared with the target. A mixed step that cannot reach
+its load ends in a :class:`StepFault`, never in a result: ``converged`` is
+True in every result by construction, so the tests below check what a result
+holds, and that an unreachable target raises.
+"""
 
 from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
+from control_worker import scenarios
+from control_worker.control.faults import StepFault
 from control_worker.control.mixed_mode import (ControlMode, MixedModeController,
                                                MixedModeNotConverged, MixedModeSettings,
                                                parse_modes)
-from control_worker.control.ramp_hold import RampHoldSettings
-from control_worker.scenarios import SCENARIOS, run_scenario, start_box
+from control_worker.control.ramp_hold import ConvergenceTimeout, RampHoldSettings
+from control_worker.scenarios import SCENARIOS, iter_scenario, start_box
 from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
 from control_worker.simulation.specimens import make_specimen
 
@@ -24,9 +36,39 @@ EXPERIMENTS = {  # scenario: (axial compression N, tolerance N, driven axis)
 }
 
 
+@dataclass(frozen=True)
+class Run:
+    """A scenario's steps and, at the end of each, the plant's truth (SI units)."""
+
+    steps: list
+    true_loads: np.ndarray          # (steps, 6): the specimen's answer to the true pose
+    true_displacements: np.ndarray  # (steps, 6): true pose − the pose it was attached at
+
+
 @functools.cache
+def _run(name: str) -> Run:
+    """``iter_scenario(name)`` itself, with its box recorded as ``start_box`` builds it."""
+    boxes = []
+    build = scenarios.start_box
+
+    def recording_start_box(*args, **kwargs):
+        runner = build(*args, **kwargs)
+        boxes.append(runner.daq.box)
+        return runner
+
+    steps, loads, displacements = [], [], []
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(scenarios, "start_box", recording_start_box)
+        for step in iter_scenario(name):
+            (box,) = boxes
+            steps.append(step)
+            loads.append(box.loads.copy())
+            displacements.append(box.pose - np.array(box.attach_events[-1].pose))
+    return Run(steps, np.array(loads), np.array(displacements))
+
+
 def _steps(name: str):
-    return run_scenario(name)
+    return _run(name).steps
 
 
 @pytest.fixture(params=sorted(EXPERIMENTS))
@@ -34,29 +76,32 @@ def experiment(request):
     return request.param, _steps(request.param)
 
 
-def test_every_step_converges_within_the_load_tolerance(experiment):
-    name, steps = experiment
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+def test_the_specimen_carries_the_target_load_at_every_step(name):
+    # Fz as the specimen carries it (0.0-44 N from the target, within 50 / 40 / 40 N),
+    # not the controller's reading; the reading agrees with it to 0.1-0.3 N of noise.
+    run = _run(name)
     axial, tolerance, _ = EXPERIMENTS[name]
-    assert len(steps) == len(SCENARIOS[name].targets)
-    assert all(s.converged for s in steps)
-    errors = np.array([s.load_error[2] for s in steps])
-    assert np.all(np.abs(errors) <= tolerance)
-    assert np.all(np.abs(np.array([s.loads[2] for s in steps]) - axial) <= tolerance)
-    iterations = [s.iterations for s in steps]
+    assert len(run.steps) == len(SCENARIOS[name].targets)
+    assert np.all(np.abs(run.true_loads[:, 2] - axial) <= tolerance)
+    measured = np.array([s.loads for s in run.steps])
+    np.testing.assert_allclose(measured[:, 2], run.true_loads[:, 2], rtol=0, atol=2.0)
+    iterations = [s.iterations for s in run.steps]
     # Reported in the closing note; the bound is the controller's own cap.
     print(f"\n{name}: iterations per step mean {np.mean(iterations):.2f}, max {max(iterations)}")
     assert max(iterations) < MixedModeSettings().max_iterations
 
 
-def test_displacement_axes_follow_their_targets(experiment):
-    name, steps = experiment
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+def test_displacement_axes_follow_their_targets(name):
+    run = _run(name)
     axis = EXPERIMENTS[name][2]
-    targets = np.array([s.target[axis] for s in steps])
-    measured = np.array([s.measured[axis] for s in steps])
-    # Within the stroke tolerances mapped to Cartesian (0.02 mm ≈ 0.02 mm in x,
-    # 0.01 mm over the ~0.25 m Z-actuator spacing ≈ 0.005° in θz), with margin.
+    targets = np.array([s.target[axis] for s in run.steps])
+    # The platform's true displacement (x: ≤ 13 µm off; θz: ≤ 0.18 mrad) within the stroke
+    # tolerances mapped to Cartesian (0.02 mm ≈ 0.02 mm in x, 0.01 mm over the ~0.25 m
+    # Z-actuator spacing ≈ 0.005° in θz), with margin.
     bound = 0.03e-3 if axis < 3 else math.radians(0.02)
-    assert np.abs(targets - measured).max() < bound
+    assert np.abs(targets - run.true_displacements[:, axis]).max() < bound
 
 
 def test_hysteresis_and_axial_shortening(experiment):
@@ -106,16 +151,21 @@ def test_axial_force_and_both_moments_held_while_x_moves(welded_box):
                               iterative=RampHoldSettings(ramp_time_s=0.5, hold_time_s=0.3))
     controller = MixedModeController(runner, k, mixed)
     load_axes = {"z", "rx", "ry"}
-    results = [controller.run_step([x, 0.0, 1000.0, 0.0, 0.0, 0.0], load_axes)
-               for x in (1e-3, 2e-3, 3e-3)]
     p = make_specimen("linear-beam-column").params
     cantilever = 3 * p.E * p.Iy / p.L ** 3
-    for r in results:
-        assert r.converged
-        assert abs(r.loads[2] - 1000.0) <= 40.0
-        assert abs(r.loads[3]) <= 2.0 and abs(r.loads[4]) <= 2.0
-        assert r.loads[0] / r.measured[0] == pytest.approx(cantilever, rel=0.03)
-        assert r.measured[4] != pytest.approx(0.0, abs=1e-4)   # the top rotated freely
+    box = runner.daq.box
+    for x in (1e-3, 2e-3, 3e-3):
+        r = controller.run_step([x, 0.0, 1000.0, 0.0, 0.0, 0.0], load_axes)
+        # The column's own answer to where the platform ended, from its stiffness matrix
+        # (a linear specimen): Fz, Mx, My on target, Fx/x the cantilever's.
+        displacement = box.pose - np.array(box.attach_events[-1].pose)
+        truth = k @ displacement
+        assert abs(truth[2] - 1000.0) <= 40.0
+        assert abs(truth[3]) <= 2.0 and abs(truth[4]) <= 2.0
+        assert truth[0] / displacement[0] == pytest.approx(cantilever, rel=0.03)
+        assert displacement[0] == pytest.approx(r.target[0], abs=0.03e-3)
+        assert displacement[4] != pytest.approx(0.0, abs=1e-4)   # the top rotated freely
+        np.testing.assert_allclose(r.loads[:3], truth[:3], rtol=0, atol=5.0)
 
 
 def test_broyden_update_satisfies_the_secant_condition(welded_box):
@@ -161,6 +211,25 @@ def test_iteration_cap_fails_clearly_and_holds(welded_box):
     held = list(runner.command)
     runner.hold(200)
     assert runner.command == held
+
+
+def test_an_unreachable_load_ends_the_step_and_holds(welded_box):
+    # 20 kN of compression: the three Z actuators (4448 N each) cannot carry it. The
+    # integrator stops near their capacity (anti-windup), the strokes never converge,
+    # and the step fails instead of returning a result.
+    runner, k = welded_box
+    ramp = RampHoldSettings(ramp_time_s=1.0, hold_time_s=0.3, convergence_timeout_s=3.0)
+    controller = MixedModeController(runner, k, MixedModeSettings(directional=ramp, iterative=ramp))
+    with pytest.raises(ConvergenceTimeout):
+        controller.run_step([0.0, 0.0, 20e3, 0.0, 0.0, 0.0], {"z"})
+    box = runner.daq.box
+    capacity = box.nominal_geometry.force_capacity_n
+    assert box.loads[2] < 0.5 * 20e3                               # far from the target
+    assert np.all(np.abs(box.forces) <= capacity)
+    held = list(runner.command)
+    runner.hold(200)
+    assert runner.command == held
+    assert issubclass(ConvergenceTimeout, StepFault)
 
 
 def test_bad_modes_and_settings_are_rejected(welded_box):
