@@ -172,6 +172,12 @@ def test_a_path_is_refused_at_its_first_point_out_of_band():
     with pytest.raises(LimitViolation) as info:
         limits.check_path([ZERO], [_one(-0.021, 3)], 3.0)
     assert [(e.kind, e.channel, e.limit) for e in info.value.events] == [(LimitKind.STROKE, "Z1", -STROKE_M)]
+    with pytest.raises(LimitViolation) as info:
+        limits.check_path([_one(0.011)], [ZERO])                      # before motion: time 0
+    assert info.value.events[0].time_s == 0.0
+    with pytest.raises(LimitViolation) as info:
+        limits.check_target(_one(0.011), ZERO, ZERO, ZERO)
+    assert info.value.events[0].time_s == 0.0
 
 
 def test_increment_on_its_bound_passes_and_beyond_is_refused_with_its_sign():
