@@ -200,7 +200,9 @@ class BinarySession:
         self._loads = np.array(result.loads, dtype=float)
         self._executed = self._trial.copy()
         self._pending = False
-        self._tangent_stiffness = None              # a step updates the Jacobian (Broyden, Eq. 5.9)
+        # A step updates the Jacobian (Broyden, Eq. 5.9): the one the step ended with, else asked for.
+        self._tangent_stiffness = (None if result.stiffness is None else
+                                   self.mapping.element_stiffness(result.stiffness))
         self.steps_executed += 1
 
     def _values(self, action: int) -> np.ndarray:

@@ -6,7 +6,7 @@ control-point DOFs in SI units (m, rad, N, N·m) in the order
 
     open(client, session)    claim remote control, or RemoteRefused
     check(target, modes)     RemoteRefused if a step there would be refused (nothing moves)
-    step(target, modes)      -> StepResult once converged; RemoteRefused (nothing moved)
+    step(target, modes)      -> StepResult once ended; RemoteRefused (nothing moved)
     measured()               -> (pose 6, loads 6)
     stiffness()              -> 6x6 (the mixed-mode controller's Broyden Jacobian)
     hold(reason)             the box holds (idle timeout, a client gone mid-step)
@@ -53,11 +53,15 @@ class StepResult:
         Control-point loads, 6 values (N, N·m).
     converged : bool
         Whether the step converged within its tolerances.
+    stiffness : list of list of float or None
+        The stiffness Jacobian at the step's end, 6x6 (SI), when the box gave it with
+        the step (the backend does): None, and ``stiffness()`` is asked.
     """
 
     measured: list[float]
     loads: list[float]
     converged: bool
+    stiffness: list[list[float]] | None = None
 
 
 class BackendRemoteBox:
@@ -99,7 +103,8 @@ class BackendRemoteBox:
     def step(self, target, modes) -> StepResult:
         answer = self._call("step", {"target": list(map(float, target)), "modes": list(modes)},
                             timeout_s=self.step_timeout_s)
-        return StepResult(measured=answer["measured"], loads=answer["loads"], converged=answer["converged"])
+        return StepResult(measured=answer["measured"], loads=answer["loads"], converged=answer["converged"],
+                          stiffness=answer.get("stiffness"))
 
     def measured(self) -> tuple[list[float], list[float]]:
         answer = self._call("measured", {})

@@ -34,7 +34,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 
 from backend.gateway.access import AccessPolicy
-from backend.gateway.remote_box import DOF_COUNT, RemoteRefused
+from backend.gateway.remote_box import DOF_COUNT, RemoteRefused, StepResult
 
 log = logging.getLogger(__name__)
 
@@ -187,6 +187,10 @@ class TextSession:
         The open session's id.
     closed : bool
         Set once close-session has been answered: the server closes the connection.
+    stepped : StepResult or None
+        The end of the step just executed: the get-control-point right after the execute
+        answers with its measurement (the step's response, one call to the box less); any
+        other command clears it, and any other get-control-point reads the box.
     """
 
     box: object
@@ -199,6 +203,7 @@ class TextSession:
     modes: list[str] = field(default_factory=lambda: ["displacement"] * DOF_COUNT)
     pending: Proposal | None = None
     refused: OrderedDict = field(default_factory=OrderedDict)
+    stepped: StepResult | None = None
 
     def handle(self, line: str) -> str:
         """The reply (without end of line) to one received line."""
@@ -213,6 +218,8 @@ class TextSession:
                 raise ProtocolError(f"{tokens[0]} needs an id")
             if tokens[0] != "open-session" and self.session is None:
                 raise ProtocolError("no session open: open-session first", tokens[1])
+            if tokens[0] != "get-control-point":
+                self.stepped = None
             return handler(self, tokens)
         except ProtocolError as exc:
             return nok(exc.reply_id, exc.reason)
@@ -312,7 +319,7 @@ class TextSession:
             raise ProtocolError(exc.reason, transaction) from None
         if not result.converged:
             raise ProtocolError("the step did not converge; the box holds", transaction)
-        self.target, self.modes = proposal.target, proposal.modes
+        self.target, self.modes, self.stepped = proposal.target, proposal.modes, result
         return ok(transaction, "execute", "Done")
 
     def _get_control_point(self, tokens: list[str]) -> str:
@@ -321,7 +328,10 @@ class TextSession:
             raise ProtocolError("get-control-point takes an id and an address", reply_id)
         address = tokens[2]
         check_address(address, reply_id)
-        pose, loads = self.box.measured()
+        if self.stepped is not None:
+            pose, loads, self.stepped = self.stepped.measured, self.stepped.loads, None
+        else:
+            pose, loads = self.box.measured()
         values = list(pose) + list(loads)
         triplets = []
         for k, (axis, quantity) in enumerate(CONTROL_POINT_ORDER):

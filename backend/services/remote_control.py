@@ -224,7 +224,9 @@ def step_params(target, modes, settings: dict | None = None) -> dict:
 
 def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None]) -> dict:
     """Send ``step`` with ``params`` (checked by the caller) and wait until the worker ended it:
-    ``measured``, ``loads``, ``converged`` (idle again, not ended early meanwhile), ``phase``.
+    ``measured``, ``loads``, ``converged`` (idle again, not ended early meanwhile), ``phase``,
+    ``stiffness`` (the Jacobian the step ended with, published in the same tick; None while
+    none is known).
 
     The wait reads the worker's shared-memory snapshot (published every tick), not its
     command socket: a snapshot from the start's tick on shows the step running, so the
@@ -246,8 +248,8 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None]) -
         time.sleep(POLL_PERIOD_S)
     phase = PHASES[int(snapshot["phase"])]
     converged = phase == "idle" and int(snapshot["interruptions"]) == started["interruptions"]
-    pose, loads, _ = _measured_in(state, snapshot)
-    return {"measured": pose, "loads": loads, "converged": converged, "phase": phase}
+    pose, loads, stiffness = _measured_in(state, snapshot)
+    return {"measured": pose, "loads": loads, "converged": converged, "phase": phase, "stiffness": stiffness}
 
 
 def _snapshot(state) -> dict:
