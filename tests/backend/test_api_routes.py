@@ -718,17 +718,16 @@ def test_a_param_named_method_is_refused_cleanly(api):
 
 
 def test_a_command_that_reached_the_worker_is_audited(api):
-    lenient = TestClient(api.app, raise_server_exceptions=False)
     api.give_control("admin")
     api.command("pressure", state="off")                           # clears the balance
     assert api.status()["balanced"] is False
     audited = len(_events(api, "command"))
-    response = lenient.post("/api/commands/auto_balance", headers=api.h("admin"), json={"timeout_s": 1e-9})
-    ran = api.wait_status(lambda s: s["phase"] == "idle", 20.0, "the worker to be idle")["balanced"]
-    new = [e["data"]["method"] for e in _events(api, "command")[:len(_events(api, "command")) - audited]]
-    if ran:                                                         # it ran, so it must be in the audit log
-        assert "auto_balance" in new, (response.status_code, new)
-    assert response.status_code != 500
+    api.command("auto_balance")                                    # auto_balance takes no parameters
+    assert api.wait_status(lambda s: s["phase"] == "idle", 20.0, "the worker to be idle")["balanced"]
+    events = _events(api, "command")                               # newest first
+    new = events[:len(events) - audited]
+    assert [e["data"] for e in new] == [{"method": "auto_balance", "params": {}}]
+    assert new[0]["message"] == "admin: auto_balance"
 
 
 def test_openapi_docs(api):
