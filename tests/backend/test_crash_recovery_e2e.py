@@ -4,7 +4,8 @@
    journal holds steps that are journaled but not acknowledged
    (``last_seq > acked_seq``): the database is write-locked by another
    connection, as a backup or an analyst's tool would hold it, so the bridge
-   cannot store them. After the restart every step is in SQLite exactly once.
+   cannot store them (and, its heartbeats going on, the worker runs the whole
+   playlist meanwhile). After the restart every step is in SQLite exactly once.
 2. A store that fails once (before its write, or after its commit) is
    redelivered: stored exactly once, nothing lost.
 3. A worker killed with ``kill -9`` is restarted by the supervisor
@@ -28,8 +29,10 @@ import numpy as np
 import pytest
 from api_fixtures import running_app, wait_until
 from sqlalchemy.exc import OperationalError
+from test_bridge import FakeWorker
 from test_serve_e2e import SHORT, Server, _command, _kill_leftovers, _prepare, _wait_status
 
+from backend.runtime.bridge import WorkerBridge
 from backend.services import steps
 from control_worker.hardware import plant_link
 from control_worker.worker.client import WorkerClient
@@ -40,6 +43,17 @@ def _stored_seqs(database_path) -> list[int]:
     """Every step's journal seq in SQLite, duplicates included, in order."""
     with contextlib.closing(sqlite3.connect(database_path, timeout=30)) as db:
         return [seq for (seq,) in db.execute("SELECT journal_seq FROM steps ORDER BY journal_seq")]
+
+
+def _journal(worker: WorkerClient) -> dict:
+    """The worker's journal as its status reports it: ``last_seq``, ``acked_seq``, ..."""
+    return worker.call("status", timeout_s=10)["journal"]
+
+
+def _acked_on_disk(journal_dir) -> int:
+    """The acknowledged seq in the journal's ``acked`` file (absent: 0)."""
+    path = journal_dir / "acked"
+    return int(path.read_text()) if path.exists() else 0
 
 
 @contextlib.contextmanager
@@ -72,24 +86,24 @@ def test_backend_killed_with_unacknowledged_steps_stores_each_once(server):
     client = server.client()
     run_id = _prepare(client)
     database = server.settings.database_path
-    worker = WorkerClient(server.settings.socket_path, connect_timeout_s=10)   # reads the journal directly
+    worker = WorkerClient(server.settings.socket_path, connect_timeout_s=10)   # the journal, from the worker
     try:
-        journal = lambda: worker.call("status", timeout_s=10)["journal"]       # noqa: E731
-        before = journal()
+        before = _journal(worker)
         assert before["last_seq"] == before["acked_seq"]
         targets = [{"target": [x, 0, 0, 0, 0, 0]} for x in (0.2e-3, 0.4e-3, 0.6e-3)]
         _command(client, "playlist", targets=targets)
         with _write_locked(database):
-            # The bridge cannot store: the steps stay journaled, unacknowledged. Its
-            # heartbeats go on, so the playlist runs to its end.
-            done = wait_until(lambda: (j := journal())["last_seq"] == before["last_seq"] + len(targets) and j,
-                              60.0, 0.1, "the playlist's steps in the journal")
+            # The bridge cannot store, so it acknowledges nothing from here to the kill.
+            done = wait_until(lambda: (j := _journal(worker))["last_seq"] == before["last_seq"] + len(targets)
+                              and j, 60.0, 0.1, "the playlist's steps in the journal")
+            # the bridge's heartbeats went on while it waited for the database
             status = worker.call("status", timeout_s=10)
             assert not status["watchdog_holding"] and status["interruptions"] == 0
             assert done["acked_seq"] < done["last_seq"]                 # at the moment of the kill
             server.kill9()
-        at_restart = journal()
+        at_restart = _journal(worker)
         assert at_restart["acked_seq"] == done["acked_seq"] < at_restart["last_seq"] == done["last_seq"]
+        assert _acked_on_disk(server.settings.journal_dir) == at_restart["acked_seq"]
     finally:
         worker.close()
     server.start()                 # adopts the worker; the unacknowledged steps come again
@@ -100,6 +114,35 @@ def test_backend_killed_with_unacknowledged_steps_stores_each_once(server):
     page = client.get(f"/api/runs/{run_id}/steps", params={"limit": 100}).json()
     assert [item["journal_seq"] for item in page["items"]] == list(range(1, last + 1))
     assert client.get(f"/api/runs/{run_id}").json()["exit_status"] is None
+
+
+def test_heartbeats_go_on_while_a_store_waits(tmp_path):
+    """The bridge against a fake worker: a store blocked (as on a locked database)
+    does not stop the heartbeats, so the worker's watchdog does not hold the box."""
+    socket_path = str(tmp_path / "worker.sock")
+    worker = FakeWorker(socket_path, acked_seq=0, first_events=[])
+    storing, release = threading.Event(), threading.Event()
+
+    def store(entry):
+        storing.set()
+        assert release.wait(60), "the test never released the store"
+
+    bridge = WorkerBridge(socket_path, store, heartbeat_period_s=0.05)
+    bridge.start()
+    try:
+        wait_until(lambda: bridge.connected and "heartbeat" in worker.requests, 30.0, message="the connection")
+        worker.push({"event": "step", "data": {"seq": 1, "record": {"n": 1}}})
+        wait_until(storing.is_set, 30.0, message="the store to be called")
+        beats = worker.requests.count("heartbeat")
+        wait_until(lambda: worker.requests.count("heartbeat") >= beats + 3, 30.0,
+                   message="heartbeats while the store waits")
+        assert worker.acks == []                                  # nothing acknowledged before it is stored
+        release.set()
+        wait_until(lambda: worker.acks == [1], 30.0, message="the ack once stored")
+    finally:
+        release.set()
+        bridge.stop()
+        worker.close()
 
 
 # ---- 2. a store that fails once is redelivered ----------------------------------------------------
