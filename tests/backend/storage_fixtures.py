@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 
 from backend.db.session import make_engine, make_sessionmaker, upgrade_to_head
 from control_worker.control.mixed_mode import ControlMode, MixedStepResult
 from control_worker.control.step_runner import StepResult
+from control_worker.geometry import preset
+from control_worker.kinematics import Kinematics
+from control_worker.worker.clock import TimingStats
+from control_worker.worker.service import Worker
 
 ADMIN_PASSWORD = "admin-password-1"
 OPERATOR_PASSWORD = "operator-password-1"
@@ -26,8 +32,29 @@ def open_session(url: str):
     return make_sessionmaker(engine)(), engine
 
 
+class _RecordingWorker(SimpleNamespace):
+    """What ``Worker._record`` reads of its worker (a runner with kinematics and a clock,
+    the loop's timing) and a journaler that keeps what it is given: the record is made by
+    the worker's own method, so a field added or renamed there reaches the storage tests."""
+
+    def __init__(self, time_s: float):
+        timing = TimingStats(history=1)
+        timing.record(1e-3, 2e-4, 1e-5, 1e-3, False)
+        records: list[dict] = []
+        super().__init__(runner=SimpleNamespace(kinematics=Kinematics(preset("fifth-scale-left")), time_s=time_s),
+                         timing=timing, records=records, _journaler=SimpleNamespace(put=records.append))
+
+
+def worker_record(result, time_s: float) -> dict:
+    """The journal record ``Worker._record`` makes of ``result`` at worker time ``time_s`` (s)."""
+    worker = _RecordingWorker(time_s)
+    Worker._record(worker, result)
+    (record,) = worker.records
+    return record
+
+
 def journal_entry(seq: int, kind: str = "step", step: int | None = None) -> dict:
-    """A journal entry as the worker sends it: ``to_dict()`` plus what ``Worker._record`` adds."""
+    """A journal entry as the worker sends it: the record ``Worker._record`` makes of a step."""
     rng = np.random.default_rng(seq)
     step = seq if step is None else step
     pose, loads = rng.normal(0, 1e-3, 6), rng.normal(0, 1e3, 6)
@@ -43,9 +70,6 @@ def journal_entry(seq: int, kind: str = "step", step: int | None = None) -> dict
         result = MixedStepResult(step=step, target=target, modes=modes, command=pose, measured=pose + 1e-6,
                                  loads=loads, iterations=3, converged=False, stiffness=np.eye(6) * 1e7,
                                  broyden_updates=3, ramps=[ramp])
-    record = result.to_dict()
-    record["kind"] = kind
-    record["kinematic_jacobian"] = np.eye(6).tolist()
-    record["time"] = 10.0 * seq
-    record["timing"] = {"late_ticks": 0, "overruns": 0, "max_lateness_s": 1e-5}
+    record = worker_record(result, time_s=10.0 * seq)
+    assert record["kind"] == kind
     return {"seq": seq, "time": 1.7e9 + seq, "record": record}
