@@ -8,11 +8,12 @@ plain Newton on the six distances, the statics of the leg forces): the control
 point the box really reached is compared with the target.
 
 The bound on the reached pose is the stroke tolerances (0.02 mm on X1, X2,
-0.01 mm on the others) mapped to Cartesian by the independent model; the steps
-reach 20 mm and 1.5°. Z1's platform pin 1 mm off in x in the controller's
-kinematics only leaves the first step (8 mm in x) 14 µm off in z and 0.09 mrad
-in θy, beyond that bound (10 µm, 0.068 mrad); with the controller's own
-kinematics as the plant the same error passes every other test unseen.
+0.01 mm on the others) mapped to Cartesian at the zero pose by the independent
+model; the steps reach 20 mm and 1.5°, and end within 0.47 of it. Z1's platform
+pin 1 mm off in x in the controller's kinematics only leaves the first step
+(8 mm in x) 14 µm off in z and 0.09 mrad in θy, beyond that bound (10 µm,
+0.068 mrad); with the controller's own kinematics as the plant the same error
+passes ``tests/control_worker/test_ramp_hold.py`` unseen.
 """
 
 from __future__ import annotations
