@@ -277,6 +277,16 @@ def test_widening_is_dropped_once_the_reading_is_back_in_band():
         (LimitKind.DISPLACEMENT, "rx", POSE), (LimitKind.LOAD, "y", -LOAD)]
 
 
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_reading_back_on_its_bound_is_back_in_band(sign):
+    limits = _limits()
+    limits.check_actuators(_one(sign * 0.025), ZERO, None, 1.0)
+    limits.reset()
+    limits.check_actuators(_one(sign * STROKE_M), ZERO, None, 2.0)   # exactly on the band's bound
+    (event,) = limits.check_actuators(_one(sign * 0.0201), ZERO, None, 3.0)
+    assert event.limit == sign * STROKE_M
+
+
 def test_widening_stays_while_the_trip_is_latched():
     limits = _limits()
     limits.check_actuators(_one(0.025), ZERO, None, 1.0)
@@ -296,8 +306,8 @@ def test_frozen_channel_trips_only_after_the_time_has_passed():
         assert limits.check_actuators(list(moving), forces, None, 0.1 * k) == []   # up to 0.5 s: none
     got = limits.check_actuators([moving[0] + 1e-6] + strokes[1:], forces, None, 0.51)
     assert len(got) == 11 and "X1 stroke" not in {e.channel for e in got}
-    assert all((e.kind, e.limit, e.action, e.time_s) == (LimitKind.SENSOR, 0.5, LimitAction.STOP, 0.51)
-               for e in got)
+    assert all((e.kind, e.limit, e.action, e.time_s, e.before_motion) == (
+        LimitKind.SENSOR, 0.5, LimitAction.STOP, 0.51, False) for e in got)
     assert got[0].channel == "X2 stroke" and got[0].value == 2e-3
     assert got[-1].channel == "Z3 force" and got[-1].value == 60.0
 
