@@ -48,8 +48,9 @@ sanitize: install
 
 # Mutation testing of the safety-critical modules ([tool.mutmut] in pyproject.toml lists
 # them and their tests; docs/mutation-testing.md the scores and survivors). Slow (an
-# hour on one core): not part of `make test` or CI. MUTATE_JOBS parallel mutants;
-# MUTANTS a name glob, e.g. MUTANTS='control_worker.limits.*' for one module.
+# hour and a half on two free cores): not part of `make test` or CI. MUTATE_JOBS parallel
+# mutants; MUTANTS a name glob: 'control_worker.limits.*' for one module,
+# 'control_worker.*__mutmut_*[05]' for the one-in-five sample docs/mutation-testing.md scores.
 MUTATE_JOBS ?= 1
 MUTANTS ?=
 $(VENV)/.mutation-installed: $(VENV)/.installed
@@ -57,8 +58,8 @@ $(VENV)/.mutation-installed: $(VENV)/.installed
 	touch $@
 
 mutate: $(VENV)/.mutation-installed
-	$(BIN)/mutmut run --max-children $(MUTATE_JOBS) $(MUTANTS)
-	$(BIN)/mutmut results --all true | awk -F': ' '{ m = $$1; sub(/^ +/, "", m); \
+	$(BIN)/mutmut run --max-children $(MUTATE_JOBS) $(if $(MUTANTS),'$(MUTANTS)')
+	$(BIN)/mutmut results --all true | awk -F': ' '$$2 != "not checked" { m = $$1; sub(/^ +/, "", m); \
 	    sub(/\.x(_|ǁ).*/, "", m); total[m]++; if ($$2 == "killed" || $$2 == "timeout") killed[m]++ } \
 	    END { for (m in total) printf "%-40s %5d / %5d killed (%.1f %%)\n", m, killed[m], total[m], \
 	    100 * killed[m] / total[m] }' | sort
