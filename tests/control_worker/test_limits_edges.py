@@ -451,3 +451,6 @@ def test_replacing_a_band_takes_effect_at_the_next_tick():
     assert limits.check_commands(_one(2e-3), 1.0)[0][0] == 1e-3
     assert np.allclose(limits.stroke.upper, 1e-3)
     assert [limits.stroke.action, limits.force.action] == [LimitAction.HOLD, LimitAction.HOLD]
+    with pytest.raises(TypeError, match="^force must be a Band, got tuple$"):
+        limits.force = (-1.0, 1.0)
+    assert limits.force.bounds[0] == (-300.0, 300.0)                     # nothing changed
