@@ -5,8 +5,8 @@ binary server (``--openfresco-port``, §7B) on ``--host`` (loopback by default),
 both in front of one ``SingleController`` over the ``BackendRemoteBox`` (the
 backend's gateway link, ``--backend-link``, with the per-start token from the
 environment variable ``LBCB_OM_GATEWAY_TOKEN``: never on the command line, which
-``ps`` shows). Every
-second it reports its open connections to the backend, for ``/api/health``.
+``ps`` shows). Every second it reports its open connections to the backend, for
+``/api/health``.
 SIGTERM stops it with status 0 (the open sessions end: the box holds), and so
 does the death of the backend that started it (a restarted backend starts its own).
 

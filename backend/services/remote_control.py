@@ -1,9 +1,10 @@
 """Remote control by the gateway: the switch, the one remote holder, and the
 worker commands a remote session may send (DESIGN §2, §9; report §5.4.3).
 
-The routes of ``backend/api/routes/gateway.py`` are thin: everything that can
-refuse raises :class:`RemoteRefused` (409 in ``backend/api/errors.py``: nothing
-was sent, nothing moved) or a worker error the bridge raised.
+The gateway's calls come over its link (``backend/runtime/gateway_link.py``), the
+switch over ``backend/api/routes/gateway.py``; both are thin: everything that can
+refuse raises :class:`RemoteRefused` (the link's ``refused`` answer, 409 over HTTP
+in ``backend/api/errors.py``: nothing was sent, nothing moved).
 """
 
 from __future__ import annotations
