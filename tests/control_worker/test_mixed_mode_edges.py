@@ -92,13 +92,28 @@ def test_modes_from_names_or_a_set_of_load_axes():
         parse_modes(["load"] * 5)
 
 
+FINITE = "^the initial stiffness Jacobian must be a finite 6x6 matrix$"
+
+
 @pytest.mark.parametrize("stiffness, message", [
-    (np.eye(5), "finite 6x6"), (np.diag([1.0] * 5 + [np.nan]), "finite 6x6"),
-    (np.diag([1.0] * 5 + [0.0]), "positive diagonal"),
+    (np.eye(5), FINITE), (np.diag([1.0] * 5 + [np.nan]), FINITE),
+    (np.diag([1.0] * 5 + [0.0]), "^the initial stiffness Jacobian needs a positive diagonal$"),
 ])
 def test_initial_stiffness_is_checked(stiffness, message):
     with pytest.raises(ValueError, match=message):
         _controller(stiffness=stiffness)
+
+
+def test_initial_stiffness_is_taken_as_floats_whatever_its_scale():
+    soft = _controller(stiffness=np.diag([1e6, 1e6, 1e6, 0.5, 0.5, 0.5]))   # N·m/rad below 1
+    assert soft.stiffness[3, 3] == 0.5
+    whole = _controller(stiffness=np.diag([1000000, 2000000, 4000000, 10000, 20000, 40000]).tolist())
+    assert whole.stiffness.dtype == np.float64 and np.array_equal(whole.stiffness, K0)
+
+
+def test_a_bad_target_is_refused_by_name():
+    with pytest.raises(ValueError, match="^target must have 6 values"):
+        next(_controller().procedure([0.0] * 5, Z_LOAD))
 
 
 # ---- one step on a known spring ----------------------------------------------------------------
@@ -122,6 +137,8 @@ def test_a_step_on_the_assumed_stiffness_follows_eq_5_14_and_converges():
     assert result.step == 1 and controller.step_count == 1
     assert np.array_equal(result.command, commands[-1]) and np.array_equal(controller.command, commands[-1])
     assert result.modes[2] is ControlMode.LOAD and result.load_axes == [2]
+    assert result.broyden_updates == 7                     # the directional ramp and all six iterative
+    assert np.array_equal(result.stiffness, controller.stiffness) and result.stiffness is not controller.stiffness
 
 
 def test_the_load_tolerance_is_inclusive():
@@ -207,10 +224,12 @@ def test_broyden_is_skipped_only_when_every_axis_is_below_its_noise_floor():
     below = np.array(floor) * 0.99
     assert not _updated(controller, below, K0 @ below * 3)
     assert np.array_equal(controller.stiffness, K0) and controller.skipped_updates == 1
+    assert not _updated(controller, -below, K0 @ below * 3)
+    assert controller.skipped_updates == 2
     one_above = below.copy()
     one_above[5] = floor[5]                                        # on the floor counts as motion
     assert _updated(controller, one_above, K0 @ one_above * 3)
-    assert controller.skipped_updates == 1 and not np.array_equal(controller.stiffness, K0)
+    assert controller.skipped_updates == 2 and not np.array_equal(controller.stiffness, K0)
 
 
 def test_broyden_keeps_each_diagonal_term_within_its_bounds():

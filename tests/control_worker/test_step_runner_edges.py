@@ -32,16 +32,17 @@ class FollowingDaq:
 
     period_s = PERIOD_S
 
-    def __init__(self, pressure=Pressure.HIGH, offset=0.0):
+    def __init__(self, pressure=Pressure.HIGH, offset=0.0, strokes=(0.0,) * 6):
         self.offset = offset
-        self.strokes = [0.0] * 6
+        self.strokes = list(strokes)
+        self.dead: set[int] = set()           # channels that read NaN whatever was written
         self.forces = [0.0] * 6
         self.pressure = pressure
         self.written: list[list[float]] = []
         self.time_s = 0.0
 
     def read_strokes(self):
-        return list(self.strokes)
+        return [math.nan if j in self.dead else s for j, s in enumerate(self.strokes)]
 
     def read_forces(self):
         return list(self.forces)
@@ -61,12 +62,12 @@ class FollowingDaq:
         return self.time_s
 
 
-def _runner(pressure=Pressure.HIGH, offset=0.0, **limits) -> StepRunner:
+def _runner(pressure=Pressure.HIGH, offset=0.0, strokes=(0.0,) * 6, **limits) -> StepRunner:
     geometry = preset("fifth-scale-left")
     bands = Limits.for_geometry(geometry)
     for name, band in limits.items():
         setattr(bands, name, band)
-    return StepRunner(FollowingDaq(pressure, offset), Kinematics(geometry), bands, FAST)
+    return StepRunner(FollowingDaq(pressure, offset, strokes), Kinematics(geometry), bands, FAST)
 
 
 # ---- what is published ------------------------------------------------------------------------
@@ -255,11 +256,61 @@ def test_a_dead_stroke_keeps_its_command_when_the_box_holds():
     for _ in range(32):
         runner._advance()
     before = list(runner.command)
-    runner.daq.strokes = [math.nan] + runner.daq.strokes[1:]
+    runner.daq.dead = {0}
+    measured = runner.daq.read_strokes()
     with pytest.raises(LimitViolation, match="X1 stroke"):
         runner.tick()
     assert runner.command[0] == before[0]
-    assert runner.command[1:] == pytest.approx([s + 1e-4 for s in runner.daq.strokes[1:]], abs=1e-15)
+    assert runner.command[1:] == pytest.approx([s + 1e-4 for s in measured[1:]], abs=1e-15)
     ticks = runner.tick_count
-    runner.tick()                                           # latched: holds quietly, writes the hold
-    assert runner.tick_count == ticks + 1 and runner.daq.written[-1] == runner.command
+    for k in range(1, 4):                                   # latched: holds quietly, writes the hold
+        runner.tick()
+        assert runner.tick_count == ticks + k and runner.daq.written[-1] == runner.command
+
+
+def test_a_trip_or_a_cancel_while_balancing_keeps_the_target_and_takes_the_offset():
+    strokes = (1e-3, 2e-3, -1e-3, 5e-4, 0.0, 3e-3)
+    for end in ("trip", "cancel"):
+        runner = _runner(pressure=Pressure.OFF, offset=1e-4, strokes=strokes)
+        runner.start_auto_balance(AutoBalanceSettings())
+        for _ in range(4):
+            runner._advance()
+        if end == "trip":
+            runner.daq.dead = {3}
+            with pytest.raises(LimitViolation, match="Z1 stroke"):
+                runner.tick()
+        else:
+            runner.cancel()
+        assert runner.activity is None and not runner.balanced
+        assert runner.target_strokes.tolist() == list(strokes)
+        assert runner.integrator == pytest.approx(np.array(runner.command) - np.array(strokes), abs=1e-15)
+
+
+def test_new_kinematics_retarget_the_pose_without_moving():
+    runner = _runner(strokes=(1e-3,) * 6)
+    written = len(runner.daq.written)
+    shifted = Kinematics(preset("fifth-scale-left"), (0.0, 0.0, 0.1))
+    runner.set_kinematics(shifted)
+    assert runner.kinematics is shifted and len(runner.daq.written) == written
+    assert runner.target_pose == pytest.approx(shifted.forward(runner.target_strokes), abs=1e-12)
+    assert runner.target_strokes.tolist() == [1e-3] * 6
+
+
+def test_bad_stroke_targets_are_refused_by_name():
+    runner = _runner()
+    with pytest.raises(ValueError, match="target strokes must have 6 values"):
+        runner.start_stroke_step([1e-3] * 5)
+    with pytest.raises(ValueError, match="target must have 6 values"):
+        runner.start_step([1e-3] * 7)
+    assert runner.activity is None
+
+
+def test_an_actuator_path_beyond_the_strokes_is_refused_at_the_present_time():
+    runner = _runner()
+    runner.hold(8)
+    with pytest.raises(LimitViolation) as info:
+        runner.start_function(FunctionSettings(space="actuator", amplitude=[0.0, 0.0, 0.03, 0.0, 0.0, 0.0],
+                                               frequency_hz=1.0))
+    assert {e.channel for e in info.value.events} == {"Y1"}
+    assert all(e.time_s == 8 * PERIOD_S and e.before_motion for e in info.value.events)
+    assert runner.activity is None
