@@ -7,7 +7,13 @@ measured strokes and returns the six stroke commands:
   the integrator constant carried from the last step, Eqs. (5.1)-(5.2);
 - convergence (open-ended): while any |δl^t − δl^m| > δl_tol (Eq. 5.3), the
   integrator constant grows by G_I·(δl^t − δl^m)·Δt (Eq. 5.4) and the command
-  is δl^t + δl^i (Eq. 5.5);
+  is δl^t + δl^i (Eq. 5.5). δl^m is the mean of the last ``settle_window``
+  readings, and the pistons must also have settled: the means of the window's
+  two halves may differ by at most ``SETTLED_FRACTION``·δl_tol. A piston still
+  moving through the target passes the mean test for a moment while the
+  integrator holds the lag it collected during the ramp; declared converged
+  then, it goes on past the target and holds there (a 3 mm step with a 0.1 s
+  ramp held 1.5 tolerances off);
 - hold (T^H): the command stays at the converged value (Eq. 5.6) while the
   strokes and forces are averaged.
 
@@ -36,6 +42,15 @@ Six = tuple[float, float, float, float, float, float]
 
 # Report §5.2.3: 0.02 mm for X1, X2 (102 mm stroke), 0.01 mm for the others.
 DEFAULT_TOLERANCE_M: Six = (2e-5, 2e-5, 1e-5, 1e-5, 1e-5, 1e-5)
+
+#: Largest difference between the means of the tolerance window's two halves, as a
+#: fraction of the tolerance, for the strokes to count as settled (0.25 of 20 µm over
+#: 10 ticks of 1 ms: 0.5 mm/s). At 0.5 a 3 mm step with a 0.1 s ramp still held
+#: 1.4 tolerances off; at 0.25 every step measured held within 0.91 of its tolerance.
+#: Noise must not keep a settled piston converging: for Z's 10 µm the bound, 2.5 µm, is
+#: 3.7 standard deviations of the half-means' difference with the simulated LVDTs'
+#: 1.5 µm noise (at 0.1 it is 1.5 and most ticks would fail on noise alone).
+SETTLED_FRACTION = 0.25
 
 
 class RampHoldSettings(BaseModel):
@@ -215,8 +230,20 @@ class RampHoldStep:
         return [v * scale for v in self._window_sum]
 
     def _within_tolerance(self) -> bool:                                                  # Eq. (5.3)
-        return all(abs(t - m) <= tol for t, m, tol in
-                   zip(self.target, self._mean_strokes(), self.settings.tolerance_m))
+        tolerance = self.settings.tolerance_m
+        if not all(abs(t - m) <= tol for t, m, tol in zip(self.target, self._mean_strokes(), tolerance)):
+            return False
+        return self._settled(tolerance)
+
+    def _settled(self, tolerance) -> bool:
+        """Whether the means of the window's older and newer halves agree within
+        ``SETTLED_FRACTION`` of the tolerance (a window of one reading: settled)."""
+        half = len(self._window) // 2
+        if half == 0:
+            return True
+        older = [sum(column) / half for column in zip(*list(self._window)[:half])]
+        newer = [sum(column) / half for column in zip(*list(self._window)[-half:])]
+        return all(abs(n - o) <= SETTLED_FRACTION * tol for n, o, tol in zip(newer, older, tolerance))
 
     def _worst_error(self) -> float:
         if not self._window:

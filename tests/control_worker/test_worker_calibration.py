@@ -61,10 +61,19 @@ def test_the_plan_yields_a_pending_result_that_improves_the_error(calibrated):
     assert result["state"] == "pending" and result["method"] == "lengths"
     assert worker._status({})["calibration"] == "pending"
     recovered = np.subtract(result["initial_lengths_after_m"], result["initial_lengths_before_m"])
-    # |εU| falls twentyfold; l̄ moves toward the true lengths (the 40 % paths see
-    # some length combinations weakly: ~0.1 mm is left in l̄ with no pose error to show)
+    # |εU| falls twentyfold; l̄ moves toward the true lengths. The 40 % paths see three
+    # length combinations weakly (singular values of the stacked sensitivity 0.14, 0.13
+    # and 0.03 of the largest): what is left there, up to ~0.5 mm, is noise the pose
+    # errors cannot show, and changes from run to run (0.21-0.53 of the errors' norm for
+    # a change of the ramp-hold's settling test alone). The three combinations the paths
+    # see well are recovered to 3-10 %.
     assert result["error_norm_after"] < 0.2 * result["error_norm_before"]
-    assert np.linalg.norm(recovered - LENGTH_ERRORS_M) < 0.35 * np.linalg.norm(LENGTH_ERRORS_M)
+    residual = recovered - LENGTH_ERRORS_M
+    assert np.linalg.norm(residual) < 0.75 * np.linalg.norm(LENGTH_ERRORS_M)
+    singular_values, directions = np.linalg.svd(np.reshape(result["sensitivity"], (-1, 6)))[1:]
+    seen = directions[singular_values >= 0.5 * singular_values[0]]
+    assert len(seen) == 3
+    assert np.linalg.norm(seen @ residual) < 0.2 * np.linalg.norm(seen @ np.asarray(LENGTH_ERRORS_M))
     assert np.shape(result["cartesian_errors_before"]) == np.shape(result["paths_m"]) == (4, 6)
     assert np.shape(result["sensitivity"]) == (4, 6, 6)          # Table 4.2 layout
     # fresh verification before and after (Tables 4.7-4.8), on the held-out poses too
