@@ -187,6 +187,7 @@ def test_hold_ticks_the_clock_and_keeps_the_command():
 
 def test_a_step_counts_its_substeps_and_ends_on_its_target():
     runner = _runner()
+    runner.hold(512)                                          # the step starts at 0.5 s
     runner.start_stroke_step([1e-3] * 6)
     for k in range(1, 4):
         runner._advance()
@@ -314,3 +315,42 @@ def test_an_actuator_path_beyond_the_strokes_is_refused_at_the_present_time():
     assert {e.channel for e in info.value.events} == {"Y1"}
     assert all(e.time_s == 8 * PERIOD_S and e.before_motion for e in info.value.events)
     assert runner.activity is None
+
+
+def test_the_cartesian_command_moves_from_the_start_pose_to_the_target():
+    runner = _runner()
+    runner.run_step([1e-3, 0.0, 0.0, 0.0, 0.0, 0.0])
+    start = runner.target_pose.copy()
+    runner.start_step([1e-3, 2e-3, 0.0, 0.0, 0.0, 0.0])
+    assert runner.cartesian_command == pytest.approx(start.tolist(), abs=1e-15)
+    for _ in range(64):                                       # half the ramp: fraction 1/2
+        runner._advance()
+    fraction = runner.activity.step.ramp_fraction
+    assert 0.4 < fraction < 0.6
+    assert runner.cartesian_command == pytest.approx(
+        (start + fraction * (np.array([1e-3, 2e-3, 0, 0, 0, 0]) - start)).tolist(), abs=1e-12)
+
+
+def test_a_cartesian_function_ends_with_its_centre_as_target():
+    runner = _runner()
+    runner.run_step([0.0, 0.0, 1e-3, 0.0, 0.0, 0.0])
+    runner.run_function(FunctionSettings(space="cartesian", amplitude=[1e-3, 0, 0, 0, 0, 0], frequency_hz=4.0))
+    assert runner.activity is None
+    assert runner.target_pose == pytest.approx([0.0, 0.0, 1e-3, 0.0, 0.0, 0.0], abs=1e-9)
+    assert runner.target_strokes == pytest.approx(runner.kinematics.inverse(runner.target_pose), abs=1e-15)
+
+
+def test_a_refused_step_names_every_latched_trip_and_the_time():
+    runner = _runner()
+    runner.hold(16)
+    runner.limits.kinematics_fault(runner.time_s)
+    runner.limits.check_commands([1.0] + [0.0] * 5, runner.time_s)
+    first, second = runner.limits.latched
+    with pytest.raises(ControllerStopped) as info:
+        runner.start_step([0.0] * 6)
+    assert str(info.value).endswith(first.describe() + "; " + second.describe())
+    runner.reset()
+    runner.limits.check_commands([0.0] * 6, runner.time_s)
+    with pytest.raises(LimitViolation) as info:
+        runner.start_step([0.05, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert info.value.events and all(e.time_s == 16 * PERIOD_S for e in info.value.events)
