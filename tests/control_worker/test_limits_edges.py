@@ -8,6 +8,7 @@ timer not restarted, an event field swapped, a margin halved.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -124,6 +125,11 @@ def test_defaults_for_a_geometry_follow_its_ratings():
     assert limits.increment_stroke.tolist() == [0.010] * 6
     assert list(limits.rated_speed_m_s) == [0.05] * 6
     assert Limits.for_geometry(geometry).stroke.bounds[0] == pytest.approx((-0.98 * 0.0508, 0.98 * 0.0508))
+
+
+def test_a_custom_box_defaults_to_the_rated_speed_of_the_presets():
+    custom = dataclasses.replace(preset("fifth-scale-left"), name="custom")
+    assert list(Limits.for_geometry(custom).rated_speed_m_s) == [0.05] * 6
 
 
 # ---- the event log -----------------------------------------------------------------------

@@ -13,14 +13,14 @@ import math
 import numpy as np
 import pytest
 
-from control_worker.control.auto_balance import AutoBalanceSettings
+from control_worker.control.auto_balance import AutoBalanceSettings, AutoBalanceTimeout
 from control_worker.control.function_generator import FunctionSettings
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import (COMMAND_SPEED_MARGIN, ControllerBusy, ControllerStopped,
                                                 PressureInterlock, StepResult, StepRunner, limit_bits)
 from control_worker.geometry import preset
 from control_worker.hardware.daq import Pressure
-from control_worker.kinematics import Kinematics
+from control_worker.kinematics import Kinematics, KinematicsError
 from control_worker.limits import Band, LimitAction, LimitEvent, LimitKind, Limits, LimitViolation
 
 PERIOD_S = 1.0 / 1024        # binary-exact tick
@@ -113,10 +113,15 @@ def test_phase_names():
 
 # ---- start-up and the interlocks -------------------------------------------------------------------
 def test_start_adopts_what_the_daq_outputs_and_writes_nothing():
-    runner = _runner(offset=1e-4)
+    runner = _runner(offset=1e-4, strokes=(1e-3,) * 6)
     assert runner.daq.written == [] and runner.tick_count == 0
-    assert runner.command == [1e-4] * 6
-    assert runner.integrator.tolist() == [1e-4] * 6 and runner.balance_offset.tolist() == [1e-4] * 6
+    assert runner.command == pytest.approx([1.1e-3] * 6, abs=1e-18)
+    assert runner.integrator == pytest.approx([1e-4] * 6, abs=1e-18)
+    assert runner.balance_offset == pytest.approx([1e-4] * 6, abs=1e-18)
+    strokes, forces, pose, loads = runner.measured
+    assert (strokes, forces, loads) == ([1e-3] * 6, [0.0] * 6, [0.0] * 6)
+    assert pose == pytest.approx(runner.kinematics.forward([1e-3] * 6).tolist(), abs=1e-15)
+    runner = _runner(offset=1e-4)
     assert runner.servo_error == [1e-4] * 6 and runner.balanced
     assert not _runner(pressure=Pressure.OFF).balanced
     assert runner.max_command_step_m == pytest.approx([0.05 * PERIOD_S * COMMAND_SPEED_MARGIN] * 6, rel=1e-15)
@@ -139,7 +144,7 @@ def test_pressure_needs_a_balance_only_when_switched_on_from_off():
 
 def test_auto_balance_runs_only_with_pressure_off_and_then_allows_pressure():
     runner = _runner()
-    with pytest.raises(PressureInterlock, match="pressure off"):
+    with pytest.raises(PressureInterlock, match="^auto-balance runs with hydraulic pressure off$"):
         runner.start_auto_balance()
     off = _runner(pressure=Pressure.OFF)
     off.auto_balance(AutoBalanceSettings())
@@ -354,3 +359,33 @@ def test_a_refused_step_names_every_latched_trip_and_the_time():
     with pytest.raises(LimitViolation) as info:
         runner.start_step([0.05, 0.0, 0.0, 0.0, 0.0, 0.0])
     assert info.value.events and all(e.time_s == 16 * PERIOD_S for e in info.value.events)
+
+
+def test_a_balance_that_does_not_settle_times_out_and_holds():
+    runner = _runner(pressure=Pressure.OFF, offset=2e-4)      # the servo error never moves
+    with pytest.raises(AutoBalanceTimeout,
+                       match=r"^servo errors not within 0\.1000 mm after 0\.0625 s; pressure stays refused$"):
+        runner.auto_balance(AutoBalanceSettings(window_m=1e-4, timeout_s=0.0625))
+    assert runner.activity is None and not runner.balanced
+    assert runner.daq.written[-1] == runner.command
+    with pytest.raises(PressureInterlock):
+        runner.set_pressure(Pressure.LOW)
+
+
+def test_an_activity_target_with_no_pose_is_a_kinematics_trip():
+    runner = _runner(offset=1e-4)
+    runner.start_stroke_step([1e-3] * 6)
+    for _ in range(16):
+        runner._advance()
+
+    def no_pose(*args):
+        raise KinematicsError("no strokes for this target")
+
+    runner.activity.update = no_pose
+    measured = runner.daq.read_strokes()
+    with pytest.raises(LimitViolation) as info:
+        runner.tick()
+    (event,) = info.value.events
+    assert event.kind is LimitKind.KINEMATICS and isinstance(info.value.__cause__, KinematicsError)
+    assert runner.activity is None
+    assert runner.command == pytest.approx([s + 1e-4 for s in measured], abs=1e-15)
