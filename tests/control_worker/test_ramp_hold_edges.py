@@ -210,3 +210,12 @@ def test_converged_step_holds_from_the_tick_it_converged():
     assert step.phase is Phase.HOLD
     step.update(1.375, TARGET, [11.0] * 6)
     assert step.done and step.hold_means()[1] == pytest.approx([9.0] * 6)
+
+
+def test_an_odd_window_settles_on_steady_readings():
+    """Halves of a window of three: the oldest reading against the newest (the middle in neither)."""
+    settings = RampHoldSettings(ramp_time_s=1.0, settle_window=3, convergence_timeout_s=10.0)
+    step = _step(settings)
+    for t in (1.0, 1.125, 1.25):
+        step.update(t, TARGET, ZERO)
+    assert step.phase is Phase.HOLD and step.converged
