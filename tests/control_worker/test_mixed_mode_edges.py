@@ -268,3 +268,16 @@ def test_the_result_reports_errors_in_each_axis_own_quantity():
     assert d["stiffness"] == K0.tolist()
     assert (d["strokes"], d["forces"], d["commands"], d["target_strokes"]) == (
         [1e-3] * 6, [10.0] * 6, [2e-3] * 6, [0.0] * 6)
+
+
+def test_a_displacement_only_step_leaves_the_predictors_memory_alone():
+    coupled = K0.copy()
+    coupled[2, 0] = 2e5                                           # z load follows x: a secant to learn
+    controller = _controller(MixedModeSettings(), stiffness=coupled)
+    plant = Spring(coupled)
+    _drive(controller, [1e-3, 0, -1000.0, 0, 0, 0], Z_LOAD, plant)
+    secant = controller.predictor._secant
+    assert secant is not None and secant[0] == [2]
+    result = _drive(controller, [2e-3, 0, 0, 0, 0, 0], set(), plant)     # every axis in displacement
+    assert result.iterations == 0 and np.array_equal(result.command, [2e-3, 0, 0, 0, 0, 0])
+    assert controller.predictor._secant is secant
