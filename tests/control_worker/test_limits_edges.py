@@ -75,11 +75,11 @@ def _nan_equal(got, expected) -> bool:
 
 
 def test_band_needs_lower_strictly_below_upper_and_six_finite_numbers():
-    with pytest.raises(ValueError, match="below its upper"):
+    with pytest.raises(ValueError, match="^every lower limit must be below its upper limit$"):
         Band([1.0] * 6, [1.0] * 6)
-    with pytest.raises(ValueError, match="one finite number or six"):
+    with pytest.raises(ValueError, match="^lower must be one finite number or six$"):
         Band([0.0] * 5, [1.0] * 5)
-    with pytest.raises(ValueError, match="one finite number or six"):
+    with pytest.raises(ValueError, match="^upper must be one finite number or six$"):
         Band([-1.0] * 6, [1.0] * 5 + [math.inf])
     band = Band.symmetric(3.0, LimitAction.STOP)
     assert band.bounds == ((-3.0, 3.0),) * 6 and band.action is LimitAction.STOP
@@ -88,24 +88,28 @@ def test_band_needs_lower_strictly_below_upper_and_six_finite_numbers():
 
 
 def test_limits_refuse_settings_out_of_range():
-    with pytest.raises(TypeError, match="stroke must be a Band"):
+    with pytest.raises(TypeError, match="^stroke must be a Band, got tuple$"):
         _limits(stroke=(-1, 1))
-    with pytest.raises(ValueError, match="increment limits must be positive"):
+    with pytest.raises(ValueError, match="^increment limits must be positive$"):
         _limits(increment_cartesian=[1e-3] * 5 + [0.0])
-    with pytest.raises(ValueError, match="increment limits must be positive"):
+    with pytest.raises(ValueError, match="^increment_cartesian must be one finite number or six$"):
+        _limits(increment_cartesian=[1e-3] * 5)
+    with pytest.raises(ValueError, match="^increment limits must be positive$"):
         _limits(increment_stroke=[1e-3] * 5 + [0.0])
-    with pytest.raises(ValueError, match="following_error_m must be positive"):
+    with pytest.raises(ValueError, match="^increment_stroke must be one finite number or six$"):
+        _limits(increment_stroke=[math.nan] * 6)
+    with pytest.raises(ValueError, match="^following_error_m must be positive$"):
         _limits(following_error_m=0.0)
-    with pytest.raises(ValueError, match="following_error_time_s must be a finite time"):
+    with pytest.raises(ValueError, match="^following_error_time_s must be a finite time ≥ 0 s$"):
         _limits(following_error_time_s=-1e-9)
-    with pytest.raises(ValueError, match="frozen_channel_s must be a finite time"):
+    with pytest.raises(ValueError, match="^frozen_channel_s must be a finite time ≥ 0 s$"):
         _limits(frozen_channel_s=math.inf)
-    with pytest.raises(ValueError, match="sensor_action cannot be indicate"):
+    with pytest.raises(ValueError, match="^sensor_action cannot be indicate: without a reading there is no tick$"):
         _limits(sensor_action=LimitAction.INDICATE)
-    with pytest.raises(ValueError, match="rated_speed_m_s must be positive"):
+    with pytest.raises(ValueError, match="^rated_speed_m_s must be positive$"):
         _limits(rated_speed_m_s=0.0)
     for bad in (0, 1.5):
-        with pytest.raises(ValueError, match="max_events must be a positive integer"):
+        with pytest.raises(ValueError, match="^max_events must be a positive integer$"):
             _limits(max_events=bad)
     assert _limits(following_error_time_s=0.0, frozen_channel_s=0.0).following_error_time_s == 0.0
     limits = _limits(max_events=1)
