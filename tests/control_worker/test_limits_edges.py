@@ -81,6 +81,9 @@ def test_band_needs_lower_strictly_below_upper_and_six_finite_numbers():
         Band([0.0] * 5, [1.0] * 5)
     with pytest.raises(ValueError, match="^upper must be one finite number or six$"):
         Band([-1.0] * 6, [1.0] * 5 + [math.inf])
+    with pytest.raises(ValueError):                              # not numbers: no band
+        Band(["low"] * 6, [1.0] * 6)
+    assert Band([-1] * 6, [1] * 6).lower.dtype == np.float64      # whole numbers are taken as floats
     band = Band.symmetric(3.0, LimitAction.STOP)
     assert band.bounds == ((-3.0, 3.0),) * 6 and band.action is LimitAction.STOP
     assert Band.symmetric(3.0).action is LimitAction.HOLD
