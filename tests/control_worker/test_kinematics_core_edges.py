@@ -133,3 +133,20 @@ def test_follow_forces_are_the_statics_of_the_loads():
     # follow_forces uses the cached J_k (evaluated within JACOBIAN_REFRESH of the pose),
     # tick_loads one evaluated at the pose: the two agree to the pose change in between
     assert core.tick_loads(forces) == pytest.approx(loads, rel=1e-4)
+
+
+def test_the_iteration_budget_is_max_iterations_corrections(monkeypatch):
+    from control_worker import kinematics_core
+
+    pins, l0 = _pins_and_l0()
+    strokes = (np.array(ScalarCore(pins, l0).lengths(POSE)) - l0).tolist()
+    probe = ScalarCore(pins, l0)
+    probe.forward(strokes, guess=[0.0] * 6)
+    needed = probe.last_iterations
+    assert needed >= 2
+    monkeypatch.setattr(kinematics_core, "MAX_ITERATIONS", needed)
+    exact = ScalarCore(pins, l0)
+    assert exact.forward(strokes, guess=[0.0] * 6) == pytest.approx(POSE, abs=1e-10)
+    monkeypatch.setattr(kinematics_core, "MAX_ITERATIONS", needed - 1)
+    short = ScalarCore(pins, l0)
+    assert short.forward(strokes, guess=[0.0] * 6) is None and short.failure == DIVERGED
