@@ -40,6 +40,7 @@ from backend.gateway.process import GatewaySupervisor
 from backend.runtime import disk_space
 from backend.runtime.archive import run_archive
 from backend.runtime.bridge import WorkerBridge
+from backend.runtime.commit_writer import CommitWriter
 from backend.runtime.gateway_link import GatewayLink
 from backend.runtime.session_purge import purge_sessions
 from backend.runtime.step_store import StepStore
@@ -104,7 +105,10 @@ async def lifespan(app: FastAPI):
             interrupted = hybrid_archive.interrupt_running(session)
         if interrupted:
             log.warning("%d hybrid run(s) left running by the last backend marked interrupted", interrupted)
-        store_step = StepStore(app.state.sessionmaker, lambda: app.state.worker_config.model_dump(mode="json"))
+        # One writer for the step path's commits: journal entries and remote steps' audit rows.
+        app.state.commit_writer = CommitWriter(app.state.sessionmaker)
+        started.callback(app.state.commit_writer.stop)
+        store_step = StepStore(app.state.commit_writer, lambda: app.state.worker_config.model_dump(mode="json"))
         app.state.bridge = WorkerBridge(settings.socket_path, store_step,
                                         heartbeat_period_s=settings.heartbeat_period_s)
         started.callback(app.state.bridge.stop)

@@ -13,7 +13,6 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -59,8 +58,6 @@ class RemoteControl:
         self.sessions: list[dict] = []
         self.sessions_at = 0.0
         self._lock = threading.Lock()
-        #: Writes the remote steps' audit rows, in order, while the steps run (:func:`run_step`).
-        self.audit_writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="remote-audit")
 
     def report(self) -> dict:
         """For ``/api/health`` and ``GET /api/gateway``."""
@@ -193,23 +190,24 @@ def run_step(state, target, modes) -> dict:
     """One step to ``target``: sent to the worker as ``step`` (mixed when a mode is load),
     answered once the worker is idle again (converged) or has ended it (not converged).
 
-    The step's audit row is written ahead: handed to the audit writer (one thread, rows in
-    order) before the step is sent, committed while the worker takes the command and the
-    box moves, and waited for before the answer goes out, so an answered step always has
-    its committed row, and the commit's fsync costs the step only what outlasts the motion.
-    A refused step gets a second row saying why."""
+    The step's audit row is written ahead: handed to the step path's one writer
+    (``state.commit_writer``, :mod:`backend.runtime.commit_writer`: rows in order, committed
+    with the journal entry of the step before, one commit) before the step is sent,
+    committed while the worker takes the command and the box moves, and waited for before
+    the answer goes out, so an answered step always has its committed row, and the commit's
+    fsync costs the step only what outlasts the motion. A refused step gets a second row
+    saying why."""
     remote = state.remote_control
     require_holder(remote)
     check_target(state, target, modes)
     params = step_params(target, modes)
     holder = remote.holder
-    written = remote.audit_writer.submit(_audit_in_own_session, state, holder, "command", "step",
-                                         {"method": "step", "params": params})
+    written = _audit_written_ahead(state, holder, "step", {"method": "step", "params": params})
     try:
         return step_until_ended(state, params, lambda: None if remote.holder else "remote control withdrawn")
     except RemoteRefused as exc:
-        remote.audit_writer.submit(_audit_in_own_session, state, holder, "command", f"step refused: {exc}",
-                                   {"method": "step", "params": params, "refused": str(exc)})
+        _audit_written_ahead(state, holder, f"step refused: {exc}",
+                             {"method": "step", "params": params, "refused": str(exc)})
         raise
     finally:
         written.result()
@@ -285,9 +283,10 @@ def _measured_in(state, snapshot: dict) -> tuple[list[float], list[float], list[
     return pose.tolist(), loads.tolist(), None if stiffness is None else np.asarray(stiffness).tolist()
 
 
-def _audit_in_own_session(state, holder: tuple[str, str] | None, kind: str, what: str, data: dict) -> None:
-    with state.sessionmaker() as session:
-        audit_remote(state, session, kind, what, data, holder=holder)
+def _audit_written_ahead(state, holder: tuple[str, str] | None, what: str, data: dict):
+    """A ``command`` audit row handed to the step path's writer; its future is done once committed."""
+    return state.commit_writer.submit(
+        lambda session: audit_remote(state, session, "command", what, data, holder=holder))
 
 
 def audit_remote(state, session, kind: str, what: str, data: dict,

@@ -1,6 +1,7 @@
-"""A remote step's audit row (``remote_control.run_step``): written ahead, committed while
-the worker takes the command, and always committed before the step is answered; a
-refused step gets a second row saying why. A real database; a stand-in worker."""
+"""A remote step's audit row (``remote_control.run_step``): written ahead by the step path's
+one writer, committed while the worker takes the command, and always committed before the
+step is answered; a refused step gets a second row saying why. A real database; a stand-in
+worker."""
 
 from __future__ import annotations
 
@@ -9,10 +10,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from sqlalchemy import select
+from sqlalchemy import event, select
 
 from backend.db.models import Event
 from backend.db.session import make_engine, make_sessionmaker, upgrade_to_head
+from backend.runtime.commit_writer import CommitWriter
 from backend.services import remote_control
 from backend.services.remote_control import RemoteControl, RemoteRefused
 from control_worker.worker.client import WorkerError
@@ -24,37 +26,30 @@ TARGET = [5e-4, 0.0, 0.0, 0.0, 0.0, 0.0]
 MODES = ["displacement"] * 6
 
 
-class _Sessions:
-    """The app's ``sessionmaker`` with a commit that says it started and waits for ``release``."""
+class _CommitGate:
+    """Every commit on ``engine`` says it started and waits for ``release``."""
 
-    def __init__(self, make_session):
-        self.make_session = make_session
+    def __init__(self, engine):
         self.committing, self.release = threading.Event(), threading.Event()
         self.release.set()
+        event.listen(engine, "commit", self._commit)
 
-    def __call__(self):
-        session = self.make_session()
-        commit = session.commit
-
-        def slow_commit() -> None:
-            self.committing.set()
-            assert self.release.wait(10)
-            commit()
-        session.commit = slow_commit
-        return session
+    def _commit(self, connection) -> None:
+        self.committing.set()
+        assert self.release.wait(10)
 
 
 class _Worker:
     """The bridge: ``step`` is accepted (or refused) and ends at once; it notes whether the
     step's audit commit had started by the time the command reached it."""
 
-    def __init__(self, sessions: _Sessions, refusal: str | None = None):
-        self.sessions, self.refusal = sessions, refusal
+    def __init__(self, gate: _CommitGate, refusal: str | None = None):
+        self.gate, self.refusal = gate, refusal
         self.audit_before_answer: bool | None = None
 
     def call(self, method: str, params: dict) -> dict:
         assert method == "step" and params["target"] == TARGET
-        self.audit_before_answer = self.sessions.committing.wait(5)
+        self.audit_before_answer = self.gate.committing.wait(5)
         if self.refusal:
             raise WorkerError("refused", self.refusal)
         return {"time": 1.0, "interruptions": 0}
@@ -72,29 +67,32 @@ def state(tmp_path):
     url = f"sqlite:///{tmp_path / 'audit.sqlite3'}"
     upgrade_to_head(url)
     engine = make_engine(url)
-    sessions = _Sessions(make_sessionmaker(engine))
+    make_session = make_sessionmaker(engine)
+    gate = _CommitGate(engine)
     remote = RemoteControl(enabled=True, token="t0ken")
     remote.holder = HOLDER
-    yield SimpleNamespace(remote_control=remote, sessionmaker=sessions, worker_config=WorkerConfig(),
-                          telemetry=SimpleNamespace(reader=_Reader), bridge=_Worker(sessions))
-    remote.audit_writer.shutdown(wait=True)
+    writer = CommitWriter(make_session)
+    yield SimpleNamespace(remote_control=remote, sessionmaker=make_session, commit_writer=writer, gate=gate,
+                          worker_config=WorkerConfig(), telemetry=SimpleNamespace(reader=_Reader),
+                          bridge=_Worker(gate))
+    writer.stop()
     engine.dispose()
 
 
 def _rows(state) -> list[Event]:
-    with state.sessionmaker.make_session() as session:
+    with state.sessionmaker() as session:
         return list(session.scalars(select(Event).where(Event.kind == "command").order_by(Event.id)))
 
 
 def test_a_steps_row_is_committed_while_the_worker_takes_it_and_before_the_answer(state):
-    state.sessionmaker.release.clear()
+    state.gate.release.clear()
     answered: list = []
     stepping = threading.Thread(target=lambda: answered.append(remote_control.run_step(state, TARGET, MODES)))
     stepping.start()
-    assert state.sessionmaker.committing.wait(10)
+    assert state.gate.committing.wait(10)
     stepping.join(0.5)
     assert not answered and _rows(state) == []         # the step ended, but its row is not committed yet
-    state.sessionmaker.release.set()
+    state.gate.release.set()
     stepping.join(10)
     assert answered and answered[0]["converged"]
     assert state.bridge.audit_before_answer            # the commit overlapped the worker's round trip
@@ -107,7 +105,7 @@ def test_a_step_the_worker_refuses_has_a_second_row_saying_why(state):
     state.bridge.refusal = "the e-stop is pressed"
     with pytest.raises(RemoteRefused, match="the e-stop is pressed"):
         remote_control.run_step(state, TARGET, MODES)
-    state.remote_control.audit_writer.submit(lambda: None).result()     # the writer is done
+    state.commit_writer.submit(lambda session: None).result()      # the writer is done
     first, second = _rows(state)
     assert first.message.endswith(": step")
     assert "step refused" in second.message and "e-stop" in second.data["refused"]
