@@ -3,6 +3,9 @@
 - ``server`` (session): the backend as a subprocess on free loopback ports with a
   temporary data folder and three users, one per role (see :data:`CREDENTIALS`);
   ``server.restart()`` stops it and starts it again on the same port and data folder.
+  It is stopped after the last browser test (not at the session's end: its idle
+  worker took ~15 % of a core through the rest of the suite); a browser test run
+  after that starts it again.
 - ``browser`` (module): headless Chromium from ``/usr/bin/chromium``; the tests skip
   with the reason when it is missing (``LBCB_OM_REQUIRE_ALL=1`` makes that a failure).
 - ``page_as(role, route="#/monitor")``: a new 1280×800 context and page, logged in as
@@ -41,6 +44,8 @@ CREDENTIALS = {
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 30.0
 READY_TIMEOUT_MS = 20_000
+BROWSER_DIR = Path(__file__).resolve().parent
+_SHARED: list[Server] = []     # the session's shared server, once started
 
 
 def pytest_configure(config):
@@ -109,6 +114,10 @@ class Server:
         path = self.data_dir.parent / "serve.log"
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) if path.exists() else ""
 
+    @property
+    def running(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
     def stop(self) -> None:
         """SIGTERM and wait (SIGKILL after :data:`STOP_TIMEOUT_S`)."""
         if self.process is None or self.process.poll() is not None:
@@ -162,7 +171,15 @@ def served(prefix: str = "lbcb-browser-"):
 @pytest.fixture(scope="session")
 def server():
     with served() as instance:
+        _SHARED.append(instance)
         yield instance
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_runtest_teardown(item, nextitem):
+    """After the last browser test (its fixtures torn down), stop the shared server."""
+    if _SHARED and (nextitem is None or BROWSER_DIR not in nextitem.path.parents):
+        _SHARED[0].stop()
 
 
 @pytest.fixture(scope="module")
@@ -190,7 +207,10 @@ def _box_released(request):
     if "server" in request.fixturenames:
         from box_motion import release_the_box
 
-        with request.getfixturevalue("server").client("admin") as admin:
+        shared = request.getfixturevalue("server")
+        if not shared.running:
+            shared.start()
+        with shared.client("admin") as admin:
             release_the_box(admin)
     yield
 
