@@ -108,7 +108,8 @@ async def lifespan(app: FastAPI):
         # One writer for the step path's commits: journal entries and remote steps' audit rows.
         app.state.commit_writer = CommitWriter(app.state.sessionmaker)
         started.callback(app.state.commit_writer.stop)
-        store_step = StepStore(app.state.commit_writer, lambda: app.state.worker_config.model_dump(mode="json"))
+        store_step = StepStore(app.state.commit_writer, lambda: app.state.worker_config.model_dump(mode="json"),
+                               app.state.remote_control.journal_linger_s)
         app.state.bridge = WorkerBridge(settings.socket_path, store_step,
                                         heartbeat_period_s=settings.heartbeat_period_s)
         started.callback(app.state.bridge.stop)

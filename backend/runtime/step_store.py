@@ -6,9 +6,9 @@ of the holder of control, or else of an admin, with the configuration in use;
 the next explicit run closes it.
 
 Entries are committed by the step path's one writer (:mod:`backend.runtime.commit_writer`),
-lingering up to :data:`~backend.runtime.commit_writer.JOURNAL_LINGER_S` for the next
-remote step's audit row to share their commit; an entry is stored (committed) when the
-call returns, so the bridge acknowledges only what is stored.
+lingering (while a remote session holds control) for the next remote step's audit row to
+share their commit; an entry is stored (committed) when the call returns, so the bridge
+acknowledges only what is stored.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 from sqlalchemy.orm import Session
 
-from backend.runtime.commit_writer import JOURNAL_LINGER_S, CommitWriter
+from backend.runtime.commit_writer import CommitWriter
 from backend.services import audit, control, runs, steps, users
 
 
@@ -28,16 +28,20 @@ class StepStore:
         Commits the entries (with the remote steps' audit rows).
     current_config : callable() -> dict
         The worker configuration in use (JSON), the snapshot of an implicit run.
+    linger_s : callable() -> float
+        How long the next entry may wait for another job to share its commit, s
+        (``RemoteControl.journal_linger_s``).
     """
 
-    def __init__(self, writer: CommitWriter, current_config: Callable[[], dict]):
+    def __init__(self, writer: CommitWriter, current_config: Callable[[], dict], linger_s: Callable[[], float]):
         self.writer = writer
         self.current_config = current_config
+        self.linger_s = linger_s
 
     def __call__(self, entry: dict) -> None:
         """Store one journal entry ``{"seq", "record", ...}`` and return once it is committed;
         raising leaves it unacknowledged."""
-        self.writer.submit(lambda session: self._store(session, entry), linger_s=JOURNAL_LINGER_S).result()
+        self.writer.submit(lambda session: self._store(session, entry), linger_s=self.linger_s()).result()
 
     def _store(self, session: Session, entry: dict) -> None:
         run = runs.open_run(session) or self._implicit_run(session)

@@ -18,6 +18,7 @@ import numpy as np
 
 from backend.api import commands
 from backend.runtime.bridge import WorkerUnavailable
+from backend.runtime.commit_writer import JOURNAL_LINGER_S
 from backend.services import audit, runs
 from control_worker.geometry import DOF_NAMES
 from control_worker.worker.client import WorkerError
@@ -58,6 +59,13 @@ class RemoteControl:
         self.sessions: list[dict] = []
         self.sessions_at = 0.0
         self._lock = threading.Lock()
+
+    def journal_linger_s(self) -> float:
+        """How long the bridge's next journal entry may wait for a remote step's audit row to
+        share its commit, s: :data:`~backend.runtime.commit_writer.JOURNAL_LINGER_S` while a
+        remote session holds control (its next step comes within a few ms), else 0 (no row
+        is coming, and a hybrid run's own commit must not wait for the entry's)."""
+        return JOURNAL_LINGER_S if self.holder is not None else 0.0
 
     def report(self) -> dict:
         """For ``/api/health`` and ``GET /api/gateway``."""

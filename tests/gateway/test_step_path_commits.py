@@ -12,8 +12,7 @@ from sqlalchemy import event, func, select
 
 from backend.db.models import Event, Step
 from backend.db.session import make_engine, make_sessionmaker, upgrade_to_head
-from backend.runtime import step_store
-from backend.runtime.commit_writer import CommitWriter
+from backend.runtime.commit_writer import JOURNAL_LINGER_S, CommitWriter
 from backend.runtime.step_store import StepStore
 from backend.services import audit, users
 from backend.services.remote_control import RemoteControl, audit_remote
@@ -66,22 +65,17 @@ def _audit_row(database, what: str):
     return lambda session: audit_remote(state, session, "command", what, {}, holder=HOLDER)
 
 
-@pytest.fixture()
-def lingering(monkeypatch):
-    """Journal entries wait for the next audit row as long as a test may need."""
-    monkeypatch.setattr(step_store, "JOURNAL_LINGER_S", 30.0)
-
-
 def _storing(database, entry: dict) -> threading.Thread:
-    """A journal entry stored as the bridge does, in a thread; returns once its transaction
-    is open (it opens the implicit run first)."""
-    stored = threading.Thread(target=StepStore(database.writer, lambda: {}), args=(entry,))
+    """A journal entry stored as the bridge does, in a thread, waiting for the next audit row
+    as long as a test may need; returns once its transaction is open (it opens the implicit
+    run first)."""
+    stored = threading.Thread(target=StepStore(database.writer, lambda: {}, lambda: 30.0), args=(entry,))
     stored.start()
     assert database.run_opened.wait(10)
     return stored
 
 
-def test_a_journal_entry_and_the_next_steps_audit_row_share_one_commit(database, lingering):
+def test_a_journal_entry_and_the_next_steps_audit_row_share_one_commit(database):
     stored = _storing(database, journal_entry(1))
     stored.join(0.2)
     assert stored.is_alive() and database.commits == []     # it waits for a row to share its commit
@@ -124,12 +118,19 @@ def test_a_failing_job_fails_only_itself(database):
     assert _messages(database) == ["before", "after"]
 
 
-def test_an_invalid_journal_entry_in_a_group_is_rejected_alone_and_the_audit_row_kept(database, lingering):
+def test_an_invalid_journal_entry_in_a_group_is_rejected_alone_and_the_audit_row_kept(database):
     stored = _storing(database, {"seq": 1, "record": {"not": "a record"}})
     database.writer.submit(_audit_row(database, "step")).result(10)
     stored.join(10)
     assert not stored.is_alive() and _count(database, Step) == 0
     assert sorted(_messages(database)) == ["journal-rejected", "run-start", "step"]
+
+
+def test_journal_entries_linger_only_while_a_remote_session_holds_control():
+    remote = RemoteControl(enabled=True, token="t")
+    assert remote.journal_linger_s() == 0.0         # no audit row is coming: committed at once
+    remote.holder = HOLDER
+    assert remote.journal_linger_s() == JOURNAL_LINGER_S > 0
 
 
 def test_bad_input_is_refused_and_nothing_is_queued(database):
