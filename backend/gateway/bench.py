@@ -22,7 +22,6 @@ Two sets of figures:
 
 from __future__ import annotations
 
-import asyncio
 import json
 import os
 import shutil
@@ -32,7 +31,6 @@ import struct
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -237,19 +235,13 @@ def _binary_session(sock: socket.socket, steps: int, box: _VirtualClockBox | Non
 
 
 def _text_overheads(steps: int, box: _VirtualClockBox) -> list[float]:
-    loop = asyncio.new_event_loop()
-    thread = threading.Thread(target=loop.run_forever, name="text-gateway-bench", daemon=True)
-    thread.start()
     server = TextServer(SingleController(box), AccessPolicy(), port=0)
-    port = asyncio.run_coroutine_threadsafe(server.start(), loop).result(10)
+    port = server.start()
     try:
         with socket.create_connection(("127.0.0.1", port), timeout=10.0) as sock:
             return _text_session(sock, steps, box)
     finally:
-        asyncio.run_coroutine_threadsafe(server.close(), loop).result(10)
-        loop.call_soon_threadsafe(loop.stop)
-        thread.join(10)
-        loop.close()
+        server.stop()
 
 
 def _text_session(sock: socket.socket, steps: int, box: _VirtualClockBox | None) -> list[float]:

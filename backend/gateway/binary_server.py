@@ -10,7 +10,7 @@ remote controller at a time (``RemoteBox.open``, ``SingleController``). Every
 socket has ``TCP_NODELAY`` and re-arms ``TCP_QUICKACK`` after each read:
 ``genericClient`` keeps Nagle on, and without prompt acknowledgement every
 message pair stalls ~40 ms (DESIGN §10). A client that disconnects mid-step is
-seen within ``STEP_WATCH_PERIOD_S`` and the box holds at once; one whose
+seen within ``step_watch.STEP_WATCH_PERIOD_S`` and the box holds at once; one whose
 message cannot be carried out leaves the box holding too.
 """
 
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import itertools
 import logging
-import select
 import socket
 import threading
 
@@ -26,72 +25,15 @@ from backend.gateway.access import AccessPolicy
 from backend.gateway.binary_protocol import (HEADER_BYTES, BinarySession, SessionAborted, SessionEnded,
                                              parse_header)
 from backend.gateway.remote_box import RemoteRefused
+from backend.gateway.step_watch import ClientGoneMidStep, WatchedBox
 
 log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 8090
-#: How often a running step looks for its client having gone, s.
-STEP_WATCH_PERIOD_S = 0.05
 
 
 class _Disconnected(Exception):
     """The client closed its end (or the socket failed)."""
-
-
-class _GoneMidStep(_Disconnected):
-    """The client went away during a step; the box was told to hold then."""
-
-
-class _WatchedBox:
-    """The box, with each step watched for its client going away.
-
-    The step runs on its own thread; the connection's thread looks every
-    ``STEP_WATCH_PERIOD_S`` for the client's end of file, and on it holds the box
-    at once (the step is cut short), waits for the step to end and raises
-    ``_GoneMidStep``. Everything else is the box's.
-    """
-
-    def __init__(self, box, conn: socket.socket, name: str):
-        self._box, self._conn, self._name = box, conn, name
-
-    def __getattr__(self, attribute):
-        return getattr(self._box, attribute)
-
-    def step(self, target, modes):
-        outcome: dict = {}
-
-        def run() -> None:
-            try:
-                outcome["result"] = self._box.step(target, modes)
-            except BaseException as error:            # handed to the connection's thread
-                outcome["error"] = error
-
-        stepping = threading.Thread(target=run, name=f"{self._name}-step", daemon=True)
-        stepping.start()
-        gone = False
-        while stepping.is_alive():
-            stepping.join(STEP_WATCH_PERIOD_S)
-            if not gone and stepping.is_alive() and self._client_gone():
-                gone = True
-                log.warning("binary gateway: %s disconnected mid-step; the box holds", self._name)
-                try:
-                    self._box.hold("binary client disconnected mid-step")
-                except RemoteRefused as refused:
-                    log.error("binary gateway: could not hold the box: %s", refused.reason)
-        if gone:
-            raise _GoneMidStep()
-        if "error" in outcome:
-            raise outcome["error"]
-        return outcome["result"]
-
-    def _client_gone(self) -> bool:
-        readable, _, _ = select.select([self._conn], [], [], 0)
-        if not readable:
-            return False
-        try:
-            return self._conn.recv(1, socket.MSG_PEEK) == b""
-        except OSError:
-            return True
 
 
 class BinaryServer:
@@ -189,7 +131,8 @@ class BinaryServer:
             header = self._read_header(conn)
             self.box.open(client, session_id)
             opened = True
-            session = BinarySession(header, self.mapping, _WatchedBox(self.box, conn, session_id))
+            session = BinarySession(header, self.mapping,
+                                    WatchedBox(self.box, conn, session_id, "binary client disconnected mid-step"))
             with self._lock:
                 self._connections[session_id]["session"] = session
             buffer = bytearray(header.message_bytes)
@@ -209,7 +152,7 @@ class BinaryServer:
         except TimeoutError:
             log.warning("binary gateway: %s (%s) timed out (idle, or not reading)", session_id, client)
             self._hold(opened, "binary client timed out")
-        except _GoneMidStep:
+        except ClientGoneMidStep:
             pass                                   # held when it went
         except (_Disconnected, OSError):
             log.warning("binary gateway: %s (%s) disconnected", session_id, client)

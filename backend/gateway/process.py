@@ -97,7 +97,7 @@ async def _serve(args, token: str, policy) -> None:
         await asyncio.to_thread(backend.close)
     except RemoteRefused as exc:
         log.info("no session to release in the backend (%s)", exc.reason)
-    text_port = await text.start()
+    text_port = await asyncio.to_thread(text.start)
     binary_port = await asyncio.to_thread(binary.start)
     print(f"gateway listening: text on {args.host}:{text_port}, binary on {args.host}:{binary_port}", flush=True)
     stopping = asyncio.Event()
@@ -119,7 +119,7 @@ async def _serve(args, token: str, policy) -> None:
             except asyncio.TimeoutError:
                 pass
     finally:
-        await text.close()
+        await asyncio.to_thread(text.stop)
         await asyncio.to_thread(binary.stop)
 
 

@@ -1,32 +1,67 @@
-"""The text protocol's TCP server (DESIGN §7A), on asyncio.
+"""The text protocol's TCP server (DESIGN §7A): a thread per connection.
 
-One ``TextSession`` per connection. The box is called on a worker thread, so a
-step that takes seconds blocks neither other connections nor the detection of a
-client that goes away: a client that disconnects mid-step leaves the box holding
+One ``TextSession`` per connection, on the connection's own thread: a line is
+read, handled and answered there, with no hand-off (an event loop and a thread
+pool between the socket and the box cost ~0.3 ms a command). A step (execute)
+runs on a thread of its own while the connection's thread watches the client
+(``step_watch.WatchedBox``): one that disconnects mid-step leaves the box holding
 (``hold``) and its session released. A line longer than the policy's maximum is
 answered NOK and the connection closed; no line within the idle timeout holds the
-box and ends the session; a client that stops reading is dropped once a reply
-has waited ``write_timeout_s``.
+box and ends the session; a client that stops reading is dropped once a reply has
+waited ``write_timeout_s``.
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import logging
 import socket
+import threading
 import time
 
 from backend.gateway.access import AccessPolicy
+from backend.gateway.step_watch import ClientGoneMidStep, WatchedBox
 from backend.gateway.text_protocol import TextSession, nok
 
 log = logging.getLogger(__name__)
 
 SEND_BUFFER_BYTES = 64 * 1024
+#: How often the accepting thread looks whether the server is stopping, s.
+ACCEPT_POLL_S = 0.2
+
+
+class _TooLong(Exception):
+    """A line longer than the policy's maximum."""
+
+
+class _Lines:
+    """Lines from a blocking socket, each at most ``max_bytes`` with its end of line."""
+
+    def __init__(self, conn: socket.socket, max_bytes: int):
+        self.conn, self.max_bytes, self.buffer = conn, max_bytes, b""
+
+    def read(self, timeout_s: float) -> str | None:
+        """The next line (with its end), or None at the end of the connection (a line without
+        its end is dropped). Raises TimeoutError after ``timeout_s`` s without one, _TooLong."""
+        deadline = time.monotonic() + timeout_s
+        while (end := self.buffer.find(b"\n")) < 0:
+            if len(self.buffer) > self.max_bytes:
+                raise _TooLong()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise TimeoutError()
+            self.conn.settimeout(remaining)
+            chunk = self.conn.recv(65536)
+            if not chunk:
+                return None
+            self.buffer += chunk
+        if end + 1 > self.max_bytes:
+            raise _TooLong()
+        line, self.buffer = self.buffer[:end + 1], self.buffer[end + 1:]
+        return line.decode("ascii", errors="replace")
 
 
 class TextServer:
-    """Serves the text protocol on ``host:port`` in front of ``box``.
+    """Serves the text protocol on ``host:port`` in front of ``box``, in background threads.
 
     Parameters
     ----------
@@ -42,101 +77,124 @@ class TextServer:
 
     def __init__(self, box, policy: AccessPolicy, host: str = "127.0.0.1", port: int = 6347):
         self.box, self.policy, self.host, self.port = box, policy, host, port
-        self._server: asyncio.AbstractServer | None = None
+        self._listener: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self._lock = threading.Lock()
         self._connections: dict[int, tuple[TextSession, float]] = {}
-        self._handlers: set[asyncio.Task] = set()
-        self._writers: set[asyncio.StreamWriter] = set()
+        self._sockets: set[socket.socket] = set()
+        self._handlers: set[threading.Thread] = set()
 
-    async def start(self) -> int:
-        """Listen; the bound port."""
-        self._server = await asyncio.start_server(self._serve, self.host, self.port,
-                                                  limit=self.policy.max_message_bytes)
-        self.port = self._server.sockets[0].getsockname()[1]
+    def start(self) -> int:
+        """Listen and accept in a background thread; the bound port."""
+        listener = socket.create_server((self.host, self.port))
+        listener.settimeout(ACCEPT_POLL_S)
+        self._listener = listener
+        self.port = listener.getsockname()[1]
+        self._thread = threading.Thread(target=self._accept_loop, name="text-gateway", daemon=True)
+        self._thread.start()
         return self.port
 
-    async def close(self) -> None:
+    def stop(self, timeout_s: float = 10.0) -> None:
         """Stop listening and drop every connection (their sessions end: the box holds)."""
-        if self._server is not None:
-            self._server.close()
-            await self._server.wait_closed()
-        for writer in list(self._writers):
-            writer.transport.abort()
-        await asyncio.gather(*self._handlers, return_exceptions=True)
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        if self._listener is not None:
+            self._listener.close()
+        with self._lock:
+            sockets, handlers = list(self._sockets), list(self._handlers)
+        for conn in sockets:
+            _shut(conn)
+        for handler in handlers:
+            handler.join(timeout_s)
 
     def sessions(self) -> list[dict]:
         """The open connections: client address, session id (None before open-session), age (s)."""
         now = time.monotonic()
+        with self._lock:
+            connections = list(self._connections.values())
         return [{"protocol": "text", "client": session.client, "session": session.session,
-                 "connected_s": round(now - since, 1)}
-                for session, since in list(self._connections.values())]
+                 "connected_s": round(now - since, 1)} for session, since in connections]
 
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        peer = writer.get_extra_info("peername") or ("?", 0)
+    def _accept_loop(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                conn, peer = self._listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                if not self._stopping.is_set():
+                    log.exception("text gateway: accepting failed")
+                return
+            handler = threading.Thread(target=self._serve, args=(conn, peer), name="text-gateway-connection",
+                                       daemon=True)
+            with self._lock:
+                self._sockets.add(conn)
+                self._handlers.add(handler)
+            handler.start()
+
+    def _serve(self, conn: socket.socket, peer) -> None:
         client = f"{peer[0]}:{peer[1]}"
-        handler = asyncio.current_task()
-        self._handlers.add(handler)
-        self._writers.add(writer)
-        # A small kernel send buffer: a client that stops reading backs the replies
-        # up after ~64 KiB, so the write timeout finds it instead of megabytes queueing.
-        sock = writer.get_extra_info("socket")
-        if sock is not None:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
         try:
+            # A small kernel send buffer: a client that stops reading backs the replies
+            # up after ~64 KiB, so the write timeout finds it instead of megabytes queueing.
+            conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             if not self.policy.client_allowed(str(peer[0])):
                 log.warning("text gateway: %s refused (not in the allow-list)", client)
-                await self._reply(writer, nok("-", "client address not allowed"))
+                self._reply(conn, nok("-", "client address not allowed"))
             elif len(self._connections) >= self.policy.max_connections:
-                await self._reply(writer, nok("-", f"at most {self.policy.max_connections} connections"))
+                self._reply(conn, nok("-", f"at most {self.policy.max_connections} connections"))
             else:
-                await self._converse(TextSession(self.box, client, self.policy), reader, writer)
-        except (ConnectionError, asyncio.TimeoutError) as exc:
+                session = TextSession(WatchedBox(self.box, conn, client, "remote client disconnected mid-step"),
+                                      client, self.policy)
+                self._converse(session, conn)
+        except OSError as exc:
             log.info("text gateway: %s dropped (%s)", client, type(exc).__name__)
         finally:
-            writer.transport.abort()            # unsent replies are dropped, not waited for
-            self._writers.discard(writer)
-            self._handlers.discard(handler)
+            _shut(conn)
+            conn.close()
+            with self._lock:
+                self._sockets.discard(conn)
+                self._handlers.discard(threading.current_thread())
 
-    async def _converse(self, session: TextSession, reader, writer) -> None:
+    def _converse(self, session: TextSession, conn: socket.socket) -> None:
         key = id(session)
-        self._connections[key] = (session, time.monotonic())
-        reading: asyncio.Future | None = None
+        with self._lock:
+            self._connections[key] = (session, time.monotonic())
+        lines = _Lines(conn, self.policy.max_message_bytes)
         try:
             while not session.closed:
-                if reading is None:
-                    reading = asyncio.ensure_future(reader.readuntil(b"\n"))
                 try:
-                    line = await asyncio.wait_for(asyncio.shield(reading), self.policy.idle_timeout_s)
-                except asyncio.TimeoutError:
-                    await asyncio.to_thread(session.end, "idle timeout")
-                    await self._reply(writer, nok("-", "idle timeout: the box holds, session closed"))
+                    line = lines.read(self.policy.idle_timeout_s)
+                except TimeoutError:
+                    session.end("idle timeout")
+                    self._reply(conn, nok("-", "idle timeout: the box holds, session closed"))
                     return
-                except asyncio.LimitOverrunError:
-                    await self._reply(writer, nok("-", f"message longer than {self.policy.max_message_bytes} "
-                                                       "bytes; connection closed"))
+                except _TooLong:
+                    self._reply(conn, nok("-", f"message longer than {self.policy.max_message_bytes} "
+                                               "bytes; connection closed"))
                     return
-                except (asyncio.IncompleteReadError, ConnectionError):
+                if line is None:
                     return
-                reading = None
-                text = line.decode("ascii", errors="replace")
-                handling = asyncio.ensure_future(asyncio.to_thread(session.handle, text))
-                reading = asyncio.ensure_future(reader.readuntil(b"\n"))
-                await asyncio.wait({handling, reading}, return_when=asyncio.FIRST_COMPLETED)
-                if not handling.done() and reading.done() and reading.exception() is not None:
-                    # The client went away while the box was moving: it holds where it is.
-                    await asyncio.to_thread(self.box.hold, "remote client disconnected mid-step")
-                reply = await handling
-                if reading.done() and reading.exception() is not None:
-                    return
-                await self._reply(writer, reply)
+                try:
+                    reply = session.handle(line)
+                except ClientGoneMidStep:
+                    return                          # held when it went
+                self._reply(conn, reply)
         finally:
-            if reading is not None and not reading.done():
-                reading.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                if reading is not None:
-                    await asyncio.gather(reading, return_exceptions=True)
-            self._connections.pop(key, None)
-            await asyncio.to_thread(session.end, "remote client disconnected")
+            with self._lock:
+                self._connections.pop(key, None)
+            session.end("remote client disconnected")
 
-    async def _reply(self, writer: asyncio.StreamWriter, line: str) -> None:
-        writer.write(line.encode("ascii", errors="replace") + b"\r\n")
-        await asyncio.wait_for(writer.drain(), self.policy.write_timeout_s)
+    def _reply(self, conn: socket.socket, line: str) -> None:
+        conn.settimeout(self.policy.write_timeout_s)
+        conn.sendall(line.encode("ascii", errors="replace") + b"\r\n")
+
+
+def _shut(conn: socket.socket) -> None:
+    try:
+        conn.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass

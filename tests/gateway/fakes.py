@@ -11,7 +11,6 @@ test can assert that a refused command moved nothing.
 
 from __future__ import annotations
 
-import asyncio
 import math
 import socket
 import threading
@@ -167,7 +166,7 @@ class FakeRemoteBox:
 
 
 class RunningTextServer:
-    """A ``TextServer`` in front of ``box`` on its own event loop thread (port 0: a free one).
+    """A ``TextServer`` in front of ``box`` (port 0: a free one).
 
     Use as a context manager; ``port`` is the bound port, ``server`` the server.
     """
@@ -178,22 +177,13 @@ class RunningTextServer:
 
         self.box = box
         self.server = TextServer(SingleController(box), policy or AccessPolicy(), port=0)
-        self.loop = asyncio.new_event_loop()
-        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
 
     def __enter__(self) -> "RunningTextServer":
-        self.thread.start()
-        self.port = asyncio.run_coroutine_threadsafe(self.server.start(), self.loop).result(10)
+        self.port = self.server.start()
         return self
 
     def __exit__(self, *exc) -> None:
-        asyncio.run_coroutine_threadsafe(self._shut_down(), self.loop).result(20)
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(10)
-        self.loop.close()
-
-    async def _shut_down(self) -> None:
-        await self.server.close()
+        self.server.stop()
 
     def connect(self, timeout_s: float = 10.0) -> "LineClient":
         """A client connection to the server."""
