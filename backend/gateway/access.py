@@ -23,6 +23,11 @@ from backend.gateway.remote_box import RemoteRefused
 
 LOOPBACK = ("127.0.0.0/8", "::1/128")
 
+#: How long an ``open`` waits for the slot while another session holds it, s: a
+#: coordinator that reconnects right after DIE or close-session must not be refused
+#: because the gateway's thread for its old connection has not run yet (seen under load).
+HANDOVER_GRACE_S = 2.0
+
 
 @dataclass(frozen=True)
 class AccessPolicy:
@@ -93,11 +98,13 @@ class SingleController:
     def __init__(self, box):
         self.box = box
         self._lock = threading.Lock()
+        self._released = threading.Condition(self._lock)
         self.holder: tuple[str, str] | None = None
 
     def open(self, client: str, session: str) -> None:
-        with self._lock:
-            if self.holder is not None:
+        """Take the slot, waiting up to :data:`HANDOVER_GRACE_S` for a holder's close."""
+        with self._released:
+            if not self._released.wait_for(lambda: self.holder is None, timeout=HANDOVER_GRACE_S):
                 raise RemoteRefused(f"another remote session ({self.holder[1]} from {self.holder[0]}) "
                                     "holds control")
             self.box.open(client, session)
@@ -105,10 +112,13 @@ class SingleController:
 
     def close(self) -> None:
         """Release control here, then in the box (its refusal is raised, the slot freed all the same)."""
-        with self._lock:
+        with self._released:
             holder, self.holder = self.holder, None
-            if holder is not None:
-                self.box.close()
+            try:
+                if holder is not None:
+                    self.box.close()
+            finally:
+                self._released.notify_all()
 
     def check(self, target, modes) -> None:
         self.box.check(target, modes)

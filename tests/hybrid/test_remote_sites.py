@@ -10,10 +10,8 @@ computed with numerical columns.
 
 from __future__ import annotations
 
-import asyncio
 import json
 import math
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -133,16 +131,9 @@ def test_text_site_refused_session():
 @pytest.fixture
 def keyed_gateway():
     """A text gateway in this process with an API key, in front of a box that lands at once."""
-    loop = asyncio.new_event_loop()
-    thread = threading.Thread(target=loop.run_forever, name="keyed-text-gateway", daemon=True)
-    thread.start()
     server = TextServer(SingleController(_VirtualClockBox()), AccessPolicy(api_key="lab-key"), port=0)
-    port = asyncio.run_coroutine_threadsafe(server.start(), loop).result(10)
-    yield port
-    asyncio.run_coroutine_threadsafe(server.close(), loop).result(10)
-    loop.call_soon_threadsafe(loop.stop)
-    thread.join(10)
-    loop.close()
+    yield server.start()
+    server.stop()
 
 
 def test_text_site_sends_the_api_key(keyed_gateway):
