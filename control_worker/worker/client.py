@@ -60,11 +60,11 @@ class WorkerClient:
                         waiter.put(message)
         except (OSError, ValueError, TypeError, AttributeError):     # not a JSON object: broken
             pass
-        self.close()
-        with self._lock:
-            self.connected = False
+        with self._lock:                 # disconnected before the socket closes: a request
+            self.connected = False       # in between would write to a closed descriptor
             for waiter in self._waiting.values():
                 waiter.put({"error": {"code": "disconnected", "message": "the worker went away"}})
+        self.close()
 
     def call(self, method: str, timeout_s: float = 10.0, **params):
         return self.request(method, params, timeout_s)
@@ -84,6 +84,8 @@ class WorkerClient:
             response = waiter.get(timeout=timeout_s)
         except queue.Empty:
             raise TimeoutError(f"no answer to {method} within {timeout_s} s") from None
+        except OSError as exc:           # the link broke (or was closed) under the write
+            raise WorkerError("disconnected", f"the worker went away ({exc})") from None
         finally:
             with self._lock:
                 self._waiting.pop(request_id, None)

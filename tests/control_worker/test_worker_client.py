@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import socket
 import threading
+import time
 
 import pytest
 
@@ -32,7 +33,7 @@ class EchoWorker:
         self.conn, _ = self.server.accept()
         self.conn.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)   # force partial sends
         buffer = b""
-        while chunk := self.conn.recv(1024):
+        while chunk := self._receive():
             buffer += chunk
             while b"\n" in buffer:
                 line, buffer = buffer.split(b"\n", 1)
@@ -44,8 +45,16 @@ class EchoWorker:
                     continue
                 self.conn.sendall((json.dumps(reply) + "\n").encode())
 
+    def _receive(self) -> bytes:
+        try:
+            return self.conn.recv(1024)
+        except OSError:                  # closed by close() under the read
+            return b""
+
     def close(self) -> None:
         if self.conn is not None:
+            self.conn.shutdown(socket.SHUT_RDWR)
+            self.thread.join(10.0)
             self.conn.close()
         self.server.close()
 
@@ -87,3 +96,39 @@ def test_a_reply_that_is_not_json_ends_the_connection(tmp_path):
     assert not client.connected
     conn.close()
     server.close()
+
+
+def test_a_request_racing_the_readers_close_is_told_disconnected(tmp_path):
+    """The reader ends the link (a reply that is not JSON) while another thread sends:
+    found in CI, the request wrote to the just-closed socket and raised ``OSError``
+    (EBADF) instead of ``WorkerError("disconnected")``. The race is made certain here:
+    a request is sent from inside the reader's own ``close``."""
+    outcomes: list[BaseException] = []
+
+    class Racing(WorkerClient):
+        def _read(self) -> None:
+            self.reader = threading.current_thread()
+            super()._read()
+
+        def close(self) -> None:
+            super().close()
+            if threading.current_thread() is getattr(self, "reader", None) and not outcomes:
+                try:
+                    self.request("status", {}, timeout_s=0.5)
+                except BaseException as exc:  # noqa: BLE001 - asserted below
+                    outcomes.append(exc)
+
+    path = str(tmp_path / "w.sock")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(path)
+    server.listen(1)
+    Racing(path, connect_timeout_s=2.0)
+    conn, _ = server.accept()
+    conn.sendall(b"this is not json\n")
+    deadline = time.monotonic() + 10.0
+    while not outcomes and time.monotonic() < deadline:
+        time.sleep(0.01)
+    conn.close()
+    server.close()
+    assert len(outcomes) == 1
+    assert isinstance(outcomes[0], WorkerError) and "disconnected" in str(outcomes[0]), repr(outcomes[0])
