@@ -63,7 +63,7 @@ mutate: $(VENV)/.mutation-installed
 	    sub(/\.x(_|ǁ).*/, "", m); total[m]++; if ($$2 == "killed" || $$2 == "timeout") killed[m]++ } \
 	    END { for (m in total) printf "%-40s %5d / %5d killed (%.1f %%)\n", m, killed[m], total[m], \
 	    100 * killed[m] / total[m] }' | sort
-	$(BIN)/mutmut results
+	$(BIN)/mutmut results --all true | grep -v -e ': killed$$' -e ': timeout$$' -e ': not checked$$' || true
 
 # The browser's third-party files (uPlot) from the npm registry into frontend/vendor/ (committed).
 vendor:
