@@ -12,9 +12,14 @@ Two sets of figures:
 
 - ``text_overhead_*``, ``binary_overhead_*`` (issue 12's keys, target ≤ 5 ms
   p95): the whole path, a real ``lbcb-om serve --clock virtual`` with its
-  gateway process, backend and worker. The ramp and the hold are shrunk to
-  what cannot be removed (a 1 ms ramp, no hold, a 50 µm tolerance over
-  two ticks, no specimen): a few ticks of the virtual clock, ~0.1 ms, stay in the figures.
+  gateway process, backend and worker, a bare box and a short ramp
+  (:data:`RAMP_TIME_S` of virtual time, no hold). Each step's time at the
+  client less the wall-clock time its motion took in the worker (the journal
+  record's ``wall_s``, from the tick the step started to the tick it ended):
+  what the step costs beyond its ramp and hold. Work the path does while the
+  box moves (the audit row's fsync'd commit, the worker's reply) is hidden
+  behind the motion, as behind any real ramp; ``*_step_p50_ms`` and
+  ``motion_p50_ms`` give the two terms.
 - ``*_protocol_*``: both servers in this process in front of a box whose step
   lands at once, so only what the protocols add (parsing, mapping, sockets,
   threads) is measured; the time inside the box's ``step`` is subtracted.
@@ -27,6 +32,7 @@ import os
 import shutil
 import signal
 import socket
+import sqlite3
 import struct
 import subprocess
 import sys
@@ -50,6 +56,10 @@ from control_worker.simulation.plant_process import stop as stop_plant
 #: The spring: 1 kN/mm laterally, 10 kN/mm axially, 10 kN·m/rad in rotation.
 SPRING = np.diag([1.0e6, 1.0e6, 1.0e7, 1.0e4, 1.0e4, 1.0e4])
 AMPLITUDE_M = 0.002
+#: The served box's ramp, s of virtual time: far shorter than a test's (the default is 3 s),
+#: long enough that the audit row's commit (an fsync: ~1-2 ms of wall time here) is over before
+#: the motion ends, as it is behind any real ramp.
+RAMP_TIME_S = 0.1
 _HEADER = (2, 2, 2, 0, 1, 0, 0, 0, 2, 0, 256)
 _BINARY_STEP = (3, 13, 14, 10, 14, 13, 3, 5)
 _REPLYING = frozenset(range(6, 16))
@@ -96,7 +106,14 @@ def gateway(steps: int = 300) -> dict:
         raise ValueError("steps must be at least 10")
     figures = {"steps": steps}
     with _ServedBox() as served:
-        figures.update(_percentiles("overhead", served.text_steps(steps), served.binary_steps(steps)))
+        text_steps = served.text_steps(steps)
+        text_motions = served.motions(steps)
+        binary_steps = served.binary_steps(steps)
+        binary_motions = served.motions(steps)
+    figures.update(_percentiles("overhead", list(np.subtract(text_steps, text_motions)),
+                                list(np.subtract(binary_steps, binary_motions))))
+    figures.update(_percentiles("step", text_steps, binary_steps))
+    figures["motion_p50_ms"] = round(float(np.median(text_motions + binary_motions)) * 1e3, 3)
     box = _VirtualClockBox()
     figures.update(_percentiles("protocol", _text_overheads(steps, box), _binary_overheads(steps, box)))
     return figures
@@ -111,14 +128,15 @@ def _percentiles(name: str, text: list[float], binary: list[float]) -> dict:
 
 class _ServedBox:
     """``lbcb-om serve --clock virtual --remote-control`` on free loopback ports with
-    a bare box and a one-tick ramp, pressure high; its worker and plant are stopped
-    on exit (they outlive serve by design)."""
+    a bare box and a :data:`RAMP_TIME_S` ramp, pressure high; its worker and plant are
+    stopped on exit (they outlive serve by design). :meth:`motions` reads what each step's
+    motion took from the database the backend stores the steps in."""
 
     PASSWORD = "gateway-bench-password"
     #: Further ``serve`` options (e.g. ``--openfresco-map FILE``).
     ARGS: tuple[str, ...] = ()
     CONFIG = {"hardware": {"kind": "simulated", "specimen": {"kind": "none"}},
-              "ramp_hold": {"ramp_time_s": 0.001, "hold_time_s": 0.0, "tolerance_m": [5e-5] * 6,
+              "ramp_hold": {"ramp_time_s": RAMP_TIME_S, "hold_time_s": 0.0, "tolerance_m": [5e-5] * 6,
                             "settle_window": 2},
               # what getTangentStiff reports (a bare box has nothing to measure)
               "mixed_mode": {"initial_stiffness": SPRING.tolist()}}
@@ -150,6 +168,7 @@ class _ServedBox:
             self._command("pressure", state="low")
             self._command("pressure", state="high")
             self.http.post("/api/control/release").raise_for_status()
+            self._seen_seq = max((seq for seq, _record in self._stored_steps(0)), default=0)
         except BaseException:
             self.__exit__(None, None, None)
             raise
@@ -184,6 +203,24 @@ class _ServedBox:
         tail = (self.tmp / "serve.log").read_text(errors="replace")[-1500:]
         raise RuntimeError(f"the served box never got ready:\n{tail}")
 
+    def _stored_steps(self, after_seq: int) -> list[tuple[int, dict]]:
+        with sqlite3.connect(f"file:{self.settings.database_path}?mode=ro", uri=True) as db:
+            rows = db.execute("SELECT journal_seq, record FROM steps WHERE journal_seq > ? ORDER BY journal_seq",
+                              (after_seq,)).fetchall()
+        return [(seq, json.loads(record)) for seq, record in rows]
+
+    def motions(self, count: int, timeout_s: float = 60.0) -> list[float]:
+        """The wall-clock time each of the next ``count`` steps moved, s, once stored."""
+        deadline = time.monotonic() + timeout_s
+        while len(stored := self._stored_steps(self._seen_seq)) < count:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{len(stored)} of {count} steps stored within {timeout_s} s")
+            time.sleep(0.1)
+        if len(stored) > count:
+            raise RuntimeError(f"{len(stored)} steps stored where {count} were made")
+        self._seen_seq = stored[-1][0]
+        return [record["wall_s"] for _seq, record in stored]
+
     def text_steps(self, steps: int) -> list[float]:
         with socket.create_connection(("127.0.0.1", self.text_port), timeout=60.0) as sock:
             return _text_session(sock, steps, None)
@@ -200,7 +237,9 @@ def _free_port() -> int:
 
 
 def _targets(steps: int) -> np.ndarray:
-    return AMPLITUDE_M * np.sin(np.linspace(0.0, 4 * np.pi, steps))
+    """Two sine cycles, none of them zero: every step moves (a binary trial equal to the
+    pose the session opened at would not)."""
+    return AMPLITUDE_M * np.sin(np.linspace(0.0, 4 * np.pi, steps + 1)[1:])
 
 
 def _binary_overheads(steps: int, box: _VirtualClockBox) -> list[float]:

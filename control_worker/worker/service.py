@@ -248,6 +248,7 @@ class Worker:
         self.timing = TimingStats()
         self.plan = None
         self.plan_name = ""
+        self._record_wall_from = time.monotonic()   # where the next record's wall_s starts
         self._pending: str | None = None
         self._reading: tuple[list, list, int] | None = None     # a "read" request: poses, strokes, samples
         self._computing: concurrent.futures.Future | None = None   # a "compute" request, on its own thread
@@ -488,6 +489,11 @@ class Worker:
         record.setdefault("kind", "mixed-step" if hasattr(result, "modes") else "step")
         record["kinematic_jacobian"] = self.runner.kinematics.jacobian(result.measured).tolist()
         record["time"] = self.runner.time_s
+        # The wall-clock time this step took, s: from the tick its plan started (or the plan's
+        # record before) to this tick. On the virtual clock it is the loop's computing time:
+        # what a per-step overhead measurement subtracts (`lbcb-om bench --only gateway`).
+        now = time.monotonic()
+        record["wall_s"], self._record_wall_from = now - self._record_wall_from, now
         record["timing"] = {"late_ticks": self.timing.late_ticks, "overruns": self.timing.overruns,
                             "max_lateness_s": self.timing.max_lateness_s}
         self._journaler.put(record)
@@ -553,6 +559,7 @@ class Worker:
 
     def _start_plan(self, name: str, plan) -> dict:
         self.plan, self.plan_name, self._pending = plan, name, None
+        self._record_wall_from = time.monotonic()
         self._advance_plan(starting=True)
         # "time" is this tick's: a snapshot published at or after it shows the plan running
         # (or already ended); "interruptions" changes if the plan is ended early.

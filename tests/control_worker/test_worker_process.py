@@ -162,6 +162,8 @@ def test_steps_shared_memory_and_journal(make_worker):
             record = data["record"]
             seqs.append(data["seq"])
             assert record["kind"] == "step" and record["step"] == k
+            # on the real-time clock the step's wall-clock time is its duration (a tick or two apart)
+            assert record["wall_s"] == pytest.approx(record["duration_s"], abs=0.05)
             assert record["target"] == pytest.approx(target, abs=1e-12)
             assert np.allclose(record["measured"][:3], target[:3], atol=POSE_TOL_M), record["measured"]
             # the worker's live state agrees: holding at the target, idle, pressure high
@@ -651,9 +653,15 @@ def test_virtual_clock_runs_steps_fast_and_journals_them(make_worker):
     events = EventLog(client)
     safe_start(client)                          # the watchdog is off: no heartbeats needed
     targets = [[0.002, 0, 0, 0, 0, 0], [0.002, 0.002, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0]]
+    before = time.monotonic()
     assert client.call("playlist", targets=[{"target": t} for t in targets])["started"] == "playlist"
     steps = [events.wait("step", 60.0) for _ in targets]
     assert events.wait("plan-done", 30.0) == {"plan": "playlist"}
+    elapsed_s = time.monotonic() - before
+    # each record's wall-clock time is its own step's (from the record before): they add up to
+    # less than the playlist took, and each is there
+    walls = [s["record"]["wall_s"] for s in steps]
+    assert all(w > 0 for w in walls) and sum(walls) < elapsed_s, (walls, elapsed_s)
     st = wait_status(client, lambda s: s["phase"] == "idle", 10.0)
 
     assert [s["seq"] for s in steps] == [1, 2, 3]

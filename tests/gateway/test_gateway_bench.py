@@ -7,7 +7,8 @@ import json
 from backend.cli import main
 
 KEYS = ("text_overhead_p50_ms", "text_overhead_p95_ms", "binary_overhead_p50_ms", "binary_overhead_p95_ms",
-        "text_protocol_p50_ms", "text_protocol_p95_ms", "binary_protocol_p50_ms", "binary_protocol_p95_ms")
+        "text_protocol_p50_ms", "text_protocol_p95_ms", "binary_protocol_p50_ms", "binary_protocol_p95_ms",
+        "text_step_p50_ms", "text_step_p95_ms", "binary_step_p50_ms", "binary_step_p95_ms", "motion_p50_ms")
 
 
 def test_the_gateway_benchmark_prints_its_keys(capsys):
@@ -17,6 +18,11 @@ def test_the_gateway_benchmark_prints_its_keys(capsys):
     for key in KEYS:
         assert figures[key] >= 0.0, key
     assert figures["binary_overhead_p50_ms"] <= figures["binary_overhead_p95_ms"]
+    # the overhead is each step's time less its motion, which took some time
+    assert figures["motion_p50_ms"] > 0.0
+    for protocol in ("text", "binary"):
+        for q in ("p50", "p95"):
+            assert figures[f"{protocol}_overhead_{q}_ms"] < figures[f"{protocol}_step_{q}_ms"]
 
 
 def test_the_table_names_every_key(capsys):
