@@ -10,9 +10,12 @@ together. A job may *linger* (a journal entry: nobody is waiting for its answer 
 the worker's acknowledgement) up to ``linger_s`` for a job that must not wait (a
 remote step's audit row), so that they share a commit.
 
-A job runs as soon as it is taken, in the group's open transaction (a lingering
-journal entry holds SQLite's write lock until the commit, at most ``linger_s``), so
-that the commit is all that is left when the job that must not wait comes.
+A group's jobs run together when it is committed, not as they come: a lingering
+journal entry holds no transaction (nor SQLite's write lock: the sample archive and
+the API write meanwhile) and takes no interpreter time while it waits, and its work
+(the ORM's, which holds the GIL) runs after the remote step's audit row was handed
+over, while the box moves, rather than on the path of that step's command or of the
+answer of the step before.
 
 A job's future is set only once its rows are committed. If anything in a group fails
 (a job raises or rolls back, the commit fails), nothing of it is committed: the group
@@ -113,22 +116,21 @@ class CommitWriter:
             pass
 
     def _commit_group(self) -> bool:
-        """Run jobs in one open transaction as they come, and commit it once the earliest is
-        due (at once when stopping); False when stopped with nothing queued."""
+        """Take jobs as they come until the earliest is due (at once when stopping), then run
+        them in one transaction and commit it; False when stopped with nothing queued."""
         taken: list[_Job] = []
-        results: list = []
+        while True:
+            jobs = self._take(None if not taken else min(job.due for job in taken) - time.monotonic())
+            if not jobs and not taken:
+                if self._stopping:
+                    return False
+                continue
+            taken += jobs
+            if self._stopping or min(job.due for job in taken) <= time.monotonic():
+                break
         with self._make_group_session() as session:
             try:
-                while True:
-                    jobs = self._take(None if not taken else min(job.due for job in taken) - time.monotonic())
-                    if not jobs and not taken:
-                        if self._stopping:
-                            return False
-                        continue
-                    taken += jobs
-                    results += [job.work(session) for job in jobs]
-                    if self._stopping or min(job.due for job in taken) <= time.monotonic():
-                        break
+                results = [job.work(session) for job in taken]
                 session.commit_group()
             except Exception:  # noqa: BLE001 - each job again alone: it fails only itself
                 session.rollback_group()

@@ -152,7 +152,7 @@ def check_target(state, target, modes) -> None:
                if not lo <= value <= hi]
     if outside:
         refuse(f"target outside the limits: {', '.join(outside)}")
-    present = np.asarray(_snapshot(state)["cartesian_target"], dtype=float).reshape(-1)[:6]
+    present = np.asarray(_snapshot(state, ("cartesian_target",))["cartesian_target"], dtype=float).reshape(-1)[:6]
     steps = np.abs(values - present)
     too_far = [f"{name} by {step:.6g}" for name, step, limit, load in
                zip(DOF_NAMES, steps, limits.increment_cartesian, loaded) if not load and step > limit]
@@ -259,11 +259,17 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None]) -
     return {"measured": pose, "loads": loads, "converged": converged, "phase": phase, "stiffness": stiffness}
 
 
-def _snapshot(state) -> dict:
+#: What a remote step's wait reads of each snapshot: whether it ended, and what it ended at.
+_STEP_END_SIGNALS = ("time", "phase", "interruptions", "measured_displacement", "measured_load", "stiffness")
+
+
+def _snapshot(state, names: tuple[str, ...] = _STEP_END_SIGNALS) -> dict:
+    """The latest snapshot's signals ``names`` (only those: a snapshot's every signal costs
+    tens of µs, and a step's wait reads one every :data:`POLL_PERIOD_S`)."""
     reader = state.telemetry.reader()
     if reader is None:
         refuse("no telemetry from the control worker")
-    return reader.snapshot()
+    return reader.snapshot(names=names)
 
 
 def measured(state) -> tuple[list[float], list[float], list[list[float]] | None]:

@@ -5,8 +5,13 @@ Requests ``{"id": 7, "method": "move", "params": {...}}`` get one response
 ...}}``; the worker also pushes ``{"event": "...", "data": {...}}``. The socket
 is the only way in: the worker opens no network port (DESIGN §2).
 
-Reading and writing happen on threads so that a slow or silent client never
-stalls the loop. Methods named in ``immediate`` (e-stop, heartbeat) are
+Reading happens on a thread per client, so that a slow or silent client never
+stalls the loop. A message goes out on the sending thread itself when nothing is
+queued before it and the kernel's buffer takes it whole at once (a non-blocking
+send: a reply leaves in the tick that made it, with no hand-off to another
+thread, which on the virtual clock waited for the GIL behind a loop running flat
+out); otherwise it is queued for the client's writing thread, in order. Methods
+named in ``immediate`` (e-stop, heartbeat) are
 handled on the reading thread the moment they arrive, never queued behind
 anything; every other request is queued for the loop, which calls
 :meth:`CommandChannel.drain` once per tick.
@@ -55,19 +60,40 @@ class Client:
         self.channel, self.sock = channel, sock
         self.outbox: queue.Queue[bytes | None] = queue.Queue(OUTBOX)
         self.alive = True
+        self._order = threading.Lock()      # a direct send never overtakes a queued message
+        self._queued = 0                    # messages queued or being written by the writer
         threading.Thread(target=self._read, daemon=True, name="worker-channel-read").start()
         self._writer = threading.Thread(target=self._write, daemon=True, name="worker-channel-write")
         self._writer.start()
 
     def send(self, message: dict) -> None:
-        """Queue a message; a client that cannot keep up is disconnected, never waited for."""
+        """Send a message now if nothing waits before it and the socket takes it whole, else
+        queue it (what a partial send left); a client that cannot keep up is disconnected,
+        never waited for."""
         if not self.alive:
             return
-        try:
-            self.outbox.put_nowait((json.dumps(message) + "\n").encode())
-        except queue.Full:
-            log.warning("dropping a command-channel client that stopped reading")
-            self.close()
+        data = (json.dumps(message) + "\n").encode()
+        with self._order:
+            if not self._queued:
+                try:
+                    sent = self.sock.send(data, socket.MSG_DONTWAIT)
+                except BlockingIOError:
+                    sent = 0
+                except OSError:             # the connection is gone: its reader ends it too
+                    self.close()
+                    return
+                if sent == len(data):
+                    return
+                data = data[sent:]
+            try:
+                self.outbox.put_nowait(data)
+            except queue.Full:
+                pass
+            else:
+                self._queued += 1
+                return
+        log.warning("dropping a command-channel client that stopped reading")
+        self.close()
 
     def finish(self, timeout_s: float) -> None:
         """Let the writer send everything queued, then close."""
@@ -108,6 +134,8 @@ class Client:
                 self.sock.sendall(data)
             except OSError:
                 break
+            with self._order:
+                self._queued -= 1
         self.close()
         self.sock.close()
 

@@ -453,6 +453,7 @@ class SharedStateReader(_Segment):
         super().__init__(shm, layout)
         self._fields = [(s.name, s.integer, s.offset // 8, s.offset // 8 + s.size, s.shape)
                         for s in layout.signals]
+        self._field = {field[0]: field for field in self._fields}
         self._beat = (int(self._counters[0]), time.monotonic())
 
     heartbeat = property(lambda self: int(self._counters[0]), doc="Snapshots published so far.")
@@ -483,11 +484,14 @@ class SharedStateReader(_Segment):
                     f"{int(counters[1])}): the writer is stalled or died while writing")
             time.sleep(0)
 
-    def snapshot(self, timeout_s: float = 0.2) -> dict[str, np.ndarray | float | int]:
-        """Every signal by name, SI units: float / int scalars, arrays of the
-        signal's shape (int64 for integer signals). Errors as ``snapshot_array``."""
+    def snapshot(self, timeout_s: float = 0.2,
+                 names: Sequence[str] | None = None) -> dict[str, np.ndarray | float | int]:
+        """Every signal by name (or only those in ``names``, all from the same tick: a fraction
+        of the cost), SI units: float / int scalars, arrays of the signal's shape (int64 for
+        integer signals). Errors as ``snapshot_array``; KeyError for a name not published."""
+        fields = self._fields if names is None else [self._field[name] for name in names]
         raw, out = self.snapshot_array(timeout_s), {}
-        for name, integer, start, stop, shape in self._fields:
+        for name, integer, start, stop, shape in fields:
             if not shape:
                 out[name] = int(raw[start]) if integer else float(raw[start])
             else:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -42,7 +43,8 @@ class _RecordingWorker(SimpleNamespace):
         timing.record(1e-3, 2e-4, 1e-5, 1e-3, False)
         records: list[dict] = []
         super().__init__(runner=SimpleNamespace(kinematics=Kinematics(preset("fifth-scale-left")), time_s=time_s),
-                         timing=timing, records=records, _journaler=SimpleNamespace(put=records.append))
+                         timing=timing, records=records, _journaler=SimpleNamespace(put=records.append),
+                         _record_wall_from=time.monotonic() - 0.1)
 
 
 def worker_record(result, time_s: float) -> dict:

@@ -478,7 +478,7 @@ class FakeWorker:
             return {"started": "step", "time": 1.0, "interruptions": 0}
         return {}
 
-    def snapshot(self):
+    def snapshot(self, names=None):
         from control_worker.worker.service import PHASES
 
         phase = self.phases.pop(0) if self.stepping and self.phases else "idle"

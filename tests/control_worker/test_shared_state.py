@@ -125,6 +125,14 @@ def test_every_signal_round_trips_with_its_metadata(name, boxes):
             meta = reader.signals()[s.name]
             assert (meta.unit, meta.per_box, meta.integer) == (s.unit, s.per_box, s.integer)
             assert meta.shape == np.shape(sent[s.name])
+        # a few signals by name: the same values, nothing else
+        some = reader.snapshot(names=("phase", "measured_displacement", "time"))
+        assert list(some) == ["phase", "measured_displacement", "time"]
+        for signal in some:
+            np.testing.assert_array_equal(some[signal], sent[signal], err_msg=signal)
+            assert type(some[signal]) is type(got[signal]), signal
+        with pytest.raises(KeyError):
+            reader.snapshot(names=("no-such-signal",))
         assert reader.signals() == writer.signals()
         assert reader.ring_signals() == writer.ring_signals()
         assert tuple(reader.ring_signals()) == DEFAULT_RING_SIGNALS

@@ -56,7 +56,7 @@ class _Worker:
 
 
 class _Reader:
-    def snapshot(self) -> dict:
+    def snapshot(self, names=None) -> dict:
         return {"time": 2.0, "phase": PHASES.index("idle"), "interruptions": 0, "cartesian_target": np.zeros(6),
                 "measured_displacement": np.array(TARGET), "measured_load": np.zeros(6),
                 "stiffness": np.zeros(36)}

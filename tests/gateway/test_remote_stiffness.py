@@ -17,7 +17,7 @@ class _Reader:
         self._snapshot = {"measured_displacement": np.zeros(6), "measured_load": np.zeros(6),
                           "stiffness": np.asarray(stiffness, dtype=float).ravel()}
 
-    def snapshot(self):
+    def snapshot(self, names=None):
         return self._snapshot
 
 

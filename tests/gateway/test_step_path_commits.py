@@ -4,6 +4,7 @@ job fails only itself. A real database file; the commits counted on the engine."
 
 from __future__ import annotations
 
+import sqlite3
 import threading
 from types import SimpleNamespace
 
@@ -19,6 +20,19 @@ from backend.services.remote_control import RemoteControl, audit_remote
 from tests.backend.storage_fixtures import journal_entry
 
 HOLDER = ("127.0.0.1:5000", "coordinator")
+
+
+class _NotedWriter(CommitWriter):
+    """Says when a job was submitted (a journal entry stored on another thread)."""
+
+    def __init__(self, make_session):
+        super().__init__(make_session)
+        self.submitted = threading.Event()
+
+    def submit(self, work, linger_s: float = 0.0):
+        future = super().submit(work, linger_s)
+        self.submitted.set()
+        return future
 
 
 @pytest.fixture()
@@ -41,9 +55,9 @@ def database(tmp_path):
             run_opened.set()
     event.listen(engine, "commit", counted)
     event.listen(engine, "before_cursor_execute", executed)
-    writer = CommitWriter(make_session)
+    writer = _NotedWriter(make_session)
     yield SimpleNamespace(make_session=make_session, writer=writer, commits=commits, gate=gate,
-                          run_opened=run_opened)
+                          run_opened=run_opened, path=tmp_path / "commits.sqlite3")
     writer.stop()
     engine.dispose()
 
@@ -67,11 +81,11 @@ def _audit_row(database, what: str):
 
 def _storing(database, entry: dict) -> threading.Thread:
     """A journal entry stored as the bridge does, in a thread, waiting for the next audit row
-    as long as a test may need; returns once its transaction is open (it opens the implicit
-    run first)."""
+    as long as a test may need; returns once it is handed to the writer."""
+    database.writer.submitted.clear()
     stored = threading.Thread(target=StepStore(database.writer, lambda: {}, lambda: 30.0), args=(entry,))
     stored.start()
-    assert database.run_opened.wait(10)
+    assert database.writer.submitted.wait(10)
     return stored
 
 
@@ -84,6 +98,26 @@ def test_a_journal_entry_and_the_next_steps_audit_row_share_one_commit(database)
     assert not stored.is_alive()
     assert _count(database, Step) == 1 and _messages(database) == ["run-start", "step"]
     assert len(database.commits) == 1       # the implicit run, the entry and the row: one commit
+
+
+def test_a_lingering_entry_holds_no_lock_and_runs_nothing_until_its_group_is_committed(database):
+    """While an entry waits for the next audit row, another writer (the sample archive, the
+    API) writes at once: no transaction of the writer's is open; the entry's rows are made
+    when the group is committed."""
+    stored = _storing(database, journal_entry(1))
+    stored.join(0.2)
+    assert stored.is_alive() and not database.run_opened.is_set()      # nothing ran yet
+    other = sqlite3.connect(database.path, timeout=0)                 # no busy wait: locked is an error
+    try:
+        other.execute("BEGIN IMMEDIATE")
+        other.execute("INSERT INTO events (time, kind, message, data) VALUES "
+                      "('2026-12-16 00:00:00', 'note', 'written meanwhile', '{}')")
+        other.commit()
+    finally:
+        other.close()
+    database.writer.submit(_audit_row(database, "step")).result(10)
+    stored.join(10)
+    assert _count(database, Step) == 1 and _messages(database) == ["note", "run-start", "step"]
 
 
 def test_a_lingering_entry_alone_is_committed_once_its_wait_is_over(database):
