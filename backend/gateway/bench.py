@@ -237,9 +237,11 @@ def _free_port() -> int:
 
 
 def _targets(steps: int) -> np.ndarray:
-    """Two sine cycles, none of them zero: every step moves (a binary trial equal to the
-    pose the session opened at would not)."""
-    return AMPLITUDE_M * np.sin(np.linspace(0.0, 4 * np.pi, steps + 1)[1:])
+    """Two sine cycles sampled off their symmetry points, so that every step moves: no
+    target is zero (the pose the session opened at) or equal to the one before (around a
+    peak, samples placed symmetrically would be; a binary trial equal to the last one
+    executed does not move the box)."""
+    return AMPLITUDE_M * np.sin(4 * np.pi * (np.arange(steps) + 0.3) / steps)
 
 
 def _binary_overheads(steps: int, box: _VirtualClockBox) -> list[float]:

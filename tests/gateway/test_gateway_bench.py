@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from backend.cli import main
 
 KEYS = ("text_overhead_p50_ms", "text_overhead_p95_ms", "binary_overhead_p50_ms", "binary_overhead_p95_ms",
@@ -31,3 +33,13 @@ def test_the_table_names_every_key(capsys):
     assert out.startswith("gateway\n")
     for key in KEYS:
         assert key in out
+
+
+def test_every_step_of_the_benchmark_moves():
+    """A target equal to the one before (or to the opening pose) is no step for the binary
+    protocol: its motion would be missing (500 steps once lost 4 around the sine's peaks)."""
+    from backend.gateway.bench import _targets
+
+    for steps in range(20, 1001):
+        targets = _targets(steps)
+        assert len(targets) == steps and np.all(targets != 0.0) and np.all(np.diff(targets) != 0.0), steps
