@@ -115,8 +115,10 @@ class WorkerBridge:
         for thread in self._threads:
             thread.join(timeout=5)
 
-    def call(self, method: str, params: dict | None = None, timeout_s: float = 10.0):
-        """Send ``method`` to the worker and wait (at most ``timeout_s`` s) for its result.
+    def call(self, method: str, params: dict | None = None, timeout_s: float = 10.0,
+             while_waiting: Callable[[], None] | None = None):
+        """Send ``method`` to the worker and wait (at most ``timeout_s`` s) for its result;
+        ``while_waiting`` is called once it is sent (:meth:`WorkerClient.request`).
 
         Raises
         ------
@@ -140,7 +142,7 @@ class WorkerBridge:
         if client is None or not client.connected:
             raise WorkerUnavailable("the control worker is not connected")
         try:
-            return client.request(method, params, timeout_s)
+            return client.request(method, params, timeout_s, while_waiting)
         except OSError as exc:
             raise WorkerUnavailable(f"the link to the control worker broke ({exc})") from None
         except WorkerError as exc:

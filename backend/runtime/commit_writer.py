@@ -88,20 +88,20 @@ class CommitWriter:
     def submit(self, work: Callable[[Session], object], linger_s: float = 0.0) -> Future:
         """Have ``work(session)`` run and committed, within ``linger_s`` s (0: at once, with
         every job waiting); its future gets ``work``'s result once committed, or its error.
-
-        Raises
-        ------
-        RuntimeError
-            Once stopped.
+        Once the writer is stopped the job is committed alone, on the calling thread, before
+        this returns: a job handed over is never refused (a remote step's audit row is handed
+        over once its command is out).
         """
         if linger_s < 0:
             raise ValueError(f"linger_s must be >= 0, got {linger_s}")
         job = _Job(work, time.monotonic() + linger_s)
         with self._changed:
-            if self._stopping:
-                raise RuntimeError("the commit writer is stopped")
-            self._queue.append(job)
-            self._changed.notify()
+            stopped = self._stopping
+            if not stopped:
+                self._queue.append(job)
+                self._changed.notify()
+        if stopped:
+            self._commit_alone(job)
         return job.future
 
     def stop(self, timeout_s: float = 10.0) -> None:

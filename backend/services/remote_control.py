@@ -13,6 +13,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 
 import numpy as np
 
@@ -175,11 +176,12 @@ def _limits_in_force(config):
     return known[1]
 
 
-def send(state, method: str, params: dict):
-    """A worker command the gateway's role allows; a refusal raises RemoteRefused (nothing moved)."""
+def send(state, method: str, params: dict, while_waiting: Callable[[], None] | None = None):
+    """A worker command the gateway's role allows; a refusal raises RemoteRefused (nothing moved).
+    ``while_waiting`` is called once the command is out (``Bridge.call``)."""
     commands.authorize_gateway(method)
     try:
-        return state.bridge.call(method, params)
+        return state.bridge.call(method, params, while_waiting=while_waiting)
     except WorkerError as exc:
         refuse(f"{exc.code}: {exc}")
     except (WorkerUnavailable, TimeoutError) as exc:
@@ -200,25 +202,34 @@ def run_step(state, target, modes) -> dict:
 
     The step's audit row is written ahead: handed to the step path's one writer
     (``state.commit_writer``, :mod:`backend.runtime.commit_writer`: rows in order, committed
-    with the journal entry of the step before, one commit) before the step is sent,
-    committed while the worker takes the command and the box moves, and waited for before
-    the answer goes out, so an answered step always has its committed row, and the commit's
-    fsync costs the step only what outlasts the motion. A refused step gets a second row
+    with the journal entry of the step before, one commit) the moment the command is out,
+    committed while the worker takes it and the box moves, and waited for before the answer
+    goes out, so an answered step always has its committed row, and the commit's fsync costs
+    the step only what outlasts the motion. Handed over after the command is sent, not
+    before: the writer's ORM work holds the GIL for 1-2 ms, and the command then waited for
+    it (p95 of the command's way to the worker 2.1 ms). A refused step gets a second row
     saying why."""
     remote = state.remote_control
     require_holder(remote)
     check_target(state, target, modes)
     params = step_params(target, modes)
     holder = remote.holder
-    written = _audit_written_ahead(state, holder, "step", {"method": "step", "params": params})
+    written: list[Future] = []
+
+    def write_ahead() -> None:
+        written.append(_audit_written_ahead(state, holder, "step", {"method": "step", "params": params}))
     try:
-        return step_until_ended(state, params, lambda: None if remote.holder else "remote control withdrawn")
+        return step_until_ended(state, params, lambda: None if remote.holder else "remote control withdrawn",
+                                while_waiting=write_ahead)
     except RemoteRefused as exc:
-        _audit_written_ahead(state, holder, f"step refused: {exc}",
-                             {"method": "step", "params": params, "refused": str(exc)})
+        if not written:                 # refused before it was sent: the step's row all the same
+            write_ahead()
+        written.append(_audit_written_ahead(state, holder, f"step refused: {exc}",
+                                            {"method": "step", "params": params, "refused": str(exc)}))
         raise
     finally:
-        written.result()
+        for future in written:
+            future.result()
 
 
 def step_params(target, modes, settings: dict | None = None) -> dict:
@@ -229,7 +240,8 @@ def step_params(target, modes, settings: dict | None = None) -> dict:
     return params
 
 
-def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None]) -> dict:
+def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
+                     while_waiting: Callable[[], None] | None = None) -> dict:
     """Send ``step`` with ``params`` (checked by the caller) and wait until the worker ended it:
     ``measured``, ``loads``, ``converged`` (idle again, not ended early meanwhile), ``phase``,
     ``stiffness`` (the Jacobian the step ended with, published in the same tick; None while
@@ -241,8 +253,9 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None]) -
     the plans it ended early (a trip, a cancel, a fault, the e-stop).
 
     ``withdrawn`` is asked while the step runs: a reason, and the box holds and the step is
-    refused (RemoteRefused); the same after :data:`STEP_TIMEOUT_S`."""
-    started = send(state, "step", params)
+    refused (RemoteRefused); the same after :data:`STEP_TIMEOUT_S`. ``while_waiting`` is
+    called once the command is out (:func:`send`)."""
+    started = send(state, "step", params, while_waiting)
     deadline = time.monotonic() + STEP_TIMEOUT_S
     while True:
         snapshot = _snapshot(state)

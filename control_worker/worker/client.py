@@ -12,6 +12,7 @@ import queue
 import socket
 import threading
 import time
+from collections.abc import Callable
 
 
 class WorkerError(RuntimeError):
@@ -69,8 +70,11 @@ class WorkerClient:
     def call(self, method: str, timeout_s: float = 10.0, **params):
         return self.request(method, params, timeout_s)
 
-    def request(self, method: str, params: dict, timeout_s: float = 10.0):
-        """Send ``method`` with ``params`` (any names) and wait for the result."""
+    def request(self, method: str, params: dict, timeout_s: float = 10.0,
+                while_waiting: Callable[[], None] | None = None):
+        """Send ``method`` with ``params`` (any names) and wait for the result; ``while_waiting``,
+        if given, is called once the request is out, before the wait (work that must not delay
+        the request but may overlap the worker's answer; it must not raise)."""
         request_id = next(self._ids)
         waiter: queue.Queue = queue.Queue(1)
         with self._lock:
@@ -81,6 +85,8 @@ class WorkerClient:
         try:
             with self._send_lock:
                 self.sock.sendall(line.encode())
+            if while_waiting is not None:
+                while_waiting()
             response = waiter.get(timeout=timeout_s)
         except queue.Empty:
             raise TimeoutError(f"no answer to {method} within {timeout_s} s") from None

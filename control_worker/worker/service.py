@@ -249,6 +249,7 @@ class Worker:
         self.plan = None
         self.plan_name = ""
         self._record_wall_from = time.monotonic()   # where the next record's wall_s starts
+        self._ended: list = []          # results of steps ended in this tick, not yet journaled
         self._pending: str | None = None
         self._reading: tuple[list, list, int] | None = None     # a "read" request: poses, strokes, samples
         self._computing: concurrent.futures.Future | None = None   # a "compute" request, on its own thread
@@ -342,6 +343,14 @@ class Worker:
             self._publish(tick_s)
         except Exception as exc:  # noqa: BLE001
             self._fault(f"publishing the state failed: {exc!r}", exc)
+        # The steps that ended in this tick go to the journal after the tick is published: the
+        # journal thread, woken by a record, took the GIL from the rest of the tick (the plant's
+        # answer), and a step's end reached the shared memory ~0.4 ms later.
+        while self._ended:
+            try:
+                self._record(self._ended.pop(0))
+            except Exception as exc:  # noqa: BLE001
+                self._fault(f"journaling a step failed: {exc!r}", exc)
 
     def _control(self, tick_s: float) -> None:
         """The tick's control work (after the commands): any exception is a fault."""
@@ -457,7 +466,7 @@ class Worker:
             kind = request[0]
             try:
                 if kind == "record":
-                    self._record(request[1])
+                    self._ended.append(request[1])      # journaled once this tick is published
                     sent = None
                     continue
                 if kind == "iteration":

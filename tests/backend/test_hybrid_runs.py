@@ -471,7 +471,9 @@ class FakeWorker:
     def __init__(self, phases=(), ended_early: bool = False):
         self.phases, self.ended_early, self.calls, self.stepping = list(phases), ended_early, [], False
 
-    def call(self, method, params):
+    def call(self, method, params, while_waiting=None):
+        if while_waiting is not None:
+            while_waiting()
         self.calls.append((method, params))
         if method == "step":
             self.stepping = True

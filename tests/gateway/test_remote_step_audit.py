@@ -47,8 +47,11 @@ class _Worker:
         self.gate, self.refusal = gate, refusal
         self.audit_before_answer: bool | None = None
 
-    def call(self, method: str, params: dict) -> dict:
+    def call(self, method: str, params: dict, while_waiting=None) -> dict:
         assert method == "step" and params["target"] == TARGET
+        # the row is handed over once the command is out, not before (its ORM work would delay it)
+        self.handed_before_sent = self.gate.committing.wait(0.2)
+        while_waiting()
         self.audit_before_answer = self.gate.committing.wait(5)
         if self.refusal:
             raise WorkerError("refused", self.refusal)
@@ -96,6 +99,7 @@ def test_a_steps_row_is_committed_while_the_worker_takes_it_and_before_the_answe
     stepping.join(10)
     assert answered and answered[0]["converged"]
     assert state.bridge.audit_before_answer            # the commit overlapped the worker's round trip
+    assert not state.bridge.handed_before_sent         # and began only once the command was out
     [row] = _rows(state)
     assert row.message == f"gateway {HOLDER[0]} session {HOLDER[1]}: step"
     assert row.data["params"]["target"] == TARGET and row.data["session"] == HOLDER[1]

@@ -170,7 +170,12 @@ def test_journal_entries_linger_only_while_a_remote_session_holds_control():
 def test_bad_input_is_refused_and_nothing_is_queued(database):
     with pytest.raises(ValueError, match="linger_s"):
         database.writer.submit(lambda session: None, linger_s=-1.0)
-    database.writer.stop()
-    with pytest.raises(RuntimeError, match="stopped"):
-        database.writer.submit(lambda session: None)
     assert database.commits == []
+
+
+def test_a_job_handed_over_after_the_writer_stopped_is_committed_on_the_spot(database):
+    """Never refused (a remote step's audit row is handed over once its command is out)."""
+    database.writer.stop()
+    future = database.writer.submit(_audit_row(database, "late"))
+    assert future.done() and future.result() is None
+    assert _messages(database) == ["late"] and len(database.commits) == 1
