@@ -44,7 +44,7 @@ class _RecordingWorker(SimpleNamespace):
         records: list[dict] = []
         super().__init__(runner=SimpleNamespace(kinematics=Kinematics(preset("fifth-scale-left")), time_s=time_s),
                          timing=timing, records=records, _journaler=SimpleNamespace(put=records.append),
-                         _record_wall_from=time.monotonic() - 0.1)
+                         _record_wall_from=time.monotonic())
 
 
 def worker_record(result, time_s: float) -> dict:
@@ -52,6 +52,7 @@ def worker_record(result, time_s: float) -> dict:
     worker = _RecordingWorker(time_s)
     Worker._record(worker, result)
     (record,) = worker.records
+    record["wall_s"] = 0.1          # read off the wall clock: fixed, so an entry is the same each time it is made
     return record
 
 
