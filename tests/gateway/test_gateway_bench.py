@@ -7,6 +7,7 @@ import json
 import numpy as np
 
 from backend.cli import main
+from backend.gateway.bench import _targets
 
 KEYS = ("text_overhead_p50_ms", "text_overhead_p95_ms", "binary_overhead_p50_ms", "binary_overhead_p95_ms",
         "text_protocol_p50_ms", "text_protocol_p95_ms", "binary_protocol_p50_ms", "binary_protocol_p95_ms",
@@ -38,8 +39,6 @@ def test_the_table_names_every_key(capsys):
 def test_every_step_of_the_benchmark_moves():
     """A target equal to the one before (or to the opening pose) is no step for the binary
     protocol: its motion would be missing (500 steps once lost 4 around the sine's peaks)."""
-    from backend.gateway.bench import _targets
-
     for steps in range(20, 1001):
         targets = _targets(steps)
         assert len(targets) == steps and np.all(targets != 0.0) and np.all(np.diff(targets) != 0.0), steps
