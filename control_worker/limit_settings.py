@@ -31,7 +31,8 @@ STROKE_FRACTION = 0.95          # of each actuator's half stroke
 FORCE_FRACTION = 0.90           # of each actuator's rated force
 TRANSLATION_FRACTION = 0.5      # Cartesian x, y, z band: of the X actuators' half stroke
 INCREMENT_FRACTION = 0.2        # step increment (Cartesian and stroke): of the X half stroke
-FOLLOWING_FRACTION = 0.04       # following error: of the X half stroke
+FOLLOWING_FRACTION = 0.04       # following error: at most this of the X half stroke ...
+FOLLOWING_LAG_S = 0.016         # ... and at most the rated speed times this
 ROTATION_RAD = math.radians(5.0)
 ROTATION_INCREMENT_RAD = math.radians(2.0)
 FOLLOWING_TIME_S = 0.5
@@ -136,10 +137,16 @@ class LimitSettings(_Strict):
         - Increments: a fifth of the X half stroke and 2° per step, in Cartesian
           and in stroke targets (1/5th box 10.2 mm, full scale 50.8 mm): larger
           moves are made in several steps, each checked.
-        - Following error: 4 % of the X half stroke for 0.5 s (1/5th box 2.0 mm,
-          full scale 10.2 mm): 10× the residual error of a loaded P-only step
-          (Fig. 5.4, 0.1-0.2 mm), far below a stalled actuator's error (the
-          9.6 mm of issue 9 item 1).
+        - Following error: the rated speed × 16 ms, at most 4 % of the X half
+          stroke, for 0.5 s (0.8 mm on both presets' 50 mm/s actuators). A valve
+          is fully open at a servo error of rated speed / loop bandwidth (the
+          simulated analog loop: 1.25 mm at Kp·v_max = 40 /s), so 0.8 mm held
+          for half a second is a piston that does not follow: a stall at low
+          pressure winds the command ~1.0 mm ahead of the pistons (and the old
+          2.0 mm bound never tripped on it). It stays above what a working box
+          shows: the P loop's residual at the actuators' force limit (~0.14 mm
+          per kN, 0.56 mm at 4 kN) and the lag of the fastest ramp the
+          increment limit allows (~0.8 mm at its peak, for a few ms).
         - A dead channel: a reading bit-identical for 1 s. LVDT and load-cell
           noise (σ 1.5 µm, 2 N, over ADC steps of 0.4 µm, 0.03 N) makes two
           readings in a row identical a few percent of the time at most, so
@@ -156,7 +163,8 @@ class LimitSettings(_Strict):
             load=BandSettings.symmetric(_load_envelope(geometry, FORCE_FRACTION)),
             increment_cartesian=(increment,) * 3 + (ROTATION_INCREMENT_RAD,) * 3,
             increment_stroke=(increment,) * 6,
-            following_error_m=FOLLOWING_FRACTION * x_half_stroke,
+            following_error_m=min(FOLLOWING_FRACTION * x_half_stroke,
+                                  FOLLOWING_LAG_S * RATED_SPEED_M_S.get(geometry.name, 0.05)),
             following_error_time_s=FOLLOWING_TIME_S,
         )
 

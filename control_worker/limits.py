@@ -16,8 +16,14 @@ A latched band channel is widened to where the reading tripped (plus a margin
 of :data:`BACKOFF_MARGIN` of the half range), so holding there trips nothing;
 the widening stays after the reset until the reading is back inside its band.
 Motion after a reset may therefore only reduce each still-violated quantity:
-a target beyond the widened bound is refused, a reading beyond it trips. An
-``indicate`` trip latches only while its reading stays out of band.
+a reading beyond the widened bound trips, and a target must lie strictly
+inward of the tripping value itself (the margin is for the readings' noise,
+not for motion further out). An ``indicate`` trip latches only while its
+reading stays out of band.
+
+The latched trips and widened bounds survive a restart of the worker through
+:meth:`Limits.latched_state` and :meth:`Limits.restore_latched`;
+:attr:`Limits.generation` changes whenever they do.
 """
 
 from __future__ import annotations
@@ -85,6 +91,24 @@ class LimitEvent:
         d["kind"], d["action"] = self.kind.value, self.action.value
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict) -> LimitEvent:
+        """The event :meth:`to_dict` made (numbers may also be the texts "NaN",
+        "Infinity", "-Infinity" of :meth:`Limits.latched_state`). Raises
+        ValueError on a missing or unknown field, kind or action."""
+        if not isinstance(d, dict):
+            raise ValueError(f"a limit event must be a dict, got {type(d).__name__}")
+        fields = ("kind", "channel", "value", "limit", "action", "time_s", "before_motion")
+        if set(d) != set(fields):
+            raise ValueError(f"a limit event has the fields {', '.join(fields)}; got {', '.join(sorted(d))}")
+        if not isinstance(d["channel"], str) or not isinstance(d["before_motion"], bool):
+            raise ValueError("a limit event's channel is a text and before_motion a bool")
+        time_s = _number(d["time_s"], "time_s")
+        if not math.isfinite(time_s):
+            raise ValueError("a limit event's time_s must be finite")
+        return cls(LimitKind(d["kind"]), d["channel"], _number(d["value"], "value"),
+                   _number(d["limit"], "limit"), LimitAction(d["action"]), time_s, d["before_motion"])
+
     def describe(self) -> str:
         when = "target refused" if self.before_motion else f"tripped at t={self.time_s:.3f} s"
         return (f"{self.kind.value} limit on {self.channel}: {self.value:.9g} beyond "
@@ -142,6 +166,25 @@ def _outside(bounds, values) -> list[tuple[int, float, float]]:
     return out
 
 
+_NON_FINITE = {"NaN": math.nan, "Infinity": math.inf, "-Infinity": -math.inf}
+
+
+def _number(value, name: str) -> float:
+    """A float from JSON: a number, or one of the texts :func:`_json_number` writes."""
+    if isinstance(value, str) and value in _NON_FINITE:
+        return _NON_FINITE[value]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    return float(value)
+
+
+def _json_number(value: float):
+    """A float as strict JSON: non-finite ones as text (JSON has no NaN)."""
+    if math.isfinite(value):
+        return value
+    return "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
+
+
 def _band(band, name: str) -> Band:
     if not isinstance(band, Band):
         raise TypeError(f"{name} must be a Band, got {type(band).__name__}")
@@ -176,6 +219,12 @@ _BANDS = ((LimitKind.STROKE, "stroke", ACTUATOR_NAMES), (LimitKind.FORCE, "force
           (LimitKind.DISPLACEMENT, "displacement", DOF_NAMES), (LimitKind.LOAD, "load", DOF_NAMES))
 _NO_TIMERS = [None] * 6       # no following-error timer running
 _SENSOR_NAMES = tuple(f"{a} stroke" for a in ACTUATOR_NAMES) + tuple(f"{a} force" for a in ACTUATOR_NAMES)
+# The channels an event of each kind may name (a restored state is checked against them).
+_CHANNELS = {LimitKind.STROKE: ACTUATOR_NAMES, LimitKind.FORCE: ACTUATOR_NAMES,
+             LimitKind.DISPLACEMENT: DOF_NAMES, LimitKind.LOAD: DOF_NAMES,
+             LimitKind.INCREMENT: ACTUATOR_NAMES + DOF_NAMES, LimitKind.FOLLOWING_ERROR: ACTUATOR_NAMES,
+             LimitKind.SENSOR: _SENSOR_NAMES, LimitKind.KINEMATICS: ("pose",),
+             LimitKind.COMMAND: ACTUATOR_NAMES}
 
 
 class Limits:
@@ -207,6 +256,13 @@ class Limits:
         Rated piston speed, m/s: the command may not change faster.
     max_events : int
         Events kept in :attr:`events` (the oldest go; :attr:`dropped_events` counts them).
+
+    Attributes
+    ----------
+    generation : int
+        Incremented whenever the latched trips or the widened bounds change (a
+        latch, an unlatch, a reset, a widening dropped, a restore): a caller
+        that saves :meth:`latched_state` compares it each tick.
     """
 
     def __init__(self, stroke: Band, force: Band, displacement: Band, load: Band,
@@ -216,7 +272,9 @@ class Limits:
                  following_error_action: LimitAction = LimitAction.HOLD,
                  frozen_channel_s: float = 0.0, sensor_action: LimitAction = LimitAction.HOLD,
                  rated_speed_m_s=0.05, max_events: int = 1000):
-        self._widened: dict[tuple[LimitKind, int], float] = {}      # bound beyond the band, per side
+        # Per widened band channel: (the reading that tripped it, the bound beyond the band).
+        self._widened: dict[tuple[LimitKind, int], tuple[float, float]] = {}
+        self.generation = 0     # counts the changes of the latched trips and widened bounds
         for (_, attribute, _), band in zip(_BANDS, (stroke, force, displacement, load)):
             setattr(self, "_" + attribute, _band(band, attribute))
         self._refresh()
@@ -275,18 +333,32 @@ class Limits:
         self._refresh()
 
     def _refresh(self) -> None:
-        """Recompute the bounds checked every tick: the bands, latched channels widened."""
-        bounds = []
+        """Recompute the bounds in force: those checked every tick (the bands,
+        latched channels widened by the margin) and those of the targets (a
+        widened channel's target strictly inward of its tripping value)."""
+        bounds, targets = [], []
         for kind, attribute, _ in _BANDS:
             for j, (lo, hi) in enumerate(getattr(self, attribute).bounds):
-                wide = self._widened.get((kind, j))
-                if wide is not None:
-                    lo, hi = (lo, max(hi, wide)) if wide > hi else (min(lo, wide), hi)
+                target = ((lo, hi), (lo, hi))     # closed bounds, and the limits reported
+                widened = self._widened.get((kind, j))
+                if widened is not None:
+                    tripped, wide = widened
+                    if wide > tripped:            # tripped above the band
+                        inward = max(hi, math.nextafter(tripped, -math.inf))
+                        target = ((lo, inward), (lo, max(hi, tripped)))
+                        hi = max(hi, wide)
+                    else:
+                        inward = min(lo, math.nextafter(tripped, math.inf))
+                        target = ((inward, hi), (min(lo, tripped), hi))
+                        lo = min(lo, wide)
                 bounds.append((lo, hi))
+                targets.append(target)
         self._stroke_bounds = tuple(bounds[:6])
         self._actuator_bounds = tuple(bounds[:12])
         self._pose_bounds = tuple(bounds[12:18])
         self._cartesian_bounds = tuple(bounds[12:])
+        self._stroke_targets = tuple(targets[:6])
+        self._pose_targets = tuple(targets[12:18])
 
     @property
     def active(self) -> list[LimitEvent]:
@@ -301,9 +373,76 @@ class Limits:
     def reset(self) -> None:
         """The operator has dealt with the trips: unlatch them. A channel still
         out of band keeps its widened bound until it is back inside."""
-        self._latched.clear()
+        if self._latched:
+            self._latched.clear()
+            self.generation += 1
         self._following_since = [None] * 6
         self._last_readings = []
+
+    # ---- saved and restored (a worker restart) --------------------------------------------
+    def latched_state(self) -> dict:
+        """The latched trips and widened bounds, as strict JSON (non-finite numbers
+        as the texts "NaN", "Infinity", "-Infinity"): ``events``, each
+        :meth:`LimitEvent.to_dict`, and ``widened``, each band channel's kind,
+        channel, tripping value and widened bound. :meth:`restore_latched` takes it."""
+        events = [{k: _json_number(v) if isinstance(v, float) else v for k, v in e.to_dict().items()}
+                  for e in self._latched.values()]
+        widened = []
+        for (kind, j), (tripped, bound) in self._widened.items():
+            names = next(n for k, _, n in _BANDS if k is kind)
+            widened.append({"kind": kind.value, "channel": names[j], "tripped": tripped, "bound": bound})
+        return {"events": events, "widened": widened}
+
+    def restore_latched(self, state: dict) -> None:
+        """Latch again the trips and widened bounds of :meth:`latched_state`
+        (another :class:`Limits` of the same settings, e.g. before a worker
+        restart): motion is refused until :meth:`reset`, and the widened bounds
+        are in force until the readings are back in band. The events are not
+        recorded again in :attr:`events`. What is latched or widened here already
+        stays as it is. The whole state is checked first: a ValueError (a field
+        missing or unknown, a channel the kind does not have, a widened bound
+        not beyond its tripping value) changes nothing. A widening whose
+        tripping value is inside this band is not restored: the band is stricter."""
+        if not isinstance(state, dict) or not {"events", "widened"} <= set(state):
+            raise ValueError("a latched state is a dict with 'events' and 'widened'")
+        if not isinstance(state["events"], list) or not isinstance(state["widened"], list):
+            raise ValueError("a latched state's 'events' and 'widened' must be lists")
+        events = [LimitEvent.from_dict(d) for d in state["events"]]
+        for event in events:
+            if event.channel not in _CHANNELS[event.kind]:
+                raise ValueError(f"a latched {event.kind.value} trip on an unknown channel {event.channel!r}")
+        widened = {}
+        for d in state["widened"]:
+            if not isinstance(d, dict) or set(d) != {"kind", "channel", "tripped", "bound"}:
+                raise ValueError("a widened bound has the fields kind, channel, tripped, bound")
+            kind = LimitKind(d["kind"])
+            band = next(((a, n) for k, a, n in _BANDS if k is kind), None)
+            if band is None:
+                raise ValueError(f"{kind.value} has no band to widen")
+            attribute, names = band
+            if d["channel"] not in names:
+                raise ValueError(f"a widened {kind.value} bound on an unknown channel {d['channel']!r}")
+            j = names.index(d["channel"])
+            tripped, bound = _number(d["tripped"], "tripped"), _number(d["bound"], "bound")
+            if not (math.isfinite(tripped) and math.isfinite(bound)) or tripped == bound:
+                raise ValueError(f"the widened {kind.value} bound of {names[j]} must be finite and "
+                                 "beyond its tripping value")
+            lo, hi = getattr(self, attribute).bounds[j]
+            if bound > tripped > hi or bound < tripped < lo:
+                widened[(kind, j)] = (tripped, bound)
+            elif not lo <= tripped <= hi:
+                raise ValueError(f"the widened {kind.value} bound of {names[j]} ({bound!r}) is not "
+                                 f"beyond its tripping value ({tripped!r}) on the side it tripped")
+        changed = False
+        for event in events:
+            if self._latched.setdefault((event.kind, event.channel), event) is event:
+                changed = True
+        for key, value in widened.items():
+            if self._widened.setdefault(key, value) is value:
+                changed = True
+        if changed:
+            self.generation += 1
+            self._refresh()
 
     def _record(self, events: list[LimitEvent]) -> None:
         self.dropped_events += max(0, len(self.events) + len(events) - self.events.maxlen)
@@ -316,23 +455,27 @@ class Limits:
         for key in [k for k, e in self._latched.items()
                     if k[0] in kinds and e.action is LimitAction.INDICATE and k not in present]:
             del self._latched[key]
+            self.generation += 1
         new = [e for e in candidates if (e.kind, e.channel) not in self._latched]
         for event in new:
             self._latched[(event.kind, event.channel)] = event
             if event.action is not LimitAction.INDICATE and math.isfinite(event.value):
                 self._widen(event)
         if new:
+            self.generation += 1
             self._record(new)
         return new
 
     def _widen(self, event: LimitEvent) -> None:
-        """Widen a band channel to the reading that tripped it, plus the back-off margin."""
+        """Widen a band channel to the reading that tripped it, plus the back-off
+        margin; the tripping value is kept, as the bound of the targets."""
         for kind, attribute, names in _BANDS:
             if kind is event.kind:
                 j = names.index(event.channel)
                 lo, hi = getattr(self, attribute).bounds[j]
                 margin = BACKOFF_MARGIN * 0.5 * (hi - lo)
-                self._widened[(kind, j)] = event.value + (margin if event.value > hi else -margin)
+                self._widened[(kind, j)] = (event.value,
+                                            event.value + (margin if event.value > hi else -margin))
                 self._refresh()
                 return
 
@@ -345,6 +488,7 @@ class Limits:
             lo, hi = bounds[key[1]]
             if lo <= values[key[1]] <= hi:
                 del self._widened[key]
+                self.generation += 1
                 self._refresh()
 
     # ---- pure ----------------------------------------------------------------------------
@@ -369,8 +513,9 @@ class Limits:
     def check_target(self, pose, strokes, previous_pose, previous_strokes, time_s: float = 0.0) -> None:
         """Refuse a step whose target or increment is out of bounds (raises, records).
 
-        A latched channel's bound is its widened one: a target may back off
-        part of the way, never further out.
+        A widened channel's bound is the value that tripped it, exclusive: a
+        target may back off part of the way, never stay there or go further out
+        (the margin beyond it is for the readings only).
         """
         events = (self._band_events(LimitKind.STROKE, self.stroke.action, strokes, time_s)
                   + self._band_events(LimitKind.DISPLACEMENT, self.displacement.action, pose, time_s))
@@ -386,9 +531,13 @@ class Limits:
 
     def _band_events(self, kind: LimitKind, action: LimitAction, values, time_s: float) -> list[LimitEvent]:
         names = ACTUATOR_NAMES if kind is LimitKind.STROKE else DOF_NAMES
-        bounds = self._stroke_bounds if kind is LimitKind.STROKE else self._pose_bounds
-        return [LimitEvent(kind, names[j], value, limit, action, time_s, True)
-                for j, value, limit in _outside(bounds, values)]
+        targets = self._stroke_targets if kind is LimitKind.STROKE else self._pose_targets
+        events = []
+        for j, value, limit in _outside([closed for closed, _ in targets], values):
+            (lo, _), (reported_lo, reported_hi) = targets[j]
+            events.append(LimitEvent(kind, names[j], value, reported_lo if limit == lo else reported_hi,
+                                     action, time_s, True))
+        return events
 
     def _refuse(self, events: list[LimitEvent]) -> None:
         if events:
@@ -502,6 +651,14 @@ class Limits:
             candidates.append(LimitEvent(LimitKind.COMMAND, ACTUATOR_NAMES[j], value, limit,
                                          action, time_s, False))
         return clamped, self._latch(candidates, (LimitKind.COMMAND,))
+
+    def unchanged_channels(self, time_s: float, age_s: float) -> list[str]:
+        """The stroke and force channels whose reading has not changed for longer than
+        ``age_s`` (s), by name: a sensor that may have died without tripping yet (the
+        frozen check waits ``frozen_channel_s``). Empty while that check is off."""
+        if self.frozen_channel_s <= 0 or len(self._changed_s) != len(_SENSOR_NAMES):
+            return []
+        return [name for name, changed in zip(_SENSOR_NAMES, self._changed_s) if time_s - changed > age_s]
 
     def kinematics_fault(self, time_s: float) -> list[LimitEvent]:
         """A tick whose strokes give no pose: the new trip, if it is not latched yet."""

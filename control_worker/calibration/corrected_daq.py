@@ -48,6 +48,12 @@ class GainCorrectedDaq:
     def read_servo_errors(self) -> list[float]:
         return [e / k for e, k in zip(self.daq.read_servo_errors(), self._scale)]
 
+    def read_commands(self) -> list[float] | None:
+        """The command the DAQ outputs now, in these units (None if it cannot tell)."""
+        read = getattr(self.daq, "read_commands", None)
+        raw = None if read is None else read()
+        return None if raw is None else [c / k for c, k in zip(raw, self._scale)]
+
     def write_commands(self, strokes_m) -> None:
         self.daq.write_commands([c * k for c, k in zip(strokes_m, self._scale)])
 

@@ -4,17 +4,30 @@ target(t) = centre + amplitude·w(t) for t in [0, cycles / f], where w is a unit
 waveform (sine, triangle, square, ramp, or a linear-chirp sweep from
 ``frequency_hz`` to ``end_frequency_hz``) and the centre is the present pose
 or strokes plus ``offset`` (reached first by a ramp-hold step). Every waveform
-starts at w(0) = 0 and the motion ends at the centre; the runner's per-tick
-command cap still applies (a square wave's edges become slopes at the
-actuators' rated speed).
+starts at w(0) = 0 and the motion ends at the centre.
+
+What a motion asks of each actuator (:meth:`FunctionGenerator.demand`): the
+peak speed of its stroke along the smooth parts, and its largest step. A
+square wave is a true step at each edge (and from the centre at the start), a
+ramp (sawtooth) falls back from its peak to the centre in a step every period,
+and a motion that does not end where w = 0 returns to the centre in a step: a
+piston follows a step only as fast as its rated speed allows, so the runner
+refuses such a motion unless its steps are within one tick at that speed.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Literal
+from dataclasses import dataclass
+from typing import Callable, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+#: Values of w on [−1, 1] at which a motion's strokes are evaluated for their
+#: speed: the slope dl/dw by differences over 1/500 of the amplitude (a sine's
+#: peak speed is then found within 1e-6 of 2πfA).
+SPEED_POINTS = 1001
 
 Six = tuple[float, float, float, float, float, float]
 
@@ -60,6 +73,37 @@ def waveform(settings: FunctionSettings, t: float) -> float:
     return phase                                   # ramp (sawtooth) 0 → 1
 
 
+@dataclass(frozen=True)
+class StrokeDemand:
+    """What a function-generator motion asks of each actuator (SI units).
+
+    ``speed_m_s``: peak stroke speed of the smooth parts; ``step_m``: the
+    largest stroke step the waveform makes in no time; ``step_kind``: what that
+    step is, "edge" (a square wave's), "flyback" (a ramp's, each period) or
+    "end" (the return to the centre of a motion that does not end at w = 0),
+    None without a step.
+    """
+
+    speed_m_s: tuple[float, ...]
+    step_m: tuple[float, ...]
+    step_kind: tuple[str | None, ...]
+
+
+def _rate(settings: FunctionSettings, w: np.ndarray) -> tuple[float, np.ndarray]:
+    """(r, q(w)) with |dw/dt| ≤ r·q(w) wherever the waveform passes w smoothly."""
+    f = settings.frequency_hz
+    if settings.shape in ("sine", "sweep"):
+        # w = sin(φ): |dw/dt| = φ'·√(1 − w²); a sweep's φ' is 2π times its frequency
+        # of the moment, at most the larger end.
+        fastest = max(f, settings.end_frequency_hz or f)
+        return 2 * math.pi * fastest, np.sqrt(np.clip(1.0 - w * w, 0.0, 1.0))
+    if settings.shape == "triangle":
+        return 4.0 * f, np.ones_like(w)                  # 0 → 1 in a quarter period
+    if settings.shape == "ramp":
+        return f, (w >= 0.0).astype(float)               # 0 → 1 in a period
+    return 0.0, np.zeros_like(w)                         # square: flat between its edges
+
+
 class FunctionGenerator:
     """The target of the motion at any time.
 
@@ -84,6 +128,45 @@ class FunctionGenerator:
 
     def finished(self, time_s: float) -> bool:
         return time_s - self.start_time_s >= self.settings.duration_s
+
+    def demand(self, strokes_of: Callable[[np.ndarray], np.ndarray], scale: float = 1.0,
+               points: int = SPEED_POINTS) -> StrokeDemand:
+        """Peak stroke speeds and steps of the motion, its amplitude times ``scale``.
+
+        ``strokes_of`` maps targets, shape (n, 6), to strokes (n, 6): the
+        kinematics' ``inverse_many`` in Cartesian space, the identity in actuator
+        space. Every target is centre + amplitude·w, so stroke_j(t) = g_j(w(t))
+        and its speed is |g_j'(w)|·|dw/dt|: g_j' by differences over ``points``
+        values of w on [−1, 1], |dw/dt| from the waveform (sine 2πf√(1 − w²),
+        a sweep's at its faster end, triangle 4f, ramp f). The steps: a square
+        wave's 0 → 1 at the start and ±1 → ∓1 at its edges, a ramp's 1 → 0 each
+        period, and w at the end → 0 (the return to the centre).
+        """
+        s = self.settings
+        amplitude = np.asarray(s.amplitude, dtype=float) * scale
+        centre = np.asarray(self.centre, dtype=float)
+        w = np.linspace(-1.0, 1.0, points)
+        strokes = np.asarray(strokes_of(centre + np.outer(w, amplitude)), dtype=float)
+        slopes = np.abs(np.diff(strokes, axis=0)) / np.diff(w)[:, None]
+        rate, weight = _rate(s, 0.5 * (w[1:] + w[:-1]))
+        speed = rate * np.max(slopes * weight[:, None], axis=0)
+        w_end = waveform(s, s.duration_s * (1.0 - 1e-12))          # its last value
+        steps = [("end", w_end, 0.0)]
+        if s.shape == "square":
+            steps.append(("edge", 0.0, 1.0))
+            if s.cycles > 0.5:
+                steps.append(("edge", 1.0, -1.0))
+            if s.cycles > 1.0:
+                steps.append(("edge", -1.0, 1.0))
+        if s.shape == "ramp" and s.cycles > 1.0:
+            steps.append(("flyback", 1.0, 0.0))
+        ends = np.array([[a, b] for _, a, b in steps]).ravel()
+        at = np.asarray(strokes_of(centre + np.outer(ends, amplitude)), dtype=float).reshape(len(steps), 2, 6)
+        sizes = np.abs(at[:, 1] - at[:, 0])
+        largest = np.argmax(sizes, axis=0)
+        return StrokeDemand(
+            speed_m_s=tuple(speed.tolist()), step_m=tuple(sizes.max(axis=0).tolist()),
+            step_kind=tuple(steps[k][0] if sizes[k, j] > 0 else None for j, k in enumerate(largest)))
 
     def envelope(self, points_per_period: int = 200) -> list[list[float]]:
         """Points that bound the whole motion, for checking limits before it starts.

@@ -15,6 +15,23 @@ the displacement commands of the load-controlled axes. One step N:
 
 Each ramp is a ramp-hold step with the digital integrator (§5.2).
 
+Beyond the report, a step whose load does not follow its displacement ends with
+the command held, before the box pushes a yielding specimen across its stroke:
+
+- the load targets are checked against the Cartesian load band before
+  anything moves (:class:`~control_worker.limits.LimitViolation`);
+- a displacement budget: the load axes' command may move from where the step
+  started at most ``displacement_budget_factor`` times what K̃_LL⁻¹·(f̃ᵗ − f̃)
+  predicts for the step's load change (Eq. 5.14 with G̃ = 1), at least
+  ``BUDGET_FLOOR_INCREMENTS`` iterative increments, never more than
+  ``max_step_displacement`` (:class:`SpecimenYielding`);
+- a collapsed tangent stiffness: the secant Δf_i/Δu_i of an iterative ramp
+  (Eqs. 5.16-5.17 along one load axis) below ``yield_stiffness_fraction`` of
+  the initial K_ii for ``yield_iterations`` ramps in a row (:class:`SpecimenYielding`);
+- a load that does not approach its target: the worst load error in
+  tolerances (Eq. 5.18) not ``stagnation_fraction`` smaller than
+  ``stagnation_iterations`` ramps before (:class:`LoadNotApproaching`).
+
 With ``predictor`` on (the default) the load axes also move in the directional
 ramp, by what K̃ and its change along the path predict, and the iterative
 increments allow for the servo's lag (``load_predictor.py``): on the RC-pier
@@ -38,6 +55,7 @@ from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import StepResult, StepRunner
 from control_worker.geometry import DOF_NAMES
 from control_worker.kinematics import as_pose
+from control_worker.limits import LimitEvent, LimitKind, LimitViolation
 
 Six = tuple[float, float, float, float, float, float]
 
@@ -67,6 +85,49 @@ class MixedModeSettings(BaseModel):
         (0.02, 20.0), description="updated K_ii within these multiples of the initial K_ii")
     directional: RampHoldSettings = RampHoldSettings(ramp_time_s=2.0, hold_time_s=1.0)
     iterative: RampHoldSettings = RampHoldSettings(ramp_time_s=1.0, hold_time_s=0.5)
+    # Safeguards against a specimen that yields under load control. The defaults leave the
+    # report's three experiments (Figs. 5.11, 5.13, 5.14; seeds 0-2, predictor on and off,
+    # elastic and measured K) and the skew-bridge hybrid run untouched: there the load axis
+    # (z) moves at most 0.21 mm in a step against its 2 mm budget, its iterative secants
+    # stay at 93-100 % of the initial K_zz, and the worst load error shrinks by 78 % or
+    # more over three iterative ramps.
+    displacement_budget_factor: float = Field(
+        3.0, ge=1.0, le=100.0,
+        description="a step's load axes may move this many times what K̃_LL⁻¹·(f̃ᵗ − f̃) predicts "
+                    "for its load change (at least 2 max_increment): 3 leaves room for a specimen "
+                    "at a third of the stiffness K̃ had when the step began and stops one that "
+                    "needs more")
+    max_step_displacement: Six = Field(
+        (5e-3, 5e-3, 5e-3, 0.05, 0.05, 0.05),
+        description="the load axes never move further than this in one step, m and rad: 5 mm "
+                    "is about 4 yield drifts of the RC pier and a fifth of the 1/5th-scale box's "
+                    "±25.4 mm Cartesian band; 0.05 rad (2.9°) about 4 of its torsional yield "
+                    "rotations")
+    yield_stiffness_fraction: float = Field(
+        0.1, gt=0.0, lt=1.0,
+        description="an iterative ramp's measured secant Δf_i/Δu_i on a load axis (moved more "
+                    "than its noise floor) below this fraction of the initial K_ii is a yielding "
+                    "specimen: the RC pier's plateau is 0-3 %, its cracked branch ~30 %")
+    yield_iterations: int = Field(
+        2, ge=1, le=200,
+        description="that many such ramps in a row hold the box: one alone may be a piston "
+                    "stopped anywhere within its stroke tolerance (more than max_iterations: off)")
+    stagnation_iterations: int = Field(
+        3, ge=1, le=200,
+        description="the worst load error, in tolerances (Eq. 5.18), is compared with the one "
+                    "that many iterative ramps before (more than max_iterations: off)")
+    stagnation_fraction: float = Field(
+        0.2, gt=0.0, lt=1.0,
+        description="... and must have shrunk by at least this fraction: a gain of 0.85 on a "
+                    "servo that follows half of each command shrinks it by 81 % in three ramps")
+
+    @field_validator("max_step_displacement")
+    @classmethod
+    def _plausible_cap(cls, value: Six) -> Six:
+        if any(not 0 < v <= 0.25 for v in value[:3]) or any(not 0 < v <= 0.5 for v in value[3:]):
+            raise ValueError("max_step_displacement must be positive, at most 0.25 m and 0.5 rad "
+                             "(a larger value is a unit typed wrong)")
+        return value
 
     @field_validator("load_tolerance", "max_increment", "noise_floor")
     @classmethod
@@ -92,6 +153,41 @@ class MixedModeSettings(BaseModel):
 
 class MixedModeNotConverged(StepFault):
     """The load iteration hit its cap; the platform holds the last command."""
+
+
+class LoadRunaway(StepFault):
+    """A step's load axes moved without their loads following; the platform holds
+    the last command (nothing further was sent)."""
+
+
+class SpecimenYielding(LoadRunaway):
+    """A load axis used up its displacement budget, or its tangent stiffness collapsed."""
+
+
+class LoadNotApproaching(LoadRunaway):
+    """The worst load error stopped shrinking over the last iterative ramps."""
+
+
+#: A step's displacement budget is at least this many iterative increments
+#: (``max_increment``): a small load change still gets room for the servo's lag
+#: and a stroke-tolerance stop (2 mm, 0.02 rad by default).
+BUDGET_FLOOR_INCREMENTS = 2.0
+_LOAD_NAMES = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
+
+
+def _load_text(axis: int, value: float) -> str:
+    """A load as the operator reads it: forces in kN, moments in N·m."""
+    return f"{value / 1e3:.2f} kN" if axis < 3 else f"{value:.1f} N·m"
+
+
+def _percent(ratio: float) -> str:
+    text = f"{ratio * 100:.0f}"
+    return ("0" if text == "-0" else text) + " %"
+
+
+def _distance_text(axis: int, value: float) -> str:
+    """A displacement: translations in mm, rotations in mrad."""
+    return f"{value * 1e3:.2f} mm" if axis < 3 else f"{value * 1e3:.1f} mrad"
 
 
 @dataclass
@@ -257,33 +353,50 @@ class MixedModeController:
         axes = [i for i, m in enumerate(modes) if m is ControlMode.LOAD]
         shown = [i for i in range(6) if i not in axes]
         s = self.settings
+        self._check_load_targets(target, axes)                           # before anything moves
         if self._last_u is None:
             # Baseline for the first Broyden increment: a zero-length ramp where the box is.
             baseline = yield self.command.copy(), s.iterative
             self._last_u, self._last_f = baseline.measured, baseline.loads
+        start = self.command.copy()                                      # where the step starts
+        budget = self._budget(target, axes)
         command = self.command.copy()
         command[shown] = target[shown]                                   # Eqs. (5.7), (5.8)
         predictor = self.predictor if axes else None
         if predictor is not None:
             command[axes] += predictor.directional(self.stiffness, target, self._last_u,
                                                    self._last_f, axes)
+            beyond = np.abs(command[axes] - start[axes]) > budget
+            if np.any(beyond):          # only with a cap below one increment
+                command[np.array(axes)[beyond]] = (start[axes] + np.sign(command[axes] - start[axes])
+                                                   * budget)[beyond]
         ramps = [(yield command.copy(), s.directional)]
         updates = int(self._update_stiffness(ramps[-1]))                 # Eq. (5.9)
         if predictor is not None:
             predictor.directional_done(self.stiffness, ramps[-1].measured, axes)
         tolerance = np.array(s.load_tolerance)[axes]
         iterations = 0
+        worst = []                                   # the worst |error| / tolerance after each ramp
+        soft = np.zeros(len(axes), dtype=int)        # ramps in a row with a collapsed secant
         while True:
             error = target[axes] - ramps[-1].loads[axes]
             if np.all(np.abs(error) <= tolerance):                       # Eq. (5.18)
                 break
-            if iterations == s.max_iterations:
-                self.command = command
-                worst = int(np.argmax(np.abs(error) / tolerance))
-                raise MixedModeNotConverged(
-                    f"load on {DOF_NAMES[axes[worst]]} still {error[worst]:+.1f} from target "
-                    f"after {iterations} iterations (tolerance {tolerance[worst]:g}); holding")
-            increment = self._increment(error, axes)                     # Eq. (5.14)
+            worst.append(float(np.max(np.abs(error) / tolerance)))
+            try:
+                if iterations:
+                    soft = self._check_tangent(ramps, axes, soft, command - start)
+                    self._check_approach(worst, error, target, axes)
+                if iterations == s.max_iterations:
+                    worst_axis = int(np.argmax(np.abs(error) / tolerance))
+                    raise MixedModeNotConverged(
+                        f"load on {DOF_NAMES[axes[worst_axis]]} still {error[worst_axis]:+.1f} from "
+                        f"target after {iterations} iterations (tolerance {tolerance[worst_axis]:g}); holding")
+                increment = self._within_budget(self._increment(error, axes),         # Eq. (5.14)
+                                                command[axes] - start[axes], budget, axes, ramps[-1])
+            except StepFault:
+                self.command = command           # held: the last command sent
+                raise
             command[axes] += increment
             ramps.append((yield command.copy(), s.iterative))
             if predictor is not None:
@@ -297,3 +410,91 @@ class MixedModeController:
                                measured=last.measured, loads=last.loads, iterations=iterations,
                                converged=True, stiffness=self.stiffness.copy(),
                                broyden_updates=updates, ramps=ramps)
+
+    # ---- safeguards against a yielding specimen ---------------------------------------
+    def _check_load_targets(self, target: np.ndarray, axes: list[int]) -> None:
+        """Refuse a load target outside the Cartesian load band, before any motion."""
+        limits = getattr(self.runner, "limits", None)
+        if limits is None or not axes:
+            return
+        band = limits.load
+        events = [LimitEvent(LimitKind.LOAD, DOF_NAMES[i], float(target[i]),
+                             float(band.upper[i] if target[i] > band.upper[i] else band.lower[i]),
+                             band.action, float(self.runner.time_s), True)
+                  for i in axes if not band.lower[i] <= target[i] <= band.upper[i]]
+        if events:
+            raise LimitViolation(events)
+
+    def _budget(self, target: np.ndarray, axes: list[int]) -> np.ndarray:
+        """How far the load axes' command may move in this step (m, rad): the factor times
+        K̃_LL⁻¹·(f̃ᵗ − f̃) (Eq. 5.14 with G̃ = 1) for the step's load change, at least the
+        floor, at most the cap."""
+        s = self.settings
+        if not axes:
+            return np.zeros(0)
+        change = target[axes] - self._last_f[axes]
+        sub = self.stiffness[np.ix_(axes, axes)]
+        try:
+            predicted = np.abs(np.linalg.solve(sub, change))
+        except np.linalg.LinAlgError:
+            predicted = np.abs(change / np.diag(sub))
+        floor = BUDGET_FLOOR_INCREMENTS * np.array(s.max_increment)[axes]
+        cap = np.array(s.max_step_displacement)[axes]
+        return np.minimum(cap, np.maximum(floor, s.displacement_budget_factor * predicted))
+
+    def _within_budget(self, increment: np.ndarray, moved: np.ndarray, budget: np.ndarray,
+                       axes: list[int], last: StepResult) -> np.ndarray:
+        """The increment cut at the budget's edge; raises once an axis at its edge is
+        asked to go further (the command stays where it is)."""
+        wanted = moved + increment
+        beyond = np.abs(wanted) > budget
+        at_edge = np.abs(moved) >= budget * (1.0 - 1e-9)
+        for k in np.flatnonzero(beyond & at_edge):
+            axis = axes[k]
+            raise SpecimenYielding(
+                f"the specimen is yielding in {DOF_NAMES[axis]}: {_LOAD_NAMES[axis]} "
+                f"{_load_text(axis, last.loads[axis])} after {_distance_text(axis, abs(moved[k]))} "
+                f"(budget {_distance_text(axis, budget[k])}); holding")
+        if not np.any(beyond):
+            return increment
+        return np.where(beyond, np.sign(wanted) * budget - moved, increment)
+
+    def _check_tangent(self, ramps: list[StepResult], axes: list[int], soft: np.ndarray,
+                       moved: np.ndarray) -> np.ndarray:
+        """Count, per load axis, the iterative ramps in a row whose secant Δf_i/Δu_i
+        (Eqs. 5.16-5.17 along the axis) fell below the fraction of the initial K_ii;
+        raises at ``yield_iterations``. A ramp that moved the axis less than its noise
+        floor measures nothing and leaves the count as it is."""
+        s = self.settings
+        du = ramps[-1].measured - ramps[-2].measured
+        df = ramps[-1].loads - ramps[-2].loads
+        soft = soft.copy()
+        for k, axis in enumerate(axes):
+            if abs(du[axis]) < s.noise_floor[axis]:
+                continue
+            ratio = df[axis] / du[axis] / self._initial_diagonal[axis]
+            soft[k] = soft[k] + 1 if ratio < s.yield_stiffness_fraction else 0
+            if soft[k] >= s.yield_iterations:
+                raise SpecimenYielding(
+                    f"the specimen is yielding in {DOF_NAMES[axis]}: tangent stiffness "
+                    f"{_percent(ratio)} of the initial one; {_LOAD_NAMES[axis]} "
+                    f"{_load_text(axis, ramps[-1].loads[axis])} after "
+                    f"{_distance_text(axis, abs(moved[axis]))}; holding")
+        return soft
+
+    def _check_approach(self, worst: list[float], error: np.ndarray, target: np.ndarray,
+                        axes: list[int]) -> None:
+        """Raise when the worst load error (in tolerances, Eq. 5.18) is not
+        ``stagnation_fraction`` smaller than ``stagnation_iterations`` ramps before."""
+        s = self.settings
+        n = s.stagnation_iterations
+        if len(worst) <= n or worst[-1] < (1.0 - s.stagnation_fraction) * worst[-1 - n]:
+            return
+        tolerance = np.array(s.load_tolerance)[axes]
+        k = int(np.argmax(np.abs(error) / tolerance))
+        axis = axes[k]
+        raise LoadNotApproaching(
+            f"the load is not approaching its target in {DOF_NAMES[axis]}: {_LOAD_NAMES[axis]} "
+            f"{_load_text(axis, target[axis] - error[k])} against {_load_text(axis, target[axis])}, "
+            f"{worst[-1]:.1f} tolerances off after {len(worst) - 1} iterations "
+            f"({worst[-1 - n]:.1f} {n} iterations before); holding")

@@ -76,6 +76,25 @@ class RampHoldSettings(BaseModel):
         description="|force| / rated capacity at which the integrator stops (the RC pier's "
                     "3 mm orbit converges with Z2 at 0.91)")
 
+    def check_within(self, bounds: RampHoldSettings) -> None:
+        """Refuse per-step settings looser than ``bounds`` (the configuration in force)
+        where looser is less safe: a valve taken as saturated later, more integrator
+        authority, a longer wait before a timeout holds, the integrator running closer
+        to the actuators' capacity.
+
+        Raises
+        ------
+        ValueError
+            Naming each setting and the configuration's bound.
+        """
+        looser = [f"{name} {getattr(self, name):g} > {getattr(bounds, name):g}"
+                  for name in ("saturation_error_m", "integrator_limit_m", "convergence_timeout_s",
+                               "force_fraction")
+                  if getattr(self, name) > getattr(bounds, name)]
+        if looser:
+            raise ValueError("step settings beyond the configuration's ramp_hold: " + "; ".join(looser)
+                             + " (an admin widens the configuration)")
+
     @field_validator("tolerance_m")
     @classmethod
     def _positive(cls, value: Six) -> Six:
@@ -183,7 +202,7 @@ class RampHoldStep:
                 worst = self._worst_error()
                 raise ConvergenceTimeout(
                     f"strokes not within tolerance after {s.convergence_timeout_s:g} s "
-                    f"(worst error {worst * 1e3:.4f} mm); holding the last command")
+                    f"(worst error {worst * 1e3:.4f} mm); holding at the measured strokes")
             else:
                 gain_dt = s.integrator_gain_per_s * (time_s - self._last_time)             # Eq. (5.4)
                 self._last_time = time_s

@@ -26,8 +26,9 @@ import numpy as np
 
 from control_worker.control.auto_balance import AutoBalance, AutoBalanceSettings, AutoBalanceTimeout
 from control_worker.control.faults import StepFault
-from control_worker.control.function_generator import FunctionGenerator, FunctionSettings
+from control_worker.control.function_generator import FunctionGenerator, FunctionSettings, StrokeDemand
 from control_worker.control.ramp_hold import ConvergenceTimeout, RampHoldSettings, RampHoldStep
+from control_worker.geometry import ACTUATOR_NAMES, DOF_NAMES
 from control_worker.hardware.daq import Daq, Pressure
 from control_worker.kinematics import Kinematics, KinematicsError, as_pose
 from control_worker.limits import LimitAction, LimitEvent, LimitKind, Limits, LimitViolation
@@ -39,6 +40,17 @@ __all__ = ["ControllerBusy", "ControllerStopped", "PressureInterlock", "StepFaul
 # with this margin: a piston cannot follow faster, so more is only a jump (a
 # late tick, a bug) that would open the valve fully.
 COMMAND_SPEED_MARGIN = 1.1
+
+# A function generator may ask each actuator for this fraction of its rated speed
+# at most (its steps: this speed for one tick). A function has no convergence
+# phase: the lag of the proportional loop is what the specimen gets. At the rated
+# speed the valve is fully open (the servo error 1/Kp, 1.25 mm in the simulation)
+# with nothing left to correct the lag or the flow a load takes away
+# (Q ∝ √(Ps − p_L)); at 0.9 the error is 1.1 mm, under the 2 mm following-error
+# limit. A ramp-hold step may ask for the rated speed itself: its ramp is a
+# transient the convergence phase corrects, and the per-tick cap (1.1 ×) does not
+# bind at it.
+FUNCTION_SPEED_MARGIN = 0.9
 
 _KIND_ORDER = tuple(LimitKind)
 
@@ -213,11 +225,21 @@ class StepRunner:
         self.activity: _StepActivity | _BalanceActivity | _FunctionActivity | None = None
         self.last_result: StepResult | None = None
         strokes = daq.read_strokes()
-        self.target_strokes = np.array(strokes)
-        self.target_pose = kinematics.forward(strokes)
-        # Whatever the DAQ outputs now: feedback + servo error. Nothing is written
-        # until the first tick, so starting the controller never moves the box.
-        self.command = list(map(float, np.add(strokes, daq.read_servo_errors())))
+        # Whatever the DAQ outputs now: feedback + servo error (where a reading is not a
+        # number, the command the DAQ says it holds). Nothing is written until the first
+        # tick, so starting the controller never moves the box.
+        command = np.add(strokes, daq.read_servo_errors())
+        if not np.all(np.isfinite(command)):
+            held = getattr(daq, "read_commands", lambda: None)()
+            if held is not None:
+                command = np.where(np.isfinite(command), command, held)
+        self.command = list(map(float, command))
+        # A channel that reads no number is taken where its command is (a sensor trip holds it).
+        self.target_strokes = np.where(np.isfinite(strokes), strokes, command)
+        try:
+            self.target_pose = kinematics.forward(self.target_strokes)
+        except (KinematicsError, ValueError):
+            self.target_pose = np.zeros(6)      # no pose: the first tick trips, the box holds
         self.integrator = np.array(self.command) - self.target_strokes
         # The servo error at valve null: the integrator constant a fault resets to.
         self.balance_offset = self.integrator.copy()
@@ -469,7 +491,8 @@ class StepRunner:
 
     # ---- starting a step ---------------------------------------------------------------
     def start_step(self, target_pose, settings: RampHoldSettings | None = None) -> None:
-        """Begin a ramp-hold step to a Cartesian target (checked before any motion)."""
+        """Begin a ramp-hold step to a Cartesian target (checked before any motion:
+        the limits, then the ramp's peak speed against the rated one, a ValueError)."""
         target = as_pose(target_pose, "target")
         self._start(target, self.kinematics.inverse(target), settings or self.settings)
 
@@ -485,6 +508,11 @@ class StepRunner:
 
         The whole path is checked against the limits first: the corners of its
         envelope and one period densely sampled (:meth:`FunctionGenerator.envelope`).
+        Then its speed: a motion asking any actuator for more than
+        :data:`FUNCTION_SPEED_MARGIN` of its rated speed, on its smooth parts or
+        in a step within one tick (:meth:`FunctionGenerator.demand`), is refused
+        with a ValueError naming the largest amplitude and frequency it could have
+        (the per-tick command cap would otherwise distort it silently).
         A non-zero offset is refused: ramp to the centre with a step first.
         """
         self._check_can_move()
@@ -502,7 +530,68 @@ class StepRunner:
             poses, strokes = np.array([self.kinematics.forward(p, guess=self.target_pose)
                                        for p in points]), points
         self.limits.check_path(poses, strokes, self.time_s)
+        self._refuse_too_fast(generator, self.kinematics.inverse_many if cartesian else np.asarray)
         self._begin(_FunctionActivity(generator, self.kinematics, self.integrator))
+
+    def _refuse_too_fast(self, generator: FunctionGenerator, strokes_of) -> None:
+        """ValueError if the motion asks an actuator for more than the speed it may have."""
+        allowed = FUNCTION_SPEED_MARGIN * np.array(self.limits.rated_speed_m_s)
+        period = self.daq.period_s
+
+        def ratios(demand: StrokeDemand) -> tuple[np.ndarray, np.ndarray]:
+            """Asked / allowed per actuator: on the smooth parts, and in a step."""
+            return np.array(demand.speed_m_s) / allowed, np.array(demand.step_m) / period / allowed
+
+        demand = generator.demand(strokes_of)
+        smooth, stepped = ratios(demand)
+        worst = np.maximum(smooth, stepped)
+        if np.all(worst <= 1.0):
+            return
+        # The amplitude that can be followed: speeds and steps scale with it (exactly
+        # in actuator space; the kinematics' curvature is removed by iterating).
+        scale = 1.0
+        for _ in range(4):
+            scale /= max(np.max(np.maximum(*ratios(generator.demand(strokes_of, scale)))), 1e-300)
+        j = int(np.argmax(worst))
+        name, rated = ACTUATOR_NAMES[j], self.limits.rated_speed_m_s[j]
+        s = generator.settings
+        names = DOF_NAMES if s.space == "cartesian" else ACTUATOR_NAMES
+        asked = _amplitudes(s.amplitude, names, 1.0, math.floor)
+        largest = _amplitudes(s.amplitude, names, scale, math.floor)
+        frequencies = (f"{s.frequency_hz:g} to {s.end_frequency_hz:g} Hz" if s.shape == "sweep"
+                       else f"{s.frequency_hz:g} Hz")
+        others = [ACTUATOR_NAMES[k] for k in np.flatnonzero(worst > 1.0) if k != j]
+        also = f"; also too fast: {', '.join(others)}" if others else ""
+        if smooth[j] >= stepped[j]:
+            f_scale = (1.0 / np.max(smooth)) if np.all(stepped <= 1.0) else None
+            if f_scale is None:
+                at_amplitude = f"at {asked} no frequency is slow enough (its steps do not depend on it)"
+            elif s.shape == "sweep":
+                at_amplitude = (f"at {asked} the sweep may run from {_sig(s.frequency_hz * f_scale, math.floor)} "
+                                f"to {_sig(s.end_frequency_hz * f_scale, math.floor)} Hz")
+            else:
+                at_amplitude = f"at {asked} the highest frequency is {_sig(s.frequency_hz * f_scale, math.floor)} Hz"
+            raise ValueError(
+                f"function too fast for {name}: {_above(demand.speed_m_s[j] * 1e3, allowed[j] * 1e3)} mm/s peak, rated "
+                f"{_sig(rated * 1e3)} mm/s (a function may ask {FUNCTION_SPEED_MARGIN:.0%} of it, "
+                f"{_sig(allowed[j] * 1e3)} mm/s); at {frequencies} the largest amplitude is {largest}; "
+                f"{at_amplitude}{also}")
+        step = demand.step_m[j]
+        what = {"edge": "a square wave's edges are steps",
+                "flyback": "a ramp (sawtooth) falls back from its peak to its start in a step each period",
+                "end": f"the motion ends off its centre (after {s.cycles:g} cycles) and returns to it "
+                       "in a step"}
+        advice = {"edge": "; use a triangle or a sine for more",
+                  "flyback": "; use a triangle for more",
+                  "end": "; or end it where the waveform is at zero (whole cycles, or half cycles of a "
+                         "sine, triangle or sweep)"}
+        # A square wave's or a ramp's last step is one of its own kind.
+        kind = {"square": "edge", "ramp": "flyback"}.get(s.shape, demand.step_kind[j])
+        raise ValueError(
+            f"function too fast for {name}: {what[kind]}, here of {_sig(step * 1e3)} mm in one "
+            f"{_sig(period * 1e3)} ms tick ({_sig(step / period * 1e3)} mm/s), rated {_sig(rated * 1e3)} mm/s; "
+            f"a step is followed only as fast as the rated speed allows, so the box would not move as "
+            f"planned. At any frequency the largest amplitude is {largest}{advice[kind]}{also}")
 
     def run_function(self, settings: FunctionSettings) -> None:
         self.start_function(settings)
@@ -524,8 +613,18 @@ class StepRunner:
             raise ControllerBusy(f"the controller is busy ({self.activity.phase}); cancel it first")
 
     def cancel(self) -> None:
-        """End the current activity where it is: the command holds."""
-        self._hold_here()
+        """End the current activity and hold where the pistons are (see :meth:`hold_measured`)."""
+        self.hold_measured()
+
+    def hold_measured(self) -> None:
+        """Hold at the measured strokes: command := last strokes read + the balanced
+        servo offset, integrator := that offset, target := those strokes, written at
+        once; any activity ends (auto-balance keeps its own command: pressure is off).
+        Whatever a stalled or interrupted motion wound up into the command dies here."""
+        if isinstance(self.activity, _BalanceActivity):
+            self._hold_here()
+            return
+        self._hold_measured(self.measured[0])
 
     def _hold_here(self) -> None:
         """End the activity; the next ramp starts at the command now held.
@@ -550,6 +649,51 @@ class StepRunner:
     def _start(self, target: np.ndarray, strokes: np.ndarray, settings: RampHoldSettings) -> None:
         self._check_can_move()
         self.limits.check_target(target, strokes, self.target_pose, self.target_strokes, self.time_s)
+        self._refuse_too_fast_ramp(strokes, settings.ramp_time_s)
         step = RampHoldStep(self.target_strokes, strokes, self.integrator, settings, self.time_s,
                             self.kinematics.geometry.force_capacity_n.tolist())
         self._begin(_StepActivity(step, target, strokes, settings, self.time_s, self.target_pose))
+
+    def _refuse_too_fast_ramp(self, strokes: np.ndarray, ramp_time_s: float) -> None:
+        """ValueError if the half-sine ramp (Eq. 5.1) from the present target strokes
+        asks an actuator for more than its rated speed: its peak is π/2·|Δ|/T_R."""
+        span = np.abs(np.asarray(strokes, dtype=float) - self.target_strokes)
+        rated = np.array(self.limits.rated_speed_m_s)
+        peak = 0.5 * math.pi * span / ramp_time_s
+        if np.all(peak <= rated):
+            return
+        j = int(np.argmax(peak / rated))
+        shortest = float(np.max(0.5 * math.pi * span / rated))
+        raise ValueError(
+            f"ramp too fast for {ACTUATOR_NAMES[j]}: {_above(peak[j] * 1e3, rated[j] * 1e3)} mm/s peak (π/2 × "
+            f"{_sig(span[j] * 1e3)} mm over {ramp_time_s:g} s), rated {_sig(rated[j] * 1e3)} mm/s; "
+            f"the shortest ramp time the box can follow is {_sig(shortest, math.ceil)} s")
+
+
+def _sig(value: float, rounding=round, digits: int = 3) -> str:
+    """``value`` to ``digits`` significant digits, rounded by ``rounding``
+    (math.floor for a largest value allowed, math.ceil for a smallest)."""
+    if not math.isfinite(value) or value == 0:
+        return f"{value:g}"
+    quantum = 10.0 ** (math.floor(math.log10(abs(value))) - digits + 1)
+    rounded = rounding(value / quantum) * quantum
+    return f"{rounded:.0f}" if abs(rounded) >= 10 ** digits else f"{rounded:.{digits}g}"
+
+
+def _above(value: float, bound: float) -> str:
+    """``value`` (> ``bound``) to 3 significant digits, more if needed to show it above."""
+    for digits in range(3, 7):
+        text = _sig(value, round, digits)
+        if float(text) > bound:
+            return text
+    return _sig(value, math.ceil, 6)
+
+
+def _amplitudes(amplitude, names, scale: float, rounding) -> str:
+    """"x ±0.716 mm, rz ±1.2 mrad": the moving axes of an amplitude times ``scale``."""
+    parts = []
+    for name, a in zip(names, amplitude):
+        if a != 0.0:
+            rotation = name in ("rx", "ry", "rz")
+            parts.append(f"{name} ±{_sig(abs(a) * scale * 1e3, rounding)} {'mrad' if rotation else 'mm'}")
+    return ", ".join(parts)

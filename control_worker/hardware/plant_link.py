@@ -193,6 +193,11 @@ class PlantDaq:
     def plant_time_s(self) -> float:
         return float(self._reading[19])
 
+    def read_commands(self) -> list[float] | None:
+        """The command the plant holds now (what was written last), or None mid-write."""
+        commands = read_consistent(self._values, 8, _COMMAND)
+        return None if commands is None else commands.tolist()
+
     def write_commands(self, strokes_m) -> None:
         write_locked(self._values, 8, _COMMAND, strokes_m)
 

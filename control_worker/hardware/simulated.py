@@ -22,6 +22,7 @@ class SimulatedDaq:
         self.box = box
         self.period_s = 1.0 / rate_hz
         self.time_s = 0.0
+        self._estop_this_period = False
 
     def read_strokes(self) -> list[float]:
         return self.box.read_strokes()
@@ -32,10 +33,19 @@ class SimulatedDaq:
     def read_servo_errors(self) -> list[float]:
         return self.box.read_servo_errors()
 
+    def read_commands(self) -> list[float]:
+        """The command the box's DACs hold now."""
+        return list(map(float, self.box.actuators.commands))
+
     def write_commands(self, strokes_m) -> None:
         self.box.command(strokes_m)
 
     def set_pressure(self, state: Pressure) -> None:
+        """Switch pressure; a rise asked in the period of an e-stop is ignored (the
+        e-stop of a period wins over any pressure request of the same period, as in
+        the plant process)."""
+        if self._estop_this_period and Pressure(state) is not Pressure.OFF:
+            return
         self.box.set_pressure(state)
 
     @property
@@ -49,9 +59,11 @@ class SimulatedDaq:
         return self.box.attach_specimen().time_s
 
     def emergency_stop(self) -> None:
+        self._estop_this_period = True
         self.box.set_pressure(Pressure.OFF)
 
     def tick(self) -> float:
+        self._estop_this_period = False
         self.box.advance(self.period_s)
         self.time_s += self.period_s
         return self.time_s

@@ -74,12 +74,14 @@ class Plant:
 
     def step(self) -> None:
         values = self.values
-        if values[17] != self._estops:
-            self._estops = values[17]
-            self.box.set_pressure(Pressure.OFF)
+        # A pressure request first, the e-stop after it: an e-stop that arrives in the same
+        # tick as a pressure request wins, whichever of the two the worker wrote first.
         if values[16] != self._pressure_requests:
             self._pressure_requests = values[16]
             self.box.set_pressure(STATES[int(values[15])])
+        if values[17] != self._estops:
+            self._estops = values[17]
+            self.box.set_pressure(Pressure.OFF)
         if values[ATTACH_REQUEST] != self._attach_requests:
             self._attach_requests = values[ATTACH_REQUEST]
             self._attach()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
@@ -117,6 +118,10 @@ class WorkerConfig(BaseModel):
         None, description="limit bands and interlocks; None: the box preset's tight defaults")
     calibration: CalibratedGeometry | None = Field(
         None, description="the accepted calibration; None: the box preset's nominal geometry")
+    restart_pressure: Literal["off", "low"] = Field(
+        "low", description="the highest pressure a worker that restarts holding (after an unclean exit, or "
+                           "with trips latched) leaves on: high is lowered to this until the operator's "
+                           "fault_reset and a new pressure request")
     heartbeat_timeout_s: float = Field(
         2.0, ge=0, description="no backend heartbeat for this long: hold. 0 disables the watchdog "
                                "(bench tests without a backend; the backend lets only an admin set it); "

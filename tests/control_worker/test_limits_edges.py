@@ -257,12 +257,51 @@ def test_latched_channel_is_widened_by_the_back_off_margin(sign):
     margin = BACKOFF_MARGIN * 0.5 * (2 * STROKE_M)                # 0.2 mm
     limits.reset()                                                 # still out: the widening stays
     assert limits.check_actuators(_one(tripped + sign * 0.9 * margin, 3), ZERO, None, 2.0) == []
-    limits.check_target(ZERO, _one(tripped + sign * 0.9 * margin, 3), ZERO, _one(tripped, 3))
+    # The margin is the readings' only: a target within it, beyond the trip, is refused.
     with pytest.raises(LimitViolation):
-        limits.check_target(ZERO, _one(tripped + sign * 1.1 * margin, 3), ZERO, _one(tripped, 3))
+        limits.check_target(ZERO, _one(tripped + sign * 0.9 * margin, 3), ZERO, _one(tripped, 3))
     (beyond,) = limits.check_actuators(_one(tripped + sign * 1.1 * margin, 3), ZERO, None, 3.0)
     assert beyond.limit == pytest.approx(tripped + sign * margin)
     assert (beyond.kind, beyond.channel) == (LimitKind.STROKE, "Z1")
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_after_a_reset_a_target_must_be_strictly_inward_of_the_tripping_value(sign):
+    """A stroke that tripped at 25 mm, reset while still out: a target 0.2 mm beyond it
+    (inside the 0.2 mm back-off margin's widened bound) and one on it are refused, naming
+    the tripping value; one a micrometre inward is accepted, as is a path back in."""
+    limits = _limits()
+    tripped = sign * 0.025
+    limits.check_actuators(_one(tripped, 3), ZERO, None, 1.0)
+    limits.reset()
+    for target in (tripped + sign * 0.2e-3, tripped):
+        with pytest.raises(LimitViolation) as refused:
+            limits.check_target(ZERO, _one(target, 3), ZERO, _one(tripped, 3))
+        (event,) = refused.value.events
+        assert (event.kind, event.channel, event.value, event.limit) == (
+            LimitKind.STROKE, "Z1", target, tripped)
+    limits.check_target(ZERO, _one(tripped - sign * 1e-6, 3), ZERO, _one(tripped, 3))
+    limits.check_path([ZERO] * 2, [_one(tripped - sign * 1e-6, 3), _one(sign * 0.024, 3)])
+    with pytest.raises(LimitViolation):
+        limits.check_path([ZERO] * 2, [_one(sign * 0.024, 3), _one(tripped, 3)])
+    # The readings keep the margin: holding within it trips nothing.
+    assert limits.check_actuators(_one(tripped + sign * 0.1e-3, 3), ZERO, None, 2.0) == []
+
+
+def test_a_widened_pose_target_must_be_strictly_inward_too():
+    limits = _limits()
+    limits.check_cartesian(_one(0.012, 1), ZERO, 1.0)                 # y tripped at 12 mm
+    limits.reset()
+    with pytest.raises(LimitViolation) as refused:
+        limits.check_target(_one(0.012, 1), ZERO, _one(0.0119, 1), ZERO)
+    assert [(e.kind, e.channel, e.limit) for e in refused.value.events] == [
+        (LimitKind.DISPLACEMENT, "y", 0.012)]
+    limits.check_target(_one(0.0119, 1), ZERO, _one(0.0119, 1), ZERO)
+    # Back in band, the widening goes and the band's own bound is the targets' again.
+    limits.check_cartesian(_one(0.009, 1), ZERO, 2.0)
+    with pytest.raises(LimitViolation) as refused:
+        limits.check_target(_one(0.0101, 1), ZERO, _one(0.0101, 1), ZERO)
+    assert refused.value.events[0].limit == POSE
 
 
 def test_widening_of_other_channels_is_untouched():

@@ -21,7 +21,10 @@ EMPTY = SimulatedBoxConfig(specimen=SpecimenModel(kind="none"))
 TOLERANCE_M = np.array(RampHoldSettings().tolerance_m)
 
 
-@pytest.mark.parametrize("ramp_time_s", [0.001, 0.1, 0.5])
+# 0.095 s: about the shortest ramp a 3 mm step may have at the rated 50 mm/s (π/2 · 3 mm / T_R);
+# the 1 ms ramp this once ran (the step arriving as a slope at the per-tick cap) is
+# now refused before motion.
+@pytest.mark.parametrize("ramp_time_s", [0.095, 0.1, 0.5])
 def test_a_converged_step_holds_within_tolerance_of_its_target(ramp_time_s):
     settings = RampHoldSettings(ramp_time_s=ramp_time_s, hold_time_s=0.5)
     runner = start_box(EMPTY, settings)

@@ -149,6 +149,34 @@ def test_command_change_per_tick_follows_the_rated_speed():
     assert written[-1] == pytest.approx(jump[0])          # the jump arrives, as a slope
 
 
+def test_a_ramp_faster_than_the_rated_speed_is_refused_before_motion():
+    """A 3 mm stroke step over a 50 ms ramp: the half-sine's peak π/2·3 mm/0.05 s =
+    94 mm/s of a 50 mm/s actuator. The per-tick cap would have made a slope of it
+    silently; it is refused, naming the shortest ramp the box can follow, which runs."""
+    runner = _runner()
+    target = runner.target_strokes + np.array([3e-3, -3e-3, 1e-3, 0, 0, 0])
+    command, ticks, events = list(runner.command), runner.tick_count, len(runner.limits.events)
+    with pytest.raises(ValueError) as refused:
+        runner.start_stroke_step(target, RampHoldSettings(ramp_time_s=0.05, hold_time_s=0.1))
+    assert str(refused.value) == ("ramp too fast for X1: 94.2 mm/s peak (π/2 × 3 mm over 0.05 s), "
+                                  "rated 50 mm/s; the shortest ramp time the box can follow is 0.0943 s")
+    assert runner.activity is None and runner.command == command and runner.tick_count == ticks
+    assert len(runner.limits.events) == events                      # not a limit trip
+    result = runner.run_stroke_step(target, RampHoldSettings(ramp_time_s=0.0943, hold_time_s=0.1,
+                                                             convergence_timeout_s=10.0))
+    assert result.converged
+
+
+def test_a_cartesian_step_and_so_a_playlist_is_checked_too():
+    runner = _runner()
+    with pytest.raises(ValueError, match=r"ramp too fast for X\d: .* the shortest ramp time the box "
+                                         r"can follow is 0\.2\d+ s"):
+        runner.start_step([0.008, 0, 0, 0, 0, 0], RampHoldSettings(ramp_time_s=0.1))
+    assert runner.activity is None
+    runner.start_step([0.008, 0, 0, 0, 0, 0], RampHoldSettings(ramp_time_s=0.4))   # 31 mm/s
+    assert runner.activity is not None
+
+
 def test_following_error_trips_and_holds():
     runner = _runner(following_error_m=2e-4, following_error_time_s=0.05)
     runner.start_step([2e-3, 0, 0, 0, 0, 0])

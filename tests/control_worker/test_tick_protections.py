@@ -164,12 +164,17 @@ def test_a_load_creeping_past_its_band_trips_while_holding(loaded_column):
 
 
 # ---- 3. the per-tick command cap ----------------------------------------------------------
-def test_a_ramp_asking_for_a_jump_is_limited_per_tick():
+def test_a_ramp_asking_for_a_jump_is_limited_per_tick(monkeypatch):
     """Deliberate bug: the per-tick command cap (rated speed × period × 1.1, 55 µm at
     1 kHz) raised to 500 m. A one-tick ramp asks X1 and X2 to jump 3 mm: every tick's
-    command change must stay within the rated speed, the jump arriving as a slope."""
+    command change must stay within the rated speed, the jump arriving as a slope.
+
+    Such a ramp is refused before motion (``test_step_runner_safety``); the cap is
+    the defence behind that check, so the check is switched off here, as a bug in
+    it (or a late tick) would."""
     settings = RampHoldSettings(ramp_time_s=1e-3, hold_time_s=0.2, convergence_timeout_s=10.0)
     runner = _runner(settings=settings)
+    monkeypatch.setattr(runner, "_refuse_too_fast_ramp", lambda strokes, ramp_time_s: None)
     cap = 1.1 * RATED_SPEED_M_S[PRESET] * runner.daq.period_s
     target = np.array(runner.target_strokes)
     target[:2] += 3e-3

@@ -264,19 +264,28 @@ def test_kill9_mid_step_plant_holds_and_restart_resumes(make_worker):
     assert [d["seq"] for d in events.named("step")] == [2, 3], "redelivered more than once"
 
     assert worker.plant_pids == {plant_pid}, "the restarted worker started another plant"
+    # after an unclean exit the new worker comes up holding, pressure lowered to low, and says why
     st = status(client)
-    assert st["pressure"] == "high" and st["balanced"] and st["phase"] == "idle" and not st["fault"]
+    assert st["pressure"] == "low" and st["balanced"] and st["phase"] == "fault", st
+    assert "restarted holding" in st["fault_reason"] and st["restarted"]["unclean"] is True
+    assert events.wait("restarted", 5.0)["unclean"] is True
     assert st["journal"] == {"last_seq": 3, "acked_seq": 1, "unwritten": 0, "failure": ""}
-    # it adopted the command the plant held, so nothing moved
+    # it adopted the command the plant held (the pistons followed it), so the box stays
     assert np.allclose(st["command"], held_command, atol=1e-5), (st["command"], held_command)
     wait_status(client, lambda s: s["timing"]["ticks"] > 300, 10.0, "the new worker to tick")
     after = probe.sample(0.3)
     assert np.allclose(after["commands"].mean(axis=0), held_command, atol=1e-5)
+    # Low pressure carries the loaded pier with a larger P-loop residual: the pistons give
+    # ~0.1-0.25 mm toward less load (measured), and then hold.
     moved = np.abs(after["strokes"].mean(axis=0) - held_strokes)
-    assert moved.max() < 2e-5, f"the restart moved the strokes by {moved} m"
-    assert np.allclose(pose_of(after["strokes"].mean(axis=0))[:3], st["target_pose"][:3], atol=2e-5)
+    assert moved.max() < 5e-4, f"the restart moved the strokes by {moved} m"
+    settled = probe.sample(0.3)["strokes"].mean(axis=0)
+    assert np.abs(settled - after["strokes"].mean(axis=0)).max() < 3e-5, "the box did not hold at low pressure"
 
-    # motion needs heartbeats again (the new worker has seen none), then works; seqs continue
+    # nothing moves before the operator's reset; motion also needs heartbeats again
+    assert refused(client, "step", target=[0.001, 0.001, 0, 0, 0, 0], settings=SHORT).code == "fault"
+    assert client.call("fault_reset")["phase"] == "idle"
+    assert client.call("pressure", state="high") == {"pressure": "high"}
     assert refused(client, "step", target=[0.001, 0.001, 0, 0, 0, 0], settings=SHORT).code == "watchdog"
     beat = worker.heartbeat()
     beat.wait_beats(1)

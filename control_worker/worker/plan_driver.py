@@ -1,0 +1,127 @@
+"""Plans advanced by the worker's loop: each request a plan yields is started on the
+controller once it is free, and what it produced is sent back (see ``plans``)."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import threading
+import time
+
+import numpy as np
+
+from control_worker.control.faults import StepFault
+from control_worker.kinematics import KinematicsError
+
+# What ends a step or a plan but is the controller working as designed (a
+# trip, a timeout, a pose out of reach): the command holds, the worker carries on.
+STEP_ERRORS = (StepFault, KinematicsError)
+
+
+class PlanDriver:
+    """Starts, advances and records the running plan."""
+
+    def _advance_plan(self, starting: bool = False) -> None:
+        """Once the controller is free, hand the plan what its last request
+        produced and start its next request. ``starting``: the command that
+        started the plan is still waiting for its answer, so a refusal of the
+        first request is raised to it instead of broadcast."""
+        runner = self.runner
+        if self.plan is None or runner.activity is not None:
+            return
+        if self._reading is not None:
+            poses, strokes, samples = self._reading
+            if len(poses) < samples:
+                return
+            sent, self._reading = (np.array(poses), np.array(strokes)), None
+        elif self._computing is not None:
+            if not self._computing.done():
+                return
+            future, self._computing = self._computing, None
+            try:
+                sent = future.result()
+            except (ValueError, RuntimeError) as exc:       # e.g. a CalibrationError: nothing identified
+                self._abort("", f"plan {self.plan_name} stopped: {exc}")
+                return
+        else:
+            sent = runner.last_result if self._pending in ("step", "stroke-step") else None
+        self._pending = None
+        while self.plan is not None:
+            try:
+                request = self.plan.send(sent)
+            except StopIteration as done:
+                if self.plan_name == "calibrate":
+                    self.calibration = done.value
+                elif self.plan_name == "measure_stiffness":
+                    self._adopt_stiffness(done.value)
+                self.channel.broadcast("plan-done", {"plan": self.plan_name})
+                self.plan, self.plan_name = None, ""
+                return
+            except STEP_ERRORS as exc:
+                self._abort("", str(exc))
+                return
+            kind = request[0]
+            try:
+                if kind == "record":
+                    self._ended.append(request[1])      # journaled once this tick is published
+                    sent = None
+                    continue
+                if kind == "iteration":
+                    self.iteration, sent = request[1], None
+                    continue
+                if kind == "read":
+                    self._reading, self._pending = ([], [], request[1]), kind
+                    return
+                if kind == "compute":
+                    self._computing, self._pending = _compute(request[1]), kind
+                    return
+                if kind == "step":
+                    runner.start_step(request[1], request[2])
+                elif kind == "stroke-step":
+                    runner.start_stroke_step(request[1], request[2])
+                else:
+                    runner.start_function(request[1])
+            except (ValueError, RuntimeError) as exc:
+                if starting:
+                    self.plan, self.plan_name = None, ""
+                    raise
+                self._abort("", f"plan {self.plan_name} stopped: {exc}")
+                return
+            self._pending = kind
+            return
+
+    def _start_plan(self, name: str, plan) -> dict:
+        self.plan, self.plan_name, self._pending = plan, name, None
+        self._record_wall_from = time.monotonic()
+        self._advance_plan(starting=True)
+        # "time" is this tick's: a snapshot published at or after it shows the plan running
+        # (or already ended); "interruptions" changes if the plan is ended early.
+        return {"started": name, "phase": self.phase, "time": self.runner.time_s,
+                "interruptions": self.interruptions}
+
+    def _record(self, result) -> None:
+        record = result.to_dict()
+        record.setdefault("kind", "mixed-step" if hasattr(result, "modes") else "step")
+        record["kinematic_jacobian"] = self.runner.kinematics.jacobian(result.measured).tolist()
+        record["time"] = self.runner.time_s
+        # The wall-clock time this step took, s: from the tick its plan started (or the plan's
+        # record before) to this tick. On the virtual clock it is the loop's computing time:
+        # what a per-step overhead measurement subtracts (`lbcb-om bench --only gateway`).
+        now = time.monotonic()
+        record["wall_s"], self._record_wall_from = now - self._record_wall_from, now
+        record["timing"] = {"late_ticks": self.timing.late_ticks, "overruns": self.timing.overruns,
+                            "max_lateness_s": self.timing.max_lateness_s}
+        self._journaler.put(record)
+
+
+def _compute(function) -> concurrent.futures.Future:
+    """Run a plan's ``("compute", function)`` on a thread of its own, off the control loop."""
+    future: concurrent.futures.Future = concurrent.futures.Future()
+
+    def work() -> None:
+        try:
+            future.set_result(function())
+        except BaseException as exc:  # noqa: BLE001 - handed to the loop, which aborts the plan or faults
+            future.set_exception(exc)
+
+    threading.Thread(target=work, daemon=True, name="worker-plan-compute").start()
+    return future
