@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install serve demo lint test bench plots sanitize vendor mutate clean
+.PHONY: install serve demo lint test fuzz bench plots sanitize vendor mutate clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -36,6 +36,14 @@ lint: install
 test: install
 	$(BIN)/python -m pytest -q --durations=30 -m "not timing"
 	$(BIN)/python -m pytest -q -m timing; status=$$?; [ $$status -eq 5 ] && exit 0 || exit $$status
+
+# The stateful safety fuzzer at length (docs/safety.md): FUZZ_COMMANDS over FUZZ_SEEDS
+# (make test runs 10,000 over four seeds). About 3 ms a command on one core.
+FUZZ_COMMANDS ?= 200000
+FUZZ_SEEDS ?= 100,101,102,103,104,105,106,107
+fuzz: install
+	LBCB_OM_FUZZ_COMMANDS=$(FUZZ_COMMANDS) LBCB_OM_FUZZ_SEEDS=$(FUZZ_SEEDS) \
+	    $(BIN)/python -m pytest -q tests/control_worker/test_safety_fuzz.py -k no_command_sequence
 
 bench: install
 	$(BIN)/lbcb-om bench

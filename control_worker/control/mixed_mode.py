@@ -172,6 +172,13 @@ class LoadNotApproaching(LoadRunaway):
 #: (``max_increment``): a small load change still gets room for the servo's lag
 #: and a stroke-tolerance stop (2 mm, 0.02 rad by default).
 BUDGET_FLOOR_INCREMENTS = 2.0
+#: The load not approaching its target counts only while the load axes' command moves
+#: more than this many noise floors over the ramps compared (30 µm, 0.2 mrad): below
+#: that, where a piston stops within its stroke tolerance (10-20 µm) decides the load
+#: more than the command does. The welded column's Fz (125 kN/mm) creeps to its 40 N
+#: tolerance in up to 12 ramps of under 1 µm of z each, its error shrinking by 20-35 %
+#: every three (a DAC step on a Z actuator is 0.78 µm, 30 N).
+STAGNATION_MOVE = 10.0
 _LOAD_NAMES = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 
 
@@ -377,6 +384,7 @@ class MixedModeController:
         tolerance = np.array(s.load_tolerance)[axes]
         iterations = 0
         worst = []                                   # the worst |error| / tolerance after each ramp
+        sent = [command[axes].copy()]                # the load axes' command of each ramp
         soft = np.zeros(len(axes), dtype=int)        # ramps in a row with a collapsed secant
         while True:
             error = target[axes] - ramps[-1].loads[axes]
@@ -386,7 +394,7 @@ class MixedModeController:
             try:
                 if iterations:
                     soft = self._check_tangent(ramps, axes, soft, command - start)
-                    self._check_approach(worst, error, target, axes)
+                    self._check_approach(worst, sent, error, target, axes)
                 if iterations == s.max_iterations:
                     worst_axis = int(np.argmax(np.abs(error) / tolerance))
                     raise MixedModeNotConverged(
@@ -398,6 +406,7 @@ class MixedModeController:
                 self.command = command           # held: the last command sent
                 raise
             command[axes] += increment
+            sent.append(command[axes].copy())
             ramps.append((yield command.copy(), s.iterative))
             if predictor is not None:
                 predictor.followed(increment, (ramps[-1].measured - ramps[-2].measured)[axes], axes)
@@ -482,13 +491,19 @@ class MixedModeController:
                     f"{_distance_text(axis, abs(moved[axis]))}; holding")
         return soft
 
-    def _check_approach(self, worst: list[float], error: np.ndarray, target: np.ndarray,
-                        axes: list[int]) -> None:
+    def _check_approach(self, worst: list[float], sent: list[np.ndarray], error: np.ndarray,
+                        target: np.ndarray, axes: list[int]) -> None:
         """Raise when the worst load error (in tolerances, Eq. 5.18) is not
-        ``stagnation_fraction`` smaller than ``stagnation_iterations`` ramps before."""
+        ``stagnation_fraction`` smaller than ``stagnation_iterations`` ramps before,
+        while the load axes' command moved more than ``STAGNATION_MOVE`` noise floors
+        over those ramps (a smaller move is the box's resolution at work, not a runaway:
+        the iteration cap ends such a step)."""
         s = self.settings
         n = s.stagnation_iterations
         if len(worst) <= n or worst[-1] < (1.0 - s.stagnation_fraction) * worst[-1 - n]:
+            return
+        moved = np.abs(sent[-1] - sent[-1 - n]) / np.array(s.noise_floor)[axes]
+        if np.max(moved) <= STAGNATION_MOVE:
             return
         tolerance = np.array(s.load_tolerance)[axes]
         k = int(np.argmax(np.abs(error) / tolerance))

@@ -613,8 +613,10 @@ class StepRunner:
             raise ControllerBusy(f"the controller is busy ({self.activity.phase}); cancel it first")
 
     def cancel(self) -> None:
-        """End the current activity and hold where the pistons are (see :meth:`hold_measured`)."""
-        self.hold_measured()
+        """End the current activity and hold where the pistons are (see :meth:`hold_measured`);
+        with no activity nothing changes (the command holds where the last one converged)."""
+        if self.activity is not None:
+            self.hold_measured()
 
     def hold_measured(self) -> None:
         """Hold at the measured strokes: command := last strokes read + the balanced

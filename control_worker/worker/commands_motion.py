@@ -74,17 +74,18 @@ class MotionCommands:
                                f"{bounds[worst] * 1e3:.3f} mm); auto-balance with pressure off first")
 
     def _fault_reset(self, params: dict) -> dict:
-        """Clear the e-stop, a fault, the latched trips and a restart hold; the box then
-        holds at its measured strokes. After an e-stop pressure must be off first, and
-        it rises again only by a new request (through the safe start)."""
+        """Clear the e-stop, a fault, the latched trips and a restart hold. After an e-stop
+        pressure must be off first, the command is set to where the pistons are, and
+        pressure rises again only by a new request (through the safe start)."""
+        after_estop = self.safety.estop
         self.safety.reset(self.runner, self.daq.pressure)
         if getattr(self.daq, "lost", False):       # a plant link whose plant died (PlantDaq)
             self._reconnect_plant()
         if self._journaler.failure:
             self._journaler.retry()         # a failure that persists faults again, with its reason
         self.runner.reset()
-        if self.plan is None and self.runner.activity is None:     # a reset never ends a motion
-            self.runner.hold_measured()
+        if after_estop and self.plan is None and self.runner.activity is None:
+            self.runner.hold_measured()         # where the pistons crept to with pressure off
         self.safety.save(self.runner, force=True)
         return {"phase": self.phase}
 

@@ -205,19 +205,23 @@ def test_a_step_counts_its_substeps_and_ends_on_its_target():
     assert runner.target_strokes.tolist() == [1e-3] * 6
 
 
-def test_cancel_holds_the_command_and_retargets_there():
+def test_cancel_holds_at_the_measured_strokes_and_retargets_there():
     runner = _runner(offset=1e-4)
     runner.start_stroke_step([2e-3] * 6)
     for _ in range(64):                                     # half the ramp
         runner._advance()
-    held = list(runner.command)
+    measured = list(runner.measured[0])
     runner.cancel()
     assert runner.activity is None and runner.substep == 0 and runner.phase == "idle"
-    assert runner.target_strokes == pytest.approx(np.array(held) - 1e-4, abs=1e-15)
+    held = [s + 1e-4 for s in measured]                     # the strokes + the balanced offset
+    assert runner.command == pytest.approx(held, abs=1e-15)
+    assert runner.target_strokes == pytest.approx(np.array(measured), abs=1e-15)
+    np.testing.assert_array_equal(runner.integrator, runner.balance_offset)
+    assert runner.daq.written[-1] == pytest.approx(held, abs=1e-15)   # written at once
     runner.hold(4)
-    assert runner.daq.written[-1] == held
+    assert runner.daq.written[-1] == pytest.approx(held, abs=1e-15)
     runner.cancel()                                         # nothing to cancel: nothing changes
-    assert runner.command == held
+    assert runner.command == pytest.approx(held, abs=1e-15)
 
 
 @pytest.mark.parametrize("action, stopped, pressure", [
