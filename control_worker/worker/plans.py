@@ -49,9 +49,17 @@ def mixed_step(controller: MixedModeController, target, modes) -> Generator[tupl
     an optional zero-length baseline, then with ``settings.iterative`` until
     the loads converge (Eq. 5.18): the ramps after the directional one are the
     iterations.
+
+    The procedure starts here, when the plan is made: a load target outside the
+    Cartesian load band raises :class:`~control_worker.limits.LimitViolation` to
+    whoever asked for the step (the command is refused), nothing having moved.
     """
     procedure = controller.procedure(target, modes)
-    request = next(procedure)
+    return _mixed_ramps(controller, procedure, next(procedure))
+
+
+def _mixed_ramps(controller: MixedModeController, procedure, request) -> Generator[tuple, StepResult,
+                                                                                   MixedStepResult]:
     iteration, directional_done = 0, False
     while True:
         if directional_done:

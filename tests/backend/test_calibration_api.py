@@ -22,7 +22,8 @@ from control_worker.geometry import preset
 from control_worker.simulation.config import KinematicErrorModel, SimulatedBoxConfig
 from control_worker.worker.client import WorkerError
 from control_worker.worker.config import WorkerConfig
-from control_worker.worker.service import CommandError, Worker, _error_code
+from control_worker.worker.errors import error_code as _error_code
+from control_worker.worker.service import CommandError, Worker
 
 PASSWORD = "calibration-user-password"
 LENGTH_ERRORS_M = (0.8e-3, -0.5e-3, 0.3e-3, -0.6e-3, 0.4e-3, -0.2e-3)

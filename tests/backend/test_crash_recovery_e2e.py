@@ -264,10 +264,14 @@ def test_a_killed_worker_is_restarted_and_the_box_holds_meanwhile(tmp_path, monk
         health = wait_until(lambda: (h := api.get("/api/health", None).json())["worker"]["connected"]
                             and h["status"] == "ok" and h, 60.0, message="the restarted worker to connect")
         assert health["worker"]["restarts"] == 1 and health["worker"]["process"] == "running"
+        # The restarted worker holds after an unclean exit: pressure lowered to low, a fault
+        # to reset, and it says why.
         status = api.status()
-        assert status["pid"] != killed_pid and status["phase"] == "idle" and status["pressure"] == "high"
+        assert status["pid"] != killed_pid and status["phase"] == "fault" and status["pressure"] == "low"
+        assert status["restarted"]["unclean"] is True and "restarted holding" in status["fault_reason"]
         assert np.allclose(status["command"], command_down, atol=1e-5)     # it adopted the held command
         wait_until(lambda: plant.command()[0] > seq_down, 30.0, message="the new worker to command the plant")
+        # low pressure carries the load with a larger P-loop residual (~0.1 mm toward less load)
         moved = np.abs(plant.strokes_over(0.3).mean(axis=0) - held)
-        assert moved.max() < 2e-5, f"the restart moved the strokes by {moved} m"     # the jog never ran
+        assert moved.max() < 5e-4, f"the restart moved the strokes by {moved} m"     # the jog never ran
         plant.close()

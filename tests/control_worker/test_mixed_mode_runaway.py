@@ -32,6 +32,8 @@ from control_worker.limits import LimitKind, LimitViolation
 from control_worker.scenarios import start_box
 from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
 from control_worker.simulation.specimens import make_specimen
+from control_worker.worker.config import WorkerConfig
+from worker_harness import run_ticks, virtual_worker
 
 PRESET = "fifth-scale-left"
 PUSH = [4500.0, 0.0, 0.0, 0.0, 0.0, 0.0]        # Fx beyond the pier's 3.4 kN strength
@@ -259,6 +261,43 @@ def test_a_load_target_beyond_the_load_band_is_refused_before_anything_moves():
     # A displacement-controlled axis's value is a displacement: never checked as a load.
     result = controller.run_step([1e-4, 0, 0, 0, 0, 0], set())
     assert result.iterations == 0
+
+
+# ---- through the worker ---------------------------------------------------------------------------
+@pytest.fixture
+def worker(tmp_path):
+    entered = make_specimen("rc-pier").elastic_stiffness()           # the default box's specimen
+    w = virtual_worker(tmp_path, WorkerConfig(heartbeat_timeout_s=0,
+                                              mixed_mode={"initial_stiffness": entered.tolist()}))
+    yield w
+    w.close()
+
+
+def test_the_worker_refuses_a_load_target_beyond_the_band_at_the_command(worker):
+    command, time_s = list(worker.runner.command), worker.runner.time_s
+    with pytest.raises(LimitViolation, match=r"^cartesian-load limit on x: 9000 beyond 7591\.9"):
+        worker._step({"target": [9000.0, 0, 0, 0, 0, 0], "load_axes": ["x"]})
+    assert worker.plan is None and worker.runner.activity is None and not worker.runner.limits.latched
+    assert list(worker.runner.command) == command and worker.runner.time_s == time_s
+
+
+def test_the_worker_ends_a_runaway_step_with_the_reason_and_holds(worker, monkeypatch):
+    events = []
+    monkeypatch.setattr(worker.channel, "broadcast", lambda event, data: events.append((event, data)))
+    worker._step({"target": PUSH, "load_axes": ["x"]})
+    for _ in range(40_000):
+        if worker.plan is None:
+            break
+        run_ticks(worker, 1)
+    assert worker.plan is None and worker.runner.activity is None
+    aborts = [data["reason"] for event, data in events if event == "abort"]
+    assert len(aborts) == 1 and aborts[0].startswith("the specimen is yielding in x: ")
+    assert worker.fault == "" and not worker.runner.limits.latched     # a hold, not a fault
+    pose = worker.runner.measured[2]
+    assert 1.5e-3 < pose[0] < 2.5e-3
+    held = np.array(worker.runner.measured[0])
+    run_ticks(worker, 300)
+    assert np.max(np.abs(np.array(worker.runner.measured[0]) - held)) < 20e-6
 
 
 # ---- settings ------------------------------------------------------------------------------------

@@ -87,7 +87,7 @@ def test_stalled_step_does_not_overshoot_when_pressure_rises():
     runner = start_box(COLUMN, settings)
     runner.set_pressure(Pressure.LOW)
     runner.hold(500)
-    with pytest.raises(ConvergenceTimeout):
+    with pytest.raises(ConvergenceTimeout, match="holding at the measured strokes"):    # as it does
         runner.run_step([1.5e-3, 0, 0, 0, 0, 0])
     strokes = runner.daq.read_strokes()
     assert np.abs(np.array(runner.command) - strokes).max() < 5e-5      # held where the pistons are
