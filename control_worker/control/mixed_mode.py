@@ -89,7 +89,7 @@ class MixedModeSettings(BaseModel):
     # report's three experiments (Figs. 5.11, 5.13, 5.14; seeds 0-2, predictor on and off,
     # elastic and measured K) and the skew-bridge hybrid run untouched: there the load axis
     # (z) moves at most 0.21 mm in a step against its 2 mm budget, its iterative secants
-    # stay at 93-100 % of the initial K_zz, and the worst load error shrinks by 78 % or
+    # stay at 93-100 % of the initial K_zz, and the worst load error shrinks by 77 % or
     # more over three iterative ramps.
     displacement_budget_factor: float = Field(
         3.0, ge=1.0, le=100.0,
@@ -176,8 +176,9 @@ BUDGET_FLOOR_INCREMENTS = 2.0
 #: more than this many noise floors over the ramps compared (30 µm, 0.2 mrad): below
 #: that, where a piston stops within its stroke tolerance (10-20 µm) decides the load
 #: more than the command does. The welded column's Fz (125 kN/mm) creeps to its 40 N
-#: tolerance in up to 12 ramps of under 1 µm of z each, its error shrinking by 20-35 %
-#: every three (a DAC step on a Z actuator is 0.78 µm, 30 N).
+#: tolerance in up to 14 ramps of under 1 µm of z each, its worst error 4 % larger to
+#: 35 % smaller than three ramps before, its command moving at most 1.2 noise floors
+#: over them (seeds 0-4; a DAC step on a Z actuator is 0.78 µm, 30 N).
 STAGNATION_MOVE = 10.0
 _LOAD_NAMES = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 
@@ -354,6 +355,13 @@ class MixedModeController:
 
         Whoever runs the ramps (blocking here, the worker's loop there) sends each
         result back; the algorithm itself never touches the box.
+
+        Raises
+        ------
+        LimitViolation
+            A load target outside ``runner.limits.load``, before the first request.
+        SpecimenYielding, LoadNotApproaching, MixedModeNotConverged
+            Between two ramps: the last command sent is held (:attr:`command`).
         """
         target = as_pose(target, "target")
         modes = parse_modes(modes)
@@ -373,10 +381,9 @@ class MixedModeController:
         if predictor is not None:
             command[axes] += predictor.directional(self.stiffness, target, self._last_u,
                                                    self._last_f, axes)
-            beyond = np.abs(command[axes] - start[axes]) > budget
-            if np.any(beyond):          # only with a cap below one increment
-                command[np.array(axes)[beyond]] = (start[axes] + np.sign(command[axes] - start[axes])
-                                                   * budget)[beyond]
+            moved = command[axes] - start[axes]
+            if np.any(np.abs(moved) > budget):      # only with max_step_displacement below one increment
+                command[axes] = start[axes] + np.clip(moved, -budget, budget)
         ramps = [(yield command.copy(), s.directional)]
         updates = int(self._update_stiffness(ramps[-1]))                 # Eq. (5.9)
         if predictor is not None:
@@ -399,7 +406,8 @@ class MixedModeController:
                     worst_axis = int(np.argmax(np.abs(error) / tolerance))
                     raise MixedModeNotConverged(
                         f"load on {DOF_NAMES[axes[worst_axis]]} still {error[worst_axis]:+.1f} from "
-                        f"target after {iterations} iterations (tolerance {tolerance[worst_axis]:g}); holding")
+                        f"target after {iterations} iterations (tolerance {tolerance[worst_axis]:g}); "
+                        "holding")
                 increment = self._within_budget(self._increment(error, axes),         # Eq. (5.14)
                                                 command[axes] - start[axes], budget, axes, ramps[-1])
             except StepFault:

@@ -195,6 +195,16 @@ def test_the_budget_is_the_factor_times_the_predicted_move():
     assert abs(result.loads[2] - 4000.0) <= 50.0
 
 
+def test_the_cap_binds_the_directional_ramp_too():
+    # A cap below one increment (0.5 mm) wins over the floor: the predictor's directional
+    # move of 1 mm (4 kN on 4 MN/m) is cut to 0.5 mm, and the first iteration holds.
+    plant = LinearPlant(K0)
+    controller = _controller(MixedModeSettings(max_step_displacement=(5e-4,) * 3 + (0.05,) * 3))
+    with pytest.raises(SpecimenYielding, match=r"Fz 2\.00 kN after 0\.50 mm \(budget 0\.50 mm\)"):
+        _drive(controller, [0, 0, 4000.0, 0, 0, 0], Z_LOAD, plant)
+    assert [c[2] for c in plant.commands] == [0.0, pytest.approx(5e-4, rel=1e-12)]
+
+
 def test_a_small_load_change_gets_the_floor_of_two_increments():
     # 400 N predicts 0.1 mm (budget 0.3 mm by the factor); the floor gives 2 mm, and the
     # specimen five times softer than K reaches the load's tolerance at 0.44 mm.
@@ -231,7 +241,8 @@ def test_a_soft_secant_must_repeat_and_motion_below_the_noise_floor_says_nothing
 
     plant = Plateau(K0)
     controller = _controller(MixedModeSettings(predictor=False, **NO_BUDGET, **NO_STAGNATION))
-    with pytest.raises(SpecimenYielding, match=r"tangent stiffness 5 % of the initial one; Fz 0\.67 kN after 1\.46 mm; holding$"):
+    with pytest.raises(SpecimenYielding,
+                       match=r"tangent stiffness 5 % of the initial one; Fz 0\.67 kN after 1\.46 mm; holding$"):
         _drive(controller, [0, 0, 1000.0, 0, 0, 0], Z_LOAD, plant)
     assert len(plant.commands) == 5        # baseline, directional, the crossing ramp, two soft ones
     # A ramp that moves less than the noise floor neither counts nor resets.
