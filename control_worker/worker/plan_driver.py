@@ -10,6 +10,7 @@ import time
 import numpy as np
 
 from control_worker.control.faults import StepFault
+from control_worker.control.mixed_mode import LoadRunaway
 from control_worker.kinematics import KinematicsError
 
 # What ends a step or a plan but is the controller working as designed (a
@@ -55,6 +56,13 @@ class PlanDriver:
                     self._adopt_stiffness(done.value)
                 self.channel.broadcast("plan-done", {"plan": self.plan_name})
                 self.plan, self.plan_name = None, ""
+                return
+            except LoadRunaway as exc:
+                # A yielding specimen or a load that no longer closes: a fault the operator
+                # resets, the box held where the pistons are (toward less load under the P
+                # loop's residual), never left at a command a load loop was still pushing.
+                self._abort("fault", str(exc))
+                self.runner.hold_measured()
                 return
             except STEP_ERRORS as exc:
                 self._abort("", str(exc))

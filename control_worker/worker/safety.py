@@ -188,9 +188,11 @@ class SafetyAuthority:
         fault, fault_reason = state.get("fault", ""), state.get("fault_reason", "")
         self.restart = Restart(unclean=unclean, latched=described, previous_pid=int(state.get("pid", 0) or 0))
         reasons = []
-        if unclean:
-            reasons.append("the previous worker did not shut down cleanly (killed or crashed)"
-                           + (f": {state['unreadable']}" if state.get("unreadable") else ""))
+        if state.get("unreadable"):
+            reasons.append(f"the safety state file is damaged or unreadable ({state['unreadable']}): "
+                           "taken as an unclean exit")
+        elif unclean:
+            reasons.append("the previous worker did not shut down cleanly (killed or crashed)")
         if estop:
             reasons.append("an e-stop was latched")
         elif fault:

@@ -33,6 +33,7 @@ from control_worker.scenarios import start_box
 from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
 from control_worker.simulation.specimens import make_specimen
 from control_worker.worker.config import WorkerConfig
+from control_worker.worker.errors import CommandError
 from worker_harness import run_ticks, virtual_worker
 
 PRESET = "fifth-scale-left"
@@ -303,12 +304,19 @@ def test_the_worker_ends_a_runaway_step_with_the_reason_and_holds(worker, monkey
     assert worker.plan is None and worker.runner.activity is None
     aborts = [data["reason"] for event, data in events if event == "abort"]
     assert len(aborts) == 1 and aborts[0].startswith("the specimen is yielding in x: ")
-    assert worker.fault == "" and not worker.runner.limits.latched     # a hold, not a fault
-    pose = worker.runner.measured[2]
+    assert worker.fault == "fault" and worker.phase == "fault"          # latched until the operator's reset
+    runner = worker.runner
+    np.testing.assert_array_equal(runner.integrator, runner.balance_offset)     # held at the strokes
+    pose = runner.measured[2]
     assert 1.5e-3 < pose[0] < 2.5e-3
-    held = np.array(worker.runner.measured[0])
+    run_ticks(worker, 200)              # the P loop's residual: the pistons give a little toward less load
+    held = np.array(runner.measured[0])
     run_ticks(worker, 300)
-    assert np.max(np.abs(np.array(worker.runner.measured[0]) - held)) < 20e-6
+    assert np.max(np.abs(np.array(runner.measured[0]) - held)) < 20e-6
+    with pytest.raises(CommandError, match="reset the fault first"):
+        worker._step({"target": [0, 0, 0, 0, 0, 0]})
+    worker._fault_reset({})
+    assert worker._step({"target": [0.001, 0, 0, 0, 0, 0]})["started"] == "step"
 
 
 # ---- settings ------------------------------------------------------------------------------------
