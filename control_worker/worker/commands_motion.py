@@ -12,7 +12,7 @@ import numpy as np
 
 from control_worker.control.function_generator import FunctionSettings
 from control_worker.control.ramp_hold import RampHoldSettings
-from control_worker.control.step_runner import StepRunner
+from control_worker.control.step_runner import PressureInterlock, StepRunner
 from control_worker.geometry import ACTUATOR_NAMES, preset
 from control_worker.hardware.daq import Pressure
 from control_worker.kinematics import as_pose
@@ -41,6 +41,11 @@ class MotionCommands:
         present = Pressure.OFF if safety.estop else self.daq.pressure
         rising = PRESSURE_ORDER[state] > PRESSURE_ORDER[present]
         estops = safety.check_pressure(state, runner) if rising else safety.estops
+        if PRESSURE_ORDER[state] - PRESSURE_ORDER[present] > 1:
+            if not runner.balanced:
+                raise PressureInterlock("actuators are not auto-balanced; run auto-balance first")
+            raise CommandError("sequence", f"pressure rises one step at a time (off → low → high): it is "
+                               f"{present.value}; ask for low first")
         if rising:
             if runner.activity is not None and runner.phase == "balancing":
                 raise CommandError("busy", "auto-balance is running; pressure waits for it")

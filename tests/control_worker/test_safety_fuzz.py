@@ -59,7 +59,7 @@ def test_the_fuzzer_sees_a_pressure_rise_after_an_estop(tmp_path, monkeypatch):
 
     monkeypatch.setattr(Plant, "step", estop_first)
     sequence = [(0, "auto_balance", {}, 400), (0, "pressure", {"state": "low"}, 5),
-                (0, "pressure", {"state": "high"}, 5), (0, "estop", {}, 0), (1, "pressure", {"state": "high"}, 20)]
+                (0, "pressure", {"state": "high"}, 5), (0, "estop", {}, 0), (1, "pressure", {"state": "low"}, 20)]
     with pytest.raises(safety_fuzzer.Violation) as found:
         safety_fuzzer.run(sequence, tmp_path)
     assert found.value.invariant == "1"
