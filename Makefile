@@ -37,9 +37,9 @@ test: install
 	$(BIN)/python -m pytest -q --durations=30 -m "not timing"
 	$(BIN)/python -m pytest -q -m timing; status=$$?; [ $$status -eq 5 ] && exit 0 || exit $$status
 
-# The stateful safety fuzzer at length (docs/safety.md): FUZZ_COMMANDS over FUZZ_SEEDS
-# (make test runs 10,000 over four seeds). About 3 ms a command on one core.
-FUZZ_COMMANDS ?= 200000
+# The stateful safety fuzzer at length (docs/safety.md): FUZZ_COMMANDS on each of FUZZ_SEEDS
+# (make test runs 10,000 on seed 0). About 3.5 ms a command on one core: ~12 min as set.
+FUZZ_COMMANDS ?= 25000
 FUZZ_SEEDS ?= 100,101,102,103,104,105,106,107
 fuzz: install
 	LBCB_OM_FUZZ_COMMANDS=$(FUZZ_COMMANDS) LBCB_OM_FUZZ_SEEDS=$(FUZZ_SEEDS) \

@@ -656,10 +656,23 @@ class StepRunner:
                             self.kinematics.geometry.force_capacity_n.tolist())
         self._begin(_StepActivity(step, target, strokes, settings, self.time_s, self.target_pose))
 
-    def _refuse_too_fast_ramp(self, strokes: np.ndarray, ramp_time_s: float) -> None:
+    def check_steps(self, targets, settings: RampHoldSettings | None = None) -> None:
+        """Refuse, before any motion, a sequence of Cartesian step targets (a playlist)
+        any of whose steps is out of bounds or too fast at its ramp time, each checked
+        from the one before it as it will run."""
+        settings = settings or self.settings
+        pose, strokes = self.target_pose, self.target_strokes
+        for target in targets:
+            target = as_pose(target, "target")
+            target_strokes = self.kinematics.inverse(target)
+            self.limits.check_target(target, target_strokes, pose, strokes, self.time_s)
+            self._refuse_too_fast_ramp(target_strokes, settings.ramp_time_s, strokes)
+            pose, strokes = target, target_strokes
+
+    def _refuse_too_fast_ramp(self, strokes: np.ndarray, ramp_time_s: float, start=None) -> None:
         """ValueError if the half-sine ramp (Eq. 5.1) from the present target strokes
         asks an actuator for more than its rated speed: its peak is π/2·|Δ|/T_R."""
-        span = np.abs(np.asarray(strokes, dtype=float) - self.target_strokes)
+        span = np.abs(np.asarray(strokes, dtype=float) - (self.target_strokes if start is None else start))
         rated = np.array(self.limits.rated_speed_m_s)
         peak = 0.5 * math.pi * span / ramp_time_s
         if np.all(peak <= rated):

@@ -6,6 +6,7 @@ holds at the measured strokes where it stops anything.
 
 from __future__ import annotations
 
+import itertools
 import logging
 
 import numpy as np
@@ -163,6 +164,10 @@ class MotionCommands:
         playlist = Playlist.model_validate(params)
         items = playlist.items(self.playlist_dir)
         self._require_motion_allowed()
+        # The displacement targets up to the first mixed one, where the box will be is known:
+        # each is checked (bands, increments, rated speed) before anything moves.
+        ahead = [target for target, _ in itertools.takewhile(lambda item: not item[1], items)]
+        self.runner.check_steps(ahead)
         if any(load_axes for _target, load_axes in items):
             self._initial_stiffness()           # refused now, not at its first mixed target
         return self._start_plan("playlist", plans.playlist(items, self._mixed))

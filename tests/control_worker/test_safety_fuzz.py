@@ -2,8 +2,9 @@
 from two clients with no delay between them, worker kills and restarts, sensor
 faults, stalls and a yielding specimen, the invariants checked at every plant step.
 
-``make test`` runs ``LBCB_OM_FUZZ_COMMANDS`` commands (default 10,000) split over
-the seeds of ``LBCB_OM_FUZZ_SEEDS`` (default 4: 0-3); ``make fuzz`` runs many more.
+``make test`` runs one seeded run of ``LBCB_OM_FUZZ_COMMANDS`` commands (default
+10,000; seed ``LBCB_OM_FUZZ_SEEDS``, default 0); ``make fuzz`` runs as many on each
+of several seeds.
 A violation is shrunk to a short sequence, printed in the failure.
 """
 
@@ -19,17 +20,17 @@ import safety_fuzzer
 pytestmark = pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="needs POSIX /dev/shm")
 
 COMMANDS = int(os.environ.get("LBCB_OM_FUZZ_COMMANDS", "10000"))
-SEEDS = [int(s) for s in os.environ.get("LBCB_OM_FUZZ_SEEDS", "0,1,2,3").split(",")]
+SEEDS = [int(s) for s in os.environ.get("LBCB_OM_FUZZ_SEEDS", "0").split(",")]
 
 
 @pytest.mark.parametrize("seed", SEEDS)
 def test_no_command_sequence_breaks_a_safety_invariant(tmp_path, seed, caplog):
     caplog.set_level(logging.ERROR)         # the worker logs every refusal and hold: thousands
-    sequence = safety_fuzzer.generate(seed, COMMANDS // len(SEEDS))
+    sequence = safety_fuzzer.generate(seed, COMMANDS)
     try:
         rig = safety_fuzzer.run(sequence, tmp_path / "run")
     except safety_fuzzer.Violation as violation:
-        shortest = safety_fuzzer.shrink(violation.sequence, tmp_path, violation.invariant)
+        shortest = safety_fuzzer.shrink(violation.sequence, tmp_path, violation.invariant, budget=60)
         lines = "\n".join(f"  {step}" for step in shortest)
         pytest.fail(f"seed {seed}: {violation}\nshortest sequence ({len(shortest)} commands):\n{lines}")
     # the run exercised the box, not only refusals

@@ -108,3 +108,21 @@ def test_lvdt_gains_are_checked_in_the_units_they_will_read(tmp_path):
         assert worker.config.calibration is None
     finally:
         worker.close()
+
+
+def test_a_playlist_with_a_step_the_box_cannot_follow_is_refused_before_motion(tmp_path):
+    worker = virtual_worker(tmp_path, WorkerConfig(heartbeat_timeout_s=0, ramp_hold={"ramp_time_s": 0.2}))
+    try:
+        command = list(worker.runner.command)
+        targets = [{"target": [1e-3, 0, 0, 0, 0, 0]}, {"target": [2e-3, 0, 0, 0, 0, 0]},
+                   {"target": [9e-3, 0, 0, 0, 0, 0]}]          # 7 mm in 0.2 s: ~55 mm/s peak
+        with pytest.raises(ValueError, match="ramp too fast for X"):
+            worker._playlist({"targets": targets})
+        assert worker.plan is None and list(worker.runner.command) == command
+        targets[2] = {"target": [40e-3, 0, 0, 0, 0, 0]}          # beyond the Cartesian band
+        with pytest.raises(Exception, match="cartesian-displacement limit on x"):
+            worker._playlist({"targets": targets})
+        targets[2] = {"target": [3e-3, 0, 0, 0, 0, 0]}
+        assert worker._playlist({"targets": targets})["started"] == "playlist"
+    finally:
+        worker.close()
