@@ -67,7 +67,9 @@ def _served_box_model(server, steps: int = STEPS) -> dict:
             # entered by the user (issue 14: the served box has none measured in these tests)
             "initial_stiffness": [[PIER_STIFFNESS_N_PER_M if i == j == 0 else (1.0e6 if i == j else 0.0)
                                    for j in range(6)] for i in range(6)],
-            "ramp_hold": {"ramp_time_s": 0.3, "hold_time_s": 0.1},
+            # Long ramps: the served box runs on the virtual clock, flat out while it moves, and
+            # with 0.3 s ramps the whole run took ~0.5 s of wall time, over before Pause was pressed.
+            "ramp_hold": {"ramp_time_s": 3.0, "hold_time_s": 0.1},
         }],
     }
 
