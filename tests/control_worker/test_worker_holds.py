@@ -15,7 +15,7 @@ from worker_harness import run_ticks, virtual_worker
 
 from control_worker.control.ramp_hold import DEFAULT_TOLERANCE_M
 from control_worker.worker.config import WorkerConfig
-from control_worker.worker.errors import CommandError
+from control_worker.worker.service import CommandError
 
 COLUMN = {"hardware": {"kind": "simulated", "specimen": {"kind": "linear-beam-column"}}, "heartbeat_timeout_s": 0,
           "ramp_hold": {"ramp_time_s": 1.0, "hold_time_s": 0.5, "convergence_timeout_s": 10.0}}
