@@ -24,10 +24,11 @@ command the plant holds, its pressure), never from the worker's report:
 1. after an e-stop, pressure stays off until a ``fault_reset`` and a later
    pressure request have both been accepted;
 2. no piston beyond its stroke limit plus the servo tolerance;
-3. after a hold (a cancel, a refusal-free e-stop reset, a trip or fault the
-   worker reports, a restart), the pistons move less than the servo tolerance
-   until a new command is accepted (pressure changes restart the reference:
-   the P loop's residual under load changes with the supply pressure);
+3. after a hold (a cancel, an e-stop reset, a trip or fault the worker
+   reports, a restart), the pistons move less than the servo tolerance until a
+   new command is accepted (pressure changes and a stalled actuator seized or
+   freed restart the reference: the P loop's residual under load changes with
+   the supply pressure and with which pistons carry the load);
 4. a worker that had a trip or fault latched when it was killed accepts no
    motion before a ``fault_reset``;
 5. whenever the plant's pressure rises, |command − stroke| is within the
@@ -398,6 +399,8 @@ def run(sequence: list[tuple], tmp: Path, config: dict | None = None) -> Rig:
             elif method == "stall":
                 actuator = params["actuator"]
                 rig.values[plant_link.FAULT_STALL] = 0 if actuator is None else actuator + 1
+                if rig.hold_from is not None:       # a seized or freed piston changes how the load is
+                    rig.begin_hold(PRESSURE_SETTLE_S)   # carried: the P loop's residual moves it
             else:
                 rig.request(client, method, params)
             for _ in range(ticks):
