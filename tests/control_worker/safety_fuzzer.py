@@ -125,7 +125,7 @@ class Violation(AssertionError):
         return f"invariant {self.invariant} broken after command {self.index}: {self.detail}"
 
 
-def worker_config(tmp: Path) -> dict:
+def worker_config(tmp: Path | None = None) -> dict:
     """The fuzzed worker: the RC pier (it yields), short ramps, no watchdog, an initial
     stiffness for mixed steps (the pier's elastic one, as a user would enter it)."""
     box = SimulatedBox(WorkerConfig().hardware)
@@ -327,9 +327,10 @@ def generate(seed: int, commands: int) -> list[tuple]:
     rng = random.Random(seed)
     out = []
     while len(out) < commands:
-        if rng.random() < 0.08:                 # the safe start, as an operator does it
+        if rng.random() < 0.12:                 # a reset and the safe start, as an operator does it
             client = rng.randrange(2)
-            out += [(client, "auto_balance", {}, rng.choice((300, 400))),
+            out += [(client, "fault_reset", {}, 0), (client, "pressure", {"state": "off"}, 0),
+                    (client, "auto_balance", {}, rng.choice((300, 400))),
                     (client, "pressure", {"state": "low"}, rng.choice((0, 5))),
                     (client, "pressure", {"state": "high"}, rng.choice((0, 5)))]
             continue
@@ -337,6 +338,12 @@ def generate(seed: int, commands: int) -> list[tuple]:
         ticks = rng.choice((0, 0, 0, 1, 2, 5, 20, 60, 150, 400))
         out.append((rng.randrange(2), method, params, ticks))
     return out[:commands]
+
+
+def _nominal_lengths() -> list[float]:
+    from control_worker.geometry import preset
+
+    return preset(WorkerConfig().hardware.preset).initial_lengths_m.tolist()
 
 
 def _pose(rng: random.Random, scale: float) -> list[float]:
@@ -351,7 +358,7 @@ def _one(rng: random.Random) -> tuple[str, dict]:
     kind = rng.choices(
         ["estop", "pressure", "auto_balance", "fault_reset", "step", "mixed", "move", "jog", "cancel",
          "function", "playlist", "load_config", "kill", "sensor", "stall", "status"],
-        weights=[3, 10, 4, 8, 14, 6, 6, 4, 5, 4, 3, 2, 1, 2, 2, 2])[0]
+        weights=[2, 10, 4, 8, 14, 6, 6, 4, 5, 4, 3, 2, 1, 2, 2, 2])[0]
     if kind == "pressure":
         return "pressure", {"state": rng.choice(["off", "low", "high", "high"])}
     if kind == "step":
@@ -375,9 +382,12 @@ def _one(rng: random.Random) -> tuple[str, dict]:
     if kind == "playlist":
         return "playlist", {"targets": [{"target": _pose(rng, 0.002)} for _ in range(rng.randint(1, 3))]}
     if kind == "load_config":
-        return "load_config", {"config": {"heartbeat_timeout_s": 0,
-                                          "ramp_hold": {"ramp_time_s": 0.2, "hold_time_s": 0.05,
-                                                        "convergence_timeout_s": rng.choice((1.0, 1.0, 60.0))}}}
+        config = worker_config(None)
+        config["ramp_hold"]["convergence_timeout_s"] = rng.choice((1.0, 1.0, 60.0))
+        if rng.random() < 0.3:                  # LVDT gains: the limits are checked in their units
+            config["calibration"] = {"initial_lengths_m": _nominal_lengths(),
+                                     "lvdt_gains": [rng.uniform(-0.02, 0.02) for _ in range(6)]}
+        return "load_config", {"config": config}
     if kind == "sensor":
         return "sensor", {"kind": rng.choice(["nan", "frozen", "none", "none"]), "channel": rng.randrange(12)}
     if kind == "stall":
