@@ -43,6 +43,7 @@ class ConfigCommands:
                     and self.calibration.get("calibration_after") is not None
                     and new.calibration == CalibratedGeometry.model_validate(self.calibration["calibration_after"]))
         limits = new.limit_settings().build(preset(new.hardware.preset))
+        limits.restore_latched(self.runner.limits.latched_state())     # new limits never clear a trip
         strokes, forces, pose, loads = self.runner.measured
         if gains_change:                # the strokes as the new gains will read them
             strokes = (np.array(strokes) * _gain_scale(self.runner.daq) / _gain_scale(self._controller_daq(new))

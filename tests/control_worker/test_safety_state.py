@@ -163,3 +163,16 @@ def test_the_simulated_daq_lets_an_estop_win_over_a_pressure_rise_of_the_same_pe
     daq.tick()
     daq.set_pressure(Pressure.LOW)                      # a later period: a new request
     assert daq.pressure is Pressure.LOW
+
+
+def test_a_new_configuration_does_not_clear_a_latched_trip(ready):
+    ready.daq.box.inject_sensor_fault("nan", 3)
+    run_ticks(ready, 5)
+    ready.daq.box.inject_sensor_fault("none", 3)
+    run_ticks(ready, 5)
+    latched = [e.describe() for e in ready.runner.limits.latched]
+    assert latched and ready.phase == "stopped"
+    ready._load_config({"config": {"heartbeat_timeout_s": 0, "ramp_hold": {"ramp_time_s": 1.0}}})
+    assert [e.describe() for e in ready.runner.limits.latched] == latched and ready.phase == "stopped"
+    with pytest.raises(CommandError, match="limit trip is latched"):
+        ready._step({"target": [0.001, 0, 0, 0, 0, 0]})
