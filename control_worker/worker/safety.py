@@ -200,7 +200,7 @@ class SafetyAuthority:
         if described or runner.stopped:
             reasons.append(f"{len(described)} limit trip(s) were latched" if described else "it was stopped")
         if reasons:
-            self.restart.reason = "restarted holding: " + "; ".join(reasons) + "; fault_reset to go on"
+            self.restart.reason = "restarted holding: " + "; ".join(reasons)
             if estop:
                 self.estop, self.fault, self.fault_reason = True, "e-stop", self.restart.reason
                 self._daq().emergency_stop()
@@ -272,9 +272,9 @@ class SafetyAuthority:
 
     def _refuse_if_latched(self) -> None:
         if self.estop:
-            raise CommandError("fault", "e-stop: reset the fault first")
+            raise CommandError("fault", "e-stop latched: switch pressure off and reset the fault first")
         if self.fault:
-            raise CommandError("fault", f"{self.fault}: reset the fault first")
+            raise CommandError("fault", f"holding ({self.fault_reason or self.fault}): reset the fault first")
 
     # ---- faults --------------------------------------------------------------------------
     def latch_fault(self, kind: str, reason: str, runner) -> bool:
