@@ -46,8 +46,10 @@ COMMAND_SPEED_MARGIN = 1.1
 # phase: the lag of the proportional loop is what the specimen gets. At the rated
 # speed the valve is fully open (the servo error 1/Kp, 1.25 mm in the simulation)
 # with nothing left to correct the lag or the flow a load takes away
-# (Q ∝ √(Ps − p_L)); at 0.9 the error is 1.1 mm, under the 2 mm following-error
-# limit. A ramp-hold step may ask for the rated speed itself: its ramp is a
+# (Q ∝ √(Ps − p_L)); at 0.9 the error is ~1.1 mm. That is under the 2 mm
+# following-error bound of `Limits.for_geometry`, not under the presets' 0.8 mm:
+# with those, a loaded function faster than ~16 mm/s trips the following error
+# while it runs (a held box, not a distorted motion). A ramp-hold step may ask for the rated speed itself: its ramp is a
 # transient the convergence phase corrects, and the per-tick cap (1.1 ×) does not
 # bind at it.
 FUNCTION_SPEED_MARGIN = 0.9
