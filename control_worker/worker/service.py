@@ -181,10 +181,6 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
     def fault_reason(self) -> str:
         return self.safety.fault_reason
 
-    @property
-    def estop(self) -> bool:
-        return self.safety.estop
-
     def run(self, seconds: float | None = None) -> None:
         """Run until ``shutdown`` (or for ``seconds`` of loop time)."""
         gc.collect()

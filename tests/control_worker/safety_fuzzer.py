@@ -98,6 +98,19 @@ class LockstepPlantDaq(PlantDaq):
         self.tick()
 
 
+def abandon(worker) -> None:
+    """What a ``kill -9`` leaves of an in-process worker: its threads, channel, journal and
+    segments released, and nothing more written (its safety state stays marked running)."""
+    worker._journaler.stop()
+    worker._journaler.join(timeout=5)
+    worker.channel.close(flush_s=0.0)
+    worker.journal.close()
+    worker.shm.close()
+    safety = getattr(worker, "safety", None)
+    if safety is not None:
+        safety._file._closed = True         # its fsync thread ends; nothing more is written
+
+
 class FakeClient:
     """A command-channel client: what the worker sends it goes to ``on_message`` at once,
     in the order the worker sends it (the order it handled the requests)."""
@@ -192,17 +205,9 @@ class Rig:
 
     def kill_worker(self) -> None:
         """Abandon the worker as a ``kill -9`` would: no clean shutdown is recorded."""
-        worker = self.worker
-        status = worker._status({})
+        status = self.worker._status({})
         self.latched_at_kill = bool(status["fault"]) or status["phase"] in ("stopped", "fault", "e-stop")
-        worker._journaler.stop()
-        worker._journaler.join(timeout=5)
-        worker.channel.close(flush_s=0.0)
-        worker.journal.close()
-        worker.shm.close()
-        safety = getattr(worker, "safety", None)
-        if safety is not None:
-            safety._file._closed = True         # its fsync thread ends; nothing more is written
+        abandon(self.worker)
         self.start_worker()
         if self.latched_at_kill:
             self.reset_since_restart = False

@@ -118,6 +118,7 @@ def test_a_latched_trip_survives_a_kill9_and_the_restarted_worker_holds(worker):
         events = EventLog(client)
         beat = worker.heartbeat()
         beat.wait_beats(1)
+        assert events.wait("restarted", 5.0)["unclean"] is True
         st = status(client)
         assert st["phase"] != "idle" and st["fault"], st
         assert st["restarted"]["unclean"] is True and st["restarted"]["reason"], st

@@ -13,6 +13,7 @@ import uuid
 
 import numpy as np
 import pytest
+from safety_fuzzer import abandon
 from worker_harness import run_ticks, virtual_worker
 
 from control_worker.hardware.daq import Pressure
@@ -25,16 +26,6 @@ from control_worker.worker.safety import STATE_FILE
 from control_worker.worker.service import Worker
 
 CONFIG = WorkerConfig(heartbeat_timeout_s=0)
-
-
-def _abandon(worker: Worker) -> None:
-    """What a kill -9 leaves: nothing more is written, the clean shutdown never recorded."""
-    worker._journaler.stop()
-    worker._journaler.join(timeout=5)
-    worker.channel.close(flush_s=0.0)
-    worker.journal.close()
-    worker.shm.close()
-    worker.safety._file._closed = True
 
 
 def _restart(tmp_path, daq, config: WorkerConfig = CONFIG) -> Worker:
@@ -67,7 +58,7 @@ def test_a_clean_shutdown_leaves_a_state_marked_not_running_and_a_clean_start(tm
 def test_an_unclean_exit_restarts_holding_at_low_pressure_until_reset(tmp_path, ready):
     daq = ready.daq
     assert daq.pressure is Pressure.HIGH
-    _abandon(ready)
+    abandon(ready)
     again = _restart(tmp_path, daq)
     try:
         status = again._status({})
@@ -86,7 +77,7 @@ def test_an_unclean_exit_restarts_holding_at_low_pressure_until_reset(tmp_path, 
 
 def test_restart_pressure_off_switches_the_pressure_off(tmp_path, ready):
     daq = ready.daq
-    _abandon(ready)
+    abandon(ready)
     again = _restart(tmp_path, daq, CONFIG.model_copy(update={"restart_pressure": "off"}))
     try:
         assert daq.pressure is Pressure.OFF and again.phase == "fault"
@@ -104,7 +95,7 @@ def test_an_estop_and_a_latched_trip_survive_the_restart(tmp_path, ready):
     ready._on_estop(None)
     run_ticks(ready, 5)
     daq = ready.daq
-    _abandon(ready)
+    abandon(ready)
     again = _restart(tmp_path, daq)
     try:
         status = again._status({})
@@ -145,7 +136,7 @@ def test_a_wound_up_command_found_at_a_restart_is_not_adopted(tmp_path, ready):
     daq = ready.daq
     strokes = np.array(daq.read_strokes())
     daq.write_commands((strokes + [2e-3, 0, 0, 0, 0, 0]).tolist())     # 2 mm ahead of X1's piston
-    _abandon(ready)
+    abandon(ready)
     again = _restart(tmp_path, daq)
     try:
         command = np.array(again.runner.command)
