@@ -61,10 +61,13 @@ def read_at2(path: Path) -> Record:
     if match is None:
         raise GroundMotionError(f"{path}: line 4 must give 'NPTS= n, DT= dt SEC'")
     npts, dt = int(match.group(1)), float(match.group(2))
-    try:
-        values = [float(v) for line in lines[4:] for v in line.split()]
-    except ValueError as error:
-        raise GroundMotionError(f"{path}: a value is not a number ({error})") from None
+    values = []
+    for number, line in enumerate(lines[4:], start=5):
+        try:
+            values.extend(float(v) for v in line.split())
+        except ValueError:
+            # The line number, not its text: an error may reach a client that cannot read the file.
+            raise GroundMotionError(f"{path}: line {number} has a value that is not a number") from None
     if len(values) != npts:
         raise GroundMotionError(f"{path}: header says NPTS={npts}, the file has {len(values)} values")
     return _record(path, dt, np.array(values) * G_M_PER_S2)
@@ -88,7 +91,7 @@ def read_two_column(path: Path, units: str = "m/s2") -> Record:
         except ValueError:
             if not rows and number == 1:
                 continue
-            raise GroundMotionError(f"{path}: line {number} is not two numbers: {text!r}") from None
+            raise GroundMotionError(f"{path}: line {number} is not two numbers") from None
         if len(row) != 2:
             raise GroundMotionError(f"{path}: line {number} must have two columns (time, acceleration)")
         rows.append(row)

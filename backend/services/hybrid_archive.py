@@ -81,14 +81,13 @@ def parse_document(document: dict, data_dir: Path) -> HybridModel:
     """
     allowed = record_dirs(data_dir)
     base = allowed[1]
-    components = (document.get("ground_motion") or {}).get("components") if isinstance(document, dict) else None
-    for i, component in enumerate(components if isinstance(components, list) else []):
-        file = component.get("file") if isinstance(component, dict) else None
-        if isinstance(file, str):
-            path = (base / Path(file)).resolve()
-            if not any(path.is_relative_to(folder) for folder in allowed):
-                raise InvalidHybridModel(f"ground_motion.components[{i}].file: records are read only from "
-                                         f"{', '.join(map(str, allowed))}")
+    ground_motion = document.get("ground_motion") if isinstance(document, dict) else None
+    components = ground_motion.get("components") if isinstance(ground_motion, dict) else None
+    if isinstance(components, list) and any(isinstance(c, dict) and "file" in c for c in components):
+        # The model is validated with each record's path as checked here, so the
+        # validator's own resolution can never reach a different file.
+        components = [_checked_record(component, i, base, allowed) for i, component in enumerate(components)]
+        document = {**document, "ground_motion": {**ground_motion, "components": components}}
     try:
         model = parse_model(document, base_dir=base, source="model")
     except ModelFileError as exc:
@@ -98,6 +97,31 @@ def parse_document(document: dict, data_dir: Path) -> HybridModel:
             raise InvalidHybridModel(f"substructure {sub.name!r}: the backend's box uses the worker's mixed-mode "
                                      "settings (change them in the settings), not mixed_mode")
     return model
+
+
+def _checked_record(component, index: int, base: Path, allowed: list[Path]):
+    """``component`` with its ``file`` resolved (``~`` expanded, relative to ``base``,
+    links and ``..`` followed) and inside one of ``allowed``.
+
+    Raises
+    ------
+    InvalidHybridModel
+        The resolved path is outside every allowed folder. The message names the
+        parameter only: neither the path it resolved to nor whether it exists.
+    """
+    file = component.get("file") if isinstance(component, dict) else None
+    if not isinstance(file, str):
+        return component                    # the model's validation says what is wrong
+    refused = InvalidHybridModel(f"ground_motion.components[{index}].file: records are read only from the "
+                                 f"shipped examples and the data folder's {RECORDS_FOLDER}/ (give the "
+                                 "record's name there)")
+    try:
+        path = (base / Path(file).expanduser()).resolve()
+    except (RuntimeError, OSError, ValueError):     # a user without a home, a link loop, a NUL byte
+        raise refused from None
+    if not any(path.is_relative_to(folder) for folder in allowed):
+        raise refused
+    return {**component, "file": str(path)}
 
 
 def model_of(run: HybridRun) -> HybridModel:

@@ -212,14 +212,34 @@ def test_an_invalid_model_is_refused_with_the_reason_and_nothing_is_created(app_
     assert client.get("/api/hybrid/runs").json() == []
 
 
-@pytest.mark.parametrize("file", ["/etc/passwd", "../../../../../../etc/hostname"])
-def test_records_are_read_only_from_the_examples_and_the_data_folder(app_client, file):
+@pytest.mark.parametrize("file", ["/etc/passwd", "../../../../../../etc/hostname", "~/../../etc/passwd",
+                                  "~root/.profile", "~/../etc/shadow"])
+@pytest.mark.parametrize("file_format", ["at2", "two-column"])
+def test_records_are_read_only_from_the_examples_and_the_data_folder(app_client, file, file_format):
     _, client = app_client
     document = _model()
-    document["ground_motion"]["components"][0]["file"] = file
+    document["ground_motion"]["components"][0].update(file=file, format=file_format)
     response = client.post("/api/hybrid/runs", json={"model": document})
     assert response.status_code == 422
-    assert "records are read only from" in response.json()["detail"]
+    detail = response.json()["detail"]
+    assert detail.startswith("ground_motion.components[0].file: records are read only from")
+    assert "root" not in detail and "/etc" not in detail      # names the parameter, nothing of the file
+    assert client.get("/api/hybrid/runs").json() == []
+
+
+@pytest.mark.parametrize(("file_format", "text", "line"), [
+    ("two-column", "0.0 0.1\nsecret words here\n", "line 2"),
+    ("at2", "header\nheader\nheader\nNPTS= 2, DT= 0.01 SEC\n0.1 secret\n", "line 5")])
+def test_a_record_that_does_not_read_is_refused_without_quoting_it(app_client, file_format, text, line):
+    app, client = app_client
+    folder = Path(app.state.settings.data_dir) / "ground-motions"
+    folder.mkdir()
+    (folder / "notes.txt").write_text(text)
+    document = _model()
+    document["ground_motion"]["components"][0].update(file="notes.txt", format=file_format)
+    response = client.post("/api/hybrid/runs", json={"model": document})
+    assert response.status_code == 422
+    assert "secret" not in response.json()["detail"] and line in response.json()["detail"]
 
 
 def test_a_record_in_the_data_folder_is_found_by_its_name(app_client, tmp_path):
