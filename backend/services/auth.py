@@ -13,6 +13,7 @@ the backend).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from functools import cache
@@ -43,6 +44,22 @@ def _dummy_hash() -> str:
     """Checked when the username is unknown, so that the answer takes as long as
     for a wrong password and does not tell which usernames exist."""
     return hash_password("not the password of anybody")
+
+
+@cache
+def password_check_s() -> float:
+    """How long one password check takes here (measured once): what an answer that skips the
+    check waits instead, so that its timing does not tell an unknown name from a known one."""
+    encoded = _dummy_hash()
+    start = time.perf_counter()
+    verify_password("not the password of anybody either", encoded)
+    return time.perf_counter() - start
+
+
+def is_user(session: Session, username: str) -> bool:
+    """Whether ``username`` names a user (a disabled one too); the login throttle keeps
+    the records of real users apart from those of unknown names."""
+    return get_by_username(session, username) is not None
 
 
 @dataclass(frozen=True)

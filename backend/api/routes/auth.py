@@ -1,8 +1,10 @@
 from __future__ import annotations
 
+import asyncio
 from datetime import timedelta
 
 from fastapi import APIRouter, HTTPException, Request, Response, status
+from starlette.concurrency import run_in_threadpool
 
 from backend.api.deps import SESSION_COOKIE, CurrentUser, SessionDep, set_session_cookie, token_from
 from backend.api.schemas import LoginRequest, LoginResponse, UserPublic
@@ -11,24 +13,35 @@ from backend.api.routes.invitations import GuestPublic
 from backend.services import auth, invitations
 
 router = APIRouter(prefix="/api/auth", tags=["auth"])
+WRONG_LOGIN = "wrong username or password"
 
 
 @router.post("/login", response_model=LoginResponse)
-def login(body: LoginRequest, request: Request, response: Response, session: SessionDep):
-    """Open a session; refused with 429 (no password check) while the username or address is backing off."""
+async def login(body: LoginRequest, request: Request, response: Response, session: SessionDep):
+    """Open a session, under the back-off of :mod:`backend.core.login_throttle`: refused with 429
+    (no password check) while this username backs off from this address.
+
+    Asynchronous, with the database and the password check in the thread pool, so that the wait
+    that stands in for a skipped check holds no worker thread.
+    """
     settings, throttle = request.app.state.settings, request.app.state.login_throttle
     address = request.client.host if request.client else None
-    wait_s = throttle.retry_after_s(body.username, address)
+    known = await run_in_threadpool(auth.is_user, session, body.username)
+    wait_s = throttle.admit(body.username, address, known)
     if wait_s > 0:
         raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, "too many failed logins: try again later",
                             headers={"Retry-After": retry_after_header(wait_s)})
+    if not known and not throttle.hashes_unknown_names(address):
+        throttle.failed(body.username, address, known=False)
+        await asyncio.sleep(await run_in_threadpool(auth.password_check_s))
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, WRONG_LOGIN)
     try:
-        issued = auth.login(session, body.username, body.password,
-                            lifetime=timedelta(hours=settings.session_hours))
+        issued = await run_in_threadpool(auth.login, session, body.username, body.password,
+                                         lifetime=timedelta(hours=settings.session_hours))
     except auth.AuthenticationFailed:
-        throttle.failed(body.username, address)
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "wrong username or password") from None
-    throttle.succeeded(body.username)
+        throttle.failed(body.username, address, known)
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, WRONG_LOGIN) from None
+    throttle.succeeded(body.username, address)
     set_session_cookie(request, response, issued.token, settings.session_hours)
     return LoginResponse(token=issued.token, expires_at=issued.expires_at,
                          user=UserPublic.model_validate(issued.user))

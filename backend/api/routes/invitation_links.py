@@ -6,8 +6,11 @@
   (cookie as for a login) and redirects to the dashboard. A link that opens
   nothing (expired, revoked, its run ended, unknown) answers a short page in
   words, status 410 (404 unknown); never a traceback.
-  Refused links back off per address like failed logins
-  (:mod:`backend.core.login_throttle`).
+  A usable link always opens, whatever failed logins or refused links came
+  from the same address. Refused links are counted per address on their own
+  (:mod:`backend.core.login_throttle`): past an allowance, a further refused
+  link from there is answered 429 and not audited, so that a flood of made-up
+  links cannot fill the audit log.
 
 These are pages for a person, not JSON: they answer a refusal with a page of
 their own, so (like ``auth.py``'s login) they catch the domain error here
@@ -25,7 +28,6 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 
 from backend.api.deps import SessionDep, set_session_cookie
 from backend.core.login_throttle import retry_after_header
-from backend.core.security import hash_token
 from backend.services import invitations
 
 router = APIRouter(tags=["invitations"])
@@ -48,15 +50,7 @@ def _unusable_page(reason: str) -> HTMLResponse:
     return _page("Invitation not usable", f"<p>{html.escape(reason)}</p>", code)
 
 
-def _throttle_key(token: str) -> str:
-    return "invitation " + hash_token(token)[:16]
-
-
-def _backing_off(request: Request, token: str) -> HTMLResponse | None:
-    address = request.client.host if request.client else None
-    wait_s = request.app.state.login_throttle.retry_after_s(_throttle_key(token), address)
-    if wait_s <= 0:
-        return None
+def _too_many_refused(wait_s: float) -> HTMLResponse:
     return _page("Too many attempts", "<p>Too many invitation links were refused from here: try again later.</p>",
                  status.HTTP_429_TOO_MANY_REQUESTS, {"Retry-After": retry_after_header(wait_s)})
 
@@ -64,9 +58,6 @@ def _backing_off(request: Request, token: str) -> HTMLResponse | None:
 @router.get("/invite/{token}", include_in_schema=False)
 def invitation_page(token: InvitationToken, request: Request, session: SessionDep) -> HTMLResponse:
     """What the link offers, and the button that uses it; nothing changes here."""
-    refusal = _backing_off(request, token)
-    if refusal is not None:
-        return refusal
     try:
         invitation = invitations.preview(session, token)
     except invitations.InvitationUnusable as exc:
@@ -84,16 +75,19 @@ def invitation_page(token: InvitationToken, request: Request, session: SessionDe
 @router.post("/invite/{token}", include_in_schema=False)
 def use_invitation(token: InvitationToken, request: Request, session: SessionDep):
     """Open a viewer session by the invitation and go to the dashboard."""
-    refusal = _backing_off(request, token)
-    if refusal is not None:
-        return refusal
     address = request.client.host if request.client else None
-    settings = request.app.state.settings
+    settings, refusals = request.app.state.settings, request.app.state.login_throttle.invitation_refusals
+    wait_s = refusals.retry_after_s(address)
+    if wait_s > 0:
+        try:                            # checked without the audit event a refusal writes
+            invitations.preview(session, token)
+        except invitations.InvitationUnusable:
+            return _too_many_refused(wait_s)
     try:
         session_token, _guest = invitations.redeem(session, token, address,
                                                    lifetime=timedelta(hours=settings.session_hours))
     except invitations.InvitationUnusable as exc:
-        request.app.state.login_throttle.failed(_throttle_key(token), address)
+        refusals.failed(address)
         return _unusable_page(exc.reason)
     response = RedirectResponse(f"{request.scope.get('root_path', '')}/", status_code=status.HTTP_303_SEE_OTHER)
     set_session_cookie(request, response, session_token, settings.session_hours)
