@@ -11,6 +11,9 @@ handler does not wait on it forever; nobody else slows down.
 ``/ws/commands``: JSON-RPC 2.0 requests mapped to worker commands with the
 role and control checks of :mod:`backend.api.commands`; ``estop`` takes its
 own path (:mod:`backend.api.estop`) and never waits behind other requests.
+A frame that is no request (binary, not JSON, nested deeper than a REST body
+may be) gets a JSON-RPC error reply and the socket lives on; on
+``/ws/telemetry`` such a first message gets an error and the close (1003).
 Both need a session token (the session cookie, an ``Authorization`` header, or
 ``?token=``, which :mod:`backend.api.token_redaction` keeps out of the logs)
 and a same-origin page. The session is looked up without touching the
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 from datetime import timedelta
 from urllib.parse import urlparse
 
@@ -33,7 +37,7 @@ from backend.api import errors
 from backend.api.commands import execute
 from backend.api.deps import token_from
 from backend.api.estop import EstopRefused
-from backend.api.schemas import check_json
+from backend.api.schemas import MAX_JSON_DEPTH, check_json
 from backend.core.security import hash_token
 from backend.runtime.telemetry import DROPPED, HistoryBusy, parse_subscription
 from backend.services import auth
@@ -46,6 +50,10 @@ FORBIDDEN, SESSION_ENDED = errors.FORBIDDEN, -32005
 SEND_TIMEOUT_S = 15.0     # a telemetry client that takes nothing for this long is closed
 TRY_AGAIN_LATER = 1013
 POLICY_VIOLATION = 1008
+# A request's params may nest as deep as a REST body (backend.api.schemas), one level under the request.
+MAX_MESSAGE_DEPTH = MAX_JSON_DEPTH + 1
+# A string (skipped whole, terminated or not, so a scan is linear) or a bracket.
+_NESTING_TOKENS = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*(?:"|\Z)|[\[\]{}]', re.DOTALL)
 
 
 def _origin_allowed(websocket: WebSocket) -> bool:
@@ -80,8 +88,8 @@ async def telemetry(websocket: WebSocket) -> None:
     await websocket.accept()
     hub = websocket.app.state.telemetry
     try:
-        request = parse_subscription(json.loads(await websocket.receive_text()))
-    except (ValueError, TypeError) as exc:           # JSONDecodeError is a ValueError
+        request = parse_subscription(_loads(await _receive_frame(websocket)))
+    except (ValueError, TypeError) as exc:           # a binary frame, not JSON, nested too deep, out of bounds
         await websocket.send_json({"type": "error", "message": str(exc)})
         await websocket.close(code=1003)
         return
@@ -132,12 +140,43 @@ def _error(request_id, code: int, message: str) -> dict:
     return {"jsonrpc": "2.0", "id": request_id, "error": {"code": code, "message": message}}
 
 
-def _parse(text: str) -> tuple[dict | None, dict | None]:
-    """``(request, None)`` for a well-formed JSON-RPC 2.0 request, else ``(None, error reply)``."""
+async def _receive_frame(websocket: WebSocket) -> str | None:
+    """The next frame's text, None for a binary frame; WebSocketDisconnect when the client has gone."""
+    message = await websocket.receive()
+    if message["type"] == "websocket.disconnect":
+        raise WebSocketDisconnect(message.get("code", 1000), message.get("reason"))
+    return message.get("text")
+
+
+def _loads(text: str | None):
+    """The JSON in a text frame; ValueError for a binary frame, text that is not JSON, or
+    arrays and objects nested deeper than :data:`MAX_MESSAGE_DEPTH` (json.loads would
+    recurse once per level: a 60 KB frame of ``[`` is a RecursionError)."""
+    if text is None:
+        raise ValueError("a binary frame: send JSON as a text frame")
+    if text.count("[") + text.count("{") > MAX_MESSAGE_DEPTH:      # else it cannot be deeper
+        depth = 0
+        for token in _NESTING_TOKENS.finditer(text):
+            bracket = token.group()
+            if bracket in ("[", "{"):
+                depth += 1
+                if depth > MAX_MESSAGE_DEPTH:
+                    raise ValueError(f"JSON nested deeper than {MAX_MESSAGE_DEPTH} levels")
+            elif bracket in ("]", "}"):
+                depth -= 1
     try:
-        message = json.loads(text)
+        return json.loads(text)
     except json.JSONDecodeError as exc:
-        return None, _error(None, PARSE_ERROR, f"not JSON: {exc}")
+        raise ValueError(f"not JSON: {exc}") from None
+
+
+def _parse(text: str | None) -> tuple[dict | None, dict | None]:
+    """``(request, None)`` for a well-formed JSON-RPC 2.0 request, else ``(None, error reply)``:
+    a parse error for a binary frame, text that is not JSON or JSON nested too deep."""
+    try:
+        message = _loads(text)
+    except ValueError as exc:
+        return None, _error(None, PARSE_ERROR, str(exc))
     if not isinstance(message, dict) or message.get("jsonrpc") != "2.0" \
             or not isinstance(message.get("method"), str):
         return None, _error(message.get("id") if isinstance(message, dict) else None, INVALID_REQUEST,
@@ -156,7 +195,7 @@ async def commands(websocket: WebSocket) -> None:
     token = socket_token(websocket)
     try:
         while True:
-            request, reply = _parse(await websocket.receive_text())
+            request, reply = _parse(await _receive_frame(websocket))
             state.estop_path.sessions.keep_fresh(token)
             if request is not None and request["method"] == "estop":
                 reply = await _estop(state, token, request.get("id"))

@@ -3,6 +3,8 @@
 On 127.0.0.1 by default. For remote tele-monitoring: TLS in the server
 (``--tls-cert``/``--tls-key``: HTTPS and WSS on the one port), or a reverse
 proxy in front (``--trusted-proxy``, ``--root-path``); see ``docs/deployment.md``.
+Every connection's request headers are due within a few seconds, and one address
+may hold only so many connections (:mod:`backend.api.connection_limits`).
 """
 
 from __future__ import annotations
@@ -133,6 +135,7 @@ def run(args) -> int:
     import uvicorn
 
     from backend.api.body_limit import MAX_BODY_BYTES
+    from backend.api.connection_limits import LimitedHttpToolsProtocol
     from backend.app import create_app
     from backend.core.config import Settings
     from backend.db.session import DatabaseDamaged, check_database
@@ -170,7 +173,9 @@ def run(args) -> int:
     gc.freeze()
     # Forwarded headers only from the proxies named (uvicorn would otherwise believe loopback).
     proxies = args.trusted_proxy or []
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info",
+    # HTTP: uvicorn's httptools protocol with a header timeout and a per-address
+    # connection cap (backend.api.connection_limits).
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info", http=LimitedHttpToolsProtocol,
                 ws="websockets-sansio", ws_per_message_deflate=False, ws_max_size=MAX_BODY_BYTES + 1024,
                 ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key, root_path=args.root_path,
                 proxy_headers=bool(proxies), forwarded_allow_ips=proxies or None)

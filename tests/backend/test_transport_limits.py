@@ -191,20 +191,47 @@ def test_a_websocket_message_above_64_kib_closes_with_1009():
 
 
 # ---- tokens out of the logs (item 14) ------------------------------------------------------------------
-def test_query_tokens_are_redacted_from_uvicorn_records():
+def _filtered(logger_name: str, message: str, args) -> str:
     import logging
 
     from backend.api import token_redaction
 
     token_redaction.install()
     token_redaction.install()                                   # idempotent
-    access = logging.getLogger("uvicorn.access")
-    assert sum(isinstance(f, token_redaction.RedactQueryTokens) for f in access.filters) == 1
-    record = logging.LogRecord("uvicorn.access", logging.INFO, __file__, 1, '%s - "%s %s HTTP/%s" %d',
-                               ("127.0.0.1:5", "GET", "/ws/telemetry?a=1&token=s3cr3t&b=2", "1.1", 200), None)
-    assert access.filter(record)
-    message = record.getMessage()
+    logger = logging.getLogger(logger_name)
+    assert sum(isinstance(f, token_redaction.RedactSecrets) for f in logger.filters) == 1
+    record = logging.LogRecord(logger_name, logging.INFO, __file__, 1, message, args, None)
+    assert logger.filter(record)
+    return record.getMessage()
+
+
+def test_query_tokens_are_redacted_from_uvicorn_records():
+    message = _filtered("uvicorn.access", '%s - "%s %s HTTP/%s" %d',
+                        ("127.0.0.1:5", "GET", "/ws/telemetry?a=1&token=s3cr3t&b=2", "1.1", 200))
     assert "s3cr3t" not in message and "token=[redacted]&b=2" in message and "a=1" in message
+
+
+def test_invitation_paths_are_redacted_from_uvicorn_records():
+    token = "Zk3_invitation-Token-0123456789"
+    access = _filtered("uvicorn.access", '%s - "%s %s HTTP/%s" %d',
+                       ("10.0.0.7:5", "GET", f"/lbcb/invite/{token}", "1.1", 200))
+    assert token not in access and '"GET /lbcb/invite/[redacted] HTTP/1.1" 200' in access
+    posted = _filtered("uvicorn.access", '%s - "%s %s HTTP/%s" %d',
+                       ("10.0.0.7:5", "POST", f"/invite/{token}?x=1", "1.1", 303))
+    assert token not in posted and "/invite/[redacted]?x=1" in posted
+
+
+def test_credentials_in_headers_and_trace_scopes_are_redacted():
+    """What ``--log-level trace`` logs (the ASGI scope) and any header line that reaches a log."""
+    scope = {"type": "http", "path": "/invite/tok3n-in-the-path-0000", "raw_path": b"/invite/tok3n-in-the-path-0000",
+             "query_string": b"token=tok3n-in-the-query", "headers": "<...>"}
+    trace = _filtered("uvicorn.asgi", "%s [%d] Started scope=%s", ("127.0.0.1:5 - ASGI", 1, scope))
+    assert "tok3n" not in trace and "b'token=[redacted]'" in trace and "'/invite/[redacted]'" in trace
+    headers = _filtered("uvicorn.error", "headers %s",
+                        ([(b"authorization", b"Bearer s3ss10n"), (b"cookie", b"a=1; lbcb_session=c00k1e")],))
+    assert "s3ss10n" not in headers and "c00k1e" not in headers and "a=1" in headers
+    line = _filtered("uvicorn.error", "Authorization: Bearer s3ss10n, Referer: https://h/invite/t0k3n", ())
+    assert line == "Authorization: Bearer [redacted], Referer: https://h/invite/[redacted]"
 
 
 def test_histories_are_bounded_in_concurrency_and_count():
@@ -310,3 +337,18 @@ def test_an_urgent_lookup_does_not_queue_behind_handshakes_with_unknown_tokens(m
 
     assert asyncio.run(scenario()).role == "operator"
     cache.close()
+
+
+# ---- the connection cap's exemption ------------------------------------------------------------------
+def test_only_the_trusted_proxies_are_exempt_from_the_connection_cap():
+    """Behind a proxy every viewer arrives from its address: the proxy, and nobody else, is exempt."""
+    from types import SimpleNamespace
+
+    from backend.api.connection_limits import _exempt
+
+    proxied = SimpleNamespace(proxy_headers=True, forwarded_allow_ips=["127.0.0.1", "10.1.0.0/16", "*"])
+    assert _exempt(proxied, "127.0.0.1") and _exempt(proxied, "10.1.2.3")
+    assert not _exempt(proxied, "10.2.0.1") and not _exempt(proxied, "::1")
+    assert not _exempt(SimpleNamespace(proxy_headers=True, forwarded_allow_ips="192.0.2.1,192.0.2.2"), "192.0.2.3")
+    assert _exempt(SimpleNamespace(proxy_headers=True, forwarded_allow_ips="192.0.2.1,192.0.2.2"), "192.0.2.2")
+    assert not _exempt(SimpleNamespace(proxy_headers=False, forwarded_allow_ips="127.0.0.1,::1"), "127.0.0.1")
