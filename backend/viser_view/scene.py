@@ -1,26 +1,37 @@
 """The rig in a viser scene: built once per box layout, then moved by poses and colours only.
 
-Nodes (box frame, metres, +z down toward the specimen):
+Nodes (box frame, metres, +z down toward the specimen), shared by every viewer
+(:class:`RigScene`, in the server's scene):
 
 - ``/box``: the reaction box (a wire frame around the pins) and the base pins;
 - ``/platform``: the platform at its measured pose, with ``/platform/control_point``
   (the control point's axes);
 - ``/target``: the target pose, a translucent ghost of the platform;
-- ``/actuators/<name>/barrel`` and ``/rod``: each actuator as a barrel held at its
-  base pin and a rod held at its platform pin, both along the member, so a
-  stroke slides one in the other; the barrel is coloured by stroke or force
-  usage (:mod:`backend.viser_view.colours`);
-- ``/specimen``: the column, drawn deformed (:mod:`backend.viser_view.specimen_shape`)
-  as segments placed along its axis, with a label giving the exaggeration.
+- ``/actuators/<name>/rod``: each actuator's rod, held at its platform pin along
+  the member;
+- ``/specimen/footing``: the specimen's fixed base.
 
-:meth:`RigScene.update` only assigns positions, orientations and colours of the
-nodes :meth:`RigScene.build` made, and a colour only when it changed: no mesh is
+and one set per viewer (:class:`DisplayScene`, in that client's own scene),
+being what its display settings change:
+
+- ``/actuators/<name>/barrel``: each actuator's barrel, held at its base pin
+  along the member, so a stroke slides the rod in it; coloured by stroke or
+  force usage (:mod:`backend.viser_view.colours`), as that viewer chose;
+- ``/specimen/segment_<i>`` and ``/specimen/label``: the column, drawn deformed
+  (:mod:`backend.viser_view.specimen_shape`) with that viewer's exaggeration,
+  and the label giving it.
+
+A telemetry snapshot becomes one :class:`RigPose`, computed once per update
+whatever the number of viewers; the updates only assign positions,
+orientations and colours of the nodes the builds made (viser sends nothing for
+a value that did not change), and a colour only when it changed: no mesh is
 ever sent again for an update.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -87,14 +98,97 @@ class RigLayout:
         pins = np.vstack((self.geometry.base_pins_m, self.geometry.platform_pins_m))
         return float(np.ptp(pins, axis=0).max())
 
+    @property
+    def barrel_lengths_m(self) -> np.ndarray:
+        return BARREL_FRACTION * self.geometry.nominal_lengths_m
+
+    @property
+    def rod_lengths_m(self) -> np.ndarray:
+        return ROD_FRACTION * self.geometry.nominal_lengths_m
+
+    @property
+    def plate(self) -> tuple[tuple, tuple]:
+        """The platform plate's dimensions and centre (platform frame), m."""
+        g, size = self.geometry, self.size_m
+        low, high = g.platform_pins_m.min(axis=0), g.platform_pins_m.max(axis=0)
+        dimensions = np.maximum(high - low, 0.04 * size) + (0.06 * size, 0.06 * size, 0.0)
+        return tuple(dimensions), tuple((low + high) / 2)
+
+    @property
+    def specimen_base_m(self) -> np.ndarray:
+        """The column's fixed base, m (only with a specimen)."""
+        return np.array(self.control_point_m) + (0.0, 0.0, self.specimen_height_m)
+
 
 def _row(snapshot: dict, name: str) -> np.ndarray:
     """One box's six values of a snapshot signal (the shared memory has a row per box)."""
     return np.asarray(snapshot[name], dtype=float).reshape(-1, 6)[0]
 
 
+class RigPose:
+    """What one snapshot puts where, computed once for every viewer.
+
+    Parameters
+    ----------
+    layout : RigLayout
+    measured_pose, target_pose : array_like, shape (6,)
+        Control-point poses (m, rad). A pose that is not finite leaves what it
+        would move where it was.
+    strokes_m, forces_n : array_like, shape (6,)
+        Actuator strokes (m) and forces (N), for the colours.
+    """
+
+    def __init__(self, layout: RigLayout, measured_pose, target_pose, strokes_m, forces_n):
+        self.layout = layout
+        measured, target = np.asarray(measured_pose, dtype=float), np.asarray(target_pose, dtype=float)
+        self.measured = measured if np.all(np.isfinite(measured)) else None
+        self.target = target if np.all(np.isfinite(target)) else None
+        self.strokes_m, self.forces_n = strokes_m, forces_n
+        self._colours: dict[str, list[tuple]] = {}
+        self._columns: dict[float, list[tuple]] = {}
+
+    @classmethod
+    def from_status(cls, layout: RigLayout, snapshot: dict) -> RigPose:
+        """From a telemetry snapshot (``measured_displacement``, ``cartesian_target``,
+        ``stroke``, ``force``)."""
+        return cls(layout, _row(snapshot, "measured_displacement"), _row(snapshot, "cartesian_target"),
+                   _row(snapshot, "stroke"), _row(snapshot, "force"))
+
+    @cached_property
+    def members(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None:
+        """Per actuator (base pin, platform pin, unit axis base → platform pin,
+        orientation); None when the measured pose is not finite."""
+        if self.measured is None:
+            return None
+        g = self.layout.geometry
+        pins = platform_points(self.measured, self.layout.control_point_m, g.platform_pins_m)
+        found = []
+        for base, pin in zip(g.base_pins_m, pins):
+            _, wxyz, length = member_pose(base, pin)
+            found.append((base, pin, (pin - base) / length, wxyz))
+        return found
+
+    def colours(self, mode: str) -> list[tuple]:
+        """The barrels' colours in ``mode`` (``"stroke"`` or ``"force"`` usage)."""
+        if mode not in self._colours:
+            fractions = colours.usage(mode, self.layout.geometry, self.strokes_m, self.forces_n)
+            self._colours[mode] = [colours.usage_colour(float(f)) for f in fractions]
+        return self._colours[mode]
+
+    def column(self, exaggeration: float) -> list[tuple] | None:
+        """The specimen's segments (midpoint, orientation) drawn at ``exaggeration``;
+        None when the measured pose is not finite or there is no specimen."""
+        layout = self.layout
+        if self.measured is None or layout.specimen_height_m is None:
+            return None
+        if exaggeration not in self._columns:
+            points = column_axis(self.measured, layout.control_point_m, layout.specimen_height_m, exaggeration)
+            self._columns[exaggeration] = [member_pose(a, b)[:2] for a, b in zip(points[:-1], points[1:])]
+        return self._columns[exaggeration]
+
+
 class RigScene:
-    """The rig's nodes in ``scene`` (a viser ``SceneApi``).
+    """The rig's shared nodes in ``scene`` (the server's viser ``SceneApi``).
 
     Parameters
     ----------
@@ -105,16 +199,11 @@ class RigScene:
     def __init__(self, scene, layout: RigLayout):
         self.scene = scene
         self.layout = layout
-        self.platform = self.target = self.specimen_label = None
-        self.barrels: list = []
+        self.platform = self.target = None
         self.rods: list = []
-        self.segments: list = []
-        self._barrel_lengths = self._rod_lengths = np.zeros(6)
-        self._colours: list[tuple | None] = [None] * 6
 
-    # ---- built once ------------------------------------------------------------------
     def build(self) -> None:
-        """Add every node, at zero pose."""
+        """Add every shared node, at zero pose."""
         layout, scene = self.layout, self.scene
         g, size = layout.geometry, layout.size_m
         pin_radius = 0.012 * size
@@ -126,94 +215,96 @@ class RigScene:
             scene.add_icosphere(f"/box/pins/{name}", radius=pin_radius, color=_STEEL, position=tuple(pin))
             scene.add_label(f"/box/labels/{name}", name, position=tuple(pin), anchor="bottom-center")
 
-        plate_low, plate_high = g.platform_pins_m.min(axis=0), g.platform_pins_m.max(axis=0)
-        plate_size = np.maximum(plate_high - plate_low, 0.04 * size) + (0.06 * size, 0.06 * size, 0.0)
-        plate_centre = tuple((plate_low + plate_high) / 2)
+        plate_size, plate_centre = layout.plate
         self.platform = scene.add_frame("/platform", show_axes=False)
-        scene.add_box("/platform/plate", color=_PLATFORM, dimensions=tuple(plate_size), position=plate_centre)
+        scene.add_box("/platform/plate", color=_PLATFORM, dimensions=plate_size, position=plate_centre)
         for name, pin in zip(ACTUATOR_NAMES, g.platform_pins_m):
             scene.add_icosphere(f"/platform/pins/{name}", radius=pin_radius, color=_STEEL, position=tuple(pin))
         scene.add_frame("/platform/control_point", axes_length=0.25 * size, axes_radius=0.006 * size,
                         position=layout.control_point_m)
         self.target = scene.add_frame("/target", show_axes=False)
-        scene.add_box("/target/plate", color=_GHOST, dimensions=tuple(plate_size * 1.02), position=plate_centre,
-                      opacity=GHOST_OPACITY, cast_shadow=False, receive_shadow=False)
-
-        lengths = g.nominal_lengths_m
-        self._barrel_lengths, self._rod_lengths = BARREL_FRACTION * lengths, ROD_FRACTION * lengths
-        for j, name in enumerate(ACTUATOR_NAMES):
-            self.barrels.append(scene.add_cylinder(f"/actuators/{name}/barrel", radius=0.025 * size,
-                                                   height=float(self._barrel_lengths[j]), color=_STEEL))
-            self.rods.append(scene.add_cylinder(f"/actuators/{name}/rod", radius=0.012 * size,
-                                                height=float(self._rod_lengths[j]), color=_ROD))
-        self._colours = [None] * 6
-
+        scene.add_box("/target/plate", color=_GHOST, dimensions=tuple(np.array(plate_size) * 1.02),
+                      position=plate_centre, opacity=GHOST_OPACITY, cast_shadow=False, receive_shadow=False)
+        self.rods = [scene.add_cylinder(f"/actuators/{name}/rod", radius=0.012 * size,
+                                        height=float(length), color=_ROD)
+                     for name, length in zip(ACTUATOR_NAMES, layout.rod_lengths_m)]
         if layout.specimen_height_m is not None:
-            height = layout.specimen_height_m
-            base = np.array(layout.control_point_m) + (0.0, 0.0, height)
-            scene.add_box("/specimen/footing", color=_FRAME, position=tuple(base + (0.0, 0.0, 0.02 * size)),
-                          dimensions=(8 * layout.specimen_radius_m, 8 * layout.specimen_radius_m, 0.04 * size))
-            self.segments = [scene.add_cylinder(f"/specimen/segment_{i}", radius=layout.specimen_radius_m,
+            footing = 8 * layout.specimen_radius_m
+            scene.add_box("/specimen/footing", color=_FRAME, dimensions=(footing, footing, 0.04 * size),
+                          position=tuple(layout.specimen_base_m + (0.0, 0.0, 0.02 * size)))
+        self.update(RigPose(layout, np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6)))
+
+    def update(self, pose: RigPose) -> None:
+        """Move the platform, the ghost and the rods to ``pose``."""
+        v0 = self.layout.control_point_m
+        if pose.target is not None:
+            self.target.position, self.target.wxyz = platform_transform(pose.target, v0)
+        if pose.measured is None:
+            return
+        self.platform.position, self.platform.wxyz = platform_transform(pose.measured, v0)
+        for rod, length, (_, pin, axis, wxyz) in zip(self.rods, self.layout.rod_lengths_m, pose.members):
+            rod.position, rod.wxyz = pin - axis * (length / 2), wxyz
+
+
+class DisplayScene:
+    """One viewer's own nodes in ``scene`` (its client's viser ``SceneApi``): the barrels
+    in its colours and the specimen at its exaggeration.
+
+    Parameters
+    ----------
+    scene : viser.SceneApi
+    layout : RigLayout
+    """
+
+    def __init__(self, scene, layout: RigLayout):
+        self.scene = scene
+        self.layout = layout
+        self.barrels: list = []
+        self.segments: list = []
+        self.specimen_label = None
+        self._colours: list[tuple | None] = [None] * 6
+
+    def build(self, exaggeration: float) -> None:
+        """Add the viewer's nodes, at zero pose."""
+        layout, scene, size = self.layout, self.scene, self.layout.size_m
+        self.barrels = [scene.add_cylinder(f"/actuators/{name}/barrel", radius=0.025 * size,
+                                           height=float(length), color=_STEEL)
+                        for name, length in zip(ACTUATOR_NAMES, layout.barrel_lengths_m)]
+        self._colours = [None] * 6
+        if layout.specimen_height_m is not None:
+            height, radius = layout.specimen_height_m, layout.specimen_radius_m
+            self.segments = [scene.add_cylinder(f"/specimen/segment_{i}", radius=radius,
                                                 height=1.04 * height / SEGMENTS, color=_SPECIMEN)
                              for i in range(SEGMENTS)]
-            self.specimen_label = scene.add_label("/specimen/label", "", anchor="center-left",
-                                                  position=tuple(base + (3 * layout.specimen_radius_m
-                                                                        + 0.06 * size, 0.0, -0.5 * height)))
-        self.update(np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), "stroke", 1.0)
+            self.specimen_label = scene.add_label(
+                "/specimen/label", "", anchor="center-left",
+                position=tuple(layout.specimen_base_m + (3 * radius + 0.06 * size, 0.0, -0.5 * height)))
+        self.show_exaggeration(exaggeration)
+        self.update(RigPose(layout, np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6)), "stroke", exaggeration)
+
+    def remove(self) -> None:
+        """Take the viewer's nodes out of its scene (before a build for another layout)."""
+        for node in [*self.barrels, *self.segments, self.specimen_label]:
+            if node is not None:
+                node.remove()
+        self.barrels, self.segments, self.specimen_label = [], [], None
 
     def show_exaggeration(self, factor: float) -> None:
         """The specimen label's text (only when the factor changes)."""
         if self.specimen_label is not None:
             self.specimen_label.text = f"specimen: lateral ×{factor:g}"
 
-    # ---- every update ----------------------------------------------------------------
-    def update(self, measured_pose, target_pose, strokes_m, forces_n, mode: str, exaggeration: float) -> None:
-        """Move the platform, the ghost, the actuators and the specimen; recolour the barrels.
-
-        Parameters
-        ----------
-        measured_pose, target_pose : array_like, shape (6,)
-            Control-point poses (m, rad). A pose that is not finite leaves
-            what it would move where it was.
-        strokes_m, forces_n : array_like, shape (6,)
-            Actuator strokes (m) and forces (N), for the colours.
-        mode : {"stroke", "force"}
-            What the colours show.
-        exaggeration : float
-            Factor on the specimen's lateral deformation.
-        """
-        layout = self.layout
-        v0 = layout.control_point_m
-        measured, target = np.asarray(measured_pose, dtype=float), np.asarray(target_pose, dtype=float)
-        if np.all(np.isfinite(target)):
-            self.target.position, self.target.wxyz = platform_transform(target, v0)
-        if np.all(np.isfinite(measured)):
-            self.platform.position, self.platform.wxyz = platform_transform(measured, v0)
-            self._place_actuators(platform_points(measured, v0, layout.geometry.platform_pins_m))
-            self._place_specimen(measured, exaggeration)
-        for j, fraction in enumerate(colours.usage(mode, layout.geometry, strokes_m, forces_n)):
-            colour = colours.usage_colour(float(fraction))
+    def update(self, pose: RigPose, mode: str, exaggeration: float) -> None:
+        """Move the barrels and the specimen to ``pose``; colour the barrels by ``mode``."""
+        if pose.members is not None:
+            for barrel, length, (base, _, axis, wxyz) in zip(self.barrels, self.layout.barrel_lengths_m,
+                                                          pose.members):
+                barrel.position, barrel.wxyz = base + axis * (length / 2), wxyz
+        column = pose.column(exaggeration)
+        if column is not None:
+            for segment, (midpoint, wxyz) in zip(self.segments, column):
+                segment.position, segment.wxyz = midpoint, wxyz
+        for j, colour in enumerate(pose.colours(mode)):
             if colour != self._colours[j]:
                 self.barrels[j].color = colour
                 self._colours[j] = colour
-
-    def update_from_status(self, snapshot: dict, mode: str, exaggeration: float) -> None:
-        """:meth:`update` from a telemetry snapshot (``measured_displacement``,
-        ``cartesian_target``, ``stroke``, ``force``)."""
-        self.update(_row(snapshot, "measured_displacement"), _row(snapshot, "cartesian_target"),
-                    _row(snapshot, "stroke"), _row(snapshot, "force"), mode, exaggeration)
-
-    def _place_actuators(self, platform_pins_m: np.ndarray) -> None:
-        for j, (base, pin) in enumerate(zip(self.layout.geometry.base_pins_m, platform_pins_m)):
-            _, wxyz, length = member_pose(base, pin)
-            axis = (pin - base) / length
-            self.barrels[j].position = base + axis * (self._barrel_lengths[j] / 2)
-            self.rods[j].position = pin - axis * (self._rod_lengths[j] / 2)
-            self.barrels[j].wxyz = self.rods[j].wxyz = wxyz
-
-    def _place_specimen(self, measured: np.ndarray, exaggeration: float) -> None:
-        if not self.segments:
-            return
-        points = column_axis(measured, self.layout.control_point_m, self.layout.specimen_height_m, exaggeration)
-        for segment, start, end in zip(self.segments, points[:-1], points[1:]):
-            segment.position, segment.wxyz, _ = member_pose(start, end)

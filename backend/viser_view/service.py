@@ -1,17 +1,22 @@
 """The viser server behind the backend: started and stopped with it, its scene fed from telemetry.
 
 viser runs its own thread, event loop and websocket server (DESIGN §10), bound
-to 127.0.0.1 only: browsers reach it through the backend's ``/viser`` proxy
-(:mod:`backend.viser_view.routes`), after the login. The scene is moved by a
-thread of its own at :data:`UPDATE_RATE_HZ`, from the telemetry hub's latest
-snapshot, so none of viser's work runs on the backend's event loop (which
-carries the e-stops); with nobody watching it updates nothing. When the
-worker's configuration changes the box or the control point, the scene is
-built again.
+to 127.0.0.1 only and open only to the backend's ``/viser`` relays
+(:mod:`backend.viser_view.routes`): each connects with a one-time ticket that
+viser's server checks (:mod:`backend.viser_view.gate`), at most
+:data:`MAX_VIEWERS` at once; browsers go through the relay, after the login.
+The scene is moved by a thread of its own at :data:`UPDATE_RATE_HZ`, from the
+telemetry hub's latest snapshot, so none of viser's work runs on the backend's
+event loop (which carries the e-stops); with nobody watching it updates
+nothing. When the worker's configuration changes the box or the control point,
+the scene is built again.
 
-Two display settings are viser GUI controls in the 3D view's own panel: the
-actuator colour (stroke or force usage) and the specimen's exaggeration. They
-are shared by everybody watching (the scene is one), and they command nothing.
+The rig's geometry is one scene shared by every viewer; the display settings
+(actuator colour by stroke or force usage, the specimen's exaggeration) are
+each viewer's own (:mod:`backend.viser_view.client_display`): controls in its
+own panel, changing its own barrels and specimen only. They command nothing.
+An update costs the shared nodes once plus each viewer's nodes, hence the cap
+on viewers (measured in ``tests/backend/test_viser_view.py``).
 """
 
 from __future__ import annotations
@@ -21,25 +26,27 @@ import io
 import logging
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
 import viser
 
-from backend.viser_view.colours import AMBER_AT, RED_AT
-from backend.viser_view.scene import RigLayout, RigScene
+from backend.viser_view.client_display import ClientDisplay
+from backend.viser_view.gate import Gate, guarding
+from backend.viser_view.message_filter import Control
+from backend.viser_view.scene import RigLayout, RigPose, RigScene
 from control_worker.worker.config import WorkerConfig
 
 log = logging.getLogger(__name__)
 
 UPDATE_RATE_HZ = 20.0
+MAX_VIEWERS = 6              # one viewer's nodes cost ~2 ms an update here: 6 keep the thread under ~1/3 busy
 LOOPBACK = "127.0.0.1"
-DEFAULT_EXAGGERATION = 10.0
-_MODE_LABELS = {"stroke usage": "stroke", "force usage": "force"}
 
 
 class ViserView:
-    """The viser server and the rig scene it shows.
+    """The viser server, the rig scene it shows and each viewer's display settings.
 
     Parameters
     ----------
@@ -51,10 +58,12 @@ class ViserView:
         Returns the latest telemetry snapshot (a dict of signals) or None.
     update_rate_hz : float
         Scene updates per second while somebody watches.
+    max_viewers : int
+        The most viewers connected at once.
     """
 
     def __init__(self, port: int, config: Callable[[], WorkerConfig], status: Callable[[], dict | None],
-                 update_rate_hz: float = UPDATE_RATE_HZ):
+                 update_rate_hz: float = UPDATE_RATE_HZ, max_viewers: int = MAX_VIEWERS):
         if not 0 <= port <= 65535:
             raise ValueError(f"{port} is not a port number (0-65535)")
         if not update_rate_hz > 0:
@@ -63,12 +72,14 @@ class ViserView:
         self.config = config
         self.status = status
         self.period_s = 1.0 / update_rate_hz
-        self.mode = "stroke"
-        self.exaggeration = DEFAULT_EXAGGERATION
+        self.gate = Gate(max_viewers)
+        self.refused: Counter[str] = Counter()      # browser messages the relays dropped, by reason
         self.server: viser.ViserServer | None = None
         self.scene: RigScene | None = None
         self._layout_key: tuple | None = None
-        self._colour_by = self._exaggeration_slider = None      # the viser GUI controls
+        self._displays: dict[int, ClientDisplay] = {}       # viser client id -> its display settings
+        self._client_of_ticket: dict[str, int] = {}      # a relay's ticket -> the viser client it carries
+        self._ticket_of_client: dict[int, str] = {}
         self._lock = threading.Lock()               # one scene change at a time (thread, GUI callbacks)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -85,18 +96,23 @@ class ViserView:
         """The websocket subprotocol viser's client asks for, ``viser-v<version>``."""
         return f"viser-v{viser.__version__}"
 
+    @property
+    def max_viewers(self) -> int:
+        return self.gate.capacity
+
     # ---- lifecycle -----------------------------------------------------------------------
     def start(self) -> None:
-        """Start viser on 127.0.0.1, build the scene and start the update thread."""
+        """Start viser on 127.0.0.1 behind the gate, build the scene and start the update thread."""
         # viser prints a banner with its own URL on stdout; that URL has no login in
         # front of it and is not the one to use, so it is logged as internal instead.
-        with contextlib.redirect_stdout(io.StringIO()):
+        with contextlib.redirect_stdout(io.StringIO()), guarding(self.gate):
             self.server = viser.ViserServer(host=LOOPBACK, port=self.requested_port, label="LBCB",
                                             verbose=False)
         log.info("viser scene server on %s:%d (internal: browsers use /viser/ on the backend)",
                  LOOPBACK, self.server.get_port())
         self.server.scene.set_up_direction("-z")          # +z points down toward the specimen
-        self._add_controls()
+        self.server.on_client_connect(self._client_connected)
+        self.server.on_client_disconnect(self._client_left)
         self.rebuild_if_changed()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="viser-scene", daemon=True)
@@ -113,6 +129,47 @@ class ViserView:
                 self.server.stop()
             self.server = None
 
+    # ---- the relays ----------------------------------------------------------------------
+    def take_seat(self) -> str | None:
+        """A ticket for one relay to connect to viser with, or None with :attr:`max_viewers` out."""
+        return self.gate.issue()
+
+    def leave(self, ticket: str) -> None:
+        """The relay holding ``ticket`` has ended."""
+        self.gate.withdraw(ticket)
+
+    def display_control(self, ticket: str, uuid: str) -> Control | None:
+        """The display control ``uuid`` of the viser client the relay holding ``ticket`` carries,
+        or None (another client's, not a display control, or no such client yet)."""
+        display = self._displays.get(self._client_of_ticket.get(ticket, -1))
+        return None if display is None else display.control(uuid)
+
+    def _client_connected(self, client) -> None:
+        """A viser client's first camera message: its own controls and nodes (on viser's
+        thread pool)."""
+        connection = self.server._websock_server._live_connections.get(client.client_id)   # noqa: SLF001
+        ticket = None if connection is None else self.gate.ticket_in(connection.request.headers)
+        with self._lock:
+            self._displays[client.client_id] = ClientDisplay(client, self.scene.layout, self._lock)
+        if ticket is not None:
+            self._ticket_of_client[client.client_id] = ticket
+            self._client_of_ticket[ticket] = client.client_id
+        # The disconnect callback may have run already (this one waited for the pool):
+        # viser unlists a client before its disconnect callbacks, so this sees it gone.
+        if client.client_id not in self.server.get_clients():
+            self._forget(client.client_id)
+
+    async def _client_left(self, client) -> None:
+        """On viser's event loop (its thread pool is shut down first when viser stops)."""
+        self._forget(client.client_id)
+
+    def _forget(self, client_id: int) -> None:
+        # Single dict operations, atomic: the update thread walks a copy of the displays.
+        self._displays.pop(client_id, None)
+        ticket = self._ticket_of_client.pop(client_id, None)
+        if ticket is not None:
+            self._client_of_ticket.pop(ticket, None)
+
     # ---- the scene -----------------------------------------------------------------------
     def viewers(self) -> int:
         """How many browsers show the scene now."""
@@ -128,7 +185,8 @@ class ViserView:
             self.server.scene.set_up_direction("-z")
             self.scene = RigScene(self.server.scene, layout)
             self.scene.build()
-            self.scene.show_exaggeration(self.exaggeration)
+            for display in list(self._displays.values()):
+                display.rebuild(layout)
             self._layout_key = layout.key()
             self._aim_camera(layout)
         return True
@@ -140,12 +198,18 @@ class ViserView:
         if snapshot is None:
             return False
         with self._lock:
-            self.scene.update_from_status(snapshot, self.mode, self.exaggeration)
+            pose = RigPose.from_status(self.scene.layout, snapshot)
+            # atomic: a scope's messages of one update go out together, viser's loop woken once
+            with self.server.atomic():
+                self.scene.update(pose)
+            for display in list(self._displays.values()):
+                with display.client.atomic():
+                    display.update(pose)
         return True
 
     def _run(self) -> None:
-        """Update at ``period_s`` intervals on a fixed schedule (an update's own time, ~10 ms,
-        is not added to the period), whenever somebody watches."""
+        """Update at ``period_s`` intervals on a fixed schedule (an update's own time is not
+        added to the period), whenever somebody watches."""
         due = time.monotonic()
         while not self._stop.wait(max(0.0, due - time.monotonic())):
             due = max(due + self.period_s, time.monotonic())     # late: start afresh, never burst
@@ -163,43 +227,3 @@ class ViserView:
         camera.look_at = tuple(centre)
         camera.position = tuple(centre + size * np.array((0.75, -0.95, -0.55)))
         camera.up = (0.0, 0.0, -1.0)
-
-    # ---- display settings (viser GUI) ------------------------------------------------
-    def _add_controls(self) -> None:
-        gui = self.server.gui
-        colour_by = gui.add_dropdown("Colour by", tuple(_MODE_LABELS), initial_value="stroke usage",
-                                     hint="actuator colour: |stroke| / half stroke or |force| / rated force")
-        gui.add_markdown(f"green: unused · amber: {AMBER_AT:.0%} · red: ≥ {RED_AT:.0%}")
-        exaggeration = gui.add_slider("Specimen ×", min=1.0, max=100.0, step=1.0,
-                                      initial_value=DEFAULT_EXAGGERATION,
-                                      hint="factor on the specimen's lateral deformation as drawn")
-
-        self._colour_by, self._exaggeration_slider = colour_by, exaggeration
-
-        @colour_by.on_update
-        def _(_event) -> None:
-            self.set_mode(_MODE_LABELS[colour_by.value])
-
-        @exaggeration.on_update
-        def _(_event) -> None:
-            self.set_exaggeration(float(exaggeration.value))
-
-    def set_mode(self, mode: str) -> None:
-        """Colour the actuators by ``"stroke"`` or ``"force"`` usage."""
-        if mode not in _MODE_LABELS.values():
-            raise ValueError(f"colour mode must be one of {sorted(_MODE_LABELS.values())}, not {mode!r}")
-        self.mode = mode
-        label = next(label for label, value in _MODE_LABELS.items() if value == mode)
-        if self._colour_by is not None and self._colour_by.value != label:
-            self._colour_by.value = label                 # every panel shows the setting in force
-
-    def set_exaggeration(self, factor: float) -> None:
-        """The factor on the specimen's lateral deformation (1-100)."""
-        if not 1.0 <= factor <= 100.0:
-            raise ValueError("the exaggeration factor must be between 1 and 100")
-        self.exaggeration = factor
-        if self._exaggeration_slider is not None and self._exaggeration_slider.value != factor:
-            self._exaggeration_slider.value = factor
-        with self._lock:
-            if self.scene is not None:
-                self.scene.show_exaggeration(factor)
