@@ -14,6 +14,10 @@ to the worker's ``e-stop`` phase in shared memory, read with a
 ``SharedStateReader``; quiet, then during a flood (another process) of failed
 logins and of viewers opening telemetry with seconds of history. Each e-stop
 is followed by a ``fault_reset`` (the e-stop switched pressure off) to re-arm.
+A flooded figure is evidence only if the flood happened: the flood's own rates
+are reported beside it, with the machine's load average and CPU count, and
+below their floors (``FLOOD_*_FLOOR``) the benchmark raises
+:class:`BenchmarkConditionNotMet` instead of returning.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import asyncio
 import contextlib
 import http.client
 import json
+import math
 import multiprocessing
 import os
 import shutil
@@ -37,6 +42,15 @@ import httpx
 import numpy as np
 
 PASSWORD = "bench-admin-password"
+
+
+class BenchmarkConditionNotMet(RuntimeError):
+    """A benchmark's conditions did not hold (its load did not happen, its server did not answer):
+    its figures are no evidence. ``figures`` holds what was measured, if anything, to print beside the reason."""
+
+    def __init__(self, reason: str, figures: dict | None = None):
+        super().__init__(reason)
+        self.figures = figures or {}
 
 
 def _free_port() -> int:
@@ -172,6 +186,17 @@ ESTOP_TIMEOUT_S = 5.0          # an e-stop not seen in shared memory by then cou
 REPLY_TIMEOUT_S = 10.0         # for the answers, which are not timed
 QUIET_LIMIT_S = 15.0           # no more e-stops are taken after this long, quiet
 FLOOD_LIMIT_S = 30.0           # and flooded (each re-arm then waits behind the logins)
+# The flooded e-stops are spread over this long at least: they meet the flood's viewers in every
+# phase of their cycle (opening, history, samples), and its rates are measured over many cycles.
+FLOOD_SPAN_S = 10.0
+FLOOD_RAMP_S = 2.0             # the flood runs at least this long before the flooded e-stops
+FLOOD_RAMP_LIMIT_S = 20.0      # and at most this long waiting for its viewers to receive
+WARMUP_TRIES = 4               # the REST connection's warm-up request, tried this often
+WARMUP_BACK_OFF_S = 0.5        # first wait between tries, doubled after each
+# The flood's floors, as fractions of what was asked; below any of them the flooded figures are refused.
+FLOOD_HISTORIES_FLOOR = 0.25   # histories received per s, per viewer (each opens again after 1 s of samples)
+FLOOD_LOGINS_FLOOR = 0.8       # login requests answered (any status) per s, of ``logins_per_s``
+FLOOD_VIEWERS_FLOOR = 0.9      # viewers that got their history and then samples during the flooded e-stops
 
 
 def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, history_s: float = 10.0) -> dict:
@@ -194,18 +219,26 @@ def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, hist
     dict
         ``estop_p50_ms``, ``estop_p95_ms`` (quiet) and ``estop_p95_ms_flood``, REST and
         websocket together, with the per-transport p95s, the maxima, how many e-stops were
-        taken, and what the flood achieved meanwhile (histories and logins answered per s).
+        taken, what the flood achieved meanwhile beside its floors (histories received and
+        logins answered per s, the 401s, 429s and others among those answers, the viewers receiving),
+        the load average before and after and the CPU count.
+
+    Raises
+    ------
+    BenchmarkConditionNotMet
+        The flood fell short of a floor (:func:`check_flood`), or the REST warm-up went unanswered.
     """
     from websockets.sync.client import connect
 
     from backend.core.config import Settings
     from control_worker.worker.shared_state import PHASE_CODES, SharedStateReader
 
+    load_before = os.getloadavg()
     with _served() as (base, _server, data_dir):
         client = _ready_client(base)
         command = _commander(client)
         client.post("/api/control/claim").raise_for_status()
-        viewer_token = _viewer_token(client)
+        viewer_tokens = _viewer_tokens(client, viewers)
         reader = SharedStateReader.attach(Settings(data_dir=data_dir).shm_name)
         ws_url = base.replace("http://", "ws://") + "/ws/commands"
         with connect(ws_url, open_timeout=10, ping_interval=None,
@@ -216,20 +249,26 @@ def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, hist
                 quiet = probe.measure(stops, deadline_s=QUIET_LIMIT_S)
                 context = multiprocessing.get_context("spawn")
                 stop_flood = context.Event()
-                counts = {name: context.Value("q", 0) for name in ("histories", "logins")}
+                counts = {name: context.Value("q", 0) for name in ("histories", "logins", "logins_401",
+                                                                   "logins_429", "logins_other")}
+                # each viewer's samples received after its history, written by that viewer only
+                samples = context.Array("q", viewers, lock=False)
                 # two processes, so that neither half of the load holds the other back
-                floods = [context.Process(target=_flood, args=(kind, base, viewer_token, viewers, logins_per_s,
-                                                               history_s, stop_flood, counts), daemon=True)
+                floods = [context.Process(target=_flood, args=(kind, base, viewer_tokens, logins_per_s,
+                                                               history_s, stop_flood, counts, samples),
+                                          daemon=True)
                           for kind in ("viewers", "logins")]
                 for flood in floods:
                     flood.start()
                 try:
-                    time.sleep(2.0)                                    # the flood ramps up
+                    _ramp(samples, counts["logins"], math.ceil(FLOOD_VIEWERS_FLOOR * viewers))
                     before = {name: value.value for name, value in counts.items()}
+                    samples_before = list(samples)
                     flood_started = time.monotonic()
-                    flooded = probe.measure(stops, deadline_s=FLOOD_LIMIT_S)
+                    flooded = probe.measure(stops, deadline_s=FLOOD_LIMIT_S, span_s=FLOOD_SPAN_S)
                     flood_s = time.monotonic() - flood_started
-                    rates = {name: (value.value - before[name]) / flood_s for name, value in counts.items()}
+                    got = {name: value.value - before[name] for name, value in counts.items()}
+                    receiving = sum(now > then for now, then in zip(list(samples), samples_before))
                 finally:
                     stop_flood.set()
                     for flood in floods:
@@ -246,25 +285,71 @@ def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, hist
                "estop_p95_ms_flood_rest": _percentile(flooded["rest"], 95),
                "estop_p95_ms_flood_ws": _percentile(flooded["ws"], 95),
                "stops": len(quiet["all"]), "stops_flood": len(flooded["all"]),
-               "flood_viewers": viewers, "flood_logins_per_s": logins_per_s,
-               # what the flood achieved while the flooded e-stops were taken
-               "flood_histories_per_s": round(rates["histories"], 1),
-               "flood_logins_answered_per_s": round(rates["logins"], 1)}
+               "flood_viewers": viewers, "flood_logins_per_s": logins_per_s}
+    # what the flood achieved while the flooded e-stops were taken, each beside its floor
+    achieved = {"histories_per_s": round(got["histories"] / flood_s, 1),
+                "logins_answered_per_s": round(got["logins"] / flood_s, 1),
+                "viewers_receiving": receiving}
+    floors = flood_floors(viewers, logins_per_s)
+    for name, value in achieved.items():
+        figures[f"flood_{name}"] = value
+        figures[f"flood_{name}_floor"] = floors[name]
+    figures.update({"flood_logins_401": got["logins_401"], "flood_logins_429": got["logins_429"],
+                    "flood_logins_other": got["logins_other"],
+                    "flood_s": round(flood_s, 1),
+                    "load_average_before": [round(x, 2) for x in load_before],
+                    "load_average_after": [round(x, 2) for x in os.getloadavg()],
+                    "cpu_count": os.cpu_count()})
+    check_flood(achieved, floors, figures)
     return figures
+
+
+def flood_floors(viewers: int, logins_per_s: float) -> dict[str, float]:
+    """The least the estop flood must achieve for ``viewers`` viewers and ``logins_per_s`` logins a second."""
+    return {"histories_per_s": round(FLOOD_HISTORIES_FLOOR * viewers, 1),
+            "logins_answered_per_s": round(FLOOD_LOGINS_FLOOR * logins_per_s, 1),
+            "viewers_receiving": math.ceil(FLOOD_VIEWERS_FLOOR * viewers)}
+
+
+def check_flood(achieved: dict[str, float], floors: dict[str, float], figures: dict | None = None) -> None:
+    """Raise :class:`BenchmarkConditionNotMet` (with ``figures``) naming each ``achieved`` rate below its floor."""
+    short = [f"{name} {achieved[name]} < {floor}" for name, floor in floors.items()
+             if not achieved[name] >= floor]                  # NaN is short too
+    if short:
+        raise BenchmarkConditionNotMet("the flood fell short of its floors, so the flooded e-stop figures are "
+                                       "no evidence: " + ", ".join(short), figures)
+
+
+def _ramp(samples, logins, viewers_floor: int) -> None:
+    """Wait ``FLOOD_RAMP_S``, then until ``viewers_floor`` viewers receive samples and a login is answered
+    (at most ``FLOOD_RAMP_LIMIT_S`` in all: a flood short of that is refused afterwards)."""
+    time.sleep(FLOOD_RAMP_S)
+    deadline = time.monotonic() + FLOOD_RAMP_LIMIT_S - FLOOD_RAMP_S
+    while time.monotonic() < deadline and (sum(n > 0 for n in samples) < viewers_floor or logins.value == 0):
+        time.sleep(0.1)
 
 
 def _percentile(values: list[float], q: float) -> float:
     return round(float(np.percentile(values, q)), 2) if values else float("nan")
 
 
-def _viewer_token(client: httpx.Client) -> str:
+def _viewer_tokens(client: httpx.Client, count: int) -> list[str]:
+    """``count`` login sessions of a new viewer account: one per flooding viewer, as that many people
+    watching would have (the telemetry hub shares its budget, and counts watchers, by session)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     password = "bench-viewer-password"
     client.post("/api/users", json={"username": "bench-viewer", "password": password,
                                     "role": "viewer"}).raise_for_status()
-    response = httpx.post(f"{client.base_url}/api/auth/login", json={"username": "bench-viewer",
-                                                                     "password": password}, timeout=15)
-    response.raise_for_status()
-    return response.json()["token"]
+
+    def login(_) -> str:
+        response = httpx.post(f"{client.base_url}/api/auth/login", json={"username": "bench-viewer",
+                                                                         "password": password}, timeout=30)
+        response.raise_for_status()
+        return response.json()["token"]
+
+    with ThreadPoolExecutor(4) as pool:                   # each login hashes the password (tens of ms)
+        return list(pool.map(login, range(count)))
 
 
 class _EstopProbe:
@@ -287,12 +372,28 @@ class _EstopProbe:
             time.sleep(0.0002)
         return float("inf")
 
+    def _warm_connection(self) -> http.client.HTTPConnection:
+        """A REST connection accepted and kept alive by a first request (not part of the time); the
+        request is tried ``WARMUP_TRIES`` times, a busy server may leave one unanswered."""
+        for attempt in range(WARMUP_TRIES):
+            if attempt:
+                time.sleep(WARMUP_BACK_OFF_S * 2 ** (attempt - 1))
+            rest = http.client.HTTPConnection(self.host, timeout=REPLY_TIMEOUT_S)
+            try:
+                rest.request("GET", "/api/no-such-page")
+                rest.getresponse().read()
+                return rest
+            except (OSError, http.client.HTTPException) as exc:    # TimeoutError is an OSError
+                rest.close()
+                failure = exc
+        raise BenchmarkConditionNotMet(
+            f"the REST warm-up request to {self.host} failed {WARMUP_TRIES} times (each waited up to "
+            f"{REPLY_TIMEOUT_S:g} s; last: {failure!r}): no e-stop could be timed") from failure
+
     def _one(self, transport: str) -> float:
         """Milliseconds from the request to the e-stop phase (``ESTOP_TIMEOUT_S`` if never)."""
         if transport == "rest":
-            rest = http.client.HTTPConnection(self.host, timeout=REPLY_TIMEOUT_S)
-            rest.request("GET", "/api/no-such-page")    # accepted and kept alive: not part of the time
-            rest.getresponse().read()
+            rest = self._warm_connection()
         request_id = next(self._ids)
         started = time.perf_counter()
         if transport == "rest":
@@ -314,9 +415,11 @@ class _EstopProbe:
         if self._wait_phase(self.idle_code, 10.0) == float("inf"):
             raise TimeoutError("the worker did not come back to idle after fault_reset")
 
-    def measure(self, stops: int, deadline_s: float) -> dict[str, list[float]]:
+    def measure(self, stops: int, deadline_s: float, span_s: float = 0.0) -> dict[str, list[float]]:
+        """``stops`` e-stops, spread evenly over ``span_s`` at least, none begun after ``deadline_s``."""
         times: dict[str, list[float]] = {"rest": [], "ws": [], "all": []}
-        end = time.monotonic() + deadline_s
+        started = time.monotonic()
+        end = started + deadline_s
         for n in range(stops):
             if time.monotonic() > end:
                 break
@@ -325,44 +428,62 @@ class _EstopProbe:
             times[transport].append(elapsed)
             times["all"].append(elapsed)
             self._rearm()
-            time.sleep(0.05)
+            time.sleep(max(0.05, started + (n + 1) * span_s / stops - time.monotonic()))
         return times
 
 
-def _flood(kind: str, base: str, viewer_token: str, viewers: int, logins_per_s: float, history_s: float,
-           stop, counts: dict) -> None:
+# The flood comes from loopback addresses of its own, as from other machines: each viewer from
+# one (people watching from their own PCs), the failed logins from another (one guesser), and
+# the e-stops from 127.0.0.1; so a per-address limit of the server meets the load as it would.
+LOGIN_FLOOD_ADDRESS = "127.0.0.2"
+LOGIN_FLOOD_CONNECTIONS = 50   # enough for 100 logins a second answered within half a second
+
+
+def _viewer_address(slot: int) -> str:
+    """Flooding viewer ``slot``'s own loopback address: 127.0.1.1, 127.0.1.2, ..., 127.0.2.1, ..."""
+    return f"127.0.{1 + slot // 250}.{1 + slot % 250}"
+
+
+def _flood(kind: str, base: str, viewer_tokens: list[str], logins_per_s: float, history_s: float,
+           stop, counts: dict, samples) -> None:
     """In its own process, until ``stop``: ``kind`` "logins", failed logins at ``logins_per_s``, or
-    "viewers", ``viewers`` telemetry clients with history; ``counts`` (shared values) counts the
-    histories received and the logins answered."""
-    asyncio.run(_flood_async(kind, base, viewer_token, viewers, logins_per_s, history_s, stop, counts))
+    "viewers", a telemetry client with history for each of ``viewer_tokens``. ``counts`` (shared values) counts the
+    histories received and the logins answered (any status; the 401s, 429s and others also apart);
+    ``samples[i]`` (shared) the samples viewer ``i`` received after a history."""
+    asyncio.run(_flood_async(kind, base, viewer_tokens, logins_per_s, history_s, stop, counts, samples))
 
 
-async def _flood_async(kind: str, base: str, viewer_token: str, viewers: int, logins_per_s: float,
-                       history_s: float, stop, counts: dict) -> None:
+async def _flood_async(kind: str, base: str, viewer_tokens: list[str], logins_per_s: float,
+                       history_s: float, stop, counts: dict, samples) -> None:
     import websockets
 
     url = base.replace("http://", "ws://") + "/ws/telemetry"
-    headers = {"Authorization": f"Bearer {viewer_token}"}
+    headers = [{"Authorization": f"Bearer {token}"} for token in viewer_tokens]
     subscription = json.dumps({"rate_hz": 20, "history_s": history_s})
 
-    async def viewer() -> None:
+    async def viewer(slot: int) -> None:
         while not stop.is_set():
             try:
-                async with websockets.connect(url, max_size=None, additional_headers=headers,
-                                              open_timeout=10) as ws:
+                async with websockets.connect(url, max_size=None, additional_headers=headers[slot],
+                                              open_timeout=10, local_addr=(_viewer_address(slot), 0)) as ws:
                     await ws.send(subscription)
-                    if '"history"' in (await ws.recv())[:40]:    # the history (or a refusal)
+                    # a message's start says what it is: no need to parse a history
+                    if '"history"' in (await ws.recv())[:40]:    # the history (or a refusal, then the close)
                         counts["histories"].value += 1
                     end = time.monotonic() + 1.0
                     while time.monotonic() < end and not stop.is_set():
-                        await asyncio.wait_for(ws.recv(), 2.0)
+                        if '"sample"' in (await asyncio.wait_for(ws.recv(), 2.0))[:40]:    # only after a history
+                            samples[slot] += 1
             except (OSError, TimeoutError, websockets.exceptions.WebSocketException):
                 await asyncio.sleep(0.5)                        # refused or busy: open again a little later
 
     async def failed_login(http: httpx.AsyncClient, n: int) -> None:
         with contextlib.suppress(httpx.HTTPError):
-            await http.post("/api/auth/login", json={"username": f"flood-{n % 50}", "password": "not-the-password"})
-            counts["logins"].value += 1
+            response = await http.post("/api/auth/login", json={"username": f"flood-{n % 50}",
+                                                                "password": "not-the-password"})
+            counts["logins"].value += 1                        # refused or slowed down, it was answered
+            status = response.status_code
+            counts[f"logins_{status}" if status in (401, 429) else "logins_other"].value += 1
 
     async def logins(http: httpx.AsyncClient) -> None:
         pending: set[asyncio.Task] = set()
@@ -379,10 +500,12 @@ async def _flood_async(kind: str, base: str, viewer_token: str, viewers: int, lo
         await asyncio.gather(*pending, return_exceptions=True)
 
     if kind == "logins":
-        async with httpx.AsyncClient(base_url=base, timeout=30, limits=httpx.Limits(max_connections=200)) as http:
+        transport = httpx.AsyncHTTPTransport(local_address=LOGIN_FLOOD_ADDRESS,
+                                             limits=httpx.Limits(max_connections=LOGIN_FLOOD_CONNECTIONS))
+        async with httpx.AsyncClient(base_url=base, timeout=30, transport=transport) as http:
             await logins(http)
         return
-    tasks = [asyncio.create_task(viewer()) for _ in range(viewers)]
+    tasks = [asyncio.create_task(viewer(slot)) for slot in range(len(headers))]
     while not stop.is_set():
         await asyncio.sleep(0.1)
     for task in tasks:

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import sys
 
 from backend.benchmarks import BENCHMARKS as BACKEND_BENCHMARKS
+from backend.benchmarks import BenchmarkConditionNotMet
 from backend.dashboard_bench import dashboard
 from backend.gateway.bench import gateway
 from backend.hybrid.bridge_bench import bridge
@@ -43,16 +45,24 @@ def _call(name: str, seconds: float) -> dict:
 
 
 def run(args) -> int:
+    """Run the benchmarks; 1 if any one's conditions did not hold (its figures, if any, are printed
+    with the reason, under ``condition_not_met``), else 0."""
     if args.seconds <= 0:
         raise ValueError("--seconds must be positive")
     names = args.only or list(BENCHMARKS)
     results = {}
+    failed = False
     for name in names:
-        results[name] = _call(name, args.seconds)
+        try:
+            results[name] = _call(name, args.seconds)
+        except BenchmarkConditionNotMet as exc:
+            failed = True
+            results[name] = {**exc.figures, "condition_not_met": str(exc)}
+            print(f"{name}: condition not met: {exc}", file=sys.stderr)
         if not args.json:
             print(name)
             for key, value in results[name].items():
-                print(f"  {key:28s} {value}")
+                print(f"  {key:34s} {value}")
     if args.json:
         print(json.dumps(results))
-    return 0
+    return 1 if failed else 0
