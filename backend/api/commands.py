@@ -1,4 +1,10 @@
-"""Worker commands as the API offers them: who may send each, and the audit."""
+"""Worker commands as the API offers them: who may send each, and the audit.
+
+:func:`execute` sends a command from a request's thread, with the session
+resolved from the database. ``estop`` and ``fault_reset`` take their own path
+instead (:mod:`backend.api.estop`), whose answer never waits on the database;
+the roles and the control check are this table's all the same.
+"""
 
 from __future__ import annotations
 

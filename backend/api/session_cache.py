@@ -1,16 +1,23 @@
 """Resolved sessions kept in memory, for the paths that must not wait on the database.
 
-E-stop and websocket handshakes look a token up here. An entry younger than
-``TTL_S`` answers at once; once older than half of it, it is also refreshed in
-the background, so a token in use (an open dashboard calls :meth:`keep_fresh`)
-never waits for the database. A missing or expired entry is resolved from the
-database on the cache's own threads — never on the event loop, and never in
-the shared threadpool where logins and other requests queue; an urgent lookup
-(an e-stop's) has a thread of its own, so handshakes with unknown tokens
-queued on the others do not delay it. So a user logged
-out, disabled or demoted keeps what the cache knew for at most ``TTL_S``
-seconds on these paths (e-stop only; every other command re-checks the
-database).
+E-stop, fault reset and websocket handshakes look a token up here. An entry
+younger than ``TTL_S`` (and than the idle timeout) answers at once; once older
+than half of that, it is also refreshed in the background, so a token in use
+(an open dashboard calls :meth:`keep_fresh`) never waits for the database. A
+missing or expired entry is resolved from the database on the cache's own
+threads — never on the event loop, and never in the shared threadpool where
+logins and other requests queue; an urgent lookup (an e-stop's, a fault
+reset's) has threads of its own, so handshakes with unknown tokens queued on
+the others do not delay it. So a user logged out, disabled or demoted keeps
+what the cache knew for at most ``TTL_S`` seconds on these paths (e-stop and
+fault reset only; every other command re-checks the database).
+
+A lookup only reads: it never waits for another connection's write lock
+(the database is in WAL mode). Each answer is a use of the session: a lookup
+notes it through :func:`backend.services.auth.resolve` (``store=False``), an
+answer from memory through :func:`backend.services.session_use.touch`, so the
+idle timeout counts from these requests too; the uses are stored by the next
+other request of the session or by the periodic purge.
 """
 
 from __future__ import annotations
@@ -24,11 +31,13 @@ from dataclasses import dataclass
 from datetime import timedelta
 
 from backend.core.security import hash_token
-from backend.services import auth
+from backend.db.models import utcnow
+from backend.services import auth, session_use
 
 TTL_S = 10.0
 MAX_ENTRIES = 4096
 LOOKUP_THREADS = 4
+URGENT_THREADS = 2          # an e-stop's lookup never queues behind one fault reset's
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +61,8 @@ class SessionCache:
     idle_timeout : timedelta
         A session unused this long has ended (as for every other request).
     ttl_s : float
-        How long a resolved token is trusted without the database, seconds.
+        How long a resolved token is trusted without the database, seconds (at most
+        the idle timeout: an entry trusted longer could outlive a session left unused).
     clock : callable
         Monotonic seconds (tests pass a fake clock).
     """
@@ -61,12 +71,12 @@ class SessionCache:
                  clock: Callable[[], float] = time.monotonic):
         self.sessionmaker = sessionmaker
         self.idle_timeout = idle_timeout
-        self.ttl_s = ttl_s
+        self.ttl_s = min(ttl_s, idle_timeout.total_seconds())
         self.clock = clock
         self._entries: dict[str, tuple[float, SessionUser | None]] = {}
         self._refreshing: set[str] = set()
         self._executor = ThreadPoolExecutor(LOOKUP_THREADS, thread_name_prefix="session-lookup")
-        self._urgent = ThreadPoolExecutor(1, thread_name_prefix="session-lookup-urgent")
+        self._urgent = ThreadPoolExecutor(URGENT_THREADS, thread_name_prefix="session-lookup-urgent")
 
     def cached(self, token: str) -> tuple[bool, SessionUser | None]:
         """``(known, user)``: whether a fresh entry exists, and its user (None: no session)."""
@@ -77,11 +87,13 @@ class SessionCache:
 
     async def resolve(self, token: str | None, urgent: bool = False) -> SessionUser | None:
         """The user behind ``token`` (None: no valid session), from memory when fresh;
-        ``urgent`` looks a missing entry up on the urgent thread."""
+        ``urgent`` looks a missing entry up on the urgent threads."""
         if not token:
             return None
         known, user = self.cached(token)
         if known:
+            if user is not None:
+                session_use.touch(hash_token(token), utcnow())
             self.keep_fresh(token)
             return user
         executor = self._urgent if urgent else self._executor
@@ -104,9 +116,9 @@ class SessionCache:
             log.warning("a session refresh failed (%s); the entry expires as usual", done.exception())
 
     def lookup(self, token: str) -> SessionUser | None:
-        """Resolve ``token`` from the database and remember the answer."""
+        """Resolve ``token`` from the database, reading only, and remember the answer."""
         with self.sessionmaker() as session:
-            user = auth.resolve(session, token, idle_timeout=self.idle_timeout)
+            user = auth.resolve(session, token, idle_timeout=self.idle_timeout, store=False)
             found = None if user is None else SessionUser(user.id, user.username, user.role, user.disabled,
                                                           getattr(user, "invitation_id", None))
         self._remember(hash_token(token), found)

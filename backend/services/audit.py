@@ -6,6 +6,16 @@ Kinds in use: ``login``, ``login-failed``, ``logout``, ``user-create``,
 for the API layer ``limit-trip``, ``mode-change``, ``setting-change``,
 ``command``. A kind is at most 32 characters.
 
+Who reads what (:func:`list_events` with ``role``, :func:`as_read_by`): an admin
+reads everything. An operator reads every kind but ``login-failed`` (a
+username typed at a login can be a password typed in the wrong field). A
+viewer, a guest too, reads only the test's own events (:data:`VIEWER_KINDS`
+and the kinds starting with :data:`VIEWER_KIND_PREFIXES`: commands, runs,
+control, configurations, settings and limits, calibrations, hybrid runs,
+remote control), never logins, accounts or invitations. Below admin, no
+event shows an address (:data:`ADDRESS_KEYS`: a guest's, a remote client's),
+in its data or its message.
+
 What a request can put in an event is bounded, so that no client can grow the
 log by more than a few KiB per event: the message and every string inside
 ``data`` are cut to :data:`MAX_TEXT_CHARS` characters (marked with "…"), and a
@@ -18,7 +28,7 @@ from __future__ import annotations
 import json
 from datetime import datetime
 
-from sqlalchemy import select
+from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from backend.db.models import Event, Run, User, utcnow
@@ -28,6 +38,18 @@ MAX_KIND_LENGTH = 32
 MAX_TEXT_CHARS = 1024
 MAX_DATA_BYTES = 8192
 _ELLIPSIS = "…"
+
+# What viewers read: the kinds, and the prefixes of kinds, of the test's own events.
+VIEWER_KINDS = frozenset({
+    "command", "run-start", "run-stop", "run-interrupted", "control-claim", "control-takeover",
+    "control-release", "configuration-save", "setting-change", "limits-change", "limit-trip", "mode-change",
+    "journal-rejected"})
+VIEWER_KIND_PREFIXES = ("calibration-", "hybrid-", "remote-")
+# What operators do not read.
+ADMIN_ONLY_KINDS = frozenset({"login-failed"})
+# The keys of ``data`` that hold an address (a guest's, a remote client's): admins only.
+ADDRESS_KEYS = ("address", "client")
+HIDDEN_ADDRESS = "[address]"
 
 
 def _cut(text: str) -> str:
@@ -87,11 +109,25 @@ def record(session: Session, kind: str, message: str, user: User | None = None, 
     return event
 
 
+def _readable_by(role: str):
+    """The SQL condition on :class:`Event` of what ``role`` reads (None: everything)."""
+    if role == "admin":
+        return None
+    if role == "operator":
+        return Event.kind.not_in(ADMIN_ONLY_KINDS)
+    return or_(Event.kind.in_(VIEWER_KINDS), *(Event.kind.startswith(p) for p in VIEWER_KIND_PREFIXES))
+
+
 def list_events(session: Session, *, since: datetime | None = None, kind: str | None = None,
-                run_id: int | None = None, offset: int = 0, limit: int = 100) -> list[Event]:
-    """Events, newest first, optionally since a time, of one kind, or of one run."""
+                run_id: int | None = None, offset: int = 0, limit: int = 100, role: str = "admin") -> list[Event]:
+    """Events, newest first, optionally since a time, of one kind, or of one run; only the
+    kinds ``role`` reads (see the module docstring), paged after that choice. What they
+    show of an address is :func:`as_read_by`'s."""
     check_page(offset, limit)
     query = select(Event).order_by(Event.time.desc(), Event.id.desc())
+    readable = _readable_by(role)
+    if readable is not None:
+        query = query.where(readable)
     if since is not None:
         query = query.where(Event.time >= since)
     if kind is not None:
@@ -99,3 +135,18 @@ def list_events(session: Session, *, since: datetime | None = None, kind: str | 
     if run_id is not None:
         query = query.where(Event.run_id == run_id)
     return list(session.scalars(query.offset(offset).limit(limit)))
+
+
+def as_read_by(event: Event, role: str) -> Event | dict:
+    """``event`` as ``role`` reads it: the event itself for an admin, else a copy without the
+    addresses of its data (:data:`ADDRESS_KEYS`), each also replaced in its message."""
+    if role == "admin":
+        return event
+    data, message = event.data, event.message
+    if isinstance(data, dict) and any(key in data for key in ADDRESS_KEYS):
+        for key in ADDRESS_KEYS:
+            if isinstance(data.get(key), str) and data[key]:
+                message = message.replace(data[key], HIDDEN_ADDRESS)
+        data = {key: value for key, value in data.items() if key not in ADDRESS_KEYS}
+    return {"id": event.id, "time": event.time, "kind": event.kind, "user_id": event.user_id,
+            "run_id": event.run_id, "message": message, "data": data}

@@ -4,11 +4,12 @@ A login issues a random bearer token (:func:`backend.core.security.new_session_t
 the database keeps only its SHA-256. A session lasts a fixed time from the
 login (``session_hours`` in the settings, 12 h by default), however active it
 is, and ends sooner when it goes unused for the idle timeout the caller gives
-(the API passes ``session_idle_minutes``, 30 min by default); :func:`resolve`
-records when it was last used, to the minute (so a session ends after between
-the timeout less a minute and the timeout). A disabled user's tokens resolve to
-nobody. Ended sessions are deleted by :func:`purge_expired` (a periodic task of
-the backend).
+(the API passes ``session_idle_minutes``, 30 min by default), counted from its
+last request: :func:`resolve` notes every use in memory
+(:mod:`backend.services.session_use`) and stores ``last_seen`` at most once a
+minute, and the idle check takes the later of the two. A disabled user's tokens
+resolve to nobody. Ended sessions are deleted by :func:`purge_expired` (a
+periodic task of the backend), which stores the uses only memory knows first.
 """
 
 from __future__ import annotations
@@ -18,16 +19,17 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from functools import cache
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session
 
 from backend.core.security import hash_password, hash_token, new_session_token, verify_password
-from backend.db.models import ROLES, LoginSession, User, utcnow
-from backend.services import audit, invitations
+from backend.db.models import ROLES, InvitationSession, LoginSession, User, utcnow
+from backend.services import audit, invitations, session_use
 from backend.services.users import get_by_username
 
 DEFAULT_SESSION_LIFETIME = timedelta(hours=12)
-# last_seen is written at most this often, so that requests do not each write.
+# last_seen is stored at most this often, so that requests do not each write
+# (the uses in between are kept in memory: backend.services.session_use).
 LAST_SEEN_RESOLUTION = timedelta(minutes=1)
 
 
@@ -96,28 +98,38 @@ def login(session: Session, username: str, password: str,
     return IssuedSession(token=token, user=user, expires_at=expires_at)
 
 
-def _ended(login_session: LoginSession, now: datetime, idle_timeout: timedelta | None) -> bool:
-    idle = idle_timeout is not None and now - login_session.last_seen >= idle_timeout
+def _ended(login_session: LoginSession, last_use: datetime, now: datetime, idle_timeout: timedelta | None) -> bool:
+    """Expired, or unused for ``idle_timeout`` since ``last_use`` (its latest request)."""
+    idle = idle_timeout is not None and now - last_use >= idle_timeout
     return login_session.expires_at <= now or idle
 
 
 def resolve(session: Session, token: str, now: datetime | None = None,
-            idle_timeout: timedelta | None = None) -> User | invitations.Guest | None:
+            idle_timeout: timedelta | None = None, store: bool = True) -> User | invitations.Guest | None:
     """The user a token belongs to, or None (unknown, expired, unused for ``idle_timeout``
-    when one is given, or the user disabled); for a session opened by an invitation, its
-    :class:`~backend.services.invitations.Guest`."""
+    since its last request when one is given, or the user disabled); for a session opened
+    by an invitation, its :class:`~backend.services.invitations.Guest`.
+
+    A session resolved is a use: noted in memory, and stored as ``last_seen`` when
+    the stored one is a minute old or more. ``store=False`` only reads the database
+    (for the paths that must not wait on a writer); the use is stored later, by
+    another request or by :func:`purge_expired`.
+    """
     now = now or utcnow()
-    login_session = session.scalar(select(LoginSession).where(LoginSession.token_hash == hash_token(token)))
+    key = hash_token(token)
+    login_session = session.scalar(select(LoginSession).where(LoginSession.token_hash == key))
     if login_session is None:
-        return invitations.resolve(session, token, now, idle_timeout)
-    if _ended(login_session, now, idle_timeout):
-        return None
-    user = session.get(User, login_session.user_id)
+        return invitations.resolve(session, token, now, idle_timeout, store=store)
+    user = None
+    if not _ended(login_session, session_use.last_use(key, login_session.last_seen), now, idle_timeout):
+        user = session.get(User, login_session.user_id)
     if user is None or user.disabled:
+        session_use.forget(key)
         return None
-    if now - login_session.last_seen >= LAST_SEEN_RESOLUTION:
+    if store and now - login_session.last_seen >= LAST_SEEN_RESOLUTION:
         login_session.last_seen = now
         session.commit()
+    session_use.record(key, login_session.last_seen, now)
     return user
 
 
@@ -130,6 +142,7 @@ def logout(session: Session, token: str) -> bool:
     session.delete(login_session)
     audit.add(session, "logout", f"{user.username} logged out", user=user)
     session.commit()
+    session_use.forget(login_session.token_hash)
     return True
 
 
@@ -140,10 +153,24 @@ def has_active_session(session: Session, user: User, now: datetime | None = None
         LoginSession.user_id == user.id, LoginSession.expires_at > now).limit(1)) is not None
 
 
+def store_uses(session: Session) -> None:
+    """Write the uses only memory knows (:mod:`backend.services.session_use`) as the
+    sessions' ``last_seen``, login and invitation sessions alike."""
+    uses = session_use.unstored()
+    for key, was, latest in uses:
+        for table in (LoginSession, InvitationSession):
+            older = table.last_seen < latest if was is None else table.last_seen == was
+            session.execute(update(table).where(table.token_hash == key, older).values(last_seen=latest))
+    session.commit()
+    for key, was, latest in uses:
+        session_use.stored(key, was, latest)
+
+
 def purge_expired(session: Session, now: datetime | None = None, idle_timeout: timedelta | None = None) -> int:
-    """Delete sessions, invitation sessions too, that expired (or went unused for ``idle_timeout``);
-    returns how many."""
+    """Delete sessions, invitation sessions too, that expired (or went unused for ``idle_timeout``
+    since their last request: the uses only memory knows are stored first); returns how many."""
     now = now or utcnow()
+    store_uses(session)
     ended = LoginSession.expires_at <= now
     if idle_timeout is not None:
         ended = ended | (LoginSession.last_seen <= now - idle_timeout)

@@ -34,10 +34,17 @@ class ConcurrentSave(RuntimeError):
     """Another save took the same version number; saving again gives the next one."""
 
 
-def _check(name: str, document) -> None:
-    if not name or len(name) > MAX_NAME_LENGTH or name != name.strip() or not name.isprintable():
+def check_name(name: str) -> None:
+    """Raise :class:`InvalidConfiguration` unless ``name`` is 1-:data:`MAX_NAME_LENGTH`
+    printable characters (no control characters) without leading or trailing spaces."""
+    if not isinstance(name, str) or not name or len(name) > MAX_NAME_LENGTH or name != name.strip() \
+            or not name.isprintable():
         raise InvalidConfiguration(f"configuration name {name!r}: 1-{MAX_NAME_LENGTH} printable "
                                    "characters, no leading or trailing spaces")
+
+
+def _check(name: str, document) -> None:
+    check_name(name)
     if not isinstance(document, dict):
         raise InvalidConfiguration("a configuration document is a JSON object")
 
@@ -106,7 +113,10 @@ def import_document(session: Session, exported: dict | str, user: User | None = 
     """Save an exchange object (or its JSON text) as the next version of its name.
 
     The exported ``version`` and ``created_at`` are not kept: the import is a
-    new version here, like any save. Raises :class:`InvalidConfiguration`.
+    new version here, like any save. The name is checked as for a save
+    (:func:`check_name`) before anything else; the document is stored as given,
+    so the caller passes it validated and normalised, as for :func:`save`.
+    Raises :class:`InvalidConfiguration`.
     """
     if isinstance(exported, str):
         try:
@@ -116,6 +126,7 @@ def import_document(session: Session, exported: dict | str, user: User | None = 
     if (not isinstance(exported, dict) or not isinstance(exported.get("name"), str)
             or "document" not in exported):
         raise InvalidConfiguration('an exported configuration has "name" and "document"')
+    check_name(exported["name"])
     comment = exported.get("comment", "")
     if not isinstance(comment, str):
         raise InvalidConfiguration('"comment" is a string')

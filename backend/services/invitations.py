@@ -5,7 +5,7 @@ one run) and gets a random token, shown once; the database keeps its SHA-256.
 Opening the link (:func:`redeem`) starts an *invitation session*: a viewer
 session of its own table, with no user behind it, that ends at the earlier of
 the invitation's expiry and the usual session lifetime, after the usual idle
-timeout, at once when the invitation is revoked, and — for an invitation
+timeout (counted from its last request), at once when the invitation is revoked, and — for an invitation
 limited to a run — when that run is no longer open (the guest watches that
 test, live). Who is behind such a session is a :class:`Guest`: role viewer,
 no user id, so it passes every viewer check and no other.
@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 
 from backend.core.security import hash_token, new_session_token
 from backend.db.models import Invitation, InvitationSession, Run, User, utcnow
-from backend.services import audit
+from backend.services import audit, session_use
 
 MAX_LIFETIME = timedelta(days=30)
 MIN_LIFETIME = timedelta(minutes=5)
@@ -200,22 +200,31 @@ def _guest(invitation: Invitation) -> Guest:
 
 
 def resolve(session: Session, token: str, now: datetime | None = None,
-            idle_timeout: timedelta | None = None) -> Guest | None:
+            idle_timeout: timedelta | None = None, store: bool = True) -> Guest | None:
     """The guest behind an invitation session token, or None (unknown, ended, idle for
-    ``idle_timeout``, its invitation revoked or expired, or its run no longer open)."""
+    ``idle_timeout`` since its last request, its invitation revoked or expired, or its run
+    no longer open).
+
+    A use, as for a login session (:func:`backend.services.auth.resolve`): noted in
+    memory (:mod:`backend.services.session_use`), stored as ``last_seen`` at most once
+    a minute, and with ``store=False`` not stored at all here.
+    """
     now = now or utcnow()
-    guest_session = session.scalar(select(InvitationSession).where(
-        InvitationSession.token_hash == hash_token(token)))
-    if guest_session is None or guest_session.expires_at <= now:
+    key = hash_token(token)
+    guest_session = session.scalar(select(InvitationSession).where(InvitationSession.token_hash == key))
+    if guest_session is None:
         return None
-    if idle_timeout is not None and now - guest_session.last_seen >= idle_timeout:
+    invitation = None
+    idle = idle_timeout is not None and now - session_use.last_use(key, guest_session.last_seen) >= idle_timeout
+    if guest_session.expires_at > now and not idle:
+        invitation = session.get(Invitation, guest_session.invitation_id)
+    if invitation is None or _unusable_reason(session, invitation, now) is not None:
+        session_use.forget(key)
         return None
-    invitation = session.get(Invitation, guest_session.invitation_id)
-    if _unusable_reason(session, invitation, now) is not None:
-        return None
-    if now - guest_session.last_seen >= LAST_SEEN_RESOLUTION:
+    if store and now - guest_session.last_seen >= LAST_SEEN_RESOLUTION:
         guest_session.last_seen = now
         session.commit()
+    session_use.record(key, guest_session.last_seen, now)
     return _guest(invitation)
 
 
@@ -229,6 +238,7 @@ def end_session(session: Session, token: str) -> bool:
     session.delete(guest_session)
     audit.add(session, "logout", f"guest {invitation.label!r} left", data={"invitation_id": invitation.id})
     session.commit()
+    session_use.forget(guest_session.token_hash)
     return True
 
 

@@ -3,6 +3,10 @@
 - an e-stop (REST and websocket) reaches the worker while every thread of the
   shared threadpool is blocked (as 120 wrong logins or 200 history requests once
   held them): it never waits for a threadpool token;
+- with the database write-locked by another connection, the e-stop's and the
+  fault reset's answers (REST and websocket) come at once: the session from the
+  cache, the control holder read (WAL readers do not wait), the audit after the
+  lock is gone;
 - an oversized body is 413 and an oversized websocket message closes 1009,
   and neither touches the worker link;
 - a ``?token=`` never appears in uvicorn's access or error log.
@@ -10,8 +14,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import sqlite3
 import threading
 import time
 
@@ -26,6 +32,8 @@ from control_worker.worker.service import PHASE_CODES
 from control_worker.worker.shared_state import SharedStateReader
 
 THREADPOOL_TOKENS = 40          # anyio's default limiter, which sync routes and dependencies share
+PROMPT_S = 0.6                  # an answer that waits on nothing (the audit's old wait alone was 1 s)
+LOCK_HELD_S = 4.0               # the lock's longest hold: answers that wait for it end too
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +99,71 @@ def test_estop_does_not_wait_behind_a_full_threadpool(api, monkeypatch):
             hog.join(45)
     monkeypatch.undo()
     _rearm(api)
+
+
+@contextlib.contextmanager
+def _write_locked(api, at_most_s: float):
+    """Another connection holds the database's write lock (readers go on, writers wait)
+    until the block ends, or ``at_most_s`` has passed."""
+    db = sqlite3.connect(api.settings.database_path, timeout=30, isolation_level=None, check_same_thread=False)
+    db.execute("BEGIN EXCLUSIVE")
+    guard = threading.Lock()
+
+    def release():
+        with guard:
+            if db.in_transaction:
+                db.execute("ROLLBACK")
+
+    timer = threading.Timer(at_most_s, release)
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+        release()
+        db.close()
+
+
+def _timed(call):
+    start = time.perf_counter()
+    return call(), time.perf_counter() - start
+
+
+def test_estop_and_fault_reset_answer_at_once_while_the_database_is_locked(api):
+    _rearm(api)                                                  # the admin holds control
+    base = api.server.base_url
+    ids_before = {e["id"] for e in api.get("/api/events", params={"kind": "command"}).json()}
+    with _write_locked(api, LOCK_HELD_S):
+        stop, stop_s = _timed(lambda: httpx.post(f"{base}/api/commands/estop", headers=api.h("operator2"),
+                                                 timeout=10))
+        assert stop.status_code == 200 and stop.json()["result"] == {"estop": True}, stop.text
+        wait_until(lambda: _phase(api) == PHASE_CODES["e-stop"], 5.0, message="the e-stop phase")
+        refused, _ = _timed(lambda: httpx.post(f"{base}/api/commands/fault_reset", headers=api.h("operator2"),
+                                               timeout=10))
+        assert refused.status_code == 409, refused.text            # not the holder of control
+        reset, reset_s = _timed(lambda: httpx.post(f"{base}/api/commands/fault_reset", headers=api.h("admin"),
+                                                   timeout=10))
+        assert reset.status_code == 200, reset.text
+        with connect(f"{api.server.ws_url}/ws/commands", additional_headers=api.h("admin"),
+                     open_timeout=10, ping_interval=None) as ws:
+            ws.send(json.dumps({"jsonrpc": "2.0", "id": 1, "method": "estop"}))
+            (rpc_stop, rpc_stop_s) = _timed(lambda: json.loads(ws.recv(timeout=10)))
+            wait_until(lambda: _phase(api) == PHASE_CODES["e-stop"], 5.0, message="the e-stop phase")
+            ws.send(json.dumps({"jsonrpc": "2.0", "id": 2, "method": "fault_reset", "params": {}}))
+            (rpc_reset, rpc_reset_s) = _timed(lambda: json.loads(ws.recv(timeout=10)))
+        assert rpc_stop == {"jsonrpc": "2.0", "id": 1, "result": {"estop": True}}
+        assert "result" in rpc_reset and rpc_reset["id"] == 2, rpc_reset
+        times = {"estop": stop_s, "fault_reset": reset_s, "rpc estop": rpc_stop_s, "rpc fault_reset": rpc_reset_s}
+        assert max(times.values()) < PROMPT_S, times
+    # the audit follows once the lock is gone: one event for each command that reached the worker
+    wanted = ["admin: fault_reset", "admin: estop", "admin: fault_reset", "operator2: estop"]
+
+    def audited():
+        events = api.get("/api/events", params={"kind": "command"}).json()
+        return [e["message"] for e in events if e["id"] not in ids_before] == wanted
+
+    wait_until(audited, 10.0, message="the audit events")
+    assert api.status()["phase"] == "idle"
 
 
 def test_estop_is_refused_below_the_operator_role_and_without_a_session(api):

@@ -28,8 +28,12 @@ def save_configuration(body: ConfigurationCreate, session: SessionDep, user: Ope
 
 @router.post("/import", response_model=ConfigurationPublic, status_code=status.HTTP_201_CREATED)
 def import_configuration(exported: ConfigurationExport, session: SessionDep, user: OperatorUser):
-    worker_settings.validate(exported.document)
-    return configurations.import_document(session, exported.model_dump(mode="json"), user=user)
+    """Save an exported configuration as the next version of its name, like a save: the name
+    checked as for a save, the document validated and stored as the validation completed it."""
+    configurations.check_name(exported.name)
+    document = worker_settings.validate(exported.document).model_dump(mode="json")
+    return configurations.import_document(session, {**exported.model_dump(mode="json"), "document": document},
+                                          user=user)
 
 
 @router.get("/{name}", response_model=ConfigurationPublic)
