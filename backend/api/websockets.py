@@ -9,8 +9,9 @@ A slow client's queue is coalesced, a client that stays behind is closed
 (code 1013), and so is one that reads nothing for ``SEND_TIMEOUT_S``, so its
 handler does not wait on it forever; nobody else slows down.
 ``/ws/commands``: JSON-RPC 2.0 requests mapped to worker commands with the
-role and control checks of :mod:`backend.api.commands`; ``estop`` takes its
-own path (:mod:`backend.api.estop`) and never waits behind other requests.
+role and control checks of :mod:`backend.api.commands`; ``estop`` and
+``fault_reset`` take their own path (:mod:`backend.api.estop`): neither waits
+behind other requests nor on the database.
 A frame that is no request (binary, not JSON, nested deeper than a REST body
 may be) gets a JSON-RPC error reply and the socket lives on; on
 ``/ws/telemetry`` such a first message gets an error and the close (1003).
@@ -36,7 +37,7 @@ from starlette.concurrency import run_in_threadpool
 from backend.api import errors
 from backend.api.commands import execute
 from backend.api.deps import token_from
-from backend.api.estop import EstopRefused
+from backend.api.estop import DIRECT_METHODS, EstopRefused
 from backend.api.schemas import MAX_JSON_DEPTH, check_json
 from backend.core.security import hash_token
 from backend.runtime.telemetry import DROPPED, HistoryBusy, parse_subscription
@@ -197,8 +198,8 @@ async def commands(websocket: WebSocket) -> None:
         while True:
             request, reply = _parse(await _receive_frame(websocket))
             state.estop_path.sessions.keep_fresh(token)
-            if request is not None and request["method"] == "estop":
-                reply = await _estop(state, token, request.get("id"))
+            if request is not None and request["method"] in DIRECT_METHODS:
+                reply = await _direct(state, token, request)
             elif request is not None:
                 reply = await run_in_threadpool(_rpc, state, token, request)
             await websocket.send_json(reply)
@@ -209,9 +210,21 @@ async def commands(websocket: WebSocket) -> None:
         pass
 
 
-async def _estop(state, token: str, request_id) -> dict:
+async def _direct(state, token: str, request: dict) -> dict:
+    """``estop`` or ``fault_reset`` by their own path (:mod:`backend.api.estop`): the session
+    from the cache, never the database's write lock nor the shared threadpool."""
+    request_id, params = request.get("id"), request.get("params", {})
+    if request["method"] == "fault_reset":     # an e-stop's parameters are ignored, never refused
+        try:
+            check_json(params)                  # the bounds of REST bodies
+        except ValueError as exc:
+            return _error(request_id, INVALID_PARAMS, str(exc))
+    path = state.estop_path
     try:
-        result = await state.estop_path.estop(token)
+        if request["method"] == "estop":
+            result = await path.estop(token)
+        else:
+            result = await path.fault_reset(token, params)
     except EstopRefused as exc:
         code = SESSION_ENDED if exc.status_code == 401 else FORBIDDEN
         message = "the session has ended: log in again" if code == SESSION_ENDED else str(exc)
@@ -222,6 +235,8 @@ async def _estop(state, token: str, request_id) -> dict:
 
 
 def _rpc(state, token: str, request: dict) -> dict:
+    """Any method but :data:`DIRECT_METHODS`, in the threadpool: the session from the
+    database, then :func:`execute`."""
     request_id = request.get("id")
     with state.sessionmaker() as session:
         # The session is checked for every command: a user logged out, disabled
