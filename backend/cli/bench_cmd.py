@@ -10,10 +10,11 @@ from backend.benchmarks import BenchmarkConditionNotMet
 from backend.dashboard_bench import dashboard
 from backend.gateway.bench import gateway
 from backend.hybrid.bridge_bench import bridge
+from backend.telemetry_fairness_bench import telemetry_fairness
 from control_worker.benchmarks import BENCHMARKS as CORE_BENCHMARKS
 
 BENCHMARKS = {**CORE_BENCHMARKS, **BACKEND_BENCHMARKS, "dashboard": dashboard, "gateway": gateway,
-              "bridge": bridge}
+              "bridge": bridge, "telemetry_fairness": telemetry_fairness}
 
 
 def add_parser(subparsers) -> None:
@@ -39,6 +40,8 @@ def _call(name: str, seconds: float) -> dict:
         return BENCHMARKS[name](stops=max(4, min(40, round(seconds / 3))))
     if name == "dashboard":
         return BENCHMARKS[name](seconds=max(2.0, seconds / 6))
+    if name == "telemetry_fairness":
+        return BENCHMARKS[name](seconds=max(5.0, seconds / 6))
     if name == "gateway":
         return BENCHMARKS[name](steps=max(20, min(1000, round(seconds * 20))))
     return BENCHMARKS[name]()

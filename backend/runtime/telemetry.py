@@ -18,6 +18,23 @@ message is serialised once per signal set, however many subscribers take it, and
 says how many are watching (``watchers``: login sessions with a telemetry socket
 open, a socket without one counting alone; the dashboard's "watching" count, so a
 viewer whose shell and monitoring page each subscribe counts once).
+
+Fair shares (:func:`fair_shares`): all subscribers together get at most
+``MAX_MESSAGES_PER_S`` messages a second, so viewers can never saturate the
+event loop that also carries e-stops and commands. That budget is shared per
+login session, not per socket, max-min fair (each session gets what it asks
+or the equal share of what is left, whichever is less), so one session's
+sockets never lower another session's rate. A session asks at most
+``SESSION_MAX_RATE_HZ`` across its sockets, whatever they ask. Operators'
+sessions (role operator or admin, :data:`PRIORITY_ROLES`) are served first,
+out of at most ``OPERATOR_SHARE`` of the budget; viewers share what is left.
+A session's allotment is split among its own sockets the same max-min way.
+The viewers' part also follows the event loop's load (:meth:`TelemetryHub.pace`):
+when the reader wakes late on average, the loop is behind and the viewers'
+part is cut (down to ``MIN_VIEWER_PART``), and given back step by step once
+reads are on time, so a loaded machine slows viewers, not operators. The
+shares are recomputed only when a subscription comes or goes or that part
+changes, and each read offers operators' messages first.
 """
 
 from __future__ import annotations
@@ -28,6 +45,7 @@ import logging
 import math
 import multiprocessing
 import time
+from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass, field
 
@@ -46,11 +64,27 @@ HISTORY_MAX_POINTS = 500   # per history, whatever its length: a chart's seed, n
 HISTORY_CONCURRENCY = 1     # histories computed at once (each reads up to 60 s of the ring)
 HISTORY_WAITING = 64        # histories allowed to wait for a slot; more are refused
 HISTORY_REUSE_S = 0.25      # a history is handed to identical requests for this long (s)
-# Sample messages per second to all subscribers together. Past it every subscriber's
-# rate is scaled down alike, so viewers can never saturate the event loop that also
-# carries e-stops and commands (200 viewers at 20 Hz asked for 4000 a second, and
-# the loop had no time left for anything else).
+# Sample messages per second to all subscribers together, shared by fair_shares: past
+# it viewers would saturate the event loop that also carries e-stops and commands (200
+# viewers at 20 Hz asked for 4000 a second, and the loop had no time left for anything else).
 MAX_MESSAGES_PER_S = 1000.0
+# What one login session may ask across its sockets (Hz): two dashboard tabs at the
+# monitoring page's fastest rate ask 2 x (20 + 50) Hz; more sockets only split it.
+SESSION_MAX_RATE_HZ = 150.0
+# Roles whose sessions are served before viewers', and the part of the budget they may
+# take first (the rest is the viewers' at least, so operators cannot take the loop either).
+PRIORITY_ROLES = frozenset({"operator", "admin"})
+OPERATOR_SHARE = 0.5
+# The viewers' part of their budget follows what the event loop carries. Reads that wake
+# later than LATE_READ_S on average over PACE_WINDOW_S mean the loop is behind (with the
+# viewers' sends, or anything else): their part is cut by PACE_CUT. Reads on time give
+# PACE_STEP of it back per window, up to the whole. Operators' part is never cut, and
+# viewers keep at least MIN_VIEWER_PART.
+PACE_WINDOW_S = 0.5
+LATE_READ_S = 0.01
+PACE_CUT = 0.7
+PACE_STEP = 0.05
+MIN_VIEWER_PART = 0.1
 SIGNAL_NAMES = frozenset(s.name for s in SIGNALS)
 DEFAULT_SIGNALS = ("time", "wall_time", "phase", "stroke", "force", "measured_displacement",
                    "measured_load", "pressure_state")
@@ -64,11 +98,17 @@ class Subscription:
     signals: tuple[str, ...]
     rate_hz: float
     queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(QUEUE_SIZE))
-    next_due: float = 0.0
+    last_due: float = -math.inf     # when its last message was due (the hub's clock, s)
     coalesced: int = 0
     consecutive_full: int = 0
     dropped: bool = False
-    viewer: str | None = None       # who watches (a session key); None: this socket alone
+    session: str | None = None      # whose it is (a login session's key); None: this socket alone
+    role: str = "viewer"            # the session's role: PRIORITY_ROLES are served first
+
+    @property
+    def share_key(self):
+        """What the budget is shared by: the session, or this subscription alone."""
+        return self if self.session is None else self.session
 
 
 @dataclass(frozen=True)
@@ -124,6 +164,42 @@ def parse_subscription(request) -> SubscriptionRequest:
     return SubscriptionRequest(names, rate, history)
 
 
+def _max_min(asked: dict, capacity: float) -> dict:
+    """``capacity`` shared max-min fair among ``asked`` ({key: rate}): in ascending order of
+    what they ask, each gets that or an equal part of what is left, whichever is less."""
+    allotted, left = {}, capacity
+    ordered = sorted(asked.items(), key=lambda item: item[1])
+    for n, (key, rate) in enumerate(ordered):
+        allotted[key] = min(rate, left / (len(ordered) - n))
+        left -= allotted[key]
+    return allotted
+
+
+def fair_shares(subscriptions, budget: float = MAX_MESSAGES_PER_S,
+                viewer_part: float = 1.0) -> dict[Subscription, float]:
+    """Each subscription's rate (Hz) out of ``budget`` messages a second, operators' first.
+
+    Sessions (:attr:`Subscription.share_key`) ask the sum of their sockets' rates, at
+    most ``SESSION_MAX_RATE_HZ``. Operators' sessions (a role in :data:`PRIORITY_ROLES`)
+    share up to ``OPERATOR_SHARE`` of ``budget`` max-min fair; the viewers' sessions share
+    ``viewer_part`` of the rest the same way; each session's allotment is then shared among
+    its sockets. So a rate is never lowered by another session's sockets, only by more
+    sessions (or, for viewers, by a loop that cannot carry their messages).
+    """
+    sessions: dict = {}
+    for subscription in subscriptions:
+        sessions.setdefault(subscription.share_key, []).append(subscription)
+    asked = {key: min(SESSION_MAX_RATE_HZ, sum(s.rate_hz for s in group)) for key, group in sessions.items()}
+    first = {key for key, group in sessions.items() if any(s.role in PRIORITY_ROLES for s in group)}
+    allotted = _max_min({key: asked[key] for key in first}, OPERATOR_SHARE * budget)
+    allotted.update(_max_min({key: rate for key, rate in asked.items() if key not in first},
+                             viewer_part * (budget - sum(allotted.values()))))
+    shares: dict[Subscription, float] = {}
+    for key in sorted(sessions, key=lambda k: k not in first):           # operators' first
+        shares.update(_max_min({s: s.rate_hz for s in sessions[key]}, allotted[key]))
+    return shares
+
+
 def _jsonable(value):
     if isinstance(value, np.ndarray):
         value = value[0] if value.ndim >= 1 and value.shape[0] == 1 else value   # one box: unwrap
@@ -174,13 +250,20 @@ class TelemetryHub:
     read_rate_hz : float
         How often the snapshot is read (Hz), fixed: subscribers only choose
         how many of those reads they receive.
+    clock : callable
+        Monotonic seconds, which the subscribers' periods are counted on.
     """
 
-    def __init__(self, shm_name: str, read_rate_hz: float = MAX_RATE_HZ):
+    def __init__(self, shm_name: str, read_rate_hz: float = MAX_RATE_HZ,
+                 clock: Callable[[], float] = time.monotonic):
         self.shm_name = shm_name
         rate = _bounded_number(read_rate_hz, "read_rate_hz", MIN_RATE_HZ, MAX_RATE_HZ, "Hz")
         self.read_period_s = 1.0 / rate
+        self.clock = clock
         self.subscribers: set[Subscription] = set()
+        self._plan: tuple[dict[Subscription, float], int] | None = None    # shares, watchers
+        self.viewer_part = 1.0              # of the viewers' budget, as the loop's load allows (pace)
+        self._pace_started, self._pace_late_s, self._pace_reads = 0.0, 0.0, 0    # this window's reads
         self._history_slots = asyncio.Semaphore(HISTORY_CONCURRENCY)
         self._history_pending = 0
         self._recent_histories: dict[tuple, tuple[float, asyncio.Future]] = {}
@@ -237,16 +320,27 @@ class TelemetryHub:
             self._history_pending -= 1
 
     # ---- subscribers -------------------------------------------------------------------
-    def subscribe(self, signals=None, rate_hz: float = 20.0, viewer: str | None = None) -> Subscription:
-        """A subscription to ``signals`` at ``rate_hz``; ``viewer`` identifies who watches
-        (sockets of one viewer count once in ``watchers``)."""
+    def subscribe(self, signals=None, rate_hz: float = 20.0, session: str | None = None,
+                  role: str = "viewer") -> Subscription:
+        """A subscription to ``signals`` asking ``rate_hz``; ``session`` (a login session's key)
+        and its ``role`` decide its share (:func:`fair_shares`), and one session's sockets
+        count once in ``watchers``."""
         names, rate = validate_subscription(signals, rate_hz)
-        subscription = Subscription(names, rate, viewer=viewer)
+        subscription = Subscription(names, rate, session=session, role=role)
         self.subscribers.add(subscription)
+        self._plan = None
         return subscription
 
     def unsubscribe(self, subscription: Subscription) -> None:
         self.subscribers.discard(subscription)
+        self._plan = None
+
+    def _planned(self) -> tuple[dict[Subscription, float], int]:
+        """The shares and the watcher count, computed again only after a subscription came or went."""
+        if self._plan is None:
+            self._plan = (fair_shares(self.subscribers, viewer_part=self.viewer_part),
+                          len({s.share_key for s in self.subscribers}))
+        return self._plan
 
     def _offer(self, subscription: Subscription, message: str) -> None:
         q = subscription.queue
@@ -268,7 +362,10 @@ class TelemetryHub:
     async def run(self) -> None:
         """Read the snapshot every ``read_period_s`` and feed the subscribers, forever."""
         while True:
+            asleep_until = self.clock() + self.read_period_s
             await asyncio.sleep(self.read_period_s)
+            now = self.clock()
+            self.pace(now - asleep_until, now)          # how long the loop kept the reader waiting
             reader = self.reader()
             if reader is None:
                 continue
@@ -276,29 +373,44 @@ class TelemetryHub:
                 snapshot = reader.snapshot()
             except SharedStateError:
                 continue
-            self.latest = snapshot
-            now = time.monotonic()
-            texts: dict[tuple[str, ...], str] = {}
-            subscribers = list(self.subscribers)
-            slow_down = self.slow_down(subscribers)
-            watchers = len({s.viewer if s.viewer is not None else id(s) for s in subscribers})
-            for subscription in subscribers:
-                if now < subscription.next_due:
-                    continue
-                period_s = slow_down / subscription.rate_hz
-                subscription.next_due = max(subscription.next_due + period_s, now - 0.5 * period_s)
-                if subscription.signals not in texts:          # once per signal set and read
-                    values = {name: _jsonable(snapshot[name]) for name in subscription.signals}
-                    texts[subscription.signals] = json.dumps({"type": "sample", "values": values,
-                                                              "watchers": watchers})
-                self._offer(subscription, texts[subscription.signals])
+            self.publish(snapshot, now)
 
-    @staticmethod
-    def slow_down(subscribers) -> float:
-        """How much longer than asked every subscriber's period is (≥ 1), so that
-        all together get at most ``MAX_MESSAGES_PER_S`` messages a second."""
-        asked = sum(s.rate_hz for s in subscribers)
-        return max(1.0, asked / MAX_MESSAGES_PER_S)
+    def pace(self, lateness_s: float, now: float) -> None:
+        """Note that a read woke ``lateness_s`` late; once per ``PACE_WINDOW_S``, cut the
+        viewers' part of the budget if the reads were late on average, else give some back."""
+        if self._pace_reads == 0:
+            self._pace_started = now
+        self._pace_late_s += lateness_s
+        self._pace_reads += 1
+        if now - self._pace_started < PACE_WINDOW_S:
+            return
+        late = self._pace_late_s / self._pace_reads > LATE_READ_S
+        self._pace_late_s, self._pace_reads = 0.0, 0
+        part = max(MIN_VIEWER_PART, self.viewer_part * PACE_CUT) if late else min(1.0, self.viewer_part + PACE_STEP)
+        if part != self.viewer_part:
+            self.viewer_part = part
+            self._plan = None
+
+    def publish(self, snapshot: dict, now: float) -> None:
+        """One read: ``snapshot`` to each subscriber due at ``now`` (the hub's clock, s),
+        at its share's period, operators' first."""
+        self.latest = snapshot
+        shares, watchers = self._planned()
+        texts: dict[tuple[str, ...], str] = {}
+        for subscription, rate_hz in shares.items():
+            # The period is the share's now: a share that grows takes effect at once, not
+            # after a period set when it was small. A new subscriber starts now; reads that
+            # came late are caught up on, by at most one message more.
+            period_s = 1.0 / rate_hz
+            due = subscription.last_due + period_s
+            if now < due:
+                continue
+            subscription.last_due = max(due, now - 1.5 * period_s) if math.isfinite(due) else now
+            if subscription.signals not in texts:          # once per signal set and read
+                values = {name: _jsonable(snapshot[name]) for name in subscription.signals}
+                texts[subscription.signals] = json.dumps({"type": "sample", "values": values,
+                                                          "watchers": watchers})
+            self._offer(subscription, texts[subscription.signals])
 
     def close(self) -> None:
         if self._reader is not None:

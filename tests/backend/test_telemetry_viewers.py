@@ -14,11 +14,11 @@ class _FakeReader:
         return {"time": 1.0, "period_s": 1e-3}
 
 
-def _watchers_seen(viewers: list) -> int:
+def _watchers_seen(sessions: list) -> int:
     async def scenario() -> int:
         hub = telemetry.TelemetryHub("unused", read_rate_hz=100.0)
         hub.reader = lambda: _FakeReader()
-        subscriptions = [hub.subscribe(["time"], rate_hz=20.0, viewer=v) for v in viewers]
+        subscriptions = [hub.subscribe(["time"], rate_hz=20.0, session=s) for s in sessions]
         task = asyncio.create_task(hub.run())
         message = json.loads(await asyncio.wait_for(subscriptions[0].queue.get(), 2.0))
         task.cancel()
@@ -32,5 +32,5 @@ def test_two_sockets_of_one_session_are_one_watcher():
     assert _watchers_seen(["session-a", "session-a", "session-b"]) == 2
 
 
-def test_subscriptions_without_a_viewer_count_one_each():
+def test_subscriptions_without_a_session_count_one_each():
     assert _watchers_seen([None, None, "session-a"]) == 3
