@@ -21,6 +21,12 @@ and a same-origin page. The session is looked up without touching the
 database on the event loop (:mod:`backend.api.session_cache`); a telemetry
 socket whose session ends (logout, expiry, a revoked invitation) is closed
 with 1008 once the cache's background refresh sees it (within its 10 s).
+A session has at most :data:`backend.api.socket_quota.MAX_SOCKETS_PER_SESSION`
+sockets open, telemetry and commands together; one more is closed with 1013
+and a reason before anything else is done. A telemetry subscription is made
+with its session and role, which decide its share of the hub's message budget
+(:func:`backend.runtime.telemetry.fair_shares`: fair per session, operators
+first), so one viewer's sockets cannot slow anybody else's telemetry.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ from urllib.parse import urlparse
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from starlette.concurrency import run_in_threadpool
 
-from backend.api import errors
+from backend.api import errors, socket_quota
 from backend.api.commands import execute
 from backend.api.deps import token_from
 from backend.api.estop import DIRECT_METHODS, EstopRefused
@@ -86,7 +92,14 @@ async def telemetry(websocket: WebSocket) -> None:
     user = await authenticate_socket(websocket, "viewer")
     if user is None:
         return
-    await websocket.accept()
+    token = socket_token(websocket)
+    async with socket_quota.session_slot(websocket, token) as admitted:
+        if admitted:
+            await websocket.accept()
+            await _stream_telemetry(websocket, user, token)
+
+
+async def _stream_telemetry(websocket: WebSocket, user, token: str) -> None:
     hub = websocket.app.state.telemetry
     try:
         request = parse_subscription(_loads(await _receive_frame(websocket)))
@@ -102,11 +115,12 @@ async def telemetry(websocket: WebSocket) -> None:
         await websocket.send_json({"type": "error", "message": str(exc)})
         await websocket.close(code=TRY_AGAIN_LATER, reason="busy: try again")
         return
-    sessions, token = websocket.app.state.estop_path.sessions, socket_token(websocket)
-    # One viewer's sockets (the shell's and a page's own) count once among the watchers.
-    subscription = hub.subscribe(request.signals, request.rate_hz, viewer=hash_token(token))
+    sessions, session_key = websocket.app.state.estop_path.sessions, hash_token(token)
+    # The session's share of the messages, whatever its sockets ask, and its role's
+    # place (operators first); one session's sockets also count once among the watchers.
+    subscription = hub.subscribe(request.signals, request.rate_hz, session=session_key, role=user.role)
     watchers = websocket.app.state.watchers        # who, for the dashboard (backend.runtime.watchers)
-    watchers.join(hash_token(token), user.username, user.invitation_id)
+    watchers.join(session_key, user.username, user.invitation_id)
     try:
         await websocket.send_text(history)
         while True:
@@ -134,7 +148,7 @@ async def telemetry(websocket: WebSocket) -> None:
         pass
     finally:
         hub.unsubscribe(subscription)
-        watchers.leave(hash_token(token))
+        watchers.leave(session_key)
 
 
 def _error(request_id, code: int, message: str) -> dict:
@@ -194,6 +208,8 @@ async def commands(websocket: WebSocket) -> None:
     await websocket.accept()
     state = websocket.app.state
     token = socket_token(websocket)
+    if not await socket_quota.admit(websocket, token):        # closed: the session has too many open
+        return
     try:
         while True:
             request, reply = _parse(await _receive_frame(websocket))
@@ -208,6 +224,8 @@ async def commands(websocket: WebSocket) -> None:
                 return
     except WebSocketDisconnect:
         pass
+    finally:
+        socket_quota.release(websocket, token)
 
 
 async def _direct(state, token: str, request: dict) -> dict:
