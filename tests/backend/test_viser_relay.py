@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 
 import httpx
 import msgspec
@@ -81,9 +82,10 @@ class Browser:
     def read(self, seconds: float) -> list[dict]:
         """What arrives within ``seconds`` (all of it kept in :attr:`messages`)."""
         new: list[dict] = []
+        deadline = time.monotonic() + seconds
         with contextlib.suppress(TimeoutError):
-            while True:
-                new.extend(received(self.ws.recv(timeout=seconds)))
+            while (left := deadline - time.monotonic()) > 0:
+                new.extend(received(self.ws.recv(timeout=left)))
         self.messages.extend(new)
         return new
 

@@ -1,151 +1,35 @@
-"""The 3D view: viser behind the login, and a scene moved by poses and colours only.
+"""The 3D view's scene: shared nodes moved by poses only, and each viewer's own display settings.
 
-The proxy tests run the whole backend under uvicorn (its lifespan starts viser
-on 127.0.0.1) and talk to it as a browser would, over TCP; a refused handshake's
-close code is read at the ASGI level through a TestClient on the same app. The
-scene tests run a :class:`ViserView` of their own, fed with made-up snapshots.
+The tests run a :class:`ViserView` of their own, fed with made-up snapshots,
+and connect to viser's port as the backend's relay does (with a ticket from
+the view's gate), reading what viser sends each of them.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 
-import httpx
-import msgspec
 import numpy as np
 import pytest
 import viser
-from fastapi.testclient import TestClient
-from starlette.websockets import WebSocketDisconnect
-from viser import _messages
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
-from api_fixtures import running_app, wait_until
-from backend.api.body_limit import MAX_BODY_BYTES
-from backend.viser_view import colours, routes
+from api_fixtures import wait_until
+from backend.viser_view import colours
 from backend.viser_view.placement import platform_points, platform_transform
-from backend.viser_view.routes import CLIENT_PAGE
-from backend.viser_view.service import ViserView
+from backend.viser_view.scene import RigPose
+from backend.viser_view.service import MAX_VIEWERS, UPDATE_RATE_HZ, ViserView
 from backend.viser_view.specimen_shape import column_axis
 from control_worker.geometry import preset
 from control_worker.simulation.config import SimulatedBoxConfig
 from control_worker.worker.config import WorkerConfig
+from test_viser_relay import camera_message, encoded, received
 
 PROTOCOL = f"viser-v{viser.__version__}"
 POSE_MESSAGES = {"SetPositionMessage", "SetOrientationMessage"}
-
-
-@pytest.fixture(scope="module")
-def api(tmp_path_factory):
-    with running_app(tmp_path_factory.mktemp("viser") / "data", live=True) as api:
-        yield api
-
-
-@pytest.fixture(scope="module")
-def asgi(api):
-    """A TestClient on the served app, not entered: no second lifespan, only the ASGI view."""
-    return TestClient(api.app)
-
-
-def _cookie(api, who: str = "viewer1") -> dict:
-    return {"Cookie": f"lbcb_session={api.tokens[who]}"}
-
-
-def _camera_message() -> bytes:
-    """What viser's client sends first: its camera (viser counts a client from then on)."""
-    camera = _messages.ViewerCameraMessage(
-        wxyz=(1.0, 0.0, 0.0, 0.0), position=(1.0, 1.0, -1.0), fov=1.0, near=0.01, far=100.0,
-        image_height=600, image_width=800, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, -1.0))
-    return msgspec.msgpack.encode(camera.as_serializable_dict())
-
-
-# ---- the client page ---------------------------------------------------------------------------------
-def test_the_client_page_needs_a_session(api):
-    anonymous = httpx.get(f"{api.server.base_url}/viser/", timeout=10)
-    assert anonymous.status_code == 401
-    assert "<script" not in anonymous.text
-    page = httpx.get(f"{api.server.base_url}/viser/", headers=_cookie(api), timeout=10)
-    assert page.status_code == 200
-    assert page.headers["content-type"].startswith("text/html")
-    assert page.content == CLIENT_PAGE.read_bytes() and len(page.content) > 100_000
-    # only this page may be framed, and only by the backend's own pages
-    assert page.headers["x-frame-options"] == "SAMEORIGIN"
-    assert page.headers["content-security-policy"] == "frame-ancestors 'self'"
-    assert httpx.get(f"{api.server.base_url}/api/health", timeout=10).headers["x-frame-options"] == "DENY"
-
-
-# ---- the websocket proxy -------------------------------------------------------------------------------
-def test_the_socket_is_refused_without_a_session(api, asgi):
-    for query in ("", "?token=not-a-session"):
-        with pytest.raises(WebSocketDisconnect) as closed:
-            with asgi.websocket_connect("/viser" + query, subprotocols=[PROTOCOL]):
-                pass                                    # accepted: the test fails
-        assert closed.value.code == 1008
-        with pytest.raises(InvalidStatus) as refused:
-            with connect(f"{api.server.ws_url}/viser{query}", subprotocols=[PROTOCOL], open_timeout=10):
-                pass
-        assert refused.value.response.status_code == 403
-    assert api.app.state.viser_view.viewers() == 0
-
-
-def test_the_socket_is_refused_from_a_foreign_origin(api, asgi):
-    with pytest.raises(WebSocketDisconnect) as closed:
-        with asgi.websocket_connect("/viser", subprotocols=[PROTOCOL], headers={
-                "origin": "http://evil.example", "cookie": _cookie(api)["Cookie"]}):
-            pass
-    assert closed.value.code == 1008
-    with pytest.raises(InvalidStatus) as refused:
-        with connect(f"{api.server.ws_url}/viser", subprotocols=[PROTOCOL], origin="http://evil.example",
-                     additional_headers=_cookie(api), open_timeout=10):
-            pass
-    assert refused.value.response.status_code == 403
-
-
-def test_a_client_of_another_viser_version_is_closed_by_viser(api):
-    with connect(f"{api.server.ws_url}/viser", subprotocols=["viser-v0.0.1"], additional_headers=_cookie(api),
-                 open_timeout=10, ping_interval=None) as ws:
-        assert ws.subprotocol == "viser-v0.0.1"          # echoed: the client itself sees why it was closed
-        with pytest.raises(ConnectionClosed) as closed:
-            while True:
-                ws.recv(timeout=10)
-    assert closed.value.rcvd.code == 1002
-
-
-def test_a_round_trip_through_the_proxy_reaches_viser(api):
-    view = api.app.state.viser_view
-    with connect(f"{api.server.ws_url}/viser", subprotocols=[PROTOCOL], origin=api.server.base_url,
-                 additional_headers=_cookie(api), open_timeout=10, ping_interval=None) as ws:
-        assert ws.subprotocol == PROTOCOL                # echoed, or a browser drops the socket
-        assert isinstance(ws.recv(timeout=10), bytes)    # the scene, from viser, through the proxy
-        ws.send(_camera_message())                       # browser → viser: a viewer now
-        wait_until(lambda: view.viewers() == 1, 10.0, message="viser to count the viewer")
-        frames = [ws.recv(timeout=10) for _ in range(5)]      # the scene updates, viser → browser
-        assert all(isinstance(frame, bytes) for frame in frames)
-    wait_until(lambda: view.viewers() == 0, 10.0, message="viser to see the viewer go")
-
-
-def test_an_open_socket_is_closed_when_its_session_ends(api, monkeypatch):
-    monkeypatch.setattr(routes, "SESSION_CHECK_S", 0.2)
-    token = api.login("viewer1")
-    with connect(f"{api.server.ws_url}/viser", subprotocols=[PROTOCOL], open_timeout=10, ping_interval=None,
-                 additional_headers={"Cookie": f"lbcb_session={token}"}) as ws:
-        ws.recv(timeout=10)
-        assert api.http.post("/api/auth/logout", headers={"Authorization": f"Bearer {token}"}).status_code == 200
-        with pytest.raises(ConnectionClosed) as closed:
-            while True:
-                ws.recv(timeout=30)                      # the session cache trusts a token for 10 s
-    assert closed.value.rcvd.code == 1008
-
-
-def test_a_browser_message_above_the_body_limit_closes_the_socket(api):
-    with connect(f"{api.server.ws_url}/viser", subprotocols=[PROTOCOL], additional_headers=_cookie(api),
-                 open_timeout=10, ping_interval=None, max_size=None) as ws:
-        ws.send(b"\0" * (MAX_BODY_BYTES + 1))
-        with pytest.raises(ConnectionClosed) as closed:
-            while True:
-                ws.recv(timeout=10)
-    assert closed.value.rcvd.code == 1009
+V0 = (0.0, 0.0, 0.05)
 
 
 # ---- the scene ---------------------------------------------------------------------------------------
@@ -169,26 +53,72 @@ class _Telemetry:
         return self.snapshot
 
 
-@pytest.fixture
-def view():
-    config = WorkerConfig(control_point_m=(0.0, 0.0, 0.05))
+def _start(update_rate_hz: float = 50.0) -> ViserView:
+    config = WorkerConfig(control_point_m=V0)
     telemetry = _Telemetry(_snapshot(np.zeros(6)))
-    scene_view = ViserView(0, lambda: config, telemetry, update_rate_hz=50.0)
+    scene_view = ViserView(0, lambda: config, telemetry, update_rate_hz=update_rate_hz)
     scene_view.start()
     scene_view.telemetry = telemetry
+    return scene_view
+
+
+@pytest.fixture
+def view():
+    scene_view = _start()
     yield scene_view
     scene_view.stop()
 
 
-def _record_scene_messages(view, monkeypatch) -> list[str]:
+class _Viewer:
+    """A viser client connected as the backend's relay connects, and what viser sent it."""
+
+    def __init__(self, view: ViserView):
+        self.view, self.ticket = view, view.take_seat()
+        self.ws = connect(f"ws://127.0.0.1:{view.port}", subprotocols=[PROTOCOL], max_size=None,
+                          additional_headers=view.gate.headers(self.ticket), open_timeout=10, ping_interval=None)
+        self.messages: list[dict] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self.ws.send(camera_message())
+        self.display = wait_until(lambda: view._displays.get(view._client_of_ticket.get(self.ticket)), 10.0,
+                                  message="viser to give the viewer its display")
+
+    def _read(self) -> None:
+        try:
+            while True:
+                self.messages.extend(received(self.ws.recv()))
+        except ConnectionClosed:
+            pass
+
+    def close(self) -> None:
+        self.ws.close()
+        self._reader.join(10.0)
+        self.view.leave(self.ticket)
+
+
+@pytest.fixture
+def viewers(view):
+    """Viewers of ``view``, closed after the test."""
+    opened: list[_Viewer] = []
+
+    def open_one() -> _Viewer:
+        opened.append(_Viewer(view))
+        return opened[-1]
+
+    yield open_one
+    for viewer in opened:
+        viewer.close()
+
+
+def _record_scene_messages(scene, monkeypatch) -> list[str]:
     sent: list[str] = []
-    original = view.server.scene._queue_scene_message
+    original = scene._queue_scene_message
 
     def record(message):
         sent.append(type(message).__name__)
         original(message)
 
-    monkeypatch.setattr(view.server.scene, "_queue_scene_message", record)
+    monkeypatch.setattr(scene, "_queue_scene_message", record)
     return sent
 
 
@@ -197,35 +127,50 @@ def test_viser_binds_loopback_only(view):
     assert view.port > 0
 
 
-def test_the_platform_follows_the_measured_pose_with_poses_and_colours_only(view, monkeypatch):
-    sent = _record_scene_messages(view, monkeypatch)
-    v0 = (0.0, 0.0, 0.05)
+def test_the_shared_nodes_follow_the_measured_pose_with_poses_only(view, monkeypatch):
+    sent = _record_scene_messages(view.server.scene, monkeypatch)
     for pose in ([0.004, -0.002, 0.001, 0.0, 0.01, -0.005], [-0.003, 0.002, 0.0, 0.004, 0.0, 0.002]):
         view.telemetry.snapshot = _snapshot(pose, strokes=[0.0, 0.0, 0.0, 0.024, 0.0, 0.0])
         assert view.refresh()
-        position, wxyz = platform_transform(pose, v0)
+        position, wxyz = platform_transform(pose, V0)
         np.testing.assert_allclose(view.scene.platform.position, position, atol=1e-12)
         np.testing.assert_allclose(view.scene.platform.wxyz, wxyz, atol=1e-12)
         # each rod's end sits on its platform pin at that pose (Eq. 4.8)
-        pins = platform_points(pose, v0, preset("fifth-scale-left").platform_pins_m)
+        pins = platform_points(pose, V0, preset("fifth-scale-left").platform_pins_m)
         for j, rod in enumerate(view.scene.rods):
             axis = pins[j] - preset("fifth-scale-left").base_pins_m[j]
-            end = rod.position + axis / np.linalg.norm(axis) * view.scene._rod_lengths[j] / 2
+            end = rod.position + axis / np.linalg.norm(axis) * view.scene.layout.rod_lengths_m[j] / 2
             np.testing.assert_allclose(end, pins[j], atol=1e-12)
     assert sent, "the updates sent nothing"
-    # no node added, no mesh sent again: positions, orientations, and a colour that changed
+    assert set(sent) <= POSE_MESSAGES, set(sent)          # no node added, no mesh sent again
+
+
+def test_a_viewers_barrels_and_specimen_follow_the_pose_in_its_own_settings(view, viewers, monkeypatch):
+    display = viewers().display
+    sent = _record_scene_messages(display.client.scene, monkeypatch)
+    pose = [0.002, -0.001, 0.0005, 0.0, 0.0, 0.0]
+    view.telemetry.snapshot = _snapshot(pose, strokes=[0.0, 0.0, 0.0, 0.024, 0.0, 0.0])
+    assert view.refresh()
+    geometry = preset("fifth-scale-left")
+    pins = platform_points(pose, V0, geometry.platform_pins_m)
+    for j, barrel in enumerate(display.nodes.barrels):      # each barrel's end sits on its base pin
+        axis = pins[j] - geometry.base_pins_m[j]
+        start = barrel.position - axis / np.linalg.norm(axis) * view.scene.layout.barrel_lengths_m[j] / 2
+        np.testing.assert_allclose(start, geometry.base_pins_m[j], atol=1e-12)
+    assert display.nodes.barrels[3].color == tuple(colours.usage_colour(0.024 / 0.0254))
+    top = column_axis(pose, V0, view.scene.layout.specimen_height_m, display.exaggeration)[-2:]
+    np.testing.assert_allclose(display.nodes.segments[-1].position, top.mean(axis=0), atol=1e-12)
+    # poses and the one colour that changed (Z1 near its stroke limit); no node added
     assert set(sent) <= POSE_MESSAGES | {"SceneNodeUpdateMessage"}, set(sent)
-    colour_updates = sent.count("SceneNodeUpdateMessage")
-    assert colour_updates == 1                           # Z1 near its stroke limit, once; the rest unchanged
-    assert view.scene.barrels[3].color == tuple(colours.usage_colour(0.024 / 0.0254))
+    assert sent.count("SceneNodeUpdateMessage") == 1
 
 
 def test_the_ghost_shows_the_target_pose(view):
     target = [0.01, 0.0, 0.0, 0.0, 0.0, 0.02]
     view.telemetry.snapshot = _snapshot(np.zeros(6), target=target)
     view.refresh()
-    np.testing.assert_allclose(view.scene.target.position, platform_transform(target, (0, 0, 0.05))[0])
-    np.testing.assert_allclose(view.scene.platform.position, platform_transform(np.zeros(6), (0, 0, 0.05))[0])
+    np.testing.assert_allclose(view.scene.target.position, platform_transform(target, V0)[0])
+    np.testing.assert_allclose(view.scene.platform.position, platform_transform(np.zeros(6), V0)[0])
 
 
 def test_a_pose_that_is_not_a_number_leaves_the_platform_where_it_was(view):
@@ -235,6 +180,8 @@ def test_a_pose_that_is_not_a_number_leaves_the_platform_where_it_was(view):
     view.telemetry.snapshot = _snapshot([np.nan, 0, 0, 0, 0, 0])
     view.refresh()
     np.testing.assert_array_equal(view.scene.platform.position, before)
+    pose = RigPose(view.scene.layout, [np.nan] * 6, np.zeros(6), np.zeros(6), np.zeros(6))
+    assert pose.members is None and pose.column(10.0) is None
 
 
 def test_nothing_is_read_or_sent_while_nobody_watches(view, monkeypatch):
@@ -246,25 +193,89 @@ def test_nothing_is_read_or_sent_while_nobody_watches(view, monkeypatch):
     wait_until(lambda: view.telemetry.reads > reads + 3, 10.0, message="the scene to be updated")
 
 
-def test_the_scene_is_built_again_only_when_the_box_changes(view):
-    scene = view.scene
+def test_the_scene_is_built_again_only_when_the_box_changes(view, viewers):
+    display = viewers().display
+    scene, nodes = view.scene, display.nodes
     assert not view.rebuild_if_changed()
     full_scale = WorkerConfig(box=SimulatedBoxConfig(preset="full-scale-right"))
     view.config = lambda: full_scale
     assert view.rebuild_if_changed()
     assert view.scene is not scene and view.scene.layout.geometry.name == "full-scale-right"
+    assert display.nodes is not nodes and display.nodes.layout is view.scene.layout   # the viewer's too
 
 
-def test_the_display_settings_are_checked(view):
-    view.set_mode("force")
-    view.set_exaggeration(25.0)
-    assert view.scene.specimen_label.text == "specimen: lateral ×25"
-    assert (view._colour_by.value, view._exaggeration_slider.value) == ("force usage", 25.0)   # the panel shows it
-    for bad in (lambda: view.set_mode("pressure"), lambda: view.set_exaggeration(0.0),
-                lambda: view.set_exaggeration(float("nan"))):
+# ---- each viewer's display settings ------------------------------------------------------------------------
+def test_the_display_settings_are_checked(view, viewers):
+    display = viewers().display
+    display.set_mode("force")
+    display.set_exaggeration(25.0)
+    assert display.nodes.specimen_label.text == "specimen: lateral ×25"
+    assert (display.colour_by.value, display.slider.value) == ("force usage", 25.0)   # the panel shows it
+    for bad in (lambda: display.set_mode("pressure"), lambda: display.set_exaggeration(0.0),
+                lambda: display.set_exaggeration(float("nan"))):
         with pytest.raises(ValueError):
             bad()
-    assert (view.mode, view.exaggeration) == ("force", 25.0)
+    assert (display.mode, display.exaggeration) == ("force", 25.0)
+
+
+def test_a_viewers_controls_change_its_own_view_only(view, viewers):
+    one, other = viewers(), viewers()
+    slider = next(m for m in one.messages if m["type"] == "GuiSliderMessage" and
+                  m["uuid"] == one.display.slider._impl.uuid)
+    assert slider["uuid"] != other.display.slider._impl.uuid          # each has its own
+    assert not any(m.get("uuid") == slider["uuid"] for m in other.messages)
+    heard = len(other.messages)
+    one.ws.send(encoded(viser._messages.GuiUpdateMessage(slider["uuid"], {"value": 40.0})))
+    one.ws.send(encoded(viser._messages.GuiUpdateMessage(one.display.colour_by._impl.uuid,
+                                                         {"value": "force usage"})))
+    wait_until(lambda: (one.display.exaggeration, one.display.mode) == (40.0, "force"), 10.0,
+               message="the viewer's own settings to change")
+    view.telemetry.snapshot = _snapshot([0.002, 0, 0, 0, 0, 0], forces=[0, 0, 0, 0, 0, 0])
+    view.refresh()
+    wait_until(lambda: any("×40" in str(m.get("updates", "")) for m in one.messages), 10.0,
+               message="the viewer's label to show ×40")
+    assert (other.display.exaggeration, other.display.mode) == (10.0, "stroke")
+    assert other.display.nodes.specimen_label.text == "specimen: lateral ×10"
+    assert not any("×40" in str(m) or "force usage" in str(m) for m in other.messages[heard:])
+
+
+# ---- the gate and the cap on viewers ---------------------------------------------------------------------
+def test_a_ticket_lets_one_connection_in_and_the_tickets_are_capped(view, viewers):
+    first = viewers()
+    with pytest.raises(InvalidStatus) as refused:       # the same ticket again
+        connect(f"ws://127.0.0.1:{view.port}", subprotocols=[PROTOCOL],
+                additional_headers=view.gate.headers(first.ticket), open_timeout=10)
+    assert refused.value.response.status_code == 403
+    seats = [view.take_seat() for _ in range(MAX_VIEWERS - 1)]
+    assert None not in seats and view.take_seat() is None           # all out
+    view.leave(seats.pop())
+    assert view.take_seat() is not None
+
+
+@pytest.mark.timing
+def test_an_update_for_the_most_viewers_keeps_the_update_thread_bounded():
+    """The update thread's own CPU time per update (wall time on a shared machine is mostly
+    waiting for the GIL), with 1 and with the most viewers, against the update period."""
+    view = _start(update_rate_hz=1.0)                  # its own thread nearly idle: the test updates
+    try:
+        opened = []
+        cost_ms = {}
+        for count in (1, MAX_VIEWERS):
+            while len(opened) < count:
+                opened.append(_Viewer(view))
+            for k in range(40):
+                view.telemetry.snapshot = _snapshot(np.full(6, 1e-4 * (k % 7)), strokes=np.full(6, 1e-3 * k))
+                if k == 10:
+                    started = time.thread_time()
+                view.refresh()
+            cost_ms[count] = (time.thread_time() - started) / 30 * 1e3
+        print(f"\nscene update CPU: {cost_ms[1]:.2f} ms with 1 viewer, {cost_ms[MAX_VIEWERS]:.2f} ms with "
+              f"{MAX_VIEWERS}; period {1e3 / UPDATE_RATE_HZ:.0f} ms")
+        assert cost_ms[MAX_VIEWERS] < 0.5 * 1e3 / UPDATE_RATE_HZ
+    finally:
+        for viewer in opened:
+            viewer.close()
+        view.stop()
 
 
 def test_a_port_out_of_range_is_refused():
