@@ -276,3 +276,40 @@ def test_viser_own_port_lets_no_one_else_in(api):
                 pass
         assert refused.value.response.status_code == 403
     assert api.app.state.viser_view.viewers() == 0
+
+
+def test_a_browser_that_keeps_sending_refused_messages_is_closed(api, browsers):
+    view = api.app.state.viser_view
+    browser = browsers()
+    before = sum(view.refused.values())
+    with pytest.raises(ConnectionClosed) as closed:
+        for _ in range(routes.REFUSALS_BURST + 10):
+            browser.ws.send(b"\xc1")                    # not msgpack
+        while True:
+            browser.ws.recv(timeout=10)
+    assert closed.value.rcvd.code == 1008 and "refused" in closed.value.rcvd.reason
+    assert sum(view.refused.values()) - before >= routes.REFUSALS_BURST
+
+
+def test_messages_above_the_rate_are_dropped(api, browsers):
+    view = api.app.state.viser_view
+    browser = browsers()
+    before = view.refused["rate"]
+    for _ in range(routes.BROWSER_MESSAGES_BURST + 30):
+        browser.ws.send(camera_message())
+    wait_until(lambda: view.refused["rate"] - before >= 10, 10.0, message="the relay to drop the excess")
+    browser.read(0.5)                                   # still open: dropped, not refused
+
+
+def test_the_viewer_over_the_cap_is_told_why(api):
+    view = api.app.state.viser_view
+    seats = [view.take_seat() for _ in range(view.max_viewers)]
+    try:
+        with connect(f"{api.server.ws_url}/viser", subprotocols=[PROTOCOL], additional_headers=_cookie(api),
+                     open_timeout=10, ping_interval=None) as ws:
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+        assert closed.value.rcvd.code == 1013 and f"{view.max_viewers} viewers" in closed.value.rcvd.reason
+    finally:
+        for seat in seats:
+            view.leave(seat)
