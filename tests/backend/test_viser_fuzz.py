@@ -178,7 +178,7 @@ def test_a_fuzzing_viewer_changes_nothing_anybody_else_sees(api, monkeypatch):
         for _ in range(MESSAGES):
             try:
                 fuzz_socket.ws.send(fuzzer.frame())
-            except ConnectionClosed:                        # the relay had enough of it: a new socket
+            except (ConnectionClosed, OSError):             # the relay had enough of it: a new socket
                 reader.join(10.0)
                 fuzz_socket = Browser(api, token)
                 reader = threading.Thread(target=keep_reading, args=(fuzz_socket,), daemon=True)
