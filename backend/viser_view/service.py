@@ -41,7 +41,7 @@ from control_worker.worker.config import WorkerConfig
 log = logging.getLogger(__name__)
 
 UPDATE_RATE_HZ = 20.0
-MAX_VIEWERS = 6              # one viewer's nodes cost ~2 ms an update here: 6 keep the thread under ~1/3 busy
+MAX_VIEWERS = 6              # ~1 ms of CPU per viewer an update (plus ~2 ms shared): 8 ms of the 50 ms period
 LOOPBACK = "127.0.0.1"
 
 
