@@ -190,7 +190,7 @@ FLOOD_LIMIT_S = 30.0           # and flooded (each re-arm then waits behind the 
 # phase of their cycle (opening, history, samples), and its rates are measured over many cycles.
 FLOOD_SPAN_S = 10.0
 FLOOD_RAMP_S = 2.0             # the flood runs at least this long before the flooded e-stops
-FLOOD_RAMP_LIMIT_S = 20.0      # and at most this long waiting for its viewers to receive
+FLOOD_RAMP_LIMIT_S = 30.0      # and at most this long waiting for its viewers and logins to run
 WARMUP_TRIES = 4               # the REST connection's warm-up request, tried this often
 WARMUP_BACK_OFF_S = 0.5        # first wait between tries, doubled after each
 # The flood's floors, as fractions of what was asked; below any of them the flooded figures are refused.
@@ -261,7 +261,8 @@ def estop(stops: int = 20, viewers: int = 200, logins_per_s: float = 100.0, hist
                 for flood in floods:
                     flood.start()
                 try:
-                    _ramp(samples, counts["logins"], math.ceil(FLOOD_VIEWERS_FLOOR * viewers))
+                    _ramp(samples, counts["logins"], math.ceil(FLOOD_VIEWERS_FLOOR * viewers),
+                          FLOOD_LOGINS_FLOOR * logins_per_s)
                     before = {name: value.value for name, value in counts.items()}
                     samples_before = list(samples)
                     flood_started = time.monotonic()
@@ -320,13 +321,19 @@ def check_flood(achieved: dict[str, float], floors: dict[str, float], figures: d
                                        "no evidence: " + ", ".join(short), figures)
 
 
-def _ramp(samples, logins, viewers_floor: int) -> None:
-    """Wait ``FLOOD_RAMP_S``, then until ``viewers_floor`` viewers receive samples and a login is answered
-    (at most ``FLOOD_RAMP_LIMIT_S`` in all: a flood short of that is refused afterwards)."""
+def _ramp(samples, logins, viewers_floor: int, logins_floor_per_s: float) -> None:
+    """Wait ``FLOOD_RAMP_S``, then until ``viewers_floor`` viewers receive samples and the logins of the
+    last second were answered at ``logins_floor_per_s`` (at most ``FLOOD_RAMP_LIMIT_S`` in all: a flood
+    short of that is refused afterwards). The first logins of a flood are hashed and audited, as for
+    any address within its allowance; the figures are taken once the flood runs as it then keeps on."""
     time.sleep(FLOOD_RAMP_S)
     deadline = time.monotonic() + FLOOD_RAMP_LIMIT_S - FLOOD_RAMP_S
-    while time.monotonic() < deadline and (sum(n > 0 for n in samples) < viewers_floor or logins.value == 0):
-        time.sleep(0.1)
+    answered = logins.value
+    while time.monotonic() < deadline:
+        time.sleep(1.0)
+        rate, answered = logins.value - answered, logins.value
+        if sum(n > 0 for n in samples) >= viewers_floor and rate >= logins_floor_per_s:
+            return
 
 
 def _percentile(values: list[float], q: float) -> float:

@@ -260,3 +260,14 @@ def test_audit_data_strings_and_totals_are_capped():
     many = audit.bounded_data({"params": ["b" * 1000] * 100})
     assert many["truncated"] is True
     assert len(json.dumps(many).encode()) <= audit.MAX_DATA_BYTES + 100
+
+
+def test_an_unknown_name_waits_out_its_hash_time_without_holding_a_database_connection(client, monkeypatch):
+    """The wait that stands in for a skipped hash must not hold one of the pool's few
+    connections, or a spray of names exhausts the pool and every request waits behind it."""
+    _flood(client, login_throttle.ADDRESS_ALLOWANCE.free_failures)       # past the allowance: no more hashes
+    pool = client.app.state.sessionmaker.kw["bind"].pool
+    held = []
+    monkeypatch.setattr(auth_service, "password_check_s", lambda: held.append(pool.checkedout()) or 0.0)
+    assert _login(client, "wrong password", username="guess-" + secrets.token_hex(6)).status_code == 401
+    assert held == [0]

@@ -26,7 +26,7 @@ async def login(body: LoginRequest, request: Request, response: Response, sessio
     """
     settings, throttle = request.app.state.settings, request.app.state.login_throttle
     address = request.client.host if request.client else None
-    known = await run_in_threadpool(auth.is_user, session, body.username)
+    known = await run_in_threadpool(_is_user, session, body.username)
     wait_s = throttle.admit(body.username, address, known)
     if wait_s > 0:
         raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, "too many failed logins: try again later",
@@ -45,6 +45,16 @@ async def login(body: LoginRequest, request: Request, response: Response, sessio
     set_session_cookie(request, response, issued.token, settings.session_hours)
     return LoginResponse(token=issued.token, expires_at=issued.expires_at,
                          user=UserPublic.model_validate(issued.user))
+
+
+def _is_user(session, username: str) -> bool:
+    """:func:`auth.is_user`, and the connection back to the pool at once: the answer may wait
+    next (a skipped hash's time) and must not hold one of the pool's few connections meanwhile,
+    or a spray of names exhausts the pool and every other request waits behind it."""
+    try:
+        return auth.is_user(session, username)
+    finally:
+        session.rollback()
 
 
 @router.post("/logout")
