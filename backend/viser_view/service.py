@@ -111,9 +111,9 @@ class ViserView:
         log.info("viser scene server on %s:%d (internal: browsers use /viser/ on the backend)",
                  LOOPBACK, self.server.get_port())
         self.server.scene.set_up_direction("-z")          # +z points down toward the specimen
-        self.server.on_client_connect(self._client_connected)
-        self.server.on_client_disconnect(self._client_left)
         self.rebuild_if_changed()
+        self.server.on_client_connect(self._client_connected)   # the scene is there for the first one
+        self.server.on_client_disconnect(self._client_left)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="viser-scene", daemon=True)
         self._thread.start()
@@ -147,6 +147,8 @@ class ViserView:
     def _client_connected(self, client) -> None:
         """A viser client's first camera message: its own controls and nodes (on viser's
         thread pool)."""
+        # Which relay it is, from the ticket in its handshake: viser's ClientHandle does not
+        # give the handshake's headers, its websocket server's connection does.
         connection = self.server._websock_server._live_connections.get(client.client_id)   # noqa: SLF001
         ticket = None if connection is None else self.gate.ticket_in(connection.request.headers)
         with self._lock:
