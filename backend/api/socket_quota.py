@@ -62,15 +62,16 @@ def quota_of(app) -> SocketQuota:
     return quota
 
 
-async def admit(websocket: WebSocket, token: str) -> bool:
+async def admit(websocket: WebSocket, token: str, subprotocol: str | None = None) -> bool:
     """Take a slot of ``token``'s session for ``websocket``; when none is free, close the
-    socket (1013, with the reason; accepted first if need be, so the client sees it) and
-    return False. Each True needs a :func:`release` when the socket ends."""
+    socket (1013, with the reason; accepted first if need be, with ``subprotocol`` echoed,
+    so the client sees it) and return False. Each True needs a :func:`release` when the
+    socket ends."""
     quota = quota_of(websocket.app)
     if quota.acquire(hash_token(token)):
         return True
     if websocket.application_state == WebSocketState.CONNECTING:
-        await websocket.accept()
+        await websocket.accept(subprotocol=subprotocol)
     await websocket.close(code=TRY_AGAIN_LATER,
                           reason=f"too many sockets open for this login (at most {quota.limit}); close a tab")
     return False
@@ -82,10 +83,11 @@ def release(websocket: WebSocket, token: str) -> None:
 
 
 @contextlib.asynccontextmanager
-async def session_slot(websocket: WebSocket, token: str) -> AsyncIterator[bool]:
+async def session_slot(websocket: WebSocket, token: str,
+                       subprotocol: str | None = None) -> AsyncIterator[bool]:
     """:func:`admit` for the block, :func:`release` after it: ``async with session_slot(ws, token)
     as admitted:`` and return at once when not ``admitted`` (the socket is closed already)."""
-    admitted = await admit(websocket, token)
+    admitted = await admit(websocket, token, subprotocol)
     try:
         yield admitted
     finally:

@@ -48,6 +48,7 @@ from fastapi.responses import FileResponse, RedirectResponse
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
+from backend.api import socket_quota
 from backend.api.deps import SessionDep, current_user
 from backend.api.websockets import authenticate_socket as authenticate
 from backend.api.websockets import socket_token as token_of
@@ -103,16 +104,20 @@ async def scene_socket(websocket: WebSocket) -> None:
     # The browser's viser-v<version> goes to viser unchanged (viser closes a version it
     # does not run with 1002, passed on); a client asking none speaks this one.
     asked = next((p for p in websocket.scope.get("subprotocols", ()) if p.startswith("viser-v")), None)
-    ticket = view.take_seat()
-    if ticket is None:
-        await websocket.accept(subprotocol=asked)        # accepted, so the browser sees the reason
-        await websocket.close(code=TRY_AGAIN_LATER,
-                              reason=f"the 3D view has its {view.max_viewers} viewers: try again later")
-        return
-    try:
-        await _relay(websocket, view, ticket, asked)
-    finally:
-        view.leave(ticket)
+    # One of the session's socket slots (backend.api.socket_quota), then a seat among the viewers.
+    async with socket_quota.session_slot(websocket, token_of(websocket), asked) as admitted:
+        if not admitted:
+            return
+        ticket = view.take_seat()
+        if ticket is None:
+            await websocket.accept(subprotocol=asked)        # accepted, so the browser sees the reason
+            await websocket.close(code=TRY_AGAIN_LATER,
+                                  reason=f"the 3D view has its {view.max_viewers} viewers: try again later")
+            return
+        try:
+            await _relay(websocket, view, ticket, asked)
+        finally:
+            view.leave(ticket)
 
 
 async def _relay(websocket: WebSocket, view, ticket: str, asked: str | None) -> None:

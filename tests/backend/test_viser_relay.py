@@ -27,7 +27,9 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from api_fixtures import running_app, wait_until
+from backend.api import socket_quota
 from backend.api.body_limit import MAX_BODY_BYTES
+from backend.core.security import hash_token
 from backend.viser_view import routes
 from backend.viser_view.routes import CLIENT_PAGE
 
@@ -313,3 +315,24 @@ def test_the_viewer_over_the_cap_is_told_why(api):
     finally:
         for seat in seats:
             view.leave(seat)
+
+
+def test_the_3d_view_takes_one_of_its_sessions_socket_slots(api):
+    """A session whose sockets are all open gets no 3D view on top (1013, the reason), while
+    another session still does."""
+    quota, token = socket_quota.quota_of(api.app), api.login("viewer1")
+    held = [quota.acquire(hash_token(token)) for _ in range(socket_quota.MAX_SOCKETS_PER_SESSION)]
+    try:
+        assert all(held)
+        with connect(f"{api.server.ws_url}/viser", subprotocols=[PROTOCOL], open_timeout=10, ping_interval=None,
+                     additional_headers={"Cookie": f"lbcb_session={token}"}) as ws:
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+        assert closed.value.rcvd.code == 1013 and "too many sockets" in closed.value.rcvd.reason
+        other = Browser(api, api.login("viewer1"))
+        other.ws.send(camera_message())
+        other.slider()                                   # the other session's view works
+        other.close()
+    finally:
+        for _ in held:
+            quota.release(hash_token(token))

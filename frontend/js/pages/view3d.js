@@ -2,8 +2,8 @@
 // behind the login). The frame exists only while the page is mounted and the tab is visible:
 // Chromium's software WebGL starves every other page on a small machine, and with no frame open
 // the backend stops moving the scene. Colour (stroke or force usage) and the specimen's
-// exaggeration are controls in viser's own panel, inside the frame; they are display settings
-// shared by everybody watching and command nothing.
+// exaggeration are controls in viser's own panel, inside the frame; they are each viewer's own
+// display settings (nobody else's view changes) and command nothing.
 
 import { appPath } from "../core/base.js";
 import { h } from "../core/dom.js";
