@@ -11,6 +11,7 @@ is tried. The log it writes holds no invitation token, session token or tracebac
 
 from __future__ import annotations
 
+import math
 import socket
 import time
 
@@ -20,6 +21,7 @@ from servers import RemoteServer
 from websockets.sync.client import connect
 
 from backend.api.connection_limits import HEADER_TIMEOUT_S, MAX_CONNECTIONS_PER_ADDRESS
+from backend.api.socket_quota import MAX_SOCKETS_PER_SESSION
 
 PARTIAL = b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n"      # no blank line: the headers never end
 SLACK_S = 5.0                                                     # a loaded 2-core machine's delay
@@ -101,11 +103,13 @@ def test_headers_not_complete_in_time_are_closed_however_slowly_they_trickle(ser
 
 
 def test_one_address_gets_at_most_the_cap_and_its_slots_come_back(server):
-    token = server.login().json()["token"]
     # Websockets hold their slot as long as they are open (partial headers would be closed
-    # by the header timeout partway through the test).
-    sockets = [connect(f"ws://127.0.0.1:{server.port}/ws/commands?token={token}", open_timeout=10,
-                       ping_interval=None) for _ in range(MAX_CONNECTIONS_PER_ADDRESS)]
+    # by the header timeout partway through the test); a login session keeps at most
+    # MAX_SOCKETS_PER_SESSION open, so the sockets come from several.
+    tokens = [server.login().json()["token"]
+              for _ in range(math.ceil(MAX_CONNECTIONS_PER_ADDRESS / MAX_SOCKETS_PER_SESSION))]
+    sockets = [connect(f"ws://127.0.0.1:{server.port}/ws/commands?token={tokens[k // MAX_SOCKETS_PER_SESSION]}",
+                       open_timeout=10, ping_interval=None) for k in range(MAX_CONNECTIONS_PER_ADDRESS)]
     try:
         refused_at = time.monotonic()
         over = socket.create_connection(("127.0.0.1", server.port), timeout=10)
