@@ -189,6 +189,7 @@ FLOOD_LIMIT_S = 30.0           # and flooded (each re-arm then waits behind the 
 # The flooded e-stops are spread over this long at least: they meet the flood's viewers in every
 # phase of their cycle (opening, history, samples), and its rates are measured over many cycles.
 FLOOD_SPAN_S = 10.0
+FLOOD_NICE = 19                # the flood's clients stand in for other machines (see _flood)
 FLOOD_RAMP_S = 2.0             # the flood runs at least this long before the flooded e-stops
 FLOOD_RAMP_LIMIT_S = 30.0      # and at most this long waiting for its viewers and logins to run
 WARMUP_TRIES = 4               # the REST connection's warm-up request, tried this often
@@ -456,7 +457,13 @@ def _flood(kind: str, base: str, viewer_tokens: list[str], logins_per_s: float, 
     """In its own process, until ``stop``: ``kind`` "logins", failed logins at ``logins_per_s``, or
     "viewers", a telemetry client with history for each of ``viewer_tokens``. ``counts`` (shared values) counts the
     histories received and the logins answered (any status; the 401s, 429s and others also apart);
-    ``samples[i]`` (shared) the samples viewer ``i`` received after a history."""
+    ``samples[i]`` (shared) the samples viewer ``i`` received after a history.
+
+    At the lowest CPU priority (``FLOOD_NICE``): a lab's viewers browse from
+    machines of their own, so their clients' work must not take the server's
+    cores from it here; the server still has to carry everything they send,
+    and what they achieved is checked against the floors."""
+    os.nice(FLOOD_NICE)
     asyncio.run(_flood_async(kind, base, viewer_tokens, logins_per_s, history_s, stop, counts, samples))
 
 

@@ -36,6 +36,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 # How long a connection waits for another writer's lock before failing, s.
 BUSY_TIMEOUT_S = 30.0
+POOL_SIZE = 40              # connections kept: one per threadpool thread
+POOL_OVERFLOW = 10          # and a few more (the e-stop path's own, the background tasks')
 
 
 def make_engine(url: str, *, foreign_keys: bool = True) -> Engine:
@@ -58,8 +60,12 @@ def make_engine(url: str, *, foreign_keys: bool = True) -> Engine:
     """
     if make_url(url).get_backend_name() != "sqlite":
         raise ValueError(f"the storage is SQLite; got {make_url(url).get_backend_name()!r}")
-    # The API serves requests from a thread pool: connections move between threads.
-    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": BUSY_TIMEOUT_S})
+    # The API serves requests from a thread pool: connections move between threads. The pool
+    # keeps as many connections as that pool has threads (anyio's 40): a connection beyond the
+    # kept ones is opened and closed for each use, and each opening sets the pragmas again,
+    # which waits on the writers; under a flood of logins that churn halved the answer rate.
+    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": BUSY_TIMEOUT_S},
+                           pool_size=POOL_SIZE, max_overflow=POOL_OVERFLOW)
 
     @event.listens_for(engine, "connect")
     def _set_pragmas(dbapi_connection, connection_record) -> None:
