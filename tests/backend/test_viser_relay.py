@@ -78,7 +78,7 @@ class Browser:
     def __init__(self, api, token: str):
         self.ws = connect(f"{api.server.ws_url}/viser", subprotocols=[PROTOCOL], origin=api.server.base_url,
                           additional_headers={"Cookie": f"lbcb_session={token}"}, open_timeout=10,
-                          ping_interval=None, max_size=None)
+                          ping_interval=None, max_size=None, close_timeout=1)   # a close behind unread frames
         self.messages: list[dict] = []
 
     def read(self, seconds: float) -> list[dict]:
