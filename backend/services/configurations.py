@@ -36,11 +36,13 @@ class ConcurrentSave(RuntimeError):
 
 def check_name(name: str) -> None:
     """Raise :class:`InvalidConfiguration` unless ``name`` is 1-:data:`MAX_NAME_LENGTH`
-    printable characters (no control characters) without leading or trailing spaces."""
+    printable characters (no control characters) without leading or trailing spaces, and
+    one that its address ``/api/configurations/{name}`` reaches: no ``/`` (the router
+    takes it, encoded or not, as a separator) and not ``.`` or ``..`` (dot segments)."""
     if not isinstance(name, str) or not name or len(name) > MAX_NAME_LENGTH or name != name.strip() \
-            or not name.isprintable():
+            or not name.isprintable() or "/" in name or name in (".", ".."):
         raise InvalidConfiguration(f"configuration name {name!r}: 1-{MAX_NAME_LENGTH} printable "
-                                   "characters, no leading or trailing spaces")
+                                   "characters, no leading or trailing spaces, no '/', not '.' or '..'")
 
 
 def _check(name: str, document) -> None:

@@ -37,3 +37,24 @@ def test_an_import_checks_the_name_as_a_save_does(backend, name):
     saved = client.post("/api/configurations", headers=headers, json={"name": name, "document": document})
     assert imported.status_code == saved.status_code == 422, imported.text
     assert name not in [c["name"] for c in client.get("/api/configurations", headers=headers).json()]
+
+
+@pytest.mark.parametrize("name", ["pier/axial", ".", ".."])
+def test_a_name_its_own_address_could_not_reach_is_refused(backend, name):
+    """Every configuration must be reachable at /api/configurations/{name}: a '/' (encoded or
+    not, the router sees it as a separator) or a dot segment would make it unreachable."""
+    client, headers = backend
+    document = {"heartbeat_timeout_s": 3.0}
+    for path in ("/api/configurations", "/api/configurations/import"):
+        response = client.post(path, headers=headers, json={"name": name, "document": document})
+        assert response.status_code == 422 and "configuration name" in response.json()["detail"], response.text
+    assert name not in [c["name"] for c in client.get("/api/configurations", headers=headers).json()]
+
+
+def test_a_name_with_other_punctuation_is_reachable(backend):
+    client, headers = backend
+    name = "RC pier #2 (axial 200 kN), 2026-12-24"
+    assert client.post("/api/configurations", headers=headers,
+                       json={"name": name, "document": {"heartbeat_timeout_s": 3.0}}).status_code == 201
+    quoted = name.replace("#", "%23")
+    assert client.get(f"/api/configurations/{quoted}", headers=headers).json()["name"] == name
