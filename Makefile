@@ -23,9 +23,11 @@ serve: install
 demo: install
 	$(BIN)/lbcb-om demo
 
-# The layers (import-linter contracts in pyproject.toml): CI runs this before the tests.
+# The layers (import-linter contracts in pyproject.toml) and no issue number cited in a
+# tracked file (tests/test_no_issue_numbers.py): CI runs this before the tests.
 lint: install
 	$(BIN)/lint-imports
+	$(BIN)/python -m pytest -q -p no:randomly -p no:cacheprovider tests/test_no_issue_numbers.py
 
 # --durations: the slowest tests, so that CI's 20-minute budget is watched where it goes.
 # The wall-clock assertions (@pytest.mark.timing) run in a step of their own, after the

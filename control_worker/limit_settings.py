@@ -1,4 +1,4 @@
-"""The limits of one box as a validated settings document (issue 9 item 4).
+"""The limits of one box as a validated settings document.
 
 :class:`LimitSettings` is what a worker configuration carries (``limits``) and
 what the backend stores and an admin edits; :meth:`LimitSettings.build` turns

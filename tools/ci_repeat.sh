@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 16's stability check: CI from a fresh clone N times in a row (default 5) while a
+# The suite's stability check: CI from a fresh clone N times in a row (default 5) while a
 # CPU-heavy process runs (one busy-loop Python process taking a core), stopping at the
 # first failure. Each run clones this repository's HEAD as it is when the run starts.
 # One line per run in $OUT/summary (commit, exit code, seconds, pytest's last line);

@@ -1,4 +1,4 @@
-"""Hybrid simulation runs and their committed steps (issue 13).
+"""Hybrid simulation runs and their committed steps.
 
 Revision ID: 0003
 Revises: 0002

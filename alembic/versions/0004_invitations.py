@@ -1,4 +1,4 @@
-"""Viewer invitations and the sessions they open (issue 15).
+"""Viewer invitations and the sessions they open.
 
 Revision ID: 0004
 Revises: 0003

@@ -39,7 +39,7 @@ COMMANDS: dict[str, tuple[str, bool]] = {
     "measure_stiffness": ("operator", True),   # probes the specimen: mixed mode's first K
     "stiffness_status": ("viewer", False),     # where that K comes from, and the last measurement
 }
-# The gateway's role (issue 12): the only worker commands a remote coordinator's
+# The gateway's role: the only worker commands a remote coordinator's
 # accepted requests become; no pressure, reset, calibration or configuration.
 GATEWAY_COMMANDS: frozenset[str] = frozenset({"status", "step", "cancel"})
 # Commands whose result is part of their audit event (stored with the open run).

@@ -214,7 +214,7 @@ HYBRID_STATUSES = ("created", "running", "paused", "done", "aborted", "failed", 
 
 
 class HybridRun(Base):
-    """A hybrid simulation (issue 13): its model document, where it is, and what resume needs.
+    """A hybrid simulation: its model document, where it is, and what resume needs.
 
     ``state`` is the coordinator's state after the last committed step
     (``HybridSimulation.state()``), written in the same transaction as that
@@ -256,7 +256,7 @@ class HybridStep(Base):
 
 
 class Invitation(Base):
-    """A viewer invitation (issue 15): a link that opens viewer sessions until ``expires_at``
+    """A viewer invitation: a link that opens viewer sessions until ``expires_at``
     or a revocation, optionally only while one run is open; only the SHA-256 (hex) of its
     token is stored. ``uses`` counts the sessions it opened."""
 

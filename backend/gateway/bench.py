@@ -10,7 +10,7 @@ A step is what a coordinator does for one integration step:
 
 Two sets of figures:
 
-- ``text_overhead_*``, ``binary_overhead_*`` (issue 12's keys, target ≤ 5 ms
+- ``text_overhead_*``, ``binary_overhead_*`` (the gateway's overhead keys, target ≤ 5 ms
   p95): the whole path, a real ``lbcb-om serve --clock virtual`` with its
   gateway process, backend and worker, a bare box and a short ramp
   (:data:`RAMP_TIME_S` of virtual time, no hold). Each step's time at the

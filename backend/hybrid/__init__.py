@@ -1,3 +1,3 @@
-"""Hybrid simulation (issue 13): alpha-OS with the I-modification (report §2.3.2),
+"""Hybrid simulation: alpha-OS with the I-modification (report §2.3.2),
 the model file, ground motions, numerical and experimental substructures and
 the coordinator that steps them."""

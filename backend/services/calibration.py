@@ -1,4 +1,4 @@
-"""Accepting or rejecting the worker's pending calibration (issue 10 item 4).
+"""Accepting or rejecting the worker's pending calibration.
 
 The worker keeps the result of its ``calibrate`` plan pending. An admin who
 holds control accepts it: the named configuration gets a new version whose

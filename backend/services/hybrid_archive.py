@@ -1,4 +1,4 @@
-"""Hybrid runs in the database (issue 13): the model document, the status, every committed step.
+"""Hybrid runs in the database: the model document, the status, every committed step.
 
 A hybrid run keeps the validated model document it was created with (paths
 absolute; at the start, the control-point stiffness each experimental site

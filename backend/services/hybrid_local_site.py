@@ -1,4 +1,4 @@
-"""The backend's own box as a hybrid run's experimental site (``{"kind": "local"}``, issue 13).
+"""The backend's own box as a hybrid run's experimental site (``{"kind": "local"}``).
 
 A hybrid run in the backend drives its worker the way a remote coordinator's step
 does (:mod:`backend.services.remote_control`): the target is checked against the

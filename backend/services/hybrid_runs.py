@@ -1,4 +1,4 @@
-"""Hybrid runs in the backend (issue 13): one at a time, in a thread of its own.
+"""Hybrid runs in the backend: one at a time, in a thread of its own.
 
 :class:`HybridRunEngine` carries out the actions of ``/api/hybrid/runs/{id}/…``
 (the statuses and what each allows: :mod:`backend.services.hybrid_archive`):

@@ -1,4 +1,4 @@
-"""Viewer invitations: time-limited links that open viewer sessions without an account (issue 15).
+"""Viewer invitations: time-limited links that open viewer sessions without an account.
 
 An admin creates an invitation (a label saying for whom, a lifetime, optionally
 one run) and gets a random token, shown once; the database keeps its SHA-256.

@@ -1,4 +1,4 @@
-"""The worker configuration in use, and changing it (DESIGN §6, issue 9 items 4 and 16).
+"""The worker configuration in use, and changing it (DESIGN §6).
 
 The backend keeps the document the worker runs in ``worker-config.json`` (read
 at start, written after every load). Loading a document sends it to the

@@ -1,4 +1,4 @@
-"""A calibration's model of the box, as the controller would use it (issue 10 item 4).
+"""A calibration's model of the box, as the controller would use it.
 
 A worker's calibration is pending until an admin accepts it, so the runner
 keeps its kinematics and LVDT corrections. To verify the result before that,

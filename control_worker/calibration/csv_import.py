@@ -1,4 +1,4 @@
-"""An external instrument's readings imported as CSV, completing a calibration (issue 10 item 4).
+"""An external instrument's readings imported as CSV, completing a calibration.
 
 The worker's ``calibrate`` plan with ``instrument: "import"`` drives the paths
 and records the LVDT strokes at every stop (:func:`plan.stroke_stops`); the

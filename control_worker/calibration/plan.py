@@ -216,7 +216,7 @@ def _iterate(runner: StepRunner, settings: CalibrationSettings, nominal, first, 
 def full_calibration(runner: StepRunner, settings: FullCalibrationSettings,
                      verification: VerificationSettings | None = None, in_use: dict | None = None,
                      truth=None) -> Plan:
-    """The full kinematic calibration on the box as requests (issue 10 item 4).
+    """The full kinematic calibration on the box as requests.
 
     Designs the D-optimal poses among candidates within the limit bands
     (``("compute", ...)``), verifies on the model in use, drives the poses as

@@ -1,4 +1,4 @@
-"""Calibration stops as step-journal records (issue 10 item 4).
+"""Calibration stops as step-journal records.
 
 Every stop of a calibration run in the worker (identification and
 verification alike) goes to the step journal as the step that reached it,

@@ -1,4 +1,4 @@
-"""Errors of a real box that the six-length calibration does not model (issue 10).
+"""Errors of a real box that the six-length calibration does not model.
 
 The report's calibration (§4.3-4.4) assumes the pins are where the drawings put
 them, the LVDTs read the true stroke and the external instrument measures in

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-LATE_S = 2e-3          # a tick this late is a "late tick" (the threshold)
+LATE_S = 2e-3          # a tick this late is a "late tick" (the required threshold)
 _SPIN_S = 3e-4
 
 

@@ -103,7 +103,7 @@ class WorkerConfig(BaseModel):
     ``hardware`` says once what is behind the DAQ (:mod:`control_worker.hardware.config`).
     A document of the old shape, the simulated box at the top level as ``box``,
     is read as ``hardware`` of kind ``simulated`` (saved configurations and
-    worker-config.json files from before issue 14).
+    worker-config.json files from before the ``hardware`` section).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)

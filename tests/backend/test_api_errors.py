@@ -1,4 +1,4 @@
-"""Issue 9 items 4 (backend), 13, 15, 16 and 18: bad input, error mapping, authorization.
+"""The API on bad input: the limits, the error mapping, no 500s, a command's answer, authorization.
 
 The app runs without a worker; a :class:`FakeBridge` stands in for the link to
 it, so a test decides what the worker answers (or raises) and sees what was
@@ -121,7 +121,7 @@ def _no_input_echoed(response, *fragments: str) -> None:
         assert fragment not in response.text
 
 
-# ---- item 15: no request produces a 500 -------------------------------------------------------------
+# ---- no request produces a 500 ---------------------------------------------------------------------
 @pytest.mark.parametrize("path, params", [
     (f"/api/runs/{BEYOND_INT64}", {}),
     (f"/api/runs/{BEYOND_INT64}/steps", {}),
@@ -219,7 +219,7 @@ def test_lists_and_strings_are_bounded(backend):
     assert backend.bridge.calls == []
 
 
-# ---- item 18: one mapping for HTTP and JSON-RPC -------------------------------------------------------
+# ---- one mapping for HTTP and JSON-RPC ---------------------------------------------------------------
 def test_routes_do_not_map_errors_themselves():
     """The exception-to-status table is backend.api.errors; routes raise domain errors only."""
     for module in sorted(ROUTES_DIR.glob("*.py")):
@@ -277,7 +277,7 @@ def test_refusals_before_the_worker(backend):
     assert backend.bridge.calls == []
 
 
-# ---- item 13: a sent command's answer is the worker's ------------------------------------------------------
+# ---- a sent command's answer is the worker's --------------------------------------------------------------
 def _failing_audit(monkeypatch):
     def disk_full(*args, **kwargs):
         raise OperationalError("INSERT INTO events", {}, Exception("database or disk is full"))
@@ -320,7 +320,7 @@ def test_settings_the_worker_took_are_in_use_when_their_file_cannot_be_written(b
     assert backend.settings()["control_point_m"] == [0.0, 0.0, 0.03]
 
 
-# ---- item 16: authorization ---------------------------------------------------------------------------------
+# ---- authorization -----------------------------------------------------------------------------------------
 def test_runs_start_and_stop_need_control(backend):
     backend.control_to("operator1")
     assert backend.request("POST", "/api/runs", "operator2", json={}).status_code == 409
@@ -372,7 +372,7 @@ def test_patching_a_user_is_all_or_nothing(backend):
     assert backend.request("PATCH", "/api/users/nobody-here", json={"role": "viewer"}).status_code == 404
 
 
-# ---- item 4: limits -------------------------------------------------------------------------------------------
+# ---- limits --------------------------------------------------------------------------------------------------
 def _tighter_limits(document: dict) -> dict:
     limits = LimitSettings.for_preset(document["hardware"]["preset"]).model_dump(mode="json")
     limits["following_error_time_s"] = limits["following_error_time_s"] / 2
@@ -413,7 +413,7 @@ def test_limits_the_present_pose_violates_are_409_with_the_worker_message(backen
 
 
 
-# ---- issue 10 item 1: the attach event is stored with the run ------------------------------------------
+# ---- the attach event is stored with the run ------------------------------------------------------
 def test_attach_specimen_needs_control_and_its_result_is_audited_with_the_run(backend):
     reply = {"attached": True, "time_s": 12.5, "strokes": [0.001] * 6, "pose": [0.0005, 0, 0, 0, 0, 0]}
     backend.bridge.replies["attach_specimen"] = reply

@@ -1,4 +1,4 @@
-"""A bounded, seeded fuzz of the whole HTTP and websocket API (issue 9, "Must show").
+"""A bounded, seeded fuzz of the whole HTTP and websocket API.
 
 Every route of the OpenAPI document gets requests built from its own schema and
 then spoiled: wrong types, NaN and Infinity (as raw JSON text, which Python's

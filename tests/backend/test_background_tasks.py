@@ -1,4 +1,4 @@
-"""Item 12: a background task that fails is logged, restarted with back-off and
+"""A background task that fails is logged, restarted with back-off and
 reported by /api/health, with the data folder's free disk space."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The calibration through the API (issue 10 item 4): started by an operator in
+"""The calibration through the API: started by an operator in
 control, seen by a viewer, accepted by an admin in control, rejected by an
 operator in control (REST, or the JSON-RPC command ``calibration_reject``).
 

@@ -1,4 +1,4 @@
-"""The backend's crash-recovery path with real processes (issue 16).
+"""The backend's crash-recovery path with real processes.
 
 1. The backend (``lbcb-om serve``) is killed with ``kill -9`` while the worker's
    journal holds steps that are journaled but not acknowledged

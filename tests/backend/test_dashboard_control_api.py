@@ -1,4 +1,4 @@
-"""What the control page reads besides the worker commands (issue 11): the limits
+"""What the control page reads besides the worker commands: the limits
 in force, for the function generator's preview, and the calibration's default paths."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 14 item 2: configurations saved before the ``hardware`` section (the simulated box at
+"""Configurations saved before the ``hardware`` section (the simulated box at
 the top level as ``box``) still load: from the database and from worker-config.json."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A hybrid run on the backend's own box survives a kill -9 of the backend (issue 13).
+"""A hybrid run on the backend's own box survives a kill -9 of the backend.
 
 A real ``lbcb-om serve --clock virtual`` (its worker and the simulated box with the
 aluminium column) runs an SDOF whose spring is the column, as a local experimental

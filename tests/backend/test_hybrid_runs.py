@@ -1,4 +1,4 @@
-"""Hybrid runs through the API (issue 13): create, start, pause, resume, abort, the archive.
+"""Hybrid runs through the API: create, start, pause, resume, abort, the archive.
 
 The backend runs without a worker: these models are all numerical (the backend's
 box as a site is exercised in test_hybrid_resume.py). A test that must act while a

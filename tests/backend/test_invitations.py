@@ -1,4 +1,4 @@
-"""Viewer invitations (issue 15): create, use, expire, revoke; a guest changes nothing.
+"""Viewer invitations: create, use, expire, revoke; a guest changes nothing.
 
 The whole backend runs in a TestClient (:func:`api_fixtures.running_app`). An
 invitation's expiry is moved into the past in the database, which is what the

@@ -1,4 +1,4 @@
-"""Item 17: start-up with a damaged database, atomic files, session purge and idle
+"""Start-up with a damaged database, atomic files, session purge and idle
 timeout, an owner-only database file."""
 
 from __future__ import annotations

@@ -117,7 +117,7 @@ def test_the_last_admin_stays(session, people):
 
 
 def test_a_refused_user_update_changes_nothing(session, people):
-    """Issue 9 item 16: the password was changed before the role change was refused."""
+    """The bug: the password was changed before the role change was refused."""
     admin = people["admin"]
     token = auth.login(session, "admin", ADMIN_PASSWORD).token
     events = len(kinds(session))

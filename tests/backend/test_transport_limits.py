@@ -17,7 +17,7 @@ import pytest
 from backend.runtime import telemetry
 
 
-# ---- telemetry requests (item 8) ----------------------------------------------------------------------
+# ---- telemetry requests -----------------------------------------------------------------------------
 @pytest.mark.parametrize("request_message, mentions", [
     ({"signals": ["time"], "rate_hz": 1e-7}, "rate_hz"),          # the reader would sleep 10^7 s
     ({"signals": ["time"], "rate_hz": 0.0}, "rate_hz"),
@@ -123,7 +123,7 @@ def test_the_hub_refuses_an_unbounded_read_rate():
         telemetry.TelemetryHub("unused", read_rate_hz=1e-7)
 
 
-# ---- request bodies and websocket messages (item 9) ----------------------------------------------------
+# ---- request bodies and websocket messages -----------------------------------------------------------
 def _capped_app():
     from starlette.applications import Starlette
     from starlette.responses import JSONResponse
@@ -190,7 +190,7 @@ def test_a_websocket_message_above_64_kib_closes_with_1009():
         assert closed.value.code == 1009
 
 
-# ---- tokens out of the logs (item 14) ------------------------------------------------------------------
+# ---- tokens out of the logs --------------------------------------------------------------------------
 def _filtered(logger_name: str, message: str, args) -> str:
     import logging
 
@@ -271,7 +271,7 @@ def test_histories_are_bounded_in_concurrency_and_count():
     assert calls[0] == telemetry.HISTORY_CONCURRENCY + telemetry.HISTORY_WAITING   # the shared one cost nothing
 
 
-# ---- the session cache of the e-stop path (item 10) ----------------------------------------------------
+# ---- the session cache of the e-stop path ------------------------------------------------------------
 def test_the_session_cache_answers_from_memory_and_refreshes_in_the_background(monkeypatch):
     from datetime import timedelta
 

@@ -1,4 +1,4 @@
-"""Item 12: the thread that restarts the control worker survives a failed restart."""
+"""The thread that restarts the control worker survives a failed restart."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The control page (issue 11) driven in Chromium against a served virtual box: the
+"""The control page driven in Chromium against a served virtual box: the
 safe start with its interlock, the initial stiffness measured and a mixed step
 with z in load control inside a run with notes, a limit trip shown, reset and backed off, a function path beyond the
 limits refused, a previewed playlist and a jog, and the calibration through to
@@ -109,7 +109,7 @@ def test_a_cartesian_step_with_z_in_load_control_in_a_run_with_notes(server, pag
         page.get_by_test_id("ctl-run-current").filter(has_text="pier P1").wait_for(timeout=UI_TIMEOUT_MS)
         opened = operator.get("/api/runs", params={"limit": 1}).json()[0]
         assert opened["stopped_at"] is None and opened["specimen_notes"] == "axial 2 kN, browser test"
-        # mixed mode's first K, measured on the pier from the page (issue 14)
+        # mixed mode's first K, measured on the pier from the page
         stiffness = _panel(page, "Initial stiffness")
         stiffness.get_by_role("button", name="Measure stiffness").click()
         page.locator("[data-testid=ctl-stiffness-source][data-source=measured]").wait_for(
@@ -303,7 +303,7 @@ def test_the_preview_draws_the_path_the_worker_will_run(server, page_as):
 
 
 def test_remote_control_is_switched_on_and_off_from_the_control_page(server, page_as):
-    """Issue 12: remote coordinators may step the box only while whoever holds control
+    """Remote coordinators may step the box only while whoever holds control
     has enabled it; the panel shows the state the backend reports."""
     with server.client("viewer") as viewer:
         assert viewer.get("/api/gateway").json()["remote_control"] is False

@@ -1,4 +1,4 @@
-"""The hybrid page (issue 13) in Chromium against a served virtual box: a run created
+"""The hybrid page in Chromium against a served virtual box: a run created
 from a model file (one DOF whose restoring force comes from the served box's RC pier, a
 few steps of the El Centro record) is started, followed (progress and plots), paused,
 resumed and finished; an invalid model file shows the server's reason and creates
@@ -64,7 +64,7 @@ def _served_box_model(server, steps: int = STEPS) -> dict:
             "name": "pier", "kind": "experimental", "dofs": ["x"],
             "mapping": {"transform": {"x": [1.0]}, "displacement_scale": 1.0, "force_scale": 1.0},
             "site": {"kind": "local"},
-            # entered by the user (issue 14: the served box has none measured in these tests)
+            # entered by the user (the served box has none measured in these tests)
             "initial_stiffness": [[PIER_STIFFNESS_N_PER_M if i == j == 0 else (1.0e6 if i == j else 0.0)
                                    for j in range(6)] for i in range(6)],
             # Long ramps: the served box runs on the virtual clock, flat out while it moves, and

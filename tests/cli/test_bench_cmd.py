@@ -1,4 +1,4 @@
-"""``lbcb-om bench``: the named benchmarks run and report the keys the issues name.
+"""``lbcb-om bench``: the named benchmarks run and report the keys they document.
 
 Figures are not judged here (a shared machine makes timed assertions flaky);
 only that they are there, positive, and say which kernels they measured.
@@ -49,7 +49,7 @@ def test_bad_bench_arguments_are_refused(capsys):
 
 
 def test_estop_bench_reports_quiet_and_flooded_latencies():
-    """A reduced run (a few e-stops, a small flood) of the real serve: the keys the issue names."""
+    """A reduced run (a few e-stops, a small flood) of the real serve: the keys it documents."""
     from backend import benchmarks
     from backend.cli import bench_cmd
 

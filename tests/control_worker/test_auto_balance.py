@@ -59,7 +59,7 @@ def test_skewed_start_does_not_jump_after_balance():
     runner.auto_balance()
     assert runner.balanced
     motion = _pressurise_and_watch(runner, runner.set_pressure)
-    assert motion < 0.05e-3                      # the bound
+    assert motion < 0.05e-3                      # the required bound
     # The residual is the valve null: |null|/Kp = 0.004/800 = 5 µm at most.
     assert motion < 8e-6
 

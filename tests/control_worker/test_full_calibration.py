@@ -1,4 +1,4 @@
-"""Calibration against errors the six-length method does not model (issue 10, item 3).
+"""Calibration against errors the six-length method does not model.
 
 The simulated box gets pin-position errors (σ 0.5 mm per coordinate), LVDT
 gain errors (σ 0.2 %), a misaligned external instrument (σ 1 mm, 1 mrad) and a

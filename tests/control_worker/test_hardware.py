@@ -1,4 +1,4 @@
-"""Issue 14 item 2: the ``hardware`` section, chosen once, and the one factory that builds the ``Daq``.
+"""The ``hardware`` section, chosen once, and the one factory that builds the ``Daq``.
 
 Old configurations (the simulated box at the top level as ``box``) are read as
 simulated hardware; a ``driver`` section validates what a lab would fill in and

@@ -1,4 +1,4 @@
-"""Issue 14 item 3: the layers are import-linter contracts (``pyproject.toml``), run by CI.
+"""The layers are import-linter contracts (``pyproject.toml``), run by CI.
 
 The contracts hold on the tree as it is, and a copy of the tree with one stray
 import in the controller and one in the backend breaks exactly the contracts

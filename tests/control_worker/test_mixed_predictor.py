@@ -128,7 +128,7 @@ def test_a_small_move_keeps_the_load_axes_unless_the_load_is_off():
 
 
 def test_rc_pier_protocol_converges_mostly_in_the_directional_ramp():
-    # The target on the bench protocol (Fig. 5.13, seed 0): mean <= 1.3
+    # The target on the bench protocol (Fig. 5.13, seed 0): mean <= 1.3
     # iterative ramps per step, max <= 3, every step within tolerance. With the
     # predictor off: mean 2.31, max 4 (seeds 1 and 2 with the predictor: 0.73 / 2, 0.92 / 3).
     chosen = scenario("rc-pier-lateral-axial")

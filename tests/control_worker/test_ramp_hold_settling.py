@@ -2,7 +2,7 @@
 tolerance (Eq. 5.3 on a window mean, and the window's halves agreeing), so the
 hold the step reports sits within tolerance of the target.
 
-Found in issue 16's review: a piston still moving through the target passed
+Found in review: a piston still moving through the target passed
 the window-mean test for a moment; declared converged there, it went on past
 the target and held 1.5 tolerances off (3 mm step, 0.1 s ramp, 2.6 with a 1 ms
 ramp) while the step said ``converged``.

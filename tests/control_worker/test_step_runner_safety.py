@@ -78,9 +78,9 @@ def _held_at_measured(runner, strokes) -> None:
     np.testing.assert_array_equal(runner.integrator, runner.balance_offset)
 
 
-# ---- item 1: windup, command checks, following error ---------------------------------------
+# ---- windup, command checks, following error ----------------------------------------------
 def test_stalled_step_does_not_overshoot_when_pressure_rises():
-    # Issue 9 item 1: at low pressure a 1.5 mm step on the aluminium column
+    # At low pressure a 1.5 mm step on the aluminium column
     # stalls near 1.6 kN; after the timeout the held command must not carry a
     # wound-up integrator into high pressure (it drove x to 1.82 mm).
     settings = RampHoldSettings(ramp_time_s=1.0, hold_time_s=0.5, convergence_timeout_s=10.0)
@@ -202,7 +202,7 @@ def test_no_following_error_with_pressure_off():
     assert runner.limits._following_since == [None] * 6
 
 
-# ---- item 2: latched trips, back-off, bounded events ---------------------------------------
+# ---- latched trips, back-off, bounded events ----------------------------------------------
 def test_a_trip_is_latched_then_backs_off_only_inwards():
     runner = _runner()
     runner.run_step([2e-3, 0, 0, 0, 0, 0])
@@ -271,7 +271,7 @@ def test_violations_is_pure():
     assert limits.violations(*state) == [event]
 
 
-# ---- item 3: sensors and kinematics inside the tick ----------------------------------------
+# ---- sensors and kinematics inside the tick -----------------------------------------------
 @pytest.mark.parametrize("which, j, value", [
     ("stroke", 0, math.nan), ("stroke", 5, math.inf), ("force", 2, math.nan), ("force", 4, -math.inf)])
 def test_bad_reading_is_a_sensor_trip_before_kinematics(which, j, value):

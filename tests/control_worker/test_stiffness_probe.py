@@ -1,4 +1,4 @@
-"""The initial stiffness measured on the specimen (issue 14 item 1), on the simulated box."""
+"""The initial stiffness measured on the specimen, on the simulated box."""
 
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ def test_the_probe_recovers_the_elastic_stiffness(kind):
     ratio = np.diag(measurement.stiffness) / np.diag(elastic)
     print(f"\n{kind}: measured/elastic diagonal {np.round(ratio, 4).tolist()}, "
           f"condition {measurement.condition_number:.1f}")
-    np.testing.assert_allclose(ratio, 1.0, atol=0.10)           # the issue's tolerance, given noise
+    np.testing.assert_allclose(ratio, 1.0, atol=0.10)           # the required tolerance, given noise
     # the lateral-rotation coupling (the column's K[x,ry], K[y,rx]) too
     for i, j in ((0, 4), (1, 3)):
         assert measurement.stiffness[i, j] == pytest.approx(elastic[i, j], rel=0.10)

@@ -1,5 +1,5 @@
 """Per-tick protections, each tested so that the deliberate bug named in its
-docstring makes the test fail (issue 16's table), and the limits' bounds cache.
+docstring makes the test fail, and the limits' bounds cache.
 
 The runner's groups drive the simulated box tick by tick (``tick``, then the
 DAQ's clock, as the worker's loop does) and assert what the box did: the trip
@@ -272,7 +272,7 @@ X1_AT_350_N = [350.0, 0.0, 0.0, 0.0, 0.0, 0.0]
 
 
 def test_band_replaced_twice_before_the_next_tick_trips():
-    """Issue 16's latent bug: bounds cached by ``id()`` of the bands. A band replaced
+    """A latent bug: bounds cached by ``id()`` of the bands. A band replaced
     twice between two ticks lets the last one reuse the first one's address, and the
     first's bounds stay in force: 350 N did not trip a 300 N band in 199 of 200 trials
     (163-199 of 200 here on commit 1c715cb, the last with that cache)."""

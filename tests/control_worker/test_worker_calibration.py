@@ -1,4 +1,4 @@
-"""The calibration plan inside the worker (issue 10 item 4), on the virtual clock."""
+"""The calibration plan inside the worker, on the virtual clock."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The full kinematic calibration as a worker plan (issue 10 item 4), on the virtual clock.
+"""The full kinematic calibration as a worker plan, on the virtual clock.
 
 The simulated box has the errors the six-length method does not model (pin
 positions σ 0.5 mm, LVDT gains σ 0.2 %, a misaligned instrument σ 1 mm and

@@ -1,4 +1,4 @@
-"""Fault injection into the running worker and plant processes (issue 9, "must show").
+"""Fault injection into the running worker and plant processes.
 
 Each scenario starts the real worker (``python -m control_worker``) with its
 plant process, journals a step, injects one fault — a transducer reading NaN,

@@ -74,10 +74,10 @@ def wait_journaled(worker: Worker, seq: int) -> None:
     raise AssertionError(f"journal at seq {worker.journal.last_seq}, expected {seq}")
 
 
-# ---- item 3: any exception inside a tick is a fault, never the end of the loop -----------------------
+# ---- any exception inside a tick is a fault, never the end of the loop ------------------------------
 @pytest.mark.parametrize("bad", [math.nan, math.inf])
 def test_a_bad_stroke_reading_mid_step_holds_and_the_loop_carries_on(worker, monkeypatch, bad):
-    """The NaN of issue 9 item 3 ended the loop (tick_pose raised ValueError)."""
+    """A NaN stroke reading mid-step ended the loop (tick_pose raised ValueError)."""
     box = worker.daq.box
     worker._step({"target": [0.002, 0, 0, 0, 0, 0], "settings": SHORT})
     run_ticks(worker, 100)                                   # mid-ramp
@@ -161,7 +161,7 @@ def test_a_failure_to_publish_is_a_fault(worker, monkeypatch):
     assert len(aborts(worker)) == 1
 
 
-# ---- item 6: the journal off the tick, and its failures seen ------------------------------------------
+# ---- the journal off the tick, and its failures seen -------------------------------------------------
 def test_a_journal_that_cannot_write_is_a_fault_and_loses_no_step(worker, monkeypatch):
     real_fsync = journal_module.os.fsync
 
@@ -310,7 +310,7 @@ def test_a_new_client_gets_the_redelivered_steps_before_the_live_ones(worker, mo
     assert seqs[:2] == [1, 2]
 
 
-# ---- item 9: a bad line is discarded, the connection stays -----------------------------------------------
+# ---- a bad line is discarded, the connection stays ------------------------------------------------------
 def _exchange(path: str, payloads: list[bytes], worker: Worker, replies_expected: int) -> list[dict]:
     client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     client.connect(path)

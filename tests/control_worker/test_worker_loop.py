@@ -62,7 +62,7 @@ def test_a_playlist_is_never_idle_between_its_steps(worker):
 
 
 def test_servo_error_cartesian_command_substep_and_iteration_are_published(worker):
-    """Issue 9 item 7: four signals were declared in shared memory and always zero."""
+    """Four signals were declared in shared memory and always zero."""
     reader = SharedStateReader.attach(worker.shm.name)
     try:
         worker._step({"target": [0.001, 0.0, 1500.0, 0.0, 0.0, 0.0], "load_axes": ["z"], "settings": SHORT})
@@ -115,7 +115,7 @@ def test_a_playlist_file_too_long_is_refused(worker):
     assert worker.plan is None
 
 
-# ---- attach_specimen: the specimen's zero is the pose it is bolted on at (issue 10 item 1) -------
+# ---- attach_specimen: the specimen's zero is the pose it is bolted on at ------------------------
 @pytest.fixture
 def detached(tmp_path):
     from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel

@@ -1,4 +1,4 @@
-"""Where the worker's mixed mode gets its first stiffness (issue 14 item 1): measured
+"""Where the worker's mixed mode gets its first stiffness: measured
 (``measure_stiffness``), else entered in the configuration, else a mixed step is refused."""
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ def _state(stiffness, config=None):
 
 
 def test_before_one_is_measured_or_entered_no_stiffness_is_reported_and_asking_is_refused():
-    """Never the plant model's (issue 14): a coordinator is told to measure or enter one."""
+    """Never the plant model's: a coordinator is told to measure or enter one."""
     state = _state(np.zeros((6, 6)))
     assert remote_control.measured(state)[2] is None
     with pytest.raises(remote_control.RemoteRefused, match="measure_stiffness"):

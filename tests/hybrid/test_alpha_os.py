@@ -189,7 +189,7 @@ def test_mdof_el_centro_matches_opensees_alpha_os(alpha):
 
 
 def test_sdof_matches_opensees_alpha_os():
-    """The issue's one-DOF example (6333 kg, 1.0e6 N/m, 5 % damping, α = −0.1) on El Centro."""
+    """The sdof-elastic example (6333 kg, 1.0e6 N/m, 5 % damping, α = −0.1) on El Centro."""
     m, k = np.array([[6333.0]]), np.array([[1.0e6]])
     w = math.sqrt(k[0, 0] / m[0, 0])
     ground = np.concatenate(([0.0], read_at2(EL_CENTRO).acceleration_m_s2[:2000]))

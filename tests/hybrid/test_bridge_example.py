@@ -1,4 +1,4 @@
-"""The chapter-8 skew bridge example and its benchmark (issue 13).
+"""The chapter-8 skew bridge example and its benchmark.
 
 ``examples/hybrid/skew-bridge``: the three-span 30° skew bridge of report
 §6.3-6.4 with pier 1 on the simulated fifth-scale box (axial force held,

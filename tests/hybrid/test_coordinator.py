@@ -47,7 +47,7 @@ def two_piers(steps=300):
 
 
 def sdof(**changes):
-    """The issue's one-DOF example: 6333 kg, 1.0e6 N/m, c = 2·0.05·√(k·m), El Centro, α = −0.1."""
+    """The sdof-elastic example: 6333 kg, 1.0e6 N/m, c = 2·0.05·√(k·m), El Centro, α = −0.1."""
     spec = {"name": "sdof", "dofs": ["x"], "mass": [6333.0], "stiffness": [[1.0e6]],
             "damping": [[2 * 0.05 * (1.0e6 * 6333.0) ** 0.5]], "integrator": {"dt_s": 0.01, "alpha": -0.1},
             "ground_motion": {"components": [component(EL_CENTRO, [1.0])]}}

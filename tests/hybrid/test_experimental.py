@@ -1,4 +1,4 @@
-"""Experimental substructures and the simulated site (issue 13).
+"""Experimental substructures and the simulated site.
 
 ``ExperimentalSubstructure`` is checked against a linear-spring site that
 misses its target by a set error (so the I-modification of Eq. 2.11 has
@@ -226,7 +226,7 @@ def test_factory_builds_simulated_sites_with_the_model_overrides():
     assert settings.max_iterations == 7
     assert settings.directional.ramp_time_s == settings.iterative.ramp_time_s == 0.1
     assert settings.directional.hold_time_s == HYBRID_RAMP_HOLD.hold_time_s     # the rest: hybrid defaults
-    # measured on the box by the probe (issue 14), not taken from the plant model
+    # measured on the box by the probe, not taken from the plant model
     np.testing.assert_allclose(np.diag(site.stiffness()), np.diag(COLUMN), rtol=0.05)
     assert not np.array_equal(site.stiffness(), COLUMN)
     site.close()

@@ -1,4 +1,4 @@
-"""Remote sites (issue 13, multi-site): the coordinator drives another ``lbcb-om serve``
+"""Remote sites (multi-site): the coordinator drives another ``lbcb-om serve``
 as a client, through its text and its binary gateway, on loopback.
 
 Each served station is a real ``lbcb-om serve --clock virtual --remote-control``

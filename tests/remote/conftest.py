@@ -1,4 +1,4 @@
-"""Remote-access fixtures (issue 15): servers with TLS or behind nginx, and Chromium.
+"""Remote-access fixtures: servers with TLS or behind nginx, and Chromium.
 
 - ``tls_server`` (session): ``lbcb-om serve --tls-cert --tls-key --remote-control`` with a
   certificate from a throwaway CA made here and its gateway; ``.files`` the PEM files,

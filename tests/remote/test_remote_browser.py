@@ -1,4 +1,4 @@
-"""The dashboard in headless Chromium over HTTPS (issue 15): TLS in the server, and nginx under /lbcb.
+"""The dashboard in headless Chromium over HTTPS: TLS in the server, and nginx under /lbcb.
 
 The contexts ignore certificate errors (the test CA is not in Chromium's store);
 that is the context's setting only. Chromium's software WebGL is slow on a

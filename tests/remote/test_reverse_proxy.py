@@ -1,4 +1,4 @@
-"""Behind a reverse proxy under a sub-path (issue 15): nginx with ``docs/deployment/nginx-lbcb.conf``.
+"""Behind a reverse proxy under a sub-path: nginx with ``docs/deployment/nginx-lbcb.conf``.
 
 nginx (Debian's ``nginx-light``) ends TLS on a loopback port with the test's
 certificate and forwards ``/lbcb/`` to ``lbcb-om serve --root-path /lbcb

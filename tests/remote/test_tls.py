@@ -1,4 +1,4 @@
-"""TLS in the server: ``lbcb-om serve --tls-cert --tls-key`` (issue 15).
+"""TLS in the server: ``lbcb-om serve --tls-cert --tls-key``.
 
 A throwaway CA and server certificate are made in the test; the clients verify
 against that CA. HTTPS and WSS share the one port; plain HTTP to it gets no

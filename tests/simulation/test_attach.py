@@ -1,4 +1,4 @@
-"""The specimen is attached where the platform is (issue 10, item 1).
+"""The specimen is attached where the platform is.
 
 Its zero is the platform's true pose when it was bolted on, not the nominal
 pose: with the report's Table 4.6 length errors and a platform resting 1-2 mm

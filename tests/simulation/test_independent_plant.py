@@ -1,4 +1,4 @@
-"""The controller against a plant that does not share its kinematics (issue 16).
+"""The controller against a plant that does not share its kinematics.
 
 Elsewhere the simulated box follows its true lengths with the controller's own
 ``Kinematics`` class, so an error in it moves the controller and the plant

@@ -1,4 +1,4 @@
-"""The worker's calibration: its pending result, and an admin's accept or reject (issue 10 item 4).
+"""The worker's calibration: its pending result, and an admin's accept or reject.
 
 Starting one is the worker command ``calibrate`` (``/api/commands/calibrate``,
 an operator in control); rejecting is also the command ``calibration_reject``

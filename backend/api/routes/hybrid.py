@@ -1,4 +1,4 @@
-"""Hybrid simulation runs (issue 13): the examples, the runs, their actions and steps.
+"""Hybrid simulation runs: the examples, the runs, their actions and steps.
 
 Viewers read; creating a run and its actions (start, pause, resume, abort) need an
 operator or admin holding control, like the other motion commands. Everything is

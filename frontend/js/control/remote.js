@@ -1,4 +1,4 @@
-// Remote control (issue 12): whether the gateway's remote coordinators (UI-SimCor,
+// Remote control: whether the gateway's remote coordinators (UI-SimCor,
 // OpenSees, OpenFresco) may drive the box, who holds it and which sessions are open
 // (GET /api/gateway); whoever holds control enables or disables it
 // (POST /api/gateway/remote-control). Disabling while a remote session holds the box

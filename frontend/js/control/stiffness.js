@@ -1,4 +1,4 @@
-// The initial stiffness (issue 14): the K mixed mode starts from — measured on the
+// The initial stiffness: the K mixed mode starts from — measured on the
 // specimen by the worker's probe (``measure_stiffness``: ± small displacements in each
 // DOF within the limits and a force bound, least-squares 6×6 fit), else entered in the
 // configuration (mixed_mode.initial_stiffness), else none and mixed steps are refused.

@@ -1,4 +1,4 @@
-// The control page (issue 11): safe start, jog, Cartesian move, function
+// The control page: safe start, jog, Cartesian move, function
 // generator, playlists, the initial stiffness, runs, remote control and the calibration, each a panel of its own module.
 
 import { h } from "../core/dom.js";

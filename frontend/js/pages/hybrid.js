@@ -1,4 +1,4 @@
-// Hybrid simulation (issue 13): create a run from a shipped example or a model file, start,
+// Hybrid simulation: create a run from a shipped example or a model file, start,
 // pause, resume and abort it, follow its progress, open past runs, and plot a run's step
 // records while it runs and once it has ended (the report's Figs. 8.4-8.9).
 
