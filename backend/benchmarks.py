@@ -1,12 +1,17 @@
 """Backend benchmarks for ``lbcb-om bench``.
 
 ``telemetry``: a real ``lbcb-om serve`` (backend, worker, plant) with the box
-moving under the function generator; websocket clients subscribed at 20 Hz;
+moving under the function generator; websocket clients subscribed at 20 Hz,
+each a viewer with a login session and a loopback address of its own;
 the latency from a sample's time in the worker (its wall clock, published in
 shared memory) to its receipt by the client, with 1, 10 and 50 clients; the
 worker's late ticks meanwhile against the same time with no clients; the
 backend's resident memory with 50 clients; and the growth of the database
-while the continuous archive records at 100 Hz, scaled to an hour.
+while the continuous archive records at 100 Hz, scaled to an hour. A figure
+"with N clients" is evidence only if all N connected, got their history and
+each received at least ``TELEMETRY_RECEIVED_FLOOR`` of the samples its rate
+asked (:func:`check_clients`), and the box was still moving; otherwise
+:class:`BenchmarkConditionNotMet` is raised.
 
 ``estop``: a real ``lbcb-om serve``; the time from an e-stop request (REST
 ``POST /api/commands/estop`` and ``estop`` over ``/ws/commands``, alternately)
@@ -41,16 +46,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from control_worker.benchmark_conditions import BenchmarkConditionNotMet, below, require
+
 PASSWORD = "bench-admin-password"
-
-
-class BenchmarkConditionNotMet(RuntimeError):
-    """A benchmark's conditions did not hold (its load did not happen, its server did not answer):
-    its figures are no evidence. ``figures`` holds what was measured, if anything, to print beside the reason."""
-
-    def __init__(self, reason: str, figures: dict | None = None):
-        super().__init__(reason)
-        self.figures = figures or {}
 
 
 def _free_port() -> int:
@@ -66,23 +64,87 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-async def _clients(url: str, authorization: str, count: int, seconds: float) -> list[float]:
+# ---- telemetry --------------------------------------------------------------------------------------
+TELEMETRY_COUNTS = (1, 10, 50)     # clients at once, one measurement each
+TELEMETRY_RATE_HZ = 20.0           # what each client asks
+TELEMETRY_OPEN_TIMEOUT_S = 30.0    # for a client's handshake, and again for its history
+# Each client must receive at least this fraction of the samples its rate asks over the window.
+# Not all of them: the hub coalesces a full queue and, while its reader wakes late, cuts the
+# viewers' part of its budget (down to a tenth), so a loaded machine legitimately delivers
+# fewer. Below half, though, the clients did not carry the load the figure names ("50 clients
+# at 20 Hz"), and their latencies are those of a lighter load.
+TELEMETRY_RECEIVED_FLOOR = 0.5
+
+
+def _client_stats() -> dict:
+    return {"connected": False, "history": False, "samples": 0, "error": None}
+
+
+async def _clients(url: str, tokens: list[str], count: int, seconds: float,
+                   rate_hz: float = TELEMETRY_RATE_HZ) -> tuple[list[float], list[dict]]:
+    """``count`` telemetry clients at once, client ``i`` with ``tokens[i]`` (a login session of its
+    own) from a loopback address of its own, each reading samples for ``seconds`` after its history:
+    (the latencies of every sample, s; each client's :func:`_client_stats`). A client that fails
+    says why in its ``error``; the others go on."""
     import websockets
 
     latencies: list[float] = []
+    clients = [_client_stats() for _ in range(count)]
+    subscription = json.dumps({"signals": ["wall_time", "stroke"], "rate_hz": rate_hz, "history_s": 0})
 
-    async def one() -> None:
-        async with websockets.connect(url, max_size=2**24, additional_headers={"Authorization": authorization}) as ws:
-            await ws.send(json.dumps({"signals": ["wall_time", "stroke"], "rate_hz": 20, "history_s": 0}))
-            await ws.recv()                                   # the history
-            end = time.time() + seconds
-            while time.time() < end:
-                message = json.loads(await ws.recv())
-                if message.get("type") == "sample":
-                    latencies.append(time.time() - message["values"]["wall_time"])
+    async def one(slot: int) -> None:
+        stats = clients[slot]
+        try:
+            async with websockets.connect(url, max_size=2**24, open_timeout=TELEMETRY_OPEN_TIMEOUT_S,
+                                          local_addr=(_viewer_address(slot), 0),
+                                          additional_headers={"Authorization": f"Bearer {tokens[slot]}"}) as ws:
+                stats["connected"] = True
+                await ws.send(subscription)
+                first = json.loads(await asyncio.wait_for(ws.recv(), TELEMETRY_OPEN_TIMEOUT_S))
+                if first.get("type") != "history":
+                    raise RuntimeError(f"answered {first!r:.120}")
+                stats["history"] = True
+                end = time.time() + seconds
+                while (left := end - time.time()) > 0:
+                    try:
+                        message = json.loads(await asyncio.wait_for(ws.recv(), left))
+                    except TimeoutError:                       # the window ended with nothing more
+                        break
+                    if message.get("type") == "sample":
+                        latencies.append(time.time() - message["values"]["wall_time"])
+                        stats["samples"] += 1
+        except Exception as exc:  # noqa: BLE001 - any end of a client is reported by the check
+            stats["error"] = f"client {slot}: {type(exc).__name__}: {exc}"[:300]
 
-    await asyncio.gather(*(one() for _ in range(count)))
-    return latencies
+    await asyncio.gather(*(one(slot) for slot in range(count)))
+    return latencies, clients
+
+
+def client_floor(seconds: float, rate_hz: float = TELEMETRY_RATE_HZ) -> int:
+    """The fewest samples a client must receive in ``seconds`` at ``rate_hz``."""
+    return math.ceil(TELEMETRY_RECEIVED_FLOOR * rate_hz * seconds)
+
+
+def check_clients(count: int, clients: list[dict], seconds: float, rate_hz: float = TELEMETRY_RATE_HZ,
+                  figures: dict | None = None) -> None:
+    """Raise :class:`BenchmarkConditionNotMet` (with ``figures``) unless all ``count`` clients
+    connected, got their history and each received at least :func:`client_floor` samples."""
+    floor = client_floor(seconds, rate_hz)
+    connected = sum(1 for c in clients if c["connected"] and c["history"])
+    short = [c for c in clients if c["samples"] < floor]
+    errors = [c["error"] for c in clients if c["error"]][:3]
+    require([f"{connected} of {count} connected and got their history" if connected < count
+             or len(clients) < count else "",
+             f"{len(short)} received fewer than {floor} samples ({TELEMETRY_RECEIVED_FLOOR:g} of "
+             f"{rate_hz:g} Hz over {seconds:g} s; fewest {min(c['samples'] for c in short)})" if short else "",
+             f"first errors: {errors}" if errors else ""],
+            f"with {count} telemetry clients the figures are no evidence", figures)
+
+
+def _check_moving(status: dict, when: str, figures: dict) -> None:
+    """The box must still be under the function generator (the telemetry's load on the worker)."""
+    require([f"the worker's phase was {status['phase']!r}" if status["phase"] != "function-generator" else ""],
+            f"the box was not moving under the function generator {when}", figures)
 
 
 @contextlib.contextmanager
@@ -106,11 +168,16 @@ def _served():
 
 
 def telemetry(seconds: float = 10.0) -> dict:
+    """The figures of the module docstring. Each client is a viewer with a login session of its
+    own, as that many people watching would be (one session's sockets are capped at 8 and share
+    150 Hz). Raises :class:`BenchmarkConditionNotMet` (:func:`check_clients`) when a count's clients
+    did not all connect and receive, or when the box was not moving."""
     with _served() as (base, server, data_dir):
         client = _ready_client(base)
         command = _commander(client)
         client.post("/api/control/claim").raise_for_status()
         client.post("/api/runs", json={"specimen_notes": "telemetry benchmark"}).raise_for_status()
+        tokens = _viewer_tokens(client, max(TELEMETRY_COUNTS))
         command("auto_balance")
         _until(lambda: command("status")["balanced"])
         command("pressure", state="low")
@@ -119,27 +186,34 @@ def telemetry(seconds: float = 10.0) -> dict:
                 frequency_hz=0.2, cycles=1000)
         database = data_dir / "lbcb-om.sqlite3"
         url = base.replace("http://", "ws://") + "/ws/telemetry"
-        figures: dict = {}
+        figures: dict = {"samples_floor_per_client": client_floor(seconds)}
         command("reset_timing")
         db_start, t_start = _db_size(database), time.monotonic()
         time.sleep(seconds)
-        figures["late_ticks_no_clients"] = command("status")["timing"]["late_ticks"]
-        for count in (1, 10, 50):
+        status = command("status")
+        figures["late_ticks_no_clients"] = status["timing"]["late_ticks"]
+        _check_moving(status, "with no clients", figures)
+        for count in TELEMETRY_COUNTS:
             command("reset_timing")
-            latencies = np.array(asyncio.run(_clients(url, client.headers["Authorization"], count, seconds))) * 1e3
-            figures[f"p50_ms_{count}"] = round(float(np.percentile(latencies, 50)), 2)
-            figures[f"p95_ms_{count}"] = round(float(np.percentile(latencies, 95)), 2)
-            figures[f"samples_{count}"] = int(latencies.size)
-            if count == 50:
-                figures["late_ticks"] = command("status")["timing"]["late_ticks"]
+            latencies, clients = asyncio.run(_clients(url, tokens, count, seconds))
+            latencies_ms = np.array(latencies) * 1e3
+            figures[f"p50_ms_{count}"] = _percentile(list(latencies_ms), 50)
+            figures[f"p95_ms_{count}"] = _percentile(list(latencies_ms), 95)
+            figures[f"samples_{count}"] = int(latencies_ms.size)
+            figures[f"clients_receiving_{count}"] = sum(1 for c in clients if c["samples"] > 0)
+            figures[f"min_samples_per_client_{count}"] = min(c["samples"] for c in clients)
+            check_clients(count, clients, seconds, figures=figures)
+            if count == max(TELEMETRY_COUNTS):
+                status = command("status")
+                figures["late_ticks"] = status["timing"]["late_ticks"]
                 figures["backend_rss_mb_50_clients"] = round(_rss_mb(server.pid), 1)
+                _check_moving(status, f"with {count} clients", figures)
         elapsed_h = (time.monotonic() - t_start) / 3600
         figures["archive_mb_per_hour"] = round((_db_size(database) - db_start) / 1e6 / elapsed_h, 1)
         command("cancel")
-        return {k: figures[k] for k in ("p50_ms_1", "p95_ms_1", "p95_ms_10", "p95_ms_50", "late_ticks",
-                                        "late_ticks_no_clients", "backend_rss_mb_50_clients",
-                                        "archive_mb_per_hour", "p50_ms_10", "p50_ms_50",
-                                        "samples_1", "samples_10", "samples_50")}
+        first = ("p50_ms_1", "p95_ms_1", "p95_ms_10", "p95_ms_50", "late_ticks", "late_ticks_no_clients",
+                 "backend_rss_mb_50_clients", "archive_mb_per_hour", "p50_ms_10", "p50_ms_50")
+        return {**{k: figures[k] for k in first}, **{k: v for k, v in figures.items() if k not in first}}
 
 
 def _db_size(path: Path) -> int:
@@ -315,11 +389,8 @@ def flood_floors(viewers: int, logins_per_s: float) -> dict[str, float]:
 
 def check_flood(achieved: dict[str, float], floors: dict[str, float], figures: dict | None = None) -> None:
     """Raise :class:`BenchmarkConditionNotMet` (with ``figures``) naming each ``achieved`` rate below its floor."""
-    short = [f"{name} {achieved[name]} < {floor}" for name, floor in floors.items()
-             if not achieved[name] >= floor]                  # NaN is short too
-    if short:
-        raise BenchmarkConditionNotMet("the flood fell short of its floors, so the flooded e-stop figures are "
-                                       "no evidence: " + ", ".join(short), figures)
+    require(below(achieved, floors), "the flood fell short of its floors, so the flooded e-stop figures are "
+            "no evidence", figures)                            # NaN is short too
 
 
 def _ramp(samples, logins, viewers_floor: int, logins_floor_per_s: float) -> None:

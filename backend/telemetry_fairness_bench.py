@@ -9,11 +9,13 @@ operator's socket subscribes at 20 Hz, read in this process. Over ``seconds``
 the operator's received messages per second are counted (the target: at least
 ``OPERATOR_TARGET_HZ`` of its 20), beside its latency and what the viewers got.
 
-The figure is evidence only if the load happened: every viewer socket must have
-opened (its history received) and received samples during the window, and
-still be open at its end; otherwise :class:`BenchmarkConditionNotMet` is raised
-with the reason and the counts (``lbcb-om bench`` then exits 1). The counts,
-the machine's load average and its CPU count are printed (stderr) and returned.
+The figure is evidence only if the load happened (:func:`check_viewers`): every
+viewer socket must have opened (its history received) and received samples
+during the window, and still be open at its end, and the viewers together must
+have received at least ``VIEWER_MESSAGES_FLOOR_PER_S``; otherwise
+:class:`BenchmarkConditionNotMet` is raised with the reason and the counts
+(``lbcb-om bench`` then exits 1). The counts, the machine's load average and
+its CPU count are printed (stderr) and returned.
 """
 
 from __future__ import annotations
@@ -30,7 +32,9 @@ import httpx
 import numpy as np
 
 from backend.api.socket_quota import MAX_SOCKETS_PER_SESSION
-from backend.benchmarks import BenchmarkConditionNotMet, _ready_client, _served
+from backend.benchmarks import _ready_client, _served
+from backend.runtime.telemetry import MAX_MESSAGES_PER_S, MIN_VIEWER_PART
+from control_worker.benchmark_conditions import BenchmarkConditionNotMet, require
 
 VIEWER_RATE_HZ = 100.0
 OPERATOR_RATE_HZ = 20.0
@@ -41,6 +45,12 @@ WARM_UP_S = 2.0                # after the operator subscribes, before the windo
 PASSWORD = "bench-fairness-password"
 # The viewer sockets' states, in the shared array the viewer process writes.
 CONNECTING, OPEN, CLOSED = 0, 1, 2
+# The viewers together must receive at least this many messages a second over the window. The
+# hub gives them at least MIN_VIEWER_PART of the budget (a tenth of MAX_MESSAGES_PER_S, ~100/s)
+# even while its reader wakes late; half that leaves room for a loaded viewer process reading
+# late. Less, and every socket may have received something and still the viewers' load (the
+# budget the operator's 20 Hz is fair against) was not on the server.
+VIEWER_MESSAGES_FLOOR_PER_S = 0.5 * MIN_VIEWER_PART * MAX_MESSAGES_PER_S
 
 
 def telemetry_fairness(seconds: float = 10.0, viewers: int = 300) -> dict:
@@ -159,12 +169,29 @@ def _measure_operator(url: str, token: str, seconds: float, states, counts, fail
         "load_average_5m": round(os.getloadavg()[1], 2),
         "cpu_count": os.cpu_count(),
     }
-    if still_open < viewers or receiving < viewers:
+    figures["viewer_messages_floor_per_s"] = VIEWER_MESSAGES_FLOOR_PER_S
+    try:
+        check_viewers(figures, _failures(failures))
+    except BenchmarkConditionNotMet:
         _report(figures)
-        raise BenchmarkConditionNotMet(
-            f"of {viewers} viewer sockets {still_open} were open at the window's end and {receiving} received "
-            f"samples in it: {_failures(failures)}", figures)
+        raise
     return figures
+
+
+def check_viewers(figures: dict, failures: list[str] | None = None) -> None:
+    """Raise :class:`BenchmarkConditionNotMet` (with ``figures``) unless all ``viewer_sockets`` were
+    open at the window's end and received samples in it, ``viewer_messages_per_s`` together at
+    least ``VIEWER_MESSAGES_FLOOR_PER_S``; ``failures`` (the viewer process's reports) go in the reason."""
+    viewers, total = figures["viewer_sockets"], figures["viewer_messages_per_s"]
+    shortfalls = [f"{figures['viewer_sockets_open']} were open at the window's end"
+                  if figures["viewer_sockets_open"] < viewers else "",
+                  f"{figures['viewer_sockets_receiving']} received samples in it"
+                  if figures["viewer_sockets_receiving"] < viewers else "",
+                  f"they received {total} messages/s together, fewer than {VIEWER_MESSAGES_FLOOR_PER_S:g}"
+                  if not total >= VIEWER_MESSAGES_FLOOR_PER_S else ""]
+    if any(shortfalls) and failures:
+        shortfalls.append(f"viewer failures: {failures}")
+    require(shortfalls, f"the operator's figure is no evidence: of {viewers} viewer sockets", figures)
 
 
 def _report(figures: dict) -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -26,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from control_worker import compiled
+from control_worker.benchmark_conditions import require
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import preset
 from control_worker.kinematics import Kinematics
@@ -194,6 +196,26 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
+# The loop's figures are of a worker ticking at 1 kHz while the function generator moves the box.
+# An overrun skips the ticks it lost (no catch-up burst), so a loaded worker ticks somewhat fewer
+# than 1000 a second; fewer than half means it did not run for most of the window (stopped or
+# starved), and its period figures describe a fraction of it.
+LOOP_TICKS_FLOOR = 0.5         # ticks counted, as a fraction of 1000 per second of the window
+LOOP_MOVING_PHASE = "function-generator"   # the worker's phase while the sine runs
+
+
+def check_loop(ticks: int, seconds: float, phase: str, figures: dict | None = None) -> None:
+    """Raise :class:`BenchmarkConditionNotMet` unless the worker counted at least
+    ``LOOP_TICKS_FLOOR`` of ``seconds``' 1 kHz ticks and was still running the sine
+    (``phase``) at the window's end."""
+    floor = math.ceil(LOOP_TICKS_FLOOR * seconds * 1000)
+    require([f"the worker counted {ticks} ticks in the {seconds:g} s window, fewer than {floor} "
+             f"({LOOP_TICKS_FLOOR:g} of 1000 a second)" if not ticks >= floor else "",
+             f"its phase at the window's end was {phase!r}, not {LOOP_MOVING_PHASE!r}: the box was "
+             "not moving under the function generator" if phase != LOOP_MOVING_PHASE else ""],
+            "the loop's figures are not of a 1 kHz worker moving the box", figures)
+
+
 def loop(seconds: float = 60.0) -> dict:
     """The worker at 1 kHz in real time against the floor of an empty loop.
 
@@ -205,6 +227,9 @@ def loop(seconds: float = 60.0) -> dict:
     3. ``virtual_ticks_per_s``: the same loop in this process on the virtual clock
        (best of five 2 s windows);
     4. ``shm_read_us``: one snapshot read of the worker's shared memory.
+
+    Raises :class:`BenchmarkConditionNotMet` (:func:`check_loop`) when the worker did not tick
+    through the window or was not running the sine at its end.
     """
     from control_worker.worker.client import WorkerClient
     from control_worker.worker.shared_state import SharedStateReader
@@ -232,7 +257,8 @@ def loop(seconds: float = 60.0) -> dict:
         client.call("reset_timing")
         rss_start = _rss_mb(worker.pid)
         time.sleep(seconds)
-        timing = client.call("status")["timing"]
+        status = client.call("status")
+        timing, phase = status["timing"], status["phase"]
         rss_end = _rss_mb(worker.pid)
         with SharedStateReader.attach(shm) as reader:
             reader.snapshot()
@@ -250,7 +276,7 @@ def loop(seconds: float = 60.0) -> dict:
             worker.kill()
         stop_plant(link)
         shutil.rmtree(tmp, ignore_errors=True)
-    return {
+    figures = {
         "p50_period_error_ms": round(timing["p50_period_error_s"] * 1e3, 3),
         "p99_period_error_ms": round(timing["p99_period_error_s"] * 1e3, 3),
         "max_late_ms": round(timing["max_lateness_s"] * 1e3, 2),
@@ -261,7 +287,10 @@ def loop(seconds: float = 60.0) -> dict:
         "virtual_ticks_per_s": _virtual_rate(),
         "shm_read_us": round(shm_read_us, 2),
         "rss_mb": round(rss_end, 1), "rss_growth_mb": round(rss_end - rss_start, 2),
+        "ticks_floor": math.ceil(LOOP_TICKS_FLOOR * seconds * 1000), "phase": phase,
     }
+    check_loop(timing["ticks"], seconds, phase, figures)
+    return figures
 
 
 def _wait(client, predicate, timeout_s: float = 30.0) -> dict:

@@ -6,11 +6,11 @@ import json
 import sys
 
 from backend.benchmarks import BENCHMARKS as BACKEND_BENCHMARKS
-from backend.benchmarks import BenchmarkConditionNotMet
 from backend.dashboard_bench import dashboard
 from backend.gateway.bench import gateway
 from backend.hybrid.bridge_bench import bridge
 from backend.telemetry_fairness_bench import telemetry_fairness
+from control_worker.benchmark_conditions import BenchmarkConditionNotMet, machine_load
 from control_worker.benchmarks import BENCHMARKS as CORE_BENCHMARKS
 
 BENCHMARKS = {**CORE_BENCHMARKS, **BACKEND_BENCHMARKS, "dashboard": dashboard, "gateway": gateway,
@@ -49,7 +49,9 @@ def _call(name: str, seconds: float) -> dict:
 
 def run(args) -> int:
     """Run the benchmarks; 1 if any one's conditions did not hold (its figures, if any, are printed
-    with the reason, under ``condition_not_met``), else 0."""
+    with the reason, under ``condition_not_met``), else 0. Every benchmark's figures end with the
+    machine's ``load_average`` (1, 5, 15 min) and ``cpu_count``, taken as it ends: the 1-minute
+    average is the load during its last minute."""
     if args.seconds <= 0:
         raise ValueError("--seconds must be positive")
     names = args.only or list(BENCHMARKS)
@@ -57,10 +59,10 @@ def run(args) -> int:
     failed = False
     for name in names:
         try:
-            results[name] = _call(name, args.seconds)
+            results[name] = {**_call(name, args.seconds), **machine_load()}
         except BenchmarkConditionNotMet as exc:
             failed = True
-            results[name] = {**exc.figures, "condition_not_met": str(exc)}
+            results[name] = {**exc.figures, **machine_load(), "condition_not_met": str(exc)}
             print(f"{name}: condition not met: {exc}", file=sys.stderr)
         if not args.json:
             print(name)

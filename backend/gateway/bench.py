@@ -23,6 +23,13 @@ Two sets of figures:
 - ``*_protocol_*``: both servers in this process in front of a box whose step
   lands at once, so only what the protocols add (parsing, mapping, sockets,
   threads) is measured; the time inside the box's ``step`` is subtracted.
+
+Each set's percentiles are "over ``steps`` steps" only if the steps were made
+(:func:`check_steps`): each of the four sessions (text and binary, served and
+alone) completed every step asked and each step reached the box (the served
+box's journal stored one moving step per step, the instant box was stepped
+once per step); otherwise :class:`BenchmarkConditionNotMet` is raised. The
+benchmark has one client per protocol at a time, none concurrent.
 """
 
 from __future__ import annotations
@@ -49,6 +56,7 @@ from backend.gateway.mapping import default_mapping
 from backend.gateway.remote_box import StepResult
 from backend.gateway.text_server import TextServer
 from backend.core.config import Settings
+from control_worker.benchmark_conditions import require
 from backend.runtime.supervisor import WorkerSupervisor
 from control_worker.processes import terminate
 from control_worker.simulation.plant_process import stop as stop_plant
@@ -72,6 +80,7 @@ class _VirtualClockBox:
     def __init__(self):
         self.pose = np.zeros(6)
         self.step_s = 0.0
+        self.steps = 0                  # calls of step: each protocol step must reach the box
 
     def open(self, client: str, session: str) -> None:
         pass
@@ -84,6 +93,7 @@ class _VirtualClockBox:
         self.pose = np.array(target, dtype=float)
         result = StepResult(measured=self.pose.tolist(), loads=(SPRING @ self.pose).tolist(), converged=True)
         self.step_s += time.perf_counter() - start
+        self.steps += 1
         return result
 
     def measured(self):
@@ -99,23 +109,39 @@ class _VirtualClockBox:
         pass
 
 
+def check_steps(session: str, asked: int, completed: int, reached: int | None = None,
+                figures: dict | None = None) -> None:
+    """Raise :class:`BenchmarkConditionNotMet` (with ``figures``) unless ``session`` completed all
+    ``asked`` steps and (``reached``, if given) that many reached the box."""
+    require([f"{completed} of {asked} steps completed" if completed != asked else "",
+             f"{reached} of {asked} steps reached the box" if reached is not None and reached < asked else ""],
+            f"the gateway's {session} figures are not over {asked} steps", figures)
+
+
 def gateway(steps: int = 300) -> dict:
     """Per-step overhead of the text and binary protocols, ms (p50, p95), through
-    the whole stack and for the protocol layers alone."""
+    the whole stack and for the protocol layers alone; :func:`check_steps` for each session."""
     if steps < 10:
         raise ValueError("steps must be at least 10")
     figures = {"steps": steps}
     with _ServedBox() as served:
         text_steps = served.text_steps(steps)
-        text_motions = served.motions(steps)
+        check_steps("text (served)", steps, len(text_steps), figures=figures)
+        text_motions = served.motions(steps, "text (served)", figures)
         binary_steps = served.binary_steps(steps)
-        binary_motions = served.motions(steps)
+        check_steps("binary (served)", steps, len(binary_steps), figures=figures)
+        binary_motions = served.motions(steps, "binary (served)", figures)
     figures.update(_percentiles("overhead", list(np.subtract(text_steps, text_motions)),
                                 list(np.subtract(binary_steps, binary_motions))))
     figures.update(_percentiles("step", text_steps, binary_steps))
     figures["motion_p50_ms"] = round(float(np.median(text_motions + binary_motions)) * 1e3, 3)
     box = _VirtualClockBox()
-    figures.update(_percentiles("protocol", _text_overheads(steps, box), _binary_overheads(steps, box)))
+    text_protocol = _text_overheads(steps, box)
+    check_steps("text (protocol)", steps, len(text_protocol), box.steps, figures)
+    box.steps = 0
+    binary_protocol = _binary_overheads(steps, box)
+    check_steps("binary (protocol)", steps, len(binary_protocol), box.steps, figures)
+    figures.update(_percentiles("protocol", text_protocol, binary_protocol))
     return figures
 
 
@@ -209,16 +235,22 @@ class _ServedBox:
                               (after_seq,)).fetchall()
         return [(seq, json.loads(record)) for seq, record in rows]
 
-    def motions(self, count: int, timeout_s: float = 60.0) -> list[float]:
-        """The wall-clock time each of the next ``count`` steps moved, s, once stored."""
+    def motions(self, count: int, session: str = "served", figures: dict | None = None,
+                timeout_s: float = 60.0) -> list[float]:
+        """The wall-clock time each of the next ``count`` steps moved, s, once stored; fewer or more
+        stored, or one that did not move, raise :class:`BenchmarkConditionNotMet` (with ``figures``)."""
         deadline = time.monotonic() + timeout_s
         while len(stored := self._stored_steps(self._seen_seq)) < count:
             if time.monotonic() > deadline:
-                raise RuntimeError(f"{len(stored)} of {count} steps stored within {timeout_s} s")
+                break
             time.sleep(0.1)
-        if len(stored) > count:
-            raise RuntimeError(f"{len(stored)} steps stored where {count} were made")
-        self._seen_seq = stored[-1][0]
+        if stored:
+            self._seen_seq = stored[-1][0]
+        unmoved = sum(1 for _seq, record in stored if not record.get("wall_s", 0) > 0)
+        require([f"{len(stored)} of {count} steps stored within {timeout_s:g} s" if len(stored) < count else "",
+                 f"{len(stored)} steps stored where {count} were made" if len(stored) > count else "",
+                 f"{unmoved} stored steps took no time in the worker (no motion)" if unmoved else ""],
+                f"the gateway's {session} figures are not over {count} steps that moved the box", figures)
         return [record["wall_s"] for _seq, record in stored]
 
     def text_steps(self, steps: int) -> list[float]:

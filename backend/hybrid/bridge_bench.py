@@ -19,6 +19,11 @@ load − measured load| / |held load| at any step: the report held ±20 N on
 the measured poses); ``max_stroke_increment_mm`` (the largest change of an
 actuator's stroke from one step to the next: what one ramp moves);
 ``peak_deck_mm`` (the deck's largest |x| and |y|).
+
+The figures are of the whole run on the box only if it was (:func:`check_bridge`):
+every step asked was committed, and an experimental substructure with held loads
+(mixed-mode control) ran on its simulated box; otherwise
+:class:`BenchmarkConditionNotMet` is raised with the reason and the figures.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from backend.hybrid.coordinator import build_simulation, run
 from backend.hybrid.experimental import ExperimentalSubstructure
 from backend.hybrid.model_file import ExperimentalSubstructureModel, HybridModel, parse_model
 from backend.hybrid.simulated_site import simulated_site_factory
+from control_worker.benchmark_conditions import require
 from control_worker.geometry import preset
 from control_worker.kinematics import Kinematics
 from control_worker.simulation.config import SimulatedBoxConfig
@@ -54,6 +60,17 @@ def load_bridge(model_path: Path = BRIDGE_MODEL, steps: int | None = None) -> Hy
     return parse_model(data, base_dir=Path(model_path).resolve().parent, source=str(model_path))
 
 
+def check_bridge(asked: int, completed: int, mixed_mode_sites: int, box_time_s: float,
+                 figures: dict | None = None) -> None:
+    """Raise :class:`BenchmarkConditionNotMet` (with ``figures``) unless all ``asked`` steps were
+    completed and at least one experimental substructure holding loads (``mixed_mode_sites``) ran
+    on a simulated box for some virtual time (``box_time_s``)."""
+    require([f"{completed} of {asked} steps completed" if completed != asked else "",
+             "no experimental substructure holds a load (mixed-mode control)" if mixed_mode_sites < 1 else "",
+             f"the simulated box ran {box_time_s:g} s of virtual time" if not box_time_s > 0 else ""],
+            "the bridge's figures are not of the whole run on the box", figures)
+
+
 def bridge(steps: int | None = None, model_path: Path = BRIDGE_MODEL) -> dict:
     """Run the skew-bridge example against the simulated box; its figures.
 
@@ -68,8 +85,14 @@ def bridge(steps: int | None = None, model_path: Path = BRIDGE_MODEL) -> dict:
     -------
     dict
         The figures of the module docstring.
+
+    Raises
+    ------
+    BenchmarkConditionNotMet
+        :func:`check_bridge`: steps missing, or no mixed-mode experimental pier on the box.
     """
     model = load_bridge(model_path, steps)
+    asked = model.total_steps()
     simulation = build_simulation(model, simulated_site_factory())
     try:
         start, cpu_start = time.perf_counter(), time.process_time()
@@ -99,7 +122,7 @@ def bridge(steps: int | None = None, model_path: Path = BRIDGE_MODEL) -> dict:
             last = strokes
     deck = np.abs(np.array([r.displacement for r in records]))
     peak = deck.max(axis=0) if len(records) else np.zeros(len(model.dofs))
-    return {"wall_s": round(wall_s, 1), "cpu_s": round(cpu_s, 1), "steps": len(records),
+    figures = {"wall_s": round(wall_s, 1), "cpu_s": round(cpu_s, 1), "steps": len(records),
             "steps_per_s": round(len(records) / wall_s, 1) if wall_s > 0 else 0.0,
             "mean_iterations": round(float(np.mean(iterations)), 3) if iterations else 0.0,
             "max_iterations": max(iterations, default=0),
@@ -108,7 +131,11 @@ def bridge(steps: int | None = None, model_path: Path = BRIDGE_MODEL) -> dict:
             "peak_stroke_ratio": round(stroke_ratio, 4), "peak_stroke_mm": round(stroke_mm, 3),
             "max_stroke_increment_mm": round(increment_mm, 3),
             "peak_deck_mm": {name: round(float(v) * 1e3, 1) for name, v in zip(model.dofs, peak)
-                             if name in ("deck-x", "deck-y")}}
+                             if name in ("deck-x", "deck-y")},
+               "steps_asked": asked}
+    check_bridge(asked, len(records), sum(1 for sub, _ in experimental if sub.mapping.held_loads),
+                 box_time_s, figures)
+    return figures
 
 
 def _kinematics(spec: ExperimentalSubstructureModel) -> Kinematics:

@@ -7,6 +7,7 @@ only that they are there, positive, and say which kernels they measured.
 from __future__ import annotations
 
 import json
+import os
 
 from backend.cli import main
 from control_worker import compiled
@@ -23,6 +24,64 @@ def test_kinematics_and_sim_report_their_figures_as_json(capsys):
     assert sim["ticks_per_s"] > 0 and sim["ticks"] >= 30_000
     expected = "python" if compiled.kernel("KinematicsCore") is None else "compiled"
     assert kinematics["kernels"] == sim["kernels"] == expected
+    for name in ("kinematics", "sim"):                            # the machine's load beside the figures
+        assert len(figures[name]["load_average"]) == 3 and figures[name]["cpu_count"] == os.cpu_count()
+
+
+def _bench(monkeypatch, benchmark, loads):
+    """``bench_cmd`` with ``sim`` replaced by ``benchmark`` and the load read as ``loads`` say,
+    each reading recorded in ``calls`` after the benchmark's own entries."""
+    from backend.cli import bench_cmd
+
+    calls = []
+    monkeypatch.setitem(bench_cmd.BENCHMARKS, "sim", lambda: benchmark(calls))
+    readings = iter(loads)
+
+    def machine_load():
+        calls.append("load read")
+        return next(readings)
+
+    monkeypatch.setattr(bench_cmd, "machine_load", machine_load)
+    return calls
+
+
+def test_every_benchmark_prints_the_load_average_and_cpu_count_taken_as_it_ends(monkeypatch, capsys):
+    def benchmark(calls):
+        calls.append("benchmark ran")
+        return {"ticks_per_s": 5}
+
+    calls = _bench(monkeypatch, benchmark, [{"load_average": [1.5, 1.25, 1.0], "cpu_count": 2}] * 2)
+    assert main(["bench", "--only", "sim"]) == 0
+    out = capsys.readouterr().out
+    assert "ticks_per_s" in out and "load_average" in out and "[1.5, 1.25, 1.0]" in out and "cpu_count" in out
+    assert main(["bench", "--only", "sim", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["sim"] == {"ticks_per_s": 5, "load_average": [1.5, 1.25, 1.0],
+                                                          "cpu_count": 2}
+    assert calls == ["benchmark ran", "load read"] * 2            # after the benchmark: its load
+
+
+def test_a_benchmark_whose_condition_failed_prints_the_load_too(monkeypatch, capsys):
+    from control_worker.benchmark_conditions import BenchmarkConditionNotMet
+
+    def benchmark(calls):
+        calls.append("benchmark ran")
+        raise BenchmarkConditionNotMet("0 of 50 clients connected", {"p95_ms_50": 3.0})
+
+    calls = _bench(monkeypatch, benchmark, [{"load_average": [9.0, 5.0, 2.0], "cpu_count": 2}])
+    assert main(["bench", "--only", "sim", "--json"]) == 1
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["sim"] == {"p95_ms_50": 3.0, "load_average": [9.0, 5.0, 2.0], "cpu_count": 2,
+                                               "condition_not_met": "0 of 50 clients connected"}
+    assert "0 of 50 clients connected" in captured.err
+    assert calls == ["benchmark ran", "load read"]
+
+
+def test_the_machine_load_is_the_load_average_and_cpu_count():
+    from control_worker.benchmark_conditions import machine_load
+
+    load = machine_load()
+    assert set(load) == {"load_average", "cpu_count"} and load["cpu_count"] == os.cpu_count() >= 1
+    assert len(load["load_average"]) == 3 and all(x >= 0 for x in load["load_average"])
 
 
 def test_specimens_bench_reports_the_cost_of_respond():
