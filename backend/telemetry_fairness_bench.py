@@ -11,10 +11,10 @@ the operator's received messages per second are counted (the target: at least
 
 The figure is evidence only if the load happened (:func:`check_viewers`): every
 viewer socket must have opened (its history received) and received samples
-during the window, and still be open at its end, and the viewers together must
-have received at least ``VIEWER_MESSAGES_FLOOR_PER_S``; otherwise
-:class:`BenchmarkConditionNotMet` is raised with the reason and the counts
-(``lbcb-om bench`` then exits 1). The counts, the machine's load average and
+during the window, and still be open at its end (their process still running),
+and the viewers together must have received at least
+``VIEWER_MESSAGES_FLOOR_PER_S``; otherwise :class:`BenchmarkConditionNotMet` is
+raised with the reason and the counts (``lbcb-om bench`` then exits 1). The counts, the machine's load average and
 its CPU count are printed (stderr) and returned.
 """
 
@@ -78,7 +78,7 @@ def telemetry_fairness(seconds: float = 10.0, viewers: int = 300) -> dict:
         crowd.start()
         try:
             _wait_open(states, failures, crowd, viewers)
-            figures = _measure_operator(url, operator_token, seconds, states, counts, failures, viewers)
+            figures = _measure_operator(url, operator_token, seconds, states, counts, failures, viewers, crowd)
         finally:
             stop.set()
             crowd.join(20)
@@ -119,7 +119,8 @@ def _wait_open(states, failures, crowd, viewers: int) -> None:
         time.sleep(0.2)
 
 
-def _measure_operator(url: str, token: str, seconds: float, states, counts, failures, viewers: int) -> dict:
+def _measure_operator(url: str, token: str, seconds: float, states, counts, failures, viewers: int,
+                      crowd=None) -> dict:
     from websockets.sync.client import connect
 
     arrivals: list[float] = []
@@ -147,8 +148,10 @@ def _measure_operator(url: str, token: str, seconds: float, states, counts, fail
             latencies.append(time.time() - message["values"]["wall_time"])
         window_s = time.monotonic() - started
     after = list(counts)
+    # a viewer process that died leaves its sockets' states OPEN: they are open only while it runs
+    crowd_alive = crowd is None or crowd.is_alive()
     per_socket = np.array([(a - b) / window_s for a, b in zip(after, before)])
-    still_open = sum(1 for s in states if s == OPEN)
+    still_open = sum(1 for s in states if s == OPEN) if crowd_alive else 0
     receiving = int(np.count_nonzero(per_socket > 0))
     figures = {
         "operator_messages_per_s": round(len(arrivals) / window_s, 2),
@@ -159,6 +162,7 @@ def _measure_operator(url: str, token: str, seconds: float, states, counts, fail
         "operator_target_met": len(arrivals) / window_s >= OPERATOR_TARGET_HZ,
         "viewer_sockets": viewers,
         "viewer_sockets_open": still_open,
+        "viewer_process_alive": crowd_alive,
         "viewer_sockets_receiving": receiving,
         "viewer_messages_per_s": round(float(per_socket.sum()), 1),
         "viewer_socket_min_per_s": round(float(per_socket.min()), 2),
@@ -184,6 +188,7 @@ def check_viewers(figures: dict, failures: list[str] | None = None) -> None:
     least ``VIEWER_MESSAGES_FLOOR_PER_S``; ``failures`` (the viewer process's reports) go in the reason."""
     viewers, total = figures["viewer_sockets"], figures["viewer_messages_per_s"]
     shortfalls = [f"{figures['viewer_sockets_open']} were open at the window's end"
+                  + ("" if figures.get("viewer_process_alive", True) else " (the viewer process had ended)")
                   if figures["viewer_sockets_open"] < viewers else "",
                   f"{figures['viewer_sockets_receiving']} received samples in it"
                   if figures["viewer_sockets_receiving"] < viewers else "",

@@ -336,6 +336,7 @@ def _fairness(**changes) -> dict:
 
 @pytest.mark.parametrize("changes, reason", [
     ({"viewer_sockets_open": 299}, "299 were open at the window's end"),
+    ({"viewer_sockets_open": 0, "viewer_process_alive": False}, r"0 were open .*\(the viewer process had ended\)"),
     ({"viewer_sockets_receiving": 0}, "0 received samples in it"),
     ({"viewer_messages_per_s": 10.0}, "received 10.0 messages/s together, fewer than 50"),
 ])
