@@ -179,6 +179,7 @@ def dashboard(seconds: float = 10.0, loads: int = 3) -> dict:
     """The figures in the module docstring; ``seconds`` of chart updates counted."""
     if not CHROMIUM.exists():
         raise RuntimeError(f"{CHROMIUM} is missing (apt install chromium fonts-liberation)")
+    from playwright.sync_api import Error as PlaywrightError
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
@@ -231,7 +232,7 @@ def dashboard(seconds: float = 10.0, loads: int = 3) -> dict:
                     page.wait_for_function(f"() => Number(document.querySelector('{CHARTS[0]}')?.dataset.draws)"
                                            f" >= {drawn + 2}", timeout=READY_TIMEOUT_MS, polling="raf")
                     live, reconnected = time.perf_counter(), True
-                except PlaywrightTimeout:
+                except PlaywrightError:                 # timed out, or the page navigated away
                     live, reconnected = float("nan"), False
                 reloaded = not page.evaluate(f"() => window.{NO_RELOAD_MARK} === true")
                 figures.update(reconnect_s=round(live - ready, 2), backend_restart_s=round(ready - stopped, 2),
