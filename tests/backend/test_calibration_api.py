@@ -156,7 +156,7 @@ def test_accept_needs_an_admin_and_writes_a_version_an_event_and_the_geometry(ap
     assert {stored["document"]["calibration"][key] for key in ("base_pins_m", "platform_pins_m", "lvdt_gains")} \
         == {None}                       # the six-length method leaves pins and gains as they were
     np.testing.assert_array_equal(api.worker.runner.kinematics.geometry.initial_lengths_m, lengths)
-    event = api.events("calibration-accept")[-1]
+    event = next(e for e in api.events("calibration-accept") if e["data"]["version"] == version["version"])
     assert event["data"]["after"]["calibration"]["initial_lengths_m"] == lengths
     assert event["data"]["before"]["initial_lengths_m"] == result["initial_lengths_before_m"]
     assert api("GET", "/api/calibration", "viewer1").json() == {"state": "none"}
@@ -169,10 +169,11 @@ def test_reject_discards_the_pending_calibration(api):
     _calibrate(api)
     api.control_to("admin")
     geometry = api.worker.runner.kinematics.geometry
+    rejections = len(api.events("calibration-reject"))
     assert api("POST", "/api/calibration/reject", "admin").status_code == 200
     assert api("GET", "/api/calibration", "viewer1").json() == {"state": "none"}
     assert api.worker.runner.kinematics.geometry is geometry
-    assert api.events("calibration-reject")
+    assert len(api.events("calibration-reject")) == rejections + 1
     assert api("POST", "/api/calibration/reject", "admin").status_code == 409
 
 

@@ -104,12 +104,15 @@ def test_every_stop_of_the_six_length_plan_is_journaled(calibrated):
 
 def test_accepting_loads_the_calibrated_geometry(calibrated):
     worker, result = calibrated
-    document = worker.config.model_dump(mode="json")
-    document["calibration"] = {"initial_lengths_m": result["initial_lengths_after_m"]}
+    nominal, pending = worker.config.model_dump(mode="json"), worker.calibration
+    document = {**nominal, "calibration": {"initial_lengths_m": result["initial_lengths_after_m"]}}
     assert worker._load_config({"config": document}) == {"loaded": True}
     np.testing.assert_array_equal(worker.runner.kinematics.geometry.initial_lengths_m,
                                   result["initial_lengths_after_m"])
     assert worker._calibration_status({}) == {"state": "none"}
+    # the module's other tests (in any order) read the nominal box with the result pending
+    assert worker._load_config({"config": nominal}) == {"loaded": True}
+    worker.calibration = pending
 
 
 @pytest.mark.parametrize("paths", [None, "beyond-strokes"])

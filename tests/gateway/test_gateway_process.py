@@ -51,6 +51,7 @@ class Serve:
         self.base = f"http://127.0.0.1:{self.port}"
         self.settings = Settings(data_dir=data_dir)
         self.process: subprocess.Popen | None = None
+        self.text_clients: list[LineClient] = []
 
     def start(self) -> None:
         env = dict(os.environ, LBCB_OM_ADMIN_PASSWORD=PASSWORD,
@@ -73,7 +74,9 @@ class Serve:
         return client
 
     def text_client(self) -> LineClient:
-        return LineClient(socket.create_connection(("127.0.0.1", self.text_port), timeout=60))
+        client = LineClient(socket.create_connection(("127.0.0.1", self.text_port), timeout=60))
+        self.text_clients.append(client)
+        return client
 
     def stop(self) -> None:
         if self.process is not None and self.process.poll() is None:
@@ -101,24 +104,65 @@ def serve(tmp_path_factory):
     stop(supervisor.plant_link)
 
 
+@pytest.fixture(autouse=True)
+def _text_clients_closed(request):
+    """A test's text connections end with it: the next test finds no session of its."""
+    yield
+    if "serve" in request.fixturenames:
+        server = request.getfixturevalue("serve")
+        for client in server.text_clients:
+            client.sock.close()
+        server.text_clients.clear()
+
+
 def _command(client: httpx.Client, method: str, **params):
     response = client.post(f"/api/commands/{method}", json=params)
     assert response.status_code == 200, response.text
     return response.json()["result"]
 
 
+def _remote_control(serve, enabled: bool) -> httpx.Client:
+    """Remote control switched ``enabled`` by the admin, who then holds control; the
+    previous test's session, if any, released. Each test starts from here, so that the
+    module's tests pass in any order on the one server they share."""
+    client = serve.client()
+    assert client.post("/api/control/claim", params={"force": "true"}).status_code == 200
+    switched = client.post("/api/gateway/remote-control", json={"enabled": enabled})
+    assert switched.status_code == 200, switched.text
+    _wait(lambda: serve.health()["gateway"]["holder"] is None, what="previous session released")
+    return client
+
+
+def _at_high_pressure(client: httpx.Client) -> None:
+    """Any e-stop or fault a test before left reset, the box balanced at high pressure."""
+    status = _command(client, "status")
+    if status["phase"] in ("e-stop", "fault"):
+        _command(client, "fault_reset")
+    elif status["pressure"] == "high" and status["balanced"]:
+        return
+    if status["pressure"] != "off":
+        _command(client, "pressure", state="off")
+    _command(client, "auto_balance")
+    _wait(lambda: _command(client, "status")["balanced"], what="balanced")
+    _command(client, "pressure", state="low")
+    _command(client, "pressure", state="high")
+
+
 def test_serve_starts_the_gateway_and_health_lists_it(serve):
-    gateway = serve.health()["gateway"]
+    _remote_control(serve, False)
+    gateway = _wait(lambda: (lambda g: g if g["sessions"] == [] else None)(serve.health()["gateway"]),
+                    what="the tests before's connections ended")
     assert gateway["state"] == "running" and gateway["pid"] > 0
     assert gateway["port"] == serve.text_port and gateway["remote_control"] is False
     assert gateway["sessions"] == [] and gateway["holder"] is None
 
 
 def test_remote_control_is_refused_until_an_operator_in_control_enables_it(serve):
+    client = _remote_control(serve, False)
+    assert client.post("/api/control/release").status_code == 200
     text = serve.text_client()
     reply = text.ask("open-session\tearly")
     assert reply[0] == "NOK" and "not enabled" in reply[3]
-    client = serve.client()
     assert client.post("/api/gateway/remote-control", json={"enabled": True}).status_code == 409   # no control
     assert client.post("/api/control/claim").status_code == 200
     switched = client.post("/api/gateway/remote-control", json={"enabled": True})
@@ -133,11 +177,8 @@ def test_remote_control_is_refused_until_an_operator_in_control_enables_it(serve
 
 
 def test_a_remote_step_goes_through_the_backend_and_is_audited(serve):
-    client = serve.client()
-    _command(client, "auto_balance")
-    _wait(lambda: _command(client, "status")["balanced"], what="balanced")
-    _command(client, "pressure", state="low")
-    _command(client, "pressure", state="high")
+    client = _remote_control(serve, True)
+    _at_high_pressure(client)
     text = serve.text_client()
     assert text.ask("open-session\tsession-2")[0] == "OK"
     # outside the Cartesian displacement band (±25.4 mm on the 1/5th box): refused, nothing sent
@@ -146,42 +187,45 @@ def test_a_remote_step_goes_through_the_backend_and_is_audited(serve):
     # within the band but a larger step than the increment limit (a fifth of X's half stroke, 10.2 mm)
     reply = text.ask("propose\tjump\tMDL-00-01\tx\tdisplacement\t2.0000000000e-02")
     assert reply[0] == "NOK" and "increment" in reply[3]
-    reply = text.ask("propose\tstep1\tMDL-00-01\tx\tdisplacement\t5.0000000000e-04")
+    x = _command(client, "status")["target_pose"][0] + 5e-4       # where the tests before left it
+    reply = text.ask(f"propose\tstep1\tMDL-00-01\tx\tdisplacement\t{x:.10e}")
     assert reply == ["OK", "0", "step1", "propose", "Accepted"]
     assert text.ask("execute\tstep1") == ["OK", "0", "step1", "execute", "Done"]
     point = text.ask("get-control-point\tcp\tMDL-00-01")
     assert point[4:6] == ["x", "displacement"]
-    assert abs(float(point[6]) - 5e-4) < 0.05e-3
+    assert abs(float(point[6]) - x) < 0.05e-3
     events = client.get("/api/events", params={"kind": "command"}).json()
-    remote = [e for e in events if e["message"].startswith("gateway ")]
-    assert remote and remote[0]["data"]["session"] == "session-2"
-    assert remote[0]["data"]["client"].startswith("127.0.0.1:")
-    assert remote[0]["data"]["params"]["target"][0] == 5e-4
+    remote = [e for e in events if e["message"].startswith("gateway ") and e["data"].get("session") == "session-2"]
+    assert remote and remote[0]["data"]["client"].startswith("127.0.0.1:")
+    assert remote[0]["data"]["params"]["target"][0] == float(f"{x:.10e}")
     text.ask("close-session\tbye")
 
 
 def test_a_killed_gateway_is_restarted(serve):
+    _remote_control(serve, True)
     before = serve.health()["gateway"]
     os.kill(before["pid"], signal.SIGKILL)
     after = _wait(lambda: (lambda g: g if g["state"] == "running" and g["pid"] != before["pid"] else None)(
         serve.health()["gateway"]), what="gateway restarted")
     assert after["restarts"] == before["restarts"] + 1
-    reply = _wait(lambda: serve.text_client().ask("open-session\tafter-restart"), what="text port back")
-    assert reply[0] == "OK"
+    text = _wait(serve.text_client, what="text port back")
+    assert text.ask("open-session\tafter-restart")[0] == "OK"
+    text.ask("close-session\tbye")
 
 
 def test_a_remote_step_ended_early_is_answered_not_done(serve):
     """An operator's cancel while a remote step ramps: the worker ends the step and goes
     idle, which on its own looks like the end of a step; the execute must say NOK."""
-    client = serve.client()
+    client = _remote_control(serve, True)
+    _at_high_pressure(client)
     settings = client.get("/api/settings").json()
     slow = {**settings, "ramp_hold": {**settings["ramp_hold"], "ramp_time_s": 60.0}}
     assert client.put("/api/settings", json=slow).status_code == 200
     try:
-        _wait(lambda: serve.health()["gateway"]["holder"] is None, what="previous session released")
         text = _wait(serve.text_client, what="text port")
         assert text.ask("open-session\tsession-cancel")[0] == "OK"
-        assert text.ask("propose\tslow\tMDL-00-01\tx\tdisplacement\t1.0000000000e-03")[0] == "OK"
+        x = _command(client, "status")["target_pose"][0] + 1e-3
+        assert text.ask(f"propose\tslow\tMDL-00-01\tx\tdisplacement\t{x:.10e}")[0] == "OK"
         answer: list = []
         executing = threading.Thread(target=lambda: answer.append(text.ask("execute\tslow")))
         executing.start()
@@ -196,14 +240,12 @@ def test_a_remote_step_ended_early_is_answered_not_done(serve):
 
 
 def test_the_local_estop_wins(serve):
-    client = serve.client()
+    client = _remote_control(serve, True)
+    _at_high_pressure(client)
     text = _wait(serve.text_client, what="text port")
-    reply = text.ask("open-session\tsession-3")
-    if reply[0] == "NOK":                      # the previous test's session ended with its connection
-        _wait(lambda: serve.health()["gateway"]["holder"] is None, what="previous session released")
-        reply = text.ask("open-session\tsession-3")
-    assert reply[0] == "OK"
-    assert text.ask("propose\tafter-estop\tMDL-00-01\tx\tdisplacement\t1.0000000000e-03")[0] == "OK"
+    assert text.ask("open-session\tsession-3")[0] == "OK"
+    x = _command(client, "status")["target_pose"][0] + 1e-3
+    assert text.ask(f"propose\tafter-estop\tMDL-00-01\tx\tdisplacement\t{x:.10e}")[0] == "OK"
     assert client.post("/api/commands/estop", json={}).status_code == 200
     _wait(lambda: _command(client, "status")["phase"] == "e-stop", what="e-stop phase")
     before = _command(client, "status")["steps"]
@@ -213,12 +255,12 @@ def test_the_local_estop_wins(serve):
     refused = [e for e in client.get("/api/events", params={"kind": "command"}).json()
                if e["data"].get("session") == "session-3"]
     assert refused and "step refused" in refused[0]["message"] and refused[0]["data"]["refused"]
+    text.ask("close-session\tbye")
 
 
 def test_disabling_remote_control_ends_the_remote_sessions_control(serve):
-    client = serve.client()
+    client = _remote_control(serve, True)
     text = _wait(serve.text_client, what="text port")
-    _wait(lambda: serve.health()["gateway"]["holder"] is None, what="previous session released")
     assert text.ask("open-session\tsession-4")[0] == "OK"
     _wait(lambda: serve.health()["gateway"]["holder"], what="holder listed")
     switched = client.post("/api/gateway/remote-control", json={"enabled": False})
