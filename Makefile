@@ -29,15 +29,23 @@ lint: install
 	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q -p no:randomly -p no:cacheprovider tests/test_no_issue_numbers.py
 
-# --durations: the slowest tests, so that CI's 20-minute budget is watched where it goes.
-# The wall-clock assertions (@pytest.mark.timing) run in a step of their own, after the
-# rest, so that a loaded machine's failure shows as a timing failure. That step is a
-# subset: with no timing test in the tree pytest exits 5 ("no tests ran"), which passes;
-# the main step has no such exemption, and tests/conftest.py fails a whole-tree run
-# that collects fewer than COLLECTION_FLOOR tests.
+# In parallel (pytest-xdist, TEST_WORKERS processes; docs/architecture.md's Testing section
+# has the figures that chose the count) and in a random order (pytest-randomly): a module,
+# or a directory of tests sharing servers (tests/conftest.py), runs whole on one worker.
+# TEST_SEED repeats an order; the seed in use is printed first. --durations: the slowest
+# tests, so that CI's budget is watched where it goes. The wall-clock assertions
+# (@pytest.mark.timing) run in a step of their own, after the rest and serially, so that
+# a loaded machine's failure shows as a timing failure. That step is a subset: with no
+# timing test in the tree pytest exits 5 ("no tests ran"), which passes; the main step
+# has no such exemption, and tests/conftest.py fails a whole-tree run that collects
+# fewer than COLLECTION_FLOOR tests.
+TEST_WORKERS ?= 2
 test: install
-	$(BIN)/python -m pytest -q --durations=30 -m "not timing"
-	$(BIN)/python -m pytest -q -m timing; status=$$?; [ $$status -eq 5 ] && exit 0 || exit $$status
+	@seed=$${TEST_SEED:-$$(od -An -N4 -tu4 /dev/urandom | tr -d ' ')}; \
+	    echo "random order seed $$seed (TEST_SEED=$$seed make test repeats it)"; \
+	    $(BIN)/python -m pytest -q --durations=30 -m "not timing" -n $(TEST_WORKERS) --dist loadgroup \
+	        -p randomly --randomly-seed=$$seed
+	$(BIN)/python -m pytest -q -m timing -p no:randomly; status=$$?; [ $$status -eq 5 ] && exit 0 || exit $$status
 
 # The stateful safety fuzzer at length (docs/safety.md): FUZZ_COMMANDS on each of FUZZ_SEEDS
 # (make test runs 10,000 on seed 0). About 3.5 ms a command on one core: ~12 min as set.

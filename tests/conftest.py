@@ -23,7 +23,7 @@ import pytest
 COLLECTION_FLOOR = 1000
 
 TESTS_DIR = Path(__file__).resolve().parent
-_COLLECTED = pytest.StashKey[int]()
+_DESELECTED = pytest.StashKey[int]()
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -44,10 +44,42 @@ def _whole_tree(config: pytest.Config) -> bool:
     return paths == {TESTS_DIR} and not config.getoption("lf", False)
 
 
-@pytest.hookimpl(tryfirst=True)
+#: Directories whose tests share session-wide servers (a served box, TLS and nginx):
+#: their tests run one after another, on one xdist worker.
+SHARED_SERVER_DIRS = ("browser", "remote")
+
+
+def _run_group(item: pytest.Item) -> str:
+    """The xdist group ``--dist loadgroup`` sends to one worker whole: a shared-server
+    directory, else the test's module (its module-scoped servers and workers start once)."""
+    relative = item.path.relative_to(TESTS_DIR)
+    if relative.parts[0] in SHARED_SERVER_DIRS:
+        return relative.parts[0]
+    return relative.as_posix()
+
+
+def pytest_deselected(items):
+    """Count what ``-k``/``-m``/``--deselect`` took out, for the collection floor."""
+    config = items[0].config if items else None
+    if config is not None:
+        config.stash[_DESELECTED] = config.stash.get(_DESELECTED, 0) + len(items)
+
+
+@pytest.hookimpl(trylast=True)
 def pytest_collection_modifyitems(session, config, items):
-    """Count what was collected before ``-k``/``-m``/``--deselect`` narrow it."""
-    config.stash[_COLLECTED] = len(items)
+    """Group every test for xdist and keep each shared-server directory's tests together.
+
+    Last, after pytest-randomly has shuffled the modules (and the tests within
+    them) and pytest has grouped the tests of a parametrized session fixture: the
+    stable sort only moves a shared-server directory's modules up to its first
+    one, so a random order stays random and reproducible from the seed.
+    """
+    first: dict[str, int] = {}
+    for index, item in enumerate(items):
+        group = _run_group(item)
+        first.setdefault(group, index)
+        item.add_marker(pytest.mark.xdist_group(group))
+    items.sort(key=lambda item: first[_run_group(item)])
 
 
 def pytest_collection_finish(session):
@@ -57,7 +89,7 @@ def pytest_collection_finish(session):
     the whole tree is guarded too while its own selection may be empty (exit 5).
     """
     config = session.config
-    collected = config.stash.get(_COLLECTED, len(session.items))
+    collected = len(session.items) + config.stash.get(_DESELECTED, 0)
     if _whole_tree(config) and collected < COLLECTION_FLOOR:
         pytest.exit(f"the tests/ tree collected {collected} tests, fewer than COLLECTION_FLOOR = "
                     f"{COLLECTION_FLOOR} (tests/conftest.py): files were lost or failed to import",

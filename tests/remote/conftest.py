@@ -21,12 +21,38 @@ from proxy import ROOT, nginx_available, start_nginx, stop_nginx
 from servers import RemoteServer, free_port
 from tls_material import make_tls_files
 
+REMOTE_DIR = Path(__file__).resolve().parent
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
 
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "browser: drives the dashboard in headless Chromium")
+
+
+# The session's servers stop after the last test of this directory, not at the session's
+# end: idle, each still takes a tenth of a core. tests/conftest.py runs this directory's
+# tests one after another (and on one xdist worker), so none comes after that.
+_STOPPERS: list = []
+_STOPPED: list[str] = []
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_runtest_teardown(item, nextitem):
+    if _STOPPERS and (nextitem is None or REMOTE_DIR not in nextitem.path.parents):
+        while _STOPPERS:
+            name, stop = _STOPPERS.pop()
+            stop()
+            _STOPPED.append(name)
+
+
+@pytest.fixture(autouse=True)
+def _servers_still_running(request):
+    """A remote test after the directory's servers were stopped would fail obscurely: say why."""
+    stopped = [name for name in _STOPPED if name in request.fixturenames]
+    if stopped:
+        pytest.fail(f"{', '.join(stopped)} stopped after the last tests/remote test, and this one came "
+                    "later: tests/conftest.py should have kept the directory's tests together")
 
 
 @pytest.fixture(scope="session")
@@ -41,6 +67,7 @@ def tls_server(tmp_path_factory):
     server.text_port = text_port
     try:
         server.start()
+        _STOPPERS.append(("tls_server", server.stop))
         yield server
     finally:
         server.stop()
@@ -62,6 +89,7 @@ def proxied(tmp_path_factory):
     try:
         backend.start()
         nginx = start_nginx(folder / "nginx", proxy_port, files.cert, files.key, backend.port)
+        _STOPPERS.append(("proxied", lambda: (stop_nginx(nginx), backend.stop())))
         yield backend
     finally:
         if nginx is not None:
