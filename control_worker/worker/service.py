@@ -125,13 +125,18 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
         if self.safety.restart.reason:
             self._hold_after_restart()
         self.playlist_dir = Path(journal_dir).parent / "playlists"     # beside the journal, in the data folder
-        self.channel = CommandChannel(socket_path, {"estop": self._on_estop, "heartbeat": self._on_heartbeat,
-                                                    "ping": lambda r: "pong"},
-                                      on_connect=self._on_connect)
-        self._journaler.channel = self.channel
-        self._journaler.start()
+        # The state segment before the socket: a client that reached the worker finds it.
         self.shm = SharedStateWriter.create(shm_name, boxes=1)
         self._tick_index = self.shm.staging_index(_TICK_SIGNALS)
+        try:
+            self.channel = CommandChannel(socket_path, {"estop": self._on_estop, "heartbeat": self._on_heartbeat,
+                                                        "ping": lambda r: "pong"},
+                                          on_connect=self._on_connect)
+        except BaseException:
+            self.shm.close()
+            raise
+        self._journaler.channel = self.channel
+        self._journaler.start()
         self._handlers = {
             "status": self._status, "load_config": self._load_config, "auto_balance": self._auto_balance,
             "pressure": self._pressure, "fault_reset": self._fault_reset, "jog": self._jog,

@@ -293,7 +293,10 @@ def test_a_browser_that_keeps_sending_refused_messages_is_closed(api, browsers):
     assert sum(view.refused.values()) - before >= routes.REFUSALS_BURST
 
 
-def test_messages_above_the_rate_are_dropped(api, browsers):
+def test_messages_above_the_rate_are_dropped(api, browsers, monkeypatch):
+    # The burst is refilled almost never: what is dropped does not depend on how fast a
+    # loaded machine sends (at the real 60/s, a sender slower than that dropped nothing).
+    monkeypatch.setattr(routes, "BROWSER_MESSAGES_PER_S", 0.01)
     view = api.app.state.viser_view
     browser = browsers()
     before = view.refused["rate"]

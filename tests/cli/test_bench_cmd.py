@@ -107,10 +107,17 @@ def test_bad_bench_arguments_are_refused(capsys):
     capsys.readouterr()
 
 
-def test_estop_bench_reports_quiet_and_flooded_latencies():
-    """A reduced run (a few e-stops, a small flood) of the real serve: the keys it documents."""
+def test_estop_bench_reports_quiet_and_flooded_latencies(monkeypatch):
+    """A reduced run (a few e-stops, a small flood) of the real serve: the keys it documents.
+
+    The flood's floors are lowered: its clients run at nice 19, and beside other tests
+    (in parallel) they reach a fraction of their rate; whether the benchmark refuses a
+    flood below its floors is tested in test_benchmark_conditions.py."""
     from backend import benchmarks
     from backend.cli import bench_cmd
+
+    for floor in ("FLOOD_HISTORIES_FLOOR", "FLOOD_LOGINS_FLOOR", "FLOOD_VIEWERS_FLOOR"):
+        monkeypatch.setattr(benchmarks, floor, 0.05)
 
     assert bench_cmd.BENCHMARKS["estop"] is benchmarks.estop
     figures = benchmarks.estop(stops=4, viewers=5, logins_per_s=5.0, history_s=2.0)

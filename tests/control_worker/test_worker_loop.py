@@ -174,3 +174,26 @@ def test_a_started_plan_names_its_tick_and_an_early_end_is_counted(worker):
         assert worker._status({})["interruptions"] == started["interruptions"] + 1
     finally:
         reader.close()
+
+
+def test_the_state_segment_exists_before_anyone_can_reach_the_worker(tmp_path, monkeypatch):
+    """A client that reached the socket (``ping`` answered) attaches to the segment at once:
+    the segment came second, and a loaded machine let a client in between."""
+    from control_worker.worker import service
+
+    found = []
+
+    class Channel(service.CommandChannel):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            try:                                  # the socket listens: would a client find the state?
+                found.append(SharedStateReader.attach(name).close() is None)
+            except FileNotFoundError:
+                found.append(False)
+
+    monkeypatch.setattr(service, "CommandChannel", Channel)
+    name = f"lbcb-test-order-{tmp_path.name[-8:]}"
+    worker = Worker(WorkerConfig(heartbeat_timeout_s=0), str(tmp_path / "w.sock"), name, tmp_path / "journal",
+                    clock="virtual")
+    worker.close()
+    assert found == [True]

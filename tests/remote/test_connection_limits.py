@@ -99,7 +99,14 @@ def test_headers_not_complete_in_time_are_closed_however_slowly_they_trickle(ser
     assert still_open == 0, f"{still_open} connections with half-sent headers still open " \
                             f"{HEADER_TIMEOUT_S + SLACK_S} s after they opened"
     assert min(closed_after.values()) >= HEADER_TIMEOUT_S - 1.0, closed_after     # the timeout, not sooner
-    assert "Traceback" not in server.log_tail(200)
+    _no_traceback(server.log_tail(200))
+
+
+def _no_traceback(log: str) -> None:
+    """The server logged no traceback; if it did, the failure shows it whole."""
+    if "Traceback" in log:
+        start = log.rfind("\n", 0, max(0, log.index("Traceback") - 200))
+        raise AssertionError("the server logged a traceback:\n" + log[start + 1:][:6000])
 
 
 def test_one_address_gets_at_most_the_cap_and_its_slots_come_back(server):
@@ -134,7 +141,8 @@ def test_one_address_gets_at_most_the_cap_and_its_slots_come_back(server):
         for connection in parallel:
             connection.close()
     log = server.log_tail(400)
-    assert "connections from 127.0.0.1 refused" in log and "Traceback" not in log
+    assert "connections from 127.0.0.1 refused" in log
+    _no_traceback(log)
 
 
 def test_the_log_keeps_no_invitation_or_session_token(server):
