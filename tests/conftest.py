@@ -71,15 +71,18 @@ def pytest_collection_modifyitems(session, config, items):
 
     Last, after pytest-randomly has shuffled the modules (and the tests within
     them) and pytest has grouped the tests of a parametrized session fixture: the
-    stable sort only moves a shared-server directory's modules up to its first
-    one, so a random order stays random and reproducible from the seed.
+    stable sort moves the shared-server directories to the front, each whole, and
+    keeps every other order, so a random order stays random and reproducible from
+    the seed.
     """
     first: dict[str, int] = {}
     for index, item in enumerate(items):
         group = _run_group(item)
         first.setdefault(group, index)
         item.add_marker(pytest.mark.xdist_group(group))
-    items.sort(key=lambda item: first[_run_group(item)])
+    # The shared-server directories first: they are the longest groups (minutes), and
+    # one started last would be the run's tail on one worker while the others idle.
+    items.sort(key=lambda item: (_run_group(item) not in SHARED_SERVER_DIRS, first[_run_group(item)]))
 
 
 def pytest_collection_finish(session):

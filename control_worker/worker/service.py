@@ -71,8 +71,9 @@ _NO_PARAMS = frozenset({"status", "auto_balance", "fault_reset", "cancel", "shut
                         "attach_specimen", "calibration_status", "calibration_reject", "stiffness_status"})
 _DEFERRED = object()        # a handler's result: the reply is sent later, by another thread
 
-#: Longest an idle virtual-clock loop blocks at each tick for a command, s (see Worker.run).
-IDLE_WAIT_S = 0.0002
+#: Longest an idle virtual-clock loop blocks at each tick for a command, s (see Worker.run):
+#: one period of the default 1 kHz, so that idle virtual time runs at about real time.
+IDLE_WAIT_S = 0.001
 
 
 class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigCommands, PlanDriver):
@@ -205,9 +206,9 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
                     # An idle virtual loop blocks at every tick until a command comes or
                     # IDLE_WAIT_S passed: the command and journal threads get the GIL at
                     # once (they waited the interpreter's switch interval behind a loop
-                    # that never sleeps), and idle time runs at ~4× real time instead of
-                    # flat out (three idle servers in one test session took a core and a
-                    # half). While something moves it runs flat out.
+                    # that never sleeps), and idle time runs at about real time instead of
+                    # flat out (an idle server's worker takes ~3 % of a core, not ~45 %:
+                    # test sessions run several). While something moves it runs flat out.
                     self.channel.wait_for_requests(IDLE_WAIT_S)
                 if tick_s >= next_gc and compute_s < 0.3 * self.clock.period_s:
                     gc.collect(0)        # the young generation, in this tick's slack

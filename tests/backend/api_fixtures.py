@@ -277,14 +277,16 @@ def _create_users(api: Api) -> None:
 def running_app(data_dir: Path, live: bool = False, **settings_overrides):
     """The backend with its worker and plant; yields an :class:`Api` with users made.
 
+    The worker runs on the virtual clock unless ``worker_clock="realtime"`` is given:
+    idle, a real-time worker and its plant take half a core spinning on their periods.
+
     ``live=True`` serves it with uvicorn (``api.server``) and talks HTTP through httpx;
     otherwise a TestClient runs the lifespan in-process.
     """
     # Health is "ok" whatever the disk of the machine running the tests has free
     # (the low-disk warning has tests of its own).
-    settings_overrides = {**NO_LOW_DISK_WARNING, **settings_overrides}
-    settings = Settings(data_dir=data_dir, admin_password=ADMIN_PASSWORD, worker_clock="realtime",
-                        **settings_overrides)
+    settings_overrides = {**NO_LOW_DISK_WARNING, "worker_clock": "virtual", **settings_overrides}
+    settings = Settings(data_dir=data_dir, admin_password=ADMIN_PASSWORD, **settings_overrides)
     before = clean_up(settings)                      # a previous crashed run of the same folder
     assert not any(before.values()), f"left over before the start: {before}"
     app = create_app(settings)

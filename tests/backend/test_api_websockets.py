@@ -38,7 +38,8 @@ FORBIDDEN, NOT_IN_CONTROL, WORKER_REFUSED, SESSION_ENDED = -32001, -32002, -3200
 
 @pytest.fixture(scope="module")
 def api(tmp_path_factory):
-    with running_app(tmp_path_factory.mktemp("api-ws") / "data", live=True) as api:
+    # the real-time clock: the rates are checked against the worker's own time
+    with running_app(tmp_path_factory.mktemp("api-ws") / "data", live=True, worker_clock="realtime") as api:
         yield api
 
 

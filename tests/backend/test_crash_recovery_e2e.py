@@ -236,7 +236,8 @@ class PlantView:
 
 
 def test_a_killed_worker_is_restarted_and_the_box_holds_meanwhile(tmp_path, monkeypatch):
-    with running_app(tmp_path / "data") as api:
+    # the real-time clock: its plant is a process of its own, which outlives the worker
+    with running_app(tmp_path / "data", worker_clock="realtime") as api:
         api.ready()
         api.step([1e-3, 0, 0, 0, 0, 0])               # off zero and loaded: a restart that moved it shows
         supervisor = api.app.state.supervisor
