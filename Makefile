@@ -39,7 +39,7 @@ lint: install
 # timing test in the tree pytest exits 5 ("no tests ran"), which passes; the main step
 # has no such exemption, and tests/conftest.py fails a whole-tree run that collects
 # fewer than COLLECTION_FLOOR tests.
-TEST_WORKERS ?= 2
+TEST_WORKERS ?= 3
 test: install
 	@seed=$${TEST_SEED:-$$(od -An -N4 -tu4 /dev/urandom | tr -d ' ')}; \
 	    echo "random order seed $$seed (TEST_SEED=$$seed make test repeats it)"; \

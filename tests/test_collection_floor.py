@@ -70,3 +70,44 @@ def test_rerunning_the_last_failures_is_not_guarded(tmp_path):
                            capture_output=True, text=True, timeout=120)
     assert again.returncode == pytest.ExitCode.TESTS_FAILED, again.stdout + again.stderr
     assert "1 failed" in again.stdout and "COLLECTION_FLOOR" not in again.stdout + again.stderr
+
+
+def _grouped_tree(root: Path) -> Path:
+    """Two shared-server directories and three plain ones, each with two modules of three tests."""
+    (root / "tests").mkdir()
+    (root / "pyproject.toml").write_text('[tool.pytest.ini_options]\ntestpaths = ["tests"]\n')
+    shutil.copy(CONFTEST, root / "tests" / "conftest.py")
+    for folder in ("alpha", "browser", "gamma", "remote", "zeta"):
+        (root / "tests" / folder).mkdir()
+        for module in ("one", "two"):
+            (root / "tests" / folder / f"test_{folder}_{module}.py").write_text(
+                "".join(f"def test_{k}():\n    pass\n\n" for k in range(3)))
+    return root
+
+
+def test_shared_server_directories_run_first_and_whole_and_the_rest_in_a_random_order(tmp_path):
+    root = _grouped_tree(tmp_path)
+    orders = []
+    for seed in (1, 2, 3):
+        run = _pytest(root, "-p", "randomly", f"--randomly-seed={seed}", "tests/alpha", "tests/browser",
+                      "tests/gamma", "tests/remote", "tests/zeta")
+        assert run.returncode == pytest.ExitCode.OK, run.stdout + run.stderr
+        ids = [line for line in run.stdout.splitlines() if "::" in line]
+        folders = [line.split("/")[1] for line in ids]
+        assert len(ids) == 30
+        assert set(folders[:12]) == {"browser", "remote"}                # first,
+        for shared in ("browser", "remote"):                             # each whole
+            at = [k for k, folder in enumerate(folders) if folder == shared]
+            assert at == list(range(at[0], at[0] + 6)), folders
+        orders.append(ids)
+    assert len({tuple(order) for order in orders}) > 1                    # and the order is random
+
+
+def test_a_module_is_its_own_xdist_group_and_a_shared_server_directory_one():
+    class Item:
+        def __init__(self, path):
+            self.path = conftest.TESTS_DIR / path
+
+    assert conftest._run_group(Item("backend/test_api_routes.py")) == "backend/test_api_routes.py"
+    assert conftest._run_group(Item("browser/test_control.py")) == conftest._run_group(Item("browser/test_shell.py"))
+    assert conftest._run_group(Item("remote/test_tls.py")) == "remote"

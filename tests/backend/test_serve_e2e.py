@@ -32,8 +32,12 @@ def _free_port() -> int:
 
 
 class Server:
-    def __init__(self, data_dir: Path):
+    """``lbcb-om serve`` on the real-time clock (as a lab runs it) or, with ``clock="virtual"``,
+    on the virtual one."""
+
+    def __init__(self, data_dir: Path, clock: str = "realtime"):
         self.data_dir = data_dir
+        self.clock = clock
         self.port = _free_port()
         self.base = f"http://127.0.0.1:{self.port}"
         self.process: subprocess.Popen | None = None
@@ -45,7 +49,7 @@ class Server:
         log = open(self.data_dir.parent / f"serve-{self.port}.log", "ab")
         self.process = subprocess.Popen(
             [sys.executable, "-m", "backend.cli", "serve", "--data-dir", str(self.data_dir),
-             "--port", str(self.port)], env=env, stdout=log, stderr=subprocess.STDOUT,
+             "--port", str(self.port), "--clock", self.clock], env=env, stdout=log, stderr=subprocess.STDOUT,
             start_new_session=True)
         self.wait(lambda h: h["status"] == "ok", timeout_s=60)
 
@@ -85,8 +89,8 @@ class Server:
 
 
 @pytest.fixture
-def server(tmp_path):
-    srv = Server(tmp_path / "data")
+def server(tmp_path, request):
+    srv = Server(tmp_path / "data", getattr(request, "param", "realtime"))
     yield srv
     srv.stop()
     _kill_leftovers(srv.settings)
@@ -139,11 +143,14 @@ def _prepare(client: httpx.Client) -> int:
     return run.json()["id"]
 
 
+# The virtual clock: nothing here needs wall-clock time (the killed backend below runs on
+# the real-time clock, as a lab's does).
+@pytest.mark.parametrize("server", ["virtual"], indirect=True)
 def test_a_real_sequence_through_serve(server):
     server.start()
     client = server.client()
     run_id = _prepare(client)
-    # mixed mode's first K, measured on the pier (short ramps: the clock is real time)
+    # mixed mode's first K, measured on the pier (short ramps)
     _command(client, "measure_stiffness", ramp={"ramp_time_s": 0.2, "hold_time_s": 0.1, "tolerance_m": [3e-6] * 6})
     _wait_status(client, lambda s: s["phase"] == "idle" and s["initial_stiffness"] == "measured", timeout_s=90)
     targets = [(0.5e-3, 1500.0), (1.0e-3, 1500.0), (0.0, 1500.0)]     # x in m, Fz in N (load control)
