@@ -103,8 +103,12 @@ def _kill_leftovers(settings: Settings) -> None:
     supervisor = WorkerSupervisor(settings)
     pid = supervisor._running_worker()
     if pid is not None:
+        from control_worker.processes import pid_alive
+
         os.kill(pid, signal.SIGTERM)
-        time.sleep(1.0)
+        deadline = time.monotonic() + 10.0
+        while pid_alive(pid) and time.monotonic() < deadline:     # its segments go as it exits
+            time.sleep(0.05)
     from control_worker.simulation.plant_process import stop
 
     stop(supervisor.plant_link)
