@@ -147,7 +147,18 @@ def test_text_site_sends_the_api_key(keyed_gateway):
         site.close()
 
 
+def _at_zero(station) -> None:
+    """The station's box back at zero, wherever the module's test before left it: the binary
+    element's displacements count from where its session opened, the column's force from zero."""
+    site = TextProtocolSite("127.0.0.1", station.text_port)
+    try:
+        _assert_reached(site.step([0.0] * 6, DISPLACEMENT).measured, [0.0] * 6)
+    finally:
+        site.close()
+
+
 def test_binary_site_steps_and_stiffness(station):
+    _at_zero(station)
     site = BinaryProtocolSite("127.0.0.1", station.binary_port)
     try:
         # the worker's Broyden Jacobian, from the column's elastic stiffness
