@@ -207,8 +207,9 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
                     # IDLE_WAIT_S passed: the command and journal threads get the GIL at
                     # once (they waited the interpreter's switch interval behind a loop
                     # that never sleeps), and idle time runs at about real time instead of
-                    # flat out (an idle server's worker takes ~3 % of a core, not ~45 %:
-                    # test sessions run several). While something moves it runs flat out.
+                    # flat out (an idle worker with its simulated box takes ~14 % of a core,
+                    # ~31 % at a fifth of a period, ~45 % flat out: test sessions run
+                    # several). While something moves it runs flat out.
                     self.channel.wait_for_requests(IDLE_WAIT_S)
                 if tick_s >= next_gc and compute_s < 0.3 * self.clock.period_s:
                     gc.collect(0)        # the young generation, in this tick's slack
