@@ -175,6 +175,11 @@ def test_binary_site_steps_and_stiffness(station):
 
 
 def test_binary_site_refused_step_ends_the_session(station):
+    before = TextProtocolSite("127.0.0.1", station.text_port)
+    try:
+        held, _ = before.measured()                    # wherever the module's test before left it
+    finally:
+        before.close()
     site = BinaryProtocolSite("127.0.0.1", station.binary_port)
     with pytest.raises(RemoteRefused, match="ended the session"):
         site.step([0.05, 0.0, 0.0, 0.0, 0.0, 0.0], DISPLACEMENT)
@@ -186,7 +191,7 @@ def test_binary_site_refused_step_ends_the_session(station):
     again = TextProtocolSite("127.0.0.1", station.text_port)
     try:
         pose, _ = again.measured()
-        assert abs(pose[0]) < POSE_TOLERANCE_M
+        _assert_reached(pose, held)
     finally:
         again.close()
 
