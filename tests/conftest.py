@@ -53,9 +53,18 @@ def _run_group(item: pytest.Item) -> str:
     """The xdist group ``--dist loadgroup`` sends to one worker whole: a shared-server
     directory, else the test's module (its module-scoped servers and workers start once)."""
     relative = item.path.relative_to(TESTS_DIR)
-    if relative.parts[0] in SHARED_SERVER_DIRS:
+    if relative.parts[0] in SHARED_SERVER_DIRS and _uses_shared_server(item):
         return relative.parts[0]
     return relative.as_posix()
+
+
+def _uses_shared_server(item: pytest.Item) -> bool:
+    """Whether a test in a shared-server directory asks for that server: ``browser/``
+    modules that start a server of their own (a restart, a fresh database) run as their
+    own group, in parallel with the rest."""
+    if item.path.relative_to(TESTS_DIR).parts[0] != "browser":
+        return True
+    return "server" in getattr(item, "fixturenames", ())
 
 
 def pytest_deselected(items):

@@ -79,9 +79,12 @@ def _grouped_tree(root: Path) -> Path:
     shutil.copy(CONFTEST, root / "tests" / "conftest.py")
     for folder in ("alpha", "browser", "gamma", "remote", "zeta"):
         (root / "tests" / folder).mkdir()
+        uses = "server" if folder == "browser" else ""
         for module in ("one", "two"):
             (root / "tests" / folder / f"test_{folder}_{module}.py").write_text(
-                "".join(f"def test_{k}():\n    pass\n\n" for k in range(3)))
+                "".join(f"def test_{k}({uses}):\n    pass\n\n" for k in range(3)))
+    (root / "tests" / "browser" / "conftest.py").write_text(
+        "import pytest\n\n\n@pytest.fixture(scope='session')\ndef server():\n    return None\n")
     return root
 
 
@@ -105,9 +108,12 @@ def test_shared_server_directories_run_first_and_whole_and_the_rest_in_a_random_
 
 def test_a_module_is_its_own_xdist_group_and_a_shared_server_directory_one():
     class Item:
-        def __init__(self, path):
+        def __init__(self, path, fixturenames=("server",)):
             self.path = conftest.TESTS_DIR / path
+            self.fixturenames = fixturenames
 
     assert conftest._run_group(Item("backend/test_api_routes.py")) == "backend/test_api_routes.py"
     assert conftest._run_group(Item("browser/test_control.py")) == conftest._run_group(Item("browser/test_shell.py"))
+    # a browser module with a server of its own is a group of its own
+    assert conftest._run_group(Item("browser/test_restart.py", ())) == "browser/test_restart.py"
     assert conftest._run_group(Item("remote/test_tls.py")) == "remote"

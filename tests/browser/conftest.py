@@ -12,6 +12,9 @@
   ``role`` through ``POST /api/auth/login`` (the session cookie lands in the context),
   opened at ``route`` and returned once the shell shows the user
   (``<body data-user="...">``). Its contexts are closed after the test.
+- A module that needs a server of its own (a restart, a fresh database, two operators'
+  control handover) starts one with ``served()`` and opens pages with ``page_opener``;
+  ``tests/conftest.py`` then runs it as its own group, beside the shared server's tests.
 
 Mark browser tests ``@pytest.mark.browser``.
 """
@@ -44,7 +47,6 @@ CREDENTIALS = {
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 30.0
 READY_TIMEOUT_MS = 20_000
-BROWSER_DIR = Path(__file__).resolve().parent
 _SHARED: list[Server] = []     # the session's shared server, once started
 
 
@@ -178,7 +180,7 @@ def server():
 @pytest.hookimpl(trylast=True)
 def pytest_runtest_teardown(item, nextitem):
     """After the last browser test (its fixtures torn down), stop the shared server."""
-    if _SHARED and (nextitem is None or BROWSER_DIR not in nextitem.path.parents):
+    if _SHARED and (nextitem is None or "server" not in getattr(nextitem, "fixturenames", ())):
         _SHARED[0].stop()
 
 
@@ -215,23 +217,36 @@ def _box_released(request):
     yield
 
 
-@pytest.fixture
-def page_as(browser, server):
-    """``page_as(role, route="#/monitor", viewport=None)`` → a logged-in Playwright page."""
+@contextlib.contextmanager
+def page_opener(browser, instance: Server):
+    """``open_page(role, route="#/monitor", viewport=None)`` → a logged-in Playwright page
+    on ``instance``, each in a context of its own, closed on leaving.
+
+    The shared server's tests use :func:`page_as`; a module with a server of its own
+    (``with served() as instance``) uses this on it."""
     contexts = []
 
     def open_page(role: str, route: str = "#/monitor", viewport: dict | None = None):
-        username, password = server.credentials[role]
+        username, password = instance.credentials[role]
         context = browser.new_context(viewport=viewport or VIEWPORT)
         contexts.append(context)
-        response = context.request.post(f"{server.url}/api/auth/login",
+        response = context.request.post(f"{instance.url}/api/auth/login",
                                         data={"username": username, "password": password})
         assert response.ok, f"login as {role} failed: {response.status} {response.text()}"
         page = context.new_page()
-        page.goto(f"{server.url}/{route}")
+        page.goto(f"{instance.url}/{route}")
         page.wait_for_selector(f'body[data-user="{username}"]', state="attached", timeout=READY_TIMEOUT_MS)
         return page
 
-    yield open_page
-    for context in contexts:
-        context.close()
+    try:
+        yield open_page
+    finally:
+        for context in contexts:
+            context.close()
+
+
+@pytest.fixture
+def page_as(browser, server):
+    """``page_as(role, route="#/monitor", viewport=None)`` → a logged-in Playwright page."""
+    with page_opener(browser, server) as open_page:
+        yield open_page
