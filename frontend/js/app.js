@@ -20,8 +20,9 @@ const ROUTES = {
   archive: "Archive",
   view3d: "3D view",
   invitations: "Invitations",
+  users: "Users",
 };
-const ADMIN_ROUTES = new Set(["invitations"]);   // not in the navigation of other roles
+const ADMIN_ROUTES = new Set(["invitations", "users"]);   // not in the navigation of other roles
 const DEFAULT_ROUTE = "monitor";
 const STALE_CHECK_MS = 250;
 
