@@ -49,6 +49,7 @@ DOMAIN_ERRORS: dict[type[Exception], tuple[int, int]] = {
     runs.RunNotFound: (404, NOT_FOUND),
     runs.RunAlreadyOpen: (409, REFUSED),
     runs.NoOpenRun: (409, REFUSED),
+    runs.RunNotReopenable: (409, REFUSED),
     runs.InvalidRun: (422, INVALID_PARAMS),
     hybrid_archive.HybridRunNotFound: (404, NOT_FOUND),
     hybrid_archive.HybridRunRefused: (409, REFUSED),

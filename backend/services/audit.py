@@ -2,7 +2,7 @@
 
 Kinds in use: ``login``, ``login-failed``, ``logout``, ``user-create``,
 ``user-change``, ``control-claim``, ``control-takeover``, ``control-release``,
-``configuration-save``, ``run-start``, ``run-stop``, ``run-interrupted``, and
+``configuration-save``, ``run-start``, ``run-stop``, ``run-interrupted``, ``run-reopen``, and
 for the API layer ``limit-trip``, ``mode-change``, ``setting-change``,
 ``command``. A kind is at most 32 characters.
 
@@ -41,7 +41,7 @@ _ELLIPSIS = "…"
 
 # What viewers read: the kinds, and the prefixes of kinds, of the test's own events.
 VIEWER_KINDS = frozenset({
-    "command", "run-start", "run-stop", "run-interrupted", "control-claim", "control-takeover",
+    "command", "run-start", "run-stop", "run-interrupted", "run-reopen", "control-claim", "control-takeover",
     "control-release", "configuration-save", "setting-change", "limits-change", "limit-trip", "mode-change",
     "journal-rejected"})
 VIEWER_KIND_PREFIXES = ("calibration-", "hybrid-", "remote-")

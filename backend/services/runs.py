@@ -5,6 +5,8 @@ snapshot of the configuration it ran with, so editing the configuration later
 does not change the record. Exit statuses: ``success``, ``aborted`` (stopped by
 the operator), ``failed`` (a limit trip, a fault) and ``interrupted`` (the
 backend stopped while the run was open: :func:`interrupt_open_runs` on start).
+An interrupted run can be reopened (:func:`reopen_run`) while no other run is
+open, so that a test goes on in the run it started in after a restart.
 """
 
 from __future__ import annotations
@@ -28,6 +30,10 @@ class RunAlreadyOpen(RuntimeError):
 
 class NoOpenRun(RuntimeError):
     """No run is open."""
+
+
+class RunNotReopenable(RuntimeError):
+    """Only a run closed as ``interrupted`` is reopened."""
 
 
 class RunNotFound(LookupError):
@@ -135,3 +141,39 @@ def interrupt_open_runs(session: Session, reason: str = "the backend stopped whi
                   data={"reason": reason})
     session.commit()
     return len(runs)
+
+
+def reopen_run(session: Session, run_id: int, user: User) -> Run:
+    """Reopen ``run_id``, closed as ``interrupted`` by a restart, while no run is open
+    (audited as ``run-reopen``, with when and why it had been closed).
+
+    The implicit run that caught steps since the restart, if open, is closed
+    first (as a new run closes it); any other open run refuses.
+
+    Raises
+    ------
+    RunNotFound
+    RunNotReopenable
+        The run is open, or it ended otherwise than interrupted.
+    RunAlreadyOpen
+        Another run is open: stop it first.
+    InsufficientRole
+    """
+    require_role(user, "operator")
+    run = get_run(session, run_id)
+    if run.stopped_at is None:
+        raise RunNotReopenable(f"run {run.id} is open already")
+    if run.exit_status != "interrupted":
+        raise RunNotReopenable(f"run {run.id} ended {run.exit_status}, not interrupted: only an interrupted "
+                               "run is reopened (start a new run instead)")
+    current = open_run(session)
+    if current is not None and current.specimen_name != IMPLICIT_RUN_NAME:
+        raise RunAlreadyOpen(f"run {current.id} is open: stop it before reopening run {run.id}")
+    if current is not None:
+        stop_run(session, "success", f"superseded by the reopened run {run.id}", user=user)
+    closed = {"stopped_at": run.stopped_at.isoformat(), "reason": run.reason}
+    run.stopped_at, run.exit_status, run.reason = None, None, None
+    audit.add(session, "run-reopen", f"run {run.id} reopened by {user.username} (it was interrupted)",
+              user=user, run=run, data={"interrupted": closed})
+    session.commit()
+    return run

@@ -42,6 +42,13 @@ def stop_run(body: RunStop, session: SessionDep, user: ControllingUser):
     return runs.stop_run(session, body.exit_status, body.reason, user=user)
 
 
+@router.post("/{run_id}/reopen", response_model=RunPublic)
+def reopen_run(run_id: RunId, session: SessionDep, user: ControllingUser):
+    """Reopen a run a restart closed as interrupted (409 if it was not, or another run
+    is open); needs control, like starting one."""
+    return runs.reopen_run(session, run_id, user)
+
+
 @router.get("/{run_id}", response_model=RunPublic)
 def get_run(run_id: RunId, session: SessionDep, user: ViewerUser):
     return runs.get_run(session, run_id)
