@@ -13,9 +13,10 @@ import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
 
 from backend.services.configurations import MAX_NAME_LENGTH as MAX_CONFIGURATION_NAME_LENGTH
+from backend.services.control import MAX_REASON_LENGTH
 from backend.services.runs import MAX_SPECIMEN_NAME_LENGTH
 from backend.services.users import MAX_PASSWORD_LENGTH
 
@@ -204,3 +205,43 @@ class ControlState(BaseModel):
 
 class CommandResult(BaseModel):
     result: Any
+
+
+# ---- control handover (backend.services.control_handover) ---------------------------------------
+TakeoverReasonText = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1,
+                                                      max_length=MAX_REASON_LENGTH)]
+
+
+class TakeoverReason(BaseModel):
+    """Why an admin takes control over (``POST /api/control/claim?force=true``)."""
+
+    reason: TakeoverReasonText
+
+
+class ControlRequestPublic(BaseModel):
+    by: str
+    to: str
+    deadline: datetime
+    timeout_s: float
+    seconds_left: float
+
+
+class ControlNotice(BaseModel):
+    """A handover each page concerned says once (its ``seq`` grows), ``age_s`` seconds old."""
+
+    seq: int
+    kind: str
+    message: str
+    age_s: float
+
+
+class ControlView(BaseModel):
+    """``GET /api/control``: the holder since when, the request waiting for their answer, the
+    notices of the last minute for the reader, and the handover's timings (s)."""
+
+    holder: str | None
+    since: datetime | None
+    request: ControlRequestPublic | None
+    notices: list[ControlNotice]
+    request_timeout_s: float
+    socket_watchdog_s: float
