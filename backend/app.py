@@ -6,7 +6,7 @@ migrations to head, the first admin, the worker started (or an external one
 used), runs left open by a previous backend marked interrupted (and hybrid runs
 it left running), the bridge (heartbeats, steps → database → ack), the telemetry
 hub, the 3D view (viser on 127.0.0.1, :mod:`backend.viser_view`), the supervised
-background tasks (telemetry reader, archive, session purge, disk-space watch;
+background tasks (telemetry reader, archive, session purge, control watch, disk-space watch;
 see :mod:`backend.runtime.tasks`), and the hybrid-run engine
 (:mod:`backend.services.hybrid_runs`). Shut-down in reverse, and a start that
 fails half-way stops what it had started.
@@ -41,6 +41,7 @@ from backend.runtime import disk_space
 from backend.runtime.archive import run_archive
 from backend.runtime.bridge import WorkerBridge
 from backend.runtime.commit_writer import CommitWriter
+from backend.runtime.control_watch import ControlWatch
 from backend.runtime.gateway_link import GatewayLink
 from backend.runtime.session_purge import purge_sessions
 from backend.runtime.step_store import StepStore
@@ -49,6 +50,7 @@ from backend.runtime.tasks import BackgroundTasks
 from backend.runtime.telemetry import TelemetryHub
 from backend.runtime.watchers import Watchers
 from backend.services import hybrid_archive
+from backend.services.control_handover import Handover
 from backend.services import runs as run_service
 from backend.services import users as user_service
 from backend.services import worker_settings
@@ -129,6 +131,7 @@ async def lifespan(app: FastAPI):
         background.start("archive", lambda: run_archive(app.state.telemetry, app.state.sessionmaker,
                                                         settings.archive_rate_hz))
         background.start("session-purge", lambda: purge_sessions(app.state.sessionmaker, settings))
+        background.start("control-watch", ControlWatch(app).run)     # a holder who left: hold, release
         background.start("disk-space", lambda: disk_space.watch(settings))
         # Hybrid runs (backend.services.hybrid_runs): stopped first, while the bridge and the
         # telemetry that a step on the box needs are still there.
@@ -166,6 +169,7 @@ def create_app(settings: Settings, start_worker: bool = True, gateway: dict | No
     app.state.remote_control = RemoteControl(enabled=remote_control, token=secrets.token_urlsafe(32))
     app.state.settings = settings
     app.state.watchers = Watchers()     # who has a telemetry socket open (backend.runtime.watchers)
+    app.state.handover = Handover(settings.control_request_timeout_s)   # requests for control, notices
     # estop before commands: POST /api/commands/estop takes its own path (backend.api.estop)
     for module in (health, auth, users, control, settings_routes, configurations, runs, events, calibration,
                    estop, commands, gateway_routes, hybrid_routes, invitation_routes, invitation_links,

@@ -58,7 +58,7 @@ def record_demo_hybrid_run(server: Server) -> None:
     """The first seconds of a shipped hybrid example (its simulated site: no box needed), run
     to the end, for the hybrid page's plots."""
     with server.client("admin") as admin:
-        assert admin.post("/api/control/claim", params={"force": "true"}).status_code == 200
+        assert admin.post("/api/control/claim", params={"force": "true", "reason": "test set-up"}).status_code == 200
         example = {e["name"]: e["model"] for e in admin.get("/api/hybrid/examples").json()}[HYBRID_DEMO]
         example["integrator"]["steps"] = HYBRID_DEMO_STEPS
         run = admin.post("/api/hybrid/runs", json={"model": example})

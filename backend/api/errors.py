@@ -21,8 +21,8 @@ from fastapi.responses import JSONResponse
 
 from backend.api.commands import CommandForbidden, CommandNeedsControl, UnknownCommand
 from backend.runtime.bridge import WorkerUnavailable
-from backend.services import (auth, configurations, control, hybrid_archive, invitations, remote_control, runs,
-                              samples, users, worker_settings)
+from backend.services import (auth, configurations, control, control_handover, hybrid_archive, invitations,
+                              remote_control, runs, samples, users, worker_settings)
 from control_worker.worker.client import WorkerError
 
 log = logging.getLogger(__name__)
@@ -42,6 +42,7 @@ DOMAIN_ERRORS: dict[type[Exception], tuple[int, int]] = {
     CommandNeedsControl: (409, NOT_IN_CONTROL),
     control.NotInControl: (409, NOT_IN_CONTROL),
     control.ControlHeld: (409, REFUSED),
+    control_handover.HandoverRefused: (409, REFUSED),
     remote_control.RemoteRefused: (409, REFUSED),
     configurations.ConfigurationNotFound: (404, NOT_FOUND),
     configurations.InvalidConfiguration: (422, INVALID_PARAMS),

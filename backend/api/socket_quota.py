@@ -45,6 +45,10 @@ class SocketQuota:
         self._open[key] = held + 1
         return True
 
+    def open_sockets(self, key: str) -> int:
+        """How many sockets of ``key``'s session are open (the control watchdog asks)."""
+        return self._open.get(key, 0)
+
     def release(self, key: str) -> None:
         """Give back a slot :meth:`acquire` took."""
         held = self._open.get(key, 0) - 1

@@ -33,6 +33,11 @@ class Settings(BaseSettings):
     session_hours: float = Field(12.0, gt=0, description="a session's lifetime from the login, h")
     session_idle_minutes: float = Field(30.0, gt=0, description="a session unused this long ends, min")
     session_purge_interval_s: float = Field(3600.0, gt=0, description="how often ended sessions are deleted, s")
+    control_request_timeout_s: float = Field(30.0, gt=0, le=600,
+                                             description="a request for control lapses unanswered after this, s")
+    control_socket_watchdog_s: float = Field(20.0, gt=0, le=3600,
+                                             description="the holder's pages all closed this long: control is "
+                                                         "released and the box holds, s")
     low_disk_free_bytes: int = Field(2**30, ge=0, description="less free space in the data folder warns, B")
     low_disk_free_fraction: float = Field(0.05, ge=0, lt=1,
                                           description="a smaller free fraction of its disk warns too")

@@ -242,7 +242,7 @@ def test_estop_works_for_any_operator_without_control(api):
     assert stopped["pressure"] == "off" and stopped["fault"] == "e-stop"
     event = api.get("/api/events", params={"kind": "command"}).json()[0]
     assert event["message"] == "operator2: estop"
-    assert api.get("/api/control").json() == {"holder": "admin"}     # control did not move
+    assert api.get("/api/control").json()["holder"] == "admin"     # control did not move
     # only the holder resets the fault
     assert api.post("/api/commands/fault_reset", "operator2").status_code == 409
     assert api.post("/api/commands/fault_reset", "admin").status_code == 200

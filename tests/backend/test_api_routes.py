@@ -184,25 +184,26 @@ def test_user_patch_refusals(api):
 # ---- control ------------------------------------------------------------------------------------
 def test_control_claim_release_conflict_and_admin_takeover(api):
     api.nobody_in_control()
-    assert api.get("/api/control", "viewer1").json() == {"holder": None}
+    assert api.get("/api/control", "viewer1").json()["holder"] == None
     assert api.post("/api/control/claim", "viewer1").status_code == 403
     claimed = api.post("/api/control/claim", "operator1")
     assert claimed.status_code == 200 and claimed.json() == {"holder": "operator1"}
     assert api.post("/api/control/claim", "operator1").status_code == 200        # idempotent
     other = api.post("/api/control/claim", "operator2")
     assert other.status_code == 409 and "operator1 holds control" in other.json()["detail"]
-    assert api.post("/api/control/claim", "operator2", params={"force": "true"}).status_code == 403
+    assert api.post("/api/control/claim", "operator2", params={"force": "true", "reason": "test set-up"}).status_code == 403
     assert api.post("/api/control/release", "operator2").status_code == 409
-    assert api.get("/api/control").json() == {"holder": "operator1"}
+    assert api.get("/api/control").json()["holder"] == "operator1"
     # an admin takes over (audited), then gives it back
-    taken = api.post("/api/control/claim", "admin", params={"force": "true"})
+    taken = api.post("/api/control/claim", "admin", params={"force": "true", "reason": "test set-up"})
     assert taken.status_code == 200 and taken.json() == {"holder": "admin"}
-    assert api.get("/api/control", "operator1").json() == {"holder": "admin"}
+    assert api.get("/api/control", "operator1").json()["holder"] == "admin"
     assert api.post("/api/control/release", "operator1").status_code == 409
     released = api.post("/api/control/release", "admin")
     assert released.status_code == 200 and released.json() == {"holder": None}
     takeover = _events(api, "control-takeover")
-    assert takeover and takeover[0]["data"] == {"previous": "operator1"}
+    assert takeover and takeover[0]["data"]["previous"] == "operator1"
+    assert takeover[0]["data"]["reason"] == "test set-up"
     assert any(e["message"] == "operator1 took control" for e in _events(api, "control-claim"))
     assert any(e["message"] == "admin released control" for e in _events(api, "control-release"))
 
@@ -214,7 +215,7 @@ def test_demoting_or_disabling_the_holder_releases_control(api):
     headers = {"Authorization": f"Bearer {api.login('lease-holder', 'lease-password-1')}"}
     assert api.http.post("/api/control/claim", headers=headers).status_code == 200
     assert api.patch("/api/users/lease-holder", json={"role": "viewer"}).status_code == 200
-    assert api.get("/api/control").json() == {"holder": None}
+    assert api.get("/api/control").json()["holder"] == None
     assert api.post("/api/control/claim", "operator1").status_code == 200       # nobody is locked out
     api.nobody_in_control()
     # the same for a disabled account
@@ -222,13 +223,13 @@ def test_demoting_or_disabling_the_holder_releases_control(api):
     headers = {"Authorization": f"Bearer {api.login('lease-holder', 'lease-password-1')}"}
     assert api.http.post("/api/control/claim", headers=headers).status_code == 200
     assert api.patch("/api/users/lease-holder", json={"disabled": True}).status_code == 200
-    assert api.get("/api/control").json() == {"holder": None}
+    assert api.get("/api/control").json()["holder"] == None
     released = [e for e in _events(api, "control-release") if (e["data"] or {}).get("username") == "lease-holder"]
     assert [e["data"]["reason"] for e in released] == ["account disabled", "role changed to viewer"]
     # a promotion or an operator's other changes leave a lease alone
     api.give_control("operator1")
     assert api.patch("/api/users/operator1", json={"role": "operator"}).status_code == 200
-    assert api.get("/api/control").json() == {"holder": "operator1"}
+    assert api.get("/api/control").json()["holder"] == "operator1"
     api.nobody_in_control()
 
 
@@ -244,7 +245,7 @@ def test_control_of_a_holder_whose_sessions_ended_can_be_claimed(api):
     try:
         claimed = api.post("/api/control/claim", "operator1")
         assert claimed.status_code == 200, claimed.text
-        assert api.get("/api/control").json() == {"holder": "operator1"}
+        assert api.get("/api/control").json()["holder"] == "operator1"
     finally:
         api.tokens["operator2"] = api.login("operator2")
         api.nobody_in_control()

@@ -79,7 +79,7 @@ def test_task_names_are_unique():
 def test_health_reports_every_task_and_the_disk(tmp_path):
     with app_without_worker(tmp_path / "data") as client:
         health = client.get("/api/health").json()
-        assert set(health["tasks"]) == {"telemetry", "archive", "session-purge", "disk-space"}
+        assert set(health["tasks"]) == {"telemetry", "archive", "session-purge", "control-watch", "disk-space"}
         assert all(task["state"] == "running" for task in health["tasks"].values())
         assert health["disk"]["free_bytes"] > 0 and health["disk"]["low"] is False
 

@@ -247,11 +247,15 @@ def test_admins_may_take_over(session, people):
         control.claim(session, people["operator2"], force=True)
     with pytest.raises(control.ControlHeld):
         control.claim(session, people["admin"])
-    control.claim(session, people["admin"], force=True)
+    with pytest.raises(ValueError, match="needs a reason"):
+        control.claim(session, people["admin"], force=True, reason="  ")
+    assert control.holder(session) is people["operator1"]
+    control.claim(session, people["admin"], force=True, reason="the specimen needs a check")
     assert control.holder(session) is people["admin"]
     event = session.scalars(select(Event).order_by(Event.id.desc())).first()
     assert (event.kind, event.user_id, event.data) == ("control-takeover", people["admin"].id,
-                                                        {"previous": "operator1"})
+                                                        {"previous": "operator1",
+                                                         "reason": "the specimen needs a check"})
 
 
 # ---- audit ------------------------------------------------------------------------------

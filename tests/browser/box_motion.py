@@ -44,7 +44,7 @@ def wait_status(client: httpx.Client, predicate, timeout_s: float = 60.0) -> dic
 def ready_to_move(client: httpx.Client) -> None:
     """Take control (the admin takes over if need be), clear a fault, and bring pressure high
     through the safe start when it is not high already."""
-    assert client.post("/api/control/claim", params={"force": "true"}).status_code == 200
+    assert client.post("/api/control/claim", params={"force": "true", "reason": "test set-up"}).status_code == 200
     status = command(client, "status")
     if status["phase"] == "fault":
         command(client, "fault_reset")
@@ -78,7 +78,7 @@ def measure_stiffness(client: httpx.Client) -> dict:
 def release_the_box(client: httpx.Client) -> None:
     """What every browser test starts from: nothing moving, no fault, nobody in
     control (the admin takes control to get there, then releases it)."""
-    assert client.post("/api/control/claim", params={"force": "true"}).status_code == 200
+    assert client.post("/api/control/claim", params={"force": "true", "reason": "test set-up"}).status_code == 200
     status = command(client, "status")
     if status["phase"] not in ("idle", "fault", "e-stop"):
         command(client, "cancel")

@@ -28,7 +28,7 @@ UI_TIMEOUT_MS = 20_000
 def _give_control(server, role: str) -> None:
     """Control to ``role`` (the admin takes it over from whoever holds it)."""
     with server.client("admin") as admin:
-        assert admin.post("/api/control/claim", params={"force": "true"}).status_code == 200
+        assert admin.post("/api/control/claim", params={"force": "true", "reason": "test set-up"}).status_code == 200
         if role != "admin":
             assert admin.post("/api/control/release").status_code == 200
     if role != "admin":

@@ -86,7 +86,7 @@ def operator_in_control(server):
     with server.client("admin") as admin:
         for run in admin.get("/api/hybrid/runs", params={"limit": 5}).json():
             if run["status"] in ("created", "running", "paused", "interrupted"):
-                admin.post("/api/control/claim", params={"force": "true"})
+                admin.post("/api/control/claim", params={"force": "true", "reason": "test set-up"})
                 admin.post(f"/api/hybrid/runs/{run['id']}/abort")
         release_the_box(admin)
 
@@ -220,7 +220,7 @@ def test_an_invalid_model_file_shows_the_servers_reason_and_creates_nothing(serv
 
 def test_a_viewer_sees_a_run_with_the_controls_disabled(server, page_as):
     with server.client("admin") as admin:
-        assert admin.post("/api/control/claim", params={"force": "true"}).status_code == 200
+        assert admin.post("/api/control/claim", params={"force": "true", "reason": "test set-up"}).status_code == 200
         example = {e["name"]: e["model"] for e in admin.get("/api/hybrid/examples").json()}["sdof-elastic"]
         created = admin.post("/api/hybrid/runs", json={"model": {**example, "integrator": {
             **example["integrator"], "steps": 30}}})
@@ -261,7 +261,7 @@ def test_a_failed_run_shows_its_error(server, page_as):
     """The box at pressure off refuses the first step: the run fails and the page says why."""
     with server.client("admin") as admin:
         try:
-            assert admin.post("/api/control/claim", params={"force": "true"}).status_code == 200
+            assert admin.post("/api/control/claim", params={"force": "true", "reason": "test set-up"}).status_code == 200
             command(admin, "pressure", state="off")
             created = admin.post("/api/hybrid/runs", json={"model": _served_box_model(server)})
             assert created.status_code == 201, created.text

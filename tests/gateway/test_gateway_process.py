@@ -126,7 +126,7 @@ def _remote_control(serve, enabled: bool) -> httpx.Client:
     previous test's session, if any, released. Each test starts from here, so that the
     module's tests pass in any order on the one server they share."""
     client = serve.client()
-    assert client.post("/api/control/claim", params={"force": "true"}).status_code == 200
+    assert client.post("/api/control/claim", params={"force": "true", "reason": "test set-up"}).status_code == 200
     switched = client.post("/api/gateway/remote-control", json={"enabled": enabled})
     assert switched.status_code == 200, switched.text
     _wait(lambda: serve.health()["gateway"]["holder"] is None, what="previous session released")

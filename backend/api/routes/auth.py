@@ -10,7 +10,7 @@ from backend.api.deps import SESSION_COOKIE, CurrentUser, SessionDep, set_sessio
 from backend.api.schemas import LoginRequest, LoginResponse, UserPublic
 from backend.core.login_throttle import retry_after_header
 from backend.api.routes.invitations import GuestPublic
-from backend.services import auth, invitations
+from backend.services import auth, control_handover, invitations
 
 router = APIRouter(prefix="/api/auth", tags=["auth"])
 WRONG_LOGIN = "wrong username or password"
@@ -59,7 +59,12 @@ def _is_user(session, username: str) -> bool:
 
 @router.post("/logout")
 def logout(request: Request, response: Response, session: SessionDep, user: CurrentUser) -> dict:
+    """End the session; a holder of control who logs out leaves the box holding (motion
+    cancelled, pressure unchanged) and control free (:func:`control_handover.session_ended`)."""
     auth.logout(session, token_from(request.headers, request.cookies))
+    if not isinstance(user, invitations.Guest):
+        control_handover.session_ended(request.app.state.handover, request.app.state.bridge, session, user,
+                                       "logged out")
     response.delete_cookie(SESSION_COOKIE, path=request.scope.get("root_path") or "/")
     return {"logged_out": True}
 
