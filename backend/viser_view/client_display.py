@@ -51,6 +51,7 @@ class ClientDisplay:
                           self.slider._impl.uuid: Control(minimum=low, maximum=high)}
         self.nodes = DisplayScene(client.scene, layout)
         self.nodes.build(self.exaggeration)
+        self._drawn: tuple | None = None       # (pose version, mode, exaggeration) its nodes show
 
         @self.colour_by.on_update
         def _(_event) -> None:
@@ -89,7 +90,14 @@ class ClientDisplay:
         self.nodes.remove()
         self.nodes = DisplayScene(self.client.scene, layout)
         self.nodes.build(self.exaggeration)
+        self._drawn = None
 
-    def update(self, pose: RigPose) -> None:
-        """Move and colour this client's nodes (call with the view's lock held)."""
+    def shows(self, version: int) -> bool:
+        """Whether its nodes show pose ``version`` in its current settings (nothing to send)."""
+        return self._drawn == (version, self.mode, self.exaggeration)
+
+    def update(self, pose: RigPose, version: int = 0) -> None:
+        """Move and colour this client's nodes to ``pose`` (the view's pose ``version``;
+        call with the view's lock held)."""
         self.nodes.update(pose, self.mode, self.exaggeration)
+        self._drawn = (version, self.mode, self.exaggeration)

@@ -46,6 +46,11 @@ ROD_FRACTION = 0.6
 GHOST_OPACITY = 0.25
 _STEEL, _ROD, _PLATFORM, _GHOST = (150, 155, 165), (200, 200, 205), (90, 110, 140), (80, 160, 255)
 _SPECIMEN, _FRAME = (190, 170, 140), (120, 120, 120)
+# What a pose must move to be drawn again (RigPose.near): five times the simulated
+# LVDTs' noise at rest (measured: 2 µm and 1e-5 rad standard deviation at the control
+# point), well under what a 1 m scene shows.
+POSE_STEP_M = 2e-5
+POSE_STEP_RAD = 1e-4
 
 
 @dataclass(frozen=True)
@@ -153,6 +158,18 @@ class RigPose:
         ``stroke``, ``force``)."""
         return cls(layout, _row(snapshot, "measured_displacement"), _row(snapshot, "cartesian_target"),
                    _row(snapshot, "stroke"), _row(snapshot, "force"))
+
+    def near(self, other: RigPose) -> bool:
+        """Whether this pose draws as ``other`` does: measured and target poses within
+        :data:`POSE_STEP_M` / :data:`POSE_STEP_RAD` of it (or both not finite alike) and
+        the same colour levels in both modes."""
+        for mine, theirs in ((self.measured, other.measured), (self.target, other.target)):
+            if (mine is None) != (theirs is None):
+                return False
+            if mine is not None and (np.max(np.abs(mine[:3] - theirs[:3])) > POSE_STEP_M
+                                     or np.max(np.abs(mine[3:] - theirs[3:])) > POSE_STEP_RAD):
+                return False
+        return all(self.colours(mode) == other.colours(mode) for mode in colours.MODES)
 
     @cached_property
     def members(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None:

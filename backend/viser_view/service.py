@@ -8,7 +8,12 @@ viser's server checks (:mod:`backend.viser_view.gate`), at most
 The scene is moved by a thread of its own at :data:`UPDATE_RATE_HZ`, from the
 telemetry hub's latest snapshot, so none of viser's work runs on the backend's
 event loop (which carries the e-stops); with nobody watching it updates
-nothing. When the worker's configuration changes the box or the control point,
+nothing. An update is sent only when what is drawn changed: the measured or
+target pose moved beyond the sensors' noise (:meth:`RigPose.near`), a colour
+level changed, a viewer is new or changed its display settings, or
+:data:`KEEPALIVE_S` passed since the last one; a box at rest costs the viewers
+no messages (the simulated LVDTs' noise alone moved every node 20 times a
+second). When the worker's configuration changes the box or the control point,
 the scene is built again.
 
 The rig's geometry is one scene shared by every viewer; the display settings
@@ -41,6 +46,7 @@ from control_worker.worker.config import WorkerConfig
 log = logging.getLogger(__name__)
 
 UPDATE_RATE_HZ = 20.0
+KEEPALIVE_S = 2.0            # the latest pose is sent at least this often, moved or not
 MAX_VIEWERS = 6              # ~1 ms of CPU per viewer an update (plus ~2 ms shared): 8 ms of the 50 ms period
 LOOPBACK = "127.0.0.1"
 
@@ -81,6 +87,9 @@ class ViserView:
         self._client_of_ticket: dict[str, int] = {}      # a relay's ticket -> the viser client it carries
         self._ticket_of_client: dict[int, str] = {}
         self._lock = threading.Lock()               # one scene change at a time (thread, GUI callbacks)
+        self._drawn: RigPose | None = None         # the pose the shared nodes show
+        self._drawn_version = 0                    # counts the poses drawn (a viewer's nodes show one)
+        self._drawn_at = -float("inf")             # when it was drawn (time.monotonic, s)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -194,19 +203,30 @@ class ViserView:
         return True
 
     def refresh(self) -> bool:
-        """One scene update from the latest status; False when there is none."""
-        self.rebuild_if_changed()
+        """One scene update from the latest status; False when there is none.
+
+        The shared nodes move only when the pose is not :meth:`RigPose.near` the one
+        drawn, or :data:`KEEPALIVE_S` has passed; a viewer's own nodes move with them,
+        and also when that viewer is new or changed its colour mode or exaggeration."""
+        layout_changed = self.rebuild_if_changed()
         snapshot = self.status()
         if snapshot is None:
             return False
         with self._lock:
             pose = RigPose.from_status(self.scene.layout, snapshot)
-            # atomic: a scope's messages of one update go out together, viser's loop woken once
-            with self.server.atomic():
-                self.scene.update(pose)
+            now = time.monotonic()
+            if (layout_changed or self._drawn is None or self._drawn.layout is not pose.layout
+                    or now - self._drawn_at >= KEEPALIVE_S or not pose.near(self._drawn)):
+                # atomic: a scope's messages of one update go out together, viser's loop woken once
+                with self.server.atomic():
+                    self.scene.update(pose)
+                self._drawn, self._drawn_at = pose, now
+                self._drawn_version += 1
             for display in list(self._displays.values()):
+                if display.shows(self._drawn_version):
+                    continue
                 with display.client.atomic():
-                    display.update(pose)
+                    display.update(self._drawn, self._drawn_version)
         return True
 
     def _run(self) -> None:
