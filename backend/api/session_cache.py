@@ -124,6 +124,18 @@ class SessionCache:
         self._remember(hash_token(token), found)
         return found
 
+    def forget_user(self, user_id: int, ended: bool) -> None:
+        """What the cache knows of ``user_id``'s sessions is out of date: ``ended`` (their
+        sessions were revoked: disabled, a new password) answers "no session" at once, on
+        these paths too; otherwise (a new role) the next lookup reads the database."""
+        now = self.clock()
+        for key, (_, user) in list(self._entries.items()):
+            if user is not None and user.id == user_id:
+                if ended:
+                    self._entries[key] = (now, None)
+                else:
+                    self._entries.pop(key, None)
+
     def _remember(self, key: str, user: SessionUser | None) -> None:
         now = self.clock()
         if len(self._entries) >= MAX_ENTRIES:
