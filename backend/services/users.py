@@ -17,7 +17,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from backend.core.security import hash_password
-from backend.db.models import ROLES, ControlLease, LoginSession, User
+from backend.db.models import ROLES, ControlLease, Event, LoginSession, User
 from backend.services import audit
 
 USERNAME_PATTERN = re.compile(r"[a-z0-9_.-]{3,32}")
@@ -77,6 +77,16 @@ def get(session: Session, username: str) -> User:
 
 def list_users(session: Session) -> list[User]:
     return list(session.scalars(select(User).order_by(User.username)))
+
+
+def list_accounts(session: Session) -> list[tuple[User, object, int]]:
+    """Every user with their last login (the newest ``login`` event, None if never or
+    purged from the log) and how many sessions they have open, by username."""
+    last_login = dict(session.execute(select(Event.user_id, func.max(Event.time))
+                                      .where(Event.kind == "login").group_by(Event.user_id)).all())
+    open_sessions = dict(session.execute(select(LoginSession.user_id, func.count())
+                                         .group_by(LoginSession.user_id)).all())
+    return [(user, last_login.get(user.id), open_sessions.get(user.id, 0)) for user in list_users(session)]
 
 
 def create_user(session: Session, username: str, password: str, role: str = "viewer",

@@ -1,8 +1,14 @@
+"""User accounts (admin only): list with last login and open sessions, create, and change
+role, enabled state or password (``backend.services.users``: audited, all or nothing, the
+last enabled admin kept). Disabling a user or setting a new password ends their sessions
+at once, the cached ones (e-stop, websockets) included."""
+
 from __future__ import annotations
 
+from datetime import datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Path, status
+from fastapi import APIRouter, Path, Request, status
 
 from backend.api.deps import AdminUser, SessionDep
 from backend.api.schemas import MAX_USERNAME_LENGTH, UserCreate, UserPublic, UserUpdate
@@ -11,9 +17,18 @@ from backend.services import users
 router = APIRouter(prefix="/api/users", tags=["users"])
 
 
-@router.get("", response_model=list[UserPublic])
+class UserAccount(UserPublic):
+    """A user as the admin's Users page lists them."""
+
+    last_login: datetime | None      # the newest login in the event log; None: never (or purged)
+    open_sessions: int
+
+
+@router.get("", response_model=list[UserAccount])
 def list_users(session: SessionDep, admin: AdminUser):
-    return users.list_users(session)
+    return [UserAccount(id=user.id, username=user.username, role=user.role, disabled=user.disabled,
+                        created_at=user.created_at, last_login=last_login, open_sessions=sessions)
+            for user, last_login, sessions in users.list_accounts(session)]
 
 
 @router.post("", response_model=UserPublic, status_code=status.HTTP_201_CREATED)
@@ -23,9 +38,12 @@ def create_user(body: UserCreate, session: SessionDep, admin: AdminUser):
 
 @router.patch("/{username}", response_model=UserPublic)
 def update_user(username: Annotated[str, Path(max_length=MAX_USERNAME_LENGTH)], body: UserUpdate,
-                session: SessionDep, admin: AdminUser):
+                request: Request, session: SessionDep, admin: AdminUser):
     """Change password, role and/or enabled state: all of them or, if one is refused, none."""
     user = users.get(session, username)
     users.update_user(session, user, password=body.password, role=body.role, disabled=body.disabled,
                       changed_by=admin)
+    if body.password is not None or body.disabled or body.role is not None:
+        request.app.state.estop_path.sessions.forget_user(
+            user.id, ended=body.password is not None or bool(body.disabled))
     return user
