@@ -56,6 +56,7 @@ export const api = {
   get: (path) => request("GET", path),
   post: (path, body) => request("POST", path, body),
   put: (path, body) => request("PUT", path, body),
+  patch: (path, body) => request("PATCH", path, body),
   del: (path) => request("DELETE", path),
   /** Fetch `path` and save it as `filename` (a CSV, a JSON export). */
   async download(path, filename) {
