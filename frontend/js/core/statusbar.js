@@ -1,10 +1,12 @@
 // The status bar on every page: box and preset, pressure, phase/step/iteration, who holds
-// control (claim / release / request or take over), latched limit trips with their reset
+// control (claim / release / request, or take over with a reason; a request's prompt to its
+// holder and its wait for the requester: core/handover.js), latched limit trips with their reset
 // and the back-off move, how many are watching (and, for operators, who), and the connection. Trips and faults
 // seen in the telemetry are also toasted.
 
 import { h, clear } from "./dom.js";
 import { watcherList } from "./watcher_list.js";
+import { askReason, handoverLine } from "./handover.js";
 
 // control_worker/worker/service.py PHASES and PRESSURE_CODES, control_worker/limits.py LimitKind (bit order)
 export const PHASES = ["idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
@@ -14,6 +16,8 @@ export const LIMIT_KINDS = ["actuator-stroke", "actuator-force", "cartesian-disp
   "command-increment", "following-error", "sensor", "kinematics", "actuator-command"];
 const NEEDS_RESET = new Set(["fault", "e-stop", "stopped", "watchdog-hold"]);
 const CONTROL_POLL_MS = 2000;
+const CONTROL_POLL_WAITING_MS = 1000;   // while a request concerns this user: its answer shows sooner
+const FRESH_NOTICE_S = 10;              // a page opened this soon after a handover still says it
 const BACK_OFF_POSE = [0, 0, 0, 0, 0, 0];     // the reference pose (m, rad): every band's centre
 
 /** Names of the limit kinds whose bits are set in `bits`. */
@@ -49,7 +53,15 @@ export function mountStatusBar(root, ctx) {
     "Take control of the box");
   const release = button("sb-release", "Release", "operator", () => changeControl("/api/control/release"),
     "Give control back");
-  const request = button("sb-request", "Request", "operator", requestControl, "Ask for control");
+  const request = button("sb-request", "Request", "operator", requestControl,
+    "Ask the holder for control: they accept or decline");
+  const takeover = button("sb-takeover", "Take over", "admin", takeOver,
+    "Take control over from the holder, with a reason (the box holds first)");
+  const handover = handoverLine({
+    accept: () => changeControl("/api/control/request/accept"),
+    decline: () => changeControl("/api/control/request/decline"),
+    withdraw: () => changeControl("/api/control/request/withdraw"),
+  });
   const reset = button("sb-reset", "Reset", "control", resetTrips, "Reset the latched trips and the fault");
   const backOff = button("sb-backoff", "Back off", "control", backOffMove,
     "Move back to the reference pose (zero), inside every band");
@@ -57,12 +69,15 @@ export function mountStatusBar(root, ctx) {
   let previous = null;          // the last sample's phase and limit bits, for the toasts
   let tripped = false;          // a trip was seen: offer the back-off move
   let pollTimer = 0;
+  let tickTimer = 0;
+  let control = null;           // the last GET /api/control answer
+  let lastNotice = null;        // the last handover notice toasted (its seq)
 
   clear(root).append(
     item("Box", box),
     item("Pressure", pressure),
     item("Phase", phase, step),
-    item("Control", holder, claim, release, request),
+    item("Control", holder, claim, release, request, takeover, handover.element),
     item("Limits", limits, reset, backOff),
     item("Watching", watchers, who.element),
     item("Server", connection));
@@ -81,40 +96,72 @@ export function mountStatusBar(root, ctx) {
   function showControl() {
     const me = session.user?.username;
     const who = session.holder;
+    const pending = control?.request ?? null;
     holder.textContent = who === null ? "nobody" : who === me ? `you (${me})` : who;
     holder.classList.toggle("sb-mine", who !== null && who === me);
     claim.hidden = who !== null || !session.isOperator();
     release.hidden = who === null || who !== me;
-    request.hidden = who === null || who === me || !session.isOperator();
-    request.textContent = session.isAdmin() ? "Take over" : "Request";
+    request.hidden = who === null || who === me || !session.isOperator() || session.isAdmin()
+      || pending?.by === me;
+    takeover.hidden = who === null || who === me || !session.isAdmin();
+  }
+
+  /** Toast each handover notice once: those of this poll newer than the last one toasted. */
+  function toastNotices(notices) {
+    for (const notice of notices) {
+      const fresh = lastNotice === null ? notice.age_s <= FRESH_NOTICE_S : notice.seq > lastNotice;
+      if (fresh) {
+        const alarm = notice.kind === "control-session-ended" || notice.kind === "control-takeover";
+        toast(notice.message, alarm ? "error" : "info", { key: `handover-${notice.seq}` });
+      }
+    }
+    const newest = notices.at(-1)?.seq;
+    if (newest !== undefined && (lastNotice === null || newest > lastNotice)) lastNotice = newest;
+    else if (lastNotice === null) lastNotice = 0;
+  }
+
+  function schedulePoll() {
+    clearTimeout(pollTimer);
+    if (stop.signal.aborted) return;          // unmounted while a poll was under way
+    const me = session.user?.username;
+    const waiting = control?.request && (control.request.by === me || control.request.to === me);
+    pollTimer = setTimeout(pollControl, waiting ? CONTROL_POLL_WAITING_MS : CONTROL_POLL_MS);
   }
 
   async function pollControl() {
     try {
-      session.setHolder((await api.get("/api/control")).holder);
+      control = await api.get("/api/control");
+      session.setHolder(control.holder);
+      toastNotices(control.notices);
+      handover.show(control, session.user?.username, performance.now());
     } catch { /* the banner says the server is away; the next poll tries again */ }
     showControl();
+    schedulePoll();
   }
 
-  async function changeControl(path) {
+  async function changeControl(path, body = undefined) {
     try {
-      session.setHolder((await api.post(path)).holder);
+      await api.post(path, body);
     } catch (error) {
       toast(error.message, "error");
-      await pollControl();
     }
-    showControl();
+    await pollControl();
   }
 
   async function requestControl() {
-    if (session.isAdmin()) {
-      await changeControl("/api/control/claim?force=true");
-      return;
-    }
-    // The backend has no hand-over request: say who holds it, and claim it once it is free.
-    await pollControl();
-    if (session.holder === null) await changeControl("/api/control/claim");
-    else toast(`${session.holder} holds control: ask them to release it, then claim it.`, "info");
+    await changeControl("/api/control/request");
+  }
+
+  async function takeOver() {
+    const from = session.holder;
+    const reason = await askReason({
+      title: `Take control over from ${from}?`,
+      details: [`${from}'s motion is cancelled and the box holds where it is; pressure stays as it is.`,
+        `${from} is told your reason; it is kept in the event log.`],
+      confirm: "Take over",
+    });
+    if (reason === null) return;
+    await changeControl("/api/control/claim?force=true", { reason });
   }
 
   async function resetTrips() {
@@ -186,7 +233,7 @@ export function mountStatusBar(root, ctx) {
   window.addEventListener("lbcb-settings-changed", loadBox, { signal: stop.signal });
   loadBox();
   pollControl();
-  pollTimer = setInterval(pollControl, CONTROL_POLL_MS);
+  tickTimer = setInterval(handover.tick, 1000);
 
   return {
     unmount() {
@@ -194,7 +241,8 @@ export function mountStatusBar(root, ctx) {
       offConnection();
       offSession();
       stop.abort();
-      clearInterval(pollTimer);
+      clearTimeout(pollTimer);
+      clearInterval(tickTimer);
       clear(root);
     },
   };
