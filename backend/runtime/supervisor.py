@@ -36,6 +36,7 @@ class WorkerSupervisor:
         self.adopted_pid: int | None = None
         self.restarts = 0
         self.last_error: str | None = None
+        self.started_at: float | None = None    # when the running worker was spawned (epoch s); None: adopted
         self._spawn_pending = False
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
@@ -81,6 +82,7 @@ class WorkerSupervisor:
         with open(log_path, "ab") as log_file:
             self.process = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL,
                                             stdout=log_file, stderr=subprocess.STDOUT)
+        self.started_at = time.time()
         log.info("control worker started, pid %d", self.process.pid)
 
     def _adopted_alive(self) -> bool:
@@ -125,6 +127,13 @@ class WorkerSupervisor:
         self.restarts += 1
         self._spawn()
         self._spawn_pending = False
+
+    @property
+    def pid(self) -> int | None:
+        """The worker's process id (the adopted one, or the one spawned), None before a start."""
+        if self.adopted_pid is not None:
+            return self.adopted_pid
+        return self.process.pid if self.process is not None else None
 
     @property
     def state(self) -> str:

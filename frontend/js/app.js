@@ -1,5 +1,6 @@
-// The shell: login, the hash router with lazily imported pages, the header (navigation,
-// units, user, E-STOP), the status bar, the connection banner and toasts.
+// The shell: login, the hash router with lazily imported pages (a "Loading…" placeholder
+// until a page has something to show), the header (navigation, units, user, Hold and
+// E-STOP), the status bar, the connection and restart banners and toasts.
 
 import { api } from "./core/api.js";
 import { sendCommand, startCommands, stopCommands } from "./core/commands.js";
@@ -9,6 +10,7 @@ import { session } from "./core/session.js";
 import { units } from "./core/units.js";
 import { mountLogin } from "./core/login.js";
 import { mountStatusBar } from "./core/statusbar.js";
+import { watchRestarts } from "./core/restart_banner.js";
 import { toast } from "./core/toasts.js";
 import { watchPermissions } from "./core/permissions.js";
 
@@ -33,11 +35,14 @@ const els = {
   header: document.getElementById("header"),
   statusbar: document.getElementById("statusbar"),
   banner: document.getElementById("banner"),
+  restart: document.getElementById("restart"),
   main: document.getElementById("main"),
 };
 let current = null;          // {name, page} of the mounted page
 let routing = 0;             // increments per navigation: a slow import never mounts over a newer page
 let statusBar = null;
+let restarts = null;
+let loading = null;          // {placeholder, observer} while a page has nothing to show
 let staleTimer = 0;
 const offs = [];
 
@@ -61,6 +66,7 @@ async function navigate() {
   }
   document.title = `${ROUTES[name]} · LBCB Operation Manager`;
   const root = h("section", { class: "page", id: `page-${name}`, "aria-label": ROUTES[name] });
+  showLoading(name, root);
   els.main.append(root);
   try {
     const module = await import(`./pages/${name}.js`);
@@ -72,9 +78,34 @@ async function navigate() {
     root.append(h("p", { class: "page-error" }, `The ${ROUTES[name]} page could not be loaded: ${error.message}`));
     current = { name, root, page: null };
   }
+  if (root.childElementCount > 0) doneLoading();
+}
+
+/** "Loading…" in <main> (aria-busy) until the page's section has its first element: its
+ * module imported and mounted, or, for a page that renders once its data has come, then. */
+function showLoading(name, root) {
+  doneLoading();
+  const placeholder = h("p", { class: "page-loading", id: "page-loading", role: "status" },
+    `Loading the ${ROUTES[name]} page…`);
+  const observer = new MutationObserver(() => {
+    if (root.childElementCount > 0) doneLoading();
+  });
+  observer.observe(root, { childList: true });
+  loading = { placeholder, observer };
+  els.main.setAttribute("aria-busy", "true");
+  els.main.append(placeholder);
+}
+
+function doneLoading() {
+  if (!loading) return;
+  loading.observer.disconnect();
+  loading.placeholder.remove();
+  loading = null;
+  els.main.removeAttribute("aria-busy");
 }
 
 function unmountPage() {
+  doneLoading();
   if (current) {
     try { current.page?.unmount(); } catch (error) { console.error("unmount failed", error); }
     current = null;
@@ -93,6 +124,10 @@ function renderHeader() {
     id: "estop", class: "estop", type: "button", dataset: { needs: "operator" },
     title: "Emergency stop: hydraulics off at once", onclick: emergencyStop,
   }, "E-STOP");
+  const hold = h("button", {
+    id: "hold", class: "hold", type: "button", dataset: { needs: "control" },
+    title: "Hold: cancel the motion; the box holds where it is, pressure stays", onclick: holdMotion,
+  }, "Hold");
   clear(els.header).append(
     h("a", { class: "brand", href: `#/${DEFAULT_ROUTE}` }, "LBCB OM"),
     nav,
@@ -100,15 +135,26 @@ function renderHeader() {
       h("label", { class: "units-label", for: "units" }, "Units"), unitSelect,
       h("span", { class: "who", id: "who" }, `${session.user.username} (${session.user.role})`),
       h("button", { type: "button", id: "logout", class: "quiet", onclick: logout }, "Log out"),
-      estop));
+      h("div", { class: "stop-buttons" }, hold, estop)));
 }
 
 async function emergencyStop() {
   try {
     await sendCommand("estop");
-    toast("E-STOP: hydraulics off", "error");
+    // the status bar's toast of the e-stop phase is the same event (core/toasts.js keys)
+    toast("E-STOP: hydraulics off", "error", { key: "estop" });
   } catch (error) {
     toast(`E-STOP refused: ${error.message}`, "error");
+  }
+}
+
+/** The worker's cancel: the motion (step, plan, function) ends and the box holds where it is. */
+async function holdMotion() {
+  try {
+    await sendCommand("cancel");
+    toast("Holding: motion cancelled", "info");
+  } catch (error) {
+    toast(`Hold refused: ${error.message}`, "error");
   }
 }
 
@@ -133,6 +179,7 @@ async function enter(user) {
   live.start();
   startCommands();
   statusBar = mountStatusBar(els.statusbar, ctx);
+  restarts = watchRestarts(els.restart, ctx);
   offs.push(live.onConnection(showBanner));
   showBanner(true);
   staleTimer = setInterval(checkStale, STALE_CHECK_MS);
@@ -145,6 +192,8 @@ function leave(message) {
   unmountPage();
   statusBar?.unmount();
   statusBar = null;
+  restarts?.stop();
+  restarts = null;
   offs.splice(0).forEach((off) => off());
   clearInterval(staleTimer);
   live.stop();

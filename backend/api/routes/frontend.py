@@ -1,7 +1,7 @@
 """The dashboard: ``frontend/`` served at ``/`` (DESIGN §9).
 
-``GET /`` answers ``frontend/index.html``; ``/js``, ``/css`` and ``/vendor``
-are static mounts of those folders (content types from the file names, path
+``GET /`` answers ``frontend/index.html`` and ``GET /favicon.svg`` the icon beside
+it; ``/js``, ``/css`` and ``/vendor`` are static mounts of those folders (content types from the file names, path
 traversal refused by Starlette). Nothing here needs a login: the page holds no
 data, and everything it shows comes from ``/api`` and ``/ws`` with the session
 cookie. Responses carry ``Cache-Control: no-cache``, so a browser revalidates
@@ -38,14 +38,21 @@ class _RevalidatedStaticFiles(StaticFiles):
 
 
 def install(app: FastAPI, frontend_dir: Path = FRONTEND_DIR) -> None:
-    """Add ``GET /`` and the static mounts to ``app`` (after its API routes)."""
+    """Add ``GET /``, ``GET /favicon.svg`` and the static mounts to ``app`` (after its API routes)."""
     index = frontend_dir / "index.html"
+    icon = frontend_dir / "favicon.svg"
 
     @app.get("/", include_in_schema=False)
     def dashboard():
         if not index.is_file():
             return JSONResponse({"detail": f"no dashboard at {frontend_dir}"}, status_code=404)
         return FileResponse(index, media_type="text/html", headers={"cache-control": CACHE_CONTROL})
+
+    @app.get("/favicon.svg", include_in_schema=False)
+    def favicon():
+        if not icon.is_file():
+            return JSONResponse({"detail": f"no icon at {frontend_dir}"}, status_code=404)
+        return FileResponse(icon, media_type="image/svg+xml", headers={"cache-control": CACHE_CONTROL})
 
     for folder in STATIC_FOLDERS:
         app.mount(f"/{folder}", _RevalidatedStaticFiles(directory=frontend_dir / folder, check_dir=False),

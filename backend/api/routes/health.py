@@ -1,11 +1,21 @@
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
-from sqlalchemy import text
+import time
+import uuid
+from datetime import UTC, datetime
 
+from fastapi import APIRouter, Request
+from sqlalchemy import select, text
+
+from backend.db.models import Run
 from backend.runtime import disk_space
+from backend.services.runs import IMPLICIT_RUN_NAME
 
 router = APIRouter(prefix="/api", tags=["health"])
+# This backend process: a page that sees another id after a reconnection knows the backend
+# restarted (the dashboard's restart banner, frontend/js/core/restart_banner.js).
+BOOT_ID = uuid.uuid4().hex
+BOOTED_AT = time.time()
 
 
 @router.get("/health")
@@ -40,7 +50,38 @@ def health(request: Request) -> dict:
         "database": database,
         "tasks": state.background.report(),
         "disk": disk.report(),
+        "boot": _boot(state),
     }
+
+
+def _when(epoch_s: float | None) -> dict:
+    if epoch_s is None:
+        return {"started_at": None, "uptime_s": None}
+    return {"started_at": datetime.fromtimestamp(epoch_s, UTC).isoformat(),
+            "uptime_s": round(max(0.0, time.time() - epoch_s), 3)}
+
+
+def _boot(state) -> dict:
+    """Which backend and worker processes run, since when, and the runs this backend's start
+    closed as interrupted (by id: their names need a login).
+
+    The worker's start time is known for one the supervisor spawned; an adopted worker (it
+    kept the box through a backend restart) or an external one has none.
+    """
+    supervisor = state.supervisor
+    worker = {"pid": supervisor.pid if supervisor else None,
+              "adopted": bool(supervisor and supervisor.adopted_pid is not None),
+              **_when(supervisor.started_at if supervisor else None)}
+    booted = datetime.fromtimestamp(BOOTED_AT, UTC)
+    try:
+        with state.sessionmaker() as session:
+            interrupted = list(session.scalars(
+                select(Run.id).where(Run.exit_status == "interrupted", Run.stopped_at >= booted,
+                                     Run.specimen_name.is_distinct_from(IMPLICIT_RUN_NAME))
+                .order_by(Run.id)))
+    except Exception:  # noqa: BLE001 - the database's state is reported above
+        interrupted = []
+    return {"backend": {"id": BOOT_ID, **_when(BOOTED_AT)}, "worker": worker, "interrupted_runs": interrupted}
 
 
 def _gateway(state) -> dict:

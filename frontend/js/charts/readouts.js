@@ -55,6 +55,13 @@ export class Readouts {
     this.changed = true;
   }
 
+  /** Forget every value and extreme (the time base started again: a restart). */
+  forget() {
+    this.latest.clear();
+    this.extremes.clear();
+    this.changed = true;
+  }
+
   /** Forget the extremes: min, max and peak start again from the next sample. */
   reset() {
     this.extremes.clear();

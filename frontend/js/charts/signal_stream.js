@@ -3,10 +3,16 @@
 // rate), seeded with the server's history, reconnected automatically (backoff ≤ 1 s).
 // The server answers the first message {signals, rate_hz, history_s} with one
 // {"type": "history", "values": {signal: [rows]}} and then {"type": "sample", "values"}.
+// A restart is told (onRestart) before any row of the new time base is delivered: when the
+// worker's "time" goes back (in the history or a sample), or when live.js sees the backend's
+// or the worker's identity change; then the stream subscribes again for a history of the new
+// time base only. The charts' stores and extremes are cleared there, so old and new never mix.
 
 import { socketUrl } from "../core/base.js";
+import { live } from "../core/live.js";
 
 const MAX_BACKOFF_MS = 1000;
+const RESTART_SEEN_MS = 10000;   // a time base already reset this recently needs no second reset
 
 export class SignalStream {
   /**
@@ -17,19 +23,45 @@ export class SignalStream {
    * @param {(values: object) => void} options.onHistory columns of the ring history
    * @param {(values: object) => void} options.onSample one snapshot of the signals
    * @param {(connected: boolean) => void} [options.onConnection]
+   * @param {() => void} [options.onRestart] the time base started again: forget what was kept
    */
-  constructor({ signals, rateHz, historyS, onHistory, onSample, onConnection = () => {} }) {
+  constructor({ signals, rateHz, historyS, onHistory, onSample, onConnection = () => {}, onRestart = () => {} }) {
     this.signals = signals;
     this.rateHz = rateHz;
     this.historyS = historyS;
     this.onHistory = onHistory;
     this.onSample = onSample;
     this.onConnection = onConnection;
+    this.onRestart = onRestart;
     this.socket = null;
     this.timer = 0;
     this.backoffMs = 100;
     this.closed = false;
+    this.lastTime = null;        // the newest "time" delivered (s)
+    this.restarts = 0;           // time bases left behind
+    this.restartedAt = -Infinity;
+    this.offRestart = live.onRestart((restart) => {
+      if (performance.now() - this.restartedAt < RESTART_SEEN_MS) return;
+      if (!restart.backend && !restart.worker) return;
+      this.restarted();
+      this.restart();
+    });
     this.open();
+  }
+
+  /** Forget the time base: the next rows start a new one. */
+  restarted() {
+    this.lastTime = null;
+    this.restarts += 1;
+    this.restartedAt = performance.now();
+    this.onRestart();
+  }
+
+  /** Tell a restart if `first` (the oldest time about to be delivered) is before the last one. */
+  checkTime(first, last) {
+    if (typeof first !== "number") return;
+    if (this.lastTime !== null && first < this.lastTime) this.restarted();
+    if (typeof last === "number") this.lastTime = last;
   }
 
   open() {
@@ -43,8 +75,11 @@ export class SignalStream {
       if (message.type === "history") {
         this.backoffMs = 100;
         this.onConnection(true);
+        const times = message.values?.time;
+        if (Array.isArray(times) && times.length) this.checkTime(times[0], times[times.length - 1]);
         this.onHistory(message.values);
       } else if (message.type === "sample") {
+        this.checkTime(message.values?.time, message.values?.time);
         this.onSample(message.values);
       }
     };
@@ -75,6 +110,7 @@ export class SignalStream {
 
   close() {
     this.closed = true;
+    this.offRestart();
     clearTimeout(this.timer);
     if (this.socket) {
       const socket = this.socket;

@@ -70,6 +70,7 @@ export class TimeSeriesChart extends StoreChart {
 
   mark(data) {
     this.root.dataset.points = String(data[0].length);
+    this.root.dataset.first = data[0].length ? String(data[0][0]) : "";     // the oldest time shown (s)
     this.root.dataset.last = lastText(data[1]);
   }
 }

@@ -1,7 +1,11 @@
 // The telemetry websocket (/ws/telemetry) shared by the shell and the pages: every
 // signal at 20 Hz, reconnected automatically (backoff ≤ 1 s) so a restarted backend is
 // live again within seconds without a reload. A value older than STALE_AFTER_MS is stale.
+// On every (re)connection the backend's boot id and the worker's pid are read from
+// /api/health: a change, or the worker's time going back in the samples, is a restart,
+// told to the onRestart listeners (the restart banner, the charts' streams).
 
+import { api } from "./api.js";
 import { socketUrl } from "./base.js";
 
 export const SIGNALS = [
@@ -18,6 +22,10 @@ const POLICY_VIOLATION = 1008;       // the server closes with it when the sessi
 
 const subscribers = new Set();
 const connectionListeners = new Set();
+const restartListeners = new Set();
+let lastTime = null;         // the worker's clock in the last sample (s)
+let timeJumped = false;      // it went back since the last identity read
+let reading = Promise.resolve();
 let socket = null;
 let retryTimer = 0;
 let backoffMs = MIN_BACKOFF_MS;
@@ -27,6 +35,48 @@ function setConnected(connected) {
   if (live.connected === connected) return;
   live.connected = connected;
   connectionListeners.forEach((cb) => cb(connected));
+  if (connected) readBoot();
+}
+
+function tellRestart(restart) {
+  restartListeners.forEach((cb) => {
+    try { cb(restart); } catch (error) { console.error("a restart listener failed", error); }
+  });
+}
+
+/** Read the backend's and the worker's identity (one read at a time, in order); a change from
+ * the last one seen, or the worker's time gone back meanwhile, is told once as a restart. */
+function readBoot() {
+  reading = reading.then(compareBoot);
+}
+
+async function compareBoot() {
+  let boot;
+  try {
+    boot = (await api.get("/api/health")).boot;
+  } catch {
+    return;                  // the server is away again: the next connection reads it
+  }
+  if (!boot || !running) return;
+  const before = live.boot;
+  live.boot = boot;
+  const timeBase = timeJumped;
+  timeJumped = false;
+  const backend = before !== null && before.backend.id !== boot.backend.id;
+  const worker = timeBase || (before !== null && before.worker.pid !== boot.worker.pid);
+  if (backend || worker) tellRestart({ backend, worker, timeBase, boot });
+}
+
+/** The worker's clock went back: its time base started again (a new worker). */
+function watchTime(values) {
+  const t = values.time;
+  if (typeof t !== "number") return;
+  const jumped = lastTime !== null && t < lastTime;
+  lastTime = t;
+  if (jumped) {
+    timeJumped = true;
+    readBoot();
+  }
 }
 
 function open() {
@@ -41,6 +91,7 @@ function open() {
       live.watchers = message.watchers ?? live.watchers;
       live.receivedAt = performance.now();
       backoffMs = MIN_BACKOFF_MS;
+      watchTime(message.values);
       setConnected(true);
     }
     subscribers.forEach((cb) => {
@@ -66,6 +117,9 @@ export const live = {
   /** performance.now() of the last sample. */
   receivedAt: 0,
   connected: false,
+  /** The last /api/health `boot` read ({backend: {id, started_at, uptime_s}, worker: {pid, ...},
+   * interrupted_runs}), or null before the first connection. */
+  boot: null,
   /** Called when the server closes the socket for want of a valid session (the shell sets it). */
   onSessionEnded: () => {},
   /** Whether the last sample is older than STALE_AFTER_MS (or there is none). */
@@ -82,6 +136,13 @@ export const live = {
     connectionListeners.add(callback);
     return () => connectionListeners.delete(callback);
   },
+  /** `callback({backend, worker, timeBase, boot})` when a restart is seen (backend: its boot id
+   * changed; worker: its pid changed or its time went back, timeBase: the latter); returns an
+   * unsubscribe function. */
+  onRestart(callback) {
+    restartListeners.add(callback);
+    return () => restartListeners.delete(callback);
+  },
   start() {
     if (running) return;
     running = true;
@@ -97,6 +158,9 @@ export const live = {
       ws.close();
     }
     live.latest = null;
+    live.boot = null;
+    lastTime = null;
+    timeJumped = false;
     setConnected(false);
   },
 };

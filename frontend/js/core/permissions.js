@@ -5,6 +5,9 @@
 
 const SELECTOR = "[data-needs]";
 const MARK = "needsDisabled";        // dataset flag: disabled here
+// The reason this module appended to a title, with or without text before it (a control
+// with no title of its own gets the bare reason, which must come off again, not double).
+const REASON = /\s*\(needs [^()]*\)$/;
 
 function apply(el, session) {
   const allowed = session.allows(el.dataset.needs);
@@ -15,12 +18,13 @@ function apply(el, session) {
     el.disabled = false;
     delete el.dataset[MARK];
   }
-  el.title = allowed ? el.title.replace(/ \(needs .*\)$/, "") : withReason(el.title, el.dataset.needs);
+  const own = el.title.replace(REASON, "");
+  el.title = allowed ? own : withReason(own, el.dataset.needs);
 }
 
 function withReason(title, needs) {
   const reason = needs === "control" ? "needs control: claim it in the status bar" : `needs the ${needs} role`;
-  return `${title.replace(/ \(needs .*\)$/, "")} (${reason})`.trim();
+  return `${title} (${reason})`.trim();
 }
 
 function applyAll(root, session) {

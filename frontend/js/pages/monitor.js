@@ -197,6 +197,11 @@ export function mount(root, ctx) {
       redrawAll();
     },
     onSample,
+    onRestart: () => {
+      store.clear();
+      readouts.forget();
+      redrawAll();
+    },
     onConnection: (connected) => {
       status.textContent = connected ? `live at ${state.rate} Hz` : "reconnecting…";
       status.classList.toggle("stale", !connected);
