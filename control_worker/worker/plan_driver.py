@@ -4,6 +4,7 @@ controller once it is free, and what it produced is sent back (see ``plans``).""
 from __future__ import annotations
 
 import concurrent.futures
+import math
 import threading
 import time
 
@@ -55,7 +56,7 @@ class PlanDriver:
                 elif self.plan_name == "measure_stiffness":
                     self._adopt_stiffness(done.value)
                 self.channel.broadcast("plan-done", {"plan": self.plan_name})
-                self.plan, self.plan_name = None, ""
+                self.plan, self.plan_name, self.progress = None, "", None
                 return
             except LoadRunaway as exc:
                 # A yielding specimen or a load that no longer closes: a fault the operator
@@ -75,6 +76,9 @@ class PlanDriver:
                     continue
                 if kind == "iteration":
                     self.iteration, sent = request[1], None
+                    continue
+                if kind == "progress":
+                    self.progress, sent = {"index": request[1], "count": request[2], "of": request[3]}, None
                     continue
                 if kind == "read":
                     self._reading, self._pending = ([], [], request[1]), kind
@@ -98,13 +102,31 @@ class PlanDriver:
             return
 
     def _start_plan(self, name: str, plan) -> dict:
-        self.plan, self.plan_name, self._pending = plan, name, None
+        self.plan, self.plan_name, self._pending, self.progress = plan, name, None, None
         self._record_wall_from = time.monotonic()
         self._advance_plan(starting=True)
         # "time" is this tick's: a snapshot published at or after it shows the plan running
         # (or already ended); "interruptions" changes if the plan is ended early.
         return {"started": name, "phase": self.phase, "time": self.runner.time_s,
                 "interruptions": self.interruptions}
+
+    def _plan_status(self) -> dict | None:
+        """The running plan for ``status``: its name, the part it is at (``index`` of
+        ``count`` rows or probes, None for a plan without parts) and, for a function
+        generator, its cycle (``cycle`` of ``cycles``, 1-based) and the seconds left."""
+        if self.plan is None:
+            return None
+        out = {"name": self.plan_name, "progress": self.progress}
+        generator = getattr(self.runner.activity, "generator", None)
+        if generator is not None:
+            settings = generator.settings
+            elapsed = max(0.0, self.runner.time_s - generator.start_time_s)
+            cycles = math.ceil(settings.cycles)
+            out["function"] = {"cycle": min(cycles, int(elapsed * settings.frequency_hz) + 1)
+                               if settings.shape != "sweep" else None,
+                               "cycles": cycles if settings.shape != "sweep" else None,
+                               "time_left_s": max(0.0, settings.duration_s - elapsed)}
+        return out
 
     def _record(self, result) -> None:
         record = result.to_dict()

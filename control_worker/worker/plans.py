@@ -8,7 +8,9 @@ holds the command for n ticks and gets the ``(poses, strokes)`` arrays read in
 them (the external instrument, NaN without one, and the LVDTs; the
 calibration's stops, ``control_worker.calibration.plan``), and ``("iteration",
 n)`` says that the next ramp is the n-th iterative ramp of a mixed-mode step
-(0: not yet iterating; published as the ``iteration`` signal). Its return value is
+(0: not yet iterating; published as the ``iteration`` signal), and ``("progress",
+k, n, of)`` says the plan is at the k-th of its n parts (``of``: "row", "probe"; the
+worker's ``status`` shows it). Its return value is
 the plan's result. The loop starts each request on the controller when the
 previous one is done, so a plan never blocks a tick (the bluesky idea of
 procedures as message generators).
@@ -16,6 +18,7 @@ procedures as message generators).
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Generator, Sequence
 
 import numpy as np
@@ -27,6 +30,9 @@ from control_worker.control.step_runner import StepResult
 from control_worker.control.stiffness_probe import StiffnessMeasurement, StiffnessProbe
 
 Plan = Generator[tuple, object, object]
+#: The stiffness probe's ramps (StiffnessProbe.procedure): the baseline, then for each of
+#: the six DOFs three probes and the ramp back to the start.
+PROBE_RAMPS = 1 + 6 * 4
 
 
 def ramp_step(pose, settings: RampHoldSettings | None = None) -> Plan:
@@ -81,7 +87,8 @@ def measure_stiffness(probe: StiffnessProbe, start_pose, start_loads) -> Generat
     as a record of its own kind (``stiffness-probe``) and returned."""
     procedure = probe.procedure(start_pose, start_loads)
     request = next(procedure)
-    while True:
+    for ramp in itertools.count(1):
+        yield ("progress", ramp, PROBE_RAMPS, "probe")
         result = yield ("step", *request)
         try:
             request = procedure.send(result)
@@ -102,7 +109,8 @@ def playlist(items: Sequence[tuple[np.ndarray, frozenset[str]]],
              controller_for_mixed) -> Generator[tuple, object, list]:
     """Targets in order: a pose, or a target with load-controlled axes (mixed)."""
     results = []
-    for target, load_axes in items:
+    for row, (target, load_axes) in enumerate(items, 1):
+        yield ("progress", row, len(items), "row")
         if load_axes:
             results.append((yield from mixed_step(controller_for_mixed(), target, load_axes)))
         else:

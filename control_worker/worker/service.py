@@ -42,7 +42,7 @@ from control_worker.control.step_runner import StepRunner
 from control_worker.geometry import DOF_NAMES, preset
 from control_worker.hardware.daq import Pressure
 from control_worker.hardware.factory import build_daq
-from control_worker.kinematics import Kinematics
+from control_worker.kinematics import Kinematics, KinematicsError
 from control_worker.worker.channel import CommandChannel, Request
 from control_worker.worker.clock import RealtimeClock, TimingStats, VirtualClock
 from control_worker.worker.commands_calibration import CalibrationCommands
@@ -111,6 +111,7 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
         self._computing: concurrent.futures.Future | None = None   # a "compute" request, on its own thread
         self.calibration: dict | None = None     # the finished calibration awaiting an admin, or None
         self.iteration = 0              # iterative ramp of the running mixed-mode step (0: none)
+        self.progress: dict | None = None   # the running plan's part: {"index", "count", "of"} (plans)
         self.mixed: MixedModeController | None = None
         # The last usable measure_stiffness result: the K mixed mode starts from (N/m, N·m/rad, ...)
         self.measured_stiffness: np.ndarray | None = None
@@ -307,7 +308,7 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
         (plus the balanced servo offset), the integrator cleared to that offset."""
         if self.plan is not None or self.runner.activity is not None:
             self.interruptions += 1
-        self.plan, self.plan_name, self._pending, self.iteration = None, "", None, 0
+        self.plan, self.plan_name, self._pending, self.iteration, self.progress = None, "", None, 0, None
         self._reading = None
         self._computing = None          # its thread ends on its own; the result is dropped
         try:
@@ -372,6 +373,10 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
                 "fault": self.fault, "fault_reason": self.fault_reason,
                 "steps": runner.step_count, "time": runner.time_s, "interruptions": self.interruptions,
                 "target_pose": runner.target_pose.tolist(), "command": list(runner.command),
+                "measured_pose": list(map(float, runner.measured[2])),
+                "plan": self._plan_status(),
+                "servo_tolerance_m": list(runner.settings.tolerance_m),
+                "jacobian": self._jacobian_at_measured(),
                 "journal": {"last_seq": self.journal.last_seq, "acked_seq": self.journal.acked_seq,
                             "unwritten": self._journaler.unwritten, "failure": self._journaler.failure},
                 "timing": self._timing_summary(),
@@ -379,6 +384,14 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
                 "restarted": self.safety.restart.to_dict(),
                 "calibration": self._calibration_status({})["state"],
                 "initial_stiffness": self._stiffness_status({})["source"]}
+
+    def _jacobian_at_measured(self) -> list | None:
+        """J_k = ∂l/∂u at the measured pose (Eq. A.4): what a page turns a pose increment
+        into stroke increments with, to compare them with ``servo_tolerance_m``."""
+        try:
+            return self.runner.kinematics.jacobian(self.runner.measured[2]).tolist()
+        except (KinematicsError, ValueError, np.linalg.LinAlgError):
+            return None
 
     def _timing_summary(self) -> dict:
         t = self.timing
