@@ -5,6 +5,7 @@ from fastapi import APIRouter, Request
 from backend.api.deps import ControllingUser, SessionDep, ViewerUser
 from backend.api.schemas import JsonObject
 from backend.services import worker_settings
+from control_worker.geometry import PRESETS
 from control_worker.worker.config import WorkerConfig
 
 router = APIRouter(prefix="/api/settings", tags=["settings"])
@@ -18,7 +19,14 @@ def get_settings(request: Request, user: ViewerUser) -> dict:
 
 @router.get("/schema")
 def settings_schema(user: ViewerUser) -> dict:
-    return WorkerConfig.model_json_schema()
+    """The configuration's JSON schema; each box ``preset`` lists the presets it may name
+    (``control_worker.geometry.PRESETS``: the settings page offers them as a choice)."""
+    schema = WorkerConfig.model_json_schema()
+    for model in schema.get("$defs", {}).values():
+        preset = model.get("properties", {}).get("preset")
+        if preset is not None and preset.get("type") == "string":
+            preset["enum"] = list(PRESETS)
+    return schema
 
 
 @router.get("/limits")
