@@ -118,7 +118,8 @@ def hold_box(bridge) -> dict:
     ``{"phase": <before>, "cancelled": bool}``, or ``{"error": ...}`` when the worker could
     not be asked (then it holds by its own watchdog once the backend's heartbeats stop)."""
     try:
-        phase = bridge.call("status")["phase"]
+        status = bridge.call("status")
+        phase = status.get("phase") if isinstance(status, dict) else None     # unknown: cancel all the same
         if phase in HOLDING_PHASES:
             return {"phase": phase, "cancelled": False}
         bridge.call("cancel")

@@ -204,7 +204,8 @@ class Api:
         """Make ``who`` the holder of control, whoever held it."""
         if self.get("/api/control").json()["holder"] == who:
             return
-        assert self.post("/api/control/claim", "admin", params={"force": "true", "reason": "test set-up"}).status_code == 200
+        assert self.post("/api/control/claim", "admin",
+                         params={"force": "true", "reason": "test set-up"}).status_code == 200
         if who != "admin":
             assert self.post("/api/control/release", "admin").status_code == 200
             response = self.post("/api/control/claim", who)

@@ -64,7 +64,8 @@ class Backend:
         return self.request(method, path, who, content=text, headers={"Content-Type": "application/json"})
 
     def control_to(self, who: str) -> None:
-        assert self.request("POST", "/api/control/claim", "admin", params={"force": "true", "reason": "test set-up"}).status_code == 200
+        assert self.request("POST", "/api/control/claim", "admin",
+                            params={"force": "true", "reason": "test set-up"}).status_code == 200
         if who != "admin":
             assert self.request("POST", "/api/control/release", "admin").status_code == 200
             assert self.request("POST", "/api/control/claim", who).status_code == 200

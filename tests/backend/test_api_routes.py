@@ -23,11 +23,12 @@ from control_worker.limit_settings import LimitSettings
 
 X_1MM = [0.001, 0.0, 0.0, 0.0, 0.0, 0.0]
 HOME = [0.0] * 6
-CSV_HEADER = (["Time", "Step", "Substep", "Correction Step"]
-              + [f"Command {d}" for d in ("Dx", "Dy", "Dz", "Rx", "Ry", "Rz")]
-              + ["Dx", "Dy", "Dz", "Rx", "Ry", "Rz", "Fx", "Fy", "Fz", "Mx", "My", "Mz"]
-              + [f"{kind} {a}" for kind in ("Command", "LVDT", "Load Cell")
-                 for a in ("X1", "X2", "Y1", "Z1", "Z2", "Z3")])
+_POSE = [("Dx", "m"), ("Dy", "m"), ("Dz", "m"), ("Rx", "rad"), ("Ry", "rad"), ("Rz", "rad")]
+CSV_HEADER = (["Time [s]", "Step", "Substep", "Correction Step"]
+              + [f"Command {d} [{u}]" for d, u in _POSE] + [f"{d} [{u}]" for d, u in _POSE]
+              + [f"{f} [N]" for f in ("Fx", "Fy", "Fz")] + [f"{m} [N·m]" for m in ("Mx", "My", "Mz")]
+              + [f"{kind} {a} [{'N' if kind == 'Load Cell' else 'm'}]" for kind in ("Command", "LVDT", "Load Cell")
+                 for a in ("X1", "X2", "Y1", "Z1", "Z2", "Z3")] + ["Worker Step"])
 
 
 @pytest.fixture(scope="module")
@@ -191,7 +192,8 @@ def test_control_claim_release_conflict_and_admin_takeover(api):
     assert api.post("/api/control/claim", "operator1").status_code == 200        # idempotent
     other = api.post("/api/control/claim", "operator2")
     assert other.status_code == 409 and "operator1 holds control" in other.json()["detail"]
-    assert api.post("/api/control/claim", "operator2", params={"force": "true", "reason": "test set-up"}).status_code == 403
+    assert api.post("/api/control/claim", "operator2",
+                    params={"force": "true", "reason": "test set-up"}).status_code == 403
     assert api.post("/api/control/release", "operator2").status_code == 409
     assert api.get("/api/control").json()["holder"] == "operator1"
     # an admin takes over (audited), then gives it back
@@ -287,7 +289,8 @@ def test_settings_put_is_loaded_into_the_worker(api):
             assert ramp + hold <= record["duration_s"] < ramp + hold + 2.5, record["duration_s"]
         assert durations[2.0] > durations[0.5] + 1.5
         changes = _events(api, "setting-change")
-        assert changes[0]["message"] == "operator1 loaded settings"
+        assert changes[0]["message"] == "operator1 loaded settings: ramp_hold.hold_time_s, ramp_hold.ramp_time_s"
+        assert changes[0]["data"]["keys"] == ["ramp_hold.hold_time_s", "ramp_hold.ramp_time_s"]
     finally:
         api.give_control("admin")
         assert api.put("/api/settings", json=original).status_code == 200
@@ -531,9 +534,9 @@ def test_run_lifecycle_steps_samples_and_exports(api):
         assert f'filename="run-{run["id"]}.csv"' in exported.headers["content-disposition"]
         rows = list(csv.reader(io.StringIO(exported.text)))
         assert rows[0] == CSV_HEADER
-        assert len(rows) == 4 and [int(r[1]) for r in rows[1:]] == [s["step"] for s in page["items"]]
-        assert float(rows[1][CSV_HEADER.index("Command Dx")]) == pytest.approx(0.001)
-        assert float(rows[1][CSV_HEADER.index("Dx")]) == pytest.approx(0.001, abs=1e-4)
+        assert len(rows) == 4 and [int(r[1]) for r in rows[1:]] == [s["step"] for s in page["items"]] == [1, 2, 3]
+        assert float(rows[1][CSV_HEADER.index("Command Dx [m]")]) == pytest.approx(0.001)
+        assert float(rows[1][CSV_HEADER.index("Dx [m]")]) == pytest.approx(0.001, abs=1e-4)
         as_json = api.get(f"/api/runs/{run['id']}/export.json", "viewer1")
         assert as_json.status_code == 200 and as_json.headers["content-type"] == "application/json"
         document = as_json.json()

@@ -68,7 +68,8 @@ class Api:
                                    **kwargs)
 
     def control_to(self, who: str) -> None:
-        assert self("POST", "/api/control/claim", "admin", params={"force": "true", "reason": "test set-up"}).status_code == 200
+        assert self("POST", "/api/control/claim", "admin",
+                    params={"force": "true", "reason": "test set-up"}).status_code == 200
         if who != "admin":
             assert self("POST", "/api/control/release", "admin").status_code == 200
             assert self("POST", "/api/control/claim", who).status_code == 200

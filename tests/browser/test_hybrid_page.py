@@ -261,7 +261,8 @@ def test_a_failed_run_shows_its_error(server, page_as):
     """The box at pressure off refuses the first step: the run fails and the page says why."""
     with server.client("admin") as admin:
         try:
-            assert admin.post("/api/control/claim", params={"force": "true", "reason": "test set-up"}).status_code == 200
+            assert admin.post("/api/control/claim",
+                              params={"force": "true", "reason": "test set-up"}).status_code == 200
             command(admin, "pressure", state="off")
             created = admin.post("/api/hybrid/runs", json={"model": _served_box_model(server)})
             assert created.status_code == 201, created.text

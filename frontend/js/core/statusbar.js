@@ -17,7 +17,7 @@ export const LIMIT_KINDS = ["actuator-stroke", "actuator-force", "cartesian-disp
 const NEEDS_RESET = new Set(["fault", "e-stop", "stopped", "watchdog-hold"]);
 const CONTROL_POLL_MS = 2000;
 const CONTROL_POLL_WAITING_MS = 1000;   // while a request concerns this user: its answer shows sooner
-const FRESH_NOTICE_S = 10;              // a page opened this soon after a handover still says it
+const FRESH_NOTICE_S = 3;               // a page (re)loaded this soon after a handover still says it
 const BACK_OFF_POSE = [0, 0, 0, 0, 0, 0];     // the reference pose (m, rad): every band's centre
 
 /** Names of the limit kinds whose bits are set in `bits`. */
