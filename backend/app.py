@@ -49,7 +49,7 @@ from backend.runtime.supervisor import WorkerSupervisor
 from backend.runtime.tasks import BackgroundTasks
 from backend.runtime.telemetry import TelemetryHub
 from backend.runtime.watchers import Watchers
-from backend.services import hybrid_archive
+from backend.services import activities, hybrid_archive
 from backend.services.control_handover import Handover
 from backend.services import runs as run_service
 from backend.services import users as user_service
@@ -100,6 +100,7 @@ async def lifespan(app: FastAPI):
             # A new worker: whatever run was open cannot continue. An adopted worker
             # kept the box holding, so its run goes on (and its steps are redelivered).
             with app.state.sessionmaker() as session:
+                activities.interrupt_running(session)
                 interrupted = run_service.interrupt_open_runs(session)
             if interrupted:
                 log.warning("%d run(s) left open by the last backend marked interrupted", interrupted)
@@ -110,10 +111,12 @@ async def lifespan(app: FastAPI):
         # One writer for the step path's commits: journal entries and remote steps' audit rows.
         app.state.commit_writer = CommitWriter(app.state.sessionmaker)
         started.callback(app.state.commit_writer.stop)
-        store_step = StepStore(app.state.commit_writer, lambda: app.state.worker_config.model_dump(mode="json"),
-                               app.state.remote_control.journal_linger_s)
+        app.state.step_store = store_step = StepStore(
+            app.state.commit_writer, lambda: app.state.worker_config.model_dump(mode="json"),
+            app.state.remote_control.journal_linger_s,
+            clock=lambda: app.state.bridge.call("status", timeout_s=2.0)["time"])
         app.state.bridge = WorkerBridge(settings.socket_path, store_step,
-                                        heartbeat_period_s=settings.heartbeat_period_s)
+                                        heartbeat_period_s=settings.heartbeat_period_s, notify=store_step.plan_event)
         started.callback(app.state.bridge.stop)
         app.state.bridge.start()
         app.state.estop_path = EstopPath(app.state)        # e-stop's own threads: backend.api.estop

@@ -9,36 +9,50 @@ the roles and the control check are this table's all the same.
 from __future__ import annotations
 
 import logging
+from typing import NamedTuple
 
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
+from backend.api.command_messages import describe
 from backend.db.models import User
+from backend.runtime.bridge import WorkerUnavailable
 from backend.services import audit, auth, control, runs
+from control_worker.worker.client import WorkerError
 
 log = logging.getLogger(__name__)
 
-# method -> (role needed, whether the sender must hold control)
-COMMANDS: dict[str, tuple[str, bool]] = {
-    "status": ("viewer", False),
-    "estop": ("operator", False),            # any operator, at any time (DESIGN §9)
-    "auto_balance": ("operator", True),
-    "pressure": ("operator", True),
-    "fault_reset": ("operator", True),
-    "jog": ("operator", True),
-    "move": ("operator", True),
-    "step": ("operator", True),
-    "function": ("operator", True),
-    "playlist": ("operator", True),
-    "cancel": ("operator", True),
-    "reset_timing": ("operator", False),      # diagnostics: restarts the loop's timing statistics
-    "attach_specimen": ("operator", True),    # simulation: the specimen's zero is the pose now
-    "calibrate": ("operator", True),          # drives the paths; accepting: /api/calibration (admin)
-    "calibration_import": ("operator", True),  # a real instrument's readings of the stops, CSV
-    "calibration_reject": ("operator", True),  # as POST /api/calibration/reject; accepting: REST, admin
-    "measure_stiffness": ("operator", True),   # probes the specimen: mixed mode's first K
-    "stiffness_status": ("viewer", False),     # where that K comes from, and the last measurement
+class Command(NamedTuple):
+    """Who may send a command, and what the archive keeps of it."""
+
+    role: str                   # the role needed
+    needs_control: bool         # whether the sender must hold control
+    read_only: bool = False     # a query: changes nothing, so it is not audited
+    activity: bool = False      # starts a function or playlist, recorded in the run (services.activities)
+
+
+COMMANDS: dict[str, Command] = {
+    "status": Command("viewer", False, read_only=True),
+    "estop": Command("operator", False),            # any operator, at any time (DESIGN §9)
+    "auto_balance": Command("operator", True),
+    "pressure": Command("operator", True),
+    "fault_reset": Command("operator", True),
+    "jog": Command("operator", True),
+    "move": Command("operator", True),
+    "step": Command("operator", True),
+    "function": Command("operator", True, activity=True),
+    "playlist": Command("operator", True, activity=True),
+    "cancel": Command("operator", True),
+    "reset_timing": Command("operator", False),      # diagnostics: restarts the loop's timing statistics
+    "attach_specimen": Command("operator", True),    # simulation: the specimen's zero is the pose now
+    "calibrate": Command("operator", True),          # drives the paths; accepting: /api/calibration (admin)
+    "calibration_import": Command("operator", True),  # a real instrument's readings of the stops, CSV
+    "calibration_reject": Command("operator", True),  # as POST /api/calibration/reject; accepting: REST, admin
+    "measure_stiffness": Command("operator", True),   # probes the specimen: mixed mode's first K
+    "stiffness_status": Command("viewer", False, read_only=True),  # where that K comes from, the last measurement
 }
+# Commands whose message says which DOFs move: the target in use is read first.
+_MOVES_THE_TARGET = frozenset({"step", "move"})
 # The gateway's role: the only worker commands a remote coordinator's
 # accepted requests become; no pressure, reset, calibration or configuration.
 GATEWAY_COMMANDS: frozenset[str] = frozenset({"status", "step", "cancel"})
@@ -62,18 +76,20 @@ class CommandNeedsControl(CommandRefused, PermissionError):
     """A motion command from a user who does not hold control."""
 
 
-def authorize(session: Session, user: User, method: str) -> None:
-    """Raise a :class:`CommandRefused` unless ``user`` may send ``method`` now."""
+def authorize(session: Session, user: User, method: str) -> Command:
+    """The command's entry in :data:`COMMANDS`; raise a :class:`CommandRefused` unless
+    ``user`` may send ``method`` now."""
     if method not in COMMANDS:
         raise UnknownCommand(f"unknown command {method!r:.64}; known: {', '.join(sorted(COMMANDS))}")
-    role, needs_control = COMMANDS[method]
-    if not auth.has_role(user, role):
-        raise CommandForbidden(f"{method} needs the {role} role")
-    if needs_control:
+    spec = COMMANDS[method]
+    if not auth.has_role(user, spec.role):
+        raise CommandForbidden(f"{method} needs the {spec.role} role")
+    if spec.needs_control:
         try:
             control.require_control(session, user)
         except control.NotInControl as exc:
             raise CommandNeedsControl(f"{exc}: claim control first") from None
+    return spec
 
 
 def authorize_gateway(method: str) -> None:
@@ -82,11 +98,13 @@ def authorize_gateway(method: str) -> None:
         raise CommandForbidden(f"the gateway may not send {method!r:.64}")
 
 
-def execute(session: Session, bridge, user: User, method: str, params: dict):
-    """Check, send to the worker, audit (state changes only); the worker's result.
+def execute(session: Session, bridge, user: User, method: str, params: dict, activities=None):
+    """Check, send to the worker, audit (what is not :attr:`Command.read_only`); the worker's result.
 
     Once the command is sent its answer is the worker's: the audit comes after,
     best effort (a failed audit write is logged, the result returned all the same).
+    ``activities`` (the :class:`backend.runtime.step_store.StepStore`) records a
+    started function or playlist in the run (:attr:`Command.activity`).
 
     Raises
     ------
@@ -95,22 +113,40 @@ def execute(session: Session, bridge, user: User, method: str, params: dict):
     WorkerError, WorkerUnavailable, TimeoutError
         From the bridge.
     """
-    authorize(session, user, method)
+    spec = authorize(session, user, method)
+    before = _target_in_use(bridge) if method in _MOVES_THE_TARGET else None
     result = bridge.call(method, params)
-    if method != "status":
-        audit_sent(session, user, method, params, result if method in RESULT_AUDITED else None)
+    if spec.read_only:
+        return result
+    summary = describe(method, params, before)
+    audit_sent(session, user, method, params, result if method in RESULT_AUDITED else None, summary=summary)
+    if spec.activity and activities is not None and isinstance(result, dict):
+        try:
+            activities.start_activity(user, method, params, summary, float(result.get("time", 0.0)))
+        except SQLAlchemyError:
+            log.exception("the record of the %s started by %s failed (it runs)", method, user.username)
     return result
 
 
-def audit_sent(session: Session, user: User, method: str, params: dict, result=None) -> None:
-    """Record a sent command as a ``command`` event in the open run (with the worker's
-    ``result`` when given); log, never raise, on failure."""
+def _target_in_use(bridge) -> list | None:
+    """The worker's Cartesian target before a motion (SI), None if it does not say."""
+    try:
+        return bridge.call("status", {}).get("target_pose")
+    except (WorkerError, WorkerUnavailable, TimeoutError, AttributeError):
+        return None
+
+
+def audit_sent(session: Session, user: User, method: str, params: dict, result=None, summary: str = "") -> None:
+    """Record a sent command as a ``command`` event in the open run: the message
+    ``"<user>: <method> <summary>"`` (the values that matter, lab units:
+    :mod:`backend.api.command_messages`), the data its full parameters (and the
+    worker's ``result`` when given); log, never raise, on failure."""
     data = {"method": method, "params": params}
     if result is not None:
         data["result"] = result
+    message = f"{user.username}: {method}" + (f" {summary}" if summary else "")
     try:
-        audit.record(session, "command", f"{user.username}: {method}", user=user, run=runs.open_run(session),
-                     data=data)
+        audit.record(session, "command", message, user=user, run=runs.open_run(session), data=data)
     except SQLAlchemyError:
         session.rollback()
         log.exception("the audit of %s by %s failed (the command was sent)", method, user.username)

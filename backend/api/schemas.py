@@ -161,7 +161,9 @@ class RunPublic(_Public):
 class StepPublic(_Public):
     id: int
     journal_seq: int
-    step: int
+    step: int                       # the run's own number, 1..N
+    worker_step: int                # the worker's counter, for tracing
+    activity_id: int | None         # the function or playlist it was part of
     substep: int
     iteration: int
     kind: str
@@ -174,6 +176,22 @@ class StepPublic(_Public):
     forces: list[Any] | None
     commands: list[Any] | None
     converged: bool
+
+
+class ActivityPublic(_Public):
+    id: int
+    run_id: int
+    kind: str
+    params: dict[str, Any]
+    summary: str
+    user_id: int | None
+    started_at: datetime
+    t_start: float
+    ended_at: datetime | None
+    t_end: float | None
+    outcome: str | None
+    reason: str | None
+    steps: int = 0                  # how many of the run's steps were part of it
 
 
 class StepPagePublic(BaseModel):
@@ -195,6 +213,7 @@ class EventPublic(_Public):
 
 class SamplesPublic(BaseModel):
     columns: list[str]
+    units: list[str]                # the SI unit of each column, "" for a code
     rows: list[list[float | None]]
     decimation: str
 

@@ -269,7 +269,7 @@ def _rpc(state, token: str, request: dict) -> dict:
         except ValueError as exc:
             return _error(request_id, INVALID_PARAMS, str(exc))
         try:
-            result = execute(session, state.bridge, user, request["method"], params)
+            result = execute(session, state.bridge, user, request["method"], params, activities=state.step_store)
         except Exception as exc:  # noqa: BLE001 - every error is an answer; backend.api.errors maps it
             return _error(request_id, *errors.rpc_error(exc))
     return {"jsonrpc": "2.0", "id": request_id, "result": result}

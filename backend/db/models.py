@@ -1,4 +1,4 @@
-"""The ORM models: users and sessions, configurations, runs, steps, samples, audit log.
+"""The ORM models: users and sessions, configurations, runs, their activities, steps, samples, audit log.
 
 The schema is created and changed only by the Alembic revisions in ``alembic/``
 (``tests/backend/test_migrations.py`` checks that the head revision equals these
@@ -20,6 +20,8 @@ from sqlalchemy.types import TypeDecorator
 ROLES = ("viewer", "operator", "admin")
 EXIT_STATUSES = ("success", "aborted", "failed", "interrupted")
 STEP_KINDS = ("step", "mixed-step", "stiffness-probe")
+ACTIVITY_KINDS = ("function", "playlist")
+ACTIVITY_OUTCOMES = ("completed", "cancelled", "faulted", "interrupted")
 
 # Deterministic constraint names, so that migrations (and SQLite's batch mode,
 # which recreates tables) can refer to them.
@@ -128,22 +130,57 @@ class Run(Base):
     reason: Mapped[str | None] = mapped_column(Text)
 
 
+class Activity(Base):
+    """A function-generator test or a playlist (``kind``: :data:`ACTIVITY_KINDS`) in a run.
+
+    ``params`` are the command's, as sent (SI); ``summary`` says them in lab units.
+    ``t_start`` and ``t_end`` are the controller's clock (s, the time base of the
+    steps' ``time_s`` and the sample archive): the continuous data window it
+    covers. ``outcome`` (:data:`ACTIVITY_OUTCOMES`) and ``t_end`` stay NULL while
+    it runs; ``reason`` says why it was cancelled or faulted.
+    """
+
+    __tablename__ = "activities"
+    __table_args__ = (CheckConstraint(f"kind IN ({_quoted(ACTIVITY_KINDS)})", name="kind"),
+                      CheckConstraint(f"outcome IN ({_quoted(ACTIVITY_OUTCOMES)})", name="outcome"),
+                      Index("ix_activities_run_id_id", "run_id", "id"))
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    kind: Mapped[str] = mapped_column(String(16))
+    params: Mapped[dict[str, Any]]
+    summary: Mapped[str] = mapped_column(Text)
+    user_id: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
+    started_at: Mapped[datetime] = mapped_column(default=utcnow)
+    t_start: Mapped[float] = mapped_column(Float)
+    ended_at: Mapped[datetime | None]
+    t_end: Mapped[float | None] = mapped_column(Float)
+    outcome: Mapped[str | None] = mapped_column(String(16))
+    reason: Mapped[str | None] = mapped_column(Text)
+
+
 class Step(Base):
     """A completed step from the worker's journal (SI units: m, rad, N, N·m, s).
 
     ``record`` is the whole journal record; the other columns are extracted
     from it. ``journal_seq`` is unique, so a redelivered record is stored once.
-    ``strokes``, ``forces`` and ``commands`` (actuator space) are NULL for
-    mixed-mode steps, whose records carry only the Cartesian quantities.
+    ``step`` numbers the run's steps 1..N in the order stored; ``worker_step`` is
+    the worker's own counter in the record (global, or a mixed plan's own), kept
+    for tracing a step back to the worker's log. ``activity_id`` is the function
+    or playlist the step was part of. ``strokes``, ``forces`` and ``commands``
+    (actuator space) are NULL for mixed-mode steps, whose records carry only the
+    Cartesian quantities.
     """
 
     __tablename__ = "steps"
-    __table_args__ = (Index("ix_steps_run_id_id", "run_id", "id"),)
+    __table_args__ = (Index("ix_steps_run_id_id", "run_id", "id"), UniqueConstraint("run_id", "step"))
 
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
     journal_seq: Mapped[int] = mapped_column(Integer, unique=True)
     step: Mapped[int] = mapped_column(Integer)
+    worker_step: Mapped[int] = mapped_column(Integer)
+    activity_id: Mapped[int | None] = mapped_column(ForeignKey("activities.id", ondelete="SET NULL"))
     substep: Mapped[int] = mapped_column(Integer, default=0)
     iteration: Mapped[int] = mapped_column(Integer)
     kind: Mapped[str] = mapped_column(String(16))

@@ -35,6 +35,7 @@ from control_worker.worker.client import WorkerClient, WorkerError
 log = logging.getLogger(__name__)
 
 MAX_PARAMS_BYTES = 64 * 1024      # a command's parameters as JSON; the worker reads lines of bounded length
+PLAN_EVENTS = frozenset({"plan-done", "abort"})   # handed to ``notify``
 MAX_HELD_STEPS = 10_000           # out-of-order steps held back for a gap; beyond, reconnect for redelivery
 
 
@@ -89,11 +90,16 @@ class WorkerBridge:
         Stores a journal entry ``{"seq", "record", ...}``; raising leaves it
         unacknowledged (it comes again).
     heartbeat_period_s : float
+    notify : callable(event, data) -> None, optional
+        Told of the worker's ``plan-done`` and ``abort`` events (the end of a plan),
+        on the storing thread, so after the steps that came before them.
     """
 
-    def __init__(self, socket_path: str, store: Callable[[dict], None], heartbeat_period_s: float = 0.5):
+    def __init__(self, socket_path: str, store: Callable[[dict], None], heartbeat_period_s: float = 0.5,
+                 notify: Callable[[str, dict], None] | None = None):
         self.socket_path = socket_path
         self.store = store
+        self.notify = notify
         self.heartbeat_period_s = heartbeat_period_s
         self.client: WorkerClient | None = None
         self.stored = 0
@@ -200,6 +206,11 @@ class WorkerBridge:
     def _dispatch(self, client: WorkerClient, sequence: StepSequence, event: str, data: dict) -> None:
         if event == "step":
             self._store_in_order(client, sequence, data)
+        elif event in PLAN_EVENTS and self.notify is not None:
+            try:
+                self.notify(event, data)
+            except Exception:  # noqa: BLE001 - a record of the plan's end lost; the link stays
+                log.exception("could not record the worker's %s event", event)
 
     def _store_in_order(self, client: WorkerClient, sequence: StepSequence, data: dict) -> None:
         acked = sequence.stored_up_to

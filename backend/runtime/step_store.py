@@ -1,9 +1,12 @@
-"""The bridge's ``store`` callback: each journaled step into the open run.
+"""The bridge's ``store`` callback: each journaled step into the open run; and the
+functions and playlists of the run (their start from the command, their end from
+the worker's ``plan-done`` and ``abort`` events: :mod:`backend.services.activities`).
 
 A step that arrives while no run is open goes into an implicit run
 (:data:`backend.services.runs.IMPLICIT_RUN_NAME`), opened for it in the name
 of the holder of control, or else of an admin, with the configuration in use;
-the next explicit run closes it.
+the next explicit run closes it. A function or playlist started while no run is
+open opens one likewise, so that its record and its continuous data are kept.
 
 Entries are committed by the step path's one writer (:mod:`backend.runtime.commit_writer`),
 lingering (while a remote session holds control) for the next remote step's audit row to
@@ -13,12 +16,19 @@ acknowledges only what is stored.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 
 from sqlalchemy.orm import Session
 
+from backend.db.models import User
 from backend.runtime.commit_writer import CommitWriter
-from backend.services import audit, control, runs, steps, users
+from backend.services import activities, audit, control, runs, steps, users
+
+log = logging.getLogger(__name__)
+
+# The worker's plan names that are activities, and what a hold means for the one running.
+ACTIVITY_PLANS = frozenset({"function", "playlist"})
 
 
 class StepStore:
@@ -31,12 +41,17 @@ class StepStore:
     linger_s : callable() -> float
         How long the next entry may wait for another job to share its commit, s
         (``RemoteControl.journal_linger_s``).
+    clock : callable() -> float
+        The controller's time now (s: the worker's status), the end of an activity; asked
+        once its end is heard, so at or after the tick its last step was recorded on.
     """
 
-    def __init__(self, writer: CommitWriter, current_config: Callable[[], dict], linger_s: Callable[[], float]):
+    def __init__(self, writer: CommitWriter, current_config: Callable[[], dict], linger_s: Callable[[], float],
+                 clock: Callable[[], float] | None = None):
         self.writer = writer
         self.current_config = current_config
         self.linger_s = linger_s
+        self.clock = clock
 
     def __call__(self, entry: dict) -> None:
         """Store one journal entry ``{"seq", "record", ...}`` and return once it is committed;
@@ -53,6 +68,34 @@ class StepStore:
             session.rollback()
             audit.record(session, "journal-rejected", f"journal entry {entry.get('seq')}: {exc}",
                          run=run, data={"entry": entry})
+
+    def start_activity(self, user, kind: str, params: dict, summary: str, t_start: float) -> None:
+        """Record a function or playlist the worker started at ``t_start`` (controller
+        clock, s) in the open run (an implicit one if none is), once committed."""
+        def record(session: Session) -> None:
+            run = runs.open_run(session) or self._implicit_run(session)
+            activities.start(session, run, session.get(User, user.id), kind, params, summary, t_start)
+        self.writer.submit(record).result()
+
+    def plan_event(self, event: str, data: dict) -> None:
+        """A worker event (the bridge's ``notify``): ``plan-done`` completes the running
+        function or playlist; ``abort`` (a hold) cancels it, or faults it when a fault
+        is latched (a limit trip, an e-stop)."""
+        if event == "plan-done" and data.get("plan") in ACTIVITY_PLANS:
+            outcome, reason, kind = "completed", "", data["plan"]
+        elif event == "abort":
+            outcome = "faulted" if data.get("fault") else "cancelled"
+            reason, kind = str(data.get("reason") or ""), None
+        else:
+            return
+        t_end = None
+        if self.clock is not None:
+            try:
+                t_end = float(self.clock())
+            except (RuntimeError, TimeoutError, OSError, KeyError, TypeError, ValueError) as exc:
+                log.warning("the worker's time at the end of a %s is unknown (%s): its window ends "
+                            "where it started", kind or "plan", exc)
+        self.writer.submit(lambda session: activities.end_running(session, outcome, reason, t_end, kind)).result()
 
     def _implicit_run(self, session: Session):
         operator = control.holder(session) or next(

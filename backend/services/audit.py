@@ -2,7 +2,8 @@
 
 Kinds in use: ``login``, ``login-failed``, ``logout``, ``user-create``,
 ``user-change``, ``control-claim``, ``control-takeover``, ``control-release``,
-``configuration-save``, ``run-start``, ``run-stop``, ``run-interrupted``, ``run-reopen``, and
+``configuration-save``, ``run-start``, ``run-stop``, ``run-interrupted``, ``run-reopen``,
+``activity-end`` (a function or playlist ended: :mod:`backend.services.activities`), and
 for the API layer ``limit-trip``, ``mode-change``, ``setting-change``,
 ``command``. A kind is at most 32 characters.
 
@@ -41,8 +42,8 @@ _ELLIPSIS = "…"
 
 # What viewers read: the kinds, and the prefixes of kinds, of the test's own events.
 VIEWER_KINDS = frozenset({
-    "command", "run-start", "run-stop", "run-interrupted", "run-reopen", "control-claim", "control-takeover",
-    "control-release", "configuration-save", "setting-change", "limits-change", "limit-trip", "mode-change",
+    "command", "run-start", "run-stop", "run-interrupted", "run-reopen", "activity-end", "control-claim",
+    "control-takeover", "control-release", "configuration-save", "setting-change", "limits-change", "limit-trip", "mode-change",
     "journal-rejected"})
 VIEWER_KIND_PREFIXES = ("calibration-", "hybrid-", "remote-")
 # What operators do not read.

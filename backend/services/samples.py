@@ -24,6 +24,8 @@ Both read one chunk at a time, so memory stays bounded for any window.
 
 from __future__ import annotations
 
+import csv
+import io
 import math
 import zlib
 from dataclasses import dataclass
@@ -39,6 +41,35 @@ TIME_COLUMN = "time"
 DTYPES = {"float32": "<f4", "float64": "<f8"}
 ZLIB_LEVEL = 1
 METHODS = ("minmax", "stride")
+
+
+# The SI unit of an archived column (``backend.runtime.archive``: "<signal>.<label>").
+_SIGNAL_UNITS = {"time": "s", "phase": "", "stroke": "m", "force": "N", "actuator_command": "m"}
+_POSE_LABELS = {"x": "m", "y": "m", "z": "m", "rx": "rad", "ry": "rad", "rz": "rad"}
+_LOAD_LABELS = {"Fx": "N", "Fy": "N", "Fz": "N", "Mx": "N·m", "My": "N·m", "Mz": "N·m"}
+
+
+def column_unit(column: str) -> str:
+    """The SI unit of an archived column ("stroke.X1": "m", "measured_load.Mx": "N·m"),
+    "" for a code or a count."""
+    signal, _, label = column.partition(".")
+    if signal == "measured_displacement":
+        return _POSE_LABELS.get(label, "")
+    if signal == "measured_load":
+        return _LOAD_LABELS.get(label, "")
+    return _SIGNAL_UNITS.get(signal, "")
+
+
+def to_csv(window: SampleWindow) -> str:
+    """A window as CSV: one header row of the columns with their SI units in brackets
+    ("time [s]", "stroke.X1 [m]"; a code or count bare, "phase"), then its rows; a
+    missing value (NaN) is an empty field."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow([f"{c} [{column_unit(c)}]" if column_unit(c) else c for c in window.columns])
+    for row in window.rows.tolist():
+        writer.writerow(["" if not math.isfinite(v) else repr(v) for v in row])
+    return out.getvalue()
 
 
 class InvalidQuery(ValueError):

@@ -19,22 +19,40 @@ import json
 import math
 from dataclasses import dataclass
 
-from sqlalchemy import func, select
+from sqlalchemy import func, literal, or_, select
 from sqlalchemy.dialects.sqlite import insert
 from sqlalchemy.orm import Session
 
-from backend.db.models import STEP_KINDS, Step, User
+from backend.db.models import STEP_KINDS, Activity, Step, User
 from backend.services.paging import check_page
 from backend.services.runs import get_run
 
 _DOFS = ("Dx", "Dy", "Dz", "Rx", "Ry", "Rz")
 _LOADS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 _ACTUATORS = ("X1", "X2", "Y1", "Z1", "Z2", "Z3")
-# The original Operation Manager's step file columns.
-CSV_COLUMNS = (("Time", "Step", "Substep", "Correction Step")
-               + tuple(f"Command {d}" for d in _DOFS) + _DOFS + _LOADS
-               + tuple(f"Command {a}" for a in _ACTUATORS) + tuple(f"LVDT {a}" for a in _ACTUATORS)
-               + tuple(f"Load Cell {a}" for a in _ACTUATORS))
+_POSE_UNITS = ("m",) * 3 + ("rad",) * 3
+_LOAD_UNITS = ("N",) * 3 + ("N·m",) * 3
+
+
+def _with_unit(name: str, unit: str) -> str:
+    return f"{name} [{unit}]"
+
+
+# The original Operation Manager's step file columns, each with its unit in brackets
+# (SI; none for the counters), then the worker's own step counter.
+CSV_COLUMNS = (("Time [s]", "Step", "Substep", "Correction Step")
+               + tuple(_with_unit(f"Command {d}", u) for d, u in zip(_DOFS, _POSE_UNITS, strict=True))
+               + tuple(_with_unit(d, u) for d, u in zip(_DOFS, _POSE_UNITS, strict=True))
+               + tuple(_with_unit(f, u) for f, u in zip(_LOADS, _LOAD_UNITS, strict=True))
+               + tuple(_with_unit(f"Command {a}", "m") for a in _ACTUATORS)
+               + tuple(_with_unit(f"LVDT {a}", "m") for a in _ACTUATORS)
+               + tuple(_with_unit(f"Load Cell {a}", "N") for a in _ACTUATORS)
+               + ("Worker Step",))
+# The units of a journal record's fields (export.json's "units").
+RECORD_UNITS = {"time": "s", "target": list(_POSE_UNITS), "command": list(_POSE_UNITS),
+                "measured": list(_POSE_UNITS), "loads": list(_LOAD_UNITS), "strokes": ["m"] * 6,
+                "target_strokes": ["m"] * 6, "commands": ["m"] * 6, "forces": ["N"] * 6,
+                "note": "a mixed step's target holds loads (N, N·m) on its load-controlled axes"}
 _EXPORT_BATCH = 500
 
 
@@ -55,7 +73,7 @@ def _step_values(record: dict) -> dict:
     if kind not in STEP_KINDS:
         raise InvalidJournalEntry(f"record kind {kind!r}: expected one of {', '.join(STEP_KINDS)}")
     return {
-        "step": int(record["step"]), "substep": int(record.get("substep", 0)),
+        "worker_step": int(record["step"]), "substep": int(record.get("substep", 0)),
         "iteration": int(record["iterations"]), "kind": kind, "time_s": float(record["time"]),
         "target": list(record["target"]),
         "command": list(record["command"] if kind == "mixed-step" else record["target"]),
@@ -87,11 +105,23 @@ def store_journal_entry(session: Session, run_id: int, entry: dict) -> bool:
         raise InvalidJournalEntry(f"bad journal entry: {exc!r}") from exc
     if seq < 1:
         raise InvalidJournalEntry(f"journal seqs start at 1, got {seq}")
-    statement = (insert(Step).values(run_id=run_id, journal_seq=seq, **values)
+    # The run's next number, in the same statement (the step path has one writer).
+    number = select(func.coalesce(func.max(Step.step), 0) + 1).where(Step.run_id == run_id).scalar_subquery()
+    statement = (insert(Step).values(run_id=run_id, journal_seq=seq, step=number,
+                                     activity_id=_activity_at(session, run_id, values["time_s"]), **values)
                  .on_conflict_do_nothing(index_elements=["journal_seq"]))
     stored = session.execute(statement).rowcount == 1
     session.commit()
     return stored
+
+
+def _activity_at(session: Session, run_id: int, time_s: float) -> int | None:
+    """The run's function or playlist whose window holds ``time_s`` (controller clock):
+    started at or before it, and running still or ended at or after it."""
+    return session.scalar(
+        select(Activity.id).where(Activity.run_id == run_id, Activity.t_start <= literal(time_s),
+                                  or_(Activity.t_end.is_(None), Activity.t_end >= literal(time_s)))
+        .order_by(Activity.id.desc()).limit(1))
 
 
 def count_steps(session: Session, run_id: int) -> int:
@@ -118,10 +148,12 @@ def _six(values: list | None) -> list:
 def export_csv(session: Session, run_id: int) -> str:
     """A run's steps as CSV with the original's columns (:data:`CSV_COLUMNS`), one row per step.
 
-    The header row names the columns; there is no units row. Units are SI:
-    Time in s (controller clock), Dx/Dy/Dz in m, Rx/Ry/Rz in rad, Fx/Fy/Fz in
-    N, Mx/My/Mz in N·m about the control point, actuator commands and LVDTs in
-    m, load cells in N. Values: Command D*/R* = the Cartesian command (a
+    One header row names the columns, each with its unit in brackets ("Dx [m]",
+    "Fx [N]"; no units row). Units are SI: Time in s (controller clock),
+    Dx/Dy/Dz in m, Rx/Ry/Rz in rad, Fx/Fy/Fz in N, Mx/My/Mz in N·m about the
+    control point, actuator commands and LVDTs in m, load cells in N. Step is
+    the run's own step number (1..N), Worker Step the worker's counter (for
+    tracing back to its log). Values: Command D*/R* = the Cartesian command (a
     ramp-hold step's target, a mixed step's displacement command), D*/R* = the
     measured pose, F*/M* = the measured loads, Command X1..Z3 = the final
     actuator commands, LVDT = the hold-averaged strokes, Load Cell = the
@@ -135,7 +167,7 @@ def export_csv(session: Session, run_id: int) -> str:
     for step in _iter_steps(session, run_id):
         writer.writerow([step.time_s, step.step, step.substep, step.iteration, *step.command,
                          *step.measured_cartesian, *step.loads, *_six(step.commands), *_six(step.strokes),
-                         *_six(step.forces)])
+                         *_six(step.forces), step.worker_step])
     return out.getvalue()
 
 
@@ -155,8 +187,10 @@ def export_json(session: Session, run_id: int) -> str:
 
     ``{"run": {"id", "operator", "configuration_id", "configuration",
     "specimen_name", "specimen_notes", "started_at", "stopped_at",
-    "exit_status", "reason"}, "steps": [{"seq", "record"}, ...]}``, times ISO 8601
-    UTC, step records as journaled (SI units).
+    "exit_status", "reason"}, "units": {field: unit(s)}, "steps": [{"seq", "step",
+    "worker_step", "activity_id", "record"}, ...]}``, times ISO 8601 UTC, step records
+    as journaled (SI units: ``units`` names them per record field, :data:`RECORD_UNITS`),
+    ``step`` the run's own number.
     """
     run = get_run(session, run_id)
     operator = session.get(User, run.operator_id)
@@ -166,6 +200,8 @@ def export_json(session: Session, run_id: int) -> str:
                 "specimen_notes": run.specimen_notes, "started_at": run.started_at.isoformat(),
                 "stopped_at": None if run.stopped_at is None else run.stopped_at.isoformat(),
                 "exit_status": run.exit_status, "reason": run.reason},
-        "steps": [{"seq": step.journal_seq, "record": step.record} for step in _iter_steps(session, run_id)],
+        "units": RECORD_UNITS,
+        "steps": [{"seq": step.journal_seq, "step": step.step, "worker_step": step.worker_step,
+                   "activity_id": step.activity_id, "record": step.record} for step in _iter_steps(session, run_id)],
     }
     return json.dumps(_strict(document), allow_nan=False)

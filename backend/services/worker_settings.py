@@ -93,6 +93,19 @@ def check_change(user: User, current: WorkerConfig, new: WorkerConfig) -> dict[s
     return changes
 
 
+MAX_KEYS_SAID = 8       # changed keys named in a setting-change message (the data has them all)
+
+
+def changed_keys(old, new, prefix: str = "") -> list[str]:
+    """The dotted keys whose values differ between two JSON documents ("ramp_hold.ramp_time_s")."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        keys: list[str] = []
+        for key in sorted(set(old) | set(new), key=str):
+            keys += changed_keys(old.get(key), new.get(key), f"{prefix}{key}.")
+        return keys
+    return [] if old == new else [prefix.rstrip(".") or "(document)"]
+
+
 def load_into_worker(session: Session, bridge, user: User, current: WorkerConfig, new: WorkerConfig,
                      source: str, path: Path) -> WorkerConfig:
     """Send ``new`` to the worker; once accepted, write it to ``path`` and audit it.
@@ -129,8 +142,11 @@ def load_into_worker(session: Session, bridge, user: User, current: WorkerConfig
         log.exception("the configuration loaded from %s could not be written to %s", source, path)
     try:
         run = runs.open_run(session)
-        audit.add(session, "setting-change", f"{user.username} loaded {source}", user=user, run=run,
-                  data={"source": source})
+        keys = changed_keys(current.model_dump(mode="json"), new.model_dump(mode="json"))
+        said = f": {', '.join(keys[:MAX_KEYS_SAID])}{' …' if len(keys) > MAX_KEYS_SAID else ''}" if keys else \
+            " (no change)"
+        audit.add(session, "setting-change", f"{user.username} loaded {source}{said}", user=user, run=run,
+                  data={"source": source, "keys": keys})
         if changes:
             audit.add(session, "limits-change", f"{user.username} changed {', '.join(changes)} ({source})",
                       user=user, run=run, data={"source": source, "changes": changes})

@@ -40,8 +40,8 @@ CHANGING = [(m, p) for m, p in HTTP if m != "GET" and (m, p) not in PUBLIC]
 READS = [(m, p) for m, p in HTTP if m == "GET" and (m, p) not in PUBLIC]
 WEBSOCKETS = [p for m, p, _ in ROUTES if m == "WEBSOCKET"]
 NEEDS_CONTROL = [(m, p) for m, p, r in ROUTES if m != "WEBSOCKET" and depends_on(r, deps._in_control)]
-OPERATOR_COMMANDS = sorted(c for c, (role, _) in COMMANDS.items() if role != "viewer")
-CONTROL_COMMANDS = sorted(c for c, (_, control) in COMMANDS.items() if control)
+OPERATOR_COMMANDS = sorted(c for c, spec in COMMANDS.items() if spec.role != "viewer")
+CONTROL_COMMANDS = sorted(c for c, spec in COMMANDS.items() if spec.needs_control)
 
 
 def _ids(pairs):
@@ -87,7 +87,7 @@ def test_the_route_table_is_what_the_matrix_expects():
     assert {("PUT", "/api/settings"), ("POST", "/api/configurations/{name}/load"),
             ("POST", "/api/runs"), ("POST", "/api/runs/stop")} <= set(NEEDS_CONTROL)
     # a command that skips the control check must be a deliberate, listed exception
-    assert {c for c, (_, control) in COMMANDS.items() if not control} <= NO_CONTROL_NEEDED
+    assert {c for c, spec in COMMANDS.items() if not spec.needs_control} <= NO_CONTROL_NEEDED
     assert set(WEBSOCKETS) <= set(WEBSOCKET_VIEWER_PROBES), "a new websocket: tell the matrix what a viewer may do"
 
 
@@ -168,8 +168,8 @@ def test_a_viewer_can_read(api, method, path):
 
 
 def test_a_viewer_can_ask_the_worker_for_its_status(api):
-    for command, (role, _) in COMMANDS.items():
-        if role == "viewer":
+    for command, spec in COMMANDS.items():
+        if spec.role == "viewer":
             response = api.post(f"/api/commands/{command}", "viewer1")
             assert response.status_code == 200, (command, response.text)
 

@@ -395,7 +395,10 @@ def test_configuration_load_into_the_worker(api):
         assert loaded.json() == fast
         assert api.get("/api/settings").json() == fast
         event = _events(api, "setting-change")[0]
-        assert event["data"] == {"source": f"configuration fast-steps v{saved['version']}"}
+        assert event["data"] == {"source": f"configuration fast-steps v{saved['version']}",
+                                 "keys": ["ramp_hold.hold_time_s", "ramp_hold.ramp_time_s"]}
+        assert event["message"] == (f"operator1 loaded configuration fast-steps v{saved['version']}: "
+                                    "ramp_hold.hold_time_s, ramp_hold.ramp_time_s")
         api.step(X_1MM, "operator1", settings=None)
         record = _last_step_record(api, api.open_run()["id"])
         assert 0.8 <= record["duration_s"] < 2.3, record["duration_s"]

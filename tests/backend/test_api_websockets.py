@@ -232,7 +232,7 @@ def test_rpc_errors_and_the_socket_lives_on(api):
         status = _rpc(ws, "status")["result"]
         assert status["pressure"] == "off" and status["balanced"] is False
     commands = api.get("/api/events", params={"kind": "command"}).json()
-    assert commands[0]["message"] == "admin: pressure" and commands[0]["data"]["params"] == {"state": "off"}
+    assert commands[0]["message"] == "admin: pressure → off" and commands[0]["data"]["params"] == {"state": "off"}
 
 
 def test_rpc_roles_and_control(api):

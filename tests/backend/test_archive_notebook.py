@@ -4,7 +4,15 @@ units in the exports."""
 
 from __future__ import annotations
 
-from backend.services import runs, users
+import csv
+import io
+import json
+import re
+
+import pytest
+
+from api_fixtures import SHORT, running_app, wait_until
+from backend.services import runs, steps, users
 from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
 
 
@@ -84,3 +92,173 @@ def test_reopening_closes_the_implicit_run_that_caught_steps_since_the_restart(t
         assert reopened.status_code == 200, reopened.text
         closed = client.get(f"/api/runs/{implicit}", headers=admin).json()
         assert closed["exit_status"] == "success" and closed["reason"] == f"superseded by the reopened run {run['id']}"
+
+
+# ---- an old database migrated: its steps kept and numbered per run ----------------------------------
+def test_the_migration_numbers_each_runs_steps_and_keeps_the_workers_counter(tmp_path):
+    from alembic import command
+    from sqlalchemy import text
+
+    from backend.db.session import alembic_config, make_engine, upgrade_to_head
+    from storage_fixtures import journal_entry, open_session
+
+    url = f"sqlite:///{tmp_path / 'old.sqlite3'}"
+    command.upgrade(alembic_config(url), "0004")
+    engine = make_engine(url)
+    with engine.begin() as connection:          # the 0004 schema: steps.step is the worker's counter
+        connection.execute(text("INSERT INTO users (id, username, password_hash, role, created_at, disabled) "
+                                "VALUES (1, 'admin', 'x', 'admin', '2026-01-01', 0)"))
+        for run_id in (1, 2):
+            connection.execute(text("INSERT INTO runs (id, configuration, operator_id, specimen_notes, started_at) "
+                                    "VALUES (:id, '{}', 1, '', '2026-01-01')"), {"id": run_id})
+        # run 1: mixed steps 1, 2, 3 (the mixed plan's counter) between plain steps 31 and 38
+        for seq, (run_id, worker_step) in enumerate([(1, 31), (1, 1), (1, 2), (2, 7), (1, 3), (1, 38)], start=1):
+            record = journal_entry(seq)["record"]
+            connection.execute(text(
+                "INSERT INTO steps (run_id, journal_seq, step, substep, iteration, kind, time_s, target, command, "
+                "measured_cartesian, loads, converged, record, created_at) VALUES (:run, :seq, :step, 0, 1, "
+                "'step', :t, '[0,0,0,0,0,0]', '[0,0,0,0,0,0]', '[0,0,0,0,0,0]', '[0,0,0,0,0,0]', 1, :record, "
+                "'2026-01-01')"), {"run": run_id, "seq": seq, "step": worker_step, "t": 10.0 * seq,
+                                    "record": json.dumps(record)})
+    engine.dispose()
+
+    upgrade_to_head(url)
+    session, engine = open_session(url)
+    with session:
+        first = steps.list_steps(session, 1).items
+        assert [(s.journal_seq, s.step, s.worker_step) for s in first] == [
+            (1, 1, 31), (2, 2, 1), (3, 3, 2), (5, 4, 3), (6, 5, 38)]
+        assert [(s.step, s.worker_step) for s in steps.list_steps(session, 2).items] == [(1, 7)]
+        # the next step stored goes on from the run's own count
+        assert steps.store_journal_entry(session, 2, journal_entry(7, step=99))
+        assert [(s.step, s.worker_step) for s in steps.list_steps(session, 2).items] == [(1, 7), (2, 99)]
+    engine.dispose()
+
+
+# ---- with the worker: events with their values, queries unaudited, functions and playlists -------------
+@pytest.fixture(scope="module")
+def api(tmp_path_factory):
+    with running_app(tmp_path_factory.mktemp("notebook") / "data") as api:
+        yield api
+
+
+def _idle(api) -> dict:
+    return api.wait_status(lambda s: s["phase"] == "idle" and s["journal"]["acked_seq"] == s["journal"]["last_seq"],
+                           30.0, "the worker idle, its journal stored")
+
+
+def _activities(api, run_id: int) -> list[dict]:
+    response = api.get(f"/api/runs/{run_id}/activities", "viewer1")
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def test_command_events_say_their_values_and_queries_are_not_audited(api):
+    api.close_runs()
+    api.ready("operator1")
+    pressures = [e["message"] for e in api.get("/api/events", params={"kind": "command", "limit": 50}).json()
+                 if e["data"]["method"] == "pressure"]
+    assert pressures[:2] == ["operator1: pressure → high", "operator1: pressure → low"]      # newest first
+    run = api.post("/api/runs", "operator1", json={"specimen_name": "notebook"}).json()
+    try:
+        for query in ("status", "stiffness_status"):
+            api.command(query, "operator1")
+        api.step([0.002, 0, 0, 0, 0, 0], "operator1")
+        api.step([0.002, 0, 0, 0, 0, 0.001], "operator1")
+        api.command("jog", "operator1", actuator="X1", delta_m=-0.0005, settings=SHORT)
+        _idle(api)
+        api.step([0.0] * 6, "operator1")
+        events = api.get("/api/events", "viewer1", params={"run_id": run["id"], "kind": "command"}).json()
+        messages = [e["message"] for e in reversed(events)]
+        # the first step moves x from where the safe start left it (microns off zero)
+        assert re.fullmatch(r"operator1: step x → 2\.000 mm \(\+(1\.99\d|2\.00\d)\), others stay", messages[0])
+        assert messages[1:3] == ["operator1: step rz → 0.057 deg (+0.057), others stay", "operator1: jog X1 -0.500 mm"]
+        # the jog moved the Cartesian target too: every DOF it changed is named
+        assert len(messages) == 4 and messages[3].startswith("operator1: step x → 0.000 mm (") and "rz → 0.000 deg (" in messages[3]
+        assert events[-1]["data"]["params"]["target"] == [0.002, 0, 0, 0, 0, 0]      # the full params kept
+        everything = api.get("/api/events", params={"kind": "command", "limit": 1000}).json()
+        assert not {"status", "stiffness_status"} & {e["data"]["method"] for e in everything}
+        steps_page = api.get(f"/api/runs/{run['id']}/steps").json()
+        assert [s["step"] for s in steps_page["items"]] == [1, 2, 3, 4]              # the run's own numbers
+        assert [s["worker_step"] for s in steps_page["items"]] == sorted(s["worker_step"] for s in steps_page["items"])
+    finally:
+        api.close_runs()
+
+
+def test_a_function_and_a_playlist_leave_records_with_their_steps_and_window(api):
+    api.close_runs()
+    api.ready("operator1")
+    # no run open: the function opens the implicit run, as a step would
+    api.command("function", "operator1", shape="sine", space="cartesian", amplitude=[0.001, 0, 0, 0, 0, 0],
+                frequency_hz=1.0, cycles=2)
+    _idle(api)
+    run = api.open_run()
+    assert run is not None and run["specimen_name"] == runs.IMPLICIT_RUN_NAME
+    try:
+        [function] = wait_until(lambda: (a := _activities(api, run["id"])) and a[0]["outcome"] and a, 10.0,
+                                message="the function's end")
+        assert (function["kind"], function["outcome"], function["reason"]) == ("function", "completed", None)
+        assert function["summary"] == "sine (cartesian) x ±1.000 mm at 1 Hz, 2 cycles"
+        assert function["params"]["amplitude"] == [0.001, 0, 0, 0, 0, 0] and function["steps"] == 0
+        assert 1.9 < function["t_end"] - function["t_start"] < 2.6
+        window = {"t_from": function["t_start"], "t_to": function["t_end"], "max_points": 100_000}
+        samples = wait_until(lambda: (s := api.get(f"/api/runs/{run['id']}/samples", params=window).json())
+                             and len(s["rows"]) > 150 and s, 10.0, message="the function's continuous data")
+        x = [r[samples["columns"].index("measured_displacement.x")] for r in samples["rows"]]
+        assert max(x) - min(x) > 0.0015                                              # the ±1 mm sine is in it
+        assert samples["units"][samples["columns"].index("measured_load.Mx")] == "N·m"
+        ended = api.get("/api/events", "viewer1", params={"run_id": run["id"], "kind": "activity-end"}).json()
+        assert ended[0]["message"] == f"function {function['id']} completed"
+
+        api.command("playlist", "operator1", targets=[{"target": [0.001, 0, 0, 0, 0, 0]}, {"target": [0.0] * 6}])
+        _idle(api)
+        playlist = wait_until(lambda: (a := _activities(api, run["id"]))[-1]["outcome"] and a[-1], 10.0,
+                              message="the playlist's end")
+        assert (playlist["kind"], playlist["outcome"], playlist["steps"]) == ("playlist", "completed", 2)
+        assert playlist["summary"] == ("2 rows: (x → 1.000 mm, y → 0.000 mm, z → 0.000 mm, rx → 0.000 deg, "
+                                       "ry → 0.000 deg, rz → 0.000 deg); (x → 0.000 mm, y → 0.000 mm, "
+                                       "z → 0.000 mm, rx → 0.000 deg, ry → 0.000 deg, rz → 0.000 deg)")
+        rows = api.get(f"/api/runs/{run['id']}/steps").json()["items"]
+        assert [(s["step"], s["activity_id"]) for s in rows] == [(1, playlist["id"]), (2, playlist["id"])]
+
+        api.command("function", "operator1", shape="triangle", space="cartesian",
+                    amplitude=[0, 0, 0.0005, 0, 0, 0], frequency_hz=0.5, cycles=20)
+        api.command("cancel", "operator1")
+        _idle(api)
+        cancelled = wait_until(lambda: (a := _activities(api, run["id"]))[-1]["outcome"] and a[-1], 10.0,
+                               message="the cancelled function's end")
+        assert (cancelled["outcome"], cancelled["reason"]) == ("cancelled", "cancelled by the operator")
+        assert cancelled["t_end"] - cancelled["t_start"] < 5.0
+    finally:
+        api.step([0.0] * 6, "operator1")
+        api.close_runs()
+
+
+def test_csv_exports_carry_units_in_their_headers(api):
+    api.close_runs()
+    api.ready("operator1")
+    run = api.post("/api/runs", "operator1", json={"specimen_name": "units"}).json()
+    try:
+        api.step([0.001, 0, 0, 0, 0, 0], "operator1")
+        header = next(csv.reader(io.StringIO(api.get(f"/api/runs/{run['id']}/export.csv", "viewer1").text)))
+        assert header[:5] == ["Time [s]", "Step", "Substep", "Correction Step", "Command Dx [m]"]
+        assert {"Rz [rad]", "Fx [N]", "Mz [N·m]", "LVDT X1 [m]", "Load Cell Z3 [N]"} <= set(header)
+        document = api.get(f"/api/runs/{run['id']}/export.json", "viewer1").json()
+        assert document["units"]["loads"] == ["N", "N", "N", "N·m", "N·m", "N·m"] and document["units"]["time"] == "s"
+        assert document["steps"][0]["step"] == 1
+        wait_until(lambda: api.get(f"/api/runs/{run['id']}/samples", params={"max_points": 10}).json()["rows"],
+                   10.0, message="archived samples")
+        exported = api.get(f"/api/runs/{run['id']}/samples.csv", "viewer1", params={"max_points": 50})
+        assert exported.status_code == 200 and exported.headers["content-type"].startswith("text/csv")
+        assert f'filename="run-{run["id"]}-samples-' in exported.headers["content-disposition"]
+        table = list(csv.reader(io.StringIO(exported.text)))
+        assert table[0][:2] == ["time [s]", "phase"]
+        assert {"stroke.X1 [m]", "force.Z3 [N]", "measured_displacement.rz [rad]", "measured_load.Fx [N]"} <= set(
+            table[0])
+        assert 1 < len(table) <= 51 and all(len(row) == len(table[0]) for row in table)
+        assert api.get(f"/api/runs/{run['id']}/samples.csv", params={"t_from": 5, "t_to": 1}).status_code == 422
+        assert api.get("/api/runs/999999/samples.csv", "viewer1").status_code == 404
+        assert api.get("/api/runs/999999/activities", "viewer1").status_code == 404
+    finally:
+        api.step([0.0] * 6, "operator1")
+        api.close_runs()

@@ -112,8 +112,8 @@ def test_a_guest_cannot_change_anything(api):
         url = re.sub(r"\{(\w+)\}", lambda m: str(PATH_VALUES[m.group(1)]), path)
         response = api.http.request(method, url, headers=headers, json={})
         assert response.status_code == 403, (method, path, response.text)
-    for command, (role, _) in COMMANDS.items():
-        if role != "viewer":
+    for command, spec in COMMANDS.items():
+        if spec.role != "viewer":
             assert api.http.post(f"/api/commands/{command}", headers=headers, json={}).status_code == 403
     with api.http.websocket_connect(f"/ws/commands?token={session_token}") as ws:
         ws.send_text(json.dumps({"jsonrpc": "2.0", "id": 1, "method": "pressure", "params": {"level": "high"}}))

@@ -63,15 +63,19 @@ def schema_differences(url: str) -> list:
 
 def test_head_schema_matches_the_models(tmp_path):
     url = migrated(tmp_path / "db.sqlite3")
-    assert current_revision(url) == "0004"
+    assert current_revision(url) == "0005"
     assert schema_differences(url) == []
-    # The comparison does see a difference: down to 0001, runs.specimen_name, the hybrid and invitation tables are missing.
+    # The comparison does see a difference: down to 0001, runs.specimen_name, the hybrid, invitation and
+    # activity tables and the steps' per-run numbering are missing.
     downgrade(url, "0001")
     differences = schema_differences(url)
-    assert sorted(d[1].name for d in differences if d[0] == "add_table") == ["hybrid_runs", "hybrid_steps",
-                                                                                   "invitation_sessions", "invitations"]
-    assert [(d[0], d[2], d[3].name) for d in differences if d[0] not in ("add_table", "add_index")] == [
-        ("add_column", "runs", "specimen_name")]
+    assert sorted(d[1].name for d in differences if d[0] == "add_table") == [
+        "activities", "hybrid_runs", "hybrid_steps", "invitation_sessions", "invitations"]
+    assert [(d[0], d[2], d[3].name) for d in differences if d[0] == "add_column"] == [
+        ("add_column", "runs", "specimen_name"), ("add_column", "steps", "worker_step"),
+        ("add_column", "steps", "activity_id")]
+    assert sorted(d[0] for d in differences if d[0] not in ("add_table", "add_index", "add_column")) == [
+        "add_constraint", "add_fk"]                 # steps: one number per run, and its activity
 
 
 def test_connections_use_wal_and_enforce_foreign_keys(tmp_path):
@@ -143,4 +147,4 @@ def test_migrations_run_from_any_working_directory(tmp_path):
             "upgrade_to_head(sys.argv[1]); print(current_revision(sys.argv[1]))")
     out = subprocess.run([sys.executable, "-c", code, url], cwd=tmp_path, env=env, capture_output=True,
                          text=True, timeout=60, check=True)
-    assert out.stdout.strip() == "0004"
+    assert out.stdout.strip() == "0005"

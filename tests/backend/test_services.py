@@ -407,10 +407,11 @@ def test_steps_are_paged_in_journal_order(session, run):
 
 
 EXPECTED_CSV_HEADER = (
-    "Time,Step,Substep,Correction Step,Command Dx,Command Dy,Command Dz,Command Rx,Command Ry,Command Rz,"
-    "Dx,Dy,Dz,Rx,Ry,Rz,Fx,Fy,Fz,Mx,My,Mz,Command X1,Command X2,Command Y1,Command Z1,Command Z2,Command Z3,"
-    "LVDT X1,LVDT X2,LVDT Y1,LVDT Z1,LVDT Z2,LVDT Z3,Load Cell X1,Load Cell X2,Load Cell Y1,Load Cell Z1,"
-    "Load Cell Z2,Load Cell Z3").split(",")
+    "Time [s],Step,Substep,Correction Step,Command Dx [m],Command Dy [m],Command Dz [m],Command Rx [rad],"
+    "Command Ry [rad],Command Rz [rad],Dx [m],Dy [m],Dz [m],Rx [rad],Ry [rad],Rz [rad],Fx [N],Fy [N],Fz [N],"
+    "Mx [N·m],My [N·m],Mz [N·m],Command X1 [m],Command X2 [m],Command Y1 [m],Command Z1 [m],Command Z2 [m],"
+    "Command Z3 [m],LVDT X1 [m],LVDT X2 [m],LVDT Y1 [m],LVDT Z1 [m],LVDT Z2 [m],LVDT Z3 [m],Load Cell X1 [N],"
+    "Load Cell X2 [N],Load Cell Y1 [N],Load Cell Z1 [N],Load Cell Z2 [N],Load Cell Z3 [N],Worker Step").split(",")
 
 
 def test_csv_export(session, run):
@@ -419,6 +420,7 @@ def test_csv_export(session, run):
         steps.store_journal_entry(session, run.id, entry)
     rows = list(csv.DictReader(io.StringIO(steps.export_csv(session, run.id))))
     assert list(rows[0]) == EXPECTED_CSV_HEADER
+    rows = [{name.split(" [")[0]: value for name, value in row.items()} for row in rows]    # units off
     assert len(rows) == steps.count_steps(session, run.id) == 5
     record, row = entries[1]["record"], rows[1]
     assert float(row["Time"]) == record["time"] and int(row["Step"]) == 2 and row["Substep"] == "0"

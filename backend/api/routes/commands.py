@@ -21,4 +21,5 @@ def command(method: Annotated[str, Path(max_length=MAX_METHOD_LENGTH)], request:
     malformed parameters 422, any other worker refusal 409, worker away 503,
     no answer 504.
     """
-    return CommandResult(result=execute(session, request.app.state.bridge, user, method, params or {}))
+    return CommandResult(result=execute(session, request.app.state.bridge, user, method, params or {},
+                                        activities=request.app.state.step_store))

@@ -6,8 +6,9 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Query, Request, Response, status
 
 from backend.api.deps import ControllingUser, SessionDep, ViewerUser
-from backend.api.schemas import MAX_ID, RunPublic, RunStart, RunStop, SamplesPublic, StepPagePublic, StepPublic
-from backend.services import configurations, runs, samples, steps
+from backend.api.schemas import (MAX_ID, ActivityPublic, RunPublic, RunStart, RunStop, SamplesPublic, StepPagePublic,
+                                 StepPublic)
+from backend.services import activities, configurations, runs, samples, steps
 from backend.services.paging import MAX_PAGE
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
@@ -62,20 +63,46 @@ def list_steps(run_id: RunId, session: SessionDep, user: ViewerUser, offset: Off
                           items=[StepPublic.model_validate(s) for s in page.items])
 
 
+@router.get("/{run_id}/activities", response_model=list[ActivityPublic])
+def list_activities(run_id: RunId, session: SessionDep, user: ViewerUser):
+    """The run's function-generator tests and playlists, oldest first: parameters, start
+    and end (outcome), the continuous data window ``t_start``..``t_end`` (controller
+    clock, s) and how many of the run's steps were part of each."""
+    return [ActivityPublic.model_validate(activity).model_copy(update={"steps": count})
+            for activity, count in activities.list_activities(session, run_id)]
+
+
+SampleMethod = Annotated[str, Query(pattern="^(minmax|stride)$")]
+MaxPoints = Annotated[int, Query(ge=2, le=100_000)]
+
+
 @router.get("/{run_id}/samples", response_model=SamplesPublic)
 def get_samples(run_id: RunId, session: SessionDep, user: ViewerUser, t_from: Seconds = 0.0,
-                t_to: Seconds = 1e12, max_points: int = Query(2000, ge=2, le=100_000),
-                method: str = Query("minmax", pattern="^(minmax|stride)$")):
-    """The continuous archive in a time window (s), decimated to ``max_points`` rows."""
+                t_to: Seconds = 1e12, max_points: MaxPoints = 2000, method: SampleMethod = "minmax"):
+    """The continuous archive in a time window (s), decimated to ``max_points`` rows;
+    ``units`` the SI unit of each column ("" for a code)."""
     runs.get_run(session, run_id)
     window = samples.query(session, run_id, t_from, t_to, max_points, method)
     rows = [[v if math.isfinite(v) else None for v in row] for row in window.rows.tolist()]  # NaN, ±inf: null
-    return SamplesPublic(columns=window.columns, rows=rows, decimation=window.decimation)
+    return SamplesPublic(columns=window.columns, units=[samples.column_unit(c) for c in window.columns],
+                         rows=rows, decimation=window.decimation)
+
+
+@router.get("/{run_id}/samples.csv")
+def export_samples(run_id: RunId, session: SessionDep, user: ViewerUser, t_from: Seconds = 0.0,
+                   t_to: Seconds = 1e12, max_points: MaxPoints = 100_000, method: SampleMethod = "stride") -> Response:
+    """The continuous archive of a window as CSV, SI units in the header ("stroke.X1 [m]");
+    real samples (every k-th, ``stride``) by default, at most ``max_points`` rows."""
+    runs.get_run(session, run_id)
+    window = samples.query(session, run_id, t_from, t_to, max_points, method)
+    name = f"run-{run_id}-samples-{t_from:g}-{min(t_to, 1e9):g}.csv"
+    return Response(samples.to_csv(window), media_type="text/csv",
+                    headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
 
 @router.get("/{run_id}/export.csv")
 def export_csv(run_id: RunId, session: SessionDep, user: ViewerUser) -> Response:
-    """The run's steps with the original manager's columns (SI units)."""
+    """The run's steps with the original manager's columns, units in the header ("Dx [m]")."""
     runs.get_run(session, run_id)
     return Response(steps.export_csv(session, run_id), media_type="text/csv",
                     headers={"Content-Disposition": f'attachment; filename="run-{run_id}.csv"'})
@@ -83,6 +110,7 @@ def export_csv(run_id: RunId, session: SessionDep, user: ViewerUser) -> Response
 
 @router.get("/{run_id}/export.json")
 def export_json(run_id: RunId, session: SessionDep, user: ViewerUser) -> Response:
+    """The run and its steps as journaled (SI), with a ``units`` map of the record fields."""
     runs.get_run(session, run_id)
     return Response(steps.export_json(session, run_id), media_type="application/json",
                     headers={"Content-Disposition": f'attachment; filename="run-{run_id}.json"'})
