@@ -1,4 +1,5 @@
-"""The archive page: a run's steps listed and plotted, and its CSV and JSON downloaded from the page."""
+"""The archive page: a run's steps listed (numbered in the run) and plotted, its events with their
+values, its continuous data plotted, and its CSV and JSON downloaded from the page."""
 
 from __future__ import annotations
 
@@ -56,8 +57,8 @@ def test_a_runs_steps_are_listed_plotted_and_downloaded(page_as, finished_run, t
         rows = list(csv.DictReader(f))
     assert len(rows) == len(TARGETS_X_M)
     for row, x in zip(rows, TARGETS_X_M, strict=True):
-        assert float(row["Command Dx"]) == pytest.approx(x, abs=1e-12)
-        assert abs(float(row["Dx"]) - x) < 0.05e-3              # measured within 0.05 mm of the target
+        assert float(row["Command Dx [m]"]) == pytest.approx(x, abs=1e-12)
+        assert abs(float(row["Dx [m]"]) - x) < 0.05e-3          # measured within 0.05 mm of the target
 
     with page.expect_download() as download:
         page.click("#archive-download-json")
@@ -67,3 +68,32 @@ def test_a_runs_steps_are_listed_plotted_and_downloaded(page_as, finished_run, t
     exported = json.loads(saved.read_text())
     assert exported["run"]["id"] == finished_run and exported["run"]["specimen_name"] == "archive test"
     assert len(exported["steps"]) == len(TARGETS_X_M)
+
+
+def test_the_notebook_numbers_steps_says_values_and_plots_and_exports_the_continuous_data(page_as, finished_run,
+                                                                                         tmp_path):
+    page = page_as("viewer", "#/archive")
+    page.click(f"button.open-run[data-run='{finished_run}']")
+    page.wait_for_selector(f"#archive-steps tbody tr:nth-child({len(TARGETS_X_M)})", timeout=WAIT_MS)
+    numbers = page.locator("#archive-steps tbody tr td:first-child").all_inner_texts()
+    assert numbers == [str(k) for k in range(1, len(TARGETS_X_M) + 1)]          # the run's own counter
+    # the event of the second step says where x goes, and by how much
+    message = "admin: step x → 0.800 mm (+0.400), others stay"
+    page.wait_for_selector(f"ol.event-log li:has-text('{message}')", timeout=WAIT_MS)
+    # the continuous data of the whole run, plotted in lab units
+    page.wait_for_selector(".archive-samples[data-window='run'] #archive-samples[data-points]", timeout=WAIT_MS)
+    assert int(page.get_attribute("#archive-samples", "data-points")) > 100
+    assert "x (mm)" in page.inner_text("#archive-samples")
+    # one step's window: fewer rows, and the window's CSV downloaded with units in its header
+    page.select_option("#archive-window", "step-2")
+    page.wait_for_selector(".archive-samples[data-window='step-2'] #archive-samples[data-points]", timeout=WAIT_MS)
+    with page.expect_download() as download:
+        page.click("#archive-samples-csv")
+    assert download.value.suggested_filename == f"run-{finished_run}-samples-step-2.csv"
+    saved = tmp_path / "samples.csv"
+    download.value.save_as(saved)
+    with saved.open(newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0][:2] == ["time [s]", "phase"] and "measured_displacement.x [m]" in rows[0]
+    x = [float(r[rows[0].index("measured_displacement.x [m]")]) for r in rows[1:]]
+    assert len(x) > 20 and max(x) == pytest.approx(0.8e-3, abs=0.05e-3)      # the step from 0.4 to 0.8 mm

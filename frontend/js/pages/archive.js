@@ -1,6 +1,7 @@
-// The run archive: the runs, one run's steps and events, X–Y plots of its steps
-// (hysteresis: a load against a displacement; axial displacement against lateral, as
-// docs/mixed-mode-*.png), and the run's CSV and JSON exports.
+// The run archive: the runs; one run's steps (numbered 1..N in the run), its functions and
+// playlists, its continuous data over a chosen window (archive/samples_panel.js), X–Y plots
+// of its steps (hysteresis: a load against a displacement; axial displacement against
+// lateral, as docs/mixed-mode-*.png), its events, and the run's CSV and JSON exports.
 
 import { clear, h } from "../core/dom.js";
 import { DOFS, LOAD_KINDS, LOADS, POSE_KINDS } from "../charts/channels.js";
@@ -8,11 +9,13 @@ import { EventLog } from "../charts/event_log.js";
 import { formatNumber } from "../charts/readouts.js";
 import { RollingStore } from "../charts/rolling_store.js";
 import { XYChart } from "../charts/xy_chart.js";
+import { runWindows, SamplesPanel } from "../archive/samples_panel.js";
 
 const RUNS_PAGE = 50;
 const STEPS_PAGE = 100;
 const STEPS_PLOTTED = 10000;     // steps fetched for the plots (in pages of 1000)
 const FETCH_PAGE = 1000;         // the API's largest page
+const STEP_WINDOWS = 1000;       // steps offered as windows of the continuous data (the first ones)
 
 /** The plottable step quantities: measured pose, loads and the Cartesian command. */
 const STEP_CHANNELS = [
@@ -41,6 +44,7 @@ export function mount(root, ctx) {
   let unmounted = false;
   const charts = [];
   let store = null;
+  let samples = null;          // the run's continuous data panel
 
   const runsBox = h("div", { class: "runs-box" });
   const runsPager = h("div", { class: "run-actions" });
@@ -91,6 +95,9 @@ export function mount(root, ctx) {
     selected = run;
     stepsOffset = 0;
     for (const chart of charts.splice(0)) chart.destroy();
+    if (samples) samples.destroy();
+    samples = new SamplesPanel({ api, units, fail, run });
+    const activitiesBox = h("div", { class: "steps-box" });
     const stepsBox = h("div", { class: "steps-box" });
     const stepsPager = h("div", { class: "run-actions" });
     const eventsBox = h("div", { class: "event-log-box" });
@@ -111,11 +118,45 @@ export function mount(root, ctx) {
         + (run.stopped_at ? `stopped ${when(run.stopped_at)} (${run.exit_status || ""})` : "open")),
       run.specimen_notes ? h("p", { class: "muted" }, run.specimen_notes) : null,
       h("h4", null, "Steps"), stepsBox, stepsPager,
+      h("h4", null, "Functions and playlists"), activitiesBox,
+      h("h4", null, "Continuous data"), samples.element,
       h("div", { class: "archive-grid" }, ...plots.map((plot) => h("div", { class: "archive-plot" },
         h("h4", null, plot.title), plotSelectors(plot), plot.element))),
       h("h4", null, "Events"), eventsBox);
     loadRuns();
-    await Promise.all([showSteps(run, stepsBox, stepsPager), showEvents(run, eventsBox), showPlots(run, plots)]);
+    const [, , plotted, activities] = await Promise.all([showSteps(run, stepsBox, stepsPager),
+      showEvents(run, eventsBox), showPlots(run, plots), showActivities(run, activitiesBox)]);
+    if (unmounted || selected !== run) return;
+    samples.setWindows(runWindows((plotted || []).slice(0, STEP_WINDOWS), activities || []));
+    await samples.load();
+  }
+
+  async function showActivities(run, box) {
+    let activities;
+    try {
+      activities = await api.get(`/api/runs/${run.id}/activities`);
+    } catch (error) {
+      fail("functions and playlists", error);
+      return null;
+    }
+    if (unmounted || selected !== run) return null;
+    const duration = (a) => (a.t_end == null ? "running" : `${(a.t_end - a.t_start).toFixed(1)} s`);
+    const rows = activities.map((a) => h("tr", { dataset: { activity: String(a.id) } },
+      h("td", { class: "num" }, String(a.id)), h("td", { class: "text" }, a.kind),
+      h("td", { class: "text activity-summary" }, a.summary),
+      h("td", { class: "text" }, when(a.started_at)),
+      h("td", { class: "text" }, a.outcome ? a.outcome + (a.reason ? `: ${a.reason}` : "") : "running"),
+      h("td", { class: "num" }, duration(a)), h("td", { class: "num" }, String(a.steps)),
+      h("td", null, h("button", { type: "button", class: "activity-data",
+        "aria-label": `Show the continuous data of ${a.kind} ${a.id}`,
+        onclick: () => samples.choose(`activity-${a.id}`) }, "Show data"))));
+    clear(box).append(activities.length
+      ? h("table", { class: "steps", id: "archive-activities" },
+        h("thead", null, h("tr", null, ...["#", "kind", "what", "started", "end", "duration", "steps", ""].map(
+          (t, i) => h("th", { scope: "col", class: [1, 2, 3, 4].includes(i) ? "text" : "" }, t)))),
+        h("tbody", null, ...rows))
+      : h("p", { class: "muted" }, "No function or playlist in this run."));
+    return activities;
   }
 
   function plotSelectors(plot) {
@@ -139,10 +180,12 @@ export function mount(root, ctx) {
     stepsTotal = page.total;
     const l = units.label("length");
     const f = units.label("force");
-    const head = ["step", "kind", "iter.", "conv.", "t (s)", `x (${l})`, `y (${l})`, `z (${l})`,
+    const head = ["step", "kind", "part of", "iter.", "conv.", "t (s)", `x (${l})`, `y (${l})`, `z (${l})`,
       `Fx (${f})`, `Fy (${f})`, `Fz (${f})`];
     const rows = page.items.map((s) => h("tr", null,
-      h("td", { class: "num" }, String(s.step)), h("td", { class: "text" }, s.kind),
+      h("td", { class: "num", title: `the worker's step ${s.worker_step}` }, String(s.step)),
+      h("td", { class: "text" }, s.kind),
+      h("td", { class: "text" }, s.activity_id == null ? "" : `#${s.activity_id}`),
       h("td", { class: "num" }, String(s.iteration)), h("td", { class: "text" }, s.converged ? "yes" : "no"),
       h("td", { class: "num" }, s.time_s.toFixed(2)),
       ...[0, 1, 2].map((i) => h("td", { class: "num" }, formatNumber(units.length(s.measured_cartesian[i] ?? NaN)))),
@@ -150,7 +193,7 @@ export function mount(root, ctx) {
     clear(box).append(page.items.length
       ? h("table", { class: "steps", id: "archive-steps" },
         h("thead", null, h("tr", null, ...head.map((t, i) =>
-          h("th", { scope: "col", class: i === 1 || i === 3 ? "text" : "" }, t)))), h("tbody", null, ...rows))
+          h("th", { scope: "col", class: i === 1 || i === 2 || i === 4 ? "text" : "" }, t)))), h("tbody", null, ...rows))
       : h("p", { class: "muted" }, "No steps in this run."));
     const last = Math.min(stepsOffset + STEPS_PAGE, stepsTotal);
     clear(pager).append(
@@ -183,12 +226,13 @@ export function mount(root, ctx) {
       }
     } catch (error) {
       fail("steps", error);
-      return;
+      return null;
     }
-    if (unmounted || selected !== run) return;
+    if (unmounted || selected !== run) return null;
     store = new RollingStore(STEP_CHANNELS.map((c) => c.column), Math.max(2, steps.length));
     for (const s of steps) store.push(STEP_CHANNELS.map((c) => s[c.field]?.[c.index]));
     for (const plot of plots) drawPlot(plot);
+    return steps;
   }
 
   function drawPlot(plot) {
@@ -211,6 +255,7 @@ export function mount(root, ctx) {
       unmounted = true;
       stopUnits();
       for (const chart of charts.splice(0)) chart.destroy();
+      if (samples) samples.destroy();
     },
   };
 }
