@@ -1,7 +1,7 @@
 """Screenshots of every dashboard page at 1280×800 and 820×1180 (tablet).
 
 Writes ``docs/screenshots/<page>-1280x800.png`` and ``<page>-820x1180.png`` for
-login, monitor, control, hybrid, settings, archive and view3d (full-page captures at that
+login, monitor, control, hybrid, settings, archive, view3d, invitations and users (full-page captures at that
 viewport width, so anything cut off or overlapping below the fold shows too).
 
 Without ``--url`` it starts its own ``lbcb-om serve --clock virtual`` (as the browser
@@ -30,7 +30,7 @@ from box_motion import command, measure_stiffness, ready_to_move, step_to, wait_
 from conftest import CHROMIUM, CHROMIUM_ARGS, CREDENTIALS, Server  # noqa: E402
 
 VIEWPORTS = ({"width": 1280, "height": 800}, {"width": 820, "height": 1180})
-PAGES = ("monitor", "control", "hybrid", "settings", "archive", "view3d")
+PAGES = ("monitor", "control", "hybrid", "settings", "archive", "view3d", "invitations", "users")
 HYBRID_DEMO = "skew-bridge"                   # the shipped example the hybrid page shows (§8.3)
 HYBRID_DEMO_STEPS = 400                       # 4 s of its record: the strong motion begins
 SETTLE_S = {"monitor": 6.0, "view3d": 8.0}     # live charts (3 sine cycles) and the 3D scene's fade-in
