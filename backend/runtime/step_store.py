@@ -27,8 +27,11 @@ from backend.services import activities, audit, control, runs, steps, users
 
 log = logging.getLogger(__name__)
 
-# The worker's plan names that are activities, and what a hold means for the one running.
+# The worker's plan names that are activities.
 ACTIVITY_PLANS = frozenset({"function", "playlist"})
+# The worker's reasons of a hold that cancels (its cancel command, its watchdog): any other
+# hold is a trip (a limit, a step that failed) and faults the activity, latched or not.
+CANCEL_REASONS = ("cancelled by the operator", "no backend heartbeat")
 
 
 class StepStore:
@@ -79,13 +82,14 @@ class StepStore:
 
     def plan_event(self, event: str, data: dict) -> None:
         """A worker event (the bridge's ``notify``): ``plan-done`` completes the running
-        function or playlist; ``abort`` (a hold) cancels it, or faults it when a fault
-        is latched (a limit trip, an e-stop)."""
+        function or playlist; ``abort`` (a hold) cancels it when it was the operator's
+        cancel or the watchdog's hold (:data:`CANCEL_REASONS`) and no fault is latched,
+        else faults it (an e-stop, a limit trip)."""
         if event == "plan-done" and data.get("plan") in ACTIVITY_PLANS:
             outcome, reason, kind = "completed", "", data["plan"]
         elif event == "abort":
-            outcome = "faulted" if data.get("fault") else "cancelled"
             reason, kind = str(data.get("reason") or ""), None
+            outcome = "cancelled" if not data.get("fault") and reason.startswith(CANCEL_REASONS) else "faulted"
         else:
             return
         t_end = None

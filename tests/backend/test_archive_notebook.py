@@ -172,9 +172,11 @@ def test_command_events_say_their_values_and_queries_are_not_audited(api):
         messages = [e["message"] for e in reversed(events)]
         # the first step moves x from where the safe start left it (microns off zero)
         assert re.fullmatch(r"operator1: step x → 2\.000 mm \(\+(1\.99\d|2\.00\d)\), others stay", messages[0])
-        assert messages[1:3] == ["operator1: step rz → 0.057 deg (+0.057), others stay", "operator1: jog X1 -0.500 mm"]
+        assert messages[1:3] == ["operator1: step rz → 0.057 deg (+0.057), others stay",
+                                 "operator1: jog X1 -0.500 mm"]
         # the jog moved the Cartesian target too: every DOF it changed is named
-        assert len(messages) == 4 and messages[3].startswith("operator1: step x → 0.000 mm (") and "rz → 0.000 deg (" in messages[3]
+        assert len(messages) == 4 and messages[3].startswith("operator1: step x → 0.000 mm (")
+        assert "rz → 0.000 deg (" in messages[3]
         assert events[-1]["data"]["params"]["target"] == [0.002, 0, 0, 0, 0, 0]      # the full params kept
         everything = api.get("/api/events", params={"kind": "command", "limit": 1000}).json()
         assert not {"status", "stiffness_status"} & {e["data"]["method"] for e in everything}
@@ -244,7 +246,8 @@ def test_csv_exports_carry_units_in_their_headers(api):
         assert header[:5] == ["Time [s]", "Step", "Substep", "Correction Step", "Command Dx [m]"]
         assert {"Rz [rad]", "Fx [N]", "Mz [N·m]", "LVDT X1 [m]", "Load Cell Z3 [N]"} <= set(header)
         document = api.get(f"/api/runs/{run['id']}/export.json", "viewer1").json()
-        assert document["units"]["loads"] == ["N", "N", "N", "N·m", "N·m", "N·m"] and document["units"]["time"] == "s"
+        assert document["units"]["loads"] == ["N", "N", "N", "N·m", "N·m", "N·m"]
+        assert document["units"]["time"] == "s"
         assert document["steps"][0]["step"] == 1
         wait_until(lambda: api.get(f"/api/runs/{run['id']}/samples", params={"max_points": 10}).json()["rows"],
                    10.0, message="archived samples")
@@ -262,3 +265,98 @@ def test_csv_exports_carry_units_in_their_headers(api):
     finally:
         api.step([0.0] * 6, "operator1")
         api.close_runs()
+
+
+# ---- the end of a function or playlist, from the worker's events ----------------------------------------
+class _Writer:
+    """The commit writer's interface, running each job at once on one session."""
+
+    def __init__(self, session):
+        self.session = session
+
+    def submit(self, work, linger_s: float = 0.0):
+        from concurrent.futures import Future
+
+        future = Future()
+        future.set_result(work(self.session))
+        self.session.commit()
+        return future
+
+
+@pytest.fixture(scope="module")
+def migrated_file(tmp_path_factory):
+    from storage_fixtures import migrated, open_session
+
+    path = tmp_path_factory.mktemp("notebook-db") / "template.sqlite3"
+    session, engine = open_session(migrated(path))
+    with session:
+        users.ensure_first_admin(session, ADMIN_PASSWORD)
+    engine.dispose()            # the last connection checkpoints the WAL into the file
+    return path
+
+
+@pytest.fixture
+def notebook(migrated_file, tmp_path):
+    import shutil
+
+    from storage_fixtures import open_session
+
+    shutil.copy(migrated_file, tmp_path / "db.sqlite3")
+    session, engine = open_session(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    admin = users.get_by_username(session, "admin")
+    yield session, admin, runs.start_run(session, admin, {}, specimen_name="probe")
+    session.close()
+    engine.dispose()
+
+
+@pytest.mark.parametrize("event, data, outcome, reason", [
+    ("plan-done", {"plan": "function"}, "completed", None),
+    ("abort", {"reason": "cancelled by the operator", "fault": ""}, "cancelled", "cancelled by the operator"),
+    ("abort", {"reason": "no backend heartbeat: holding at the measured strokes", "fault": ""}, "cancelled",
+     "no backend heartbeat: holding at the measured strokes"),
+    ("abort", {"reason": "emergency stop", "fault": "e-stop"}, "faulted", "emergency stop"),
+    ("abort", {"reason": "x reaches 40 mm", "fault": ""}, "faulted", "x reaches 40 mm"),      # a limit's hold
+])
+def test_the_workers_end_of_a_plan_ends_the_running_function(notebook, event, data, outcome, reason):
+    from backend.runtime.step_store import StepStore
+    from backend.services import activities
+
+    session, admin, run = notebook
+    store = StepStore(_Writer(session), dict, lambda: 0.0, clock=lambda: 12.5)
+    store.start_activity(admin, "function", {"shape": "sine"}, "sine", 10.0)
+    store.plan_event("plan-done", {"plan": "playlist"})              # another plan's end: not this one
+    store.plan_event("specimen-attached", {})
+    assert activities.running(session) is not None
+    store.plan_event(event, data)
+    [(ended, count)] = activities.list_activities(session, run.id)
+    assert (ended.outcome, ended.reason, ended.t_start, ended.t_end, count) == (outcome, reason, 10.0, 12.5, 0)
+    assert activities.running(session) is None
+
+
+def test_steps_in_a_playlists_window_are_its_rows_and_an_unknown_end_time_ends_it_where_it_began(notebook):
+    from backend.runtime.step_store import StepStore
+    from backend.services import activities
+    from storage_fixtures import journal_entry
+
+    session, admin, run = notebook
+
+    def no_answer():
+        raise TimeoutError("the worker did not answer")
+
+    store = StepStore(_Writer(session), dict, lambda: 0.0, clock=no_answer)
+    steps.store_journal_entry(session, run.id, journal_entry(1))          # t = 10 s: before it
+    store.start_activity(admin, "playlist", {"targets": []}, "2 rows", 15.0)
+    steps.store_journal_entry(session, run.id, journal_entry(2))          # t = 20 s: a row
+    steps.store_journal_entry(session, run.id, journal_entry(3))          # t = 30 s: a row
+    store.plan_event("plan-done", {"plan": "playlist"})
+    [(playlist, count)] = activities.list_activities(session, run.id)
+    assert (playlist.outcome, playlist.t_end, count) == ("completed", 15.0, 2)
+    assert [(s.step, s.activity_id) for s in steps.list_steps(session, run.id).items] == [
+        (1, None), (2, playlist.id), (3, playlist.id)]
+    # a start whose end was never heard is closed when the next one starts
+    store.start_activity(admin, "function", {}, "sine", 40.0)
+    store.start_activity(admin, "function", {}, "sine", 50.0)
+    outcomes = [(a.outcome, a.reason) for a, _ in activities.list_activities(session, run.id)]
+    assert outcomes == [("completed", None), ("interrupted", "a function started before its end was known"),
+                        (None, None)]
+    assert activities.interrupt_running(session) == 1 and activities.running(session) is None

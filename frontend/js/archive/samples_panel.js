@@ -126,8 +126,8 @@ export class SamplesPanel {
         ? "No continuous data in this window." : "No continuous data archived in this run."));
       return;
     }
-    this.status.textContent = `${window.rows.length} rows`
-      + (window.decimation === "none" ? "" : ` (${window.decimation === "minmax" ? "min/max envelope" : "every k-th"})`);
+    const decimated = { minmax: " (min/max envelope)", stride: " (every k-th)" };
+    this.status.textContent = `${window.rows.length} rows${decimated[window.decimation] || ""}`;
     const store = new RollingStore(["time", ...columns], Math.max(2, window.rows.length));
     for (const row of window.rows) store.push([row[time], ...at.map((i) => row[i])]);
     const kinds = [...new Set(group.kinds)];

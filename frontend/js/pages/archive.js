@@ -193,7 +193,7 @@ export function mount(root, ctx) {
     clear(box).append(page.items.length
       ? h("table", { class: "steps", id: "archive-steps" },
         h("thead", null, h("tr", null, ...head.map((t, i) =>
-          h("th", { scope: "col", class: i === 1 || i === 2 || i === 4 ? "text" : "" }, t)))), h("tbody", null, ...rows))
+          h("th", { scope: "col", class: [1, 2, 4].includes(i) ? "text" : "" }, t)))), h("tbody", null, ...rows))
       : h("p", { class: "muted" }, "No steps in this run."));
     const last = Math.min(stepsOffset + STEPS_PAGE, stepsTotal);
     clear(pager).append(
