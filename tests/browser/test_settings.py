@@ -104,5 +104,5 @@ def test_limits_are_for_admins_only(page_as, server):
     admin.check(switch)
     with server.client("viewer") as client:
         in_force = client.get("/api/settings/limits").json()
-    # switched on, the section starts from the limits in force (the preset's defaults)
-    expect(admin.locator('[data-path="limits.stroke.upper.0"]')).to_have_value(str(in_force["stroke"]["upper"][0]))
+    # switched on, the section starts from the limits in force (the preset's defaults), in mm
+    expect(admin.locator('[data-path="limits.stroke.upper.0"]')).to_have_value(f'{in_force["stroke"]["upper"][0] * 1e3:.6g}')

@@ -2,9 +2,13 @@
 // validation lives in one place (the server's errors are shown beside the form), the
 // specimen attached, and named configurations: save, list, load into the worker,
 // versions with a diff between two of them, import and export as JSON.
-// Values are SI, as the schema's names say (_m, _s, _n ...).
+// Values travel in SI, as the schema's names say (_m, _s, _n ...). Lengths, angles,
+// forces and moments are shown in the header's unit system (core/units.js), the SI value
+// beside in muted text; a value left as shown is saved as the exact SI value it came
+// from, a typed one converted back to SI.
 
 import { h, clear } from "../core/dom.js";
+import { SYSTEMS, units } from "../core/units.js";
 
 const ADMIN_SECTIONS = new Set(["limits", "heartbeat_timeout_s"]);   // the server lets only admins change them
 const OPEN_SECTIONS = new Set(["hardware", "ramp_hold"]);
@@ -29,6 +33,70 @@ function withoutRef(node) {
 
 function title(key) {
   return String(key).replace(/_/g, " ");
+}
+
+// ---- quantities ----------------------------------------------------------------------------
+// Each number's quantity, from the configuration's models (control_worker/worker/config.py
+// and the models it nests): "length", "angle", "force" or "moment", or one per element.
+const POSE = ["length", "length", "length", "angle", "angle", "angle"];     // x y z rx ry rz
+const LOAD = ["force", "force", "force", "moment", "moment", "moment"];     // Fx Fy Fz Mx My Mz
+const QUANTITY_BY_PATH = [
+  [/^mixed_mode\.(max_increment|noise_floor|max_step_displacement)$/, POSE],
+  [/^mixed_mode\.load_tolerance$/, LOAD],
+  [/^limits\.(displacement\.(lower|upper)|increment_cartesian)$/, POSE],
+  [/^limits\.load\.(lower|upper)$/, LOAD],
+  [/^limits\.(stroke\.(lower|upper)|increment_stroke)$/, "length"],
+  [/^limits\.force\.(lower|upper)$/, "force"],
+];
+// The names' SI suffixes; a rate "…_per_m" or "…_per_n" is none of them.
+const QUANTITY_BY_SUFFIX = [[/_m$/, "length"], [/_rad$/, "angle"], [/_n$/, "force"]];
+const SUFFIX = /_(m|rad|n)$/;
+
+/** The quantity of the number(s) at `path` (a kind, or an array of kinds per element), or null. */
+function quantityOf(path) {
+  for (const [pattern, kind] of QUANTITY_BY_PATH) if (pattern.test(path)) return kind;
+  const key = path.split(".").pop();
+  if (/_per_[a-z]+$/.test(key)) return null;
+  for (const [pattern, kind] of QUANTITY_BY_SUFFIX) if (pattern.test(key)) return kind;
+  return null;
+}
+
+function kindAt(quantity, k) {
+  return Array.isArray(quantity) ? quantity[k] : quantity;
+}
+
+/** The label of a field with a quantity: its name without the SI suffix, and the units shown. */
+function unitTitle(key, quantity) {
+  const kinds = Array.isArray(quantity) ? [...new Set(quantity)] : [quantity];
+  return `${title(String(key).replace(SUFFIX, ""))} (${kinds.map((k) => units.label(k)).join(", ")})`;
+}
+
+/** A display value in a number input: 6 significant digits (a value left as shown is saved as
+ * the SI value it came from, so nothing is lost). */
+function displayText(value) {
+  return String(Number(value.toPrecision(6)));
+}
+
+/** An SI value in muted text: "2.0e-5", "0.5", "3000". */
+function siText(value) {
+  if (value === 0 || !Number.isFinite(value)) return String(value);
+  const size = Math.abs(value);
+  return size < 1e-3 || size >= 1e5 ? value.toExponential(1) : String(Number(value.toPrecision(4)));
+}
+
+/** "(2.0e-5 m)" beside a field, or for a vector "(2.0e-5 m, …, 1.0e-5 rad)"; empty in SI. */
+function siNote(values, quantity) {
+  if (units.system === "si") return "";
+  if (values.every((v) => v === 0)) {
+    const kinds = Array.isArray(quantity) ? [...new Set(quantity)] : [quantity];
+    return `(0 ${kinds.map(siUnit).join(", ")})`;
+  }
+  const parts = values.map((v, k) => (Number.isFinite(v) ? `${siText(v)} ${siUnit(kindAt(quantity, k))}` : "–"));
+  return `(${parts.join(", ")})`;
+}
+
+function siUnit(kind) {
+  return { length: "m", angle: "rad", force: "N", moment: "N·m" }[kind];
 }
 
 /** A value from the schema's defaults alone (for a nullable section switched on). */
@@ -73,9 +141,16 @@ function field(key, node, value, path, ctx) {
     const box = h("input", { id, type: "checkbox", checked: Boolean(value), dataset: { path } });
     return row(label, id, box, help, () => box.checked);
   }
+  const quantity = n.type === "number" || n.type === "array" ? quantityOf(path) : null;
   if ((n.type === "number" || n.type === "integer") && !n.nullable) {
-    const input = numberInput(id, n, value, path);
-    return row(label, id, input, help, () => readNumber(input, n, path));
+    const input = numberInput(id, n, value, path, undefined, quantity);
+    if (!quantity) return row(label, id, input, help, () => readNumber(input, n, path));
+    const note = h("span", { class: "si-note muted" });
+    const showSI = () => { note.textContent = siNote([siValue(input, quantity)], quantity); };
+    input.addEventListener("input", showSI);
+    showSI();
+    return row(unitTitle(key, quantity), id, h("span", { class: "with-si" }, input, note), help,
+      () => readNumber(input, n, path, quantity));
   }
   if (n.type === "string" && !n.nullable) {
     const input = h("input", { id, value: value ?? "", dataset: { path } });
@@ -84,9 +159,18 @@ function field(key, node, value, path, ctx) {
   if (n.type === "array" && Array.isArray(n.prefixItems) && !n.nullable
       && n.prefixItems.every((item) => item.type === "number" || item.type === "integer")) {
     const inputs = n.prefixItems.map((item, k) => numberInput(k === 0 ? id : fieldId(`${path}.${k}`), item,
-      value?.[k], `${path}.${k}`, `${label} [${k}]`));
-    return row(label, id, h("div", { class: "vector" }, inputs), help,
-      () => inputs.map((input, k) => readNumber(input, n.prefixItems[k], `${path}.${k}`)));
+      value?.[k], `${path}.${k}`, `${label} [${k}]`, kindAt(quantity, k)));
+    const read = () => inputs.map((input, k) => readNumber(input, n.prefixItems[k], `${path}.${k}`,
+      kindAt(quantity, k)));
+    if (!quantity) return row(label, id, h("div", { class: "vector" }, inputs), help, read);
+    const note = h("div", { class: "si-note muted" });
+    const showSI = () => {
+      note.textContent = siNote(inputs.map((input, k) => siValue(input, kindAt(quantity, k))), quantity);
+    };
+    inputs.forEach((input) => input.addEventListener("input", showSI));
+    showSI();
+    return row(unitTitle(key, quantity), id, h("div", { class: "with-si" },
+      h("div", { class: "vector" }, inputs), note), help, read);
   }
   // anything else (matrices, free-form objects, nullable values): JSON, empty for null
   const text = h("textarea", { id, rows: 3, dataset: { path }, spellcheck: "false" },
@@ -100,20 +184,39 @@ function field(key, node, value, path, ctx) {
   });
 }
 
-function numberInput(id, node, value, path, ariaLabel) {
+/** A number input; with a `kind` (a quantity) it shows `value` (SI) in the display unit of the
+ * system in use (data-system), keeping the SI value it came from (data-si) and the text shown
+ * (data-shown). */
+function numberInput(id, node, value, path, ariaLabel, kind) {
+  const known = value !== null && value !== undefined;
+  const bound = (limit) => (limit === undefined || !kind ? limit : displayText(units.fromSI(kind, limit)));
+  const shown = !known ? "" : kind ? displayText(units.fromSI(kind, value)) : String(value);
   return h("input", {
-    id, type: "number", step: node.type === "integer" ? "1" : "any", dataset: { path },
-    min: node.minimum ?? node.exclusiveMinimum, max: node.maximum ?? node.exclusiveMaximum,
-    value: value === null || value === undefined ? "" : String(value), "aria-label": ariaLabel,
+    id, type: "number", step: node.type === "integer" ? "1" : "any",
+    dataset: !kind ? { path } : known ? { path, kind, system: units.system, si: String(value), shown }
+      : { path, kind, system: units.system },
+    min: bound(node.minimum ?? node.exclusiveMinimum), max: bound(node.maximum ?? node.exclusiveMaximum),
+    value: shown, "aria-label": ariaLabel && kind ? `${ariaLabel} (${units.label(kind)})` : ariaLabel,
     class: "number",
   });
 }
 
-function readNumber(input, node, path) {
+/** The SI value of a number input of `kind`: the one it was filled with while its text is
+ * unchanged (exactly: no round trip through the display unit), else the typed value in SI,
+ * converted from the system it was shown in (the header may have switched since). */
+function siValue(input, kind) {
+  if (input.dataset.si !== undefined && input.value === input.dataset.shown) return Number(input.dataset.si);
+  const typed = Number(input.value);
+  if (input.value.trim() === "" || !Number.isFinite(typed)) return NaN;
+  const perSI = SYSTEMS[input.dataset.system][kind].perSI;
+  return perSI === 1 ? typed : Number((typed / perSI).toPrecision(12));   // no …0000002 from the division
+}
+
+function readNumber(input, node, path, kind) {
   const number = Number(input.value);
   if (input.value.trim() === "" || !Number.isFinite(number)) throw new Error(`${path}: enter a number`);
   if (node.type === "integer" && !Number.isInteger(number)) throw new Error(`${path}: enter a whole number`);
-  return number;
+  return kind ? siValue(input, kind) : number;
 }
 
 function row(label, id, control, help, get) {
@@ -229,6 +332,7 @@ export function mount(root, ctx) {
   let schema = null;
   let form = null;
   let alive = true;
+  const unitsNote = h("p", { class: "muted", id: "settings-units" });
   const formHolder = h("form", { id: "settings-form", class: "settings-form", novalidate: true,
     onsubmit: (e) => { e.preventDefault(); apply(); } });
   const errors = h("div", { id: "settings-errors", class: "settings-errors", role: "alert", hidden: true });
@@ -250,7 +354,7 @@ export function mount(root, ctx) {
       h("div", { class: "settings-head" },
         h("h2", null, "Settings in use"),
         h("div", { class: "button-row" }, applyButton, revertButton, attachButton)),
-      h("p", { class: "muted" }, "SI units, as each name says. Limits and the watchdog: admins only."),
+      unitsNote,
       errors,
       formHolder),
     h("aside", { class: "settings-side" },
@@ -271,9 +375,25 @@ export function mount(root, ctx) {
   });
 
   function render(value) {
+    unitsNote.textContent = units.system === "si"
+      ? "SI units, as each name says. Limits and the watchdog: admins only."
+      : `Lengths, angles and forces in ${["length", "angle", "force", "moment"].map((k) => units.label(k)).join(", ")} `
+        + "(the header's units; SI beside, and saved in SI); other values SI, as each name says. "
+        + "Limits and the watchdog: admins only.";
+    const open = new Set([...formHolder.querySelectorAll("details[open]")].map((d) => d.dataset.path));
     form = buildForm(schema, value, formCtx());
     clear(formHolder).append(form.el);
+    if (open.size) {
+      formHolder.querySelectorAll("details[data-path]").forEach((d) => { d.open = open.has(d.dataset.path); });
+    }
   }
+
+  // Another unit system in the header: the same values (as typed, in SI) shown in it.
+  const stopUnits = units.onChange(() => {
+    if (!form) return;
+    const value = collect();
+    if (value) render(value);
+  });
 
   async function load() {
     try {
@@ -430,6 +550,7 @@ export function mount(root, ctx) {
   return {
     unmount() {
       alive = false;
+      stopUnits();
       clear(root);
     },
   };
