@@ -20,7 +20,7 @@ pytestmark = pytest.mark.browser
 
 UI_TIMEOUT_MS = 20_000
 STEP_TIMEOUT_S = 90.0
-PROBE_RAMP = {"ramp_time_s": 1.0, "hold_time_s": 0.5, "tolerance_m": [3e-6] * 6}    # long enough to open the page in
+PROBE_RAMP = {"ramp_time_s": 1.0, "hold_time_s": 0.5, "tolerance_m": [3e-6] * 6}    # slow enough to open the page in
 
 # The strokes the page's telemetry received over ``ms`` milliseconds, averaged per actuator.
 _AVERAGE_STROKES = """async (ms) => {
@@ -43,25 +43,19 @@ def _panel(page, title: str):
     return page.locator("section.ctl-panel", has=page.locator(f"h2:text-is('{title}')"))
 
 
-def _confirm_if_asked(page) -> None:
-    """Accept the confirmation a button asks for, if it asks."""
-    ok = page.locator("dialog.confirm .confirm-ok")
-    try:
-        ok.wait_for(state="visible", timeout=3000)
-    except Exception:       # noqa: BLE001 - no dialog: the button acted at once
-        return
-    ok.click()
-
-
 def _send_untouched_step(page, admin) -> None:
-    """Press *Send step* on the form as the page left it; wait until the box is idle again."""
+    """Press *Send step* on the form as the page left it (confirming it, if the page asks);
+    wait until the step ended, or the page said there is nothing to move."""
     time.sleep(2.5)                          # the page's status poll and telemetry caught up
     steps = command(admin, "status")["steps"]
     _panel(page, "Cartesian move").get_by_role("button", name="Send step").click()
-    _confirm_if_asked(page)
-    wait_until(lambda: command(admin, "status")["steps"] > steps
-               or page.get_by_test_id("ctl-increments").filter(has_text="nothing to move").count(),
-               STEP_TIMEOUT_S, "the step to end, or the page to say there is nothing to move")
+    ok = page.locator("dialog.confirm .confirm-ok")
+    nothing = page.get_by_test_id("ctl-increments").filter(has_text="nothing to move")
+    wait_until(lambda: command(admin, "status")["steps"] > steps or nothing.count() or ok.is_visible(),
+               STEP_TIMEOUT_S, "the step, a confirmation, or nothing to move")
+    if ok.is_visible():
+        ok.click()
+        wait_until(lambda: command(admin, "status")["steps"] > steps, STEP_TIMEOUT_S, "the step to end")
     wait_status(admin, lambda s: s["phase"] == "idle", STEP_TIMEOUT_S)
 
 
