@@ -28,7 +28,7 @@ export function mount(root, ctx) {
     h("h2", null, "Viewer invitations"),
     h("p", { class: "muted" }, "A link lets someone watch (viewer role, read-only) without an account until it ",
       "expires or you revoke it. Send it over a channel you trust: whoever has it can watch."),
-    h("form", { class: "chart-panel", id: "invite-form", onsubmit: (event) => { event.preventDefault(); add(); } },
+    h("form", { class: "chart-panel inline-form", id: "invite-form", onsubmit: (event) => { event.preventDefault(); add(); } },
       h("label", null, "For ", label), " ", h("label", null, "valid for ", hours), " ",
       h("label", null, runOnly, " only while the open run lasts"), " ", create),
     made,

@@ -49,7 +49,7 @@ export function mount(root, ctx) {
     h("h2", null, "Users"),
     h("p", { class: "muted" }, ROLES.map(([name, , what]) => `${name}: ${what}`).join(" · "),
       ". Users are disabled, not deleted, so the event log keeps naming them."),
-    h("form", { class: "chart-panel users-create", id: "user-create-form",
+    h("form", { class: "chart-panel inline-form users-create", id: "user-create-form",
       onsubmit: (event) => { event.preventDefault(); create(); } },
     h("h3", null, "New user"),
     h("label", null, "Name ", username), " ",
@@ -129,7 +129,7 @@ export function mount(root, ctx) {
   function showReset(user) {
     say("");
     const input = passwordInput("user-reset-password", `New password for ${user.username}`);
-    const form = h("form", { class: "chart-panel users-reset", id: "user-reset-form",
+    const form = h("form", { class: "chart-panel inline-form users-reset", id: "user-reset-form",
       onsubmit: async (event) => {
         event.preventDefault();
         if (!input.checkValidity()) {
