@@ -91,16 +91,32 @@ def _function(params: dict) -> str:
     return f"{shape} ({space}) {', '.join(moving) or 'no amplitude'} at {rate}, {count} cycles"
 
 
+def _row(values, load_axes, previous) -> str:
+    """A playlist row: its load targets, and the DOFs whose target differs from the row
+    before (from zero for the first), without increments."""
+    if values is None:
+        return "target ?"
+    parts = []
+    for i, name in enumerate(DOF_NAMES):
+        if name in load_axes:
+            parts.append(f"{'F' if i < 3 else 'M'}{name[-1]} → {_lab(values[i], LOAD_UNITS[i])} (load)")
+        elif values[i] is None or previous[i] is None or abs(values[i] - previous[i]) > MOVE_EPSILON[i]:
+            parts.append(f"{name} → {_lab(values[i], POSE_UNITS[i])}")
+    return ", ".join(parts) or "no change"
+
+
 def _playlist(params: dict) -> str:
     if isinstance(params.get("file"), str):
         return f"file {params['file']}"
     rows = params.get("targets")
     if not isinstance(rows, list):
         return "?"
-    listed = []
+    listed, previous = [], [0.0] * 6
     for row in rows[:MAX_ROWS_LISTED]:
         row = row if isinstance(row, dict) else {"target": row}
-        listed.append("(" + describe_target(row.get("target"), row.get("load_axes") or ()) + ")")
+        values = _six(row.get("target"))
+        listed.append("(" + _row(values, row.get("load_axes") or (), previous) + ")")
+        previous = values or previous
     more = f" … {len(rows) - MAX_ROWS_LISTED} more" if len(rows) > MAX_ROWS_LISTED else ""
     return f"{len(rows)} row{'s' if len(rows) != 1 else ''}: " + "; ".join(listed) + more
 

@@ -217,9 +217,7 @@ def test_a_function_and_a_playlist_leave_records_with_their_steps_and_window(api
         playlist = wait_until(lambda: (a := _activities(api, run["id"]))[-1]["outcome"] and a[-1], 10.0,
                               message="the playlist's end")
         assert (playlist["kind"], playlist["outcome"], playlist["steps"]) == ("playlist", "completed", 2)
-        assert playlist["summary"] == ("2 rows: (x → 1.000 mm, y → 0.000 mm, z → 0.000 mm, rx → 0.000 deg, "
-                                       "ry → 0.000 deg, rz → 0.000 deg); (x → 0.000 mm, y → 0.000 mm, "
-                                       "z → 0.000 mm, rx → 0.000 deg, ry → 0.000 deg, rz → 0.000 deg)")
+        assert playlist["summary"] == "2 rows: (x → 1.000 mm); (x → 0.000 mm)"      # each row against the last
         rows = api.get(f"/api/runs/{run['id']}/steps").json()["items"]
         assert [(s["step"], s["activity_id"]) for s in rows] == [(1, playlist["id"]), (2, playlist["id"])]
 

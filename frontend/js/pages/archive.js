@@ -116,7 +116,8 @@ export function mount(root, ctx) {
           h("button", { type: "button", id: "archive-download-json", onclick: download("json") }, "Download JSON"))),
       h("p", null, `${run.specimen_name || "no specimen name"} · started ${when(run.started_at)} · `
         + (run.stopped_at ? `stopped ${when(run.stopped_at)} (${run.exit_status || ""})` : "open")),
-      run.specimen_notes ? h("p", { class: "muted" }, run.specimen_notes) : null,
+      // (a null child would be appended as the text "null": the notes' paragraph is always there)
+      h("p", { class: "muted", hidden: !run.specimen_notes }, run.specimen_notes || ""),
       h("h4", null, "Steps"), stepsBox, stepsPager,
       h("h4", null, "Functions and playlists"), activitiesBox,
       h("h4", null, "Continuous data"), samples.element,
