@@ -205,6 +205,8 @@ def request(handover: Handover, session: Session, user: User) -> PendingRequest:
                   user=user, data={"by": user.username, "holder": holder.username, "timeout_s": timeout_s})
         session.commit()
         handover.pending = pending
+        handover.notify("control-request", f"{user.username} asks for control: accept or decline in the status "
+                        f"bar within {timeout_s:g} s", {holder.username})
         return pending
 
 

@@ -16,7 +16,7 @@ from backend.db.models import LoginSession, User, utcnow
 
 REQUEST_TIMEOUT_S = 4.0
 WATCHDOG_S = 2.0
-SLOW = {"ramp_time_s": 20.0, "hold_time_s": 0.3}      # a step still ramping when control changes
+SLOW = {"ramp_time_s": 600.0, "hold_time_s": 0.3}     # a step still ramping when control changes
 MOVING = ("ramp", "converge", "hold")
 
 
@@ -87,6 +87,9 @@ def test_the_holder_sees_a_request_and_accepting_hands_over_with_the_box_held(ap
     assert seen["holder"] == "operator1"
     assert seen["request"]["by"] == "operator2" and seen["request"]["to"] == "operator1"
     assert 0 < seen["request"]["seconds_left"] <= REQUEST_TIMEOUT_S == seen["request_timeout_s"]
+    assert [n["message"] for n in seen["notices"] if n["kind"] == "control-request"][-1] == \
+        f"operator2 asks for control: accept or decline in the status bar within {REQUEST_TIMEOUT_S:g} s"
+    assert not any(n["kind"] == "control-request" for n in _control(api, "viewer1")["notices"])   # the holder's
     assert api.post("/api/control/request", "operator2").status_code == 200        # asking again: the same
     assert api.post("/api/control/request/accept", "operator2").status_code == 409   # only the holder answers
     accepted = api.post("/api/control/request/accept", "operator1")

@@ -19,7 +19,7 @@ LIVE_TIMEOUT_MS = 20_000
 WAIT_MS = 15_000          # a poll (1-2 s) and a request, on a loaded machine
 OPERATOR_B = ("operator-b", "operator-b-pass-1234")
 SCREENSHOTS = os.environ.get("LBCB_OM_HANDOVER_SHOTS")      # a folder: the test saves what it saw
-SLOW = {"ramp_time_s": 60.0, "hold_time_s": 0.3}            # still ramping when A logs out
+SLOW = {"ramp_time_s": 600.0, "hold_time_s": 0.3}           # still ramping when A logs out
 
 
 @pytest.fixture(scope="module")
