@@ -25,7 +25,8 @@ from backend.core.config import Settings
 
 ROUTES = app_routes(create_app(Settings(data_dir=Path("/nonexistent/api-matrix")), start_worker=False))
 DOCS = {("GET", "/openapi.json"), ("GET", "/docs"), ("GET", "/docs/oauth2-redirect"), ("GET", "/redoc")}
-PUBLIC = DOCS | {("GET", "/api/health"), ("POST", "/api/auth/login"), ("GET", "/")}   # "/": the dashboard page
+PUBLIC = DOCS | {("GET", "/api/health"), ("POST", "/api/auth/login"), ("GET", "/"),   # "/": the dashboard page
+                 ("GET", "/favicon.svg")}
 ADMIN_ONLY_READS = {("GET", "/api/users"), ("GET", "/api/invitations")}
 OPERATOR_READS = {("GET", "/api/watchers")}                   # who is watching: not for the viewers themselves
 # An invitation link's pages: no login, the token in the path is the credential (tests/remote/test_invitations.py).
