@@ -4,6 +4,7 @@
 
 import { h } from "../core/dom.js";
 import { actionButton, buttons, errorSlot, field, panel, showError } from "../control/ui.js";
+import { sitesList } from "./sites.js";
 
 const FILE_CHOICE = "file";
 const MAX_FILE_BYTES = 64 * 1024;        // the backend's body limit (backend/api/body_limit.py)
@@ -24,6 +25,7 @@ export function runForm(ctx, onCreated) {
   const file = h("input", { type: "file", id: "hybrid-model-file", accept: ".json,application/json",
     onchange: () => loadFile() });
   const description = h("p", { class: "muted hybrid-model-description", id: "hybrid-model-description" });
+  let sites = sitesList(null, "hybrid-model-sites");     // where each substructure of the model chosen runs
   let closed = false;
 
   function options() {
@@ -45,6 +47,9 @@ export function runForm(ctx, onCreated) {
     description.textContent = model
       ? [model.description || model.model?.description || "", stepsText(model.model)].filter(Boolean).join(" · ")
       : "";
+    const next = sitesList(model?.model ?? null, "hybrid-model-sites");
+    sites.replaceWith(next);
+    sites = next;
   }
 
   function stepsText(model) {
@@ -106,6 +111,7 @@ export function runForm(ctx, onCreated) {
     field("Model", choice),
     field("Or load a model file (JSON)", file),
     description,
+    sites,
     buttons(actionButton("Create run", create, slot, { className: "hybrid-create" })),
     slot);
   element.id = "hybrid-new-run";

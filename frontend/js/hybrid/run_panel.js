@@ -1,10 +1,11 @@
-// The open hybrid run: its progress (step k of N, model time, steps/s, time remaining,
-// status, the error of a failed run) and start / pause / resume / abort
+// The open hybrid run: where each substructure runs, its progress (step k of N, model
+// time, steps/s, time remaining, status, the error of a failed run) and start / pause / resume / abort
 // (POST /api/hybrid/runs/{id}/<action>). The buttons need control (data-needs, like the
 // other control pages) and are enabled only in the statuses that allow them.
 
 import { h } from "../core/dom.js";
 import { actionButton, buttons, errorSlot, panel, showError } from "../control/ui.js";
+import { sitesList } from "./sites.js";
 
 /** The statuses in which each action is offered (backend/services/hybrid_runs.py). */
 const ACTIONS = [
@@ -27,13 +28,15 @@ export function formatDuration(seconds) {
  * The "Run" panel.
  * @param {object} ctx the shell's context (api, session)
  * @param {(run: object) => void} onChanged called with the run after an accepted action
- * @returns {{element: HTMLElement, show(run: object|null): void, close(): void}}
+ * @returns {{element: HTMLElement, show(run: object|null): void, showSites(model: object|null): void,
+ *   close(): void}}
  */
 export function runPanel(ctx, onChanged) {
   const slot = errorSlot();
   slot.id = "hybrid-action-error";
   let run = null;
   const title = h("h3", { id: "hybrid-run-title" }, "No run open");
+  let sites = sitesList(null, "hybrid-run-sites");
   const value = (id) => h("dd", { id }, "–");
   const status = value("hybrid-status");
   status.setAttribute("aria-live", "polite");
@@ -65,6 +68,7 @@ export function runPanel(ctx, onChanged) {
 
   function show(next) {
     if (next?.id !== run?.id) showError(slot, "");
+    if (next?.id !== run?.id) showSites(null);
     run = next;
     if (!run) {
       title.textContent = "No run open";
@@ -90,8 +94,16 @@ export function runPanel(ctx, onChanged) {
     enable();
   }
 
+  /** Where the open run's substructures run, from its saved model (null: not known yet). */
+  function showSites(model) {
+    const next = sitesList(model, "hybrid-run-sites");
+    sites.replaceWith(next);
+    sites = next;
+  }
+
   const element = panel("Run", "hybrid-run",
     title,
+    sites,
     progress,
     h("dl", { class: "ctl-readout hybrid-progress-readout" },
       h("dt", null, "Status"), status, h("dt", null, "Step"), step, h("dt", null, "Model time"), modelTime,
@@ -102,5 +114,5 @@ export function runPanel(ctx, onChanged) {
   element.id = "hybrid-run";
   const offSession = ctx.session.onChange(enable);
   show(null);
-  return { element, show, close() { offSession(); } };
+  return { element, show, showSites, close() { offSession(); } };
 }

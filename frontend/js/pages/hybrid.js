@@ -68,6 +68,7 @@ export function mount(root, ctx) {
       return;
     }
     if (unmounted || token !== opening) return;
+    panel.showSites(model);
     const groups = channelGroups({ dofs: run.dofs, ...model });
     const rows = Math.min(Math.max(2, run.total_steps), MAX_PLOTTED_STEPS);
     const store = new RollingStore(storeColumns(groups), rows);
@@ -79,6 +80,7 @@ export function mount(root, ctx) {
         const changed = latest.status !== open.run.status;
         open.run = latest;
         panel.show(latest);
+        list.update(latest);
         if (changed) list.refresh();
       },
       onSteps(records) {
@@ -109,6 +111,7 @@ export function mount(root, ctx) {
       closeRun();
       form.close();
       panel.close();
+      list.close();
       root.replaceChildren();
     },
   };
