@@ -55,6 +55,10 @@ class StepStore:
         self.current_config = current_config
         self.linger_s = linger_s
         self.clock = clock
+        # The end of a plan heard while no activity was running: a plan that ended before its
+        # start was recorded (its command's answer and its end race). Read and written by jobs
+        # on the writer's thread only.
+        self._early_end: tuple[str | None, str, str, float] | None = None
 
     def __call__(self, entry: dict) -> None:
         """Store one journal entry ``{"seq", "record", ...}`` and return once it is committed;
@@ -78,6 +82,9 @@ class StepStore:
         def record(session: Session) -> None:
             run = runs.open_run(session) or self._implicit_run(session)
             activities.start(session, run, session.get(User, user.id), kind, params, summary, t_start)
+            early, self._early_end = self._early_end, None
+            if early is not None and early[0] in (None, kind) and early[3] >= t_start:
+                activities.end_running(session, early[1], early[2], early[3], kind)
         self.writer.submit(record).result()
 
     def plan_event(self, event: str, data: dict) -> None:
@@ -99,7 +106,11 @@ class StepStore:
             except (RuntimeError, TimeoutError, OSError, KeyError, TypeError, ValueError) as exc:
                 log.warning("the worker's time at the end of a %s is unknown (%s): its window ends "
                             "where it started", kind or "plan", exc)
-        self.writer.submit(lambda session: activities.end_running(session, outcome, reason, t_end, kind)).result()
+
+        def end(session: Session) -> None:
+            if activities.end_running(session, outcome, reason, t_end, kind) is None and t_end is not None:
+                self._early_end = (kind, outcome, reason, t_end)
+        self.writer.submit(end).result()
 
     def _implicit_run(self, session: Session):
         operator = control.holder(session) or next(

@@ -358,3 +358,19 @@ def test_steps_in_a_playlists_window_are_its_rows_and_an_unknown_end_time_ends_i
     assert outcomes == [("completed", None), ("interrupted", "a function started before its end was known"),
                         (None, None)]
     assert activities.interrupt_running(session) == 1 and activities.running(session) is None
+
+
+def test_a_plan_that_ended_before_its_start_was_recorded_is_recorded_ended(notebook):
+    from backend.runtime.step_store import StepStore
+    from backend.services import activities
+
+    session, admin, run = notebook
+    store = StepStore(_Writer(session), dict, lambda: 0.0, clock=lambda: 10.2)
+    store.plan_event("plan-done", {"plan": "function"})          # heard first: nothing is running yet
+    store.start_activity(admin, "function", {}, "sine", 10.0)
+    [(function, _)] = activities.list_activities(session, run.id)
+    assert (function.outcome, function.t_start, function.t_end) == ("completed", 10.0, 10.2)
+    # a hold heard before a later start is not that start's end
+    store.plan_event("abort", {"reason": "cancelled by the operator", "fault": ""})
+    store.start_activity(admin, "playlist", {}, "rows", 11.0)
+    assert activities.running(session).kind == "playlist"
