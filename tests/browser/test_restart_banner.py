@@ -51,6 +51,10 @@ def test_a_restart_is_explained_and_the_interrupted_run_reopened(browser, instan
         page.wait_for_function("el => Number(el.textContent) > 3.9", arg=x_max.element_handle(),
                                timeout=LIVE_TIMEOUT_MS)                 # mm: the step is in min/max
         page.wait_for_function("() => window.__live.latest.time > 8", timeout=LIVE_TIMEOUT_MS)
+        page.select_option("#monitor-rate", "10")                # a new history, same time base:
+        expect(page.locator(".stream-state")).to_have_text("live at 10 Hz")
+        page.wait_for_timeout(500)
+        assert float(x_max.text_content()) > 3.9                  # nothing forgotten
 
         instance.restart()
         banner = page.locator("#restart")

@@ -57,11 +57,13 @@ export class SignalStream {
     this.onRestart();
   }
 
-  /** Tell a restart if `first` (the oldest time about to be delivered) is before the last one. */
-  checkTime(first, last) {
-    if (typeof first !== "number") return;
-    if (this.lastTime !== null && first < this.lastTime) this.restarted();
-    if (typeof last === "number") this.lastTime = last;
+  /** Tell a restart if `newest` (the newest time about to be delivered: a sample's, or a
+   * history's last row) is before the newest delivered so far. A history reaches back before
+   * the last sample on every reconnection or change of rate: only its end tells. */
+  checkTime(newest) {
+    if (typeof newest !== "number") return;
+    if (this.lastTime !== null && newest < this.lastTime) this.restarted();
+    this.lastTime = newest;
   }
 
   open() {
@@ -71,15 +73,16 @@ export class SignalStream {
       socket.send(JSON.stringify({ signals: this.signals, rate_hz: this.rateHz, history_s: this.historyS }));
     };
     socket.onmessage = (event) => {
+      if (this.socket !== socket) return;        // a socket left behind (a change of rate)
       const message = JSON.parse(event.data);
       if (message.type === "history") {
         this.backoffMs = 100;
         this.onConnection(true);
         const times = message.values?.time;
-        if (Array.isArray(times) && times.length) this.checkTime(times[0], times[times.length - 1]);
+        if (Array.isArray(times) && times.length) this.checkTime(times[times.length - 1]);
         this.onHistory(message.values);
       } else if (message.type === "sample") {
-        this.checkTime(message.values?.time, message.values?.time);
+        this.checkTime(message.values?.time);
         this.onSample(message.values);
       }
     };
