@@ -22,6 +22,7 @@ from control_worker.worker.client import WorkerError
 
 log = logging.getLogger(__name__)
 
+
 class Command(NamedTuple):
     """Who may send a command, and what the archive keeps of it."""
 
