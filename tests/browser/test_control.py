@@ -267,12 +267,13 @@ def test_a_path_beyond_the_limits_is_refused_and_a_previewed_playlist_and_a_jog_
         jog = _panel(page, "Actuator jog")
         page.get_by_test_id("ctl-jog-actuator").select_option("Y1")
         steps = command(operator, "status")["steps"]
-        before = wait_until(lambda: (lambda s: s if s and s["step"] == steps else None)(_last_step(operator)), 20,
-                       "the playlist's last step stored")
+        # the worker's step counter (a step's "step" is its number in the run)
+        before = wait_until(lambda: (lambda s: s if s and s["worker_step"] == steps else None)(
+            _last_step(operator)), 20, "the playlist's last step stored")
         jog.get_by_role("button", name="+ Jog").click()
         wait_status(operator, lambda s: s["steps"] > steps and s["phase"] == "idle", STEP_TIMEOUT_S)
-        after = wait_until(lambda: (lambda s: s if s and s["step"] > steps else None)(_last_step(operator)), 20,
-                      "the jog's step stored")
+        after = wait_until(lambda: (lambda s: s if s and s["worker_step"] > steps else None)(
+            _last_step(operator)), 20, "the jog's step stored")
         assert after["strokes"][2] - before["strokes"][2] == pytest.approx(1e-4, abs=2e-5)   # 0.1 mm on Y1
 
 
