@@ -44,6 +44,26 @@ function polyline({ markers }) {
   };
 }
 
+const MIN_Y_AXIS_PX = 40;
+
+/**
+ * uPlot's axis ``size`` callback for the y axis: room for its widest tick label (ticks,
+ * gap and text), so the values never run into the axis label beside them ("-0.005" over
+ * "Load (measured): Fx"); uPlot calls it again while the sizes settle, and its second
+ * answer is kept.
+ */
+function fitTickLabels(u, values, axisIndex, cycle) {
+  const axis = u.axes[axisIndex];
+  if (cycle > 1) return axis._size;
+  let size = axis.ticks.size + axis.gap;
+  const longest = (values ?? []).reduce((widest, v) => (String(v).length > widest.length ? String(v) : widest), "");
+  if (longest) {
+    u.ctx.font = axis.font[0];
+    size += u.ctx.measureText(longest).width / devicePixelRatio;
+  }
+  return Math.ceil(Math.max(size, MIN_Y_AXIS_PX));
+}
+
 export class XYChart extends StoreChart {
   /**
    * @param {HTMLElement} root
@@ -71,7 +91,7 @@ export class XYChart extends StoreChart {
       legend: { show: false },
       cursor: { show: false, drag: { x: false, y: false } },
       scales: { x: { time: false, auto: true }, y: { auto: true } },
-      axes: [axisStyle(this.x.label, 2), axisStyle(this.y.label, 3)],
+      axes: [axisStyle(this.x.label, 2), { ...axisStyle(this.y.label, 3), size: fitTickLabels, labelGap: 4 }],
       series: [
         {},
         {
