@@ -106,11 +106,11 @@ export function watchRestarts(root, ctx) {
     if (status) {
       if (shown.worker) {
         lines.push(status.pressure === "off" ? "Pressure is now off." : `Pressure is ${status.pressure}.`);
+        if (!status.balanced) lines.push("Balance is lost: run the auto-balance before raising the pressure.");
         lines.push(`The step counter started again (now ${status.steps}).`);
       } else {
         lines.push(`The control worker kept running: the box held where it was (pressure ${status.pressure}).`);
       }
-      if (!status.balanced) lines.push("Balance is lost: run the auto-balance before raising the pressure.");
       if (status.restarted?.reason) lines.push(`The worker says: ${status.restarted.reason}.`);
     } else {
       lines.push("The control worker's state cannot be read yet: see the status bar.");
