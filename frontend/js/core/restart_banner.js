@@ -10,6 +10,8 @@ const RECENT_S = 600;
 const DISMISSED_KEY = "lbcb-om.restart-dismissed";
 const DISMISSED_KEPT = 20;
 const OUTSIDE_A_RUN = "(steps outside a run)";
+const STATUS_RETRY_MS = 1000;
+const STATUS_TRIES = 20;
 
 function dismissedKeys() {
   try {
@@ -42,6 +44,7 @@ export function watchRestarts(root, ctx) {
   const { api, live, sendCommand, toast } = ctx;
   let shown = null;            // {backend, worker, key} of the banner on screen
   let stopped = false;
+  let retryTimer = 0;
 
   /** A page that opens after a restart: recent, and a restart rather than the first start. */
   async function firstLook() {
@@ -80,6 +83,10 @@ export function watchRestarts(root, ctx) {
     const runs = backend ? await interruptedRuns(boot.interrupted_runs ?? []) : [];
     if (stopped || shown?.key !== key) return;
     render(boot, now, runs);
+    // The worker not connected yet: its state is said once it answers.
+    if (now === null && (restart.tries ?? 0) < STATUS_TRIES) {
+      retryTimer = setTimeout(() => show({ ...restart, tries: (restart.tries ?? 0) + 1 }), STATUS_RETRY_MS);
+    }
   }
 
   async function interruptedRuns(ids) {
@@ -87,9 +94,7 @@ export function watchRestarts(root, ctx) {
     for (const id of ids) {
       try {
         runs.push(await api.get(`/api/runs/${id}`));
-      } catch {
-        runs.push({ id, specimen_name: null, exit_status: "interrupted" });
-      }
+      } catch { /* gone or unreadable: nothing to offer for it */ }
     }
     return runs;
   }
@@ -175,6 +180,7 @@ export function watchRestarts(root, ctx) {
   }
 
   function dismissBanner() {
+    clearTimeout(retryTimer);
     if (shown) remember(shown.key);
     shown = null;
     root.hidden = true;
@@ -186,6 +192,7 @@ export function watchRestarts(root, ctx) {
   return {
     stop() {
       stopped = true;
+      clearTimeout(retryTimer);
       off();
       shown = null;
       root.hidden = true;
