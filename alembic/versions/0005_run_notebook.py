@@ -4,7 +4,8 @@
 the worker's counter it held moves to ``steps.worker_step``. Existing steps are
 numbered per run in their stored order. ``activities`` records the function
 generator tests and playlists of a run, and ``steps.activity_id`` the one a
-step was part of.
+step was part of. ``runs.time_offset_s`` (0 for every run so far) keeps a run
+reopened after a restart on one time axis.
 
 Revision ID: 0005
 Revises: 0004
@@ -47,6 +48,8 @@ def upgrade() -> None:
         sa.PrimaryKeyConstraint("id", name="pk_activities"),
     )
     op.create_index("ix_activities_run_id_id", "activities", ["run_id", "id"])
+    with op.batch_alter_table("runs") as batch:
+        batch.add_column(sa.Column("time_offset_s", sa.Float(), nullable=False, server_default="0"))
     with op.batch_alter_table("steps") as batch:
         batch.add_column(sa.Column("worker_step", sa.Integer(), nullable=True))
         batch.add_column(sa.Column("activity_id", sa.Integer(), nullable=True))
@@ -70,5 +73,7 @@ def downgrade() -> None:
     with op.batch_alter_table("steps") as batch:
         batch.drop_column("activity_id")
         batch.drop_column("worker_step")
+    with op.batch_alter_table("runs") as batch:
+        batch.drop_column("time_offset_s")
     op.drop_index("ix_activities_run_id_id", table_name="activities")
     op.drop_table("activities")

@@ -112,7 +112,13 @@ class Configuration(Base):
 
 
 class Run(Base):
-    """A test run; ``exit_status`` stays NULL while the run is open."""
+    """A test run; ``exit_status`` stays NULL while the run is open.
+
+    ``time_offset_s`` is added to the controller's clock in what the run stores (its
+    steps' ``time_s``, its samples' times, its activities' windows): 0 until the run is
+    reopened after a restart, whose new worker's clock starts again at 0, then what
+    keeps the run on one time axis (:func:`backend.services.runs.reopen_run`).
+    """
 
     __tablename__ = "runs"
     __table_args__ = (CheckConstraint(f"exit_status IN ({_quoted(EXIT_STATUSES)})", name="exit_status"),)
@@ -128,6 +134,7 @@ class Run(Base):
     stopped_at: Mapped[datetime | None]
     exit_status: Mapped[str | None] = mapped_column(String(16))
     reason: Mapped[str | None] = mapped_column(Text)
+    time_offset_s: Mapped[float] = mapped_column(Float, default=0.0)
 
 
 class Activity(Base):

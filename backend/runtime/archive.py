@@ -42,10 +42,13 @@ def chunk_columns(columns: dict[str, np.ndarray], signals, stride: int) -> tuple
 
 
 def store_chunk(make_session: sessionmaker, names: list[str], rows: np.ndarray) -> None:
-    """Append ``rows`` (first column: time in s) to the open run, if there is one."""
+    """Append ``rows`` (first column: the controller's time in s) to the open run, if there
+    is one, on the run's time axis (its ``time_offset_s`` added)."""
     with make_session() as session:
         run = runs.open_run(session)
         if run is not None and len(rows):
+            rows = np.array(rows, dtype=np.float64)
+            rows[:, 0] += run.time_offset_s
             samples.append_chunk(session, run.id, float(rows[0, 0]), float(rows[-1, 0]), names, rows)
 
 

@@ -3,13 +3,14 @@
 An activity starts when the worker accepts a ``function`` or ``playlist`` command
 (:func:`start`, in the open run) and ends when the worker says its plan ended
 (:func:`end_running`): ``completed`` (the plan's ``plan-done``), ``cancelled``
-(a hold: the operator's cancel, the watchdog) or ``faulted`` (a hold with a
-fault latched: a limit trip, an e-stop). One plan runs at a time, so at most one
-activity is running; one left running when another starts, or when the backend
-starts, is closed as ``interrupted``. Its window ``[t_start, t_end]`` is on the
-controller's clock, as the steps' ``time_s`` and the sample archive's times, so
-the steps stored in it are its rows (``Step.activity_id``) and the continuous data
-of the window is :func:`backend.services.samples.query` over it.
+(a hold: the operator's cancel, the watchdog) or ``faulted`` (any other hold: a
+limit trip, an e-stop; :class:`backend.runtime.step_store.StepStore`). One plan
+runs at a time, so at most one activity is running; one left running when another
+starts, or when the backend starts, is closed as ``interrupted``. Its window
+``[t_start, t_end]`` is the controller's clock on the run's time axis (the run's
+``time_offset_s`` added, as to the steps' ``time_s`` and the sample archive's
+times), so the steps stored in it are its rows (``Step.activity_id``) and the
+continuous data of the window is :func:`backend.services.samples.query` over it.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ def running(session: Session) -> Activity | None:
 def start(session: Session, run: Run, user: User | None, kind: str, params: dict, summary: str,
           t_start: float) -> Activity:
     """Record that ``kind`` started at ``t_start`` (controller clock, s) in ``run``, and commit.
+    ``t_start`` and the end's ``t_end`` are the controller's; the run's time offset is added.
 
     Raises ValueError for a kind not in :data:`ACTIVITY_KINDS`."""
     if kind not in ACTIVITY_KINDS:
@@ -38,17 +40,18 @@ def start(session: Session, run: Run, user: User | None, kind: str, params: dict
     if stale is not None:
         _end(session, stale, "interrupted", f"a {kind} started before its end was known", stale.t_start)
     activity = Activity(run_id=run.id, kind=kind, params=audit.bounded_data(params), summary=summary,
-                        user_id=None if user is None else user.id, t_start=float(t_start))
+                        user_id=None if user is None else user.id, t_start=float(t_start) + run.time_offset_s)
     session.add(activity)
     session.commit()
     return activity
 
 
 def _end(session: Session, activity: Activity, outcome: str, reason: str, t_end: float | None) -> None:
-    end = activity.t_start if t_end is None else max(activity.t_start, float(t_end))
+    run = session.get(Run, activity.run_id)
+    end = activity.t_start if t_end is None else max(activity.t_start, float(t_end) + run.time_offset_s)
     activity.ended_at, activity.t_end, activity.outcome, activity.reason = utcnow(), end, outcome, reason or None
     message = f"{activity.kind} {activity.id} {outcome}" + (f": {reason}" if reason else "")
-    audit.add(session, "activity-end", message, run=session.get(Run, activity.run_id),
+    audit.add(session, "activity-end", message, run=run,
               data={"activity_id": activity.id, "kind": activity.kind, "outcome": outcome, "reason": reason,
                     "t_start": activity.t_start, "t_end": end})
 

@@ -11,10 +11,10 @@ open, so that a test goes on in the run it started in after a restart.
 
 from __future__ import annotations
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from backend.db.models import EXIT_STATUSES, Run, User, utcnow
+from backend.db.models import EXIT_STATUSES, Activity, Run, SampleChunk, Step, User, utcnow
 from backend.services import audit
 from backend.services.auth import require_role
 from backend.services.paging import check_page
@@ -22,6 +22,9 @@ from backend.services.paging import check_page
 MAX_SPECIMEN_NAME_LENGTH = 200
 # The run that catches steps arriving while no run is open (see backend.runtime.step_store).
 IMPLICIT_RUN_NAME = "(steps outside a run)"
+# A reopened run's time axis goes on this long after the last time it stored, s, plus the
+# new worker's clock (which started at 0 with it): one axis, the restart a visible gap.
+REOPEN_GAP_S = 1.0
 
 
 class RunAlreadyOpen(RuntimeError):
@@ -148,7 +151,10 @@ def reopen_run(session: Session, run_id: int, user: User) -> Run:
     (audited as ``run-reopen``, with when and why it had been closed).
 
     The implicit run that caught steps since the restart, if open, is closed
-    first (as a new run closes it); any other open run refuses.
+    first (as a new run closes it); any other open run refuses. The run's time
+    offset becomes the latest time it stored plus :data:`REOPEN_GAP_S`: the new
+    worker's clock started at 0, and what it times from now on lands after the
+    run's earlier data.
 
     Raises
     ------
@@ -173,7 +179,17 @@ def reopen_run(session: Session, run_id: int, user: User) -> Run:
         stop_run(session, "success", f"superseded by the reopened run {run.id}", user=user)
     closed = {"stopped_at": run.stopped_at.isoformat(), "reason": run.reason}
     run.stopped_at, run.exit_status, run.reason = None, None, None
+    run.time_offset_s = latest_time(session, run.id) + REOPEN_GAP_S
     audit.add(session, "run-reopen", f"run {run.id} reopened by {user.username} (it was interrupted)",
-              user=user, run=run, data={"interrupted": closed})
+              user=user, run=run, data={"interrupted": closed, "time_offset_s": run.time_offset_s})
     session.commit()
     return run
+
+
+def latest_time(session: Session, run_id: int) -> float:
+    """The latest time a run stored (its steps, samples, activities; s on its time axis), 0 if none."""
+    times = [session.scalar(select(func.max(Step.time_s)).where(Step.run_id == run_id)),
+             session.scalar(select(func.max(SampleChunk.t_end)).where(SampleChunk.run_id == run_id)),
+             session.scalar(select(func.max(func.coalesce(Activity.t_end, Activity.t_start)))
+                            .where(Activity.run_id == run_id))]
+    return max([t for t in times if t is not None], default=0.0)

@@ -95,10 +95,11 @@ def store_journal_entry(session: Session, run_id: int, entry: dict) -> bool:
     RunNotFound
     InvalidJournalEntry
     """
-    get_run(session, run_id)
+    run = get_run(session, run_id)
     try:
         seq = int(entry["seq"])
         values = _step_values(entry["record"])
+        values["time_s"] += run.time_offset_s          # the run's time axis (0 unless reopened)
     except InvalidJournalEntry:
         raise
     except (KeyError, TypeError, ValueError) as exc:
@@ -116,7 +117,7 @@ def store_journal_entry(session: Session, run_id: int, entry: dict) -> bool:
 
 
 def _activity_at(session: Session, run_id: int, time_s: float) -> int | None:
-    """The run's function or playlist whose window holds ``time_s`` (controller clock):
+    """The run's function or playlist whose window holds ``time_s`` (the run's time axis):
     started at or before it, and running still or ended at or after it."""
     return session.scalar(
         select(Activity.id).where(Activity.run_id == run_id, Activity.t_start <= literal(time_s),
@@ -149,7 +150,8 @@ def export_csv(session: Session, run_id: int) -> str:
     """A run's steps as CSV with the original's columns (:data:`CSV_COLUMNS`), one row per step.
 
     One header row names the columns, each with its unit in brackets ("Dx [m]",
-    "Fx [N]"; no units row). Units are SI: Time in s (controller clock),
+    "Fx [N]"; no units row). Units are SI: Time in s (the controller's clock, plus
+    the run's ``time_offset_s`` once it was reopened after a restart),
     Dx/Dy/Dz in m, Rx/Ry/Rz in rad, Fx/Fy/Fz in N, Mx/My/Mz in N·m about the
     control point, actuator commands and LVDTs in m, load cells in N. Step is
     the run's own step number (1..N), Worker Step the worker's counter (for

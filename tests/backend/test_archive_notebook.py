@@ -9,6 +9,7 @@ import io
 import json
 import re
 
+import numpy as np
 import pytest
 
 from api_fixtures import SHORT, running_app, wait_until
@@ -73,6 +74,46 @@ def test_a_run_interrupted_by_a_restart_is_reopened_once_and_audited(tmp_path):
         assert reopen["data"]["interrupted"]["reason"] == interrupted["reason"]
         viewer_kinds = {e["kind"] for e in client.get("/api/events", headers=operator).json()}
         assert "run-reopen" in viewer_kinds
+
+
+def test_a_reopened_run_keeps_one_time_axis_after_the_new_workers_clock_restarted(notebook):
+    from backend.runtime.archive import store_chunk
+    from backend.runtime.step_store import StepStore
+    from backend.services import activities, samples
+    from storage_fixtures import journal_entry
+
+    session, admin, run = notebook
+    steps.store_journal_entry(session, run.id, journal_entry(1))                  # t = 10 s
+    samples.append_chunk(session, run.id, 9.0, 10.5, ["time", "x"], [[9.0, 0.1], [10.5, 0.2]])
+    assert runs.interrupt_open_runs(session) == 1
+    runs.reopen_run(session, run.id, admin)
+    assert run.time_offset_s == 10.5 + runs.REOPEN_GAP_S
+    # the new worker's clock: 2 s since it started
+    steps.store_journal_entry(session, run.id, {**journal_entry(2), "record": {**journal_entry(2)["record"],
+                                                                                 "time": 2.0}})
+    assert [s.time_s for s in steps.list_steps(session, run.id).items] == [10.0, 13.5]
+    store_chunk(lambda: _Borrowed(session), ["time", "x"], np.array([[2.5, 0.3], [3.0, 0.4]]))
+    window = samples.query(session, run.id, 0, 100)
+    assert window.rows[:, 0].tolist() == [9.0, 10.5, 14.0, 14.5]                 # one axis, in order
+    store = StepStore(_Writer(session), dict, lambda: 0.0, clock=lambda: 4.0)
+    store.start_activity(admin, "function", {}, "sine", 3.5)
+    store.plan_event("plan-done", {"plan": "function"})
+    [(function, _)] = activities.list_activities(session, run.id)
+    assert (function.t_start, function.t_end) == (15.0, 15.5)
+    assert runs.latest_time(session, run.id) == 15.5
+
+
+class _Borrowed:
+    """A sessionmaker's session as a context manager that leaves the session open."""
+
+    def __init__(self, session):
+        self.session = session
+
+    def __enter__(self):
+        return self.session
+
+    def __exit__(self, *exc):
+        return False
 
 
 def test_reopening_closes_the_implicit_run_that_caught_steps_since_the_restart(tmp_path):

@@ -72,7 +72,8 @@ def test_head_schema_matches_the_models(tmp_path):
     assert sorted(d[1].name for d in differences if d[0] == "add_table") == [
         "activities", "hybrid_runs", "hybrid_steps", "invitation_sessions", "invitations"]
     assert [(d[0], d[2], d[3].name) for d in differences if d[0] == "add_column"] == [
-        ("add_column", "runs", "specimen_name"), ("add_column", "steps", "worker_step"),
+        ("add_column", "runs", "specimen_name"), ("add_column", "runs", "time_offset_s"),
+        ("add_column", "steps", "worker_step"),
         ("add_column", "steps", "activity_id")]
     assert sorted(d[0] for d in differences if d[0] not in ("add_table", "add_index", "add_column")) == [
         "add_constraint", "add_fk"]                 # steps: one number per run, and its activity
