@@ -4,12 +4,14 @@ admin) shown beside the table."""
 
 from __future__ import annotations
 
+import secrets
+
 import httpx
 import pytest
 from playwright.sync_api import expect
 
 pytestmark = pytest.mark.browser
-NAME = "page-made-user"
+NAME = f"page-user-{secrets.token_hex(3)}"       # a server shared by a repeated run may have the last one
 
 
 def _account(server, username: str) -> dict:
