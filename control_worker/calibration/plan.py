@@ -241,9 +241,11 @@ def _designed(runner: StepRunner, model: KinematicModel, settings: FullCalibrati
 def _identification_stops(runner: StepRunner, poses: np.ndarray, settings: FullCalibrationSettings,
                           counter: StopCounter) -> Generator:
     """Requests: each pose by stroke steps of the inverse in use, read, journaled; back to
-    zero stroke. Returns the :class:`Reading` and the time (s) of every stop."""
+    zero stroke. Returns the :class:`Reading` and the time (s) of every stop; before each,
+    ``("progress", k, n, "pose")`` for the worker's status."""
     readings, times = [], []
-    for target in runner.kinematics.inverse_many(poses):
+    for k, target in enumerate(runner.kinematics.inverse_many(poses), 1):
+        yield ("progress", k, len(poses), "pose")
         result = yield from move_requests(runner, target, settings.step, cartesian=False)
         readings.append(reading(*(yield ("read", settings.samples))))
         times.append(runner.time_s)

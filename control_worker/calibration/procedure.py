@@ -99,6 +99,8 @@ def drive(runner: StepRunner, measure: Callable[[], np.ndarray] | None, requests
             kind = request[0]
             if kind == "read":
                 answer = _read(runner, measure, request[1])
+            elif kind == "progress":            # what a worker's status shows; nothing to do here
+                answer = None
             else:
                 answer = (runner.run_step if kind == "step" else runner.run_stroke_step)(request[1], request[2])
     except StopIteration as done:
@@ -208,7 +210,8 @@ def stops(runner: StepRunner, paths: np.ndarray, settings: CalibrationSettings, 
     the :class:`Reading` at zero stroke (n + 1) and at every path (n).
 
     With ``counter`` (a :class:`stop_records.StopCounter`) every stop is also
-    a ``("record", stop)`` request, for the worker's step journal.
+    a ``("record", stop)`` request, for the worker's step journal. Before each stop a
+    ``("progress", k, 2n + 1, "stop")`` says which stop of this pass comes next.
     """
     def stop(target) -> Generator:
         result = yield from move_requests(runner, target, settings.step, cartesian=False)
@@ -218,9 +221,13 @@ def stops(runner: StepRunner, paths: np.ndarray, settings: CalibrationSettings, 
         return taken
 
     zero = np.zeros(6)
+    count = 2 * len(paths) + 1
+    yield ("progress", 1, count, "stop")
     zeros, at_paths = [(yield from stop(zero))], []
-    for path in paths:
+    for k, path in enumerate(paths):
+        yield ("progress", 2 * k + 2, count, "stop")
         at_paths.append((yield from stop(path)))
+        yield ("progress", 2 * k + 3, count, "stop")
         zeros.append((yield from stop(zero)))
     return zeros, at_paths
 

@@ -112,7 +112,7 @@ class PlanDriver:
 
     def _plan_status(self) -> dict | None:
         """The running plan for ``status``: its name, the part it is at (``index`` of
-        ``count`` rows or probes, None for a plan without parts) and, for a function
+        ``count`` rows or ramps, None for a plan without parts) and, for a function
         generator, its cycle (``cycle`` of ``cycles``, 1-based) and the seconds left."""
         if self.plan is None:
             return None

@@ -9,7 +9,7 @@ them (the external instrument, NaN without one, and the LVDTs; the
 calibration's stops, ``control_worker.calibration.plan``), and ``("iteration",
 n)`` says that the next ramp is the n-th iterative ramp of a mixed-mode step
 (0: not yet iterating; published as the ``iteration`` signal), and ``("progress",
-k, n, of)`` says the plan is at the k-th of its n parts (``of``: "row", "probe"; the
+k, n, of)`` says the plan is at the k-th of its n parts (``of``: "row", "ramp"; the
 worker's ``status`` shows it). Its return value is
 the plan's result. The loop starts each request on the controller when the
 previous one is done, so a plan never blocks a tick (the bluesky idea of
@@ -88,7 +88,7 @@ def measure_stiffness(probe: StiffnessProbe, start_pose, start_loads) -> Generat
     procedure = probe.procedure(start_pose, start_loads)
     request = next(procedure)
     for ramp in itertools.count(1):
-        yield ("progress", ramp, PROBE_RAMPS, "probe")
+        yield ("progress", ramp, PROBE_RAMPS, "ramp")
         result = yield ("step", *request)
         try:
             request = procedure.send(result)

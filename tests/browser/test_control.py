@@ -66,6 +66,11 @@ def _last_step(client) -> dict | None:
     return client.get(f"/api/runs/{runs[0]['id']}/steps", params={"offset": total - 1, "limit": 1}).json()["items"][0]
 
 
+def _confirm(page) -> None:
+    """Accept the confirmation the button just clicked asks for."""
+    page.locator("dialog.confirm .confirm-ok").click()
+
+
 def _panel(page, title: str):
     """The control page's panel headed ``title``."""
     return page.locator("section.ctl-panel", has=page.locator(f"h2:text-is('{title}')"))
@@ -90,8 +95,10 @@ def test_auto_balance_then_pressure_on_and_the_interlock_says_why(server, page_a
         assert command(operator, "status")["balanced"]
 
         safe.get_by_role("button", name="Pressure low").click()
+        _confirm(page)
         page.get_by_test_id("ctl-pressure").filter(has_text="low").wait_for(timeout=UI_TIMEOUT_MS)
         safe.get_by_role("button", name="Pressure high").click()
+        _confirm(page)
         page.get_by_test_id("ctl-pressure").filter(has_text="high").wait_for(timeout=UI_TIMEOUT_MS)
         assert command(operator, "status")["pressure"] == "high"
 
@@ -112,6 +119,7 @@ def test_a_cartesian_step_with_z_in_load_control_in_a_run_with_notes(server, pag
         # mixed mode's first K, measured on the pier from the page
         stiffness = _panel(page, "Initial stiffness")
         stiffness.get_by_role("button", name="Measure stiffness").click()
+        _confirm(page)
         page.locator("[data-testid=ctl-stiffness-source][data-source=measured]").wait_for(
             timeout=STEP_TIMEOUT_S * 1000)
         assert stiffness.locator(".ctl-error").is_hidden() and page.get_by_test_id("ctl-stiffness-table").is_visible()
@@ -121,11 +129,12 @@ def test_a_cartesian_step_with_z_in_load_control_in_a_run_with_notes(server, pag
         move = _panel(page, "Cartesian move")
         page.get_by_test_id("ctl-target-x").wait_for()
         wait_until(lambda: page.get_by_test_id("ctl-measured-x").inner_text() != "–", 20, "live values")
-        move.get_by_role("button", name="Fill with present values").click()
+        move.get_by_role("button", name="Reset to measured").click()
         page.get_by_test_id("ctl-mode-z").select_option("load")
         assert "kN" in move.locator("tr", has=page.get_by_test_id("ctl-mode-z")).inner_text()
         page.get_by_test_id("ctl-target-z").fill("2")              # kN, compression (+Fz)
         move.get_by_role("button", name="Send step").click()
+        _confirm(page)
         wait_status(operator, lambda s: s["steps"] > before and s["phase"] == "idle", STEP_TIMEOUT_S)
         assert move.locator(".ctl-error").is_hidden()
         step = wait_until(lambda: (lambda s: s if s and s["kind"] == "mixed-step" else None)(_last_step(operator)),
@@ -161,14 +170,16 @@ def test_a_limit_trip_is_shown_reset_and_the_back_off_move_works(server, page_as
             move = _panel(page, "Cartesian move")
             safe = _panel(page, "Safe start")
             page.get_by_test_id("ctl-target-x").wait_for()
-            move.get_by_role("button", name="Fill with present values").click()
+            move.get_by_role("button", name="Reset to measured").click()
             page.get_by_test_id("ctl-target-x").fill("0.5")        # mm: Fx ≈ 3.7 kN on the pier, limit 1 kN
             move.get_by_role("button", name="Send step").click()
+            _confirm(page)
             page.get_by_test_id("ctl-trips").filter(has_text="cartesian-load").wait_for(timeout=STEP_TIMEOUT_S * 1000)
             assert command(admin, "status")["phase"] in ("idle", "stopped")    # the trip held, the step ended
 
             page.get_by_test_id("ctl-target-x").fill("0.6")        # further out: refused while latched
             move.get_by_role("button", name="Send step").click()
+            _confirm(page)
             move.locator(".ctl-error").wait_for(state="visible", timeout=UI_TIMEOUT_MS)
             assert "reset" in move.locator(".ctl-error").inner_text()
 
@@ -177,6 +188,7 @@ def test_a_limit_trip_is_shown_reset_and_the_back_off_move_works(server, page_as
             steps = command(admin, "status")["steps"]
             page.get_by_test_id("ctl-target-x").fill("0")          # back off, into the band
             move.get_by_role("button", name="Send step").click()
+            _confirm(page)
             wait_status(admin, lambda s: s["steps"] > steps and s["phase"] == "idle", STEP_TIMEOUT_S)
             assert move.locator(".ctl-error").is_hidden()
             step = _last_step(admin)
@@ -218,6 +230,7 @@ def test_the_calibration_runs_to_its_tables_and_an_admin_accepts_it(server, page
                               ("ctl-cal-ramp", "0.3"), ("ctl-cal-hold", "0.05")):
             page.get_by_test_id(testid).fill(value)
         calibration.get_by_role("button", name="Start calibration").click()
+        _confirm(page)
         page.get_by_test_id("ctl-cal-lengths").wait_for(timeout=240_000)
         for table in ("ctl-cal-errors", "ctl-cal-increments", "ctl-cal-sensitivity-1",
                       "ctl-cal-sensitivity-4", "ctl-cal-crosstalk", "ctl-cal-accuracy"):
@@ -261,6 +274,7 @@ def test_a_path_beyond_the_limits_is_refused_and_a_previewed_playlist_and_a_jog_
         assert page.get_by_test_id("ctl-pl-rows").locator("tbody tr").count() == 2
         page.get_by_test_id("ctl-pl-verdict").filter(has_text="2 steps within the limits").wait_for()
         playlist.get_by_role("button", name="Run playlist").click()
+        _confirm(page)
         wait_status(operator, lambda s: s["steps"] >= steps + 2 and s["phase"] == "idle", STEP_TIMEOUT_S)
         assert all(not error.is_visible() for error in playlist.locator(".ctl-error").all())
 
@@ -316,6 +330,7 @@ def test_remote_control_is_switched_on_and_off_from_the_control_page(server, pag
         page = page_as("operator", "#/control")
         remote = _panel(page, "Remote control")
         remote.get_by_role("button", name="Enable remote control").click()
+        _confirm(page)
         expect(remote.get_by_test_id("ctl-remote-state")).to_have_text("Enabled")
         assert viewer.get("/api/gateway").json()["remote_control"] is True
         remote.get_by_role("button", name="Disable remote control").click()

@@ -1,6 +1,6 @@
 """What the worker's ``status`` says of the running plan, for the control page's
-progress: a playlist's row k of N, the stiffness probe's probe k of N, a function
-generator's cycle k of N and the seconds left; nothing once the plan ended or was
+progress: a playlist's row k of N, the stiffness probe's ramp k of N, a calibration
+pass's stop k of N, a function generator's cycle k of N and the seconds left; nothing once the plan ended or was
 cancelled. And what the page compares a step with: the measured pose, the servo
 tolerance and J_k at the measured pose."""
 
@@ -9,6 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from control_worker.calibration.sensitivity import default_paths
+from control_worker.geometry import preset
+from control_worker.simulation.config import SimulatedBoxConfig
+from control_worker.worker.config import WorkerConfig
 from control_worker.worker.plans import PROBE_RAMPS
 from worker_harness import run_ticks, virtual_worker
 
@@ -83,3 +87,19 @@ def test_the_status_carries_the_measured_pose_the_tolerance_and_the_jacobian_the
     du = np.array([1e-4, 0, 0, 0, 0, 2e-4])
     dl = worker.runner.kinematics.inverse(pose + du) - worker.runner.kinematics.inverse(pose)
     assert np.allclose(jacobian @ du, dl, atol=1e-7)
+
+
+def test_a_calibration_reports_each_stop_of_its_pass(tmp_path):
+    paths = (0.2 * default_paths(preset("fifth-scale-left"))).tolist()
+    config = WorkerConfig(heartbeat_timeout_s=0, box=SimulatedBoxConfig(specimen={"kind": "none"}))
+    worker = virtual_worker(tmp_path, config)
+    try:
+        worker._calibrate({"paths_m": paths, "samples": 5, "max_iterations": 1, "instrument": "import",
+                           "step": {"ramp_time_s": 0.2, "hold_time_s": 0.02}})
+        stops = _progress_seen(worker, lambda plan: plan["progress"] and (plan["progress"]["index"],
+                                                                          plan["progress"]["count"],
+                                                                          plan["progress"]["of"]))
+        count = 2 * len(paths) + 1                  # zero, then each path and back to zero
+        assert [s for s in stops if s] == [(k, count, "stop") for k in range(1, count + 1)]
+    finally:
+        worker.close()

@@ -4,6 +4,7 @@
 // (POST /api/calibration/accept) or reject.
 
 import { h, clear } from "../core/dom.js";
+import { confirmAction } from "../core/confirm.js";
 import { actionButton, buttons, errorSlot, field, numberInput, panel, selectInput, showError, uid } from "./ui.js";
 import { ACTUATOR_NAMES, inUnits, readNumber, readSI, show } from "./quantities.js";
 import { accuracyTable, crosstalkTable, errorTables, lengthsTable, parametersTable, sensitivityTables,
@@ -78,10 +79,24 @@ export function calibrationPanel(ctx, machine) {
   async function start() {
     const params = request();
     const status = machine.state.status;
+    const what = params.method === "full"
+      ? `the full kinematic calibration: the box moves through ${params.poses} designed poses`
+      : `the six-length calibration: the box strokes through ${params.paths_m.length} paths and back to zero `
+        + `after each, up to ${params.max_iterations} passes`;
+    const confirmed = await confirmAction({
+      title: "Start the calibration?",
+      details: [what, `${params.samples} samples at every stop; ${params.instrument === "import"
+        ? "the instrument's readings are imported afterwards" : "read by the simulated instrument"}`,
+      "calibrate the box without a specimen (or with small paths)",
+      `pressure stays ${status ? status.pressure : "as it is"}`],
+      confirm: "Start calibration",
+    });
+    if (!confirmed) return false;
     stepsAtStart = status ? status.steps : null;
     await ctx.sendCommand("calibrate", params);
     startedAt = Date.now();
     await poll();
+    return true;
   }
 
   /** Why a calibration that was running ended with no result: the phase and the latched trips. */
@@ -174,11 +189,14 @@ export function calibrationPanel(ctx, machine) {
     }
     if (stopped) return;
     if (status.state === "running") {
-      progress.removeAttribute("value");
       const elapsed = startedAt ? `, ${Math.round((Date.now() - startedAt) / 1000)} s` : "";
       const now = machine.state.status;
       const stops = stepsAtStart !== null && now ? `, ${now.steps - stepsAtStart} stops journaled` : "";
-      progressText.textContent = `running: ${status.phase}${stops}${elapsed}`;
+      const at = now && now.plan && now.plan.name === "calibrate" ? now.plan.progress : null;
+      if (at) progress.value = (at.index - 1) / at.count;
+      else progress.removeAttribute("value");
+      const part = at ? `: ${at.of} ${at.index} of ${at.count}${at.of === "stop" ? " of this pass" : ""}` : "";
+      progressText.textContent = `running${part} (${status.phase}${stops}${elapsed})`;
     } else {
       progress.value = status.state === "none" ? 0 : 1;
       progressText.textContent = { none: "no calibration pending", pending: "finished: pending an admin's decision",
@@ -214,7 +232,7 @@ export function calibrationPanel(ctx, machine) {
     h("div", { class: "ctl-row" }, field("Scale", scale), field("Samples per stop", samples),
       field("Iterations (max)", iterations), field("Ramp time (s)", rampTime), field("Hold time (s)", holdTime),
       field("Method", method), posesField, field("Instrument", instrument)),
-    buttons(actionButton("Start calibration", start, slot, { className: "ctl-cal-start" }),
+    buttons(actionButton("Start calibration", start, slot, { className: "ctl-cal-start", kind: "motion" }),
       actionButton("Cancel calibration", async () => { await ctx.sendCommand("cancel", {}); await poll(); }, slot)),
     slot,
     h("div", { class: "ctl-field" }, progress, progressText),

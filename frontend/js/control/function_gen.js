@@ -3,6 +3,7 @@
 // start that is refused while the path leaves them (the worker checks again).
 
 import { h } from "../core/dom.js";
+import { confirmAction } from "../core/confirm.js";
 import { actionButton, buttons, errorSlot, field, numberInput, panel, selectInput, uid } from "./ui.js";
 import { ACTUATOR_NAMES, DOF_LABELS, inUnits, readNumber, readSI, show } from "./quantities.js";
 import { durationS, envelopeExtremes, samplePath } from "./waveform.js";
@@ -33,6 +34,7 @@ export function functionPanel(ctx, machine) {
   const canvas = h("canvas", { class: "ctl-plot", "data-testid": "ctl-fg-preview", role: "img",
     "aria-label": "function generator path against the limits" });
   const verdict = h("p", { class: "ctl-verdict", "data-testid": "ctl-fg-verdict", role: "status" }, "");
+  const progress = h("p", { class: "ctl-progress-text", role: "status", hidden: "", "data-testid": "ctl-fg-progress" });
   let lastCentre = "";
   let problems = [];
 
@@ -114,8 +116,27 @@ export function functionPanel(ctx, machine) {
   async function start() {
     preview();
     if (problems.length) throw new Error(`not started: ${problems.join("; ")}`);
-    await ctx.sendCommand("function", settings());
+    const s = settings();
+    const moving = axes.filter((a) => s.amplitude[a.i] !== 0 || s.offset[a.i] !== 0).map((a) => {
+      const kind = kindOf(a.i);
+      const offset = s.offset[a.i] ? `, offset ${inUnits(units, kind, s.offset[a.i])} ${units.label(kind)}` : "";
+      return `${names()[a.i]} ±${inUnits(units, kind, Math.abs(s.amplitude[a.i]))} ${units.label(kind)}${offset}`;
+    });
+    const frequencies = s.shape === "sweep" ? `${show(s.frequency_hz, 2)} → ${show(s.end_frequency_hz, 2)} Hz`
+      : `${show(s.frequency_hz, 2)} Hz`;
+    const status = machine.state.status;
+    const confirmed = await confirmAction({
+      title: "Start the function generator?",
+      details: [`${s.shape}, ${show(s.cycles, 1)} cycles at ${frequencies}: ${show(durationS(s), 1)} s`,
+        moving.length ? `moves ${moving.join("; ")}` : "no amplitude: the box holds where it is",
+        `${s.space === "actuator" ? "actuator strokes" : "Cartesian pose"} about the present target`,
+        `pressure stays ${status ? status.pressure : "as it is"}`],
+      confirm: "Start function",
+    });
+    if (!confirmed) return false;
+    await ctx.sendCommand("function", s);
     await machine.refresh();
+    return true;
   }
 
   const axisTable = h("table", { class: "ctl-table" },
@@ -131,12 +152,20 @@ export function functionPanel(ctx, machine) {
     h("div", { class: "ctl-scroll" }, axisTable),
     h("div", { class: "ctl-plot-box" }, canvas),
     verdict,
-    buttons(actionButton("Start function", start, slot, { className: "ctl-fg-start" })),
+    buttons(actionButton("Start function", start, slot, { className: "ctl-fg-start", kind: "motion" })),
+    progress,
     slot);
   element.addEventListener("input", preview);
   element.addEventListener("change", preview);
 
   function update(state) {
+    const plan = state.status && state.status.plan;
+    const running = plan && plan.name === "function" && plan.function;
+    progress.hidden = !running;
+    if (running) {
+      const cycle = running.cycle ? `cycle ${running.cycle} of ${running.cycles} · ` : "";
+      progress.textContent = `running: ${cycle}${show(running.time_left_s, 1)} s left`;
+    }
     const centre = JSON.stringify((base() || []).map((v) => Math.round(v * 1e6)));
     const key = `${centre}|${state.limits ? "limits" : ""}`;
     if (key !== lastCentre) {

@@ -24,8 +24,8 @@ export function jogPanel(ctx, machine) {
   const element = panel("Actuator jog", "ctl-jog",
     h("div", { class: "ctl-row" }, field("Actuator", actuator), field("Step", size),
       h("div", { class: "ctl-field" }, h("span", {}, "Stroke"), stroke)),
-    buttons(actionButton("− Jog", jog(-1), slot, { className: "ctl-jog-minus" }),
-      actionButton("+ Jog", jog(1), slot, { className: "ctl-jog-plus" })),
+    buttons(actionButton("− Jog", jog(-1), slot, { className: "ctl-jog-minus", kind: "motion" }),
+      actionButton("+ Jog", jog(1), slot, { className: "ctl-jog-plus", kind: "motion" })),
     slot);
 
   function update(state) {

@@ -2,6 +2,7 @@
 // typed table, previewed (table and plot against the limits) before the run.
 
 import { h, clear } from "../core/dom.js";
+import { confirmAction } from "../core/confirm.js";
 import { actionButton, buttons, errorSlot, field, panel, showError } from "./ui.js";
 import { DOF_LABELS, DOF_NAMES, LOAD_LABELS, inUnits, show } from "./quantities.js";
 import { EXAMPLE_CSV, parsePlaylist } from "./playlist_csv.js";
@@ -58,6 +59,8 @@ export function playlistPanel(ctx, machine) {
     "Preview the playlist before running it.");
   const plotBox = h("div", { class: "ctl-plot-box", hidden: "" }, canvas);     // shown once previewed
   let previewed = null;          // {text, parsed, problems} of the last preview
+  let running = null;            // {text, since}: the playlist this page started (worker time), while it runs
+  const progress = h("p", { class: "ctl-progress-text", role: "status", hidden: "", "data-testid": "ctl-pl-progress" });
 
   file.addEventListener("change", async () => {
     showError(previewSlot, "");
@@ -124,8 +127,38 @@ export function playlistPanel(ctx, machine) {
   async function run() {
     if (!previewed || previewed.text !== text.value) throw new Error("preview the playlist first (it changed since)");
     if (previewed.problems.length) throw new Error(`not started: ${previewed.problems[0]}`);
-    await ctx.sendCommand("playlist", { targets: previewed.parsed.items });
+    const { items } = previewed.parsed;
+    const mixed = items.filter((item) => item.load_axes.length).length;
+    const status = machine.state.status;
+    const confirmed = await confirmAction({
+      title: `Run the playlist of ${items.length} steps?`,
+      details: [`the box steps through the ${items.length} targets in order, each ramped and held`,
+        mixed ? `${mixed} of them in mixed mode (load-controlled axes)` : "all in displacement control",
+        `pressure stays ${status ? status.pressure : "as it is"}`],
+      confirm: "Run playlist",
+    });
+    if (!confirmed) return false;
+    const started = await ctx.sendCommand("playlist", { targets: items });
+    running = { text: previewed.text, since: started.time };
     await machine.refresh();
+    return true;
+  }
+
+  /** "row k of N" while a playlist runs, and its row highlighted when it is the one previewed here. */
+  function update(state) {
+    const plan = state.status && state.status.plan;
+    const at = plan && plan.name === "playlist" && plan.progress ? plan.progress : null;
+    progress.hidden = !at;
+    if (at) progress.textContent = `running: ${at.of} ${at.index} of ${at.count}`;
+    const rowsShown = tableBox.querySelectorAll("tbody tr");
+    rowsShown.forEach((tr, k) => {
+      const current = Boolean(at && running && previewed && running.text === previewed.text && k === at.index - 1);
+      tr.classList.toggle("ctl-running", current);
+      if (current) tr.setAttribute("aria-current", "step");
+      else tr.removeAttribute("aria-current");
+    });
+    // A status from after the start that shows no playlist: it ended (one from before it says nothing).
+    if (!at && running && state.status && state.status.time > running.since) running = null;
   }
 
   const previewButton = h("button", { type: "button", class: "ctl-secondary", "data-testid": "ctl-pl-preview-button" },
@@ -139,10 +172,11 @@ export function playlistPanel(ctx, machine) {
         + `loads in ${units.label("force")} / ${units.label("moment")}`),
     buttons(previewButton), previewSlot,
     tableBox, plotBox, verdict,
-    buttons(actionButton("Run playlist", run, slot, { className: "ctl-pl-run" })),
+    buttons(actionButton("Run playlist", run, slot, { className: "ctl-pl-run", kind: "motion" })),
+    progress,
     slot);
 
   const redraw = () => { if (previewed && previewed.text === text.value) preview(); };   // the plot follows the width
   window.addEventListener("resize", redraw);
-  return { element, update() {}, close() { window.removeEventListener("resize", redraw); } };
+  return { element, update, close() { window.removeEventListener("resize", redraw); } };
 }

@@ -5,6 +5,7 @@
 // holds it and ends that session's control.
 
 import { h } from "../core/dom.js";
+import { confirmAction } from "../core/confirm.js";
 import { actionButton, buttons, errorSlot, panel } from "./ui.js";
 
 const REFRESH_MS = 2000;
@@ -36,12 +37,23 @@ export function remotePanel(ctx) {
 
   async function switchIt() {
     if (enabled === null) await refresh();
+    if (!enabled) {
+      const confirmed = await confirmAction({
+        title: "Enable remote control?",
+        details: ["the gateway's coordinator (UI-SimCor, OpenSees, OpenFresco) may then step the box "
+          + "while you hold control", "disabling again holds the box and ends a remote session's control",
+        "the e-stop still wins"],
+        confirm: "Enable remote control",
+      });
+      if (!confirmed) return false;
+    }
     const report = await ctx.api.post("/api/gateway/remote-control", { enabled: !enabled });
     show(report);
     ctx.toast(`remote control ${report.remote_control ? "enabled" : "disabled"}`, "info");
+    return true;
   }
 
-  const toggle = actionButton("Enable remote control", switchIt, slot, { className: "ctl-remote-toggle" });
+  const toggle = actionButton("Enable remote control", switchIt, slot, { className: "ctl-remote-toggle", kind: "remote" });
   const element = panel("Remote control", "ctl-remote", state, sessions,
     h("p", { class: "ctl-hint" }, "Lets the gateway's coordinator (text protocol, OpenSees/OpenFresco) step the box; the e-stop still wins."),
     buttons(toggle), slot);

@@ -2,8 +2,11 @@
 // (the interlock refuses until balanced: its reason is shown), trips and their reset, cancel.
 
 import { h } from "../core/dom.js";
+import { confirmAction } from "../core/confirm.js";
 import { actionButton, buttons, errorSlot, panel } from "./ui.js";
 import { latchedKinds, PRESSURES } from "./machine_state.js";
+
+const PRESSURE_WAIT_MS = 5000;     // for the worker to report low before high is asked
 
 /** Auto-balance done, 0-1: 1 − max|servo error now| / max|servo error when it began| (null: unknown). */
 function balanceFraction(start, now) {
@@ -30,9 +33,63 @@ export function safeStartPanel(ctx, machine) {
     await ctx.sendCommand(method, params);
     await machine.refresh();
   };
+
+  /** The pressure now: the telemetry's, else the status's. */
+  function pressureNow() {
+    const code = machine.state.values.pressure_state;
+    if (Number.isInteger(code)) return PRESSURES[code];
+    return machine.state.status ? machine.state.status.pressure : "";
+  }
+
+  /** Ask the status until the worker reports ``state``; throws after PRESSURE_WAIT_MS. */
+  async function reported(state) {
+    const deadline = Date.now() + PRESSURE_WAIT_MS;
+    for (;;) {
+      await machine.refresh();
+      if (machine.state.status && machine.state.status.pressure === state) return;
+      if (Date.now() > deadline) {
+        throw new Error(`pressure ${state} was asked but the worker still reports `
+          + `${machine.state.status ? machine.state.status.pressure : "nothing"}: high is not asked`);
+      }
+      await new Promise((resolve) => setTimeout(resolve, 100));
+    }
+  }
+
+  /**
+   * Switch pressure to ``state``. A rise is confirmed first, saying what it does; from
+   * off, high goes through low: low is asked, the worker's report of low awaited, then high
+   * (the worker itself refuses off → high).
+   */
+  const pressure = (state) => async () => {
+    const present = pressureNow();
+    const rising = PRESSURES.indexOf(state) > PRESSURES.indexOf(present);
+    // Not balanced: the worker refuses any rise and says why; nothing to confirm.
+    const refused = machine.state.status && !machine.state.status.balanced;
+    if (rising && !refused) {
+      const viaLow = state === "high" && present === "off";
+      const confirmed = await confirmAction({
+        title: `Raise pressure to ${state}?`,
+        details: [
+          state === "low" ? "hydraulics on at low pressure: the pistons hold the balanced command"
+            : "high pressure: the actuators' full force is available to move the specimen",
+          viaLow ? "from off it goes through low: low first, then high once the worker reports low" : null,
+        ].filter(Boolean),
+        confirm: `Raise to ${state}`,
+        danger: state === "high",
+      });
+      if (!confirmed) return false;
+      if (viaLow) {
+        await ctx.sendCommand("pressure", { state: "low" });
+        await reported("low");
+      }
+    }
+    await ctx.sendCommand("pressure", { state });
+    await machine.refresh();
+    return true;
+  };
   const pressureButtons = PRESSURES.map((state) =>
-    actionButton(`Pressure ${state}`, send("pressure", { state }), slot,
-      { className: `ctl-pressure-${state}` }));
+    actionButton(`Pressure ${state}`, pressure(state), slot,
+      { className: `ctl-pressure-${state}`, kind: "pressure" }));
 
   const element = panel("Safe start", "ctl-safe-start",
     h("dl", { class: "ctl-readout" },
@@ -42,9 +99,9 @@ export function safeStartPanel(ctx, machine) {
       h("dt", {}, "Latched trips"), h("dd", {}, readout.trips)),
     fault,
     h("div", { class: "ctl-field" }, progress, progressText),
-    buttons(actionButton("Auto-balance", send("auto_balance"), slot), ...pressureButtons),
-    buttons(actionButton("Reset trips / fault", send("fault_reset"), slot),
-      actionButton("Cancel motion", send("cancel"), slot)),
+    buttons(actionButton("Auto-balance", send("auto_balance"), slot, { kind: "pressure" }), ...pressureButtons),
+    buttons(actionButton("Reset trips / fault", send("fault_reset"), slot, { kind: "fault_reset" }),
+      actionButton("Cancel motion", send("cancel"), slot, { kind: "cancel" })),
     slot);
 
   function update(state) {

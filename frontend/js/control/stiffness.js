@@ -5,6 +5,7 @@
 // Shows the worker's ``stiffness_status``: the K, its condition number and the warnings.
 
 import { h } from "../core/dom.js";
+import { confirmAction } from "../core/confirm.js";
 import { StiffnessTable } from "../charts/stiffness_table.js";
 import { actionButton, buttons, errorSlot, panel, showError } from "./ui.js";
 import { show } from "./quantities.js";
@@ -17,7 +18,9 @@ const SOURCES = {
 
 export function stiffnessPanel(ctx, machine) {
   const slot = errorSlot();
-  const source = h("p", { class: "ctl-stiffness-source", role: "status", "data-testid": "ctl-stiffness-source" }, "–");
+  const source = h("p", { class: "ctl-stiffness-source", role: "status", "data-testid": "ctl-stiffness-source" },
+    "Initial stiffness: loading…");
+  const progress = h("p", { class: "ctl-progress-text", role: "status", hidden: "", "data-testid": "ctl-stiffness-progress" });
   const tableBox = h("div", { class: "ctl-scroll", "data-testid": "ctl-stiffness-table", hidden: "" });
   const table = new StiffnessTable(tableBox, ctx.units, "the K mixed mode starts from (symmetric part of the fit)");
   const quality = h("p", { class: "ctl-hint", "data-testid": "ctl-stiffness-quality" }, "");
@@ -51,19 +54,36 @@ export function stiffnessPanel(ctx, machine) {
   }
 
   async function measure() {
+    const status = machine.state.status;
+    const confirmed = await confirmAction({
+      title: "Measure the specimen's stiffness?",
+      details: ["the box moves: each DOF in turn by a small + and − displacement about the present pose, "
+        + "within the limits and a force bound, and back to it",
+      "the K measured (when usable) is the one the next mixed step starts from",
+      `pressure stays ${status ? status.pressure : "as it is"}`],
+      confirm: "Measure stiffness",
+    });
+    if (!confirmed) return false;
     await ctx.sendCommand("measure_stiffness", {});
     shownKey = "";                 // shown again once the probe has ended
     await machine.refresh();
+    return true;
   }
 
-  const element = panel("Initial stiffness", "ctl-stiffness", source, tableBox, quality, warnings,
+  const element = panel("Initial stiffness", "ctl-stiffness", source, progress, tableBox, quality, warnings,
     h("p", { class: "ctl-hint" }, "Probes each DOF by a small ± displacement about the present pose, within the "
       + "limits and a force bound, and back; the box moves."),
-    buttons(actionButton("Measure stiffness", measure, slot, { className: "ctl-stiffness-measure" })), slot);
+    buttons(actionButton("Measure stiffness", measure, slot, { className: "ctl-stiffness-measure", kind: "motion" })),
+    slot);
 
-  /** Reload after every change the status shows, once the box is idle (a probe ends idle). */
+  /** The probe's progress while it runs; a reload after every change the status shows,
+   * once the box is idle (a probe ends idle). */
   function update(state) {
     const status = state.status;
+    const plan = status && status.plan;
+    const at = plan && plan.name === "measure_stiffness" && plan.progress ? plan.progress : null;
+    progress.hidden = !at;
+    if (at) progress.textContent = `probing: ${at.of} ${at.index} of ${at.count}`;
     if (!status || status.phase !== "idle") return;
     const key = JSON.stringify([status.initial_stiffness, status.steps]);
     if (key === shownKey) return;
@@ -72,5 +92,6 @@ export function stiffnessPanel(ctx, machine) {
     load();
   }
 
+  load();         // the last known state at once, not after the first status
   return { element, update, close() { stopped = true; } };
 }

@@ -42,26 +42,66 @@ export function errorSlot() {
   return h("p", { class: "ctl-error", role: "alert", hidden: "" });
 }
 
-export function showError(slot, message) {
+let faulted = false;        // the box now: in a fault or e-stop, or with a latched trip
+
+/**
+ * Show ``message`` in ``slot`` ("" hides it). ``kind``: the kind of command it came
+ * from ("motion", "pressure", "remote", …); a message shown while the box is faulted
+ * is marked so, and cleared once the fault is reset (:func:`messagesFollow`).
+ */
+export function showError(slot, message, kind = "") {
   slot.textContent = message;
   slot.hidden = !message;
+  if (message) {
+    slot.dataset.kind = kind;
+    // The worker refuses every motion while a fault or e-stop is latched with "… reset the fault first".
+    slot.dataset.faulted = String(faulted || message.includes("reset the fault first"));
+  } else {
+    delete slot.dataset.kind;
+    delete slot.dataset.faulted;
+  }
+}
+
+/**
+ * The messages an accepted command of ``kind`` makes stale: every panel's of that kind.
+ * Every command that moves the box (step, jog, function, playlist, probe, calibration)
+ * is of the kind "motion": once one is accepted the box moved on, and "x reaches 40 mm"
+ * shown beside another panel's button no longer holds.
+ */
+function clearAfterSuccess(kind) {
+  document.querySelectorAll(".ctl-error[data-kind]").forEach((slot) => {
+    if (slot.dataset.kind === kind) showError(slot, "");
+  });
+}
+
+/**
+ * The rule for stale messages, given the box's state: a message shown while the box
+ * was faulted ("fault: e-stop: reset the fault first") is cleared once it is not.
+ * Called by the control page on every state change.
+ */
+export function messagesFollow(isFaulted) {
+  faulted = isFaulted;
+  if (faulted) return;
+  document.querySelectorAll('.ctl-error[data-faulted="true"]').forEach((slot) => showError(slot, ""));
 }
 
 /**
  * A button that sends something: ``data-needs`` (the shell disables it for those
  * who may not), ``run()`` awaited on click with one send at a time; a thrown error's
  * message goes to ``slot`` (an ApiError's is the server's), and is cleared on the next try.
+ * ``kind`` says what it sends: when ``run()`` succeeds (it returns anything but false,
+ * which means the operator cancelled), the page's messages of that kind are cleared.
  */
-export function actionButton(label, run, slot, { needs = "control", className = "" } = {}) {
+export function actionButton(label, run, slot, { needs = "control", className = "", kind = "" } = {}) {
   const button = h("button", { type: "button", class: `ctl-action ${className}`, "data-needs": needs }, label);
   button.addEventListener("click", async () => {
     if (button.getAttribute("aria-busy") === "true") return;
     showError(slot, "");
     button.setAttribute("aria-busy", "true");
     try {
-      await run();
+      if ((await run()) !== false && kind) clearAfterSuccess(kind);
     } catch (error) {
-      showError(slot, error.message || String(error));
+      showError(slot, error.message || String(error), kind);
     } finally {
       button.removeAttribute("aria-busy");
     }

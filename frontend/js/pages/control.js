@@ -2,7 +2,8 @@
 // generator, playlists, the initial stiffness, runs, remote control and the calibration, each a panel of its own module.
 
 import { h } from "../core/dom.js";
-import { createMachineState } from "../control/machine_state.js";
+import { createMachineState, latchedKinds } from "../control/machine_state.js";
+import { messagesFollow } from "../control/ui.js";
 import { safeStartPanel } from "../control/safe_start.js";
 import { jogPanel } from "../control/jog.js";
 import { cartesianPanel } from "../control/cartesian.js";
@@ -40,7 +41,13 @@ export function mount(root, ctx) {
   }
 
   build();
-  const offMachine = machine.onChange((state) => panels.forEach((p) => p.update(state)));
+  // The phases a fault or e-stop leaves the box in (motion refused until fault_reset).
+  const FAULTED = new Set(["fault", "e-stop", "stopped", "watchdog-hold"]);
+  const offMachine = machine.onChange((state) => {
+    messagesFollow(FAULTED.has(machine.phase()) || Boolean(state.status && state.status.fault)
+      || latchedKinds(state.values.limit_state || 0).length > 0);
+    panels.forEach((p) => p.update(state));
+  });
   // A change of unit system rebuilds the panels: every label and typed value follows it.
   const offUnits = ctx.units.onChange(() => {
     panels.forEach((p) => p.close && p.close());
