@@ -21,7 +21,8 @@ BOOTED_AT = time.time()
 @router.get("/health")
 def health(request: Request) -> dict:
     """The state of the worker, the gateway, the database, the background tasks and the
-    data folder's disk; no login needed.
+    data folder's disk, and which backend and worker processes run since when (``boot``:
+    a page tells a restart by them); no login needed.
 
     ``status`` is "ok" when the worker is connected, the database answers, every
     background task is running, the disk space is not low and, with remote control
