@@ -33,7 +33,7 @@ def test_a_stiffness_probe_record_is_stored_with_the_run(tmp_path):
         record = _record()
         assert steps.store_journal_entry(session, run.id, {"seq": 1, "record": record})
         stored = steps.list_steps(session, run.id).items[0]
-        assert (stored.kind, stored.step, stored.converged) == (RECORD_KIND, 25, True)
+        assert (stored.kind, stored.step, stored.worker_step, stored.converged) == (RECORD_KIND, 1, 25, True)
         assert stored.command == stored.target == [0.0] * 6          # the pose it probed about
         assert stored.record["stiffness"] == record["stiffness"] and stored.record["warnings"] == []
         assert len(steps.export_csv(session, run.id).splitlines()) == 2           # the header and its row
