@@ -172,9 +172,9 @@ def test_a_real_sequence_through_serve(server):
     assert len(rows) == len(targets)                       # exactly those steps after the probe
     tolerance = 50.0                                       # the default mixed-mode Fz tolerance
     for row, (x, fz) in zip(rows, targets, strict=True):
-        assert float(row["Command Dx"]) == pytest.approx(x, abs=1e-12)
-        assert abs(float(row["Dx"]) - x) < 0.05e-3
-        assert abs(float(row["Fz"]) - fz) <= tolerance
+        assert float(row["Command Dx [m]"]) == pytest.approx(x, abs=1e-12)
+        assert abs(float(row["Dx [m]"]) - x) < 0.05e-3
+        assert abs(float(row["Fz [N]"]) - fz) <= tolerance
     stop = client.post("/api/runs/stop", json={"exit_status": "success"})
     assert stop.status_code == 200 and stop.json()["exit_status"] == "success"
 
