@@ -41,6 +41,7 @@ class HolderSessions:
     """The holder of control and their login sessions as the database has them."""
 
     user_id: int
+    since: datetime              # the lease's start: a new lease of the same holder is watched afresh
     keys: list[str]              # token hashes of their sessions (the socket quota's keys)
     ended: str | None            # why none is valid any more, None while one is
 
@@ -59,11 +60,13 @@ def _why_ended(sessions: list[LoginSession], now: datetime, idle_timeout: timede
 
 
 class ControlWatch:
-    """What the watch remembers between looks: whose pages it has seen, since when none is open."""
+    """What the watch remembers of the lease between looks: whether its holder's pages were seen
+    open, since when none is. A lease claimed anew (even by the same holder, between two looks)
+    starts afresh."""
 
     def __init__(self, app):
         self.app, self.state = app, app.state
-        self.holder_id: int | None = None
+        self.lease: tuple[int, datetime] | None = None     # (holder, since) of the lease watched
         self.seen_socket = False                 # a socket of the holder's was open while they held control
         self.alone_since: float | None = None    # monotonic time since when none is
 
@@ -77,13 +80,14 @@ class ControlWatch:
             if lease is None:
                 return None
             sessions = list(session.scalars(select(LoginSession).where(LoginSession.user_id == lease.holder_id)))
-            return HolderSessions(lease.holder_id, [s.token_hash for s in sessions],
+            return HolderSessions(lease.holder_id, lease.since, [s.token_hash for s in sessions],
                                   _why_ended(sessions, utcnow(), idle_timeout))
 
     def verdict(self, holder: HolderSessions | None, now: float) -> str | None:
         """On the event loop (the socket quota's): why the holder has left, or None."""
-        if holder is None or holder.user_id != self.holder_id:
-            self.holder_id = None if holder is None else holder.user_id
+        lease = None if holder is None else (holder.user_id, holder.since)
+        if lease != self.lease:
+            self.lease = lease
             self.seen_socket, self.alone_since = False, None
         if holder is None:
             return None
@@ -102,11 +106,14 @@ class ControlWatch:
             return f"no page open for {watchdog_s:g} s"
         return None
 
-    def release(self, user_id: int, cause: str) -> None:
-        """In a thread: hold the box and release control, if ``user_id`` still holds it."""
+    def release(self, holder: HolderSessions, cause: str) -> None:
+        """In a thread: hold the box and release control, if the lease looked at is still the one."""
         state = self.state
-        with state.sessionmaker() as session:
-            user = session.get(User, user_id)
+        with state.sessionmaker() as session, state.handover.lock:
+            lease = control.lease(session)
+            if lease is None or (lease.holder_id, lease.since) != (holder.user_id, holder.since):
+                return                       # released, or claimed anew, since the look
+            user = session.get(User, holder.user_id)
             if user is not None and control_handover.session_ended(state.handover, state.bridge, session, user,
                                                                    cause):
                 log.warning("control taken from %s (%s): the box holds", user.username, cause)
@@ -116,6 +123,5 @@ class ControlWatch:
             holder = await asyncio.to_thread(self.survey)
             cause = self.verdict(holder, time.monotonic())
             if cause is not None:
-                await asyncio.to_thread(self.release, holder.user_id, cause)
-                self.holder_id = None
+                await asyncio.to_thread(self.release, holder, cause)
             await asyncio.sleep(PERIOD_S)

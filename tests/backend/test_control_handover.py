@@ -242,3 +242,30 @@ def test_an_admin_takes_over_with_a_reason_the_box_held_and_the_holder_told(api,
     event = _events(api, "control-takeover")[0]
     assert event["message"] == f"admin took control over from operator1: {reason}"
     assert event["data"]["reason"] == reason and event["data"]["held"]["cancelled"] is True
+
+
+# ---- the watch's memory (no server) -------------------------------------------------------------
+def test_the_watchdog_watches_each_lease_afresh_even_the_same_holder_s_next_one():
+    """A holder's page closed, then control released and claimed again by the same holder
+    between two looks (a script after a browser): the new lease's clock starts at zero,
+    and a holder who never opened a page is never released by it."""
+    from types import SimpleNamespace
+
+    from backend.api.socket_quota import SocketQuota
+    from backend.runtime.control_watch import ControlWatch, HolderSessions
+
+    quota = SocketQuota()
+    app = SimpleNamespace(state=SimpleNamespace(settings=SimpleNamespace(control_socket_watchdog_s=WATCHDOG_S),
+                                                socket_quota=quota))
+    watch = ControlWatch(app)
+    first = HolderSessions(7, utcnow(), ["page", "script"], None)
+    quota.acquire("page")
+    assert watch.verdict(first, 0.0) is None
+    quota.release("page")                                    # the browser closed
+    assert watch.verdict(first, 1.0) is None
+    assert watch.verdict(first, 1.0 + WATCHDOG_S) == f"no page open for {WATCHDOG_S:g} s"
+    again = HolderSessions(7, first.since + timedelta(seconds=5), ["script"], None)
+    for now in (1.0 + WATCHDOG_S, 100.0, 1000.0):
+        assert watch.verdict(again, now) is None             # no page seen for this lease
+    ended = HolderSessions(7, again.since, ["script"], "session expired")
+    assert watch.verdict(ended, 1001.0) == "session expired"
