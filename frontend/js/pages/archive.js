@@ -45,6 +45,7 @@ export function mount(root, ctx) {
   const charts = [];
   let store = null;
   let samples = null;          // the run's continuous data panel
+  let activityNames = new Map();   // activity id -> "playlist 2", once the run's are loaded
 
   const runsBox = h("div", { class: "runs-box" });
   const runsPager = h("div", { class: "run-actions" });
@@ -97,6 +98,7 @@ export function mount(root, ctx) {
     for (const chart of charts.splice(0)) chart.destroy();
     if (samples) samples.destroy();
     samples = new SamplesPanel({ api, units, fail, run });
+    activityNames = new Map();
     const activitiesBox = h("div", { class: "steps-box" });
     const stepsBox = h("div", { class: "steps-box" });
     const stepsPager = h("div", { class: "run-actions" });
@@ -157,6 +159,10 @@ export function mount(root, ctx) {
           (t, i) => h("th", { scope: "col", class: [1, 2, 3, 4].includes(i) ? "text" : "" }, t)))),
         h("tbody", null, ...rows))
       : h("p", { class: "muted" }, "No function or playlist in this run."));
+    activityNames = new Map(activities.map((a) => [a.id, `${a.kind} ${a.id}`]));
+    for (const cell of detail.querySelectorAll("#archive-steps td[data-activity]")) {
+      cell.textContent = activityNames.get(Number(cell.dataset.activity)) || cell.textContent;
+    }
     return activities;
   }
 
@@ -186,7 +192,9 @@ export function mount(root, ctx) {
     const rows = page.items.map((s) => h("tr", null,
       h("td", { class: "num", title: `the worker's step ${s.worker_step}` }, String(s.step)),
       h("td", { class: "text" }, s.kind),
-      h("td", { class: "text" }, s.activity_id == null ? "" : `#${s.activity_id}`),
+      s.activity_id == null ? h("td", { class: "text" })
+        : h("td", { class: "text", dataset: { activity: String(s.activity_id) } },
+          activityNames.get(s.activity_id) || `#${s.activity_id}`),
       h("td", { class: "num" }, String(s.iteration)), h("td", { class: "text" }, s.converged ? "yes" : "no"),
       h("td", { class: "num" }, s.time_s.toFixed(2)),
       ...[0, 1, 2].map((i) => h("td", { class: "num" }, formatNumber(units.length(s.measured_cartesian[i] ?? NaN)))),
