@@ -125,6 +125,14 @@ def _create_from_file(page, path) -> None:
     create.click()
 
 
+def _confirm(page, says: str) -> None:
+    """Start and Resume ask first, saying where the run's parts run: confirm."""
+    dialog = page.locator("dialog.confirm")
+    dialog.wait_for(timeout=UI_TIMEOUT_MS)
+    assert says in dialog.inner_text()
+    dialog.locator(".confirm-ok").click()
+
+
 def _status(page, status: str, timeout_ms: int = UI_TIMEOUT_MS) -> None:
     page.wait_for_selector(f"#hybrid-status[data-status='{status}']", timeout=timeout_ms)
 
@@ -148,6 +156,7 @@ def test_a_run_from_a_model_file_is_followed_paused_resumed_and_finished(server,
     page.wait_for_selector("button.hybrid-start:not([disabled])", timeout=UI_TIMEOUT_MS)
     assert page.locator("button.hybrid-resume").is_disabled()
     page.click("button.hybrid-start")
+    _confirm(page, "pier: this station's box")
     _status(page, "running")
     page.wait_for_function("Number(document.querySelector('#hybrid-progress').dataset.step) >= 2",
                            timeout=RUN_TIMEOUT_MS)
@@ -175,6 +184,7 @@ def test_a_run_from_a_model_file_is_followed_paused_resumed_and_finished(server,
 
     page.wait_for_selector("button.hybrid-resume:not([disabled])", timeout=UI_TIMEOUT_MS)
     page.click("button.hybrid-resume")
+    _confirm(page, "Goes on with")
     _status(page, "done", RUN_TIMEOUT_MS)
     finished = operator.get(f"/api/hybrid/runs/{run['id']}").json()
     assert finished["status"] == "done" and finished["step"] == STEPS and finished["error"] is None
@@ -270,6 +280,7 @@ def test_a_failed_run_shows_its_error(server, page_as):
             _status(page, "created")                     # the newest run, not ended: shown at once
             page.wait_for_selector("button.hybrid-start:not([disabled])", timeout=UI_TIMEOUT_MS)
             page.click("button.hybrid-start")
+            _confirm(page, "This station's box moves")
             _status(page, "failed", RUN_TIMEOUT_MS)
             run = admin.get(f"/api/hybrid/runs/{created.json()['id']}").json()
             assert run["status"] == "failed" and run["error"] and run["step"] == 0

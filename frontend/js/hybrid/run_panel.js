@@ -1,11 +1,13 @@
 // The open hybrid run: where each substructure runs, its progress (step k of N, model
 // time, steps/s, time remaining, status, the error of a failed run) and start / pause / resume / abort
 // (POST /api/hybrid/runs/{id}/<action>). The buttons need control (data-needs, like the
-// other control pages) and are enabled only in the statuses that allow them.
+// other control pages) and are enabled only in the statuses that allow them; Start and
+// Resume ask first, saying how many steps run and where each substructure runs.
 
+import { confirmAction } from "../core/confirm.js";
 import { h } from "../core/dom.js";
 import { actionButton, buttons, errorSlot, panel, showError } from "../control/ui.js";
-import { sitesList } from "./sites.js";
+import { movesStationBox, siteText, sitesList } from "./sites.js";
 
 /** The statuses in which each action is offered (backend/services/hybrid_runs.py). */
 const ACTIONS = [
@@ -37,6 +39,7 @@ export function runPanel(ctx, onChanged) {
   let run = null;
   const title = h("h3", { id: "hybrid-run-title" }, "No run open");
   let sites = sitesList(null, "hybrid-run-sites");
+  let model = null;             // the open run's saved model, once known
   const value = (id) => h("dd", { id }, "–");
   const status = value("hybrid-status");
   status.setAttribute("aria-live", "polite");
@@ -53,8 +56,27 @@ export function runPanel(ctx, onChanged) {
       { className: `hybrid-${spec.action} ${spec.className || ""}` }),
   }));
 
+  /** What Start or Resume will do, for the confirmation. */
+  function consequences(action) {
+    const left = run.total_steps - run.step;
+    const lines = [`${action === "start" ? "Runs" : "Goes on with"} ${left} step${left === 1 ? "" : "s"} `
+      + `(${(left * run.dt_s).toFixed(2)} s of model time) from step ${run.step}.`];
+    const subs = model?.substructures ?? [];
+    if (!model) lines.push("Where its substructures run is not known yet.");
+    else if (!subs.length) lines.push("All numerical: no box moves.");
+    for (const sub of subs) lines.push(`${sub.name}: ${siteText(sub)}.`);
+    if (movesStationBox(model)) lines.push("This station's box moves under the run until it ends, is paused or aborted.");
+    return lines;
+  }
+
   async function act(action) {
     if (!run) return;
+    if (action === "start" || action === "resume") {
+      const verb = action === "start" ? "Start" : "Resume";
+      const ok = await confirmAction({ title: `${verb} hybrid run ${run.id}?`, details: consequences(action),
+        confirm: `${verb} run` });
+      if (!ok) return;
+    }
     const answer = await ctx.api.post(`/api/hybrid/runs/${run.id}/${action}`);
     onChanged(answer && typeof answer === "object" && "status" in answer ? answer : run);
   }
@@ -95,8 +117,9 @@ export function runPanel(ctx, onChanged) {
   }
 
   /** Where the open run's substructures run, from its saved model (null: not known yet). */
-  function showSites(model) {
-    const next = sitesList(model, "hybrid-run-sites");
+  function showSites(saved) {
+    model = saved;
+    const next = sitesList(saved, "hybrid-run-sites");
     sites.replaceWith(next);
     sites = next;
   }
