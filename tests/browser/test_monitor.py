@@ -92,3 +92,42 @@ def test_the_monitoring_rate_is_the_subscription_rate(page_as):
     page.wait_for_timeout(3000)
     received = _number(page, ".monitor-page", "data-samples") - first
     assert 1 <= received <= 12          # about 6 at 2 Hz (60 at the default 20 Hz)
+
+
+def _telemetry_frames(page, seconds: float) -> tuple[int, int]:
+    """(samples received over every /ws/telemetry socket of ``page`` in ``seconds``, sockets open)."""
+    frames, sockets = [], []
+
+    def watch(ws):
+        if "/ws/telemetry" in ws.url:
+            sockets.append(ws)
+            ws.on("framereceived", lambda payload: frames.append(payload))
+
+    page.on("websocket", watch)
+    page.reload()
+    page.wait_for_selector(".monitor-page[data-seeded]", timeout=WAIT_MS)
+    page.wait_for_timeout(1500)                 # the page's stream took the shell's signals over
+    start = len(frames)
+    page.wait_for_timeout(seconds * 1000)
+    samples = sum(1 for payload in frames[start:] if '"type": "sample"' in str(payload)
+                  or '"type":"sample"' in str(payload))
+    return samples, sum(1 for ws in sockets if not ws.is_closed())
+
+
+def test_the_monitor_page_gets_telemetry_at_the_rate_set_not_twice_it(page_as):
+    """At the default 20 Hz the page gets one stream of 20 samples a second (the shell's own
+    socket closes while the Monitor's stream carries its signals), and the status bar stays live."""
+    page = page_as("viewer", "#/monitor")
+    samples, open_sockets = _telemetry_frames(page, 4.0)
+    assert open_sockets == 1
+    assert samples / 4.0 < 26, f"{samples / 4.0:.1f} samples/s at 20 Hz"
+    assert page.text_content("#sb-connection") == "live"
+    assert page.text_content("#sb-phase") not in ("", "–")
+    # a slower monitoring rate gives the shell its own 20 Hz socket back
+    page.select_option("#monitor-rate", "1")
+    page.wait_for_function("() => !document.body.classList.contains('stale')", timeout=WAIT_MS)
+    page.wait_for_timeout(2000)
+    assert not page.evaluate("document.body.classList.contains('stale')")
+    page.goto(page.url.replace("#/monitor", "#/archive"))            # leaving gives it back too
+    page.wait_for_timeout(2000)
+    assert not page.evaluate("document.body.classList.contains('stale')")

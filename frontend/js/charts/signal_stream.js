@@ -9,7 +9,7 @@
 // time base only. The charts' stores and extremes are cleared there, so old and new never mix.
 
 import { socketUrl } from "../core/base.js";
-import { live } from "../core/live.js";
+import { live, RATE_HZ, SIGNALS } from "../core/live.js";
 
 const MAX_BACKOFF_MS = 1000;
 const RESTART_SEEN_MS = 10000;   // a time base already reset this recently needs no second reset
@@ -24,9 +24,14 @@ export class SignalStream {
    * @param {(values: object) => void} options.onSample one snapshot of the signals
    * @param {(connected: boolean) => void} [options.onConnection]
    * @param {() => void} [options.onRestart] the time base started again: forget what was kept
+   * @param {boolean} [options.carryShell] at RATE_HZ or faster, carry the shell's signals too
+   *   and feed them to live.js, whose own socket then closes (one stream at the rate set)
    */
-  constructor({ signals, rateHz, historyS, onHistory, onSample, onConnection = () => {}, onRestart = () => {} }) {
-    this.signals = signals;
+  constructor({ signals, rateHz, historyS, onHistory, onSample, onConnection = () => {}, onRestart = () => {},
+    carryShell = false }) {
+    this.ownSignals = signals;
+    this.carryShell = carryShell;
+    this.lent = null;            // live.lend()'s handle while this stream carries the shell's signals
     this.rateHz = rateHz;
     this.historyS = historyS;
     this.onHistory = onHistory;
@@ -66,6 +71,23 @@ export class SignalStream {
     this.lastTime = newest;
   }
 
+  /** Whether this stream carries the shell's signals at its rate. */
+  get carrying() {
+    return this.carryShell && this.rateHz >= RATE_HZ;
+  }
+
+  /** The signals subscribed: the page's, and the shell's when carrying them. */
+  get signals() {
+    return this.carrying ? [...new Set([...this.ownSignals, ...SIGNALS])] : this.ownSignals;
+  }
+
+  /** Give the shell its own socket back (a slower rate, or closed). */
+  releaseShell() {
+    const lent = this.lent;
+    this.lent = null;
+    lent?.release();
+  }
+
   open() {
     const socket = new WebSocket(socketUrl("/ws/telemetry"));
     this.socket = socket;
@@ -84,12 +106,15 @@ export class SignalStream {
       } else if (message.type === "sample") {
         this.checkTime(message.values?.time);
         this.onSample(message.values);
+        if (this.carrying && this.lent === null) this.lent = live.lend();   // once this stream delivers
+        this.lent?.feed(message);
       }
     };
-    socket.onclose = () => {
+    socket.onclose = (event) => {
       if (this.socket !== socket) return;
       this.socket = null;
       this.onConnection(false);
+      this.lent?.connection(false, event.code);
       if (!this.closed) {
         this.timer = setTimeout(() => this.open(), this.backoffMs);
         this.backoffMs = Math.min(2 * this.backoffMs, MAX_BACKOFF_MS);
@@ -100,6 +125,7 @@ export class SignalStream {
   /** Subscribe again at another rate (the history seeds the charts anew). */
   setRate(rateHz) {
     this.rateHz = rateHz;
+    if (!this.carrying) this.releaseShell();
     this.restart();
   }
 
@@ -113,6 +139,7 @@ export class SignalStream {
 
   close() {
     this.closed = true;
+    this.releaseShell();
     this.offRestart();
     clearTimeout(this.timer);
     if (this.socket) {

@@ -1,6 +1,8 @@
 // The telemetry websocket (/ws/telemetry) shared by the shell and the pages: every
 // signal at 20 Hz, reconnected automatically (backoff ≤ 1 s) so a restarted backend is
 // live again within seconds without a reload. A value older than STALE_AFTER_MS is stale.
+// A page with a stream of its own at 20 Hz or more (the Monitor) carries these signals
+// instead (live.lend): one socket at the rate set, not that rate plus this one.
 // On every (re)connection the backend's boot id and the worker's pid are read from
 // /api/health: a change, or the worker's time going back in the samples, is a restart,
 // told to the onRestart listeners (the restart banner, the charts' streams).
@@ -30,6 +32,7 @@ let socket = null;
 let retryTimer = 0;
 let backoffMs = MIN_BACKOFF_MS;
 let running = false;
+let lender = null;           // the page stream carrying the shell's signals now (live.lend), or null
 
 function setConnected(connected) {
   if (live.connected === connected) return;
@@ -79,24 +82,30 @@ function watchTime(values) {
   }
 }
 
+/** A telemetry message, from the shell's socket or from the page's stream it is lent to. */
+function deliver(message) {
+  if (message.type === "sample") {
+    live.latest = message.values;
+    live.watchers = message.watchers ?? live.watchers;
+    live.receivedAt = performance.now();
+    backoffMs = MIN_BACKOFF_MS;
+    watchTime(message.values);
+    setConnected(true);
+  }
+  subscribers.forEach((cb) => {
+    try { cb(message); } catch (error) { console.error("a telemetry subscriber failed", error); }
+  });
+}
+
 function open() {
+  if (lender !== null) return;           // a page's stream carries the shell's signals
   const ws = new WebSocket(socketUrl("/ws/telemetry"));
   socket = ws;
   ws.onopen = () => ws.send(JSON.stringify({ signals: SIGNALS, rate_hz: RATE_HZ, history_s: 0 }));
   ws.onmessage = (event) => {
     let message;
     try { message = JSON.parse(event.data); } catch { return; }
-    if (message.type === "sample") {
-      live.latest = message.values;
-      live.watchers = message.watchers ?? live.watchers;
-      live.receivedAt = performance.now();
-      backoffMs = MIN_BACKOFF_MS;
-      watchTime(message.values);
-      setConnected(true);
-    }
-    subscribers.forEach((cb) => {
-      try { cb(message); } catch (error) { console.error("a telemetry subscriber failed", error); }
-    });
+    deliver(message);
   };
   ws.onclose = (event) => {
     if (socket !== ws) return;
@@ -107,6 +116,15 @@ function open() {
     retryTimer = setTimeout(open, backoffMs);
     backoffMs = Math.min(MAX_BACKOFF_MS, backoffMs * 2);
   };
+}
+
+function closeOwnSocket() {
+  clearTimeout(retryTimer);
+  if (socket) {
+    const ws = socket;
+    socket = null;
+    ws.close();
+  }
 }
 
 export const live = {
@@ -143,6 +161,34 @@ export const live = {
     restartListeners.add(callback);
     return () => restartListeners.delete(callback);
   },
+  /**
+   * Let a page's own telemetry stream carry the shell's signals (every one of SIGNALS, at
+   * RATE_HZ or faster): the shell's socket closes meanwhile, so the browser gets one stream
+   * at the rate the operator set instead of that rate plus the shell's 20 Hz. The stream
+   * calls `feed(message)` for each sample, `connection(connected, closeCode)` on each change,
+   * and `release()` once it no longer carries them (unmounted, or a slower rate chosen): the
+   * shell's socket opens again.
+   * @returns {{feed(message: object): void, connection(connected: boolean, code?: number): void, release(): void}}
+   */
+  lend() {
+    const handle = {
+      feed(message) { if (lender === handle && message.type !== "history") deliver(message); },
+      connection(connected, code) {
+        if (lender !== handle) return;
+        if (!connected) setConnected(false);
+        if (!connected && code === POLICY_VIOLATION && running) live.onSessionEnded();
+      },
+      release() {
+        if (lender !== handle) return;
+        lender = null;
+        if (running) open();
+      },
+    };
+    lender?.release();
+    closeOwnSocket();
+    lender = handle;
+    return handle;
+  },
   start() {
     if (running) return;
     running = true;
@@ -151,12 +197,8 @@ export const live = {
   },
   stop() {
     running = false;
-    clearTimeout(retryTimer);
-    if (socket) {
-      const ws = socket;
-      socket = null;
-      ws.close();
-    }
+    lender = null;
+    closeOwnSocket();
     live.latest = null;
     live.boot = null;
     lastTime = null;

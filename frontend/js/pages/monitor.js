@@ -187,6 +187,7 @@ export function mount(root, ctx) {
 
   const stream = new SignalStream({
     signals: MONITOR_SIGNALS,
+    carryShell: true,
     rateHz: state.rate,
     historyS: HISTORY_S,
     onHistory: (values) => {
