@@ -47,6 +47,7 @@ NOTICE_LIFETIME_S = 60.0        # a page that polls later than this after a noti
 MAX_NOTICES = 32
 # Phases in which the box already holds: no cancel is sent (control_worker/worker/service.py PHASES).
 HOLDING_PHASES = frozenset({"idle", "fault", "e-stop", "stopped", "watchdog-hold"})
+HOLD_TIMEOUT_S = 2.0            # each worker call of the hold: a hung worker delays a handover no longer
 
 
 class HandoverRefused(RuntimeError):
@@ -118,11 +119,11 @@ def hold_box(bridge) -> dict:
     ``{"phase": <before>, "cancelled": bool}``, or ``{"error": ...}`` when the worker could
     not be asked (then it holds by its own watchdog once the backend's heartbeats stop)."""
     try:
-        status = bridge.call("status")
+        status = bridge.call("status", timeout_s=HOLD_TIMEOUT_S)
         phase = status.get("phase") if isinstance(status, dict) else None     # unknown: cancel all the same
         if phase in HOLDING_PHASES:
             return {"phase": phase, "cancelled": False}
-        bridge.call("cancel")
+        bridge.call("cancel", timeout_s=HOLD_TIMEOUT_S)
         return {"phase": phase, "cancelled": True}
     except (WorkerUnavailable, WorkerError, TimeoutError) as exc:
         log.warning("holding the box at a handover failed: %s", exc)
