@@ -109,7 +109,7 @@ def test_pressure_and_a_step_are_confirmed_cancel_changes_nothing_and_stale_mess
         # "… reset the fault first" while e-stopped, gone once the fault is reset.
         command(operator, "estop")
         page.get_by_test_id("ctl-phase").filter(has_text="e-stop").wait_for(timeout=UI_TIMEOUT_MS)
-        page.get_by_test_id("ctl-target-x").fill(f"{x:.3f}")
+        page.get_by_test_id("ctl-target-x").fill(f"{x + 2:.3f}")          # well clear of the box sagging
         move.get_by_role("button", name="Send step").click()
         _dialog(page).locator(".confirm-ok").click()
         fault = move.locator(".ctl-error")

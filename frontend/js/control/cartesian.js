@@ -4,8 +4,10 @@
 // The targets are where the box is: a field the operator has not edited shows the
 // measured value (telemetry) and follows it, refilled at once when the page opens,
 // after every step, probe, e-stop, fault reset, pressure change and reconnection
-// (a worker restart). An edited field is marked ("edited") until the step is sent or
-// *Reset to measured*. Before *Send step* the page shows what will move, in stroke
+// (a worker restart), and that measured value is what is sent for it. An edited field
+// is marked ("edited") until the step is sent, *Reset to measured*, or the box moves or
+// stops (a step or probe ends, an e-stop, a fault, a restart): an edit made before that
+// is refilled too. Before *Send step* the page shows what will move, in stroke
 // terms against the servo tolerance: ΔL = J_k·Δu (Eq. A.4, J_k at the measured pose
 // from the worker's status), and a step whose stroke increments are all within the
 // tolerance is not sent ("nothing to move").
@@ -20,6 +22,8 @@ import { outsideBand } from "./limits_check.js";
 // between the events that refill it at once (SI: m, rad, N, N·m): about the LVDTs'
 // noise through the kinematics, so the last digit does not flicker at rest.
 const FOLLOW_SI = { length: 3e-6, angle: 3e-6, force: 20, moment: 20 };
+// The phases a fault or an e-stop leaves the box in.
+const FAULTED = new Set(["fault", "e-stop", "stopped", "watchdog-hold"]);
 
 export function cartesianPanel(ctx, machine) {
   const { units } = ctx;
@@ -31,7 +35,7 @@ export function cartesianPanel(ctx, machine) {
       "aria-label": `${DOF_LABELS[i]} target` });
     const unit = h("span", { class: "ctl-unit" }, "");
     const measured = h("output", { class: "live-value", "data-testid": `ctl-measured-${name}` }, "–");
-    const mark = h("span", { class: "ctl-edited-mark", hidden: "", "data-testid": `ctl-edited-${name}` }, "edited");
+    const mark = h("span", { class: "ctl-edited-mark", "data-testid": `ctl-edited-${name}` }, "edited");
     const row = { name, i, mode, target, unit, measured, mark, edited: false, shownSI: null, tr: null };
     mode.addEventListener("change", () => { relabel(row); setEdited(row, false); follow(row, true); showIncrements(); });
     target.addEventListener("input", () => { setEdited(row, true); showIncrements(); });
@@ -39,6 +43,7 @@ export function cartesianPanel(ctx, machine) {
   });
   const increments = h("p", { class: "ctl-increments", role: "status", "data-testid": "ctl-increments" }, "");
   let events = "";          // what refills the untouched fields at once when it changes
+  let moves = "";           // what also discards the edits: the box moved or stopped (step, probe, e-stop, restart)
 
   const kindOf = (row) => (row.mode.value === "load" ? units.loadKind(row.i) : units.poseKind(row.i));
   const relabel = (row) => { row.unit.textContent = units.label(kindOf(row)); };
@@ -55,8 +60,7 @@ export function cartesianPanel(ctx, machine) {
 
   function setEdited(row, edited) {
     row.edited = edited;
-    row.mark.hidden = !edited;
-    row.tr.classList.toggle("ctl-edited", edited);
+    row.tr.classList.toggle("ctl-edited", edited);      // shows the mark (its room is kept: no shift)
   }
 
   /** An untouched field to the measured value: at once (``now``), or once it drifted past FOLLOW_SI. */
@@ -74,8 +78,10 @@ export function cartesianPanel(ctx, machine) {
     showIncrements();
   }
 
-  /** The targets typed (SI); throws naming the first that is not a number. */
-  const targets = () => rows.map((row) => readSI(units, kindOf(row), row.target, `${labelOf(row)} target`));
+  /** The targets (SI): an untouched field's is the measured value it shows (not its rounded
+   * text); an edited one's is what was typed (throws naming the first that is not a number). */
+  const targets = () => rows.map((row) => (!row.edited && row.shownSI !== null ? row.shownSI
+    : readSI(units, kindOf(row), row.target, `${labelOf(row)} target`)));
 
   /**
    * What the step will do: ``lines`` (one per DOF that changes: "x moves +1.200 mm",
@@ -98,7 +104,8 @@ export function cartesianPanel(ctx, machine) {
       if (now === null) continue;
       du[row.i] = target[row.i] - now;
       const shown = inUnits(units, kind, du[row.i]);
-      if (Number(shown) !== 0) {
+      // An untouched field differs from the measured value by the noise it follows within.
+      if (Number(shown) !== 0 && (row.edited || Math.abs(du[row.i]) > FOLLOW_SI[kind])) {
         lines.push(`${DOF_LABELS[row.i]} moves ${du[row.i] > 0 ? "+" : ""}${shown} ${units.label(kind)}`);
       }
     }
@@ -179,12 +186,19 @@ export function cartesianPanel(ctx, machine) {
     slot);
   rows.forEach(relabel);
   // A reconnection (the server or the worker restarted): the box may be elsewhere.
-  const offConnection = ctx.live.onConnection((connected) => { if (connected) events = ""; });
+  const offConnection = ctx.live.onConnection((connected) => { if (connected) moves = ""; });
 
   function update(state) {
     const { status } = state;
-    const key = JSON.stringify([machine.phase(), state.values.pressure_state, status && status.pressure,
-      status && status.pid, status && status.steps, status && status.fault]);
+    // The step counter from the telemetry: a step's end is seen in the same sample as its phase.
+    const steps = Number.isInteger(state.values.step) ? state.values.step : status && status.steps;
+    const moved = JSON.stringify([status && status.pid, steps, FAULTED.has(machine.phase())]);
+    if (moved !== moves) {
+      if (moves) rows.forEach((row) => setEdited(row, false));    // an edit made before the box moved is stale
+      moves = moved;
+      events = "";
+    }
+    const key = JSON.stringify([machine.phase(), state.values.pressure_state, status && status.pressure]);
     const now = key !== events;
     events = key;
     for (const row of rows) {

@@ -9,7 +9,8 @@ export const LOAD_LABELS = ["Fx", "Fy", "Fz", "Mx", "My", "Mz"];
 /** A number for display: up to ``digits`` decimals, no trailing noise. */
 export function show(value, digits = 3) {
   if (value === null || value === undefined || !Number.isFinite(Number(value))) return "–";
-  return Number(value).toFixed(digits);
+  const text = Number(value).toFixed(digits);
+  return /^-[0.]+$/.test(text) ? text.slice(1) : text;      // no "-0.000" for a value that rounds to zero
 }
 
 // Decimals shown per display unit: about a micrometre, a microradian, a newton.
