@@ -42,10 +42,9 @@ _ELLIPSIS = "…"
 
 # What viewers read: the kinds, and the prefixes of kinds, of the test's own events.
 VIEWER_KINDS = frozenset({
-    "command", "run-start", "run-stop", "run-interrupted", "run-reopen", "activity-end", "control-claim",
-    "control-takeover", "control-release", "configuration-save", "setting-change", "limits-change", "limit-trip", "mode-change",
+    "command", "run-start", "run-stop", "run-interrupted", "run-reopen", "activity-end", "configuration-save", "setting-change", "limits-change", "limit-trip", "mode-change",
     "journal-rejected"})
-VIEWER_KIND_PREFIXES = ("calibration-", "hybrid-", "remote-")
+VIEWER_KIND_PREFIXES = ("calibration-", "control-", "hybrid-", "remote-")
 # What operators do not read.
 ADMIN_ONLY_KINDS = frozenset({"login-failed"})
 # The keys of ``data`` that hold an address (a guest's, a remote client's): admins only.

@@ -130,7 +130,7 @@ def hold_box(bridge) -> dict:
         return {"error": str(exc)}
 
 
-def _holding_text(held: dict) -> str:
+def holding_text(held: dict) -> str:
     if held.get("cancelled"):
         return f"motion cancelled ({held['phase']}): the box holds"
     if "error" in held:
@@ -232,7 +232,7 @@ def accept(handover: Handover, bridge, session: Session, user: User) -> User:
         held = hold_box(bridge)
         control.hand_over(session, user, taker, held=held)
         handover.notify("control-handover",
-                        f"{user.username} handed control to {taker.username}; {_holding_text(held)}")
+                        f"{user.username} handed control to {taker.username}; {holding_text(held)}")
         return taker
 
 
@@ -277,7 +277,7 @@ def claim(handover: Handover, bridge, session: Session, user: User, force: bool 
         pending, handover.pending = handover.pending, None
         if taken_over:
             handover.notify("control-takeover", f"admin {user.username} took control from {previous.username}: "
-                            f"{reason.strip()}; {_holding_text(held)}")
+                            f"{reason.strip()}; {holding_text(held)}")
         if pending is not None and pending.by_id != user.id:
             handover.notify("control-request-ended", f"your request ended: {user.username} took control",
                             {pending.by})
@@ -307,6 +307,6 @@ def session_ended(handover: Handover, bridge, session: Session, user: User, caus
             return False
         handover.pending = None
         handover.notify("control-session-ended",
-                        f"{user.username} left ({cause}): control is free; {_holding_text(held)}, "
+                        f"{user.username} left ({cause}): control is free; {holding_text(held)}, "
                         "pressure unchanged")
         return True

@@ -269,3 +269,18 @@ def test_the_watchdog_watches_each_lease_afresh_even_the_same_holder_s_next_one(
         assert watch.verdict(again, now) is None             # no page seen for this lease
     ended = HolderSessions(7, again.since, ["script"], "session expired")
     assert watch.verdict(ended, 1001.0) == "session expired"
+
+
+# ---- the account changed under the holder --------------------------------------------------------
+@pytest.mark.parametrize("change", [{"disabled": True}, {"role": "viewer"}])
+def test_disabling_or_demoting_the_holder_releases_control_with_the_box_held(api, fresh, change):
+    name = "demoted" + ("d" if "disabled" in change else "v")
+    _user(api, name)
+    _start_slow_step(api, name)
+    before = api.status()["interruptions"]
+    response = api.patch(f"/api/users/{name}", json=change)
+    assert response.status_code == 200, response.text
+    assert _control(api)["holder"] is None
+    _assert_held(api, before)
+    assert any(f"{name} lost control (admin changed the account)" in n["message"] and "the box holds"
+               in n["message"] for n in _control(api)["notices"])

@@ -12,7 +12,7 @@ from fastapi import APIRouter, Path, Request, status
 
 from backend.api.deps import AdminUser, SessionDep
 from backend.api.schemas import MAX_USERNAME_LENGTH, UserCreate, UserPublic, UserUpdate
-from backend.services import users
+from backend.services import control, control_handover, users
 
 router = APIRouter(prefix="/api/users", tags=["users"])
 
@@ -41,8 +41,15 @@ def update_user(username: Annotated[str, Path(max_length=MAX_USERNAME_LENGTH)], 
                 request: Request, session: SessionDep, admin: AdminUser):
     """Change password, role and/or enabled state: all of them or, if one is refused, none."""
     user = users.get(session, username)
+    held_control = getattr(control.holder(session), "id", None) == user.id
     users.update_user(session, user, password=body.password, role=body.role, disabled=body.disabled,
                       changed_by=admin)
+    if held_control and control.holder(session) is None:
+        # they lost control by this change, so nobody is in charge of the motion: the box holds
+        held = control_handover.hold_box(request.app.state.bridge)
+        request.app.state.handover.notify(
+            "control-session-ended", f"{user.username} lost control ({admin.username} changed the account): "
+            f"control is free; {control_handover.holding_text(held)}, pressure unchanged")
     if body.password is not None or body.disabled or body.role is not None:
         request.app.state.estop_path.sessions.forget_user(
             user.id, ended=body.password is not None or bool(body.disabled))
