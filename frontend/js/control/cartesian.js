@@ -186,7 +186,11 @@ export function cartesianPanel(ctx, machine) {
     slot);
   rows.forEach(relabel);
   // A reconnection (the server or the worker restarted): the box may be elsewhere.
-  const offConnection = ctx.live.onConnection((connected) => { if (connected) moves = ""; });
+  const offConnection = ctx.live.onConnection((connected) => {
+    if (!connected) return;
+    rows.forEach((row) => setEdited(row, false));
+    events = "";
+  });
 
   function update(state) {
     const { status } = state;
