@@ -106,3 +106,27 @@ def test_limits_are_for_admins_only(page_as, server):
         in_force = client.get("/api/settings/limits").json()
     # switched on, the section starts from the limits in force (the preset's defaults), in mm
     expect(admin.locator('[data-path="limits.stroke.upper.0"]')).to_have_value(f'{in_force["stroke"]["upper"][0] * 1e3:.6g}')
+
+
+def test_applying_settings_or_loading_a_configuration_under_pressure_asks_first(page_as, server):
+    from box_motion import ready_to_move
+
+    page = page_as("admin", "#/settings")
+    original = _settings(server)["ramp_hold"]
+    with server.client("admin") as admin:
+        ready_to_move(admin)                            # pressure high, the admin in control
+        expect(page.locator("#sb-control")).to_contain_text("you")
+        expect(page.locator("#sb-pressure")).to_have_text("high")
+        page.fill(RAMP, "2.75")
+        page.click("#settings-apply")
+        dialog = page.locator("dialog.confirm")
+        expect(dialog).to_contain_text("Pressure is high")
+        expect(dialog).to_contain_text("Changed: ramp_hold")
+        dialog.locator(".confirm-cancel").click()       # Cancel: nothing reaches the worker
+        expect(dialog).to_have_count(0)
+        assert _settings(server)["ramp_hold"] == original
+        page.click("#settings-apply")
+        dialog.locator(".confirm-ok").click()
+        expect(page.locator(".toast").last).to_contain_text("loaded into the worker")
+        assert _settings(server)["ramp_hold"]["ramp_time_s"] == 2.75
+        admin.put("/api/settings", json={**_settings(server), "ramp_hold": original}).raise_for_status()

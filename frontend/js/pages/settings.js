@@ -8,6 +8,7 @@
 // from, a typed one converted back to SI.
 
 import { h, clear } from "../core/dom.js";
+import { confirmAction } from "../core/confirm.js";
 import { SYSTEMS, units } from "../core/units.js";
 
 const ADMIN_SECTIONS = new Set(["limits", "heartbeat_timeout_s"]);   // the server lets only admins change them
@@ -327,8 +328,30 @@ function shown(value) {
  * @param {object} ctx the page context
  * @returns {{unmount(): void}}
  */
+const PRESSURE_NAMES = ["off", "low", "high"];   // the telemetry's pressure_state
+
+/** The top-level sections of two settings documents that differ. */
+function changedSections(before, after) {
+  const keys = new Set([...Object.keys(before ?? {}), ...Object.keys(after ?? {})]);
+  return [...keys].filter((key) => JSON.stringify(before?.[key]) !== JSON.stringify(after?.[key]));
+}
+
+/**
+ * With the hydraulics on, ask before new settings reach the worker: they take effect under
+ * the specimen at once. Resolves true when pressure is off (nothing to ask) or confirmed.
+ */
+async function confirmUnderPressure(live, title, details, confirm) {
+  const pressure = PRESSURE_NAMES[live.latest?.pressure_state];
+  if (pressure === "off") return true;
+  return confirmAction({
+    title, confirm, danger: true,
+    details: [`Pressure is ${pressure ?? "unknown"}: the worker takes them at once, with the specimen under load.`,
+      ...details, "The box holds where it is; no motion starts."],
+  });
+}
+
 export function mount(root, ctx) {
-  const { api, sendCommand, toast } = ctx;
+  const { api, live, sendCommand, toast } = ctx;
   let schema = null;
   let form = null;
   let alive = true;
@@ -421,6 +444,10 @@ export function mount(root, ctx) {
     const document = collect();
     if (!document) return;
     try {
+      const changed = changedSections(await api.get("/api/settings"), document);
+      if (!await confirmUnderPressure(live, "Apply these settings now?",
+        [changed.length ? `Changed: ${changed.join(", ")}.` : "Nothing changed from the settings in use."],
+        "Apply")) return;
       render(await api.put("/api/settings", document));
       showErrors(errors, formHolder, null);
       window.dispatchEvent(new Event("lbcb-settings-changed"));
@@ -471,6 +498,9 @@ export function mount(root, ctx) {
 
   async function loadConfiguration(name, version) {
     try {
+      const label = `${name}${version ? ` version ${version}` : ""}`;
+      if (!await confirmUnderPressure(live, `Load the configuration ${label} now?`,
+        [`Its settings replace those in use (limits, control point, tolerances, specimen).`], "Load")) return;
       const query = version ? `?version=${version}` : "";
       render(await api.post(`/api/configurations/${encodeURIComponent(name)}/load${query}`));
       showErrors(errors, formHolder, null);
