@@ -131,3 +131,24 @@ def test_the_monitor_page_gets_telemetry_at_the_rate_set_not_twice_it(page_as):
     page.goto(page.url.replace("#/monitor", "#/archive"))            # leaving gives it back too
     page.wait_for_timeout(2000)
     assert not page.evaluate("document.body.classList.contains('stale')")
+
+
+def test_moving_between_the_monitor_and_other_pages_under_motion_is_no_restart(server, page_as):
+    """The Monitor's stream takes the shell's signals over and gives them back at every visit;
+    their samples crossing for a moment must not read as the worker's clock going back."""
+    from box_motion import command, wait_status
+
+    page = page_as("viewer", "#/monitor")
+    with server.client("admin") as admin:
+        ready_to_move(admin)
+        command(admin, "function", shape="sine", space="cartesian", amplitude=[0.5e-3, 0, 0, 0, 0, 0],
+                frequency_hz=0.5, cycles=100)
+        try:
+            for route in ("#/control", "#/monitor", "#/archive", "#/monitor", "#/settings", "#/monitor") * 2:
+                page.goto(page.url.split("#")[0] + route)
+                page.wait_for_timeout(700)
+                assert page.is_hidden("#restart"), f"a restart banner after {route}: {page.text_content('#restart')}"
+        finally:
+            command(admin, "cancel")
+            wait_status(admin, lambda s: s["phase"] == "idle")
+            admin.post("/api/control/release")

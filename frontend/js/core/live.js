@@ -21,6 +21,7 @@ export const STALE_AFTER_MS = 1000;
 const MIN_BACKOFF_MS = 100;
 const MAX_BACKOFF_MS = 1000;
 const POLICY_VIOLATION = 1008;       // the server closes with it when the session is not valid
+const SWITCH_GRACE_MS = 2000;        // samples may cross this long after the source changed
 
 const subscribers = new Set();
 const connectionListeners = new Set();
@@ -33,6 +34,7 @@ let retryTimer = 0;
 let backoffMs = MIN_BACKOFF_MS;
 let running = false;
 let lender = null;           // the page stream carrying the shell's signals now (live.lend), or null
+let switchedAt = -Infinity;  // performance.now() when the source of the samples last changed
 
 function setConnected(connected) {
   if (live.connected === connected) return;
@@ -82,8 +84,17 @@ function watchTime(values) {
   }
 }
 
+/** Whether a sample is one overtaken while the source changed (the shell's socket and a
+ * page's stream answer at their own pace, so their samples may cross for a moment): dropped,
+ * neither shown nor taken for a worker whose clock started again. */
+function overtaken(values) {
+  return performance.now() - switchedAt < SWITCH_GRACE_MS && typeof values?.time === "number"
+    && lastTime !== null && values.time < lastTime;
+}
+
 /** A telemetry message, from the shell's socket or from the page's stream it is lent to. */
 function deliver(message) {
+  if (message.type === "sample" && overtaken(message.values)) return;
   if (message.type === "sample") {
     live.latest = message.values;
     live.watchers = message.watchers ?? live.watchers;
@@ -103,6 +114,7 @@ function open() {
   socket = ws;
   ws.onopen = () => ws.send(JSON.stringify({ signals: SIGNALS, rate_hz: RATE_HZ, history_s: 0 }));
   ws.onmessage = (event) => {
+    if (socket !== ws) return;             // closed for a page's stream: what was in flight
     let message;
     try { message = JSON.parse(event.data); } catch { return; }
     deliver(message);
@@ -181,12 +193,14 @@ export const live = {
       release() {
         if (lender !== handle) return;
         lender = null;
+        switchedAt = performance.now();
         if (running) open();
       },
     };
     lender?.release();
     closeOwnSocket();
     lender = handle;
+    switchedAt = performance.now();
     return handle;
   },
   start() {
