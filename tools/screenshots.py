@@ -104,8 +104,8 @@ def capture(browser, url: str, username: str, password: str, out: Path, before_m
                 before_monitor()
             page.goto(f"{url}/#/{name}")
             page.wait_for_selector(f'body[data-user="{username}"]', state="attached", timeout=READY_TIMEOUT_MS)
-            if name == "archive":
-                opener = page.locator("button.open-run").first
+            if name == "archive":       # the demo run: its steps, events and continuous data
+                opener = page.locator("tr", has_text="screenshot demo").locator("button.open-run").first
                 opener.wait_for(timeout=READY_TIMEOUT_MS)
                 opener.click()
             if name == "hybrid":        # the newest run, finished: its plots
