@@ -36,6 +36,7 @@ log = logging.getLogger(__name__)
 
 MAX_PARAMS_BYTES = 64 * 1024      # a command's parameters as JSON; the worker reads lines of bounded length
 PLAN_EVENTS = frozenset({"plan-done", "abort"})   # handed to ``notify``
+WORKER_RESTARTED = "worker-restarted"            # told to ``notify`` when a new worker answers
 MAX_HELD_STEPS = 10_000           # out-of-order steps held back for a gap; beyond, reconnect for redelivery
 
 
@@ -104,6 +105,7 @@ class WorkerBridge:
         self.client: WorkerClient | None = None
         self.stored = 0
         self._stopping = threading.Event()
+        self._worker_pid: int | None = None       # the last worker connected, to tell a new one
         self._threads = [threading.Thread(target=self._connection_loop, daemon=True, name="bridge-conn")]
 
     @property
@@ -175,10 +177,12 @@ class WorkerBridge:
 
     def _serve(self, client: WorkerClient) -> None:
         try:
-            sequence = StepSequence(int(client.call("status", timeout_s=5.0)["journal"]["acked_seq"]))
+            status = client.call("status", timeout_s=5.0)
+            sequence = StepSequence(int(status["journal"]["acked_seq"]))
         except (WorkerError, TimeoutError, OSError, KeyError, TypeError, ValueError) as exc:
             log.warning("could not read the worker's acknowledged step (%s); reconnecting", exc)
             return
+        self._new_worker(status.get("pid"))
         beats = threading.Thread(target=self._beat, args=(client,), daemon=True, name="bridge-heartbeat")
         beats.start()
         try:
@@ -191,6 +195,17 @@ class WorkerBridge:
         finally:
             client.close()
             beats.join(timeout=5)
+
+    def _new_worker(self, pid) -> None:
+        """A worker other than the last one answers: what the last was running ended with it
+        (``notify(WORKER_RESTARTED, {previous_pid, pid})``; a reconnection to the same worker is none)."""
+        previous, self._worker_pid = self._worker_pid, pid
+        if previous is None or pid == previous or self.notify is None:
+            return
+        try:
+            self.notify(WORKER_RESTARTED, {"previous_pid": previous, "pid": pid})
+        except Exception:  # noqa: BLE001 - the archive's bookkeeping never stops the connection
+            log.exception("telling the archive of the worker's restart failed")
 
     def _beat(self, client: WorkerClient) -> None:
         """A heartbeat every period while ``client`` is connected; a heartbeat that

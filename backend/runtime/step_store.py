@@ -22,6 +22,7 @@ from collections.abc import Callable
 from sqlalchemy.orm import Session
 
 from backend.db.models import User
+from backend.runtime.bridge import WORKER_RESTARTED
 from backend.runtime.commit_writer import CommitWriter
 from backend.services import activities, audit, control, runs, steps, users
 
@@ -91,7 +92,13 @@ class StepStore:
         """A worker event (the bridge's ``notify``): ``plan-done`` completes the running
         function or playlist; ``abort`` (a hold) cancels it when it was the operator's
         cancel or the watchdog's hold (:data:`CANCEL_REASONS`) and no fault is latched,
-        else faults it (an e-stop, a limit trip)."""
+        else faults it (an e-stop, a limit trip); a new worker (``worker-restarted``)
+        interrupts it: its plan ended with the worker that ran it."""
+        if event == WORKER_RESTARTED:          # its plan ended with it, where nobody heard
+            self.writer.submit(lambda session: activities.interrupt_running(
+                session, f"the control worker restarted (pid {data.get('previous_pid')} → {data.get('pid')}) "
+                         "while it ran")).result()
+            return
         if event == "plan-done" and data.get("plan") in ACTIVITY_PLANS:
             outcome, reason, kind = "completed", "", data["plan"]
         elif event == "abort":

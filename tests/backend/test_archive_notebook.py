@@ -372,6 +372,24 @@ def test_the_workers_end_of_a_plan_ends_the_running_function(notebook, event, da
     assert activities.running(session) is None
 
 
+def test_a_new_worker_interrupts_the_function_the_last_one_was_running(notebook):
+    from backend.runtime.bridge import WorkerBridge
+    from backend.runtime.step_store import StepStore
+    from backend.services import activities
+
+    session, admin, run = notebook
+    store = StepStore(_Writer(session), dict, lambda: 0.0, clock=lambda: 12.5)
+    bridge = WorkerBridge("/nonexistent.sock", store=lambda entry: None, notify=store.plan_event)
+    bridge._new_worker(100)                             # the first worker, then a reconnection to it
+    store.start_activity(admin, "function", {"shape": "sine"}, "sine", 10.0)
+    bridge._new_worker(100)
+    assert activities.running(session) is not None
+    bridge._new_worker(200)                             # a restarted worker
+    [(ended, _)] = activities.list_activities(session, run.id)
+    assert ended.outcome == "interrupted" and "restarted (pid 100 → 200)" in ended.reason
+    assert activities.running(session) is None
+
+
 def test_steps_in_a_playlists_window_are_its_rows_and_an_unknown_end_time_ends_it_where_it_began(notebook):
     from backend.runtime.step_store import StepStore
     from backend.services import activities
