@@ -208,7 +208,7 @@ export function mountStatusBar(root, ctx) {
     backOff.hidden = !tripped || NEEDS_RESET.has(phaseName) || kinds.length > 0;
     if (previous !== null) {
       const fresh = latchedKinds(bits & ~previous.bits);
-      if (fresh.length) toast(`Limit tripped: ${fresh.join(", ")}`, "error");
+      if (fresh.length) toast(`Limit tripped: ${fresh.join(", ")}`, "error", { key: `limit-${fresh.join("-")}` });
       if (phaseName !== previous.phase && NEEDS_RESET.has(phaseName)) toastFault(phaseName);
     }
     previous = { bits, phase: phaseName };
