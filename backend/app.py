@@ -57,6 +57,7 @@ from backend.services import worker_settings
 from backend.services.hybrid_local_site import backend_site_factory
 from backend.services.hybrid_runs import HybridRunEngine
 from backend.services.remote_control import RemoteControl
+from backend.services.remote_control import withdraw as remote_withdraw
 from backend.viser_view import routes as viser_routes
 from backend.viser_view.service import ViserView
 
@@ -172,7 +173,9 @@ def create_app(settings: Settings, start_worker: bool = True, gateway: dict | No
     app.state.remote_control = RemoteControl(enabled=remote_control, token=secrets.token_urlsafe(32))
     app.state.settings = settings
     app.state.watchers = Watchers()     # who has a telemetry socket open (backend.runtime.watchers)
-    app.state.handover = Handover(settings.control_request_timeout_s)   # requests for control, notices
+    # requests for control and notices; a change of holder also switches remote control off
+    app.state.handover = Handover(settings.control_request_timeout_s,
+                                  on_hold=lambda why: remote_withdraw(app.state, why))
     # estop before commands: POST /api/commands/estop takes its own path (backend.api.estop)
     for module in (health, auth, users, control, settings_routes, configurations, runs, events, calibration,
                    estop, commands, gateway_routes, hybrid_routes, invitation_routes, invitation_links,

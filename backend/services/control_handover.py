@@ -30,6 +30,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
@@ -92,12 +93,26 @@ class Handover:
     two answers to one request cannot both act.
     """
 
-    def __init__(self, request_timeout_s: float):
+    def __init__(self, request_timeout_s: float, on_hold: Callable[[str], None] | None = None):
         self.request_timeout_s = request_timeout_s
+        self.on_hold = on_hold          # what else stops when control changes hands (remote control)
         self.lock = threading.RLock()
         self.pending: PendingRequest | None = None
         self._notices: deque[Notice] = deque(maxlen=MAX_NOTICES)
         self._seq = itertools.count(1)
+
+    def hold(self, bridge, why: str) -> dict:
+        """Control changes hands without a plain Release: the box holds (:func:`hold_box`), and
+        :attr:`on_hold` stops what the last holder left running (remote control: a coordinator
+        they let step the box must not go on under the new holder, or under nobody). What
+        :func:`hold_box` did, for the audit."""
+        held = hold_box(bridge)
+        if self.on_hold is not None:
+            try:
+                self.on_hold(why)
+            except Exception:  # noqa: BLE001 - the box already holds; the handover goes on
+                log.exception("stopping what the last holder left running failed (%s)", why)
+        return held
 
     def notify(self, kind: str, message: str, audience: set[str] | None = None) -> None:
         with self.lock:
@@ -229,7 +244,7 @@ def accept(handover: Handover, bridge, session: Session, user: User) -> User:
         handover.pending = None
         if taker is None or taker.disabled:
             raise HandoverRefused(f"{pending.by} may no longer hold control")
-        held = hold_box(bridge)
+        held = handover.hold(bridge, f"{user.username} handed control to {taker.username}")
         control.hand_over(session, user, taker, held=held)
         handover.notify("control-handover",
                         f"{user.username} handed control to {taker.username}; {holding_text(held)}")
@@ -270,7 +285,8 @@ def claim(handover: Handover, bridge, session: Session, user: User, force: bool 
         taken_over = previous is not None and not previous.disabled and control.has_active_session(session, previous)
         if taken_over and not (reason or "").strip():
             raise ValueError("taking control over needs a reason")
-        held = None if previous is None else hold_box(bridge)
+        held = None if previous is None else handover.hold(
+            bridge, f"{user.username} took control from {previous.username}")
         control.claim(session, user, force=force, reason=reason, held=held)
         if previous is None:
             return
@@ -302,7 +318,7 @@ def session_ended(handover: Handover, bridge, session: Session, user: User, caus
         current = control.lease(session)
         if current is None or current.holder_id != user.id:
             return False
-        held = hold_box(bridge)
+        held = handover.hold(bridge, f"{user.username} left ({cause})")
         if not control.release_ended(session, user, cause, held=held):
             return False
         handover.pending = None

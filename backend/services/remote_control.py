@@ -107,6 +107,24 @@ def close_session(state, session) -> dict:
     return {"closed": True}
 
 
+def withdraw(state, why: str) -> bool:
+    """Control of the box changed hands without its holder's Release (``why``): remote control,
+    which that holder switched on, is switched off, and a remote session holding it loses it (a
+    step of its in flight ends: the box already holds). The new holder switches it on again if
+    they mean to. Audited; False when it was off."""
+    remote = state.remote_control
+    with remote._lock:
+        if not remote.enabled:
+            return False
+        remote.enabled = False
+        holder, remote.holder = remote.holder, None
+    with state.sessionmaker() as session:
+        audit.record(session, "remote-control", f"remote control disabled: {why}", run=runs.open_run(session),
+                     data={"enabled": False, "reason": why,
+                           "session": None if holder is None else holder[1]})
+    return True
+
+
 def hold_remote(state, session, reason: str) -> dict:
     """The gateway asks the box to hold (an idle timeout, a client gone mid-step), audited."""
     if state.remote_control.holder is not None:

@@ -284,3 +284,35 @@ def test_disabling_or_demoting_the_holder_releases_control_with_the_box_held(api
     _assert_held(api, before)
     assert any(f"{name} lost control (admin changed the account)" in n["message"] and "the box holds"
                in n["message"] for n in _control(api)["notices"])
+
+
+# ---- remote control ends with the holder who switched it on -------------------------------------
+@pytest.mark.parametrize("how", ["logout", "takeover", "accept"])
+def test_a_change_of_holder_switches_remote_control_off(api, fresh, how):
+    api.give_control("operator1")
+    switched = api.post("/api/gateway/remote-control", "operator1", json={"enabled": True})
+    assert switched.status_code == 200 and switched.json()["remote_control"] is True, switched.text
+    if how == "logout":
+        name = "remoteleaver"
+        _user(api, name)
+        api.give_control(name)
+        assert api.post("/api/gateway/remote-control", name, json={"enabled": True}).status_code == 200
+        assert api.post("/api/auth/logout", name).status_code in (200, 204)
+    elif how == "takeover":
+        taken = api.post("/api/control/claim", "admin", params={"force": "true", "reason": "remote check"})
+        assert taken.status_code == 200, taken.text
+    else:
+        assert api.post("/api/control/request", "operator2").status_code == 200
+        assert api.post("/api/control/request/accept", "operator1").status_code == 200
+    assert api.get("/api/gateway").json()["remote_control"] is False
+    event = _events(api, "remote-control")[0]
+    assert event["message"].startswith("remote control disabled: ") and event["data"]["enabled"] is False
+
+
+def test_a_plain_release_leaves_remote_control_as_it_was(api, fresh):
+    api.give_control("operator1")
+    assert api.post("/api/gateway/remote-control", "operator1", json={"enabled": True}).status_code == 200
+    assert api.post("/api/control/release", "operator1").status_code == 200
+    assert api.get("/api/gateway").json()["remote_control"] is True
+    api.give_control("operator1")
+    assert api.post("/api/gateway/remote-control", "operator1", json={"enabled": False}).status_code == 200

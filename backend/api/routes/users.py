@@ -46,7 +46,8 @@ def update_user(username: Annotated[str, Path(max_length=MAX_USERNAME_LENGTH)], 
                       changed_by=admin)
     if held_control and control.holder(session) is None:
         # they lost control by this change, so nobody is in charge of the motion: the box holds
-        held = control_handover.hold_box(request.app.state.bridge)
+        held = request.app.state.handover.hold(request.app.state.bridge,
+                                               f"{admin.username} changed {user.username}'s account")
         request.app.state.handover.notify(
             "control-session-ended", f"{user.username} lost control ({admin.username} changed the account): "
             f"control is free; {control_handover.holding_text(held)}, pressure unchanged")
