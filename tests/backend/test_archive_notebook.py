@@ -255,8 +255,9 @@ def test_a_function_and_a_playlist_leave_records_with_their_steps_and_window(api
 
         api.command("playlist", "operator1", targets=[{"target": [0.001, 0, 0, 0, 0, 0]}, {"target": [0.0] * 6}])
         _idle(api)
-        playlist = wait_until(lambda: (a := _activities(api, run["id"]))[-1]["outcome"] and a[-1], 10.0,
-                              message="the playlist's end")
+        # its end (the worker's plan-done) may be heard before its last row's step is stored
+        playlist = wait_until(lambda: (a := _activities(api, run["id"]))[-1]["outcome"] and a[-1]["steps"] == 2
+                              and a[-1], 10.0, message="the playlist's end and both its rows")
         assert (playlist["kind"], playlist["outcome"], playlist["steps"]) == ("playlist", "completed", 2)
         assert playlist["summary"] == "2 rows: (x → 1.000 mm); (x → 0.000 mm)"      # each row against the last
         rows = api.get(f"/api/runs/{run['id']}/steps").json()["items"]

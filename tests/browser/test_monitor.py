@@ -139,6 +139,9 @@ def test_moving_between_the_monitor_and_other_pages_under_motion_is_no_restart(s
     from box_motion import command, wait_status
 
     page = page_as("viewer", "#/monitor")
+    page.wait_for_timeout(2000)                 # a real restart shortly before (another test's) is said:
+    if page.is_visible("#restart"):            # dismissed, it stays so for that restart
+        page.click("#restart button:has-text('Dismiss')")
     with server.client("admin") as admin:
         ready_to_move(admin)
         command(admin, "function", shape="sine", space="cartesian", amplitude=[0.5e-3, 0, 0, 0, 0, 0],
