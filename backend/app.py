@@ -38,7 +38,7 @@ from backend.db.session import (check_database, make_engine, make_sessionmaker, 
                                 upgrade_to_head)
 from backend.gateway.process import GatewaySupervisor
 from backend.runtime import disk_space
-from backend.runtime.archive import run_archive
+from backend.runtime.archive import SampleArchive, run_archive
 from backend.runtime.bridge import WorkerBridge
 from backend.runtime.commit_writer import CommitWriter
 from backend.runtime.control_watch import ControlWatch
@@ -132,8 +132,8 @@ async def lifespan(app: FastAPI):
         background = app.state.background = BackgroundTasks()
         started.push_async_callback(background.stop)
         background.start("telemetry", app.state.telemetry.run)
-        background.start("archive", lambda: run_archive(app.state.telemetry, app.state.sessionmaker,
-                                                        settings.archive_rate_hz))
+        app.state.archive = SampleArchive(app.state.telemetry, app.state.sessionmaker, settings.archive_rate_hz)
+        background.start("archive", lambda: run_archive(app.state.archive))
         background.start("session-purge", lambda: purge_sessions(app.state.sessionmaker, settings))
         background.start("control-watch", ControlWatch(app).run)     # a holder who left: hold, release
         background.start("disk-space", lambda: disk_space.watch(settings))

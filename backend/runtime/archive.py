@@ -4,13 +4,17 @@ The worker's sample ring (shared memory) holds the last seconds at the loop
 rate; every :data:`PERIOD_S` the samples written since the last pass are
 decimated by a stride to ``archive_rate_hz`` and appended to the open run as
 one chunk (:func:`backend.services.samples.append_chunk`). Without an open run
-nothing is kept.
+nothing is kept. A run's start, stop and reopening flush the archive first
+(:meth:`SampleArchive.flush`), so the samples up to that moment go to the run
+that was open while they were taken: a run shorter than a pass keeps its data.
 """
 
 from __future__ import annotations
 
 import asyncio
+import threading
 
+import anyio.from_thread
 import numpy as np
 from sqlalchemy.orm import sessionmaker
 from starlette.concurrency import run_in_threadpool
@@ -52,23 +56,50 @@ def store_chunk(make_session: sessionmaker, names: list[str], rows: np.ndarray) 
             samples.append_chunk(session, run.id, float(rows[0, 0]), float(rows[-1, 0]), names, rows)
 
 
-async def run_archive(hub: TelemetryHub, make_session: sessionmaker, archive_rate_hz: float) -> None:
-    """Archive forever (cancel to stop), at ``archive_rate_hz`` (Hz) per signal."""
-    index = None
+class SampleArchive:
+    """The pass over the ring, from the archive's task or from a run's start or stop, one at a
+    time (the ring's read position is shared). Both run :meth:`flush` on a worker thread; its
+    read of the ring hops to the event loop, where the telemetry task attaches and re-attaches
+    the reader, so that a worker's restart never closes it under this read."""
+
+    def __init__(self, hub: TelemetryHub, make_session: sessionmaker, archive_rate_hz: float):
+        self.hub = hub
+        self.make_session = make_session
+        self.archive_rate_hz = archive_rate_hz
+        self._index: int | None = None       # the ring position read up to; None: start from now
+        self._lock = threading.Lock()
+
+    def flush(self) -> int:
+        """Store the samples the ring gained since the last pass in the open run; how many rows.
+        Call it from a worker thread of the event loop (``run_in_threadpool``, a sync route)."""
+        with self._lock:
+            taken = anyio.from_thread.run_sync(self._take)
+            if taken is None:
+                return 0
+            store_chunk(self.make_session, *taken)
+            return len(taken[1])
+
+    def _take(self) -> tuple[list[str], np.ndarray] | None:
+        """On the event loop: the new ring rows, decimated, with their column names; None if none."""
+        reader = self.hub.reader()
+        if reader is None:
+            self._index = None
+            return None
+        if self._index is None or self._index > reader.write_index:
+            self._index = reader.write_index          # a new worker: start from now
+            return None
+        batch = reader.samples_since(self._index)
+        self._index = batch.next_index
+        if len(batch.rows) == 0:
+            return None
+        latest = self.hub.latest
+        tick_s = float(latest["period_s"]) if latest and latest["period_s"] > 0 else DEFAULT_TICK_S
+        stride = max(1, round(1.0 / (tick_s * self.archive_rate_hz)))
+        return chunk_columns(reader.unpack(batch.rows), reader.ring_signals(), stride)
+
+
+async def run_archive(archive: SampleArchive) -> None:
+    """Archive forever (cancel to stop): a pass every :data:`PERIOD_S`."""
     while True:
         await asyncio.sleep(PERIOD_S)
-        reader = hub.reader()
-        if reader is None:
-            index = None
-            continue
-        if index is None or index > reader.write_index:
-            index = reader.write_index          # a new worker: start from now
-            continue
-        batch = reader.samples_since(index)
-        index = batch.next_index
-        if len(batch.rows) == 0:
-            continue
-        tick_s = float(hub.latest["period_s"]) if hub.latest and hub.latest["period_s"] > 0 else DEFAULT_TICK_S
-        stride = max(1, round(1.0 / (tick_s * archive_rate_hz)))
-        names, rows = chunk_columns(reader.unpack(batch.rows), reader.ring_signals(), stride)
-        await run_in_threadpool(store_chunk, make_session, names, rows)
+        await run_in_threadpool(archive.flush)

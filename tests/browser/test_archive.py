@@ -37,6 +37,11 @@ def finished_run(server):
         finally:
             admin.post("/api/runs/stop", json={"exit_status": "success"})
             admin.post("/api/control/release")
+        # the continuous archive writes in chunks, behind the steps: wait for the run's samples
+        deadline = time.monotonic() + 30
+        while len(admin.get(f"/api/runs/{run_id}/samples", params={"max_points": 1000}).json()["rows"]) <= 100:
+            assert time.monotonic() < deadline, "the run's continuous data was not archived"
+            time.sleep(0.3)
     return run_id
 
 

@@ -27,6 +27,18 @@ def _in_control(page):
         expect(page.locator("#sb-control")).to_have_text("nobody")
 
 
+@pytest.fixture(autouse=True)
+def _pressure_off(server):
+    """Each test starts with the hydraulics off, whatever the test before left: with pressure on,
+    applying settings or loading a configuration asks first (tested on its own below)."""
+    from box_motion import command
+
+    with server.client("admin") as admin:
+        assert admin.post("/api/control/claim", params={"force": "true", "reason": "test set-up"}).status_code == 200
+        command(admin, "pressure", state="off")
+        admin.post("/api/control/release")
+
+
 def _settings(server) -> dict:
     with server.client("viewer") as client:
         return client.get("/api/settings").json()

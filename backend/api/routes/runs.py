@@ -32,22 +32,33 @@ def start_run(body: RunStart, request: Request, session: SessionDep, user: Contr
     if body.configuration_name is not None:
         found = configurations.get(session, body.configuration_name, body.configuration_version)
         snapshot, configuration_id = found.document, found.id
+    _flush_archive(request)
     runs.close_implicit_run(session)
     return runs.start_run(session, user, snapshot, body.specimen_notes,
                           configuration_id=configuration_id, specimen_name=body.specimen_name)
 
 
 @router.post("/stop", response_model=RunPublic)
-def stop_run(body: RunStop, session: SessionDep, user: ControllingUser):
+def stop_run(body: RunStop, request: Request, session: SessionDep, user: ControllingUser):
     """Close the open run; needs control (nobody stops the holder's run behind their back)."""
+    _flush_archive(request)
     return runs.stop_run(session, body.exit_status, body.reason, user=user)
 
 
 @router.post("/{run_id}/reopen", response_model=RunPublic)
-def reopen_run(run_id: RunId, session: SessionDep, user: ControllingUser):
+def reopen_run(run_id: RunId, request: Request, session: SessionDep, user: ControllingUser):
     """Reopen a run a restart closed as interrupted (409 if it was not, or another run
     is open); needs control, like starting one."""
+    _flush_archive(request)
     return runs.reopen_run(session, run_id, user)
+
+
+def _flush_archive(request: Request) -> None:
+    """The continuous data up to now into the run open now, before a run starts or stops
+    (``backend.runtime.archive``); nothing without a worker's archive."""
+    archive = getattr(request.app.state, "archive", None)
+    if archive is not None:
+        archive.flush()
 
 
 @router.get("/{run_id}", response_model=RunPublic)
