@@ -106,7 +106,10 @@ def _telemetry_frames(page, seconds: float) -> tuple[int, int]:
     page.on("websocket", watch)
     page.reload()
     page.wait_for_selector(".monitor-page[data-seeded]", timeout=WAIT_MS)
-    page.wait_for_timeout(1500)                 # the page's stream took the shell's signals over
+    for _ in range(int(WAIT_MS / 250)):         # the page's stream takes the shell's signals over
+        if sum(1 for ws in sockets if not ws.is_closed()) == 1:         # once it delivers a sample
+            break
+        page.wait_for_timeout(250)
     start = len(frames)
     page.wait_for_timeout(seconds * 1000)
     samples = sum(1 for payload in frames[start:] if '"type": "sample"' in str(payload)
