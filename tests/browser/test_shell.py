@@ -1,4 +1,4 @@
-"""The dashboard's shell in Chromium: login, the e-stop, a viewer's disabled controls
+"""The dashboard's shell in Chromium: login, the e-stop (one toast a press), a viewer's disabled controls
 and refused commands, a limit trip reset and backed off from the status bar, and the
 reconnect after the backend restarts (no page reload)."""
 
@@ -69,7 +69,16 @@ def test_the_estop_is_on_every_page_and_stops_the_box_at_once(page_as, server):
     expect(page.locator("#sb-connection")).to_have_text("live", timeout=LIVE_TIMEOUT_MS)
     page.click("#estop")
     expect(page.locator("#sb-phase")).to_have_text("e-stop", timeout=5_000)
-    expect(page.locator(".toast-error").first).to_be_visible()
+    # one press, one toast: the shell's and the status bar's (of the phase) are one event
+    expect(page.locator(".toast-error")).to_have_count(1)
+    page.wait_for_timeout(1500)          # the status bar's toast of the phase (after a status read) has come
+    expect(page.locator(".toast")).to_have_count(1)
+    page.evaluate("""import('/js/core/toasts.js').then(({ toast }) => {
+        toast('Run 7 started', 'info'); toast('Run 7 started', 'info');
+    })""")
+    repeated = page.locator(".toast", has_text="Run 7 started")     # a repeat is counted, not stacked
+    expect(repeated).to_have_count(1)
+    expect(repeated.locator(".toast-count")).to_have_text("×2")
     # the latched e-stop is cleared from the status bar by whoever claims control
     page.click("#sb-claim")
     expect(page.locator("#sb-control")).to_contain_text("you")

@@ -1,5 +1,5 @@
 """The shell an operator can trust on the shared server: Hold beside E-STOP stops a motion
-where the box is (at 1280×800 and 820×1180), one toast per e-stop, tooltips said once, a
+where the box is (at 1280×800 and 820×1180), tooltips said once, a
 "Loading…" placeholder while a page loads, and a favicon that is there."""
 
 from __future__ import annotations
@@ -73,29 +73,6 @@ def test_hold_beside_the_estop_stops_a_slow_step_where_the_box_is(page_as, serve
     icon = page.evaluate("document.querySelector('link[rel=icon]').href")
     assert page.request.get(icon).status == 200 and icon.endswith("/favicon.svg")
     assert problems == [], problems
-
-
-def test_one_estop_press_shows_one_toast_and_repeats_are_counted(page_as, server):
-    page = page_as("operator", "#/settings")
-    expect(page.locator("#sb-connection")).to_have_text("live", timeout=LIVE_TIMEOUT_MS)
-    page.click("#estop")
-    expect(page.locator("#sb-phase")).to_have_text("e-stop", timeout=5_000)
-    expect(page.locator(".toast-error")).to_have_count(1)
-    page.wait_for_timeout(1500)          # the status bar's toast of the phase (after a status read) has come
-    expect(page.locator(".toast")).to_have_count(1)
-    page.evaluate("""import('/js/core/toasts.js').then(({ toast }) => {
-        toast('Run 7 started', 'info'); toast('Run 7 started', 'info');
-    })""")
-    repeated = page.locator(".toast", has_text="Run 7 started")
-    expect(repeated).to_have_count(1)
-    expect(repeated.locator(".toast-count")).to_have_text("×2")
-    page.click("#sb-claim")
-    expect(page.locator("#sb-control")).to_contain_text("you")
-    try:
-        page.click("#sb-reset")
-        expect(page.locator("#sb-phase")).to_have_text("idle", timeout=10_000)
-    finally:
-        page.click("#sb-release")
 
 
 def test_a_disabled_controls_reason_is_said_once_however_often_the_session_changes(page_as):
