@@ -642,8 +642,11 @@ def test_events_list_and_filters(api):
     assert all(e["data"]["method"] != "status" for e in commands)            # reads are not audited
     users = {u["username"]: u["id"] for u in api.get("/api/users").json()}
     assert commands[0]["user_id"] == users["operator1"]
-    paged = api.get("/api/events", "viewer1", params={"offset": 1, "limit": 2}).json()
+    paged = api.get("/api/events", params={"offset": 1, "limit": 2}).json()
     assert [e["id"] for e in paged] == [e["id"] for e in every[1:3]]
+    read_by_viewer = api.get("/api/events", "viewer1", params={"limit": 1000}).json()     # pages after the role's choice
+    paged = api.get("/api/events", "viewer1", params={"offset": 1, "limit": 2}).json()
+    assert [e["id"] for e in paged] == [e["id"] for e in read_by_viewer[1:3]]
     since = api.get("/api/events", params={"since": commands[0]["time"], "limit": 1000}).json()
     assert commands[0]["id"] in {e["id"] for e in since} and len(since) < len(every)
     assert _events(api, "no-such-kind") == []
