@@ -150,6 +150,10 @@ class SnapshotTimeoutError(SharedStateError):
     """No consistent snapshot in time (writer stalled, or died mid-copy)."""
 
 
+class ReaderClosedError(SharedStateError):
+    """A read from a reader already closed (another thread re-attached after a worker restart)."""
+
+
 class Samples(NamedTuple):
     """Ring rows for a reader: ``rows`` ``(n, sample_size)``, row j is sample
     ``next_index - n + j``; pass ``next_index`` to the next ``samples_since``;
@@ -456,8 +460,15 @@ class SharedStateReader(_Segment):
         self._field = {field[0]: field for field in self._fields}
         self._beat = (int(self._counters[0]), time.monotonic())
 
-    heartbeat = property(lambda self: int(self._counters[0]), doc="Snapshots published so far.")
-    write_index = property(lambda self: int(self._counters[2]), doc="Samples appended so far.")
+    heartbeat = property(lambda self: int(self._open_counters()[0]), doc="Snapshots published so far.")
+    write_index = property(lambda self: int(self._open_counters()[2]), doc="Samples appended so far.")
+
+    def _open_counters(self) -> np.ndarray:
+        """The counters' view, or :class:`ReaderClosedError` once closed."""
+        counters = self._counters
+        if counters is None:
+            raise ReaderClosedError(f"the reader is closed: {self.name!r} was detached (the worker restarted?)")
+        return counters
 
     def snapshot_array(self, timeout_s: float = 0.2) -> np.ndarray:
         """A consistent copy of the snapshot area: float64, signal at ``offset // 8``.
@@ -467,7 +478,8 @@ class SharedStateReader(_Segment):
         SnapshotTimeoutError
             The counter stayed odd, or kept changing, for ``timeout_s`` seconds.
         """
-        counters, area = self._counters, self._snap
+        area = self._snap                   # read before the counters: close() drops them first
+        counters = self._open_counters()
         out, deadline, tries = np.empty_like(area), None, 0
         while True:
             seq = counters[1]
@@ -501,14 +513,16 @@ class SharedStateReader(_Segment):
 
     def _copy(self, lo: int, hi: int) -> Samples:
         """Copy samples [lo, hi), then drop those overwritten during the copy."""
-        ring, slots = self._ring, len(self._ring)
+        ring = self._ring                   # read before the counters: close() drops them first
+        counters = self._open_counters()
+        slots = len(ring)
         rows, a, b = np.empty((hi - lo, self._layout.sample_size)), lo % slots, hi % slots
         if hi > lo and b <= a:
             rows[:slots - a], rows[slots - a:] = ring[a:], ring[:b]
         else:
             rows[:] = ring[a:a + hi - lo]
         # the writer may be filling sample `index` now, in the slot of `index - slots`
-        drop = min(hi - lo, max(0, int(self._counters[2]) - self._layout.capacity - lo))
+        drop = min(hi - lo, max(0, int(counters[2]) - self._layout.capacity - lo))
         return Samples(hi, rows[drop:], drop)
 
     def samples_since(self, k: int) -> Samples:
@@ -532,10 +546,14 @@ class SharedStateReader(_Segment):
 
     def writer_alive(self, timeout_s: float = 0.5) -> bool:
         """Whether the writer's pid lives and its heartbeat moved in the last
-        ``timeout_s`` seconds (counted from attach at first)."""
-        if not pid_alive(int(self._pid[0])):
+        ``timeout_s`` seconds (counted from attach at first); False once closed."""
+        pid = self._pid
+        if pid is None or not pid_alive(int(pid[0])):
             return False
-        beat, now = int(self._counters[0]), time.monotonic()
+        counters = self._counters
+        if counters is None:
+            return False
+        beat, now = int(counters[0]), time.monotonic()
         if beat != self._beat[0]:
             self._beat = (beat, now)
         return now - self._beat[1] < timeout_s

@@ -343,6 +343,19 @@ def test_close_unlinks_and_readers_keep_the_last_state(name):
     reader.close()
 
 
+def test_a_closed_reader_says_so_instead_of_failing_on_a_dropped_view(name):
+    # A reader another thread closed (the telemetry hub re-attaching after a worker restart)
+    # is still in the hands of whoever took it: they are told it is closed, in words.
+    with SharedStateWriter.create(name, capacity=8) as writer:
+        reader = SharedStateReader.attach(name)
+        writer.publish({"time": 1.0})
+        reader.close()
+        assert not reader.writer_alive()
+        for read in (reader.snapshot, reader.snapshot_array, lambda: reader.last(1), lambda: reader.samples_since(0)):
+            with pytest.raises(SharedStateError, match="reader is closed"):
+                read()
+
+
 def test_writer_alive_follows_the_heartbeat(name):
     with SharedStateWriter.create(name, capacity=8) as writer, \
             SharedStateReader.attach(name) as reader:
