@@ -15,14 +15,19 @@ request's id (the transaction id for propose, execute and cancel)::
     cancel\\t<trans>                            -> OK\\t0\\t<trans>\\tcancel
     close-session\\t<id>                        -> OK\\t0\\t<id>\\tclose-session  (then the connection closes)
 
-Values are SI (m, rad, N, N·m) and written ``%.10e``. An axis is x, y or z; the
+Values are SI (m, rad, N, N·m), written ``%.10e`` and read as plain decimal
+numbers only (``[+-]digits[.digits][e[+-]digits]``: not ``1_0e-4``, ``nan`` or
+``inf``, which Python's ``float`` would take). An axis is x, y or z; the
 quantity displacement or rotation puts that DOF in displacement control, force
 or moment in load control (mixed mode, report §5.3). A DOF a proposal does not
 name keeps the session's previous target and mode (at open-session: the measured
 pose, in displacement control). A proposal that is malformed, not finite,
 names an unknown address, axis or quantity, names a DOF twice, or is outside a
 limit is answered NOK with the reason, moves nothing, and an execute of that
-transaction is NOK too.
+transaction is NOK too. A transaction id can be proposed again: while it is
+pending, the same targets and modes (a coordinator's retry) are ``Accepted``
+again and other content is refused, the pending proposal unchanged either way;
+after a refusal, a new proposal under that id is judged afresh.
 """
 
 from __future__ import annotations
@@ -54,6 +59,9 @@ MAX_PARAMETER_VALUE_CHARS = 256
 #: Refused transactions remembered, so that their execute is answered NOK for that reason.
 REMEMBERED_REFUSALS = 32
 _TOKEN = re.compile(r"[\x21-\x7e]+")
+#: A plain decimal number: sign, digits with at most one point, an optional exponent. Not
+#: Python's other spellings (``1_0e-4``, ``nan``, ``inf``, ``infinity``), which no coordinator writes.
+_DECIMAL = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?")
 
 
 class ProtocolError(Exception):
@@ -110,11 +118,10 @@ def check_address(address: str, reply_id: str) -> None:
 
 
 def parse_value(text: str, reply_id: str) -> float:
-    """A finite number, or ``ProtocolError``."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise ProtocolError(f"value {text} is not a number", reply_id) from None
+    """A finite plain decimal number (``_DECIMAL``), or ``ProtocolError``."""
+    if not _DECIMAL.fullmatch(text):
+        raise ProtocolError(f"value {text} is not a plain decimal number", reply_id)
+    value = float(text)
     if not math.isfinite(value):
         raise ProtocolError(f"value {text} is not finite", reply_id)
     return value
@@ -284,14 +291,13 @@ class TextSession:
 
     def _propose(self, tokens: list[str]) -> str:
         transaction = tokens[1]
+        if self.pending is not None and self.pending.transaction == transaction:
+            return self._propose_again(tokens)
         try:
             if self.pending is not None:
                 raise ProtocolError(f"transaction {self.pending.transaction} is pending: execute or cancel it",
                                     transaction)
-            named = parse_proposal(tokens[2:], transaction)
-            target, modes = list(self.target), list(self.modes)
-            for dof, (mode, value) in named.items():
-                target[dof], modes[dof] = value, mode
+            target, modes = self._proposed(tokens)
             try:
                 self.box.check(target, modes)
             except RemoteRefused as exc:
@@ -302,6 +308,23 @@ class TextSession:
         self.refused.pop(transaction, None)
         self.pending = Proposal(transaction, target, modes)
         return ok(transaction, "propose", "Accepted")
+
+    def _propose_again(self, tokens: list[str]) -> str:
+        """A propose under the pending transaction's id (a coordinator's retry): the same
+        content (the same targets and modes) is accepted again, other content refused; the
+        pending proposal stays as it was."""
+        if self._proposed(tokens) != (self.pending.target, self.pending.modes):
+            raise ProtocolError(f"transaction {self.pending.transaction} is pending with other content: "
+                                "execute or cancel it", self.pending.transaction)
+        return ok(self.pending.transaction, "propose", "Accepted")
+
+    def _proposed(self, tokens: list[str]) -> tuple[list[float], list[str]]:
+        """The six targets and modes a propose asks for (the DOFs it does not name unchanged)."""
+        named = parse_proposal(tokens[2:], tokens[1])
+        target, modes = list(self.target), list(self.modes)
+        for dof, (mode, value) in named.items():
+            target[dof], modes[dof] = value, mode
+        return target, modes
 
     def _execute(self, tokens: list[str]) -> str:
         transaction = tokens[1]
