@@ -4,6 +4,8 @@
 - an optional API key (text protocol: open-session's third token);
 - a maximum message size;
 - an idle timeout after which the box holds and the session ends;
+- an open timeout: a connection that has not opened a session within it is closed,
+  so that sockets left idle cannot keep the connection slots from a coordinator;
 - a write timeout: a client that stops reading is disconnected;
 - one remote controller at a time, across both protocols (``SingleController``).
 
@@ -47,6 +49,9 @@ class AccessPolicy:
         Seconds a reply may wait for a client that does not read before it is dropped.
     max_connections : int
         Connections open at once per server (each holds at most one message buffer).
+    open_timeout_s : float
+        Seconds a connection may take to open its session (text: open-session accepted;
+        binary: its size header) before it is closed; a coordinator sends that first.
     """
 
     allowed_clients: tuple[str, ...] = LOOPBACK
@@ -55,13 +60,14 @@ class AccessPolicy:
     idle_timeout_s: float = 300.0
     write_timeout_s: float = 10.0
     max_connections: int = 8
+    open_timeout_s: float = 15.0
 
     def __post_init__(self):
         networks = tuple(ipaddress.ip_network(net, strict=False) for net in self.allowed_clients)
         object.__setattr__(self, "_networks", networks)
         if self.max_message_bytes < 64:
             raise ValueError("max_message_bytes must be at least 64")
-        if self.idle_timeout_s <= 0 or self.write_timeout_s <= 0:
+        if self.idle_timeout_s <= 0 or self.write_timeout_s <= 0 or self.open_timeout_s <= 0:
             raise ValueError("timeouts must be positive")
         if self.api_key is not None and not self.api_key:
             raise ValueError("an API key must not be empty")

@@ -3,7 +3,8 @@
 The rules are the gateway's ``AccessPolicy`` (``access.py``), as for the text
 server: clients from the allow-list only, at most ``max_connections`` at once
 (more are closed on arrival), messages no longer than ``max_message_bytes``
-(checked on the size header: ``8·dataSize``), reads that wait
+(checked on the size header: ``8·dataSize``), the size header within
+``open_timeout_s`` (a connection that sends none frees its slot), reads that wait
 ``idle_timeout_s`` at most and writes ``write_timeout_s`` (a silent client, or
 one that stops reading, is closed and the box holds). The box behind admits one
 remote controller at a time (``RemoteBox.open``, ``SingleController``). Every
@@ -168,7 +169,7 @@ class BinaryServer:
                 self._connections.pop(session_id, None)
 
     def _read_header(self, conn: socket.socket):
-        conn.settimeout(self.policy.idle_timeout_s)
+        conn.settimeout(self.policy.open_timeout_s)
         header = parse_header(_read_exactly(conn, HEADER_BYTES), self.mapping.element_dofs)
         if header.message_bytes > self.policy.max_message_bytes:
             raise SessionAborted(f"size header: messages of {header.message_bytes} bytes, the gateway "

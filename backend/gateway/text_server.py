@@ -7,8 +7,10 @@ runs on a thread of its own while the connection's thread watches the client
 (``step_watch.WatchedBox``): one that disconnects mid-step leaves the box holding
 (``hold``) and its session released. A line longer than the policy's maximum is
 answered NOK and the connection closed; no line within the idle timeout holds the
-box and ends the session; a client that stops reading is dropped once a reply has
-waited ``write_timeout_s``.
+box and ends the session; a connection that has not opened a session within the
+policy's open timeout is answered NOK and closed (its slot freed: idle sockets
+cannot lock a coordinator out for the idle timeout); a client that stops reading
+is dropped once a reply has waited ``write_timeout_s``.
 """
 
 from __future__ import annotations
@@ -164,13 +166,14 @@ class TextServer:
         with self._lock:
             self._connections[key] = (session, time.monotonic())
         lines = _Lines(conn, self.policy.max_message_bytes)
+        open_by = time.monotonic() + self.policy.open_timeout_s
         try:
             while not session.closed:
+                opening = session.session is None
                 try:
-                    line = lines.read(self.policy.idle_timeout_s)
+                    line = lines.read(open_by - time.monotonic() if opening else self.policy.idle_timeout_s)
                 except TimeoutError:
-                    session.end("idle timeout")
-                    self._reply(conn, nok("-", "idle timeout: the box holds, session closed"))
+                    self._timed_out(session, conn, opening)
                     return
                 except _TooLong:
                     self._reply(conn, nok("-", f"message longer than {self.policy.max_message_bytes} "
@@ -187,6 +190,15 @@ class TextServer:
             with self._lock:
                 self._connections.pop(key, None)
             session.end("remote client disconnected")
+
+    def _timed_out(self, session: TextSession, conn: socket.socket, opening: bool) -> None:
+        """No session opened within the open timeout, or no line within the idle timeout."""
+        if opening:
+            self._reply(conn, nok("-", f"no session opened within {self.policy.open_timeout_s:g} s; "
+                                       "connection closed"))
+            return
+        session.end("idle timeout")
+        self._reply(conn, nok("-", "idle timeout: the box holds, session closed"))
 
     def _reply(self, conn: socket.socket, line: str) -> None:
         conn.settimeout(self.policy.write_timeout_s)
