@@ -10,16 +10,19 @@ control-point DOFs in SI units (m, rad, N, N·m) in the order
     measured()               -> (pose 6, loads 6)
     stiffness()              -> 6x6 (the mixed-mode controller's Broyden Jacobian)
     hold(reason)             the box holds (idle timeout, a client gone mid-step)
-    close()                  release remote control
+    close()                  release remote control (the session this gateway opened, only that one)
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import socket
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 DOF_COUNT = 6
 MODES = ("displacement", "load")
@@ -41,6 +44,10 @@ class RemoteRefused(Exception):
         self.reason = reason
 
 
+class NoAnswer(RemoteRefused):
+    """The backend did not answer in time, or the link broke: what the call did there is not known."""
+
+
 @dataclass(frozen=True)
 class StepResult:
     """What a converged (or held) step left.
@@ -56,12 +63,17 @@ class StepResult:
     stiffness : list of list of float or None
         The stiffness Jacobian at the step's end, 6x6 (SI), when the box gave it with
         the step (the backend does): None, and ``stiffness()`` is asked.
+    averaged : bool
+        Whether ``measured`` and ``loads`` are the step's hold averages (Eq. 5.6: what the
+        archive holds for it); False: the readings of the tick it ended at (a step ended
+        early has no hold).
     """
 
     measured: list[float]
     loads: list[float]
     converged: bool
     stiffness: list[list[float]] | None = None
+    averaged: bool = False
 
 
 class BackendRemoteBox:
@@ -85,17 +97,44 @@ class BackendRemoteBox:
         The gateway token the backend issued for this start.
     step_timeout_s : float
         Longest wait for a step's answer, s.
+    link_timeout_s : float
+        Longest wait for any other call's answer (and a new connection's greeting), s; an
+        ``open`` tells the backend, which decides within it or refuses.
     """
 
-    def __init__(self, link_path: Path, token: str, step_timeout_s: float = 660.0):
+    def __init__(self, link_path: Path, token: str, step_timeout_s: float = 660.0, link_timeout_s: float = 10.0):
         self.link_path = Path(link_path)
         self.token = token
         self.step_timeout_s = step_timeout_s
+        self.link_timeout_s = link_timeout_s
         self._idle: list[_Connection] = []
         self._lock = threading.Lock()
+        self._opened: tuple[str, str] | None = None     # (client, session) this gateway opened
+        self._abandoning: threading.Thread | None = None    # the close of an unanswered open
 
     def open(self, client: str, session: str) -> None:
-        self._call("open", {"client": client, "session": session})
+        """Claim remote control for ``session``. An open left unanswered (:class:`NoAnswer`) is
+        abandoned: a close of that session alone follows, on a thread of its own, so that a
+        hold the backend recorded after all is released and the refusal goes out at once. The
+        next open waits for that close first (it would otherwise release a retry's hold)."""
+        abandoning = self._abandoning
+        if abandoning is not None:
+            abandoning.join(self.link_timeout_s)
+        try:
+            self._call("open", {"client": client, "session": session, "timeout_s": self.link_timeout_s})
+        except NoAnswer:
+            self._abandoning = threading.Thread(target=self._abandon, args=(client, session),
+                                                name="gateway-abandon-open", daemon=True)
+            self._abandoning.start()
+            raise
+        self._opened = (client, session)
+
+    def _abandon(self, client: str, session: str) -> None:
+        try:
+            self._call("close", {"client": client, "session": session})
+        except RemoteRefused as exc:
+            log.warning("the unanswered open of session %s from %s could not be abandoned: %s",
+                        session, client, exc.reason)
 
     def check(self, target, modes) -> None:
         self._call("check", {"target": list(map(float, target)), "modes": list(modes)})
@@ -104,7 +143,7 @@ class BackendRemoteBox:
         answer = self._call("step", {"target": list(map(float, target)), "modes": list(modes)},
                             timeout_s=self.step_timeout_s)
         return StepResult(measured=answer["measured"], loads=answer["loads"], converged=answer["converged"],
-                          stiffness=answer.get("stiffness"))
+                          stiffness=answer.get("stiffness"), averaged=bool(answer.get("averaged")))
 
     def measured(self) -> tuple[list[float], list[float]]:
         answer = self._call("measured", {})
@@ -117,22 +156,25 @@ class BackendRemoteBox:
         self._call("hold", {"reason": reason[:256]})
 
     def close(self) -> None:
-        self._call("close", {})
+        """Release the remote control this gateway opened (that session's alone)."""
+        opened, self._opened = self._opened, None
+        if opened is not None:
+            self._call("close", {"client": opened[0], "session": opened[1]})
 
     def report_sessions(self, sessions: list[dict]) -> dict:
         """Tell the backend which connections are open (for ``/api/health``)."""
         return self._call("sessions", {"sessions": sessions[:64]}, timeout_s=5.0)
 
-    def _call(self, name: str, args: dict, timeout_s: float = 10.0) -> dict:
+    def _call(self, name: str, args: dict, timeout_s: float | None = None) -> dict:
         request = json.dumps({"call": name, "args": args}, allow_nan=False).encode() + b"\n"
         connection = None
         try:
             connection = self._take()
-            answer = connection.ask(request, timeout_s)
+            answer = connection.ask(request, self.link_timeout_s if timeout_s is None else timeout_s)
         except (OSError, ValueError) as exc:
             if connection is not None:
                 connection.close()
-            raise RemoteRefused(f"the backend did not answer ({exc})") from None
+            raise NoAnswer(f"the backend did not answer ({exc})") from None
         with self._lock:
             self._idle.append(connection)
         if "refused" in answer:
@@ -146,9 +188,9 @@ class BackendRemoteBox:
         with self._lock:
             if self._idle:
                 return self._idle.pop()
-        connection = _Connection(self.link_path)
+        connection = _Connection(self.link_path, self.link_timeout_s)
         try:
-            hello = connection.ask(json.dumps({"token": self.token}).encode() + b"\n", 10.0)
+            hello = connection.ask(json.dumps({"token": self.token}).encode() + b"\n", self.link_timeout_s)
         except (OSError, ValueError):
             connection.close()
             raise
@@ -161,10 +203,10 @@ class BackendRemoteBox:
 class _Connection:
     """One connection of the link: a request line out, its answer line back."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, timeout_s: float):
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
-            self.sock.settimeout(10.0)
+            self.sock.settimeout(timeout_s)
             self.sock.connect(str(path))
         except OSError:
             self.sock.close()

@@ -23,6 +23,13 @@ the same checks, roles and audit as any remote command (the gateway's identity,
 the remote session and the client's address in every audit row). A refusal
 means nothing moved. A line longer than :data:`MAX_LINE_BYTES`, or one that is
 not a JSON object, closes that connection.
+
+Remote control is never left held by a session that did not open: an ``open``
+says how long the gateway waits for its answer (``timeout_s``) and is decided
+within it less :data:`DECISION_MARGIN_S` or refused with nothing recorded; an
+``open`` whose answer cannot be delivered (the gateway's connection broke) is
+undone (:data:`UNDO`); and ``close`` names its session (``client``, ``session``),
+releasing only that one's hold.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ import shutil
 import socket
 import tempfile
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -53,11 +61,20 @@ MAX_CONNECTIONS = 16
 #: How often the accepting thread looks whether the link is stopping, s.
 ACCEPT_POLL_S = 0.2
 SOCKET_NAME = "link.sock"
+#: What an open's decision leaves of the gateway's wait for the answer to reach it, s.
+DECISION_MARGIN_S = 0.1
+#: Longest wait for an open's answer a gateway may announce, s.
+MAX_OPEN_TIMEOUT_S = 60.0
 
 
-class _Open(BaseModel):
+class _Session(BaseModel):
     client: str = Field(max_length=128)
     session: str = Field(max_length=128)
+
+
+class _Open(_Session):
+    #: How long the gateway waits for the answer, s: the open is decided within it or refused.
+    timeout_s: float = Field(gt=2 * DECISION_MARGIN_S, le=MAX_OPEN_TIMEOUT_S)
 
 
 class _Target(BaseModel):
@@ -78,13 +95,19 @@ class _Nothing(BaseModel):
 
 
 def _open(state, args: _Open) -> dict:
+    decide_by = time.monotonic() + args.timeout_s - DECISION_MARGIN_S
     with state.sessionmaker() as session:
-        return remote_control.open_session(state, session, args.client, args.session)
+        return remote_control.open_session(state, session, args.client, args.session, decide_by)
 
 
-def _close(state, args: _Nothing) -> dict:
+def _close(state, args: _Session) -> dict:
     with state.sessionmaker() as session:
-        return remote_control.close_session(state, session)
+        return remote_control.close_session(state, session, args.client, args.session)
+
+
+def _undo_open(state, args: _Open, why: str) -> None:
+    with state.sessionmaker() as session:
+        remote_control.undo_open(state, session, args.client, args.session, why)
 
 
 def _check(state, args: _Target) -> dict:
@@ -115,9 +138,11 @@ def _sessions(state, args: _Sessions) -> dict:
 
 #: call name -> (its arguments' schema, what carries it out)
 CALLS: dict[str, tuple[type[BaseModel], Callable]] = {
-    "open": (_Open, _open), "close": (_Nothing, _close), "check": (_Target, _check), "step": (_Target, _step),
+    "open": (_Open, _open), "close": (_Session, _close), "check": (_Target, _check), "step": (_Target, _step),
     "measured": (_Nothing, _measured), "stiffness": (_Nothing, _stiffness), "hold": (_Hold, _hold),
     "sessions": (_Sessions, _sessions)}
+#: call name -> what undoes its result when the answer cannot be delivered (the gateway went away)
+UNDO: dict[str, Callable] = {"open": _undo_open}
 
 
 class GatewayLink:
@@ -201,11 +226,7 @@ class GatewayLink:
                 if not self._authenticated(connection, lines):
                     return
                 while (request := _read_request(lines)) is not None:
-                    answer = self._answer(request)
-                    try:
-                        _send(connection, answer)
-                    except ValueError:                  # NaN or Inf in a result: not valid JSON
-                        _send(connection, {"refused": f"{request['call']}: an answer that is not finite"})
+                    self._deliver(connection, request, *self._answer(request))
         except OSError:
             pass                                        # the gateway went away: nothing to answer
         finally:
@@ -222,22 +243,40 @@ class GatewayLink:
         _send(connection, {"refused": "only the gateway process may use this link"})
         return False
 
-    def _answer(self, request: dict) -> dict:
+    def _answer(self, request: dict) -> tuple[dict, BaseModel | None]:
+        """The answer to ``request`` and its validated arguments (None when refused before)."""
         name = request.get("call")
         if name not in CALLS:
-            return {"refused": f"unknown call {str(name)[:64]!r}"}
+            return {"refused": f"unknown call {str(name)[:64]!r}"}, None
         schema, carry_out = CALLS[name]
         try:
             args = schema.model_validate(request.get("args", {}))
         except ValidationError as exc:
-            return {"refused": f"bad arguments for {name}: {exc.errors()[0]['msg']}"}
+            return {"refused": f"bad arguments for {name}: {exc.errors()[0]['msg']}"}, None
         try:
-            return {"result": carry_out(self.state, args)}
+            return {"result": carry_out(self.state, args)}, args
         except RemoteRefused as exc:
-            return {"refused": str(exc)}
+            return {"refused": str(exc)}, args
         except Exception as exc:  # noqa: BLE001 - one failed call is answered; the link stays up
             log.exception("gateway link: %s failed", name)
-            return {"refused": f"{name} failed in the backend ({type(exc).__name__})"}
+            return {"refused": f"{name} failed in the backend ({type(exc).__name__})"}, args
+
+    def _deliver(self, connection: socket.socket, request: dict, answer: dict, args: BaseModel | None) -> None:
+        """Send ``answer``; a result that cannot reach the gateway (its connection broke or
+        timed out) is undone where it can be (:data:`UNDO`), then the OSError goes on."""
+        try:
+            try:
+                _send(connection, answer)
+            except ValueError:                          # NaN or Inf in a result: not valid JSON
+                _send(connection, {"refused": f"{request['call']}: an answer that is not finite"})
+        except OSError as exc:
+            undo = UNDO.get(request["call"]) if "result" in answer else None
+            if undo is not None:
+                try:
+                    undo(self.state, args, f"its answer could not be delivered ({exc})")
+                except Exception:  # noqa: BLE001 - logged; the connection ends all the same
+                    log.exception("gateway link: undoing an undelivered %s failed", request["call"])
+            raise
 
 
 def _read_request(lines) -> dict | None:

@@ -81,30 +81,65 @@ def refuse(reason: str):
     raise RemoteRefused(reason)
 
 
-def open_session(state, session, client: str, session_id: str) -> dict:
+def open_session(state, session, client: str, session_id: str, decide_by: float | None = None) -> dict:
     """A remote session takes remote control: refused while remote control is off, another
-    session holds it, or a hybrid run drives the box (their steps would interleave)."""
+    session holds it, or a hybrid run drives the box (their steps would interleave).
+
+    ``decide_by`` (``time.monotonic()``) is when the caller stops waiting for the answer: an
+    open that could not be decided by then is refused with nothing recorded, so a gateway that
+    gave up (and told its client so) never leaves a holder nobody knows of. Whether a hybrid
+    run drives the box is asked outside the holder's lock (it may wait for a run's start);
+    the holder is then checked again, and recorded, under it."""
     remote = state.remote_control
     with remote._lock:
-        if not remote.enabled:
-            refuse("remote control is not enabled")
-        if remote.holder is not None:
-            refuse(f"another remote session ({remote.holder[1]}) holds control")
-        hybrid = state.hybrid_runs.local_box_run()
-        if hybrid is not None:
-            refuse(f"hybrid run {hybrid} drives the box (abort it or let it end first)")
+        _check_may_open(remote)
+    hybrid = state.hybrid_runs.local_box_run()
+    if hybrid is not None:
+        refuse(f"hybrid run {hybrid} drives the box (abort it or let it end first)")
+    with remote._lock:
+        _check_may_open(remote)
+        if decide_by is not None and time.monotonic() > decide_by:
+            log.warning("remote open of session %s from %s refused: not decided before its caller gave up",
+                        session_id, client)
+            refuse("the backend could not decide in time (try again)")
         remote.holder = (client, session_id)
     audit_remote(state, session, "remote-open", "opened a session", {})
     return {"opened": True}
 
 
-def close_session(state, session) -> dict:
-    """The remote session gives remote control back (audited when it held it)."""
-    remote = state.remote_control
+def _check_may_open(remote: RemoteControl) -> None:
+    if not remote.enabled:
+        refuse("remote control is not enabled")
     if remote.holder is not None:
-        audit_remote(state, session, "remote-close", "closed its session", {})
-    remote.holder = None
-    return {"closed": True}
+        refuse(f"another remote session ({remote.holder[1]}) holds control")
+
+
+def close_session(state, session, client: str, session_id: str) -> dict:
+    """Remote session ``session_id`` of ``client`` gives remote control back (audited): only
+    that session's hold is released, never another's (a late close of a session that never
+    opened, or one that lost control since, leaves the present holder alone)."""
+    remote = state.remote_control
+    with remote._lock:
+        closed = remote.holder == (client, session_id)
+        if closed:
+            holder, remote.holder = remote.holder, None
+    if closed:
+        audit_remote(state, session, "remote-close", "closed its session", {}, holder=holder)
+    return {"closed": closed}
+
+
+def undo_open(state, session, client: str, session_id: str, why: str) -> bool:
+    """The answer to ``session_id``'s open never reached the gateway (``why``): the hold it
+    recorded is undone (audited), as if refused. False when that session did not hold it."""
+    remote = state.remote_control
+    with remote._lock:
+        undone = remote.holder == (client, session_id)
+        if undone:
+            holder, remote.holder = remote.holder, None
+    if undone:
+        log.warning("remote session %s from %s: open undone, %s", session_id, client, why)
+        audit_remote(state, session, "remote-close", f"open undone: {why}", {"reason": why}, holder=holder)
+    return undone
 
 
 def withdraw(state, why: str) -> bool:
@@ -261,9 +296,14 @@ def step_params(target, modes, settings: dict | None = None) -> dict:
 def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
                      while_waiting: Callable[[], None] | None = None) -> dict:
     """Send ``step`` with ``params`` (checked by the caller) and wait until the worker ended it:
-    ``measured``, ``loads``, ``converged`` (idle again, not ended early meanwhile), ``phase``,
-    ``stiffness`` (the Jacobian the step ended with, published in the same tick; None while
-    none is known).
+    ``measured``, ``loads``, ``averaged``, ``converged`` (idle again, not ended early
+    meanwhile), ``phase``, ``stiffness`` (the Jacobian the step ended with, published in the
+    same tick; None while none is known).
+
+    ``measured`` and ``loads`` are the step's hold-averaged pose and loads (Eq. 5.6, §2.3.3),
+    the numbers its journal record and the archive hold (``averaged`` true): the worker
+    publishes them from the tick it records the step in, so the end's snapshot carries them.
+    A step ended early has no hold: the end tick's readings then (``averaged`` false).
 
     The wait reads the worker's shared-memory snapshot (published every tick), not its
     command socket: a snapshot from the start's tick on shows the step running, so the
@@ -287,11 +327,28 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
     phase = PHASES[int(snapshot["phase"])]
     converged = phase == "idle" and int(snapshot["interruptions"]) == started["interruptions"]
     pose, loads, stiffness = _measured_in(state, snapshot)
-    return {"measured": pose, "loads": loads, "converged": converged, "phase": phase, "stiffness": stiffness}
+    held = _held_in(snapshot, started["time"])
+    averaged = held is not None
+    if averaged:
+        pose, loads = held
+    return {"measured": pose, "loads": loads, "averaged": averaged, "converged": converged, "phase": phase,
+            "stiffness": stiffness}
+
+
+def _held_in(snapshot: dict, started_s: float) -> tuple[list[float], list[float]] | None:
+    """The hold-averaged pose and loads of the step started at ``started_s`` (the worker's
+    clock), when ``snapshot`` carries a record of it; None otherwise (it ended early, or
+    the snapshot has no held signals: a reader that does not publish them)."""
+    held_time = snapshot.get("held_time")
+    if held_time is None or float(np.asarray(held_time).reshape(-1)[0]) < started_s:
+        return None
+    return (np.asarray(snapshot["held_displacement"], dtype=float).reshape(-1)[:6].tolist(),
+            np.asarray(snapshot["held_load"], dtype=float).reshape(-1)[:6].tolist())
 
 
 #: What a remote step's wait reads of each snapshot: whether it ended, and what it ended at.
-_STEP_END_SIGNALS = ("time", "phase", "interruptions", "measured_displacement", "measured_load", "stiffness")
+_STEP_END_SIGNALS = ("time", "phase", "interruptions", "measured_displacement", "measured_load", "stiffness",
+                     "held_displacement", "held_load", "held_time")
 
 
 def _snapshot(state, names: tuple[str, ...] = _STEP_END_SIGNALS) -> dict:

@@ -72,6 +72,7 @@ class PlanDriver:
             try:
                 if kind == "record":
                     self._ended.append(request[1])      # journaled once this tick is published
+                    self._stage_held(request[1])        # published with this tick
                     sent = None
                     continue
                 if kind == "iteration":
@@ -127,6 +128,14 @@ class PlanDriver:
                                "cycles": cycles if settings.shape != "sweep" else None,
                                "time_left_s": max(0.0, settings.duration_s - elapsed)}
         return out
+
+    def _stage_held(self, result) -> None:
+        """Stage a recorded step's hold-averaged pose and loads (the ``measured`` and ``loads``
+        its record holds) and this tick's time: what a remote step is answered with."""
+        values = self.shm.values
+        values["held_displacement"][0] = result.measured
+        values["held_load"][0] = result.loads
+        values["held_time"][0] = self.runner.time_s
 
     def _record(self, result) -> None:
         record = result.to_dict()

@@ -31,7 +31,7 @@ offset (snapshot: bytes from the area start; ring: first column), `u8` integer
 flag, `u8` per-box flag, `u8` ndim, pad, `u16` × 2 dims, 4 pad bytes. A per-box
 signal of per-box shape `s` has shape `(B, *s)`, box-major. A unit is one unit
 or a comma-separated list, one per element. Integers are stored as float64
-(exact below 2**53). With one box the snapshot is 97 float64 (776 bytes), a
+(exact below 2**53). With one box the snapshot is 110 float64 (880 bytes), a
 default ring row 32 float64. Magic, version, header size and pid keep their
 offsets in every version, so a writer can reclaim a stale segment of any.
 
@@ -70,7 +70,7 @@ import numpy as np
 from control_worker.processes import pid_alive
 
 MAGIC = b"LBCBSHM\0"
-LAYOUT_VERSION = 2
+LAYOUT_VERSION = 3
 MAX_BOXES = 3
 _PREFIX = struct.Struct("<8sIIqQQQ")        # offset 0..48
 _GEOMETRY = struct.Struct("<IIIIQQQQ")      # offset 48..96
@@ -124,6 +124,11 @@ SIGNALS: tuple[Signal, ...] = (
     Signal("late_ticks", "", (), integer=True),
     Signal("max_lateness_s", "s", ()),
     Signal("interruptions", "", (), integer=True),      # plans and steps the worker ended early
+    # The last recorded step's hold-averaged pose and loads (Eq. 5.6: what its journal record
+    # holds) and the controller's time it was recorded at, published from the tick it ended in.
+    Signal("held_displacement", _POSE, (6,), per_box=True),
+    Signal("held_load", _LOAD, (6,), per_box=True),
+    Signal("held_time", "s", (), per_box=True),
 )
 #: The worker's phases: the "phase" signal is the index of one of them.
 PHASES = ("idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
