@@ -16,7 +16,10 @@ measured values (6, 7, 10); a trial equal to the one last executed (OpenSees
 repeats it with a new time before committing) does not move the box again.
 The element's zero is the control point's pose when the session opened, so
 opening a session never moves the box. The tangent stiffness is asked for twice
-a step; the box's Jacobian is read once after each step. Any message that cannot be carried out
+a step; the box's Jacobian is read once after each step (from the step's answer
+when it carries one). With the mapping's ``force`` ``corrected`` (the default)
+the force and displacement answered are those at the trial (Eq. 2.11 with that
+Jacobian, ``mapping.at_target``); with ``measured``, the measurement. Any message that cannot be carried out
 (unknown action, non-finite trial, a step the box refused) ends the session
 with ``SessionAborted``: the server closes that connection and the box holds.
 """
@@ -28,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from backend.gateway.mapping import MAX_ELEMENT_DOFS, Mapping
+from backend.gateway.mapping import MAX_ELEMENT_DOFS, Mapping, MappingError, at_target
 from backend.gateway.remote_box import RemoteRefused
 
 HEADER_FORMAT = "<11i"
@@ -141,8 +144,8 @@ class BinarySession:
         self._origin = np.array(pose, dtype=float)
         self._loads = np.array(loads, dtype=float)
         self._pose = self._origin.copy()
-        self._initial_stiffness = mapping.element_stiffness(box.stiffness())
-        self._tangent_stiffness = self._initial_stiffness
+        self._jacobian = np.array(box.stiffness(), dtype=float)
+        self._initial_stiffness = mapping.element_stiffness(self._jacobian)
         n = mapping.element_dofs
         self._executed = np.zeros(n)
         self._trial = np.zeros(n)
@@ -196,14 +199,27 @@ class BinarySession:
             raise SessionAborted(f"step refused: {refused.reason}") from refused
         if not result.converged:
             raise SessionAborted("step did not converge")
-        self._pose = np.array(result.measured, dtype=float)
-        self._loads = np.array(result.loads, dtype=float)
+        # A step updates the Jacobian (Broyden, Eq. 5.9): the one the step ended with, else asked for.
+        self._jacobian = None if result.stiffness is None else np.array(result.stiffness, dtype=float)
+        self._pose, self._loads = self._answered(target, result)
         self._executed = self._trial.copy()
         self._pending = False
-        # A step updates the Jacobian (Broyden, Eq. 5.9): the one the step ended with, else asked for.
-        self._tangent_stiffness = (None if result.stiffness is None else
-                                   self.mapping.element_stiffness(result.stiffness))
         self.steps_executed += 1
+
+    def _answered(self, target: list[float], result) -> tuple[np.ndarray, np.ndarray]:
+        """The control-point pose and loads the element is answered for a step (``mapping.force``)."""
+        if self.mapping.force == "measured":
+            return np.array(result.measured, dtype=float), np.array(result.loads, dtype=float)
+        try:
+            return at_target(target, self.mapping.modes, result.measured, result.loads, self._step_jacobian())
+        except MappingError as error:
+            raise SessionAborted(f"the force at the trial: {error}") from error
+
+    def _step_jacobian(self) -> np.ndarray:
+        """The 6×6 Jacobian after the last step: the step's, else asked for once."""
+        if self._jacobian is None:
+            self._jacobian = np.array(self.box.stiffness(), dtype=float)
+        return self._jacobian
 
     def _values(self, action: int) -> np.ndarray:
         n = self.mapping.element_dofs
@@ -218,9 +234,7 @@ class BinarySession:
         if action == GET_INITIAL_STIFF:
             return self._matrix(self._initial_stiffness)
         if action == GET_TANGENT_STIFF:
-            if self._tangent_stiffness is None:
-                self._tangent_stiffness = self.mapping.element_stiffness(self.box.stiffness())
-            return self._matrix(self._tangent_stiffness)
+            return self._matrix(self.mapping.element_stiffness(self._step_jacobian()))
         if action in (GET_DAMP, GET_MASS):
             return self._matrix(np.zeros((n, n)))   # the specimen's own are in the measured force
         return self._daq()

@@ -15,6 +15,18 @@ force up after), and the DOFs held in load control at a set value (report
 A held DOF's force does not follow the element's displacement, so its row and
 column of K are left out of K_e (the element sees no stiffness along it).
 
+The box lands within its servo tolerance of the target, not on it. What the
+element is answered (``force``) is either the measurement, or the pair at the
+trial (``corrected``, the default), the I-modification of Eq. 2.11 at the
+control point with K the 6×6 Jacobian at the step's end (:func:`at_target`)::
+
+    F = F^m + K_c·(u^t − u^m)    on the displacement-controlled DOFs (K_c: held DOFs condensed)
+    u = u^t                      the displacement reported with it; held DOFs as measured
+
+genericClient takes its force as the force at its trial displacement;
+reporting the trial with it means a coordinator that corrects on its own
+(OpenFresco's ``-iMod``) finds no error left to correct, not a second one.
+
 Default (no file): a two-node element with one DOF per node drives x with
 x = d₂ − d₁. A JSON file sets it (``lbcb-om serve --openfresco-map FILE``)::
 
@@ -22,7 +34,8 @@ x = d₂ − d₁. A JSON file sets it (``lbcb-om serve --openfresco-map FILE``)
      "transform": {"x": [-1, 1]},          # rows of T by DOF name; absent rows are 0
      "displacement_scale": 0.05,           # s_d: control point m per element m
      "force_scale": 400.0,                 # s_f: element N per control point N
-     "held_loads": {"z": 5000.0}}          # N or N·m at the control point
+     "held_loads": {"z": 5000.0},          # N or N·m at the control point
+     "force": "corrected"}                 # or "measured" (default "corrected")
 """
 
 from __future__ import annotations
@@ -39,7 +52,9 @@ from backend.gateway.remote_box import DOF_COUNT
 DOF_NAMES = ("x", "y", "z", "rx", "ry", "rz")
 #: The largest element the binary protocol maps (its size header is bounded too).
 MAX_ELEMENT_DOFS = 64
-_KEYS = {"element_dofs", "transform", "displacement_scale", "force_scale", "held_loads"}
+_KEYS = {"element_dofs", "transform", "displacement_scale", "force_scale", "held_loads", "force"}
+#: What a coordinator is answered: the pair at the trial (Eq. 2.11), or the measurement.
+FORCE_ANSWERS = ("corrected", "measured")
 
 
 class MappingError(ValueError):
@@ -60,12 +75,16 @@ class Mapping:
         s_f > 0, element N (N·m) per control-point N (N·m).
     held_loads : dict of int to float
         Control-point DOF index → load held in load control (N, N·m, at the box).
+    force : str
+        ``"corrected"``: the element is answered the force at its trial and the trial
+        (:func:`at_target`); ``"measured"``: the measured force and displacement.
     """
 
     transform: np.ndarray
     displacement_scale: float = 1.0
     force_scale: float = 1.0
     held_loads: dict[int, float] = field(default_factory=dict)
+    force: str = "corrected"
 
     def __post_init__(self):
         t = np.array(self.transform, dtype=float)
@@ -79,6 +98,8 @@ class Mapping:
         for dof, load in self.held_loads.items():
             if dof not in range(DOF_COUNT) or not math.isfinite(load):
                 raise MappingError("held_loads: a DOF name and a finite load (N, N·m) each")
+        if self.force not in FORCE_ANSWERS:
+            raise MappingError(f"force must be {' or '.join(map(repr, FORCE_ANSWERS))}")
         t.setflags(write=False)
         object.__setattr__(self, "transform", t)
         object.__setattr__(self, "held_loads", dict(self.held_loads))
@@ -167,8 +188,65 @@ def mapping_from_dict(spec) -> Mapping:
     for key, value in scales.items():
         if not _is_number(value):
             raise MappingError(f"{key} must be a number")
+    force = spec.get("force", "corrected")
+    if force not in FORCE_ANSWERS:
+        raise MappingError(f"force must be {' or '.join(map(repr, FORCE_ANSWERS))}")
     return Mapping(transform=t, held_loads={DOF_NAMES.index(name): float(v) for name, v in held.items()},
-                   displacement_scale=float(scales["displacement_scale"]), force_scale=float(scales["force_scale"]))
+                   displacement_scale=float(scales["displacement_scale"]), force_scale=float(scales["force_scale"]),
+                   force=force)
+
+
+def condensed_stiffness(stiffness, modes) -> np.ndarray:
+    """K_c: the 6×6 stiffness the displacement-controlled DOFs see while the DOFs in load
+    control move freely at constant load (static condensation K_dd − K_dl·K_ll⁻¹·K_ld);
+    the load DOFs' rows and columns are zero.
+
+    Raises
+    ------
+    MappingError
+        K is not a finite 6×6 matrix, or its block over the load DOFs is singular.
+    """
+    k = np.array(stiffness, dtype=float)
+    if k.shape != (DOF_COUNT, DOF_COUNT) or not np.all(np.isfinite(k)):
+        raise MappingError("the stiffness must be a finite 6x6 matrix")
+    loaded = [dof for dof in range(DOF_COUNT) if modes[dof] == "load"]
+    free = [dof for dof in range(DOF_COUNT) if modes[dof] != "load"]
+    k_free = k[np.ix_(free, free)]
+    if loaded:
+        try:
+            k_free = k_free - k[np.ix_(free, loaded)] @ np.linalg.solve(k[np.ix_(loaded, loaded)],
+                                                                         k[np.ix_(loaded, free)])
+        except np.linalg.LinAlgError:
+            raise MappingError("the stiffness over the DOFs in load control is singular") from None
+    condensed = np.zeros((DOF_COUNT, DOF_COUNT))
+    condensed[np.ix_(free, free)] = k_free
+    return condensed
+
+
+def at_target(target, modes, measured, loads, stiffness) -> tuple[np.ndarray, np.ndarray]:
+    """The pose and loads at the target (the I-modification, Eq. 2.11, at the control point).
+
+    On the displacement-controlled DOFs the pose is the target and the loads are
+    F^m + K_c·(u^t − u^m) (:func:`condensed_stiffness`); the DOFs in load control keep
+    their measured pose and load (their target is a load the box held).
+
+    Parameters
+    ----------
+    target : sequence of 6 float
+        The step's target (m, rad on displacement DOFs; N, N·m on load DOFs).
+    modes : sequence of 6 str
+        ``"displacement"`` or ``"load"`` per DOF.
+    measured, loads : sequence of 6 float
+        The step's measured pose (m, rad) and loads (N, N·m).
+    stiffness : array_like, shape (6, 6)
+        K at the control point (the Jacobian at the step's end).
+    """
+    moved = np.array([mode != "load" for mode in modes])
+    pose = np.array(measured, dtype=float)
+    error = np.where(moved, np.asarray(target, dtype=float) - pose, 0.0)
+    corrected = np.asarray(loads, dtype=float) + condensed_stiffness(stiffness, modes) @ error
+    pose[moved] = np.asarray(target, dtype=float)[moved]
+    return pose, corrected
 
 
 def load_mapping(path) -> Mapping:

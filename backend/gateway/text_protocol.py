@@ -28,6 +28,15 @@ transaction is NOK too. A transaction id can be proposed again: while it is
 pending, the same targets and modes (a coordinator's retry) are ``Accepted``
 again and other content is refused, the pending proposal unchanged either way;
 after a refusal, a new proposal under that id is judged afresh.
+
+The session parameter ``force`` chooses what get-control-point answers:
+``set-parameter\t<id>\tforce\tmeasured`` (the default: the measured pose and
+loads, for a coordinator that uses the measurement or corrects it itself, as
+the built-in coordinator's text site does) or ``corrected`` (the pose and loads at the session's
+target: Eq. 2.11 with the box's Jacobian on the displacement-controlled DOFs,
+the DOFs in load control as measured). ``corrected`` is refused while the box
+has no stiffness; any other value is refused; either way nothing changes.
+``get-parameter\t<id>\t<address>\tforce`` answers the choice.
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 
 from backend.gateway.access import AccessPolicy
+from backend.gateway.mapping import FORCE_ANSWERS, MappingError, at_target
 from backend.gateway.remote_box import DOF_COUNT, RemoteRefused, StepResult
 
 log = logging.getLogger(__name__)
@@ -56,6 +66,10 @@ CONTROL_POINT_ORDER = tuple((axis, quantity) for quantity in ("displacement", "r
 MAX_TOKEN_CHARS = 128
 MAX_PARAMETERS = 64
 MAX_PARAMETER_VALUE_CHARS = 256
+#: The session parameter that chooses what get-control-point answers (``FORCE_ANSWERS``).
+FORCE_PARAMETER = "force"
+#: What a session answers until it sets ``force``: the measurement (a coordinator corrects it).
+DEFAULT_FORCE = "measured"
 #: Refused transactions remembered, so that their execute is answered NOK for that reason.
 REMEMBERED_REFUSALS = 32
 _TOKEN = re.compile(r"[\x21-\x7e]+")
@@ -198,6 +212,12 @@ class TextSession:
         The end of the step just executed: the get-control-point right after the execute
         answers with its measurement (the step's response, one call to the box less); any
         other command clears it, and any other get-control-point reads the box.
+    force : str
+        What get-control-point answers (``set-parameter <id> force corrected|measured``):
+        ``measured``, the measured pose and loads; ``corrected``, the pose and loads at
+        the session's target (Eq. 2.11 with the box's Jacobian, ``mapping.at_target``).
+    jacobian : list of list of float or None
+        The box's 6×6 Jacobian after the last step, once known (the step's answer, or asked).
     """
 
     box: object
@@ -211,6 +231,8 @@ class TextSession:
     pending: Proposal | None = None
     refused: OrderedDict = field(default_factory=OrderedDict)
     stepped: StepResult | None = None
+    force: str = DEFAULT_FORCE
+    jacobian: list[list[float]] | None = None
 
     def handle(self, line: str) -> str:
         """The reply (without end of line) to one received line."""
@@ -274,9 +296,20 @@ class TextSession:
         if len(tokens) != 4:
             raise ProtocolError("set-parameter takes an id, a name and a value", reply_id)
         name, value = tokens[2], tokens[3]
+        if name == FORCE_PARAMETER:
+            return self._set_force(reply_id, value)
         if name not in self.parameters and len(self.parameters) >= MAX_PARAMETERS:
             raise ProtocolError(f"at most {MAX_PARAMETERS} parameters", reply_id)
         self.parameters[name] = value[:MAX_PARAMETER_VALUE_CHARS]
+        return ok(reply_id, "set-parameter")
+
+    def _set_force(self, reply_id: str, value: str) -> str:
+        """Choose what get-control-point answers; ``corrected`` needs the box's Jacobian now."""
+        if value not in FORCE_ANSWERS:
+            raise ProtocolError(f"force is {' or '.join(FORCE_ANSWERS)}, not {value}", reply_id)
+        if value == "corrected":
+            self._jacobian()
+        self.force = value
         return ok(reply_id, "set-parameter")
 
     def _get_parameter(self, tokens: list[str]) -> str:
@@ -285,6 +318,8 @@ class TextSession:
             raise ProtocolError("get-parameter takes an id, an address and a name", reply_id)
         address, name = tokens[2], tokens[3]
         check_address(address, reply_id)
+        if name == FORCE_PARAMETER:
+            return ok(reply_id, address, name, self.force)
         if name not in self.parameters:
             raise ProtocolError(f"unknown parameter {name}", reply_id)
         return ok(reply_id, address, name, self.parameters[name])
@@ -343,6 +378,7 @@ class TextSession:
         if not result.converged:
             raise ProtocolError("the step did not converge; the box holds", transaction)
         self.target, self.modes, self.stepped = proposal.target, proposal.modes, result
+        self.jacobian = result.stiffness
         return ok(transaction, "execute", "Done")
 
     def _get_control_point(self, tokens: list[str]) -> str:
@@ -355,11 +391,27 @@ class TextSession:
             pose, loads, self.stepped = self.stepped.measured, self.stepped.loads, None
         else:
             pose, loads = self.box.measured()
+        if self.force == "corrected":
+            pose, loads = self._at_target(pose, loads, reply_id)
         values = list(pose) + list(loads)
         triplets = []
         for k, (axis, quantity) in enumerate(CONTROL_POINT_ORDER):
             triplets += [axis, quantity, format_value(values[k])]
         return ok(reply_id, address, *triplets)
+
+    def _at_target(self, pose, loads, reply_id: str):
+        """The pose and loads at the session's target (Eq. 2.11), for ``force corrected``."""
+        try:
+            return at_target(self.target, self.modes, pose, loads, self._jacobian())
+        except MappingError as exc:
+            raise ProtocolError(f"the force at the target: {exc}", reply_id) from None
+
+    def _jacobian(self) -> list[list[float]]:
+        """The box's Jacobian after the last step: the step's, else asked for (``RemoteRefused``
+        when the box has none)."""
+        if self.jacobian is None:
+            self.jacobian = self.box.stiffness()
+        return self.jacobian
 
     def _cancel(self, tokens: list[str]) -> str:
         transaction = tokens[1]

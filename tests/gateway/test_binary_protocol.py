@@ -285,17 +285,36 @@ def test_a_session_after_a_bad_one_works(box, server):
     good.close()
 
 
-def test_the_tangent_stiffness_is_the_jacobian_after_the_last_step_read_once_a_step(box, server):
+def test_the_tangent_stiffness_is_the_jacobian_after_the_last_step_read_once_a_step(box):
+    server = _serve(box, mapping_from_dict({"element_dofs": 2, "transform": {"x": [-1, 1]}, "force": "measured"}))
+    try:
+        reads = []
+        stiffness = box.stiffness
+        box.stiffness = lambda: reads.append(1) or stiffness()
+        client = BinaryClient(server.port)
+        client.send(3, 0.0, 0.001)
+        client.ask(10)
+        box.k = box.k * 0.5                                   # the step's Broyden update, as the box has it
+        reads.clear()
+        first, second = client.ask(13)[3], client.ask(13)[3]
+        assert first == second == pytest.approx(0.5 * K_X) and len(reads) == 1
+        client.close()
+    finally:
+        server.stop()
+
+
+def test_the_force_at_the_trial_reads_the_jacobian_once_a_step_and_the_tangent_is_that_one(box, server):
     reads = []
     stiffness = box.stiffness
     box.stiffness = lambda: reads.append(1) or stiffness()
     client = BinaryClient(server.port)
-    client.send(3, 0.0, 0.001)
-    client.ask(10)
-    box.k = box.k * 0.5                                       # the step's Broyden update, as the box has it
-    reads.clear()
-    first, second = client.ask(13)[3], client.ask(13)[3]
-    assert first == second == pytest.approx(0.5 * K_X) and len(reads) == 1
+    client.ask(10)                                            # the session is open (its initial read)
+    for step in range(1, 4):
+        reads.clear()
+        client.send(3, 0.0, 0.001 * step)
+        client.ask(10)
+        first, second = client.ask(13)[3], client.ask(13)[3]
+        assert first == second == pytest.approx(K_X) and len(reads) == 1
     client.close()
 
 
