@@ -9,8 +9,11 @@ integrator commits nothing.
 
 Resume (``restore``): the integrator state comes from ``state()``; numerical
 substructures replay the predictor displacements of the committed history, so
-their hysteresis comes back exactly; experimental ones are not replayed (the
-box is where the last step left it).
+their hysteresis comes back exactly; experimental ones are not replayed: before
+the next step, ``return_sites`` brings each box back to the target of the last
+committed step (one step there, refused by the site's limits like any other), so
+the step after a halt, a restart or a withdrawn step starts where the committed
+history left the box.
 """
 
 from __future__ import annotations
@@ -26,8 +29,10 @@ from backend.hybrid.ground_motion import GroundMotion
 from backend.hybrid.linear import rayleigh_damping
 from backend.hybrid.model_file import (ExperimentalSubstructureModel, HybridModel, NumericalSubstructureModel,
                                        RayleighDamping, SiteModel, SubstructureModel)
-from backend.hybrid.numerical import HybridStepFailed, NumericalSubstructure, Substructure
-__all__ = ["HybridSimulation", "HybridStepFailed", "SiteFactory", "StepRecord", "build_simulation", "run"]
+from backend.hybrid.numerical import HybridStepFailed, NumericalSubstructure, SiteStepFailed, Substructure
+
+__all__ = ["HybridSimulation", "HybridStepFailed", "SiteFactory", "SiteStepFailed", "StepRecord", "build_simulation",
+           "run"]
 
 #: Builds the site of an experimental substructure (H3: ``simulated_site_factory()``).
 SiteFactory = Callable[[SiteModel, SubstructureModel], ExperimentalSite]
@@ -122,6 +127,7 @@ class HybridSimulation:
         self._indices = [np.array(sub.dof_indices) for sub in self.substructures]
         self._numerical = [isinstance(sub, NumericalSubstructure) for sub in self.substructures]
         self._zero = np.zeros(n)
+        self._left_at = np.zeros(n)          # x̃ of the last committed step (restore), for return_sites
 
     @property
     def done(self) -> bool:
@@ -163,8 +169,9 @@ class HybridSimulation:
                 force = sub.restoring_force(x_pred[idx])
             except HybridStepFailed:
                 raise
-            except Exception as error:  # a site's own error: the step fails, the run holds
-                raise HybridStepFailed(f"{sub.name}: {type(error).__name__}: {error}") from error
+            except Exception as error:  # a site's own error (a link lost): the step fails, the run holds
+                failure = HybridStepFailed if numerical else SiteStepFailed
+                raise failure(f"{sub.name}: {type(error).__name__}: {error}") from error
             r[idx] += force
         return r
 
@@ -210,6 +217,26 @@ class HybridSimulation:
         it.displacement, it.velocity, it.acceleration = vectors["d"], vectors["v"], vectors["a"]
         it.restoring_force, it.force = vectors["r"], vectors["f_n"]
         self.index = index
+        self._left_at = np.array(replay[-1].target_displacement) if replay else np.zeros(n)
+
+    def return_sites(self) -> None:
+        """After ``restore``: each experimental substructure's box back to the target of the last
+        committed step's predictor x̃ (Eq. 2.9; zero before the first), where that step left it.
+
+        Raises
+        ------
+        SiteStepFailed
+            A site refused the step back (beyond its step increment limits, say) or it did
+            not converge; the integrator is untouched.
+        """
+        for sub, idx, numerical in zip(self.substructures, self._indices, self._numerical):
+            if not numerical:
+                try:
+                    sub.return_to(self._left_at[idx])
+                except HybridStepFailed:
+                    raise
+                except Exception as error:  # a site's own error (a link lost)
+                    raise SiteStepFailed(f"{sub.name}: {type(error).__name__}: {error}") from error
 
     def close(self) -> None:
         """Close every substructure (experimental sites let their box go)."""

@@ -18,8 +18,9 @@ a ``backend.gateway.mapping.Mapping`` (T, s_d, s_f, held loads; report §8.3.1,
 so that the coordinator imposes the alpha-OS predictor displacement (Eq. 2.9)
 and gets the restoring force back, corrected for the box's displacement error
 with the initial stiffness (the I-modification, Eq. 2.11). A step the site refuses,
-or one that does not converge, raises ``HybridStepFailed``: nothing is
-committed and the box holds where the site left it.
+or one that does not converge, raises ``SiteStepFailed`` (a ``HybridStepFailed``
+whose cause is at the site, so the step can be taken again once it is fixed):
+nothing is committed and the box holds where the site left it.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import numpy as np
 
 from backend.gateway.mapping import Mapping
 from backend.gateway.remote_box import DOF_COUNT, RemoteRefused, StepResult
-from backend.hybrid.numerical import HybridStepFailed
+from backend.hybrid.numerical import SiteStepFailed
 
 
 class ExperimentalSite(Protocol):
@@ -132,16 +133,11 @@ class ExperimentalSubstructure:
 
         Raises
         ------
-        HybridStepFailed
+        SiteStepFailed
             The site refused the step or it did not converge; nothing is committed.
         """
         target = np.array(self.mapping.control_target(d))
-        try:
-            result = self.site.step(target.tolist(), self.mapping.modes)
-        except RemoteRefused as refusal:
-            raise HybridStepFailed(f"{self.name}: the site refused the step: {refusal.reason}") from refusal
-        if not result.converged:
-            raise HybridStepFailed(f"{self.name}: the step did not converge; the box holds")
+        result = self._reach(target, "the step")
         error = np.asarray(result.measured, dtype=float) - target
         error[self._held] = 0.0                       # a held DOF moves freely at its load
         corrected = np.asarray(result.loads, dtype=float) - self._control_stiffness @ error   # Eq. 2.11
@@ -154,6 +150,27 @@ class ExperimentalSubstructure:
             "converged": True,
         }
         return self.mapping.element_force(corrected)
+
+    def return_to(self, d) -> None:
+        """Bring the box back to the target of the global displacement ``d`` (k,): the step a
+        rebuilt run takes first, to where its last committed step left the box; nothing is
+        recorded.
+
+        Raises
+        ------
+        SiteStepFailed
+            The site refused it (e.g. beyond the step increment limits) or it did not converge.
+        """
+        self._reach(np.array(self.mapping.control_target(d)), "the step back to the last committed target")
+
+    def _reach(self, target: np.ndarray, what: str) -> StepResult:
+        try:
+            result = self.site.step(target.tolist(), self.mapping.modes)
+        except RemoteRefused as refusal:
+            raise SiteStepFailed(f"{self.name}: the site refused {what}: {refusal.reason}") from refusal
+        if not result.converged:
+            raise SiteStepFailed(f"{self.name}: {what} did not converge; the box holds")
+        return result
 
     def last_record(self) -> dict:
         """What the last committed step did at the box (JSON-safe, SI units); {} before any."""

@@ -34,6 +34,11 @@ class HybridStepFailed(RuntimeError):
     """A substructure refused or failed a step: the coordinator commits nothing."""
 
 
+class SiteStepFailed(HybridStepFailed):
+    """An experimental site refused a step, did not converge, or was lost: the cause is at the
+    site (a limit, the worker, the link), so the step can be taken again once it is fixed."""
+
+
 @runtime_checkable
 class Substructure(Protocol):
     """What the coordinator needs from a substructure (SI units, global DOFs).

@@ -9,9 +9,18 @@ coordinator's state (``hybrid_runs.state``), both in one transaction
 (:func:`commit_step`): a run resumes from exactly the steps stored. Statuses::
 
     created ─start─▶ running ─pause─▶ paused ─resume─▶ running ─▶ done
-                      │  └─ a failed step ─▶ failed
+                      │  ├─ a site failed the step ─▶ halted ─resume─▶ running
+                      │  └─ a step that cannot be taken again ─▶ failed
                       └─ the backend stopped ─▶ interrupted ─resume─▶ running
-    created, running, paused, interrupted ─abort─▶ aborted
+    created, running, paused, interrupted, halted ─abort─▶ aborted
+
+``halted``: an experimental site refused the step, did not converge, or was lost
+(a limit, the control worker restarted, a remote station gone, the operator lost
+control); the box holds, the error says which step, which substructure and why,
+and once the cause is fixed the run resumes from its last committed step.
+``failed`` is final: a numerical substructure failed (its model would fail the
+same way again), an error of the backend itself, or a site failure in a run that
+cannot be rebuilt (:func:`not_rebuildable`).
 
 Ground-motion records are read only from the shipped examples
 (:data:`EXAMPLES_DIR`) and the data folder's ``ground-motions/`` (relative paths
@@ -45,8 +54,8 @@ RECORDS_FOLDER = "ground-motions"
 ACTIONS: dict[str, tuple[str, ...]] = {
     "start": ("created",),
     "pause": ("running",),
-    "resume": ("paused", "interrupted"),
-    "abort": ("created", "running", "paused", "interrupted"),
+    "resume": ("paused", "interrupted", "halted"),
+    "abort": ("created", "running", "paused", "interrupted", "halted"),
 }
 ENDED = ("done", "aborted", "failed")
 MAX_ERROR_CHARS = 2000
@@ -144,13 +153,28 @@ def pin_initial_stiffness(session: Session, run: HybridRun, stiffness: dict[str,
     session.commit()
 
 
-def require_rebuildable(run: HybridRun, model: HybridModel) -> None:
-    """Refuse to rebuild a run whose simulated box lived in the process that ran it: a new
-    one would start virgin and at rest, not where the run left its specimen."""
+def not_rebuildable(model: HybridModel) -> str | None:
+    """Why a run of ``model`` cannot be rebuilt from its stored steps, or None.
+
+    A simulated box lived in the process that ran it: a new one would start virgin and
+    at rest, not where the run left its specimen. A binary site's displacements are
+    relative to the pose when its session opened: a new session would take wherever
+    the box is as its zero."""
     simulated = [s.name for s in model.substructures if s.kind == "experimental" and s.site.kind == "simulated"]
     if simulated:
-        raise HybridRunRefused(f"hybrid run {run.id} cannot resume: the simulated box of {', '.join(simulated)} "
-                               "ended with the backend that ran it (start a new run)")
+        return f"the simulated box of {', '.join(simulated)} ended with the backend that ran it"
+    binary = [s.name for s in model.substructures if s.kind == "experimental" and s.site.kind == "binary"]
+    if binary:
+        return (f"the binary site of {', '.join(binary)} counts from where its session opened; a new session "
+                "would not")
+    return None
+
+
+def require_rebuildable(run: HybridRun, model: HybridModel) -> None:
+    """Refuse (:class:`HybridRunRefused`) to rebuild a run :func:`not_rebuildable` says cannot be."""
+    reason = not_rebuildable(model)
+    if reason is not None:
+        raise HybridRunRefused(f"hybrid run {run.id} cannot resume: {reason} (start a new run)")
 
 
 def examples() -> list[dict]:

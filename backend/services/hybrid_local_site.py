@@ -6,6 +6,14 @@ limits in force before anything is sent, the worker's ``step`` is sent (mixed wh
 a DOF is held in load), and the answer comes once the worker is idle again. Any
 refusal is a :class:`backend.gateway.remote_box.RemoteRefused` (the
 ``ExperimentalSite`` surface): nothing moved, or the box holds where it is.
+
+The control worker may restart under a step (it was killed, it crashed): the
+supervisor starts a new one, holding, and the telemetry hub re-attaches to its
+shared memory, closing the reader a step's wait may still hold. A read from a
+closed reader is made once more from the hub's present reader; a step during which
+the worker process changed (:class:`WorkerWatch`), or whose second read fails too,
+is refused with "the control worker restarted; the box holds": the new worker
+knows nothing of the step, so its snapshot must never end it as converged.
 """
 
 from __future__ import annotations
@@ -15,6 +23,83 @@ from collections.abc import Callable
 from backend.gateway.remote_box import RemoteRefused, StepResult
 from backend.hybrid.simulated_site import simulated_site_factory
 from backend.services import remote_control
+from control_worker.worker.shared_state import ReaderClosedError
+
+#: The words of a step the control worker's restart ended.
+WORKER_RESTARTED = "the control worker restarted; the box holds"
+
+
+class WorkerRestarted(remote_control.RemoteRefused):
+    """The control worker restarted (or its shared memory went) while a step was under way."""
+
+    def __init__(self):
+        super().__init__(WORKER_RESTARTED)
+
+
+class WorkerWatch:
+    """Whether the control worker process is still the one a step began with.
+
+    Parameters
+    ----------
+    supervisor
+        The backend's ``WorkerSupervisor`` (``pid``, ``state``), or None when the backend
+        does not manage the worker: then any re-attach of the telemetry reader during
+        the step counts as a restart (the box holds rather than guess).
+    """
+
+    def __init__(self, supervisor):
+        self.supervisor = supervisor
+        self.pid = None if supervisor is None else supervisor.pid
+        self.reattached = False
+
+    def restarted(self) -> bool:
+        """The worker died or another one runs since this watch began."""
+        if self.supervisor is None:
+            return self.reattached
+        return self.supervisor.pid != self.pid or not self.supervisor.state.startswith("running")
+
+
+class _Reading:
+    """One snapshot read from the hub's reader; a reader the hub closed meanwhile (it
+    re-attached) is replaced once by the hub's present one."""
+
+    def __init__(self, hub, reader, watch: WorkerWatch):
+        self.hub, self.reader, self.watch = hub, reader, watch
+
+    def snapshot(self, names=None) -> dict:
+        try:
+            return self.reader.snapshot(names=names)
+        except ReaderClosedError:
+            self.watch.reattached = True
+            again = self.hub.reader()
+            if again is None or self.watch.restarted():
+                raise WorkerRestarted() from None
+            try:
+                return again.snapshot(names=names)
+            except ReaderClosedError:
+                raise WorkerRestarted() from None
+
+
+class _StepTelemetry:
+    """The telemetry hub as one step reads it (:class:`_Reading`)."""
+
+    def __init__(self, hub, watch: WorkerWatch):
+        self.hub, self.watch = hub, watch
+
+    def reader(self):
+        reader = self.hub.reader()
+        return None if reader is None else _Reading(self.hub, reader, self.watch)
+
+
+class _StepState:
+    """The application's state for one step: its telemetry read through :class:`_StepTelemetry`."""
+
+    def __init__(self, state, watch: WorkerWatch):
+        self._state = state
+        self.telemetry = _StepTelemetry(state.telemetry, watch)
+
+    def __getattr__(self, name):
+        return getattr(self._state, name)
 
 
 class LocalSite:
@@ -47,19 +132,27 @@ class LocalSite:
         ------
         RemoteRefused
             Withdrawn, a remote coordinator holding the box, a target outside the
-            limits, the worker refusing or away, the step timed out.
+            limits, the worker refusing or away, the worker restarted, the step timed out.
         """
+        watch = WorkerWatch(getattr(self.state, "supervisor", None))
+        state = _StepState(self.state, watch)
+
+        def withdrawn() -> str | None:
+            return WORKER_RESTARTED if watch.restarted() else self.withdrawn()
         try:
             reason = self.withdrawn()
             if reason is not None:
                 remote_control.refuse(reason)
             if self.state.remote_control.holder is not None:
                 remote_control.refuse("a remote coordinator holds the box (gateway session open)")
-            remote_control.check_target(self.state, target, modes)
+            remote_control.check_target(state, target, modes)
             params = remote_control.step_params(target, modes, self.ramp_hold)
-            answer = remote_control.step_until_ended(self.state, params, self.withdrawn)
+            answer = remote_control.step_until_ended(state, params, withdrawn)
+            if watch.restarted():           # the new worker's snapshot said idle: not this step's end
+                raise WorkerRestarted()
         except remote_control.RemoteRefused as exc:
-            raise RemoteRefused(str(exc)) from None
+            restarted = isinstance(exc, WorkerRestarted) or watch.restarted()
+            raise RemoteRefused(WORKER_RESTARTED if restarted else str(exc)) from None
         return StepResult(measured=answer["measured"], loads=answer["loads"], converged=answer["converged"])
 
     def stiffness(self) -> list[list[float]]:

@@ -11,18 +11,25 @@
   the coordinator's state in one transaction;
 - **pause** lets the step in progress finish, then holds (the simulation stays in
   memory, the box where that step left it);
-- **resume** continues a paused run, or rebuilds an interrupted one
+- **resume** continues a paused run, or rebuilds an interrupted or halted one
   (``HybridSimulation.restore`` with the stored state and history: numerical
-  substructures replay their committed displacements, experimental ones are where
-  the last step left them; a simulated box in this process is not, so such a run
-  does not resume once its simulation is gone);
+  substructures replay their committed displacements; then, in the run's thread,
+  ``return_sites`` brings each experimental site back to the target of the last
+  committed step, one step checked against the limits like any other, before the
+  next step; a simulated box in this process, or a binary site's session, is gone
+  with the run's simulation, so such a run does not resume:
+  :func:`hybrid_archive.not_rebuildable`);
 - **abort** ends the run; a step in progress on the backend's box is held where it is.
 
-A step that fails (the site refused, not converged, a trip) ends the run as
-``failed`` with the reason, the box holding. Only one run may be running or paused
-at a time: it holds the box. Stopping the backend withdraws the step in progress and
-leaves the run ``interrupted``; a backend that died leaves it ``running``, which the
-next start marks ``interrupted`` (:func:`hybrid_archive.interrupt_running`).
+A step an experimental site fails (refused by a limit, not converged, the control
+worker restarted, a remote station lost, the operator no longer holding control)
+leaves the run ``halted`` with the step, the substructure and the cause in words,
+the box holding: it resumes once the cause is fixed. A step that would fail again
+(a numerical substructure's model failed) or an error of the backend itself ends
+it as ``failed``. Only one run may be running or paused at a time: it holds the box.
+Stopping the backend withdraws the step in progress and leaves the run
+``interrupted``; a backend that died leaves it ``running``, which the next start
+marks ``interrupted`` (:func:`hybrid_archive.interrupt_running`).
 """
 
 from __future__ import annotations
@@ -36,7 +43,8 @@ from dataclasses import dataclass, field
 
 from backend.db.models import User
 from backend.gateway.remote_box import RemoteRefused
-from backend.hybrid.coordinator import HybridSimulation, HybridStepFailed, SiteFactory, StepRecord, build_simulation
+from backend.hybrid.coordinator import (HybridSimulation, HybridStepFailed, SiteFactory, SiteStepFailed, StepRecord,
+                                       build_simulation)
 from backend.hybrid.model_file import HybridModel
 from backend.services import control
 from backend.services import hybrid_archive as archive
@@ -71,6 +79,7 @@ class _Active:
     in_control: bool = True
     control_checked_at: float = 0.0
     local_box: bool = False             # a substructure of its model is on the backend's own box
+    returning: bool = False             # rebuilt: its sites go back to the last committed step first
 
 
 class HybridRunEngine:
@@ -93,6 +102,7 @@ class HybridRunEngine:
         self.build = build
         self._lock = threading.RLock()
         self._active: _Active | None = None
+        self._starting: _Active | None = None       # a run being built and launched (under the lock)
         self._stopping = False
 
     # ---- actions (each from a request's thread; the session is the request's) -----------------
@@ -104,14 +114,16 @@ class HybridRunEngine:
             self._require_box_free(session, run_id)
             active = _Active(run_id, user.id)
             reported: dict[str, list[list[float]]] = {}
-            active.simulation = self._build(active, archive.model_of(run), reported)
             try:
+                active.simulation = self._build(active, archive.model_of(run), reported)
                 if reported:
                     archive.pin_initial_stiffness(session, run, reported)
                 self._launch(session, user, active, "start")
             except BaseException:
                 self._release(active)                # its sites closed, the run still created
                 raise
+            finally:
+                self._starting = None
             return self.view(session, run_id)
 
     def pause(self, session, user: User, run_id: int) -> dict:
@@ -125,7 +137,7 @@ class HybridRunEngine:
             return self.view(session, run_id)
 
     def resume(self, session, user: User, run_id: int) -> dict:
-        """Continue a ``paused`` run, or an ``interrupted`` one from its last committed step."""
+        """Continue a ``paused`` run, or an ``interrupted`` or ``halted`` one from its last committed step."""
         with self._lock:
             run = archive.get_run(session, run_id)
             archive.require_action(run, "resume")
@@ -134,15 +146,17 @@ class HybridRunEngine:
                 self._require_box_free(session, run_id)
                 model = archive.model_of(run)
                 archive.require_rebuildable(run, model)
-                active = _Active(run_id, user.id)
-                active.simulation = self._build(active, model)
+                active = _Active(run_id, user.id, returning=True)
                 try:
+                    active.simulation = self._build(active, model)
                     if run.state is not None:
                         self._restore(active, run.state, archive.history(session, run_id))
                     self._launch(session, user, active, "resume")
                 except BaseException:
                     self._release(active)
                     raise
+                finally:
+                    self._starting = None
                 return self.view(session, run_id)
             active.user_id, active.in_control = user.id, True
             active.pause.clear()
@@ -166,11 +180,17 @@ class HybridRunEngine:
             return self.view(session, run_id)
 
     def local_box_run(self) -> int | None:
-        """The run (running or paused) whose model drives the backend's own box, or None:
-        while there is one, no remote session may open (one controller at a time)."""
-        with self._lock:
-            active = self._active
-            return active.run_id if active is not None and active.local_box else None
+        """The run (starting, running or paused) whose model drives the backend's own box, or
+        None: while there is one, no remote session may open (one controller at a time).
+
+        Answered at once, without the engine's lock: ``start`` holds it while it builds the
+        run's sites, and a site that is this station's own gateway opens a remote session
+        whose opening asks this (it would wait for the lock until the gateway timed out).
+        The starting run is set before its sites are built, so it is seen meanwhile."""
+        for active in (self._starting, self._active):
+            if active is not None and active.local_box:
+                return active.run_id
+        return None
 
     @property
     def stopping(self) -> bool:
@@ -212,10 +232,12 @@ class HybridRunEngine:
                     self._finish(active, *ending)
                     return
                 try:
+                    if active.returning:
+                        active.simulation.return_sites()
+                        active.returning = False
                     record = active.simulation.step()
                 except (HybridStepFailed, RemoteRefused) as exc:
-                    status = "aborted" if active.abort.is_set() else "interrupted" if self._stopping else "failed"
-                    self._finish(active, status, str(exc))
+                    self._finish(active, *self._failed(active, exc))
                     return
                 with self.sessionmaker() as session:
                     archive.commit_step(session, active.run_id, record.to_dict(), active.simulation.state())
@@ -223,6 +245,22 @@ class HybridRunEngine:
         except Exception as exc:  # noqa: BLE001 - a bug or a database failure ends the run, logged
             log.exception("hybrid run %d failed", active.run_id)
             self._finish(active, "failed", f"{type(exc).__name__}: {exc}")
+
+    def _failed(self, active: _Active, exc: Exception) -> tuple[str, str]:
+        """The status and the words of a step that failed with ``exc``: aborted or interrupted
+        when that is why; halted when the cause is at a site and the run can be rebuilt
+        (it resumes once the cause is fixed); failed otherwise."""
+        words = f"step {active.simulation.index + 1}: {exc}"
+        if active.abort.is_set():
+            return "aborted", words
+        if self._stopping:
+            return "interrupted", words
+        if isinstance(exc, (SiteStepFailed, RemoteRefused)):
+            why_not = archive.not_rebuildable(active.simulation.model)
+            if why_not is None:
+                return "halted", words
+            return "failed", f"{words} (it cannot resume: {why_not})"
+        return "failed", words
 
     def _ending(self, active: _Active) -> tuple[str, str | None] | None:
         """Why the run stops before its next step (status, error), or None to go on."""
@@ -270,6 +308,7 @@ class HybridRunEngine:
         sites = self.sites_for(lambda: self._withdrawn(active))
         active.local_box = any(getattr(getattr(sub, "site", None), "kind", None) == "local"
                                for sub in model.substructures)
+        self._starting = active         # local_box_run sees it while the sites open, until it runs
 
         def recording(site_model, substructure):
             site = sites(site_model, substructure)

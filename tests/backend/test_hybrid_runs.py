@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
-from backend.hybrid.coordinator import HybridStepFailed, build_simulation, run
+from backend.hybrid.coordinator import HybridStepFailed, SiteStepFailed, build_simulation, run
 from backend.hybrid.model_file import load_model, parse_model
 from backend.services import remote_control
 from backend.services.hybrid_archive import EXAMPLES_DIR
@@ -69,24 +69,31 @@ class Gate:
 
 
 class GatedSimulation:
-    """A coordinator whose ``step`` waits at the gate first (and may fail at one step)."""
+    """A coordinator whose ``step`` waits at the gate first (and may fail at one step, with
+    ``failure``, as long as ``failures`` has any left: they are shared by the rebuilt runs)."""
 
-    def __init__(self, simulation, gate: Gate, fail_at: int | None = None):
+    def __init__(self, simulation, gate: Gate, fail_at: int | None = None, failure: Exception | None = None,
+                 failures: list | None = None):
         self._simulation, self._gate, self._fail_at = simulation, gate, fail_at
+        self._failure, self._failures = failure, failures
 
     def step(self):
         self._gate.wait()
-        if self._simulation.index + 1 == self._fail_at:
-            raise HybridStepFailed("pier: the site refused the step: target outside the limits")
+        if self._simulation.index + 1 == self._fail_at and self._failures:
+            self._failures.pop()
+            raise self._failure
         return self._simulation.step()
 
     def __getattr__(self, name):
         return getattr(self._simulation, name)
 
 
-def _gated(app, gate: Gate, fail_at: int | None = None) -> None:
+def _gated(app, gate: Gate, fail_at: int | None = None, failure: Exception | None = None, times: int = 1000) -> None:
     gate.engine = app.state.hybrid_runs
-    gate.engine.build = lambda model, sites: GatedSimulation(build_simulation(model, sites), gate, fail_at)
+    failure = failure or SiteStepFailed("pier: the site refused the step: target outside the limits")
+    failures = [failure] * times
+    gate.engine.build = lambda model, sites: GatedSimulation(build_simulation(model, sites), gate, fail_at,
+                                                             failure, failures)
 
 
 class Client:
@@ -339,17 +346,51 @@ def test_abort_ends_the_run_and_only_one_runs_at_a_time(app_client):
     assert client.act(client.create(_model())["id"], "abort")["status"] == "aborted"   # never started
 
 
-def test_a_failed_step_fails_the_run_with_the_reason_and_commits_nothing(app_client):
+def test_a_step_a_site_refused_halts_the_run_and_it_resumes_to_the_same_result(app_client):
+    app, client = app_client
+    gate = Gate()
+    gate.open()
+    _gated(app, gate, fail_at=7, times=1)                 # the cause fixed before the resume
+    document = _model(pier=True)
+    run_id = client.create(document)["id"]
+    client.act(run_id, "start")
+    halted = client.wait(run_id, lambda r: r["status"] == "halted")
+    assert halted["step"] == 6 and halted["ended_at"] is None
+    assert halted["error"] == "step 7: pier: the site refused the step: target outside the limits"
+    assert [r["index"] for r in client.steps(run_id)] == list(range(1, 7))      # nothing of step 7
+    assert client.events("hybrid-halted")[0]["data"]["error"] == halted["error"]
+    assert client.act(run_id, "resume")["error"] is None
+    client.wait(run_id, lambda r: r["status"] == "done")
+    records = client.steps(run_id)
+    assert [r["index"] for r in records] == list(range(1, STEPS + 1))
+    np.testing.assert_allclose([r["displacement"] for r in records], _uninterrupted(document), rtol=0, atol=1e-15)
+
+
+def test_a_halted_run_halts_again_while_the_cause_lasts_and_can_be_aborted(app_client):
     app, client = app_client
     gate = Gate()
     gate.open()
     _gated(app, gate, fail_at=7)
     run_id = client.create(_model())["id"]
     client.act(run_id, "start")
-    failed = client.wait(run_id, lambda r: r["status"] == "failed")
-    assert failed["step"] == 6 and "target outside the limits" in failed["error"]
-    assert [r["index"] for r in client.steps(run_id)] == list(range(1, 7))
+    client.wait(run_id, lambda r: r["status"] == "halted")
+    client.act(run_id, "resume")
+    again = client.wait(run_id, lambda r: r["status"] == "halted" and len(client.events("hybrid-halted")) == 2)
+    assert again["step"] == 6 and again["error"].startswith("step 7: ")
+    assert client.act(run_id, "abort")["status"] == "aborted"
     client.act(run_id, "resume", expect=409)
+
+
+def test_a_step_a_numerical_substructure_failed_is_final(app_client):
+    app, client = app_client
+    gate = Gate()
+    gate.open()
+    _gated(app, gate, fail_at=7, failure=HybridStepFailed("pier: held loads not met after 20 iterations"))
+    run_id = client.create(_model())["id"]
+    client.act(run_id, "start")
+    failed = client.wait(run_id, lambda r: r["status"] == "failed")
+    assert failed["step"] == 6 and failed["error"] == "step 7: pier: held loads not met after 20 iterations"
+    assert "failed: resume needs it paused or interrupted or halted" in client.act(run_id, "resume", expect=409)["detail"]
     assert client.events("hybrid-failed")[0]["data"]["error"] == failed["error"]
 
 
@@ -407,10 +448,12 @@ class FakeBox:
         self.release, self.waiting = threading.Event(), threading.Event()
         self.release.set()
         self.held: list[str] = []
+        self.targets: list[list[float]] = []
 
     def step(self, target, modes):
         from backend.gateway.remote_box import RemoteRefused, StepResult
 
+        self.targets.append(list(target))
         while True:
             reason = self.withdrawn()
             if reason is not None:
@@ -462,17 +505,25 @@ def test_abort_holds_the_box_in_the_step_in_progress(app_client):
     assert [r["index"] for r in client.steps(run_id)] == list(range(1, aborted["step"] + 1))
 
 
-def test_a_run_on_the_box_fails_when_its_operator_loses_control(app_client):
+def test_a_run_on_the_box_halts_when_its_operator_loses_control_and_resumes_from_the_box(app_client):
     app, client = app_client
     boxes = _fake_boxes(app)
-    run_id = client.create(_local_model(steps=2000))["id"]
+    run_id = client.create(_local_model(steps=200))["id"]
     client.act(run_id, "start")
     boxes[0].release.clear()
     assert boxes[0].waiting.wait(10)
     assert client.post("/api/control/release").status_code == 200
-    failed = client.wait(run_id, lambda r: r["status"] == "failed")
-    assert "no longer holds control" in failed["error"] and failed["step"] < 2000
+    halted = client.wait(run_id, lambda r: r["status"] == "halted")
+    assert "no longer holds control" in halted["error"] and halted["step"] < 200
+    assert halted["error"].startswith(f"step {halted['step'] + 1}: column: ")
     assert boxes[0].held == ["the operator who started the hybrid run no longer holds control"]
+    assert client.post("/api/control/claim").status_code == 200
+    client.act(run_id, "resume")
+    client.wait(run_id, lambda r: r["status"] == "done")
+    # the rebuilt run's site went back first to where the last committed step left the box
+    last = client.steps(run_id)[halted["step"] - 1]
+    assert boxes[1].targets[0] == pytest.approx(last["substructures"]["column"]["target"], abs=1e-15)
+    assert len(boxes[1].targets) == 200 - halted["step"] + 1
 
 
 def test_a_local_site_uses_the_workers_mixed_mode_settings(app_client):
@@ -667,3 +718,109 @@ def test_a_remote_session_is_refused_while_a_hybrid_run_drives_the_box(app_clien
     client.wait(run_id, lambda r: r["status"] == "aborted")
     with app.state.sessionmaker() as session:
         assert remote_control.open_session(app.state, session, "127.0.0.1:5000", "coordinator") == {"opened": True}
+
+
+def test_the_box_run_is_answered_at_once_while_a_start_builds_its_sites(app_client):
+    """A site that is this station's own gateway opens a remote session while ``start`` holds the
+    engine's lock; that opening asks ``local_box_run``, which must not wait for the lock."""
+    app, client = app_client
+    engine = app.state.hybrid_runs
+    building, go_on = threading.Event(), threading.Event()
+
+    def sites_for(withdrawn):
+        def factory(site, substructure):
+            building.set()
+            assert go_on.wait(60)
+            return FakeBox(withdrawn)
+        return factory
+
+    engine.sites_for = sites_for
+    run_id = client.create(_local_model(steps=20))["id"]
+    starting = threading.Thread(target=client.act, args=(run_id, "start"))
+    starting.start()
+    try:
+        assert building.wait(30)
+        answered: list = []
+        asking = threading.Thread(target=lambda: answered.append(engine.local_box_run()))
+        asking.start()
+        asking.join(10)                             # the build waits 60 s: a wait on the lock shows
+        assert answered == [run_id]                 # the starting run drives the box: a session is refused
+    finally:
+        go_on.set()
+        starting.join(30)
+    client.wait(run_id, lambda r: r["status"] == "done")
+    assert engine.local_box_run() is None
+
+
+class ClosedReader:
+    """A reader the telemetry hub closed (it re-attached meanwhile)."""
+
+    def snapshot(self, names=None):
+        from control_worker.worker.shared_state import ReaderClosedError
+
+        raise ReaderClosedError("the reader is closed")
+
+
+class Hub:
+    """The telemetry hub as LocalSite sees it: ``reader()`` hands out ``readers`` in turn, then the last."""
+
+    def __init__(self, *readers):
+        self.readers, self.asked = list(readers), 0
+
+    def reader(self):
+        self.asked += 1
+        return self.readers.pop(0) if len(self.readers) > 1 else self.readers[0]
+
+
+class Supervisor:
+    """The worker supervisor as LocalSite sees it: its worker's pid and state."""
+
+    def __init__(self, pid: int = 100):
+        self.pid, self.state = pid, "running"
+
+
+def test_a_read_from_a_reader_the_hub_closed_is_made_once_more_from_its_new_reader():
+    site, state = _local_site(phases=["ramp", "hold"])
+    worker = state.bridge
+    state.telemetry = Hub(ClosedReader(), worker, ClosedReader(), worker)       # closed under check, under wait
+    state.supervisor = Supervisor()
+    result = site.step([1e-4, 0, 0, 0, 0, 0], ["displacement"] * 6)
+    assert result.converged and worker.sent() == ["step"]
+
+
+def test_a_step_during_which_the_worker_restarted_is_refused_and_the_box_holds():
+    from backend.gateway.remote_box import RemoteRefused
+
+    supervisor = Supervisor()
+
+    def restart():                                  # killed mid-step; the supervisor starts a new one
+        supervisor.pid = 101
+        return "ramp"
+
+    phases = ["ramp", "ramp"]
+    site, state = _local_site(phases=phases)
+    state.supervisor = supervisor
+    original = state.bridge.snapshot
+
+    def snapshot(names=None):
+        if state.bridge.stepping and phases:
+            restart()
+        return original(names)
+
+    state.bridge.snapshot = snapshot
+    with pytest.raises(RemoteRefused) as refused:
+        site.step([1e-4, 0, 0, 0, 0, 0], ["displacement"] * 6)
+    assert refused.value.reason == "the control worker restarted; the box holds"
+    assert state.bridge.sent() == ["step", "cancel"]                       # the new worker told to hold
+
+
+def test_a_reader_closed_again_after_the_re_attach_fails_the_step_in_words():
+    from backend.gateway.remote_box import RemoteRefused
+
+    site, state = _local_site()
+    state.telemetry = Hub(ClosedReader())
+    state.supervisor = Supervisor()
+    with pytest.raises(RemoteRefused) as refused:
+        site.step([1e-4, 0, 0, 0, 0, 0], ["displacement"] * 6)
+    assert refused.value.reason == "the control worker restarted; the box holds"
+    assert state.bridge.sent() == []                                        # refused before the step went
