@@ -44,6 +44,7 @@ import json
 import logging
 import math
 import multiprocessing
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor
@@ -270,22 +271,32 @@ class TelemetryHub:
         self.history_executor: Executor | None = None     # the history process, started on first use
         self.history_job = history_json
         self._reader: SharedStateReader | None = None
+        self._attaching = threading.Lock()      # one re-attach at a time (reader() is asked from threads)
         self._writer_pid = 0
         self.latest: dict | None = None
 
     # ---- the shared memory ------------------------------------------------------------
     def reader(self) -> SharedStateReader | None:
-        """The attached reader; re-attaches when the worker restarted (new segment)."""
-        if self._reader is not None and self._reader.writer_alive(timeout_s=1.0):
+        """The attached reader; re-attaches when the worker restarted (new segment).
+
+        Asked by the reading task and by other threads (a hybrid run's steps on the
+        backend's box): the reader is looked at once, and one re-attach happens at a
+        time. A re-attach closes the old reader, so a thread still holding it gets
+        ``ReaderClosedError`` (a ``SharedStateError``) from its next read and asks again."""
+        reader = self._reader
+        if reader is not None and reader.writer_alive(timeout_s=1.0):
+            return reader
+        with self._attaching:
+            if self._reader is not reader:
+                return self._reader             # another thread re-attached meanwhile
+            if reader is not None:
+                reader.close()
+                self._reader = None
+            try:
+                self._reader = SharedStateReader.attach(self.shm_name)
+            except (FileNotFoundError, SharedStateError):
+                return None
             return self._reader
-        if self._reader is not None:
-            self._reader.close()
-            self._reader = None
-        try:
-            self._reader = SharedStateReader.attach(self.shm_name)
-        except (FileNotFoundError, SharedStateError):
-            return None
-        return self._reader
 
     def _period_s(self) -> float:
         return float(self.latest["period_s"]) if self.latest and self.latest["period_s"] > 0 else 1e-3
@@ -371,7 +382,7 @@ class TelemetryHub:
                 continue
             try:
                 snapshot = reader.snapshot()
-            except SharedStateError:
+            except SharedStateError:        # a stalled writer, or a reader another thread re-attached
                 continue
             self.publish(snapshot, now)
 
