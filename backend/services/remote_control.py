@@ -23,7 +23,7 @@ from backend.runtime.commit_writer import JOURNAL_LINGER_S
 from backend.services import audit, runs
 from control_worker.geometry import DOF_NAMES
 from control_worker.worker.client import WorkerError
-from control_worker.worker.shared_state import PHASES
+from control_worker.worker.shared_state import PHASES, SharedStateError
 
 log = logging.getLogger(__name__)
 
@@ -162,8 +162,9 @@ def withdraw(state, why: str) -> bool:
 
 def hold_remote(state, session, reason: str) -> dict:
     """The gateway asks the box to hold (an idle timeout, a client gone mid-step), audited."""
-    if state.remote_control.holder is not None:
-        hold_worker(state, reason)
+    holder = state.remote_control.holder
+    if holder is not None:
+        hold_worker(state, reason, by=_session_name(holder))
         audit_remote(state, session, "remote-hold", f"hold: {reason}", {"reason": reason})
     return {"holding": True}
 
@@ -241,12 +242,19 @@ def send(state, method: str, params: dict, while_waiting: Callable[[], None] | N
         refuse(f"the control worker is not available ({exc})")
 
 
-def hold_worker(state, reason: str) -> None:
-    """End the running step where it is (worker ``cancel``: the command holds)."""
+def hold_worker(state, reason: str, by: str = "the operator") -> None:
+    """End the running step where it is (worker ``cancel``: the command holds), saying who
+    (``by``) and why (``reason``) for the worker's log and its ``abort`` event."""
     try:
-        send(state, "cancel", {})
+        send(state, "cancel", {"by": _one_line(by, 160), "reason": _one_line(reason, 256)})
     except RemoteRefused as exc:
         log.warning("remote hold (%s) not sent: %s", reason, exc)
+
+
+def _one_line(text: str, limit: int) -> str:
+    """``text`` as the worker's ``cancel`` takes it: printable, at most ``limit`` characters
+    (a session id or a reason from a client is neither, necessarily; the hold goes out all the same)."""
+    return "".join(c if c.isprintable() else "?" for c in text[:limit]) or "?"
 
 
 def run_step(state, target, modes) -> dict:
@@ -273,7 +281,7 @@ def run_step(state, target, modes) -> dict:
         written.append(_audit_written_ahead(state, holder, "step", {"method": "step", "params": params}))
     try:
         return step_until_ended(state, params, lambda: None if remote.holder else "remote control withdrawn",
-                                while_waiting=write_ahead)
+                                while_waiting=write_ahead, by=_session_name(holder))
     except RemoteRefused as exc:
         if not written:                 # refused before it was sent: the step's row all the same
             write_ahead()
@@ -285,6 +293,11 @@ def run_step(state, target, modes) -> dict:
             future.result()
 
 
+def _session_name(holder: tuple[str, str]) -> str:
+    """Who a remote session's hold is by, in the worker's log: ``remote session <id>``."""
+    return f"remote session {holder[1]}"
+
+
 def step_params(target, modes, settings: dict | None = None) -> dict:
     """The worker's ``step`` parameters: the target, the DOFs in load control, ramp-hold ``settings``."""
     params = {"target": list(target), "load_axes": [name for name, mode in zip(DOF_NAMES, modes) if mode == "load"]}
@@ -294,7 +307,7 @@ def step_params(target, modes, settings: dict | None = None) -> dict:
 
 
 def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
-                     while_waiting: Callable[[], None] | None = None) -> dict:
+                     while_waiting: Callable[[], None] | None = None, by: str = "the backend") -> dict:
     """Send ``step`` with ``params`` (checked by the caller) and wait until the worker ended it:
     ``measured``, ``loads``, ``averaged``, ``converged`` (idle again, not ended early
     meanwhile), ``phase``, ``stiffness`` (the Jacobian the step ended with, published in the
@@ -310,9 +323,9 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
     first one that shows it ended is the end, and says how it ended: the worker counts
     the plans it ended early (a trip, a cancel, a fault, the e-stop).
 
-    ``withdrawn`` is asked while the step runs: a reason, and the box holds and the step is
-    refused (RemoteRefused); the same after :data:`STEP_TIMEOUT_S`. ``while_waiting`` is
-    called once the command is out (:func:`send`)."""
+    ``withdrawn`` is asked while the step runs: a reason, and the box holds (a cancel ``by``
+    whoever sent the step) and the step is refused (RemoteRefused); the same after
+    :data:`STEP_TIMEOUT_S`. ``while_waiting`` is called once the command is out (:func:`send`)."""
     started = send(state, "step", params, while_waiting)
     deadline = time.monotonic() + STEP_TIMEOUT_S
     while True:
@@ -321,7 +334,7 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
             break
         reason = "step timed out" if time.monotonic() > deadline else withdrawn()
         if reason is not None:
-            hold_worker(state, reason)
+            hold_worker(state, reason, by)
             refuse(f"the step did not end ({reason}); the box holds")
         time.sleep(POLL_PERIOD_S)
     phase = PHASES[int(snapshot["phase"])]
@@ -353,11 +366,21 @@ _STEP_END_SIGNALS = ("time", "phase", "interruptions", "measured_displacement", 
 
 def _snapshot(state, names: tuple[str, ...] = _STEP_END_SIGNALS) -> dict:
     """The latest snapshot's signals ``names`` (only those: a snapshot's every signal costs
-    tens of µs, and a step's wait reads one every :data:`POLL_PERIOD_S`)."""
-    reader = state.telemetry.reader()
-    if reader is None:
-        refuse("no telemetry from the control worker")
-    return reader.snapshot(names=names)
+    tens of µs, and a step's wait reads one every :data:`POLL_PERIOD_S`).
+
+    A reader that fails (closed by another thread that re-attached after a worker restart,
+    a writer that stalled) is asked for once more, fresh from the telemetry hub; a second
+    failure is refused (RemoteRefused), in words."""
+    failure = None
+    for _attempt in range(2):
+        reader = state.telemetry.reader()
+        if reader is None:
+            refuse("no telemetry from the control worker")
+        try:
+            return reader.snapshot(names=names)
+        except SharedStateError as exc:
+            failure = exc
+    refuse(f"the control worker restarted or stalled: its state cannot be read ({failure})")
 
 
 def measured(state) -> tuple[list[float], list[float], list[list[float]] | None]:

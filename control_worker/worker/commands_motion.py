@@ -19,7 +19,7 @@ from control_worker.hardware.daq import Pressure
 from control_worker.kinematics import as_pose
 from control_worker.worker import plans
 from control_worker.worker.errors import CommandError
-from control_worker.worker.params import Jog, Move, Playlist, PressureRequest, Step
+from control_worker.worker.params import Cancel, Jog, Move, Playlist, PressureRequest, Step
 
 log = logging.getLogger(__name__)
 
@@ -173,7 +173,12 @@ class MotionCommands:
         return self._start_plan("playlist", plans.playlist(items, self._mixed))
 
     def _cancel(self, params: dict) -> dict:
-        self._abort("", "cancelled by the operator")
+        """End the motion where it is (the box holds), saying who and why (:class:`Cancel`); a
+        ramp-hold step it ends is journaled as ended early."""
+        reason = Cancel.model_validate(params).describe()
+        activity, plan = self.runner.activity, self.plan_name
+        self._abort("", reason)
+        self._journal_ended_early(activity, plan, reason)
         return {"phase": self.phase}
 
     def _attach_specimen(self, params: dict) -> dict:

@@ -123,3 +123,18 @@ class Import(Params):
 class Ack(Params):
     up_to: int
 
+
+#: One line of printable text: what a cancel's ``by`` and ``reason`` may hold (they go to the log).
+_ONE_LINE = r"^[^\x00-\x1f\x7f]*$"
+
+
+class Cancel(Params):
+    """Who ends the motion and why, for the log and the ``abort`` event: ``"cancelled by
+    <by>[: <reason>]"``."""
+
+    by: str = Field("the operator", min_length=1, max_length=160, pattern=_ONE_LINE)
+    reason: str | None = Field(None, min_length=1, max_length=256, pattern=_ONE_LINE)
+
+    def describe(self) -> str:
+        return f"cancelled by {self.by}" + ("" if self.reason is None else f": {self.reason}")
+

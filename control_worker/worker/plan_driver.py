@@ -11,7 +11,9 @@ import time
 import numpy as np
 
 from control_worker.control.faults import StepFault
-from control_worker.control.mixed_mode import LoadRunaway
+from control_worker.control.mixed_mode import LoadRunaway, MixedStepResult
+from control_worker.control.ramp_hold import RampHoldStep
+from control_worker.control.step_runner import StepResult
 from control_worker.kinematics import KinematicsError
 
 # What ends a step or a plan but is the controller working as designed (a
@@ -72,7 +74,8 @@ class PlanDriver:
             try:
                 if kind == "record":
                     self._ended.append(request[1])      # journaled once this tick is published
-                    self._stage_held(request[1])        # published with this tick
+                    if isinstance(request[1], (StepResult, MixedStepResult)):
+                        self._stage_held(request[1])    # published with this tick
                     sent = None
                     continue
                 if kind == "iteration":
@@ -131,14 +134,25 @@ class PlanDriver:
 
     def _stage_held(self, result) -> None:
         """Stage a recorded step's hold-averaged pose and loads (the ``measured`` and ``loads``
-        its record holds) and this tick's time: what a remote step is answered with."""
+        its record holds) and this tick's time: what a remote step is answered with. A step's
+        records only (a calibration's stops and a stiffness probe are not a step's answer)."""
         values = self.shm.values
         values["held_displacement"][0] = result.measured
         values["held_load"][0] = result.loads
         values["held_time"][0] = self.runner.time_s
 
+    def _journal_ended_early(self, activity, plan: str, reason: str) -> None:
+        """A ramp-hold step that ``activity`` was (of plan ``plan``), ended early for ``reason``,
+        goes to the journal (:class:`EndedEarly`); anything else ended leaves no record."""
+        if isinstance(getattr(activity, "step", None), RampHoldStep):
+            self._ended.append(EndedEarly(activity, plan, reason))
+
     def _record(self, result) -> None:
-        record = result.to_dict()
+        ended_early = {}
+        if isinstance(result, EndedEarly):
+            ended_early = {"plan": result.plan, "ended_early": result.reason}
+            result = result.result(self.runner)
+        record = {**result.to_dict(), **ended_early}
         record.setdefault("kind", "mixed-step" if hasattr(result, "modes") else "step")
         record["kinematic_jacobian"] = self.runner.kinematics.jacobian(result.measured).tolist()
         record["time"] = self.runner.time_s
@@ -150,6 +164,27 @@ class PlanDriver:
         record["timing"] = {"late_ticks": self.timing.late_ticks, "overruns": self.timing.overruns,
                             "max_lateness_s": self.timing.max_lateness_s}
         self._journaler.put(record)
+
+
+class EndedEarly:
+    """A ramp-hold step ended before its end (a cancel), journaled as a step that did not
+    converge once the tick it ended in is published: its target, where the box held (that
+    tick's pose, loads, strokes and forces, what a remote step ended early is answered with:
+    there was no hold to average), the command held, and why. Numbered as the step it would
+    have been."""
+
+    def __init__(self, activity, plan: str, reason: str):
+        self.activity, self.plan, self.reason = activity, plan, reason
+
+    def result(self, runner) -> StepResult:
+        activity, step = self.activity, self.activity.step
+        strokes, forces, pose, loads = runner.measured
+        return StepResult(
+            step=runner.step_count + 1, target=np.array(activity.target), target_strokes=np.array(activity.strokes),
+            measured=np.array(pose), loads=np.array(loads), strokes=np.array(strokes), forces=np.array(forces),
+            commands=np.array(runner.command), iterations=step.iterations, converged=False,
+            convergence_time_s=step.convergence_time_s, duration_s=runner.time_s - activity.started_s,
+            events=list(activity.events))
 
 
 def _compute(function) -> concurrent.futures.Future:

@@ -67,7 +67,7 @@ _TICK_SIGNALS = ("time", "wall_time", "step", "substep", "iteration", "phase", "
                  "stroke", "force", "servo_error", "cartesian_target", "cartesian_command",
                  "measured_displacement", "measured_load", "pressure_state", "limit_state", "period_s",
                  "compute_s", "lateness_s", "overruns", "late_ticks", "max_lateness_s", "interruptions")
-_NO_PARAMS = frozenset({"status", "auto_balance", "fault_reset", "cancel", "shutdown", "reset_timing",
+_NO_PARAMS = frozenset({"status", "auto_balance", "fault_reset", "shutdown", "reset_timing",
                         "attach_specimen", "calibration_status", "calibration_reject", "stiffness_status"})
 _DEFERRED = object()        # a handler's result: the reply is sent later, by another thread
 

@@ -1,6 +1,7 @@
 """A remote step's answer is the step's hold (Eq. 5.6, §2.3.3): the hold-averaged pose and
 loads its journal record (and so the archive) holds, not one tick's readings; a step ended
-early, which has no hold, is answered with the tick it ended at and says so. The simulated
+early, which has no hold, is answered with the tick it ended at and says so, and a step a
+remote hold ended mid-way is in the archive, not converged, with why. The simulated
 box in a worker in this process (virtual clock), its shared memory read by the backend's
 ``remote_control`` behind the real link; a database for the steps' audit rows."""
 
@@ -12,11 +13,15 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from sqlalchemy import select
 
+from backend.db.models import Step
 from backend.db.session import make_engine, make_sessionmaker, upgrade_to_head
 from backend.gateway.remote_box import BackendRemoteBox, RemoteRefused
 from backend.runtime.commit_writer import CommitWriter
 from backend.runtime.gateway_link import GatewayLink
+from backend.runtime.step_store import StepStore
+from backend.services import users
 from backend.services.remote_control import RemoteControl
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.worker.client import WorkerClient
@@ -76,6 +81,8 @@ def remote(tmp_path, request):
     upgrade_to_head(url)
     engine = make_engine(url)
     make_session = make_sessionmaker(engine)
+    with make_session() as session:
+        users.ensure_first_admin(session, "admin-password-for-tests")
     writer = CommitWriter(make_session)
     state = SimpleNamespace(remote_control=RemoteControl(enabled=True, token=TOKEN), sessionmaker=make_session,
                             commit_writer=writer, worker_config=config, bridge=_Bridge(client),
@@ -85,7 +92,8 @@ def remote(tmp_path, request):
     link.start()
     box = BackendRemoteBox(link.path, TOKEN)
     box.open("127.0.0.1:5000", "averages")
-    yield SimpleNamespace(box=box, worker=worker, reader=reader, client=client)
+    yield SimpleNamespace(box=box, worker=worker, reader=reader, client=client, writer=writer,
+                          make_session=make_session)
     link.stop()
     writer.stop()
     engine.dispose()
@@ -145,3 +153,27 @@ def test_a_step_ended_early_is_answered_with_its_end_tick_and_says_it_is_no_aver
     assert not result.converged and not result.averaged
     assert (result.measured, result.loads) == _end_tick(remote.reader)
     assert result.measured != first.measured
+
+
+@pytest.mark.parametrize("remote", [SLOW], indirect=True)
+def test_a_remote_step_held_mid_way_leaves_its_step_in_the_archive(remote):
+    """The client went away mid-step (the gateway's hold): the step is archived as not
+    converged, where the box held, and why, beside its audit rows."""
+    answer: list = []
+    stepping = threading.Thread(target=lambda: answer.append(
+        remote.box.step([1e-3, 0.0, 0.0, 0.0, 0.0, 0.0], DISPLACEMENT)))
+    stepping.start()
+    _wait_until(lambda: remote.client.call("status")["measured_pose"][0] > 1e-4, 60, "the step part way")
+    remote.box.hold("client gone mid-step")
+    stepping.join(60)
+    assert answer and not answer[0].converged
+    _wait_until(lambda: remote.worker.journal.last_seq >= 1, 30, "the step journaled")
+    [entry] = remote.worker.journal.unacknowledged()
+    StepStore(remote.writer, lambda: {}, lambda: 0.0)(entry)            # the bridge's store
+    with remote.make_session() as session:
+        [step] = session.scalars(select(Step)).all()
+    assert step.converged is False and step.target == [1e-3, 0.0, 0.0, 0.0, 0.0, 0.0]
+    assert 0 < step.measured_cartesian[0] < 1e-3                                  # held part way
+    # where it held: the tick it ended in; the answer, a tick read since (no hold to average)
+    np.testing.assert_allclose(step.measured_cartesian, answer[0].measured, atol=2e-5)
+    assert step.record["ended_early"] == "cancelled by remote session averages: client gone mid-step"
