@@ -18,6 +18,7 @@ knows nothing of the step, so its snapshot must never end it as converged.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 from backend.gateway.remote_box import RemoteRefused, StepResult
@@ -27,6 +28,9 @@ from control_worker.worker.shared_state import ReaderClosedError
 
 #: The words of a step the control worker's restart ended.
 WORKER_RESTARTED = "the control worker restarted; the box holds"
+#: How long a step the worker's connection dropped under waits for the supervisor to see
+#: whether the process ended, s (its socket closes a moment before it can be reaped).
+WORKER_EXIT_SETTLE_S = 2.0
 
 
 class WorkerRestarted(remote_control.RemoteRefused):
@@ -57,6 +61,15 @@ class WorkerWatch:
         if self.supervisor is None:
             return self.reattached
         return self.supervisor.pid != self.pid or not self.supervisor.state.startswith("running")
+
+    def restarted_after(self, settle_s: float) -> bool:
+        """:meth:`restarted`, asked for up to ``settle_s`` until it says so."""
+        deadline = time.monotonic() + settle_s
+        while not self.restarted():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
 
 
 class _Reading:
@@ -151,9 +164,15 @@ class LocalSite:
             if watch.restarted():           # the new worker's snapshot said idle: not this step's end
                 raise WorkerRestarted()
         except remote_control.RemoteRefused as exc:
-            restarted = isinstance(exc, WorkerRestarted) or watch.restarted()
-            raise RemoteRefused(WORKER_RESTARTED if restarted else str(exc)) from None
+            raise RemoteRefused(WORKER_RESTARTED if self._restarted(exc, watch) else str(exc)) from None
         return StepResult(measured=answer["measured"], loads=answer["loads"], converged=answer["converged"])
+
+    def _restarted(self, refusal: remote_control.RemoteRefused, watch: WorkerWatch) -> bool:
+        """Whether ``refusal`` came of the worker's restart: said so, or the worker process
+        ended under the step (its connection dropped, and the supervisor then sees it gone)."""
+        if isinstance(refusal, WorkerRestarted) or watch.restarted():
+            return True
+        return not self.state.bridge.connected and watch.restarted_after(WORKER_EXIT_SETTLE_S)
 
     def stiffness(self) -> list[list[float]]:
         """The mixed-mode controller's Jacobian at the control point (6×6, N/m, N·m/rad): the

@@ -539,6 +539,8 @@ class FakeWorker:
     once a step is sent, the snapshots show ``phases``, then idle; ``ended_early``: they count
     the step as ended early (a trip, a cancel)."""
 
+    connected = True
+
     def __init__(self, phases=(), ended_early: bool = False):
         self.phases, self.ended_early, self.calls, self.stepping = list(phases), ended_early, [], False
 

@@ -85,7 +85,7 @@ def operator_in_control(server):
         yield operator
     with server.client("admin") as admin:
         for run in admin.get("/api/hybrid/runs", params={"limit": 5}).json():
-            if run["status"] in ("created", "running", "paused", "interrupted"):
+            if run["status"] in ("created", "running", "paused", "interrupted", "halted"):
                 admin.post("/api/control/claim", params={"force": "true", "reason": "test set-up"})
                 admin.post(f"/api/hybrid/runs/{run['id']}/abort")
         release_the_box(admin)
@@ -267,8 +267,9 @@ def test_a_viewer_sees_a_run_with_the_controls_disabled(server, page_as):
     assert page.locator("#hybrid-trajectory").count() == 0                      # no substructure, no trajectory
 
 
-def test_a_failed_run_shows_its_error(server, page_as):
-    """The box at pressure off refuses the first step: the run fails and the page says why."""
+def test_a_halted_run_says_why_and_offers_resume_and_abort(server, page_as):
+    """The box at pressure off refuses the first step: the run halts, the page says why and
+    offers Resume (asking first; the box still off, it halts again) and Abort."""
     with server.client("admin") as admin:
         try:
             assert admin.post("/api/control/claim",
@@ -281,11 +282,24 @@ def test_a_failed_run_shows_its_error(server, page_as):
             page.wait_for_selector("button.hybrid-start:not([disabled])", timeout=UI_TIMEOUT_MS)
             page.click("button.hybrid-start")
             _confirm(page, "This station's box moves")
-            _status(page, "failed", RUN_TIMEOUT_MS)
-            run = admin.get(f"/api/hybrid/runs/{created.json()['id']}").json()
-            assert run["status"] == "failed" and run["error"] and run["step"] == 0
+            _status(page, "halted", RUN_TIMEOUT_MS)
+            run_id = created.json()["id"]
+            run = admin.get(f"/api/hybrid/runs/{run_id}").json()
+            assert run["status"] == "halted" and run["error"].startswith("step 1: pier: ") and run["step"] == 0
             error = page.locator("#hybrid-run-error")
             assert error.is_visible() and run["error"] in error.inner_text()
+            assert "Fix the cause, then Resume" in error.inner_text()
+            page.wait_for_selector("button.hybrid-resume:not([disabled])", timeout=UI_TIMEOUT_MS)
+            assert page.locator("button.hybrid-abort").is_enabled()
+            assert page.locator("button.hybrid-start").is_disabled() and page.locator("button.hybrid-pause").is_disabled()
+            page.click("button.hybrid-resume")
+            _confirm(page, "Each box first goes back to where step 0 left it")
+            wait_until(lambda: len(admin.get("/api/events", params={"kind": "hybrid-halted"}).json()) >= 2
+                       and admin.get(f"/api/hybrid/runs/{run_id}").json()["status"] == "halted", 60,
+                       "the run to halt again (the box still at pressure off)")
+            page.click("button.hybrid-abort")
+            _status(page, "aborted")
+            assert admin.get(f"/api/hybrid/runs/{run_id}").json()["status"] == "aborted"
             assert all(page.locator(f"button.hybrid-{action}").is_disabled() for action in ACTIONS)
         finally:
             release_the_box(admin)

@@ -1,8 +1,10 @@
 // The open hybrid run: where each substructure runs, its progress (step k of N, model
-// time, steps/s, time remaining, status, the error of a failed run) and start / pause / resume / abort
+// time, steps/s, time remaining, status, why a run halted or failed) and start / pause / resume / abort
 // (POST /api/hybrid/runs/{id}/<action>). The buttons need control (data-needs, like the
 // other control pages) and are enabled only in the statuses that allow them; Start and
-// Resume ask first, saying how many steps run and where each substructure runs.
+// Resume ask first, saying how many steps run and where each substructure runs. A halted
+// run (a site failed a step: a limit, the worker restarted, a station lost) says why and
+// offers Resume, once the cause is fixed, and Abort; a failed one is final.
 
 import { confirmAction } from "../core/confirm.js";
 import { h } from "../core/dom.js";
@@ -13,9 +15,22 @@ import { movesStationBox, siteText, sitesList } from "./sites.js";
 const ACTIONS = [
   { action: "start", label: "Start", allowed: ["created"], className: "primary" },
   { action: "pause", label: "Pause", allowed: ["running"] },
-  { action: "resume", label: "Resume", allowed: ["paused", "interrupted"], className: "primary" },
-  { action: "abort", label: "Abort", allowed: ["created", "running", "paused", "interrupted"], className: "danger" },
+  { action: "resume", label: "Resume", allowed: ["paused", "interrupted", "halted"], className: "primary" },
+  { action: "abort", label: "Abort", allowed: ["created", "running", "paused", "interrupted", "halted"],
+    className: "danger" },
 ];
+
+/** Statuses in which a resume rebuilds the run from its stored steps (its sites go back first). */
+const REBUILT = ["interrupted", "halted"];
+
+/** What the run's error line says: why it halted (and what to do), or why it failed. */
+export function errorText(run) {
+  if (!run?.error) return "";
+  if (run.status === "halted") {
+    return `Halted: ${run.error}. Fix the cause, then Resume (from step ${run.step}) or Abort.`;
+  }
+  return `Error: ${run.error}`;
+}
 
 /** A duration for people: "42 s", "3 min 05 s", "1 h 02 min". */
 export function formatDuration(seconds) {
@@ -62,6 +77,10 @@ export function runPanel(ctx, onChanged) {
     const lines = [`${action === "start" ? "Runs" : "Goes on with"} ${left} step${left === 1 ? "" : "s"} `
       + `(${(left * run.dt_s).toFixed(2)} s of model time) from step ${run.step}.`];
     const subs = model?.substructures ?? [];
+    if (action === "resume" && REBUILT.includes(run.status) && subs.some((sub) => sub.kind === "experimental")) {
+      lines.push(`Each box first goes back to where step ${run.step} left it (one step, within the step `
+        + "increment limits; a box further away is refused and the run halts again).");
+    }
     if (!model) lines.push("Where its substructures run is not known yet.");
     else if (!subs.length) lines.push("All numerical: no box moves.");
     for (const sub of subs) lines.push(`${sub.name}: ${siteText(sub)}.`);
@@ -111,7 +130,7 @@ export function runPanel(ctx, onChanged) {
     progress.max = Math.max(run.total_steps, 1);
     progress.value = run.step;
     progress.dataset.step = String(run.step);
-    failure.textContent = run.error ? `Error: ${run.error}` : "";
+    failure.textContent = errorText(run);
     failure.hidden = !run.error;
     enable();
   }
