@@ -13,6 +13,17 @@ socket has ``TCP_NODELAY`` and re-arms ``TCP_QUICKACK`` after each read:
 message pair stalls ~40 ms (DESIGN §10). A client that disconnects mid-step is
 seen within ``step_watch.STEP_WATCH_PERIOD_S`` and the box holds at once; one whose
 message cannot be carried out leaves the box holding too.
+
+The protocol has no error message, and OpenSees's and OpenFresco's clients never
+notice a closed connection (their socket read loops on it at full CPU). So a
+session that is refused (remote control off or taken, no stiffness) or ended
+(a step refused or not converged, a trial not finite) is not closed: the box
+holds, control is released, and the connection stays *refused*: every request
+that expects a reply is answered with ``dataSize`` NaN (the client's analysis
+sees NaN at once), nothing moves, and it closes on DIE, a disconnect or the
+idle timeout. The reason is in gateway.log and in the connection's ``refused``
+entry of ``sessions()`` (``/api/health``). A size header the gateway cannot
+answer (no ``dataSize`` within bounds) closes the connection.
 """
 
 from __future__ import annotations
@@ -20,10 +31,14 @@ from __future__ import annotations
 import itertools
 import logging
 import socket
+import struct
 import threading
 
+import numpy as np
+
 from backend.gateway.access import AccessPolicy
-from backend.gateway.binary_protocol import (HEADER_BYTES, BinarySession, SessionAborted, SessionEnded,
+from backend.gateway.binary_protocol import (DIE, GET_DAQ_RESPONSE, GET_MASS, HEADER_BYTES, HEADER_FORMAT,
+                                             MAX_DATA_SIZE, BinarySession, SessionAborted, SessionEnded,
                                              parse_header)
 from backend.gateway.remote_box import RemoteRefused
 from backend.gateway.step_watch import ClientGoneMidStep, WatchedBox
@@ -92,7 +107,8 @@ class BinaryServer:
         """The open connections: session id, client address, steps executed (for ``/api/health``)."""
         with self._lock:
             return [{"session": sid, "client": entry["client"], "protocol": "binary",
-                     "steps": entry["session"].steps_executed if entry["session"] else 0}
+                     "steps": entry["session"].steps_executed if entry["session"] else 0,
+                     **({"refused": entry["refused"]} if entry.get("refused") else {})}
                     for sid, entry in self._connections.items()]
 
     # -- internals ---------------------------------------------------------------
@@ -127,9 +143,12 @@ class BinaryServer:
     def _serve(self, conn: socket.socket, address, session_id: str) -> None:
         client = f"{address[0]}:{address[1]}"
         opened = False
+        raw_header = message = b""
         try:
             _tune(conn)
-            header = self._read_header(conn)
+            conn.settimeout(self.policy.open_timeout_s)
+            raw_header = _read_exactly(conn, HEADER_BYTES)
+            header = self._checked_header(raw_header)
             self.box.open(client, session_id)
             opened = True
             session = BinarySession(header, self.mapping,
@@ -140,7 +159,9 @@ class BinaryServer:
             while True:
                 conn.settimeout(self.policy.idle_timeout_s)
                 _read_into(conn, buffer)
-                reply = session.handle(bytes(buffer))
+                message = bytes(buffer)
+                reply = session.handle(message)
+                message = b""
                 if reply is not None:
                     conn.settimeout(self.policy.write_timeout_s)
                     conn.sendall(reply)
@@ -148,8 +169,12 @@ class BinaryServer:
             log.info("binary gateway: %s (%s) ended the session", session_id, client)
         except (SessionAborted, RemoteRefused) as error:
             reason = getattr(error, "reason", str(error))
-            log.warning("binary gateway: %s (%s) closed: %s", session_id, client, reason)
+            log.warning("binary gateway: %s (%s) refused: %s", session_id, client, reason)
             self._hold(opened, f"binary session closed: {reason}")
+            if opened:
+                opened = False
+                self._release()
+            self._answer_refused(conn, raw_header, message, session_id, reason)
         except TimeoutError:
             log.warning("binary gateway: %s (%s) timed out (idle, or not reading)", session_id, client)
             self._hold(opened, "binary client timed out")
@@ -168,13 +193,39 @@ class BinaryServer:
             with self._lock:
                 self._connections.pop(session_id, None)
 
-    def _read_header(self, conn: socket.socket):
-        conn.settimeout(self.policy.open_timeout_s)
-        header = parse_header(_read_exactly(conn, HEADER_BYTES), self.mapping.element_dofs)
+    def _checked_header(self, raw: bytes):
+        header = parse_header(raw, self.mapping.element_dofs)
         if header.message_bytes > self.policy.max_message_bytes:
             raise SessionAborted(f"size header: messages of {header.message_bytes} bytes, the gateway "
                                  f"accepts {self.policy.max_message_bytes} at most")
         return header
+
+    def _answer_refused(self, conn: socket.socket, raw_header: bytes, message: bytes, session_id: str,
+                        reason: str) -> None:
+        """The refused connection: NaN to every request with a reply (``message`` first, the one
+        refused), until DIE, a disconnect or the idle timeout (the module docstring says why);
+        closed at once if its header gives no size to answer in."""
+        data_size = _data_size(raw_header)
+        if not 1 <= data_size <= MAX_DATA_SIZE or 8 * data_size > self.policy.max_message_bytes:
+            return
+        with self._lock:
+            self._connections[session_id]["refused"] = reason[:256]
+        buffer = bytearray(8 * data_size)
+        nan = np.full(data_size, np.nan, dtype="<f8").tobytes()
+        try:
+            while True:
+                if len(message) == len(buffer):
+                    action = np.frombuffer(message, dtype="<f8", count=1)[0]
+                    if action == DIE:
+                        return
+                    if GET_DAQ_RESPONSE <= action <= GET_MASS:
+                        conn.settimeout(self.policy.write_timeout_s)
+                        conn.sendall(nan)
+                conn.settimeout(self.policy.idle_timeout_s)
+                _read_into(conn, buffer)
+                message = bytes(buffer)
+        except (_Disconnected, OSError):
+            return
 
     def _hold(self, opened: bool, reason: str) -> None:
         if not opened:
@@ -189,6 +240,13 @@ class BinaryServer:
             self.box.close()
         except RemoteRefused as refused:
             log.error("binary gateway: could not release remote control: %s", refused.reason)
+
+
+def _data_size(raw_header: bytes) -> int:
+    """The ``dataSize`` of a size header, 0 when there is none to read."""
+    if len(raw_header) != HEADER_BYTES:
+        return 0
+    return struct.unpack(HEADER_FORMAT, raw_header)[-1]
 
 
 def _tune(conn: socket.socket) -> None:

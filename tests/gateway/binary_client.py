@@ -65,6 +65,19 @@ class BinaryClient:
         except TimeoutError:
             return False
 
+    def refused(self, timeout_s: float = 5.0) -> bool:
+        """Whether the gateway treats this connection as refused: a request answered with
+        ``dataSize`` NaN (after any replies already on their way), and DIE closes it."""
+        self.sock.settimeout(timeout_s)
+        try:
+            reply = self.ask(10)
+            while not np.all(np.isnan(reply)):
+                reply = self.reply()
+        except (ConnectionError, TimeoutError):
+            return False
+        self.send(99)
+        return self.closed_by_server(timeout_s)
+
     def close(self) -> None:
         self.sock.close()
 

@@ -1,7 +1,7 @@
 """Seeded, bounded fuzz of the binary server: garbage, truncated messages, wrong
 size headers, NaN and unknown actions, actions out of order. The server stays
-up, closes (or answers) that connection, the box never moves, and no thread or
-session is left behind."""
+up, closes that connection or answers it as refused (NaN, closed on DIE), the box
+never moves, and no thread or session is left behind."""
 
 from __future__ import annotations
 
@@ -86,9 +86,9 @@ def test_fuzzed_clients_never_move_the_box_and_the_server_stays_up(seed):
     try:
         for case in range(CASES):
             kind = rng.choice(KINDS)
-            client, server_must_close = kind(rng, server.port)
-            if server_must_close:
-                assert client.closed_by_server(), f"case {case} ({kind.__name__}) left open"
+            client, server_must_refuse = kind(rng, server.port)
+            if server_must_refuse:
+                assert client.refused(), f"case {case} ({kind.__name__}) not refused"
             client.close()
             assert wait_until(lambda: server.accepted == case + 1 and not server.sessions()), \
                 f"case {case} ({kind.__name__}) not ended"

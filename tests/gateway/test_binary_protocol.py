@@ -119,11 +119,12 @@ def test_openfresco_generic_tcp_sequence_gets_its_daq_response(box, server):
     assert len(box.steps) == 1
 
 
-def test_a_step_the_box_refuses_closes_the_session_and_holds(box, server):
+def test_a_step_the_box_refuses_ends_the_session_and_holds(box, server):
     client = BinaryClient(server.port)
     client.send(3, 0.0, 0.5)                                     # 500 mm: outside the bands
-    client.send(10)
-    assert client.closed_by_server() and _ended(server)
+    reply = client.ask(10)                                       # answered: NaN, not a hang
+    assert np.all(np.isnan(reply)) and box.session is None      # control released at once
+    assert client.refused() and _ended(server)
     assert box.steps == [] and box.holds == ["binary session closed: step refused: "
                                              "target outside the Cartesian displacement limits"]
 
@@ -132,8 +133,7 @@ def test_the_local_estop_wins(box, server):
     client = BinaryClient(server.port)
     client.send(3, 0.0, 0.001)
     box.estop()
-    client.send(10)
-    assert client.closed_by_server() and box.steps == []
+    assert client.refused() and box.steps == []
 
 
 def test_a_client_that_disconnects_mid_step_leaves_the_box_holding(box):
@@ -205,7 +205,7 @@ def test_one_remote_controller_at_a_time(box, server):
     first = BinaryClient(server.port)
     first.ask(10)
     second = BinaryClient(server.port)
-    assert second.closed_by_server()
+    assert second.refused()
     first.send(3, 0.0, 0.001)
     assert first.ask(10)[1] == pytest.approx(K_X * 0.001)
     assert box.holds == []
@@ -215,7 +215,7 @@ def test_one_remote_controller_at_a_time(box, server):
 def test_remote_control_off_refuses_the_session(server):
     server.box.remote_enabled = False
     client = BinaryClient(server.port)
-    assert client.closed_by_server() and _ended(server)
+    assert client.refused() and _ended(server)
     assert server.box.steps == [] and server.box.holds == []
 
 
@@ -278,7 +278,7 @@ def test_out_of_order_actions_move_nothing_and_answer_from_where_the_box_is(box,
 def test_a_session_after_a_bad_one_works(box, server):
     bad = BinaryClient(server.port)
     bad.send(float("nan"))
-    assert bad.closed_by_server() and _ended(server)
+    assert bad.refused() and _ended(server)
     good = BinaryClient(server.port)
     good.send(3, 0.0, 0.001)
     assert good.ask(10)[1] == pytest.approx(K_X * 0.001)
