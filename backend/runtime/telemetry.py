@@ -294,8 +294,8 @@ class TelemetryHub:
                 self._reader = None
             try:
                 self._reader = SharedStateReader.attach(self.shm_name)
-            except (FileNotFoundError, SharedStateError):
-                return None
+            except (FileNotFoundError, SharedStateError, ValueError):     # ValueError: a segment being
+                return None                                                  # created, not sized yet
             return self._reader
 
     def _period_s(self) -> float:

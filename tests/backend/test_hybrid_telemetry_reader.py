@@ -5,6 +5,7 @@ through ``TelemetryHub.reader()``; when the worker restarts, whichever asks firs
 re-attaches and closes the old reader under the other. The reading task must live
 through that (a closed reader says so, ``ReaderClosedError``; the task reads again
 next period), and a thread holding the old reader must get that error, not a crash.
+Nor may it die of the new worker's segment read before it is sized (empty).
 """
 
 from __future__ import annotations
@@ -102,3 +103,25 @@ def test_the_reading_task_lives_through_readers_closed_under_it_and_a_worker_res
     finally:
         closing.set()
         first.close()
+
+
+def test_a_segment_still_being_created_is_not_attached_and_the_task_goes_on(name):
+    """A restarted worker creates its segment, then sizes it: read in between, it is empty."""
+    from pathlib import Path
+
+    segment = Path("/dev/shm") / name
+    segment.touch()
+    hub = TelemetryHub(name, read_rate_hz=100.0)
+
+    async def scenario():
+        task = asyncio.ensure_future(hub.run())
+        await asyncio.sleep(0.5)
+        assert not task.done(), task.exception() if task.done() else None
+        task.cancel()
+
+    try:
+        assert hub.reader() is None
+        asyncio.run(scenario())
+    finally:
+        segment.unlink()
+        hub.close()

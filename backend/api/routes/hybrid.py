@@ -88,7 +88,8 @@ def pause_run(hybrid_run_id: HybridRunId, request: Request, session: SessionDep,
 
 @router.post("/runs/{hybrid_run_id}/resume")
 def resume_run(hybrid_run_id: HybridRunId, request: Request, session: SessionDep, user: ControllingUser) -> dict:
-    """A paused run goes on; an interrupted one from its last committed step."""
+    """A paused run goes on; an interrupted or halted one is rebuilt from its last committed step,
+    its boxes brought back to where that step left them first."""
     return _engine(request).resume(session, user, hybrid_run_id)
 
 
