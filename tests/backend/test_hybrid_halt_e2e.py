@@ -34,7 +34,7 @@ CONTROL_ERROR_M = DEFAULT_TOLERANCE_M[0] / DISPLACEMENT_SCALE
 
 
 def _model() -> dict:
-    """``test_hybrid_resume``'s SDOF with El Centro ×10: about 2 mm at the box (the column
+    """``test_hybrid_resume``'s SDOF with El Centro ×10: 7.3 mm, 1.5 mm at the box (the column
     elastic), and steps of up to ~0.1 mm there (a limit can fall between two, far from both)."""
     model = _resume_model()
     model["ground_motion"]["components"][0]["scale"] = 10.0
