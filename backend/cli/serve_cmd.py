@@ -137,6 +137,7 @@ def run(args) -> int:
     from backend.api.body_limit import MAX_BODY_BYTES
     from backend.api.connection_limits import LimitedHttpToolsProtocol
     from backend.app import create_app
+    from backend.core import scheduling
     from backend.core.config import Settings
     from backend.db.session import DatabaseDamaged, check_database
     from backend.gateway.mapping import load_mapping
@@ -165,6 +166,10 @@ def run(args) -> int:
     gateway = None if args.no_gateway else {"host": args.gateway_host, "gateway_port": args.gateway_port,
                                             "openfresco_port": args.openfresco_port,
                                             "openfresco_map": args.openfresco_map, "allow": args.gateway_allow}
+    # Before the server starts a thread or a child (they inherit it): a step's path must not
+    # queue behind the machine's other work (backend.core.scheduling).
+    taken = scheduling.raise_priority(0, scheduling.NICE_RAISE)
+    print(f"scheduling: {taken}", flush=True)
     app = create_app(settings, gateway=gateway, remote_control=args.remote_control)
     # Everything imported so far lives as long as the server: out of the collector's
     # sight, so that a full collection under load walks only what requests made

@@ -7,6 +7,8 @@ backend's gateway link, ``--backend-link``, with the per-start token from the
 environment variable ``LBCB_OM_GATEWAY_TOKEN``: never on the command line, which
 ``ps`` shows). Every second it reports its open connections to the backend, for
 ``/api/health``.
+It runs at ``SCHED_FIFO`` below the worker's loop and channel, else 10 steps of niceness higher,
+else normally, as permitted (``backend.core.scheduling``).
 SIGTERM stops it with status 0 (the open sessions end: the box holds), and so
 does the death of the backend that started it (a restarted backend starts its own).
 
@@ -28,6 +30,7 @@ import threading
 import time
 from pathlib import Path
 
+from backend.core import scheduling
 from control_worker.processes import terminate
 
 log = logging.getLogger(__name__)
@@ -75,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"python -m backend.gateway: {exc}", file=sys.stderr)
         return 2
+    # Before any thread starts: they all inherit it (the servers' and the link's).
+    log.info("scheduling: %s", scheduling.raise_priority(scheduling.GATEWAY_FIFO_PRIORITY, scheduling.NICE_RAISE))
     asyncio.run(_serve(args, token, policy))
     return 0
 
