@@ -27,7 +27,8 @@ def add_parser(subparsers) -> None:
                         help="real-time benchmarks: 'loop' runs this long, 'telemetry' measures each "
                              "client count for a sixth of it, 'estop' takes one e-stop per 3 s of it "
                              "quiet and as many flooded, 4-40, 'dashboard' counts chart updates for a "
-                             "sixth of it, 'gateway' takes 20 steps per second of it, 20-1000 (default 60)")
+                             "sixth of it, 'gateway' takes 20 steps per second of it, 20-1000, each "
+                             "quiet and again under load (default 60)")
     parser.set_defaults(run=run)
 
 

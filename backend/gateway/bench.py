@@ -20,6 +20,13 @@ Two sets of figures:
   box moves (the audit row's fsync'd commit, the worker's reply) is hidden
   behind the motion, as behind any real ramp; ``*_step_p50_ms`` and
   ``motion_p50_ms`` give the two terms.
+- ``*_overhead_loaded_*``, ``*_step_loaded_*``, ``motion_loaded_p50_ms``: the same sessions
+  again on the same served box while :data:`LOAD_PROCESSES` processes spin at nice 0
+  (:class:`CpuLoad`); the load is stated beside them (``load_processes``, ``load_nice``,
+  ``load_cpus_busy``: the CPUs they kept busy, ``load_runnable_mean``: the machine's run
+  queue, sampled, ``load_average_loaded``) and :func:`check_load` refuses the figures if it
+  did not happen. ``served_scheduling`` is how the kernel schedules the served processes
+  (``backend.core.scheduling`` raises the gateway and the backend where permitted).
 - ``*_protocol_*``: both servers in this process in front of a box whose step
   lands at once, so only what the protocols add (parsing, mapping, sockets,
   threads) is measured; the time inside the box's ``step`` is subtracted.
@@ -29,7 +36,8 @@ Each set's percentiles are "over ``steps`` steps" only if the steps were made
 alone) completed every step asked and each step reached the box (the served
 box's journal stored one moving step per step, the instant box was stepped
 once per step); otherwise :class:`BenchmarkConditionNotMet` is raised. The
-benchmark has one client per protocol at a time, none concurrent.
+benchmark has one client per protocol at a time, none concurrent. The served backend
+starts at nice 0 whatever the benchmark runs at: the figures are of its default priority.
 """
 
 from __future__ import annotations
@@ -44,6 +52,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -71,6 +80,19 @@ RAMP_TIME_S = 0.1
 _HEADER = (2, 2, 2, 0, 1, 0, 0, 0, 2, 0, 256)
 _BINARY_STEP = (3, 13, 14, 10, 14, 13, 3, 5)
 _REPLYING = frozenset(range(6, 16))
+
+#: The load of the loaded figures: this many processes that only spin, at nice 0 (the
+#: default priority), each until the benchmark ends them, it ends or :data:`LOAD_MAX_S` passed.
+LOAD_PROCESSES = 4
+LOAD_MAX_S = 600.0
+#: The loaded figures count if, over the loaded sessions, the spinning processes used at least
+#: this fraction of min(LOAD_PROCESSES, CPUs) (they ran: the served stack and the machine's other
+#: work take the rest) and the machine's run queue held on average at least LOAD_PROCESSES
+#: runnable tasks (sampled every LOAD_SAMPLE_S).
+LOAD_BUSY_FLOOR = 0.1
+LOAD_SAMPLE_S = 0.1
+_SPIN = ("import os, time\nparent, end = os.getppid(), time.monotonic() + {limit}\n"
+         "while time.monotonic() < end and os.getppid() == parent:\n    pass\n")
 
 
 class _VirtualClockBox:
@@ -118,23 +140,25 @@ def check_steps(session: str, asked: int, completed: int, reached: int | None = 
             f"the gateway's {session} figures are not over {asked} steps", figures)
 
 
-def gateway(steps: int = 300) -> dict:
+def gateway(steps: int = 300, load_processes: int = LOAD_PROCESSES) -> dict:
     """Per-step overhead of the text and binary protocols, ms (p50, p95), through
-    the whole stack and for the protocol layers alone; :func:`check_steps` for each session."""
+    the whole stack, quiet and under ``load_processes`` busy processes (:class:`CpuLoad`),
+    and for the protocol layers alone; :func:`check_steps` for each session, :func:`check_load`
+    for the loaded ones."""
     if steps < 10:
         raise ValueError("steps must be at least 10")
+    if load_processes < 1:
+        raise ValueError("load_processes must be at least 1")
     figures = {"steps": steps}
     with _ServedBox() as served:
-        text_steps = served.text_steps(steps)
-        check_steps("text (served)", steps, len(text_steps), figures=figures)
-        text_motions = served.motions(steps, "text (served)", figures)
-        binary_steps = served.binary_steps(steps)
-        check_steps("binary (served)", steps, len(binary_steps), figures=figures)
-        binary_motions = served.motions(steps, "binary (served)", figures)
-    figures.update(_percentiles("overhead", list(np.subtract(text_steps, text_motions)),
-                                list(np.subtract(binary_steps, binary_motions))))
-    figures.update(_percentiles("step", text_steps, binary_steps))
-    figures["motion_p50_ms"] = round(float(np.median(text_motions + binary_motions)) * 1e3, 3)
+        figures["served_scheduling"] = served.scheduling()
+        figures.update(_served_figures(served, steps, "", figures))
+        with CpuLoad(load_processes) as load:
+            loaded = _served_figures(served, steps, "_loaded", figures)
+            load_figures = load.figures()
+        figures.update(loaded)
+        figures.update(load_figures)
+        check_load(load_figures, figures)
     box = _VirtualClockBox()
     text_protocol = _text_overheads(steps, box)
     check_steps("text (protocol)", steps, len(text_protocol), box.steps, figures)
@@ -143,6 +167,120 @@ def gateway(steps: int = 300) -> dict:
     check_steps("binary (protocol)", steps, len(binary_protocol), box.steps, figures)
     figures.update(_percentiles("protocol", text_protocol, binary_protocol))
     return figures
+
+
+def _served_figures(served: "_ServedBox", steps: int, suffix: str, figures: dict) -> dict:
+    """The served box's text and binary sessions of ``steps`` steps each: the ``overhead`` and
+    ``step`` percentiles and ``motion_p50_ms``, each key ending in ``suffix`` before ``_ms``."""
+    condition = " under load" if suffix else ""
+    text_steps = served.text_steps(steps)
+    check_steps(f"text (served{condition})", steps, len(text_steps), figures=figures)
+    text_motions = served.motions(steps, f"text (served{condition})", figures)
+    binary_steps = served.binary_steps(steps)
+    check_steps(f"binary (served{condition})", steps, len(binary_steps), figures=figures)
+    binary_motions = served.motions(steps, f"binary (served{condition})", figures)
+    served_figures = {**_percentiles(f"overhead{suffix}", list(np.subtract(text_steps, text_motions)),
+                                     list(np.subtract(binary_steps, binary_motions))),
+                      **_percentiles(f"step{suffix}", text_steps, binary_steps)}
+    served_figures[f"motion{suffix}_p50_ms"] = round(float(np.median(text_motions + binary_motions)) * 1e3, 3)
+    return served_figures
+
+
+def _at_nice_zero() -> None:
+    """In the child before exec: nice 0 whatever the bench runs at (refused above it without the
+    privilege: the load is then weaker, and :func:`check_load` says so if too weak)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+    except OSError:
+        pass
+
+
+def _cpu_s(pid: int) -> float:
+    """User and system CPU time of process ``pid``, s (0 once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class CpuLoad:
+    """``processes`` processes that spin at nice 0 while the block runs, each ending by itself
+    should the block never end (its parent gone, or after :data:`LOAD_MAX_S`); :meth:`figures`
+    says how much CPU they got. Stopped (killed) on exit."""
+
+    def __init__(self, processes: int):
+        self.processes = processes
+        self.children: list[subprocess.Popen] = []
+        self.runnable: list[int] = []
+        self._stopping = threading.Event()
+        self._sampler = threading.Thread(target=self._sample, name="load-sampler", daemon=True)
+
+    def __enter__(self):
+        code = _SPIN.format(limit=LOAD_MAX_S)
+        try:
+            for _ in range(self.processes):
+                self.children.append(subprocess.Popen([sys.executable, "-c", code], preexec_fn=_at_nice_zero,
+                                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL))
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        self.started = time.monotonic()
+        self.cpu_at_start = sum(_cpu_s(child.pid) for child in self.children)
+        self._sampler.start()
+        return self
+
+    def _sample(self) -> None:
+        while not self._stopping.wait(LOAD_SAMPLE_S):
+            self.runnable.append(_runnable())
+
+    def figures(self) -> dict:
+        """``load_processes``, their ``load_nice``, ``load_window_s`` (since the block began),
+        ``load_cpus_busy`` (CPU s they got per s of it), ``load_runnable_mean`` (the machine's
+        runnable tasks, sampled), ``load_average_loaded`` (1, 5, 15 min, as the loaded sessions end)."""
+        window_s = time.monotonic() - self.started
+        cpu_s = sum(_cpu_s(child.pid) for child in self.children) - self.cpu_at_start
+        nice = sorted({_nice(child.pid) for child in self.children})
+        return {"load_processes": self.processes, "load_nice": nice[0] if len(nice) == 1 else nice,
+                "load_window_s": round(window_s, 1), "load_cpus_busy": round(cpu_s / window_s, 2),
+                "load_runnable_mean": round(float(np.mean(self.runnable)), 1) if self.runnable else 0.0,
+                "load_average_loaded": [round(x, 2) for x in os.getloadavg()]}
+
+    def __exit__(self, *exc) -> None:
+        self._stopping.set()
+        if self._sampler.is_alive():
+            self._sampler.join()
+        for child in self.children:
+            child.kill()
+        for child in self.children:
+            child.wait(timeout=10)
+
+
+def _runnable() -> int:
+    """The machine's runnable tasks now (``procs_running`` of /proc/stat)."""
+    for line in Path("/proc/stat").read_text().splitlines():
+        if line.startswith("procs_running "):
+            return int(line.split()[1])
+    return 0
+
+
+def _nice(pid: int) -> int | None:
+    try:
+        return os.getpriority(os.PRIO_PROCESS, pid)
+    except OSError:
+        return None
+
+
+def check_load(load: dict, figures: dict | None = None) -> None:
+    """Raise :class:`BenchmarkConditionNotMet` (with ``figures``) unless, through the loaded
+    sessions, the spinning processes kept at least ``LOAD_BUSY_FLOOR`` of min(their count, the
+    CPUs) busy and the run queue held at least as many runnable tasks as they are, on average."""
+    floor = round(LOAD_BUSY_FLOOR * min(load["load_processes"], os.cpu_count() or 1), 2)
+    require([f"the {load['load_processes']} spinning processes kept {load['load_cpus_busy']} CPUs busy, "
+             f"fewer than {floor}" if not load["load_cpus_busy"] >= floor else "",
+             f"{load['load_runnable_mean']} tasks runnable on average, fewer than {load['load_processes']}"
+             if not load["load_runnable_mean"] >= load["load_processes"] else ""],
+            "the gateway's loaded figures are not of a loaded machine", figures)
 
 
 def _percentiles(name: str, text: list[float], binary: list[float]) -> dict:
@@ -181,7 +319,8 @@ class _ServedBox:
              "--port", str(self.port), "--clock", "virtual", "--remote-control",
              "--gateway-port", str(self.text_port), "--openfresco-port", str(self.binary_port),
              *self.ARGS],
-            env=env, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
+            env=env, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True,
+            preexec_fn=_at_nice_zero)            # the figures are of a backend at its default priority
         try:
             self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=30)
             self._until(lambda: (lambda h: h["status"] == "ok" and h["gateway"]["state"] == "running")(
@@ -209,6 +348,14 @@ class _ServedBox:
         stop_plant(supervisor.plant_link)
         self.log.close()
         shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def scheduling(self) -> dict:
+        """How the served processes are scheduled, as the kernel has it: ``serve``, its
+        ``gateway`` and its ``worker`` (policy and priority, or nice)."""
+        supervisor = WorkerSupervisor(self.settings)
+        pids = {"serve": self.process.pid, "gateway": self.http.get("/api/health").json()["gateway"].get("pid"),
+                "worker": supervisor._running_worker()}
+        return {name: _policy(pid) for name, pid in pids.items()}
 
     def _command(self, method: str, **params):
         response = self.http.post(f"/api/commands/{method}", json=params)
@@ -260,6 +407,19 @@ class _ServedBox:
     def binary_steps(self, steps: int) -> list[float]:
         with socket.create_connection(("127.0.0.1", self.binary_port), timeout=60.0) as sock:
             return _binary_session(sock, steps, None)
+
+
+def _policy(pid: int | None) -> str:
+    """``"SCHED_FIFO 30"``, or ``"nice -10"`` (normal scheduling), for process ``pid``."""
+    if pid is None:
+        return "not running"
+    try:
+        policy = os.sched_getscheduler(pid)
+        if policy == os.SCHED_FIFO:
+            return f"SCHED_FIFO {os.sched_getparam(pid).sched_priority}"
+        return f"nice {os.getpriority(os.PRIO_PROCESS, pid)}"
+    except OSError:
+        return "gone"
 
 
 def _free_port() -> int:
