@@ -13,6 +13,7 @@ on a quiet machine.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -31,7 +32,7 @@ from control_worker.benchmark_conditions import require
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import preset
 from control_worker.kinematics import Kinematics
-from control_worker.scenarios import run_scenario, scenario, start_box
+from control_worker.scenarios import iter_scenario, scenario, start_box
 from control_worker.simulation.config import SimulatedBoxConfig, SpecimenModel
 from control_worker.simulation.plant_process import stop as stop_plant
 from control_worker.simulation.specimens import make_specimen
@@ -162,19 +163,33 @@ def specimens(calls: int = 20_000, repeats: int = 5) -> dict:
     return {**figures, "calls": calls}
 
 
-def mixed_mode(scenario_name: str = "rc-pier-lateral-axial") -> dict:
-    """The RC pier protocol of Fig. 5.13: load iterations per step and the worst
-    |load error| / tolerance over the steps (≤ 1 when every step converged)."""
+#: The mixed-mode benchmark's targets (report Fig. 5.13 with the protocol's tolerances):
+#: iterative ramps per step, mean and max, on every run of one commit.
+MIXED_MODE_TARGETS = {"mean_iterations": 1.3, "max_iterations": 3}
+
+
+def mixed_mode(scenario_name: str = "rc-pier-lateral-axial", seed: int = 0, steps: int | None = None) -> dict:
+    """The RC pier protocol of Fig. 5.13: load iterations (iterative ramps) per step and the
+    worst |load error| / tolerance over the steps (≤ 1 when every step converged), over the
+    first ``steps`` steps (None: all).
+
+    Every figure but ``wall_s`` is of the virtual clock and the sensor noise of ``seed``: the
+    same on every run of one commit, compiled kernels or references alike (nothing in the
+    scenario reads the wall clock, a thread or an unseeded generator).
+    ``wall_s`` is the run's wall-clock time, for information only."""
     chosen = scenario(scenario_name)
     start = time.perf_counter()
-    steps = run_scenario(scenario_name)
+    results = list(itertools.islice(iter_scenario(scenario_name, seed), steps))
     elapsed = time.perf_counter() - start
-    iterations = [s.iterations for s in steps]
+    iterations = [s.iterations for s in results]
     tolerance = np.array(chosen.mixed.load_tolerance)
-    ratio = max(float(np.max(np.abs(s.load_error) / tolerance)) for s in steps)
-    return {"mean_iterations": round(float(np.mean(iterations)), 2),
+    ratio = max(float(np.max(np.abs(s.load_error) / tolerance)) for s in results)
+    return {"scenario": scenario_name, "seed": seed, "kernels": _kernels(),
+            "mean_iterations": round(float(np.mean(iterations)), 2),
             "max_iterations": max(iterations), "max_load_error_ratio": round(ratio, 3),
-            "steps": len(steps), "ramps": sum(len(s.ramps) for s in steps),
+            "steps": len(results), "ramps": sum(len(s.ramps) for s in results),
+            "target_mean_iterations": MIXED_MODE_TARGETS["mean_iterations"],
+            "target_max_iterations": MIXED_MODE_TARGETS["max_iterations"],
             "wall_s": round(elapsed, 1)}
 
 
