@@ -9,11 +9,11 @@ refusal is a :class:`backend.gateway.remote_box.RemoteRefused` (the
 
 The control worker may restart under a step (it was killed, it crashed): the
 supervisor starts a new one, holding, and the telemetry hub re-attaches to its
-shared memory, closing the reader a step's wait may still hold. A read from a
-closed reader is made once more from the hub's present reader; a step during which
-the worker process changed (:class:`WorkerWatch`), or whose second read fails too,
-is refused with "the control worker restarted; the box holds": the new worker
-knows nothing of the step, so its snapshot must never end it as converged.
+shared memory, closing the reader a step's wait may still hold (a read from it is
+made once more from the hub's present reader: ``remote_control``'s snapshot). A
+step during which the worker process changed (:class:`WorkerWatch`) is refused
+with "the control worker restarted; the box holds": the new worker knows nothing
+of the step, so its snapshot must never end it as converged.
 """
 
 from __future__ import annotations
@@ -24,20 +24,12 @@ from collections.abc import Callable
 from backend.gateway.remote_box import RemoteRefused, StepResult
 from backend.hybrid.simulated_site import simulated_site_factory
 from backend.services import remote_control
-from control_worker.worker.shared_state import ReaderClosedError
 
 #: The words of a step the control worker's restart ended.
 WORKER_RESTARTED = "the control worker restarted; the box holds"
 #: How long a step the worker's connection dropped under waits for the supervisor to see
 #: whether the process ended, s (its socket closes a moment before it can be reaped).
 WORKER_EXIT_SETTLE_S = 2.0
-
-
-class WorkerRestarted(remote_control.RemoteRefused):
-    """The control worker restarted (or its shared memory went) while a step was under way."""
-
-    def __init__(self):
-        super().__init__(WORKER_RESTARTED)
 
 
 class WorkerWatch:
@@ -48,7 +40,8 @@ class WorkerWatch:
     supervisor
         The backend's ``WorkerSupervisor`` (``pid``, ``state``), or None when the backend
         does not manage the worker: then any re-attach of the telemetry reader during
-        the step counts as a restart (the box holds rather than guess).
+        the step (``reattached``, :class:`_StepTelemetry`) counts as a restart (the box
+        holds rather than guess).
     """
 
     def __init__(self, supervisor):
@@ -72,36 +65,23 @@ class WorkerWatch:
         return True
 
 
-class _Reading:
-    """One snapshot read from the hub's reader; a reader the hub closed meanwhile (it
-    re-attached) is replaced once by the hub's present one."""
-
-    def __init__(self, hub, reader, watch: WorkerWatch):
-        self.hub, self.reader, self.watch = hub, reader, watch
-
-    def snapshot(self, names=None) -> dict:
-        try:
-            return self.reader.snapshot(names=names)
-        except ReaderClosedError:
-            self.watch.reattached = True
-            again = self.hub.reader()
-            if again is None or self.watch.restarted():
-                raise WorkerRestarted() from None
-            try:
-                return again.snapshot(names=names)
-            except ReaderClosedError:
-                raise WorkerRestarted() from None
-
-
 class _StepTelemetry:
-    """The telemetry hub as one step reads it (:class:`_Reading`)."""
+    """The telemetry hub as one step reads it: notes (``watch.reattached``) when the hub
+    hands out another reader than the step's first (it re-attached: the worker may have
+    restarted)."""
 
     def __init__(self, hub, watch: WorkerWatch):
         self.hub, self.watch = hub, watch
+        self._first = None
 
     def reader(self):
         reader = self.hub.reader()
-        return None if reader is None else _Reading(self.hub, reader, self.watch)
+        if reader is not None:
+            if self._first is None:
+                self._first = reader
+            elif reader is not self._first:
+                self.watch.reattached = True
+        return reader
 
 
 class _StepState:
@@ -162,15 +142,15 @@ class LocalSite:
             params = remote_control.step_params(target, modes, self.ramp_hold)
             answer = remote_control.step_until_ended(state, params, withdrawn)
             if watch.restarted():           # the new worker's snapshot said idle: not this step's end
-                raise WorkerRestarted()
+                remote_control.refuse(WORKER_RESTARTED)
         except remote_control.RemoteRefused as exc:
-            raise RemoteRefused(WORKER_RESTARTED if self._restarted(exc, watch) else str(exc)) from None
+            raise RemoteRefused(WORKER_RESTARTED if self._restarted(watch) else str(exc)) from None
         return StepResult(measured=answer["measured"], loads=answer["loads"], converged=answer["converged"])
 
-    def _restarted(self, refusal: remote_control.RemoteRefused, watch: WorkerWatch) -> bool:
-        """Whether ``refusal`` came of the worker's restart: said so, or the worker process
-        ended under the step (its connection dropped, and the supervisor then sees it gone)."""
-        if isinstance(refusal, WorkerRestarted) or watch.restarted():
+    def _restarted(self, watch: WorkerWatch) -> bool:
+        """Whether a refused step came of the worker's restart: the worker process changed or
+        ended under it (its connection dropped, and the supervisor then sees it gone)."""
+        if watch.restarted():
             return True
         return not self.state.bridge.connected and watch.restarted_after(WORKER_EXIT_SETTLE_S)
 

@@ -824,5 +824,21 @@ def test_a_reader_closed_again_after_the_re_attach_fails_the_step_in_words():
     state.supervisor = Supervisor()
     with pytest.raises(RemoteRefused) as refused:
         site.step([1e-4, 0, 0, 0, 0, 0], ["displacement"] * 6)
-    assert refused.value.reason == "the control worker restarted; the box holds"
+    assert refused.value.reason.startswith("the control worker restarted or stalled")
     assert state.bridge.sent() == []                                        # refused before the step went
+
+
+def test_without_a_supervisor_a_re_attach_under_the_step_counts_as_a_restart():
+    from backend.gateway.remote_box import RemoteRefused
+
+    site, state = _local_site(phases=["ramp", "hold"])
+    worker = state.bridge
+
+    class Reattached:                              # the hub's new reader, on another worker's segment
+        def snapshot(self, names=None):
+            return worker.snapshot(names)
+
+    state.telemetry = Hub(worker, worker, Reattached())          # check, first wait, then re-attached
+    with pytest.raises(RemoteRefused) as refused:
+        site.step([1e-4, 0, 0, 0, 0, 0], ["displacement"] * 6)
+    assert refused.value.reason == "the control worker restarted; the box holds"
