@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.gateway.remote_box import StepResult
+from backend.gateway.remote_box import RemoteRefused, StepResult
 from backend.hybrid.alpha_os import AlphaOS
-from backend.hybrid.coordinator import HybridSimulation, HybridStepFailed, StepRecord, build_simulation, run
+from backend.hybrid.coordinator import (HybridSimulation, HybridStepFailed, SiteStepFailed, StepRecord,
+                                       build_simulation, run)
 from backend.hybrid.model_file import parse_model
 from control_worker.simulation.specimens import make_specimen
 
@@ -212,13 +213,18 @@ def test_an_experimental_substructure_needs_a_site():
 
 
 class SpringSite:
-    """An ExperimentalSite that is an exact linear spring: lands on every target."""
+    """An ExperimentalSite that is an exact linear spring: lands on every target (refuses
+    them while ``refusing`` says why)."""
 
     def __init__(self, k):
         self.k, self.steps, self.closed = np.asarray(k), 0, False
+        self.targets, self.refusing = [], None
 
     def step(self, target, modes):
+        if self.refusing:
+            raise RemoteRefused(self.refusing)
         self.steps += 1
+        self.targets.append(list(target))
         loads = self.k @ np.asarray(target)
         return StepResult(measured=list(target), loads=loads.tolist(), converged=True)
 
@@ -259,6 +265,70 @@ def test_an_experimental_site_through_the_factory_and_resume_without_replay():
     resumed.restore(first.state(), history)
     assert sites[-1].steps == 0
     np.testing.assert_allclose(displacements(history + run(resumed)), displacements(records), rtol=0, atol=1e-15)
+
+
+def _spring_model(steps: int = 100):
+    spec = {"name": "spring", "kind": "experimental", "dofs": ["x"],
+            "mapping": {"transform": {"x": [1.0]}, "displacement_scale": 0.5},
+            "site": {"kind": "simulated", "specimen": {"kind": "linear-beam-column"}}}
+    return sdof(stiffness=[[0.0]], substructures=[spec], integrator={"dt_s": 0.01, "alpha": -0.1, "steps": steps})
+
+
+def test_a_resumed_simulation_first_brings_its_sites_back_to_the_last_committed_target():
+    stiffness = np.diag([2.0e6, 1, 1, 1, 1, 1])
+    sites = []
+
+    def factory(site_model, sub_model):
+        sites.append(SpringSite(stiffness))
+        return sites[-1]
+
+    model = _spring_model()
+    first = build_simulation(model, factory)
+    history = run(first, should_stop=lambda: first.index >= 40)
+    resumed = build_simulation(model, factory)
+    resumed.restore(first.state(), history)
+    resumed.return_sites()
+    assert sites[-1].targets == [history[-1].substructures["spring"]["target"]]      # s_d·x̃ of step 40
+    assert resumed.index == 40 and resumed.step().index == 41
+    fresh = build_simulation(model, factory)                      # before the first step: to the zero target
+    fresh.return_sites()
+    assert sites[-1].targets == [[0.0] * 6]
+
+
+def test_a_site_that_refuses_the_step_back_fails_it_at_the_site_and_changes_nothing():
+    stiffness = np.diag([2.0e6, 1, 1, 1, 1, 1])
+    site = SpringSite(stiffness)
+    model = _spring_model()
+    first = build_simulation(model, lambda *_: SpringSite(stiffness))
+    history = run(first, should_stop=lambda: first.index >= 10)
+    resumed = build_simulation(model, lambda *_: site)
+    resumed.restore(first.state(), history)
+    state = resumed.state()
+    site.refusing = "step increment beyond the limits: x by 0.02"
+    with pytest.raises(SiteStepFailed, match="spring: the site refused the step back to the last committed "
+                                             "target: step increment beyond the limits"):
+        resumed.return_sites()
+    with pytest.raises(SiteStepFailed, match="spring: the site refused the step: step increment"):
+        resumed.step()
+    assert resumed.state() == state
+
+
+def test_a_site_lost_fails_the_step_at_the_site_a_numerical_models_error_not(monkeypatch):
+    model = sdof(integrator={"dt_s": 0.01, "alpha": -0.1, "steps": 50})
+    lost = HybridSimulation(model, [Flaky(fail_at=2)])         # not numerical: its own error is the site's
+    lost.step()
+    with pytest.raises(SiteStepFailed, match="flaky: ConnectionResetError"):
+        lost.step()
+    simulation = build_simulation(parse_model(two_piers(steps=5)))
+    pier = simulation.substructures[0]
+
+    def broken(d):
+        raise ZeroDivisionError("the model's own error")
+
+    monkeypatch.setattr(pier, "restoring_force", broken)
+    with pytest.raises(HybridStepFailed, match="pier-1: ZeroDivisionError") as failed:
+        simulation.step()
+    assert not isinstance(failed.value, SiteStepFailed)              # the same step would fail again
 
 
 def test_records_round_trip_through_json():
