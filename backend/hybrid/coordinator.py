@@ -140,12 +140,17 @@ class HybridSimulation:
         Raises
         ------
         HybridStepFailed
-            The run is over, or a substructure refused or failed; the integrator
-            commits nothing (substructures that already moved stay where they are).
+            The run is over, the integration diverged (a predictor not finite: nothing
+            is sent to a site), or a substructure refused or failed (``SiteStepFailed``
+            when the cause is at a site); the integrator commits nothing (substructures
+            that already moved stay where they are).
         """
         if self.done:
             raise HybridStepFailed(f"the run is over: all {self.total_steps} steps are committed")
         x_pred, _ = self.integrator.predict()
+        if not np.all(np.isfinite(x_pred)):
+            raise HybridStepFailed(f"the integration diverged: the predictor displacement of step {self.index + 1} "
+                                   "is not finite (the same state would diverge again)")
         r_pred = self._predictor_force(x_pred)
         next_index = self.index + 1
         self.integrator.correct(r_pred, self.ground.force(next_index))

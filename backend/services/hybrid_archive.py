@@ -18,9 +18,9 @@ coordinator's state (``hybrid_runs.state``), both in one transaction
 (a limit, the control worker restarted, a remote station gone, the operator lost
 control); the box holds, the error says which step, which substructure and why,
 and once the cause is fixed the run resumes from its last committed step.
-``failed`` is final: a numerical substructure failed (its model would fail the
-same way again), an error of the backend itself, or a site failure in a run that
-cannot be rebuilt (:func:`not_rebuildable`).
+``failed`` is final: the integration diverged or a numerical substructure failed
+(the same step would fail the same way again), an error of the backend itself, or
+a site failure in a run that cannot be rebuilt (:func:`not_rebuildable`).
 
 Ground-motion records are read only from the shipped examples
 (:data:`EXAMPLES_DIR`) and the data folder's ``ground-motions/`` (relative paths

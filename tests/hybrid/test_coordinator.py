@@ -331,6 +331,16 @@ def test_a_site_lost_fails_the_step_at_the_site_a_numerical_models_error_not(mon
     assert not isinstance(failed.value, SiteStepFailed)              # the same step would fail again
 
 
+def test_a_diverged_integration_fails_before_any_site_is_asked():
+    site = SpringSite(np.diag([2.0e6, 1, 1, 1, 1, 1]))
+    simulation = build_simulation(_spring_model(), lambda *_: site)
+    simulation.step()
+    simulation.integrator.velocity = np.array([np.inf])
+    with pytest.raises(HybridStepFailed, match="diverged") as failed:
+        simulation.step()
+    assert not isinstance(failed.value, SiteStepFailed) and site.steps == 1
+
+
 def test_records_round_trip_through_json():
     simulation = build_simulation(parse_model(two_piers(steps=5)))
     record = simulation.step()
