@@ -27,8 +27,9 @@ OpenSees would (DESIGN §7). Both classes are ``ExperimentalSite``\\ s
   rest there is at its zero). A step is setTrialResponse (3), getDaqResponse
   (6, which executes it and answers the measured displacement and force) and
   commitState (5). The binary protocol carries no reason: a step the remote
-  gateway refuses ends the session (the box holds) and raises
-  ``RemoteRefused``; the site is closed from then on.
+  gateway refuses ends the session (the box holds; the gateway closes it, or
+  answers it NaN until DIE) and raises ``RemoteRefused``; the site sends DIE and
+  is closed from then on.
 """
 
 from __future__ import annotations
@@ -55,6 +56,10 @@ _AXIS_NAMES = {index: name for name, index in AXES.items()}
 #: The binary size header of a six-DOF element: trial displacements in; displacements
 #: and forces out; 36 float64 per message (a 6×6 stiffness).
 _BINARY_HEADER = (DOF_COUNT, 0, 0, 0, 0, DOF_COUNT, 0, 0, DOF_COUNT, 0, DOF_COUNT * DOF_COUNT)
+#: Why a binary session ended: the gateway closed it, or answers it NaN (it does until DIE).
+_BINARY_SESSION_ENDED = ("the binary gateway ended the session (the remote box holds): a step it refused or could "
+                         "not carry out, remote control off or taken, or a map that is not the identity over six "
+                         "DOFs")
 
 
 def _checked(target, modes) -> tuple[list[float], list[str]]:
@@ -295,14 +300,16 @@ class BinaryProtocolSite:
                 n = self._sock.recv_into(view[got:])
                 if n == 0:
                     self._drop()
-                    raise RemoteRefused("the binary gateway ended the session (the remote box holds): "
-                                        "a step it refused or could not carry out, remote control off "
-                                        "or taken, or a map that is not the identity over six DOFs")
+                    raise RemoteRefused(_BINARY_SESSION_ENDED)
                 got += n
         except OSError as error:
             self._drop()
             raise RemoteRefused(f"the binary gateway did not answer ({error})") from None
-        return np.frombuffer(bytes(reply), dtype="<f8")
+        values = np.frombuffer(bytes(reply), dtype="<f8")
+        if np.all(np.isnan(values)):        # a session it refused or ended: NaN to every request until DIE
+            self.close()
+            raise RemoteRefused(_BINARY_SESSION_ENDED)
+        return values
 
     def _drop(self) -> None:
         self.closed = True
