@@ -354,7 +354,8 @@ def test_a_step_a_site_refused_halts_the_run_and_it_resumes_to_the_same_result(a
     document = _model(pier=True)
     run_id = client.create(document)["id"]
     client.act(run_id, "start")
-    halted = client.wait(run_id, lambda r: r["status"] == "halted")
+    halted = client.wait(run_id, lambda r: r["status"] not in ("created", "running"))
+    assert halted["status"] == "halted"                   # was failed, for good: resume answered 409
     assert halted["step"] == 6 and halted["ended_at"] is None
     assert halted["error"] == "step 7: pier: the site refused the step: target outside the limits"
     assert [r["index"] for r in client.steps(run_id)] == list(range(1, 7))      # nothing of step 7
@@ -513,8 +514,8 @@ def test_a_run_on_the_box_halts_when_its_operator_loses_control_and_resumes_from
     boxes[0].release.clear()
     assert boxes[0].waiting.wait(10)
     assert client.post("/api/control/release").status_code == 200
-    halted = client.wait(run_id, lambda r: r["status"] == "halted")
-    assert "no longer holds control" in halted["error"] and halted["step"] < 200
+    halted = client.wait(run_id, lambda r: r["status"] != "running")
+    assert halted["status"] == "halted" and "no longer holds control" in halted["error"] and halted["step"] < 200
     assert halted["error"].startswith(f"step {halted['step'] + 1}: column: ")
     assert boxes[0].held == ["the operator who started the hybrid run no longer holds control"]
     assert client.post("/api/control/claim").status_code == 200
