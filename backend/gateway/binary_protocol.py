@@ -19,9 +19,10 @@ opening a session never moves the box. The tangent stiffness is asked for twice
 a step; the box's Jacobian is read once after each step (from the step's answer
 when it carries one). With the mapping's ``force`` ``corrected`` (the default)
 the force and displacement answered are those at the trial (Eq. 2.11 with that
-Jacobian, ``mapping.at_target``); with ``measured``, the measurement. Any message that cannot be carried out
-(unknown action, non-finite trial, a step the box refused) ends the session
-with ``SessionAborted``: the server closes that connection and the box holds.
+Jacobian, ``mapping.at_target``); with ``measured``, the measurement. Any
+message that cannot be carried out (unknown action, non-finite trial, a step the
+box refused) ends the session with ``SessionAborted``: the box holds and the
+server answers that connection as refused (NaN, ``binary_server``).
 """
 
 from __future__ import annotations

@@ -32,9 +32,9 @@ after a refusal, a new proposal under that id is judged afresh.
 The session parameter ``force`` chooses what get-control-point answers:
 ``set-parameter\t<id>\tforce\tmeasured`` (the default: the measured pose and
 loads, for a coordinator that uses the measurement or corrects it itself, as
-the built-in coordinator's text site does) or ``corrected`` (the pose and loads at the session's
-target: Eq. 2.11 with the box's Jacobian on the displacement-controlled DOFs,
-the DOFs in load control as measured). ``corrected`` is refused while the box
+the built-in coordinator's text site does) or ``corrected`` (the pose and loads
+at the session's target: Eq. 2.11 with the box's Jacobian on the
+displacement-controlled DOFs, the DOFs in load control as measured). ``corrected`` is refused while the box
 has no stiffness; any other value is refused; either way nothing changes.
 ``get-parameter\t<id>\t<address>\tforce`` answers the choice.
 """
