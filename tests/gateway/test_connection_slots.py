@@ -65,10 +65,10 @@ def test_eight_idle_text_sockets_do_not_keep_a_coordinator_out():
 
 def test_an_open_session_is_not_closed_by_the_open_timeout():
     box = FakeRemoteBox()
-    with RunningTextServer(box, AccessPolicy(open_timeout_s=0.5)) as gateway:
+    with RunningTextServer(box, AccessPolicy(open_timeout_s=OPEN_TIMEOUT_S)) as gateway:
         client = gateway.connect()
         assert client.ask("open-session\ts1")[0] == "OK"
-        time.sleep(1.5)
+        time.sleep(2 * OPEN_TIMEOUT_S)
         assert client.ask("get-control-point\tcp\tMDL-00-01")[0] == "OK"
         client.close()
 
