@@ -254,7 +254,7 @@ class ControlLease(Base):
     since: Mapped[datetime] = mapped_column(default=utcnow)
 
 
-HYBRID_STATUSES = ("created", "running", "paused", "done", "aborted", "failed", "interrupted")
+HYBRID_STATUSES = ("created", "running", "paused", "done", "aborted", "failed", "interrupted", "halted")
 
 
 class HybridRun(Base):

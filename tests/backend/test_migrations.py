@@ -63,7 +63,7 @@ def schema_differences(url: str) -> list:
 
 def test_head_schema_matches_the_models(tmp_path):
     url = migrated(tmp_path / "db.sqlite3")
-    assert current_revision(url) == "0005"
+    assert current_revision(url) == "0006"
     assert schema_differences(url) == []
     # The comparison does see a difference: down to 0001, runs.specimen_name, the hybrid, invitation and
     # activity tables and the steps' per-run numbering are missing.
@@ -148,4 +148,4 @@ def test_migrations_run_from_any_working_directory(tmp_path):
             "upgrade_to_head(sys.argv[1]); print(current_revision(sys.argv[1]))")
     out = subprocess.run([sys.executable, "-c", code, url], cwd=tmp_path, env=env, capture_output=True,
                          text=True, timeout=60, check=True)
-    assert out.stdout.strip() == "0005"
+    assert out.stdout.strip() == "0006"
