@@ -30,7 +30,7 @@ from typing import Protocol
 
 import numpy as np
 
-from backend.gateway.mapping import Mapping
+from backend.gateway.mapping import Mapping, condensed_stiffness
 from backend.gateway.remote_box import DOF_COUNT, RemoteRefused, StepResult
 from backend.hybrid.numerical import SiteStepFailed
 
@@ -59,28 +59,6 @@ class SiteStepResult(StepResult):
     """
 
     iterations: int = 0
-
-
-def condensed_stiffness(stiffness: np.ndarray, held: list[int]) -> np.ndarray:
-    """K_c: the 6×6 stiffness seen by the displacement-controlled DOFs when the
-    ``held`` DOFs move freely at constant load (static condensation,
-    K_dd − K_dh·K_hh⁻¹·K_hd); the held DOFs' rows and columns are zero.
-
-    Parameters
-    ----------
-    stiffness : numpy.ndarray, shape (6, 6)
-        K at the control point (N/m, N/rad, N·m/m, N·m/rad).
-    held : list of int
-        The DOFs in load control.
-    """
-    free = [j for j in range(DOF_COUNT) if j not in held]
-    k_free = stiffness[np.ix_(free, free)]
-    if held:
-        k_free = k_free - stiffness[np.ix_(free, held)] @ np.linalg.solve(
-            stiffness[np.ix_(held, held)], stiffness[np.ix_(held, free)])
-    condensed = np.zeros((DOF_COUNT, DOF_COUNT))
-    condensed[np.ix_(free, free)] = k_free
-    return condensed
 
 
 class ExperimentalSubstructure:
@@ -113,7 +91,8 @@ class ExperimentalSubstructure:
         self.site = site
         self.mapping = mapping
         self._held = sorted(mapping.held_loads)
-        self._control_stiffness = condensed_stiffness(k, self._held)
+        self._control_stiffness = condensed_stiffness(
+            k, ["load" if dof in self._held else "displacement" for dof in range(DOF_COUNT)])
         t = mapping.transform
         self._initial_stiffness = mapping.force_scale * mapping.displacement_scale * (
             t.T @ self._control_stiffness @ t)

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.gateway.mapping import Mapping
+from backend.gateway.mapping import Mapping, condensed_stiffness
 from backend.gateway.remote_box import RemoteRefused, StepResult
 from backend.hybrid.coordinator import build_simulation
-from backend.hybrid.experimental import ExperimentalSubstructure, SiteStepResult, condensed_stiffness
+from backend.hybrid.experimental import ExperimentalSubstructure, SiteStepResult
 from backend.hybrid.model_file import load_model
 from backend.hybrid.numerical import HybridStepFailed
 from backend.hybrid.simulated_site import HYBRID_RAMP_HOLD, SimulatedSite, simulated_site_factory
@@ -108,7 +108,7 @@ def test_initial_stiffness_is_scaled_and_the_held_dofs_condensed():
     # Condensing out a DOF at constant load is inverting the flexibility of the rest.
     k_condensed = np.zeros((6, 6))
     k_condensed[np.ix_(free, free)] = np.linalg.inv(np.linalg.inv(k)[np.ix_(free, free)])
-    np.testing.assert_allclose(condensed_stiffness(k, [2]), k_condensed, rtol=1e-10, atol=1e-6)
+    np.testing.assert_allclose(condensed_stiffness(k, ["displacement", "displacement", "load", "displacement", "displacement", "displacement"]), k_condensed, rtol=1e-10, atol=1e-6)
     expected = 30.0 * 0.2 * mapping.transform.T @ k_condensed @ mapping.transform
     from_site = ExperimentalSubstructure("pier", [0, 1], SpringSite(k), mapping)
     np.testing.assert_allclose(from_site.initial_stiffness(), expected, rtol=1e-10)
