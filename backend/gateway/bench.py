@@ -265,6 +265,7 @@ def _runnable() -> int:
 
 
 def _nice(pid: int) -> int | None:
+    """Process ``pid``'s niceness (None once it is gone)."""
     try:
         return os.getpriority(os.PRIO_PROCESS, pid)
     except OSError:
@@ -410,7 +411,7 @@ class _ServedBox:
 
 
 def _policy(pid: int | None) -> str:
-    """``"SCHED_FIFO 30"``, or ``"nice -10"`` (normal scheduling), for process ``pid``."""
+    """``"SCHED_FIFO 20"``, or ``"nice -10"`` (normal scheduling), for process ``pid``."""
     if pid is None:
         return "not running"
     try:

@@ -7,7 +7,7 @@ backend's gateway link, ``--backend-link``, with the per-start token from the
 environment variable ``LBCB_OM_GATEWAY_TOKEN``: never on the command line, which
 ``ps`` shows). Every second it reports its open connections to the backend, for
 ``/api/health``.
-It runs at ``SCHED_FIFO`` below the worker's loop and channel, else 10 steps of niceness higher,
+It runs at ``SCHED_FIFO`` below the worker's loop and channel, else at a niceness 10 lower,
 else normally, as permitted (``backend.core.scheduling``).
 SIGTERM stops it with status 0 (the open sessions end: the box holds), and so
 does the death of the backend that started it (a restarted backend starts its own).
