@@ -115,6 +115,8 @@ def execute(session: Session, bridge, user: User, method: str, params: dict, act
         From the bridge.
     """
     spec = authorize(session, user, method)
+    if method == "cancel":               # the worker's log and the activity's end name who, never what a client wrote
+        params = {**params, "by": f"operator {user.username}"}
     before = _target_in_use(bridge) if method in _MOVES_THE_TARGET else None
     result = bridge.call(method, params)
     if spec.read_only:

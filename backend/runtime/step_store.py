@@ -30,9 +30,10 @@ log = logging.getLogger(__name__)
 
 # The worker's plan names that are activities.
 ACTIVITY_PLANS = frozenset({"function", "playlist"})
-# The worker's reasons of a hold that cancels (its cancel command, its watchdog): any other
-# hold is a trip (a limit, a step that failed) and faults the activity, latched or not.
-CANCEL_REASONS = ("cancelled by the operator", "no backend heartbeat")
+# The worker's reasons of a hold that cancels (its cancel command, "cancelled by <who>[: why]",
+# and its watchdog): any other hold is a trip (a limit, a step that failed) and faults the
+# activity, latched or not.
+CANCEL_REASONS = ("cancelled by ", "no backend heartbeat")
 
 
 class StepStore:

@@ -138,7 +138,7 @@ def hold_box(bridge) -> dict:
         phase = status.get("phase") if isinstance(status, dict) else None     # unknown: cancel all the same
         if phase in HOLDING_PHASES:
             return {"phase": phase, "cancelled": False}
-        bridge.call("cancel", timeout_s=HOLD_TIMEOUT_S)
+        bridge.call("cancel", {"by": "the control handover"}, timeout_s=HOLD_TIMEOUT_S)
         return {"phase": phase, "cancelled": True}
     except (WorkerUnavailable, WorkerError, TimeoutError) as exc:
         log.warning("holding the box at a handover failed: %s", exc)

@@ -655,6 +655,16 @@ def test_events_list_and_filters(api):
     assert api.get("/api/events", None).status_code == 401
 
 
+def test_a_cancel_names_the_operator_who_sent_it_not_what_the_client_wrote(api):
+    # The worker logs "cancelled by <by>" and the archive ends an activity with it: an operator's
+    # client cannot pass a remote session (or anybody else) off as the one who held the box.
+    api.give_control("operator1")
+    assert api.command("cancel", "operator1", by="remote session 7", reason="idle timeout").status_code == 200
+    sent = _events(api, "command")[0]
+    assert sent["data"]["method"] == "cancel"
+    assert sent["data"]["params"] == {"by": "operator operator1", "reason": "idle timeout"}
+
+
 # ---- commands -----------------------------------------------------------------------------------------
 def test_commands_status_balance_pressure_step(api):
     api.close_runs()

@@ -269,7 +269,7 @@ def test_a_function_and_a_playlist_leave_records_with_their_steps_and_window(api
         _idle(api)
         cancelled = wait_until(lambda: (a := _activities(api, run["id"]))[-1]["outcome"] and a[-1], 10.0,
                                message="the cancelled function's end")
-        assert (cancelled["outcome"], cancelled["reason"]) == ("cancelled", "cancelled by the operator")
+        assert (cancelled["outcome"], cancelled["reason"]) == ("cancelled", "cancelled by operator operator1")
         assert cancelled["t_end"] - cancelled["t_start"] < 5.0
     finally:
         api.step([0.0] * 6, "operator1")
@@ -352,6 +352,10 @@ def notebook(migrated_file, tmp_path):
 @pytest.mark.parametrize("event, data, outcome, reason", [
     ("plan-done", {"plan": "function"}, "completed", None),
     ("abort", {"reason": "cancelled by the operator", "fault": ""}, "cancelled", "cancelled by the operator"),
+    ("abort", {"reason": "cancelled by remote session s1: idle timeout", "fault": ""}, "cancelled",
+     "cancelled by remote session s1: idle timeout"),
+    ("abort", {"reason": "cancelled by the control handover", "fault": ""}, "cancelled",
+     "cancelled by the control handover"),
     ("abort", {"reason": "no backend heartbeat: holding at the measured strokes", "fault": ""}, "cancelled",
      "no backend heartbeat: holding at the measured strokes"),
     ("abort", {"reason": "emergency stop", "fault": "e-stop"}, "faulted", "emergency stop"),
