@@ -184,12 +184,14 @@ def mixed_mode(scenario_name: str = "rc-pier-lateral-axial", seed: int = 0, step
     iterations = [s.iterations for s in results]
     tolerance = np.array(chosen.mixed.load_tolerance)
     ratio = max(float(np.max(np.abs(s.load_error) / tolerance)) for s in results)
+    mean, most = round(float(np.mean(iterations)), 2), max(iterations)
     return {"scenario": scenario_name, "seed": seed, "kernels": _kernels(),
-            "mean_iterations": round(float(np.mean(iterations)), 2),
-            "max_iterations": max(iterations), "max_load_error_ratio": round(ratio, 3),
+            "mean_iterations": mean, "max_iterations": most, "max_load_error_ratio": round(ratio, 3),
             "steps": len(results), "ramps": sum(len(s.ramps) for s in results),
             "target_mean_iterations": MIXED_MODE_TARGETS["mean_iterations"],
             "target_max_iterations": MIXED_MODE_TARGETS["max_iterations"],
+            "meets_targets": bool(mean <= MIXED_MODE_TARGETS["mean_iterations"]
+                                  and most <= MIXED_MODE_TARGETS["max_iterations"]),
             "wall_s": round(elapsed, 1)}
 
 
