@@ -38,6 +38,9 @@ MOVING_PHASES = frozenset({"balancing", "ramp", "converge", "hold", "mixed-itera
 STEP_TIMEOUT_S = 600.0
 #: Sessions reported by a gateway older than this are not shown (the gateway is gone), s.
 SESSIONS_STALE_S = 5.0
+#: How long after an open the gateway's reports may still miss its session (a report taken
+#: before the open was answered), s; after that a holder the gateway does not report is gone.
+HOLDER_REPORT_GRACE_S = 5.0
 #: How often a remote step's end is looked for in the worker's snapshot, s (a read costs µs).
 POLL_PERIOD_S = 0.0005
 
@@ -57,6 +60,7 @@ class RemoteControl:
         self.enabled = enabled
         self.token = token
         self.holder: tuple[str, str] | None = None      # (client address, session id)
+        self.holder_since = 0.0                         # time.monotonic() of the holder's open
         self.sessions: list[dict] = []
         self.sessions_at = 0.0
         self._lock = threading.Lock()
@@ -102,7 +106,7 @@ def open_session(state, session, client: str, session_id: str, decide_by: float 
             log.warning("remote open of session %s from %s refused: not decided before its caller gave up",
                         session_id, client)
             refuse("the backend could not decide in time (try again)")
-        remote.holder = (client, session_id)
+        remote.holder, remote.holder_since = (client, session_id), time.monotonic()
     audit_remote(state, session, "remote-open", "opened a session", {})
     return {"opened": True}
 
@@ -170,9 +174,27 @@ def hold_remote(state, session, reason: str) -> dict:
 
 
 def report_sessions(state, sessions: list[dict]) -> dict:
-    """The gateway's open connections, for ``/api/health``; answers whether remote control is on."""
+    """The gateway's open connections, for ``/api/health``; answers whether remote control is on.
+
+    The report lists every connection the gateway has: a holder it does not list, once
+    :data:`HOLDER_REPORT_GRACE_S` have passed since its open, is a session the gateway lost
+    (killed and restarted by its supervisor, its client gone unseen). Its hold is released
+    then (audited; the box already holds: no step of it can be under way without the
+    gateway), so the next coordinator is not locked out."""
     remote = state.remote_control
     remote.sessions, remote.sessions_at = sessions, time.monotonic()
+    reported = {(str(s.get("client")), str(s.get("session"))) for s in sessions}
+    with remote._lock:
+        lost = remote.holder
+        if lost is None or lost in reported or time.monotonic() - remote.holder_since < HOLDER_REPORT_GRACE_S:
+            lost = None
+        else:
+            remote.holder = None
+    if lost is not None:
+        log.warning("remote session %s from %s: released, no longer reported by the gateway", lost[1], lost[0])
+        with state.sessionmaker() as session:
+            audit_remote(state, session, "remote-close", "released: no longer reported by the gateway", {},
+                         holder=lost)
     return {"enabled": remote.enabled}
 
 

@@ -148,3 +148,26 @@ def test_an_open_without_a_usable_wait_is_refused_before_anything_is_asked(backe
     with pytest.raises(RemoteRefused, match="bad arguments for open"):
         box._call("open", {"client": "127.0.0.1:5000", "session": "s"})
     assert not backend.hybrid_runs.entered.is_set() and backend.remote_control.holder is None
+
+
+def test_a_holder_the_gateway_no_longer_reports_is_released(backend, monkeypatch):
+    # A gateway killed (and restarted by its supervisor) while a session held control forgets
+    # that session: its next report lists every connection it has, and the holder is not among
+    # them. The hold is released then (audited), so the next coordinator can open; a report
+    # sent while the open was still being answered (within the grace) leaves it alone.
+    from backend.services import remote_control
+    box = BackendRemoteBox(backend.link.path, TOKEN, link_timeout_s=5.0)
+    box.open("127.0.0.1:5000", "gone")
+    assert backend.remote_control.holder == ("127.0.0.1:5000", "gone")
+    box.report_sessions([])                                           # just after the open: too soon to tell
+    assert backend.remote_control.holder == ("127.0.0.1:5000", "gone")
+    box.report_sessions([{"protocol": "text", "client": "127.0.0.1:5000", "session": "gone", "connected_s": 1.0}])
+    assert backend.remote_control.holder == ("127.0.0.1:5000", "gone")
+    monkeypatch.setattr(remote_control, "HOLDER_REPORT_GRACE_S", 0.0)
+    box.report_sessions([{"protocol": "text", "client": "127.0.0.1:5000", "session": "gone", "connected_s": 2.0}])
+    assert backend.remote_control.holder == ("127.0.0.1:5000", "gone")     # still listed: still held
+    box.report_sessions([{"protocol": "text", "client": "127.0.0.1:5001", "session": None, "connected_s": 0.1}])
+    assert backend.remote_control.holder is None
+    assert any("no longer reported by the gateway" in m for m in _messages(backend, "remote-close"))
+    BackendRemoteBox(backend.link.path, TOKEN, link_timeout_s=5.0).open("127.0.0.1:5001", "next")
+    assert backend.remote_control.holder == ("127.0.0.1:5001", "next")
