@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import tempfile
@@ -41,12 +42,26 @@ def build_parser() -> argparse.ArgumentParser:
                         help="SCHED_FIFO priority of the real-time loop, 0 for none (default 50)")
     parser.add_argument("--cpu", type=int, default=-1,
                         help="CPU to pin the real-time loop to, negative from the last (default -1)")
+    parser.add_argument("--niceness", type=int, choices=range(-20, 20), metavar="-20..19",
+                        help="the niceness to run at (the backend passes the one it was started at: it "
+                             "raised its own, which the worker would otherwise inherit)")
     return parser
+
+
+def apply_niceness(niceness: int | None) -> None:
+    """Run at ``niceness`` (None: as inherited); a refusal is logged and changes nothing."""
+    if niceness is None:
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, niceness)
+    except OSError as exc:
+        logging.warning("niceness %d refused (%s): running at %d", niceness, exc, os.getpriority(os.PRIO_PROCESS, 0))
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(levelname)s %(message)s")
+    apply_niceness(args.niceness)           # before any thread starts: they inherit it
     from control_worker.worker.service import Worker
 
     # SIGTERM before the loop runs (during start-up) must still end in a clean close.

@@ -13,8 +13,10 @@ each hop waits for a CPU behind every other runnable process (a step's overhead 
   not real time (its event loop, its database and a hybrid run's numerics may run for long;
   at real-time priority they would starve everything of normal priority on their CPU, and
   real-time throttling may be off);
-- the backend's thread that carries a gateway's step (the link's connection thread):
-  ``SCHED_FIFO`` at :data:`GATEWAY_FIFO_PRIORITY` (:func:`fifo_this_thread`).
+- the control worker the backend starts: back at the niceness the backend was started at
+  (:data:`started_niceness`, the worker's ``--niceness``): on the real clock it takes its
+  own real-time priority; on the virtual clock its loop runs flat out while the box moves,
+  and must not take more of the machine than it did before the backend raised its own.
 
 Refused (no privilege): the next fallback, and a warning says so; the box never depends
 on it (the worker's own limits and holds do not).
@@ -47,14 +49,23 @@ def fifo_this_thread(priority: int = GATEWAY_FIFO_PRIORITY) -> bool:
     return True
 
 
+#: The niceness the process had before :func:`nice_this_thread` lowered it (None: never lowered).
+started_niceness: int | None = None
+
+
 def nice_this_thread(steps: int) -> int | None:
     """The calling thread's niceness lowered by ``steps`` (at most to -20), inherited as
-    :func:`fifo_this_thread`'s: the new niceness, or None, and nothing changed, when refused."""
-    nice = max(-20, os.getpriority(os.PRIO_PROCESS, 0) - steps)
+    :func:`fifo_this_thread`'s: the new niceness, or None, and nothing changed, when refused.
+    The niceness before is kept in :data:`started_niceness`."""
+    global started_niceness
+    before = os.getpriority(os.PRIO_PROCESS, 0)
+    nice = max(-20, before - steps)
     try:
         os.setpriority(os.PRIO_PROCESS, 0, nice)
     except (PermissionError, OSError):
         return None
+    if started_niceness is None:
+        started_niceness = before
     return nice
 
 

@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 
+from backend.core import scheduling
 from backend.core.config import Settings
 from control_worker.processes import pid_alive, terminate
 from control_worker.simulation.plant_process import stop as stop_plant
@@ -49,7 +50,8 @@ class WorkerSupervisor:
         s = self.settings
         return [sys.executable, "-m", "control_worker", "--config", str(s.worker_config_path),
                 "--socket", s.socket_path, "--shm", s.shm_name, "--plant-link", self.plant_link,
-                "--journal", str(s.journal_dir), "--clock", s.worker_clock, "--rate", str(s.worker_rate_hz)]
+                "--journal", str(s.journal_dir), "--clock", s.worker_clock, "--rate", str(s.worker_rate_hz),
+                *(() if scheduling.started_niceness is None else ("--niceness", str(scheduling.started_niceness)))]
 
     def start(self) -> bool:
         """Adopt a worker still running from a previous backend (a backend killed

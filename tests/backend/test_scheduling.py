@@ -100,3 +100,34 @@ def test_nothing_asked_changes_nothing(monkeypatch, caplog):
     monkeypatch.setattr(os, "setpriority", untouched)
     assert scheduling.raise_priority(0, 0) == "normal scheduling"
     assert caplog.text == ""
+
+
+def test_the_worker_the_backend_starts_runs_at_the_niceness_the_backend_was_started_at(tmp_path):
+    # The backend lowers its own niceness; the worker (whose virtual-clock loop runs flat out while
+    # the box moves) is handed back the one the backend was started at, and takes it.
+    result = _in_child(
+        "import json, os, subprocess, sys, types\n"
+        "from backend.core import scheduling\n"
+        "from backend.runtime.supervisor import WorkerSupervisor\n"
+        "before = os.getpriority(os.PRIO_PROCESS, 0)\n"
+        "scheduling.raise_priority(0, scheduling.NICE_RAISE)\n"
+        "settings = types.SimpleNamespace(worker_config_path='c.json', socket_path='s', shm_name='m',\n"
+        "    journal_dir='j', worker_clock='virtual', worker_rate_hz=1000.0)\n"
+        "command = WorkerSupervisor(settings).command()\n"
+        "nice = command[command.index('--niceness') + 1] if '--niceness' in command else None\n"
+        "child = subprocess.run([sys.executable, '-c', 'import os, sys; from control_worker.__main__ import "
+        "build_parser, apply_niceness; apply_niceness(build_parser().parse_args(sys.argv[1:]).niceness); "
+        "print(os.getpriority(os.PRIO_PROCESS, 0))', *command[command.index('--config'):]],\n"
+        "    capture_output=True, text=True, check=True)\n"
+        "print(json.dumps({'before': before, 'now': os.getpriority(os.PRIO_PROCESS, 0), 'passed': nice,\n"
+        "    'worker': int(child.stdout.split()[-1])}))\n")
+    if result["now"] == result["before"]:                      # not permitted here: nothing passed
+        assert result["passed"] is None and result["worker"] == result["before"]
+    else:
+        assert result["passed"] == str(result["before"]) and result["worker"] == result["before"]
+
+
+def test_a_niceness_out_of_range_is_refused_by_the_worker():
+    done = subprocess.run([sys.executable, "-m", "control_worker", "--niceness", "25"], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 2 and "--niceness" in done.stderr
