@@ -84,7 +84,12 @@ class MixedModeSettings(BaseModel):
     stiffness_bounds: tuple[float, float] = Field(
         (0.02, 20.0), description="updated K_ii within these multiples of the initial K_ii")
     directional: RampHoldSettings = RampHoldSettings(ramp_time_s=2.0, hold_time_s=1.0)
-    iterative: RampHoldSettings = RampHoldSettings(ramp_time_s=1.0, hold_time_s=0.5)
+    # The iterative ramps stop the Z pistons within 5 µm, not the 10 µm of a plain step: a
+    # stiff axial load path (the RC pier, ~22.5 kN/mm) turns the 10 µm a piston may stop
+    # short into up to 225 N against a 40 N load tolerance, one more iteration where the
+    # stop fell badly (Fig. 5.13's protocol: at most 4 iterative ramps a step, 3 with 5 µm).
+    iterative: RampHoldSettings = RampHoldSettings(ramp_time_s=1.0, hold_time_s=0.5,
+                                                   tolerance_m=(2e-5, 2e-5, 1e-5, 5e-6, 5e-6, 5e-6))
     # Safeguards against a specimen that yields under load control. The defaults leave the
     # report's three experiments (Figs. 5.11, 5.13, 5.14; seeds 0-2, predictor on and off,
     # elastic and measured K) and the skew-bridge hybrid run untouched: there the load axis

@@ -23,3 +23,14 @@ def test_two_runs_give_the_same_figures():
     assert first["steps"] == STEPS
     assert first["ramps"] > STEPS                      # some steps iterated: there was something to vary
     assert _virtual(first) == _virtual(second)
+
+
+def test_the_whole_protocol_meets_the_iteration_targets():
+    # Fig. 5.13's protocol: at most 1.3 iterative ramps a step on average and 3 at worst (one
+    # step took 4 while the iterative ramps stopped the Z pistons within 10 µm: see mixed_mode's
+    # MixedModeSettings.iterative), every step converged.
+    figures = mixed_mode()
+    assert figures["steps"] == 49 and figures["max_load_error_ratio"] <= 1.0
+    assert figures["mean_iterations"] <= figures["target_mean_iterations"]
+    assert figures["max_iterations"] <= figures["target_max_iterations"], figures
+    assert figures["meets_targets"]
