@@ -58,6 +58,8 @@ def _parser() -> argparse.ArgumentParser:
                         help="client networks allowed to connect (repeatable; default loopback only)")
     parser.add_argument("--max-message-bytes", type=int, default=4096)
     parser.add_argument("--idle-timeout-s", type=float, default=300.0)
+    parser.add_argument("--open-timeout-s", type=float, default=15.0,
+                        help="seconds a connection may take to open its session before it is closed")
     return parser
 
 
@@ -74,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         policy = AccessPolicy(allowed_clients=tuple(args.allow or LOOPBACK),
                               api_key=os.environ.get(API_KEY_VARIABLE) or None,
-                              max_message_bytes=args.max_message_bytes, idle_timeout_s=args.idle_timeout_s)
+                              max_message_bytes=args.max_message_bytes, idle_timeout_s=args.idle_timeout_s,
+                              open_timeout_s=args.open_timeout_s)
     except ValueError as exc:
         print(f"python -m backend.gateway: {exc}", file=sys.stderr)
         return 2

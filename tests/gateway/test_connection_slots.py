@@ -118,3 +118,11 @@ def test_eight_binary_sockets_without_a_header_do_not_keep_a_coordinator_out():
         assert client.closed_by_server()
     finally:
         server.stop()
+
+
+@pytest.mark.parametrize("value", ["0", "-1"])
+def test_the_gateway_process_refuses_an_open_timeout_that_is_not_positive(value, monkeypatch, capsys):
+    from backend.gateway import process
+    monkeypatch.setenv(process.TOKEN_VARIABLE, "t0ken")
+    assert process.main(["--backend-link", "/nonexistent/link.sock", "--open-timeout-s", value]) == 2
+    assert "timeouts must be positive" in capsys.readouterr().err
