@@ -362,28 +362,30 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
     phase = PHASES[int(snapshot["phase"])]
     converged = phase == "idle" and int(snapshot["interruptions"]) == started["interruptions"]
     pose, loads, stiffness = _measured_in(state, snapshot)
+    averaged = False
     held = _held_in(snapshot, started["time"])
-    averaged = held is not None
-    if averaged:
-        pose, loads = held
+    if held is not None:
+        pose, loads, averaged = held
     return {"measured": pose, "loads": loads, "averaged": averaged, "converged": converged, "phase": phase,
             "stiffness": stiffness}
 
 
-def _held_in(snapshot: dict, started_s: float) -> tuple[list[float], list[float]] | None:
-    """The hold-averaged pose and loads of the step started at ``started_s`` (the worker's
-    clock), when ``snapshot`` carries a record of it; None otherwise (it ended early, or
-    the snapshot has no held signals: a reader that does not publish them)."""
+def _held_in(snapshot: dict, started_s: float) -> tuple[list[float], list[float], bool] | None:
+    """The pose and loads the journal record of the step started at ``started_s`` (the
+    worker's clock) holds, and whether they are the hold's averages (else where a step ended
+    early held), when ``snapshot`` carries that record; None otherwise (a step ended with no
+    record, or a snapshot without the held signals: a reader that does not publish them)."""
     held_time = snapshot.get("held_time")
     if held_time is None or float(np.asarray(held_time).reshape(-1)[0]) < started_s:
         return None
     return (np.asarray(snapshot["held_displacement"], dtype=float).reshape(-1)[:6].tolist(),
-            np.asarray(snapshot["held_load"], dtype=float).reshape(-1)[:6].tolist())
+            np.asarray(snapshot["held_load"], dtype=float).reshape(-1)[:6].tolist(),
+            bool(np.asarray(snapshot["held_averaged"]).reshape(-1)[0]))
 
 
 #: What a remote step's wait reads of each snapshot: whether it ended, and what it ended at.
 _STEP_END_SIGNALS = ("time", "phase", "interruptions", "measured_displacement", "measured_load", "stiffness",
-                     "held_displacement", "held_load", "held_time")
+                     "held_displacement", "held_load", "held_time", "held_averaged")
 
 
 def _snapshot(state, names: tuple[str, ...] = _STEP_END_SIGNALS) -> dict:

@@ -132,26 +132,31 @@ class PlanDriver:
                                "time_left_s": max(0.0, settings.duration_s - elapsed)}
         return out
 
-    def _stage_held(self, result) -> None:
-        """Stage a recorded step's hold-averaged pose and loads (the ``measured`` and ``loads``
-        its record holds) and this tick's time: what a remote step is answered with. A step's
-        records only (a calibration's stops and a stiffness probe are not a step's answer)."""
+    def _stage_held(self, result, averaged: bool = True) -> None:
+        """Stage a recorded step's pose and loads (the ``measured`` and ``loads`` its record
+        holds: the hold's averages, Eq. 5.6, or where a step ended early held, ``averaged``
+        False) and this tick's time: what a remote step is answered with. A step's records
+        only (a calibration's stops and a stiffness probe are not a step's answer)."""
         values = self.shm.values
         values["held_displacement"][0] = result.measured
         values["held_load"][0] = result.loads
         values["held_time"][0] = self.runner.time_s
+        values["held_averaged"][0] = int(averaged)
 
     def _journal_ended_early(self, activity, plan: str, reason: str) -> None:
         """A ramp-hold step that ``activity`` was (of plan ``plan``), ended early for ``reason``,
-        goes to the journal (:class:`EndedEarly`); anything else ended leaves no record."""
+        goes to the journal (:class:`EndedEarly`) and is staged as the step's answer, both where
+        the box was when it ended; anything else ended leaves no record."""
         if isinstance(getattr(activity, "step", None), RampHoldStep):
-            self._ended.append(EndedEarly(activity, plan, reason))
+            ended = EndedEarly(activity, plan, reason, self.runner)
+            self._stage_held(ended.result, averaged=False)
+            self._ended.append(ended)
 
     def _record(self, result) -> None:
         ended_early = {}
         if isinstance(result, EndedEarly):
             ended_early = {"plan": result.plan, "ended_early": result.reason}
-            result = result.result(self.runner)
+            result = result.result
         record = {**result.to_dict(), **ended_early}
         record.setdefault("kind", "mixed-step" if hasattr(result, "modes") else "step")
         record["kinematic_jacobian"] = self.runner.kinematics.jacobian(result.measured).tolist()
@@ -168,23 +173,26 @@ class PlanDriver:
 
 class EndedEarly:
     """A ramp-hold step ended before its end (a cancel), journaled as a step that did not
-    converge once the tick it ended in is published: its target, where the box held (that
-    tick's pose, loads, strokes and forces, what a remote step ended early is answered with:
-    there was no hold to average), the command held, and why. Numbered as the step it would
-    have been."""
+    converge once the tick it ended in is published: its target, where the box held (the
+    pose, loads, strokes and forces measured when it ended, what a remote step ended early
+    is answered with: there was no hold to average), the command held, and why. Numbered as
+    the step it would have been."""
 
-    def __init__(self, activity, plan: str, reason: str):
-        self.activity, self.plan, self.reason = activity, plan, reason
+    def __init__(self, activity, plan: str, reason: str, runner):
+        self.plan, self.reason = plan, reason
+        self.result = _ended_result(activity, runner)
 
-    def result(self, runner) -> StepResult:
-        activity, step = self.activity, self.activity.step
-        strokes, forces, pose, loads = runner.measured
-        return StepResult(
-            step=runner.step_count + 1, target=np.array(activity.target), target_strokes=np.array(activity.strokes),
-            measured=np.array(pose), loads=np.array(loads), strokes=np.array(strokes), forces=np.array(forces),
-            commands=np.array(runner.command), iterations=step.iterations, converged=False,
-            convergence_time_s=step.convergence_time_s, duration_s=runner.time_s - activity.started_s,
-            events=list(activity.events))
+
+def _ended_result(activity, runner) -> StepResult:
+    """The :class:`StepResult` of ramp-hold step ``activity`` ended now, where the box is."""
+    step = activity.step
+    strokes, forces, pose, loads = runner.measured
+    return StepResult(
+        step=runner.step_count + 1, target=np.array(activity.target), target_strokes=np.array(activity.strokes),
+        measured=np.array(pose), loads=np.array(loads), strokes=np.array(strokes), forces=np.array(forces),
+        commands=np.array(runner.command), iterations=step.iterations, converged=False,
+        convergence_time_s=step.convergence_time_s, duration_s=runner.time_s - activity.started_s,
+        events=list(activity.events))
 
 
 def _compute(function) -> concurrent.futures.Future:

@@ -124,11 +124,13 @@ SIGNALS: tuple[Signal, ...] = (
     Signal("late_ticks", "", (), integer=True),
     Signal("max_lateness_s", "s", ()),
     Signal("interruptions", "", (), integer=True),      # plans and steps the worker ended early
-    # The last recorded step's hold-averaged pose and loads (Eq. 5.6: what its journal record
-    # holds) and the controller's time it was recorded at, published from the tick it ended in.
+    # The last recorded step's pose and loads (what its journal record holds: the hold's
+    # averages, Eq. 5.6, or, held_averaged 0, where a step ended early held) and the
+    # controller's time it was recorded at, published from the tick it ended in.
     Signal("held_displacement", _POSE, (6,), per_box=True),
     Signal("held_load", _LOAD, (6,), per_box=True),
     Signal("held_time", "s", (), per_box=True),
+    Signal("held_averaged", "", (), per_box=True, integer=True),
 )
 #: The worker's phases: the "phase" signal is the index of one of them.
 PHASES = ("idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",

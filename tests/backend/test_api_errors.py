@@ -294,7 +294,7 @@ def test_a_command_the_worker_took_is_200_when_its_audit_fails(backend, monkeypa
     response = backend.request("POST", "/api/commands/cancel", "operator1")
     assert response.status_code == 200, response.text
     assert response.json() == {"result": {"cancelled": True}}
-    assert backend.bridge.calls == [("cancel", {})]
+    assert backend.bridge.calls == [("cancel", {"by": "operator operator1"})]
 
 
 def test_settings_the_worker_took_are_in_use_when_their_audit_fails(backend, monkeypatch):

@@ -268,11 +268,32 @@ class _FakeServed:
     def motions(self, count, session="served", figures=None):
         return [0.001] * count
 
+    def scheduling(self):
+        return {"serve": "normal scheduling", "gateway": "normal scheduling", "worker": "normal scheduling"}
+
+
+class _FakeLoad:
+    """``CpuLoad`` without spinners, for a fake served box: a load that happened."""
+
+    def __init__(self, processes: int):
+        self.processes = processes
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
+
+    def figures(self) -> dict:
+        return {"load_processes": self.processes, "load_nice": 0, "load_window_s": 1.0,
+                "load_cpus_busy": 2.0, "load_runnable_mean": float(self.processes)}
+
 
 def test_a_gateway_run_whose_text_client_did_nothing_fails(monkeypatch):
     from backend.gateway import bench
 
     monkeypatch.setattr(bench, "_ServedBox", lambda: _FakeServed({"text": 0}))
+    monkeypatch.setattr(bench, "CpuLoad", _FakeLoad)
     with pytest.raises(BenchmarkConditionNotMet, match=r"text \(served\) figures are not over 10 steps: 0 of 10"):
         bench.gateway(steps=10)
 
@@ -281,6 +302,7 @@ def test_a_gateway_run_whose_protocol_steps_never_reached_the_box_fails(monkeypa
     from backend.gateway import bench
 
     monkeypatch.setattr(bench, "_ServedBox", lambda: _FakeServed({}))
+    monkeypatch.setattr(bench, "CpuLoad", _FakeLoad)
     figures = bench.gateway(steps=10)                            # the protocol layers alone, for real
     assert figures["text_protocol_p95_ms"] > 0 and figures["binary_protocol_p95_ms"] > 0
     monkeypatch.setattr(bench, "_text_session", lambda sock, steps, box: [0.001] * steps)   # never steps

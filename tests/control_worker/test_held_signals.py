@@ -61,8 +61,19 @@ def test_the_tick_a_step_ends_in_publishes_its_hold_averages_and_when(worker, re
     [record] = _journaled(worker, 1)
     assert snapshot["held_time"][0] == record["time"] > started["time"]
     assert snapshot["held_displacement"][0].tolist() == record["measured"]
-    assert snapshot["held_load"][0].tolist() == record["loads"]
+    assert snapshot["held_load"][0].tolist() == record["loads"] and snapshot["held_averaged"][0] == 1
     assert snapshot["measured_displacement"][0].tolist() != record["measured"]     # one tick's reading
+
+
+def test_a_step_ended_early_publishes_where_it_held_as_no_average(worker, reader):
+    worker._step({"target": TARGET, "settings": SLOW})
+    run_ticks(worker, 400)
+    worker._cancel({"by": "the operator"})
+    run_ticks(worker, 1)
+    snapshot = reader.snapshot()
+    [record] = _journaled(worker, 1)
+    assert snapshot["held_displacement"][0].tolist() == record["measured"] and snapshot["held_averaged"][0] == 0
+    assert snapshot["held_load"][0].tolist() == record["loads"]
 
 
 def test_a_cancel_says_who_and_why_in_the_log_and_the_abort_event(worker, caplog):
@@ -100,9 +111,9 @@ def test_a_cancel_with_a_bad_who_or_why_is_refused_and_the_step_runs_on(worker, 
 def test_a_step_a_cancel_ends_mid_way_is_journaled_as_not_converged_with_why(worker):
     started = worker._step({"target": TARGET, "settings": SLOW})
     run_ticks(worker, 400)
+    held, held_at = list(map(float, worker.runner.measured[2])), worker.runner.time_s    # when it ended
     worker._cancel({"by": "remote session coordinator", "reason": "client gone mid-step"})
     [record] = _journaled(worker, 1)
-    held, held_at = list(map(float, worker.runner.measured[2])), worker.runner.time_s    # its tick's
     assert record["kind"] == "step" and record["converged"] is False
     assert record["ended_early"] == "cancelled by remote session coordinator: client gone mid-step"
     assert record["plan"] == "step" and record["target"] == TARGET

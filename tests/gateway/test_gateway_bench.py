@@ -19,9 +19,23 @@ KEYS = (*SERVED, *LOADED, "text_protocol_p50_ms", "text_protocol_p95_ms", "binar
         "binary_protocol_p95_ms", "load_cpus_busy", "load_runnable_mean", "load_window_s")
 
 
+def _bench(args: list[str]) -> int:
+    """``lbcb-om bench --only gateway --seconds 1`` and ``args``: 0, or 1 only when the spinners
+    could not get their share of a machine the test suite itself keeps busy (the loaded figures
+    are then refused, as they must be: ``check_load``'s own tests; the keys are printed all the
+    same)."""
+    return main(["bench", "--only", "gateway", "--seconds", "1", *args])
+
+
+def _refused_only_for_a_crowded_machine(figures: dict) -> bool:
+    return figures.get("condition_not_met", "").startswith(
+        "the gateway's loaded figures are not of a loaded machine: the 4 spinning processes kept")
+
+
 def test_the_gateway_benchmark_prints_its_keys(capsys):
-    assert main(["bench", "--only", "gateway", "--seconds", "1", "--json"]) == 0
+    code = _bench(["--json"])
     figures = json.loads(capsys.readouterr().out)["gateway"]
+    assert code == 0 or (code == 1 and _refused_only_for_a_crowded_machine(figures)), figures
     assert figures["steps"] == 20
     for key in KEYS:
         assert figures[key] >= 0.0, key
@@ -40,8 +54,9 @@ def test_the_gateway_benchmark_prints_its_keys(capsys):
 
 
 def test_the_table_names_every_key(capsys):
-    assert main(["bench", "--only", "gateway", "--seconds", "1"]) == 0
+    code = _bench([])
     out = capsys.readouterr().out
+    assert code == 0 or (code == 1 and "the 4 spinning processes kept" in out), out
     assert out.startswith("gateway\n")
     for key in KEYS:
         assert key in out

@@ -134,7 +134,7 @@ def test_a_mixed_steps_answer_is_its_archived_hold_average(remote):
 
 
 @pytest.mark.parametrize("remote", [SLOW], indirect=True)
-def test_a_step_ended_early_is_answered_with_its_end_tick_and_says_it_is_no_average(remote):
+def test_a_step_ended_early_is_answered_with_where_it_held_as_archived_and_says_it_is_no_average(remote):
     first = remote.box.step([5e-4, 0.0, 0.0, 0.0, 0.0, 0.0], DISPLACEMENT)
     assert first.averaged
     answer: dict = {}
@@ -151,7 +151,8 @@ def test_a_step_ended_early_is_answered_with_its_end_tick_and_says_it_is_no_aver
     stepping.join(60)
     result = answer["result"]
     assert not result.converged and not result.averaged
-    assert (result.measured, result.loads) == _end_tick(remote.reader)
+    record = _record(remote.worker, 2)
+    assert record["ended_early"] and (result.measured, result.loads) == (record["measured"], record["loads"])
     assert result.measured != first.measured
 
 
@@ -174,6 +175,6 @@ def test_a_remote_step_held_mid_way_leaves_its_step_in_the_archive(remote):
         [step] = session.scalars(select(Step)).all()
     assert step.converged is False and step.target == [1e-3, 0.0, 0.0, 0.0, 0.0, 0.0]
     assert 0 < step.measured_cartesian[0] < 1e-3                                  # held part way
-    # where it held: the tick it ended in; the answer, a tick read since (no hold to average)
-    np.testing.assert_allclose(step.measured_cartesian, answer[0].measured, atol=2e-5)
+    # where it held, the same in the archive and in the answer (no hold to average)
+    assert step.measured_cartesian == answer[0].measured and not answer[0].averaged
     assert step.record["ended_early"] == "cancelled by remote session averages: client gone mid-step"
