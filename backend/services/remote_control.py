@@ -258,8 +258,8 @@ def send(state, method: str, params: dict, while_waiting: Callable[[], None] | N
     commands.authorize_gateway(method)
     try:
         return state.bridge.call(method, params, while_waiting=while_waiting)
-    except WorkerError as exc:
-        refuse(f"{exc.code}: {exc}")
+    except WorkerError as exc:           # "<code>: <why>"; a plain refusal is its why alone
+        refuse(exc.message if exc.code == "refused" else str(exc))
     except (WorkerUnavailable, TimeoutError) as exc:
         refuse(f"the control worker is not available ({exc})")
 

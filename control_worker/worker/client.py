@@ -20,7 +20,7 @@ class WorkerError(RuntimeError):
 
     def __init__(self, code: str, message: str):
         super().__init__(f"{code}: {message}")
-        self.code = code
+        self.code, self.message = code, message
 
 
 class WorkerClient:
