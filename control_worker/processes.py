@@ -1,5 +1,6 @@
-"""Whether a process is alive (to tell a stale segment, plant or worker from a live one), and
-ending a child process politely."""
+"""Whether a process is alive (to tell a stale segment, plant or worker from a live one),
+ending a child process politely, and a thread's real-time priority (the worker's loop and
+channel, the gateway process: one call for both)."""
 
 from __future__ import annotations
 
@@ -35,3 +36,16 @@ def terminate(process: subprocess.Popen, timeout_s: float = 10.0) -> None:
     except subprocess.TimeoutExpired:
         process.kill()
         process.wait()
+
+
+def fifo_this_thread(priority: int) -> bool:
+    """``SCHED_FIFO`` at ``priority`` for the calling thread only (Linux schedules threads one
+    by one: pid 0 is the caller; the threads it starts afterwards inherit it). False, and
+    nothing changed, when refused or ``priority`` is 0."""
+    if priority <= 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError):
+        return False
+    return True

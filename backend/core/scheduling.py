@@ -27,6 +27,8 @@ from __future__ import annotations
 import logging
 import os
 
+from control_worker.processes import fifo_this_thread
+
 log = logging.getLogger(__name__)
 
 #: Below the worker's channel (45) and loop (50) at their defaults; above normal work.
@@ -34,19 +36,6 @@ GATEWAY_FIFO_PRIORITY = 20
 #: How far the backend's niceness is lowered (-20 highest, 0 normal): a larger CPU share and
 #: prompter wake-ups than the work it was started among.
 NICE_RAISE = 10
-
-
-def fifo_this_thread(priority: int = GATEWAY_FIFO_PRIORITY) -> bool:
-    """``SCHED_FIFO`` at ``priority`` for the calling thread (Linux schedules threads one by
-    one; the threads it starts afterwards inherit it). False, and nothing changed, when
-    refused or ``priority`` is 0."""
-    if priority <= 0:
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError):
-        return False
-    return True
 
 
 #: The niceness the process had before :func:`nice_this_thread` lowered it (None: never lowered).

@@ -33,9 +33,9 @@ import re
 import socket
 import threading
 from collections.abc import Callable
-
-from control_worker.worker import realtime
 from dataclasses import dataclass
+
+from control_worker.processes import fifo_this_thread
 
 log = logging.getLogger(__name__)
 
@@ -120,7 +120,7 @@ class Client:
         (a client may connect before the worker's start-up sets it)."""
         wanted = self.channel.thread_priority
         if wanted != applied:
-            realtime.fifo_this_thread(wanted)
+            fifo_this_thread(wanted)
         return wanted
 
     def _write(self) -> None:

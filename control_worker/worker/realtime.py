@@ -35,16 +35,3 @@ def apply(priority: int, cpu: int | None) -> str:
         except (PermissionError, OSError) as exc:
             log.warning("real-time priority refused (%s): running at normal priority", exc)
     return ", ".join(done) or "normal scheduling"
-
-
-def fifo_this_thread(priority: int) -> bool:
-    """SCHED_FIFO at ``priority`` for the calling thread only (Linux schedules
-    threads one by one: pid 0 is the caller). False, and nothing changed, when
-    refused or ``priority`` is 0."""
-    if priority <= 0:
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError):
-        return False
-    return True
