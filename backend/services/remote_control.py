@@ -122,24 +122,27 @@ def close_session(state, session, client: str, session_id: str) -> dict:
     """Remote session ``session_id`` of ``client`` gives remote control back (audited): only
     that session's hold is released, never another's (a late close of a session that never
     opened, or one that lost control since, leaves the present holder alone)."""
-    remote = state.remote_control
-    with remote._lock:
-        closed = remote.holder == (client, session_id)
-        if closed:
-            holder, remote.holder = remote.holder, None
+    holder = (client, session_id)
+    closed = _release(state.remote_control, holder)
     if closed:
         audit_remote(state, session, "remote-close", "closed its session", {}, holder=holder)
     return {"closed": closed}
 
 
+def _release(remote: RemoteControl, holder: tuple[str, str]) -> bool:
+    """Release remote control if ``holder`` has it; whether it did."""
+    with remote._lock:
+        if remote.holder != holder:
+            return False
+        remote.holder = None
+        return True
+
+
 def undo_open(state, session, client: str, session_id: str, why: str) -> bool:
     """The answer to ``session_id``'s open never reached the gateway (``why``): the hold it
     recorded is undone (audited), as if refused. False when that session did not hold it."""
-    remote = state.remote_control
-    with remote._lock:
-        undone = remote.holder == (client, session_id)
-        if undone:
-            holder, remote.holder = remote.holder, None
+    holder = (client, session_id)
+    undone = _release(state.remote_control, holder)
     if undone:
         log.warning("remote session %s from %s: open undone, %s", session_id, client, why)
         audit_remote(state, session, "remote-close", f"open undone: {why}", {"reason": why}, holder=holder)
