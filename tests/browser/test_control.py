@@ -71,6 +71,19 @@ def _confirm(page) -> None:
     page.locator("dialog.confirm .confirm-ok").click()
 
 
+def _type_kept(page, testid: str, text: str) -> None:
+    """Type ``text`` into a target field and see it kept for a moment: a field is refilled with
+    the measured value when the box's end of motion reaches the page, which a loaded machine
+    may deliver just after the typing (the edit is then stale by design); typed again then."""
+    field = page.get_by_test_id(testid)
+    for _ in range(5):
+        field.fill(text)
+        page.wait_for_timeout(500)
+        if field.input_value() == text:
+            return
+    raise AssertionError(f"{testid} kept being refilled: {field.input_value()!r}")
+
+
 def _panel(page, title: str):
     """The control page's panel headed ``title``."""
     return page.locator("section.ctl-panel", has=page.locator(f"h2:text-is('{title}')"))
@@ -175,9 +188,12 @@ def test_a_limit_trip_is_shown_reset_and_the_back_off_move_works(server, page_as
             move.get_by_role("button", name="Send step").click()
             _confirm(page)
             page.get_by_test_id("ctl-trips").filter(has_text="cartesian-load").wait_for(timeout=STEP_TIMEOUT_S * 1000)
-            assert command(admin, "status")["phase"] in ("idle", "stopped")    # the trip held, the step ended
-
-            page.get_by_test_id("ctl-target-x").fill("0.6")        # further out: refused while latched
+            phase = command(admin, "status")["phase"]
+            assert phase in ("idle", "stopped")                          # the trip held, the step ended
+            # The page refills the fields once it sees the step end (phase, step counter: the
+            # telemetry, which may come after the trips list): type only after that.
+            expect(page.locator("#sb-phase")).to_have_text(phase, timeout=UI_TIMEOUT_MS)
+            _type_kept(page, "ctl-target-x", "0.6")                      # further out: refused while latched
             move.get_by_role("button", name="Send step").click()
             _confirm(page)
             move.locator(".ctl-error").wait_for(state="visible", timeout=UI_TIMEOUT_MS)
@@ -186,7 +202,8 @@ def test_a_limit_trip_is_shown_reset_and_the_back_off_move_works(server, page_as
             safe.get_by_role("button", name="Reset trips / fault").click()
             page.get_by_test_id("ctl-trips").filter(has_text="none").wait_for(timeout=UI_TIMEOUT_MS)
             steps = command(admin, "status")["steps"]
-            page.get_by_test_id("ctl-target-x").fill("0")          # back off, into the band
+            expect(page.locator("#sb-phase")).to_have_text(command(admin, "status")["phase"], timeout=UI_TIMEOUT_MS)
+            _type_kept(page, "ctl-target-x", "0")                  # back off, into the band
             move.get_by_role("button", name="Send step").click()
             _confirm(page)
             wait_status(admin, lambda s: s["steps"] > steps and s["phase"] == "idle", STEP_TIMEOUT_S)
