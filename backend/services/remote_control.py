@@ -377,9 +377,8 @@ def _held_in(snapshot: dict, started_s: float) -> tuple[list[float], list[float]
     """The pose and loads the journal record of the step started at ``started_s`` (the
     worker's clock) holds, and whether they are the hold's averages (else where a step ended
     early held), when ``snapshot`` carries that record; None otherwise (a step ended with no
-    record, or a snapshot without the held signals: a reader that does not publish them)."""
-    held_time = snapshot.get("held_time")
-    if held_time is None or float(np.asarray(held_time).reshape(-1)[0]) < started_s:
+    record)."""
+    if float(np.asarray(snapshot["held_time"]).reshape(-1)[0]) < started_s:
         return None
     return (np.asarray(snapshot["held_displacement"], dtype=float).reshape(-1)[:6].tolist(),
             np.asarray(snapshot["held_load"], dtype=float).reshape(-1)[:6].tolist(),

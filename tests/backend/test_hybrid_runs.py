@@ -561,7 +561,8 @@ class FakeWorker:
         return {"time": 1.0, "phase": PHASES.index(phase), "interruptions": int(self.ended_early and self.stepping),
                 "cartesian_target": np.zeros(6),
                 "measured_displacement": [1e-4, 0, 0, 0, 0, 0], "measured_load": [300.0, 0, 0, 0, 0, 0],
-                "stiffness": np.zeros(36)}
+                "stiffness": np.zeros(36), "held_displacement": np.zeros(6), "held_load": np.zeros(6),
+                "held_time": 0.0, "held_averaged": 0}          # no step recorded since the start
 
     def sent(self) -> list[str]:
         return [method for method, _ in self.calls]

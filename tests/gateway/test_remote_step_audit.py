@@ -58,11 +58,15 @@ class _Worker:
         return {"time": 1.0, "interruptions": 0}
 
 
+#: The held signals of a worker that recorded no step since the start (the tick values answer).
+NO_HELD_RECORD = {"held_displacement": np.zeros(6), "held_load": np.zeros(6), "held_time": 0.0, "held_averaged": 0}
+
+
 class _Reader:
     def snapshot(self, names=None) -> dict:
         return {"time": 2.0, "phase": PHASES.index("idle"), "interruptions": 0, "cartesian_target": np.zeros(6),
                 "measured_displacement": np.array(TARGET), "measured_load": np.zeros(6),
-                "stiffness": np.zeros(36)}
+                "stiffness": np.zeros(36), **NO_HELD_RECORD}
 
 
 @pytest.fixture()
