@@ -54,16 +54,30 @@ class TimingStats:
 
 
 class RealtimeClock:
-    """Fixed-rate ticks on the monotonic clock."""
+    """Fixed-rate ticks on the monotonic clock.
 
-    def __init__(self, rate_hz: float):
+    ``origin_ns``: a ``perf_counter_ns`` instant to tick in step with (a
+    station's epoch: every process of the station that anchors its clock
+    there ticks at ``origin + k·period``, its time the station's time); by
+    default the clock starts now.
+    """
+
+    def __init__(self, rate_hz: float, origin_ns: int | None = None):
         if not 1 <= rate_hz <= 10_000:
             raise ValueError("rate must be between 1 and 10000 Hz")
         self.period_s = 1.0 / rate_hz
         self._period_ns = int(round(1e9 / rate_hz))
-        self._origin_ns = time.perf_counter_ns()
-        self._next_ns = self._origin_ns
-        self._last_ns = self._origin_ns
+        now = time.perf_counter_ns()
+        self._origin_ns = now if origin_ns is None else int(origin_ns)
+        if self._origin_ns > now:
+            raise ValueError("a clock's origin is not in the future")
+        # The first tick is the schedule's next one at or after now: k·period from the origin.
+        self._next_ns = self._origin_ns + (now - self._origin_ns) // self._period_ns * self._period_ns
+        self._last_ns = now
+
+    def tick_at(self, instant_ns: int) -> int:
+        """The index of the tick scheduled at or just before ``instant_ns`` (from the origin)."""
+        return (instant_ns - self._origin_ns) // self._period_ns
 
     def now_s(self) -> float:
         return (time.perf_counter_ns() - self._origin_ns) * 1e-9
