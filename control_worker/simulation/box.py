@@ -20,6 +20,15 @@ strokes on the true geometry), so a box with length errors or a skewed rest
 starts unloaded and an error-free box at zero stroke is zeroed at the origin,
 as before; ``specimen.attached = false`` leaves it off (no loads) until attached.
 
+A station's plant (``simulation/station_plant.py``) loads several boxes with
+one specimen: it couples each box (:meth:`SimulatedBox.couple`: the loads come
+from outside, the hydraulics take the coupled specimen's block at this box as
+the specimen's stiffness) and runs every tick in two phases,
+:meth:`SimulatedBox.advance_motion` (actuators and pose) on every box, then
+:meth:`SimulatedBox.apply_loads` with what the specimen answers to every box's
+:meth:`SimulatedBox.relative_pose`. :meth:`SimulatedBox.advance` is the two
+phases with the box's own specimen.
+
 For fault-injection tests a transducer can be made to read NaN, +Inf or to
 freeze at its present reading (:meth:`SimulatedBox.inject_sensor_fault`), and
 an actuator can stall: its piston stops whatever its valve asks
@@ -83,9 +92,12 @@ class SimulatedBox:
         :class:`Kinematics` has them); defaults to :class:`Kinematics`. A test
         gives an independent one, so that the plant does not share the
         controller's kinematics.
+    time_s : float
+        The plant time at power-up (s): 0, or a station plant's station time.
     """
 
-    def __init__(self, config: SimulatedBoxConfig | None = None, plant_kinematics=Kinematics):
+    def __init__(self, config: SimulatedBoxConfig | None = None, plant_kinematics=Kinematics,
+                 time_s: float = 0.0):
         self.config = config or SimulatedBoxConfig()
         cfg = self.config
         self.nominal_geometry = preset(cfg.preset)
@@ -109,12 +121,13 @@ class SimulatedBox:
         self._servo_error = Channels(self.nominal_geometry.stroke_limit_m * 2, sensors.lvdt_noise_m,
                                      sensors.adc_bits, rng)
         self._external = ExternalPoseSensor(sensors, rng, self.errors)
-        self.time_s = 0.0
+        self.time_s = float(time_s)
         self.pose = self._plant.forward(self.actuators.piston_strokes, guess=np.zeros(6))
         self.loads = np.zeros(6)
         self.forces = [0.0] * 6
         self.attach_events: list[AttachEvent] = []
         self._attach_pose: np.ndarray | None = None
+        self._coupled_stiffness: np.ndarray | None = None
         self._ticks_since_refresh = 0
         self._refresh_dynamics()
         if cfg.specimen.attached:
@@ -148,14 +161,57 @@ class SimulatedBox:
         self._attach_pose = self.pose.copy()
         event = AttachEvent(self.time_s, tuple(float(v) for v in self.pose))
         self.attach_events.append(event)
-        self.loads = self.specimen.respond(self.pose - self._attach_pose)
-        self.forces = self._plant.loads_to_actuators(self.loads, self.pose)
+        if self._coupled_stiffness is None:
+            # A coupled box's loads come with its station's next loads phase.
+            self.loads = self.specimen.respond(self.pose - self._attach_pose)
+            self.forces = self._plant.loads_to_actuators(self.loads, self.pose)
         self._refresh_dynamics()
         return event
 
+    def relative_pose(self) -> np.ndarray | None:
+        """The true pose minus the attach pose (the specimen's motion, small
+        rotations), or None while the specimen is detached."""
+        return None if self._attach_pose is None else self.pose - self._attach_pose
+
+    @property
+    def coupled(self) -> bool:
+        """The box's loads come from a specimen outside it (:meth:`couple`)."""
+        return self._coupled_stiffness is not None
+
+    def couple(self, stiffness) -> None:
+        """Load the box from a specimen outside it (a station's) from now on.
+
+        Its own specimen is no longer asked: each tick is :meth:`advance_motion`
+        then :meth:`apply_loads`. The box carries nothing until the first loads.
+
+        Parameters
+        ----------
+        stiffness : array_like, shape (6, 6)
+            The outside specimen's elastic stiffness at this box's attachment, in
+            the box's frame (its diagonal block): what the hydraulics' substeps
+            take as the specimen's stiffness (``hydraulics.reflected``).
+
+        Raises
+        ------
+        ValueError
+            ``stiffness`` is not a finite 6×6 matrix (nothing changes).
+        """
+        stiffness = np.array(stiffness, dtype=float)
+        if stiffness.shape != (6, 6) or not np.isfinite(stiffness).all():
+            raise ValueError(f"a coupled box's stiffness is a finite 6×6 matrix, got shape {stiffness.shape}")
+        self._coupled_stiffness = stiffness
+        self.loads = np.zeros(6)
+        self.forces = self._plant.loads_to_actuators(self.loads, self.pose)
+        self._refresh_dynamics()
+
     def _refresh_dynamics(self) -> None:
         """The actuators' coupling matrices at the present pose (``hydraulics.reflected``)."""
-        stiffness = self.specimen.elastic_stiffness() if self._attach_pose is not None else np.zeros((6, 6))
+        if self._attach_pose is None:
+            stiffness = np.zeros((6, 6))
+        elif self._coupled_stiffness is not None:
+            stiffness = self._coupled_stiffness
+        else:
+            stiffness = self.specimen.elastic_stiffness()
         platform = self.config.platform
         self.actuators.set_dynamics(*reflected(
             self._plant, self.pose, stiffness, self.config.actuators.piston_mass_kg,
@@ -200,17 +256,51 @@ class SimulatedBox:
 
     # ---- plant -------------------------------------------------------------------
     def advance(self, dt_s: float) -> None:
-        """Integrate the plant over one tick of ``dt_s`` seconds."""
+        """Integrate the plant over one tick of ``dt_s`` seconds, loaded by its own specimen.
+
+        Raises
+        ------
+        RuntimeError
+            The box is coupled: its station's plant runs the two phases.
+        """
+        if self._coupled_stiffness is not None:
+            raise RuntimeError("a coupled box is advanced by its station: advance_motion, then apply_loads")
+        self.advance_motion(dt_s)
+        relative = self.relative_pose()
+        self.apply_loads(None if relative is None else self.specimen.respond(relative))
+
+    def advance_motion(self, dt_s: float) -> None:
+        """The tick's first phase: the actuators over ``dt_s`` seconds against
+        the last tick's reaction forces, and the platform pose they give."""
         self.actuators.advance(dt_s, self.forces, self._stalled)
         # With the pressure off too: the valves are closed, but the oil gives.
         self.pose = np.array(self._plant.follow(self.actuators.piston_strokes))
-        if self._attach_pose is not None:
-            self.loads = self.specimen.respond(self.pose - self._attach_pose)
-            self.forces = self._plant.follow_forces(self.loads)
+        self.time_s += dt_s
+
+    def apply_loads(self, loads) -> None:
+        """The tick's second phase: the specimen's loads at this tick's pose,
+        the actuator forces that carry them by statics, the dynamics refreshed
+        every ``DYNAMICS_REFRESH_TICKS`` ticks.
+
+        Parameters
+        ----------
+        loads : ndarray, shape (6,), or None
+            The loads on the specimen at the control point, in the box's frame
+            (its answer to :meth:`relative_pose`); None while detached.
+
+        Raises
+        ------
+        RuntimeError
+            Loads for a detached box, or None for an attached one (nothing changes).
+        """
+        if (loads is None) != (self._attach_pose is None):
+            raise RuntimeError("loads are applied to an attached specimen, and only to one")
+        if loads is not None:
+            self.loads = loads
+            self.forces = self._plant.follow_forces(loads)
         self._ticks_since_refresh += 1
         if self._ticks_since_refresh >= DYNAMICS_REFRESH_TICKS:
             self._refresh_dynamics()
-        self.time_s += dt_s
 
     def piston_strokes(self, readings) -> list[float]:
         """True piston strokes (m) of LVDT ``readings`` (m): reading / (1 + g_j)."""
