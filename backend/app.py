@@ -27,6 +27,7 @@ from backend.api.estop import EstopPath
 from backend.api.routes import (auth, calibration, commands, configurations, control, events, frontend, health,
                                 runs, settings as settings_routes, users)
 from backend.api.routes import gateway as gateway_routes
+from backend.api.routes import station as station_routes
 from backend.api.routes import hybrid as hybrid_routes
 from backend.api.routes import invitation_links
 from backend.api.routes import invitations as invitation_routes
@@ -44,6 +45,7 @@ from backend.runtime.commit_writer import CommitWriter
 from backend.runtime.control_watch import ControlWatch
 from backend.runtime.gateway_link import GatewayLink
 from backend.runtime.session_purge import purge_sessions
+from backend.runtime.station import Station, check_runnable, read_station
 from backend.runtime.step_store import StepStore
 from backend.runtime.supervisor import WorkerSupervisor
 from backend.runtime.tasks import BackgroundTasks
@@ -57,6 +59,7 @@ from backend.services import worker_settings
 from backend.services.hybrid_local_site import backend_site_factory
 from backend.services.hybrid_runs import HybridRunEngine
 from backend.services.remote_control import RemoteControl
+from backend.services.station_steps import StationSteps
 from backend.services.remote_control import withdraw as remote_withdraw
 from backend.viser_view import routes as viser_routes
 from backend.viser_view.service import ViserView
@@ -91,12 +94,30 @@ async def lifespan(app: FastAPI):
             state.first_admin_password = user_service.ensure_first_admin(session, settings.admin_password)
         if state.first_admin_password:
             print(f"first start: user 'admin' created with password {state.first_admin_password}", flush=True)
-        app.state.worker_config = worker_settings.read_or_create(settings.worker_config_path)
-        app.state.supervisor = WorkerSupervisor(settings) if state.start_worker else None
+        # The station (backend.runtime.station): box A is today's one box; B and C, when the
+        # station has them, each their own worker, bridge, telemetry and archive.
+        station_config = read_station(settings)
+        check_runnable(station_config, settings.worker_clock)
+        app.state.worker_config = station_config.box("A").worker
+        app.state.station = station = Station(station_config, settings, app.state)
+        if station.several:
+            station.open_link()         # the epoch every box ticks from, the hold word
+            started.callback(lambda: station.close_link(unlink=state.start_worker))
+            if state.start_worker and settings.worker_clock == "realtime":
+                station.start_plant()   # every box's plant, one process; the workers attach to it
+                started.callback(station.stop_plant)
+        app.state.supervisor = (WorkerSupervisor(settings, station.box("A").paths, station.station_args("A"))
+                                if state.start_worker else None)
         adopted = True
         if app.state.supervisor is not None:
-            started.callback(app.state.supervisor.stop)
+            started.callback(lambda: app.state.supervisor.stop(include_plant=not station.several))
             adopted = app.state.supervisor.start()
+        for box in list(station.boxes.values())[1:]:
+            box.supervisor = (WorkerSupervisor(settings, box.paths, station.station_args(box.id))
+                              if state.start_worker else None)
+            if box.supervisor is not None:
+                started.callback(lambda box=box: box.supervisor.stop(include_plant=False))
+                adopted = box.supervisor.start() and adopted
         if not adopted:
             # A new worker: whatever run was open cannot continue. An adopted worker
             # kept the box holding, so its run goes on (and its steps are redelivered).
@@ -112,18 +133,15 @@ async def lifespan(app: FastAPI):
         # One writer for the step path's commits: journal entries and remote steps' audit rows.
         app.state.commit_writer = CommitWriter(app.state.sessionmaker)
         started.callback(app.state.commit_writer.stop)
-        app.state.step_store = store_step = StepStore(
-            app.state.commit_writer, lambda: app.state.worker_config.model_dump(mode="json"),
-            app.state.remote_control.journal_linger_s,
-            clock=lambda: app.state.bridge.call("status", timeout_s=2.0)["time"])
-        app.state.bridge = WorkerBridge(settings.socket_path, store_step,
-                                        heartbeat_period_s=settings.heartbeat_period_s, notify=store_step.plan_event)
-        started.callback(app.state.bridge.stop)
-        app.state.bridge.start()
+        for box in station.boxes.values():
+            _start_box_path(app, started, box)
         app.state.estop_path = EstopPath(app.state)        # e-stop's own threads: backend.api.estop
         started.callback(app.state.estop_path.close)
-        app.state.telemetry = TelemetryHub(settings.shm_name)
-        started.callback(app.state.telemetry.close)
+        app.state.station_steps = StationSteps(app.state)   # several boxes ramped together
+        started.callback(app.state.station_steps.close)
+        for box in station.boxes.values():
+            box.telemetry = TelemetryHub(box.paths.shm_name)
+            started.callback(box.telemetry.close)
         # The 3D view: viser on 127.0.0.1, its scene moved from the telemetry (backend.viser_view).
         app.state.viser_view = ViserView(settings.viser_port, lambda: app.state.worker_config,
                                          lambda: app.state.telemetry.latest)
@@ -131,9 +149,12 @@ async def lifespan(app: FastAPI):
         app.state.viser_view.start()
         background = app.state.background = BackgroundTasks()
         started.push_async_callback(background.stop)
-        background.start("telemetry", app.state.telemetry.run)
-        app.state.archive = SampleArchive(app.state.telemetry, app.state.sessionmaker, settings.archive_rate_hz)
-        background.start("archive", lambda: run_archive(app.state.archive))
+        for box in station.boxes.values():
+            suffix = "" if box.id == "A" else f"-{box.id}"
+            background.start(f"telemetry{suffix}", box.telemetry.run)
+            box.archive = SampleArchive(box.telemetry, app.state.sessionmaker, settings.archive_rate_hz,
+                                        **_box_keyword(box))
+            background.start(f"archive{suffix}", lambda box=box: run_archive(box.archive))
         background.start("session-purge", lambda: purge_sessions(app.state.sessionmaker, settings))
         background.start("control-watch", ControlWatch(app).run)     # a holder who left: hold, release
         background.start("disk-space", lambda: disk_space.watch(settings))
@@ -157,6 +178,32 @@ async def lifespan(app: FastAPI):
         yield
 
 
+def _other_boxes(app: FastAPI) -> dict:
+    """The bridges of the station's boxes besides A (which every one-box path holds)."""
+    station = getattr(app.state, "station", None)
+    if station is None:
+        return {}
+    return {box.id: box.bridge for box in station.boxes.values() if box.id != "A" and box.bridge is not None}
+
+
+def _box_keyword(box) -> dict:
+    """The box a step store or an archive tags its rows with (box A: the one-box default)."""
+    return {} if box.id == "A" else {"box_id": box.id}
+
+
+def _start_box_path(app: FastAPI, started: contextlib.AsyncExitStack, box) -> None:
+    """A box's step path: its step store (journaled steps into the open run) and its bridge."""
+    settings = app.state.settings
+    box.step_store = store_step = StepStore(
+        app.state.commit_writer, lambda: box.worker_config.model_dump(mode="json"),
+        app.state.remote_control.journal_linger_s,
+        clock=lambda: box.bridge.call("status", timeout_s=2.0)["time"], **_box_keyword(box))
+    box.bridge = WorkerBridge(box.paths.socket_path, store_step,
+                              heartbeat_period_s=settings.heartbeat_period_s, notify=store_step.plan_event)
+    started.callback(box.bridge.stop)
+    box.bridge.start()
+
+
 def create_app(settings: Settings, start_worker: bool = True, gateway: dict | None = None,
                remote_control: bool = False) -> FastAPI:
     """The application; ``start_worker=False`` uses a worker someone else runs.
@@ -175,11 +222,12 @@ def create_app(settings: Settings, start_worker: bool = True, gateway: dict | No
     app.state.watchers = Watchers()     # who has a telemetry socket open (backend.runtime.watchers)
     # requests for control and notices; a change of holder also switches remote control off
     app.state.handover = Handover(settings.control_request_timeout_s,
-                                  on_hold=lambda why: remote_withdraw(app.state, why))
+                                  on_hold=lambda why: remote_withdraw(app.state, why),
+                                  other_boxes=lambda: _other_boxes(app))
     # estop before commands: POST /api/commands/estop takes its own path (backend.api.estop)
     for module in (health, auth, users, control, settings_routes, configurations, runs, events, calibration,
                    estop, commands, gateway_routes, hybrid_routes, invitation_routes, invitation_links,
-                   watcher_routes):
+                   watcher_routes, station_routes):
         app.include_router(module.router)
     app.include_router(websockets.router)
     app.include_router(viser_routes.router)     # /viser/ and the /viser websocket, behind the login

@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 ESTOP_TIMEOUT_S = 2.0
 RESET_TIMEOUT_S = 10.0          # the bridge's usual wait for an answer
 AUDIT_WAIT_S = 1.0              # a read of the log waits this long at most for this path's audits
-ESTOP_THREADS = 2
+ESTOP_THREADS = 3            # one per box of a station of three
 ROLE = COMMANDS["estop"][0]
 # The worker commands that take this path rather than the generic one.
 DIRECT_METHODS = frozenset({"estop", "fault_reset"})
@@ -81,8 +81,11 @@ class EstopPath:
             raise EstopRefused(401, "log in first")
         return user
 
-    async def estop(self, token: str | None) -> dict:
+    async def estop(self, token: str | None, boxes: list[str] | None = None) -> dict:
         """Check the session's role, send ``estop``, schedule the audit; the worker's result.
+
+        ``boxes``: the station's boxes to stop (each on its own thread, all at once), whose
+        results come keyed by box; None: box A alone, its result as for one box.
 
         Raises
         ------
@@ -94,12 +97,31 @@ class EstopPath:
         user = await self._user(token)
         if not auth.has_role(user, ROLE):
             raise EstopRefused(403, f"estop needs the {ROLE} role")
-        result = await asyncio.get_running_loop().run_in_executor(
-            self._send, self.state.bridge.call, "estop", {}, ESTOP_TIMEOUT_S)
-        self._schedule_audit(user, "estop", {})
-        return result
+        if boxes is None:
+            result = await asyncio.get_running_loop().run_in_executor(
+                self._send, self.state.bridge.call, "estop", {}, ESTOP_TIMEOUT_S)
+            self._schedule_audit(user, "estop", {})
+            return result
+        loop = asyncio.get_running_loop()
+        sent = {box: loop.run_in_executor(self._send, self._bridge(box).call, "estop", {}, ESTOP_TIMEOUT_S)
+                for box in boxes}
+        results = await self._gather(sent)
+        self._schedule_audit(user, "estop", {"boxes": list(boxes)})
+        return results
 
-    async def fault_reset(self, token: str | None, params: dict) -> dict:
+    def _bridge(self, box: str):
+        return self.state.station.box(box).bridge
+
+    @staticmethod
+    async def _gather(sent: dict) -> dict:
+        """Every box's answer; a box that failed raises after the others were waited for."""
+        answers = await asyncio.gather(*sent.values(), return_exceptions=True)
+        for answer in answers:
+            if isinstance(answer, BaseException):
+                raise answer
+        return dict(zip(sent, answers))
+
+    async def fault_reset(self, token: str | None, params: dict, boxes: list[str] | None = None) -> dict:
         """Check the session's role and that it holds control, send ``fault_reset``,
         schedule the audit; the worker's result.
 
@@ -113,14 +135,18 @@ class EstopPath:
             As :meth:`WorkerBridge.call`.
         """
         user = await self._user(token)
-        result = await asyncio.get_running_loop().run_in_executor(self._reset, self._send_reset, user, params)
-        self._schedule_audit(user, "fault_reset", params)
+        result = await asyncio.get_running_loop().run_in_executor(self._reset, self._send_reset, user, params,
+                                                                  boxes)
+        self._schedule_audit(user, "fault_reset", params if boxes is None else {**params, "boxes": list(boxes)})
         return result
 
-    def _send_reset(self, user: SessionUser, params: dict):
+    def _send_reset(self, user: SessionUser, params: dict, boxes: list[str] | None = None):
+        """One box's reset (box A's result, ``boxes`` None), or each of ``boxes`` in turn, keyed by box."""
         with self.sessionmaker() as session:
             authorize(session, user, "fault_reset")
-        return self.state.bridge.call("fault_reset", params, RESET_TIMEOUT_S)
+        if boxes is None:
+            return self.state.bridge.call("fault_reset", params, RESET_TIMEOUT_S)
+        return {box: self._bridge(box).call("fault_reset", params, RESET_TIMEOUT_S) for box in boxes}
 
     def _schedule_audit(self, user: SessionUser, method: str, params: dict) -> None:
         self._last_audit = self._audit.submit(self._record, user, method, params)

@@ -68,6 +68,10 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--no-gateway", action="store_true", help="start no gateway process")
     parser.add_argument("--clock", choices=("realtime", "virtual"), default="realtime",
                         help="the worker's clock (default realtime, with the plant in its own process)")
+    parser.add_argument("--station", type=Path, default=None, metavar="FILE",
+                        help="a station document (1-3 boxes, their placements, a shared specimen: "
+                             "docs/station.md) installed in the data folder before the start; without it "
+                             "the data folder's station runs (by default one simulated box)")
     remote = parser.add_argument_group("remote access (docs/deployment.md)")
     remote.add_argument("--tls-cert", type=Path, default=None, metavar="FILE",
                         help="the server certificate (PEM, with its chain): HTTPS and WSS on --port")
@@ -127,6 +131,37 @@ def transport_refusal(args) -> str | None:
     return None
 
 
+def _station_refusal(settings, path: Path | None) -> str | None:
+    """Install the station document ``path`` in the data folder (when given), after checking it
+    and the data folder's station can run; why not, or None."""
+    import json
+
+    from pydantic import ValidationError
+
+    from backend.runtime.station import StationError, check_runnable, install_station, read_station
+    from control_worker.station.config import StationConfig
+
+    try:
+        if path is not None:
+            try:
+                station = StationConfig.read(json.loads(path.read_text()))
+            except OSError as exc:
+                return f"--station {path}: {exc.strerror or exc}"
+            except json.JSONDecodeError as exc:
+                return f"--station {path}: not JSON ({exc})"
+            check_runnable(station, settings.worker_clock)
+            install_station(settings, station)
+        else:
+            check_runnable(read_station(settings), settings.worker_clock)
+    except ValidationError as exc:
+        first = exc.errors(include_url=False)[0]
+        where = ".".join(str(part) for part in first["loc"]) or "the document"
+        return f"--station {path}: {exc.error_count()} invalid field(s); {where}: {first['msg']}"
+    except StationError as exc:
+        return f"the station cannot run: {exc}"
+    return None
+
+
 def run(args) -> int:
     """Serve until stopped; 2 (and what to do, on stderr) when the database is damaged."""
     import gc
@@ -155,6 +190,10 @@ def run(args) -> int:
         check_database(settings.database_path)     # the lifespan checks again; this says it without a traceback
     except DatabaseDamaged as exc:
         print(f"lbcb-om serve: {exc}", file=sys.stderr, flush=True)
+        return 2
+    refusal = _station_refusal(settings, args.station)
+    if refusal is not None:
+        print(f"lbcb-om serve: {refusal}", file=sys.stderr, flush=True)
         return 2
     scheme = "https" if args.tls_cert is not None else "http"
     print(f"LBCB Operation Manager on {scheme}://{settings.host}:{settings.port}{args.root_path} "

@@ -31,8 +31,16 @@ WATCH_PERIOD_S = 0.2
 
 
 class WorkerSupervisor:
-    def __init__(self, settings: Settings):
+    """One box's worker. ``paths``: the box's socket, segment, journal, configuration and log
+    (:func:`backend.runtime.station.box_paths`; box A's, today's one-box names, by default);
+    ``station_args``: the worker's ``--station NAME --box ID`` in a station of several boxes."""
+
+    def __init__(self, settings: Settings, paths=None, station_args: tuple[str, ...] = ()):
+        from backend.runtime.station import box_paths
+
         self.settings = settings
+        self.paths = paths or box_paths(settings, "A")
+        self.station_args = tuple(station_args)
         self.process: subprocess.Popen | None = None
         self.adopted_pid: int | None = None
         self.restarts = 0
@@ -44,13 +52,14 @@ class WorkerSupervisor:
 
     @property
     def plant_link(self) -> str:
-        return f"{self.settings.shm_name}-plant"
+        return self.paths.plant_link
 
     def command(self) -> list[str]:
-        s = self.settings
-        return [sys.executable, "-m", "control_worker", "--config", str(s.worker_config_path),
-                "--socket", s.socket_path, "--shm", s.shm_name, "--plant-link", self.plant_link,
-                "--journal", str(s.journal_dir), "--clock", s.worker_clock, "--rate", str(s.worker_rate_hz),
+        s, p = self.settings, self.paths
+        return [sys.executable, "-m", "control_worker", "--config", str(p.config_path),
+                "--socket", p.socket_path, "--shm", p.shm_name, "--plant-link", self.plant_link,
+                "--journal", str(p.journal_dir), "--clock", s.worker_clock, "--rate", str(s.worker_rate_hz),
+                *self.station_args,
                 *(() if scheduling.started_niceness is None else ("--niceness", str(scheduling.started_niceness)))]
 
     def start(self) -> bool:
@@ -69,7 +78,7 @@ class WorkerSupervisor:
         from control_worker.worker.client import WorkerClient, WorkerError
 
         try:
-            client = WorkerClient(self.settings.socket_path, connect_timeout_s=0.5)
+            client = WorkerClient(self.paths.socket_path, connect_timeout_s=0.5)
         except OSError:
             return None
         try:
@@ -80,7 +89,7 @@ class WorkerSupervisor:
             client.close()
 
     def _spawn(self) -> None:
-        log_path = self.settings.data_dir / "worker.log"
+        log_path = self.paths.log_path
         with open(log_path, "ab") as log_file:
             self.process = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL,
                                             stdout=log_file, stderr=subprocess.STDOUT)

@@ -93,9 +93,11 @@ class Handover:
     two answers to one request cannot both act.
     """
 
-    def __init__(self, request_timeout_s: float, on_hold: Callable[[str], None] | None = None):
+    def __init__(self, request_timeout_s: float, on_hold: Callable[[str], None] | None = None,
+                 other_boxes: Callable[[], dict] | None = None):
         self.request_timeout_s = request_timeout_s
         self.on_hold = on_hold          # what else stops when control changes hands (remote control)
+        self.other_boxes = other_boxes  # the station's other boxes' bridges by id: they hold too
         self.lock = threading.RLock()
         self.pending: PendingRequest | None = None
         self._notices: deque[Notice] = deque(maxlen=MAX_NOTICES)
@@ -105,8 +107,12 @@ class Handover:
         """Control changes hands without a plain Release: the box holds (:func:`hold_box`), and
         :attr:`on_hold` stops what the last holder left running (remote control: a coordinator
         they let step the box must not go on under the new holder, or under nobody). What
-        :func:`hold_box` did, for the audit."""
+        :func:`hold_box` did, for the audit; in a station every box holds, the others' under
+        ``boxes``."""
         held = hold_box(bridge)
+        others = self.other_boxes() if self.other_boxes is not None else {}
+        if others:
+            held = {**held, "boxes": {box: hold_box(other) for box, other in others.items()}}
         if self.on_hold is not None:
             try:
                 self.on_hold(why)

@@ -232,8 +232,7 @@ def check_target(state, target, modes) -> None:
                if not lo <= value <= hi]
     if outside:
         refuse(f"target outside the limits: {', '.join(outside)}")
-    present = np.asarray(_snapshot(state, ("cartesian_target",))["cartesian_target"], dtype=float).reshape(-1)[:6]
-    steps = np.abs(values - present)
+    steps = np.abs(values - np.asarray(present_target(state)))
     too_far = [f"{name} by {step:.6g}" for name, step, limit, load in
                zip(DOF_NAMES, steps, limits.increment_cartesian, loaded) if not load and step > limit]
     if too_far:
@@ -332,7 +331,8 @@ def step_params(target, modes, settings: dict | None = None) -> dict:
 
 
 def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
-                     while_waiting: Callable[[], None] | None = None, by: str = "the backend") -> dict:
+                     while_waiting: Callable[[], None] | None = None, by: str = "the backend",
+                     starts_at_s: float = 0.0) -> dict:
     """Send ``step`` with ``params`` (checked by the caller) and wait until the worker ended it:
     ``measured``, ``loads``, ``averaged``, ``converged`` (idle again, not ended early
     meanwhile), ``phase``, ``stiffness`` (the Jacobian the step ended with, published in the
@@ -350,12 +350,15 @@ def step_until_ended(state, params: dict, withdrawn: Callable[[], str | None],
 
     ``withdrawn`` is asked while the step runs: a reason, and the box holds (a cancel ``by``
     whoever sent the step) and the step is refused (RemoteRefused); the same after
-    :data:`STEP_TIMEOUT_S`. ``while_waiting`` is called once the command is out (:func:`send`)."""
+    :data:`STEP_TIMEOUT_S`. ``while_waiting`` is called once the command is out (:func:`send`).
+    ``starts_at_s``: a step that starts on a later tick of the station clock (``start_tick``)
+    is not looked for before that time of the worker's clock (the station's)."""
     started = send(state, "step", params, while_waiting)
     deadline = time.monotonic() + STEP_TIMEOUT_S
+    look_from = max(started["time"], starts_at_s)
     while True:
         snapshot = _snapshot(state)
-        if snapshot["time"] >= started["time"] and PHASES[int(snapshot["phase"])] not in MOVING_PHASES:
+        if snapshot["time"] >= look_from and PHASES[int(snapshot["phase"])] not in MOVING_PHASES:
             break
         reason = "step timed out" if time.monotonic() > deadline else withdrawn()
         if reason is not None:
@@ -407,6 +410,11 @@ def _snapshot(state, names: tuple[str, ...] = _STEP_END_SIGNALS) -> dict:
         except SharedStateError as exc:
             failure = exc
     refuse(f"the control worker restarted or stalled: its state cannot be read ({failure})")
+
+
+def present_target(state) -> list[float]:
+    """The control point's commanded target (what the next step's increment is from), from the latest snapshot."""
+    return np.asarray(_snapshot(state, ("cartesian_target",))["cartesian_target"], dtype=float).reshape(-1)[:6].tolist()
 
 
 def measured(state) -> tuple[list[float], list[float], list[list[float]] | None]:

@@ -1,0 +1,161 @@
+"""The station: its overview, station steps, the station e-stop and reset, the hold-all
+policy, and each box's commands.
+
+``/api/commands/...`` and every one-box route act on box A (a station of one is today's
+box); ``/api/boxes/{box}/commands/{method}`` sends any command of the same table to one box
+(the e-stop by its own path, :mod:`backend.api.estop`). One holder controls the whole
+station: one specimen, one operator moving it.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Body, HTTPException, Path, Request
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.concurrency import run_in_threadpool
+
+from backend.api.commands import authorize, execute
+from backend.api.deps import AdminUser, CurrentUser, SessionDep, token_from
+from backend.api.estop import DIRECT_METHODS, EstopRefused
+from backend.api.schemas import CommandResult, JsonObject
+from backend.services import audit, control, runs
+from backend.services.station_steps import NoSuchBox
+from control_worker.geometry import DOF_NAMES
+
+router = APIRouter(prefix="/api", tags=["station"])
+BoxId = Literal["A", "B", "C"]
+Dof = Literal["x", "y", "z", "rx", "ry", "rz"]
+Six = tuple[float, float, float, float, float, float]
+assert tuple(Dof.__args__) == tuple(DOF_NAMES)     # noqa: S101 - the literal is the DOF names
+
+
+class StationStepBody(BaseModel):
+    """A station step: a target per box (SI: m, rad; N, N·m on load DOFs), in each box's own
+    frame or the station's, and the DOFs of each box in load control."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    targets: dict[BoxId, Six] = Field(min_length=1, max_length=3)
+    frame: Literal["box", "station"] = "box"
+    load_axes: dict[BoxId, list[Dof]] = Field(default_factory=dict, max_length=3)
+    settings: JsonObject | None = Field(None, description="ramp-hold settings for every box's ramps (within "
+                                                          "each box's configuration)")
+
+
+class HoldAllBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    hold_all: bool = Field(strict=True)
+
+
+def _station(request: Request):
+    return request.app.state.station
+
+
+def _box(request: Request, box_id: str):
+    try:
+        return _station(request).box(box_id)
+    except KeyError as exc:
+        raise NoSuchBox(str(exc.args[0])) from None
+
+
+def _box_status(state, box) -> dict:
+    """What the overview shows of one box: its worker's state from its latest snapshot."""
+    status = {"id": box.id, "placement": box.placement.model_dump(mode="json"),
+              "preset": box.worker_config.hardware.preset if box.worker_config.hardware.kind == "simulated"
+              else None,
+              "control_point_m": list(box.worker_config.control_point_m),
+              "connected": bool(box.bridge is not None and box.bridge.connected),
+              "process": box.supervisor.state if box.supervisor is not None else "external"}
+    latest = box.telemetry.latest if box.telemetry is not None else None
+    status["live"] = None if latest is None else {key: latest[key] for key in
+                                                  ("phase", "pressure", "fault", "time", "measured_displacement",
+                                                   "measured_load", "steps") if key in latest}
+    return status
+
+
+@router.get("/station")
+def station_overview(request: Request, session: SessionDep, user: CurrentUser) -> dict:
+    """The station's layout (boxes, placements, the shared specimen, the hold-all policy), each
+    box's state, who holds control, and the station clock's tick (several boxes on the
+    real-time clock; otherwise null)."""
+    station = _station(request)
+    holder = control.holder(session)
+    return {**station.summary(), "tick": station.tick_now(),
+            "holder": None if holder is None else holder.username,
+            "box_states": [_box_status(request.app.state, box) for box in station.boxes.values()]}
+
+
+@router.post("/station/step")
+def station_step(request: Request, session: SessionDep, user: CurrentUser,
+                       body: Annotated[StationStepBody, Body()]) -> dict:
+    """A station step: checked on every box before anything moves, started on one tick of the
+    station clock, ended when every box has (mixed mode across boxes with ``load_axes``).
+    The holder of control only; refused (409) naming the box, every box holding."""
+    authorize(session, user, "step")
+    state = request.app.state
+    result = state.station_steps.run({b: list(t) for b, t in body.targets.items()}, body.frame,
+                                     {b: list(a) for b, a in body.load_axes.items()}, body.settings,
+                                     f"operator {user.username}")
+    audit.record(session, "command", f"{user.username}: station step {result.number} "
+                 f"({', '.join(sorted(body.targets))})", user=user, run=runs.open_run(session),
+                 data={"method": "station_step", "params": body.model_dump(mode="json"),
+                       "converged": result.converged, "iterations": result.iterations})
+    return result.to_dict()
+
+
+@router.post("/station/estop", response_model=CommandResult)
+async def station_estop(request: Request) -> CommandResult:
+    """Emergency stop of every box of the station: any operator, at any time, on the e-stop's
+    own path (each box's worker also holds the others through the station's hold word)."""
+    token = token_from(request.headers, request.cookies)
+    try:
+        return CommandResult(result=await request.app.state.estop_path.estop(token, _station(request).ids))
+    except EstopRefused as exc:
+        raise HTTPException(exc.status_code, str(exc)) from None
+
+
+@router.post("/station/reset", response_model=CommandResult)
+async def station_reset(request: Request) -> CommandResult:
+    """Clear the faults of every box (a station hold, an e-stop's): the holder of control."""
+    token = token_from(request.headers, request.cookies)
+    try:
+        return CommandResult(result=await request.app.state.estop_path.fault_reset(token, {},
+                                                                                  _station(request).ids))
+    except EstopRefused as exc:
+        raise HTTPException(exc.status_code, str(exc)) from None
+
+
+@router.put("/station/hold-all")
+def set_hold_all(request: Request, session: SessionDep, user: AdminUser,
+                 body: Annotated[HoldAllBody, Body()]) -> dict:
+    """Whether a box's e-stop, trip or fault holds every box (on by default: one specimen).
+    An admin only; audited."""
+    station = _station(request)
+    if station.link is None:
+        raise HTTPException(409, "a station of one box has no other box to hold")
+    before = station.link.hold_all
+    station.link.hold_all = body.hold_all
+    audit.record(session, "settings", f"{user.username}: station hold-all {before} → {body.hold_all}",
+                 user=user, run=runs.open_run(session), data={"hold_all": {"from": before, "to": body.hold_all}})
+    return {"hold_all": station.link.hold_all}
+
+
+@router.post("/boxes/{box_id}/commands/{method}", response_model=CommandResult)
+async def box_command(box_id: BoxId, method: Annotated[str, Path(max_length=64)], request: Request,
+                      session: SessionDep, user: CurrentUser,
+                      params: Annotated[JsonObject | None, Body()] = None) -> CommandResult:
+    """A command to one box of the station (the table of ``/api/commands``)."""
+    box = _box(request, box_id)
+    state = request.app.state
+    if method in DIRECT_METHODS:
+        token = token_from(request.headers, request.cookies)
+        try:
+            if method == "estop":
+                return CommandResult(result=await state.estop_path.estop(token, [box_id]))
+            return CommandResult(result=await state.estop_path.fault_reset(token, params or {}, [box_id]))
+        except EstopRefused as exc:
+            raise HTTPException(exc.status_code, str(exc)) from None
+    return CommandResult(result=await run_in_threadpool(
+        execute, session, box.bridge, user, method, params or {}, activities=box.step_store))
