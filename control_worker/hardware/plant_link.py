@@ -30,10 +30,19 @@ index  field
 49     channel of the sensor fault (0-5 LVDTs, 6-11 load cells)
 50     stalled actuator, index + 1 (0 none)
 51     plant time the specimen was attached at, s (−1 while detached)
+52     the plant's record of the truth: the station tick of its last step
+53     the station tick the commands started moving at: the first tick whose
+       command differs from the last tick's by more than 1e-9 m after at
+       least 20 ticks without (−1 none yet)
+54     the station tick the commands last changed at (−1 none yet)
+55     the station tick the pressure went off at, by an e-stop or an off
+       request (−1 never)
 =====  ===========================================================
 
 Indices 48-50 are written by a test (or an operator's drill) to inject faults
-into the simulated box; the worker never writes them.
+into the simulated box; the worker never writes them. Indices 52-55 are the
+plant's own record of what happened when, for tests (:func:`read_truth`); a
+one-box plant's station tick is its own tick count.
 
 Both directions are seqlocks: the writer makes its sequence odd, writes, makes
 it even; the reader copies and retries if the sequence was odd or changed.
@@ -59,6 +68,7 @@ SIZE = 64
 SENSOR_FAULTS = {"none": 0, "nan": 1, "inf": 2, "frozen": 3}
 FAULT_SENSOR, FAULT_CHANNEL, FAULT_STALL = 48, 49, 50
 ATTACH_REQUEST, ATTACHED_AT = 18, 51
+TRUTH_TICK, MOTION_STARTED_AT, COMMANDS_CHANGED_AT, PRESSURE_OFF_AT = 52, 53, 54, 55
 PLANT_SILENT_S = 0.2       # a heartbeat still this long, and no plant pid: the plant died
 CODES = {Pressure.OFF: 0, Pressure.LOW: 1, Pressure.HIGH: 2}
 STATES = {code: state for state, code in CODES.items()}
@@ -113,6 +123,30 @@ def attach(name: str, ready: bool = True) -> tuple[shared_memory.SharedMemory, n
 
 def plant_alive(values: np.ndarray) -> bool:
     return pid_alive(int(values[2]))
+
+
+def read_truth(name: str) -> dict[str, int | None]:
+    """The plant's record of the truth behind link ``name`` (indices 52-55).
+
+    Returns
+    -------
+    dict
+        ``tick`` (the station tick of the plant's last step), ``motion_started_at``,
+        ``commands_changed_at``, ``pressure_off_at`` (station ticks, None if not yet).
+        The plant writes the three before the tick: they are at least as new as it.
+
+    Raises
+    ------
+    PlantLinkError
+        No ready plant link of that name.
+    """
+    shm, values = attach(name)
+    tick = int(values[TRUTH_TICK])
+    marks = values[MOTION_STARTED_AT:PRESSURE_OFF_AT + 1].tolist()
+    del values
+    shm.close()
+    started, changed, off = (int(v) if v >= 0 else None for v in marks)
+    return {"tick": tick, "motion_started_at": started, "commands_changed_at": changed, "pressure_off_at": off}
 
 
 class PlantDaq:

@@ -6,6 +6,13 @@ the plant at a fixed rate: apply the worker's latest commands and pressure
 requests, advance the physics (catching up with the wall clock when the
 process was descheduled: hydraulics do not pause), publish the readings. It
 outlives any worker; SIGTERM stops it and unlinks the block.
+
+What one box does with its link each tick is :class:`LinkedBox`, which the
+station's plant (``simulation/station_plant.py``: every box of a station in
+one process) runs for each of its boxes too. It also keeps the plant's record
+of the truth in the link (indices 52-55, ``plant_link.read_truth``): the tick
+of the last step, when the commands started moving and last changed, when the
+pressure went off.
 """
 
 from __future__ import annotations
@@ -21,15 +28,20 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from control_worker.hardware.daq import Pressure
-from control_worker.hardware.plant_link import (_COMMAND, ATTACH_REQUEST, ATTACHED_AT, CODES, FAULT_CHANNEL,
-                                                FAULT_SENSOR, FAULT_STALL, MAGIC, SENSOR_FAULTS, SIZE, STATES,
-                                                VERSION, PlantLinkError, attach, plant_alive, read_consistent,
-                                                write_locked)
+from control_worker.hardware.plant_link import (_COMMAND, ATTACH_REQUEST, ATTACHED_AT, CODES, COMMANDS_CHANGED_AT,
+                                                FAULT_CHANNEL, FAULT_SENSOR, FAULT_STALL, MAGIC,
+                                                MOTION_STARTED_AT, PRESSURE_OFF_AT, SENSOR_FAULTS, SIZE,
+                                                STATES, TRUTH_TICK, VERSION, PlantLinkError, attach,
+                                                plant_alive, read_consistent, write_locked)
 from control_worker.processes import pid_alive
 from control_worker.simulation.box import SimulatedBox
 from control_worker.worker import realtime
 from control_worker.worker.clock import RealtimeClock
 from control_worker.worker.config import WorkerConfig
+
+QUIET_TICKS = 20            # this many ticks without a command change, then one: the motion's start
+MOTION_THRESHOLD_M = 1e-9   # a command that moved less than this since the last tick did not move
+CATCH_UP_TICKS = 200        # steps at most per clock tick after a stall
 
 
 def create_link(name: str) -> tuple[shared_memory.SharedMemory, np.ndarray]:
@@ -51,37 +63,58 @@ def create_link(name: str) -> tuple[shared_memory.SharedMemory, np.ndarray]:
     return shm, values
 
 
-class Plant:
-    def __init__(self, box: SimulatedBox, values: np.ndarray, rate_hz: float):
+class LinkedBox:
+    """One simulated box behind its plant link.
+
+    Each tick :meth:`take_requests` applies what the link asks (a pressure
+    request before the e-stop, the specimen's attachment, fault injection, the
+    commands) and keeps the plant's record of the truth; the owner advances the
+    box, then calls :meth:`finish`; :meth:`publish_at` writes the readings.
+
+    Parameters
+    ----------
+    box : SimulatedBox
+    values : ndarray
+        The link block's values (:func:`create_link`).
+    tick : int
+        The station tick the plant starts at (0 for a one-box plant).
+    """
+
+    def __init__(self, box: SimulatedBox, values: np.ndarray, tick: int = 0):
         self.box, self.values = box, values
-        self.period_s = 1.0 / rate_hz
-        self.time_s = 0.0
         self._pressure_requests = 0.0
         self._estops = 0.0
         self._faults = (0.0, 0.0, 0.0)
         self._attach_requests = 0.0
         values[ATTACHED_AT] = box.attach_events[-1].time_s if box.specimen_attached else -1.0
         self._fault_names = {code: name for name, code in SENSOR_FAULTS.items()}
+        self._commands = list(box.actuators.commands)
+        self._quiet_ticks = 0
+        values[MOTION_STARTED_AT] = values[COMMANDS_CHANGED_AT] = values[PRESSURE_OFF_AT] = -1.0
+        values[TRUTH_TICK] = tick
         write_locked(values, 8, _COMMAND, box.actuators.commands)   # the DAC's power-up output
-        self.publish()
-        values[0] = MAGIC                       # ready: readings are valid from here on
 
-    def publish(self) -> None:
+    def publish_at(self, time_s: float) -> None:
+        """The box's readings, its pressure and the plant time ``time_s`` into the link."""
         box = self.box
         reading = (box.read_strokes() + box.read_forces() + box.read_servo_errors()
-                   + [CODES[box.pressure], self.time_s])
+                   + [CODES[box.pressure], time_s])
         write_locked(self.values, 24, slice(25, 45), reading)
 
-    def step(self) -> None:
-        values = self.values
+    def take_requests(self, tick: int) -> None:
+        """What the link asks, applied for the step of station tick ``tick``."""
+        values, box = self.values, self.box
+        pressure_on = box.pressure is not Pressure.OFF
         # A pressure request first, the e-stop after it: an e-stop that arrives in the same
         # tick as a pressure request wins, whichever of the two the worker wrote first.
         if values[16] != self._pressure_requests:
             self._pressure_requests = values[16]
-            self.box.set_pressure(STATES[int(values[15])])
+            box.set_pressure(STATES[int(values[15])])
         if values[17] != self._estops:
             self._estops = values[17]
-            self.box.set_pressure(Pressure.OFF)
+            box.set_pressure(Pressure.OFF)
+        if pressure_on and box.pressure is Pressure.OFF:
+            values[PRESSURE_OFF_AT] = tick
         if values[ATTACH_REQUEST] != self._attach_requests:
             self._attach_requests = values[ATTACH_REQUEST]
             self._attach()
@@ -89,11 +122,29 @@ class Plant:
         if faults != self._faults:
             self._inject(faults)
         commands = read_consistent(values, 8, _COMMAND)
-        if commands is not None:                # else the worker is mid-write: keep the last
-            self.box.command(commands.tolist())
-        self.box.advance(self.period_s)
-        self.time_s += self.period_s
-        values[3] += 1
+        if commands is None:                    # the worker is mid-write: keep the last
+            self._quiet_ticks += 1
+        else:
+            commands = commands.tolist()
+            self._record_commands(commands, tick)
+            box.command(commands)
+
+    def _record_commands(self, commands: list[float], tick: int) -> None:
+        """The truth's command marks: a change after ``QUIET_TICKS`` quiet ticks starts a motion."""
+        moved = max(abs(a - b) for a, b in zip(commands, self._commands)) > MOTION_THRESHOLD_M
+        self._commands = commands
+        if not moved:
+            self._quiet_ticks += 1
+            return
+        if self._quiet_ticks >= QUIET_TICKS:
+            self.values[MOTION_STARTED_AT] = tick
+        self.values[COMMANDS_CHANGED_AT] = tick
+        self._quiet_ticks = 0
+
+    def finish(self, tick: int) -> None:
+        """The step of station tick ``tick`` is done: the truth's tick, the heartbeat."""
+        self.values[TRUTH_TICK] = tick
+        self.values[3] += 1
 
     def _attach(self) -> None:
         """Bolt the specimen on (the worker's request) and publish when; a
@@ -114,14 +165,45 @@ class Plant:
         except ValueError as exc:
             print(f"plant: fault injection ignored: {exc}", file=sys.stderr)
 
+
+class Plant(LinkedBox):
+    """One box behind one link at a fixed rate (the plant process): its tick is
+    the link's requests, the box's own tick, the truth."""
+
+    def __init__(self, box: SimulatedBox, values: np.ndarray, rate_hz: float):
+        super().__init__(box, values)
+        self.period_s = 1.0 / rate_hz
+        self.time_s = 0.0
+        self.tick = 0
+        self.publish()
+        values[0] = MAGIC                       # ready: readings are valid from here on
+
+    def publish(self) -> None:
+        self.publish_at(self.time_s)
+
+    def step(self) -> None:
+        tick = self.tick + 1
+        self.take_requests(tick)
+        self.box.advance(self.period_s)
+        self.time_s += self.period_s
+        self.tick = tick
+        self.finish(tick)
+
     def run(self, clock: RealtimeClock, running) -> None:
-        while running():
-            tick_s = clock.wait()[0]
-            for _ in range(200):                    # catch up after a stall, bounded
-                self.step()
-                if self.time_s + 0.5 * self.period_s > tick_s:
-                    break
-            self.publish()
+        run_in_real_time(self, clock, running)
+
+
+def run_in_real_time(plant, clock: RealtimeClock, running) -> None:
+    """Step ``plant`` (its ``step``, ``publish``, ``time_s``, ``period_s``) at
+    ``clock``'s ticks while ``running()``, catching up after a stall (the
+    hydraulics do not pause) by at most ``CATCH_UP_TICKS`` steps a tick."""
+    while running():
+        tick_s = clock.wait()[0]
+        for _ in range(CATCH_UP_TICKS):
+            plant.step()
+            if plant.time_s + 0.5 * plant.period_s > tick_s:
+                break
+        plant.publish()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -161,30 +243,42 @@ def main(argv: list[str] | None = None) -> int:
 
 def spawn(link: str, config_path: str | None, rate_hz: float, timeout_s: float = 10.0) -> int:
     """Start a detached plant process (its own session: it outlives the worker); wait until ready."""
-    import subprocess
-
     command = [sys.executable, "-m", "control_worker.simulation.plant_process", "--link", link,
                "--rate", str(rate_hz)]
     if config_path:
         command += ["--config", config_path]
+    return start_detached(command, [link], timeout_s)
+
+
+def start_detached(command: list[str], links: list[str], timeout_s: float) -> int:
+    """Start the plant process ``command`` in its own session (it outlives the
+    worker) and wait until it has made every one of ``links`` ready; its pid."""
+    import subprocess
+
     process = subprocess.Popen(command, start_new_session=True, stdin=subprocess.DEVNULL)
     deadline = time.monotonic() + timeout_s
+    pending = list(links)
     while time.monotonic() < deadline:
         if process.poll() is not None:
             raise RuntimeError(f"the plant process exited with status {process.returncode}")
-        try:
-            shm, values = attach(link)
-        except Exception:  # noqa: BLE001 - not created or not ready yet
-            time.sleep(0.05)
-            continue
-        ready = values[0] == MAGIC
-        del values
-        shm.close()
-        if ready:
+        pending = [link for link in pending if not _ready(link, process.pid)]
+        if not pending:
             return process.pid
         time.sleep(0.05)
     process.terminate()
-    raise RuntimeError("the plant process did not become ready")
+    raise RuntimeError(f"the plant process did not make {', '.join(pending)} ready")
+
+
+def _ready(link: str, pid: int) -> bool:
+    """Process ``pid`` runs behind ``link`` and has published its first readings."""
+    try:
+        shm, values = attach(link)
+    except Exception:  # noqa: BLE001 - not created or not ready yet
+        return False
+    ready = values[0] == MAGIC and int(values[2]) == pid
+    del values
+    shm.close()
+    return ready
 
 
 def stop(link: str, timeout_s: float = 5.0) -> None:
