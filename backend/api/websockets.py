@@ -100,7 +100,13 @@ async def telemetry(websocket: WebSocket) -> None:
 
 
 async def _stream_telemetry(websocket: WebSocket, user, token: str) -> None:
-    hub = websocket.app.state.telemetry
+    # ?box=B: that box of the station's telemetry; box A's by default (one box: its only one).
+    try:
+        hub = websocket.app.state.station.box(websocket.query_params.get("box", "A")).telemetry
+    except KeyError as exc:
+        await websocket.send_json({"type": "error", "message": str(exc.args[0])})
+        await websocket.close(code=1003)
+        return
     try:
         request = parse_subscription(_loads(await _receive_frame(websocket)))
     except (ValueError, TypeError) as exc:           # a binary frame, not JSON, nested too deep, out of bounds

@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Body, HTTPException, Path, Request
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
@@ -19,9 +20,11 @@ from backend.api.commands import authorize, execute
 from backend.api.deps import AdminUser, CurrentUser, SessionDep, token_from
 from backend.api.estop import DIRECT_METHODS, EstopRefused
 from backend.api.schemas import CommandResult, JsonObject
+from backend.runtime.bridge import WorkerUnavailable
 from backend.services import audit, control, runs
 from backend.services.station_steps import NoSuchBox
 from control_worker.geometry import DOF_NAMES
+from control_worker.worker.client import WorkerError
 
 router = APIRouter(prefix="/api", tags=["station"])
 BoxId = Literal["A", "B", "C"]
@@ -60,18 +63,31 @@ def _box(request: Request, box_id: str):
         raise NoSuchBox(str(exc.args[0])) from None
 
 
-def _box_status(state, box) -> dict:
-    """What the overview shows of one box: its worker's state from its latest snapshot."""
+#: What the overview shows of each box's ``status``.
+_STATUS_KEYS = ("phase", "pressure", "balanced", "fault", "fault_reason", "steps", "time", "measured_pose",
+                "watchdog_holding", "station")
+STATUS_TIMEOUT_S = 1.0
+
+
+def _box_status(box) -> dict:
+    """What the overview shows of one box: where it is, its worker's process and state
+    (``status``, asked with a short timeout: a box that does not answer says so), its loads
+    from its latest snapshot."""
+    hardware = box.worker_config.hardware
     status = {"id": box.id, "placement": box.placement.model_dump(mode="json"),
-              "preset": box.worker_config.hardware.preset if box.worker_config.hardware.kind == "simulated"
-              else None,
+              "preset": getattr(hardware, "preset", None), "hardware": hardware.kind,
               "control_point_m": list(box.worker_config.control_point_m),
               "connected": bool(box.bridge is not None and box.bridge.connected),
-              "process": box.supervisor.state if box.supervisor is not None else "external"}
+              "process": box.supervisor.state if box.supervisor is not None else "external",
+              "worker": None, "error": None, "measured_load": None}
+    try:
+        answer = box.bridge.call("status", timeout_s=STATUS_TIMEOUT_S)
+        status["worker"] = {key: answer.get(key) for key in _STATUS_KEYS}
+    except (WorkerError, WorkerUnavailable, TimeoutError) as exc:
+        status["error"] = f"the worker does not answer ({exc})"
     latest = box.telemetry.latest if box.telemetry is not None else None
-    status["live"] = None if latest is None else {key: latest[key] for key in
-                                                  ("phase", "pressure", "fault", "time", "measured_displacement",
-                                                   "measured_load", "steps") if key in latest}
+    if latest is not None and "measured_load" in latest:
+        status["measured_load"] = np.asarray(latest["measured_load"], dtype=float).reshape(-1)[:6].tolist()
     return status
 
 
@@ -84,7 +100,7 @@ def station_overview(request: Request, session: SessionDep, user: CurrentUser) -
     holder = control.holder(session)
     return {**station.summary(), "tick": station.tick_now(),
             "holder": None if holder is None else holder.username,
-            "box_states": [_box_status(request.app.state, box) for box in station.boxes.values()]}
+            "box_states": [_box_status(box) for box in station.boxes.values()]}
 
 
 @router.post("/station/step")
