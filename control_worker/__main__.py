@@ -42,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="SCHED_FIFO priority of the real-time loop, 0 for none (default 50)")
     parser.add_argument("--cpu", type=int, default=-1,
                         help="CPU to pin the real-time loop to, negative from the last (default -1)")
+    parser.add_argument("--station", help="the station's shared block: this worker is a box of that station "
+                                           "(its clock, its hold word); with --box")
+    parser.add_argument("--box", choices=("A", "B", "C"), help="this worker's box in the station (with --station)")
     parser.add_argument("--niceness", type=int, choices=range(-20, 20), metavar="-20..19",
                         help="the niceness to run at (the backend passes the one it was started at: it "
                              "raised its own, which the worker would otherwise inherit)")
@@ -59,7 +62,10 @@ def apply_niceness(niceness: int | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if (args.station is None) != (args.box is None):
+        parser.error("--station and --box go together")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(levelname)s %(message)s")
     apply_niceness(args.niceness)           # before any thread starts: they inherit it
     from control_worker.worker.service import Worker
@@ -71,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         config = WorkerConfig.load(args.config)
         daq = build_daq(config.hardware, args.rate, clock=args.clock, plant=args.plant,
                         link=args.plant_link or f"{args.shm}-plant", config_path=args.config)
-        worker = Worker(config, args.socket, args.shm, Path(args.journal), args.clock, args.rate, daq)
+        station = None if args.station is None else (args.station, args.box)
+        worker = Worker(config, args.socket, args.shm, Path(args.journal), args.clock, args.rate, daq, station)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"control_worker: error: {exc}", file=sys.stderr)
         return 2

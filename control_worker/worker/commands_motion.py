@@ -139,17 +139,41 @@ class MotionCommands:
     def _move(self, params: dict) -> dict:
         move = Move.model_validate(params)
         self._require_motion_allowed()
+        self._check_start_tick(move.start_tick)
         return self._start_plan("move", plans.ramp_step(as_pose(move.pose, "pose"),
-                                                        self._step_settings(move.settings)))
+                                                        self._step_settings(move.settings)), move.start_tick)
 
     def _step(self, params: dict) -> dict:
         step = Step.model_validate(params)
         target = as_pose(step.target, "target")
         self._require_motion_allowed()
+        self._check_start_tick(step.start_tick)
         settings = self._step_settings(step.settings)
         if not step.load_axes:
-            return self._start_plan("step", plans.ramp_step(target, settings))
-        return self._start_plan("mixed", plans.mixed_step(self._mixed(), target, step.load_axes))
+            return self._start_plan("step", plans.ramp_step(target, settings), step.start_tick)
+        return self._start_plan("mixed", plans.mixed_step(self._mixed(), target, step.load_axes), step.start_tick)
+
+    def _check_start_tick(self, start_tick: int | None) -> None:
+        """A motion to start on station tick ``start_tick`` (None: now): refused outside a
+        station, on the virtual clock (its ticks are not the station's), for a tick already
+        past or more than ``START_TICK_AHEAD_S`` ahead, and with pressure off. The motion's
+        own checks (limits, increments, speed) follow, all before anything waits."""
+        if start_tick is None:
+            return
+        link = self.station_link
+        if link is None:
+            raise CommandError("not-in-station", "start_tick is a station tick: this worker is not in a station")
+        if not self.realtime:
+            raise CommandError("virtual-clock", "start_tick: this worker runs on the virtual clock, whose "
+                               "ticks are not the station's")
+        now, most = self.station_tick, int(START_TICK_AHEAD_S * link.rate_hz)
+        if start_tick < now:
+            raise CommandError("late", f"start_tick {start_tick} is past: the station is at tick {now}")
+        if start_tick - now > most:
+            raise CommandError("too-far-ahead", f"start_tick {start_tick} is {start_tick - now} ticks ahead of "
+                               f"the station's tick {now}; at most {most} ({START_TICK_AHEAD_S:g} s)")
+        if self.daq.pressure is Pressure.OFF:
+            raise CommandError("refused", "hydraulic pressure is off; no motion is possible")
 
     def _function(self, params: dict) -> dict:
         settings = FunctionSettings.model_validate(params)
@@ -176,9 +200,9 @@ class MotionCommands:
         """End the motion where it is (the box holds), saying who and why (:class:`Cancel`); a
         ramp-hold step it ends is journaled as ended early."""
         reason = Cancel.model_validate(params).describe()
-        activity, plan = self.runner.activity, self.plan_name
+        activity, plan, ticks = self.runner.activity, self.plan_name, dict(self._plan_ticks)
         self._abort("", reason)
-        self._journal_ended_early(activity, plan, reason)
+        self._journal_ended_early(activity, plan, reason, ticks)
         return {"phase": self.phase}
 
     def _attach_specimen(self, params: dict) -> dict:
@@ -206,3 +230,5 @@ PRESSURE_ORDER = {Pressure.OFF: 0, Pressure.LOW: 1, Pressure.HIGH: 2}
 #: repeats a reading a few percent of the time, so 50 identical readings in a row (at
 #: 1 kHz) do not happen on a live channel; the frozen-channel trip waits longer (1 s).
 SENSOR_ALIVE_S = 0.05
+#: How far ahead a motion's start tick may be, s: a start the operator no longer expects is refused.
+START_TICK_AHEAD_S = 10.0

@@ -37,15 +37,21 @@ class Jog(Params):
             raise ValueError(f"unknown actuator {self.actuator!r}; use {', '.join(ACTUATOR_NAMES)}")
 
 
+#: A station tick to start on: a whole number (not a float, not a bool), none by default.
+StartTick = Field(None, strict=True, ge=0, description="the station tick the ramp starts on")
+
+
 class Move(Params):
     pose: list[float]
     settings: RampHoldSettings | None = None
+    start_tick: int | None = StartTick
 
 
 class Step(Params):
     target: list[float]
     load_axes: frozenset[str] = frozenset()
     settings: RampHoldSettings | None = None
+    start_tick: int | None = StartTick
 
     def model_post_init(self, _) -> None:
         parse_modes(set(self.load_axes))

@@ -1,5 +1,14 @@
 """Plans advanced by the worker's loop: each request a plan yields is started on the
-controller once it is free, and what it produced is sent back (see ``plans``)."""
+controller once it is free, and what it produced is sent back (see ``plans``).
+
+A plan given a station tick to start on (``start_tick``) is advanced to its first
+ramp when the command comes, and that ramp is checked there (bands, increments,
+rated speed) and parked: the box holds where it is until the loop's station tick
+reaches ``start_tick``, and the ramp starts at the top of that tick, before the
+controller's tick, as a command handled in that tick would. Its records carry
+``start_tick`` and ``ramp_started_tick`` (the tick the ramp began, None if the
+plan ended before).
+"""
 
 from __future__ import annotations
 
@@ -30,7 +39,7 @@ class PlanDriver:
         started the plan is still waiting for its answer, so a refusal of the
         first request is raised to it instead of broadcast."""
         runner = self.runner
-        if self.plan is None or runner.activity is not None:
+        if self.plan is None or runner.activity is not None or self._parked is not None:
             return
         if self._reading is not None:
             poses, strokes, samples = self._reading
@@ -59,6 +68,7 @@ class PlanDriver:
                     self._adopt_stiffness(done.value)
                 self.channel.broadcast("plan-done", {"plan": self.plan_name})
                 self.plan, self.plan_name, self.progress = None, "", None
+                self._clear_start()
                 return
             except LoadRunaway as exc:
                 # A yielding specimen or a load that no longer closes: a fault the operator
@@ -73,7 +83,7 @@ class PlanDriver:
             kind = request[0]
             try:
                 if kind == "record":
-                    self._ended.append(request[1])      # journaled once this tick is published
+                    self._ended.append((request[1], dict(self._plan_ticks)))   # journaled once published
                     if isinstance(request[1], (StepResult, MixedStepResult)):
                         self._stage_held(request[1])    # published with this tick
                     sent = None
@@ -90,7 +100,9 @@ class PlanDriver:
                 if kind == "compute":
                     self._computing, self._pending = _compute(request[1]), kind
                     return
-                if kind == "step":
+                if kind == "step" and self._start_at is not None and self._plan_ticks["ramp_started_tick"] is None:
+                    self._park(request)
+                elif kind == "step":
                     runner.start_step(request[1], request[2])
                 elif kind == "stroke-step":
                     runner.start_stroke_step(request[1], request[2])
@@ -105,14 +117,55 @@ class PlanDriver:
             self._pending = kind
             return
 
-    def _start_plan(self, name: str, plan) -> dict:
+    def _start_plan(self, name: str, plan, start_tick: int | None = None) -> dict:
+        """Start ``plan`` now, or (``start_tick``) its first ramp on that station tick."""
         self.plan, self.plan_name, self._pending, self.progress = plan, name, None, None
+        self._start_at = start_tick
+        self._plan_ticks = {} if start_tick is None else {"start_tick": start_tick, "ramp_started_tick": None}
         self._record_wall_from = time.monotonic()
-        self._advance_plan(starting=True)
+        try:
+            self._advance_plan(starting=True)
+        except BaseException:
+            self._clear_start()
+            raise
         # "time" is this tick's: a snapshot published at or after it shows the plan running
         # (or already ended); "interruptions" changes if the plan is ended early.
         return {"started": name, "phase": self.phase, "time": self.runner.time_s,
-                "interruptions": self.interruptions}
+                "interruptions": self.interruptions, **self._plan_ticks}
+
+    def _park(self, request: tuple) -> None:
+        """Check the plan's first ramp as it will run from here (the limits, the increments,
+        the rated speed: a refusal goes to the command), then park it for its start tick."""
+        self.runner.check_steps([request[1]], request[2])
+        self._parked = request
+
+    def _start_if_due(self) -> None:
+        """At the top of a tick (before the controller's): start the parked ramp once the
+        station tick has reached its start tick."""
+        parked = self._parked
+        if parked is None or self.station_tick < self._start_at:
+            return
+        self._parked = None
+        self._plan_ticks["ramp_started_tick"] = self.station_tick
+        try:
+            self.runner.start_step(parked[1], parked[2])
+        except (ValueError, RuntimeError) as exc:
+            self._abort("", f"plan {self.plan_name} stopped at its start tick {self._start_at}: {exc}")
+            return
+        self._pending = "step"
+
+    def _end_parked(self, reason: str) -> None:
+        """A plan ended before its start tick: its ramp is journaled as ended early (it never
+        moved), where the box holds."""
+        parked, plan = self._parked, self.plan_name
+        if parked is not None:
+            ended = EndedEarly(None, plan, reason, self.runner, target=parked[1])
+            self._stage_held(ended.result, averaged=False)
+            self._ended.append((ended, dict(self._plan_ticks)))
+        self._clear_start()
+
+    def _clear_start(self) -> None:
+        self._parked, self._start_at, self._plan_ticks = None, None, {}
 
     def _plan_status(self) -> dict | None:
         """The running plan for ``status``: its name, the part it is at (``index`` of
@@ -120,7 +173,7 @@ class PlanDriver:
         generator, its cycle (``cycle`` of ``cycles``, 1-based) and the seconds left."""
         if self.plan is None:
             return None
-        out = {"name": self.plan_name, "progress": self.progress}
+        out = {"name": self.plan_name, "progress": self.progress, **self._plan_ticks}
         generator = getattr(self.runner.activity, "generator", None)
         if generator is not None:
             settings = generator.settings
@@ -143,21 +196,22 @@ class PlanDriver:
         values["held_time"][0] = self.runner.time_s
         values["held_averaged"][0] = int(averaged)
 
-    def _journal_ended_early(self, activity, plan: str, reason: str) -> None:
-        """A ramp-hold step that ``activity`` was (of plan ``plan``), ended early for ``reason``,
-        goes to the journal (:class:`EndedEarly`) and is staged as the step's answer, both where
-        the box was when it ended; anything else ended leaves no record."""
+    def _journal_ended_early(self, activity, plan: str, reason: str, ticks: dict) -> None:
+        """A ramp-hold step that ``activity`` was (of plan ``plan``, its start ``ticks``), ended
+        early for ``reason``, goes to the journal (:class:`EndedEarly`) and is staged as the
+        step's answer, both where the box was when it ended; anything else ended leaves no record."""
         if isinstance(getattr(activity, "step", None), RampHoldStep):
             ended = EndedEarly(activity, plan, reason, self.runner)
             self._stage_held(ended.result, averaged=False)
-            self._ended.append(ended)
+            self._ended.append((ended, ticks))
 
-    def _record(self, result) -> None:
+    def _record(self, result, ticks: dict) -> None:
+        """Journal ``result`` (with its plan's start ``ticks``, if it had any)."""
         ended_early = {}
         if isinstance(result, EndedEarly):
             ended_early = {"plan": result.plan, "ended_early": result.reason}
             result = result.result
-        record = {**result.to_dict(), **ended_early}
+        record = {**result.to_dict(), **ended_early, **ticks}
         record.setdefault("kind", "mixed-step" if hasattr(result, "modes") else "step")
         record["kinematic_jacobian"] = self.runner.kinematics.jacobian(result.measured).tolist()
         record["time"] = self.runner.time_s
@@ -176,11 +230,12 @@ class EndedEarly:
     converge once the tick it ended in is published: its target, where the box held (the
     pose, loads, strokes and forces measured when it ended, what a remote step ended early
     is answered with: there was no hold to average), the command held, and why. Numbered as
-    the step it would have been."""
+    the step it would have been. ``activity`` None: a ramp to ``target`` that never started
+    (ended before its start tick)."""
 
-    def __init__(self, activity, plan: str, reason: str, runner):
+    def __init__(self, activity, plan: str, reason: str, runner, target=None):
         self.plan, self.reason = plan, reason
-        self.result = _ended_result(activity, runner)
+        self.result = _ended_result(activity, runner) if activity is not None else _unstarted_result(target, runner)
 
 
 def _ended_result(activity, runner) -> StepResult:
@@ -193,6 +248,16 @@ def _ended_result(activity, runner) -> StepResult:
         commands=np.array(runner.command), iterations=step.iterations, converged=False,
         convergence_time_s=step.convergence_time_s, duration_s=runner.time_s - activity.started_s,
         events=list(activity.events))
+
+
+def _unstarted_result(target, runner) -> StepResult:
+    """The :class:`StepResult` of a ramp to ``target`` ended before it started, where the box is."""
+    strokes, forces, pose, loads = runner.measured
+    return StepResult(
+        step=runner.step_count + 1, target=np.array(target), target_strokes=runner.kinematics.inverse(target),
+        measured=np.array(pose), loads=np.array(loads), strokes=np.array(strokes), forces=np.array(forces),
+        commands=np.array(runner.command), iterations=0, converged=False, convergence_time_s=0.0,
+        duration_s=0.0)
 
 
 def _compute(function) -> concurrent.futures.Future:

@@ -22,6 +22,14 @@ latches in it, comes up holding: pressure at most what the configuration's
 ``restart_pressure`` allows, nothing moves until ``fault_reset``, and after an
 e-stop pressure rises only through a new request.
 
+In a station (``station``, a :class:`~control_worker.station.link.StationMember`)
+the authority also raises the station's hold word, once per cause, on the
+thread that latched: its own e-stop (on the reading thread, after the DAQ's
+e-stop), a limit trip that holds or stops the box, a fault. Another box's
+raise, read at the top of each tick, latches a fault here ("station hold: box
+A e-stop") when the station holds all its boxes; that latch never raises the
+word again (no ping-pong between boxes).
+
 The write is not fsynced on the caller's thread (a process killed with
 ``kill -9`` leaves the page cache, so the file is there for its successor); a
 writer thread fsyncs it shortly after, for a power loss.
@@ -38,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from control_worker.hardware.daq import Pressure
+from control_worker.limits import LimitAction, LimitViolation
 from control_worker.worker.errors import CommandError
 
 log = logging.getLogger(__name__)
@@ -165,6 +174,7 @@ class SafetyAuthority:
         self._limits_state: dict = {"events": [], "widened": []}
         self._stopped = False
         self._key: tuple = ()
+        self.station = None             # a StationMember in a station: the hold word
         self.restored = self._file.read()
 
     # ---- start-up ----------------------------------------------------------------------
@@ -222,11 +232,15 @@ class SafetyAuthority:
 
     # ---- the e-stop (the channel's reading thread) -------------------------------------
     def emergency_stop(self, runner) -> None:
-        """Latch the e-stop now: flag, DAQ e-stop, state file. Never waits for a lock."""
+        """Latch the e-stop now: flag, DAQ e-stop, the station's hold word (a new e-stop
+        only), state file. Never waits for a lock another process or a command holds."""
+        new = not self.estop
         self.estop = True
         self.estops += 1
         self.fault, self.fault_reason = "e-stop", "emergency stop"
         self._daq().emergency_stop()            # hydraulics off now, not at the next tick
+        if new:
+            self._raise_station("e-stop")
         runner.balanced = False                 # pressure off: a new safe start is needed
         self.save(runner, force=True)
 
@@ -277,13 +291,44 @@ class SafetyAuthority:
             raise CommandError("fault", f"holding ({self.fault_reason or self.fault}): reset the fault first")
 
     # ---- faults --------------------------------------------------------------------------
-    def latch_fault(self, kind: str, reason: str, runner) -> bool:
-        """Latch ``kind`` ("fault" or "e-stop") unless one is latched; True if new."""
+    def latch_fault(self, kind: str, reason: str, runner, raises: bool = True) -> bool:
+        """Latch ``kind`` ("fault" or "e-stop") unless one is latched; True if new. A new
+        fault raises the station's hold word unless ``raises`` is False (its cause raised
+        it already)."""
         if self.fault:
             return False
         self.fault, self.fault_reason = kind, reason
+        if raises and kind == "fault":
+            self._raise_station("fault")
         self.save(runner, force=True)
         return True
+
+    # ---- the station ----------------------------------------------------------------------
+    def tripped(self, error: Exception) -> bool:
+        """A tick ended by ``error``: a limit trip that holds or stops the box raises the
+        station's hold word (True); anything else does not."""
+        if not isinstance(error, LimitViolation) or all(e.action is LimitAction.INDICATE for e in error.events):
+            return False
+        self._raise_station("trip")
+        return True
+
+    def station_hold(self, runner) -> str:
+        """At the top of a tick: the other boxes' raises since the last tick. When the
+        station holds all its boxes, one latches a fault here (it raises nothing) and
+        the reason is returned for the worker to hold on; "" otherwise."""
+        station = self.station
+        if station is None:
+            return ""
+        raised = station.new_raises()
+        if not raised or not station.link.hold_all:
+            return ""
+        reason = "station hold: " + "; ".join(r.describe() for r in raised)
+        self.latch_fault("fault", reason, runner, raises=False)
+        return reason
+
+    def _raise_station(self, kind: str) -> None:
+        if self.station is not None:
+            self.station.raise_hold(kind)
 
     def reset(self, runner, pressure: Pressure) -> None:
         """The operator's ``fault_reset``: refused after an e-stop until pressure is off."""

@@ -1,7 +1,8 @@
 """The control worker: the fixed-rate loop that owns the box (DESIGN §2).
 
 Every tick: wait for the clock → take queued commands → the safety authority's
-e-stop, watchdog and state file → controller tick (DAQ read, kinematics,
+e-stop, the station's hold word, watchdog and state file → a ramp parked for this
+station tick starts → controller tick (DAQ read, kinematics,
 limits, the activity's command, DAQ write) → advance the running plan → plant
 (simulated box, virtual clock or in-process) → publish the state to shared
 memory and append a sample → timing. E-stop and heartbeats arrive on the
@@ -22,6 +23,11 @@ a number, a plant that died, a bug in a plan, a journal that cannot write —
 each is a *fault*: the plan and the activity end where they are (the box holds
 at its measured strokes), the phase is "fault", one ``abort`` event and one log
 line say why, and nothing moves again until ``fault_reset``.
+
+In a station (``station``: its block's name and this box's id) the real-time
+loop ticks on the station's clock (its ``time`` is station time, its tick k the
+station's tick k), the safety authority raises and reads the station's hold
+word, and a step or move may wait for a station tick to start on.
 """
 
 from __future__ import annotations
@@ -43,6 +49,7 @@ from control_worker.geometry import DOF_NAMES, preset
 from control_worker.hardware.daq import Pressure
 from control_worker.hardware.factory import build_daq
 from control_worker.kinematics import Kinematics, KinematicsError
+from control_worker.station.link import StationLink
 from control_worker.worker.channel import CommandChannel, Request
 from control_worker.worker.clock import RealtimeClock, TimingStats, VirtualClock
 from control_worker.worker.commands_calibration import CalibrationCommands
@@ -91,13 +98,20 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
         Defaults to the DAQ :func:`~control_worker.hardware.factory.build_daq` builds
         from ``config.hardware`` for ``clock`` (a plant in its own process needs
         the link ``python -m control_worker`` names: pass that DAQ).
+    station : (str, str), optional
+        The station block's name and this box's id: the worker is that box of the
+        station (its block must exist, of this rate, with this box).
     """
 
     def __init__(self, config: WorkerConfig, socket_path: str, shm_name: str, journal_dir: Path,
-                 clock: str = "realtime", rate_hz: float = 1000.0, daq=None):
+                 clock: str = "realtime", rate_hz: float = 1000.0, daq=None,
+                 station: tuple[str, str] | None = None):
         self.config = config
-        self.clock = RealtimeClock(rate_hz) if clock == "realtime" else VirtualClock(rate_hz)
         self.realtime = clock == "realtime"
+        self.station_link = None if station is None else _station_link(station, rate_hz)
+        self.clock = self._loop_clock(rate_hz)
+        self._started_s = self.clock.now_s()        # where ``run(seconds)`` counts from
+        self.station_tick = 0           # the station tick this tick is (in a station)
         self.daq = build_daq(config.hardware, rate_hz, clock=clock) if daq is None else daq
         self.runner = StepRunner(self._controller_daq(config), Kinematics(config.geometry(), config.control_point_m),
                                  config.limit_settings().build(preset(config.hardware.preset)), config.ramp_hold)
@@ -108,6 +122,9 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
         self._ended: list = []          # results of steps ended in this tick, not yet journaled
         self._pending: str | None = None
         self._reading: tuple[list, list, int] | None = None     # a "read" request: poses, strokes, samples
+        self._parked: tuple | None = None       # the first ramp of a plan waiting for its start tick
+        self._start_at: int | None = None       # that start tick
+        self._plan_ticks: dict = {}             # the plan's start_tick, ramp_started_tick (journaled)
         self._computing: concurrent.futures.Future | None = None   # a "compute" request, on its own thread
         self.calibration: dict | None = None     # the finished calibration awaiting an admin, or None
         self.iteration = 0              # iterative ramp of the running mixed-mode step (0: none)
@@ -124,6 +141,10 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
         # it restores the previous worker's latches before anything can be commanded.
         self.safety = SafetyAuthority(Path(journal_dir), lambda: self.daq)
         self.safety.start(self.runner, Pressure(config.restart_pressure))
+        if self.station_link is not None:
+            # Joined after start(): a latch restored from the state file raised the hold word
+            # when it latched, in the worker before this one.
+            self.safety.station = self.station_link.member(station[1])
         if self.safety.restart.reason:
             self._hold_after_restart()
         self.playlist_dir = Path(journal_dir).parent / "playlists"     # beside the journal, in the data folder
@@ -179,6 +200,13 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
             runner.balance_offset = np.zeros(6)
             runner.hold_measured()
 
+    def _loop_clock(self, rate_hz: float):
+        """The loop's clock: virtual, real time, or real time on the station's ticks."""
+        if not self.realtime:
+            return VirtualClock(rate_hz)
+        link = self.station_link
+        return RealtimeClock(rate_hz) if link is None else RealtimeClock(rate_hz, origin_ns=link.epoch_ns)
+
     @property
     def fault(self) -> str:
         """The latched fault ("", "fault" or "e-stop"): the safety authority's."""
@@ -201,7 +229,7 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
                 self._tick(tick_s)
                 compute_s = time.perf_counter() - start
                 self.timing.record(period_s, compute_s, lateness_s, self.clock.period_s, overrun)
-                if seconds is not None and tick_s >= seconds:
+                if seconds is not None and tick_s - self._started_s >= seconds:
                     break
                 if not self.realtime and self.plan is None and self.runner.activity is None:
                     # An idle virtual loop blocks at every tick until a command comes or
@@ -221,6 +249,9 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
     def _tick(self, tick_s: float) -> None:
         runner = self.runner
         runner.time_s = tick_s
+        link = self.station_link
+        if link is not None:
+            self.station_tick = link.tick_of(tick_s) if self.realtime else link.tick_now()
         for request in self.channel.drain():
             self._handle(request)
         try:
@@ -236,24 +267,31 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
         # answer), and a step's end reached the shared memory ~0.4 ms later.
         while self._ended:
             try:
-                self._record(self._ended.pop(0))
+                self._record(*self._ended.pop(0))
             except Exception as exc:  # noqa: BLE001
                 self._fault(f"journaling a step failed: {exc!r}", exc)
 
     def _control(self, tick_s: float) -> None:
         """The tick's control work (after the commands): any exception is a fault."""
         runner, safety = self.runner, self.safety
+        station_hold = safety.station_hold(runner)      # another box's raise: latched there
+        if station_hold:
+            self._abort("", station_hold)
         if safety.estop_to_act_on():
             self._abort("e-stop", "emergency stop")
+        if safety.station is not None:
+            safety.station.beat()
         if self._journaler.failure and not self.fault:
             self._fault(self._journaler.failure)
         if safety.write_failure and not self.fault:
             self._fault(safety.write_failure)
         self._watchdog()
+        self._start_if_due()
         try:
             runner.tick()
         except STEP_ERRORS as exc:
-            self._abort("fault" if runner.stopped else "", str(exc))
+            raised = safety.tripped(exc)            # a trip raises the hold word; its stop does not again
+            self._abort("fault" if runner.stopped else "", str(exc), raises=not raised)
         safety.save(runner)                     # a trip latched or cleared this tick goes to disk
         # In the tick whose activity ended: a plan is never seen between two of
         # its requests (no "idle" in the middle of a mixed step or a playlist).
@@ -274,7 +312,7 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
         The pressure stays as it is (the action of a hold); a limit whose action
         is stop or hydraulics-off has already acted in the controller.
         """
-        self._hold()
+        self._hold(reason)
         if not self.safety.latch_fault("fault", reason, self.runner):
             return
         log.error("fault, holding: %s", reason, exc_info=exc)
@@ -295,19 +333,22 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
             safety.watchdog_holding = False
             self.channel.broadcast("watchdog", {"holding": False})
 
-    def _abort(self, fault: str, reason: str) -> None:
-        """End the plan and the activity where they are: the box holds at its measured strokes."""
-        self._hold()
+    def _abort(self, fault: str, reason: str, raises: bool = True) -> None:
+        """End the plan and the activity where they are: the box holds at its measured strokes.
+        ``fault``: latched too (``raises``: a new fault raises the station's hold word)."""
+        self._hold(reason)
         if fault:
-            self.safety.latch_fault(fault, reason, self.runner)
+            self.safety.latch_fault(fault, reason, self.runner, raises)
         log.warning("holding: %s", reason)
         self.channel.broadcast("abort", {"reason": reason, "fault": self.fault})
 
-    def _hold(self) -> None:
+    def _hold(self, reason: str) -> None:
         """End the plan and the activity; the command is set to the measured strokes
-        (plus the balanced servo offset), the integrator cleared to that offset."""
+        (plus the balanced servo offset), the integrator cleared to that offset. A ramp
+        still waiting for its start tick is journaled as ended early for ``reason``."""
         if self.plan is not None or self.runner.activity is not None:
             self.interruptions += 1
+        self._end_parked(reason)
         self.plan, self.plan_name, self._pending, self.iteration, self.progress = None, "", None, 0, None
         self._reading = None
         self._computing = None          # its thread ends on its own; the result is dropped
@@ -339,7 +380,7 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
             return "watchdog-hold"
         if self.plan_name == "mixed" and self.runner.activity is not None:
             return "mixed-iteration"
-        if self._reading is not None or self._computing is not None:
+        if self._reading is not None or self._computing is not None or self._parked is not None:
             return "hold"
         return self.runner.phase
 
@@ -383,7 +424,16 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
                 "watchdog_holding": self.safety.watchdog_holding, "clients": self.channel.clients,
                 "restarted": self.safety.restart.to_dict(),
                 "calibration": self._calibration_status({})["state"],
-                "initial_stiffness": self._stiffness_status({})["source"]}
+                "initial_stiffness": self._stiffness_status({})["source"],
+                "station": self._station_status()}
+
+    def _station_status(self) -> dict | None:
+        """The station this box is in: its block, this box, the tick, the policy and the hold word."""
+        link, member = self.station_link, self.safety.station
+        if link is None or member is None:
+            return None
+        return {"name": link.name, "box": member.box, "tick": self.station_tick, "hold_all": link.hold_all,
+                "hold": link.hold().to_dict()}
 
     def _jacobian_at_measured(self) -> list | None:
         """J_k = ∂l/∂u at the measured pose (Eq. A.4): what a page turns a pose increment
@@ -420,16 +470,35 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
         """Stop the journal writer, close the channel, unlink shared memory; the safety
         state is marked as left by a clean shutdown (its latches stay)."""
         self.safety.close(self.runner)
+        if self.safety.station is not None:
+            self.safety.station.leave()
+            self.safety.station = None
         self._journaler.stop()
         self._journaler.join(timeout=5)
         self.channel.close()
         self.journal.close()
         self.shm.close()
+        if self.station_link is not None:
+            self.station_link.close()
 
     @property
     def journal(self) -> StepJournal:
         """The step journal (the journal thread's: it may reopen it after a failure)."""
         return self._journaler.journal
+
+
+def _station_link(station: tuple[str, str], rate_hz: float) -> StationLink:
+    """The station block ``station[0]``, checked for this worker: box ``station[1]`` in it, its rate."""
+    name, box = station
+    link = StationLink.attach(name)
+    if box not in link.box_ids:
+        link.close()
+        raise ValueError(f"box {box!r} is not in station {name!r} (boxes: {', '.join(link.box_ids)})")
+    if link.rate_hz != rate_hz:
+        rate = link.rate_hz
+        link.close()
+        raise ValueError(f"station {name!r} ticks at {rate:g} Hz, not {rate_hz:g} Hz: its boxes run at its rate")
+    return link
 
 
 __all__ = ["Worker", "WorkerConfig", "CommandError", "PHASES", "DOF_NAMES"]

@@ -1,0 +1,277 @@
+"""Workers as boxes of a station: the station clock, the hold word, steps that start on a station tick.
+
+Real worker processes (``python -m control_worker --station NAME --box A|B``, real-time
+clock, each with its own plant process) around a station block this test creates, as the
+backend does. What each box commanded, tick by tick, is read from its own state segment's
+sample ring (the command it published, stamped with its station time); what its plant
+holds, from its plant link directly.
+"""
+
+from __future__ import annotations
+
+import signal
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+from worker_harness import (
+    EventLog,
+    PlantFaults,
+    PlantProbe,
+    WorkerProcess,
+    refused,
+    safe_start,
+    status,
+    wait_status,
+    wait_until,
+    virtual_worker,
+)
+
+from control_worker.station.link import StationLink
+from control_worker.worker.config import WorkerConfig
+from control_worker.worker.errors import CommandError
+from control_worker.worker.service import Worker
+from control_worker.worker.shared_state import SharedStateReader
+
+pytestmark = pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="needs POSIX /dev/shm")
+
+RATE_HZ = 1000.0
+CONFIG = {"heartbeat_timeout_s": 0}
+LONG_RAMP = {"ramp_time_s": 4.0, "hold_time_s": 0.3}
+SHORT = {"ramp_time_s": 0.5, "hold_time_s": 0.3}
+HOLD_BOUND_TICKS = 2                    # another box's raise to this box's last command change
+SKEW_BOUND_TICKS = 1
+
+
+class StationWorker(WorkerProcess):
+    """A worker run as box ``box`` of station block ``station``."""
+
+    def __init__(self, tmp_path: Path, station: str, box: str):
+        directory = tmp_path / box
+        directory.mkdir()
+        super().__init__(directory, CONFIG)
+        self.station, self.box = station, box
+
+    def command_line(self) -> list[str]:
+        return super().command_line() + ["--station", self.station, "--box", self.box]
+
+
+@pytest.fixture
+def station(tmp_path):
+    """A station block of boxes A and B (hold-all), and a factory of its started, pressurised
+    workers: ``(worker, client, events)``."""
+    link = StationLink.create(f"lbcbtest-st-{uuid.uuid4().hex[:10]}", RATE_HZ, ["A", "B"], True)
+    made: list[StationWorker] = []
+
+    def start(box: str):
+        worker = StationWorker(tmp_path, link.name, box)
+        made.append(worker)
+        worker.start()
+        client = worker.connect()
+        events = EventLog(client)
+        safe_start(client)
+        return worker, client, events
+
+    yield link, start
+    for worker in made:
+        worker.cleanup()
+    link.unlink()
+    link.close()
+
+
+def commanded(worker: WorkerProcess, link: StationLink, last: int = 20_000) -> tuple[np.ndarray, np.ndarray]:
+    """The box's published commands of its last ``last`` ticks: (station ticks, commands (n, 6))."""
+    reader = SharedStateReader.attach(worker.shm)
+    try:
+        rows = reader.unpack(reader.last(last).rows)
+    finally:
+        reader.close()
+    ticks = np.array([link.tick_of(t) for t in rows["time"]])
+    return ticks, np.asarray(rows["actuator_command"])[:, 0, :]
+
+
+def change_ticks(ticks: np.ndarray, commands: np.ndarray, threshold_m: float = 1e-12) -> np.ndarray:
+    """The station ticks whose command differs from the tick before's."""
+    moved = np.max(np.abs(np.diff(commands, axis=0)), axis=1) > threshold_m
+    return ticks[1:][moved]
+
+
+def ramping(client) -> None:
+    wait_status(client, lambda s: s["phase"] == "ramp", 20.0, "the ramp to run")
+
+
+def assert_held_within_bound(worker, link: StationLink, raised_tick: int) -> None:
+    """The box was moving up to the raise and its commands stopped changing within
+    ``HOLD_BOUND_TICKS`` of it; its plant holds that command."""
+    wait_until(lambda: commanded(worker, link, 10)[0][-1] > raised_tick + 300, 20.0,
+               message="300 ticks after the raise published")
+    ticks, commands = commanded(worker, link)
+    changes = change_ticks(ticks, commands)
+    assert np.any((changes >= raised_tick - 20) & (changes < raised_tick)), "the box was not ramping"
+    assert changes.max() - raised_tick <= HOLD_BOUND_TICKS, \
+        f"commands changed until tick {changes.max()}, {changes.max() - raised_tick} ticks after the raise"
+    probe = PlantProbe(worker.link)
+    try:
+        held = probe.sample(0.3)["commands"]
+    finally:
+        probe.close()
+    assert np.ptp(held, axis=0).max() == 0.0, "the plant's command still changes"
+    np.testing.assert_array_equal(held[-1], commands[-1])
+
+
+def test_an_estop_on_one_box_holds_the_other_within_two_ticks_until_reset(station):
+    link, start = station
+    a, a_client, _ = start("A")
+    b, b_client, _ = start("B")
+    b_client.call("step", target=[0.004, 0, 0, 0, 0, 0], settings=LONG_RAMP)
+    ramping(b_client)
+    a_client.call("estop")
+    hold = link.hold()
+    assert (hold.counter, hold.box, hold.kind) == (1, "A", "e-stop")
+    held = wait_status(b_client, lambda s: s["phase"] == "fault", 10.0, "box B to hold")
+    assert held["fault_reason"] == "station hold: box A e-stop"
+    assert held["station"]["box"] == "B" and held["station"]["hold"]["counter"] == 1
+    assert_held_within_bound(b, link, hold.tick)
+    assert link.hold().counter == 1, "box B raised the hold word it was held by"
+    assert refused(b_client, "step", target=[0.001, 0, 0, 0, 0, 0], settings=SHORT).code == "fault"
+
+    # The station hold survives box B's worker killed and restarted.
+    b.kill(signal.SIGKILL)
+    b.drop_connections()
+    b.start()
+    b_client = b.connect()
+    restarted = status(b_client)
+    assert restarted["phase"] == "fault" and "station hold: box A e-stop" in restarted["fault_reason"]
+    assert refused(b_client, "step", target=[0.001, 0, 0, 0, 0, 0], settings=SHORT).code == "fault"
+
+    # The station's reset: fault_reset on every box; then box B moves again.
+    assert a_client.call("fault_reset")["phase"] == "idle"
+    assert b_client.call("fault_reset")["phase"] == "idle"
+    assert link.hold().counter == 1
+    assert status(b_client)["pressure"] == "low"         # restarted unclean: lowered to restart_pressure
+    b_client.call("pressure", state="high")
+    b_client.call("step", target=[0.001, 0, 0, 0, 0, 0], settings=SHORT)
+    wait_status(b_client, lambda s: s["phase"] == "idle" and s["steps"] >= 1, 20.0, "box B's step")
+    assert status(b_client)["fault"] == ""
+
+
+def test_a_sensor_fault_in_one_box_holds_the_other(station):
+    link, start = station
+    a, a_client, _ = start("A")
+    b, b_client, _ = start("B")
+    b_client.call("step", target=[0.004, 0, 0, 0, 0, 0], settings=LONG_RAMP)
+    ramping(b_client)
+    faults = PlantFaults(a.link)
+    try:
+        faults.sensor("nan", 2)
+        wait_status(a_client, lambda s: s["phase"] in ("stopped", "fault"), 10.0, "box A to trip")
+        hold = link.hold()
+        assert (hold.counter, hold.box, hold.kind) == (1, "A", "trip")
+        held = wait_status(b_client, lambda s: s["phase"] == "fault", 10.0, "box B to hold")
+        assert held["fault_reason"] == "station hold: box A trip"
+        assert_held_within_bound(b, link, hold.tick)
+    finally:
+        faults.clear()
+        faults.close()
+    assert link.hold().counter == 1
+
+
+def test_independent_boxes_hold_alone(station):
+    link, start = station
+    link.hold_all = False
+    a, a_client, _ = start("A")
+    b, b_client, b_events = start("B")
+    b_client.call("step", target=[0.002, 0, 0, 0, 0, 0], settings={"ramp_time_s": 1.5, "hold_time_s": 0.3})
+    ramping(b_client)
+    a_client.call("estop")
+    assert link.hold().counter == 1
+    record = b_events.wait("step", 30.0)["record"]
+    assert record["converged"] and "ended_early" not in record
+    after = status(b_client)
+    assert after["fault"] == "" and after["station"]["hold_all"] is False
+
+
+def test_steps_with_one_start_tick_begin_on_the_same_station_tick(station):
+    link, start = station
+    a, a_client, a_events = start("A")
+    b, b_client, b_events = start("B")
+    start_tick = link.tick_now() + int(1.5 * RATE_HZ)
+    started = [a_client.call("step", target=[0.002, 0, 0, 0, 0, 0], settings=SHORT, start_tick=start_tick),
+               b_client.call("move", pose=[0.002, 0, 0, 0, 0, 0], settings=SHORT, start_tick=start_tick)]
+    assert [s["start_tick"] for s in started] == [start_tick] * 2
+    waiting = status(a_client)
+    assert waiting["phase"] == "hold" and waiting["plan"]["start_tick"] == start_tick
+    records = [a_events.wait("step", 30.0)["record"], b_events.wait("step", 30.0)["record"]]
+    for record in records:
+        assert record["converged"]
+        assert (record["start_tick"], record["ramp_started_tick"]) == (start_tick, start_tick)
+    # What the boxes commanded: the first change of each comes on the start tick or the next.
+    firsts = []
+    for worker in (a, b):
+        ticks, commands = commanded(worker, link)
+        changes = change_ticks(ticks, commands, threshold_m=1e-13)
+        first = int(changes[changes >= start_tick - 50].min())
+        assert start_tick <= first <= start_tick + 1, (worker.box, first, start_tick)
+        firsts.append(first)
+    assert abs(firsts[0] - firsts[1]) <= SKEW_BOUND_TICKS
+
+
+def test_late_and_far_start_ticks_are_refused_and_change_nothing(station):
+    link, start = station
+    a, a_client, _ = start("A")
+    now = link.tick_now()
+    late = refused(a_client, "step", target=[0.001, 0, 0, 0, 0, 0], settings=SHORT, start_tick=now - 5)
+    assert late.code == "late" and "is past" in str(late)
+    far = refused(a_client, "move", pose=[0.001, 0, 0, 0, 0, 0], settings=SHORT,
+                  start_tick=link.tick_now() + int(10 * RATE_HZ) + 500)
+    assert far.code == "too-far-ahead"
+    beyond = refused(a_client, "step", target=[0.2, 0, 0, 0, 0, 0], settings=SHORT,
+                     start_tick=link.tick_now() + 2000)
+    assert beyond.code == "limit"
+    for bad in (1.5, True, -1):
+        assert refused(a_client, "step", target=[0.001, 0, 0, 0, 0, 0], start_tick=bad).code == "invalid-params"
+    after = status(a_client)
+    assert after["phase"] == "idle" and after["plan"] is None and after["steps"] == 0
+
+
+def test_a_cancel_before_the_start_tick_ends_the_step_as_ended_early(station):
+    link, start = station
+    a, a_client, a_events = start("A")
+    start_tick = link.tick_now() + int(3 * RATE_HZ)
+    a_client.call("step", target=[0.002, 0, 0, 0, 0, 0], settings=SHORT, start_tick=start_tick)
+    before = status(a_client)["command"]
+    a_client.call("cancel")
+    record = a_events.wait("step", 10.0)["record"]
+    assert record["ended_early"] == "cancelled by the operator" and not record["converged"]
+    assert (record["start_tick"], record["ramp_started_tick"]) == (start_tick, None)
+    wait_until(lambda: link.tick_now() > start_tick + 200, 10.0, message="past the start tick")
+    after = status(a_client)
+    assert after["phase"] == "idle" and after["steps"] == 0
+    np.testing.assert_allclose(after["command"], before, atol=2e-5)     # held where it was: it never ramped
+
+
+# ---- in process: a worker's refusals that need no real time ----------------------------------------
+def test_start_tick_is_refused_outside_a_station_and_on_the_virtual_clock(tmp_path):
+    worker = virtual_worker(tmp_path)
+    try:
+        with pytest.raises(CommandError, match="not in a station") as refusal:
+            worker._step({"target": [0.001, 0, 0, 0, 0, 0], "start_tick": 10})
+        assert refusal.value.code == "not-in-station" and worker.plan is None
+    finally:
+        worker.close()
+    link = StationLink.create(f"lbcbtest-st-{uuid.uuid4().hex[:10]}", RATE_HZ, ["A"], True)
+    try:
+        worker = Worker(WorkerConfig(heartbeat_timeout_s=0), str(tmp_path / "v.sock"),
+                        f"lbcbtest-{uuid.uuid4().hex[:8]}", tmp_path / "station-journal", clock="virtual",
+                        station=(link.name, "A"))
+        try:
+            with pytest.raises(CommandError, match="virtual clock") as refusal:
+                worker._move({"pose": [0.001, 0, 0, 0, 0, 0], "start_tick": link.tick_now() + 100})
+            assert refusal.value.code == "virtual-clock" and worker.plan is None
+        finally:
+            worker.close()
+        assert link.member_pid("A") == 0, "a closed worker left its member pid"
+    finally:
+        link.unlink()
+        link.close()
