@@ -39,20 +39,35 @@ def health(request: Request) -> dict:
     gateway = _gateway(state)
     # A gateway that is down matters once remote control is enabled (someone relies on it).
     gateway_down = gateway.get("remote_control", False) and gateway["state"] != "running"
+    boxes = _boxes(state)
     healthy = (database == "ok" and state.bridge.connected and state.background.healthy and not disk.low
-               and not gateway_down)
+               and not gateway_down and all(box["connected"] for box in boxes.values()))
     return {
         "status": "ok" if healthy else "degraded",
         "worker": {"process": state.supervisor.state if state.supervisor else "external",
                    "connected": state.bridge.connected,
                    "restarts": state.supervisor.restarts if state.supervisor else 0,
                    "last_error": state.supervisor.last_error if state.supervisor else None},
+        "boxes": boxes,
         "gateway": gateway,
         "database": database,
         "tasks": state.background.report(),
         "disk": disk.report(),
         "boot": _boot(state),
     }
+
+
+def _boxes(state) -> dict:
+    """Each box of a station of several besides A (A is ``worker``): its worker's process and
+    connection; empty for a station of one."""
+    station = getattr(state, "station", None)
+    if station is None or not station.several:
+        return {}
+    return {box.id: {"process": box.supervisor.state if box.supervisor else "external",
+                     "connected": bool(box.bridge is not None and box.bridge.connected),
+                     "restarts": box.supervisor.restarts if box.supervisor else 0,
+                     "last_error": box.supervisor.last_error if box.supervisor else None}
+            for box in station.boxes.values() if box.id != "A"}
 
 
 def _when(epoch_s: float | None) -> dict:
