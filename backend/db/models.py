@@ -22,6 +22,8 @@ EXIT_STATUSES = ("success", "aborted", "failed", "interrupted")
 STEP_KINDS = ("step", "mixed-step", "stiffness-probe")
 ACTIVITY_KINDS = ("function", "playlist")
 ACTIVITY_OUTCOMES = ("completed", "cancelled", "faulted", "interrupted")
+# The boxes of a station (``control_worker.station.config``): a one-box setup is box "A".
+STATION_BOXES = ("A", "B", "C")
 
 # Deterministic constraint names, so that migrations (and SQLite's batch mode,
 # which recreates tables) can refer to them.
@@ -62,6 +64,13 @@ class UtcDateTime(TypeDecorator[datetime]):
 
 def _quoted(values: tuple[str, ...]) -> str:
     return ", ".join(f"'{v}'" for v in values)
+
+
+def check_box(box: str) -> str:
+    """``box`` if it names a station's box (:data:`STATION_BOXES`); ValueError otherwise."""
+    if box not in STATION_BOXES:
+        raise ValueError(f"box {box!r}: expected one of {', '.join(STATION_BOXES)}")
+    return box
 
 
 class Base(DeclarativeBase):
@@ -177,14 +186,25 @@ class Step(Base):
     or playlist the step was part of. ``strokes``, ``forces`` and ``commands``
     (actuator space) are NULL for mixed-mode steps, whose records carry only the
     Cartesian quantities.
+
+    ``box`` is the station's box (:data:`STATION_BOXES`) whose worker journaled
+    the step; each box has its own journal, so ``journal_seq`` is unique per
+    box, and its own numbers in the run (``step`` 1..N per run and box).
+    ``station_step`` is the station step the record belongs to: the records of
+    the boxes of one station step share it (NULL for a step sent to one box).
     """
 
     __tablename__ = "steps"
-    __table_args__ = (Index("ix_steps_run_id_id", "run_id", "id"), UniqueConstraint("run_id", "step"))
+    __table_args__ = (CheckConstraint(f"box IN ({_quoted(STATION_BOXES)})", name="box"),
+                      Index("ix_steps_run_id_id", "run_id", "id"),
+                      Index("ix_steps_run_id_box_id", "run_id", "box", "id"),
+                      UniqueConstraint("box", "journal_seq"), UniqueConstraint("run_id", "box", "step"))
 
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
-    journal_seq: Mapped[int] = mapped_column(Integer, unique=True)
+    box: Mapped[str] = mapped_column(String(1), server_default="A")
+    journal_seq: Mapped[int] = mapped_column(Integer)
+    station_step: Mapped[int | None] = mapped_column(Integer)
     step: Mapped[int] = mapped_column(Integer)
     worker_step: Mapped[int] = mapped_column(Integer)
     activity_id: Mapped[int | None] = mapped_column(ForeignKey("activities.id", ondelete="SET NULL"))
@@ -213,13 +233,17 @@ class SampleChunk(Base):
     ``compression`` is ``"zlib"`` (``"none"`` otherwise). ``columns[0]`` is
     ``"time"``, stored as the offset from ``t_start`` in s so that float32
     keeps µs resolution in any run; see :mod:`backend.services.samples`.
+    ``box`` is the station's box (:data:`STATION_BOXES`) whose ring the samples
+    came from.
     """
 
     __tablename__ = "sample_chunks"
-    __table_args__ = (Index("ix_sample_chunks_run_id_t_start", "run_id", "t_start"),)
+    __table_args__ = (CheckConstraint(f"box IN ({_quoted(STATION_BOXES)})", name="box"),
+                      Index("ix_sample_chunks_run_id_box_t_start", "run_id", "box", "t_start"))
 
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    box: Mapped[str] = mapped_column(String(1), server_default="A")
     t_start: Mapped[float] = mapped_column(Float)
     t_end: Mapped[float] = mapped_column(Float)
     count: Mapped[int] = mapped_column(Integer)

@@ -7,6 +7,12 @@ one chunk (:func:`backend.services.samples.append_chunk`). Without an open run
 nothing is kept. A run's start, stop and reopening flush the archive first
 (:meth:`SampleArchive.flush`), so the samples up to that moment go to the run
 that was open while they were taken: a run shorter than a pass keeps its data.
+
+A station has one archive per box (``box_id``), each storing its box's chunks. The
+stride keeps the ticks that are multiples of it on the controller's clock, not
+every stride-th row from wherever a pass began: the boxes of a station tick on one
+clock, so their archives keep the same instants, which the joined query of the
+boxes (:func:`backend.services.samples.query`) meets on one time axis.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import numpy as np
 from sqlalchemy.orm import sessionmaker
 from starlette.concurrency import run_in_threadpool
 
+from backend.db.models import check_box
 from backend.runtime.telemetry import TelemetryHub
 from backend.services import runs, samples
 from control_worker.geometry import ACTUATOR_NAMES, DOF_NAMES
@@ -29,11 +36,18 @@ RING_COLUMNS = {"stroke": ACTUATOR_NAMES, "force": ACTUATOR_NAMES, "actuator_com
                 "measured_displacement": DOF_NAMES, "measured_load": ("Fx", "Fy", "Fz", "Mx", "My", "Mz")}
 
 
-def chunk_columns(columns: dict[str, np.ndarray], signals, stride: int) -> tuple[list[str], np.ndarray]:
-    """Every ``stride``-th ring row as one 2-D block and its column names (``stroke.X1``, ...)."""
+def on_stride(time_s: np.ndarray, tick_s: float, stride: int) -> np.ndarray:
+    """Which ring rows are on ticks that are multiples of ``stride`` (their times, s, over
+    the loop period ``tick_s``, rounded: tick k is at k·tick_s)."""
+    return np.rint(np.asarray(time_s) / tick_s).astype(np.int64) % stride == 0
+
+
+def chunk_columns(columns: dict[str, np.ndarray], signals, keep) -> tuple[list[str], np.ndarray]:
+    """The ring rows ``keep`` picks (a slice or a mask) as one 2-D block and its column names
+    (``stroke.X1``, ...)."""
     names, blocks = [], []
     for name in signals:
-        values = columns[name][::stride]
+        values = columns[name][keep]
         if values.ndim == 1:
             names.append(name)
             blocks.append(values[:, None])
@@ -45,24 +59,27 @@ def chunk_columns(columns: dict[str, np.ndarray], signals, stride: int) -> tuple
     return names, np.hstack(blocks)
 
 
-def store_chunk(make_session: sessionmaker, names: list[str], rows: np.ndarray) -> None:
-    """Append ``rows`` (first column: the controller's time in s) to the open run, if there
-    is one, on the run's time axis (its ``time_offset_s`` added)."""
+def store_chunk(make_session: sessionmaker, names: list[str], rows: np.ndarray, box: str = "A") -> None:
+    """Append ``rows`` (first column: the controller's time in s) of box ``box`` to the open
+    run, if there is one, on the run's time axis (its ``time_offset_s`` added)."""
     with make_session() as session:
         run = runs.open_run(session)
         if run is not None and len(rows):
             rows = np.array(rows, dtype=np.float64)
             rows[:, 0] += run.time_offset_s
-            samples.append_chunk(session, run.id, float(rows[0, 0]), float(rows[-1, 0]), names, rows)
+            samples.append_chunk(session, run.id, float(rows[0, 0]), float(rows[-1, 0]), names, rows, box=box)
 
 
 class SampleArchive:
     """The pass over the ring, from the archive's task or from a run's start or stop, one at a
     time (the ring's read position is shared). Both run :meth:`flush` on a worker thread; its
     read of the ring hops to the event loop, where the telemetry task attaches and re-attaches
-    the reader, so that a worker's restart never closes it under this read."""
+    the reader, so that a worker's restart never closes it under this read. ``box_id``: the
+    station's box whose ring this archives ("A" for a one-box setup)."""
 
-    def __init__(self, hub: TelemetryHub, make_session: sessionmaker, archive_rate_hz: float):
+    def __init__(self, hub: TelemetryHub, make_session: sessionmaker, archive_rate_hz: float, *,
+                 box_id: str = "A"):
+        self.box_id = check_box(box_id)
         self.hub = hub
         self.make_session = make_session
         self.archive_rate_hz = archive_rate_hz
@@ -76,7 +93,7 @@ class SampleArchive:
             taken = anyio.from_thread.run_sync(self._take)
             if taken is None:
                 return 0
-            store_chunk(self.make_session, *taken)
+            store_chunk(self.make_session, *taken, box=self.box_id)
             return len(taken[1])
 
     def _take(self) -> tuple[list[str], np.ndarray] | None:
@@ -95,7 +112,11 @@ class SampleArchive:
         latest = self.hub.latest
         tick_s = float(latest["period_s"]) if latest and latest["period_s"] > 0 else DEFAULT_TICK_S
         stride = max(1, round(1.0 / (tick_s * self.archive_rate_hz)))
-        return chunk_columns(reader.unpack(batch.rows), reader.ring_signals(), stride)
+        columns = reader.unpack(batch.rows)
+        keep = on_stride(columns["time"], tick_s, stride)
+        if not keep.any():
+            return None
+        return chunk_columns(columns, reader.ring_signals(), keep)
 
 
 async def run_archive(archive: SampleArchive) -> None:

@@ -12,6 +12,10 @@ Entries are committed by the step path's one writer (:mod:`backend.runtime.commi
 lingering (while a remote session holds control) for the next remote step's audit row to
 share their commit; an entry is stored (committed) when the call returns, so the bridge
 acknowledges only what is stored.
+
+A station has one store per box (``box_id``): each box's worker journals its own
+steps, stored as that box's (:func:`backend.services.steps.store_journal_entry`),
+a station step's records with the station step's number they carry.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from collections.abc import Callable
 
 from sqlalchemy.orm import Session
 
-from backend.db.models import User
+from backend.db.models import User, check_box
 from backend.runtime.bridge import WORKER_RESTARTED
 from backend.runtime.commit_writer import CommitWriter
 from backend.services import activities, audit, control, runs, steps, users
@@ -49,10 +53,13 @@ class StepStore:
     clock : callable() -> float
         The controller's time now (s: the worker's status), the end of an activity; asked
         once its end is heard, so at or after the tick its last step was recorded on.
+    box_id : str
+        The station's box whose worker's journal this stores ("A" for a one-box setup).
     """
 
     def __init__(self, writer: CommitWriter, current_config: Callable[[], dict], linger_s: Callable[[], float],
-                 clock: Callable[[], float] | None = None):
+                 clock: Callable[[], float] | None = None, *, box_id: str = "A"):
+        self.box_id = check_box(box_id)
         self.writer = writer
         self.current_config = current_config
         self.linger_s = linger_s
@@ -70,13 +77,13 @@ class StepStore:
     def _store(self, session: Session, entry: dict) -> None:
         run = runs.open_run(session) or self._implicit_run(session)
         try:
-            steps.store_journal_entry(session, run.id, entry)
+            steps.store_journal_entry(session, run.id, entry, box=self.box_id)
         except steps.InvalidJournalEntry as exc:
             # Stored nowhere else: kept in the audit log, and acknowledged so it
             # does not come back forever.
             session.rollback()
-            audit.record(session, "journal-rejected", f"journal entry {entry.get('seq')}: {exc}",
-                         run=run, data={"entry": entry})
+            audit.record(session, "journal-rejected", f"box {self.box_id}'s journal entry {entry.get('seq')}: {exc}",
+                         run=run, data={"box": self.box_id, "entry": entry})
 
     def start_activity(self, user, kind: str, params: dict, summary: str, t_start: float) -> None:
         """Record a function or playlist the worker started at ``t_start`` (controller

@@ -6,8 +6,21 @@ shape ``(count, len(columns))``, packed row-major as little-endian float32
 zlib-compressed (``"szlib"``: all values' first bytes, then their second bytes,
 ..., zlib level 1) or stored as they are (``"none"``). ``columns[0]`` is ``"time"`` in s and is stored as the
 offset from ``t_start``: float32 then resolves better than 1 µs in a chunk of
-up to 8 s, at any absolute time. A run's chunks all have the same columns, and
-time never decreases within a chunk.
+up to 8 s, at any absolute time. A chunk is one box's (``box``: A, B or C of a
+station, A for a one-box setup); a run's chunks of one box all have the same
+columns, and time never decreases within a chunk.
+
+A station run's boxes (chunks of a box other than A) are queried one box at a
+time (``box``: that box's columns, as a one-box run's) or together: then each
+box's columns are prefixed with its name (``A.stroke.X1``, ``B.stroke.X1``) after
+the one ``time`` column, and the boxes' rows are joined on one time axis. The
+boxes' clocks are the station's (one epoch, one rate: tick k is at the same time
+on every box, and the archive keeps the same ticks of each:
+:mod:`backend.runtime.archive`), so rows of the boxes within
+:data:`JOIN_TOLERANCE_S` of each other are one instant and make one row, at the
+earliest of their times; a box without a sample at that instant has NaN (an empty
+CSV field, null in JSON) in its columns. The join reads each box's chunks in time
+order, a chunk at a time per box.
 
 Decimation (:func:`query` with more rows in the window than ``max_points``):
 
@@ -16,8 +29,9 @@ Decimation (:func:`query` with more rows in the window than ``max_points``):
   time the bucket's first sample time) then the per-column maxima (its time the
   last sample time); a bucket with one row gives that row. Every peak survives,
   which a plot needs; the rows are envelopes, not samples. NaNs are ignored.
-- ``"stride"``: every k-th row, k = ⌈(rows in the chunks touched) / max_points⌉;
-  the rows are real samples, peaks between them are lost.
+- ``"stride"``: every k-th row, k = ⌈(rows in the chunks touched) / max_points⌉
+  (of every box's chunks, for boxes joined: their rows may not all meet); the
+  rows are real samples, peaks between them are lost.
 
 Both read one chunk at a time, so memory stays bounded for any window.
 """
@@ -28,19 +42,24 @@ import csv
 import io
 import math
 import zlib
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from backend.db.models import SampleChunk
+from backend.db.models import STATION_BOXES, SampleChunk, check_box
 from backend.services.runs import get_run
 
 TIME_COLUMN = "time"
 DTYPES = {"float32": "<f4", "float64": "<f8"}
 ZLIB_LEVEL = 1
 METHODS = ("minmax", "stride")
+# Boxes' samples this close in time are one instant of the station (s): float32 offsets
+# in a chunk resolve better than 1 µs, and the boxes' ticks are at least 100 µs apart.
+JOIN_TOLERANCE_S = 1e-5
+CSV_BLOCK_ROWS = 2000        # rows formatted at a time by :func:`csv_text`
 
 
 # The SI unit of an archived column (``backend.runtime.archive``: "<signal>.<label>").
@@ -50,9 +69,11 @@ _LOAD_LABELS = {"Fx": "N", "Fy": "N", "Fz": "N", "Mx": "N·m", "My": "N·m", "Mz
 
 
 def column_unit(column: str) -> str:
-    """The SI unit of an archived column ("stroke.X1": "m", "measured_load.Mx": "N·m"),
-    "" for a code or a count."""
+    """The SI unit of an archived column ("stroke.X1": "m", "measured_load.Mx": "N·m",
+    a box's "B.stroke.X1": "m"), "" for a code or a count."""
     signal, _, label = column.partition(".")
+    if signal in STATION_BOXES:
+        return column_unit(label)
     if signal == "measured_displacement":
         return _POSE_LABELS.get(label, "")
     if signal == "measured_load":
@@ -60,16 +81,45 @@ def column_unit(column: str) -> str:
     return _SIGNAL_UNITS.get(signal, "")
 
 
-def to_csv(window: SampleWindow) -> str:
-    """A window as CSV: one header row of the columns with their SI units in brackets
-    ("time [s]", "stroke.X1 [m]"; a code or count bare, "phase"), then its rows; a
-    missing value (NaN) is an empty field."""
+def _csv(rows: Iterable[list]) -> str:
     out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
-    writer.writerow([f"{c} [{column_unit(c)}]" if column_unit(c) else c for c in window.columns])
-    for row in window.rows.tolist():
-        writer.writerow(["" if not math.isfinite(v) else repr(v) for v in row])
+    csv.writer(out, lineterminator="\n").writerows(rows)
     return out.getvalue()
+
+
+def _csv_header(columns: list[str]) -> str:
+    return _csv([[f"{c} [{column_unit(c)}]" if column_unit(c) else c for c in columns]])
+
+
+def _csv_rows(rows: np.ndarray) -> Iterator[str]:
+    """``rows`` as CSV text, :data:`CSV_BLOCK_ROWS` rows a piece; NaN an empty field."""
+    for start in range(0, len(rows), CSV_BLOCK_ROWS):
+        yield _csv(["" if not math.isfinite(v) else repr(v) for v in row]
+                   for row in rows[start:start + CSV_BLOCK_ROWS].tolist())
+
+
+def csv_text(session: Session, run_id: int, t_from: float, t_to: float, max_points: int = 100_000,
+             method: str = "stride", box: str | None = None) -> Iterator[str]:
+    """A window as CSV text, piece by piece: one header row of the columns with their SI
+    units in brackets ("time [s]", "stroke.X1 [m]", a station's "B.stroke.X1 [m]"; a code
+    or count bare, "phase"), then its rows; a missing value (NaN) is an empty field.
+
+    The window is :func:`query`'s (every box of a station run without ``box``). Checked
+    before the first piece (:class:`InvalidQuery`, ValueError for an unknown box); by
+    ``stride`` the rows go out as each chunk is read, in the order stored, never all held
+    at once; by ``minmax`` the envelope (at most ``max_points`` rows) is made first.
+    """
+    _check_query(max_points, method, t_from, t_to)
+    source = _source(session, run_id, t_from, t_to, box)
+    if method == "minmax":
+        return iter([_csv_header(source.columns), *_csv_rows(_decimated(source, max_points, method).rows)])
+    return _streamed_csv(source, max_points)
+
+
+def _streamed_csv(source: _Source, max_points: int) -> Iterator[str]:
+    yield _csv_header(source.columns)
+    for rows in _strided(source.blocks, _stride(source, max_points, "stride")):
+        yield from _csv_rows(rows)
 
 
 class InvalidQuery(ValueError):
@@ -98,15 +148,15 @@ def _check_rows(columns: list[str], rows: np.ndarray, t0: float, t1: float) -> N
 
 
 def append_chunk(session: Session, run_id: int, t0: float, t1: float, columns: list[str], rows,
-                 *, dtype: str = "float32", compress: bool = True) -> SampleChunk:
-    """Store a chunk of samples of a run.
+                 *, dtype: str = "float32", compress: bool = True, box: str = "A") -> SampleChunk:
+    """Store a chunk of samples of a run, taken by box ``box`` of the station.
 
     Parameters
     ----------
     t0, t1 : float
         The chunk's time interval, s; every row's time lies within it.
     columns : list of str
-        Column names, ``"time"`` first, the same for every chunk of the run.
+        Column names, ``"time"`` first, the same for every chunk of the run's box.
     rows : array_like, shape (n, len(columns))
     dtype : {"float32", "float64"}
     compress : bool
@@ -116,21 +166,23 @@ def append_chunk(session: Session, run_id: int, t0: float, t1: float, columns: l
     ------
     RunNotFound
     ValueError
-        Bad shapes, times or dtype, or columns unlike the run's earlier chunks.
+        Bad shapes, times, dtype or box, or columns unlike the box's earlier chunks in the run.
     """
+    check_box(box)
     get_run(session, run_id)
     if dtype not in DTYPES:
         raise ValueError(f"dtype {dtype!r}: use one of {', '.join(DTYPES)}")
     columns = list(columns)
     data = np.array(rows, dtype=np.float64)
     _check_rows(columns, data, t0, t1)
-    earlier = session.scalar(select(SampleChunk.columns).where(SampleChunk.run_id == run_id).limit(1))
+    earlier = session.scalar(select(SampleChunk.columns)
+                             .where(SampleChunk.run_id == run_id, SampleChunk.box == box).limit(1))
     if earlier is not None and earlier != columns:
-        raise ValueError(f"run {run_id} archives columns {earlier}, not {columns}")
+        raise ValueError(f"run {run_id} archives columns {earlier} of box {box}, not {columns}")
     data[:, 0] -= t0
     packed = data.astype(DTYPES[dtype])
     blob = zlib.compress(_shuffle(packed), ZLIB_LEVEL) if compress else packed.tobytes()
-    chunk = SampleChunk(run_id=run_id, t_start=t0, t_end=t1, count=data.shape[0], columns=columns,
+    chunk = SampleChunk(run_id=run_id, box=box, t_start=t0, t_end=t1, count=data.shape[0], columns=columns,
                         dtype=DTYPES[dtype], compression="szlib" if compress else "none", data=blob)
     session.add(chunk)
     session.commit()
@@ -195,48 +247,168 @@ class _MinMax:
         return pairs[keep]
 
 
-def query(session: Session, run_id: int, t_from: float, t_to: float, max_points: int = 2000,
-          method: str = "minmax") -> SampleWindow:
-    """The samples of a run with ``t_from <= time <= t_to``, at most ``max_points`` rows.
+def sampled_boxes(session: Session, run_id: int) -> list[str]:
+    """The boxes a run has samples of, in order."""
+    return list(session.scalars(select(SampleChunk.box).where(SampleChunk.run_id == run_id)
+                                .distinct().order_by(SampleChunk.box)))
 
-    Returns every row in time order when they are few enough, else decimates
-    by ``method`` (see the module docstring). An empty window has the run's
-    columns (none when it has no chunks) and no rows. Raises :class:`InvalidQuery`.
-    """
+
+@dataclass
+class _Source:
+    """A window's columns, its rows as blocks in time order (each the rows of a chunk in the
+    window, or of joined boxes' chunks), how many rows its chunks hold at most, and the time
+    span they cover in it (``lo``..``hi``; None without rows)."""
+
+    columns: list[str]
+    blocks: Iterator[np.ndarray]
+    count: int
+    lo: float | None = None
+    hi: float | None = None
+
+
+def _check_query(max_points: int, method: str, t_from: float, t_to: float) -> None:
     if method not in METHODS:
         raise InvalidQuery(f"method {method!r}: use one of {', '.join(METHODS)}")
     if max_points < 2 or not t_from <= t_to:
         raise InvalidQuery("need max_points >= 2 and t_from <= t_to")
+
+
+def _source(session: Session, run_id: int, t_from: float, t_to: float, box: str | None) -> _Source:
+    """One box's window (``box``, or a run whose samples are box A's alone), else every box's joined."""
+    boxes = [check_box(box)] if box is not None else sampled_boxes(session, run_id)
+    if len(boxes) == 1 and (box is not None or boxes == ["A"]):
+        return _box_source(session, run_id, boxes[0], t_from, t_to)
+    if not boxes:
+        return _Source([], iter(()), 0)
+    sources = [_box_source(session, run_id, b, t_from, t_to) for b in boxes]
+    columns = [TIME_COLUMN] + [f"{b}.{c}" for b, source in zip(boxes, sources, strict=True)
+                               for c in source.columns[1:]]
+    spans = [s for s in sources if s.lo is not None]
+    return _Source(columns, _joined([s.blocks for s in sources], [len(s.columns) for s in sources]),
+                   sum(s.count for s in sources), min((s.lo for s in spans), default=None),
+                   max((s.hi for s in spans), default=None))
+
+
+def _box_source(session: Session, run_id: int, box: str, t_from: float, t_to: float) -> _Source:
+    """Box ``box``'s chunks in the window, read one at a time as the blocks are taken."""
     meta = session.execute(
         select(SampleChunk.id, SampleChunk.t_start, SampleChunk.t_end, SampleChunk.count, SampleChunk.columns,
                SampleChunk.dtype, SampleChunk.compression)
-        .where(SampleChunk.run_id == run_id, SampleChunk.t_end >= t_from, SampleChunk.t_start <= t_to)
+        .where(SampleChunk.run_id == run_id, SampleChunk.box == box, SampleChunk.t_end >= t_from,
+               SampleChunk.t_start <= t_to)
         .order_by(SampleChunk.t_start, SampleChunk.id)).all()
     if not meta:
-        columns = session.scalar(select(SampleChunk.columns).where(SampleChunk.run_id == run_id).limit(1))
-        return SampleWindow(columns or [], np.empty((0, len(columns or []))), "none")
-    columns, width = meta[0].columns, len(meta[0].columns)
-    lo, hi = max(t_from, meta[0].t_start), min(t_to, max(m.t_end for m in meta))
-    stride = math.ceil(sum(m.count for m in meta) / max_points) if method == "stride" else 1
-    pending: list[np.ndarray] = []
-    pending_count, seen, envelope = 0, 0, None
-    for m in meta:
-        blob = session.scalar(select(SampleChunk.data).where(SampleChunk.id == m.id))
-        rows = _decode(blob, m)
-        rows = rows[(rows[:, 0] >= t_from) & (rows[:, 0] <= t_to)]
+        columns = session.scalar(select(SampleChunk.columns)
+                                 .where(SampleChunk.run_id == run_id, SampleChunk.box == box).limit(1))
+        return _Source(columns or [], iter(()), 0)
+
+    def blocks() -> Iterator[np.ndarray]:
+        for m in meta:
+            rows = _decode(session.scalar(select(SampleChunk.data).where(SampleChunk.id == m.id)), m)
+            yield rows[(rows[:, 0] >= t_from) & (rows[:, 0] <= t_to)]
+    return _Source(meta[0].columns, blocks(), sum(m.count for m in meta), max(t_from, meta[0].t_start),
+                   min(t_to, max(m.t_end for m in meta)))
+
+
+def _joined(streams: list[Iterator[np.ndarray]], widths: list[int]) -> Iterator[np.ndarray]:
+    """The boxes' row blocks (each box's in time order) joined on one time axis, in time order.
+
+    The box that has read least far reads its next block; then the rows up to where every
+    box has read (less :data:`JOIN_TOLERANCE_S`, so an instant is never cut in two) are
+    joined (:func:`_join`) and given out, the others kept for the next round."""
+    buffers = [np.empty((0, width)) for width in widths]
+    reading = list(range(len(streams)))
+    while reading:
+        behind = min(reading, key=lambda b: buffers[b][-1, 0] if len(buffers[b]) else -math.inf)
+        block = next(streams[behind], None)
+        if block is None:
+            reading.remove(behind)
+        else:
+            buffers[behind] = np.concatenate((buffers[behind], block))
+        if any(len(buffers[b]) == 0 for b in reading):
+            continue
+        horizon = min((buffers[b][-1, 0] for b in reading), default=math.inf)
+        rows, buffers = _join(buffers, horizon - JOIN_TOLERANCE_S)
+        if len(rows):
+            yield rows
+
+
+def _join(buffers: list[np.ndarray], before: float) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The instants of the boxes' rows that end before ``before``, one row each (the instant's
+    earliest time, then every box's columns, NaN where a box has no row in it), and each box's
+    rows left over. An instant: times in a chain of gaps no longer than :data:`JOIN_TOLERANCE_S`."""
+    width = 1 + sum(buffer.shape[1] - 1 for buffer in buffers)
+    times = np.concatenate([buffer[:, 0] for buffer in buffers])
+    if len(times) == 0:
+        return np.empty((0, width)), buffers
+    order = np.argsort(times, kind="stable")
+    ordered = times[order]
+    first = np.r_[True, np.diff(ordered) > JOIN_TOLERANCE_S]
+    instant = np.empty(len(times), dtype=np.int64)
+    instant[order] = np.cumsum(first) - 1
+    starts = np.flatnonzero(first)
+    ends = np.r_[starts[1:], len(ordered)] - 1
+    done = int(np.count_nonzero(ordered[ends] < before))
+    rows = np.full((done, width), np.nan)
+    rows[:, 0] = ordered[starts[:done]]
+    column, offset, left = 1, 0, []
+    for buffer in buffers:
+        mine = instant[offset:offset + len(buffer)]
+        given = mine < done
+        rows[mine[given], column:column + buffer.shape[1] - 1] = buffer[given, 1:]
+        left.append(buffer[~given])
+        column, offset = column + buffer.shape[1] - 1, offset + len(buffer)
+    return rows, left
+
+
+def _stride(source: _Source, max_points: int, method: str) -> int:
+    return math.ceil(source.count / max_points) if method == "stride" else 1
+
+
+def _strided(blocks: Iterable[np.ndarray], stride: int) -> Iterator[np.ndarray]:
+    """Every ``stride``-th row of the blocks, counted across them."""
+    seen = 0
+    for rows in blocks:
         if stride > 1:
             rows, seen = rows[(seen + np.arange(len(rows))) % stride == 0], seen + len(rows)
+        yield rows
+
+
+def query(session: Session, run_id: int, t_from: float, t_to: float, max_points: int = 2000,
+          method: str = "minmax", box: str | None = None) -> SampleWindow:
+    """The samples of a run with ``t_from <= time <= t_to``, at most ``max_points`` rows.
+
+    Returns every row in time order when they are few enough, else decimates
+    by ``method`` (see the module docstring). ``box``: that box's samples only; without
+    it a station run's boxes joined, their columns prefixed (the module docstring), a
+    one-box run's as they are. An empty window has the run's
+    columns (none when it has no chunks) and no rows. Raises :class:`InvalidQuery`,
+    and ValueError for an unknown box.
+    """
+    _check_query(max_points, method, t_from, t_to)
+    return _decimated(_source(session, run_id, t_from, t_to, box), max_points, method)
+
+
+def _decimated(source: _Source, max_points: int, method: str) -> SampleWindow:
+    """The window of ``source``, decimated to at most ``max_points`` rows by ``method``."""
+    width = len(source.columns)
+    if width == 0:                               # a run without samples
+        return SampleWindow([], np.empty((0, 0)), "none")
+    pending: list[np.ndarray] = [np.empty((0, width))]
+    pending_count, envelope = 0, None
+    stride = _stride(source, max_points, method)
+    for rows in _strided(source.blocks, stride):
         if envelope is not None:
             envelope.add(rows)
             continue
         pending.append(rows)
         pending_count += len(rows)
         if method == "minmax" and pending_count > max_points:
-            envelope = _MinMax(max_points // 2, width, lo, hi)
+            envelope = _MinMax(max_points // 2, width, source.lo, source.hi)
             for block in pending:
                 envelope.add(block)
     if envelope is not None:
-        return SampleWindow(columns, envelope.rows(), "minmax")
+        return SampleWindow(source.columns, envelope.rows(), "minmax")
     rows = np.concatenate(pending)
-    return SampleWindow(columns, rows[np.argsort(rows[:, 0], kind="stable")],
+    return SampleWindow(source.columns, rows[np.argsort(rows[:, 0], kind="stable")],
                         "stride" if stride > 1 else "none")

@@ -9,6 +9,12 @@ on the load-controlled axes) and it has no actuator-space fields. A stiffness
 probe's (``control_worker.control.stiffness_probe``) target and command are the
 pose it probed about, its measured pose and loads those after the return there,
 and its record keeps the measured K.
+
+A station's boxes each journal their own steps: an entry is stored for its box
+(``box``, "A" for a one-box setup), each box with its own journal seqs and its own
+step numbers in the run. A record a box made as part of a station step carries
+the station step's number (``"station_step"``), shared by the records of the
+boxes of that station step.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from sqlalchemy import func, literal, or_, select
 from sqlalchemy.dialects.sqlite import insert
 from sqlalchemy.orm import Session
 
-from backend.db.models import STEP_KINDS, Activity, Step, User
+from backend.db.models import STEP_KINDS, Activity, SampleChunk, Step, User, check_box
 from backend.services.paging import check_page
 from backend.services.runs import get_run
 
@@ -48,6 +54,8 @@ CSV_COLUMNS = (("Time [s]", "Step", "Substep", "Correction Step")
                + tuple(_with_unit(f"LVDT {a}", "m") for a in _ACTUATORS)
                + tuple(_with_unit(f"Load Cell {a}", "N") for a in _ACTUATORS)
                + ("Worker Step",))
+# What a station run's steps export adds: the box of each row and its station step.
+STATION_CSV_COLUMNS = ("Box", "Station Step")
 # The units of a journal record's fields (export.json's "units").
 RECORD_UNITS = {"time": "s", "target": list(_POSE_UNITS), "command": list(_POSE_UNITS),
                 "measured": list(_POSE_UNITS), "loads": list(_LOAD_UNITS), "strokes": ["m"] * 6,
@@ -62,10 +70,12 @@ class InvalidJournalEntry(ValueError):
 
 @dataclass(frozen=True)
 class StepPage:
-    """One page of a run's steps, in journal order, and how many the run has."""
+    """One page of a run's steps, in journal order, how many the run has (of the box
+    asked, if one was), and the boxes the run holds steps or samples of."""
 
     items: list[Step]
     total: int
+    boxes: list[str]
 
 
 def _step_values(record: dict) -> dict:
@@ -80,12 +90,23 @@ def _step_values(record: dict) -> dict:
         "measured_cartesian": list(record["measured"]), "loads": list(record["loads"]),
         "strokes": record.get("strokes"), "forces": record.get("forces"), "commands": record.get("commands"),
         "jacobian": record.get("kinematic_jacobian"), "converged": bool(record["converged"]),
-        "record": record,
+        "station_step": _station_step(record), "record": record,
     }
 
 
-def store_journal_entry(session: Session, run_id: int, entry: dict) -> bool:
-    """Store one journal entry in ``run_id``; False when its seq is stored already.
+def _station_step(record: dict) -> int | None:
+    """The record's station step (a positive integer), None for a step sent to its box alone."""
+    number = record.get("station_step")
+    if number is None:
+        return None
+    if isinstance(number, bool) or not isinstance(number, int) or number < 1:
+        raise InvalidJournalEntry(f"station_step {number!r}: expected a positive integer")
+    return number
+
+
+def store_journal_entry(session: Session, run_id: int, entry: dict, box: str = "A") -> bool:
+    """Store one journal entry of box ``box``'s worker in ``run_id``; False when that box's
+    seq is stored already (another box's same seq is another step).
 
     A redelivered entry is thus harmless: acknowledge the seq to the worker
     whichever the answer.
@@ -94,7 +115,10 @@ def store_journal_entry(session: Session, run_id: int, entry: dict) -> bool:
     ------
     RunNotFound
     InvalidJournalEntry
+    ValueError
+        ``box`` is not a station's box.
     """
+    check_box(box)
     run = get_run(session, run_id)
     try:
         seq = int(entry["seq"])
@@ -106,11 +130,12 @@ def store_journal_entry(session: Session, run_id: int, entry: dict) -> bool:
         raise InvalidJournalEntry(f"bad journal entry: {exc!r}") from exc
     if seq < 1:
         raise InvalidJournalEntry(f"journal seqs start at 1, got {seq}")
-    # The run's next number, in the same statement (the step path has one writer).
-    number = select(func.coalesce(func.max(Step.step), 0) + 1).where(Step.run_id == run_id).scalar_subquery()
-    statement = (insert(Step).values(run_id=run_id, journal_seq=seq, step=number,
+    # The box's next number in the run, in the same statement (the step path has one writer).
+    number = (select(func.coalesce(func.max(Step.step), 0) + 1).where(Step.run_id == run_id, Step.box == box)
+              .scalar_subquery())
+    statement = (insert(Step).values(run_id=run_id, box=box, journal_seq=seq, step=number,
                                      activity_id=_activity_at(session, run_id, values["time_s"]), **values)
-                 .on_conflict_do_nothing(index_elements=["journal_seq"]))
+                 .on_conflict_do_nothing(index_elements=["box", "journal_seq"]))
     stored = session.execute(statement).rowcount == 1
     session.commit()
     return stored
@@ -125,21 +150,42 @@ def _activity_at(session: Session, run_id: int, time_s: float) -> int | None:
         .order_by(Activity.id.desc()).limit(1))
 
 
-def count_steps(session: Session, run_id: int) -> int:
-    return session.scalar(select(func.count()).select_from(Step).where(Step.run_id == run_id))
+def _of_run(run_id: int, box: str | None) -> list:
+    """The conditions on steps of a run, and of one box if ``box`` is given."""
+    return [Step.run_id == run_id] if box is None else [Step.run_id == run_id, Step.box == check_box(box)]
 
 
-def list_steps(session: Session, run_id: int, offset: int = 0, limit: int = 100) -> StepPage:
-    """Steps ``offset`` .. ``offset + limit`` of a run, oldest first."""
+def count_steps(session: Session, run_id: int, box: str | None = None) -> int:
+    return session.scalar(select(func.count()).select_from(Step).where(*_of_run(run_id, box)))
+
+
+def run_boxes(session: Session, run_id: int) -> list[str]:
+    """The boxes a run holds steps or samples of, in order ("A" alone for a one-box run's,
+    none for a run with neither)."""
+    stepped = select(Step.box).where(Step.run_id == run_id).distinct()
+    sampled = select(SampleChunk.box).where(SampleChunk.run_id == run_id).distinct()
+    return sorted(set(session.scalars(stepped)) | set(session.scalars(sampled)))
+
+
+def list_steps(session: Session, run_id: int, offset: int = 0, limit: int = 100, box: str | None = None) -> StepPage:
+    """Steps ``offset`` .. ``offset + limit`` of a run (of box ``box`` only, if given), oldest first.
+
+    Raises ValueError for a bad page or an unknown box."""
     check_page(offset, limit)
-    items = session.scalars(select(Step).where(Step.run_id == run_id).order_by(Step.id)
+    items = session.scalars(select(Step).where(*_of_run(run_id, box)).order_by(Step.id)
                             .offset(offset).limit(limit))
-    return StepPage(items=list(items), total=count_steps(session, run_id))
+    return StepPage(items=list(items), total=count_steps(session, run_id, box), boxes=run_boxes(session, run_id))
 
 
 def _iter_steps(session: Session, run_id: int):
     query = select(Step).where(Step.run_id == run_id).order_by(Step.id)
     return session.scalars(query.execution_options(yield_per=_EXPORT_BATCH))
+
+
+def is_station_run(session: Session, run_id: int) -> bool:
+    """Whether a run's steps are a station's: a box other than A's, or a station step, among them."""
+    return session.scalar(select(Step.id).where(Step.run_id == run_id, or_(
+        Step.box != "A", Step.station_step.is_not(None))).limit(1)) is not None
 
 
 def _six(values: list | None) -> list:
@@ -161,15 +207,24 @@ def export_csv(session: Session, run_id: int) -> str:
     actuator commands, LVDT = the hold-averaged strokes, Load Cell = the
     hold-averaged forces (actuator columns empty for mixed steps), Correction
     Step = the iterations. Non-finite numbers are written ``nan`` / ``inf``.
+
+    A station run's (:func:`is_station_run`) rows hold every box's steps in the
+    order stored, and two more columns (:data:`STATION_CSV_COLUMNS`): Box (A, B or
+    C; Step is then the box's own number in the run) and Station Step (the station
+    step the row belongs to, shared by its boxes' rows; empty for a step sent to one
+    box). A one-box run's columns are the original's, as they always were.
     """
     get_run(session, run_id)
+    station = is_station_run(session, run_id)
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(CSV_COLUMNS)
+    writer.writerow(CSV_COLUMNS + STATION_CSV_COLUMNS if station else CSV_COLUMNS)
     for step in _iter_steps(session, run_id):
-        writer.writerow([step.time_s, step.step, step.substep, step.iteration, *step.command,
-                         *step.measured_cartesian, *step.loads, *_six(step.commands), *_six(step.strokes),
-                         *_six(step.forces), step.worker_step])
+        row = [step.time_s, step.step, step.substep, step.iteration, *step.command, *step.measured_cartesian,
+               *step.loads, *_six(step.commands), *_six(step.strokes), *_six(step.forces), step.worker_step]
+        if station:
+            row += [step.box, "" if step.station_step is None else step.station_step]
+        writer.writerow(row)
     return out.getvalue()
 
 
@@ -189,10 +244,13 @@ def export_json(session: Session, run_id: int) -> str:
 
     ``{"run": {"id", "operator", "configuration_id", "configuration",
     "specimen_name", "specimen_notes", "started_at", "stopped_at",
-    "exit_status", "reason"}, "units": {field: unit(s)}, "steps": [{"seq", "step",
-    "worker_step", "activity_id", "record"}, ...]}``, times ISO 8601 UTC, step records
-    as journaled (SI units: ``units`` names them per record field, :data:`RECORD_UNITS`),
-    ``step`` the run's own number.
+    "exit_status", "reason", "boxes"}, "units": {field: unit(s)}, "steps": [{"box", "seq",
+    "step", "worker_step", "station_step", "activity_id", "record"}, ...]}``, times ISO 8601
+    UTC, step records as journaled (SI units: ``units`` names them per record field,
+    :data:`RECORD_UNITS`), every box's steps in the order stored: ``box`` the box whose
+    worker journaled it, ``seq`` its seq in that box's journal, ``step`` the box's own
+    number in the run, ``station_step`` the station step it belongs to (null for a step
+    sent to one box); ``boxes`` the boxes the run holds steps or samples of.
     """
     run = get_run(session, run_id)
     operator = session.get(User, run.operator_id)
@@ -201,9 +259,10 @@ def export_json(session: Session, run_id: int) -> str:
                 "configuration": run.configuration, "specimen_name": run.specimen_name,
                 "specimen_notes": run.specimen_notes, "started_at": run.started_at.isoformat(),
                 "stopped_at": None if run.stopped_at is None else run.stopped_at.isoformat(),
-                "exit_status": run.exit_status, "reason": run.reason},
+                "exit_status": run.exit_status, "reason": run.reason, "boxes": run_boxes(session, run_id)},
         "units": RECORD_UNITS,
-        "steps": [{"seq": step.journal_seq, "step": step.step, "worker_step": step.worker_step,
-                   "activity_id": step.activity_id, "record": step.record} for step in _iter_steps(session, run_id)],
+        "steps": [{"box": step.box, "seq": step.journal_seq, "step": step.step, "worker_step": step.worker_step,
+                   "station_step": step.station_step, "activity_id": step.activity_id, "record": step.record}
+                  for step in _iter_steps(session, run_id)],
     }
     return json.dumps(_strict(document), allow_nan=False)

@@ -1,9 +1,19 @@
+"""Runs: start, stop, reopen; a run's steps, activities and continuous data, and its exports.
+
+A station run holds every box's steps and samples: the steps and samples routes take
+``box`` (A, B or C) for one box's, and answer every box's without it; the exports hold
+every box.
+"""
+
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from typing import Annotated
 
 from fastapi import APIRouter, Path, Query, Request, Response, status
+from fastapi.responses import StreamingResponse
+from sqlalchemy.orm import Session, sessionmaker
 
 from backend.api.deps import ControllingUser, SessionDep, ViewerUser
 from backend.api.schemas import (MAX_ID, ActivityPublic, RunPublic, RunStart, RunStop, SamplesPublic, StepPagePublic,
@@ -17,6 +27,21 @@ RunId = Annotated[int, Path(ge=0, le=MAX_ID)]
 Offset = Annotated[int, Query(ge=0, le=MAX_ID)]
 Limit = Annotated[int, Query(ge=1, le=MAX_PAGE)]
 Seconds = Annotated[float, Query(allow_inf_nan=False)]
+Box = Annotated[str | None, Query(pattern="^[ABC]$")]
+
+
+class BoxStepPublic(StepPublic):
+    """A step of a station run: the box that journaled it, and its station step."""
+
+    box: str                        # the station's box, "A" for a one-box run's
+    station_step: int | None        # the station step it belongs to, shared by its boxes' records
+
+
+class BoxStepPagePublic(StepPagePublic):
+    """A page of a run's steps, with the boxes the run holds steps or samples of."""
+
+    items: list[BoxStepPublic]
+    boxes: list[str]
 
 
 @router.get("", response_model=list[RunPublic])
@@ -66,12 +91,15 @@ def get_run(run_id: RunId, session: SessionDep, user: ViewerUser):
     return runs.get_run(session, run_id)
 
 
-@router.get("/{run_id}/steps", response_model=StepPagePublic)
-def list_steps(run_id: RunId, session: SessionDep, user: ViewerUser, offset: Offset = 0, limit: Limit = 100):
+@router.get("/{run_id}/steps", response_model=BoxStepPagePublic)
+def list_steps(run_id: RunId, session: SessionDep, user: ViewerUser, offset: Offset = 0, limit: Limit = 100,
+               box: Box = None):
+    """A page of the run's steps (``box``'s only, if given; ``total`` counts those), oldest
+    first, and ``boxes``, the boxes the run holds steps or samples of."""
     runs.get_run(session, run_id)
-    page = steps.list_steps(session, run_id, offset, limit)
-    return StepPagePublic(total=page.total, offset=offset, limit=limit,
-                          items=[StepPublic.model_validate(s) for s in page.items])
+    page = steps.list_steps(session, run_id, offset, limit, box=box)
+    return BoxStepPagePublic(total=page.total, offset=offset, limit=limit, boxes=page.boxes,
+                             items=[BoxStepPublic.model_validate(s) for s in page.items])
 
 
 @router.get("/{run_id}/activities", response_model=list[ActivityPublic])
@@ -89,26 +117,51 @@ MaxPoints = Annotated[int, Query(ge=2, le=100_000)]
 
 @router.get("/{run_id}/samples", response_model=SamplesPublic)
 def get_samples(run_id: RunId, session: SessionDep, user: ViewerUser, t_from: Seconds = 0.0,
-                t_to: Seconds = 1e12, max_points: MaxPoints = 2000, method: SampleMethod = "minmax"):
+                t_to: Seconds = 1e12, max_points: MaxPoints = 2000, method: SampleMethod = "minmax",
+                box: Box = None):
     """The continuous archive in a time window (s), decimated to ``max_points`` rows;
-    ``units`` the SI unit of each column ("" for a code)."""
+    ``units`` the SI unit of each column ("" for a code). ``box``: that box's columns; without
+    it a station run's boxes on one time axis, each box's columns prefixed ("B.stroke.X1")."""
     runs.get_run(session, run_id)
-    window = samples.query(session, run_id, t_from, t_to, max_points, method)
+    window = samples.query(session, run_id, t_from, t_to, max_points, method, box=box)
     rows = [[v if math.isfinite(v) else None for v in row] for row in window.rows.tolist()]  # NaN, ±inf: null
     return SamplesPublic(columns=window.columns, units=[samples.column_unit(c) for c in window.columns],
                          rows=rows, decimation=window.decimation)
 
 
 @router.get("/{run_id}/samples.csv")
-def export_samples(run_id: RunId, session: SessionDep, user: ViewerUser, t_from: Seconds = 0.0,
-                   t_to: Seconds = 1e12, max_points: MaxPoints = 100_000, method: SampleMethod = "stride") -> Response:
+def export_samples(run_id: RunId, request: Request, session: SessionDep, user: ViewerUser, t_from: Seconds = 0.0,
+                   t_to: Seconds = 1e12, max_points: MaxPoints = 100_000, method: SampleMethod = "stride",
+                   box: Box = None) -> StreamingResponse:
     """The continuous archive of a window as CSV, SI units in the header ("stroke.X1 [m]");
-    real samples (every k-th, ``stride``) by default, at most ``max_points`` rows."""
+    real samples (every k-th, ``stride``) by default, at most ``max_points`` rows; every
+    box of a station run ("A.stroke.X1 [m]", ...) unless ``box`` names one. Streamed as
+    the chunks are read."""
     runs.get_run(session, run_id)
-    window = samples.query(session, run_id, t_from, t_to, max_points, method)
-    name = f"run-{run_id}-samples-{t_from:g}-{min(t_to, 1e9):g}.csv"
-    return Response(samples.to_csv(window), media_type="text/csv",
-                    headers={"Content-Disposition": f'attachment; filename="{name}"'})
+    name = f"run-{run_id}-samples-{t_from:g}-{min(t_to, 1e9):g}{'' if box is None else '-' + box}.csv"
+    pieces = _samples_csv(request.app.state.sessionmaker, run_id, t_from, t_to, max_points, method, box)
+    return StreamingResponse(pieces, media_type="text/csv",
+                             headers={"Content-Disposition": f'attachment; filename="{name}"'})
+
+
+def _samples_csv(make_session: sessionmaker, *window) -> Iterator[str]:
+    """:func:`backend.services.samples.csv_text` of ``window`` on a session of its own (the
+    route's closes when the route returns, before the body is sent); a bad window raises here,
+    before the response starts."""
+    session = make_session()
+    try:
+        pieces = samples.csv_text(session, *window)
+    except BaseException:
+        session.close()
+        raise
+    return _closing(pieces, session)
+
+
+def _closing(pieces: Iterator[str], session: Session) -> Iterator[str]:
+    try:
+        yield from pieces
+    finally:
+        session.close()
 
 
 @router.get("/{run_id}/export.csv")
