@@ -8,6 +8,7 @@ import io
 import json
 import math
 import shutil
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -306,6 +307,38 @@ def test_the_samples_csv_holds_every_box_and_is_made_as_it_is_sent(station, monk
         samples.csv_text(session, run.id, 2.0, 1.0)
     b_only = "".join(samples.csv_text(session, run.id, -math.inf, math.inf, box="B", method="minmax"))
     assert b_only.startswith("time [s],stroke.X1 [m]\n") and len(b_only.splitlines()) == 201
+
+
+class _Ring:
+    """A box's sample ring as the archive reads it: ``time`` (the station's clock on a
+    1 ms tick) and ``x``, from ring index 0 at tick ``first_tick``."""
+
+    def __init__(self, first_tick: int, count: int):
+        time = (first_tick + np.arange(count)) * 1e-3
+        self.rows = np.c_[time, np.cos(time)]
+        self.write_index = count
+
+    def samples_since(self, index: int):
+        return SimpleNamespace(rows=self.rows[index:], next_index=len(self.rows))
+
+    def unpack(self, rows):
+        return {"time": rows[:, 0], "x": rows[:, 1]}
+
+    def ring_signals(self):
+        return {"time": None, "x": None}
+
+
+def test_the_archives_of_the_boxes_keep_the_same_ticks_whatever_their_passes(station):
+    kept = {}
+    for box, first_tick, read_from in (("A", 0, 3), ("B", 5, 11)):
+        ring = _Ring(first_tick, 60)
+        archive = SampleArchive(SimpleNamespace(reader=lambda ring=ring: ring, latest={"period_s": 1e-3}),
+                                None, 100.0, box_id=box)
+        archive._index = read_from                               # its pass began there
+        names, rows = archive._take()
+        assert names == ["time", "x"]
+        kept[box] = np.rint(rows[:, 0] / 1e-3).astype(int).tolist()
+    assert kept["A"] == [10, 20, 30, 40, 50] and kept["B"] == [20, 30, 40, 50, 60]   # tick 10·k, at 100 Hz
 
 
 def test_the_archives_of_a_station_keep_the_same_ticks_and_tag_their_box(station):
