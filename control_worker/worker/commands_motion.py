@@ -141,7 +141,8 @@ class MotionCommands:
         self._require_motion_allowed()
         self._check_start_tick(move.start_tick)
         return self._start_plan("move", plans.ramp_step(as_pose(move.pose, "pose"),
-                                                        self._step_settings(move.settings)), move.start_tick)
+                                                        self._step_settings(move.settings)), move.start_tick,
+                                move.station_step)
 
     def _step(self, params: dict) -> dict:
         step = Step.model_validate(params)
@@ -150,8 +151,9 @@ class MotionCommands:
         self._check_start_tick(step.start_tick)
         settings = self._step_settings(step.settings)
         if not step.load_axes:
-            return self._start_plan("step", plans.ramp_step(target, settings), step.start_tick)
-        return self._start_plan("mixed", plans.mixed_step(self._mixed(), target, step.load_axes), step.start_tick)
+            return self._start_plan("step", plans.ramp_step(target, settings), step.start_tick, step.station_step)
+        return self._start_plan("mixed", plans.mixed_step(self._mixed(), target, step.load_axes), step.start_tick,
+                                step.station_step)
 
     def _check_start_tick(self, start_tick: int | None) -> None:
         """A motion to start on station tick ``start_tick`` (None: now): refused outside a

@@ -39,12 +39,15 @@ class Jog(Params):
 
 #: A station tick to start on: a whole number (not a float, not a bool), none by default.
 StartTick = Field(None, strict=True, ge=0, description="the station tick the ramp starts on")
+#: The station step a box's step belongs to (the backend's number), carried into its record.
+StationStep = Field(None, strict=True, ge=1, description="the station step this step is part of")
 
 
 class Move(Params):
     pose: list[float]
     settings: RampHoldSettings | None = None
     start_tick: int | None = StartTick
+    station_step: int | None = StationStep
 
 
 class Step(Params):
@@ -52,6 +55,7 @@ class Step(Params):
     load_axes: frozenset[str] = frozenset()
     settings: RampHoldSettings | None = None
     start_tick: int | None = StartTick
+    station_step: int | None = StationStep
 
     def model_post_init(self, _) -> None:
         parse_modes(set(self.load_axes))

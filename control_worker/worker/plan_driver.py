@@ -117,11 +117,14 @@ class PlanDriver:
             self._pending = kind
             return
 
-    def _start_plan(self, name: str, plan, start_tick: int | None = None) -> dict:
-        """Start ``plan`` now, or (``start_tick``) its first ramp on that station tick."""
+    def _start_plan(self, name: str, plan, start_tick: int | None = None, station_step: int | None = None) -> dict:
+        """Start ``plan`` now, or (``start_tick``) its first ramp on that station tick;
+        ``station_step``: the station step it is part of, in its records."""
         self.plan, self.plan_name, self._pending, self.progress = plan, name, None, None
         self._start_at = start_tick
         self._plan_ticks = {} if start_tick is None else {"start_tick": start_tick, "ramp_started_tick": None}
+        if station_step is not None:
+            self._plan_ticks["station_step"] = station_step
         self._record_wall_from = time.monotonic()
         try:
             self._advance_plan(starting=True)
