@@ -1,9 +1,12 @@
 // The shell: login, the hash router with lazily imported pages (a "Loading…" placeholder
 // until a page has something to show), the header (navigation, units, user, Hold and
-// E-STOP), the status bar, the connection and restart banners and toasts.
+// E-STOP), the status bar, the connection and restart banners and toasts. A station of
+// several boxes (core/station.js) adds the Station page to the navigation, and its Hold and
+// E-STOP act on every box.
 
 import { api } from "./core/api.js";
 import { sendCommand, startCommands, stopCommands } from "./core/commands.js";
+import { boxCommand, emergencyStopAll, station } from "./core/station.js";
 import { clear, h } from "./core/dom.js";
 import { live } from "./core/live.js";
 import { session } from "./core/session.js";
@@ -17,6 +20,7 @@ import { watchPermissions } from "./core/permissions.js";
 const ROUTES = {
   monitor: "Monitor",
   control: "Control",
+  station: "Station",
   hybrid: "Hybrid",
   settings: "Settings",
   archive: "Archive",
@@ -25,10 +29,11 @@ const ROUTES = {
   users: "Users",
 };
 const ADMIN_ROUTES = new Set(["invitations", "users"]);   // not in the navigation of other roles
+const STATION_ROUTES = new Set(["station"]);              // in the navigation of a station of several boxes
 const DEFAULT_ROUTE = "monitor";
 const STALE_CHECK_MS = 250;
 
-const ctx = { api, live, sendCommand, units, session, toast };
+const ctx = { api, live, sendCommand, units, session, toast, station };
 const els = {
   login: document.getElementById("login"),
   shell: document.getElementById("shell"),
@@ -116,17 +121,16 @@ function unmountPage() {
 function renderHeader() {
   const nav = h("nav", { class: "nav", "aria-label": "Pages" },
     Object.entries(ROUTES).filter(([route]) => !ADMIN_ROUTES.has(route) || session.isAdmin())
-      .map(([route, label]) => h("a", { href: `#/${route}`, dataset: { route } }, label)));
+      .map(([route, label]) => h("a", { href: `#/${route}`, dataset: { route },
+        hidden: STATION_ROUTES.has(route) && !station.multi }, label)));
   const unitSelect = h("select", { id: "units", "aria-label": "Units", onchange: (e) => units.set(e.target.value) },
     h("option", { value: "lab", selected: units.system === "lab" }, "mm · deg · kN"),
     h("option", { value: "si", selected: units.system === "si" }, "SI: m · rad · N"));
   const estop = h("button", {
-    id: "estop", class: "estop", type: "button", dataset: { needs: "operator" },
-    title: "Emergency stop: hydraulics off at once", onclick: emergencyStop,
-  }, "E-STOP");
+    id: "estop", class: "estop", type: "button", dataset: { needs: "operator" }, onclick: emergencyStop,
+  });
   const hold = h("button", {
-    id: "hold", class: "hold", type: "button", dataset: { needs: "control" },
-    title: "Hold: cancel the motion; the box holds where it is, pressure stays", onclick: holdMotion,
+    id: "hold", class: "hold", type: "button", dataset: { needs: "control" }, onclick: holdMotion,
   }, "Hold");
   clear(els.header).append(
     h("a", { class: "brand", href: `#/${DEFAULT_ROUTE}` }, "LBCB OM"),
@@ -136,26 +140,56 @@ function renderHeader() {
       h("span", { class: "who", id: "who" }, `${session.user.username} (${session.user.role})`),
       h("button", { type: "button", id: "logout", class: "quiet", onclick: logout }, "Log out"),
       h("div", { class: "stop-buttons" }, hold, estop)));
+  showStation();
+}
+
+/** The station's boxes in the header: the Station page's link, and what Hold and E-STOP stop. */
+function showStation() {
+  const estop = document.getElementById("estop");
+  const hold = document.getElementById("hold");
+  if (!estop || !hold) return;
+  const link = els.header.querySelector('nav a[data-route="station"]');
+  if (link) link.hidden = !station.multi;
+  const boxes = station.ids.join(", ");
+  estop.textContent = station.multi ? "E-STOP ALL" : "E-STOP";
+  estop.dataset.scope = station.multi ? "station" : "box";
+  estop.title = station.multi ? `Emergency stop of every box (${boxes}): hydraulics off at once`
+    : "Emergency stop: hydraulics off at once";
+  hold.title = station.multi ? `Hold: cancel the motion of every box (${boxes}); each holds where it is, pressure stays`
+    : "Hold: cancel the motion; the box holds where it is, pressure stays";
+}
+
+/** The station's layout; the shell keeps what it had when the server does not answer. */
+async function loadStation() {
+  try {
+    await station.load();
+  } catch (error) {
+    if (error.status !== 0 && error.status !== 401) toast(`station: ${error.message}`, "error");
+  }
 }
 
 async function emergencyStop() {
   try {
-    await sendCommand("estop");
+    await emergencyStopAll();
     // the status bar's toast of the e-stop phase is the same event (core/toasts.js keys)
-    toast("E-STOP: hydraulics off", "error", { key: "estop" });
+    toast(station.multi ? `E-STOP: hydraulics off on every box (${station.ids.join(", ")})`
+      : "E-STOP: hydraulics off", "error", { key: "estop" });
   } catch (error) {
     toast(`E-STOP refused: ${error.message}`, "error");
   }
 }
 
-/** The worker's cancel: the motion (step, plan, function) ends and the box holds where it is. */
+/** The workers' cancel: the motion (step, plan, function) ends and each box holds where it is. */
 async function holdMotion() {
-  try {
-    await sendCommand("cancel");
+  const ids = station.ids;
+  const answers = await Promise.allSettled(ids.map((box) => boxCommand(box, "cancel")));
+  const refused = answers.map((answer, k) => [ids[k], answer]).filter(([, answer]) => answer.status === "rejected");
+  if (!refused.length) {
     toast("Holding: motion cancelled", "info");
-  } catch (error) {
-    toast(`Hold refused: ${error.message}`, "error");
+    return;
   }
+  const reasons = refused.map(([box, answer]) => (ids.length > 1 ? `box ${box}: ` : "") + answer.reason.message);
+  toast(`Hold refused: ${reasons.join("; ")}`, "error");
 }
 
 function showBanner(connected) {
@@ -181,9 +215,12 @@ async function enter(user) {
   statusBar = mountStatusBar(els.statusbar, ctx);
   restarts = watchRestarts(els.restart, ctx);
   offs.push(live.onConnection(showBanner));
+  offs.push(live.onConnection((connected) => { if (connected) loadStation(); }));
+  offs.push(station.onChange(showStation));
   showBanner(true);
   staleTimer = setInterval(checkStale, STALE_CHECK_MS);
   window.addEventListener("hashchange", navigate);
+  await loadStation();
   await navigate();
 }
 
@@ -200,6 +237,7 @@ function leave(message) {
   stopCommands();
   session.setHolder(null);
   session.setUser(null);
+  station.forget();
   delete document.body.dataset.user;
   delete document.body.dataset.role;
   document.body.classList.remove("stale", "disconnected");

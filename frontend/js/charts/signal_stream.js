@@ -26,10 +26,12 @@ export class SignalStream {
    * @param {() => void} [options.onRestart] the time base started again: forget what was kept
    * @param {boolean} [options.carryShell] at RATE_HZ or faster, carry the shell's signals too
    *   and feed them to live.js, whose own socket then closes (one stream at the rate set)
+   * @param {string} [options.box] the station's box ("A", the default, "B" or "C")
    */
   constructor({ signals, rateHz, historyS, onHistory, onSample, onConnection = () => {}, onRestart = () => {},
-    carryShell = false }) {
+    carryShell = false, box = "A" }) {
     this.ownSignals = signals;
+    this.path = box === "A" ? "/ws/telemetry" : `/ws/telemetry?box=${encodeURIComponent(box)}`;
     this.carryShell = carryShell;
     this.lent = null;            // live.lend()'s handle while this stream carries the shell's signals
     this.rateHz = rateHz;
@@ -89,7 +91,7 @@ export class SignalStream {
   }
 
   open() {
-    const socket = new WebSocket(socketUrl("/ws/telemetry"));
+    const socket = new WebSocket(socketUrl(this.path));
     this.socket = socket;
     socket.onopen = () => {
       socket.send(JSON.stringify({ signals: this.signals, rate_hz: this.rateHz, history_s: this.historyS }));

@@ -19,7 +19,7 @@ export function latchedKinds(bits) {
 /**
  * The box's state for the panels: ``state.status`` (the worker's ``status``),
  * ``state.values`` (the latest telemetry, SI), ``state.limits`` (the limits in force,
- * read once). ``onChange(cb)`` → unsubscribe; cb(state) after each status answer or
+ * read once from ``ctx.limitsPath``, box A's by default). ``onChange(cb)`` → unsubscribe; cb(state) after each status answer or
  * telemetry message. ``refresh()`` asks for the status now.
  */
 export function createMachineState(ctx) {
@@ -56,7 +56,7 @@ export function createMachineState(ctx) {
 
   async function loadLimits() {
     try {
-      state.limits = await ctx.api.get("/api/settings/limits");
+      state.limits = await ctx.api.get(ctx.limitsPath ?? "/api/settings/limits");
     } catch (error) {
       state.limits = null;
     }

@@ -2,7 +2,8 @@
 // control (claim / release / request, or take over with a reason; a request's prompt to its
 // holder and its wait for the requester: core/handover.js), latched limit trips with their reset
 // and the back-off move, how many are watching (and, for operators, who), and the connection. Trips and faults
-// seen in the telemetry are also toasted.
+// seen in the telemetry are also toasted. On a station of several boxes it is box A's bar
+// ("A: preset"), and its Reset clears every box's faults (a station e-stop stops them all).
 
 import { h, clear } from "./dom.js";
 import { watcherList } from "./watcher_list.js";
@@ -36,7 +37,7 @@ function item(label, ...value) {
  * @returns {{unmount(): void}}
  */
 export function mountStatusBar(root, ctx) {
-  const { api, live, sendCommand, session, toast } = ctx;
+  const { api, live, sendCommand, session, toast, station } = ctx;
   const v = (id) => h("span", { id, class: "sb-value live-value" }, "–");
   const box = h("span", { id: "sb-box", class: "sb-value" }, "–");
   const pressure = v("sb-pressure");
@@ -87,7 +88,7 @@ export function mountStatusBar(root, ctx) {
       const settings = await api.get("/api/settings");
       const hardware = settings.hardware;      // simulated: the specimen; a real box: its driver
       const detail = hardware.kind === "driver" ? hardware.driver : hardware.specimen?.kind;
-      box.textContent = `${hardware.preset}${detail && detail !== "none" ? ` · ${detail}` : ""}`;
+      box.textContent = `${station.multi ? "A: " : ""}${hardware.preset}${detail && detail !== "none" ? ` · ${detail}` : ""}`;
     } catch (error) {
       box.textContent = "unknown";
     }
@@ -166,7 +167,8 @@ export function mountStatusBar(root, ctx) {
 
   async function resetTrips() {
     try {
-      await sendCommand("fault_reset");
+      if (station.multi) await api.post("/api/station/reset");
+      else await sendCommand("fault_reset");
       toast("Trips reset: only moves back inside the limits are allowed until clear", "info");
     } catch (error) {
       toast(`Reset refused: ${error.message}`, "error");
@@ -230,6 +232,11 @@ export function mountStatusBar(root, ctx) {
     }
   });
   const offSession = session.onChange(showControl);
+  const offStation = station.onChange(() => {
+    loadBox();
+    reset.title = station.multi ? `Reset the latched trips and the faults of every box (${station.ids.join(", ")})`
+      : "Reset the latched trips and the fault";
+  });
   window.addEventListener("lbcb-settings-changed", loadBox, { signal: stop.signal });
   loadBox();
   pollControl();
@@ -240,6 +247,7 @@ export function mountStatusBar(root, ctx) {
       offSamples();
       offConnection();
       offSession();
+      offStation();
       stop.abort();
       clearTimeout(pollTimer);
       clearInterval(tickTimer);

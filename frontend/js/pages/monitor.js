@@ -2,7 +2,8 @@
 // readouts with min/max/peak, an X–Y plot of any two channels, limit usage, the stiffness
 // Jacobian and the live event log. The page keeps its own telemetry subscription at the
 // monitoring rate the viewer picks (independent of the control rate), seeded with the
-// server's history so the charts survive a reload.
+// server's history so the charts survive a reload. On a station of several boxes a selector
+// in the toolbar picks the box whose telemetry (/ws/telemetry?box=X) and limits are shown.
 
 import { h } from "../core/dom.js";
 import {
@@ -17,6 +18,7 @@ import { SignalStream } from "../charts/signal_stream.js";
 import { StiffnessTable } from "../charts/stiffness_table.js";
 import { TimeSeriesChart } from "../charts/time_series.js";
 import { XYChart } from "../charts/xy_chart.js";
+import { boxSelector, chosenBox, limitsPath } from "../station/box_context.js";
 
 const RATES_HZ = [1, 2, 5, 10, 20, 50];
 const DEFAULT_RATE_HZ = 20;
@@ -49,6 +51,26 @@ function axesOf(group, units) {
 }
 
 export function mount(root, ctx) {
+  const { station } = ctx;
+  let shown = null;
+
+  function show(box) {
+    shown?.unmount();
+    shown = mountBox(root, ctx, box, boxSelector(station, box, "monitor-box", show));
+  }
+
+  show(chosenBox(station));
+  const offStation = station.onChange(() => show(chosenBox(station)));
+  return {
+    unmount() {
+      offStation();
+      shown?.unmount();
+    },
+  };
+}
+
+/** The page for box `box` (A: carrying the shell's signals), `selector` (or null) in its toolbar. */
+function mountBox(root, ctx, box, selector) {
   const { api, units, toast } = ctx;
   const store = new RollingStore(STORE_COLUMNS, STORE_ROWS);
   const charts = {};
@@ -74,6 +96,7 @@ export function mount(root, ctx) {
 
   const channelOptions = CHANNELS.map((c) => [c.column, c.label]);
   const toolbar = h("div", { class: "monitor-toolbar" },
+    selector,
     h("label", { for: "monitor-rate" }, "Monitoring rate"),
     select("monitor-rate", RATES_HZ.map((r) => [String(r), `${r} Hz`]), String(state.rate), (v) => {
       state.rate = Number(v);
@@ -187,7 +210,8 @@ export function mount(root, ctx) {
 
   const stream = new SignalStream({
     signals: MONITOR_SIGNALS,
-    carryShell: true,
+    box,
+    carryShell: box === "A",
     rateHz: state.rate,
     historyS: HISTORY_S,
     onHistory: (values) => {
@@ -222,7 +246,7 @@ export function mount(root, ctx) {
 
   async function loadLimits() {
     try {
-      bars.setLimits(await api.get("/api/settings/limits"));
+      bars.setLimits(await api.get(limitsPath(box)));
     } catch (error) {
       if (worthSaying(error)) toast(`limits: ${error.message}`, "error");
     }
@@ -250,6 +274,7 @@ export function mount(root, ctx) {
       stopUnits();
       timers.forEach(clearInterval);
       for (const chart of Object.values(charts)) chart.destroy();
+      page.remove();
     },
   };
 }
