@@ -102,3 +102,85 @@ def test_the_notebook_numbers_steps_says_values_and_plots_and_exports_the_contin
     assert rows[0][:2] == ["time [s]", "phase"] and "measured_displacement.x [m]" in rows[0]
     x = [float(r[rows[0].index("measured_displacement.x [m]")]) for r in rows[1:]]
     assert len(x) > 20 and max(x) == pytest.approx(0.8e-3, abs=0.05e-3)      # the step from 0.4 to 0.8 mm
+
+
+# ---- a station run: every box's steps and data, one box's by the filter -------------------------
+INJECTED_SEQ = 10**12        # journal seqs no worker of the served box reaches
+
+
+@pytest.fixture(scope="module")
+def station_run(server, finished_run):
+    """A closed run holding two boxes' steps and continuous data: the finished run's steps and
+    samples stored as box A's and box B's (B's displacements doubled), each step of the two
+    boxes one station step; its id."""
+    from backend.db.session import make_engine, make_sessionmaker
+    from backend.services import samples, steps
+
+    with server.client("admin") as admin:
+        admin.post("/api/control/claim")
+        run = admin.post("/api/runs", json={"specimen_name": "station archive test"})
+        assert run.status_code == 201, run.text
+        run_id = run.json()["id"]
+        admin.post("/api/runs/stop", json={"exit_status": "success"})
+        admin.post("/api/control/release")
+        records = [s["record"] for s in admin.get(f"/api/runs/{finished_run}/export.json").json()["steps"]]
+    engine = make_engine(f"sqlite:///{server.data_dir / 'lbcb-om.sqlite3'}")
+    with make_sessionmaker(engine)() as session:
+        for k, record in enumerate(records, start=1):
+            for box in ("A", "B"):
+                entry = {"seq": INJECTED_SEQ + k, "record": {**record, "station_step": k}}
+                assert steps.store_journal_entry(session, run_id, entry, box=box)
+        window = samples.query(session, finished_run, 0, 1e12, max_points=100_000, method="stride")
+        x = window.columns.index("measured_displacement.x")
+        doubled = window.rows.copy()
+        doubled[:, x] *= 2
+        for box, rows in (("A", window.rows), ("B", doubled)):
+            samples.append_chunk(session, run_id, rows[0, 0], rows[-1, 0], window.columns, rows, box=box)
+    engine.dispose()
+    return run_id
+
+
+def test_a_station_runs_boxes_are_shown_together_or_one_by_the_box_filter(page_as, finished_run, station_run,
+                                                                          tmp_path):
+    page = page_as("viewer", "#/archive")
+    page.click(f"button.open-run[data-run='{finished_run}']")
+    page.wait_for_selector(f"#archive-steps tbody tr:nth-child({len(TARGETS_X_M)})", timeout=WAIT_MS)
+    assert page.locator("#archive-box-filter").is_hidden()                  # one box: no filter, no box column
+    assert page.locator("#archive-steps td.step-box").count() == 0
+
+    page.click(f"button.open-run[data-run='{station_run}']")
+    page.wait_for_selector("#archive-box-filter:not([hidden])", timeout=WAIT_MS)
+    page.wait_for_selector(f"#archive-steps tbody tr:nth-child({2 * len(TARGETS_X_M)})", timeout=WAIT_MS)
+    assert page.locator("#archive-steps td.step-box").all_inner_texts() == ["A", "B"] * len(TARGETS_X_M)
+    assert page.get_attribute("#archive-steps tbody tr:nth-child(2) td.step-box", "title") == "station step 1"
+    assert page.locator("#archive-box option").all_inner_texts() == ["All", "Box A", "Box B"]
+    page.wait_for_selector(".archive-samples[data-box='all'] #archive-samples[data-points]", timeout=WAIT_MS)
+    legend = page.inner_text("#archive-samples")
+    assert "A x (mm)" in legend and "B x (mm)" in legend
+
+    page.select_option("#archive-box", "B")
+    page.wait_for_selector(".archive-samples[data-box='B'] #archive-samples[data-points]", timeout=WAIT_MS)
+    page.wait_for_selector(f"#archive-steps tbody tr:nth-child({len(TARGETS_X_M)}):last-child", timeout=WAIT_MS)
+    assert page.locator("#archive-steps tbody tr[data-box='B']").count() == len(TARGETS_X_M)
+    assert page.locator("#archive-steps tbody tr[data-box='A']").count() == 0
+    assert "A x (mm)" not in page.inner_text("#archive-samples")
+    page.wait_for_selector(f"#archive-hysteresis[data-points='{len(TARGETS_X_M)}']", timeout=WAIT_MS)
+    with page.expect_download() as download:
+        page.click("#archive-samples-csv")
+    assert download.value.suggested_filename == f"run-{station_run}-samples-run-B.csv"
+    saved = tmp_path / "samples-b.csv"
+    download.value.save_as(saved)
+    with saved.open(newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0][:2] == ["time [s]", "phase"] and "measured_displacement.x [m]" in rows[0]
+    x = [float(r[rows[0].index("measured_displacement.x [m]")]) for r in rows[1:]]
+    assert max(x) == pytest.approx(2 * 0.8e-3, abs=0.1e-3)                   # B's doubled displacements
+
+    with page.expect_download() as download:
+        page.click("#archive-download-csv")
+    saved = tmp_path / "station.csv"
+    download.value.save_as(saved)
+    with saved.open(newline="") as f:
+        exported = list(csv.DictReader(f))
+    assert [r["Box"] for r in exported] == ["A", "B"] * len(TARGETS_X_M)     # the export holds every box
+    assert [r["Station Step"] for r in exported] == [str(k) for k in range(1, len(TARGETS_X_M) + 1) for _ in "AB"]

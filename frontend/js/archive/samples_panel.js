@@ -3,7 +3,9 @@
 // whole run, a step's window or a function's or playlist's — decimated by the API
 // (GET /api/runs/{id}/samples, min/max envelopes), plotted in the selected units and
 // downloaded as CSV of the same window (GET /api/runs/{id}/samples.csv: real samples,
-// SI with the units in the header).
+// SI with the units in the header). A station run's data is one box's (the archive page's
+// box filter: `box=` in both queries) or every box's on one time axis, each box's columns
+// prefixed ("B.stroke.X1") and drawn as traces of their own.
 
 import { clear, h } from "../core/dom.js";
 import { GROUPS } from "../charts/channels.js";
@@ -15,14 +17,16 @@ const WHOLE_RUN = { id: "run", label: "Whole run", from: 0, to: 1e12 };
 // The ring signals the archive keeps (control_worker/worker/shared_state.py DEFAULT_RING_SIGNALS).
 const ARCHIVED = new Set(["measured_displacement", "measured_load", "stroke", "force", "actuator_command"]);
 const ARCHIVED_GROUPS = GROUPS.filter((g) => ARCHIVED.has(g.signal));
+const BOXES = ["A", "B", "C"];           // a station's boxes (backend/db/models.py STATION_BOXES)
 
 /**
  * The windows of a run: the whole run, each function or playlist, and each step (from the
- * end of the step before it, or a few seconds before it for the first, to its end).
+ * end of the box's step before it, or a few seconds before it for the box's first, to its end).
  * @param {object[]} steps StepPublic items, oldest first
  * @param {object[]} activities ActivityPublic items
+ * @param {boolean} station whether the run has several boxes: a step's window then names its box
  */
-export function runWindows(steps, activities) {
+export function runWindows(steps, activities, station = false) {
   const windows = [WHOLE_RUN];
   for (const a of activities) {
     const to = a.t_end ?? 1e12;
@@ -30,11 +34,15 @@ export function runWindows(steps, activities) {
       label: `${a.kind} ${a.id} (${a.outcome || "running"}): t ${a.t_start.toFixed(1)}–`
         + `${a.t_end == null ? "…" : a.t_end.toFixed(1)} s` });
   }
-  steps.forEach((s, i) => {
-    const from = i > 0 ? steps[i - 1].time_s : Math.max(0, s.time_s - 5);
-    windows.push({ id: `step-${s.step}`, from, to: s.time_s,
-      label: `step ${s.step}: t ${from.toFixed(1)}–${s.time_s.toFixed(1)} s` });
-  });
+  const previous = new Map();            // box -> the time its last step ended
+  for (const s of steps) {
+    const box = s.box || "A";
+    const from = previous.has(box) ? previous.get(box) : Math.max(0, s.time_s - 5);
+    previous.set(box, s.time_s);
+    const name = station ? `${box}${s.step}` : String(s.step);
+    windows.push({ id: `step-${name}`, from, to: s.time_s,
+      label: `${station ? `box ${box} ` : ""}step ${s.step}: t ${from.toFixed(1)}–${s.time_s.toFixed(1)} s` });
+  }
   return windows;
 }
 
@@ -53,6 +61,7 @@ export class SamplesPanel {
     this.run = run;
     this.windows = [WHOLE_RUN];
     this.window = WHOLE_RUN;
+    this.box = "";                       // "" every box, or the one box shown
     this.group = ARCHIVED_GROUPS.find((g) => g.signal === "measured_displacement");
     this.chart = null;
     this.loaded = 0;                     // increments per load: a late answer for an old choice is dropped
@@ -72,6 +81,11 @@ export class SamplesPanel {
         this.status),
       this.plot);
     this.renderWindows();
+  }
+
+  /** Show box `box`'s data alone, or ("") every box's. */
+  setBox(box) {
+    this.box = box;
   }
 
   /** The windows to choose from (runWindows); keeps the chosen one if it is still there. */
@@ -94,7 +108,7 @@ export class SamplesPanel {
   }
 
   query() {
-    return `t_from=${this.window.from}&t_to=${this.window.to}`;
+    return `t_from=${this.window.from}&t_to=${this.window.to}${this.box ? `&box=${this.box}` : ""}`;
   }
 
   async load() {
@@ -115,11 +129,17 @@ export class SamplesPanel {
     this.chart = null;
     this.plot.replaceChildren();
     const group = this.group;
-    const columns = group.names.map((name) => `${group.signal}.${name}`);
+    const first = `${group.signal}.${group.names[0]}`;
+    // every box's columns when the answer has them prefixed (a station run's, all boxes), else the one box's
+    const prefixes = BOXES.map((b) => `${b}.`).filter((prefix) => window.columns.includes(prefix + first));
+    if (!prefixes.length) prefixes.push("");
+    const traced = prefixes.flatMap((prefix) => group.names.map((name, i) => ({ prefix, name, i })));
+    const columns = traced.map((t) => `${t.prefix}${group.signal}.${t.name}`);
     const at = columns.map((c) => window.columns.indexOf(c));
     const time = window.columns.indexOf("time");
     this.element.dataset.rows = String(window.rows.length);
     this.element.dataset.window = this.window.id;
+    this.element.dataset.box = this.box || "all";
     if (!window.rows.length || time < 0 || at.some((i) => i < 0)) {
       this.status.textContent = "";
       this.plot.append(h("p", { class: "muted" }, window.columns.length
@@ -132,16 +152,16 @@ export class SamplesPanel {
     for (const row of window.rows) store.push([row[time], ...at.map((i) => row[i])]);
     const kinds = [...new Set(group.kinds)];
     const axisOf = (kind) => (kind === kinds[0] ? "left" : "right");
-    const traces = group.names.map((name, i) => ({
-      column: columns[i], label: `${name} (${this.units.label(group.kinds[i])})`, axis: axisOf(group.kinds[i]),
-      toDisplay: (si) => this.units.fromSI(group.kinds[i], si) }));
+    const traces = traced.map(({ prefix, name, i }, k) => ({
+      column: columns[k], label: `${prefix ? `${prefix[0]} ` : ""}${name} (${this.units.label(group.kinds[i])})`,
+      axis: axisOf(group.kinds[i]), toDisplay: (si) => this.units.fromSI(group.kinds[i], si) }));
     const axes = { left: `${group.short || group.label} (${this.units.label(kinds[0])})` };
     if (kinds.length > 1) axes.right = this.units.label(kinds[1]);
     this.chart = new TimeSeriesChart(this.plot, { store, traces, axes, points: window.rows.length, height: 260 });
   }
 
   async download() {
-    const name = `run-${this.run.id}-samples-${this.window.id}.csv`;
+    const name = `run-${this.run.id}-samples-${this.window.id}${this.box ? `-${this.box}` : ""}.csv`;
     try {
       await this.api.download(`/api/runs/${this.run.id}/samples.csv?${this.query()}`, name);
     } catch (error) {

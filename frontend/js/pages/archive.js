@@ -2,6 +2,9 @@
 // playlists, its continuous data over a chosen window (archive/samples_panel.js), X–Y plots
 // of its steps (hysteresis: a load against a displacement; axial displacement against
 // lateral, as docs/mixed-mode-*.png), its events, and the run's CSV and JSON exports.
+// A station run (steps or samples of more than one box) has a box filter: All, or one box,
+// whose steps, plots and continuous data are then shown alone; its steps table says each
+// step's box (and, on hover, its station step). The exports hold every box.
 
 import { clear, h } from "../core/dom.js";
 import { DOFS, LOAD_KINDS, LOADS, POSE_KINDS } from "../charts/channels.js";
@@ -46,6 +49,10 @@ export function mount(root, ctx) {
   let store = null;
   let samples = null;          // the run's continuous data panel
   let activityNames = new Map();   // activity id -> "playlist 2", once the run's are loaded
+  let boxes = [];              // the boxes the run holds steps or samples of (the steps' answer)
+  let boxFilter = "";          // "" (all) or the one box shown
+  let boxPicker = null;
+  let runActivities = [];      // the run's functions and playlists, once loaded
 
   const runsBox = h("div", { class: "runs-box" });
   const runsPager = h("div", { class: "run-actions" });
@@ -95,15 +102,23 @@ export function mount(root, ctx) {
   async function openRun(run) {
     selected = run;
     stepsOffset = 0;
+    boxes = [];
+    boxFilter = "";
+    runActivities = [];
     for (const chart of charts.splice(0)) chart.destroy();
     if (samples) samples.destroy();
     samples = new SamplesPanel({ api, units, fail, run });
     activityNames = new Map();
+    boxPicker = h("select", { id: "archive-box", "aria-label": "Box",
+      onchange: (e) => { boxFilter = e.target.value; showBox(run, parts); } });
+    const boxFilterRow = h("div", { class: "run-actions", id: "archive-box-filter", hidden: true },
+      h("label", { for: "archive-box" }, "Box"), boxPicker);
     const activitiesBox = h("div", { class: "steps-box" });
     const stepsBox = h("div", { class: "steps-box" });
     const stepsPager = h("div", { class: "run-actions" });
     const eventsBox = h("div", { class: "event-log-box" });
     const plots = PLOTS.map((plot) => ({ ...plot, element: h("div", { id: plot.id }) }));
+    const parts = { stepsBox, stepsPager, plots };       // what the box filter redraws
     const download = (kind) => async () => {
       try {
         await api.download(`/api/runs/${run.id}/export.${kind}`, `run-${run.id}.${kind}`);
@@ -120,6 +135,7 @@ export function mount(root, ctx) {
         + (run.stopped_at ? `stopped ${when(run.stopped_at)} (${run.exit_status || ""})` : "open")),
       // (a null child would be appended as the text "null": the notes' paragraph is always there)
       h("p", { class: "muted", hidden: !run.specimen_notes }, run.specimen_notes || ""),
+      boxFilterRow,
       h("h4", null, "Steps"), stepsBox, stepsPager,
       h("h4", null, "Functions and playlists"), activitiesBox,
       h("h4", null, "Continuous data"), samples.element,
@@ -130,8 +146,40 @@ export function mount(root, ctx) {
     const [, , plotted, activities] = await Promise.all([showSteps(run, stepsBox, stepsPager),
       showEvents(run, eventsBox), showPlots(run, plots), showActivities(run, activitiesBox)]);
     if (unmounted || selected !== run) return;
-    samples.setWindows(runWindows((plotted || []).slice(0, STEP_WINDOWS), activities || []));
+    runActivities = activities || [];
+    await showSamples(plotted);
+  }
+
+  /** The continuous data of the box shown (every box's for All), with the windows of its steps. */
+  async function showSamples(plotted) {
+    samples.setBox(boxFilter);
+    samples.setWindows(runWindows((plotted || []).slice(0, STEP_WINDOWS), runActivities, boxes.length > 1));
     await samples.load();
+  }
+
+  /** The box filter changed: the steps, plots and continuous data of the box chosen. */
+  async function showBox(run, parts) {
+    stepsOffset = 0;
+    const filter = boxFilter;
+    const [, plotted] = await Promise.all([showSteps(run, parts.stepsBox, parts.stepsPager),
+      showPlots(run, parts.plots)]);
+    if (unmounted || selected !== run || filter !== boxFilter) return;
+    await showSamples(plotted);
+  }
+
+  /** The box filter: shown once the run has more than one box, with All and each of them. */
+  function renderBoxFilter(runBoxes) {
+    boxes = runBoxes;
+    const row = detail.querySelector("#archive-box-filter");
+    if (!row) return;
+    row.hidden = boxes.length < 2;
+    clear(boxPicker).append(h("option", { value: "", selected: boxFilter === "" }, "All"),
+      ...boxes.map((b) => h("option", { value: b, selected: boxFilter === b }, `Box ${b}`)));
+  }
+
+  /** The query of the box shown ("" for every box). */
+  function boxQuery() {
+    return boxFilter ? `&box=${boxFilter}` : "";
   }
 
   async function showActivities(run, box) {
@@ -176,21 +224,28 @@ export function mount(root, ctx) {
   }
 
   async function showSteps(run, box, pager) {
+    const filter = boxFilter;
     let page;
     try {
-      page = await api.get(`/api/runs/${run.id}/steps?offset=${stepsOffset}&limit=${STEPS_PAGE}`);
+      page = await api.get(`/api/runs/${run.id}/steps?offset=${stepsOffset}&limit=${STEPS_PAGE}${boxQuery()}`);
     } catch (error) {
       fail("steps", error);
       return;
     }
-    if (unmounted || selected !== run) return;
+    if (unmounted || selected !== run || filter !== boxFilter) return;     // a later choice is shown
+    renderBoxFilter(page.boxes || []);
     stepsTotal = page.total;
     const l = units.label("length");
     const f = units.label("force");
-    const head = ["step", "kind", "part of", "iter.", "conv.", "t (s)", `x (${l})`, `y (${l})`, `z (${l})`,
-      `Fx (${f})`, `Fy (${f})`, `Fz (${f})`];
-    const rows = page.items.map((s) => h("tr", null,
+    const station = boxes.length > 1;
+    const head = ["step", ...(station ? ["box"] : []), "kind", "part of", "iter.", "conv.", "t (s)",
+      `x (${l})`, `y (${l})`, `z (${l})`, `Fx (${f})`, `Fy (${f})`, `Fz (${f})`];
+    const textColumns = station ? [1, 2, 3, 5] : [1, 2, 4];
+    const boxCell = (s) => h("td", { class: "text step-box",
+      title: s.station_step == null ? "a step of this box alone" : `station step ${s.station_step}` }, s.box);
+    const rows = page.items.map((s) => h("tr", { dataset: { box: s.box } },
       h("td", { class: "num", title: `the worker's step ${s.worker_step}` }, String(s.step)),
+      station ? boxCell(s) : null,
       h("td", { class: "text" }, s.kind),
       s.activity_id == null ? h("td", { class: "text" })
         : h("td", { class: "text", dataset: { activity: String(s.activity_id) } },
@@ -202,7 +257,7 @@ export function mount(root, ctx) {
     clear(box).append(page.items.length
       ? h("table", { class: "steps", id: "archive-steps" },
         h("thead", null, h("tr", null, ...head.map((t, i) =>
-          h("th", { scope: "col", class: [1, 2, 4].includes(i) ? "text" : "" }, t)))), h("tbody", null, ...rows))
+          h("th", { scope: "col", class: textColumns.includes(i) ? "text" : "" }, t)))), h("tbody", null, ...rows))
       : h("p", { class: "muted" }, "No steps in this run."));
     const last = Math.min(stepsOffset + STEPS_PAGE, stepsTotal);
     clear(pager).append(
@@ -226,10 +281,11 @@ export function mount(root, ctx) {
   }
 
   async function showPlots(run, plots) {
+    const filter = boxFilter;
     const steps = [];
     try {
       while (steps.length < STEPS_PLOTTED) {
-        const page = await api.get(`/api/runs/${run.id}/steps?offset=${steps.length}&limit=${FETCH_PAGE}`);
+        const page = await api.get(`/api/runs/${run.id}/steps?offset=${steps.length}&limit=${FETCH_PAGE}${boxQuery()}`);
         steps.push(...page.items);
         if (page.items.length < FETCH_PAGE) break;
       }
@@ -237,7 +293,7 @@ export function mount(root, ctx) {
       fail("steps", error);
       return null;
     }
-    if (unmounted || selected !== run) return null;
+    if (unmounted || selected !== run || filter !== boxFilter) return null;
     store = new RollingStore(STEP_CHANNELS.map((c) => c.column), Math.max(2, steps.length));
     for (const s of steps) store.push(STEP_CHANNELS.map((c) => s[c.field]?.[c.index]));
     for (const plot of plots) drawPlot(plot);
