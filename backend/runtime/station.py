@@ -146,14 +146,14 @@ def install_station(settings: Settings, station: StationConfig) -> None:
 
 def _plant_running(link: str) -> bool:
     """Whether a live plant process is behind the plant link ``link``."""
-    from control_worker.simulation import plant_process
+    from control_worker.simulation.plant_process import PlantLinkError, attach, plant_alive
 
     try:
-        shm, values = plant_process.attach(link, ready=False)
-    except plant_process.PlantLinkError:
+        shm, values = attach(link, ready=False)
+    except PlantLinkError:
         return False
     try:
-        return bool(plant_process.plant_alive(values))
+        return bool(plant_alive(values))
     finally:
         del values
         shm.close()
@@ -280,15 +280,15 @@ class Station:
     def start_plant(self) -> bool:
         """On the real-time clock, start the station's plant process unless it runs (a backend
         restarted under running workers); True if started."""
-        from control_worker.simulation import station_plant
+        from control_worker.simulation.station_plant import spawn_station
 
         if any(_plant_running(link) for link in self.plant_links().values()):
             log.info("the station's plant process is already running; the workers find it")
             return False
         document = self.settings.data_dir / "station-plant.json"
         write_atomic(document, self.full_document().model_dump_json(indent=2))
-        station_plant.spawn_station(str(document), self.plant_links(), int(self.link.epoch_ns),
-                                    self.settings.worker_rate_hz)
+        spawn_station(str(document), self.plant_links(), int(self.link.epoch_ns),
+                      self.settings.worker_rate_hz)
         return True
 
     def stop_plant(self) -> None:

@@ -66,14 +66,23 @@ def stray_pids(settings: Settings) -> list[int]:
 
 
 def segment_names(settings: Settings) -> list[str]:
-    """The shared-memory segments this app's worker and plant create."""
-    return [settings.shm_name, f"{settings.shm_name}-plant"]
+    """The shared-memory segments this app's workers and plants create (a station's boxes B
+    and C and its own block too)."""
+    names = [settings.shm_name, f"{settings.shm_name}-plant", f"{settings.shm_name}-station"]
+    for box in ("B", "C"):
+        names += [f"{settings.shm_name}-{box}", f"{settings.shm_name}-{box}-plant"]
+    return names
+
+
+def _sockets(settings: Settings) -> list[str]:
+    return [settings.socket_path] + [settings.socket_path.removesuffix(".sock") + f"-{box}.sock"
+                                     for box in ("B", "C")]
 
 
 def leftovers(settings: Settings) -> dict:
     return {"pids": stray_pids(settings),
             "segments": [n for n in segment_names(settings) if (SHM_DIR / n).exists()],
-            "socket": os.path.exists(settings.socket_path)}
+            "socket": any(os.path.exists(path) for path in _sockets(settings))}
 
 
 def clean_up(settings: Settings) -> dict:
@@ -96,8 +105,9 @@ def clean_up(settings: Settings) -> dict:
         with contextlib.suppress(FileNotFoundError):
             (SHM_DIR / name).unlink()
     if found["socket"]:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(settings.socket_path)
+        for path in _sockets(settings):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
     return found
 
 
