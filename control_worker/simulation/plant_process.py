@@ -131,7 +131,8 @@ class LinkedBox:
 
     def _record_commands(self, commands: list[float], tick: int) -> None:
         """The truth's command marks: a change after ``QUIET_TICKS`` quiet ticks starts a motion."""
-        moved = max(abs(a - b) for a, b in zip(commands, self._commands)) > MOTION_THRESHOLD_M
+        moved = commands != self._commands and any(
+            abs(a - b) > MOTION_THRESHOLD_M for a, b in zip(commands, self._commands))
         self._commands = commands
         if not moved:
             self._quiet_ticks += 1
@@ -195,14 +196,15 @@ class Plant(LinkedBox):
 
 def run_in_real_time(plant, clock: RealtimeClock, running) -> None:
     """Step ``plant`` (its ``step``, ``publish``, ``time_s``, ``period_s``) at
-    ``clock``'s ticks while ``running()``, catching up after a stall (the
+    ``clock``'s ticks while ``running()``: up to the tick nearest the clock's
+    time, so its step k is the clock's tick k, catching up after a stall (the
     hydraulics do not pause) by at most ``CATCH_UP_TICKS`` steps a tick."""
     while running():
         tick_s = clock.wait()[0]
         for _ in range(CATCH_UP_TICKS):
-            plant.step()
             if plant.time_s + 0.5 * plant.period_s > tick_s:
                 break
+            plant.step()
         plant.publish()
 
 
