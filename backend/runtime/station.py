@@ -253,6 +253,13 @@ class Station:
     def hold_all(self) -> bool:
         return self.link.hold_all if self.link is not None else self.config.hold_all
 
+    def set_hold_all(self, hold_all: bool) -> None:
+        """Switch the hold-all policy: in the shared block (every worker reads it at once) and in
+        ``station.json`` (the next start keeps it)."""
+        self.link.hold_all = hold_all
+        self.config = self.config.model_copy(update={"hold_all": hold_all})
+        write_atomic(station_path(self.settings), json.dumps(_layout(self.full_document()), indent=2))
+
     def tick_now(self) -> int | None:
         """The station clock's present tick (several boxes on the real-time clock); None otherwise."""
         if self.link is None or self.settings.worker_clock != "realtime":

@@ -152,7 +152,7 @@ def set_hold_all(request: Request, session: SessionDep, user: AdminUser,
     if station.link is None:
         raise HTTPException(409, "a station of one box has no other box to hold")
     before = station.link.hold_all
-    station.link.hold_all = body.hold_all
+    station.set_hold_all(body.hold_all)
     audit.record(session, "settings", f"{user.username}: station hold-all {before} → {body.hold_all}",
                  user=user, run=runs.open_run(session), data={"hold_all": {"from": before, "to": body.hold_all}})
     return {"hold_all": station.link.hold_all}
