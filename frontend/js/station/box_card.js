@@ -9,26 +9,22 @@ import { DOF_LABELS, LOAD_LABELS, inUnits } from "../control/quantities.js";
 // The phases a fault or an e-stop leaves a box in (a fault reset clears them).
 export const FAULTED = new Set(["fault", "e-stop", "stopped", "watchdog-hold"]);
 
-/** `values` (SI, six) as "x 1.000 mm · y …", kinds by DOF (`kindOf(i)`). */
-function sixShown(units, values, labels, kindOf) {
-  if (!Array.isArray(values)) return "–";
-  return values.map((v, i) => `${labels[i]} ${inUnits(units, kindOf(i), v)} ${units.label(kindOf(i))}`).join(" · ");
-}
+/** The units of a row of six (a pose's or a load's), e.g. "mm, deg". */
+const unitsOf = (units, kindOf) => `${units.label(kindOf(0))}, ${units.label(kindOf(3))}`;
 
-/** The placement as the control point's position and the axes' rotation, in the user's units. */
-export function placementText(units, placement) {
-  const pose = [...placement.position_m, ...placement.rotation_rad];
-  return sixShown(units, pose, DOF_LABELS, units.poseKind);
-}
-
-/** What the station's hold word says of this box: who raised the hold it is held by, or null. */
-export function holdText(state) {
+/** The fault of a box that answers, with what the station's hold word adds: the tick of the
+ * hold it is held by (its worker's reason names the box: "station hold: box B e-stop"), or that
+ * its own e-stop, trip or fault held every box. "" when it has none. */
+export function faultText(state) {
   const worker = state.worker;
-  const hold = worker?.station?.hold;
-  if (!hold || !hold.counter || !FAULTED.has(worker.phase)) return null;
+  const reason = worker.fault_reason || worker.fault || "";
+  const link = worker.station;
+  const hold = link?.hold;
+  if (!reason || !hold?.counter || !FAULTED.has(worker.phase)) return reason;
   const tick = hold.tick === null || hold.tick === undefined ? "" : ` at tick ${hold.tick}`;
-  return hold.box === state.id ? `this box raised the station hold (${hold.kind}${tick})`
-    : `held by box ${hold.box}'s ${hold.kind}${tick}`;
+  if (reason.startsWith("station hold")) return `${reason}${tick}`;
+  if (hold.box === state.id && link.hold_all) return `${reason}; it held every box (station hold${tick})`;
+  return reason;
 }
 
 /**
@@ -40,11 +36,19 @@ export function boxCard(ctx, id) {
   const { units, toast } = ctx;
   const value = (name) => h("dd", { "data-testid": `station-${id}-${name}` }, "–");
   const fields = {
-    preset: value("preset"), placement: value("placement"), worker: value("worker"), phase: value("phase"),
-    pressure: value("pressure"), fault: value("fault"), pose: value("pose"), loads: value("loads"),
+    preset: value("preset"), worker: value("worker"), phase: value("phase"), pressure: value("pressure"),
+    fault: value("fault"),
   };
-  const labels = { preset: "Preset", placement: "Placement", worker: "Worker", phase: "Phase",
-    pressure: "Pressure", fault: "Fault", pose: "Pose", loads: "Loads" };
+  const labels = { preset: "Preset", worker: "Worker", phase: "Phase", pressure: "Pressure", fault: "Fault" };
+  // Placement (the control point's position and the axes' rotation in the station), pose and loads: six each.
+  const sixRow = (name, label, kindOf) => {
+    const cells = DOF_LABELS.map(() => h("td", {}, "–"));
+    const head = h("th", { scope: "row" }, "");
+    return { name, label, kindOf, head, cells, tr: h("tr", { "data-testid": `station-${id}-${name}` }, head, cells) };
+  };
+  const six = [sixRow("placement", "Placement", units.poseKind), sixRow("pose", "Pose", units.poseKind),
+    sixRow("loads", "Loads", units.loadKind)];
+  six.forEach((row) => { row.head.textContent = `${row.label} (${unitsOf(units, row.kindOf)})`; });
   const estop = h("button", {
     type: "button", class: "estop box-estop", id: `station-estop-${id}`, dataset: { needs: "operator" },
     title: `Emergency stop of box ${id}: its hydraulics off at once`, onclick: stop,
@@ -52,7 +56,17 @@ export function boxCard(ctx, id) {
   const element = h("article", { class: "panel box-card", "data-testid": `station-box-${id}`, dataset: { box: id } },
     h("div", { class: "box-card-head" }, h("h2", null, `Box ${id}`), estop),
     h("dl", { class: "box-card-fields" },
-      Object.entries(fields).map(([name, dd]) => [h("dt", null, labels[name]), dd])));
+      Object.entries(fields).map(([name, dd]) => [h("dt", null, labels[name]), dd])),
+    h("div", { class: "ctl-scroll" }, h("table", { class: "ctl-table box-card-six" },
+      h("thead", {}, h("tr", {}, h("th", { scope: "col" }, ""),
+        DOF_LABELS.map((label, i) => h("th", { scope: "col" }, `${label} · ${LOAD_LABELS[i]}`)))),
+      h("tbody", {}, six.map((row) => row.tr)))));
+
+  function showSix(row, values) {
+    row.cells.forEach((cell, i) => {
+      cell.textContent = Array.isArray(values) ? inUnits(units, row.kindOf(i), values[i]) : "–";
+    });
+  }
 
   async function stop() {
     try {
@@ -66,7 +80,7 @@ export function boxCard(ctx, id) {
   function update(state) {
     const worker = state.worker;
     fields.preset.textContent = `${state.preset ?? state.hardware}${state.hardware === "simulated" ? " (simulated)" : ""}`;
-    fields.placement.textContent = placementText(units, state.placement);
+    showSix(six[0], [...state.placement.position_m, ...state.placement.rotation_rad]);
     const answering = worker !== null;
     fields.worker.textContent = answering ? `connected · ${state.process}`
       : `not answering · ${state.process}${state.error ? `: ${state.error}` : ""}`;
@@ -75,11 +89,11 @@ export function boxCard(ctx, id) {
     fields.phase.dataset.state = answering && FAULTED.has(worker.phase) ? "alarm" : "";
     fields.pressure.textContent = answering ? worker.pressure : "–";
     fields.pressure.dataset.state = answering ? worker.pressure : "";
-    const reason = answering ? [worker.fault_reason || worker.fault, holdText(state)].filter(Boolean).join("; ") : "";
+    const reason = answering ? faultText(state) : "";
     fields.fault.textContent = reason || (answering ? "none" : "–");
     fields.fault.dataset.state = reason ? "alarm" : "";
-    fields.pose.textContent = answering ? sixShown(units, worker.measured_pose, DOF_LABELS, units.poseKind) : "–";
-    fields.loads.textContent = sixShown(units, state.measured_load, LOAD_LABELS, units.loadKind);
+    showSix(six[1], answering ? worker.measured_pose : null);
+    showSix(six[2], state.measured_load);
     element.dataset.phase = answering ? worker.phase : "unknown";
   }
 
