@@ -169,6 +169,7 @@ class CantileverStation(_StationSpecimen):
         # The rigid carry from the middle to the top: t_m + θ_m × r = t_m − [r]×·θ_m.
         self._carry = np.eye(6)
         self._carry[:3, 3:] = -_skew(self._r)
+        self._carry_down = self._carry.T.copy()
 
     def elastic_stiffness(self, box_id: str) -> np.ndarray:
         """Box ``box_id``'s 6×6 diagonal block, in its frame: the upper segment's
@@ -186,10 +187,8 @@ class CantileverStation(_StationSpecimen):
         specimen at the top and the middle, in each box's frame."""
         u_top, u_mid = self._motion(rel_poses, self.top), self._motion(rel_poses, self.middle)
         upper = self.upper.respond(u_top - self._carry @ u_mid)
-        lower = self.lower.respond(u_mid)
-        on_middle = lower.copy()
-        on_middle[:3] -= upper[:3]
-        on_middle[3:] -= upper[3:] + np.cross(self._r, upper[:3])
+        # The upper's loads carried down to the middle: Aᵀ·(f, m) = (f, m + r × f).
+        on_middle = self.lower.respond(u_mid) - self._carry_down @ upper
         return self._to_boxes({self.top: upper, self.middle: on_middle})
 
     def reset(self) -> None:

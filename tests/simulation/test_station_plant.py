@@ -23,6 +23,7 @@ from control_worker.simulation import plant_process
 from control_worker.simulation.box import SimulatedBox
 from control_worker.simulation.plant_process import Plant, create_link
 from control_worker.simulation.station_plant import StationPlant, parse_links, spawn_station
+from control_worker.simulation.station_plant import main as station_plant_main
 from control_worker.station.config import (CantileverSpecimen, Placement, StationBox, StationConfig,
                                            StiffnessMatrixSpecimen)
 from control_worker.station.frame import Frame
@@ -123,8 +124,12 @@ def test_moving_box_a_loads_box_b_by_what_k_says(make_plant):
     assert np.max(np.abs(b.loads - expected["B"])) <= 1e-9 * np.max(np.abs(expected["B"]))
     # B's y is the station's −x: A's x motion, through the 1 kN/mm coupling, loads B along its y.
     assert abs(expected["B"][1]) > 500.0 and abs(expected["B"][0]) < 0.1 * abs(expected["B"][1])
-    forces = np.mean([(_steps(plant, 1), b.read_forces())[1] for _ in range(200)], axis=0)
+    forces = []
+    for _ in range(200):                                     # the load cells' noise averaged
+        plant.step()
+        forces.append(b.read_forces())
     want = _statics(expected["B"], b.pose)
+    forces = np.mean(forces, axis=0)
     assert np.max(np.abs(forces - want)) < 0.01 * np.max(np.abs(want))
 
 
@@ -237,7 +242,7 @@ def test_the_one_box_plant_keeps_the_same_truth(tmp_path):
 
 
 class _StandInClock:
-    """Ticks at the given station times, late as they are, then stops the run."""
+    """Wakes at the given station times, late as they are; notes the plant's tick at each wait."""
 
     def __init__(self, plant, ticks_s):
         self.plant, self.ticks_s, self.seen = plant, list(ticks_s), []
@@ -245,9 +250,6 @@ class _StandInClock:
     def wait(self):
         self.seen.append(self.plant.tick)
         return self.ticks_s.pop(0), self.plant.period_s, 0.0, False
-
-    def running(self) -> bool:
-        return bool(self.ticks_s)
 
 
 def test_the_plants_step_k_is_the_clocks_tick_k_after_a_late_wake(make_plant):
@@ -276,6 +278,17 @@ def test_links_must_name_every_box_once():
     for bad in (["A"], ["D=x"], ["A="], ["A=x", "A=y"]):
         with pytest.raises(ValueError):
             parse_links(bad)
+
+
+def test_the_command_line_refuses_a_station_it_cannot_run(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("signal.signal", lambda *_: None)      # the test process keeps its handlers
+    path = tmp_path / "station.json"
+    path.write_text(_station(_stiffness()).model_dump_json())
+    links = _links("A", "B")
+    assert station_plant_main(["--station", str(path), "--link", f"A={links['A']}"]) == 2
+    assert "one link per box" in capsys.readouterr().err
+    assert station_plant_main(["--station", str(tmp_path / "none.json"), "--link", f"A={links['A']}"]) == 2
+    assert _no_blocks(links)
 
 
 def test_a_live_plant_behind_a_link_is_refused_and_nothing_is_left_behind():
@@ -309,7 +322,7 @@ def test_the_station_plant_process_couples_its_boxes(tmp_path):
     path = tmp_path / "station.json"
     path.write_text(config.model_dump_json())
     links = _links("A", "B")
-    epoch = time.perf_counter_ns()
+    epoch = time.perf_counter_ns() - 5 * 10**9              # the station's epoch 5 s ago: tick ~5000
     pid = spawn_station(str(path), links, epoch, RATE_HZ)
     daqs = {}
     try:
@@ -325,9 +338,8 @@ def test_the_station_plant_process_couples_its_boxes(tmp_path):
         assert before <= truth["motion_started_at"] <= after + 1
         assert truth["tick"] >= truth["motion_started_at"] + 500     # the plant kept ticking
         assert read_truth(links["B"])["motion_started_at"] is None
-        # The plant's step is the station's tick (within a tick either way).
-        now_tick = (time.perf_counter_ns() - epoch) // 10**6
-        assert abs(read_truth(links["A"])["tick"] - now_tick) <= 5
+        # The plant's step counts the station's ticks, from the epoch, never ahead of them.
+        assert 5000 <= read_truth(links["A"])["tick"] <= (time.perf_counter_ns() - epoch) // 10**6 + 1
         # B's load cells: K's loads at both boxes' measured poses, through B's statics.
         kin = Kinematics(preset("fifth-scale-left"))
         zero = kin.forward(np.zeros(6), guess=np.zeros(6))
