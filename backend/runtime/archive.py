@@ -10,9 +10,11 @@ that was open while they were taken: a run shorter than a pass keeps its data.
 
 A station has one archive per box (``box_id``), each storing its box's chunks. The
 stride keeps the ticks that are multiples of it on the controller's clock, not
-every stride-th row from wherever a pass began: the boxes of a station tick on one
-clock, so their archives keep the same instants, which the joined query of the
-boxes (:func:`backend.services.samples.query`) meets on one time axis.
+every stride-th row from wherever a pass began, and a kept row's time is its tick's
+(k·period: the loop woke late by its jitter, µs, a millisecond under load): the
+boxes of a station tick on one clock, so their archives keep the same instants at
+the same times, which the joined query of the boxes
+(:func:`backend.services.samples.query`) meets on one time axis.
 """
 
 from __future__ import annotations
@@ -36,10 +38,15 @@ RING_COLUMNS = {"stroke": ACTUATOR_NAMES, "force": ACTUATOR_NAMES, "actuator_com
                 "measured_displacement": DOF_NAMES, "measured_load": ("Fx", "Fy", "Fz", "Mx", "My", "Mz")}
 
 
+def ticks_of(time_s: np.ndarray, tick_s: float) -> np.ndarray:
+    """The ticks of ring rows (their times, s, over the loop period ``tick_s``, rounded:
+    tick k is at k·tick_s, the loop woke a little after it)."""
+    return np.rint(np.asarray(time_s) / tick_s).astype(np.int64)
+
+
 def on_stride(time_s: np.ndarray, tick_s: float, stride: int) -> np.ndarray:
-    """Which ring rows are on ticks that are multiples of ``stride`` (their times, s, over
-    the loop period ``tick_s``, rounded: tick k is at k·tick_s)."""
-    return np.rint(np.asarray(time_s) / tick_s).astype(np.int64) % stride == 0
+    """Which ring rows are on ticks that are multiples of ``stride``."""
+    return ticks_of(time_s, tick_s) % stride == 0
 
 
 def chunk_columns(columns: dict[str, np.ndarray], signals, keep) -> tuple[list[str], np.ndarray]:
@@ -116,7 +123,9 @@ class SampleArchive:
         keep = on_stride(columns["time"], tick_s, stride)
         if not keep.any():
             return None
-        return chunk_columns(columns, reader.ring_signals(), keep)
+        names, rows = chunk_columns(columns, reader.ring_signals(), keep)
+        rows[:, 0] = ticks_of(rows[:, 0], tick_s) * tick_s          # the ticks' times
+        return names, rows
 
 
 async def run_archive(archive: SampleArchive) -> None:

@@ -57,7 +57,7 @@ DTYPES = {"float32": "<f4", "float64": "<f8"}
 ZLIB_LEVEL = 1
 METHODS = ("minmax", "stride")
 # Boxes' samples this close in time are one instant of the station (s): float32 offsets
-# in a chunk resolve better than 1 µs, and the boxes' ticks are at least 100 µs apart.
+# in a chunk resolve better than 1 µs, and the archive keeps ticks at least 1 ms apart (at most 1 kHz).
 JOIN_TOLERANCE_S = 1e-5
 CSV_BLOCK_ROWS = 2000        # rows formatted at a time by :func:`csv_text`
 

@@ -311,10 +311,11 @@ def test_the_samples_csv_holds_every_box_and_is_made_as_it_is_sent(station, monk
 
 class _Ring:
     """A box's sample ring as the archive reads it: ``time`` (the station's clock on a
-    1 ms tick) and ``x``, from ring index 0 at tick ``first_tick``."""
+    1 ms tick, each tick woken up to 0.4 ms late) and ``x``, from ring index 0 at tick
+    ``first_tick``."""
 
-    def __init__(self, first_tick: int, count: int):
-        time = (first_tick + np.arange(count)) * 1e-3
+    def __init__(self, first_tick: int, count: int, seed: int):
+        time = (first_tick + np.arange(count)) * 1e-3 + np.random.default_rng(seed).uniform(0, 0.4e-3, count)
         self.rows = np.c_[time, np.cos(time)]
         self.write_index = count
 
@@ -328,17 +329,21 @@ class _Ring:
         return {"time": None, "x": None}
 
 
-def test_the_archives_of_the_boxes_keep_the_same_ticks_whatever_their_passes(station):
+def test_the_archives_of_the_boxes_keep_the_same_ticks_at_the_same_times_whatever_their_passes(station):
     kept = {}
     for box, first_tick, read_from in (("A", 0, 3), ("B", 5, 11)):
-        ring = _Ring(first_tick, 60)
+        ring = _Ring(first_tick, 60, seed=len(kept))
         archive = SampleArchive(SimpleNamespace(reader=lambda ring=ring: ring, latest={"period_s": 1e-3}),
                                 None, 100.0, box_id=box)
         archive._index = read_from                               # its pass began there
         names, rows = archive._take()
         assert names == ["time", "x"]
-        kept[box] = np.rint(rows[:, 0] / 1e-3).astype(int).tolist()
-    assert kept["A"] == [10, 20, 30, 40, 50] and kept["B"] == [20, 30, 40, 50, 60]   # tick 10·k, at 100 Hz
+        kept[box] = rows[:, 0]
+        np.testing.assert_array_equal(rows[:, 1], np.cos(ring.rows[np.rint(rows[:, 0] * 1e3).astype(int)
+                                                                   - first_tick, 0]))   # the tick's own values
+    # ticks 10·k (100 Hz), each at its tick's time
+    assert kept["A"].tolist() == [k * 1e-3 for k in (10, 20, 30, 40, 50)]
+    assert kept["B"].tolist() == [k * 1e-3 for k in (20, 30, 40, 50, 60)]
 
 
 def test_the_archives_of_a_station_keep_the_same_ticks_and_tag_their_box(station):
