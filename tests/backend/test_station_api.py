@@ -163,3 +163,19 @@ def test_a_station_document_is_checked_before_a_start(tmp_path):
     good.write_text(json.dumps(TWO))
     assert _station_refusal(settings, good) is None
     assert read_station(settings).ids == ["A", "B"]
+
+
+def test_each_box_has_its_settings(station):
+    _ready(station)
+    document = station.get("/api/boxes/B/settings", "viewer1").json()
+    document["ramp_hold"]["ramp_time_s"] = 1.25
+    assert station.put("/api/boxes/B/settings", "viewer1", json=document).status_code == 403
+    response = station.put("/api/boxes/B/settings", json=document)
+    assert response.status_code == 200, response.text
+    assert station.get("/api/boxes/B/settings").json()["ramp_hold"]["ramp_time_s"] == 1.25
+    assert station.get("/api/settings").json()["ramp_hold"]["ramp_time_s"] != 1.25          # A untouched
+    whole = station.get("/api/station/document").json()
+    assert whole["boxes"][1]["worker"]["ramp_hold"]["ramp_time_s"] == 1.25
+    bad = {**document, "ramp_hold": {"ramp_time_s": -1}}
+    assert station.put("/api/boxes/B/settings", json=bad).status_code == 422
+    assert station.get("/api/boxes/B/settings").json()["ramp_hold"]["ramp_time_s"] == 1.25

@@ -17,11 +17,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from backend.api.commands import authorize, execute
-from backend.api.deps import AdminUser, CurrentUser, SessionDep, token_from
+from backend.api.deps import AdminUser, ControllingUser, CurrentUser, SessionDep, token_from
 from backend.api.estop import DIRECT_METHODS, EstopRefused
 from backend.api.schemas import CommandResult, JsonObject
 from backend.runtime.bridge import WorkerUnavailable
-from backend.services import audit, control, runs
+from backend.services import audit, control, runs, worker_settings
 from backend.services.station_steps import NoSuchBox
 from control_worker.geometry import DOF_NAMES
 from control_worker.worker.client import WorkerError
@@ -156,6 +156,31 @@ def set_hold_all(request: Request, session: SessionDep, user: AdminUser,
     audit.record(session, "settings", f"{user.username}: station hold-all {before} → {body.hold_all}",
                  user=user, run=runs.open_run(session), data={"hold_all": {"from": before, "to": body.hold_all}})
     return {"hold_all": station.link.hold_all}
+
+
+@router.get("/station/document")
+def station_document(request: Request, user: CurrentUser) -> dict:
+    """The whole station document in force (every box's worker configuration, the placements,
+    the shared specimen, the policy): what ``serve --station`` takes."""
+    return _station(request).full_document().model_dump(mode="json")
+
+
+@router.get("/boxes/{box_id}/settings")
+def box_settings(box_id: BoxId, request: Request, user: CurrentUser) -> dict:
+    """Box ``box_id``'s worker configuration in use (``/api/settings`` is box A's)."""
+    return _box(request, box_id).worker_config.model_dump(mode="json")
+
+
+@router.put("/boxes/{box_id}/settings")
+def put_box_settings(box_id: BoxId, document: JsonObject, request: Request, session: SessionDep,
+                     user: ControllingUser) -> dict:
+    """Validate and load box ``box_id``'s settings into its worker, as ``PUT /api/settings`` does
+    for box A (refused while it moves; limits and watchdog: admins only)."""
+    box = _box(request, box_id)
+    box.worker_config = worker_settings.load_into_worker(
+        session, box.bridge, user, box.worker_config, worker_settings.validate(document),
+        f"box {box_id} settings", box.paths.config_path)
+    return box.worker_config.model_dump(mode="json")
 
 
 @router.post("/boxes/{box_id}/commands/{method}", response_model=CommandResult)
