@@ -144,7 +144,7 @@ async def lifespan(app: FastAPI):
             started.callback(box.telemetry.close)
         # The 3D view: viser on 127.0.0.1, its scene moved from the telemetry (backend.viser_view).
         app.state.viser_view = ViserView(settings.viser_port, lambda: app.state.worker_config,
-                                         lambda: app.state.telemetry.latest)
+                                         lambda: app.state.telemetry.latest, station=lambda: app.state.station)
         started.callback(app.state.viser_view.stop)
         app.state.viser_view.start()
         background = app.state.background = BackgroundTasks()

@@ -3,7 +3,8 @@
 Each viser client gets, when it connects, controls in its own panel
 (``client.gui``): a dropdown, colour by stroke or force usage, a note on the
 colours and a slider, the specimen's exaggeration (1-100); and its own barrels
-and specimen (``client.scene``, :class:`~backend.viser_view.scene.DisplayScene`).
+and specimen (``client.scene``, :class:`~backend.viser_view.scene.DisplayScene`, or a
+station's :class:`~backend.viser_view.station_scene.StationDisplay`).
 Its controls change its own nodes only: what other viewers see stays as they
 set it, and nothing here commands the rig. :meth:`ClientDisplay.control` tells
 the relay which control uuids are this client's and which values they take
@@ -17,6 +18,7 @@ import threading
 from backend.viser_view.colours import AMBER_AT, RED_AT
 from backend.viser_view.message_filter import Control
 from backend.viser_view.scene import DisplayScene, RigLayout, RigPose
+from backend.viser_view.station_scene import StationDisplay, StationLayout, StationPose
 
 MODE_LABELS = {"stroke usage": "stroke", "force usage": "force"}
 EXAGGERATION_RANGE = (1.0, 100.0)
@@ -29,14 +31,14 @@ class ClientDisplay:
     Parameters
     ----------
     client : viser.ClientHandle
-    layout : RigLayout
+    layout : RigLayout or StationLayout
         The layout the shared scene is built for.
     lock : threading.Lock
         The view's: one scene change at a time (the update thread, GUI callbacks).
         Made with it held.
     """
 
-    def __init__(self, client, layout: RigLayout, lock: threading.Lock):
+    def __init__(self, client, layout: RigLayout | StationLayout, lock: threading.Lock):
         self.client = client
         self.mode, self.exaggeration = "stroke", DEFAULT_EXAGGERATION
         self._lock = lock
@@ -49,7 +51,7 @@ class ClientDisplay:
                                      hint="factor on the specimen's lateral deformation as drawn (this view only)")
         self._controls = {self.colour_by._impl.uuid: Control(options=tuple(MODE_LABELS)),
                           self.slider._impl.uuid: Control(minimum=low, maximum=high)}
-        self.nodes = DisplayScene(client.scene, layout)
+        self.nodes: DisplayScene | StationDisplay = layout.display_for(client.scene)
         self.nodes.build(self.exaggeration)
         self._drawn: tuple | None = None       # (pose version, mode, exaggeration) its nodes show
 
@@ -85,10 +87,10 @@ class ClientDisplay:
         with self._lock:
             self.nodes.show_exaggeration(factor)
 
-    def rebuild(self, layout: RigLayout) -> None:
+    def rebuild(self, layout: RigLayout | StationLayout) -> None:
         """Build this client's nodes again for a new layout (call with the view's lock held)."""
         self.nodes.remove()
-        self.nodes = DisplayScene(self.client.scene, layout)
+        self.nodes = layout.display_for(self.client.scene)
         self.nodes.build(self.exaggeration)
         self._drawn = None
 
@@ -96,7 +98,7 @@ class ClientDisplay:
         """Whether its nodes show pose ``version`` in its current settings (nothing to send)."""
         return self._drawn == (version, self.mode, self.exaggeration)
 
-    def update(self, pose: RigPose, version: int = 0) -> None:
+    def update(self, pose: RigPose | StationPose, version: int = 0) -> None:
         """Move and colour this client's nodes to ``pose`` (the view's pose ``version``;
         call with the view's lock held)."""
         self.nodes.update(pose, self.mode, self.exaggeration)

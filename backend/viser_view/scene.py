@@ -21,6 +21,10 @@ being what its display settings change:
   (:mod:`backend.viser_view.specimen_shape`) with that viewer's exaggeration,
   and the label giving it.
 
+In a station of several boxes each box's nodes carry its id in front
+(``/B/platform``...) and hang from its frame (:mod:`backend.viser_view.station_scene`);
+a box whose telemetry is missing is drawn grey (:data:`MISSING`), where it was.
+
 A telemetry snapshot becomes one :class:`RigPose`, computed once per update
 whatever the number of viewers; the updates only assign positions,
 orientations and colours of the nodes the builds made (viser sends nothing for
@@ -30,7 +34,7 @@ ever sent again for an update.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -45,7 +49,8 @@ BARREL_FRACTION = 0.6       # of the zero-stroke length; barrel + rod cover the 
 ROD_FRACTION = 0.6
 GHOST_OPACITY = 0.25
 _STEEL, _ROD, _PLATFORM, _GHOST = (150, 155, 165), (200, 200, 205), (90, 110, 140), (80, 160, 255)
-_SPECIMEN, _FRAME = (190, 170, 140), (120, 120, 120)
+SPECIMEN_COLOUR, FRAME_COLOUR = (190, 170, 140), (120, 120, 120)
+MISSING = (175, 175, 175)   # a box without telemetry: its frame, plate, rods and barrels
 # What a pose must move to be drawn again (RigPose.near): five times the simulated
 # LVDTs' noise at rest (measured: 2 µm and 1e-5 rad standard deviation at the control
 # point), well under what a 1 m scene shows.
@@ -81,6 +86,22 @@ class RigLayout:
         height = specimen_height_m(hardware.specimen) if hardware.kind == "simulated" else None
         span = float(np.ptp(geometry.base_pins_m[:, 0]))
         return cls(geometry, tuple(config.control_point_m), height, 0.05 * span)
+
+    def without_specimen(self) -> RigLayout:
+        """This box without its own column (a station's specimen is drawn instead)."""
+        return replace(self, specimen_height_m=None)
+
+    def scene_for(self, scene) -> RigScene:
+        """The shared nodes of this layout in ``scene`` (the server's)."""
+        return RigScene(scene, self)
+
+    def display_for(self, scene) -> DisplayScene:
+        """One viewer's nodes of this layout in ``scene`` (its client's)."""
+        return DisplayScene(scene, self)
+
+    def pose_from(self, snapshot: dict | None) -> RigPose | None:
+        """What ``snapshot`` draws; None without one (nothing is moved)."""
+        return None if snapshot is None else RigPose.from_status(self, snapshot)
 
     def key(self) -> tuple:
         """Equal for layouts that draw the same scene (a rebuild only when it changes)."""
@@ -141,13 +162,16 @@ class RigPose:
         would move where it was.
     strokes_m, forces_n : array_like, shape (6,)
         Actuator strokes (m) and forces (N), for the colours.
+    present : bool
+        False: the box's telemetry is missing; nothing moves and the box is drawn grey.
     """
 
-    def __init__(self, layout: RigLayout, measured_pose, target_pose, strokes_m, forces_n):
+    def __init__(self, layout: RigLayout, measured_pose, target_pose, strokes_m, forces_n, present: bool = True):
         self.layout = layout
+        self.present = present
         measured, target = np.asarray(measured_pose, dtype=float), np.asarray(target_pose, dtype=float)
-        self.measured = measured if np.all(np.isfinite(measured)) else None
-        self.target = target if np.all(np.isfinite(target)) else None
+        self.measured = measured if present and np.all(np.isfinite(measured)) else None
+        self.target = target if present and np.all(np.isfinite(target)) else None
         self.strokes_m, self.forces_n = strokes_m, forces_n
         self._colours: dict[str, list[tuple]] = {}
         self._columns: dict[float, list[tuple]] = {}
@@ -159,10 +183,24 @@ class RigPose:
         return cls(layout, _row(snapshot, "measured_displacement"), _row(snapshot, "cartesian_target"),
                    _row(snapshot, "stroke"), _row(snapshot, "force"))
 
+    @classmethod
+    def at_rest(cls, layout: RigLayout) -> RigPose:
+        """Every pose and reading zero: what a build draws first."""
+        zeros = np.zeros(6)
+        return cls(layout, zeros, zeros, zeros, zeros)
+
+    @classmethod
+    def missing(cls, layout: RigLayout) -> RigPose:
+        """A box without telemetry: left where it was, drawn grey."""
+        zeros = np.zeros(6)
+        return cls(layout, zeros, zeros, zeros, zeros, present=False)
+
     def near(self, other: RigPose) -> bool:
         """Whether this pose draws as ``other`` does: measured and target poses within
         :data:`POSE_STEP_M` / :data:`POSE_STEP_RAD` of it (or both not finite alike) and
-        the same colour levels in both modes."""
+        the same colour levels in both modes (and both present or both missing)."""
+        if self.present != other.present:
+            return False
         for mine, theirs in ((self.measured, other.measured), (self.target, other.target)):
             if (mine is None) != (theirs is None):
                 return False
@@ -186,7 +224,9 @@ class RigPose:
         return found
 
     def colours(self, mode: str) -> list[tuple]:
-        """The barrels' colours in ``mode`` (``"stroke"`` or ``"force"`` usage)."""
+        """The barrels' colours in ``mode`` (``"stroke"`` or ``"force"`` usage); grey when missing."""
+        if not self.present:
+            return [MISSING] * 6
         if mode not in self._colours:
             fractions = colours.usage(mode, self.layout.geometry, self.strokes_m, self.forces_n)
             self._colours[mode] = [colours.usage_colour(float(f)) for f in fractions]
@@ -211,13 +251,17 @@ class RigScene:
     ----------
     scene : viser.SceneApi
     layout : RigLayout
+    prefix : str
+        In front of every node's name: ``""`` for the one box, ``"/B"`` for box B of a station.
     """
 
-    def __init__(self, scene, layout: RigLayout):
+    def __init__(self, scene, layout: RigLayout, prefix: str = ""):
         self.scene = scene
         self.layout = layout
-        self.platform = self.target = None
+        self.prefix = prefix
+        self.platform = self.target = self.frame = self.plate = None
         self.rods: list = []
+        self.present = True
 
     def build(self) -> None:
         """Add every shared node, at zero pose."""
@@ -226,33 +270,40 @@ class RigScene:
         pin_radius = 0.012 * size
         pins = np.vstack((g.base_pins_m, g.platform_pins_m))
         low, high = pins.min(axis=0) - 0.08 * size, pins.max(axis=0) + 0.08 * size
-        scene.add_box("/box/frame", color=_FRAME, dimensions=tuple(high - low), wireframe=True,
-                      position=tuple((low + high) / 2))
+        at = self.prefix
+        self.frame = scene.add_box(f"{at}/box/frame", color=FRAME_COLOUR, dimensions=tuple(high - low),
+                                   wireframe=True, position=tuple((low + high) / 2))
         for name, pin in zip(ACTUATOR_NAMES, g.base_pins_m):
-            scene.add_icosphere(f"/box/pins/{name}", radius=pin_radius, color=_STEEL, position=tuple(pin))
-            scene.add_label(f"/box/labels/{name}", name, position=tuple(pin), anchor="bottom-center")
+            scene.add_icosphere(f"{at}/box/pins/{name}", radius=pin_radius, color=_STEEL, position=tuple(pin))
+            scene.add_label(f"{at}/box/labels/{name}", name, position=tuple(pin), anchor="bottom-center")
 
         plate_size, plate_centre = layout.plate
-        self.platform = scene.add_frame("/platform", show_axes=False)
-        scene.add_box("/platform/plate", color=_PLATFORM, dimensions=plate_size, position=plate_centre)
+        self.platform = scene.add_frame(f"{at}/platform", show_axes=False)
+        self.plate = scene.add_box(f"{at}/platform/plate", color=_PLATFORM, dimensions=plate_size,
+                                   position=plate_centre)
         for name, pin in zip(ACTUATOR_NAMES, g.platform_pins_m):
-            scene.add_icosphere(f"/platform/pins/{name}", radius=pin_radius, color=_STEEL, position=tuple(pin))
-        scene.add_frame("/platform/control_point", axes_length=0.25 * size, axes_radius=0.006 * size,
+            scene.add_icosphere(f"{at}/platform/pins/{name}", radius=pin_radius, color=_STEEL,
+                                position=tuple(pin))
+        scene.add_frame(f"{at}/platform/control_point", axes_length=0.25 * size, axes_radius=0.006 * size,
                         position=layout.control_point_m)
-        self.target = scene.add_frame("/target", show_axes=False)
-        scene.add_box("/target/plate", color=_GHOST, dimensions=tuple(np.array(plate_size) * 1.02),
+        self.target = scene.add_frame(f"{at}/target", show_axes=False)
+        scene.add_box(f"{at}/target/plate", color=_GHOST, dimensions=tuple(np.array(plate_size) * 1.02),
                       position=plate_centre, opacity=GHOST_OPACITY, cast_shadow=False, receive_shadow=False)
-        self.rods = [scene.add_cylinder(f"/actuators/{name}/rod", radius=0.012 * size,
+        self.rods = [scene.add_cylinder(f"{at}/actuators/{name}/rod", radius=0.012 * size,
                                         height=float(length), color=_ROD)
                      for name, length in zip(ACTUATOR_NAMES, layout.rod_lengths_m)]
         if layout.specimen_height_m is not None:
             footing = 8 * layout.specimen_radius_m
-            scene.add_box("/specimen/footing", color=_FRAME, dimensions=(footing, footing, 0.04 * size),
+            scene.add_box(f"{at}/specimen/footing", color=FRAME_COLOUR,
+                          dimensions=(footing, footing, 0.04 * size),
                           position=tuple(layout.specimen_base_m + (0.0, 0.0, 0.02 * size)))
-        self.update(RigPose(layout, np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6)))
+        self.update(RigPose.at_rest(layout))
 
     def update(self, pose: RigPose) -> None:
-        """Move the platform, the ghost and the rods to ``pose``."""
+        """Move the platform, the ghost and the rods to ``pose``; grey the box while its
+        telemetry is missing."""
+        if pose.present != self.present:
+            self._show_present(pose.present)
         v0 = self.layout.control_point_m
         if pose.target is not None:
             self.target.position, self.target.wxyz = platform_transform(pose.target, v0)
@@ -261,6 +312,15 @@ class RigScene:
         self.platform.position, self.platform.wxyz = platform_transform(pose.measured, v0)
         for rod, length, (_, pin, axis, wxyz) in zip(self.rods, self.layout.rod_lengths_m, pose.members):
             rod.position, rod.wxyz = pin - axis * (length / 2), wxyz
+
+    def _show_present(self, present: bool) -> None:
+        """Colour the box as live, or grey with its target ghost hidden (telemetry missing)."""
+        self.present = present
+        self.frame.color = FRAME_COLOUR if present else MISSING
+        self.plate.color = _PLATFORM if present else MISSING
+        for rod in self.rods:
+            rod.color = _ROD if present else MISSING
+        self.target.visible = present
 
 
 class DisplayScene:
@@ -271,11 +331,14 @@ class DisplayScene:
     ----------
     scene : viser.SceneApi
     layout : RigLayout
+    prefix : str
+        In front of every node's name, as :class:`RigScene`'s.
     """
 
-    def __init__(self, scene, layout: RigLayout):
+    def __init__(self, scene, layout: RigLayout, prefix: str = ""):
         self.scene = scene
         self.layout = layout
+        self.prefix = prefix
         self.barrels: list = []
         self.segments: list = []
         self.specimen_label = None
@@ -284,20 +347,21 @@ class DisplayScene:
     def build(self, exaggeration: float) -> None:
         """Add the viewer's nodes, at zero pose."""
         layout, scene, size = self.layout, self.scene, self.layout.size_m
-        self.barrels = [scene.add_cylinder(f"/actuators/{name}/barrel", radius=0.025 * size,
+        at = self.prefix
+        self.barrels = [scene.add_cylinder(f"{at}/actuators/{name}/barrel", radius=0.025 * size,
                                            height=float(length), color=_STEEL)
                         for name, length in zip(ACTUATOR_NAMES, layout.barrel_lengths_m)]
         self._colours = [None] * 6
         if layout.specimen_height_m is not None:
             height, radius = layout.specimen_height_m, layout.specimen_radius_m
-            self.segments = [scene.add_cylinder(f"/specimen/segment_{i}", radius=radius,
-                                                height=1.04 * height / SEGMENTS, color=_SPECIMEN)
+            self.segments = [scene.add_cylinder(f"{at}/specimen/segment_{i}", radius=radius,
+                                                height=1.04 * height / SEGMENTS, color=SPECIMEN_COLOUR)
                              for i in range(SEGMENTS)]
             self.specimen_label = scene.add_label(
-                "/specimen/label", "", anchor="center-left",
+                f"{at}/specimen/label", "", anchor="center-left",
                 position=tuple(layout.specimen_base_m + (3 * radius + 0.06 * size, 0.0, -0.5 * height)))
         self.show_exaggeration(exaggeration)
-        self.update(RigPose(layout, np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6)), "stroke", exaggeration)
+        self.update(RigPose.at_rest(layout), "stroke", exaggeration)
 
     def remove(self) -> None:
         """Take the viewer's nodes out of its scene (before a build for another layout)."""

@@ -14,7 +14,10 @@ level changed, a viewer is new or changed its display settings, or
 :data:`KEEPALIVE_S` passed since the last one; a box at rest costs the viewers
 no messages (the simulated LVDTs' noise alone moved every node 20 times a
 second). When the worker's configuration changes the box or the control point,
-the scene is built again.
+the scene is built again. A station of several boxes is drawn whole, each box
+at its placement from its own worker's configuration and telemetry, with the
+specimen between them (:mod:`backend.viser_view.station_scene`); one box is
+drawn as it always was.
 
 The rig's geometry is one scene shared by every viewer; the display settings
 (actuator colour by stroke or force usage, the specimen's exaggeration) are
@@ -41,6 +44,8 @@ from backend.viser_view.client_display import ClientDisplay
 from backend.viser_view.gate import Gate, guarding
 from backend.viser_view.message_filter import Control
 from backend.viser_view.scene import RigLayout, RigPose, RigScene
+from backend.viser_view.station_scene import (StationLayout, StationPose, StationScene, draws_station,
+                                              station_snapshots)
 from control_worker.worker.config import WorkerConfig
 
 log = logging.getLogger(__name__)
@@ -66,10 +71,16 @@ class ViserView:
         Scene updates per second while somebody watches.
     max_viewers : int
         The most viewers connected at once.
+    station : callable or None
+        Returns the running station (``backend.runtime.station.Station``) or None. A
+        station of several boxes, or with a specimen of its own, is drawn whole
+        (:mod:`backend.viser_view.station_scene`): each box from its own configuration
+        and telemetry, ``config`` and ``status`` unused; otherwise the one box.
     """
 
     def __init__(self, port: int, config: Callable[[], WorkerConfig], status: Callable[[], dict | None],
-                 update_rate_hz: float = UPDATE_RATE_HZ, max_viewers: int = MAX_VIEWERS):
+                 update_rate_hz: float = UPDATE_RATE_HZ, max_viewers: int = MAX_VIEWERS,
+                 station: Callable[[], object | None] | None = None):
         if not 0 <= port <= 65535:
             raise ValueError(f"{port} is not a port number (0-65535)")
         if not update_rate_hz > 0:
@@ -77,17 +88,18 @@ class ViserView:
         self.requested_port = port
         self.config = config
         self.status = status
+        self.station = station
         self.period_s = 1.0 / update_rate_hz
         self.gate = Gate(max_viewers)
         self.refused: Counter[str] = Counter()      # browser messages the relays dropped, by reason
         self.server: viser.ViserServer | None = None
-        self.scene: RigScene | None = None
+        self.scene: RigScene | StationScene | None = None
         self._layout_key: tuple | None = None
         self._displays: dict[int, ClientDisplay] = {}       # viser client id -> its display settings
         self._client_of_ticket: dict[str, int] = {}      # a relay's ticket -> the viser client it carries
         self._ticket_of_client: dict[int, str] = {}
         self._lock = threading.Lock()               # one scene change at a time (thread, GUI callbacks)
-        self._drawn: RigPose | None = None         # the pose the shared nodes show
+        self._drawn: RigPose | StationPose | None = None        # the pose the shared nodes show
         self._drawn_version = 0                    # counts the poses drawn (a viewer's nodes show one)
         self._drawn_at = -float("inf")             # when it was drawn (time.monotonic, s)
         self._stop = threading.Event()
@@ -186,15 +198,30 @@ class ViserView:
         """How many browsers show the scene now."""
         return 0 if self.server is None else len(self.server.get_clients())
 
+    def _drawn_station(self):
+        """The running station when it is drawn as one (:func:`draws_station`), else None."""
+        station = None if self.station is None else self.station()
+        return station if station is not None and draws_station(station) else None
+
+    def _layout(self) -> RigLayout | StationLayout:
+        station = self._drawn_station()
+        return RigLayout.from_config(self.config()) if station is None else StationLayout.of_station(station)
+
+    def _snapshot(self) -> dict | None:
+        """The latest telemetry: the one box's snapshot (or None), or a station's per box."""
+        station = self._drawn_station()
+        return self.status() if station is None else station_snapshots(station)
+
     def rebuild_if_changed(self) -> bool:
-        """Build the scene again if the worker's box, control point or specimen changed."""
-        layout = RigLayout.from_config(self.config())
+        """Build the scene again if a box, its control point or specimen, a placement or
+        the station's specimen changed."""
+        layout = self._layout()
         if layout.key() == self._layout_key:
             return False
         with self._lock:
             self.server.scene.reset()
             self.server.scene.set_up_direction("-z")
-            self.scene = RigScene(self.server.scene, layout)
+            self.scene = layout.scene_for(self.server.scene)
             self.scene.build()
             for display in list(self._displays.values()):
                 display.rebuild(layout)
@@ -203,17 +230,18 @@ class ViserView:
         return True
 
     def refresh(self) -> bool:
-        """One scene update from the latest status; False when there is none.
+        """One scene update from the latest status; False when there is none (a station's
+        boxes without any are drawn grey).
 
         The shared nodes move only when the pose is not :meth:`RigPose.near` the one
         drawn, or :data:`KEEPALIVE_S` has passed; a viewer's own nodes move with them,
         and also when that viewer is new or changed its colour mode or exaggeration."""
         layout_changed = self.rebuild_if_changed()
-        snapshot = self.status()
-        if snapshot is None:
-            return False
+        snapshot = self._snapshot()
         with self._lock:
-            pose = RigPose.from_status(self.scene.layout, snapshot)
+            pose = self.scene.layout.pose_from(snapshot)
+            if pose is None:
+                return False
             now = time.monotonic()
             if (layout_changed or self._drawn is None or self._drawn.layout is not pose.layout
                     or now - self._drawn_at >= KEEPALIVE_S or not pose.near(self._drawn)):
@@ -227,7 +255,7 @@ class ViserView:
                     continue
                 with display.client.atomic():
                     display.update(self._drawn, self._drawn_version)
-        return True
+        return pose.present
 
     def _run(self) -> None:
         """Update at ``period_s`` intervals on a fixed schedule (an update's own time is not
@@ -243,7 +271,7 @@ class ViserView:
                 log.exception("the 3D scene could not be updated; trying again in 1 s")
                 self._stop.wait(1.0)
 
-    def _aim_camera(self, layout: RigLayout) -> None:
+    def _aim_camera(self, layout: RigLayout | StationLayout) -> None:
         size, centre = layout.size_m, layout.centre_m
         camera = self.server.initial_camera
         camera.look_at = tuple(centre)
