@@ -305,11 +305,13 @@ class SafetyAuthority:
 
     # ---- the station ----------------------------------------------------------------------
     def tripped(self, error: Exception) -> bool:
-        """A tick ended by ``error``: a limit trip that holds or stops the box raises the
-        station's hold word (True); anything else does not."""
+        """A tick ended by ``error``: True for a limit trip that holds or stops the box, which
+        raises the station's hold word, unless a fault or e-stop latched here already raised
+        it (a dead plant's stale readings trip one channel after another); False otherwise."""
         if not isinstance(error, LimitViolation) or all(e.action is LimitAction.INDICATE for e in error.events):
             return False
-        self._raise_station("trip")
+        if not self.fault:
+            self._raise_station("trip")
         return True
 
     def station_hold(self, runner) -> str:

@@ -9,6 +9,7 @@ holds, from its plant link directly.
 
 from __future__ import annotations
 
+import os
 import signal
 import uuid
 from pathlib import Path
@@ -42,6 +43,7 @@ LONG_RAMP = {"ramp_time_s": 4.0, "hold_time_s": 0.3}
 SHORT = {"ramp_time_s": 0.5, "hold_time_s": 0.3}
 HOLD_BOUND_TICKS = 2                    # another box's raise to this box's last command change
 SKEW_BOUND_TICKS = 1
+START_TIMEOUT_S = 120.0                 # a loaded 2-core machine starts a worker and its plant slowly
 
 
 class StationWorker(WorkerProcess):
@@ -67,7 +69,7 @@ def station(tmp_path):
     def start(box: str):
         worker = StationWorker(tmp_path, link.name, box)
         made.append(worker)
-        worker.start()
+        worker.start(timeout_s=START_TIMEOUT_S)
         client = worker.connect()
         events = EventLog(client)
         safe_start(client)
@@ -139,7 +141,7 @@ def test_an_estop_on_one_box_holds_the_other_within_two_ticks_until_reset(statio
     # The station hold survives box B's worker killed and restarted.
     b.kill(signal.SIGKILL)
     b.drop_connections()
-    b.start()
+    b.start(timeout_s=START_TIMEOUT_S)
     b_client = b.connect()
     restarted = status(b_client)
     assert restarted["phase"] == "fault" and "station hold: box A e-stop" in restarted["fault_reason"]
@@ -177,6 +179,27 @@ def test_a_sensor_fault_in_one_box_holds_the_other(station):
     assert link.hold().counter == 1
 
 
+def test_a_fault_in_one_box_holds_the_other(station):
+    """Box A's plant dies under it: a fault there (no readings), box B holds."""
+    link, start = station
+    a, a_client, _ = start("A")
+    b, b_client, _ = start("B")
+    b_client.call("step", target=[0.004, 0, 0, 0, 0, 0], settings=LONG_RAMP)
+    ramping(b_client)
+    probe = PlantProbe(a.link)
+    plant = probe.pid
+    probe.close()
+    os.kill(plant, signal.SIGKILL)
+    faulted = wait_status(a_client, lambda s: s["phase"] == "fault", 10.0, "box A to fault")
+    assert "died" in faulted["fault_reason"]
+    hold = link.hold()
+    assert (hold.counter, hold.box, hold.kind) == (1, "A", "fault")
+    held = wait_status(b_client, lambda s: s["phase"] == "fault", 10.0, "box B to hold")
+    assert held["fault_reason"] == "station hold: box A fault"
+    assert_held_within_bound(b, link, hold.tick)
+    assert link.hold().counter == 1
+
+
 def test_independent_boxes_hold_alone(station):
     link, start = station
     link.hold_all = False
@@ -204,15 +227,17 @@ def test_steps_with_one_start_tick_begin_on_the_same_station_tick(station):
     assert waiting["phase"] == "hold" and waiting["plan"]["start_tick"] == start_tick
     records = [a_events.wait("step", 30.0)["record"], b_events.wait("step", 30.0)["record"]]
     for record in records:
-        assert record["converged"]
-        assert (record["start_tick"], record["ramp_started_tick"]) == (start_tick, start_tick)
+        assert record["converged"] and record["start_tick"] == start_tick
+        # On its tick, unless that tick ran more than a period late (an overrun skips its index).
+        assert start_tick <= record["ramp_started_tick"] <= start_tick + SKEW_BOUND_TICKS
+    assert abs(records[0]["ramp_started_tick"] - records[1]["ramp_started_tick"]) <= SKEW_BOUND_TICKS
     # What the boxes commanded: the first change of each comes on the start tick or the next.
     firsts = []
     for worker in (a, b):
         ticks, commands = commanded(worker, link)
         changes = change_ticks(ticks, commands, threshold_m=1e-13)
         first = int(changes[changes >= start_tick - 50].min())
-        assert start_tick <= first <= start_tick + 1, (worker.box, first, start_tick)
+        assert start_tick <= first <= start_tick + 1 + SKEW_BOUND_TICKS, (worker.box, first, start_tick)
         firsts.append(first)
     assert abs(firsts[0] - firsts[1]) <= SKEW_BOUND_TICKS
 
