@@ -272,10 +272,30 @@ class SimulatedBox:
     def advance_motion(self, dt_s: float) -> None:
         """The tick's first phase: the actuators over ``dt_s`` seconds against
         the last tick's reaction forces, and the platform pose they give."""
-        self.actuators.advance(dt_s, self.forces, self._stalled)
+        self.advance_actuators(dt_s, self.forces)
+        self.follow_actuators(dt_s)
+
+    def advance_actuators(self, dt_s: float, forces) -> None:
+        """The actuators over ``dt_s`` seconds against the reaction ``forces`` (N,
+        six) predicted for now: :meth:`advance_motion`'s first half, which a
+        station's plant calls several times a tick to integrate its coupled
+        boxes in lockstep, each with the others' piston motion."""
+        self.actuators.advance(dt_s, forces, self._stalled)
+
+    def follow_actuators(self, dt_s: float) -> None:
+        """The platform pose the actuators' true lengths give, ending the motion
+        phase of a tick of ``dt_s`` seconds."""
         # With the pressure off too: the valves are closed, but the oil gives.
         self.pose = np.array(self._plant.follow(self.actuators.piston_strokes))
         self.time_s += dt_s
+
+    def actuator_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """(G, J⁻¹) at the present true pose: the actuator forces f = G·L that
+        carry loads L, and the motion Δu = J⁻¹·Δl of piston motions Δl (Eq. A.4);
+        a Cartesian stiffness K appears to the actuators as G·K·J⁻¹
+        (``hydraulics.reflected``)."""
+        g = np.column_stack([self._plant.loads_to_actuators(e, self.pose) for e in np.eye(6)])
+        return g, np.linalg.inv(self._plant.jacobian(self.pose))
 
     def apply_loads(self, loads) -> None:
         """The tick's second phase: the specimen's loads at this tick's pose,

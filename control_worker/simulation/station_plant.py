@@ -18,11 +18,17 @@ the attachment, fault injection, the commands); then:
   as its one-box plant would;
 - a coupled specimen (``station_specimens``): the motion phase of every box,
   then the specimen answers every box's relative pose at once and each box
-  takes its loads. The coupling is explicit: the loads of one tick follow
-  every box's pose at its end and are what the pistons push against in the
-  next tick, where each box's hydraulics predict only their own diagonal
-  block of the specimen's stiffness within the tick (``SimulatedBox.couple``).
-  Each box's own specimen in its hardware section is not used.
+  takes its loads (each box's own specimen in its hardware section is not
+  used). Within the tick the pistons push against the loads of its start plus
+  the specimen's elastic stiffness times the motion since, as one box's
+  hydraulics do (``simulation/hydraulics.py``), but over every box: the
+  boxes' actuators advance in lockstep, in as many sub-ticks as the box that
+  needs most substeps, each sub-tick against f₀ + C·(x − x₀) over all the
+  boxes' pistons, C the specimen's stiffness in actuator space (G_b·K_ba·J_a⁻¹
+  blockwise, symmetrised, refreshed with the boxes' dynamics and at every
+  attachment; a detached box's rows and columns zero). Advanced one after the
+  other a tick at a time instead, two boxes coupled by 15 kN/mm ring up and
+  diverge within a second.
 
 then the readings of every box are published, the truth recorded in every link
 (``plant_link.read_truth``). It catches up after a stall as the one-box plant
@@ -39,8 +45,10 @@ import sys
 import time
 from multiprocessing import shared_memory
 
+import numpy as np
+
 from control_worker.hardware.plant_link import MAGIC
-from control_worker.simulation.box import SimulatedBox
+from control_worker.simulation.box import DYNAMICS_REFRESH_TICKS, SimulatedBox
 from control_worker.simulation.plant_process import LinkedBox, create_link, run_in_real_time, start_detached
 from control_worker.simulation.station_specimens import make_station_specimen
 from control_worker.station.config import BOX_IDS, StationConfig
@@ -94,6 +102,7 @@ class StationPlant:
         if self.specimen is not None:
             for box_id, box in self.boxes.items():
                 box.couple(self.specimen.elastic_stiffness(box_id))
+            self._refresh_coupling()
         self._shms: list[shared_memory.SharedMemory] = []
         self.linked: dict[str, LinkedBox] = {}
         try:
@@ -121,8 +130,9 @@ class StationPlant:
             for box in self.boxes.values():
                 box.advance(self.period_s)
         else:
+            self._advance_coupled_actuators()
             for box in self.boxes.values():
-                box.advance_motion(self.period_s)
+                box.follow_actuators(self.period_s)
             loads = self.specimen.respond({box_id: box.relative_pose() for box_id, box in self.boxes.items()})
             for box_id, box in self.boxes.items():
                 box.apply_loads(loads[box_id] if box.specimen_attached else None)
@@ -130,6 +140,39 @@ class StationPlant:
         self.time_s = tick * self.period_s
         for linked in self.linked.values():
             linked.finish(tick)
+
+    def _refresh_coupling(self) -> None:
+        """C, the specimen's elastic stiffness in actuator space at the present
+        poses (a detached box's rows and columns zero), and the sub-ticks."""
+        k = self.specimen.elastic_stiffness_matrix()
+        boxes = list(self.boxes.values())
+        maps = [box.actuator_maps() for box in boxes]
+        coupling = np.zeros_like(k)
+        for b, (box_b, (g_b, _)) in enumerate(zip(boxes, maps)):
+            for a, (box_a, (_, j_inv_a)) in enumerate(zip(boxes, maps)):
+                if box_b.specimen_attached and box_a.specimen_attached:
+                    coupling[6 * b:6 * b + 6, 6 * a:6 * a + 6] = g_b @ k[6 * b:6 * b + 6, 6 * a:6 * a + 6] @ j_inv_a
+        self._coupling = 0.5 * (coupling + coupling.T)
+        self._attached = [box.specimen_attached for box in boxes]
+        self._sub_ticks = max(box.actuators.substeps(self.period_s) for box in boxes)
+        self._ticks_since_refresh = 0
+
+    def _advance_coupled_actuators(self) -> None:
+        """Every box's actuators over the tick, in lockstep sub-ticks, each against
+        the forces of the tick's start plus C times every piston's motion since."""
+        boxes = list(self.boxes.values())
+        if (self._ticks_since_refresh >= DYNAMICS_REFRESH_TICKS
+                or self._attached != [box.specimen_attached for box in boxes]):
+            self._refresh_coupling()
+        self._ticks_since_refresh += 1
+        start = np.array([x for box in boxes for x in box.actuators.piston_strokes])
+        forces = np.array([f for box in boxes for f in box.forces])
+        h = self.period_s / self._sub_ticks
+        for _ in range(self._sub_ticks):
+            strokes = np.array([x for box in boxes for x in box.actuators.piston_strokes])
+            predicted = (forces + self._coupling @ (strokes - start)).tolist()
+            for b, box in enumerate(boxes):
+                box.advance_actuators(h, predicted[6 * b:6 * b + 6])
 
     def publish(self) -> None:
         for linked in self.linked.values():

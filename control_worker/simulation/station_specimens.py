@@ -83,10 +83,25 @@ class _StationSpecimen:
     def _to_boxes(self, loads_station: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {box_id: self.frames[box_id].motion_to_box(loads) for box_id, loads in loads_station.items()}
 
-    def _block_to_box(self, box_id: str, block: np.ndarray) -> np.ndarray:
-        """A 6×6 stiffness in station axes at the box's attachment, in its frame: Tᵀ·K·T."""
-        t = self.frames[box_id].transform
-        return t.T @ block @ t
+    def _in_box_frames(self, k_station: np.ndarray) -> np.ndarray:
+        """A 6N×6N stiffness in the station's axes with each box's rows and
+        columns turned into its frame: T_bᵀ·K_ba·T_a."""
+        k = np.array(k_station, dtype=float)
+        for b, box_b in enumerate(self.ids):
+            for a, box_a in enumerate(self.ids):
+                block = k[6 * b:6 * b + 6, 6 * a:6 * a + 6]
+                block[:] = self.frames[box_b].transform.T @ block @ self.frames[box_a].transform
+        return k
+
+    def elastic_stiffness_matrix(self) -> np.ndarray:
+        """The 6N×6N elastic stiffness over every box's DOFs (the virgin
+        specimen's), in box order, each box's rows and columns in its frame."""
+        return self._elastic.copy()
+
+    def elastic_stiffness(self, box_id: str) -> np.ndarray:
+        """Box ``box_id``'s 6×6 diagonal block, in its frame (what its hydraulics take)."""
+        i = 6 * self.ids.index(box_id)
+        return self._elastic[i:i + 6, i:i + 6].copy()
 
 
 class StiffnessMatrixStation(_StationSpecimen):
@@ -109,11 +124,8 @@ class StiffnessMatrixStation(_StationSpecimen):
         if k.shape != (n, n) or not np.isfinite(k).all():
             raise ValueError(f"the stiffness matrix of {len(self.ids)} box(es) is a finite {n}×{n} matrix")
         self.stiffness = k
+        self._elastic = self._in_box_frames(k)
 
-    def elastic_stiffness(self, box_id: str) -> np.ndarray:
-        """Box ``box_id``'s 6×6 diagonal block, in its frame."""
-        i = 6 * self.ids.index(box_id)
-        return self._block_to_box(box_id, self.stiffness[i:i + 6, i:i + 6])
 
     def respond(self, rel_poses: Mapping[str, np.ndarray | None]) -> dict[str, np.ndarray]:
         """The loads (6,) on the specimen at every box, in each box's frame."""
@@ -170,17 +182,13 @@ class CantileverStation(_StationSpecimen):
         self._carry = np.eye(6)
         self._carry[:3, 3:] = -_skew(self._r)
         self._carry_down = self._carry.T.copy()
+        # Elastic: the upper's K_u on u_top − A·u_m, the lower's K_l on u_m.
+        k_upper, a = self.upper.elastic_stiffness(), self._carry
+        blocks = {(self.top, self.top): k_upper, (self.top, self.middle): -k_upper @ a,
+                  (self.middle, self.top): -a.T @ k_upper,
+                  (self.middle, self.middle): self.lower.elastic_stiffness() + a.T @ k_upper @ a}
+        self._elastic = self._in_box_frames(np.block([[blocks[(b, c)] for c in self.ids] for b in self.ids]))
 
-    def elastic_stiffness(self, box_id: str) -> np.ndarray:
-        """Box ``box_id``'s 6×6 diagonal block, in its frame: the upper segment's
-        at the top; the lower's plus the upper's carried (Aᵀ·K_u·A) at the middle."""
-        k_upper = self.upper.elastic_stiffness()
-        if box_id == self.top:
-            return self._block_to_box(box_id, k_upper)
-        if box_id == self.middle:
-            a = self._carry
-            return self._block_to_box(box_id, self.lower.elastic_stiffness() + a.T @ k_upper @ a)
-        raise KeyError(f"box {box_id!r} holds no part of the cantilever")
 
     def respond(self, rel_poses: Mapping[str, np.ndarray | None]) -> dict[str, np.ndarray]:
         """Advance both segments to the boxes' motions; the loads (6,) on the

@@ -133,6 +133,28 @@ def test_moving_box_a_loads_box_b_by_what_k_says(make_plant):
     assert np.max(np.abs(forces - want)) < 0.01 * np.max(np.abs(want))
 
 
+def test_stiffly_coupled_boxes_settle(make_plant):
+    """Coupled by 180 kN/mm, fifteen times an oil column: the boxes' actuators
+    advance in lockstep within the tick and settle where K says."""
+    s, c = 2e8, 0.9
+    k = np.zeros((12, 12))
+    for b in range(2):
+        k[6 * b:6 * b + 6, 6 * b:6 * b + 6] = np.diag([s, s, s, 5e4, 5e4, 5e4])
+    for i in range(3):
+        k[i, 6 + i] = k[6 + i, i] = -c * s
+    plant = make_plant(_station(k))
+    for box_id in "AB":
+        _request_pressure(plant, box_id, Pressure.HIGH)
+    _steps(plant, 50)
+    _command(plant, "A", [0.1 * STROKE_M, 0.1 * STROKE_M, 0, 0, 0, 0])
+    _steps(plant, 1500)
+    b = plant.boxes["B"]
+    assert np.isfinite(b.loads).all() and 100.0 < np.abs(b.loads).max() < 5e3
+    np.testing.assert_allclose(b.loads, _loads_in_station(plant)["B"], rtol=1e-9)
+    for box in plant.boxes.values():
+        assert max(abs(v) for v in box.actuators.velocities_m_s) < 1e-9
+
+
 def test_a_detached_box_is_held_at_its_zero_and_carries_nothing_until_attached(make_plant):
     k = _stiffness()
     plant = make_plant(_station(k, b_attached=False))

@@ -57,6 +57,9 @@ def test_the_frames_turn_motions_and_loads():
     assert _relative(loads["A"], k[:6, 7] * 1e-3) < 1e-9
     assert _relative(loads["B"], t_b.T @ (k[6:, 7] * 1e-3)) < 1e-9
     # The block the hydraulics see, in B's frame: x and y swapped (y sign-turned).
+    t = np.zeros((12, 12))
+    t[:6, :6], t[6:, 6:] = np.eye(6), t_b
+    np.testing.assert_allclose(specimen.elastic_stiffness_matrix(), t.T @ k @ t)
     block = specimen.elastic_stiffness("B")
     assert block[0, 0] == pytest.approx(k[7, 7]) and block[1, 1] == pytest.approx(k[6, 6])
     np.testing.assert_allclose(block, t_b.T @ k[6:, 6:] @ t_b)
@@ -146,7 +149,12 @@ def test_the_linear_column_condenses_to_one_column_of_both_lengths():
     condensed = k[:6, :6] - k[:6, 6:] @ np.linalg.solve(k[6:, 6:], k[6:, :6])
     np.testing.assert_allclose(condensed, LinearBeamColumn(L=LOWER_L + UPPER_L).elastic_stiffness(),
                                rtol=1e-7, atol=1e-6)
-    # The hydraulics' blocks are the diagonal blocks, each in its box's frame.
+    # The elastic matrix (each box's rows and columns in its frame) and the
+    # hydraulics' blocks, its diagonal ones.
+    t = np.zeros((12, 12))
+    t[:6, :6], t[6:, 6:] = specimen.frames["A"].transform, specimen.frames["B"].transform
+    np.testing.assert_allclose(specimen.elastic_stiffness_matrix(), t.T @ k @ t,
+                               rtol=1e-7, atol=1e-6 * np.abs(k).max())
     for box_id, block in (("A", k[:6, :6]), ("B", k[6:, 6:])):
         t = specimen.frames[box_id].transform
         np.testing.assert_allclose(specimen.elastic_stiffness(box_id), t.T @ block @ t,
