@@ -26,8 +26,10 @@ from outside, the hydraulics take the coupled specimen's block at this box as
 the specimen's stiffness) and runs every tick in two phases,
 :meth:`SimulatedBox.advance_motion` (actuators and pose) on every box, then
 :meth:`SimulatedBox.apply_loads` with what the specimen answers to every box's
-:meth:`SimulatedBox.relative_pose`. :meth:`SimulatedBox.advance` is the two
-phases with the box's own specimen.
+:meth:`SimulatedBox.relative_pose`; its motion phase is
+:meth:`SimulatedBox.advance_actuators` several times a tick, the boxes in
+lockstep, then :meth:`SimulatedBox.follow_actuators`.
+:meth:`SimulatedBox.advance` is the two phases with the box's own specimen.
 
 For fault-injection tests a transducer can be made to read NaN, +Inf or to
 freeze at its present reading (:meth:`SimulatedBox.inject_sensor_fault`), and

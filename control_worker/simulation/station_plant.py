@@ -28,7 +28,7 @@ the attachment, fault injection, the commands); then:
   blockwise, symmetrised, refreshed with the boxes' dynamics and at every
   attachment; a detached box's rows and columns zero). Advanced one after the
   other a tick at a time instead, two boxes coupled by 15 kN/mm ring up and
-  diverge within a second.
+  diverge in 1.3 s, by 30 kN/mm in 0.3 s.
 
 then the readings of every box are published, the truth recorded in every link
 (``plant_link.read_truth``). It catches up after a stall as the one-box plant
@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def spawn_station(station_path: str, links: dict[str, str], epoch_ns: int, rate_hz: float,
-                  timeout_s: float = 20.0) -> int:
+                  timeout_s: float = 30.0) -> int:
     """Start a detached station plant (its own session: it outlives the workers);
     wait until every link is ready; its pid. ``plant_process.stop(link)`` on any
     of the links stops it."""

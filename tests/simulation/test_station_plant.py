@@ -327,6 +327,14 @@ def test_a_live_plant_behind_a_link_is_refused_and_nothing_is_left_behind():
 
 
 # ---- in its own process --------------------------------------------------------------------
+def _wait_for_tick(link: str, tick: int, timeout_s: float = 60.0) -> None:
+    """Until the plant behind ``link`` has stepped station tick ``tick`` (plant time, not the wall's)."""
+    deadline = time.monotonic() + timeout_s
+    while read_truth(link)["tick"] < tick:
+        assert time.monotonic() < deadline, f"the plant did not reach tick {tick}"
+        time.sleep(0.01)
+
+
 def _mean_reading(daq: PlantDaq, n: int = 200) -> tuple[np.ndarray, np.ndarray]:
     """Strokes and load cells averaged over ``n`` samples, 2 ms apart."""
     strokes, forces = [], []
@@ -345,20 +353,19 @@ def test_the_station_plant_process_couples_its_boxes(tmp_path):
     path.write_text(config.model_dump_json())
     links = _links("A", "B")
     epoch = time.perf_counter_ns() - 5 * 10**9              # the station's epoch 5 s ago: tick ~5000
-    pid = spawn_station(str(path), links, epoch, RATE_HZ)
+    pid = spawn_station(str(path), links, epoch, RATE_HZ, timeout_s=120.0)   # a loaded machine starts slowly
     daqs = {}
     try:
         daqs = {i: PlantDaq(links[i]) for i in "AB"}
         for daq in daqs.values():
             daq.set_pressure(Pressure.HIGH, timeout_s=2.0)
-        time.sleep(0.3)                                      # quiet, then the stroke
+        _wait_for_tick(links["A"], read_truth(links["A"])["tick"] + 100)   # quiet, then the stroke
         before = read_truth(links["A"])["tick"]
         daqs["A"].write_commands([STROKE_M, STROKE_M, 0, 0, 0, 0])
         after = read_truth(links["A"])["tick"]
-        time.sleep(1.0)
+        _wait_for_tick(links["A"], after + 1000)                            # settled
         truth = read_truth(links["A"])
         assert before <= truth["motion_started_at"] <= after + 1
-        assert truth["tick"] >= truth["motion_started_at"] + 500     # the plant kept ticking
         assert read_truth(links["B"])["motion_started_at"] is None
         # The plant's step counts the station's ticks, from the epoch, never ahead of them.
         assert 5000 <= read_truth(links["A"])["tick"] <= (time.perf_counter_ns() - epoch) // 10**6 + 1
