@@ -275,6 +275,15 @@ def test_a_cancel_before_the_start_tick_ends_the_step_as_ended_early(station):
     assert after["phase"] == "idle" and after["steps"] == 0
     np.testing.assert_allclose(after["command"], before, atol=2e-5)     # held where it was: it never ramped
 
+    # A station hold before the start tick (box B's raise, written here as its worker would).
+    start_tick = link.tick_now() + int(3 * RATE_HZ)
+    a_client.call("step", target=[0.002, 0, 0, 0, 0, 0], settings=SHORT, start_tick=start_tick)
+    link.raise_hold("B", "e-stop", link.tick_now())
+    record = a_events.wait("step", 10.0)["record"]
+    assert record["ended_early"] == "station hold: box B e-stop"
+    assert (record["start_tick"], record["ramp_started_tick"]) == (start_tick, None)
+    assert status(a_client)["phase"] == "fault"
+
 
 # ---- in process: a worker's refusals that need no real time ----------------------------------------
 def test_start_tick_is_refused_outside_a_station_and_on_the_virtual_clock(tmp_path):
