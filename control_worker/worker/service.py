@@ -467,18 +467,17 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
         return {"stopping": True}
 
     def close(self) -> None:
-        """Stop the journal writer, close the channel, unlink shared memory; the safety
-        state is marked as left by a clean shutdown (its latches stay)."""
+        """Stop the journal writer, close the channel, unlink shared memory, leave the
+        station; the safety state is marked as left by a clean shutdown (its latches stay)."""
         self.safety.close(self.runner)
-        if self.safety.station is not None:
-            self.safety.station.leave()
-            self.safety.station = None
         self._journaler.stop()
         self._journaler.join(timeout=5)
         self.channel.close()
         self.journal.close()
         self.shm.close()
-        if self.station_link is not None:
+        if self.station_link is not None:     # after the channel: no e-stop raises on it any more
+            self.safety.station.leave()
+            self.safety.station = None
             self.station_link.close()
 
     @property
