@@ -15,8 +15,8 @@ import pytest
 
 from control_worker.geometry import preset
 from control_worker.hardware.daq import Pressure
-from control_worker.hardware.plant_link import (ATTACH_REQUEST, ATTACHED_AT, CODES, PlantDaq, read_truth,
-                                                write_locked)
+from control_worker.hardware.plant_link import (ATTACH_REQUEST, ATTACHED_AT, CODES, COMMANDS_CHANGED_AT,
+                                                MOTION_STARTED_AT, PlantDaq, read_truth, write_locked)
 from control_worker.kinematics import Kinematics
 from control_worker.processes import pid_alive
 from control_worker.simulation import plant_process
@@ -221,15 +221,15 @@ def test_the_truth_marks_motion_starts_changes_and_pressure_off(make_plant):
         _command(plant, "A", [STROKE_M * (n + 1) / 50] * 2 + [0.0] * 4)
         plant.step()
     ramp_start = start + 31
-    assert (values[53], values[54]) == (ramp_start, plant.tick)
+    assert (values[MOTION_STARTED_AT], values[COMMANDS_CHANGED_AT]) == (ramp_start, plant.tick)
     _steps(plant, 10)
     _command(plant, "A", [0.5 * STROKE_M] * 2 + [0.0] * 4)  # after 10 quiet ticks: no new start
     plant.step()
-    assert (values[53], values[54]) == (ramp_start, plant.tick)
+    assert (values[MOTION_STARTED_AT], values[COMMANDS_CHANGED_AT]) == (ramp_start, plant.tick)
     _steps(plant, 20)
     _command(plant, "A", [0.0] * 6)                          # after 20: a new start
     plant.step()
-    assert values[53] == values[54] == plant.tick
+    assert values[MOTION_STARTED_AT] == values[COMMANDS_CHANGED_AT] == plant.tick
     plant.linked["A"].values[17] += 1                        # A's e-stop
     plant.step()
     truth_a, truth_b = (read_truth(plant.link_names[i]) for i in "AB")
@@ -243,7 +243,7 @@ def test_the_truth_marks_motion_starts_changes_and_pressure_off(make_plant):
     assert read_truth(plant.link_names["B"])["pressure_off_at"] == plant.tick
 
 
-def test_the_one_box_plant_keeps_the_same_truth(tmp_path):
+def test_the_one_box_plant_keeps_the_same_truth():
     name = _links("A")["A"]
     shm, values = create_link(name)
     plant = Plant(SimulatedBox(_worker().hardware), values, RATE_HZ)
