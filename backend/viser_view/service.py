@@ -44,7 +44,7 @@ from backend.viser_view.client_display import ClientDisplay
 from backend.viser_view.gate import Gate, guarding
 from backend.viser_view.message_filter import Control
 from backend.viser_view.scene import RigLayout, RigPose, RigScene
-from backend.viser_view.station_scene import (StationLayout, StationPose, StationScene, draws_station,
+from backend.viser_view.station_scene import (Freshness, StationLayout, StationPose, StationScene, draws_station,
                                               station_snapshots)
 from control_worker.worker.config import WorkerConfig
 
@@ -89,6 +89,7 @@ class ViserView:
         self.config = config
         self.status = status
         self.station = station
+        self.freshness = Freshness()                # a station box's snapshot left unchanged: missing
         self.period_s = 1.0 / update_rate_hz
         self.gate = Gate(max_viewers)
         self.refused: Counter[str] = Counter()      # browser messages the relays dropped, by reason
@@ -210,7 +211,7 @@ class ViserView:
     def _snapshot(self) -> dict | None:
         """The latest telemetry: the one box's snapshot (or None), or a station's per box."""
         station = self._drawn_station()
-        return self.status() if station is None else station_snapshots(station)
+        return self.status() if station is None else self.freshness.live(station_snapshots(station))
 
     def rebuild_if_changed(self) -> bool:
         """Build the scene again if a box, its control point or specimen, a placement or

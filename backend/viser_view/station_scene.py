@@ -9,7 +9,9 @@ position and rotation (:class:`~control_worker.station.frame.Frame`), so the
 frame node sits at p − R·v0 turned by R and every node under it keeps its
 one-box pose. Each box's telemetry moves its own nodes only; its label (its
 id) sits above it and says when its telemetry is missing, the box then drawn
-grey where it was.
+grey where it was: no hub or nothing read yet, or a snapshot left unchanged
+for :data:`STALE_S` (the hub replaces it at every read, 100 a second, while the
+box's worker publishes; :class:`Freshness`).
 
 The specimen, by the station's ``specimen``:
 
@@ -32,6 +34,8 @@ box's does for each box, plus the specimen's poses.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 from itertools import combinations
@@ -49,6 +53,11 @@ from control_worker.station.frame import Frame
 
 _LABEL = "specimen: lateral ×{factor:g}"
 _LINK_LABEL = "specimen: motions ×{factor:g}"
+BOX_LABEL_SCALE = 1.5           # a box's id, larger than its actuators' names
+# A box's snapshot the hub has not replaced for this long is no telemetry: the hub reads
+# every 10 ms while the worker's segment is alive, and stops replacing it once the
+# worker is gone (a second of writer timeout, then re-attaching fails).
+STALE_S = 3.0
 
 
 def draws_station(station) -> bool:
@@ -61,6 +70,35 @@ def station_snapshots(station) -> dict[str, dict | None]:
     """Each box's latest telemetry snapshot, None where it has none (no hub, nothing read)."""
     return {box_id: None if box.telemetry is None else box.telemetry.latest
             for box_id, box in station.boxes.items()}
+
+
+class Freshness:
+    """Which boxes' snapshots are live: one the hub has left in place for :data:`STALE_S`
+    counts as missing (its worker stopped publishing).
+
+    Parameters
+    ----------
+    clock : callable
+        Monotonic seconds.
+    """
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic):
+        self.clock = clock
+        self._seen: dict[str, tuple[dict, float]] = {}     # box id -> (its snapshot, when first seen)
+
+    def live(self, snapshots: dict[str, dict | None]) -> dict[str, dict | None]:
+        """``snapshots`` with the stale ones None."""
+        now, live = self.clock(), {}
+        for box_id, snapshot in snapshots.items():
+            seen = self._seen.get(box_id)
+            if snapshot is None:
+                self._seen.pop(box_id, None)
+            elif seen is None or seen[0] is not snapshot:
+                self._seen[box_id] = (snapshot, now)
+            elif now - seen[1] >= STALE_S:
+                snapshot = None
+            live[box_id] = snapshot
+        return live
 
 
 @dataclass(frozen=True)
@@ -308,7 +346,8 @@ class StationScene:
                                                            wxyz=tuple(wxyz))
             self.boxes[box.box_id].build()
             self.labels[box.box_id] = self.scene.add_label(f"{box.node}/label", box.box_id, position=box.label_m,
-                                                           anchor="bottom-center")
+                                                           anchor="bottom-center",
+                                                           font_screen_scale=BOX_LABEL_SCALE)
         spec = self.layout.specimen
         if isinstance(spec, ColumnLayout):
             size = self.layout.by_id[spec.top].layout.size_m

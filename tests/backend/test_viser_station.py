@@ -17,6 +17,7 @@ from viser import transforms
 
 from backend.core.config import Settings
 from backend.runtime.station import Station
+from backend.viser_view import station_scene
 from backend.viser_view.placement import platform_transform
 from backend.viser_view.scene import MISSING, RigScene
 from backend.viser_view.service import ViserView
@@ -33,14 +34,30 @@ B_PLACEMENT = {"position_m": [1.5, 0.0, 0.0], "rotation_rad": [0.0, 0.0, 1.5708]
 PIER_M = segment_length_m("rc-pier", {})
 
 
+class _Hub:
+    """A telemetry hub's stand-in: ``latest`` is a new snapshot at every read (the hub's
+    reads replace it 100 times a second) of what the test set, None once set None."""
+
+    def __init__(self):
+        self.snapshot: dict | None = _snapshot(np.zeros(6))
+
+    @property
+    def latest(self) -> dict | None:
+        return None if self.snapshot is None else dict(self.snapshot)
+
+    @latest.setter
+    def latest(self, snapshot: dict | None) -> None:
+        self.snapshot = snapshot
+
+
 def _station(tmp_path, boxes, specimen=None) -> Station:
     """A running station's stand-in: the real Station, box A's objects in a made-up application
-    state, each box's telemetry a hub whose ``latest`` the test sets."""
+    state, each box's telemetry a stand-in hub."""
     config = StationConfig.model_validate({"name": "two", "boxes": boxes, "specimen": specimen})
     state = types.SimpleNamespace(worker_config=config.box("A").worker, telemetry=None)
     station = Station(config, Settings(data_dir=tmp_path), state)
     for box in station.boxes.values():
-        box.telemetry = types.SimpleNamespace(latest=_snapshot(np.zeros(6)))
+        box.telemetry = _Hub()
     return station
 
 
@@ -146,6 +163,26 @@ def test_a_box_without_telemetry_is_greyed_where_it_was_and_comes_back(two_boxes
     station.box("B").telemetry.latest = _snapshot(np.zeros(6))
     view.refresh()
     assert b.plate.color != MISSING and b.target.visible and view.scene.labels["B"].text == "B"
+
+
+def test_a_box_whose_snapshot_is_no_longer_replaced_is_greyed(two_boxes, monkeypatch):
+    """A worker gone: its hub keeps its last snapshot and stops replacing it."""
+    station, view = two_boxes
+    now = [1000.0]
+    monkeypatch.setattr(view.freshness, "clock", lambda: now[0])
+    stopped = types.SimpleNamespace(latest=_snapshot([0.001, 0, 0, 0, 0, 0]))
+    station.box("B").telemetry = stopped
+    view.refresh()
+    now[0] += station_scene.STALE_S - 0.1
+    view.refresh()
+    assert view.scene.boxes["B"].present
+    now[0] += 0.2
+    view.refresh()
+    assert not view.scene.boxes["B"].present and view.scene.labels["B"].text == "B: no telemetry"
+    assert view.scene.boxes["A"].present                       # A's hub replaces its snapshot
+    stopped.latest = _snapshot([0.001, 0, 0, 0, 0, 0])          # B's worker back
+    view.refresh()
+    assert view.scene.boxes["B"].present
 
 
 def test_a_box_whose_telemetry_is_missing_has_grey_barrels(two_boxes):
