@@ -65,6 +65,23 @@ def test_the_frames_turn_motions_and_loads():
     np.testing.assert_allclose(block, t_b.T @ k[6:, 6:] @ t_b)
 
 
+def test_three_boxes_share_one_matrix():
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(18, 18))
+    k = a @ a.T * 1e5 + 1e6 * np.eye(18)
+    k = (k + k.T) / 2
+    placement_c = Placement(position_m=(0.0, 0.9, 0.0), rotation_rad=(0.0, 0.0, -QUARTER_TURN))
+    config = StationConfig(boxes=[StationBox(id="A"), StationBox(id="B", placement=B_TURNED),
+                                  StationBox(id="C", placement=placement_c)],
+                           specimen=StiffnessMatrixSpecimen(kind="stiffness-matrix", stiffness=k.tolist()))
+    specimen = make_station_specimen(config)
+    u_b = np.array([0.5e-3, 0.2e-3, -0.1e-3, 1e-3, 0.0, -2e-3])
+    loads = specimen.respond({"A": None, "B": u_b, "C": np.zeros(6)})
+    u_station = Frame(B_TURNED).motion_to_station(u_b)
+    assert _relative(loads["A"], k[:6, 6:12] @ u_station) < 1e-9
+    assert _relative(loads["C"], Frame(placement_c).motion_to_box(k[12:, 6:12] @ u_station)) < 1e-9
+
+
 def test_bad_motions_are_refused():
     specimen = make_station_specimen(_stiffness_station(_two_box_stiffness()))
     with pytest.raises(ValueError, match="no relative pose for box 'B'"):
