@@ -9,8 +9,12 @@ holds, from its plant link directly.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+import subprocess
+import sys
+import time
 import uuid
 from pathlib import Path
 
@@ -29,7 +33,7 @@ from worker_harness import (
     virtual_worker,
 )
 
-from control_worker.station.link import StationLink
+from control_worker.station.link import Hold, StationLink, StationLinkError
 from control_worker.worker.config import WorkerConfig
 from control_worker.worker.errors import CommandError
 from control_worker.worker.service import Worker
@@ -283,6 +287,87 @@ def test_a_cancel_before_the_start_tick_ends_the_step_as_ended_early(station):
     assert record["ended_early"] == "station hold: box B e-stop"
     assert (record["start_tick"], record["ramp_started_tick"]) == (start_tick, None)
     assert status(a_client)["phase"] == "fault"
+
+
+# ---- the station block ------------------------------------------------------------------------------
+def dead_pid() -> int:
+    """The pid of a process that has exited (and been reaped)."""
+    child = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                           text=True, check=True)
+    return int(child.stdout)
+
+
+@pytest.fixture
+def block_name():
+    name = f"lbcbtest-st-{uuid.uuid4().hex[:10]}"
+    yield name
+    with contextlib.suppress(FileNotFoundError):
+        (Path("/dev/shm") / name).unlink()
+
+
+def test_a_block_in_use_is_kept_with_its_epoch_and_a_dead_one_is_reclaimed(block_name):
+    first = StationLink.create(block_name, RATE_HZ, ["A", "B"], True)
+    assert first.epoch_ns <= time.perf_counter_ns() and first.box_ids == ("A", "B")
+    first.raise_hold("B", "trip", 7)
+    again = StationLink.create(block_name, RATE_HZ, ["A", "B"], False)     # its creator (this process) lives
+    assert again.epoch_ns == first.epoch_ns and first.hold_all is False
+    assert again.hold() == Hold(1, "B", "trip", 7)
+    with pytest.raises(ValueError, match="in use at 1000 Hz"):
+        StationLink.create(block_name, 500.0, ["A", "B"], True)
+    with pytest.raises(ValueError, match="in use"):
+        StationLink.create(block_name, RATE_HZ, ["A"], True)
+    # Its creator gone, a live member keeps it (workers adopted across a backend restart).
+    first.values[2] = dead_pid()
+    first.join("A")
+    kept = StationLink.create(block_name, RATE_HZ, ["A", "B"], True)
+    assert kept.epoch_ns == first.epoch_ns and kept.hold().counter == 1
+    # Creator and members gone: reclaimed, a new epoch, no raises.
+    first.values[2] = dead_pid()
+    first.leave("A")
+    epoch = first.epoch_ns
+    for link in (first, again, kept):
+        link.close()
+    fresh = StationLink.create(block_name, RATE_HZ, ["A", "B"], True)
+    try:
+        assert fresh.epoch_ns > epoch and fresh.hold() == Hold(0, None, None, None)
+    finally:
+        fresh.close()
+
+
+def test_the_block_outlives_the_process_that_created_it(block_name):
+    """No resource tracker unlinks it behind the workers when the backend exits."""
+    code = ("import sys; from control_worker.station.link import StationLink; "
+            "StationLink.create(sys.argv[1], 1000.0, ['A', 'B'], True)")
+    subprocess.run([sys.executable, "-c", code, block_name], cwd=Path(__file__).resolve().parents[2], check=True,
+                   capture_output=True, timeout=60)
+    assert (Path("/dev/shm") / block_name).exists()
+    link = StationLink.attach(block_name)
+    try:
+        assert link.box_ids == ("A", "B") and not link.in_use
+    finally:
+        link.close()
+
+
+def test_bad_requests_of_the_block_are_refused(block_name):
+    with pytest.raises(StationLinkError, match="no station block"):
+        StationLink.attach(block_name)
+    for boxes in ([], ["A", "A"], ["D"], ["A", "B", "C", "A"]):
+        with pytest.raises(ValueError, match="one to three distinct boxes"):
+            StationLink.create(block_name, RATE_HZ, boxes, True)
+    link = StationLink.create(block_name, RATE_HZ, ["A", "B"], True)
+    try:
+        with pytest.raises(ValueError, match="unknown kind"):
+            link.raise_hold("A", "smoke", 1)
+        with pytest.raises(ValueError, match="hold_all is true or false"):
+            link.hold_all = 1
+        with pytest.raises(ValueError, match="not in station"):
+            link.member("C")
+        link.join("A", pid=os.getppid())
+        with pytest.raises(ValueError, match="already has a live worker"):
+            link.member("A")
+        assert link.hold() == Hold(0, None, None, None) and link.hold_all is True
+    finally:
+        link.close()
 
 
 # ---- in process: a worker's refusals that need no real time ----------------------------------------
