@@ -51,9 +51,14 @@ test: install
 # (make test runs 10,000 on seed 0). About 3.5 ms a command on one core: ~12 min as set.
 FUZZ_COMMANDS ?= 25000
 FUZZ_SEEDS ?= 100,101,102,103,104,105,106,107
+# The station's fuzzer (two boxes of one station, tests/control_worker/station_fuzzer.py):
+# make test runs 3,000 commands on seed 0; about twice a box's cost per command.
+STATION_FUZZ_COMMANDS ?= 10000
 fuzz: install
 	LBCB_OM_FUZZ_COMMANDS=$(FUZZ_COMMANDS) LBCB_OM_FUZZ_SEEDS=$(FUZZ_SEEDS) \
-	    $(BIN)/python -m pytest -q tests/control_worker/test_safety_fuzz.py -k no_command_sequence
+	LBCB_OM_STATION_FUZZ_COMMANDS=$(STATION_FUZZ_COMMANDS) \
+	    $(BIN)/python -m pytest -q tests/control_worker/test_safety_fuzz.py tests/control_worker/test_station_fuzz.py \
+	    -k no_command_sequence
 
 bench: install
 	$(BIN)/lbcb-om bench

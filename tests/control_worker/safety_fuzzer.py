@@ -153,10 +153,11 @@ def worker_config(tmp: Path | None = None) -> dict:
 class Rig:
     """A worker and its lockstep plant, and the invariants' bookkeeping."""
 
-    def __init__(self, tmp: Path, config: dict):
+    def __init__(self, tmp: Path, config: dict, station: tuple[str, str] | None = None):
         from control_worker.worker.service import Worker
 
         self._worker_class = Worker
+        self.station = station          # (the station block, this box's id): a box of a station
         self.tmp = tmp
         self.config = WorkerConfig.model_validate(config)
         self.tag = uuid.uuid4().hex[:10]
@@ -196,7 +197,8 @@ class Rig:
         daq = LockstepPlantDaq(self.link, self.plant, self.check_plant,
                                lambda inside: setattr(self, "in_pressure_request", inside))
         self.worker = self._worker_class(self.config, str(self.tmp / f"w{self.tag}.sock"), f"lbcbfz-{self.tag}-s",
-                                         self.tmp / "journal", clock="virtual", daq=daq)
+                                         self.tmp / "journal", clock="virtual", daq=daq,
+                                         **({} if self.station is None else {"station": self.station}))
         on_connect = getattr(self.worker, "_on_connect", None)
         for client in self.clients:
             if on_connect is not None:
