@@ -30,8 +30,9 @@ Decimation (:func:`query` with more rows in the window than ``max_points``):
   last sample time); a bucket with one row gives that row. Every peak survives,
   which a plot needs; the rows are envelopes, not samples. NaNs are ignored.
 - ``"stride"``: every k-th row, k = ⌈(rows in the chunks touched) / max_points⌉
-  (of every box's chunks, for boxes joined: their rows may not all meet); the
-  rows are real samples, peaks between them are lost.
+  (for boxes joined, when their chunks hold more rows than ``max_points``, the
+  joined rows are counted first, in a pass of their own); the rows are real
+  samples, peaks between them are lost.
 
 Both read one chunk at a time, so memory stays bounded for any window.
 """
@@ -42,7 +43,7 @@ import csv
 import io
 import math
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -256,14 +257,16 @@ def sampled_boxes(session: Session, run_id: int) -> list[str]:
 @dataclass
 class _Source:
     """A window's columns, its rows as blocks in time order (each the rows of a chunk in the
-    window, or of joined boxes' chunks), how many rows its chunks hold at most, and the time
-    span they cover in it (``lo``..``hi``; None without rows)."""
+    window, or of joined boxes' chunks), how many rows its chunks hold at most, the time
+    span they cover in it (``lo``..``hi``; None without rows), and for joined boxes how to
+    count the joined rows (a pass of their own)."""
 
     columns: list[str]
     blocks: Iterator[np.ndarray]
     count: int
     lo: float | None = None
     hi: float | None = None
+    recount: Callable[[], int] | None = None
 
 
 def _check_query(max_points: int, method: str, t_from: float, t_to: float) -> None:
@@ -284,9 +287,13 @@ def _source(session: Session, run_id: int, t_from: float, t_to: float, box: str 
     columns = [TIME_COLUMN] + [f"{b}.{c}" for b, source in zip(boxes, sources, strict=True)
                                for c in source.columns[1:]]
     spans = [s for s in sources if s.lo is not None]
+
+    def recount() -> int:
+        again = [_box_source(session, run_id, b, t_from, t_to) for b in boxes]
+        return sum(len(rows) for rows in _joined([s.blocks for s in again], [len(s.columns) for s in again]))
     return _Source(columns, _joined([s.blocks for s in sources], [len(s.columns) for s in sources]),
                    sum(s.count for s in sources), min((s.lo for s in spans), default=None),
-                   max((s.hi for s in spans), default=None))
+                   max((s.hi for s in spans), default=None), recount)
 
 
 def _box_source(session: Session, run_id: int, box: str, t_from: float, t_to: float) -> _Source:
@@ -362,7 +369,14 @@ def _join(buffers: list[np.ndarray], before: float) -> tuple[np.ndarray, list[np
 
 
 def _stride(source: _Source, max_points: int, method: str) -> int:
-    return math.ceil(source.count / max_points) if method == "stride" else 1
+    """k of the ``stride`` method (1 for ``minmax``): the joined rows counted when the
+    chunks' rows are more than ``max_points``."""
+    if method != "stride":
+        return 1
+    stride = math.ceil(source.count / max_points)
+    if stride > 1 and source.recount is not None:
+        stride = max(1, math.ceil(source.recount() / max_points))
+    return stride
 
 
 def _strided(blocks: Iterable[np.ndarray], stride: int) -> Iterator[np.ndarray]:

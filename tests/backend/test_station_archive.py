@@ -261,6 +261,19 @@ def test_a_box_is_queried_as_a_one_box_run_and_the_boxes_together_on_one_time_ax
     assert np.nanmax(peaks.rows[:, 3]) == pytest.approx(b[:, 1].max(), abs=1e-6)   # the envelope keeps B's peak
 
 
+def test_boxes_joined_are_strided_by_their_joined_rows(station):
+    session, run = station
+    for box in ("A", "B"):
+        _append(session, run, box, np.arange(0, 200), ["time", "x"], 30)
+    every = samples.query(session, run.id, -math.inf, math.inf, max_points=250, method="stride")
+    assert every.rows.shape == (200, 3) and every.decimation == "none"      # 400 rows stored, 200 instants
+    halved = samples.query(session, run.id, -math.inf, math.inf, max_points=150, method="stride")
+    assert halved.decimation == "stride" and halved.rows[:, 0] == pytest.approx(np.arange(0, 200, 2) * TICK_S)
+    streamed = list(csv.reader(io.StringIO("".join(samples.csv_text(session, run.id, -math.inf, math.inf,
+                                                                       max_points=250)))))
+    assert len(streamed) == 201
+
+
 def test_boxes_joined_match_a_join_of_all_their_rows(station):
     session, run = station
     rng = np.random.default_rng(7)
