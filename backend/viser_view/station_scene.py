@@ -54,6 +54,7 @@ from control_worker.station.frame import Frame
 _LABEL = "specimen: lateral ×{factor:g}"
 _LINK_LABEL = "specimen: motions ×{factor:g}"
 BOX_LABEL_SCALE = 1.5           # a box's id, larger than its actuators' names
+CAMERA_EXTENT = 0.8             # measured on the two-box screenshot: the boxes fill the view
 # A box's snapshot the hub has not replaced for this long is no telemetry: the hub reads
 # every 10 ms while the worker's segment is alive, and stops replacing it once the
 # worker is gone (a second of writer timeout, then re-attaching fails).
@@ -237,8 +238,9 @@ class StationLayout:
 
     @property
     def size_m(self) -> float:
-        """The largest extent of what is drawn, m."""
-        return float(np.ptp(self._points_m(), axis=0).max())
+        """The length the camera stands back by, m: :data:`CAMERA_EXTENT` of the largest extent
+        of what is drawn (the boxes fill less of the station's extent than a box's pins fill its own)."""
+        return CAMERA_EXTENT * float(np.ptp(self._points_m(), axis=0).max())
 
     def scene_for(self, scene) -> StationScene:
         return StationScene(scene, self)
