@@ -7,6 +7,16 @@ corrector (Eqs. 2.12-2.15) commits the step with K^I = K + Σ K^I_substructure.
 A substructure that refuses or fails raises ``HybridStepFailed`` and the
 integrator commits nothing.
 
+With more than one experimental substructure, their sites step concurrently, each
+on a thread of its own (two piers on two boxes of a station take about one box's
+time a step, not two), while the numerical substructures are computed meanwhile;
+the forces are summed in the model's order once every substructure has answered.
+A site that fails does not stop the others' steps of that hybrid step: each box
+ends its own step and holds there (a failed step is never committed, and resume
+brings every box back to the last committed target, ``return_sites``); the failure
+raised says every substructure's that failed, in the model's order (a trip on one box
+of a station holds the others: each then says its step did not converge).
+
 Resume (``restore``): the integrator state comes from ``state()``; numerical
 substructures replay the predictor displacements of the committed history, so
 their hysteresis comes back exactly; experimental ones are not replayed: before
@@ -18,6 +28,7 @@ history left the box.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
@@ -167,18 +178,54 @@ class HybridSimulation:
     def _predictor_force(self, x_pred: np.ndarray, only_numerical: bool = False) -> np.ndarray:
         """r̃ at x̃ (N): the linear part's K·x̃ plus every substructure's force (Eq. 2.11)."""
         r = self._stiffness @ x_pred if self._has_stiffness else self._zero.copy()
-        for sub, idx, numerical in zip(self.substructures, self._indices, self._numerical):
-            if only_numerical and not numerical:
-                continue
-            try:
-                force = sub.restoring_force(x_pred[idx])
-            except HybridStepFailed:
-                raise
-            except Exception as error:  # a site's own error (a link lost): the step fails, the run holds
-                failure = HybridStepFailed if numerical else SiteStepFailed
-                raise failure(f"{sub.name}: {type(error).__name__}: {error}") from error
-            r[idx] += force
+        chosen = [k for k, numerical in enumerate(self._numerical) if numerical or not only_numerical]
+        forces = self._on_each(chosen, lambda sub, idx: sub.restoring_force(x_pred[idx]))
+        for k in chosen:
+            r[self._indices[k]] += forces[k]
         return r
+
+    def _on_each(self, chosen: list[int], action: Callable) -> dict:
+        """``action(substructure, its DOF indices)`` on the substructures ``chosen`` (indices in the
+        model's order), each result by index. With more than one experimental substructure among
+        them, each of those runs on a thread of its own while the others run here; every one is
+        waited for, then a failure is raised naming each that failed in the model's order
+        (``HybridStepFailed``; ``SiteStepFailed`` when every cause is at a site)."""
+        outcomes: dict = {}
+        sites = [k for k in chosen if not self._numerical[k]]
+        threads = []
+        if len(sites) > 1:
+            for k in sites:
+                thread = threading.Thread(target=lambda k=k: outcomes.__setitem__(k, self._outcome(k, action)),
+                                          name=f"hybrid-site-{self.substructures[k].name}", daemon=True)
+                thread.start()
+                threads.append(thread)
+        for k in chosen:
+            if not threads or self._numerical[k]:
+                outcomes[k] = self._outcome(k, action)
+                if isinstance(outcomes[k], HybridStepFailed):
+                    break                     # the step fails: the substructures after it are not stepped
+        for thread in threads:
+            thread.join()
+        failures = [outcomes[k] for k in chosen if isinstance(outcomes.get(k), HybridStepFailed)]
+        if len(failures) == 1:
+            raise failures[0]
+        if failures:                          # every cause said: a box's trip holds the station's others too
+            at_sites = all(isinstance(failure, SiteStepFailed) for failure in failures)
+            raise (SiteStepFailed if at_sites else HybridStepFailed)("; ".join(map(str, failures))) from failures[0]
+        return outcomes
+
+    def _outcome(self, k: int, action: Callable):
+        """``action`` on substructure ``k``: its result, or the ``HybridStepFailed`` it failed with."""
+        sub, numerical = self.substructures[k], self._numerical[k]
+        try:
+            return action(sub, self._indices[k])
+        except HybridStepFailed as failure:
+            return failure
+        except Exception as error:  # a site's own error (a link lost): the step fails, the run holds
+            failure = HybridStepFailed if numerical else SiteStepFailed
+            wrapped = failure(f"{sub.name}: {type(error).__name__}: {error}")
+            wrapped.__cause__ = error
+            return wrapped
 
     def state(self) -> dict:
         """JSON-safe: what ``restore`` needs (index; x, v, a, r and f at that step)."""
@@ -226,7 +273,8 @@ class HybridSimulation:
 
     def return_sites(self) -> None:
         """After ``restore``: each experimental substructure's box back to the target of the last
-        committed step's predictor x̃ (Eq. 2.9; zero before the first), where that step left it.
+        committed step's predictor x̃ (Eq. 2.9; zero before the first), where that step left it
+        (the sites concurrently when there are several, as in :meth:`step`).
 
         Raises
         ------
@@ -234,14 +282,8 @@ class HybridSimulation:
             A site refused the step back (beyond its step increment limits, say) or it did
             not converge; the integrator is untouched.
         """
-        for sub, idx, numerical in zip(self.substructures, self._indices, self._numerical):
-            if not numerical:
-                try:
-                    sub.return_to(self._left_at[idx])
-                except HybridStepFailed:
-                    raise
-                except Exception as error:  # a site's own error (a link lost)
-                    raise SiteStepFailed(f"{sub.name}: {type(error).__name__}: {error}") from error
+        sites = [k for k, numerical in enumerate(self._numerical) if not numerical]
+        self._on_each(sites, lambda sub, idx: sub.return_to(self._left_at[idx]))
 
     def close(self) -> None:
         """Close every substructure (experimental sites let their box go)."""

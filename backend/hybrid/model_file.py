@@ -169,9 +169,10 @@ class SimulatedSite(_Strict):
 
 
 class LocalSite(_Strict):
-    """The backend's own worker."""
+    """A box of the backend's own station: its worker (box A, the one box of a station of one, by default)."""
 
     kind: Literal["local"]
+    box: Literal["A", "B", "C"] = Field("A", description="the station's box the substructure runs on")
 
 
 class RemoteSite(_Strict):
@@ -288,7 +289,18 @@ class HybridModel(_Strict):
             unknown = [d for d in sub.dofs if d not in self.dofs]
             if unknown:
                 raise ValueError(f"substructure {sub.name!r}: unknown dofs {unknown} (model dofs: {self.dofs})")
+        self._one_substructure_per_box()
         return self
+
+    def _one_substructure_per_box(self) -> None:
+        """Two substructures on one box of the station would send it each other's targets."""
+        on_box: dict[str, str] = {}
+        for sub in self.substructures:
+            if isinstance(sub, ExperimentalSubstructureModel) and isinstance(sub.site, LocalSite):
+                if sub.site.box in on_box:
+                    raise ValueError(f"substructures {on_box[sub.site.box]!r} and {sub.name!r} both run on "
+                                     f"box {sub.site.box}: one experimental substructure per box")
+                on_box[sub.site.box] = sub.name
 
     def _check_records(self) -> None:
         steps = []
@@ -313,6 +325,11 @@ class HybridModel(_Strict):
         """The linear part's K (N/m), n×n (zeros when absent)."""
         n = len(self.dofs)
         return np.zeros((n, n)) if self.stiffness is None else np.array(self.stiffness, dtype=float)
+
+    def local_boxes(self) -> list[str]:
+        """The station's boxes the model's local sites run on, in the model's order."""
+        return [sub.site.box for sub in self.substructures
+                if isinstance(sub, ExperimentalSubstructureModel) and isinstance(sub.site, LocalSite)]
 
     def dof_indices(self, names: list[str]) -> list[int]:
         """Indices into ``dofs`` of the global DOF ``names``."""

@@ -1,4 +1,10 @@
-"""The backend's own box as a hybrid run's experimental site (``{"kind": "local"}``).
+"""The backend's own boxes as a hybrid run's experimental sites (``{"kind": "local", "box": ...}``).
+
+A local site names a box of the backend's station (``backend.runtime.station``; box A
+by default, the one box of a station of one): its steps go to that box's worker, seen
+through ``station.view`` as the application state of that box (its bridge, telemetry,
+configuration and supervisor; remote control and the step path's writer the station's).
+A box the station does not have is refused when the run is built (it does not start).
 
 A hybrid run in the backend drives its worker the way a remote coordinator's step
 does (:mod:`backend.services.remote_control`): the target is checked against the
@@ -101,8 +107,8 @@ class LocalSite:
     Parameters
     ----------
     state
-        The application's state (``app.state``: bridge, telemetry, worker configuration,
-        remote control).
+        The application's state as the site's box sees it (:func:`box_state`: its bridge,
+        telemetry, worker configuration and supervisor; the station's remote control).
     ramp_hold : dict, optional
         Ramp-hold settings of the worker's displacement steps (``RampHoldSettings``
         fields, e.g. ``{"ramp_time_s": 0.5}``); the worker's own when None. Mixed
@@ -166,17 +172,42 @@ class LocalSite:
         """Nothing to release: the box holds where the last step left it."""
 
 
+def box_state(state, box_id: str):
+    """The application state as box ``box_id`` of the station sees it (``station.view``);
+    ``state`` itself for box A of an application without a station.
+
+    Raises
+    ------
+    ValueError
+        The station has no box ``box_id`` (its message names the station's boxes).
+    """
+    station = getattr(state, "station", None)
+    if station is None:
+        if box_id != "A":
+            raise ValueError(f"no box {box_id!r} here: this backend runs one box (A)")
+        return state
+    try:
+        return station.view(state, box_id)
+    except KeyError as exc:
+        raise ValueError(exc.args[0]) from None
+
+
 def backend_site_factory(state, withdrawn: Callable[[], str | None]):
-    """The backend's ``SiteFactory`` for one hybrid run: a :class:`LocalSite` for
-    ``{"kind": "local"}`` (with the substructure's ``ramp_hold``; its mixed steps use the
-    worker's mixed-mode settings; ``withdrawn`` as above), the command line's sites for the other kinds
+    """The backend's ``SiteFactory`` for one hybrid run: a :class:`LocalSite` on the site's box
+    for ``{"kind": "local", "box": ...}`` (with the substructure's ``ramp_hold``; its mixed steps
+    use that box's mixed-mode settings; ``withdrawn`` as above; a box the station lacks is a
+    ``ValueError`` naming the substructure), the command line's sites for the other kinds
     (``backend.hybrid.simulated_site.simulated_site_factory``)."""
     others = simulated_site_factory()
 
     def factory(site, substructure):
         if site.kind != "local":
             return others(site, substructure)
+        try:
+            on_box = box_state(state, site.box)
+        except ValueError as exc:
+            raise ValueError(f"substructure {substructure.name!r}: {exc}") from None
         ramp_hold = None if substructure.ramp_hold is None else substructure.ramp_hold.model_dump(mode="json")
-        return LocalSite(state, ramp_hold, withdrawn)
+        return LocalSite(on_box, ramp_hold, withdrawn)
 
     return factory
