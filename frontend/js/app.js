@@ -220,7 +220,7 @@ async function enter(user) {
   showBanner(true);
   staleTimer = setInterval(checkStale, STALE_CHECK_MS);
   window.addEventListener("hashchange", navigate);
-  await loadStation();
+  loadStation();            // the pages follow when it turns out to have several boxes
   await navigate();
 }
 
