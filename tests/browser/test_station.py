@@ -39,8 +39,10 @@ def station_served():
         instance.start()
         instance.create_users()
         with instance.client("admin") as admin:
-            wait_until(lambda: all(b["connected"] and b["worker"] for b in admin.get("/api/station").json()["box_states"]),
-                       SETTLE_S, "every box's worker to answer")
+            def answering() -> bool:
+                return all(b["connected"] and b["worker"] for b in admin.get("/api/station").json()["box_states"])
+
+            wait_until(answering, SETTLE_S, "every box's worker to answer")
         yield instance
     finally:
         instance.stop()

@@ -54,7 +54,8 @@ export function mount(root, ctx) {
   function showFacts(overview) {
     const { facts } = built;
     const me = ctx.session.user?.username;
-    facts.name.lastChild.textContent = `${overview.name} · ${overview.boxes.length} box${overview.boxes.length > 1 ? "es" : ""}`;
+    const count = overview.boxes.length;
+    facts.name.lastChild.textContent = `${overview.name} · ${count} box${count > 1 ? "es" : ""}`;
     facts.holder.lastChild.textContent = overview.holder === null ? "nobody"
       : overview.holder === me ? `you (${me})` : overview.holder;
     facts.clock.lastChild.textContent = overview.clock;

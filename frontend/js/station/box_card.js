@@ -7,7 +7,7 @@ import { boxCommand } from "../core/station.js";
 import { DOF_LABELS, LOAD_LABELS, inUnits } from "../control/quantities.js";
 
 // The phases a fault or an e-stop leaves a box in (a fault reset clears them).
-export const FAULTED = new Set(["fault", "e-stop", "stopped", "watchdog-hold"]);
+const FAULTED = new Set(["fault", "e-stop", "stopped", "watchdog-hold"]);
 
 /** The units of a row of six (a pose's or a load's), e.g. "mm, deg". */
 const unitsOf = (units, kindOf) => `${units.label(kindOf(0))}, ${units.label(kindOf(3))}`;
@@ -79,7 +79,8 @@ export function boxCard(ctx, id) {
 
   function update(state) {
     const worker = state.worker;
-    fields.preset.textContent = `${state.preset ?? state.hardware}${state.hardware === "simulated" ? " (simulated)" : ""}`;
+    const simulated = state.hardware === "simulated" ? " (simulated)" : "";
+    fields.preset.textContent = `${state.preset ?? state.hardware}${simulated}`;
     showSix(six[0], [...state.placement.position_m, ...state.placement.rotation_rad]);
     const answering = worker !== null;
     fields.worker.textContent = answering ? `connected · ${state.process}`

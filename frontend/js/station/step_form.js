@@ -190,7 +190,8 @@ export function stepForm(ctx, onStepEnded) {
       h("div", { class: "ctl-scroll" }, h("table", { class: "ctl-table" },
         h("thead", {}, h("tr", {}, ["Box", "Converged", "Phase", "Start tick",
           `Held pose (${units.label("length")}, ${units.label("angle")})`,
-          `Loads (${units.label("force")}, ${units.label("moment")})`, "Load error"].map((t) => h("th", { scope: "col" }, t)))),
+          `Loads (${units.label("force")}, ${units.label("moment")})`, "Load error"]
+          .map((t) => h("th", { scope: "col" }, t)))),
         h("tbody", {}, boxes.map(([id, box]) => h("tr", { "data-testid": `station-step-result-${id}` },
           h("th", { scope: "row" }, id), h("td", {}, box.converged ? "yes" : "no"), h("td", {}, box.phase),
           h("td", {}, box.start_tick ?? "–"), h("td", {}, six(box.measured, units.poseKind)),
@@ -221,7 +222,5 @@ export function stepForm(ctx, onStepEnded) {
       rows.forEach((row) => row.cells.forEach((cell) => follow(row.id, cell, false)));
       showPlan();
     },
-    /** Refill every untouched field now (after a step, an e-stop). */
-    refill: resetToMeasured,
   };
 }
