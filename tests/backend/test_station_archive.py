@@ -373,6 +373,29 @@ def test_the_archives_of_a_station_keep_the_same_ticks_and_tag_their_box(station
 
 
 # ---- the API ---------------------------------------------------------------------------------------
+class _Archive:
+    def __init__(self):
+        self.flushed = 0
+
+    def flush(self):
+        self.flushed += 1
+        return 0
+
+
+def test_a_run_starting_or_stopping_flushes_every_boxs_archive():
+    from backend.api.routes.runs import _flush_archive
+
+    archives = {"A": _Archive(), "B": _Archive(), "C": None}       # C: a box whose archive is not up yet
+    boxes = {box: SimpleNamespace(archive=archive) for box, archive in archives.items()}
+    request = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(station=SimpleNamespace(boxes=boxes),
+                                                                        archive=archives["A"])))
+    _flush_archive(request)
+    assert (archives["A"].flushed, archives["B"].flushed) == (1, 1)
+    one_box = _Archive()
+    _flush_archive(SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(archive=one_box))))
+    assert one_box.flushed == 1
+
+
 def test_the_runs_api_filters_by_box_and_exports_every_box(tmp_path):
     with app_without_worker(tmp_path / "data") as client:
         response = client.post("/api/auth/login", json={"username": "admin", "password": ADMIN_PASSWORD})

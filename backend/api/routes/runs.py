@@ -80,10 +80,14 @@ def reopen_run(run_id: RunId, request: Request, session: SessionDep, user: Contr
 
 def _flush_archive(request: Request) -> None:
     """The continuous data up to now into the run open now, before a run starts or stops
-    (``backend.runtime.archive``); nothing without a worker's archive."""
-    archive = getattr(request.app.state, "archive", None)
-    if archive is not None:
-        archive.flush()
+    (``backend.runtime.archive``): every box's of a station; nothing without a worker's archive."""
+    state = request.app.state
+    station = getattr(state, "station", None)
+    archives = ([box.archive for box in station.boxes.values()] if station is not None
+                else [getattr(state, "archive", None)])
+    for archive in archives:
+        if archive is not None:
+            archive.flush()
 
 
 @router.get("/{run_id}", response_model=RunPublic)
