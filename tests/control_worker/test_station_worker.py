@@ -10,6 +10,7 @@ holds, from its plant link directly.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -33,6 +34,9 @@ from worker_harness import (
     virtual_worker,
 )
 
+from control_worker.hardware.plant_link import read_truth
+from control_worker.simulation.plant_process import spawn
+from control_worker.simulation.station_plant import spawn_station
 from control_worker.station.link import Hold, StationLink, StationLinkError
 from control_worker.worker.config import WorkerConfig
 from control_worker.worker.errors import CommandError
@@ -42,38 +46,45 @@ from control_worker.worker.shared_state import SharedStateReader
 pytestmark = pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="needs POSIX /dev/shm")
 
 RATE_HZ = 1000.0
+START_TIMEOUT_S = 120.0                 # a loaded 2-core machine starts a worker and its plant slowly
 CONFIG = {"heartbeat_timeout_s": 0}
 LONG_RAMP = {"ramp_time_s": 4.0, "hold_time_s": 0.3}
 SHORT = {"ramp_time_s": 0.5, "hold_time_s": 0.3}
 HOLD_BOUND_TICKS = 2                    # another box's raise to this box's last command change
 SKEW_BOUND_TICKS = 1
-START_TIMEOUT_S = 120.0                 # a loaded 2-core machine starts a worker and its plant slowly
 
 
 class StationWorker(WorkerProcess):
-    """A worker run as box ``box`` of station block ``station``."""
+    """A worker run as box ``box`` of station block ``station``; ``own_plant``: its one-box
+    plant is started first, given a loaded machine's time (the worker's own start gives a
+    plant 10 s), else the worker attaches to the plant already behind its link."""
 
-    def __init__(self, tmp_path: Path, station: str, box: str):
+    def __init__(self, tmp_path: Path, station: str, box: str, own_plant: bool = True):
         directory = tmp_path / box
         directory.mkdir()
         super().__init__(directory, CONFIG)
-        self.station, self.box = station, box
+        self.station, self.box, self.own_plant = station, box, own_plant
 
     def command_line(self) -> list[str]:
         return super().command_line() + ["--station", self.station, "--box", self.box]
+
+    def start(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        if self.own_plant and not self.plant_pids:
+            self.plant_pids.add(spawn(self.link, str(self.config_path), self.rate_hz, timeout_s=timeout_s))
+        super().start(timeout_s)
 
 
 @pytest.fixture
 def station(tmp_path):
     """A station block of boxes A and B (hold-all), and a factory of its started, pressurised
-    workers: ``(worker, client, events)``."""
+    workers (a box's, or the worker given): ``(worker, client, events)``."""
     link = StationLink.create(f"lbcbtest-st-{uuid.uuid4().hex[:10]}", RATE_HZ, ["A", "B"], True)
     made: list[StationWorker] = []
 
-    def start(box: str):
-        worker = StationWorker(tmp_path, link.name, box)
+    def start(box: str, worker: StationWorker | None = None):
+        worker = worker or StationWorker(tmp_path, link.name, box)
         made.append(worker)
-        worker.start(timeout_s=START_TIMEOUT_S)
+        worker.start()
         client = worker.connect()
         events = EventLog(client)
         safe_start(client)
@@ -107,16 +118,23 @@ def ramping(client) -> None:
     wait_status(client, lambda s: s["phase"] == "ramp", 20.0, "the ramp to run")
 
 
-def assert_held_within_bound(worker, link: StationLink, raised_tick: int) -> None:
-    """The box was moving up to the raise and its commands stopped changing within
-    ``HOLD_BOUND_TICKS`` of it; its plant holds that command."""
+def assert_held_within_bound(worker, link: StationLink, raised_tick: int) -> int:
+    """The box was moving up to the raise and held in its first or second tick from the raise's
+    (``HOLD_BOUND_TICKS``: its tick of the raise's number may have run just before the raise);
+    its plant holds that command. Returns the station tick the box held in.
+
+    Counted in the ticks the box ran: a loop stalled past a period (two workers share a core
+    here, among other tests' real-time loops) skips tick numbers, and the bound then
+    stretches by the stall, as for any tick of the box."""
     wait_until(lambda: commanded(worker, link, 10)[0][-1] > raised_tick + 300, 20.0,
                message="300 ticks after the raise published")
     ticks, commands = commanded(worker, link)
     changes = change_ticks(ticks, commands)
     assert np.any((changes >= raised_tick - 20) & (changes < raised_tick)), "the box was not ramping"
-    assert changes.max() - raised_tick <= HOLD_BOUND_TICKS, \
-        f"commands changed until tick {changes.max()}, {changes.max() - raised_tick} ticks after the raise"
+    ran = ticks[ticks >= raised_tick]
+    held_tick = int(changes.max())
+    assert held_tick in ran[:HOLD_BOUND_TICKS], \
+        f"commands changed until tick {held_tick}; the box's ticks from the raise's: {ran[:5].tolist()}"
     probe = PlantProbe(worker.link)
     try:
         held = probe.sample(0.3)["commands"]
@@ -124,6 +142,7 @@ def assert_held_within_bound(worker, link: StationLink, raised_tick: int) -> Non
         probe.close()
     assert np.ptp(held, axis=0).max() == 0.0, "the plant's command still changes"
     np.testing.assert_array_equal(held[-1], commands[-1])
+    return held_tick
 
 
 def test_an_estop_on_one_box_holds_the_other_within_two_ticks_until_reset(station):
@@ -145,7 +164,7 @@ def test_an_estop_on_one_box_holds_the_other_within_two_ticks_until_reset(statio
     # The station hold survives box B's worker killed and restarted.
     b.kill(signal.SIGKILL)
     b.drop_connections()
-    b.start(timeout_s=START_TIMEOUT_S)
+    b.start()
     b_client = b.connect()
     restarted = status(b_client)
     assert restarted["phase"] == "fault" and "station hold: box A e-stop" in restarted["fault_reason"]
@@ -287,6 +306,51 @@ def test_a_cancel_before_the_start_tick_ends_the_step_as_ended_early(station):
     assert record["ended_early"] == "station hold: box B e-stop"
     assert (record["start_tick"], record["ramp_started_tick"]) == (start_tick, None)
     assert status(a_client)["phase"] == "fault"
+
+
+@pytest.mark.timing
+def test_on_the_station_plant_the_plants_truth_shows_one_start_tick_and_the_hold(station, tmp_path):
+    """Both boxes behind one station plant (``control_worker.simulation.station_plant``, on the
+    station's ticks): its own record of each box's commands (``plant_link.read_truth``) shows
+    the two ramps starting within a tick of each other, box B's commands still from the tick
+    after its hold's, and box A's pressure off within two ticks of its e-stop. (A timing test:
+    the plant sees what the workers wrote when they wrote it, so a loop stalled on a loaded
+    machine shows.)"""
+    link, start = station
+    workers = {box: StationWorker(tmp_path, link.name, box, own_plant=False) for box in ("A", "B")}
+    document = tmp_path / "station.json"
+    document.write_text(json.dumps({"boxes": [{"id": "A"}, {"id": "B"}]}))
+    plant = spawn_station(str(document), {box: w.link for box, w in workers.items()}, link.epoch_ns, RATE_HZ,
+                          timeout_s=START_TIMEOUT_S)
+    (a, a_client, a_events), (b, b_client, b_events) = (start(box, workers[box]) for box in ("A", "B"))
+    assert {a.plant_pids.pop(), b.plant_pids.pop()} == {plant}, "the workers started plants of their own"
+    a.plant_pids.add(plant)
+
+    start_tick = link.tick_now() + int(1.5 * RATE_HZ)
+    a_client.call("step", target=[0.002, 0, 0, 0, 0, 0], settings=SHORT, start_tick=start_tick)
+    b_client.call("step", target=[0.002, 0, 0, 0, 0, 0], settings=SHORT, start_tick=start_tick)
+    # Read early: a later quiet spell and change (the convergence phase) is a motion start too.
+    wait_until(lambda: min(read_truth(w.link)["tick"] for w in (a, b)) > start_tick + 50, 20.0,
+               message="50 plant ticks into the ramps")
+    started = [read_truth(w.link)["motion_started_at"] for w in (a, b)]
+    a_events.wait("step", 30.0)
+    b_events.wait("step", 30.0)
+    assert all(start_tick <= t <= start_tick + 2 + SKEW_BOUND_TICKS for t in started), (started, start_tick)
+    assert abs(started[0] - started[1]) <= SKEW_BOUND_TICKS
+
+    b_client.call("step", target=[0.004, 0, 0, 0, 0, 0], settings=LONG_RAMP)
+    ramping(b_client)
+    a_client.call("estop")
+    hold = link.hold()
+    wait_status(b_client, lambda s: s["phase"] == "fault", 10.0, "box B to hold")
+    wait_until(lambda: read_truth(b.link)["tick"] > hold.tick + 300, 20.0, message="300 plant ticks")
+    held_tick = assert_held_within_bound(b, link, hold.tick)
+    ticks, _ = commanded(b, link)
+    after_hold = int(ticks[ticks > held_tick].min())       # box B's next tick: its hold written by then
+    truth_a, truth_b = read_truth(a.link), read_truth(b.link)
+    assert 0 <= truth_a["pressure_off_at"] - hold.tick <= HOLD_BOUND_TICKS
+    assert truth_b["commands_changed_at"] <= after_hold + 1, (truth_b, hold, held_tick, after_hold)
+    assert truth_b["pressure_off_at"] is None
 
 
 # ---- the station block ------------------------------------------------------------------------------
