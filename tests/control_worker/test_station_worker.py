@@ -35,6 +35,7 @@ from worker_harness import (
 )
 
 from control_worker.hardware.plant_link import read_truth
+from control_worker.simulation.box import SimulatedBox
 from control_worker.simulation.plant_process import spawn
 from control_worker.simulation.station_plant import spawn_station
 from control_worker.station.link import Hold, StationLink, StationLinkError
@@ -59,10 +60,10 @@ class StationWorker(WorkerProcess):
     plant is started first, given a loaded machine's time (the worker's own start gives a
     plant 10 s), else the worker attaches to the plant already behind its link."""
 
-    def __init__(self, tmp_path: Path, station: str, box: str, own_plant: bool = True):
+    def __init__(self, tmp_path: Path, station: str, box: str, own_plant: bool = True, config: dict = CONFIG):
         directory = tmp_path / box
         directory.mkdir()
-        super().__init__(directory, CONFIG)
+        super().__init__(directory, config)
         self.station, self.box, self.own_plant = station, box, own_plant
 
     def command_line(self) -> list[str]:
@@ -351,6 +352,22 @@ def test_on_the_station_plant_the_plants_truth_shows_one_start_tick_and_the_hold
     assert 0 <= truth_a["pressure_off_at"] - hold.tick <= HOLD_BOUND_TICKS
     assert truth_b["commands_changed_at"] <= after_hold + 1, (truth_b, hold, held_tick, after_hold)
     assert truth_b["pressure_off_at"] is None
+
+
+def test_a_mixed_step_starts_on_its_tick_and_its_load_target_is_checked_when_it_comes(station, tmp_path):
+    link, start = station
+    stiffness = SimulatedBox(WorkerConfig().hardware).specimen.elastic_stiffness().tolist()
+    config = {**CONFIG, "mixed_mode": {"initial_stiffness": stiffness}}
+    a, a_client, a_events = start("A", StationWorker(tmp_path, link.name, "A", config=config))
+    beyond = refused(a_client, "step", target=[0.001, 0, 1e9, 0, 0, 0], load_axes=["z"],
+                     start_tick=link.tick_now() + 2000)
+    assert beyond.code == "limit" and status(a_client)["plan"] is None
+    start_tick = link.tick_now() + int(1.5 * RATE_HZ)
+    started = a_client.call("step", target=[0.001, 0, 0, 0, 0, 0], load_axes=["z"], start_tick=start_tick)
+    assert started["started"] == "mixed" and status(a_client)["phase"] == "hold"
+    record = a_events.wait("step", 60.0)["record"]
+    assert record["kind"] == "mixed-step" and record["start_tick"] == start_tick
+    assert start_tick <= record["ramp_started_tick"] <= start_tick + SKEW_BOUND_TICKS
 
 
 # ---- the station block ------------------------------------------------------------------------------
