@@ -43,7 +43,9 @@ export function holdPolicy(ctx, onChanged) {
   button.dataset.testid = "station-hold-all-switch";
 
   function show() {
-    text.textContent = holdAll === null ? "–" : `${holdAll ? "hold all" : "each box alone"}: ${MEANING[holdAll]}`;
+    if (holdAll === null) text.textContent = "–";
+    else if (!multi) text.textContent = "one box: no other box to hold";
+    else text.textContent = `${holdAll ? "hold all" : "each box alone"}: ${MEANING[holdAll]}`;
     button.hidden = !multi;
   }
 
