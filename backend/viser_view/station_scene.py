@@ -138,11 +138,14 @@ class PlacedBox:
 
     @property
     def label_m(self) -> tuple[float, float, float]:
-        """Where its label goes in its box frame: above the middle of its pins, m."""
-        g, size = self.layout.geometry, self.layout.size_m
-        pins = np.vstack((g.base_pins_m, g.platform_pins_m))
+        """Where its label goes, in its box frame: above the middle of its pins in the station
+        (toward the station's −z, whichever way the box is turned), m."""
+        g = self.layout.geometry
+        pins = self.to_station(np.vstack((g.base_pins_m, g.platform_pins_m)))
         low, high = pins.min(axis=0), pins.max(axis=0)
-        return (float((low[0] + high[0]) / 2), float((low[1] + high[1]) / 2), float(low[2] - 0.2 * size))
+        above = np.array(((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, low[2] - 0.2 * self.layout.size_m))
+        position, _ = self.transform
+        return tuple(float(v) for v in self.frame.rotation.T @ (above - position))
 
 
 @dataclass(frozen=True)

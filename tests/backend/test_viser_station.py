@@ -122,6 +122,21 @@ def test_each_box_is_drawn_at_its_placement_and_moved_by_its_own_pose(two_boxes)
     assert view.scene.labels["B"].text == "B" and view.scene.labels["A"].text == "A"
 
 
+def test_a_turned_boxs_label_is_above_it_in_the_station(tmp_path):
+    worker = WorkerConfig(control_point_m=V0).model_dump(mode="json")
+    side = {"position_m": [0.0, 0.0, 0.0], "rotation_rad": [0.0, -1.5708, 0.0]}     # its +z along the station's −x
+    station = _station(tmp_path, [{"id": "A", "worker": worker}, {"id": "B", "worker": worker, "placement": side}])
+    view = _view(station)
+    try:
+        box = view.scene.layout.by_id["B"]
+        label, _ = _world(view.server.scene, "/B", view.scene.labels["B"])
+        pins = box.to_station(np.vstack((box.layout.geometry.base_pins_m, box.layout.geometry.platform_pins_m)))
+        assert label[2] < pins[:, 2].min()                              # above: toward the station's −z
+        assert pins[:, 0].min() < label[0] < pins[:, 0].max()
+    finally:
+        view.stop()
+
+
 def test_moving_one_box_moves_only_its_nodes(two_boxes, monkeypatch):
     station, view = two_boxes
     viewer = _Viewer(view)
