@@ -93,7 +93,9 @@ class SingleController:
     """A ``RemoteBox`` that lets one session at a time hold remote control.
 
     Both servers share one; an ``open`` while another session holds it is refused
-    before the backend is asked. Every other call is passed through.
+    before the backend is asked. Every other call is passed through (a box call with the
+    station box it addresses, ``where``: ``remote_box``). One session holds the whole
+    station: its boxes are not held one by one.
 
     Parameters
     ----------
@@ -126,17 +128,20 @@ class SingleController:
             finally:
                 self._released.notify_all()
 
-    def check(self, target, modes) -> None:
-        self.box.check(target, modes)
+    def check(self, target, modes, **where) -> None:
+        self.box.check(target, modes, **where)
 
-    def step(self, target, modes):
-        return self.box.step(target, modes)
+    def step(self, target, modes, **where):
+        return self.box.step(target, modes, **where)
 
-    def measured(self):
-        return self.box.measured()
+    def measured(self, **where):
+        return self.box.measured(**where)
 
-    def stiffness(self):
-        return self.box.stiffness()
+    def stiffness(self, **where):
+        return self.box.stiffness(**where)
 
     def hold(self, reason: str) -> None:
         self.box.hold(reason)
+
+    def boxes(self) -> list[str]:
+        return self.box.boxes()

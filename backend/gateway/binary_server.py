@@ -14,6 +14,11 @@ message pair stalls ~40 ms (DESIGN §10). A client that disconnects mid-step is
 seen within ``step_watch.STEP_WATCH_PERIOD_S`` and the box holds at once; one whose
 message cannot be carried out leaves the box holding too.
 
+A station of several boxes: the mapping's ``box`` is the box every session's steps go to
+(one element, one box); a mapping naming a box the station does not have refuses each
+session, saying so. A session holds the whole station, as a text session does (one
+remote coordinator), and a client gone or refused holds every box.
+
 The protocol has no error message, and OpenSees's and OpenFresco's clients never
 notice a closed connection (their socket read loops on it at full CPU). So a
 session that is refused (remote control off or taken, no stiffness) or ended
@@ -40,7 +45,7 @@ from backend.gateway.access import AccessPolicy
 from backend.gateway.binary_protocol import (DIE, GET_DAQ_RESPONSE, GET_MASS, HEADER_BYTES, HEADER_FORMAT,
                                              MAX_DATA_SIZE, BinarySession, SessionAborted, SessionEnded,
                                              parse_header)
-from backend.gateway.remote_box import RemoteRefused
+from backend.gateway.remote_box import FIRST_BOX, RemoteRefused, on_box
 from backend.gateway.step_watch import ClientGoneMidStep, WatchedBox
 
 log = logging.getLogger(__name__)
@@ -67,12 +72,15 @@ class BinaryServer:
         TCP port; 0 picks a free one (``port`` holds it after ``start``).
     policy : AccessPolicy, optional
         Allow-list, message size, timeouts and connection count (defaults: ``AccessPolicy()``).
+    boxes : tuple of str
+        The station's box ids (``RemoteBox.boxes()``); one box A by default.
     """
 
     def __init__(self, box, mapping, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
-                 policy: AccessPolicy | None = None):
+                 policy: AccessPolicy | None = None, boxes: tuple[str, ...] = (FIRST_BOX,)):
         self.box = box
         self.mapping = mapping
+        self.boxes = tuple(boxes)
         self.host = host
         self.port = port
         self.policy = policy or AccessPolicy()
@@ -149,10 +157,13 @@ class BinaryServer:
             conn.settimeout(self.policy.open_timeout_s)
             raw_header = _read_exactly(conn, HEADER_BYTES)
             header = self._checked_header(raw_header)
+            if self.mapping.box not in self.boxes:
+                raise SessionAborted(f"the mapping's box {self.mapping.box} is not in this station "
+                                     f"(boxes: {', '.join(self.boxes)})")
             self.box.open(client, session_id)
             opened = True
-            session = BinarySession(header, self.mapping,
-                                    WatchedBox(self.box, conn, session_id, "binary client disconnected mid-step"))
+            watched = WatchedBox(self.box, conn, session_id, "binary client disconnected mid-step")
+            session = BinarySession(header, self.mapping, on_box(watched, self.mapping.box))
             with self._lock:
                 self._connections[session_id]["session"] = session
             buffer = bytearray(header.message_bytes)

@@ -35,7 +35,8 @@ x = d₂ − d₁. A JSON file sets it (``lbcb-om serve --openfresco-map FILE``)
      "displacement_scale": 0.05,           # s_d: control point m per element m
      "force_scale": 400.0,                 # s_f: element N per control point N
      "held_loads": {"z": 5000.0},          # N or N·m at the control point
-     "force": "corrected"}                 # or "measured" (default "corrected")
+     "force": "corrected",                 # or "measured" (default "corrected")
+     "box": "A"}                           # the station's box the element drives (default A)
 """
 
 from __future__ import annotations
@@ -47,12 +48,12 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.gateway.remote_box import DOF_COUNT
+from backend.gateway.remote_box import BOX_IDS, DOF_COUNT, FIRST_BOX
 
 DOF_NAMES = ("x", "y", "z", "rx", "ry", "rz")
 #: The largest element the binary protocol maps (its size header is bounded too).
 MAX_ELEMENT_DOFS = 64
-_KEYS = {"element_dofs", "transform", "displacement_scale", "force_scale", "held_loads", "force"}
+_KEYS = {"element_dofs", "transform", "displacement_scale", "force_scale", "held_loads", "force", "box"}
 #: What a coordinator is answered: the pair at the trial (Eq. 2.11), or the measurement.
 FORCE_ANSWERS = ("corrected", "measured")
 
@@ -78,6 +79,8 @@ class Mapping:
     force : str
         ``"corrected"``: the element is answered the force at its trial and the trial
         (:func:`at_target`); ``"measured"``: the measured force and displacement.
+    box : str
+        The station's box the element's steps go to (``"A"``, ``"B"`` or ``"C"``).
     """
 
     transform: np.ndarray
@@ -85,6 +88,7 @@ class Mapping:
     force_scale: float = 1.0
     held_loads: dict[int, float] = field(default_factory=dict)
     force: str = "corrected"
+    box: str = FIRST_BOX
 
     def __post_init__(self):
         t = np.array(self.transform, dtype=float)
@@ -100,6 +104,8 @@ class Mapping:
                 raise MappingError("held_loads: a DOF name and a finite load (N, N·m) each")
         if self.force not in FORCE_ANSWERS:
             raise MappingError(f"force must be {' or '.join(map(repr, FORCE_ANSWERS))}")
+        if self.box not in BOX_IDS:
+            raise MappingError(f"box must be a station box id ({', '.join(BOX_IDS)})")
         t.setflags(write=False)
         object.__setattr__(self, "transform", t)
         object.__setattr__(self, "held_loads", dict(self.held_loads))
@@ -191,9 +197,12 @@ def mapping_from_dict(spec) -> Mapping:
     force = spec.get("force", "corrected")
     if force not in FORCE_ANSWERS:
         raise MappingError(f"force must be {' or '.join(map(repr, FORCE_ANSWERS))}")
+    box = spec.get("box", FIRST_BOX)
+    if box not in BOX_IDS:
+        raise MappingError(f"box must be a station box id ({', '.join(BOX_IDS)}), not {str(box)[:16]!r}")
     return Mapping(transform=t, held_loads={DOF_NAMES.index(name): float(v) for name, v in held.items()},
                    displacement_scale=float(scales["displacement_scale"]), force_scale=float(scales["force_scale"]),
-                   force=force)
+                   force=force, box=box)
 
 
 def condensed_stiffness(stiffness, modes) -> np.ndarray:

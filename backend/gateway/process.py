@@ -5,7 +5,8 @@ binary server (``--openfresco-port``, §7B) on ``--host`` (loopback by default),
 both in front of one ``SingleController`` over the ``BackendRemoteBox`` (the
 backend's gateway link, ``--backend-link``, with the per-start token from the
 environment variable ``LBCB_OM_GATEWAY_TOKEN``: never on the command line, which
-``ps`` shows). Every second it reports its open connections to the backend, for
+``ps`` shows). It asks the backend for the station's boxes once at its start (a
+backend that does not answer ends the start: the supervisor starts it again). Every second it reports its open connections to the backend, for
 ``/api/health``.
 It runs at ``SCHED_FIFO`` below the worker's loop and channel, else at a niceness 10 lower,
 else normally, as permitted (``backend.core.scheduling``).
@@ -97,8 +98,9 @@ async def _serve(args, token: str, policy) -> None:
     backend = BackendRemoteBox(args.backend_link, token)
     box = SingleController(backend)
     mapping = load_mapping(args.openfresco_map) if args.openfresco_map else default_mapping()
-    text = TextServer(box, policy, host=args.host, port=args.gateway_port)
-    binary = BinaryServer(box, mapping, host=args.host, port=args.openfresco_port, policy=policy)
+    boxes = tuple(await asyncio.to_thread(backend.boxes))       # the station's: a control point each
+    text = TextServer(box, policy, host=args.host, port=args.gateway_port, boxes=boxes)
+    binary = BinaryServer(box, mapping, host=args.host, port=args.openfresco_port, policy=policy, boxes=boxes)
     # A gateway that died left its session holding control in the backend: this start ends it.
     try:
         await asyncio.to_thread(backend.hold, "gateway restarted")

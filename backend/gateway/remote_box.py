@@ -11,6 +11,13 @@ control-point DOFs in SI units (m, rad, N, N·m) in the order
     stiffness()              -> 6x6 (the mixed-mode controller's Broyden Jacobian)
     hold(reason)             the box holds (idle timeout, a client gone mid-step)
     close()                  release remote control (the session this gateway opened, only that one)
+
+A station of several boxes (``backend.runtime.station``) is one ``RemoteBox``: one remote
+session holds the whole station (one coordinator), ``hold`` holds every box, and the box
+calls (``check``, ``step``, ``measured``, ``stiffness``) take the box they address as the
+keyword ``box`` (a station box id; absent: box A, the one box of a station of one).
+:func:`on_box` gives one box of it as a ``RemoteBox`` of its own; ``boxes()`` names the
+station's boxes.
 """
 
 from __future__ import annotations
@@ -76,6 +83,49 @@ class StepResult:
     averaged: bool = False
 
 
+#: A station's box ids (``control_worker.station.config.BOX_IDS``, not imported: it would bring
+#: the worker's whole configuration into the gateway process, seconds of its start).
+BOX_IDS = ("A", "B", "C")
+#: The box a ``RemoteBox``'s box calls address when they name none.
+FIRST_BOX = BOX_IDS[0]
+#: The calls of a ``RemoteBox`` that address one box of the station (they take ``box``).
+BOX_CALLS = ("check", "step", "measured", "stiffness")
+
+
+class BoxOfStation:
+    """One box of a station's ``RemoteBox``: its box calls address ``box_id``; everything else
+    (``open``, ``close``, ``hold``: the one session and the station's hold) is the station's."""
+
+    def __init__(self, station, box_id: str):
+        self.station, self.box_id = station, box_id
+
+    def check(self, target, modes) -> None:
+        self.station.check(target, modes, box=self.box_id)
+
+    def step(self, target, modes) -> StepResult:
+        return self.station.step(target, modes, box=self.box_id)
+
+    def measured(self) -> tuple[list[float], list[float]]:
+        return self.station.measured(box=self.box_id)
+
+    def stiffness(self) -> list[list[float]]:
+        return self.station.stiffness(box=self.box_id)
+
+    def __getattr__(self, attribute):
+        return getattr(self.station, attribute)
+
+
+def on_box(station, box_id: str):
+    """Box ``box_id`` of ``station`` (a ``RemoteBox``) as a ``RemoteBox`` of its own: the station
+    itself for box A (its box calls address A when they name no box), else a :class:`BoxOfStation`."""
+    return station if box_id == FIRST_BOX else BoxOfStation(station, box_id)
+
+
+def _box_args(box: str) -> dict:
+    """The link arguments that name the box a call addresses (none for box A: the one-box call)."""
+    return {} if box == FIRST_BOX else {"box": box}
+
+
 class BackendRemoteBox:
     """The real ``RemoteBox``: the backend's gateway link (``backend/runtime/gateway_link.py``,
     a Unix-domain socket, JSON lines) under the gateway's identity (its per-start token).
@@ -136,24 +186,32 @@ class BackendRemoteBox:
             log.warning("the unanswered open of session %s from %s could not be abandoned: %s",
                         session, client, exc.reason)
 
-    def check(self, target, modes) -> None:
-        self._call("check", {"target": list(map(float, target)), "modes": list(modes)})
+    def check(self, target, modes, box: str = FIRST_BOX) -> None:
+        self._call("check", {"target": list(map(float, target)), "modes": list(modes), **_box_args(box)})
 
-    def step(self, target, modes) -> StepResult:
-        answer = self._call("step", {"target": list(map(float, target)), "modes": list(modes)},
+    def step(self, target, modes, box: str = FIRST_BOX) -> StepResult:
+        answer = self._call("step", {"target": list(map(float, target)), "modes": list(modes), **_box_args(box)},
                             timeout_s=self.step_timeout_s)
         return StepResult(measured=answer["measured"], loads=answer["loads"], converged=answer["converged"],
                           stiffness=answer.get("stiffness"), averaged=bool(answer.get("averaged")))
 
-    def measured(self) -> tuple[list[float], list[float]]:
-        answer = self._call("measured", {})
+    def measured(self, box: str = FIRST_BOX) -> tuple[list[float], list[float]]:
+        answer = self._call("measured", _box_args(box))
         return answer["measured"], answer["loads"]
 
-    def stiffness(self) -> list[list[float]]:
-        return self._call("stiffness", {})["stiffness"]
+    def stiffness(self, box: str = FIRST_BOX) -> list[list[float]]:
+        return self._call("stiffness", _box_args(box))["stiffness"]
 
     def hold(self, reason: str) -> None:
+        """Every box of the station holds."""
         self._call("hold", {"reason": reason[:256]})
+
+    def boxes(self) -> list[str]:
+        """The station's box ids, in order (``["A"]`` for one box)."""
+        boxes = self._call("boxes", {})["boxes"]
+        if not isinstance(boxes, list) or not boxes or any(box not in BOX_IDS for box in boxes):
+            raise RemoteRefused(f"the backend named boxes {boxes!r}, not station box ids")
+        return boxes
 
     def close(self) -> None:
         """Release the remote control this gateway opened (that session's alone)."""

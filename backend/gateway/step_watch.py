@@ -3,7 +3,9 @@
 The box's ``step`` blocks the connection's thread until the step ends; a client that
 disconnects meanwhile must leave the box holding at once, not after the step. So the
 step runs on a thread of its own and the connection's thread looks every
-:data:`STEP_WATCH_PERIOD_S` for the client's end of file.
+:data:`STEP_WATCH_PERIOD_S` for the client's end of file. The steps of several boxes of a
+station at once (a text proposal naming several) are each watched so; the first to see the
+client gone holds the station (every box), once.
 """
 
 from __future__ import annotations
@@ -46,16 +48,19 @@ class WatchedBox:
 
     def __init__(self, box, conn: socket.socket, name: str, hold_reason: str):
         self._box, self._conn, self._name, self._hold_reason = box, conn, name, hold_reason
+        self._held = False                            # the client went and the station was held
+        self._lock = threading.Lock()
 
     def __getattr__(self, attribute):
         return getattr(self._box, attribute)
 
-    def step(self, target, modes):
+    def step(self, target, modes, **where):
+        """The box's step (``where``: the station box it addresses, ``remote_box``), watched."""
         outcome: dict = {}
 
         def run() -> None:
             try:
-                outcome["result"] = self._box.step(target, modes)
+                outcome["result"] = self._box.step(target, modes, **where)
             except BaseException as error:            # handed to the connection's thread
                 outcome["error"] = error
 
@@ -66,16 +71,24 @@ class WatchedBox:
             stepping.join(STEP_WATCH_PERIOD_S)
             if not gone and stepping.is_alive() and self._client_gone():
                 gone = True
-                log.warning("gateway: %s disconnected mid-step; the box holds", self._name)
-                try:
-                    self._box.hold(self._hold_reason)
-                except RemoteRefused as refused:
-                    log.error("gateway: could not hold the box: %s", refused.reason)
+                self._hold_once()
         if gone:
             raise ClientGoneMidStep()
         if "error" in outcome:
             raise outcome["error"]
         return outcome["result"]
+
+    def _hold_once(self) -> None:
+        """Hold the station for the client gone, unless a step of another box of it already did."""
+        with self._lock:
+            held, self._held = self._held, True
+        if held:
+            return
+        log.warning("gateway: %s disconnected mid-step; the box holds", self._name)
+        try:
+            self._box.hold(self._hold_reason)
+        except RemoteRefused as refused:
+            log.error("gateway: could not hold the box: %s", refused.reason)
 
     def _client_gone(self) -> bool:
         readable, _, _ = select.select([self._conn], [], [], 0)

@@ -21,6 +21,7 @@ import threading
 import time
 
 from backend.gateway.access import AccessPolicy
+from backend.gateway.remote_box import FIRST_BOX
 from backend.gateway.step_watch import ClientGoneMidStep, WatchedBox
 from backend.gateway.text_protocol import TextSession, nok
 
@@ -75,10 +76,15 @@ class TextServer:
         Address to listen on (loopback by default).
     port : int
         TCP port; 0 picks a free one (``port`` holds it after ``start``).
+    boxes : tuple of str
+        The station's box ids (``RemoteBox.boxes()``): the control points a session addresses
+        (``text_protocol``); one box A by default.
     """
 
-    def __init__(self, box, policy: AccessPolicy, host: str = "127.0.0.1", port: int = 6347):
+    def __init__(self, box, policy: AccessPolicy, host: str = "127.0.0.1", port: int = 6347,
+                 boxes: tuple[str, ...] = (FIRST_BOX,)):
         self.box, self.policy, self.host, self.port = box, policy, host, port
+        self.boxes = tuple(boxes)
         self._listener: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
@@ -150,7 +156,7 @@ class TextServer:
                 self._reply(conn, nok("-", f"at most {self.policy.max_connections} connections"))
             else:
                 session = TextSession(WatchedBox(self.box, conn, client, "remote client disconnected mid-step"),
-                                      client, self.policy)
+                                      client, self.policy, self.boxes)
                 self._converse(session, conn)
         except OSError as exc:
             log.info("text gateway: %s dropped (%s)", client, type(exc).__name__)

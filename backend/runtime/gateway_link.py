@@ -17,11 +17,17 @@ Wire format, JSON lines, one request at a time per connection::
     backend → gateway   {"result": {...}}  or  {"refused": "<reason>"}
 
 The calls are the gateway's ``RemoteBox`` (``backend/gateway/remote_box.py``):
-``open``, ``close``, ``check``, ``step``, ``measured``, ``stiffness``, ``hold``
-and ``sessions``, each carried out by ``backend.services.remote_control`` with
+``open``, ``close``, ``check``, ``step``, ``measured``, ``stiffness``, ``hold``,
+``sessions`` and ``boxes``, each carried out by ``backend.services.remote_control`` with
 the same checks, roles and audit as any remote command (the gateway's identity,
 the remote session and the client's address in every audit row). A refusal
-means nothing moved. A line longer than :data:`MAX_LINE_BYTES`, or one that is
+means nothing moved.
+
+A station of several boxes (``backend.runtime.station``): ``check``, ``step``,
+``measured`` and ``stiffness`` name the box they address (``"box": "B"``; absent: box A),
+carried out on that box's state (``station.view``); a box the station does not have is
+refused. ``open`` and ``close`` are the station's one remote session, ``hold`` holds every
+box, ``boxes`` answers the station's box ids. A line longer than :data:`MAX_LINE_BYTES`, or one that is
 not a JSON object, closes that connection.
 
 Remote control is never left held by a session that did not open: an ``open``
@@ -45,6 +51,8 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+from typing import Literal
 
 from pydantic import BaseModel, Field, ValidationError
 
@@ -77,7 +85,12 @@ class _Open(_Session):
     timeout_s: float = Field(gt=2 * DECISION_MARGIN_S, le=MAX_OPEN_TIMEOUT_S)
 
 
-class _Target(BaseModel):
+class _Box(BaseModel):
+    #: The station's box the call addresses.
+    box: Literal["A", "B", "C"] = "A"
+
+
+class _Target(_Box):
     target: list[float] = Field(min_length=6, max_length=6)
     modes: list[str] = Field(min_length=6, max_length=6)
 
@@ -110,26 +123,55 @@ def _undo_open(state, args: _Open, why: str) -> None:
         remote_control.undo_open(state, session, args.client, args.session, why)
 
 
+def _on_box(state, box_id: str):
+    """The application state as box ``box_id`` of the station sees it (``station.view``);
+    RemoteRefused, naming the station's boxes, when it has no such box."""
+    station = getattr(state, "station", None)
+    if station is None:
+        if box_id != "A":
+            raise RemoteRefused(f"no box {box_id!r} here: this backend runs one box (A)")
+        return state
+    try:
+        return station.view(state, box_id)
+    except KeyError as exc:
+        raise RemoteRefused(exc.args[0]) from None
+
+
 def _check(state, args: _Target) -> dict:
-    return remote_control.check_remote(state, args.target, args.modes)
+    return remote_control.check_remote(_on_box(state, args.box), args.target, args.modes)
 
 
 def _step(state, args: _Target) -> dict:
-    return remote_control.run_step(state, args.target, args.modes)
+    return remote_control.run_step(_on_box(state, args.box), args.target, args.modes)
 
 
-def _measured(state, args: _Nothing) -> dict:
-    pose, loads, stiffness = remote_control.measured(state)
+def _measured(state, args: _Box) -> dict:
+    pose, loads, stiffness = remote_control.measured(_on_box(state, args.box))
     return {"measured": pose, "loads": loads, "stiffness": stiffness}
 
 
-def _stiffness(state, args: _Nothing) -> dict:
-    return {"stiffness": remote_control.stiffness(state)}
+def _stiffness(state, args: _Box) -> dict:
+    return {"stiffness": remote_control.stiffness(_on_box(state, args.box))}
+
+
+def _box_ids(state) -> list[str]:
+    station = getattr(state, "station", None)
+    return ["A"] if station is None else list(station.ids)
 
 
 def _hold(state, args: _Hold) -> dict:
+    """Every box of the station holds (the remote session holds them all); each box's hold
+    audited, with its box named when the station has several."""
+    boxes = _box_ids(state)
     with state.sessionmaker() as session:
-        return remote_control.hold_remote(state, session, args.reason)
+        for box_id in boxes:
+            reason = args.reason if len(boxes) == 1 else f"{args.reason} (box {box_id})"
+            remote_control.hold_remote(_on_box(state, box_id), session, reason)
+    return {"holding": True}
+
+
+def _boxes(state, args: _Nothing) -> dict:
+    return {"boxes": _box_ids(state)}
 
 
 def _sessions(state, args: _Sessions) -> dict:
@@ -139,8 +181,8 @@ def _sessions(state, args: _Sessions) -> dict:
 #: call name -> (its arguments' schema, what carries it out)
 CALLS: dict[str, tuple[type[BaseModel], Callable]] = {
     "open": (_Open, _open), "close": (_Session, _close), "check": (_Target, _check), "step": (_Target, _step),
-    "measured": (_Nothing, _measured), "stiffness": (_Nothing, _stiffness), "hold": (_Hold, _hold),
-    "sessions": (_Sessions, _sessions)}
+    "measured": (_Box, _measured), "stiffness": (_Box, _stiffness), "hold": (_Hold, _hold),
+    "sessions": (_Sessions, _sessions), "boxes": (_Nothing, _boxes)}
 #: call name -> what undoes its result when the answer cannot be delivered (the gateway went away)
 UNDO: dict[str, Callable] = {"open": _undo_open}
 
