@@ -26,9 +26,9 @@ In a station (``station``, a :class:`~control_worker.station.link.StationMember`
 the authority also raises the station's hold word, once per cause, on the
 thread that latched: its own e-stop (on the reading thread, after the DAQ's
 e-stop), a limit trip that holds or stops the box, a fault. Another box's
-raise, read at the top of each tick, latches a fault here ("station hold: box
-A e-stop") when the station holds all its boxes; that latch never raises the
-word again (no ping-pong between boxes).
+raise, read at the top of each tick, holds this box and latches a fault here
+("station hold: box A e-stop") when the station holds all its boxes; that
+latch never raises the word again (no ping-pong between boxes).
 
 The write is not fsynced on the caller's thread (a process killed with
 ``kill -9`` leaves the page cache, so the file is there for its successor); a
@@ -314,19 +314,18 @@ class SafetyAuthority:
             self._raise_station("trip")
         return True
 
-    def station_hold(self, runner) -> str:
+    def station_hold(self) -> str:
         """At the top of a tick: the other boxes' raises since the last tick. When the
-        station holds all its boxes, one latches a fault here (it raises nothing) and
-        the reason is returned for the worker to hold on; "" otherwise."""
+        station holds all its boxes, the reason this box must hold now (the worker holds,
+        then latches it as a fault that raises nothing: :meth:`latch_fault` with ``raises``
+        False, the state file written after the hold); "" otherwise."""
         station = self.station
         if station is None:
             return ""
         raised = station.new_raises()
         if not raised or not station.link.hold_all:
             return ""
-        reason = "station hold: " + "; ".join(r.describe() for r in raised)
-        self.latch_fault("fault", reason, runner, raises=False)
-        return reason
+        return "station hold: " + "; ".join(r.describe() for r in raised)
 
     def _raise_station(self, kind: str) -> None:
         if self.station is not None:

@@ -274,9 +274,11 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
     def _control(self, tick_s: float) -> None:
         """The tick's control work (after the commands): any exception is a fault."""
         runner, safety = self.runner, self.safety
-        station_hold = safety.station_hold(runner)      # another box's raise: latched there
+        station_hold = safety.station_hold()            # another box's raise
         if station_hold:
-            self._abort("", station_hold)
+            # Held first, then latched: the state file's write (it may wait behind an fsync)
+            # never delays the hold's command.
+            self._abort("fault", station_hold, raises=False)
         if safety.estop_to_act_on():
             self._abort("e-stop", "emergency stop")
         if safety.station is not None:
