@@ -179,3 +179,16 @@ def test_each_box_has_its_settings(station):
     bad = {**document, "ramp_hold": {"ramp_time_s": -1}}
     assert station.put("/api/boxes/B/settings", json=bad).status_code == 422
     assert station.get("/api/boxes/B/settings").json()["ramp_hold"]["ramp_time_s"] == 1.25
+
+
+def test_a_saved_configuration_loads_into_one_box(station):
+    _ready(station)
+    document = station.get("/api/boxes/B/settings").json()
+    document["ramp_hold"]["hold_time_s"] = 0.75
+    saved = station.post("/api/configurations", json={"name": "box-b-slow-hold", "document": document})
+    assert saved.status_code == 201, saved.text
+    loaded = station.post("/api/configurations/box-b-slow-hold/load", params={"box": "B"})
+    assert loaded.status_code == 200, loaded.text
+    assert station.get("/api/boxes/B/settings").json()["ramp_hold"]["hold_time_s"] == 0.75
+    assert station.get("/api/settings").json()["ramp_hold"]["hold_time_s"] != 0.75
+    assert station.post("/api/configurations/box-b-slow-hold/load", params={"box": "D"}).status_code == 422

@@ -1,12 +1,13 @@
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Path, Query, Request, status
 
 from backend.api.deps import ControllingUser, OperatorUser, SessionDep, ViewerUser
 from backend.api.schemas import MAX_ID, ConfigurationCreate, ConfigurationExport, ConfigurationPublic
 from backend.services import configurations, worker_settings
+from backend.services.station_steps import NoSuchBox
 
 router = APIRouter(prefix="/api/configurations", tags=["configurations"])
 
@@ -69,11 +70,17 @@ def export_configuration(name: NamePath, session: SessionDep, user: ViewerUser,
 
 @router.post("/{name}/load")
 def load_configuration(name: NamePath, request: Request, session: SessionDep, user: ControllingUser,
-                       version: VersionQuery = None) -> dict:
-    """Load a saved configuration into the worker (one that changes limits or the watchdog: admins only)."""
-    state = request.app.state
+                       version: VersionQuery = None,
+                       box: Annotated[Literal["A", "B", "C"], Query(description="the station's box")] = "A") -> dict:
+    """Load a saved configuration into a box's worker (box A, the one box, by default; one that
+    changes limits or the watchdog: admins only)."""
+    try:
+        target = request.app.state.station.box(box)
+    except KeyError as exc:
+        raise NoSuchBox(str(exc.args[0])) from None
     found = configurations.get(session, name, version)
-    state.worker_config = worker_settings.load_into_worker(
-        session, state.bridge, user, state.worker_config, worker_settings.validate(found.document),
-        f"configuration {found.name} v{found.version}", state.settings.worker_config_path)
-    return state.worker_config.model_dump(mode="json")
+    where = "" if box == "A" else f" on box {box}"
+    target.worker_config = worker_settings.load_into_worker(
+        session, target.bridge, user, target.worker_config, worker_settings.validate(found.document),
+        f"configuration {found.name} v{found.version}{where}", target.paths.config_path)
+    return target.worker_config.model_dump(mode="json")
