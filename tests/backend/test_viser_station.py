@@ -215,12 +215,18 @@ def test_a_box_whose_telemetry_is_missing_has_grey_barrels(two_boxes):
 def test_a_station_of_one_box_is_drawn_as_one_box(tmp_path):
     station = _station(tmp_path, [{"id": "A", "worker": WorkerConfig(control_point_m=V0).model_dump(mode="json")}])
     view = _view(station)
+    config = WorkerConfig(control_point_m=V0)
+    alone = ViserView(0, lambda: config, lambda: _snapshot(np.zeros(6)), update_rate_hz=1.0)   # no station
+    alone.start()
     try:
         assert isinstance(view.scene, RigScene) and view.scene.prefix == ""
-        assert "/platform" in view.server.scene._handle_from_node_name
-        assert not any(name.startswith("/A") for name in view.server.scene._handle_from_node_name)
+        nodes, today = view.server.scene._handle_from_node_name, alone.server.scene._handle_from_node_name
+        assert set(nodes) == set(today) and "/platform" in nodes
+        for name, node in nodes.items():
+            np.testing.assert_array_equal(node.position, today[name].position)
     finally:
         view.stop()
+        alone.stop()
 
 
 # ---- the station's specimen -------------------------------------------------------------------------------
