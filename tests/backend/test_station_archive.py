@@ -14,12 +14,16 @@ import numpy as np
 import pytest
 from sqlalchemy import inspect, text
 
+from api_fixtures import running_app, wait_until
+from backend.core.config import Settings
 from backend.db.models import STATION_BOXES
 from backend.db.session import current_revision, downgrade, make_engine, upgrade_to_head
 from backend.runtime.archive import SampleArchive, on_stride, store_chunk
+from backend.runtime.station import install_station
 from backend.runtime.step_store import StepStore
 from backend.services import runs, samples, steps, users
 from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
+from control_worker.station.config import StationConfig
 from storage_fixtures import journal_entry, migrated, open_session
 
 
@@ -441,3 +445,49 @@ def test_the_runs_api_filters_by_box_and_exports_every_box(tmp_path):
             "A", "B", "A", "B", "A"]
         document = client.get(f"{base}/export.json", headers=admin).json()
         assert document["run"]["boxes"] == ["A", "B"] and {s["box"] for s in document["steps"]} == {"A", "B"}
+
+
+# ---- a two-box station served: its station step stored as both boxes' records --------------------
+def _box_command(api, box: str, method: str, **params):
+    response = api.post(f"/api/boxes/{box}/commands/{method}", json=params)
+    assert response.status_code == 200, f"{box} {method}: {response.status_code} {response.text}"
+    return response.json().get("result")
+
+
+def _box_ready(api, box: str) -> None:
+    """Box ``box`` balanced, at high pressure and idle (its safe start)."""
+    idle = lambda status: status["phase"] == "idle" and status["balanced"]       # noqa: E731
+    if not _box_command(api, box, "status")["balanced"]:
+        _box_command(api, box, "auto_balance")
+    wait_until(lambda: idle(_box_command(api, box, "status")), 60.0, message=f"box {box} balanced")
+    for pressure in ("low", "high"):
+        _box_command(api, box, "pressure", state=pressure)
+
+
+def test_a_served_station_steps_records_are_stored_as_both_boxes_with_their_station_step(tmp_path):
+    data_dir = tmp_path / "data"
+    install_station(Settings(data_dir=data_dir), StationConfig.model_validate(
+        {"name": "two piers", "boxes": [{"id": "A"}, {"id": "B", "placement": {"position_m": [1.5, 0, 0]}}]}))
+    with running_app(data_dir, live=True) as api:
+        wait_until(lambda: api.get("/api/health").json()["boxes"].get("B", {}).get("connected"), 60.0,
+                   message="box B's worker")
+        assert api.post("/api/control/claim").status_code == 200
+        for box in ("A", "B"):
+            _box_ready(api, box)
+        run = api.post("/api/runs", json={"specimen_name": "two piers"}).json()
+        targets = {"A": [0.001, 0, 0, 0, 0, 0], "B": [0, -0.001, 0, 0, 0, 0]}
+        response = api.post("/api/station/step", json={"targets": targets,
+                                                      "settings": {"ramp_time_s": 0.3, "hold_time_s": 0.2}})
+        assert response.status_code == 200, response.text
+        page = wait_until(lambda: (lambda p: p if p["total"] == 2 else None)(
+            api.get(f"/api/runs/{run['id']}/steps").json()), 30.0, message="both boxes' records")
+        assert page["boxes"] == ["A", "B"] and sorted(s["box"] for s in page["items"]) == ["A", "B"]
+        assert len({s["station_step"] for s in page["items"]}) == 1 and page["items"][0]["station_step"] >= 1
+        for s in page["items"]:
+            assert s["target"][:2] == pytest.approx(targets[s["box"]][:2], abs=1e-9)
+        assert api.post("/api/runs/stop", json={"exit_status": "success"}).status_code == 200   # flushes both
+        together = api.get(f"/api/runs/{run['id']}/samples", params={"max_points": 100}).json()
+        assert {"A.measured_displacement.x", "B.measured_displacement.y"} <= set(together["columns"])
+        exported = list(csv.DictReader(io.StringIO(api.get(f"/api/runs/{run['id']}/export.csv").text)))
+        assert sorted(r["Box"] for r in exported) == ["A", "B"] and len({r["Station Step"] for r in exported}) == 1
+        api.post("/api/control/release")
