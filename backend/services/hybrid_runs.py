@@ -5,7 +5,8 @@
 
 - **start** builds the coordinator (``backend.hybrid.coordinator.build_simulation``)
   with the backend's sites (:func:`backend.services.hybrid_local_site.backend_site_factory`:
-  the backend's own worker for ``{"kind": "local"}``) and steps it in a thread;
+  the worker of the station's box it names for ``{"kind": "local", "box": ...}``; a box
+  the station does not have refuses the start) and steps it in a thread;
   the stiffness each site reported for K^I is written into the saved model, so that
   a resumed run integrates with the same K^I; every committed step is stored with
   the coordinator's state in one transaction;
@@ -26,7 +27,8 @@ worker restarted, a remote station lost, the operator no longer holding control)
 leaves the run ``halted`` with the step, the substructure and the cause in words,
 the box holding: it resumes once the cause is fixed. A step that would fail again
 (a numerical substructure's model failed) or an error of the backend itself ends
-it as ``failed``. Only one run may be running or paused at a time: it holds the box.
+it as ``failed``. Only one run may be running or paused at a time: it holds the box (every
+box of a station: one coordinator at a time).
 Stopping the backend withdraws the step in progress and leaves the run
 ``interrupted``; a backend that died leaves it ``running``, which the next start
 marks ``interrupted`` (:func:`hybrid_archive.interrupt_running`).
