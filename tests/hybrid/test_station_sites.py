@@ -130,3 +130,13 @@ def test_a_box_the_station_lacks_is_refused_naming_the_substructure_and_the_boxe
         factory(model.substructures[1].site, model.substructures[1])
     with pytest.raises(ValueError, match=r"no box 'B' here: this backend runs one box \(A\)"):
         box_state(SimpleNamespace(), "B")
+
+
+def test_a_run_on_a_box_the_station_lacks_does_not_start(station):
+    from backend.services.hybrid_archive import HybridRunRefused
+    from backend.services.hybrid_runs import HybridRunEngine, _Active
+
+    engine = HybridRunEngine(None, lambda withdrawn: backend_site_factory(station, withdrawn))
+    with pytest.raises(HybridRunRefused, match=r"the run cannot start: substructure 'spring-C': no box 'C' in this "
+                                               r"station \(boxes: A, B\)"):
+        engine._build(_Active(1, 1), parse_model(_two_springs(boxes=("C", "A"))))
