@@ -34,7 +34,8 @@ INVITATION_LINKS = {("GET", "/invite/{token}"), ("POST", "/invite/{token}")}
 VIEWER_MAY_CHANGE = {("POST", "/api/auth/logout")}           # everybody may end their own session
 NO_CONTROL_NEEDED = {"status", "estop", "reset_timing", "stiffness_status"}   # the only commands a non-holder may send
 PATH_VALUES = {"name": "matrix-config", "username": "viewer1", "run_id": None, "method": "auto_balance",
-               "hybrid_run_id": None, "invitation_id": 1, "token": "not-an-invitation-token-0123456789abcdef"}
+               "hybrid_run_id": None, "invitation_id": 1, "token": "not-an-invitation-token-0123456789abcdef",
+               "box_id": "A"}
 
 HTTP = [(m, p) for m, p, _ in ROUTES if m != "WEBSOCKET" and (m, p) not in INVITATION_LINKS]
 CHANGING = [(m, p) for m, p in HTTP if m != "GET" and (m, p) not in PUBLIC]

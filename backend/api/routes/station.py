@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from backend.api.commands import authorize, execute
-from backend.api.deps import AdminUser, ControllingUser, CurrentUser, SessionDep, token_from
+from backend.api.deps import AdminUser, ControllingUser, CurrentUser, OperatorUser, SessionDep, token_from
 from backend.api.estop import DIRECT_METHODS, EstopRefused
 from backend.api.schemas import CommandResult, JsonObject
 from backend.runtime.bridge import WorkerUnavailable
@@ -104,7 +104,7 @@ def station_overview(request: Request, session: SessionDep, user: CurrentUser) -
 
 
 @router.post("/station/step")
-def station_step(request: Request, session: SessionDep, user: CurrentUser,
+def station_step(request: Request, session: SessionDep, user: OperatorUser,
                        body: Annotated[StationStepBody, Body()]) -> dict:
     """A station step: checked on every box before anything moves, started on one tick of the
     station clock, ended when every box has (mixed mode across boxes with ``load_axes``).
