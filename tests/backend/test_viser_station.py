@@ -252,6 +252,13 @@ def test_the_cantilever_is_one_column_from_its_base_through_the_middle_box_to_th
         np.testing.assert_allclose(lower[-1], (factor * 0.002, 0.0, 0.0), atol=1e-12)     # at the middle box
         np.testing.assert_allclose(upper[-1], (factor * 0.003, -factor * 0.001, -PIER_M), atol=1e-12)  # the top
         assert nodes.specimen_label.text == "specimen: lateral ×10"
+        drawn = [node.position.copy() for node in nodes.specimen_nodes]
+        station.box("B").telemetry.latest = None                 # the middle box's telemetry gone
+        station.box("A").telemetry.latest = _snapshot(np.zeros(6))
+        view.refresh()
+        for node, before in zip(nodes.specimen_nodes, drawn):   # the column stays as it was drawn
+            np.testing.assert_array_equal(node.position, before)
+        assert not view.scene.boxes["B"].present and view.scene.boxes["A"].present
     finally:
         viewer.close()
         view.stop()
