@@ -1,16 +1,21 @@
 """Screenshots of every dashboard page at 1280×800 and 820×1180 (tablet).
 
 Writes ``docs/screenshots/<page>-1280x800.png`` and ``<page>-820x1180.png`` for
-login, monitor, control, hybrid, settings, archive, view3d, invitations and users (full-page captures at that
-viewport width, so anything cut off or overlapping below the fold shows too).
+login, monitor, control, hybrid, settings, archive, view3d, invitations, users and station
+(full-page captures at that viewport width, so anything cut off or overlapping below the
+fold shows too).
 
 Without ``--url`` it starts its own ``lbcb-om serve --clock virtual`` (as the browser
 tests do: temporary data folder, a user per role), brings the box to high pressure and
 records a short run of steps and a short hybrid run, so the monitor, archive and hybrid
-pages show data. With ``--url`` it
-logs in to that server as ``--username``/``--password`` and only looks.
+pages show data; for the station page a second server runs a station of two boxes
+(``tests/browser/test_station.py``'s), both at high pressure, and the page sends a station
+step, so its result shows. With ``--url`` it logs in to that server as
+``--username``/``--password`` and only looks (the station page as that server's station is).
+``--pages`` captures some pages only.
 
     .venv/bin/python tools/screenshots.py
+    .venv/bin/python tools/screenshots.py --pages station
     .venv/bin/python tools/screenshots.py --url http://127.0.0.1:8000 --username admin --password ...
 """
 
@@ -28,9 +33,14 @@ sys.path.insert(0, str(ROOT / "tests" / "browser"))
 
 from box_motion import command, measure_stiffness, ready_to_move, step_to, wait_status  # noqa: E402 - the browser tests' helpers
 from conftest import CHROMIUM, CHROMIUM_ARGS, CREDENTIALS, Server  # noqa: E402
+from test_station import pressure_high, station_served  # noqa: E402 - the two-box station of the browser tests
 
 VIEWPORTS = ({"width": 1280, "height": 800}, {"width": 820, "height": 1180})
 PAGES = ("monitor", "control", "hybrid", "settings", "archive", "view3d", "invitations", "users")
+STATION_PAGE = "station"                       # captured on a station of two boxes
+# The station step the page sends at each viewport (mm): within the rc pier's loads in the limits.
+STATION_TARGETS_MM = ({"A": ("x", 1.0), "B": ("y", -0.5)}, {"A": ("x", 0.5), "B": ("y", -0.25)})
+STATION_STEP_TIMEOUT_MS = 300_000              # both boxes ramp and hold (a loaded machine's virtual clock is slow)
 HYBRID_DEMO = "skew-bridge"                   # the shipped example the hybrid page shows (§8.3)
 HYBRID_DEMO_STEPS = 400                       # 4 s of its record: the strong motion begins
 SETTLE_S = {"monitor": 6.0, "view3d": 8.0}     # live charts (3 sine cycles) and the 3D scene's fade-in
@@ -83,9 +93,10 @@ def start_cycling(server: Server) -> None:
                 frequency_hz=0.5, cycles=200)
 
 
-def capture(browser, url: str, username: str, password: str, out: Path, before_monitor=None) -> list[Path]:
-    """Every page at every viewport (``before_monitor()`` called before each monitor
-    capture, if given); the files written."""
+def capture(browser, url: str, username: str, password: str, out: Path, before_monitor=None,
+            pages=PAGES) -> list[Path]:
+    """Every page of ``pages`` (and the login) at every viewport (``before_monitor()`` called
+    before each monitor capture, if given); the files written."""
     written = []
     for viewport in VIEWPORTS:
         size = f"{viewport['width']}x{viewport['height']}"
@@ -95,11 +106,8 @@ def capture(browser, url: str, username: str, password: str, out: Path, before_m
         page.wait_for_selector("#login:not([hidden]) input", timeout=READY_TIMEOUT_MS)
         written.append(out / f"login-{size}.png")
         page.screenshot(path=written[-1], full_page=True)
-        response = context.request.post(f"{url}/api/auth/login", data={"username": username, "password": password})
-        if not response.ok:
-            raise SystemExit(f"login as {username} failed: {response.status} {response.text()}")
-        page.reload()                   # the session cookie is set: the shell enters
-        for name in PAGES:
+        log_in(context, page, url, username, password)
+        for name in pages:
             if name == "monitor" and before_monitor is not None:
                 before_monitor()
             page.goto(f"{url}/#/{name}")
@@ -122,13 +130,63 @@ def capture(browser, url: str, username: str, password: str, out: Path, before_m
     return written
 
 
+def log_in(context, page, url: str, username: str, password: str) -> None:
+    response = context.request.post(f"{url}/api/auth/login", data={"username": username, "password": password})
+    if not response.ok:
+        raise SystemExit(f"login as {username} failed: {response.status} {response.text()}")
+    page.reload()                   # the session cookie is set: the shell enters
+
+
+def capture_station(browser, url: str, username: str, password: str, out: Path, send_step: bool) -> list[Path]:
+    """The station page at every viewport; with ``send_step`` the page first sends a station
+    step (:data:`STATION_TARGETS_MM`) and shows its result."""
+    written = []
+    for k, viewport in enumerate(VIEWPORTS):
+        size = f"{viewport['width']}x{viewport['height']}"
+        context = browser.new_context(viewport=viewport)
+        page = context.new_page()
+        page.goto(f"{url}/")
+        log_in(context, page, url, username, password)
+        page.goto(f"{url}/#/{STATION_PAGE}")
+        page.wait_for_selector(".station-page[data-loaded]", timeout=READY_TIMEOUT_MS)
+        if send_step:
+            for box, (dof, mm) in STATION_TARGETS_MM[k].items():
+                page.get_by_test_id(f"station-step-{box}-{dof}").fill(str(mm))
+            page.click(".station-step-send")
+            page.locator("dialog.confirm .confirm-ok").click()
+            ended = page.locator('[data-testid="station-step-verdict"], [data-testid="station-step-refused"]')
+            ended.wait_for(timeout=STATION_STEP_TIMEOUT_MS)
+            if ended.get_attribute("data-testid") == "station-step-refused":
+                raise SystemExit(f"the station step was refused: {ended.text_content()}")
+        time.sleep(DEFAULT_SETTLE_S)
+        page.evaluate("window.scrollTo(0, 0)")     # the sending scrolled: the sticky header would sit mid-page
+        written.append(out / f"{STATION_PAGE}-{size}.png")
+        page.screenshot(path=written[-1], full_page=True)
+        context.close()
+    return written
+
+
+def station_shots(browser, out: Path) -> list[Path]:
+    """A station of two boxes of its own, both at high pressure, holding control as the admin: its page."""
+    with station_served() as station:
+        username, password = CREDENTIALS["admin"]
+        with station.client("admin") as admin:
+            claim = admin.post("/api/control/claim", params={"force": "true", "reason": "screenshots"})
+            assert claim.status_code == 200, claim.text
+            pressure_high(admin)
+        return capture_station(browser, station.url, username, password, out, send_step=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--url", help="a running server (default: start one with --clock virtual)")
     parser.add_argument("--username", default=CREDENTIALS["admin"][0])
     parser.add_argument("--password", default=CREDENTIALS["admin"][1])
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "screenshots")
+    parser.add_argument("--pages", nargs="+", choices=(*PAGES, STATION_PAGE), default=(*PAGES, STATION_PAGE),
+                        help="the pages to capture (default: all)")
     args = parser.parse_args(argv)
+    pages = tuple(name for name in PAGES if name in args.pages)
     if not CHROMIUM.exists():
         raise SystemExit(f"{CHROMIUM} is missing (apt install chromium fonts-liberation)")
     from playwright.sync_api import sync_playwright
@@ -136,19 +194,27 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     server, tmp = None, None
     try:
-        if args.url is None:
+        if args.url is None and pages:
             tmp = Path(tempfile.mkdtemp(prefix="lbcb-screenshots-"))
             server = Server(data_dir=tmp / "data")
             server.start()
             server.create_users()
             record_demo_run(server)
             record_demo_hybrid_run(server)
-        url = args.url.rstrip("/") if args.url else server.url
         with sync_playwright() as playwright:
             browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
             try:
-                cycling = None if server is None else (lambda: start_cycling(server))
-                for path in capture(browser, url, args.username, args.password, args.out, cycling):
+                written = []
+                if pages:
+                    url = args.url.rstrip("/") if args.url else server.url
+                    cycling = None if server is None else (lambda: start_cycling(server))
+                    written += capture(browser, url, args.username, args.password, args.out, cycling, pages)
+                if STATION_PAGE in args.pages and args.url:
+                    written += capture_station(browser, args.url.rstrip("/"), args.username, args.password, args.out,
+                                               send_step=False)
+                elif STATION_PAGE in args.pages:
+                    written += station_shots(browser, args.out)
+                for path in written:
                     print(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
             finally:
                 browser.close()
