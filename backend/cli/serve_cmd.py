@@ -142,6 +142,7 @@ def _station_refusal(settings, path: Path | None) -> str | None:
     from control_worker.station.config import StationConfig
 
     try:
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
         if path is not None:
             try:
                 station = StationConfig.read(json.loads(path.read_text()))
@@ -159,6 +160,8 @@ def _station_refusal(settings, path: Path | None) -> str | None:
         return f"--station {path}: {exc.error_count()} invalid field(s); {where}: {first['msg']}"
     except StationError as exc:
         return f"the station cannot run: {exc}"
+    except OSError as exc:
+        return f"the data folder {settings.data_dir}: {exc.strerror or exc}"
     return None
 
 

@@ -147,6 +147,9 @@ def test_the_hold_all_policy_is_the_admins_and_kept(station):
 
 
 def test_a_station_document_is_checked_before_a_start(tmp_path):
+    fresh = Settings(data_dir=tmp_path / "new" / "data", worker_clock="virtual")
+    assert _station_refusal(fresh, None) is None                 # a first start: one box, the default
+    assert read_station(fresh).ids == ["A"]
     settings = Settings(data_dir=tmp_path / "data", worker_clock="virtual")
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"boxes": [{"id": "A"}, {"id": "A"}]}))
