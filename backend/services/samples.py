@@ -110,7 +110,7 @@ def csv_text(session: Session, run_id: int, t_from: float, t_to: float, max_poin
     ``stride`` the rows go out as each chunk is read, in the order stored, never all held
     at once; by ``minmax`` the envelope (at most ``max_points`` rows) is made first.
     """
-    _check_query(max_points, method, t_from, t_to)
+    check_query(max_points, method, t_from, t_to)
     source = _source(session, run_id, t_from, t_to, box)
     if method == "minmax":
         return iter([_csv_header(source.columns), *_csv_rows(_decimated(source, max_points, method).rows)])
@@ -269,7 +269,8 @@ class _Source:
     recount: Callable[[], int] | None = None
 
 
-def _check_query(max_points: int, method: str, t_from: float, t_to: float) -> None:
+def check_query(max_points: int, method: str, t_from: float, t_to: float) -> None:
+    """Raise :class:`InvalidQuery` for an unknown method, fewer than two points or an empty window."""
     if method not in METHODS:
         raise InvalidQuery(f"method {method!r}: use one of {', '.join(METHODS)}")
     if max_points < 2 or not t_from <= t_to:
@@ -399,7 +400,7 @@ def query(session: Session, run_id: int, t_from: float, t_to: float, max_points:
     columns (none when it has no chunks) and no rows. Raises :class:`InvalidQuery`,
     and ValueError for an unknown box.
     """
-    _check_query(max_points, method, t_from, t_to)
+    check_query(max_points, method, t_from, t_to)
     return _decimated(_source(session, run_id, t_from, t_to, box), max_points, method)
 
 

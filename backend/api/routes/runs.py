@@ -13,7 +13,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Path, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import sessionmaker
 
 from backend.api.deps import ControllingUser, SessionDep, ViewerUser
 from backend.api.schemas import (MAX_ID, ActivityPublic, RunPublic, RunStart, RunStop, SamplesPublic, StepPagePublic,
@@ -142,6 +142,7 @@ def export_samples(run_id: RunId, request: Request, session: SessionDep, user: V
     box of a station run ("A.stroke.X1 [m]", ...) unless ``box`` names one. Streamed as
     the chunks are read."""
     runs.get_run(session, run_id)
+    samples.check_query(max_points, method, t_from, t_to)        # refused before the answer starts
     name = f"run-{run_id}-samples-{t_from:g}-{min(t_to, 1e9):g}{'' if box is None else '-' + box}.csv"
     pieces = _samples_csv(request.app.state.sessionmaker, run_id, t_from, t_to, max_points, method, box)
     return StreamingResponse(pieces, media_type="text/csv",
@@ -149,23 +150,10 @@ def export_samples(run_id: RunId, request: Request, session: SessionDep, user: V
 
 
 def _samples_csv(make_session: sessionmaker, *window) -> Iterator[str]:
-    """:func:`backend.services.samples.csv_text` of ``window`` on a session of its own (the
-    route's closes when the route returns, before the body is sent); a bad window raises here,
-    before the response starts."""
-    session = make_session()
-    try:
-        pieces = samples.csv_text(session, *window)
-    except BaseException:
-        session.close()
-        raise
-    return _closing(pieces, session)
-
-
-def _closing(pieces: Iterator[str], session: Session) -> Iterator[str]:
-    try:
-        yield from pieces
-    finally:
-        session.close()
+    """:func:`backend.services.samples.csv_text` of ``window`` on a session of its own, open
+    while the body is sent (the route's closes when the route returns, before that)."""
+    with make_session() as session:
+        yield from samples.csv_text(session, *window)
 
 
 @router.get("/{run_id}/export.csv")
