@@ -111,6 +111,8 @@ export function stepForm(ctx, onStepEnded) {
         lines.push(`${row.id}: not in this step (stays)`);
         continue;
       }
+      // Its fields would hold the last pose it told: nothing is sent for a box that does not answer.
+      if (!stateOf(row.id)?.worker) throw new Error(`box ${row.id} does not answer: where it is is not known`);
       const target = row.cells.map((cell) => (!cell.edited && cell.shownSI !== null ? cell.shownSI
         : readSI(units, kindOf(cell), cell.input, `box ${row.id} ${cell.load.checked ? LOAD_LABELS[cell.i]
           : DOF_LABELS[cell.i]} target`)));
