@@ -225,6 +225,7 @@ def create_app(settings: Settings, start_worker: bool = True, gateway: dict | No
                                   on_hold=lambda why: remote_withdraw(app.state, why),
                                   other_boxes=lambda: _other_boxes(app))
     # estop before commands: POST /api/commands/estop takes its own path (backend.api.estop)
+    app.include_router(estop.station_router)    # before the station's /api/boxes/{box}/commands/{method}
     for module in (health, auth, users, control, settings_routes, configurations, runs, events, calibration,
                    estop, commands, gateway_routes, hybrid_routes, invitation_routes, invitation_links,
                    watcher_routes, station_routes):

@@ -21,6 +21,7 @@ from fastapi.responses import JSONResponse
 
 from backend.api.commands import CommandForbidden, CommandNeedsControl, UnknownCommand
 from backend.runtime.bridge import WorkerUnavailable
+from backend.runtime.station import NoSuchBox
 from backend.services import (auth, configurations, control, control_handover, hybrid_archive, invitations,
                               remote_control, runs, samples, station_steps, users, worker_settings)
 from control_worker.worker.client import WorkerError
@@ -44,8 +45,8 @@ DOMAIN_ERRORS: dict[type[Exception], tuple[int, int]] = {
     control.ControlHeld: (409, REFUSED),
     control_handover.HandoverRefused: (409, REFUSED),
     remote_control.RemoteRefused: (409, REFUSED),
-    station_steps.StationStepRefused: (409, REFUSED),
-    station_steps.NoSuchBox: (404, NOT_FOUND),
+    station_steps.StationRefused: (409, REFUSED),
+    NoSuchBox: (404, NOT_FOUND),
     configurations.ConfigurationNotFound: (404, NOT_FOUND),
     configurations.InvalidConfiguration: (422, INVALID_PARAMS),
     configurations.ConcurrentSave: (409, REFUSED),

@@ -28,7 +28,7 @@ import contextlib
 import logging
 from concurrent.futures import Future, ThreadPoolExecutor
 from datetime import timedelta
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Body, HTTPException, Request
 
@@ -39,6 +39,7 @@ from backend.api.session_cache import SessionCache, SessionUser
 from backend.db.models import User
 from backend.db.session import make_engine, make_sessionmaker
 from backend.services import audit, auth, runs
+from backend.runtime.station import NoSuchBox
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +52,8 @@ ROLE = COMMANDS["estop"][0]
 DIRECT_METHODS = frozenset({"estop", "fault_reset"})
 
 router = APIRouter(prefix="/api/commands", tags=["commands"])
+# A station's e-stops and resets: every box's, or one box's (before /api/boxes/{box}/commands/{method}).
+station_router = APIRouter(prefix="/api", tags=["station"])
 
 
 class EstopRefused(PermissionError):
@@ -202,5 +205,56 @@ async def fault_reset(request: Request, params: Annotated[JsonObject | None, Bod
     token = token_from(request.headers, request.cookies)
     try:
         return CommandResult(result=await request.app.state.estop_path.fault_reset(token, params or {}))
+    except EstopRefused as exc:
+        raise _refused(exc) from None
+
+
+def _require_box(request: Request, box_id: str) -> None:
+    """Refuse (NoSuchBox: 404) a box the station does not have."""
+    if box_id not in request.app.state.station.boxes:
+        raise NoSuchBox(f"no box {box_id!r} in this station (boxes: {', '.join(request.app.state.station.ids)})")
+
+
+@station_router.post("/station/estop", response_model=CommandResult)
+async def station_estop(request: Request) -> CommandResult:
+    """Emergency stop of every box of the station: any operator, at any time (each box's worker
+    also holds the others through the station's hold word)."""
+    token = token_from(request.headers, request.cookies)
+    try:
+        return CommandResult(result=await request.app.state.estop_path.estop(token, request.app.state.station.ids))
+    except EstopRefused as exc:
+        raise _refused(exc) from None
+
+
+@station_router.post("/station/reset", response_model=CommandResult)
+async def station_reset(request: Request) -> CommandResult:
+    """Clear the faults of every box (a station hold, an e-stop's): the holder of control."""
+    token = token_from(request.headers, request.cookies)
+    try:
+        return CommandResult(result=await request.app.state.estop_path.fault_reset(
+            token, {}, request.app.state.station.ids))
+    except EstopRefused as exc:
+        raise _refused(exc) from None
+
+
+@station_router.post("/boxes/{box_id}/commands/estop", response_model=CommandResult)
+async def box_estop(box_id: Literal["A", "B", "C"], request: Request) -> CommandResult:
+    """One box's e-stop (the others hold by the station's hold word when hold-all is on)."""
+    token = token_from(request.headers, request.cookies)
+    _require_box(request, box_id)
+    try:
+        return CommandResult(result=await request.app.state.estop_path.estop(token, [box_id]))
+    except EstopRefused as exc:
+        raise _refused(exc) from None
+
+
+@station_router.post("/boxes/{box_id}/commands/fault_reset", response_model=CommandResult)
+async def box_fault_reset(box_id: Literal["A", "B", "C"], request: Request,
+                          params: Annotated[JsonObject | None, Body()] = None) -> CommandResult:
+    """One box's fault reset: the holder of control."""
+    token = token_from(request.headers, request.cookies)
+    _require_box(request, box_id)
+    try:
+        return CommandResult(result=await request.app.state.estop_path.fault_reset(token, params or {}, [box_id]))
     except EstopRefused as exc:
         raise _refused(exc) from None

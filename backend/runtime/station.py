@@ -24,10 +24,14 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from backend.core.config import Settings
 from backend.core.files import write_atomic
+from backend.runtime.bridge import WorkerUnavailable
 from control_worker.station.config import StationBox, StationConfig
 from control_worker.station.frame import Frame
+from control_worker.worker.client import WorkerError
 from control_worker.worker.config import WorkerConfig
 
 log = logging.getLogger(__name__)
@@ -39,6 +43,13 @@ RUNTIME_ATTRIBUTES = ("supervisor", "bridge", "step_store", "telemetry", "archiv
 
 class StationError(ValueError):
     """A station document that cannot run here (nothing was started or written)."""
+
+
+class NoSuchBox(KeyError):
+    """A box id the station does not have (its message names the boxes it has)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "no such box"
 
 
 @dataclass(frozen=True)
@@ -213,6 +224,34 @@ class BoxView:
             setattr(self.__dict__["_state"], name, value)
 
 
+#: What the overview shows of each box's ``status``.
+_STATUS_KEYS = ("phase", "pressure", "balanced", "fault", "fault_reason", "steps", "time", "measured_pose",
+                "watchdog_holding", "station")
+STATUS_TIMEOUT_S = 1.0
+
+
+def box_state(box: BoxRuntime) -> dict:
+    """What the overview shows of one box: where it is, its worker's process and state
+    (``status``, asked with a short timeout: a box that does not answer says so), its loads
+    from its latest snapshot."""
+    hardware = box.worker_config.hardware
+    status = {"id": box.id, "placement": box.placement.model_dump(mode="json"),
+              "preset": getattr(hardware, "preset", None), "hardware": hardware.kind,
+              "control_point_m": list(box.worker_config.control_point_m),
+              "connected": bool(box.bridge is not None and box.bridge.connected),
+              "process": box.supervisor.state if box.supervisor is not None else "external",
+              "worker": None, "error": None, "measured_load": None}
+    try:
+        answer = box.bridge.call("status", timeout_s=STATUS_TIMEOUT_S)
+        status["worker"] = {key: answer.get(key) for key in _STATUS_KEYS}
+    except (WorkerError, WorkerUnavailable, TimeoutError) as exc:
+        status["error"] = f"the worker does not answer ({exc})"
+    latest = box.telemetry.latest if box.telemetry is not None else None
+    if latest is not None and "measured_load" in latest:
+        status["measured_load"] = np.asarray(latest["measured_load"], dtype=float).reshape(-1)[:6].tolist()
+    return status
+
+
 class Station:
     """The running station: its layout, its boxes, its shared block (several boxes only)."""
 
@@ -234,11 +273,10 @@ class Station:
         return len(self.boxes) > 1
 
     def box(self, box_id: str) -> BoxRuntime:
-        """Box ``box_id``; KeyError naming the station's boxes when it has none of that id."""
-        try:
-            return self.boxes[box_id]
-        except KeyError:
-            raise KeyError(f"no box {box_id!r} in this station (boxes: {', '.join(self.boxes)})") from None
+        """Box ``box_id``; :class:`NoSuchBox` (a KeyError) naming the station's boxes when it has none of that id."""
+        if box_id not in self.boxes:
+            raise NoSuchBox(f"no box {box_id!r} in this station (boxes: {', '.join(self.boxes)})")
+        return self.boxes[box_id]
 
     def view(self, state, box_id: str) -> BoxView:
         return BoxView(state, self.box(box_id))
@@ -309,6 +347,10 @@ class Station:
         boxes = [StationBox(id=box.id, worker=box.worker_config, placement=box.placement)
                  for box in self.boxes.values()]
         return self.config.model_copy(update={"boxes": boxes})
+
+    def box_states(self) -> list[dict]:
+        """Each box as the overview shows it (:func:`box_state`)."""
+        return [box_state(box) for box in self.boxes.values()]
 
     def summary(self) -> dict:
         """The layout as the overview shows it (no worker configurations)."""

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from backend.runtime.station import NoSuchBox
 from backend.services import remote_control
 from backend.services.remote_control import RemoteRefused
 from control_worker.geometry import DOF_NAMES
@@ -47,12 +48,14 @@ log = logging.getLogger(__name__)
 START_MARGIN_S = 0.25
 
 
-class StationStepRefused(Exception):
+class StationRefused(Exception):
+    """A station request refused (nothing changed), e.g. a policy for the other boxes of a station of one."""
+
+
+class StationStepRefused(StationRefused):
     """A station step that did not run, or ended holding; says which box and why."""
 
 
-class NoSuchBox(LookupError):
-    """A box id the station does not have."""
 
 
 @dataclass
@@ -105,7 +108,7 @@ def box_targets(station, targets: dict[str, list[float]], frame: str) -> dict[st
 def _box(station, box_id: str):
     try:
         return station.box(box_id)
-    except KeyError as exc:
+    except KeyError as exc:                 # the station's NoSuchBox, or a stand-in's KeyError
         raise NoSuchBox(str(exc.args[0])) from None
 
 

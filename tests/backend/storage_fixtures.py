@@ -50,7 +50,7 @@ class _RecordingWorker(SimpleNamespace):
 def worker_record(result, time_s: float) -> dict:
     """The journal record ``Worker._record`` makes of ``result`` at worker time ``time_s`` (s)."""
     worker = _RecordingWorker(time_s)
-    Worker._record(worker, result)
+    Worker._record(worker, result, {})
     (record,) = worker.records
     record["wall_s"] = 0.1          # read off the wall clock: fixed, so an entry is the same each time it is made
     return record

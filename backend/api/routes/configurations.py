@@ -7,7 +7,6 @@ from fastapi import APIRouter, Path, Query, Request, status
 from backend.api.deps import ControllingUser, OperatorUser, SessionDep, ViewerUser
 from backend.api.schemas import MAX_ID, ConfigurationCreate, ConfigurationExport, ConfigurationPublic
 from backend.services import configurations, worker_settings
-from backend.services.station_steps import NoSuchBox
 
 router = APIRouter(prefix="/api/configurations", tags=["configurations"])
 
@@ -74,10 +73,7 @@ def load_configuration(name: NamePath, request: Request, session: SessionDep, us
                        box: Annotated[Literal["A", "B", "C"], Query(description="the station's box")] = "A") -> dict:
     """Load a saved configuration into a box's worker (box A, the one box, by default; one that
     changes limits or the watchdog: admins only)."""
-    try:
-        target = request.app.state.station.box(box)
-    except KeyError as exc:
-        raise NoSuchBox(str(exc.args[0])) from None
+    target = request.app.state.station.box(box)
     found = configurations.get(session, name, version)
     where = "" if box == "A" else f" on box {box}"
     target.worker_config = worker_settings.load_into_worker(

@@ -11,20 +11,16 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Body, HTTPException, Path, Request
-import numpy as np
+from fastapi import APIRouter, Body, Path, Request
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from backend.api.commands import authorize, execute
-from backend.api.deps import AdminUser, ControllingUser, CurrentUser, OperatorUser, SessionDep, token_from
-from backend.api.estop import DIRECT_METHODS, EstopRefused
+from backend.api.deps import AdminUser, ControllingUser, CurrentUser, OperatorUser, SessionDep
 from backend.api.schemas import CommandResult, JsonObject
-from backend.runtime.bridge import WorkerUnavailable
 from backend.services import audit, control, runs, worker_settings
-from backend.services.station_steps import NoSuchBox
+from backend.services.station_steps import StationRefused
 from control_worker.geometry import DOF_NAMES
-from control_worker.worker.client import WorkerError
 
 router = APIRouter(prefix="/api", tags=["station"])
 BoxId = Literal["A", "B", "C"]
@@ -57,38 +53,7 @@ def _station(request: Request):
 
 
 def _box(request: Request, box_id: str):
-    try:
-        return _station(request).box(box_id)
-    except KeyError as exc:
-        raise NoSuchBox(str(exc.args[0])) from None
-
-
-#: What the overview shows of each box's ``status``.
-_STATUS_KEYS = ("phase", "pressure", "balanced", "fault", "fault_reason", "steps", "time", "measured_pose",
-                "watchdog_holding", "station")
-STATUS_TIMEOUT_S = 1.0
-
-
-def _box_status(box) -> dict:
-    """What the overview shows of one box: where it is, its worker's process and state
-    (``status``, asked with a short timeout: a box that does not answer says so), its loads
-    from its latest snapshot."""
-    hardware = box.worker_config.hardware
-    status = {"id": box.id, "placement": box.placement.model_dump(mode="json"),
-              "preset": getattr(hardware, "preset", None), "hardware": hardware.kind,
-              "control_point_m": list(box.worker_config.control_point_m),
-              "connected": bool(box.bridge is not None and box.bridge.connected),
-              "process": box.supervisor.state if box.supervisor is not None else "external",
-              "worker": None, "error": None, "measured_load": None}
-    try:
-        answer = box.bridge.call("status", timeout_s=STATUS_TIMEOUT_S)
-        status["worker"] = {key: answer.get(key) for key in _STATUS_KEYS}
-    except (WorkerError, WorkerUnavailable, TimeoutError) as exc:
-        status["error"] = f"the worker does not answer ({exc})"
-    latest = box.telemetry.latest if box.telemetry is not None else None
-    if latest is not None and "measured_load" in latest:
-        status["measured_load"] = np.asarray(latest["measured_load"], dtype=float).reshape(-1)[:6].tolist()
-    return status
+    return _station(request).box(box_id)
 
 
 @router.get("/station")
@@ -100,7 +65,7 @@ def station_overview(request: Request, session: SessionDep, user: CurrentUser) -
     holder = control.holder(session)
     return {**station.summary(), "tick": station.tick_now(),
             "holder": None if holder is None else holder.username,
-            "box_states": [_box_status(box) for box in station.boxes.values()]}
+            "box_states": station.box_states()}
 
 
 @router.post("/station/step")
@@ -121,28 +86,6 @@ def station_step(request: Request, session: SessionDep, user: OperatorUser,
     return result.to_dict()
 
 
-@router.post("/station/estop", response_model=CommandResult)
-async def station_estop(request: Request) -> CommandResult:
-    """Emergency stop of every box of the station: any operator, at any time, on the e-stop's
-    own path (each box's worker also holds the others through the station's hold word)."""
-    token = token_from(request.headers, request.cookies)
-    try:
-        return CommandResult(result=await request.app.state.estop_path.estop(token, _station(request).ids))
-    except EstopRefused as exc:
-        raise HTTPException(exc.status_code, str(exc)) from None
-
-
-@router.post("/station/reset", response_model=CommandResult)
-async def station_reset(request: Request) -> CommandResult:
-    """Clear the faults of every box (a station hold, an e-stop's): the holder of control."""
-    token = token_from(request.headers, request.cookies)
-    try:
-        return CommandResult(result=await request.app.state.estop_path.fault_reset(token, {},
-                                                                                  _station(request).ids))
-    except EstopRefused as exc:
-        raise HTTPException(exc.status_code, str(exc)) from None
-
-
 @router.put("/station/hold-all")
 def set_hold_all(request: Request, session: SessionDep, user: AdminUser,
                  body: Annotated[HoldAllBody, Body()]) -> dict:
@@ -150,7 +93,7 @@ def set_hold_all(request: Request, session: SessionDep, user: AdminUser,
     An admin only; audited."""
     station = _station(request)
     if station.link is None:
-        raise HTTPException(409, "a station of one box has no other box to hold")
+        raise StationRefused("a station of one box has no other box to hold")
     before = station.link.hold_all
     station.set_hold_all(body.hold_all)
     audit.record(session, "settings", f"{user.username}: station hold-all {before} → {body.hold_all}",
@@ -187,16 +130,8 @@ def put_box_settings(box_id: BoxId, document: JsonObject, request: Request, sess
 async def box_command(box_id: BoxId, method: Annotated[str, Path(max_length=64)], request: Request,
                       session: SessionDep, user: CurrentUser,
                       params: Annotated[JsonObject | None, Body()] = None) -> CommandResult:
-    """A command to one box of the station (the table of ``/api/commands``)."""
+    """A command to one box of the station (the table of ``/api/commands``; its e-stop and fault
+    reset take the e-stop's own path, :mod:`backend.api.estop`)."""
     box = _box(request, box_id)
-    state = request.app.state
-    if method in DIRECT_METHODS:
-        token = token_from(request.headers, request.cookies)
-        try:
-            if method == "estop":
-                return CommandResult(result=await state.estop_path.estop(token, [box_id]))
-            return CommandResult(result=await state.estop_path.fault_reset(token, params or {}, [box_id]))
-        except EstopRefused as exc:
-            raise HTTPException(exc.status_code, str(exc)) from None
     return CommandResult(result=await run_in_threadpool(
         execute, session, box.bridge, user, method, params or {}, activities=box.step_store))
