@@ -1,8 +1,9 @@
 """A station of two boxes in Chromium (virtual clock, a server of its own): the Station page
 shows both boxes; a station step sent from the page moves both (seen in each box's own
-status through the API, not in the page's text); the shell's E-STOP stops every box; an
+status through the API, not in the page's text); the shell's E-STOP and Hold stop every box; an
 admin switches the hold-all policy from the page and a card's E-STOP then stops its box
-alone; the control and monitor pages get a box selector and command or show box B."""
+alone; a refused station step is said and moves no box; the control and monitor pages get a
+box selector and command or show box B."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ WAIT_MS = 20_000              # a poll (1 s) and an answer, on a loaded machine
 STEP_WAIT_MS = 120_000        # a station step: both boxes ramp and hold
 SETTLE_S = 90.0
 POSE_TOLERANCE_M = 50e-6      # a converged ramp-hold step ends within the servo tolerance
+SLOW = {"ramp_time_s": 600.0, "hold_time_s": 0.3}     # still ramping when the page holds
 
 
 @contextlib.contextmanager
@@ -156,6 +158,41 @@ def test_the_shells_estop_stops_every_box(browser, instance):
         page.goto(f"{instance.url}/#/station")
         for box in ("A", "B"):
             expect(page.get_by_test_id(f"station-{box}-phase")).to_have_text("e-stop", timeout=WAIT_MS)
+        # the status bar's Reset clears every box's e-stop, not box A's alone
+        page.click("#sb-reset")
+        for box in ("A", "B"):
+            wait_box(api, box, lambda s: s["phase"] == "idle" and not s["fault"], "reset")
+
+
+def test_the_shells_hold_stops_every_boxs_motion(browser, instance):
+    with instance.client("operator") as api, page_opener(browser, instance) as open_page:
+        at_rest(instance, api)
+        pressure_high(api)
+        page = open_page("operator", "#/monitor")
+        expect(page.locator("#hold")).to_be_enabled(timeout=WAIT_MS)
+        for box in ("A", "B"):                     # a ramp of ten minutes on each box
+            box_command(api, box, "step", target=[2e-3, 0, 0, 0, 0, 0], settings=SLOW)
+            wait_box(api, box, lambda s: s["phase"] == "ramp", "ramping")
+        page.click("#hold")
+        for box in ("A", "B"):
+            held = wait_box(api, box, lambda s: s["phase"] == "idle", "holding")
+            assert held["measured_pose"][0] < 1e-3, f"box {box} went on to its target"
+
+
+def test_a_refused_station_step_is_shown_and_moves_no_box(browser, instance):
+    with instance.client("operator") as api, page_opener(browser, instance) as open_page:
+        at_rest(instance, api)
+        pressure_high(api)
+        before = {box: box_status(api, box)["steps"] for box in ("A", "B")}
+        page = open_page("operator", "#/station")
+        expect(page.get_by_test_id("station-step-B-x")).not_to_have_value("", timeout=WAIT_MS)
+        page.get_by_test_id("station-step-A-x").fill("0.5")
+        page.get_by_test_id("station-step-B-x").fill("500")             # far outside box B's band
+        page.click(".station-step-send")
+        page.locator("dialog.confirm .confirm-ok").click()
+        expect(page.get_by_test_id("station-step-refused")).to_contain_text("box B", timeout=STEP_WAIT_MS)
+        expect(page.get_by_test_id("station-step-refused")).to_contain_text("nothing moved")
+        assert {box: box_status(api, box)["steps"] for box in ("A", "B")} == before
 
 
 def test_with_hold_all_off_a_cards_estop_stops_its_box_alone(browser, instance):
