@@ -8,6 +8,7 @@ box selector and command or show box B."""
 from __future__ import annotations
 
 import contextlib
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -177,6 +178,29 @@ def test_the_shells_hold_stops_every_boxs_motion(browser, instance):
         for box in ("A", "B"):
             held = wait_box(api, box, lambda s: s["phase"] == "idle", "holding")
             assert held["measured_pose"][0] < 1e-3, f"box {box} went on to its target"
+
+
+def test_a_load_dof_is_said_held_at_its_load_and_the_station_frame_takes_no_loads(browser, instance):
+    with instance.client("operator") as api, page_opener(browser, instance) as open_page:
+        at_rest(instance, api)
+        page = open_page("operator", "#/station")
+        expect(page.get_by_test_id("station-step-B-z")).not_to_have_value("", timeout=WAIT_MS)
+        page.get_by_test_id("station-step-A-x").fill("0.5")
+        page.get_by_test_id("station-step-B-z-load").check()
+        page.get_by_test_id("station-step-B-z").fill("1.5")
+        page.click(".station-step-send")
+        dialog = page.locator("dialog.confirm")
+        expect(dialog).to_contain_text("A: x +")
+        expect(dialog).to_contain_text("B: z held at 1.500 kN; others stay")
+        dialog.locator(".confirm-cancel").click()
+        expect(dialog).to_have_count(0)
+
+        page.get_by_test_id("station-step-frame").select_option("station")
+        expect(page.get_by_test_id("station-step-B-x")).to_have_value(re.compile(r"^1500\.0"))   # B's pose seen from the station
+        page.get_by_test_id("station-step-A-x").fill("0.5")
+        page.click(".station-step-send")
+        expect(page.locator(".station-step .ctl-error[role=alert]")).to_contain_text("each box's own frame")
+        expect(page.locator("dialog.confirm")).to_have_count(0)               # refused before asking
 
 
 def test_a_refused_station_step_is_shown_and_moves_no_box(browser, instance):
