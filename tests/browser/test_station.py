@@ -8,7 +8,6 @@ box selector and command or show box B."""
 from __future__ import annotations
 
 import contextlib
-import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -126,8 +125,9 @@ def test_a_station_step_from_the_page_moves_both_boxes(browser, instance):
         page = open_page("operator", "#/station")
         expect(page.get_by_test_id("station-holder")).to_have_text("you (operator)", timeout=WAIT_MS)
         expect(page.get_by_test_id("station-step-A-x")).not_to_have_value("", timeout=WAIT_MS)
-        page.get_by_test_id("station-step-A-x").fill("1.0")
-        page.get_by_test_id("station-step-B-y").fill("-0.8")
+        # a millimetre along A's x and 0.8 mm back along B's y from where the boxes are (mm on the page)
+        page.get_by_test_id("station-step-A-x").fill(f"{before['A'][0] * 1e3 + 1.0:.3f}")
+        page.get_by_test_id("station-step-B-y").fill(f"{before['B'][1] * 1e3 - 0.8:.3f}")
         page.click(".station-step-send")
         dialog = page.locator("dialog.confirm")
         expect(dialog).to_contain_text("A: x +")
@@ -138,8 +138,8 @@ def test_a_station_step_from_the_page_moves_both_boxes(browser, instance):
         expect(page.get_by_test_id("station-step-result-B")).to_be_visible()
 
         after = {box: box_status(api, box)["measured_pose"] for box in ("A", "B")}
-        assert after["A"][0] == pytest.approx(1.0e-3, abs=POSE_TOLERANCE_M)
-        assert after["B"][1] == pytest.approx(-0.8e-3, abs=POSE_TOLERANCE_M)
+        assert after["A"][0] == pytest.approx(before["A"][0] + 1.0e-3, abs=POSE_TOLERANCE_M)
+        assert after["B"][1] == pytest.approx(before["B"][1] - 0.8e-3, abs=POSE_TOLERANCE_M)
         # the DOFs left untouched stayed where they were
         assert after["A"][1] == pytest.approx(before["A"][1], abs=POSE_TOLERANCE_M)
         assert after["B"][0] == pytest.approx(before["B"][0], abs=POSE_TOLERANCE_M)
@@ -185,7 +185,7 @@ def test_a_load_dof_is_said_held_at_its_load_and_the_station_frame_takes_no_load
         at_rest(instance, api)
         page = open_page("operator", "#/station")
         expect(page.get_by_test_id("station-step-B-z")).not_to_have_value("", timeout=WAIT_MS)
-        page.get_by_test_id("station-step-A-x").fill("0.5")
+        page.get_by_test_id("station-step-A-x").fill(f"{box_status(api, 'A')['measured_pose'][0] * 1e3 + 0.5:.3f}")
         page.get_by_test_id("station-step-B-z-load").check()
         page.get_by_test_id("station-step-B-z").fill("1.5")
         page.click(".station-step-send")
@@ -196,7 +196,9 @@ def test_a_load_dof_is_said_held_at_its_load_and_the_station_frame_takes_no_load
         expect(dialog).to_have_count(0)
 
         page.get_by_test_id("station-step-frame").select_option("station")
-        expect(page.get_by_test_id("station-step-B-x")).to_have_value(re.compile(r"^1500\.0"))   # B's pose seen from the station
+        # B's pose seen from the station: its placement 1.5 m along x (earlier tests moved it by a millimetre at most)
+        wait_until(lambda: abs(float(page.get_by_test_id("station-step-B-x").input_value()) - 1500.0) < 2.0,
+                   WAIT_MS / 1000, "box B's x in the station's frame")
         page.get_by_test_id("station-step-A-x").fill("0.5")
         page.click(".station-step-send")
         expect(page.locator(".station-step .ctl-error[role=alert]")).to_contain_text("each box's own frame")
