@@ -3,8 +3,9 @@
 ``RealtimeClock`` waits for a fixed period on ``time.perf_counter_ns``: it
 sleeps until ~0.3 ms before the deadline (Linux timer slack is ~50 µs, and
 ``time.sleep`` wakes late under load), then spins. A tick that starts more
-than a period late re-anchors the schedule instead of firing a burst of
-catch-up ticks; it is counted as an overrun. ``VirtualClock`` never waits: the
+than a period late skips the ticks it missed instead of firing a burst of
+catch-up ticks (the schedule stays on its grid, origin + k·period); it is
+counted as an overrun. ``VirtualClock`` never waits: the
 simulated plant advances by one period per tick, as fast as the CPU allows.
 """
 
@@ -95,7 +96,10 @@ class RealtimeClock:
         lateness_ns = now - target
         overrun = lateness_ns > self._period_ns
         if overrun:
-            self._next_ns = now             # re-anchor: no burst of catch-up ticks
+            # Re-anchor on the schedule's grid (the tick at or just before now), not on now: no
+            # burst of catch-up ticks, and the next tick is still origin + k·period (a
+            # station's boxes stay on the station's ticks after one of them was late).
+            self._next_ns = self._origin_ns + (now - self._origin_ns) // self._period_ns * self._period_ns
         period_s = (now - self._last_ns) * 1e-9
         self._last_ns = now
         return (now - self._origin_ns) * 1e-9, period_s, lateness_ns * 1e-9, overrun

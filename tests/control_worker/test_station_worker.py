@@ -475,3 +475,25 @@ def test_start_tick_is_refused_outside_a_station_and_on_the_virtual_clock(tmp_pa
     finally:
         link.unlink()
         link.close()
+
+
+def test_a_late_tick_keeps_the_clock_on_the_station_grid(monkeypatch):
+    """A loop woken more than a period late skips the missed ticks and goes on at origin + k·period,
+    not a period after wherever it woke: the boxes of a station stay on the same ticks."""
+    from control_worker.worker import clock as clock_module
+
+    now = [1_000_000_000]
+
+    def perf_counter_ns() -> int:           # a clock that moves 10 µs a look (the spin ends)
+        now[0] += 10_000
+        return now[0]
+
+    monkeypatch.setattr(clock_module.time, "perf_counter_ns", perf_counter_ns)
+    monkeypatch.setattr(clock_module.time, "sleep", lambda s: now.__setitem__(0, now[0] + int(s * 1e9)))
+    clock = clock_module.RealtimeClock(1000.0, origin_ns=0)
+    clock.wait()
+    now[0] += 3_400_000                         # descheduled for 3.4 ms
+    _tick, _period, lateness, overrun = clock.wait()
+    assert overrun
+    clock.wait()
+    assert clock._next_ns % 1_000_000 == 0, clock._next_ns       # back on the millisecond grid
