@@ -134,6 +134,9 @@ class StationSteps:
         if not self._lock.acquire(blocking=False):
             raise StationStepRefused("a station step is already running; wait for it or hold")
         try:
+            if frame == "station" and any(load_axes.values() if load_axes else ()):
+                raise StationStepRefused("DOFs in load control are given in each box's own frame (frame 'box'): "
+                                         "a station-frame load would spread over a turned box's displacement DOFs")
             wanted = box_targets(self.station, targets, frame)
             axes = self._load_axes(load_axes or {}, wanted)
             for box_id, target in wanted.items():

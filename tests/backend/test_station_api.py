@@ -170,6 +170,7 @@ def test_a_station_document_is_checked_before_a_start(tmp_path):
 
 def test_each_box_has_its_settings(station):
     _ready(station)
+    assert station.get("/api/boxes/B/settings/limits", "viewer1").json()["stroke"]["upper"]
     document = station.get("/api/boxes/B/settings", "viewer1").json()
     document["ramp_hold"]["ramp_time_s"] = 1.25
     assert station.put("/api/boxes/B/settings", "viewer1", json=document).status_code == 403

@@ -165,6 +165,8 @@ def test_bad_requests_change_nothing(setup):
         steps.run({"A": [0] * 6}, load_axes={"B": ["z"]})
     with pytest.raises(StationStepRefused, match="frame"):
         steps.run({"A": [0] * 6}, frame="lab")
+    with pytest.raises(StationStepRefused, match="own frame"):
+        steps.run({"A": [0] * 6}, frame="station", load_axes={"A": ["z"]})
     assert plant.sent == []
 
 

@@ -114,6 +114,12 @@ def box_settings(box_id: BoxId, request: Request, user: CurrentUser) -> dict:
     return _box(request, box_id).worker_config.model_dump(mode="json")
 
 
+@router.get("/boxes/{box_id}/settings/limits")
+def box_limits(box_id: BoxId, request: Request, user: CurrentUser) -> dict:
+    """Box ``box_id``'s limits in force (SI; ``/api/settings/limits`` is box A's)."""
+    return _box(request, box_id).worker_config.limit_settings().model_dump(mode="json")
+
+
 @router.put("/boxes/{box_id}/settings")
 def put_box_settings(box_id: BoxId, document: JsonObject, request: Request, session: SessionDep,
                      user: ControllingUser) -> dict:
