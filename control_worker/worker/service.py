@@ -407,7 +407,17 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
             self._fault(f"command {request.method} failed: {exc!r}", exc)
         else:
             if result is not _DEFERRED:
-                self.channel.reply(request, result=result)
+                self._answer(request, result)
+
+    def _answer(self, request: Request, result: object) -> None:
+        """Reply ``result``; one that cannot be sent as JSON (a handler's bug: a numpy value) is
+        answered as an internal error and is a fault, never the end of the loop."""
+        try:
+            self.channel.reply(request, result=result)
+        except (TypeError, ValueError) as exc:
+            self.channel.reply(request, error=CommandError(
+                "internal", f"{request.method}: its answer could not be sent: {exc!r}"))
+            self._fault(f"command {request.method}: its answer could not be sent: {exc!r}", exc)
 
     def _status(self, params: dict) -> dict:
         runner = self.runner

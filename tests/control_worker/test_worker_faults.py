@@ -151,6 +151,25 @@ def test_an_exception_in_a_command_handler_is_answered_and_a_fault(worker, monke
     assert worker.runner.tick_count >= 10
 
 
+def test_an_answer_that_is_not_json_is_answered_and_a_fault(worker, monkeypatch):
+    """A handler that returns what JSON cannot carry (a numpy bool) is a bug: the request gets
+    an internal error, the box holds, the loop carries on (it used to end the worker)."""
+    import numpy as np
+
+    monkeypatch.setitem(worker._handlers, "cancel", lambda params: {"phase": np.bool_(True)})
+    sent = []
+
+    class Socketlike:                       # serialises as the channel's client does
+        def send(self, message):
+            sent.append(json.loads(json.dumps(message)))
+
+    worker._handle(Request(Socketlike(), 1, "cancel", {}))
+    assert sent[-1]["error"]["code"] == "internal", sent
+    assert worker.phase == "fault"
+    run_ticks(worker, 10)
+    assert worker.runner.tick_count >= 10
+
+
 def test_a_failure_to_publish_is_a_fault(worker, monkeypatch):
     def broken(*args):
         raise BufferError("segment gone")
