@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -282,10 +283,14 @@ class Station:
         return BoxView(state, self.box(box_id))
 
     def station_args(self, box_id: str) -> tuple[str, ...]:
-        """The worker's station arguments: none for a station of one box."""
+        """The worker's station arguments: none for a station of one box. Each box's loop is
+        pinned to a CPU of its own where there are enough (A the last, B the one before...):
+        two real-time loops at one priority on one CPU would wait on each other's spin."""
         if not self.several:
             return ()
-        return ("--station", station_link_name(self.settings), "--box", box_id)
+        cpus = os.cpu_count() or 1
+        cpu = (cpus - 1 - self.ids.index(box_id)) % cpus
+        return ("--station", station_link_name(self.settings), "--box", box_id, "--cpu", str(cpu))
 
     @property
     def hold_all(self) -> bool:
