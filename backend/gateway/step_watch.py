@@ -55,7 +55,14 @@ class WatchedBox:
         return getattr(self._box, attribute)
 
     def step(self, target, modes, **where):
-        """The box's step (``where``: the station box it addresses, ``remote_box``), watched."""
+        """The box's step (``where``: the station box it addresses, ``remote_box``), watched.
+
+        Once the client is gone and the station held (by this step's watch or another box's),
+        no step of this connection is sent any more, and one that ran meanwhile is answered
+        as cut short too: nothing moves after the hold for a client that left."""
+        with self._lock:
+            if self._held:
+                raise ClientGoneMidStep()
         outcome: dict = {}
 
         def run() -> None:
@@ -72,7 +79,7 @@ class WatchedBox:
             if not gone and stepping.is_alive() and self._client_gone():
                 gone = True
                 self._hold_once()
-        if gone:
+        if gone or self._held:
             raise ClientGoneMidStep()
         if "error" in outcome:
             raise outcome["error"]

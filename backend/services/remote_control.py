@@ -239,18 +239,26 @@ def check_target(state, target, modes) -> None:
         refuse(f"step increment beyond the limits: {', '.join(too_far)}")
 
 
-#: (configuration, its limits) of the last :func:`_limits_in_force`.
-_limits_of: tuple | None = None
+#: The limits of the last configurations asked about, by their identity (one per box of a
+#: station; a few more when configurations are replaced). Kept small: old ones fall out first.
+_limits_of: dict[int, tuple] = {}
+_LIMITS_KEPT = 8
+_limits_lock = threading.Lock()
 
 
 def _limits_in_force(config):
     """``config.limit_settings()``, computed once per configuration: a preset's defaults cost
     ~1 ms (the load envelope's kinematics) and are asked twice a remote step. The worker's
-    configuration is frozen and replaced whole when it changes, so its identity says when."""
-    global _limits_of
-    known = _limits_of
+    configuration is frozen and replaced whole when it changes, so its identity says when;
+    the configuration is kept with its limits, so its identity is not reused meanwhile."""
+    with _limits_lock:
+        known = _limits_of.get(id(config))
     if known is None or known[0] is not config:
-        known = _limits_of = (config, config.limit_settings())
+        known = (config, config.limit_settings())
+        with _limits_lock:
+            if len(_limits_of) >= _LIMITS_KEPT:
+                _limits_of.pop(next(iter(_limits_of)))
+            _limits_of[id(config)] = known
     return known[1]
 
 
@@ -451,11 +459,17 @@ def _audit_written_ahead(state, holder: tuple[str, str] | None, what: str, data:
 def audit_remote(state, session, kind: str, what: str, data: dict,
                  holder: tuple[str, str] | None = None) -> None:
     """An audit event naming the remote session and the client's address (``holder``'s, by
-    default the present holder's)."""
+    default the present holder's), and the box when ``state`` is one box of a station of
+    several (a :class:`~backend.runtime.station.BoxView`)."""
     holder = holder or state.remote_control.holder or ("?", "?")
     data = {**data, "client": holder[0], "session": holder[1]}
+    box = getattr(state, "box", None)
+    on_box = ""
+    if box is not None and getattr(state.station, "several", False):
+        data["box"] = box.id
+        on_box = f" (box {box.id})"
     try:
-        audit.record(session, kind, f"gateway {holder[0]} session {holder[1]}: {what}",
+        audit.record(session, kind, f"gateway {holder[0]} session {holder[1]}{on_box}: {what}",
                      run=runs.open_run(session), data=data)
     except Exception:  # noqa: BLE001 - an audit failure is logged, the command answered by the worker
         session.rollback()
