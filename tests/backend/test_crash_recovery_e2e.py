@@ -156,13 +156,13 @@ class FailsOnce:
         self.calls: list[int] = []          # the seq of every call, in order
         self.failed: list[str] = []
 
-    def __call__(self, session, run_id: int, entry: dict) -> bool:
+    def __call__(self, session, run_id: int, entry: dict, **where) -> bool:
         seq = int(entry["seq"])
         self.calls.append(seq)
         if seq == self.before_write and "before-write" not in self.failed:
             self.failed.append("before-write")
             raise OperationalError("INSERT INTO steps ...", {}, sqlite3.OperationalError("database is locked"))
-        stored = self.store(session, run_id, entry)
+        stored = self.store(session, run_id, entry, **where)
         if seq == self.after_commit and "after-commit" not in self.failed:
             self.failed.append("after-commit")
             raise OperationalError("COMMIT", {}, sqlite3.OperationalError("disk I/O error"))

@@ -23,6 +23,7 @@ LINK = re.compile(r"/invite/([A-Za-z0-9_-]+)$")
 NOT_GUEST_ROUTES = {("POST", "/api/auth/logout"), ("POST", "/api/auth/login"),
                     ("GET", "/invite/{token}"), ("POST", "/invite/{token}")}
 PATH_VALUES = {"name": "x", "username": "viewer1", "run_id": 1, "method": "auto_balance", "hybrid_run_id": 1,
+               "box_id": "A",
                "invitation_id": 1, "token": "t" * 43}
 
 

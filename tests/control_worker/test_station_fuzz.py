@@ -37,7 +37,7 @@ def test_no_command_sequence_on_a_station_breaks_a_safety_invariant(tmp_path, se
 
 def test_the_station_fuzzer_sees_a_box_that_ignores_the_hold_word(tmp_path, monkeypatch):
     """The fuzzer can fail: with the other boxes' raises ignored, box B moves on after A's e-stop."""
-    monkeypatch.setattr(safety.SafetyAuthority, "station_hold", lambda self, runner: "")
+    monkeypatch.setattr(safety.SafetyAuthority, "station_hold", lambda self, *args: "")
     sequence = [("A", 0, "fault_reset", {}, 0), ("B", 0, "fault_reset", {}, 0),
                 ("A", 0, "auto_balance", {}, 0), ("B", 0, "auto_balance", {}, 300),
                 ("A", 0, "pressure", {"state": "low"}, 0), ("A", 0, "pressure", {"state": "high"}, 0),
