@@ -43,10 +43,6 @@ SESSIONS_STALE_S = 5.0
 HOLDER_REPORT_GRACE_S = 5.0
 #: How often a remote step's end is looked for in the worker's snapshot, s (a read costs µs).
 POLL_PERIOD_S = 0.0005
-#: How long a read waits for a worker caught mid-publish (descheduled while writing its
-#: snapshot) before it is tried fresh: a loaded machine's stalls of a few hundred ms (a
-#: station's workers on 2 cores) are not a restart, and a step's end is not urgent to µs.
-SNAPSHOT_TIMEOUT_S = 1.0
 
 
 class RemoteControl:
@@ -418,7 +414,7 @@ def _snapshot(state, names: tuple[str, ...] = _STEP_END_SIGNALS) -> dict:
         if reader is None:
             refuse("no telemetry from the control worker")
         try:
-            return reader.snapshot(timeout_s=SNAPSHOT_TIMEOUT_S, names=names)
+            return reader.snapshot(names=names)
         except SharedStateError as exc:
             failure = exc
     refuse(f"the control worker restarted or stalled: its state cannot be read ({failure})")
