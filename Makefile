@@ -52,7 +52,7 @@ test: install
 FUZZ_COMMANDS ?= 25000
 FUZZ_SEEDS ?= 100,101,102,103,104,105,106,107
 # The station's fuzzer (two boxes of one station, tests/control_worker/station_fuzzer.py):
-# make test runs 3,000 commands on seed 0; about twice a box's cost per command.
+# make test runs 2,000 commands on seed 0; about twice a box's cost per command.
 STATION_FUZZ_COMMANDS ?= 10000
 fuzz: install
 	LBCB_OM_FUZZ_COMMANDS=$(FUZZ_COMMANDS) LBCB_OM_FUZZ_SEEDS=$(FUZZ_SEEDS) \

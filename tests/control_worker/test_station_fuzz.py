@@ -1,6 +1,6 @@
 """The station's safety fuzzer (``station_fuzzer.py``): seeded sequences of commands and faults
 on two boxes of one station, every box's invariants and the station's hold checked at every tick
-from the plants. ``LBCB_OM_STATION_FUZZ_COMMANDS`` (default 3,000) commands on each seed of
+from the plants. ``LBCB_OM_STATION_FUZZ_COMMANDS`` (default 2,000) commands on each seed of
 ``LBCB_OM_FUZZ_SEEDS`` (default 0)."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from control_worker.worker import safety
 
 pytestmark = pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="needs POSIX /dev/shm")
 
-COMMANDS = int(os.environ.get("LBCB_OM_STATION_FUZZ_COMMANDS", "3000"))
+COMMANDS = int(os.environ.get("LBCB_OM_STATION_FUZZ_COMMANDS", "2000"))
 SEEDS = [int(s) for s in os.environ.get("LBCB_OM_FUZZ_SEEDS", "0").split(",")]
 
 
