@@ -133,7 +133,10 @@ def test_a_limit_trip_is_shown_reset_and_backed_off_from_the_status_bar(page_as,
         try:
             limits = admin.get("/api/settings/limits").json()
             limits["load"]["lower"][0], limits["load"]["upper"][0] = -150.0, 150.0   # Fx: the pier trips it
-            assert admin.put("/api/settings", json={**settings, "limits": limits}).status_code == 200
+            # A configuration change waits until the box is idle: whatever the test before left winding down.
+            _until(lambda: command("status").json()["result"]["phase"] == "idle")
+            changed = admin.put("/api/settings", json={**settings, "limits": limits})
+            assert changed.status_code == 200, changed.text
             command("auto_balance")
             _until(lambda: command("status").json()["result"]["balanced"])
             command("pressure", state="low")
