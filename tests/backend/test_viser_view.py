@@ -218,13 +218,26 @@ def test_the_display_settings_are_checked(view, viewers):
     assert (display.mode, display.exaggeration) == ("force", 25.0)
 
 
+def _settled(viewer, quiet_s: float = 0.3, timeout_s: float = 10.0) -> int:
+    """How many messages ``viewer`` has heard once none came for ``quiet_s`` (a loaded machine
+    delivers a new viewer's panel over a while)."""
+    deadline, count, since = time.monotonic() + timeout_s, len(viewer.messages), time.monotonic()
+    while time.monotonic() < deadline:
+        time.sleep(0.05)
+        if len(viewer.messages) != count:
+            count, since = len(viewer.messages), time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            break
+    return count
+
+
 def test_a_viewers_controls_change_its_own_view_only(view, viewers):
     one, other = viewers(), viewers()
     slider = next(m for m in one.messages if m["type"] == "GuiSliderMessage" and
                   m["uuid"] == one.display.slider._impl.uuid)
     assert slider["uuid"] != other.display.slider._impl.uuid          # each has its own
     assert not any(m.get("uuid") == slider["uuid"] for m in other.messages)
-    heard = len(other.messages)
+    heard = _settled(other)         # its own panel (whose dropdown lists "force usage") all in
     one.ws.send(encoded(viser._messages.GuiUpdateMessage(slider["uuid"], {"value": 40.0})))
     one.ws.send(encoded(viser._messages.GuiUpdateMessage(one.display.colour_by._impl.uuid,
                                                          {"value": "force usage"})))
