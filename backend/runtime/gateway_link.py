@@ -57,6 +57,7 @@ from typing import Literal
 from pydantic import BaseModel, Field, ValidationError
 
 from backend.api.schemas import JsonObject
+from backend.runtime.station import NoSuchBox, box_view
 from backend.services import remote_control
 from backend.services.remote_control import RemoteRefused
 
@@ -126,15 +127,10 @@ def _undo_open(state, args: _Open, why: str) -> None:
 def _on_box(state, box_id: str):
     """The application state as box ``box_id`` of the station sees it (``station.view``);
     RemoteRefused, naming the station's boxes, when it has no such box."""
-    station = getattr(state, "station", None)
-    if station is None:
-        if box_id != "A":
-            raise RemoteRefused(f"no box {box_id!r} here: this backend runs one box (A)")
-        return state
     try:
-        return station.view(state, box_id)
-    except KeyError as exc:
-        raise RemoteRefused(exc.args[0]) from None
+        return box_view(state, box_id)
+    except NoSuchBox as exc:
+        raise RemoteRefused(str(exc)) from None
 
 
 def _check(state, args: _Target) -> dict:

@@ -171,6 +171,17 @@ def _plant_running(link: str) -> bool:
         shm.close()
 
 
+def box_view(state, box_id: str):
+    """The application state as box ``box_id`` of its station sees it (:meth:`Station.view`);
+    a state without a station is box A's alone. :class:`NoSuchBox` for any other box."""
+    station = getattr(state, "station", None)
+    if station is None:
+        if box_id != "A":
+            raise NoSuchBox(f"no box {box_id!r} here: this backend runs one box (A)")
+        return state
+    return station.view(state, box_id)
+
+
 class BoxRuntime:
     """One box of the running station: its id, paths, placement and runtime objects.
 

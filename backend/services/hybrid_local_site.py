@@ -29,6 +29,7 @@ from collections.abc import Callable
 
 from backend.gateway.remote_box import RemoteRefused, StepResult
 from backend.hybrid.simulated_site import simulated_site_factory
+from backend.runtime.station import NoSuchBox, box_view
 from backend.services import remote_control
 
 #: The words of a step the control worker's restart ended.
@@ -181,15 +182,10 @@ def box_state(state, box_id: str):
     ValueError
         The station has no box ``box_id`` (its message names the station's boxes).
     """
-    station = getattr(state, "station", None)
-    if station is None:
-        if box_id != "A":
-            raise ValueError(f"no box {box_id!r} here: this backend runs one box (A)")
-        return state
     try:
-        return station.view(state, box_id)
-    except KeyError as exc:
-        raise ValueError(exc.args[0]) from None
+        return box_view(state, box_id)
+    except NoSuchBox as exc:
+        raise ValueError(str(exc)) from None
 
 
 def backend_site_factory(state, withdrawn: Callable[[], str | None]):
