@@ -96,6 +96,10 @@ def test_messages_keep_their_order_behind_queued_ones_from_every_thread(channel)
     for thread in range(4):
         assert [m["k"] for m in messages if m["thread"] == thread] == list(range(60))
 
+    # the reader can have the last bytes before the writer counts them written
+    deadline = time.monotonic() + 10
+    while client._queued and time.monotonic() < deadline:
+        time.sleep(0.01)
     queued.clear()
     client.send({"id": "after", "result": "ok"})
     assert _read_lines(peer, 1) == [{"id": "after", "result": "ok"}] and queued == []
