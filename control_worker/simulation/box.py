@@ -19,6 +19,11 @@ default it is attached at construction, at the true rest pose (the power-up
 strokes on the true geometry), so a box with length errors or a skewed rest
 starts unloaded and an error-free box at zero stroke is zeroed at the origin,
 as before; ``specimen.attached = false`` leaves it off (no loads) until attached.
+With ``specimen.damper`` the specimen is wrapped in a
+:class:`~control_worker.simulation.specimens.ParallelDamper`: each tick it adds
+the damper force of the platform's velocity over the tick, explicitly (the
+hydraulics' substeps see it as part of the reaction forces of the tick's start,
+not in their stiffness: it is no stiffness).
 
 A station's plant (``simulation/station_plant.py``) loads several boxes with
 one specimen: it couples each box (:meth:`SimulatedBox.couple`: the loads come
@@ -47,15 +52,23 @@ from control_worker.geometry import preset
 from control_worker.kinematics import Kinematics
 from control_worker.hardware.daq import Pressure
 from control_worker.simulation.actuators import ActuatorBank
-from control_worker.simulation.config import SimulatedBoxConfig
+from control_worker.simulation.config import STABLE_DAMPING, SimulatedBoxConfig, SpecimenModel
 from control_worker.simulation.errors import draw_errors
 from control_worker.simulation.hydraulics import reflected
 from control_worker.simulation.sensors import Channels, ExternalPoseSensor
-from control_worker.simulation.specimens import make_specimen
+from control_worker.simulation.specimens import ParallelDamper, make_specimen
 
 SENSOR_FAULT_KINDS = ("none", "nan", "inf", "frozen")
 # The mass and stiffness seen by the actuators change little with the pose.
 DYNAMICS_REFRESH_TICKS = 1000
+
+
+def _build_specimen(model: SpecimenModel):
+    """The specimen of ``model``, wrapped in its damper if it has one."""
+    specimen = make_specimen(model.kind, **model.params)
+    if model.damper is None:
+        return specimen
+    return ParallelDamper(specimen, model.damper.damping, model.damper.exponent, STABLE_DAMPING)
 
 
 @dataclass(frozen=True)
@@ -110,7 +123,7 @@ class SimulatedBox:
         # them); the piston moves reading / (1 + g).
         self._piston_per_reading = (1.0 / (1.0 + self.errors.lvdt_gains)).tolist()
         self._plant = plant_kinematics(self.true_geometry, control_point_m=cfg.attachment_point_m)
-        self.specimen = make_specimen(cfg.specimen.kind, **cfg.specimen.params)
+        self.specimen = _build_specimen(cfg.specimen)
         self.actuators = ActuatorBank(cfg.actuators, self.nominal_geometry.force_capacity_n,
                                       self.nominal_geometry.stroke_limit_m, cfg.initial_strokes_m,
                                       self.errors.lvdt_gains)
@@ -269,7 +282,13 @@ class SimulatedBox:
             raise RuntimeError("a coupled box is advanced by its station: advance_motion, then apply_loads")
         self.advance_motion(dt_s)
         relative = self.relative_pose()
-        self.apply_loads(None if relative is None else self.specimen.respond(relative))
+        if relative is None:
+            self.apply_loads(None)
+            return
+        # A rate-dependent specimen (a damper in parallel) takes the tick's duration.
+        respond_over = getattr(self.specimen, "respond_over", None)
+        self.apply_loads(self.specimen.respond(relative) if respond_over is None
+                         else respond_over(relative, dt_s))
 
     def advance_motion(self, dt_s: float) -> None:
         """The tick's first phase: the actuators over ``dt_s`` seconds against

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 Six = tuple[float, float, float, float, float, float]
 
@@ -127,17 +127,78 @@ class KinematicErrorModel(_Strict):
     seed: int = 0
 
 
+# The damper's largest stable tangent damping per DOF (N·s/m, N·m·s/rad) at 1 kHz
+# on the 1/5th-scale box: half the measured stability limits (DamperModel).
+STABLE_DAMPING: Six = (50e3, 50e3, 25e3, 1.5e3, 1.5e3, 3e3)
+# Where a damper's law must hold exactly: from 1 mm/s to the actuators' 50 mm/s,
+# rotations over a 0.25 m arm (m/s or rad/s, per DOF).
+DAMPER_SPEED_RANGE: tuple[Six, Six] = ((1e-3,) * 3 + (4e-3,) * 3, (0.05,) * 3 + (0.2,) * 3)
+
+
+class DamperModel(_Strict):
+    """A viscous damper in parallel with the specimen (``specimens.ParallelDamper``).
+
+    It models a fluid viscous damper or a viscoelastic device between the floor
+    and the platform, beside the column: per DOF ``[x, y, z, rx, ry, rz]`` of the
+    control point it adds F = c·|v|^α·sign(v) to the specimen's loads, v the
+    platform's velocity at the control point relative to the floor (the
+    specimen's motion over the last tick). With α = 1 (a linear viscous damper)
+    ``damping`` is in N·s/m on translations and N·m·s/rad on rotations; with
+    another α in N·(s/m)^α and N·m·(s/rad)^α. A damper rated for its force F at
+    the speed v has c = F/v^α.
+
+    The force comes from the last tick's velocity (explicit), which is stable
+    only while the tangent damping dF/dv stays below what the platform's mass
+    takes in one tick. Measured at 1 kHz on the 1/5th-scale box (45 kg platform)
+    with the RC pier and the welded column, a linear damper on one DOF goes
+    unstable above 108 and 103 kN·s/m in x, 98 in y, 94 and 51 in z (the welded
+    column's axial 125 kN/mm stiffens the z mode), 3.1-3.2 kN·m·s/rad in rx and
+    ry, 5.9-6.1 in rz. ``STABLE_DAMPING`` is half of that (25 kN·s/m in z) and
+    bounds the tangent, refused here between the speeds of ``DAMPER_SPEED_RANGE``
+    (1 to 50 mm/s, 4 to 200 mrad/s), where the law holds exactly; outside, the
+    box keeps the tangent at ``STABLE_DAMPING`` (α < 1 turns linear near rest,
+    where its tangent grows without bound and would chatter; α > 1 above the
+    actuators' speed).
+    """
+
+    damping: Six = Field((0.0,) * 6, description="c per DOF: N·s/m (x, y, z), N·m·s/rad (rx, ry, rz) at α = 1")
+    exponent: float = Field(1.0, ge=0.2, le=2.0, description="α of F = c·|v|^α·sign(v); 1 is linear viscous")
+
+    @field_validator("damping")
+    @classmethod
+    def _non_negative(cls, value: Six) -> Six:
+        if any(not c >= 0 for c in value):
+            raise ValueError(f"damping must be >= 0 per DOF (a damper dissipates), got {list(value)}")
+        return value
+
+    @model_validator(mode="after")
+    def _stable(self) -> DamperModel:
+        alpha = self.exponent
+        for axis, (c, bound, low, high) in enumerate(zip(self.damping, STABLE_DAMPING, *DAMPER_SPEED_RANGE)):
+            # The tangent α·c·v^(α−1) (the secant c·v^(α−1) for α < 1) is largest at an end of the range.
+            tangent = max(1.0, alpha) * c * max(low ** (alpha - 1), high ** (alpha - 1))
+            if tangent > bound:
+                name = ("x", "y", "z", "rx", "ry", "rz")[axis]
+                raise ValueError(
+                    f"damping {c:g} in {name} at exponent {alpha:g} is a tangent damping of {tangent:.3g} "
+                    f"within {low:g}-{high:g} {'m/s' if axis < 3 else 'rad/s'}, above the {bound:g} the "
+                    f"simulated box integrates stably at 1 kHz")
+        return self
+
+
 class SpecimenModel(_Strict):
     """The specimen at the control point (see ``control_worker.simulation.specimens``).
 
     ``attached``: bolted on at power-up, its zero the platform's true rest pose
     (``initial_strokes_m`` on the true geometry), so it starts unloaded; false
-    leaves it off until ``SimulatedBox.attach_specimen()``.
+    leaves it off until ``SimulatedBox.attach_specimen()``. ``damper``: a viscous
+    damper in parallel with it (:class:`DamperModel`), or none.
     """
 
     kind: Literal["none", "linear-beam-column", "rc-pier", "bolted-angle-column"] = "rc-pier"
     params: dict[str, float] = Field(default_factory=dict)
     attached: bool = Field(True, strict=True, description="attached at power-up")
+    damper: DamperModel | None = Field(None, description="a viscous damper in parallel, or none")
 
 
 class SimulatedBoxConfig(_Strict):

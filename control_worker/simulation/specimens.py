@@ -42,7 +42,8 @@ import numpy as np
 
 __all__ = [
     "Specimen", "NullSpecimen", "NullParams", "LinearBeamColumn", "LinearBeamColumnParams",
-    "RCPier", "RCPierParams", "BoltedAngleColumn", "BoltedAngleColumnParams", "make_specimen",
+    "RCPier", "RCPierParams", "BoltedAngleColumn", "BoltedAngleColumnParams", "ParallelDamper",
+    "make_specimen",
 ]
 
 
@@ -511,6 +512,105 @@ class BoltedAngleColumn(_HystereticColumn):
         kz = 1.0 / (p.L / (p.E * p.A) + 1.0 / p.axial_connection_stiffness)
         self._setup(p, p.L, kx, ky, kz, p.fixity * p.G * p.J / p.L, p.lateral_strength_x,
                     p.lateral_strength_y, p.yield_drift, True, None)
+
+
+# ---- rate-dependent: a damper in parallel -------------------------------------------------
+class ParallelDamper:
+    """A viscous damper in parallel with a specimen (``config.DamperModel``).
+
+    Loads are the base specimen's plus, per DOF, F = c·|v|^α·sign(v), v the
+    velocity of the column top ``u``, with its secant |F/v| kept at most
+    ``max_damping``/max(α, 1) when that is given (the tangent dF/dv then stays
+    within ``max_damping``): for α < 1 the law turns linear near rest, where its
+    tangent would grow without bound, for α > 1 at high speed. The velocity
+    needs the time between two calls: :meth:`respond_over` takes it,
+    v = (u − u_last)/dt; the first call after construction or :meth:`reset`
+    has v = 0. :meth:`respond` (no duration) advances the base and adds the
+    last damper force; like :meth:`respond_over` it records ``u`` as the
+    damper's last position.
+
+    Parameters
+    ----------
+    base : Specimen
+        The specimen beside the damper; it keeps its own state.
+    damping : sequence of 6 floats
+        c per DOF ``[x, y, z, rx, ry, rz]``, each >= 0 (N·s/m and N·m·s/rad at
+        α = 1, N·(s/m)^α otherwise).
+    exponent : float
+        α, in [0.2, 2]; 1 is a linear viscous damper.
+    max_damping : sequence of 6 floats, optional
+        The largest tangent damping per DOF (N·s/m, N·m·s/rad) the plant that
+        integrates the damper takes stably; none by default.
+
+    Attributes
+    ----------
+    damper_force : ndarray, shape (6,)
+        The damper's share of the last loads returned (N, N·m).
+    damping : ndarray, shape (6,)
+    exponent : float
+    """
+
+    def __init__(self, base: Specimen, damping, exponent: float = 1.0, max_damping=None):
+        damping = _six_non_negative(damping, "damping")
+        if not 0.2 <= exponent <= 2.0:
+            raise ValueError(f"the damper's exponent must be in [0.2, 2], got {exponent!r}")
+        self._max_secant = None
+        if max_damping is not None:
+            self._max_secant = _six_non_negative(max_damping, "max_damping") / max(1.0, exponent)
+        self.base = base
+        self.name = base.name
+        self.damping = damping
+        self.exponent = float(exponent)
+        self.damper_force = np.zeros(6)
+        self._u_last: np.ndarray | None = None
+
+    def elastic_stiffness(self) -> np.ndarray:
+        """The base specimen's: the damper adds no stiffness."""
+        return self.base.elastic_stiffness()
+
+    def force(self, velocity: np.ndarray) -> np.ndarray:
+        """The damper's loads (6,) at the top's ``velocity`` (6,, m/s and rad/s)."""
+        speed = np.abs(velocity)
+        magnitude = self.damping * speed ** self.exponent
+        if self._max_secant is not None:
+            magnitude = np.minimum(magnitude, self._max_secant * speed)
+        return magnitude * np.sign(velocity)
+
+    def respond_over(self, u: np.ndarray, dt_s: float) -> np.ndarray:
+        """Advance to ``u`` (6,) reached ``dt_s`` seconds after the last call; return
+        the base's loads plus the damper's at v = (u − u_last)/dt_s."""
+        if not dt_s > 0:
+            raise ValueError(f"the time since the last call must be > 0 s, got {dt_s!r}")
+        u = _as6(u)
+        loads = self.base.respond(u)
+        if self._u_last is not None:
+            self.damper_force = self.force((u - self._u_last) / dt_s)
+        self._u_last = u.copy()
+        return loads + self.damper_force
+
+    def respond(self, u: np.ndarray) -> np.ndarray:
+        """Advance the base to ``u`` (6,); its loads plus the last damper force."""
+        u = _as6(u)
+        loads = self.base.respond(u)
+        self._u_last = u.copy()
+        return loads + self.damper_force
+
+    def peek(self, u: np.ndarray) -> np.ndarray:
+        """The base's loads at ``u`` (6,) plus the last damper force; state unchanged."""
+        return self.base.peek(u) + self.damper_force
+
+    def reset(self) -> None:
+        """The base's virgin state, the damper at rest."""
+        self.base.reset()
+        self.damper_force = np.zeros(6)
+        self._u_last = None
+
+
+def _six_non_negative(values, what: str) -> np.ndarray:
+    array = np.array(values, dtype=float)
+    if array.shape != (6,) or not np.isfinite(array).all() or (array < 0).any():
+        raise ValueError(f"{what} is six finite values >= 0, got {array.tolist()}")
+    return array
 
 
 _KINDS = {c.name: c for c in (NullSpecimen, LinearBeamColumn, RCPier, BoltedAngleColumn)}
