@@ -52,7 +52,8 @@ from control_worker.geometry import preset
 from control_worker.kinematics import Kinematics
 from control_worker.hardware.daq import Pressure
 from control_worker.simulation.actuators import ActuatorBank
-from control_worker.simulation.config import STABLE_DAMPING, SimulatedBoxConfig, SpecimenModel
+from control_worker.simulation.config import (DAMPER_MAX_TICK_S, STABLE_DAMPING, SimulatedBoxConfig,
+                                              SpecimenModel)
 from control_worker.simulation.errors import draw_errors
 from control_worker.simulation.hydraulics import reflected
 from control_worker.simulation.sensors import Channels, ExternalPoseSensor
@@ -124,6 +125,7 @@ class SimulatedBox:
         self._piston_per_reading = (1.0 / (1.0 + self.errors.lvdt_gains)).tolist()
         self._plant = plant_kinematics(self.true_geometry, control_point_m=cfg.attachment_point_m)
         self.specimen = _build_specimen(cfg.specimen)
+        self._damped = cfg.specimen.damper is not None and any(cfg.specimen.damper.damping)
         self.actuators = ActuatorBank(cfg.actuators, self.nominal_geometry.force_capacity_n,
                                       self.nominal_geometry.stroke_limit_m, cfg.initial_strokes_m,
                                       self.errors.lvdt_gains)
@@ -277,9 +279,15 @@ class SimulatedBox:
         ------
         RuntimeError
             The box is coupled: its station's plant runs the two phases.
+        ValueError
+            A damped specimen and a tick longer than ``DAMPER_MAX_TICK_S``, where
+            the explicit damper is unstable (nothing changes).
         """
         if self._coupled_stiffness is not None:
             raise RuntimeError("a coupled box is advanced by its station: advance_motion, then apply_loads")
+        if self._damped and dt_s > DAMPER_MAX_TICK_S * (1 + 1e-9):
+            raise ValueError(f"a damped specimen needs plant ticks of at most {DAMPER_MAX_TICK_S * 1e3:g} ms "
+                             f"(its damping bounds hold at 1 kHz and faster), not {dt_s * 1e3:.4g} ms")
         self.advance_motion(dt_s)
         relative = self.relative_pose()
         if relative is None:

@@ -130,6 +130,8 @@ class KinematicErrorModel(_Strict):
 # The damper's largest stable tangent damping per DOF (N·s/m, N·m·s/rad) at 1 kHz
 # on the 1/5th-scale box: half the measured stability limits (DamperModel).
 STABLE_DAMPING: Six = (50e3, 50e3, 25e3, 1.5e3, 1.5e3, 3e3)
+# The longest plant tick (s) the bounds hold at: a damped box refuses a longer one.
+DAMPER_MAX_TICK_S = 1e-3
 # Where a damper's law must hold exactly: from 1 mm/s to the actuators' 50 mm/s,
 # rotations over a 0.25 m arm (m/s or rad/s, per DOF).
 DAMPER_SPEED_RANGE: tuple[Six, Six] = ((1e-3,) * 3 + (4e-3,) * 3, (0.05,) * 3 + (0.2,) * 3)
@@ -158,7 +160,9 @@ class DamperModel(_Strict):
     (1 to 50 mm/s, 4 to 200 mrad/s), where the law holds exactly; outside, the
     box keeps the tangent at ``STABLE_DAMPING`` (α < 1 turns linear near rest,
     where its tangent grows without bound and would chatter; α > 1 above the
-    actuators' speed).
+    actuators' speed). The stable tangent falls with the tick: at 500 Hz these
+    bounds diverge, so a damped box refuses ticks longer than
+    ``DAMPER_MAX_TICK_S`` (1 ms).
     """
 
     damping: Six = Field((0.0,) * 6, description="c per DOF: N·s/m (x, y, z), N·m·s/rad (rx, ry, rz) at α = 1")

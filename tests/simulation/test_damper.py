@@ -190,3 +190,15 @@ def test_parallel_damper_velocity_and_reset():
     np.testing.assert_allclose(damper.respond_over(3 * u, 1e-3), stiffness @ (3 * u))
     with pytest.raises(ValueError, match="> 0 s"):
         damper.respond_over(u, 0.0)
+
+
+def test_a_damped_box_refuses_ticks_longer_than_its_bounds_hold_for():
+    """At 500 Hz the damper at its bound diverges: the tick is refused, the box unchanged."""
+    box = SimulatedBox(_config(damper=DamperModel(damping=STABLE_DAMPING)))
+    pose, time_s = box.pose.copy(), box.time_s
+    with pytest.raises(ValueError, match="at most 1 ms"):
+        box.advance(2e-3)
+    np.testing.assert_array_equal(box.pose, pose)
+    assert box.time_s == time_s
+    box.advance(1e-3)                                     # 1 kHz is fine
+    SimulatedBox(_config(damper=DamperModel())).advance(2e-3)   # and no damping at any tick
