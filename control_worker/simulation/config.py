@@ -155,14 +155,16 @@ class DamperModel(_Strict):
     with the RC pier and the welded column, a linear damper on one DOF goes
     unstable above 108 and 103 kN·s/m in x, 98 in y, 94 and 51 in z (the welded
     column's axial 125 kN/mm stiffens the z mode), 3.1-3.2 kN·m·s/rad in rx and
-    ry, 5.9-6.1 in rz. ``STABLE_DAMPING`` is half of that (25 kN·s/m in z) and
-    bounds the tangent, refused here between the speeds of ``DAMPER_SPEED_RANGE``
-    (1 to 50 mm/s, 4 to 200 mrad/s), where the law holds exactly; outside, the
-    box keeps the tangent at ``STABLE_DAMPING`` (α < 1 turns linear near rest,
-    where its tangent grows without bound and would chatter; α > 1 above the
-    actuators' speed). The stable tangent falls with the tick: at 500 Hz these
-    bounds diverge, so a damped box refuses ticks longer than
-    ``DAMPER_MAX_TICK_S`` (1 ms).
+    ry, 5.9-6.1 in rz. ``STABLE_DAMPING`` is half of that (25 kN·s/m in z):
+    with every DOF at it the box stays stable with each specimen kind, at low
+    pressure and with the attachment point 0.15 m off. A damper whose tangent
+    exceeds it at a speed of ``DAMPER_SPEED_RANGE`` (1 to 50 mm/s, 4 to
+    200 mrad/s) is refused here; within that range the law holds exactly, and
+    outside it the box keeps the tangent within ``STABLE_DAMPING`` (α < 1 turns
+    linear near rest, where its tangent grows without bound and would chatter;
+    α > 1 turns linear above the actuators' speed). The stable tangent falls with
+    a longer tick (these bounds diverge at 500 Hz), so a damped box refuses
+    ticks longer than ``DAMPER_MAX_TICK_S`` (1 ms).
     """
 
     damping: Six = Field((0.0,) * 6, description="c per DOF: N·s/m (x, y, z), N·m·s/rad (rx, ry, rz) at α = 1")
