@@ -69,6 +69,8 @@ class StepRecord:
         Substructure name → its ``last_record()``.
     target_displacement : list of float
         x̃_{n+1} (m), the predictor imposed on the substructures (Eq. 2.9).
+    indicators : dict
+        A continuous run's error indicators at this step (``backend.hybrid.continuous``); {} in ramp-hold.
     """
 
     index: int
@@ -80,6 +82,7 @@ class StepRecord:
     ground_acceleration: list[float]
     substructures: dict = field(default_factory=dict)
     target_displacement: list[float] = field(default_factory=list)
+    indicators: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """JSON-safe."""
@@ -156,13 +159,32 @@ class HybridSimulation:
             when the cause is at a site); the integrator commits nothing (substructures
             that already moved stay where they are).
         """
+        x_pred = self.predict()
+        return self.commit(x_pred, self._predictor_force(x_pred))
+
+    def predict(self) -> np.ndarray:
+        """x̃_{n+1}, the predictor of the next step (Eq. 2.9).
+
+        Raises
+        ------
+        HybridStepFailed
+            The run is over, or the predictor is not finite (the integration diverged).
+        """
         if self.done:
             raise HybridStepFailed(f"the run is over: all {self.total_steps} steps are committed")
         x_pred, _ = self.integrator.predict()
         if not np.all(np.isfinite(x_pred)):
             raise HybridStepFailed(f"the integration diverged: the predictor displacement of step {self.index + 1} "
                                    "is not finite (the same state would diverge again)")
-        r_pred = self._predictor_force(x_pred)
+        return x_pred
+
+    def linear_and_numerical_force(self, x_pred: np.ndarray) -> np.ndarray:
+        """The linear part's K·x̃ plus every numerical substructure's force at x̃ (N), committing
+        their states: what a continuous run adds its experimental forces to."""
+        return self._predictor_force(x_pred, only_numerical=True)
+
+    def commit(self, x_pred: np.ndarray, r_pred: np.ndarray, indicators: dict | None = None) -> StepRecord:
+        """The corrector (Eqs. 2.12-2.15) with r̃ = ``r_pred`` at ``x_pred``: the step is committed."""
         next_index = self.index + 1
         self.integrator.correct(r_pred, self.ground.force(next_index))
         self.index = next_index
@@ -173,7 +195,7 @@ class HybridSimulation:
             acceleration=it.acceleration.tolist(), restoring_force=it.restoring_force.tolist(),
             ground_acceleration=self.ground.accelerations[next_index].tolist(),
             substructures={sub.name: sub.last_record() for sub in self.substructures},
-            target_displacement=x_pred.tolist())
+            target_displacement=x_pred.tolist(), indicators=dict(indicators or {}))
 
     def _predictor_force(self, x_pred: np.ndarray, only_numerical: bool = False) -> np.ndarray:
         """r̃ at x̃ (N): the linear part's K·x̃ plus every substructure's force (Eq. 2.11)."""

@@ -117,18 +117,32 @@ class ExperimentalSubstructure:
         """
         target = np.array(self.mapping.control_target(d))
         result = self._reach(target, "the step")
-        error = np.asarray(result.measured, dtype=float) - target
-        error[self._held] = 0.0                       # a held DOF moves freely at its load
-        corrected = np.asarray(result.loads, dtype=float) - self._control_stiffness @ error   # Eq. 2.11
+        # remote sites do not say how many load iterations a step took
+        iterations = result.iterations if isinstance(result, SiteStepResult) else 0
+        return self.force_at(target, result.measured, result.loads, {"iterations": iterations})
+
+    def force_at(self, target, measured, loads, extra: dict | None = None) -> np.ndarray:
+        """The restoring force (k,), N, of the box at ``measured`` (6) carrying ``loads`` (6) for
+        the control-point ``target`` (6): F = F^m − K_c·(u^m − u^t) (Eq. 2.11, a held DOF moving
+        freely at its load), r = s_f·Tᵀ·F; recorded with ``extra`` as the last step's."""
+        target = np.asarray(target, dtype=float)
+        corrected = self.corrected_loads(target, measured, loads)
         self._record = {
             "target": [float(v) for v in target],
-            "measured": [float(v) for v in result.measured],
-            "loads": [float(v) for v in result.loads],
-            # remote sites do not say how many load iterations a step took
-            "iterations": result.iterations if isinstance(result, SiteStepResult) else 0,
+            "measured": [float(v) for v in measured],
+            "loads": [float(v) for v in loads],
+            "iterations": 0,
             "converged": True,
+            **(extra or {}),
         }
         return self.mapping.element_force(corrected)
+
+    def corrected_loads(self, target, measured, loads) -> np.ndarray:
+        """F = F^m − K_c·(u^m − u^t) at the control point (Eq. 2.11; a held DOF moves freely at
+        its load, so its error counts for nothing), 6 values."""
+        error = np.asarray(measured, dtype=float) - np.asarray(target, dtype=float)
+        error[self._held] = 0.0
+        return np.asarray(loads, dtype=float) - self._control_stiffness @ error
 
     def return_to(self, d) -> None:
         """Bring the box back to the target of the global displacement ``d`` (k,): the step a

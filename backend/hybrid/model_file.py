@@ -27,6 +27,7 @@ from pydantic import (BaseModel, ConfigDict, Field, ValidationError, ValidationI
 from backend.gateway.mapping import DOF_NAMES, Mapping, MappingError, mapping_from_dict
 from backend.hybrid import ground_motion
 from backend.hybrid.alpha_os import ALPHA_MIN
+from control_worker.control.continuous import ContinuousSettings
 from control_worker.control.mixed_mode import MixedModeSettings
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import PRESETS
@@ -247,6 +248,36 @@ SubstructureModel = Annotated[Union[NumericalSubstructureModel, ExperimentalSubs
                               Field(discriminator="kind")]
 
 
+class ErrorBounds(_Strict):
+    """Where a continuous run stops and holds: each error indicator's bound (None: not checked)."""
+
+    tracking_error_m: float | None = Field(
+        None, gt=0, description="the largest |measured − target| of a step on a translation at a box, m")
+    load_error_ratio: float | None = Field(
+        None, gt=0, description="|measured − held| / |held| on a load-controlled DOF at a box")
+    energy_error_ratio: float | None = Field(
+        None, gt=0, description="Mosqueda's energy error over the largest input energy so far")
+    check_after_s: float = Field(
+        1.0, ge=0, description="the energy bound is checked from this model time on (the input energy is "
+                               "near zero at first, so any ratio is noise)")
+
+
+class ContinuousModel(_Strict):
+    """A continuous test (the box never stops between steps); absent: ramp-hold at every step."""
+
+    time_scale: float = Field(10.0, ge=1.0, le=100.0, description="test time / model time (1: real time)")
+    clock: Literal["virtual", "realtime"] = Field(
+        "virtual", description="simulated sites' clock: as fast as the machine allows, or paced to the wall clock")
+    trajectory: ContinuousSettings | None = Field(
+        None, description="the fields of ContinuousSettings to change (time_scale is the one above)")
+    bounds: ErrorBounds = ErrorBounds()
+
+    def settings(self) -> ContinuousSettings:
+        """The ``ContinuousSettings`` of every site: ``trajectory``'s fields, at ``time_scale``."""
+        given = {} if self.trajectory is None else self.trajectory.model_dump(exclude_unset=True)
+        return ContinuousSettings(**{**given, "time_scale": self.time_scale})
+
+
 class HybridModel(_Strict):
     """A hybrid simulation: the structure, the integrator, the earthquake, the substructures."""
 
@@ -260,6 +291,8 @@ class HybridModel(_Strict):
     integrator: IntegratorModel
     ground_motion: GroundMotionModel
     substructures: list[SubstructureModel] = Field(default_factory=list)
+    continuous: ContinuousModel | None = Field(
+        None, description="run as one continuous trajectory (hybrid.md); absent: ramp-hold at every step")
 
     @model_validator(mode="after")
     def _consistent(self):

@@ -29,6 +29,7 @@ from pydantic import BaseModel
 
 from backend.gateway.remote_box import DOF_COUNT, RemoteRefused
 from backend.hybrid.experimental import ExperimentalSite, SiteStepResult
+from control_worker.control.continuous import ContinuousSettings, ContinuousTest, Sample
 from control_worker.control.faults import StepFault
 from control_worker.control.mixed_mode import MixedModeController, MixedModeSettings, parse_modes
 from control_worker.control.ramp_hold import RampHoldSettings
@@ -106,6 +107,34 @@ class SimulatedSite:
         return SiteStepResult(measured=result.measured.tolist(), loads=result.loads.tolist(),
                               converged=result.converged, iterations=result.iterations)
 
+    def preload(self, target, modes, tolerance_ratio: float) -> SiteStepResult:
+        """One mixed-mode step to ``target`` with each load DOF's tolerance tightened to
+        ``tolerance_ratio`` of its target load (no looser than the controller's own): the
+        held loads put on before a continuous test starts. ``RemoteRefused`` as :meth:`step`."""
+        chosen = parse_modes(modes)
+        target = np.asarray(target, dtype=float)
+        tolerance = [min(t, max(tolerance_ratio * abs(target[i]), 1.0)) if m.value == "load" else t
+                     for i, (t, m) in enumerate(zip(self.controller.settings.load_tolerance, chosen))]
+        controller = self.controller
+        tight = MixedModeController(self.runner, controller.stiffness,
+                                    controller.settings.model_copy(update={"load_tolerance": tuple(tolerance)}))
+        try:
+            result = tight.run_step(target, chosen)
+        except (StepFault, ControllerStopped, ValueError) as error:
+            raise RemoteRefused(str(error)) from error
+        controller.stiffness = tight.stiffness
+        return SiteStepResult(measured=result.measured.tolist(), loads=result.loads.tolist(),
+                              converged=result.converged, iterations=result.iterations)
+
+    def continuous(self, modes, ticks_per_step: float, settings: ContinuousSettings) -> ContinuousSession:
+        """A continuous test on this box (``control/continuous.py``), from where it is now, with
+        the controller's K̃ and load-iteration bounds; the box moves once a target is posted."""
+        if self.closed:
+            raise RemoteRefused("the simulated site is closed")
+        test = ContinuousTest(self.runner, self.controller.stiffness, modes, ticks_per_step, settings,
+                              self.controller.settings)
+        return ContinuousSession(self.runner, test)
+
     def stiffness(self) -> list[list[float]]:
         """The controller's stiffness Jacobian now (Broyden-updated, Eq. 5.9), 6×6."""
         return self.controller.stiffness.tolist()
@@ -113,6 +142,50 @@ class SimulatedSite:
     def close(self) -> None:
         """The box holds where it is; further steps are refused."""
         self.closed = True
+
+
+class ContinuousSession:
+    """A continuous test on a simulated box, ticked by its caller (the continuous coordinator,
+    which ticks every site of a run on one clock).
+
+    Attributes
+    ----------
+    test : ContinuousTest
+        The trajectory: its samples, delays and load loop.
+    """
+
+    def __init__(self, runner, test: ContinuousTest):
+        self.runner, self.test = runner, test
+        self._started = False
+
+    def post(self, target) -> None:
+        """The next target (6, by the modes); the first starts the motion. Refusals as
+        ``ContinuousTest.post_target`` (a limit, a bad target: nothing moves toward it)."""
+        self.test.post_target(target)
+        if not self._started:
+            self.runner.start_trajectory(self.test)
+            self._started = True
+
+    def tick(self) -> Sample | None:
+        """One tick of the box; the sample of a target reached in it, or None. A ``StepFault``
+        (a limit trip, the trajectory's own fault) propagates: the box holds."""
+        runner = self.runner
+        runner.tick()
+        runner.time_s = runner.daq.tick()
+        return self.test.take_sample()
+
+    def finish(self, max_ticks: int = 100_000) -> None:
+        """No more targets: tick until the posted one is reached and the box holds there."""
+        self.test.finish()
+        for _ in range(max_ticks):
+            if self.runner.activity is None:
+                return
+            self.tick()
+        self.hold()
+
+    def hold(self) -> None:
+        """End the motion now: the box holds at its measured strokes."""
+        self.runner.cancel()
 
 
 def _overrides(settings: BaseModel | None) -> dict:

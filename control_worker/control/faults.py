@@ -12,3 +12,8 @@ from __future__ import annotations
 
 class StepFault(RuntimeError):
     """An activity ended by a fault; the command holds position."""
+
+
+class TrajectoryFault(StepFault):
+    """A continuous trajectory could not go on (its source late, a load axis running away);
+    the box holds at the measured strokes."""

@@ -254,6 +254,19 @@ class MixedStepResult:
         }
 
 
+def broyden_update(stiffness: np.ndarray, du: np.ndarray, df: np.ndarray, settings: MixedModeSettings,
+                   initial_diagonal: np.ndarray) -> np.ndarray | None:
+    """K̃ + (Δf − K̃·Δu)·Δuᵀ / (Δuᵀ·Δu), Eqs. (5.9) and (5.15), its diagonal kept within
+    ``settings.stiffness_bounds`` times ``initial_diagonal``; None (no update) when every
+    |Δu_i| is below ``settings.noise_floor`` or the update is not finite."""
+    if np.all(np.abs(du) < np.array(settings.noise_floor)):
+        return None
+    updated = stiffness + np.outer(df - stiffness @ du, du) / (du @ du)
+    lower, upper = settings.stiffness_bounds
+    np.fill_diagonal(updated, np.clip(np.diag(updated), lower * initial_diagonal, upper * initial_diagonal))
+    return updated if np.all(np.isfinite(updated)) else None
+
+
 def parse_modes(modes) -> tuple[ControlMode, ...]:
     """Six modes from names (``"displacement"``/``"load"``) or a set of load-controlled DOF names."""
     if isinstance(modes, (set, frozenset)):
@@ -304,16 +317,8 @@ class MixedModeController:
         du = result.measured - self._last_u                              # Eqs. (5.10), (5.16)
         df = result.loads - self._last_f                                 # Eqs. (5.11), (5.17)
         self._last_u, self._last_f = result.measured, result.loads
-        if np.all(np.abs(du) < np.array(self.settings.noise_floor)):
-            self.skipped_updates += 1
-            return False
-        k = self.stiffness
-        updated = k + np.outer(df - k @ du, du) / (du @ du)
-        lower, upper = self.settings.stiffness_bounds
-        diagonal = np.clip(np.diag(updated), lower * self._initial_diagonal,
-                           upper * self._initial_diagonal)
-        np.fill_diagonal(updated, diagonal)
-        if not np.all(np.isfinite(updated)):
+        updated = broyden_update(self.stiffness, du, df, self.settings, self._initial_diagonal)
+        if updated is None:
             self.skipped_updates += 1
             return False
         self.stiffness = updated

@@ -21,11 +21,12 @@ from __future__ import annotations
 import math
 import operator
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 from control_worker.control.auto_balance import AutoBalance, AutoBalanceSettings, AutoBalanceTimeout
-from control_worker.control.faults import StepFault
+from control_worker.control.faults import StepFault, TrajectoryFault
 from control_worker.control.function_generator import FunctionGenerator, FunctionSettings, StrokeDemand
 from control_worker.control.ramp_hold import ConvergenceTimeout, RampHoldSettings, RampHoldStep
 from control_worker.geometry import ACTUATOR_NAMES, DOF_NAMES
@@ -34,7 +35,7 @@ from control_worker.kinematics import Kinematics, KinematicsError, as_pose
 from control_worker.limits import LimitAction, LimitEvent, LimitKind, Limits, LimitViolation
 
 __all__ = ["ControllerBusy", "ControllerStopped", "PressureInterlock", "StepFault", "StepResult",
-           "StepRunner", "limit_bits"]
+           "StepRunner", "Trajectory", "TrajectoryFault", "limit_bits"]
 
 # The command may change per tick by the rated speed times the tick period,
 # with this margin: a piston cannot follow faster, so more is only a jump (a
@@ -184,6 +185,56 @@ class _FunctionActivity:
         return [t + i for t, i in zip(targets, self.integrator)]
 
 
+class Trajectory(Protocol):
+    """A Cartesian path given one tick at a time (a continuous test): ``pose`` is asked once
+    per tick with the tick's time and readings and answers the pose to command; it may raise
+    :class:`TrajectoryFault` (the box holds). ``done`` once the path has ended. ``reference``
+    is where the box should be this tick (the command may lead it); the digital integrator
+    (Eq. 5.4, at ``integrator_gain_per_s``, its correction within ``integrator_limit_m`` per
+    actuator) removes what the proportional loop leaves between the two in actuator space."""
+
+    done: bool
+    reference: list[float]
+    integrator_gain_per_s: float
+    integrator_limit_m: float
+
+    def pose(self, time_s: float, measured: tuple) -> list[float]:
+        """The pose to command this tick (m, rad); ``measured`` = (strokes, forces, pose, loads)."""
+
+
+class _TrajectoryActivity:
+    """A continuous test in progress: each tick's pose from its :class:`Trajectory`, its
+    strokes (Eq. 4.9) plus the integrator (Eq. 5.5), as a function generator's; the integrator
+    starts at what makes the first command the one held when the test began."""
+
+    phase = "continuous"
+
+    def __init__(self, trajectory: Trajectory, kinematics: Kinematics, runner: StepRunner):
+        self.trajectory, self.kinematics, self.runner = trajectory, kinematics, runner
+        # Bumpless: the first command is the one held now, whatever the path's start pose.
+        self.integrator = np.array(runner.command, dtype=float) - kinematics.inverse(trajectory.reference)
+        limit = trajectory.integrator_limit_m
+        self._bounds = (self.integrator - limit, self.integrator + limit)
+        self._gain_dt = trajectory.integrator_gain_per_s * runner.daq.period_s
+        self.target = list(runner.target_pose)
+
+    @property
+    def done(self) -> bool:
+        return self.trajectory.done
+
+    @property
+    def cartesian_command(self) -> list[float]:
+        return list(self.target)
+
+    def update(self, time_s: float, strokes, forces, daq: Daq) -> list[float]:
+        trajectory = self.trajectory
+        self.target = list(trajectory.pose(time_s, self.runner.measured))
+        if self._gain_dt > 0:                                                          # Eq. (5.4)
+            error = self.kinematics.inverse(trajectory.reference) - np.asarray(strokes, dtype=float)
+            self.integrator = np.clip(self.integrator + self._gain_dt * error, *self._bounds)
+        return (self.kinematics.inverse(self.target) + self.integrator).tolist()      # Eq. (5.5)
+
+
 class StepRunner:
     """The controller of one box.
 
@@ -224,7 +275,7 @@ class StepRunner:
         # controller) keeps the command its DAQ still outputs, adopted below, so
         # it is as balanced as it was; from pressure off, auto-balance first.
         self.balanced = daq.pressure is not Pressure.OFF
-        self.activity: _StepActivity | _BalanceActivity | _FunctionActivity | None = None
+        self.activity: _StepActivity | _BalanceActivity | _FunctionActivity | _TrajectoryActivity | None = None
         self.last_result: StepResult | None = None
         strokes = daq.read_strokes()
         # Whatever the DAQ outputs now: feedback + servo error (where a reading is not a
@@ -351,7 +402,7 @@ class StepRunner:
         else:
             try:
                 command = activity.update(time_s, strokes, forces, daq)
-            except ConvergenceTimeout:
+            except (ConvergenceTimeout, TrajectoryFault):
                 self._hold_measured(strokes)
                 raise
             except AutoBalanceTimeout:
@@ -432,6 +483,11 @@ class StepRunner:
 
     def _complete(self, activity) -> None:
         self.substep = 0
+        if isinstance(activity, _TrajectoryActivity):
+            self.target_pose = np.array(activity.target)
+            self.target_strokes = self.kinematics.inverse(self.target_pose)
+            self.integrator = activity.integrator.copy()
+            return
         if isinstance(activity, _FunctionActivity):
             if activity.cartesian:
                 self.target_pose = np.array(activity.target)
@@ -594,6 +650,14 @@ class StepRunner:
             f"{_sig(period * 1e3)} ms tick ({_sig(step / period * 1e3)} mm/s), rated {_sig(rated * 1e3)} mm/s; "
             f"a step is followed only as fast as the rated speed allows, so the box would not move as "
             f"planned. At any frequency the largest amplitude is {largest}{advice[kind]}{also}")
+
+    def start_trajectory(self, trajectory: Trajectory) -> None:
+        """Begin a continuous test: every tick commands the pose ``trajectory`` gives (its own
+        targets checked by it against :attr:`limits`; every command is capped at the rated
+        speed and checked against the stroke band, every reading against the limits, as for
+        any motion). It ends when ``trajectory.done``; a :class:`TrajectoryFault` holds the box."""
+        self._check_can_move()
+        self._begin(_TrajectoryActivity(trajectory, self.kinematics, self))
 
     def run_function(self, settings: FunctionSettings) -> None:
         self.start_function(settings)
