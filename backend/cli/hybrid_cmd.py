@@ -1,8 +1,10 @@
 """``lbcb-om hybrid``: run a hybrid simulation from a model file, validate one, print the schema.
 
 ``run`` drives the model's experimental substructures on in-process simulated
-boxes on a virtual clock (no server): the plant runs as fast as the machine
-allows. The model file format is ``docs/hybrid.md``.
+boxes (no server), ramp-hold at every step on a virtual clock (the plant runs as
+fast as the machine allows), or as one continuous trajectory (``--continuous``
+or the model's ``continuous`` section) on the virtual or the realtime clock. The
+model file format is ``docs/hybrid.md``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from backend.gateway.remote_box import RemoteRefused
+from backend.hybrid.continuous import ContinuousRun
 from backend.hybrid.coordinator import HybridStepFailed, build_simulation
 from backend.hybrid.model_file import HybridModel, load_model, parse_model
 from backend.hybrid.simulated_site import simulated_site_factory
@@ -37,6 +40,17 @@ def add_parser(subparsers) -> None:
                             help="print one JSON object: steps, dt, dofs, displacement (m), summary")
     run_parser.add_argument("--steps", type=_positive_int, metavar="N",
                             help="run only the first N steps of the record")
+    mode = run_parser.add_mutually_exclusive_group()
+    mode.add_argument("--continuous", action="store_true",
+                      help="one continuous trajectory (the model's continuous section, or its defaults)")
+    mode.add_argument("--ramp-hold", action="store_true",
+                      help="ramp-hold at every step even if the model has a continuous section")
+    run_parser.add_argument("--time-scale", type=float, metavar="X",
+                            help="continuous: test time / model time, 1 (real time) to 100")
+    run_parser.add_argument("--clock", choices=("virtual", "realtime"),
+                            help="continuous: as fast as the machine allows, or paced to the wall clock")
+    run_parser.add_argument("--no-delay-compensation", action="store_true",
+                            help="continuous: command the path itself, not ahead of it by the box's delay")
     run_parser.set_defaults(run=_run)
     validate_parser = sub.add_parser("validate", help="check a model file and say what it holds")
     validate_parser.add_argument("file", type=Path, help="model file (.json or .toml)")
@@ -93,20 +107,64 @@ def _with_steps(model: HybridModel, steps: int | None, path: Path) -> HybridMode
         raise ValueError(_one_line(error)) from None
 
 
+def _with_mode(model: HybridModel, args, path: Path) -> HybridModel:
+    """The model in the mode the command line asks: ``--ramp-hold`` drops its continuous section,
+    ``--continuous`` adds one (the defaults) if it has none, and ``--time-scale``, ``--clock`` and
+    ``--no-delay-compensation`` change it (refused on a ramp-hold run); validated again."""
+    continuous_options = [name for name, given in (("--time-scale", args.time_scale is not None),
+                                                   ("--clock", args.clock is not None),
+                                                   ("--no-delay-compensation", args.no_delay_compensation))
+                          if given]
+    data = model.model_dump(mode="json", exclude_unset=True)
+    if args.ramp_hold:
+        data.pop("continuous", None)
+    elif args.continuous and data.get("continuous") is None:
+        data["continuous"] = {}
+    if continuous_options and data.get("continuous") is None:
+        raise ValueError(f"{', '.join(continuous_options)}: only for a continuous run (--continuous, or a model "
+                         "with a continuous section)")
+    section = data.get("continuous")
+    if section is not None:
+        if args.time_scale is not None:
+            section["time_scale"] = args.time_scale
+        if args.clock is not None:
+            section["clock"] = args.clock
+        if args.no_delay_compensation:
+            section["trajectory"] = {**(section.get("trajectory") or {}), "delay_compensation": False}
+    try:
+        return parse_model(data, source=str(path))
+    except ValueError as error:
+        raise ValueError(_one_line(error)) from None
+
+
 def _run(args) -> int:
-    model = _with_steps(_load(args.file), args.steps, args.file)
+    model = _with_mode(_with_steps(_load(args.file), args.steps, args.file), args, args.file)
     try:
         simulation = build_simulation(model, simulated_site_factory())
     except (ValueError, RemoteRefused) as error:     # e.g. a remote site that cannot be reached
         raise ValueError(f"{args.file}: {_one_line(error)}") from None
+    continuous = None
+    if model.continuous is not None:
+        try:
+            continuous = ContinuousRun(simulation, model.continuous)
+        except ValueError as error:
+            simulation.close()
+            raise ValueError(f"{args.file}: {_one_line(error)}") from None
     progress = None if args.json else _Progress(simulation.total_steps)
     records, failure = [], None
     start = time.perf_counter()
+
+    def show(record) -> None:
+        records.append(record)
+        if progress:
+            progress.show(len(records), record.time_s, time.perf_counter() - start)
+
     try:
-        while not simulation.done:
-            records.append(simulation.step())
-            if progress:
-                progress.show(len(records), records[-1].time_s, time.perf_counter() - start)
+        if continuous is not None:
+            continuous.run(on_step=show)
+        else:
+            while not simulation.done:
+                show(simulation.step())
     except HybridStepFailed as error:
         failure = str(error)
     finally:
@@ -114,6 +172,7 @@ def _run(args) -> int:
     wall_s = time.perf_counter() - start
     experimental = [s.name for s in model.substructures if s.kind == "experimental"]
     summary = summarise(records, simulation.dofs, experimental, wall_s)
+    summary["continuous"] = None if continuous is None else continuous.summary.to_dict()
     if args.json:
         print(json.dumps({"name": model.name, "steps": len(records), "dt": simulation.dt_s,
                           "dofs": list(simulation.dofs),
@@ -196,5 +255,18 @@ def _print_summary(name: str, summary: dict) -> None:
     if summary["mean_iterations"] is not None:
         print(f"  load iterations per experimental step: mean {summary['mean_iterations']:.2f}, "
               f"max {summary['max_iterations']}")
+    continuous = summary.get("continuous")
+    if continuous is not None:
+        print(f"  continuous: {continuous['test_time_s']:.1f} s of test time; tracking error p95 "
+              f"{continuous['tracking_error_p95_m'] * 1e3:.4f} mm, max {continuous['max_tracking_error_m'] * 1e3:.4f} mm; "
+              f"held load error max {continuous['max_load_error_ratio']:.3%}; energy error "
+              f"{continuous['energy_error_ratio']:.3%} of the input")
+        for name, delay in continuous["delay_s"].items():
+            lead = continuous["compensated_delay_s"][name]
+            measured = "not measured" if delay is None else f"{delay * 1e3:.1f} ms"
+            print(f"  {name}: the box's delay {measured}, compensated {lead * 1e3:.1f} ms")
+        if continuous["late_ticks"] or continuous["overruns"]:
+            print(f"  {continuous['late_ticks']} ticks slowed waiting for a target, "
+                  f"{continuous['overruns']} late ticks of the clock")
     rate = summary["steps_per_s"]
     print(f"  wall time {summary['wall_s']:.1f} s" + (f" ({rate:.0f} steps/s)" if rate else ""))

@@ -76,7 +76,8 @@ class ContinuousSummary:
     steps : int
         Steps committed by this run.
     test_time_s, wall_s : float
-        The boxes' clock over the run, and the wall time it took.
+        The boxes' clock over the trajectory, and the wall time it took (from the first
+        target; the held loads are put on before).
     tracking_errors_m : list of float
         Each step's ``tracking_error_m``.
     max_load_error_ratio, energy_error_ratio : float
@@ -235,15 +236,16 @@ class ContinuousRun:
             ``SiteStepFailed``. Every box holds; the steps before are in ``self.records``.
         """
         sim = self.simulation
+        self.records = []
         for sub in self.experimental:
             if sub.mapping.held_loads:        # the held loads (gravity) on before the motion starts
                 self._at(sub, sim.index, lambda sub=sub: self._preload(sub))
         sessions = [sub.site.continuous(sub.mapping.modes, self.ticks_per_step, self.settings)
                     for sub in self.experimental]
-        clock = RealtimeClock(1.0 / self.period_s) if self.model.clock == "realtime" else None
         self.records: list[StepRecord] = []
-        started_wall = time.perf_counter()
+        started_wall = time.perf_counter()            # the record's trajectory, from here
         started_test = self._test_time()
+        clock = RealtimeClock(1.0 / self.period_s) if self.model.clock == "realtime" else None
         try:
             while not sim.done:
                 x_pred = sim.predict()

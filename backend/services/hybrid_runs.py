@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 
 from backend.db.models import User
 from backend.gateway.remote_box import RemoteRefused
+from backend.hybrid.continuous import ContinuousRun
 from backend.hybrid.coordinator import (HybridSimulation, HybridStepFailed, SiteFactory, SiteStepFailed, StepRecord,
                                        build_simulation)
 from backend.hybrid.model_file import HybridModel
@@ -227,6 +228,9 @@ class HybridRunEngine:
 
     # ---- the run's thread ----------------------------------------------------------------------
     def _drive(self, active: _Active) -> None:
+        if active.simulation.model.continuous is not None:
+            self._drive_continuous(active)
+            return
         try:
             while True:
                 ending = self._ending(active)
@@ -244,6 +248,31 @@ class HybridRunEngine:
                 with self.sessionmaker() as session:
                     archive.commit_step(session, active.run_id, record.to_dict(), active.simulation.state())
                 active.stamps.append(time.monotonic())
+        except Exception as exc:  # noqa: BLE001 - a bug or a database failure ends the run, logged
+            log.exception("hybrid run %d failed", active.run_id)
+            self._finish(active, "failed", f"{type(exc).__name__}: {exc}")
+
+    def _drive_continuous(self, active: _Active) -> None:
+        """The run as one continuous trajectory (``backend.hybrid.continuous``): every step stored
+        as it is committed; a pause, an abort or the backend stopping ends the trajectory after
+        the step in progress (the boxes hold at its target)."""
+        try:
+            try:
+                if active.returning:
+                    active.simulation.return_sites()
+                    active.returning = False
+                trajectory = ContinuousRun(active.simulation, active.simulation.model.continuous)
+
+                def store(record: StepRecord) -> None:
+                    with self.sessionmaker() as session:
+                        archive.commit_step(session, active.run_id, record.to_dict(), active.simulation.state())
+                    active.stamps.append(time.monotonic())
+
+                trajectory.run(on_step=store, should_stop=lambda: self._ending(active) is not None)
+            except (HybridStepFailed, RemoteRefused) as exc:
+                self._finish(active, *self._failed(active, exc))
+                return
+            self._finish(active, *(self._ending(active) or ("done", None)))
         except Exception as exc:  # noqa: BLE001 - a bug or a database failure ends the run, logged
             log.exception("hybrid run %d failed", active.run_id)
             self._finish(active, "failed", f"{type(exc).__name__}: {exc}")
@@ -319,9 +348,16 @@ class HybridRunEngine:
             return site
 
         try:
-            return self.build(model, recording)
+            simulation = self.build(model, recording)
         except (ValueError, OSError, RemoteRefused, HybridStepFailed) as exc:
             raise archive.HybridRunRefused(f"the run cannot start: {exc}") from None
+        if model.continuous is not None:
+            try:
+                ContinuousRun(simulation, model.continuous)      # its sites can run continuously
+            except ValueError as exc:
+                simulation.close()
+                raise archive.HybridRunRefused(f"the run cannot start: {exc}") from None
+        return simulation
 
     def _restore(self, active: _Active, state: dict, history: list[dict]) -> None:
         try:
