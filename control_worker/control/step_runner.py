@@ -228,7 +228,13 @@ class _TrajectoryActivity:
 
     def update(self, time_s: float, strokes, forces, daq: Daq) -> list[float]:
         trajectory = self.trajectory
-        self.target = list(trajectory.pose(time_s, self.runner.measured))
+        try:
+            self.target = list(trajectory.pose(time_s, self.runner.measured))
+        except StepFault:
+            raise
+        except Exception as exc:        # whatever else ends it, the box holds (the runner's StepFault path)
+            raise TrajectoryFault(f"the continuous test failed: {type(exc).__name__}: {exc}; the box holds") \
+                from exc
         if self._gain_dt > 0:                                                          # Eq. (5.4)
             error = self.kinematics.inverse(trajectory.reference) - np.asarray(strokes, dtype=float)
             self.integrator = np.clip(self.integrator + self._gain_dt * error, *self._bounds)
@@ -402,12 +408,12 @@ class StepRunner:
         else:
             try:
                 command = activity.update(time_s, strokes, forces, daq)
-            except (ConvergenceTimeout, TrajectoryFault):
-                self._hold_measured(strokes)
-                raise
             except AutoBalanceTimeout:
                 self._hold_here()
                 daq.write_commands(self.command)
+                raise
+            except StepFault:               # a convergence timeout, a trajectory's fault
+                self._hold_measured(strokes)
                 raise
             except (KinematicsError, ValueError) as exc:       # a target with no strokes or pose
                 self._no_pose(limits.kinematics_fault(time_s), strokes, exc)
