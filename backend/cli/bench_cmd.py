@@ -9,12 +9,13 @@ from backend.benchmarks import BENCHMARKS as BACKEND_BENCHMARKS
 from backend.dashboard_bench import dashboard
 from backend.gateway.bench import gateway
 from backend.hybrid.bridge_bench import bridge
+from backend.hybrid.continuous_bench import continuous
 from backend.telemetry_fairness_bench import telemetry_fairness
 from control_worker.benchmark_conditions import BenchmarkConditionNotMet, machine_load
 from control_worker.benchmarks import BENCHMARKS as CORE_BENCHMARKS
 
 BENCHMARKS = {**CORE_BENCHMARKS, **BACKEND_BENCHMARKS, "dashboard": dashboard, "gateway": gateway,
-              "bridge": bridge, "telemetry_fairness": telemetry_fairness}
+              "bridge": bridge, "continuous": continuous, "telemetry_fairness": telemetry_fairness}
 
 
 def add_parser(subparsers) -> None:

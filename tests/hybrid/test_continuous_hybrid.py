@@ -196,3 +196,20 @@ def test_on_the_realtime_clock_the_test_takes_the_scaled_time():
     simulation.close()
     assert runner.summary.test_time_s == pytest.approx(2.0, abs=0.01)
     assert wall >= 1.95 and runner.summary.wall_s == pytest.approx(wall, abs=0.5)
+
+
+def test_the_continuous_benchmark_counts_only_a_whole_paced_run():
+    from backend.hybrid.continuous_bench import check_continuous, continuous
+    from control_worker.benchmark_conditions import BenchmarkConditionNotMet
+    with pytest.raises(BenchmarkConditionNotMet, match="not the realtime clock") as raised:
+        continuous(steps=20, clock="virtual")
+    figures = raised.value.figures
+    assert {"wall_s", "time_scale", "steps", "tracking_error_p95_m", "max_axial_error_ratio",
+            "energy_error_ratio"} <= set(figures) and figures["steps"] == 20
+    check_continuous(20, 20, "realtime", 1, 2000, 99)
+    with pytest.raises(BenchmarkConditionNotMet, match="ticks came late"):
+        check_continuous(20, 20, "realtime", 1, 2000, 101)
+    with pytest.raises(BenchmarkConditionNotMet, match="no box held a load"):
+        check_continuous(20, 20, "realtime", 0, 2000, 0)
+    with pytest.raises(BenchmarkConditionNotMet, match="19 of 20 steps"):
+        check_continuous(20, 19, "realtime", 1, 2000, 0)
