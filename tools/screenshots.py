@@ -71,6 +71,7 @@ def record_demo_hybrid_run(server: Server) -> None:
         assert admin.post("/api/control/claim", params={"force": "true", "reason": "test set-up"}).status_code == 200
         example = {e["name"]: e["model"] for e in admin.get("/api/hybrid/examples").json()}[HYBRID_DEMO]
         example["integrator"]["steps"] = HYBRID_DEMO_STEPS
+        example["continuous"] = {"time_scale": 10.0}      # continuous: the page plots its error indicators
         run = admin.post("/api/hybrid/runs", json={"model": example})
         run.raise_for_status()
         run_id = run.json()["id"]

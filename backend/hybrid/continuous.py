@@ -35,7 +35,9 @@ The error indicators (:class:`ErrorIndicators`), recorded with every step:
   (scaled to the model by s_f/s_d), F the loads the integrator was given (Eq. 2.11)
   and F^m the measured ones. Given F^m itself it is Mosqueda's Σ F̄^m·(Δu^t − Δu^m);
   Eq. 2.11 takes the elastic part of a lag out of it, so what is left is what the
-  correction does not reach (a lag on a damper's or a yielding pier's force).
+  correction does not reach (a lag on a damper's or a yielding pier's force). It is
+  given (and its bound checked) from ``bounds.check_after_s`` of model time on: before,
+  the input energy is near zero and any ratio is noise.
 
 A run whose indicator passes its bound (``continuous.bounds``) stops before the
 step is committed, every box holding (``IndicatorBoundExceeded``, a site failure:
@@ -160,9 +162,11 @@ class ErrorIndicators:
         f0, f1 = ground.force(index - 1), ground.force(index)
         input_energy = self.input_energy_j + float(0.5 * (f0 + f1) @ (displacement - self._x))
         peak = max(self.peak_input_energy_j, abs(input_energy))
+        # before check_after_s the input energy is near zero and any ratio noise: none is given
+        meaningful = index * self.simulation.dt_s >= self.bounds.check_after_s and peak > 0
         return {"tracking_error_m": tracking_m, "tracking_error_rad": tracking_rad, "load_error_ratio": load_ratio,
                 "energy_error_j": energy_error, "input_energy_j": input_energy,
-                "energy_error_ratio": abs(energy_error) / peak if peak > 0 else 0.0}
+                "energy_error_ratio": abs(energy_error) / peak if meaningful else None}
 
     def exceeded(self, index: int, indicators: dict) -> str | None:
         """Why step ``index``'s indicators stop the run (a bound passed), or None."""
@@ -173,8 +177,8 @@ class ErrorIndicators:
         if b.load_error_ratio is not None and indicators["load_error_ratio"] > b.load_error_ratio:
             return (f"the held load's error {indicators['load_error_ratio']:.3%} passed its bound "
                     f"{b.load_error_ratio:.3%}")
-        checked = index * self.simulation.dt_s >= b.check_after_s
-        if checked and b.energy_error_ratio is not None and indicators["energy_error_ratio"] > b.energy_error_ratio:
+        ratio = indicators["energy_error_ratio"]
+        if b.energy_error_ratio is not None and ratio is not None and ratio > b.energy_error_ratio:
             return (f"the energy error {indicators['energy_error_ratio']:.3%} of the input energy passed its bound "
                     f"{b.energy_error_ratio:.3%}")
         return None
@@ -310,7 +314,8 @@ class ContinuousRun:
         self.indicators.accept(samples, x_pred, indicators)
         self.summary.tracking_errors_m.append(indicators["tracking_error_m"])
         self.summary.max_load_error_ratio = max(self.summary.max_load_error_ratio, indicators["load_error_ratio"])
-        self.summary.energy_error_ratio = indicators["energy_error_ratio"]
+        if indicators["energy_error_ratio"] is not None:
+            self.summary.energy_error_ratio = indicators["energy_error_ratio"]
         self.summary.late_ticks += sum(sample.late_ticks for sample in samples)
         return sim.commit(x_pred, r_pred, indicators)
 

@@ -258,8 +258,8 @@ class ErrorBounds(_Strict):
     energy_error_ratio: float | None = Field(
         None, gt=0, description="Mosqueda's energy error over the largest input energy so far")
     check_after_s: float = Field(
-        1.0, ge=0, description="the energy bound is checked from this model time on (the input energy is "
-                               "near zero at first, so any ratio is noise)")
+        1.0, ge=0, description="the energy error ratio is given and checked from this model time on (the "
+                               "input energy is near zero at first, so any ratio is noise)")
 
 
 class ContinuousModel(_Strict):

@@ -213,3 +213,18 @@ def test_the_continuous_benchmark_counts_only_a_whole_paced_run():
         check_continuous(20, 20, "realtime", 0, 2000, 0)
     with pytest.raises(BenchmarkConditionNotMet, match="19 of 20 steps"):
         check_continuous(20, 19, "realtime", 1, 2000, 0)
+
+
+def test_the_energy_bound_is_checked_from_its_model_time_on():
+    model = _model("sdof-experimental", steps=300, time_scale=1.0,
+                   bounds={"energy_error_ratio": 1e-9, "check_after_s": 0.5})
+    simulation = build_simulation(model, simulated_site_factory())
+    runner = ContinuousRun(simulation, model.continuous)
+    try:
+        with pytest.raises(IndicatorBoundExceeded, match="energy error"):
+            runner.run()
+    finally:
+        simulation.close()
+    # the first 49 steps give no ratio (the input energy is near zero); the 50th is checked
+    assert [r.indicators["energy_error_ratio"] for r in runner.records] == [None] * 49
+    assert simulation.index == 49

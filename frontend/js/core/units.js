@@ -9,12 +9,14 @@ export const SYSTEMS = {
     angle: { unit: "deg", perSI: 180 / Math.PI },
     force: { unit: "kN", perSI: 1e-3 },
     moment: { unit: "kN·m", perSI: 1e-3 },
+    ratio: { unit: "%", perSI: 100 },
   },
   si: {
     length: { unit: "m", perSI: 1 },
     angle: { unit: "rad", perSI: 1 },
     force: { unit: "N", perSI: 1 },
     moment: { unit: "N·m", perSI: 1 },
+    ratio: { unit: "%", perSI: 100 },
   },
 };
 const listeners = new Set();
@@ -30,7 +32,7 @@ function stored() {
 
 function factor(kind) {
   const entry = SYSTEMS[units.system][kind];
-  if (!entry) throw new Error(`unknown kind of quantity ${kind}: use length, angle, force or moment`);
+  if (!entry) throw new Error(`unknown kind of quantity ${kind}: use length, angle, force, moment or ratio`);
   return entry.perSI;
 }
 

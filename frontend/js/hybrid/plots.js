@@ -1,8 +1,9 @@
 // A hybrid run's plots (the report's Figs. 8.4-8.9) over one RollingStore of its step
 // records: time histories of a chosen group's DOFs (global displacement or restoring force,
 // a substructure's measured pose, target, control error or loads), a hysteresis loop of any
-// two channels, and a substructure's trajectory (its measured local x against y). Values are
-// stored in SI and shown in the user's units; a change of units redraws.
+// two channels, and a substructure's trajectory (its measured local x against y); a continuous
+// run adds its error indicators above them. Values are stored in SI and shown in the user's
+// units; a change of units redraws.
 
 import { h } from "../core/dom.js";
 import { TimeSeriesChart } from "../charts/time_series.js";
@@ -33,8 +34,9 @@ export class HybridPlots {
    * @param {import("../charts/rolling_store.js").RollingStore} options.store one row per step
    * @param {ReturnType<import("./step_channels.js").channelGroups>} options.groups
    * @param {object} options.units core/units.js
+   * @param {object|null} [options.bounds] a continuous run's indicator bounds (model.continuous.bounds)
    */
-  constructor(root, { store, groups, units }) {
+  constructor(root, { store, groups, units, bounds = null }) {
     this.store = store;
     this.groups = groups;
     this.units = units;
@@ -55,7 +57,9 @@ export class HybridPlots {
     this.historyNote = h("p", { class: "muted", id: "hybrid-history-note", hidden: "" });
     this.hysteresisBox = h("div", { id: "hybrid-hysteresis" });
     this.trajectoryBox = h("div", { id: "hybrid-trajectory" });
+    this.indicatorsBox = h("div", { id: "hybrid-indicators" });
     this.root = root;
+    this.bounds = bounds;
     this.render();
   }
 
@@ -70,7 +74,12 @@ export class HybridPlots {
           (v) => { this.state.trajectory = v; this.buildTrajectory(); })),
       this.trajectoryBox]
       : [h("h3", null, "Trajectory"), h("p", { class: "muted" }, "This model has no substructure.")];
+    const indicators = this.groups.find((g) => g.indicators);
     this.root.replaceChildren(
+      ...(indicators ? [h("section", { class: "chart-panel chart-panel-wide", id: "hybrid-indicators-panel" },
+        h("div", { class: "chart-panel-head" }, h("h3", null, "Error indicators (continuous test)"),
+          h("span", { class: "muted", id: "hybrid-indicator-bounds" }, this.boundsText())),
+        this.indicatorsBox)] : []),
       h("section", { class: "chart-panel chart-panel-wide" },
         h("div", { class: "chart-panel-head" }, h("h3", null, "Time histories"),
           h("label", { for: "hybrid-history-of", class: "muted" }, "Show"),
@@ -91,6 +100,29 @@ export class HybridPlots {
     this.buildHistory();
     this.buildHysteresis();
     if (substructures.length) this.buildTrajectory();
+    if (indicators) this.buildIndicators(indicators);
+  }
+
+  /** The bounds a continuous run stops at, in display units ("none" where not set). */
+  boundsText() {
+    const b = this.bounds || {};
+    const shown = (kind, v) => (v == null ? "none" : this.units.format(kind, v, kind === "ratio" ? 2 : 3));
+    return `stops at: tracking ${shown("length", b.tracking_error_m)}, held load ${shown("ratio", b.load_error_ratio)}, `
+      + `energy ${shown("ratio", b.energy_error_ratio)}`;
+  }
+
+  /** The tracking error (left axis, a length) and the two ratios (right axis, %) step by step. */
+  buildIndicators(group) {
+    const { units } = this;
+    const traces = group.names.map((name, i) => ({
+      column: columnOf(group, i), label: name, axis: group.kinds[i] === "length" ? "left" : "right",
+      toDisplay: (si) => units.fromSI(group.kinds[i], si),
+    }));
+    const axes = { left: `tracking error (${units.label("length")})`,
+      right: `load, energy error (${units.label("ratio")}), dashed` };
+    this.replace("indicators", this.indicatorsBox, () => new TimeSeriesChart(this.indicatorsBox, {
+      store: this.store, traces, axes, points: this.store.capacity, height: HISTORY_HEIGHT,
+    }));
   }
 
   /** The group of `field` of `substructure` (null: the global DOFs). */

@@ -38,6 +38,15 @@ export function channelGroups(model) {
       experimental: false, field: "restoring_force", names: dofs, kinds: kinds.map(forceKindOf),
       values: (r) => dofs.map((_, i) => six(r.restoring_force, i)) },
   ];
+  if (model.continuous) {
+    // A continuous run's error indicators (backend/hybrid/continuous.py), one value per step.
+    const indicator = (key) => (r) => (Number.isFinite(r.indicators?.[key]) ? r.indicators[key] : NaN);
+    const keys = ["tracking_error_m", "load_error_ratio", "energy_error_ratio"];
+    groups.push({ id: "g.i", label: "Error indicators", short: "indicator", substructure: null,
+      experimental: false, field: "indicators", indicators: true,
+      names: ["tracking error", "held load error", "energy error"], kinds: ["length", "ratio", "ratio"],
+      values: (r) => keys.map((key) => indicator(key)(r)) });
+  }
   (model.substructures || []).forEach((sub, k) => {
     const local = (field) => (r) => DOFS.map((_, i) => six(r.substructures?.[sub.name]?.[field], i));
     const measured = local("measured");

@@ -72,7 +72,7 @@ export function mount(root, ctx) {
     const groups = channelGroups({ dofs: run.dofs, ...model });
     const rows = Math.min(Math.max(2, run.total_steps), MAX_PLOTTED_STEPS);
     const store = new RollingStore(storeColumns(groups), rows);
-    open.plots = new HybridPlots(plotsBox, { store, groups, units });
+    open.plots = new HybridPlots(plotsBox, { store, groups, units, bounds: model.continuous?.bounds ?? null });
     let lastError = "";         // a failure repeated at every poll is shown once, until steps come again
     open.follower = new RunFollower(api, run.id, {
       onRun(latest) {
