@@ -16,8 +16,8 @@ applies it before the earthquake).
 
 All sites tick together, one tick of every box per tick of the run's clock:
 ``virtual`` (as fast as the machine allows) or ``realtime`` (paced to the wall
-clock, the worker's ``RealtimeClock``: a time scale of 10 takes ten times the
-record's duration). Only in-process simulated sites can run continuously: a
+clock, :class:`WallClockPacer`: a time scale of 10 takes ten times the record's
+duration). Only in-process simulated sites can run continuously: a
 remote gateway and the backend's own worker take ramp-hold steps, and a model
 that puts one in a continuous run is refused before anything moves.
 
@@ -57,12 +57,32 @@ from backend.hybrid.experimental import ExperimentalSubstructure
 from backend.hybrid.model_file import ContinuousModel, ErrorBounds
 from backend.hybrid.numerical import HybridStepFailed, SiteStepFailed
 from control_worker.control.continuous import Sample
-from control_worker.worker.clock import RealtimeClock
 
 #: The held loads are put on within this fraction of their targets before a continuous run moves.
 PRELOAD_TOLERANCE = 0.002
 
 __all__ = ["ContinuousRun", "ContinuousSummary", "ErrorIndicators", "IndicatorBoundExceeded"]
+
+
+class WallClockPacer:
+    """Ticks paced to the wall clock: tick k is due ``k·period_s`` after the first. A tick that
+    comes late is not skipped: the ticks after it run at once until the schedule is caught up
+    (the boxes are simulated in this loop, so a burst of ticks is what the same motion would
+    have done on time, and the test's time stays the wall's; the worker's ``RealtimeClock``
+    skips instead, because its plant does not wait)."""
+
+    def __init__(self, period_s: float):
+        self.period_s = period_s
+        self._start = time.perf_counter()
+        self._ticks = 0
+
+    def wait(self) -> bool:
+        """Until the next tick is due; True if it was already more than a period late."""
+        self._ticks += 1
+        remaining = self._start + self._ticks * self.period_s - time.perf_counter()
+        if remaining > 0:
+            time.sleep(remaining)
+        return remaining < -self.period_s
 
 
 class IndicatorBoundExceeded(SiteStepFailed):
@@ -249,7 +269,7 @@ class ContinuousRun:
         self.records: list[StepRecord] = []
         started_wall = time.perf_counter()            # the record's trajectory, from here
         started_test = self._test_time()
-        clock = RealtimeClock(1.0 / self.period_s) if self.model.clock == "realtime" else None
+        clock = WallClockPacer(self.period_s) if self.model.clock == "realtime" else None
         try:
             while not sim.done:
                 x_pred = sim.predict()
@@ -287,7 +307,7 @@ class ContinuousRun:
         """Tick every box (on the clock) until each has reached step ``index``'s target."""
         samples: list[Sample | None] = [None] * len(sessions)
         while any(sample is None for sample in samples):
-            if clock is not None and clock.wait()[3]:
+            if clock is not None and clock.wait():
                 self.summary.overruns += 1
             for k, (sub, session) in enumerate(zip(self.experimental, sessions)):
                 sample = self._at(sub, index, session.tick)
