@@ -33,7 +33,8 @@ class RemoteRefused(Exception):
 
 
 #: Worker phases in which a step is still under way.
-MOVING_PHASES = frozenset({"balancing", "ramp", "converge", "hold", "mixed-iteration", "function-generator"})
+MOVING_PHASES = frozenset({"balancing", "ramp", "converge", "hold", "mixed-iteration", "function-generator",
+                           "continuous"})
 #: Longest a remote step may take before the backend holds the box and refuses it, s.
 STEP_TIMEOUT_S = 600.0
 #: Sessions reported by a gateway older than this are not shown (the gateway is gone), s.

@@ -60,6 +60,8 @@ from control_worker.control.step_runner import StepRunner
 from control_worker.geometry import DOF_NAMES
 from control_worker.kinematics import as_pose
 
+#: The quadratic through three targets moves at up to about this many times its mean speed.
+PATH_SPEED_FACTOR = 1.5
 #: The largest delay compensated, s.
 MAX_DELAY_S = 0.1
 
@@ -255,8 +257,9 @@ class ContinuousLoadLoop:
 
     Parameters
     ----------
-    stiffness : array_like, shape (6, 6)
-        The first K̃ at the control point (Broyden-updated at every sample).
+    stiffness : array_like, shape (6, 6), or None
+        The first K̃ at the control point (Broyden-updated at every sample); None only
+        with no load axes.
     load_axes, displacement_axes : list of int
     command : array_like, shape (6,)
         Where the load axes' command starts (the box's pose).
@@ -270,6 +273,8 @@ class ContinuousLoadLoop:
 
     def __init__(self, stiffness, load_axes: list[int], displacement_axes: list[int], command, period_s: float,
                  settings: ContinuousSettings, mixed: MixedModeSettings):
+        if stiffness is None and not load_axes:
+            stiffness = np.eye(6)                   # nothing held in load: K̃ is never used
         k = np.array(stiffness, dtype=float)
         if k.shape != (6, 6) or not np.all(np.isfinite(k)) or np.any(np.diag(k) <= 0):
             raise ValueError("the initial stiffness Jacobian must be a finite 6x6 matrix with a positive diagonal")
@@ -351,6 +356,10 @@ class Sample:
         The measured pose and loads at that instant (interpolated between ticks).
     late_ticks : int
         Ticks the path ran slowed waiting for this target.
+    strokes, forces : ndarray, shape (6,)
+        The LVDTs and load cells at that instant (interpolated as the pose).
+    command : ndarray, shape (6,)
+        The pose commanded at the tick the target was reached in.
     """
 
     index: int
@@ -359,6 +368,9 @@ class Sample:
     measured: np.ndarray
     loads: np.ndarray
     late_ticks: int = 0
+    strokes: np.ndarray | None = None
+    forces: np.ndarray | None = None
+    command: np.ndarray | None = None
 
     @property
     def tracking_error(self) -> np.ndarray:
@@ -373,8 +385,9 @@ class ContinuousTest:
     ----------
     runner : StepRunner
         The box; the test starts from its present target pose.
-    stiffness : array_like, shape (6, 6)
-        The first K̃ at the control point (the mixed-mode controller's, say).
+    stiffness : array_like, shape (6, 6), or None
+        The first K̃ at the control point (the mixed-mode controller's, say); None only
+        with no DOF in load control.
     modes : sequence of 6 str
         ``"displacement"`` or ``"load"`` per DOF.
     ticks_per_step : float
@@ -394,6 +407,7 @@ class ContinuousTest:
     def __init__(self, runner: StepRunner, stiffness, modes, ticks_per_step: float, settings: ContinuousSettings,
                  mixed: MixedModeSettings | None = None):
         chosen = parse_modes(modes)
+        self.modes = chosen
         self.runner, self.settings = runner, settings
         self.mixed = mixed or MixedModeSettings()
         self.load_axes = [i for i, m in enumerate(chosen) if m is ControlMode.LOAD]
@@ -417,6 +431,8 @@ class ContinuousTest:
         self.posted = 0
         self.reached = 0
         self.done = False
+        self._queue: deque = deque()
+        self._following = False
         self._finishing = False
         self._target: np.ndarray | None = None
         self._previous: tuple | None = None            # the last tick's time, pose and loads
@@ -450,6 +466,42 @@ class ContinuousTest:
         self.load_targets = target[self.load_axes]
         self.posted += 1
         self._late_at_post = self.path.late_ticks
+
+    def follow(self, targets, interval_s: float, speed_margin: float) -> None:
+        """A path known whole (a playlist): every target checked first, then each posted as the
+        one before is reached, the test ending at the last.
+
+        Each target and its increment from the one before are checked against the limits, and
+        the speed the path asks of each actuator, about 1.5·|Δl| / ``interval_s`` (the
+        quadratic through three targets), against ``speed_margin`` of its rated speed.
+
+        Raises
+        ------
+        LimitViolation, ValueError
+            A target out of the limits or too fast, naming its row; nothing moves.
+        """
+        runner = self.runner
+        targets = [as_pose(t, f"row {k + 1}") for k, t in enumerate(targets)]
+        if not targets:
+            raise ValueError("a path needs at least one target")
+        rated = speed_margin * np.array(runner.limits.rated_speed_m_s)
+        last = np.array(runner.target_pose)
+        last_strokes = runner.kinematics.inverse(last)
+        for row, target in enumerate(targets, 1):
+            pose = self._pose_of(target)
+            strokes = runner.kinematics.inverse(pose)
+            runner.limits.check_target(pose, strokes, last, last_strokes, runner.time_s)
+            speed = PATH_SPEED_FACTOR * np.abs(strokes - last_strokes) / interval_s
+            if np.any(speed > rated):
+                j = int(np.argmax(speed / rated))
+                shortest = float(np.max(PATH_SPEED_FACTOR * np.abs(strokes - last_strokes) / rated))
+                raise ValueError(f"row {row} is too fast for actuator {j + 1}: about {speed[j] * 1e3:.3g} mm/s "
+                                 f"over {interval_s:g} s, {rated[j] * 1e3:.3g} mm/s allowed; the shortest "
+                                 f"interval it can take is {shortest:.3g} s")
+            last, last_strokes = pose, strokes
+        self._following = True
+        self._queue.extend(targets[1:])
+        self.post_target(targets[0])
 
     def finish(self) -> None:
         """No more targets: once the posted one is reached the test ends, holding there."""
@@ -486,11 +538,12 @@ class ContinuousTest:
         command on the load DOFs; a sample when the path reached its target since the last tick."""
         pose_now = np.array(measured[2], dtype=float)
         loads_now = np.array(measured[3], dtype=float)
+        actuators_now = (np.array(measured[0], dtype=float), np.array(measured[1], dtype=float))
         # the command written last tick against the strokes it produced: the servo's lag less a tick
         self.servo.add(self.runner.command, measured[0])
         reached = self.path.advance()
         if reached is not None:
-            self._sample(reached, time_s, pose_now, loads_now)
+            self._sample(reached, time_s, pose_now, loads_now, actuators_now)
         elif not self.path.known and self.path.waited_ticks * self.runner.daq.period_s > self.settings.max_wait_s:
             raise TrajectoryFault(f"no next target {self.settings.max_wait_s:g} s after the last one was due "
                                   "(the coordinator is late or gone); the box holds")
@@ -511,24 +564,33 @@ class ContinuousTest:
         reference = pose.copy()
         reference[self.displacement_axes] = self.path.last_target if self.done else here
         self.reference = reference.tolist()
-        self._previous = (time_s, pose_now, loads_now)
+        self._previous = (time_s, pose_now, loads_now, actuators_now)
         return pose.tolist()
 
-    def _sample(self, over: float, time_s: float, pose_now: np.ndarray, loads_now: np.ndarray) -> None:
-        """The target was reached ``over`` ticks before this one: interpolate the readings."""
+    def _sample(self, over: float, time_s: float, pose_now: np.ndarray, loads_now: np.ndarray,
+                actuators_now: tuple) -> None:
+        """The target was reached ``over`` ticks before this one: interpolate the readings. A
+        path being followed (:meth:`follow`) heads for its next target at once."""
+        strokes_now, forces_now = actuators_now
         if self._previous is None:
-            measured, loads, instant = pose_now, loads_now, time_s
+            measured, loads, strokes, forces, instant = pose_now, loads_now, strokes_now, forces_now, time_s
         else:
-            t0, pose0, loads0 = self._previous
+            t0, pose0, loads0, (strokes0, forces0) = self._previous
             w = 1.0 - over                           # the weight of this tick's readings
             measured, loads = pose0 + w * (pose_now - pose0), loads0 + w * (loads_now - loads0)
+            strokes, forces = strokes0 + w * (strokes_now - strokes0), forces0 + w * (forces_now - forces0)
             instant = t0 + w * (time_s - t0)
         self.load_loop.sampled(measured, loads)
         self.reached += 1
         self.samples.append(Sample(index=self.reached, time_s=instant,
                                    target=self._target.copy(), measured=measured, loads=loads,
-                                   late_ticks=self.path.late_ticks - self._late_at_post))
-        if self._finishing:
+                                   late_ticks=self.path.late_ticks - self._late_at_post,
+                                   strokes=strokes, forces=forces, command=self._pose.copy()))
+        if self._queue:
+            self.post_target(self._queue.popleft())
+        elif self._following:
+            self.finish()
+        if self._finishing and not self.path.known:
             self.done = True
 
     def _pose_of(self, target: np.ndarray) -> np.ndarray:

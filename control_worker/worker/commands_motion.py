@@ -11,10 +11,11 @@ import logging
 
 import numpy as np
 
+from control_worker.control.continuous import ContinuousTest
 from control_worker.control.function_generator import FunctionSettings
 from control_worker.control.ramp_hold import RampHoldSettings
-from control_worker.control.step_runner import PressureInterlock, StepRunner
-from control_worker.geometry import ACTUATOR_NAMES, preset
+from control_worker.control.step_runner import FUNCTION_SPEED_MARGIN, PressureInterlock, StepRunner
+from control_worker.geometry import ACTUATOR_NAMES, DOF_NAMES, preset
 from control_worker.hardware.daq import Pressure
 from control_worker.kinematics import as_pose
 from control_worker.worker import plans
@@ -190,6 +191,8 @@ class MotionCommands:
         playlist = Playlist.model_validate(params)
         items = playlist.items(self.playlist_dir)
         self._require_motion_allowed()
+        if playlist.continuous is not None:
+            return self._continuous_playlist(items, playlist.continuous)
         # The displacement targets up to the first mixed one, where the box will be is known:
         # each is checked (bands, increments, rated speed) before anything moves.
         ahead = [target for target, _ in itertools.takewhile(lambda item: not item[1], items)]
@@ -197,6 +200,20 @@ class MotionCommands:
         if any(load_axes for _target, load_axes in items):
             self._initial_stiffness()           # refused now, not at its first mixed target
         return self._start_plan("playlist", plans.playlist(items, self._mixed))
+
+    def _continuous_playlist(self, items, continuous) -> dict:
+        """The rows as one continuous path, a row every ``interval_s``: every row checked (limits,
+        increments, speed) before anything moves; the rows must hold the same DOFs in load."""
+        load_axes = {axes for _target, axes in items}
+        if len(load_axes) > 1:
+            raise ValueError("a continuous playlist holds the same DOFs in load control on every row")
+        axes = next(iter(load_axes))
+        modes = ["load" if name in axes else "displacement" for name in DOF_NAMES]
+        stiffness = self._initial_stiffness() if axes else None
+        test = ContinuousTest(self.runner, stiffness, modes, continuous.interval_s / self.runner.daq.period_s,
+                              continuous.settings(), self.config.mixed_mode)
+        test.follow([target for target, _axes in items], continuous.interval_s, FUNCTION_SPEED_MARGIN)
+        return self._start_plan("playlist", plans.continuous_playlist(test, self.runner, len(items)))
 
     def _cancel(self, params: dict) -> dict:
         """End the motion where it is (the box holds), saying who and why (:class:`Cancel`); a

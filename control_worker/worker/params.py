@@ -12,6 +12,7 @@ from pydantic import BaseModel, Field
 
 from control_worker.calibration.full import FullCalibrationSettings
 from control_worker.calibration.plan import VerificationSettings
+from control_worker.control.continuous import ContinuousSettings
 from control_worker.control.mixed_mode import parse_modes
 from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.geometry import ACTUATOR_NAMES
@@ -71,9 +72,23 @@ MAX_PLAYLIST_ITEMS = 10_000
 _PLAYLIST_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,127}")
 
 
+class ContinuousPlaylist(Params):
+    """A playlist run as one continuous path (``control/continuous.py``): a row reached every
+    ``interval_s`` seconds, the box never stopping between rows."""
+
+    interval_s: float = Field(ge=0.005, le=600.0, description="time from one row to the next, s")
+    trajectory: ContinuousSettings | None = Field(
+        None, description="the fields of ContinuousSettings to change (time_scale does not apply)")
+
+    def settings(self) -> ContinuousSettings:
+        given = {} if self.trajectory is None else self.trajectory.model_dump(exclude_unset=True)
+        return ContinuousSettings(**given)
+
+
 class Playlist(Params):
     targets: list[PlaylistItem] | None = Field(None, max_length=MAX_PLAYLIST_ITEMS)
     file: str | None = Field(None, max_length=200)
+    continuous: ContinuousPlaylist | None = None
 
     def items(self, playlist_dir: Path) -> list[tuple[np.ndarray, frozenset[str]]]:
         """The targets, given inline or read from ``file``: a plain name of a JSON

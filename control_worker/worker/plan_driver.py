@@ -106,6 +106,8 @@ class PlanDriver:
                     runner.start_step(request[1], request[2])
                 elif kind == "stroke-step":
                     runner.start_stroke_step(request[1], request[2])
+                elif kind == "trajectory":
+                    runner.start_trajectory(request[1])
                 else:
                     runner.start_function(request[1])
             except (ValueError, RuntimeError) as exc:

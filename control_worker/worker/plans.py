@@ -3,7 +3,8 @@
 A plan yields requests and receives what they produced:
 ``("step", pose, settings)`` and ``("stroke-step", strokes, settings)`` get the
 :class:`StepResult`, ``("function", settings)`` gets None, ``("record",
-result)`` asks for a completed step to go into the journal, ``("read", n)``
+result)`` asks for a completed step to go into the journal, ``("trajectory", test)``
+runs a continuous test (``control/continuous.py``) to its end and gets None, ``("read", n)``
 holds the command for n ticks and gets the ``(poses, strokes)`` arrays read in
 them (the external instrument, NaN without one, and the LVDTs; the
 calibration's stops, ``control_worker.calibration.plan``), and ``("iteration",
@@ -23,6 +24,7 @@ from collections.abc import Generator, Sequence
 
 import numpy as np
 
+from control_worker.control.continuous import ContinuousTest
 from control_worker.control.function_generator import FunctionSettings
 from control_worker.control.mixed_mode import MixedModeController, MixedStepResult
 from control_worker.control.ramp_hold import RampHoldSettings
@@ -103,6 +105,39 @@ def function(settings: FunctionSettings, centre_step: Sequence[float] | None) ->
         kind = "step" if settings.space == "cartesian" else "stroke-step"
         yield (kind, np.asarray(centre_step, dtype=float), None)
     yield ("function", settings.model_copy(update={"offset": (0.0,) * 6}))
+
+
+def continuous_playlist(test: ContinuousTest, runner, rows: int) -> Generator[tuple, object, list]:
+    """A playlist as one continuous path (its rows already posted to ``test``, checked): the
+    path runs to its last row, then each row's sample is journaled as a step (a mixed step when
+    DOFs are held in load), numbered after the runner's last step."""
+    yield ("progress", 0, rows, "row")
+    yield ("trajectory", test)
+    results = []
+    for sample in test.samples:
+        runner.step_count += 1
+        result = _sample_result(test, runner, sample)
+        results.append(result)
+        yield ("record", result)
+    yield ("progress", rows, rows, "row")
+    return results
+
+
+def _sample_result(test: ContinuousTest, runner, sample) -> StepResult | MixedStepResult:
+    """A continuous path's sample as the record of a step: what was measured at the instant
+    the row was reached (nothing averaged; no convergence phase)."""
+    target_pose = sample.command.copy()
+    target_pose[test.displacement_axes] = sample.target[test.displacement_axes]
+    step = StepResult(step=runner.step_count, target=target_pose, target_strokes=runner.kinematics.inverse(target_pose),
+                      measured=sample.measured, loads=sample.loads, strokes=sample.strokes, forces=sample.forces,
+                      commands=runner.kinematics.inverse(sample.command), iterations=0, converged=True,
+                      convergence_time_s=0.0, duration_s=test.path.ticks_per_step * runner.daq.period_s)
+    if not test.load_axes:
+        return step
+    loop = test.load_loop
+    return MixedStepResult(step=runner.step_count, target=sample.target, modes=test.modes, command=sample.command,
+                           measured=sample.measured, loads=sample.loads, iterations=0, converged=True,
+                           stiffness=loop.stiffness.copy(), broyden_updates=loop.updates, ramps=[step])
 
 
 def playlist(items: Sequence[tuple[np.ndarray, frozenset[str]]],

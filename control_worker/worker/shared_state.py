@@ -134,7 +134,7 @@ SIGNALS: tuple[Signal, ...] = (
 )
 #: The worker's phases: the "phase" signal is the index of one of them.
 PHASES = ("idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
-          "function-generator", "fault", "e-stop", "stopped", "watchdog-hold")
+          "function-generator", "fault", "e-stop", "stopped", "watchdog-hold", "continuous")
 PHASE_CODES = {name: code for code, name in enumerate(PHASES)}
 
 DEFAULT_RING_SIGNALS = ("time", "phase", "stroke", "force", "measured_displacement",

@@ -12,7 +12,7 @@ const six = (kind) => Array(6).fill(kind);
 
 /** Worker phases by code (control_worker/worker/shared_state.py PHASES). */
 export const PHASES = ["idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
-  "function-generator", "fault", "e-stop", "stopped", "watchdog-hold"];
+  "function-generator", "fault", "e-stop", "stopped", "watchdog-hold", "continuous"];
 /** Limit kinds by bit of `limit_state` (control_worker/limits.py LimitKind order). */
 export const LIMIT_KINDS = ["actuator-stroke", "actuator-force", "cartesian-displacement", "cartesian-load",
   "command-increment", "following-error", "sensor", "kinematics", "actuator-command"];

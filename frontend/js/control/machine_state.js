@@ -3,7 +3,7 @@
 
 // The worker's phases, in the order of their codes in shared memory (worker/shared_state.py PHASES).
 export const PHASES = ["idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
-  "function-generator", "fault", "e-stop", "stopped", "watchdog-hold"];
+  "function-generator", "fault", "e-stop", "stopped", "watchdog-hold", "continuous"];
 export const PRESSURES = ["off", "low", "high"];
 // Bit k of ``limit_state``: a latched trip of this kind (control_worker/limits.py LimitKind order).
 export const LIMIT_KINDS = ["actuator-stroke", "actuator-force", "cartesian-displacement", "cartesian-load",

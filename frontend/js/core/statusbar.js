@@ -11,7 +11,7 @@ import { askReason, handoverLine } from "./handover.js";
 
 // control_worker/worker/service.py PHASES and PRESSURE_CODES, control_worker/limits.py LimitKind (bit order)
 export const PHASES = ["idle", "balancing", "ramp", "converge", "hold", "mixed-iteration",
-  "function-generator", "fault", "e-stop", "stopped", "watchdog-hold"];
+  "function-generator", "fault", "e-stop", "stopped", "watchdog-hold", "continuous"];
 export const PRESSURES = ["off", "low", "high"];
 export const LIMIT_KINDS = ["actuator-stroke", "actuator-force", "cartesian-displacement", "cartesian-load",
   "command-increment", "following-error", "sensor", "kinematics", "actuator-command"];
