@@ -8,7 +8,8 @@ next is being computed:
 
 - **predictor-corrector** (:class:`PredictorCorrector`, after Mosqueda's
   event-driven scheme): while the next target is not known the path is the
-  quadratic through the last three targets, extrapolated; once it is known, the
+  quadratic through the last three targets, extrapolated (its excursion from the
+  last target bounded by 1.5 times the last increment's pace); once it is known, the
   quadratic through the last two and the new one, blended from where the
   extrapolation had got to so the path does not jump, reaching the target at the
   end of its interval. A target that comes late (past ``late_phase`` of the
@@ -60,6 +61,9 @@ from control_worker.control.step_runner import StepRunner
 from control_worker.geometry import DOF_NAMES
 from control_worker.kinematics import as_pose
 
+#: A path extrapolating with no next target moves from the last at most this many times as
+#: fast as the last increment came.
+PREDICTION_GROWTH = 1.5
 #: The quadratic through three targets moves at up to about this many times its mean speed.
 PATH_SPEED_FACTOR = 1.5
 #: The largest delay compensated, s.
@@ -168,7 +172,12 @@ class PredictorCorrector:
         """The path at ``phase`` of the present interval (may be past its end: extrapolated)."""
         x2, x1, x0 = self._history
         if self._next is None:
-            return _lagrange((-2.0, -1.0, 0.0), (x2, x1, x0), phase)
+            # The quadratic's excursion from x_k is bounded by PREDICTION_GROWTH times the last
+            # increment's pace: from rest (0, 0, then a step) it would reach 3 steps past x_k
+            # by the end of the interval, 4.4 by the end of the overrun, with nobody behind it.
+            guess = _lagrange((-2.0, -1.0, 0.0), (x2, x1, x0), phase)
+            bound = PREDICTION_GROWTH * np.abs(x0 - x1) * max(phase, 0.0)
+            return x0 + np.clip(guess - x0, -bound, bound)
         end = self._end
         path = _lagrange((-1.0, 0.0, end), (x1, x0, self._next), phase)
         if phase < end:

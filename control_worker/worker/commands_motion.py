@@ -20,7 +20,8 @@ from control_worker.hardware.daq import Pressure
 from control_worker.kinematics import as_pose
 from control_worker.worker import plans
 from control_worker.worker.errors import CommandError
-from control_worker.worker.params import Cancel, Jog, Move, Playlist, PressureRequest, Step
+from control_worker.worker.params import (Cancel, ContinuousSamples, ContinuousStart, ContinuousTarget, Jog, Move,
+                                          Playlist, PressureRequest, Step)
 
 log = logging.getLogger(__name__)
 
@@ -213,7 +214,55 @@ class MotionCommands:
         test = ContinuousTest(self.runner, stiffness, modes, continuous.interval_s / self.runner.daq.period_s,
                               continuous.settings(), self.config.mixed_mode)
         test.follow([target for target, _axes in items], continuous.interval_s, FUNCTION_SPEED_MARGIN)
-        return self._start_plan("playlist", plans.continuous_playlist(test, self.runner, len(items)))
+        return self._start_plan("playlist", plans.continuous_path(test, self.runner, len(items)))
+
+    def _continuous(self, params: dict) -> dict:
+        """A continuous path fed one target at a time (``continuous_target``); its samples are
+        read with ``continuous_samples``, it ends with ``continuous_end`` (holding at its last
+        target) or with any fault. The first target must come within the path's ``max_wait_s``."""
+        start = ContinuousStart.model_validate(params)
+        self._require_motion_allowed()
+        modes = ["load" if name in start.load_axes else "displacement" for name in DOF_NAMES]
+        stiffness = self._initial_stiffness() if start.load_axes else None
+        test = ContinuousTest(self.runner, stiffness, modes, start.interval_s / self.runner.daq.period_s,
+                              start.settings(), self.config.mixed_mode)
+        answer = self._start_plan("continuous", plans.continuous_path(test, self.runner))
+        self.continuous_test = test
+        return answer
+
+    def _streaming(self) -> ContinuousTest:
+        """The continuous path that runs now, else refused."""
+        test = self.continuous_test
+        if self.plan_name != "continuous" or test is None or test.done:
+            raise CommandError("not-continuous", "no continuous path runs (start one with continuous)")
+        return test
+
+    def _continuous_target(self, params: dict) -> dict:
+        """The path's next target (6: m, rad; N, N·m on its load axes), checked against the limits
+        before the path heads for it; refused while the one before is not reached."""
+        target = as_pose(ContinuousTarget.model_validate(params).target, "target")
+        test = self._streaming()
+        test.post_target(target)
+        return {"posted": test.posted}
+
+    def _continuous_samples(self, params: dict) -> dict:
+        """The samples of the running (or last) continuous path after index ``after``."""
+        after = ContinuousSamples.model_validate(params).after
+        test = self.continuous_test
+        if test is None:
+            raise CommandError("not-continuous", "no continuous path has run")
+        samples = [{"index": s.index, "time_s": s.time_s, "target": s.target.tolist(),
+                    "measured": s.measured.tolist(), "loads": s.loads.tolist(), "late_ticks": s.late_ticks}
+                   for s in test.samples[after:]]
+        return {"samples": samples, "reached": test.reached, "posted": test.posted, "done": test.done,
+                "running": self.plan_name == "continuous" and not test.done, "delay_s": test.delay_s,
+                "compensated_delay_s": test.compensated_delay_s}
+
+    def _continuous_end(self, params: dict) -> dict:
+        """No more targets: the path ends once the posted one is reached, holding there."""
+        test = self._streaming()
+        test.finish()
+        return {"posted": test.posted}
 
     def _cancel(self, params: dict) -> dict:
         """End the motion where it is (the box holds), saying who and why (:class:`Cancel`); a

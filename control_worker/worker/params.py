@@ -85,6 +85,31 @@ class ContinuousPlaylist(Params):
         return ContinuousSettings(**given)
 
 
+class ContinuousStart(Params):
+    """A continuous path whose targets come one by one (``continuous_target``): a hybrid run's
+    coordinator posts each step's target; a target every ``interval_s`` at full speed."""
+
+    load_axes: frozenset[str] = frozenset()
+    interval_s: float = Field(ge=0.005, le=600.0, description="time from one target to the next, s")
+    trajectory: ContinuousSettings | None = Field(
+        None, description="the fields of ContinuousSettings to change (time_scale does not apply)")
+
+    def model_post_init(self, _) -> None:
+        parse_modes(set(self.load_axes))
+
+    def settings(self) -> ContinuousSettings:
+        given = {} if self.trajectory is None else self.trajectory.model_dump(exclude_unset=True)
+        return ContinuousSettings(**given)
+
+
+class ContinuousTarget(Params):
+    target: list[float] = Field(min_length=6, max_length=6)
+
+
+class ContinuousSamples(Params):
+    after: int = Field(0, ge=0, description="samples with a larger index than this")
+
+
 class Playlist(Params):
     targets: list[PlaylistItem] | None = Field(None, max_length=MAX_PLAYLIST_ITEMS)
     file: str | None = Field(None, max_length=200)

@@ -107,12 +107,14 @@ def function(settings: FunctionSettings, centre_step: Sequence[float] | None) ->
     yield ("function", settings.model_copy(update={"offset": (0.0,) * 6}))
 
 
-def continuous_playlist(test: ContinuousTest, runner, rows: int) -> Generator[tuple, object, list]:
-    """A playlist as one continuous path (its rows already posted to ``test``, checked): the
-    path runs to its last row, then each row's sample is journaled as a step (a mixed step when
-    DOFs are held in load), numbered after the runner's last step."""
-    yield ("progress", 0, rows, "row")
+def continuous_path(test: ContinuousTest, runner, rows: int | None = None) -> Generator[tuple, object, list]:
+    """A continuous path (``test``: a playlist's rows already given to it, checked, or targets
+    posted as it runs): it runs to its end, then each target's sample is journaled as a step (a
+    mixed step when DOFs are held in load), numbered after the runner's last step."""
+    if rows is not None:
+        yield ("progress", 0, rows, "row")
     yield ("trajectory", test)
+    rows = test.reached if rows is None else rows
     results = []
     for sample in test.samples:
         runner.step_count += 1

@@ -118,6 +118,7 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
         self.timing = TimingStats()
         self.plan = None
         self.plan_name = ""
+        self.continuous_test = None     # the last continuous path fed by continuous_target
         self._record_wall_from = time.monotonic()   # where the next record's wall_s starts
         self._ended: list = []          # results of steps ended in this tick, not yet journaled
         self._pending: str | None = None
@@ -165,6 +166,8 @@ class Worker(MotionCommands, StiffnessCommands, CalibrationCommands, ConfigComma
             "pressure": self._pressure, "fault_reset": self._fault_reset, "jog": self._jog,
             "move": self._move, "step": self._step, "function": self._function,
             "playlist": self._playlist, "cancel": self._cancel, "ack": self._ack,
+            "continuous": self._continuous, "continuous_target": self._continuous_target,
+            "continuous_samples": self._continuous_samples, "continuous_end": self._continuous_end,
             "shutdown": self._shutdown, "reset_timing": self._reset_timing,
             "attach_specimen": self._attach_specimen, "calibrate": self._calibrate,
             "calibration_status": self._calibration_status, "calibration_reject": self._calibration_reject,

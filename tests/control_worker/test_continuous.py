@@ -86,6 +86,20 @@ def test_a_path_with_no_next_target_stops_extrapolating_past_max_overrun():
     assert path.speed == pytest.approx(settings.min_speed)
 
 
+def test_a_path_left_without_targets_goes_no_further_than_the_last_increments_pace():
+    """From rest, a step: the quadratic through (0, 0, 1) would reach 4.4 at 1.5 intervals."""
+    settings = ContinuousSettings(max_overrun=0.5)
+    path = PredictorCorrector([0.0], 10.0, settings)
+    path.post([1.0])
+    while path.advance() is None:
+        pass
+    furthest = 1.0
+    for _ in range(1000):
+        path.advance()
+        furthest = max(furthest, float(path.value(path.phase)[0]))
+    assert furthest == pytest.approx(1.0 + 1.5 * 1.5, abs=1e-9)
+
+
 def test_the_delay_estimator_finds_a_lag_beside_an_offset_and_a_gain():
     period, tau = 0.001, 0.023
     estimator = DelayEstimator(period, 2.0, [1e-3])

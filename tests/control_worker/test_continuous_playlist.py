@@ -145,3 +145,49 @@ def test_a_cancel_ends_a_continuous_playlist_and_the_box_holds(worker):
     for _ in range(200):
         worker._tick(worker.clock.wait()[0])
     assert np.abs(worker.daq.box.pose - held).max() < 5e-6
+
+
+# ---- a path fed one target at a time (a hybrid run's coordinator) ---------------------------------
+def test_a_path_fed_target_by_target_reports_each_sample_and_ends_holding_at_its_last(worker):
+    from control_worker.worker.errors import CommandError
+    with pytest.raises(CommandError, match="no continuous path"):
+        worker._continuous_target({"target": [0.0] * 6})
+    assert worker._continuous({"interval_s": INTERVAL_S})["started"] == "continuous"
+    rows = [row["target"] for row in _sine_rows(rows=40)]
+    worker._continuous_target({"target": rows[0]})
+    with pytest.raises(ValueError, match="already posted"):
+        worker._continuous_target({"target": rows[1]})
+    seen, posted = 0, 1
+    for _ in range(5000):
+        worker._tick(worker.clock.wait()[0])
+        answer = worker._continuous_samples({"after": seen})
+        for sample in answer["samples"]:
+            seen = sample["index"]
+            assert sample["target"] == pytest.approx(rows[seen - 1])
+            if posted < len(rows):
+                worker._continuous_target({"target": rows[posted]})
+                posted += 1
+            elif answer["running"]:
+                worker._continuous_end({})
+        if worker.plan is None:
+            break
+    assert seen == len(rows) and worker.runner.activity is None
+    assert worker._continuous_samples({"after": 0})["done"]
+    with pytest.raises(CommandError, match="no continuous path runs"):
+        worker._continuous_target({"target": rows[0]})
+    assert len(_journal(worker)) == len(rows)
+
+
+def test_a_streamed_target_beyond_the_limits_is_refused_and_a_late_one_holds_the_box(worker):
+    worker._continuous({"interval_s": INTERVAL_S, "trajectory": {"max_wait_s": 0.3}})
+    with pytest.raises(LimitViolation):
+        worker._continuous_target({"target": [0.3, 0, 0, 0, 0, 0]})
+    worker._continuous_target({"target": [1e-4, 0, 0, 0, 0, 0]})
+    for _ in range(2000):                   # nothing more is posted: the path waits, then holds
+        worker._tick(worker.clock.wait()[0])
+        if worker.plan is None:
+            break
+    assert worker.plan is None and worker.runner.activity is None
+    # it extrapolated past 0.1 mm by at most 1.5 times the last increment's pace over its
+    # interval and half an interval more (0.225 mm), then held
+    assert abs(worker.daq.box.pose[0]) < 1e-4 + 0.225e-3 + 2e-5
