@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 from pydantic import Field
@@ -20,6 +21,11 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
     data_dir: Path = Path("lbcb-om-data")
+    database: str | None = Field(None, description="the database's URL (postgresql+psycopg://user@host/db for "
+                                                   "a lab's shared database); none: SQLite in the data folder")
+    station: str = Field(default_factory=lambda: socket.gethostname()[:64] or "station", min_length=1,
+                         max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$",
+                         description="this station's name, stored with every run it writes")
     viser_port: int = Field(0, ge=0, le=65535, description="the 3D view's port on 127.0.0.1, internal "
                                                             "(proxied at /viser); 0: any free one")
     gateway_port: int = Field(6347, ge=1, le=65535)
@@ -51,7 +57,13 @@ class Settings(BaseSettings):
 
     @property
     def database_url(self) -> str:
-        return f"sqlite:///{self.database_path}"
+        """``database``, else the SQLite file in the data folder."""
+        return self.database or f"sqlite:///{self.database_path}"
+
+    @property
+    def uses_sqlite(self) -> bool:
+        """Whether the database is the data folder's SQLite file (checked, WAL, mode 0600)."""
+        return self.database is None or self.database.startswith("sqlite")
 
     @property
     def socket_path(self) -> str:
