@@ -16,6 +16,10 @@ poses, ``control_worker.calibration.full``) and verifies again. ``--json``
 prints one document in SI units (crosstalk in the report's mm and degree
 ratios); the table shows mm and degrees. A negative first value needs the
 ``=`` form: ``--inject-errors=-1e-3,...``.
+
+On a terminal (not ``--json``) a bar on stderr counts the stops of every phase
+(verification, held-out poses, calibration, both again). Ctrl-C holds the box
+where it is and exits 130 with one line on stderr and nothing on stdout.
 """
 
 from __future__ import annotations
@@ -27,11 +31,12 @@ import math
 import numpy as np
 from pydantic import ValidationError
 
+from backend.cli.progress import Phases, ProgressBar, progress_bar, say_interrupted
 from control_worker.calibration.full import (FullCalibrationSettings, adopt_calibration, calibrate_full,
                                              random_poses)
 from control_worker.calibration.procedure import CalibrationSettings, calibrate
 from control_worker.calibration.sensitivity import compute_sensitivity
-from control_worker.calibration.verification import DISPLAY_UNITS, verify, verify_poses
+from control_worker.calibration.verification import DISPLAY_UNITS, VERIFICATION_STOPS, verify, verify_poses
 from control_worker.geometry import ACTUATOR_NAMES, DOF_NAMES, PRESETS, preset
 from control_worker.scenarios import start_box
 from control_worker.simulation.box import SimulatedBox
@@ -165,16 +170,16 @@ def _lengths_parameters(recovered, injected) -> list[dict]:
             for n, t, r in zip(ACTUATOR_NAMES, injected, recovered)]
 
 
-def _calibrate_lengths(runner, measure, settings: CalibrationSettings, injected) -> dict:
-    result = calibrate(runner, measure, settings)
+def _calibrate_lengths(runner, measure, settings: CalibrationSettings, injected, on_progress=None) -> dict:
+    result = calibrate(runner, measure, settings, on_progress)
     return {**result.to_dict(), "recovery_error_m": (result.recovered_errors_m - injected).tolist(),
             "parameters": _lengths_parameters(result.recovered_errors_m, injected)}
 
 
-def _calibrate_full(runner, measure, settings: FullCalibrationSettings, injected) -> dict:
+def _calibrate_full(runner, measure, settings: FullCalibrationSettings, injected, on_progress=None) -> dict:
     """The full calibration, adopted; today's keys filled with their full-method meaning."""
     nominal = runner.kinematics.geometry
-    result = calibrate_full(runner, measure, settings)
+    result = calibrate_full(runner, measure, settings, on_progress)
     adopt_calibration(runner, result)
     recovered = result.identification.theta[36:42]
     reference = compute_sensitivity(nominal, None, runner.kinematics.control_point_m)  # Tables 4.2-4.5
@@ -189,8 +194,25 @@ def _calibrate_full(runner, measure, settings: FullCalibrationSettings, injected
             "parameters": result.parameters(true_parameters(runner.daq.daq.box))}
 
 
-def compute(args) -> dict:
-    """Verify, calibrate, verify; the JSON document (SI units)."""
+def _phases(args, runner, settings: CalibrationSettings) -> dict[str, int]:
+    """The stops each phase is expected to take (the length calibration: its first iteration)."""
+    if args.method == "full":
+        calibration = args.poses + 1
+    else:
+        kin = runner.kinematics
+        paths = compute_sensitivity(kin.geometry, settings.paths_m, kin.control_point_m).paths_m
+        calibration = 2 * len(paths) + 1
+    held_out = 2 * args.verification_poses + 1
+    return {"verification before": VERIFICATION_STOPS, "held-out poses before": held_out,
+            "calibration": calibration, "verification after": VERIFICATION_STOPS, "held-out poses after": held_out}
+
+
+def compute(args, bar: ProgressBar | None = None) -> dict:
+    """Verify, calibrate, verify; the JSON document (SI units).
+
+    ``bar`` counts the stops of every phase. On Ctrl-C (``KeyboardInterrupt``) the
+    box is commanded to hold where it is and the interrupt goes on up.
+    """
     config = _config(args)
     full_settings = _full_settings(args)
     sensors = config.sensors
@@ -199,8 +221,20 @@ def compute(args) -> dict:
     settings = CalibrationSettings(
         measurement_sigma=(sigma,) * 3 + (rotation_sigma,) * 3 if sigma > 0 else None)
     runner = start_box(config, settings.step)
+    try:
+        return _measure(args, config, runner, settings, full_settings, bar)
+    except KeyboardInterrupt:
+        runner.cancel()                   # a move in progress ends: the box holds where it is
+        raise
+
+
+def _measure(args, config: SimulatedBoxConfig, runner, settings: CalibrationSettings,
+             full_settings: FullCalibrationSettings, bar: ProgressBar | None) -> dict:
+    """The phases of :func:`compute` on the started box; the JSON document."""
+    phases = Phases(bar or ProgressBar(None, None), _phases(args, runner, settings))
     box = runner.daq.box
     measure = box.measure_pose_externally
+    sigma = config.sensors.external_noise_m
 
     def true_pose():
         return np.array(box.pose)
@@ -208,15 +242,23 @@ def compute(args) -> dict:
     held_out = random_poses(runner.kinematics.geometry, args.verification_poses,
                             np.random.default_rng(args.seed + VERIFICATION_SEED), VERIFICATION_WORKSPACE,
                             VERIFICATION_STROKES, runner.kinematics.control_point_m)
-    before = verify(runner, measure, settings.step, samples=settings.samples)
-    held_before = verify_poses(runner, true_pose, held_out, settings.step, samples=VERIFICATION_SAMPLES)
+
+    def tell(phase: str):
+        report = phases.callback(phase)
+        return lambda done, total, what: report(done, total, f"{phase}: {what}")
+
+    before = verify(runner, measure, settings.step, samples=settings.samples,
+                    on_progress=tell("verification before"))
+    held_before = verify_poses(runner, true_pose, held_out, settings.step, samples=VERIFICATION_SAMPLES,
+                               on_progress=tell("held-out poses before"))
     injected = np.array(config.initial_length_errors_m)
     if args.method == "full":
-        calibration = _calibrate_full(runner, measure, full_settings, injected)
+        calibration = _calibrate_full(runner, measure, full_settings, injected, tell("calibration"))
     else:
-        calibration = _calibrate_lengths(runner, measure, settings, injected)
-    after = verify(runner, measure, settings.step, samples=settings.samples)
-    held_after = verify_poses(runner, true_pose, held_out, settings.step, samples=VERIFICATION_SAMPLES)
+        calibration = _calibrate_lengths(runner, measure, settings, injected, tell("calibration"))
+    after = verify(runner, measure, settings.step, samples=settings.samples, on_progress=tell("verification after"))
+    held_after = verify_poses(runner, true_pose, held_out, settings.step, samples=VERIFICATION_SAMPLES,
+                              on_progress=tell("held-out poses after"))
     errors = config.errors
     return {
         "preset": args.preset, "specimen": "none", "noise_m": sigma, "seed": args.seed, "method": args.method,
@@ -297,7 +339,14 @@ def _report(doc: dict) -> str:
 
 
 def run(args) -> int:
-    # Everything is computed before printing: an error leaves stdout empty.
-    doc = compute(args)
+    # Everything is computed before printing: an error or Ctrl-C leaves stdout empty.
+    with progress_bar("calibrate", quiet=args.json) as bar:
+        try:
+            doc = compute(args, bar)
+        except KeyboardInterrupt:
+            doc = None
+    if doc is None:                       # said once the bar is gone
+        of = "" if bar.total is None else f" of {bar.total:.0f}"
+        return say_interrupted("calibrate", f"after {bar.completed:.0f}{of} stops; the box holds")
     print(json.dumps(doc, allow_nan=False) if args.json else _report(doc))
     return 0

@@ -349,23 +349,34 @@ class FullCalibrationResult:
 
 
 def calibrate_full(runner: StepRunner, measure: Callable[[], np.ndarray],
-                   settings: FullCalibrationSettings | None = None) -> FullCalibrationResult:
+                   settings: FullCalibrationSettings | None = None,
+                   on_progress: Callable[[int, int, str], None] | None = None) -> FullCalibrationResult:
     """Drive the designed poses on ``runner``'s box, read LVDTs and instrument, identify θ.
 
     Poses are reached by stroke commands of the nominal inverse (only the
     readings matter, not where exactly the box ends). The box ends at zero
     stroke with its kinematics unchanged: :func:`adopt_calibration` makes it
-    use the result.
+    use the result. ``on_progress(done, total, what)`` is told before every
+    move (the n poses, then back to zero) and once after the last.
     """
     settings = settings or FullCalibrationSettings()
     kin = runner.kinematics
     model = KinematicModel(kin.geometry, kin.control_point_m)
     poses = design_poses(model, settings)
+    moves = len(poses) + 1
+
+    def tell(done: int, what: str) -> None:
+        if on_progress is not None:
+            on_progress(done, moves, what)
+
     readings = []
-    for stroke_target in kin.inverse_many(poses):
+    for k, stroke_target in enumerate(kin.inverse_many(poses)):
+        tell(k, f"pose {k + 1} of {len(poses)}")
         move(runner, stroke_target, settings.step, cartesian=False)
         readings.append(read_point(runner, measure, settings.samples))
+    tell(len(poses), "back to zero")
     move(runner, np.zeros(6), settings.step, cartesian=False)
+    tell(moves, "identifying")
     identification = identify(model, [r.pose for r in readings], [r.strokes for r in readings], settings,
                               [r.pose_error for r in readings], [r.stroke_error for r in readings])
     return FullCalibrationResult(model, poses, identification)

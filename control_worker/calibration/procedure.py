@@ -87,11 +87,13 @@ def read_point(runner: StepRunner, measure: Callable[[], np.ndarray], samples: i
     return reading(*_read(runner, measure, samples))
 
 
-def drive(runner: StepRunner, measure: Callable[[], np.ndarray] | None, requests: Generator):
+def drive(runner: StepRunner, measure: Callable[[], np.ndarray] | None, requests: Generator,
+          on_progress: Callable[[int, int, str], None] | None = None):
     """Run a procedure written as requests (as the worker's loop does) on ``runner``'s
     DAQ clock, blocking: ``("step" | "stroke-step", target, settings)`` get the
-    step's result, ``("read", samples)`` the ``(poses, strokes)`` of :func:`_read`.
-    Returns what the procedure returns."""
+    step's result, ``("read", samples)`` the ``(poses, strokes)`` of :func:`_read`;
+    ``("progress", k, n, unit)`` (what a worker's status shows) goes to
+    ``on_progress(k, n, unit)``, if given. Returns what the procedure returns."""
     answer = None
     try:
         while True:
@@ -99,7 +101,9 @@ def drive(runner: StepRunner, measure: Callable[[], np.ndarray] | None, requests
             kind = request[0]
             if kind == "read":
                 answer = _read(runner, measure, request[1])
-            elif kind == "progress":            # what a worker's status shows; nothing to do here
+            elif kind == "progress":
+                if on_progress is not None:
+                    on_progress(*request[1:])
                 answer = None
             else:
                 answer = (runner.run_step if kind == "step" else runner.run_stroke_step)(request[1], request[2])
@@ -279,7 +283,8 @@ def iterate(runner: StepRunner, settings: CalibrationSettings, nominal: Geometry
 
 
 def calibrate(runner: StepRunner, measure: Callable[[], np.ndarray],
-              settings: CalibrationSettings | None = None) -> CalibrationResult:
+              settings: CalibrationSettings | None = None,
+              on_progress: Callable[[int, int, str], None] | None = None) -> CalibrationResult:
     """Iterate steps 4-7 of report §4.3.4 on ``runner``'s box; adopt the calibrated geometry.
 
     Stops after ``max_iterations``, or once |εU| no longer decreases (that
@@ -290,10 +295,25 @@ def calibrate(runner: StepRunner, measure: Callable[[], np.ndarray],
     control point, as the external system measures them; the runner adopts
     the calibrated geometry (:meth:`StepRunner.set_kinematics`) and the box
     ends at zero stroke.
+
+    ``on_progress(done, total, what)`` is told before every stop and once after
+    the last: ``done`` stops of the ``total`` of the iterations begun so far (each
+    iteration adds 2n + 1 stops as it begins; how many run is known only at the end).
     """
     settings = settings or CalibrationSettings()
     nominal, point = runner.kinematics.geometry, runner.kinematics.control_point_m
     first = compute_sensitivity(nominal, settings.paths_m, point, settings.max_condition)
-    geometry, history = drive(runner, measure, iterate(runner, settings, nominal, first.paths_m))
+    passes = 0
+
+    def stop_next(k: int, count: int, unit: str) -> None:         # stop k of this iteration comes next
+        nonlocal passes
+        passes += k == 1
+        on_progress((passes - 1) * count + k - 1, passes * count, f"iteration {passes}: {unit} {k} of {count}")
+
+    geometry, history = drive(runner, measure, iterate(runner, settings, nominal, first.paths_m),
+                              None if on_progress is None else stop_next)
+    if on_progress is not None:
+        done = len(history) * (2 * len(first.paths_m) + 1)
+        on_progress(done, done, "done")
     runner.set_kinematics(Kinematics(geometry, point))
     return CalibrationResult(nominal, geometry, first, history)

@@ -29,6 +29,9 @@ from control_worker.control.ramp_hold import RampHoldSettings
 from control_worker.control.step_runner import StepRunner
 from control_worker.geometry import DOF_NAMES, Geometry
 
+#: ``on_progress(done, total, what)``: ``done`` of ``total`` stops measured, ``what`` the stop next.
+ProgressCallback = Callable[[int, int, str], None]
+
 _DEG = math.radians(1.0)
 # Report Table 3.1: single-axis capacities (half ranges), m and rad.
 CARTESIAN_CAPACITY = {
@@ -38,6 +41,7 @@ CARTESIAN_CAPACITY = {
 # Amplitudes for the 1/5th-scale box, m and rad; translations scale with the strokes.
 FIFTH_SCALE_AMPLITUDES = (0.020, 0.010, 0.010, 3.0 * _DEG, 3.0 * _DEG, 3.0 * _DEG)
 _FIFTH_SCALE_X_STROKE_M = 0.0508
+VERIFICATION_STOPS = 19          # zero, then +a_i, −a_i and zero for each of the six axes
 DISPLAY_UNITS = np.array([1e3, 1e3, 1e3, 180.0 / math.pi, 180.0 / math.pi, 180.0 / math.pi])  # mm, deg
 
 
@@ -119,13 +123,15 @@ class VerificationResult:
 
 
 def verify(runner: StepRunner, measure: Callable[[], np.ndarray], settings: RampHoldSettings,
-           amplitudes=None, capacity_m=None, samples: int = 1000) -> VerificationResult:
+           amplitudes=None, capacity_m=None, samples: int = 1000,
+           on_progress: ProgressCallback | None = None) -> VerificationResult:
     """Move one axis at a time to ±a_i and measure externally (report §4.4.3).
 
     ``amplitudes`` default to :func:`default_amplitudes`, ``capacity_m`` to
     :func:`cartesian_capacity`. Raises :class:`CalibrationError` before any
     motion when a move would need strokes beyond the runner's stroke limits.
-    The box ends at the zero pose.
+    The box ends at the zero pose. ``on_progress`` is told before the first
+    stop and after every one of the 19 (zero, then ±a_i and zero per axis).
     """
     geometry = runner.kinematics.geometry
     amps = _six_positive(default_amplitudes(geometry) if amplitudes is None else amplitudes, "amplitudes")
@@ -142,7 +148,9 @@ def verify(runner: StepRunner, measure: Callable[[], np.ndarray], settings: Ramp
                     f"verification move {sign * amps[i] * DISPLAY_UNITS[i]:+g} "
                     f"{'mm' if i < 3 else 'deg'} in {DOF_NAMES[i]} needs a stroke beyond the limits "
                     f"(actuator {beyond[0][0] + 1}: {beyond[0][1] * 1e3:.2f} mm); use a smaller amplitude")
+    tell = _counter(on_progress, VERIFICATION_STOPS)
     zero = np.zeros(6)
+    tell("zero")
     move(runner, zero, settings, cartesian=True)
     before = read_point(runner, measure, samples)
     displacements = np.empty((6, 2, 6))
@@ -151,12 +159,15 @@ def verify(runner: StepRunner, measure: Callable[[], np.ndarray], settings: Ramp
         for sign in (1.0, -1.0):
             target = np.zeros(6)
             target[i] = sign * amps[i]
+            tell(f"{'+' if sign > 0 else '−'}{DOF_NAMES[i]}")
             move(runner, target, settings, cartesian=True)
             stops.append(read_point(runner, measure, samples).pose)
+        tell("zero")
         move(runner, zero, settings, cartesian=True)
         after = read_point(runner, measure, samples)
         displacements[i] = np.array(stops) - (before.pose + after.pose) / 2.0
         before = after
+    tell(None)
     return VerificationResult(amps, capacity, displacements)
 
 
@@ -195,12 +206,14 @@ class HeldOutResult:
 
 
 def verify_poses(runner: StepRunner, measure: Callable[[], np.ndarray], poses, settings: RampHoldSettings,
-                 capacity_m=None, samples: int = 200) -> HeldOutResult:
+                 capacity_m=None, samples: int = 200, on_progress: ProgressCallback | None = None) -> HeldOutResult:
     """Move to each pose of ``poses`` (n, 6) and back to zero, measuring every stop.
 
     Displacements are from the mean of the zero readings before and after each
     pose. Raises :class:`CalibrationError` before any motion when a pose needs
     strokes beyond the runner's limits. The box ends at the zero pose.
+    ``on_progress`` is told before the first stop and after every one of the
+    2n + 1.
     """
     geometry = runner.kinematics.geometry
     targets = np.array(poses, dtype=float)
@@ -212,15 +225,34 @@ def verify_poses(runner: StepRunner, measure: Callable[[], np.ndarray], poses, s
         if beyond:
             raise CalibrationError(f"verification pose {k} needs a stroke beyond the limits "
                                    f"(actuator {beyond[0][0] + 1}: {beyond[0][1] * 1e3:.2f} mm)")
+    tell = _counter(on_progress, 2 * len(targets) + 1)
     zero = np.zeros(6)
+    tell("zero")
     move(runner, zero, settings, cartesian=True)
     before = read_point(runner, measure, samples).pose
     displacements = np.empty_like(targets)
     for k, target in enumerate(targets):
+        tell(f"pose {k + 1} of {len(targets)}")
         move(runner, target, settings, cartesian=True)
         stop = read_point(runner, measure, samples).pose
+        tell("zero")
         move(runner, zero, settings, cartesian=True)
         after = read_point(runner, measure, samples).pose
         displacements[k] = stop - (before + after) / 2.0
         before = after
+    tell(None)
     return HeldOutResult(targets, displacements, capacity)
+
+
+def _counter(on_progress: ProgressCallback | None, total: int) -> Callable[[str | None], None]:
+    """``tell(next stop)`` before each stop and ``tell(None)`` after the last: ``on_progress``
+    with the stops measured so far."""
+    done = -1
+
+    def tell(next_stop: str | None) -> None:
+        nonlocal done
+        done += 1
+        if on_progress is not None:
+            on_progress(done, total, "done" if next_stop is None else f"stop {done + 1} of {total}: {next_stop}")
+
+    return tell
