@@ -47,7 +47,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from backend.db.models import STATION_BOXES, SampleChunk, check_box
@@ -277,14 +277,16 @@ def check_query(max_points: int, method: str, t_from: float, t_to: float) -> Non
         raise InvalidQuery("need max_points >= 2 and t_from <= t_to")
 
 
-def _source(session: Session, run_id: int, t_from: float, t_to: float, box: str | None) -> _Source:
-    """One box's window (``box``, or a run whose samples are box A's alone), else every box's joined."""
+def _source(session: Session, run_id: int, t_from: float, t_to: float, box: str | None,
+            on_chunk: Callable[[], None] | None = None) -> _Source:
+    """One box's window (``box``, or a run whose samples are box A's alone), else every box's
+    joined; ``on_chunk`` called after each chunk is read."""
     boxes = [check_box(box)] if box is not None else sampled_boxes(session, run_id)
     if len(boxes) == 1 and (box is not None or boxes == ["A"]):
-        return _box_source(session, run_id, boxes[0], t_from, t_to)
+        return _box_source(session, run_id, boxes[0], t_from, t_to, on_chunk)
     if not boxes:
         return _Source([], iter(()), 0)
-    sources = [_box_source(session, run_id, b, t_from, t_to) for b in boxes]
+    sources = [_box_source(session, run_id, b, t_from, t_to, on_chunk) for b in boxes]
     columns = [TIME_COLUMN] + [f"{b}.{c}" for b, source in zip(boxes, sources, strict=True)
                                for c in source.columns[1:]]
     spans = [s for s in sources if s.lo is not None]
@@ -297,8 +299,10 @@ def _source(session: Session, run_id: int, t_from: float, t_to: float, box: str 
                    max((s.hi for s in spans), default=None), recount)
 
 
-def _box_source(session: Session, run_id: int, box: str, t_from: float, t_to: float) -> _Source:
-    """Box ``box``'s chunks in the window, read one at a time as the blocks are taken."""
+def _box_source(session: Session, run_id: int, box: str, t_from: float, t_to: float,
+                on_chunk: Callable[[], None] | None = None) -> _Source:
+    """Box ``box``'s chunks in the window, read one at a time as the blocks are taken
+    (``on_chunk`` called after each)."""
     meta = session.execute(
         select(SampleChunk.id, SampleChunk.t_start, SampleChunk.t_end, SampleChunk.count, SampleChunk.columns,
                SampleChunk.dtype, SampleChunk.compression)
@@ -313,9 +317,35 @@ def _box_source(session: Session, run_id: int, box: str, t_from: float, t_to: fl
     def blocks() -> Iterator[np.ndarray]:
         for m in meta:
             rows = _decode(session.scalar(select(SampleChunk.data).where(SampleChunk.id == m.id)), m)
+            if on_chunk is not None:
+                on_chunk()
             yield rows[(rows[:, 0] >= t_from) & (rows[:, 0] <= t_to)]
     return _Source(meta[0].columns, blocks(), sum(m.count for m in meta), max(t_from, meta[0].t_start),
                    min(t_to, max(m.t_end for m in meta)))
+
+
+@dataclass
+class RunStream:
+    """Every sample of a run (of one box, or a station's boxes joined): the columns, and the
+    rows as float64 blocks in time order, one stored chunk (or joined boxes' round) at a time."""
+
+    columns: list[str]
+    blocks: Iterator[np.ndarray]
+
+
+def run_stream(session: Session, run_id: int, box: str | None = None,
+               on_chunk: Callable[[], None] | None = None) -> RunStream:
+    """Every row of the run's samples, as :func:`csv_text` of the whole run gives them
+    (``box``: that box's; without it a station run's boxes joined, columns prefixed), never
+    all held at once; ``on_chunk`` is called after each stored chunk is read. A run without
+    samples has no columns. Raises ValueError for an unknown box."""
+    source = _source(session, run_id, -math.inf, math.inf, box, on_chunk)
+    return RunStream(source.columns, source.blocks)
+
+
+def count_chunks(session: Session, run_id: int) -> int:
+    """How many chunks the run's samples are stored in (every box's)."""
+    return session.scalar(select(func.count()).select_from(SampleChunk).where(SampleChunk.run_id == run_id))
 
 
 def _joined(streams: list[Iterator[np.ndarray]], widths: list[int]) -> Iterator[np.ndarray]:

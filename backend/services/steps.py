@@ -23,6 +23,7 @@ import csv
 import io
 import json
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 from sqlalchemy import func, literal, or_, select
@@ -33,11 +34,12 @@ from backend.db.models import STEP_KINDS, Activity, SampleChunk, Step, User, che
 from backend.services.paging import check_page
 from backend.services.runs import get_run
 
-_DOFS = ("Dx", "Dy", "Dz", "Rx", "Ry", "Rz")
-_LOADS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
+# The Cartesian DOFs and loads of the step files, and their SI units.
+DOFS = ("Dx", "Dy", "Dz", "Rx", "Ry", "Rz")
+LOADS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 _ACTUATORS = ("X1", "X2", "Y1", "Z1", "Z2", "Z3")
-_POSE_UNITS = ("m",) * 3 + ("rad",) * 3
-_LOAD_UNITS = ("N",) * 3 + ("N·m",) * 3
+POSE_UNITS = ("m",) * 3 + ("rad",) * 3
+LOAD_UNITS = ("N",) * 3 + ("N·m",) * 3
 
 
 def _with_unit(name: str, unit: str) -> str:
@@ -47,18 +49,20 @@ def _with_unit(name: str, unit: str) -> str:
 # The original Operation Manager's step file columns, each with its unit in brackets
 # (SI; none for the counters), then the worker's own step counter.
 CSV_COLUMNS = (("Time [s]", "Step", "Substep", "Correction Step")
-               + tuple(_with_unit(f"Command {d}", u) for d, u in zip(_DOFS, _POSE_UNITS, strict=True))
-               + tuple(_with_unit(d, u) for d, u in zip(_DOFS, _POSE_UNITS, strict=True))
-               + tuple(_with_unit(f, u) for f, u in zip(_LOADS, _LOAD_UNITS, strict=True))
+               + tuple(_with_unit(f"Command {d}", u) for d, u in zip(DOFS, POSE_UNITS, strict=True))
+               + tuple(_with_unit(d, u) for d, u in zip(DOFS, POSE_UNITS, strict=True))
+               + tuple(_with_unit(f, u) for f, u in zip(LOADS, LOAD_UNITS, strict=True))
                + tuple(_with_unit(f"Command {a}", "m") for a in _ACTUATORS)
                + tuple(_with_unit(f"LVDT {a}", "m") for a in _ACTUATORS)
                + tuple(_with_unit(f"Load Cell {a}", "N") for a in _ACTUATORS)
                + ("Worker Step",))
 # What a station run's steps export adds: the box of each row and its station step.
 STATION_CSV_COLUMNS = ("Box", "Station Step")
+# The columns of text (a box's letter) among them; every other holds numbers or is empty.
+TEXT_COLUMNS = ("Box",)
 # The units of a journal record's fields (export.json's "units").
-RECORD_UNITS = {"time": "s", "target": list(_POSE_UNITS), "command": list(_POSE_UNITS),
-                "measured": list(_POSE_UNITS), "loads": list(_LOAD_UNITS), "strokes": ["m"] * 6,
+RECORD_UNITS = {"time": "s", "target": list(POSE_UNITS), "command": list(POSE_UNITS),
+                "measured": list(POSE_UNITS), "loads": list(LOAD_UNITS), "strokes": ["m"] * 6,
                 "target_strokes": ["m"] * 6, "commands": ["m"] * 6, "forces": ["N"] * 6,
                 "note": "a mixed step's target holds loads (N, N·m) on its load-controlled axes"}
 _EXPORT_BATCH = 500
@@ -189,7 +193,24 @@ def is_station_run(session: Session, run_id: int) -> bool:
 
 
 def _six(values: list | None) -> list:
-    return list(values) if values is not None else [""] * 6
+    return list(values) if values is not None else [None] * 6
+
+
+def step_columns(station: bool) -> tuple[str, ...]:
+    """The step export's column headers: :data:`CSV_COLUMNS`, and a station run's
+    :data:`STATION_CSV_COLUMNS` after them."""
+    return CSV_COLUMNS + STATION_CSV_COLUMNS if station else CSV_COLUMNS
+
+
+def step_rows(session: Session, run_id: int, station: bool) -> Iterator[list]:
+    """The run's steps as rows of :func:`step_columns` (numbers, a station step's box a
+    letter, None for an empty field), in the order stored, read :data:`_EXPORT_BATCH` at a time."""
+    for step in _iter_steps(session, run_id):
+        row = [step.time_s, step.step, step.substep, step.iteration, *step.command, *step.measured_cartesian,
+               *step.loads, *_six(step.commands), *_six(step.strokes), *_six(step.forces), step.worker_step]
+        if station:
+            row += [step.box, step.station_step]
+        yield row
 
 
 def export_csv(session: Session, run_id: int) -> str:
@@ -218,24 +239,19 @@ def export_csv(session: Session, run_id: int) -> str:
     station = is_station_run(session, run_id)
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(CSV_COLUMNS + STATION_CSV_COLUMNS if station else CSV_COLUMNS)
-    for step in _iter_steps(session, run_id):
-        row = [step.time_s, step.step, step.substep, step.iteration, *step.command, *step.measured_cartesian,
-               *step.loads, *_six(step.commands), *_six(step.strokes), *_six(step.forces), step.worker_step]
-        if station:
-            row += [step.box, "" if step.station_step is None else step.station_step]
-        writer.writerow(row)
+    writer.writerow(step_columns(station))
+    writer.writerows(step_rows(session, run_id, station))        # None: an empty field
     return out.getvalue()
 
 
-def _strict(value):
+def strict_json(value):
     """``value`` with NaN and infinities replaced by None, for strict JSON."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {key: _strict(item) for key, item in value.items()}
+        return {key: strict_json(item) for key, item in value.items()}
     if isinstance(value, list):
-        return [_strict(item) for item in value]
+        return [strict_json(item) for item in value]
     return value
 
 
@@ -265,4 +281,4 @@ def export_json(session: Session, run_id: int) -> str:
                    "station_step": step.station_step, "activity_id": step.activity_id, "record": step.record}
                   for step in _iter_steps(session, run_id)],
     }
-    return json.dumps(_strict(document), allow_nan=False)
+    return json.dumps(strict_json(document), allow_nan=False)
