@@ -1,4 +1,10 @@
-"""``lbcb-om bench``: run named benchmarks and print their figures."""
+"""``lbcb-om bench``: run named benchmarks and print their figures.
+
+On a terminal (not ``--json``) a bar on stderr counts the benchmarks, naming the
+one running. Ctrl-C stops at once: the benchmarks done are printed (with
+``--json``, the document of those done with ``"interrupted": true``), one line
+on stderr says how many, and the command exits 130.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +12,7 @@ import json
 import sys
 
 from backend.benchmarks import BENCHMARKS as BACKEND_BENCHMARKS
+from backend.cli.progress import progress_bar, say_interrupted
 from backend.dashboard_bench import dashboard
 from backend.gateway.bench import gateway
 from backend.hybrid.bridge_bench import bridge
@@ -58,18 +65,25 @@ def run(args) -> int:
         raise ValueError("--seconds must be positive")
     names = args.only or list(BENCHMARKS)
     results = {}
-    failed = False
-    for name in names:
+    failed = interrupted = False
+    with progress_bar("bench", total=len(names), quiet=args.json) as bar:
         try:
-            results[name] = {**_call(name, args.seconds), **machine_load()}
-        except BenchmarkConditionNotMet as exc:
-            failed = True
-            results[name] = {**exc.figures, **machine_load(), "condition_not_met": str(exc)}
-            print(f"{name}: condition not met: {exc}", file=sys.stderr)
-        if not args.json:
-            print(name)
-            for key, value in results[name].items():
-                print(f"  {key:34s} {value}")
+            for k, name in enumerate(names, start=1):
+                bar.update(description=f"bench {name} ({k} of {len(names)})")
+                try:
+                    results[name] = {**_call(name, args.seconds), **machine_load()}
+                except BenchmarkConditionNotMet as exc:
+                    failed = True
+                    results[name] = {**exc.figures, **machine_load(), "condition_not_met": str(exc)}
+                    print(f"{name}: condition not met: {exc}", file=sys.stderr)
+                if not args.json:
+                    lines = [name] + [f"  {key:34s} {value}" for key, value in results[name].items()]
+                    bar.print("\n".join(lines))
+                bar.advance()
+        except KeyboardInterrupt:
+            interrupted = True
     if args.json:
-        print(json.dumps(results))
+        print(json.dumps({**results, "interrupted": True} if interrupted else results))
+    if interrupted:
+        return say_interrupted("bench", f"after {len(results)} of {len(names)} benchmarks")
     return 1 if failed else 0

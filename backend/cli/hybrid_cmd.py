@@ -5,24 +5,30 @@ boxes (no server), ramp-hold at every step on a virtual clock (the plant runs as
 fast as the machine allows), or as one continuous trajectory (``--continuous``
 or the model's ``continuous`` section) on the virtual or the realtime clock. The
 model file format is ``docs/hybrid.md``.
+
+On a terminal (not ``--json``) a bar on stderr shows the steps committed and the
+model time. Ctrl-C stops the run: every box holds where it is, the summary of
+the steps done is printed marked interrupted (with how far each simulated box
+moved while it held), and the command exits 130.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from backend.cli.progress import ProgressBar, progress_bar, say_interrupted
 from backend.gateway.remote_box import RemoteRefused
 from backend.hybrid.continuous import ContinuousRun
 from backend.hybrid.coordinator import HybridStepFailed, build_simulation
+from backend.hybrid.experimental import ExperimentalSubstructure
 from backend.hybrid.model_file import HybridModel, load_model, parse_model
-from backend.hybrid.simulated_site import simulated_site_factory
+from backend.hybrid.simulated_site import HELD_FINAL_S, simulated_site_factory
 
 #: A bad model file or command line exits 2 (``backend.cli.main``), nothing run.
 #: Exit code of a run a substructure stopped (the steps before it are reported).
@@ -139,25 +145,63 @@ def _with_mode(model: HybridModel, args, path: Path) -> HybridModel:
 
 def _run(args) -> int:
     model = _with_mode(_with_steps(_load(args.file), args.steps, args.file), args, args.file)
+    with progress_bar(model.name, total=model.total_steps(), quiet=args.json) as bar:
+        try:
+            outcome = _simulate(model, args.file, bar)
+        except KeyboardInterrupt:             # before the first step: nothing to report
+            outcome = None
+    if outcome is None:
+        return say_interrupted("hybrid", "before the first step")
+    records, failure, interrupted = outcome["records"], outcome["failure"], outcome["interrupted"]
+    simulation, summary = outcome["simulation"], outcome["summary"]
+    if args.json:
+        document = {"name": model.name, "steps": len(records), "dt": simulation.dt_s,
+                    "dofs": list(simulation.dofs),
+                    "displacement": [list(map(float, r.displacement)) for r in records],
+                    "summary": summary, "error": failure, "model": model.model_dump(mode="json")}
+        if interrupted:
+            document.update(interrupted=True, held=outcome["held"])
+        print(json.dumps(document, allow_nan=False))
+    else:
+        _print_summary(model.name, summary)
+        if interrupted:
+            _print_held(len(records), simulation.total_steps, outcome["held"])
+    if interrupted:
+        boxes = "; the box holds" if len(outcome["held"]) == 1 else "; every box holds" if outcome["held"] else ""
+        return say_interrupted("hybrid", f"after {len(records)} of {simulation.total_steps} steps{boxes}")
+    if failure is not None:
+        print(f"lbcb-om hybrid: step {len(records) + 1} failed: {failure}", file=sys.stderr)
+        return STEP_FAILED
+    return 0
+
+
+def _simulate(model: HybridModel, path: Path, bar: ProgressBar) -> dict:
+    """Build and run ``model``, each committed step advancing ``bar``.
+
+    Returns ``records``, ``failure`` (a substructure's, or None), ``interrupted``
+    (Ctrl-C during the steps: every box was closed, so it holds), ``held`` (then:
+    :meth:`SimulatedSite.held_motion` of each simulated box, by substructure),
+    ``simulation`` and ``summary``. A Ctrl-C while the model is built goes on up.
+    """
     try:
         simulation = build_simulation(model, simulated_site_factory())
     except (ValueError, RemoteRefused) as error:     # e.g. a remote site that cannot be reached
-        raise ValueError(f"{args.file}: {_one_line(error)}") from None
+        raise ValueError(f"{path}: {_one_line(error)}") from None
     continuous = None
     if model.continuous is not None:
         try:
             continuous = ContinuousRun(simulation, model.continuous)
-        except ValueError as error:
+        except BaseException as error:
             simulation.close()
-            raise ValueError(f"{args.file}: {_one_line(error)}") from None
-    progress = None if args.json else _Progress(simulation.total_steps)
-    records, failure = [], None
+            if isinstance(error, ValueError):
+                raise ValueError(f"{path}: {_one_line(error)}") from None
+            raise
+    records, failure, interrupted = [], None, False
     start = time.perf_counter()
 
     def show(record) -> None:
         records.append(record)
-        if progress:
-            progress.show(len(records), record.time_s, time.perf_counter() - start)
+        bar.update(len(records), description=f"{model.name}  t {record.time_s:.2f} s")
 
     try:
         if continuous is not None:
@@ -167,25 +211,18 @@ def _run(args) -> int:
                 show(simulation.step())
     except HybridStepFailed as error:
         failure = str(error)
+    except KeyboardInterrupt:
+        interrupted = True
     finally:
         simulation.close()
     wall_s = time.perf_counter() - start
-    experimental = [s.name for s in model.substructures if s.kind == "experimental"]
-    summary = summarise(records, simulation.dofs, experimental, wall_s)
+    experimental = [sub for sub in simulation.substructures if isinstance(sub, ExperimentalSubstructure)]
+    held = ({sub.name: sub.site.held_motion() for sub in experimental if hasattr(sub.site, "held_motion")}
+            if interrupted else {})
+    summary = summarise(records, simulation.dofs, [sub.name for sub in experimental], wall_s)
     summary["continuous"] = None if continuous is None else continuous.summary.to_dict()
-    if args.json:
-        print(json.dumps({"name": model.name, "steps": len(records), "dt": simulation.dt_s,
-                          "dofs": list(simulation.dofs),
-                          "displacement": [list(map(float, r.displacement)) for r in records],
-                          "summary": summary, "error": failure,
-                          "model": model.model_dump(mode="json")}, allow_nan=False))
-    else:
-        progress.finish()
-        _print_summary(model.name, summary)
-    if failure is not None:
-        print(f"lbcb-om hybrid: step {len(records) + 1} failed: {failure}", file=sys.stderr)
-        return STEP_FAILED
-    return 0
+    return {"records": records, "failure": failure, "interrupted": interrupted, "held": held,
+            "simulation": simulation, "summary": summary}
 
 
 def summarise(records, dofs: list[str], experimental: list[str], wall_s: float) -> dict:
@@ -221,30 +258,6 @@ def summarise(records, dofs: list[str], experimental: list[str], wall_s: float) 
     }
 
 
-class _Progress:
-    """One progress line on stderr: rewritten in place on a terminal, every 10 % otherwise."""
-
-    def __init__(self, total_steps: int):
-        self.total = total_steps
-        self.terminal = sys.stderr.isatty()
-        self.every = 1 if self.terminal else max(1, math.ceil(total_steps / 10))
-
-    def show(self, done: int, time_s: float, elapsed_s: float) -> None:
-        """After ``done`` steps, at model time ``time_s`` (s), ``elapsed_s`` of wall time."""
-        if done % self.every and done != self.total:
-            return
-        rate = done / elapsed_s if elapsed_s > 0 else 0.0
-        left = (self.total - done) / rate if rate > 0 else 0.0
-        line = (f"step {done}/{self.total}  t {time_s:7.2f} s  "
-                f"{rate:6.0f} steps/s  {left:5.0f} s left")
-        print(f"\r{line}" if self.terminal else line, end="" if self.terminal else "\n",
-              file=sys.stderr, flush=True)
-
-    def finish(self) -> None:
-        if self.terminal:
-            print(file=sys.stderr)
-
-
 def _print_summary(name: str, summary: dict) -> None:
     """The peaks in mm and kN (mrad and kN·m on rotational DOFs), the iterations, the speed."""
     print(f"hybrid run {name}")
@@ -270,3 +283,12 @@ def _print_summary(name: str, summary: dict) -> None:
                   f"{continuous['overruns']} late ticks of the clock")
     rate = summary["steps_per_s"]
     print(f"  wall time {summary['wall_s']:.1f} s" + (f" ({rate:.0f} steps/s)" if rate else ""))
+
+
+def _print_held(done: int, total: int, held: dict) -> None:
+    """The interrupted run's last lines: how far it got, how far each box moved while it held."""
+    print(f"  interrupted after {done} of {total} steps")
+    for name, motion in held.items():
+        print(f"  {name}: {motion['phase']}, moved {motion['moved_m'] * 1e3:.4f} mm and "
+              f"{motion['moved_rad'] * 1e3:.4f} mrad in the {motion['held_s']:g} s after, "
+              f"{motion['final_moved_m'] * 1e6:.3f} µm in its last {HELD_FINAL_S:g} s")

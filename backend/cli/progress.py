@@ -51,6 +51,17 @@ class ProgressBar:
         if self._progress is not None:
             self._progress.advance(self._task, amount)
 
+    def print(self, text: str) -> None:
+        """``text`` on stdout, the command's own output, as ``print`` would: when a bar is
+        drawn it is taken off the terminal first and drawn again below the text, so the
+        two never share a line (stdout keeps exactly what it has without a bar)."""
+        if self._progress is None:
+            print(text, flush=True)
+            return
+        self._progress.stop()                 # transient: the bar's line is cleared
+        print(text, flush=True)
+        self._progress.start()
+
     def update(self, completed: float | None = None, *, total: float | None = None,
                description: str | None = None) -> None:
         """Set what is done, the total (once known) or the description."""
@@ -121,7 +132,8 @@ def progress_bar(description: str, total: float | None = None, *, quiet: bool = 
         return
     progress = Progress(SpinnerColumn(), TextColumn("[progress.description]{task.description}"), BarColumn(),
                         MofNCompleteColumn(), TextColumn("elapsed"), TimeElapsedColumn(), TextColumn("left"),
-                        TimeRemainingColumn(), console=Console(file=stream), transient=True)
+                        TimeRemainingColumn(), console=Console(file=stream), transient=True,
+                        redirect_stdout=False)      # stdout is the command's: never drawn into the bar's stream
     with progress:
         yield ProgressBar(progress, progress.add_task(description, total=total), total)
 

@@ -24,6 +24,8 @@ refusal for ``{"kind": "local"}`` (only the backend has a local worker).
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from pydantic import BaseModel
 
@@ -41,6 +43,12 @@ from control_worker.simulation.config import SimulatedBoxConfig
 #: digital integrator at 50 /s (a hybrid step's increment converges in ~20 ms
 #: on the aluminium column), the tolerance test over 10 readings (LVDT noise σ 1.5 µm → 0.5 µm),
 #: a 10 ms hold averaged for the measured pose and loads (Eq. 5.6).
+#: How long :meth:`SimulatedSite.held_motion` watches a closed box hold, s of the virtual clock, and
+#: the last part of it in which a box at rest moves no more (a box stopped mid-ramp comes to rest with
+#: the servo's ~30 ms lag, 0.14 mm after a 15 mm/s ramp on the aluminium column, within 0.2 s).
+HELD_CHECK_S = 0.5
+HELD_FINAL_S = 0.1
+
 HYBRID_RAMP_HOLD = RampHoldSettings(ramp_time_s=0.05, hold_time_s=0.01, integrator_gain_per_s=50.0,
                                     settle_window=10)
 
@@ -78,6 +86,7 @@ class SimulatedSite:
             initial_stiffness = measured.stiffness
         self.controller = MixedModeController(self.runner, initial_stiffness, mixed_mode)
         self.closed = False
+        self._stepping = threading.Lock()         # a step (on a coordinator's thread) or the close
 
     def step(self, target, modes) -> SiteStepResult:
         """One mixed-mode step; ``RemoteRefused`` when the box refused it or a fault ended it.
@@ -94,16 +103,17 @@ class SimulatedSite:
         SiteStepResult
             The hold-averaged pose and loads, and the load iterations the step took.
         """
-        if self.closed:
-            raise RemoteRefused("the simulated site is closed")
-        try:
-            target = np.asarray(target, dtype=float)
-            if target.shape != (DOF_COUNT,) or not np.all(np.isfinite(target)):
-                raise ValueError(f"a target is {DOF_COUNT} finite numbers")
-            chosen = parse_modes(modes)
-            result = self.controller.run_step(target, chosen)
-        except (StepFault, ControllerStopped, ValueError) as error:
-            raise RemoteRefused(str(error)) from error
+        with self._stepping:
+            if self.closed:
+                raise RemoteRefused("the simulated site is closed")
+            try:
+                target = np.asarray(target, dtype=float)
+                if target.shape != (DOF_COUNT,) or not np.all(np.isfinite(target)):
+                    raise ValueError(f"a target is {DOF_COUNT} finite numbers")
+                chosen = parse_modes(modes)
+                result = self.controller.run_step(target, chosen)
+            except (StepFault, ControllerStopped, ValueError) as error:
+                raise RemoteRefused(str(error)) from error
         return SiteStepResult(measured=result.measured.tolist(), loads=result.loads.tolist(),
                               converged=result.converged, iterations=result.iterations)
 
@@ -118,10 +128,13 @@ class SimulatedSite:
         controller = self.controller
         tight = MixedModeController(self.runner, controller.stiffness,
                                     controller.settings.model_copy(update={"load_tolerance": tuple(tolerance)}))
-        try:
-            result = tight.run_step(target, chosen)
-        except (StepFault, ControllerStopped, ValueError) as error:
-            raise RemoteRefused(str(error)) from error
+        with self._stepping:
+            if self.closed:
+                raise RemoteRefused("the simulated site is closed")
+            try:
+                result = tight.run_step(target, chosen)
+            except (StepFault, ControllerStopped, ValueError) as error:
+                raise RemoteRefused(str(error)) from error
         controller.stiffness = tight.stiffness
         return SiteStepResult(measured=result.measured.tolist(), loads=result.loads.tolist(),
                               converged=result.converged, iterations=result.iterations)
@@ -140,8 +153,38 @@ class SimulatedSite:
         return self.controller.stiffness.tolist()
 
     def close(self) -> None:
-        """The box holds where it is; further steps are refused."""
-        self.closed = True
+        """The box holds where it is; further steps are refused.
+
+        A step in progress on another thread (a coordinator steps several sites at
+        once) ends first; one this thread left unfinished (a Ctrl-C in it) ends now,
+        the pistons held at their measured strokes (``StepRunner.cancel``).
+        """
+        with self._stepping:
+            self.closed = True
+            self.runner.cancel()
+
+    def held_motion(self, seconds: float = HELD_CHECK_S) -> dict:
+        """After :meth:`close`: the plant's true platform pose over ``seconds`` more of
+        holding on the virtual clock (the simulation's own state, not the controller's
+        readings), and what the controller is doing.
+
+        Returns
+        -------
+        dict
+            ``held_s``; ``phase`` (``"idle"``: holding); ``moved_m`` and ``moved_rad``, the
+            largest change of a translation (m) and a rotation (rad) over that time;
+            ``final_moved_m``, the same over its last :data:`HELD_FINAL_S` (at rest: ~0).
+        """
+        box, period = self.runner.daq.box, self.runner.daq.period_s
+        final = min(HELD_FINAL_S, seconds)
+        start = np.array(box.pose, dtype=float)
+        self.runner.hold(max(0, round((seconds - final) / period)))      # refused while a motion runs
+        late = np.array(box.pose, dtype=float)
+        self.runner.hold(max(1, round(final / period)))
+        end = np.array(box.pose, dtype=float)
+        change = np.abs(end - start)
+        return {"held_s": seconds, "phase": self.runner.phase, "moved_m": float(change[:3].max()),
+                "moved_rad": float(change[3:].max()), "final_moved_m": float(np.abs(end - late)[:3].max())}
 
 
 class ContinuousSession:

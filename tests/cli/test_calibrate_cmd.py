@@ -68,7 +68,7 @@ def test_acceptance_figures(document):
 
 
 def test_table(document, capsys, monkeypatch):
-    monkeypatch.setattr(calibrate_cmd, "compute", lambda args: document)
+    monkeypatch.setattr(calibrate_cmd, "compute", lambda args, bar=None: document)
     assert calibrate_cmd.run(_args(*ARGV)) == 0
     out, err = capsys.readouterr()
     assert err == ""
@@ -159,7 +159,7 @@ def test_full_method_json(full_document):
 
 
 def test_full_method_table(full_document, capsys, monkeypatch):
-    monkeypatch.setattr(calibrate_cmd, "compute", lambda args: full_document)
+    monkeypatch.setattr(calibrate_cmd, "compute", lambda args, bar=None: full_document)
     assert calibrate_cmd.run(_args(*ARGV, "--method", "full")) == 0
     out = capsys.readouterr().out
     for text in ("method full", "held-out verification: 4 combined poses", "24 D-optimal poses",

@@ -80,7 +80,7 @@ def test_the_readable_output_is_a_summary_table(capsys):
     assert main(["hybrid", "run", str(ELASTIC), "--steps", "20"]) == 0
     captured = capsys.readouterr()
     assert "peak displacement" in captured.out and "steps/s" in captured.out
-    assert "step 20/20" in captured.err
+    assert captured.err == ""                  # stderr is no terminal here: no progress bar
 
 
 @pytest.mark.parametrize("change, message", [
