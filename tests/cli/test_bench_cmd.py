@@ -6,8 +6,11 @@ only that they are there, positive, and say which kernels they measured.
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import sys
+import time
 
 from backend.cli import main
 from control_worker import compiled
@@ -129,3 +132,66 @@ def test_estop_bench_reports_quiet_and_flooded_latencies(monkeypatch):
     for key in ("estop_p50_ms", "estop_p95_ms", "estop_p95_ms_flood"):
         # each e-stop was seen in shared memory (a miss counts as the whole timeout)
         assert 0 < figures[key] < benchmarks.ESTOP_TIMEOUT_S * 1e3, (key, figures)
+
+
+class _Terminal(io.StringIO):
+    """A stderr that says it is a terminal."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+def _two_benchmarks(monkeypatch, second=None):
+    """``sim`` then ``kinematics``, each a quarter second (the bar redraws ten times a second);
+    ``second`` replaces the second one."""
+    from backend.cli import bench_cmd
+
+    def benchmark(figure):
+        def run():
+            time.sleep(0.25)
+            return {"figure": figure}
+        return run
+
+    monkeypatch.setitem(bench_cmd.BENCHMARKS, "sim", benchmark(1))
+    monkeypatch.setitem(bench_cmd.BENCHMARKS, "kinematics", second or benchmark(2))
+    monkeypatch.setattr(bench_cmd, "machine_load", lambda: {"cpu_count": 2})
+
+
+def _table(name: str, figure: int) -> str:
+    """What ``bench`` prints for one of :func:`_two_benchmarks`."""
+    return f"{name}\n  {'figure':34s} {figure}\n  {'cpu_count':34s} 2\n"
+
+
+def test_on_a_terminal_a_bar_names_the_running_benchmark_and_stdout_is_unchanged(monkeypatch, capsys):
+    _two_benchmarks(monkeypatch)
+    argv = ["bench", "--only", "sim", "kinematics"]
+    assert main(argv) == 0
+    plain = capsys.readouterr()
+    terminal = _Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    assert main(argv) == 0
+    assert capsys.readouterr().out == plain.out == _table("sim", 1) + _table("kinematics", 2)
+    drawn = terminal.getvalue()
+    assert "bench sim (1 of 2)" in drawn and "bench kinematics (2 of 2)" in drawn and "left" in drawn
+    assert plain.err == ""
+    terminal.seek(0)
+    terminal.truncate()
+    assert main([*argv, "--json"]) == 0                      # --json: no bar, the same document
+    assert json.loads(capsys.readouterr().out) == {"sim": {"figure": 1, "cpu_count": 2},
+                                                   "kinematics": {"figure": 2, "cpu_count": 2}}
+    assert terminal.getvalue() == ""
+
+
+def test_ctrl_c_prints_the_benchmarks_done_and_exits_130(monkeypatch, capsys):
+    def interrupted():
+        raise KeyboardInterrupt
+
+    _two_benchmarks(monkeypatch, second=interrupted)
+    assert main(["bench", "--only", "sim", "kinematics"]) == 130
+    captured = capsys.readouterr()
+    assert captured.out == _table("sim", 1)
+    assert captured.err == "lbcb-om bench: interrupted after 1 of 2 benchmarks\n"
+    assert main(["bench", "--only", "sim", "kinematics", "--json"]) == 130
+    captured = capsys.readouterr()
+    assert json.loads(captured.out) == {"sim": {"figure": 1, "cpu_count": 2}, "interrupted": True}
+    assert captured.err == "lbcb-om bench: interrupted after 1 of 2 benchmarks\n"

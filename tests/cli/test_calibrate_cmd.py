@@ -12,6 +12,7 @@ import argparse
 import contextlib
 import io
 import json
+import re
 
 import numpy as np
 import pytest
@@ -19,6 +20,8 @@ import pytest
 import backend.cli as cli
 from backend.cli import calibrate_cmd
 from control_worker.geometry import ACTUATOR_NAMES, preset
+from control_worker.scenarios import start_box
+from tests.cli.terminal import run_cli
 
 INJECTED = [0.873e-3, -0.861e-3, 0.260e-3, 0.110e-3, 2.268e-3, 1.220e-3]     # Table 4.6, m
 ARGV = ["calibrate", "--preset", "fifth-scale-left", "--inject-errors", ",".join(map(repr, INJECTED))]
@@ -173,3 +176,57 @@ def test_lengths_method_reports_its_six_parameters(document):
     np.testing.assert_allclose([p["true"] for p in document["parameters"]], INJECTED)
     assert len(document["verification_poses"]) == 12
     assert np.all(np.array(document["max_error_percent_full_stroke_verification"]) <= 0.05)
+
+
+def _interrupted_mid_move(monkeypatch) -> list:
+    """``calibrate_cmd.start_box`` whose box is interrupted (as Ctrl-C does) half way through the
+    ramp of the third step; the runner it started, in the list returned."""
+    started = []
+
+    def start(config, settings):
+        runner = start_box(config, settings)
+        daq, tick = runner.daq, runner.daq.tick
+
+        def ticking():
+            time_s = tick()
+            if runner.step_count == 2 and runner.activity is not None and runner.substep == 200:
+                raise KeyboardInterrupt
+            return time_s
+
+        daq.tick = ticking
+        started.append(runner)
+        return runner
+
+    monkeypatch.setattr(calibrate_cmd, "start_box", start)
+    return started
+
+
+def test_an_interrupt_mid_move_holds_the_box_where_it_is(monkeypatch, capsys):
+    """The plant's true pose after the interrupt: the box comes to rest where it was stopped
+    (the servo's lag takes it on a little, then less than 1 µm in the last 0.1 s of 0.5 s);
+    a move left running would refuse the hold (``ControllerBusy``)."""
+    started = _interrupted_mid_move(monkeypatch)
+    assert calibrate_cmd.run(_args(*ARGV)) == 130
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert re.fullmatch(r"lbcb-om calibrate: interrupted after 1 of 97 stops; the box holds\n", captured.err)
+    runner = started[0]
+    del runner.daq.tick                              # the DAQ's own tick again
+    assert runner.activity is None and runner.phase == "idle"
+    box = runner.daq.box
+    stopped = np.array(box.pose)
+    runner.hold(400)
+    late = np.array(box.pose)
+    runner.hold(100)
+    assert np.max(np.abs(late - stopped)[:3]) < 0.5e-3
+    assert np.max(np.abs(np.array(box.pose) - late)[:3]) < 1e-6
+
+
+def test_ctrl_c_on_a_terminal_draws_then_stops_with_one_line_and_exit_130():
+    """``lbcb-om calibrate`` in a child process, stderr on a pseudo-terminal: its bar names the
+    phase and the stop and shows the time left; SIGINT once the third stop is reached."""
+    finished = run_cli(ARGV, interrupt_when=lambda err: "verification before: stop 3 of 19" in err)
+    assert finished.interrupted and finished.returncode == 130
+    assert finished.stdout == "" and "Traceback" not in finished.stderr
+    assert "left" in finished.stderr and "elapsed" in finished.stderr
+    assert re.search(r"lbcb-om calibrate: interrupted after \d+ of 97 stops; the box holds", finished.stderr)
