@@ -35,8 +35,8 @@ from backend.api.routes import watchers as watcher_routes
 from backend.api.security import HttpSecurityMiddleware
 from backend.core.config import Settings
 from backend.core.login_throttle import LoginThrottle
-from backend.db.session import (check_database, make_engine, make_sessionmaker, restrict_database_files,
-                                upgrade_to_head)
+from backend.db.session import (check_database, check_postgres, make_engine, make_sessionmaker,
+                                restrict_database_files, upgrade_to_head)
 from backend.gateway.process import GatewaySupervisor
 from backend.runtime import disk_space
 from backend.runtime.archive import SampleArchive, run_archive
@@ -81,15 +81,20 @@ async def lifespan(app: FastAPI):
     state: _State = app.state.runtime
     settings = state.settings
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    # Before anything is spawned: a damaged database stops the start with nothing to clean up.
-    await run_in_threadpool(check_database, settings.database_path)
-    restrict_database_files(settings.database_path)
-    await run_in_threadpool(upgrade_to_head, settings.database_url)
+    # Before anything is spawned: a damaged or unready database stops the start with nothing
+    # to clean up. A SQLite file is this station's own: checked, made private, migrated. A
+    # lab's PostgreSQL is shared: checked reachable and migrated, never migrated here.
+    if settings.uses_sqlite:
+        await run_in_threadpool(check_database, settings.database_path)
+        restrict_database_files(settings.database_path)
+        await run_in_threadpool(upgrade_to_head, settings.database_url)
+    else:
+        await run_in_threadpool(check_postgres, settings.database_url)
     # Everything started is stopped in reverse order, on shut-down and on a failed start alike.
     async with contextlib.AsyncExitStack() as started:
         engine = make_engine(settings.database_url)
         started.callback(engine.dispose)
-        app.state.sessionmaker = make_sessionmaker(engine)
+        app.state.sessionmaker = make_sessionmaker(engine, settings.station_name)
         with app.state.sessionmaker() as session:
             state.first_admin_password = user_service.ensure_first_admin(session, settings.admin_password)
         if state.first_admin_password:

@@ -71,7 +71,7 @@ class EstopPath:
     def __init__(self, state):
         self.state = state
         self.engine = make_engine(state.settings.database_url)
-        self.sessionmaker = make_sessionmaker(self.engine)
+        self.sessionmaker = make_sessionmaker(self.engine, state.settings.station_name)
         self.sessions = SessionCache(self.sessionmaker, timedelta(minutes=state.settings.session_idle_minutes))
         self._send = ThreadPoolExecutor(ESTOP_THREADS, thread_name_prefix="estop")
         self._reset = ThreadPoolExecutor(1, thread_name_prefix="fault-reset")

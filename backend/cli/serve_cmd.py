@@ -72,6 +72,14 @@ def add_parser(subparsers) -> None:
                         help="a station document (1-3 boxes, their placements, a shared specimen: "
                              "docs/station.md) installed in the data folder before the start; without it "
                              "the data folder's station runs (by default one simulated box)")
+    lab = parser.add_argument_group("a lab's shared database (docs/deployment.md)")
+    lab.add_argument("--database-url", default=None, metavar="URL",
+                     help="the lab's PostgreSQL, postgresql+psycopg://role:password@host/database (or "
+                          "LBCB_OM_DATABASE); migrated once by `lbcb-om db upgrade`; default: SQLite in the "
+                          "data folder")
+    lab.add_argument("--station-name", default=None, metavar="NAME",
+                     help="this station's name in the shared database (letters, digits, . _ -), stored with "
+                          "its runs; required with --database-url (or LBCB_OM_STATION_NAME)")
     remote = parser.add_argument_group("remote access (docs/deployment.md)")
     remote.add_argument("--tls-cert", type=Path, default=None, metavar="FILE",
                         help="the server certificate (PEM, with its chain): HTTPS and WSS on --port")
@@ -165,8 +173,31 @@ def _station_refusal(settings, path: Path | None) -> str | None:
     return None
 
 
+def database_refusal(settings) -> str | None:
+    """Why the database cannot be started on (what to do, in one message), or None: a damaged
+    SQLite file; a PostgreSQL URL that is malformed, unreachable or not at this version's
+    schema, or with no station name (stations sharing a database must tell their runs apart).
+    The lifespan checks again; this says it without a traceback."""
+    from backend.db.models import LONE_STATION
+    from backend.db.session import DatabaseDamaged, DatabaseNotReady, check_database, check_postgres, engine_name
+
+    try:
+        if settings.uses_sqlite:
+            check_database(settings.database_path)
+            return None
+        if engine_name(settings.database_url) != "postgresql":
+            return "the database is SQLite (the default) or PostgreSQL (postgresql+psycopg://...)"
+        if settings.station_name == LONE_STATION:
+            return ("a shared database needs this station's name: --station-name NAME (each station of the "
+                    "lab its own, e.g. fifth-scale-1)")
+        check_postgres(settings.database_url)
+    except (DatabaseDamaged, DatabaseNotReady, ValueError) as exc:
+        return str(exc)
+    return None
+
+
 def run(args) -> int:
-    """Serve until stopped; 2 (and what to do, on stderr) when the database is damaged."""
+    """Serve until stopped; 2 (and what to do, on stderr) when the database cannot be used."""
     import gc
     import sys
 
@@ -177,7 +208,8 @@ def run(args) -> int:
     from backend.app import create_app
     from backend.core import scheduling
     from backend.core.config import Settings
-    from backend.db.session import DatabaseDamaged, check_database
+    from pydantic import ValidationError
+
     from backend.gateway.mapping import load_mapping
 
     refusal = transport_refusal(args)
@@ -186,13 +218,19 @@ def run(args) -> int:
         return 2
     if args.openfresco_map is not None and not args.no_gateway:
         load_mapping(args.openfresco_map)          # a bad map is a clear error now, not a gateway that keeps dying
-    settings = Settings(host=args.host, port=args.port, data_dir=args.data_dir, viser_port=args.viser_port,
-                        gateway_port=args.gateway_port, openfresco_port=args.openfresco_port,
-                        worker_clock=args.clock)
+    lab = {key: value for key, value in (("database", args.database_url), ("station_name", args.station_name))
+           if value is not None}
     try:
-        check_database(settings.database_path)     # the lifespan checks again; this says it without a traceback
-    except DatabaseDamaged as exc:
-        print(f"lbcb-om serve: {exc}", file=sys.stderr, flush=True)
+        settings = Settings(host=args.host, port=args.port, data_dir=args.data_dir, viser_port=args.viser_port,
+                            gateway_port=args.gateway_port, openfresco_port=args.openfresco_port,
+                            worker_clock=args.clock, **lab)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        print(f"lbcb-om serve: --{'-'.join(map(str, first['loc']))}: {first['msg']}", file=sys.stderr, flush=True)
+        return 2
+    refusal = database_refusal(settings)
+    if refusal is not None:
+        print(f"lbcb-om serve: {refusal}", file=sys.stderr, flush=True)
         return 2
     refusal = _station_refusal(settings, args.station)
     if refusal is not None:
@@ -201,6 +239,10 @@ def run(args) -> int:
     scheme = "https" if args.tls_cert is not None else "http"
     print(f"LBCB Operation Manager on {scheme}://{settings.host}:{settings.port}{args.root_path} "
           f"(API docs at /docs), data in {settings.data_dir.resolve()}", flush=True)
+    if not settings.uses_sqlite:
+        from sqlalchemy.engine import make_url
+        print(f"station {settings.station_name} on the lab's database "
+              f"{make_url(settings.database_url).render_as_string(hide_password=True)}", flush=True)
     # Websockets: no per-message compression (it ran on the event loop for every
     # history and was the largest cost under load), the sans-io protocol (fewer
     # steps per frame), and frames capped where the app caps them (64 KiB) so

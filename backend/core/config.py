@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from backend.db.models import LONE_STATION, STATION_NAME_LENGTH
 
 
 class Settings(BaseSettings):
@@ -23,9 +24,11 @@ class Settings(BaseSettings):
     data_dir: Path = Path("lbcb-om-data")
     database: str | None = Field(None, description="the database's URL (postgresql+psycopg://user@host/db for "
                                                    "a lab's shared database); none: SQLite in the data folder")
-    station: str = Field(default_factory=lambda: socket.gethostname()[:64] or "station", min_length=1,
-                         max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$",
-                         description="this station's name, stored with every run it writes")
+    station_name: str = Field(LONE_STATION, min_length=1, max_length=STATION_NAME_LENGTH,
+                              pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$",
+                              description="this station's name in a lab's shared database, stored with "
+                                          "what it writes (runs, events, ...); a database of its own "
+                                          f"needs none ({LONE_STATION!r})")
     viser_port: int = Field(0, ge=0, le=65535, description="the 3D view's port on 127.0.0.1, internal "
                                                             "(proxied at /viser); 0: any free one")
     gateway_port: int = Field(6347, ge=1, le=65535)

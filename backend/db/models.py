@@ -24,6 +24,10 @@ ACTIVITY_KINDS = ("function", "playlist")
 ACTIVITY_OUTCOMES = ("completed", "cancelled", "faulted", "interrupted")
 # The boxes of a station (``control_worker.station.config``): a one-box setup is box "A".
 STATION_BOXES = ("A", "B", "C")
+# The station a lone server is (``Settings.station_name``); servers sharing a lab's database name
+# themselves, and each reads and writes its own runs, hybrid runs, events, invitations and lease.
+LONE_STATION = "local"
+STATION_NAME_LENGTH = 64
 
 # Deterministic constraint names, so that migrations (and SQLite's batch mode,
 # which recreates tables) can refer to them.
@@ -144,6 +148,8 @@ class Run(Base):
     exit_status: Mapped[str | None] = mapped_column(String(16))
     reason: Mapped[str | None] = mapped_column(Text)
     time_offset_s: Mapped[float] = mapped_column(Float, default=0.0)
+    station: Mapped[str] = mapped_column(String(STATION_NAME_LENGTH), default=LONE_STATION,
+                                         server_default=LONE_STATION, index=True)
 
 
 class Activity(Base):
@@ -189,7 +195,8 @@ class Step(Base):
 
     ``box`` is the station's box (:data:`STATION_BOXES`) whose worker journaled
     the step; each box has its own journal, so ``journal_seq`` is unique per
-    box, and its own numbers in the run (``step`` 1..N per run and box).
+    box of a station (``station``, its run's), and its own numbers in the run
+    (``step`` 1..N per run and box).
     ``station_step`` is the station step the record belongs to: the records of
     the boxes of one station step share it (NULL for a step sent to one box).
     """
@@ -198,11 +205,13 @@ class Step(Base):
     __table_args__ = (CheckConstraint(f"box IN ({_quoted(STATION_BOXES)})", name="box"),
                       Index("ix_steps_run_id_id", "run_id", "id"),
                       Index("ix_steps_run_id_box_id", "run_id", "box", "id"),
-                      UniqueConstraint("box", "journal_seq"), UniqueConstraint("run_id", "box", "step"))
+                      UniqueConstraint("station", "box", "journal_seq"), UniqueConstraint("run_id", "box", "step"))
 
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
     box: Mapped[str] = mapped_column(String(1), server_default="A")
+    station: Mapped[str] = mapped_column(String(STATION_NAME_LENGTH), default=LONE_STATION,
+                                         server_default=LONE_STATION)
     journal_seq: Mapped[int] = mapped_column(Integer)
     station_step: Mapped[int | None] = mapped_column(Integer)
     step: Mapped[int] = mapped_column(Integer)
@@ -265,17 +274,20 @@ class Event(Base):
     run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="SET NULL"))
     message: Mapped[str] = mapped_column(Text)
     data: Mapped[dict[str, Any] | None]
+    station: Mapped[str] = mapped_column(String(STATION_NAME_LENGTH), default=LONE_STATION,
+                                         server_default=LONE_STATION, index=True)
 
 
 class ControlLease(Base):
-    """Who holds exclusive control of the box: at most one row, ``id`` = 1."""
+    """Who holds exclusive control of a station's boxes: at most one row per station."""
 
     __tablename__ = "control_lease"
-    __table_args__ = (CheckConstraint("id = 1", name="single_row"),)
 
     id: Mapped[int] = mapped_column(primary_key=True)
     holder_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"))
     since: Mapped[datetime] = mapped_column(default=utcnow)
+    station: Mapped[str] = mapped_column(String(STATION_NAME_LENGTH), default=LONE_STATION,
+                                         server_default=LONE_STATION, unique=True)
 
 
 HYBRID_STATUSES = ("created", "running", "paused", "done", "aborted", "failed", "interrupted", "halted")
@@ -309,6 +321,8 @@ class HybridRun(Base):
     ended_at: Mapped[datetime | None]
     error: Mapped[str | None] = mapped_column(Text)
     state: Mapped[dict[str, Any] | None]
+    station: Mapped[str] = mapped_column(String(STATION_NAME_LENGTH), default=LONE_STATION,
+                                         server_default=LONE_STATION, index=True)
 
 
 class HybridStep(Base):
@@ -342,6 +356,8 @@ class Invitation(Base):
     revoked_at: Mapped[datetime | None]
     uses: Mapped[int] = mapped_column(Integer, default=0)
     last_used_at: Mapped[datetime | None]
+    station: Mapped[str] = mapped_column(String(STATION_NAME_LENGTH), default=LONE_STATION,
+                                         server_default=LONE_STATION, index=True)
 
 
 class InvitationSession(Base):

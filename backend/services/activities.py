@@ -19,13 +19,16 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from backend.db.models import ACTIVITY_KINDS, Activity, Run, Step, User, utcnow
+from backend.db.session import station_of
 from backend.services import audit
 from backend.services.runs import get_run
 
 
 def running(session: Session) -> Activity | None:
-    """The activity without an outcome yet, or None."""
-    return session.scalar(select(Activity).where(Activity.outcome.is_(None)).order_by(Activity.id.desc()).limit(1))
+    """This station's activity without an outcome yet, or None."""
+    return session.scalar(select(Activity).join(Run, Activity.run_id == Run.id)
+                          .where(Activity.outcome.is_(None), Run.station == station_of(session))
+                          .order_by(Activity.id.desc()).limit(1))
 
 
 def start(session: Session, run: Run, user: User | None, kind: str, params: dict, summary: str,

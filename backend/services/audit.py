@@ -33,6 +33,7 @@ from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from backend.db.models import Event, Run, User, utcnow
+from backend.db.session import station_of
 from backend.services.paging import check_page
 
 MAX_KIND_LENGTH = 32
@@ -84,7 +85,8 @@ def add(session: Session, kind: str, message: str, user: User | None = None, run
     if not kind or len(kind) > MAX_KIND_LENGTH:
         raise ValueError(f"event kind must be 1-{MAX_KIND_LENGTH} characters, got {kind!r}")
     event = Event(time=time or utcnow(), kind=kind, message=_cut(message), data=bounded_data(data),
-                  user_id=None if user is None else user.id, run_id=None if run is None else run.id)
+                  user_id=None if user is None else user.id, run_id=None if run is None else run.id,
+                  station=station_of(session))
     session.add(event)
     return event
 
@@ -120,11 +122,12 @@ def _readable_by(role: str):
 
 def list_events(session: Session, *, since: datetime | None = None, kind: str | None = None,
                 run_id: int | None = None, offset: int = 0, limit: int = 100, role: str = "admin") -> list[Event]:
-    """Events, newest first, optionally since a time, of one kind, or of one run; only the
-    kinds ``role`` reads (see the module docstring), paged after that choice. What they
-    show of an address is :func:`as_read_by`'s."""
+    """This station's events, newest first, optionally since a time, of one kind, or of one
+    run; only the kinds ``role`` reads (see the module docstring), paged after that choice.
+    What they show of an address is :func:`as_read_by`'s."""
     check_page(offset, limit)
-    query = select(Event).order_by(Event.time.desc(), Event.id.desc())
+    query = (select(Event).where(Event.station == station_of(session))
+             .order_by(Event.time.desc(), Event.id.desc()))
     readable = _readable_by(role)
     if readable is not None:
         query = query.where(readable)

@@ -1,6 +1,6 @@
 """Exclusive control of the box: one operator at a time (DESIGN §9).
 
-The lease is a single row (``control_lease``). An operator claims it when
+The lease is one row per station (``control_lease``). An operator claims it when
 nobody holds it, when they hold it already, or when the holder can no longer
 use it (every session of theirs expired, or the account disabled: a closed
 browser must not lock the box). An admin may take it over from anyone
@@ -14,14 +14,15 @@ from __future__ import annotations
 
 from datetime import datetime
 
+from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from backend.db.models import ControlLease, User, utcnow
+from backend.db.session import station_of
 from backend.services import audit
 from backend.services.auth import has_active_session, require_role
 
-_LEASE_ID = 1
 MAX_REASON_LENGTH = 200         # characters of a takeover's reason
 
 
@@ -38,14 +39,14 @@ class NotInControl(PermissionError):
 
 
 def holder(session: Session) -> User | None:
-    """Who holds control now, or None."""
-    lease = session.get(ControlLease, _LEASE_ID)
-    return None if lease is None else session.get(User, lease.holder_id)
+    """Who holds control of this station now, or None."""
+    current = lease(session)
+    return None if current is None else session.get(User, current.holder_id)
 
 
 def lease(session: Session) -> ControlLease | None:
-    """The lease row (holder and since when), or None."""
-    return session.get(ControlLease, _LEASE_ID)
+    """This station's lease row (holder and since when), or None."""
+    return session.scalar(select(ControlLease).where(ControlLease.station == station_of(session)))
 
 
 def displaces(session: Session, user: User, force: bool = False, now: datetime | None = None) -> User | None:
@@ -92,7 +93,7 @@ def claim(session: Session, user: User, force: bool = False, now: datetime | Non
         return current
     extra = {} if held is None else {"held": held}
     if current is None:
-        current = ControlLease(id=_LEASE_ID, holder_id=user.id, since=now)
+        current = ControlLease(holder_id=user.id, since=now, station=station_of(session))
         session.add(current)
         audit.add(session, "control-claim", f"{user.username} took control", user=user, time=now,
                   data=extra or None)

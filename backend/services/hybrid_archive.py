@@ -39,6 +39,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.db.models import HybridRun, HybridStep, User, utcnow
+from backend.db.session import station_of
 from backend.hybrid.model_file import HybridModel, ModelFileError, load_model, parse_model
 from backend.services import audit, runs
 from backend.services.auth import require_role
@@ -198,7 +199,7 @@ def create_run(session: Session, user: User, model: HybridModel) -> HybridRun:
     require_role(user, "operator")
     run = HybridRun(name=model.name, model=model.model_dump(mode="json"), status="created",
                     total_steps=model.total_steps(), dt_s=model.integrator.dt_s, dofs=list(model.dofs),
-                    created_by=user.id)
+                    created_by=user.id, station=station_of(session))
     session.add(run)
     session.flush()
     audit.add(session, "hybrid-create", f"hybrid run {run.id} ({run.name}) created by {user.username}",
@@ -215,22 +216,28 @@ def get_run(session: Session, run_id: int) -> HybridRun:
     return run
 
 
-def list_runs(session: Session, offset: int = 0, limit: int = 100) -> list[HybridRun]:
-    """Hybrid runs, newest first."""
+def list_runs(session: Session, offset: int = 0, limit: int = 100, station: str | None = None) -> list[HybridRun]:
+    """Hybrid runs, newest first: every station's, or ``station``'s."""
     check_page(offset, limit)
-    return list(session.scalars(select(HybridRun).order_by(HybridRun.id.desc()).offset(offset).limit(limit)))
+    query = select(HybridRun) if station is None else select(HybridRun).where(HybridRun.station == station)
+    return list(session.scalars(query.order_by(HybridRun.id.desc()).offset(offset).limit(limit)))
 
 
-def require_action(run: HybridRun, action: str) -> None:
-    """Raise :class:`HybridRunRefused` unless ``run``'s status allows ``action``."""
+def require_action(session: Session, run: HybridRun, action: str) -> None:
+    """Raise :class:`HybridRunRefused` unless ``run`` is this station's and its status allows
+    ``action`` (another station's run is driven by that station only)."""
+    if run.station != station_of(session):
+        raise HybridRunRefused(f"hybrid run {run.id} is station {run.station}'s: only that station can "
+                               f"{action} it")
     if run.status not in ACTIONS[action]:
         allowed = " or ".join(ACTIONS[action])
         raise HybridRunRefused(f"hybrid run {run.id} is {run.status}: {action} needs it {allowed}")
 
 
 def other_active(session: Session, run_id: int) -> HybridRun | None:
-    """Another run that is running or paused (it holds the box), or None."""
+    """Another run of this station that is running or paused (it holds the box), or None."""
     return session.scalar(select(HybridRun).where(HybridRun.status.in_(("running", "paused")),
+                                                  HybridRun.station == station_of(session),
                                                   HybridRun.id != run_id).limit(1))
 
 
@@ -273,8 +280,10 @@ def _open_run_id(session: Session) -> int | None:
 
 
 def interrupt_running(session: Session) -> int:
-    """Runs left ``running`` by a backend that stopped become ``interrupted`` (call on start)."""
-    found = list(session.scalars(select(HybridRun.id).where(HybridRun.status == "running")))
+    """This station's runs left ``running`` by a backend that stopped become ``interrupted``
+    (call on start)."""
+    found = list(session.scalars(select(HybridRun.id).where(HybridRun.status == "running",
+                                                            HybridRun.station == station_of(session))))
     for run_id in found:
         set_status(session, run_id, "interrupted", error="the backend stopped during the run")
     return len(found)

@@ -113,7 +113,7 @@ class HybridRunEngine:
         """Start a ``created`` run. Raises HybridRunRefused (nothing changed)."""
         with self._lock:
             run = archive.get_run(session, run_id)
-            archive.require_action(run, "start")
+            archive.require_action(session, run, "start")
             self._require_box_free(session, run_id)
             active = _Active(run_id, user.id)
             reported: dict[str, list[list[float]]] = {}
@@ -133,7 +133,7 @@ class HybridRunEngine:
         """Ask a running run to hold after the step in progress; it becomes ``paused`` then."""
         with self._lock:
             run = archive.get_run(session, run_id)
-            archive.require_action(run, "pause")
+            archive.require_action(session, run, "pause")
             active = self._stepping(run_id)
             active.pause.set()
             archive.audit_action(session, user, run, "pause")
@@ -143,7 +143,7 @@ class HybridRunEngine:
         """Continue a ``paused`` run, or an ``interrupted`` or ``halted`` one from its last committed step."""
         with self._lock:
             run = archive.get_run(session, run_id)
-            archive.require_action(run, "resume")
+            archive.require_action(session, run, "resume")
             active = self._active
             if active is None or active.run_id != run_id or active.simulation is None:
                 self._require_box_free(session, run_id)
@@ -171,7 +171,7 @@ class HybridRunEngine:
         """End the run: a step in progress on the backend's box holds where it is."""
         with self._lock:
             run = archive.get_run(session, run_id)
-            archive.require_action(run, "abort")
+            archive.require_action(session, run, "abort")
             active = self._active if self._active is not None and self._active.run_id == run_id else None
             if active is not None and active.stepping:
                 active.abort.set()                   # the thread ends it as aborted

@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session
 
 from backend.core.security import hash_token, new_session_token
 from backend.db.models import Invitation, InvitationSession, Run, User, utcnow
+from backend.db.session import station_of
 from backend.services import audit, session_use
 
 MAX_LIFETIME = timedelta(days=30)
@@ -101,13 +102,14 @@ def create(session: Session, admin: User, label: str, lifetime: timedelta, run_i
         raise InvalidInvitation("say whom the invitation is for (a label)")
     if run_id is not None:
         run = session.get(Run, run_id)
-        if run is None:
-            raise InvalidInvitation(f"there is no run {run_id}")
+        if run is None or run.station != station_of(session):
+            raise InvalidInvitation(f"there is no run {run_id} at this station")
         if run.exit_status is not None:
             raise InvalidInvitation(f"run {run_id} has ended: an invitation for it would open nothing")
     token = new_session_token()
     invitation = Invitation(token_hash=hash_token(token), label=label.strip(), role="viewer", run_id=run_id,
-                            created_by=admin.id, created_at=now, expires_at=now + lifetime, uses=0)
+                            created_by=admin.id, created_at=now, expires_at=now + lifetime, uses=0,
+                            station=station_of(session))
     session.add(invitation)
     session.flush()
     audit.add(session, "invitation-create", f"{admin.username} invited {invitation.label!r} to watch"
@@ -119,9 +121,9 @@ def create(session: Session, admin: User, label: str, lifetime: timedelta, run_i
 
 
 def list_invitations(session: Session, include_ended: bool = False, now: datetime | None = None) -> list[dict]:
-    """Invitations, newest first: the active ones, or all with ``include_ended``."""
+    """This station's invitations, newest first: the active ones, or all with ``include_ended``."""
     now = now or utcnow()
-    query = select(Invitation).order_by(Invitation.id.desc())
+    query = select(Invitation).where(Invitation.station == station_of(session)).order_by(Invitation.id.desc())
     if not include_ended:
         query = query.where(Invitation.revoked_at.is_(None), Invitation.expires_at > now)
     return [describe(invitation, now) for invitation in session.scalars(query)]
@@ -131,7 +133,7 @@ def revoke(session: Session, admin: User, invitation_id: int, now: datetime | No
     """Revoke an invitation and end every session it opened (audited). Revoking twice changes nothing."""
     now = now or utcnow()
     invitation = session.get(Invitation, invitation_id)
-    if invitation is None:
+    if invitation is None or invitation.station != station_of(session):
         raise InvitationNotFound(f"there is no invitation {invitation_id}")
     if invitation.revoked_at is None:
         invitation.revoked_at = now
@@ -144,7 +146,7 @@ def revoke(session: Session, admin: User, invitation_id: int, now: datetime | No
 
 
 def _unusable_reason(session: Session, invitation: Invitation | None, now: datetime) -> str | None:
-    if invitation is None:
+    if invitation is None or invitation.station != station_of(session):    # another station's box
         return "This invitation link is not known here. Check that it was copied whole, or ask for a new one."
     if invitation.revoked_at is not None:
         return "This invitation has been withdrawn. Ask the lab for a new one if you should still watch."

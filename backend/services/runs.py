@@ -1,6 +1,8 @@
 """Test runs: start, stop, and the runs a restart left open (DESIGN §6).
 
-At most one run is open (``stopped_at`` NULL) at a time. A run keeps a
+At most one run of a station is open (``stopped_at`` NULL) at a time; a run
+belongs to the station that started it (:func:`backend.db.session.station_of`),
+and only that station stops, interrupts or reopens it. A run keeps a
 snapshot of the configuration it ran with, so editing the configuration later
 does not change the record. Exit statuses: ``success``, ``aborted`` (stopped by
 the operator), ``failed`` (a limit trip, a fault) and ``interrupted`` (the
@@ -15,6 +17,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from backend.db.models import EXIT_STATUSES, Activity, Run, SampleChunk, Step, User, utcnow
+from backend.db.session import station_of
 from backend.services import audit
 from backend.services.auth import require_role
 from backend.services.paging import check_page
@@ -48,8 +51,9 @@ class InvalidRun(ValueError):
 
 
 def open_run(session: Session) -> Run | None:
-    """The open run, or None."""
-    return session.scalar(select(Run).where(Run.stopped_at.is_(None)).order_by(Run.id.desc()).limit(1))
+    """This station's open run, or None."""
+    return session.scalar(select(Run).where(Run.stopped_at.is_(None), Run.station == station_of(session))
+                          .order_by(Run.id.desc()).limit(1))
 
 
 def get_run(session: Session, run_id: int) -> Run:
@@ -60,10 +64,16 @@ def get_run(session: Session, run_id: int) -> Run:
     return run
 
 
-def list_runs(session: Session, offset: int = 0, limit: int = 100) -> list[Run]:
-    """Runs, newest first."""
+def list_runs(session: Session, offset: int = 0, limit: int = 100, station: str | None = None) -> list[Run]:
+    """Runs, newest first: every station's, or ``station``'s."""
     check_page(offset, limit)
-    return list(session.scalars(select(Run).order_by(Run.id.desc()).offset(offset).limit(limit)))
+    query = select(Run) if station is None else select(Run).where(Run.station == station)
+    return list(session.scalars(query.order_by(Run.id.desc()).offset(offset).limit(limit)))
+
+
+def stations(session: Session) -> list[str]:
+    """The stations with runs in the database, by name."""
+    return list(session.scalars(select(Run.station).distinct().order_by(Run.station)))
 
 
 def start_run(session: Session, operator: User, config_snapshot: dict, specimen_notes: str = "", *,
@@ -98,7 +108,7 @@ def start_run(session: Session, operator: User, config_snapshot: dict, specimen_
     if current is not None:
         raise RunAlreadyOpen(f"run {current.id} is open")
     run = Run(configuration=config_snapshot, configuration_id=configuration_id, operator_id=operator.id,
-              specimen_name=specimen_name, specimen_notes=specimen_notes)
+              specimen_name=specimen_name, specimen_notes=specimen_notes, station=station_of(session))
     session.add(run)
     session.flush()
     audit.add(session, "run-start", f"run {run.id} started by {operator.username}", user=operator, run=run)
@@ -135,8 +145,9 @@ def stop_run(session: Session, exit_status: str, reason: str = "", user: User | 
 
 
 def interrupt_open_runs(session: Session, reason: str = "the backend stopped while the run was open") -> int:
-    """Close every open run as ``interrupted`` (call on start); returns how many."""
-    runs = list(session.scalars(select(Run).where(Run.stopped_at.is_(None))))
+    """Close this station's open runs as ``interrupted`` (call on start); returns how many.
+    Another station's open run is left alone: that station is running it."""
+    runs = list(session.scalars(select(Run).where(Run.stopped_at.is_(None), Run.station == station_of(session))))
     now = utcnow()
     for run in runs:
         run.stopped_at, run.exit_status, run.reason = now, "interrupted", reason
@@ -167,6 +178,8 @@ def reopen_run(session: Session, run_id: int, user: User) -> Run:
     """
     require_role(user, "operator")
     run = get_run(session, run_id)
+    if run.station != station_of(session):
+        raise RunNotReopenable(f"run {run.id} is station {run.station}'s: only that station reopens it")
     if run.stopped_at is None:
         raise RunNotReopenable(f"run {run.id} is open already")
     if run.exit_status != "interrupted":

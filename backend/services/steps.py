@@ -27,7 +27,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 from sqlalchemy import func, literal, or_, select
-from sqlalchemy.dialects.sqlite import insert
+from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
 from backend.db.models import STEP_KINDS, Activity, SampleChunk, Step, User, check_box
@@ -38,6 +38,8 @@ from backend.services.runs import get_run
 DOFS = ("Dx", "Dy", "Dz", "Rx", "Ry", "Rz")
 LOADS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 _ACTUATORS = ("X1", "X2", "Y1", "Z1", "Z2", "Z3")
+# INSERT ... ON CONFLICT DO NOTHING, which both databases have, by dialect.
+INSERTS = {"sqlite": sqlite.insert, "postgresql": postgresql.insert}
 POSE_UNITS = ("m",) * 3 + ("rad",) * 3
 LOAD_UNITS = ("N",) * 3 + ("N·m",) * 3
 
@@ -137,10 +139,11 @@ def store_journal_entry(session: Session, run_id: int, entry: dict, box: str = "
     # The box's next number in the run, in the same statement (the step path has one writer).
     number = (select(func.coalesce(func.max(Step.step), 0) + 1).where(Step.run_id == run_id, Step.box == box)
               .scalar_subquery())
-    statement = (insert(Step).values(run_id=run_id, box=box, journal_seq=seq, step=number,
+    insert = INSERTS[session.get_bind().dialect.name]
+    statement = (insert(Step).values(run_id=run_id, box=box, station=run.station, journal_seq=seq, step=number,
                                      activity_id=_activity_at(session, run_id, values["time_s"]), **values)
-                 .on_conflict_do_nothing(index_elements=["box", "journal_seq"]))
-    stored = session.execute(statement).rowcount == 1
+                 .on_conflict_do_nothing(index_elements=["station", "box", "journal_seq"]).returning(Step.id))
+    stored = session.execute(statement).scalar() is not None
     session.commit()
     return stored
 

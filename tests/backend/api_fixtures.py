@@ -26,6 +26,8 @@ from starlette.routing import Mount
 from backend.app import create_app
 from backend.core.config import Settings
 from control_worker.processes import pid_alive
+import database_choice
+from storage_fixtures import migrated
 
 ADMIN_PASSWORD = "api-admin-password-1"
 OPERATOR_PASSWORD = "api-operator-password-1"
@@ -297,6 +299,8 @@ def running_app(data_dir: Path, live: bool = False, **settings_overrides):
     # Health is "ok" whatever the disk of the machine running the tests has free
     # (the low-disk warning has tests of its own).
     settings_overrides = {**NO_LOW_DISK_WARNING, "worker_clock": "virtual", **settings_overrides}
+    if database_choice.ENGINE == "postgresql" and "database" not in settings_overrides:
+        settings_overrides["database"] = migrated(data_dir / "unused.sqlite3")
     settings = Settings(data_dir=data_dir, admin_password=ADMIN_PASSWORD, **settings_overrides)
     before = clean_up(settings)                      # a previous crashed run of the same folder
     assert not any(before.values()), f"left over before the start: {before}"

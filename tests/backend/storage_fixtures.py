@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from backend.db.session import make_engine, make_sessionmaker, upgrade_to_head
+from database_choice import fresh_url
 from control_worker.control.mixed_mode import ControlMode, MixedStepResult
 from control_worker.control.step_runner import StepResult
 from control_worker.geometry import preset
@@ -21,8 +22,9 @@ VIEWER_PASSWORD = "viewer-password-1"
 
 
 def migrated(path) -> str:
-    """The URL of a fresh SQLite file at ``path``, upgraded to head."""
-    url = f"sqlite:///{path}"
+    """The URL of a fresh database upgraded to head: a SQLite file at ``path``, or a new
+    PostgreSQL database (:mod:`database_choice`)."""
+    url = fresh_url(path)
     upgrade_to_head(url)
     return url
 

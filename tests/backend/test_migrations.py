@@ -63,24 +63,25 @@ def schema_differences(url: str) -> list:
 
 def test_head_schema_matches_the_models(tmp_path):
     url = migrated(tmp_path / "db.sqlite3")
-    assert current_revision(url) == "0007"
+    assert current_revision(url) == "0008"
     assert schema_differences(url) == []
     # The comparison does see a difference: down to 0001, runs.specimen_name, the hybrid, invitation and
-    # activity tables, the steps' per-run numbering and the station's boxes are missing.
+    # activity tables, the steps' per-run numbering, the station's boxes and the lab's stations are missing.
     downgrade(url, "0001")
     differences = schema_differences(url)
     assert sorted(d[1].name for d in differences if d[0] == "add_table") == [
         "activities", "hybrid_runs", "hybrid_steps", "invitation_sessions", "invitations"]
-    assert [(d[0], d[2], d[3].name) for d in differences if d[0] == "add_column"] == [
-        ("add_column", "runs", "specimen_name"), ("add_column", "runs", "time_offset_s"),
-        ("add_column", "sample_chunks", "box"), ("add_column", "steps", "box"),
-        ("add_column", "steps", "station_step"), ("add_column", "steps", "worker_step"),
-        ("add_column", "steps", "activity_id")]
-    # steps: one number per run and box, a journal seq per box, and its activity; a box's chunks in time
+    assert sorted((d[2], d[3].name) for d in differences if d[0] == "add_column") == [
+        ("control_lease", "station"), ("events", "station"), ("runs", "specimen_name"), ("runs", "station"),
+        ("runs", "time_offset_s"), ("sample_chunks", "box"), ("steps", "activity_id"), ("steps", "box"),
+        ("steps", "station"), ("steps", "station_step"), ("steps", "worker_step")]
+    # steps: one number per run and box, a journal seq per station and box, and its activity; a box's
+    # chunks in time; a lease per station
     assert sorted(d[0] for d in differences if d[0] not in ("add_table", "add_index", "add_column")) == [
-        "add_constraint", "add_constraint", "add_fk", "remove_constraint", "remove_index"]
+        "add_constraint", "add_constraint", "add_constraint", "add_fk", "remove_constraint", "remove_index"]
 
 
+@pytest.mark.sqlite_only
 def test_connections_use_wal_and_enforce_foreign_keys(tmp_path):
     url = migrated(tmp_path / "db.sqlite3")
     engine = make_engine(url)
@@ -97,9 +98,11 @@ def test_connections_use_wal_and_enforce_foreign_keys(tmp_path):
     assert (tmp_path / "db.sqlite3").read_bytes()[18:20] == bytes([2, 2])
 
 
-def test_only_sqlite_is_accepted():
-    with pytest.raises(ValueError, match="SQLite"):
-        make_engine("postgresql://localhost/lbcb")
+def test_only_sqlite_and_postgresql_through_psycopg_are_accepted():
+    with pytest.raises(ValueError, match="SQLite or PostgreSQL"):
+        make_engine("mysql://localhost/lbcb")
+    with pytest.raises(ValueError, match="psycopg"):
+        make_engine("postgresql+psycopg2://localhost/lbcb")
 
 
 def test_downgrade_and_upgrade_keep_the_surviving_data(tmp_path):
@@ -150,4 +153,4 @@ def test_migrations_run_from_any_working_directory(tmp_path):
             "upgrade_to_head(sys.argv[1]); print(current_revision(sys.argv[1]))")
     out = subprocess.run([sys.executable, "-c", code, url], cwd=tmp_path, env=env, capture_output=True,
                          text=True, timeout=60, check=True)
-    assert out.stdout.strip() == "0007"
+    assert out.stdout.strip() == "0008"

@@ -16,6 +16,7 @@ from sqlalchemy import select
 from backend.core.security import hash_token, verify_password
 from backend.db.models import Event, LoginSession, utcnow
 from backend.services import audit, auth, configurations, control, runs, samples, steps, users
+from database_choice import copy_of
 from storage_fixtures import (ADMIN_PASSWORD, OPERATOR_PASSWORD, VIEWER_PASSWORD, journal_entry, migrated,
                               open_session)
 
@@ -24,10 +25,9 @@ from storage_fixtures import (ADMIN_PASSWORD, OPERATOR_PASSWORD, VIEWER_PASSWORD
 def templates(tmp_path_factory):
     """Two migrated files, one empty and one with an admin, two operators and a viewer (scrypt is slow)."""
     folder = tmp_path_factory.mktemp("templates")
-    empty, staffed = folder / "empty.sqlite3", folder / "staffed.sqlite3"
-    migrated(empty)
-    shutil.copy(empty, staffed)
-    session, engine = open_session(f"sqlite:///{staffed}")
+    empty = migrated(folder / "empty.sqlite3")
+    staffed = copy_of(empty, folder / "staffed.sqlite3")
+    session, engine = open_session(staffed)
     with session:
         users.ensure_first_admin(session, ADMIN_PASSWORD)
         users.create_user(session, "operator1", OPERATOR_PASSWORD, role="operator")
@@ -38,8 +38,7 @@ def templates(tmp_path_factory):
 
 
 def _session_on(template, path):
-    shutil.copy(template, path)
-    session, engine = open_session(f"sqlite:///{path}")
+    session, engine = open_session(copy_of(template, path))
     yield session
     session.close()
     engine.dispose()
