@@ -22,6 +22,7 @@ from tests.cli.terminal import run_cli
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "hybrid"
 ELASTIC = str(EXAMPLES / "sdof-elastic" / "model.json")
 EXPERIMENTAL = str(EXAMPLES / "sdof-experimental" / "model.json")
+DAMPER = str(EXAMPLES / "sdof-damper-experimental" / "model.json")          # a continuous section
 
 
 class Terminal(io.StringIO):
@@ -108,26 +109,30 @@ def test_hybrid_run_json_draws_no_bar_even_on_a_terminal():
     assert "interrupted" not in first and _timeless(first) == _timeless(second)
 
 
-def _steps_done(stderr: str) -> int:
+def _steps_done(stderr: str, total: int) -> int:
     """The bar's latest step count."""
-    counts = re.findall(r"(\d+)/3999", stderr)
+    counts = re.findall(rf"(\d+)/{total}", stderr)
     return int(counts[-1]) if counts else 0
 
 
-def test_ctrl_c_stops_a_hybrid_run_with_the_box_held_and_the_steps_done_summarised():
+@pytest.mark.parametrize("model, argv, total", [
+    (EXPERIMENTAL, [], 3999),                              # ramp-hold at every step
+    (DAMPER, ["--steps", "2000"], 2000),                   # one continuous trajectory
+], ids=["ramp-hold", "continuous"])
+def test_ctrl_c_stops_a_hybrid_run_with_the_box_held_and_the_steps_done_summarised(model, argv, total):
     """SIGINT once the bar shows 100 steps committed. The box's motion over the 0.5 s after
     comes from the plant's true pose (``SimulatedSite.held_motion``): a box stopped mid-ramp
     comes to rest within ~0.2 s (the servo's lag), so over the last 0.1 s it moves less than
-    1 µm; one still stepping would refuse the hold (the command would exit 2)."""
-    finished = run_cli(["hybrid", "run", EXPERIMENTAL], interrupt_when=lambda err: _steps_done(err) >= 100)
+    1 µm; one still moving would refuse the hold (the command would exit 2)."""
+    finished = run_cli(["hybrid", "run", model, *argv], interrupt_when=lambda err: _steps_done(err, total) >= 100)
     assert finished.interrupted and finished.returncode == 130
     assert "Traceback" not in finished.stderr and "Traceback" not in finished.stdout
-    message = re.search(r"lbcb-om hybrid: interrupted after (\d+) of 3999 steps; the box holds", finished.stderr)
+    message = re.search(rf"lbcb-om hybrid: interrupted after (\d+) of {total} steps; the box holds", finished.stderr)
     assert message, finished.stderr[-500:]
     done = int(message.group(1))
-    assert 100 <= done < 3999
+    assert 100 <= done < total
     out = finished.stdout
-    assert "peak displacement" in out and f"interrupted after {done} of 3999 steps" in out
+    assert "peak displacement" in out and f"interrupted after {done} of {total} steps" in out
     held = re.search(r"column: (\w+), moved ([\d.]+) mm and ([\d.]+) mrad in the 0.5 s after, "
                      r"([\d.]+) µm in its last 0.1 s", out)
     assert held, out
