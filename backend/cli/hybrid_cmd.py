@@ -18,6 +18,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,10 +26,10 @@ import numpy as np
 from backend.cli.progress import ProgressBar, progress_bar, say_interrupted
 from backend.gateway.remote_box import RemoteRefused
 from backend.hybrid.continuous import ContinuousRun
-from backend.hybrid.coordinator import HybridStepFailed, build_simulation
+from backend.hybrid.coordinator import HybridSimulation, HybridStepFailed, build_simulation
 from backend.hybrid.experimental import ExperimentalSubstructure
 from backend.hybrid.model_file import HybridModel, load_model, parse_model
-from backend.hybrid.simulated_site import HELD_FINAL_S, simulated_site_factory
+from backend.hybrid.simulated_site import simulated_site_factory
 
 #: A bad model file or command line exits 2 (``backend.cli.main``), nothing run.
 #: Exit code of a run a substructure stopped (the steps before it are reported).
@@ -147,42 +148,58 @@ def _run(args) -> int:
     model = _with_mode(_with_steps(_load(args.file), args.steps, args.file), args, args.file)
     with progress_bar(model.name, total=model.total_steps(), quiet=args.json) as bar:
         try:
-            outcome = _simulate(model, args.file, bar)
-        except KeyboardInterrupt:             # before the first step: nothing to report
-            outcome = None
-    if outcome is None:
+            run = _simulate(model, args.file, bar)
+        except KeyboardInterrupt:             # while the model was built: nothing to report
+            run = None
+    if run is None:
         return say_interrupted("hybrid", "before the first step")
-    records, failure, interrupted = outcome["records"], outcome["failure"], outcome["interrupted"]
-    simulation, summary = outcome["simulation"], outcome["summary"]
+    records, simulation = run.records, run.simulation
     if args.json:
         document = {"name": model.name, "steps": len(records), "dt": simulation.dt_s,
                     "dofs": list(simulation.dofs),
                     "displacement": [list(map(float, r.displacement)) for r in records],
-                    "summary": summary, "error": failure, "model": model.model_dump(mode="json")}
-        if interrupted:
-            document.update(interrupted=True, held=outcome["held"])
+                    "summary": run.summary, "error": run.failure, "model": model.model_dump(mode="json")}
+        if run.interrupted:
+            document.update(interrupted=True, held=run.held)
         print(json.dumps(document, allow_nan=False))
     else:
-        _print_summary(model.name, summary)
-        if interrupted:
-            _print_held(len(records), simulation.total_steps, outcome["held"])
-    if interrupted:
-        boxes = "; the box holds" if len(outcome["held"]) == 1 else "; every box holds" if outcome["held"] else ""
+        _print_summary(model.name, run.summary)
+        if run.interrupted:
+            _print_held(len(records), simulation.total_steps, run.held)
+    if run.interrupted:
+        boxes = "; the box holds" if len(run.held) == 1 else "; every box holds" if run.held else ""
         return say_interrupted("hybrid", f"after {len(records)} of {simulation.total_steps} steps{boxes}")
-    if failure is not None:
-        print(f"lbcb-om hybrid: step {len(records) + 1} failed: {failure}", file=sys.stderr)
+    if run.failure is not None:
+        print(f"lbcb-om hybrid: step {len(records) + 1} failed: {run.failure}", file=sys.stderr)
         return STEP_FAILED
     return 0
 
 
-def _simulate(model: HybridModel, path: Path, bar: ProgressBar) -> dict:
-    """Build and run ``model``, each committed step advancing ``bar``.
+@dataclass
+class _Run:
+    """What a run did: its committed steps, and how it ended.
 
-    Returns ``records``, ``failure`` (a substructure's, or None), ``interrupted``
-    (Ctrl-C during the steps: every box was closed, so it holds), ``held`` (then:
-    :meth:`SimulatedSite.held_motion` of each simulated box, by substructure),
-    ``simulation`` and ``summary``. A Ctrl-C while the model is built goes on up.
+    Attributes
+    ----------
+    failure : str or None
+        Why a substructure stopped it.
+    interrupted : bool
+        Ctrl-C during the steps: every site was closed, so every box holds.
+    held : dict
+        Then: :meth:`SimulatedSite.held_motion` of each simulated box, by substructure.
     """
+
+    simulation: HybridSimulation
+    records: list
+    summary: dict
+    failure: str | None = None
+    interrupted: bool = False
+    held: dict = field(default_factory=dict)
+
+
+def _simulate(model: HybridModel, path: Path, bar: ProgressBar) -> _Run:
+    """Build and run ``model``, each committed step advancing ``bar``; a Ctrl-C while
+    the model is built goes on up (the sites built so far closed)."""
     try:
         simulation = build_simulation(model, simulated_site_factory())
     except (ValueError, RemoteRefused) as error:     # e.g. a remote site that cannot be reached
@@ -191,10 +208,11 @@ def _simulate(model: HybridModel, path: Path, bar: ProgressBar) -> dict:
     if model.continuous is not None:
         try:
             continuous = ContinuousRun(simulation, model.continuous)
-        except BaseException as error:
+        except ValueError as error:
             simulation.close()
-            if isinstance(error, ValueError):
-                raise ValueError(f"{path}: {_one_line(error)}") from None
+            raise ValueError(f"{path}: {_one_line(error)}") from None
+        except KeyboardInterrupt:
+            simulation.close()
             raise
     records, failure, interrupted = [], None, False
     start = time.perf_counter()
@@ -221,8 +239,7 @@ def _simulate(model: HybridModel, path: Path, bar: ProgressBar) -> dict:
             if interrupted else {})
     summary = summarise(records, simulation.dofs, [sub.name for sub in experimental], wall_s)
     summary["continuous"] = None if continuous is None else continuous.summary.to_dict()
-    return {"records": records, "failure": failure, "interrupted": interrupted, "held": held,
-            "simulation": simulation, "summary": summary}
+    return _Run(simulation, records, summary, failure, interrupted, held)
 
 
 def summarise(records, dofs: list[str], experimental: list[str], wall_s: float) -> dict:
@@ -291,4 +308,4 @@ def _print_held(done: int, total: int, held: dict) -> None:
     for name, motion in held.items():
         print(f"  {name}: {motion['phase']}, moved {motion['moved_m'] * 1e3:.4f} mm and "
               f"{motion['moved_rad'] * 1e3:.4f} mrad in the {motion['held_s']:g} s after, "
-              f"{motion['final_moved_m'] * 1e6:.3f} µm in its last {HELD_FINAL_S:g} s")
+              f"{motion['final_moved_m'] * 1e6:.3f} µm in its last {motion['final_s']:g} s")

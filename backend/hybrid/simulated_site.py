@@ -173,7 +173,7 @@ class SimulatedSite:
         dict
             ``held_s``; ``phase`` (``"idle"``: holding); ``moved_m`` and ``moved_rad``, the
             largest change of a translation (m) and a rotation (rad) over that time;
-            ``final_moved_m``, the same over its last :data:`HELD_FINAL_S` (at rest: ~0).
+            ``final_moved_m``, the same over its last ``final_s`` (:data:`HELD_FINAL_S`; at rest: ~0).
         """
         box, period = self.runner.daq.box, self.runner.daq.period_s
         final = min(HELD_FINAL_S, seconds)
@@ -184,7 +184,8 @@ class SimulatedSite:
         end = np.array(box.pose, dtype=float)
         change = np.abs(end - start)
         return {"held_s": seconds, "phase": self.runner.phase, "moved_m": float(change[:3].max()),
-                "moved_rad": float(change[3:].max()), "final_moved_m": float(np.abs(end - late)[:3].max())}
+                "moved_rad": float(change[3:].max()), "final_s": final,
+                "final_moved_m": float(np.abs(end - late)[:3].max())}
 
 
 class ContinuousSession:
