@@ -65,12 +65,35 @@ def _sigma(noise: float) -> tuple[float, ...]:
 
 
 @pytest.fixture(scope="module")
-def noisy():
+def told() -> dict:
+    """What the ``noisy`` run's verify and calibrate told their ``on_progress``."""
+    return {"verify": [], "calibrate": []}
+
+
+@pytest.fixture(scope="module")
+def noisy(told):
     runner, measure = _box(NOISE)
-    before = verify(runner, measure, STEP)
-    result = calibrate(runner, measure, CalibrationSettings(step=STEP, measurement_sigma=_sigma(NOISE)))
+    before = verify(runner, measure, STEP, on_progress=lambda *call: told["verify"].append(call))
+    result = calibrate(runner, measure, CalibrationSettings(step=STEP, measurement_sigma=_sigma(NOISE)),
+                       on_progress=lambda *call: told["calibrate"].append(call))
     after = verify(runner, measure, STEP)
     return runner, result, before, after
+
+
+def test_progress_counts_every_stop_and_ends_at_the_total(noisy, told):
+    """verify: before each of its 19 stops and after the last; calibrate: each iteration adds
+    its 2n + 1 = 9 stops (Table 4.1's four paths) to the total as it begins."""
+    _, result, _, _ = noisy
+    verified = told["verify"]
+    assert [(done, total) for done, total, _ in verified] == [(k, 19) for k in range(20)]
+    assert verified[0][2] == "stop 1 of 19: zero" and verified[1][2] == "stop 2 of 19: +x"
+    assert verified[-1][2] == "done"
+    calibrated = told["calibrate"]
+    iterations = len(result.history)
+    assert [done for done, _, _ in calibrated] == list(range(9 * iterations)) + [9 * iterations]
+    assert [total for _, total, _ in calibrated] == [9 * (k // 9 + 1) for k in range(9 * iterations)] + [
+        9 * iterations]
+    assert calibrated[9 * iterations - 1][2] == f"iteration {iterations}: stop 9 of 9"
 
 
 # ---- sensitivity (pure) ---------------------------------------------------------------
