@@ -22,7 +22,7 @@ from fastapi.responses import JSONResponse
 from backend.api.commands import CommandForbidden, CommandNeedsControl, UnknownCommand
 from backend.runtime.bridge import WorkerUnavailable
 from backend.runtime.station import NoSuchBox
-from backend.services import (auth, configurations, control, control_handover, hybrid_archive, invitations,
+from backend.services import (auth, configurations, control, control_handover, export, hybrid_archive, invitations,
                               remote_control, runs, samples, station_steps, users, worker_settings)
 from control_worker.worker.client import WorkerError
 
@@ -59,6 +59,8 @@ DOMAIN_ERRORS: dict[type[Exception], tuple[int, int]] = {
     hybrid_archive.HybridRunRefused: (409, REFUSED),
     hybrid_archive.InvalidHybridModel: (422, INVALID_PARAMS),
     samples.InvalidQuery: (422, INVALID_PARAMS),
+    export.ExportError: (422, INVALID_PARAMS),
+    export.MatSizeError: (422, INVALID_PARAMS),
     invitations.InvitationNotFound: (404, NOT_FOUND),
     invitations.InvalidInvitation: (422, INVALID_PARAMS),
     users.UserNotFound: (404, NOT_FOUND),

@@ -14,6 +14,7 @@ import sys
 from backend.benchmarks import BENCHMARKS as BACKEND_BENCHMARKS
 from backend.cli.progress import progress_bar, say_interrupted
 from backend.dashboard_bench import dashboard
+from backend.export_bench import export
 from backend.gateway.bench import gateway
 from backend.hybrid.bridge_bench import bridge
 from backend.hybrid.continuous_bench import continuous
@@ -22,7 +23,8 @@ from control_worker.benchmark_conditions import BenchmarkConditionNotMet, machin
 from control_worker.benchmarks import BENCHMARKS as CORE_BENCHMARKS
 
 BENCHMARKS = {**CORE_BENCHMARKS, **BACKEND_BENCHMARKS, "dashboard": dashboard, "gateway": gateway,
-              "bridge": bridge, "continuous": continuous, "telemetry_fairness": telemetry_fairness}
+              "bridge": bridge, "continuous": continuous, "telemetry_fairness": telemetry_fairness,
+              "export": export}
 
 
 def add_parser(subparsers) -> None:

@@ -11,9 +11,11 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Path, Query, Request, status
+from fastapi.responses import FileResponse
 from pydantic import BaseModel
 
 from backend.api.deps import ControllingUser, SessionDep, ViewerUser
+from backend.api.export_files import export_response
 from backend.api.schemas import MAX_ID, JsonObject
 from backend.services import hybrid_archive
 from backend.services.paging import MAX_PAGE
@@ -73,6 +75,19 @@ def list_steps(hybrid_run_id: HybridRunId, session: SessionDep, user: ViewerUser
     hybrid_archive.get_run(session, hybrid_run_id)
     items = hybrid_archive.list_steps(session, hybrid_run_id, after, limit)
     return {"items": items, "next": items[-1]["index"] if items else after}
+
+
+@router.get("/runs/{hybrid_run_id}/export.mat")
+def export_mat(hybrid_run_id: HybridRunId, request: Request, session: SessionDep, user: ViewerUser) -> FileResponse:
+    """The run's model response (its committed steps) as a MATLAB v5 MAT-file (``run``,
+    ``response`` and ``units`` structs)."""
+    return export_response(request, session, hybrid_run_id, "mat", hybrid=True)
+
+
+@router.get("/runs/{hybrid_run_id}/export.h5")
+def export_h5(hybrid_run_id: HybridRunId, request: Request, session: SessionDep, user: ViewerUser) -> FileResponse:
+    """The run's model response as HDF5 (``/hybrid-run-<id>/response``, units as attributes)."""
+    return export_response(request, session, hybrid_run_id, "h5", hybrid=True)
 
 
 @router.post("/runs/{hybrid_run_id}/start")

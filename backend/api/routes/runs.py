@@ -1,4 +1,6 @@
-"""Runs: start, stop, reopen; a run's steps, activities and continuous data, and its exports.
+"""Runs: start, stop, reopen; a run's steps, activities and continuous data, and its exports
+(CSV and JSON of its steps; MATLAB and HDF5 of its steps and every sample:
+:mod:`backend.services.export`).
 
 A station run holds every box's steps and samples: the steps and samples routes take
 ``box`` (A, B or C) for one box's, and answer every box's without it; the exports hold
@@ -12,10 +14,11 @@ from collections.abc import Iterator
 from typing import Annotated
 
 from fastapi import APIRouter, Path, Query, Request, Response, status
-from fastapi.responses import StreamingResponse
+from fastapi.responses import FileResponse, StreamingResponse
 from sqlalchemy.orm import sessionmaker
 
 from backend.api.deps import ControllingUser, SessionDep, ViewerUser
+from backend.api.export_files import export_response
 from backend.api.schemas import (MAX_ID, ActivityPublic, RunPublic, RunStart, RunStop, SamplesPublic, StepPagePublic,
                                  StepPublic)
 from backend.services import activities, configurations, runs, samples, steps
@@ -170,3 +173,17 @@ def export_json(run_id: RunId, session: SessionDep, user: ViewerUser) -> Respons
     runs.get_run(session, run_id)
     return Response(steps.export_json(session, run_id), media_type="application/json",
                     headers={"Content-Disposition": f'attachment; filename="run-{run_id}.json"'})
+
+
+@router.get("/{run_id}/export.mat")
+def export_mat(run_id: RunId, request: Request, session: SessionDep, user: ViewerUser) -> FileResponse:
+    """The run's steps and every continuous sample as a MATLAB v5 MAT-file (``run``,
+    ``steps``, ``samples`` and ``units`` structs; 422 for a variable over the format's 2 GiB)."""
+    return export_response(request, session, run_id, "mat")
+
+
+@router.get("/{run_id}/export.h5")
+def export_h5(run_id: RunId, request: Request, session: SessionDep, user: ViewerUser) -> FileResponse:
+    """The run's steps and every continuous sample as HDF5 (``/run-<id>/steps``, ``samples``;
+    a station run's ``samples/A``, ``samples/B``, ...; units as each dataset's attribute)."""
+    return export_response(request, session, run_id, "h5")

@@ -9,8 +9,10 @@ for a count or a code) and ``label`` (the CSV export's column name). Numbers are
 float64 (as stored: the archive's float32 samples exactly), a station step's ``Box``
 one-byte strings. Datasets are chunked (:data:`CHUNK_ROWS`), resizable, byte-shuffled
 and gzip-compressed at level 1 (MATLAB's ``h5read`` and every HDF5 build read it,
-unlike lzf); rows are buffered up to :data:`WRITE_ROWS` and appended, so memory stays
-bounded for any run.
+unlike lzf); rows are buffered up to :data:`WRITE_ROWS` and appended in whole chunks, so
+memory stays bounded for any run. HDF5's chunk cache is off: every chunk is written once,
+whole (but a table's last), and the cache grew the process by ~260 MB over an hour's
+archive (3.6 M rows of 32 columns) for nothing.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 from backend.services.export.tables import Table
 
 CHUNK_ROWS = 16384          # an HDF5 chunk: 128 KiB of float64
-WRITE_ROWS = 65536          # rows buffered per column before they are appended
+WRITE_ROWS = 32768          # rows buffered per column before they are appended
 GZIP_LEVEL = 1
 
 
@@ -47,18 +49,24 @@ class _Appender:
         self.pending.append(block)
         self.pending_rows += len(block[0]) if block else 0
         if self.pending_rows >= WRITE_ROWS:
-            self.flush()
+            self.flush(whole_chunks=True)
 
-    def flush(self) -> None:
-        if self.pending_rows == 0:
-            self.pending = []
+    def flush(self, whole_chunks: bool = False) -> None:
+        """Append the pending rows (``whole_chunks``: as many as fill whole HDF5 chunks,
+        the rest kept pending, so that no chunk is written twice)."""
+        count = self.pending_rows // CHUNK_ROWS * CHUNK_ROWS if whole_chunks else self.pending_rows
+        if count == 0:
             return
-        start, end = self.rows, self.rows + self.pending_rows
+        start, end = self.rows, self.rows + count
+        kept = []
         for i, dataset in enumerate(self.datasets):
             values = np.concatenate([block[i] for block in self.pending])
+            kept.append(values[count:])
             dataset.resize((end,))
-            dataset[start:end] = np.char.encode(values, "ascii") if dataset.dtype.kind == "S" else values
-        self.rows, self.pending, self.pending_rows = end, [], 0
+            written = values[:count]
+            dataset[start:end] = np.char.encode(written, "ascii") if dataset.dtype.kind == "S" else written
+        self.rows, self.pending_rows = end, self.pending_rows - count
+        self.pending = [kept] if self.pending_rows else []
 
 
 def write_table(parent: h5py.Group, path: str, table: Table) -> int:
@@ -70,10 +78,11 @@ def write_table(parent: h5py.Group, path: str, table: Table) -> int:
     return appender.rows
 
 
-def write_h5(path: Path, group: str, metadata: dict[str, float | str], tables: list[tuple[str, Table]]) -> dict[str, int]:
+def write_h5(path: Path, group: str, metadata: dict[str, float | str],
+             tables: list[tuple[str, Table]]) -> dict[str, int]:
     """Write ``tables`` (group path under ``group`` → table) and ``metadata`` (``group``'s
     attributes) to the HDF5 file ``path``; the rows of each table by its path."""
-    with h5py.File(path, "w") as out:
+    with h5py.File(path, "w", rdcc_nbytes=0) as out:
         run = out.create_group(group)
         for name, value in metadata.items():
             run.attrs[name] = value

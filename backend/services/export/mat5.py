@@ -13,8 +13,9 @@ length), so the file is written front to back in one pass and an array's data is
 copied from its file in blocks: nothing the size of the data is ever in memory.
 Double arrays are ``miDOUBLE``, char arrays ``miUTF8`` (their dimensions count
 characters, as scipy.io.savemat writes them: read as text by MATLAB and scipy alike;
-``miUINT16`` would need scipy's ``uint16_codec`` for anything but ASCII). Nothing is compressed (v5 without the v7 zlib elements), so a
-variable's element must stay under :data:`MAX_ELEMENT_BYTES` (2 GiB).
+``miUINT16`` would need scipy's ``uint16_codec`` for anything but ASCII). Nothing is
+compressed (v5 without the v7 zlib elements), so a variable's element must stay under
+:data:`MAX_ELEMENT_BYTES` (2 GiB).
 """
 
 from __future__ import annotations

@@ -174,7 +174,8 @@ def response_table(session: Session, hybrid_run_id: int) -> Table:
     indicators = list(INDICATOR_UNITS) if model.continuous is not None else []
     local = (("Measured", "measured", steps.DOFS, steps.POSE_UNITS), ("Load", "loads", steps.LOADS, steps.LOAD_UNITS))
     columns = ([column("Time", "s"), column("Step", "")]
-               + [column(f"{label} {d}", unit) for label, _, units in per_dof for d, unit in zip(dofs, units, strict=True)]
+               + [column(f"{label} {d}", unit) for label, _, units in per_dof
+                  for d, unit in zip(dofs, units, strict=True)]
                + [column(f"Ground Acceleration {k + 1}", "m/s²") for k in range(components)]
                + [column(f"{s} {label} {axis}", unit) for s in subs for label, _, axes, units in local
                   for axis, unit in zip(axes, units, strict=True)]

@@ -4,7 +4,8 @@
 // other control pages) and are enabled only in the statuses that allow them; Start and
 // Resume ask first, saying how many steps run and where each substructure runs. A halted
 // run (a site failed a step: a limit, the worker restarted, a station lost) says why and
-// offers Resume, once the cause is fixed, and Abort; a failed one is final.
+// offers Resume, once the cause is fixed, and Abort; a failed one is final. The run's model
+// response (its committed steps) downloads as MATLAB (.mat) or HDF5 (.h5) once it has a step.
 
 import { confirmAction } from "../core/confirm.js";
 import { h } from "../core/dom.js";
@@ -65,6 +66,8 @@ export function runPanel(ctx, onChanged) {
   const progress = h("progress", { id: "hybrid-progress", class: "ctl-progress", max: "1", value: "0",
     "aria-labelledby": "hybrid-run-title" });
   const failure = h("p", { class: "ctl-fault", id: "hybrid-run-error", role: "alert", hidden: "" });
+  const downloads = ["mat", "h5"].map((kind) => h("button", { type: "button", id: `hybrid-download-${kind}`,
+    disabled: true, onclick: () => download(kind) }, kind === "mat" ? "MATLAB (.mat)" : "HDF5 (.h5)"));
   const controls = ACTIONS.map((spec) => ({
     ...spec,
     button: actionButton(spec.label, () => act(spec.action), slot,
@@ -100,11 +103,21 @@ export function runPanel(ctx, onChanged) {
     onChanged(answer && typeof answer === "object" && "status" in answer ? answer : run);
   }
 
+  async function download(kind) {
+    if (!run) return;
+    try {
+      await ctx.api.download(`/api/hybrid/runs/${run.id}/export.${kind}`, `hybrid-run-${run.id}.${kind}`);
+    } catch (error) {
+      showError(slot, `export ${kind}: ${error.message}`);
+    }
+  }
+
   function enable() {
     const allowedNow = ctx.session.allows("control");
     for (const { button, allowed } of controls) {
       button.disabled = !(run && allowed.includes(run.status) && allowedNow);
     }
+    for (const button of downloads) button.disabled = !(run && run.step > 0);
   }
 
   function show(next) {
@@ -152,6 +165,7 @@ export function runPanel(ctx, onChanged) {
       h("dt", null, "Speed"), rate, h("dt", null, "Time remaining"), eta),
     failure,
     buttons(...controls.map((c) => c.button)),
+    h("div", { class: "run-actions hybrid-downloads" }, h("span", { class: "muted" }, "Response:"), ...downloads),
     slot);
   element.id = "hybrid-run";
   const offSession = ctx.session.onChange(enable);

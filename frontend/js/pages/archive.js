@@ -1,7 +1,8 @@
 // The run archive: the runs; one run's steps (numbered 1..N in the run), its functions and
 // playlists, its continuous data over a chosen window (archive/samples_panel.js), X–Y plots
 // of its steps (hysteresis: a load against a displacement; axial displacement against
-// lateral, as docs/mixed-mode-*.png), its events, and the run's CSV and JSON exports.
+// lateral, as docs/mixed-mode-*.png), its events, and the run's exports: CSV and JSON of its
+// steps, MATLAB (.mat) and HDF5 (.h5) of its steps and every continuous sample.
 // A station run (steps or samples of more than one box) has a box filter: All, or one box,
 // whose steps, plots and continuous data are then shown alone; its steps table says each
 // step's box (and, on hover, its station step). The exports hold every box.
@@ -130,7 +131,11 @@ export function mount(root, ctx) {
       h("div", { class: "chart-panel-head" }, h("h3", null, `Run ${run.id}`),
         h("div", { class: "run-actions" },
           h("button", { type: "button", id: "archive-download-csv", onclick: download("csv") }, "Download CSV"),
-          h("button", { type: "button", id: "archive-download-json", onclick: download("json") }, "Download JSON"))),
+          h("button", { type: "button", id: "archive-download-json", onclick: download("json") }, "Download JSON"),
+          h("button", { type: "button", id: "archive-download-mat", onclick: download("mat"),
+            title: "steps and every continuous sample, MATLAB v5" }, "MATLAB (.mat)"),
+          h("button", { type: "button", id: "archive-download-h5", onclick: download("h5"),
+            title: "steps and every continuous sample, HDF5" }, "HDF5 (.h5)"))),
       h("p", null, `${run.specimen_name || "no specimen name"} · started ${when(run.started_at)} · `
         + (run.stopped_at ? `stopped ${when(run.stopped_at)} (${run.exit_status || ""})` : "open")),
       // (a null child would be appended as the text "null": the notes' paragraph is always there)
