@@ -242,11 +242,7 @@ def _measure(args, config: SimulatedBoxConfig, runner, settings: CalibrationSett
     held_out = random_poses(runner.kinematics.geometry, args.verification_poses,
                             np.random.default_rng(args.seed + VERIFICATION_SEED), VERIFICATION_WORKSPACE,
                             VERIFICATION_STROKES, runner.kinematics.control_point_m)
-
-    def tell(phase: str):
-        report = phases.callback(phase)
-        return lambda done, total, what: report(done, total, f"{phase}: {what}")
-
+    tell = phases.callback
     before = verify(runner, measure, settings.step, samples=settings.samples,
                     on_progress=tell("verification before"))
     held_before = verify_poses(runner, true_pose, held_out, settings.step, samples=VERIFICATION_SAMPLES,

@@ -82,8 +82,9 @@ class Phases:
 
     A phase reports through :meth:`callback` as ``on_progress(done, total, what)``, its
     own count; the bar shows the phases before it at their final size, this one at
-    what it says, and the phases not yet begun at their ``planned`` size. A phase
-    whose total grows while it runs (another iteration) grows the bar's.
+    what it says, and the phases not yet begun at their ``planned`` size, described
+    as ``"PHASE: WHAT"``. A phase whose total grows while it runs (another iteration)
+    grows the bar's.
 
     Parameters
     ----------
@@ -101,7 +102,7 @@ class Phases:
 
     def callback(self, phase: str) -> Callable[[int, int, str], None]:
         """``on_progress(done, total, what)`` of ``phase``: ``done`` of its ``total`` units,
-        ``what`` the description the bar shows."""
+        ``what`` it is doing."""
         if phase not in self._sizes:
             raise ValueError(f"unknown phase {phase!r}; the phases are {', '.join(self._names)}")
 
@@ -110,7 +111,8 @@ class Phases:
             before = self._names[:self._names.index(phase)]
             for name in before:                   # a phase after them started: they are over
                 self._done[name] = self._sizes[name]
-            self.bar.update(sum(self._done.values()), total=sum(self._sizes.values()), description=what)
+            self.bar.update(sum(self._done.values()), total=sum(self._sizes.values()),
+                            description=f"{phase}: {what}")
 
         return on_progress
 

@@ -65,6 +65,10 @@ def test_phases_put_each_phase_after_the_ones_before_at_its_own_count():
     calibrate = phases.callback("calibrate")
     calibrate(0, 9, "iteration 1")                 # verify is over, at its 19
     assert (bar.completed, bar.total) == (19, 47)
+    terminal = Terminal()
+    with progress_bar("calibrate", total=47, stream=terminal) as drawn:
+        Phases(drawn, {"verify": 19, "calibrate": 9}).callback("calibrate")(3, 9, "iteration 1: stop 4 of 9")
+    assert "calibrate: iteration 1: stop 4 of 9" in terminal.getvalue() and "22/28" in terminal.getvalue()
     calibrate(12, 18, "iteration 2")               # a second iteration grows the total
     assert (bar.completed, bar.total) == (31, 56)
     calibrate(18, 18, "done")
