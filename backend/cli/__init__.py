@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from backend.cli import bench_cmd, calibrate_cmd, db_cmd, demo_cmd, hybrid_cmd, kinematics_cmd, serve_cmd
+from backend.cli import bench_cmd, calibrate_cmd, db_cmd, demo_cmd, export_cmd, hybrid_cmd, kinematics_cmd, serve_cmd
 
-_COMMANDS = (serve_cmd, kinematics_cmd, demo_cmd, calibrate_cmd, bench_cmd, hybrid_cmd, db_cmd)
+_COMMANDS = (serve_cmd, kinematics_cmd, demo_cmd, calibrate_cmd, bench_cmd, hybrid_cmd, db_cmd, export_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:
