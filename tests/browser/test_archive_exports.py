@@ -1,0 +1,74 @@
+"""The archive page's MATLAB (.mat) and HDF5 (.h5) downloads: a run's steps and every
+continuous sample, the .mat read back with scipy."""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+
+import h5py
+import pytest
+import scipy.io
+
+from box_motion import ready_to_move, step_to
+
+pytestmark = pytest.mark.browser
+WAIT_MS = 20_000
+TARGETS_X_M = (0.5e-3, 0.0)
+
+
+@pytest.fixture(scope="module")
+def exported_run(server):
+    """A closed run of two displacement steps in x, its continuous data archived; its id."""
+    with server.client("admin") as admin:
+        ready_to_move(admin)
+        newest = admin.get("/api/runs", params={"limit": 1}).json()
+        if newest and newest[0]["stopped_at"] is None:           # left open by an earlier test
+            admin.post("/api/runs/stop", json={"exit_status": "aborted", "reason": "closed by test_archive_exports"})
+        run = admin.post("/api/runs", json={"specimen_name": "export test"})
+        assert run.status_code == 201, run.text
+        run_id = run.json()["id"]
+        try:
+            for x in TARGETS_X_M:
+                step_to(admin, [x, 0, 0, 0, 0, 0])
+            deadline = time.monotonic() + 20
+            while admin.get(f"/api/runs/{run_id}/steps", params={"limit": 1}).json()["total"] < len(TARGETS_X_M):
+                assert time.monotonic() < deadline, "the steps were not stored"
+                time.sleep(0.2)
+        finally:
+            admin.post("/api/runs/stop", json={"exit_status": "success"})
+            admin.post("/api/control/release")
+    return run_id
+
+
+def test_the_mat_and_h5_downloads_hold_the_runs_steps_and_samples(page_as, server, exported_run, tmp_path):
+    page = page_as("viewer", "#/archive")
+    page.click(f"button.open-run[data-run='{exported_run}']")
+    page.wait_for_selector(f"#archive-steps tbody tr:nth-child({len(TARGETS_X_M)})", timeout=WAIT_MS)
+    assert page.inner_text("#archive-download-mat") == "MATLAB (.mat)"
+    assert page.inner_text("#archive-download-h5") == "HDF5 (.h5)"
+    page.screenshot(path=str(tmp_path / "archive-exports.png"))
+
+    with page.expect_download() as download:
+        page.click("#archive-download-mat")
+    assert download.value.suggested_filename == f"run-{exported_run}.mat"
+    saved = tmp_path / "run.mat"
+    download.value.save_as(saved)
+    mat = scipy.io.loadmat(saved, simplify_cells=True)
+    assert mat["run"]["id"] == exported_run and mat["run"]["specimen_name"] == "export test"
+    assert list(mat["steps"]["Command_Dx"]) == pytest.approx(TARGETS_X_M, abs=1e-12)
+    assert mat["units"]["steps"]["Dx"] == "m" and mat["units"]["samples"]["measured_load_Mx"] == "N·m"
+    with server.client("viewer") as viewer:                 # every sample of the run, as the CSV has them
+        text = viewer.get(f"/api/runs/{exported_run}/samples.csv", params={"max_points": 100_000}).text
+    rows = list(csv.reader(io.StringIO(text)))[1:]
+    assert len(rows) > 100 and mat["samples"]["time"].shape == (len(rows),)
+    assert list(mat["samples"]["time"]) == [float(r[0]) for r in rows]
+
+    with page.expect_download() as download:
+        page.click("#archive-download-h5")
+    assert download.value.suggested_filename == f"run-{exported_run}.h5"
+    download.value.save_as(tmp_path / "run.h5")
+    with h5py.File(tmp_path / "run.h5") as f:
+        assert f[f"run-{exported_run}/samples/time"].shape == (len(rows),)
+        assert f[f"run-{exported_run}/steps/Dx"].attrs["units"] == "m"
