@@ -13,8 +13,10 @@ import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
+from fastapi import Query
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
 
+from backend.db.models import STATION_NAME_LENGTH
 from backend.services.configurations import MAX_NAME_LENGTH as MAX_CONFIGURATION_NAME_LENGTH
 from backend.services.control import MAX_REASON_LENGTH
 from backend.services.runs import MAX_SPECIMEN_NAME_LENGTH
@@ -133,6 +135,10 @@ class ConfigurationExport(BaseModel):
     created_at: Text | None = Field(None, description="ignored")
 
 
+StationFilter = Annotated[str | None, Query(max_length=STATION_NAME_LENGTH, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$",
+                                            description="a station's runs, or 'all'; default: this station's")]
+
+
 class RunStart(BaseModel):
     specimen_notes: Text = ""
     specimen_name: Annotated[str, Field(max_length=MAX_SPECIMEN_NAME_LENGTH)] | None = None
@@ -156,6 +162,7 @@ class RunPublic(_Public):
     exit_status: str | None
     reason: str | None
     configuration_id: int | None
+    station: str                    # the station that ran it (a lab's shared database holds several)
 
 
 class StepPublic(_Public):

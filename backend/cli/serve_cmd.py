@@ -226,7 +226,8 @@ def run(args) -> int:
                             worker_clock=args.clock, **lab)
     except ValidationError as exc:
         first = exc.errors()[0]
-        print(f"lbcb-om serve: --{'-'.join(map(str, first['loc']))}: {first['msg']}", file=sys.stderr, flush=True)
+        flag = {"database": "database-url"}.get(str(first["loc"][0]), str(first["loc"][0]).replace("_", "-"))
+        print(f"lbcb-om serve: --{flag}: {first['msg']}", file=sys.stderr, flush=True)
         return 2
     refusal = database_refusal(settings)
     if refusal is not None:

@@ -319,7 +319,7 @@ def public(run: HybridRun, progress: tuple[float | None, float | None] = (None, 
         return None if value is None else value.isoformat()
 
     steps_per_s, eta_s = progress
-    return {"id": run.id, "name": run.name, "status": run.status, "step": run.step,
+    return {"id": run.id, "name": run.name, "station": run.station, "status": run.status, "step": run.step,
             "total_steps": run.total_steps, "dt_s": run.dt_s, "dofs": list(run.dofs), "run_id": run.run_id,
             "created_at": iso(run.created_at), "started_at": iso(run.started_at), "ended_at": iso(run.ended_at),
             "eta_s": eta_s, "steps_per_s": steps_per_s, "error": run.error}

@@ -71,6 +71,17 @@ def list_runs(session: Session, offset: int = 0, limit: int = 100, station: str 
     return list(session.scalars(query.order_by(Run.id.desc()).offset(offset).limit(limit)))
 
 
+ALL_STATIONS = "all"
+
+
+def chosen_station(session: Session, station: str | None) -> str | None:
+    """What a list's ``station`` filter means: None (absent) is this station, ``"all"`` every
+    station (None to :func:`list_runs`), else that station."""
+    if station is None:
+        return station_of(session)
+    return None if station == ALL_STATIONS else station
+
+
 def stations(session: Session) -> list[str]:
     """The stations with runs in the database, by name."""
     return list(session.scalars(select(Run.station).distinct().order_by(Run.station)))

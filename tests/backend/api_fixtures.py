@@ -278,23 +278,25 @@ class Api:
             assert self.post("/api/runs/stop", holder, json={"exit_status": "success"}).status_code == 200
 
 
-def _create_users(api: Api) -> None:
+def _create_users(api: Api, existing_ok: bool = False) -> None:
     api.tokens["admin"] = api.login("admin", ADMIN_PASSWORD)
     for username, (role, password) in USERS.items():
-        response = api.post("/api/users", json={"username": username, "password": password, "role": role})
-        assert response.status_code == 201, response.text
+        if not existing_ok:
+            response = api.post("/api/users", json={"username": username, "password": password, "role": role})
+            assert response.status_code == 201, response.text
         api.tokens[username] = api.login(username, password)
 
 
 @contextlib.contextmanager
-def running_app(data_dir: Path, live: bool = False, **settings_overrides):
+def running_app(data_dir: Path, live: bool = False, shared_database: bool = False, **settings_overrides):
     """The backend with its worker and plant; yields an :class:`Api` with users made.
 
     The worker runs on the virtual clock unless ``worker_clock="realtime"`` is given:
     idle, a real-time worker and its plant take half a core spinning on their periods.
 
     ``live=True`` serves it with uvicorn (``api.server``) and talks HTTP through httpx;
-    otherwise a TestClient runs the lifespan in-process.
+    otherwise a TestClient runs the lifespan in-process. ``shared_database=True`` with a
+    ``database`` given: another station made the users there already.
     """
     # Health is "ok" whatever the disk of the machine running the tests has free
     # (the low-disk warning has tests of its own).
@@ -318,7 +320,7 @@ def running_app(data_dir: Path, live: bool = False, **settings_overrides):
             api = Api(app, settings, http, server)
             wait_until(lambda: http.get("/api/health").json()["worker"]["connected"], 30.0,
                        message="the worker to connect")
-            _create_users(api)
+            _create_users(api, existing_ok=shared_database)
             yield api
     finally:
         found = clean_up(settings)

@@ -327,22 +327,20 @@ class _Writer:
 def migrated_file(tmp_path_factory):
     from storage_fixtures import migrated, open_session
 
-    path = tmp_path_factory.mktemp("notebook-db") / "template.sqlite3"
-    session, engine = open_session(migrated(path))
+    url = migrated(tmp_path_factory.mktemp("notebook-db") / "template.sqlite3")
+    session, engine = open_session(url)
     with session:
         users.ensure_first_admin(session, ADMIN_PASSWORD)
     engine.dispose()            # the last connection checkpoints the WAL into the file
-    return path
+    return url
 
 
 @pytest.fixture
 def notebook(migrated_file, tmp_path):
-    import shutil
-
+    from database_choice import copy_of
     from storage_fixtures import open_session
 
-    shutil.copy(migrated_file, tmp_path / "db.sqlite3")
-    session, engine = open_session(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    session, engine = open_session(copy_of(migrated_file, tmp_path / "db.sqlite3"))
     admin = users.get_by_username(session, "admin")
     yield session, admin, runs.start_run(session, admin, {}, specimen_name="probe")
     session.close()

@@ -7,7 +7,6 @@ import csv
 import io
 import json
 import math
-import shutil
 from types import SimpleNamespace
 
 import numpy as np
@@ -24,24 +23,24 @@ from backend.runtime.step_store import StepStore
 from backend.services import runs, samples, steps, users
 from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
 from control_worker.station.config import StationConfig
+from database_choice import copy_of
 from storage_fixtures import journal_entry, migrated, open_session
 
 
 @pytest.fixture(scope="module")
 def migrated_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("station-db") / "template.sqlite3"
-    session, engine = open_session(migrated(path))
+    url = migrated(tmp_path_factory.mktemp("station-db") / "template.sqlite3")
+    session, engine = open_session(url)
     with session:
         users.ensure_first_admin(session, ADMIN_PASSWORD)
     engine.dispose()            # the last connection checkpoints the WAL into the file
-    return path
+    return url
 
 
 @pytest.fixture
 def station(migrated_file, tmp_path):
     """A session on a fresh copy of the database and an open run in it."""
-    shutil.copy(migrated_file, tmp_path / "db.sqlite3")
-    session, engine = open_session(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    session, engine = open_session(copy_of(migrated_file, tmp_path / "db.sqlite3"))
     admin = users.get_by_username(session, "admin")
     yield session, runs.start_run(session, admin, {}, specimen_name="two-box frame")
     session.close()

@@ -58,7 +58,8 @@ def _journal(worker, kinds=("step", "mixed-step")) -> list[dict]:
     while True:
         entries = []
         for path in sorted(worker.journal_path.glob("journal-*.jsonl")):
-            for line in path.read_bytes().splitlines():
+            # The journal's thread may be writing a line: only whole lines (ended) are read.
+            for line in path.read_bytes().split(b"\n")[:-1]:
                 crc, _, payload = line.partition(b" ")
                 assert crc == b"%08x" % zlib.crc32(payload)
                 entries.append(json.loads(payload)["record"])

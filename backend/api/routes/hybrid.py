@@ -16,8 +16,8 @@ from pydantic import BaseModel
 
 from backend.api.deps import ControllingUser, SessionDep, ViewerUser
 from backend.api.export_files import export_response
-from backend.api.schemas import MAX_ID, JsonObject
-from backend.services import hybrid_archive
+from backend.api.schemas import MAX_ID, JsonObject, StationFilter
+from backend.services import hybrid_archive, runs
 from backend.services.paging import MAX_PAGE
 
 router = APIRouter(prefix="/api/hybrid", tags=["hybrid"])
@@ -51,9 +51,11 @@ def create_run(body: HybridRunCreate, request: Request, session: SessionDep, use
 
 @router.get("/runs")
 def list_runs(request: Request, session: SessionDep, user: ViewerUser, offset: Offset = 0,
-              limit: Limit = 100) -> list[dict]:
-    """Newest first."""
-    return [_engine(request).view(session, run.id) for run in hybrid_archive.list_runs(session, offset, limit)]
+              limit: Limit = 100, station: StationFilter = None) -> list[dict]:
+    """Newest first: this station's, another station's (``station``) or every station's (``all``)."""
+    chosen = runs.chosen_station(session, station)
+    return [_engine(request).view(session, run.id)
+            for run in hybrid_archive.list_runs(session, offset, limit, station=chosen)]
 
 
 @router.get("/runs/{hybrid_run_id}")

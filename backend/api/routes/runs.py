@@ -19,8 +19,9 @@ from sqlalchemy.orm import sessionmaker
 
 from backend.api.deps import ControllingUser, SessionDep, ViewerUser
 from backend.api.export_files import export_response
-from backend.api.schemas import (MAX_ID, ActivityPublic, RunPublic, RunStart, RunStop, SamplesPublic, StepPagePublic,
-                                 StepPublic)
+from backend.api.schemas import (MAX_ID, ActivityPublic, RunPublic, RunStart, RunStop, SamplesPublic, StationFilter,
+                                 StepPagePublic, StepPublic)
+from backend.db.session import station_of
 from backend.services import activities, configurations, runs, samples, steps
 from backend.services.paging import MAX_PAGE
 
@@ -48,8 +49,17 @@ class BoxStepPagePublic(StepPagePublic):
 
 
 @router.get("", response_model=list[RunPublic])
-def list_runs(session: SessionDep, user: ViewerUser, offset: Offset = 0, limit: Limit = 100):
-    return runs.list_runs(session, offset, limit)
+def list_runs(session: SessionDep, user: ViewerUser, offset: Offset = 0, limit: Limit = 100,
+              station: StationFilter = None):
+    """Newest first: this station's runs (a lab's shared database holds every station's),
+    another station's with ``station``, or every station's with ``station=all``."""
+    return runs.list_runs(session, offset, limit, station=runs.chosen_station(session, station))
+
+
+@router.get("/stations")
+def list_stations(session: SessionDep, user: ViewerUser) -> dict:
+    """This station's name and every station with runs in the database."""
+    return {"this": station_of(session), "stations": sorted({station_of(session), *runs.stations(session)})}
 
 
 @router.post("", response_model=RunPublic, status_code=status.HTTP_201_CREATED)

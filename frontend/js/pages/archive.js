@@ -6,6 +6,8 @@
 // A station run (steps or samples of more than one box) has a box filter: All, or one box,
 // whose steps, plots and continuous data are then shown alone; its steps table says each
 // step's box (and, on hover, its station step). The exports hold every box.
+// In a lab's shared database the runs are this station's by default; the station filter
+// shows another station's, or every station's (with a station column).
 
 import { clear, h } from "../core/dom.js";
 import { DOFS, LOAD_KINDS, LOADS, POSE_KINDS } from "../charts/channels.js";
@@ -54,14 +56,20 @@ export function mount(root, ctx) {
   let boxFilter = "";          // "" (all) or the one box shown
   let boxPicker = null;
   let runActivities = [];      // the run's functions and playlists, once loaded
+  let stationFilter = "";      // "" (this station), a station's name, or "all"
 
+  const stationPicker = h("select", { id: "archive-station", "aria-label": "Station",
+    onchange: (e) => { stationFilter = e.target.value; runsOffset = 0; loadRuns(); } });
+  const stationRow = h("div", { class: "run-actions", id: "archive-station-filter", hidden: true },
+    h("label", { for: "archive-station" }, "Station"), stationPicker);
   const runsBox = h("div", { class: "runs-box" });
   const runsPager = h("div", { class: "run-actions" });
   const detail = h("div", { class: "run-detail" }, h("p", { class: "muted" }, "Choose a run."));
   root.append(h("div", { class: "archive-page" },
     h("div", { class: "archive-toolbar" }, h("h2", null, "Run archive"),
-      h("button", { type: "button", id: "archive-refresh", onclick: () => loadRuns() }, "Refresh")),
-    h("section", { class: "chart-panel" }, h("h3", null, "Runs"), runsBox, runsPager),
+      h("button", { type: "button", id: "archive-refresh", onclick: () => { loadStations(); loadRuns(); } },
+        "Refresh")),
+    h("section", { class: "chart-panel" }, h("h3", null, "Runs"), stationRow, runsBox, runsPager),
     h("section", { class: "chart-panel", id: "archive-run" }, detail)));
 
   function fail(what, error) {
@@ -70,17 +78,38 @@ export function mount(root, ctx) {
   }
 
   // ---- runs ---------------------------------------------------------------------------
+  async function loadStations() {
+    let answer;
+    try {
+      answer = await api.get("/api/runs/stations");
+    } catch (error) {
+      fail("stations", error);
+      return;
+    }
+    if (unmounted) return;
+    // One station in the database (SQLite, or a lab's database with one station so far): no filter.
+    stationRow.hidden = answer.stations.length < 2;
+    clear(stationPicker).append(
+      h("option", { value: "" }, `this station (${answer.this})`),
+      ...answer.stations.filter((name) => name !== answer.this).map((name) => h("option", { value: name }, name)),
+      h("option", { value: "all" }, "all stations"));
+    stationPicker.value = stationFilter;
+  }
+
   async function loadRuns() {
     let runs;
+    const station = stationFilter ? `&station=${encodeURIComponent(stationFilter)}` : "";
     try {
-      runs = await api.get(`/api/runs?offset=${runsOffset}&limit=${RUNS_PAGE}`);
+      runs = await api.get(`/api/runs?offset=${runsOffset}&limit=${RUNS_PAGE}${station}`);
     } catch (error) {
       fail("runs", error);
       return;
     }
     if (unmounted) return;
+    const showStation = stationFilter === "all";
     const rows = runs.map((run) => h("tr", { "aria-selected": String(selected?.id === run.id) },
       h("td", { class: "num" }, String(run.id)),
+      ...(showStation ? [h("td", { class: "text station" }, run.station)] : []),
       h("td", { class: "text" }, run.specimen_name || "–"),
       h("td", { class: "text" }, when(run.started_at)),
       h("td", { class: "text" }, run.stopped_at ? run.exit_status || "stopped" : "open"),
@@ -88,7 +117,8 @@ export function mount(root, ctx) {
         "aria-label": `Open run ${run.id}`, onclick: () => openRun(run) }, "Open"))));
     clear(runsBox).append(runs.length
       ? h("table", { class: "steps", id: "archive-runs" },
-        h("thead", null, h("tr", null, ...["run", "specimen", "started", "state", ""].map((t, i) =>
+        h("thead", null, h("tr", null, ...["run", ...(showStation ? ["station"] : []), "specimen", "started",
+          "state", ""].map((t, i) =>
           h("th", { scope: "col", class: i === 0 ? "" : "text" }, t)))),
         h("tbody", null, ...rows))
       : h("p", { class: "muted" }, runsOffset ? "No older runs." : "No runs yet."));
@@ -318,6 +348,7 @@ export function mount(root, ctx) {
     charts.push(chart);
   }
 
+  loadStations();
   loadRuns();
   const stopUnits = units.onChange(() => { if (selected) openRun(selected); });
   return {
