@@ -39,12 +39,21 @@ lint: install
 # timing test in the tree pytest exits 5 ("no tests ran"), which passes; the main step
 # has no such exemption, and tests/conftest.py fails a whole-tree run that collects
 # fewer than COLLECTION_FLOOR tests.
+# The storage and API suites run a second time on a real PostgreSQL server (a lab's shared
+# database: tests/database_choice.py), each test on a new database; what only a SQLite file
+# has (WAL, its pragmas, its file) is marked sqlite_only and left out there.
+POSTGRES_SUITES := $(addprefix tests/backend/,test_migrations.py test_services.py test_sample_archive_runs.py \
+    test_station_archive.py test_archive_notebook.py test_api_routes.py test_api_errors.py test_api_auth_matrix.py \
+    test_invitations.py test_users_admin.py test_configuration_import.py test_control_handover.py \
+    test_events_visibility.py test_stiffness_record.py test_hybrid_resume.py test_run_exports.py)
 TEST_WORKERS ?= 3
 test: install
 	@seed=$${TEST_SEED:-$$(od -An -N4 -tu4 /dev/urandom | tr -d ' ')}; \
 	    echo "random order seed $$seed (TEST_SEED=$$seed make test repeats it)"; \
 	    $(BIN)/python -m pytest -q --durations=30 -m "not timing" -n $(TEST_WORKERS) --dist loadgroup \
 	        -p randomly --randomly-seed=$$seed
+	LBCB_OM_TEST_DATABASE=postgresql $(BIN)/python -m pytest -q -m "not timing and not sqlite_only" \
+	    -n $(TEST_WORKERS) --dist loadgroup -p randomly $(POSTGRES_SUITES)
 	$(BIN)/python -m pytest -q -m timing -p no:randomly; status=$$?; [ $$status -eq 5 ] && exit 0 || exit $$status
 
 # The stateful safety fuzzer at length (docs/safety.md): FUZZ_COMMANDS on each of FUZZ_SEEDS

@@ -11,12 +11,12 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from sqlalchemy import inspect, text
+from sqlalchemy import inspect, select, text
 
 from api_fixtures import running_app, wait_until
 from backend.core.config import Settings
-from backend.db.models import STATION_BOXES
-from backend.db.session import current_revision, downgrade, make_engine, upgrade_to_head
+from backend.db.models import STATION_BOXES, Event
+from backend.db.session import current_revision, downgrade, head_revision, make_engine, upgrade_to_head
 from backend.runtime.archive import SampleArchive, on_stride, store_chunk
 from backend.runtime.station import install_station
 from backend.runtime.step_store import StepStore
@@ -103,7 +103,7 @@ def test_rows_from_before_the_boxes_are_box_a_and_going_down_refuses_other_boxes
     engine.dispose()
 
     upgrade_to_head(url)
-    assert current_revision(url) == "0007"
+    assert current_revision(url) == head_revision()
     session, engine = open_session(url)
     with session:
         page = steps.list_steps(session, run.id)
@@ -114,7 +114,10 @@ def test_rows_from_before_the_boxes_are_box_a_and_going_down_refuses_other_boxes
     engine.dispose()
     with pytest.raises(RuntimeError, match="1 steps and 0 sample chunks belong to box B or C"):
         downgrade(url, "0006")
-    assert current_revision(url) == "0007"               # nothing changed
+    # Nothing below 0007 changed: PostgreSQL rolls the whole downgrade back; SQLite keeps the
+    # later revisions' downgrades done (no rows lost), and the upgrade brings them back.
+    assert current_revision(url) in (head_revision(), "0007")
+    upgrade_to_head(url)
     session, engine = open_session(url)
     with session:
         assert [s.box for s in steps.list_steps(session, run.id).items] == ["A", "A", "B"]
@@ -124,7 +127,7 @@ def test_rows_from_before_the_boxes_are_box_a_and_going_down_refuses_other_boxes
 def test_the_database_refuses_a_box_outside_the_station(station):
     session, run = station
     steps.store_journal_entry(session, run.id, journal_entry(1))
-    with pytest.raises(Exception, match="CHECK constraint failed"):
+    with pytest.raises(Exception, match="CHECK constraint failed|violates check constraint"):
         session.execute(text("UPDATE steps SET box = 'D'"))
     session.rollback()
     for bad in ("D", "a", ""):
@@ -179,8 +182,8 @@ def test_the_step_store_stores_its_boxs_entries_and_their_station_step(station):
     StepStore(_Writer(session), dict, lambda: 0.0, box_id="B")({"seq": 2, "record": {"kind": "function"}})
     assert [(s.box, s.journal_seq, s.station_step) for s in steps.list_steps(session, run.id).items] == [
         ("A", 1, 7), ("B", 1, 7)]
-    rejected = session.execute(text("SELECT message, data FROM events WHERE kind = 'journal-rejected'")).one()
-    assert rejected.message.startswith("box B's journal entry 2: ") and json.loads(rejected.data)["box"] == "B"
+    rejected = session.execute(select(Event.message, Event.data).where(Event.kind == "journal-rejected")).one()
+    assert rejected.message.startswith("box B's journal entry 2: ") and rejected.data["box"] == "B"
     with pytest.raises(ValueError, match="box 'D'"):
         StepStore(_Writer(session), dict, lambda: 0.0, box_id="D")
 

@@ -24,9 +24,7 @@ def _record() -> dict:
 
 
 def test_a_stiffness_probe_record_is_stored_with_the_run(tmp_path):
-    path = tmp_path / "db.sqlite3"
-    migrated(path)
-    session, engine = open_session(f"sqlite:///{path}")
+    session, engine = open_session(migrated(tmp_path / "db.sqlite3"))
     try:
         operator = users.create_user(session, "operator1", OPERATOR_PASSWORD, role="operator")
         run = runs.start_run(session, operator, {})
