@@ -83,6 +83,8 @@ def run(args) -> int:
     except ValueError as exc:
         return _fail(str(exc))
     out = args.out if args.out is not None else Path.cwd() / export.file_name(args.run_id, args.format, args.hybrid)
+    if out.exists() and not args.force:
+        return _fail(f"{out} exists (--force overwrites it)")
     engine = make_engine(url)
     try:
         with make_sessionmaker(engine)() as session:

@@ -66,10 +66,11 @@ def check_format(fmt: str) -> None:
 
 def blocks_to_read(session: Session, run_id: int, fmt: str, hybrid: bool = False) -> int:
     """How many times ``on_chunk`` of :func:`export_file` will be called: the run's stored
-    sample chunks (``mat``, ``h5``), a hybrid run's blocks of step records, 0 for a run's
-    CSV and JSON."""
+    sample chunks (``mat``, ``h5``), a hybrid run's blocks of step records (``csv``, ``mat``,
+    ``h5``), 0 for JSON and a run's CSV."""
     if hybrid:
-        return math.ceil(hybrid_archive.get_run(session, run_id).step / HYBRID_BLOCK_ROWS)
+        steps_taken = hybrid_archive.get_run(session, run_id).step
+        return 0 if fmt == "json" else math.ceil(steps_taken / HYBRID_BLOCK_ROWS)
     return samples.count_chunks(session, run_id) if fmt in ("mat", "h5") else 0
 
 
@@ -102,12 +103,12 @@ def _write_run(session: Session, run_id: int, fmt: str, path: Path, on_chunk) ->
 
 def _write_hybrid(session: Session, run_id: int, fmt: str, path: Path, on_chunk) -> int:
     """Hybrid run ``run_id`` as ``fmt`` to ``path``: its steps."""
+    if fmt == "json":
+        return text.write_hybrid_json(session, run_id, path)
     table = response_table(session, run_id)
     table.blocks = _counted(table.blocks, on_chunk)
     if fmt == "csv":
         return text.write_table_csv(table, path)
-    if fmt == "json":
-        return text.write_hybrid_json(session, run_id, path)
     metadata = hybrid_metadata(session, run_id)
     if fmt == "mat":
         return matlab.write_mat(path, metadata, [table], f"LBCB Operation Manager hybrid run {run_id}")["response"]
@@ -138,7 +139,7 @@ def export_file(session: Session, run_id: int, fmt: str, path: Path, *, hybrid: 
     (hybrid_archive.get_run if hybrid else runs.get_run)(session, run_id)
     path = Path(path)
     if path.exists() and not overwrite:
-        raise ExportError(f"{path} exists (overwrite it with --force)")
+        raise ExportError(f"{path} exists: not overwritten")
     if not path.parent.is_dir():
         raise ExportError(f"{path.parent} is not a folder")
     started = time.perf_counter()
