@@ -18,6 +18,7 @@ import pytest
 import scipy.io
 
 from backend_app_fixtures import ADMIN_PASSWORD, app_without_worker
+from database_choice import copy_of
 from backend import export_bench
 from backend.hybrid.coordinator import build_simulation, run as run_simulation
 from backend.hybrid.model_file import load_model, parse_model
@@ -33,18 +34,18 @@ HOUR_MEMORY_LIMIT_MB = 150.0      # a sixth of the data (3.6 M × 32 × 8 B = 92
 
 @pytest.fixture(scope="module")
 def template(tmp_path_factory):
-    path = tmp_path_factory.mktemp("exports-db") / "template.sqlite3"
-    session, engine = open_session(migrated(path))
+    """A migrated database with its admin (SQLite, or PostgreSQL in that run of the suite)."""
+    url = migrated(tmp_path_factory.mktemp("exports-db") / "template.sqlite3")
+    session, engine = open_session(url)
     with session:
         users.ensure_first_admin(session, ADMIN_PASSWORD)
     engine.dispose()
-    return path
+    return url
 
 
 @pytest.fixture
 def session(template, tmp_path):
-    shutil.copy(template, tmp_path / "db.sqlite3")
-    session, engine = open_session(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    session, engine = open_session(copy_of(template, tmp_path / "db.sqlite3"))
     yield session
     session.close()
     engine.dispose()
@@ -124,6 +125,7 @@ def test_a_runs_mat_file_holds_its_steps_samples_units_and_metadata(session, tmp
     assert meta["id"] == run.id and meta["specimen_name"] == "beam B-2 (N·m)" and meta["operator"] == "admin"
     assert json.loads(meta["configuration"]) == {"rate_hz": 1000, "name": "conf·ig"}
     assert meta["started_at"] == run.started_at.isoformat() and _text(meta["stopped_at"]) == ""
+    assert meta["station"] == run.station and meta["boxes"] == "A"
 
 
 def test_a_runs_h5_file_holds_its_steps_samples_units_and_metadata(session, tmp_path):
@@ -135,6 +137,7 @@ def test_a_runs_h5_file_holds_its_steps_samples_units_and_metadata(session, tmp_
     with h5py.File(tmp_path / "run.h5") as f:
         group = f[f"run-{run.id}"]
         assert group.attrs["specimen_name"] == "beam B-2 (N·m)" and group.attrs["id"] == run.id
+        assert group.attrs["station"] == run.station
         assert json.loads(group.attrs["configuration"]) == run.configuration
         fields = [identifier(h.split(" [")[0]) for h in header]
         found = {name: group["steps"][name][()] for name in fields}
