@@ -80,6 +80,7 @@ class Server:
                                                  ("--viser-port", "--gateway-port", "--openfresco-port")})
     credentials: dict = field(default_factory=lambda: dict(CREDENTIALS))
     process: subprocess.Popen | None = None
+    extra_args: tuple[str, ...] = ()        # more of serve's options (a lab's database, ...)
 
     @property
     def url(self) -> str:
@@ -91,6 +92,7 @@ class Server:
                    "--data-dir", str(self.data_dir), "--port", str(self.port)]
         for option, port in self.ports.items():
             command += [option, str(port)]
+        command += list(self.extra_args)
         env = dict(os.environ, LBCB_OM_ADMIN_PASSWORD=CREDENTIALS["admin"][1])
         log = open(self.data_dir.parent / "serve.log", "ab")   # noqa: SIM115 - the child keeps it
         self.process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT,
@@ -157,10 +159,11 @@ class Server:
 
 
 @contextlib.contextmanager
-def served(prefix: str = "lbcb-browser-"):
-    """A started :class:`Server` with its users, in a folder of its own removed afterwards."""
+def served(prefix: str = "lbcb-browser-", extra_args: tuple[str, ...] = ()):
+    """A started :class:`Server` with its users (and ``extra_args`` for serve), in a folder of
+    its own removed afterwards."""
     tmp = Path(tempfile.mkdtemp(prefix=prefix))
-    instance = Server(data_dir=tmp / "data")
+    instance = Server(data_dir=tmp / "data", extra_args=tuple(extra_args))
     try:
         instance.start()
         instance.create_users()
