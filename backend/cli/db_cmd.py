@@ -43,11 +43,11 @@ def run(args) -> int:
     shown = make_url(url).render_as_string(hide_password=True)
     if settings.uses_sqlite and not settings.database_path.exists() and args.action == "current":
         raise ValueError(f"there is no database at {settings.database_path}")
+    if settings.uses_sqlite and args.action == "upgrade":
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
     try:
         before = current_revision(url)
         if args.action == "upgrade":
-            if settings.uses_sqlite:
-                settings.data_dir.mkdir(parents=True, exist_ok=True)
             upgrade_to_head(url)
         after = current_revision(url)
     except OperationalError as exc:

@@ -351,6 +351,7 @@ def hour_export(tmp_path_factory):
     shutil.rmtree(folder, ignore_errors=True)
 
 
+@pytest.mark.sqlite_only        # its hour is a SQLite file of its own whatever the pass: run once
 def test_an_hours_archive_is_exported_whole_with_bounded_memory(hour_export):
     folder, figures = hour_export
     for fmt in ("mat", "h5"):
