@@ -36,22 +36,28 @@ RATE_HZ = 1000
 BENCH_PASSWORD = "bench-admin-password"
 
 _EXPORT_SCRIPT = textwrap.dedent("""
-    import json, resource, sys
+    import json, sys
     from pathlib import Path
     from backend.db.session import make_engine, make_sessionmaker
     from backend.services.export import export_file
 
-    def rss_mb():
+    # From /proc, this process's own: getrusage's ru_maxrss also counts what the parent had
+    # resident when it forked this process (Linux keeps the larger across exec), which in a
+    # test process that had run many tests was 600 MB before a byte was exported.
+    def status_mb(field):
         for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024
+
+    def rss_mb():
+        return status_mb("VmRSS")
     url, run_id, folder = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])
     session = make_sessionmaker(make_engine(url))()
     figures = {"rss_before_mb": rss_mb()}
     for fmt in ("mat", "h5"):
         summary = export_file(session, run_id, fmt, folder / f"hour.{fmt}")
         figures[fmt] = {"wall_s": summary.seconds, "bytes": summary.bytes, "samples": summary.samples}
-    figures["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    figures["peak_rss_mb"] = status_mb("VmHWM")
     print(json.dumps(figures))
 """)
 
