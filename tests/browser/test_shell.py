@@ -9,6 +9,8 @@ import time
 import pytest
 from playwright.sync_api import expect
 
+from box_motion import ready_to_move, step_to
+
 pytestmark = pytest.mark.browser
 ROUTES = ("monitor", "control", "hybrid", "settings", "archive", "view3d")
 LIVE_TIMEOUT_MS = 20_000
@@ -129,7 +131,10 @@ def test_a_limit_trip_is_shown_reset_and_backed_off_from_the_status_bar(page_as,
     with server.client("admin") as admin:
         command = lambda method, **params: admin.post(f"/api/commands/{method}", json=params)   # noqa: E731
         settings = admin.get("/api/settings").json()
-        assert admin.post("/api/control/claim").status_code == 200
+        # Back at the origin, where the pier is unloaded: a test before may have left the box
+        # displaced and loaded past the band set below, which the settings would then refuse.
+        ready_to_move(admin)
+        step_to(admin, [0.0] * 6)
         try:
             limits = admin.get("/api/settings/limits").json()
             limits["load"]["lower"][0], limits["load"]["upper"][0] = -150.0, 150.0   # Fx: the pier trips it
