@@ -47,6 +47,9 @@ one-box plant's station tick is its own tick count.
 Both directions are seqlocks: the writer makes its sequence odd, writes, makes
 it even; the reader copies and retries if the sequence was odd or changed.
 
+A worker killed inside a write leaves the command's sequence odd: the plant
+holds its last command, and the next worker to attach rewrites the block with
+what the plant outputs and closes the sequence (:meth:`PlantDaq._open`).
 A plant killed outside a write leaves a consistent block that no longer
 changes: the worker takes a heartbeat that has not moved for
 ``PLANT_SILENT_S`` from a plant whose pid is gone for a dead plant.
@@ -178,6 +181,19 @@ class PlantDaq:
             raise PlantLinkError(f"no consistent reading from the plant behind {name!r}")
         self._shm, self._values, self._reading = shm, values, reading
         self._beat, self._beat_at = float(values[3]), time.monotonic()
+        if values[8] % 2:
+            self._close_torn_command(reading)
+
+    def _close_torn_command(self, reading: np.ndarray) -> None:
+        """The command block left mid-write (odd sequence) by a worker killed while writing it:
+        the plant holds the last command it read, and would read none again (every later
+        write would leave the sequence odd). The block becomes what the plant outputs now,
+        strokes plus servo errors, the sequence made even: the box holds where it is. A
+        channel that reads no number keeps its value in the block: each channel is written
+        whole, so it is the dead worker's old or new command, both commands it sent."""
+        held = reading[0:6] + reading[12:18]
+        self._values[_COMMAND] = np.where(np.isfinite(held), held, self._values[_COMMAND])
+        self._values[8] += 1
 
     def reconnect(self) -> None:
         """Attach to the plant now running behind the link (after one died).

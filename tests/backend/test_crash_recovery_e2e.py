@@ -253,11 +253,14 @@ def test_a_killed_worker_is_restarted_and_the_box_holds_meanwhile(tmp_path, monk
             health = wait_until(lambda: (h := api.get("/api/health", None).json())["worker"]["connected"] is False
                                 and h, 30.0, message="health to say the worker is down")
             assert health["status"] == "degraded" and health["worker"]["process"] == "exited (-9)"
-            seq_down, command_down = plant.command()
+            # A kill inside the worker's write of a command leaves its sequence odd: the plant holds
+            # its last command, which nothing can read until the next worker closes the block.
+            torn = plant.values[8] % 2 == 1
+            seq_down, command_down = (float(plant.values[8]), None) if torn else plant.command()
             refused = api.command("jog", expect=503, actuator="X1", delta_m=1e-3)
             assert "worker" in refused.text
             strokes_down = plant.strokes_over(0.5)
-            assert plant.command()[0] == seq_down, "a command reached the plant while the worker was down"
+            assert float(plant.values[8]) == seq_down, "a command reached the plant while the worker was down"
             assert np.abs(strokes_down - held).max() < 3e-5, "the box moved while the worker was down"
             assert int(plant.reading()[18]) == 2                  # still at high pressure
         finally:
@@ -270,7 +273,8 @@ def test_a_killed_worker_is_restarted_and_the_box_holds_meanwhile(tmp_path, monk
         status = api.status()
         assert status["pid"] != killed_pid and status["phase"] == "fault" and status["pressure"] == "low"
         assert status["restarted"]["unclean"] is True and "restarted holding" in status["fault_reason"]
-        assert np.allclose(status["command"], command_down, atol=1e-5)     # it adopted the held command
+        if command_down is not None:
+            assert np.allclose(status["command"], command_down, atol=1e-5)     # it adopted the held command
         wait_until(lambda: plant.command()[0] > seq_down, 30.0, message="the new worker to command the plant")
         # low pressure carries the load with a larger P-loop residual (~0.1 mm toward less load)
         moved = np.abs(plant.strokes_over(0.3).mean(axis=0) - held)

@@ -16,7 +16,8 @@ import pytest
 from control_worker.geometry import preset
 from control_worker.hardware.daq import Pressure
 from control_worker.hardware.plant_link import (ATTACH_REQUEST, ATTACHED_AT, CODES, COMMANDS_CHANGED_AT,
-                                                MOTION_STARTED_AT, PlantDaq, read_truth, write_locked)
+                                                MOTION_STARTED_AT, PlantDaq, read_consistent, read_truth,
+                                                write_locked)
 from control_worker.kinematics import Kinematics
 from control_worker.processes import pid_alive
 from control_worker.simulation import plant_process
@@ -389,3 +390,42 @@ def test_the_station_plant_process_couples_its_boxes(tmp_path):
         time.sleep(0.05)
     assert not pid_alive(pid)
     assert _no_blocks(links)
+
+
+def test_a_worker_killed_inside_a_command_write_leaves_a_block_the_next_worker_closes():
+    """The sequence left odd: the plant holds its last command; the next worker's link
+    rewrites the block with what the plant outputs and the plant takes its commands again."""
+    name = _links("A")["A"]
+    shm, values = create_link(name)
+    plant = Plant(SimulatedBox(_worker().hardware), values, RATE_HZ)
+    try:
+        values[15], values[16] = CODES[Pressure.HIGH], values[16] + 1
+        for _ in range(25):
+            plant.step()
+        held = _held_command(values)
+        values[8] += 1                                   # the dead worker's write, begun ...
+        values[9] = held[0] + 0.01                       # ... one channel of it written
+        for _ in range(50):
+            plant.step()
+        assert plant.box.read_strokes()[0] == pytest.approx(held[0], abs=1e-4)   # the plant held
+        daq = PlantDaq(name, RATE_HZ)
+        try:
+            assert values[8] % 2 == 0
+            assert daq.read_commands() == pytest.approx(held, abs=1e-4)           # where the box is
+            daq.write_commands([STROKE_M] + list(held[1:]))
+            for _ in range(200):
+                plant.step()
+            assert plant.box.read_strokes()[0] == pytest.approx(STROKE_M, abs=2e-4)  # commands reach it
+        finally:
+            daq.close()
+    finally:
+        values[2] = 0
+        shm.unlink()
+        del plant, values
+        shm.close()
+
+
+def _held_command(values) -> list[float]:
+    out = read_consistent(values, 8, COMMANDS, budget_s=0.5)
+    assert out is not None
+    return out.tolist()
