@@ -351,7 +351,11 @@ def hour_export(tmp_path_factory):
     shutil.rmtree(folder, ignore_errors=True)
 
 
-@pytest.mark.sqlite_only        # its hour is a SQLite file of its own whatever the pass: run once
+# Both hour tests run in make test's serial step (the timing marker): the hour (~30 s made and
+# exported alone, ~90 s beside two other test workers) is measured on a quiet machine, and
+# it is a SQLite file of its own whatever the pass, so it runs once.
+@pytest.mark.sqlite_only
+@pytest.mark.timing
 def test_an_hours_archive_is_exported_whole_with_bounded_memory(hour_export):
     folder, figures = hour_export
     for fmt in ("mat", "h5"):
