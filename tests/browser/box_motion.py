@@ -86,3 +86,24 @@ def release_the_box(client: httpx.Client) -> None:
     if command(client, "status")["phase"] in ("fault", "e-stop"):
         command(client, "fault_reset")
     assert client.post("/api/control/release").status_code == 200
+
+
+def recorded_run(client: httpx.Client, targets_x_m, run_fields: dict, closed_by: str) -> int:
+    """A closed run of one displacement step in x to each of ``targets_x_m`` (m), its steps
+    stored; its id. A run an earlier test left open is closed first, saying ``closed_by``."""
+    ready_to_move(client)
+    newest = client.get("/api/runs", params={"limit": 1}).json()
+    if newest and newest[0]["stopped_at"] is None:
+        client.post("/api/runs/stop", json={"exit_status": "aborted", "reason": f"closed by {closed_by}"})
+    run = client.post("/api/runs", json=run_fields)
+    assert run.status_code == 201, run.text
+    run_id = run.json()["id"]
+    try:
+        for x in targets_x_m:
+            step_to(client, [x, 0, 0, 0, 0, 0])
+        wait_until(lambda: client.get(f"/api/runs/{run_id}/steps", params={"limit": 1}).json()["total"]
+                   >= len(targets_x_m), 20.0, "the steps to be stored")
+    finally:
+        client.post("/api/runs/stop", json={"exit_status": "success"})
+        client.post("/api/control/release")
+    return run_id

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from box_motion import ready_to_move, step_to
+from box_motion import recorded_run
 
 pytestmark = pytest.mark.browser
 WAIT_MS = 20_000
@@ -20,23 +20,8 @@ TARGETS_X_M = (0.4e-3, 0.8e-3, 0.0)
 def finished_run(server):
     """A closed run of three displacement steps in x; its id."""
     with server.client("admin") as admin:
-        ready_to_move(admin)
-        newest = admin.get("/api/runs", params={"limit": 1}).json()
-        if newest and newest[0]["stopped_at"] is None:           # left open by an earlier test
-            admin.post("/api/runs/stop", json={"exit_status": "aborted", "reason": "closed by test_archive"})
-        run = admin.post("/api/runs", json={"specimen_name": "archive test", "specimen_notes": "browser"})
-        assert run.status_code == 201, run.text
-        run_id = run.json()["id"]
-        try:
-            for x in TARGETS_X_M:
-                step_to(admin, [x, 0, 0, 0, 0, 0])
-            deadline = time.monotonic() + 20
-            while admin.get(f"/api/runs/{run_id}/steps", params={"limit": 1}).json()["total"] < len(TARGETS_X_M):
-                assert time.monotonic() < deadline, "the steps were not stored"
-                time.sleep(0.2)
-        finally:
-            admin.post("/api/runs/stop", json={"exit_status": "success"})
-            admin.post("/api/control/release")
+        run_id = recorded_run(admin, TARGETS_X_M, {"specimen_name": "archive test", "specimen_notes": "browser"},
+                              "test_archive")
         # the continuous archive writes in chunks, behind the steps: wait for the run's samples
         deadline = time.monotonic() + 30
         while len(admin.get(f"/api/runs/{run_id}/samples", params={"max_points": 1000}).json()["rows"]) <= 100:

@@ -12,7 +12,7 @@ import h5py
 import pytest
 import scipy.io
 
-from box_motion import ready_to_move, step_to
+from box_motion import recorded_run
 
 pytestmark = pytest.mark.browser
 WAIT_MS = 20_000
@@ -23,24 +23,7 @@ TARGETS_X_M = (0.5e-3, 0.0)
 def exported_run(server):
     """A closed run of two displacement steps in x, its continuous data archived; its id."""
     with server.client("admin") as admin:
-        ready_to_move(admin)
-        newest = admin.get("/api/runs", params={"limit": 1}).json()
-        if newest and newest[0]["stopped_at"] is None:           # left open by an earlier test
-            admin.post("/api/runs/stop", json={"exit_status": "aborted", "reason": "closed by test_archive_exports"})
-        run = admin.post("/api/runs", json={"specimen_name": "export test"})
-        assert run.status_code == 201, run.text
-        run_id = run.json()["id"]
-        try:
-            for x in TARGETS_X_M:
-                step_to(admin, [x, 0, 0, 0, 0, 0])
-            deadline = time.monotonic() + 20
-            while admin.get(f"/api/runs/{run_id}/steps", params={"limit": 1}).json()["total"] < len(TARGETS_X_M):
-                assert time.monotonic() < deadline, "the steps were not stored"
-                time.sleep(0.2)
-        finally:
-            admin.post("/api/runs/stop", json={"exit_status": "success"})
-            admin.post("/api/control/release")
-    return run_id
+        return recorded_run(admin, TARGETS_X_M, {"specimen_name": "export test"}, "test_archive_exports")
 
 
 def test_the_mat_and_h5_downloads_hold_the_runs_steps_and_samples(page_as, server, exported_run, tmp_path):
