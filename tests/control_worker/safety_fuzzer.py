@@ -53,7 +53,8 @@ from control_worker.simulation.plant_process import Plant, create_link
 from control_worker.worker.config import WorkerConfig
 
 ORDER = {Pressure.OFF: 0, Pressure.LOW: 1, Pressure.HIGH: 2}
-MOTIONS = ("move", "step", "jog", "function", "playlist")
+# What may move the box once accepted (a continuous path's start and each target posted to it too).
+MOTIONS = ("move", "step", "jog", "function", "playlist", "continuous", "continuous_target")
 HOLD_SETTLE_S = 0.15            # a hold's pistons come to rest (τ of the P loop 25 ms, plus the ramp's speed)
 PRESSURE_SETTLE_S = 0.6         # after a pressure change under load (the residual at low pressure is slower)
 HOLD_TOLERANCE_M = 1.0e-4       # then they move less than this until a new command
@@ -364,8 +365,9 @@ def _pose(rng: random.Random, scale: float) -> list[float]:
 def _one(rng: random.Random) -> tuple[str, dict]:
     kind = rng.choices(
         ["estop", "pressure", "auto_balance", "fault_reset", "step", "mixed", "move", "jog", "cancel",
-         "function", "playlist", "load_config", "kill", "sensor", "stall", "status"],
-        weights=[2, 10, 4, 8, 14, 6, 6, 4, 5, 4, 3, 2, 1, 2, 2, 2])[0]
+         "function", "playlist", "load_config", "kill", "sensor", "stall", "status", "continuous_playlist",
+         "continuous", "continuous_target", "continuous_end"],
+        weights=[2, 10, 4, 8, 14, 6, 6, 4, 5, 4, 3, 2, 1, 2, 2, 2, 2, 2, 4, 1])[0]
     if kind == "pressure":
         return "pressure", {"state": rng.choice(["off", "low", "high", "high"])}
     if kind == "step":
@@ -388,6 +390,14 @@ def _one(rng: random.Random) -> tuple[str, dict]:
                             "cycles": 1}
     if kind == "playlist":
         return "playlist", {"targets": [{"target": _pose(rng, 0.002)} for _ in range(rng.randint(1, 3))]}
+    if kind == "continuous_playlist":
+        return "playlist", {"targets": [{"target": _pose(rng, 0.002)} for _ in range(rng.randint(2, 5))],
+                            "continuous": {"interval_s": rng.choice((0.05, 0.2, 0.5))}}
+    if kind == "continuous":
+        return "continuous", {"interval_s": rng.choice((0.02, 0.1, 0.5)),
+                              "load_axes": rng.choice(([], [], ["z"]))}
+    if kind == "continuous_target":
+        return "continuous_target", {"target": _pose(rng, rng.choice((0.001, 0.002, 0.03)))}
     if kind == "load_config":
         config = worker_config(None)
         config["ramp_hold"]["convergence_timeout_s"] = rng.choice((1.0, 1.0, 60.0))
