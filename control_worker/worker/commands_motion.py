@@ -241,6 +241,9 @@ class MotionCommands:
         """The path's next target (6: m, rad; N, N·m on its load axes), checked against the limits
         before the path heads for it; refused while the one before is not reached."""
         target = as_pose(ContinuousTarget.model_validate(params).target, "target")
+        # Each target is a motion asked for: the authority answers it first, as it answers a
+        # step (after an e-stop the refusal says so, not only that the path has ended).
+        self.safety.check_motion(self.runner, heartbeat_required=self.config.heartbeat_timeout_s > 0)
         test = self._streaming()
         test.post_target(target)
         return {"posted": test.posted}

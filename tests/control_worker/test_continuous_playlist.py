@@ -192,3 +192,18 @@ def test_a_streamed_target_beyond_the_limits_is_refused_and_a_late_one_holds_the
     # it extrapolated past 0.1 mm by at most 1.5 times the last increment's pace over its
     # interval and half an interval more (0.225 mm), then held
     assert abs(worker.daq.box.pose[0]) < 1e-4 + 0.225e-3 + 2e-5
+
+
+def test_a_target_posted_after_an_estop_is_refused_by_the_authority(worker):
+    """The e-stop wins over a target that arrives with or after it: the authority refuses it
+    (and says why), whether or not the path has been torn down yet."""
+    from control_worker.worker.errors import CommandError
+    worker._continuous({"interval_s": INTERVAL_S})
+    worker._continuous_target({"target": [1e-4, 0, 0, 0, 0, 0]})
+    for _ in range(20):
+        worker._tick(worker.clock.wait()[0])
+    worker._on_estop(None)                              # on the reading thread, before the next tick
+    with pytest.raises(CommandError) as refused:
+        worker._continuous_target({"target": [2e-4, 0, 0, 0, 0, 0]})
+    assert "no continuous path" not in str(refused.value)
+    assert worker.continuous_test.posted == 1           # nothing was posted
