@@ -391,11 +391,13 @@ def _one(rng: random.Random) -> tuple[str, dict]:
     if kind == "playlist":
         return "playlist", {"targets": [{"target": _pose(rng, 0.002)} for _ in range(rng.randint(1, 3))]}
     if kind == "continuous_playlist":
-        return "playlist", {"targets": [{"target": _pose(rng, 0.002)} for _ in range(rng.randint(2, 5))],
-                            "continuous": {"interval_s": rng.choice((0.05, 0.2, 0.5))}}
+        return "playlist", {"targets": [{"target": _pose(rng, 0.002)} for _ in range(rng.randint(2, 4))],
+                            "continuous": {"interval_s": rng.choice((0.02, 0.05, 0.1))}}
     if kind == "continuous":
-        return "continuous", {"interval_s": rng.choice((0.02, 0.1, 0.5)),
-                              "load_axes": rng.choice(([], [], ["z"]))}
+        # Short intervals and a short wait for the next target: a path left without one holds
+        # within a few tenths of a second, so the run's time goes to commands, not waits.
+        return "continuous", {"interval_s": rng.choice((0.02, 0.05, 0.1)), "load_axes": rng.choice(([], [], ["z"])),
+                              "trajectory": {"max_wait_s": 0.2}}
     if kind == "continuous_target":
         return "continuous_target", {"target": _pose(rng, rng.choice((0.001, 0.002, 0.03)))}
     if kind == "load_config":
